@@ -1,0 +1,5 @@
+import sys
+
+from closecap.cli import main
+
+sys.exit(main())
