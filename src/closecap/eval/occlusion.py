@@ -1,0 +1,164 @@
+"""Visibility of keypoints behind bodies: low-resolution z-buffers of the body meshes.
+
+Each person's mesh is rasterised per view into its own depth buffer (camera z in
+metres, ``inf`` where empty) at ``scale`` times the image resolution (default 1/4:
+324x243 for a 1296x972 camera). Rasterisation is vectorised NumPy: triangles are
+grouped by the size of their pixel bounding box and every candidate pixel centre is
+tested with barycentric coordinates at once; depth is interpolated linearly in screen
+space (exact enough at this resolution). A keypoint is then
+
+* ``VISIBLE`` (0),
+* ``SELF_OCCLUDED`` (1): its own body's surface is more than ``self_margin`` in front,
+* ``OCCLUDED`` (2): another person's surface is more than ``other_margin`` in front,
+* ``OUTSIDE`` (3): behind the camera or outside the image.
+
+Keypoints sit inside the body (joint centres are 5-15 cm under the skin), hence the
+margins.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from closecap.cameras import Camera, project, world_to_camera
+
+VISIBLE, SELF_OCCLUDED, OCCLUDED, OUTSIDE = 0, 1, 2, 3
+_NEAR = 0.05  # metres: triangles with a vertex closer than this are dropped
+_EPS = 1e-9   # barycentric slack: pixel centres exactly on a shared edge are covered
+
+
+def buffer_shape(cam: Camera, scale: float) -> tuple[int, int]:
+    """(rows, cols) of a depth buffer of ``cam`` at ``scale``."""
+    return max(1, int(round(cam.height * scale))), max(1, int(round(cam.width * scale)))
+
+
+def rasterize_depth(
+    px: np.ndarray, z: np.ndarray, faces: np.ndarray, shape: tuple[int, int]
+) -> np.ndarray:
+    """Z-buffer of a triangle mesh already projected to buffer pixels.
+
+    px: (N, 2) buffer-pixel coordinates (pixel i covers [i - 0.5, i + 0.5]); z: (N,) depth
+    in metres (NaN/ <= near: vertex unusable); faces: (F, 3). Returns (rows, cols) min depth,
+    ``inf`` where no triangle covers a pixel centre.
+    """
+    rows, cols = shape
+    depth = np.full(rows * cols, np.inf)
+    faces = np.asarray(faces)
+    # per-corner contiguous arrays: reductions over the middle axis of (F, 3, 2) are slow
+    a, b, c = (np.ascontiguousarray(px[faces[:, i]]) for i in range(3))   # (F, 2) each
+    za, zb, zc = (z[faces[:, i]] for i in range(3))
+    ok = (
+        np.isfinite(a).all(1) & np.isfinite(b).all(1) & np.isfinite(c).all(1)
+        & (np.nan_to_num(za, nan=-1.0) > _NEAR)
+        & (np.nan_to_num(zb, nan=-1.0) > _NEAR)
+        & (np.nan_to_num(zc, nan=-1.0) > _NEAR)
+    )
+    lo = np.ceil(np.minimum(np.minimum(a, b), c)).astype(np.int64)  # first pixel centre inside
+    hi = np.floor(np.maximum(np.maximum(a, b), c)).astype(np.int64)
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, [cols - 1, rows - 1])
+    ext = hi - lo + 1
+    size = np.maximum(ext[:, 0], ext[:, 1])
+    keep = np.nonzero(ok & (ext[:, 0] > 0) & (ext[:, 1] > 0))[0]
+    a, b, c, lo, hi, size = a[keep], b[keep], c[keep], lo[keep], hi[keep], size[keep]
+    tz = np.stack([za[keep], zb[keep], zc[keep]], 1)
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    nz = np.abs(area) > 1e-12
+    bucket_edges = [1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512]
+    prev = 0
+    for s in [*bucket_edges, int(max(size.max(initial=1), 1))]:
+        if s <= prev:
+            continue
+        sel = np.nonzero(nz & (size > prev) & (size <= s))[0]
+        prev = s
+        if len(sel) == 0:
+            continue
+        # split so that one chunk holds at most ~4M candidate pixels
+        step = max(1, 4_000_000 // (s * s))
+        oy, ox = np.divmod(np.arange(s * s), s)
+        for k in range(0, len(sel), step):
+            t = sel[k : k + step]
+            x = lo[t, 0:1] + ox[None]                      # (T, s*s)
+            y = lo[t, 1:2] + oy[None]
+            inb = (x <= hi[t, 0:1]) & (y <= hi[t, 1:2])
+            ax, ay = a[t, 0:1], a[t, 1:2]
+            bx, by = b[t, 0:1], b[t, 1:2]
+            cx, cy = c[t, 0:1], c[t, 1:2]
+            ar = area[t][:, None]
+            w0 = ((bx - x) * (cy - y) - (by - y) * (cx - x)) / ar
+            w1 = ((cx - x) * (ay - y) - (cy - y) * (ax - x)) / ar
+            w2 = 1.0 - w0 - w1
+            inside = inb & (w0 >= -_EPS) & (w1 >= -_EPS) & (w2 >= -_EPS)
+            if not inside.any():
+                continue
+            zz = w0 * tz[t, 0:1] + w1 * tz[t, 1:2] + w2 * tz[t, 2:3]
+            np.minimum.at(depth, (y * cols + x)[inside], zz[inside])
+    return depth.reshape(rows, cols)
+
+
+def depth_buffers(
+    cam: Camera, people_vertices: Sequence[np.ndarray], faces: np.ndarray, scale: float = 0.25
+) -> np.ndarray:
+    """One depth buffer per person in one view; returns (P, rows, cols) metres (inf = empty)."""
+    shape = buffer_shape(cam, scale)
+    out = np.empty((len(people_vertices), *shape))
+    sx = shape[1] / cam.width
+    sy = shape[0] / cam.height
+    for p, v in enumerate(people_vertices):
+        z = world_to_camera(cam, v)[:, 2]
+        uv = project(cam, v)
+        # pixel centres: image pixel u covers [u - .5, u + .5]; buffer pixel j covers
+        # image [j / s - .5, (j + 1) / s - .5]
+        px = np.stack([(uv[:, 0] + 0.5) * sx - 0.5, (uv[:, 1] + 0.5) * sy - 0.5], -1)
+        out[p] = rasterize_depth(px, z, faces, shape)
+    return out
+
+
+def keypoint_visibility(
+    cam: Camera,
+    keypoints: np.ndarray,
+    buffers: np.ndarray,
+    scale: float = 0.25,
+    self_margin: float = 0.15,
+    other_margin: float = 0.03,
+) -> np.ndarray:
+    """Visibility code of every keypoint of every person in one view.
+
+    keypoints: (P, K, 3) world metres; buffers: (P, rows, cols) from :func:`depth_buffers`.
+    Returns (P, K) int codes (module docstring). A keypoint is tested against the depth
+    at its pixel and the 4-neighbours (the smallest of the five), to be robust to holes.
+    """
+    P, K = keypoints.shape[:2]
+    rows, cols = buffers.shape[1:]
+    z = world_to_camera(cam, keypoints)[..., 2]
+    uv = project(cam, keypoints)
+    code = np.full((P, K), VISIBLE, dtype=np.int8)
+    outside = ~(
+        np.isfinite(uv).all(-1)
+        & (z > _NEAR)
+        & (uv[..., 0] >= -0.5)
+        & (uv[..., 0] <= cam.width - 0.5)
+        & (uv[..., 1] >= -0.5)
+        & (uv[..., 1] <= cam.height - 0.5)
+    )
+    uvs = np.nan_to_num(uv)
+    jx = np.clip(np.round((uvs[..., 0] + 0.5) * cols / cam.width - 0.5), 0, cols - 1).astype(int)
+    jy = np.clip(np.round((uvs[..., 1] + 0.5) * rows / cam.height - 0.5), 0, rows - 1).astype(int)
+    offs = ((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1))
+    d = np.full((len(buffers), P, K), np.inf)
+    for dx, dy in offs:
+        xx = np.clip(jx + dx, 0, cols - 1)
+        yy = np.clip(jy + dy, 0, rows - 1)
+        d = np.minimum(d, buffers[:, yy, xx])                 # (P_buf, P, K)
+    for p in range(P):
+        others = [q for q in range(len(buffers)) if q != p]
+        if others:
+            occ = (d[others, p] < z[p][None] - other_margin).any(0)
+            code[p][occ] = OCCLUDED
+        if p < len(buffers):
+            selfocc = (d[p, p] < z[p] - self_margin) & (code[p] == VISIBLE)
+            code[p][selfocc] = SELF_OCCLUDED
+    code[outside] = OUTSIDE
+    return code
