@@ -1,0 +1,87 @@
+"""BVH export of one person's motion on the body model's skeleton.
+
+The hierarchy's offsets are the person's shaped rest joints (metres). The root
+has six channels (position, then ``Zrotation Xrotation Yrotation``), every other
+joint three, angles in degrees; ``R = Rz @ Rx @ Ry`` per joint, relative to its
+parent, as BVH readers (Blender, MotionBuilder) expect. Positions are written
+in a Y-up frame obtained by ``world_to_bvh`` (3, 3), default identity.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from closecap.io.atomic import atomic_write_bytes
+
+
+def write_bvh(path: str | Path, rest_joints: np.ndarray, parents: np.ndarray,
+              poses: np.ndarray, Rh: np.ndarray, Th: np.ndarray, fps: float,
+              joint_names: list[str] | tuple[str, ...] | None = None,
+              world_to_bvh: np.ndarray | None = None) -> None:
+    """Write one person's motion as BVH.
+
+    rest_joints: (J, 3) shaped rest joints in the model frame, metres.
+    parents: (J,) parent index per joint, -1 for the root (parents precede children).
+    poses: (T, J, 3) local axis-angle per joint. Rh, Th: (T, 3) global rotation/translation.
+    """
+    J = rest_joints.shape[0]
+    names = list(joint_names) if joint_names else [f"joint_{i}" for i in range(J)]
+    W = np.eye(3) if world_to_bvh is None else np.asarray(world_to_bvh, float)
+    children: dict[int, list[int]] = {i: [] for i in range(J)}
+    for i in range(J):
+        if parents[i] >= 0:
+            children[int(parents[i])].append(i)
+    root = int(np.flatnonzero(np.asarray(parents) < 0)[0])
+    order: list[int] = []
+    lines: list[str] = ["HIERARCHY"]
+
+    def emit(j: int, depth: int) -> None:
+        ind = "  " * depth
+        order.append(j)
+        if j == root:
+            lines.append(f"ROOT {names[j]}")
+            lines.append(f"{ind}{{")
+            lines.append(f"{ind}  OFFSET 0.000000 0.000000 0.000000")
+            lines.append(f"{ind}  CHANNELS 6 Xposition Yposition Zposition "
+                         "Zrotation Xrotation Yrotation")
+        else:
+            off = W @ (rest_joints[j] - rest_joints[parents[j]])
+            lines.append(f"{ind}JOINT {names[j]}")
+            lines.append(f"{ind}{{")
+            lines.append(f"{ind}  OFFSET {off[0]:.6f} {off[1]:.6f} {off[2]:.6f}")
+            lines.append(f"{ind}  CHANNELS 3 Zrotation Xrotation Yrotation")
+        if children[j]:
+            for c in children[j]:
+                emit(c, depth + 1)
+        else:
+            lines.append(f"{ind}  End Site")
+            lines.append(f"{ind}  {{")
+            lines.append(f"{ind}    OFFSET 0.000000 0.050000 0.000000")
+            lines.append(f"{ind}  }}")
+        lines.append(f"{ind}}}")
+
+    emit(root, 0)
+    T = poses.shape[0]
+    lines += ["MOTION", f"Frames: {T}", f"Frame Time: {1.0 / fps:.8f}"]
+    # The root's world rotation and position: W R(Rh) [R(pose_root) at J_root] + W Th.
+    # Offsets are written in the BVH frame (W @ model offset), so every local rotation is
+    # conjugated by W: R_bvh = W R W^T.
+    R_glob = Rotation.from_matrix(W) * Rotation.from_rotvec(Rh) * Rotation.from_rotvec(
+        poses[:, root]) * Rotation.from_matrix(W.T)
+    root_pos = (Rotation.from_rotvec(Rh).apply(np.broadcast_to(rest_joints[root], (T, 3)))
+                + Th) @ W.T
+    eul = np.zeros((T, J, 3))
+    eul[:, root] = R_glob.as_euler("ZXY", degrees=True)
+    for j in range(J):
+        if j != root:
+            rj = (Rotation.from_matrix(W) * Rotation.from_rotvec(poses[:, j])
+                  * Rotation.from_matrix(W.T))
+            eul[:, j] = rj.as_euler("ZXY", degrees=True)
+    cols = [root_pos] + [eul[:, j] for j in order]
+    motion = np.concatenate(cols, axis=1)
+    lines += [" ".join(f"{x:.5f}" for x in row) for row in motion]
+    atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
+
