@@ -1,0 +1,374 @@
+"""SMPL-layout body model: shape, pose, skinning, COCO23 keypoints and Jacobians.
+
+Parameters follow SMPL/EasyMocap: ``poses (B, J*3)`` axis-angle of each joint
+relative to its parent (radians; joint 0 is the root, kept zero by the fitter),
+``betas (B, nb)`` shape coefficients, ``Rh (B, 3)`` global rotation
+(axis-angle) and ``Th (B, 3)`` global translation in metres.
+
+Rh/Th semantics (exactly EasyMocap's): with ``v`` the model-space output of
+skinning (the root joint stays at its shape-dependent rest position
+``J_root(betas)``, the root rotation ``poses[:, :3]`` turns about it),
+
+    vertices = R(Rh) @ v + Th,   joints = R(Rh) @ j + Th,   keypoints = Kreg @ vertices,
+
+so ``Rh`` turns the body about the *model origin* (not about the pelvis) and
+``Th`` is where the model origin lands in the world. For SMPL files the model
+origin is near the pelvis; for the default model it is on the floor between
+the feet (see ``docs/body_models.md``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from closecap.body import jacobian as jac
+from closecap.body import lbs
+from closecap.body.rotation import rotvec_to_rotmat, rotvec_to_rotmat_jacobian, so3_left_jacobian
+from closecap.body.smpl_io import read_model_file
+from closecap.body.smpl_keypoints import (
+    SMPL_JOINT_NAMES,
+    is_smpl_topology,
+    smpl_keypoint_regressor,
+)
+from closecap.errors import InputError
+from closecap.keypoints import NUM_KEYPOINTS
+
+log = logging.getLogger(__name__)
+
+ASSETS = Path(__file__).resolve().parent / "assets"
+DEFAULT_MODEL = ASSETS / "default_model.npz"
+
+
+@dataclass(frozen=True)
+class BodyOutput:
+    """Posed body in the world frame, metres.
+
+    vertices (B, V, 3) (None when only keypoints were asked for), joints (B, J, 3),
+    keypoints (B, 23, 3) COCO23.
+    """
+
+    vertices: np.ndarray | None
+    joints: np.ndarray
+    keypoints: np.ndarray
+
+
+@dataclass(frozen=True)
+class BodyJacobian:
+    """Keypoints/joints and their derivatives w.r.t. ``[poses, betas, Rh, Th]``.
+
+    keypoints (B, 23, 3), d_keypoints (B, 23, 3, J*3 + nb + 6); joints (B, J, 3),
+    d_joints (B, J, 3, J*3 + nb + 6) or None when not requested. Column order:
+    ``poses`` (J*3), ``betas`` (nb), ``Rh`` (3), ``Th`` (3).
+    """
+
+    keypoints: np.ndarray
+    d_keypoints: np.ndarray
+    joints: np.ndarray
+    d_joints: np.ndarray | None
+
+
+@dataclass(frozen=True, eq=False)
+class BodyModel:
+    """An SMPL-layout linear-blend-skinned body model (float64 arrays).
+
+    v_template (V, 3) metres; shapedirs (V, 3, nb); posedirs (V, 3, (J-1)*9) or None;
+    J_regressor (J, V) dense; weights (V, J) rows sum to 1; parents (J,) with -1 at the
+    root; faces (F, 3) int; keypoint_regressor (23, V) sparse over posed vertices.
+    """
+
+    v_template: np.ndarray
+    shapedirs: np.ndarray
+    posedirs: np.ndarray | None
+    J_regressor: np.ndarray
+    weights: np.ndarray
+    parents: np.ndarray
+    faces: np.ndarray
+    keypoint_regressor: sp.csr_matrix
+    joint_names: tuple[str, ...]
+    name: str = "model"
+    up_axis: str = "y"
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def num_joints(self) -> int:
+        return self.weights.shape[1]
+
+    @property
+    def num_betas(self) -> int:
+        return self.shapedirs.shape[2]
+
+    @property
+    def num_vertices(self) -> int:
+        return self.v_template.shape[0]
+
+    @property
+    def num_params(self) -> int:
+        """Columns of the Jacobians: J*3 + nb + 6."""
+        return self.num_joints * 3 + self.num_betas + 6
+
+    # ---- precomputed, pose-independent terms -------------------------------------------
+    @cached_property
+    def _levels(self) -> list[np.ndarray]:
+        return lbs.tree_levels(self.parents)
+
+    @cached_property
+    def _subtree(self) -> np.ndarray:
+        return lbs.subtree_matrix(self.parents)
+
+    @cached_property
+    def _j0(self) -> np.ndarray:
+        return self.J_regressor @ self.v_template  # (J, 3)
+
+    @cached_property
+    def _js(self) -> np.ndarray:
+        return np.einsum("jv,vcn->jcn", self.J_regressor, self.shapedirs)  # (J, 3, nb)
+
+    @cached_property
+    def _bone_js(self) -> np.ndarray:
+        """Shape derivative of each bone offset J_j - J_parent(j), roots: J_root; (J, 3, nb)."""
+        p = self.parents
+        out = self._js.copy()
+        child = p >= 0
+        out[child] -= self._js[p[child]]
+        return out
+
+    @cached_property
+    def _posedirs_flat(self) -> np.ndarray | None:
+        if self.posedirs is None:
+            return None
+        return self.posedirs.reshape(self.num_vertices * 3, -1)
+
+    @cached_property
+    def _pose_blocks(self) -> np.ndarray:
+        """Index of each joint's 9-block in the pose feature (-1 for joint 0)."""
+        return np.arange(self.num_joints) - 1
+
+    @cached_property
+    def _folded(self) -> jac.FoldedPoints:
+        return jac.fold_points(self.keypoint_regressor, self.weights, self.v_template,
+                               self.shapedirs, self.posedirs, self._j0, self._js, self._subtree)
+
+    # ---- input handling ---------------------------------------------------------------
+    def _inputs(self, poses, betas, Rh, Th):
+        nj, nb = self.num_joints, self.num_betas
+        arrs = []
+        for name, val, width in (("poses", poses, nj * 3), ("betas", betas, nb),
+                                 ("Rh", Rh, 3), ("Th", Th, 3)):
+            a = np.asarray(val, dtype=float)
+            if a.ndim == 1:
+                a = a[None]
+            if a.ndim != 2 or a.shape[1] != width:
+                raise ValueError(f"{name} must have shape (B, {width}) for this model "
+                                 f"({nj} joints, {nb} betas); got {np.shape(val)}")
+            arrs.append(a)
+        b = max(a.shape[0] for a in arrs)
+        for name, a in zip(("poses", "betas", "Rh", "Th"), arrs, strict=True):
+            if a.shape[0] not in (1, b):
+                raise ValueError(f"{name} has batch {a.shape[0]}, expected 1 or {b}")
+        return [np.broadcast_to(a, (b, a.shape[1])) for a in arrs]
+
+    def _transforms(self, poses, betas, rh, th, need_drot=False):
+        """World transforms (Rh, Th folded in) and intermediates."""
+        b, nj = poses.shape[0], self.num_joints
+        rv = poses.reshape(b, nj, 3)
+        if need_drot:
+            rot, drot = rotvec_to_rotmat_jacobian(rv)
+        else:
+            rot, drot = rotvec_to_rotmat(rv), None
+        joints_rest = self._j0[None] + np.einsum("jcn,bn->bjc", self._js, betas)
+        g_rot, g_t = lbs.global_transforms(rot, joints_rest, self.parents, self._levels)
+        r_h = rotvec_to_rotmat(rh)  # (B, 3, 3)
+        wg_rot = r_h[:, None] @ g_rot
+        wg_t = np.einsum("bcd,bjd->bjc", r_h, g_t) + th[:, None]
+        return rot, drot, joints_rest, wg_rot, wg_t, r_h
+
+    # ---- public API -------------------------------------------------------------------
+    def forward(self, poses, betas, Rh, Th, *, vertices: bool = True) -> BodyOutput:
+        """Posed mesh, joints and COCO23 keypoints in the world frame (metres).
+
+        poses (B, J*3), betas (B, nb), Rh (B, 3), Th (B, 3); a batch of 1 broadcasts.
+        With ``vertices=False`` the mesh is skipped and keypoints come from the folded
+        regressor (same values, much faster).
+        """
+        poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
+        rot, _, joints_rest, wg_rot, wg_t, _ = self._transforms(poses, betas, rh, th)
+        pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
+        if not vertices:
+            kp, _ = jac.points_forward(self._folded, wg_rot, wg_t, betas, pfeat)
+            return BodyOutput(vertices=None, joints=wg_t, keypoints=kp)
+        v = lbs.shape_blend(self.v_template, self.shapedirs, betas)
+        if pfeat is not None:
+            v = v + (pfeat @ self._posedirs_flat.T).reshape(v.shape)
+        verts = lbs.skin(self.weights, wg_rot, wg_t, joints_rest, v)
+        kp = self._regress(verts)
+        return BodyOutput(vertices=verts, joints=wg_t, keypoints=kp)
+
+    __call__ = forward
+
+    def _regress(self, verts: np.ndarray) -> np.ndarray:
+        b, v, _ = verts.shape
+        flat = np.moveaxis(verts, 1, 0).reshape(v, b * 3)
+        return np.moveaxis((self.keypoint_regressor @ flat).reshape(-1, b, 3), 1, 0)
+
+    def keypoints(self, poses, betas, Rh, Th) -> np.ndarray:
+        """COCO23 keypoints (B, 23, 3) without building the mesh."""
+        return self.forward(poses, betas, Rh, Th, vertices=False).keypoints
+
+    def jacobian(self, poses, betas, Rh, Th, *, joints: bool = False) -> BodyJacobian:
+        """Keypoints (and joints) with analytic derivatives; see :class:`BodyJacobian`."""
+        poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
+        need_drot = self.posedirs is not None
+        rot, drot, _, wg_rot, wg_t, r_h = self._transforms(poses, betas, rh, th, need_drot)
+        pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
+        fp = self._folded
+        kp, parts = jac.points_forward(fp, wg_rot, wg_t, betas, pfeat)
+        b = poses.shape[0]
+        parent_rot = jac.parent_rotations(wg_rot, self.parents, r_h)
+        omega = parent_rot @ so3_left_jacobian(poses.reshape(b, self.num_joints, 3))
+        e_shape = parent_rot @ self._bone_js[None]  # (B, J, 3, nb)
+        jl_h = so3_left_jacobian(rh)
+        d_kp = jac.points_jacobian(fp, parts, kp, wg_rot, wg_t, omega, e_shape, self._subtree,
+                                   jl_h, th, drot, self._pose_blocks)
+        d_j = None
+        if joints:
+            d_j = jac.joints_jacobian(wg_t, omega, e_shape, self._subtree, jl_h, th)
+        return BodyJacobian(keypoints=kp, d_keypoints=d_kp, joints=wg_t, d_joints=d_j)
+
+    def keypoints_jacobian(self, poses, betas, Rh, Th) -> tuple[np.ndarray, np.ndarray]:
+        """keypoints (B, 23, 3) and d keypoints / d[poses, betas, Rh, Th] (B, 23, 3, J*3+nb+6)."""
+        out = self.jacobian(poses, betas, Rh, Th)
+        return out.keypoints, out.d_keypoints
+
+    def joints_jacobian(self, poses, betas, Rh, Th) -> tuple[np.ndarray, np.ndarray]:
+        """posed joints (B, J, 3) and their Jacobian (B, J, 3, J*3+nb+6)."""
+        out = self.jacobian(poses, betas, Rh, Th, joints=True)
+        return out.joints, out.d_joints
+
+    def zero_params(self, batch: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """All-zero poses, betas, Rh, Th for a batch."""
+        return (np.zeros((batch, self.num_joints * 3)), np.zeros((batch, self.num_betas)),
+                np.zeros((batch, 3)), np.zeros((batch, 3)))
+
+    def rest_mesh(self, betas=None) -> np.ndarray:
+        """Shaped rest vertices (V, 3) (zero pose, no global transform)."""
+        b = np.zeros((1, self.num_betas)) if betas is None else np.asarray(betas, float)[None]
+        return lbs.shape_blend(self.v_template, self.shapedirs, b)[0]
+
+
+def _parents_from_kintree(kintree: np.ndarray, path) -> np.ndarray:
+    kt = np.asarray(kintree).astype(np.int64)
+    if kt.ndim != 2 or kt.shape[0] != 2:
+        raise InputError(f"kintree_table must be (2, J), got {kt.shape}", path=path,
+                         fix="row 0 holds the parent index of each joint")
+    parents = kt[0].copy()
+    parents[(parents < 0) | (parents >= kt.shape[1])] = -1
+    ids = kt[1]
+    if not np.array_equal(ids, np.arange(kt.shape[1])):
+        # Row 1 names the joints; map parent ids to column positions.
+        pos = {int(v): i for i, v in enumerate(ids)}
+        parents = np.array([pos.get(int(p), -1) if p >= 0 else -1 for p in kt[0]])
+    if (parents < 0).sum() != 1:
+        raise InputError("kinematic tree must have exactly one root", path=path,
+                         fix="set the root's parent to -1 in kintree_table row 0")
+    return parents
+
+
+def _dense(x) -> np.ndarray:
+    return np.asarray(x.toarray() if sp.issparse(x) else x, dtype=np.float64)
+
+
+def build_model(data: dict, path="<arrays>", num_betas: int | None = None,
+                keypoint_regressor=None, name: str | None = None) -> BodyModel:
+    """Validate a dict of SMPL-layout arrays (see :mod:`closecap.body.smpl_io`) into a model."""
+    bad = lambda msg: InputError(msg, path=path, fix="check the model's SMPL-layout arrays")  # noqa: E731
+    v_template = _dense(data["v_template"])
+    if v_template.ndim != 2 or v_template.shape[1] != 3:
+        raise bad(f"v_template must be (V, 3), got {v_template.shape}")
+    nv = v_template.shape[0]
+    shapedirs = _dense(data["shapedirs"])
+    if shapedirs.ndim == 2:
+        shapedirs = shapedirs[..., None]
+    if shapedirs.shape[:2] != (nv, 3):
+        raise bad(f"shapedirs must be (V, 3, nb) with V={nv}, got {shapedirs.shape}")
+    if num_betas is not None:
+        if num_betas > shapedirs.shape[2]:
+            raise InputError(f"model has {shapedirs.shape[2]} betas, {num_betas} asked",
+                             path=path, fix=f"use at most {shapedirs.shape[2]} betas")
+        shapedirs = shapedirs[:, :, :num_betas]
+    parents = _parents_from_kintree(data["kintree_table"], path)
+    nj = len(parents)
+    jreg = _dense(data["J_regressor"])
+    if jreg.shape != (nj, nv):
+        raise bad(f"J_regressor must be (J, V) = ({nj}, {nv}), got {jreg.shape}")
+    weights = _dense(data["weights"])
+    if weights.shape != (nv, nj):
+        raise bad(f"weights must be (V, J) = ({nv}, {nj}), got {weights.shape}")
+    sums = weights.sum(1, keepdims=True)
+    if (sums <= 0).any():
+        raise bad("some vertices have no skinning weight")
+    weights = weights / sums
+    posedirs = None
+    if "posedirs" in data and data["posedirs"] is not None:
+        posedirs = _dense(data["posedirs"])
+        if posedirs.size == 0 or not np.any(posedirs):
+            posedirs = None
+        elif posedirs.shape != (nv, 3, (nj - 1) * 9):
+            raise bad(f"posedirs must be (V, 3, {(nj - 1) * 9}), got {posedirs.shape}")
+    faces = np.asarray(_dense(data["f"]), dtype=np.int64)
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= nv:
+        raise bad("f must be (F, 3) vertex indices")
+    for key, arr in (("v_template", v_template), ("shapedirs", shapedirs), ("weights", weights)):
+        if not np.all(np.isfinite(arr)):
+            raise bad(f"{key} holds NaN or infinite values")
+    if keypoint_regressor is None:
+        keypoint_regressor = data.get("keypoint_regressor")
+    if keypoint_regressor is None:
+        if not is_smpl_topology(nv, nj):
+            raise InputError(
+                "model has no COCO23 keypoint regressor and is not SMPL topology",
+                path=path, fix="add a 'keypoint_regressor' (23, V) array to the .npz")
+        keypoint_regressor = smpl_keypoint_regressor(jreg)
+    kreg = sp.csr_matrix(keypoint_regressor, dtype=np.float64)
+    if kreg.shape != (NUM_KEYPOINTS, nv):
+        raise bad(f"keypoint_regressor must be (23, {nv}), got {kreg.shape}")
+    kreg.eliminate_zeros()
+    names = data.get("joint_names")
+    if names is not None and len(names) == nj:
+        joint_names = tuple(str(n) for n in names)
+    elif nj == len(SMPL_JOINT_NAMES):
+        joint_names = SMPL_JOINT_NAMES
+    else:
+        joint_names = tuple(f"joint_{j}" for j in range(nj))
+    up = str(data.get("up_axis", "y"))
+    meta = {}
+    if "meta_json" in data:
+        try:
+            meta = json.loads(str(data["meta_json"]))
+        except json.JSONDecodeError:
+            log.warning("%s: ignoring unreadable meta_json", path)
+    return BodyModel(v_template=v_template, shapedirs=shapedirs, posedirs=posedirs,
+                     J_regressor=jreg, weights=weights, parents=parents, faces=faces,
+                     keypoint_regressor=kreg, joint_names=joint_names,
+                     name=name or Path(str(path)).stem, up_axis=up, meta=meta)
+
+
+def load_body_model(path: str | Path = "default", num_betas: int | None = None) -> BodyModel:
+    """Load ``"default"`` (the embedded anny-derived model) or an SMPL ``.pkl`` / ``.npz``.
+
+    num_betas: keep only the first ``num_betas`` shape coefficients (e.g. 10 of SMPL's 300).
+    """
+    if str(path) == "default":
+        if not DEFAULT_MODEL.is_file():
+            raise InputError("the embedded default body model is missing", path=DEFAULT_MODEL,
+                             fix="reinstall closecap or pass --model with an SMPL file")
+        return build_model(read_model_file(DEFAULT_MODEL), DEFAULT_MODEL, num_betas,
+                           name="default")
+    data = read_model_file(path)
+    return build_model(data, path, num_betas)

@@ -1,0 +1,152 @@
+"""Axis-angle (rotation vector) <-> rotation matrix, with derivatives.
+
+A rotation vector ``r`` (3,) has angle ``theta = |r|`` (radians) about the unit
+axis ``r / theta``; Rodrigues' formula gives
+
+    R(r) = I + a(t) [r]x + b(t) [r]x^2,   t = theta^2,
+    a = sin(theta) / theta,  b = (1 - cos(theta)) / theta^2.
+
+Every function takes any leading batch shape ``(..., 3)`` / ``(..., 3, 3)``.
+The coefficients are evaluated from ``t`` with a Taylor series below
+``_SMALL_T`` so that zero and tiny rotations are exact and smooth: the closed
+forms lose about ``eps / theta^4`` in the derivative coefficients, which is
+1e-12 at the switch point theta = 0.1 where the series' truncation error is
+below 1e-14.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_SMALL_T = 1e-2  # theta^2 below which the Taylor series is used (theta < 0.1 rad)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrix ``[v]x`` with ``[v]x @ u == cross(v, u)``; (..., 3) -> (..., 3, 3)."""
+    v = np.asarray(v, dtype=float)
+    out = np.zeros(v.shape + (3,))
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    out[..., 0, 1], out[..., 0, 2] = -z, y
+    out[..., 1, 0], out[..., 1, 2] = z, -x
+    out[..., 2, 0], out[..., 2, 1] = -y, x
+    return out
+
+
+def _coefficients(t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """a, b, c_a, c_b of theta^2 = t (any shape).
+
+    a = sin(th)/th, b = (1-cos(th))/th^2, c_a = a'(th)/th, c_b = b'(th)/th, and
+    d = (th - sin(th))/th^3 (the quadratic coefficient of the SO(3) Jacobian).
+    """
+    t = np.asarray(t, dtype=float)
+    small = t < _SMALL_T
+    ts = np.where(small, t, 0.0)
+    # Taylor series in t (exact to O(t^4) relative to the leading term).
+    a_s = 1 - ts / 6 + ts**2 / 120 - ts**3 / 5040
+    b_s = 0.5 - ts / 24 + ts**2 / 720 - ts**3 / 40320
+    ca_s = -1 / 3 + ts / 30 - ts**2 / 840 + ts**3 / 45360
+    cb_s = -1 / 12 + ts / 180 - ts**2 / 6720 + ts**3 / 453600
+    d_s = 1 / 6 - ts / 120 + ts**2 / 5040 - ts**3 / 362880
+    tl = np.where(small, 1.0, t)  # placeholder keeps the closed forms finite
+    th = np.sqrt(tl)
+    s, c = np.sin(th), np.cos(th)
+    a_l = s / th
+    b_l = (1 - c) / tl
+    ca_l = (th * c - s) / (tl * th)
+    cb_l = (th * s - 2 * (1 - c)) / (tl * tl)
+    d_l = (th - s) / (tl * th)
+    pick = lambda s_, l_: np.where(small, s_, l_)  # noqa: E731
+    return pick(a_s, a_l), pick(b_s, b_l), pick(ca_s, ca_l), pick(cb_s, cb_l), pick(d_s, d_l)
+
+
+def rotvec_to_rotmat(rotvec: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula; rotvec (..., 3) radians -> rotation matrices (..., 3, 3)."""
+    r = np.asarray(rotvec, dtype=float)
+    t = np.einsum("...i,...i->...", r, r)
+    a, b, *_ = _coefficients(t)
+    k = skew(r)
+    eye = np.broadcast_to(np.eye(3), k.shape)
+    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def rotvec_to_rotmat_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation matrices and their derivatives.
+
+    Returns R (..., 3, 3) and dR (..., 3, 3, 3) with ``dR[..., i, j, a] = d R[i, j] / d r[a]``.
+    """
+    r = np.asarray(rotvec, dtype=float)
+    t = np.einsum("...i,...i->...", r, r)
+    a, b, ca, cb, _ = _coefficients(t)
+    k = skew(r)
+    k2 = k @ k
+    eye = np.broadcast_to(np.eye(3), k.shape)
+    rot = eye + a[..., None, None] * k + b[..., None, None] * k2
+    e = skew(np.eye(3))  # (3[a], 3, 3): [e_a]x
+    ek = e @ k[..., None, :, :]  # (..., 3[a], 3, 3)
+    ke = k[..., None, :, :] @ e
+    d = (
+        a[..., None, None, None] * e
+        + b[..., None, None, None] * (ek + ke)
+        + (ca[..., None] * r)[..., :, None, None] * k[..., None, :, :]
+        + (cb[..., None] * r)[..., :, None, None] * k2[..., None, :, :]
+    )  # (..., 3[a], 3, 3)
+    return rot, np.moveaxis(d, -3, -1)
+
+
+def so3_left_jacobian(rotvec: np.ndarray) -> np.ndarray:
+    """Left Jacobian of SO(3); (..., 3) -> (..., 3, 3).
+
+    ``dR/dr_a @ R^T = [Jl @ e_a]x``: a change ``dr`` of the rotation vector turns
+    R by the small world-frame (left) rotation ``Jl @ dr``. Closed form
+    ``Jl = I + b [r]x + d [r]x^2`` with ``d = (theta - sin theta) / theta^3``.
+    """
+    r = np.asarray(rotvec, dtype=float)
+    t = np.einsum("...i,...i->...", r, r)
+    _, b, _, _, d = _coefficients(t)
+    k = skew(r)
+    eye = np.broadcast_to(np.eye(3), k.shape)
+    return eye + b[..., None, None] * k + d[..., None, None] * (k @ k)
+
+
+def rotmat_to_rotvec(rotmat: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) -> rotation vectors (..., 3), angle in [0, pi].
+
+    Goes through a unit quaternion chosen by Shepperd's rule (largest of w, x,
+    y, z first), which stays accurate near 0 and near pi where the trace and
+    skew-part formulas lose precision.
+    """
+    m = np.asarray(rotmat, dtype=float)
+    batch = m.shape[:-2]
+    m = m.reshape(-1, 3, 3)
+    tr = np.trace(m, axis1=1, axis2=2)
+    diag = np.diagonal(m, axis1=1, axis2=2)
+    cand = np.stack([tr, diag[:, 0], diag[:, 1], diag[:, 2]], axis=1)
+    choice = np.argmax(cand, axis=1)
+    q = np.empty((m.shape[0], 4))  # w, x, y, z
+    for c in range(4):
+        sel = choice == c
+        if not sel.any():
+            continue
+        s = m[sel]
+        if c == 0:
+            w = np.sqrt(np.maximum(1 + tr[sel], 0)) / 2
+            q[sel] = np.stack(
+                [w, (s[:, 2, 1] - s[:, 1, 2]) / (4 * w), (s[:, 0, 2] - s[:, 2, 0]) / (4 * w),
+                 (s[:, 1, 0] - s[:, 0, 1]) / (4 * w)], axis=1)
+        else:
+            i = c - 1
+            j, k = (i + 1) % 3, (i + 2) % 3
+            qi = np.sqrt(np.maximum(1 + 2 * s[:, i, i] - tr[sel], 0)) / 2
+            row = np.empty((s.shape[0], 4))
+            row[:, 0] = (s[:, k, j] - s[:, j, k]) / (4 * qi)
+            row[:, 1 + i] = qi
+            row[:, 1 + j] = (s[:, j, i] + s[:, i, j]) / (4 * qi)
+            row[:, 1 + k] = (s[:, k, i] + s[:, i, k]) / (4 * qi)
+            q[sel] = row
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)  # w >= 0 -> angle in [0, pi]
+    vec = q[:, 1:]
+    sin_half = np.linalg.norm(vec, axis=1)
+    angle = 2 * np.arctan2(sin_half, q[:, 0])
+    # angle / sin(angle/2) -> 2 as the angle -> 0; guard the division.
+    scale = np.where(sin_half > 1e-12, angle / np.maximum(sin_half, 1e-300), 2.0)
+    return (vec * scale[:, None]).reshape(batch + (3,))
