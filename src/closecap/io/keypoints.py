@@ -1,0 +1,217 @@
+"""A folder of 2D keypoints, one sub-folder (or results file) per view, read frame by frame.
+
+Folder conventions accepted by :func:`read_keypoints_dir`::
+
+    keypoints/                     keypoints/                  keypoints/
+      cam01/                         cam01_json/                 cam01.json   (AlphaPose or
+        cam01_000000000000_keypoints.json   alphapose-results.json   cam02.json    COCO results)
+        cam01_000000000001_keypoints.json
+      cam02/ ...                     cam02_json/ ...
+
+A view sub-folder holds either OpenPose files (one per frame, ``*.json``,
+ordered by natural sort of the file name) or exactly one AlphaPose / COCO
+results file. Views are matched to the calibration's camera names
+(:func:`closecap.io.naming.match_names`) and come out in camera order; frame
+``i`` of every view is the i-th file (or image id) of that view.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from closecap.errors import InputError
+from closecap.io.jsonfile import load_json
+from closecap.io.naming import match_names, natural_sorted
+from closecap.io.openpose import OPENPOSE_SUFFIX, parse_openpose
+from closecap.io.results import ResultsFile, is_results_document
+from closecap.types import FrameDetections, Person2D
+
+log = logging.getLogger(__name__)
+
+
+class _OpenPoseView:
+    format = "openpose"
+
+    def __init__(self, folder: Path, files: list[Path], layout: str | None):
+        self.path = folder
+        self.files = files
+        self.layout = layout
+        self.layouts_found: set[str] = set()
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def frame(self, index: int) -> tuple[Person2D, ...]:
+        path = self.files[index]
+        people, found = parse_openpose(load_json(path), path, self.layout)
+        self.layouts_found |= found
+        return people
+
+
+class _ResultsView:
+    format = "results"
+
+    def __init__(self, path: Path, layout: str | None, data=None):
+        self.path = path
+        self.results = ResultsFile(path, layout, data=data)
+        self.format = self.results.style
+
+    @property
+    def layouts_found(self) -> set[str]:
+        return self.results.layouts_found
+
+    def __len__(self) -> int:
+        return len(self.results)
+
+    def frame(self, index: int) -> tuple[Person2D, ...]:
+        return self.results.frame(index)
+
+
+def _open_view(path: Path, layout: str | None):
+    """A view reader for a sub-folder of OpenPose files / one results file, or a results file."""
+    if path.is_file():
+        return _ResultsView(path, layout)
+    files = [p for p in path.iterdir() if p.suffix.lower() == ".json" and p.is_file()
+             and not p.name.startswith(".")]
+    if not files:
+        raise InputError(
+            "view folder holds no .json keypoint files", path=path,
+            fix="run the 2D detector for this view, or remove the folder",
+        )
+    if len(files) == 1 and not files[0].name.endswith(OPENPOSE_SUFFIX):
+        data = load_json(files[0])
+        if is_results_document(data):
+            return _ResultsView(files[0], layout, data=data)
+    return _OpenPoseView(path, natural_sorted(files, key=lambda p: p.name), layout)
+
+
+def _view_entries(root: Path) -> dict[str, Path]:
+    """Candidate views under ``root``: sub-folders holding JSON, else results files."""
+    folders: dict[str, Path] = {}
+    files: dict[str, Path] = {}
+    for p in natural_sorted(root.iterdir(), key=lambda p: p.name):
+        if p.name.startswith((".", "_")):
+            continue
+        if p.is_dir() and any(q.suffix.lower() == ".json" for q in p.iterdir()):
+            folders[p.name] = p
+        elif p.is_file() and p.suffix.lower() == ".json" and not p.name.endswith(OPENPOSE_SUFFIX):
+            files[p.stem] = p
+    # Sub-folders are the views when there are any (a stray JSON beside them is not a view).
+    return folders or files
+
+
+@dataclass(frozen=True)
+class ViewInfo:
+    """Summary of one view of a :class:`KeypointSource`."""
+
+    name: str
+    path: Path
+    format: str  # "openpose", "alphapose" or "coco"
+    num_frames: int
+
+
+class KeypointSource:
+    """Multi-view 2D keypoints, read one frame at a time (never all files at once).
+
+    ``source[i]`` -> :class:`FrameDetections` of frame i, keypoints (23, 3) COCO23
+    in pixels, views in camera order; iterating yields frames 0, 1, ...
+    Results files (AlphaPose/COCO) are parsed once per view when opened (it is
+    one JSON document); their people are converted lazily per frame.
+    """
+
+    def __init__(self, root: Path, names: Sequence[str], views: Sequence, allow_uneven: bool):
+        self.root = root
+        self.view_names: tuple[str, ...] = tuple(names)
+        self._views = list(views)
+        self.frame_counts: tuple[int, ...] = tuple(len(v) for v in self._views)
+        self.allow_uneven = allow_uneven
+        self.num_frames = max(self.frame_counts) if allow_uneven else min(self.frame_counts)
+
+    @property
+    def views(self) -> tuple[ViewInfo, ...]:
+        return tuple(
+            ViewInfo(n, v.path, v.format, len(v))
+            for n, v in zip(self.view_names, self._views, strict=True)
+        )
+
+    @property
+    def layouts_found(self) -> tuple[set[str], ...]:
+        """Per view, the layouts seen in the frames read so far."""
+        return tuple(set(v.layouts_found) for v in self._views)
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def __getitem__(self, frame: int) -> FrameDetections:
+        frame = int(frame)
+        if frame < 0:
+            frame += self.num_frames
+        if not 0 <= frame < self.num_frames:
+            raise IndexError(f"frame {frame} out of range 0..{self.num_frames - 1}")
+        views = tuple(v.frame(frame) if frame < len(v) else () for v in self._views)
+        return FrameDetections(frame=frame, views=views)
+
+    def __iter__(self) -> Iterator[FrameDetections]:
+        for f in range(self.num_frames):
+            yield self[f]
+
+
+def read_keypoints_dir(
+    root: str | Path,
+    camera_names: Sequence[str] | None = None,
+    layout: str | None = None,
+    allow_uneven: bool = False,
+) -> KeypointSource:
+    """Open a folder of per-view 2D keypoints (see the module docstring for layouts).
+
+    camera_names: the calibration's camera names, which fix the view order; each
+        must match one view entry (exact name first, then tolerant matching such
+        as ``cam01`` = ``cam01_json`` = ``1``). None: every view, natural order.
+    layout: force a keypoint layout (``body25``, ``coco17``, ...) instead of
+        detecting it from each person's length.
+    allow_uneven: accept views with different frame counts; the source then has
+        the longest count and a shorter view gives no people past its end.
+        Otherwise differing counts raise InputError listing them.
+    """
+    root = Path(root)
+    if not root.exists():
+        raise InputError("keypoint folder not found", path=root, fix="check the path")
+    if not root.is_dir():
+        raise InputError(
+            "not a folder", path=root, fix="pass the folder holding one entry per view"
+        )
+    entries = _view_entries(root)
+    if not entries:
+        own = [p for p in root.iterdir() if p.name.endswith(OPENPOSE_SUFFIX)]
+        if own:  # a single view's OpenPose files directly in root
+            entries = {root.name: root}
+        else:
+            raise InputError(
+                "no keypoint files found (expected one sub-folder of OpenPose *.json per view, "
+                "or one AlphaPose/COCO results .json per view)",
+                path=root,
+                fix="point to the folder that holds the per-view keypoint folders",
+            )
+    if camera_names is None:
+        names = list(entries)
+        chosen = [entries[n] for n in names]
+    else:
+        names = list(camera_names)
+        mapping = match_names(names, list(entries), root, what="view folder")
+        chosen = [entries[mapping[n]] for n in names]
+        for n in names:
+            if mapping[n] != n:
+                log.debug("view %s <- %s", n, mapping[n])
+    views = [_open_view(p, layout) for p in chosen]
+    counts = [len(v) for v in views]
+    if len(set(counts)) > 1 and not allow_uneven:
+        listing = ", ".join(f"{n}: {c}" for n, c in zip(names, counts, strict=True))
+        raise InputError(
+            f"views have different frame counts ({listing})", path=root,
+            fix="give every view the same frames, or allow uneven views "
+            "(allow_uneven=True / --allow-uneven) to treat missing frames as empty",
+        )
+    return KeypointSource(root, names, views, allow_uneven)
