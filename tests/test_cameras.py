@@ -1,0 +1,260 @@
+import cv2
+import numpy as np
+import pytest
+
+from closecap.cameras import (
+    Camera,
+    epipolar_distance,
+    fundamental_matrix,
+    pixel_rays,
+    project,
+    project_rig,
+    reprojection_errors,
+    triangulate,
+    triangulate_robust,
+    undistort_pixels,
+)
+from closecap.errors import CalibrationError, CloseCapError
+
+
+def rot(rng):
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    if np.linalg.det(q) < 0:
+        q[:, 0] *= -1
+    return q
+
+
+def look_at(center, target=(0.0, 0.0, 1.0), up=(0.0, 0.0, 1.0)):
+    """World->camera R, t for a camera at ``center`` looking at ``target`` (z up world)."""
+    center = np.asarray(center, float)
+    z = np.asarray(target, float) - center
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ center
+
+
+def random_camera(rng, ndist=5, model="pinhole", name="c"):
+    f = rng.uniform(500, 2000)
+    K = np.array([[f, 0, rng.uniform(300, 700)], [0, f * rng.uniform(0.95, 1.05), 400], [0, 0, 1]])
+    if model == "fisheye":
+        dist = rng.uniform(-0.05, 0.05, 4)
+    else:
+        dist = np.zeros(ndist)
+        if ndist:
+            dist[:2] = rng.uniform(-0.2, 0.2, 2)
+            dist[2:4] = rng.uniform(-0.002, 0.002, 2)
+            if ndist >= 5:
+                dist[4] = rng.uniform(-0.05, 0.05)
+            if ndist == 8:
+                dist[5:] = rng.uniform(-0.05, 0.05, 3)
+    return Camera(name, K, dist, rot(rng), rng.normal(size=3), 1000, 800, model)
+
+
+def points_in_front(rng, cam, n=200):
+    xc = np.column_stack([rng.uniform(-0.5, 0.5, (n, 2)), np.ones(n)]) * rng.uniform(1, 8, (n, 1))
+    return (xc - cam.t) @ cam.R  # world = R^T (xc - t)
+
+
+def ring_rig(n=6, radius=4.0, with_dist=True):
+    rng = np.random.default_rng(7)
+    cams = []
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        R, t = look_at([radius * np.cos(a), radius * np.sin(a), 2.0 + 0.3 * (i % 2)])
+        dist = [-0.1, 0.05, 0.001, -0.001, 0.0] if with_dist else []
+        K = [[1000 + 20 * i, 0, 960], [0, 1000 + 20 * i, 540], [0, 0, 1]]
+        cams.append(Camera(f"cam{i:02d}", K, dist, R, t, 1920, 1080))
+    pts = rng.uniform([-1, -1, 0.2], [1, 1, 1.8], (23, 3))
+    return cams, pts
+
+
+@pytest.mark.parametrize("ndist", [0, 4, 5, 8])
+def test_project_matches_opencv(ndist):
+    rng = np.random.default_rng(ndist)
+    for _ in range(5):
+        cam = random_camera(rng, ndist)
+        X = points_in_front(rng, cam)
+        ours = project(cam, X)
+        rvec, _ = cv2.Rodrigues(cam.R)
+        ref, _ = cv2.projectPoints(X, rvec, cam.t, cam.K, cam.dist if ndist else None)
+        assert np.abs(ours - ref[:, 0]).max() < 1e-6
+
+
+def test_project_fisheye_matches_opencv():
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        cam = random_camera(rng, model="fisheye")
+        X = points_in_front(rng, cam)
+        rvec, _ = cv2.Rodrigues(cam.R)
+        ref, _ = cv2.fisheye.projectPoints(X[:, None], rvec, cam.t, cam.K, cam.dist)
+        assert np.abs(project(cam, X) - ref[:, 0]).max() < 1e-6
+
+
+def test_project_any_batch_shape_and_behind_is_nan():
+    rng = np.random.default_rng(0)
+    cam = random_camera(rng)
+    X = points_in_front(rng, cam, 24)
+    assert np.allclose(project(cam, X.reshape(2, 3, 4, 3)).reshape(-1, 2), project(cam, X))
+    behind = cam.center - 2 * cam.viewing_direction
+    assert np.isnan(project(cam, behind)).all()
+    assert project_rig([cam, cam], X).shape == (2, 24, 2)
+
+
+@pytest.mark.parametrize("model,ndist", [("pinhole", 5), ("pinhole", 8), ("fisheye", 4)])
+def test_undistort_and_rays_round_trip(model, ndist):
+    rng = np.random.default_rng(11)
+    cam = random_camera(rng, ndist, model)
+    X = points_in_front(rng, cam)
+    px = project(cam, X)
+    ideal = undistort_pixels(cam, px)
+    Xc = X @ cam.R.T + cam.t
+    expected = (Xc[:, :2] / Xc[:, 2:]) @ cam.K[:2, :2].T + cam.K[:2, 2]
+    assert np.abs(ideal - expected).max() < 1e-6
+    o, d = pixel_rays(cam, px)
+    assert np.allclose(np.linalg.norm(d, axis=-1), 1)
+    assert np.allclose(o, cam.center)
+    # the ray passes through the point: distance from X to the line
+    v = X - o
+    dist = np.linalg.norm(v - np.sum(v * d, -1, keepdims=True) * d, axis=-1)
+    assert dist.max() < 1e-8
+
+
+def test_undistort_matches_opencv_iterative():
+    rng = np.random.default_rng(5)
+    cam = random_camera(rng, 5)
+    px = project(cam, points_in_front(rng, cam, 50))
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-15)
+    ref = cv2.undistortPoints(px[:, None], cam.K, cam.dist, None, None, cam.K, crit)[:, 0]
+    assert np.abs(undistort_pixels(cam, px) - ref).max() < 1e-4
+
+
+def test_center_and_projection_matrix():
+    cams, pts = ring_rig(with_dist=False)
+    for cam in cams:
+        assert np.allclose(cam.R @ cam.center + cam.t, 0)
+        h = np.column_stack([pts, np.ones(len(pts))]) @ cam.P.T
+        assert np.allclose(h[:, :2] / h[:, 2:], project(cam, pts))
+
+
+def test_fundamental_matrix_epipolar_constraint():
+    cams, pts = ring_rig()
+    for a, b in [(0, 1), (0, 3), (2, 5)]:
+        F = fundamental_matrix(cams[a], cams[b])
+        xa = undistort_pixels(cams[a], project(cams[a], pts))
+        xb = undistort_pixels(cams[b], project(cams[b], pts))
+        ha = np.column_stack([xa, np.ones(len(xa))])
+        hb = np.column_stack([xb, np.ones(len(xb))])
+        assert np.abs(np.sum(hb @ F * ha, axis=1)).max() < 1e-9
+        assert epipolar_distance(F, xa, xb).max() < 1e-6
+        # a point moved 10 px off its epipolar line is ~5 px away symmetrically (mean)
+        line = F @ ha[0]
+        n = line[:2] / np.linalg.norm(line[:2])
+        dist = epipolar_distance(F, xa[0], xb[0] + 10 * n)
+        assert 3 < dist < 15
+
+
+def test_triangulate_exact_without_noise():
+    cams, pts = ring_rig(12)
+    uv = project_rig(cams, pts)
+    p2d = np.concatenate([uv, np.ones(uv.shape[:2] + (1,))], axis=-1)
+    out = triangulate(cams, p2d)
+    assert out.shape == (23, 4)
+    assert np.abs(out[:, :3] - pts).max() < 1e-9
+    assert np.all(out[:, 3] > 0.99)
+
+
+def test_triangulate_confidence_and_missing_views():
+    cams, pts = ring_rig(4)
+    uv = project_rig(cams, pts)
+    conf = np.ones(uv.shape[:2])
+    conf[1:, 0] = 0  # point 0 seen by one view only
+    conf[2:, 1] = 0  # point 1 by exactly two views
+    conf[0, 2] = 0.0
+    uv[0, 2] += 500  # a wrong observation with zero confidence is ignored
+    uv[3, 3] = np.nan  # NaN pixels count as missing
+    p2d = np.concatenate([uv, conf[..., None]], axis=-1)
+    out = triangulate(cams, p2d)
+    assert out[0, 3] == 0 and np.isnan(out[0, :3]).all()
+    assert out[1, 3] > 0.9 and np.allclose(out[1, :3], pts[1], atol=1e-8)
+    assert np.allclose(out[2:, :3], pts[2:], atol=1e-8)
+    assert np.all((out[:, 3] >= 0) & (out[:, 3] <= 1))
+    # quality follows the confidences
+    p2d[..., 2] = 0.5
+    assert np.allclose(triangulate(cams, p2d)[4:, 3], 0.5, atol=1e-3)
+
+
+def test_triangulate_weights_matter():
+    cams, pts = ring_rig(6)
+    uv = project_rig(cams, pts)
+    uv[0] += 30.0  # one biased view
+    conf = np.ones(uv.shape[:2])
+    hi = triangulate(cams, np.concatenate([uv, conf[..., None]], -1))
+    conf[0] = 0.05
+    lo = triangulate(cams, np.concatenate([uv, conf[..., None]], -1))
+    e_hi = np.linalg.norm(hi[:, :3] - pts, axis=1).mean()
+    e_lo = np.linalg.norm(lo[:, :3] - pts, axis=1).mean()
+    assert e_lo < 0.2 * e_hi
+
+
+def test_triangulate_robust_rejects_corrupted_view():
+    cams, pts = ring_rig(6)
+    rng = np.random.default_rng(1)
+    uv = project_rig(cams, pts) + rng.normal(scale=0.5, size=(6, 23, 2))
+    uv[2] += rng.uniform(80, 200, (23, 2))  # one view totally wrong
+    uv[4, :5] = rng.uniform(0, 1000, (5, 2))  # and some wrong points in another
+    p2d = np.concatenate([uv, np.ones((6, 23, 1))], axis=-1)
+    plain = triangulate(cams, p2d)
+    robust, inliers = triangulate_robust(cams, p2d, threshold_px=10)
+    assert inliers.shape == (6, 23)
+    assert not inliers[2].any()
+    assert not inliers[4, :5].any() and inliers[4, 5:].all()
+    assert inliers[[0, 1, 3, 5]].all()
+    err_r = np.linalg.norm(robust[:, :3] - pts, axis=1)
+    err_p = np.linalg.norm(plain[:, :3] - pts, axis=1)
+    assert err_r.max() < 0.01 < err_p.mean()
+    rep = reprojection_errors(cams, robust, p2d)
+    assert np.median(rep[inliers]) < 1.5
+    assert robust[:, 3].min() > 0.9
+
+
+def test_triangulate_robust_too_few_views():
+    cams, pts = ring_rig(3)
+    p2d = np.concatenate([project_rig(cams, pts), np.ones((3, 23, 1))], axis=-1)
+    p2d[1:, :4, 2] = 0
+    out, inl = triangulate_robust(cams, p2d)
+    assert (out[:4, 3] == 0).all() and not inl[:, :4].any()
+    assert np.allclose(out[4:, :3], pts[4:], atol=1e-8)
+
+
+def test_bad_cameras_raise_calibration_error_naming_camera():
+    K = np.diag([1000.0, 1000, 1])
+    good = dict(K=K, dist=np.zeros(5), R=np.eye(3), t=np.zeros(3), width=10, height=10)
+    Camera("ok", **good)
+    bad = [
+        dict(K=np.eye(2)),
+        dict(dist=np.zeros(3)),
+        dict(R=np.eye(3) * 1.1),
+        dict(R=np.diag([1.0, 1, -1])),
+        dict(t=[0, np.nan, 0]),
+        dict(K=np.diag([1000.0, np.inf, 1])),
+        dict(width=0),
+        dict(model="orthographic"),
+    ]
+    for change in bad:
+        with pytest.raises(CalibrationError, match="camera 'camX'") as err:
+            Camera("camX", **{**good, **change})
+        assert isinstance(err.value, CloseCapError) and "\n" not in str(err.value)
+
+
+def test_camera_is_frozen_and_snaps_rotation():
+    rng = np.random.default_rng(2)
+    R = rot(rng) + 1e-6
+    cam = Camera("a", np.eye(3), [], R, np.zeros(3), 4, 4)
+    assert np.allclose(cam.R @ cam.R.T, np.eye(3), atol=1e-14)
+    with pytest.raises(ValueError):
+        cam.K[0, 0] = 3
+    with pytest.raises(AttributeError):
+        cam.name = "b"
