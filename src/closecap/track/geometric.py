@@ -1,0 +1,239 @@
+"""Cross-view association from camera geometry alone (our default mode).
+
+Pieces, each a pure array function:
+
+* :class:`RigGeometry` - fundamental matrices of every view pair and focal
+  lengths, computed once per calibration.
+* :func:`epipolar_costs` - the robust, confidence-weighted mean symmetric
+  epipolar distance between every pair of detections of one frame, in one
+  batched NumPy expression (no Python loop over pairs).
+* :func:`reprojection_costs` - distance between projected 3D skeletons and
+  detections (the "3D consistency" term).
+* :func:`cluster_detections` - greedy average-linkage clustering of detections
+  into people under the one-detection-per-view constraint. Clusters are
+  equivalence classes, so the multi-view matching is cycle-consistent by
+  construction (unlike chaining pairwise matches), and clusters may be seeded
+  with the detections already explained by existing tracks.
+
+Normalised distances are pixels divided by the focal length (see
+:mod:`closecap.track.config`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from closecap import cameras as camlib
+
+
+@dataclass(frozen=True)
+class RigGeometry:
+    """Per-calibration constants for the association.
+
+    F: (V, V, 3, 3) with ``x_b^T F[a, b] x_a = 0`` for undistorted pixels
+        (``F[a, a] = 0``), each scaled to unit Frobenius norm.
+    focal: (V,) mean focal length in pixels.
+    K: (V, 3, 3) intrinsics. Rt: (V, 3, 4) world-to-camera ``[R | t]``.
+    """
+
+    F: np.ndarray
+    focal: np.ndarray
+    K: np.ndarray
+    Rt: np.ndarray
+
+    @classmethod
+    def from_cameras(cls, cams) -> RigGeometry:
+        V = len(cams)
+        F = np.zeros((V, V, 3, 3))
+        for a in range(V):
+            for b in range(V):
+                if a != b:
+                    F[a, b] = camlib.fundamental_matrix(cams[a], cams[b])
+                    F[a, b] /= np.linalg.norm(F[a, b])
+        focal = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams], dtype=float)
+        K = np.stack([np.asarray(c.K, dtype=float) for c in cams])
+        Rt = np.stack([np.concatenate([c.R, np.asarray(c.t)[:, None]], 1) for c in cams])
+        return cls(F=F, focal=focal, K=K, Rt=Rt)
+
+    def normalized(self, view: np.ndarray, px: np.ndarray) -> np.ndarray:
+        """Undistorted pixels (N, K, 2) of views ``view`` (N,) -> normalized coordinates."""
+        K = self.K[view]
+        y = (px[..., 1] - K[:, None, 1, 2]) / K[:, None, 1, 1]
+        x = (px[..., 0] - K[:, None, 0, 2] - K[:, None, 0, 1] * y) / K[:, None, 0, 0]
+        return np.stack([x, y], -1)
+
+
+@dataclass(frozen=True)
+class FlatDetections:
+    """All detections of one frame stacked into arrays.
+
+    keypoints: (N, K, 3) distorted pixels and confidence (confidence zeroed
+        below the configured minimum).
+    undistorted: (N, K, 2) ideal pixels.
+    normalized: (N, K, 2) undistorted normalized camera coordinates.
+    view: (N,) view index. index: (N,) index within ``FrameDetections.views[v]``.
+    """
+
+    keypoints: np.ndarray
+    undistorted: np.ndarray
+    view: np.ndarray
+    index: np.ndarray
+    normalized: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return len(self.view)
+
+
+def flatten_detections(
+    views, cams, geo: RigGeometry, min_conf: float, num_keypoints: int = 23
+) -> FlatDetections:
+    """Stack ``FrameDetections.views`` into a :class:`FlatDetections`."""
+    kps, vid, idx = [], [], []
+    for v, people in enumerate(views):
+        for i, p in enumerate(people):
+            kps.append(np.asarray(p.keypoints, dtype=float)[:num_keypoints])
+            vid.append(v)
+            idx.append(i)
+    if not kps:
+        e = np.zeros((0, num_keypoints, 3))
+        z = np.zeros(0, dtype=int)
+        return FlatDetections(e, e[..., :2], z, z, e[..., :2])
+    kp = np.stack(kps)
+    kp[..., 2] = np.where(
+        (kp[..., 2] >= min_conf) & np.isfinite(kp[..., :2]).all(-1), kp[..., 2], 0.0
+    )
+    kp[..., :2] = np.nan_to_num(kp[..., :2])
+    vid_a = np.asarray(vid, dtype=int)
+    und = np.empty(kp.shape[:-1] + (2,))
+    for v in np.unique(vid_a):
+        m = vid_a == v
+        und[m] = camlib.undistort_pixels(cams[v], kp[m, :, :2])
+    nxy = geo.normalized(vid_a, und)
+    return FlatDetections(kp, und, vid_a, np.asarray(idx, dtype=int), nxy)
+
+
+def epipolar_costs(
+    det: FlatDetections, geo: RigGeometry, clip: float, min_shared: int
+) -> np.ndarray:
+    """Robust mean symmetric epipolar distance between all detection pairs.
+
+    Returns (N, N) normalised distances; +inf for pairs in the same view or
+    sharing fewer than ``min_shared`` confident keypoints. Each keypoint's
+    distance is clipped at ``clip`` and weighted by the product of the two
+    confidences.
+    """
+    n = det.n
+    if n == 0:
+        return np.zeros((0, 0))
+    xh = np.concatenate([det.undistorted, np.ones(det.undistorted.shape[:-1] + (1,))], -1)
+    # Epipolar lines of every detection's keypoints in the view of every other
+    # detection: (N, N, 3, K) by one batched matmul.
+    lines = (geo.F[det.view] @ xh.transpose(0, 2, 1)[:, None])[:, det.view]
+    num = np.abs((lines * xh.transpose(0, 2, 1)[None]).sum(2))  # (N, N, K)
+    den = np.sqrt(lines[:, :, 0] ** 2 + lines[:, :, 1] ** 2)
+    d = num / np.maximum(den, 1e-12) / geo.focal[det.view][None, :, None]
+    d = np.minimum(0.5 * (d + d.transpose(1, 0, 2)), clip)
+    c = det.keypoints[..., 2]
+    w = c[:, None, :] * c[None, :, :]
+    shared = ((c[:, None, :] > 0) & (c[None, :, :] > 0)).sum(-1)
+    cost = (w * d).sum(-1) / np.maximum(w.sum(-1), 1e-12)
+    bad = (shared < min_shared) | (det.view[:, None] == det.view[None, :])
+    cost[bad] = np.inf
+    return cost
+
+
+def reprojection_costs(
+    points3d: np.ndarray, det: FlatDetections, geo: RigGeometry, clip: float, min_shared: int,
+) -> np.ndarray:
+    """Robust mean distance between projected skeletons and detections.
+
+    points3d: (P, K, 4) world metres + confidence (0 = missing).
+    Returns (P, N) normalised distances, measured between undistorted
+    normalized coordinates (no distortion model needed: the detections were
+    undistorted once), +inf where fewer than ``min_shared`` keypoints are shared.
+    """
+    P, K = points3d.shape[:2]
+    if P == 0 or det.n == 0:
+        return np.full((P, det.n), np.inf)
+    xyz = np.nan_to_num(points3d[..., :3]).reshape(-1, 3)
+    Xc = xyz @ geo.Rt[:, :, :3].transpose(0, 2, 1) + geo.Rt[:, None, :, 3]  # (V, P*K, 3)
+    z = Xc[..., 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = np.where(z > 1e-6, Xc[..., :2] / z, np.nan).reshape(-1, P, K, 2)
+    pv = proj[det.view]  # (N, P, K, 2)
+    err = np.linalg.norm(pv - det.normalized[:, None], axis=-1)  # (N, P, K)
+    err = np.minimum(np.nan_to_num(err, nan=clip, posinf=clip), clip)
+    w = det.keypoints[:, None, :, 2] * points3d[None, :, :, 3]
+    shared = (w > 0).sum(-1)
+    cost = (w * err).sum(-1) / np.maximum(w.sum(-1), 1e-12)
+    cost[shared < min_shared] = np.inf
+    return cost.T
+
+
+def cluster_detections(
+    cost: np.ndarray,
+    view: np.ndarray,
+    gate: float,
+    seeds: list[list[int]] | None = None,
+    max_gate: float | None = None,
+) -> list[list[int]]:
+    """Greedy average-linkage clustering under one detection per view.
+
+    cost: (N, N) symmetric pair costs (+inf = incompatible); view: (N,).
+    seeds: initial clusters (e.g. detections explained by existing tracks);
+        two seeded clusters are never merged with each other.
+    Two clusters merge while the mean cost over their member pairs is below
+    ``gate``, their views are disjoint and no member pair exceeds ``max_gate``
+    (default ``3 * gate``; limits chaining). Returns the clusters (lists of
+    detection indices), seeded clusters first and in seed order.
+    """
+    n = len(view)
+    max_gate = 3.0 * gate if max_gate is None else max_gate
+    seeds = [list(s) for s in (seeds or []) if s]
+    used = {i for s in seeds for i in s}
+    members = seeds + [[i] for i in range(n) if i not in used]
+    m = len(members)
+    if m == 0:
+        return []
+    V = int(view.max()) + 1 if n else 0
+    onehot = np.zeros((m, n))
+    for ci, mem in enumerate(members):
+        onehot[ci, mem] = 1.0
+    finite = np.isfinite(cost)
+    c0 = np.where(finite, cost, 0.0)
+    big_pair = ((cost > max_gate) | ~finite).astype(float)
+    np.fill_diagonal(big_pair, 0.0)
+    S = onehot @ c0 @ onehot.T  # sum of pair costs between clusters
+    size = onehot.sum(1)
+    C = np.outer(size, size)  # pair counts (|a| * |b|)
+    B = onehot @ big_pair @ onehot.T  # pairs over max_gate or incompatible
+    vmask = np.zeros((m, V), dtype=bool)
+    for ci, mem in enumerate(members):
+        vmask[ci, view[mem]] = True
+    seeded = np.zeros(m, dtype=bool)
+    seeded[: len(seeds)] = True
+    alive = np.ones(m, dtype=bool)
+    while True:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = S / C
+        ok = (B == 0) & ~(vmask.astype(int) @ vmask.T.astype(int)).astype(bool)
+        ok &= alive[:, None] & alive[None, :]
+        ok &= ~(seeded[:, None] & seeded[None, :])
+        np.fill_diagonal(ok, False)
+        mean = np.where(ok, mean, np.inf)
+        a, b = np.unravel_index(np.argmin(mean), mean.shape)
+        if not mean[a, b] < gate:
+            break
+        if seeded[b] and not seeded[a]:
+            a, b = b, a
+        members[a] = members[a] + members[b]
+        for M in (S, C, B):
+            M[a, :] += M[b, :]
+            M[:, a] += M[:, b]
+        vmask[a] |= vmask[b]
+        alive[b] = False
+    out = [members[i] for i in range(m) if alive[i]]
+    return out

@@ -1,0 +1,222 @@
+"""The geometric tracker: per-frame multi-view association + 3D track continuity.
+
+One :meth:`GeometricTracker.step` per frame:
+
+1. stack the detections, undistort, and compute all pairwise epipolar costs
+   (:func:`~closecap.track.geometric.epipolar_costs`, one batched expression);
+2. seed one cluster per recently seen track with the detections its predicted
+   skeleton explains in each view (per-view Hungarian on reprojection costs),
+   dropping seeded detections that disagree epipolarly with the others;
+3. cluster the remaining detections (greedy average linkage, one per view,
+   cycle-consistent) and let them join seeded clusters that miss their view;
+4. triangulate all clusters in one robust call, then re-assign every view's
+   detections to the triangulated skeletons (per-view Hungarian on reprojection
+   costs: the 3D consistency check that undoes wrong merges) and triangulate
+   the final clusters;
+5. drop people seen by too few views or outside the capture volume, and give
+   identities through :class:`~closecap.track.tracks3d.TrackSet`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from closecap.track.appearance import box_histogram
+from closecap.track.config import TrackConfig
+from closecap.track.geometric import (
+    FlatDetections,
+    RigGeometry,
+    cluster_detections,
+    epipolar_costs,
+    flatten_detections,
+    reprojection_costs,
+)
+from closecap.track.hungarian import assign_min_cost
+from closecap.track.skeleton import (
+    gather_views,
+    pelvis,
+    triangulate_people,
+    triangulate_trimmed,
+)
+from closecap.track.tracks3d import TrackSet
+from closecap.types import FrameDetections, FrameTracks, TrackedPerson
+
+
+def assign_per_view(cost: np.ndarray, det: FlatDetections, gate: float) -> list[list[int]]:
+    """Per-view Hungarian between P people and the detections; (P, N) cost.
+
+    The V independent problems are solved as one block-diagonal assignment
+    (rows = (person, view) pairs; a row may only take a detection of its
+    view), which is the same optimum in a single solver call.
+    Returns P lists of flat detection indices (at most one per view).
+    """
+    P = cost.shape[0]
+    out: list[list[int]] = [[] for _ in range(P)]
+    if P == 0 or det.n == 0:
+        return out
+    views = np.unique(det.view)
+    big = np.where(det.view[None, None, :] == views[None, :, None], cost[:, None, :], np.inf)
+    for r, c in assign_min_cost(big.reshape(P * len(views), det.n), gate):
+        out[r // len(views)].append(int(c))
+    return out
+
+
+def prune_inconsistent(members: list[int], epi: np.ndarray, gate: float) -> list[int]:
+    """Drop, worst first, members whose mean epipolar cost to the others exceeds ``gate``."""
+    mem = list(members)
+    while len(mem) > 1:
+        sub = epi[np.ix_(mem, mem)]
+        sub = np.where(np.isfinite(sub), sub, 10 * gate)
+        np.fill_diagonal(sub, 0.0)
+        score = sub.sum(1) / (len(mem) - 1)
+        worst = int(np.argmax(score))
+        if score[worst] <= gate:
+            break
+        mem.pop(worst)
+    return mem
+
+
+def in_volume(points3d: np.ndarray, volume) -> np.ndarray:
+    """(P,) True where the pelvis lies inside ``volume`` (or no volume is set)."""
+    if volume is None or len(points3d) == 0:
+        return np.ones(len(points3d), dtype=bool)
+    c = pelvis(points3d)
+    lo, hi = np.asarray(volume[:3]), np.asarray(volume[3:])
+    return np.isfinite(c).all(-1) & (c >= lo).all(-1) & (c <= hi).all(-1)
+
+
+class GeometricTracker:
+    """Stateful wrapper over the pure steps; ``temporal=False`` gives mode "none"."""
+
+    def __init__(self, cams, config: TrackConfig, temporal: bool = True):
+        self.cams = list(cams)
+        self.config = config
+        self.temporal = temporal
+        self.geo = RigGeometry.from_cameras(self.cams)
+        self.tracks = TrackSet(config)
+
+    def associate(
+        self, det: FlatDetections, pred: np.ndarray
+    ) -> tuple[list[list[int]], int, np.ndarray]:
+        """Clusters of flat detections for one frame.
+
+        pred: (T, K, 4) predicted skeletons of the recent tracks (T may be 0).
+        Returns the clusters (the first ``T`` belong to the tracks, possibly
+        empty), T, and their triangulated skeletons (P, K, 4).
+        """
+        cfg = self.config
+        epi = epipolar_costs(det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints)
+        T = len(pred)
+        seeds: list[list[int]] = []
+        if T:
+            rep = reprojection_costs(
+                pred, det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints
+            )
+            seeds = assign_per_view(rep, det, cfg.reprojection_threshold)
+            seeds = [prune_inconsistent(s, epi, cfg.epipolar_threshold) for s in seeds]
+        nonempty = [i for i, s in enumerate(seeds) if s]
+        clusters = cluster_detections(
+            epi, det.view, cfg.epipolar_threshold, seeds=[seeds[i] for i in nonempty]
+        )
+        seeded = [clusters[k] for k in range(len(nonempty))]
+        rest = [c for c in clusters[len(nonempty):] if len(c) >= 2]
+        full: list[list[int]] = [[] for _ in range(T)]
+        for k, i in enumerate(nonempty):
+            full[i] = seeded[k]
+        full += rest
+        multi = [c if len(c) >= 2 else [] for c in full]
+        X = self.triangulate(det, multi)
+        # 3D consistency: re-assign each view's detections to the skeletons.
+        rep = reprojection_costs(X, det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints)
+        final = assign_per_view(rep, det, cfg.reprojection_threshold)
+        final = [sorted(c) if len(c) >= 2 else [] for c in final]
+        if final == [sorted(c) for c in multi]:
+            return final, T, X  # nothing moved: the skeletons stand
+        return final, T, self.triangulate(det, final)
+
+    def triangulate(
+        self, det: FlatDetections, clusters: list[list[int]], iterations: int = 2
+    ) -> np.ndarray:
+        """(P, K, 4) robust skeletons of the clusters (see ``TrackConfig.triangulation``)."""
+        V = len(self.cams)
+        if self.config.triangulation == "ransac":
+            people = gather_views(det.keypoints, det.view, clusters, V)
+            return triangulate_people(self.cams, people, self.config.outlier_px)[0]
+        nxy = det.normalized
+        P, K = len(clusters), det.keypoints.shape[1]
+        xy = np.zeros((P, V, K, 2))
+        w = np.zeros((P, V, K))
+        for p, mem in enumerate(clusters):
+            if mem:
+                xy[p, det.view[mem]] = nxy[mem]
+                w[p, det.view[mem]] = det.keypoints[mem, :, 2]
+        return triangulate_trimmed(
+            self.geo.Rt, self.geo.focal, xy, w, self.config.outlier_px, iterations=iterations
+        )[0]
+
+    def step(self, frame: FrameDetections, images=None) -> FrameTracks:
+        cfg = self.config
+        V = len(self.cams)
+        det = flatten_detections(frame.views, self.cams, self.geo, cfg.min_keypoint_conf)
+        if self.temporal:
+            track_ids, pred = self.tracks.predictions(frame.frame)
+        else:
+            track_ids, pred = [], np.zeros((0, 0, 4))
+        clusters, T, X = self.associate(det, pred)
+        nviews = np.array([len(c) for c in clusters], dtype=int)
+        keep = (nviews >= cfg.min_views) & in_volume(X, cfg.volume)
+        may_start = keep & (nviews >= min(cfg.min_views_new, V))
+        if self.temporal:
+            seed_ids = [track_ids[p] if p < T else -1 for p in range(len(clusters))]
+            app = None
+            if images is not None and cfg.use_appearance:
+                app = [
+                    _cluster_histogram(det, c, frame, images) if k else None
+                    for c, k in zip(clusters, keep, strict=True)
+                ]
+            idx = [p for p in range(len(clusters)) if keep[p]]
+            ids_kept = self.tracks.assign(
+                X[idx], [seed_ids[p] for p in idx], may_start[idx], frame.frame,
+                None if app is None else [app[p] for p in idx],
+            )
+            ids = [-1] * len(clusters)
+            for p, i in zip(idx, ids_kept, strict=True):
+                ids[p] = i
+        else:
+            order = sorted(
+                (p for p in range(len(clusters)) if may_start[p]),
+                key=lambda p: min(clusters[p]),
+            )
+            ids = [-1] * len(clusters)
+            for rank, p in enumerate(order):
+                ids[p] = rank
+        people = []
+        for p, tid in enumerate(ids):
+            if tid < 0:
+                continue
+            people.append(make_person(tid, clusters[p], det, X[p], V))
+        people.sort(key=lambda q: q.id)
+        return FrameTracks(frame=frame.frame, people=tuple(people))
+
+
+def make_person(tid: int, members: list[int], det: FlatDetections, X: np.ndarray, V: int):
+    """Build the :class:`TrackedPerson` record of one cluster."""
+    K = det.keypoints.shape[1]
+    di = np.full(V, -1, dtype=int)
+    k2 = np.zeros((V, K, 3))
+    for m in members:
+        di[det.view[m]] = det.index[m]
+        k2[det.view[m]] = det.keypoints[m]
+    return TrackedPerson(id=int(tid), detection_index=di, keypoints2d=k2, keypoints3d=X.copy())
+
+
+def _cluster_histogram(det: FlatDetections, members, frame: FrameDetections, images):
+    hs = [
+        box_histogram(images[det.view[m]], frame.views[det.view[m]][det.index[m]])
+        for m in members
+    ]
+    hs = [h for h in hs if h is not None]
+    if not hs:
+        return None
+    h = np.mean(hs, axis=0)
+    return h / max(h.sum(), 1e-12)

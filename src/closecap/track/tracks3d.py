@@ -1,0 +1,202 @@
+"""3D track continuity: identities over time, people entering, leaving, re-appearing.
+
+A :class:`TrackSet` keeps one :class:`Track` per identity with its last 3D
+skeleton, a per-keypoint constant-velocity model and a bone-length signature.
+Each frame, new 3D clusters are matched (Hungarian, gated) to
+
+1. the tracks that seeded them (kept if the 3D distance to the prediction is
+   within the gate),
+2. recently seen tracks, by the mean keypoint distance to their prediction,
+3. lost tracks (unseen for longer), by pelvis distance within a gate that grows
+   with the time lost, and by the bone-length signature,
+
+and the rest start new identities when they were seen by enough views.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from closecap.track.config import TrackConfig
+from closecap.track.hungarian import assign_min_cost
+from closecap.track.skeleton import bone_lengths, mean_keypoint_distance, pelvis
+
+RECENT_FRAMES = 5  # a track unseen for at most this many frames is matched by full 3D distance
+MAX_PREDICT_FRAMES = 5  # constant-velocity extrapolation horizon
+
+
+@dataclass
+class Track:
+    """Mutable state of one identity (internal to the tracker).
+
+    points: (K, 4) last skeleton, xyz metres + confidence.
+    velocity: (K, 3) metres per frame.
+    bones: (B,) running mean signature bone lengths (NaN = unknown).
+    """
+
+    id: int
+    points: np.ndarray
+    velocity: np.ndarray
+    last_frame: int
+    hits: int = 1
+    bones: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    bone_count: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    appearance: np.ndarray | None = None
+
+    def predict(self, frame: int) -> np.ndarray:
+        """(K, 4) constant-velocity prediction at ``frame``."""
+        dt = min(frame - self.last_frame, MAX_PREDICT_FRAMES)
+        out = self.points.copy()
+        out[:, :3] += self.velocity * dt
+        return out
+
+    def update(self, points: np.ndarray, frame: int, appearance: np.ndarray | None) -> None:
+        dt = max(frame - self.last_frame, 1)
+        ok = points[:, 3] > 0
+        both = ok & (self.points[:, 3] > 0)
+        v = np.zeros_like(self.velocity)
+        v[both] = (points[both, :3] - self.points[both, :3]) / dt
+        # Smooth the velocity; a long gap says little about the current speed.
+        alpha = 0.5 if dt <= MAX_PREDICT_FRAMES else 0.0
+        self.velocity = np.where(both[:, None], alpha * self.velocity + (1 - alpha) * v, 0.0)
+        merged = self.points.copy()
+        merged[~ok, 3] *= 0.5  # keep stale keypoints for prediction, less trusted
+        merged[ok] = points[ok]
+        self.points = merged
+        self.last_frame = frame
+        self.hits += 1
+        b = bone_lengths(points)
+        good = np.isfinite(b)
+        self.bone_count[good] += 1
+        self.bones[good] += (b[good] - np.nan_to_num(self.bones[good])) / self.bone_count[good]
+        if appearance is not None:
+            self.appearance = (
+                appearance if self.appearance is None else 0.9 * self.appearance + 0.1 * appearance
+            )
+
+
+def _new_track(tid: int, points: np.ndarray, frame: int, appearance) -> Track:
+    b = bone_lengths(points)
+    return Track(
+        id=tid,
+        points=points.copy(),
+        velocity=np.zeros((points.shape[0], 3)),
+        last_frame=frame,
+        bones=np.where(np.isfinite(b), b, np.nan),
+        bone_count=np.isfinite(b).astype(float),
+        appearance=appearance,
+    )
+
+
+def signature_distance(bones_a: np.ndarray, bones_b: np.ndarray) -> np.ndarray:
+    """Relative mean absolute bone-length difference; (A, B), 0 if nothing comparable."""
+    a = bones_a[:, None, :]
+    b = bones_b[None, :, :]
+    ok = np.isfinite(a) & np.isfinite(b)
+    rel = np.abs(a - b) / np.maximum(0.5 * (a + b), 1e-3)
+    n = ok.sum(-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, np.where(ok, rel, 0.0).sum(-1) / np.maximum(n, 1), 0.0)
+
+
+def appearance_distance(a: np.ndarray | None, b: np.ndarray | None) -> float:
+    """Hellinger distance between two normalised histograms (0 when unknown)."""
+    if a is None or b is None:
+        return 0.0
+    return float(np.sqrt(max(0.0, 1.0 - np.sum(np.sqrt(a * b)))))
+
+
+class TrackSet:
+    """All identities of a sequence; see the module docstring."""
+
+    def __init__(self, config: TrackConfig):
+        self.config = config
+        self.tracks: dict[int, Track] = {}
+        self.next_id = 0
+
+    def predictions(self, frame: int) -> tuple[list[int], np.ndarray]:
+        """Ids and (T, K, 4) predictions of the recently seen tracks."""
+        ids = [t.id for t in self.tracks.values() if frame - t.last_frame <= RECENT_FRAMES]
+        if not ids:
+            return [], np.zeros((0, 0, 4))
+        return ids, np.stack([self.tracks[i].predict(frame) for i in ids])
+
+    def assign(
+        self,
+        points: np.ndarray,
+        seed_ids: list[int],
+        may_start: np.ndarray,
+        frame: int,
+        appearance: list[np.ndarray | None] | None = None,
+    ) -> list[int]:
+        """Give each new skeleton an identity (or -1) and update the tracks.
+
+        points: (P, K, 4) skeletons of this frame's clusters; seed_ids: (P,)
+        track id that seeded each cluster or -1; may_start: (P,) bool, the
+        cluster is allowed to start a new identity.
+        """
+        cfg = self.config
+        P = len(points)
+        app = appearance if appearance is not None else [None] * P
+        ids = [-1] * P
+        taken: set[int] = set()
+        # 1. seeded clusters keep their track when the 3D motion is plausible
+        for p, tid in enumerate(seed_ids):
+            if tid < 0 or tid in taken or tid not in self.tracks:
+                continue
+            pred = self.tracks[tid].predict(frame)[None]
+            if mean_keypoint_distance(points[p : p + 1], pred)[0, 0] < cfg.max_track_distance:
+                ids[p] = tid
+                taken.add(tid)
+        # 2. recent tracks by 3D distance to their prediction
+        free = [p for p in range(P) if ids[p] < 0]
+        recent = [
+            t.id for t in self.tracks.values()
+            if t.id not in taken and frame - t.last_frame <= RECENT_FRAMES
+        ]
+        if free and recent:
+            pred = np.stack([self.tracks[i].predict(frame) for i in recent])
+            cost = mean_keypoint_distance(points[free], pred)
+            for r, c in assign_min_cost(cost, cfg.max_track_distance):
+                ids[free[r]] = recent[c]
+                taken.add(recent[c])
+        # 3. lost tracks: re-identify by position and shape (and appearance)
+        free = [p for p in range(P) if ids[p] < 0]
+        lost = [
+            t for t in self.tracks.values()
+            if t.id not in taken and frame - t.last_frame > RECENT_FRAMES
+        ]
+        if free and lost:
+            pa = pelvis(points[free])
+            pb = np.stack([pelvis(t.points) for t in lost])
+            gap = np.array([frame - t.last_frame for t in lost], dtype=float)
+            gate = np.minimum(cfg.reid_distance + cfg.reid_speed * gap, 3 * cfg.reid_distance)
+            dpos = np.linalg.norm(pa[:, None] - pb[None], axis=-1) / gate[None]
+            sig = signature_distance(
+                bone_lengths(points[free]), np.stack([t.bones for t in lost])
+            ) / cfg.reid_bone_tolerance
+            cost = np.where((dpos < 1) & (sig < 1), dpos + sig, np.inf)
+            cost = np.nan_to_num(cost, nan=np.inf)
+            if any(app[p] is not None for p in free):
+                ad = np.array([[appearance_distance(app[p], t.appearance) for t in lost]
+                               for p in free])
+                cost = cost + ad
+            for r, c in assign_min_cost(cost, np.inf):
+                ids[free[r]] = lost[c].id
+                taken.add(lost[c].id)
+        # 4. new identities
+        for p in range(P):
+            if ids[p] < 0 and may_start[p]:
+                ids[p] = self.next_id
+                self.tracks[self.next_id] = _new_track(self.next_id, points[p], frame, app[p])
+                self.next_id += 1
+                taken.add(ids[p])
+            elif ids[p] >= 0 and self.tracks[ids[p]].last_frame != frame:
+                self.tracks[ids[p]].update(points[p], frame, app[p])
+        # forget tracks lost for too long
+        for tid in [t.id for t in self.tracks.values()
+                    if frame - t.last_frame > cfg.max_lost_frames]:
+            del self.tracks[tid]
+        return ids
