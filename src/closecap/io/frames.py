@@ -75,7 +75,7 @@ class _VideoView:
         self.allow_truncate = allow_truncate
         self._ended_at: int | None = None
         if check_end and count > 1 and not self._can_read(count - 1):
-            last = self._last_readable(count - 1)
+            last = self._decodable_count() - 1
             # Headers are sometimes off by a frame or two (estimated from the duration): not an
             # error. A real cut-off loses far more.
             slack = count - (last + 1) <= max(2, count // 200)
@@ -111,18 +111,13 @@ class _VideoView:
         ok, img = self._cap.read()
         return bool(ok) and img is not None
 
-    def _last_readable(self, hi: int) -> int:
-        """Largest readable frame index below ``hi`` (binary search over seeks)."""
-        lo = 0
-        if not self._can_read(0):
-            return -1
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            if self._can_read(mid):
-                lo = mid
-            else:
-                hi = mid
-        return lo
+    def _decodable_count(self) -> int:
+        """Frames that decode when read from the start (seeking is unreliable in damaged files)."""
+        self._seek(0)
+        n = 0
+        while self._cap.grab():
+            n += 1
+        return n
 
     def read(self, index: int) -> np.ndarray | None:
         """Frame ``index`` (H, W, 3) BGR uint8, or None (with a warning) if it fails to decode."""
