@@ -1,0 +1,154 @@
+"""Calibration readers and writers; every format converts into
+:class:`closecap.cameras.Camera` (OpenCV convention, metres) here, at the edge.
+
+Supported (format auto-detected by content, see ``docs/calibration.md``):
+
+=============  ==========================================  ======  =====
+name           files                                        read    write
+=============  ==========================================  ======  =====
+``easymocap``  ``intri.yml`` + ``extri.yml`` (or folder)     yes     yes
+``pose2sim``   ``Calib.toml`` (Pose2Sim / AniPose)           yes     yes
+``qualisys``   ``*.qca.txt`` (QTM XML export)                yes     no
+``panoptic``   CMU Panoptic ``calibration_*.json``           yes     no
+``voxelpose``  Shelf / Campus VoxelPose / mmpose JSON        yes     no
+``fourda``     4D-Association ``calibration.json``           yes     no
+=============  ==========================================  ======  =====
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from closecap.calib._util import check_file, load_json, read_text, select_cameras
+from closecap.calib.easymocap import easymocap_paths, read_easymocap, write_easymocap
+from closecap.calib.fourda import is_fourda, read_fourda
+from closecap.calib.panoptic import is_panoptic, read_panoptic
+from closecap.calib.pose2sim import is_pose2sim, parse_toml, read_pose2sim, write_pose2sim
+from closecap.calib.qualisys import is_qualisys, read_qualisys
+from closecap.calib.voxelpose import is_voxelpose, read_voxelpose
+from closecap.cameras import Camera
+from closecap.errors import CalibrationError, InputError
+
+__all__ = [
+    "READ_FORMATS",
+    "WRITE_FORMATS",
+    "detect_format",
+    "read_calibration",
+    "write_calibration",
+    "format_for_output",
+]
+
+READ_FORMATS = ("easymocap", "pose2sim", "qualisys", "panoptic", "voxelpose", "fourda")
+WRITE_FORMATS = ("easymocap", "pose2sim")
+_FIX_UNKNOWN = (
+    "give intri.yml/extri.yml, a Pose2Sim .toml, a Qualisys .qca.txt, or a Panoptic, "
+    "VoxelPose or 4D-Association .json"
+)
+
+
+def _resolve(path: str | Path) -> Path:
+    path = Path(path)
+    if path.is_dir():
+        intri, extri = easymocap_paths(path)
+        if intri.exists() or extri.exists():
+            return intri
+        tomls = sorted(path.glob("*.toml"))
+        qcas = sorted(path.glob("*.qca.txt"))
+        found = [p for p in tomls + qcas if p.is_file()]
+        if len(found) == 1:
+            return found[0]
+        raise InputError(
+            "no single calibration file in this folder", path=path,
+            fix="give the calibration file itself",
+        )
+    return check_file(path)
+
+
+def detect_format(path: str | Path) -> str:
+    """The calibration format of a file or folder (one of READ_FORMATS), by content."""
+    path = _resolve(path)
+    text = read_text(path)
+    stripped = text.lstrip()
+    if stripped.startswith("%YAML") or "!!opencv-matrix" in text[:20000]:
+        return "easymocap"
+    if stripped.startswith("<"):
+        if is_qualisys(text):
+            return "qualisys"
+    elif stripped.startswith(("{", "[")):
+        doc = load_json(path)
+        for name, test in (("panoptic", is_panoptic), ("fourda", is_fourda),
+                           ("voxelpose", is_voxelpose)):
+            if test(doc):
+                return name
+    else:
+        try:
+            doc = parse_toml(path)
+        except CalibrationError:
+            doc = None
+        if doc is not None and is_pose2sim(doc):
+            return "pose2sim"
+    raise CalibrationError("unknown calibration format", path=path, fix=_FIX_UNKNOWN)
+
+
+def read_calibration(
+    path: str | Path,
+    cameras: str | Sequence[str] | None = None,
+    image_size: tuple[int, int] | None = None,
+) -> list[Camera]:
+    """Read any supported calibration into a list of cameras (format found by content).
+
+    path: a calibration file, or a folder holding ``intri.yml`` + ``extri.yml`` (or one
+        ``.toml`` / ``.qca.txt``).
+    cameras: camera names to keep, in that order (missing names raise CalibrationError);
+        for Panoptic also a camera type, default ``"hd"``.
+    image_size: (width, height) for formats that do not store it (VoxelPose; EasyMocap
+        files without H_/W_); otherwise it is estimated from the principal point.
+    """
+    fmt = detect_format(path)
+    path = _resolve(path)
+    if isinstance(cameras, str) and fmt != "panoptic":
+        cameras = [cameras]
+    if fmt == "panoptic":
+        return read_panoptic(path, "hd" if cameras is None else cameras)
+    if fmt == "easymocap":
+        cams = read_easymocap(path, image_size)
+    elif fmt == "pose2sim":
+        cams = read_pose2sim(path)
+    elif fmt == "qualisys":
+        cams = read_qualisys(path)
+    elif fmt == "voxelpose":
+        cams = read_voxelpose(path, image_size)
+    else:
+        cams = read_fourda(path)
+    return select_cameras(cams, None if cameras is None else list(cameras), path)
+
+
+def format_for_output(path: str | Path) -> str:
+    """Writer format chosen from an output name: ``.toml`` -> pose2sim; a folder,
+    ``intri.yml`` / ``extri.yml`` (or any ``.yml``) -> easymocap."""
+    path = Path(path)
+    if path.suffix == ".toml":
+        return "pose2sim"
+    if path.suffix in (".yml", ".yaml") or path.suffix == "" or path.is_dir():
+        return "easymocap"
+    raise CalibrationError(
+        f"cannot tell the output format from the name '{path.name}'", path=path,
+        fix="end it in .toml (Pose2Sim) or give a folder / intri.yml (EasyMocap)",
+    )
+
+
+def write_calibration(
+    cams: Sequence[Camera], path: str | Path, fmt: str | None = None
+) -> list[Path]:
+    """Write cameras as ``fmt`` (``"pose2sim"`` or ``"easymocap"``; None: from the name).
+
+    Returns the files written.
+    """
+    fmt = format_for_output(path) if fmt is None else fmt
+    if fmt == "pose2sim":
+        return [write_pose2sim(list(cams), path)]
+    if fmt == "easymocap":
+        return list(write_easymocap(list(cams), path))
+    raise CalibrationError(f"cannot write the format '{fmt}'", path=path,
+                           fix=f"use one of {', '.join(WRITE_FORMATS)}")

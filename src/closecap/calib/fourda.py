@@ -1,0 +1,43 @@
+"""4D-Association (Zhang et al. CVPR 2020) ``calibration.json``.
+
+Layout: ``{"<name>": {"K": 3x3 or 9 values, "RT": 3x4 or 12 values, "imgSize": [w, h]},
+..}`` with optional distortion under ``"distCoeff"`` (OpenCV order).
+``RT = [R | t]`` is OpenCV world-to-camera, already in metres.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from closecap.calib._util import as_array, check_file, load_json, make_camera
+from closecap.cameras import Camera
+from closecap.errors import CalibrationError
+
+
+def is_fourda(doc) -> bool:
+    return (
+        isinstance(doc, dict)
+        and len(doc) > 0
+        and all(isinstance(v, dict) and {"K", "RT"} <= set(v) for v in doc.values())
+    )
+
+
+def read_fourda(path: str | Path, doc: dict | None = None) -> list[Camera]:
+    path = check_file(path)
+    if doc is None:
+        doc = load_json(path)
+    if not is_fourda(doc):
+        raise CalibrationError("not a 4D-Association calibration", path=path,
+                               fix="give a JSON with K, RT, imgSize per camera")
+    cams = []
+    for name, e in doc.items():
+        K = as_array(e["K"], path, f"camera '{name}' K", (3, 3))
+        RT = as_array(e["RT"], path, f"camera '{name}' RT", (3, 4))
+        if "imgSize" not in e:
+            raise CalibrationError(f"camera '{name}' has no imgSize", path=path,
+                                   fix="add imgSize: [width, height]")
+        size = as_array(e["imgSize"], path, f"camera '{name}' imgSize", (2,))
+        dist = as_array(e.get("distCoeff", e.get("distCoef", [])), path, f"camera '{name}' dist")
+        cams.append(make_camera(path, str(name), K, dist.reshape(-1), RT[:, :3], RT[:, 3],
+                                int(size[0]), int(size[1])))
+    return cams

@@ -1,0 +1,77 @@
+"""CMU Panoptic Studio ``calibration_<sequence>.json``.
+
+Layout: ``{"calibDataSource": .., "cameras": [{"name": "00_03", "type": "hd" | "vga" |
+"kinect-color" | .., "resolution": [w, h], "panel": p, "node": n, "K": 3x3,
+"distCoef": [k1, k2, p1, p2, k3], "R": 3x3, "t": 3x1}, ..]}``. Some files store the
+VGA matrices as strings holding JSON lists; both are read.
+
+Rules: ``R``, ``t`` are OpenCV world-to-camera with ``t`` in centimetres, so
+``t_m = t / 100``; the world frame is Panoptic's (y points down, towards the floor) in
+metres. ``K`` and ``distCoef`` are OpenCV's. Cameras are chosen by name or type;
+the default is every HD camera (type ``hd``, panel 0: ``00_00`` .. ``00_30``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from closecap.calib._util import as_array, check_file, load_json, make_camera, select_cameras
+from closecap.cameras import Camera
+from closecap.errors import CalibrationError
+
+CM_PER_M = 100.0
+
+
+def is_panoptic(doc) -> bool:
+    return (
+        isinstance(doc, dict)
+        and isinstance(doc.get("cameras"), list)
+        and any(isinstance(c, dict) and "distCoef" in c for c in doc["cameras"])
+    )
+
+
+def read_panoptic(
+    path: str | Path, cameras: str | Sequence[str] | None = "hd", doc: dict | None = None
+) -> list[Camera]:
+    """Read a Panoptic calibration.
+
+    cameras: a camera type (``"hd"``, ``"vga"``, ``"kinect-color"``...), a list of names
+    (``["00_03", "00_06"]``, kept in that order) or None for all cameras.
+    """
+    path = check_file(path)
+    if doc is None:
+        doc = load_json(path)
+    if not is_panoptic(doc):
+        raise CalibrationError("not a CMU Panoptic calibration (no 'cameras' list)", path=path,
+                               fix="give a calibration_<sequence>.json")
+    entries = doc["cameras"]
+    types = {str(e.get("type", "")) for e in entries}
+    if isinstance(cameras, str) and cameras in types:
+        entries = [e for e in entries if e.get("type") == cameras]
+        names = None
+    elif isinstance(cameras, str):
+        names = [cameras]
+    else:
+        names = None if cameras is None else list(cameras)
+    if names is not None:
+        wanted = set(names)
+        entries = [e for e in entries if str(e.get("name")) in wanted]
+    cams = []
+    for e in entries:
+        name = str(e.get("name"))
+        try:
+            res = as_array(e["resolution"], path, f"camera '{name}' resolution", (2,))
+            K = as_array(e["K"], path, f"camera '{name}' K", (3, 3))
+            dist = as_array(e.get("distCoef", []), path, f"camera '{name}' distCoef")
+            R = as_array(e["R"], path, f"camera '{name}' R", (3, 3))
+            t = as_array(e["t"], path, f"camera '{name}' t", (3,)) / CM_PER_M
+        except KeyError as err:
+            raise CalibrationError(f"camera '{name}' has no '{err.args[0]}'", path=path,
+                                   fix="repair the file") from err
+        cams.append(make_camera(path, name, K, dist.reshape(-1), R, t, int(res[0]), int(res[1])))
+    cams = select_cameras(cams, names, path)
+    if not cams:
+        raise CalibrationError(f"no cameras of type {cameras!r}", path=path,
+                               fix=f"choose one of the types {sorted(types)} or camera names")
+    return cams

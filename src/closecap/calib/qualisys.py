@@ -1,0 +1,113 @@
+"""Qualisys QTM calibration export (``.qca.txt``, XML).
+
+Layout: ``<calibration><cameras><camera serial=.. model=..>`` with children
+``<fov_video left right top bottom>``, ``<transform x y z r11 .. r33>`` and
+``<intrinsic focalLengthU/V centerPointU/V radialDistortion1..3
+tangentalDistortion1..2>``.
+
+Conversion rules (those of Pose2Sim's ``calib_qca_fun``, and checked by triangulating
+detected people in the 4 views of Pose2Sim's Demo, see ``docs/calibration.md``):
+
+- Only cameras whose ``model`` contains ``video`` or ``none`` are kept (not marker-only
+  cameras), in natural order of their serial (``cam2`` before ``cam10``); the serial
+  is the camera name.
+- Image size: ``right - left + 1`` by ``bottom - top + 1`` of ``fov_video``.
+- Intrinsics are in sensor sub-pixel units, 64 per pixel: ``fx = focalLengthU / 64``,
+  ``fy = focalLengthV / 64``, ``cx = centerPointU / 64 - left``,
+  ``cy = centerPointV / 64 - top``.
+- Distortion ``k1 k2 p1 p2 k3`` = ``radialDistortion1, radialDistortion2,
+  tangentalDistortion1, tangentalDistortion2, radialDistortion3`` (dimensionless,
+  see ``DISTORTION_SCALE``).
+- ``transform`` is camera-to-world: position ``(x, y, z)`` in mm is the camera centre
+  ``C``, and ``M = [[r11 r12 r13], [r21 r22 r23], [r31 r32 r33]]`` holds the camera
+  axes as columns. World-to-camera is then ``R0 = M^T``... written with Pose2Sim's
+  indices: the matrix read row-wise *is* world-to-camera for a camera looking down
+  its -z axis with +y up (the QTM camera frame). OpenCV's camera looks down +z with +y
+  down, a rotation by pi about x: ``R = diag(1, -1, -1) @ M``, ``t = -R @ C / 1000``.
+"""
+
+from __future__ import annotations
+
+import re
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+from closecap.calib._util import check_file, make_camera, read_text
+from closecap.cameras import Camera
+from closecap.errors import CalibrationError
+
+SUBPIXELS_PER_PIXEL = 64.0
+# Pose2Sim also divides the distortion coefficients by 64; on the Demo rig the
+# coefficients as written triangulate better (see docs/calibration.md), so we keep them.
+DISTORTION_SCALE = 1.0
+_FLIP = np.diag([1.0, -1.0, -1.0])  # rotation by pi about the camera x axis
+
+
+def is_qualisys(text: str) -> bool:
+    head = text[:4096]
+    return "<calibration" in head and "<cameras" in text and "<intrinsic" in text
+
+
+def _natural_key(name: str):
+    return [int(s) if s.isdigit() else s.lower() for s in re.split(r"(\d+)", name)]
+
+
+def _float(elem: ET.Element, key: str, path: Path, cam: str) -> float:
+    value = elem.get(key)
+    if value is None:
+        raise CalibrationError(f"camera '{cam}': <{elem.tag}> has no '{key}'", path=path,
+                               fix="export the calibration again from QTM")
+    try:
+        return float(value)
+    except ValueError as err:
+        raise CalibrationError(f"camera '{cam}': {key}='{value}' is not a number", path=path,
+                               fix="repair the file") from err
+
+
+def read_qualisys(path: str | Path) -> list[Camera]:
+    """Read a Qualisys ``.qca.txt`` calibration into OpenCV cameras (metres)."""
+    path = check_file(path)
+    try:
+        root = ET.fromstring(read_text(path))
+    except ET.ParseError as err:
+        raise CalibrationError(f"malformed XML ({err})", path=path, fix="repair the file") from err
+    elems = root.findall("cameras/camera")
+    video = [e for e in elems if any(m in e.get("model", "").lower() for m in ("video", "none"))]
+    elems = sorted(video or elems, key=lambda e: _natural_key(e.get("serial", "")))
+    cams = []
+    for i, elem in enumerate(elems):
+        name = elem.get("serial") or f"cam{i + 1:02d}"
+        fov, tr, intr = elem.find("fov_video"), elem.find("transform"), elem.find("intrinsic")
+        if fov is None or tr is None or intr is None:
+            raise CalibrationError(
+                f"camera '{name}' lacks fov_video, transform or intrinsic", path=path,
+                fix="export the calibration again from QTM",
+            )
+
+        def f(e, k, name=name):
+            return _float(e, k, path, name)
+
+        left, top = f(fov, "left"), f(fov, "top")
+        width = int(round(f(fov, "right") - left + 1))
+        height = int(round(f(fov, "bottom") - top + 1))
+        s = SUBPIXELS_PER_PIXEL
+        K = np.array([
+            [f(intr, "focalLengthU") / s, 0.0, f(intr, "centerPointU") / s - left],
+            [0.0, f(intr, "focalLengthV") / s, f(intr, "centerPointV") / s - top],
+            [0.0, 0.0, 1.0],
+        ])
+        dist = DISTORTION_SCALE * np.array([
+            f(intr, "radialDistortion1"), f(intr, "radialDistortion2"),
+            f(intr, "tangentalDistortion1"), f(intr, "tangentalDistortion2"),
+            float(intr.get("radialDistortion3", 0.0)),
+        ])
+        M = np.array([[f(tr, f"r{r}{c}") for c in (1, 2, 3)] for r in (1, 2, 3)])
+        center = np.array([f(tr, "x"), f(tr, "y"), f(tr, "z")]) / 1000.0
+        R = _FLIP @ M
+        cams.append(make_camera(path, name, K, dist, R, -R @ center, width, height))
+    if not cams:
+        raise CalibrationError("no <camera> entries", path=path,
+                               fix="export the calibration again from QTM")
+    return cams
