@@ -1,0 +1,256 @@
+"""The paper's spatio-temporal tracker (mode "paper") and its temporal-only ablation.
+
+Start frame: the reference view (the first with ``N_p`` detections) labels
+its people ``0..N_p-1`` left to right; every other view is labelled by the
+Hungarian maximum of the cross-view box similarity Eq. 5 summed over the
+views labelled so far (SIFT + ratio test standing in for DeepMatching). With
+no images (mode "temporal" only), the start frame is labelled by the
+geometric epipolar costs instead.
+
+Later frames: per-view temporal tracking (:mod:`closecap.track.temporal`,
+Eq. 1-4); then, in mode "paper", spatial tracking: every label of every view
+is verified with Eq. 6 (``K_s``: mean over the other views of the share of
+the box's features matched into the same label's box there, >= epsilon) and
+a view with a failing label is relabelled one label at a time by the
+greedy maximum of Eq. 7 (``H_s``).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+
+import numpy as np
+
+from closecap import cameras as camlib
+from closecap.track import orb
+from closecap.track.config import TrackConfig
+from closecap.track.geometric import RigGeometry, epipolar_costs, flatten_detections
+from closecap.track.hungarian import assign_max_score, assign_min_cost, greedy_max_score
+from closecap.track.skeleton import triangulate_trimmed
+from closecap.track.temporal import Slot, temporal_scores, temporal_step
+from closecap.types import FrameDetections, FrameTracks, TrackedPerson
+
+log = logging.getLogger(__name__)
+
+
+def _boxes(people) -> np.ndarray:
+    return np.array([p.bbox() for p in people], dtype=float).reshape(-1, 4)
+
+
+def _kps(people, K: int) -> np.ndarray:
+    return np.array([np.asarray(p.keypoints, float)[:K] for p in people]).reshape(-1, K, 3)
+
+
+class SpatioTemporalTracker:
+    """Stateful per-view slots; ``spatial=False`` is mode "temporal"."""
+
+    def __init__(self, cams, config: TrackConfig, spatial: bool, num_keypoints: int = 23):
+        self.cams = list(cams)
+        self.config = config
+        self.spatial = spatial
+        self.K = num_keypoints
+        self.geo = RigGeometry.from_cameras(self.cams)
+        self.slots: list[list[Slot]] | None = None
+        self.prev_feats: list[orb.Features | None] = [None] * len(self.cams)
+        self.relabels = 0  # views relabelled by Eq. 7 (diagnostics)
+        self.checks = 0
+
+    # ------------------------------------------------------------------ frames
+    def step(self, fd: FrameDetections, images=None) -> FrameTracks:
+        cfg = self.config
+        V = len(self.cams)
+        kps = [_kps(people, self.K) for people in fd.views]
+        for k in kps:
+            k[..., 2] = np.where(k[..., 2] >= cfg.min_keypoint_conf, k[..., 2], 0.0)
+        boxes = [_boxes(people) for people in fd.views]
+        feats = [None] * V
+        if images is not None:
+            feats = [
+                orb.detect_features(images[v], np.concatenate([boxes[v], self._slot_boxes(v)]),
+                                    "orb", cfg.orb_features, cfg.image_scale)
+                for v in range(V)
+            ]
+        cross = None
+        if images is not None and (self.slots is None or self.spatial):
+            cross = self._cross_view(images, boxes)
+        if self.slots is None:
+            self.slots = self._start(fd, kps, boxes, cross)
+        else:
+            for v in range(V):
+                sc = temporal_scores(
+                    self.slots[v], kps[v], boxes[v], cfg.keypoint_box_frac,
+                    self.prev_feats[v], feats[v],
+                )
+                self.slots[v] = temporal_step(self.slots[v], kps[v], boxes[v], sc,
+                                              cfg.carry_frames)
+            if self.spatial and cross is not None:
+                self._spatial(kps, boxes, cross)
+        self.prev_feats = feats
+        return self._output(fd.frame)
+
+    def _slot_boxes(self, v: int) -> np.ndarray:
+        if self.slots is None:
+            return np.zeros((0, 4))
+        b = [s.box for s in self.slots[v] if s.box is not None]
+        return np.array(b, dtype=float).reshape(-1, 4)
+
+    # ------------------------------------------------------------- start frame
+    def _num_people(self, fd: FrameDetections) -> int:
+        if self.config.num_people is not None:
+            return self.config.num_people
+        counts = Counter(len(p) for p in fd.views)
+        best = max(counts.values())
+        return min(n for n, c in counts.items() if c == best)
+
+    def _start(self, fd, kps, boxes, cross) -> list[list[Slot]]:
+        V = len(self.cams)
+        Np = self._num_people(fd)
+        counts = [len(b) for b in boxes]
+        ref = next((v for v in range(V) if counts[v] == Np), int(np.argmax(counts)))
+        slots = [[Slot() for _ in range(Np)] for _ in range(V)]
+        order = np.argsort(boxes[ref][:, 0] + boxes[ref][:, 2])[:Np]
+        for lab, d in enumerate(order):
+            slots[ref][lab] = Slot(kps[ref][d], boxes[ref][d], int(d), 0)
+        labelled = [ref]
+        epi = None
+        if cross is None:
+            det = flatten_detections(fd.views, self.cams, self.geo, self.config.min_keypoint_conf)
+            epi = epipolar_costs(det, self.geo, self.config.epipolar_clip,
+                                 self.config.min_shared_keypoints)
+            flat = {(int(v), int(i)): n for n, (v, i) in enumerate(
+                zip(det.view, det.index, strict=True))}
+        for v in sorted(range(V), key=lambda u: -counts[u]):
+            if v == ref or counts[v] == 0:
+                continue
+            if cross is not None:
+                score = np.zeros((counts[v], Np))
+                for k in labelled:
+                    for lab in range(Np):
+                        s = slots[k][lab]
+                        if s.detection >= 0:
+                            score[:, lab] += orb.match_ratio(
+                                *cross.pair(v, k), boxes[v], s.box[None], per="b"
+                            )[:, 0]
+                pairs = assign_max_score(score)
+            else:
+                cost = np.zeros((counts[v], Np))
+                n = np.zeros((counts[v], Np))
+                for k in labelled:
+                    for lab in range(Np):
+                        s = slots[k][lab]
+                        if s.detection >= 0:
+                            col = epi[[flat[(v, d)] for d in range(counts[v])],
+                                      flat[(k, s.detection)]]
+                            ok = np.isfinite(col)
+                            cost[ok, lab] += col[ok]
+                            n[ok, lab] += 1
+                cost = np.where(n > 0, cost / np.maximum(n, 1), np.inf)
+                pairs = assign_min_cost(cost, 3 * self.config.epipolar_threshold)
+            for d, lab in pairs:
+                slots[v][lab] = Slot(kps[v][d], boxes[v][d], int(d), 0)
+            labelled.append(v)
+        return slots
+
+    # ---------------------------------------------------------------- spatial
+    def _cross_view(self, images, boxes) -> _CrossView:
+        cfg = self.config
+        feats = [
+            orb.detect_features(images[v], boxes[v], cfg.spatial_matcher, cfg.orb_features,
+                                cfg.image_scale)
+            for v in range(len(images))
+        ]
+        ratio = cfg.ratio_test if cfg.spatial_matcher == "sift" else None
+        return _CrossView(feats, ratio)
+
+    def _spatial(self, kps, boxes, cross) -> None:
+        """Eq. 6 verification and Eq. 7 relabelling, view by view."""
+        eps = self.config.epsilon
+        V = len(self.cams)
+        for v in range(V):
+            live = [lab for lab, s in enumerate(self.slots[v]) if s.detection >= 0]
+            if not live:
+                continue
+            ok_all = True
+            for lab in live:
+                r = []
+                for k in range(V):
+                    s = self.slots[k][lab]
+                    if k != v and s.detection >= 0:
+                        r.append(orb.match_ratio(*cross.pair(v, k),
+                                                 self.slots[v][lab].box[None], s.box[None])[0, 0])
+                self.checks += 1
+                if r and np.mean(r) < eps:  # K_s = 0
+                    ok_all = False
+            if ok_all:
+                continue
+            self.relabels += 1
+            dets = [self.slots[v][lab].detection for lab in live]
+            Np = len(self.slots[v])
+            score = np.zeros((len(dets), Np))
+            n = np.zeros(Np)
+            for k in range(V):
+                if k == v:
+                    continue
+                for p in range(Np):
+                    s = self.slots[k][p]
+                    if s.detection >= 0:
+                        score[:, p] += orb.match_ratio(*cross.pair(v, k), boxes[v][dets],
+                                                       s.box[None])[:, 0]
+                        n[p] += 1
+            score = np.where(n > 0, score / np.maximum(n, 1), 0.0)
+            old = self.slots[v]
+            new = [Slot(None, old[p].box, -1, old[p].age) if p in live else old[p]
+                   for p in range(Np)]
+            for i, p in greedy_max_score(score):  # H_s, one label at a time
+                d = dets[i]
+                new[p] = Slot(kps[v][d], boxes[v][d], d, 0)
+            for i, d in enumerate(dets):  # a detection left without a label keeps its old one
+                if not any(s.detection == d for s in new):
+                    lab = live[i]
+                    if new[lab].detection < 0:
+                        new[lab] = Slot(kps[v][d], boxes[v][d], d, 0)
+            self.slots[v] = [s if s.keypoints is not None or s.detection >= 0 else
+                             (old[p] if old[p].detection < 0 else Slot()) for p, s in
+                             enumerate(new)]
+
+    # ----------------------------------------------------------------- output
+    def _output(self, frame: int) -> FrameTracks:
+        V, K = len(self.cams), self.K
+        Np = len(self.slots[0]) if self.slots else 0
+        k2 = np.zeros((Np, V, K, 3))
+        di = np.full((Np, V), -1, dtype=int)
+        for v in range(V):
+            for p, s in enumerate(self.slots[v]):
+                if s.keypoints is not None:
+                    k2[p, v] = s.keypoints
+                    di[p, v] = s.detection
+        nxy = np.zeros((Np, V, K, 2))
+        for v in range(V):
+            und = camlib.undistort_pixels(self.cams[v], k2[:, v, :, :2])
+            nxy[:, v] = self.geo.normalized(np.full(Np, v), und)
+        X, _ = triangulate_trimmed(self.geo.Rt, self.geo.focal, nxy, k2[..., 2],
+                                   self.config.outlier_px)
+        people = []
+        for p in range(Np):
+            if ((k2[p, :, :, 2] > 0).any(-1)).sum() >= 2:
+                people.append(TrackedPerson(p, di[p], k2[p], X[p]))
+        return FrameTracks(frame=frame, people=tuple(people))
+
+
+class _CrossView:
+    """Cross-view features of one frame, matched lazily per view pair."""
+
+    def __init__(self, feats: list[orb.Features], ratio: float | None):
+        self.feats = feats
+        self.ratio = ratio
+        self._cache: dict[tuple[int, int], np.ndarray] = {}
+
+    def pair(self, a: int, b: int) -> tuple[orb.Features, orb.Features, np.ndarray]:
+        if (a, b) not in self._cache:
+            if (b, a) in self._cache:
+                self._cache[(a, b)] = self._cache[(b, a)][:, ::-1]
+            else:
+                self._cache[(a, b)] = orb.match_features(self.feats[a], self.feats[b],
+                                                         self.ratio)
+        return self.feats[a], self.feats[b], self._cache[(a, b)]
