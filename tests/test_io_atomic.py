@@ -1,0 +1,132 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from closecap.errors import CloseCapError, InputError
+from closecap.io import atomic
+from closecap.io.atomic import (
+    Manifest,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_npz,
+    atomic_write_text,
+    clean_temporaries,
+)
+
+
+def test_writes_create_folders_and_leave_no_temporaries(tmp_path):
+    p = atomic_write_text(tmp_path / "a" / "b" / "x.txt", "hello")
+    assert p.read_text() == "hello"
+    atomic_write_json(p.with_suffix(".json"), {"a": [1, 2.5]}, indent=1)
+    assert json.loads(p.with_suffix(".json").read_text()) == {"a": [1, 2.5]}
+    atomic_write_bytes(p, b"\x00\x01")
+    assert p.read_bytes() == b"\x00\x01"
+    arr = np.arange(12.0).reshape(3, 4)
+    q = atomic_write_npz(tmp_path / "r.npz", poses=arr, ids=np.array([3, 4]))
+    with np.load(q) as z:
+        np.testing.assert_array_equal(z["poses"], arr)
+        np.testing.assert_array_equal(z["ids"], [3, 4])
+    assert sorted(f.name for f in (tmp_path / "a" / "b").iterdir()) == ["x.json", "x.txt"]
+
+
+def test_json_refuses_nan(tmp_path):
+    with pytest.raises(ValueError, match="NaN|Out of range"):
+        atomic_write_json(tmp_path / "n.json", {"x": float("nan")})
+    assert not list(tmp_path.iterdir())
+
+
+def test_failed_replace_keeps_old_file(tmp_path, monkeypatch):
+    p = atomic_write_text(tmp_path / "x.txt", "old")
+
+    def boom(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(atomic.os, "replace", boom)
+    with pytest.raises(InputError, match="No space left") as err:
+        atomic_write_text(p, "new")
+    assert str(p) in str(err.value)
+    assert p.read_text() == "old" and [f.name for f in tmp_path.iterdir()] == ["x.txt"]
+
+
+def test_unwritable_output_folder(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")  # a file where a folder should be: fails even as root
+    with pytest.raises(InputError, match="cannot write here") as err:
+        atomic_write_text(blocker / "out" / "x.json", "{}")
+    assert "output folder" in err.value.fix
+
+
+_WRITER = """
+import sys
+from closecap.io.atomic import atomic_write_json
+i = 0
+while True:
+    atomic_write_json(sys.argv[1], {"i": i, "pad": [i] * 20000})
+    i += 1
+    if i == 3:
+        print("go", flush=True)
+"""
+
+
+def test_kill_9_never_leaves_a_partial_file(tmp_path):
+    target = tmp_path / "state.json"
+    proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(target)], stdout=subprocess.PIPE)
+    try:
+        assert proc.stdout.readline().strip() == b"go"
+        time.sleep(0.3)
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    data = json.loads(target.read_text())  # complete, parseable
+    assert data["i"] >= 3 and data["pad"] == [data["i"]] * 20000
+    clean_temporaries(tmp_path)
+    assert [f.name for f in tmp_path.iterdir()] == ["state.json"]
+
+
+def test_manifest_marks_ranges_and_reloads(tmp_path):
+    path = tmp_path / "manifest.json"
+    m = Manifest(path, meta={"calib": "a.toml", "views": 4})
+    for f in [0, 1, 2, 3, 7, 8, 20]:
+        m.mark("fit", f)
+    m.mark("track", 0)
+    assert json.loads(path.read_text())["stages"]["fit"] == [[0, 3], [7, 8], [20, 20]]
+    again = Manifest(path, meta={"calib": "a.toml", "views": 4})
+    assert again.is_done("fit", 8) and not again.is_done("fit", 9)
+    assert again.missing("fit", 10) == [4, 5, 6, 9]
+    assert again.finished("track") == {0}
+    again.reset("track")
+    assert Manifest(path).finished("track") == set()
+    assert Manifest(path).meta == {"calib": "a.toml", "views": 4}
+
+
+def test_manifest_of_another_job_is_refused(tmp_path):
+    path = tmp_path / "manifest.json"
+    Manifest(path, meta={"calib": "a.toml", "views": 4}).mark("fit", 0)
+    with pytest.raises(CloseCapError, match="different job.*views") as err:
+        Manifest(path, meta={"calib": "a.toml", "views": 5})
+    assert "new output folder" in err.value.fix
+
+
+def test_manifest_flush_every_and_context(tmp_path):
+    path = tmp_path / "m.json"
+    with Manifest(path, flush_every=10) as m:
+        for f in range(5):
+            m.mark("detect", f)
+        assert not path.exists()
+    assert Manifest(path).finished("detect") == set(range(5))
+
+
+def test_corrupt_manifest(tmp_path):
+    path = tmp_path / "m.json"
+    path.write_text("[1, 2]")
+    with pytest.raises(InputError, match="not a closecap manifest"):
+        Manifest(path)
+    path.write_text('{"stages": {"fit": [[0')
+    with pytest.raises(InputError, match="malformed JSON"):
+        Manifest(path)
