@@ -1,0 +1,156 @@
+"""Fitting configuration: :class:`FitConfig` and the paper's stage schedule.
+
+Energy scale (one convention for every term): each term is a stack of
+residual rows ``r`` and the solver minimises ``0.5 * sum(r**2)``. A weight
+``lambda`` on a term ``E = ||r||^2`` scales its rows by ``sqrt(lambda)``.
+
+The data term is in pixels of the *undistorted* image (the observed 2D
+keypoints are undistorted once per frame and compared with a pinhole
+projection of the model; for pixels near the image centre this equals the
+distorted-image error to first order). Geman-McClure is scaled by sigma^2, as
+in SMPLify's reference code, so that for small errors a keypoint contributes
+``c * e^2`` (squared pixels) and at most ``c * sigma^2``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from closecap.errors import CloseCapError
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One optimisation stage: prior weights and an iteration budget.
+
+    pose_prior_weight: lambda_theta (multiplies E_theta = ||r_gmm||^2).
+    shape_prior_weight: lambda_beta (multiplies E_beta = ||beta||^2).
+    iterations: at most this many solver iterations.
+    """
+
+    pose_prior_weight: float
+    shape_prior_weight: float
+    iterations: int = 10
+
+
+# Paper, section 3.3: lambda_theta = {404, 404, 57.4, 4.78}, lambda_beta = {100, 50, 10, 5}.
+PAPER_STAGES: tuple[Stage, ...] = (
+    Stage(404.0, 100.0, 10),
+    Stage(404.0, 50.0, 10),
+    Stage(57.4, 10.0, 10),
+    Stage(4.78, 5.0, 10),
+)
+
+# Default mode from scratch: the same weights, fewer iterations per stage.
+DEFAULT_STAGES: tuple[Stage, ...] = (
+    Stage(404.0, 100.0, 4),
+    Stage(57.4, 10.0, 4),
+    Stage(4.78, 5.0, 8),
+)
+
+MODES = ("default", "paper")
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Everything the fitter can be told. Build one with :meth:`for_mode`.
+
+    mode: "default" (beyond the paper) or "paper" (Eq. 8-11, per frame from scratch).
+    sigma_px: Geman-McClure sigma in (undistorted) pixels; the paper uses 100.
+    sigma_rel: when set, sigma per view and person = max(sigma_min_px, sigma_rel * 2D box
+        height); None keeps ``sigma_px`` for everyone (paper).
+    stages: schedule used when a person is fitted from scratch.
+    warm_stage: single stage used when warm-starting from the previous frame (default mode).
+    solver: "dogleg" (Powell's dogleg, as the paper) or "lm" (Levenberg-Marquardt).
+    step_tol: stop when the step's max-norm falls below this (radians / metres).
+    shape: "sequence" (one beta per person, estimated from buffered frames) or "frame".
+    shape_window: frames buffered at the start (and when a new person appears) for the shape.
+    shape_samples: at most this many frames of the window enter the joint shape fit.
+    refine_shape: after the joint fit, keep beta fixed (False) or free per frame (True).
+    temporal_pose_weight: weight (per squared radian) pulling the body pose to the previous
+        frame's; 0 turns it off. Units: the data term's squared pixels.
+    temporal_trans_weight: same for Th, per squared metre.
+    collision_weight: weight of the sphere-overlap penalty (per squared metre); 0 = off.
+    collision_margin: metres; spheres are shrunk by this so that bodies may touch.
+    view_robust: down-weight views whose residual disagrees with the others (IRLS).
+    view_sigma_rel: the per-view robust kernel's scale, relative to the median view error.
+    min_views: a person needs at least this many views with confident keypoints.
+    min_conf: keypoints below this confidence are ignored.
+    pose_prior: "auto" (the GMM prior when it fits the model, else Gaussian), "gmm",
+        "gaussian".
+    gaussian_prior_sigma: radians, per joint-angle component, for the Gaussian prior.
+    """
+
+    mode: str = "default"
+    sigma_px: float = 100.0
+    sigma_rel: float | None = 0.15
+    sigma_min_px: float = 8.0
+    stages: tuple[Stage, ...] = DEFAULT_STAGES
+    warm_stage: Stage = field(default_factory=lambda: Stage(4.78, 5.0, 4))
+    solver: str = "dogleg"
+    step_tol: float = 1e-4
+    shape: str = "sequence"
+    shape_window: int = 30
+    shape_samples: int = 6
+    refine_shape: bool = False
+    temporal_pose_weight: float = 200.0
+    temporal_trans_weight: float = 2.0e4
+    collision_weight: float = 2.0e6
+    collision_margin: float = 0.0
+    view_robust: bool = True
+    view_sigma_rel: float = 2.5
+    min_views: int = 2
+    min_conf: float = 0.05
+    pose_prior: str = "auto"
+    gaussian_prior_sigma: float = 0.5
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise CloseCapError(
+                f"unknown fitting mode {self.mode!r}", fix=f"use one of {', '.join(MODES)}"
+            )
+        if self.solver not in ("dogleg", "lm"):
+            raise CloseCapError(f"unknown solver {self.solver!r}", fix="use 'dogleg' or 'lm'")
+        if self.shape not in ("sequence", "frame"):
+            raise CloseCapError(f"unknown shape mode {self.shape!r}", fix="use sequence|frame")
+        if self.pose_prior not in ("auto", "gmm", "gaussian"):
+            raise CloseCapError(
+                f"unknown pose prior {self.pose_prior!r}", fix="use auto|gmm|gaussian"
+            )
+        if not self.stages:
+            raise CloseCapError("a fit needs at least one stage")
+        if self.sigma_px <= 0:
+            raise CloseCapError("sigma_px must be positive")
+
+    @property
+    def warm_start(self) -> bool:
+        return self.mode == "default"
+
+    @classmethod
+    def for_mode(cls, mode: str = "default", **overrides) -> FitConfig:
+        """The configuration of a mode, with keyword overrides.
+
+        ``paper``: Geman-McClure sigma 100 px, the four stages of section 3.3, Powell's
+        dogleg, every person and frame from scratch with its own shape, no temporal,
+        collision or per-view terms.
+        """
+        if mode == "paper":
+            base = cls(
+                mode="paper",
+                sigma_px=100.0,
+                sigma_rel=None,
+                stages=PAPER_STAGES,
+                solver="dogleg",
+                shape="frame",
+                temporal_pose_weight=0.0,
+                temporal_trans_weight=0.0,
+                collision_weight=0.0,
+                view_robust=False,
+            )
+        elif mode == "default":
+            base = cls()
+        else:
+            raise CloseCapError(
+                f"unknown fitting mode {mode!r}", fix=f"use one of {', '.join(MODES)}"
+            )
+        return replace(base, **overrides) if overrides else base

@@ -1,0 +1,173 @@
+"""Fitting the people of one frame: observations, stage schedules, warm starts.
+
+``prepare_person`` turns a tracked person into fitting observations
+(undistorted 2D keypoints, per-view Geman-McClure sigma, the 3D skeleton for
+the initial placement). ``fit_from_scratch`` runs a stage schedule for one
+person (or several frames of one person sharing a shape); ``fit_jointly``
+runs one stage over all people of a frame, coupled by the interpenetration
+penalty and pulled towards the previous frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from closecap.fit.config import FitConfig, Stage
+from closecap.fit.init import init_global
+from closecap.fit.problem import FitProblem, Unit
+from closecap.fit.solver import solve
+from closecap.fit.terms import Rig, undistort_observations
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PersonObs:
+    """Fitting observations of one person in one frame.
+
+    obs: (V, K, 2) undistorted pixels; conf: (V, K) (0 = unused); sigma: (V,) pixels;
+    keypoints3d: (K, 4) tracker skeleton, metres + confidence; num_views: views with at
+    least 4 confident keypoints.
+    """
+
+    id: int
+    frame: int
+    obs: np.ndarray
+    conf: np.ndarray
+    sigma: np.ndarray
+    keypoints3d: np.ndarray
+    num_views: int
+
+
+@dataclass
+class PersonState:
+    """A person's latest fit: betas (nb,), pose_body (D,), Rh (3,), Th (3,), frame."""
+
+    betas: np.ndarray | None
+    pose_body: np.ndarray | None = None
+    Rh: np.ndarray | None = None
+    Th: np.ndarray | None = None
+    frame: int = -1
+
+
+def prepare_person(person, frame: int, cams, config: FitConfig) -> PersonObs | None:
+    """Observations of a :class:`closecap.types.TrackedPerson`, or None if too few views."""
+    kp2d = np.asarray(person.keypoints2d, float)
+    if kp2d.ndim != 3 or kp2d.shape[0] != len(cams):
+        return None
+    kp2d = np.where(np.isfinite(kp2d), kp2d, 0.0)
+    und = undistort_observations(cams, kp2d)
+    conf = np.where(und[..., 2] >= config.min_conf, und[..., 2], 0.0)
+    per_view = np.count_nonzero(conf > 0, axis=1)
+    num_views = int(np.count_nonzero(per_view >= 4))
+    if num_views < config.min_views:
+        return None
+    if config.sigma_rel is None:
+        sigma = np.full(len(cams), float(config.sigma_px))
+    else:
+        sigma = np.full(len(cams), float(config.sigma_min_px))
+        for v in range(len(cams)):
+            ok = conf[v] > 0
+            if ok.sum() >= 2:
+                xy = und[v, ok, :2]
+                h = float(np.max(np.ptp(xy, axis=0)))
+                sigma[v] = max(config.sigma_min_px, config.sigma_rel * h)
+    kp3d = np.asarray(person.keypoints3d, float)
+    return PersonObs(int(person.id), frame, und[..., :2], conf, sigma, kp3d, num_views)
+
+
+def _unit(p: PersonObs, betas, shape_group=None, prev: PersonState | None = None,
+          frame: int | None = None) -> Unit:
+    temporal = prev is not None and prev.pose_body is not None and frame is not None \
+        and prev.frame == frame - 1
+    return Unit(
+        person=p.id, frame=p.frame, obs=p.obs, conf=p.conf, sigma=p.sigma,
+        betas=np.asarray(betas, float), shape_group=shape_group,
+        prev_pose=prev.pose_body if temporal else None,
+        prev_Th=prev.Th if temporal else None,
+    )
+
+
+def _run(problem: FitProblem, x, stages, config: FitConfig, robust_first: bool):
+    iters = 0
+    for k, stage in enumerate(stages):
+        if config.view_robust and (robust_first or k > 0):
+            problem.update_view_weights(x)
+        res = solve(lambda z, s=stage: problem.evaluate(z, s), x, method=config.solver,
+                    max_iterations=stage.iterations, step_tol=config.step_tol)
+        x = res.x
+        iters += res.iterations
+    return x, iters
+
+
+def initial_block(model, p: PersonObs, betas: np.ndarray) -> np.ndarray:
+    """[pose_body (D), Rh, Th] from the tracker skeleton (zero body pose)."""
+    D = (int(model.num_joints) - 1) * 3
+    glob = init_global(model, betas, p.keypoints3d)
+    if glob is None:
+        # no skeleton: stand the model at the origin facing +x (rarely good)
+        glob = (np.zeros(3), np.zeros(3))
+    return np.concatenate([np.zeros(D), glob[0], glob[1]])
+
+
+def fit_from_scratch(model, rig: Rig, prior, observations: list[PersonObs],
+                     betas: np.ndarray | None, config: FitConfig,
+                     stages: tuple[Stage, ...] | None = None):
+    """Fit frames of ONE person from scratch, sharing one shape.
+
+    betas: fixed shape (nb,), or None to estimate one shared shape from all observations.
+    Returns (betas (nb,), blocks (S, D+6), reprojection px (S,), iterations).
+    """
+    nb = int(model.num_betas)
+    free = betas is None
+    b0 = np.zeros(nb) if free else np.asarray(betas, float)
+    units = [_unit(p, b0, shape_group=0 if free else None) for p in observations]
+    problem = FitProblem(model, rig, prior, units, config, num_shape_groups=1 if free else 0)
+    blocks = np.stack([initial_block(model, p, b0) for p in observations])
+    x = np.concatenate([blocks.reshape(-1), b0 if free else np.zeros(0)])
+    x, iters = _run(problem, x, stages or config.stages, config, robust_first=False)
+    pose_body, betas_u, Rh, Th = problem.unpack(x)
+    err = problem.reprojection_error(x)
+    return betas_u[0], np.concatenate([pose_body, Rh, Th], axis=1), err, iters
+
+
+def fit_jointly(model, rig: Rig, prior, observations: list[PersonObs],
+                states: list[PersonState], config: FitConfig, frame: int,
+                stage: Stage, collide: bool = True):
+    """One stage over all people of a frame, warm-started from ``states`` (with blocks set).
+
+    People without a fixed shape get their own free shape block. Returns per person
+    (betas, block (D+6,)), reprojection px (P,), iterations.
+    """
+    nb = int(model.num_betas)
+    units, groups, g0 = [], [], []
+    for p, st in zip(observations, states, strict=True):
+        if st.betas is None:
+            units.append(_unit(p, np.zeros(nb), shape_group=len(groups), prev=st, frame=frame))
+            groups.append(len(groups))
+            g0.append(np.zeros(nb))
+        else:
+            units.append(_unit(p, st.betas, prev=st, frame=frame))
+    pairs = [(a, b) for a in range(len(units)) for b in range(a + 1, len(units))] \
+        if collide else []
+    problem = FitProblem(model, rig, prior, units, config, num_shape_groups=len(groups),
+                         pairs=pairs)
+    blocks = np.stack([np.concatenate([st.pose_body, st.Rh, st.Th]) for st in states])
+    x = np.concatenate([blocks.reshape(-1)] + g0) if g0 else blocks.reshape(-1)
+    x, iters = _run(problem, x, (stage,), config, robust_first=True)
+    pose_body, betas_u, Rh, Th = problem.unpack(x)
+    err = problem.reprojection_error(x)
+    out = [(betas_u[u], np.concatenate([pose_body[u], Rh[u], Th[u]])) for u in range(len(units))]
+    return out, err, iters
+
+
+class Timer:
+    def __init__(self):
+        self.t0 = time.perf_counter()
+
+    def ms(self) -> float:
+        return (time.perf_counter() - self.t0) * 1e3

@@ -1,0 +1,256 @@
+"""One least-squares problem over several person-frames ("units").
+
+A unit is one person in one frame with its own body pose, Rh and Th. Units
+may share a shape vector (one beta per person over several frames, for the
+sequence shape) and units of one frame may be coupled by the interpenetration
+penalty. The unknown vector ``x`` holds, in order, every unit's block
+``[pose_body (D), Rh (3), Th (3)]`` and then every free shape block ``(nb)``.
+
+:meth:`FitProblem.evaluate` returns ``(cost, H, g)`` for the solvers in
+:mod:`closecap.fit.solver`: cost = 0.5 * |r|^2 over the rows of every term
+(data, pose prior, shape prior, temporal smoothness, collision).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from closecap.fit import collision
+from closecap.fit.config import FitConfig, Stage
+from closecap.fit.robust import gm_irls_weight
+from closecap.fit.terms import Rig, push_through, reduce_to_keypoints, reprojection_blocks
+
+
+@dataclass
+class Unit:
+    """One person in one frame.
+
+    obs: (V, K, 2) observed keypoints, undistorted pixels. conf: (V, K) confidence (0 = unused).
+    sigma: (V,) Geman-McClure sigma per view, pixels. view_weight: (V,) IRLS weights.
+    shape_group: index of the shared shape block, or None when ``betas`` is fixed.
+    prev_pose: (D,) and prev_Th (3,): previous frame's fit for temporal smoothness, or None.
+    """
+
+    person: int
+    frame: int
+    obs: np.ndarray
+    conf: np.ndarray
+    sigma: np.ndarray
+    betas: np.ndarray
+    shape_group: int | None = None
+    prev_pose: np.ndarray | None = None
+    prev_Th: np.ndarray | None = None
+    view_weight: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self):
+        if self.view_weight is None:
+            self.view_weight = np.ones(len(self.obs))
+
+
+class FitProblem:
+    """Assemble the normal equations of several units (see module docstring).
+
+    model: BodyModel (``keypoints_jacobian``); rig: :class:`Rig`; prior: an object with
+    ``residuals_and_jacobian(pose_body (B, D)) -> (B, R), (B, R, D)``.
+    pairs: (a, b) unit indices coupled by the collision term.
+    """
+
+    def __init__(self, model, rig: Rig, prior, units: list[Unit], config: FitConfig,
+                 num_shape_groups: int = 0, pairs: list[tuple[int, int]] | None = None):
+        self.model = model
+        self.rig = rig
+        self.prior = prior
+        self.units = units
+        self.config = config
+        self.J = int(model.num_joints)
+        self.nb = int(model.num_betas)
+        self.D = (self.J - 1) * 3
+        self.block = self.D + 6
+        self.num_shape_groups = num_shape_groups
+        self.pairs = list(pairs or [])
+        B = len(units)
+        self.size = B * self.block + num_shape_groups * self.nb
+        D, nb = self.D, self.nb
+        # global index of each local column [pose_body, betas, Rh, Th]; -1 = fixed
+        self.maps = np.full((B, D + nb + 6), -1, dtype=int)
+        for u, unit in enumerate(units):
+            o = u * self.block
+            self.maps[u, :D] = o + np.arange(D)
+            self.maps[u, D + nb:] = o + D + np.arange(6)
+            if unit.shape_group is not None:
+                s = B * self.block + unit.shape_group * nb
+                self.maps[u, D:D + nb] = s + np.arange(nb)
+        # model jacobian columns kept: drop the root (poses[0:3], kept zero)
+        J3 = self.J * 3
+        self.cols = np.r_[3:J3, J3:J3 + nb + 6]
+        self.obs = np.stack([u.obs for u in units])
+        self.conf = np.stack([u.conf for u in units])
+        self.sigma = np.stack([u.sigma for u in units])
+        self._cache: tuple[np.ndarray, np.ndarray] | None = None  # (x, keypoints) last evaluated
+
+    # -- packing ---------------------------------------------------------------
+    def pack(self, pose_body, Rh, Th, betas_groups=None) -> np.ndarray:
+        """x from (B, D), (B, 3), (B, 3) and (G, nb) shape blocks."""
+        x = np.zeros(self.size)
+        B = len(self.units)
+        blk = np.concatenate([pose_body, Rh, Th], axis=1)
+        x[: B * self.block] = blk.reshape(-1)
+        if self.num_shape_groups:
+            x[B * self.block:] = np.asarray(betas_groups, float).reshape(-1)
+        return x
+
+    def unpack(self, x: np.ndarray):
+        """x -> pose_body (B, D), betas (B, nb), Rh (B, 3), Th (B, 3)."""
+        B = len(self.units)
+        blk = x[: B * self.block].reshape(B, self.block)
+        pose_body = blk[:, : self.D]
+        Rh = blk[:, self.D: self.D + 3]
+        Th = blk[:, self.D + 3:]
+        betas = np.stack([u.betas for u in self.units]).astype(float)
+        if self.num_shape_groups:
+            groups = x[B * self.block:].reshape(self.num_shape_groups, self.nb)
+            for u, unit in enumerate(self.units):
+                if unit.shape_group is not None:
+                    betas[u] = groups[unit.shape_group]
+        return pose_body, betas, Rh, Th
+
+    def shape_groups(self, x: np.ndarray) -> np.ndarray:
+        B = len(self.units)
+        return x[B * self.block:].reshape(self.num_shape_groups, self.nb)
+
+    def keypoints(self, x: np.ndarray, with_jacobian: bool = True):
+        """Model keypoints (B, K, 3) at x and, optionally, d/d(local columns) (B, K, 3, P)."""
+        if not with_jacobian and self._cache is not None and np.array_equal(self._cache[0], x):
+            return self._cache[1], None
+        pose_body, betas, Rh, Th = self.unpack(x)
+        poses = np.concatenate([np.zeros((len(pose_body), 3)), pose_body], axis=1)
+        if not with_jacobian and hasattr(self.model, "keypoints"):
+            return np.asarray(self.model.keypoints(poses, betas, Rh, Th)), None
+        kps, jac = self.model.keypoints_jacobian(poses, betas, Rh, Th)
+        kps = np.asarray(kps)
+        self._cache = (np.array(x, copy=True), kps)
+        return kps, (np.asarray(jac)[..., self.cols] if with_jacobian else None)
+
+    # -- energy ------------------------------------------------------------------
+    def weights(self) -> np.ndarray:
+        vw = np.stack([u.view_weight for u in self.units])
+        return self.conf * vw[:, :, None]
+
+    def evaluate(self, x: np.ndarray, stage: Stage):
+        """cost = 0.5 |r|^2, H = J^T J (N, N), g = J^T r (N,) at x."""
+        D, nb = self.D, self.nb
+        pose_body, betas, Rh, Th = self.unpack(x)
+        X, dX = self.keypoints(x)
+        r, A, _ = reprojection_blocks(self.rig, X, self.obs, self.weights(), self.sigma)
+        C, c = reduce_to_keypoints(r, A)
+        Hu, gu = push_through(C, c, dX)
+        cost = 0.5 * float(np.sum(r * r))
+
+        lam = stage.pose_prior_weight
+        if lam > 0:
+            rp, Jp = self.prior.residuals_and_jacobian(pose_body)
+            rp = np.asarray(rp)
+            Jp = np.asarray(Jp)
+            Hu[:, :D, :D] += lam * np.matmul(Jp.transpose(0, 2, 1), Jp)
+            gu[:, :D] += lam * np.einsum("brd,br->bd", Jp, rp)
+            cost += 0.5 * lam * float(np.sum(rp * rp))
+
+        cfg = self.config
+        tp, tt = cfg.temporal_pose_weight, cfg.temporal_trans_weight
+        for u, unit in enumerate(self.units):
+            if unit.prev_pose is not None and tp > 0:
+                dpose = pose_body[u] - unit.prev_pose
+                Hu[u, :D, :D] += tp * np.eye(D)
+                gu[u, :D] += tp * dpose
+                cost += 0.5 * tp * float(dpose @ dpose)
+            if unit.prev_Th is not None and tt > 0:
+                dth = Th[u] - unit.prev_Th
+                s = slice(D + nb + 3, D + nb + 6)
+                Hu[u, s, s] += tt * np.eye(3)
+                gu[u, s] += tt * dth
+                cost += 0.5 * tt * float(dth @ dth)
+
+        H = np.zeros((self.size, self.size))
+        g = np.zeros(self.size)
+        for u in range(len(self.units)):
+            m = self.maps[u]
+            sel = m >= 0
+            ms = m[sel]
+            H[np.ix_(ms, ms)] += Hu[u][np.ix_(sel, sel)]
+            g[ms] += gu[u][sel]
+
+        lb = stage.shape_prior_weight
+        if self.num_shape_groups and lb > 0:
+            B = len(self.units)
+            s0 = B * self.block
+            groups = self.shape_groups(x)
+            idx = np.arange(s0, self.size)
+            H[idx, idx] += lb
+            g[s0:] += lb * groups.reshape(-1)
+            cost += 0.5 * lb * float(np.sum(groups * groups))
+
+        if self.pairs and cfg.collision_weight > 0:
+            cost += self._collisions(X, dX, H, g)
+        return cost, H, g
+
+    def _collisions(self, X, dX, H, g) -> float:
+        cfg = self.config
+        cost = 0.0
+        centres, dcentres = collision.sphere_centres(X, dX)
+        for a, b in self.pairs:
+            if np.min(np.linalg.norm(X[a].mean(0) - X[b].mean(0))) > 2.5:
+                continue
+            r, Ja, Jb = collision.collision_rows(
+                centres[a], dcentres[a], centres[b], dcentres[b],
+                cfg.collision_weight, cfg.collision_margin,
+            )
+            if r.size == 0:
+                continue
+            cost += 0.5 * float(r @ r)
+            for (u, Ju) in ((a, Ja), (b, Jb)):
+                mu = self.maps[u]
+                su = mu >= 0
+                g[mu[su]] += Ju[:, su].T @ r
+                for (w, Jw) in ((a, Ja), (b, Jb)):
+                    mw = self.maps[w]
+                    sw = mw >= 0
+                    H[np.ix_(mu[su], mw[sw])] += Ju[:, su].T @ Jw[:, sw]
+        return cost
+
+    # -- robust views --------------------------------------------------------------
+    def update_view_weights(self, x: np.ndarray) -> None:
+        """IRLS on per-view errors: a view far worse than the others gets a small weight."""
+        X, _ = self.keypoints(x, with_jacobian=False)
+        from closecap.fit.terms import project_points
+
+        uv, z = project_points(self.rig, X)
+        err = np.linalg.norm(uv - self.obs, axis=-1)
+        cfg = self.config
+        for u, unit in enumerate(self.units):
+            used = unit.conf > 0
+            nviews = np.count_nonzero(used.sum(1) >= 3)
+            if nviews < 3:
+                unit.view_weight = np.ones(len(used))
+                continue
+            ev = np.full(len(used), np.nan)
+            for v in range(len(used)):
+                if used[v].sum() >= 3:
+                    ev[v] = np.median(err[u, v, used[v]])
+            ref = np.nanmedian(ev)
+            scale = cfg.view_sigma_rel * max(ref, 0.5 * cfg.sigma_min_px)
+            w = gm_irls_weight(np.nan_to_num(ev, nan=0.0), scale)
+            unit.view_weight = np.where(np.isnan(ev), 1.0, w)
+
+    def reprojection_error(self, x: np.ndarray) -> np.ndarray:
+        """Mean pixel error per unit over the used keypoints (B,), NaN where none."""
+        X, _ = self.keypoints(x, with_jacobian=False)
+        from closecap.fit.terms import project_points
+
+        uv, _ = project_points(self.rig, X)
+        err = np.linalg.norm(uv - self.obs, axis=-1)
+        used = self.conf > 0
+        n = used.sum(axis=(1, 2))
+        tot = np.where(used, err, 0.0).sum(axis=(1, 2))
+        return np.where(n > 0, tot / np.maximum(n, 1), np.nan)

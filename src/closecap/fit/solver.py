@@ -1,0 +1,183 @@
+"""Trust-region least squares on normal equations (NumPy, dense).
+
+The problems are small (tens to a few hundred unknowns) and their residuals
+are block structured, so each term hands over ``J^T J`` and ``J^T r`` instead
+of the stacked Jacobian. Both methods solve their linear systems with a
+Cholesky factorisation.
+
+``evaluate(x) -> (cost, H, g)`` with ``cost = 0.5 * |r|^2``, ``H = J^T J``,
+``g = J^T r``. A step ``d`` predicts the reduction
+``-(g . d + 0.5 d^T H d)``; the ratio of actual to predicted reduction drives
+the trust region (dogleg radius) or the damping (Levenberg-Marquardt, with
+Nielsen's update).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+log = logging.getLogger(__name__)
+
+Evaluate = Callable[[np.ndarray], tuple[float, np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    x: np.ndarray
+    cost: float
+    iterations: int  # accepted + rejected steps
+    evaluations: int
+    converged: bool
+
+
+def _chol_solve(h: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve h x = b for symmetric positive (semi-)definite h, adding jitter if needed."""
+    jitter = 0.0
+    scale = max(float(np.max(np.abs(np.diag(h)))), 1e-12)
+    for _ in range(8):
+        try:
+            a = h if jitter == 0.0 else h + jitter * np.eye(len(h))
+            return cho_solve(cho_factor(a, lower=True, check_finite=False), b,
+                             check_finite=False)
+        except (LinAlgError, ValueError):
+            jitter = scale * 1e-10 if jitter == 0.0 else jitter * 100.0
+    return np.linalg.lstsq(h, b, rcond=None)[0]
+
+
+def _predicted(h: np.ndarray, g: np.ndarray, d: np.ndarray) -> float:
+    return float(-(g @ d + 0.5 * d @ (h @ d)))
+
+
+def levenberg_marquardt(
+    evaluate: Evaluate,
+    x0: np.ndarray,
+    max_iterations: int = 20,
+    step_tol: float = 1e-6,
+    cost_rtol: float = 1e-7,
+    damping: float = 1e-3,
+    state: tuple[float, np.ndarray, np.ndarray] | None = None,
+) -> SolveResult:
+    """Levenberg-Marquardt with Marquardt scaling ``(H + mu diag(H)) d = -g``.
+
+    state: (cost, H, g) already evaluated at x0 (saves one evaluation).
+    """
+    x = np.array(x0, dtype=float)
+    cost, h, g = state if state is not None else evaluate(x)
+    evals = 0 if state is not None else 1
+    mu, nu = damping, 2.0
+    it = 0
+    converged = False
+    while it < max_iterations:
+        it += 1
+        diag = np.maximum(np.diag(h), 1e-9 * max(1.0, float(np.max(np.diag(h)))))
+        d = _chol_solve(h + mu * np.diag(diag), -g)
+        pred = _predicted(h, g, d)
+        if pred <= 0 or not np.all(np.isfinite(d)):
+            mu *= nu
+            nu *= 2.0
+            continue
+        x_new = x + d
+        cost_new, h_new, g_new = evaluate(x_new)
+        evals += 1
+        rho = (cost - cost_new) / pred
+        if np.isfinite(cost_new) and rho > 0:
+            small = float(np.max(np.abs(d))) < step_tol
+            flat = cost - cost_new < cost_rtol * max(cost, 1e-12)
+            x, cost, h, g = x_new, cost_new, h_new, g_new
+            mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            nu = 2.0
+            if small or flat:
+                converged = True
+                break
+        else:
+            mu *= nu
+            nu *= 2.0
+            if mu > 1e12:
+                converged = True
+                break
+    return SolveResult(x, float(cost), it, evals, converged)
+
+
+def powell_dogleg(
+    evaluate: Evaluate,
+    x0: np.ndarray,
+    max_iterations: int = 20,
+    step_tol: float = 1e-6,
+    cost_rtol: float = 1e-7,
+    radius: float = 0.5,
+    state: tuple[float, np.ndarray, np.ndarray] | None = None,
+) -> SolveResult:
+    """Powell's dogleg trust-region method (Nocedal & Wright, Alg. 4.1 + section 4.1).
+
+    radius: initial trust-region radius in the units of x (radians / metres).
+    """
+    x = np.array(x0, dtype=float)
+    cost, h, g = state if state is not None else evaluate(x)
+    evals = 0 if state is not None else 1
+    delta = radius
+    it = 0
+    converged = False
+    gn = None
+    while it < max_iterations:
+        it += 1
+        if gn is None:
+            gn = _chol_solve(h, -g)
+        gn_norm = float(np.linalg.norm(gn))
+        if gn_norm <= delta:
+            d = gn
+        else:
+            ghg = float(g @ (h @ g))
+            gg = float(g @ g)
+            sd = -(gg / ghg) * g if ghg > 0 else -g * (delta / max(np.sqrt(gg), 1e-300))
+            sd_norm = float(np.linalg.norm(sd))
+            if sd_norm >= delta:
+                d = sd * (delta / sd_norm)
+            else:
+                # point on the segment sd -> gn at distance delta
+                diff = gn - sd
+                a = float(diff @ diff)
+                b = 2.0 * float(sd @ diff)
+                c = sd_norm**2 - delta**2
+                tau = (-b + np.sqrt(max(b * b - 4 * a * c, 0.0))) / (2 * a)
+                d = sd + tau * diff
+        pred = _predicted(h, g, d)
+        if pred <= 0 or not np.all(np.isfinite(d)):
+            converged = True
+            break
+        x_new = x + d
+        cost_new, h_new, g_new = evaluate(x_new)
+        evals += 1
+        rho = (cost - cost_new) / pred if np.isfinite(cost_new) else -1.0
+        d_norm = float(np.linalg.norm(d))
+        if rho < 0.25:
+            delta = 0.25 * d_norm
+        elif rho > 0.75 and d_norm >= 0.99 * delta:
+            delta = min(2.0 * delta, 1e3)
+        if rho > 1e-4:
+            small = float(np.max(np.abs(d))) < step_tol
+            flat = cost - cost_new < cost_rtol * max(cost, 1e-12)
+            x, cost, h, g = x_new, cost_new, h_new, g_new
+            gn = None
+            if small or flat:
+                converged = True
+                break
+        elif delta < step_tol:
+            converged = True
+            break
+    return SolveResult(x, float(cost), it, evals, converged)
+
+
+def solve(
+    evaluate: Evaluate, x0: np.ndarray, method: str = "lm", **kwargs
+) -> SolveResult:
+    """Dispatch to :func:`levenberg_marquardt` ("lm") or :func:`powell_dogleg` ("dogleg")."""
+    if method == "lm":
+        return levenberg_marquardt(evaluate, x0, **kwargs)
+    if method == "dogleg":
+        return powell_dogleg(evaluate, x0, **kwargs)
+    raise ValueError(f"unknown method {method!r}")

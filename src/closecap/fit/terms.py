@@ -1,0 +1,192 @@
+"""Energy terms of the fit, each as residual rows with analytic Jacobians.
+
+Data term (paper Eq. 10): per view ``v`` and keypoint ``i`` the error between
+the pinhole projection of the model keypoint and the observed 2D keypoint,
+both in *undistorted* pixels (observations are undistorted once per frame
+with :func:`closecap.cameras.undistort_pixels`; the model side then needs no
+distortion Jacobian). The error goes through the Geman-McClure square-root
+residual (:mod:`closecap.fit.robust`) and is weighted by ``sqrt(c_i)`` so its
+energy is ``c_i * sigma^2 * rho_sigma(e)``.
+
+Because keypoints enter only through their 3D positions, the data term is
+reduced to a 3x3 information matrix per keypoint first and only then pushed
+through the body Jacobian: ``H = sum_k dX_k^T C_k dX_k``. This costs
+``K * 3 * P^2`` instead of ``V * K * 2 * P^2``.
+
+Shapes: ``B`` units (person-frames), ``V`` views, ``K`` keypoints, ``P``
+parameters of one unit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from closecap.fit.robust import gm_sqrt_residual
+
+
+@dataclass(frozen=True)
+class Rig:
+    """Pinhole projection matrices of the views (undistorted pixels).
+
+    M: (V, 3, 3) = K @ R; m: (V, 3) = K @ t; so that ``p = M X + m`` and pixel = p[:2] / p[2].
+    """
+
+    M: np.ndarray
+    m: np.ndarray
+    names: tuple[str, ...]
+
+    @property
+    def num_views(self) -> int:
+        return len(self.M)
+
+    @classmethod
+    def from_cameras(cls, cams) -> Rig:
+        M = np.stack([np.asarray(c.K, float) @ np.asarray(c.R, float) for c in cams])
+        m = np.stack(
+            [np.asarray(c.K, float) @ np.asarray(c.t, float).reshape(3) for c in cams]
+        )
+        return cls(M=M, m=m, names=tuple(c.name for c in cams))
+
+
+def undistort_observations(cams, keypoints2d: np.ndarray) -> np.ndarray:
+    """Undistort observed keypoints once: (V, K, 3) x, y, conf -> (V, K, 3) ideal pixels.
+
+    Cameras without distortion coefficients are passed through unchanged.
+    """
+    out = np.array(keypoints2d, dtype=float, copy=True)
+    for v, cam in enumerate(cams):
+        dist = np.asarray(getattr(cam, "dist", np.zeros(0)), float).ravel()
+        if dist.size == 0 or not np.any(dist):
+            continue
+        from closecap.cameras import undistort_pixels
+
+        ok = out[v, :, 2] > 0
+        if ok.any():
+            out[v, ok, :2] = undistort_pixels(cam, out[v, ok, :2])
+    return out
+
+
+def project_points(rig: Rig, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole projection of (B, K, 3) world points into all views.
+
+    Returns uv (B, V, K, 2) undistorted pixels and depth (B, V, K) (p[2], metres for
+    a K with K[2] = (0, 0, 1)).
+    """
+    p = np.einsum("vij,bkj->bvki", rig.M, X) + rig.m[None, :, None, :]
+    z = p[..., 2]
+    zs = np.where(z > 1e-6, z, 1e-6)
+    return p[..., :2] / zs[..., None], z
+
+
+def reprojection_blocks(
+    rig: Rig,
+    X: np.ndarray,
+    obs: np.ndarray,
+    weight: np.ndarray,
+    sigma: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robust reprojection residuals and their derivative w.r.t. the 3D keypoints.
+
+    X: (B, K, 3) model keypoints, world metres. obs: (B, V, K, 2) undistorted pixels.
+    weight: (B, V, K) confidence times view weight (0 = unused). sigma: (B, V) pixels.
+    Returns r (B, V, K, 2) weighted square-root GM residuals, A (B, V, K, 2, 3) = dr/dX,
+    and the raw pixel error norms e (B, V, K).
+    """
+    p = np.einsum("vij,bkj->bvki", rig.M, X) + rig.m[None, :, None, :]
+    z = p[..., 2]
+    valid = z > 1e-3
+    zs = np.where(valid, z, 1.0)
+    uv = p[..., :2] / zs[..., None]
+    M = rig.M[None, :, None]  # (1, V, 1, 3, 3)
+    duv = (M[..., :2, :] - uv[..., :, None] * M[..., 2:3, :]) / zs[..., None, None]
+    err = uv - obs
+    r, G = gm_sqrt_residual(err, sigma[:, :, None])
+    w = np.sqrt(np.where(valid, weight, 0.0))
+    r = r * w[..., None]
+    A = np.matmul(G, duv) * w[..., None, None]
+    return r, A, np.linalg.norm(err, axis=-1)
+
+
+def reduce_to_keypoints(r: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per keypoint 3D information: C (B, K, 3, 3) = sum_v A^T A, c (B, K, 3) = sum_v A^T r."""
+    n, v, k = A.shape[:3]
+    At = A.transpose(0, 2, 1, 3, 4).reshape(n, k, v * 2, 3)
+    rt = r.transpose(0, 2, 1, 3).reshape(n, k, v * 2, 1)
+    Att = At.transpose(0, 1, 3, 2)
+    return np.matmul(Att, At), np.matmul(Att, rt)[..., 0]
+
+
+def push_through(C: np.ndarray, c: np.ndarray, dX: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Normal equations of a keypoint term: dX (B, K, 3, P) -> H (B, P, P), g (B, P)."""
+    b, k, _, p = dX.shape
+    flat = dX.reshape(b, k * 3, p)
+    T = np.matmul(C, dX).reshape(b, k * 3, p)
+    H = np.matmul(flat.transpose(0, 2, 1), T)
+    g = np.matmul(flat.transpose(0, 2, 1), c.reshape(b, k * 3, 1))[..., 0]
+    return H, g
+
+
+def dense_reprojection(
+    rig: Rig, X: np.ndarray, dX: np.ndarray, obs, weight, sigma
+) -> tuple[np.ndarray, np.ndarray]:
+    """Stacked residuals (B, V*K*2) and Jacobian (B, V*K*2, P): for checks and cross-checks."""
+    r, A, _ = reprojection_blocks(rig, X, obs, weight, sigma)
+    J = np.einsum("bvkia,bkap->bvkip", A, dX, optimize=True)
+    b = X.shape[0]
+    return r.reshape(b, -1), J.reshape(b, -1, dX.shape[-1])
+
+
+class GaussianPosePrior:
+    """Zero-mean isotropic Gaussian on the body pose: r = theta / sigma (a fallback prior).
+
+    Used when no GMM prior fits the model (e.g. a user SMPL file without SMPLify's GMM).
+    """
+
+    def __init__(self, dim: int, sigma: float = 0.5):
+        self.dim = int(dim)
+        self.sigma = float(sigma)
+
+    def residuals_and_jacobian(self, pose_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pose_body = np.atleast_2d(pose_body)
+        b = pose_body.shape[0]
+        jac = np.broadcast_to(np.eye(self.dim) / self.sigma, (b, self.dim, self.dim))
+        return pose_body / self.sigma, jac
+
+
+def select_pose_prior(model, choice: str = "auto", gaussian_sigma: float = 0.5):
+    """The pose prior for ``model``: the project's GMM when its dimension fits, else Gaussian.
+
+    choice: "auto" | "gmm" | "gaussian". "gmm" raises when the GMM is unavailable.
+    """
+    dim = (int(model.num_joints) - 1) * 3
+    if choice in ("auto", "gmm"):
+        try:
+            from closecap.body.prior import GMMPosePrior
+
+            prior = GMMPosePrior.load("default")
+            pdim = _prior_dim(prior)
+            if pdim is None or pdim == dim:
+                return prior
+            if choice == "gmm":
+                from closecap.errors import CloseCapError
+
+                raise CloseCapError(
+                    f"the default pose prior has {pdim} dimensions but the model needs {dim}",
+                    fix="use pose_prior='gaussian' or a prior trained for this model",
+                )
+        except (ImportError, AttributeError, FileNotFoundError, OSError):
+            if choice == "gmm":
+                raise
+    return GaussianPosePrior(dim, gaussian_sigma)
+
+
+def _prior_dim(prior) -> int | None:
+    for name in ("dim", "num_dims", "D"):
+        if hasattr(prior, name):
+            return int(getattr(prior, name))
+    means = getattr(prior, "means", None)
+    if means is not None:
+        return int(np.asarray(means).shape[-1])
+    return None

@@ -1,0 +1,79 @@
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from closecap.fit.solver import levenberg_marquardt, powell_dogleg, solve
+
+
+def _problem(seed=0):
+    """A small nonlinear least squares: fit y = a exp(b t) + c sin(d t) with outliers-free data."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 3, 40)
+    p_true = np.array([1.5, -0.7, 0.4, 2.0])
+
+    def resid(p):
+        return p[0] * np.exp(p[1] * t) + p[2] * np.sin(p[3] * t) - y
+
+    def jac(p):
+        return np.stack([np.exp(p[1] * t), p[0] * t * np.exp(p[1] * t), np.sin(p[3] * t),
+                         p[2] * t * np.cos(p[3] * t)], axis=1)
+
+    y = p_true[0] * np.exp(p_true[1] * t) + p_true[2] * np.sin(p_true[3] * t)
+    y = y + rng.normal(0, 0.01, t.shape)
+
+    def evaluate(p):
+        r = resid(p)
+        J = jac(p)
+        return 0.5 * float(r @ r), J.T @ J, J.T @ r
+
+    return resid, jac, evaluate, np.array([1.0, -0.5, 0.3, 1.8])
+
+
+@pytest.mark.parametrize("method", ["lm", "dogleg"])
+def test_solvers_agree_with_scipy(method):
+    resid, jac, evaluate, x0 = _problem()
+    ref = least_squares(resid, x0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
+    res = solve(evaluate, x0, method=method, max_iterations=100, step_tol=1e-10,
+                cost_rtol=1e-14)
+    assert res.converged
+    np.testing.assert_allclose(res.x, ref.x, atol=1e-6)
+    assert abs(res.cost - ref.cost) < 1e-9
+
+
+def test_rosenbrock_from_far_away():
+    def evaluate(p):
+        r = np.array([10 * (p[1] - p[0] ** 2), 1 - p[0]])
+        J = np.array([[-20 * p[0], 10.0], [-1.0, 0.0]])
+        return 0.5 * float(r @ r), J.T @ J, J.T @ r
+
+    for fn in (levenberg_marquardt, powell_dogleg):
+        res = fn(evaluate, np.array([-1.2, 1.0]), max_iterations=200, step_tol=1e-12,
+                 cost_rtol=1e-16)
+        np.testing.assert_allclose(res.x, [1.0, 1.0], atol=1e-6)
+
+
+def test_cost_never_increases():
+    resid, jac, evaluate, x0 = _problem(1)
+    costs = []
+
+    def spy(p):
+        out = evaluate(p)
+        costs.append(out[0])
+        return out
+
+    res = powell_dogleg(spy, x0 + 0.5, max_iterations=30)
+    assert res.cost <= costs[0]
+    assert res.cost == pytest.approx(min(costs))
+
+
+def test_singular_normal_equations_do_not_crash():
+    # one unknown is not observed at all: H is singular
+    def evaluate(p):
+        r = np.array([p[0] - 1.0])
+        J = np.array([[1.0, 0.0]])
+        return 0.5 * float(r @ r), J.T @ J, J.T @ r
+
+    for method in ("lm", "dogleg"):
+        res = solve(evaluate, np.zeros(2), method=method)
+        assert np.all(np.isfinite(res.x))
+        assert res.x[0] == pytest.approx(1.0, abs=1e-6)

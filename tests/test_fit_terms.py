@@ -1,0 +1,132 @@
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+from test_fit_support import project, random_pose, ring_cameras, stick_body_model
+
+from closecap.fit.config import FitConfig, Stage
+from closecap.fit.frame import fit_from_scratch, prepare_person
+from closecap.fit.problem import FitProblem, Unit
+from closecap.fit.terms import (
+    GaussianPosePrior,
+    Rig,
+    dense_reprojection,
+    push_through,
+    reduce_to_keypoints,
+    reprojection_blocks,
+)
+from closecap.types import TrackedPerson
+
+
+@pytest.fixture(scope="module")
+def model():
+    return stick_body_model()
+
+
+def _scene(model, rng, n_views=4, noise=1.0, betas=None):
+    cams = ring_cameras(n_views)
+    pose = random_pose(rng, 0.3)
+    betas = np.array([0.4, -0.2, 0.3, 0.0]) if betas is None else betas
+    Rh, Th = np.array([0.0, 0.0, 0.7]), np.array([0.2, -0.1, 0.0])
+    kp = model.keypoints(pose[None], betas[None], Rh[None], Th[None])[0]
+    px = project(cams, kp) + rng.normal(0, noise, (n_views, 23, 2))
+    kp2d = np.concatenate([px, np.ones((n_views, 23, 1))], -1)
+    kp3d = np.concatenate([kp + rng.normal(0, 0.01, kp.shape), np.ones((23, 1))], -1)
+    person = TrackedPerson(0, np.zeros(n_views, int), kp2d, kp3d)
+    return cams, person, kp, (pose, betas, Rh, Th)
+
+
+def test_pinhole_projection_matches_cameras(model):
+    rng = np.random.default_rng(0)
+    cams = ring_cameras(3)
+    X = rng.normal(0, 0.5, (1, 23, 3)) + [0, 0, 1]
+    rig = Rig.from_cameras(cams)
+    obs = project(cams, X[0])[None]
+    r, A, err = reprojection_blocks(rig, X, obs, np.ones((1, 3, 23)), np.full((1, 3), 100.0))
+    assert np.abs(err).max() < 1e-9 and np.abs(r).max() < 1e-9
+
+
+def test_data_jacobian_and_normal_equations(model):
+    rng = np.random.default_rng(1)
+    cams = ring_cameras(5)
+    rig = Rig.from_cameras(cams)
+    X = rng.normal(0, 0.4, (2, 23, 3)) + [0, 0, 1]
+    dX = rng.normal(0, 1, (2, 23, 3, 7))
+    obs = np.stack([project(cams, x) for x in X]) + rng.normal(0, 30, (2, 5, 23, 2))
+    w = rng.uniform(0, 1, (2, 5, 23))
+    sigma = rng.uniform(20, 100, (2, 5))
+    r, J = dense_reprojection(rig, X, dX, obs, w, sigma)
+    # central differences along the 7 parameter directions
+    h = 1e-6
+    for p in range(7):
+        rp, _ = dense_reprojection(rig, X + h * dX[..., p], dX, obs, w, sigma)
+        rm, _ = dense_reprojection(rig, X - h * dX[..., p], dX, obs, w, sigma)
+        np.testing.assert_allclose(J[:, :, p], (rp - rm) / (2 * h), atol=1e-5)
+    rb, A, _ = reprojection_blocks(rig, X, obs, w, sigma)
+    H, g = push_through(*reduce_to_keypoints(rb, A), dX)
+    np.testing.assert_allclose(H, np.matmul(J.transpose(0, 2, 1), J), rtol=1e-10, atol=1e-8)
+    np.testing.assert_allclose(g, np.einsum("brp,br->bp", J, r), rtol=1e-10, atol=1e-8)
+
+
+def test_problem_gradient_is_cost_gradient(model):
+    """g of the assembled problem (data, priors, temporal, shared shape, collision) = d cost."""
+    rng = np.random.default_rng(2)
+    cams, person, kp, (pose, betas, Rh, Th) = _scene(model, rng)
+    cfg = FitConfig(temporal_pose_weight=30.0, temporal_trans_weight=500.0,
+                    collision_weight=1e4)
+    p = prepare_person(person, 0, cams, cfg)
+    units = [Unit(0, 0, p.obs, p.conf, p.sigma, np.zeros(4), shape_group=0,
+                  prev_pose=pose[3:] + 0.05, prev_Th=Th + 0.02),
+             Unit(1, 0, p.obs, p.conf, p.sigma, np.zeros(4), shape_group=0)]
+    prob = FitProblem(model, Rig.from_cameras(cams), GaussianPosePrior(69, 0.5), units, cfg,
+                      num_shape_groups=1, pairs=[(0, 1)])
+    x = prob.pack(np.stack([pose[3:], pose[3:] + 0.1]), np.stack([Rh, Rh]),
+                  np.stack([Th, Th + [0.15, 0, 0]]), betas[None])
+    stage = Stage(4.78, 5.0)
+    cost, H, g = prob.evaluate(x, stage)
+    assert cost > 0
+    np.testing.assert_allclose(H, H.T, atol=1e-9)
+    assert np.linalg.eigvalsh(H).min() > -1e-6 * np.abs(H).max()
+    h = 1e-6
+    idx = rng.choice(len(x), 40, replace=False)
+    fd = []
+    for i in idx:
+        e = np.zeros(len(x))
+        e[i] = h
+        fd.append((prob.evaluate(x + e, stage)[0] - prob.evaluate(x - e, stage)[0]) / (2 * h))
+    np.testing.assert_allclose(g[idx], fd, rtol=1e-4, atol=1e-3)
+
+
+def test_scratch_fit_matches_scipy_least_squares(model):
+    """Our dogleg on the normal equations reaches scipy's optimum of the same energy."""
+    rng = np.random.default_rng(3)
+    cams, person, kp, _ = _scene(model, rng, n_views=4, noise=2.0)
+    cfg = FitConfig.for_mode("paper", stages=(Stage(4.78, 5.0, 60),), step_tol=1e-10)
+    p = prepare_person(person, 0, cams, cfg)
+    rig = Rig.from_cameras(cams)
+    prior = GaussianPosePrior(69, 0.5)
+    betas, blocks, _, _ = fit_from_scratch(model, rig, prior, [p], None, cfg)
+    x_ours = np.concatenate([blocks[0], betas])
+    stage = cfg.stages[0]
+
+    lp, lb = np.sqrt(stage.pose_prior_weight), np.sqrt(stage.shape_prior_weight)
+
+    def both(x):
+        pb, Rh, Th, b = x[:69], x[69:72], x[72:75], x[75:]
+        poses = np.concatenate([np.zeros(3), pb])[None]
+        X, dX = model.keypoints_jacobian(poses, b[None], Rh[None], Th[None])
+        dX = dX[..., np.r_[3:72, 76:82, 72:76]]  # -> [pose_body, Rh, Th, betas] like x
+        r, J = dense_reprojection(rig, X, dX, p.obs[None], p.conf[None], p.sigma[None])
+        Jp = np.zeros((69, 79))
+        Jp[:, :69] = np.eye(69) * lp / 0.5
+        Jb = np.zeros((4, 79))
+        Jb[:, 75:] = np.eye(4) * lb
+        return np.concatenate([r[0], lp * pb / 0.5, lb * b]), np.concatenate([J[0], Jp, Jb])
+
+    def resid(x):
+        return both(x)[0]
+
+    ref = least_squares(resid, x_ours + rng.normal(0, 0.02, x_ours.shape),
+                        jac=lambda x: both(x)[1], method="lm", xtol=1e-12, ftol=1e-12)
+    c_ours = 0.5 * np.sum(resid(x_ours) ** 2)
+    assert c_ours <= ref.cost * (1 + 1e-6) + 1e-9
+    np.testing.assert_allclose(x_ours, ref.x, atol=2e-3)
