@@ -1,0 +1,64 @@
+"""One-time conversion of ultralytics pose weights (``.pt``) into ONNX, without torch.
+
+``export_onnx`` reads the checkpoint with :mod:`closecap.detect.torchzip`, builds
+the graph with :mod:`closecap.detect.yolo_graph` (BatchNorm folded, BGR uint8
+input) and writes it atomically into the cache, one file per input size. It
+needs only ``onnx`` (part of the ``detect`` extra): no torch, no ultralytics.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable
+from pathlib import Path
+
+from closecap.detect.torchzip import load_torch_zip
+from closecap.detect.weights import onnx_path
+from closecap.detect.yolo_graph import build_pose_onnx, pose_model_from_checkpoint
+
+log = logging.getLogger(__name__)
+
+# (w, h) inputs exported by default: portrait and landscape at 640 px.
+DEFAULT_INPUT_SIZES: tuple[tuple[int, int], ...] = ((384, 640), (640, 384))
+
+
+def build_onnx_bytes(weights: str | Path, input_size: tuple[int, int]) -> bytes:
+    """Serialized ONNX model of pose weights ``weights`` for input (w, h)."""
+    model = pose_model_from_checkpoint(load_torch_zip(weights), path=str(weights))
+    w, h = input_size
+    return build_pose_onnx(model, height=int(h), width=int(w))
+
+
+def export_onnx(
+    weights: str | Path,
+    input_sizes: Iterable[tuple[int, int]] = DEFAULT_INPUT_SIZES,
+    cache: str | Path | None = None,
+    out: str | Path | None = None,
+    force: bool = False,
+) -> list[Path]:
+    """Write the ONNX export of ``weights`` for each input size (w, h).
+
+    Files go to the cache (:func:`closecap.detect.weights.onnx_path`), or into the
+    folder ``out`` when given. Existing files are kept unless ``force``.
+    Returns the paths written or found.
+    """
+    from closecap.io.atomic import atomic_write_bytes
+
+    weights = Path(weights)
+    model = None
+    paths = []
+    for size in input_sizes:
+        w, h = (int(v) for v in size)
+        path = onnx_path(weights, (w, h), cache)
+        if out is not None:
+            path = Path(out) / path.name
+        if path.is_file() and not force:
+            log.info("kept %s", path)
+            paths.append(path)
+            continue
+        if model is None:
+            model = pose_model_from_checkpoint(load_torch_zip(weights), path=str(weights))
+        atomic_write_bytes(path, build_pose_onnx(model, height=h, width=w))
+        log.info("wrote %s (input height %d, width %d)", path, h, w)
+        paths.append(path)
+    return paths

@@ -1,0 +1,222 @@
+"""Read a PyTorch ``torch.save`` zip checkpoint without torch.
+
+A ``.pt`` file saved by ``torch.save`` (since torch 1.6) is a zip archive:
+``<name>/data.pkl`` is a pickle whose tensors refer, through ``persistent_load``,
+to raw little-endian storages ``<name>/data/<key>``. This module unpickles it
+with a restricted :class:`pickle.Unpickler` that
+
+- rebuilds tensors (``torch._utils._rebuild_tensor_v2``) as NumPy arrays with the
+  stored size, stride and offset;
+- maps every other ``torch.*`` / ``ultralytics.*`` class to :class:`Stub`, a
+  generic attribute holder that records its class path and pickled state;
+- refuses any other global, so a checkpoint cannot run code while it is read.
+
+The result is plain data: nested dicts, lists, NumPy arrays and :class:`Stub`
+objects, enough to rebuild a network elsewhere (see :mod:`closecap.detect.yolo_graph`).
+"""
+
+from __future__ import annotations
+
+import collections
+import io
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from closecap.errors import InputError
+
+# torch storage class name -> NumPy dtype of its raw bytes (little-endian).
+_STORAGE_DTYPES: dict[str, np.dtype] = {
+    "DoubleStorage": np.dtype("<f8"),
+    "FloatStorage": np.dtype("<f4"),
+    "HalfStorage": np.dtype("<f2"),
+    "BFloat16Storage": np.dtype("<u2"),  # raw bits; widened by _bf16_to_f32
+    "LongStorage": np.dtype("<i8"),
+    "IntStorage": np.dtype("<i4"),
+    "ShortStorage": np.dtype("<i2"),
+    "CharStorage": np.dtype("i1"),
+    "ByteStorage": np.dtype("u1"),
+    "BoolStorage": np.dtype("?"),
+}
+
+# Modules whose globals are allowed and become Stub classes.
+_STUB_PREFIXES = ("torch.", "ultralytics.")
+_SAFE_GLOBALS: dict[tuple[str, str], Any] = {
+    ("collections", "OrderedDict"): collections.OrderedDict,
+    ("builtins", "set"): set,
+    ("__builtin__", "set"): set,
+    ("builtins", "frozenset"): frozenset,
+    ("builtins", "slice"): slice,
+    ("builtins", "tuple"): tuple,
+    ("builtins", "list"): list,
+    ("builtins", "dict"): dict,
+    ("builtins", "float"): float,
+    ("builtins", "int"): int,
+    ("builtins", "complex"): complex,
+}
+
+
+class Stub:
+    """Generic stand-in for a pickled class instance (e.g. an ``nn.Module``).
+
+    ``cls`` is the dotted class path; ``args`` the constructor arguments from
+    the pickle; the pickled state (``__dict__``) becomes attributes.
+    """
+
+    cls: str = ""
+
+    def __init__(self, *args: Any, **kwargs: Any):
+        self.args = args
+        self.kwargs = kwargs
+
+    def __setstate__(self, state: Any) -> None:
+        if isinstance(state, tuple) and len(state) == 2:  # (dict state, slot state)
+            state = {**(state[0] or {}), **(state[1] or {})}
+        if isinstance(state, dict):
+            self.__dict__.update(state)
+        else:
+            self.__dict__["_state"] = state
+
+    @property
+    def type_name(self) -> str:
+        """The class name without its module, e.g. ``'Conv'``."""
+        return self.cls.rsplit(".", 1)[-1]
+
+    def children(self) -> list[tuple[str, Stub]]:
+        """The sub-modules (``_modules``) in registration order."""
+        mods = self.__dict__.get("_modules") or {}
+        return [(k, v) for k, v in mods.items() if v is not None]
+
+    def child(self, name: str) -> Stub:
+        return self.__dict__["_modules"][name]
+
+    def param(self, name: str) -> np.ndarray | None:
+        """A parameter or buffer as an array, or None when absent."""
+        for table in ("_parameters", "_buffers"):
+            value = (self.__dict__.get(table) or {}).get(name)
+            if value is not None:
+                return value
+        return None
+
+    def __repr__(self) -> str:
+        return f"Stub({self.cls})"
+
+
+def _stub_class(module: str, name: str) -> type:
+    return type(name, (Stub,), {"cls": f"{module}.{name}", "__module__": "closecap.detect.stub"})
+
+
+class _TorchDtype:
+    """Stand-in for ``torch.float16`` etc. (pickled as ``getattr(torch, 'float16')``)."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def __repr__(self) -> str:
+        return f"torch.{self.name}"
+
+
+def _bf16_to_f32(bits: np.ndarray) -> np.ndarray:
+    return (bits.astype(np.uint32) << 16).view(np.float32)
+
+
+def _rebuild_tensor(storage: np.ndarray, offset: int, size: tuple, stride: tuple, *_: Any):
+    """``torch._utils._rebuild_tensor_v2`` over a NumPy storage -> ndarray copy."""
+    size = tuple(int(s) for s in size)
+    if not size:
+        return storage[offset].copy()
+    item = storage.itemsize
+    view = np.lib.stride_tricks.as_strided(
+        storage[offset:], shape=size, strides=tuple(int(s) * item for s in stride)
+    )
+    return np.array(view)
+
+
+def _rebuild_parameter(data: np.ndarray, *_: Any) -> np.ndarray:
+    return data
+
+
+class _Unpickler(pickle.Unpickler):
+    def __init__(self, fh: io.BufferedIOBase, archive: zipfile.ZipFile, prefix: str, path: Path):
+        super().__init__(fh, encoding="utf-8")
+        self._zip = archive
+        self._prefix = prefix
+        self._path = path
+        self._storages: dict[str, np.ndarray] = {}
+        self._stubs: dict[tuple[str, str], type] = {}
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _SAFE_GLOBALS:
+            return _SAFE_GLOBALS[(module, name)]
+        if module == "torch._utils" and name in ("_rebuild_tensor_v2", "_rebuild_tensor"):
+            return _rebuild_tensor
+        if module == "torch._utils" and name == "_rebuild_parameter":
+            return _rebuild_parameter
+        if module == "torch" and name == "Size":
+            return tuple
+        if module == "torch" and name.endswith("Storage"):
+            return name  # a marker read by persistent_load
+        if module in ("builtins", "__builtin__") and name == "getattr":
+            return self._getattr
+        if module.startswith(_STUB_PREFIXES) or module == "torch":
+            key = (module, name)
+            if key not in self._stubs:
+                self._stubs[key] = _stub_class(module, name)
+            return self._stubs[key]
+        raise pickle.UnpicklingError(f"refusing to load global {module}.{name}")
+
+    @staticmethod
+    def _getattr(obj: Any, name: str, *default: Any) -> Any:
+        if isinstance(obj, type) and issubclass(obj, Stub):
+            # e.g. ``getattr(Detect, "forward")``: keep a name, never a callable.
+            return _TorchDtype(name) if obj.cls.startswith("torch.") else f"{obj.cls}.{name}"
+        return getattr(obj, name, *default)
+
+    def persistent_load(self, pid: Any) -> np.ndarray:
+        if not (isinstance(pid, tuple) and pid and pid[0] == "storage"):
+            raise pickle.UnpicklingError(f"unknown persistent id {pid!r}")
+        _, storage_type, key, _location, _numel = pid[:5]
+        type_name = storage_type if isinstance(storage_type, str) else getattr(
+            storage_type, "__name__", str(storage_type)
+        )
+        if type_name not in _STORAGE_DTYPES:
+            raise InputError(f"unsupported tensor storage {type_name}", path=self._path)
+        if key not in self._storages:
+            raw = self._zip.read(f"{self._prefix}data/{key}")
+            arr = np.frombuffer(raw, dtype=_STORAGE_DTYPES[type_name])
+            if type_name == "BFloat16Storage":
+                arr = _bf16_to_f32(arr)
+            self._storages[key] = arr
+        return self._storages[key]
+
+
+def load_torch_zip(path: str | Path) -> Any:
+    """Unpickle a ``torch.save`` zip file into plain data (see module docstring).
+
+    Tensors come back as NumPy arrays in their stored dtype (float16 stays float16).
+    Raises :class:`InputError` when the file is not a readable torch zip checkpoint.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("weights file not found", path=path)
+    try:
+        archive = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as err:
+        raise InputError(
+            f"not a torch zip checkpoint ({err})", path=path,
+            fix="pass a .pt file written by torch.save (torch >= 1.6)",
+        ) from err
+    with archive:
+        pkl = [n for n in archive.namelist() if n.endswith("data.pkl")]
+        if not pkl:
+            raise InputError("no data.pkl inside the archive", path=path,
+                             fix="pass a .pt file written by torch.save (torch >= 1.6)")
+        prefix = pkl[0][: -len("data.pkl")]
+        with archive.open(pkl[0]) as fh:
+            try:
+                return _Unpickler(io.BufferedReader(fh), archive, prefix, path).load()
+            except (pickle.UnpicklingError, EOFError, KeyError, ValueError) as err:
+                raise InputError(f"cannot read checkpoint: {err}", path=path) from err
