@@ -167,6 +167,8 @@ def read_keypoints_dir(
 ) -> KeypointSource:
     """Open a folder of per-view 2D keypoints (see the module docstring for layouts).
 
+    root: the folder, or a single AlphaPose / COCO results file (one view).
+
     camera_names: the calibration's camera names, which fix the view order; each
         must match one view entry (exact name first, then tolerant matching such
         as ``cam01`` = ``cam01_json`` = ``1``). None: every view, natural order.
@@ -179,10 +181,14 @@ def read_keypoints_dir(
     root = Path(root)
     if not root.exists():
         raise InputError("keypoint folder not found", path=root, fix="check the path")
-    if not root.is_dir():
-        raise InputError(
-            "not a folder", path=root, fix="pass the folder holding one entry per view"
-        )
+    if root.is_file():  # one AlphaPose / COCO results file: a single view
+        if camera_names is not None and len(camera_names) != 1:
+            raise InputError(
+                f"one results file holds one view, but {len(camera_names)} cameras were given",
+                path=root, fix="pass the folder holding one results file per view",
+            )
+        names = [root.stem] if camera_names is None else list(camera_names)
+        return KeypointSource(root, names, [_ResultsView(root, layout)], allow_uneven)
     entries = _view_entries(root)
     if not entries:
         own = [p for p in root.iterdir() if p.name.endswith(OPENPOSE_SUFFIX)]

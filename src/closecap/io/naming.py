@@ -88,7 +88,7 @@ def match_names(
             "; ".join(parts)
             + f" (cameras: {', '.join(cams) or '-'}; {what}s: {', '.join(entries) or '-'})",
             path=where,
-            fix=f"name each view {what} after its camera (e.g. cam01 or cam01_json), "
+            fix=f"name each {what} after its camera (e.g. cam01 or cam01_json), "
             "or remove the extra ones",
         )
     return result
