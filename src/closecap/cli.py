@@ -18,6 +18,8 @@ from closecap.errors import CloseCapError
 
 # Sub-command modules, in the order ``--help`` lists them. Add yours here.
 COMMAND_MODULES: list[str] = [
+    "closecap.commands.run",
+    "closecap.commands.view",
     "closecap.commands.detect",
     "closecap.commands.keypoints",
 ]

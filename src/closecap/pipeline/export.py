@@ -1,0 +1,204 @@
+"""The export stage: scene.glb, BVH, per-person npz, meshes, pictures and report.html."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from closecap.errors import CloseCapError
+from closecap.export import PersonAnimation, write_bvh, write_obj, write_ply, write_scene_glb
+from closecap.export.gltf import build_glb
+from closecap.export.rotations import rotation_between
+from closecap.io.atomic import atomic_write_npz
+from closecap.pipeline.config import RunConfig
+from closecap.pipeline.sequence import PersonSequence, gather_sequence, person_color
+from closecap.viz.report import ReportData, StageTime, ViewerScene, write_report
+from closecap.viz.topview import draw_top_view, estimate_up
+
+log = logging.getLogger(__name__)
+
+_SHOULDERS, _HIPS, _FEET = (5, 6), (11, 12), (15, 16, 17, 18, 19, 20, 21, 22)
+
+
+def people_keypoints(model, people: list[PersonSequence]) -> dict[int, np.ndarray]:
+    """(T, 23, 3) model keypoints per person (NaN where absent), batched per person."""
+    out = {}
+    for p in people:
+        k = np.full((len(p.present), 23, 3), np.nan)
+        idx = np.flatnonzero(p.present)
+        for s in range(0, len(idx), 256):
+            sl = idx[s:s + 256]
+            k[sl] = model.keypoints(p.poses[sl], np.repeat(p.betas[None], len(sl), 0),
+                                    p.Rh[sl], p.Th[sl])
+        out[p.id] = k
+    return out
+
+
+def estimate_people_up(keypoints: dict[int, np.ndarray], cams) -> np.ndarray:
+    """World up from the bodies (hips -> shoulders), snapped to a world axis within 20 deg."""
+    vecs = []
+    for k in keypoints.values():
+        v = k[:, _SHOULDERS].mean(1) - k[:, _HIPS].mean(1)
+        vecs.append(v[np.isfinite(v).all(1)])
+    v = np.concatenate(vecs) if vecs else np.zeros((0, 3))
+    if len(v) == 0:
+        return estimate_up(cams)
+    m = v.mean(0)
+    m /= np.linalg.norm(m)
+    k = int(np.argmax(np.abs(m)))
+    if abs(m[k]) > np.cos(np.radians(20)):
+        axis = np.zeros(3)
+        axis[k] = np.sign(m[k])
+        return axis
+    return m
+
+
+def _animations(model, people: list[PersonSequence]) -> list[PersonAnimation]:
+    anims = []
+    J = model.num_joints
+    for i, p in enumerate(people):
+        rest = model.forward(np.zeros((1, J * 3)), p.betas[None], np.zeros((1, 3)),
+                             np.zeros((1, 3)))
+        anims.append(PersonAnimation(
+            id=p.id, rest_vertices=rest.vertices[0], rest_joints=rest.joints[0],
+            parents=np.asarray(model.parents), faces=np.asarray(model.faces),
+            weights=np.asarray(model.weights), poses=p.poses.reshape(-1, J, 3), Rh=p.Rh, Th=p.Th,
+            present=p.present, color=person_color(i), joint_names=tuple(model.joint_names)))
+    return anims
+
+
+def stage_export(cfg: RunConfig, cams, out: Path, model, frames: range, result,
+                 progress: bool) -> None:
+    from closecap.pipeline.run import view_paths
+
+    t0 = time.perf_counter()
+    opts = cfg.export
+    people = gather_sequence(out, frames, model.num_joints, model.num_betas)
+    result.people = tuple(p.id for p in people)
+    fps = _fps(cfg, cams)
+    kps = people_keypoints(model, people)
+    up = estimate_people_up(kps, cams)
+    W = rotation_between(up, np.array([0.0, 1.0, 0.0]))  # world -> glTF / BVH (+Y up)
+    anims = _animations(model, people)
+    notes: list[str] = []
+    glb = build_glb(anims, fps, W) if anims else b""
+    if opts.glb and anims:
+        write_scene_glb(out / "scene.glb", anims, fps, W)
+        result.outputs["scene"] = str(out / "scene.glb")
+    for p, a in zip(people, anims, strict=True):
+        if opts.bvh:
+            write_bvh(out / "bvh" / f"person_{p.id}.bvh", a.rest_joints, a.parents, a.poses,
+                      a.Rh, a.Th, fps, a.joint_names, world_to_bvh=W)
+        if opts.npz:
+            atomic_write_npz(out / "people" / f"person_{p.id}.npz", frames=p.frames,
+                             present=p.present, poses=p.poses, Rh=p.Rh, Th=p.Th, betas=p.betas,
+                             shapes=p.shapes, keypoints3d=kps[p.id],
+                             reprojection_px=p.reprojection_px, fps=np.array(fps))
+    if opts.bvh and people:
+        result.outputs["bvh"] = str(out / "bvh")
+    if opts.npz and people:
+        result.outputs["people"] = str(out / "people")
+    if opts.meshes != "none":
+        _write_meshes(out, model, people, frames, opts.meshes)
+        result.outputs["meshes"] = str(out / "meshes")
+    timing_export = time.perf_counter() - t0
+
+    thumbs, videos, renders = [], [], []
+    paths = view_paths(cfg, [c.name for c in cams])
+    need_gl = (opts.overlays != "none" and paths is not None) or opts.renders
+    renderer = None
+    if need_gl and people:
+        from closecap.viz.render import MeshRenderer
+
+        try:
+            renderer = MeshRenderer()
+        except CloseCapError as err:
+            log.warning("no overlays or renders: %s", err)
+            notes.append(f"Overlays and renders were skipped: {err}")
+    if renderer is not None:
+        from closecap.pipeline.pictures import write_overlays, write_renders
+
+        t1 = time.perf_counter()
+        if opts.overlays != "none" and paths is not None:
+            thumbs, videos = write_overlays(out, cams, paths, model, people, frames,
+                                            opts.overlays, opts.overlay_scale,
+                                            opts.thumbnails_per_view, renderer, progress)
+        if opts.renders:
+            renders = write_renders(out, model, people, up, renderer)
+        result.timings.append(StageTime("pictures", time.perf_counter() - t1, len(frames)))
+    result.timings.insert(len(result.timings) - (1 if renderer is not None else 0),
+                          StageTime("export", timing_export, len(frames)))
+
+    if opts.report:
+        from closecap.pipeline.pictures import write_png
+
+        pelvis = {p.id: np.where(p.present[:, None], kps[p.id][:, _HIPS].mean(1), np.nan)
+                  for p in people}
+        colors = {p.id: person_color(i) for i, p in enumerate(people)}
+        write_png(out / "rig.png", draw_top_view(cams, up, pelvis, colors))
+        viewer = _viewer_scene(glb, fps, len(frames), cams, W, kps, up) if anims else None
+        summary = {
+            "views": f"{len(cams)} ({', '.join(c.name for c in cams)})",
+            "frames": f"{len(frames)} ({frames.start}..{frames.stop - 1}) at {fps:g} fps",
+            "people": ", ".join(f"person {p.id}: {int(p.present.sum())} frames" for p in people)
+            or "none found",
+            "body model": str(cfg.model),
+            "tracking": cfg.track.mode, "fitting": cfg.fit.mode,
+            "outputs": ", ".join(sorted(result.outputs)) or "-",
+        }
+        result.report = write_report(out, ReportData(
+            title=f"closecap capture: {out.name}", summary=summary, timings=result.timings,
+            reprojection_px={p.id: p.reprojection_px for p in people},
+            confidence={p.id: p.confidence for p in people}, rig_image="rig.png",
+            thumbnails=thumbs, videos=videos, renders=renders, viewer=viewer, notes=notes))
+
+
+def _fps(cfg: RunConfig, cams) -> float:
+    from closecap.pipeline.run import view_paths
+
+    paths = view_paths(cfg, [c.name for c in cams])
+    if paths:
+        from closecap.io.frames import open_views
+
+        try:
+            with open_views(paths, [c.name for c in cams], allow_truncate=True) as r:
+                if r.fps:
+                    return float(r.fps)
+        except CloseCapError:
+            pass
+    return 30.0
+
+
+def _viewer_scene(glb: bytes, fps: float, frames: int, cams, W: np.ndarray,
+                  kps: dict[int, np.ndarray], up: np.ndarray) -> ViewerScene:
+    allk = np.concatenate([k.reshape(-1, 3) for k in kps.values()]) if kps else np.zeros((0, 3))
+    allk = allk[np.isfinite(allk).all(1)]
+    centre = allk.mean(0) if len(allk) else np.zeros(3)
+    feet = np.concatenate([k[:, _FEET].reshape(-1, 3) for k in kps.values()])
+    feet = feet[np.isfinite(feet).all(1)]
+    floor = float(np.percentile(feet @ up, 2)) if len(feet) else 0.0
+    spread = float(np.percentile(np.linalg.norm(allk - centre, axis=1), 95)) if len(allk) else 1
+    cameras = [{"name": c.name, "center": (W @ c.center).tolist(),
+                "R": (np.asarray(c.R) @ W.T).tolist()} for c in cams]
+    return ViewerScene(glb=glb, fps=fps, frames=frames, cameras=cameras,
+                       centre=tuple((W @ centre).tolist()), radius=max(2.0, 1.5 * spread),
+                       floor=floor)
+
+
+def _write_meshes(out: Path, model, people: list[PersonSequence], frames: range, fmt: str) -> None:
+    for i, p in enumerate(people):
+        idx = np.flatnonzero(p.present)
+        for s in range(0, len(idx), 64):
+            sl = idx[s:s + 64]
+            verts = model.forward(p.poses[sl], np.repeat(p.betas[None], len(sl), 0), p.Rh[sl],
+                                  p.Th[sl]).vertices
+            for t, v in zip(sl, verts, strict=True):
+                path = out / "meshes" / f"person_{p.id}" / f"{frames[t]:06d}.{fmt}"
+                if fmt == "obj":
+                    write_obj(path, v, model.faces)
+                else:
+                    color = tuple(int(255 * c) for c in person_color(i))
+                    write_ply(path, v, model.faces, color)

@@ -1,0 +1,153 @@
+"""Pictures of a fitted run: mesh overlays on the camera images, scene renders, the top view."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from closecap.io.atomic import atomic_write_bytes
+from closecap.pipeline.sequence import PersonSequence, person_color
+from closecap.viz.render import MeshItem, MeshRenderer, composite, look_at_camera
+
+log = logging.getLogger(__name__)
+
+
+def frame_meshes(model, people: list[PersonSequence], t: int) -> list[MeshItem]:
+    """World-space meshes of the people present at run-frame index ``t``."""
+    here = [(i, p) for i, p in enumerate(people) if p.present[t]]
+    if not here:
+        return []
+    out = model.forward(np.stack([p.poses[t] for _, p in here]),
+                        np.stack([p.betas for _, p in here]),
+                        np.stack([p.Rh[t] for _, p in here]), np.stack([p.Th[t] for _, p in here]))
+    return [MeshItem(v, model.faces, person_color(i)) for (i, _), v in zip(here, out.vertices,
+                                                                          strict=True)]
+
+
+def write_jpeg(path: Path, image: np.ndarray, quality: int = 88) -> None:
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if ok:
+        atomic_write_bytes(path, buf.tobytes())
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", image)
+    if ok:
+        atomic_write_bytes(path, buf.tobytes())
+
+
+def _label(img: np.ndarray, text: str) -> None:
+    cv2.putText(img, text, (12, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (0, 0, 0), 4, cv2.LINE_AA)
+    cv2.putText(img, text, (12, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2,
+                cv2.LINE_AA)
+
+
+def write_overlays(out: Path, cams, view_paths: list[Path], model, people: list[PersonSequence],
+                   frames: range, mode: str, scale: float, per_view: int,
+                   renderer: MeshRenderer, progress: bool = True
+                   ) -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:
+    """Meshes drawn over the camera images with correct occlusion (the paper's Fig. 8).
+
+    mode "thumbs": ``per_view`` frames per view; "all": every frame, plus one video per view
+    (``overlays/<view>.mp4``). Returns (thumbnails, videos) as (caption, path relative to out).
+    """
+    from tqdm import tqdm
+
+    from closecap.io.frames import open_views
+
+    T = len(frames)
+    present_any = np.flatnonzero(np.any([p.present for p in people], axis=0)) if people else []
+    if len(present_any) == 0:
+        return [], []
+    if mode == "all":
+        chosen = list(range(T))
+    else:
+        k = min(per_view, len(present_any))
+        chosen = sorted({int(present_any[round(i)]) for i in np.linspace(0, len(present_any) - 1,
+                                                                        k)})
+    thumbs_at = set(chosen if mode != "all" else
+                    [int(present_any[round(i)]) for i in np.linspace(0, len(present_any) - 1,
+                                                                    min(per_view, T))])
+    thumbs: list[tuple[str, str]] = []
+    videos: list[tuple[str, str]] = []
+    names = [c.name for c in cams]
+    with open_views(view_paths, names, allow_truncate=True) as reader:
+        fps = reader.fps or 30.0
+        writers: dict[str, cv2.VideoWriter] = {}
+        bar = tqdm(total=len(chosen), desc="overlays", unit="frame", disable=not progress)
+        for t in chosen:
+            images = reader[frames[t]]
+            meshes = frame_meshes(model, people, t)
+            for cam, img in zip(cams, images, strict=True):
+                if img is None:
+                    continue
+                small = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+                if meshes:
+                    layer = renderer.render(cam, meshes, scale=scale)
+                    small = composite(small, layer)
+                _label(small, f"{cam.name}  frame {frames[t]}")
+                if t in thumbs_at:
+                    rel = f"overlays/{cam.name}/{frames[t]:06d}.jpg"
+                    write_jpeg(out / rel, small)
+                    thumbs.append((f"{cam.name}, frame {frames[t]}", rel))
+                if mode == "all":
+                    w = writers.get(cam.name)
+                    if w is None:
+                        path = out / "overlays" / f"{cam.name}.mp4"
+                        path.parent.mkdir(parents=True, exist_ok=True)
+                        w = cv2.VideoWriter(str(path) + ".part.mp4",
+                                            cv2.VideoWriter_fourcc(*"mp4v"), fps,
+                                            (small.shape[1], small.shape[0]))
+                        writers[cam.name] = w
+                    w.write(small)
+            bar.update(1)
+        bar.close()
+        for name, w in writers.items():
+            w.release()
+            path = out / "overlays" / f"{name}.mp4"
+            Path(str(path) + ".part.mp4").replace(path)
+            videos.append((name, f"overlays/{name}.mp4"))
+    thumbs.sort(key=lambda x: x[1])
+    return thumbs, videos
+
+
+def write_renders(out: Path, model, people: list[PersonSequence], up: np.ndarray,
+                  renderer: MeshRenderer, views: int = 4, size: tuple[int, int] = (640, 480)
+                  ) -> list[tuple[str, str]]:
+    """The scene at a few moments from ``views`` virtual cameras around it (the paper's Fig. 1)."""
+    present_any = np.flatnonzero(np.any([p.present for p in people], axis=0)) if people else []
+    if len(present_any) == 0:
+        return []
+    moments = sorted({int(present_any[round(i)]) for i in np.linspace(0, len(present_any) - 1, 3)})
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    side = np.eye(3)[int(np.argmin(np.abs(up)))]
+    side = side - up * (side @ up)
+    side /= np.linalg.norm(side)
+    other = np.cross(up, side)
+    out_list = []
+    for t in moments:
+        meshes = frame_meshes(model, people, t)
+        if not meshes:
+            continue
+        allv = np.concatenate([m.vertices for m in meshes])
+        centre = allv.mean(0)
+        radius = float(np.linalg.norm(allv - centre, axis=1).max())
+        tiles = []
+        for k in range(views):
+            a = 2 * np.pi * k / views + np.pi / 4
+            eye = centre + (np.cos(a) * side + np.sin(a) * other) * radius * 3.2 + up * radius
+            cam = look_at_camera(f"render{k}", eye, centre, up, *size)
+            layer = renderer.render(cam, meshes)
+            bg = np.full((size[1], size[0], 3), 40, np.uint8)
+            tiles.append(composite(bg, layer, opacity=1.0))
+        grid = np.concatenate([np.concatenate(tiles[: views // 2], 1),
+                               np.concatenate(tiles[views // 2:], 1)], 0) if views >= 4 else \
+            np.concatenate(tiles, 1)
+        _label(grid, f"frame index {t}")
+        rel = f"renders/frame_{t:06d}.png"
+        write_png(out / rel, grid)
+        out_list.append((f"{views} viewpoints, run frame {t}", rel))
+    return out_list

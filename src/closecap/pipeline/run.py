@@ -1,0 +1,270 @@
+"""``closecap run``: detect -> track -> fit -> export, resumable, with per-stage timings.
+
+Every finished frame of every stage is written atomically and recorded in
+``OUT/manifest.json``; rerunning the same command after a crash or ``kill -9``
+skips what is finished. Memory stays bounded: frames stream through the stages
+and only small per-person parameter arrays are gathered for the exports.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from closecap.errors import InputError
+from closecap.io.atomic import Manifest, atomic_write_json
+from closecap.pipeline.config import RunConfig
+from closecap.pipeline.outdir import OutputLock
+from closecap.pipeline.tracks_io import read_tracks_frame, tracks_file, write_tracks_frame
+from closecap.types import FrameBodies
+from closecap.viz.report import StageTime
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunResult:
+    """What a run did: per-stage times, frames, people, and where the outputs are."""
+
+    out: Path
+    num_frames: int
+    timings: list[StageTime] = field(default_factory=list)
+    people: tuple[int, ...] = ()
+    report: Path | None = None
+    outputs: dict[str, str] = field(default_factory=dict)
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, dynamic_ncols=True)
+
+
+def job_meta(cfg: RunConfig) -> dict:
+    """What identifies a job: a rerun with other settings is refused, not mixed in."""
+    return {
+        "calib": str(Path(cfg.calib).resolve()),
+        "input": [str(Path(p).resolve()) for p in (cfg.videos or cfg.images)]
+        or [str(Path(cfg.keypoints).resolve()) if cfg.keypoints else ""],
+        "model": str(cfg.model),
+        "frames": list(cfg.frames) if cfg.frames else None,
+        "track": {k: v for k, v in asdict(cfg.track).items() if not callable(v)},
+        "fit": _plain(asdict(cfg.fit)),
+    }
+
+
+def _plain(obj):
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    return obj
+
+
+def view_paths(cfg: RunConfig, names: list[str]) -> list[Path] | None:
+    """Per camera, its video file or image folder (None when the run has no images)."""
+    from closecap.io.frames import find_view_paths
+
+    given = cfg.videos or cfg.images
+    if not given:
+        return None
+    if len(given) == 1 and Path(given[0]).is_dir():
+        _, paths = find_view_paths(given[0], names)
+        return list(paths)
+    if len(given) != len(names):
+        raise InputError(f"{len(given)} input views for {len(names)} calibrated cameras",
+                         path=given[0], fix="give one video or image folder per camera")
+    return [Path(p) for p in given]
+
+
+def _frame_range(cfg: RunConfig, num_frames: int) -> range:
+    if cfg.frames is None:
+        return range(num_frames)
+    a, b = cfg.frames
+    if not 0 <= a < b:
+        raise InputError(f"bad frame range {a}:{b}",
+                         fix="give --frames START:STOP with START < STOP")
+    return range(a, min(b, num_frames))
+
+
+# ---- stages ---------------------------------------------------------------------------------
+def stage_detect(cfg: RunConfig, cams, out: Path, progress: bool) -> StageTime:
+    from closecap.detect import DetectConfig, create_detector, detect_views
+
+    names = [c.name for c in cams]
+    paths = view_paths(cfg, names)
+    if paths is None:
+        raise InputError("the detect stage needs images", fix="give --videos or --images")
+    detector = create_detector(cfg.detect.backend, cfg.detect.weights,
+                               DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side))
+    t0 = time.perf_counter()
+    summary = detect_views(paths, detector, out / "keypoints2d", names=names,
+                           allow_truncate=cfg.allow_truncate, progress=progress)
+    frames = max((v.frames for v in summary.views), default=0)
+    return StageTime("detect", time.perf_counter() - t0, frames)
+
+
+def _images(cfg: RunConfig, names: list[str], frames: range) -> Iterator[list[np.ndarray]] | None:
+    from closecap.io.frames import open_views
+
+    paths = view_paths(cfg, names)
+    if paths is None:
+        return None
+
+    def gen():
+        with open_views(paths, names, allow_truncate=True) as reader:
+            for i in frames:
+                yield reader[i]
+    return gen()
+
+
+def stage_track(cfg: RunConfig, cams, out: Path, source, frames: range, manifest: Manifest,
+                progress: bool) -> StageTime:
+    from closecap.track import track_sequence
+
+    t0 = time.perf_counter()
+    if all(manifest.is_done("track", f) for f in frames):
+        log.info("track: all %d frames already done", len(frames))
+        return StageTime("track", 0.0, 0)
+    names = [c.name for c in cams]
+    images = _images(cfg, names, frames) if cfg.track.mode == "paper" else None
+    # Tracking is online and deterministic: finished frames are recomputed (cheap) to rebuild
+    # the tracker's state, but not rewritten.
+    people = 0
+    with _progress(len(frames), "track", progress) as bar:
+        for ft in track_sequence((source[i] for i in frames), cams, cfg.track, images):
+            if not manifest.is_done("track", ft.frame):
+                write_tracks_frame(out, ft)
+                manifest.mark("track", ft.frame)
+            people += len(ft.people)
+            bar.update(1)
+    return StageTime("track", time.perf_counter() - t0, len(frames), people)
+
+
+def _seed_fitter(fitter, out: Path, done: list[int]) -> None:
+    """Give a resumed fitter the shapes and latest poses of the frames already fitted."""
+    from closecap.fit.frame import PersonState
+    from closecap.io.easymocap import frame_file, read_smpl_frame
+
+    seen: set[int] = set()
+    for f in sorted(done, reverse=True)[:200]:
+        bodies = read_smpl_frame(frame_file(out, "smpl", f), f)
+        for p in bodies.people:
+            if p.id in seen:
+                continue
+            seen.add(p.id)
+            fitter.states[p.id] = PersonState(
+                betas=np.asarray(p.shapes, float), pose_body=np.asarray(p.poses[3:], float),
+                Rh=np.asarray(p.Rh, float), Th=np.asarray(p.Th, float), frame=f)
+
+
+def _write_fit_frame(out: Path, model, bodies: FrameBodies, tracks_by_id: dict) -> int:
+    from closecap.io.easymocap import write_keypoints3d_frame, write_smpl_frame
+
+    write_smpl_frame(out, bodies)
+    kps = {}
+    diag = {}
+    if bodies.people:
+        P = np.stack([p.poses for p in bodies.people])
+        B = np.stack([p.shapes for p in bodies.people])
+        R = np.stack([p.Rh for p in bodies.people])
+        T = np.stack([p.Th for p in bodies.people])
+        k = model.keypoints(P, B, R, T)
+        for p, kp in zip(bodies.people, k, strict=True):
+            kps[p.id] = np.concatenate([kp, np.ones((len(kp), 1))], axis=1)
+            tp = tracks_by_id.get(p.id)
+            conf = float("nan")
+            if tp is not None:
+                c = np.asarray(tp.keypoints2d)[..., 2]
+                conf = float(c[c > 0].mean()) if (c > 0).any() else 0.0
+            diag[str(p.id)] = {**_plain(dict(p.extra)), "confidence": conf}
+    write_keypoints3d_frame(out, bodies.frame, kps)
+    atomic_write_json(out / "diagnostics" / f"{bodies.frame:06d}.json", diag)
+    return len(bodies.people)
+
+
+def stage_fit(cfg: RunConfig, cams, out: Path, model, frames: range, manifest: Manifest,
+              progress: bool) -> StageTime:
+    from closecap.fit.sequence import SequenceFitter
+
+    t0 = time.perf_counter()
+    todo = [f for f in frames if not manifest.is_done("fit", f)]
+    if not todo:
+        log.info("fit: all %d frames already done", len(frames))
+        return StageTime("fit", 0.0, 0)
+    missing_tracks = [f for f in todo if not tracks_file(out, f).is_file()]
+    if missing_tracks:
+        raise InputError(f"tracks of frame {missing_tracks[0]} are missing",
+                         path=tracks_file(out, missing_tracks[0]),
+                         fix="run the track stage first (closecap run ... --from track)")
+    fitter = SequenceFitter(cams, model, cfg.fit)
+    done = sorted(manifest.finished("fit") & set(frames))
+    if done:
+        _seed_fitter(fitter, out, done)
+    people = 0
+    pending: dict[int, dict] = {}
+    with _progress(len(todo), "fit", progress) as bar:
+        def write(results):
+            nonlocal people
+            for bodies in results:
+                people += _write_fit_frame(out, model, bodies, pending.pop(bodies.frame, {}))
+                manifest.mark("fit", bodies.frame)
+                bar.update(1)
+
+        for f in todo:
+            ft = read_tracks_frame(out, f)
+            pending[f] = {p.id: p for p in ft.people}
+            write(fitter.push(ft))
+        write(fitter.flush())
+    return StageTime("fit", time.perf_counter() - t0, len(todo), people)
+
+
+# ---- the job --------------------------------------------------------------------------------
+def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
+    """Run the stages of ``cfg`` into ``cfg.out``; resumes where an earlier run stopped."""
+    from closecap.calib import read_calibration
+    from closecap.io.keypoints import read_keypoints_dir
+
+    out = Path(cfg.out)
+    stages = cfg.stage_range()
+    cams = read_calibration(cfg.calib)
+    names = [c.name for c in cams]
+    with OutputLock(out):
+        manifest = Manifest(out / "manifest.json", meta=job_meta(cfg))
+        if cfg.redo:
+            # --from STAGE: redo that stage and everything after it.
+            for s in stages:
+                manifest.reset(s)
+            if "detect" in stages and cfg.keypoints is None:
+                for f in (out / "keypoints2d").glob("*/*_keypoints.json"):
+                    f.unlink()
+        result = RunResult(out=out, num_frames=0)
+        if "detect" in stages and cfg.keypoints is None:
+            result.timings.append(stage_detect(cfg, cams, out, progress))
+        kp_dir = Path(cfg.keypoints) if cfg.keypoints is not None else out / "keypoints2d"
+        source = read_keypoints_dir(kp_dir, names, allow_uneven=cfg.allow_truncate)
+        frames = _frame_range(cfg, len(source))
+        result.num_frames = len(frames)
+        if "track" in stages:
+            result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, progress))
+        model = None
+        if "fit" in stages or "export" in stages:
+            from closecap.body import load_body_model
+
+            model = load_body_model(cfg.model)
+        if "fit" in stages:
+            result.timings.append(stage_fit(cfg, cams, out, model, frames, manifest, progress))
+        manifest.save()
+        if "export" in stages:
+            from closecap.pipeline.export import stage_export
+
+            stage_export(cfg, cams, out, model, frames, result, progress)
+        atomic_write_json(out / "timings.json", [asdict(t) for t in result.timings], indent=1)
+    return result
