@@ -185,3 +185,50 @@ def stick_body_model(seed: int = 0):
     from closecap.body import build_model
 
     return build_model(make_stick_arrays(seed), name="stick")
+
+
+def smooth_motion(rng, frames: int, betas, Rh, Th, scale: float = 0.25, step: float = 0.03):
+    """Per frame (poses (72,), betas, Rh, Th) of a smoothly moving person."""
+    pose = random_pose(rng, scale)
+    out = []
+    for _ in range(frames):
+        pose = pose + rng.normal(0, step, 72)
+        pose[:3] = 0
+        out.append((pose.copy(), np.asarray(betas, float), np.asarray(Rh, float),
+                    np.asarray(Th, float)))
+    return out
+
+
+def make_tracks(model, cams, people, rng, noise_px: float = 2.0, skel_noise: float = 0.02,
+                frame0: int = 0, corrupt=None):
+    """FrameTracks from true parameters ``people[pid][f] = (poses, betas, Rh, Th)``.
+
+    corrupt: optional function (pid, f, kp2d (V, 23, 3)) -> kp2d to damage observations.
+    Returns (list of FrameTracks, {pid: (F, 23, 3) true keypoints}).
+    """
+    from closecap.types import FrameTracks, TrackedPerson
+
+    nf = len(next(iter(people.values())))
+    truth = {pid: [] for pid in people}
+    frames = []
+    V = len(cams)
+    for f in range(nf):
+        persons = []
+        for pid, seq in people.items():
+            poses, betas, Rh, Th = seq[f]
+            kp = model.keypoints(poses[None], betas[None], Rh[None], Th[None])[0]
+            truth[pid].append(kp)
+            px = project(cams, kp) + rng.normal(0, noise_px, (V, 23, 2))
+            kp2d = np.concatenate([px, np.full((V, 23, 1), 0.9)], -1)
+            if corrupt is not None:
+                kp2d = corrupt(pid, f, kp2d)
+            kp3d = np.concatenate([kp + rng.normal(0, skel_noise, kp.shape),
+                                   np.ones((23, 1))], -1)
+            persons.append(TrackedPerson(pid, np.arange(V), kp2d, kp3d))
+        frames.append(FrameTracks(frame0 + f, tuple(persons)))
+    return frames, {pid: np.stack(v) for pid, v in truth.items()}
+
+
+def fitted_keypoints(model, body) -> np.ndarray:
+    """(23, 3) keypoints of a BodyParams."""
+    return model.keypoints(body.poses[None], body.shapes[None], body.Rh[None], body.Th[None])[0]
