@@ -104,6 +104,24 @@ def test_uneven_frame_counts(tmp_path):
     assert len(src[4].views[0]) == 2 and src[4].views[1] == ()
 
 
+def test_uneven_views_align_by_frame_number(tmp_path):
+    root = _make_dir(tmp_path, ["cam01", "cam02"], 4)
+    (root / "cam02" / openpose_name("cam02", 1)).unlink()  # e.g. a frame that failed to decode
+    src = read_keypoints_dir(root, allow_uneven=True)
+    assert src.num_frames == 4 and src.frame_numbers == (0, 1, 2, 3)
+    assert [len(src[f].views[1]) for f in range(4)] == [2, 0, 2, 2]
+    assert src[2].views[1][0].keypoints[0, 0] == 1020.0  # view 1, frame 2: not shifted
+
+
+def test_uneven_views_without_numbers_pad_at_end(tmp_path):
+    for v, names in enumerate([["a", "b", "c"], ["x", "y"]]):
+        for f, n in enumerate(names):
+            write_openpose_frame(tmp_path / f"v{v}" / f"{n}.json", [_person(v, f, 0)])
+    src = read_keypoints_dir(tmp_path, allow_uneven=True)
+    assert src.num_frames == 3 and src.frame_numbers is None
+    assert [len(fd.views[1]) for fd in src] == [1, 1, 0]
+
+
 def test_camera_without_folder_and_folder_without_camera(tmp_path):
     root = _make_dir(tmp_path, ["cam01", "cam02"], 1)
     with pytest.raises(InputError, match="no view folder for camera"):

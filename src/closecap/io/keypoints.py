@@ -18,6 +18,7 @@ results file. Views are matched to the calibration's camera names
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,7 @@ from closecap.io.results import ResultsFile, is_results_document
 from closecap.types import FrameDetections, Person2D
 
 log = logging.getLogger(__name__)
+_DIGITS = re.compile(r"\d+")
 
 
 class _OpenPoseView:
@@ -50,6 +52,10 @@ class _OpenPoseView:
         self.layouts_found |= found
         return people
 
+    def numbers(self) -> list[int | None]:
+        return [_last_number(p.name[: -len(OPENPOSE_SUFFIX)] if p.name.endswith(OPENPOSE_SUFFIX)
+                             else p.stem) for p in self.files]
+
 
 class _ResultsView:
     format = "results"
@@ -68,6 +74,14 @@ class _ResultsView:
 
     def frame(self, index: int) -> tuple[Person2D, ...]:
         return self.results.frame(index)
+
+    def numbers(self) -> list[int | None]:
+        return [_last_number(str(i)) for i in self.results.image_ids]
+
+
+def _last_number(name: str) -> int | None:
+    nums = _DIGITS.findall(name)
+    return int(nums[-1]) if nums else None
 
 
 def _open_view(path: Path, layout: str | None):
@@ -128,7 +142,32 @@ class KeypointSource:
         self._views = list(views)
         self.frame_counts: tuple[int, ...] = tuple(len(v) for v in self._views)
         self.allow_uneven = allow_uneven
-        self.num_frames = max(self.frame_counts) if allow_uneven else min(self.frame_counts)
+        # _rows[v][i]: position in view v of frame i, or -1 where that view lacks the frame.
+        self._rows: list[list[int]] | None = None
+        self.frame_numbers: tuple[int | None, ...] | None = None
+        self.num_frames = min(self.frame_counts)
+        if len(set(self.frame_counts)) > 1 and allow_uneven:
+            self._align_uneven()
+
+    def _align_uneven(self) -> None:
+        """Views of different lengths: align frames by the number in their names if all have
+        one (a view that skipped frame 10 then lacks exactly frame 10), else pad at the end."""
+        numbers = [v.numbers() for v in self._views]
+        flat = [n for ns in numbers for n in ns]
+        if all(n is not None for n in flat) and all(len(set(ns)) == len(ns) for ns in numbers):
+            union = sorted(set(flat))
+            self._rows = []
+            for ns in numbers:
+                where = {n: i for i, n in enumerate(ns)}
+                self._rows.append([where.get(n, -1) for n in union])
+            self.frame_numbers = tuple(union)
+            self.num_frames = len(union)
+            log.info("views differ in length %s; frames aligned by the numbers in their names "
+                     "(%d frames)", self.frame_counts, self.num_frames)
+        else:
+            self.num_frames = max(self.frame_counts)
+            log.info("views differ in length %s; shorter views are empty at the end",
+                     self.frame_counts)
 
     @property
     def views(self) -> tuple[ViewInfo, ...]:
@@ -151,7 +190,11 @@ class KeypointSource:
             frame += self.num_frames
         if not 0 <= frame < self.num_frames:
             raise IndexError(f"frame {frame} out of range 0..{self.num_frames - 1}")
-        views = tuple(v.frame(frame) if frame < len(v) else () for v in self._views)
+        if self._rows is None:
+            views = tuple(v.frame(frame) if frame < len(v) else () for v in self._views)
+        else:
+            views = tuple(v.frame(r[frame]) if r[frame] >= 0 else ()
+                          for v, r in zip(self._views, self._rows, strict=True))
         return FrameDetections(frame=frame, views=views)
 
     def __iter__(self) -> Iterator[FrameDetections]:
@@ -174,9 +217,12 @@ def read_keypoints_dir(
         as ``cam01`` = ``cam01_json`` = ``1``). None: every view, natural order.
     layout: force a keypoint layout (``body25``, ``coco17``, ...) instead of
         detecting it from each person's length.
-    allow_uneven: accept views with different frame counts; the source then has
-        the longest count and a shorter view gives no people past its end.
-        Otherwise differing counts raise InputError listing them.
+    allow_uneven: accept views with different frame counts. When every file name
+        (or image id) carries a frame number, frames are then aligned by that
+        number (frame i = the i-th distinct number over all views; a view without
+        it gives no people); otherwise the source has the longest count and a
+        shorter view gives no people past its end. Without it, differing counts
+        raise InputError listing them. Equal counts are always matched by position.
     """
     root = Path(root)
     if not root.exists():
