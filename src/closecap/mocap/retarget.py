@@ -1,0 +1,284 @@
+"""Retargeting: fit a body model's joints to mocap joint positions, frame by frame.
+
+1. A correspondence table (:mod:`closecap.mocap.correspond`) pairs mocap joints
+   with model joints.
+2. Shape: the betas are fitted once per clip (one subject) so that the model's
+   rest distances between corresponding joints match the mocap's (median over
+   frames) bone lengths, with a ridge on the betas.
+3. Pose: per frame, least squares over the body pose, ``Rh`` and ``Th`` with the
+   analytic joint Jacobian (:mod:`closecap.mocap.kinematics`, :mod:`closecap.mocap.ik`):
+   key frames in sequence, each warm-started from the previous one, then the frames
+   between them in one batch started from the interpolated key frames; residuals are
+   weighted joint offsets in metres plus a mild ridge ``pose_reg * theta`` on the
+   joint rotations (1 rad costs like ``pose_reg`` metres of offset), which fixes
+   rotations the joints cannot see (the head, a foot's roll), and a tie
+   ``anchor_reg * (theta - theta_start)`` to the warm start, which keeps weakly seen
+   ones (a nearly straight limb's twist) from wandering between frames.
+
+Results are cached as ``.npz`` under ``cache_dir`` keyed by a hash of the clip,
+the model's rig and the options, so the synthetic benchmark pays the fit once.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from closecap.mocap.clip import MocapClip
+from closecap.mocap.correspond import TABLES, canonical_name, detect_family
+from closecap.mocap.ik import solve_ik_batch, solve_ik_scipy
+from closecap.mocap.kinematics import JointRig, joints_forward, rig_from_model
+from closecap.mocap.so3 import rotmat_to_rotvec
+
+log = logging.getLogger(__name__)
+
+_CACHE_VERSION = "1"
+
+
+@dataclass(frozen=True)
+class BodyMotion:
+    """Body-model parameters over a clip (SMPL/EasyMocap convention, world Z up, metres).
+
+    poses: (F, J*3) axis-angle per joint, the root's three kept zero;
+    betas: (nb,) one shape per clip; Rh: (F, 3) global rotation; Th: (F, 3) metres;
+    fps: frames per second; name: clip name;
+    residual_mm: (F,) mean distance of the fitted model joints to their mocap targets.
+    """
+
+    poses: np.ndarray
+    betas: np.ndarray
+    Rh: np.ndarray
+    Th: np.ndarray
+    fps: float
+    name: str = ""
+    residual_mm: np.ndarray | None = None
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.poses.shape[0])
+
+    def subsample(self, step: int, start: int = 0) -> BodyMotion:
+        res = None if self.residual_mm is None else self.residual_mm[start::step]
+        return BodyMotion(self.poses[start::step], self.betas, self.Rh[start::step],
+                          self.Th[start::step], self.fps / step, self.name, res)
+
+
+@dataclass(frozen=True)
+class Correspondence:
+    """Resolved table: model joint indices (M,), weights (M,), and per row either a mocap
+    joint index (``src[m] = (i, -1)``) or a direction ``(from, to)``."""
+
+    model_index: np.ndarray
+    weight: np.ndarray
+    src: np.ndarray      # (M, 2) mocap indices; second -1 for a position row
+    family: str
+
+
+def resolve_correspondence(clip: MocapClip, rig: JointRig) -> Correspondence:
+    """Match the clip's skeleton family table onto the model's joints (by canonical name)."""
+    family = detect_family(clip.joint_names)
+    canon = {canonical_name(n): j for j, n in enumerate(rig.joint_names)}
+    canon.pop(None, None)
+    midx, w, src = [], [], []
+    for model_j, mocap_j, weight in TABLES[family]:
+        if model_j not in canon:
+            continue
+        names = mocap_j if isinstance(mocap_j, tuple) else (mocap_j,)
+        if not all(n in clip.joint_names for n in names):
+            continue
+        ids = [clip.index(n) for n in names]
+        if len(ids) == 2 and rig.parents[canon[model_j]] < 0:
+            continue  # a direction row needs a parent bone in the model
+        midx.append(canon[model_j])
+        w.append(weight)
+        src.append(ids + [-1] * (2 - len(ids)))
+    if len(midx) < 8:
+        raise ValueError(
+            f"only {len(midx)} joints of the {family} table matched the model's joints "
+            f"{rig.joint_names}")
+    return Correspondence(np.array(midx), np.array(w, float), np.array(src), family)
+
+
+def mocap_targets(clip: MocapClip, corr: Correspondence, rig: JointRig,
+                  rest: np.ndarray) -> np.ndarray:
+    """(F, M, 3) target positions of the model joints, metres (module docstring)."""
+    P = clip.positions
+    a = P[:, corr.src[:, 0]]
+    tgt = a.copy()
+    is_dir = corr.src[:, 1] >= 0
+    if is_dir.any():
+        b = P[:, corr.src[is_dir, 1]]
+        d = b - a[:, is_dir]
+        d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+        mj = corr.model_index[is_dir]
+        length = np.linalg.norm(rest[mj] - rest[rig.parents[mj]], axis=-1)
+        tgt[:, is_dir] = a[:, is_dir] + d * length[None, :, None]
+    return tgt
+
+
+def _bone_pairs(corr: Correspondence, rig: JointRig) -> list[tuple[int, int]]:
+    """Row pairs (a, b): b's nearest matched model ancestor a, plus left/right widths."""
+    pos_rows = [m for m in range(len(corr.model_index)) if corr.src[m, 1] < 0]
+    row_of = {int(corr.model_index[m]): m for m in pos_rows}
+    pairs = []
+    for m in pos_rows:
+        j = rig.parents[corr.model_index[m]]
+        while j >= 0 and j not in row_of:
+            j = rig.parents[j]
+        if j >= 0:
+            pairs.append((row_of[j], m))
+    names = {canonical_name(rig.joint_names[j]): m for j, m in row_of.items()}
+    for side in ("hip", "shoulder", "knee", "ankle"):
+        if f"left_{side}" in names and f"right_{side}" in names:
+            pairs.append((names[f"left_{side}"], names[f"right_{side}"]))
+    return pairs
+
+
+def fit_betas(clip: MocapClip, rig: JointRig, corr: Correspondence,
+              shape_reg: float = 0.02) -> np.ndarray:
+    """Betas (nb,) whose rest joint distances match the clip's median bone lengths.
+
+    Residuals in metres: ``|J_a - J_b|(betas) - L_ab`` per pair, plus ``shape_reg * betas``.
+    """
+    pairs = _bone_pairs(corr, rig)
+    P = clip.positions[:, corr.src[:, 0]]
+    ia = np.array([a for a, _ in pairs])
+    ib = np.array([b for _, b in pairs])
+    L = np.median(np.linalg.norm(P[:, ia] - P[:, ib], axis=-1), axis=0)
+    ja, jb = corr.model_index[ia], corr.model_index[ib]
+
+    def fun(beta):
+        rest = rig.rest_joints(beta)
+        return np.concatenate([np.linalg.norm(rest[ja] - rest[jb], axis=-1) - L,
+                               shape_reg * beta])
+
+    res = least_squares(fun, np.zeros(rig.num_betas), method="lm")
+    return res.x
+
+
+def _kabsch(x: np.ndarray, y: np.ndarray, w: np.ndarray):
+    """R, t minimising sum w |R x + t - y|^2; x, y (N, 3)."""
+    w = w / w.sum()
+    mx, my = w @ x, w @ y
+    H = ((x - mx) * w[:, None]).T @ (y - my)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, my - R @ mx
+
+
+def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
+             cache_dir: str | Path | None = None, pose_reg: float = 0.02,
+             anchor_reg: float = 0.02, shape_reg: float = 0.02, key_step: int = 4,
+             method: str = "batch") -> BodyMotion:
+    """Fit ``model`` to every frame of ``clip``; see the module docstring.
+
+    clip: mocap in metres, Z up; model: a body model (docs/ARCHITECTURE.md);
+    betas: (nb,) to skip the shape fit (e.g. one subject over several clips);
+    cache_dir: folder for the ``.npz`` result cache (None: no cache);
+    pose_reg: ridge on joint rotations, metres per radian; anchor_reg: tie to the warm
+    start, metres per radian; shape_reg: ridge on betas;
+    key_step: every ``key_step``-th frame is solved in sequence, each warm-started
+    from the previous key frame; the frames between are then solved together,
+    started from the interpolated key frames;
+    method: "batch" (that scheme) or "scipy" (one ``least_squares`` per frame, warm
+    started from the previous frame; the slow reference).
+    """
+    rig = rig_from_model(model)
+    corr = resolve_correspondence(clip, rig)
+    cache = None
+    if cache_dir is not None:
+        key = _cache_key(clip, rig, betas, pose_reg, anchor_reg, shape_reg, key_step, method)
+        cache = Path(cache_dir) / f"{clip.name}-{key}.npz"
+        if cache.exists():
+            return load_motion(cache)
+    if betas is None:
+        betas = fit_betas(clip, rig, corr, shape_reg)
+    betas = np.asarray(betas, dtype=float)
+    rest = rig.rest_joints(betas)
+    targets = mocap_targets(clip, corr, rig, rest)
+    rows, w = corr.model_index, corr.weight
+    n = 3 * (rig.num_joints - 1)
+    F = clip.num_frames
+    x = np.zeros(n + 6)
+    # Initial global pose: rigid alignment of the rest joints to frame 0.
+    R, t = _kabsch(rest[rows], targets[0], w)
+    c = rest[0] if rig.rotate_about_root else np.zeros(3)
+    x[n:n + 3] = rotmat_to_rotvec(R)
+    x[n + 3:] = t - c + R @ c
+    out = np.zeros((F, n + 6))
+    if method == "scipy":
+        for f in range(F):
+            x, _ = solve_ik_scipy(rig, rest, x, rows, w, targets[f], pose_reg,
+                                  anchor_reg if f else 0.0, max_nfev=400 if f == 0 else 100)
+            out[f] = x
+    elif method == "batch":
+        keys = np.unique(np.r_[np.arange(0, F, max(1, key_step)), F - 1])
+        for i, f in enumerate(keys):
+            x, _ = solve_ik_batch(rig, rest, x[None], rows, w, targets[f:f + 1], pose_reg,
+                                  anchor_reg if i else 0.0, max_iter=100 if i == 0 else 30)
+            x = x[0]
+            out[f] = x
+        others = np.setdiff1d(np.arange(F), keys)
+        if others.size:
+            x0 = np.stack([np.interp(others, keys, out[keys, k]) for k in range(n + 6)], 1)
+            for chunk in np.array_split(others, max(1, others.size // 512)):
+                sel = np.searchsorted(others, chunk)
+                out[chunk], _ = solve_ik_batch(rig, rest, x0[sel], rows, w, targets[chunk],
+                                               pose_reg, anchor_reg)
+    else:
+        raise ValueError(f"unknown method {method!r}")
+    resid = joint_residual_mm(rig, rest, out, rows, targets)
+    poses = np.concatenate([np.zeros((F, 3)), out[:, :n]], axis=1)
+    motion = BodyMotion(poses, betas, out[:, n:n + 3], out[:, n + 3:], clip.fps, clip.name,
+                        resid)
+    log.info("retargeted %s (%s, %d frames): mean joint residual %.1f mm", clip.name,
+             corr.family, F, resid.mean())
+    if cache is not None:
+        save_motion(motion, cache)
+    return motion
+
+
+def joint_residual_mm(rig: JointRig, rest: np.ndarray, x: np.ndarray, rows: np.ndarray,
+                      targets: np.ndarray) -> np.ndarray:
+    """(F,) mean distance in mm of the model joints ``rows`` to ``targets (F, M, 3)``."""
+    B = x.shape[0]
+    n = 3 * (rig.num_joints - 1)
+    pose = np.concatenate([np.zeros((B, 1, 3)), x[:, :n].reshape(B, -1, 3)], axis=1)
+    p, _ = joints_forward(rig, rest, pose, x[:, n:n + 3], x[:, n + 3:], with_jacobian=False)
+    return 1000 * np.linalg.norm(p[:, rows] - targets, axis=-1).mean(1)
+
+
+def save_motion(motion: BodyMotion, path: str | Path) -> None:
+    """Write a :class:`BodyMotion` to ``.npz`` (atomically: temp file then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, poses=motion.poses, betas=motion.betas, Rh=motion.Rh, Th=motion.Th,
+             fps=motion.fps, name=motion.name,
+             residual_mm=motion.residual_mm if motion.residual_mm is not None else np.zeros(0))
+    tmp.replace(path)
+
+
+def load_motion(path: str | Path) -> BodyMotion:
+    """Read a :class:`BodyMotion` written by :func:`save_motion`."""
+    with np.load(path) as d:
+        res = d["residual_mm"]
+        return BodyMotion(d["poses"], d["betas"], d["Rh"], d["Th"], float(d["fps"]),
+                          str(d["name"]), res if res.size else None)
+
+
+def _cache_key(clip, rig, betas, *opts) -> str:
+    h = hashlib.sha1(_CACHE_VERSION.encode())
+    h.update(np.ascontiguousarray(clip.positions).tobytes())
+    h.update(repr((clip.joint_names, clip.fps, opts)).encode())
+    for a in (rig.parents, rig.J0, rig.Jdirs, np.array([rig.rotate_about_root])):
+        h.update(np.ascontiguousarray(a).tobytes())
+    if betas is not None:
+        h.update(np.ascontiguousarray(betas, dtype=float).tobytes())
+    return h.hexdigest()[:12]
