@@ -27,6 +27,23 @@ from closecap.cameras import Camera, project, world_to_camera
 VISIBLE, SELF_OCCLUDED, OCCLUDED, OUTSIDE = 0, 1, 2, 3
 _NEAR = 0.05  # metres: triangles with a vertex closer than this are dropped
 _EPS = 1e-9   # barycentric slack: pixel centres exactly on a shared edge are covered
+_SPLIT = 64   # triangles whose pixel box is wider than this are subdivided first (memory)
+
+
+def _subdivide(tri: np.ndarray, max_size: float) -> np.ndarray:
+    """Split triangles (T, 3, 3: x, y, depth) into 4 at edge midpoints until every
+    pixel box is at most ``max_size`` wide."""
+    done = []
+    while len(tri):
+        ext = tri[:, :, :2].max(1) - tri[:, :, :2].min(1)
+        ok = ext.max(1) <= max_size
+        done.append(tri[ok])
+        t = tri[~ok]
+        a, b, c = t[:, 0], t[:, 1], t[:, 2]
+        ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
+        tri = np.concatenate([np.stack(x, 1) for x in
+                              ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
+    return np.concatenate(done) if done else np.zeros((0, 3, 3))
 
 
 def buffer_shape(cam: Camera, scale: float) -> tuple[int, int]:
@@ -64,6 +81,18 @@ def rasterize_depth(
     keep = np.nonzero(ok & (ext[:, 0] > 0) & (ext[:, 1] > 0))[0]
     a, b, c, lo, hi, size = a[keep], b[keep], c[keep], lo[keep], hi[keep], size[keep]
     tz = np.stack([za[keep], zb[keep], zc[keep]], 1)
+    big = size > _SPLIT
+    if big.any():
+        # Large triangles: split at edge midpoints (depth is linear in screen space, so
+        # this is exact) until their boxes are small, which bounds the candidate pixels.
+        corners = np.concatenate([np.stack([a, b, c], 1), tz[..., None]], -1)[big]
+        small = _subdivide(corners, _SPLIT)
+        keep_small = ~big
+        out = rasterize_depth(
+            small[:, :, :2].reshape(-1, 2), small[:, :, 2].reshape(-1),
+            np.arange(3 * len(small)).reshape(-1, 3), shape)
+        depth = np.minimum(depth, out.reshape(-1))
+        a, b, c, lo, hi, size, tz = (x[keep_small] for x in (a, b, c, lo, hi, size, tz))
     area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
     nz = np.abs(area) > 1e-12
     bucket_edges = [1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512]
@@ -161,4 +190,82 @@ def keypoint_visibility(
             selfocc = (d[p, p] < z[p] - self_margin) & (code[p] == VISIBLE)
             code[p][selfocc] = SELF_OCCLUDED
     code[outside] = OUTSIDE
+    return code
+
+
+# ----------------------------------------------------------------- skeleton-only scenes
+
+# Capsules over COCO23 keypoints: (a, b, radius m); a == b is a sphere. "mid" rows use
+# the midpoints of shoulders (-1) and hips (-2), ears (-3).
+_CAPSULES: tuple[tuple[int, int, float], ...] = (
+    (5, 7, 0.06), (7, 9, 0.05), (6, 8, 0.06), (8, 10, 0.05),       # arms
+    (11, 13, 0.08), (13, 15, 0.06), (12, 14, 0.08), (14, 16, 0.06),  # legs
+    (-1, -2, 0.14), (5, 11, 0.08), (6, 12, 0.08),                   # torso
+    (0, -3, 0.10),                                                   # head
+)
+
+
+def _capsule_points(kp: np.ndarray) -> np.ndarray:
+    """(P, K + 3, 3) keypoints followed by mid shoulders, mid hips, mid ears."""
+    mids = np.stack([0.5 * (kp[:, 5] + kp[:, 6]), 0.5 * (kp[:, 11] + kp[:, 12]),
+                     0.5 * (kp[:, 3] + kp[:, 4])], 1)
+    return np.concatenate([kp, mids[:, ::-1]], 1)   # index -1 = shoulders, -2 hips, -3 ears
+
+
+def segment_distance(p0, p1, q0, q1) -> tuple[np.ndarray, np.ndarray]:
+    """Closest distance between segments p0-p1 and q0-q1 (broadcast, (..., 3)) and the
+    parameter s in [0, 1] of the closest point on p (Ericson 5.1.9)."""
+    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    a = np.einsum("...i,...i", d1, d1)
+    e = np.einsum("...i,...i", d2, d2)
+    f = np.einsum("...i,...i", d2, r)
+    c = np.einsum("...i,...i", d1, r)
+    b = np.einsum("...i,...i", d1, d2)
+    denom = a * e - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(denom > 1e-12, np.clip((b * f - c * e) / denom, 0, 1), 0.0)
+        t = np.where(e > 1e-12, (b * s + f) / e, 0.0)
+        s = np.where(t < 0, np.clip(-c / np.maximum(a, 1e-12), 0, 1), s)
+        s = np.where(t > 1, np.clip((b - c) / np.maximum(a, 1e-12), 0, 1), s)
+    t = np.clip(t, 0, 1)
+    closest = (p0 + d1 * s[..., None]) - (q0 + d2 * t[..., None])
+    return np.linalg.norm(closest, axis=-1), s
+
+
+def capsule_visibility(
+    cam: Camera, keypoints: np.ndarray, other_margin: float = 0.03
+) -> np.ndarray:
+    """Visibility codes (P, K) from capsules around other people's skeletons (no meshes).
+
+    keypoints: (P, K>=17, 3) world metres, NaN rows = missing. A keypoint is OCCLUDED when
+    the segment from the camera centre to it passes through another person's capsule
+    (:data:`_CAPSULES`) more than ``other_margin`` before reaching it; OUTSIDE when it
+    projects outside the image or is missing. Self-occlusion is not modelled.
+    """
+    P, K = keypoints.shape[:2]
+    code = keypoint_visibility(cam, np.nan_to_num(keypoints, nan=1e6), np.full((0, 1, 1),
+                                                                            np.inf))
+    code[~np.isfinite(keypoints).all(-1)] = OUTSIDE
+    if P < 2:
+        return code
+    pts = _capsule_points(np.nan_to_num(keypoints, nan=1e6))
+    a = pts[:, [c[0] for c in _CAPSULES]]                          # (P, C, 3)
+    b = pts[:, [c[1] for c in _CAPSULES]]
+    rad = np.array([c[2] for c in _CAPSULES])
+    ok = np.isfinite(keypoints).all(-1)
+    okc = np.stack([ok[:, c[0]] if c[0] >= 0 else ok[:, [5, 6, 11, 12, 3, 4]].all(1)
+                    for c in _CAPSULES], 1) & np.stack(
+        [ok[:, c[1]] if c[1] >= 0 else ok[:, [5, 6, 11, 12, 3, 4]].all(1) for c in _CAPSULES], 1)
+    C = cam.center
+    for p in range(P):
+        X = np.nan_to_num(keypoints[p], nan=0.0)                       # (K, 3)
+        length = np.linalg.norm(X - C, axis=-1)
+        for q in range(P):
+            if q == p:
+                continue
+            dist, s = segment_distance(C[None, None], X[:, None], a[q][None], b[q][None])
+            hit = (dist < rad[None]) & (s * length[:, None] < length[:, None] - other_margin)
+            hit &= okc[q][None]
+            occ = hit.any(1) & (code[p] != OUTSIDE)
+            code[p][occ] = OCCLUDED
     return code
