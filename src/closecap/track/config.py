@@ -35,6 +35,9 @@ class TrackConfig:
         averaging, so that a few wrong keypoints cannot dominate.
     reprojection_threshold: gate on the robust mean distance between a person's
         (predicted) 3D skeleton projected into a view and a detection there.
+    fix_left_right: compare detections also with their left and right sides
+        swapped, and swap those that agree better so (a detector's usual
+        mistake on people seen from behind); ``keypoints2d`` are then swapped.
     min_shared_keypoints: keypoints two detections must share to be compared.
     outlier_px: reprojection error (pixels) above which a view's keypoint is an
         outlier in the robust triangulation.
@@ -74,6 +77,7 @@ class TrackConfig:
     epipolar_clip: float = 0.1
     reprojection_threshold: float = 0.05
     min_shared_keypoints: int = 4
+    fix_left_right: bool = True
     outlier_px: float = 25.0
     triangulation: str = "fast"
     max_track_distance: float = 0.5

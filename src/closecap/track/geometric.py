@@ -21,11 +21,12 @@ Normalised distances are pixels divided by the focal length (see
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from closecap import cameras as camlib
+from closecap.keypoints import COCO23_FLIP
 
 
 @dataclass(frozen=True)
@@ -116,61 +117,101 @@ def flatten_detections(
 
 
 def epipolar_costs(
-    det: FlatDetections, geo: RigGeometry, clip: float, min_shared: int
-) -> np.ndarray:
+    det: FlatDetections, geo: RigGeometry, clip: float, min_shared: int, flips: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
     """Robust mean symmetric epipolar distance between all detection pairs.
 
-    Returns (N, N) normalised distances; +inf for pairs in the same view or
-    sharing fewer than ``min_shared`` confident keypoints. Each keypoint's
+    Returns the (N, N) normalised distances, +inf for pairs in the same view or
+    sharing fewer than ``min_shared`` confident keypoints, and an (N, N) bool
+    that is True where the pair agrees better with one detection's left and
+    right sides swapped (2D detectors often swap them on people seen from
+    behind); the distance is then that of the swapped pairing. Each keypoint's
     distance is clipped at ``clip`` and weighted by the product of the two
     confidences.
     """
     n = det.n
     if n == 0:
-        return np.zeros((0, 0))
+        return np.zeros((0, 0)), np.zeros((0, 0), dtype=bool)
     xh = np.concatenate([det.undistorted, np.ones(det.undistorted.shape[:-1] + (1,))], -1)
+    xt = xh.transpose(0, 2, 1)  # (N, 3, K)
     # Epipolar lines of every detection's keypoints in the view of every other
     # detection: (N, N, 3, K) by one batched matmul.
-    lines = (geo.F[det.view] @ xh.transpose(0, 2, 1)[:, None])[:, det.view]
-    num = np.abs((lines * xh.transpose(0, 2, 1)[None]).sum(2))  # (N, N, K)
-    den = np.sqrt(lines[:, :, 0] ** 2 + lines[:, :, 1] ** 2)
-    d = num / np.maximum(den, 1e-12) / geo.focal[det.view][None, :, None]
-    d = np.minimum(0.5 * (d + d.transpose(1, 0, 2)), clip)
+    lines = (geo.F[det.view] @ xt[:, None])[:, det.view]
+    den = np.maximum(np.sqrt(lines[:, :, 0] ** 2 + lines[:, :, 1] ** 2), 1e-12)
+    inv_f = 1.0 / geo.focal[det.view][None, :, None]
     c = det.keypoints[..., 2]
-    w = c[:, None, :] * c[None, :, :]
-    shared = ((c[:, None, :] > 0) & (c[None, :, :] > 0)).sum(-1)
-    cost = (w * d).sum(-1) / np.maximum(w.sum(-1), 1e-12)
-    bad = (shared < min_shared) | (det.view[:, None] == det.view[None, :])
-    cost[bad] = np.inf
-    return cost
+    bad = det.view[:, None] == det.view[None, :]
+
+    def mean_cost(perm):
+        # d[n, m, k]: m's keypoint k to the line of n's keypoint perm[k], in m's image
+        num = np.abs((lines[..., perm] * xt[None]).sum(2))
+        d = num / den[..., perm] * inv_f
+        d = np.minimum(0.5 * (d + d.transpose(1, 0, 2)[..., perm]), clip)
+        w = c[:, None, perm] * c[None, :, :]
+        shared = (w > 0).sum(-1)
+        cost = (w * d).sum(-1) / np.maximum(w.sum(-1), 1e-12)
+        cost[(shared < min_shared) | bad] = np.inf
+        return cost
+
+    cost = mean_cost(np.arange(det.keypoints.shape[1]))
+    if not flips:
+        return cost, np.zeros(cost.shape, dtype=bool)
+    cost_f = mean_cost(np.asarray(COCO23_FLIP[: det.keypoints.shape[1]]))
+    flipped = cost_f < cost
+    return np.where(flipped, cost_f, cost), flipped
 
 
 def reprojection_costs(
     points3d: np.ndarray, det: FlatDetections, geo: RigGeometry, clip: float, min_shared: int,
-) -> np.ndarray:
+    flips: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
     """Robust mean distance between projected skeletons and detections.
 
     points3d: (P, K, 4) world metres + confidence (0 = missing).
     Returns (P, N) normalised distances, measured between undistorted
     normalized coordinates (no distortion model needed: the detections were
-    undistorted once), +inf where fewer than ``min_shared`` keypoints are shared.
+    undistorted once), +inf where fewer than ``min_shared`` keypoints are
+    shared; and (P, N) bool, True where the detection fits better with its
+    left and right sides swapped (the distance is then the swapped one).
     """
     P, K = points3d.shape[:2]
     if P == 0 or det.n == 0:
-        return np.full((P, det.n), np.inf)
+        return np.full((P, det.n), np.inf), np.zeros((P, det.n), dtype=bool)
     xyz = np.nan_to_num(points3d[..., :3]).reshape(-1, 3)
     Xc = xyz @ geo.Rt[:, :, :3].transpose(0, 2, 1) + geo.Rt[:, None, :, 3]  # (V, P*K, 3)
     z = Xc[..., 2:3]
     with np.errstate(divide="ignore", invalid="ignore"):
         proj = np.where(z > 1e-6, Xc[..., :2] / z, np.nan).reshape(-1, P, K, 2)
     pv = proj[det.view]  # (N, P, K, 2)
-    err = np.linalg.norm(pv - det.normalized[:, None], axis=-1)  # (N, P, K)
-    err = np.minimum(np.nan_to_num(err, nan=clip, posinf=clip), clip)
-    w = det.keypoints[:, None, :, 2] * points3d[None, :, :, 3]
-    shared = (w > 0).sum(-1)
-    cost = (w * err).sum(-1) / np.maximum(w.sum(-1), 1e-12)
-    cost[shared < min_shared] = np.inf
-    return cost.T
+
+    def mean_cost(perm):
+        err = np.linalg.norm(pv - det.normalized[:, None, perm], axis=-1)  # (N, P, K)
+        err = np.minimum(np.nan_to_num(err, nan=clip, posinf=clip), clip)
+        w = det.keypoints[:, None, perm, 2] * points3d[None, :, :, 3]
+        shared = (w > 0).sum(-1)
+        cost = (w * err).sum(-1) / np.maximum(w.sum(-1), 1e-12)
+        cost[shared < min_shared] = np.inf
+        return cost.T
+
+    cost = mean_cost(np.arange(K))
+    if not flips:
+        return cost, np.zeros(cost.shape, dtype=bool)
+    cost_f = mean_cost(np.asarray(COCO23_FLIP[:K]))
+    flipped = cost_f < cost
+    return np.where(flipped, cost_f, cost), flipped
+
+
+def oriented(det: FlatDetections, flip: np.ndarray) -> FlatDetections:
+    """The detections with left and right swapped where ``flip`` (N,) is True."""
+    if not flip.any():
+        return det
+    perm = np.asarray(COCO23_FLIP[: det.keypoints.shape[1]])
+
+    def sw(a):
+        return np.where(flip[:, None, None], a[:, perm], a)
+
+    return replace(det, keypoints=sw(det.keypoints), undistorted=sw(det.undistorted),
+                   normalized=sw(det.normalized))
 
 
 def cluster_detections(

@@ -29,6 +29,7 @@ from closecap.track.geometric import (
     cluster_detections,
     epipolar_costs,
     flatten_detections,
+    oriented,
     reprojection_costs,
 )
 from closecap.track.hungarian import assign_min_cost
@@ -97,23 +98,30 @@ class GeometricTracker:
 
     def associate(
         self, det: FlatDetections, pred: np.ndarray
-    ) -> tuple[list[list[int]], int, np.ndarray]:
+    ) -> tuple[list[list[int]], int, np.ndarray, np.ndarray]:
         """Clusters of flat detections for one frame.
 
         pred: (T, K, 4) predicted skeletons of the recent tracks (T may be 0).
         Returns the clusters (the first ``T`` belong to the tracks, possibly
-        empty), T, and their triangulated skeletons (P, K, 4).
+        empty), T, their triangulated skeletons (P, K, 4) and the (N,) bool of
+        detections whose left and right sides are swapped to agree with them.
         """
         cfg = self.config
-        epi = epipolar_costs(det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints)
+        flips = cfg.fix_left_right
+        epi, epi_flip = epipolar_costs(
+            det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints, flips
+        )
         T = len(pred)
         seeds: list[list[int]] = []
+        orient = np.zeros(det.n, dtype=bool)
         if T:
-            rep = reprojection_costs(
-                pred, det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints
+            rep, rep_flip = reprojection_costs(
+                pred, det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints, flips
             )
             seeds = assign_per_view(rep, det, cfg.reprojection_threshold)
             seeds = [prune_inconsistent(s, epi, cfg.epipolar_threshold) for s in seeds]
+            for t, mem in enumerate(seeds):
+                orient[mem] = rep_flip[t, mem]
         nonempty = [i for i, s in enumerate(seeds) if s]
         clusters = cluster_detections(
             epi, det.view, cfg.epipolar_threshold, seeds=[seeds[i] for i in nonempty]
@@ -125,14 +133,30 @@ class GeometricTracker:
             full[i] = seeded[k]
         full += rest
         multi = [c if len(c) >= 2 else [] for c in full]
-        X = self.triangulate(det, multi)
+        # Orient each cluster's members like a reference member: the seed's first
+        # detection, or the member agreeing unswapped with the most others.
+        for k, mem in enumerate(multi):
+            if not mem:
+                continue
+            if k < T and seeds[k]:
+                ref = seeds[k][0]
+            else:
+                sub = epi_flip[np.ix_(mem, mem)]
+                ref = mem[int(np.argmin(sub.sum(1)))]
+            orient[mem] = orient[ref] ^ epi_flip[ref, mem]
+        X = self.triangulate(oriented(det, orient), multi)
         # 3D consistency: re-assign each view's detections to the skeletons.
-        rep = reprojection_costs(X, det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints)
+        rep, rep_flip = reprojection_costs(
+            X, det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints, flips
+        )
         final = assign_per_view(rep, det, cfg.reprojection_threshold)
         final = [sorted(c) if len(c) >= 2 else [] for c in final]
-        if final == [sorted(c) for c in multi]:
-            return final, T, X  # nothing moved: the skeletons stand
-        return final, T, self.triangulate(det, final)
+        new_orient = np.zeros(det.n, dtype=bool)
+        for p, mem in enumerate(final):
+            new_orient[mem] = rep_flip[p, mem]
+        if final == [sorted(c) for c in multi] and (new_orient == orient).all():
+            return final, T, X, orient  # nothing moved: the skeletons stand
+        return final, T, self.triangulate(oriented(det, new_orient), final), new_orient
 
     def triangulate(
         self, det: FlatDetections, clusters: list[list[int]], iterations: int = 2
@@ -162,7 +186,8 @@ class GeometricTracker:
             track_ids, pred = self.tracks.predictions(frame.frame)
         else:
             track_ids, pred = [], np.zeros((0, 0, 4))
-        clusters, T, X = self.associate(det, pred)
+        clusters, T, X, orient = self.associate(det, pred)
+        det = oriented(det, orient)
         nviews = np.array([len(c) for c in clusters], dtype=int)
         keep = (nviews >= cfg.min_views) & in_volume(X, cfg.volume)
         may_start = keep & (nviews >= min(cfg.min_views_new, V))

@@ -90,6 +90,7 @@ def triangulate_trimmed(
         h = vec[..., 0]
         with np.errstate(divide="ignore", invalid="ignore"):
             X = h[:, :3] / h[:, 3:4]
+        X = np.where(np.isfinite(X), X, 0.0)  # h[3] = 0: point at infinity, quality 0 below
         Xc = X @ Rt[:, :, :3].transpose(0, 2, 1) + Rt[:, None, :, 3]  # (V, N, 3)
         with np.errstate(divide="ignore", invalid="ignore"):
             err = np.hypot(Xc[..., 0] / Xc[..., 2] - xy[..., 0].T, Xc[..., 1] / Xc[..., 2]

@@ -116,8 +116,9 @@ class SpatioTemporalTracker:
         epi = None
         if cross is None:
             det = flatten_detections(fd.views, self.cams, self.geo, self.config.min_keypoint_conf)
-            epi = epipolar_costs(det, self.geo, self.config.epipolar_clip,
-                                 self.config.min_shared_keypoints)
+            epi, _ = epipolar_costs(det, self.geo, self.config.epipolar_clip,
+                                    self.config.min_shared_keypoints,
+                                    self.config.fix_left_right)
             flat = {(int(v), int(i)): n for n, (v, i) in enumerate(
                 zip(det.view, det.index, strict=True))}
         for v in sorted(range(V), key=lambda u: -counts[u]):
