@@ -22,6 +22,7 @@ COMMAND_MODULES: list[str] = [
     "closecap.commands.view",
     "closecap.commands.detect",
     "closecap.commands.keypoints",
+    "closecap.commands.fit",
     "closecap.commands.track",
     "closecap.commands.synth",
 ]

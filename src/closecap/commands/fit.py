@@ -1,0 +1,136 @@
+"""``closecap fit``: fit the body model to tracked people, write EasyMocap JSON.
+
+Example::
+
+    closecap fit --tracks out/tracks --calib Calib.qca.txt --out out/fit
+    closecap fit --tracks out/tracks --calib calib/ --out out/fit_paper --mode paper
+    closecap fit --tracks out/tracks --calib calib/ --out out/fit --model SMPL_NEUTRAL.pkl
+
+Writes ``OUT/smpl/%06d.json`` (id, Rh, Th, poses, shapes), ``OUT/keypoints3d/%06d.json``
+(25 BODY_25 rows x, y, z, conf from the fitted model, metres) and
+``OUT/diagnostics/%06d.json`` (per person reprojection error, iterations, time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from closecap.errors import CalibrationError, InputError
+
+log = logging.getLogger(__name__)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "fit",
+        help="fit the body model to every tracked person (multi-view, robust, staged)",
+        description="Fit SMPL-format bodies to the tracks of 'closecap track' and write "
+        "EasyMocap-compatible smpl/ and keypoints3d/ JSON per frame.",
+    )
+    p.add_argument("--tracks", required=True, type=Path,
+                   help="folder of tracks_*.json written by 'closecap track'")
+    p.add_argument("--calib", required=True, type=Path, help="calibration file or folder")
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--model", default="default",
+                   help="'default' (embedded model) or an SMPL .pkl/.npz file")
+    p.add_argument("--mode", default="default", choices=["default", "paper"],
+                   help="default: sequence shape, warm start, smoothness, collisions; "
+                   "paper: Eq. 8-11 per frame from scratch (default: default)")
+    p.add_argument("--num-betas", type=int, default=None,
+                   help="shape coefficients to fit (default: the model's, at most 10)")
+    p.add_argument("--sigma", type=float, default=None,
+                   help="Geman-McClure sigma in pixels (paper: 100; default mode scales it "
+                   "with the person's 2D size)")
+    p.add_argument("--no-collision", action="store_true",
+                   help="default mode: turn the interpenetration penalty off")
+    p.add_argument("--prior", choices=["auto", "gmm", "gaussian"], default="auto",
+                   help="pose prior (auto: the GMM when it fits the model)")
+    p.set_defaults(func=run)
+
+
+def _ordered_cameras(cams, tracks_dir: Path):
+    """Cameras in the order of the track files' views."""
+    first = next(iter(sorted(tracks_dir.glob("tracks_*.json"))), None)
+    if first is None:
+        raise InputError("no tracks_*.json files here", path=tracks_dir,
+                         fix="run 'closecap track' first and point --tracks at its output")
+    try:
+        views = json.loads(first.read_text()).get("views")
+    except (OSError, json.JSONDecodeError, AttributeError) as err:
+        raise InputError(f"unreadable track file ({err})", path=first,
+                         fix="rerun 'closecap track'") from err
+    if not views:
+        return list(cams)
+    by_name = {c.name: c for c in cams}
+    missing = [v for v in views if v not in by_name]
+    if missing:
+        raise CalibrationError(
+            f"views {missing} of the tracks have no camera (calibration has "
+            f"{sorted(by_name)})", path=first,
+            fix="use the calibration the tracks were made with")
+    return [by_name[v] for v in views]
+
+
+def model_keypoints3d(model, bodies) -> dict[int, np.ndarray]:
+    """{id: (23, 4)} COCO23 keypoints of the fitted bodies (confidence 1), metres."""
+    out = {}
+    if not bodies.people:
+        return out
+    poses = np.stack([b.poses for b in bodies.people])
+    betas = np.stack([b.shapes for b in bodies.people])
+    Rh = np.stack([b.Rh for b in bodies.people])
+    Th = np.stack([b.Th for b in bodies.people])
+    if hasattr(model, "keypoints"):
+        kps = np.asarray(model.keypoints(poses, betas, Rh, Th))
+    else:
+        kps = np.asarray(model.keypoints_jacobian(poses, betas, Rh, Th)[0])
+    for b, k in zip(bodies.people, kps, strict=True):
+        out[int(b.id)] = np.concatenate([k, np.ones((len(k), 1))], axis=1)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from closecap.body import load_body_model
+    from closecap.calib import read_calibration
+    from closecap.fit import FitConfig, fit_sequence
+    from closecap.io.atomic import atomic_write_json
+    from closecap.io.easymocap import write_keypoints3d_frame, write_smpl_frame
+    from closecap.track.records import read_tracks_dir
+
+    if not args.tracks.is_dir():
+        raise InputError("track folder not found", path=args.tracks,
+                         fix="run 'closecap track' first and point --tracks at its output")
+    cams = _ordered_cameras(read_calibration(args.calib), args.tracks)
+    model = load_body_model(args.model, num_betas=args.num_betas)
+    if args.num_betas is None and model.num_betas > 10:
+        model = load_body_model(args.model, num_betas=10)
+    overrides = {"pose_prior": args.prior}
+    if args.sigma is not None:
+        overrides.update(sigma_px=args.sigma, sigma_rel=None)
+    if args.no_collision:
+        overrides["collision_weight"] = 0.0
+    config = FitConfig.for_mode(args.mode, **overrides)
+    args.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    frames = people = 0
+    errs = []
+    for bodies in fit_sequence(read_tracks_dir(args.tracks), cams, model, config):
+        write_smpl_frame(args.out, bodies)
+        write_keypoints3d_frame(args.out, bodies.frame, model_keypoints3d(model, bodies))
+        atomic_write_json(args.out / "diagnostics" / f"{bodies.frame:06d}.json",
+                          [{"id": int(b.id), **b.extra} for b in bodies.people])
+        frames += 1
+        people += len(bodies.people)
+        errs += [b.extra.get("reprojection_px", np.nan) for b in bodies.people]
+    dt = time.perf_counter() - t0
+    med = float(np.nanmedian(errs)) if errs else float("nan")
+    print(f"fitted {people} person-frames in {frames} frames ({args.mode} mode) in {dt:.1f} s "
+          f"({1e3 * dt / max(people, 1):.1f} ms per person-frame); median reprojection "
+          f"error {med:.1f} px -> {args.out}")
+    return 0
