@@ -76,6 +76,18 @@ class DetectSummary:
         return "\n".join(rows)
 
 
+def rounded(people: Sequence[Person2D]) -> list[Person2D]:
+    """Copies for writing: pixels to 0.01, confidences and scores to 1e-4 (halves the JSON)."""
+    out = []
+    for p in people:
+        kp = np.array(p.keypoints, dtype=float)
+        kp[:, :2] = np.round(kp[:, :2], 2)
+        kp[:, 2] = np.round(kp[:, 2], 4)
+        box = None if p.box is None else np.round(np.asarray(p.box, dtype=float), 2)
+        out.append(Person2D(keypoints=kp, box=box, score=round(float(p.score), 4)))
+    return out
+
+
 def frame_path(out_dir: str | Path, view: str, frame: int) -> Path:
     """``OUT/<view>/<view>_<frame:012d>_keypoints.json``."""
     return Path(out_dir) / view / openpose_name(view, frame)
@@ -137,7 +149,8 @@ def detect_views(
                     continue
                 people = detector.detect(image)
                 t2 = time.perf_counter()
-                write_openpose_frame(frame_path(out_dir, name, i), people, layout=OUTPUT_LAYOUT)
+                write_openpose_frame(frame_path(out_dir, name, i), rounded(people),
+                                     layout=OUTPUT_LAYOUT)
                 t3 = time.perf_counter()
                 vs.decode.append(t1 - t0)
                 vs.detect.append(t2 - t1)
