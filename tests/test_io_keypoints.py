@@ -81,6 +81,12 @@ def test_natural_frame_order(tmp_path):
     assert [fd.views[0][0].keypoints[0, 0] for fd in src] == [10.0, 20.0, 100.0]
 
 
+def test_other_json_beside_openpose_files_is_ignored(tmp_path):
+    root = _make_dir(tmp_path, ["cam01"], 2)
+    (root / "cam01" / "settings.json").write_text('{"model": "x"}')
+    assert read_keypoints_dir(root).num_frames == 2
+
+
 def test_streams_one_frame_at_a_time(tmp_path, monkeypatch):
     root = _make_dir(tmp_path, ["a", "b"], 20)
     src = read_keypoints_dir(root)

@@ -95,6 +95,11 @@ def _open_view(path: Path, layout: str | None):
             "view folder holds no .json keypoint files", path=path,
             fix="run the 2D detector for this view, or remove the folder",
         )
+    own = [p for p in files if p.name.endswith(OPENPOSE_SUFFIX)]
+    if own and len(own) < len(files):  # OpenPose files beside other JSON (notes, settings)
+        log.debug("%s: using the %d *%s files, ignoring %d other .json", path, len(own),
+                  OPENPOSE_SUFFIX, len(files) - len(own))
+        files = own
     if len(files) == 1 and not files[0].name.endswith(OPENPOSE_SUFFIX):
         data = load_json(files[0])
         if is_results_document(data):
