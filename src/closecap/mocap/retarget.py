@@ -121,40 +121,49 @@ def mocap_targets(clip: MocapClip, corr: Correspondence, rig: JointRig,
     return tgt
 
 
-def _bone_pairs(corr: Correspondence, rig: JointRig) -> list[tuple[int, int]]:
-    """Row pairs (a, b): b's nearest matched model ancestor a, plus left/right widths."""
+def _bone_pairs(corr: Correspondence, rig: JointRig) -> list[tuple[int, int, float]]:
+    """Row pairs (a, b, weight): b's nearest matched model ancestor a, plus left/right
+    widths. Pairs whose model distance is rigid (a bone, or two children of one joint)
+    weigh 1; those across unmatched joints (the spine) 0.3, since their mocap distance
+    changes with the pose."""
     pos_rows = [m for m in range(len(corr.model_index)) if corr.src[m, 1] < 0]
     row_of = {int(corr.model_index[m]): m for m in pos_rows}
+    par = rig.parents
     pairs = []
     for m in pos_rows:
-        j = rig.parents[corr.model_index[m]]
+        jb = int(corr.model_index[m])
+        j = par[jb]
         while j >= 0 and j not in row_of:
-            j = rig.parents[j]
+            j = par[j]
         if j >= 0:
-            pairs.append((row_of[j], m))
+            pairs.append((row_of[j], m, 1.0 if par[jb] == j else 0.3))
     names = {canonical_name(rig.joint_names[j]): m for j, m in row_of.items()}
     for side in ("hip", "shoulder", "knee", "ankle"):
         if f"left_{side}" in names and f"right_{side}" in names:
-            pairs.append((names[f"left_{side}"], names[f"right_{side}"]))
+            a, b = names[f"left_{side}"], names[f"right_{side}"]
+            rigid = par[corr.model_index[a]] == par[corr.model_index[b]] and side == "hip"
+            pairs.append((a, b, 1.0 if rigid else 0.3))
     return pairs
 
 
 def fit_betas(clip: MocapClip, rig: JointRig, corr: Correspondence,
-              shape_reg: float = 0.02) -> np.ndarray:
+              shape_reg: float = 0.005) -> np.ndarray:
     """Betas (nb,) whose rest joint distances match the clip's median bone lengths.
 
-    Residuals in metres: ``|J_a - J_b|(betas) - L_ab`` per pair, plus ``shape_reg * betas``.
+    Residuals in metres: ``w_ab (|J_a - J_b|(betas) - L_ab)`` per pair (see
+    ``_bone_pairs``), plus ``shape_reg * betas``.
     """
     pairs = _bone_pairs(corr, rig)
     P = clip.positions[:, corr.src[:, 0]]
-    ia = np.array([a for a, _ in pairs])
-    ib = np.array([b for _, b in pairs])
+    ia = np.array([a for a, _, _ in pairs])
+    ib = np.array([b for _, b, _ in pairs])
+    wt = np.array([w for _, _, w in pairs])
     L = np.median(np.linalg.norm(P[:, ia] - P[:, ib], axis=-1), axis=0)
     ja, jb = corr.model_index[ia], corr.model_index[ib]
 
     def fun(beta):
         rest = rig.rest_joints(beta)
-        return np.concatenate([np.linalg.norm(rest[ja] - rest[jb], axis=-1) - L,
+        return np.concatenate([wt * (np.linalg.norm(rest[ja] - rest[jb], axis=-1) - L),
                                shape_reg * beta])
 
     res = least_squares(fun, np.zeros(rig.num_betas), method="lm")
@@ -174,7 +183,7 @@ def _kabsch(x: np.ndarray, y: np.ndarray, w: np.ndarray):
 
 def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
              cache_dir: str | Path | None = None, pose_reg: float = 0.02,
-             anchor_reg: float = 0.02, shape_reg: float = 0.02, key_step: int = 4,
+             anchor_reg: float = 0.02, shape_reg: float = 0.005, key_step: int = 4,
              method: str = "batch") -> BodyMotion:
     """Fit ``model`` to every frame of ``clip``; see the module docstring.
 
