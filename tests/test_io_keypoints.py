@@ -196,3 +196,44 @@ def test_forced_layout(tmp_path):
     assert read_keypoints_dir(root, layout="coco17")[0].views[0][0].keypoints.shape == (23, 3)
     with pytest.raises(InputError, match="needs 75"):
         read_keypoints_dir(root, layout="body25")[0]
+
+
+@pytest.mark.needs_data
+def test_real_panoptic_skeletons_through_openpose_files(tmp_path):
+    """Project real Panoptic 3D skeletons into 3 HD cameras, write BODY_25 OpenPose folders
+    with loosely named views, read them back by camera name and triangulate: the 3D joints
+    come back to well under a millimetre (layouts, matching and frame order are all right)."""
+    data = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "panoptic"
+    calib = data / "160906_band1" / "calibration_160906_band1.json"
+    files = sorted((data / "160906_band1" / "hdPose3d_stage1_coco19").glob("*.json"))[:3]
+    if not calib.is_file() or not files:
+        pytest.skip("Panoptic band1 not available")
+    from closecap.calib import read_calibration
+    from closecap.cameras import project, triangulate
+    from closecap.io.layouts import convert, to_coco23
+
+    names = ["00_00", "00_03", "00_12"]
+    cams = read_calibration(calib, names)
+    folders = ["hd_00_00", "00_03_json", "00_12"]
+    truth = []
+    for f, path in enumerate(files):
+        bodies = json.loads(path.read_text())["bodies"]
+        joints = np.stack([np.asarray(b["joints19"], float).reshape(19, 4) for b in bodies])
+        joints[..., :3] /= 100.0  # cm -> m
+        truth.append(to_coco23(joints, "panoptic19"))
+        for cam, folder in zip(cams, folders, strict=True):
+            px = project(cam, joints[..., :3])
+            kps2d = np.concatenate([px, joints[..., 3:]], -1)  # (P, 19, 3)
+            body25 = convert(kps2d, "panoptic19", "body25")
+            people = [Person2D(keypoints=to_coco23(k, "body25")) for k in body25]
+            write_openpose_frame(tmp_path / folder / f"{folder}_{168 + f}_keypoints.json",
+                                 people, "body25")
+    src = read_keypoints_dir(tmp_path, names)
+    assert src.num_frames == 3 and [v.path.name for v in src.views] == folders
+    for fd, gt in zip(src, truth, strict=True):
+        for p in range(gt.shape[0]):
+            pts = np.stack([fd.views[v][p].keypoints for v in range(3)])  # (V, 23, 3)
+            X = triangulate(cams, pts)
+            ok = gt[p, :, 3] > 0.1
+            assert ok.sum() >= 10
+            np.testing.assert_allclose(X[ok, :3], gt[p, ok, :3], atol=1e-4)
