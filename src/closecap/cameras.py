@@ -530,9 +530,10 @@ def _normalized_errors(Rt: np.ndarray, X: np.ndarray, xy: np.ndarray) -> tuple:
     (..., V, N).
     """
     Xh = np.concatenate([X, np.ones(X.shape[:-1] + (1,))], axis=-1)[..., None, :, :]
-    Xc = Xh @ np.swapaxes(Rt, -1, -2)  # (..., V, N, 3)
-    z = Xc[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        # X is NaN / inf for points without two views; their errors are NaN and unused
+        Xc = Xh @ np.swapaxes(Rt, -1, -2)  # (..., V, N, 3)
+        z = Xc[..., 2]
         ex = Xc[..., 0] / z - xy[..., 0]
         ey = Xc[..., 1] / z - xy[..., 1]
     return np.sqrt(ex * ex + ey * ey), z

@@ -75,13 +75,13 @@ def detect_format(path: str | Path) -> str:
     if stripped.startswith("<"):
         if is_qualisys(text):
             return "qualisys"
-    elif stripped.startswith(("{", "[")):
+    elif stripped.startswith("{"):
         doc = load_json(path)
         for name, test in (("panoptic", is_panoptic), ("fourda", is_fourda),
                            ("voxelpose", is_voxelpose)):
             if test(doc):
                 return name
-    else:
+    else:  # TOML (a Pose2Sim file starts with "[cam_01]") or unknown
         try:
             doc = parse_toml(path)
         except CalibrationError:

@@ -38,7 +38,7 @@ def _open(path: Path) -> cv2.FileStorage:
     check_file(path)
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as err:
+    except (cv2.error, SystemError) as err:  # cv2 raises SystemError on bad YAML
         raise CalibrationError(
             "not a readable OpenCV FileStorage YAML file", path=path, fix="repair the file"
         ) from err

@@ -15,15 +15,14 @@ detected people in the 4 views of Pose2Sim's Demo, see ``docs/calibration.md``):
 - Intrinsics are in sensor sub-pixel units, 64 per pixel: ``fx = focalLengthU / 64``,
   ``fy = focalLengthV / 64``, ``cx = centerPointU / 64 - left``,
   ``cy = centerPointV / 64 - top``.
-- Distortion ``k1 k2 p1 p2 k3`` = ``radialDistortion1, radialDistortion2,
-  tangentalDistortion1, tangentalDistortion2, radialDistortion3`` (dimensionless,
-  see ``DISTORTION_SCALE``).
-- ``transform`` is camera-to-world: position ``(x, y, z)`` in mm is the camera centre
-  ``C``, and ``M = [[r11 r12 r13], [r21 r22 r23], [r31 r32 r33]]`` holds the camera
-  axes as columns. World-to-camera is then ``R0 = M^T``... written with Pose2Sim's
-  indices: the matrix read row-wise *is* world-to-camera for a camera looking down
-  its -z axis with +y up (the QTM camera frame). OpenCV's camera looks down +z with +y
-  down, a rotation by pi about x: ``R = diag(1, -1, -1) @ M``, ``t = -R @ C / 1000``.
+- Distortion ``k1 k2 p1 p2 [k3]`` = ``radialDistortion1, radialDistortion2,
+  tangentalDistortion1, tangentalDistortion2 [, radialDistortion3]``, divided by 64 as
+  Pose2Sim does (``DISTORTION_SCALE``); ``k3`` is kept only when non-zero.
+- ``transform`` gives the camera centre ``C = (x, y, z)`` in mm and a matrix
+  ``M = [[r11 r12 r13], [r21 r22 r23], [r31 r32 r33]]`` whose rows are the QTM camera
+  axes in world coordinates (so ``M`` maps world to the QTM camera frame, which looks
+  down its -z axis with +y up). OpenCV's camera looks down +z with +y down, a rotation
+  by pi about x: ``R = diag(1, -1, -1) @ M`` and ``t = -R @ C / 1000`` (metres).
 """
 
 from __future__ import annotations
@@ -39,9 +38,11 @@ from closecap.cameras import Camera
 from closecap.errors import CalibrationError
 
 SUBPIXELS_PER_PIXEL = 64.0
-# Pose2Sim also divides the distortion coefficients by 64; on the Demo rig the
-# coefficients as written triangulate better (see docs/calibration.md), so we keep them.
-DISTORTION_SCALE = 1.0
+# Pose2Sim divides the distortion coefficients by 64 as well. On the Demo rig the two
+# readings differ by at most 7.6 px at the image corners and by < 0.05 px of median
+# reprojection error on detected people, so the data cannot tell them apart; we follow
+# Pose2Sim so both tools give the same cameras (docs/calibration.md).
+DISTORTION_SCALE = 1.0 / 64.0
 _FLIP = np.diag([1.0, -1.0, -1.0])  # rotation by pi about the camera x axis
 
 
@@ -98,11 +99,11 @@ def read_qualisys(path: str | Path) -> list[Camera]:
             [0.0, f(intr, "focalLengthV") / s, f(intr, "centerPointV") / s - top],
             [0.0, 0.0, 1.0],
         ])
+        k3 = float(intr.get("radialDistortion3", 0.0))
         dist = DISTORTION_SCALE * np.array([
             f(intr, "radialDistortion1"), f(intr, "radialDistortion2"),
             f(intr, "tangentalDistortion1"), f(intr, "tangentalDistortion2"),
-            float(intr.get("radialDistortion3", 0.0)),
-        ])
+        ] + ([k3] if k3 else []))
         M = np.array([[f(tr, f"r{r}{c}") for c in (1, 2, 3)] for r in (1, 2, 3)])
         center = np.array([f(tr, "x"), f(tr, "y"), f(tr, "z")]) / 1000.0
         R = _FLIP @ M
