@@ -179,6 +179,9 @@ def test_find_view_paths(tmp_path):
     assert [p.name for p in paths] == ["cam01.avi", "cam02.avi", "cam03_images"]
     with pytest.raises(InputError, match="no video or image folder for camera"):
         find_view_paths(tmp_path, ["cam01", "cam02", "cam03", "cam04"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="no videos or image folders found"):
+        find_view_paths(tmp_path / "empty")
 
 
 @pytest.mark.needs_data
