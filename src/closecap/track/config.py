@@ -73,9 +73,9 @@ class TrackConfig:
     min_keypoint_conf: float = 0.1
     min_views: int = 2
     min_views_new: int = 3
-    epipolar_threshold: float = 0.03
+    epipolar_threshold: float = 0.04
     epipolar_clip: float = 0.1
-    reprojection_threshold: float = 0.05
+    reprojection_threshold: float = 0.08
     min_shared_keypoints: int = 4
     fix_left_right: bool = True
     outlier_px: float = 25.0

@@ -136,15 +136,14 @@ def pelvis(points3d: np.ndarray) -> np.ndarray:
         return (use[..., None] * points3d[..., :3]).sum(-2) / use.sum(-1)[..., None]
 
 
-def mean_keypoint_distance(a: np.ndarray, b: np.ndarray, min_shared: int = 3) -> np.ndarray:
-    """Mean 3D distance (metres) over keypoints valid in both; (Pa, Pb), inf if too few."""
-    va = a[:, None, :, 3] > 0
-    vb = b[None, :, :, 3] > 0
-    both = va & vb
+def keypoint_distance(a: np.ndarray, b: np.ndarray, min_shared: int = 3) -> np.ndarray:
+    """Median 3D distance (metres) over keypoints valid in both; (Pa, Pb), inf if too few.
+
+    The median ignores the few keypoints a bad triangulation gets wrong.
+    """
+    both = (a[:, None, :, 3] > 0) & (b[None, :, :, 3] > 0)
     d = np.linalg.norm(a[:, None, :, :3] - b[None, :, :, :3], axis=-1)
-    n = both.sum(-1)
-    s = np.where(both, d, 0.0).sum(-1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out = s / n
-    out[n < min_shared] = np.inf
+    out = np.nanmedian(np.where(both, d, np.nan), axis=-1) if both.any() else np.full(
+        both.shape[:2], np.inf)
+    out = np.where(both.sum(-1) >= min_shared, out, np.inf)
     return out

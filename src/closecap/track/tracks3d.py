@@ -21,10 +21,11 @@ import numpy as np
 
 from closecap.track.config import TrackConfig
 from closecap.track.hungarian import assign_min_cost
-from closecap.track.skeleton import bone_lengths, mean_keypoint_distance, pelvis
+from closecap.track.skeleton import bone_lengths, keypoint_distance, pelvis
 
 RECENT_FRAMES = 5  # a track unseen for at most this many frames is matched by full 3D distance
 MAX_PREDICT_FRAMES = 5  # constant-velocity extrapolation horizon
+MAX_SPEED = 0.1  # metres per frame; faster pelvis motion is a triangulation error
 
 
 @dataclass
@@ -32,7 +33,9 @@ class Track:
     """Mutable state of one identity (internal to the tracker).
 
     points: (K, 4) last skeleton, xyz metres + confidence.
-    velocity: (K, 3) metres per frame.
+    velocity: (3,) pelvis velocity, metres per frame (the whole skeleton is
+        moved by it: per-keypoint velocities of noisy triangulations are not
+        worth extrapolating).
     bones: (B,) running mean signature bone lengths (NaN = unknown).
     """
 
@@ -55,12 +58,15 @@ class Track:
     def update(self, points: np.ndarray, frame: int, appearance: np.ndarray | None) -> None:
         dt = max(frame - self.last_frame, 1)
         ok = points[:, 3] > 0
-        both = ok & (self.points[:, 3] > 0)
-        v = np.zeros_like(self.velocity)
-        v[both] = (points[both, :3] - self.points[both, :3]) / dt
-        # Smooth the velocity; a long gap says little about the current speed.
-        alpha = 0.5 if dt <= MAX_PREDICT_FRAMES else 0.0
-        self.velocity = np.where(both[:, None], alpha * self.velocity + (1 - alpha) * v, 0.0)
+        v = np.zeros(3)
+        old_c, new_c = pelvis(self.points), pelvis(points)
+        if np.isfinite(old_c).all() and np.isfinite(new_c).all() and dt <= MAX_PREDICT_FRAMES:
+            v = (new_c - old_c) / dt
+            speed = np.linalg.norm(v)
+            if speed > MAX_SPEED:
+                v *= MAX_SPEED / speed
+            v = 0.5 * self.velocity + 0.5 * v  # smoothed
+        self.velocity = v
         merged = self.points.copy()
         merged[~ok, 3] *= 0.5  # keep stale keypoints for prediction, less trusted
         merged[ok] = points[ok]
@@ -82,7 +88,7 @@ def _new_track(tid: int, points: np.ndarray, frame: int, appearance) -> Track:
     return Track(
         id=tid,
         points=points.copy(),
-        velocity=np.zeros((points.shape[0], 3)),
+        velocity=np.zeros(3),
         last_frame=frame,
         bones=np.where(np.isfinite(b), b, np.nan),
         bone_count=np.isfinite(b).astype(float),
@@ -147,7 +153,7 @@ class TrackSet:
             if tid < 0 or tid in taken or tid not in self.tracks:
                 continue
             pred = self.tracks[tid].predict(frame)[None]
-            if mean_keypoint_distance(points[p : p + 1], pred)[0, 0] < cfg.max_track_distance:
+            if keypoint_distance(points[p : p + 1], pred)[0, 0] < cfg.max_track_distance:
                 ids[p] = tid
                 taken.add(tid)
         # 2. recent tracks by 3D distance to their prediction
@@ -158,7 +164,7 @@ class TrackSet:
         ]
         if free and recent:
             pred = np.stack([self.tracks[i].predict(frame) for i in recent])
-            cost = mean_keypoint_distance(points[free], pred)
+            cost = keypoint_distance(points[free], pred)
             for r, c in assign_min_cost(cost, cfg.max_track_distance):
                 ids[free[r]] = recent[c]
                 taken.add(recent[c])
