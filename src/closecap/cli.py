@@ -25,6 +25,7 @@ COMMAND_MODULES: list[str] = [
     "closecap.commands.fit",
     "closecap.commands.track",
     "closecap.commands.synth",
+    "closecap.commands.bench",
 ]
 
 log = logging.getLogger("closecap")
