@@ -1,0 +1,150 @@
+"""Benchmark: 2D detection time per 1088x1920 frame on this CPU (default back-end: onnxruntime).
+
+Runs YOLO11n-pose on real frames of Pose2Sim's Demo_MultiPerson (portrait 1088x1920) and
+reports the median milliseconds per image for letterbox, inference, decoding + NMS, and
+the total, for several input sizes / thread counts side by side, plus how far each
+variant's keypoints are from the 640-px portrait reference (agreement in people count,
+median keypoint distance in image pixels).
+
+    python benchmarks/bench_detect.py [--frames 20] [--write] [--ultralytics-onnx FILE]
+           [--torch]
+
+Needs the ``detect`` extra and the weights (``closecap detect export``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from closecap.detect import DetectConfig, create_detector
+from closecap.io.frames import open_views
+
+ROOT = Path(__file__).resolve().parents[1]
+VIDEOS = ROOT / ".." / "shared" / "data" / "pose2sim" / "Demo_MultiPerson" / "videos"
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _frames(n: int) -> list[np.ndarray]:
+    imgs = []
+    cams = sorted(VIDEOS.glob("*.mp4"))
+    per = max(1, n // len(cams))
+    for cam in cams:
+        with open_views([cam]) as r:
+            for i in np.linspace(0, r.num_frames - 1, per).astype(int):
+                imgs.append(r[int(i)][0])
+    return imgs[:n]
+
+
+def _decode_ms(n: int) -> float:
+    cam = sorted(VIDEOS.glob("*.mp4"))[0]
+    with open_views([cam]) as r:
+        t = time.perf_counter()
+        for i in range(min(n, r.num_frames)):
+            r[i]
+        return 1000 * (time.perf_counter() - t) / min(n, r.num_frames)
+
+
+def _match(ref, got) -> float | None:
+    """Median keypoint distance (px) between matched people (nearest box centre)."""
+    d = []
+    for p in got:
+        if not ref:
+            return None
+        c = p.box.reshape(2, 2).mean(0)
+        r = min(ref, key=lambda q: np.linalg.norm(q.box.reshape(2, 2).mean(0) - c))
+        ok = (p.keypoints[:17, 2] > 0.5) & (r.keypoints[:17, 2] > 0.5)
+        d.extend(np.linalg.norm(p.keypoints[:17][ok, :2] - r.keypoints[:17][ok, :2], axis=1))
+    return float(np.median(d)) if d else None
+
+
+def _run(det, imgs, repeat: int = 1):
+    det.detect(imgs[0])  # warm-up (session creation)
+    det.timings.clear()
+    results = []
+    for _ in range(repeat):
+        results = [det.detect(im) for im in imgs]
+    t = np.array(det.timings) * 1000
+    return results, [statistics.median(t[:, k]) for k in range(3)], statistics.median(t.sum(1))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("--write", action="store_true", help="also write benchmarks/results/detect.md")
+    ap.add_argument("--ultralytics-onnx", default=None,
+                    help="also time ultralytics' own ONNX export (imgsz 640,384)")
+    ap.add_argument("--torch", action="store_true", help="also time the ultralytics back-end")
+    args = ap.parse_args()
+    imgs = _frames(args.frames)
+    cores = os.cpu_count()
+    variants = [
+        ("onnx, 640 px (384x640), all threads [default]", dict(), {}),
+        ("onnx, 640 px, 1 thread", dict(threads=1), {}),
+        ("onnx, 512 px (288x512)", dict(), {"long_side": 512}),
+        ("onnx, 800 px (480x800)", dict(), {"long_side": 800}),
+    ]
+    if args.ultralytics_onnx:
+        variants.append(("ultralytics ONNX export, 384x640", dict(weights=args.ultralytics_onnx),
+                         {}))
+    rows = []
+    ref = None
+    for label, kw, cfg in variants:
+        det = create_detector("onnx", kw.get("weights"), DetectConfig(**cfg),
+                              threads=kw.get("threads"))
+        res, parts, total = _run(det, imgs)
+        if ref is None:
+            ref = res
+        same = sum(len(a) == len(b) for a, b in zip(ref, res, strict=True))
+        dists = [d for a, b in zip(ref, res, strict=True) if (d := _match(a, b)) is not None]
+        rows.append((label, *parts, total, f"{same}/{len(imgs)}",
+                     f"{np.median(dists):.2f}" if dists else "-"))
+    if args.torch:
+        det = create_detector("torch", device="cpu")
+        res, parts, total = _run(det, imgs)
+        same = sum(len(a) == len(b) for a, b in zip(ref, res, strict=True))
+        dists = [d for a, b in zip(ref, res, strict=True) if (d := _match(a, b)) is not None]
+        rows.append(("ultralytics on torch (CPU), imgsz 640", *parts, total,
+                     f"{same}/{len(imgs)}", f"{np.median(dists):.2f}" if dists else "-"))
+    lines = [
+        f"## 2D detection (YOLO11n-pose), {datetime.date.today().isoformat()}",
+        "",
+        f"{platform.platform()}, {_cpu()}, {cores} cores; {len(imgs)} real 1088x1920 frames "
+        f"(Pose2Sim Demo_MultiPerson, 4 views); median ms per image. Video decode alone: "
+        f"{_decode_ms(30):.1f} ms/frame. Agreement vs the default: same people count, median "
+        "keypoint distance (px, keypoints with confidence > 0.5).",
+        "",
+        "| variant | letterbox ms | inference ms | decode+NMS ms | total ms | same count "
+        "| median kp dist px |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for label, pre, inf, post, total, same, dist in rows:
+        lines.append(f"| {label} | {pre:.1f} | {inf:.1f} | {post:.1f} | {total:.1f} | {same} "
+                     f"| {dist} |")
+    table = "\n".join(lines) + "\n"
+    print(table)
+    if args.write:
+        out = ROOT / "benchmarks" / "results" / "detect.md"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(table)
+        print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
