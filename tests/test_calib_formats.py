@@ -43,14 +43,15 @@ def rig(fisheye=False):
         if fisheye:
             dist, model = rng.uniform(-0.02, 0.02, 4), "fisheye"
         else:
-            dist, model = [(-0.2, 0.1, 1e-3, -2e-3, 0.01), (), (0.1, 0, 0, 0), [0.01] * 8][i], "pinhole"
+            dists = [(-0.2, 0.1, 1e-3, -2e-3, 0.01), (), (0.1, 0, 0, 0), [0.01] * 8]
+            dist, model = dists[i], "pinhole"
         cams.append(Camera(f"cam_{i}", K, dist, R, -R @ c, 1920, 1080, model))
     return cams
 
 
 def assert_same_cameras(a, b, tol=1e-10):
     assert [c.name for c in a] == [c.name for c in b]
-    for ca, cb in zip(a, b):
+    for ca, cb in zip(a, b, strict=True):
         assert (ca.width, ca.height, ca.model) == (cb.width, cb.height, cb.model)
         assert np.allclose(ca.K, cb.K, atol=tol) and np.allclose(ca.R, cb.R, atol=tol)
         assert np.allclose(ca.t, cb.t, atol=tol)
@@ -231,7 +232,8 @@ def test_nan_in_calibration(tmp_path):
     cams = rig()[:2]
     path = tmp_path / "c.toml"
     write_calibration(cams, path)
-    text = path.read_text().replace(f"translation = [ {float(cams[1].t[0])!r}", "translation = [ nan", 1)
+    old = f"translation = [ {float(cams[1].t[0])!r}"
+    text = path.read_text().replace(old, "translation = [ nan", 1)
     path.write_text(text)
     with pytest.raises(CalibrationError) as err:
         read_calibration(path)

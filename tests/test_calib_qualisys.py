@@ -36,7 +36,8 @@ def pose2sim_chain(text):
         r = np.array([float(a[f"r{i}{j}"]) for i in (1, 2, 3) for j in (1, 2, 3)]).reshape(3, 3).T
         T = np.array([float(a["x"]), float(a["y"]), float(a["z"])]) / 1000
         r, t = r.T, -r.T @ T  # world_to_camera_persp
-        rx = np.array([[1, 0, 0], [0, np.cos(np.pi), -np.sin(np.pi)], [0, np.sin(np.pi), np.cos(np.pi)]])
+        co, si = np.cos(np.pi), np.sin(np.pi)
+        rx = np.array([[1, 0, 0], [0, co, -si], [0, si, co]])
         r, t = rx @ r, rx @ t  # rotate_cam(ang_x=pi)
         rvec = cv2.Rodrigues(r)[0]
         fu, fv = float(a["focalLengthU"]) / 64, float(a["focalLengthV"]) / 64
@@ -58,7 +59,7 @@ def test_known_values(cams):
 def test_matches_pose2sim_rules(cams):
     ref = pose2sim_chain(QCA.read_text())
     assert [r[0] for r in ref] == [c.name for c in cams]
-    for (_, K, rvec, t), c in zip(ref, cams):
+    for (_, K, rvec, t), c in zip(ref, cams, strict=True):
         assert np.allclose(K, c.K)
         assert np.allclose(cv2.Rodrigues(rvec)[0], c.R, atol=1e-9)
         assert np.allclose(t, c.t, atol=1e-9)
