@@ -36,7 +36,8 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--distance", type=float, default=0.8,
                    help="pair distance in m (0.5 hugging, 1.0 fighting)")
     p.add_argument("--sequence", default="160906_band1", help="Panoptic sequence")
-    p.add_argument("--start", type=int, default=0, help="first mocap frame")
+    p.add_argument("--start", type=int, default=None,
+                   help="first (subsampled) mocap frame; salsa default: where the pair is closest")
     p.add_argument("--step", type=int, default=4, help="mocap frame step (120 fps / 4 = 30)")
     p.add_argument("--data-root", type=Path, default=DEFAULT_DATA,
                    help="shared data folder (default ../shared/data)")
@@ -114,7 +115,7 @@ def build_scene(args, views: int, frames: int):
         if not args.clips:
             raise InputError("--scene pair needs --clips A B", fix="name two mocap clip files")
         sc = synth.pair_scene(model, full, args.clips[0], args.clips[1], args.distance,
-                              frames=frames, start=args.start, step=args.step,
+                              frames=frames, start=args.start or 0, step=args.step,
                               cache_dir=args.cache_dir)
     sel = rigs.select_views(full, views, how="spread")
     return sc.with_cams(sel), [full.index(c) for c in sel], model

@@ -217,6 +217,12 @@ def _mocap_api(name: str):
     return fn
 
 
+def _cache(cache_dir: str | Path | None) -> Path:
+    """The retargeting cache: ``cache_dir`` or ``~/.cache/closecap/retarget``."""
+    return Path(cache_dir) if cache_dir is not None else (
+        Path.home() / ".cache" / "closecap" / "retarget")
+
+
 def _motion(bm) -> PersonMotion:
     return PersonMotion(np.asarray(bm.poses, float), np.asarray(bm.betas, float),
                         np.asarray(bm.Rh, float), np.asarray(bm.Th, float))
@@ -228,17 +234,33 @@ def _centre_on_origin(model, people: list[PersonMotion]) -> list[PersonMotion]:
     return [transform_motion(p, np.eye(3), np.array([-mid[0], -mid[1], 0.0])) for p in people]
 
 
+def closest_window(model, a: PersonMotion, b: PersonMotion, frames: int) -> int:
+    """Start of the ``frames``-long window with the smallest mean pelvis distance."""
+    n = min(a.num_frames, b.num_frames)
+    if n <= frames:
+        return 0
+    ka, kb = keypoints_of(model, a.window(0, n)), keypoints_of(model, b.window(0, n))
+    d = np.linalg.norm(0.5 * (ka[:, 11] + ka[:, 12] - kb[:, 11] - kb[:, 12]), axis=-1)
+    mean = np.convolve(d, np.ones(frames) / frames, mode="valid")
+    return int(np.argmin(mean))
+
+
 def salsa_scene(
-    model, cams: Sequence[Camera], trial: str = "01", frames: int = 60, start: int = 0,
+    model, cams: Sequence[Camera], trial: str = "01", frames: int = 60, start: int | None = None,
     step: int = 4, data_root: str | Path = "../shared/data", cache_dir: str | Path | None = None,
 ) -> Scene:
-    """CMU salsa pair ``trial`` (60 lead, 61 follow), every ``step``-th frame of the 120 fps
-    capture from ``start``, centred on the rig's target (their mean pelvis at frame 0)."""
-    lead, follow = _mocap_api("load_salsa_pair")(trial, data_root, model, cache_dir)
-    people = [_motion(lead).window(start, frames, step), _motion(follow).window(start, frames,
-                                                                               step)]
+    """CMU salsa pair ``trial`` (60 lead, 61 follow): every ``step``-th frame of the 120 fps
+    capture (the whole trial is retargeted once and cached), ``frames`` frames from
+    ``start`` (in subsampled frames; None = the window where the dancers are closest),
+    centred on the origin (mean pelvis at frame 0)."""
+    lead, follow = _mocap_api("load_salsa_pair")(int(trial), data_root, model,
+                                                 _cache(cache_dir), step=step)
+    lead_m, follow_m = _motion(lead), _motion(follow)
+    if start is None:
+        start = closest_window(model, lead_m, follow_m, frames)
+    people = [lead_m.window(start, frames), follow_m.window(start, frames)]
     people = _centre_on_origin(model, people)
-    return scene_from_people(f"salsa{trial}", model, cams, people, lead.fps / step,
+    return scene_from_people(f"salsa{int(trial):02d}", model, cams, people, lead.fps,
                              meta={"trial": trial, "start": start, "step": step})
 
 
@@ -248,15 +270,15 @@ def pair_scene(
 ) -> Scene:
     """Two single-person clips face to face ``distance`` m apart (0.5 hugging, 1.0 fighting)."""
     load = _mocap_api("load_clip_motion")
-    ma = load(clip_a, model, cache_dir=cache_dir)
-    mb = load(clip_b, model, cache_dir=cache_dir)
-    a = _motion(ma).window(start, frames, step)
-    b = _motion(mb).window(start, frames, step)
+    ma = load(clip_a, model, cache_dir=_cache(cache_dir), step=step)
+    mb = load(clip_b, model, cache_dir=_cache(cache_dir), step=step)
+    a = _motion(ma).window(start, frames)
+    b = _motion(mb).window(start, frames)
     n = min(a.num_frames, b.num_frames)
     a, b = a.window(0, n), b.window(0, n)
     a, b = face_to_face(model, a, b, distance)
     return scene_from_people(f"pair_{Path(clip_a).stem}_{Path(clip_b).stem}", model, cams,
-                             [a, b], ma.fps / step, meta={"distance": distance})
+                             [a, b], ma.fps, meta={"distance": distance})
 
 
 # ----------------------------------------------------------------------------- 2D
