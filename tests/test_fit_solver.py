@@ -77,3 +77,23 @@ def test_singular_normal_equations_do_not_crash():
         res = solve(evaluate, np.zeros(2), method=method)
         assert np.all(np.isfinite(res.x))
         assert res.x[0] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_block_pcg_matches_dense_solve():
+    from closecap.fit.solver import _block_pcg, _dense_solve
+
+    rng = np.random.default_rng(3)
+    # 6 unit blocks of 40 unknowns sharing a 5-unknown block (arrowhead) + weak coupling
+    n_u, s, nb = 40, 6, 5
+    n = n_u * s + nb
+    J = np.zeros((600, n))
+    for u in range(s):
+        rows = slice(u * 100, (u + 1) * 100)
+        J[rows, u * n_u:(u + 1) * n_u] = rng.normal(size=(100, n_u))
+        J[rows, n - nb:] = rng.normal(size=(100, nb))
+    J[:5, :2 * n_u] += rng.normal(size=(5, 2 * n_u))  # collision-like coupling of units 0, 1
+    H = J.T @ J
+    b = rng.normal(size=n)
+    blocks = [np.arange(u * n_u, (u + 1) * n_u) for u in range(s)] + [np.arange(n - nb, n)]
+    np.testing.assert_allclose(_block_pcg(H, b, blocks), _dense_solve(H, b), rtol=1e-7,
+                               atol=1e-9)

@@ -72,10 +72,12 @@ SPHERE_WEIGHTS, SPHERE_RADII, SPHERE_NAMES = _sphere_table()
 
 def sphere_centres(X: np.ndarray, dX: np.ndarray | None = None):
     """Sphere centres: X (B, 23, 3) -> (B, S, 3) [and dX (B, 23, 3, P) -> (B, S, 3, P)]."""
-    c = np.einsum("sk,bkd->bsd", SPHERE_WEIGHTS, X)
+    c = np.matmul(SPHERE_WEIGHTS, X)
     if dX is None:
         return c
-    return c, np.einsum("sk,bkdp->bsdp", SPHERE_WEIGHTS, dX, optimize=True)
+    b, k, _, p = dX.shape
+    dc = np.matmul(SPHERE_WEIGHTS, dX.reshape(b, k, 3 * p)).reshape(b, -1, 3, p)
+    return c, dc
 
 
 def overlap_pairs(ca: np.ndarray, cb: np.ndarray, margin: float = 0.0):

@@ -98,7 +98,8 @@ def _run(problem: FitProblem, x, stages, config: FitConfig, robust_first: bool):
         if config.view_robust and (robust_first or k > 0):
             problem.update_view_weights(x)
         res = solve(lambda z, s=stage: problem.evaluate(z, s), x, method=config.solver,
-                    max_iterations=stage.iterations, step_tol=config.step_tol)
+                    max_iterations=stage.iterations, step_tol=config.step_tol,
+                    blocks=problem.blocks)
         x = res.x
         iters += res.iterations
     return x, iters

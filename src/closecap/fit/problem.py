@@ -90,6 +90,15 @@ class FitProblem:
         self.sigma = np.stack([u.sigma for u in units])
         self._cache: tuple[np.ndarray, np.ndarray] | None = None  # (x, keypoints) last evaluated
 
+    @property
+    def blocks(self) -> list[np.ndarray]:
+        """Partition of the unknowns: one block per unit and per shape group."""
+        B = len(self.units)
+        out = [u * self.block + np.arange(self.block) for u in range(B)]
+        s0 = B * self.block
+        out += [s0 + g * self.nb + np.arange(self.nb) for g in range(self.num_shape_groups)]
+        return out
+
     # -- packing ---------------------------------------------------------------
     def pack(self, pose_body, Rh, Th, betas_groups=None) -> np.ndarray:
         """x from (B, D), (B, 3), (B, 3) and (G, nb) shape blocks."""

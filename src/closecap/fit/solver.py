@@ -35,8 +35,26 @@ class SolveResult:
     converged: bool
 
 
-def _chol_solve(h: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve h x = b for symmetric positive (semi-)definite h, adding jitter if needed."""
+# Above this size a dense factorisation goes to multi-threaded LAPACK, which is slow
+# when the CPU is shared (measured: 0.1 ms at n = 96 vs 5-200 ms at n = 128-308 on a
+# loaded 2-core machine); larger systems are solved by block-preconditioned CG.
+DENSE_MAX = 100
+
+
+def _chol_solve(h: np.ndarray, b: np.ndarray, blocks=None) -> np.ndarray:
+    """Solve h x = b for symmetric positive (semi-)definite h.
+
+    blocks: optional partition of the unknowns (list of index arrays) used, for
+    systems larger than ``DENSE_MAX``, as the block-Jacobi preconditioner of
+    conjugate gradients (exact in at most ``1 + rank of the off-block coupling``
+    steps, e.g. 2 * num_betas + 1 for frames sharing one shape).
+    """
+    if blocks is not None and len(h) > DENSE_MAX and len(blocks) > 1:
+        return _block_pcg(h, b, blocks)
+    return _dense_solve(h, b)
+
+
+def _dense_solve(h: np.ndarray, b: np.ndarray) -> np.ndarray:
     jitter = 0.0
     scale = max(float(np.max(np.abs(np.diag(h)))), 1e-12)
     for _ in range(8):
@@ -47,6 +65,55 @@ def _chol_solve(h: np.ndarray, b: np.ndarray) -> np.ndarray:
         except (LinAlgError, ValueError):
             jitter = scale * 1e-10 if jitter == 0.0 else jitter * 100.0
     return np.linalg.lstsq(h, b, rcond=None)[0]
+
+
+def _block_pcg(h: np.ndarray, b: np.ndarray, blocks, rtol: float = 1e-10,
+               max_iter: int | None = None) -> np.ndarray:
+    facs = []
+    for idx in blocks:
+        sub = h[np.ix_(idx, idx)]
+        facs.append((idx, sub))
+    inv = []
+    for idx, sub in facs:
+        jitter = 0.0
+        scale = max(float(np.max(np.abs(np.diag(sub)))), 1e-12)
+        for _ in range(8):
+            try:
+                a = sub if jitter == 0.0 else sub + jitter * np.eye(len(sub))
+                inv.append((idx, cho_factor(a, lower=True, check_finite=False)))
+                break
+            except (LinAlgError, ValueError):
+                jitter = scale * 1e-10 if jitter == 0.0 else jitter * 100.0
+        else:
+            inv.append((idx, None))
+
+    def precond(r):
+        z = np.empty_like(r)
+        for idx, f in inv:
+            z[idx] = r[idx] if f is None else cho_solve(f, r[idx], check_finite=False)
+        return z
+
+    x = np.zeros_like(b)
+    r = b.copy()
+    z = precond(r)
+    p = z.copy()
+    rz = float(r @ z)
+    bnorm = max(float(np.linalg.norm(b)), 1e-300)
+    for _ in range(max_iter or 4 * len(blocks) + 60):
+        hp = h @ p
+        php = float(p @ hp)
+        if php <= 0:
+            break
+        alpha = rz / php
+        x += alpha * p
+        r -= alpha * hp
+        if float(np.linalg.norm(r)) < rtol * bnorm:
+            break
+        z = precond(r)
+        rz_new = float(r @ z)
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return x
 
 
 def _predicted(h: np.ndarray, g: np.ndarray, d: np.ndarray) -> float:
@@ -61,6 +128,7 @@ def levenberg_marquardt(
     cost_rtol: float = 1e-7,
     damping: float = 1e-3,
     state: tuple[float, np.ndarray, np.ndarray] | None = None,
+    blocks=None,
 ) -> SolveResult:
     """Levenberg-Marquardt with Marquardt scaling ``(H + mu diag(H)) d = -g``.
 
@@ -75,7 +143,7 @@ def levenberg_marquardt(
     while it < max_iterations:
         it += 1
         diag = np.maximum(np.diag(h), 1e-9 * max(1.0, float(np.max(np.diag(h)))))
-        d = _chol_solve(h + mu * np.diag(diag), -g)
+        d = _chol_solve(h + mu * np.diag(diag), -g, blocks)
         pred = _predicted(h, g, d)
         if pred <= 0 or not np.all(np.isfinite(d)):
             mu *= nu
@@ -111,6 +179,7 @@ def powell_dogleg(
     cost_rtol: float = 1e-7,
     radius: float = 0.5,
     state: tuple[float, np.ndarray, np.ndarray] | None = None,
+    blocks=None,
 ) -> SolveResult:
     """Powell's dogleg trust-region method (Nocedal & Wright, Alg. 4.1 + section 4.1).
 
@@ -126,7 +195,7 @@ def powell_dogleg(
     while it < max_iterations:
         it += 1
         if gn is None:
-            gn = _chol_solve(h, -g)
+            gn = _chol_solve(h, -g, blocks)
         gn_norm = float(np.linalg.norm(gn))
         if gn_norm <= delta:
             d = gn

@@ -19,11 +19,14 @@ parameters of one unit.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
 
 from closecap.fit.robust import gm_sqrt_residual
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -94,7 +97,7 @@ def reprojection_blocks(
     Returns r (B, V, K, 2) weighted square-root GM residuals, A (B, V, K, 2, 3) = dr/dX,
     and the raw pixel error norms e (B, V, K).
     """
-    p = np.einsum("vij,bkj->bvki", rig.M, X) + rig.m[None, :, None, :]
+    p = np.matmul(X[:, None], rig.M.transpose(0, 2, 1)[None]) + rig.m[None, :, None, :]
     z = p[..., 2]
     valid = z > 1e-3
     zs = np.where(valid, z, 1.0)
@@ -160,6 +163,8 @@ def select_pose_prior(model, choice: str = "auto", gaussian_sigma: float = 0.5):
 
     choice: "auto" | "gmm" | "gaussian". "gmm" raises when the GMM is unavailable.
     """
+    from closecap.errors import CloseCapError
+
     dim = (int(model.num_joints) - 1) * 3
     if choice in ("auto", "gmm"):
         try:
@@ -170,15 +175,14 @@ def select_pose_prior(model, choice: str = "auto", gaussian_sigma: float = 0.5):
             if pdim is None or pdim == dim:
                 return prior
             if choice == "gmm":
-                from closecap.errors import CloseCapError
-
                 raise CloseCapError(
                     f"the default pose prior has {pdim} dimensions but the model needs {dim}",
                     fix="use pose_prior='gaussian' or a prior trained for this model",
                 )
-        except (ImportError, AttributeError, FileNotFoundError, OSError):
+        except (ImportError, AttributeError, OSError, CloseCapError) as err:
             if choice == "gmm":
                 raise
+            log.info("pose prior: GMM unavailable (%s); using a Gaussian prior", err)
     return GaussianPosePrior(dim, gaussian_sigma)
 
 

@@ -1,0 +1,205 @@
+"""Benchmark of the body fit: accuracy on synthetic close-interaction scenes and speed.
+
+Scenes come from :mod:`closecap.eval.synth` (two procedurally moving people face to
+face, or CMU salsa pairs when the mocap helper's retargeting is available), seen by
+a ring rig, with the evaluation helper's detector-like 2D noise (occlusion, outliers,
+left/right swaps, misses). Association is the ground truth (oracle tracks, so the
+numbers measure the fit alone), 3D skeletons from ``cameras.triangulate_robust``.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_fit.py            # full tables
+    .venv/bin/python benchmarks/bench_fit.py --quick    # fewer frames
+    .venv/bin/python benchmarks/bench_fit.py --write    # also benchmarks/results/fit.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from closecap.cameras import triangulate_robust
+from closecap.eval.metrics import mpjpe, pve
+from closecap.eval.noise import NoiseConfig
+from closecap.eval.penetration import interpenetration
+from closecap.eval.rigs import ring_rig
+from closecap.eval.synth import procedural_scene, render_detections, subset_detections
+from closecap.fit import FitConfig, fit_sequence
+from closecap.types import FrameTracks, TrackedPerson
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+
+
+def load_model(name: str):
+    from closecap.body import load_body_model
+
+    if name == "toy":
+        from closecap.eval.toybody import toy_body_model
+
+        return toy_body_model()
+    try:
+        return load_body_model(name)
+    except Exception as err:  # noqa: BLE001 - fall back to the toy model, say so
+        print(f"(model {name!r} unavailable: {err}; using the toy model)", file=sys.stderr)
+        from closecap.eval.toybody import toy_body_model
+
+        return toy_body_model()
+
+
+def oracle_tracks(cams, dets, num_people: int) -> list[FrameTracks]:
+    """FrameTracks with the true association of every listed detection."""
+    out = []
+    V = len(cams)
+    for f, fd in enumerate(dets.frames):
+        people = []
+        for p in range(num_people):
+            kp2d = np.zeros((V, 23, 3))
+            idx = np.full(V, -1)
+            for v in range(V):
+                hits = np.nonzero(np.asarray(dets.view_ids[f][v]) == p)[0]
+                if len(hits):
+                    idx[v] = hits[0]
+                    kp2d[v] = fd.views[v][hits[0]].keypoints
+            if np.count_nonzero(idx >= 0) < 2:
+                continue
+            kp3d, _ = triangulate_robust(cams, kp2d)
+            people.append(TrackedPerson(p, idx, kp2d, kp3d))
+        out.append(FrameTracks(fd.frame, tuple(people)))
+    return out
+
+
+def run_fit(scene, tracks, model, config, pen_every: int = 5):
+    """Fit and score: MPJPE/PVE (mm), interpenetration (cm), timings (ms)."""
+    t0 = time.perf_counter()
+    bodies = list(fit_sequence(tracks, list(scene.cams), model, config))
+    wall = time.perf_counter() - t0
+    kp_err, v_err, pens, warm, scratch, reproj = [], [], [], [], [], []
+    faces = model.faces
+    for fb in bodies:
+        f = fb.frame
+        verts = {}
+        for b in fb.people:
+            out = model.forward(b.poses[None], b.shapes[None], b.Rh[None], b.Th[None])
+            gt = scene.keypoints3d[f, b.id]
+            ok = np.isfinite(gt).all(-1)
+            kp_err.append(mpjpe(out.keypoints[0][ok], gt[ok]))
+            if scene.people:
+                gp = scene.people[b.id]
+                gv = model.forward(gp.poses[f][None], gp.betas[None], gp.Rh[f][None],
+                                   gp.Th[f][None]).vertices[0]
+                v_err.append(pve(out.vertices[0], gv))
+            verts[b.id] = out.vertices[0]
+            (warm if b.extra["init"] == "warm" else scratch).append(b.extra["time_ms"])
+            reproj.append(b.extra["reprojection_px"])
+        if len(verts) >= 2 and f % pen_every == 0:
+            pens.append(interpenetration(list(verts.values()), faces, method="fast"))
+    n = sum(len(fb.people) for fb in bodies)
+    p95 = float(np.percentile([p.p95 for p in pens], 95)) if pens else float("nan")
+    return {
+        "mpjpe": float(np.mean(kp_err)) if kp_err else float("nan"),
+        "pve": float(np.mean(v_err)) if v_err else float("nan"),
+        "pen_p95_cm": 100 * p95,
+        "pen_max_cm": 100 * max((p.max for p in pens), default=float("nan")),
+        "reproj_px": float(np.median(reproj)) if reproj else float("nan"),
+        "ms_per_person_frame": 1e3 * wall / max(n, 1),
+        "warm_ms": float(np.median(warm)) if warm else float("nan"),
+        "scratch_ms": float(np.median(scratch)) if scratch else float("nan"),
+        "person_frames": n,
+    }
+
+
+def fmt(x, d=1):
+    return "-" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{d}f}"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default="default", help="default | toy | PATH")
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--quick", action="store_true", help="12 frames, fewer rows")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--panoptic", action="store_true", help="also CMU Panoptic band scenes")
+    ap.add_argument("--write", action="store_true", help="write benchmarks/results/fit.md")
+    args = ap.parse_args(argv)
+    frames = 12 if args.quick else args.frames
+    model = load_model(args.model)
+    rig = ring_rig(8)
+    scene = procedural_scene(model, rig, frames=frames, seed=args.seed, distance=0.55)
+    dets = render_detections(scene, NoiseConfig(), seed=args.seed)
+    lines = [f"# Body fit benchmark ({datetime.date.today().isoformat()})", "",
+             f"Machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
+             f"Python {platform.python_version()}, NumPy {np.__version__}.",
+             f"Model: {getattr(model, 'name', args.model)} ({model.num_joints} joints, "
+             f"{model.num_betas} betas, {model.num_vertices} vertices). Scene: procedural "
+             f"two-person, face to face 0.55 m apart, {frames} frames, 8-view ring "
+             "(1296x972), default 2D noise model, oracle association.", ""]
+
+    lines += ["## Accuracy and speed, 8 views", "",
+              "| mode | MPJPE mm | PVE mm | interpen. p95 cm | interpen. max cm | reproj px "
+              "| ms / person-frame (all) | warm ms | from scratch ms |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    tracks = oracle_tracks(rig, dets, scene.num_people)
+    configs = {"default": FitConfig.for_mode("default"),
+               "default, no collision": FitConfig.for_mode("default", collision_weight=0.0),
+               "paper": FitConfig.for_mode("paper")}
+    if args.quick:
+        configs.pop("default, no collision")
+    results = {}
+    for name, cfg in configs.items():
+        r = run_fit(scene, tracks, model, cfg)
+        results[name] = r
+        lines.append(f"| {name} | {fmt(r['mpjpe'])} | {fmt(r['pve'])} | {fmt(r['pen_p95_cm'], 2)}"
+                     f" | {fmt(r['pen_max_cm'], 2)} | {fmt(r['reproj_px'])} | "
+                     f"{fmt(r['ms_per_person_frame'])} | {fmt(r['warm_ms'])} | "
+                     f"{fmt(r['scratch_ms'])} |")
+        print(lines[-1], file=sys.stderr)
+
+    lines += ["", "## Error against the number of views (MPJPE / PVE mm)", "",
+              "| views | default MPJPE | default PVE | paper MPJPE | paper PVE |",
+              "|---|---|---|---|---|"]
+    for nv in (2, 4, 8) if not args.quick else (2, 8):
+        idx = [int(round(i * 8 / nv)) for i in range(nv)]
+        cams = [rig[i] for i in idx]
+        sub = subset_detections(dets, idx)
+        sc = scene.with_cams(cams)
+        tr = oracle_tracks(cams, sub, scene.num_people)
+        row = [str(nv)]
+        for mode in ("default", "paper"):
+            r = run_fit(sc, tr, model, FitConfig.for_mode(mode), pen_every=10**9)
+            row += [fmt(r["mpjpe"]), fmt(r["pve"])]
+        lines.append("| " + " | ".join(row) + " |")
+        print(lines[-1], file=sys.stderr)
+
+    if args.panoptic and (DATA / "panoptic").is_dir():
+        from closecap.eval.panoptic import panoptic_scene, panoptic_visibility
+
+        lines += ["", "## CMU Panoptic band scenes (real 3D, projected 2D with noise)", "",
+                  "| sequence | views | people | frames | MPJPE mm (COCO-17 joints) |",
+                  "|---|---|---|---|---|"]
+        for seq in ("160906_band1", "160906_band2"):
+            ps = panoptic_scene(DATA, seq, num_views=8, frames=20 if not args.quick else 8)
+            pd = render_detections(ps, NoiseConfig(), seed=args.seed,
+                                   visibility_fn=panoptic_visibility)
+            tr = oracle_tracks(list(ps.cams), pd, ps.num_people)
+            r = run_fit(ps, tr, model, FitConfig.for_mode("default"), pen_every=10**9)
+            lines.append(f"| {seq} | 8 | {ps.num_people} | {ps.num_frames} | "
+                         f"{fmt(r['mpjpe'])} |")
+            print(lines[-1], file=sys.stderr)
+
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.write:
+        out = Path(__file__).resolve().parent / "results" / "fit.md"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
