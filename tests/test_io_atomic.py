@@ -130,3 +130,37 @@ def test_corrupt_manifest(tmp_path):
     path.write_text('{"stages": {"fit": [[0')
     with pytest.raises(InputError, match="malformed JSON"):
         Manifest(path)
+
+
+def test_ranges_against_a_plain_set():
+    rng = np.random.default_rng(5)
+    r = atomic._Ranges()
+    ref = set()
+    for f in rng.integers(0, 300, 400):
+        r.add(int(f))
+        ref.add(int(f))
+        if rng.random() < 0.3:
+            for g in range(int(f) + 1, int(f) + 4):  # runs of consecutive frames
+                r.add(g)
+                ref.add(g)
+    assert r.frames() == ref
+    assert all((g in r) == (g in ref) for g in range(-2, 310))
+    spans = r.to_list()
+    assert all(a <= b for a, b in spans)
+    assert all(spans[i][1] + 1 < spans[i + 1][0] for i in range(len(spans) - 1))  # disjoint
+    assert atomic._Ranges(spans[::-1] + [[0, 0]]).frames() == ref | {0}
+    with pytest.raises(ValueError):
+        atomic._Ranges([[5, 2]])
+
+
+def test_durable_false_skips_fsync_only(tmp_path, monkeypatch):
+    calls = []
+    real = os.fsync
+    monkeypatch.setattr(atomic.os, "fsync", lambda fd: calls.append(fd) or real(fd))
+    atomic_write_json(tmp_path / "a.json", {"x": 1})
+    assert len(calls) == 2  # the file and its folder
+    atomic_write_json(tmp_path / "b.json", {"x": 2}, durable=False)
+    Manifest(tmp_path / "m.json", durable=False).mark("fit", 3)
+    assert len(calls) == 2
+    assert json.loads((tmp_path / "b.json").read_text()) == {"x": 2}
+    assert Manifest(tmp_path / "m.json").is_done("fit", 3)

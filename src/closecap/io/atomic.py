@@ -13,11 +13,11 @@ a frame is either marked and complete on disk or redone.
 
 from __future__ import annotations
 
+import bisect
 import io
 import json
 import os
 import tempfile
-from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -41,8 +41,13 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically, creating parent folders. Returns the path."""
+def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> Path:
+    """Write ``data`` to ``path`` atomically, creating parent folders. Returns the path.
+
+    durable: fsync the file and its folder (survives power loss and OS crashes). Without
+        it the write is still atomic for crashes of the process itself (``kill -9``), and
+        several times faster on a busy disk (fsync took 1 to 15 ms here).
+    """
     path = Path(path)
     folder = path.parent
     try:
@@ -57,7 +62,8 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
-            os.fsync(fh.fileno())
+            if durable:
+                os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException as err:
         try:
@@ -70,29 +76,36 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
                 fix="check free disk space and permissions of the output folder",
             ) from None
         raise
-    _fsync_dir(folder)
+    if durable:
+        _fsync_dir(folder)
     return path
 
 
-def atomic_write_text(path: str | Path, text: str, encoding: str = "utf-8") -> Path:
+def atomic_write_text(
+    path: str | Path, text: str, encoding: str = "utf-8", durable: bool = True
+) -> Path:
     """Write ``text`` atomically."""
-    return atomic_write_bytes(path, text.encode(encoding))
+    return atomic_write_bytes(path, text.encode(encoding), durable=durable)
 
 
-def atomic_write_json(path: str | Path, obj, indent: int | None = None) -> Path:
+def atomic_write_json(
+    path: str | Path, obj, indent: int | None = None, durable: bool = True
+) -> Path:
     """Write ``obj`` as JSON atomically (NaN is refused: JSON has no NaN)."""
     try:
         text = json.dumps(obj, indent=indent, allow_nan=False)
     except ValueError as err:
         raise ValueError(f"cannot write {path}: {err}") from None
-    return atomic_write_text(path, text + "\n")
+    return atomic_write_text(path, text + "\n", durable=durable)
 
 
-def atomic_write_npz(path: str | Path, compressed: bool = True, **arrays: np.ndarray) -> Path:
+def atomic_write_npz(
+    path: str | Path, compressed: bool = True, durable: bool = True, **arrays: np.ndarray
+) -> Path:
     """Write arrays into a ``.npz`` file atomically (the name is used as given)."""
     buf = io.BytesIO()
     (np.savez_compressed if compressed else np.savez)(buf, **arrays)
-    return atomic_write_bytes(path, buf.getvalue())
+    return atomic_write_bytes(path, buf.getvalue(), durable=durable)
 
 
 def clean_temporaries(folder: str | Path) -> int:
@@ -107,21 +120,57 @@ def clean_temporaries(folder: str | Path) -> int:
     return n
 
 
-def _to_ranges(frames: Iterable[int]) -> list[list[int]]:
-    out: list[list[int]] = []
-    for f in sorted(set(int(f) for f in frames)):
-        if out and f == out[-1][1] + 1:
-            out[-1][1] = f
+class _Ranges:
+    """A set of frame indices kept as sorted, disjoint, inclusive ranges.
+
+    Adding the next frame after a range is O(1) and any other add or lookup
+    O(log ranges), so a manifest stays fast (and its file small) for long runs.
+    """
+
+    def __init__(self, ranges=()):
+        self.starts: list[int] = []
+        self.ends: list[int] = []
+        for a, b in sorted((int(a), int(b)) for a, b in ranges):
+            if b < a:
+                raise ValueError(f"range [{a}, {b}] ends before it starts")
+            if self.ends and a <= self.ends[-1] + 1:  # overlapping or touching: merge
+                self.ends[-1] = max(self.ends[-1], b)
+            else:
+                self.starts.append(a)
+                self.ends.append(b)
+
+    def __contains__(self, f: int) -> bool:
+        i = bisect.bisect_right(self.starts, f) - 1
+        return i >= 0 and f <= self.ends[i]
+
+    def add(self, f: int) -> None:
+        if self.ends and f == self.ends[-1] + 1:  # the common case: the next frame
+            self.ends[-1] = f
+            return
+        i = bisect.bisect_right(self.starts, f) - 1  # range starting at or before f
+        if i >= 0 and f <= self.ends[i]:
+            return
+        join_left = i >= 0 and self.ends[i] == f - 1
+        join_right = i + 1 < len(self.starts) and self.starts[i + 1] == f + 1
+        if join_left and join_right:
+            self.ends[i] = self.ends[i + 1]
+            del self.starts[i + 1], self.ends[i + 1]
+        elif join_left:
+            self.ends[i] = f
+        elif join_right:
+            self.starts[i + 1] = f
         else:
-            out.append([f, f])
-    return out
+            self.starts.insert(i + 1, f)
+            self.ends.insert(i + 1, f)
 
+    def frames(self) -> set[int]:
+        out: set[int] = set()
+        for a, b in zip(self.starts, self.ends, strict=True):
+            out.update(range(a, b + 1))
+        return out
 
-def _from_ranges(ranges) -> set[int]:
-    frames: set[int] = set()
-    for a, b in ranges:
-        frames.update(range(int(a), int(b) + 1))
-    return frames
+    def to_list(self) -> list[list[int]]:
+        return [[a, b] for a, b in zip(self.starts, self.ends, strict=True)]
 
 
 class Manifest:
@@ -134,14 +183,17 @@ class Manifest:
         manifest with different ``meta`` raises CloseCapError rather than mixing
         the outputs of two jobs; ``meta=None`` accepts any.
     flush_every: rewrite the file after this many :meth:`mark` calls (1 = every
-        frame; the file is tiny, a rewrite costs well under a millisecond).
+        frame; the file stays tiny, a few ranges).
+    durable: fsync each rewrite (see :func:`atomic_write_bytes`).
     """
 
-    def __init__(self, path: str | Path, meta: dict | None = None, flush_every: int = 1):
+    def __init__(self, path: str | Path, meta: dict | None = None, flush_every: int = 1,
+                 durable: bool = True):
         self.path = Path(path)
+        self.durable = durable
         self.flush_every = max(1, int(flush_every))
         self._pending = 0
-        self._stages: dict[str, set[int]] = {}
+        self._stages: dict[str, _Ranges] = {}
         self.meta: dict = dict(meta or {})
         if self.path.exists():
             self._load(meta)
@@ -163,7 +215,7 @@ class Manifest:
             )
         self.meta = old_meta if meta is None else dict(meta)
         try:
-            self._stages = {k: _from_ranges(v) for k, v in data["stages"].items()}
+            self._stages = {k: _Ranges(v) for k, v in data["stages"].items()}
         except (TypeError, ValueError):
             raise InputError(
                 "manifest has malformed frame ranges", path=self.path,
@@ -171,20 +223,22 @@ class Manifest:
             ) from None
 
     def is_done(self, stage: str, frame: int) -> bool:
-        return int(frame) in self._stages.get(stage, ())
+        ranges = self._stages.get(stage)
+        return ranges is not None and int(frame) in ranges
 
     def finished(self, stage: str) -> set[int]:
         """Copy of the finished frame indices of ``stage``."""
-        return set(self._stages.get(stage, ()))
+        ranges = self._stages.get(stage)
+        return set() if ranges is None else ranges.frames()
 
     def missing(self, stage: str, num_frames: int) -> list[int]:
         """Frames in ``0 .. num_frames-1`` that ``stage`` has not finished, ascending."""
-        done = self._stages.get(stage, set())
+        done = self._stages.get(stage, _Ranges())
         return [f for f in range(int(num_frames)) if f not in done]
 
     def mark(self, stage: str, frame: int) -> None:
         """Record that ``stage`` finished ``frame`` (after its outputs are on disk)."""
-        self._stages.setdefault(stage, set()).add(int(frame))
+        self._stages.setdefault(stage, _Ranges()).add(int(frame))
         self._pending += 1
         if self._pending >= self.flush_every:
             self.save()
@@ -198,9 +252,9 @@ class Manifest:
         data = {
             "version": 1,
             "meta": self.meta,
-            "stages": {k: _to_ranges(v) for k, v in sorted(self._stages.items())},
+            "stages": {k: v.to_list() for k, v in sorted(self._stages.items())},
         }
-        atomic_write_json(self.path, data)
+        atomic_write_json(self.path, data, durable=self.durable)
         self._pending = 0
 
     def __enter__(self) -> Manifest:
