@@ -22,8 +22,9 @@ COMMAND_MODULES: list[str] = [
     "closecap.commands.view",
     "closecap.commands.detect",
     "closecap.commands.keypoints",
-    "closecap.commands.fit",
+    "closecap.commands.calib",
     "closecap.commands.track",
+    "closecap.commands.fit",
     "closecap.commands.synth",
     "closecap.commands.bench",
 ]
