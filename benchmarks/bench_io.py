@@ -68,6 +68,10 @@ def bench_keypoints(rows, views=4, frames=200):
         for f in range(views * frames):
             atomic_write_json(scratch / f"atomic_{f}.json", doc)
         t_atomic = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for f in range(views * frames):
+            atomic_write_json(scratch / f"fast_{f}.json", doc, durable=False)
+        t_fast = time.perf_counter() - t0
         src = read_keypoints_dir(root, [f"cam{v:02d}" for v in range(views)])
         t0 = time.perf_counter()
         n = sum(1 for _ in src)
@@ -79,6 +83,8 @@ def bench_keypoints(rows, views=4, frames=200):
                  f"{1e3 * t_plain / files:.3f} ms / file", "1.0x"))
     rows.append(("atomic_write_json (temp + fsync + replace)",
                  f"{1e3 * t_atomic / files:.3f} ms / file", f"{t_atomic / t_plain:.1f}x plain"))
+    rows.append(("atomic_write_json(durable=False) (temp + replace, no fsync)",
+                 f"{1e3 * t_fast / files:.3f} ms / file", f"{t_fast / t_plain:.1f}x plain"))
     rows.append((f"read_keypoints_dir, {views} views (COCO23 FrameDetections)",
                  f"{1e3 * t_read / n:.2f} ms / frame", f"{n / t_read:.0f} frames/s"))
 
@@ -118,8 +124,10 @@ def main() -> None:
     rows: list[tuple[str, str, str]] = []
     bench_keypoints(rows)
     bench_video(rows)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     head = (f"# I/O benchmark\n\n{datetime.date.today()}, {platform.platform()}, {_cpu()}, "
-            f"{os.cpu_count()} CPUs, Python {platform.python_version()}\n\n")
+            f"{os.cpu_count()} CPUs, Python {platform.python_version()}, "
+            f"load average {load:.1f} at start\n\n")
     table = "| what | time | ratio |\n|---|---|---|\n" + "".join(
         f"| {a} | {b} | {c} |\n" for a, b, c in rows)
     print(head + table)
