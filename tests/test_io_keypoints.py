@@ -68,6 +68,7 @@ def test_source_order_matching_and_values(tmp_path):
     assert [fd.views[v][1].keypoints[0, 0] for v in range(3)] == [1021.0, 21.0, 2021.0]
     frames = list(src)
     assert [f.frame for f in frames] == [0, 1, 2]
+    assert [f.frame for f in src.frames(1, 10)] == [1, 2]
     assert src.layouts_found == ({"body25"},) * 3
     assert src[-1].frame == 2
     with pytest.raises(IndexError):

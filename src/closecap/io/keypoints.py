@@ -202,9 +202,16 @@ class KeypointSource:
                           for v, r in zip(self._views, self._rows, strict=True))
         return FrameDetections(frame=frame, views=views)
 
-    def __iter__(self) -> Iterator[FrameDetections]:
-        for f in range(self.num_frames):
+    def frames(self, start: int = 0, stop: int | None = None, step: int = 1) -> Iterator[
+        FrameDetections
+    ]:
+        """Yield frames ``range(start, stop, step)`` (clipped to the source), one at a time."""
+        stop = self.num_frames if stop is None else min(int(stop), self.num_frames)
+        for f in range(int(start), stop, int(step)):
             yield self[f]
+
+    def __iter__(self) -> Iterator[FrameDetections]:
+        return self.frames()
 
 
 def read_keypoints_dir(
