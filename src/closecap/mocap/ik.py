@@ -71,7 +71,7 @@ def ik_residuals(rig: JointRig, rest: np.ndarray, x: np.ndarray, rows: np.ndarra
 def solve_ik_batch(rig: JointRig, rest: np.ndarray, x0: np.ndarray, rows: np.ndarray,
                    weight: np.ndarray, target: np.ndarray, pose_reg: float,
                    anchor_reg: float = 0.0, max_iter: int = 30,
-                   rtol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+                   rtol: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
     """Batched Levenberg-Marquardt from ``x0 (B, n + 6)``; returns (x (B, n + 6), cost (B,)).
 
     The anchor rows pull towards ``x0``'s pose. Frames are independent; each keeps

@@ -7,8 +7,9 @@
    frames) bone lengths, with a ridge on the betas.
 3. Pose: per frame, least squares over the body pose, ``Rh`` and ``Th`` with the
    analytic joint Jacobian (:mod:`closecap.mocap.kinematics`, :mod:`closecap.mocap.ik`):
-   key frames in sequence, each warm-started from the previous one, then the frames
-   between them in one batch started from the interpolated key frames; residuals are
+   key frames in warm-started chains (each frame started from the previous one),
+   then the frames between them in one batch started from the interpolated key
+   frames; residuals are
    weighted joint offsets in metres plus a mild ridge ``pose_reg * theta`` on the
    joint rotations (1 rad costs like ``pose_reg`` metres of offset), which fixes
    rotations the joints cannot see (the head, a foot's roll), and a tie
@@ -170,6 +171,18 @@ def fit_betas(clip: MocapClip, rig: JointRig, corr: Correspondence,
     return res.x
 
 
+def _rigid_start(rig: JointRig, rest: np.ndarray, rows: np.ndarray, w: np.ndarray,
+                 target: np.ndarray) -> np.ndarray:
+    """(n + 6,) zero body pose and the Rh, Th rigidly aligning the rest joints to target."""
+    n = 3 * (rig.num_joints - 1)
+    x = np.zeros(n + 6)
+    R, t = _kabsch(rest[rows], target, w)
+    c = rest[0] if rig.rotate_about_root else np.zeros(3)
+    x[n:n + 3] = rotmat_to_rotvec(R)
+    x[n + 3:] = t - c + R @ c
+    return x
+
+
 def _kabsch(x: np.ndarray, y: np.ndarray, w: np.ndarray):
     """R, t minimising sum w |R x + t - y|^2; x, y (N, 3)."""
     w = w / w.sum()
@@ -184,7 +197,7 @@ def _kabsch(x: np.ndarray, y: np.ndarray, w: np.ndarray):
 def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
              cache_dir: str | Path | None = None, pose_reg: float = 0.02,
              anchor_reg: float = 0.02, shape_reg: float = 0.005, key_step: int = 4,
-             method: str = "batch") -> BodyMotion:
+             chain: int = 16, method: str = "batch") -> BodyMotion:
     """Fit ``model`` to every frame of ``clip``; see the module docstring.
 
     clip: mocap in metres, Z up; model: a body model (docs/ARCHITECTURE.md);
@@ -192,9 +205,11 @@ def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
     cache_dir: folder for the ``.npz`` result cache (None: no cache);
     pose_reg: ridge on joint rotations, metres per radian; anchor_reg: tie to the warm
     start, metres per radian; shape_reg: ridge on betas;
-    key_step: every ``key_step``-th frame is solved in sequence, each warm-started
-    from the previous key frame; the frames between are then solved together,
-    started from the interpolated key frames;
+    key_step: every ``key_step``-th frame is a key frame; key frames are solved in
+    chains of ``chain`` consecutive ones, each warm-started from the previous key
+    frame (the chains run side by side, the first of each from a rigid alignment);
+    the frames between are then solved together, started from the interpolated
+    key frames;
     method: "batch" (that scheme) or "scipy" (one ``least_squares`` per frame, warm
     started from the previous frame; the slow reference).
     """
@@ -202,7 +217,8 @@ def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
     corr = resolve_correspondence(clip, rig)
     cache = None
     if cache_dir is not None:
-        key = _cache_key(clip, rig, betas, pose_reg, anchor_reg, shape_reg, key_step, method)
+        key = _cache_key(clip, rig, betas, pose_reg, anchor_reg, shape_reg, key_step, chain,
+                         method)
         cache = Path(cache_dir) / f"{clip.name}-{key}.npz"
         if cache.exists():
             return load_motion(cache)
@@ -214,32 +230,33 @@ def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
     rows, w = corr.model_index, corr.weight
     n = 3 * (rig.num_joints - 1)
     F = clip.num_frames
-    x = np.zeros(n + 6)
-    # Initial global pose: rigid alignment of the rest joints to frame 0.
-    R, t = _kabsch(rest[rows], targets[0], w)
-    c = rest[0] if rig.rotate_about_root else np.zeros(3)
-    x[n:n + 3] = rotmat_to_rotvec(R)
-    x[n + 3:] = t - c + R @ c
     out = np.zeros((F, n + 6))
     if method == "scipy":
+        x = _rigid_start(rig, rest, rows, w, targets[0])
         for f in range(F):
             x, _ = solve_ik_scipy(rig, rest, x, rows, w, targets[f], pose_reg,
                                   anchor_reg if f else 0.0, max_nfev=400 if f == 0 else 100)
             out[f] = x
     elif method == "batch":
         keys = np.unique(np.r_[np.arange(0, F, max(1, key_step)), F - 1])
-        for i, f in enumerate(keys):
-            x, _ = solve_ik_batch(rig, rest, x[None], rows, w, targets[f:f + 1], pose_reg,
-                                  anchor_reg if i else 0.0, max_iter=100 if i == 0 else 30)
-            x = x[0]
-            out[f] = x
+        # Key frames run as parallel warm-started chains of ``chain`` frames each.
+        chains = np.array_split(keys, max(1, int(np.ceil(len(keys) / chain))))
+        heads = np.array([c[0] for c in chains])
+        x = np.stack([_rigid_start(rig, rest, rows, w, targets[f]) for f in heads])
+        for t in range(max(len(c) for c in chains)):
+            live = [i for i, c in enumerate(chains) if t < len(c)]
+            fr = np.array([chains[i][t] for i in live])
+            xs, _ = solve_ik_batch(rig, rest, x[live], rows, w, targets[fr], pose_reg,
+                                   anchor_reg if t else 0.0, max_iter=100 if t == 0 else 20)
+            x[live] = xs
+            out[fr] = xs
         others = np.setdiff1d(np.arange(F), keys)
         if others.size:
             x0 = np.stack([np.interp(others, keys, out[keys, k]) for k in range(n + 6)], 1)
-            for chunk in np.array_split(others, max(1, others.size // 512)):
-                sel = np.searchsorted(others, chunk)
-                out[chunk], _ = solve_ik_batch(rig, rest, x0[sel], rows, w, targets[chunk],
-                                               pose_reg, anchor_reg)
+            for part in np.array_split(np.arange(others.size), max(1, others.size // 512)):
+                out[others[part]], _ = solve_ik_batch(rig, rest, x0[part], rows, w,
+                                                      targets[others[part]], pose_reg,
+                                                      anchor_reg)
     else:
         raise ValueError(f"unknown method {method!r}")
     resid = joint_residual_mm(rig, rest, out, rows, targets)
