@@ -13,6 +13,7 @@ from closecap.fit.terms import (
     push_through,
     reduce_to_keypoints,
     reprojection_blocks,
+    select_joint_limits,
 )
 from closecap.types import TrackedPerson
 
@@ -77,9 +78,13 @@ def test_problem_gradient_is_cost_gradient(model):
     units = [Unit(0, 0, p.obs, p.conf, p.sigma, np.zeros(4), shape_group=0,
                   prev_pose=pose[3:] + 0.05, prev_Th=Th + 0.02),
              Unit(1, 0, p.obs, p.conf, p.sigma, np.zeros(4), shape_group=0)]
+    limits = select_joint_limits(model, cfg.joint_limit_weight)
+    assert limits is not None
     prob = FitProblem(model, Rig.from_cameras(cams), GaussianPosePrior(69, 0.5), units, cfg,
-                      num_shape_groups=1, pairs=[(0, 1)])
-    x = prob.pack(np.stack([pose[3:], pose[3:] + 0.1]), np.stack([Rh, Rh]),
+                      num_shape_groups=1, pairs=[(0, 1)], joint_limits=limits)
+    bent = pose[3:] + 0.1
+    bent[limits.joints[0] * 3 - 3:limits.joints[0] * 3] -= 2.0 * limits.axes[0]  # knee backwards
+    x = prob.pack(np.stack([pose[3:], bent]), np.stack([Rh, Rh]),
                   np.stack([Th, Th + [0.15, 0, 0]]), betas[None])
     stage = Stage(4.78, 5.0)
     cost, H, g = prob.evaluate(x, stage)

@@ -49,8 +49,9 @@ def register(subparsers) -> None:
                    "with the person's 2D size)")
     p.add_argument("--no-collision", action="store_true",
                    help="default mode: turn the interpenetration penalty off")
-    p.add_argument("--prior", choices=["auto", "gmm", "gaussian"], default="auto",
-                   help="pose prior (auto: the GMM when it fits the model)")
+    p.add_argument("--prior", default="auto",
+                   help="pose prior: auto (the shipped GMM for the default model, a Gaussian "
+                   "for others), gmm, gaussian, or a GMM file such as SMPLify's gmm_08.pkl")
     p.set_defaults(func=run)
 
 

@@ -76,9 +76,10 @@ class FitConfig:
     view_sigma_rel: the per-view robust kernel's scale, relative to the median view error.
     min_views: a person needs at least this many views with confident keypoints.
     min_conf: keypoints below this confidence are ignored.
-    pose_prior: "auto" (the GMM prior when it fits the model, else Gaussian), "gmm",
-        "gaussian".
+    pose_prior: "auto" (the GMM prior for the default model, else Gaussian), "gmm",
+        "gaussian", or the path of a GMM file (e.g. SMPLify's gmm_08.pkl for SMPL).
     gaussian_prior_sigma: radians, per joint-angle component, for the Gaussian prior.
+    joint_limit_weight: weight (per squared radian) of the knee/elbow hinge prior; 0 = off.
     """
 
     mode: str = "default"
@@ -103,6 +104,7 @@ class FitConfig:
     min_conf: float = 0.05
     pose_prior: str = "auto"
     gaussian_prior_sigma: float = 0.5
+    joint_limit_weight: float = 1000.0
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -113,10 +115,6 @@ class FitConfig:
             raise CloseCapError(f"unknown solver {self.solver!r}", fix="use 'dogleg' or 'lm'")
         if self.shape not in ("sequence", "frame"):
             raise CloseCapError(f"unknown shape mode {self.shape!r}", fix="use sequence|frame")
-        if self.pose_prior not in ("auto", "gmm", "gaussian"):
-            raise CloseCapError(
-                f"unknown pose prior {self.pose_prior!r}", fix="use auto|gmm|gaussian"
-            )
         if not self.stages:
             raise CloseCapError("a fit needs at least one stage")
         if self.sigma_px <= 0:
@@ -146,6 +144,7 @@ class FitConfig:
                 temporal_trans_weight=0.0,
                 collision_weight=0.0,
                 view_robust=False,
+                joint_limit_weight=0.0,
             )
         elif mode == "default":
             base = cls()

@@ -117,7 +117,7 @@ def initial_block(model, p: PersonObs, betas: np.ndarray) -> np.ndarray:
 
 def fit_from_scratch(model, rig: Rig, prior, observations: list[PersonObs],
                      betas: np.ndarray | None, config: FitConfig,
-                     stages: tuple[Stage, ...] | None = None):
+                     stages: tuple[Stage, ...] | None = None, joint_limits=None):
     """Fit frames of ONE person from scratch, sharing one shape.
 
     betas: fixed shape (nb,), or None to estimate one shared shape from all observations.
@@ -127,7 +127,8 @@ def fit_from_scratch(model, rig: Rig, prior, observations: list[PersonObs],
     free = betas is None
     b0 = np.zeros(nb) if free else np.asarray(betas, float)
     units = [_unit(p, b0, shape_group=0 if free else None) for p in observations]
-    problem = FitProblem(model, rig, prior, units, config, num_shape_groups=1 if free else 0)
+    problem = FitProblem(model, rig, prior, units, config, num_shape_groups=1 if free else 0,
+                         joint_limits=joint_limits)
     blocks = np.stack([initial_block(model, p, b0) for p in observations])
     x = np.concatenate([blocks.reshape(-1), b0 if free else np.zeros(0)])
     x, iters = _run(problem, x, stages or config.stages, config, robust_first=False)
@@ -138,7 +139,7 @@ def fit_from_scratch(model, rig: Rig, prior, observations: list[PersonObs],
 
 def fit_jointly(model, rig: Rig, prior, observations: list[PersonObs],
                 states: list[PersonState], config: FitConfig, frame: int,
-                stage: Stage, collide: bool = True):
+                stage: Stage, collide: bool = True, joint_limits=None):
     """One stage over all people of a frame, warm-started from ``states`` (with blocks set).
 
     People without a fixed shape get their own free shape block. Returns per person
@@ -156,7 +157,7 @@ def fit_jointly(model, rig: Rig, prior, observations: list[PersonObs],
     pairs = [(a, b) for a in range(len(units)) for b in range(a + 1, len(units))] \
         if collide else []
     problem = FitProblem(model, rig, prior, units, config, num_shape_groups=len(groups),
-                         pairs=pairs)
+                         pairs=pairs, joint_limits=joint_limits)
     blocks = np.stack([np.concatenate([st.pose_body, st.Rh, st.Th]) for st in states])
     x = np.concatenate([blocks.reshape(-1)] + g0) if g0 else blocks.reshape(-1)
     x, iters = _run(problem, x, (stage,), config, robust_first=True)

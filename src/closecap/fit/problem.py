@@ -58,8 +58,10 @@ class FitProblem:
     """
 
     def __init__(self, model, rig: Rig, prior, units: list[Unit], config: FitConfig,
-                 num_shape_groups: int = 0, pairs: list[tuple[int, int]] | None = None):
+                 num_shape_groups: int = 0, pairs: list[tuple[int, int]] | None = None,
+                 joint_limits=None):
         self.model = model
+        self.joint_limits = joint_limits
         self.rig = rig
         self.prior = prior
         self.units = units
@@ -167,6 +169,14 @@ class FitProblem:
             cost += 0.5 * lam * float(np.sum(rp * rp))
 
         cfg = self.config
+        if self.joint_limits is not None and cfg.joint_limit_weight > 0:
+            poses = np.concatenate([np.zeros((len(pose_body), 3)), pose_body], axis=1)
+            rl, Jl = self.joint_limits.residuals_and_jacobian(poses)
+            Jl = np.asarray(Jl)[:, :, 3:]
+            wl = cfg.joint_limit_weight
+            Hu[:, :D, :D] += wl * np.matmul(Jl.transpose(0, 2, 1), Jl)
+            gu[:, :D] += wl * np.einsum("brd,br->bd", Jl, rl)
+            cost += 0.5 * wl * float(np.sum(rl * rl))
         tp, tt = cfg.temporal_pose_weight, cfg.temporal_trans_weight
         for u, unit in enumerate(self.units):
             if unit.prev_pose is not None and tp > 0:

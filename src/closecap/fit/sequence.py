@@ -32,7 +32,7 @@ from closecap.fit.frame import (
     prepare_person,
 )
 from closecap.fit.shape import estimate_shape
-from closecap.fit.terms import Rig, select_pose_prior
+from closecap.fit.terms import Rig, select_joint_limits, select_pose_prior
 from closecap.types import BodyParams, FrameBodies, FrameTracks
 
 log = logging.getLogger(__name__)
@@ -50,6 +50,7 @@ class SequenceFitter:
         self.rig = Rig.from_cameras(self.cams)
         self.prior = prior if prior is not None else select_pose_prior(
             model, self.config.pose_prior, self.config.gaussian_prior_sigma)
+        self.limits = select_joint_limits(model, self.config.joint_limit_weight)
         self.states: dict[int, PersonState] = {}
         self.buffer: list[tuple[FrameTracks, list[PersonObs]]] = []
         self.D = (int(model.num_joints) - 1) * 3
@@ -78,7 +79,8 @@ class SequenceFitter:
                     per_person.setdefault(p.id, []).append(p)
         for pid, plist in per_person.items():
             t = Timer()
-            betas, _ = estimate_shape(self.model, self.rig, self.prior, plist, self.config)
+            betas, _ = estimate_shape(self.model, self.rig, self.prior, plist, self.config,
+                                      self.limits)
             log.debug("shape of person %d from %d frames in %.0f ms", pid, len(plist), t.ms())
             st = self.states.setdefault(pid, PersonState(betas=None))
             st.betas = betas
@@ -117,7 +119,7 @@ class SequenceFitter:
             if not warm:
                 betas = None if st is None or cfg.shape == "frame" else st.betas
                 b, blocks, _, iters = fit_from_scratch(
-                    self.model, self.rig, self.prior, [p], betas, cfg)
+                    self.model, self.rig, self.prior, [p], betas, cfg, joint_limits=self.limits)
                 block = blocks[0]
                 new = PersonState(betas=betas if betas is not None else None,
                                   pose_body=block[: self.D], Rh=block[self.D:self.D + 3],
@@ -133,7 +135,7 @@ class SequenceFitter:
         t = Timer()
         fitted, err, iters = fit_jointly(
             self.model, self.rig, self.prior, obs, states, cfg, frame, cfg.warm_stage,
-            collide=cfg.collision_weight > 0)
+            collide=cfg.collision_weight > 0, joint_limits=self.limits)
         share = t.ms() / len(obs)
         people = []
         for p, st, (betas, block), e in zip(obs, states, fitted, err, strict=True):
@@ -153,7 +155,7 @@ class SequenceFitter:
     def _fit_paper(self, p: PersonObs) -> BodyParams:
         t = Timer()
         betas, blocks, err, iters = fit_from_scratch(
-            self.model, self.rig, self.prior, [p], None, self.config)
+            self.model, self.rig, self.prior, [p], None, self.config, joint_limits=self.limits)
         ex = {"init": "scratch", "iterations": iters, "time_ms": round(t.ms(), 3),
               "reprojection_px": float(err[0]), "views": p.num_views}
         return self._params(p.id, blocks[0], betas, ex)

@@ -159,14 +159,25 @@ class GaussianPosePrior:
 
 
 def select_pose_prior(model, choice: str = "auto", gaussian_sigma: float = 0.5):
-    """The pose prior for ``model``: the project's GMM when its dimension fits, else Gaussian.
+    """The pose prior for ``model``.
 
-    choice: "auto" | "gmm" | "gaussian". "gmm" raises when the GMM is unavailable.
+    choice: "auto" (the shipped GMM for the default model, whose joints it was trained
+    on; a Gaussian for other models), "gmm" (the shipped GMM, an error if it does not
+    fit), "gaussian", or a path to a GMM file (``.npz`` or SMPLify's ``gmm_08.pkl``).
     """
-    from closecap.errors import CloseCapError
+    from closecap.errors import CloseCapError, InputError
 
     dim = (int(model.num_joints) - 1) * 3
-    if choice in ("auto", "gmm"):
+    if choice not in ("auto", "gmm", "gaussian"):
+        from closecap.body.prior import GMMPosePrior
+
+        prior = GMMPosePrior.load(choice)
+        if _prior_dim(prior) != dim:
+            raise InputError(f"pose prior is {_prior_dim(prior)}-D but the model needs {dim}",
+                             path=choice, fix="use a prior trained for this body model")
+        return prior
+    is_default = getattr(model, "name", "") == "default"
+    if choice == "gmm" or (choice == "auto" and is_default):
         try:
             from closecap.body.prior import GMMPosePrior
 
@@ -177,13 +188,30 @@ def select_pose_prior(model, choice: str = "auto", gaussian_sigma: float = 0.5):
             if choice == "gmm":
                 raise CloseCapError(
                     f"the default pose prior has {pdim} dimensions but the model needs {dim}",
-                    fix="use pose_prior='gaussian' or a prior trained for this model",
+                    fix="use --prior gaussian or a prior trained for this model",
                 )
         except (ImportError, AttributeError, OSError, CloseCapError) as err:
             if choice == "gmm":
                 raise
             log.info("pose prior: GMM unavailable (%s); using a Gaussian prior", err)
     return GaussianPosePrior(dim, gaussian_sigma)
+
+
+def select_joint_limits(model, weight: float):
+    """The knee/elbow joint-limit prior of :mod:`closecap.body.prior`, or None.
+
+    None when the weight is 0, the priors module is absent, or the model lacks the
+    SMPL joint names it needs.
+    """
+    if weight <= 0:
+        return None
+    try:
+        from closecap.body.prior import JointLimitPrior
+
+        return JointLimitPrior.from_model(model, weight=1.0)
+    except (ImportError, ValueError, AttributeError, KeyError) as err:
+        log.info("no joint-limit prior for this model (%s)", err)
+        return None
 
 
 def _prior_dim(prior) -> int | None:
