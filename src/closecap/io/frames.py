@@ -126,13 +126,13 @@ class _VideoView:
             self._cached = None
             return img
         self._cached = None
+        if self._ended_at is not None and index >= self._ended_at:
+            return None
         if not (self._next <= index <= self._next + _MAX_GRAB_GAP):
             self._seek(index)
         while self._next < index:
             self._cap.grab()
             self._next += 1
-        if self._ended_at is not None and index >= self._ended_at:
-            return None
         ok, img = self._cap.read()
         # A failed read still consumes the damaged packet (FFmpeg), so the next read is index + 1.
         self._next = index + 1
