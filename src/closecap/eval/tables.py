@@ -137,14 +137,19 @@ def run_pipeline(scene: Scene, dets: SynthDetections, track_mode: str = "geometr
 
 
 def evaluate(scene: Scene, dets: SynthDetections, result: RunResult,
-             markers: np.ndarray | None = None, penetration: str = "fast") -> dict:
-    """Score ``result`` on ``scene`` (see the module docstring). Errors in mm."""
+             markers: np.ndarray | None = None, penetration: str = "auto") -> dict:
+    """Score ``result`` on ``scene`` (see the module docstring). Errors in mm.
+
+    penetration: "exact", "fast" or "auto" (exact for small meshes, V x F < 4e6)."""
     gt_all = scene.keypoints3d
     F, P = gt_all.shape[:2]
     pairs_pred, pairs_gt, pairs_valid = [], [], []
     pv_err, mk_err, id_frames, depths = [], [], [], []
     missed = total = 0
     total_verts = 0
+    if penetration == "auto" and scene.model is not None:
+        penetration = "exact" if scene.model.num_vertices * len(scene.model.faces) < 4e6 \
+            else "fast"
     if markers is None and scene.model is not None and result.vertices is not None:
         markers = model_marker_vertices(scene.model)
     for f in range(F):
@@ -222,10 +227,12 @@ def evaluate(scene: Scene, dets: SynthDetections, result: RunResult,
     return row
 
 
-def ground_truth_penetration(scene: Scene, method: str = "fast", step: int = 1) -> dict:
+def ground_truth_penetration(scene: Scene, method: str = "auto", step: int = 1) -> dict:
     """Interpenetration of the true meshes (mm): mocap pairs touch, so the truth is not 0."""
     if scene.model is None:
         return {}
+    if method == "auto":
+        method = "exact" if scene.model.num_vertices * len(scene.model.faces) < 4e6 else "fast"
     pens = [interpenetration(scene.vertices(f), scene.model.faces, method)
             for f in range(0, scene.num_frames, step)]
     return {"pen_max": max(p.max for p in pens) * 1000,
