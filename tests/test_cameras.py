@@ -103,6 +103,18 @@ def test_project_any_batch_shape_and_behind_is_nan():
     assert project_rig([cam, cam], X).shape == (2, 24, 2)
 
 
+def test_project_rig_matches_per_camera():
+    rng = np.random.default_rng(9)
+    cams = [random_camera(rng, 5), random_camera(rng, 0), random_camera(rng, model="fisheye"),
+            random_camera(rng, 8), random_camera(rng, 4)]
+    X = points_in_front(rng, cams[0], 40)
+    X = np.vstack([X, cams[1].center - cams[1].viewing_direction])  # behind camera 1
+    ours = project_rig(cams, X)
+    for v, cam in enumerate(cams):
+        assert np.allclose(ours[v], project(cam, X), equal_nan=True, rtol=0, atol=1e-9)
+    assert np.isnan(ours[1, -1]).all()
+
+
 @pytest.mark.parametrize("model,ndist", [("pinhole", 5), ("pinhole", 8), ("fisheye", 4)])
 def test_undistort_and_rays_round_trip(model, ndist):
     rng = np.random.default_rng(11)

@@ -189,14 +189,21 @@ def _pinhole_coeffs(dist: np.ndarray) -> np.ndarray:
 
 
 def _distort_pinhole(xy: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Normalized ideal (..., 2) -> distorted normalized; c (8,) or broadcastable (..., 8)."""
+    """Normalized ideal (..., 2) -> distorted normalized; c (8,) or broadcastable (..., 8).
+
+    NumPy scalars for constants (see the speed note of :func:`_undistort_pinhole`); the
+    rational denominator is skipped when k4 = k5 = k6 = 0.
+    """
     x, y = xy[..., 0], xy[..., 1]
     k1, k2, p1, p2, k3, k4, k5, k6 = (c[..., i] for i in range(8))
-    r2 = x * x + y * y
-    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-    xy2 = 2 * x * y
-    xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2
+    one, two = np.float64(1.0), np.float64(2.0)
+    x2, y2, xy2 = x * x, y * y, two * x * y
+    r2 = x2 + y2
+    radial = one + r2 * (k1 + r2 * (k2 + r2 * k3))
+    if np.any(k4) or np.any(k5) or np.any(k6):
+        radial = radial / (one + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    xd = x * radial + p1 * xy2 + p2 * (r2 + two * x2)
+    yd = y * radial + p1 * (r2 + two * y2) + p2 * xy2
     return np.stack([xd, yd], axis=-1)
 
 
@@ -332,9 +339,24 @@ def project(cam: Camera, X: np.ndarray) -> np.ndarray:
 
 
 def project_rig(cams: Sequence[Camera], X: np.ndarray) -> np.ndarray:
-    """Project world points X (N, 3) into every camera: (V, N, 2) pixels."""
+    """Project world points X (N, 3) into every camera: (V, N, 2) pixels (NaN behind).
+
+    All views in one batch: the same numbers as :func:`project` per camera.
+    """
     X = np.asarray(X, dtype=np.float64)
-    return np.stack([project(c, X) for c in cams])
+    if X.ndim != 2 or len(cams) == 0:
+        return np.stack([project(c, X) for c in cams])
+    rig = _rig(cams)
+    Xc = X @ np.swapaxes(rig.Rt[:, :, :3], 1, 2) + rig.Rt[:, None, :, 3]  # (V, N, 3)
+    z = Xc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy = Xc[..., :2] / np.where(z > 0, z, np.nan)[..., None]
+    if rig.pinhole.size:
+        xy[rig.pinhole] = _distort_pinhole(xy[rig.pinhole], rig.coeffs)
+    for i in rig.fisheye:
+        xy[i] = _distort_fisheye(xy[i], cams[i].dist)
+    fx, fy, cx, cy, sk = rig.Kp
+    return np.stack([fx * xy[..., 0] + sk * xy[..., 1] + cx, fy * xy[..., 1] + cy], axis=-1)
 
 
 def undistort_pixels(cam: Camera, px: np.ndarray) -> np.ndarray:
