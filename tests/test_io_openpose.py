@@ -161,6 +161,19 @@ def test_nan_keypoints_become_confidence_zero(tmp_path, caplog):
     assert np.isfinite(person.keypoints).all() and person.keypoints[0, 2] == 0.9
 
 
+def test_absurd_values_are_not_detections(tmp_path, caplog):
+    vals = [100.0, 200.0, 0.9] * 25
+    vals[0:3] = [1e9, 5.0, 0.8]   # Nose far outside any image
+    vals[3 * 2 + 2] = 87.0        # RShoulder confidence on a 0-100 scale
+    p = tmp_path / "h_keypoints.json"
+    p.write_text(json.dumps({"people": [{"pose_keypoints_2d": vals}]}))
+    with caplog.at_level(logging.WARNING):
+        (person,) = read_openpose_frame(p)
+    np.testing.assert_array_equal(person.keypoints[0], [0, 0, 0])
+    assert person.keypoints[6, 2] == 1.0 and person.keypoints[:, 2].max() == 1.0
+    assert "100000 px" in caplog.text and "clipped to 1" in caplog.text
+
+
 def test_empty_people_and_empty_pose_lists(tmp_path):
     p = tmp_path / "g_keypoints.json"
     p.write_text(json.dumps({"version": 1.3, "people": [{"pose_keypoints_2d": []}]}))

@@ -18,6 +18,8 @@ from closecap.types import Person2D
 
 log = logging.getLogger(__name__)
 
+MAX_ABS_PIXEL = 1e5  # a keypoint coordinate beyond this is not a detection
+
 _KNOWN_LENGTHS = ", ".join(
     f"{lay.numbers_per_person} ({name})" for name, lay in LAYOUTS.items()
 )
@@ -83,9 +85,18 @@ def person_from_flat(
             path, int(bad.sum()),
         )
         kps[bad] = 0.0
-    # Confidences above 1 (some exporters write 0-100 or raw heatmap peaks) are kept as given
-    # except for clipping negatives; the tracker only compares them with thresholds.
-    kps[:, 2] = np.maximum(kps[:, 2], 0.0)
+    # Coordinates beyond any real image (|x| or |y| > 1e5 px) are garbage, not a detection.
+    far = (np.abs(kps[:, :2]) > MAX_ABS_PIXEL).any(axis=1) & (kps[:, 2] > 0)
+    if far.any():
+        log.warning("%s: %d keypoint(s) more than %g px from the origin treated as not detected",
+                    path, int(far.sum()), MAX_ABS_PIXEL)
+        kps[far] = 0.0
+    # Confidences are [0, 1] in every record (Person2D); some exporters write a 0-100 scale or
+    # raw heatmap peaks slightly above 1: clip, and say so when it is more than rounding.
+    if kps[:, 2].max(initial=0.0) > 1.0 + 1e-6:
+        log.warning("%s: keypoint confidences above 1 (max %.3g) clipped to 1", path,
+                    float(kps[:, 2].max()))
+    kps[:, 2] = np.clip(kps[:, 2], 0.0, 1.0)
     if box is not None:
         try:
             box = np.asarray(box, dtype=float).reshape(4)
