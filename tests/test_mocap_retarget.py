@@ -25,12 +25,12 @@ NAMES = ("pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee",
          "left_wrist", "right_wrist", "left_hand", "right_hand")
 PARENTS = np.array([-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19,
                     20, 21])
-# x = the person's left, y = forward, z = up (metres)
-_LEFT = {"hip": (0.08, 0, 0.86), "knee": (0.09, 0.0, 0.48), "ankle": (0.09, -0.02, 0.08),
-         "foot": (0.10, 0.11, 0.02), "collar": (0.07, 0, 1.38), "shoulder": (0.18, 0, 1.38),
+# x = the person's left, -y = forward (the person faces -y), z = up (metres)
+_LEFT = {"hip": (0.08, 0, 0.86), "knee": (0.09, 0.0, 0.48), "ankle": (0.09, 0.02, 0.08),
+         "foot": (0.10, -0.11, 0.02), "collar": (0.07, 0, 1.38), "shoulder": (0.18, 0, 1.38),
          "elbow": (0.44, 0, 1.38), "wrist": (0.69, 0, 1.38), "hand": (0.77, 0, 1.38)}
 _MID = {"pelvis": (0, 0, 0.93), "spine1": (0, 0, 1.03), "spine2": (0, 0, 1.15),
-        "spine3": (0, 0, 1.22), "neck": (0, 0, 1.45), "head": (0, 0.02, 1.55)}
+        "spine3": (0, 0, 1.22), "neck": (0, 0, 1.45), "head": (0, -0.02, 1.55)}
 
 
 def _rest():
@@ -237,7 +237,17 @@ def test_retarget_real_asf_clip_residual():
     if not d.exists():
         pytest.skip("mocap data not available")
     clip = load_asf_amc(d / "07-walk.asf", d / "07_05-walk.amc").subsample(8)
-    motion = retarget(clip, StandInModel())
+    model = StandInModel()
+    motion = retarget(clip, model)
     # the stand-in's proportions differ from the subject's: centimetres, not more
     assert motion.residual_mm.mean() < 45
     assert np.all(np.isfinite(motion.poses))
+    # anatomy survives the retargeting: knees bend forwards (flexion > 0 about the
+    # joint-limit prior's axis), by 20-60 degrees at their most in a walk
+    from closecap.body.prior import JointLimitPrior
+
+    limits = JointLimitPrior.from_model(model)
+    flex = limits.flexion(motion.poses)
+    knees = [i for i, n in enumerate(limits.names) if "knee" in n]
+    assert np.percentile(flex[:, knees], 5) > -0.1
+    assert 0.3 < np.percentile(flex[:, knees], 95) < 1.3

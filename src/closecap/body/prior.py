@@ -120,8 +120,9 @@ class GMMPosePrior:
     def _component_nll(self, pose_body: np.ndarray):
         """(B, K) per-component ``-log(w_k N_k)`` and (B, K, D) whitened offsets."""
         x = self._check(pose_body)
-        diff = x[:, None, :] - self.means[None]                      # (B, K, D)
-        z = np.einsum("bkd,kde->bke", diff, self.precisions_cholesky)  # L^T (x - mu)
+        # z_k = L_k^T (x - mu_k), as row vectors (x - mu_k) @ L_k: one BLAS call per k
+        z = np.stack([(x - m) @ L for m, L in zip(self.means, self.precisions_cholesky,
+                                                   strict=True)], axis=1)  # (B, K, D)
         half_logdet = np.log(np.abs(np.diagonal(self.precisions_cholesky, axis1=1,
                                                 axis2=2))).sum(1)    # log det L_k
         const = 0.5 * self.dim * np.log(2 * np.pi)
