@@ -107,7 +107,7 @@ def test_easymocap_without_size_or_rot(tmp_path, caplog):
     assert "Rot_" not in (tmp_path / "extri.yml").read_text()
     with caplog.at_level(logging.WARNING):
         back = read_calibration(tmp_path)
-    assert "no image size" in caplog.text
+    assert "no image size" in caplog.text and caplog.text.count("no image size") == 1
     assert (back[0].width, back[0].height) == (1920, 1081)  # 2 x principal point
     assert np.allclose(back[1].R, cams[1].R, atol=1e-12)
     sized = read_calibration(tmp_path, image_size=(1920, 1080))

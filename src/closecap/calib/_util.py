@@ -81,13 +81,15 @@ def make_camera(path: Path, name: str, K, dist, R, t, width, height, model="pinh
         raise CalibrationError(message, path=path, fix=err.fix) from err
 
 
-def size_from_principal_point(path: Path, name: str, K: np.ndarray) -> tuple[int, int]:
-    """Image size guessed as twice the principal point, for formats that do not store it."""
+def size_from_principal_point(path: Path, name: str, K: np.ndarray, warn: bool = True):
+    """Image size (w, h) guessed as twice the principal point, for formats that do not
+    store it; logs one warning when ``warn``."""
     w, h = int(round(2 * K[0, 2])), int(round(2 * K[1, 2]))
-    log.warning(
-        "%s: camera '%s' has no image size; using %dx%d from its principal point "
-        "(pass image_size to override)", path, name, w, h,
-    )
+    if warn:
+        log.warning(
+            "%s: no image size stored; using twice the principal point (camera '%s': %dx%d)"
+            " - pass image_size (CLI: --image-size WxH) to set it", path, name, w, h,
+        )
     return max(w, 1), max(h, 1)
 
 

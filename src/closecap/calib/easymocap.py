@@ -107,7 +107,8 @@ def read_easymocap(
             elif H is not None and W is not None:
                 w, h = int(W[0]), int(H[0])
             else:
-                w, h = size_from_principal_point(intri_path, name, np.asarray(K).reshape(3, 3))
+                K3 = np.asarray(K).reshape(3, 3)
+                w, h = size_from_principal_point(intri_path, name, K3, warn=not cams)
             cams.append(make_camera(intri_path, name, K, dist, Rot, T, w, h))
         return cams
     finally:

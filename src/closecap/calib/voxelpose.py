@@ -66,7 +66,7 @@ def read_voxelpose(
             dist = np.zeros(0)
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
         if image_size is None:
-            w, h = size_from_principal_point(path, name, K)
+            w, h = size_from_principal_point(path, name, K, warn=not cams)
         else:
             w, h = image_size
         if not np.all(np.isfinite(R)):
