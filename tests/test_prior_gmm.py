@@ -141,14 +141,16 @@ def test_joint_limit_axes_match_smpl_convention_and_residuals():
     assert np.allclose(r[0], 0)
     assert np.isclose(r[1, lim.names.index("left_knee")], -1.0, atol=0.01)
     assert np.isclose(r[2, lim.names.index("left_elbow")], -0.8, atol=0.01)
-    # finite-difference check of the Jacobian on the active hinge
+    # finite-difference check of the Jacobian away from the hinge's kink at s = 0
+    smooth = np.abs(lim.flexion(poses)) > 1e-3
     for b in (1, 2):
         for i in range(72):
             d = np.zeros(72)
             d[i] = 1e-6
             num = (lim.residuals_and_jacobian(poses[b] + d)[0]
                    - lim.residuals_and_jacobian(poses[b] - d)[0]) / 2e-6
-            assert np.allclose(num[0], J[b, :, i], atol=1e-8)
+            assert np.allclose(num[0][smooth[b]], J[b, smooth[b], i], atol=1e-8)
+    assert J[1, lim.names.index("left_knee")].any() and not J[0].any()
 
 
 @pytest.mark.needs_data
