@@ -93,7 +93,7 @@ class _SafeUnpickler(pickle.Unpickler):
     _ALLOWED_BUILTINS = {
         ("copyreg", "_reconstructor"), ("builtins", "object"), ("builtins", "set"),
         ("builtins", "frozenset"), ("builtins", "slice"), ("builtins", "complex"),
-        ("collections", "OrderedDict"),
+        ("collections", "OrderedDict"), ("_codecs", "encode"),
     }
 
     def find_class(self, module: str, name: str):
