@@ -27,7 +27,6 @@ import numpy as np
 from closecap.cameras import triangulate_robust
 from closecap.eval.metrics import mpjpe, pve
 from closecap.eval.noise import NoiseConfig
-from closecap.eval.penetration import interpenetration
 from closecap.eval.rigs import ring_rig
 from closecap.eval.synth import procedural_scene, render_detections, subset_detections
 from closecap.fit import FitConfig, fit_sequence
@@ -74,6 +73,23 @@ def oracle_tracks(cams, dets, num_people: int) -> list[FrameTracks]:
     return out
 
 
+def penetration(verts: list[np.ndarray], faces: np.ndarray, max_points: int = 1500):
+    """Exact (winding-number) interpenetration of P meshes; the query vertices are
+    subsampled to at most ``max_points`` per body (the meshes themselves are complete).
+    The eval module's "fast" nearest-normal method gives false positives on small
+    disconnected parts (measured: 12 cm "depths" where the exact test finds none)."""
+    from closecap.eval.penetration import penetration_depths, summarize_depths
+
+    stride = max(1, len(verts[0]) // max_points)
+    depths, total = [], 0
+    for a, va in enumerate(verts):
+        for b, vb in enumerate(verts):
+            if a != b:
+                depths.append(penetration_depths(va[::stride], vb, faces, method="exact"))
+                total += len(va[::stride])
+    return summarize_depths(depths, total)
+
+
 def run_fit(scene, tracks, model, config, pen_every: int = 5):
     """Fit and score: MPJPE/PVE (mm), interpenetration (cm), timings (ms)."""
     t0 = time.perf_counter()
@@ -98,7 +114,7 @@ def run_fit(scene, tracks, model, config, pen_every: int = 5):
             (warm if b.extra["init"] == "warm" else scratch).append(b.extra["time_ms"])
             reproj.append(b.extra["reprojection_px"])
         if len(verts) >= 2 and f % pen_every == 0:
-            pens.append(interpenetration(list(verts.values()), faces, method="fast"))
+            pens.append(penetration(list(verts.values()), faces))
     n = sum(len(fb.people) for fb in bodies)
     p95 = float(np.percentile([p.p95 for p in pens], 95)) if pens else float("nan")
     return {
@@ -145,6 +161,11 @@ def main(argv=None) -> int:
               "| ms / person-frame (all) | warm ms | from scratch ms |",
               "|---|---|---|---|---|---|---|---|---|"]
     tracks = oracle_tracks(rig, dets, scene.num_people)
+    gt_pens = [penetration(scene.vertices(f), model.faces)
+               for f in range(0, scene.num_frames, 5)]
+    gp95 = 100 * float(np.percentile([p.p95 for p in gt_pens], 95))
+    gmax = 100 * max(p.max for p in gt_pens)
+    lines.append(f"| ground truth | 0 | 0 | {gp95:.2f} | {gmax:.2f} | - | - | - | - |")
     configs = {"default": FitConfig.for_mode("default"),
                "default, no collision": FitConfig.for_mode("default", collision_weight=0.0),
                "paper": FitConfig.for_mode("paper")}

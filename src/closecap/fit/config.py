@@ -66,7 +66,6 @@ class FitConfig:
     shape: "sequence" (one beta per person, estimated from buffered frames) or "frame".
     shape_window: frames buffered at the start (and when a new person appears) for the shape.
     shape_samples: at most this many frames of the window enter the joint shape fit.
-    refine_shape: after the joint fit, keep beta fixed (False) or free per frame (True).
     temporal_pose_weight: weight (per squared radian) pulling the body pose to the previous
         frame's; 0 turns it off. Units: the data term's squared pixels.
     temporal_trans_weight: same for Th, per squared metre.
@@ -93,7 +92,6 @@ class FitConfig:
     shape: str = "sequence"
     shape_window: int = 30
     shape_samples: int = 6
-    refine_shape: bool = False
     temporal_pose_weight: float = 200.0
     temporal_trans_weight: float = 2.0e4
     collision_weight: float = 2.0e6
