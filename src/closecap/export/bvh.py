@@ -71,7 +71,7 @@ def write_bvh(path: str | Path, rest_joints: np.ndarray, parents: np.ndarray,
     # conjugated by W: R_bvh = W R W^T.
     R_glob = Rotation.from_matrix(W) * Rotation.from_rotvec(Rh) * Rotation.from_rotvec(
         poses[:, root]) * Rotation.from_matrix(W.T)
-    root_pos = (Rotation.from_rotvec(Rh).apply(np.broadcast_to(rest_joints[root], (T, 3)))
+    root_pos = (Rotation.from_rotvec(Rh).apply(np.tile(rest_joints[root], (T, 1)))
                 + Th) @ W.T
     eul = np.zeros((T, J, 3))
     eul[:, root] = R_glob.as_euler("ZXY", degrees=True)

@@ -1,9 +1,9 @@
 """The ``closecap run`` job: stages, resumable outputs, exports and report.
 
 A package rather than one ``pipeline.py``: orchestration (``run``), settings
-(``config``), the output folder's lock (``outdir``), the tracks files
-(``tracks_io``), gathering a sequence (``sequence``), exports (``export``) and
-pictures (``pictures``) are separate concepts, each small enough to read alone.
+(``config``), the output folder's lock (``outdir``), gathering a sequence
+(``sequence``), exports (``export``) and pictures (``pictures``) are separate
+concepts, each small enough to read alone.
 """
 
 from closecap.pipeline.config import STAGES, DetectOptions, ExportOptions, RunConfig

@@ -20,7 +20,7 @@ from closecap.errors import InputError
 from closecap.io.atomic import Manifest, atomic_write_json
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.outdir import OutputLock
-from closecap.pipeline.tracks_io import read_tracks_frame, tracks_file, write_tracks_frame
+from closecap.track.records import read_tracks_frame, track_file, write_tracks_frame
 from closecap.types import FrameBodies
 from closecap.viz.report import StageTime
 
@@ -141,7 +141,7 @@ def stage_track(cfg: RunConfig, cams, out: Path, source, frames: range, manifest
     with _progress(len(frames), "track", progress) as bar:
         for ft in track_sequence((source[i] for i in frames), cams, cfg.track, images):
             if not manifest.is_done("track", ft.frame):
-                write_tracks_frame(out, ft)
+                write_tracks_frame(out / "tracks", ft, names)
                 manifest.mark("track", ft.frame)
             people += len(ft.people)
             bar.update(1)
@@ -166,26 +166,20 @@ def _seed_fitter(fitter, out: Path, done: list[int]) -> None:
 
 
 def _write_fit_frame(out: Path, model, bodies: FrameBodies, tracks_by_id: dict) -> int:
+    """smpl/, keypoints3d/ and diagnostics/ files of one fitted frame (as ``closecap fit``)."""
+    from closecap.commands.fit import model_keypoints3d
     from closecap.io.easymocap import write_keypoints3d_frame, write_smpl_frame
 
     write_smpl_frame(out, bodies)
-    kps = {}
-    diag = {}
-    if bodies.people:
-        P = np.stack([p.poses for p in bodies.people])
-        B = np.stack([p.shapes for p in bodies.people])
-        R = np.stack([p.Rh for p in bodies.people])
-        T = np.stack([p.Th for p in bodies.people])
-        k = model.keypoints(P, B, R, T)
-        for p, kp in zip(bodies.people, k, strict=True):
-            kps[p.id] = np.concatenate([kp, np.ones((len(kp), 1))], axis=1)
-            tp = tracks_by_id.get(p.id)
-            conf = float("nan")
-            if tp is not None:
-                c = np.asarray(tp.keypoints2d)[..., 2]
-                conf = float(c[c > 0].mean()) if (c > 0).any() else 0.0
-            diag[str(p.id)] = {**_plain(dict(p.extra)), "confidence": conf}
-    write_keypoints3d_frame(out, bodies.frame, kps)
+    write_keypoints3d_frame(out, bodies.frame, model_keypoints3d(model, bodies))
+    diag = []
+    for p in bodies.people:
+        tp = tracks_by_id.get(p.id)
+        conf = float("nan")
+        if tp is not None:
+            c = np.asarray(tp.keypoints2d)[..., 2]
+            conf = float(c[c > 0].mean()) if (c > 0).any() else 0.0
+        diag.append({"id": int(p.id), **_plain(dict(p.extra)), "confidence": conf})
     atomic_write_json(out / "diagnostics" / f"{bodies.frame:06d}.json", diag)
     return len(bodies.people)
 
@@ -199,10 +193,10 @@ def stage_fit(cfg: RunConfig, cams, out: Path, model, frames: range, manifest: M
     if not todo:
         log.info("fit: all %d frames already done", len(frames))
         return StageTime("fit", 0.0, 0)
-    missing_tracks = [f for f in todo if not tracks_file(out, f).is_file()]
+    missing_tracks = [f for f in todo if not track_file(out / "tracks", f).is_file()]
     if missing_tracks:
         raise InputError(f"tracks of frame {missing_tracks[0]} are missing",
-                         path=tracks_file(out, missing_tracks[0]),
+                         path=track_file(out / "tracks", missing_tracks[0]),
                          fix="run the track stage first (closecap run ... --from track)")
     fitter = SequenceFitter(cams, model, cfg.fit)
     done = sorted(manifest.finished("fit") & set(frames))
@@ -219,7 +213,7 @@ def stage_fit(cfg: RunConfig, cams, out: Path, model, frames: range, manifest: M
                 bar.update(1)
 
         for f in todo:
-            ft = read_tracks_frame(out, f)
+            ft = read_tracks_frame(track_file(out / "tracks", f))
             pending[f] = {p.id: p for p in ft.people}
             write(fitter.push(ft))
         write(fitter.flush())
@@ -259,6 +253,8 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
             from closecap.body import load_body_model
 
             model = load_body_model(cfg.model)
+            if model.num_betas > 10:  # SMPL files with 300 coefficients: fit the first 10
+                model = load_body_model(cfg.model, num_betas=10)
         if "fit" in stages:
             result.timings.append(stage_fit(cfg, cams, out, model, frames, manifest, progress))
         manifest.save()

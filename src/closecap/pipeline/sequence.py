@@ -50,7 +50,7 @@ def gather_sequence(out: Path, frames: range, num_joints: int, num_betas: int
             continue
         bodies = read_smpl_frame(path, f)
         dpath = out / "diagnostics" / f"{f:06d}.json"
-        diag = load_json(dpath) if dpath.is_file() else {}
+        diag = {int(d["id"]): d for d in load_json(dpath)} if dpath.is_file() else {}
         for p in bodies.people:
             a = acc.get(p.id)
             if a is None:
@@ -64,7 +64,7 @@ def gather_sequence(out: Path, frames: range, num_joints: int, num_betas: int
             a["Th"][t] = p.Th
             a["present"][t] = True
             a["shapes"][t, : len(p.shapes)] = p.shapes[:num_betas]
-            d = diag.get(str(p.id), {})
+            d = diag.get(p.id, {})
             a["rep"][t] = d.get("reprojection_px", np.nan)
             a["conf"][t] = d.get("confidence", np.nan)
     people = []
