@@ -139,3 +139,32 @@ def test_noise_occlusion_swaps_and_false_positives():
     assert fp.score < 0.5
     with pytest.raises(ValueError):
         N.NoiseConfig.preset("nope")
+
+
+def test_segment_distance_known_cases():
+    d, s = O.segment_distance(np.array([0.0, 0, 0]), np.array([10.0, 0, 0]),
+                              np.array([5.0, -1, 2]), np.array([5.0, 1, 2]))
+    assert d == pytest.approx(2.0) and s == pytest.approx(0.5)
+    d, s = O.segment_distance(np.array([0.0, 0, 0]), np.array([1.0, 0, 0]),
+                              np.array([3.0, 0, 0]), np.array([4.0, 0, 0]))   # collinear, apart
+    assert d == pytest.approx(2.0) and s == pytest.approx(1.0)
+
+
+def test_capsule_visibility_person_behind_person():
+    cam = rigs.ring_rig(1, radius=4.0, height=1.0, target=(0, 0, 1.0))[0]   # at +x
+    from closecap.eval.toybody import toy_body_model
+
+    m = toy_body_model()
+    p, b, r, t = m.zero_params(2)
+    t[0] = [1.0, 0, 0]       # nearer the camera
+    t[1] = [-1.0, 0, 0]
+    r[1] = [0, 0, np.pi / 2]  # the back person's arms span the image (world y)
+    kp = m.forward(p, b, r, t, vertices=False).keypoints
+    code = O.capsule_visibility(cam, kp)
+    assert (code[0] != O.OCCLUDED).all()             # the front person is never occluded
+    # the back person's pelvis-level joints are hidden by the front torso
+    assert code[1, 11] == O.OCCLUDED and code[1, 12] == O.OCCLUDED
+    # its wrists stick out sideways (0.7 m from its axis): visible
+    assert code[1, 9] == O.VISIBLE and code[1, 10] == O.VISIBLE
+    kp[1, 3] = np.nan
+    assert O.capsule_visibility(cam, kp)[1, 3] == O.OUTSIDE

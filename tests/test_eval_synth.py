@@ -138,3 +138,37 @@ def test_panoptic_skeletons_project_into_the_real_rig():
     for p, i in zip(d.frames[0].views[0], d.view_ids[0][0], strict=True):
         ok = p.keypoints[:, 2] > 0
         np.testing.assert_allclose(p.keypoints[ok, :2], project(cam, kp[i])[ok], atol=1e-6)
+
+
+def test_joints19_to_coco23_units_order_and_missing():
+    from closecap.eval.panoptic import joints19_to_coco23
+
+    j = np.zeros((19, 4))
+    j[:, 0] = np.arange(19) * 100.0          # x = joints19 index, in cm
+    j[:, 3] = 0.5
+    j[17, 3] = -1                            # rEye missing
+    k = joints19_to_coco23(j)
+    assert k.shape == (23, 3)
+    assert k[0, 0] == pytest.approx(1.0)     # nose = joints19[1], 1 m
+    assert k[5, 0] == pytest.approx(3.0)     # left shoulder = joints19[3]
+    assert k[16, 0] == pytest.approx(14.0)   # right ankle = joints19[14]
+    assert np.isnan(k[2]).all()              # right eye missing
+    assert np.isnan(k[17:]).all()            # no feet in joints19
+
+
+def test_oracle_tracks_and_bench_smoke(scene, monkeypatch):
+    from closecap.eval import bench
+
+    d = synth.render_detections(scene, NoiseConfig(), seed=0)
+    tr = bench.oracle_tracks(scene, d)
+    assert len(tr) == scene.num_frames
+    for ft, ids in zip(tr, d.view_ids, strict=True):
+        for person in ft.people:
+            for v, di in enumerate(person.detection_index):
+                if di >= 0:
+                    assert ids[v][di] == person.id
+    monkeypatch.setattr(bench.rigs, "mhhi_rig", lambda: rigs.ring_rig(4))
+    report = bench.run_bench(bench.BenchConfig(scene="procedural", model="toy", frames=3,
+                                               views=(2,), table2_views=2, fit=False))
+    assert "## Table 1" in report and "## Table 2" in report and "N. track" in report
+    assert "| 2 views: triangulation (true association) |" in report
