@@ -82,7 +82,14 @@ def collect(model, root: Path, step: int, cache_dir: Path, limit: int | None = N
     records = []
     specs = clip_specs(root)
     if limit:
-        specs = specs[:limit]
+        seen: dict = {}
+        keep = []
+        for sp in specs:
+            key = sp[:2]
+            seen[key] = seen.get(key, 0) + 1
+            if seen[key] <= limit:
+                keep.append(sp)
+        specs = keep
     for i, (ds, split, name, loader) in enumerate(specs):
         t0 = time.time()
         clip = loader().subsample(step)
@@ -181,7 +188,7 @@ def main(argv=None) -> int:
     ap.add_argument("--unseen-std", type=float, default=0.02)
     ap.add_argument("--unseen-floor", type=float, default=0.3)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--limit", type=int, default=None, help="first N clips only (testing)")
+    ap.add_argument("--limit", type=int, default=None, help="first N clips of each dataset and split only (testing)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
 
