@@ -105,7 +105,8 @@ def test_scratch_fit_matches_scipy_least_squares(model):
     """Our dogleg on the normal equations reaches scipy's optimum of the same energy."""
     rng = np.random.default_rng(3)
     cams, person, kp, _ = _scene(model, rng, n_views=4, noise=2.0)
-    cfg = FitConfig.for_mode("paper", stages=(Stage(4.78, 5.0, 60),), step_tol=1e-10)
+    cfg = FitConfig.for_mode("paper", stages=(Stage(4.78, 5.0, 60),), step_tol=1e-10,
+                             cost_rtol=1e-12)
     p = prepare_person(person, 0, cams, cfg)
     rig = Rig.from_cameras(cams)
     prior = GaussianPosePrior(69, 0.5)

@@ -63,6 +63,7 @@ class FitConfig:
     warm_stage: single stage used when warm-starting from the previous frame (default mode).
     solver: "dogleg" (Powell's dogleg, as the paper) or "lm" (Levenberg-Marquardt).
     step_tol: stop when the step's max-norm falls below this (radians / metres).
+    cost_rtol: stop when an accepted step lowers the cost by less than this fraction.
     shape: "sequence" (one beta per person, estimated from buffered frames) or "frame".
     shape_window: frames buffered at the start (and when a new person appears) for the shape.
     shape_samples: at most this many frames of the window enter the joint shape fit.
@@ -89,6 +90,7 @@ class FitConfig:
     warm_stage: Stage = field(default_factory=lambda: Stage(4.78, 5.0, 4))
     solver: str = "dogleg"
     step_tol: float = 1e-4
+    cost_rtol: float = 1e-4
     shape: str = "sequence"
     shape_window: int = 30
     shape_samples: int = 6

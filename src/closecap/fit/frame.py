@@ -99,7 +99,7 @@ def _run(problem: FitProblem, x, stages, config: FitConfig, robust_first: bool):
             problem.update_view_weights(x)
         res = solve(lambda z, s=stage: problem.evaluate(z, s), x, method=config.solver,
                     max_iterations=stage.iterations, step_tol=config.step_tol,
-                    blocks=problem.blocks)
+                    cost_rtol=config.cost_rtol, blocks=problem.blocks)
         x = res.x
         iters += res.iterations
     return x, iters

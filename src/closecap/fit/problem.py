@@ -90,7 +90,7 @@ class FitProblem:
         self.obs = np.stack([u.obs for u in units])
         self.conf = np.stack([u.conf for u in units])
         self.sigma = np.stack([u.sigma for u in units])
-        self._cache: tuple[np.ndarray, np.ndarray] | None = None  # (x, keypoints) last evaluated
+        self._cache: list[tuple[np.ndarray, np.ndarray]] = []  # last two (x, keypoints)
 
     @property
     def blocks(self) -> list[np.ndarray]:
@@ -133,15 +133,17 @@ class FitProblem:
 
     def keypoints(self, x: np.ndarray, with_jacobian: bool = True):
         """Model keypoints (B, K, 3) at x and, optionally, d/d(local columns) (B, K, 3, P)."""
-        if not with_jacobian and self._cache is not None and np.array_equal(self._cache[0], x):
-            return self._cache[1], None
+        if not with_jacobian:
+            for cx, ck in self._cache:
+                if np.array_equal(cx, x):
+                    return ck, None
         pose_body, betas, Rh, Th = self.unpack(x)
         poses = np.concatenate([np.zeros((len(pose_body), 3)), pose_body], axis=1)
         if not with_jacobian and hasattr(self.model, "keypoints"):
             return np.asarray(self.model.keypoints(poses, betas, Rh, Th)), None
         kps, jac = self.model.keypoints_jacobian(poses, betas, Rh, Th)
         kps = np.asarray(kps)
-        self._cache = (np.array(x, copy=True), kps)
+        self._cache = [(np.array(x, copy=True), kps)] + self._cache[:1]
         return kps, (np.asarray(jac)[..., self.cols] if with_jacobian else None)
 
     # -- energy ------------------------------------------------------------------
