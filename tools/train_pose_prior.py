@@ -188,7 +188,8 @@ def main(argv=None) -> int:
     ap.add_argument("--unseen-std", type=float, default=0.02)
     ap.add_argument("--unseen-floor", type=float, default=0.3)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--limit", type=int, default=None, help="first N clips of each dataset and split only (testing)")
+    ap.add_argument("--limit", type=int, default=None,
+                    help="first N clips of each dataset and split only (testing)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
 
