@@ -153,3 +153,18 @@ def test_shelf_ground_truth_in_front_of_cameras():
         uv = project(c, X)
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < 1032) & (uv[:, 1] >= 0) & (uv[:, 1] < 776)
         assert inside.mean() > 0.9
+
+
+def test_undistortion_converges_over_whole_images_of_real_cameras():
+    """Strong real lenses (Panoptic VGA k1 ~ -0.32): undistort every pixel of a grid
+    and distort it back; Newton must land on the same pixel everywhere."""
+    from closecap.cameras import pixel_rays
+
+    cams = read_calibration(need(PAN_CALIB), cameras="vga")[::10]
+    cams += read_calibration(PAN_CALIB)[::3]
+    for c in cams:
+        u, v = np.meshgrid(np.linspace(0, c.width - 1, 25), np.linspace(0, c.height - 1, 15))
+        px = np.stack([u, v], -1)
+        origin, d = pixel_rays(c, px)
+        back = project(c, origin + 3.0 * d)
+        assert np.abs(back - px).max() < 1e-6, c.name
