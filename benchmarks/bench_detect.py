@@ -52,6 +52,13 @@ def _frames(n: int) -> list[np.ndarray]:
     return imgs[:n]
 
 
+def _load() -> str:
+    try:
+        return " ".join(f"{v:.1f}" for v in os.getloadavg())
+    except OSError:
+        return "-"
+
+
 def _decode_ms(n: int) -> float:
     cam = sorted(VIDEOS.glob("*.mp4"))[0]
     with open_views([cam]) as r:
@@ -74,14 +81,19 @@ def _match(ref, got) -> float | None:
     return float(np.median(d)) if d else None
 
 
-def _run(det, imgs, repeat: int = 1):
+def _run(det, imgs):
+    """Detections, median (letterbox, inference, decode) wall ms, median total wall ms and
+    median CPU ms (all threads of this process) per image."""
     det.detect(imgs[0])  # warm-up (session creation)
     det.timings.clear()
-    results = []
-    for _ in range(repeat):
-        results = [det.detect(im) for im in imgs]
+    results, cpu = [], []
+    for im in imgs:
+        c0 = time.process_time()
+        results.append(det.detect(im))
+        cpu.append(1000 * (time.process_time() - c0))
     t = np.array(det.timings) * 1000
-    return results, [statistics.median(t[:, k]) for k in range(3)], statistics.median(t.sum(1))
+    return (results, [statistics.median(t[:, k]) for k in range(3)], statistics.median(t.sum(1)),
+            statistics.median(cpu))
 
 
 def main() -> None:
@@ -92,6 +104,7 @@ def main() -> None:
                     help="also time ultralytics' own ONNX export (imgsz 640,384)")
     ap.add_argument("--torch", action="store_true", help="also time the ultralytics back-end")
     args = ap.parse_args()
+    load0 = _load()
     imgs = _frames(args.frames)
     cores = os.cpu_count()
     variants = [
@@ -108,35 +121,37 @@ def main() -> None:
     for label, kw, cfg in variants:
         det = create_detector("onnx", kw.get("weights"), DetectConfig(**cfg),
                               threads=kw.get("threads"))
-        res, parts, total = _run(det, imgs)
+        res, parts, total, cpu = _run(det, imgs)
         if ref is None:
             ref = res
         same = sum(len(a) == len(b) for a, b in zip(ref, res, strict=True))
         dists = [d for a, b in zip(ref, res, strict=True) if (d := _match(a, b)) is not None]
-        rows.append((label, *parts, total, f"{same}/{len(imgs)}",
+        rows.append((label, *parts, total, cpu, f"{same}/{len(imgs)}",
                      f"{np.median(dists):.2f}" if dists else "-"))
     if args.torch:
         det = create_detector("torch", device="cpu")
-        res, parts, total = _run(det, imgs)
+        res, parts, total, cpu = _run(det, imgs)
         same = sum(len(a) == len(b) for a, b in zip(ref, res, strict=True))
         dists = [d for a, b in zip(ref, res, strict=True) if (d := _match(a, b)) is not None]
-        rows.append(("ultralytics on torch (CPU), imgsz 640", *parts, total,
+        rows.append(("ultralytics on torch (CPU), imgsz 640", *parts, total, cpu,
                      f"{same}/{len(imgs)}", f"{np.median(dists):.2f}" if dists else "-"))
     lines = [
         f"## 2D detection (YOLO11n-pose), {datetime.date.today().isoformat()}",
         "",
         f"{platform.platform()}, {_cpu()}, {cores} cores; {len(imgs)} real 1088x1920 frames "
         f"(Pose2Sim Demo_MultiPerson, 4 views); median ms per image. Video decode alone: "
-        f"{_decode_ms(30):.1f} ms/frame. Agreement vs the default: same people count, median "
-        "keypoint distance (px, keypoints with confidence > 0.5).",
+        f"{_decode_ms(30):.1f} ms/frame. Load average before / after: {load0} / "
+        f"{_load()} (other processes share the cores: wall times grow with the load, CPU time "
+        "much less). CPU ms = process CPU time per image summed over threads. Agreement vs the "
+        "default: same people count, median keypoint distance (px, confidence > 0.5).",
         "",
-        "| variant | letterbox ms | inference ms | decode+NMS ms | total ms | same count "
-        "| median kp dist px |",
-        "|---|---|---|---|---|---|---|",
+        "| variant | letterbox ms | inference ms | decode+NMS ms | total ms (wall) | CPU ms "
+        "| same count | median kp dist px |",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    for label, pre, inf, post, total, same, dist in rows:
-        lines.append(f"| {label} | {pre:.1f} | {inf:.1f} | {post:.1f} | {total:.1f} | {same} "
-                     f"| {dist} |")
+    for label, pre, inf, post, total, cpu, same, dist in rows:
+        lines.append(f"| {label} | {pre:.1f} | {inf:.1f} | {post:.1f} | {total:.1f} | {cpu:.1f} "
+                     f"| {same} | {dist} |")
     table = "\n".join(lines) + "\n"
     print(table)
     if args.write:

@@ -106,3 +106,18 @@ def test_detects_both_participants_and_matches_fixture(weights, tmp_path):
     assert input_size_for((img.shape[1], img.shape[0])) in det._models  # portrait session
     # An empty grey image holds nobody.
     assert det.detect(np.full((1080, 1920, 3), 114, np.uint8)) == []
+
+
+def test_export_writes_cached_onnx_for_each_size(weights, tmp_path):
+    import onnx
+
+    from closecap.detect.export import export_onnx
+
+    (path,) = export_onnx(weights, [(384, 640)], cache=tmp_path)
+    assert path.parent == tmp_path / "onnx" and path.name.endswith("_640x384.onnx")
+    model = onnx.load(str(path))
+    dims = [d.dim_value for d in model.graph.input[0].type.tensor_type.shape.dim]
+    assert dims == [1, 640, 384, 3]
+    mtime = path.stat().st_mtime_ns
+    assert export_onnx(weights, [(384, 640)], cache=tmp_path) == [path]  # kept, not redone
+    assert path.stat().st_mtime_ns == mtime

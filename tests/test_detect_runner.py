@@ -184,3 +184,22 @@ def test_missing_weights_names_export(tmp_path, monkeypatch):
     monkeypatch.setenv("CLOSECAP_YOLO_WEIGHTS", str(tmp_path / "gone.pt"))
     with pytest.raises(InputError, match="CLOSECAP_YOLO_WEIGHTS"):
         weights.find_weights()
+
+
+def test_image_folders_and_an_undecodable_image(tmp_path):
+    root = tmp_path / "images"
+    for view in ("cam01", "cam02"):
+        (root / view).mkdir(parents=True)
+        for i in range(3):
+            img = np.full((48, 64, 3), 40, np.uint8)
+            img[:, :, 2] = i * 20
+            cv2.imwrite(str(root / view / f"img{i + 1}.png"), img)  # natural order: img1..img3
+    (root / "cam02" / "img2.png").write_bytes(b"broken")
+    out = tmp_path / "out"
+    assert main(["detect", "--images", str(root), "--out", str(out), "--no-progress",
+                 "--backend", "onnx", "--detector", str(tmp_path / "none.onnx")]) == 2
+    summary = detect_views([root / "cam01", root / "cam02"], FakeDetector(), out, progress=False)
+    assert [v.written for v in summary.views] == [3, 2]
+    assert summary.views[1].failed == 1
+    assert not frame_path(out, "cam02", 1).exists()  # retried by the next run, not faked empty
+    assert len(read_openpose_frame(frame_path(out, "cam02", 2))) == 1

@@ -67,6 +67,9 @@ def register(subparsers) -> None:
                    help="cache folder (default: $CLOSECAP_CACHE or ~/.cache/closecap)")
     e.add_argument("--out", metavar="DIR", default=None, help="write the ONNX files here instead")
     e.add_argument("--force", action="store_true", help="re-export existing files")
+    e.add_argument("--via-ultralytics", action="store_true",
+                   help="use ultralytics' exporter (needs closecap[detect-torch]) instead of "
+                   "closecap's torch-free one")
     e.set_defaults(func=run_export)
 
 
@@ -172,7 +175,8 @@ def run_export(args) -> int:
         if h <= 0 or w <= 0 or h % 32 or w % 32:
             raise InputError(f"--imgsz {h} {w}: height and width must be positive multiples of 32",
                              fix="e.g. --imgsz 640 384")
-    paths = export_onnx(weights, sizes, cache=args.cache, out=args.out, force=args.force)
+    paths = export_onnx(weights, sizes, cache=args.cache, out=args.out, force=args.force,
+                        via_ultralytics=args.via_ultralytics)
     print(f"weights: {weights}")
     for p in paths:
         print(f"onnx: {p}")

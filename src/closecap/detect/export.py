@@ -35,11 +35,14 @@ def export_onnx(
     cache: str | Path | None = None,
     out: str | Path | None = None,
     force: bool = False,
+    via_ultralytics: bool = False,
 ) -> list[Path]:
     """Write the ONNX export of ``weights`` for each input size (w, h).
 
     Files go to the cache (:func:`closecap.detect.weights.onnx_path`), or into the
     folder ``out`` when given. Existing files are kept unless ``force``.
+    via_ultralytics: use ultralytics' own exporter (needs the ``detect-torch``
+    extra) instead of closecap's, e.g. for layers closecap's builder lacks.
     Returns the paths written or found.
     """
     from closecap.io.atomic import atomic_write_bytes
@@ -56,9 +59,31 @@ def export_onnx(
             log.info("kept %s", path)
             paths.append(path)
             continue
+        if via_ultralytics:
+            atomic_write_bytes(path, _ultralytics_onnx(weights, h, w))
+            log.info("wrote %s with ultralytics (input height %d, width %d)", path, h, w)
+            paths.append(path)
+            continue
         if model is None:
             model = pose_model_from_checkpoint(load_torch_zip(weights), path=str(weights))
         atomic_write_bytes(path, build_pose_onnx(model, height=h, width=w))
         log.info("wrote %s (input height %d, width %d)", path, h, w)
         paths.append(path)
     return paths
+
+
+def _ultralytics_onnx(weights: Path, height: int, width: int) -> bytes:
+    """ultralytics' ``YOLO(pt).export(format="onnx")`` for one size, as bytes."""
+    import shutil
+    import tempfile
+
+    from closecap.detect.yolo_torch import _yolo_class
+
+    yolo = _yolo_class()
+    with tempfile.TemporaryDirectory(prefix="closecap-ulx-") as tmp:
+        local = Path(tmp) / weights.name
+        shutil.copyfile(weights, local)  # ultralytics writes next to the weights
+        produced = yolo(str(local), task="pose").export(
+            format="onnx", imgsz=[int(height), int(width)], simplify=True
+        )
+        return Path(produced).read_bytes()
