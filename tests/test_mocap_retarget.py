@@ -251,3 +251,25 @@ def test_retarget_real_asf_clip_residual():
     knees = [i for i, n in enumerate(limits.names) if "knee" in n]
     assert np.percentile(flex[:, knees], 5) > -0.1
     assert 0.3 < np.percentile(flex[:, knees], 95) < 1.3
+
+
+@pytest.mark.slow
+@pytest.mark.needs_data
+def test_load_salsa_pair_keeps_one_world(tmp_path):
+    from closecap.mocap import load_salsa_pair, salsa_clips
+
+    if not (DATA / "cmu_salsa_60_61").exists():
+        pytest.skip("mocap data not available")
+    model = StandInModel()
+    lead, follow = load_salsa_pair(1, DATA.parent, model, cache_dir=tmp_path, step=40)
+    assert lead.num_frames == follow.num_frames == 57 and lead.fps == follow.fps == 3.0
+    assert not np.allclose(lead.betas, follow.betas)  # two subjects, two shapes
+    jl = model.forward(lead.poses, np.tile(lead.betas, (57, 1)), lead.Rh, lead.Th).joints
+    jf = model.forward(follow.poses, np.tile(follow.betas, (57, 1)), follow.Rh,
+                       follow.Th).joints
+    cl, cf = (c.subsample(40) for c in salsa_clips(1, DATA))
+    # the partners' relative placement survives: pelvis-to-pelvis distance as in the mocap
+    d_model = np.linalg.norm(jl[:, 0] - jf[:, 0], axis=1)
+    d_mocap = np.linalg.norm(cl.positions[:, 0] - cf.positions[:, 0], axis=1)
+    assert np.abs(d_model - d_mocap).max() < 0.08
+    assert len(list(tmp_path.glob("*.npz"))) == 2

@@ -247,6 +247,8 @@ def main(argv=None) -> int:
         "heldout_clips": [f"{r['dataset']}:{r['clip']}" for r in held],
         "train_frames": int(len(X)),
         "heldout_frames": int(len(Xh)),
+        "retarget_mean_residual_mm_by_clip": {f"{r['dataset']}:{r['clip']}":
+                                              round(r["residual_mm"], 2) for r in records},
         "retarget_mean_residual_mm_by_dataset": {
             k: float(sum(a * f for a, f in v) / sum(f for _, f in v)) for k, v in resid.items()},
         "em": {"reg_covar": args.reg, "inits": args.inits, "seed": args.seed},

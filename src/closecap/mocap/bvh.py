@@ -130,7 +130,12 @@ def parse_bvh(path: str | Path) -> tuple[BvhSkeleton, np.ndarray, float]:
     try:
         nframes = int(lines[0].split(":")[1])
         frame_time = float(lines[1].split(":")[1])
-        motion = np.array([[float(x) for x in ln.split()] for ln in lines[2:2 + nframes]])
+        body = lines[2:2 + nframes]
+        motion = np.array(" ".join(body).split(), dtype=float)
+        if motion.size != nframes * ncol or len(body) != nframes:
+            raise ValueError(f"{motion.size} values in {len(body)} rows, expected "
+                             f"{nframes} rows of {ncol}")
+        motion = motion.reshape(nframes, ncol)
     except (IndexError, ValueError) as err:
         raise InputError(f"malformed BVH MOTION section: {err}", path=path,
                          fix="check the Frames and Frame Time lines") from err
