@@ -273,3 +273,11 @@ def test_load_salsa_pair_keeps_one_world(tmp_path):
     d_mocap = np.linalg.norm(cl.positions[:, 0] - cf.positions[:, 0], axis=1)
     assert np.abs(d_model - d_mocap).max() < 0.08
     assert len(list(tmp_path.glob("*.npz"))) == 2
+
+
+def test_unknown_skeleton_is_a_user_error():
+    from closecap.errors import InputError
+
+    clip = MocapClip("odd", ("a", "b"), np.array([-1, 0]), np.zeros((2, 2, 3)), 30.0)
+    with pytest.raises(InputError, match="unknown mocap skeleton"):
+        retarget(clip, StandInModel())

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import re
 
+from closecap.errors import InputError
+
 CANONICAL_JOINTS: tuple[str, ...] = (
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
     "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar",
@@ -137,4 +139,6 @@ def detect_family(joint_names: tuple[str, ...]) -> str:
     for fam, marker in _MARKERS.items():
         if marker in names:
             return fam
-    raise ValueError("unknown mocap skeleton (no lfemur, LeftHip or lThigh joint)")
+    raise InputError("unknown mocap skeleton: no lfemur, LeftHip or lThigh joint",
+                     fix="retargeting knows the CMU ASF, cgspeed BVH and DAZ (salsa) skeletons; "
+                         "add a table to closecap.mocap.correspond.TABLES for others")

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares
 
+from closecap.errors import InputError
 from closecap.mocap.clip import MocapClip
 from closecap.mocap.correspond import TABLES, canonical_name, detect_family
 from closecap.mocap.ik import solve_ik_batch, solve_ik_scipy
@@ -99,9 +100,9 @@ def resolve_correspondence(clip: MocapClip, rig: JointRig) -> Correspondence:
         w.append(weight)
         src.append(ids + [-1] * (2 - len(ids)))
     if len(midx) < 8:
-        raise ValueError(
+        raise InputError(
             f"only {len(midx)} joints of the {family} table matched the model's joints "
-            f"{rig.joint_names}")
+            f"{rig.joint_names}", fix="use a body model with SMPL-like joint names")
     return Correspondence(np.array(midx), np.array(w, float), np.array(src), family)
 
 
