@@ -26,11 +26,15 @@ class Stage:
     pose_prior_weight: lambda_theta (multiplies E_theta = ||r_gmm||^2).
     shape_prior_weight: lambda_beta (multiplies E_beta = ||beta||^2).
     iterations: at most this many solver iterations.
+    skeleton_weight: weight (per squared metre) pulling the model keypoints to the
+        tracker's triangulated skeleton (Geman-McClure, sigma ``skeleton_sigma_m``);
+        0 = off (the paper uses the skeleton only for Rh and Th).
     """
 
     pose_prior_weight: float
     shape_prior_weight: float
     iterations: int = 10
+    skeleton_weight: float = 0.0
 
 
 # Paper, section 3.3: lambda_theta = {404, 404, 57.4, 4.78}, lambda_beta = {100, 50, 10, 5}.
@@ -41,9 +45,11 @@ PAPER_STAGES: tuple[Stage, ...] = (
     Stage(4.78, 5.0, 10),
 )
 
-# Default mode from scratch: the same weights, fewer iterations per stage.
+# Default mode from scratch: first pull the body onto the triangulated skeleton (a 3D
+# fit gets bent legs and raised arms right, where a robust 2D fit from the zero pose
+# treats them as outliers), then the paper's weights with fewer iterations per stage.
 DEFAULT_STAGES: tuple[Stage, ...] = (
-    Stage(404.0, 100.0, 4),
+    Stage(404.0, 100.0, 6, skeleton_weight=1e6),
     Stage(57.4, 10.0, 4),
     Stage(4.78, 5.0, 8),
 )
@@ -76,6 +82,7 @@ class FitConfig:
     view_sigma_rel: the per-view robust kernel's scale, relative to the median view error.
     min_views: a person needs at least this many views with confident keypoints.
     min_conf: keypoints below this confidence are ignored.
+    skeleton_sigma_m: Geman-McClure sigma (metres) of the skeleton term of a stage.
     pose_prior: "auto" (the GMM prior for the default model, else Gaussian), "gmm",
         "gaussian", or the path of a GMM file (e.g. SMPLify's gmm_08.pkl for SMPL).
     gaussian_prior_sigma: radians, per joint-angle component, for the Gaussian prior.
@@ -102,6 +109,7 @@ class FitConfig:
     view_sigma_rel: float = 2.5
     min_views: int = 2
     min_conf: float = 0.05
+    skeleton_sigma_m: float = 0.15
     pose_prior: str = "auto"
     gaussian_prior_sigma: float = 0.5
     joint_limit_weight: float = 1000.0

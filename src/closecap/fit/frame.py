@@ -89,6 +89,7 @@ def _unit(p: PersonObs, betas, shape_group=None, prev: PersonState | None = None
         betas=np.asarray(betas, float), shape_group=shape_group,
         prev_pose=prev.pose_body if temporal else None,
         prev_Th=prev.Th if temporal else None,
+        skeleton=p.keypoints3d,
     )
 
 

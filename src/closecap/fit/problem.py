@@ -19,8 +19,9 @@ import numpy as np
 
 from closecap.fit import collision
 from closecap.fit.config import FitConfig, Stage
-from closecap.fit.robust import gm_irls_weight
+from closecap.fit.robust import gm_irls_weight, gm_sqrt_residual
 from closecap.fit.terms import Rig, push_through, reduce_to_keypoints, reprojection_blocks
+from closecap.keypoints import NUM_KEYPOINTS
 
 
 @dataclass
@@ -31,6 +32,7 @@ class Unit:
     sigma: (V,) Geman-McClure sigma per view, pixels. view_weight: (V,) IRLS weights.
     shape_group: index of the shared shape block, or None when ``betas`` is fixed.
     prev_pose: (D,) and prev_Th (3,): previous frame's fit for temporal smoothness, or None.
+    skeleton: (K, 4) triangulated keypoints (metres, confidence; NaN/0 = missing) or None.
     """
 
     person: int
@@ -42,6 +44,7 @@ class Unit:
     shape_group: int | None = None
     prev_pose: np.ndarray | None = None
     prev_Th: np.ndarray | None = None
+    skeleton: np.ndarray | None = None
     view_weight: np.ndarray = field(default=None)  # type: ignore[assignment]
 
     def __post_init__(self):
@@ -90,6 +93,13 @@ class FitProblem:
         self.obs = np.stack([u.obs for u in units])
         self.conf = np.stack([u.conf for u in units])
         self.sigma = np.stack([u.sigma for u in units])
+        sk = np.zeros((B, NUM_KEYPOINTS, 4))
+        for u, unit in enumerate(units):
+            if unit.skeleton is not None:
+                k = np.asarray(unit.skeleton, float)
+                ok = np.isfinite(k).all(1) & (k[:, 3] > 0)
+                sk[u, ok] = k[ok]
+        self.skeleton = sk
         self._cache: list[tuple[np.ndarray, np.ndarray]] = []  # last two (x, keypoints)
 
     @property
@@ -160,6 +170,19 @@ class FitProblem:
         C, c = reduce_to_keypoints(r, A)
         Hu, gu = push_through(C, c, dX)
         cost = 0.5 * float(np.sum(r * r))
+
+        if stage.skeleton_weight > 0 and np.any(self.skeleton[..., 3] > 0):
+            e3 = X - self.skeleton[..., :3]
+            r3, G3 = gm_sqrt_residual(e3, self.config.skeleton_sigma_m)
+            w3 = np.sqrt(stage.skeleton_weight * self.skeleton[..., 3])
+            r3 = r3 * w3[..., None]
+            G3 = G3 * w3[..., None, None]
+            C3 = np.matmul(G3.transpose(0, 1, 3, 2), G3)
+            c3 = np.matmul(G3.transpose(0, 1, 3, 2), r3[..., None])[..., 0]
+            H3, g3 = push_through(C3, c3, dX)
+            Hu += H3
+            gu += g3
+            cost += 0.5 * float(np.sum(r3 * r3))
 
         lam = stage.pose_prior_weight
         if lam > 0:
