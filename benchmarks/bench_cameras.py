@@ -2,7 +2,7 @@
 
 A synthetic 12-camera ring (1920x1080, 5-coefficient distortion) and the 23 COCO23
 points of one person: the per-frame, per-person workload of the tracker and fitter.
-Each row is the best of 5 repeats, in microseconds per call, with OpenCV's own
+Each row is the best of 5 repeats, in CPU microseconds per call, with OpenCV's own
 functions measured side by side where one exists (cv2 loops over views in Python,
 as a caller would have to).
 
@@ -15,6 +15,7 @@ import argparse
 import datetime
 import os
 import platform
+import time
 import timeit
 from pathlib import Path
 
@@ -59,7 +60,10 @@ def ring(n: int) -> list[Camera]:
 
 
 def best_us(fn, number: int) -> float:
-    return min(timeit.repeat(fn, number=number, repeat=5)) / number * 1e6
+    """Best of 5 repeats of CPU time of this process per call (less inflated than wall
+    time when other processes share the cores)."""
+    runs = timeit.repeat(fn, number=number, repeat=5, timer=time.process_time)
+    return min(runs) / number * 1e6
 
 
 def main() -> None:
@@ -114,7 +118,7 @@ def main() -> None:
         "",
         f"Machine: {_cpu()}, {platform.system()} {platform.machine()}, Python "
         f"{platform.python_version()}, NumPy {np.__version__}, OpenCV {cv2.__version__}.",
-        f"Best of 5 repeats, microseconds per call; load average {os.getloadavg()[0]:.1f} "
+        f"Best of 5 repeats, CPU microseconds per call; load average {os.getloadavg()[0]:.1f} "
         f"on {os.cpu_count()} cores while measuring.",
         "",
         "| operation | closecap [us] | OpenCV [us] | OpenCV reference |",

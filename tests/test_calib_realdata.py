@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 
 from closecap.calib import detect_format, read_calibration
-from closecap.cameras import project, reprojection_errors, triangulate, world_to_camera
+from closecap.cameras import (
+    pixel_rays,
+    project,
+    reprojection_errors,
+    triangulate,
+    world_to_camera,
+)
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 PAN = DATA / "panoptic" / "160906_band1"
@@ -158,8 +164,6 @@ def test_shelf_ground_truth_in_front_of_cameras():
 def test_undistortion_converges_over_whole_images_of_real_cameras():
     """Strong real lenses (Panoptic VGA k1 ~ -0.32): undistort every pixel of a grid
     and distort it back; Newton must land on the same pixel everywhere."""
-    from closecap.cameras import pixel_rays
-
     cams = read_calibration(need(PAN_CALIB), cameras="vga")[::10]
     cams += read_calibration(PAN_CALIB)[::3]
     for c in cams:
