@@ -132,6 +132,7 @@ def build_glb(people: list[PersonAnimation], fps: float,
     nodes: list[dict] = [{"name": "world", "children": [],
                           "rotation": _matrix_to_quat_xyzw(world_to_gltf)}]
     meshes, skins, materials, samplers, channels = [], [], [], [], []
+    mesh_nodes: list[int] = []
     num_frames = max((p.poses.shape[0] for p in people), default=0)
     times = (np.arange(num_frames, dtype=np.float32) / float(fps))
     t_acc = buf.add(times, _FLOAT, "SCALAR", minmax=True) if num_frames else None
@@ -183,11 +184,14 @@ def build_glb(people: list[PersonAnimation], fps: float,
         ibm = np.tile(np.eye(4, dtype=np.float32), (J, 1, 1))
         ibm[:, :3, 3] = -p.rest_joints
         ibm_acc = buf.add(np.transpose(ibm, (0, 2, 1)).reshape(J, 16), _FLOAT, "MAT4")
+        root = int(np.flatnonzero(np.asarray(p.parents) < 0)[0])
         skins.append({"name": f"skin_{p.id}", "joints": joint_nodes,
-                      "inverseBindMatrices": ibm_acc, "skeleton": joint_nodes[0]})
-        mesh_node = len(nodes)
+                      "inverseBindMatrices": ibm_acc, "skeleton": joint_nodes[root]})
+        # A skinned mesh ignores its own node's transform and its parents' (the joints carry
+        # everything), so it sits at the scene root with no transform (validator rule
+        # NODE_SKINNED_MESH_NON_ROOT).
+        mesh_nodes.append(len(nodes))
         nodes.append({"name": f"body_{p.id}", "mesh": len(meshes) - 1, "skin": len(skins) - 1})
-        nodes[person_node]["children"].append(mesh_node)
 
         if num_frames:
             T = p.poses.shape[0]
@@ -207,7 +211,7 @@ def build_glb(people: list[PersonAnimation], fps: float,
     gltf: dict = {
         "asset": {"version": "2.0", "generator": "closecap"},
         "scene": 0,
-        "scenes": [{"nodes": [0]}],
+        "scenes": [{"nodes": [0, *mesh_nodes]}],
         "nodes": nodes,
         "meshes": meshes,
         "skins": skins,

@@ -11,6 +11,7 @@ import numpy as np
 from closecap.io.atomic import atomic_write_bytes
 from closecap.pipeline.sequence import PersonSequence, person_color
 from closecap.viz.render import MeshItem, MeshRenderer, composite, look_at_camera
+from closecap.viz.video import VideoWriter
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +77,7 @@ def write_overlays(out: Path, cams, view_paths: list[Path], model, people: list[
     names = [c.name for c in cams]
     with open_views(view_paths, names, allow_truncate=True) as reader:
         fps = reader.fps or 30.0
-        writers: dict[str, cv2.VideoWriter] = {}
+        writers: dict[str, VideoWriter] = {}
         bar = tqdm(total=len(chosen), desc="overlays", unit="frame", disable=not progress)
         for t in chosen:
             images = reader[frames[t]]
@@ -96,20 +97,14 @@ def write_overlays(out: Path, cams, view_paths: list[Path], model, people: list[
                 if mode == "all":
                     w = writers.get(cam.name)
                     if w is None:
-                        path = out / "overlays" / f"{cam.name}.mp4"
-                        path.parent.mkdir(parents=True, exist_ok=True)
-                        w = cv2.VideoWriter(str(path) + ".part.mp4",
-                                            cv2.VideoWriter_fourcc(*"mp4v"), fps,
-                                            (small.shape[1], small.shape[0]))
+                        w = VideoWriter(out / "overlays" / f"{cam.name}.mp4", fps)
                         writers[cam.name] = w
                     w.write(small)
             bar.update(1)
         bar.close()
         for name, w in writers.items():
-            w.release()
-            path = out / "overlays" / f"{name}.mp4"
-            Path(str(path) + ".part.mp4").replace(path)
-            videos.append((name, f"overlays/{name}.mp4"))
+            if w.close() is not None:  # H.264 via imageio-ffmpeg, else mp4v (warned)
+                videos.append((name, f"overlays/{name}.mp4"))
     thumbs.sort(key=lambda x: x[1])
     return thumbs, videos
 
