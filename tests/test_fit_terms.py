@@ -75,8 +75,11 @@ def test_problem_gradient_is_cost_gradient(model):
     cfg = FitConfig(temporal_pose_weight=30.0, temporal_trans_weight=500.0,
                     collision_weight=1e4)
     p = prepare_person(person, 0, cams, cfg)
+    skel = person.keypoints3d.copy()
+    skel[3] = [np.nan, np.nan, np.nan, 0.0]  # a missing joint
+    skel[9, :3] += 0.4  # a triangulation outlier (beyond the kernel's sigma)
     units = [Unit(0, 0, p.obs, p.conf, p.sigma, np.zeros(4), shape_group=0,
-                  prev_pose=pose[3:] + 0.05, prev_Th=Th + 0.02),
+                  prev_pose=pose[3:] + 0.05, prev_Th=Th + 0.02, skeleton=skel),
              Unit(1, 0, p.obs, p.conf, p.sigma, np.zeros(4), shape_group=0)]
     limits = select_joint_limits(model, cfg.joint_limit_weight)
     assert limits is not None
@@ -86,7 +89,7 @@ def test_problem_gradient_is_cost_gradient(model):
     bent[limits.joints[0] * 3 - 3:limits.joints[0] * 3] -= 2.0 * limits.axes[0]  # knee backwards
     x = prob.pack(np.stack([pose[3:], bent]), np.stack([Rh, Rh]),
                   np.stack([Th, Th + [0.15, 0, 0]]), betas[None])
-    stage = Stage(4.78, 5.0)
+    stage = Stage(4.78, 5.0, skeleton_weight=1e4)
     cost, H, g = prob.evaluate(x, stage)
     assert cost > 0
     np.testing.assert_allclose(H, H.T, atol=1e-9)
