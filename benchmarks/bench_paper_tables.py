@@ -31,6 +31,7 @@ def main() -> None:
     parser.add_argument("--data-root", default=str(Path(__file__).resolve().parents[1] / ".."
                                                    / "shared" / "data"))
     parser.add_argument("--no-fit", action="store_true")
+    parser.add_argument("--images", action="store_true", help="render images (paper tracker)")
     parser.add_argument("--write", action="store_true", help=f"also write {RESULTS}")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")

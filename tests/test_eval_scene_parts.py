@@ -168,3 +168,37 @@ def test_capsule_visibility_person_behind_person():
     assert code[1, 9] == O.VISIBLE and code[1, 10] == O.VISIBLE
     kp[1, 3] = np.nan
     assert O.capsule_visibility(cam, kp)[1, 3] == O.OUTSIDE
+
+
+def test_rasterize_attributes_nearest_surface_wins():
+    v, f = _square(2.0)
+    v2, _ = _square(1.0)
+    v2[:, :2] += 5                      # a nearer square overlapping the lower right quarter
+    px = np.concatenate([v[:, :2], v2[:, :2]])
+    z = np.concatenate([v[:, 2], v2[:, 2]])
+    faces = np.concatenate([f, f + 4])
+    attrs = np.concatenate([np.zeros((4, 1)), np.ones((4, 1))])
+    depth, att = O.rasterize_attributes(px, z, faces, (20, 20), attrs)
+    np.testing.assert_allclose(depth, O.rasterize_depth(px, z, faces, (20, 20)))
+    assert att[2, 2, 0] == 0 and att[8, 8, 0] == 1 and att[14, 14, 0] == 1
+    assert np.isnan(att[19, 0, 0])
+
+
+def test_synthetic_images_show_the_front_person():
+    from closecap.eval.images import background, person_texture, render_view
+    from closecap.eval.toybody import toy_body_model
+
+    m = toy_body_model()
+    cam = rigs.ring_rig(1, radius=4.0, height=1.0, target=(0, 0, 1.0))[0]
+    p, b, r, t = m.zero_params(2)
+    t[0] = [1.0, 0, 0]
+    t[1] = [-1.0, 0.05, 0]
+    verts = list(m.forward(p, b, r, t).vertices)
+    cols = [person_texture(m.rest_mesh(), k) for k in range(2)]
+    bg = background(cam, 0)
+    img = render_view(cam, verts, m.faces, cols, bg, scale=0.5)
+    assert img.shape == (972, 1296, 3) and img.dtype == np.uint8
+    u, v = project(cam, np.array([1.0, 0, 1.2])).round().astype(int)   # front torso
+    assert np.argmax(img[v, u]) == 2           # person 0 is red (BGR)
+    assert np.abs(img[5, 5].astype(int) - bg[5, 5]).max() <= 1
+    np.testing.assert_array_equal(img, render_view(cam, verts, m.faces, cols, bg, scale=0.5))

@@ -28,6 +28,9 @@ def register(subparsers) -> None:
     p.add_argument("--trial", default="01", help="salsa trial")
     p.add_argument("--data-root", default="../shared/data")
     p.add_argument("--no-fit", action="store_true", help="tracking and triangulation only")
+    p.add_argument("--images", action="store_true",
+                   help="render synthetic images for Table 2 (adds the paper's image-based "
+                        "tracker; slow)")
     p.add_argument("--out", type=Path, default=None, help="also write the Markdown here")
     p.set_defaults(func=run)
 
@@ -36,7 +39,8 @@ def config_from_args(args):
     from closecap.eval.bench import BenchConfig
 
     kw = dict(scene=args.scene, model=args.model, seed=args.seed, noise=args.noise,
-              trial=args.trial, data_root=str(args.data_root), fit=not args.no_fit)
+              trial=args.trial, data_root=str(args.data_root), fit=not args.no_fit,
+              images=getattr(args, "images", False))
     if args.frames is not None:
         kw["frames"] = args.frames
     return BenchConfig.quick(**kw) if args.quick else BenchConfig(**kw)

@@ -52,6 +52,8 @@ def register(subparsers) -> None:
     p.add_argument("--views", type=int, default=8, help="number of cameras (1-12 on mhhi)")
     p.add_argument("--frames", type=int, default=60, help="number of frames")
     p.add_argument("--vertices", action="store_true", help="also store true meshes in gt.npz")
+    p.add_argument("--images", action="store_true",
+                   help="also render textured images/<cam>/<frame:06d>.jpg (model scenes)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.set_defaults(func=run)
 
@@ -136,6 +138,18 @@ def run(args) -> int:
                                    camera_index=cam_idx, visibility_fn=vis_fn)
     markers = model_marker_vertices(model) if model is not None else None
     synth.write_scene(scene, dets, args.out, vertices=args.vertices, markers=markers)
+    if args.images:
+        if model is None:
+            raise InputError("--images needs a body-model scene", fix="drop --images")
+        import cv2
+
+        from closecap.eval.images import scene_images
+
+        for f, views in enumerate(scene_images(scene, seed=args.seed, camera_index=cam_idx)):
+            for cam, img in zip(scene.cams, views, strict=True):
+                d = args.out / "images" / cam.name
+                d.mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(str(d / f"{f:06d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 92])
     n_det = sum(len(v) for fr in dets.frames for v in fr.views)
     print(f"wrote {args.out}: {scene.name}, {scene.num_people} people, {scene.num_frames} frames, "
           f"{len(scene.cams)} views ({', '.join(c.name for c in scene.cams)}), "

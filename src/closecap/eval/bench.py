@@ -4,8 +4,10 @@
   ring, evenly spread). The tracker needs two views, so the 1-view row fits the body to
   the true association (``oracle`` tracks) — the paper's 1-view row is a monocular fit.
 * Table 2 (paper 4.2.2): no tracking / temporal / spatio-temporal tracking, mapped to
-  ``TrackConfig(mode="none" | "temporal" | "geometric")`` (the paper's own "paper" mode
-  needs images; synthetic scenes have none), all followed by the fit.
+  ``TrackConfig(mode="none" | "temporal" | "geometric")``, all followed by the fit. With
+  ``images=True`` the views are rendered (:mod:`closecap.eval.images`), the temporal
+  tracker gets them (ORB similarity) and the paper's own spatio-temporal tracker
+  (``mode="paper"``) is added.
 * Section 4.4: time per stage per frame (CPU time of this process, this machine).
 
 Every row has MPJPE, PA-MPJPE, PVE, the 38-marker error (mean, std over frames),
@@ -53,6 +55,7 @@ class BenchConfig:
     trial: str = "01"
     data_root: str = "../shared/data"
     fit: bool = True
+    images: bool = False          # render images for Table 2 (paper tracker, ORB temporal)
 
     @classmethod
     def quick(cls, **kw) -> BenchConfig:
@@ -162,10 +165,22 @@ def run_bench(cfg: BenchConfig) -> str:
         elif cfg.fit:
             rows1.append(_row(sc, d, run_oracle_fit(sc, d, model), "views", label, markers))
     sc, d = subset(cfg.table2_views)
+    ims = None
+    if cfg.images:
+        from closecap.eval.images import scene_images
+
+        t0 = time.process_time()
+        idx = [int(i) for i in np.floor(np.arange(cfg.table2_views) * n_full / cfg.table2_views)]
+        ims = list(scene_images(sc, seed=cfg.seed, camera_index=idx))
+        t_images = (time.process_time() - t0) / max(sc.num_frames, 1)
     rows2 = [_row(sc, d, triangulation_baseline(sc, d), "tracking", "baseline", markers)]
-    for mode, label in (("none", "N. track"), ("temporal", "T. track"),
-                        ("geometric", "S. T. track")):
-        res = run_pipeline(sc, d, mode, fit=cfg.fit, model=model, name=f"{mode} + fit")
+    modes = [("none", "N. track", None), ("temporal", "T. track", ims)]
+    if ims is not None:
+        modes.append(("paper", "S. T. track", ims))
+    modes.append(("geometric", "S. T. track", None))
+    for mode, label, im in modes:
+        res = run_pipeline(sc, d, mode, fit=cfg.fit, model=model, images=im,
+                           name=f"{mode}{' + images' if im is not None else ''} + fit")
         rows2.append(_row(sc, d, res, "tracking", label, markers))
     gt_pen = ground_truth_penetration(scene_full, step=max(1, scene_full.num_frames // 10))
 
@@ -182,7 +197,9 @@ def run_bench(cfg: BenchConfig) -> str:
         f"MHHI-like ring of {n_full} cameras 1296x972, subsets evenly spread.",
         f"True meshes' own interpenetration: max {gt_pen.get('pen_max', 0):.1f} mm, "
         f"p95 {gt_pen.get('pen_p95', 0):.1f} mm. 2D rendering (z-buffer occlusion + noise): "
-        f"{t_render * 1000:.0f} ms/frame for {n_full} views.",
+        f"{t_render * 1000:.0f} ms/frame for {n_full} views"
+        + (f"; images: {t_images * 1000:.0f} ms/frame for {cfg.table2_views} views."
+           if cfg.images else "."),
         "",
         "## Table 1: error vs number of views",
         "",

@@ -27,12 +27,12 @@ from closecap.cameras import Camera, project, world_to_camera
 VISIBLE, SELF_OCCLUDED, OCCLUDED, OUTSIDE = 0, 1, 2, 3
 _NEAR = 0.05  # metres: triangles with a vertex closer than this are dropped
 _EPS = 1e-9   # barycentric slack: pixel centres exactly on a shared edge are covered
-_SPLIT = 64   # triangles whose pixel box is wider than this are subdivided first (memory)
+_SPLIT = 64   # triangles whose pixel box is wider than this are subdivided first
 
 
 def _subdivide(tri: np.ndarray, max_size: float) -> np.ndarray:
-    """Split triangles (T, 3, 3: x, y, depth) into 4 at edge midpoints until every
-    pixel box is at most ``max_size`` wide."""
+    """Split triangles (T, 3, C: x, y, depth, attributes...) into 4 at edge midpoints until
+    every pixel box is at most ``max_size`` wide."""
     done = []
     while len(tri):
         ext = tri[:, :, :2].max(1) - tri[:, :, :2].min(1)
@@ -43,7 +43,7 @@ def _subdivide(tri: np.ndarray, max_size: float) -> np.ndarray:
         ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
         tri = np.concatenate([np.stack(x, 1) for x in
                               ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
-    return np.concatenate(done) if done else np.zeros((0, 3, 3))
+    return np.concatenate(done) if done else np.zeros((0, 3, tri.shape[2]))
 
 
 def buffer_shape(cam: Camera, scale: float) -> tuple[int, int]:
@@ -51,17 +51,11 @@ def buffer_shape(cam: Camera, scale: float) -> tuple[int, int]:
     return max(1, int(round(cam.height * scale))), max(1, int(round(cam.width * scale)))
 
 
-def rasterize_depth(
-    px: np.ndarray, z: np.ndarray, faces: np.ndarray, shape: tuple[int, int]
-) -> np.ndarray:
-    """Z-buffer of a triangle mesh already projected to buffer pixels.
-
-    px: (N, 2) buffer-pixel coordinates (pixel i covers [i - 0.5, i + 0.5]); z: (N,) depth
-    in metres (NaN/ <= near: vertex unusable); faces: (F, 3). Returns (rows, cols) min depth,
-    ``inf`` where no triangle covers a pixel centre.
-    """
+def _fragments(px: np.ndarray, z: np.ndarray, faces: np.ndarray, shape: tuple[int, int],
+               attrs: np.ndarray | None = None):
+    """Yield (flat pixel index (n,), depth (n,), attributes (n, A) or None) for every pixel
+    centre covered by a triangle. Vectorised over triangles grouped by pixel-box size."""
     rows, cols = shape
-    depth = np.full(rows * cols, np.inf)
     faces = np.asarray(faces)
     # per-corner contiguous arrays: reductions over the middle axis of (F, 3, 2) are slow
     a, b, c = (np.ascontiguousarray(px[faces[:, i]]) for i in range(3))   # (F, 2) each
@@ -81,23 +75,25 @@ def rasterize_depth(
     keep = np.nonzero(ok & (ext[:, 0] > 0) & (ext[:, 1] > 0))[0]
     a, b, c, lo, hi, size = a[keep], b[keep], c[keep], lo[keep], hi[keep], size[keep]
     tz = np.stack([za[keep], zb[keep], zc[keep]], 1)
+    ta = None if attrs is None else np.stack([attrs[faces[keep, i]] for i in range(3)], 1)
     big = size > _SPLIT
     if big.any():
-        # Large triangles: split at edge midpoints (depth is linear in screen space, so
-        # this is exact) until their boxes are small, which bounds the candidate pixels.
-        corners = np.concatenate([np.stack([a, b, c], 1), tz[..., None]], -1)[big]
-        small = _subdivide(corners, _SPLIT)
-        keep_small = ~big
-        out = rasterize_depth(
+        # Large triangles: split at edge midpoints (depth and attributes are interpolated
+        # linearly in screen space, so this is exact) to bound the candidate pixels.
+        parts = [np.stack([a, b, c], 1), tz[..., None]] + ([] if ta is None else [ta])
+        small = _subdivide(np.concatenate(parts, -1)[big], _SPLIT)
+        n = len(small)
+        yield from _fragments(
             small[:, :, :2].reshape(-1, 2), small[:, :, 2].reshape(-1),
-            np.arange(3 * len(small)).reshape(-1, 3), shape)
-        depth = np.minimum(depth, out.reshape(-1))
+            np.arange(3 * n).reshape(-1, 3), shape,
+            None if ta is None else small[:, :, 3:].reshape(3 * n, -1))
+        keep_small = ~big
         a, b, c, lo, hi, size, tz = (x[keep_small] for x in (a, b, c, lo, hi, size, tz))
+        ta = None if ta is None else ta[keep_small]
     area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
     nz = np.abs(area) > 1e-12
-    bucket_edges = [1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512]
     prev = 0
-    for s in [*bucket_edges, int(max(size.max(initial=1), 1))]:
+    for s in (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, _SPLIT):
         if s <= prev:
             continue
         sel = np.nonzero(nz & (size > prev) & (size <= s))[0]
@@ -123,8 +119,52 @@ def rasterize_depth(
             if not inside.any():
                 continue
             zz = w0 * tz[t, 0:1] + w1 * tz[t, 1:2] + w2 * tz[t, 2:3]
-            np.minimum.at(depth, (y * cols + x)[inside], zz[inside])
-    return depth.reshape(rows, cols)
+            att = None
+            if ta is not None:
+                ti = np.nonzero(inside)[0]
+                att = (w0[inside, None] * ta[t][ti, 0] + w1[inside, None] * ta[t][ti, 1]
+                       + w2[inside, None] * ta[t][ti, 2])
+            yield (y * cols + x)[inside], zz[inside], att
+
+
+def rasterize_depth(
+    px: np.ndarray, z: np.ndarray, faces: np.ndarray, shape: tuple[int, int]
+) -> np.ndarray:
+    """Z-buffer of a triangle mesh already projected to buffer pixels.
+
+    px: (N, 2) buffer-pixel coordinates (pixel i covers [i - 0.5, i + 0.5]); z: (N,) depth
+    in metres (NaN/ <= near: vertex unusable); faces: (F, 3). Returns (rows, cols) min depth,
+    ``inf`` where no triangle covers a pixel centre.
+    """
+    depth = np.full(shape[0] * shape[1], np.inf)
+    for idx, zz, _ in _fragments(px, z, faces, shape):
+        np.minimum.at(depth, idx, zz)
+    return depth.reshape(shape)
+
+
+def rasterize_attributes(
+    px: np.ndarray, z: np.ndarray, faces: np.ndarray, shape: tuple[int, int],
+    attrs: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Z-buffered rendering of per-vertex attributes (N, A), interpolated in screen space.
+
+    Returns depth (rows, cols) (inf = empty) and attributes (rows, cols, A) of the nearest
+    surface (NaN where empty).
+    """
+    rows, cols = shape
+    frags = list(_fragments(px, z, faces, shape, np.asarray(attrs, dtype=float)))
+    depth = np.full(rows * cols, np.inf)
+    out = np.full((rows * cols, attrs.shape[1]), np.nan)
+    if frags:
+        idx = np.concatenate([f[0] for f in frags])
+        zz = np.concatenate([f[1] for f in frags])
+        att = np.concatenate([f[2] for f in frags])
+        order = np.lexsort((zz, idx))            # by pixel, nearest first
+        first = np.unique(idx[order], return_index=True)[1]
+        win = order[first]
+        depth[idx[win]] = zz[win]
+        out[idx[win]] = att[win]
+    return depth.reshape(rows, cols), out.reshape(rows, cols, -1)
 
 
 def depth_buffers(

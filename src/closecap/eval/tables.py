@@ -100,15 +100,17 @@ def _detection_ids(tracks, dets: SynthDetections) -> list[list[np.ndarray]]:
 
 
 def run_pipeline(scene: Scene, dets: SynthDetections, track_mode: str = "geometric",
-                 fit: bool = True, fit_config=None, model=None, name: str | None = None
-                 ) -> RunResult:
-    """Track (mode ``track_mode``) and fit; times each stage over the whole sequence."""
+                 fit: bool = True, fit_config=None, model=None, name: str | None = None,
+                 images: list[list[np.ndarray]] | None = None) -> RunResult:
+    """Track (mode ``track_mode``; ``images``: per frame the V views, for image-based
+    modes) and fit; times each stage over the whole sequence."""
     from closecap.track import TrackConfig, track_sequence
 
     cams = list(scene.cams)
     n = max(len(dets.frames), 1)
     t0 = time.process_time()
-    tracks = list(track_sequence(list(dets.frames), cams, TrackConfig(mode=track_mode)))
+    tracks = list(track_sequence(list(dets.frames), cams, TrackConfig(mode=track_mode),
+                                 images=images))
     t_track = (time.process_time() - t0) / n
     kps = [{p.id: np.where(p.keypoints3d[:, 3:4] > 0, p.keypoints3d[:, :3], np.nan)
             for p in ft.people} for ft in tracks]
