@@ -281,3 +281,17 @@ def test_unknown_skeleton_is_a_user_error():
     clip = MocapClip("odd", ("a", "b"), np.array([-1, 0]), np.zeros((2, 2, 3)), 30.0)
     with pytest.raises(InputError, match="unknown mocap skeleton"):
         retarget(clip, StandInModel())
+
+
+def test_key_frames_are_unwrapped_before_interpolation():
+    from closecap.mocap.retarget import _unwrap_rotvecs
+    from closecap.mocap.so3 import rotvec_to_rotmat
+
+    n = 3
+    a = np.array([0, 0, 3.0])          # 3 rad about z ...
+    b = a * (1 - 2 * np.pi / 3.0)      # ... the same rotation written the other way round
+    x = np.zeros((2, n + 6))
+    x[0, n:n + 3], x[1, n:n + 3] = a, b
+    u = _unwrap_rotvecs(x, n)
+    assert np.allclose(u[1, n:n + 3], a)
+    assert np.allclose(rotvec_to_rotmat(u[1, n:n + 3]), rotvec_to_rotmat(b))

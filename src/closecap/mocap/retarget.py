@@ -252,6 +252,7 @@ def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
             x[live] = xs
             out[fr] = xs
         others = np.setdiff1d(np.arange(F), keys)
+        out[keys] = _unwrap_rotvecs(out[keys], n)
         if others.size:
             x0 = np.stack([np.interp(others, keys, out[keys, k]) for k in range(n + 6)], 1)
             for part in np.array_split(np.arange(others.size), max(1, others.size // 512)):
@@ -269,6 +270,28 @@ def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
     if cache is not None:
         save_motion(motion, cache)
     return motion
+
+
+def _unwrap_rotvecs(x: np.ndarray, n: int) -> np.ndarray:
+    """Make the axis-angles of consecutive key frames (K, n + 6) continuous.
+
+    ``r`` and ``r (1 - 2 pi / |r|)`` are the same rotation; chains started from a
+    rigid alignment may pick the other one than their neighbour, and interpolating
+    between the two would start the frames between from nonsense.
+    """
+    x = x.copy()
+    K = x.shape[0]
+    rv = np.concatenate([x[:, :n], x[:, n:n + 3]], 1).reshape(K, -1, 3)
+    for i in range(1, K):
+        r = rv[i]
+        norm = np.linalg.norm(r, axis=1, keepdims=True)
+        unit = r / np.maximum(norm, 1e-12)
+        cands = np.stack([r, r - 2 * np.pi * unit, r + 2 * np.pi * unit])   # (3, J, 3)
+        best = np.linalg.norm(cands - rv[i - 1][None], axis=2).argmin(0)
+        rv[i] = cands[best, np.arange(r.shape[0])]
+    rv = rv.reshape(K, -1)
+    x[:, :n], x[:, n:n + 3] = rv[:, :n], rv[:, n:]
+    return x
 
 
 def joint_residual_mm(rig: JointRig, rest: np.ndarray, x: np.ndarray, rows: np.ndarray,
