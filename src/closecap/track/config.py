@@ -46,6 +46,9 @@ class TrackConfig:
         (:func:`closecap.cameras.triangulate_robust`, exhaustive over view pairs).
     max_track_distance: gate (metres) on the mean keypoint distance between a
         new 3D skeleton and a track's constant-velocity prediction.
+    confirm_frames: frames a new person must be seen in (within a few
+        frames) before getting an identity; 1 reports people at once. People
+        present on the first frame get theirs at once.
     max_lost_frames: frames a track is kept after it was last seen.
     reid_distance: gate (metres) on the pelvis distance for re-identifying a
         lost track; grows by ``reid_speed`` metres per lost frame up to 3x.
@@ -81,6 +84,7 @@ class TrackConfig:
     outlier_px: float = 25.0
     triangulation: str = "fast"
     max_track_distance: float = 0.5
+    confirm_frames: int = 2
     max_lost_frames: int = 600
     reid_distance: float = 0.8
     reid_speed: float = 0.02

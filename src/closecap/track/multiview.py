@@ -36,6 +36,7 @@ from closecap.track.hungarian import assign_min_cost
 from closecap.track.skeleton import (
     gather_views,
     pelvis,
+    plausible,
     triangulate_people,
     triangulate_trimmed,
 )
@@ -190,7 +191,7 @@ class GeometricTracker:
         det = oriented(det, orient)
         nviews = np.array([len(c) for c in clusters], dtype=int)
         keep = (nviews >= cfg.min_views) & in_volume(X, cfg.volume)
-        may_start = keep & (nviews >= min(cfg.min_views_new, V))
+        may_start = keep & (nviews >= min(cfg.min_views_new, V)) & plausible(X)
         if self.temporal:
             seed_ids = [track_ids[p] if p < T else -1 for p in range(len(clusters))]
             app = None
@@ -205,8 +206,8 @@ class GeometricTracker:
                 None if app is None else [app[p] for p in idx],
             )
             ids = [-1] * len(clusters)
-            for p, i in zip(idx, ids_kept, strict=True):
-                ids[p] = i
+            for p, key in zip(idx, ids_kept, strict=True):
+                ids[p] = self.tracks.public_id(key) if key >= 0 else -1
         else:
             order = sorted(
                 (p for p in range(len(clusters)) if may_start[p]),

@@ -9,6 +9,9 @@ from closecap.keypoints import COCO23_LIMBS
 
 # Bones used for the shape signature: arms, legs, shoulder and hip widths, torso sides.
 SIGNATURE_BONES: tuple[tuple[int, int], ...] = COCO23_LIMBS[:12]
+# Their lengths (metres) on an adult of about 1.70 m, for the plausibility check.
+REFERENCE_BONES = np.array([0.29, 0.26, 0.29, 0.26, 0.42, 0.42, 0.42, 0.42, 0.36, 0.22,
+                            0.50, 0.50])
 
 
 def gather_views(
@@ -147,3 +150,19 @@ def keypoint_distance(a: np.ndarray, b: np.ndarray, min_shared: int = 3) -> np.n
         both.shape[:2], np.inf)
     out = np.where(both.sum(-1) >= min_shared, out, np.inf)
     return out
+
+
+def plausible(points3d: np.ndarray, low: float = 0.55, high: float = 1.7,
+              min_bones: int = 4) -> np.ndarray:
+    """(P,) True where a skeleton (P, K, 4) could be a person.
+
+    The median ratio of its signature bone lengths to an adult's must lie in
+    [low, high] (children to tall adults), measured on at least ``min_bones``
+    bones. Random coincidences of false-positive detections triangulate to
+    skeletons of arbitrary size and fail this.
+    """
+    ratio = bone_lengths(points3d) / REFERENCE_BONES
+    n = np.isfinite(ratio).sum(-1)
+    with np.errstate(invalid="ignore"):
+        med = np.nanmedian(np.where(n[..., None] > 0, ratio, 1.0), axis=-1)
+    return (n >= min_bones) & (med >= low) & (med <= high)

@@ -39,7 +39,7 @@ class Track:
     bones: (B,) running mean signature bone lengths (NaN = unknown).
     """
 
-    id: int
+    id: int  # internal key
     points: np.ndarray
     velocity: np.ndarray
     last_frame: int
@@ -47,6 +47,7 @@ class Track:
     bones: np.ndarray = field(default_factory=lambda: np.zeros(0))
     bone_count: np.ndarray = field(default_factory=lambda: np.zeros(0))
     appearance: np.ndarray | None = None
+    public: int = -1  # reported identity, given when the track is confirmed
 
     def predict(self, frame: int) -> np.ndarray:
         """(K, 4) constant-velocity prediction at ``frame``."""
@@ -121,6 +122,8 @@ class TrackSet:
         self.config = config
         self.tracks: dict[int, Track] = {}
         self.next_id = 0
+        self.next_public = 0
+        self.first_frame: int | None = None
 
     def predictions(self, frame: int) -> tuple[list[int], np.ndarray]:
         """Ids and (T, K, 4) predictions of the recently seen tracks."""
@@ -137,12 +140,17 @@ class TrackSet:
         frame: int,
         appearance: list[np.ndarray | None] | None = None,
     ) -> list[int]:
-        """Give each new skeleton an identity (or -1) and update the tracks.
+        """Match each new skeleton to a track (its key, or -1) and update the tracks.
 
         points: (P, K, 4) skeletons of this frame's clusters; seed_ids: (P,)
-        track id that seeded each cluster or -1; may_start: (P,) bool, the
-        cluster is allowed to start a new identity.
+        track key that seeded each cluster or -1; may_start: (P,) bool, the
+        cluster is allowed to start a new track. A new track is tentative
+        (reported identity -1, see :meth:`public_id`) until it was seen in
+        ``confirm_frames`` frames, except on the sequence's first frame;
+        tentative tracks unseen for a few frames are dropped.
         """
+        if self.first_frame is None:
+            self.first_frame = frame
         cfg = self.config
         P = len(points)
         app = appearance if appearance is not None else [None] * P
@@ -172,7 +180,7 @@ class TrackSet:
         free = [p for p in range(P) if ids[p] < 0]
         lost = [
             t for t in self.tracks.values()
-            if t.id not in taken and frame - t.last_frame > RECENT_FRAMES
+            if t.id not in taken and frame - t.last_frame > RECENT_FRAMES and t.public >= 0
         ]
         if free and lost:
             pa = pelvis(points[free])
@@ -201,8 +209,18 @@ class TrackSet:
                 taken.add(ids[p])
             elif ids[p] >= 0 and self.tracks[ids[p]].last_frame != frame:
                 self.tracks[ids[p]].update(points[p], frame, app[p])
-        # forget tracks lost for too long
+        for t in self.tracks.values():
+            if t.public < 0 and (frame == self.first_frame or t.hits >= cfg.confirm_frames):
+                t.public = self.next_public
+                self.next_public += 1
+        # forget tracks lost for too long, and tentative ones that did not come back
         for tid in [t.id for t in self.tracks.values()
-                    if frame - t.last_frame > cfg.max_lost_frames]:
+                    if frame - t.last_frame > cfg.max_lost_frames
+                    or (t.public < 0 and frame - t.last_frame > RECENT_FRAMES)]:
             del self.tracks[tid]
         return ids
+
+    def public_id(self, key: int) -> int:
+        """Reported identity of track ``key`` (-1 while tentative or unknown)."""
+        t = self.tracks.get(key)
+        return -1 if t is None else t.public
