@@ -39,6 +39,7 @@ from closecap.body import load_body_model
 from closecap.body.prior import GMMPosePrior, JointLimitPrior
 from closecap.mocap import load_clip, retarget, salsa_clips
 from closecap.mocap.kinematics import rig_from_model
+from closecap.mocap.so3 import rotmat_to_rotvec, rotvec_to_rotmat
 
 log = logging.getLogger("train_pose_prior")
 
@@ -94,8 +95,10 @@ def collect(model, root: Path, step: int, cache_dir: Path, limit: int | None = N
         t0 = time.time()
         clip = loader().subsample(step)
         motion = retarget(clip, model, cache_dir=cache_dir, key_step=2)
+        body = motion.poses[:, 3:].reshape(clip.num_frames, -1, 3)
+        body = rotmat_to_rotvec(rotvec_to_rotmat(body))  # angles in [0, pi]
         records.append(dict(dataset=ds, split=split, clip=name, frames=clip.num_frames,
-                            poses=motion.poses[:, 3:],
+                            poses=body.reshape(clip.num_frames, -1),
                             residual_mm=float(motion.residual_mm.mean())))
         log.info("[%d/%d] %s %s %s: %d frames, residual %.1f mm, %.1f s", i + 1, len(specs),
                  ds, split, name, clip.num_frames, records[-1]["residual_mm"], time.time() - t0)
