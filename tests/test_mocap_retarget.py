@@ -295,3 +295,25 @@ def test_key_frames_are_unwrapped_before_interpolation():
     u = _unwrap_rotvecs(x, n)
     assert np.allclose(u[1, n:n + 3], a)
     assert np.allclose(rotvec_to_rotmat(u[1, n:n + 3]), rotvec_to_rotmat(b))
+
+
+def test_works_with_closecap_body_models():
+    """The stand-in's arrays as a real closecap BodyModel (vertices = joints)."""
+    from closecap.body import build_model
+
+    s = StandInModel()
+    kt = np.zeros((2, 24), np.uint32)
+    kt[0] = np.where(PARENTS < 0, 4294967295, PARENTS)
+    kt[1] = np.arange(24)
+    data = dict(v_template=s.J0, shapedirs=s.dirs, J_regressor=np.eye(24), weights=np.eye(24),
+                kintree_table=kt, f=np.array([[0, 1, 2]]), joint_names=np.array(NAMES),
+                keypoint_regressor=np.eye(24)[:23])
+    model = build_model(data)
+    rig = rig_from_model(model)
+    assert rig.rotate_about_root is False  # EasyMocap: Rh turns about the model origin
+    clip, _, _ = synthetic_clip(s, frames=8, seed=7)
+    motion = retarget(clip, model)
+    assert motion.residual_mm.max() < 5
+    j = model.forward(motion.poses, np.tile(motion.betas, (8, 1)), motion.Rh, motion.Th).joints
+    ref = s.forward(motion.poses, np.tile(motion.betas, (8, 1)), motion.Rh, motion.Th).joints
+    assert np.abs(j - ref).max() < 1e-9
