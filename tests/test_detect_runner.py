@@ -203,3 +203,14 @@ def test_image_folders_and_an_undecodable_image(tmp_path):
     assert summary.views[1].failed == 1
     assert not frame_path(out, "cam02", 1).exists()  # retried by the next run, not faked empty
     assert len(read_openpose_frame(frame_path(out, "cam02", 2))) == 1
+
+
+def test_rerun_with_other_settings_warns(tmp_path, views, caplog):
+    out = tmp_path / "out"
+    detect_views(views, FakeDetector(), out, progress=False, info={"conf": 0.25})
+    caplog.clear()
+    detect_views(views, FakeDetector(), out, progress=False, info={"conf": 0.5})
+    assert "conf: 0.25 -> 0.5" in caplog.text
+    caplog.clear()
+    detect_views(views, FakeDetector(), out, progress=False, info={"conf": 0.5})
+    assert "other settings" not in caplog.text

@@ -94,7 +94,11 @@ def _input_views(args) -> tuple[list[str] | None, list[Path]]:
         if len(args.videos) == 1 and Path(args.videos[0]).is_dir():
             names, paths = find_view_paths(args.videos[0])
             return names, paths
-        return None, [Path(v) for v in args.videos]
+        paths = [Path(v) for v in args.videos]
+        for path in paths:
+            if not path.exists():
+                raise InputError("input video not found", path=path, fix="check the path")
+        return None, paths
     root = Path(args.images)
     if not root.is_dir():
         raise InputError("image folder not found", path=root, fix="check the path")

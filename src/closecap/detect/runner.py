@@ -14,6 +14,7 @@ in it writes an empty ``people`` list.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -125,6 +126,7 @@ def detect_views(
         view_names = probe.names
         num_frames = probe.num_frames
         view_paths = probe.paths
+    _warn_if_settings_changed(out_dir / "detect_info.json", info or {})
     stats = []
     for name, path in zip(view_names, view_paths, strict=True):
         vs = ViewStats(name=name, frames=num_frames)
@@ -176,6 +178,22 @@ def detect_views(
     }
     atomic_write_json(out_dir / "detect_info.json", record, indent=1)
     return summary
+
+
+def _warn_if_settings_changed(info_path: Path, info: dict) -> None:
+    """Warn when an earlier run into the same folder used other detector settings."""
+    if not info or not info_path.is_file():
+        return
+    try:
+        old = json.loads(info_path.read_text())
+    except (OSError, ValueError):
+        return
+    changed = sorted(k for k in info if k in old and old[k] != info[k])
+    if changed:
+        log.warning(
+            "%s: frames already written with other settings (%s) are kept; delete the folder "
+            "to redo them", info_path.parent, ", ".join(f"{k}: {old[k]} -> {info[k]}"
+                                                       for k in changed))
 
 
 def detect_sequence(
