@@ -107,9 +107,14 @@ def main() -> None:
     load0 = _load()
     imgs = _frames(args.frames)
     cores = os.cpu_count()
+    from closecap.detect.export import export_onnx
+    from closecap.detect.weights import find_weights
+
+    (square,) = export_onnx(find_weights(), [(640, 640)])
     variants = [
         ("onnx, 640 px (384x640), all threads [default]", dict(), {}),
         ("onnx, 640 px, 1 thread", dict(threads=1), {}),
+        ("onnx, square 640x640 input", dict(weights=square), {}),
         ("onnx, 512 px (288x512)", dict(), {"long_side": 512}),
         ("onnx, 800 px (480x800)", dict(), {"long_side": 800}),
     ]
