@@ -246,11 +246,12 @@ def main(argv=None) -> int:
                 "BVH 131, salsa 60/61); the database was created with funding from "
                 "NSF EIA-0196217",
         "frame_step": args.step,
-        "train_clips": [f"{r['dataset']}:{r['clip']}" for r in train],
-        "heldout_clips": [f"{r['dataset']}:{r['clip']}" for r in held],
+        "train_clips": [f"{r['dataset']}:train:{r['clip']}" for r in train],
+        "heldout_clips": [f"{r['dataset']}:heldout:{r['clip']}" for r in held],
         "train_frames": int(len(X)),
         "heldout_frames": int(len(Xh)),
-        "retarget_mean_residual_mm_by_clip": {f"{r['dataset']}:{r['clip']}":
+        "frames_by_dataset": {k: int(sum(f for _, f in v)) for k, v in resid.items()},
+        "retarget_mean_residual_mm_by_clip": {f"{r['dataset']}:{r['split']}:{r['clip']}":
                                               round(r["residual_mm"], 2) for r in records},
         "retarget_mean_residual_mm_by_dataset": {
             k: float(sum(a * f for a, f in v) / sum(f for _, f in v)) for k, v in resid.items()},
@@ -267,8 +268,32 @@ def main(argv=None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     prior.save(args.out)
     args.out.with_suffix(".json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
-    print(json.dumps(stats, indent=1))
+    print(markdown_tables(meta))
     return 0
+
+
+def markdown_tables(meta: dict) -> str:
+    """The residual and evidence tables of docs/priors.md, from the provenance meta."""
+    ev = meta["evaluation"]
+    lines = ["| dataset | clips | frames (every 4th) | mean joint residual (mm) |",
+             "|---|---|---|---|"]
+    by_clip = meta["retarget_mean_residual_mm_by_clip"]
+    for ds, res in sorted(meta["retarget_mean_residual_mm_by_dataset"].items()):
+        n = sum(1 for k in by_clip if k.startswith(ds + ":"))
+        lines.append(f"| {ds} | {n} | {meta['frames_by_dataset'][ds]} | {res:.1f} |")
+    lines += ["", "| poses | mean log-likelihood |", "|---|---|",
+              f"| training poses ({meta['train_frames']}) | {ev['train_mean_loglik']:.1f} |",
+              f"| held-out clips ({meta['heldout_frames']} poses) | "
+              f"{ev['heldout_mean_loglik']:.1f} (median {ev['heldout_median_loglik']:.1f}) |"]
+    for ds, v in sorted(ev["heldout_mean_loglik_by_dataset"].items()):
+        lines.append(f"| held-out, {ds} | {v:.1f} |")
+    lines += [f"| held-out with both knees bent backwards 1 rad | "
+              f"{ev['heldout_knees_backwards_1rad_mean_loglik']:.1f} |",
+              f"| random, N(0, 0.5 rad) per component | "
+              f"{ev['random_normal_0.5rad_mean_loglik']:.1f} |",
+              f"| random, uniform in [-pi/2, pi/2] | "
+              f"{ev['random_uniform_halfpi_mean_loglik']:.1f} |"]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
