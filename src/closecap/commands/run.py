@@ -105,12 +105,6 @@ def build_config(args) -> RunConfig:
         raise InputError(f"unknown key(s) {', '.join(sorted(inp))} in [input]", path=cfg_path,
                          fix="valid keys: videos, images, keypoints, calib, out, model, frames, "
                          "allow_truncate")
-    if calib is None or out is None:
-        raise InputError("--calib and --out are required", fix="see closecap run --help")
-    if not (videos or images or keypoints):
-        raise InputError("no input given", fix="give --videos, --images or --keypoints")
-    if videos and images:
-        raise InputError("give --videos or --images, not both", fix="pick one")
     detect = apply_section(DetectOptions(), doc.get("detect", {}), cfg_path, "detect")
     if args.detector:
         detect = dataclasses.replace(detect, weights=args.detector)
@@ -128,6 +122,12 @@ def build_config(args) -> RunConfig:
         export = dataclasses.replace(export, meshes=args.meshes)
     if args.overlays:
         export = dataclasses.replace(export, overlays=args.overlays)
+    if calib is None or out is None:
+        raise InputError("--calib and --out are required", fix="see closecap run --help")
+    if not (videos or images or keypoints):
+        raise InputError("no input given", fix="give --videos, --images or --keypoints")
+    if videos and images:
+        raise InputError("give --videos or --images, not both", fix="pick one")
     return RunConfig(
         out=Path(out), calib=Path(calib), videos=_as_tuple(videos) if videos else (),
         images=_as_tuple(images) if images else (),

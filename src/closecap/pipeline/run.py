@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from closecap.errors import InputError
-from closecap.io.atomic import Manifest, atomic_write_json
+from closecap.io.atomic import Manifest, atomic_write_json, clean_temporaries
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.outdir import OutputLock
 from closecap.track.records import read_tracks_frame, track_file, write_tracks_frame
@@ -102,6 +102,10 @@ def stage_detect(cfg: RunConfig, cams, out: Path, progress: bool) -> StageTime:
     paths = view_paths(cfg, names)
     if paths is None:
         raise InputError("the detect stage needs images", fix="give --videos or --images")
+    from closecap.io.frames import open_views
+
+    with open_views(paths, names, allow_truncate=cfg.allow_truncate):
+        pass  # check every view (readable, same length) before loading the detector
     detector = create_detector(cfg.detect.backend, cfg.detect.weights,
                                DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side))
     t0 = time.perf_counter()
@@ -232,6 +236,9 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
     names = [c.name for c in cams]
     with OutputLock(out):
         manifest = Manifest(out / "manifest.json", meta=job_meta(cfg))
+        # Temporary files of writes cut short by a crash or kill -9 of an earlier run.
+        for folder in [out, *(p for p in out.iterdir() if p.is_dir())]:
+            clean_temporaries(folder)
         if cfg.redo:
             # --from STAGE: redo that stage and everything after it.
             for s in stages:
