@@ -214,3 +214,14 @@ def test_rerun_with_other_settings_warns(tmp_path, views, caplog):
     caplog.clear()
     detect_views(views, FakeDetector(), out, progress=False, info={"conf": 0.5})
     assert "other settings" not in caplog.text
+
+
+def test_frame_subset(tmp_path, views):
+    out = tmp_path / "out"
+    det = FakeDetector()
+    summary = detect_views(views, det, out, progress=False, frames=range(2, 4))
+    assert det.calls == 4 and [v.frames for v in summary.views] == [2, 2]
+    assert sorted(p.name for p in (out / "cam01").glob("*.json")) == [
+        "cam01_000000000002_keypoints.json", "cam01_000000000003_keypoints.json"]
+    summary = detect_views(views, FakeDetector(), out, progress=False, frames=[5, 99])
+    assert summary.written == 2  # frame 99 is past the end

@@ -110,6 +110,7 @@ def detect_views(
     progress: bool = True,
     on_frame: Callable[[str, int, np.ndarray, list[Person2D]], None] | None = None,
     info: dict | None = None,
+    frames: Sequence[int] | None = None,
 ) -> DetectSummary:
     """Detect people in every frame of every view and write OpenPose JSON under ``out_dir``.
 
@@ -119,6 +120,7 @@ def detect_views(
     on_frame: optional callback ``(view, frame, image, people)`` after each
         detected frame (e.g. to draw overlays).
     info: extra settings recorded in ``OUT/detect_info.json``.
+    frames: frame indices to detect (default: all); indices past the end are ignored.
     """
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -129,15 +131,17 @@ def detect_views(
     _warn_if_settings_changed(out_dir / "detect_info.json", info or {})
     stats = []
     for name, path in zip(view_names, view_paths, strict=True):
-        vs = ViewStats(name=name, frames=num_frames)
+        wanted = range(num_frames) if frames is None else sorted(
+            {int(i) for i in frames if 0 <= int(i) < num_frames})
+        vs = ViewStats(name=name, frames=len(wanted))
         stats.append(vs)
         folder = out_dir / name
         if folder.is_dir():
             clean_temporaries(folder)
-        todo = [i for i in range(num_frames) if not frame_path(out_dir, name, i).is_file()]
-        vs.skipped = num_frames - len(todo)
+        todo = [i for i in wanted if not frame_path(out_dir, name, i).is_file()]
+        vs.skipped = len(wanted) - len(todo)
         if not todo:
-            log.info("%s: all %d frames already written", name, num_frames)
+            log.info("%s: all %d frames already written", name, len(wanted))
             continue
         with open_views([path], [name], allow_truncate=True) as reader, \
                 _progress(len(todo), name, progress) as bar:
