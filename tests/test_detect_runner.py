@@ -225,3 +225,9 @@ def test_frame_subset(tmp_path, views):
         "cam01_000000000002_keypoints.json", "cam01_000000000003_keypoints.json"]
     summary = detect_views(views, FakeDetector(), out, progress=False, frames=[5, 99])
     assert summary.written == 2  # frame 99 is past the end
+
+
+def test_cli_frame_range_is_checked(tmp_path, views, capsys):
+    assert main(["detect", "--videos", str(views[0]), "--out", str(tmp_path / "o"),
+                 "--frames", "5:2"]) == 2
+    assert "START:STOP" in capsys.readouterr().err

@@ -40,6 +40,8 @@ def register(subparsers) -> None:
     _common(p)
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all)")
     p.add_argument("--device", default=None, help="torch back-end device (cpu, cuda:0)")
+    p.add_argument("--frames", metavar="START:STOP", default=None,
+                   help="only frames START <= i < STOP (default: all)")
     p.add_argument("--allow-truncate", action="store_true",
                    help="accept views with different frame counts (use the shortest)")
     p.add_argument("--overlays", metavar="DIR", default=None,
@@ -120,6 +122,7 @@ def run_detect(args) -> int:
         raise InputError(f"--conf must be in [0, 1], got {args.conf}", fix="e.g. --conf 0.25")
     if not 0 < args.iou <= 1:
         raise InputError(f"--iou must be in (0, 1], got {args.iou}", fix="e.g. --iou 0.7")
+    frames = _frame_range(args.frames)
     config = DetectConfig(conf=args.conf, iou=args.iou, long_side=args.imgsz)
     names, paths = _input_views(args)
     detector = create_detector(args.backend, args.detector, config, threads=args.threads,
@@ -130,13 +133,25 @@ def run_detect(args) -> int:
     t0 = time.perf_counter()
     summary = detect_views(
         paths, detector, args.out, names=names, allow_truncate=args.allow_truncate,
-        progress=not args.no_progress, on_frame=on_frame,
+        progress=not args.no_progress, on_frame=on_frame, frames=frames,
         info={"backend": args.backend, "weights": str(getattr(detector, "weights", "")),
               "conf": args.conf, "iou": args.iou, "imgsz": args.imgsz},
     )
     print(summary.table())
     print(f"{summary.written} files written to {args.out} in {time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def _frame_range(text: str | None) -> range | None:
+    if not text:
+        return None
+    try:
+        a, b = (int(v) for v in text.split(":"))
+    except ValueError:
+        a = b = -1
+    if not 0 <= a < b:
+        raise InputError(f"bad frame range {text!r}", fix="give --frames START:STOP, e.g. 0:100")
+    return range(a, b)
 
 
 def _overlay_writer(folder: Path, every: int):
