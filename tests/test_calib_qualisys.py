@@ -18,6 +18,7 @@ HERE = Path(__file__).resolve().parent
 DATA = HERE.parents[0] / ".." / "shared" / "data"
 QCA = DATA / "pose2sim" / "Demo_MultiPerson" / "calibration" / "Calib.qca.txt"
 FIXTURE = HERE / "data" / "calib" / "demo_multiperson_yolo.npz"
+CORNERS = HERE / "data" / "calib" / "demo_checkerboard_corners.npz"
 HEAD = [0, 1, 2, 3, 4]  # COCO nose, eyes, ears: sharp, well-defined points
 
 
@@ -53,16 +54,55 @@ def test_known_values(cams):
     assert (c.width, c.height) == (1088, 1920)  # portrait, as the videos
     assert np.isclose(c.K[0, 0], 107599.671875 / 64) and np.isclose(c.K[1, 2], 60680.792969 / 64)
     assert np.allclose(c.center, [1.4602323709, -1.9091590482, 1.8965058524])
-    assert np.allclose(c.dist, np.array([-0.046183, 0.139983, 0.000608, 0.00069]) / 64)
+    assert np.allclose(c.dist, [-0.046183, 0.139983, 0.000608, 0.00069])  # as written
 
 
 def test_matches_pose2sim_rules(cams):
+    """Same K, R, t as Pose2Sim (its distortion / 64 is the one rule we do not share)."""
     ref = pose2sim_chain(QCA.read_text())
     assert [r[0] for r in ref] == [c.name for c in cams]
     for (_, K, rvec, t), c in zip(ref, cams, strict=True):
         assert np.allclose(K, c.K)
         assert np.allclose(cv2.Rodrigues(rvec)[0], c.R, atol=1e-9)
         assert np.allclose(t, c.t, atol=1e-9)
+
+
+def board_rms(corners, K, dist, pattern, square):
+    """RMS px of the boards refitted by solvePnP with fixed intrinsics."""
+    obj = np.zeros((pattern[0] * pattern[1], 3), np.float32)
+    obj[:, :2] = np.mgrid[0 : pattern[0], 0 : pattern[1]].T.reshape(-1, 2) * square
+    errs = []
+    for im in corners:
+        ok, r, t = cv2.solvePnP(obj, im, K, dist)
+        proj, _ = cv2.projectPoints(obj, r, t, K, dist)
+        errs.append(np.linalg.norm(proj.reshape(-1, 2) - im, axis=1))
+    return float(np.sqrt(np.mean(np.concatenate(errs) ** 2)))
+
+
+def test_intrinsics_agree_with_checkerboard_calibration(cams):
+    """Calibrating each camera from the Demo's own checkerboard images (corners in
+    tests/data/calib/demo_checkerboard_corners.npz) recovers the .qca intrinsics: the
+    sub-pixel rule for f and c, the portrait orientation, and distortion as written
+    (Pose2Sim's extra / 64 would make k1 fifty times too small)."""
+    data = np.load(CORNERS)
+    pattern, square = [int(v) for v in data["pattern"]], float(data["square_m"])
+    obj = np.zeros((pattern[0] * pattern[1], 3), np.float32)
+    obj[:, :2] = np.mgrid[0 : pattern[0], 0 : pattern[1]].T.reshape(-1, 2) * square
+    as_written, over_64 = [], []
+    for cam, corners in zip(cams, data["corners"], strict=True):
+        size = tuple(int(v) for v in data["image_size"])
+        assert size == (cam.width, cam.height)
+        _, K, d, _, _ = cv2.calibrateCamera([obj] * len(corners), list(corners), size, None,
+                                            None, flags=cv2.CALIB_FIX_K3)
+        k1 = d.ravel()[0]
+        assert abs(K[0, 0] / cam.K[0, 0] - 1) < 0.015
+        assert np.all(np.abs(K[:2, 2] - cam.K[:2, 2]) < 50)
+        assert k1 < 0 and abs(k1 - cam.dist[0]) < 0.5 * abs(cam.dist[0])
+        assert abs(k1) > 20 * abs(cam.dist[0] / 64)
+        as_written.append(board_rms(corners, cam.K, cam.dist, pattern, square))
+        over_64.append(board_rms(corners, cam.K, cam.dist / 64, pattern, square))
+    assert np.mean(as_written) < np.mean(over_64)
+    assert max(as_written) < 1.5
 
 
 def test_cameras_look_at_the_capture_volume(cams):

@@ -5,8 +5,9 @@ Layout: ``<calibration><cameras><camera serial=.. model=..>`` with children
 ``<intrinsic focalLengthU/V centerPointU/V radialDistortion1..3
 tangentalDistortion1..2>``.
 
-Conversion rules (those of Pose2Sim's ``calib_qca_fun``, and checked by triangulating
-detected people in the 4 views of Pose2Sim's Demo, see ``docs/calibration.md``):
+Conversion rules (Pose2Sim's ``calib_qca_fun`` except for the distortion, checked by
+triangulating detected people in the 4 views of Pose2Sim's Demo and against a checkerboard
+calibration of its cameras, see ``docs/calibration.md``):
 
 - Only cameras whose ``model`` contains ``video`` or ``none`` are kept (not marker-only
   cameras), in natural order of their serial (``cam2`` before ``cam10``); the serial
@@ -16,8 +17,11 @@ detected people in the 4 views of Pose2Sim's Demo, see ``docs/calibration.md``):
   ``fy = focalLengthV / 64``, ``cx = centerPointU / 64 - left``,
   ``cy = centerPointV / 64 - top``.
 - Distortion ``k1 k2 p1 p2 [k3]`` = ``radialDistortion1, radialDistortion2,
-  tangentalDistortion1, tangentalDistortion2 [, radialDistortion3]``, divided by 64 as
-  Pose2Sim does (``DISTORTION_SCALE``); ``k3`` is kept only when non-zero.
+  tangentalDistortion1, tangentalDistortion2 [, radialDistortion3]``, dimensionless and
+  used as written (``k3`` only when non-zero). Pose2Sim divides them by 64 as well; a
+  checkerboard calibration of the Demo cameras from their own intrinsic images gives
+  k1 = -0.03 .. -0.05 and k2 = 0.01 .. 0.15, the values as written, not 1/64 of them
+  (``tests/test_calib_qualisys.py``, ``docs/calibration.md``).
 - ``transform`` gives the camera centre ``C = (x, y, z)`` in mm and a matrix
   ``M = [[r11 r12 r13], [r21 r22 r23], [r31 r32 r33]]`` whose rows are the QTM camera
   axes in world coordinates (so ``M`` maps world to the QTM camera frame, which looks
@@ -38,11 +42,9 @@ from closecap.cameras import Camera
 from closecap.errors import CalibrationError
 
 SUBPIXELS_PER_PIXEL = 64.0
-# Pose2Sim divides the distortion coefficients by 64 as well. On the Demo rig the two
-# readings differ by at most 7.6 px at the image corners and by < 0.05 px of median
-# reprojection error on detected people, so the data cannot tell them apart; we follow
-# Pose2Sim so both tools give the same cameras (docs/calibration.md).
-DISTORTION_SCALE = 1.0 / 64.0
+# Pose2Sim divides the distortion coefficients by 64 too; the Demo's checkerboard images
+# show that they are dimensionless and meant as written (see the module docstring).
+DISTORTION_SCALE = 1.0
 _FLIP = np.diag([1.0, -1.0, -1.0])  # rotation by pi about the camera x axis
 
 
