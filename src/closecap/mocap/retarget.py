@@ -231,34 +231,11 @@ def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
     rows, w = corr.model_index, corr.weight
     n = 3 * (rig.num_joints - 1)
     F = clip.num_frames
-    out = np.zeros((F, n + 6))
     if method == "scipy":
-        x = _rigid_start(rig, rest, rows, w, targets[0])
-        for f in range(F):
-            x, _ = solve_ik_scipy(rig, rest, x, rows, w, targets[f], pose_reg,
-                                  anchor_reg if f else 0.0, max_nfev=400 if f == 0 else 100)
-            out[f] = x
+        out = _solve_sequential(rig, rest, rows, w, targets, pose_reg, anchor_reg)
     elif method == "batch":
-        keys = np.unique(np.r_[np.arange(0, F, max(1, key_step)), F - 1])
-        # Key frames run as parallel warm-started chains of ``chain`` frames each.
-        chains = np.array_split(keys, max(1, int(np.ceil(len(keys) / chain))))
-        heads = np.array([c[0] for c in chains])
-        x = np.stack([_rigid_start(rig, rest, rows, w, targets[f]) for f in heads])
-        for t in range(max(len(c) for c in chains)):
-            live = [i for i, c in enumerate(chains) if t < len(c)]
-            fr = np.array([chains[i][t] for i in live])
-            xs, _ = solve_ik_batch(rig, rest, x[live], rows, w, targets[fr], pose_reg,
-                                   anchor_reg if t else 0.0, max_iter=100 if t == 0 else 20)
-            x[live] = xs
-            out[fr] = xs
-        others = np.setdiff1d(np.arange(F), keys)
-        out[keys] = _unwrap_rotvecs(out[keys], n)
-        if others.size:
-            x0 = np.stack([np.interp(others, keys, out[keys, k]) for k in range(n + 6)], 1)
-            for part in np.array_split(np.arange(others.size), max(1, others.size // 512)):
-                out[others[part]], _ = solve_ik_batch(rig, rest, x0[part], rows, w,
-                                                      targets[others[part]], pose_reg,
-                                                      anchor_reg)
+        out = _solve_keys_then_between(rig, rest, rows, w, targets, pose_reg, anchor_reg,
+                                       key_step, chain)
     else:
         raise ValueError(f"unknown method {method!r}")
     resid = joint_residual_mm(rig, rest, out, rows, targets)
@@ -270,6 +247,45 @@ def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
     if cache is not None:
         save_motion(motion, cache)
     return motion
+
+
+def _solve_sequential(rig, rest, rows, w, targets, pose_reg, anchor_reg) -> np.ndarray:
+    """(F, n + 6): one ``least_squares`` per frame, warm-started from the previous one."""
+    F = targets.shape[0]
+    out = np.zeros((F, 3 * (rig.num_joints - 1) + 6))
+    x = _rigid_start(rig, rest, rows, w, targets[0])
+    for f in range(F):
+        x, _ = solve_ik_scipy(rig, rest, x, rows, w, targets[f], pose_reg,
+                              anchor_reg if f else 0.0, max_nfev=400 if f == 0 else 100)
+        out[f] = x
+    return out
+
+
+def _solve_keys_then_between(rig, rest, rows, w, targets, pose_reg, anchor_reg, key_step,
+                             chain) -> np.ndarray:
+    """(F, n + 6): key frames in warm-started chains, then the rest in batches."""
+    F = targets.shape[0]
+    n = 3 * (rig.num_joints - 1)
+    out = np.zeros((F, n + 6))
+    keys = np.unique(np.r_[np.arange(0, F, max(1, key_step)), F - 1])
+    # Key frames run as parallel warm-started chains of ``chain`` frames each.
+    chains = np.array_split(keys, max(1, int(np.ceil(len(keys) / chain))))
+    x = np.stack([_rigid_start(rig, rest, rows, w, targets[c[0]]) for c in chains])
+    for t in range(max(len(c) for c in chains)):
+        live = [i for i, c in enumerate(chains) if t < len(c)]
+        fr = np.array([chains[i][t] for i in live])
+        xs, _ = solve_ik_batch(rig, rest, x[live], rows, w, targets[fr], pose_reg,
+                               anchor_reg if t else 0.0, max_iter=100 if t == 0 else 20)
+        x[live] = xs
+        out[fr] = xs
+    out[keys] = _unwrap_rotvecs(out[keys], n)
+    others = np.setdiff1d(np.arange(F), keys)
+    if others.size:
+        x0 = np.stack([np.interp(others, keys, out[keys, k]) for k in range(n + 6)], 1)
+        for part in np.array_split(np.arange(others.size), max(1, others.size // 512)):
+            out[others[part]], _ = solve_ik_batch(rig, rest, x0[part], rows, w,
+                                                  targets[others[part]], pose_reg, anchor_reg)
+    return out
 
 
 def _unwrap_rotvecs(x: np.ndarray, n: int) -> np.ndarray:
