@@ -9,12 +9,39 @@ in a Y-up frame obtained by ``world_to_bvh`` (3, 3), default identity.
 
 from __future__ import annotations
 
+import re
+import warnings
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from closecap.io.atomic import atomic_write_bytes
+
+
+def _euler_zxy_deg(rot: Rotation) -> np.ndarray:
+    """(T,) rotations -> (T, 3) intrinsic Z, X, Y angles in degrees (``R = Rz @ Rx @ Ry``).
+
+    At gimbal lock (X at +-90 degrees) SciPy warns and sets the Y angle to zero; the angles
+    still compose to the same rotation, so the warning is silenced here.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Gimbal lock detected")
+        return rot.as_euler("ZXY", degrees=True)
+
+
+def _bvh_names(joint_names, J: int) -> list[str]:
+    """One whitespace-free, unique token per joint (BVH parsers split on whitespace)."""
+    raw = list(joint_names) if joint_names else [f"joint_{i}" for i in range(J)]
+    out: list[str] = []
+    seen: set[str] = set()
+    for i, name in enumerate(raw):
+        tok = re.sub(r"[\s{}]+", "_", str(name).strip()) or f"joint_{i}"
+        if tok in seen:
+            tok = f"{tok}_{i}"
+        seen.add(tok)
+        out.append(tok)
+    return out
 
 
 def write_bvh(path: str | Path, rest_joints: np.ndarray, parents: np.ndarray,
@@ -28,7 +55,7 @@ def write_bvh(path: str | Path, rest_joints: np.ndarray, parents: np.ndarray,
     poses: (T, J, 3) local axis-angle per joint. Rh, Th: (T, 3) global rotation/translation.
     """
     J = rest_joints.shape[0]
-    names = list(joint_names) if joint_names else [f"joint_{i}" for i in range(J)]
+    names = _bvh_names(joint_names, J)
     W = np.eye(3) if world_to_bvh is None else np.asarray(world_to_bvh, float)
     children: dict[int, list[int]] = {i: [] for i in range(J)}
     for i in range(J):
@@ -74,12 +101,12 @@ def write_bvh(path: str | Path, rest_joints: np.ndarray, parents: np.ndarray,
     root_pos = (Rotation.from_rotvec(Rh).apply(np.tile(rest_joints[root], (T, 1)))
                 + Th) @ W.T
     eul = np.zeros((T, J, 3))
-    eul[:, root] = R_glob.as_euler("ZXY", degrees=True)
+    eul[:, root] = _euler_zxy_deg(R_glob)
     for j in range(J):
         if j != root:
             rj = (Rotation.from_matrix(W) * Rotation.from_rotvec(poses[:, j])
                   * Rotation.from_matrix(W.T))
-            eul[:, j] = rj.as_euler("ZXY", degrees=True)
+            eul[:, j] = _euler_zxy_deg(rj)
     cols = [root_pos] + [eul[:, j] for j in order]
     motion = np.concatenate(cols, axis=1)
     lines += [" ".join(f"{x:.5f}" for x in row) for row in motion]
