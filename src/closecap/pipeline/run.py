@@ -250,7 +250,10 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
         if "detect" in stages and cfg.keypoints is None:
             result.timings.append(stage_detect(cfg, cams, out, progress))
         kp_dir = Path(cfg.keypoints) if cfg.keypoints is not None else out / "keypoints2d"
-        source = read_keypoints_dir(kp_dir, names, allow_uneven=cfg.allow_truncate)
+        # Our own detect stage leaves out frames it could not decode (a later run retries
+        # them): such a frame is a frame without detections, aligned by its file number.
+        source = read_keypoints_dir(kp_dir, names,
+                                    allow_uneven=cfg.allow_truncate or cfg.keypoints is None)
         frames = _frame_range(cfg, len(source))
         result.num_frames = len(frames)
         if "track" in stages:
