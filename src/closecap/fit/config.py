@@ -70,6 +70,7 @@ class FitConfig:
     solver: "dogleg" (Powell's dogleg, as the paper) or "lm" (Levenberg-Marquardt).
     step_tol: stop when the step's max-norm falls below this (radians / metres).
     cost_rtol: stop when an accepted step lowers the cost by less than this fraction.
+    warm_radius: initial dogleg trust radius (radians / metres) of the warm stage.
     shape: "sequence" (one beta per person, estimated from buffered frames) or "frame".
     shape_window: frames buffered at the start (and when a new person appears) for the shape.
     shape_samples: at most this many frames of the window enter the joint shape fit.
@@ -98,6 +99,7 @@ class FitConfig:
     solver: str = "dogleg"
     step_tol: float = 1e-4
     cost_rtol: float = 1e-4
+    warm_radius: float = 0.5
     shape: str = "sequence"
     shape_window: int = 30
     shape_samples: int = 6

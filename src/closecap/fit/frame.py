@@ -93,14 +93,16 @@ def _unit(p: PersonObs, betas, shape_group=None, prev: PersonState | None = None
     )
 
 
-def _run(problem: FitProblem, x, stages, config: FitConfig, robust_first: bool):
+def _run(problem: FitProblem, x, stages, config: FitConfig, robust_first: bool,
+         radius: float = 0.5):
     iters = 0
+    extra = {"radius": radius} if config.solver == "dogleg" else {}
     for k, stage in enumerate(stages):
         if config.view_robust and (robust_first or k > 0):
             problem.update_view_weights(x)
         res = solve(lambda z, s=stage: problem.evaluate(z, s), x, method=config.solver,
                     max_iterations=stage.iterations, step_tol=config.step_tol,
-                    cost_rtol=config.cost_rtol, blocks=problem.blocks)
+                    cost_rtol=config.cost_rtol, blocks=problem.blocks, **extra)
         x = res.x
         iters += res.iterations
     return x, iters
@@ -161,7 +163,8 @@ def fit_jointly(model, rig: Rig, prior, observations: list[PersonObs],
                          pairs=pairs, joint_limits=joint_limits)
     blocks = np.stack([np.concatenate([st.pose_body, st.Rh, st.Th]) for st in states])
     x = np.concatenate([blocks.reshape(-1)] + g0) if g0 else blocks.reshape(-1)
-    x, iters = _run(problem, x, (stage,), config, robust_first=True)
+    x, iters = _run(problem, x, (stage,), config, robust_first=True,
+                    radius=config.warm_radius)
     pose_body, betas_u, Rh, Th = problem.unpack(x)
     err = problem.reprojection_error(x)
     out = [(betas_u[u], np.concatenate([pose_body[u], Rh[u], Th[u]])) for u in range(len(units))]

@@ -78,18 +78,18 @@ class FitProblem:
         B = len(units)
         self.size = B * self.block + num_shape_groups * self.nb
         D, nb = self.D, self.nb
-        # global index of each local column [pose_body, betas, Rh, Th]; -1 = fixed
-        self.maps = np.full((B, D + nb + 6), -1, dtype=int)
-        for u, unit in enumerate(units):
-            o = u * self.block
-            self.maps[u, :D] = o + np.arange(D)
-            self.maps[u, D + nb:] = o + D + np.arange(6)
-            if unit.shape_group is not None:
-                s = B * self.block + unit.shape_group * nb
-                self.maps[u, D:D + nb] = s + np.arange(nb)
-        # model jacobian columns kept: drop the root (poses[0:3], kept zero)
+        # local columns of a unit: [pose_body (D), Rh, Th (6), betas (nb)]; the first
+        # D + 6 map to the unit's block, the betas to its shape group (or are fixed)
+        self.beta_slices: list[slice | None] = []
+        for unit in units:
+            if unit.shape_group is None:
+                self.beta_slices.append(None)
+            else:
+                s0 = B * self.block + unit.shape_group * nb
+                self.beta_slices.append(slice(s0, s0 + nb))
+        # model jacobian columns kept, in local order: drop the root (poses[0:3], kept zero)
         J3 = self.J * 3
-        self.cols = np.r_[3:J3, J3:J3 + nb + 6]
+        self.cols = np.r_[3:J3, J3 + nb:J3 + nb + 6, J3:J3 + nb]
         self.obs = np.stack([u.obs for u in units])
         self.conf = np.stack([u.conf for u in units])
         self.sigma = np.stack([u.sigma for u in units])
@@ -101,6 +101,7 @@ class FitProblem:
                 sk[u, ok] = k[ok]
         self.skeleton = sk
         self._cache: list[tuple[np.ndarray, np.ndarray]] = []  # last two (x, keypoints)
+        self._diag = np.arange(D)
 
     @property
     def blocks(self) -> list[np.ndarray]:
@@ -163,7 +164,7 @@ class FitProblem:
 
     def evaluate(self, x: np.ndarray, stage: Stage):
         """cost = 0.5 |r|^2, H = J^T J (N, N), g = J^T r (N,) at x."""
-        D, nb = self.D, self.nb
+        D = self.D
         pose_body, betas, Rh, Th = self.unpack(x)
         X, dX = self.keypoints(x)
         r, A, _ = reprojection_blocks(self.rig, X, self.obs, self.weights(), self.sigma)
@@ -206,24 +207,20 @@ class FitProblem:
         for u, unit in enumerate(self.units):
             if unit.prev_pose is not None and tp > 0:
                 dpose = pose_body[u] - unit.prev_pose
-                Hu[u, :D, :D] += tp * np.eye(D)
+                Hu[u, self._diag, self._diag] += tp
                 gu[u, :D] += tp * dpose
                 cost += 0.5 * tp * float(dpose @ dpose)
             if unit.prev_Th is not None and tt > 0:
                 dth = Th[u] - unit.prev_Th
-                s = slice(D + nb + 3, D + nb + 6)
-                Hu[u, s, s] += tt * np.eye(3)
+                s = slice(D + 3, D + 6)
+                Hu[u, D + self._diag[:3] + 3, D + self._diag[:3] + 3] += tt
                 gu[u, s] += tt * dth
                 cost += 0.5 * tt * float(dth @ dth)
 
         H = np.zeros((self.size, self.size))
         g = np.zeros(self.size)
         for u in range(len(self.units)):
-            m = self.maps[u]
-            sel = m >= 0
-            ms = m[sel]
-            H[np.ix_(ms, ms)] += Hu[u][np.ix_(sel, sel)]
-            g[ms] += gu[u][sel]
+            self._scatter(H, g, u, u, Hu[u], gu[u])
 
         lb = stage.shape_prior_weight
         if self.num_shape_groups and lb > 0:
@@ -253,15 +250,30 @@ class FitProblem:
             if r.size == 0:
                 continue
             cost += 0.5 * float(r @ r)
-            for (u, Ju) in ((a, Ja), (b, Jb)):
-                mu = self.maps[u]
-                su = mu >= 0
-                g[mu[su]] += Ju[:, su].T @ r
-                for (w, Jw) in ((a, Ja), (b, Jb)):
-                    mw = self.maps[w]
-                    sw = mw >= 0
-                    H[np.ix_(mu[su], mw[sw])] += Ju[:, su].T @ Jw[:, sw]
+            self._scatter(H, g, a, a, Ja.T @ Ja, Ja.T @ r)
+            self._scatter(H, g, b, b, Jb.T @ Jb, Jb.T @ r)
+            Hab = Ja.T @ Jb
+            self._scatter(H, None, a, b, Hab, None)
+            self._scatter(H, None, b, a, Hab.T, None)
         return cost
+
+    def _scatter(self, H, g, u: int, w: int, M: np.ndarray, m: np.ndarray | None) -> None:
+        """Add a local (P, P) block coupling units u (rows) and w (columns) to H (and the
+        local gradient m of unit u to g), dropping fixed betas."""
+        k = self.block
+        ou, ow = u * k, w * k
+        H[ou:ou + k, ow:ow + k] += M[:k, :k]
+        su, sw = self.beta_slices[u], self.beta_slices[w]
+        if su is not None:
+            H[su, ow:ow + k] += M[k:, :k]
+        if sw is not None:
+            H[ou:ou + k, sw] += M[:k, k:]
+        if su is not None and sw is not None:
+            H[su, sw] += M[k:, k:]
+        if g is not None:
+            g[ou:ou + k] += m[:k]
+            if su is not None:
+                g[su] += m[k:]
 
     # -- robust views --------------------------------------------------------------
     def update_view_weights(self, x: np.ndarray) -> None:
