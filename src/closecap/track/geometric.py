@@ -28,6 +28,10 @@ import numpy as np
 from closecap import cameras as camlib
 from closecap.keypoints import COCO23_FLIP
 
+# A left/right swap is taken only when it lowers a cost clearly: on degenerate view
+# pairs (a baseline through the person) both pairings fit equally well.
+FLIP_MARGIN = 0.75
+
 
 @dataclass(frozen=True)
 class RigGeometry:
@@ -157,7 +161,7 @@ def epipolar_costs(
     if not flips:
         return cost, np.zeros(cost.shape, dtype=bool)
     cost_f = mean_cost(np.asarray(COCO23_FLIP[: det.keypoints.shape[1]]))
-    flipped = cost_f < cost
+    flipped = cost_f < FLIP_MARGIN * cost
     return np.where(flipped, cost_f, cost), flipped
 
 
@@ -197,7 +201,7 @@ def reprojection_costs(
     if not flips:
         return cost, np.zeros(cost.shape, dtype=bool)
     cost_f = mean_cost(np.asarray(COCO23_FLIP[:K]))
-    flipped = cost_f < cost
+    flipped = cost_f < FLIP_MARGIN * cost
     return np.where(flipped, cost_f, cost), flipped
 
 
