@@ -102,11 +102,13 @@ def main() -> None:
          best_us(cv2_undistort, 300), "cv2.undistortPoints x 12 (5 iterations)"),
         ("triangulate 23 points, 12 views", best_us(lambda: triangulate(cams, p2d), 300),
          best_us(cv2_two_view, 300), "undistort + cv2.triangulatePoints, 2 views only"),
-        ("triangulate_robust 23 points, 12 views (66 pairs)",
+        ("triangulate_robust 23 points, 12 views, no outliers",
+         best_us(lambda: triangulate_robust(cams, p2d), 100), None, ""),
+        ("triangulate_robust 23 points, 12 views, one bad view (66 pairs)",
          best_us(lambda: triangulate_robust(cams, bad), 30), None, ""),
         ("triangulate 23 points, 4 views", best_us(lambda: triangulate(cams[:4], p2d[:4]), 300),
          None, ""),
-        ("triangulate_robust 23 points, 4 views",
+        ("triangulate_robust 23 points, 4 views, one bad view",
          best_us(lambda: triangulate_robust(cams[:4], bad[:4]), 100), None, ""),
     ]
     out, inl = triangulate_robust(cams, bad)

@@ -92,9 +92,10 @@ def penetration(verts: list[np.ndarray], faces: np.ndarray, max_points: int = 15
 
 def run_fit(scene, tracks, model, config, pen_every: int = 5):
     """Fit and score: MPJPE/PVE (mm), interpenetration (cm), timings (ms)."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     bodies = list(fit_sequence(tracks, list(scene.cams), model, config))
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     kp_err, v_err, pens, warm, scratch, reproj = [], [], [], [], [], []
     faces = model.faces
     for fb in bodies:
@@ -124,6 +125,7 @@ def run_fit(scene, tracks, model, config, pen_every: int = 5):
         "pen_max_cm": 100 * max((p.max for p in pens), default=float("nan")),
         "reproj_px": float(np.median(reproj)) if reproj else float("nan"),
         "ms_per_person_frame": 1e3 * wall / max(n, 1),
+        "cpu_ms_per_person_frame": 1e3 * cpu / max(n, 1),
         "warm_ms": float(np.median(warm)) if warm else float("nan"),
         "scratch_ms": float(np.median(scratch)) if scratch else float("nan"),
         "person_frames": n,
@@ -158,7 +160,7 @@ def main(argv=None) -> int:
 
     lines += ["## Accuracy and speed, 8 views", "",
               "| mode | MPJPE mm | PVE mm | interpen. p95 cm | interpen. max cm | reproj px "
-              "| ms / person-frame (all) | warm ms | from scratch ms |",
+              "| ms / person-frame (all; CPU) | warm ms | from scratch ms |",
               "|---|---|---|---|---|---|---|---|---|"]
     tracks = oracle_tracks(rig, dets, scene.num_people)
     gt_pens = [penetration(scene.vertices(f), model.faces)
@@ -177,7 +179,8 @@ def main(argv=None) -> int:
         results[name] = r
         lines.append(f"| {name} | {fmt(r['mpjpe'])} | {fmt(r['pve'])} | {fmt(r['pen_p95_cm'], 2)}"
                      f" | {fmt(r['pen_max_cm'], 2)} | {fmt(r['reproj_px'])} | "
-                     f"{fmt(r['ms_per_person_frame'])} | {fmt(r['warm_ms'])} | "
+                     f"{fmt(r['ms_per_person_frame'])}; {fmt(r['cpu_ms_per_person_frame'])} | "
+                     f"{fmt(r['warm_ms'])} | "
                      f"{fmt(r['scratch_ms'])} |")
         print(lines[-1], file=sys.stderr)
 

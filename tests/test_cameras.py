@@ -232,6 +232,18 @@ def test_triangulate_robust_rejects_corrupted_view():
     assert robust[:, 3].min() > 0.9
 
 
+def test_triangulate_robust_clean_data_keeps_every_view():
+    cams, pts = ring_rig(5)
+    rng = np.random.default_rng(3)
+    uv = project_rig(cams, pts) + rng.normal(scale=0.5, size=(5, 23, 2))
+    p2d = np.concatenate([uv, np.ones((5, 23, 1))], axis=-1)
+    p2d[0, :3, 2] = 0  # a few unseen points
+    robust, inliers = triangulate_robust(cams, p2d)
+    plain = triangulate(cams, p2d)
+    assert np.array_equal(inliers, p2d[..., 2] > 0)
+    assert np.allclose(robust, plain)
+
+
 def test_triangulate_robust_too_few_views():
     cams, pts = ring_rig(3)
     p2d = np.concatenate([project_rig(cams, pts), np.ones((3, 23, 1))], axis=-1)

@@ -609,6 +609,25 @@ def reprojection_errors(cams: Sequence[Camera], X: np.ndarray, points2d: np.ndar
     return np.linalg.norm(proj - np.asarray(points2d)[..., :2], axis=-1)
 
 
+def _pair_consensus(rig: _Rig, nxy: np.ndarray, valid: np.ndarray, thr: np.ndarray) -> np.ndarray:
+    """Inlier views (V, n) of the best two-view hypothesis per point, all pairs batched.
+
+    nxy (V, n, 2) normalized, valid (V, n), thr (V, 1) normalized threshold. The winner
+    has the most views within the threshold; ties go to the lowest truncated error.
+    """
+    V, n = valid.shape
+    pairs = np.array(list(combinations(range(V), 2)))  # (C, 2)
+    pair_ok = valid[pairs].all(axis=1)  # (C, n)
+    Xh = _dlt(rig.Rt[pairs], nxy[pairs], np.ones((len(pairs), 2, n)))  # (C, n, 3)
+    e, z = _normalized_errors(rig.Rt, Xh, nxy)  # (C, V, n)
+    inl = valid & (z > 0) & (e < thr)
+    count = np.where(pair_ok, inl.sum(1), -1)  # (C, n)
+    cost = np.where(inl, e / thr, 1.0).sum(1)  # truncated error, < V
+    best = np.argmax(count * (V + 1.0) - cost, axis=0)
+    cols = np.arange(n)
+    return inl[best, :, cols].T & (count[best, cols] >= 2)
+
+
 def triangulate_robust(
     cams: Sequence[Camera],
     points2d: np.ndarray,
@@ -617,11 +636,12 @@ def triangulate_robust(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Triangulation that rejects outlier views (exhaustive RANSAC over view pairs).
 
-    For every point, every pair of views with confidence is triangulated (all pairs and
-    points in one batch); the pair whose solution has the most views within
-    ``threshold_px`` of reprojection error wins (ties: the lowest summed, truncated
-    error), the point is re-triangulated from those inliers, and the inlier set is
-    refreshed twice against the refined point.
+    Points whose all-view DLT already lies within ``threshold_px`` of every view keep all
+    their views. For the others, every pair of views with confidence is triangulated (all
+    pairs and points in one batch); the pair whose solution has the most views within
+    the threshold wins (ties: the lowest summed, truncated error), the point is
+    re-triangulated from those inliers, and the inlier set is refreshed twice against the
+    refined point.
 
     cams: V cameras. points2d: (V, N, 3) distorted pixels + confidence.
     Returns (N, 4) as :func:`triangulate` (quality from the inlier views) and the
@@ -638,27 +658,31 @@ def triangulate_robust(
     nxy = _normalized(cams, rig, xy)
     thr = threshold_px / rig.focal  # (V, 1) threshold in normalized units
 
-    pairs = np.array(list(combinations(range(V), 2)))  # (C, 2)
-    pair_ok = valid[pairs].all(axis=1)  # (C, N)
-    Xh = _dlt(rig.Rt[pairs], nxy[pairs], np.ones((len(pairs), 2, N)))  # (C, N, 3)
-    e, z = _normalized_errors(rig.Rt, Xh, nxy)  # (C, V, N)
-    inl = valid & (z > 0) & (e < thr)
-    count = np.where(pair_ok, inl.sum(1), -1)  # (C, N)
-    cost = np.where(inl, e / thr, 1.0).sum(1)  # truncated error, < V
-    best = np.argmax(count * (V + 1.0) - cost, axis=0)  # most inliers, then lowest cost
-    cols = np.arange(N)
-    inliers = inl[best, :, cols].T & (count[best, cols] >= 2)  # (V, N)
-
-    for _ in range(2):
-        X = _dlt(rig.Rt, nxy, np.where(inliers, conf, 0.0))
-        err, zz = _normalized_errors(rig.Rt, X, nxy)
-        refreshed = valid & (zz > 0) & (err < thr)
-        keep = (inliers.sum(0) >= 2) & (refreshed.sum(0) >= 2)
-        inliers = np.where(keep, refreshed, inliers)
+    X, err, zz = _dlt_with_errors(rig, nxy, conf)
+    agree = valid & (zz > 0) & (err < thr)
+    enough = valid.sum(0) >= 2
+    clean = np.all(agree == valid, axis=0) & enough
+    inliers = valid & clean
+    todo = np.flatnonzero(~clean & enough)
+    if todo.size:
+        nx_t, conf_t, valid_t = nxy[:, todo], conf[:, todo], valid[:, todo]
+        inl_t = _pair_consensus(rig, nx_t, valid_t, thr)
+        for _ in range(2):
+            _, err_t, z_t = _dlt_with_errors(rig, nx_t, np.where(inl_t, conf_t, 0.0))
+            refreshed = valid_t & (z_t > 0) & (err_t < thr)
+            keep = (inl_t.sum(0) >= 2) & (refreshed.sum(0) >= 2)
+            inl_t = np.where(keep, refreshed, inl_t)
+        X_t, err_t, z_t = _dlt_with_errors(rig, nx_t, np.where(inl_t, conf_t, 0.0))
+        inliers[:, todo], X[todo], err[:, todo], zz[:, todo] = inl_t, X_t, err_t, z_t
     w = np.where(inliers, conf, 0.0)
-    X = _dlt(rig.Rt, nxy, w)
-    err, zz = _normalized_errors(rig.Rt, X, nxy)
     q = _quality(w, err * rig.focal, zz, sigma_px)
     ok = inliers.sum(0) >= 2
     X[~ok] = np.nan
     return np.concatenate([X, q[:, None]], axis=1), inliers & ok
+
+
+def _dlt_with_errors(rig: _Rig, nxy: np.ndarray, w: np.ndarray) -> tuple:
+    """X (n, 3), normalized errors (V, n) and depths (V, n) of the weighted DLT."""
+    X = _dlt(rig.Rt, nxy, w)
+    err, z = _normalized_errors(rig.Rt, X, nxy)
+    return X, err, z

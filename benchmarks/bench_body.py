@@ -1,0 +1,116 @@
+"""Body model timings: keypoints + Jacobian (one person, batch 256) and the full mesh.
+
+Usage::
+
+    python benchmarks/bench_body.py            # print the table
+    python benchmarks/bench_body.py --write    # also write benchmarks/results/body.md
+    python benchmarks/bench_body.py --model path/to/SMPL_NEUTRAL.pkl
+
+Targets (NumPy, 2-core CPU): keypoints + Jacobian <= 0.5 ms for one person and
+<= 20 us per person at batch 256; full mesh <= 5 ms for one person.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+from closecap.body import load_body_model
+
+RESULTS = Path(__file__).resolve().parent / "results" / "body.md"
+
+
+def _best(fn, repeat: int, min_time: float = 0.2) -> float:
+    """Best per-call time in seconds over ``repeat`` runs of a loop of at least ``min_time``."""
+    fn()
+    n, t = 1, 0.0
+    while True:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        t = time.perf_counter() - t0
+        if t >= min_time:
+            break
+        n *= 2
+    best = t / n
+    for _ in range(repeat - 1):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def run(model_path: str, repeat: int) -> str:
+    model = load_body_model(model_path)
+    rng = np.random.default_rng(0)
+
+    def params(b):
+        return (rng.normal(scale=0.4, size=(b, model.num_joints * 3)),
+                rng.normal(size=(b, model.num_betas)), rng.normal(size=(b, 3)),
+                rng.normal(size=(b, 3)))
+
+    p1, p256 = params(1), params(256)
+    model.keypoints_jacobian(*p1)  # warm the folded regressor
+    rows = [
+        ("keypoints only, 1 person", _best(lambda: model.keypoints(*p1), repeat), 1, None),
+        ("keypoints + Jacobian, 1 person",
+         _best(lambda: model.keypoints_jacobian(*p1), repeat), 1, 0.5e-3),
+        ("keypoints + Jacobian, batch 256",
+         _best(lambda: model.keypoints_jacobian(*p256), repeat), 256, 20e-6 * 256),
+        ("keypoints + joints + both Jacobians, 1 person",
+         _best(lambda: model.jacobian(*p1, joints=True), repeat), 1, None),
+        ("keypoints + joints + both Jacobians, batch 256",
+         _best(lambda: model.jacobian(*p256, joints=True), repeat), 256, None),
+        ("full mesh, 1 person", _best(lambda: model.forward(*p1), repeat), 1, 5e-3),
+        ("full mesh, batch 16", _best(lambda: model.forward(*params(16)), repeat), 16, None),
+    ]
+    lines = [
+        f"# Body model timings ({date.today().isoformat()})",
+        "",
+        f"Model `{model_path}`: {model.num_joints} joints, {model.num_vertices} vertices, "
+        f"{model.num_betas} betas, pose correctives: {model.posedirs is not None}.",
+        f"Machine: {_cpu()}, {platform.machine()}, Python {platform.python_version()}, "
+        f"NumPy {np.__version__}, best of {repeat}.",
+        "",
+        "| case | per call | per person | target | ok |",
+        "|---|---:|---:|---:|:-:|",
+    ]
+    for name, t, b, target in rows:
+        tgt = "" if target is None else f"{target * 1e3:.3f} ms"
+        ok = "" if target is None else ("yes" if t <= target else "no")
+        lines.append(f"| {name} | {t * 1e3:.3f} ms | {t / b * 1e6:.1f} us | {tgt} | {ok} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--model", default="default")
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--write", action="store_true", help=f"also write {RESULTS}")
+    args = ap.parse_args(argv)
+    table = run(args.model, args.repeat)
+    print(table, end="")
+    if args.write:
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        RESULTS.write_text(table)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
