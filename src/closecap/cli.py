@@ -27,6 +27,7 @@ COMMAND_MODULES: list[str] = [
     "closecap.commands.fit",
     "closecap.commands.synth",
     "closecap.commands.bench",
+    "closecap.commands.body",
 ]
 
 log = logging.getLogger("closecap")

@@ -58,19 +58,25 @@ def pose_feature(rotmats: np.ndarray) -> np.ndarray:
 
 
 def global_transforms(
-    rotmats: np.ndarray, joints: np.ndarray, parents: np.ndarray, levels: list[np.ndarray]
+    rotmats: np.ndarray, joints: np.ndarray, parents: np.ndarray, levels: list[np.ndarray],
+    root_rot: np.ndarray | None = None, root_t: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Global rotation (B, J, 3, 3) and translation (B, J, 3) of every joint.
 
-    rotmats: (B, J, 3, 3) local rotations; joints: (B, J, 3) rest joints.
-    Processes one tree level at a time, so the Python loop runs over depth (about 9
-    for SMPL), not over joints.
+    rotmats: (B, J, 3, 3) local rotations; joints: (B, J, 3) rest joints. The optional
+    root_rot (B, 3, 3) and root_t (B, 3) place the model in the world (``R(Rh)``, ``Th``):
+    the result is then ``[root_rot | root_t] @ G_j``. Processes one tree level at a time,
+    so the Python loop runs over depth (about 9 for SMPL), not over joints.
     """
     g_rot = np.empty_like(rotmats)
     g_t = np.empty_like(joints)
     roots = levels[0]
-    g_rot[:, roots] = rotmats[:, roots]
-    g_t[:, roots] = joints[:, roots]
+    if root_rot is None:
+        g_rot[:, roots] = rotmats[:, roots]
+        g_t[:, roots] = joints[:, roots]
+    else:
+        g_rot[:, roots] = root_rot[:, None] @ rotmats[:, roots]
+        g_t[:, roots] = (root_rot[:, None] @ joints[:, roots, :, None])[..., 0] + root_t[:, None]
     for lvl in levels[1:]:
         p = parents[lvl]
         pr = g_rot[:, p]

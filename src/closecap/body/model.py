@@ -30,7 +30,12 @@ import scipy.sparse as sp
 
 from closecap.body import jacobian as jac
 from closecap.body import lbs
-from closecap.body.rotation import rotvec_to_rotmat, rotvec_to_rotmat_jacobian, so3_left_jacobian
+from closecap.body.rotation import (
+    rotvec_to_rotmat,
+    rotvec_to_rotmat_and_left_jacobian,
+    rotvec_to_rotmat_jacobian,
+    so3_left_jacobian,
+)
 from closecap.body.smpl_io import read_model_file
 from closecap.body.smpl_keypoints import (
     SMPL_JOINT_NAMES,
@@ -153,7 +158,13 @@ class BodyModel:
     @cached_property
     def _folded(self) -> jac.FoldedPoints:
         return jac.fold_points(self.keypoint_regressor, self.weights, self.v_template,
-                               self.shapedirs, self.posedirs, self._j0, self._js, self._subtree)
+                               self.shapedirs, self.posedirs, self._j0, self._js, self._subtree,
+                               self._bone_js)
+
+    @cached_property
+    def _folded_joints(self) -> jac.FoldedPoints:
+        return jac.fold_joints(self.num_joints, self.num_betas, self._subtree, self._bone_js,
+                               None)
 
     # ---- input handling ---------------------------------------------------------------
     def _inputs(self, poses, betas, Rh, Th):
@@ -174,20 +185,27 @@ class BodyModel:
                 raise ValueError(f"{name} has batch {a.shape[0]}, expected 1 or {b}")
         return [np.broadcast_to(a, (b, a.shape[1])) for a in arrs]
 
-    def _transforms(self, poses, betas, rh, th, need_drot=False):
-        """World transforms (Rh, Th folded in) and intermediates."""
+    def _transforms(self, poses, betas, rh, th, jacobians=False):
+        """World transforms (Rh, Th folded in) and, for Jacobians, the rotation terms."""
         b, nj = poses.shape[0], self.num_joints
         rv = poses.reshape(b, nj, 3)
-        if need_drot:
-            rot, drot = rotvec_to_rotmat_jacobian(rv)
+        drot = jl = None
+        if jacobians:
+            rot, jl = rotvec_to_rotmat_and_left_jacobian(rv)
+            if self.posedirs is not None:
+                rot, drot = rotvec_to_rotmat_jacobian(rv)
         else:
-            rot, drot = rotvec_to_rotmat(rv), None
-        joints_rest = self._j0[None] + np.einsum("jcn,bn->bjc", self._js, betas)
-        g_rot, g_t = lbs.global_transforms(rot, joints_rest, self.parents, self._levels)
+            rot = rotvec_to_rotmat(rv)
+        joints_rest = self._j0[None] + (betas @ self._js_flat.T).reshape(b, nj, 3)
         r_h = rotvec_to_rotmat(rh)  # (B, 3, 3)
-        wg_rot = r_h[:, None] @ g_rot
-        wg_t = np.einsum("bcd,bjd->bjc", r_h, g_t) + th[:, None]
-        return rot, drot, joints_rest, wg_rot, wg_t, r_h
+        # Rh is the root's parent: world transforms come straight out of the chain.
+        g_rot, g_t = lbs.global_transforms(rot, joints_rest, self.parents, self._levels,
+                                           r_h, th)
+        return rot, drot, jl, joints_rest, g_rot, g_t, r_h
+
+    @cached_property
+    def _js_flat(self) -> np.ndarray:
+        return self._js.reshape(self.num_joints * 3, self.num_betas)
 
     # ---- public API -------------------------------------------------------------------
     def forward(self, poses, betas, Rh, Th, *, vertices: bool = True) -> BodyOutput:
@@ -198,7 +216,7 @@ class BodyModel:
         regressor (same values, much faster).
         """
         poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
-        rot, _, joints_rest, wg_rot, wg_t, _ = self._transforms(poses, betas, rh, th)
+        rot, _, _, joints_rest, wg_rot, wg_t, _ = self._transforms(poses, betas, rh, th)
         pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
         if not vertices:
             kp, _ = jac.points_forward(self._folded, wg_rot, wg_t, betas, pfeat)
@@ -224,22 +242,31 @@ class BodyModel:
     def jacobian(self, poses, betas, Rh, Th, *, joints: bool = False) -> BodyJacobian:
         """Keypoints (and joints) with analytic derivatives; see :class:`BodyJacobian`."""
         poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
-        need_drot = self.posedirs is not None
-        rot, drot, _, wg_rot, wg_t, r_h = self._transforms(poses, betas, rh, th, need_drot)
+        rot, drot, jl, _, wg_rot, wg_t, r_h = self._transforms(poses, betas, rh, th, True)
         pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
         fp = self._folded
         kp, parts = jac.points_forward(fp, wg_rot, wg_t, betas, pfeat)
-        b = poses.shape[0]
-        parent_rot = jac.parent_rotations(wg_rot, self.parents, r_h)
-        omega = parent_rot @ so3_left_jacobian(poses.reshape(b, self.num_joints, 3))
-        e_shape = parent_rot @ self._bone_js[None]  # (B, J, 3, nb)
+        parent_rot = wg_rot[:, self._parent_index]
+        parent_rot[:, self._root] = r_h
+        omega_t = np.einsum("bjcd,bjde->bcej", parent_rot, jl)  # (B, 3, 3, J)
         jl_h = so3_left_jacobian(rh)
-        d_kp = jac.points_jacobian(fp, parts, kp, wg_rot, wg_t, omega, e_shape, self._subtree,
-                                   jl_h, th, drot, self._pose_blocks)
+        d_kp = jac.points_jacobian(fp, parts, kp, wg_rot, wg_t, parent_rot, omega_t, jl_h, th,
+                                   drot, self._pose_blocks)
         d_j = None
         if joints:
-            d_j = jac.joints_jacobian(wg_t, omega, e_shape, self._subtree, jl_h, th)
+            fj = self._folded_joints
+            jx, jparts = jac.points_forward(fj, wg_rot, wg_t, betas, None)
+            d_j = jac.points_jacobian(fj, jparts, jx, wg_rot, wg_t, parent_rot, omega_t, jl_h,
+                                      th)
         return BodyJacobian(keypoints=kp, d_keypoints=d_kp, joints=wg_t, d_joints=d_j)
+
+    @cached_property
+    def _parent_index(self) -> np.ndarray:
+        return np.maximum(self.parents, 0)
+
+    @cached_property
+    def _root(self) -> int:
+        return int(np.flatnonzero(self.parents < 0)[0])
 
     def keypoints_jacobian(self, poses, betas, Rh, Th) -> tuple[np.ndarray, np.ndarray]:
         """keypoints (B, 23, 3) and d keypoints / d[poses, betas, Rh, Th] (B, 23, 3, J*3+nb+6)."""

@@ -93,6 +93,19 @@ def rotvec_to_rotmat_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return rot, np.moveaxis(d, -3, -1)
 
 
+def rotvec_to_rotmat_and_left_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation matrices (..., 3, 3) and SO(3) left Jacobians (..., 3, 3) sharing one pass."""
+    r = np.asarray(rotvec, dtype=float)
+    t = np.einsum("...i,...i->...", r, r)
+    a, b, _, _, d = _coefficients(t)
+    k = skew(r)
+    k2 = k @ k
+    eye = np.broadcast_to(np.eye(3), k.shape)
+    rot = eye + a[..., None, None] * k + b[..., None, None] * k2
+    jl = eye + b[..., None, None] * k + d[..., None, None] * k2
+    return rot, jl
+
+
 def so3_left_jacobian(rotvec: np.ndarray) -> np.ndarray:
     """Left Jacobian of SO(3); (..., 3) -> (..., 3, 3).
 
