@@ -95,11 +95,11 @@ class FitConfig:
     sigma_rel: float | None = 0.15
     sigma_min_px: float = 8.0
     stages: tuple[Stage, ...] = DEFAULT_STAGES
-    warm_stage: Stage = field(default_factory=lambda: Stage(4.78, 5.0, 4))
+    warm_stage: Stage = field(default_factory=lambda: Stage(4.78, 5.0, 3))
     solver: str = "dogleg"
     step_tol: float = 1e-4
     cost_rtol: float = 1e-4
-    warm_radius: float = 0.5
+    warm_radius: float = 0.1
     shape: str = "sequence"
     shape_window: int = 30
     shape_samples: int = 6
