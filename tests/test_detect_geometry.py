@@ -122,3 +122,28 @@ def test_decode_maps_back_to_image_and_keeps_best():
     np.testing.assert_allclose(p.box, box.to_image(np.array([[80.0, 140], [120, 260]])).ravel(),
                                atol=1e-4)
     assert decode_pose_output(np.zeros((56, 5), np.float32), box, DetectConfig()) == []
+
+
+def _skeleton(cx, cy):
+    rng = np.random.default_rng(int(cx * 7 + cy))
+    xy = np.stack([cx + rng.uniform(-20, 20, 17), cy + rng.uniform(-50, 50, 17)], 1)
+    return np.concatenate([xy, np.full((17, 1), 0.9)], 1)
+
+
+def test_pose_aware_nms_keeps_people_in_contact():
+    from closecap.detect.geometry import keypoint_oks
+
+    boxes = np.array([[0, 0, 40, 100], [2, 1, 41, 101], [1, 0, 40, 100]], float)
+    scores = np.array([0.9, 0.8, 0.7])
+    a = _skeleton(20, 50)
+    duplicate = a + np.array([1.5, -1.0, 0.0])  # same person, a pixel or two off
+    other = _skeleton(22, 48)                   # another person in the same box
+    kps = np.stack([a, duplicate, other])
+    oks = keypoint_oks(a, kps, area=4000)
+    assert oks[0] == pytest.approx(1.0) and oks[1] > 0.9 and oks[2] < 0.3
+    assert nms(boxes, scores, 0.7).tolist() == [0]  # box NMS loses the second person
+    assert nms(boxes, scores, 0.7, keypoints=kps, oks_threshold=0.5).tolist() == [0, 2]
+    # No confident keypoints: falls back to box NMS.
+    blind = kps.copy()
+    blind[:, :, 2] = 0
+    assert nms(boxes, scores, 0.7, keypoints=blind, oks_threshold=0.5).tolist() == [0]

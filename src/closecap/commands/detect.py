@@ -83,6 +83,11 @@ def _common(p) -> None:
                    help="onnx = onnxruntime, fast on CPU (default); torch = ultralytics")
     p.add_argument("--conf", type=float, default=0.25, help="minimum person score (default 0.25)")
     p.add_argument("--iou", type=float, default=0.7, help="NMS IoU threshold (default 0.7)")
+    p.add_argument("--oks", type=float, default=0.5,
+                   help="pose-aware NMS: overlapping boxes are merged only when their skeletons "
+                   "agree (keypoint OKS above this; default 0.5); onnx back-end")
+    p.add_argument("--box-nms", action="store_true",
+                   help="plain box NMS (ultralytics' behaviour) instead of pose-aware")
     p.add_argument("--imgsz", type=int, default=640, metavar="PX",
                    help="model input along the image's longer side (default 640)")
     p.add_argument("--cache", metavar="DIR", default=None,
@@ -123,7 +128,8 @@ def run_detect(args) -> int:
     if not 0 < args.iou <= 1:
         raise InputError(f"--iou must be in (0, 1], got {args.iou}", fix="e.g. --iou 0.7")
     frames = _frame_range(args.frames)
-    config = DetectConfig(conf=args.conf, iou=args.iou, long_side=args.imgsz)
+    config = DetectConfig(conf=args.conf, iou=args.iou, long_side=args.imgsz,
+                          oks=None if args.box_nms else args.oks)
     names, paths = _input_views(args)
     detector = create_detector(args.backend, args.detector, config, threads=args.threads,
                                cache=args.cache, device=args.device)
@@ -135,7 +141,7 @@ def run_detect(args) -> int:
         paths, detector, args.out, names=names, allow_truncate=args.allow_truncate,
         progress=not args.no_progress, on_frame=on_frame, frames=frames,
         info={"backend": args.backend, "weights": str(getattr(detector, "weights", "")),
-              "conf": args.conf, "iou": args.iou, "imgsz": args.imgsz},
+              "conf": args.conf, "iou": args.iou, "oks": config.oks, "imgsz": args.imgsz},
     )
     print(summary.table())
     print(f"{summary.written} files written to {args.out} in {time.perf_counter() - t0:.1f} s")

@@ -35,14 +35,19 @@ class Detector(Protocol):
 class DetectConfig:
     """Post-processing settings shared by the back-ends.
 
-    conf: minimum person score kept. iou: NMS overlap above which the weaker of
-    two boxes is dropped. max_people: most people kept per image.
+    conf: minimum person score kept. iou: NMS box overlap above which the weaker
+    of two candidates is dropped - if their skeletons also agree (keypoint OKS >
+    ``oks``; None = plain box NMS). On the Pose2Sim demo every candidate that box
+    NMS removes has OKS >= 0.72 with the kept one, so 0.5 changes nothing there
+    but keeps two people in close contact whose boxes overlap. max_people: most
+    people kept per image.
     long_side: model input size along the image's longer side, pixels (the
     shorter side follows the aspect ratio, rounded up to a multiple of 32).
     """
 
     conf: float = 0.25
     iou: float = 0.7
+    oks: float | None = 0.5
     max_people: int = 50
     long_side: int = 640
 
@@ -71,13 +76,15 @@ def decode_pose_output(
         return []
     cand = raw[:, idx].T.astype(np.float64)  # (M, 56)
     boxes = xywh_to_xyxy(cand[:, :4])
-    keep = nms(boxes, cand[:, 4], config.iou, config.max_people)
+    kps = cand[:, 5 : 5 + num_keypoints * 3].reshape(-1, num_keypoints, 3)
+    keep = nms(boxes, cand[:, 4], config.iou, config.max_people, keypoints=kps,
+               oks_threshold=config.oks)
     w, h = box.src_size
     people = []
     for k in keep:
         xyxy = box.to_image(boxes[k].reshape(2, 2)).reshape(4)
         xyxy = np.clip(xyxy, 0, [w, h, w, h])
-        kp = cand[k, 5 : 5 + num_keypoints * 3].reshape(num_keypoints, 3)
+        kp = kps[k]
         out = np.zeros((NUM_KEYPOINTS, 3))
         out[:num_keypoints, :2] = box.to_image(kp[:, :2])
         out[:num_keypoints, 2] = np.clip(kp[:, 2], 0.0, 1.0)

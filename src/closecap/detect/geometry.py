@@ -104,16 +104,43 @@ def box_iou(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return inter / np.maximum(area + areas - inter, 1e-12)
 
 
+# COCO keypoint OKS constants (per-keypoint sigmas of the 17 body keypoints).
+COCO17_SIGMAS = np.array([0.26, 0.25, 0.25, 0.35, 0.35, 0.79, 0.79, 0.72, 0.72, 0.62, 0.62,
+                          1.07, 1.07, 0.87, 0.87, 0.89, 0.89]) / 10.0
+
+
+def keypoint_oks(kp: np.ndarray, others: np.ndarray, area: float, min_conf: float = 0.5,
+                 sigmas: np.ndarray = COCO17_SIGMAS) -> np.ndarray:
+    """COCO object keypoint similarity of one skeleton with others.
+
+    kp: (K, 3) x, y, confidence; others: (N, K, 3); area: object scale s^2 (box
+    area, pixels^2). Averages exp(-d^2 / (2 s^2 (2 sigma)^2)) over keypoints that
+    are confident (> min_conf) in both; 1.0 where no keypoint is (treat as the same
+    person, i.e. plain box NMS). Returns (N,) in [0, 1].
+    """
+    d2 = ((others[:, :, :2] - kp[None, :, :2]) ** 2).sum(-1)  # (N, K)
+    k2 = (2 * sigmas[: kp.shape[0]]) ** 2
+    e = np.exp(-d2 / (2 * max(float(area), 1.0) * k2[None]))
+    ok = (others[:, :, 2] > min_conf) & (kp[None, :, 2] > min_conf)
+    n = ok.sum(1)
+    return np.where(n > 0, (e * ok).sum(1) / np.maximum(n, 1), 1.0)
+
+
 def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float = 0.7,
-        max_keep: int = 300) -> np.ndarray:
-    """Greedy non-maximum suppression.
+        max_keep: int = 300, keypoints: np.ndarray | None = None,
+        oks_threshold: float | None = None) -> np.ndarray:
+    """Greedy non-maximum suppression, optionally pose-aware.
 
     boxes: (N, 4) x0, y0, x1, y1; scores: (N,). A box is dropped when its IoU
-    with a higher-scoring kept box exceeds ``iou_threshold``. Returns the kept
-    indices (M,), by descending score (ties keep the lower index first).
+    with a higher-scoring kept box exceeds ``iou_threshold`` - and, when
+    ``keypoints`` (N, K, 3) and ``oks_threshold`` are given, only if its skeleton
+    also matches that box's (OKS > ``oks_threshold``): two people in close contact
+    have overlapping boxes but different skeletons, and both are kept.
+    Returns the kept indices (M,), by descending score (ties: lower index first).
     """
     boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
     scores = np.asarray(scores, dtype=float).reshape(-1)
+    pose_aware = keypoints is not None and oks_threshold is not None
     order = np.argsort(-scores, kind="stable")
     keep: list[int] = []
     while order.size and len(keep) < max_keep:
@@ -122,7 +149,12 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float = 0.7,
         if order.size == 1:
             break
         rest = order[1:]
-        order = rest[box_iou(boxes[i], boxes[rest]) <= iou_threshold]
+        same = box_iou(boxes[i], boxes[rest]) > iou_threshold
+        if pose_aware and same.any():
+            area = (boxes[i, 2] - boxes[i, 0]) * (boxes[i, 3] - boxes[i, 1])
+            cand = rest[same]
+            same[same] = keypoint_oks(keypoints[i], keypoints[cand], area) > oks_threshold
+        order = rest[~same]
     return np.asarray(keep, dtype=np.int64)
 
 
