@@ -207,7 +207,7 @@ class _Walker:
         return x
 
     def m_Upsample(self, m, x):
-        s = float(m.scale_factor if not isinstance(m.scale_factor, tuple) else m.scale_factor[0])
+        s = float(_pair(m.scale_factor)[0])
         scales = self.g.const(np.array([1, 1, s, s], np.float32), "scales")
         return self.g.op("Resize", [x, "", scales], mode="nearest",
                          coordinate_transformation_mode="asymmetric", nearest_mode="floor")
@@ -340,7 +340,7 @@ def _layer_out_shape(layer: Stub, in_shapes: list[tuple[int, int, int]]) -> tupl
         p = int(_pair(conv.padding)[0])
         return (int(conv.out_channels), (h + 2 * p - k) // s + 1, (w + 2 * p - k) // s + 1)
     if kind == "Upsample":
-        s = int(float(layer.scale_factor))
+        s = int(float(_pair(layer.scale_factor)[0]))
         return (c, h * s, w * s)
     if kind == "Concat":
         return (sum(s[0] for s in in_shapes), h, w)
