@@ -5,6 +5,11 @@ Run with Blender's own Python (tested with Debian's Blender 3.4)::
     blender -b --factory-startup --python tools/blender_check.py -- \\
         OUT/scene.glb OUT/bvh/person_0.bvh check.json [--fps 30] [--frames 0,10,20]
 
+Or, from a Python with closecap installed, compare a whole run against the body model
+(one Blender process per person; prints a Markdown table of max differences)::
+
+    python tools/blender_check.py compare OUT --model default
+
 Either input may be ``-`` to skip it. ``--frames`` are 0-based animation frames (the
 glTF sample at time ``k / fps``, the BVH's ``k``-th motion row); default: 0, the last
 and three in between.
@@ -31,8 +36,11 @@ from __future__ import annotations
 import json
 import sys
 
-import bpy
-from mathutils import Matrix
+try:  # inside Blender
+    import bpy
+    from mathutils import Matrix
+except ImportError:  # plain Python: the ``compare`` mode below
+    bpy = Matrix = None
 
 
 def _args() -> dict:
@@ -51,7 +59,8 @@ def _args() -> dict:
 
 
 # Blender world (+Z up) -> glTF/BVH (+Y up): the inverse of the importers' conversion.
-_TO_Y_UP = Matrix(((1, 0, 0, 0), (0, 0, 1, 0), (0, -1, 0, 0), (0, 0, 0, 1)))
+_TO_Y_UP = None if Matrix is None else Matrix(
+    ((1, 0, 0, 0), (0, 0, 1, 0), (0, -1, 0, 0), (0, 0, 0, 1)))
 
 
 def _y_up(M: Matrix, co) -> list[float]:
@@ -167,5 +176,85 @@ def main() -> None:
         json.dump(result, fh)
 
 
+# ---- compare mode (plain Python with closecap installed; runs Blender itself) -------------
+def compare(out_dir: str, model_path: str, blender: str = "blender", max_frames: int = 8) -> list:
+    """Blender's evaluation of ``OUT/scene.glb`` and ``OUT/bvh/*.bvh`` vs closecap's model.
+
+    For each ``OUT/people/person_<id>.npz``: forward the model at up to ``max_frames``
+    present frames, map into glTF's Y up with the scene's top "world" rotation, and return
+    rows (id, frames compared, max |vertex diff| glb, max |joint diff| bvh), metres.
+    """
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from closecap.body import load_body_model
+    from closecap.export.gltf import read_glb_json
+
+    out = Path(out_dir)
+    model = load_body_model(model_path)
+    doc, _ = read_glb_json((out / "scene.glb").read_bytes())
+    world = next(n for n in doc["nodes"] if n.get("name") == "world")
+    W = Rotation.from_quat(world.get("rotation", [0, 0, 0, 1])).as_matrix()
+    rows = []
+    for npz in sorted((out / "people").glob("person_*.npz")):
+        pid = int(npz.stem.split("_")[1])
+        d = np.load(npz)
+        fps = float(d["fps"])
+        idx = np.flatnonzero(d["present"])
+        idx = idx[np.linspace(0, len(idx) - 1, min(max_frames, len(idx))).round().astype(int)]
+        with tempfile.TemporaryDirectory() as tmp:
+            res = Path(tmp) / "check.json"
+            cmd = [blender, "-b", "--factory-startup", "--python-exit-code", "1", "--python",
+                   __file__, "--", str(out / "scene.glb"), str(out / "bvh" / f"{npz.stem}.bvh"),
+                   str(res), "--fps", repr(fps), "--frames", ",".join(map(str, idx))]
+            subprocess.run(cmd, check=True, capture_output=True, timeout=600)
+            got = json.loads(res.read_text())
+        n = len(idx)
+        body = model.forward(d["poses"][idx], np.repeat(d["betas"][None], n, 0), d["Rh"][idx],
+                             d["Th"][idx])
+        ref_v, ref_j = body.vertices @ W.T, body.joints @ W.T
+        verts = got["glb"][f"body_{pid}"]["vertices"]
+        dv = max(float(np.abs(np.array(verts[str(k)]) - ref_v[i]).max())
+                 for i, k in enumerate(idx))
+        order = [got["bvh"]["bones"].index(nm) for nm in _bvh_tokens(model.joint_names)]
+        dj = max(float(np.abs(np.array(got["bvh"]["heads"][str(k)])[order] - ref_j[i]).max())
+                 for i, k in enumerate(idx))
+        rows.append((pid, n, dv, dj))
+    return rows
+
+
+def _bvh_tokens(names) -> list[str]:
+    from closecap.export.bvh import _bvh_names
+
+    return _bvh_names(names, len(names))
+
+
+def _compare_cli(argv: list[str]) -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python tools/blender_check.py compare")
+    ap.add_argument("out", help="a closecap run's output folder")
+    ap.add_argument("--model", default="default", help="the run's body model")
+    ap.add_argument("--blender", default="blender")
+    ap.add_argument("--frames", type=int, default=8, help="frames compared per person")
+    a = ap.parse_args(argv)
+    rows = compare(a.out, a.model, a.blender, a.frames)
+    print("| person | frames | glb max vertex diff (m) | bvh max joint diff (m) |")
+    print("|---|---|---|---|")
+    for pid, n, dv, dj in rows:
+        print(f"| {pid} | {n} | {dv:.2e} | {dj:.2e} |")
+
+
 if __name__ == "__main__":
-    main()
+    if bpy is None:
+        if sys.argv[1:2] != ["compare"]:
+            raise SystemExit("outside Blender: python tools/blender_check.py compare OUT "
+                             "[--model M]; inside: blender -b --python tools/blender_check.py "
+                             "-- scene.glb person.bvh out.json")
+        _compare_cli(sys.argv[2:])
+    else:
+        main()
