@@ -28,6 +28,7 @@ from closecap.cameras import (
     triangulate,
     triangulate_robust,
     undistort_pixels,
+    undistort_rig,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,9 +98,11 @@ def main() -> None:
     rows = [
         ("project 23 points into 12 views", best_us(lambda: project_rig(cams, X), 300),
          best_us(cv2_project, 300), "cv2.projectPoints x 12"),
-        ("undistort 23 points in 12 views",
-         best_us(lambda: [undistort_pixels(c, uv[i]) for i, c in enumerate(cams)], 300),
+        ("undistort 23 points in 12 views, undistort_pixels x 12",
+         best_us(lambda: [undistort_pixels(c, uv[i]) for i, c in enumerate(cams)], 100),
          best_us(cv2_undistort, 300), "cv2.undistortPoints x 12 (5 iterations)"),
+        ("undistort 23 points in 12 views, undistort_rig", best_us(lambda: undistort_rig(cams, uv),
+                                                                   300), None, ""),
         ("triangulate 23 points, 12 views", best_us(lambda: triangulate(cams, p2d), 300),
          best_us(cv2_two_view, 300), "undistort + cv2.triangulatePoints, 2 views only"),
         ("triangulate_robust 23 points, 12 views, no outliers",

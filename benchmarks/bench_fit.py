@@ -143,20 +143,32 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="12 frames, fewer rows")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--panoptic", action="store_true", help="also CMU Panoptic band scenes")
+    ap.add_argument("--scene", default="procedural", choices=["procedural", "salsa"],
+                    help="procedural pair (no data needed) or CMU salsa (real contact)")
+    ap.add_argument("--distance", type=float, default=0.4,
+                    help="procedural scene: pelvis distance, metres (default 0.4)")
     ap.add_argument("--write", action="store_true", help="write benchmarks/results/fit.md")
     args = ap.parse_args(argv)
     frames = 12 if args.quick else args.frames
     model = load_model(args.model)
     rig = ring_rig(8)
-    scene = procedural_scene(model, rig, frames=frames, seed=args.seed, distance=0.55)
+    if args.scene == "salsa":
+        from closecap.eval.synth import salsa_scene
+
+        scene = salsa_scene(model, rig, trial="01", frames=frames, data_root=DATA)
+        desc = "CMU salsa pair (trial 01, the closest window)"
+    else:
+        scene = procedural_scene(model, rig, frames=frames, seed=args.seed,
+                                 distance=args.distance)
+        desc = f"procedural two-person, face to face {args.distance} m apart (pelvis)"
     dets = render_detections(scene, NoiseConfig(), seed=args.seed)
     lines = [f"# Body fit benchmark ({datetime.date.today().isoformat()})", "",
              f"Machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
              f"Python {platform.python_version()}, NumPy {np.__version__}.",
              f"Model: {getattr(model, 'name', args.model)} ({model.num_joints} joints, "
-             f"{model.num_betas} betas, {model.num_vertices} vertices). Scene: procedural "
-             f"two-person, face to face 0.55 m apart, {frames} frames, 8-view ring "
-             "(1296x972), default 2D noise model, oracle association.", ""]
+             f"{model.num_betas} betas, {model.num_vertices} vertices). Scene: {desc}, "
+             f"{frames} frames, 8-view ring (1296x972), default 2D noise model, oracle "
+             "association. Times: wall clock on a shared machine, CPU time beside it.", ""]
 
     lines += ["## Accuracy and speed, 8 views", "",
               "| mode | MPJPE mm | PVE mm | interpen. p95 cm | interpen. max cm | reproj px "

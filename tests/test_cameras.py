@@ -13,6 +13,7 @@ from closecap.cameras import (
     triangulate,
     triangulate_robust,
     undistort_pixels,
+    undistort_rig,
 )
 from closecap.errors import CalibrationError, CloseCapError
 
@@ -113,6 +114,18 @@ def test_project_rig_matches_per_camera():
     for v, cam in enumerate(cams):
         assert np.allclose(ours[v], project(cam, X), equal_nan=True, rtol=0, atol=1e-9)
     assert np.isnan(ours[1, -1]).all()
+
+
+def test_undistort_rig_matches_per_camera():
+    rng = np.random.default_rng(12)
+    cams = [random_camera(rng, 5), random_camera(rng, 0), random_camera(rng, model="fisheye"),
+            random_camera(rng, 8)]
+    px = rng.uniform(100, 700, (4, 30, 2))
+    ours = undistort_rig(cams, px)
+    for v, cam in enumerate(cams):
+        assert np.allclose(ours[v], undistort_pixels(cam, px[v]), rtol=0, atol=1e-9)
+    with pytest.raises(ValueError):
+        undistort_rig(cams, px[:3])
 
 
 @pytest.mark.parametrize("model,ndist", [("pinhole", 5), ("pinhole", 8), ("fisheye", 4)])

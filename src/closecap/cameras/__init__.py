@@ -33,7 +33,7 @@ from closecap.cameras.camera import (
     world_to_camera,
 )
 from closecap.cameras.epipolar import epipolar_distance, fundamental_matrix
-from closecap.cameras.rig import project_rig
+from closecap.cameras.rig import project_rig, undistort_rig
 from closecap.cameras.triangulation import reprojection_errors, triangulate, triangulate_robust
 
 __all__ = [
@@ -42,6 +42,7 @@ __all__ = [
     "project_rig",
     "world_to_camera",
     "undistort_pixels",
+    "undistort_rig",
     "pixel_rays",
     "fundamental_matrix",
     "epipolar_distance",

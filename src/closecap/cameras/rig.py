@@ -94,3 +94,16 @@ def project_rig(cams: Sequence[Camera], X: np.ndarray) -> np.ndarray:
         xy[i] = _distort_fisheye(xy[i], cams[i].dist)
     fx, fy, cx, cy, sk = rig.Kp
     return np.stack([fx * xy[..., 0] + sk * xy[..., 1] + cx, fy * xy[..., 1] + cy], axis=-1)
+
+
+def undistort_rig(cams: Sequence[Camera], px: np.ndarray) -> np.ndarray:
+    """Distorted pixels (V, N, 2) of V views -> ideal pixels (V, N, 2), each view with its
+    own K and no distortion; all views in one batch (as :func:`undistort_pixels` per view).
+    """
+    px = np.asarray(px, dtype=np.float64)
+    if px.ndim != 3 or px.shape[0] != len(cams) or px.shape[2] != 2:
+        raise ValueError(f"px must have shape (V={len(cams)}, N, 2), got {px.shape}")
+    rig = _rig(cams)
+    xy = _normalized(cams, rig, px)
+    fx, fy, cx, cy, sk = rig.Kp
+    return np.stack([fx * xy[..., 0] + sk * xy[..., 1] + cx, fy * xy[..., 1] + cy], axis=-1)
