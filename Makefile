@@ -1,28 +1,47 @@
-# Quick start: `make demo` runs the pipeline on the bundled demo, `make test` runs the tests.
-# Each creates its own virtual environment in .venv and installs what it needs.
+# Quick start (each target sets itself up on a fresh machine):
+#   make demo   runs the whole pipeline on the bundled Pose2Sim demo videos and prints the report path
+#   make test   runs the linter and the test suite
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
+EXTRAS ?= test,render,detect
+DEMO_OUT ?= out/demo
 
-.PHONY: venv demo test lint clean
+.PHONY: venv demo test lint system-deps bench clean
 
-$(BIN)/closecap: pyproject.toml
+$(VENV)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q -e '.[$(EXTRAS)]'
 	touch $@
 
-venv: $(BIN)/closecap
+venv: $(VENV)/.installed
 
-demo: venv
-	$(BIN)/closecap calib show examples/demo/calibration/Calib.qca.txt --out out/demo
+# Debian packages used by the renderer (Mesa EGL) and by the report test (chromium).
+# Installed only when missing and when we may (root); otherwise those tests skip locally.
+system-deps:
+	@if ! command -v chromium >/dev/null 2>&1 || ! ldconfig -p | grep -q libEGL_mesa; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "installing chromium and Mesa EGL (apt-get)"; \
+	    apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+	      chromium libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null; \
+	  else echo "note: chromium/Mesa EGL missing; install them for the report and render tests"; fi; \
+	fi
 
-test: venv
+demo: venv system-deps
+	$(BIN)/closecap detect export
+	$(BIN)/closecap run --videos examples/demo/videos \
+	  --calib examples/demo/calibration/Calib.qca.txt --out $(DEMO_OUT)
+
+test: venv system-deps
 	$(BIN)/ruff check src tests tools benchmarks
 	$(BIN)/python -m pytest -q
 
 lint: venv
 	$(BIN)/ruff check src tests tools benchmarks
+
+bench: venv
+	for b in benchmarks/bench_*.py; do $(BIN)/python $$b --write || exit 1; done
 
 clean:
 	rm -rf $(VENV) out
