@@ -17,6 +17,7 @@ from closecap.cameras import (
     triangulate,
     world_to_camera,
 )
+from closecap.errors import CalibrationError
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 PAN = DATA / "panoptic" / "160906_band1"
@@ -70,6 +71,9 @@ def test_panoptic_hd_cameras_by_default_and_by_name():
     assert [c.name for c in two] == ["00_16", "00_03"]
     vga = read_calibration(PAN_CALIB, cameras="vga")  # matrices stored as strings
     assert len(vga) == 479 and (vga[0].width, vga[0].height) == (640, 480)
+    assert len(read_calibration(PAN_CALIB, cameras="all")) == 520  # 31 HD, 479 VGA, 10 Kinect
+    with pytest.raises(CalibrationError, match="'00_99'.*00_00, 00_01.*vga"):
+        read_calibration(PAN_CALIB, cameras=["00_03", "00_99"])
 
 
 def test_panoptic_skeletons_project_inside_hd_images():

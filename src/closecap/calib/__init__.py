@@ -101,7 +101,8 @@ def read_calibration(
     path: a calibration file, or a folder holding ``intri.yml`` + ``extri.yml`` (or one
         ``.toml`` / ``.qca.txt``).
     cameras: camera names to keep, in that order (missing names raise CalibrationError);
-        for Panoptic also a camera type, default ``"hd"``.
+        for Panoptic also a camera type (``"hd"``, the default, ``"vga"``,
+        ``"kinect-color"``) or ``"all"``.
     image_size: (width, height) for formats that do not store it (VoxelPose; EasyMocap
         files without H_/W_); otherwise it is estimated from the principal point.
     """

@@ -36,8 +36,8 @@ def read_panoptic(
 ) -> list[Camera]:
     """Read a Panoptic calibration.
 
-    cameras: a camera type (``"hd"``, ``"vga"``, ``"kinect-color"``...), a list of names
-    (``["00_03", "00_06"]``, kept in that order) or None for all cameras.
+    cameras: a camera type (``"hd"``, ``"vga"``, ``"kinect-color"``), ``"all"`` (or None)
+    for every camera, or a list of names (``["00_03", "00_06"]``, kept in that order).
     """
     path = check_file(path)
     if doc is None:
@@ -47,7 +47,9 @@ def read_panoptic(
                                fix="give a calibration_<sequence>.json")
     entries = doc["cameras"]
     types = {str(e.get("type", "")) for e in entries}
-    if isinstance(cameras, str) and cameras in types:
+    if cameras == "all":
+        names = None
+    elif isinstance(cameras, str) and cameras in types:
         entries = [e for e in entries if e.get("type") == cameras]
         names = None
     elif isinstance(cameras, str):
@@ -55,8 +57,16 @@ def read_panoptic(
     else:
         names = None if cameras is None else list(cameras)
     if names is not None:
-        wanted = set(names)
-        entries = [e for e in entries if str(e.get("name")) in wanted]
+        by_name = {str(e.get("name")): e for e in entries}
+        missing = [n for n in names if n not in by_name]
+        if missing:
+            hd = sorted(n for n, e in by_name.items() if e.get("type") == "hd")
+            raise CalibrationError(
+                f"no camera named {', '.join(repr(m) for m in missing)} in this calibration",
+                path=path, fix=f"use names such as {', '.join(hd[:6])} or a type "
+                f"({', '.join(sorted(types))}, all)",
+            )
+        entries = [by_name[n] for n in names]
     cams = []
     for e in entries:
         name = str(e.get("name"))
