@@ -26,8 +26,9 @@ TOOL = Path(__file__).resolve().parents[1] / "tools" / "blender_check.py"
 FPS = 25.0
 
 
-def blended_toy_model():
-    """The toy body with each vertex's weight spread over its joint, parent and grandparent."""
+def blended_toy_model(seed: int = 1):
+    """The toy body, each vertex's weight spread over its joint, parent and grandparent and
+    three random joints: up to six influences, so glTF needs its second JOINTS/WEIGHTS set."""
     a = dict(_arrays())
     parents = np.array(a["kintree_table"][0])
     J = len(parents)
@@ -38,7 +39,11 @@ def blended_toy_model():
         mix[j, j] += 0.6
         mix[j, p] += 0.3
         mix[j, g] += 0.1
-    a["weights"] = a["weights"] @ mix
+    w = a["weights"] @ mix
+    rng = np.random.default_rng(seed)
+    for v in range(len(w)):
+        w[v, rng.choice(J, 3, replace=False)] += rng.random(3) * 0.15
+    a["weights"] = w / w.sum(1, keepdims=True)
     return build_model(a)
 
 
@@ -87,6 +92,7 @@ def run_blender(tmp: Path, frames: list[int]) -> dict:
 def test_blender_evaluates_glb_and_bvh_like_the_body_model(tmp_path):
     frames = [0, 3, 5, 7]
     model, params, W = make_scene(tmp_path)
+    assert (np.asarray(model.weights) > 0).sum(1).max() > 4
     got = run_blender(tmp_path, frames)
     assert set(got["frames"]) == set(frames)
     for pid, (poses, betas, Rh, Th, present) in enumerate(params):

@@ -1,6 +1,7 @@
 """The glTF scene reproduces linear blend skinning exactly (evaluated independently here)."""
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from closecap.export.gltf import PersonAnimation, build_glb, read_glb_json
@@ -79,31 +80,39 @@ def _evaluate_gltf(doc, blob, t):
         skin = doc["skins"][n["skin"]]
         prim = doc["meshes"][n["mesh"]]["primitives"][0]
         pos = _accessor(doc, blob, prim["attributes"]["POSITION"]).astype(float)
-        jnt = _accessor(doc, blob, prim["attributes"]["JOINTS_0"]).astype(int)
-        wts = _accessor(doc, blob, prim["attributes"]["WEIGHTS_0"]).astype(float)
+        sets = sorted(k for k in prim["attributes"] if k.startswith("JOINTS_"))
+        jnt = np.concatenate([_accessor(doc, blob, prim["attributes"][k]).astype(int)
+                              for k in sets], 1)
+        wts = np.concatenate([_accessor(doc, blob, prim["attributes"]["WEIGHTS" + k[6:]])
+                              .astype(float) for k in sets], 1)
         ibm = _accessor(doc, blob, skin["inverseBindMatrices"]).reshape(-1, 4, 4)
         ibm = np.transpose(ibm, (0, 2, 1))  # column-major on disk
         mats = np.stack([W(j) @ ibm[k] for k, j in enumerate(skin["joints"])])
         vh = np.concatenate([pos, np.ones((len(pos), 1))], 1)
         v = np.zeros((len(pos), 3))
-        for k in range(4):
+        for k in range(jnt.shape[1]):
             v += wts[:, k:k + 1] * np.einsum("vij,vj->vi", mats[jnt[:, k]], vh)[:, :3]
         out[n["name"]] = v
     return out
 
 
-def test_glb_skinning_matches_lbs_and_hides_absent_frames():
+@pytest.mark.parametrize("influences", [4, 8])
+def test_glb_skinning_matches_lbs_and_hides_absent_frames(influences):
     rng = np.random.default_rng(0)
     people = [_random_person(rng, 0), _random_person(rng, 3)]
     up = Rotation.from_rotvec([-np.pi / 2, 0, 0]).as_matrix()  # Z-up world -> Y-up glTF
-    doc, blob = read_glb_json(build_glb(people, fps=30.0, world_to_gltf=up))
+    doc, blob = read_glb_json(build_glb(people, fps=30.0, world_to_gltf=up,
+                                        max_influences=influences))
     assert len(doc["skins"]) == 2 and doc["animations"][0]["name"] == "capture"
+    attrs = doc["meshes"][0]["primitives"][0]["attributes"]
+    assert ("JOINTS_1" in attrs) == (influences == 8)  # 6 joints, all weights non-zero
     for t in range(5):
         got = _evaluate_gltf(doc, blob, t)
         for p in people:
-            # glTF keeps four influences: compare against LBS with the same top-4 weights.
+            # glTF keeps 4 (or 8) influences: compare against LBS with the same top weights
+            # (with 8 and six joints that is the full LBS).
             w = p.weights.copy()
-            keep = np.argsort(-w, 1)[:, :4]
+            keep = np.argsort(-w, 1)[:, :influences]
             mask = np.zeros_like(w, bool)
             np.put_along_axis(mask, keep, True, 1)
             w = np.where(mask, w, 0)

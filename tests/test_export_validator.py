@@ -69,10 +69,16 @@ def validator(tmp_path_factory):
     return run
 
 
-def _scene(tmp_path: Path, T: int = 6) -> Path:
+def _scene(tmp_path: Path, T: int = 6, influences: int = 1) -> Path:
+    """Two people, one absent at frame 1, one ending early; ``influences`` weights/vertex."""
     model = toy_body_model()
     J = model.num_joints
     rng = np.random.default_rng(5)
+    weights = np.asarray(model.weights)
+    if influences > 1:  # spread each vertex over its joint and random others
+        extra = rng.random(weights.shape) * (rng.random(weights.shape) < influences / J)
+        weights = weights + 0.3 * extra
+        weights /= weights.sum(1, keepdims=True)
     anims = []
     for pid, length in ((0, T), (4, T - 2)):  # the second person's track ends early
         betas = rng.normal(scale=0.3, size=model.num_betas)
@@ -83,7 +89,7 @@ def _scene(tmp_path: Path, T: int = 6) -> Path:
         anims.append(PersonAnimation(
             id=pid, rest_vertices=rest.vertices[0], rest_joints=rest.joints[0],
             parents=np.asarray(model.parents), faces=np.asarray(model.faces),
-            weights=np.asarray(model.weights),
+            weights=weights,
             poses=rng.normal(scale=0.4, size=(length, J, 3)),
             Rh=rng.normal(scale=0.5, size=(length, 3)), Th=rng.normal(size=(length, 3)),
             present=present, joint_names=tuple(model.joint_names)))
@@ -93,15 +99,16 @@ def _scene(tmp_path: Path, T: int = 6) -> Path:
     return path
 
 
-def test_scene_glb_passes_the_khronos_validator(tmp_path, validator):
-    report = validator(_scene(tmp_path))
+@pytest.mark.parametrize("influences", [1, 9])
+def test_scene_glb_passes_the_khronos_validator(tmp_path, validator, influences):
+    report = validator(_scene(tmp_path, influences=influences))
     issues = report["issues"]
     msgs = [f"{m['code']} at {m.get('pointer')}: {m['message']}" for m in issues["messages"]]
     assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, msgs
     assert issues["numInfos"] == 0, msgs
     info = report["info"]
     assert info["hasSkins"] and info["animationCount"] == 1 and info["drawCallCount"] == 2
-    assert info["maxInfluences"] == 4
+    assert info["maxInfluences"] == (4 if influences == 1 else 8)
 
 
 def test_validator_catches_a_broken_file(tmp_path, validator):

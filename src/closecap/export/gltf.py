@@ -106,13 +106,24 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return n / np.maximum(norm, 1e-12)
 
 
-def _top4(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(V, J) weights -> (V, 4) uint16 joint indices and renormalised float32 weights."""
-    if weights.shape[1] < 4:  # glTF wants exactly four influences per vertex
-        weights = np.pad(weights, ((0, 0), (0, 4 - weights.shape[1])))
-    idx = np.argsort(-weights, axis=1)[:, :4]
+def _top_influences(weights: np.ndarray, max_influences: int = 8
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(V, J) weights -> (V, 4 * S) uint16 joint indices and float32 weights, S sets of four.
+
+    Keeps each vertex's ``max_influences`` largest weights (4 or 8) in decreasing order,
+    renormalised to sum to 1. S is 2 only when some vertex has more than four non-zero
+    weights (the default model has up to nine). Set 0 then holds the four largest: viewers
+    that read one set (three.js) renormalise it, which is the best four-influence fit.
+    """
+    if max_influences not in (4, 8):
+        raise ValueError("max_influences must be 4 or 8")
+    need = int((weights > 0).sum(1).max()) if weights.size else 0
+    k = 8 if max_influences == 8 and need > 4 else 4
+    if weights.shape[1] < k:  # glTF wants exactly four influences per set
+        weights = np.pad(weights, ((0, 0), (0, k - weights.shape[1])))
+    idx = np.argsort(-weights, axis=1, kind="stable")[:, :k]
     w = np.take_along_axis(weights, idx, axis=1)
-    idx = np.where(w > 0, idx, 0)  # padded columns point at joint 0 with weight 0
+    idx = np.where(w > 0, idx, 0)  # unused columns point at joint 0 with weight 0
     w = w / np.maximum(w.sum(1, keepdims=True), 1e-12)
     return idx.astype(np.uint16), w.astype(np.float32)
 
@@ -124,8 +135,13 @@ def _matrix_to_quat_xyzw(R: np.ndarray) -> list[float]:
 
 
 def build_glb(people: list[PersonAnimation], fps: float,
-              world_to_gltf: np.ndarray | None = None) -> bytes:
-    """Serialise the people and their animation into GLB bytes."""
+              world_to_gltf: np.ndarray | None = None, max_influences: int = 8) -> bytes:
+    """Serialise the people and their animation into GLB bytes.
+
+    fps: frames per second (sample ``t`` sits at time ``t / fps`` s); world_to_gltf: (3, 3)
+    rotation at the top node (module docstring); max_influences: skinning weights kept per
+    vertex, 4 or 8 (a second JOINTS_1/WEIGHTS_1 set only where a vertex has more than 4).
+    """
     if world_to_gltf is None:
         world_to_gltf = np.eye(3)
     buf = _Buffer()
@@ -166,14 +182,17 @@ def build_glb(people: list[PersonAnimation], fps: float,
 
         v = p.rest_vertices.astype(np.float32)
         f = p.faces.astype(np.uint32).reshape(-1)
-        jidx, w = _top4(np.asarray(p.weights, dtype=float))
+        jidx, w = _top_influences(np.asarray(p.weights, dtype=float), max_influences)
         attrs = {
             "POSITION": buf.add(v, _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True),
             "NORMAL": buf.add(_vertex_normals(v.astype(float), p.faces).astype(np.float32),
                               _FLOAT, "VEC3", _ARRAY_BUFFER),
-            "JOINTS_0": buf.add(jidx, _UINT16, "VEC4", _ARRAY_BUFFER),
-            "WEIGHTS_0": buf.add(w, _FLOAT, "VEC4", _ARRAY_BUFFER),
         }
+        for s in range(jidx.shape[1] // 4):
+            attrs[f"JOINTS_{s}"] = buf.add(jidx[:, 4 * s:4 * s + 4], _UINT16, "VEC4",
+                                           _ARRAY_BUFFER)
+            attrs[f"WEIGHTS_{s}"] = buf.add(w[:, 4 * s:4 * s + 4], _FLOAT, "VEC4",
+                                            _ARRAY_BUFFER)
         ind = buf.add(f, _UINT32, "SCALAR", _ELEMENT_ARRAY_BUFFER)
         materials.append({"name": f"person_{p.id}", "doubleSided": True,
                           "pbrMetallicRoughness": {"baseColorFactor": [*p.color, 1.0],
@@ -234,9 +253,9 @@ def build_glb(people: list[PersonAnimation], fps: float,
 
 
 def write_scene_glb(path: str | Path, people: list[PersonAnimation], fps: float,
-                    world_to_gltf: np.ndarray | None = None) -> None:
-    """Write the animated scene atomically to ``path`` (``.glb``)."""
-    atomic_write_bytes(path, build_glb(people, fps, world_to_gltf))
+                    world_to_gltf: np.ndarray | None = None, max_influences: int = 8) -> None:
+    """Write the animated scene atomically to ``path`` (``.glb``); arguments as build_glb."""
+    atomic_write_bytes(path, build_glb(people, fps, world_to_gltf, max_influences))
 
 
 def read_glb_json(data: bytes) -> tuple[dict, bytes]:
