@@ -191,6 +191,17 @@ def test_triangulate_exact_without_noise():
     assert np.all(out[:, 3] > 0.99)
 
 
+@pytest.mark.parametrize("offset", [1e3, 1e5])
+def test_triangulate_far_from_world_origin(offset):
+    """A geo-referenced world (rig 100 km from the origin) keeps sub-micrometre accuracy."""
+    cams, pts = ring_rig(6)
+    o = np.array([offset, -offset, offset / 2])
+    moved = [Camera(c.name, c.K, c.dist, c.R, c.t - c.R @ o, c.width, c.height) for c in cams]
+    p2d = np.concatenate([project_rig(moved, pts + o), np.ones((6, 23, 1))], axis=-1)
+    assert np.abs(triangulate(moved, p2d)[:, :3] - (pts + o)).max() < 1e-6
+    assert np.abs(triangulate_robust(moved, p2d)[0][:, :3] - (pts + o)).max() < 1e-6
+
+
 def test_triangulate_confidence_and_missing_views():
     cams, pts = ring_rig(4)
     uv = project_rig(cams, pts)
