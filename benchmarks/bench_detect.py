@@ -81,21 +81,6 @@ def _match(ref, got) -> float | None:
     return float(np.median(d)) if d else None
 
 
-def _run(det, imgs):
-    """Detections, median (letterbox, inference, decode) wall ms, median total wall ms and
-    median CPU ms (all threads of this process) per image."""
-    det.detect(imgs[0])  # warm-up (session creation)
-    det.timings.clear()
-    results, cpu = [], []
-    for im in imgs:
-        c0 = time.process_time()
-        results.append(det.detect(im))
-        cpu.append(1000 * (time.process_time() - c0))
-    t = np.array(det.timings) * 1000
-    return (results, [statistics.median(t[:, k]) for k in range(3)], statistics.median(t.sum(1)),
-            statistics.median(cpu))
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=20)
@@ -103,6 +88,7 @@ def main() -> None:
     ap.add_argument("--ultralytics-onnx", default=None,
                     help="also time ultralytics' own ONNX export (imgsz 640,384)")
     ap.add_argument("--torch", action="store_true", help="also time the ultralytics back-end")
+    ap.add_argument("--rounds", type=int, default=2, help="passes over the frames")
     args = ap.parse_args()
     load0 = _load()
     imgs = _frames(args.frames)
@@ -121,42 +107,55 @@ def main() -> None:
     if args.ultralytics_onnx:
         variants.append(("ultralytics ONNX export, 384x640", dict(weights=args.ultralytics_onnx),
                          {}))
-    rows = []
-    ref = None
-    for label, kw, cfg in variants:
-        det = create_detector("onnx", kw.get("weights"), DetectConfig(**cfg),
-                              threads=kw.get("threads"))
-        res, parts, total, cpu = _run(det, imgs)
-        if ref is None:
-            ref = res
-        same = sum(len(a) == len(b) for a, b in zip(ref, res, strict=True))
-        dists = [d for a, b in zip(ref, res, strict=True) if (d := _match(a, b)) is not None]
-        rows.append((label, *parts, total, cpu, f"{same}/{len(imgs)}",
-                     f"{np.median(dists):.2f}" if dists else "-"))
+    names = [v[0] for v in variants]
+    dets = [create_detector("onnx", kw.get("weights"), DetectConfig(**cfg),
+                            threads=kw.get("threads")) for _, kw, cfg in variants]
     if args.torch:
-        det = create_detector("torch", device="cpu")
-        res, parts, total, cpu = _run(det, imgs)
+        names.append("ultralytics on torch (CPU), imgsz 640")
+        dets.append(create_detector("torch", device="cpu"))
+    for det in dets:  # warm-up: session creation, first-run allocations
+        det.detect(imgs[0])
+        det.timings.clear()
+    # Interleave: every image goes through every variant before the next image, so a change
+    # of load on the shared machine hits all variants alike.
+    results: list[list] = [[] for _ in dets]
+    cpu: list[list[float]] = [[] for _ in dets]
+    for _ in range(args.rounds):
+        for k in range(len(dets)):
+            results[k] = []
+        for im in imgs:
+            for k, det in enumerate(dets):
+                c0 = time.process_time()
+                results[k].append(det.detect(im))
+                cpu[k].append(1000 * (time.process_time() - c0))
+    rows = []
+    ref = results[0]
+    for name, det, res, c in zip(names, dets, results, cpu, strict=True):
+        t = np.array(det.timings) * 1000
+        total = t.sum(1)
         same = sum(len(a) == len(b) for a, b in zip(ref, res, strict=True))
         dists = [d for a, b in zip(ref, res, strict=True) if (d := _match(a, b)) is not None]
-        rows.append(("ultralytics on torch (CPU), imgsz 640", *parts, total, cpu,
+        rows.append((name, *(statistics.median(t[:, k]) for k in range(3)),
+                     statistics.median(total), float(np.min(total)), statistics.median(c),
                      f"{same}/{len(imgs)}", f"{np.median(dists):.2f}" if dists else "-"))
     lines = [
         f"## 2D detection (YOLO11n-pose), {datetime.date.today().isoformat()}",
         "",
         f"{platform.platform()}, {_cpu()}, {cores} cores; {len(imgs)} real 1088x1920 frames "
-        f"(Pose2Sim Demo_MultiPerson, 4 views); median ms per image. Video decode alone: "
+        f"(Pose2Sim Demo_MultiPerson, 4 views) x {args.rounds} rounds, variants interleaved per "
+        "image; median ms per image (best = fastest image). Video decode alone: "
         f"{_decode_ms(30):.1f} ms/frame. Load average before / after: {load0} / "
         f"{_load()} (other processes share the cores: wall times grow with the load, CPU time "
         "much less). CPU ms = process CPU time per image summed over threads. Agreement vs the "
         "default: same people count, median keypoint distance (px, confidence > 0.5).",
         "",
-        "| variant | letterbox ms | inference ms | decode+NMS ms | total ms (wall) | CPU ms "
-        "| same count | median kp dist px |",
-        "|---|---|---|---|---|---|---|---|",
+        "| variant | letterbox ms | inference ms | decode+NMS ms | total ms (wall) | best ms "
+        "| CPU ms | same count | median kp dist px |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for label, pre, inf, post, total, cpu, same, dist in rows:
-        lines.append(f"| {label} | {pre:.1f} | {inf:.1f} | {post:.1f} | {total:.1f} | {cpu:.1f} "
-                     f"| {same} | {dist} |")
+    for label, pre, inf, post, total, best, cpu_ms, same, dist in rows:
+        lines.append(f"| {label} | {pre:.1f} | {inf:.1f} | {post:.1f} | {total:.1f} | {best:.1f} "
+                     f"| {cpu_ms:.1f} | {same} | {dist} |")
     table = "\n".join(lines) + "\n"
     print(table)
     if args.write:
