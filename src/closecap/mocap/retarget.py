@@ -149,7 +149,7 @@ def _bone_pairs(corr: Correspondence, rig: JointRig) -> list[tuple[int, int, flo
 
 
 def fit_betas(clip: MocapClip, rig: JointRig, corr: Correspondence,
-              shape_reg: float = 0.005) -> np.ndarray:
+              shape_reg: float = 0.02) -> np.ndarray:
     """Betas (nb,) whose rest joint distances match the clip's median bone lengths.
 
     Residuals in metres: ``w_ab (|J_a - J_b|(betas) - L_ab)`` per pair (see
@@ -197,7 +197,7 @@ def _kabsch(x: np.ndarray, y: np.ndarray, w: np.ndarray):
 
 def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
              cache_dir: str | Path | None = None, pose_reg: float = 0.02,
-             anchor_reg: float = 0.02, shape_reg: float = 0.005, key_step: int = 4,
+             anchor_reg: float = 0.02, shape_reg: float = 0.02, key_step: int = 4,
              chain: int = 16, method: str = "batch") -> BodyMotion:
     """Fit ``model`` to every frame of ``clip``; see the module docstring.
 
