@@ -71,6 +71,8 @@ class FitConfig:
     step_tol: stop when the step's max-norm falls below this (radians / metres).
     cost_rtol: stop when an accepted step lowers the cost by less than this fraction.
     warm_radius: initial dogleg trust radius (radians / metres) of the warm stage.
+    predict_damping: warm start (and temporal target) = previous fit + this times its
+        last change (constant-velocity prediction); 0 = the previous fit itself.
     shape: "sequence" (one beta per person, estimated from buffered frames) or "frame".
     shape_window: frames buffered at the start (and when a new person appears) for the shape.
     shape_samples: at most this many frames of the window enter the joint shape fit.
@@ -95,11 +97,12 @@ class FitConfig:
     sigma_rel: float | None = 0.15
     sigma_min_px: float = 8.0
     stages: tuple[Stage, ...] = DEFAULT_STAGES
-    warm_stage: Stage = field(default_factory=lambda: Stage(4.78, 5.0, 3))
+    warm_stage: Stage = field(default_factory=lambda: Stage(4.78, 5.0, 6))
     solver: str = "dogleg"
     step_tol: float = 1e-4
     cost_rtol: float = 1e-4
-    warm_radius: float = 0.1
+    warm_radius: float = 0.5
+    predict_damping: float = 0.5
     shape: str = "sequence"
     shape_window: int = 30
     shape_samples: int = 6

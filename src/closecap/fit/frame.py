@@ -45,13 +45,25 @@ class PersonObs:
 
 @dataclass
 class PersonState:
-    """A person's latest fit: betas (nb,), pose_body (D,), Rh (3,), Th (3,), frame."""
+    """A person's latest fit: betas (nb,), pose_body (D,), Rh (3,), Th (3,), frame, and
+    velocity (D+6,): the change of [pose_body, Rh, Th] over the last frame (or None)."""
 
     betas: np.ndarray | None
     pose_body: np.ndarray | None = None
     Rh: np.ndarray | None = None
     Th: np.ndarray | None = None
     frame: int = -1
+    velocity: np.ndarray | None = None
+
+    def block(self) -> np.ndarray:
+        return np.concatenate([self.pose_body, self.Rh, self.Th])
+
+    def predict(self, frame: int, damping: float) -> np.ndarray:
+        """[pose_body, Rh, Th] predicted for ``frame`` (constant velocity, damped)."""
+        b = self.block()
+        if self.velocity is not None and damping > 0 and self.frame == frame - 1:
+            b = b + damping * self.velocity
+        return b
 
 
 def prepare_person(person, frame: int, cams, config: FitConfig) -> PersonObs | None:
@@ -81,14 +93,16 @@ def prepare_person(person, frame: int, cams, config: FitConfig) -> PersonObs | N
 
 
 def _unit(p: PersonObs, betas, shape_group=None, prev: PersonState | None = None,
-          frame: int | None = None) -> Unit:
+          frame: int | None = None, damping: float = 0.0) -> Unit:
     temporal = prev is not None and prev.pose_body is not None and frame is not None \
         and prev.frame == frame - 1
+    target = prev.predict(frame, damping) if temporal else None
+    D = len(prev.pose_body) if temporal else 0
     return Unit(
         person=p.id, frame=p.frame, obs=p.obs, conf=p.conf, sigma=p.sigma,
         betas=np.asarray(betas, float), shape_group=shape_group,
-        prev_pose=prev.pose_body if temporal else None,
-        prev_Th=prev.Th if temporal else None,
+        prev_pose=target[:D] if temporal else None,
+        prev_Th=target[D + 3:] if temporal else None,
         skeleton=p.keypoints3d,
     )
 
@@ -152,16 +166,18 @@ def fit_jointly(model, rig: Rig, prior, observations: list[PersonObs],
     units, groups, g0 = [], [], []
     for p, st in zip(observations, states, strict=True):
         if st.betas is None:
-            units.append(_unit(p, np.zeros(nb), shape_group=len(groups), prev=st, frame=frame))
+            units.append(_unit(p, np.zeros(nb), shape_group=len(groups), prev=st, frame=frame,
+                               damping=config.predict_damping))
             groups.append(len(groups))
             g0.append(np.zeros(nb))
         else:
-            units.append(_unit(p, st.betas, prev=st, frame=frame))
+            units.append(_unit(p, st.betas, prev=st, frame=frame,
+                               damping=config.predict_damping))
     pairs = [(a, b) for a in range(len(units)) for b in range(a + 1, len(units))] \
         if collide else []
     problem = FitProblem(model, rig, prior, units, config, num_shape_groups=len(groups),
                          pairs=pairs, joint_limits=joint_limits)
-    blocks = np.stack([np.concatenate([st.pose_body, st.Rh, st.Th]) for st in states])
+    blocks = np.stack([st.predict(frame, config.predict_damping) for st in states])
     x = np.concatenate([blocks.reshape(-1)] + g0) if g0 else blocks.reshape(-1)
     x, iters = _run(problem, x, (stage,), config, robust_first=True,
                     radius=config.warm_radius)

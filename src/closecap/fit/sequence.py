@@ -145,10 +145,11 @@ class SequenceFitter:
             ex["reprojection_px"] = float(e)
             ex["views"] = p.num_views
             keep_betas = st.betas if st.betas is not None else betas
+            vel = block - st.block() if st.frame == frame - 1 else None
             self.states[p.id] = PersonState(
                 betas=keep_betas if cfg.shape == "sequence" else None,
                 pose_body=block[: self.D], Rh=block[self.D:self.D + 3],
-                Th=block[self.D + 3:], frame=frame)
+                Th=block[self.D + 3:], frame=frame, velocity=vel)
             people.append(self._params(p.id, block, betas, ex))
         return FrameBodies(frame=frame, people=tuple(people))
 
