@@ -41,12 +41,13 @@ import scipy.sparse as sp
 class FoldedPoints:
     """A point regressor folded into skinning, as sparse (point, joint) pairs; float64.
 
-    Pairs p (index last, "structure of arrays"): ``pk``/``pj`` (P,) point and joint,
-    ``pW`` (P,), ``pM`` (3, P), ``pS`` (nb, 3*P), ``pP`` (np, 3*P) or None; ``ksum_t``
-    (P, K) sums pairs into points. Ancestor pairs a (the pose Jacobian's nonzero
-    blocks): ``ak``/``ai`` (A,), ``aW`` (A,) = Wsub, ``csum_t`` (P, A) subtree sums,
-    ``aidx`` (9*A,) flat positions in the Jacobian, in (row, column, a) order.
-    ``shape_mat`` (J*6, K*nb) maps [Grot | Grot_parent] to the shape Jacobian.
+    Pairs p: ``pk``/``pj`` (P,) point and joint, ``pW`` (P, 1, 1), ``pM`` (P, 3, 1),
+    ``pS`` (P*3, nb), ``pP`` (P*3, np) or None; ``ksum`` (K, P) sums pairs into points.
+    Ancestor pairs a (the pose Jacobian's nonzero blocks): ``ak``/``ai`` (A,), ``aW``
+    (A, 1, 1) = Wsub, ``csum`` (A, P) subtree sums, ``aidx`` (A*9,) rows of the
+    batch-last Jacobian ``(K*3*ncol, B)`` that block entries (a, row, column) go to.
+    ``ksum``/``csum`` come dense (small batches) and as CSR (large ones).
+    ``shape_mat`` (K*nb, J*6) maps [Grot | Grot_parent] to the shape Jacobian;
     ``pose_mat`` (J*3, K*np) maps Grot to the pose-corrective gradient, or None.
     """
 
@@ -59,11 +60,13 @@ class FoldedPoints:
     pM: np.ndarray
     pS: np.ndarray
     pP: np.ndarray | None
-    ksum_t: np.ndarray
+    ksum: np.ndarray
+    ksum_sparse: sp.csr_matrix
     ak: np.ndarray
     ai: np.ndarray
     aW: np.ndarray
-    csum_t: np.ndarray
+    csum: np.ndarray
+    csum_sparse: sp.csr_matrix
     aidx: np.ndarray
     shape_mat: np.ndarray
     pose_mat: np.ndarray | None
@@ -80,30 +83,28 @@ def _build(W, M, S, P, subtree, bone_js, row_sum) -> FoldedPoints:
     ncol = nj * 3 + nb + 6
     pk, pj = np.nonzero(W)
     pairs = len(pk)
-    pS = S[pk, pj].transpose(2, 1, 0).reshape(nb, 3 * pairs)  # (nb, 3[d] * P)
-    pP = None if P is None else P[pk, pj].transpose(2, 1, 0).reshape(P.shape[-1], 3 * pairs)
     ksum = np.zeros((nk, pairs))
     ksum[pk, np.arange(pairs)] = 1.0
     reach = ((W != 0).astype(float) @ subtree) > 0  # (K, J): point k depends on joint i
     ak, ai = np.nonzero(reach)
     csum = ((ak[:, None] == pk[None]) & (subtree[pj][:, ai].T > 0)).astype(float)  # (A, P)
     wsub = W @ subtree
-    # flat Jacobian position of block entry (c, a) of ancestor pair n, in (c, a, n) order
-    c = np.arange(3)[:, None, None]
-    a = np.arange(3)[None, :, None]
-    aidx = ((ak[None, None] * 3 + c) * ncol + ai[None, None] * 3 + a).reshape(-1)
-    # shape Jacobian: rows (j, d) of Grot_j, then rows (m, d) of Grot_parent(m)
+    c = np.arange(3)[None, :, None]
+    a = np.arange(3)[None, None, :]
+    aidx = ((ak[:, None, None] * 3 + c) * ncol + ai[:, None, None] * 3 + a).reshape(-1)
+    # shape Jacobian: columns (j, d) of Grot_j, then (m, d) of Grot_parent(m)
     s_dense = S.transpose(1, 2, 0, 3).reshape(nj * 3, nk * nb)
     g2 = np.einsum("km,mdn->mdkn", wsub, bone_js).reshape(nj * 3, nk * nb)
-    pose_mat = None
-    if P is not None:
-        pose_mat = P.transpose(1, 2, 0, 3).reshape(nj * 3, -1)
+    pose_mat = None if P is None else P.transpose(1, 2, 0, 3).reshape(nj * 3, -1)
     return FoldedPoints(
-        num_points=nk, num_joints=nj, num_betas=nb, pk=pk, pj=pj, pW=W[pk, pj],
-        pM=np.ascontiguousarray(M[pk, pj].T), pS=pS, pP=pP, ksum_t=ksum.T.copy(), ak=ak,
-        ai=ai, aW=wsub[ak, ai], csum_t=csum.T.copy(),
-        aidx=aidx, shape_mat=np.concatenate([s_dense, g2]), pose_mat=pose_mat,
-        row_sum=np.asarray(row_sum, dtype=float))
+        num_points=nk, num_joints=nj, num_betas=nb, pk=pk, pj=pj,
+        pW=W[pk, pj][:, None, None], pM=M[pk, pj][..., None],
+        pS=S[pk, pj].reshape(pairs * 3, nb),
+        pP=None if P is None else P[pk, pj].reshape(pairs * 3, -1),
+        ksum=ksum, ksum_sparse=sp.csr_matrix(ksum), ak=ak, ai=ai,
+        aW=wsub[ak, ai][:, None, None], csum=csum, csum_sparse=sp.csr_matrix(csum),
+        aidx=aidx, shape_mat=np.ascontiguousarray(np.concatenate([s_dense, g2]).T),
+        pose_mat=pose_mat, row_sum=np.asarray(row_sum, dtype=float))
 
 
 def fold_points(
@@ -138,89 +139,111 @@ def fold_joints(num_joints: int, num_betas: int, subtree: np.ndarray, bone_js: n
                   subtree, bone_js, np.ones(nj))
 
 
-def points_forward(
-    fp: FoldedPoints, g_rot: np.ndarray, g_t: np.ndarray, betas: np.ndarray,
-    pfeat: np.ndarray | None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Folded points (B, K, 3) and the pair parts c (B, 3, P).
+_SPARSE_FROM_BATCH = 16  # batch size from which the pair sums use sparse products
 
-    g_rot (B, J, 3, 3), g_t (B, J, 3) world transforms; betas (B, nb); pfeat (B, np) or None.
-    Pair arrays keep the pair index last ("structure of arrays"), so every elementwise
-    step runs over contiguous memory; reductions over pairs are matrix products.
+
+@dataclass(frozen=True)
+class Transforms:
+    """World transforms in batch-last layout, shared by the point kernels.
+
+    rot (J, 3, 3, B) world rotations, t (J, 3, B) world joint positions, parent_rot
+    (J, 3, 3, B) world rotation of each joint's parent (R(Rh) for the root), omega
+    (J, 3, 3, B) = parent_rot @ Jl(r_j), jl_h (3, 3, B) = Jl(Rh), th (3, B).
     """
-    b = betas.shape[0]
+
+    rot: np.ndarray
+    t: np.ndarray
+    parent_rot: np.ndarray | None = None
+    omega: np.ndarray | None = None
+    jl_h: np.ndarray | None = None
+    th: np.ndarray | None = None
+
+
+def _sum_pairs(dense: np.ndarray, sparse, values: np.ndarray) -> np.ndarray:
+    """(R, P) @ values (P, ...) using the sparse form for large batches."""
+    p = values.shape[0]
+    flat = values.reshape(p, -1)
+    out = sparse @ flat if flat.shape[1] >= 3 * _SPARSE_FROM_BATCH else dense @ flat
+    return np.asarray(out).reshape((-1,) + values.shape[1:])
+
+
+def points_forward(
+    fp: FoldedPoints, tr: Transforms, betas_t: np.ndarray, pfeat_t: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Folded points (K, 3, B) and the pair parts c (P, 3, B), batch last.
+
+    betas_t (nb, B); pfeat_t (np, B) or None. With the batch last every elementwise step
+    runs over contiguous memory, and sums over pairs are (sparse) matrix products.
+    """
+    b = betas_t.shape[1]
     npair = len(fp.pk)
-    q = (betas @ fp.pS).reshape(b, 3, npair) + fp.pM  # (B, 3[d], P)
-    if fp.pP is not None and pfeat is not None:
-        q += (pfeat @ fp.pP).reshape(b, 3, npair)
-    r = g_rot.transpose(0, 2, 3, 1)[..., fp.pj]  # (B, 3[c], 3[d], P)
+    q = (fp.pS @ betas_t).reshape(npair, 3, b) + fp.pM  # (P, 3[d], B)
+    if fp.pP is not None and pfeat_t is not None:
+        q += (fp.pP @ pfeat_t).reshape(npair, 3, b)
+    r = tr.rot[fp.pj]  # (P, 3[c], 3[d], B)
     c = r[:, :, 0] * q[:, None, 0]
     c += r[:, :, 1] * q[:, None, 1]
     c += r[:, :, 2] * q[:, None, 2]
-    c += fp.pW * g_t.transpose(0, 2, 1)[..., fp.pj]
-    x = (c.reshape(b * 3, npair) @ fp.ksum_t).reshape(b, 3, -1)
-    return x.transpose(0, 2, 1), c
+    c += fp.pW * tr.t[fp.pj]
+    return _sum_pairs(fp.ksum, fp.ksum_sparse, c), c
 
 
-def _cross_columns(omega: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """``out[..., :, a] = cross(omega[..., :, a], d[...])``; omega (..., 3, 3), d (..., 3)."""
-    ox, oy, oz = omega[..., 0, :], omega[..., 1, :], omega[..., 2, :]
-    dx, dy, dz = d[..., 0, None], d[..., 1, None], d[..., 2, None]
-    return np.stack([oy * dz - oz * dy, oz * dx - ox * dz, ox * dy - oy * dx], axis=-2)
+def _cross_rows(omega: np.ndarray, d: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``out[n, :, a] = cross(omega[n, :, a], d[n])`` with the batch last.
+
+    omega (N, 3, 3, B), d (N, 3, B), out (N, 3, 3, B).
+    """
+    tmp = np.empty(out.shape[:1] + out.shape[2:])
+    dx, dy, dz = d[:, None, 0], d[:, None, 1], d[:, None, 2]
+    for row, (i, j, di, dj) in enumerate(((1, 2, dz, dy), (2, 0, dx, dz), (0, 1, dy, dx))):
+        np.multiply(omega[:, i], di, out=out[:, row])
+        np.multiply(omega[:, j], dj, out=tmp)
+        out[:, row] -= tmp
+    return out
 
 
 def points_jacobian(
-    fp: FoldedPoints, c: np.ndarray, x: np.ndarray, g_rot: np.ndarray, g_t: np.ndarray,
-    parent_rot: np.ndarray, omega_t: np.ndarray, jl_h: np.ndarray, th: np.ndarray,
+    fp: FoldedPoints, c: np.ndarray, x: np.ndarray, tr: Transforms,
     drot: np.ndarray | None = None, pose_blocks: np.ndarray | None = None,
 ) -> np.ndarray:
     """d points / d [poses, betas, Rh, Th]: (B, K, 3, J*3 + nb + 6).
 
-    c (B, 3, P), x (B, K, 3) from :func:`points_forward`; g_rot/g_t world transforms;
-    parent_rot (B, J, 3, 3) world rotation of each joint's parent (R(Rh) for the root);
-    omega_t (B, 3, 3, J): ``omega[b, :, :, j] = parent_rot[b, j] @ Jl(r_j)`` (joint
-    last); jl_h (B, 3, 3) = Jl(Rh); th (B, 3); drot (B, J, 3, 3, 3) local rotation
-    derivatives and pose_blocks (J,) corrective block of each joint (-1 for none),
-    needed only with pose correctives.
+    c (P, 3, B), x (K, 3, B) from :func:`points_forward`; tr with all fields set;
+    drot (B, J, 3, 3, 3) local rotation derivatives and pose_blocks (J,) corrective
+    block of each joint (-1 for none), needed only with pose correctives. The result is
+    built batch-last and returned as a (possibly non-contiguous) ``(B, ...)`` view.
     """
-    b = c.shape[0]
+    b = c.shape[-1]
     nk, nj, nb = fp.num_points, fp.num_joints, fp.num_betas
     ncol = fp.num_params
-    npair = len(fp.pk)
-    out = np.zeros((b, nk * 3 * ncol))
-    # pose: subtree sums over pairs (a matrix product), then one cross product per
-    # (point, ancestor) block, all with the block index last.
-    dvec = (c.reshape(b * 3, npair) @ fp.csum_t).reshape(b, 3, -1)
-    dvec -= fp.aW * g_t.transpose(0, 2, 1)[..., fp.ai]  # (B, 3, A)
-    om = omega_t[..., fp.ai]  # (B, 3[x], 3[a], A)
-    blocks = np.empty((b, 3, 3, len(fp.ak)))
-    dx, dy, dz = dvec[:, None, 0], dvec[:, None, 1], dvec[:, None, 2]
-    np.multiply(om[:, 1], dz, out=blocks[:, 0])
-    blocks[:, 0] -= om[:, 2] * dy
-    np.multiply(om[:, 2], dx, out=blocks[:, 1])
-    blocks[:, 1] -= om[:, 0] * dz
-    np.multiply(om[:, 0], dy, out=blocks[:, 2])
-    blocks[:, 2] -= om[:, 1] * dx
-    out[:, fp.aidx] = blocks.reshape(b, -1)
-    out = out.reshape(b, nk, 3, ncol)
-    # shape: [Grot | Grot_parent] (B*3, J*6) @ shape_mat (J*6, K*nb)
-    lhs = np.concatenate([g_rot.transpose(0, 2, 1, 3).reshape(b, 3, nj * 3),
-                          parent_rot.transpose(0, 2, 1, 3).reshape(b, 3, nj * 3)], axis=2)
-    rs = (lhs.reshape(b * 3, nj * 6) @ fp.shape_mat).reshape(b, 3, nk, nb)
-    out[..., nj * 3: nj * 3 + nb] = rs.transpose(0, 2, 1, 3)
-    rel = x - fp.row_sum[None, :, None] * th[:, None]
-    out[..., nj * 3 + nb: nj * 3 + nb + 3] = _cross_columns(jl_h[:, None], rel)
-    out[..., nj * 3 + nb + 3:] = fp.row_sum[None, :, None, None] * np.eye(3)
+    out_t = np.zeros((nk * 3 * ncol, b))
+    # pose: subtree sums over pairs, then one cross product per (point, ancestor) block
+    dvec = _sum_pairs(fp.csum, fp.csum_sparse, c)  # (A, 3, B)
+    dvec -= fp.aW * tr.t[fp.ai]
+    blocks = _cross_rows(tr.omega[fp.ai], dvec, np.empty((len(fp.ak), 3, 3, b)))
+    out_t[fp.aidx] = blocks.reshape(-1, b)
+    out4 = out_t.reshape(nk, 3, ncol, b)
+    # shape: shape_mat (K*nb, J*6) @ [Grot | Grot_parent] as ((j, d), (c, b))
+    rhs = np.concatenate([tr.rot.transpose(0, 2, 1, 3).reshape(nj * 3, 3 * b),
+                          tr.parent_rot.transpose(0, 2, 1, 3).reshape(nj * 3, 3 * b)])
+    rs = (fp.shape_mat @ rhs).reshape(nk, nb, 3, b)
+    out4[:, :, nj * 3: nj * 3 + nb] = rs.transpose(0, 2, 1, 3)
+    rel = x - fp.row_sum[:, None, None] * tr.th[None]  # (K, 3, B)
+    jl = np.broadcast_to(tr.jl_h[None], (nk, 3, 3, b))
+    _cross_rows(jl, rel, out4[:, :, nj * 3 + nb: nj * 3 + nb + 3])
+    for k in range(3):
+        out4[:, k, nj * 3 + nb + 3 + k] = fp.row_sum[:, None]
+    out = out_t.T.reshape(b, nk, 3, ncol)
     if fp.pose_mat is not None and drot is not None:
-        out[..., : nj * 3] += _corrective_jacobian(fp, g_rot, drot, pose_blocks)
+        out[..., : nj * 3] += _corrective_jacobian(fp, tr.rot, drot, pose_blocks)
     return out
 
 
-def _corrective_jacobian(fp: FoldedPoints, g_rot, drot, pose_blocks) -> np.ndarray:
-    """Pose-corrective part of d x_k / d poses: (B, K, 3, J*3)."""
-    b, nj = g_rot.shape[:2]
+def _corrective_jacobian(fp: FoldedPoints, rot_t, drot, pose_blocks) -> np.ndarray:
+    """Pose-corrective part of d x_k / d poses: (B, K, 3, J*3); rot_t (J, 3, 3, B)."""
+    nj, b = rot_t.shape[0], rot_t.shape[-1]
     nk = fp.num_points
-    lhs = g_rot.transpose(0, 2, 1, 3).reshape(b * 3, nj * 3)
+    lhs = rot_t.transpose(3, 1, 0, 2).reshape(b * 3, nj * 3)  # rows (b, c), cols (j, d)
     rp = (lhs @ fp.pose_mat).reshape(b, 3, nk, -1).transpose(0, 2, 1, 3)  # (B, K, 3, np)
     out = np.zeros((b, nk, 3, nj, 3))
     for i in np.flatnonzero(pose_blocks >= 0):

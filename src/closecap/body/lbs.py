@@ -77,11 +77,12 @@ def global_transforms(
     else:
         g_rot[:, roots] = root_rot[:, None] @ rotmats[:, roots]
         g_t[:, roots] = (root_rot[:, None] @ joints[:, roots, :, None])[..., 0] + root_t[:, None]
+    offsets = (joints - joints[:, np.maximum(parents, 0)])[..., None]  # bone vectors
     for lvl in levels[1:]:
         p = parents[lvl]
         pr = g_rot[:, p]
         g_rot[:, lvl] = pr @ rotmats[:, lvl]
-        g_t[:, lvl] = (pr @ (joints[:, lvl] - joints[:, p])[..., None])[..., 0] + g_t[:, p]
+        g_t[:, lvl] = (pr @ offsets[:, lvl])[..., 0] + g_t[:, p]
     return g_rot, g_t
 
 

@@ -34,7 +34,6 @@ from closecap.body.rotation import (
     rotvec_to_rotmat,
     rotvec_to_rotmat_and_left_jacobian,
     rotvec_to_rotmat_jacobian,
-    so3_left_jacobian,
 )
 from closecap.body.smpl_io import read_model_file
 from closecap.body.smpl_keypoints import (
@@ -186,18 +185,25 @@ class BodyModel:
         return [np.broadcast_to(a, (b, a.shape[1])) for a in arrs]
 
     def _transforms(self, poses, betas, rh, th, jacobians=False):
-        """World transforms (Rh, Th folded in) and, for Jacobians, the rotation terms."""
+        """World transforms (Rh, Th folded in) and, for Jacobians, the rotation terms.
+
+        Returns local rotations (B, J, 3, 3), their derivatives (B, J, 3, 3, 3) or None,
+        left Jacobians (B, J + 1, 3, 3) of the joints and of Rh (last) or None, rest joints
+        (B, J, 3), world rotations (B, J, 3, 3), world joint positions (B, J, 3), R(Rh).
+        """
         b, nj = poses.shape[0], self.num_joints
-        rv = poses.reshape(b, nj, 3)
+        # the joints' rotation vectors and Rh go through one vectorised call
+        rv = np.concatenate([poses.reshape(b, nj, 3), rh[:, None]], axis=1)
         drot = jl = None
         if jacobians:
             rot, jl = rotvec_to_rotmat_and_left_jacobian(rv)
             if self.posedirs is not None:
-                rot, drot = rotvec_to_rotmat_jacobian(rv)
+                _, drot = rotvec_to_rotmat_jacobian(rv[:, :nj])
         else:
             rot = rotvec_to_rotmat(rv)
+        r_h = rot[:, nj]
+        rot = rot[:, :nj]
         joints_rest = self._j0[None] + (betas @ self._js_flat.T).reshape(b, nj, 3)
-        r_h = rotvec_to_rotmat(rh)  # (B, 3, 3)
         # Rh is the root's parent: world transforms come straight out of the chain.
         g_rot, g_t = lbs.global_transforms(rot, joints_rest, self.parents, self._levels,
                                            r_h, th)
@@ -219,7 +225,10 @@ class BodyModel:
         rot, _, _, joints_rest, wg_rot, wg_t, _ = self._transforms(poses, betas, rh, th)
         pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
         if not vertices:
-            kp, _ = jac.points_forward(self._folded, wg_rot, wg_t, betas, pfeat)
+            tr = jac.Transforms(rot=wg_rot.transpose(1, 2, 3, 0), t=wg_t.transpose(1, 2, 0))
+            kp, _ = jac.points_forward(self._folded, tr, betas.T,
+                                       None if pfeat is None else pfeat.T)
+            kp = kp.transpose(2, 0, 1)
             return BodyOutput(vertices=None, joints=wg_t, keypoints=kp)
         v = lbs.shape_blend(self.v_template, self.shapedirs, betas)
         if pfeat is not None:
@@ -245,19 +254,21 @@ class BodyModel:
         rot, drot, jl, _, wg_rot, wg_t, r_h = self._transforms(poses, betas, rh, th, True)
         pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
         fp = self._folded
-        kp, parts = jac.points_forward(fp, wg_rot, wg_t, betas, pfeat)
         parent_rot = wg_rot[:, self._parent_index]
         parent_rot[:, self._root] = r_h
-        omega_t = np.einsum("bjcd,bjde->bcej", parent_rot, jl)  # (B, 3, 3, J)
-        jl_h = so3_left_jacobian(rh)
-        d_kp = jac.points_jacobian(fp, parts, kp, wg_rot, wg_t, parent_rot, omega_t, jl_h, th,
-                                   drot, self._pose_blocks)
+        tr = jac.Transforms(
+            rot=wg_rot.transpose(1, 2, 3, 0), t=wg_t.transpose(1, 2, 0),
+            parent_rot=parent_rot.transpose(1, 2, 3, 0),
+            omega=np.einsum("bjcd,bjde->jceb", parent_rot, jl[:, :-1]),
+            jl_h=jl[:, -1].transpose(1, 2, 0), th=th.T)
+        kp, parts = jac.points_forward(fp, tr, betas.T, None if pfeat is None else pfeat.T)
+        d_kp = jac.points_jacobian(fp, parts, kp, tr, drot, self._pose_blocks)
+        kp = kp.transpose(2, 0, 1)
         d_j = None
         if joints:
             fj = self._folded_joints
-            jx, jparts = jac.points_forward(fj, wg_rot, wg_t, betas, None)
-            d_j = jac.points_jacobian(fj, jparts, jx, wg_rot, wg_t, parent_rot, omega_t, jl_h,
-                                      th)
+            jx, jparts = jac.points_forward(fj, tr, betas.T, None)
+            d_j = jac.points_jacobian(fj, jparts, jx, tr)
         return BodyJacobian(keypoints=kp, d_keypoints=d_kp, joints=wg_t, d_joints=d_j)
 
     @cached_property

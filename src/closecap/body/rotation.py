@@ -59,14 +59,45 @@ def _coefficients(t: np.ndarray) -> tuple[np.ndarray, ...]:
     return pick(a_s, a_l), pick(b_s, b_l), pick(ca_s, ca_l), pick(cb_s, cb_l), pick(d_s, d_l)
 
 
+_LEVI_CIVITA = np.zeros((3, 3, 3))
+_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
+_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
+
+
+def _coefficients_abd(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """a, b, d of theta^2 = t (see :func:`_coefficients`), evaluating only what is needed."""
+    small = t < _SMALL_T
+    any_small = bool(small.any())
+    if any_small:
+        ts = np.where(small, t, 0.0)
+        a_s = 1 + ts * (-1 / 6 + ts * (1 / 120 - ts / 5040))
+        b_s = 0.5 + ts * (-1 / 24 + ts * (1 / 720 - ts / 40320))
+        d_s = 1 / 6 + ts * (-1 / 120 + ts * (1 / 5040 - ts / 362880))
+        if small.all():
+            return a_s, b_s, d_s
+        tl = np.where(small, 1.0, t)
+    else:
+        tl = t
+    th = np.sqrt(tl)
+    s = np.sin(th)
+    a_l = s / th
+    b_l = (1 - np.cos(th)) / tl
+    d_l = (1 - a_l) / tl
+    if not any_small:
+        return a_l, b_l, d_l
+    return np.where(small, a_s, a_l), np.where(small, b_s, b_l), np.where(small, d_s, d_l)
+
+
 def rotvec_to_rotmat(rotvec: np.ndarray) -> np.ndarray:
     """Rodrigues' formula; rotvec (..., 3) radians -> rotation matrices (..., 3, 3)."""
     r = np.asarray(rotvec, dtype=float)
     t = np.einsum("...i,...i->...", r, r)
-    a, b, *_ = _coefficients(t)
-    k = skew(r)
-    eye = np.broadcast_to(np.eye(3), k.shape)
-    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+    a, b, _ = _coefficients_abd(t)
+    k = np.einsum("ijk,...k->...ij", -_LEVI_CIVITA, r)
+    rot = a[..., None, None] * k + b[..., None, None] * (r[..., :, None] * r[..., None, :])
+    diag = np.arange(3)
+    rot[..., diag, diag] += (1 - b * t)[..., None]
+    return rot
 
 
 def rotvec_to_rotmat_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -94,15 +125,22 @@ def rotvec_to_rotmat_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def rotvec_to_rotmat_and_left_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation matrices (..., 3, 3) and SO(3) left Jacobians (..., 3, 3) sharing one pass."""
+    """Rotation matrices (..., 3, 3) and SO(3) left Jacobians (..., 3, 3) in one pass.
+
+    Uses ``[r]x^2 = r r^T - theta^2 I``: ``R = (1 - b t) I + a [r]x + b r r^T`` and
+    ``Jl = (1 - d t) I + b [r]x + d r r^T`` (few array operations: this runs in the
+    fitter's inner loop).
+    """
     r = np.asarray(rotvec, dtype=float)
     t = np.einsum("...i,...i->...", r, r)
-    a, b, _, _, d = _coefficients(t)
-    k = skew(r)
-    k2 = k @ k
-    eye = np.broadcast_to(np.eye(3), k.shape)
-    rot = eye + a[..., None, None] * k + b[..., None, None] * k2
-    jl = eye + b[..., None, None] * k + d[..., None, None] * k2
+    a, b, d = _coefficients_abd(t)
+    rr = r[..., :, None] * r[..., None, :]
+    k = np.einsum("ijk,...k->...ij", -_LEVI_CIVITA, r)
+    diag = np.arange(3)
+    rot = a[..., None, None] * k + b[..., None, None] * rr
+    rot[..., diag, diag] += (1 - b * t)[..., None]
+    jl = b[..., None, None] * k + d[..., None, None] * rr
+    jl[..., diag, diag] += (1 - d * t)[..., None]
     return rot, jl
 
 
