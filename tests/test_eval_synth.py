@@ -172,3 +172,15 @@ def test_oracle_tracks_and_bench_smoke(scene, monkeypatch):
                                                views=(2,), table2_views=2, fit=False))
     assert "## Table 1" in report and "## Table 2" in report and "N. track" in report
     assert "| 2 views: triangulation (true association) |" in report
+
+
+def test_rig_round_trips_through_the_easymocap_calibration(tmp_path):
+    cams = rigs.sparse_rig(3, seed=2)
+    synth.write_rig(cams, tmp_path / "calib")
+    back = rigs.rig_from_calibration(tmp_path / "calib")
+    assert [c.name for c in back] == [c.name for c in cams]
+    for a, b in zip(cams, back, strict=True):
+        np.testing.assert_allclose(b.K, a.K, atol=1e-6)
+        np.testing.assert_allclose(b.R, a.R, atol=1e-6)
+        np.testing.assert_allclose(b.center, a.center, atol=1e-6)
+        assert (b.width, b.height) == (a.width, a.height)
