@@ -264,6 +264,14 @@ def test_absent_camera_name(tmp_path):
     assert "cam_9" in msg and "cam_0, cam_1, cam_2, cam_3" in msg
 
 
+def test_malformed_toml(tmp_path):
+    path = tmp_path / "Calib.toml"
+    path.write_text('[cam_01]\nname = "cam01"\nmatrix = [ [ 1.0, 0.0\n')
+    with pytest.raises(CalibrationError) as err:
+        read_calibration(path)
+    assert "malformed TOML" in one_line(err, path)
+
+
 def test_malformed_yaml(tmp_path):
     write_calibration(rig()[:1], tmp_path)
     (tmp_path / "intri.yml").write_text("%YAML:1.0\n---\nnames: [ \"a\"\nK_a: {{{\n")

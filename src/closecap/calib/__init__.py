@@ -85,6 +85,8 @@ def detect_format(path: str | Path) -> str:
         try:
             doc = parse_toml(path)
         except CalibrationError:
+            if stripped.startswith("["):  # looks like TOML: say what is wrong with it
+                raise
             doc = None
         if doc is not None and is_pose2sim(doc):
             return "pose2sim"
