@@ -1,0 +1,42 @@
+"""``closecap body info|export-mesh``."""
+
+from __future__ import annotations
+
+import numpy as np
+from test_body_synth import make_model_arrays
+
+from closecap import cli
+
+
+def test_info_default(capsys):
+    assert cli.main(["body", "info"]) == 0
+    out = capsys.readouterr().out
+    assert "joints             24" in out and "vertices           13718" in out
+    assert "betas              10" in out and "23 (COCO23)" in out
+    height = float(out.split("mean-shape height")[1].split()[0])
+    assert 1.55 < height < 1.85
+
+
+def test_info_user_npz(tmp_path, capsys):
+    path = tmp_path / "tiny.npz"
+    np.savez(path, **make_model_arrays(nv=30, nj=4, nb=2, seed=1))
+    assert cli.main(["body", "info", "--model", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "joints             4" in out and "pose correctives   yes" in out
+
+
+def test_export_mesh(tmp_path, capsys):
+    path = tmp_path / "tall.obj"
+    assert cli.main(["body", "export-mesh", "--betas", "2", "--out", str(path)]) == 0
+    lines = path.read_text().splitlines()
+    verts = np.array([[float(v) for v in ln.split()[1:]] for ln in lines if ln.startswith("v ")])
+    faces = [ln for ln in lines if ln.startswith("f ")]
+    assert verts.shape == (13718, 3) and len(faces) == 27420
+    assert abs(verts[:, 2].min()) < 0.05
+
+
+def test_bad_betas_is_a_user_error(tmp_path, capsys):
+    rc = cli.main(["body", "export-mesh", "--betas", "1,x", "--out", str(tmp_path / "a.obj")])
+    assert rc == 2 and "--betas" in capsys.readouterr().err
+    rc = cli.main(["body", "info", "--model", str(tmp_path / "missing.pkl")])
+    assert rc == 2 and "not found" in capsys.readouterr().err
