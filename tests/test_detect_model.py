@@ -121,3 +121,17 @@ def test_export_writes_cached_onnx_for_each_size(weights, tmp_path):
     mtime = path.stat().st_mtime_ns
     assert export_onnx(weights, [(384, 640)], cache=tmp_path) == [path]  # kept, not redone
     assert path.stat().st_mtime_ns == mtime
+
+
+def test_torch_backend_agrees_with_onnx(weights, tmp_path):
+    pytest.importorskip("ultralytics")
+    from closecap.detect import create_detector
+
+    img = _frame("cam04", 40)
+    a = create_detector("torch", weights, device="cpu").detect(img)
+    b = create_detector("onnx", weights, cache=tmp_path).detect(img)
+    assert len(a) == len(b) == 2
+    for p, q in zip(a, b, strict=True):
+        assert abs(p.score - q.score) < 1e-3
+        np.testing.assert_allclose(p.keypoints[:17, :2], q.keypoints[:17, :2], atol=2.0)
+        np.testing.assert_allclose(p.box, q.box, atol=2.0)
