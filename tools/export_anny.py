@@ -230,8 +230,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
 
-    import anny
-    import torch
+    from closecap.errors import MissingExtraError
+
+    try:
+        import anny
+        import torch
+    except ImportError as err:
+        raise MissingExtraError(err.name or "anny", "export") from err
 
     from closecap.body import build_model
     from closecap.body.rotation import rotvec_to_rotmat
