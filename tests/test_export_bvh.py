@@ -75,6 +75,12 @@ def test_bvh_header_layout(tmp_path):
                          np.zeros((1, 3)), vertices=False).joints[0]
     idx = [skel.names.index(n) for n in model.joint_names]
     np.testing.assert_allclose(pos[0, idx], rest, atol=1e-6)
+    # end sites continue their bone (the head's points up, the wrist's outwards)
+    for leaf, parent in (("head", "neck"), ("left_wrist", "left_elbow")):
+        off = skel.offsets[skel.names.index(f"{leaf}_end")]
+        bone = rest[model.joint_names.index(leaf)] - rest[model.joint_names.index(parent)]
+        assert off @ bone / (np.linalg.norm(off) * np.linalg.norm(bone)) > 0.999
+        assert 0.02 <= np.linalg.norm(off) <= 0.1
 
 
 def test_bvh_names_are_single_tokens_and_unique(tmp_path):

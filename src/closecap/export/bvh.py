@@ -4,7 +4,10 @@ The hierarchy's offsets are the person's shaped rest joints (metres). The root
 has six channels (position, then ``Zrotation Xrotation Yrotation``), every other
 joint three, angles in degrees; ``R = Rz @ Rx @ Ry`` per joint, relative to its
 parent, as BVH readers (Blender, MotionBuilder) expect. Positions are written
-in a Y-up frame obtained by ``world_to_bvh`` (3, 3), default identity.
+in a Y-up frame obtained by ``world_to_bvh`` (3, 3), default identity: offsets
+``W (J_j - J_parent)``, root position ``W (R(Rh) J_root + Th)``, local rotations
+``W R W^T``. Joint names become unique whitespace-free tokens; each leaf gets an End
+Site that continues its bone. Motion row ``k`` is frame ``k`` of the sequence.
 """
 
 from __future__ import annotations
@@ -17,6 +20,19 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from closecap.io.atomic import atomic_write_bytes
+
+
+def _end_site(rest_joints: np.ndarray, parents: np.ndarray, j: int, W: np.ndarray
+              ) -> np.ndarray:
+    """(3,) End Site offset of leaf joint ``j`` in the BVH frame: it continues the parent
+    bone by a quarter of its length (2-10 cm), so a leaf bone (head, hands, feet) points the
+    right way in Blender and MotionBuilder; straight up (+Y) for a lone root."""
+    p = int(parents[j])
+    bone = W @ (rest_joints[j] - rest_joints[p]) if p >= 0 else np.zeros(3)
+    n = float(np.linalg.norm(bone))
+    if n < 1e-9:
+        return np.array([0.0, 0.05, 0.0])
+    return bone / n * float(np.clip(0.25 * n, 0.02, 0.10))
 
 
 def _euler_zxy_deg(rot: Rotation) -> np.ndarray:
@@ -84,9 +100,10 @@ def write_bvh(path: str | Path, rest_joints: np.ndarray, parents: np.ndarray,
             for c in children[j]:
                 emit(c, depth + 1)
         else:
+            end = _end_site(rest_joints, parents, j, W)
             lines.append(f"{ind}  End Site")
             lines.append(f"{ind}  {{")
-            lines.append(f"{ind}    OFFSET 0.000000 0.050000 0.000000")
+            lines.append(f"{ind}    OFFSET {end[0]:.6f} {end[1]:.6f} {end[2]:.6f}")
             lines.append(f"{ind}  }}")
         lines.append(f"{ind}}}")
 
