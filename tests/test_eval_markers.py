@@ -65,3 +65,26 @@ def test_marker_error_stats_known_values():
     assert s["std"] == pytest.approx(np.std([5, 20, 15]))
     assert s["std_all"] == pytest.approx(np.std([10, 0, 20, 20, 0, 30]))
     assert s["frames"] == 3
+
+
+def test_stored_default_markers_match_the_rules():
+    from closecap.body import load_body_model
+    from closecap.errors import CloseCapError
+
+    try:
+        model = load_body_model("default")
+    except CloseCapError:
+        pytest.skip("default body model absent")
+    ids = MK.model_marker_vertices(model)
+    assert len(set(ids.tolist())) == 38 and ids.max() < model.num_vertices
+    p, b, r, t = model.zero_params(1)
+    out = model.forward(p, b, r, t)
+    ruled = MK.select_marker_vertices(out.vertices[0], out.keypoints[0])
+    v = out.vertices[0]
+    assert np.linalg.norm(v[ids] - v[ruled], axis=1).max() < 0.03
+    pos = dict(zip(MK.MARKER_NAMES, v[ids], strict=True))
+    fwd, left, up = MK.body_frame(out.keypoints[0])
+    hip = 0.5 * (out.keypoints[0, 11] + out.keypoints[0, 12])
+    assert (pos["sternum"] - hip) @ fwd > 0.05 and (pos["upper_back"] - hip) @ fwd < 0
+    assert (pos["left_thigh"] - hip) @ left > 0.1 and (pos["right_thigh"] - hip) @ left < -0.1
+    assert (pos["head_top"] - pos["navel"]) @ up > 0.6

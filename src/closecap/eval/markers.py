@@ -9,10 +9,12 @@ estimated mesh (same topology).
 Marker vertices are chosen on any body model by named landmark rules
 (:data:`MARKER_RULES`): at the model's rest mesh, each rule names an anchor built from
 COCO23 keypoints, a direction in the body frame (forward F, left L, up U, found from
-the keypoints, so no axis convention is assumed) and a radius; the marker is the vertex
-within the radius of the anchor that lies farthest along the direction (the skin point
-a marker would sit on; a vertex already taken by an earlier rule is skipped). Any other
-set can be passed as a vertex list.
+the keypoints, so no axis convention is assumed) and a reach. The marker is where a ray
+from the anchor along the direction leaves the body: the first vertex along the ray
+among those within 2 cm of it (the skin point a marker would sit on). On coarse meshes
+where no vertex is that close, it is the vertex within the reach that lies farthest
+along the direction. A vertex already taken by an earlier rule is skipped. Any other set
+can be passed as a vertex list.
 
 Statistics (:func:`marker_error_stats`): ``mean`` over all markers and frames, ``std``
 over the per-frame means (the paper's "average distance with standard deviation ...
@@ -42,18 +44,19 @@ MARKER_RULES: dict[str, tuple[tuple[tuple[str, float], ...], tuple[float, float,
     "sacrum": ((("hip", 1.0),), (-1, 0, 0), 0.12),
     "left_shoulder_top": ((("left_shoulder", 1.0),), (0, 0, 1), 0.08),
     "right_shoulder_top": ((("right_shoulder", 1.0),), (0, 0, 1), 0.08),
-    "left_chest": ((("left_shoulder", 0.7), ("left_hip", 0.3)), (1, 0, 0), 0.1),
-    "right_chest": ((("right_shoulder", 0.7), ("right_hip", 0.3)), (1, 0, 0), 0.1),
+    "left_chest": ((("left_shoulder", 0.4), ("sho", 0.3), ("left_hip", 0.3)), (1, 0, 0), 0.15),
+    "right_chest": ((("right_shoulder", 0.4), ("sho", 0.3), ("right_hip", 0.3)), (1, 0, 0),
+                    0.15),
     "left_upper_arm": ((("left_shoulder", 0.5), ("left_elbow", 0.5)), (0, 1, 0), 0.07),
     "right_upper_arm": ((("right_shoulder", 0.5), ("right_elbow", 0.5)), (0, -1, 0), 0.07),
     "left_elbow": ((("left_elbow", 1.0),), (-1, 0, 0), 0.06),
     "right_elbow": ((("right_elbow", 1.0),), (-1, 0, 0), 0.06),
     "left_forearm": ((("left_elbow", 0.5), ("left_wrist", 0.5)), (0, 1, 0), 0.06),
     "right_forearm": ((("right_elbow", 0.5), ("right_wrist", 0.5)), (0, -1, 0), 0.06),
-    "left_wrist_front": ((("left_wrist", 1.0),), (1, 0, 0), 0.05),
-    "right_wrist_front": ((("right_wrist", 1.0),), (1, 0, 0), 0.05),
-    "left_wrist_back": ((("left_wrist", 1.0),), (-1, 0, 0), 0.05),
-    "right_wrist_back": ((("right_wrist", 1.0),), (-1, 0, 0), 0.05),
+    "left_wrist_out": ((("left_wrist", 1.0),), (0, 1, 0), 0.05),
+    "right_wrist_out": ((("right_wrist", 1.0),), (0, -1, 0), 0.05),
+    "left_wrist_in": ((("left_wrist", 1.0),), (0, -1, 0), 0.05),
+    "right_wrist_in": ((("right_wrist", 1.0),), (0, 1, 0), 0.05),
     "left_hip_front": ((("left_hip", 1.0),), (1, 0.5, 0), 0.1),
     "right_hip_front": ((("right_hip", 1.0),), (1, -0.5, 0), 0.1),
     "left_thigh": ((("left_hip", 0.5), ("left_knee", 0.5)), (0, 1, 0), 0.09),
@@ -73,7 +76,11 @@ MARKER_NAMES: tuple[str, ...] = tuple(MARKER_RULES)
 
 # Marker vertex ids computed by :func:`select_marker_vertices` for the embedded default
 # model, keyed by its vertex count (a different model gets computed ids).
-STORED_MARKERS: dict[int, tuple[int, ...]] = {}
+STORED_MARKERS: dict[int, tuple[int, ...]] = {
+    13718: (1024, 7803, 12091, 5508, 1491, 1598, 1875, 4000, 4351, 4216, 8053, 1377, 8448, 1792,
+            8350, 1694, 9988, 3336, 10100, 3448, 10517, 3868, 10550, 3901, 10930, 4320, 11083,
+            4481, 11217, 4615, 11350, 4748, 12937, 6356, 12921, 6340, 11579, 4977),
+}
 
 
 def _named_point(kp: np.ndarray, name: str) -> np.ndarray:
@@ -102,8 +109,13 @@ def body_frame(keypoints: np.ndarray) -> np.ndarray:
     return np.stack([fwd, left, up])
 
 
-def select_marker_vertices(vertices: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
-    """Marker vertex ids (38,) on a mesh (V, 3) with its COCO23 keypoints (23, 3) by rule."""
+def select_marker_vertices(
+    vertices: np.ndarray, keypoints: np.ndarray, ray_tolerance: float = 0.02
+) -> np.ndarray:
+    """Marker vertex ids (38,) on a mesh (V, 3) with its COCO23 keypoints (23, 3) by rule.
+
+    ray_tolerance: metres; vertices this close to the ray count as on it (dense meshes).
+    """
     v = np.asarray(vertices, dtype=float)
     kp = np.asarray(keypoints, dtype=float)
     frame = body_frame(kp)
@@ -113,11 +125,22 @@ def select_marker_vertices(vertices: np.ndarray, keypoints: np.ndarray) -> np.nd
         d = np.asarray(direction, float) @ frame
         d /= np.linalg.norm(d)
         rel = v - anchor
-        near = np.linalg.norm(rel, axis=1) <= radius
+        proj = rel @ d
+        perp = np.linalg.norm(rel - proj[:, None] * d, axis=1)
+        # 1) where a ray from the anchor along d first leaves the body: the nearest vertex
+        #    (along the ray) among those close to the ray, within reach
+        on_ray = (proj > 0) & (proj <= max(radius, 0.2)) & (perp <= ray_tolerance)
+        on_ray[out] = False
+        if on_ray.any():
+            out.append(int(np.flatnonzero(on_ray)[np.argmin(proj[on_ray])]))
+            continue
+        # 2) coarse meshes: the vertex within ``radius`` lying farthest along d
+        dist = np.linalg.norm(rel, axis=1)
+        near = dist <= radius
         if not near.any():
-            near = np.linalg.norm(rel, axis=1) <= np.linalg.norm(rel, axis=1).min() * 1.5
-        score = np.where(near, rel @ d, -np.inf)
-        score[out] = -np.inf          # on coarse meshes two rules may want one vertex
+            near = dist <= dist.min() * 1.5
+        score = np.where(near, proj, -np.inf)
+        score[out] = -np.inf          # two rules may want one vertex
         out.append(int(np.argmax(score)))
     return np.asarray(out, dtype=np.int64)
 
