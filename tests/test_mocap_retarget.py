@@ -268,10 +268,12 @@ def test_load_salsa_pair_keeps_one_world(tmp_path):
     jf = model.forward(follow.poses, np.tile(follow.betas, (57, 1)), follow.Rh,
                        follow.Th).joints
     cl, cf = (c.subsample(40) for c in salsa_clips(1, DATA))
-    # the partners' relative placement survives: pelvis-to-pelvis distance as in the mocap
-    d_model = np.linalg.norm(jl[:, 0] - jf[:, 0], axis=1)
-    d_mocap = np.linalg.norm(cl.positions[:, 0] - cf.positions[:, 0], axis=1)
-    assert np.abs(d_model - d_mocap).max() < 0.08
+    # the partners' relative placement survives: hip-centre distance as in the mocap
+    hips = [NAMES.index("left_hip"), NAMES.index("right_hip")]
+    mh = [cl.index("lThigh"), cl.index("rThigh")]
+    d_model = np.linalg.norm(jl[:, hips].mean(1) - jf[:, hips].mean(1), axis=1)
+    d_mocap = np.linalg.norm(cl.positions[:, mh].mean(1) - cf.positions[:, mh].mean(1), axis=1)
+    assert np.abs(d_model - d_mocap).max() < 0.06
     assert len(list(tmp_path.glob("*.npz"))) == 2
 
 

@@ -109,7 +109,7 @@ SMPL_NAMES = ("pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_k
 def smpl_like_rest():
     """SMPL's own frame: Y up, the person faces +Z, their left is +X; T-pose."""
     J = np.zeros((24, 3))
-    side = {"hip": (0.07, -0.1, 0), "knee": (0.1, -0.5, 0), "ankle": (0.09, -0.9, -0.02),
+    side = {"hip": (0.09, -0.1, 0), "knee": (0.09, -0.5, 0), "ankle": (0.09, -0.9, 0),
             "foot": (0.12, -0.95, 0.1), "collar": (0.07, 0.3, 0), "shoulder": (0.17, 0.33, 0),
             "elbow": (0.42, 0.33, 0), "wrist": (0.68, 0.33, 0), "hand": (0.76, 0.33, 0)}
     mid = {"pelvis": (0, 0, 0), "spine1": (0, 0.1, 0), "spine2": (0, 0.2, 0),
@@ -125,7 +125,7 @@ def smpl_like_rest():
 
 
 def test_joint_limit_axes_match_smpl_convention_and_residuals():
-    lim = JointLimitPrior.from_rest_joints(smpl_like_rest(), SMPL_NAMES, weight=2.0)
+    lim = JointLimitPrior.from_rest_joints(smpl_like_rest(), SMPL_NAMES, weight=2.0, margin=0)
     ax = dict(zip(lim.names, lim.axes, strict=True))
     # SMPL: knees flex about +X; the left elbow about -Y, the right about +Y (SMPLify's
     # angle prior penalises the same signs)
@@ -142,7 +142,7 @@ def test_joint_limit_axes_match_smpl_convention_and_residuals():
     assert np.isclose(r[1, lim.names.index("left_knee")], -1.0, atol=0.01)
     assert np.isclose(r[2, lim.names.index("left_elbow")], -0.8, atol=0.01)
     # finite-difference check of the Jacobian away from the hinge's kink at s = 0
-    smooth = np.abs(lim.flexion(poses)) > 1e-3
+    smooth = np.abs(lim.flexion(poses) - lim.lower) > 1e-3
     for b in (1, 2):
         for i in range(72):
             d = np.zeros(72)
@@ -179,8 +179,28 @@ def test_default_prior_evidence_heldout_vs_random_and_impossible():
     P = motion.poses.reshape(len(X), -1, 3).copy()
     for j, a, n in zip(lim.joints, lim.axes, lim.names, strict=True):
         if "knee" in n:
-            P[:, j] += (-1.0 - P[:, j] @ a)[:, None] * a
+            P[:, j] += (-1.0 - P[:, j] @ a)[:, None] * a  # 1 rad past the rest pose
     bad = prior.log_likelihood(P.reshape(len(X), -1)[:, 3:])
     assert np.median(held) > np.median(rand) + 100
     assert np.median(held) > np.median(bad) + 20
     assert np.mean(held > bad) > 0.95
+
+
+def test_joint_limit_allows_straightening_a_bent_rest_limb():
+    """An A-pose elbow bent 45 degrees at rest: straightening it (-45 deg) is fine,
+    bending it backwards past straight is not; the axis is the bones' plane normal."""
+    rest = smpl_like_rest()
+    i_e, i_w = SMPL_NAMES.index("left_elbow"), SMPL_NAMES.index("left_wrist")
+    fore = rest[i_w] - rest[i_e]
+    L = np.linalg.norm(fore)
+    rest[i_w] = rest[i_e] + L * np.array([np.cos(np.pi / 4), 0, np.sin(np.pi / 4)])  # forward
+    lim = JointLimitPrior.from_rest_joints(rest, SMPL_NAMES, margin=0.1)
+    k = lim.names.index("left_elbow")
+    assert np.allclose(lim.axes[k], [0, -1, 0], atol=1e-9)
+    assert np.isclose(lim.lower[k], -np.pi / 4 - 0.1)
+    poses = np.zeros((3, 72))
+    poses[0, 3 * i_e + 1] = np.pi / 4         # rotate about +Y by 45 deg: straight arm
+    poses[1, 3 * i_e + 1] = np.pi / 4 + 0.3   # past straight, backwards
+    poses[2, 3 * i_e + 1] = -1.0              # more bent: fine
+    r, _ = lim.residuals_and_jacobian(poses)
+    assert r[0, k] == 0 and r[2, k] == 0 and np.isclose(r[1, k], -0.2)

@@ -197,26 +197,38 @@ class JointLimitPrior:
 
     For each limited joint j with unit flexion axis ``a_j`` (in the parent's frame,
     which for an SMPL-layout model at rest is the model frame), ``s_j = a_j . theta_j``
-    is the flexion angle; bending the wrong way (``s_j < 0``) costs
-    ``r_j = weight * min(s_j, 0)``. Axes come from the model's rest joints
-    (:meth:`from_rest_joints`): knee axis ``a ~ forward x shin`` (flexion moves the
-    ankle backwards), elbow axis ``a ~ forearm x forward`` (flexion moves the wrist
-    forwards), with forward = left x up from the hips and the spine.
+    is the flexion angle relative to the rest pose. A straight limb has
+    ``s_j = -phi_j``, with ``phi_j`` the limb's bend in the rest pose (an A-pose
+    model's elbows are bent); bending further back than ``lower_j = -phi_j - margin``
+    costs ``r_j = weight * min(s_j - lower_j, 0)``.
+
+    Axes come from the model's rest joints (:meth:`from_rest_joints`), with
+    forward = left x up from the hips and the spine:
+
+    - a limb bent at rest by more than 10 degrees forwards (the right way) uses the
+      normal of its two bones, ``a ~ parent bone x child bone``;
+    - otherwise knees use ``a ~ forward x shin`` (flexion moves the ankle backwards)
+      and elbows ``a ~ forearm x forward`` (flexion moves the wrist forwards), and
+      ``phi`` is the signed rest bend about that axis.
     """
 
     joints: np.ndarray      # (L,) joint indices
     axes: np.ndarray        # (L, 3) unit flexion axes
+    lower: np.ndarray       # (L,) lowest allowed flexion component, radians
     names: tuple[str, ...]
     num_joints: int
     weight: float = 1.0
 
     @classmethod
-    def from_rest_joints(cls, rest: np.ndarray, joint_names, weight: float = 1.0):
-        """Build from rest joints (J, 3) and names with ``left_/right_`` knee, ankle,
-        elbow, wrist, hip and a neck (SMPL names)."""
+    def from_rest_joints(cls, rest: np.ndarray, joint_names, weight: float = 1.0,
+                         margin: float = 0.1):
+        """Build from rest joints (J, 3) and SMPL joint names (``left_/right_`` hip, knee,
+        ankle, shoulder, elbow, wrist and ``neck``); margin: radians of allowed
+        hyperextension past straight."""
         idx = {n: i for i, n in enumerate(joint_names)}
         need = ["left_hip", "right_hip", "left_knee", "right_knee", "left_ankle",
-                "right_ankle", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "neck"]
+                "right_ankle", "left_shoulder", "right_shoulder", "left_elbow", "right_elbow",
+                "left_wrist", "right_wrist", "neck"]
         missing = [n for n in need if n not in idx]
         if missing:
             raise ValueError(f"joint-limit prior needs joints {missing}")
@@ -226,34 +238,41 @@ class JointLimitPrior:
         left = rest[idx["left_hip"]] - rest[idx["right_hip"]]
         left = _unit(left - up * (left @ up))
         fwd = np.cross(left, up)
-        joints, axes, names = [], [], []
+        joints, axes, lower, names = [], [], [], []
         for side in ("left", "right"):
-            shin = rest[idx[f"{side}_ankle"]] - rest[idx[f"{side}_knee"]]
-            joints.append(idx[f"{side}_knee"])
-            axes.append(_unit(np.cross(fwd, shin)))
-            names.append(f"{side}_knee")
-            fore = rest[idx[f"{side}_wrist"]] - rest[idx[f"{side}_elbow"]]
-            joints.append(idx[f"{side}_elbow"])
-            axes.append(_unit(np.cross(fore, fwd)))
-            names.append(f"{side}_elbow")
-        return cls(np.array(joints), np.array(axes), tuple(names), len(joint_names), weight)
+            for top, mid, end, is_knee in (("hip", "knee", "ankle", True),
+                                           ("shoulder", "elbow", "wrist", False)):
+                p = _unit(rest[idx[f"{side}_{mid}"]] - rest[idx[f"{side}_{top}"]])
+                c = _unit(rest[idx[f"{side}_{end}"]] - rest[idx[f"{side}_{mid}"]])
+                a = _unit(np.cross(fwd, c) if is_knee else np.cross(c, fwd))
+                bend = np.cross(p, c)
+                if np.linalg.norm(bend) > np.sin(np.radians(10)) and bend @ a > 0:
+                    a = _unit(bend)
+                phi = np.arctan2(bend @ a, p @ c)  # rest bend about a, radians
+                joints.append(idx[f"{side}_{mid}"])
+                axes.append(a)
+                lower.append(-phi - margin)
+                names.append(f"{side}_{mid}")
+        return cls(np.array(joints), np.array(axes), np.array(lower), tuple(names),
+                   len(joint_names), weight)
 
     @classmethod
-    def from_model(cls, model, weight: float = 1.0) -> JointLimitPrior:
+    def from_model(cls, model, weight: float = 1.0, margin: float = 0.1) -> JointLimitPrior:
         """Rest joints at mean shape from the model's own forward (zero pose)."""
         J, nb = model.num_joints, model.num_betas
         out = model.forward(np.zeros((1, J * 3)), np.zeros((1, nb)), np.zeros((1, 3)),
                             np.zeros((1, 3)))
-        return cls.from_rest_joints(out.joints[0], model.joint_names, weight)
+        return cls.from_rest_joints(out.joints[0], model.joint_names, weight, margin)
 
     def flexion(self, poses: np.ndarray) -> np.ndarray:
-        """(B, L) flexion angles (radians) of the limited joints; poses (B, J*3)."""
+        """(B, L) flexion components (radians, relative to rest) of the limited joints;
+        poses (B, J*3)."""
         p = np.atleast_2d(np.asarray(poses, dtype=float)).reshape(-1, self.num_joints, 3)
         return np.einsum("bld,ld->bl", p[:, self.joints], self.axes)
 
     def residuals_and_jacobian(self, poses: np.ndarray):
         """Residuals (B, L) and Jacobian (B, L, J*3) with respect to ``poses``."""
-        s = self.flexion(poses)
+        s = self.flexion(poses) - self.lower
         wrong = s < 0
         r = self.weight * np.where(wrong, s, 0.0)
         B, L = s.shape
