@@ -10,6 +10,11 @@ Or, from a Python with closecap installed, compare a whole run against the body 
 
     python tools/blender_check.py compare OUT --model default
 
+Or open both in Blender's window, with the fixes below applied, at the capture's frame
+rate (the output ``-``)::
+
+    blender --python tools/blender_check.py -- OUT/scene.glb OUT/bvh/person_0.bvh - --fps 30
+
 Either input may be ``-`` to skip it. ``--frames`` are 0-based animation frames (the
 glTF sample at time ``k / fps``, the BVH's ``k``-th motion row); default: 0, the last
 and three in between.
@@ -161,8 +166,27 @@ def check_bvh(path: str, frames: list[int] | None) -> tuple[dict, list[int]]:
     return {"bones": names, "heads": heads, "frame_count": count}, frames
 
 
+def open_for_viewing(glb: str, bvh: str, fps: float) -> None:
+    """Import both files into the open (GUI) session, with the compat fixes, and set the
+    scene's frame rate and range to the capture's."""
+    _numpy_compat()
+    _bvh_compat()
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = max(1, round(fps)), 1.0
+    if glb != "-":
+        bpy.ops.import_scene.gltf(filepath=glb)
+    if bvh != "-":
+        bpy.ops.import_anim.bvh(filepath=bvh, frame_start=1, use_fps_scale=False,
+                                update_scene_fps=False, update_scene_duration=True)
+    end = max((int(round(act.frame_range[1])) for act in bpy.data.actions), default=1)
+    scene.frame_start, scene.frame_end = 0, end
+
+
 def main() -> None:
     a = _args()
+    if a["json"] == "-":  # just open them (run without -b for the GUI)
+        open_for_viewing(a["glb"], a["bvh"], a["fps"] or 30.0)
+        return
     _clear_scene()
     result: dict = {"blender": bpy.app.version_string, "fps": a["fps"] or 30.0}
     frames = a["frames"]
