@@ -13,6 +13,7 @@ Targets (NumPy, 2-core CPU): keypoints + Jacobian <= 0.5 ms for one person and
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 from datetime import date
@@ -25,25 +26,29 @@ from closecap.body import load_body_model
 RESULTS = Path(__file__).resolve().parent / "results" / "body.md"
 
 
-def _best(fn, repeat: int, min_time: float = 0.2) -> float:
-    """Best per-call time in seconds over ``repeat`` runs of a loop of at least ``min_time``."""
+def _best(fn, repeat: int, min_time: float = 0.2) -> tuple[float, float]:
+    """Best per-call (wall, CPU) seconds over ``repeat`` loops of at least ``min_time``.
+
+    CPU time (``time.process_time``) is reported next to wall time because the
+    development machines are shared: other processes inflate wall time, not CPU time.
+    """
     fn()
-    n, t = 1, 0.0
+    n = 1
     while True:
         t0 = time.perf_counter()
         for _ in range(n):
             fn()
-        t = time.perf_counter() - t0
-        if t >= min_time:
+        if time.perf_counter() - t0 >= min_time:
             break
         n *= 2
-    best = t / n
-    for _ in range(repeat - 1):
-        t0 = time.perf_counter()
+    best_wall = best_cpu = float("inf")
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(n):
             fn()
-        best = min(best, (time.perf_counter() - t0) / n)
-    return best
+        best_wall = min(best_wall, (time.perf_counter() - t0) / n)
+        best_cpu = min(best_cpu, (time.process_time() - c0) / n)
+    return best_wall, best_cpu
 
 
 def _cpu() -> str:
@@ -65,9 +70,11 @@ def run(model_path: str, repeat: int) -> str:
                 rng.normal(size=(b, model.num_betas)), rng.normal(size=(b, 3)),
                 rng.normal(size=(b, 3)))
 
-    p1, p256 = params(1), params(256)
+    p1, p16, p256 = params(1), params(16), params(256)
     model.keypoints_jacobian(*p1)  # warm the folded regressor
+    ref = np.ones(1_000_000)
     rows = [
+        ("reference: 1M float64 multiply", _best(lambda: ref * 2.0, repeat), 1, None),
         ("keypoints only, 1 person", _best(lambda: model.keypoints(*p1), repeat), 1, None),
         ("keypoints + Jacobian, 1 person",
          _best(lambda: model.keypoints_jacobian(*p1), repeat), 1, 0.5e-3),
@@ -78,23 +85,26 @@ def run(model_path: str, repeat: int) -> str:
         ("keypoints + joints + both Jacobians, batch 256",
          _best(lambda: model.jacobian(*p256, joints=True), repeat), 256, None),
         ("full mesh, 1 person", _best(lambda: model.forward(*p1), repeat), 1, 5e-3),
-        ("full mesh, batch 16", _best(lambda: model.forward(*params(16)), repeat), 16, None),
+        ("full mesh, batch 16", _best(lambda: model.forward(*p16), repeat), 16, None),
     ]
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     lines = [
         f"# Body model timings ({date.today().isoformat()})",
         "",
         f"Model `{model_path}`: {model.num_joints} joints, {model.num_vertices} vertices, "
         f"{model.num_betas} betas, pose correctives: {model.posedirs is not None}.",
-        f"Machine: {_cpu()}, {platform.machine()}, Python {platform.python_version()}, "
-        f"NumPy {np.__version__}, best of {repeat}.",
+        f"Machine: {_cpu()}, {os.cpu_count()} CPUs, {platform.machine()}, Python "
+        f"{platform.python_version()}, NumPy {np.__version__}; load average {load:.1f} "
+        f"at the start; best of {repeat}.",
         "",
-        "| case | per call | per person | target | ok |",
-        "|---|---:|---:|---:|:-:|",
+        "| case | wall per call | CPU per call | CPU per person | target | ok (CPU) |",
+        "|---|---:|---:|---:|---:|:-:|",
     ]
-    for name, t, b, target in rows:
+    for name, (wall, cpu), b, target in rows:
         tgt = "" if target is None else f"{target * 1e3:.3f} ms"
-        ok = "" if target is None else ("yes" if t <= target else "no")
-        lines.append(f"| {name} | {t * 1e3:.3f} ms | {t / b * 1e6:.1f} us | {tgt} | {ok} |")
+        ok = "" if target is None else ("yes" if cpu <= target else "no")
+        lines.append(f"| {name} | {wall * 1e3:.3f} ms | {cpu * 1e3:.3f} ms | "
+                     f"{cpu / b * 1e6:.1f} us | {tgt} | {ok} |")
     return "\n".join(lines) + "\n"
 
 
