@@ -231,3 +231,19 @@ def test_cli_frame_range_is_checked(tmp_path, views, capsys):
     assert main(["detect", "--videos", str(views[0]), "--out", str(tmp_path / "o"),
                  "--frames", "5:2"]) == 2
     assert "START:STOP" in capsys.readouterr().err
+
+
+def test_write_errors_surface(tmp_path, views, monkeypatch):
+    from closecap.detect import runner
+
+    calls = []
+
+    def failing(path, people, layout):
+        calls.append(path)
+        if len(calls) == 2:
+            raise InputError("disk full", path=path, fix="free space")
+
+    monkeypatch.setattr(runner, "write_openpose_frame", failing)
+    with pytest.raises(InputError, match="disk full"):
+        detect_views(views, FakeDetector(), tmp_path / "out", progress=False)
+    assert len(calls) < 12  # stopped early, not after every frame of every view

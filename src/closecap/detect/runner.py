@@ -6,18 +6,23 @@ Output layout (read back by :func:`closecap.io.read_keypoints_dir`)::
     OUT/detect_info.json                            # detector, settings, timings
 
 Views are processed one after another, frames streamed one at a time (never a
-whole video in memory), each file written atomically. A rerun skips the frames
-whose file exists, so a killed run resumes where it stopped. A frame that fails
-to decode writes nothing (it is retried by the next run); a frame with nobody
-in it writes an empty ``people`` list.
+whole video in memory: a decoding thread reads at most two frames ahead, a writing
+thread writes the files, both overlapping detection), each file written atomically.
+A rerun skips the frames whose file exists, so a killed run resumes where it
+stopped. A frame that fails to decode writes nothing (it is retried by the next
+run); a frame with nobody in it writes an empty ``people`` list.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import queue
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,6 +52,7 @@ class ViewStats:
     decode: list[float] = field(default_factory=list)
     detect: list[float] = field(default_factory=list)
     write: list[float] = field(default_factory=list)
+    wall: float = 0.0  # seconds spent on this view (decode, detect and write overlap)
 
 
 @dataclass(frozen=True)
@@ -61,7 +67,8 @@ class DetectSummary:
         return sum(v.written for v in self.views)
 
     def table(self) -> str:
-        """Per-image timing summary as Markdown (milliseconds)."""
+        """Per-image timing summary as Markdown: mean ms per image of each step (decoding
+        and writing run in their own threads, overlapping detection) and frames/s of the view."""
         rows = ["| view | frames | written | skipped | failed | people/frame | decode ms | "
                 "detect ms | write ms | frames/s |", "|---|---|---|---|---|---|---|---|---|---|"]
 
@@ -69,8 +76,7 @@ class DetectSummary:
             return f"{1000 * float(np.mean(xs)):.1f}" if xs else "-"
 
         for v in self.views:
-            total = sum(v.decode) + sum(v.detect) + sum(v.write)
-            fps = f"{v.written / total:.1f}" if v.written and total > 0 else "-"
+            fps = f"{v.written / v.wall:.1f}" if v.written and v.wall > 0 else "-"
             ppf = f"{v.people / v.written:.2f}" if v.written else "-"
             rows.append(f"| {v.name} | {v.frames} | {v.written} | {v.skipped} | {v.failed} | "
                         f"{ppf} | {ms(v.decode)} | {ms(v.detect)} | {ms(v.write)} | {fps} |")
@@ -99,6 +105,98 @@ def _progress(total: int, desc: str, enabled: bool):
 
     return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, dynamic_ncols=True,
                 leave=True, smoothing=0.1)
+
+
+_DONE = object()
+
+
+def _prefetch(reader, indices: Sequence[int], depth: int = 2) -> Iterator[
+    tuple[int, np.ndarray | None, float]
+]:
+    """Yield ``(frame, image or None, decode seconds)``, decoding up to ``depth`` frames
+    ahead in a thread (OpenCV releases the GIL), so decoding overlaps detection.
+
+    At most ``depth + 1`` frames are in memory. The reader is used by that thread only.
+    """
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work() -> None:
+        try:
+            for i in indices:
+                t0 = time.perf_counter()
+                image = reader[i][0]
+                if not put((i, image, time.perf_counter() - t0)):
+                    return
+        except BaseException as err:  # noqa: BLE001 - handed to the consumer and re-raised
+            put(err)
+            return
+        put(_DONE)
+
+    thread = threading.Thread(target=work, name="closecap-decode", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = q.get()
+            if item is _DONE:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join()
+
+
+class _Writer:
+    """Writes OpenPose files in a background thread (the fsync waits overlap detection).
+
+    Leaving the ``with`` block waits for every pending write, also after an error or
+    an interrupt, so only complete files and no stray temporaries remain; the first
+    write error is re-raised there.
+    """
+
+    def __init__(self, stats: ViewStats, max_pending: int = 8):
+        self.stats = stats
+        self.max_pending = max_pending
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="closecap-write")
+        self.pending: list[Future] = []
+
+    def _write(self, path: Path, people: list[Person2D]) -> None:
+        t0 = time.perf_counter()
+        write_openpose_frame(path, rounded(people), layout=OUTPUT_LAYOUT)
+        self.stats.write.append(time.perf_counter() - t0)
+        self.stats.written += 1
+        self.stats.people += len(people)
+
+    def submit(self, path: Path, people: list[Person2D]) -> None:
+        still = []
+        for f in self.pending:
+            if f.done():
+                f.result()  # re-raise a write error as soon as it is seen
+            else:
+                still.append(f)
+        self.pending = still
+        if len(self.pending) >= self.max_pending:
+            self.pending.pop(0).result()
+        self.pending.append(self.pool.submit(self._write, path, people))
+
+    def __enter__(self) -> _Writer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.pool.shutdown(wait=True)
+        for f in self.pending:
+            f.result()  # re-raise the first write error
 
 
 def detect_views(
@@ -143,29 +241,24 @@ def detect_views(
         if not todo:
             log.info("%s: all %d frames already written", name, len(wanted))
             continue
+        t_view = time.perf_counter()
         with open_views([path], [name], allow_truncate=True) as reader, \
-                _progress(len(todo), name, progress) as bar:
-            for i in todo:
-                t0 = time.perf_counter()
-                image = reader[i][0]
-                t1 = time.perf_counter()
+                _progress(len(todo), name, progress) as bar, _Writer(vs) as writer, \
+                closing(_prefetch(reader, todo)) as decoded:
+            for i, image, decode_s in decoded:
                 if image is None:
                     vs.failed += 1
                     bar.update(1)
                     continue
+                t1 = time.perf_counter()
                 people = detector.detect(image)
-                t2 = time.perf_counter()
-                write_openpose_frame(frame_path(out_dir, name, i), rounded(people),
-                                     layout=OUTPUT_LAYOUT)
-                t3 = time.perf_counter()
-                vs.decode.append(t1 - t0)
-                vs.detect.append(t2 - t1)
-                vs.write.append(t3 - t2)
-                vs.written += 1
-                vs.people += len(people)
+                vs.decode.append(decode_s)
+                vs.detect.append(time.perf_counter() - t1)
+                writer.submit(frame_path(out_dir, name, i), people)
                 if on_frame is not None:
                     on_frame(name, i, image, people)
                 bar.update(1)
+        vs.wall = time.perf_counter() - t_view
     summary = DetectSummary(views=tuple(stats), wall=time.perf_counter() - t_start)
     record = {
         "detector": getattr(detector, "name", type(detector).__name__),
