@@ -80,12 +80,12 @@ def _fake_chumpy_pickle(data, path):
         obj = {
             "v_template": Ch(data["v_template"]),
             "shapedirs": Select(flat, np.arange(7, 7 + sd.size), sd.shape),
-            "posedirs": data["posedirs"],
             "J_regressor": sp.csc_matrix(data["J_regressor"]),
             "weights": Ch(data["weights"]),
             "kintree_table": data["kintree_table"],
             "f": data["f"].astype(np.uint32),
             "bs_style": "lbs",
+            **({"posedirs": Ch(data["posedirs"])} if "posedirs" in data else {}),
             "vert_sym_idxs": np.arange(3),
         }
         with open(path, "wb") as fh:
@@ -99,7 +99,7 @@ def _fake_chumpy_pickle(data, path):
 
 
 def test_pkl_without_chumpy(tmp_path):
-    data = make_smpl_arrays(seed=4, nb=10)
+    data = make_smpl_arrays(seed=4, nb=10, posedirs=False)
     path = tmp_path / "SMPL_NEUTRAL.pkl"
     _fake_chumpy_pickle(data, path)
     assert "chumpy" not in sys.modules
@@ -108,7 +108,17 @@ def test_pkl_without_chumpy(tmp_path):
     np.testing.assert_array_equal(raw["shapedirs"], data["shapedirs"])
     model = load_body_model(path)
     _same_model(model, build_model(data))
-    assert model.posedirs is not None and model.joint_names[16] == "left_shoulder"
+    assert model.joint_names[16] == "left_shoulder"
+
+
+def test_pkl_pose_correctives_come_through(tmp_path):
+    data = make_model_arrays(nv=30, nj=4, nb=2, seed=7)
+    path = tmp_path / "small.pkl"
+    _fake_chumpy_pickle(data, path)
+    raw = read_smpl_pkl(path)
+    np.testing.assert_array_equal(raw["posedirs"], data["posedirs"])
+    model = build_model(raw, keypoint_regressor=data["keypoint_regressor"])
+    assert model.posedirs is not None and model.num_joints == 4
 
 
 def test_pkl_refuses_other_classes(tmp_path):

@@ -45,7 +45,9 @@ class FoldedPoints:
     ``pS`` (P*3, nb), ``pP`` (P*3, np) or None; ``ksum`` (K, P) sums pairs into points.
     Ancestor pairs a (the pose Jacobian's nonzero blocks): ``ak``/``ai`` (A,), ``aW``
     (A, 1, 1) = Wsub, ``csum`` (A, P) subtree sums, ``aidx`` (A*9,) rows of the
-    batch-last Jacobian ``(K*3*ncol, B)`` that block entries (a, row, column) go to.
+    batch-last Jacobian ``(K*3*ncol, B)`` that block entries (a, row, column) go to; the
+    last K ancestor pairs are ``Rh`` (virtual joint J). ``th_rows``/``th_vals``: the
+    constant ``Th`` entries.
     ``ksum``/``csum`` come dense (small batches) and as CSR (large ones).
     ``shape_mat`` (K*nb, J*6) maps [Grot | Grot_parent] to the shape Jacobian;
     ``pose_mat`` (J*3, K*np) maps Grot to the pose-corrective gradient, or None.
@@ -68,6 +70,8 @@ class FoldedPoints:
     csum: np.ndarray
     csum_sparse: sp.csr_matrix
     aidx: np.ndarray
+    th_rows: np.ndarray
+    th_vals: np.ndarray
     shape_mat: np.ndarray
     pose_mat: np.ndarray | None
     row_sum: np.ndarray
@@ -89,9 +93,22 @@ def _build(W, M, S, P, subtree, bone_js, row_sum) -> FoldedPoints:
     ak, ai = np.nonzero(reach)
     csum = ((ak[:, None] == pk[None]) & (subtree[pj][:, ai].T > 0)).astype(float)  # (A, P)
     wsub = W @ subtree
+    aw = wsub[ak, ai]
+    cols = ai * 3
+    # Rh acts like one more joint above the root, turning every pair about Th: its blocks
+    # join the pose blocks (virtual joint index J, Jacobian columns after the betas).
+    ak = np.concatenate([ak, np.arange(nk)])
+    ai = np.concatenate([ai, np.full(nk, nj)])
+    csum = np.concatenate([csum, ksum])
+    aw = np.concatenate([aw, np.asarray(row_sum, dtype=float)])
+    cols = np.concatenate([cols, np.full(nk, nj * 3 + nb)])
     c = np.arange(3)[None, :, None]
     a = np.arange(3)[None, None, :]
-    aidx = ((ak[:, None, None] * 3 + c) * ncol + ai[:, None, None] * 3 + a).reshape(-1)
+    aidx = ((ak[:, None, None] * 3 + c) * ncol + cols[:, None, None] + a).reshape(-1)
+    # Th: d x_k / d Th = row_sum_k I, rows of the batch-last Jacobian and their values
+    th_rows = ((np.arange(nk)[:, None] * 3 + np.arange(3)) * ncol + nj * 3 + nb + 3
+               + np.arange(3)).reshape(-1)
+    th_vals = np.repeat(np.asarray(row_sum, dtype=float), 3)[:, None]
     # shape Jacobian: columns (j, d) of Grot_j, then (m, d) of Grot_parent(m)
     s_dense = S.transpose(1, 2, 0, 3).reshape(nj * 3, nk * nb)
     g2 = np.einsum("km,mdn->mdkn", wsub, bone_js).reshape(nj * 3, nk * nb)
@@ -102,8 +119,9 @@ def _build(W, M, S, P, subtree, bone_js, row_sum) -> FoldedPoints:
         pS=S[pk, pj].reshape(pairs * 3, nb),
         pP=None if P is None else P[pk, pj].reshape(pairs * 3, -1),
         ksum=ksum, ksum_sparse=sp.csr_matrix(ksum), ak=ak, ai=ai,
-        aW=wsub[ak, ai][:, None, None], csum=csum, csum_sparse=sp.csr_matrix(csum),
-        aidx=aidx, shape_mat=np.ascontiguousarray(np.concatenate([s_dense, g2]).T),
+        aW=aw[:, None, None], csum=csum, csum_sparse=sp.csr_matrix(csum),
+        aidx=aidx, th_rows=th_rows, th_vals=th_vals,
+        shape_mat=np.ascontiguousarray(np.concatenate([s_dense, g2]).T),
         pose_mat=pose_mat, row_sum=np.asarray(row_sum, dtype=float))
 
 
@@ -146,17 +164,16 @@ _SPARSE_FROM_BATCH = 16  # batch size from which the pair sums use sparse produc
 class Transforms:
     """World transforms in batch-last layout, shared by the point kernels.
 
-    rot (J, 3, 3, B) world rotations, t (J, 3, B) world joint positions, parent_rot
-    (J, 3, 3, B) world rotation of each joint's parent (R(Rh) for the root), omega
-    (J, 3, 3, B) = parent_rot @ Jl(r_j), jl_h (3, 3, B) = Jl(Rh), th (3, B).
+    rot (J, 3, 3, B) world rotations; t (J + 1, 3, B) world joint positions then Th;
+    parent_rot (J + 1, 3, 3, B) world rotation of each joint's parent (R(Rh) for the
+    root) then I; omega (J + 1, 3, 3, B) = parent_rot @ Jl(r_j), the last being Jl(Rh).
+    The extra entry is ``Rh``, handled as a joint above the root turning about Th.
     """
 
     rot: np.ndarray
     t: np.ndarray
     parent_rot: np.ndarray | None = None
     omega: np.ndarray | None = None
-    jl_h: np.ndarray | None = None
-    th: np.ndarray | None = None
 
 
 def _sum_pairs(dense: np.ndarray, sparse, values: np.ndarray) -> np.ndarray:
@@ -222,17 +239,12 @@ def points_jacobian(
     dvec -= fp.aW * tr.t[fp.ai]
     blocks = _cross_rows(tr.omega[fp.ai], dvec, np.empty((len(fp.ak), 3, 3, b)))
     out_t[fp.aidx] = blocks.reshape(-1, b)
-    out4 = out_t.reshape(nk, 3, ncol, b)
+    out_t[fp.th_rows] = fp.th_vals
     # shape: shape_mat (K*nb, J*6) @ [Grot | Grot_parent] as ((j, d), (c, b))
     rhs = np.concatenate([tr.rot.transpose(0, 2, 1, 3).reshape(nj * 3, 3 * b),
-                          tr.parent_rot.transpose(0, 2, 1, 3).reshape(nj * 3, 3 * b)])
+                          tr.parent_rot[:nj].transpose(0, 2, 1, 3).reshape(nj * 3, 3 * b)])
     rs = (fp.shape_mat @ rhs).reshape(nk, nb, 3, b)
-    out4[:, :, nj * 3: nj * 3 + nb] = rs.transpose(0, 2, 1, 3)
-    rel = x - fp.row_sum[:, None, None] * tr.th[None]  # (K, 3, B)
-    jl = np.broadcast_to(tr.jl_h[None], (nk, 3, 3, b))
-    _cross_rows(jl, rel, out4[:, :, nj * 3 + nb: nj * 3 + nb + 3])
-    for k in range(3):
-        out4[:, k, nj * 3 + nb + 3 + k] = fp.row_sum[:, None]
+    out_t.reshape(nk, 3, ncol, b)[:, :, nj * 3: nj * 3 + nb] = rs.transpose(0, 2, 1, 3)
     out = out_t.T.reshape(b, nk, 3, ncol)
     if fp.pose_mat is not None and drot is not None:
         out[..., : nj * 3] += _corrective_jacobian(fp, tr.rot, drot, pose_blocks)

@@ -15,6 +15,8 @@ and the posed joints are ``Gt_j``. Shapes: ``B`` batch, ``V`` vertices,
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 
@@ -57,33 +59,70 @@ def pose_feature(rotmats: np.ndarray) -> np.ndarray:
     return (rotmats[:, 1:] - np.eye(3)).reshape(b, -1)
 
 
+@dataclass(frozen=True)
+class TreeOrder:
+    """Joints reordered level by level, so each level is one contiguous slice.
+
+    perm (J,): joint at each position; inv (J,): position of each joint; spans: per level
+    below the roots ``(start, stop, parent_positions)``; num_roots: size of level 0.
+    """
+
+    perm: np.ndarray
+    inv: np.ndarray
+    spans: tuple[tuple[int, int, np.ndarray], ...]
+    num_roots: int
+    parents: np.ndarray
+
+
+def tree_order(parents: np.ndarray) -> TreeOrder:
+    """The level-by-level order of a kinematic tree (see :class:`TreeOrder`)."""
+    parents = np.asarray(parents, dtype=np.int64)
+    levels = tree_levels(parents)
+    perm = np.concatenate(levels)
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(perm))
+    spans, start = [], len(levels[0])
+    for lvl in levels[1:]:
+        spans.append((start, start + len(lvl), inv[parents[lvl]]))
+        start += len(lvl)
+    return TreeOrder(perm=perm, inv=inv, spans=tuple(spans), num_roots=len(levels[0]),
+                     parents=parents)
+
+
 def global_transforms(
-    rotmats: np.ndarray, joints: np.ndarray, parents: np.ndarray, levels: list[np.ndarray],
+    rotmats: np.ndarray, joints: np.ndarray, order: TreeOrder,
     root_rot: np.ndarray | None = None, root_t: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Global rotation (B, J, 3, 3) and translation (B, J, 3) of every joint.
 
-    rotmats: (B, J, 3, 3) local rotations; joints: (B, J, 3) rest joints. The optional
-    root_rot (B, 3, 3) and root_t (B, 3) place the model in the world (``R(Rh)``, ``Th``):
-    the result is then ``[root_rot | root_t] @ G_j``. Processes one tree level at a time,
-    so the Python loop runs over depth (about 9 for SMPL), not over joints.
+    rotmats: (B, J, 3, 3) local rotations; joints: (B, J, 3) rest joints; order from
+    :func:`tree_order`. The optional root_rot (B, 3, 3) and root_t (B, 3) place the model
+    in the world (``R(Rh)``, ``Th``): the result is then ``[root_rot | root_t] @ G_j``.
+    Homogeneous 4x4 locals ``[R_j | J_j - J_parent]`` are chained one tree level at a
+    time (about 9 products for SMPL's tree), each level a contiguous slice.
     """
-    g_rot = np.empty_like(rotmats)
-    g_t = np.empty_like(joints)
-    roots = levels[0]
+    b, nj = rotmats.shape[:2]
+    parents = order.parents
+    perm = order.perm
+    local = np.zeros((b, nj, 4, 4))
+    local[..., :3, :3] = rotmats[:, perm]
+    offsets = joints - np.where((parents < 0)[:, None], 0.0, joints[:, np.maximum(parents, 0)])
+    local[..., :3, 3] = offsets[:, perm]
+    local[..., 3, 3] = 1.0
+    g = np.empty_like(local)
+    nr = order.num_roots
     if root_rot is None:
-        g_rot[:, roots] = rotmats[:, roots]
-        g_t[:, roots] = joints[:, roots]
+        g[:, :nr] = local[:, :nr]
     else:
-        g_rot[:, roots] = root_rot[:, None] @ rotmats[:, roots]
-        g_t[:, roots] = (root_rot[:, None] @ joints[:, roots, :, None])[..., 0] + root_t[:, None]
-    offsets = (joints - joints[:, np.maximum(parents, 0)])[..., None]  # bone vectors
-    for lvl in levels[1:]:
-        p = parents[lvl]
-        pr = g_rot[:, p]
-        g_rot[:, lvl] = pr @ rotmats[:, lvl]
-        g_t[:, lvl] = (pr @ offsets[:, lvl])[..., 0] + g_t[:, p]
-    return g_rot, g_t
+        world = np.zeros((b, 1, 4, 4))
+        world[:, 0, :3, :3] = root_rot
+        world[:, 0, :3, 3] = root_t
+        world[:, 0, 3, 3] = 1.0
+        np.matmul(world, local[:, :nr], out=g[:, :nr])
+    for start, stop, ppos in order.spans:
+        np.matmul(g[:, ppos], local[:, start:stop], out=g[:, start:stop])
+    g = g[:, order.inv]
+    return g[..., :3, :3], g[..., :3, 3]
 
 
 def skin(

@@ -119,8 +119,8 @@ class BodyModel:
 
     # ---- precomputed, pose-independent terms -------------------------------------------
     @cached_property
-    def _levels(self) -> list[np.ndarray]:
-        return lbs.tree_levels(self.parents)
+    def _order(self) -> lbs.TreeOrder:
+        return lbs.tree_order(self.parents)
 
     @cached_property
     def _subtree(self) -> np.ndarray:
@@ -205,8 +205,7 @@ class BodyModel:
         rot = rot[:, :nj]
         joints_rest = self._j0[None] + (betas @ self._js_flat.T).reshape(b, nj, 3)
         # Rh is the root's parent: world transforms come straight out of the chain.
-        g_rot, g_t = lbs.global_transforms(rot, joints_rest, self.parents, self._levels,
-                                           r_h, th)
+        g_rot, g_t = lbs.global_transforms(rot, joints_rest, self._order, r_h, th)
         return rot, drot, jl, joints_rest, g_rot, g_t, r_h
 
     @cached_property
@@ -254,13 +253,17 @@ class BodyModel:
         rot, drot, jl, _, wg_rot, wg_t, r_h = self._transforms(poses, betas, rh, th, True)
         pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
         fp = self._folded
-        parent_rot = wg_rot[:, self._parent_index]
+        b = poses.shape[0]
+        # parents' world rotations, the root's being R(Rh), then I for Rh itself
+        parent_rot = np.empty((b, self.num_joints + 1, 3, 3))
+        parent_rot[:, :-1] = wg_rot[:, self._parent_index]
         parent_rot[:, self._root] = r_h
+        parent_rot[:, -1] = np.eye(3)
+        omega = np.matmul(parent_rot, jl)
         tr = jac.Transforms(
-            rot=wg_rot.transpose(1, 2, 3, 0), t=wg_t.transpose(1, 2, 0),
-            parent_rot=parent_rot.transpose(1, 2, 3, 0),
-            omega=np.einsum("bjcd,bjde->jceb", parent_rot, jl[:, :-1]),
-            jl_h=jl[:, -1].transpose(1, 2, 0), th=th.T)
+            rot=wg_rot.transpose(1, 2, 3, 0),
+            t=np.concatenate([wg_t, th[:, None]], axis=1).transpose(1, 2, 0),
+            parent_rot=parent_rot.transpose(1, 2, 3, 0), omega=omega.transpose(1, 2, 3, 0))
         kp, parts = jac.points_forward(fp, tr, betas.T, None if pfeat is None else pfeat.T)
         d_kp = jac.points_jacobian(fp, parts, kp, tr, drot, self._pose_blocks)
         kp = kp.transpose(2, 0, 1)
