@@ -114,7 +114,7 @@ def test_export_writes_cached_onnx_for_each_size(weights, tmp_path):
     from closecap.detect.export import export_onnx
 
     (path,) = export_onnx(weights, [(384, 640)], cache=tmp_path)
-    assert path.parent == tmp_path / "onnx" and path.name.endswith("_640x384.onnx")
+    assert path.parent == tmp_path / "onnx" and path.name.endswith("_640x384_g1.onnx")
     model = onnx.load(str(path))
     dims = [d.dim_value for d in model.graph.input[0].type.tensor_type.shape.dim]
     assert dims == [1, 640, 384, 3]

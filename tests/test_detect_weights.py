@@ -88,7 +88,7 @@ def test_onnx_path_changes_with_weights(tmp_path):
     a.write_bytes(b"1")
     b.write_bytes(b"2")
     pa = weights.onnx_path(a, (384, 640), tmp_path)
-    assert pa.name.endswith("_640x384.onnx") and pa.parent == tmp_path / "onnx"
+    assert pa.name.endswith("_640x384_g1.onnx") and pa.parent == tmp_path / "onnx"
     assert pa != weights.onnx_path(b, (384, 640), tmp_path)
 
 

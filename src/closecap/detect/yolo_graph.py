@@ -18,6 +18,9 @@ Numerical choices:
   work is needed before inference.
 - Anchors are constants for the fixed input shape.
 
+When this module changes what it builds, bump ``closecap.detect.weights.GRAPH_VERSION``
+(it is part of the cached file names, so stale exports are not reused).
+
 Output ``(1, 4 + nc + K*3, A)`` like ultralytics' ONNX export: box centre x, y,
 width, height in input pixels, class scores (sigmoid), then per keypoint x, y
 in input pixels and visibility (sigmoid). ``A`` = anchors over the 3 strides.
