@@ -147,3 +147,19 @@ def test_pose_aware_nms_keeps_people_in_contact():
     blind = kps.copy()
     blind[:, :, 2] = 0
     assert nms(boxes, scores, 0.7, keypoints=blind, oks_threshold=0.5).tolist() == [0]
+
+
+def test_overlay_draws_on_a_copy():
+    from closecap.detect.overlay import draw_people
+    from closecap.types import Person2D
+
+    img = np.zeros((200, 100, 3), np.uint8)
+    kp = np.zeros((23, 3))
+    kp[5] = [30, 60, 0.9]   # left shoulder
+    kp[7] = [30, 120, 0.9]  # left elbow: one limb drawn
+    kp[9] = [80, 180, 0.1]  # left wrist below min_conf: not drawn
+    out = draw_people(img, [Person2D(keypoints=kp, box=np.array([10.0, 40, 60, 150]), score=0.9)])
+    assert img.max() == 0  # input untouched
+    assert out[90, 30].any()  # on the shoulder-elbow line
+    assert out[40, 35].any() and out[150, 35].any()  # box edges
+    assert not out[190, 90].any()  # nothing near the unconfident wrist
