@@ -141,18 +141,19 @@ def epipolar_costs(
     # Epipolar lines of every detection's keypoints in the view of every other
     # detection: (N, N, 3, K) by one batched matmul.
     lines = (geo.F[det.view] @ xt[:, None])[:, det.view]
-    den = np.maximum(np.sqrt(lines[:, :, 0] ** 2 + lines[:, :, 1] ** 2), 1e-12)
-    inv_f = 1.0 / geo.focal[det.view][None, :, None]
+    den = np.sqrt(lines[:, :, 0] ** 2 + lines[:, :, 1] ** 2)
+    scale = 1.0 / (np.maximum(den, 1e-12) * geo.focal[det.view][None, :, None])
     c = det.keypoints[..., 2]
     bad = det.view[:, None] == det.view[None, :]
 
     def mean_cost(perm):
-        # d[n, m, k]: m's keypoint k to the line of n's keypoint perm[k], in m's image
-        num = np.abs((lines[..., perm] * xt[None]).sum(2))
-        d = num / den[..., perm] * inv_f
+        # pairing n's keypoint k with m's keypoint perm[k]; d[n, m, k] is the distance
+        # of m's keypoint perm[k] to the line of n's keypoint k, in m's image. Permuting
+        # the small point array (not the lines) keeps this one pass over (N, N, 3, K).
+        d = np.abs((lines * xt[None, :, :, perm]).sum(2)) * scale
         d = np.minimum(0.5 * (d + d.transpose(1, 0, 2)[..., perm]), clip)
-        w = c[:, None, perm] * c[None, :, :]
-        shared = (w > 0).sum(-1)
+        w = c[:, None, :] * c[None, :, perm]
+        shared = np.count_nonzero(w, axis=-1)
         cost = (w * d).sum(-1) / np.maximum(w.sum(-1), 1e-12)
         cost[(shared < min_shared) | bad] = np.inf
         return cost

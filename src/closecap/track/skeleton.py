@@ -88,12 +88,8 @@ def triangulate_trimmed(
     for it in range(iterations + 1):
         sw = np.sqrt(np.where(used, w, 0.0))
         Aw = A * np.concatenate([sw, sw], 1)[..., None]
-        M = Aw.transpose(0, 2, 1) @ Aw
-        _, vec = np.linalg.eigh(M)
-        h = vec[..., 0]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            X = h[:, :3] / h[:, 3:4]
-        X = np.where(np.isfinite(X), X, 0.0)  # h[3] = 0: point at infinity, quality 0 below
+        M = Aw.transpose(0, 2, 1) @ Aw  # (N, 4, 4) normal equations of the DLT rows
+        X = _solve3(M[:, :3, :3], -M[:, :3, 3])  # inhomogeneous least squares (w = 1)
         Xc = X @ Rt[:, :, :3].transpose(0, 2, 1) + Rt[:, None, :, 3]  # (V, N, 3)
         with np.errstate(divide="ignore", invalid="ignore"):
             err = np.hypot(Xc[..., 0] / Xc[..., 2] - xy[..., 0].T, Xc[..., 1] / Xc[..., 2]
@@ -118,6 +114,24 @@ def triangulate_trimmed(
     out = np.concatenate([X, q[:, None]], 1).reshape(P, K, 4)
     inl = (used & (err_px < outlier_px)).reshape(P, K, V).transpose(0, 2, 1)
     return _clean(out), inl
+
+
+def _solve3(M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched 3x3 solve ``M x = b`` by Cramer's rule (much faster than a generic
+    solver for tiny systems); (N, 3, 3), (N, 3) -> (N, 3), 0 where M is singular."""
+    a, b_, c = M[:, 0], M[:, 1], M[:, 2]
+
+    def cross(u, v):
+        return np.stack([u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1],
+                         u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
+                         u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]], -1)
+
+    c0, c1, c2 = cross(b_, c), cross(c, a), cross(a, b_)
+    det = (a * c0).sum(-1)
+    # M symmetric: inverse rows are the cofactor vectors / det
+    x = (c0 * b[:, :1] + c1 * b[:, 1:2] + c2 * b[:, 2:3])
+    ok = np.abs(det) > 1e-12 * np.abs(M).max(axis=(1, 2)) ** 3
+    return np.where(ok[:, None], x / np.where(ok, det, 1.0)[:, None], 0.0)
 
 
 def bone_lengths(points3d: np.ndarray) -> np.ndarray:
@@ -146,10 +160,13 @@ def keypoint_distance(a: np.ndarray, b: np.ndarray, min_shared: int = 3) -> np.n
     """
     both = (a[:, None, :, 3] > 0) & (b[None, :, :, 3] > 0)
     d = np.linalg.norm(a[:, None, :, :3] - b[None, :, :, :3], axis=-1)
-    out = np.nanmedian(np.where(both, d, np.nan), axis=-1) if both.any() else np.full(
-        both.shape[:2], np.inf)
-    out = np.where(both.sum(-1) >= min_shared, out, np.inf)
-    return out
+    d = np.sort(np.where(both, d, np.inf), axis=-1)
+    n = both.sum(-1)
+    lo = np.take_along_axis(d, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
+    hi = np.take_along_axis(d, np.maximum(n // 2, 0)[..., None], -1)[..., 0]
+    with np.errstate(invalid="ignore"):
+        med = 0.5 * (lo + hi)
+    return np.where(n >= max(min_shared, 1), med, np.inf)
 
 
 def plausible(points3d: np.ndarray, low: float = 0.55, high: float = 1.7,

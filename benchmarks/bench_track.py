@@ -1,0 +1,225 @@
+"""Tracking: identity accuracy on synthetic close-contact scenes, and speed.
+
+Usage::
+
+    python benchmarks/bench_track.py                 # print the tables
+    python benchmarks/bench_track.py --write         # also write benchmarks/results/track.md
+    python benchmarks/bench_track.py --frames 1000   # longer sequences (slow to render)
+
+Accuracy: the evaluation helper's scenes (:mod:`closecap.eval.synth`): the CMU salsa pair
+(real close contact; procedural pair when the mocap is absent) on the paper's 12-view
+MHHI-like rig, 8 and 4 of those views, occlusion from the toy body's z-buffer, the
+"default" and "hard" detector noise (swaps, misses, false positives, outliers). Per view,
+identity switches (CLEAR-MOT) and IDF1 from :mod:`closecap.eval.identity`, and the share
+of true 2D detections given their person's identity (majority map, one per track).
+Also our own skeleton scene with a bystander seen by two views and a person leaving
+for 2 s (re-identification).
+
+Speed: process time per frame of ``GeometricTracker.step`` (association + robust
+triangulation + track update) at 12, 8 and 4 views and 2 people, after 10 warm-up
+frames; the paper mode (ORB + SIFT feature matching) and the geometric mode on the
+real Demo_MultiPerson videos (4 views, 1088x1920; video decoding not counted).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import platform
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from closecap.eval import rigs, synth
+from closecap.eval.identity import detection_frames_2d, identity_scores
+from closecap.eval.noise import NoiseConfig
+from closecap.eval.toybody import toy_body_model
+from closecap.track import TrackConfig, track_sequence
+from closecap.track._synth import close_contact_scene, identity_stats
+from closecap.track.multiview import GeometricTracker
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / ".." / "shared" / "data"
+DEMO = DATA / "pose2sim" / "Demo_MultiPerson"
+DEMO_DETS = ROOT / ".." / "tmp" / "detections" / "Demo_MultiPerson"
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def _table(header: list[str], rows: list[list]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def predicted_ids(out, frames) -> list[list[np.ndarray]]:
+    pred = []
+    for ft, fd in zip(out, frames, strict=True):
+        pv = [np.full(len(v), -1) for v in fd.views]
+        for p in ft.people:
+            for v, d in enumerate(p.detection_index):
+                if d >= 0:
+                    pv[v][d] = p.id
+        pred.append(pv)
+    return pred
+
+
+def scores(out, dets) -> dict:
+    gt = [list(x) for x in dets.view_ids]
+    pred = predicted_ids(out, dets.frames)
+    per_view = [identity_scores(f, 0.5) for f in detection_frames_2d(gt, pred)]
+    votes: dict[int, Counter] = {}
+    for g, p in zip(gt, pred, strict=True):
+        for gv, pv in zip(g, p, strict=True):
+            for a, b in zip(gv, pv, strict=True):
+                if b >= 0:
+                    votes.setdefault(int(b), Counter())[int(a)] += 1
+    owner = {k: c.most_common(1)[0][0] for k, c in votes.items()}
+    true = sum(int((np.asarray(gv) >= 0).sum()) for g in gt for gv in g)
+    right = sum(1 for g, p in zip(gt, pred, strict=True) for gv, pv in zip(g, p, strict=True)
+                for a, b in zip(gv, pv, strict=True) if a >= 0 and b >= 0 and owner[b] == a)
+    return dict(switches=sum(s.switches for s in per_view),
+                idf1=float(np.mean([s.idf1 for s in per_view])),
+                right=right / max(true, 1),
+                ids=len(owner))
+
+
+def bench_accuracy(frames: int, seed: int, modes) -> tuple[str, str]:
+    model = toy_body_model()
+    full = rigs.mhhi_rig()
+    try:
+        scene = synth.salsa_scene(model, full, frames=frames, data_root=str(DATA))
+        what = "CMU salsa pair 60/61 trial 01 (30 fps)"
+    except Exception as err:  # noqa: BLE001 - fall back, and say so in the table
+        scene = synth.procedural_scene(model, full, frames=frames, seed=seed, distance=0.5)
+        what = f"procedural pair 0.5 m apart ({type(err).__name__}: salsa unavailable)"
+    rows = []
+    for noise in ("default", "hard"):
+        for V in (8, 4):
+            cams = rigs.select_views(full, V)
+            idx = [full.index(c) for c in cams]
+            dets = synth.render_detections(scene.with_cams(cams), NoiseConfig.preset(noise),
+                                           seed=seed, camera_index=idx)
+            for mode in modes:
+                out = list(track_sequence(dets.frames, cams, TrackConfig(mode=mode)))
+                s = scores(out, dets)
+                per_k = 1000.0 * s["switches"] / frames
+                rows.append([noise, V, mode, s["switches"], f"{per_k:.1f}", f"{s['idf1']:.4f}",
+                             f"{100 * s['right']:.2f}", s["ids"]])
+    header = ["noise", "views", "mode", "switches", "switches / 1000 frames",
+              "IDF1 (mean of views)", "% 2D right id", "ids"]
+    return what, _table(header, rows)
+
+
+def bench_own_scene(frames: int) -> str:
+    rows = []
+    for V in (8, 4):
+        sc = close_contact_scene(num_views=V, num_frames=frames, gap=0.3, noise_px=4,
+                                 dropout=0.15, false_positive_rate=0.3, bystander=True, seed=2,
+                                 absent=(frames // 3, frames // 3 + 60))
+        for mode in ("geometric", "temporal", "none"):
+            out = list(track_sequence(sc.frames, sc.cams, TrackConfig(mode=mode)))
+            st = identity_stats(out, sc.truth)
+            rows.append([V, mode, st["switches"], f"{100 * st['correct_fraction']:.2f}",
+                         st["false_merges"], len({p.id for f in out for p in f.people})])
+    return _table(["views", "mode", "switches", "% 2D right id", "bystander/FP merged", "ids"],
+                  rows)
+
+
+def bench_speed(frames: int, seed: int) -> list[list]:
+    model = toy_body_model()
+    full = rigs.mhhi_rig()
+    scene = synth.procedural_scene(model, full, frames=frames, seed=seed, distance=0.5)
+    dets = synth.render_detections(scene, NoiseConfig.preset("default"), seed=seed)
+    rows = []
+    for V in (12, 8, 4):
+        cams = rigs.select_views(full, V)
+        sub = synth.subset_detections(dets, [full.index(c) for c in cams])
+        for tri in ("fast", "ransac"):
+            tr = GeometricTracker(cams, TrackConfig(triangulation=tri))
+            for fd in sub.frames[:10]:
+                tr.step(fd)
+            t0 = time.process_time()
+            for fd in sub.frames[10:]:
+                tr.step(fd)
+            ms = 1000 * (time.process_time() - t0) / (len(sub.frames) - 10)
+            rows.append([f"geometric, triangulation {tri}", f"synthetic, {V} views, 2 people",
+                         f"{ms:.2f}"])
+    return rows
+
+
+def bench_demo(frames: int) -> list[list]:
+    if not (DEMO / "videos").exists() or not DEMO_DETS.exists():
+        return [["paper / geometric", "Demo_MultiPerson (not available)", "-"]]
+    from closecap.calib import read_calibration
+    from closecap.io import find_view_paths, open_views, read_keypoints_dir
+
+    cams = read_calibration(DEMO / "calibration" / "Calib.qca.txt")
+    names = [c.name for c in cams]
+    src = read_keypoints_dir(DEMO_DETS, names)
+    _, paths = find_view_paths(DEMO / "videos", names)
+    with open_views(paths, names) as reader:
+        images = [imgs for _, imgs in reader.frames(0, frames)]
+    dets = [src[i] for i in range(frames)]
+    rows = []
+    for mode in ("geometric", "temporal", "paper"):
+        t0 = time.process_time()
+        out = list(track_sequence(dets, cams, TrackConfig(mode=mode),
+                                  images=images if mode != "geometric" else None))
+        ms = 1000 * (time.process_time() - t0) / frames
+        ids = len({p.id for f in out for p in f.people})
+        rows.append([mode, f"Demo_MultiPerson, 4 views 1088x1920, {frames} frames, {ids} ids",
+                     f"{ms:.1f}"])
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300, help="frames of the accuracy scenes")
+    ap.add_argument("--speed-frames", type=int, default=110)
+    ap.add_argument("--demo-frames", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--write", action="store_true")
+    args = ap.parse_args()
+    what, acc = bench_accuracy(args.frames, args.seed, ("geometric", "temporal", "none"))
+    own = bench_own_scene(args.frames)
+    speed = bench_speed(args.speed_frames, args.seed) + bench_demo(args.demo_frames)
+    text = "\n".join([
+        "# Tracking benchmark",
+        "",
+        f"{datetime.date.today().isoformat()}, {platform.platform()}, {_cpu()}, "
+        f"Python {platform.python_version()}, NumPy {np.__version__}",
+        "",
+        f"## Identity accuracy: {what}, {args.frames} frames (`closecap.eval` scenes)",
+        "",
+        acc,
+        "",
+        f"## Identity accuracy: own skeleton scene (30 cm apart, bystander in 2 views, "
+        f"FP 30%/view, one person away for 60 frames), {args.frames} frames",
+        "",
+        own,
+        "",
+        "## Speed (process time per frame)",
+        "",
+        _table(["method", "input", "ms / frame"], speed),
+        "",
+    ])
+    print(text)
+    if args.write:
+        out = ROOT / "benchmarks" / "results" / "track.md"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
