@@ -72,6 +72,7 @@ class TreeOrder:
     spans: tuple[tuple[int, int, np.ndarray], ...]
     num_roots: int
     parents: np.ndarray
+    bone_matrix: np.ndarray  # (J, J): bone vectors J_j - J_parent(j) (root: J_root), in perm order
 
 
 def tree_order(parents: np.ndarray) -> TreeOrder:
@@ -85,8 +86,11 @@ def tree_order(parents: np.ndarray) -> TreeOrder:
     for lvl in levels[1:]:
         spans.append((start, start + len(lvl), inv[parents[lvl]]))
         start += len(lvl)
+    bones = np.eye(len(parents))
+    child = np.flatnonzero(parents >= 0)
+    bones[child, parents[child]] = -1.0
     return TreeOrder(perm=perm, inv=inv, spans=tuple(spans), num_roots=len(levels[0]),
-                     parents=parents)
+                     parents=parents, bone_matrix=bones[perm])
 
 
 def global_transforms(
@@ -102,12 +106,9 @@ def global_transforms(
     time (about 9 products for SMPL's tree), each level a contiguous slice.
     """
     b, nj = rotmats.shape[:2]
-    parents = order.parents
-    perm = order.perm
     local = np.zeros((b, nj, 4, 4))
-    local[..., :3, :3] = rotmats[:, perm]
-    offsets = joints - np.where((parents < 0)[:, None], 0.0, joints[:, np.maximum(parents, 0)])
-    local[..., :3, 3] = offsets[:, perm]
+    local[..., :3, :3] = rotmats[:, order.perm]
+    local[..., :3, 3] = order.bone_matrix @ joints
     local[..., 3, 3] = 1.0
     g = np.empty_like(local)
     nr = order.num_roots

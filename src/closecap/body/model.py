@@ -182,7 +182,7 @@ class BodyModel:
         for name, a in zip(("poses", "betas", "Rh", "Th"), arrs, strict=True):
             if a.shape[0] not in (1, b):
                 raise ValueError(f"{name} has batch {a.shape[0]}, expected 1 or {b}")
-        return [np.broadcast_to(a, (b, a.shape[1])) for a in arrs]
+        return [a if a.shape[0] == b else np.repeat(a, b, axis=0) for a in arrs]
 
     def _transforms(self, poses, betas, rh, th, jacobians=False):
         """World transforms (Rh, Th folded in) and, for Jacobians, the rotation terms.

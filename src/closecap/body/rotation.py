@@ -62,6 +62,8 @@ def _coefficients(t: np.ndarray) -> tuple[np.ndarray, ...]:
 _LEVI_CIVITA = np.zeros((3, 3, 3))
 _LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
 _LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
+# r (..., 3) @ _SKEW_MAP (3, 9) = [r]x flattened row-major: [r]x[i, j] = -eps[i, j, k] r_k
+_SKEW_MAP = np.ascontiguousarray(-_LEVI_CIVITA.transpose(2, 0, 1).reshape(3, 9))
 
 
 def _coefficients_abd(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -93,11 +95,10 @@ def rotvec_to_rotmat(rotvec: np.ndarray) -> np.ndarray:
     r = np.asarray(rotvec, dtype=float)
     t = np.einsum("...i,...i->...", r, r)
     a, b, _ = _coefficients_abd(t)
-    k = np.einsum("ijk,...k->...ij", -_LEVI_CIVITA, r)
-    rot = a[..., None, None] * k + b[..., None, None] * (r[..., :, None] * r[..., None, :])
-    diag = np.arange(3)
-    rot[..., diag, diag] += (1 - b * t)[..., None]
-    return rot
+    rot = a[..., None] * (r @ _SKEW_MAP)
+    rot += b[..., None] * (r[..., :, None] * r[..., None, :]).reshape(r.shape[:-1] + (9,))
+    rot[..., ::4] += (1 - b * t)[..., None]  # the diagonal of the flattened 3x3
+    return rot.reshape(r.shape[:-1] + (3, 3))
 
 
 def rotvec_to_rotmat_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -134,14 +135,16 @@ def rotvec_to_rotmat_and_left_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, 
     r = np.asarray(rotvec, dtype=float)
     t = np.einsum("...i,...i->...", r, r)
     a, b, d = _coefficients_abd(t)
-    rr = r[..., :, None] * r[..., None, :]
-    k = np.einsum("ijk,...k->...ij", -_LEVI_CIVITA, r)
-    diag = np.arange(3)
-    rot = a[..., None, None] * k + b[..., None, None] * rr
-    rot[..., diag, diag] += (1 - b * t)[..., None]
-    jl = b[..., None, None] * k + d[..., None, None] * rr
-    jl[..., diag, diag] += (1 - d * t)[..., None]
-    return rot, jl
+    flat = r.shape[:-1] + (9,)
+    rr = (r[..., :, None] * r[..., None, :]).reshape(flat)
+    k = r @ _SKEW_MAP
+    rot = a[..., None] * k
+    rot += b[..., None] * rr
+    rot[..., ::4] += (1 - b * t)[..., None]  # the diagonal of the flattened 3x3
+    jl = b[..., None] * k
+    jl += d[..., None] * rr
+    jl[..., ::4] += (1 - d * t)[..., None]
+    return rot.reshape(flat[:-1] + (3, 3)), jl.reshape(flat[:-1] + (3, 3))
 
 
 def so3_left_jacobian(rotvec: np.ndarray) -> np.ndarray:
