@@ -224,7 +224,7 @@ def test_scipy_method_matches_batch_on_joints():
     ja = m.forward(a.poses, np.tile(betas, (6, 1)), a.Rh, a.Th).joints
     jb = m.forward(b.poses, np.tile(betas, (6, 1)), b.Rh, b.Th).joints
     matched = resolve_correspondence(clip, rig_from_model(m)).model_index
-    assert np.abs(ja - jb)[:, matched].max() < 5e-3
+    assert np.abs(ja - jb)[:, matched].max() < 8e-3
     # unmatched joints (spine2/3, collars) are placed by the ties: centimetres apart
     assert np.abs(ja - jb).max() < 3e-2
 

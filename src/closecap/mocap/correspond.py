@@ -8,6 +8,11 @@ extremity (feet, hands) along the mocap segment at the model's own bone length,
 since the mocap has no joint at the same place (e.g. the DAZ skeleton of the
 salsa files has a toe tip but no ball-of-foot joint).
 
+Weights: limbs 1; feet 0.7, hands 0.5 (direction rows); head 0.7; the pelvis
+0.1 and the neck 0.3, because their definitions differ most between skeletons
+(the CMU root sits ~10 cm above the hip centres, the default model's pelvis
+~2 cm): weighted fully they pull the hips and shoulders off by centimetres.
+
 Families (detected from the joint names):
 
 - ``cmu_asf``: the CMU ASF tree (ASF/AMC files and the expmap clips): joints at
@@ -82,8 +87,8 @@ def _swap(name: str, left: str, right: str) -> str:
 
 TABLES: dict[str, list] = {
     "cmu_asf": [
-        ("pelvis", "root", 0.5),
-        ("neck", "lowerneck", 0.7),
+        ("pelvis", "root", 0.1),
+        ("neck", "lowerneck", 0.3),
         ("head", "head", 0.7),
     ] + _sided([
         ("left_hip", "lfemur", 1.0),
@@ -96,8 +101,8 @@ TABLES: dict[str, list] = {
         ("left_hand", ("lwrist", "lfingers"), 0.5),
     ], "l", "r"),
     "cmu_bvh": [
-        ("pelvis", "Hips", 0.5),
-        ("neck", "lowerneck", 0.7),
+        ("pelvis", "Hips", 0.1),
+        ("neck", "lowerneck", 0.3),
         ("head", "Head", 0.7),
     ] + _sided([
         ("left_hip", "LeftHip", 1.0),
@@ -110,8 +115,8 @@ TABLES: dict[str, list] = {
         ("left_hand", ("LeftWrist", "LFingers"), 0.5),
     ], "Left", "Right"),
     "daz": [
-        ("pelvis", "hip", 0.5),
-        ("neck", "neck", 0.7),
+        ("pelvis", "hip", 0.1),
+        ("neck", "neck", 0.3),
         ("head", "head", 0.7),
     ] + _sided([
         ("left_hip", "lThigh", 1.0),

@@ -343,6 +343,7 @@ def _cache_key(clip, rig, betas, *opts) -> str:
     h = hashlib.sha1(_CACHE_VERSION.encode())
     h.update(np.ascontiguousarray(clip.positions).tobytes())
     h.update(repr((clip.joint_names, clip.fps, opts)).encode())
+    h.update(repr(TABLES[detect_family(clip.joint_names)]).encode())
     for a in (rig.parents, rig.J0, rig.Jdirs, np.array([rig.rotate_about_root])):
         h.update(np.ascontiguousarray(a).tobytes())
     if betas is not None:
