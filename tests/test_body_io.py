@@ -178,3 +178,15 @@ def test_file_errors(tmp_path):
     junk.write_bytes(b"not a pickle")
     with pytest.raises(InputError):
         load_body_model(junk)
+
+
+def test_smplh_layout_gets_smpl_keypoints():
+    from test_body_synth import SMPL_PARENTS
+
+    parents = np.concatenate([SMPL_PARENTS[:22], np.where(np.arange(30) < 15, 20, 21)])
+    data = make_model_arrays(nv=6890, nj=52, nb=4, posedirs=False, parents=parents, seed=8,
+                             keypoints=False)
+    model = build_model(data)
+    assert model.joint_names[21] == "right_wrist" and model.joint_names[51] == "hand_51"
+    row = model.keypoint_regressor.toarray()[COCO23_NAMES.index("left_wrist")]
+    np.testing.assert_allclose(row, data["J_regressor"][20])

@@ -385,6 +385,8 @@ def build_model(data: dict, path="<arrays>", num_betas: int | None = None,
         joint_names = tuple(str(n) for n in names)
     elif nj == len(SMPL_JOINT_NAMES):
         joint_names = SMPL_JOINT_NAMES
+    elif is_smpl_topology(nv, nj):  # SMPL-H: the body joints, then the fingers
+        joint_names = SMPL_JOINT_NAMES[:22] + tuple(f"hand_{j}" for j in range(22, nj))
     else:
         joint_names = tuple(f"joint_{j}" for j in range(nj))
     up = str(data.get("up_axis", "y"))

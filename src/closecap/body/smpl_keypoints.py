@@ -62,7 +62,8 @@ SMPL_COCO23_SOURCE: dict[str, tuple[str, int]] = {
 
 
 def is_smpl_topology(num_vertices: int, num_joints: int) -> bool:
-    return num_vertices == SMPL_NUM_VERTICES and num_joints == SMPL_NUM_JOINTS
+    """SMPL (24 joints) or SMPL-H (52: SMPL's first 22 body joints, then the fingers)."""
+    return num_vertices == SMPL_NUM_VERTICES and num_joints in (SMPL_NUM_JOINTS, 52)
 
 
 def smpl_keypoint_regressor(j_regressor) -> sp.csr_matrix:
