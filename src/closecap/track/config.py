@@ -64,6 +64,10 @@ class TrackConfig:
     spatial_matcher: "sift" (ratio test) or "orb" for the cross-view box
         similarity (paper Eq. 5-7; the paper used DeepMatching).
     ratio_test: Lowe's ratio for the cross-view matcher.
+    match_epipolar: paper mode: drop cross-view feature matches farther than
+        this (normalised units) from their epipolar line, using the calibration
+        (guided matching, standing in for DeepMatching's robustness); None
+        matches on appearance alone, as the paper.
     epsilon: paper Eq. 6 verification threshold (0.3).
     carry_frames: paper Eq. 4, frames a lost pose is carried from the previous
         frame with its confidence penalised.
@@ -95,6 +99,7 @@ class TrackConfig:
     orb_features: int = 3000
     spatial_matcher: str = "sift"
     ratio_test: float = 0.8
+    match_epipolar: float | None = None
     epsilon: float = 0.3
     carry_frames: int = 30
     num_people: int | None = None

@@ -162,7 +162,10 @@ class SpatioTemporalTracker:
             for v in range(len(images))
         ]
         ratio = cfg.ratio_test if cfg.spatial_matcher == "sift" else None
-        return _CrossView(feats, ratio)
+        und = None
+        if cfg.match_epipolar is not None:
+            und = [camlib.undistort_pixels(self.cams[v], f.points) for v, f in enumerate(feats)]
+        return _CrossView(feats, ratio, self.geo, und, cfg.match_epipolar)
 
     def _spatial(self, kps, boxes, cross) -> None:
         """Eq. 6 verification and Eq. 7 relabelling, view by view."""
@@ -240,18 +243,38 @@ class SpatioTemporalTracker:
 
 
 class _CrossView:
-    """Cross-view features of one frame, matched lazily per view pair."""
+    """Cross-view features of one frame, matched lazily per view pair.
 
-    def __init__(self, feats: list[orb.Features], ratio: float | None):
+    With ``max_epipolar`` (normalised units) and the undistorted feature
+    positions, matches farther than that from their epipolar line are dropped
+    (guided matching: a stand-in for DeepMatching's robustness).
+    """
+
+    def __init__(self, feats: list[orb.Features], ratio: float | None, geo=None,
+                 undistorted=None, max_epipolar: float | None = None):
         self.feats = feats
         self.ratio = ratio
+        self.geo = geo
+        self.und = undistorted
+        self.max_epipolar = max_epipolar
         self._cache: dict[tuple[int, int], np.ndarray] = {}
+
+    def _filter(self, a: int, b: int, m: np.ndarray) -> np.ndarray:
+        if self.max_epipolar is None or self.und is None or len(m) == 0:
+            return m
+        xa = np.c_[self.und[a][m[:, 0]], np.ones(len(m))]
+        xb = np.c_[self.und[b][m[:, 1]], np.ones(len(m))]
+        la = xa @ self.geo.F[a, b].T  # lines in b
+        lb = xb @ self.geo.F[b, a].T  # lines in a
+        db = np.abs((la * xb).sum(1)) / np.linalg.norm(la[:, :2], axis=1) / self.geo.focal[b]
+        da = np.abs((lb * xa).sum(1)) / np.linalg.norm(lb[:, :2], axis=1) / self.geo.focal[a]
+        return m[0.5 * (da + db) < self.max_epipolar]
 
     def pair(self, a: int, b: int) -> tuple[orb.Features, orb.Features, np.ndarray]:
         if (a, b) not in self._cache:
             if (b, a) in self._cache:
                 self._cache[(a, b)] = self._cache[(b, a)][:, ::-1]
             else:
-                self._cache[(a, b)] = orb.match_features(self.feats[a], self.feats[b],
-                                                         self.ratio)
+                m = orb.match_features(self.feats[a], self.feats[b], self.ratio)
+                self._cache[(a, b)] = self._filter(a, b, m)
         return self.feats[a], self.feats[b], self._cache[(a, b)]
