@@ -81,3 +81,16 @@ def test_smpl_sized_jacobian_and_wrappers():
     assert np.all(d_j[0, lw, :, re_ * 3: re_ * 3 + 3] == 0)
     assert np.abs(d_j[0, lw, :, names.index("left_elbow") * 3:][:, :3]).max() > 0.01
     assert kp.shape == (1, 23, 3) and joints.shape == (1, 24, 3)
+
+
+def test_large_batch_paths_agree_with_single_bodies():
+    """Batches >= 32 take the sparse and joint-grouped code paths; they must agree."""
+    model = build_model(make_model_arrays(nv=50, nj=7, nb=3, posedirs=True, seed=14))
+    rng = np.random.default_rng(3)
+    x = _random_x(model, 40, rng)
+    big = model.jacobian(*_split(model, x), joints=True)
+    for b in (0, 17, 39):
+        one = model.jacobian(*_split(model, x[b:b + 1]), joints=True)
+        np.testing.assert_allclose(big.d_keypoints[b], one.d_keypoints[0], atol=1e-12)
+        np.testing.assert_allclose(big.d_joints[b], one.d_joints[0], atol=1e-12)
+        np.testing.assert_allclose(big.keypoints[b], one.keypoints[0], atol=1e-12)

@@ -47,7 +47,8 @@ class FoldedPoints:
     (A, 1, 1) = Wsub, ``csum`` (A, P) subtree sums, ``aidx`` (A*9,) rows of the
     batch-last Jacobian ``(K*3*ncol, B)`` that block entries (a, row, column) go to; the
     last K ancestor pairs are ``Rh`` (virtual joint J). ``th_rows``/``th_vals``: the
-    constant ``Th`` entries.
+    constant ``Th`` entries. Ancestor pairs are sorted by joint; ``groups`` lists
+    ``(joint, start, stop)``.
     ``ksum``/``csum`` come dense (small batches) and as CSR (large ones).
     ``shape_mat`` (K*nb, J*6) maps [Grot | Grot_parent] to the shape Jacobian;
     ``pose_mat`` (J*3, K*np) maps Grot to the pose-corrective gradient, or None.
@@ -70,6 +71,7 @@ class FoldedPoints:
     csum: np.ndarray
     csum_sparse: sp.csr_matrix
     aidx: np.ndarray
+    groups: tuple[tuple[int, int, int], ...]
     th_rows: np.ndarray
     th_vals: np.ndarray
     shape_mat: np.ndarray
@@ -102,6 +104,11 @@ def _build(W, M, S, P, subtree, bone_js, row_sum) -> FoldedPoints:
     csum = np.concatenate([csum, ksum])
     aw = np.concatenate([aw, np.asarray(row_sum, dtype=float)])
     cols = np.concatenate([cols, np.full(nk, nj * 3 + nb)])
+    order = np.argsort(ai, kind="stable")  # group ancestor pairs by joint
+    ak, ai, csum, aw, cols = ak[order], ai[order], csum[order], aw[order], cols[order]
+    bounds = np.searchsorted(ai, np.arange(nj + 2))
+    groups = tuple((int(i), int(bounds[i]), int(bounds[i + 1])) for i in range(nj + 1)
+                   if bounds[i + 1] > bounds[i])
     c = np.arange(3)[None, :, None]
     a = np.arange(3)[None, None, :]
     aidx = ((ak[:, None, None] * 3 + c) * ncol + cols[:, None, None] + a).reshape(-1)
@@ -120,7 +127,7 @@ def _build(W, M, S, P, subtree, bone_js, row_sum) -> FoldedPoints:
         pP=None if P is None else P[pk, pj].reshape(pairs * 3, -1),
         ksum=ksum, ksum_sparse=sp.csr_matrix(ksum), ak=ak, ai=ai,
         aW=aw[:, None, None], csum=csum, csum_sparse=sp.csr_matrix(csum),
-        aidx=aidx, th_rows=th_rows, th_vals=th_vals,
+        aidx=aidx, groups=groups, th_rows=th_rows, th_vals=th_vals,
         shape_mat=np.ascontiguousarray(np.concatenate([s_dense, g2]).T),
         pose_mat=pose_mat, row_sum=np.asarray(row_sum, dtype=float))
 
@@ -158,6 +165,7 @@ def fold_joints(num_joints: int, num_betas: int, subtree: np.ndarray, bone_js: n
 
 
 _SPARSE_FROM_BATCH = 16  # batch size from which the pair sums use sparse products
+_GROUPED_FROM_BATCH = 32  # batch size from which cross products run joint by joint
 
 
 @dataclass(frozen=True)
@@ -237,7 +245,12 @@ def points_jacobian(
     # pose: subtree sums over pairs, then one cross product per (point, ancestor) block
     dvec = _sum_pairs(fp.csum, fp.csum_sparse, c)  # (A, 3, B)
     dvec -= fp.aW * tr.t[fp.ai]
-    blocks = _cross_rows(tr.omega[fp.ai], dvec, np.empty((len(fp.ak), 3, 3, b)))
+    blocks = np.empty((len(fp.ak), 3, 3, b))
+    if b < _GROUPED_FROM_BATCH:
+        _cross_rows(tr.omega[fp.ai], dvec, blocks)
+    else:  # one joint's omega (3, 3, B) stays in cache for all its pairs: no gather
+        for i, start, stop in fp.groups:
+            _cross_rows(tr.omega[i][None], dvec[start:stop], blocks[start:stop])
     out_t[fp.aidx] = blocks.reshape(-1, b)
     out_t[fp.th_rows] = fp.th_vals
     # shape: shape_mat (K*nb, J*6) @ [Grot | Grot_parent] as ((j, d), (c, b))
