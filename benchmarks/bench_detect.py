@@ -68,6 +68,19 @@ def _decode_ms(n: int) -> float:
         return 1000 * (time.perf_counter() - t) / min(n, r.num_frames)
 
 
+def _runner_ms(det, n: int) -> float:
+    """Wall ms per frame of the full runner (decode + detect + atomic JSON write) on one view."""
+    import tempfile
+
+    from closecap.detect.runner import detect_views
+
+    cam = sorted(VIDEOS.glob("*.mp4"))[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        detect_views([cam], det, tmp, progress=False, frames=range(n))
+        return 1000 * (time.perf_counter() - t) / n
+
+
 def _match(ref, got) -> float | None:
     """Median keypoint distance (px) between matched people (nearest box centre)."""
     d = []
@@ -138,13 +151,15 @@ def main() -> None:
         rows.append((name, *(statistics.median(t[:, k]) for k in range(3)),
                      statistics.median(total), float(np.min(total)), statistics.median(c),
                      f"{same}/{len(imgs)}", f"{np.median(dists):.2f}" if dists else "-"))
+    runner_ms = _runner_ms(dets[0], 30)
     lines = [
         f"## 2D detection (YOLO11n-pose), {datetime.date.today().isoformat()}",
         "",
         f"{platform.platform()}, {_cpu()}, {cores} cores; {len(imgs)} real 1088x1920 frames "
         f"(Pose2Sim Demo_MultiPerson, 4 views) x {args.rounds} rounds, variants interleaved per "
         "image; median ms per image (best = fastest image). Video decode alone: "
-        f"{_decode_ms(30):.1f} ms/frame. Load average before / after: {load0} / "
+        f"{_decode_ms(30):.1f} ms/frame; the whole `closecap detect` loop (decode ahead, detect, "
+        f"write JSON in a thread) {runner_ms:.1f} ms/frame. Load average before / after: {load0} / "
         f"{_load()} (other processes share the cores: wall times grow with the load, CPU time "
         "much less). CPU ms = process CPU time per image summed over threads. Agreement vs the "
         "default: same people count, median keypoint distance (px, confidence > 0.5).",
