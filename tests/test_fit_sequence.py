@@ -11,7 +11,7 @@ from test_fit_support import (
 )
 
 from closecap.fit import FitConfig, fit_sequence
-from closecap.fit.collision import max_overlap
+from closecap.fit.collision import max_overlap, model_radii
 from closecap.fit.terms import GaussianPosePrior
 from closecap.types import FrameBodies
 
@@ -112,14 +112,16 @@ def test_collision_keeps_close_bodies_apart(model):
     biased, _ = make_tracks(model, cams, {0: a, 1: shifted}, rng, noise_px=0.5, skel_noise=0.0)
     frames = [type(fr)(fr.frame, (fr.people[0], bf.people[1]))
               for fr, bf in zip(frames, biased, strict=True)]
-    true_overlap = max_overlap(truth[0][0], truth[1][0])
+    radii = model_radii(model)  # what the fitter uses for this model
+    true_overlap = max_overlap(truth[0][0], truth[1][0], radii=radii)
     res = {}
     for w in (0.0, 2e6):
         cfg = FitConfig(collision_weight=w, shape_window=1, shape_samples=1,
                         temporal_pose_weight=0.0, temporal_trans_weight=0.0)
         out = list(fit_sequence(frames, cams, model, cfg, prior=PRIOR))
         last = out[-1].people
-        res[w] = max_overlap(fitted_keypoints(model, last[0]), fitted_keypoints(model, last[1]))
+        res[w] = max_overlap(fitted_keypoints(model, last[0]), fitted_keypoints(model, last[1]),
+                             radii=radii)
     assert res[0.0] > true_overlap + 0.04
     assert res[2e6] < true_overlap + 0.01
 

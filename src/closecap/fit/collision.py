@@ -80,14 +80,37 @@ def sphere_centres(X: np.ndarray, dX: np.ndarray | None = None):
     return c, dc
 
 
-def overlap_pairs(ca: np.ndarray, cb: np.ndarray, margin: float = 0.0):
+def model_radii(model, shrink: float = 0.005, min_fraction: float = 0.6) -> np.ndarray:
+    """Sphere radii (S,) fitted to a body model's mean-shape rest mesh, metres.
+
+    Each default radius is reduced to the distance from the sphere centre to the
+    nearest mesh vertex minus ``shrink`` (so the sphere stays inside that body), but
+    not below ``min_fraction`` of the default (inner geometry such as eyes or teeth
+    makes the nearest vertex of the head misleadingly close). Measured on the default
+    model (1.67 m): the defaults poked out by 0.4-1.8 cm on limbs and feet.
+    """
+    from scipy.spatial import cKDTree
+
+    J, nb = int(model.num_joints), int(model.num_betas)
+    out = model.forward(np.zeros((1, J * 3)), np.zeros((1, nb)), np.zeros((1, 3)),
+                        np.zeros((1, 3)))
+    verts = np.asarray(out.vertices[0])
+    centres = sphere_centres(np.asarray(out.keypoints))[0]
+    depth, _ = cKDTree(verts).query(centres)
+    return np.clip(depth - shrink, min_fraction * SPHERE_RADII, SPHERE_RADII)
+
+
+def overlap_pairs(ca: np.ndarray, cb: np.ndarray, margin: float = 0.0,
+                  radii: np.ndarray | None = None):
     """Overlapping sphere pairs of two bodies with centres ca, cb (S, 3).
 
+    radii: (S,) sphere radii (default :data:`SPHERE_RADII`).
     Returns (i, j, overlap (A,), n (A, 3) unit vectors from cb[j] to ca[i]).
     """
+    rad = SPHERE_RADII if radii is None else radii
     diff = ca[:, None, :] - cb[None, :, :]
     d = np.linalg.norm(diff, axis=-1)
-    over = SPHERE_RADII[:, None] + SPHERE_RADII[None, :] - margin - d
+    over = rad[:, None] + rad[None, :] - margin - d
     i, j = np.nonzero(over > 0)
     dd = np.maximum(d[i, j], 1e-9)
     return i, j, over[i, j], diff[i, j] / dd[:, None]
@@ -100,13 +123,14 @@ def collision_rows(
     dcb: np.ndarray,
     weight: float,
     margin: float = 0.0,
+    radii: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Residual rows of the overlap penalty between two bodies.
 
     ca, cb: (S, 3) sphere centres; dca, dcb: (S, 3, P) their Jacobians w.r.t. each body's
     parameters. Returns r (A,), Ja (A, P), Jb (A, P); A = number of overlapping pairs.
     """
-    i, j, over, n = overlap_pairs(ca, cb, margin)
+    i, j, over, n = overlap_pairs(ca, cb, margin, radii)
     sw = np.sqrt(weight)
     r = sw * over
     Ja = -sw * np.einsum("ad,adp->ap", n, dca[i])
@@ -114,9 +138,10 @@ def collision_rows(
     return r, Ja, Jb
 
 
-def max_overlap(Xa: np.ndarray, Xb: np.ndarray, margin: float = 0.0) -> float:
+def max_overlap(Xa: np.ndarray, Xb: np.ndarray, margin: float = 0.0,
+                radii: np.ndarray | None = None) -> float:
     """Deepest sphere overlap (metres, 0 if none) between bodies with keypoints (23, 3)."""
     ca = sphere_centres(Xa[None])[0]
     cb = sphere_centres(Xb[None])[0]
-    _, _, over, _ = overlap_pairs(ca, cb, margin)
+    _, _, over, _ = overlap_pairs(ca, cb, margin, radii)
     return float(over.max()) if over.size else 0.0

@@ -156,7 +156,7 @@ def fit_from_scratch(model, rig: Rig, prior, observations: list[PersonObs],
 
 def fit_jointly(model, rig: Rig, prior, observations: list[PersonObs],
                 states: list[PersonState], config: FitConfig, frame: int,
-                stage: Stage, collide: bool = True, joint_limits=None):
+                stage: Stage, collide: bool = True, joint_limits=None, radii=None):
     """One stage over all people of a frame, warm-started from ``states`` (with blocks set).
 
     People without a fixed shape get their own free shape block. Returns per person
@@ -176,7 +176,7 @@ def fit_jointly(model, rig: Rig, prior, observations: list[PersonObs],
     pairs = [(a, b) for a in range(len(units)) for b in range(a + 1, len(units))] \
         if collide else []
     problem = FitProblem(model, rig, prior, units, config, num_shape_groups=len(groups),
-                         pairs=pairs, joint_limits=joint_limits)
+                         pairs=pairs, joint_limits=joint_limits, radii=radii)
     blocks = np.stack([st.predict(frame, config.predict_damping) for st in states])
     x = np.concatenate([blocks.reshape(-1)] + g0) if g0 else blocks.reshape(-1)
     x, iters = _run(problem, x, (stage,), config, robust_first=True,

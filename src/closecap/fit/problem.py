@@ -58,12 +58,14 @@ class FitProblem:
     model: BodyModel (``keypoints_jacobian``); rig: :class:`Rig`; prior: an object with
     ``residuals_and_jacobian(pose_body (B, D)) -> (B, R), (B, R, D)``.
     pairs: (a, b) unit indices coupled by the collision term.
+    joint_limits: optional knee/elbow prior; radii: (S,) collision sphere radii.
     """
 
     def __init__(self, model, rig: Rig, prior, units: list[Unit], config: FitConfig,
                  num_shape_groups: int = 0, pairs: list[tuple[int, int]] | None = None,
-                 joint_limits=None):
+                 joint_limits=None, radii: np.ndarray | None = None):
         self.model = model
+        self.radii = radii
         self.joint_limits = joint_limits
         self.rig = rig
         self.prior = prior
@@ -245,7 +247,7 @@ class FitProblem:
                 continue
             r, Ja, Jb = collision.collision_rows(
                 centres[a], dcentres[a], centres[b], dcentres[b],
-                cfg.collision_weight, cfg.collision_margin,
+                cfg.collision_weight, cfg.collision_margin, self.radii,
             )
             if r.size == 0:
                 continue

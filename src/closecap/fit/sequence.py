@@ -22,6 +22,7 @@ from collections.abc import Iterable, Iterator
 
 import numpy as np
 
+from closecap.fit import collision
 from closecap.fit.config import FitConfig
 from closecap.fit.frame import (
     PersonObs,
@@ -51,6 +52,9 @@ class SequenceFitter:
         self.prior = prior if prior is not None else select_pose_prior(
             model, self.config.pose_prior, self.config.gaussian_prior_sigma)
         self.limits = select_joint_limits(model, self.config.joint_limit_weight)
+        self.radii = None
+        if self.config.collision_weight > 0 and hasattr(model, "forward"):
+            self.radii = collision.model_radii(model)
         self.states: dict[int, PersonState] = {}
         self.buffer: list[tuple[FrameTracks, list[PersonObs]]] = []
         self.D = (int(model.num_joints) - 1) * 3
@@ -135,7 +139,7 @@ class SequenceFitter:
         t = Timer()
         fitted, err, iters = fit_jointly(
             self.model, self.rig, self.prior, obs, states, cfg, frame, cfg.warm_stage,
-            collide=cfg.collision_weight > 0, joint_limits=self.limits)
+            collide=cfg.collision_weight > 0, joint_limits=self.limits, radii=self.radii)
         share = t.ms() / len(obs)
         people = []
         for p, st, (betas, block), e in zip(obs, states, fitted, err, strict=True):
