@@ -119,7 +119,12 @@ def test_kill9_mid_fit_then_resume(scene_dir, toy_path, tmp_path):
     proc.wait()
     if killed_at is None:
         pytest.skip("the run finished before it could be killed (machine too fast)")
-    finished = {p.name: p.read_bytes() for p in (out / "smpl").glob("*.json")}
+    # Finished = recorded in the manifest (a frame written but not yet recorded when the kill
+    # came is redone, which is safe: its files are replaced atomically).
+    from closecap.io.atomic import Manifest
+
+    done = Manifest(out / "manifest.json").finished("fit")
+    finished = {f"{f:06d}.json": (out / "smpl" / f"{f:06d}.json").read_bytes() for f in done}
     assert 0 < len(finished) < FRAMES
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
