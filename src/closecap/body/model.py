@@ -69,7 +69,9 @@ class BodyJacobian:
 
     keypoints (B, 23, 3), d_keypoints (B, 23, 3, J*3 + nb + 6); joints (B, J, 3),
     d_joints (B, J, 3, J*3 + nb + 6) or None when not requested. Column order:
-    ``poses`` (J*3), ``betas`` (nb), ``Rh`` (3), ``Th`` (3).
+    ``poses`` (J*3), ``betas`` (nb), ``Rh`` (3), ``Th`` (3). The Jacobians are views of
+    batch-last arrays (C-contiguous only for B = 1); ``np.ascontiguousarray`` them before
+    handing them to code that needs contiguous memory.
     """
 
     keypoints: np.ndarray
@@ -227,14 +229,14 @@ class BodyModel:
             tr = jac.Transforms(rot=wg_rot.transpose(1, 2, 3, 0), t=wg_t.transpose(1, 2, 0))
             kp, _ = jac.points_forward(self._folded, tr, betas.T,
                                        None if pfeat is None else pfeat.T)
-            kp = kp.transpose(2, 0, 1)
-            return BodyOutput(vertices=None, joints=wg_t, keypoints=kp)
+            return BodyOutput(vertices=None, joints=np.ascontiguousarray(wg_t),
+                              keypoints=np.ascontiguousarray(kp.transpose(2, 0, 1)))
         v = lbs.shape_blend(self.v_template, self.shapedirs, betas)
         if pfeat is not None:
             v = v + (pfeat @ self._posedirs_flat.T).reshape(v.shape)
         verts = lbs.skin(self.weights, wg_rot, wg_t, joints_rest, v)
         kp = self._regress(verts)
-        return BodyOutput(vertices=verts, joints=wg_t, keypoints=kp)
+        return BodyOutput(vertices=verts, joints=np.ascontiguousarray(wg_t), keypoints=kp)
 
     __call__ = forward
 
@@ -266,13 +268,14 @@ class BodyModel:
             parent_rot=parent_rot.transpose(1, 2, 3, 0), omega=omega.transpose(1, 2, 3, 0))
         kp, parts = jac.points_forward(fp, tr, betas.T, None if pfeat is None else pfeat.T)
         d_kp = jac.points_jacobian(fp, parts, kp, tr, drot, self._pose_blocks)
-        kp = kp.transpose(2, 0, 1)
+        kp = np.ascontiguousarray(kp.transpose(2, 0, 1))
         d_j = None
         if joints:
             fj = self._folded_joints
             jx, jparts = jac.points_forward(fj, tr, betas.T, None)
             d_j = jac.points_jacobian(fj, jparts, jx, tr)
-        return BodyJacobian(keypoints=kp, d_keypoints=d_kp, joints=wg_t, d_joints=d_j)
+        return BodyJacobian(keypoints=kp, d_keypoints=d_kp, joints=np.ascontiguousarray(wg_t),
+                            d_joints=d_j)
 
     @cached_property
     def _parent_index(self) -> np.ndarray:
