@@ -137,3 +137,20 @@ def test_glb_header_and_alignment():
         size = {5126: 4, 5123: 2, 5125: 4}[a["componentType"]] * _NC[a["type"]]
         assert v["byteLength"] == a["count"] * size
         assert v["byteOffset"] + v["byteLength"] <= len(blob)
+
+
+def test_z_up_world_maps_to_gltf_as_blender_expects():
+    """rotation_between(+Z, +Y) is (x, y, z) -> (x, z, -y): the inverse of Blender's glTF/BVH
+    import conversion, so a Z-up capture lands in Blender in its own coordinates."""
+    from closecap.export.rotations import rotation_between
+
+    W = rotation_between(np.array([0.0, 0, 1]), np.array([0.0, 1, 0]))
+    np.testing.assert_allclose(W, [[1, 0, 0], [0, 0, 1], [0, -1, 0]], atol=1e-12)
+    doc, _ = read_glb_json(build_glb([_random_person(np.random.default_rng(2), 0)], 30.0, W))
+    world = doc["nodes"][doc["scenes"][0]["nodes"][0]]
+    assert world["name"] == "world"
+    np.testing.assert_allclose(Rotation.from_quat(world["rotation"]).as_matrix(), W, atol=1e-12)
+    # skinned meshes are scene roots without transforms (their joints carry everything)
+    for i in doc["scenes"][0]["nodes"][1:]:
+        n = doc["nodes"][i]
+        assert "skin" in n and not {"translation", "rotation", "scale", "matrix"} & set(n)
