@@ -321,7 +321,7 @@ def main(argv=None) -> int:
     jfit = np.einsum("jv,nvc->njc", body.J_regressor, rest_fit)
     joint_err = np.linalg.norm(jfit - te_j, axis=-1)
     rng = np.random.default_rng(args.seed + 1)
-    posed_err = []
+    posed_err, kp_err = [], []
     for _ in range(args.poses):
         i = int(rng.integers(len(te_v)))
         rv = rng.normal(scale=0.35, size=(len(SMPL_JOINTS), 3))
@@ -332,7 +332,11 @@ def main(argv=None) -> int:
         ours = body.forward(rv.reshape(1, -1), coeff[i: i + 1], np.zeros((1, 3)),
                             np.zeros((1, 3))).vertices[0]
         posed_err.append(np.linalg.norm(ours - ref, axis=-1))
+        ours_kp = body.keypoints(rv.reshape(1, -1), coeff[i: i + 1], np.zeros((1, 3)),
+                                 np.zeros((1, 3)))[0]
+        kp_err.append(np.linalg.norm(ours_kp - kreg_full @ ref, axis=-1))
     posed_err = np.stack(posed_err)
+    kp_err = np.stack(kp_err)
     rest_mean = body.rest_mesh()
     stats = {
         "pca_variance_kept": kept,
@@ -341,6 +345,7 @@ def main(argv=None) -> int:
         "rest_joint_error_m": {"mean": float(joint_err.mean()), "max": float(joint_err.max())},
         "posed_vertex_error_m": {"mean": float(posed_err.mean()),
                                  "max": float(posed_err.max())},
+        "posed_keypoint_error_m": {"mean": float(kp_err.mean()), "max": float(kp_err.max())},
         "mean_shape_height_m": float(np.ptp(rest_mean[:, 2])),
         "keypoint_prune_shift_m": {"mean": float(prune_shift.mean()),
                                    "max": float(prune_shift.max())},
