@@ -164,3 +164,16 @@ def test_durable_false_skips_fsync_only(tmp_path, monkeypatch):
     assert len(calls) == 2
     assert json.loads((tmp_path / "b.json").read_text()) == {"x": 2}
     assert Manifest(tmp_path / "m.json").is_done("fit", 3)
+
+
+def test_atomic_files_get_the_usual_mode(tmp_path):
+    import os
+
+    from closecap.io.atomic import atomic_write_bytes
+
+    old = os.umask(0o022)
+    try:
+        p = atomic_write_bytes(tmp_path / "a.bin", b"x")
+    finally:
+        os.umask(old)
+    assert (p.stat().st_mode & 0o777) == 0o644

@@ -113,3 +113,19 @@ def test_corrupted_frame(setup, replay, tmp_path):
     tracks = json.loads((out / "tracks" / "tracks_000004.json").read_text())
     assert all(p["detection_index"][1] == -1 for p in tracks["people"])
     assert len(list((out / "smpl").glob("*.json"))) == FRAMES
+
+
+def test_overlay_videos_one_per_view(setup, replay, tmp_path):
+    root, names = setup
+    imgs = _copy_images(root, tmp_path / "images")
+    (sorted((imgs / names[0]).glob("*.png"))[6]).write_bytes(b"broken")
+    out = tmp_path / "out"
+    assert cli.main(_args(root, imgs, out, "--overlays", "all")) == 0
+    for name in names:
+        cap = cv2.VideoCapture(str(out / "overlays" / f"{name}.mp4"))
+        n = 0
+        while cap.read()[0]:
+            n += 1
+        assert n == FRAMES, name  # the broken frame is repeated, timing kept
+    assert not list((out / "overlays").glob("*.part*"))
+    assert 'overlays/' + names[0] + '.mp4' in (out / "report.html").read_text()

@@ -41,6 +41,12 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> Path:
     """Write ``data`` to ``path`` atomically, creating parent folders. Returns the path.
 
@@ -59,6 +65,9 @@ def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> P
             fix="choose an output folder you can write to (--out)",
         ) from None
     try:
+        # mkstemp creates 0600 files; give the result the usual mode (0666 less the umask) so
+        # outputs are readable like any file the user writes (a web server, other users).
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()

@@ -78,30 +78,43 @@ def write_overlays(out: Path, cams, view_paths: list[Path], model, people: list[
     with open_views(view_paths, names, allow_truncate=True) as reader:
         fps = reader.fps or 30.0
         writers: dict[str, VideoWriter] = {}
+        last: dict[str, np.ndarray] = {}
         bar = tqdm(total=len(chosen), desc="overlays", unit="frame", disable=not progress)
-        for t in chosen:
-            images = reader[frames[t]]
-            meshes = frame_meshes(model, people, t)
-            for cam, img in zip(cams, images, strict=True):
-                if img is None:
-                    continue
-                small = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-                if meshes:
-                    layer = renderer.render(cam, meshes, scale=scale)
-                    small = composite(small, layer)
-                _label(small, f"{cam.name}  frame {frames[t]}")
-                if t in thumbs_at:
-                    rel = f"overlays/{cam.name}/{frames[t]:06d}.jpg"
-                    write_jpeg(out / rel, small)
-                    thumbs.append((f"{cam.name}, frame {frames[t]}", rel))
-                if mode == "all":
-                    w = writers.get(cam.name)
-                    if w is None:
-                        w = VideoWriter(out / "overlays" / f"{cam.name}.mp4", fps)
-                        writers[cam.name] = w
-                    w.write(small)
-            bar.update(1)
-        bar.close()
+        try:
+            for t in chosen:
+                images = reader[frames[t]]
+                meshes = frame_meshes(model, people, t)
+                for cam, img in zip(cams, images, strict=True):
+                    if img is None:
+                        # A missing image (view ended early, undecodable frame): the video
+                        # repeats the view's last frame so all views keep the same timing.
+                        if mode == "all" and cam.name in writers:
+                            writers[cam.name].write(last[cam.name])
+                        continue
+                    small = cv2.resize(img, None, fx=scale, fy=scale,
+                                       interpolation=cv2.INTER_AREA)
+                    if meshes:
+                        layer = renderer.render(cam, meshes, scale=scale)
+                        small = composite(small, layer)
+                    _label(small, f"{cam.name}  frame {frames[t]}")
+                    if t in thumbs_at:
+                        rel = f"overlays/{cam.name}/{frames[t]:06d}.jpg"
+                        write_jpeg(out / rel, small)
+                        thumbs.append((f"{cam.name}, frame {frames[t]}", rel))
+                    if mode == "all":
+                        w = writers.get(cam.name)
+                        if w is None:
+                            w = writers[cam.name] = VideoWriter(
+                                out / "overlays" / f"{cam.name}.mp4", fps)
+                        w.write(small)
+                        last[cam.name] = small
+                bar.update(1)
+        except BaseException:
+            for w in writers.values():  # no half-written videos left behind
+                w.abort()
+            raise
+        finally:
+            bar.close()
         for name, w in writers.items():
             if w.close() is not None:  # H.264 via imageio-ffmpeg, else mp4v (warned)
                 videos.append((name, f"overlays/{name}.mp4"))
