@@ -31,7 +31,7 @@ system-deps:
 demo: venv system-deps
 	$(BIN)/closecap detect export
 	$(BIN)/closecap run --videos examples/demo/videos \
-	  --calib examples/demo/calibration/Calib.qca.txt --out $(DEMO_OUT)
+	  --calib examples/demo/calibration/Calib.qca.txt --out $(DEMO_OUT) --overlays all
 
 test: venv system-deps
 	$(BIN)/ruff check src tests tools benchmarks
