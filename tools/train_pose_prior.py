@@ -117,7 +117,7 @@ def _kmeans_pp(X, K, rng):
     return np.array(centers)
 
 
-def fit_gmm(X: np.ndarray, K: int, seed: int = 0, n_iter: int = 300, tol: float = 1e-6,
+def fit_gmm(X: np.ndarray, K: int, seed: int = 0, n_iter: int = 200, tol: float = 1e-5,
             reg: float = 1e-4, inits: int = 2):
     """EM for a full-covariance GMM; returns (weights (K,), means (K, D), covs (K, D, D),
     mean train log-likelihood)."""
@@ -143,6 +143,8 @@ def fit_gmm(X: np.ndarray, K: int, seed: int = 0, n_iter: int = 300, tol: float 
             lse = m + np.log(np.exp(-nll - m).sum(1, keepdims=True))
             ll = float(lse.mean())
             resp = np.exp(-nll - lse)
+            if it % 25 == 0:
+                log.info("EM run %d, iteration %d: mean log-likelihood %.3f", run, it, ll)
             if ll - prev < tol * abs(ll):
                 break
             prev = ll
