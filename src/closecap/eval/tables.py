@@ -39,7 +39,7 @@ from closecap.eval.identity import (
 )
 from closecap.eval.markers import marker_error_stats, marker_errors, model_marker_vertices
 from closecap.eval.metrics import mpjpe, pa_mpjpe
-from closecap.eval.penetration import interpenetration, summarize_depths
+from closecap.eval.penetration import interpenetration, penetration_depths, summarize_depths
 from closecap.eval.synth import Scene, SynthDetections
 
 log = logging.getLogger(__name__)
@@ -193,8 +193,6 @@ def evaluate(scene: Scene, dets: SynthDetections, result: RunResult,
                 for a, va in enumerate(meshes):
                     for b, vb in enumerate(meshes):
                         if a != b:
-                            from closecap.eval.penetration import penetration_depths
-
                             depths.append(penetration_depths(va, vb, scene.model.faces,
                                                              method=penetration))
                             total_verts += len(va)
