@@ -213,10 +213,10 @@ def run_bench(cfg: BenchConfig) -> str:
         "",
         timing_table([dict(r, method=r['label']) for r in rows1t + rows2t]),
         "",
-        "MPJPE/PA-MPJPE over the 23 COCO23 keypoints (per-frame Hungarian matching); marker: "
-        "the 38 surface points (mean over all, std over the person-frame means); missed: true person-frames "
-        "with no prediction; ID sw./IDF1 3D: per person (0.5 m gate), 2D: per view from the "
-        "detections each identity took; pen.: depth of one person's vertices inside the "
-        "other's mesh.",
+        "MPJPE/PA-MPJPE over the 23 COCO23 keypoints (per-frame Hungarian matching); "
+        "marker: the 38 surface points (mean over all, std over the person-frame means); "
+        "missed: true person-frames with no prediction; ID sw./IDF1 3D: per person "
+        "(0.5 m gate), 2D: per view from the detections each identity took; pen.: depth "
+        "of one person's vertices inside the other's mesh.",
     ]
     return "\n".join(lines) + "\n"
