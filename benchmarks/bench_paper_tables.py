@@ -32,6 +32,7 @@ def main() -> None:
                                                    / "shared" / "data"))
     parser.add_argument("--no-fit", action="store_true")
     parser.add_argument("--images", action="store_true", help="render images (paper tracker)")
+    parser.add_argument("--no-panoptic", action="store_true", help="skip Table 3")
     parser.add_argument("--write", action="store_true", help=f"also write {RESULTS}")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")

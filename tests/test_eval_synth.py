@@ -169,7 +169,8 @@ def test_oracle_tracks_and_bench_smoke(scene, monkeypatch):
                     assert ids[v][di] == person.id
     monkeypatch.setattr(bench.rigs, "mhhi_rig", lambda: rigs.ring_rig(4))
     report = bench.run_bench(bench.BenchConfig(scene="procedural", model="toy", frames=3,
-                                               views=(2,), table2_views=2, fit=False))
+                                               views=(2,), table2_views=2, fit=False,
+                                               panoptic=False))
     assert "## Table 1" in report and "## Table 2" in report and "N. track" in report
     assert "| 2 views: triangulation (true association) |" in report
 

@@ -28,6 +28,8 @@ def register(subparsers) -> None:
     p.add_argument("--trial", default="01", help="salsa trial")
     p.add_argument("--data-root", default="../shared/data")
     p.add_argument("--no-fit", action="store_true", help="tracking and triangulation only")
+    p.add_argument("--no-panoptic", action="store_true",
+                   help="skip Table 3 (CMU Panoptic real skeletons and rig)")
     p.add_argument("--images", action="store_true",
                    help="render synthetic images for Table 2 (adds the paper's image-based "
                         "tracker; slow)")
@@ -40,7 +42,8 @@ def config_from_args(args):
 
     kw = dict(scene=args.scene, model=args.model, seed=args.seed, noise=args.noise,
               trial=args.trial, data_root=str(args.data_root), fit=not args.no_fit,
-              images=getattr(args, "images", False))
+              images=getattr(args, "images", False),
+              panoptic=not getattr(args, "no_panoptic", False))
     if args.frames is not None:
         kw["frames"] = args.frames
     return BenchConfig.quick(**kw) if args.quick else BenchConfig(**kw)

@@ -56,6 +56,7 @@ class BenchConfig:
     data_root: str = "../shared/data"
     fit: bool = True
     images: bool = False          # render images for Table 2 (paper tracker, ORB temporal)
+    panoptic: bool = True         # Table 3: real Panoptic skeletons and rig (when present)
 
     @classmethod
     def quick(cls, **kw) -> BenchConfig:
@@ -136,6 +137,29 @@ def _row(scene, dets, result, label_key, label, markers):
     return r
 
 
+PANOPTIC_VIEWS = 8
+
+
+def panoptic_rows(cfg: BenchConfig) -> list[dict]:
+    """Table 3: Panoptic band1 skeletons through 8 real HD cameras with the 2D noise model;
+    triangulation baseline and the three tracking modes (no fit: the truth has no mesh)."""
+    from closecap.eval.panoptic import panoptic_scene, panoptic_visibility
+
+    try:
+        sc = panoptic_scene(cfg.data_root, "160906_band1", num_views=PANOPTIC_VIEWS)
+    except Exception as err:  # noqa: BLE001 - the table is optional
+        log.warning("Panoptic data unavailable (%s); skipping Table 3", err)
+        return []
+    d = synth.render_detections(sc, NoiseConfig.preset(cfg.noise), seed=cfg.seed,
+                                visibility_fn=panoptic_visibility)
+    rows = [_row(sc, d, triangulation_baseline(sc, d), "tracking", "baseline", None)]
+    for mode, label in (("none", "N. track"), ("temporal", "T. track"),
+                        ("geometric", "S. T. track")):
+        rows.append(_row(sc, d, run_pipeline(sc, d, mode, fit=False, name=mode), "tracking",
+                         label, None))
+    return rows
+
+
 def run_bench(cfg: BenchConfig) -> str:
     """Run both tables and the timing; returns the Markdown report."""
     from closecap.eval.markers import model_marker_vertices
@@ -183,9 +207,11 @@ def run_bench(cfg: BenchConfig) -> str:
                            name=f"{mode}{' + images' if im is not None else ''} + fit")
         rows2.append(_row(sc, d, res, "tracking", label, markers))
     gt_pen = ground_truth_penetration(scene_full, step=max(1, scene_full.num_frames // 10))
+    rows3 = panoptic_rows(cfg) if cfg.panoptic else []
 
     rows1t = [dict(r, label=f"{r['views']}: {r['method']}") for r in rows1]
     rows2t = [dict(r, label=f"{r['tracking']}: {r['method']}") for r in rows2]
+    rows3t = [dict(r, label=f"{r['tracking']}: {r['method']}") for r in rows3]
     lines = [
         "# closecap benchmark: the paper's tables on synthetic scenes",
         "",
@@ -209,9 +235,12 @@ def run_bench(cfg: BenchConfig) -> str:
         "",
         markdown_table(rows2t, "label", "tracking: method"),
         "",
+        *([f"## Table 3: real motion, real rig (CMU Panoptic 160906_band1, 3 people, "
+           f"{PANOPTIC_VIEWS} of 31 HD views; tracking, no fit)", "",
+           markdown_table(rows3t, "label", "tracking: method"), ""] if rows3 else []),
         "## Section 4.4: time per stage per frame (CPU ms of this process)",
         "",
-        timing_table([dict(r, method=r['label']) for r in rows1t + rows2t]),
+        timing_table([dict(r, method=r['label']) for r in rows1t + rows2t + rows3t]),
         "",
         "MPJPE/PA-MPJPE over the 23 COCO23 keypoints (per-frame Hungarian matching); "
         "marker: the 38 surface points (mean over all, std over the person-frame means); "
