@@ -16,7 +16,7 @@ from closecap.track.geometric import (
     oriented,
     reprojection_costs,
 )
-from closecap.track.multiview import assign_per_view, prune_inconsistent
+from closecap.track.multiview import assign_per_view
 from closecap.types import FrameDetections, Person2D
 
 
@@ -146,22 +146,37 @@ def test_block_assignment_equals_per_view_hungarian():
         for v in np.unique(view):
             cols = np.flatnonzero(view == v)
             c = np.where(cost[:, cols] < 0.7, cost[:, cols], 1e6)
+            c = np.concatenate([c, np.where(np.eye(P) > 0, 0.7, 1e6)], 1)  # may stay unmatched
             for r, k in zip(*linear_sum_assignment(c), strict=True):
-                if c[r, k] < 1e6:
+                if k < len(cols) and c[r, k] < 1e6:
                     ref[r].append(int(cols[k]))
-        total = sum(cost[p, i] for p in range(P) for i in got[p])
-        total_ref = sum(cost[p, i] for p in range(P) for i in ref[p])
-        assert sum(map(len, got)) == sum(map(len, ref))
-        assert total == pytest.approx(total_ref)
+
+        def total(a):
+            return sum(cost[p, i] for p in range(P) for i in a[p]) + 0.7 * sum(
+                len(np.unique(view)) - len(a[p]) for p in range(P))
+        assert total(got) == pytest.approx(total(ref))
         for p in range(P):
             assert len(set(view[got[p]])) == len(got[p])
 
 
-def test_prune_drops_the_inconsistent_member():
-    cost = np.full((4, 4), 0.01)
-    cost[3, :] = cost[:, 3] = 0.5
-    np.fill_diagonal(cost, np.inf)
-    assert prune_inconsistent([0, 1, 2, 3], cost, gate=0.04) == [0, 1, 2]
+def test_epipolar_rows_subset_matches_the_full_matrix(scene):
+    geo, det = flat(scene)
+    full, ff = epipolar_costs(det, geo, 0.1, 4)
+    rows = np.array([1, 4, 7])
+    sub, sf = epipolar_costs(det, geo, 0.1, 4, rows=rows)
+    np.testing.assert_allclose(sub[rows], full[rows])
+    np.testing.assert_allclose(sub[:, rows], full[:, rows])
+    np.testing.assert_array_equal(sf[rows], ff[rows])
+    others = np.setdiff1d(np.arange(det.n), rows)
+    assert np.isinf(sub[np.ix_(others, others)]).all()
+
+
+def test_assignment_may_leave_a_row_unmatched():
+    from closecap.track.hungarian import assign_min_cost
+    # row 0's own column is missing; taking (0, 0) forces row 1 onto a poor column
+    cost = np.array([[0.03, 0.09], [0.005, 0.06]])
+    assert sorted(assign_min_cost(cost, 0.08)) == [(0, 0), (1, 1)]
+    assert assign_min_cost(cost, 0.08, unmatched=0.08) == [(1, 0)]
 
 
 def test_flatten_zeroes_low_confidence_and_nan():

@@ -122,6 +122,7 @@ def flatten_detections(
 
 def epipolar_costs(
     det: FlatDetections, geo: RigGeometry, clip: float, min_shared: int, flips: bool = True,
+    rows: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Robust mean symmetric epipolar distance between all detection pairs.
 
@@ -131,39 +132,57 @@ def epipolar_costs(
     right sides swapped (2D detectors often swap them on people seen from
     behind); the distance is then that of the swapped pairing. Each keypoint's
     distance is clipped at ``clip`` and weighted by the product of the two
-    confidences.
+    confidences. ``rows``: compute only the pairs involving these detections
+    (the others are +inf), e.g. the detections no track explains.
     """
     n = det.n
-    if n == 0:
-        return np.zeros((0, 0)), np.zeros((0, 0), dtype=bool)
+    cost_full = np.full((n, n), np.inf)
+    flip_full = np.zeros((n, n), dtype=bool)
+    rows = np.arange(n) if rows is None else np.asarray(rows, dtype=int)
+    if n == 0 or len(rows) == 0:
+        return cost_full, flip_full
     xh = np.concatenate([det.undistorted, np.ones(det.undistorted.shape[:-1] + (1,))], -1)
     xt = xh.transpose(0, 2, 1)  # (N, 3, K)
-    # Epipolar lines of every detection's keypoints in the view of every other
-    # detection: (N, N, 3, K) by one batched matmul.
-    lines = (geo.F[det.view] @ xt[:, None])[:, det.view]
-    den = np.sqrt(lines[:, :, 0] ** 2 + lines[:, :, 1] ** 2)
-    scale = 1.0 / (np.maximum(den, 1e-12) * geo.focal[det.view][None, :, None])
+    vr = det.view[rows]
+    everything = len(rows) == n
+
+    def lines_and_scale(src, dst_views):
+        # epipolar lines of the keypoints of detections ``src`` in ``dst_views``:
+        # (S, D, 3, K) by one batched matmul, and 1 / (line norm * focal)
+        lines = (geo.F[det.view[src]] @ xt[src][:, None])[:, dst_views]
+        den = np.sqrt(lines[:, :, 0] ** 2 + lines[:, :, 1] ** 2)
+        return lines, 1.0 / (np.maximum(den, 1e-12) * geo.focal[dst_views][None, :, None])
+
+    l_rn, s_rn = lines_and_scale(rows, det.view)  # rows' lines in every detection's view
+    l_nr, s_nr = (l_rn, s_rn) if everything else lines_and_scale(np.arange(n), vr)
     c = det.keypoints[..., 2]
-    bad = det.view[:, None] == det.view[None, :]
+    bad = vr[:, None] == det.view[None, :]
 
     def mean_cost(perm):
-        # pairing n's keypoint k with m's keypoint perm[k]; d[n, m, k] is the distance
-        # of m's keypoint perm[k] to the line of n's keypoint k, in m's image. Permuting
-        # the small point array (not the lines) keeps this one pass over (N, N, 3, K).
-        d = np.abs((lines * xt[None, :, :, perm]).sum(2)) * scale
-        d = np.minimum(0.5 * (d + d.transpose(1, 0, 2)[..., perm]), clip)
-        w = c[:, None, :] * c[None, :, perm]
+        # pairing row r's keypoint k with m's keypoint perm[k]: d_rn[r, m, k] is the
+        # distance of m's keypoint perm[k] to the line of r's keypoint k (in m's image),
+        # d_nr[m, r, j] that of r's keypoint perm[j] to the line of m's keypoint j.
+        # Permuting the small point array (not the lines) keeps one pass over the lines.
+        d_rn = np.abs((l_rn * xt[None, :, :, perm]).sum(2)) * s_rn
+        d_nr = np.abs((l_nr * xt[rows][None, :, :, perm]).sum(2)) * s_nr
+        d = np.minimum(0.5 * (d_rn + d_nr.transpose(1, 0, 2)[..., perm]), clip)
+        w = c[rows][:, None, :] * c[None, :, perm]
         shared = np.count_nonzero(w, axis=-1)
         cost = (w * d).sum(-1) / np.maximum(w.sum(-1), 1e-12)
         cost[(shared < min_shared) | bad] = np.inf
         return cost
 
     cost = mean_cost(np.arange(det.keypoints.shape[1]))
-    if not flips:
-        return cost, np.zeros(cost.shape, dtype=bool)
-    cost_f = mean_cost(np.asarray(COCO23_FLIP[: det.keypoints.shape[1]]))
-    flipped = cost_f < FLIP_MARGIN * cost
-    return np.where(flipped, cost_f, cost), flipped
+    flipped = np.zeros(cost.shape, dtype=bool)
+    if flips:
+        cost_f = mean_cost(np.asarray(COCO23_FLIP[: det.keypoints.shape[1]]))
+        flipped = cost_f < FLIP_MARGIN * cost
+        cost = np.where(flipped, cost_f, cost)
+    cost_full[rows] = cost
+    cost_full[:, rows] = cost.T
+    flip_full[rows] = flipped
+    flip_full[:, rows] = flipped.T
+    return cost_full, flip_full
 
 
 def reprojection_costs(

@@ -6,20 +6,32 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 
-def assign_min_cost(cost: np.ndarray, gate: float) -> list[tuple[int, int]]:
+def assign_min_cost(
+    cost: np.ndarray, gate: float, unmatched: float | None = None
+) -> list[tuple[int, int]]:
     """Minimum-cost one-to-one assignment keeping only pairs with ``cost < gate``.
 
     cost: (R, C); entries may be +inf (forbidden). Returns (row, col) pairs.
     Forbidden and gated pairs are replaced by a large finite value so that the
     solver never trades a good pair for a forbidden one.
+    unmatched: if given, leaving a row unassigned costs this much (a dummy column
+    per row), so the solver does not take two mediocre pairs where one good
+    pair and one unassigned row cost less (e.g. a false positive near a person
+    whose own detection is missing).
     """
     cost = np.asarray(cost, dtype=float)
     if cost.size == 0:
         return []
     big = 1e6
     c = np.where(np.isfinite(cost) & (cost < gate), cost, big)
+    R, C = c.shape
+    if unmatched is not None:
+        dummy = np.full((R, R), big)
+        np.fill_diagonal(dummy, unmatched)
+        c = np.concatenate([c, dummy], 1)
     rows, cols = linear_sum_assignment(c)
-    return [(int(r), int(k)) for r, k in zip(rows, cols, strict=True) if c[r, k] < big]
+    return [(int(r), int(k)) for r, k in zip(rows, cols, strict=True)
+            if k < C and c[r, k] < big]
 
 
 def assign_max_score(score: np.ndarray, floor: float = -np.inf) -> list[tuple[int, int]]:

@@ -2,13 +2,14 @@
 
 One :meth:`GeometricTracker.step` per frame:
 
-1. stack the detections, undistort, and compute all pairwise epipolar costs
-   (:func:`~closecap.track.geometric.epipolar_costs`, one batched expression);
+1. stack the detections and undistort them once;
 2. seed one cluster per recently seen track with the detections its predicted
-   skeleton explains in each view (per-view Hungarian on reprojection costs),
-   dropping seeded detections that disagree epipolarly with the others;
+   skeleton explains in each view (per-view Hungarian on reprojection costs,
+   where leaving a track without a detection has a price: a false positive
+   next to a person whose own detection is missing is not taken);
 3. cluster the remaining detections (greedy average linkage, one per view,
-   cycle-consistent) and let them join seeded clusters that miss their view;
+   cycle-consistent) and let them join seeded clusters that miss their view
+   (epipolar costs are computed only for pairs involving these detections);
 4. triangulate all clusters in one robust call, then re-assign every view's
    detections to the triangulated skeletons (per-view Hungarian on reprojection
    costs: the 3D consistency check that undoes wrong merges) and triangulate
@@ -58,24 +59,9 @@ def assign_per_view(cost: np.ndarray, det: FlatDetections, gate: float) -> list[
         return out
     views = np.unique(det.view)
     big = np.where(det.view[None, None, :] == views[None, :, None], cost[:, None, :], np.inf)
-    for r, c in assign_min_cost(big.reshape(P * len(views), det.n), gate):
+    for r, c in assign_min_cost(big.reshape(P * len(views), det.n), gate, unmatched=gate):
         out[r // len(views)].append(int(c))
     return out
-
-
-def prune_inconsistent(members: list[int], epi: np.ndarray, gate: float) -> list[int]:
-    """Drop, worst first, members whose mean epipolar cost to the others exceeds ``gate``."""
-    mem = list(members)
-    while len(mem) > 1:
-        sub = epi[np.ix_(mem, mem)]
-        sub = np.where(np.isfinite(sub), sub, 10 * gate)
-        np.fill_diagonal(sub, 0.0)
-        score = sub.sum(1) / (len(mem) - 1)
-        worst = int(np.argmax(score))
-        if score[worst] <= gate:
-            break
-        mem.pop(worst)
-    return mem
 
 
 def in_volume(points3d: np.ndarray, volume) -> np.ndarray:
@@ -109,20 +95,25 @@ class GeometricTracker:
         """
         cfg = self.config
         flips = cfg.fix_left_right
-        epi, epi_flip = epipolar_costs(
-            det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints, flips
-        )
         T = len(pred)
         seeds: list[list[int]] = []
         orient = np.zeros(det.n, dtype=bool)
+        seeded_det = np.zeros(det.n, dtype=bool)
         if T:
             rep, rep_flip = reprojection_costs(
                 pred, det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints, flips
             )
             seeds = assign_per_view(rep, det, cfg.reprojection_threshold)
-            seeds = [prune_inconsistent(s, epi, cfg.epipolar_threshold) for s in seeds]
             for t, mem in enumerate(seeds):
                 orient[mem] = rep_flip[t, mem]
+                seeded_det[mem] = True
+        # Epipolar costs are needed only for pairs involving detections no track
+        # explains: seeded clusters never merge, and their members were checked against
+        # the 3D prediction (and are checked again against the triangulation below).
+        epi, epi_flip = epipolar_costs(
+            det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints, flips,
+            rows=np.flatnonzero(~seeded_det),
+        )
         nonempty = [i for i, s in enumerate(seeds) if s]
         clusters = cluster_detections(
             epi, det.view, cfg.epipolar_threshold, seeds=[seeds[i] for i in nonempty]
@@ -134,7 +125,7 @@ class GeometricTracker:
             full[i] = seeded[k]
         full += rest
         multi = [c if len(c) >= 2 else [] for c in full]
-        # Orient each cluster's members like a reference member: the seed's first
+        # Orient each cluster's new members like a reference member: the seed's first
         # detection, or the member agreeing unswapped with the most others.
         for k, mem in enumerate(multi):
             if not mem:
@@ -144,7 +135,8 @@ class GeometricTracker:
             else:
                 sub = epi_flip[np.ix_(mem, mem)]
                 ref = mem[int(np.argmin(sub.sum(1)))]
-            orient[mem] = orient[ref] ^ epi_flip[ref, mem]
+            new = [m for m in mem if not seeded_det[m]]
+            orient[new] = orient[ref] ^ epi_flip[ref, new]
         X = self.triangulate(oriented(det, orient), multi)
         # 3D consistency: re-assign each view's detections to the skeletons.
         rep, rep_flip = reprojection_costs(
