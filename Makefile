@@ -42,6 +42,7 @@ lint: venv
 
 bench: venv
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b --write || exit 1; done
+	$(BIN)/python tools/assemble_benchmarks.py
 
 clean:
 	rm -rf $(VENV) out
