@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import os
+import pickle
 import platform
 import time
 from collections import Counter
@@ -60,6 +62,22 @@ def _table(header: list[str], rows: list[list]) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     return "\n".join(out)
+
+
+CACHE = Path(os.environ.get("CLOSECAP_CACHE", Path.home() / ".cache" / "closecap")) / "bench_track"
+
+
+def cached(key: str, make):
+    """Rendering the scenes dominates the run time: keep them between runs."""
+    path = CACHE / f"{key}.pkl"
+    if path.exists():
+        with open(path, "rb") as fh:
+            return pickle.load(fh)
+    obj = make()
+    CACHE.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as fh:
+        pickle.dump(obj, fh)
+    return obj
 
 
 def predicted_ids(out, frames) -> list[list[np.ndarray]]:
@@ -108,8 +126,11 @@ def bench_accuracy(frames: int, seed: int, modes) -> tuple[str, str]:
         for V in (8, 4):
             cams = rigs.select_views(full, V)
             idx = [full.index(c) for c in cams]
-            dets = synth.render_detections(scene.with_cams(cams), NoiseConfig.preset(noise),
-                                           seed=seed, camera_index=idx)
+            dets = cached(
+                f"{scene.name}_{frames}_{noise}_{V}_{seed}",
+                lambda cams=cams, idx=idx, noise=noise: synth.render_detections(
+                    scene.with_cams(cams), NoiseConfig.preset(noise), seed=seed,
+                    camera_index=idx))
             for mode in modes:
                 out = list(track_sequence(dets.frames, cams, TrackConfig(mode=mode)))
                 s = scores(out, dets)
@@ -140,7 +161,8 @@ def bench_speed(frames: int, seed: int) -> list[list]:
     model = toy_body_model()
     full = rigs.mhhi_rig()
     scene = synth.procedural_scene(model, full, frames=frames, seed=seed, distance=0.5)
-    dets = synth.render_detections(scene, NoiseConfig.preset("default"), seed=seed)
+    dets = cached(f"speed_{frames}_{seed}", lambda: synth.render_detections(
+        scene, NoiseConfig.preset("default"), seed=seed))
     rows = []
     for V in (12, 8, 4):
         cams = rigs.select_views(full, V)
@@ -149,12 +171,13 @@ def bench_speed(frames: int, seed: int) -> list[list]:
             tr = GeometricTracker(cams, TrackConfig(triangulation=tri))
             for fd in sub.frames[:10]:
                 tr.step(fd)
-            t0 = time.process_time()
+            times = []
             for fd in sub.frames[10:]:
+                t0 = time.process_time()
                 tr.step(fd)
-            ms = 1000 * (time.process_time() - t0) / (len(sub.frames) - 10)
+                times.append(time.process_time() - t0)
             rows.append([f"geometric, triangulation {tri}", f"synthetic, {V} views, 2 people",
-                         f"{ms:.2f}"])
+                         f"{1000 * np.median(times):.2f} (mean {1000 * np.mean(times):.2f})"])
     return rows
 
 
@@ -210,6 +233,9 @@ def main() -> None:
         own,
         "",
         "## Speed (process time per frame)",
+        "",
+        f"Load average while measuring: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+        "(other jobs shared the machine). Synthetic rows: median (mean) per frame.",
         "",
         _table(["method", "input", "ms / frame"], speed),
         "",

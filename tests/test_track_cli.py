@@ -56,3 +56,39 @@ def test_track_command_user_errors(tmp_path, capsys):
     rc = cli.main(["track", "--keypoints", str(kp_dir), "--calib", str(calib),
                    "--out", str(tmp_path / "o"), "--overlays", str(tmp_path / "ov")])
     assert rc == 2
+
+
+def test_records_round_trip(tmp_path):
+    from closecap.track.records import read_tracks_frame, write_tracks_frame
+    from closecap.types import FrameTracks, TrackedPerson
+
+    rng = np.random.default_rng(0)
+    p = TrackedPerson(3, np.array([0, -1, 2]), rng.uniform(0, 100, (3, 23, 3)),
+                      np.c_[rng.normal(size=(23, 3)), rng.uniform(0, 1, 23)])
+    path = write_tracks_frame(tmp_path, FrameTracks(7, (p,)), ["a", "b", "c"])
+    back = read_tracks_frame(path)
+    assert back.frame == 7 and back.people[0].id == 3
+    np.testing.assert_array_equal(back.people[0].detection_index, [0, -1, 2])
+    np.testing.assert_allclose(back.people[0].keypoints3d, p.keypoints3d, atol=1e-5)
+    np.testing.assert_allclose(back.people[0].keypoints2d, p.keypoints2d, atol=1e-2)
+
+
+def test_torso_histograms_tell_shirts_apart():
+    from closecap.track.appearance import box_histogram
+    from closecap.track.tracks3d import appearance_distance
+    from closecap.types import Person2D
+
+    img = np.zeros((200, 200, 3), np.uint8)
+    img[:, :100] = (0, 0, 255)  # red shirt on the left
+    img[:, 100:] = (255, 0, 0)  # blue on the right
+    kp = np.zeros((23, 3))
+
+    def person(x):
+        k = kp.copy()
+        k[[5, 6, 11, 12], :2] = [[x, 40], [x + 60, 40], [x, 150], [x + 60, 150]]
+        k[[5, 6, 11, 12], 2] = 0.9
+        return Person2D(k)
+
+    left, left2, right = (box_histogram(img, person(x)) for x in (10, 20, 120))
+    assert appearance_distance(left, left2) < 0.05 < 0.9 < appearance_distance(left, right)
+    assert box_histogram(img, Person2D(kp)) is None  # no torso keypoints
