@@ -12,7 +12,8 @@ cached under ``--cache-dir``); the body rotations ``poses[:, 3:]`` are the sampl
 
 Fit: EM for a full-covariance Gaussian mixture in NumPy (k-means++ start, best of
 ``--inits`` runs by training log-likelihood, ``--reg`` added to every covariance's
-diagonal). Rotations the retargeting cannot see (leaf joints such as the head,
+diagonal, at most 120 iterations or until the mean log-likelihood gains less than
+1e-5 relative). Rotations the retargeting cannot see (leaf joints such as the head,
 feet and hands: their data spread is below ``--unseen-std``) get a fixed
 independent spread of ``--unseen-floor`` radians in every component instead of
 the near-zero spread of the fit, so the prior does not pin them.
@@ -28,18 +29,24 @@ import datetime as dt
 import hashlib
 import json
 import logging
+import os
 import platform
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
+# Many small matrix products: multi-threaded BLAS only contends (EM ran 6x slower with
+# it on a loaded 2-core machine). Must be set before NumPy loads.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from closecap.body import load_body_model
-from closecap.body.prior import GMMPosePrior, JointLimitPrior
-from closecap.mocap import load_clip, retarget, salsa_clips
-from closecap.mocap.kinematics import rig_from_model
-from closecap.mocap.so3 import rotmat_to_rotvec, rotvec_to_rotmat
+import numpy as np  # noqa: E402
+
+from closecap.body import load_body_model  # noqa: E402
+from closecap.body.prior import GMMPosePrior, JointLimitPrior  # noqa: E402
+from closecap.mocap import load_clip, retarget, salsa_clips  # noqa: E402
+from closecap.mocap.kinematics import rig_from_model  # noqa: E402
+from closecap.mocap.so3 import rotmat_to_rotvec, rotvec_to_rotmat  # noqa: E402
 
 log = logging.getLogger("train_pose_prior")
 
@@ -117,7 +124,7 @@ def _kmeans_pp(X, K, rng):
     return np.array(centers)
 
 
-def fit_gmm(X: np.ndarray, K: int, seed: int = 0, n_iter: int = 200, tol: float = 1e-5,
+def fit_gmm(X: np.ndarray, K: int, seed: int = 0, n_iter: int = 120, tol: float = 1e-5,
             reg: float = 1e-4, inits: int = 2):
     """EM for a full-covariance GMM; returns (weights (K,), means (K, D), covs (K, D, D),
     mean train log-likelihood)."""
@@ -188,7 +195,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cache-dir", type=Path, default=Path("out/cache/retarget"))
     ap.add_argument("--step", type=int, default=4)
     ap.add_argument("--components", type=int, default=8)
-    ap.add_argument("--inits", type=int, default=2)
+    ap.add_argument("--inits", type=int, default=1)
     ap.add_argument("--reg", type=float, default=1e-4)
     ap.add_argument("--unseen-std", type=float, default=0.02)
     ap.add_argument("--unseen-floor", type=float, default=0.3)
