@@ -79,8 +79,8 @@ def test_singular_normal_equations_do_not_crash():
         assert res.x[0] == pytest.approx(1.0, abs=1e-6)
 
 
-def test_block_pcg_matches_dense_solve():
-    from closecap.fit.solver import _block_pcg, _dense_solve
+def test_block_solvers_match_dense_solve():
+    from closecap.fit.solver import _block_cholesky_solve, _block_pcg, _dense_solve
 
     rng = np.random.default_rng(3)
     # 6 unit blocks of 40 unknowns sharing a 5-unknown block (arrowhead) + weak coupling
@@ -95,5 +95,12 @@ def test_block_pcg_matches_dense_solve():
     H = J.T @ J
     b = rng.normal(size=n)
     blocks = [np.arange(u * n_u, (u + 1) * n_u) for u in range(s)] + [np.arange(n - nb, n)]
-    np.testing.assert_allclose(_block_pcg(H, b, blocks), _dense_solve(H, b), rtol=1e-7,
-                               atol=1e-9)
+    ref = _dense_solve(H, b)
+    np.testing.assert_allclose(_block_pcg(H, b, blocks), ref, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(_block_cholesky_solve(H, b, blocks), ref, rtol=1e-9, atol=1e-11)
+    # shared block first (dense fill-in) works too
+    perm = np.r_[n - nb:n, 0:n - nb]
+    blocks2 = [np.arange(nb)] + [nb + np.arange(u * n_u, (u + 1) * n_u) for u in range(s)]
+    x2 = _block_cholesky_solve(H[np.ix_(perm, perm)], b[perm], blocks2)
+    np.testing.assert_allclose(x2, ref[perm], rtol=1e-9, atol=1e-11)
+    assert _block_cholesky_solve(-H, b, blocks) is None

@@ -54,6 +54,7 @@ class PersonState:
     Th: np.ndarray | None = None
     frame: int = -1
     velocity: np.ndarray | None = None
+    keypoints: np.ndarray | None = None  # (K, 3) of the latest fit
 
     def block(self) -> np.ndarray:
         return np.concatenate([self.pose_body, self.Rh, self.Th])
@@ -160,7 +161,7 @@ def fit_jointly(model, rig: Rig, prior, observations: list[PersonObs],
     """One stage over all people of a frame, warm-started from ``states`` (with blocks set).
 
     People without a fixed shape get their own free shape block. Returns per person
-    (betas, block (D+6,)), reprojection px (P,), iterations.
+    (betas, block (D+6,), keypoints (K, 3)), reprojection px (P,), iterations.
     """
     nb = int(model.num_betas)
     units, groups, g0 = [], [], []
@@ -179,11 +180,17 @@ def fit_jointly(model, rig: Rig, prior, observations: list[PersonObs],
                          pairs=pairs, joint_limits=joint_limits, radii=radii)
     blocks = np.stack([st.predict(frame, config.predict_damping) for st in states])
     x = np.concatenate([blocks.reshape(-1)] + g0) if g0 else blocks.reshape(-1)
-    x, iters = _run(problem, x, (stage,), config, robust_first=True,
+    robust_first = True
+    if config.view_robust and all(st.keypoints is not None for st in states):
+        problem.update_view_weights(None, X=np.stack([st.keypoints for st in states]))
+        robust_first = False
+    x, iters = _run(problem, x, (stage,), config, robust_first=robust_first,
                     radius=config.warm_radius)
     pose_body, betas_u, Rh, Th = problem.unpack(x)
     err = problem.reprojection_error(x)
-    out = [(betas_u[u], np.concatenate([pose_body[u], Rh[u], Th[u]])) for u in range(len(units))]
+    X, _ = problem.keypoints(x, with_jacobian=False)
+    out = [(betas_u[u], np.concatenate([pose_body[u], Rh[u], Th[u]]), X[u])
+           for u in range(len(units))]
     return out, err, iters
 
 

@@ -278,28 +278,33 @@ class FitProblem:
                 g[su] += m[k:]
 
     # -- robust views --------------------------------------------------------------
-    def update_view_weights(self, x: np.ndarray) -> None:
-        """IRLS on per-view errors: a view far worse than the others gets a small weight."""
-        X, _ = self.keypoints(x, with_jacobian=False)
+    def update_view_weights(self, x: np.ndarray | None, X: np.ndarray | None = None) -> None:
+        """IRLS on per-view errors: a view far worse than the others gets a small weight.
+
+        Errors are those of the model at x, or of given keypoints X (B, K, 3) (e.g. the
+        previous frame's fit, which saves a model evaluation when warm-starting).
+        """
+        if X is None:
+            X, _ = self.keypoints(x, with_jacobian=False)
         from closecap.fit.terms import project_points
 
-        uv, z = project_points(self.rig, X)
-        err = np.linalg.norm(uv - self.obs, axis=-1)
+        uv, _ = project_points(self.rig, X)
+        err = np.linalg.norm(uv - self.obs, axis=-1)  # (B, V, K)
         cfg = self.config
+        used = self.conf > 0
+        n = used.sum(-1)  # (B, V)
+        srt = np.sort(np.where(used, err, np.inf), axis=-1)
+        lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
+        hi = np.take_along_axis(srt, np.minimum(n // 2, srt.shape[-1] - 1)[..., None], -1)[..., 0]
+        ok = n >= 3
+        ev = np.where(ok, 0.5 * (lo + hi), 0.0)  # median error per view (B, V)
         for u, unit in enumerate(self.units):
-            used = unit.conf > 0
-            nviews = np.count_nonzero(used.sum(1) >= 3)
-            if nviews < 3:
-                unit.view_weight = np.ones(len(used))
+            if np.count_nonzero(ok[u]) < 3:
+                unit.view_weight = np.ones(len(ok[u]))
                 continue
-            ev = np.full(len(used), np.nan)
-            for v in range(len(used)):
-                if used[v].sum() >= 3:
-                    ev[v] = np.median(err[u, v, used[v]])
-            ref = np.nanmedian(ev)
+            ref = float(np.median(ev[u, ok[u]]))
             scale = cfg.view_sigma_rel * max(ref, 0.5 * cfg.sigma_min_px)
-            w = gm_irls_weight(np.nan_to_num(ev, nan=0.0), scale)
-            unit.view_weight = np.where(np.isnan(ev), 1.0, w)
+            unit.view_weight = np.where(ok[u], gm_irls_weight(ev[u], scale), 1.0)
 
     def reprojection_error(self, x: np.ndarray) -> np.ndarray:
         """Mean pixel error per unit over the used keypoints (B,), NaN where none."""

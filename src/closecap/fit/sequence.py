@@ -142,7 +142,7 @@ class SequenceFitter:
             collide=cfg.collision_weight > 0, joint_limits=self.limits, radii=self.radii)
         share = t.ms() / len(obs)
         people = []
-        for p, st, (betas, block), e in zip(obs, states, fitted, err, strict=True):
+        for p, st, (betas, block, kps), e in zip(obs, states, fitted, err, strict=True):
             ex = extras[p.id]
             ex["iterations"] += iters
             ex["time_ms"] = round(ex["time_ms"] + share, 3)
@@ -153,7 +153,7 @@ class SequenceFitter:
             self.states[p.id] = PersonState(
                 betas=keep_betas if cfg.shape == "sequence" else None,
                 pose_body=block[: self.D], Rh=block[self.D:self.D + 3],
-                Th=block[self.D + 3:], frame=frame, velocity=vel)
+                Th=block[self.D + 3:], frame=frame, velocity=vel, keypoints=kps)
             people.append(self._params(p.id, block, betas, ex))
         return FrameBodies(frame=frame, people=tuple(people))
 

@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_factor, cho_solve
+from scipy.linalg import LinAlgError, cho_factor, cho_solve, cholesky, solve_triangular
 
 log = logging.getLogger(__name__)
 
@@ -37,21 +37,68 @@ class SolveResult:
 
 # Above this size a dense factorisation goes to multi-threaded LAPACK, which is slow
 # when the CPU is shared (measured: 0.1 ms at n = 96 vs 5-200 ms at n = 128-308 on a
-# loaded 2-core machine); larger systems are solved by block-preconditioned CG.
+# loaded 2-core machine); larger systems are factorised block by block (blocks of at
+# most ~100 unknowns: one person-frame, or one shape vector).
 DENSE_MAX = 100
 
 
 def _chol_solve(h: np.ndarray, b: np.ndarray, blocks=None) -> np.ndarray:
     """Solve h x = b for symmetric positive (semi-)definite h.
 
-    blocks: optional partition of the unknowns (list of index arrays) used, for
-    systems larger than ``DENSE_MAX``, as the block-Jacobi preconditioner of
-    conjugate gradients (exact in at most ``1 + rank of the off-block coupling``
-    steps, e.g. 2 * num_betas + 1 for frames sharing one shape).
+    blocks: optional partition of the unknowns into contiguous index ranges (list of
+    index arrays, in order); systems larger than ``DENSE_MAX`` are then solved by a
+    blocked Cholesky factorisation that skips zero blocks (frames sharing one shape
+    give an arrowhead matrix: no fill-in between frames).
     """
     if blocks is not None and len(h) > DENSE_MAX and len(blocks) > 1:
+        x = _block_cholesky_solve(h, b, blocks)
+        if x is not None:
+            return x
         return _block_pcg(h, b, blocks)
     return _dense_solve(h, b)
+
+
+def _block_cholesky_solve(h: np.ndarray, b: np.ndarray, blocks) -> np.ndarray | None:
+    """Blocked Cholesky ``h = L L^T`` over contiguous blocks; None if not positive."""
+    sl = [slice(int(ix[0]), int(ix[-1]) + 1) for ix in blocks]
+    n = len(sl)
+    L: dict[tuple[int, int], np.ndarray] = {}
+    scale = max(float(np.max(np.abs(np.diag(h)))), 1e-12)
+    for j in range(n):
+        a = h[sl[j], sl[j]].copy()
+        for k in range(j):
+            if (j, k) in L:
+                a -= L[j, k] @ L[j, k].T
+        try:
+            L[j, j] = cholesky(a + scale * 1e-12 * np.eye(len(a)), lower=True,
+                               check_finite=False)
+        except (LinAlgError, ValueError):
+            return None
+        for i in range(j + 1, n):
+            c = h[sl[i], sl[j]].copy()
+            nz = bool(np.any(c))
+            for k in range(j):
+                if (i, k) in L and (j, k) in L:
+                    c -= L[i, k] @ L[j, k].T
+                    nz = True
+            if nz:
+                L[i, j] = solve_triangular(L[j, j], c.T, lower=True, check_finite=False).T
+    # forward: L y = b ; backward: L^T x = y
+    y = np.empty_like(b)
+    for i in range(n):
+        r = b[sl[i]].copy()
+        for k in range(i):
+            if (i, k) in L:
+                r -= L[i, k] @ y[sl[k]]
+        y[sl[i]] = solve_triangular(L[i, i], r, lower=True, check_finite=False)
+    x = np.empty_like(b)
+    for i in reversed(range(n)):
+        r = y[sl[i]].copy()
+        for k in range(i + 1, n):
+            if (k, i) in L:
+                r -= L[k, i].T @ x[sl[k]]
+        x[sl[i]] = solve_triangular(L[i, i], r, lower=True, trans="T", check_finite=False)
+    return x
 
 
 def _dense_solve(h: np.ndarray, b: np.ndarray) -> np.ndarray:
