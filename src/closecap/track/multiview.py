@@ -183,7 +183,9 @@ class GeometricTracker:
         det = oriented(det, orient)
         nviews = np.array([len(c) for c in clusters], dtype=int)
         keep = (nviews >= cfg.min_views) & in_volume(X, cfg.volume)
-        may_start = keep & (nviews >= min(cfg.min_views_new, V)) & plausible(X)
+        may_start = keep & (nviews >= min(cfg.min_views_new, V))
+        if may_start.any():  # the shape check matters only for would-be new people
+            may_start[may_start] = plausible(X[may_start])
         if self.temporal:
             seed_ids = [track_ids[p] if p < T else -1 for p in range(len(clusters))]
             app = None

@@ -117,21 +117,14 @@ def triangulate_trimmed(
 
 
 def _solve3(M: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched 3x3 solve ``M x = b`` by Cramer's rule (much faster than a generic
-    solver for tiny systems); (N, 3, 3), (N, 3) -> (N, 3), 0 where M is singular."""
-    a, b_, c = M[:, 0], M[:, 1], M[:, 2]
+    """Batched 3x3 solve ``M x = b``; (N, 3, 3), (N, 3) -> (N, 3).
 
-    def cross(u, v):
-        return np.stack([u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1],
-                         u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
-                         u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]], -1)
-
-    c0, c1, c2 = cross(b_, c), cross(c, a), cross(a, b_)
-    det = (a * c0).sum(-1)
-    # M symmetric: inverse rows are the cofactor vectors / det
-    x = (c0 * b[:, :1] + c1 * b[:, 1:2] + c2 * b[:, 2:3])
-    ok = np.abs(det) > 1e-12 * np.abs(M).max(axis=(1, 2)) ** 3
-    return np.where(ok[:, None], x / np.where(ok, det, 1.0)[:, None], 0.0)
+    A relative 1e-9 ridge keeps singular systems (fewer than two views; their
+    quality is 0 anyway) from stopping the batch.
+    """
+    tr = np.trace(M, axis1=1, axis2=2)
+    ridge = (1e-9 * np.maximum(tr, 1e-12))[:, None, None] * np.eye(3)
+    return np.linalg.solve(M + ridge, b[..., None])[..., 0]
 
 
 def bone_lengths(points3d: np.ndarray) -> np.ndarray:
@@ -179,7 +172,11 @@ def plausible(points3d: np.ndarray, low: float = 0.55, high: float = 1.7,
     skeletons of arbitrary size and fail this.
     """
     ratio = bone_lengths(points3d) / REFERENCE_BONES
-    n = np.isfinite(ratio).sum(-1)
+    ok = np.isfinite(ratio)
+    n = ok.sum(-1)
+    r = np.sort(np.where(ok, ratio, np.inf), axis=-1)
+    lo = np.take_along_axis(r, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
+    hi = np.take_along_axis(r, np.maximum(n // 2, 0)[..., None], -1)[..., 0]
     with np.errstate(invalid="ignore"):
-        med = np.nanmedian(np.where(n[..., None] > 0, ratio, 1.0), axis=-1)
+        med = 0.5 * (lo + hi)
     return (n >= min_bones) & (med >= low) & (med <= high)
