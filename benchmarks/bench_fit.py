@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import os
 import platform
 import sys
 import time
@@ -97,6 +98,7 @@ def run_fit(scene, tracks, model, config, pen_every: int = 5):
     wall = time.perf_counter() - t0
     cpu = time.process_time() - c0
     kp_err, v_err, pens, warm, scratch, reproj = [], [], [], [], [], []
+    warm_cpu, scratch_cpu = [], []
     faces = model.faces
     for fb in bodies:
         f = fb.frame
@@ -112,7 +114,9 @@ def run_fit(scene, tracks, model, config, pen_every: int = 5):
                                    gp.Th[f][None]).vertices[0]
                 v_err.append(pve(out.vertices[0], gv))
             verts[b.id] = out.vertices[0]
-            (warm if b.extra["init"] == "warm" else scratch).append(b.extra["time_ms"])
+            is_warm = b.extra["init"] == "warm"
+            (warm if is_warm else scratch).append(b.extra["time_ms"])
+            (warm_cpu if is_warm else scratch_cpu).append(b.extra["cpu_ms"])
             reproj.append(b.extra["reprojection_px"])
         if len(verts) >= 2 and f % pen_every == 0:
             pens.append(penetration(list(verts.values()), faces))
@@ -128,6 +132,8 @@ def run_fit(scene, tracks, model, config, pen_every: int = 5):
         "cpu_ms_per_person_frame": 1e3 * cpu / max(n, 1),
         "warm_ms": float(np.median(warm)) if warm else float("nan"),
         "scratch_ms": float(np.median(scratch)) if scratch else float("nan"),
+        "warm_cpu_ms": float(np.median(warm_cpu)) if warm_cpu else float("nan"),
+        "scratch_cpu_ms": float(np.median(scratch_cpu)) if scratch_cpu else float("nan"),
         "person_frames": n,
     }
 
@@ -139,7 +145,9 @@ def fmt(x, d=1):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="default", help="default | toy | PATH")
-    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--views-frames", type=int, default=12,
+                    help="frames of the error-against-views table (default 12)")
     ap.add_argument("--quick", action="store_true", help="12 frames, fewer rows")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--panoptic", action="store_true", help="also CMU Panoptic band scenes")
@@ -164,7 +172,8 @@ def main(argv=None) -> int:
     dets = render_detections(scene, NoiseConfig(), seed=args.seed)
     lines = [f"# Body fit benchmark ({datetime.date.today().isoformat()})", "",
              f"Machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
-             f"Python {platform.python_version()}, NumPy {np.__version__}.",
+             f"Python {platform.python_version()}, NumPy {np.__version__}; load average at "
+             f"start {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (shared machine).",
              f"Model: {getattr(model, 'name', args.model)} ({model.num_joints} joints, "
              f"{model.num_betas} betas, {model.num_vertices} vertices). Scene: {desc}, "
              f"{frames} frames, 8-view ring (1296x972), default 2D noise model, oracle "
@@ -172,7 +181,8 @@ def main(argv=None) -> int:
 
     lines += ["## Accuracy and speed, 8 views", "",
               "| mode | MPJPE mm | PVE mm | interpen. p95 cm | interpen. max cm | reproj px "
-              "| ms / person-frame (all; CPU) | warm ms | from scratch ms |",
+              "| ms / person-frame, all (wall; CPU) | warm ms (wall; CPU) "
+              "| from scratch ms (wall; CPU) |",
               "|---|---|---|---|---|---|---|---|---|"]
     tracks = oracle_tracks(rig, dets, scene.num_people)
     gt_pens = [penetration(scene.vertices(f), model.faces)
@@ -192,8 +202,8 @@ def main(argv=None) -> int:
         lines.append(f"| {name} | {fmt(r['mpjpe'])} | {fmt(r['pve'])} | {fmt(r['pen_p95_cm'], 2)}"
                      f" | {fmt(r['pen_max_cm'], 2)} | {fmt(r['reproj_px'])} | "
                      f"{fmt(r['ms_per_person_frame'])}; {fmt(r['cpu_ms_per_person_frame'])} | "
-                     f"{fmt(r['warm_ms'])} | "
-                     f"{fmt(r['scratch_ms'])} |")
+                     f"{fmt(r['warm_ms'])}; {fmt(r['warm_cpu_ms'])} | "
+                     f"{fmt(r['scratch_ms'])}; {fmt(r['scratch_cpu_ms'])} |")
         print(lines[-1], file=sys.stderr)
 
     lines += ["", "## Error against the number of views (MPJPE / PVE mm)", "",
@@ -203,8 +213,9 @@ def main(argv=None) -> int:
         idx = [int(round(i * 8 / nv)) for i in range(nv)]
         cams = [rig[i] for i in idx]
         sub = subset_detections(dets, idx)
+        nf = min(args.views_frames, scene.num_frames)
         sc = scene.with_cams(cams)
-        tr = oracle_tracks(cams, sub, scene.num_people)
+        tr = oracle_tracks(cams, sub, scene.num_people)[:nf]
         row = [str(nv)]
         for mode in ("default", "paper"):
             r = run_fit(sc, tr, model, FitConfig.for_mode(mode), pen_every=10**9)
@@ -219,7 +230,7 @@ def main(argv=None) -> int:
                   "| sequence | views | people | frames | MPJPE mm (COCO-17 joints) |",
                   "|---|---|---|---|---|"]
         for seq in ("160906_band1", "160906_band2"):
-            ps = panoptic_scene(DATA, seq, num_views=8, frames=20 if not args.quick else 8)
+            ps = panoptic_scene(DATA, seq, num_views=8, frames=10 if not args.quick else 5)
             pd = render_detections(ps, NoiseConfig(), seed=args.seed,
                                    visibility_fn=panoptic_visibility)
             tr = oracle_tracks(list(ps.cams), pd, ps.num_people)

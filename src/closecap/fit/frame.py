@@ -195,8 +195,14 @@ def fit_jointly(model, rig: Rig, prior, observations: list[PersonObs],
 
 
 class Timer:
+    """Wall-clock and CPU (process) time since creation, in milliseconds."""
+
     def __init__(self):
         self.t0 = time.perf_counter()
+        self.c0 = time.process_time()
 
     def ms(self) -> float:
         return (time.perf_counter() - self.t0) * 1e3
+
+    def cpu_ms(self) -> float:
+        return (time.process_time() - self.c0) * 1e3

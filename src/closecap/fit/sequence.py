@@ -131,21 +131,24 @@ class SequenceFitter:
                 if betas is None and cfg.shape == "sequence":
                     new.betas = b  # could not be estimated over a window: keep this one
                 st_fit = new
-                extras[p.id] = {"init": "scratch", "iterations": iters, "time_ms": t.ms()}
+                extras[p.id] = {"init": "scratch", "iterations": iters, "time_ms": t.ms(),
+                                "cpu_ms": t.cpu_ms()}
             else:
                 st_fit = st
-                extras[p.id] = {"init": "warm", "iterations": 0, "time_ms": t.ms()}
+                extras[p.id] = {"init": "warm", "iterations": 0, "time_ms": t.ms(),
+                                "cpu_ms": t.cpu_ms()}
             states.append(st_fit)
         t = Timer()
         fitted, err, iters = fit_jointly(
             self.model, self.rig, self.prior, obs, states, cfg, frame, cfg.warm_stage,
             collide=cfg.collision_weight > 0, joint_limits=self.limits, radii=self.radii)
-        share = t.ms() / len(obs)
+        share, cpu_share = t.ms() / len(obs), t.cpu_ms() / len(obs)
         people = []
         for p, st, (betas, block, kps), e in zip(obs, states, fitted, err, strict=True):
             ex = extras[p.id]
             ex["iterations"] += iters
             ex["time_ms"] = round(ex["time_ms"] + share, 3)
+            ex["cpu_ms"] = round(ex["cpu_ms"] + cpu_share, 3)
             ex["reprojection_px"] = float(e)
             ex["views"] = p.num_views
             keep_betas = st.betas if st.betas is not None else betas
@@ -162,6 +165,7 @@ class SequenceFitter:
         betas, blocks, err, iters = fit_from_scratch(
             self.model, self.rig, self.prior, [p], None, self.config, joint_limits=self.limits)
         ex = {"init": "scratch", "iterations": iters, "time_ms": round(t.ms(), 3),
+              "cpu_ms": round(t.cpu_ms(), 3),
               "reprojection_px": float(err[0]), "views": p.num_views}
         return self._params(p.id, blocks[0], betas, ex)
 
