@@ -29,12 +29,14 @@ class Stage:
     skeleton_weight: weight (per squared metre) pulling the model keypoints to the
         tracker's triangulated skeleton (Geman-McClure, sigma ``skeleton_sigma_m``);
         0 = off (the paper uses the skeleton only for Rh and Th).
+    data_weight: multiplies the 2D reprojection energy (0 = a pure 3D stage).
     """
 
     pose_prior_weight: float
     shape_prior_weight: float
     iterations: int = 10
     skeleton_weight: float = 0.0
+    data_weight: float = 1.0
 
 
 # Paper, section 3.3: lambda_theta = {404, 404, 57.4, 4.78}, lambda_beta = {100, 50, 10, 5}.
@@ -45,11 +47,13 @@ PAPER_STAGES: tuple[Stage, ...] = (
     Stage(4.78, 5.0, 10),
 )
 
-# Default mode from scratch: first pull the body onto the triangulated skeleton (a 3D
-# fit gets bent legs and raised arms right, where a robust 2D fit from the zero pose
-# treats them as outliers), then the paper's weights with fewer iterations per stage.
+# Default mode from scratch: first a pure 3D fit of the body to the triangulated skeleton
+# (it gets bent legs and raised arms right, where a robust 2D fit from the zero pose
+# treats them as outliers and stays in a local minimum: on CMU Panoptic band1 frames
+# fitted from scratch, 37 mm -> 10 mm MPJPE), then the 2D stages with the paper's
+# weights and fewer iterations per stage.
 DEFAULT_STAGES: tuple[Stage, ...] = (
-    Stage(404.0, 100.0, 6, skeleton_weight=1e6),
+    Stage(57.4, 100.0, 10, skeleton_weight=1e6, data_weight=0.0),
     Stage(57.4, 10.0, 4),
     Stage(4.78, 5.0, 8),
 )
@@ -114,7 +118,7 @@ class FitConfig:
     view_sigma_rel: float = 2.5
     min_views: int = 2
     min_conf: float = 0.05
-    skeleton_sigma_m: float = 0.15
+    skeleton_sigma_m: float = 1.0
     pose_prior: str = "auto"
     gaussian_prior_sigma: float = 0.5
     joint_limit_weight: float = 1000.0

@@ -169,10 +169,15 @@ class FitProblem:
         D = self.D
         pose_body, betas, Rh, Th = self.unpack(x)
         X, dX = self.keypoints(x)
-        r, A, _ = reprojection_blocks(self.rig, X, self.obs, self.weights(), self.sigma)
-        C, c = reduce_to_keypoints(r, A)
-        Hu, gu = push_through(C, c, dX)
-        cost = 0.5 * float(np.sum(r * r))
+        if stage.data_weight > 0:
+            w = self.weights() * stage.data_weight
+            r, A, _ = reprojection_blocks(self.rig, X, self.obs, w, self.sigma)
+            C, c = reduce_to_keypoints(r, A)
+            Hu, gu = push_through(C, c, dX)
+            cost = 0.5 * float(np.sum(r * r))
+        else:
+            P = dX.shape[-1]
+            Hu, gu, cost = np.zeros((len(X), P, P)), np.zeros((len(X), P)), 0.0
 
         if stage.skeleton_weight > 0 and np.any(self.skeleton[..., 3] > 0):
             e3 = X - self.skeleton[..., :3]
