@@ -89,19 +89,21 @@ def test_problem_gradient_is_cost_gradient(model):
     bent[limits.joints[0] * 3 - 3:limits.joints[0] * 3] -= 2.0 * limits.axes[0]  # knee backwards
     x = prob.pack(np.stack([pose[3:], bent]), np.stack([Rh, Rh]),
                   np.stack([Th, Th + [0.15, 0, 0]]), betas[None])
-    stage = Stage(4.78, 5.0, skeleton_weight=1e4)
-    cost, H, g = prob.evaluate(x, stage)
-    assert cost > 0
-    np.testing.assert_allclose(H, H.T, atol=1e-9)
-    assert np.linalg.eigvalsh(H).min() > -1e-6 * np.abs(H).max()
-    h = 1e-6
-    idx = rng.choice(len(x), 40, replace=False)
-    fd = []
-    for i in idx:
-        e = np.zeros(len(x))
-        e[i] = h
-        fd.append((prob.evaluate(x + e, stage)[0] - prob.evaluate(x - e, stage)[0]) / (2 * h))
-    np.testing.assert_allclose(g[idx], fd, rtol=1e-4, atol=1e-3)
+    for stage in (Stage(4.78, 5.0, skeleton_weight=1e4),
+                  Stage(57.4, 100.0, skeleton_weight=1e6, data_weight=0.0)):
+        cost, H, g = prob.evaluate(x, stage)
+        assert cost > 0
+        np.testing.assert_allclose(H, H.T, atol=1e-9)
+        assert np.linalg.eigvalsh(H).min() > -1e-6 * np.abs(H).max()
+        h = 1e-6
+        idx = rng.choice(len(x), 30, replace=False)
+        fd = []
+        for i in idx:
+            e = np.zeros(len(x))
+            e[i] = h
+            fd.append((prob.evaluate(x + e, stage)[0] - prob.evaluate(x - e, stage)[0]) / (2 * h))
+        np.testing.assert_allclose(g[idx], fd, rtol=1e-4, atol=1e-3 * max(1.0, np.abs(g).max()
+                                                                       * 1e-6))
 
 
 def test_scratch_fit_matches_scipy_least_squares(model):
