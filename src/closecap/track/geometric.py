@@ -201,28 +201,26 @@ def reprojection_costs(
     P, K = points3d.shape[:2]
     if P == 0 or det.n == 0:
         return np.full((P, det.n), np.inf), np.zeros((P, det.n), dtype=bool)
-    xyz = np.nan_to_num(points3d[..., :3]).reshape(-1, 3)
+    xyz = np.where(points3d[..., 3:] > 0, points3d[..., :3], 0.0).reshape(-1, 3)
     Xc = xyz @ geo.Rt[:, :, :3].transpose(0, 2, 1) + geo.Rt[:, None, :, 3]  # (V, P*K, 3)
     z = Xc[..., 2:3]
     with np.errstate(divide="ignore", invalid="ignore"):
-        proj = np.where(z > 1e-6, Xc[..., :2] / z, np.nan).reshape(-1, P, K, 2)
+        proj = (Xc[..., :2] / np.where(z > 1e-6, z, np.nan)).reshape(-1, P, K, 2)
     pv = proj[det.view]  # (N, P, K, 2)
-
-    def mean_cost(perm):
-        err = np.linalg.norm(pv - det.normalized[:, None, perm], axis=-1)  # (N, P, K)
-        err = np.minimum(np.nan_to_num(err, nan=clip, posinf=clip), clip)
-        w = det.keypoints[:, None, perm, 2] * points3d[None, :, :, 3]
-        shared = (w > 0).sum(-1)
-        cost = (w * err).sum(-1) / np.maximum(w.sum(-1), 1e-12)
-        cost[shared < min_shared] = np.inf
-        return cost.T
-
-    cost = mean_cost(np.arange(K))
+    # plain and left/right-swapped pairings in one pass: (N, S, P, K), S = 1 or 2
+    perms = [np.arange(K)] + ([np.asarray(COCO23_FLIP[:K])] if flips else [])
+    perm = np.stack(perms)  # (S, K)
+    d = det.normalized[:, perm][:, :, None] - pv[:, None]  # (N, S, P, K, 2)
+    err = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
+    err = np.where(err < clip, err, clip)  # NaN (behind the camera) -> clip too
+    w = det.keypoints[:, perm, 2][:, :, None] * points3d[None, None, :, :, 3]
+    shared = np.count_nonzero(w, axis=-1)
+    cost = (w * err).sum(-1) / np.maximum(w.sum(-1), 1e-12)
+    cost = np.where(shared >= min_shared, cost, np.inf).transpose(1, 2, 0)  # (S, P, N)
     if not flips:
-        return cost, np.zeros(cost.shape, dtype=bool)
-    cost_f = mean_cost(np.asarray(COCO23_FLIP[:K]))
-    flipped = cost_f < FLIP_MARGIN * cost
-    return np.where(flipped, cost_f, cost), flipped
+        return cost[0], np.zeros(cost.shape[1:], dtype=bool)
+    flipped = cost[1] < FLIP_MARGIN * cost[0]
+    return np.where(flipped, cost[1], cost[0]), flipped
 
 
 def oriented(det: FlatDetections, flip: np.ndarray) -> FlatDetections:

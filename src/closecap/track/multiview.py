@@ -152,7 +152,7 @@ class GeometricTracker:
         return final, T, self.triangulate(oriented(det, new_orient), final), new_orient
 
     def triangulate(
-        self, det: FlatDetections, clusters: list[list[int]], iterations: int = 2
+        self, det: FlatDetections, clusters: list[list[int]], iterations: int = 1
     ) -> np.ndarray:
         """(P, K, 4) robust skeletons of the clusters (see ``TrackConfig.triangulation``)."""
         V = len(self.cams)

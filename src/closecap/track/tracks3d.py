@@ -157,13 +157,15 @@ class TrackSet:
         ids = [-1] * P
         taken: set[int] = set()
         # 1. seeded clusters keep their track when the 3D motion is plausible
-        for p, tid in enumerate(seed_ids):
-            if tid < 0 or tid in taken or tid not in self.tracks:
-                continue
-            pred = self.tracks[tid].predict(frame)[None]
-            if keypoint_distance(points[p : p + 1], pred)[0, 0] < cfg.max_track_distance:
-                ids[p] = tid
-                taken.add(tid)
+        seeded = [p for p, tid in enumerate(seed_ids) if tid >= 0 and tid in self.tracks]
+        if seeded:
+            pred = np.stack([self.tracks[seed_ids[p]].predict(frame) for p in seeded])
+            d = keypoint_distance(points[seeded], pred)
+            for i, p in enumerate(seeded):
+                tid = seed_ids[p]
+                if tid not in taken and d[i, i] < cfg.max_track_distance:
+                    ids[p] = tid
+                    taken.add(tid)
         # 2. recent tracks by 3D distance to their prediction
         free = [p for p in range(P) if ids[p] < 0]
         recent = [
