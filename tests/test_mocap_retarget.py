@@ -319,3 +319,25 @@ def test_works_with_closecap_body_models():
     j = model.forward(motion.poses, np.tile(motion.betas, (8, 1)), motion.Rh, motion.Th).joints
     ref = s.forward(motion.poses, np.tile(motion.betas, (8, 1)), motion.Rh, motion.Th).joints
     assert np.abs(j - ref).max() < 1e-9
+
+
+@pytest.mark.needs_data
+def test_default_model_retarget_real_walk():
+    """The shipped body model on a real CMU walk: centimetre residuals, feet on the floor."""
+    from closecap.body.model import DEFAULT_MODEL
+
+    clip_path = DATA / "cmu_expmap_li2018_chaneyddtt" / "cmu_mocap" / "test" / "walking" \
+        / "walking_1.txt"
+    if not (DEFAULT_MODEL.exists() and clip_path.exists()):
+        pytest.skip("default model or mocap data not available")
+    from closecap.body import load_body_model
+    from closecap.mocap import load_clip_motion
+
+    model = load_body_model("default")
+    motion = load_clip_motion(clip_path, model, step=8)
+    assert motion.residual_mm.mean() < 35
+    assert np.abs(motion.betas).max() < 3.0  # a plausible adult, not an extreme shape
+    out = model.forward(motion.poses, np.tile(motion.betas, (motion.num_frames, 1)),
+                        motion.Rh, motion.Th)
+    lowest = out.vertices[..., 2].min(1)
+    assert -0.03 < np.median(lowest) < 0.06

@@ -276,10 +276,9 @@ class JointLimitPrior:
         wrong = s < 0
         r = self.weight * np.where(wrong, s, 0.0)
         B, L = s.shape
-        J = np.zeros((B, L, self.num_joints * 3))
-        for i, j in enumerate(self.joints):
-            J[:, i, 3 * j:3 * j + 3] = self.weight * wrong[:, i, None] * self.axes[i]
-        return r, J
+        J = np.zeros((B, L, self.num_joints, 3))
+        J[:, np.arange(L), self.joints] = self.weight * wrong[..., None] * self.axes
+        return r, J.reshape(B, L, -1)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
