@@ -66,7 +66,7 @@ def oracle_tracks(cams, dets, num_people: int) -> list[FrameTracks]:
                 if len(hits):
                     idx[v] = hits[0]
                     kp2d[v] = fd.views[v][hits[0]].keypoints
-            if np.count_nonzero(idx >= 0) < 2:
+            if np.count_nonzero(idx >= 0) < 1:
                 continue
             kp3d, _ = triangulate_robust(cams, kp2d)
             people.append(TrackedPerson(p, idx, kp2d, kp3d))
@@ -206,10 +206,10 @@ def main(argv=None) -> int:
                      f"{fmt(r['scratch_ms'])}; {fmt(r['scratch_cpu_ms'])} |")
         print(lines[-1], file=sys.stderr)
 
-    lines += ["", "## Error against the number of views (MPJPE / PVE mm)", "",
+    lines += ["", "## Error against the number of views (MPJPE / PVE mm; `min_views=1`)", "",
               "| views | default MPJPE | default PVE | paper MPJPE | paper PVE |",
               "|---|---|---|---|---|"]
-    for nv in (2, 4, 8) if not args.quick else (2, 8):
+    for nv in (1, 2, 4, 8) if not args.quick else (1, 8):
         idx = [int(round(i * 8 / nv)) for i in range(nv)]
         cams = [rig[i] for i in idx]
         sub = subset_detections(dets, idx)
@@ -218,7 +218,7 @@ def main(argv=None) -> int:
         tr = oracle_tracks(cams, sub, scene.num_people)[:nf]
         row = [str(nv)]
         for mode in ("default", "paper"):
-            r = run_fit(sc, tr, model, FitConfig.for_mode(mode), pen_every=10**9)
+            r = run_fit(sc, tr, model, FitConfig.for_mode(mode, min_views=1), pen_every=10**9)
             row += [fmt(r["mpjpe"]), fmt(r["pve"])]
         lines.append("| " + " | ".join(row) + " |")
         print(lines[-1], file=sys.stderr)

@@ -48,3 +48,25 @@ def test_init_global_falls_back_and_reports_missing():
     assert np.allclose(Rh, 0)
     nose = model.keypoints(np.zeros((1, 72)), np.zeros((1, 4)), Rh[None], Th[None])[0, 0]
     np.testing.assert_allclose(nose, [1.0, 2.0, 1.6], atol=1e-9)
+
+
+def test_monocular_points_land_near_the_true_depth():
+    from test_fit_support import project, ring_cameras
+
+    from closecap.fit.frame import _monocular_points
+
+    model = stick_body_model()
+    cams = ring_cameras(3)
+    Th = np.array([0.8, -0.6, 0.0])
+    kp = model.keypoints(np.zeros((1, 72)), np.zeros((1, 4)), np.zeros((1, 3)), Th[None])[0]
+    px = project(cams, kp)
+    conf = np.zeros((3, 23))
+    conf[1] = 0.9  # only view 1 sees the person
+    pts = _monocular_points(cams, px, conf)
+    assert np.all(pts[:, 3] == 0.9)
+    cam = cams[1]
+    depth_true = (cam.R @ kp.mean(0) + cam.t)[2]
+    depth_est = (cam.R @ pts[:, :3].mean(0) + cam.t)[2]
+    assert abs(depth_est - depth_true) < 0.25 * depth_true
+    # the back-projected points reproject onto the detections
+    np.testing.assert_allclose(project([cam], pts[:, :3])[0], px[1], atol=1e-6)

@@ -153,3 +153,27 @@ def test_error_falls_with_more_views(model):
             frames, cams, model, FitConfig(shape_window=2), prior=PRIOR), 2))
         errs.append(_mpjpe(model, out, truth))
     assert errs[1] < errs[0]
+
+
+def test_one_view_is_fitted_from_a_monocular_placement(model):
+    """Seen by a single camera (no triangulated skeleton), min_views=1 still places the
+    body at the right depth and fits the image."""
+    rng = np.random.default_rng(6)
+    cams = ring_cameras(4)
+    seq = smooth_motion(rng, 1, [0.0] * 4, [0, 0, 0.4], [1.6, 1.1, 0.0], scale=0.1)
+
+    def one_view(pid, f, kp2d):
+        kp2d = kp2d.copy()
+        kp2d[1:, :, 2] = 0.0
+        return kp2d
+
+    frames, truth = make_tracks(model, cams, {0: seq}, rng, noise_px=1.0, corrupt=one_view)
+    frames = [type(fr)(fr.frame, tuple(type(p)(p.id, p.detection_index, p.keypoints2d,
+                                                np.zeros((23, 4))) for p in fr.people))
+              for fr in frames]
+    out = list(fit_sequence(frames, cams, model, FitConfig(min_views=1), prior=PRIOR))
+    body = out[0].people[0]
+    assert body.extra["reprojection_px"] < 5.0
+    kp = fitted_keypoints(model, body)
+    # depth is the weak direction of one view: the body centre within 25 cm
+    assert np.linalg.norm(kp.mean(0) - truth[0][0].mean(0)) < 0.25

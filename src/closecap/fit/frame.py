@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from closecap.fit.config import FitConfig, Stage
-from closecap.fit.init import init_global
+from closecap.fit.init import TORSO, init_global
 from closecap.fit.problem import FitProblem, Unit
 from closecap.fit.solver import solve
 from closecap.fit.terms import Rig, undistort_observations
@@ -31,7 +31,9 @@ class PersonObs:
 
     obs: (V, K, 2) undistorted pixels; conf: (V, K) (0 = unused); sigma: (V,) pixels;
     keypoints3d: (K, 4) tracker skeleton, metres + confidence; num_views: views with at
-    least 4 confident keypoints.
+    least 4 confident keypoints. init3d: (K, 4) points for the initial placement: the
+    skeleton, or (seen by one view only) its 2D keypoints back-projected to the depth
+    at which an adult torso (0.5 m) has the observed pixel length.
     """
 
     id: int
@@ -41,6 +43,7 @@ class PersonObs:
     sigma: np.ndarray
     keypoints3d: np.ndarray
     num_views: int
+    init3d: np.ndarray | None = None
 
 
 @dataclass
@@ -90,7 +93,46 @@ def prepare_person(person, frame: int, cams, config: FitConfig) -> PersonObs | N
                 h = float(np.max(np.ptp(xy, axis=0)))
                 sigma[v] = max(config.sigma_min_px, config.sigma_rel * h)
     kp3d = np.asarray(person.keypoints3d, float)
-    return PersonObs(int(person.id), frame, und[..., :2], conf, sigma, kp3d, num_views)
+    if kp3d.shape != (und.shape[1], 4):
+        kp3d = np.zeros((und.shape[1], 4))
+    good = (kp3d[:, 3] > config.min_conf) & np.isfinite(kp3d).all(1)
+    init3d = kp3d if np.count_nonzero(good[list(TORSO)]) >= 3 else _monocular_points(
+        cams, und, conf)
+    return PersonObs(int(person.id), frame, und[..., :2], conf, sigma, kp3d, num_views,
+                     init3d)
+
+
+TORSO_LENGTH_M = 0.5  # shoulder midpoint to hip midpoint of an adult, metres
+BODY_HEIGHT_M = 1.6
+
+
+def _monocular_points(cams, und: np.ndarray, conf: np.ndarray) -> np.ndarray:
+    """(K, 4) pseudo-3D keypoints from the view that sees the torso best (see PersonObs)."""
+    torso = list(TORSO)
+    score = conf[:, torso].sum(1) + 1e-3 * conf.sum(1)
+    v = int(np.argmax(score))
+    cam = cams[v]
+    K = np.asarray(cam.K, float)
+    R = np.asarray(cam.R, float)
+    t = np.asarray(cam.t, float).reshape(3)
+    ok = conf[v] > 0
+    out = np.zeros((und.shape[1], 4))
+    if ok.sum() < 2:
+        return out
+    xy = und[v, :, :2]
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    ls, rs, lh, rh = torso
+    if all(conf[v, i] > 0 for i in torso):
+        length = np.linalg.norm(0.5 * (xy[ls] + xy[rs]) - 0.5 * (xy[lh] + xy[rh]))
+        depth = f * TORSO_LENGTH_M / max(length, 1.0)
+    else:
+        height = float(np.ptp(xy[ok, 1]))
+        depth = f * BODY_HEIGHT_M / max(height, 1.0)
+    rays = np.linalg.solve(K, np.concatenate([xy, np.ones((len(xy), 1))], axis=1).T).T
+    X = (depth * rays - t) @ R  # R^T (x_cam - t)
+    out[ok, :3] = X[ok]
+    out[ok, 3] = conf[v, ok]
+    return out
 
 
 def _unit(p: PersonObs, betas, shape_group=None, prev: PersonState | None = None,
@@ -126,7 +168,7 @@ def _run(problem: FitProblem, x, stages, config: FitConfig, robust_first: bool,
 def initial_block(model, p: PersonObs, betas: np.ndarray) -> np.ndarray:
     """[pose_body (D), Rh, Th] from the tracker skeleton (zero body pose)."""
     D = (int(model.num_joints) - 1) * 3
-    glob = init_global(model, betas, p.keypoints3d)
+    glob = init_global(model, betas, p.keypoints3d if p.init3d is None else p.init3d)
     if glob is None:
         # no skeleton: stand the model at the origin facing +x (rarely good)
         glob = (np.zeros(3), np.zeros(3))
