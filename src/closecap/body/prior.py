@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import pickle
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -120,14 +121,22 @@ class GMMPosePrior:
     def _component_nll(self, pose_body: np.ndarray):
         """(B, K) per-component ``-log(w_k N_k)`` and (B, K, D) whitened offsets."""
         x = self._check(pose_body)
-        # z_k = L_k^T (x - mu_k), as row vectors (x - mu_k) @ L_k: one BLAS call per k
-        z = np.stack([(x - m) @ L for m, L in zip(self.means, self.precisions_cholesky,
-                                                   strict=True)], axis=1)  # (B, K, D)
-        half_logdet = np.log(np.abs(np.diagonal(self.precisions_cholesky, axis1=1,
-                                                axis2=2))).sum(1)    # log det L_k
-        const = 0.5 * self.dim * np.log(2 * np.pi)
-        nll = 0.5 * np.einsum("bkd,bkd->bk", z, z) - half_logdet - np.log(self.weights) + const
+        L_all, muL, c = self._stacked
+        # z_k = L_k^T (x - mu_k) = (x @ L_k - mu_k @ L_k) as rows: one BLAS call for all k
+        z = (x @ L_all).reshape(len(x), self.num_components, self.dim) - muL   # (B, K, D)
+        nll = 0.5 * np.einsum("bkd,bkd->bk", z, z) + c
         return nll, z
+
+    @cached_property
+    def _stacked(self):
+        """(D, K*D) side-by-side ``L_k``, (K, D) ``mu_k @ L_k``, (K,) ``-log(w_k det L_k)``
+        plus the Gaussian constant."""
+        L = self.precisions_cholesky
+        L_all = np.transpose(L, (1, 0, 2)).reshape(self.dim, -1)
+        muL = np.einsum("kd,kde->ke", self.means, L)
+        half_logdet = np.log(np.abs(np.diagonal(L, axis1=1, axis2=2))).sum(1)  # log det L_k
+        c = -half_logdet - np.log(self.weights) + 0.5 * self.dim * np.log(2 * np.pi)
+        return L_all, muL, c
 
     def log_likelihood(self, pose_body: np.ndarray) -> np.ndarray:
         """(B,) exact log-density of the mixture, nats."""
