@@ -234,3 +234,18 @@ def test_real_salsa_pair_one_world():
                           axis=-1).min(axis=(1, 2))
     assert dist.min() < 0.15  # real contact: hands within a few centimetres
     _common_checks(lead, 2242, ["lFoot", "rFoot", "lFoot_end", "rFoot_end"])
+
+
+def test_load_clip_dispatch(tmp_path):
+    from closecap.mocap import load_clip
+
+    (tmp_path / "tiny.bvh").write_text(BVH)
+    assert load_clip(tmp_path / "tiny.bvh", unit_m=0.01).num_frames == 2
+    (tmp_path / "7-walk.asf").write_text(ASF)
+    (tmp_path / "7_01.amc").write_text(AMC)
+    assert load_clip(tmp_path / "7_01.amc").joint_names[1] == "femur"  # finds 7-walk.asf
+    with pytest.raises(InputError, match="unknown mocap format"):
+        load_clip(tmp_path / "x.fbx")
+    (tmp_path / "lone_01.amc").write_text(AMC)
+    with pytest.raises(InputError, match="no ASF"):
+        load_clip(tmp_path / "lone_01.amc")
