@@ -75,7 +75,7 @@ def _copy_images(root: Path, dst: Path) -> Path:
     return dst
 
 
-def test_images_to_report_with_overlays(setup, replay, tmp_path):
+def test_images_to_report_with_overlays(setup, replay, tmp_path, viewer_status):
     root, names = setup
     out = tmp_path / "out"
     assert cli.main(_args(root, root / "images", out, "--overlays", "thumbs")) == 0
@@ -86,6 +86,9 @@ def test_images_to_report_with_overlays(setup, replay, tmp_path):
     img = cv2.imread(str(thumbs[0]))
     assert img is not None and (np.abs(img.astype(int) - 90).max(-1) > 40).sum() > 50
     assert "overlays/" in (out / "report.html").read_text()
+    status = viewer_status(out / "report.html")  # the fitted people play in the 3D viewer
+    assert status["ready"] == "1" and status["meshes"] == "2", status
+    assert status["frames"] == str(FRAMES) and int(status["body-pixels"]) > 500, status
 
 
 def test_view_ending_early(setup, replay, tmp_path, capsys):

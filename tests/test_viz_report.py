@@ -1,9 +1,5 @@
 """report.html: its 3D viewer renders the bodies in a real headless browser (Debian chromium)."""
 
-import os
-import re
-import shutil
-import subprocess
 
 import numpy as np
 import pytest
@@ -31,15 +27,6 @@ def _tube_person(pid, x, color, T=20):
                            color=color)
 
 
-def _chromium():
-    exe = shutil.which("chromium") or shutil.which("chromium-browser")
-    if exe is None:
-        if os.environ.get("CI"):
-            pytest.fail("chromium is not installed (CI must install Debian's chromium)")
-        pytest.skip("chromium not installed (apt-get install chromium)")
-    return exe
-
-
 def test_timing_rows_total():
     rows = timing_rows([StageTime("detect", 10.0, 100), StageTime("fit", 5.0, 100, 200)])
     assert rows[-1][0] == "total" and rows[-1][1] == 15.0
@@ -47,8 +34,7 @@ def test_timing_rows_total():
     assert rows[0][3] is None
 
 
-def test_report_viewer_renders_bodies_in_headless_chromium(tmp_path):
-    exe = _chromium()
+def test_report_viewer_renders_bodies_in_headless_chromium(tmp_path, viewer_status):
     people = [_tube_person(0, 0.0, (0.9, 0.35, 0.2)), _tube_person(1, 0.8, (0.2, 0.6, 0.9))]
     z_up = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
     glb = build_glb(people, 30.0, z_up)
@@ -58,16 +44,7 @@ def test_report_viewer_renders_bodies_in_headless_chromium(tmp_path):
         viewer=ViewerScene(glb, 30.0, 20, centre=(0.4, 0.8, 0.0), radius=2.0)))
     html = rep.read_text()
     assert "Reprojection error" in html and "<svg" in html
-    out = subprocess.run(
-        [exe, "--headless", "--no-sandbox", "--use-angle=swiftshader",
-         "--enable-unsafe-swiftshader",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync",
-         "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}",
-         "--virtual-time-budget=8000", "--window-size=1200,1200", "--dump-dom",
-         rep.as_uri()], capture_output=True, text=True, timeout=120)
-    m = re.search(r'<div id="viewer-status"([^>]*)>', out.stdout)
-    assert m, out.stderr[-2000:]
-    attrs = dict(re.findall(r'data-([a-z-]+)="([^"]*)"', m.group(1)))
+    attrs = viewer_status(rep)
     assert attrs.get("ready") == "1", attrs
     assert attrs["meshes"] == "2" and attrs["frames"] == "20"
     # Both coloured bodies cover a visible part of the 1100x520 canvas.
