@@ -116,8 +116,9 @@ def bench_accuracy(frames: int, seed: int, modes) -> tuple[str, str]:
     model = toy_body_model()
     full = rigs.mhhi_rig()
     try:
-        scene = synth.salsa_scene(model, full, frames=frames, data_root=str(DATA))
-        what = "CMU salsa pair 60/61 trial 01 (30 fps)"
+        step = 4 if frames * 4 <= 2240 else 2  # trial 01 has 2242 frames at 120 fps
+        scene = synth.salsa_scene(model, full, frames=frames, step=step, data_root=str(DATA))
+        what = f"CMU salsa pair 60/61 trial 01 ({120 // step} fps)"
     except Exception as err:  # noqa: BLE001 - fall back, and say so in the table
         scene = synth.procedural_scene(model, full, frames=frames, seed=seed, distance=0.5)
         what = f"procedural pair 0.5 m apart ({type(err).__name__}: salsa unavailable)"
@@ -127,7 +128,7 @@ def bench_accuracy(frames: int, seed: int, modes) -> tuple[str, str]:
             cams = rigs.select_views(full, V)
             idx = [full.index(c) for c in cams]
             dets = cached(
-                f"{scene.name}_{frames}_{noise}_{V}_{seed}",
+                f"{scene.name}_{frames}_{scene.fps:g}_{noise}_{V}_{seed}",
                 lambda cams=cams, idx=idx, noise=noise: synth.render_detections(
                     scene.with_cams(cams), NoiseConfig.preset(noise), seed=seed,
                     camera_index=idx))
@@ -179,6 +180,15 @@ def bench_speed(frames: int, seed: int) -> list[list]:
             rows.append([f"geometric, triangulation {tri}", f"synthetic, {V} views, 2 people",
                          f"{1000 * np.median(times):.2f} (mean {1000 * np.mean(times):.2f})"])
     return rows
+
+
+def numpy_call_latency_us() -> float:
+    """Process time of one tiny NumPy operation: the per-call overhead that dominates here."""
+    x = np.random.default_rng(0).random(100)
+    t0 = time.process_time()
+    for _ in range(100_000):
+        x + 1.0
+    return 10.0 * (time.process_time() - t0)
 
 
 def bench_demo(frames: int) -> list[list]:
@@ -235,7 +245,8 @@ def main() -> None:
         "## Speed (process time per frame)",
         "",
         f"Load average while measuring: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
-        "(other jobs shared the machine). Synthetic rows: median (mean) per frame.",
+        "(other jobs shared the machine); one tiny NumPy operation (100-element add) took "
+        f"{numpy_call_latency_us():.2f} us. Synthetic rows: median (mean) per frame.",
         "",
         _table(["method", "input", "ms / frame"], speed),
         "",
