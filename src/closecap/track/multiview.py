@@ -234,6 +234,7 @@ def _cluster_histogram(det: FlatDetections, members, frame: FrameDetections, ima
     hs = [
         box_histogram(images[det.view[m]], frame.views[det.view[m]][det.index[m]])
         for m in members
+        if images[det.view[m]] is not None  # a frame that failed to decode
     ]
     hs = [h for h in hs if h is not None]
     if not hs:

@@ -51,7 +51,12 @@ def detect_features(
     image: np.ndarray, boxes: np.ndarray, kind: str = "orb", nfeatures: int = 3000,
     scale: float = 0.5, margin: float = 0.1,
 ) -> Features:
-    """Detect ORB or SIFT features inside the person ``boxes`` (B, 4) of a BGR image."""
+    """Detect ORB or SIFT features inside the person ``boxes`` (B, 4) of a BGR image.
+
+    An image that failed to decode (None) has no features.
+    """
+    if image is None:
+        return Features(points=np.zeros((0, 2)), descriptors=None, kind=kind)
     h, w = image.shape[:2]
     small = cv2.resize(image, (max(1, round(w * scale)), max(1, round(h * scale))),
                        interpolation=cv2.INTER_AREA) if scale != 1 else image
