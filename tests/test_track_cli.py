@@ -92,3 +92,27 @@ def test_torso_histograms_tell_shirts_apart():
     left, left2, right = (box_histogram(img, person(x)) for x in (10, 20, 120))
     assert appearance_distance(left, left2) < 0.05 < 0.9 < appearance_distance(left, right)
     assert box_histogram(img, Person2D(kp)) is None  # no torso keypoints
+
+
+def test_overlay_draws_identities_in_their_colours():
+    from closecap.track.overlay import draw_tracks, id_colour
+    from closecap.types import FrameDetections, FrameTracks, Person2D, TrackedPerson
+
+    kp = np.zeros((23, 3))
+    kp[[5, 7, 9], :2] = [[100, 100], [100, 200], [100, 300]]
+    kp[[5, 7, 9], 2] = 0.9
+    k2 = np.zeros((2, 23, 3))
+    k2[0] = kp
+    person = TrackedPerson(1, np.array([0, -1]), k2, np.zeros((23, 4)))
+    other = kp.copy()
+    other[:, 0] += 200  # an unassigned detection, drawn grey
+    fd = FrameDetections(0, ((Person2D(kp), Person2D(other)), ()))
+    img = np.zeros((400, 400, 3), np.uint8)
+    out = draw_tracks(img, 0, FrameTracks(0, (person,)), fd)
+    assert img.max() == 0  # the input is not modified
+    def has(colour, x):
+        patch = out[140:160, x - 5:x + 6].reshape(-1, 3)
+        return (patch == np.array(colour)).all(-1).any()
+
+    assert has(id_colour(1), 100) and not has(id_colour(1), 300)
+    assert has((150, 150, 150), 300)
