@@ -249,3 +249,20 @@ def test_load_clip_dispatch(tmp_path):
     (tmp_path / "lone_01.amc").write_text(AMC)
     with pytest.raises(InputError, match="no ASF"):
         load_clip(tmp_path / "lone_01.amc")
+
+
+@pytest.mark.needs_data
+def test_expmap_thorax_restored():
+    from closecap.mocap.expmap import load_expmap_skeleton, restore_thorax
+
+    sk = load_expmap_skeleton(need(DATA / "cmu_expmap_li2018_chaneyddtt"
+                                   / "skeleton_38_inferred.json"))
+    fixed = restore_thorax(sk)
+    ln, th = sk.names.index("lowerneck"), sk.names.index("thorax")
+    assert np.all(sk.offsets[ln] == 0) and np.allclose(fixed.offsets[ln], sk.offsets[th])
+    # root -> lowerneck now 3 bones of ~2 units, like the ASF files (5.9-6.6 units)
+    rest = np.zeros((len(sk.names), 3))
+    for j, p in enumerate(fixed.parents):
+        rest[j] = fixed.offsets[j] + (rest[p] if p >= 0 else 0)
+    assert 5.5 < np.linalg.norm(rest[ln] - rest[0]) < 6.7
+    assert restore_thorax(fixed) is fixed  # idempotent

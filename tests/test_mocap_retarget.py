@@ -188,7 +188,7 @@ def test_batch_and_scipy_ik_agree_and_recover_the_pose():
 def test_retarget_synthetic_clip_and_cache(tmp_path):
     m = StandInModel()
     clip, poses, betas = synthetic_clip(m, frames=20, seed=2)
-    motion = retarget(clip, m, cache_dir=tmp_path, shape_reg=1e-4)
+    motion = retarget(clip, m, cache_dir=tmp_path, shape_reg=1e-4, spine_reg=None)
     assert motion.poses.shape == (20, 72) and motion.betas.shape == (4,)
     assert np.all(motion.poses[:, :3] == 0)
     # bone lengths are matched by the betas fit, joints by the per-frame fit
@@ -201,11 +201,11 @@ def test_retarget_synthetic_clip_and_cache(tmp_path):
     assert np.linalg.norm(j - true, axis=-1)[:, :22].mean() < 0.01
     files = list(tmp_path.glob("synthetic-*.npz"))
     assert len(files) == 1
-    again = retarget(clip, m, cache_dir=tmp_path, shape_reg=1e-4)
+    again = retarget(clip, m, cache_dir=tmp_path, shape_reg=1e-4, spine_reg=None)
     assert np.array_equal(again.poses, motion.poses)
     assert np.array_equal(load_motion(files[0]).Th, motion.Th)
     # different options -> different cache entry
-    retarget(clip.frames(0, 5), m, cache_dir=tmp_path, pose_reg=0.05)
+    retarget(clip.frames(0, 5), m, cache_dir=tmp_path, pose_reg=0.05, spine_reg=None)
     assert len(list(tmp_path.glob("synthetic-*.npz"))) == 2
 
 
@@ -217,8 +217,8 @@ def _global(frames):
 def test_scipy_method_matches_batch_on_joints():
     m = StandInModel()
     clip, _, betas = synthetic_clip(m, frames=6, seed=4)
-    a = retarget(clip, m, betas=betas)
-    b = retarget(clip, m, betas=betas, method="scipy")
+    a = retarget(clip, m, betas=betas, spine_reg=None)
+    b = retarget(clip, m, betas=betas, method="scipy", spine_reg=None)
     # the ridge and warm-start ties shrink the fit a little (millimetres), the same in both
     assert a.residual_mm.max() < 5 and np.abs(a.residual_mm - b.residual_mm).max() < 1.5
     ja = m.forward(a.poses, np.tile(betas, (6, 1)), a.Rh, a.Th).joints
@@ -314,7 +314,7 @@ def test_works_with_closecap_body_models():
     rig = rig_from_model(model)
     assert rig.rotate_about_root is False  # EasyMocap: Rh turns about the model origin
     clip, _, _ = synthetic_clip(s, frames=8, seed=7)
-    motion = retarget(clip, model)
+    motion = retarget(clip, model, spine_reg=None)  # random spines: no stiff-spine ridge
     assert motion.residual_mm.max() < 5
     j = model.forward(motion.poses, np.tile(motion.betas, (8, 1)), motion.Rh, motion.Th).joints
     ref = s.forward(motion.poses, np.tile(motion.betas, (8, 1)), motion.Rh, motion.Th).joints
@@ -337,6 +337,9 @@ def test_default_model_retarget_real_walk():
     motion = load_clip_motion(clip_path, model, step=8)
     assert motion.residual_mm.mean() < 35
     assert np.abs(motion.betas).max() < 3.0  # a plausible adult, not an extreme shape
+    # an upright walker: no zig-zag spine making up for the skeletons' torso lengths
+    spine = motion.poses.reshape(motion.num_frames, -1, 3)[:, [3, 6, 9, 12]]
+    assert np.abs(spine.mean(0)).max() < 0.15
     out = model.forward(motion.poses, np.tile(motion.betas, (motion.num_frames, 1)),
                         motion.Rh, motion.Th)
     lowest = out.vertices[..., 2].min(1)

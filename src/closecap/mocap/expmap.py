@@ -68,17 +68,43 @@ def expmap_forward(skel: ExpmapSkeleton, rows: np.ndarray):
     return x, np.swapaxes(R, -1, -2)
 
 
+def restore_thorax(skel: ExpmapSkeleton) -> ExpmapSkeleton:
+    """Give the thorax bone the upper back's offset when the skeleton has it at zero.
+
+    The converter's hard-coded skeleton has a zero-length thorax, so its neck and
+    shoulders sit ~11 cm too low on the spine; real CMU ASF skeletons have
+    ``thorax`` about as long as ``upperback`` (1.98-2.21 vs 1.96-2.20 units in the
+    four ASF files here). The data's thorax rotations are kept and now act on it.
+    """
+    names = skel.names
+    if not {"thorax", "lowerneck", "upperback"} <= set(names):
+        return skel
+    th, ln = names.index("thorax"), names.index("lowerneck")
+    if skel.parents[ln] != th or np.any(skel.offsets[ln] != 0):
+        return skel
+    offsets = skel.offsets.copy()
+    offsets[ln] = offsets[th]  # the upper back's bone vector
+    for j, p in enumerate(skel.parents):  # clavicles start at the thorax's end too
+        if p == th and j != ln and np.all(offsets[j] == 0):
+            offsets[j] = offsets[th]
+    return ExpmapSkeleton(names, skel.parents, offsets)
+
+
 def load_expmap(path: str | Path, skeleton: str | Path | ExpmapSkeleton | None = None,
-                fps: float = 120.0) -> MocapClip:
+                fps: float = 120.0, fix_thorax: bool = True) -> MocapClip:
     """Read one expmap CSV clip into a :class:`MocapClip` (metres, Z up).
 
     skeleton: the skeleton JSON (default: ``skeleton_38_inferred.json`` in the
-    folder above ``cmu_mocap/``, searched upwards from the clip).
+    folder above ``cmu_mocap/``, searched upwards from the clip);
+    fix_thorax: restore the thorax bone the converter's skeleton lacks
+    (:func:`restore_thorax`).
     """
     path = Path(path)
     if skeleton is None:
         skeleton = _find_skeleton(path)
     skel = skeleton if isinstance(skeleton, ExpmapSkeleton) else load_expmap_skeleton(skeleton)
+    if fix_thorax:
+        skel = restore_thorax(skel)
     try:
         rows = np.loadtxt(path, delimiter=",", ndmin=2)
     except (OSError, ValueError) as err:

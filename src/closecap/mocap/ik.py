@@ -4,7 +4,7 @@ or one frame with ``scipy.optimize.least_squares`` (the reference).
 Unknowns per frame ``x = [theta_body ((J-1)*3), Rh (3), Th (3)]``; residuals
 
     r = [ sqrt(w_m) (p_m(x) - target_m)  for each matched joint m  (metres)
-          pose_reg * theta_body
+          pose_reg * theta_body          (pose_reg: scalar or one weight per component)
           anchor_reg * (theta_body - theta_start) ]
 
 The last rows tie the solution to its warm start (the previous frame), which
@@ -60,10 +60,12 @@ def ik_residuals(rig: JointRig, rest: np.ndarray, x: np.ndarray, rows: np.ndarra
     Jm = (sw[..., None] * jac).reshape(B, -1, n + 6)
     if with_reg:
         reg = np.zeros((n, n + 6))
-        reg[:, :n] = pose_reg * np.eye(n)
+        reg[:, :n] = np.diag(np.broadcast_to(pose_reg, (n,)))
         parts = [Jm, np.broadcast_to(reg, (B, n, n + 6))]
         if anchor is not None:
-            parts.append(np.broadcast_to(reg * (anchor_reg / pose_reg), (B, n, n + 6)))
+            anc = np.zeros((n, n + 6))
+            anc[:, :n] = anchor_reg * np.eye(n)
+            parts.append(np.broadcast_to(anc, (B, n, n + 6)))
         Jm = np.concatenate(parts, axis=1)
     return r, Jm
 
@@ -88,7 +90,7 @@ def solve_ik_batch(rig: JointRig, rest: np.ndarray, x0: np.ndarray, rows: np.nda
     def evaluate(xs, tg, anc):
         r, J = ik_residuals(rig, rest, xs, rows, weight, tg, pose_reg, with_reg=False)
         th = xs[:, :n]
-        cost = 0.5 * (np.einsum("br,br->b", r, r) + pose_reg**2 * np.einsum("bi,bi->b", th, th)
+        cost = 0.5 * (np.einsum("br,br->b", r, r) + ((pose_reg * th) ** 2).sum(1)
                       + anchor_reg**2 * np.einsum("bi,bi->b", th - anc, th - anc))
         Jt = np.swapaxes(J, 1, 2)
         H = Jt @ J

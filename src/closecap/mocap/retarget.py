@@ -11,7 +11,8 @@
    then the frames between them in one batch started from the interpolated key
    frames; residuals are
    weighted joint offsets in metres plus a mild ridge ``pose_reg * theta`` on the
-   joint rotations (1 rad costs like ``pose_reg`` metres of offset), which fixes
+   joint rotations (1 rad costs like ``pose_reg`` metres of offset; stiffer on the
+   spine, whose length differs between skeletons), which fixes
    rotations the joints cannot see (the head, a foot's roll), and a tie
    ``anchor_reg * (theta - theta_start)`` to the warm start, which keeps weakly seen
    ones (a nearly straight limb's twist) from wandering between frames.
@@ -196,16 +197,19 @@ def _kabsch(x: np.ndarray, y: np.ndarray, w: np.ndarray):
 
 
 def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
-             cache_dir: str | Path | None = None, pose_reg: float = 0.02,
-             anchor_reg: float = 0.02, shape_reg: float = 0.02, key_step: int = 4,
-             chain: int = 16, method: str = "batch") -> BodyMotion:
+             cache_dir: str | Path | None = None, pose_reg: float | np.ndarray = 0.02,
+             spine_reg: float | None = 0.1, anchor_reg: float = 0.02, shape_reg: float = 0.02,
+             key_step: int = 4, chain: int = 16, method: str = "batch") -> BodyMotion:
     """Fit ``model`` to every frame of ``clip``; see the module docstring.
 
     clip: mocap in metres, Z up; model: a body model (docs/ARCHITECTURE.md);
     betas: (nb,) to skip the shape fit (e.g. one subject over several clips);
     cache_dir: folder for the ``.npz`` result cache (None: no cache);
-    pose_reg: ridge on joint rotations, metres per radian; anchor_reg: tie to the warm
-    start, metres per radian; shape_reg: ridge on betas;
+    pose_reg: ridge on joint rotations, metres per radian (scalar or ((J-1)*3,));
+    spine_reg: the ridge for spine1-3 and the neck instead (None: pose_reg). Mocap
+    spines and the model's differ in length, and a soft spine folds into a zig-zag to
+    make up the difference; a stiffer one bends only where the data demand it;
+    anchor_reg: tie to the warm start, metres per radian; shape_reg: ridge on betas;
     key_step: every ``key_step``-th frame is a key frame; key frames are solved in
     chains of ``chain`` consecutive ones, each warm-started from the previous key
     frame (the chains run side by side, the first of each from a rigid alignment);
@@ -216,9 +220,11 @@ def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
     """
     rig = rig_from_model(model)
     corr = resolve_correspondence(clip, rig)
+    pose_reg = joint_ridge(rig, pose_reg, spine_reg)
     cache = None
     if cache_dir is not None:
-        key = _cache_key(clip, rig, betas, pose_reg, anchor_reg, shape_reg, key_step, chain,
+        key = _cache_key(clip, rig, betas, np.asarray(pose_reg).tolist(), anchor_reg, shape_reg,
+                         key_step, chain,
                          method)
         cache = Path(cache_dir) / f"{clip.name}-{key}.npz"
         if cache.exists():
@@ -247,6 +253,18 @@ def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
     if cache is not None:
         save_motion(motion, cache)
     return motion
+
+
+def joint_ridge(rig: JointRig, pose_reg: float | np.ndarray,
+                spine_reg: float | None) -> np.ndarray:
+    """((J-1)*3,) ridge weights: ``pose_reg``, with ``spine_reg`` on spine1-3 and neck."""
+    n = 3 * (rig.num_joints - 1)
+    reg = np.broadcast_to(np.asarray(pose_reg, dtype=float), (n,)).copy()
+    if spine_reg is not None:
+        for j, name in enumerate(rig.joint_names):
+            if j > 0 and canonical_name(name) in ("spine1", "spine2", "spine3", "neck"):
+                reg[3 * (j - 1):3 * j] = spine_reg
+    return reg
 
 
 def _solve_sequential(rig, rest, rows, w, targets, pose_reg, anchor_reg) -> np.ndarray:
