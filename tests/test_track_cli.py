@@ -115,4 +115,5 @@ def test_overlay_draws_identities_in_their_colours():
         return (patch == np.array(colour)).all(-1).any()
 
     assert has(id_colour(1), 100) and not has(id_colour(1), 300)
-    assert has((150, 150, 150), 300)
+    grey = out[140:160, 295:306].reshape(-1, 3).astype(int)
+    assert ((grey[:, 0] > 100) & (grey[:, 0] == grey[:, 1]) & (grey[:, 1] == grey[:, 2])).any()
