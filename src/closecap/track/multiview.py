@@ -184,8 +184,10 @@ class GeometricTracker:
         nviews = np.array([len(c) for c in clusters], dtype=int)
         keep = (nviews >= cfg.min_views) & in_volume(X, cfg.volume)
         may_start = keep & (nviews >= min(cfg.min_views_new, V))
-        if may_start.any():  # the shape check matters only for would-be new people
-            may_start[may_start] = plausible(X[may_start])
+        # the shape check matters only for would-be new people, not for the tracks' clusters
+        check = may_start & (np.arange(len(clusters)) >= (T if self.temporal else 0))
+        if check.any():
+            may_start[check] = plausible(X[check])
         if self.temporal:
             seed_ids = [track_ids[p] if p < T else -1 for p in range(len(clusters))]
             app = None

@@ -76,8 +76,10 @@ class Track:
         self.hits += 1
         b = bone_lengths(points)
         good = np.isfinite(b)
-        self.bone_count[good] += 1
-        self.bones[good] += (b[good] - np.nan_to_num(self.bones[good])) / self.bone_count[good]
+        self.bone_count += good
+        prev = np.where(np.isfinite(self.bones), self.bones, 0.0)
+        self.bones = np.where(good, prev + (np.where(good, b, 0.0) - prev)
+                              / np.maximum(self.bone_count, 1), self.bones)
         if appearance is not None:
             self.appearance = (
                 appearance if self.appearance is None else 0.9 * self.appearance + 0.1 * appearance
