@@ -77,6 +77,8 @@ class FitConfig:
     warm_radius: initial dogleg trust radius (radians / metres) of the warm stage.
     predict_damping: warm start (and temporal target) = previous fit + this times its
         last change (constant-velocity prediction); 0 = the previous fit itself.
+    recover_factor: a warm-started person whose reprojection error exceeds this times its
+        recent median is refitted from scratch (the better fit is kept); 0 = off.
     shape: "sequence" (one beta per person, estimated from buffered frames) or "frame".
     shape_window: frames buffered at the start (and when a new person appears) for the shape.
     shape_samples: at most this many frames of the window enter the joint shape fit.
@@ -107,6 +109,7 @@ class FitConfig:
     cost_rtol: float = 1e-4
     warm_radius: float = 0.5
     predict_damping: float = 0.5
+    recover_factor: float = 2.0
     shape: str = "sequence"
     shape_window: int = 30
     shape_samples: int = 6

@@ -57,6 +57,7 @@ class SequenceFitter:
             self.radii = collision.model_radii(model)
         self.states: dict[int, PersonState] = {}
         self.buffer: list[tuple[FrameTracks, list[PersonObs]]] = []
+        self.errors: dict[int, list[float]] = {}  # recent reprojection errors per person
         self.D = (int(model.num_joints) - 1) * 3
 
     # -- streaming ---------------------------------------------------------------
@@ -142,6 +143,14 @@ class SequenceFitter:
         fitted, err, iters = fit_jointly(
             self.model, self.rig, self.prior, obs, states, cfg, frame, cfg.warm_stage,
             collide=cfg.collision_weight > 0, joint_limits=self.limits, radii=self.radii)
+        if cfg.recover_factor > 0:
+            replaced = self._recover(frame, obs, states, err, extras)
+            if replaced:
+                fitted, err, more = fit_jointly(
+                    self.model, self.rig, self.prior, obs, states, cfg, frame, cfg.warm_stage,
+                    collide=cfg.collision_weight > 0, joint_limits=self.limits,
+                    radii=self.radii)
+                iters += more
         share, cpu_share = t.ms() / len(obs), t.cpu_ms() / len(obs)
         people = []
         for p, st, (betas, block, kps), e in zip(obs, states, fitted, err, strict=True):
@@ -157,8 +166,38 @@ class SequenceFitter:
                 betas=keep_betas if cfg.shape == "sequence" else None,
                 pose_body=block[: self.D], Rh=block[self.D:self.D + 3],
                 Th=block[self.D + 3:], frame=frame, velocity=vel, keypoints=kps)
+            hist = self.errors.setdefault(p.id, [])
+            hist.append(float(e))
+            del hist[:-10]
             people.append(self._params(p.id, block, betas, ex))
         return FrameBodies(frame=frame, people=tuple(people))
+
+    def _recover(self, frame: int, obs: list[PersonObs], states: list[PersonState],
+                 err: np.ndarray, extras: dict) -> bool:
+        """Refit from scratch the warm-started people whose reprojection error jumped
+        (above ``recover_factor`` x their recent median): a warm start can lock onto a
+        wrong basin after fast motion or a bad frame. Keeps whichever fit is better;
+        replaced states lose their temporal link. Returns whether any was replaced."""
+        cfg = self.config
+        replaced = False
+        for i, (p, st) in enumerate(zip(obs, states, strict=True)):
+            hist = self.errors.get(p.id, [])
+            if extras[p.id]["init"] != "warm" or len(hist) < 3:
+                continue
+            if err[i] <= max(cfg.recover_factor * float(np.median(hist)), cfg.sigma_min_px):
+                continue
+            _, blocks, e_new, it = fit_from_scratch(
+                self.model, self.rig, self.prior, [p], st.betas, cfg, joint_limits=self.limits)
+            extras[p.id]["iterations"] += it
+            log.debug("frame %d person %d: warm fit %.1f px, refit %.1f px", frame, p.id,
+                      err[i], e_new[0])
+            if e_new[0] < err[i]:
+                b = blocks[0]
+                states[i] = PersonState(betas=st.betas, pose_body=b[: self.D],
+                                        Rh=b[self.D:self.D + 3], Th=b[self.D + 3:], frame=-10)
+                extras[p.id]["init"] = "recovered"
+                replaced = True
+        return replaced
 
     def _fit_paper(self, p: PersonObs) -> BodyParams:
         t = Timer()
