@@ -177,3 +177,24 @@ def test_one_view_is_fitted_from_a_monocular_placement(model):
     kp = fitted_keypoints(model, body)
     # depth is the weak direction of one view: the body centre within 25 cm
     assert np.linalg.norm(kp.mean(0) - truth[0][0].mean(0)) < 0.25
+
+
+def test_a_jump_the_warm_start_cannot_follow_is_recovered(model):
+    """The person turns around between two frames: the warm start is stuck facing the
+    wrong way (high reprojection error) and the refit from scratch takes over."""
+    rng = np.random.default_rng(7)
+    cams = ring_cameras(6)
+    seq = smooth_motion(rng, 6, [0.2, 0.0, 0.0, 0.0], [0, 0, 0.3], [0.2, 0.1, 0.0],
+                        scale=0.15, step=0.01)
+    seq[5] = (seq[5][0], seq[5][1], np.array([0, 0, 0.3 + np.pi]), seq[5][3] + [0.5, 0, 0])
+    frames, truth = make_tracks(model, cams, {0: seq}, rng, noise_px=1.0)
+    res = {}
+    for rf in (0.0, 2.0):
+        out = list(fit_sequence(frames, cams, model, FitConfig(shape_window=3,
+                                                              recover_factor=rf), prior=PRIOR))
+        last = out[5].people[0]
+        err = np.linalg.norm(fitted_keypoints(model, last) - truth[0][5], axis=1).mean()
+        res[rf] = (1000 * err, last.extra["init"])
+    assert res[2.0][1] == "recovered"
+    assert res[2.0][0] < 15.0
+    assert res[0.0][0] > 2 * res[2.0][0]
