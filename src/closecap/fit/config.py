@@ -30,6 +30,7 @@ class Stage:
         tracker's triangulated skeleton (Geman-McClure, sigma ``skeleton_sigma_m``);
         0 = off (the paper uses the skeleton only for Rh and Th).
     data_weight: multiplies the 2D reprojection energy (0 = a pure 3D stage).
+    cost_rtol: this stage's relative-decrease stopping rule (None: the config's).
     """
 
     pose_prior_weight: float
@@ -37,6 +38,7 @@ class Stage:
     iterations: int = 10
     skeleton_weight: float = 0.0
     data_weight: float = 1.0
+    cost_rtol: float | None = None
 
 
 # Paper, section 3.3: lambda_theta = {404, 404, 57.4, 4.78}, lambda_beta = {100, 50, 10, 5}.
@@ -53,7 +55,7 @@ PAPER_STAGES: tuple[Stage, ...] = (
 # fitted from scratch, 37 mm -> 10 mm MPJPE), then the 2D stages with the paper's
 # weights and fewer iterations per stage.
 DEFAULT_STAGES: tuple[Stage, ...] = (
-    Stage(57.4, 100.0, 10, skeleton_weight=1e6, data_weight=0.0),
+    Stage(57.4, 100.0, 6, skeleton_weight=1e6, data_weight=0.0, cost_rtol=1e-2),
     Stage(57.4, 10.0, 4),
     Stage(4.78, 5.0, 8),
 )

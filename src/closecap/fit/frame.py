@@ -159,7 +159,8 @@ def _run(problem: FitProblem, x, stages, config: FitConfig, robust_first: bool,
             problem.update_view_weights(x)
         res = solve(lambda z, s=stage: problem.evaluate(z, s), x, method=config.solver,
                     max_iterations=stage.iterations, step_tol=config.step_tol,
-                    cost_rtol=config.cost_rtol, blocks=problem.blocks, **extra)
+                    cost_rtol=config.cost_rtol if stage.cost_rtol is None else stage.cost_rtol,
+                    blocks=problem.blocks, **extra)
         x = res.x
         iters += res.iterations
     return x, iters
