@@ -141,3 +141,22 @@ def test_scratch_fit_matches_scipy_least_squares(model):
     c_ours = 0.5 * np.sum(resid(x_ours) ** 2)
     assert c_ours <= ref.cost * (1 + 1e-6) + 1e-9
     np.testing.assert_allclose(x_ours, ref.x, atol=2e-3)
+
+
+def test_joint_limit_rows_match_the_body_prior(model):
+    limits = select_joint_limits(model, 1.0)
+    rng = np.random.default_rng(4)
+    pose_body = rng.normal(0, 0.8, (3, 69))
+    prob = FitProblem(model, Rig.from_cameras(ring_cameras(2)), GaussianPosePrior(69), [
+        Unit(0, 0, np.zeros((2, 23, 2)), np.zeros((2, 23)), np.ones(2), np.zeros(4))],
+        FitConfig(), joint_limits=limits)
+    Hu, gu = np.zeros((3, 79, 79)), np.zeros((3, 79))
+    cost = prob._joint_limits(pose_body, Hu, gu, 50.0)
+    poses = np.concatenate([np.zeros((3, 3)), pose_body], axis=1)
+    r, J = limits.residuals_and_jacobian(poses)
+    J = J[:, :, 3:]
+    assert np.any(r < 0)
+    assert np.isclose(cost, 0.5 * 50.0 * np.sum(r * r))
+    np.testing.assert_allclose(Hu[:, :69, :69], 50.0 * np.matmul(J.transpose(0, 2, 1), J),
+                               atol=1e-12)
+    np.testing.assert_allclose(gu[:, :69], 50.0 * np.einsum("brd,br->bd", J, r), atol=1e-12)

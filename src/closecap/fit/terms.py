@@ -24,8 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from closecap.fit.robust import gm_sqrt_residual
-
 log = logging.getLogger(__name__)
 
 
@@ -100,16 +98,22 @@ def reprojection_blocks(
     p = np.matmul(X[:, None], rig.M.transpose(0, 2, 1)[None]) + rig.m[None, :, None, :]
     z = p[..., 2]
     valid = z > 1e-3
-    zs = np.where(valid, z, 1.0)
-    uv = p[..., :2] / zs[..., None]
+    inv_z = 1.0 / np.where(valid, z, 1.0)
+    uv = p[..., :2] * inv_z[..., None]
     M = rig.M[None, :, None]  # (1, V, 1, 3, 3)
-    duv = (M[..., :2, :] - uv[..., :, None] * M[..., 2:3, :]) / zs[..., None, None]
+    duv = (M[..., :2, :] - uv[..., :, None] * M[..., 2:3, :]) * inv_z[..., None, None]
     err = uv - obs
-    r, G = gm_sqrt_residual(err, sigma[:, :, None])
+    # Geman-McClure square-root residual (robust.gm_sqrt_residual) fused with the chain
+    # rule: r = sigma e / s, dr/dX = sigma / s (duv - e (e^T duv) / s^2), s^2 = sigma^2 + |e|^2
+    sq = np.einsum("...i,...i->...", err, err)
+    s2 = np.square(sigma)[:, :, None] + sq
+    inv_s = 1.0 / np.sqrt(s2)
     w = np.sqrt(np.where(valid, weight, 0.0))
-    r = r * w[..., None]
-    A = np.matmul(G, duv) * w[..., None, None]
-    return r, A, np.linalg.norm(err, axis=-1)
+    scale = sigma[:, :, None] * inv_s * w
+    r = err * scale[..., None]
+    e_duv = np.einsum("...i,...ij->...j", err, duv)
+    A = (duv - err[..., :, None] * (e_duv / s2[..., None])[..., None, :]) * scale[..., None, None]
+    return r, A, np.sqrt(sq)
 
 
 def reduce_to_keypoints(r: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
