@@ -238,23 +238,15 @@ class FitProblem:
         return cost, H, g
 
     def _joint_limits(self, pose_body, Hu, gu, weight: float) -> float:
-        """Hinge rows ``weight * min(a_l . theta_j, 0)`` of closecap.body.prior's
-        JointLimitPrior (flexion axis a_l of joint j), added in place; returns the cost.
-        Same residuals as ``JointLimitPrior.residuals_and_jacobian`` (its unit weight),
-        without building the (B, L, J*3) Jacobian."""
-        jl = self.joint_limits
-        cols = (np.asarray(jl.joints) - 1) * 3  # pose_body excludes the root
-        theta = pose_body[:, cols[:, None] + np.arange(3)]  # (B, L, 3)
-        s = np.einsum("bld,ld->bl", theta, jl.axes) * jl.weight
-        r = np.minimum(s, 0.0)
-        cost = 0.0
-        for b, l in zip(*np.nonzero(r < 0), strict=True):
-            a = jl.axes[l] * jl.weight
-            sl = slice(cols[l], cols[l] + 3)
-            Hu[b, sl, sl] += weight * np.outer(a, a)
-            gu[b, sl] += weight * a * r[b, l]
-            cost += 0.5 * weight * float(r[b, l] ** 2)
-        return cost
+        """Rows ``sqrt(weight) * r`` of closecap.body.prior's JointLimitPrior, added in
+        place to the per-unit normal equations; returns the cost."""
+        poses = np.concatenate([np.zeros((len(pose_body), 3)), pose_body], axis=1)
+        rl, Jl = self.joint_limits.residuals_and_jacobian(poses)
+        Jl = np.asarray(Jl)[:, :, 3:]
+        D = self.D
+        Hu[:, :D, :D] += weight * np.matmul(Jl.transpose(0, 2, 1), Jl)
+        gu[:, :D] += weight * np.einsum("brd,br->bd", Jl, rl)
+        return 0.5 * weight * float(np.sum(rl * rl))
 
     def _collisions(self, X, dX, H, g) -> float:
         cfg = self.config
