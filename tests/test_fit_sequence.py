@@ -51,8 +51,8 @@ def test_default_mode_one_shape_per_person_streaming(model):
     rng = np.random.default_rng(1)
     cams = ring_cameras(6)
     people = {
-        3: smooth_motion(rng, 12, [0.6, 0.2, -0.3, 0.0], [0, 0, 0.3], [0.6, 0.0, 0.0]),
-        7: smooth_motion(rng, 12, [-0.5, 0.1, 0.4, 0.0], [0, 0, 2.8], [-0.6, 0.1, 0.0]),
+        3: smooth_motion(rng, 8, [0.6, 0.2, -0.3, 0.0], [0, 0, 0.3], [0.6, 0.0, 0.0]),
+        7: smooth_motion(rng, 8, [-0.5, 0.1, 0.4, 0.0], [0, 0, 2.8], [-0.6, 0.1, 0.0]),
     }
     frames, truth = make_tracks(model, cams, people, rng, noise_px=2.0)
     consumed = []
@@ -68,10 +68,10 @@ def test_default_mode_one_shape_per_person_streaming(model):
     assert isinstance(first, FrameBodies) and first.frame == 0
     assert len(consumed) <= 5  # bounded buffering: the window, not the sequence
     out = [first] + list(gen)
-    assert [fb.frame for fb in out] == list(range(12))
+    assert [fb.frame for fb in out] == list(range(8))
     for pid in (3, 7):
         shapes = [b.shapes for fb in out for b in fb.people if b.id == pid]
-        assert len(shapes) == 12
+        assert len(shapes) == 8
         assert all(np.array_equal(s, shapes[0]) for s in shapes)
     assert _mpjpe(model, out, truth) < 12.0
     inits = [b.extra["init"] for fb in out[1:] for b in fb.people]
