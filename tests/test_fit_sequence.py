@@ -47,6 +47,7 @@ def test_paper_mode_fits_each_frame_from_scratch(model):
     assert not np.allclose(out[0].people[0].shapes, out[1].people[0].shapes)
 
 
+@pytest.mark.slow
 def test_default_mode_one_shape_per_person_streaming(model):
     rng = np.random.default_rng(1)
     cams = ring_cameras(6)
