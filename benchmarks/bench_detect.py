@@ -123,9 +123,6 @@ def main() -> None:
     names = [v[0] for v in variants]
     dets = [create_detector("onnx", kw.get("weights"), DetectConfig(**cfg),
                             threads=kw.get("threads")) for _, kw, cfg in variants]
-    if args.torch:
-        names.append("ultralytics on torch (CPU), imgsz 640")
-        dets.append(create_detector("torch", device="cpu"))
     for det in dets:  # warm-up: session creation, first-run allocations
         det.detect(imgs[0])
         det.timings.clear()
@@ -133,14 +130,31 @@ def main() -> None:
     # of load on the shared machine hits all variants alike.
     results: list[list] = [[] for _ in dets]
     cpu: list[list[float]] = [[] for _ in dets]
+
+    def timed(k, det, im):
+        c0 = time.process_time()
+        results[k].append(det.detect(im))
+        cpu[k].append(1000 * (time.process_time() - c0))
+
     for _ in range(args.rounds):
         for k in range(len(dets)):
             results[k] = []
         for im in imgs:
             for k, det in enumerate(dets):
-                c0 = time.process_time()
-                results[k].append(det.detect(im))
-                cpu[k].append(1000 * (time.process_time() - c0))
+                timed(k, det, im)
+    if args.torch:
+        # Its own pass, after the others: torch's OpenMP threads keep spinning after each
+        # call and would slow whatever runs next.
+        names.append("ultralytics on torch (CPU), imgsz 640")
+        dets.append(create_detector("torch", device="cpu"))
+        results.append([])
+        cpu.append([])
+        dets[-1].detect(imgs[0])
+        dets[-1].timings.clear()
+        for _ in range(args.rounds):
+            results[-1] = []
+            for im in imgs:
+                timed(len(dets) - 1, dets[-1], im)
     rows = []
     ref = results[0]
     for name, det, res, c in zip(names, dets, results, cpu, strict=True):
@@ -160,8 +174,9 @@ def main() -> None:
         "image; median ms per image (best = fastest image). Video decode alone: "
         f"{_decode_ms(30):.1f} ms/frame; the whole `closecap detect` loop (decode ahead, detect, "
         f"write JSON in a thread) {runner_ms:.1f} ms/frame. Load average before / after: {load0} / "
-        f"{_load()} (other processes share the cores: wall times grow with the load, CPU time "
-        "much less). CPU ms = process CPU time per image summed over threads. Agreement vs the "
+        f"{_load()}, this process at nice {os.nice(0)} (other processes share the cores: wall "
+        "times grow with the load, CPU time much less). CPU ms = process CPU time per image "
+        "summed over threads. Agreement vs the "
         "default: same people count, median keypoint distance (px, confidence > 0.5).",
         "",
         "| variant | letterbox ms | inference ms | decode+NMS ms | total ms (wall) | best ms "
