@@ -109,10 +109,11 @@ def stage_detect(cfg: RunConfig, cams, out: Path, progress: bool) -> StageTime:
     detector = create_detector(cfg.detect.backend, cfg.detect.weights,
                                DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side))
     t0 = time.perf_counter()
+    frames = list(range(*cfg.frames)) if cfg.frames else None
     summary = detect_views(paths, detector, out / "keypoints2d", names=names,
-                           allow_truncate=cfg.allow_truncate, progress=progress)
-    frames = max((v.frames for v in summary.views), default=0)
-    return StageTime("detect", time.perf_counter() - t0, frames)
+                           allow_truncate=cfg.allow_truncate, progress=progress, frames=frames)
+    done = max((v.written for v in summary.views), default=0)
+    return StageTime("detect", time.perf_counter() - t0, done)
 
 
 def _images(cfg: RunConfig, names: list[str], frames: range) -> Iterator[list[np.ndarray]] | None:
