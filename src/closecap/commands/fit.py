@@ -49,9 +49,10 @@ def register(subparsers) -> None:
                    "with the person's 2D size)")
     p.add_argument("--no-collision", action="store_true",
                    help="default mode: turn the interpenetration penalty off")
-    p.add_argument("--prior", default="auto",
+    p.add_argument("--prior", default=None,
                    help="pose prior: auto (the shipped GMM for the default model, a Gaussian "
-                   "for others), gmm, gaussian, or a GMM file such as SMPLify's gmm_08.pkl")
+                   "for others), gmm, gaussian, or a GMM file such as SMPLify's gmm_08.pkl "
+                   "(default: gaussian in the default mode, auto in the paper mode)")
     p.set_defaults(func=run)
 
 
@@ -111,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     model = load_body_model(args.model, num_betas=args.num_betas)
     if args.num_betas is None and model.num_betas > 10:
         model = load_body_model(args.model, num_betas=10)
-    overrides = {"pose_prior": args.prior}
+    overrides = {} if args.prior is None else {"pose_prior": args.prior}
     if args.sigma is not None:
         overrides.update(sigma_px=args.sigma, sigma_rel=None)
     if args.no_collision:

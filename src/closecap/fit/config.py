@@ -96,6 +96,10 @@ class FitConfig:
     skeleton_sigma_m: Geman-McClure sigma (metres) of the skeleton term of a stage.
     pose_prior: "auto" (the GMM prior for the default model, else Gaussian), "gmm",
         "gaussian", or the path of a GMM file (e.g. SMPLify's gmm_08.pkl for SMPL).
+        The paper mode uses "auto" (its E_theta is a GMM); the default mode "gaussian",
+        which measured better surfaces (CMU salsa, 30 frames, 8 views: PVE 24 mm against
+        41 mm with the shipped GMM at equal MPJPE, 13 mm): keypoints do not see limb
+        twist and the zero-mean prior keeps it at rest.
     gaussian_prior_sigma: radians, per joint-angle component, for the Gaussian prior.
     joint_limit_weight: weight (per squared radian) of the knee/elbow hinge prior; 0 = off.
     """
@@ -124,7 +128,7 @@ class FitConfig:
     min_views: int = 2
     min_conf: float = 0.05
     skeleton_sigma_m: float = 1.0
-    pose_prior: str = "auto"
+    pose_prior: str = "gaussian"
     gaussian_prior_sigma: float = 0.5
     joint_limit_weight: float = 1000.0
 
@@ -167,6 +171,7 @@ class FitConfig:
                 collision_weight=0.0,
                 view_robust=False,
                 joint_limit_weight=0.0,
+                pose_prior="auto",
             )
         elif mode == "default":
             base = cls()
