@@ -27,7 +27,8 @@ class TrackConfig:
     min_keypoint_conf: keypoints below this confidence are ignored.
     min_views: views a known person needs in a frame to be reported.
     min_views_new: views a new person needs to be given an identity (clipped to
-        the number of cameras); rejects false positives and bystanders seen by
+        the number of cameras), each fitting the triangulated skeleton within
+        ``epipolar_threshold``; rejects false positives and bystanders seen by
         few views.
     epipolar_threshold: gate on the robust mean symmetric epipolar distance
         between two detections (normalised units, see module docstring).

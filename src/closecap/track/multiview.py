@@ -85,13 +85,15 @@ class GeometricTracker:
 
     def associate(
         self, det: FlatDetections, pred: np.ndarray
-    ) -> tuple[list[list[int]], int, np.ndarray, np.ndarray]:
+    ) -> tuple[list[list[int]], int, np.ndarray, np.ndarray, np.ndarray]:
         """Clusters of flat detections for one frame.
 
         pred: (T, K, 4) predicted skeletons of the recent tracks (T may be 0).
         Returns the clusters (the first ``T`` belong to the tracks, possibly
-        empty), T, their triangulated skeletons (P, K, 4) and the (N,) bool of
-        detections whose left and right sides are swapped to agree with them.
+        empty), T, their triangulated skeletons (P, K, 4), the (N,) bool of
+        detections whose left and right sides are swapped to agree with them,
+        and per cluster the number of views that fit its skeleton within
+        ``epipolar_threshold`` (the tighter gate new people must pass).
         """
         cfg = self.config
         flips = cfg.fix_left_right
@@ -147,9 +149,13 @@ class GeometricTracker:
         new_orient = np.zeros(det.n, dtype=bool)
         for p, mem in enumerate(final):
             new_orient[mem] = rep_flip[p, mem]
+        # views that fit the skeleton tightly: the evidence a new person needs
+        strong = np.array([int((rep[p, mem] < cfg.epipolar_threshold).sum()) if mem else 0
+                           for p, mem in enumerate(final)], dtype=int)
         if final == [sorted(c) for c in multi] and (new_orient == orient).all():
-            return final, T, X, orient  # nothing moved: the skeletons stand
-        return final, T, self.triangulate(oriented(det, new_orient), final), new_orient
+            return final, T, X, orient, strong  # nothing moved: the skeletons stand
+        X = self.triangulate(oriented(det, new_orient), final)
+        return final, T, X, new_orient, strong
 
     def triangulate(
         self, det: FlatDetections, clusters: list[list[int]], iterations: int = 1
@@ -179,11 +185,11 @@ class GeometricTracker:
             track_ids, pred = self.tracks.predictions(frame.frame)
         else:
             track_ids, pred = [], np.zeros((0, 0, 4))
-        clusters, T, X, orient = self.associate(det, pred)
+        clusters, T, X, orient, strong = self.associate(det, pred)
         det = oriented(det, orient)
         nviews = np.array([len(c) for c in clusters], dtype=int)
         keep = (nviews >= cfg.min_views) & in_volume(X, cfg.volume)
-        may_start = keep & (nviews >= min(cfg.min_views_new, V))
+        may_start = keep & (strong >= min(cfg.min_views_new, V))
         # the shape check matters only for would-be new people, not for the tracks' clusters
         check = may_start & (np.arange(len(clusters)) >= (T if self.temporal else 0))
         if check.any():

@@ -148,7 +148,8 @@ class TrackSet:
         track key that seeded each cluster or -1; may_start: (P,) bool, the
         cluster is allowed to start a new track. A new track is tentative
         (reported identity -1, see :meth:`public_id`) until it was seen in
-        ``confirm_frames`` frames, except on the sequence's first frame;
+        ``confirm_frames`` frames by clusters that could start it, except on
+        the sequence's first frame;
         tentative tracks unseen for a few frames are dropped.
         """
         if self.first_frame is None:
@@ -212,7 +213,10 @@ class TrackSet:
                 self.next_id += 1
                 taken.add(ids[p])
             elif ids[p] >= 0 and self.tracks[ids[p]].last_frame != frame:
-                self.tracks[ids[p]].update(points[p], frame, app[p])
+                t = self.tracks[ids[p]]
+                t.update(points[p], frame, app[p])
+                if t.public < 0 and not may_start[p]:
+                    t.hits -= 1  # a tentative track is confirmed only by frames that could start it
         for t in self.tracks.values():
             if t.public < 0 and (frame == self.first_frame or t.hits >= cfg.confirm_frames):
                 t.public = self.next_public
