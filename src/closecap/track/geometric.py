@@ -261,6 +261,8 @@ def cluster_detections(
     m = len(members)
     if m == 0:
         return []
+    if len(members) == len(seeds):  # every detection is explained already
+        return members
     V = int(view.max()) + 1 if n else 0
     onehot = np.zeros((m, n))
     for ci, mem in enumerate(members):
