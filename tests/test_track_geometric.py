@@ -151,7 +151,7 @@ def test_block_assignment_equals_per_view_hungarian():
                 if k < len(cols) and c[r, k] < 1e6:
                     ref[r].append(int(cols[k]))
 
-        def total(a):
+        def total(a, cost=cost, view=view, P=P):
             return sum(cost[p, i] for p in range(P) for i in a[p]) + 0.7 * sum(
                 len(np.unique(view)) - len(a[p]) for p in range(P))
         assert total(got) == pytest.approx(total(ref))
@@ -191,3 +191,18 @@ def test_flatten_zeroes_low_confidence_and_nan():
     det = flatten_detections(fd.views, cams, geo, 0.1)
     assert det.n == 1 and det.keypoints[0, 0, 2] == 0 and det.keypoints[0, 1, 2] == 0
     assert np.isfinite(det.normalized).all()
+
+
+def test_batched_undistortion_equals_per_view():
+    from closecap.cameras import undistort_pixels
+    from closecap.track._synth import ring_cameras
+    from closecap.track.geometric import undistort_detections
+
+    cams = ring_cameras(3, k1=-0.2)
+    rng = np.random.default_rng(1)
+    view = np.array([0, 0, 2, 2, 2])
+    index = np.array([0, 1, 0, 1, 2])
+    px = rng.uniform(100, 900, (5, 23, 2))
+    got = undistort_detections(cams, px, view, index)
+    for n in range(5):
+        np.testing.assert_allclose(got[n], undistort_pixels(cams[view[n]], px[n]), atol=1e-9)

@@ -112,12 +112,24 @@ def flatten_detections(
     )
     kp[..., :2] = np.nan_to_num(kp[..., :2])
     vid_a = np.asarray(vid, dtype=int)
-    und = np.empty(kp.shape[:-1] + (2,))
-    for v in np.unique(vid_a):
-        m = vid_a == v
-        und[m] = camlib.undistort_pixels(cams[v], kp[m, :, :2])
+    und = undistort_detections(cams, kp[..., :2], vid_a, np.asarray(idx, dtype=int))
     nxy = geo.normalized(vid_a, und)
     return FlatDetections(kp, und, vid_a, np.asarray(idx, dtype=int), nxy)
+
+
+def undistort_detections(
+    cams, px: np.ndarray, view: np.ndarray, index: np.ndarray
+) -> np.ndarray:
+    """Undistort the keypoints (N, K, 2) of detections in views ``view`` (N,), all views in
+    one batch (:func:`closecap.cameras.undistort_rig` on a per-view padded array); ``index``
+    (N,) is each detection's position within its view."""
+    V = len(cams)
+    D = int(index.max()) + 1
+    K = px.shape[1]
+    pad = np.zeros((V, D, K, 2))
+    pad[view, index] = px
+    und = camlib.undistort_rig(cams, pad.reshape(V, D * K, 2)).reshape(V, D, K, 2)
+    return und[view, index]
 
 
 def epipolar_costs(
