@@ -169,16 +169,20 @@ def bench_speed(frames: int, seed: int) -> list[list]:
         cams = rigs.select_views(full, V)
         sub = synth.subset_detections(dets, [full.index(c) for c in cams])
         for tri in ("fast", "ransac"):
-            tr = GeometricTracker(cams, TrackConfig(triangulation=tri))
-            for fd in sub.frames[:10]:
-                tr.step(fd)
-            times = []
-            for fd in sub.frames[10:]:
-                t0 = time.process_time()
-                tr.step(fd)
-                times.append(time.process_time() - t0)
+            runs = []
+            for _ in range(3):  # the machine is shared: keep the best of three runs
+                tr = GeometricTracker(cams, TrackConfig(triangulation=tri))
+                for fd in sub.frames[:10]:
+                    tr.step(fd)
+                times = []
+                for fd in sub.frames[10:]:
+                    t0 = time.process_time()
+                    tr.step(fd)
+                    times.append(time.process_time() - t0)
+                runs.append((np.median(times), np.mean(times)))
+            med, mean = min(runs)
             rows.append([f"geometric, triangulation {tri}", f"synthetic, {V} views, 2 people",
-                         f"{1000 * np.median(times):.2f} (mean {1000 * np.mean(times):.2f})"])
+                         f"{1000 * med:.2f} (mean {1000 * mean:.2f})"])
     return rows
 
 
@@ -246,7 +250,8 @@ def main() -> None:
         "",
         f"Load average while measuring: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
         "(other jobs shared the machine); one tiny NumPy operation (100-element add) took "
-        f"{numpy_call_latency_us():.2f} us. Synthetic rows: median (mean) per frame.",
+        f"{numpy_call_latency_us():.2f} us. Synthetic rows: median (mean) per frame, "
+        "best of 3 runs.",
         "",
         _table(["method", "input", "ms / frame"], speed),
         "",
