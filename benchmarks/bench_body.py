@@ -20,6 +20,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
+from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.body import load_body_model
 
@@ -51,14 +52,6 @@ def _best(fn, repeat: int, min_time: float = 0.2) -> tuple[float, float]:
     return best_wall, best_cpu
 
 
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def run(model_path: str, repeat: int) -> str:
@@ -93,7 +86,7 @@ def run(model_path: str, repeat: int) -> str:
         "",
         f"Model `{model_path}`: {model.num_joints} joints, {model.num_vertices} vertices, "
         f"{model.num_betas} betas, pose correctives: {model.posedirs is not None}.",
-        f"Machine: {_cpu()}, {os.cpu_count()} CPUs, {platform.machine()}, Python "
+        f"Machine: {cpu_name()}, {os.cpu_count()} CPUs, {platform.machine()}, Python "
         f"{platform.python_version()}, NumPy {np.__version__}; load average {load:.1f} "
         f"at the start; best of {repeat}.",
         "",

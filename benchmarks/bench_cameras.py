@@ -21,6 +21,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.cameras import (
     Camera,
@@ -34,14 +35,6 @@ from closecap.cameras import (
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def ring(n: int) -> list[Camera]:
@@ -121,7 +114,7 @@ def main() -> None:
     lines = [
         f"# closecap.cameras timings ({datetime.date.today().isoformat()})",
         "",
-        f"Machine: {_cpu()}, {platform.system()} {platform.machine()}, Python "
+        f"Machine: {cpu_name()}, {platform.system()} {platform.machine()}, Python "
         f"{platform.python_version()}, NumPy {np.__version__}, OpenCV {cv2.__version__}.",
         f"Best of 5 repeats, CPU microseconds per call; load average {os.getloadavg()[0]:.1f} "
         f"on {os.cpu_count()} cores while measuring.",

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.detect import DetectConfig, create_detector
 from closecap.io.frames import open_views
@@ -31,14 +32,6 @@ ROOT = Path(__file__).resolve().parents[1]
 VIDEOS = ROOT / ".." / "shared" / "data" / "pose2sim" / "Demo_MultiPerson" / "videos"
 
 
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _frames(n: int) -> list[np.ndarray]:
@@ -169,7 +162,7 @@ def main() -> None:
     lines = [
         f"## 2D detection (YOLO11n-pose), {datetime.date.today().isoformat()}",
         "",
-        f"{platform.platform()}, {_cpu()}, {cores} cores; {len(imgs)} real 1088x1920 frames "
+        f"{platform.platform()}, {cpu_name()}, {cores} cores; {len(imgs)} real 1088x1920 frames "
         f"(Pose2Sim Demo_MultiPerson, 4 views) x {args.rounds} rounds, variants interleaved per "
         "image; median ms per image (best = fastest image). Video decode alone: "
         f"{_decode_ms(30):.1f} ms/frame; the whole `closecap detect` loop (decode ahead, detect, "

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.io.atomic import atomic_write_json
 from closecap.io.frames import open_views
@@ -32,14 +33,6 @@ ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / ".." / "shared" / "data" / "pose2sim" / "Demo_MultiPerson" / "videos"
 
 
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def _people(rng, n=2):
@@ -125,7 +118,7 @@ def main() -> None:
     bench_keypoints(rows)
     bench_video(rows)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    head = (f"# I/O benchmark\n\n{datetime.date.today()}, {platform.platform()}, {_cpu()}, "
+    head = (f"# I/O benchmark\n\n{datetime.date.today()}, {platform.platform()}, {cpu_name()}, "
             f"{os.cpu_count()} CPUs, Python {platform.python_version()}, "
             f"load average {load:.1f} at start\n\n")
     table = "| what | time | ratio |\n|---|---|---|\n" + "".join(

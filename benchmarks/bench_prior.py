@@ -19,6 +19,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.body import load_body_model
 from closecap.body.prior import GMMPosePrior, JointLimitPrior
@@ -30,14 +31,6 @@ CLIP = ROOT / ".." / "shared" / "data" / "mocap" / "cmu_asfamc_usc_csci520_sampl
     "07_05-walk.amc"
 
 
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def _per_call(fn, min_time: float = 0.3) -> float:
@@ -87,7 +80,7 @@ def run(model_path: str, frames: int) -> str:
     lines = [
         f"# Retargeting and priors ({stamp})",
         "",
-        f"Machine: {_cpu()}, {platform.system()} {platform.machine()}, Python "
+        f"Machine: {cpu_name()}, {platform.system()} {platform.machine()}, Python "
         f"{platform.python_version()}, NumPy {np.__version__}. Model: `{model_path}` "
         f"({model.num_joints} joints). Clip: CMU 07_05 walk, every 4th frame, {F} frames.",
         "",
