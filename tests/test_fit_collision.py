@@ -2,6 +2,7 @@ import numpy as np
 from test_fit_support import stick_body_model
 
 from closecap.fit.collision import (
+    SPHERE_NAMES,
     SPHERE_RADII,
     SPHERE_WEIGHTS,
     collision_rows,
@@ -18,8 +19,9 @@ def _body(shift):
 
 
 def test_sphere_centres_are_convex_combinations_of_keypoints():
-    np.testing.assert_allclose(SPHERE_WEIGHTS.sum(1), 1.0)
-    assert (SPHERE_WEIGHTS >= 0).all()
+    np.testing.assert_allclose(SPHERE_WEIGHTS.sum(1), 1.0)  # affine: moves with the body
+    hands = ["hand" in n for n in SPHERE_NAMES]
+    assert (SPHERE_WEIGHTS[~np.array(hands)] >= 0).all()  # convex except the hands
     kp = _body([0, 0, 0])
     c = sphere_centres(kp)[0]
     assert c.shape == (len(SPHERE_RADII), 3)

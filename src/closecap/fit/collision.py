@@ -1,8 +1,9 @@
 """Interpenetration between people: spheres attached to the body keypoints.
 
 Each body is approximated by ``S`` spheres whose centres are fixed linear
-combinations of the model's COCO23 keypoints (points along the limbs, a grid
-over the torso quad, the head), so their Jacobians come straight from the
+combinations of the model's COCO23 keypoints (points along the limbs, two
+points beyond each wrist for the hand, a grid over the torso quad, the head),
+so their Jacobians come straight from the
 keypoint Jacobian: ``dc = W dX``. Radii are chosen a little *inside* an adult
 body (metres), so that bodies may touch and only real overlap is penalised.
 
@@ -54,6 +55,9 @@ def _sphere_table() -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
             add(f"{side}_upper_arm_{t}", {sh: 1 - t, el: t}, 0.045)
         for t, r in ((0.0, 0.04), (0.35, 0.035), (0.7, 0.032), (1.0, 0.03)):
             add(f"{side}_forearm_{t}", {el: 1 - t, wr: t}, r)
+        # the hand has no keypoint: extrapolate along the forearm (weights sum to 1)
+        for t, r in ((1.2, 0.035), (1.4, 0.035)):
+            add(f"{side}_hand_{t}", {el: 1 - t, wr: t}, r)
         for t, r in ((0.2, 0.075), (0.45, 0.065), (0.7, 0.058), (0.95, 0.05)):
             add(f"{side}_thigh_{t}", {hp: 1 - t, kn: t}, r)
         for t, r in ((0.25, 0.048), (0.5, 0.043), (0.75, 0.037)):
