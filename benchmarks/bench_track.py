@@ -33,6 +33,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.eval import rigs, synth
 from closecap.eval.identity import detection_frames_2d, identity_scores
@@ -46,16 +47,6 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data"
 DEMO = DATA / "pose2sim" / "Demo_MultiPerson"
 DEMO_DETS = ROOT / ".." / "tmp" / "detections" / "Demo_MultiPerson"
-
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def _table(header: list[str], rows: list[list]) -> str:
@@ -234,7 +225,7 @@ def main() -> None:
     text = "\n".join([
         "# Tracking benchmark",
         "",
-        f"{datetime.date.today().isoformat()}, {platform.platform()}, {_cpu()}, "
+        f"{datetime.date.today().isoformat()}, {platform.platform()}, {cpu_name()}, "
         f"Python {platform.python_version()}, NumPy {np.__version__}",
         "",
         f"## Identity accuracy: {what}, {args.frames} frames (`closecap.eval` scenes)",
