@@ -185,6 +185,9 @@ def main(argv=None) -> int:
               "| from scratch ms (wall; CPU) |",
               "|---|---|---|---|---|---|---|---|---|"]
     tracks = oracle_tracks(rig, dets, scene.num_people)
+    # warm-up: the body model builds folded arrays and caches on first use
+    for mode in ("default", "paper"):
+        list(fit_sequence(tracks[:2], list(scene.cams), model, FitConfig.for_mode(mode)))
     gt_pens = [penetration(scene.vertices(f), model.faces)
                for f in range(0, scene.num_frames, 5)]
     gp95 = 100 * float(np.percentile([p.p95 for p in gt_pens], 95))
