@@ -79,30 +79,11 @@ def _ordered_cameras(cams, tracks_dir: Path):
     return [by_name[v] for v in views]
 
 
-def model_keypoints3d(model, bodies) -> dict[int, np.ndarray]:
-    """{id: (23, 4)} COCO23 keypoints of the fitted bodies (confidence 1), metres."""
-    out = {}
-    if not bodies.people:
-        return out
-    poses = np.stack([b.poses for b in bodies.people])
-    betas = np.stack([b.shapes for b in bodies.people])
-    Rh = np.stack([b.Rh for b in bodies.people])
-    Th = np.stack([b.Th for b in bodies.people])
-    if hasattr(model, "keypoints"):
-        kps = np.asarray(model.keypoints(poses, betas, Rh, Th))
-    else:
-        kps = np.asarray(model.keypoints_jacobian(poses, betas, Rh, Th)[0])
-    for b, k in zip(bodies.people, kps, strict=True):
-        out[int(b.id)] = np.concatenate([k, np.ones((len(k), 1))], axis=1)
-    return out
-
-
 def run(args: argparse.Namespace) -> int:
     from closecap.body import load_body_model
     from closecap.calib import read_calibration
     from closecap.fit import FitConfig, fit_sequence
-    from closecap.io.atomic import atomic_write_json
-    from closecap.io.easymocap import write_keypoints3d_frame, write_smpl_frame
+    from closecap.fit.outputs import write_fit_frame
     from closecap.track.records import read_tracks_dir
 
     if not args.tracks.is_dir():
@@ -123,10 +104,7 @@ def run(args: argparse.Namespace) -> int:
     frames = people = 0
     errs = []
     for bodies in fit_sequence(read_tracks_dir(args.tracks), cams, model, config):
-        write_smpl_frame(args.out, bodies)
-        write_keypoints3d_frame(args.out, bodies.frame, model_keypoints3d(model, bodies))
-        atomic_write_json(args.out / "diagnostics" / f"{bodies.frame:06d}.json",
-                          [{"id": int(b.id), **b.extra} for b in bodies.people])
+        write_fit_frame(args.out, model, bodies)
         frames += 1
         people += len(bodies.people)
         errs += [b.extra.get("reprojection_px", np.nan) for b in bodies.people]

@@ -27,3 +27,17 @@ def load_json(path: str | Path):
             f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}", path=path,
             fix="re-export the file or delete it if it is a partial write",
         ) from None
+
+
+def json_ready(obj):
+    """A copy of ``obj`` that ``json.dumps`` takes: NumPy scalars/arrays and tuples become
+    Python numbers and lists, dict keys strings."""
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, np.ndarray)):
+        return [json_ready(v) for v in obj]
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    return obj

@@ -18,10 +18,10 @@ import numpy as np
 
 from closecap.errors import InputError
 from closecap.io.atomic import Manifest, atomic_write_json, clean_temporaries
+from closecap.io.jsonfile import json_ready
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.outdir import OutputLock
 from closecap.track.records import read_tracks_frame, track_file, write_tracks_frame
-from closecap.types import FrameBodies
 from closecap.viz.report import StageTime
 
 log = logging.getLogger(__name__)
@@ -54,18 +54,8 @@ def job_meta(cfg: RunConfig) -> dict:
         "model": str(cfg.model),
         "frames": list(cfg.frames) if cfg.frames else None,
         "track": {k: v for k, v in asdict(cfg.track).items() if not callable(v)},
-        "fit": _plain(asdict(cfg.fit)),
+        "fit": json_ready(asdict(cfg.fit)),
     }
-
-
-def _plain(obj):
-    if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    return obj
 
 
 def view_paths(cfg: RunConfig, names: list[str]) -> list[Path] | None:
@@ -170,27 +160,18 @@ def _seed_fitter(fitter, out: Path, done: list[int]) -> None:
                 Rh=np.asarray(p.Rh, float), Th=np.asarray(p.Th, float), frame=f)
 
 
-def _write_fit_frame(out: Path, model, bodies: FrameBodies, tracks_by_id: dict) -> int:
-    """smpl/, keypoints3d/ and diagnostics/ files of one fitted frame (as ``closecap fit``)."""
-    from closecap.commands.fit import model_keypoints3d
-    from closecap.io.easymocap import write_keypoints3d_frame, write_smpl_frame
-
-    write_smpl_frame(out, bodies)
-    write_keypoints3d_frame(out, bodies.frame, model_keypoints3d(model, bodies))
-    diag = []
-    for p in bodies.people:
-        tp = tracks_by_id.get(p.id)
-        conf = float("nan")
-        if tp is not None:
-            c = np.asarray(tp.keypoints2d)[..., 2]
-            conf = float(c[c > 0].mean()) if (c > 0).any() else 0.0
-        diag.append({"id": int(p.id), **_plain(dict(p.extra)), "confidence": conf})
-    atomic_write_json(out / "diagnostics" / f"{bodies.frame:06d}.json", diag)
-    return len(bodies.people)
+def _confidences(tracks_by_id: dict) -> dict[int, dict]:
+    """Mean 2D keypoint confidence of each tracked person (for the report's plots)."""
+    out = {}
+    for pid, tp in tracks_by_id.items():
+        c = np.asarray(tp.keypoints2d)[..., 2]
+        out[pid] = {"confidence": float(c[c > 0].mean()) if (c > 0).any() else 0.0}
+    return out
 
 
 def stage_fit(cfg: RunConfig, cams, out: Path, model, frames: range, manifest: Manifest,
               progress: bool) -> StageTime:
+    from closecap.fit.outputs import write_fit_frame
     from closecap.fit.sequence import SequenceFitter
 
     t0 = time.perf_counter()
@@ -213,7 +194,9 @@ def stage_fit(cfg: RunConfig, cams, out: Path, model, frames: range, manifest: M
         def write(results):
             nonlocal people
             for bodies in results:
-                people += _write_fit_frame(out, model, bodies, pending.pop(bodies.frame, {}))
+                write_fit_frame(out, model, bodies,
+                                _confidences(pending.pop(bodies.frame, {})))
+                people += len(bodies.people)
                 manifest.mark("fit", bodies.frame)
                 bar.update(1)
 
