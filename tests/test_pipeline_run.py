@@ -275,3 +275,9 @@ def test_example_config_parses():
     cfg = build_config(cli.build_parser().parse_args(
         ["run", "--config", str(root / "examples" / "config.toml")]))
     assert cfg.videos and cfg.videos[0].is_dir() and cfg.calib.is_file()
+
+
+def test_bad_frame_range_is_refused_before_any_work(scene_dir, toy_path, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert _run(_base(scene_dir, toy_path, out) + ["--frames", "5:2"]) == 2
+    assert "--frames" in capsys.readouterr().err and not out.exists()

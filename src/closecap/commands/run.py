@@ -64,6 +64,9 @@ def _frames(text: str | None):
         a, b = (int(x) for x in text.split(":"))
     except ValueError:
         raise InputError(f"bad --frames {text!r}", fix="write START:STOP, e.g. 0:100") from None
+    if not 0 <= a < b:
+        raise InputError(f"bad --frames {text!r}: START must be >= 0 and below STOP",
+                         fix="write START:STOP, e.g. 0:100")
     return (a, b)
 
 
@@ -98,8 +101,15 @@ def build_config(args) -> RunConfig:
 
     videos, images, keypoints = pick("videos", Path), pick("images", Path), pick("keypoints", Path)
     calib, out, model = pick("calib", Path), pick("out", Path), pick("model")
-    frames = _frames(args.frames) if args.frames else (tuple(inp.pop("frames")) if "frames" in inp
-                                                       else None)
+    frames = None
+    if args.frames:
+        frames = _frames(args.frames)
+    elif "frames" in inp:
+        value = inp.pop("frames")
+        if not (isinstance(value, list) and len(value) == 2):
+            raise InputError("[input] frames must be [START, STOP]", path=cfg_path,
+                             fix="write e.g. frames = [0, 100]")
+        frames = _frames(f"{value[0]}:{value[1]}")
     allow_truncate = args.allow_truncate or bool(inp.pop("allow_truncate", False))
     if inp:
         raise InputError(f"unknown key(s) {', '.join(sorted(inp))} in [input]", path=cfg_path,
