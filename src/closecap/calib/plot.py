@@ -23,7 +23,12 @@ _CAM, _FOV = (200, 90, 20), (230, 180, 140)
 
 def rig_up_axis(cams: Sequence[Camera]) -> tuple[np.ndarray, str]:
     """World up (3,) unit vector and its label (e.g. "+z", "-y" or "tilted")."""
-    up = np.mean([-c.R[1] for c in cams], axis=0)
+    return snap_up(np.mean([-c.R[1] for c in cams], axis=0))
+
+
+def snap_up(up: np.ndarray) -> tuple[np.ndarray, str]:
+    """An up vector snapped to the nearest world axis when within ~25 degrees, and its label."""
+    up = np.asarray(up, float)
     norm = np.linalg.norm(up)
     up = np.array([0.0, 0.0, 1.0]) if norm < 1e-6 else up / norm
     i = int(np.argmax(np.abs(up)))
@@ -56,16 +61,31 @@ def _nice_step(span: float) -> float:
     return 100.0
 
 
-def draw_rig(cams: Sequence[Camera], title: str = "", size: int = 900) -> np.ndarray:
-    """Top-down BGR image (size, size, 3) of the rig."""
-    up, up_label = rig_up_axis(cams)
+def draw_rig(cams: Sequence[Camera], title: str = "", size: int = 900,
+             up: np.ndarray | None = None, paths: dict[int, np.ndarray] | None = None,
+             colors: dict[int, tuple[float, float, float]] | None = None) -> np.ndarray:
+    """Top-down BGR image (size, size, 3) of the rig.
+
+    up: world up (3,) to look down along (default: guessed from the cameras, which fails for
+        rotated portrait cameras: pass the people's up then).
+    paths: person id -> (T, 3) world positions (NaN where absent), drawn as coloured lines
+        with a dot at the start; colors: person id -> RGB in [0, 1].
+    """
+    up, up_label = rig_up_axis(cams) if up is None else snap_up(up)
     ax_a, ax_b, label_a, label_b = _plane_axes(up)
     centres = np.array([c.center for c in cams])
     pts = np.column_stack([centres @ ax_a, centres @ ax_b])
     dirs = np.array([c.viewing_direction for c in cams])
     d2 = np.column_stack([dirs @ ax_a, dirs @ ax_b])
-    lo = np.minimum(pts.min(0), 0.0)
-    hi = np.maximum(pts.max(0), 0.0)
+    tracks = {}
+    for pid, path in (paths or {}).items():
+        path = np.asarray(path, float)
+        path = path[np.isfinite(path).all(1)]
+        if len(path):
+            tracks[pid] = np.column_stack([path @ ax_a, path @ ax_b])
+    every = np.concatenate([pts, *tracks.values()])
+    lo = np.minimum(every.min(0), 0.0)
+    hi = np.maximum(every.max(0), 0.0)
     span = float(max((hi - lo).max(), 1.0))
     arrow = 0.12 * span
     mid = 0.5 * (lo + hi)
@@ -118,6 +138,13 @@ def draw_rig(cams: Sequence[Camera], title: str = "", size: int = 900) -> np.nda
                             _CAM, 2, cv2.LINE_AA, tipLength=0.25)
         cv2.circle(img, tuple(px(p).astype(int)), 5, _CAM, -1, cv2.LINE_AA)
         cv2.putText(img, cam.name, tuple((px(p) + [7, -7]).astype(int)), font, 0.45, _INK, 1,
+                    cv2.LINE_AA)
+    for pid, q in tracks.items():
+        bgr = tuple(int(255 * c) for c in (colors or {}).get(pid, (0.2, 0.2, 0.2))[::-1])
+        line = px(q).round().astype(np.int32)
+        cv2.polylines(img, [line.reshape(-1, 1, 2)], False, bgr, 2, cv2.LINE_AA)
+        cv2.circle(img, tuple(line[0]), 6, bgr, -1, cv2.LINE_AA)
+        cv2.putText(img, f"person {pid}", tuple(line[0] + [8, -8]), font, 0.5, bgr, 1,
                     cv2.LINE_AA)
     cv2.putText(img, label_a, (size // 2 - 20, size - 18), font, 0.55, _INK, 1, cv2.LINE_AA)
     cv2.putText(img, label_b, (8, margin_t - 16), font, 0.55, _INK, 1, cv2.LINE_AA)

@@ -8,15 +8,16 @@ from pathlib import Path
 
 import numpy as np
 
+from closecap.calib.plot import draw_rig, rig_up_axis
 from closecap.errors import CloseCapError
 from closecap.export import PersonAnimation, write_bvh, write_obj, write_ply, write_scene_glb
 from closecap.export.gltf import build_glb
 from closecap.export.rotations import rotation_between
 from closecap.io.atomic import atomic_write_npz
 from closecap.pipeline.config import RunConfig
-from closecap.pipeline.sequence import PersonSequence, gather_sequence, person_color
+from closecap.pipeline.sequence import PersonSequence, gather_sequence
+from closecap.viz.colors import person_color
 from closecap.viz.report import ReportData, StageTime, ViewerScene, write_report
-from closecap.viz.topview import draw_top_view, estimate_up
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +46,7 @@ def estimate_people_up(keypoints: dict[int, np.ndarray], cams) -> np.ndarray:
         vecs.append(v[np.isfinite(v).all(1)])
     v = np.concatenate(vecs) if vecs else np.zeros((0, 3))
     if len(v) == 0:
-        return estimate_up(cams)
+        return rig_up_axis(cams)[0]
     m = v.mean(0)
     m /= np.linalg.norm(m)
     k = int(np.argmax(np.abs(m)))
@@ -138,7 +139,7 @@ def stage_export(cfg: RunConfig, cams, out: Path, model, frames: range, result,
         pelvis = {p.id: np.where(p.present[:, None], kps[p.id][:, _HIPS].mean(1), np.nan)
                   for p in people}
         colors = {p.id: person_color(i) for i, p in enumerate(people)}
-        write_png(out / "rig.png", draw_top_view(cams, up, pelvis, colors))
+        write_png(out / "rig.png", draw_rig(cams, "people's paths", 720, up, pelvis, colors))
         viewer = _viewer_scene(glb, fps, len(frames), cams, W, kps, up) if anims else None
         summary = {
             "views": f"{len(cams)} ({', '.join(c.name for c in cams)})",

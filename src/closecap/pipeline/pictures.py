@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 
 from closecap.io.atomic import atomic_write_bytes
-from closecap.pipeline.sequence import PersonSequence, person_color
+from closecap.pipeline.sequence import PersonSequence
+from closecap.viz.colors import person_color
 from closecap.viz.render import MeshItem, MeshRenderer, composite, look_at_camera
 from closecap.viz.video import VideoWriter
 

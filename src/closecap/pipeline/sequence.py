@@ -10,14 +10,6 @@ import numpy as np
 from closecap.io.easymocap import frame_file, read_smpl_frame
 from closecap.io.jsonfile import load_json
 
-# Person colours (RGB in [0, 1]) shared by overlays, the glTF scene and the report.
-PERSON_COLORS = ((0.89, 0.34, 0.18), (0.16, 0.66, 0.67), (0.95, 0.65, 0.07), (0.47, 0.41, 0.68),
-                 (0.46, 0.69, 0.25), (0.84, 0.15, 0.24), (0.11, 0.60, 0.55), (0.77, 0.85, 0.43))
-
-
-def person_color(index: int) -> tuple[float, float, float]:
-    return PERSON_COLORS[index % len(PERSON_COLORS)]
-
 
 @dataclass
 class PersonSequence:

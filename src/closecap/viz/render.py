@@ -171,12 +171,9 @@ def composite(image_bgr: np.ndarray, rgba: np.ndarray, opacity: float = 0.7) -> 
 def look_at_camera(name: str, eye: np.ndarray, target: np.ndarray, up: np.ndarray,
                    width: int, height: int, fov_deg: float = 40.0) -> Camera:
     """A virtual OpenCV camera at ``eye`` looking at ``target`` with ``up`` pointing up."""
-    z = np.asarray(target, float) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, float))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    f = 0.5 * width / np.tan(np.radians(fov_deg) / 2)
+    from closecap.eval.rigs import focal_from_fov, look_at
+
+    R, t = look_at(eye, target, up)
+    f = focal_from_fov(width, fov_deg)
     K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
-    return Camera(name=name, K=K, dist=np.zeros(5), R=R, t=-R @ eye, width=width, height=height)
+    return Camera(name=name, K=K, dist=np.zeros(5), R=R, t=t, width=width, height=height)

@@ -6,8 +6,9 @@ from html import escape
 
 import numpy as np
 
-PALETTE = ("#e4572e", "#29a8ab", "#f3a712", "#7768ae", "#76b041", "#d7263d", "#1b998b",
-           "#c5d86d")
+from closecap.viz.colors import PERSON_COLORS, person_hex
+
+PALETTE = tuple(person_hex(i) for i in range(len(PERSON_COLORS)))
 
 
 def line_plot(series: dict[str, np.ndarray], title: str, ylabel: str, xlabel: str = "frame",
