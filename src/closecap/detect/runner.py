@@ -32,6 +32,7 @@ from closecap.detect.base import Detector
 from closecap.io.atomic import atomic_write_json, clean_temporaries
 from closecap.io.frames import open_views
 from closecap.io.openpose import openpose_name, write_openpose_frame
+from closecap.io.progress import progress_bar
 from closecap.types import FrameDetections, Person2D
 
 log = logging.getLogger(__name__)
@@ -100,11 +101,6 @@ def frame_path(out_dir: str | Path, view: str, frame: int) -> Path:
     return Path(out_dir) / view / openpose_name(view, frame)
 
 
-def _progress(total: int, desc: str, enabled: bool):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, dynamic_ncols=True,
-                leave=True, smoothing=0.1)
 
 
 _DONE = object()
@@ -243,7 +239,7 @@ def detect_views(
             continue
         t_view = time.perf_counter()
         with open_views([path], [name], allow_truncate=True) as reader, \
-                _progress(len(todo), name, progress) as bar, _Writer(vs) as writer, \
+                progress_bar(len(todo), name, progress) as bar, _Writer(vs) as writer, \
                 closing(_prefetch(reader, todo)) as decoded:
             for i, image, decode_s in decoded:
                 if image is None:

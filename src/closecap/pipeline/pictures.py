@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from closecap.io.atomic import atomic_write_bytes
+from closecap.io.progress import progress_bar
 from closecap.pipeline.sequence import PersonSequence
 from closecap.viz.colors import person_color
 from closecap.viz.render import MeshItem, MeshRenderer, composite, look_at_camera
@@ -56,8 +57,6 @@ def write_overlays(out: Path, cams, view_paths: list[Path], model, people: list[
     mode "thumbs": ``per_view`` frames per view; "all": every frame, plus one video per view
     (``overlays/<view>.mp4``). Returns (thumbnails, videos) as (caption, path relative to out).
     """
-    from tqdm import tqdm
-
     from closecap.io.frames import open_views
 
     T = len(frames)
@@ -80,7 +79,7 @@ def write_overlays(out: Path, cams, view_paths: list[Path], model, people: list[
         fps = reader.fps or 30.0
         writers: dict[str, VideoWriter] = {}
         last: dict[str, np.ndarray] = {}
-        bar = tqdm(total=len(chosen), desc="overlays", unit="frame", disable=not progress)
+        bar = progress_bar(len(chosen), "overlays", progress)
         try:
             for t in chosen:
                 images = reader[frames[t]]

@@ -19,6 +19,7 @@ import numpy as np
 from closecap.errors import InputError
 from closecap.io.atomic import Manifest, atomic_write_json, clean_temporaries
 from closecap.io.jsonfile import json_ready
+from closecap.io.progress import progress_bar
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.outdir import OutputLock
 from closecap.track.records import read_tracks_frame, track_file, write_tracks_frame
@@ -39,10 +40,6 @@ class RunResult:
     outputs: dict[str, str] = field(default_factory=dict)
 
 
-def _progress(total: int, desc: str, enabled: bool):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, dynamic_ncols=True)
 
 
 def job_meta(cfg: RunConfig) -> dict:
@@ -133,7 +130,7 @@ def stage_track(cfg: RunConfig, cams, out: Path, source, frames: range, manifest
     # Tracking is online and deterministic: finished frames are recomputed (cheap) to rebuild
     # the tracker's state, but not rewritten.
     people = 0
-    with _progress(len(frames), "track", progress) as bar:
+    with progress_bar(len(frames), "track", progress) as bar:
         for ft in track_sequence((source[i] for i in frames), cams, cfg.track, images):
             if not manifest.is_done("track", ft.frame):
                 write_tracks_frame(out / "tracks", ft, names)
@@ -190,7 +187,7 @@ def stage_fit(cfg: RunConfig, cams, out: Path, model, frames: range, manifest: M
         _seed_fitter(fitter, out, done)
     people = 0
     pending: dict[int, dict] = {}
-    with _progress(len(todo), "fit", progress) as bar:
+    with progress_bar(len(todo), "fit", progress) as bar:
         def write(results):
             nonlocal people
             for bodies in results:
