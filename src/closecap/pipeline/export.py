@@ -10,10 +10,10 @@ import numpy as np
 
 from closecap.calib.plot import draw_rig, rig_up_axis
 from closecap.errors import CloseCapError
-from closecap.export import PersonAnimation, write_bvh, write_obj, write_ply, write_scene_glb
+from closecap.export import PersonAnimation, write_bvh, write_obj, write_ply
 from closecap.export.gltf import build_glb
 from closecap.export.rotations import rotation_between
-from closecap.io.atomic import atomic_write_npz
+from closecap.io.atomic import atomic_write_bytes, atomic_write_npz
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.sequence import PersonSequence, gather_sequence
 from closecap.viz.colors import person_color
@@ -79,7 +79,8 @@ def stage_export(cfg: RunConfig, cams, out: Path, model, frames: range, result,
     opts = cfg.export
     people = gather_sequence(out, frames, model.num_joints, model.num_betas)
     result.people = tuple(p.id for p in people)
-    fps = _fps(cfg, cams)
+    paths = view_paths(cfg, [c.name for c in cams])
+    fps = _fps(paths, cams)
     kps = people_keypoints(model, people)
     up = estimate_people_up(kps, cams)
     W = rotation_between(up, np.array([0.0, 1.0, 0.0]))  # world -> glTF / BVH (+Y up)
@@ -87,7 +88,7 @@ def stage_export(cfg: RunConfig, cams, out: Path, model, frames: range, result,
     notes: list[str] = []
     glb = build_glb(anims, fps, W) if anims else b""
     if opts.glb and anims:
-        write_scene_glb(out / "scene.glb", anims, fps, W)
+        atomic_write_bytes(out / "scene.glb", glb)
         result.outputs["scene"] = str(out / "scene.glb")
     for p, a in zip(people, anims, strict=True):
         if opts.bvh:
@@ -108,7 +109,6 @@ def stage_export(cfg: RunConfig, cams, out: Path, model, frames: range, result,
     timing_export = time.perf_counter() - t0
 
     thumbs, videos, renders = [], [], []
-    paths = view_paths(cfg, [c.name for c in cams])
     need_gl = (opts.overlays != "none" and paths is not None) or opts.renders
     renderer = None
     if need_gl and people:
@@ -157,10 +157,8 @@ def stage_export(cfg: RunConfig, cams, out: Path, model, frames: range, result,
             thumbnails=thumbs, videos=videos, renders=renders, viewer=viewer, notes=notes))
 
 
-def _fps(cfg: RunConfig, cams) -> float:
-    from closecap.pipeline.run import view_paths
-
-    paths = view_paths(cfg, [c.name for c in cams])
+def _fps(paths: list[Path] | None, cams) -> float:
+    """Frame rate of the input videos (30 for keypoint-only runs and image folders without one)."""
     if paths:
         from closecap.io.frames import open_views
 
