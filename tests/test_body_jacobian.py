@@ -84,7 +84,8 @@ def test_smpl_sized_jacobian_and_wrappers():
 
 
 def test_large_batch_paths_agree_with_single_bodies():
-    """Batches >= 32 take the sparse and joint-grouped code paths; they must agree."""
+    """Batches >= 32 build the transforms batch-last and use sparse sums; they must agree
+    with the one-body (matrix) path, which the finite-difference tests check."""
     model = build_model(make_model_arrays(nv=50, nj=7, nb=3, posedirs=True, seed=14))
     rng = np.random.default_rng(3)
     x = _random_x(model, 40, rng)

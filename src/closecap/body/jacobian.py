@@ -49,7 +49,9 @@ class FoldedPoints:
     last K ancestor pairs are ``Rh`` (virtual joint J). ``th_rows``/``th_vals``: the
     constant ``Th`` entries. Ancestor pairs are sorted by joint; ``groups`` lists
     ``(joint, start, stop)``.
-    ``ksum``/``csum`` come dense (small batches) and as CSR (large ones).
+    ``ksum``/``csum`` come dense (small batches) and as CSR (large ones); ``dsum`` (A,
+    P + J + 1) = ``[csum | -Wsub at column P + joint]`` gives the pose Jacobian's lever
+    arms ``C_ki - Wsub_ki Gt_i`` from the stacked ``[c; Gt; Th]`` in one product.
     ``shape_mat`` (K*nb, J*6) maps [Grot | Grot_parent] to the shape Jacobian;
     ``pose_mat`` (J*3, K*np) maps Grot to the pose-corrective gradient, or None.
     """
@@ -70,6 +72,8 @@ class FoldedPoints:
     aW: np.ndarray
     csum: np.ndarray
     csum_sparse: sp.csr_matrix
+    dsum: np.ndarray
+    dsum_sparse: sp.csr_matrix
     aidx: np.ndarray
     groups: tuple[tuple[int, int, int], ...]
     th_rows: np.ndarray
@@ -120,13 +124,17 @@ def _build(W, M, S, P, subtree, bone_js, row_sum) -> FoldedPoints:
     s_dense = S.transpose(1, 2, 0, 3).reshape(nj * 3, nk * nb)
     g2 = np.einsum("km,mdn->mdkn", wsub, bone_js).reshape(nj * 3, nk * nb)
     pose_mat = None if P is None else P.transpose(1, 2, 0, 3).reshape(nj * 3, -1)
+    lever = np.zeros((len(ak), nj + 1))
+    lever[np.arange(len(ak)), ai] = -aw
+    dsum = np.concatenate([csum, lever], axis=1)
     return FoldedPoints(
         num_points=nk, num_joints=nj, num_betas=nb, pk=pk, pj=pj,
         pW=W[pk, pj][:, None, None], pM=M[pk, pj][..., None],
         pS=S[pk, pj].reshape(pairs * 3, nb),
         pP=None if P is None else P[pk, pj].reshape(pairs * 3, -1),
         ksum=ksum, ksum_sparse=sp.csr_matrix(ksum), ak=ak, ai=ai,
-        aW=aw[:, None, None], csum=csum, csum_sparse=sp.csr_matrix(csum),
+        aW=aw[:, None, None], csum=csum, csum_sparse=sp.csr_matrix(csum), dsum=dsum,
+        dsum_sparse=sp.csr_matrix(dsum),
         aidx=aidx, groups=groups, th_rows=th_rows, th_vals=th_vals,
         shape_mat=np.ascontiguousarray(np.concatenate([s_dense, g2]).T),
         pose_mat=pose_mat, row_sum=np.asarray(row_sum, dtype=float))
@@ -165,7 +173,6 @@ def fold_joints(num_joints: int, num_betas: int, subtree: np.ndarray, bone_js: n
 
 
 _SPARSE_FROM_BATCH = 16  # batch size from which the pair sums use sparse products
-_GROUPED_FROM_BATCH = 32  # batch size from which cross products run joint by joint
 
 
 @dataclass(frozen=True)
@@ -242,15 +249,13 @@ def points_jacobian(
     nk, nj, nb = fp.num_points, fp.num_joints, fp.num_betas
     ncol = fp.num_params
     out_t = np.zeros((nk * 3 * ncol, b))
-    # pose: subtree sums over pairs, then one cross product per (point, ancestor) block
-    dvec = _sum_pairs(fp.csum, fp.csum_sparse, c)  # (A, 3, B)
-    dvec -= fp.aW * tr.t[fp.ai]
+    # pose: lever arms (subtree sums over pairs minus Wsub * Gt_i: one product), then one
+    # cross product per (point, ancestor) block against the gathered Omega_i
+    stacked = np.concatenate([c, tr.t]).reshape(len(c) + len(tr.t), 3 * b)
+    dvec = np.asarray(fp.dsum_sparse @ stacked if b >= _SPARSE_FROM_BATCH
+                      else fp.dsum @ stacked).reshape(-1, 3, b)  # (A, 3, B)
     blocks = np.empty((len(fp.ak), 3, 3, b))
-    if b < _GROUPED_FROM_BATCH:
-        _cross_rows(tr.omega[fp.ai], dvec, blocks)
-    else:  # one joint's omega (3, 3, B) stays in cache for all its pairs: no gather
-        for i, start, stop in fp.groups:
-            _cross_rows(tr.omega[i][None], dvec[start:stop], blocks[start:stop])
+    _cross_rows(tr.omega[fp.ai], dvec, blocks)
     out_t[fp.aidx] = blocks.reshape(-1, b)
     out_t[fp.th_rows] = fp.th_vals
     # shape: shape_mat (K*nb, J*6) @ [Grot | Grot_parent] as ((j, d), (c, b))

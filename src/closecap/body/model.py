@@ -31,6 +31,7 @@ import scipy.sparse as sp
 from closecap.body import jacobian as jac
 from closecap.body import lbs
 from closecap.body.rotation import (
+    rotmat_and_left_jacobian_batch_last,
     rotvec_to_rotmat,
     rotvec_to_rotmat_and_left_jacobian,
     rotvec_to_rotmat_jacobian,
@@ -48,6 +49,9 @@ log = logging.getLogger(__name__)
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 DEFAULT_MODEL = ASSETS / "default_model.npz"
+# batch size from which Jacobians build the transforms batch-last (measured crossover on
+# the 2-core CPU: 24-32 people; below it the (B, J, 3, 3) matrix path has fewer calls)
+_BATCH_LAST_FROM = 32
 
 
 @dataclass(frozen=True)
@@ -252,20 +256,25 @@ class BodyModel:
     def jacobian(self, poses, betas, Rh, Th, *, joints: bool = False) -> BodyJacobian:
         """Keypoints (and joints) with analytic derivatives; see :class:`BodyJacobian`."""
         poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
-        rot, drot, jl, _, wg_rot, wg_t, r_h = self._transforms(poses, betas, rh, th, True)
-        pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
-        fp = self._folded
         b = poses.shape[0]
-        # parents' world rotations, the root's being R(Rh), then I for Rh itself
-        parent_rot = np.empty((b, self.num_joints + 1, 3, 3))
-        parent_rot[:, :-1] = wg_rot[:, self._parent_index]
-        parent_rot[:, self._root] = r_h
-        parent_rot[:, -1] = np.eye(3)
-        omega = np.matmul(parent_rot, jl)
-        tr = jac.Transforms(
-            rot=wg_rot.transpose(1, 2, 3, 0),
-            t=np.concatenate([wg_t, th[:, None]], axis=1).transpose(1, 2, 0),
-            parent_rot=parent_rot.transpose(1, 2, 3, 0), omega=omega.transpose(1, 2, 3, 0))
+        fp = self._folded
+        if b >= _BATCH_LAST_FROM:
+            tr, rot, drot = self._transforms_batch_last(poses, betas, rh, th)
+            wg_t = tr.t[:-1].transpose(2, 0, 1)
+        else:
+            rot, drot, jl, _, wg_rot, wg_t, r_h = self._transforms(poses, betas, rh, th, True)
+            # parents' world rotations, the root's being R(Rh), then I for Rh itself
+            parent_rot = np.empty((b, self.num_joints + 1, 3, 3))
+            parent_rot[:, :-1] = wg_rot[:, self._parent_index]
+            parent_rot[:, self._root] = r_h
+            parent_rot[:, -1] = np.eye(3)
+            omega = np.matmul(parent_rot, jl)
+            tr = jac.Transforms(
+                rot=wg_rot.transpose(1, 2, 3, 0),
+                t=np.concatenate([wg_t, th[:, None]], axis=1).transpose(1, 2, 0),
+                parent_rot=parent_rot.transpose(1, 2, 3, 0),
+                omega=omega.transpose(1, 2, 3, 0))
+        pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
         kp, parts = jac.points_forward(fp, tr, betas.T, None if pfeat is None else pfeat.T)
         d_kp = jac.points_jacobian(fp, parts, kp, tr, drot, self._pose_blocks)
         kp = np.ascontiguousarray(kp.transpose(2, 0, 1))
@@ -276,6 +285,34 @@ class BodyModel:
             d_j = jac.points_jacobian(fj, jparts, jx, tr)
         return BodyJacobian(keypoints=kp, d_keypoints=d_kp, joints=np.ascontiguousarray(wg_t),
                             d_joints=d_j)
+
+    def _transforms_batch_last(self, poses, betas, rh, th):
+        """World transforms built batch-last (large batches): every step is a few
+        elementwise passes over (joints, batch) arrays instead of many small matrices.
+
+        Returns jac.Transforms (all fields), local rotations (B, J, 3, 3) when the model
+        has pose correctives (else None) and their derivatives (or None).
+        """
+        b, nj = poses.shape[0], self.num_joints
+        rv = np.empty((nj + 1, 3, b))
+        rv[:nj] = poses.reshape(b, nj, 3).transpose(1, 2, 0)
+        rv[nj] = rh.T
+        rot_t, jl_t = rotmat_and_left_jacobian_batch_last(rv)
+        rest = (self._js_flat @ betas.T).reshape(nj, 3, b) + self._j0[:, :, None]
+        g_rot, g_t, parent = lbs.global_transforms_batch_last(
+            rot_t[:nj], rest, self._order, rot_t[nj], th.T)
+        parent_rot = np.empty((nj + 1, 3, 3, b))
+        parent_rot[:nj] = parent
+        parent_rot[nj] = np.eye(3)[:, :, None]
+        omega = lbs.matmul_batch_last(parent_rot, jl_t)
+        t = np.empty((nj + 1, 3, b))
+        t[:nj] = g_t
+        t[nj] = th.T
+        tr = jac.Transforms(rot=g_rot, t=t, parent_rot=parent_rot, omega=omega)
+        if self.posedirs is None:
+            return tr, None, None
+        _, drot = rotvec_to_rotmat_jacobian(rv[:nj].transpose(2, 0, 1))
+        return tr, rot_t[:nj].transpose(3, 0, 1, 2), drot
 
     @cached_property
     def _parent_index(self) -> np.ndarray:

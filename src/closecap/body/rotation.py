@@ -147,6 +147,36 @@ def rotvec_to_rotmat_and_left_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, 
     return rot.reshape(flat[:-1] + (3, 3)), jl.reshape(flat[:-1] + (3, 3))
 
 
+def rotmat_and_left_jacobian_batch_last(rotvec_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`rotvec_to_rotmat_and_left_jacobian` with the batch last, for large batches.
+
+    rotvec_t (N, 3, B) -> R (N, 3, 3, B), Jl (N, 3, 3, B). Every step is an elementwise
+    operation over contiguous (N, B) arrays (one pass per matrix entry), so the cost is
+    arithmetic, not per-call overhead.
+    """
+    r = np.asarray(rotvec_t, dtype=float)
+    x, y, z = r[:, 0], r[:, 1], r[:, 2]
+    t = x * x + y * y + z * z
+    a, b, d = _coefficients_abd(t)
+    shape = r.shape[:1] + (3, 3) + r.shape[2:]
+    rot, jl = np.empty(shape), np.empty(shape)
+    for out, lin, quad in ((rot, a, b), (jl, b, d)):
+        # out = (1 - quad t) I + lin [r]x + quad r r^T
+        qx, qy, qz = quad * x, quad * y, quad * z
+        lx, ly, lz = lin * x, lin * y, lin * z
+        qxy, qxz, qyz = qx * y, qx * z, qy * z
+        np.subtract(1.0, qy * y + qz * z, out=out[:, 0, 0])
+        np.subtract(1.0, qx * x + qz * z, out=out[:, 1, 1])
+        np.subtract(1.0, qx * x + qy * y, out=out[:, 2, 2])
+        np.subtract(qxy, lz, out=out[:, 0, 1])
+        np.add(qxy, lz, out=out[:, 1, 0])
+        np.add(qxz, ly, out=out[:, 0, 2])
+        np.subtract(qxz, ly, out=out[:, 2, 0])
+        np.subtract(qyz, lx, out=out[:, 1, 2])
+        np.add(qyz, lx, out=out[:, 2, 1])
+    return rot, jl
+
+
 def so3_left_jacobian(rotvec: np.ndarray) -> np.ndarray:
     """Left Jacobian of SO(3); (..., 3) -> (..., 3, 3).
 
