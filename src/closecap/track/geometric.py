@@ -21,12 +21,13 @@ Normalised distances are pixels divided by the focal length (see
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from closecap import cameras as camlib
 from closecap.keypoints import COCO23_FLIP
+from closecap.track.skeleton import TrimmedRig, as_complex
 
 # A left/right swap is taken only when it lowers a cost clearly: on degenerate view
 # pairs (a baseline through the person) both pairings fit equally well.
@@ -41,12 +42,30 @@ class RigGeometry:
         (``F[a, a] = 0``), each scaled to unit Frobenius norm.
     focal: (V,) mean focal length in pixels.
     K: (V, 3, 3) intrinsics. Rt: (V, 3, 4) world-to-camera ``[R | t]``.
+    distorted: (Vd,) indices of the views with lens distortion, or None when
+        unknown (then every view is undistorted).
+
+    Derived once here (the per-frame code would otherwise redo them every frame):
+    ``trimmed`` (:class:`~closecap.track.skeleton.TrimmedRig`), ``center`` (V, 2)
+    principal points, ``fxy`` (V, 2) focal lengths, ``skew`` (V,) ``K[0, 1] / K[0, 0]``.
     """
 
     F: np.ndarray
     focal: np.ndarray
     K: np.ndarray
     Rt: np.ndarray
+    distorted: np.ndarray | None = None
+    trimmed: TrimmedRig = field(init=False, repr=False, compare=False)
+    center: np.ndarray = field(init=False, repr=False, compare=False)
+    fxy: np.ndarray = field(init=False, repr=False, compare=False)
+    skew: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        K = np.asarray(self.K, dtype=float)
+        object.__setattr__(self, "trimmed", TrimmedRig.from_rt(self.Rt, self.focal))
+        object.__setattr__(self, "center", np.ascontiguousarray(K[:, :2, 2]))
+        object.__setattr__(self, "fxy", np.stack([K[:, 0, 0], K[:, 1, 1]], 1))
+        object.__setattr__(self, "skew", K[:, 0, 1] / K[:, 0, 0])
 
     @classmethod
     def from_cameras(cls, cams) -> RigGeometry:
@@ -60,14 +79,16 @@ class RigGeometry:
         focal = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams], dtype=float)
         K = np.stack([np.asarray(c.K, dtype=float) for c in cams])
         Rt = np.stack([np.concatenate([c.R, np.asarray(c.t)[:, None]], 1) for c in cams])
-        return cls(F=F, focal=focal, K=K, Rt=Rt)
+        distorted = np.array([v for v, c in enumerate(cams)
+                              if c.model != "pinhole" or c.dist.any()], dtype=int)
+        return cls(F=F, focal=focal, K=K, Rt=Rt, distorted=distorted)
 
     def normalized(self, view: np.ndarray, px: np.ndarray) -> np.ndarray:
         """Undistorted pixels (N, K, 2) of views ``view`` (N,) -> normalized coordinates."""
-        K = self.K[view]
-        y = (px[..., 1] - K[:, None, 1, 2]) / K[:, None, 1, 1]
-        x = (px[..., 0] - K[:, None, 0, 2] - K[:, None, 0, 1] * y) / K[:, None, 0, 0]
-        return np.stack([x, y], -1)
+        out = (px - self.center[view][:, None]) / self.fxy[view][:, None]
+        if self.skew.any():
+            out[..., 0] -= self.skew[view][:, None] * out[..., 1]
+        return out
 
 
 @dataclass(frozen=True)
@@ -96,25 +117,29 @@ def flatten_detections(
     views, cams, geo: RigGeometry, min_conf: float, num_keypoints: int = 23
 ) -> FlatDetections:
     """Stack ``FrameDetections.views`` into a :class:`FlatDetections`."""
-    kps, vid, idx = [], [], []
-    for v, people in enumerate(views):
-        for i, p in enumerate(people):
-            kps.append(np.asarray(p.keypoints, dtype=float)[:num_keypoints])
-            vid.append(v)
-            idx.append(i)
-    if not kps:
+    people = [p for ps in views for p in ps]
+    if not people:
         e = np.zeros((0, num_keypoints, 3))
         z = np.zeros(0, dtype=int)
         return FlatDetections(e, e[..., :2], z, z, e[..., :2])
-    kp = np.stack(kps)
-    kp[..., 2] = np.where(
-        (kp[..., 2] >= min_conf) & np.isfinite(kp[..., :2]).all(-1), kp[..., 2], 0.0
-    )
-    kp[..., :2] = np.nan_to_num(kp[..., :2])
-    vid_a = np.asarray(vid, dtype=int)
-    und = undistort_detections(cams, kp[..., :2], vid_a, np.asarray(idx, dtype=int))
-    nxy = geo.normalized(vid_a, und)
-    return FlatDetections(kp, und, vid_a, np.asarray(idx, dtype=int), nxy)
+    vid = np.array([v for v, ps in enumerate(views) for _ in ps], dtype=int)
+    idx = np.array([i for ps in views for i in range(len(ps))], dtype=int)
+    shape = people[0].keypoints.shape
+    if shape[0] >= num_keypoints and all(p.keypoints.shape == shape for p in people):
+        kp = np.array([p.keypoints for p in people], dtype=float)[:, :num_keypoints]
+    else:
+        kp = np.stack([np.asarray(p.keypoints, dtype=float)[:num_keypoints] for p in people])
+    c = kp[..., 2]
+    if np.isfinite(kp.sum()):  # the usual case: one check instead of three masks
+        kp[..., 2] = np.where(c >= min_conf, c, 0.0)
+    else:
+        kp[..., 2] = np.where((c >= min_conf) & np.isfinite(kp[..., :2]).all(-1), c, 0.0)
+        kp[..., :2] = np.nan_to_num(kp[..., :2])
+    if geo.distorted is not None and len(geo.distorted) == 0:
+        und = kp[..., :2]  # no lens distortion: the pixels are ideal already
+    else:
+        und = undistort_detections(cams, kp[..., :2], vid, idx)
+    return FlatDetections(kp, und, vid, idx, geo.normalized(vid, und))
 
 
 def undistort_detections(
@@ -197,6 +222,18 @@ def epipolar_costs(
     return cost_full, flip_full
 
 
+def _pairings(K: int, flips: bool) -> np.ndarray:
+    """(S, K) keypoint orders compared: plain, and left/right swapped when ``flips``."""
+    key = (K, flips)
+    if key not in _PAIRINGS:
+        perms = [np.arange(K)] + ([np.asarray(COCO23_FLIP[:K])] if flips else [])
+        _PAIRINGS[key] = np.stack(perms)
+    return _PAIRINGS[key]
+
+
+_PAIRINGS: dict[tuple[int, bool], np.ndarray] = {}
+
+
 def reprojection_costs(
     points3d: np.ndarray, det: FlatDetections, geo: RigGeometry, clip: float, min_shared: int,
     flips: bool = True,
@@ -209,26 +246,32 @@ def reprojection_costs(
     undistorted once), +inf where fewer than ``min_shared`` keypoints are
     shared; and (P, N) bool, True where the detection fits better with its
     left and right sides swapped (the distance is then the swapped one).
+    Each keypoint's distance is clipped at ``clip`` and weighted by the product
+    of the two confidences.
     """
     P, K = points3d.shape[:2]
-    if P == 0 or det.n == 0:
-        return np.full((P, det.n), np.inf), np.zeros((P, det.n), dtype=bool)
-    xyz = np.where(points3d[..., 3:] > 0, points3d[..., :3], 0.0).reshape(-1, 3)
-    Xc = xyz @ geo.Rt[:, :, :3].transpose(0, 2, 1) + geo.Rt[:, None, :, 3]  # (V, P*K, 3)
-    z = Xc[..., 2:3]
+    N = det.n
+    if P == 0 or N == 0:
+        return np.full((P, N), np.inf), np.zeros((P, N), dtype=bool)
+    V = len(geo.Rt)
+    c3 = points3d[..., 3]  # (P, K)
+    xyz = np.where(c3[..., None] > 0, points3d[..., :3], 0.0).reshape(P * K, 3)
+    Xc = (xyz @ geo.trimmed.Rcat + geo.trimmed.tcat).reshape(P * K, V, 3)
+    z = Xc[..., 2:]
     with np.errstate(divide="ignore", invalid="ignore"):
-        proj = (Xc[..., :2] / np.where(z > 1e-6, z, np.nan)).reshape(-1, P, K, 2)
-    pv = proj[det.view]  # (N, P, K, 2)
+        proj = Xc[..., :2] / np.where(z > 1e-6, z, np.nan)  # (P K, V, 2), NaN behind
+    pv = as_complex(proj).T.reshape(V, P, K)[det.view]  # (N, P, K)
     # plain and left/right-swapped pairings in one pass: (N, S, P, K), S = 1 or 2
-    perms = [np.arange(K)] + ([np.asarray(COCO23_FLIP[:K])] if flips else [])
-    perm = np.stack(perms)  # (S, K)
-    d = det.normalized[:, perm][:, :, None] - pv[:, None]  # (N, S, P, K, 2)
-    err = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
-    err = np.where(err < clip, err, clip)  # NaN (behind the camera) -> clip too
-    w = det.keypoints[:, perm, 2][:, :, None] * points3d[None, None, :, :, 3]
-    shared = np.count_nonzero(w, axis=-1)
-    cost = (w * err).sum(-1) / np.maximum(w.sum(-1), 1e-12)
-    cost = np.where(shared >= min_shared, cost, np.inf).transpose(1, 2, 0)  # (S, P, N)
+    perm = _pairings(K, flips)
+    err = np.abs(as_complex(det.normalized)[:, perm][:, :, None] - pv[:, None])
+    err = np.fmin(err, clip)  # NaN (behind the camera) -> clip too
+    cd = det.keypoints[:, perm, 2]  # (N, S, K) detection confidences, paired
+    # confidence-weighted sums over the keypoints as matrix products
+    num = ((err * c3) @ cd[..., None])[..., 0]  # (N, S, P)
+    den = cd @ c3.T
+    shared = (cd != 0).astype(float) @ (c3 != 0).T.astype(float)
+    cost = np.where(shared >= min_shared, num / np.maximum(den, 1e-12), np.inf)
+    cost = cost.transpose(1, 2, 0)  # (S, P, N)
     if not flips:
         return cost[0], np.zeros(cost.shape[1:], dtype=bool)
     flipped = cost[1] < FLIP_MARGIN * cost[0]

@@ -23,15 +23,17 @@ def assign_min_cost(
     if cost.size == 0:
         return []
     big = 1e6
-    c = np.where(np.isfinite(cost) & (cost < gate), cost, big)
-    R, C = c.shape
-    if unmatched is not None:
-        dummy = np.full((R, R), big)
-        np.fill_diagonal(dummy, unmatched)
-        c = np.concatenate([c, dummy], 1)
+    R, C = cost.shape
+    ok = np.isfinite(cost) & (cost < gate)
+    if unmatched is None:
+        c = np.where(ok, cost, big)
+    else:  # [cost | dummy], the dummy block big except unmatched on its diagonal
+        c = np.full((R, C + R), big)
+        np.copyto(c[:, :C], cost, where=ok)
+        c.reshape(-1)[C + np.arange(R) * (C + R + 1)] = unmatched
     rows, cols = linear_sum_assignment(c)
-    return [(int(r), int(k)) for r, k in zip(rows, cols, strict=True)
-            if k < C and c[r, k] < big]
+    keep = (cols < C) & (c[rows, cols] < big)
+    return list(zip(rows[keep].tolist(), cols[keep].tolist(), strict=True))
 
 
 def assign_max_score(score: np.ndarray, floor: float = -np.inf) -> list[tuple[int, int]]:

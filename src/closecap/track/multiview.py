@@ -39,7 +39,7 @@ from closecap.track.skeleton import (
     pelvis,
     plausible,
     triangulate_people,
-    triangulate_trimmed,
+    trimmed_points,
 )
 from closecap.track.tracks3d import TrackSet
 from closecap.types import FrameDetections, FrameTracks, TrackedPerson
@@ -57,10 +57,11 @@ def assign_per_view(cost: np.ndarray, det: FlatDetections, gate: float) -> list[
     out: list[list[int]] = [[] for _ in range(P)]
     if P == 0 or det.n == 0:
         return out
-    views = np.unique(det.view)
-    big = np.where(det.view[None, None, :] == views[None, :, None], cost[:, None, :], np.inf)
-    for r, c in assign_min_cost(big.reshape(P * len(views), det.n), gate, unmatched=gate):
-        out[r // len(views)].append(int(c))
+    views = np.flatnonzero(np.bincount(det.view))  # the views with detections
+    nv = len(views)
+    big = np.where(det.view == views[:, None], cost[:, None, :], np.inf)  # (P, nv, N)
+    for r, c in assign_min_cost(big.reshape(P * nv, det.n), gate, unmatched=gate):
+        out[r // nv].append(c)
     return out
 
 
@@ -165,17 +166,19 @@ class GeometricTracker:
         if self.config.triangulation == "ransac":
             people = gather_views(det.keypoints, det.view, clusters, V)
             return triangulate_people(self.cams, people, self.config.outlier_px)[0]
-        nxy = det.normalized
         P, K = len(clusters), det.keypoints.shape[1]
-        xy = np.zeros((P, V, K, 2))
-        w = np.zeros((P, V, K))
-        for p, mem in enumerate(clusters):
-            if mem:
-                xy[p, det.view[mem]] = nxy[mem]
-                w[p, det.view[mem]] = det.keypoints[mem, :, 2]
-        return triangulate_trimmed(
-            self.geo.Rt, self.geo.focal, xy, w, self.config.outlier_px, iterations=iterations
-        )[0]
+        # the flat (point, view) layout of trimmed_points, filled in one assignment
+        xy = np.zeros((P, K, V, 2))
+        w = np.zeros((P, K, V))
+        owner = [p for p, mem in enumerate(clusters) for _ in mem]
+        members = [m for mem in clusters for m in mem]
+        if members:
+            views = det.view[members]
+            xy[owner, :, views] = det.normalized[members]
+            w[owner, :, views] = det.keypoints[members, :, 2]
+        X, _ = trimmed_points(self.geo.trimmed, xy.reshape(P * K, V, 2), w.reshape(P * K, V),
+                              self.config.outlier_px, iterations=iterations)
+        return X.reshape(P, K, 4)
 
     def step(self, frame: FrameDetections, images=None) -> FrameTracks:
         cfg = self.config

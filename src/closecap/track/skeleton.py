@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from closecap import cameras as camlib
@@ -58,6 +60,34 @@ def _clean(X: np.ndarray) -> np.ndarray:
     return X
 
 
+_EYE3 = np.eye(3)
+
+
+def trimmed_basis(Rt: np.ndarray) -> np.ndarray:
+    """(4 V, 13) per-view constants of the DLT normal equations, from ``Rt`` (V, 3, 4).
+
+    With ``r_i`` the rows of ``[R | t]``, a view with weight ``w`` and normalized
+    ``(x, y)`` adds ``w (a a^T + b b^T)`` to the point's 4x4 normal matrix, where
+    ``a = x r_2 - r_0`` and ``b = y r_2 - r_1`` are its two DLT rows. Expanded, that is
+    ``w (x^2 + y^2) r_2 r_2^T - w x (r_2 r_0^T + r_0 r_2^T) - w y (r_2 r_1^T + r_1 r_2^T)
+    + w (r_0 r_0^T + r_1 r_1^T)``: linear in four features per view, ``w (x^2 + y^2), w x,
+    w y, w``. So the first three rows of every point's normal matrix (all it takes to
+    solve for X) are one product ``features (N, 4 V) @ basis (4 V, 13)`` instead of
+    building and multiplying the (N, 2 V, 4) DLT rows: at these sizes NumPy's cost is
+    per call, not per element. Columns 0-11 are the rows 0-2 of the 4x4 matrix, row by
+    row; column 12 is the trace of its 3x3 block (for the ridge of :func:`_solve_rows`).
+    """
+    r0, r1, r2 = Rt[:, 0], Rt[:, 1], Rt[:, 2]
+
+    def outer(a, b):  # (V, 3, 4): the first three rows of a b^T
+        return a[:, :3, None] * b[:, None, :]
+
+    G = np.stack([outer(r2, r2), -(outer(r2, r0) + outer(r0, r2)),
+                  -(outer(r2, r1) + outer(r1, r2)), outer(r0, r0) + outer(r1, r1)])
+    G = G.reshape(4 * len(Rt), 12)
+    return np.ascontiguousarray(np.concatenate([G, G[:, [0, 5, 10]].sum(1, keepdims=True)], 1))
+
+
 def triangulate_trimmed(
     Rt: np.ndarray, focal: np.ndarray, nxy: np.ndarray, conf: np.ndarray, outlier_px: float,
     iterations: int = 2, sigma_px: float = 10.0,
@@ -76,55 +106,105 @@ def triangulate_trimmed(
     as in :func:`closecap.cameras.triangulate`.
     """
     P, V, K = conf.shape
-    w = np.where(np.isfinite(nxy).all(-1), conf, 0.0)
-    xy = np.nan_to_num(nxy).transpose(0, 2, 1, 3).reshape(P * K, V, 2)
-    w = w.transpose(0, 2, 1).reshape(P * K, V)
-    r0, r1, r2 = Rt[:, 0], Rt[:, 1], Rt[:, 2]  # (V, 4)
-    a = xy[..., 0:1] * r2 - r0  # (N, V, 4)
-    b = xy[..., 1:2] * r2 - r1
-    A = np.concatenate([a, b], 1)  # (N, 2V, 4)
-    thr = outlier_px / focal  # (V,)
+    finite = np.isfinite(nxy).all(-1)
+    w = np.where(finite, conf, 0.0).transpose(0, 2, 1).reshape(P * K, V)
+    xy = np.where(finite[..., None], nxy, 0.0).transpose(0, 2, 1, 3).reshape(P * K, V, 2)
+    X, inl = trimmed_points(TrimmedRig.from_rt(Rt, focal), xy, w, outlier_px, iterations,
+                            sigma_px)
+    return X.reshape(P, K, 4), inl.reshape(P, K, V).transpose(0, 2, 1)
+
+
+@dataclass(frozen=True)
+class TrimmedRig:
+    """Per-rig constants of :func:`trimmed_points` (compute once per calibration).
+
+    basis: (4 V, 13) :func:`trimmed_basis`. Rcat: (3, 3 V) and tcat: (3 V,) with
+    ``(X @ Rcat + tcat).reshape(N, V, 3)`` the camera coordinates of world points X
+    (N, 3) in every view (one matrix product for all views). focal: (V,) pixels.
+    """
+
+    basis: np.ndarray
+    Rcat: np.ndarray
+    tcat: np.ndarray
+    focal: np.ndarray
+
+    @classmethod
+    def from_rt(cls, Rt: np.ndarray, focal: np.ndarray) -> TrimmedRig:
+        V = len(Rt)
+        return cls(basis=trimmed_basis(Rt),
+                   Rcat=np.ascontiguousarray(Rt[:, :, :3].transpose(2, 0, 1).reshape(3, 3 * V)),
+                   tcat=np.ascontiguousarray(Rt[:, :, 3].reshape(3 * V)),
+                   focal=np.asarray(focal, dtype=float))
+
+
+def as_complex(xy: np.ndarray) -> np.ndarray:
+    """(..., 2) real points -> (...) complex ``x + i y`` (a view when contiguous).
+
+    2D differences and distances are then one NumPy call each (``abs`` is ``hypot``).
+    """
+    return np.ascontiguousarray(xy, dtype=float).view(np.complex128)[..., 0]
+
+
+def trimmed_points(
+    rig: TrimmedRig, xy: np.ndarray, w: np.ndarray, outlier_px: float, iterations: int = 2,
+    sigma_px: float = 10.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`triangulate_trimmed` on N points in the flat layout its callers can build
+    directly: xy (N, V, 2) finite normalized coordinates, w (N, V) weights (0 = unused).
+    Returns (N, 4) (xyz metres and quality, zero where not triangulated) and inliers (N, V).
+    """
+    N, V = w.shape
+    feats = np.empty((N, 4, V))  # per view: x^2 + y^2, x, y, 1 (weighted below)
+    feats[:, 1:3] = xy.transpose(0, 2, 1)
+    x, y = feats[:, 1], feats[:, 2]
+    np.add(x * x, y * y, out=feats[:, 0])
+    feats[:, 3] = 1.0
+    xc = as_complex(xy)  # (N, V)
+    thr_inv = rig.focal / outlier_px  # (V,) 1 / outlier threshold in normalized units
     used = w > 0
+    wu = w
     for it in range(iterations + 1):
-        sw = np.sqrt(np.where(used, w, 0.0))
-        Aw = A * np.concatenate([sw, sw], 1)[..., None]
-        M = Aw.transpose(0, 2, 1) @ Aw  # (N, 4, 4) normal equations of the DLT rows
-        X = _solve3(M[:, :3, :3], -M[:, :3, 3])  # inhomogeneous least squares (w = 1)
-        Xc = X @ Rt[:, :, :3].transpose(0, 2, 1) + Rt[:, None, :, 3]  # (V, N, 3)
+        M = (feats * wu[:, None]).reshape(N, 4 * V) @ rig.basis  # (N, 13)
+        X = _solve_rows(M)  # inhomogeneous least squares (homogeneous coordinate 1)
+        Xc = (X @ rig.Rcat + rig.tcat).reshape(N, V, 3)
+        z = Xc[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            err = np.hypot(Xc[..., 0] / Xc[..., 2] - xy[..., 0].T, Xc[..., 1] / Xc[..., 2]
-                           - xy[..., 1].T).T  # (N, V)
-        err = np.where(Xc[..., 2].T > 0, err, np.inf)
+            proj = Xc[..., :2] / z[..., None]
+        err = np.where(z > 0, np.abs(as_complex(proj) - xc), np.inf)  # (N, V) normalized
         if it == iterations:
             break
-        rel = np.where(used, err / thr, -1.0)
-        worst = np.argmax(rel, axis=1)
-        drop = (rel[np.arange(len(rel)), worst] > 1) & (used.sum(1) >= 3)
+        rel = np.where(used, err * thr_inv, -1.0)
+        worst = rel.argmax(1)
+        drop = (rel.max(1) > 1) & (used.sum(1) >= 3)
         if not drop.any():
             break
-        used[np.flatnonzero(drop), worst[drop]] = False
-    n = used.sum(1)
-    err_px = np.nan_to_num(err * focal, nan=1e6, posinf=1e6)
+        used[drop, worst[drop]] = False
+        wu = np.where(used, w, 0.0)
+    n = np.maximum(used.sum(1), 1)
+    # non-finite errors (a point at infinity) count as 1e6 px: quality 0, never an inlier
+    err_px = np.fmin(err * rig.focal, 1e6)
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean_conf = np.where(used, w, 0.0).sum(1) / np.maximum(n, 1)
-        rms = np.sqrt(np.where(used, err_px**2, 0.0).sum(1) / np.maximum(n, 1))
-    q = np.clip(mean_conf, 0, 1) * np.exp(-0.5 * (rms / sigma_px) ** 2)
-    behind = (used & ~np.isfinite(err)).any(1)
-    q = np.where((n >= 2) & ~behind, q, 0.0)
-    out = np.concatenate([X, q[:, None]], 1).reshape(P, K, 4)
-    inl = (used & (err_px < outlier_px)).reshape(P, K, V).transpose(0, 2, 1)
-    return _clean(out), inl
+        mean_conf = np.where(used, w, 0.0).sum(1) / n
+        rms2 = np.where(used, err_px * err_px, 0.0).sum(1) / n
+    q = np.clip(mean_conf, 0, 1) * np.exp(rms2 * (-0.5 / sigma_px**2))
+    ok = (used.sum(1) >= 2) & ~(used & ~np.isfinite(err)).any(1) & (q > 0)
+    ok &= np.isfinite(X).all(1)
+    out = np.zeros((N, 4))
+    out[ok, :3] = X[ok]
+    out[ok, 3] = q[ok]
+    return out, used & (err_px < outlier_px)
 
 
-def _solve3(M: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched 3x3 solve ``M x = b``; (N, 3, 3), (N, 3) -> (N, 3).
+def _solve_rows(M: np.ndarray) -> np.ndarray:
+    """Solve ``A x = -b`` for symmetric A, with ``M`` (N, 13) = ``[A | b]`` row by row
+    (the first three rows of a 4x4 normal matrix) and the trace of A; -> (N, 3).
 
     A relative 1e-9 ridge keeps singular systems (fewer than two views; their
     quality is 0 anyway) from stopping the batch.
     """
-    tr = np.trace(M, axis1=1, axis2=2)
-    ridge = (1e-9 * np.maximum(tr, 1e-12))[:, None, None] * np.eye(3)
-    return np.linalg.solve(M + ridge, b[..., None])[..., 0]
+    Ab = M[:, :12].reshape(-1, 3, 4)
+    ridge = 1e-9 * np.maximum(M[:, 12], 1e-12)
+    return np.linalg.solve(Ab[:, :, :3] + ridge[:, None, None] * _EYE3, -Ab[:, :, 3:])[..., 0]
 
 
 def bone_lengths(points3d: np.ndarray) -> np.ndarray:
