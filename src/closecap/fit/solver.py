@@ -19,7 +19,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_factor, cho_solve, cholesky, solve_triangular
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
+from scipy.linalg.lapack import dpotrf, dpotrs, dtrtrs
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +59,17 @@ def _chol_solve(h: np.ndarray, b: np.ndarray, blocks=None) -> np.ndarray:
     return _dense_solve(h, b)
 
 
+def _chol(a: np.ndarray) -> np.ndarray | None:
+    """Lower Cholesky factor of a symmetric positive definite matrix, or None.
+
+    LAPACK directly (the scipy.linalg wrappers cost more than the factorisation at
+    the fitter's block size, ~80 unknowns); ``a.T`` is the same symmetric matrix in
+    Fortran order, so no copy is made.
+    """
+    c, info = dpotrf(a.T, lower=1, clean=1, overwrite_a=0)
+    return c if info == 0 else None
+
+
 def _block_cholesky_solve(h: np.ndarray, b: np.ndarray, blocks) -> np.ndarray | None:
     """Blocked Cholesky ``h = L L^T`` over contiguous blocks; None if not positive."""
     sl = [slice(int(ix[0]), int(ix[-1]) + 1) for ix in blocks]
@@ -69,20 +81,28 @@ def _block_cholesky_solve(h: np.ndarray, b: np.ndarray, blocks) -> np.ndarray | 
         for k in range(j):
             if (j, k) in L:
                 a -= L[j, k] @ L[j, k].T
-        try:
-            L[j, j] = cholesky(a + scale * 1e-12 * np.eye(len(a)), lower=True,
-                               check_finite=False)
-        except (LinAlgError, ValueError):
+        a.flat[:: len(a) + 1] += scale * 1e-12
+        c = _chol(a)
+        if c is None:
             return None
+        L[j, j] = c
         for i in range(j + 1, n):
-            c = h[sl[i], sl[j]].copy()
-            nz = bool(np.any(c))
+            blk = h[sl[i], sl[j]]
+            nz = bool(blk.any())
+            c = blk.copy() if nz else None
             for k in range(j):
                 if (i, k) in L and (j, k) in L:
-                    c -= L[i, k] @ L[j, k].T
+                    lk = L[i, k] @ L[j, k].T
+                    c = -lk if c is None else c - lk
                     nz = True
             if nz:
-                L[i, j] = solve_triangular(L[j, j], c.T, lower=True, check_finite=False).T
+                L[i, j] = dtrtrs(L[j, j], c.T, lower=1)[0].T
+    if all((i, k) not in L for i in range(n) for k in range(i)):
+        # block diagonal (people without a shared shape or contact): solve each block
+        x = np.empty_like(b)
+        for i in range(n):
+            x[sl[i]] = dpotrs(L[i, i], b[sl[i]], lower=1)[0]
+        return x
     # forward: L y = b ; backward: L^T x = y
     y = np.empty_like(b)
     for i in range(n):
@@ -90,14 +110,14 @@ def _block_cholesky_solve(h: np.ndarray, b: np.ndarray, blocks) -> np.ndarray | 
         for k in range(i):
             if (i, k) in L:
                 r -= L[i, k] @ y[sl[k]]
-        y[sl[i]] = solve_triangular(L[i, i], r, lower=True, check_finite=False)
+        y[sl[i]] = dtrtrs(L[i, i], r, lower=1)[0]
     x = np.empty_like(b)
     for i in reversed(range(n)):
         r = y[sl[i]].copy()
         for k in range(i + 1, n):
             if (k, i) in L:
                 r -= L[k, i].T @ x[sl[k]]
-        x[sl[i]] = solve_triangular(L[i, i], r, lower=True, trans="T", check_finite=False)
+        x[sl[i]] = dtrtrs(L[i, i], r, lower=1, trans=1)[0]
     return x
 
 
@@ -105,12 +125,10 @@ def _dense_solve(h: np.ndarray, b: np.ndarray) -> np.ndarray:
     jitter = 0.0
     scale = max(float(np.max(np.abs(np.diag(h)))), 1e-12)
     for _ in range(8):
-        try:
-            a = h if jitter == 0.0 else h + jitter * np.eye(len(h))
-            return cho_solve(cho_factor(a, lower=True, check_finite=False), b,
-                             check_finite=False)
-        except (LinAlgError, ValueError):
-            jitter = scale * 1e-10 if jitter == 0.0 else jitter * 100.0
+        c = _chol(h if jitter == 0.0 else h + jitter * np.eye(len(h)))
+        if c is not None:
+            return dpotrs(c, b, lower=1)[0]
+        jitter = scale * 1e-10 if jitter == 0.0 else jitter * 100.0
     return np.linalg.lstsq(h, b, rcond=None)[0]
 
 
