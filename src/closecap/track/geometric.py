@@ -178,21 +178,27 @@ def epipolar_costs(
     rows = np.arange(n) if rows is None else np.asarray(rows, dtype=int)
     if n == 0 or len(rows) == 0:
         return cost_full, flip_full
-    xh = np.concatenate([det.undistorted, np.ones(det.undistorted.shape[:-1] + (1,))], -1)
-    xt = xh.transpose(0, 2, 1)  # (N, 3, K)
+    K = det.keypoints.shape[1]
+    xt = np.ones((n, 3, K))  # homogeneous undistorted pixels, (N, 3, K)
+    xt[:, :2] = det.undistorted.transpose(0, 2, 1)
+    xr = xt[rows]
     vr = det.view[rows]
-    everything = len(rows) == n
 
-    def lines_and_scale(src, dst_views):
-        # epipolar lines of the keypoints of detections ``src`` in ``dst_views``:
-        # (S, D, 3, K) by one batched matmul, and 1 / (line norm * focal)
-        lines = (geo.F[det.view[src]] @ xt[src][:, None])[:, dst_views]
+    def lines_and_scale(x, src_views, dst_views):
+        # epipolar lines (S, D, 3, K) in views ``dst_views`` (D,) of the keypoints x (S, 3, K)
+        # seen in ``src_views`` (S,): one batched product with the pairs' F only;
+        # and 1 / (line norm * focal)
+        lines = geo.F[src_views[:, None], dst_views] @ x[:, None]
         den = np.sqrt(lines[:, :, 0] ** 2 + lines[:, :, 1] ** 2)
-        return lines, 1.0 / (np.maximum(den, 1e-12) * geo.focal[dst_views][None, :, None])
+        return lines, 1.0 / (np.maximum(den, 1e-12) * geo.focal[dst_views][:, None])
 
-    l_rn, s_rn = lines_and_scale(rows, det.view)  # rows' lines in every detection's view
-    l_nr, s_nr = (l_rn, s_rn) if everything else lines_and_scale(np.arange(n), vr)
+    l_rn, s_rn = lines_and_scale(xr, vr, det.view)  # rows' lines in every detection's view
+    if len(rows) == n:
+        l_nr, s_nr = l_rn, s_rn
+    else:
+        l_nr, s_nr = lines_and_scale(xt, det.view, vr)  # every detection's lines in the rows'
     c = det.keypoints[..., 2]
+    cr = c[rows]
     bad = vr[:, None] == det.view[None, :]
 
     def mean_cost(perm):
@@ -201,18 +207,19 @@ def epipolar_costs(
         # d_nr[m, r, j] that of r's keypoint perm[j] to the line of m's keypoint j.
         # Permuting the small point array (not the lines) keeps one pass over the lines.
         d_rn = np.abs((l_rn * xt[None, :, :, perm]).sum(2)) * s_rn
-        d_nr = np.abs((l_nr * xt[rows][None, :, :, perm]).sum(2)) * s_nr
+        d_nr = np.abs((l_nr * xr[None, :, :, perm]).sum(2)) * s_nr
         d = np.minimum(0.5 * (d_rn + d_nr.transpose(1, 0, 2)[..., perm]), clip)
-        w = c[rows][:, None, :] * c[None, :, perm]
-        shared = np.count_nonzero(w, axis=-1)
+        w = cr[:, None, :] * c[None, :, perm]
+        shared = (w != 0).sum(-1)
         cost = (w * d).sum(-1) / np.maximum(w.sum(-1), 1e-12)
         cost[(shared < min_shared) | bad] = np.inf
         return cost
 
-    cost = mean_cost(np.arange(det.keypoints.shape[1]))
+    perms = _pairings(K, flips)
+    cost = mean_cost(perms[0])
     flipped = np.zeros(cost.shape, dtype=bool)
     if flips:
-        cost_f = mean_cost(np.asarray(COCO23_FLIP[: det.keypoints.shape[1]]))
+        cost_f = mean_cost(perms[1])
         flipped = cost_f < FLIP_MARGIN * cost
         cost = np.where(flipped, cost_f, cost)
     cost_full[rows] = cost
