@@ -45,7 +45,8 @@ class FoldedPoints:
     ``pS`` (P*3, nb), ``pP`` (P*3, np) or None; ``ksum`` (K, P) sums pairs into points.
     Ancestor pairs a (the pose Jacobian's nonzero blocks): ``ak``/``ai`` (A,), ``aW``
     (A, 1, 1) = Wsub, ``csum`` (A, P) subtree sums, ``aidx`` (A*9,) rows of the
-    batch-last Jacobian ``(K*3*ncol, B)`` that block entries (a, row, column) go to; the
+    batch-last Jacobian ``(K*3*ncol, B)`` that block entries (a, row, column) go to
+    (``aidx_ra``: the same in (row, column, a) order, for small batches); the
     last K ancestor pairs are ``Rh`` (virtual joint J). ``th_rows``/``th_vals``: the
     constant ``Th`` entries. Ancestor pairs are sorted by joint; ``groups`` lists
     ``(joint, start, stop)``.
@@ -75,6 +76,7 @@ class FoldedPoints:
     dsum: np.ndarray
     dsum_sparse: sp.csr_matrix
     aidx: np.ndarray
+    aidx_ra: np.ndarray
     groups: tuple[tuple[int, int, int], ...]
     th_rows: np.ndarray
     th_vals: np.ndarray
@@ -135,7 +137,8 @@ def _build(W, M, S, P, subtree, bone_js, row_sum) -> FoldedPoints:
         ksum=ksum, ksum_sparse=sp.csr_matrix(ksum), ak=ak, ai=ai,
         aW=aw[:, None, None], csum=csum, csum_sparse=sp.csr_matrix(csum), dsum=dsum,
         dsum_sparse=sp.csr_matrix(dsum),
-        aidx=aidx, groups=groups, th_rows=th_rows, th_vals=th_vals,
+        aidx=aidx, aidx_ra=aidx.reshape(-1, 3, 3).transpose(1, 2, 0).reshape(-1),
+        groups=groups, th_rows=th_rows, th_vals=th_vals,
         shape_mat=np.ascontiguousarray(np.concatenate([s_dense, g2]).T),
         pose_mat=pose_mat, row_sum=np.asarray(row_sum, dtype=float))
 
@@ -173,6 +176,7 @@ def fold_joints(num_joints: int, num_betas: int, subtree: np.ndarray, bone_js: n
 
 
 _SPARSE_FROM_BATCH = 16  # batch size from which the pair sums use sparse products
+_BATCH_FIRST_BELOW = 8  # smaller batches build the Jacobian batch-first, pairs innermost
 
 
 @dataclass(frozen=True)
@@ -248,24 +252,48 @@ def points_jacobian(
     b = c.shape[-1]
     nk, nj, nb = fp.num_points, fp.num_joints, fp.num_betas
     ncol = fp.num_params
-    out_t = np.zeros((nk * 3 * ncol, b))
     # pose: lever arms (subtree sums over pairs minus Wsub * Gt_i: one product), then one
     # cross product per (point, ancestor) block against the gathered Omega_i
     stacked = np.concatenate([c, tr.t]).reshape(len(c) + len(tr.t), 3 * b)
     dvec = np.asarray(fp.dsum_sparse @ stacked if b >= _SPARSE_FROM_BATCH
                       else fp.dsum @ stacked).reshape(-1, 3, b)  # (A, 3, B)
-    blocks = np.empty((len(fp.ak), 3, 3, b))
-    _cross_rows(tr.omega[fp.ai], dvec, blocks)
-    out_t[fp.aidx] = blocks.reshape(-1, b)
-    out_t[fp.th_rows] = fp.th_vals
     # shape: shape_mat (K*nb, J*6) @ [Grot | Grot_parent] as ((j, d), (c, b))
     rhs = np.concatenate([tr.rot.transpose(0, 2, 1, 3).reshape(nj * 3, 3 * b),
                           tr.parent_rot[:nj].transpose(0, 2, 1, 3).reshape(nj * 3, 3 * b)])
     rs = (fp.shape_mat @ rhs).reshape(nk, nb, 3, b)
-    out_t.reshape(nk, 3, ncol, b)[:, :, nj * 3: nj * 3 + nb] = rs.transpose(0, 2, 1, 3)
-    out = out_t.T.reshape(b, nk, 3, ncol)
+    if b < _BATCH_FIRST_BELOW:
+        # few bodies: with the batch last every pass would loop over B values only, so
+        # the blocks are built (B, row, column, A) with the pairs innermost
+        og = tr.omega[fp.ai].transpose(3, 1, 2, 0)  # (B, 3, 3, A)
+        blocks = np.empty((b, 3, 3, len(fp.ak)))
+        _cross_pairs_last(og, dvec.transpose(2, 1, 0), blocks)
+        out = np.zeros((b, nk * 3 * ncol))
+        out[:, fp.aidx_ra] = blocks.reshape(b, -1)
+        out[:, fp.th_rows] = fp.th_vals[:, 0]
+        out = out.reshape(b, nk, 3, ncol)
+        out[..., nj * 3: nj * 3 + nb] = rs.transpose(3, 0, 2, 1)
+    else:
+        out_t = np.zeros((nk * 3 * ncol, b))
+        blocks = np.empty((len(fp.ak), 3, 3, b))
+        _cross_rows(tr.omega[fp.ai], dvec, blocks)
+        out_t[fp.aidx] = blocks.reshape(-1, b)
+        out_t[fp.th_rows] = fp.th_vals
+        out_t.reshape(nk, 3, ncol, b)[:, :, nj * 3: nj * 3 + nb] = rs.transpose(0, 2, 1, 3)
+        out = out_t.T.reshape(b, nk, 3, ncol)
     if fp.pose_mat is not None and drot is not None:
         out[..., : nj * 3] += _corrective_jacobian(fp, tr.rot, drot, pose_blocks)
+    return out
+
+
+def _cross_pairs_last(omega: np.ndarray, d: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """:func:`_cross_rows` with the pairs last: omega (B, 3, 3, N), d (B, 3, N) -> out
+    (B, 3, 3, N), ``out[b, :, a, n] = cross(omega[b, :, a, n], d[b, :, n])``."""
+    tmp = np.empty(out.shape[:1] + out.shape[2:])
+    dx, dy, dz = d[:, None, 0], d[:, None, 1], d[:, None, 2]
+    for row, (i, j, di, dj) in enumerate(((1, 2, dz, dy), (2, 0, dx, dz), (0, 1, dy, dx))):
+        np.multiply(omega[:, i], di, out=out[:, row])
+        np.multiply(omega[:, j], dj, out=tmp)
+        out[:, row] -= tmp
     return out
 
 
