@@ -86,13 +86,13 @@ class GeometricTracker:
 
     def associate(
         self, det: FlatDetections, pred: np.ndarray
-    ) -> tuple[list[list[int]], int, np.ndarray, np.ndarray, np.ndarray]:
+    ) -> tuple[list[list[int]], int, np.ndarray, FlatDetections, np.ndarray]:
         """Clusters of flat detections for one frame.
 
         pred: (T, K, 4) predicted skeletons of the recent tracks (T may be 0).
         Returns the clusters (the first ``T`` belong to the tracks, possibly
-        empty), T, their triangulated skeletons (P, K, 4), the (N,) bool of
-        detections whose left and right sides are swapped to agree with them,
+        empty), T, their triangulated skeletons (P, K, 4), the detections with
+        left and right sides swapped where that agrees with them (:func:`oriented`),
         and per cluster the number of views that fit its skeleton within
         ``epipolar_threshold`` (the tighter gate new people must pass).
         """
@@ -140,7 +140,8 @@ class GeometricTracker:
                 ref = mem[int(np.argmin(sub.sum(1)))]
             new = [m for m in mem if not seeded_det[m]]
             orient[new] = orient[ref] ^ epi_flip[ref, new]
-        X = self.triangulate(oriented(det, orient), multi)
+        det_o = oriented(det, orient)
+        X = self.triangulate(det_o, multi)
         # 3D consistency: re-assign each view's detections to the skeletons.
         rep, rep_flip = reprojection_costs(
             X, det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints, flips
@@ -154,9 +155,9 @@ class GeometricTracker:
         strong = np.array([int((rep[p, mem] < cfg.epipolar_threshold).sum()) if mem else 0
                            for p, mem in enumerate(final)], dtype=int)
         if final == [sorted(c) for c in multi] and (new_orient == orient).all():
-            return final, T, X, orient, strong  # nothing moved: the skeletons stand
-        X = self.triangulate(oriented(det, new_orient), final)
-        return final, T, X, new_orient, strong
+            return final, T, X, det_o, strong  # nothing moved: the skeletons stand
+        det_o = oriented(det, new_orient)
+        return final, T, self.triangulate(det_o, final), det_o, strong
 
     def triangulate(
         self, det: FlatDetections, clusters: list[list[int]], iterations: int = 1
@@ -188,8 +189,7 @@ class GeometricTracker:
             track_ids, pred = self.tracks.predictions(frame.frame)
         else:
             track_ids, pred = [], np.zeros((0, 0, 4))
-        clusters, T, X, orient, strong = self.associate(det, pred)
-        det = oriented(det, orient)
+        clusters, T, X, det, strong = self.associate(det, pred)
         nviews = np.array([len(c) for c in clusters], dtype=int)
         keep = (nviews >= cfg.min_views) & in_volume(X, cfg.volume)
         may_start = keep & (strong >= min(cfg.min_views_new, V))
@@ -235,9 +235,10 @@ def make_person(tid: int, members: list[int], det: FlatDetections, X: np.ndarray
     K = det.keypoints.shape[1]
     di = np.full(V, -1, dtype=int)
     k2 = np.zeros((V, K, 3))
-    for m in members:
-        di[det.view[m]] = det.index[m]
-        k2[det.view[m]] = det.keypoints[m]
+    if members:
+        views = det.view[members]
+        di[views] = det.index[members]
+        k2[views] = det.keypoints[members]
     return TrackedPerson(id=int(tid), detection_index=di, keypoints2d=k2, keypoints3d=X.copy())
 
 

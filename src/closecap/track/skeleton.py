@@ -160,39 +160,43 @@ def trimmed_points(
     np.add(x * x, y * y, out=feats[:, 0])
     feats[:, 3] = 1.0
     xc = as_complex(xy)  # (N, V)
-    thr_inv = rig.focal / outlier_px  # (V,) 1 / outlier threshold in normalized units
     used = w > 0
-    wu = w
-    for it in range(iterations + 1):
-        M = (feats * wu[:, None]).reshape(N, 4 * V) @ rig.basis  # (N, 13)
-        X = _solve_rows(M)  # inhomogeneous least squares (homogeneous coordinate 1)
-        Xc = (X @ rig.Rcat + rig.tcat).reshape(N, V, 3)
-        z = Xc[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            proj = Xc[..., :2] / z[..., None]
-        err = np.where(z > 0, np.abs(as_complex(proj) - xc), np.inf)  # (N, V) normalized
-        if it == iterations:
-            break
+    wu = np.where(used, w, 0.0)
+    nused = used.sum(1)
+    X = _solve_rows((feats * wu[:, None]).reshape(N, 4 * V) @ rig.basis)
+    err = _view_errors(rig, X, xc)
+    thr_inv = rig.focal / outlier_px  # (V,) 1 / outlier threshold in normalized units
+    for _ in range(iterations):
         rel = np.where(used, err * thr_inv, -1.0)
         worst = rel.argmax(1)
-        drop = (rel.max(1) > 1) & (used.sum(1) >= 3)
-        if not drop.any():
+        drop = np.flatnonzero((rel.max(1) > 1) & (nused >= 3))
+        if not len(drop):
             break
+        # only the points that lost a view are solved again
         used[drop, worst[drop]] = False
-        wu = np.where(used, w, 0.0)
-    n = np.maximum(used.sum(1), 1)
-    # non-finite errors (a point at infinity) count as 1e6 px: quality 0, never an inlier
+        wu[drop, worst[drop]] = 0.0
+        nused[drop] -= 1
+        X[drop] = _solve_rows((feats[drop] * wu[drop][:, None]).reshape(-1, 4 * V) @ rig.basis)
+        err[drop] = _view_errors(rig, X[drop], xc[drop])
+    n = np.maximum(nused, 1)
+    # non-finite errors (behind a camera; a singular system gives NaN) count as 1e6 px:
+    # quality 0, never an inlier
     err_px = np.fmin(err * rig.focal, 1e6)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean_conf = np.where(used, w, 0.0).sum(1) / n
-        rms2 = np.where(used, err_px * err_px, 0.0).sum(1) / n
-    q = np.clip(mean_conf, 0, 1) * np.exp(rms2 * (-0.5 / sigma_px**2))
-    ok = (used.sum(1) >= 2) & ~(used & ~np.isfinite(err)).any(1) & (q > 0)
-    ok &= np.isfinite(X).all(1)
-    out = np.zeros((N, 4))
-    out[ok, :3] = X[ok]
-    out[ok, 3] = q[ok]
+    rms2 = np.where(used, err_px * err_px, 0.0).sum(1) / n
+    q = np.clip(wu.sum(1) / n, 0, 1) * np.exp(rms2 * (-0.5 / sigma_px**2))
+    ok = (nused >= 2) & ~(used & ~np.isfinite(err)).any(1) & (q > 0)
+    out = np.where(ok[:, None], np.concatenate([X, q[:, None]], 1), 0.0)
     return out, used & (err_px < outlier_px)
+
+
+def _view_errors(rig: TrimmedRig, X: np.ndarray, xc: np.ndarray) -> np.ndarray:
+    """(n, V) normalized reprojection errors of points X (n, 3) against xc (n, V) complex
+    normalized coordinates; +inf where the point is not in front of the camera."""
+    Xc = (X @ rig.Rcat + rig.tcat).reshape(len(X), -1, 3)
+    z = Xc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = Xc[..., :2] / z[..., None]
+    return np.where(z > 0, np.abs(as_complex(proj) - xc), np.inf)
 
 
 def _solve_rows(M: np.ndarray) -> np.ndarray:
@@ -207,20 +211,29 @@ def _solve_rows(M: np.ndarray) -> np.ndarray:
     return np.linalg.solve(Ab[:, :, :3] + ridge[:, None, None] * _EYE3, -Ab[:, :, 3:])[..., 0]
 
 
+_BONE_A = np.array([i for i, _ in SIGNATURE_BONES])
+_BONE_B = np.array([j for _, j in SIGNATURE_BONES])
+_HIPS = np.zeros(23, dtype=bool)
+_HIPS[11:13] = True
+
+
 def bone_lengths(points3d: np.ndarray) -> np.ndarray:
     """Signature bone lengths (..., B) in metres; NaN where a bone end is missing."""
-    a = np.array([i for i, _ in SIGNATURE_BONES])
-    b = np.array([j for _, j in SIGNATURE_BONES])
-    ok = (points3d[..., a, 3] > 0) & (points3d[..., b, 3] > 0)
-    d = np.linalg.norm(points3d[..., a, :3] - points3d[..., b, :3], axis=-1)
-    return np.where(ok, d, np.nan)
+    a = points3d[..., _BONE_A, :]
+    b = points3d[..., _BONE_B, :]
+    s = a[..., :3] - b[..., :3]
+    d = np.sqrt((s * s).sum(-1))
+    return np.where((a[..., 3] > 0) & (b[..., 3] > 0), d, np.nan)
 
 
 def pelvis(points3d: np.ndarray) -> np.ndarray:
     """Centre (..., 3) of the confident hips, else of all confident keypoints (NaN if none)."""
     ok = points3d[..., 3] > 0
-    hips = np.zeros_like(ok)
-    hips[..., 11:13] = ok[..., 11:13]
+    if ok.shape[-1] == len(_HIPS):
+        hips = ok & _HIPS
+    else:
+        hips = np.zeros_like(ok)
+        hips[..., 11:13] = ok[..., 11:13]
     use = np.where(hips.any(-1, keepdims=True), hips, ok).astype(float)
     with np.errstate(invalid="ignore", divide="ignore"):
         return (use[..., None] * points3d[..., :3]).sum(-2) / use.sum(-1)[..., None]
@@ -232,8 +245,8 @@ def keypoint_distance(a: np.ndarray, b: np.ndarray, min_shared: int = 3) -> np.n
     The median ignores the few keypoints a bad triangulation gets wrong.
     """
     both = (a[:, None, :, 3] > 0) & (b[None, :, :, 3] > 0)
-    d = np.linalg.norm(a[:, None, :, :3] - b[None, :, :, :3], axis=-1)
-    d = np.sort(np.where(both, d, np.inf), axis=-1)
+    s = a[:, None, :, :3] - b[None, :, :, :3]
+    d = np.sort(np.where(both, np.sqrt((s * s).sum(-1)), np.inf), axis=-1)
     n = both.sum(-1)
     lo = np.take_along_axis(d, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
     hi = np.take_along_axis(d, np.maximum(n // 2, 0)[..., None], -1)[..., 0]

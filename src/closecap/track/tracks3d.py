@@ -57,33 +57,44 @@ class Track:
         return out
 
     def update(self, points: np.ndarray, frame: int, appearance: np.ndarray | None) -> None:
-        dt = max(frame - self.last_frame, 1)
-        ok = points[:, 3] > 0
-        v = np.zeros(3)
-        old_c, new_c = pelvis(self.points), pelvis(points)
-        if np.isfinite(old_c).all() and np.isfinite(new_c).all() and dt <= MAX_PREDICT_FRAMES:
-            v = (new_c - old_c) / dt
-            speed = np.linalg.norm(v)
-            if speed > MAX_SPEED:
-                v *= MAX_SPEED / speed
-            v = 0.5 * self.velocity + 0.5 * v  # smoothed
-        self.velocity = v
-        merged = self.points.copy()
-        merged[~ok, 3] *= 0.5  # keep stale keypoints for prediction, less trusted
-        merged[ok] = points[ok]
-        self.points = merged
-        self.last_frame = frame
-        self.hits += 1
-        b = bone_lengths(points)
-        good = np.isfinite(b)
-        self.bone_count += good
-        prev = np.where(np.isfinite(self.bones), self.bones, 0.0)
-        self.bones = np.where(good, prev + (np.where(good, b, 0.0) - prev)
-                              / np.maximum(self.bone_count, 1), self.bones)
-        if appearance is not None:
-            self.appearance = (
-                appearance if self.appearance is None else 0.9 * self.appearance + 0.1 * appearance
-            )
+        """Take the skeleton ``points`` (K, 4) seen at ``frame``."""
+        update_tracks([self], points[None], frame, [appearance])
+
+
+def update_tracks(
+    tracks: list[Track], points: np.ndarray, frame: int, appearance: list[np.ndarray | None]
+) -> None:
+    """:meth:`Track.update` of several tracks in one batch of NumPy calls.
+
+    points: (T, K, 4) the new skeleton of each track; appearance: T histograms or None.
+    """
+    old = np.stack([t.points for t in tracks])
+    dt = np.array([max(frame - t.last_frame, 1) for t in tracks], dtype=float)
+    ok = points[..., 3] > 0
+    old_c, new_c = pelvis(old), pelvis(points)
+    v = (new_c - old_c) / dt[:, None]
+    speed = np.sqrt((v * v).sum(-1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v = np.where((speed > MAX_SPEED)[:, None], v * (MAX_SPEED / speed)[:, None], v)
+    moving = (dt <= MAX_PREDICT_FRAMES) & np.isfinite((old_c + new_c).sum(-1))
+    velocity = np.stack([t.velocity for t in tracks])
+    velocity = np.where(moving[:, None], 0.5 * velocity + 0.5 * v, 0.0)  # smoothed
+    # keep stale keypoints for prediction, less trusted
+    merged = np.where(ok[..., None], points, old)
+    merged[..., 3] *= np.where(ok, 1.0, 0.5)
+    b = bone_lengths(points)
+    good = np.isfinite(b)
+    count = np.stack([t.bone_count for t in tracks]) + good
+    bones = np.stack([t.bones for t in tracks])
+    prev = np.where(np.isfinite(bones), bones, 0.0)
+    bones = np.where(good, prev + (np.where(good, b, 0.0) - prev) / np.maximum(count, 1), bones)
+    for i, t in enumerate(tracks):
+        t.velocity, t.points, t.bone_count, t.bones = velocity[i], merged[i], count[i], bones[i]
+        t.last_frame = frame
+        t.hits += 1
+        a = appearance[i]
+        if a is not None:
+            t.appearance = a if t.appearance is None else 0.9 * t.appearance + 0.1 * a
 
 
 def _new_track(tid: int, points: np.ndarray, frame: int, appearance) -> Track:
@@ -126,13 +137,25 @@ class TrackSet:
         self.next_id = 0
         self.next_public = 0
         self.first_frame: int | None = None
+        # predictions of the frame last asked by :meth:`predictions`, reused by :meth:`assign`
+        # (the tracks do not change in between); cleared when the tracks change
+        self._predicted: tuple[int, dict[int, np.ndarray]] | None = None
 
     def predictions(self, frame: int) -> tuple[list[int], np.ndarray]:
         """Ids and (T, K, 4) predictions of the recently seen tracks."""
         ids = [t.id for t in self.tracks.values() if frame - t.last_frame <= RECENT_FRAMES]
         if not ids:
             return [], np.zeros((0, 0, 4))
-        return ids, np.stack([self.tracks[i].predict(frame) for i in ids])
+        pred = np.stack([self.tracks[i].predict(frame) for i in ids])
+        self._predicted = (frame, dict(zip(ids, pred, strict=True)))
+        return ids, pred
+
+    def _predict(self, tid: int, frame: int) -> np.ndarray:
+        if self._predicted is not None and self._predicted[0] == frame:
+            hit = self._predicted[1].get(tid)
+            if hit is not None:
+                return hit
+        return self.tracks[tid].predict(frame)
 
     def assign(
         self,
@@ -162,7 +185,7 @@ class TrackSet:
         # 1. seeded clusters keep their track when the 3D motion is plausible
         seeded = [p for p, tid in enumerate(seed_ids) if tid >= 0 and tid in self.tracks]
         if seeded:
-            pred = np.stack([self.tracks[seed_ids[p]].predict(frame) for p in seeded])
+            pred = np.stack([self._predict(seed_ids[p], frame) for p in seeded])
             d = keypoint_distance(points[seeded], pred)
             for i, p in enumerate(seeded):
                 tid = seed_ids[p]
@@ -176,7 +199,7 @@ class TrackSet:
             if t.id not in taken and frame - t.last_frame <= RECENT_FRAMES
         ]
         if free and recent:
-            pred = np.stack([self.tracks[i].predict(frame) for i in recent])
+            pred = np.stack([self._predict(i, frame) for i in recent])
             cost = keypoint_distance(points[free], pred)
             for r, c in assign_min_cost(cost, cfg.max_track_distance):
                 ids[free[r]] = recent[c]
@@ -205,7 +228,9 @@ class TrackSet:
             for r, c in assign_min_cost(cost, np.inf):
                 ids[free[r]] = lost[c].id
                 taken.add(lost[c].id)
-        # 4. new identities
+        # 4. new identities (and updates: the cached predictions are stale from here)
+        self._predicted = None
+        moved: list[int] = []
         for p in range(P):
             if ids[p] < 0 and may_start[p]:
                 ids[p] = self.next_id
@@ -213,8 +238,12 @@ class TrackSet:
                 self.next_id += 1
                 taken.add(ids[p])
             elif ids[p] >= 0 and self.tracks[ids[p]].last_frame != frame:
+                moved.append(p)
+        if moved:
+            update_tracks([self.tracks[ids[p]] for p in moved], points[moved], frame,
+                          [app[p] for p in moved])
+            for p in moved:
                 t = self.tracks[ids[p]]
-                t.update(points[p], frame, app[p])
                 if t.public < 0 and not may_start[p]:
                     t.hits -= 1  # a tentative track is confirmed only by frames that could start it
         for t in self.tracks.values():
