@@ -53,7 +53,9 @@ class FoldedPoints:
     ``ksum``/``csum`` come dense (small batches) and as CSR (large ones); ``dsum`` (A,
     P + J + 1) = ``[csum | -Wsub at column P + joint]`` gives the pose Jacobian's lever
     arms ``C_ki - Wsub_ki Gt_i`` from the stacked ``[c; Gt; Th]`` in one product.
-    ``shape_mat`` (K*nb, J*6) maps [Grot | Grot_parent] to the shape Jacobian;
+    ``shape_mat`` (K*nb, (J+1)*3) maps the world rotations [Grot_0..Grot_J-1 | R(Rh)]
+    to the shape Jacobian (a bone's parent rotation is its parent joint's Grot, or R(Rh)
+    for the root: both sums of the derivation share one product); ``root`` its joint;
     ``pose_mat`` (J*3, K*np) maps Grot to the pose-corrective gradient, or None.
     """
 
@@ -81,6 +83,7 @@ class FoldedPoints:
     th_rows: np.ndarray
     th_vals: np.ndarray
     shape_mat: np.ndarray
+    root: int
     pose_mat: np.ndarray | None
     row_sum: np.ndarray
 
@@ -124,7 +127,19 @@ def _build(W, M, S, P, subtree, bone_js, row_sum) -> FoldedPoints:
     th_vals = np.repeat(np.asarray(row_sum, dtype=float), 3)[:, None]
     # shape Jacobian: columns (j, d) of Grot_j, then (m, d) of Grot_parent(m)
     s_dense = S.transpose(1, 2, 0, 3).reshape(nj * 3, nk * nb)
-    g2 = np.einsum("km,mdn->mdkn", wsub, bone_js).reshape(nj * 3, nk * nb)
+    g2 = np.einsum("km,mdn->mdkn", wsub, bone_js).reshape(nj, 3, nk * nb)
+    # parent of each joint from the subtree matrix: its deepest proper ancestor; the
+    # root's parent rotation is R(Rh), rotation source J
+    depth = subtree.sum(1)
+    parent = np.full(nj, nj)
+    for m in range(nj):
+        anc = np.flatnonzero(subtree[m] > 0)
+        anc = anc[anc != m]
+        if len(anc):
+            parent[m] = anc[np.argmax(depth[anc])]
+    src = np.zeros((nj + 1, 3, nk * nb))
+    src[:nj] = s_dense.reshape(nj, 3, nk * nb)
+    np.add.at(src, parent, g2)
     pose_mat = None if P is None else P.transpose(1, 2, 0, 3).reshape(nj * 3, -1)
     lever = np.zeros((len(ak), nj + 1))
     lever[np.arange(len(ak)), ai] = -aw
@@ -139,7 +154,8 @@ def _build(W, M, S, P, subtree, bone_js, row_sum) -> FoldedPoints:
         dsum_sparse=sp.csr_matrix(dsum),
         aidx=aidx, aidx_ra=aidx.reshape(-1, 3, 3).transpose(1, 2, 0).reshape(-1),
         groups=groups, th_rows=th_rows, th_vals=th_vals,
-        shape_mat=np.ascontiguousarray(np.concatenate([s_dense, g2]).T),
+        shape_mat=np.ascontiguousarray(src.reshape((nj + 1) * 3, nk * nb).T),
+        root=int(np.flatnonzero(parent == nj)[0]),
         pose_mat=pose_mat, row_sum=np.asarray(row_sum, dtype=float))
 
 
@@ -257,9 +273,9 @@ def points_jacobian(
     stacked = np.concatenate([c, tr.t]).reshape(len(c) + len(tr.t), 3 * b)
     dvec = np.asarray(fp.dsum_sparse @ stacked if b >= _SPARSE_FROM_BATCH
                       else fp.dsum @ stacked).reshape(-1, 3, b)  # (A, 3, B)
-    # shape: shape_mat (K*nb, J*6) @ [Grot | Grot_parent] as ((j, d), (c, b))
-    rhs = np.concatenate([tr.rot.transpose(0, 2, 1, 3).reshape(nj * 3, 3 * b),
-                          tr.parent_rot[:nj].transpose(0, 2, 1, 3).reshape(nj * 3, 3 * b)])
+    # shape: shape_mat (K*nb, (J+1)*3) @ [Grot | R(Rh)] as ((j, d), (c, b))
+    rhs = np.concatenate([tr.rot, tr.parent_rot[fp.root][None]]).transpose(0, 2, 1, 3)
+    rhs = rhs.reshape((nj + 1) * 3, 3 * b)
     rs = (fp.shape_mat @ rhs).reshape(nk, nb, 3, b)
     if b < _BATCH_FIRST_BELOW:
         # few bodies: with the batch last every pass would loop over B values only, so

@@ -165,9 +165,10 @@ def rotmat_and_left_jacobian_batch_last(rotvec_t: np.ndarray) -> tuple[np.ndarra
         qx, qy, qz = quad * x, quad * y, quad * z
         lx, ly, lz = lin * x, lin * y, lin * z
         qxy, qxz, qyz = qx * y, qx * z, qy * z
-        np.subtract(1.0, qy * y + qz * z, out=out[:, 0, 0])
-        np.subtract(1.0, qx * x + qz * z, out=out[:, 1, 1])
-        np.subtract(1.0, qx * x + qy * y, out=out[:, 2, 2])
+        diag = 1.0 - quad * t
+        for i, (qi, ri) in enumerate(((qx, x), (qy, y), (qz, z))):
+            np.multiply(qi, ri, out=out[:, i, i])
+            out[:, i, i] += diag
         np.subtract(qxy, lz, out=out[:, 0, 1])
         np.add(qxy, lz, out=out[:, 1, 0])
         np.add(qxz, ly, out=out[:, 0, 2])
