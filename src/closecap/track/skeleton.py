@@ -192,7 +192,7 @@ def trimmed_points(
 def _view_errors(rig: TrimmedRig, X: np.ndarray, xc: np.ndarray) -> np.ndarray:
     """(n, V) normalized reprojection errors of points X (n, 3) against xc (n, V) complex
     normalized coordinates; +inf where the point is not in front of the camera."""
-    Xc = (X @ rig.Rcat + rig.tcat).reshape(len(X), -1, 3)
+    Xc = (X @ rig.Rcat + rig.tcat).reshape(len(X), len(rig.focal), 3)
     z = Xc[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         proj = Xc[..., :2] / z[..., None]
