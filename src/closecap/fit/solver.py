@@ -264,6 +264,11 @@ def powell_dogleg(
         gn_norm = float(np.linalg.norm(gn))
         if gn_norm <= delta:
             d = gn
+            # the full Gauss-Newton step is the model's best: when even it predicts less
+            # than the relative-decrease tolerance, another evaluation cannot pass the test
+            if _predicted(h, g, d) < cost_rtol * max(cost, 1e-12):
+                converged = True
+                break
         else:
             ghg = float(g @ (h @ g))
             gg = float(g @ g)
