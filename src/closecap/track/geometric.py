@@ -265,8 +265,7 @@ def reprojection_costs(
     xyz = np.where(c3[..., None] > 0, points3d[..., :3], 0.0).reshape(P * K, 3)
     Xc = (xyz @ geo.trimmed.Rcat + geo.trimmed.tcat).reshape(P * K, V, 3)
     z = Xc[..., 2:]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        proj = Xc[..., :2] / np.where(z > 1e-6, z, np.nan)  # (P K, V, 2), NaN behind
+    proj = Xc[..., :2] / np.where(z > 1e-6, z, np.nan)  # (P K, V, 2), NaN behind
     pv = as_complex(proj).T.reshape(V, P, K)[det.view]  # (N, P, K)
     # plain and left/right-swapped pairings in one pass: (N, S, P, K), S = 1 or 2
     perm = _pairings(K, flips)

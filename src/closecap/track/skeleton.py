@@ -193,10 +193,9 @@ def _view_errors(rig: TrimmedRig, X: np.ndarray, xc: np.ndarray) -> np.ndarray:
     """(n, V) normalized reprojection errors of points X (n, 3) against xc (n, V) complex
     normalized coordinates; +inf where the point is not in front of the camera."""
     Xc = (X @ rig.Rcat + rig.tcat).reshape(len(X), len(rig.focal), 3)
-    z = Xc[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        proj = Xc[..., :2] / z[..., None]
-    return np.where(z > 0, np.abs(as_complex(proj) - xc), np.inf)
+    front = Xc[..., 2] > 0
+    proj = Xc[..., :2] / np.where(front, Xc[..., 2], np.nan)[..., None]  # NaN: no warnings
+    return np.where(front, np.abs(as_complex(proj) - xc), np.inf)
 
 
 def _solve_rows(M: np.ndarray) -> np.ndarray:
@@ -235,8 +234,9 @@ def pelvis(points3d: np.ndarray) -> np.ndarray:
         hips = np.zeros_like(ok)
         hips[..., 11:13] = ok[..., 11:13]
     use = np.where(hips.any(-1, keepdims=True), hips, ok).astype(float)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return (use[..., None] * points3d[..., :3]).sum(-2) / use.sum(-1)[..., None]
+    total = (use[..., None] * points3d[..., :3]).sum(-2)
+    n = use.sum(-1)[..., None]
+    return np.divide(total, n, where=n > 0, out=np.full(total.shape, np.nan))
 
 
 def keypoint_distance(a: np.ndarray, b: np.ndarray, min_shared: int = 3) -> np.ndarray:
@@ -248,11 +248,18 @@ def keypoint_distance(a: np.ndarray, b: np.ndarray, min_shared: int = 3) -> np.n
     s = a[:, None, :, :3] - b[None, :, :, :3]
     d = np.sort(np.where(both, np.sqrt((s * s).sum(-1)), np.inf), axis=-1)
     n = both.sum(-1)
-    lo = np.take_along_axis(d, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
-    hi = np.take_along_axis(d, np.maximum(n // 2, 0)[..., None], -1)[..., 0]
-    with np.errstate(invalid="ignore"):
-        med = 0.5 * (lo + hi)
-    return np.where(n >= max(min_shared, 1), med, np.inf)
+    return np.where(n >= max(min_shared, 1), _middle(d, n), np.inf)
+
+
+def _middle(sorted_: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Median (...) of the first ``n`` (...) values of ``sorted_`` (..., K) along the last
+    axis (the rest are +inf): the mean of the values at ``(n - 1) // 2`` and ``n // 2``."""
+    flat = sorted_.reshape(-1, sorted_.shape[-1])
+    rows = np.arange(len(flat))
+    n = n.reshape(-1)
+    lo = flat[rows, np.maximum((n - 1) // 2, 0)]
+    hi = flat[rows, n // 2]
+    return (0.5 * (lo + hi)).reshape(sorted_.shape[:-1])
 
 
 def plausible(points3d: np.ndarray, low: float = 0.55, high: float = 1.7,
@@ -268,8 +275,5 @@ def plausible(points3d: np.ndarray, low: float = 0.55, high: float = 1.7,
     ok = np.isfinite(ratio)
     n = ok.sum(-1)
     r = np.sort(np.where(ok, ratio, np.inf), axis=-1)
-    lo = np.take_along_axis(r, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
-    hi = np.take_along_axis(r, np.maximum(n // 2, 0)[..., None], -1)[..., 0]
-    with np.errstate(invalid="ignore"):
-        med = 0.5 * (lo + hi)
+    med = _middle(r, n)
     return (n >= min_bones) & (med >= low) & (med <= high)

@@ -68,24 +68,25 @@ def update_tracks(
 
     points: (T, K, 4) the new skeleton of each track; appearance: T histograms or None.
     """
-    old = np.stack([t.points for t in tracks])
+    old = np.array([t.points for t in tracks])
     dt = np.array([max(frame - t.last_frame, 1) for t in tracks], dtype=float)
     ok = points[..., 3] > 0
     old_c, new_c = pelvis(old), pelvis(points)
     v = (new_c - old_c) / dt[:, None]
     speed = np.sqrt((v * v).sum(-1))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        v = np.where((speed > MAX_SPEED)[:, None], v * (MAX_SPEED / speed)[:, None], v)
+    fast = speed > MAX_SPEED
+    v = np.where(fast[:, None], v * np.divide(MAX_SPEED, speed, where=fast,
+                                             out=np.ones_like(speed))[:, None], v)
     moving = (dt <= MAX_PREDICT_FRAMES) & np.isfinite((old_c + new_c).sum(-1))
-    velocity = np.stack([t.velocity for t in tracks])
+    velocity = np.array([t.velocity for t in tracks])
     velocity = np.where(moving[:, None], 0.5 * velocity + 0.5 * v, 0.0)  # smoothed
     # keep stale keypoints for prediction, less trusted
     merged = np.where(ok[..., None], points, old)
     merged[..., 3] *= np.where(ok, 1.0, 0.5)
     b = bone_lengths(points)
     good = np.isfinite(b)
-    count = np.stack([t.bone_count for t in tracks]) + good
-    bones = np.stack([t.bones for t in tracks])
+    count = np.array([t.bone_count for t in tracks]) + good
+    bones = np.array([t.bones for t in tracks])
     prev = np.where(np.isfinite(bones), bones, 0.0)
     bones = np.where(good, prev + (np.where(good, b, 0.0) - prev) / np.maximum(count, 1), bones)
     for i, t in enumerate(tracks):
@@ -95,6 +96,14 @@ def update_tracks(
         a = appearance[i]
         if a is not None:
             t.appearance = a if t.appearance is None else 0.9 * t.appearance + 0.1 * a
+
+
+def predict_tracks(tracks: list[Track], frame: int) -> np.ndarray:
+    """(T, K, 4) :meth:`Track.predict` of several tracks in one batch of NumPy calls."""
+    dt = np.array([min(frame - t.last_frame, MAX_PREDICT_FRAMES) for t in tracks])
+    out = np.array([t.points for t in tracks])
+    out[..., :3] += np.array([t.velocity for t in tracks])[:, None] * dt[:, None, None]
+    return out
 
 
 def _new_track(tid: int, points: np.ndarray, frame: int, appearance) -> Track:
@@ -146,7 +155,7 @@ class TrackSet:
         ids = [t.id for t in self.tracks.values() if frame - t.last_frame <= RECENT_FRAMES]
         if not ids:
             return [], np.zeros((0, 0, 4))
-        pred = np.stack([self.tracks[i].predict(frame) for i in ids])
+        pred = predict_tracks([self.tracks[i] for i in ids], frame)
         self._predicted = (frame, dict(zip(ids, pred, strict=True)))
         return ids, pred
 
@@ -185,7 +194,7 @@ class TrackSet:
         # 1. seeded clusters keep their track when the 3D motion is plausible
         seeded = [p for p, tid in enumerate(seed_ids) if tid >= 0 and tid in self.tracks]
         if seeded:
-            pred = np.stack([self._predict(seed_ids[p], frame) for p in seeded])
+            pred = np.array([self._predict(seed_ids[p], frame) for p in seeded])
             d = keypoint_distance(points[seeded], pred)
             for i, p in enumerate(seeded):
                 tid = seed_ids[p]
@@ -199,7 +208,7 @@ class TrackSet:
             if t.id not in taken and frame - t.last_frame <= RECENT_FRAMES
         ]
         if free and recent:
-            pred = np.stack([self._predict(i, frame) for i in recent])
+            pred = np.array([self._predict(i, frame) for i in recent])
             cost = keypoint_distance(points[free], pred)
             for r, c in assign_min_cost(cost, cfg.max_track_distance):
                 ids[free[r]] = recent[c]
