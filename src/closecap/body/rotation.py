@@ -67,27 +67,31 @@ _SKEW_MAP = np.ascontiguousarray(-_LEVI_CIVITA.transpose(2, 0, 1).reshape(3, 9))
 
 
 def _coefficients_abd(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """a, b, d of theta^2 = t (see :func:`_coefficients`), evaluating only what is needed."""
+    """a, b, d of theta^2 = t (see :func:`_coefficients`), evaluating only what is needed.
+
+    Closed forms through ``tau = tan(theta / 2)`` (one vectorised tan instead of sin and
+    cos, about 4x cheaper each in NumPy here): ``sin = 2 tau / (1 + tau^2)`` and
+    ``1 - cos = 2 tau^2 / (1 + tau^2)`` (no cancellation). The few entries below
+    ``_SMALL_T`` are then overwritten by the series.
+    """
+    shape = np.shape(t)
+    t = np.asarray(t, dtype=float).reshape(-1)
     small = t < _SMALL_T
     any_small = bool(small.any())
-    if any_small:
-        ts = np.where(small, t, 0.0)
-        a_s = 1 + ts * (-1 / 6 + ts * (1 / 120 - ts / 5040))
-        b_s = 0.5 + ts * (-1 / 24 + ts * (1 / 720 - ts / 40320))
-        d_s = 1 / 6 + ts * (-1 / 120 + ts * (1 / 5040 - ts / 362880))
-        if small.all():
-            return a_s, b_s, d_s
-        tl = np.where(small, 1.0, t)
-    else:
-        tl = t
+    tl = np.where(small, 1.0, t) if any_small else t
     th = np.sqrt(tl)
-    s = np.sin(th)
-    a_l = s / th
-    b_l = (1 - np.cos(th)) / tl
-    d_l = (1 - a_l) / tl
-    if not any_small:
-        return a_l, b_l, d_l
-    return np.where(small, a_s, a_l), np.where(small, b_s, b_l), np.where(small, d_s, d_l)
+    tau = np.tan(0.5 * th)
+    tau2 = tau * tau
+    two_inv = 2.0 / (1.0 + tau2)
+    a = tau * two_inv / th
+    b = tau2 * two_inv / tl
+    d = (1.0 - a) / tl
+    if any_small:
+        ts = t[small]
+        a[small] = 1 + ts * (-1 / 6 + ts * (1 / 120 - ts / 5040))
+        b[small] = 0.5 + ts * (-1 / 24 + ts * (1 / 720 - ts / 40320))
+        d[small] = 1 / 6 + ts * (-1 / 120 + ts * (1 / 5040 - ts / 362880))
+    return a.reshape(shape), b.reshape(shape), d.reshape(shape)
 
 
 def rotvec_to_rotmat(rotvec: np.ndarray) -> np.ndarray:
