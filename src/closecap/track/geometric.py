@@ -22,6 +22,7 @@ Normalised distances are pixels divided by the focal length (see
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -111,6 +112,16 @@ class FlatDetections:
     @property
     def n(self) -> int:
         return len(self.view)
+
+    @cached_property
+    def pairings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-detection terms of :func:`reprojection_costs`, computed once per frame:
+        normalized coordinates as complex numbers (N, 2, K), confidences (N, 2, K) and
+        their nonzero mask as floats (N, 2, K), each in the plain (index 0) and the
+        left/right-swapped (index 1) keypoint order."""
+        perm = _pairings(self.keypoints.shape[1], True)
+        cd = self.keypoints[:, perm, 2]
+        return as_complex(self.normalized)[:, perm], cd, (cd != 0).astype(float)
 
 
 def flatten_detections(
@@ -268,14 +279,14 @@ def reprojection_costs(
     proj = Xc[..., :2] / np.where(z > 1e-6, z, np.nan)  # (P K, V, 2), NaN behind
     pv = as_complex(proj).T.reshape(V, P, K)[det.view]  # (N, P, K)
     # plain and left/right-swapped pairings in one pass: (N, S, P, K), S = 1 or 2
-    perm = _pairings(K, flips)
-    err = np.abs(as_complex(det.normalized)[:, perm][:, :, None] - pv[:, None])
-    err = np.fmin(err, clip)  # NaN (behind the camera) -> clip too
-    cd = det.keypoints[:, perm, 2]  # (N, S, K) detection confidences, paired
+    xc, cd, nz = det.pairings  # (N, 2, K) each
+    if not flips:
+        xc, cd, nz = xc[:, :1], cd[:, :1], nz[:, :1]
+    err = np.fmin(np.abs(xc[:, :, None] - pv[:, None]), clip)  # NaN (behind) -> clip too
     # confidence-weighted sums over the keypoints as matrix products
     num = ((err * c3) @ cd[..., None])[..., 0]  # (N, S, P)
     den = cd @ c3.T
-    shared = (cd != 0).astype(float) @ (c3 != 0).T.astype(float)
+    shared = nz @ (c3 != 0).T.astype(float)
     cost = np.where(shared >= min_shared, num / np.maximum(den, 1e-12), np.inf)
     cost = cost.transpose(1, 2, 0)  # (S, P, N)
     if not flips:

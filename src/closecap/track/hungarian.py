@@ -5,6 +5,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+# stands in for forbidden and gated pairs: the solver never trades a good pair for one
+BIG = 1e6
+
 
 def assign_min_cost(
     cost: np.ndarray, gate: float, unmatched: float | None = None
@@ -22,7 +25,7 @@ def assign_min_cost(
     cost = np.asarray(cost, dtype=float)
     if cost.size == 0:
         return []
-    big = 1e6
+    big = BIG
     R, C = cost.shape
     ok = np.isfinite(cost) & (cost < gate)
     if unmatched is None:

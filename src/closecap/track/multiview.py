@@ -21,6 +21,7 @@ One :meth:`GeometricTracker.step` per frame:
 from __future__ import annotations
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from closecap.track.appearance import box_histogram
 from closecap.track.config import TrackConfig
@@ -33,7 +34,7 @@ from closecap.track.geometric import (
     oriented,
     reprojection_costs,
 )
-from closecap.track.hungarian import assign_min_cost
+from closecap.track.hungarian import BIG
 from closecap.track.skeleton import (
     gather_views,
     pelvis,
@@ -50,18 +51,27 @@ def assign_per_view(cost: np.ndarray, det: FlatDetections, gate: float) -> list[
 
     The V independent problems are solved as one block-diagonal assignment
     (rows = (person, view) pairs; a row may only take a detection of its
-    view), which is the same optimum in a single solver call.
+    view), which is the same optimum in a single solver call. Only pairs with
+    ``cost < gate`` may match, and leaving a row unmatched costs ``gate`` (see
+    :func:`~closecap.track.hungarian.assign_min_cost`, ``unmatched``).
     Returns P lists of flat detection indices (at most one per view).
     """
     P = cost.shape[0]
     out: list[list[int]] = [[] for _ in range(P)]
-    if P == 0 or det.n == 0:
+    N = det.n
+    if P == 0 or N == 0:
         return out
     views = np.flatnonzero(np.bincount(det.view))  # the views with detections
-    nv = len(views)
-    big = np.where(det.view == views[:, None], cost[:, None, :], np.inf)  # (P, nv, N)
-    for r, c in assign_min_cost(big.reshape(P * nv, det.n), gate, unmatched=gate):
-        out[r // nv].append(c)
+    R = P * len(views)
+    # rows (person, view); columns: the detections, then one "unmatched" column per row
+    c = np.full((R, N + R), BIG)
+    ok = (det.view == views[:, None]) & (np.isfinite(cost) & (cost < gate))[:, None]
+    np.copyto(c[:, :N].reshape(P, len(views), N), cost[:, None], where=ok)
+    c.reshape(-1)[N + np.arange(R) * (N + R + 1)] = gate
+    rows, cols = linear_sum_assignment(c)
+    keep = (cols < N) & (c[rows, cols] < BIG)
+    for r, col in zip((rows[keep] // len(views)).tolist(), cols[keep].tolist(), strict=True):
+        out[r].append(col)
     return out
 
 
