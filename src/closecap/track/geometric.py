@@ -335,6 +335,11 @@ def cluster_detections(
         return []
     if len(members) == len(seeds):  # every detection is explained already
         return members
+    # a merge needs a mean pair cost below the gate, so some pair with an unseeded
+    # detection below it: without one, nothing merges
+    free = np.array([i for i in range(n) if i not in used], dtype=int)
+    if not (cost[free] < gate).any():
+        return members
     V = int(view.max()) + 1 if n else 0
     onehot = np.zeros((m, n))
     for ci, mem in enumerate(members):

@@ -75,6 +75,12 @@ def assign_per_view(cost: np.ndarray, det: FlatDetections, gate: float) -> list[
     return out
 
 
+def _flat(clusters: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
+    """(M,) cluster index and (M,) detection of every member of ``clusters``."""
+    owner = np.array([k for k, mem in enumerate(clusters) for _ in mem], dtype=int)
+    return owner, np.array([m for mem in clusters for m in mem], dtype=int)
+
+
 def in_volume(points3d: np.ndarray, volume) -> np.ndarray:
     """(P,) True where the pelvis lies inside ``volume`` (or no volume is set)."""
     if volume is None or len(points3d) == 0:
@@ -117,9 +123,9 @@ class GeometricTracker:
                 pred, det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints, flips
             )
             seeds = assign_per_view(rep, det, cfg.reprojection_threshold)
-            for t, mem in enumerate(seeds):
-                orient[mem] = rep_flip[t, mem]
-                seeded_det[mem] = True
+            owner, members = _flat(seeds)
+            orient[members] = rep_flip[owner, members]
+            seeded_det[members] = True
         # Epipolar costs are needed only for pairs involving detections no track
         # explains: seeded clusters never merge, and their members were checked against
         # the 3D prediction (and are checked again against the triangulation below).
@@ -138,6 +144,7 @@ class GeometricTracker:
             full[i] = seeded[k]
         full += rest
         multi = [c if len(c) >= 2 else [] for c in full]
+        seeded_set = {m for mem in seeds for m in mem}
         # Orient each cluster's new members like a reference member: the seed's first
         # detection, or the member agreeing unswapped with the most others.
         for k, mem in enumerate(multi):
@@ -148,8 +155,9 @@ class GeometricTracker:
             else:
                 sub = epi_flip[np.ix_(mem, mem)]
                 ref = mem[int(np.argmin(sub.sum(1)))]
-            new = [m for m in mem if not seeded_det[m]]
-            orient[new] = orient[ref] ^ epi_flip[ref, new]
+            new = [m for m in mem if m not in seeded_set]
+            if new:
+                orient[new] = orient[ref] ^ epi_flip[ref, new]
         det_o = oriented(det, orient)
         X = self.triangulate(det_o, multi)
         # 3D consistency: re-assign each view's detections to the skeletons.
@@ -159,11 +167,11 @@ class GeometricTracker:
         final = assign_per_view(rep, det, cfg.reprojection_threshold)
         final = [sorted(c) if len(c) >= 2 else [] for c in final]
         new_orient = np.zeros(det.n, dtype=bool)
-        for p, mem in enumerate(final):
-            new_orient[mem] = rep_flip[p, mem]
+        owner, members = _flat(final)
+        new_orient[members] = rep_flip[owner, members]
         # views that fit the skeleton tightly: the evidence a new person needs
-        strong = np.array([int((rep[p, mem] < cfg.epipolar_threshold).sum()) if mem else 0
-                           for p, mem in enumerate(final)], dtype=int)
+        strong = np.bincount(owner, weights=rep[owner, members] < cfg.epipolar_threshold,
+                             minlength=len(final)).astype(int)
         if final == [sorted(c) for c in multi] and (new_orient == orient).all():
             return final, T, X, det_o, strong  # nothing moved: the skeletons stand
         det_o = oriented(det, new_orient)
