@@ -8,6 +8,10 @@ Usage::
 
 Targets (NumPy, 2-core CPU): keypoints + Jacobian <= 0.5 ms for one person and
 <= 20 us per person at batch 256; full mesh <= 5 ms for one person.
+
+BLAS runs single-threaded (its products here are small; on 2 cores its worker threads
+only spin), and the batch-256 row is measured twice: with glibc's malloc defaults and
+with the allocator settings the ``closecap`` command applies (``closecap.runtime``).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sys
 import time
 from datetime import date
 from pathlib import Path
@@ -23,6 +28,7 @@ import numpy as np
 from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.body import load_body_model
+from closecap.runtime import tune_allocator
 
 RESULTS = Path(__file__).resolve().parent / "results" / "body.md"
 
@@ -66,12 +72,15 @@ def run(model_path: str, repeat: int) -> str:
     p1, p16, p256 = params(1), params(16), params(256)
     model.keypoints_jacobian(*p1)  # warm the folded regressor
     ref = np.ones(1_000_000)
+    plain = _best(lambda: model.keypoints_jacobian(*p256), repeat)  # glibc malloc defaults
+    tuned = tune_allocator()
     rows = [
         ("reference: 1M float64 multiply", _best(lambda: ref * 2.0, repeat), 1, None),
         ("keypoints only, 1 person", _best(lambda: model.keypoints(*p1), repeat), 1, None),
         ("keypoints + Jacobian, 1 person",
          _best(lambda: model.keypoints_jacobian(*p1), repeat), 1, 0.5e-3),
-        ("keypoints + Jacobian, batch 256",
+        ("keypoints + Jacobian, batch 256, glibc malloc defaults", plain, 256, None),
+        ("keypoints + Jacobian, batch 256" + (", closecap allocator settings" if tuned else ""),
          _best(lambda: model.keypoints_jacobian(*p256), repeat), 256, 20e-6 * 256),
         ("keypoints + joints + both Jacobians, 1 person",
          _best(lambda: model.jacobian(*p1, joints=True), repeat), 1, None),
@@ -101,7 +110,14 @@ def run(model_path: str, repeat: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+BLAS_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def main(argv=None) -> int:
+    if argv is None and any(os.environ.get(v) != "1" for v in BLAS_VARS):
+        # BLAS reads its thread count when NumPy loads: start again single-threaded
+        env = {**os.environ, **{v: "1" for v in BLAS_VARS}}
+        os.execve(sys.executable, [sys.executable, *sys.argv], env)
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", default="default")
     ap.add_argument("--repeat", type=int, default=5)

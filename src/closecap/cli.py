@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from closecap.runtime import tune_allocator
+
+    tune_allocator()  # large NumPy temporaries stay in the process (see closecap.runtime)
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(

@@ -149,7 +149,7 @@ def matvec_batch_last(a: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def global_transforms_batch_last(
     rot_t: np.ndarray, joints_t: np.ndarray, order: TreeOrder, root_rot_t: np.ndarray,
-    root_t_t: np.ndarray,
+    root_t_t: np.ndarray, out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`global_transforms` with the batch last, placed in the world by (R(Rh), Th).
 
@@ -157,11 +157,13 @@ def global_transforms_batch_last(
     (3, 3, B) = R(Rh); root_t_t (3, B) = Th. Returns world rotations (J, 3, 3, B), world
     joint positions (J, 3, B) and each joint's parent world rotation (J, 3, 3, B) (R(Rh)
     for a root), in joint order. One tree level at a time, joints of a level together.
+    out: optional arrays to fill, in that order (e.g. views of larger arrays).
     """
     nj, b = rot_t.shape[0], rot_t.shape[-1]
     # bones J_j - J_parent(j) (roots: J_root), in perm order -> joint order
     bone = (order.bone_matrix @ joints_t.reshape(nj, 3 * b)).reshape(nj, 3, b)[order.inv]
-    g_rot, g_t, parent = np.empty((nj, 3, 3, b)), np.empty((nj, 3, b)), np.empty((nj, 3, 3, b))
+    g_rot, g_t, parent = out if out is not None else (
+        np.empty((nj, 3, 3, b)), np.empty((nj, 3, b)), np.empty((nj, 3, 3, b)))
     roots = order.perm[: order.num_roots]
     parent[roots] = root_rot_t
     g_rot[roots] = matmul_batch_last(root_rot_t[None], rot_t[roots])

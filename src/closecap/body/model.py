@@ -299,15 +299,14 @@ class BodyModel:
         rv[nj] = rh.T
         rot_t, jl_t = rotmat_and_left_jacobian_batch_last(rv)
         rest = (self._js_flat @ betas.T).reshape(nj, 3, b) + self._j0[:, :, None]
-        g_rot, g_t, parent = lbs.global_transforms_batch_last(
-            rot_t[:nj], rest, self._order, rot_t[nj], th.T)
-        parent_rot = np.empty((nj + 1, 3, 3, b))
-        parent_rot[:nj] = parent
+        # parents' rotations and positions get one more entry: Rh, a joint above the root
+        g_rot, t, parent_rot = np.empty((nj, 3, 3, b)), np.empty((nj + 1, 3, b)), \
+            np.empty((nj + 1, 3, 3, b))
+        lbs.global_transforms_batch_last(rot_t[:nj], rest, self._order, rot_t[nj], th.T,
+                                         out=(g_rot, t[:nj], parent_rot[:nj]))
         parent_rot[nj] = np.eye(3)[:, :, None]
-        omega = lbs.matmul_batch_last(parent_rot, jl_t)
-        t = np.empty((nj + 1, 3, b))
-        t[:nj] = g_t
         t[nj] = th.T
+        omega = lbs.matmul_batch_last(parent_rot, jl_t)
         tr = jac.Transforms(rot=g_rot, t=t, parent_rot=parent_rot, omega=omega)
         if self.posedirs is None:
             return tr, None, None
