@@ -212,27 +212,26 @@ def epipolar_costs(
     cr = c[rows]
     bad = vr[:, None] == det.view[None, :]
 
-    def mean_cost(perm):
-        # pairing row r's keypoint k with m's keypoint perm[k]: d_rn[r, m, k] is the
-        # distance of m's keypoint perm[k] to the line of r's keypoint k (in m's image),
-        # d_nr[m, r, j] that of r's keypoint perm[j] to the line of m's keypoint j.
-        # Permuting the small point array (not the lines) keeps one pass over the lines.
-        d_rn = np.abs((l_rn * xt[None, :, :, perm]).sum(2)) * s_rn
-        d_nr = np.abs((l_nr * xr[None, :, :, perm]).sum(2)) * s_nr
-        d = np.minimum(0.5 * (d_rn + d_nr.transpose(1, 0, 2)[..., perm]), clip)
-        w = cr[:, None, :] * c[None, :, perm]
-        shared = (w != 0).sum(-1)
-        cost = (w * d).sum(-1) / np.maximum(w.sum(-1), 1e-12)
-        cost[(shared < min_shared) | bad] = np.inf
-        return cost
-
-    perms = _pairings(K, flips)
-    cost = mean_cost(perms[0])
-    flipped = np.zeros(cost.shape, dtype=bool)
+    # both pairings at once: row r's keypoint k with m's keypoint perm_s[k], s = plain and
+    # (with flips) left/right swapped. d_rn[r, m, s, k] is the distance of m's keypoint
+    # perm_s[k] to the line of r's keypoint k (in m's image), d_nr[m, r, s, j] that of r's
+    # keypoint perm_s[j] to the line of m's keypoint j. Permuting the small point arrays
+    # (not the lines) keeps one pass over the lines.
+    perms = _pairings(K, flips)  # (S, K)
+    d_rn = np.abs((l_rn[:, :, :, None] * xt[None, :, :, perms]).sum(2)) * s_rn[:, :, None]
+    d_nr = np.abs((l_nr[:, :, :, None] * xr[None, :, :, perms]).sum(2)) * s_nr[:, :, None]
+    d_nr = d_nr.transpose(1, 0, 2, 3)[:, :, np.arange(len(perms))[:, None], perms]
+    d = np.minimum(0.5 * (d_rn + d_nr), clip)  # (R, N, S, K)
+    w = cr[:, None, None, :] * c[:, perms][None]
+    shared = (w != 0).sum(-1)
+    cost = (w * d).sum(-1) / np.maximum(w.sum(-1), 1e-12)  # (R, N, S)
+    cost[(shared < min_shared) | bad[..., None]] = np.inf
+    flipped = np.zeros(cost.shape[:2], dtype=bool)
     if flips:
-        cost_f = mean_cost(perms[1])
-        flipped = cost_f < FLIP_MARGIN * cost
-        cost = np.where(flipped, cost_f, cost)
+        flipped = cost[..., 1] < FLIP_MARGIN * cost[..., 0]
+        cost = np.where(flipped, cost[..., 1], cost[..., 0])
+    else:
+        cost = cost[..., 0]
     cost_full[rows] = cost
     cost_full[:, rows] = cost.T
     flip_full[rows] = flipped
