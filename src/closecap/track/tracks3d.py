@@ -71,13 +71,11 @@ def update_tracks(
     old = np.array([t.points for t in tracks])
     dt = np.array([max(frame - t.last_frame, 1) for t in tracks], dtype=float)
     ok = points[..., 3] > 0
-    old_c, new_c = pelvis(old), pelvis(points)
+    old_c, new_c = np.split(pelvis(np.concatenate([old, points])), 2)
     v = (new_c - old_c) / dt[:, None]
     speed = np.sqrt((v * v).sum(-1))
-    fast = speed > MAX_SPEED
-    v = np.where(fast[:, None], v * np.divide(MAX_SPEED, speed, where=fast,
-                                             out=np.ones_like(speed))[:, None], v)
-    moving = (dt <= MAX_PREDICT_FRAMES) & np.isfinite((old_c + new_c).sum(-1))
+    v *= (MAX_SPEED / np.maximum(speed, MAX_SPEED))[:, None]  # 1 below the limit
+    moving = (dt <= MAX_PREDICT_FRAMES) & np.isfinite(v.sum(-1))
     velocity = np.array([t.velocity for t in tracks])
     velocity = np.where(moving[:, None], 0.5 * velocity + 0.5 * v, 0.0)  # smoothed
     # keep stale keypoints for prediction, less trusted
