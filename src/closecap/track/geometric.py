@@ -60,6 +60,7 @@ class RigGeometry:
     center: np.ndarray = field(init=False, repr=False, compare=False)
     fxy: np.ndarray = field(init=False, repr=False, compare=False)
     skew: np.ndarray = field(init=False, repr=False, compare=False)
+    has_skew: bool = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         K = np.asarray(self.K, dtype=float)
@@ -67,6 +68,7 @@ class RigGeometry:
         object.__setattr__(self, "center", np.ascontiguousarray(K[:, :2, 2]))
         object.__setattr__(self, "fxy", np.stack([K[:, 0, 0], K[:, 1, 1]], 1))
         object.__setattr__(self, "skew", K[:, 0, 1] / K[:, 0, 0])
+        object.__setattr__(self, "has_skew", bool(self.skew.any()))
 
     @classmethod
     def from_cameras(cls, cams) -> RigGeometry:
@@ -87,7 +89,7 @@ class RigGeometry:
     def normalized(self, view: np.ndarray, px: np.ndarray) -> np.ndarray:
         """Undistorted pixels (N, K, 2) of views ``view`` (N,) -> normalized coordinates."""
         out = (px - self.center[view][:, None]) / self.fxy[view][:, None]
-        if self.skew.any():
+        if self.has_skew:
             out[..., 0] -= self.skew[view][:, None] * out[..., 1]
         return out
 
@@ -114,6 +116,12 @@ class FlatDetections:
         return len(self.view)
 
     @cached_property
+    def view_blocks(self) -> tuple[np.ndarray, np.ndarray]:
+        """The views that have detections (Vn,) and the (Vn, N) bool of which detection
+        is in which of them (for per-view assignments), computed once per frame."""
+        return view_blocks(self.view)
+
+    @cached_property
     def pairings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per-detection terms of :func:`reprojection_costs`, computed once per frame:
         normalized coordinates as complex numbers (N, 2, K), confidences (N, 2, K) and
@@ -122,6 +130,12 @@ class FlatDetections:
         perm = _pairings(self.keypoints.shape[1], True)
         cd = self.keypoints[:, perm, 2]
         return as_complex(self.normalized)[:, perm], cd, (cd != 0).astype(float)
+
+
+def view_blocks(view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct views (Vn,) of ``view`` (N,) and the (Vn, N) bool of membership."""
+    views = np.flatnonzero(np.bincount(view))
+    return views, view == views[:, None]
 
 
 def flatten_detections(

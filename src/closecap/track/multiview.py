@@ -33,6 +33,7 @@ from closecap.track.geometric import (
     flatten_detections,
     oriented,
     reprojection_costs,
+    view_blocks,
 )
 from closecap.track.hungarian import BIG
 from closecap.track.skeleton import (
@@ -61,11 +62,12 @@ def assign_per_view(cost: np.ndarray, det: FlatDetections, gate: float) -> list[
     N = det.n
     if P == 0 or N == 0:
         return out
-    views = np.flatnonzero(np.bincount(det.view))  # the views with detections
+    # the views with detections (computed once per frame for FlatDetections)
+    views, in_view = det.view_blocks if isinstance(det, FlatDetections) else view_blocks(det.view)
     R = P * len(views)
     # rows (person, view); columns: the detections, then one "unmatched" column per row
     c = np.full((R, N + R), BIG)
-    ok = (det.view == views[:, None]) & (np.isfinite(cost) & (cost < gate))[:, None]
+    ok = in_view & (np.isfinite(cost) & (cost < gate))[:, None]
     np.copyto(c[:, :N].reshape(P, len(views), N), cost[:, None], where=ok)
     c.reshape(-1)[N + np.arange(R) * (N + R + 1)] = gate
     rows, cols = linear_sum_assignment(c)

@@ -71,7 +71,8 @@ def update_tracks(
     old = np.array([t.points for t in tracks])
     dt = np.array([max(frame - t.last_frame, 1) for t in tracks], dtype=float)
     ok = points[..., 3] > 0
-    old_c, new_c = np.split(pelvis(np.concatenate([old, points])), 2)
+    centers = pelvis(np.concatenate([old, points]))
+    old_c, new_c = centers[: len(old)], centers[len(old):]
     v = (new_c - old_c) / dt[:, None]
     speed = np.sqrt((v * v).sum(-1))
     v *= (MAX_SPEED / np.maximum(speed, MAX_SPEED))[:, None]  # 1 below the limit
