@@ -197,13 +197,54 @@ def procedural_scene(
                              meta={"seed": seed, "distance": distance})
 
 
+GT_CONTACT_VERSION = 1  # bump when the ground-truth separation changes
+
+
 def scene_from_people(
     name: str, model, cams: Sequence[Camera], people: Sequence[PersonMotion], fps: float,
-    meta: dict | None = None,
+    meta: dict | None = None, separate: bool = True,
 ) -> Scene:
-    """A scene from body-model motions (all with the same frame count)."""
+    """A scene from body-model motions (all with the same frame count).
+
+    separate: make the ground truth physically valid: where two bodies interpenetrate
+    (mocap retargeted onto a thicker body puts hands inside the partner), their poses
+    are corrected by :func:`closecap.fit.contact_resolve.separate_motion` (keypoints and
+    joint angles kept close, surface pushed out). Models without a mesh are left as they
+    are. ``meta["gt_contact"]`` records the version and how much the truth moved.
+    """
+    people = list(people)
+    meta = dict(meta or {})
+    if separate and len(people) >= 2 and _has_surface(model):
+        people, meta["gt_contact"] = _separate(model, people)
     kp = np.stack([keypoints_of(model, p) for p in people], axis=1)
-    return Scene(name, tuple(cams), kp, float(fps), model, tuple(people), dict(meta or {}))
+    return Scene(name, tuple(cams), kp, float(fps), model, tuple(people), meta)
+
+
+def _has_surface(model) -> bool:
+    from closecap.fit.contact import has_surface
+
+    return model is not None and has_surface(model)
+
+
+def _separate(model, people: list[PersonMotion]) -> tuple[list[PersonMotion], dict]:
+    from closecap.fit.contact_resolve import separate_motion
+
+    n = min(p.num_frames for p in people)
+    people = [p.window(0, n) for p in people]
+    poses, Rh, Th, res = separate_motion(
+        model, np.stack([p.poses for p in people]), np.stack([p.betas for p in people]),
+        np.stack([p.Rh for p in people]), np.stack([p.Th for p in people]))
+    km = np.stack([r.keypoint_motion for r in res]) if res else np.zeros((0, 1, 1))
+    info = {
+        "version": GT_CONTACT_VERSION,
+        "frames_changed": int(sum(r.iterations > 0 for r in res)),
+        "proxy_depth_before_mm": round(1e3 * max((r.depth_before for r in res), default=0), 1),
+        "proxy_depth_after_mm": round(1e3 * max((r.depth_after for r in res), default=0), 1),
+        "keypoint_motion_mean_mm": round(1e3 * float(km.mean()), 2) if km.size else 0.0,
+        "keypoint_motion_max_mm": round(1e3 * float(km.max()), 1) if km.size else 0.0,
+    }
+    out = [PersonMotion(poses[i], p.betas, Rh[i], Th[i]) for i, p in enumerate(people)]
+    return out, info
 
 
 def _mocap_api(name: str):

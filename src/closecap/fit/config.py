@@ -73,6 +73,8 @@ class FitConfig:
         height); None keeps ``sigma_px`` for everyone (paper).
     stages: schedule used when a person is fitted from scratch.
     warm_stage: single stage used when warm-starting from the previous frame (default mode).
+        It stops at a 1e-3 relative decrease (CMU salsa, 8 views: same MPJPE/PVE as 1e-4
+        to 0.1 mm, two evaluations fewer per frame).
     solver: "dogleg" (Powell's dogleg, as the paper) or "lm" (Levenberg-Marquardt).
     step_tol: stop when the step's max-norm falls below this (radians / metres).
     cost_rtol: stop when an accepted step lowers the cost by less than this fraction.
@@ -87,8 +89,17 @@ class FitConfig:
     temporal_pose_weight: weight (per squared radian) pulling the body pose to the previous
         frame's; 0 turns it off. Units: the data term's squared pixels.
     temporal_trans_weight: same for Th, per squared metre.
-    collision_weight: weight of the sphere-overlap penalty (per squared metre); 0 = off.
-    collision_margin: metres; spheres are shrunk by this so that bodies may touch.
+    collision_weight: weight of the interpenetration penalty (per squared metre of
+        penetration depth, per row); 0 = off.
+    collision_margin: metres. Surface proxy: points count as penetrating this far outside
+        the other body (a safety gap); spheres: they are shrunk by this.
+    collision_proxy: "surface" (:mod:`closecap.fit.contact`: sample points on the skin,
+        point-to-plane; models without a mesh of at least 200 vertices fall back to
+        spheres) or "spheres" (:mod:`closecap.fit.collision`: about 50 spheres on the
+        keypoint skeleton, inscribed in the body).
+    contact_samples: surface points per body of the surface proxy.
+    contact_max_depth: metres; a surface point deeper than this below the other body's
+        nearest point is not counted (it is on the far side of a thin part).
     view_robust: down-weight views whose residual disagrees with the others (IRLS).
     view_sigma_rel: the per-view robust kernel's scale, relative to the median view error.
     min_views: a person needs at least this many views with confident keypoints.
@@ -109,7 +120,7 @@ class FitConfig:
     sigma_rel: float | None = 0.15
     sigma_min_px: float = 8.0
     stages: tuple[Stage, ...] = DEFAULT_STAGES
-    warm_stage: Stage = field(default_factory=lambda: Stage(4.78, 5.0, 6))
+    warm_stage: Stage = field(default_factory=lambda: Stage(4.78, 5.0, 6, cost_rtol=1e-3))
     solver: str = "dogleg"
     step_tol: float = 1e-4
     cost_rtol: float = 1e-4
@@ -123,6 +134,9 @@ class FitConfig:
     temporal_trans_weight: float = 2.0e4
     collision_weight: float = 2.0e6
     collision_margin: float = 0.0
+    collision_proxy: str = "surface"
+    contact_samples: int = 1000
+    contact_max_depth: float = 0.08
     view_robust: bool = True
     view_sigma_rel: float = 2.5
     min_views: int = 2
@@ -139,6 +153,9 @@ class FitConfig:
             )
         if self.solver not in ("dogleg", "lm"):
             raise CloseCapError(f"unknown solver {self.solver!r}", fix="use 'dogleg' or 'lm'")
+        if self.collision_proxy not in ("surface", "spheres"):
+            raise CloseCapError(f"unknown collision proxy {self.collision_proxy!r}",
+                                fix="use surface|spheres")
         if self.shape not in ("sequence", "frame"):
             raise CloseCapError(f"unknown shape mode {self.shape!r}", fix="use sequence|frame")
         if not self.stages:

@@ -1,0 +1,383 @@
+"""Interpenetration between people on the body surface: sample points, point-to-plane.
+
+Each body model gets a fixed :class:`SurfaceProxy` once: ``N`` vertices of its outer
+skin, spread by farthest-point sampling over the mean-shape rest mesh (inner parts such
+as eyes or teeth, small separate mesh components, are left out), with their skinning
+weights, shape directions and rest normals. Posing it (:func:`pose_surface`) is linear
+blend skinning of those ``N`` points only; their normals are the rest normals turned by
+the blended joint rotations.
+
+Penetration (:func:`find_contacts`): a point ``p_i`` of body a is inside body b when it
+lies behind the tangent plane of b's nearest sample ``q_j`` (outward normal ``n_j``) and
+within ``max_depth`` of it. Its depth ``e = n_j . (q_j - p_i) + margin > 0`` gives one
+residual row ``sqrt(w) e`` with Jacobians ``-sqrt(w) n_j^T dp_i`` (a) and
+``+sqrt(w) n_j^T dq_j`` (b); the normal is held fixed (Gauss-Newton). Both directions
+(a in b and b in a) are tested. The squared hinge is C1.
+
+Vertex Jacobians (:func:`surface_jacobian`) are built only for the few points in a
+contact, directly from the skinning (the formula of :mod:`closecap.body.jacobian`): with
+``c_kj = w_kj (Grot_j (v_k - J_j) + Gt_j)`` the part of point k moved by joint j,
+
+    d p_k / d r_i = Omega_i[:, a] x (sum_{j in subtree(i)} c_kj - Wsub_ki Gt_i),
+    d p_k / d Rh  = Jl(Rh)[:, a] x (p_k - Th),     d p_k / d Th = I,
+    d p_k / d beta = sum_j w_kj Grot_j (S_k - JS_j) + sum_m Wsub_km Grot_parent(m) BS_m.
+
+Pose correctives (SMPL ``posedirs``) move the points but are left out of the Jacobian
+(they are small; the solver only needs a descent direction for this term).
+
+Units: metres; weights per squared metre.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from closecap.body import lbs
+from closecap.body.rotation import rotvec_to_rotmat_and_left_jacobian
+
+MIN_VERTICES = 200  # models with fewer vertices (stick figures) have no usable surface
+FACING_COS = 0.3  # contact pairs need normals more than ~73 degrees apart (see find_contacts)
+MIN_COMPONENT_FRACTION = 0.03  # separate mesh parts smaller than this x the largest: inner
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals; (V, 3), (F, 3) -> (V, 3)."""
+    v = np.asarray(vertices, dtype=float)
+    f = np.asarray(faces)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(v)
+    for i in range(3):
+        np.add.at(n, f[:, i], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def outer_vertices(faces: np.ndarray, num_vertices: int) -> np.ndarray:
+    """Vertices of the mesh components with at least MIN_COMPONENT_FRACTION of the largest
+    component's vertices (the skin; drops eyes, teeth, tongue), sorted (M,)."""
+    f = np.asarray(faces)
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    adj = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(num_vertices,) * 2)
+    _, labels = connected_components(adj, directed=False)
+    used = np.zeros(num_vertices, bool)
+    used[f.ravel()] = True
+    sizes = np.bincount(labels[used], minlength=labels.max() + 1)
+    keep = sizes >= MIN_COMPONENT_FRACTION * sizes.max()
+    return np.flatnonzero(used & keep[labels])
+
+
+def farthest_point_sample(points: np.ndarray, count: int) -> np.ndarray:
+    """Indices (count,) of a farthest-point sampling of points (M, 3), deterministic
+    (starts at the point farthest from the centroid)."""
+    p = np.asarray(points, dtype=float)
+    if count >= len(p):
+        return np.arange(len(p))
+    out = np.empty(count, dtype=np.int64)
+    out[0] = int(np.argmax(np.einsum("ij,ij->i", p - p.mean(0), p - p.mean(0))))
+    d = np.einsum("ij,ij->i", p - p[out[0]], p - p[out[0]])
+    for k in range(1, count):
+        out[k] = int(np.argmax(d))
+        np.minimum(d, np.einsum("ij,ij->i", p - p[out[k]], p - p[out[k]]), out=d)
+    return np.sort(out)
+
+
+@dataclass(frozen=True, eq=False)
+class SurfaceProxy:
+    """Surface samples of one body model (float64, metres).
+
+    index (N,) model vertex of each sample; rest (N, 3) mean-shape rest positions;
+    shapedirs (N*3, nb); posedirs (N*3, (J-1)*9) or None; normals (N, 3) rest normals.
+    Skinning pairs (sample, joint, weight) with nonzero weight: ``pk``, ``pj``, ``pw``
+    (P,), sorted by sample; ``psum`` (N, P) CSR sums pairs into samples; ``W`` (N, J)
+    weights; ``Wsub`` (N, J) = W @ subtree. ``j0`` (J, 3), ``js`` (J*3, nb) rest joints and
+    their shape derivative; ``bone_js`` (J, 3, nb); ``subtree`` (J, J); ``order`` the tree
+    order of :func:`closecap.body.lbs.tree_order`; ``parents`` (J,).
+    """
+
+    index: np.ndarray
+    rest: np.ndarray
+    shapedirs: np.ndarray
+    posedirs: np.ndarray | None
+    normals: np.ndarray
+    pk: np.ndarray
+    pj: np.ndarray
+    pw: np.ndarray
+    psum: sp.csr_matrix
+    W: np.ndarray
+    Wsub: np.ndarray
+    j0: np.ndarray
+    js: np.ndarray
+    bone_js: np.ndarray
+    subtree: np.ndarray
+    order: lbs.TreeOrder
+    parents: np.ndarray
+
+    @property
+    def num_samples(self) -> int:
+        return len(self.index)
+
+    @property
+    def num_joints(self) -> int:
+        return len(self.parents)
+
+    @property
+    def num_betas(self) -> int:
+        return self.shapedirs.shape[1]
+
+
+_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def has_surface(model) -> bool:
+    """Whether a model has a mesh the surface proxy can use (SMPL-layout arrays, faces,
+    at least MIN_VERTICES vertices)."""
+    need = ("v_template", "shapedirs", "weights", "J_regressor", "faces", "parents")
+    return all(hasattr(model, n) for n in need) and len(model.v_template) >= MIN_VERTICES
+
+
+def surface_proxy(model, num_samples: int = 1000) -> SurfaceProxy:
+    """The (cached) surface samples of a body model; see :class:`SurfaceProxy`."""
+    try:
+        per_model = _CACHE.setdefault(model, {})
+    except TypeError:  # not weak-referenceable: no cache
+        per_model = {}
+    if num_samples not in per_model:
+        per_model[num_samples] = _build_proxy(model, num_samples)
+    return per_model[num_samples]
+
+
+def _build_proxy(model, num_samples: int) -> SurfaceProxy:
+    vt = np.asarray(model.v_template, float)
+    faces = np.asarray(model.faces)
+    cand = outer_vertices(faces, len(vt))
+    idx = cand[farthest_point_sample(vt[cand], num_samples)]
+    normals = vertex_normals(vt, faces)[idx]
+    sd = np.asarray(model.shapedirs, float)
+    nb = sd.shape[2]
+    weights = np.asarray(model.weights, float)[idx]
+    parents = np.asarray(model.parents)
+    nj = len(parents)
+    jreg = np.asarray(model.J_regressor, float)
+    j0 = jreg @ vt
+    js = np.einsum("jv,vcn->jcn", jreg, sd)
+    bone_js = js.copy()
+    child = parents >= 0
+    bone_js[child] -= js[parents[child]]
+    subtree = lbs.subtree_matrix(parents)
+    pk, pj = np.nonzero(weights)
+    pd = getattr(model, "posedirs", None)
+    return SurfaceProxy(
+        index=idx, rest=vt[idx], shapedirs=sd[idx].reshape(len(idx) * 3, nb),
+        posedirs=None if pd is None else np.asarray(pd, float)[idx].reshape(len(idx) * 3, -1),
+        normals=normals, pk=pk, pj=pj, pw=weights[pk, pj],
+        psum=sp.csr_matrix((np.ones(len(pk)), (pk, np.arange(len(pk)))),
+                           shape=(len(idx), len(pk))),
+        W=weights, Wsub=weights @ subtree, j0=j0, js=js.reshape(nj * 3, nb), bone_js=bone_js,
+        subtree=subtree, order=lbs.tree_order(parents), parents=parents)
+
+
+@dataclass(frozen=True)
+class PosedSurface:
+    """The proxy of B bodies at given parameters (world frame, metres).
+
+    points (B, N, 3), normals (B, N, 3) unit outward; for the Jacobians: shaped (B, N, 3)
+    rest samples with shape (and correctives), joints (B, J, 3) rest joints, rot
+    (B, J, 3, 3) and t (B, J, 3) world joint transforms,
+    omega (B, J, 3, 3) = Grot_parent(j) Jl(r_j), parent_rot (B, J, 3, 3), jl_rh (B, 3, 3),
+    Th (B, 3).
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    shaped: np.ndarray
+    joints: np.ndarray
+    rot: np.ndarray
+    t: np.ndarray
+    omega: np.ndarray
+    parent_rot: np.ndarray
+    jl_rh: np.ndarray
+    Th: np.ndarray
+
+
+def pose_surface(proxy: SurfaceProxy, poses, betas, Rh, Th) -> PosedSurface:
+    """Skin the samples: poses (B, J*3), betas (B, nb), Rh (B, 3), Th (B, 3) radians/metres."""
+    poses, betas, Rh, Th = (np.atleast_2d(np.asarray(a, float)) for a in (poses, betas, Rh, Th))
+    b, nj = poses.shape[0], proxy.num_joints
+    n = proxy.num_samples
+    rv = np.concatenate([poses.reshape(b, nj, 3), Rh[:, None]], axis=1)
+    rot, jl = rotvec_to_rotmat_and_left_jacobian(rv)
+    r_h = rot[:, nj]
+    local = rot[:, :nj]
+    joints = proxy.j0[None] + (betas @ proxy.js.T).reshape(b, nj, 3)
+    g_rot, g_t = lbs.global_transforms(local, joints, proxy.order, r_h, Th)
+    shaped = proxy.rest[None] + (betas @ proxy.shapedirs.T).reshape(b, n, 3)
+    if proxy.posedirs is not None:
+        pf = lbs.pose_feature(local)
+        shaped = shaped + (pf @ proxy.posedirs.T).reshape(b, n, 3)
+    # blended transforms [sum_j w_kj Grot_j | sum_j w_kj (Gt_j - Grot_j J_j)] (as lbs.skin)
+    a_t = g_t - np.einsum("bjcd,bjd->bjc", g_rot, joints)
+    a = np.concatenate([g_rot, a_t[..., None]], axis=-1).reshape(b, nj, 12)
+    tr = np.matmul(proxy.W, a).reshape(b, n, 3, 4)
+    points = np.einsum("bkcd,bkd->bkc", tr[..., :3], shaped) + tr[..., 3]
+    n0 = proxy.normals
+    normals = tr[..., 0] * n0[:, None, 0] + tr[..., 1] * n0[:, None, 1] \
+        + tr[..., 2] * n0[:, None, 2]
+    normals /= np.sqrt(np.maximum(np.einsum("bkc,bkc->bk", normals, normals), 1e-24))[..., None]
+    par = np.maximum(proxy.parents, 0)
+    parent_rot = g_rot[:, par]
+    root = proxy.parents < 0
+    parent_rot[:, root] = r_h[:, None]
+    omega = np.matmul(parent_rot, jl[:, :nj])
+    return PosedSurface(points=points, normals=normals, shaped=shaped, joints=joints,
+                        rot=g_rot, t=g_t, omega=omega, parent_rot=parent_rot,
+                        jl_rh=jl[:, nj], Th=Th)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    k = np.zeros(v.shape + (3,))
+    k[..., 0, 1], k[..., 0, 2] = -v[..., 2], v[..., 1]
+    k[..., 1, 0], k[..., 1, 2] = v[..., 2], -v[..., 0]
+    k[..., 2, 0], k[..., 2, 1] = -v[..., 1], v[..., 0]
+    return k
+
+
+def surface_jacobian(proxy: SurfaceProxy, posed: PosedSurface, unit: int, idx: np.ndarray,
+                     betas: bool = True) -> np.ndarray:
+    """d points[unit, idx] / d [poses, betas, Rh, Th]: (n, 3, J*3 + nb + 6).
+
+    The model's column order (that of ``BodyModel.keypoints_jacobian``); the beta columns
+    are zero when ``betas`` is False (fixed shape: skip their cost).
+    """
+    idx = np.asarray(idx, dtype=np.int64)
+    nj, nb = proxy.num_joints, proxy.num_betas
+    n = len(idx)
+    out = np.zeros((n, 3, nj * 3 + nb + 6))
+    if n == 0:
+        return out
+    # the pairs of the selected samples: pk is sorted, so each sample's pairs are a run
+    starts = np.searchsorted(proxy.pk, idx)
+    stops = np.searchsorted(proxy.pk, idx, side="right")
+    counts = stops - starts
+    sel = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+    row = np.repeat(np.arange(n), counts)
+    pj = proxy.pj[sel]
+    # c_kj = w_kj (Grot_j (v_k - J_j) + Gt_j) of the selected pairs
+    q = posed.shaped[unit, idx[row]] - posed.joints[unit, pj]
+    part = proxy.pw[sel, None] * (np.einsum("pcd,pd->pc", posed.rot[unit][pj], q)
+                                  + posed.t[unit][pj])
+    cd = np.zeros((n, nj, 3))
+    cd[row, pj] = part
+    wsub = proxy.Wsub[idx]  # (n, J)
+    dvec = np.matmul(cd.transpose(0, 2, 1), proxy.subtree)  # (n, 3, J): subtree sums
+    dvec -= wsub[:, None, :] * posed.t[unit].T[None]
+    # out[k, c, (i, a)] = cross(omega_i[:, a], dvec[k, :, i])[c]
+    om = posed.omega[unit].transpose(1, 0, 2)[None]  # (1, 3[c], J, 3[a])
+    d = dvec[..., None]  # (n, 3, J, 1)
+    pose = out[:, :, : nj * 3].reshape(n, 3, nj, 3)
+    pose[:, 0] = om[:, 1] * d[:, 2] - om[:, 2] * d[:, 1]
+    pose[:, 1] = om[:, 2] * d[:, 0] - om[:, 0] * d[:, 2]
+    pose[:, 2] = om[:, 0] * d[:, 1] - om[:, 1] * d[:, 0]
+    p = posed.points[unit, idx]
+    out[:, :, nj * 3 + nb: nj * 3 + nb + 3] = -np.matmul(_skew(p - posed.Th[unit]),
+                                                         posed.jl_rh[unit][None])
+    out[:, :, nj * 3 + nb + 3:] = np.eye(3)
+    if betas and nb:
+        sd = proxy.shapedirs.reshape(-1, 3, nb)
+        diff = sd[proxy.pk[sel]] - proxy.js.reshape(nj, 3, nb)[pj]  # (Ps, 3, nb)
+        t1 = proxy.pw[sel, None, None] * np.matmul(posed.rot[unit][pj], diff)
+        dbeta = np.zeros((n, 3, nb))
+        np.add.at(dbeta, row, t1)
+        gb = np.matmul(posed.parent_rot[unit], proxy.bone_js)  # (J, 3, nb)
+        dbeta += np.einsum("km,mcn->kcn", wsub, gb)
+        out[:, :, nj * 3: nj * 3 + nb] = dbeta
+    return out
+
+
+@dataclass(frozen=True)
+class Contacts:
+    """Penetrating samples of body a inside body b: a's sample ``i``, b's nearest sample
+    ``j``, depth (A,) metres (margin included, > 0) and b's normal (A, 3) at j."""
+
+    i: np.ndarray
+    j: np.ndarray
+    depth: np.ndarray
+    normal: np.ndarray
+
+
+def _in_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    return np.flatnonzero(((p >= lo) & (p <= hi)).all(1))
+
+
+def find_contacts(pa: np.ndarray, pb: np.ndarray, nb: np.ndarray, margin: float = 0.0,
+                  max_depth: float = 0.08, na: np.ndarray | None = None,
+                  max_cos: float = FACING_COS) -> Contacts:
+    """Samples of a (pa (N, 3)) behind the tangent plane of their nearest sample of b
+    (pb (M, 3), outward normals nb (M, 3)), within ``max_depth`` of it (metres).
+
+    na: a's normals (N, 3); when given, a pair counts only if the two surfaces face each
+    other (``na . nb < max_cos``): a point that went through a thin part of b (a hand)
+    sees the far side's normal, parallel to its own, and would be pushed the wrong way.
+    """
+    pad = max_depth + margin
+    ia = _in_box(pa, pb.min(0) - margin, pb.max(0) + margin)
+    empty = Contacts(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)))
+    if len(ia) == 0:
+        return empty
+    q = pa[ia]
+    jb = _in_box(pb, q.min(0) - pad, q.max(0) + pad)
+    if len(jb) == 0:
+        return empty
+    dist, k = cKDTree(pb[jb]).query(q, distance_upper_bound=pad)
+    ok = np.isfinite(dist)
+    ia, k = ia[ok], k[ok]
+    j = jb[k]
+    depth = np.einsum("ij,ij->i", pb[j] - pa[ia], nb[j]) + margin
+    hit = depth > 0
+    if na is not None:
+        hit &= np.einsum("ij,ij->i", na[ia], nb[j]) < max_cos
+    return Contacts(ia[hit], j[hit], depth[hit], nb[j[hit]])
+
+
+def contact_rows(proxy: SurfaceProxy, posed: PosedSurface, a: int, b: int, weight: float,
+                 margin: float = 0.0, max_depth: float = 0.08, betas_a: bool = True,
+                 betas_b: bool = True):
+    """Residual rows of the penetration penalty between bodies a and b of ``posed``.
+
+    Returns r (R,), Ja (R, C), Jb (R, C) with C = J*3 + nb + 6 model columns, R the rows
+    of a-in-b then b-in-a contacts; cost = 0.5 |r|^2.
+    """
+    sw = np.sqrt(weight)
+    pts, nrm = posed.points, posed.normals
+    ab = find_contacts(pts[a], pts[b], nrm[b], margin, max_depth, nrm[a])
+    ba = find_contacts(pts[b], pts[a], nrm[a], margin, max_depth, nrm[b])
+    ncol = proxy.num_joints * 3 + proxy.num_betas + 6
+    if len(ab.i) + len(ba.i) == 0:
+        return np.zeros(0), np.zeros((0, ncol)), np.zeros((0, ncol))
+    # a's points in a contact: its own penetrating samples and its nearest samples to b's
+    ua, inv_a = np.unique(np.concatenate([ab.i, ba.j]), return_inverse=True)
+    ub, inv_b = np.unique(np.concatenate([ab.j, ba.i]), return_inverse=True)
+    Ga = surface_jacobian(proxy, posed, a, ua, betas_a)
+    Gb = surface_jacobian(proxy, posed, b, ub, betas_b)
+    na, nb_ = len(ab.i), len(ba.i)
+    # a in b: e = n_j (q_j - p_i) + m;  b in a: e = n_i (p_i - q_j) + m (roles swapped)
+    Ja = np.concatenate([-np.einsum("rc,rcp->rp", ab.normal, Ga[inv_a[:na]]),
+                         np.einsum("rc,rcp->rp", ba.normal, Ga[inv_a[na:]])])
+    Jb = np.concatenate([np.einsum("rc,rcp->rp", ab.normal, Gb[inv_b[:na]]),
+                         -np.einsum("rc,rcp->rp", ba.normal, Gb[inv_b[na:]])])
+    del nb_
+    r = sw * np.concatenate([ab.depth, ba.depth])
+    return r, sw * Ja, sw * Jb
+
+
+def max_penetration(proxy: SurfaceProxy, posed: PosedSurface, a: int, b: int) -> float:
+    """Deepest proxy penetration (metres, 0 if none) between bodies a and b of ``posed``."""
+    pts, nrm = posed.points, posed.normals
+    d = [find_contacts(pts[x], pts[y], nrm[y], na=nrm[x]).depth for x, y in ((a, b), (b, a))]
+    d = np.concatenate(d)
+    return float(d.max()) if d.size else 0.0
