@@ -56,6 +56,61 @@ def _solve_sym3(M: np.ndarray, g: np.ndarray) -> np.ndarray:
         )
 
 
+def _dlt_basis(Rt: np.ndarray) -> np.ndarray:
+    """(..., V, 4, 12) per-view constants of the DLT normal equations, from Rt (..., V, 3, 4).
+
+    With ``r_i`` the rows of ``[R | t]``, a view with weight ``w`` and normalized ``(x, y)``
+    adds ``w^2 (a a^T + b b^T)`` to the 4x4 matrix ``A^T A`` of :func:`_dlt`, where
+    ``a = x r_3 - r_1`` and ``b = y r_3 - r_2`` are its two rows. Expanded, that is linear in
+    four features of the view, ``w^2 (x^2 + y^2), w^2 x, w^2 y, w^2``, with the coefficient
+    matrices ``r_3 r_3^T``, ``-(r_3 r_1^T + r_1 r_3^T)``, ``-(r_3 r_2^T + r_2 r_3^T)`` and
+    ``r_1 r_1^T + r_2 r_2^T``, of which we keep the first three rows (12 numbers): all it
+    takes to solve for X. One small matrix product per view then replaces building and
+    multiplying the (N, 2V, 4) rows.
+    """
+    r1, r2, r3 = Rt[..., 0, :], Rt[..., 1, :], Rt[..., 2, :]
+
+    def outer(a, b):  # the first three rows of a b^T, flattened: (..., V, 12)
+        return (a[..., :3, None] * b[..., None, :]).reshape(a.shape[:-1] + (12,))
+
+    return np.stack([outer(r3, r3), -(outer(r3, r1) + outer(r1, r3)),
+                     -(outer(r3, r2) + outer(r2, r3)), outer(r1, r1) + outer(r2, r2)], axis=-2)
+
+
+def _dlt_terms(basis: np.ndarray, xy: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Per-view contributions (..., V, N, 12) to the normal equations of :func:`_dlt`.
+
+    basis (..., V, 4, 12) from :func:`_dlt_basis`, xy (..., V, N, 2), w (..., V, N).
+    """
+    w2 = w * w
+    x, y = xy[..., 0], xy[..., 1]
+    feats = np.empty(w2.shape + (4,))  # (..., V, N, 4)
+    np.multiply(w2, x * x + y * y, out=feats[..., 0])
+    np.multiply(w2, x, out=feats[..., 1])
+    np.multiply(w2, y, out=feats[..., 2])
+    feats[..., 3] = w2
+    return feats @ basis
+
+
+def _solve_terms(M: np.ndarray) -> np.ndarray:
+    """X (..., N, 3) from summed :func:`_dlt_terms` (..., N, 12)."""
+    M = M.reshape(M.shape[:-1] + (3, 4))
+    return _solve_sym3(M[..., :3], -M[..., 3])
+
+
+def _rig_basis(rig: _Rig) -> np.ndarray:
+    """:func:`_dlt_basis` of a stacked rig, kept while the rig is (rigs are cached)."""
+    hit = _BASIS_CACHE.get(id(rig))
+    if hit is None or hit[0] is not rig:
+        if len(_BASIS_CACHE) >= 16:
+            _BASIS_CACHE.pop(next(iter(_BASIS_CACHE)))
+        hit = _BASIS_CACHE[id(rig)] = (rig, _dlt_basis(rig.Rt))
+    return hit[1]
+
+
+_BASIS_CACHE: dict[int, tuple[_Rig, np.ndarray]] = {}
+
+
 def _dlt(Rt: np.ndarray, xy: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Weighted linear (DLT) triangulation in normalized coordinates.
 
@@ -63,16 +118,10 @@ def _dlt(Rt: np.ndarray, xy: np.ndarray, w: np.ndarray) -> np.ndarray:
     Each view gives two rows ``w (x r3 - r1) . [X, 1] = 0``, ``w (y r3 - r2) . [X, 1] = 0``
     (``r_i`` the rows of ``[R | t]``); with the homogeneous coordinate fixed to 1 this is
     a 3x3 least-squares problem per point (Hartley & Sturm's "linear-LS"), whose normal
-    equations are read off the 4x4 matrix ``A^T A`` and solved in closed form.
-    Normalized coordinates keep the rows well scaled.
+    equations (the matrix ``A^T A``, assembled per view by :func:`_dlt_basis`) are solved
+    in closed form. Normalized coordinates keep the rows well scaled.
     """
-    r = Rt[..., None, :, :]  # (..., V, 1, 3, 4)
-    wx = w[..., None]
-    ax = (xy[..., 0:1] * r[..., 2, :] - r[..., 0, :]) * wx  # (..., V, N, 4)
-    ay = (xy[..., 1:2] * r[..., 2, :] - r[..., 1, :]) * wx
-    A = np.swapaxes(np.concatenate([ax, ay], axis=-3), -3, -2)  # (..., N, 2V, 4)
-    M = np.swapaxes(A, -1, -2) @ A  # (..., N, 4, 4)
-    return _solve_sym3(M[..., :3, :3], -M[..., :3, 3])
+    return _solve_terms(_dlt_terms(_dlt_basis(Rt), xy, w).sum(-3))
 
 
 def _normalized_errors(Rt: np.ndarray, X: np.ndarray, xy: np.ndarray) -> tuple:
@@ -81,10 +130,13 @@ def _normalized_errors(Rt: np.ndarray, X: np.ndarray, xy: np.ndarray) -> tuple:
     Rt (V, 3, 4), X (..., N, 3), xy (V, N, 2); a leading batch of X broadcasts to
     (..., V, N).
     """
-    Xh = np.concatenate([X, np.ones(X.shape[:-1] + (1,))], axis=-1)[..., None, :, :]
+    V = len(Rt)
+    # every view in one product: (..., N, 3) @ (3, 3 V) -> camera coordinates (..., N, V, 3)
+    Rcat = Rt[:, :, :3].transpose(2, 0, 1).reshape(3, 3 * V)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         # X is NaN / inf for points without two views; their errors are NaN and unused
-        Xc = Xh @ np.swapaxes(Rt, -1, -2)  # (..., V, N, 3)
+        Xc = (X.reshape(-1, 3) @ Rcat + Rt[:, :, 3].reshape(3 * V)).reshape(X.shape[:-1] + (V, 3))
+        Xc = np.swapaxes(Xc, -2, -3)  # (..., V, N, 3)
         z = Xc[..., 2]
         ex = Xc[..., 0] / z - xy[..., 0]
         ey = Xc[..., 1] / z - xy[..., 1]
@@ -123,8 +175,7 @@ def triangulate(
     xy, conf = _split(points2d)
     rig = _rig(cams)
     nxy = _normalized(cams, rig, xy)
-    X = _dlt(rig.Rt, nxy, conf)
-    err, z = _normalized_errors(rig.Rt, X, nxy)
+    X, err, z = _dlt_with_errors(rig, nxy, conf)
     q = _quality(conf, err * rig.focal, z, sigma_px)
     X[(conf > 0).sum(0) < 2] = np.nan
     return np.concatenate([X, q[:, None]], axis=1)
@@ -146,9 +197,11 @@ def _pair_consensus(rig: _Rig, nxy: np.ndarray, valid: np.ndarray, thr: np.ndarr
     has the most views within the threshold; ties go to the lowest truncated error.
     """
     V, n = valid.shape
-    pairs = np.array(list(combinations(range(V), 2)))  # (C, 2)
+    pairs = _pairs(V)  # (C, 2)
     pair_ok = valid[pairs].all(axis=1)  # (C, n)
-    Xh = _dlt(rig.Rt[pairs], nxy[pairs], np.ones((len(pairs), 2, n)))  # (C, n, 3)
+    # each view's unit-weight normal equations once, then summed per pair
+    terms = _dlt_terms(_rig_basis(rig), nxy, np.ones((V, n)))  # (V, n, 12)
+    Xh = _solve_terms(terms[pairs[:, 0]] + terms[pairs[:, 1]])  # (C, n, 3)
     e, z = _normalized_errors(rig.Rt, Xh, nxy)  # (C, V, n)
     inl = valid & (z > 0) & (e < thr)
     count = np.where(pair_ok, inl.sum(1), -1)  # (C, n)
@@ -156,6 +209,16 @@ def _pair_consensus(rig: _Rig, nxy: np.ndarray, valid: np.ndarray, thr: np.ndarr
     best = np.argmax(count * (V + 1.0) - cost, axis=0)
     cols = np.arange(n)
     return inl[best, :, cols].T & (count[best, cols] >= 2)
+
+
+_PAIRS: dict[int, np.ndarray] = {}
+
+
+def _pairs(V: int) -> np.ndarray:
+    """(C, 2) all view pairs ``a < b`` in lexicographic order."""
+    if V not in _PAIRS:
+        _PAIRS[V] = np.array(list(combinations(range(V), 2)), dtype=int).reshape(-1, 2)
+    return _PAIRS[V]
 
 
 def triangulate_robust(
@@ -213,6 +276,6 @@ def triangulate_robust(
 
 def _dlt_with_errors(rig: _Rig, nxy: np.ndarray, w: np.ndarray) -> tuple:
     """X (n, 3), normalized errors (V, n) and depths (V, n) of the weighted DLT."""
-    X = _dlt(rig.Rt, nxy, w)
+    X = _solve_terms(_dlt_terms(_rig_basis(rig), nxy, w).sum(-3))
     err, z = _normalized_errors(rig.Rt, X, nxy)
     return X, err, z
