@@ -122,14 +122,14 @@ class FlatDetections:
         return view_blocks(self.view)
 
     @cached_property
-    def pairings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def pairings(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-detection terms of :func:`reprojection_costs`, computed once per frame:
-        normalized coordinates as complex numbers (N, 2, K), confidences (N, 2, K) and
-        their nonzero mask as floats (N, 2, K), each in the plain (index 0) and the
-        left/right-swapped (index 1) keypoint order."""
+        normalized coordinates as complex numbers (N, 2, K), and confidences followed by
+        their nonzero mask as floats (N, 2, 2, K); index 1 of the second axis is the
+        left/right-swapped keypoint order."""
         perm = _pairings(self.keypoints.shape[1], True)
         cd = self.keypoints[:, perm, 2]
-        return as_complex(self.normalized)[:, perm], cd, (cd != 0).astype(float)
+        return as_complex(self.normalized)[:, perm], np.stack([cd, cd != 0], 2)
 
 
 def view_blocks(view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -292,14 +292,17 @@ def reprojection_costs(
     proj = Xc[..., :2] / np.where(z > 1e-6, z, np.nan)  # (P K, V, 2), NaN behind
     pv = as_complex(proj).T.reshape(V, P, K)[det.view]  # (N, P, K)
     # plain and left/right-swapped pairings in one pass: (N, S, P, K), S = 1 or 2
-    xc, cd, nz = det.pairings  # (N, 2, K) each
+    xc, cdnz = det.pairings  # (N, 2, K), (N, 2, 2, K)
     if not flips:
-        xc, cd, nz = xc[:, :1], cd[:, :1], nz[:, :1]
+        xc, cdnz = xc[:, :1], cdnz[:, :1]
+    S = xc.shape[1]
     err = np.fmin(np.abs(xc[:, :, None] - pv[:, None]), clip)  # NaN (behind) -> clip too
-    # confidence-weighted sums over the keypoints as matrix products
-    num = ((err * c3) @ cd[..., None])[..., 0]  # (N, S, P)
-    den = cd @ c3.T
-    shared = nz @ (c3 != 0).T.astype(float)
+    # confidence-weighted sums over the keypoints as matrix products: the numerator, and
+    # in one product both the weight sums and the shared keypoint counts
+    num = ((err * c3) @ cdnz[:, :, 0, :, None])[..., 0]  # (N, S, P)
+    sums = cdnz.reshape(N, 2 * S, K) @ np.concatenate([c3, c3 != 0]).T  # (N, 2 S, 2 P)
+    den = sums[:, 0::2, :P]
+    shared = sums[:, 1::2, P:]
     cost = np.where(shared >= min_shared, num / np.maximum(den, 1e-12), np.inf)
     cost = cost.transpose(1, 2, 0)  # (S, P, N)
     if not flips:

@@ -179,12 +179,13 @@ def trimmed_points(
         X[drop] = _solve_rows((feats[drop] * wu[drop][:, None]).reshape(-1, 4 * V) @ rig.basis)
         err[drop] = _view_errors(rig, X[drop], xc[drop])
     n = np.maximum(nused, 1)
-    # non-finite errors (behind a camera; a singular system gives NaN) count as 1e6 px:
-    # quality 0, never an inlier
+    # non-finite errors (behind a camera; a singular system gives NaN) count as 1e6 px,
+    # which makes the quality exactly 0 (exp(-1e12 / (2 V sigma^2)) underflows): such
+    # points are not triangulated, and such views never inliers
     err_px = np.fmin(err * rig.focal, 1e6)
     rms2 = np.where(used, err_px * err_px, 0.0).sum(1) / n
-    q = np.clip(wu.sum(1) / n, 0, 1) * np.exp(rms2 * (-0.5 / sigma_px**2))
-    ok = (nused >= 2) & ~(used & ~np.isfinite(err)).any(1) & (q > 0)
+    q = np.minimum(wu.sum(1) / n, 1.0) * np.exp(rms2 * (-0.5 / sigma_px**2))
+    ok = (nused >= 2) & (q > 0)
     out = np.where(ok[:, None], np.concatenate([X, q[:, None]], 1), 0.0)
     return out, used & (err_px < outlier_px)
 
