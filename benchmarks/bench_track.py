@@ -19,15 +19,28 @@ Speed: process time per frame of ``GeometricTracker.step`` (association + robust
 triangulation + track update) at 12, 8 and 4 views and 2 people, after 10 warm-up
 frames; the paper mode (ORB + SIFT feature matching) and the geometric mode on the
 real Demo_MultiPerson videos (4 views, 1088x1920; video decoding not counted).
+
+Before / after, side by side::
+
+    python benchmarks/bench_track.py --speed-only --baseline 6b6b749   # any git revision
+
+runs the synthetic speed rows of this checkout and of that revision (``git archive`` into
+a temporary folder, its ``src`` first on the path) in alternating subprocesses, several
+rounds, and keeps the best median of each: the machine is shared, so both sides see the
+same load. ``--speed-only`` alone prints the speed table without the accuracy tables.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import json
 import os
 import pickle
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 from collections import Counter
 from pathlib import Path
@@ -149,32 +162,108 @@ def bench_own_scene(frames: int) -> str:
                   rows)
 
 
-def bench_speed(frames: int, seed: int) -> list[list]:
+SPEED_ROWS = [(V, tri) for V in (12, 8, 4) for tri in ("fast", "ransac")]
+
+
+def speed_streams(frames: int, seed: int) -> dict[int, tuple]:
+    """Cameras and detections of the synthetic speed scene, per number of views."""
     model = toy_body_model()
     full = rigs.mhhi_rig()
     scene = synth.procedural_scene(model, full, frames=frames, seed=seed, distance=0.5)
     dets = cached(f"speed_{frames}_{seed}", lambda: synth.render_detections(
         scene, NoiseConfig.preset("default"), seed=seed))
-    rows = []
-    for V in (12, 8, 4):
+    out = {}
+    for V in sorted({v for v, _ in SPEED_ROWS}):
         cams = rigs.select_views(full, V)
-        sub = synth.subset_detections(dets, [full.index(c) for c in cams])
-        for tri in ("fast", "ransac"):
-            runs = []
-            for _ in range(3):  # the machine is shared: keep the best of three runs
-                tr = GeometricTracker(cams, TrackConfig(triangulation=tri))
-                for fd in sub.frames[:10]:
-                    tr.step(fd)
-                times = []
-                for fd in sub.frames[10:]:
-                    t0 = time.process_time()
-                    tr.step(fd)
-                    times.append(time.process_time() - t0)
-                runs.append((np.median(times), np.mean(times)))
-            med, mean = min(runs)
-            rows.append([f"geometric, triangulation {tri}", f"synthetic, {V} views, 2 people",
-                         f"{1000 * med:.2f} (mean {1000 * mean:.2f})"])
+        out[V] = (cams, synth.subset_detections(dets, [full.index(c) for c in cams]).frames)
+    return out
+
+
+def time_row(cams, frames, tri: str) -> tuple[float, float]:
+    """Median and mean process time (seconds) of one step, after 10 warm-up frames."""
+    tr = GeometricTracker(cams, TrackConfig(triangulation=tri))
+    for fd in frames[:10]:
+        tr.step(fd)
+    times = []
+    for fd in frames[10:]:
+        t0 = time.process_time()
+        tr.step(fd)
+        times.append(time.process_time() - t0)
+    return float(np.median(times)), float(np.mean(times))
+
+
+def speed_label(V: int, tri: str) -> list[str]:
+    return [f"geometric, triangulation {tri}", f"synthetic, {V} views, 2 people"]
+
+
+def bench_speed(frames: int, seed: int) -> list[list]:
+    streams = speed_streams(frames, seed)
+    rows = []
+    for V, tri in SPEED_ROWS:
+        # the machine is shared: keep the best of three runs
+        med, mean = min(time_row(*streams[V], tri) for _ in range(3))
+        rows.append(speed_label(V, tri) + [f"{1000 * med:.2f} (mean {1000 * mean:.2f})"])
     return rows
+
+
+def speed_worker(frames: int, seed: int) -> None:
+    """Serve ``--baseline``: read "V triangulation" lines, answer one JSON timing each."""
+    streams = speed_streams(frames, seed)
+    print("ready", flush=True)
+    for line in sys.stdin:
+        V, tri = line.split()
+        print(json.dumps(time_row(*streams[int(V)], tri)), flush=True)
+
+
+class _Worker:
+    """A :func:`speed_worker` process running the code in ``src`` (None: this checkout)."""
+
+    def __init__(self, src: Path | None, frames: int, seed: int):
+        env = dict(os.environ)
+        if src is not None:
+            env["PYTHONPATH"] = os.pathsep.join([str(src)] + [p for p in [env.get("PYTHONPATH")]
+                                                              if p])
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--speed-worker",
+               "--speed-frames", str(frames), "--seed", str(seed)]
+        self.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     text=True, cwd=tempfile.gettempdir() if src else ROOT)
+        if self.proc.stdout.readline().strip() != "ready":
+            raise RuntimeError("speed worker failed to start")
+
+    def run(self, V: int, tri: str) -> tuple[float, float]:
+        self.proc.stdin.write(f"{V} {tri}\n")
+        self.proc.stdin.flush()
+        return tuple(json.loads(self.proc.stdout.readline()))
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait()
+
+
+def bench_baseline(rev: str, frames: int, seed: int, rounds: int) -> tuple[str, list[list]]:
+    """Speed rows of git revision ``rev`` and of this checkout, one run of each in turn."""
+    with tempfile.TemporaryDirectory() as tmp:
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "src"],
+                                 capture_output=True, check=True).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", rev],
+                                capture_output=True, text=True, check=True).stdout.strip()
+        before, after = _Worker(Path(tmp) / "src", frames, seed), _Worker(None, frames, seed)
+        rows = []
+        try:
+            for V, tri in SPEED_ROWS:
+                b, a = [], []
+                for _ in range(rounds):
+                    b.append(before.run(V, tri))
+                    a.append(after.run(V, tri))
+                (bm, bmean), (am, amean) = min(b), min(a)
+                rows.append(speed_label(V, tri) + [
+                    f"{1000 * bm:.2f} (mean {1000 * bmean:.2f})",
+                    f"{1000 * am:.2f} (mean {1000 * amean:.2f})", f"{am / bm:.2f}"])
+        finally:
+            before.close()
+            after.close()
+    return commit, rows
 
 
 def numpy_call_latency_us() -> float:
@@ -217,17 +306,52 @@ def main() -> None:
     ap.add_argument("--speed-frames", type=int, default=110)
     ap.add_argument("--demo-frames", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--speed-only", action="store_true",
+                    help="only the speed table (no accuracy tables)")
+    ap.add_argument("--baseline", metavar="REV",
+                    help="with --speed-only: also time git revision REV, side by side")
+    ap.add_argument("--rounds", type=int, default=5,
+                    help="alternating runs per row of --baseline (best median of each side)")
+    ap.add_argument("--speed-worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--write", action="store_true")
     args = ap.parse_args()
-    what, acc = bench_accuracy(args.frames, args.seed, ("geometric", "temporal", "none"))
-    own = bench_own_scene(args.frames)
-    speed = bench_speed(args.speed_frames, args.seed) + bench_demo(args.demo_frames)
-    text = "\n".join([
+    if args.speed_worker:  # one side of --baseline, in its own process
+        speed_worker(args.speed_frames, args.seed)
+        return
+    head = [
         "# Tracking benchmark",
         "",
         f"{datetime.date.today().isoformat()}, {platform.platform()}, {cpu_name()}, "
         f"Python {platform.python_version()}, NumPy {np.__version__}",
         "",
+    ]
+    load = (f"Load average while measuring: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+            "(other jobs shared the machine); one tiny NumPy operation (100-element add) took "
+            f"{numpy_call_latency_us():.2f} us.")
+    if args.speed_only:
+        if args.baseline:
+            commit, rows = bench_baseline(args.baseline, args.speed_frames, args.seed,
+                                          args.rounds)
+            table = _table(["method", "input", f"before ({commit}) ms / frame",
+                            "after ms / frame", "after / before"], rows)
+            note = (f"Median (mean) process time per frame over {args.speed_frames - 10} frames; "
+                    f"per row, {args.rounds} runs of each side in turn (before, after, before, "
+                    "...), the best of each.")
+        else:
+            table = _table(["method", "input", "ms / frame"],
+                           bench_speed(args.speed_frames, args.seed))
+            note = "Median (mean) per frame, best of 3 runs."
+        text = "\n".join(head + ["## Speed (process time per frame)", "", load + " " + note,
+                                  "", table, ""])
+        print(text)
+        if args.write:
+            out = ROOT / "benchmarks" / "results" / "track_quiet.md"
+            out.write_text(text)
+        return
+    what, acc = bench_accuracy(args.frames, args.seed, ("geometric", "temporal", "none"))
+    own = bench_own_scene(args.frames)
+    speed = bench_speed(args.speed_frames, args.seed) + bench_demo(args.demo_frames)
+    text = "\n".join(head + [
         f"## Identity accuracy: {what}, {args.frames} frames (`closecap.eval` scenes)",
         "",
         acc,
@@ -239,10 +363,7 @@ def main() -> None:
         "",
         "## Speed (process time per frame)",
         "",
-        f"Load average while measuring: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
-        "(other jobs shared the machine); one tiny NumPy operation (100-element add) took "
-        f"{numpy_call_latency_us():.2f} us. Synthetic rows: median (mean) per frame, "
-        "best of 3 runs.",
+        load + " Synthetic rows: median (mean) per frame, best of 3 runs.",
         "",
         _table(["method", "input", "ms / frame"], speed),
         "",
