@@ -130,16 +130,24 @@ def _normalized_errors(Rt: np.ndarray, X: np.ndarray, xy: np.ndarray) -> tuple:
     Rt (V, 3, 4), X (..., N, 3), xy (V, N, 2); a leading batch of X broadcasts to
     (..., V, N).
     """
+    err, z = _errors_by_point(Rt, X, xy.transpose(1, 0, 2))
+    return np.swapaxes(err, -1, -2), np.swapaxes(z, -1, -2)
+
+
+def _errors_by_point(Rt: np.ndarray, X: np.ndarray, xy: np.ndarray) -> tuple:
+    """:func:`_normalized_errors` with the views last: X (..., N, 3) and xy (N, V, 2) give
+    errors and depths (..., N, V), contiguous."""
     V = len(Rt)
-    # every view in one product: (..., N, 3) @ (3, 3 V) -> camera coordinates (..., N, V, 3)
-    Rcat = Rt[:, :, :3].transpose(2, 0, 1).reshape(3, 3 * V)
+    lead = X.shape[:-1]
+    Xh = np.ones((int(np.prod(lead)), 4))
+    Xh[:, :3] = X.reshape(-1, 3)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        # X is NaN / inf for points without two views; their errors are NaN and unused
-        Xc = (X.reshape(-1, 3) @ Rcat + Rt[:, :, 3].reshape(3 * V)).reshape(X.shape[:-1] + (V, 3))
-        Xc = np.swapaxes(Xc, -2, -3)  # (..., V, N, 3)
-        z = Xc[..., 2]
-        ex = Xc[..., 0] / z - xy[..., 0]
-        ey = Xc[..., 1] / z - xy[..., 1]
+        # X is NaN / inf for points without two views; their errors are NaN and unused.
+        # Every view in one product, camera x, y, z each (n, V) contiguous
+        Xc = (Xh @ Rt.transpose(2, 1, 0).reshape(4, 3 * V)).reshape(lead + (3, V))
+        z = Xc[..., 2, :]
+        ex = Xc[..., 0, :] / z - xy[..., 0]
+        ey = Xc[..., 1, :] / z - xy[..., 1]
     return np.sqrt(ex * ex + ey * ey), z
 
 
@@ -202,13 +210,14 @@ def _pair_consensus(rig: _Rig, nxy: np.ndarray, valid: np.ndarray, thr: np.ndarr
     # each view's unit-weight normal equations once, then summed per pair
     terms = _dlt_terms(_rig_basis(rig), nxy, np.ones((V, n)))  # (V, n, 12)
     Xh = _solve_terms(terms[pairs[:, 0]] + terms[pairs[:, 1]])  # (C, n, 3)
-    e, z = _normalized_errors(rig.Rt, Xh, nxy)  # (C, V, n)
-    inl = valid & (z > 0) & (e < thr)
-    count = np.where(pair_ok, inl.sum(1), -1)  # (C, n)
-    cost = np.where(inl, e / thr, 1.0).sum(1)  # truncated error, < V
+    # views last (contiguous) for the (C, n, V) arrays and their sums over the views
+    e, z = _errors_by_point(rig.Rt, Xh, nxy.transpose(1, 0, 2))
+    inl = valid.T & (z > 0) & (e < thr.T)
+    count = np.where(pair_ok, inl.sum(2), -1)  # (C, n)
+    cost = np.where(inl, e / thr.T, 1.0).sum(2)  # truncated error, < V
     best = np.argmax(count * (V + 1.0) - cost, axis=0)
     cols = np.arange(n)
-    return inl[best, :, cols].T & (count[best, cols] >= 2)
+    return inl[best, cols].T & (count[best, cols] >= 2)
 
 
 _PAIRS: dict[int, np.ndarray] = {}
