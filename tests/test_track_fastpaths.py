@@ -221,3 +221,20 @@ def test_clustering_returns_early_only_when_nothing_can_merge():
     assert cluster_detections(cost, view, 0.04, seeds=seeds) == [[0, 1, 2], [3], [4]]
     cost[3, 4] = cost[4, 3] = 0.01  # now they can
     assert cluster_detections(cost, view, 0.04, seeds=seeds) == [[0, 1, 2], [3, 4]]
+
+
+def test_normalized_errors_with_a_leading_batch_match_per_view_projection():
+    from closecap.cameras.triangulation import _normalized_errors
+
+    rng = np.random.default_rng(5)
+    geo = RigGeometry.from_cameras(ring_cameras(4))
+    X = rng.uniform(-1, 1, (3, 5, 3))  # (C, N, 3) hypotheses
+    xy = rng.normal(0, 0.2, (4, 5, 2))  # (V, N, 2)
+    err, z = _normalized_errors(geo.Rt, X, xy)
+    assert err.shape == z.shape == (3, 4, 5)
+    for c in range(3):
+        for v in range(4):
+            Xc = X[c] @ geo.Rt[v, :, :3].T + geo.Rt[v, :, 3]
+            np.testing.assert_allclose(z[c, v], Xc[:, 2], atol=1e-12)
+            np.testing.assert_allclose(
+                err[c, v], np.linalg.norm(Xc[:, :2] / Xc[:, 2:] - xy[v], axis=1), atol=1e-12)
