@@ -21,7 +21,7 @@ Normalised distances are pixels divided by the focal length (see
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -320,8 +320,8 @@ def oriented(det: FlatDetections, flip: np.ndarray) -> FlatDetections:
     def sw(a):
         return np.where(flip[:, None, None], a[:, perm], a)
 
-    return replace(det, keypoints=sw(det.keypoints), undistorted=sw(det.undistorted),
-                   normalized=sw(det.normalized))
+    return FlatDetections(sw(det.keypoints), sw(det.undistorted), det.view, det.index,
+                          sw(det.normalized))
 
 
 def cluster_detections(
