@@ -60,11 +60,8 @@ def _clean(X: np.ndarray) -> np.ndarray:
     return X
 
 
-_EYE3 = np.eye(3)
-
-
 def trimmed_basis(Rt: np.ndarray) -> np.ndarray:
-    """(4 V, 13) per-view constants of the DLT normal equations, from ``Rt`` (V, 3, 4).
+    """(4 V, 12) per-view constants of the DLT normal equations, from ``Rt`` (V, 3, 4).
 
     With ``r_i`` the rows of ``[R | t]``, a view with weight ``w`` and normalized
     ``(x, y)`` adds ``w (a a^T + b b^T)`` to the point's 4x4 normal matrix, where
@@ -72,10 +69,11 @@ def trimmed_basis(Rt: np.ndarray) -> np.ndarray:
     ``w (x^2 + y^2) r_2 r_2^T - w x (r_2 r_0^T + r_0 r_2^T) - w y (r_2 r_1^T + r_1 r_2^T)
     + w (r_0 r_0^T + r_1 r_1^T)``: linear in four features per view, ``w (x^2 + y^2), w x,
     w y, w``. So the first three rows of every point's normal matrix (all it takes to
-    solve for X) are one product ``features (N, 4 V) @ basis (4 V, 13)`` instead of
+    solve for X) are one product ``features (N, 4 V) @ basis (4 V, 12)`` instead of
     building and multiplying the (N, 2 V, 4) DLT rows: at these sizes NumPy's cost is
-    per call, not per element. Columns 0-11 are the rows 0-2 of the 4x4 matrix, row by
-    row; column 12 is the trace of its 3x3 block (for the ridge of :func:`_solve_rows`).
+    per call, not per element. The product gives, row by row, ``[A + r I | -b]`` for the
+    system ``A X = -b``: the last column negated, and the relative ridge
+    ``r = 1e-9 trace(A)`` (linear in the features too) on the diagonal.
     """
     r0, r1, r2 = Rt[:, 0], Rt[:, 1], Rt[:, 2]
 
@@ -84,8 +82,11 @@ def trimmed_basis(Rt: np.ndarray) -> np.ndarray:
 
     G = np.stack([outer(r2, r2), -(outer(r2, r0) + outer(r0, r2)),
                   -(outer(r2, r1) + outer(r1, r2)), outer(r0, r0) + outer(r1, r1)])
-    G = G.reshape(4 * len(Rt), 12)
-    return np.ascontiguousarray(np.concatenate([G, G[:, [0, 5, 10]].sum(1, keepdims=True)], 1))
+    G = G.reshape(4 * len(Rt), 3, 4)
+    trace = G[:, 0, 0] + G[:, 1, 1] + G[:, 2, 2]
+    G[:, :, 3] *= -1.0
+    G[:, [0, 1, 2], [0, 1, 2]] += 1e-9 * trace[:, None]
+    return np.ascontiguousarray(G.reshape(4 * len(Rt), 12))
 
 
 def triangulate_trimmed(
@@ -118,7 +119,7 @@ def triangulate_trimmed(
 class TrimmedRig:
     """Per-rig constants of :func:`trimmed_points` (compute once per calibration).
 
-    basis: (4 V, 13) :func:`trimmed_basis`. Rcat: (3, 3 V) and tcat: (3 V,) with
+    basis: (4 V, 12) :func:`trimmed_basis`. Rcat: (3, 3 V) and tcat: (3 V,) with
     ``(X @ Rcat + tcat).reshape(N, V, 3)`` the camera coordinates of world points X
     (N, 3) in every view (one matrix product for all views). focal: (V,) pixels.
     """
@@ -200,15 +201,19 @@ def _view_errors(rig: TrimmedRig, X: np.ndarray, xc: np.ndarray) -> np.ndarray:
 
 
 def _solve_rows(M: np.ndarray) -> np.ndarray:
-    """Solve ``A x = -b`` for symmetric A, with ``M`` (N, 13) = ``[A | b]`` row by row
-    (the first three rows of a 4x4 normal matrix) and the trace of A; -> (N, 3).
+    """Solve the (N, 3, 3) systems of ``M`` (N, 12) = ``[A + r I | -b]`` row by row (from
+    :func:`trimmed_basis`) for X (N, 3).
 
-    A relative 1e-9 ridge keeps singular systems (fewer than two views; their
-    quality is 0 anyway) from stopping the batch.
+    The relative 1e-9 ridge ``r`` and the absolute 1e-21 added here (below the precision of
+    any point seen by a view) keep singular systems (fewer than two views; their quality
+    is 0 anyway) from stopping the batch.
     """
-    Ab = M[:, :12].reshape(-1, 3, 4)
-    ridge = 1e-9 * np.maximum(M[:, 12], 1e-12)
-    return np.linalg.solve(Ab[:, :, :3] + ridge[:, None, None] * _EYE3, -Ab[:, :, 3:])[..., 0]
+    Ab = (M + _RIDGE).reshape(-1, 3, 4)
+    return np.linalg.solve(Ab[:, :, :3], Ab[:, :, 3:])[..., 0]
+
+
+_RIDGE = np.zeros(12)
+_RIDGE[[0, 5, 10]] = 1e-21
 
 
 _BONE_A = np.array([i for i, _ in SIGNATURE_BONES])
