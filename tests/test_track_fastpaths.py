@@ -238,3 +238,19 @@ def test_normalized_errors_with_a_leading_batch_match_per_view_projection():
             np.testing.assert_allclose(z[c, v], Xc[:, 2], atol=1e-12)
             np.testing.assert_allclose(
                 err[c, v], np.linalg.norm(Xc[:, :2] / Xc[:, 2:] - xy[v], axis=1), atol=1e-12)
+
+
+def test_flatten_keeps_the_first_keypoints_of_ragged_detections():
+    from closecap.types import Person2D
+
+    cams = ring_cameras(2)
+    geo = RigGeometry.from_cameras(cams)
+    rng = np.random.default_rng(3)
+    a = np.c_[rng.uniform(100, 900, (25, 2)), np.full(25, 0.9)]  # 25 rows (e.g. BODY_25)
+    b = np.c_[rng.uniform(100, 900, (23, 2)), np.full(23, 0.9)]
+    for views in [((Person2D(a),), (Person2D(b),)), ((Person2D(a),), (Person2D(a[:24]),))]:
+        det = flatten_detections(views, cams, geo, 0.1)
+        assert det.keypoints.shape == (2, 23, 3)
+        np.testing.assert_array_equal(det.keypoints[0], a[:23])
+        np.testing.assert_array_equal(det.view, [0, 1])
+        np.testing.assert_array_equal(det.index, [0, 0])

@@ -142,18 +142,26 @@ def flatten_detections(
     views, cams, geo: RigGeometry, min_conf: float, num_keypoints: int = 23
 ) -> FlatDetections:
     """Stack ``FrameDetections.views`` into a :class:`FlatDetections`."""
-    people = [p for ps in views for p in ps]
-    if not people:
+    kps, vid, idx = [], [], []
+    for v, people in enumerate(views):
+        for i, p in enumerate(people):
+            kps.append(p.keypoints)
+            vid.append(v)
+            idx.append(i)
+    if not kps:
         e = np.zeros((0, num_keypoints, 3))
         z = np.zeros(0, dtype=int)
         return FlatDetections(e, e[..., :2], z, z, e[..., :2])
-    vid = np.array([v for v, ps in enumerate(views) for _ in ps], dtype=int)
-    idx = np.array([i for ps in views for i in range(len(ps))], dtype=int)
-    shape = people[0].keypoints.shape
-    if shape[0] >= num_keypoints and all(p.keypoints.shape == shape for p in people):
-        kp = np.array([p.keypoints for p in people], dtype=float)[:, :num_keypoints]
+    vid = np.array(vid)
+    idx = np.array(idx)
+    try:  # one call when every person has the same keypoint array shape (the usual case)
+        kp = np.array(kps, dtype=float)
+    except ValueError:  # ragged
+        kp = None
+    if kp is not None and kp.ndim == 3 and kp.shape[1] >= num_keypoints:
+        kp = kp[:, :num_keypoints]
     else:
-        kp = np.stack([np.asarray(p.keypoints, dtype=float)[:num_keypoints] for p in people])
+        kp = np.stack([np.asarray(k, dtype=float)[:num_keypoints] for k in kps])
     c = kp[..., 2]
     if np.isfinite(kp.sum()):  # the usual case: one check instead of three masks
         kp[..., 2] = np.where(c >= min_conf, c, 0.0)
