@@ -295,10 +295,14 @@ def reprojection_costs(
     V = len(geo.Rt)
     c3 = points3d[..., 3]  # (P, K)
     xyz = np.where(c3[..., None] > 0, points3d[..., :3], 0.0).reshape(P * K, 3)
-    Xc = (xyz @ geo.trimmed.Rcat + geo.trimmed.tcat).reshape(P * K, V, 3)
-    z = Xc[..., 2:]
-    proj = Xc[..., :2] / np.where(z > 1e-6, z, np.nan)  # (P K, V, 2), NaN behind
-    pv = as_complex(proj).T.reshape(V, P, K)[det.view]  # (N, P, K)
+    # camera coordinates (3, V, P K) in one product, then complex projections (V, P, K)
+    Xc = (geo.trimmed.Rcat.T @ xyz.T + geo.trimmed.tcat[:, None]).reshape(3, V, P * K)
+    z = Xc[2]
+    zz = np.where(z > 1e-6, z, np.nan)  # NaN behind the camera
+    proj = np.empty((V, P * K), dtype=np.complex128)
+    np.divide(Xc[0], zz, out=proj.real)
+    np.divide(Xc[1], zz, out=proj.imag)
+    pv = proj.reshape(V, P, K)[det.view]  # (N, P, K)
     # plain and left/right-swapped pairings in one pass: (N, S, P, K), S = 1 or 2
     xc, cdnz = det.pairings  # (N, 2, K), (N, 2, 2, K)
     if not flips:

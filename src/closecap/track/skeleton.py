@@ -120,8 +120,10 @@ class TrimmedRig:
     """Per-rig constants of :func:`trimmed_points` (compute once per calibration).
 
     basis: (4 V, 12) :func:`trimmed_basis`. Rcat: (3, 3 V) and tcat: (3 V,) with
-    ``(X @ Rcat + tcat).reshape(N, V, 3)`` the camera coordinates of world points X
-    (N, 3) in every view (one matrix product for all views). focal: (V,) pixels.
+    ``(X @ Rcat + tcat).reshape(N, 3, V)`` the camera coordinates of world points X
+    (N, 3) in every view (one matrix product for all views), x, y and z each a
+    contiguous (N, V) block (element-wise work then runs along the views, not along
+    pairs of coordinates). focal: (V,) pixels.
     """
 
     basis: np.ndarray
@@ -133,8 +135,8 @@ class TrimmedRig:
     def from_rt(cls, Rt: np.ndarray, focal: np.ndarray) -> TrimmedRig:
         V = len(Rt)
         return cls(basis=trimmed_basis(Rt),
-                   Rcat=np.ascontiguousarray(Rt[:, :, :3].transpose(2, 0, 1).reshape(3, 3 * V)),
-                   tcat=np.ascontiguousarray(Rt[:, :, 3].reshape(3 * V)),
+                   Rcat=np.ascontiguousarray(Rt[:, :, :3].transpose(2, 1, 0).reshape(3, 3 * V)),
+                   tcat=np.ascontiguousarray(Rt[:, :, 3].T.reshape(3 * V)),
                    focal=np.asarray(focal, dtype=float))
 
 
@@ -194,10 +196,21 @@ def trimmed_points(
 def _view_errors(rig: TrimmedRig, X: np.ndarray, xc: np.ndarray) -> np.ndarray:
     """(n, V) normalized reprojection errors of points X (n, 3) against xc (n, V) complex
     normalized coordinates; +inf where the point is not in front of the camera."""
-    Xc = (X @ rig.Rcat + rig.tcat).reshape(len(X), len(rig.focal), 3)
-    front = Xc[..., 2] > 0
-    proj = Xc[..., :2] / np.where(front, Xc[..., 2], np.nan)[..., None]  # NaN: no warnings
-    return np.where(front, np.abs(as_complex(proj) - xc), np.inf)
+    Xc = (X @ rig.Rcat + rig.tcat).reshape(len(X), 3, len(rig.focal))
+    return _image_distance(Xc[:, 0], Xc[:, 1], Xc[:, 2], xc, 0.0, np.inf)
+
+
+def _image_distance(x: np.ndarray, y: np.ndarray, z: np.ndarray, xc: np.ndarray,
+                    min_depth: float, behind: float) -> np.ndarray:
+    """Distance between the projections ``(x / z, y / z)`` of camera coordinates x, y, z
+    (...) and complex normalized coordinates xc (broadcastable); ``behind`` where
+    ``z <= min_depth``. The projections are written straight into a complex array."""
+    front = z > min_depth
+    zz = np.where(front, z, np.nan)  # NaN: no division warnings
+    proj = np.empty(z.shape, dtype=np.complex128)
+    np.divide(x, zz, out=proj.real)
+    np.divide(y, zz, out=proj.imag)
+    return np.where(front, np.abs(proj - xc), behind)
 
 
 def _solve_rows(M: np.ndarray) -> np.ndarray:
