@@ -312,7 +312,7 @@ def reprojection_costs(
     # confidence-weighted sums over the keypoints as matrix products: the numerator, and
     # in one product both the weight sums and the shared keypoint counts
     num = ((err * c3) @ cdnz[:, :, 0, :, None])[..., 0]  # (N, S, P)
-    sums = cdnz.reshape(N, 2 * S, K) @ np.concatenate([c3, c3 != 0]).T  # (N, 2 S, 2 P)
+    sums = (cdnz.reshape(N * 2 * S, K) @ np.concatenate([c3, c3 != 0]).T).reshape(N, 2 * S, 2 * P)
     den = sums[:, 0::2, :P]
     shared = sums[:, 1::2, P:]
     cost = np.where(shared >= min_shared, num / np.maximum(den, 1e-12), np.inf)
