@@ -254,3 +254,33 @@ def test_flatten_keeps_the_first_keypoints_of_ragged_detections():
         np.testing.assert_array_equal(det.keypoints[0], a[:23])
         np.testing.assert_array_equal(det.view, [0, 1])
         np.testing.assert_array_equal(det.index, [0, 0])
+
+
+@pytest.mark.parametrize("gate", [0.15, 0.5])
+def test_per_view_assignment_with_and_without_conflicts_is_the_per_view_optimum(gate):
+    from scipy.optimize import linear_sum_assignment
+
+    from closecap.track.multiview import assign_per_view
+
+    rng = np.random.default_rng(1)
+    fast = 0
+    for _ in range(60):
+        V, P = 4, 3
+        view = np.sort(rng.integers(0, V, 8))
+        cost = rng.uniform(0, 1, (P, len(view)))
+        cost[rng.random(cost.shape) < 0.1] = np.inf
+        det = type("D", (), {"view": view, "n": len(view)})()
+        got = assign_per_view(cost, det, gate=gate)
+        ok = cost < gate
+        by_view = [ok[:, view == v] for v in np.unique(view)]
+        fast += all((b.sum(0) <= 1).all() and (b.sum(1) <= 1).all() for b in by_view)
+        ref = [[] for _ in range(P)]
+        for v in np.unique(view):
+            cols = np.flatnonzero(view == v)
+            c = np.where(cost[:, cols] < gate, cost[:, cols], 1e6)
+            c = np.concatenate([c, np.where(np.eye(P) > 0, gate, 1e6)], 1)
+            for r, k in zip(*linear_sum_assignment(c), strict=True):
+                if k < len(cols) and c[r, k] < 1e6:
+                    ref[r].append(int(cols[k]))
+        assert got == ref
+    assert 0 < fast < 60 if gate == 0.15 else fast < 60  # both branches are exercised

@@ -65,14 +65,21 @@ def assign_per_view(cost: np.ndarray, det: FlatDetections, gate: float) -> list[
     # the views with detections (computed once per frame for FlatDetections)
     views, in_view = det.view_blocks if isinstance(det, FlatDetections) else view_blocks(det.view)
     R = P * len(views)
-    # rows (person, view); columns: the detections, then one "unmatched" column per row
-    c = np.full((R, N + R), BIG)
-    ok = in_view & (np.isfinite(cost) & (cost < gate))[:, None]
-    np.copyto(c[:, :N].reshape(P, len(views), N), cost[:, None], where=ok)
-    c.reshape(-1)[N + np.arange(R) * (N + R + 1)] = gate
-    rows, cols = linear_sum_assignment(c)
-    keep = (cols < N) & (c[rows, cols] < BIG)
-    for r, col in zip((rows[keep] // len(views)).tolist(), cols[keep].tolist(), strict=True):
+    ok = in_view & (np.isfinite(cost) & (cost < gate))[:, None]  # (P, Vn, N) admissible
+    okr = ok.reshape(R, N)
+    if okr.sum(1).max() <= 1 and okr.sum(0).max() <= 1:
+        # no two admissible pairs share a row or a detection: taking every one of them
+        # (each costs less than leaving its row unmatched) is the unique optimum
+        rows, cols = np.nonzero(okr)
+    else:
+        # rows (person, view); columns: the detections, then one "unmatched" column per row
+        c = np.full((R, N + R), BIG)
+        np.copyto(c[:, :N].reshape(P, len(views), N), cost[:, None], where=ok)
+        c.reshape(-1)[N + np.arange(R) * (N + R + 1)] = gate
+        rows, cols = linear_sum_assignment(c)
+        keep = (cols < N) & (c[rows, cols] < BIG)
+        rows, cols = rows[keep], cols[keep]
+    for r, col in zip((rows // len(views)).tolist(), cols.tolist(), strict=True):
         out[r].append(col)
     return out
 
