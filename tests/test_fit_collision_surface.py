@@ -172,6 +172,13 @@ def test_problem_uses_the_surface_and_its_gradient(model):
             xm[i] -= h
             fd = (prob.evaluate(xp, stage)[0] - prob.evaluate(xm, stage)[0]) / (2 * h)
             assert abs(fd - g[i]) <= 1e-5 * scale
+    # a move beyond the linearisation's slack finds the contacts again: same cost as a
+    # fresh problem there
+    apart = prob.pack(poses[:, 3:], Rh, Th + np.array([[0, 0, 0], [0, -0.08, 0]]))
+    c_lin = prob.evaluate(apart, stage)[0]
+    fresh = FitProblem(model, rig, NoPrior(), units, cfg, pairs=[(0, 1)])
+    np.testing.assert_allclose(c_lin, fresh.evaluate(apart, stage)[0], rtol=1e-12)
+    assert c_lin > 0 and abs(c_lin - cost) > 1e-3 * cost
     # 3 m apart: gated out
     far = prob.pack(poses[:, 3:], Rh, Th + np.array([[0, 0, 0], [0, -3.0, 0]]))
     cost, H, g = prob.evaluate(far, stage)

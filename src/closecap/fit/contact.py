@@ -31,7 +31,7 @@ Units: metres; weights per squared metre.
 from __future__ import annotations
 
 import weakref
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -43,6 +43,7 @@ from closecap.body.rotation import rotvec_to_rotmat_and_left_jacobian
 
 MIN_VERTICES = 200  # models with fewer vertices (stick figures) have no usable surface
 FACING_COS = 0.3  # contact pairs need normals more than ~73 degrees apart (see find_contacts)
+GATE_PAD_M = 0.01  # part boxes this close count as near (the nearest sample may be beyond)
 MIN_COMPONENT_FRACTION = 0.03  # separate mesh parts smaller than this x the largest: inner
 
 
@@ -97,7 +98,10 @@ class SurfaceProxy:
     (P,), sorted by sample; ``psum`` (N, P) CSR sums pairs into samples; ``W`` (N, J)
     weights; ``Wsub`` (N, J) = W @ subtree. ``j0`` (J, 3), ``js`` (J*3, nb) rest joints and
     their shape derivative; ``bone_js`` (J, 3, nb); ``subtree`` (J, J); ``order`` the tree
-    order of :func:`closecap.body.lbs.tree_order`; ``parents`` (J,).
+    order of :func:`closecap.body.lbs.tree_order`; ``parents`` (J,). Parts (for gating):
+    samples grouped by their most weighted joint, ``part_order`` (N,) sample indices part
+    by part, ``part_starts`` (Q,) where each of the Q non-empty parts begins, ``part_of``
+    (N,) the part (0..Q-1) of each sample.
     """
 
     index: np.ndarray
@@ -117,6 +121,9 @@ class SurfaceProxy:
     subtree: np.ndarray
     order: lbs.TreeOrder
     parents: np.ndarray
+    part_order: np.ndarray
+    part_starts: np.ndarray
+    part_of: np.ndarray
 
     @property
     def num_samples(self) -> int:
@@ -172,6 +179,9 @@ def _build_proxy(model, num_samples: int) -> SurfaceProxy:
     subtree = lbs.subtree_matrix(parents)
     pk, pj = np.nonzero(weights)
     pd = getattr(model, "posedirs", None)
+    part = np.argmax(weights, axis=1)
+    part_order = np.argsort(part, kind="stable")
+    part_starts = np.flatnonzero(np.r_[True, np.diff(part[part_order]) != 0])
     return SurfaceProxy(
         index=idx, rest=vt[idx], shapedirs=sd[idx].reshape(len(idx) * 3, nb),
         posedirs=None if pd is None else np.asarray(pd, float)[idx].reshape(len(idx) * 3, -1),
@@ -179,7 +189,9 @@ def _build_proxy(model, num_samples: int) -> SurfaceProxy:
         psum=sp.csr_matrix((np.ones(len(pk)), (pk, np.arange(len(pk)))),
                            shape=(len(idx), len(pk))),
         W=weights, Wsub=weights @ subtree, j0=j0, js=js.reshape(nj * 3, nb), bone_js=bone_js,
-        subtree=subtree, order=lbs.tree_order(parents), parents=parents)
+        subtree=subtree, order=lbs.tree_order(parents), parents=parents,
+        part_order=part_order, part_starts=part_starts,
+        part_of=np.unique(part, return_inverse=True)[1])
 
 
 @dataclass(frozen=True)
@@ -224,7 +236,9 @@ def pose_surface(proxy: SurfaceProxy, poses, betas, Rh, Th) -> PosedSurface:
     a_t = g_t - np.einsum("bjcd,bjd->bjc", g_rot, joints)
     a = np.concatenate([g_rot, a_t[..., None]], axis=-1).reshape(b, nj, 12)
     tr = np.matmul(proxy.W, a).reshape(b, n, 3, 4)
-    points = np.einsum("bkcd,bkd->bkc", tr[..., :3], shaped) + tr[..., 3]
+    points = tr[..., 3] + tr[..., 0] * shaped[..., None, 0]
+    points += tr[..., 1] * shaped[..., None, 1]
+    points += tr[..., 2] * shaped[..., None, 2]
     n0 = proxy.normals
     normals = tr[..., 0] * n0[:, None, 0] + tr[..., 1] * n0[:, None, 1] \
         + tr[..., 2] * n0[:, None, 2]
@@ -316,21 +330,28 @@ def _in_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 def find_contacts(pa: np.ndarray, pb: np.ndarray, nb: np.ndarray, margin: float = 0.0,
                   max_depth: float = 0.08, na: np.ndarray | None = None,
-                  max_cos: float = FACING_COS) -> Contacts:
+                  max_cos: float = FACING_COS, cand_a: np.ndarray | None = None,
+                  cand_b: np.ndarray | None = None) -> Contacts:
     """Samples of a (pa (N, 3)) behind the tangent plane of their nearest sample of b
     (pb (M, 3), outward normals nb (M, 3)), within ``max_depth`` of it (metres).
 
     na: a's normals (N, 3); when given, a pair counts only if the two surfaces face each
     other (``na . nb < max_cos``): a point that went through a thin part of b (a hand)
     sees the far side's normal, parallel to its own, and would be pushed the wrong way.
+    cand_a, cand_b: optional sample indices to consider (from :func:`near_parts`).
     """
     pad = max_depth + margin
-    ia = _in_box(pa, pb.min(0) - margin, pb.max(0) + margin)
     empty = Contacts(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)))
+    ca = np.arange(len(pa)) if cand_a is None else cand_a
+    cb = np.arange(len(pb)) if cand_b is None else cand_b
+    if len(ca) == 0 or len(cb) == 0:
+        return empty
+    sub_b = pb[cb]
+    ia = ca[_in_box(pa[ca], sub_b.min(0) - margin, sub_b.max(0) + margin)]
     if len(ia) == 0:
         return empty
     q = pa[ia]
-    jb = _in_box(pb, q.min(0) - pad, q.max(0) + pad)
+    jb = cb[_in_box(sub_b, q.min(0) - pad, q.max(0) + pad)]
     if len(jb) == 0:
         return empty
     dist, k = cKDTree(pb[jb]).query(q, distance_upper_bound=pad)
@@ -344,34 +365,101 @@ def find_contacts(pa: np.ndarray, pb: np.ndarray, nb: np.ndarray, margin: float 
     return Contacts(ia[hit], j[hit], depth[hit], nb[j[hit]])
 
 
+def part_boxes(proxy: SurfaceProxy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned boxes (Q, 3) lo, hi of each part's samples; points (N, 3)."""
+    p = points[proxy.part_order]
+    return (np.minimum.reduceat(p, proxy.part_starts, axis=0),
+            np.maximum.reduceat(p, proxy.part_starts, axis=0))
+
+
+def near_parts(proxy: SurfaceProxy, pa: np.ndarray, pb: np.ndarray, pad: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Samples of a and of b whose part boxes come within ``pad`` of a part box of the
+    other body (the cheap gate: limbs and torsos far from the other person drop out)."""
+    lo_a, hi_a = part_boxes(proxy, pa)
+    lo_b, hi_b = part_boxes(proxy, pb)
+    meet = np.all((lo_a[:, None] - pad <= hi_b[None]) & (lo_b[None] - pad <= hi_a[:, None]), -1)
+    qa, qb = meet.any(1), meet.any(0)
+    ca, cb = _part_samples(proxy, qa), _part_samples(proxy, qb)
+    # then only the samples inside a (grown) box of a near part of the other body
+    ca = ca[_in_any_box(pa[ca], lo_b[qb] - pad, hi_b[qb] + pad)]
+    cb = cb[_in_any_box(pb[cb], lo_a[qa] - pad, hi_a[qa] + pad)]
+    return ca, cb
+
+
+def _in_any_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Mask (N,) of points (N, 3) inside at least one of the boxes lo, hi (Q, 3)."""
+    if len(p) == 0 or len(lo) == 0:
+        return np.zeros(len(p), bool)
+    return np.any(np.all((p[:, None] >= lo[None]) & (p[:, None] <= hi[None]), -1), 1)
+
+
+def _part_samples(proxy: SurfaceProxy, parts: np.ndarray) -> np.ndarray:
+    """Samples (sorted) of the parts flagged in ``parts`` (Q,)."""
+    return np.flatnonzero(parts[proxy.part_of])
+
+
+def _facing_pairs(pa, na, pb, nb, ca, cb, margin, max_depth, band):
+    """Both directions over candidate sets with one distance matrix: (i, j, e, n) of a's
+    samples in b, then of b's samples in a (i the penetrating body's sample)."""
+    A, B = pa[ca], pb[cb]
+    d2 = (np.einsum("ij,ij->i", A, A)[:, None] + np.einsum("ij,ij->i", B, B)[None]
+          - 2.0 * A @ B.T)
+    lim = (max_depth + margin) ** 2
+    out = []
+    for P, NP, Q, NQ, cp, cq, d in ((A, na[ca], B, nb[cb], ca, cb, d2),
+                                    (B, nb[cb], A, na[ca], cb, ca, d2.T)):
+        k = np.argmin(d, axis=1)
+        near = d[np.arange(len(k)), k] <= lim
+        nq = NQ[k]
+        e = np.einsum("ij,ij->i", Q[k] - P, nq) + margin
+        hit = near & (e > -band) & (np.einsum("ij,ij->i", NP, nq) < FACING_COS)
+        out.append((cp[hit], cq[k[hit]], e[hit], nq[hit]))
+    return out
+
+
 def contact_rows(proxy: SurfaceProxy, posed: PosedSurface, a: int, b: int, weight: float,
                  margin: float = 0.0, max_depth: float = 0.08, betas_a: bool = True,
-                 betas_b: bool = True):
+                 betas_b: bool = True, band: float = 0.0, gate: bool = True):
     """Residual rows of the penetration penalty between bodies a and b of ``posed``.
 
     Returns r (R,), Ja (R, C), Jb (R, C) with C = J*3 + nb + 6 model columns, R the rows
-    of a-in-b then b-in-a contacts; cost = 0.5 |r|^2.
+    of a-in-b then b-in-a contacts; cost = 0.5 |r|^2. With ``band`` > 0 (metres) points
+    up to ``band`` outside the other body are returned too, with r < 0 (for a caller that
+    linearises the rows and applies the hinge itself). gate: consider only samples near
+    the other body's nearby parts (:func:`near_parts`; fast, for the fit); False tests
+    every sample with :func:`find_contacts` (KD-trees; thorough, for ground truth).
     """
     sw = np.sqrt(weight)
     pts, nrm = posed.points, posed.normals
-    ab = find_contacts(pts[a], pts[b], nrm[b], margin, max_depth, nrm[a])
-    ba = find_contacts(pts[b], pts[a], nrm[a], margin, max_depth, nrm[b])
     ncol = proxy.num_joints * 3 + proxy.num_betas + 6
-    if len(ab.i) + len(ba.i) == 0:
-        return np.zeros(0), np.zeros((0, ncol)), np.zeros((0, ncol))
+    none = np.zeros(0), np.zeros((0, ncol)), np.zeros((0, ncol))
+    if gate:
+        ca, cb = near_parts(proxy, pts[a], pts[b], margin + band + GATE_PAD_M)
+        if len(ca) == 0 or len(cb) == 0:
+            return none
+        ab, ba = _facing_pairs(pts[a], nrm[a], pts[b], nrm[b], ca, cb, margin, max_depth,
+                               band)
+    else:
+        ab, ba = (astuple(find_contacts(pts[x], pts[y], nrm[y], margin + band, max_depth,
+                                        nrm[x]))
+                  for x, y in ((a, b), (b, a)))
+        ab = ab[:2] + (ab[2] - band, ab[3])
+        ba = ba[:2] + (ba[2] - band, ba[3])
+    na = len(ab[0])
+    if na + len(ba[0]) == 0:
+        return none
     # a's points in a contact: its own penetrating samples and its nearest samples to b's
-    ua, inv_a = np.unique(np.concatenate([ab.i, ba.j]), return_inverse=True)
-    ub, inv_b = np.unique(np.concatenate([ab.j, ba.i]), return_inverse=True)
-    Ga = surface_jacobian(proxy, posed, a, ua, betas_a)
-    Gb = surface_jacobian(proxy, posed, b, ub, betas_b)
-    na, nb_ = len(ab.i), len(ba.i)
+    ua, inv_a = np.unique(np.concatenate([ab[0], ba[1]]), return_inverse=True)
+    ub, inv_b = np.unique(np.concatenate([ab[1], ba[0]]), return_inverse=True)
+    Ga = surface_jacobian(proxy, posed, a, ua, betas_a)[inv_a]
+    Gb = surface_jacobian(proxy, posed, b, ub, betas_b)[inv_b]
     # a in b: e = n_j (q_j - p_i) + m;  b in a: e = n_i (p_i - q_j) + m (roles swapped)
-    Ja = np.concatenate([-np.einsum("rc,rcp->rp", ab.normal, Ga[inv_a[:na]]),
-                         np.einsum("rc,rcp->rp", ba.normal, Ga[inv_a[na:]])])
-    Jb = np.concatenate([np.einsum("rc,rcp->rp", ab.normal, Gb[inv_b[:na]]),
-                         -np.einsum("rc,rcp->rp", ba.normal, Gb[inv_b[na:]])])
-    del nb_
-    r = sw * np.concatenate([ab.depth, ba.depth])
+    n = np.concatenate([ab[3], ba[3]])
+    sign = np.r_[-np.ones(na), np.ones(len(ba[0]))]
+    Ja = sign[:, None] * np.einsum("rc,rcp->rp", n, Ga)
+    Jb = -sign[:, None] * np.einsum("rc,rcp->rp", n, Gb)
+    r = sw * np.concatenate([ab[2], ba[2]])
     return r, sw * Ja, sw * Jb
 
 

@@ -121,7 +121,8 @@ def separate_bodies(model, poses, betas, Rh, Th, config: SeparationConfig | None
         for a in range(P):
             for b in range(a + 1, P):
                 r, Ja, Jb = contact.contact_rows(proxy, posed, a, b, cfg.contact_weight,
-                                                 cfg.margin, cfg.max_depth, False, False)
+                                                 cfg.margin, cfg.max_depth, False, False,
+                                                 gate=False)
                 rs, Jas, Jbs = collision.collision_rows(centres[a], dcentres[a], centres[b],
                                                         dcentres[b], cfg.sphere_weight,
                                                         radii=radii)

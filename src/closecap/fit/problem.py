@@ -30,6 +30,9 @@ from closecap.fit.terms import (
 from closecap.keypoints import NUM_KEYPOINTS
 
 GATE_M = 0.25  # metres: the body surface lies within this of its keypoints' box
+CONTACT_BAND_M = 0.03  # metres: surface points this far outside the other body are linearised
+RELINEARISE_M = 0.05  # metres of keypoint motion after which contacts are found again
+NEAR_M = 0.35  # metres: keypoints farther than this from the other person may move more
 
 
 def _boxes_meet(Xa: np.ndarray, Xb: np.ndarray, pad: float) -> bool:
@@ -291,7 +294,7 @@ class FitProblem:
         if not pairs:
             return 0.0
         if x is not None and self._use_surface():
-            return self._surface_collisions(pairs, x, H, g)
+            return self._surface_collisions(pairs, x, X, H, g)
         cfg = self.config
         cost = 0.0
         centres, dcentres = collision.sphere_centres(X, dX)
@@ -306,7 +309,48 @@ class FitProblem:
     def _use_surface(self) -> bool:
         return self.config.collision_proxy == "surface" and contact.has_surface(self.model)
 
-    def _surface_collisions(self, pairs, x, H, g) -> float:
+    def _surface_collisions(self, pairs, x, X, H, g) -> float:
+        """Surface rows, linearised: the contacts (and points up to CONTACT_BAND_M outside
+        the other body) and their Jacobians are found at a point x0 and reused as
+        ``r = r0 + J (x - x0)`` with the hinge applied while no keypoint of the coupled
+        people moved more than its slack from its place at x0 (:meth:`_keypoint_slack`;
+        a few linearisations per frame instead of one per evaluation)."""
+        # the last few linearisations: a rejected far trial step must not evict the one
+        # the solver comes back to
+        lins = getattr(self, "_contact_lins", [])
+        moved = [np.max(np.linalg.norm(X - lin[3], axis=-1) - lin[4], initial=0.0)
+                 if lin[1] == pairs else np.inf for lin in lins]
+        k = int(np.argmin(moved)) if moved else -1
+        if k < 0 or moved[k] > 0:
+            lins = [(np.array(x, copy=True), pairs, self._contact_rows(pairs, x),
+                     np.array(X, copy=True), self._keypoint_slack(X, pairs))] + lins[:2]
+            self._contact_lins = lins
+            k = 0
+        x0, _, rows, _, _ = lins[k]
+        cost = 0.0
+        for (a, b), (r0, Ja, Jb) in zip(pairs, rows, strict=True):
+            if r0.size == 0:
+                continue
+            r = r0 + Ja @ (self._local(x, a) - self._local(x0, a)) \
+                + Jb @ (self._local(x, b) - self._local(x0, b))
+            on = r > 0
+            cost += self._pair_rows(H, g, a, b, r[on], Ja[on], Jb[on])
+        return cost
+
+    @staticmethod
+    def _keypoint_slack(X, pairs) -> np.ndarray:
+        """How far (metres) each keypoint (B, K) may move before the contacts are found
+        again: RELINEARISE_M, or more for keypoints far from every other coupled person
+        (their distance to the other's nearest keypoint minus NEAR_M)."""
+        slack = np.full(X.shape[:2], np.inf)
+        for a, b in pairs:
+            d = np.linalg.norm(X[a][:, None] - X[b][None], axis=-1)
+            slack[a] = np.minimum(slack[a], d.min(1) - NEAR_M)
+            slack[b] = np.minimum(slack[b], d.min(0) - NEAR_M)
+        return np.maximum(slack, RELINEARISE_M)
+
+    def _contact_rows(self, pairs, x):
+        """(r, Ja, Jb) in local columns per pair at x, band rows included (r <= 0)."""
         cfg = self.config
         proxy = contact.surface_proxy(self.model, cfg.contact_samples)
         used = sorted({u for pair in pairs for u in pair})
@@ -314,14 +358,21 @@ class FitProblem:
         poses = np.concatenate([np.zeros((len(used), 3)), pose_body[used]], axis=1)
         posed = contact.pose_surface(proxy, poses, betas[used], Rh[used], Th[used])
         slot = {u: k for k, u in enumerate(used)}
-        cost = 0.0
+        out = []
         for a, b in pairs:
             r, Ja, Jb = contact.contact_rows(
                 proxy, posed, slot[a], slot[b], cfg.collision_weight, cfg.collision_margin,
                 cfg.contact_max_depth, betas_a=self.beta_slices[a] is not None,
-                betas_b=self.beta_slices[b] is not None)
-            cost += self._pair_rows(H, g, a, b, r, Ja[:, self.cols], Jb[:, self.cols])
-        return cost
+                betas_b=self.beta_slices[b] is not None, band=CONTACT_BAND_M)
+            out.append((r, Ja[:, self.cols], Jb[:, self.cols]))
+        return out
+
+    def _local(self, x, u: int) -> np.ndarray:
+        """Unit u's local unknowns [pose_body, Rh, Th, betas] (fixed betas: zeros)."""
+        k = self.block
+        sl = self.beta_slices[u]
+        return np.concatenate([x[u * k:(u + 1) * k], x[sl] if sl is not None
+                               else np.zeros(self.nb)])
 
     def _pair_rows(self, H, g, a: int, b: int, r, Ja, Jb) -> float:
         """Scatter rows r (R,) with local Jacobians Ja, Jb (R, P) of units a and b."""
