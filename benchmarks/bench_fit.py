@@ -29,7 +29,12 @@ from closecap.cameras import triangulate_robust
 from closecap.eval.metrics import mpjpe, pve
 from closecap.eval.noise import NoiseConfig
 from closecap.eval.rigs import ring_rig
-from closecap.eval.synth import procedural_scene, render_detections, subset_detections
+from closecap.eval.synth import (
+    procedural_scene,
+    render_detections,
+    salsa_scene,
+    subset_detections,
+)
 from closecap.fit import FitConfig, fit_sequence
 from closecap.types import FrameTracks, TrackedPerson
 
@@ -89,6 +94,14 @@ def penetration(verts: list[np.ndarray], faces: np.ndarray, max_points: int = 15
                 depths.append(penetration_depths(va[::stride], vb, faces, method="exact"))
                 total += len(va[::stride])
     return summarize_depths(depths, total)
+
+
+def sequence_penetration(scene, model, every: int = 5) -> tuple[float, float]:
+    """Interpenetration of a scene's true bodies: p95 over frames of the per-frame p95,
+    and the max, cm (every ``every``-th frame, as for the fits)."""
+    pens = [penetration(scene.vertices(f), model.faces)
+            for f in range(0, scene.num_frames, every)]
+    return 100 * float(np.percentile([p.p95 for p in pens], 95)), 100 * max(p.max for p in pens)
 
 
 def run_fit(scene, tracks, model, config, pen_every: int = 5):
@@ -161,8 +174,6 @@ def main(argv=None) -> int:
     model = load_model(args.model)
     rig = ring_rig(8)
     if args.scene == "salsa":
-        from closecap.eval.synth import salsa_scene
-
         scene = salsa_scene(model, rig, trial="01", frames=frames, data_root=DATA)
         desc = "CMU salsa pair (trial 01, the closest window)"
     else:
@@ -188,16 +199,20 @@ def main(argv=None) -> int:
     # warm-up: the body model builds folded arrays and caches on first use
     for mode in ("default", "paper"):
         list(fit_sequence(tracks[:2], list(scene.cams), model, FitConfig.for_mode(mode)))
-    gt_pens = [penetration(scene.vertices(f), model.faces)
-               for f in range(0, scene.num_frames, 5)]
-    gp95 = 100 * float(np.percentile([p.p95 for p in gt_pens], 95))
-    gmax = 100 * max(p.max for p in gt_pens)
+    gp95, gmax = sequence_penetration(scene, model)
+    if args.scene == "salsa":
+        raw = salsa_scene(model, rig, trial="01", frames=frames, data_root=DATA, separate=False)
+        rp95, rmax = sequence_penetration(raw, model)
+        lines.append(f"| ground truth as retargeted (not used) | - | - | {rp95:.2f} | {rmax:.2f} "
+                     "| - | - | - | - |")
     lines.append(f"| ground truth | 0 | 0 | {gp95:.2f} | {gmax:.2f} | - | - | - | - |")
     configs = {"default": FitConfig.for_mode("default"),
                "default, no collision": FitConfig.for_mode("default", collision_weight=0.0),
+               "default, sphere proxy": FitConfig.for_mode("default", collision_proxy="spheres"),
                "paper": FitConfig.for_mode("paper")}
     if args.quick:
         configs.pop("default, no collision")
+        configs.pop("default, sphere proxy")
     results = {}
     for name, cfg in configs.items():
         r = run_fit(scene, tracks, model, cfg)
@@ -209,6 +224,14 @@ def main(argv=None) -> int:
                      f"{fmt(r['scratch_ms'])}; {fmt(r['scratch_cpu_ms'])} |")
         print(lines[-1], file=sys.stderr)
 
+    gt = scene.meta.get("gt_contact")
+    if gt:
+        lines += ["", f"Ground truth separated where the bodies interpenetrate "
+                  f"(`closecap.eval.synth`, version {gt['version']}): {gt['frames_changed']} of "
+                  f"{scene.num_frames} frames changed, keypoints moved by "
+                  f"{gt['keypoint_motion_mean_mm']:.1f} mm on average (max "
+                  f"{gt['keypoint_motion_max_mm']:.0f} mm); proxy depth "
+                  f"{gt['proxy_depth_before_mm']:.0f} -> {gt['proxy_depth_after_mm']:.0f} mm."]
     lines += ["", "## Error against the number of views (MPJPE / PVE mm; `min_views=1`)", "",
               "| views | default MPJPE | default PVE | paper MPJPE | paper PVE |",
               "|---|---|---|---|---|"]

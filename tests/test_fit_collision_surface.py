@@ -214,3 +214,21 @@ def test_config_rejects_unknown_proxy():
 
     with pytest.raises(CloseCapError):
         FitConfig(collision_proxy="boxes")
+
+
+def test_proxy_with_pose_correctives_follows_the_mesh():
+    """SMPL-layout files carry posedirs: the posed samples include them."""
+    from closecap.body import build_model
+    from closecap.eval.toybody import _arrays
+
+    arr = dict(_arrays())
+    rng = np.random.default_rng(5)
+    nv, nj = len(arr["v_template"]), len(arr["kintree_table"][0])
+    arr["posedirs"] = rng.normal(0, 0.01, (nv, 3, (nj - 1) * 9))
+    toy = build_model(arr, name="toy-correctives")
+    assert toy.posedirs is not None and contact.has_surface(toy)
+    proxy = contact.surface_proxy(toy, 100)
+    poses, betas, Rh, Th = _params(toy, rng)
+    posed = contact.pose_surface(proxy, poses, betas, Rh, Th)
+    out = toy.forward(poses, betas, Rh, Th)
+    np.testing.assert_allclose(posed.points, out.vertices[:, proxy.index], atol=1e-12)

@@ -289,11 +289,13 @@ def closest_window(model, a: PersonMotion, b: PersonMotion, frames: int) -> int:
 def salsa_scene(
     model, cams: Sequence[Camera], trial: str = "01", frames: int = 60, start: int | None = None,
     step: int = 4, data_root: str | Path = "../shared/data", cache_dir: str | Path | None = None,
+    separate: bool = True,
 ) -> Scene:
     """CMU salsa pair ``trial`` (60 lead, 61 follow): every ``step``-th frame of the 120 fps
     capture (the whole trial is retargeted once and cached), ``frames`` frames from
     ``start`` (in subsampled frames; None = the window where the dancers are closest),
-    centred on the origin (mean pelvis at frame 0)."""
+    centred on the origin (mean pelvis at frame 0). separate: see :func:`scene_from_people`
+    (the cache holds the retargeted motion; the separation runs on every build)."""
     lead, follow = _mocap_api("load_salsa_pair")(int(trial), data_root, model,
                                                  _cache(cache_dir), step=step)
     lead_m, follow_m = _motion(lead), _motion(follow)
@@ -302,14 +304,17 @@ def salsa_scene(
     people = [lead_m.window(start, frames), follow_m.window(start, frames)]
     people = _centre_on_origin(model, people)
     return scene_from_people(f"salsa{int(trial):02d}", model, cams, people, lead.fps,
-                             meta={"trial": trial, "start": start, "step": step})
+                             meta={"trial": trial, "start": start, "step": step},
+                             separate=separate)
 
 
 def pair_scene(
     model, cams: Sequence[Camera], clip_a: str | Path, clip_b: str | Path, distance: float = 0.8,
     frames: int = 60, start: int = 0, step: int = 4, cache_dir: str | Path | None = None,
+    separate: bool = True,
 ) -> Scene:
-    """Two single-person clips face to face ``distance`` m apart (0.5 hugging, 1.0 fighting)."""
+    """Two single-person clips face to face ``distance`` m apart (0.5 hugging, 1.0 fighting);
+    separate: see :func:`scene_from_people`."""
     load = _mocap_api("load_clip_motion")
     ma = load(clip_a, model, cache_dir=_cache(cache_dir), step=step)
     mb = load(clip_b, model, cache_dir=_cache(cache_dir), step=step)
@@ -319,7 +324,7 @@ def pair_scene(
     a, b = a.window(0, n), b.window(0, n)
     a, b = face_to_face(model, a, b, distance)
     return scene_from_people(f"pair_{Path(clip_a).stem}_{Path(clip_b).stem}", model, cams,
-                             [a, b], ma.fps, meta={"distance": distance})
+                             [a, b], ma.fps, meta={"distance": distance}, separate=separate)
 
 
 # ----------------------------------------------------------------------------- 2D
