@@ -308,10 +308,12 @@ def reprojection_costs(
     if not flips:
         xc, cdnz = xc[:, :1], cdnz[:, :1]
     S = xc.shape[1]
-    err = np.fmin(np.abs(xc[:, :, None] - pv[:, None]), clip)  # NaN (behind) -> clip too
+    err = np.abs(xc[:, :, None] - pv[:, None])
+    np.fmin(err, clip, out=err)  # NaN (behind the camera) -> clip too
+    err *= c3
     # confidence-weighted sums over the keypoints as matrix products: the numerator, and
     # in one product both the weight sums and the shared keypoint counts
-    num = ((err * c3) @ cdnz[:, :, 0, :, None])[..., 0]  # (N, S, P)
+    num = (err @ cdnz[:, :, 0, :, None])[..., 0]  # (N, S, P)
     sums = (cdnz.reshape(N * 2 * S, K) @ np.concatenate([c3, c3 != 0]).T).reshape(N, 2 * S, 2 * P)
     den = sums[:, 0::2, :P]
     shared = sums[:, 1::2, P:]

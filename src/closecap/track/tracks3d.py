@@ -87,7 +87,8 @@ def update_tracks(
     count = np.array([t.bone_count for t in tracks]) + good
     bones = np.array([t.bones for t in tracks])
     prev = np.where(np.isfinite(bones), bones, 0.0)
-    bones = np.where(good, prev + (np.where(good, b, 0.0) - prev) / np.maximum(count, 1), bones)
+    # running mean where the new length is known (NaN arithmetic elsewhere is discarded)
+    bones = np.where(good, prev + (b - prev) / np.maximum(count, 1), bones)
     for i, t in enumerate(tracks):
         t.velocity, t.points, t.bone_count, t.bones = velocity[i], merged[i], count[i], bones[i]
         t.last_frame = frame
