@@ -217,13 +217,17 @@ class GeometricTracker:
         else:
             track_ids, pred = [], np.zeros((0, 0, 4))
         clusters, T, X, det, strong = self.associate(det, pred)
-        nviews = np.array([len(c) for c in clusters], dtype=int)
-        keep = (nviews >= cfg.min_views) & in_volume(X, cfg.volume)
-        may_start = keep & (strong >= min(cfg.min_views_new, V))
+        # per-cluster flags as Python lists: a handful of clusters, cheaper than arrays
+        inside = in_volume(X, cfg.volume).tolist()
+        keep = [len(c) >= cfg.min_views and v for c, v in zip(clusters, inside, strict=True)]
+        need = min(cfg.min_views_new, V)
+        may_start = [k and s >= need for k, s in zip(keep, strong.tolist(), strict=True)]
         # the shape check matters only for would-be new people, not for the tracks' clusters
-        check = may_start & (np.arange(len(clusters)) >= (T if self.temporal else 0))
-        if check.any():
-            may_start[check] = plausible(X[check])
+        first_new = T if self.temporal else 0
+        check = [p for p, m in enumerate(may_start) if m and p >= first_new]
+        if check:
+            for p, good in zip(check, plausible(X[check]).tolist(), strict=True):
+                may_start[p] = good
         if self.temporal:
             seed_ids = [track_ids[p] if p < T else -1 for p in range(len(clusters))]
             app = None
@@ -233,8 +237,9 @@ class GeometricTracker:
                     for c, k in zip(clusters, keep, strict=True)
                 ]
             idx = [p for p in range(len(clusters)) if keep[p]]
+            starts = np.array([may_start[p] for p in idx], dtype=bool)
             ids_kept = self.tracks.assign(
-                X[idx], [seed_ids[p] for p in idx], may_start[idx], frame.frame,
+                X[idx], [seed_ids[p] for p in idx], starts, frame.frame,
                 None if app is None else [app[p] for p in idx],
             )
             ids = [-1] * len(clusters)
