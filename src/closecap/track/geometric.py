@@ -128,8 +128,11 @@ class FlatDetections:
         their nonzero mask as floats (N, 2, 2, K); index 1 of the second axis is the
         left/right-swapped keypoint order."""
         perm = _pairings(self.keypoints.shape[1], True)
-        cd = self.keypoints[:, perm, 2]
-        return as_complex(self.normalized)[:, perm], np.stack([cd, cd != 0], 2)
+        cdnz = np.empty((self.n, 2, 2, self.keypoints.shape[1]))
+        cd = cdnz[:, :, 0]
+        cd[...] = self.keypoints[:, perm, 2]
+        np.not_equal(cd, 0, out=cdnz[:, :, 1])
+        return as_complex(self.normalized)[:, perm], cdnz
 
 
 def view_blocks(view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
