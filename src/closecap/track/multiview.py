@@ -198,9 +198,8 @@ class GeometricTracker:
         # the flat (point, view) layout of trimmed_points, filled in one assignment
         xy = np.zeros((P, K, V, 2))
         w = np.zeros((P, K, V))
-        owner = [p for p, mem in enumerate(clusters) for _ in mem]
-        members = [m for mem in clusters for m in mem]
-        if members:
+        owner, members = _flat(clusters)
+        if len(members):
             views = det.view[members]
             xy[owner, :, views] = det.normalized[members]
             w[owner, :, views] = det.keypoints[members, :, 2]
@@ -268,6 +267,7 @@ def make_person(tid: int, members: list[int], det: FlatDetections, X: np.ndarray
     di = np.full(V, -1, dtype=int)
     k2 = np.zeros((V, K, 3))
     if members:
+        members = np.array(members)
         views = det.view[members]
         di[views] = det.index[members]
         k2[views] = det.keypoints[members]
