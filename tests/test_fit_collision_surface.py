@@ -7,6 +7,7 @@ from test_fit_support import stick_body_model
 from closecap.body import load_body_model
 from closecap.eval.penetration import penetration_depths, vertex_normals
 from closecap.fit import contact
+from closecap.fit import problem as problem_module
 from closecap.fit.config import FitConfig, Stage
 from closecap.fit.contact_resolve import SeparationConfig, separate_bodies
 from closecap.fit.problem import FitProblem, Unit
@@ -141,7 +142,7 @@ def test_contact_rows_jacobians_match_finite_differences(model, proxy):
             np.testing.assert_allclose(Jw[sel, c], fd[sel], atol=1e-5)
 
 
-def test_problem_uses_the_surface_and_its_gradient(model):
+def test_problem_uses_the_surface_and_its_gradient(model, monkeypatch):
     """FitProblem: surface rows for a meshed model (gradient in Th = d cost), none apart."""
     rig = None  # no data term in this stage
     poses, betas, Rh, Th = _face_to_face(model, 0.15)
@@ -172,13 +173,22 @@ def test_problem_uses_the_surface_and_its_gradient(model):
             xm[i] -= h
             fd = (prob.evaluate(xp, stage)[0] - prob.evaluate(xm, stage)[0]) / (2 * h)
             assert abs(fd - g[i]) <= 1e-5 * scale
-    # a move beyond the linearisation's slack finds the contacts again: same cost as a
-    # fresh problem there
+    # elsewhere the rows are the linearisation's, hinge applied: r = r0 + J dx
     apart = prob.pack(poses[:, 3:], Rh, Th + np.array([[0, 0, 0], [0, -0.08, 0]]))
     c_lin = prob.evaluate(apart, stage)[0]
+    (r0, Ja, Jb), = prob._contact_rows([(0, 1)], x)
+    r = r0 + Ja @ (prob._local(apart, 0) - prob._local(x, 0)) \
+        + Jb @ (prob._local(apart, 1) - prob._local(x, 1))
+    np.testing.assert_allclose(c_lin, 0.5 * np.sum(np.maximum(r, 0) ** 2), rtol=1e-9)
+    # with several linearisations allowed, a move beyond the slack finds the contacts
+    # again: the cost of a fresh problem there
+    monkeypatch.setattr(problem_module, "MAX_LINEARISATIONS", 3)
+    relin = FitProblem(model, rig, NoPrior(), units, cfg, pairs=[(0, 1)])
+    relin.evaluate(x, stage)
     fresh = FitProblem(model, rig, NoPrior(), units, cfg, pairs=[(0, 1)])
-    np.testing.assert_allclose(c_lin, fresh.evaluate(apart, stage)[0], rtol=1e-12)
-    assert c_lin > 0 and abs(c_lin - cost) > 1e-3 * cost
+    np.testing.assert_allclose(relin.evaluate(apart, stage)[0],
+                               fresh.evaluate(apart, stage)[0], rtol=1e-12)
+    assert len(relin._contact_lins) == 2
     # 3 m apart: gated out
     far = prob.pack(poses[:, 3:], Rh, Th + np.array([[0, 0, 0], [0, -3.0, 0]]))
     cost, H, g = prob.evaluate(far, stage)

@@ -30,9 +30,13 @@ from closecap.fit.terms import (
 from closecap.keypoints import NUM_KEYPOINTS
 
 GATE_M = 0.25  # metres: the body surface lies within this of its keypoints' box
-CONTACT_BAND_M = 0.03  # metres: surface points this far outside the other body are linearised
-RELINEARISE_M = 0.05  # metres of keypoint motion after which contacts are found again
-NEAR_M = 0.35  # metres: keypoints farther than this from the other person may move more
+CONTACT_BAND_M = 0.05  # metres: surface points this far outside the other body are linearised
+RELINEARISE_M = 0.05  # metres of relative keypoint motion after which contacts are refound
+NEAR_M = 0.35  # metres: keypoint pairs farther apart than this may move more
+# Linearisations per problem (then the nearest is reused). Salsa, 30 frames: 1 (at the warm
+# start's prediction) gave interpenetration p95 0.5 cm for +1 ms CPU per warm person-frame;
+# 3 gave 0.0 cm for +2.5 ms (warm-start steps move keypoints by 5-30 cm).
+MAX_LINEARISATIONS = 1
 
 
 def _boxes_meet(Xa: np.ndarray, Xb: np.ndarray, pad: float) -> bool:
@@ -312,21 +316,31 @@ class FitProblem:
     def _surface_collisions(self, pairs, x, X, H, g) -> float:
         """Surface rows, linearised: the contacts (and points up to CONTACT_BAND_M outside
         the other body) and their Jacobians are found at a point x0 and reused as
-        ``r = r0 + J (x - x0)`` with the hinge applied while no keypoint of the coupled
-        people moved more than its slack from its place at x0 (:meth:`_keypoint_slack`;
-        a few linearisations per frame instead of one per evaluation)."""
+        ``r = r0 + J (x - x0)`` with the hinge applied. With MAX_LINEARISATIONS > 1 they
+        are found again once an offset between a keypoint of one person and one of the
+        other changed by more than RELINEARISE_M (or, for keypoints farther apart than
+        NEAR_M, by more than their distance minus NEAR_M); by default once per problem
+        (one warm-start frame)."""
         # the last few linearisations: a rejected far trial step must not evict the one
         # the solver comes back to
-        lins = getattr(self, "_contact_lins", [])
-        moved = [np.max(np.linalg.norm(X - lin[3], axis=-1) - lin[4], initial=0.0)
-                 if lin[1] == pairs else np.inf for lin in lins]
+        lins = [lin for lin in getattr(self, "_contact_lins", []) if lin[1] == pairs]
+        if len(lins) == 1 and MAX_LINEARISATIONS == 1:
+            return self._linear_rows(pairs, x, lins[0], H, g)  # the common case: no checks
+        rel = self._relative_keypoints(X, pairs)
+        moved = [np.max(np.linalg.norm(rel - lin[3], axis=-1) - lin[4], initial=0.0)
+                 for lin in lins]
         k = int(np.argmin(moved)) if moved else -1
-        if k < 0 or moved[k] > 0:
-            lins = [(np.array(x, copy=True), pairs, self._contact_rows(pairs, x),
-                     np.array(X, copy=True), self._keypoint_slack(X, pairs))] + lins[:2]
+        if k < 0 or (moved[k] > 0 and len(lins) < MAX_LINEARISATIONS):
+            slack = np.maximum(np.linalg.norm(rel, axis=-1) - NEAR_M, RELINEARISE_M)
+            lins = [(np.array(x, copy=True), pairs, self._contact_rows(pairs, x), rel,
+                     slack)] + lins
             self._contact_lins = lins
             k = 0
-        x0, _, rows, _, _ = lins[k]
+        return self._linear_rows(pairs, x, lins[k], H, g)
+
+    def _linear_rows(self, pairs, x, lin, H, g) -> float:
+        """Scatter the linearised rows of ``lin`` at x (hinge applied); returns the cost."""
+        x0, _, rows, _, _ = lin
         cost = 0.0
         for (a, b), (r0, Ja, Jb) in zip(pairs, rows, strict=True):
             if r0.size == 0:
@@ -338,16 +352,10 @@ class FitProblem:
         return cost
 
     @staticmethod
-    def _keypoint_slack(X, pairs) -> np.ndarray:
-        """How far (metres) each keypoint (B, K) may move before the contacts are found
-        again: RELINEARISE_M, or more for keypoints far from every other coupled person
-        (their distance to the other's nearest keypoint minus NEAR_M)."""
-        slack = np.full(X.shape[:2], np.inf)
-        for a, b in pairs:
-            d = np.linalg.norm(X[a][:, None] - X[b][None], axis=-1)
-            slack[a] = np.minimum(slack[a], d.min(1) - NEAR_M)
-            slack[b] = np.minimum(slack[b], d.min(0) - NEAR_M)
-        return np.maximum(slack, RELINEARISE_M)
+    def _relative_keypoints(X, pairs) -> np.ndarray:
+        """Offsets (pairs, K, K, 3) between every keypoint of a and of b of each pair: the
+        contacts depend on them, not on a motion the two people share."""
+        return np.stack([X[a][:, None] - X[b][None] for a, b in pairs])
 
     def _contact_rows(self, pairs, x):
         """(r, Ja, Jb) in local columns per pair at x, band rows included (r <= 0)."""
