@@ -15,6 +15,7 @@ and the rest start new identities when they were seen by enough views.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -68,17 +69,24 @@ def update_tracks(
 
     points: (T, K, 4) the new skeleton of each track; appearance: T histograms or None.
     """
+    T = len(tracks)
     old = np.array([t.points for t in tracks])
-    dt = np.array([max(frame - t.last_frame, 1) for t in tracks], dtype=float)
     ok = points[..., 3] > 0
-    centers = pelvis(np.concatenate([old, points]))
-    old_c, new_c = centers[: len(old)], centers[len(old):]
-    v = (new_c - old_c) / dt[:, None]
-    speed = np.sqrt((v * v).sum(-1))
-    v *= (MAX_SPEED / np.maximum(speed, MAX_SPEED))[:, None]  # 1 below the limit
-    moving = (dt <= MAX_PREDICT_FRAMES) & np.isfinite(v.sum(-1))
-    velocity = np.array([t.velocity for t in tracks])
-    velocity = np.where(moving[:, None], 0.5 * velocity + 0.5 * v, 0.0)  # smoothed
+    # pelvis velocities: three numbers per track, cheaper in plain Python than as arrays
+    centers = pelvis(np.concatenate([old, points])).tolist()
+    velocity = []
+    for i, t in enumerate(tracks):
+        dt = max(frame - t.last_frame, 1)
+        v = [(b - a) / dt for a, b in zip(centers[i], centers[T + i], strict=True)]
+        speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        if dt <= MAX_PREDICT_FRAMES and math.isfinite(speed):
+            if speed > MAX_SPEED:
+                v = [x * (MAX_SPEED / speed) for x in v]
+            velocity.append([0.5 * p + 0.5 * x for p, x in zip(t.velocity.tolist(), v,
+                                                                   strict=True)])  # smoothed
+        else:
+            velocity.append([0.0, 0.0, 0.0])
+    velocity = np.array(velocity)
     # keep stale keypoints for prediction, less trusted
     merged = np.where(ok[..., None], points, old)
     merged[..., 3] *= np.where(ok, 1.0, 0.5)
