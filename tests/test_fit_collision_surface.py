@@ -176,7 +176,7 @@ def test_problem_uses_the_surface_and_its_gradient(model, monkeypatch):
     # elsewhere the rows are the linearisation's, hinge applied: r = r0 + J dx
     apart = prob.pack(poses[:, 3:], Rh, Th + np.array([[0, 0, 0], [0, -0.08, 0]]))
     c_lin = prob.evaluate(apart, stage)[0]
-    (r0, Ja, Jb), = prob._contact_rows([(0, 1)], x)
+    (r0, Ja, Jb, _), = prob._contact_rows([(0, 1)], x)
     r = r0 + Ja @ (prob._local(apart, 0) - prob._local(x, 0)) \
         + Jb @ (prob._local(apart, 1) - prob._local(x, 1))
     np.testing.assert_allclose(c_lin, 0.5 * np.sum(np.maximum(r, 0) ** 2), rtol=1e-9)
@@ -199,6 +199,7 @@ def test_problem_uses_the_surface_and_its_gradient(model, monkeypatch):
     assert not contact.has_surface(stick_body_model())
 
 
+@pytest.mark.slow
 def test_separate_bodies_pushes_the_surface_out(model):
     poses, betas, Rh, Th = _face_to_face(model, 0.22)
     before = model.forward(poses, betas, Rh, Th).vertices

@@ -342,13 +342,25 @@ class FitProblem:
         """Scatter the linearised rows of ``lin`` at x (hinge applied); returns the cost."""
         x0, _, rows, _, _ = lin
         cost = 0.0
-        for (a, b), (r0, Ja, Jb) in zip(pairs, rows, strict=True):
+        for (a, b), (r0, Ja, Jb, products) in zip(pairs, rows, strict=True):
             if r0.size == 0:
                 continue
             r = r0 + Ja @ (self._local(x, a) - self._local(x0, a)) \
                 + Jb @ (self._local(x, b) - self._local(x0, b))
             on = r > 0
-            cost += self._pair_rows(H, g, a, b, r[on], Ja[on], Jb[on])
+            if not on.any():
+                continue
+            key = on.tobytes()
+            if key not in products:  # J^T J of an active set: the same over most steps
+                ja, jb = Ja[on], Jb[on]
+                products[key] = (ja, jb, ja.T @ ja, jb.T @ jb, ja.T @ jb)
+            ja, jb, Haa, Hbb, Hab = products[key]
+            ro = r[on]
+            self._scatter(H, g, a, a, Haa, ja.T @ ro)
+            self._scatter(H, g, b, b, Hbb, jb.T @ ro)
+            self._scatter(H, None, a, b, Hab, None)
+            self._scatter(H, None, b, a, Hab.T, None)
+            cost += 0.5 * float(ro @ ro)
         return cost
 
     @staticmethod
@@ -358,7 +370,8 @@ class FitProblem:
         return np.stack([X[a][:, None] - X[b][None] for a, b in pairs])
 
     def _contact_rows(self, pairs, x):
-        """(r, Ja, Jb) in local columns per pair at x, band rows included (r <= 0)."""
+        """(r, Ja, Jb, {}) per pair at x in local columns, band rows included (r <= 0); the
+        dict caches normal-equation products per active set."""
         cfg = self.config
         proxy = contact.surface_proxy(self.model, cfg.contact_samples)
         used = sorted({u for pair in pairs for u in pair})
@@ -372,7 +385,7 @@ class FitProblem:
                 proxy, posed, slot[a], slot[b], cfg.collision_weight, cfg.collision_margin,
                 cfg.contact_max_depth, betas_a=self.beta_slices[a] is not None,
                 betas_b=self.beta_slices[b] is not None, band=CONTACT_BAND_M)
-            out.append((r, Ja[:, self.cols], Jb[:, self.cols]))
+            out.append((r, Ja[:, self.cols], Jb[:, self.cols], {}))
         return out
 
     def _local(self, x, u: int) -> np.ndarray:
