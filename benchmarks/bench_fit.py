@@ -104,10 +104,40 @@ def sequence_penetration(scene, model, every: int = 5) -> tuple[float, float]:
     return 100 * float(np.percentile([p.p95 for p in pens], 95)), 100 * max(p.max for p in pens)
 
 
+class TermTimer:
+    """CPU time spent in ``FitProblem._collisions`` while active (the interpenetration
+    term's own cost, measured directly rather than as a difference of two runs)."""
+
+    def __init__(self):
+        self.cpu = 0.0
+
+    def __enter__(self):
+        from closecap.fit.problem import FitProblem
+
+        self._orig = orig = FitProblem._collisions
+
+        def timed(problem, *args, **kwargs):
+            c = time.process_time()
+            try:
+                return orig(problem, *args, **kwargs)
+            finally:
+                self.cpu += time.process_time() - c
+
+        FitProblem._collisions = timed
+        return self
+
+    def __exit__(self, *exc):
+        from closecap.fit.problem import FitProblem
+
+        FitProblem._collisions = self._orig
+        return False
+
+
 def run_fit(scene, tracks, model, config, pen_every: int = 5):
     """Fit and score: MPJPE/PVE (mm), interpenetration (cm), timings (ms)."""
     t0, c0 = time.perf_counter(), time.process_time()
-    bodies = list(fit_sequence(tracks, list(scene.cams), model, config))
+    with TermTimer() as term:
+        bodies = list(fit_sequence(tracks, list(scene.cams), model, config))
     wall = time.perf_counter() - t0
     cpu = time.process_time() - c0
     kp_err, v_err, pens, warm, scratch, reproj = [], [], [], [], [], []
@@ -148,6 +178,7 @@ def run_fit(scene, tracks, model, config, pen_every: int = 5):
         "warm_cpu_ms": float(np.median(warm_cpu)) if warm_cpu else float("nan"),
         "scratch_cpu_ms": float(np.median(scratch_cpu)) if scratch_cpu else float("nan"),
         "person_frames": n,
+        "collision_cpu_ms_per_person_frame": 1e3 * term.cpu / max(n, 1),
     }
 
 
@@ -224,6 +255,10 @@ def main(argv=None) -> int:
                      f"{fmt(r['scratch_ms'])}; {fmt(r['scratch_cpu_ms'])} |")
         print(lines[-1], file=sys.stderr)
 
+    lines += ["", "Interpenetration term's own CPU time (`FitProblem._collisions`, timed "
+              "inside the same runs), ms per person-frame: " + ", ".join(
+                  f"{name} {r['collision_cpu_ms_per_person_frame']:.2f}"
+                  for name, r in results.items() if name != "paper") + "."]
     gt = scene.meta.get("gt_contact")
     if gt:
         lines += ["", f"Ground truth separated where the bodies interpenetrate "

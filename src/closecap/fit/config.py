@@ -90,7 +90,9 @@ class FitConfig:
         frame's; 0 turns it off. Units: the data term's squared pixels.
     temporal_trans_weight: same for Th, per squared metre.
     collision_weight: weight of the interpenetration penalty (per squared metre of
-        penetration depth, per row); 0 = off.
+        penetration depth, per surface point or sphere pair); 0 = off. Salsa, 30 frames:
+        5e5 kept the interpenetration p95 at 0.0 cm (8 views) and cost 18.5 / 33.7 mm
+        MPJPE / PVE at 4 views where 2e6 cost 24.0 / 40.3 (no term: 18.4 / 29.8).
     collision_margin: metres. Surface proxy: points count as penetrating this far outside
         the other body (a safety gap); spheres: they are shrunk by this.
     collision_proxy: "surface" (:mod:`closecap.fit.contact`: sample points on the skin,
@@ -132,7 +134,7 @@ class FitConfig:
     shape_samples: int = 6
     temporal_pose_weight: float = 200.0
     temporal_trans_weight: float = 2.0e4
-    collision_weight: float = 2.0e6
+    collision_weight: float = 5.0e5
     collision_margin: float = 0.0
     collision_proxy: str = "surface"
     contact_samples: int = 1000
