@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from closecap.fit.contact import vertex_normals  # noqa: F401  (one implementation, re-exported)
+
 _CHUNK = 2_000_000  # point x triangle pairs per chunk (~ 100 MB of temporaries)
 
 
@@ -100,17 +102,6 @@ def surface_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
     for s in range(0, len(p), step):
         out[s : s + step] = point_triangle_distance(p[s : s + step], tri).min(1)
     return out
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals; (V, 3), (F, 3) -> (V, 3)."""
-    v = np.asarray(vertices, dtype=float)
-    f = np.asarray(faces)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for i in range(3):
-        np.add.at(n, f[:, i], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 def penetration_depths(
