@@ -243,7 +243,8 @@ def points_forward(
 def _cross_rows(omega: np.ndarray, d: np.ndarray, out: np.ndarray) -> np.ndarray:
     """``out[n, :, a] = cross(omega[n, :, a], d[n])`` with the batch last.
 
-    omega (N, 3, 3, B), d (N, 3, B), out (N, 3, 3, B).
+    omega (N, 3, 3, B), d (N, 3, B), out (N, 3, 3, B); the axes N and B may be any pair
+    (the small-batch path passes (B, ..., A)).
     """
     tmp = np.empty(out.shape[:1] + out.shape[2:])
     dx, dy, dz = d[:, None, 0], d[:, None, 1], d[:, None, 2]
@@ -282,7 +283,7 @@ def points_jacobian(
         # the blocks are built (B, row, column, A) with the pairs innermost
         og = tr.omega[fp.ai].transpose(3, 1, 2, 0)  # (B, 3, 3, A)
         blocks = np.empty((b, 3, 3, len(fp.ak)))
-        _cross_pairs_last(og, dvec.transpose(2, 1, 0), blocks)
+        _cross_rows(og, dvec.transpose(2, 1, 0), blocks)  # any leading/trailing axes
         out = np.zeros((b, nk * 3 * ncol))
         out[:, fp.aidx_ra] = blocks.reshape(b, -1)
         out[:, fp.th_rows] = fp.th_vals[:, 0]
@@ -298,18 +299,6 @@ def points_jacobian(
         out = out_t.T.reshape(b, nk, 3, ncol)
     if fp.pose_mat is not None and drot is not None:
         out[..., : nj * 3] += _corrective_jacobian(fp, tr.rot, drot, pose_blocks)
-    return out
-
-
-def _cross_pairs_last(omega: np.ndarray, d: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """:func:`_cross_rows` with the pairs last: omega (B, 3, 3, N), d (B, 3, N) -> out
-    (B, 3, 3, N), ``out[b, :, a, n] = cross(omega[b, :, a, n], d[b, :, n])``."""
-    tmp = np.empty(out.shape[:1] + out.shape[2:])
-    dx, dy, dz = d[:, None, 0], d[:, None, 1], d[:, None, 2]
-    for row, (i, j, di, dj) in enumerate(((1, 2, dz, dy), (2, 0, dx, dz), (0, 1, dy, dx))):
-        np.multiply(omega[:, i], di, out=out[:, row])
-        np.multiply(omega[:, j], dj, out=tmp)
-        out[:, row] -= tmp
     return out
 
 
