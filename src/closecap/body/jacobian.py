@@ -43,16 +43,15 @@ class FoldedPoints:
 
     Pairs p: ``pk``/``pj`` (P,) point and joint, ``pW`` (P, 1, 1), ``pM`` (P, 3, 1),
     ``pS`` (P*3, nb), ``pP`` (P*3, np) or None; ``ksum`` (K, P) sums pairs into points.
-    Ancestor pairs a (the pose Jacobian's nonzero blocks): ``ak``/``ai`` (A,), ``aW``
-    (A, 1, 1) = Wsub, ``csum`` (A, P) subtree sums, ``aidx`` (A*9,) rows of the
-    batch-last Jacobian ``(K*3*ncol, B)`` that block entries (a, row, column) go to
-    (``aidx_ra``: the same in (row, column, a) order, for small batches); the
-    last K ancestor pairs are ``Rh`` (virtual joint J). ``th_rows``/``th_vals``: the
-    constant ``Th`` entries. Ancestor pairs are sorted by joint; ``groups`` lists
-    ``(joint, start, stop)``.
-    ``ksum``/``csum`` come dense (small batches) and as CSR (large ones); ``dsum`` (A,
-    P + J + 1) = ``[csum | -Wsub at column P + joint]`` gives the pose Jacobian's lever
-    arms ``C_ki - Wsub_ki Gt_i`` from the stacked ``[c; Gt; Th]`` in one product.
+    Ancestor pairs a (the pose Jacobian's nonzero blocks, sorted by joint): ``ak``/``ai``
+    (A,), ``aidx`` (A*9,) rows of the batch-last Jacobian ``(K*3*ncol, B)`` that block
+    entries (a, row, column) go to (``aidx_ra``: the same in (row, column, a) order, for
+    small batches); the last K ancestor pairs are ``Rh`` (virtual joint J).
+    ``th_rows``/``th_vals``: the constant ``Th`` entries.
+    ``dsum`` (A, P + J + 1) = ``[subtree sums over pairs | -Wsub at column P + joint]``
+    gives the pose Jacobian's lever arms ``C_ki - Wsub_ki Gt_i`` from the stacked
+    ``[c; Gt; Th]`` in one product. ``ksum``/``dsum`` come dense (small batches) and as
+    CSR (large ones).
     ``shape_mat`` (K*nb, (J+1)*3) maps the world rotations [Grot_0..Grot_J-1 | R(Rh)]
     to the shape Jacobian (a bone's parent rotation is its parent joint's Grot, or R(Rh)
     for the root: both sums of the derivation share one product); ``root`` its joint;
@@ -72,14 +71,10 @@ class FoldedPoints:
     ksum_sparse: sp.csr_matrix
     ak: np.ndarray
     ai: np.ndarray
-    aW: np.ndarray
-    csum: np.ndarray
-    csum_sparse: sp.csr_matrix
     dsum: np.ndarray
     dsum_sparse: sp.csr_matrix
     aidx: np.ndarray
     aidx_ra: np.ndarray
-    groups: tuple[tuple[int, int, int], ...]
     th_rows: np.ndarray
     th_vals: np.ndarray
     shape_mat: np.ndarray
@@ -92,7 +87,7 @@ class FoldedPoints:
         return self.num_joints * 3 + self.num_betas + 6
 
 
-def _build(W, M, S, P, subtree, bone_js, row_sum) -> FoldedPoints:
+def _build(W, M, S, P, subtree, parents, bone_js, row_sum) -> FoldedPoints:
     nk, nj = W.shape
     nb = S.shape[-1]
     ncol = nj * 3 + nb + 6
@@ -115,9 +110,6 @@ def _build(W, M, S, P, subtree, bone_js, row_sum) -> FoldedPoints:
     cols = np.concatenate([cols, np.full(nk, nj * 3 + nb)])
     order = np.argsort(ai, kind="stable")  # group ancestor pairs by joint
     ak, ai, csum, aw, cols = ak[order], ai[order], csum[order], aw[order], cols[order]
-    bounds = np.searchsorted(ai, np.arange(nj + 2))
-    groups = tuple((int(i), int(bounds[i]), int(bounds[i + 1])) for i in range(nj + 1)
-                   if bounds[i + 1] > bounds[i])
     c = np.arange(3)[None, :, None]
     a = np.arange(3)[None, None, :]
     aidx = ((ak[:, None, None] * 3 + c) * ncol + cols[:, None, None] + a).reshape(-1)
@@ -128,15 +120,8 @@ def _build(W, M, S, P, subtree, bone_js, row_sum) -> FoldedPoints:
     # shape Jacobian: columns (j, d) of Grot_j, then (m, d) of Grot_parent(m)
     s_dense = S.transpose(1, 2, 0, 3).reshape(nj * 3, nk * nb)
     g2 = np.einsum("km,mdn->mdkn", wsub, bone_js).reshape(nj, 3, nk * nb)
-    # parent of each joint from the subtree matrix: its deepest proper ancestor; the
-    # root's parent rotation is R(Rh), rotation source J
-    depth = subtree.sum(1)
-    parent = np.full(nj, nj)
-    for m in range(nj):
-        anc = np.flatnonzero(subtree[m] > 0)
-        anc = anc[anc != m]
-        if len(anc):
-            parent[m] = anc[np.argmax(depth[anc])]
+    # rotation source of each bone's parent rotation: the parent joint, R(Rh) (J) for the root
+    parent = np.where(np.asarray(parents) >= 0, parents, nj)
     src = np.zeros((nj + 1, 3, nk * nb))
     src[:nj] = s_dense.reshape(nj, 3, nk * nb)
     np.add.at(src, parent, g2)
@@ -150,10 +135,9 @@ def _build(W, M, S, P, subtree, bone_js, row_sum) -> FoldedPoints:
         pS=S[pk, pj].reshape(pairs * 3, nb),
         pP=None if P is None else P[pk, pj].reshape(pairs * 3, -1),
         ksum=ksum, ksum_sparse=sp.csr_matrix(ksum), ak=ak, ai=ai,
-        aW=aw[:, None, None], csum=csum, csum_sparse=sp.csr_matrix(csum), dsum=dsum,
-        dsum_sparse=sp.csr_matrix(dsum),
+        dsum=dsum, dsum_sparse=sp.csr_matrix(dsum),
         aidx=aidx, aidx_ra=aidx.reshape(-1, 3, 3).transpose(1, 2, 0).reshape(-1),
-        groups=groups, th_rows=th_rows, th_vals=th_vals,
+        th_rows=th_rows, th_vals=th_vals,
         shape_mat=np.ascontiguousarray(src.reshape((nj + 1) * 3, nk * nb).T),
         root=int(np.flatnonzero(parent == nj)[0]),
         pose_mat=pose_mat, row_sum=np.asarray(row_sum, dtype=float))
@@ -162,13 +146,14 @@ def _build(W, M, S, P, subtree, bone_js, row_sum) -> FoldedPoints:
 def fold_points(
     regressor, weights: np.ndarray, v_template: np.ndarray, shapedirs: np.ndarray,
     posedirs: np.ndarray | None, j0: np.ndarray, js: np.ndarray, subtree: np.ndarray,
-    bone_js: np.ndarray,
+    parents: np.ndarray, bone_js: np.ndarray,
 ) -> FoldedPoints:
     """Fold a (K, V) regressor (dense or sparse) into per-joint terms.
 
     weights (V, J); v_template (V, 3); shapedirs (V, 3, nb); posedirs (V, 3, np) or None;
     j0 (J, 3) rest joints of the mean shape; js (J, 3, nb) their shape derivative;
-    subtree (J, J) from :func:`closecap.body.lbs.subtree_matrix`; bone_js (J, 3, nb)
+    subtree (J, J) from :func:`closecap.body.lbs.subtree_matrix`; parents (J,), -1 at the
+    root; bone_js (J, 3, nb)
     shape derivative of each bone offset.
     """
     reg = sp.csr_matrix(regressor)
@@ -179,16 +164,16 @@ def fold_points(
     M = np.einsum("kvj,vc->kjc", kw, v_template[cols]) - W[..., None] * j0[None]
     S = np.einsum("kvj,vcn->kjcn", kw, shapedirs[cols]) - W[..., None, None] * js[None]
     P = None if posedirs is None else np.einsum("kvj,vcn->kjcn", kw, posedirs[cols])
-    return _build(W, M, S, P, subtree, bone_js, np.asarray(reg.sum(1)).ravel())
+    return _build(W, M, S, P, subtree, parents, bone_js, np.asarray(reg.sum(1)).ravel())
 
 
-def fold_joints(num_joints: int, num_betas: int, subtree: np.ndarray, bone_js: np.ndarray,
-                pose_dim: int | None) -> FoldedPoints:
+def fold_joints(num_joints: int, num_betas: int, subtree: np.ndarray, parents: np.ndarray,
+                bone_js: np.ndarray, pose_dim: int | None) -> FoldedPoints:
     """The posed joints as folded points: x_j = Gt_j."""
     nj = num_joints
     P = None if pose_dim is None else np.zeros((nj, nj, 3, pose_dim))
     return _build(np.eye(nj), np.zeros((nj, nj, 3)), np.zeros((nj, nj, 3, num_betas)), P,
-                  subtree, bone_js, np.ones(nj))
+                  subtree, parents, bone_js, np.ones(nj))
 
 
 _SPARSE_FROM_BATCH = 16  # batch size from which the pair sums use sparse products
@@ -271,9 +256,8 @@ def points_jacobian(
     ncol = fp.num_params
     # pose: lever arms (subtree sums over pairs minus Wsub * Gt_i: one product), then one
     # cross product per (point, ancestor) block against the gathered Omega_i
-    stacked = np.concatenate([c, tr.t]).reshape(len(c) + len(tr.t), 3 * b)
-    dvec = np.asarray(fp.dsum_sparse @ stacked if b >= _SPARSE_FROM_BATCH
-                      else fp.dsum @ stacked).reshape(-1, 3, b)  # (A, 3, B)
+    stacked = np.concatenate([c, tr.t])  # (P + J + 1, 3, B)
+    dvec = _sum_pairs(fp.dsum, fp.dsum_sparse, stacked)  # (A, 3, B)
     # shape: shape_mat (K*nb, (J+1)*3) @ [Grot | R(Rh)] as ((j, d), (c, b))
     rhs = np.concatenate([tr.rot, tr.parent_rot[fp.root][None]]).transpose(0, 2, 1, 3)
     rhs = rhs.reshape((nj + 1) * 3, 3 * b)

@@ -164,12 +164,12 @@ class BodyModel:
     def _folded(self) -> jac.FoldedPoints:
         return jac.fold_points(self.keypoint_regressor, self.weights, self.v_template,
                                self.shapedirs, self.posedirs, self._j0, self._js, self._subtree,
-                               self._bone_js)
+                               self.parents, self._bone_js)
 
     @cached_property
     def _folded_joints(self) -> jac.FoldedPoints:
-        return jac.fold_joints(self.num_joints, self.num_betas, self._subtree, self._bone_js,
-                               None)
+        return jac.fold_joints(self.num_joints, self.num_betas, self._subtree, self.parents,
+                               self._bone_js, None)
 
     # ---- input handling ---------------------------------------------------------------
     def _inputs(self, poses, betas, Rh, Th):
