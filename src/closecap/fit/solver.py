@@ -19,7 +19,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_factor, cho_solve
 from scipy.linalg.lapack import dpotrf, dpotrs, dtrtrs
 
 log = logging.getLogger(__name__)
@@ -121,41 +120,34 @@ def _block_cholesky_solve(h: np.ndarray, b: np.ndarray, blocks) -> np.ndarray | 
     return x
 
 
-def _dense_solve(h: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _jittered_chol(h: np.ndarray) -> np.ndarray | None:
+    """Lower Cholesky factor of h, adding a growing multiple of I (from 1e-10 of the
+    largest diagonal entry, x100 per try, 8 tries) until it is positive; None if never."""
     jitter = 0.0
     scale = max(float(np.max(np.abs(np.diag(h)))), 1e-12)
     for _ in range(8):
         c = _chol(h if jitter == 0.0 else h + jitter * np.eye(len(h)))
         if c is not None:
-            return dpotrs(c, b, lower=1)[0]
+            return c
         jitter = scale * 1e-10 if jitter == 0.0 else jitter * 100.0
+    return None
+
+
+def _dense_solve(h: np.ndarray, b: np.ndarray) -> np.ndarray:
+    c = _jittered_chol(h)
+    if c is not None:
+        return dpotrs(c, b, lower=1)[0]
     return np.linalg.lstsq(h, b, rcond=None)[0]
 
 
 def _block_pcg(h: np.ndarray, b: np.ndarray, blocks, rtol: float = 1e-10,
                max_iter: int | None = None) -> np.ndarray:
-    facs = []
-    for idx in blocks:
-        sub = h[np.ix_(idx, idx)]
-        facs.append((idx, sub))
-    inv = []
-    for idx, sub in facs:
-        jitter = 0.0
-        scale = max(float(np.max(np.abs(np.diag(sub)))), 1e-12)
-        for _ in range(8):
-            try:
-                a = sub if jitter == 0.0 else sub + jitter * np.eye(len(sub))
-                inv.append((idx, cho_factor(a, lower=True, check_finite=False)))
-                break
-            except (LinAlgError, ValueError):
-                jitter = scale * 1e-10 if jitter == 0.0 else jitter * 100.0
-        else:
-            inv.append((idx, None))
+    inv = [(idx, _jittered_chol(h[np.ix_(idx, idx)])) for idx in blocks]
 
     def precond(r):
         z = np.empty_like(r)
         for idx, f in inv:
-            z[idx] = r[idx] if f is None else cho_solve(f, r[idx], check_finite=False)
+            z[idx] = r[idx] if f is None else dpotrs(f, r[idx], lower=1)[0]
         return z
 
     x = np.zeros_like(b)
