@@ -279,14 +279,23 @@ class JointLimitPrior:
         p = np.atleast_2d(np.asarray(poses, dtype=float)).reshape(-1, self.num_joints, 3)
         return np.einsum("bld,ld->bl", p[:, self.joints], self.axes)
 
+    def active(self, poses: np.ndarray):
+        """The hinges that are on (bent the wrong way): batch index (n,), limit index (n,),
+        residual (n,) and its derivative (n, 3) with respect to that joint's 3 pose entries
+        (the only ones a row depends on)."""
+        s = self.flexion(poses) - self.lower
+        b, li = np.nonzero(s < 0)
+        return b, li, self.weight * s[b, li], self.weight * self.axes[li]
+
     def residuals_and_jacobian(self, poses: np.ndarray):
         """Residuals (B, L) and Jacobian (B, L, J*3) with respect to ``poses``."""
-        s = self.flexion(poses) - self.lower
-        wrong = s < 0
-        r = self.weight * np.where(wrong, s, 0.0)
-        B, L = s.shape
+        B = np.atleast_2d(np.asarray(poses)).shape[0]
+        L = len(self.joints)
+        b, li, rows, grads = self.active(poses)
+        r = np.zeros((B, L))
+        r[b, li] = rows
         J = np.zeros((B, L, self.num_joints, 3))
-        J[:, np.arange(L), self.joints] = self.weight * wrong[..., None] * self.axes
+        J[b, li, self.joints[li]] = grads
         return r, J.reshape(B, L, -1)
 
 

@@ -275,17 +275,12 @@ class FitProblem:
         """
         lim = self.joint_limits
         poses = np.concatenate([np.zeros((len(pose_body), 3)), pose_body], axis=1)
-        s = lim.flexion(poses) - lim.lower  # (B, L) radians
-        bad_u, bad_l = np.nonzero(s < 0)
-        if len(bad_u) == 0:
-            return 0.0
-        w = weight * lim.weight ** 2
-        for u, li in zip(bad_u, bad_l, strict=True):
-            a = lim.axes[li]
+        units, limits, rows, grads = lim.active(poses)
+        for u, li, r, a in zip(units, limits, rows, grads, strict=True):
             cols = slice(int(lim.joints[li]) * 3 - 3, int(lim.joints[li]) * 3)  # no root
-            Hu[u, cols, cols] += w * np.outer(a, a)
-            gu[u, cols] += w * s[u, li] * a
-        return 0.5 * w * float(np.sum(s[bad_u, bad_l] ** 2))
+            Hu[u, cols, cols] += weight * np.outer(a, a)
+            gu[u, cols] += weight * r * a
+        return 0.5 * weight * float(rows @ rows)
 
     def _collisions(self, X, dX, H, g, x=None) -> float:
         """Interpenetration rows of every coupled pair, added to H and g; returns the cost.
