@@ -25,6 +25,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
+from _bench import loop_count, write_result  # benchmarks/_bench.py
 from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.body import load_body_model
@@ -39,15 +40,7 @@ def _best(fn, repeat: int, min_time: float = 0.2) -> tuple[float, float]:
     CPU time (``time.process_time``) is reported next to wall time because the
     development machines are shared: other processes inflate wall time, not CPU time.
     """
-    fn()
-    n = 1
-    while True:
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        if time.perf_counter() - t0 >= min_time:
-            break
-        n *= 2
+    n, _ = loop_count(fn, min_time)
     best_wall = best_cpu = float("inf")
     for _ in range(repeat):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -126,8 +119,7 @@ def main(argv=None) -> int:
     table = run(args.model, args.repeat)
     print(table, end="")
     if args.write:
-        RESULTS.parent.mkdir(parents=True, exist_ok=True)
-        RESULTS.write_text(table)
+        write_result("body.md", table)
     return 0
 
 

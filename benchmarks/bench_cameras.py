@@ -21,6 +21,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from _bench import write_result  # benchmarks/_bench.py
 from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.cameras import (
@@ -134,9 +135,7 @@ def main() -> None:
     table = "\n".join(lines)
     print(table)
     if args.write:
-        path = ROOT / "benchmarks" / "results" / "cameras.md"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(table + "\n")
+        path = write_result("cameras.md", table + "\n")
         print(f"wrote {path}")
 
 

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _bench import write_result  # benchmarks/_bench.py
 from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.detect import DetectConfig, create_detector
@@ -182,9 +183,7 @@ def main() -> None:
     table = "\n".join(lines) + "\n"
     print(table)
     if args.write:
-        out = ROOT / "benchmarks" / "results" / "detect.md"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(table)
+        out = write_result("detect.md", table)
         print(f"wrote {out}")
 
 

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _bench import write_result  # benchmarks/_bench.py
 
 from closecap.cameras import triangulate_robust
 from closecap.eval.metrics import mpjpe, pve
@@ -303,9 +304,7 @@ def main(argv=None) -> int:
     text = "\n".join(lines) + "\n"
     print(text)
     if args.write:
-        out = Path(__file__).resolve().parent / "results" / "fit.md"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(text)
+        write_result("fit.md", text)
     return 0
 
 

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _bench import write_result  # benchmarks/_bench.py
 from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.io.atomic import atomic_write_json
@@ -125,9 +126,7 @@ def main() -> None:
         f"| {a} | {b} | {c} |\n" for a, b, c in rows)
     print(head + table)
     if args.write:
-        out = ROOT / "benchmarks" / "results" / "io.md"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(head + table)
+        out = write_result("io.md", head + table)
         print(f"wrote {out}")
 
 

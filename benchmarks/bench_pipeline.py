@@ -23,6 +23,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from _bench import write_result  # benchmarks/_bench.py
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -103,9 +105,7 @@ def main() -> None:
     text = "\n".join(lines) + "\n"
     print(text)
     if args.write:
-        out = ROOT / "benchmarks" / "results" / "pipeline.md"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(text)
+        write_result("pipeline.md", text)
 
 
 if __name__ == "__main__":

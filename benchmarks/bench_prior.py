@@ -19,6 +19,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+from _bench import loop_count, write_result  # benchmarks/_bench.py
 from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.body import load_body_model
@@ -34,16 +35,8 @@ CLIP = ROOT / ".." / "shared" / "data" / "mocap" / "cmu_asfamc_usc_csci520_sampl
 
 
 def _per_call(fn, min_time: float = 0.3) -> float:
-    fn()
-    n = 1
-    while True:
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        dt = time.perf_counter() - t0
-        if dt >= min_time:
-            return dt / n
-        n *= 2
+    n, dt = loop_count(fn, min_time)
+    return dt / n
 
 
 def run(model_path: str, frames: int) -> str:
@@ -99,8 +92,7 @@ def main() -> None:
     table = run(args.model, args.frames)
     print(table)
     if args.write:
-        RESULTS.parent.mkdir(parents=True, exist_ok=True)
-        RESULTS.write_text(table)
+        write_result("prior.md", table)
 
 
 if __name__ == "__main__":

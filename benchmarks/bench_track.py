@@ -46,6 +46,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from _bench import write_result  # benchmarks/_bench.py
 from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.eval import rigs, synth
@@ -345,8 +346,7 @@ def main() -> None:
                                   "", table, ""])
         print(text)
         if args.write:
-            out = ROOT / "benchmarks" / "results" / "track_quiet.md"
-            out.write_text(text)
+            write_result("track_quiet.md", text)
         return
     what, acc = bench_accuracy(args.frames, args.seed, ("geometric", "temporal", "none"))
     own = bench_own_scene(args.frames)
@@ -370,9 +370,7 @@ def main() -> None:
     ])
     print(text)
     if args.write:
-        out = ROOT / "benchmarks" / "results" / "track.md"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(text)
+        write_result("track.md", text)
 
 
 if __name__ == "__main__":
