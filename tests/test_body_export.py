@@ -2,19 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
-
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "export_anny.py"
+from toolmodules import load_tool
 
 
 def _tool():
-    spec = importlib.util.spec_from_file_location("export_anny", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("export_anny")
 
 
 def test_bone_merging_rules():

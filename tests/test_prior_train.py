@@ -1,18 +1,11 @@
 """tools/train_pose_prior.py: the NumPy EM and the unseen-rotation floor."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
-
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "train_pose_prior.py"
+from toolmodules import load_tool as _load
 
 
 def load_tool():
-    spec = importlib.util.spec_from_file_location("train_pose_prior", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return _load("train_pose_prior")
 
 
 def test_em_recovers_a_known_mixture():
