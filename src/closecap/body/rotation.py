@@ -239,3 +239,19 @@ def rotmat_to_rotvec(rotmat: np.ndarray) -> np.ndarray:
     # angle / sin(angle/2) -> 2 as the angle -> 0; guard the division.
     scale = np.where(sin_half > 1e-12, angle / np.maximum(sin_half, 1e-300), 2.0)
     return (vec * scale[:, None]).reshape(batch + (3,))
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None):
+    """Rotation R and translation t minimising sum w |R src + t - dst|^2.
+
+    src, dst: (N, 3) with N >= 3 non-collinear points; weights (N,). Returns R (3, 3), t (3,).
+    """
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, float)
+    w = w / w.sum()
+    mu_s = w @ src
+    mu_d = w @ dst
+    cov = (dst - mu_d).T @ ((src - mu_s) * w[:, None])
+    U, _, Vt = np.linalg.svd(cov)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    return R, mu_d - R @ mu_s

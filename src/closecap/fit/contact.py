@@ -39,7 +39,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from closecap.body import lbs
-from closecap.body.rotation import rotvec_to_rotmat_and_left_jacobian
+from closecap.body.rotation import rotvec_to_rotmat_and_left_jacobian, skew
 
 MIN_VERTICES = 200  # models with fewer vertices (stick figures) have no usable surface
 FACING_COS = 0.3  # contact pairs need normals more than ~73 degrees apart (see find_contacts)
@@ -253,14 +253,6 @@ def pose_surface(proxy: SurfaceProxy, poses, betas, Rh, Th) -> PosedSurface:
                         jl_rh=jl[:, nj], Th=Th)
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    k = np.zeros(v.shape + (3,))
-    k[..., 0, 1], k[..., 0, 2] = -v[..., 2], v[..., 1]
-    k[..., 1, 0], k[..., 1, 2] = v[..., 2], -v[..., 0]
-    k[..., 2, 0], k[..., 2, 1] = -v[..., 1], v[..., 0]
-    return k
-
-
 def surface_jacobian(proxy: SurfaceProxy, posed: PosedSurface, unit: int, idx: np.ndarray,
                      betas: bool = True) -> np.ndarray:
     """d points[unit, idx] / d [poses, betas, Rh, Th]: (n, 3, J*3 + nb + 6).
@@ -298,7 +290,7 @@ def surface_jacobian(proxy: SurfaceProxy, posed: PosedSurface, unit: int, idx: n
     pose[:, 1] = om[:, 2] * d[:, 0] - om[:, 0] * d[:, 2]
     pose[:, 2] = om[:, 0] * d[:, 1] - om[:, 1] * d[:, 0]
     p = posed.points[unit, idx]
-    out[:, :, nj * 3 + nb: nj * 3 + nb + 3] = -np.matmul(_skew(p - posed.Th[unit]),
+    out[:, :, nj * 3 + nb: nj * 3 + nb + 3] = -np.matmul(skew(p - posed.Th[unit]),
                                                          posed.jl_rh[unit][None])
     out[:, :, nj * 3 + nb + 3:] = np.eye(3)
     if betas and nb:

@@ -12,43 +12,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from closecap.body.rotation import kabsch, rotmat_to_rotvec
 from closecap.keypoints import COCO23_NAMES
+
+__all__ = ["TORSO", "init_global", "kabsch", "rotmat_to_rotvec"]
 
 TORSO = tuple(
     COCO23_NAMES.index(n) for n in ("left_shoulder", "right_shoulder", "left_hip", "right_hip")
 )
-
-
-def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None):
-    """Rotation R and translation t minimising sum w |R src + t - dst|^2.
-
-    src, dst: (N, 3) with N >= 3 non-collinear points; weights (N,). Returns R (3, 3), t (3,).
-    """
-    w = np.ones(len(src)) if weights is None else np.asarray(weights, float)
-    w = w / w.sum()
-    mu_s = w @ src
-    mu_d = w @ dst
-    cov = (dst - mu_d).T @ ((src - mu_s) * w[:, None])
-    U, _, Vt = np.linalg.svd(cov)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    return R, mu_d - R @ mu_s
-
-
-def rotmat_to_rotvec(R: np.ndarray) -> np.ndarray:
-    """Axis-angle (3,) of a rotation matrix (3, 3), robust near 0 and pi."""
-    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    angle = float(np.arccos(cos))
-    if angle < 1e-8:
-        return np.zeros(3)
-    if np.pi - angle < 1e-4:
-        # axis from the symmetric part: R + I = 2 a a^T near pi
-        M = (R + np.eye(3)) / 2.0
-        k = int(np.argmax(np.diag(M)))
-        axis = M[:, k] / np.sqrt(max(M[k, k], 1e-12))
-        return axis / np.linalg.norm(axis) * angle
-    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return axis / (2.0 * np.sin(angle)) * angle
 
 
 def _model_keypoints(model, pose_body, betas, Rh, Th) -> np.ndarray:

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares
 
+from closecap.body.rotation import kabsch
 from closecap.errors import InputError
 from closecap.mocap.clip import MocapClip
 from closecap.mocap.correspond import TABLES, canonical_name, detect_family
@@ -178,22 +179,11 @@ def _rigid_start(rig: JointRig, rest: np.ndarray, rows: np.ndarray, w: np.ndarra
     """(n + 6,) zero body pose and the Rh, Th rigidly aligning the rest joints to target."""
     n = 3 * (rig.num_joints - 1)
     x = np.zeros(n + 6)
-    R, t = _kabsch(rest[rows], target, w)
+    R, t = kabsch(rest[rows], target, w)
     c = rest[0] if rig.rotate_about_root else np.zeros(3)
     x[n:n + 3] = rotmat_to_rotvec(R)
     x[n + 3:] = t - c + R @ c
     return x
-
-
-def _kabsch(x: np.ndarray, y: np.ndarray, w: np.ndarray):
-    """R, t minimising sum w |R x + t - y|^2; x, y (N, 3)."""
-    w = w / w.sum()
-    mx, my = w @ x, w @ y
-    H = ((x - mx) * w[:, None]).T @ (y - my)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, my - R @ mx
 
 
 def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
