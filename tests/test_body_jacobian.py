@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from test_body_synth import make_model_arrays, make_smpl_arrays
 
-from closecap.body import build_model
+from closecap.body import build_model, load_body_model
 
 
 def _split(model, x):
@@ -84,8 +84,8 @@ def test_smpl_sized_jacobian_and_wrappers():
 
 
 def test_large_batch_paths_agree_with_single_bodies():
-    """Batches >= 32 build the transforms batch-last and use sparse sums; they must agree
-    with the one-body (matrix) path, which the finite-difference tests check."""
+    """Batches >= 32 go through the components-first kernel (closecap.body.batched); they
+    must agree with the one-body (matrix) path, which the finite-difference tests check."""
     model = build_model(make_model_arrays(nv=50, nj=7, nb=3, posedirs=True, seed=14))
     rng = np.random.default_rng(3)
     x = _random_x(model, 40, rng)
@@ -95,3 +95,18 @@ def test_large_batch_paths_agree_with_single_bodies():
         np.testing.assert_allclose(big.d_keypoints[b], one.d_keypoints[0], atol=1e-12)
         np.testing.assert_allclose(big.d_joints[b], one.d_joints[0], atol=1e-12)
         np.testing.assert_allclose(big.keypoints[b], one.keypoints[0], atol=1e-12)
+
+
+def test_large_batch_default_model_agrees_with_single_bodies():
+    """The default model's batched kernel (level-ordered joints, grouped shape products,
+    gathered result) against one body at a time."""
+    model = load_body_model("default")
+    rng = np.random.default_rng(8)
+    x = _random_x(model, 32, rng)
+    big = model.jacobian(*_split(model, x), joints=True)
+    for b in (0, 31):
+        one = model.jacobian(*_split(model, x[b:b + 1]), joints=True)
+        np.testing.assert_allclose(big.d_keypoints[b], one.d_keypoints[0], atol=1e-12)
+        np.testing.assert_allclose(big.d_joints[b], one.d_joints[0], atol=1e-12)
+        np.testing.assert_allclose(big.keypoints[b], one.keypoints[0], atol=1e-12)
+        np.testing.assert_allclose(big.joints[b], one.joints[0], atol=1e-12)

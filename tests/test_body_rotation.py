@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from closecap.body.rotation import (
-    rotmat_and_left_jacobian_batch_last,
+    rotmat_and_left_jacobian_cf,
     rotmat_to_rotvec,
     rotvec_to_rotmat,
     rotvec_to_rotmat_and_left_jacobian,
@@ -34,10 +34,10 @@ def test_rotmat_matches_scipy_and_round_trips(scale):
     rot2, jl = rotvec_to_rotmat_and_left_jacobian(r)
     np.testing.assert_allclose(rot2, rot, atol=1e-15)
     np.testing.assert_allclose(jl, so3_left_jacobian(r), atol=1e-13)
-    # the batch-last kernel (large batches): (N, 3, B) in, (N, 3, 3, B) out
-    rot3, jl3 = rotmat_and_left_jacobian_batch_last(r.reshape(4, 10, 3).transpose(0, 2, 1))
-    np.testing.assert_allclose(rot3.transpose(0, 3, 1, 2).reshape(-1, 3, 3), rot, atol=1e-15)
-    np.testing.assert_allclose(jl3.transpose(0, 3, 1, 2).reshape(-1, 3, 3), jl, atol=1e-15)
+    # the components-first kernel (large batches): (3, N, B) in, (3, 3, N, B) out
+    rot3, jl3 = rotmat_and_left_jacobian_cf(r.reshape(4, 10, 3).transpose(2, 0, 1))
+    np.testing.assert_allclose(rot3.transpose(2, 3, 0, 1).reshape(-1, 3, 3), rot, atol=1e-15)
+    np.testing.assert_allclose(jl3.transpose(2, 3, 0, 1).reshape(-1, 3, 3), jl, atol=1e-15)
 
 
 @pytest.mark.parametrize("scale", SCALES)

@@ -126,57 +126,6 @@ def global_transforms(
     return g[..., :3, :3], g[..., :3, 3]
 
 
-def matmul_batch_last(a: np.ndarray, b: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """3x3 matrix products with the batch last: (N, 3, 3, B) @ (N, 3, 3, B) -> (N, 3, 3, B).
-
-    Either operand may broadcast over N (size 1). Three broadcast multiply-adds.
-    """
-    shape = np.broadcast_shapes(a.shape, b.shape)
-    out = np.empty(shape) if out is None else out
-    np.multiply(a[:, :, 0, None], b[:, None, 0], out=out)
-    out += a[:, :, 1, None] * b[:, None, 1]
-    out += a[:, :, 2, None] * b[:, None, 2]
-    return out
-
-
-def matvec_batch_last(a: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """(N, 3, 3, B) @ (N, 3, B) -> (N, 3, B), batch last."""
-    out = a[:, :, 0] * v[:, None, 0]
-    out += a[:, :, 1] * v[:, None, 1]
-    out += a[:, :, 2] * v[:, None, 2]
-    return out
-
-
-def global_transforms_batch_last(
-    rot_t: np.ndarray, joints_t: np.ndarray, order: TreeOrder, root_rot_t: np.ndarray,
-    root_t_t: np.ndarray, out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`global_transforms` with the batch last, placed in the world by (R(Rh), Th).
-
-    rot_t (J, 3, 3, B) local rotations; joints_t (J, 3, B) rest joints; root_rot_t
-    (3, 3, B) = R(Rh); root_t_t (3, B) = Th. Returns world rotations (J, 3, 3, B), world
-    joint positions (J, 3, B) and each joint's parent world rotation (J, 3, 3, B) (R(Rh)
-    for a root), in joint order. One tree level at a time, joints of a level together.
-    out: optional arrays to fill, in that order (e.g. views of larger arrays).
-    """
-    nj, b = rot_t.shape[0], rot_t.shape[-1]
-    # bones J_j - J_parent(j) (roots: J_root), in perm order -> joint order
-    bone = (order.bone_matrix @ joints_t.reshape(nj, 3 * b)).reshape(nj, 3, b)[order.inv]
-    g_rot, g_t, parent = out if out is not None else (
-        np.empty((nj, 3, 3, b)), np.empty((nj, 3, b)), np.empty((nj, 3, 3, b)))
-    roots = order.perm[: order.num_roots]
-    parent[roots] = root_rot_t
-    g_rot[roots] = matmul_batch_last(root_rot_t[None], rot_t[roots])
-    g_t[roots] = matvec_batch_last(root_rot_t[None], bone[roots]) + root_t_t
-    for start, stop, ppos in order.spans:
-        lvl, par = order.perm[start:stop], order.perm[ppos]
-        gp = g_rot[par]
-        parent[lvl] = gp
-        g_rot[lvl] = matmul_batch_last(gp, rot_t[lvl])
-        g_t[lvl] = g_t[par] + matvec_batch_last(gp, bone[lvl])
-    return g_rot, g_t, parent
-
-
 def skin(
     weights: np.ndarray, g_rot: np.ndarray, g_t: np.ndarray, joints: np.ndarray,
     v_posed: np.ndarray,

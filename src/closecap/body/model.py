@@ -28,10 +28,9 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
+from closecap.body import batched, lbs
 from closecap.body import jacobian as jac
-from closecap.body import lbs
 from closecap.body.rotation import (
-    rotmat_and_left_jacobian_batch_last,
     rotvec_to_rotmat,
     rotvec_to_rotmat_and_left_jacobian,
     rotvec_to_rotmat_jacobian,
@@ -49,9 +48,10 @@ log = logging.getLogger(__name__)
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 DEFAULT_MODEL = ASSETS / "default_model.npz"
-# batch size from which Jacobians build the transforms batch-last (measured crossover on
-# the 2-core CPU: 24-32 people; below it the (B, J, 3, 3) matrix path has fewer calls)
-_BATCH_LAST_FROM = 32
+# batch size from which Jacobians use the components-first kernel (closecap.body.batched;
+# measured crossover on the 2-core CPU: 24-32 people; below it the (B, J, 3, 3) matrix
+# path has fewer calls)
+_BATCHED_FROM = 32
 
 
 @dataclass(frozen=True)
@@ -258,22 +258,20 @@ class BodyModel:
         poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
         b = poses.shape[0]
         fp = self._folded
-        if b >= _BATCH_LAST_FROM:
-            tr, rot, drot = self._transforms_batch_last(poses, betas, rh, th)
-            wg_t = tr.t[:-1].transpose(2, 0, 1)
-        else:
-            rot, drot, jl, _, wg_rot, wg_t, r_h = self._transforms(poses, betas, rh, th, True)
-            # parents' world rotations, the root's being R(Rh), then I for Rh itself
-            parent_rot = np.empty((b, self.num_joints + 1, 3, 3))
-            parent_rot[:, :-1] = wg_rot[:, self._parent_index]
-            parent_rot[:, self._root] = r_h
-            parent_rot[:, -1] = np.eye(3)
-            omega = np.matmul(parent_rot, jl)
-            tr = jac.Transforms(
-                rot=wg_rot.transpose(1, 2, 3, 0),
-                t=np.concatenate([wg_t, th[:, None]], axis=1).transpose(1, 2, 0),
-                parent_rot=parent_rot.transpose(1, 2, 3, 0),
-                omega=omega.transpose(1, 2, 3, 0))
+        if b >= _BATCHED_FROM:
+            return self._jacobian_batched(poses, betas, rh, th, joints)
+        rot, drot, jl, _, wg_rot, wg_t, r_h = self._transforms(poses, betas, rh, th, True)
+        # parents' world rotations, the root's being R(Rh), then I for Rh itself
+        parent_rot = np.empty((b, self.num_joints + 1, 3, 3))
+        parent_rot[:, :-1] = wg_rot[:, self._parent_index]
+        parent_rot[:, self._root] = r_h
+        parent_rot[:, -1] = np.eye(3)
+        omega = np.matmul(parent_rot, jl)
+        tr = jac.Transforms(
+            rot=wg_rot.transpose(1, 2, 3, 0),
+            t=np.concatenate([wg_t, th[:, None]], axis=1).transpose(1, 2, 0),
+            parent_rot=parent_rot.transpose(1, 2, 3, 0),
+            omega=omega.transpose(1, 2, 3, 0))
         pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
         kp, parts = jac.points_forward(fp, tr, betas.T, None if pfeat is None else pfeat.T)
         d_kp = jac.points_jacobian(fp, parts, kp, tr, drot, self._pose_blocks)
@@ -286,32 +284,38 @@ class BodyModel:
         return BodyJacobian(keypoints=kp, d_keypoints=d_kp, joints=np.ascontiguousarray(wg_t),
                             d_joints=d_j)
 
-    def _transforms_batch_last(self, poses, betas, rh, th):
-        """World transforms built batch-last (large batches): every step is a few
-        elementwise passes over (joints, batch) arrays instead of many small matrices.
+    def _jacobian_batched(self, poses, betas, rh, th, joints: bool) -> BodyJacobian:
+        """:meth:`jacobian` for large batches through the components-first kernel."""
+        nj = self.num_joints
+        tree = self._tree_plan
+        posed = batched.transforms(tree, poses, betas, rh, th)
+        pfeat = drot = None
+        if self.posedirs is not None:
+            local = posed.local[:, :3, tree.inv].transpose(3, 2, 0, 1)  # (B, J, 3, 3)
+            pfeat = lbs.pose_feature(local)
+            _, drot = rotvec_to_rotmat_jacobian(poses.reshape(-1, nj, 3))
+        kp, d_kp = batched.points_jacobian(self._point_plan, posed, betas, pfeat)
+        if drot is not None:
+            world_t = posed.world[:, :, tree.inv].transpose(2, 0, 1, 3)  # (J, 3, 3, B)
+            d_kp[..., : nj * 3] += jac._corrective_jacobian(self._folded, world_t, drot,
+                                                            self._pose_blocks)
+        d_j = None
+        if joints:
+            _, d_j = batched.points_jacobian(self._joint_plan, posed, betas)
+        return BodyJacobian(keypoints=kp, d_keypoints=d_kp, joints=posed.joints(tree),
+                            d_joints=d_j)
 
-        Returns jac.Transforms (all fields), local rotations (B, J, 3, 3) when the model
-        has pose correctives (else None) and their derivatives (or None).
-        """
-        b, nj = poses.shape[0], self.num_joints
-        rv = np.empty((nj + 1, 3, b))
-        rv[:nj] = poses.reshape(b, nj, 3).transpose(1, 2, 0)
-        rv[nj] = rh.T
-        rot_t, jl_t = rotmat_and_left_jacobian_batch_last(rv)
-        rest = (self._js_flat @ betas.T).reshape(nj, 3, b) + self._j0[:, :, None]
-        # parents' rotations and positions get one more entry: Rh, a joint above the root
-        g_rot, t, parent_rot = np.empty((nj, 3, 3, b)), np.empty((nj + 1, 3, b)), \
-            np.empty((nj + 1, 3, 3, b))
-        lbs.global_transforms_batch_last(rot_t[:nj], rest, self._order, rot_t[nj], th.T,
-                                         out=(g_rot, t[:nj], parent_rot[:nj]))
-        parent_rot[nj] = np.eye(3)[:, :, None]
-        t[nj] = th.T
-        omega = lbs.matmul_batch_last(parent_rot, jl_t)
-        tr = jac.Transforms(rot=g_rot, t=t, parent_rot=parent_rot, omega=omega)
-        if self.posedirs is None:
-            return tr, None, None
-        _, drot = rotvec_to_rotmat_jacobian(rv[:nj].transpose(2, 0, 1))
-        return tr, rot_t[:nj].transpose(3, 0, 1, 2), drot
+    @cached_property
+    def _tree_plan(self) -> batched.TreePlan:
+        return batched.tree_plan(self._order, self._j0, self._js)
+
+    @cached_property
+    def _point_plan(self) -> batched.PointPlan:
+        return batched.point_plan(self._folded, self._tree_plan)
+
+    @cached_property
+    def _joint_plan(self) -> batched.PointPlan:
+        return batched.point_plan(self._folded_joints, self._tree_plan)
 
     @cached_property
     def _parent_index(self) -> np.ndarray:

@@ -151,19 +151,21 @@ def rotvec_to_rotmat_and_left_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, 
     return rot.reshape(flat[:-1] + (3, 3)), jl.reshape(flat[:-1] + (3, 3))
 
 
-def rotmat_and_left_jacobian_batch_last(rotvec_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`rotvec_to_rotmat_and_left_jacobian` with the batch last, for large batches.
+def rotmat_and_left_jacobian_cf(
+    rotvec_cf: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`rotvec_to_rotmat_and_left_jacobian` with the components first (large batches).
 
-    rotvec_t (N, 3, B) -> R (N, 3, 3, B), Jl (N, 3, 3, B). Every step is an elementwise
-    operation over contiguous (N, B) arrays (one pass per matrix entry), so the cost is
-    arithmetic, not per-call overhead.
+    rotvec_cf (3, ...) -> R (3, 3, ...), Jl (3, 3, ...), written into ``out`` when given
+    (e.g. views of a larger array). Every step is an elementwise operation over one
+    contiguous component block (one pass per matrix entry), so the cost is arithmetic,
+    not per-call overhead.
     """
-    r = np.asarray(rotvec_t, dtype=float)
-    x, y, z = r[:, 0], r[:, 1], r[:, 2]
+    r = np.asarray(rotvec_cf, dtype=float)
+    x, y, z = r[0], r[1], r[2]
     t = x * x + y * y + z * z
     a, b, d = _coefficients_abd(t)
-    shape = r.shape[:1] + (3, 3) + r.shape[2:]
-    rot, jl = np.empty(shape), np.empty(shape)
+    rot, jl = out if out is not None else (np.empty((3,) + r.shape), np.empty((3,) + r.shape))
     for out, lin, quad in ((rot, a, b), (jl, b, d)):
         # out = (1 - quad t) I + lin [r]x + quad r r^T
         qx, qy, qz = quad * x, quad * y, quad * z
@@ -171,14 +173,14 @@ def rotmat_and_left_jacobian_batch_last(rotvec_t: np.ndarray) -> tuple[np.ndarra
         qxy, qxz, qyz = qx * y, qx * z, qy * z
         diag = 1.0 - quad * t
         for i, (qi, ri) in enumerate(((qx, x), (qy, y), (qz, z))):
-            np.multiply(qi, ri, out=out[:, i, i])
-            out[:, i, i] += diag
-        np.subtract(qxy, lz, out=out[:, 0, 1])
-        np.add(qxy, lz, out=out[:, 1, 0])
-        np.add(qxz, ly, out=out[:, 0, 2])
-        np.subtract(qxz, ly, out=out[:, 2, 0])
-        np.subtract(qyz, lx, out=out[:, 1, 2])
-        np.add(qyz, lx, out=out[:, 2, 1])
+            np.multiply(qi, ri, out=out[i, i])
+            out[i, i] += diag
+        np.subtract(qxy, lz, out=out[0, 1])
+        np.add(qxy, lz, out=out[1, 0])
+        np.add(qxz, ly, out=out[0, 2])
+        np.subtract(qxz, ly, out=out[2, 0])
+        np.subtract(qyz, lx, out=out[1, 2])
+        np.add(qyz, lx, out=out[2, 1])
     return rot, jl
 
 
