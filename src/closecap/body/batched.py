@@ -136,14 +136,18 @@ class PointPlan:
 
     Pairs p (point, joint): pj (P,) level position of the joint; pS (3*P, nb) and pP
     (3*P, np) or None with rows (component, pair); pM (3, P, 1); pW (P, 1).
-    Ancestor pairs a: ai (A,) level position of the joint (J for Rh); lever (A, P+J+1)
-    CSR from ``[c; t]`` to the lever arms; rh_pair (K,) each point's Rh pair (its lever
-    arm is ``x_k - s_k Th``) and row_sum (K, 1) the ``s_k``.
+    Ancestor pairs a sit on a grid of slots: joints with similar numbers of pairs form a
+    slot group ``(joints (n,) level positions (J for Rh), slots s, first slot, first table
+    row)`` whose pairs are padded to s slots per joint, so that Omega_i broadcasts over
+    them; lever (S, P+J+1) CSR from ``[c; t]`` to each slot's lever arm (zero rows for
+    padding); rh_slot (K,) each point's Rh slot (its lever arm is ``x_k - s_k Th``) and
+    row_sum (K, 1) the ``s_k``.
     Shape: groups of points that share few joints, each ``(joints (n,) level positions
     into ``Posed.world``, matrix (k_g*nb, 3n), first table row)``.
-    Result: the table has ``num_rows`` rows ``[9*A cross products (row, column, pair) |
-    shape products | constants | zero]``; ``row_index`` (K*3*ncol,) picks the table row of
-    every row of the batch-last Jacobian; ``consts`` (C, 1) the constant rows.
+    Result: the table has ``num_rows`` rows ``[cross products per slot group (row,
+    column, joint, slot) | shape products | constants | zero]``; ``row_index``
+    (K*3*ncol,) picks the table row of every row of the batch-last Jacobian; ``consts``
+    (C, 1) the constant rows.
     """
 
     num_points: int
@@ -154,8 +158,9 @@ class PointPlan:
     pW: np.ndarray
     pP: np.ndarray | None
     lever: sp.csr_matrix
-    ai: np.ndarray
-    rh_pair: np.ndarray
+    slot_groups: tuple[tuple[np.ndarray, int, int, int], ...]
+    num_slots: int
+    rh_slot: np.ndarray
     row_sum: np.ndarray
     shape_groups: tuple[tuple[np.ndarray, np.ndarray, int], ...]
     consts: np.ndarray
@@ -194,6 +199,35 @@ def _shape_groups(support: list[np.ndarray], unit_overhead: float) -> list[list[
     return [sorted(g) for g in groups]
 
 
+def _slot_groups(counts: np.ndarray, overhead: float) -> list[np.ndarray]:
+    """Joints partitioned into runs of similar pair counts (optimal over sorted runs).
+
+    counts (N,) pairs per joint. A run of n joints padded to its largest count c costs
+    ``n * c`` slots plus ``overhead`` slots' worth of NumPy calls; dynamic programming over
+    the joints sorted by count finds the cheapest partition. Returns the runs (joint ids).
+    """
+    order = np.argsort(-counts, kind="stable")
+    order = order[counts[order] > 0]
+    c = counts[order]
+    n = len(order)
+    best = np.full(n + 1, np.inf)
+    best[0] = 0.0
+    cut = np.zeros(n + 1, dtype=np.int64)
+    for j in range(1, n + 1):
+        for i in range(j):
+            cost = best[i] + overhead + (j - i) * c[i]
+            if cost < best[j]:
+                best[j], cut[j] = cost, i
+    runs, j = [], n
+    while j > 0:
+        runs.append(order[cut[j]:j])
+        j = cut[j]
+    return runs[::-1]
+
+
+# one slot group's 10 NumPy calls cost about what 4 padded slots of arithmetic cost at
+# batch 256 (measured on the 2-core CPU: ~25 us against ~6 us per slot)
+_SLOT_OVERHEAD = 4.0
 # one shape product call with its gather costs about what 12 (point, joint) units of
 # product cost at batch 256 (measured on the 2-core CPU: ~8 us against ~0.7 us)
 _GROUP_OVERHEAD = 12.0
@@ -208,13 +242,28 @@ def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
     lever = np.zeros_like(fp.dsum)
     lever[:, :npair] = fp.dsum[:, :npair]
     lever[:, npair + inv_rh] = fp.dsum[:, npair:]
-    rh_pair = np.empty(nk, dtype=np.int64)
-    is_rh = fp.ai == nj
-    rh_pair[fp.ak[is_rh]] = np.flatnonzero(is_rh)
-    # result table: cross products first, in (row, column, pair) order = aidx_ra
+    # ancestor pairs onto the slot grid; the table starts with each group's cross products
     row_index = np.full(nk * 3 * ncol, -1, dtype=np.int64)
-    row_index[fp.aidx_ra] = np.arange(9 * na)
-    nrow = 9 * na
+    aidx = fp.aidx.reshape(na, 9)  # result rows of pair a's entries (row, column)
+    slot_of = np.empty(na, dtype=np.int64)
+    slot_groups, nslot, nrow = [], 0, 0
+    for joints in _slot_groups(np.bincount(fp.ai, minlength=nj + 1), _SLOT_OVERHEAD):
+        width = int(np.bincount(fp.ai, minlength=nj + 1)[joints].max())
+        slot_groups.append((inv_rh[joints], width, nslot, nrow))
+        for jpos, joint in enumerate(joints):
+            pairs = np.flatnonzero(fp.ai == joint)
+            rank = np.arange(len(pairs))
+            slot_of[pairs] = nslot + jpos * width + rank
+            # table row of entry e = (row, column): nrow + (e * n + jpos) * width + rank
+            e = np.arange(9)
+            row_index[aidx[pairs]] = nrow + (e[None] * len(joints) + jpos) * width + rank[:, None]
+        nslot += len(joints) * width
+        nrow += 9 * len(joints) * width
+    lever_grid = np.zeros((nslot, lever.shape[1]))
+    lever_grid[slot_of] = lever
+    rh_slot = np.empty(nk, dtype=np.int64)
+    is_rh = fp.ai == nj
+    rh_slot[fp.ak[is_rh]] = slot_of[is_rh]
     sm = fp.shape_mat.reshape(nk, nb, nj + 1, 3)
     support = [np.flatnonzero(np.abs(sm[k]).sum(axis=(0, 2)) > 0) for k in range(nk)]
     groups = []
@@ -237,7 +286,8 @@ def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
         pM=np.ascontiguousarray(fp.pM[..., 0].T[:, :, None]), pW=fp.pW[:, 0].copy(),
         pP=None if fp.pP is None else np.ascontiguousarray(
             fp.pP.reshape(npair, 3, -1).transpose(1, 0, 2).reshape(3 * npair, -1)),
-        lever=sp.csr_matrix(lever), ai=inv_rh[fp.ai], rh_pair=rh_pair,
+        lever=sp.csr_matrix(lever_grid), slot_groups=tuple(slot_groups), num_slots=nslot,
+        rh_slot=rh_slot,
         row_sum=fp.row_sum[:, None], shape_groups=tuple(groups), consts=consts[:, None],
         num_rows=nrow + 1, row_index=row_index)
 
@@ -255,7 +305,6 @@ def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
     """
     b = betas.shape[0]
     npair, nj = len(plan.pj), posed.t.shape[1] - 1
-    na = len(plan.ai)
     # pair parts c_p = Grot_j (M_p + S_p beta + P_p pfeat) + W_p Gt_j, stacked over [c; t]
     # as one 3x4 affine product [Grot_j | Gt_j] @ [q_p; W_p]
     q = np.empty((4, npair, b))
@@ -266,18 +315,22 @@ def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
     ct = np.empty((3, npair + nj + 1, b))
     np.einsum("cdpb,dpb->cpb", posed.frame[:, :4, plan.pj], q, out=ct[:, :npair])
     ct[:, npair:] = posed.t
-    dvec = np.empty((3, na, b))
+    dvec = np.empty((3, plan.num_slots, b))
     for k in range(3):
         dvec[k] = plan.lever @ ct[k]
     table = np.empty((plan.num_rows, b))
-    # pose and Rh blocks: omega_i[:, a] x lever arm, one pass per row of the block
-    blocks = table[: 9 * na].reshape(3, 3, na, b)
-    og = posed.frame[:, 4:, plan.ai]  # Omega of each pair's joint
-    tmp = np.empty((3, na, b))
-    for row, (i, j, di, dj) in enumerate(_CROSS):
-        np.multiply(og[i], dvec[di], out=blocks[row])
-        np.multiply(og[j], dvec[dj], out=tmp)
-        blocks[row] -= tmp
+    # pose and Rh blocks: Omega_i[:, a] x lever arm, per slot group one pass per block row
+    # with Omega broadcast over the group's slots
+    for joints, width, slot0, row0 in plan.slot_groups:
+        n = len(joints)
+        om = posed.frame[:, 4:, joints, None]  # (3, 3[a], n, 1, B)
+        d = dvec[:, slot0: slot0 + n * width].reshape(3, 1, n, width, b)
+        blocks = table[row0: row0 + 9 * n * width].reshape(3, 3, n, width, b)
+        tmp = np.empty((3, n, width, b))
+        for row, (i, j, di, dj) in enumerate(_CROSS):
+            np.multiply(om[i], d[di], out=blocks[row])
+            np.multiply(om[j], d[dj], out=tmp)
+            blocks[row] -= tmp
     # shape: per group of points, matrix (k_g*nb, 3n) @ world rotations ((j, d), (c, b))
     rows_first = posed.world.transpose(2, 1, 0, 3)  # (J + 1, 3[d], 3[c], B) view
     for cols, mat, start in plan.shape_groups:
@@ -287,7 +340,7 @@ def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
     table[-1 - nc: -1] = plan.consts
     table[-1] = 0.0
     out_t = np.take(table, plan.row_index, axis=0)
-    x = dvec[:, plan.rh_pair]
+    x = dvec[:, plan.rh_slot]
     x += plan.row_sum * posed.t[:, -1:]  # lever x_k - s_k Th, plus s_k Th
     return (np.ascontiguousarray(x.transpose(2, 1, 0)),
             out_t.T.reshape(b, plan.num_points, 3, plan.num_params))
