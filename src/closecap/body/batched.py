@@ -139,9 +139,8 @@ class PointPlan:
     Ancestor pairs a sit on a grid of slots: joints with similar numbers of pairs form a
     slot group ``(joints (n,) level positions (J for Rh), slots s, first slot, first table
     row)`` whose pairs are padded to s slots per joint, so that Omega_i broadcasts over
-    them; lever (S, P+J+1) CSR from ``[c; t]`` to each slot's lever arm (zero rows for
-    padding); rh_slot (K,) each point's Rh slot (its lever arm is ``x_k - s_k Th``) and
-    row_sum (K, 1) the ``s_k``.
+    them; lever (S + K, P+J+1) CSR from ``[c; t]`` to each slot's lever arm (zero rows for
+    padding), then to the points ``x_k = sum_p c_p`` (the last K rows).
     Shape: groups of points that share few joints, each ``(joints (n,) level positions
     into ``Posed.world``, matrix (k_g*nb, 3n), first table row)``.
     Result: the table has ``num_rows`` rows ``[cross products per slot group (row,
@@ -160,8 +159,6 @@ class PointPlan:
     lever: sp.csr_matrix
     slot_groups: tuple[tuple[np.ndarray, int, int, int], ...]
     num_slots: int
-    rh_slot: np.ndarray
-    row_sum: np.ndarray
     shape_groups: tuple[tuple[np.ndarray, np.ndarray, int], ...]
     consts: np.ndarray
     num_rows: int
@@ -259,11 +256,9 @@ def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
             row_index[aidx[pairs]] = nrow + (e[None] * len(joints) + jpos) * width + rank[:, None]
         nslot += len(joints) * width
         nrow += 9 * len(joints) * width
-    lever_grid = np.zeros((nslot, lever.shape[1]))
+    lever_grid = np.zeros((nslot + nk, lever.shape[1]))
     lever_grid[slot_of] = lever
-    rh_slot = np.empty(nk, dtype=np.int64)
-    is_rh = fp.ai == nj
-    rh_slot[fp.ak[is_rh]] = slot_of[is_rh]
+    lever_grid[nslot:, :npair] = fp.ksum
     sm = fp.shape_mat.reshape(nk, nb, nj + 1, 3)
     support = [np.flatnonzero(np.abs(sm[k]).sum(axis=(0, 2)) > 0) for k in range(nk)]
     groups = []
@@ -287,8 +282,7 @@ def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
         pP=None if fp.pP is None else np.ascontiguousarray(
             fp.pP.reshape(npair, 3, -1).transpose(1, 0, 2).reshape(3 * npair, -1)),
         lever=sp.csr_matrix(lever_grid), slot_groups=tuple(slot_groups), num_slots=nslot,
-        rh_slot=rh_slot,
-        row_sum=fp.row_sum[:, None], shape_groups=tuple(groups), consts=consts[:, None],
+        shape_groups=tuple(groups), consts=consts[:, None],
         num_rows=nrow + 1, row_index=row_index)
 
 
@@ -312,12 +306,12 @@ def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
     if plan.pP is not None and pfeat is not None:
         q[:3] += (plan.pP @ pfeat.T).reshape(3, npair, b)
     q[3] = plan.pW
-    ct = np.empty((3, npair + nj + 1, b))
-    np.einsum("cdpb,dpb->cpb", posed.frame[:, :4, plan.pj], q, out=ct[:, :npair])
-    ct[:, npair:] = posed.t
-    dvec = np.empty((3, plan.num_slots, b))
-    for k in range(3):
-        dvec[k] = plan.lever @ ct[k]
+    # [c; t] rows (pair or joint, component): the lever arms are one sparse product
+    ct = np.empty((npair + nj + 1, 3, b))
+    np.einsum("cdpb,dpb->cpb", posed.frame[:, :4, plan.pj], q,
+              out=ct[:npair].transpose(1, 0, 2))
+    ct[npair:] = posed.t.transpose(1, 0, 2)
+    dvec = (plan.lever @ ct.reshape(-1, 3 * b)).reshape(-1, 3, b).transpose(1, 0, 2)
     table = np.empty((plan.num_rows, b))
     # pose and Rh blocks: Omega_i[:, a] x lever arm, per slot group one pass per block row
     # with Omega broadcast over the group's slots
@@ -340,7 +334,6 @@ def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
     table[-1 - nc: -1] = plan.consts
     table[-1] = 0.0
     out_t = np.take(table, plan.row_index, axis=0)
-    x = dvec[:, plan.rh_slot]
-    x += plan.row_sum * posed.t[:, -1:]  # lever x_k - s_k Th, plus s_k Th
+    x = dvec[:, plan.num_slots:]
     return (np.ascontiguousarray(x.transpose(2, 1, 0)),
             out_t.T.reshape(b, plan.num_points, 3, plan.num_params))
