@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import astuple, dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -39,7 +40,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from closecap.body import lbs
-from closecap.body.rotation import rotvec_to_rotmat_and_left_jacobian, skew
+from closecap.body.rotation import rotvec_to_rotmat_and_left_jacobian
 
 MIN_VERTICES = 200  # models with fewer vertices (stick figures) have no usable surface
 FACING_COS = 0.3  # contact pairs need normals more than ~73 degrees apart (see find_contacts)
@@ -95,13 +96,13 @@ class SurfaceProxy:
     index (N,) model vertex of each sample; rest (N, 3) mean-shape rest positions;
     shapedirs (N*3, nb); posedirs (N*3, (J-1)*9) or None; normals (N, 3) rest normals.
     Skinning pairs (sample, joint, weight) with nonzero weight: ``pk``, ``pj``, ``pw``
-    (P,), sorted by sample; ``psum`` (N, P) CSR sums pairs into samples; ``W`` (N, J)
+    (P,), sorted by sample; ``W`` (N, J)
     weights; ``Wsub`` (N, J) = W @ subtree. ``j0`` (J, 3), ``js`` (J*3, nb) rest joints and
     their shape derivative; ``bone_js`` (J, 3, nb); ``subtree`` (J, J); ``order`` the tree
     order of :func:`closecap.body.lbs.tree_order`; ``parents`` (J,). Parts (for gating):
-    samples grouped by their most weighted joint, ``part_order`` (N,) sample indices part
-    by part, ``part_starts`` (Q,) where each of the Q non-empty parts begins, ``part_of``
-    (N,) the part (0..Q-1) of each sample.
+    the samples are ordered by their most weighted joint, ``part_starts`` (Q,) is where
+    each of the Q non-empty parts begins, ``part_of`` (N,) the part (0..Q-1) of each
+    sample.
     """
 
     index: np.ndarray
@@ -112,7 +113,6 @@ class SurfaceProxy:
     pk: np.ndarray
     pj: np.ndarray
     pw: np.ndarray
-    psum: sp.csr_matrix
     W: np.ndarray
     Wsub: np.ndarray
     j0: np.ndarray
@@ -121,7 +121,6 @@ class SurfaceProxy:
     subtree: np.ndarray
     order: lbs.TreeOrder
     parents: np.ndarray
-    part_order: np.ndarray
     part_starts: np.ndarray
     part_of: np.ndarray
 
@@ -164,6 +163,9 @@ def _build_proxy(model, num_samples: int) -> SurfaceProxy:
     faces = np.asarray(model.faces)
     cand = outer_vertices(faces, len(vt))
     idx = cand[farthest_point_sample(vt[cand], num_samples)]
+    # samples grouped by their most weighted joint (stable: by vertex within a part), so a
+    # part's samples are one contiguous run of every per-sample array
+    idx = idx[np.argsort(np.argmax(np.asarray(model.weights)[idx], axis=1), kind="stable")]
     normals = vertex_normals(vt, faces)[idx]
     sd = np.asarray(model.shapedirs, float)
     nb = sd.shape[2]
@@ -179,42 +181,74 @@ def _build_proxy(model, num_samples: int) -> SurfaceProxy:
     subtree = lbs.subtree_matrix(parents)
     pk, pj = np.nonzero(weights)
     pd = getattr(model, "posedirs", None)
-    part = np.argmax(weights, axis=1)
-    part_order = np.argsort(part, kind="stable")
-    part_starts = np.flatnonzero(np.r_[True, np.diff(part[part_order]) != 0])
+    part = np.argmax(weights, axis=1)  # non-decreasing (samples are ordered by part)
+    part_starts = np.flatnonzero(np.r_[True, np.diff(part) != 0])
     return SurfaceProxy(
         index=idx, rest=vt[idx], shapedirs=sd[idx].reshape(len(idx) * 3, nb),
         posedirs=None if pd is None else np.asarray(pd, float)[idx].reshape(len(idx) * 3, -1),
         normals=normals, pk=pk, pj=pj, pw=weights[pk, pj],
-        psum=sp.csr_matrix((np.ones(len(pk)), (pk, np.arange(len(pk)))),
-                           shape=(len(idx), len(pk))),
         W=weights, Wsub=weights @ subtree, j0=j0, js=js.reshape(nj * 3, nb), bone_js=bone_js,
         subtree=subtree, order=lbs.tree_order(parents), parents=parents,
-        part_order=part_order, part_starts=part_starts,
-        part_of=np.unique(part, return_inverse=True)[1])
+        part_starts=part_starts, part_of=np.unique(part, return_inverse=True)[1])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PosedSurface:
     """The proxy of B bodies at given parameters (world frame, metres).
 
-    points (B, N, 3), normals (B, N, 3) unit outward; for the Jacobians: shaped (B, N, 3)
-    rest samples with shape (and correctives), joints (B, J, 3) rest joints, rot
-    (B, J, 3, 3) and t (B, J, 3) world joint transforms,
-    omega (B, J, 3, 3) = Grot_parent(j) Jl(r_j), parent_rot (B, J, 3, 3), jl_rh (B, 3, 3),
-    Th (B, 3).
+    points (B, N, 3); blend (B, N, 3, 3) the blended joint rotations of each sample; for
+    the Jacobians: shaped (B, N, 3) rest samples with shape (and correctives), joints
+    (B, J, 3) rest joints, rot (B, J, 3, 3) and t (B, J, 3) world joint transforms,
+    offset (B, J, 3) = t - rot @ joints (a rest point v moves to rot v + offset),
+    local_jl (B, J + 1, 3, 3) left Jacobians of the joints' rotation vectors and of Rh
+    (last), rot_h (B, 3, 3) = R(Rh), Th (B, 3); rest_normals (N, 3) and parents (J,) are
+    the proxy's. Derived on first use (most frames need them for a few samples
+    only, or not at all): ``normals`` (B, N, 3) unit outward (see :meth:`normals_of`),
+    ``parent_rot`` (B, J, 3, 3), ``omega`` (B, J, 3, 3) = Grot_parent(j) Jl(r_j) and
+    ``jl_rh`` (B, 3, 3).
     """
 
     points: np.ndarray
-    normals: np.ndarray
+    blend: np.ndarray
     shaped: np.ndarray
     joints: np.ndarray
     rot: np.ndarray
     t: np.ndarray
-    omega: np.ndarray
-    parent_rot: np.ndarray
-    jl_rh: np.ndarray
+    offset: np.ndarray
+    local_jl: np.ndarray
+    rot_h: np.ndarray
     Th: np.ndarray
+    rest_normals: np.ndarray
+    parents: np.ndarray
+
+    def normals_of(self, unit: int, idx: np.ndarray) -> np.ndarray:
+        """Unit outward normals (n, 3) of body ``unit``'s samples ``idx`` (n,)."""
+        if "normals" in self.__dict__:
+            return self.normals[unit, idx]
+        return _turn_normals(self.blend[unit, idx], self.rest_normals[idx])
+
+    @cached_property
+    def normals(self) -> np.ndarray:
+        return _turn_normals(self.blend, self.rest_normals)
+
+    @cached_property
+    def parent_rot(self) -> np.ndarray:
+        out = self.rot[:, np.maximum(self.parents, 0)]
+        out[:, self.parents < 0] = self.rot_h[:, None]
+        return out
+
+    @cached_property
+    def omega(self) -> np.ndarray:
+        return np.matmul(self.parent_rot, self.local_jl[:, :-1])
+
+    @property
+    def jl_rh(self) -> np.ndarray:
+        return self.local_jl[:, -1]
+
+def _turn_normals(blend: np.ndarray, rest: np.ndarray) -> np.ndarray:
+    """Rest normals (..., 3) turned by blended rotations (..., 3, 3), renormalised."""
+    n = np.einsum("...cd,...d->...c", blend, rest)
+    return n / np.sqrt(np.maximum(np.einsum("...c,...c->...", n, n), 1e-24))[..., None]
 
 
 def pose_surface(proxy: SurfaceProxy, poses, betas, Rh, Th) -> PosedSurface:
@@ -233,24 +267,17 @@ def pose_surface(proxy: SurfaceProxy, poses, betas, Rh, Th) -> PosedSurface:
         pf = lbs.pose_feature(local)
         shaped = shaped + (pf @ proxy.posedirs.T).reshape(b, n, 3)
     # blended transforms [sum_j w_kj Grot_j | sum_j w_kj (Gt_j - Grot_j J_j)] (as lbs.skin)
-    a_t = g_t - np.einsum("bjcd,bjd->bjc", g_rot, joints)
-    a = np.concatenate([g_rot, a_t[..., None]], axis=-1).reshape(b, nj, 12)
-    tr = np.matmul(proxy.W, a).reshape(b, n, 3, 4)
-    points = tr[..., 3] + tr[..., 0] * shaped[..., None, 0]
-    points += tr[..., 1] * shaped[..., None, 1]
-    points += tr[..., 2] * shaped[..., None, 2]
-    n0 = proxy.normals
-    normals = tr[..., 0] * n0[:, None, 0] + tr[..., 1] * n0[:, None, 1] \
-        + tr[..., 2] * n0[:, None, 2]
-    normals /= np.sqrt(np.maximum(np.einsum("bkc,bkc->bk", normals, normals), 1e-24))[..., None]
-    par = np.maximum(proxy.parents, 0)
-    parent_rot = g_rot[:, par]
-    root = proxy.parents < 0
-    parent_rot[:, root] = r_h[:, None]
-    omega = np.matmul(parent_rot, jl[:, :nj])
-    return PosedSurface(points=points, normals=normals, shaped=shaped, joints=joints,
-                        rot=g_rot, t=g_t, omega=omega, parent_rot=parent_rot,
-                        jl_rh=jl[:, nj], Th=Th)
+    a = np.empty((b, nj, 3, 4))
+    a[..., :3] = g_rot
+    a[..., 3] = g_t - np.einsum("bjcd,bjd->bjc", g_rot, joints)
+    offset = a[..., 3]
+    tr = np.matmul(proxy.W, a.reshape(b, nj, 12)).reshape(b, n, 3, 4)
+    blend = tr[..., :3]
+    points = np.einsum("bkcd,bkd->bkc", blend, shaped)
+    points += tr[..., 3]
+    return PosedSurface(points=points, blend=blend, shaped=shaped, joints=joints, rot=g_rot,
+                       t=g_t, offset=offset, local_jl=jl, rot_h=r_h, Th=Th,
+                       rest_normals=proxy.normals, parents=proxy.parents)
 
 
 def surface_jacobian(proxy: SurfaceProxy, posed: PosedSurface, unit: int, idx: np.ndarray,
@@ -266,22 +293,14 @@ def surface_jacobian(proxy: SurfaceProxy, posed: PosedSurface, unit: int, idx: n
     out = np.zeros((n, 3, nj * 3 + nb + 6))
     if n == 0:
         return out
-    # the pairs of the selected samples: pk is sorted, so each sample's pairs are a run
-    starts = np.searchsorted(proxy.pk, idx)
-    stops = np.searchsorted(proxy.pk, idx, side="right")
-    counts = stops - starts
-    sel = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
-    row = np.repeat(np.arange(n), counts)
-    pj = proxy.pj[sel]
-    # c_kj = w_kj (Grot_j (v_k - J_j) + Gt_j) of the selected pairs
-    q = posed.shaped[unit, idx[row]] - posed.joints[unit, pj]
-    part = proxy.pw[sel, None] * (np.einsum("pcd,pd->pc", posed.rot[unit][pj], q)
-                                  + posed.t[unit][pj])
-    cd = np.zeros((n, nj, 3))
-    cd[row, pj] = part
+    rot, t = posed.rot[unit], posed.t[unit]
+    # c_kj = w_kj (Grot_j v_k + (Gt_j - Grot_j J_j)), dense over the joints (few samples):
+    # Grot_j v_k for every j is one (n, 3) x (3, J*3) product
+    rv = (posed.shaped[unit, idx] @ rot.reshape(nj * 3, 3).T).reshape(n, nj, 3)
+    cd = proxy.W[idx, :, None] * (rv + posed.offset[unit][None])
     wsub = proxy.Wsub[idx]  # (n, J)
     dvec = np.matmul(cd.transpose(0, 2, 1), proxy.subtree)  # (n, 3, J): subtree sums
-    dvec -= wsub[:, None, :] * posed.t[unit].T[None]
+    dvec -= wsub[:, None, :] * t.T[None]
     # out[k, c, (i, a)] = cross(omega_i[:, a], dvec[k, :, i])[c]
     om = posed.omega[unit].transpose(1, 0, 2)[None]  # (1, 3[c], J, 3[a])
     d = dvec[..., None]  # (n, 3, J, 1)
@@ -289,11 +308,21 @@ def surface_jacobian(proxy: SurfaceProxy, posed: PosedSurface, unit: int, idx: n
     pose[:, 0] = om[:, 1] * d[:, 2] - om[:, 2] * d[:, 1]
     pose[:, 1] = om[:, 2] * d[:, 0] - om[:, 0] * d[:, 2]
     pose[:, 2] = om[:, 0] * d[:, 1] - om[:, 1] * d[:, 0]
-    p = posed.points[unit, idx]
-    out[:, :, nj * 3 + nb: nj * 3 + nb + 3] = -np.matmul(skew(p - posed.Th[unit]),
-                                                         posed.jl_rh[unit][None])
+    # d p / d Rh[a] = Jl(Rh)[:, a] x (p - Th)
+    v = (posed.points[unit, idx] - posed.Th[unit])[:, :, None]  # (n, 3, 1)
+    jl = posed.jl_rh[unit]  # (3[c], 3[a])
+    rh = out[:, :, nj * 3 + nb: nj * 3 + nb + 3]
+    rh[:, 0] = jl[1] * v[:, 2] - jl[2] * v[:, 1]
+    rh[:, 1] = jl[2] * v[:, 0] - jl[0] * v[:, 2]
+    rh[:, 2] = jl[0] * v[:, 1] - jl[1] * v[:, 0]
     out[:, :, nj * 3 + nb + 3:] = np.eye(3)
     if betas and nb:
+        # the (sample, joint) pairs of the selected samples: pk is sorted, each a run
+        starts = np.searchsorted(proxy.pk, idx)
+        counts = np.searchsorted(proxy.pk, idx, side="right") - starts
+        sel = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+        row = np.repeat(np.arange(n), counts)
+        pj = proxy.pj[sel]
         sd = proxy.shapedirs.reshape(-1, 3, nb)
         diff = sd[proxy.pk[sel]] - proxy.js.reshape(nj, 3, nb)[pj]  # (Ps, 3, nb)
         t1 = proxy.pw[sel, None, None] * np.matmul(posed.rot[unit][pj], diff)
@@ -358,10 +387,9 @@ def find_contacts(pa: np.ndarray, pb: np.ndarray, nb: np.ndarray, margin: float 
 
 
 def part_boxes(proxy: SurfaceProxy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Axis-aligned boxes (Q, 3) lo, hi of each part's samples; points (N, 3)."""
-    p = points[proxy.part_order]
-    return (np.minimum.reduceat(p, proxy.part_starts, axis=0),
-            np.maximum.reduceat(p, proxy.part_starts, axis=0))
+    """Axis-aligned boxes (..., Q, 3) lo, hi of each part's samples; points (..., N, 3)."""
+    return (np.minimum.reduceat(points, proxy.part_starts, axis=-2),
+            np.maximum.reduceat(points, proxy.part_starts, axis=-2))
 
 
 def near_parts(proxy: SurfaceProxy, pa: np.ndarray, pb: np.ndarray, pad: float
@@ -370,12 +398,16 @@ def near_parts(proxy: SurfaceProxy, pa: np.ndarray, pb: np.ndarray, pad: float
     other body (the cheap gate: limbs and torsos far from the other person drop out)."""
     lo_a, hi_a = part_boxes(proxy, pa)
     lo_b, hi_b = part_boxes(proxy, pb)
-    meet = np.all((lo_a[:, None] - pad <= hi_b[None]) & (lo_b[None] - pad <= hi_a[:, None]), -1)
+    lo_a -= pad  # a's boxes grown by pad: one padding serves both tests
+    hi_a += pad
+    meet = _boxes_overlap(lo_a, hi_a, lo_b, hi_b)
     qa, qb = meet.any(1), meet.any(0)
+    if not qa.any():
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
     ca, cb = _part_samples(proxy, qa), _part_samples(proxy, qb)
     # then only the samples inside a (grown) box of a near part of the other body
     ca = ca[_in_any_box(pa[ca], lo_b[qb] - pad, hi_b[qb] + pad)]
-    cb = cb[_in_any_box(pb[cb], lo_a[qa] - pad, hi_a[qa] + pad)]
+    cb = cb[_in_any_box(pb[cb], lo_a[qa], hi_a[qa])]
     return ca, cb
 
 
@@ -383,7 +415,17 @@ def _in_any_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Mask (N,) of points (N, 3) inside at least one of the boxes lo, hi (Q, 3)."""
     if len(p) == 0 or len(lo) == 0:
         return np.zeros(len(p), bool)
-    return np.any(np.all((p[:, None] >= lo[None]) & (p[:, None] <= hi[None]), -1), 1)
+    return _boxes_overlap(p, p, lo, hi).any(1)
+
+
+def _boxes_overlap(lo_a, hi_a, lo_b, hi_b) -> np.ndarray:
+    """(n, m) whether boxes lo_a, hi_a (n, 3) and lo_b, hi_b (m, 3) overlap (closed);
+    one coordinate at a time (a reduction over a last axis of 3 is slow in NumPy)."""
+    out = None
+    for c in range(3):
+        m = (lo_a[:, c, None] <= hi_b[None, :, c]) & (lo_b[None, :, c] <= hi_a[:, c, None])
+        out = m if out is None else out & m
+    return out
 
 
 def _part_samples(proxy: SurfaceProxy, parts: np.ndarray) -> np.ndarray:
@@ -391,16 +433,16 @@ def _part_samples(proxy: SurfaceProxy, parts: np.ndarray) -> np.ndarray:
     return np.flatnonzero(parts[proxy.part_of])
 
 
-def _facing_pairs(pa, na, pb, nb, ca, cb, margin, max_depth, band):
+def _facing_pairs(A, NA, B, NB, ca, cb, margin, max_depth, band):
     """Both directions over candidate sets with one distance matrix: (i, j, e, n) of a's
-    samples in b, then of b's samples in a (i the penetrating body's sample)."""
-    A, B = pa[ca], pb[cb]
+    samples in b, then of b's samples in a (i the penetrating body's sample). A (n, 3),
+    NA (n, 3): a's candidate points ``ca`` (n,) and their normals; B, NB, cb: b's."""
     d2 = (np.einsum("ij,ij->i", A, A)[:, None] + np.einsum("ij,ij->i", B, B)[None]
           - 2.0 * A @ B.T)
     lim = (max_depth + margin) ** 2
     out = []
-    for P, NP, Q, NQ, cp, cq, d in ((A, na[ca], B, nb[cb], ca, cb, d2),
-                                    (B, nb[cb], A, na[ca], cb, ca, d2.T)):
+    for P, NP, Q, NQ, cp, cq, d in ((A, NA, B, NB, ca, cb, d2),
+                                    (B, NB, A, NA, cb, ca, d2.T)):
         k = np.argmin(d, axis=1)
         near = d[np.arange(len(k)), k] <= lim
         nq = NQ[k]
@@ -423,16 +465,17 @@ def contact_rows(proxy: SurfaceProxy, posed: PosedSurface, a: int, b: int, weigh
     every sample with :func:`find_contacts` (KD-trees; thorough, for ground truth).
     """
     sw = np.sqrt(weight)
-    pts, nrm = posed.points, posed.normals
+    pts = posed.points
     ncol = proxy.num_joints * 3 + proxy.num_betas + 6
     none = np.zeros(0), np.zeros((0, ncol)), np.zeros((0, ncol))
     if gate:
         ca, cb = near_parts(proxy, pts[a], pts[b], margin + band + GATE_PAD_M)
         if len(ca) == 0 or len(cb) == 0:
             return none
-        ab, ba = _facing_pairs(pts[a], nrm[a], pts[b], nrm[b], ca, cb, margin, max_depth,
-                               band)
+        ab, ba = _facing_pairs(pts[a, ca], posed.normals_of(a, ca), pts[b, cb],
+                               posed.normals_of(b, cb), ca, cb, margin, max_depth, band)
     else:
+        nrm = posed.normals
         ab, ba = (astuple(find_contacts(pts[x], pts[y], nrm[y], margin + band, max_depth,
                                         nrm[x]))
                   for x, y in ((a, b), (b, a)))
@@ -442,17 +485,15 @@ def contact_rows(proxy: SurfaceProxy, posed: PosedSurface, a: int, b: int, weigh
     if na + len(ba[0]) == 0:
         return none
     # a's points in a contact: its own penetrating samples and its nearest samples to b's
-    ua, inv_a = np.unique(np.concatenate([ab[0], ba[1]]), return_inverse=True)
-    ub, inv_b = np.unique(np.concatenate([ab[1], ba[0]]), return_inverse=True)
-    Ga = surface_jacobian(proxy, posed, a, ua, betas_a)[inv_a]
-    Gb = surface_jacobian(proxy, posed, b, ub, betas_b)[inv_b]
+    # (a point in several rows is differentiated once per row: cheaper than np.unique)
+    Ga = surface_jacobian(proxy, posed, a, np.concatenate([ab[0], ba[1]]), betas_a)
+    Gb = surface_jacobian(proxy, posed, b, np.concatenate([ab[1], ba[0]]), betas_b)
     # a in b: e = n_j (q_j - p_i) + m;  b in a: e = n_i (p_i - q_j) + m (roles swapped)
-    n = np.concatenate([ab[3], ba[3]])
-    sign = np.r_[-np.ones(na), np.ones(len(ba[0]))]
-    Ja = sign[:, None] * np.einsum("rc,rcp->rp", n, Ga)
-    Jb = -sign[:, None] * np.einsum("rc,rcp->rp", n, Gb)
-    r = sw * np.concatenate([ab[2], ba[2]])
-    return r, sw * Ja, sw * Jb
+    # signed, weighted normals: -sqrt(w) n for a-in-b rows, +sqrt(w) n for b-in-a rows
+    n = np.concatenate([-sw * ab[3], sw * ba[3]])
+    Ja = np.einsum("rc,rcp->rp", n, Ga)
+    Jb = np.einsum("rc,rcp->rp", -n, Gb)
+    return sw * np.concatenate([ab[2], ba[2]]), Ja, Jb
 
 
 def max_penetration(proxy: SurfaceProxy, posed: PosedSurface, a: int, b: int) -> float:
