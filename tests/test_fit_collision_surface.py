@@ -176,6 +176,8 @@ def test_problem_uses_the_surface_and_its_gradient(model, monkeypatch):
     # elsewhere the rows are the linearisation's, hinge applied: r = r0 + J dx
     apart = prob.pack(poses[:, 3:], Rh, Th + np.array([[0, 0, 0], [0, -0.08, 0]]))
     c_lin = prob.evaluate(apart, stage)[0]
+    for z in (x, apart):  # the cost alone (no normal equations) is the same
+        assert prob.cost(z, stage) == pytest.approx(prob.evaluate(z, stage)[0], rel=1e-12)
     (r0, Ja, Jb, _), = prob._contact_rows([(0, 1)], x)
     r = r0 + Ja @ (prob._local(apart, 0) - prob._local(x, 0)) \
         + Jb @ (prob._local(apart, 1) - prob._local(x, 1))

@@ -104,3 +104,36 @@ def test_block_solvers_match_dense_solve():
     x2 = _block_cholesky_solve(H[np.ix_(perm, perm)], b[perm], blocks2)
     np.testing.assert_allclose(x2, ref[perm], rtol=1e-9, atol=1e-11)
     assert _block_cholesky_solve(-H, b, blocks) is None
+
+
+@pytest.mark.parametrize("method", ["lm", "dogleg"])
+def test_final_rtol_ends_on_a_cost_only_evaluation(method):
+    """final_rtol: a small, well-predicted last step is checked with the cost alone (no
+    normal equations at the end point), ends the solve there, and the result is still
+    the optimum (to the accuracy the rule allows)."""
+    resid, jac, evaluate, x0 = _problem(2)
+    ref = least_squares(resid, x0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
+    calls = []
+
+    def full(p):
+        calls.append(("full", np.array(p)))
+        return evaluate(p)
+
+    def cost(p):
+        calls.append(("cost", np.array(p)))
+        return evaluate(p)[0]
+
+    base = solve(full, x0, method=method, max_iterations=50, cost_rtol=1e-10)
+    n_full = len(calls)
+    assert all(kind == "full" for kind, _ in calls)  # no final_rtol: cost never called
+    calls.clear()
+    res = solve(full, x0, method=method, max_iterations=50, cost_rtol=1e-10, cost=cost,
+                final_rtol=1e-2)
+    kinds = [kind for kind, _ in calls]
+    assert kinds[-1] == "cost" and kinds.count("full") < n_full
+    np.testing.assert_array_equal(res.x, calls[-1][1])  # it ended where only the cost was seen
+    assert res.cost == pytest.approx(evaluate(res.x)[0], rel=1e-12)
+    assert res.cost <= min(evaluate(p)[0] for _, p in calls)
+    # the last accepted step lowered the cost by < 1 %: within 1 % of the optimum's cost
+    assert res.cost <= 1.01 * ref.cost + 1e-12 and base.cost == pytest.approx(ref.cost)
+    np.testing.assert_allclose(res.x, ref.x, atol=1e-2)

@@ -104,6 +104,34 @@ def test_problem_gradient_is_cost_gradient(model):
             fd.append((prob.evaluate(x + e, stage)[0] - prob.evaluate(x - e, stage)[0]) / (2 * h))
         np.testing.assert_allclose(g[idx], fd, rtol=1e-4, atol=1e-3 * max(1.0, np.abs(g).max()
                                                                        * 1e-6))
+        # the cost alone (a solver's trial steps) is the same number, here and elsewhere
+        for z in (x, x + 0.05 * rng.normal(size=len(x))):
+            assert prob.cost(z, stage) == pytest.approx(prob.evaluate(z, stage)[0], rel=1e-12)
+
+
+def test_cost_alone_matches_evaluate_with_a_mixture_prior(model):
+    """FitProblem.cost through a prior in residual form (not the Gaussian shortcut)."""
+    rng = np.random.default_rng(4)
+    cams, person, kp, (pose, betas, Rh, Th) = _scene(model, rng)
+    cfg = FitConfig()
+    p = prepare_person(person, 0, cams, cfg)
+
+    class ResidualPrior:  # a Gaussian, but only through residuals_and_jacobian
+        def __init__(self):
+            self.inner = GaussianPosePrior(69, 0.3)
+
+        def residuals_and_jacobian(self, pose_body):
+            return self.inner.residuals_and_jacobian(pose_body)
+
+    units = [Unit(0, 0, p.obs, p.conf, p.sigma, betas)]
+    prob = FitProblem(model, Rig.from_cameras(cams), ResidualPrior(), units, cfg)
+    x = prob.pack(pose[None, 3:] + 0.2, Rh[None], Th[None])
+    stage = Stage(57.4, 5.0)
+    cost = prob.evaluate(x, stage)[0]
+    assert prob.cost(x, stage) == pytest.approx(cost, rel=1e-12)
+    prior_part = 0.5 * 57.4 * float(np.sum((x[:69] / 0.3) ** 2))
+    data_only = FitProblem(model, Rig.from_cameras(cams), ResidualPrior(), units, cfg)
+    assert data_only.cost(x, Stage(0.0, 5.0)) == pytest.approx(cost - prior_part, rel=1e-9)
 
 
 def test_scratch_fit_matches_scipy_least_squares(model):

@@ -31,6 +31,9 @@ class Stage:
         0 = off (the paper uses the skeleton only for Rh and Th).
     data_weight: multiplies the 2D reprojection energy (0 = a pure 3D stage).
     cost_rtol: this stage's relative-decrease stopping rule (None: the config's).
+    final_rtol: an accepted step lowering the cost by less than this fraction ends the
+        stage, and a step predicted to do so is first evaluated for its cost alone (no
+        Jacobian at the point the stage ends on); None = off (see closecap.fit.solver).
     """
 
     pose_prior_weight: float
@@ -39,6 +42,7 @@ class Stage:
     skeleton_weight: float = 0.0
     data_weight: float = 1.0
     cost_rtol: float | None = None
+    final_rtol: float | None = None
 
 
 # Paper, section 3.3: lambda_theta = {404, 404, 57.4, 4.78}, lambda_beta = {100, 50, 10, 5}.
@@ -74,7 +78,9 @@ class FitConfig:
     stages: schedule used when a person is fitted from scratch.
     warm_stage: single stage used when warm-starting from the previous frame (default mode).
         It stops at a 1e-3 relative decrease (CMU salsa, 8 views: same MPJPE/PVE as 1e-4
-        to 0.1 mm, two evaluations fewer per frame).
+        to 0.1 mm, two evaluations fewer per frame), and after a well-predicted Gauss-Newton
+        step that gained less than 3e-2 (``final_rtol``; salsa: the same MPJPE/PVE to
+        0.01 mm, 0.7 fewer model Jacobians per frame).
     solver: "dogleg" (Powell's dogleg, as the paper) or "lm" (Levenberg-Marquardt).
     step_tol: stop when the step's max-norm falls below this (radians / metres).
     cost_rtol: stop when an accepted step lowers the cost by less than this fraction.
@@ -122,7 +128,8 @@ class FitConfig:
     sigma_rel: float | None = 0.15
     sigma_min_px: float = 8.0
     stages: tuple[Stage, ...] = DEFAULT_STAGES
-    warm_stage: Stage = field(default_factory=lambda: Stage(4.78, 5.0, 6, cost_rtol=1e-3))
+    warm_stage: Stage = field(default_factory=lambda: Stage(4.78, 5.0, 6, cost_rtol=1e-3,
+                                                            final_rtol=3e-2))
     solver: str = "dogleg"
     step_tol: float = 1e-4
     cost_rtol: float = 1e-4

@@ -160,7 +160,8 @@ def _run(problem: FitProblem, x, stages, config: FitConfig, robust_first: bool,
         res = solve(lambda z, s=stage: problem.evaluate(z, s), x, method=config.solver,
                     max_iterations=stage.iterations, step_tol=config.step_tol,
                     cost_rtol=config.cost_rtol if stage.cost_rtol is None else stage.cost_rtol,
-                    blocks=problem.blocks, **extra)
+                    blocks=problem.blocks, cost=lambda z, s=stage: problem.cost(z, s),
+                    final_rtol=stage.final_rtol, **extra)
         x = res.x
         iters += res.iterations
     return x, iters

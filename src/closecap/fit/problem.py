@@ -19,13 +19,14 @@ import numpy as np
 
 from closecap.fit import collision, contact
 from closecap.fit.config import FitConfig, Stage
-from closecap.fit.robust import gm_irls_weight, gm_sqrt_residual
+from closecap.fit.robust import gm_energy, gm_irls_weight, gm_sqrt_residual
 from closecap.fit.terms import (
     GaussianPosePrior,
     Rig,
     push_through,
     reduce_to_keypoints,
     reprojection_blocks,
+    reprojection_energy,
 )
 from closecap.keypoints import NUM_KEYPOINTS
 
@@ -174,7 +175,9 @@ class FitProblem:
         pose_body, betas, Rh, Th = self.unpack(x)
         poses = np.concatenate([np.zeros((len(pose_body), 3)), pose_body], axis=1)
         if not with_jacobian and hasattr(self.model, "keypoints"):
-            return np.asarray(self.model.keypoints(poses, betas, Rh, Th)), None
+            kps = np.asarray(self.model.keypoints(poses, betas, Rh, Th))
+            self._cache = [(np.array(x, copy=True), kps)] + self._cache[:1]
+            return kps, None
         kps, jac = self.model.keypoints_jacobian(poses, betas, Rh, Th)
         kps = np.asarray(kps)
         self._cache = [(np.array(x, copy=True), kps)] + self._cache[:1]
@@ -266,6 +269,45 @@ class FitProblem:
             cost += self._collisions(X, dX, H, g, x)
         return cost, H, g
 
+    def cost(self, x: np.ndarray, stage: Stage) -> float:
+        """The cost 0.5 |r|^2 of :meth:`evaluate` at x without its normal equations (the
+        model's keypoints without Jacobians): for a trial step that may end the solve."""
+        pose_body, _, _, Th = self.unpack(x)
+        X, _ = self.keypoints(x, with_jacobian=False)
+        cost = 0.0
+        if stage.data_weight > 0:
+            cost += 0.5 * reprojection_energy(self.rig, X, self.obs,
+                                              self.weights() * stage.data_weight, self.sigma)
+        if stage.skeleton_weight > 0 and np.any(self.skeleton[..., 3] > 0):
+            e3 = gm_energy(X - self.skeleton[..., :3], self.config.skeleton_sigma_m)
+            cost += 0.5 * stage.skeleton_weight * float(np.sum(self.skeleton[..., 3] * e3))
+        lam = stage.pose_prior_weight
+        if lam > 0 and isinstance(self.prior, GaussianPosePrior):
+            cost += 0.5 * lam / self.prior.sigma ** 2 * float(np.sum(pose_body * pose_body))
+        elif lam > 0:
+            rp = np.asarray(self.prior.residuals_and_jacobian(pose_body)[0])
+            cost += 0.5 * lam * float(np.sum(rp * rp))
+        cfg = self.config
+        if self.joint_limits is not None and cfg.joint_limit_weight > 0:
+            poses = np.concatenate([np.zeros((len(pose_body), 3)), pose_body], axis=1)
+            rows = self.joint_limits.active(poses)[2]
+            cost += 0.5 * cfg.joint_limit_weight * float(rows @ rows)
+        tp, tt = cfg.temporal_pose_weight, cfg.temporal_trans_weight
+        for u, unit in enumerate(self.units):
+            if unit.prev_pose is not None and tp > 0:
+                dpose = pose_body[u] - unit.prev_pose
+                cost += 0.5 * tp * float(dpose @ dpose)
+            if unit.prev_Th is not None and tt > 0:
+                dth = Th[u] - unit.prev_Th
+                cost += 0.5 * tt * float(dth @ dth)
+        lb = stage.shape_prior_weight
+        if self.num_shape_groups and lb > 0:
+            groups = self.shape_groups(x)
+            cost += 0.5 * lb * float(np.sum(groups * groups))
+        if self.pairs and cfg.collision_weight > 0:
+            cost += self._collisions(X, None, None, None, x)
+        return cost
+
     def _joint_limits(self, pose_body, Hu, gu, weight: float) -> float:
         """Rows ``sqrt(weight) * r`` of closecap.body.prior's JointLimitPrior, added in
         place to the per-unit normal equations; returns the cost.
@@ -287,7 +329,8 @@ class FitProblem:
 
         The surface proxy (:mod:`closecap.fit.contact`) when the config selects it and the
         model has a mesh, else spheres on the keypoints (:mod:`closecap.fit.collision`).
-        Pairs whose keypoint boxes, grown by ``GATE_M``, are disjoint cost nothing.
+        Pairs whose keypoint boxes, grown by ``GATE_M``, are disjoint cost nothing. With H
+        (and g, dX) None only the cost is computed.
         """
         pairs = [(a, b) for a, b in self.pairs if _boxes_meet(X[a], X[b], GATE_M)]
         if not pairs:
@@ -296,6 +339,13 @@ class FitProblem:
             return self._surface_collisions(pairs, x, X, H, g)
         cfg = self.config
         cost = 0.0
+        if H is None:  # the cost only
+            centres = collision.sphere_centres(X)
+            for a, b in pairs:
+                over = collision.overlap_pairs(centres[a], centres[b], cfg.collision_margin,
+                                               self.radii)[2]
+                cost += 0.5 * cfg.collision_weight * float(over @ over)
+            return cost
         centres, dcentres = collision.sphere_centres(X, dX)
         for a, b in pairs:
             r, Ja, Jb = collision.collision_rows(
@@ -334,7 +384,8 @@ class FitProblem:
         return self._linear_rows(pairs, x, lins[k], H, g)
 
     def _linear_rows(self, pairs, x, lin, H, g) -> float:
-        """Scatter the linearised rows of ``lin`` at x (hinge applied); returns the cost."""
+        """Scatter the linearised rows of ``lin`` at x (hinge applied; H None: none);
+        returns the cost."""
         x0, _, rows, _, _ = lin
         cost = 0.0
         for (a, b), (r0, Ja, Jb, products) in zip(pairs, rows, strict=True):
@@ -345,17 +396,19 @@ class FitProblem:
             on = r > 0
             if not on.any():
                 continue
+            ro = r[on]
+            cost += 0.5 * float(ro @ ro)
+            if H is None:  # the cost only
+                continue
             key = on.tobytes()
             if key not in products:  # J^T J of an active set: the same over most steps
                 ja, jb = Ja[on], Jb[on]
                 products[key] = (ja, jb, ja.T @ ja, jb.T @ jb, ja.T @ jb)
             ja, jb, Haa, Hbb, Hab = products[key]
-            ro = r[on]
             self._scatter(H, g, a, a, Haa, ja.T @ ro)
             self._scatter(H, g, b, b, Hbb, jb.T @ ro)
             self._scatter(H, None, a, b, Hab, None)
             self._scatter(H, None, b, a, Hab.T, None)
-            cost += 0.5 * float(ro @ ro)
         return cost
 
     @staticmethod

@@ -10,6 +10,12 @@ Cholesky factorisation.
 ``-(g . d + 0.5 d^T H d)``; the ratio of actual to predicted reduction drives
 the trust region (dogleg radius) or the damping (Levenberg-Marquardt, with
 Nielsen's update).
+
+Optionally (``cost`` and ``final_rtol``) an accepted step that lowers the cost by less
+than ``final_rtol`` of it ends the solve: the next Gauss-Newton step would then gain
+little (they shrink fast near a minimum). A step predicted to be such a last one is
+first evaluated with ``cost(x) -> float`` alone, so the Jacobian at the point the solve
+ends on, which nothing would use, is not built.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from scipy.linalg.lapack import dpotrf, dpotrs, dtrtrs
 log = logging.getLogger(__name__)
 
 Evaluate = Callable[[np.ndarray], tuple[float, np.ndarray, np.ndarray]]
+Cost = Callable[[np.ndarray], float]
 
 
 @dataclass(frozen=True)
@@ -186,13 +193,17 @@ def levenberg_marquardt(
     damping: float = 1e-3,
     state: tuple[float, np.ndarray, np.ndarray] | None = None,
     blocks=None,
+    cost: Cost | None = None,
+    final_rtol: float | None = None,
 ) -> SolveResult:
     """Levenberg-Marquardt with Marquardt scaling ``(H + mu diag(H)) d = -g``.
 
-    state: (cost, H, g) already evaluated at x0 (saves one evaluation).
+    state: (cost, H, g) already evaluated at x0 (saves one evaluation). cost, final_rtol:
+    see the module docstring.
     """
+    trial = _Trial(evaluate, cost, final_rtol)
     x = np.array(x0, dtype=float)
-    cost, h, g = state if state is not None else evaluate(x)
+    f, h, g = state if state is not None else evaluate(x)
     evals = 0 if state is not None else 1
     mu, nu = damping, 2.0
     it = 0
@@ -207,25 +218,29 @@ def levenberg_marquardt(
             nu *= 2.0
             continue
         x_new = x + d
-        cost_new, h_new, g_new = evaluate(x_new)
+        f_new, h_new, g_new = trial.first(x_new, f, pred)
         evals += 1
-        rho = (cost - cost_new) / pred
-        if np.isfinite(cost_new) and rho > 0:
+        rho = (f - f_new) / pred
+        if np.isfinite(f_new) and rho > 0:
             small = float(np.max(np.abs(d))) < step_tol
-            flat = cost - cost_new < cost_rtol * max(cost, 1e-12)
-            x, cost, h, g = x_new, cost_new, h_new, g_new
+            flat = f - f_new < cost_rtol * max(f, 1e-12)
             mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu = 2.0
-            if small or flat:
+            if small or flat or trial.last(f, f_new, rho):
+                x, f = x_new, f_new
                 converged = True
                 break
+            if h_new is None:
+                f_new, h_new, g_new = evaluate(x_new)
+                evals += 1
+            x, f, h, g = x_new, f_new, h_new, g_new
         else:
             mu *= nu
             nu *= 2.0
             if mu > 1e12:
                 converged = True
                 break
-    return SolveResult(x, float(cost), it, evals, converged)
+    return SolveResult(x, float(f), it, evals, converged)
 
 
 def powell_dogleg(
@@ -237,13 +252,17 @@ def powell_dogleg(
     radius: float = 0.5,
     state: tuple[float, np.ndarray, np.ndarray] | None = None,
     blocks=None,
+    cost: Cost | None = None,
+    final_rtol: float | None = None,
 ) -> SolveResult:
     """Powell's dogleg trust-region method (Nocedal & Wright, Alg. 4.1 + section 4.1).
 
-    radius: initial trust-region radius in the units of x (radians / metres).
+    radius: initial trust-region radius in the units of x (radians / metres). cost,
+    final_rtol: see the module docstring.
     """
+    trial = _Trial(evaluate, cost, final_rtol)
     x = np.array(x0, dtype=float)
-    cost, h, g = state if state is not None else evaluate(x)
+    f, h, g = state if state is not None else evaluate(x)
     evals = 0 if state is not None else 1
     delta = radius
     it = 0
@@ -258,7 +277,7 @@ def powell_dogleg(
             d = gn
             # the full Gauss-Newton step is the model's best: when even it predicts less
             # than the relative-decrease tolerance, another evaluation cannot pass the test
-            if _predicted(h, g, d) < cost_rtol * max(cost, 1e-12):
+            if _predicted(h, g, d) < cost_rtol * max(f, 1e-12):
                 converged = True
                 break
         else:
@@ -281,9 +300,10 @@ def powell_dogleg(
             converged = True
             break
         x_new = x + d
-        cost_new, h_new, g_new = evaluate(x_new)
+        full = d is gn  # a full Gauss-Newton step: only such a step may end the solve
+        f_new, h_new, g_new = trial.first(x_new, f, pred, full)
         evals += 1
-        rho = (cost - cost_new) / pred if np.isfinite(cost_new) else -1.0
+        rho = (f - f_new) / pred if np.isfinite(f_new) else -1.0
         d_norm = float(np.linalg.norm(d))
         if rho < 0.25:
             delta = 0.25 * d_norm
@@ -291,16 +311,44 @@ def powell_dogleg(
             delta = min(2.0 * delta, 1e3)
         if rho > 1e-4:
             small = float(np.max(np.abs(d))) < step_tol
-            flat = cost - cost_new < cost_rtol * max(cost, 1e-12)
-            x, cost, h, g = x_new, cost_new, h_new, g_new
-            gn = None
-            if small or flat:
+            flat = f - f_new < cost_rtol * max(f, 1e-12)
+            if small or flat or (full and trial.last(f, f_new, rho)):
+                x, f = x_new, f_new
                 converged = True
                 break
+            if h_new is None:
+                f_new, h_new, g_new = evaluate(x_new)
+                evals += 1
+            x, f, h, g = x_new, f_new, h_new, g_new
+            gn = None
         elif delta < step_tol:
             converged = True
             break
-    return SolveResult(x, float(cost), it, evals, converged)
+    return SolveResult(x, float(f), it, evals, converged)
+
+
+class _Trial:
+    """Evaluation of trial steps: in full, or (when ``cost`` is given and the step is
+    predicted to lower the cost by less than ``final_rtol`` of it) for the cost alone."""
+
+    def __init__(self, evaluate: Evaluate, cost: Cost | None, final_rtol: float | None):
+        self.evaluate = evaluate
+        self.cost = cost if final_rtol is not None else None
+        self.rtol = final_rtol
+
+    def first(self, x: np.ndarray, f: float, pred: float, may_end: bool = True):
+        """(cost, H, g) at x, H and g None when only the cost was computed (a step that
+        may end the solve and is predicted to lower the cost by less than final_rtol)."""
+        if may_end and self.cost is not None and pred < self.rtol * max(f, 1e-12):
+            return float(self.cost(x)), None, None
+        return self.evaluate(x)
+
+    def last(self, f: float, f_new: float, rho: float) -> bool:
+        """Whether an accepted step from cost f to f_new, with actual / predicted decrease
+        rho, ends the solve: it lowered the cost by less than final_rtol and the quadratic
+        model predicted it well (0.75 < rho < 1.25), so the next step gains even less."""
+        return (self.rtol is not None and f - f_new < self.rtol * max(f, 1e-12)
+                and abs(rho - 1.0) < 0.25)
 
 
 def solve(

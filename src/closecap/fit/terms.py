@@ -116,6 +116,18 @@ def reprojection_blocks(
     return r, A, np.sqrt(sq)
 
 
+def reprojection_energy(rig: Rig, X: np.ndarray, obs: np.ndarray, weight: np.ndarray,
+                        sigma: np.ndarray) -> float:
+    """sum |r|^2 of :func:`reprojection_blocks`' residuals (no derivatives); same inputs."""
+    p = np.matmul(X[:, None], rig.M.transpose(0, 2, 1)[None]) + rig.m[None, :, None, :]
+    z = p[..., 2]
+    valid = z > 1e-3
+    err = p[..., :2] / np.where(valid, z, 1.0)[..., None] - obs
+    sq = np.einsum("...i,...i->...", err, err)
+    s2 = np.square(sigma)[:, :, None]
+    return float(np.sum(np.where(valid, weight, 0.0) * s2 * sq / (s2 + sq)))
+
+
 def reduce_to_keypoints(r: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per keypoint 3D information: C (B, K, 3, 3) = sum_v A^T A, c (B, K, 3) = sum_v A^T r."""
     n, v, k = A.shape[:3]
