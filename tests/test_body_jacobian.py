@@ -84,7 +84,7 @@ def test_smpl_sized_jacobian_and_wrappers():
 
 
 def test_large_batch_paths_agree_with_single_bodies():
-    """Batches >= 32 go through the components-first kernel (closecap.body.batched); they
+    """Batches >= 12 go through the components-first kernel (closecap.body.batched); they
     must agree with the one-body (matrix) path, which the finite-difference tests check."""
     model = build_model(make_model_arrays(nv=50, nj=7, nb=3, posedirs=True, seed=14))
     rng = np.random.default_rng(3)

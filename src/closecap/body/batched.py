@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from closecap.body.jacobian import FoldedPoints
+from closecap.body.jacobian import FoldedPoints, level_order_tables
 from closecap.body.lbs import TreeOrder
 from closecap.body.rotation import rotmat_and_left_jacobian_cf
 
@@ -105,6 +105,14 @@ class Posed:
     def joints(self, tree: TreePlan) -> np.ndarray:
         """World joint positions (B, J, 3) in joint order."""
         return np.ascontiguousarray(self.frame[:, 3, tree.inv].transpose(2, 1, 0))
+
+    def local_rot(self, tree: TreePlan) -> np.ndarray:
+        """Local rotations (B, J, 3, 3) in joint order."""
+        return self.local[:, :3, tree.inv].transpose(3, 2, 0, 1)
+
+    def world_rot(self, tree: TreePlan) -> np.ndarray:
+        """World rotations (B, J, 3, 3) in joint order."""
+        return self.frame[:, :3, tree.inv].transpose(3, 2, 0, 1)
 
 
 def transforms(tree: TreePlan, poses: np.ndarray, betas: np.ndarray, rh: np.ndarray,
@@ -235,10 +243,7 @@ def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
     nk, nj, nb, ncol = fp.num_points, fp.num_joints, fp.num_betas, fp.num_params
     npair, na = len(fp.pk), len(fp.ak)
     inv_rh = tree.inv_rh
-    # lever arms: dsum's joint columns into level order (Th stays last)
-    lever = np.zeros_like(fp.dsum)
-    lever[:, :npair] = fp.dsum[:, :npair]
-    lever[:, npair + inv_rh] = fp.dsum[:, npair:]
+    lever, _ = level_order_tables(fp, inv_rh)
     # ancestor pairs onto the slot grid; the table starts with each group's cross products
     row_index = np.full(nk * 3 * ncol, -1, dtype=np.int64)
     aidx = fp.aidx.reshape(na, 9)  # result rows of pair a's entries (row, column)
@@ -295,7 +300,7 @@ def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
 
     betas (B, nb); pfeat (B, np) pose-corrective feature or None. The Jacobian is a view
     of a batch-last array. Pose correctives are in the points, not in this Jacobian
-    (the caller adds that part, see ``jacobian._corrective_jacobian``).
+    (the caller adds that part, see :func:`closecap.body.jacobian.corrective_jacobian`).
     """
     b = betas.shape[0]
     npair, nj = len(plan.pj), posed.t.shape[1] - 1

@@ -28,13 +28,9 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from closecap.body import batched, lbs
+from closecap.body import batched, lbs, small_batch
 from closecap.body import jacobian as jac
-from closecap.body.rotation import (
-    rotvec_to_rotmat,
-    rotvec_to_rotmat_and_left_jacobian,
-    rotvec_to_rotmat_jacobian,
-)
+from closecap.body.rotation import rotvec_to_rotmat, rotvec_to_rotmat_jacobian
 from closecap.body.smpl_io import read_model_file
 from closecap.body.smpl_keypoints import (
     SMPL_JOINT_NAMES,
@@ -48,10 +44,10 @@ log = logging.getLogger(__name__)
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 DEFAULT_MODEL = ASSETS / "default_model.npz"
-# batch size from which Jacobians use the components-first kernel (closecap.body.batched;
-# measured crossover on the 2-core CPU: 24-32 people; below it the (B, J, 3, 3) matrix
-# path has fewer calls)
-_BATCHED_FROM = 32
+# batch size from which Jacobians use the components-first kernel (closecap.body.batched)
+# instead of the batch-first one for a few bodies (closecap.body.small_batch); measured
+# crossover on the 2-core CPU: 12-16 people
+_BATCHED_FROM = 12
 
 
 @dataclass(frozen=True)
@@ -73,9 +69,9 @@ class BodyJacobian:
 
     keypoints (B, 23, 3), d_keypoints (B, 23, 3, J*3 + nb + 6); joints (B, J, 3),
     d_joints (B, J, 3, J*3 + nb + 6) or None when not requested. Column order:
-    ``poses`` (J*3), ``betas`` (nb), ``Rh`` (3), ``Th`` (3). The Jacobians are views of
-    batch-last arrays (C-contiguous only for B = 1); ``np.ascontiguousarray`` them before
-    handing them to code that needs contiguous memory.
+    ``poses`` (J*3), ``betas`` (nb), ``Rh`` (3), ``Th`` (3). For large batches the
+    Jacobians are views of batch-last arrays (``np.ascontiguousarray`` them before handing
+    them to code that needs contiguous memory); for a few bodies they are contiguous.
     """
 
     keypoints: np.ndarray
@@ -190,29 +186,16 @@ class BodyModel:
                 raise ValueError(f"{name} has batch {a.shape[0]}, expected 1 or {b}")
         return [a if a.shape[0] == b else np.repeat(a, b, axis=0) for a in arrs]
 
-    def _transforms(self, poses, betas, rh, th, jacobians=False):
-        """World transforms (Rh, Th folded in) and, for Jacobians, the rotation terms.
-
-        Returns local rotations (B, J, 3, 3), their derivatives (B, J, 3, 3, 3) or None,
-        left Jacobians (B, J + 1, 3, 3) of the joints and of Rh (last) or None, rest joints
-        (B, J, 3), world rotations (B, J, 3, 3), world joint positions (B, J, 3), R(Rh).
-        """
+    def _transforms(self, poses, betas, rh, th):
+        """Local rotations (B, J, 3, 3), rest joints (B, J, 3), world rotations (B, J, 3, 3)
+        and world joint positions (B, J, 3) with Rh and Th folded in (the mesh path)."""
         b, nj = poses.shape[0], self.num_joints
         # the joints' rotation vectors and Rh go through one vectorised call
-        rv = np.concatenate([poses.reshape(b, nj, 3), rh[:, None]], axis=1)
-        drot = jl = None
-        if jacobians:
-            rot, jl = rotvec_to_rotmat_and_left_jacobian(rv)
-            if self.posedirs is not None:
-                _, drot = rotvec_to_rotmat_jacobian(rv[:, :nj])
-        else:
-            rot = rotvec_to_rotmat(rv)
-        r_h = rot[:, nj]
-        rot = rot[:, :nj]
+        rot = rotvec_to_rotmat(np.concatenate([poses.reshape(b, nj, 3), rh[:, None]], axis=1))
         joints_rest = self._j0[None] + (betas @ self._js_flat.T).reshape(b, nj, 3)
         # Rh is the root's parent: world transforms come straight out of the chain.
-        g_rot, g_t = lbs.global_transforms(rot, joints_rest, self._order, r_h, th)
-        return rot, drot, jl, joints_rest, g_rot, g_t, r_h
+        g_rot, g_t = lbs.global_transforms(rot[:, :nj], joints_rest, self._order, rot[:, nj], th)
+        return rot[:, :nj], joints_rest, g_rot, g_t
 
     @cached_property
     def _js_flat(self) -> np.ndarray:
@@ -227,14 +210,15 @@ class BodyModel:
         regressor (same values, much faster).
         """
         poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
-        rot, _, _, joints_rest, wg_rot, wg_t, _ = self._transforms(poses, betas, rh, th)
-        pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
         if not vertices:
-            tr = jac.Transforms(rot=wg_rot.transpose(1, 2, 3, 0), t=wg_t.transpose(1, 2, 0))
-            kp, _ = jac.points_forward(self._folded, tr, betas.T,
-                                       None if pfeat is None else pfeat.T)
-            return BodyOutput(vertices=None, joints=np.ascontiguousarray(wg_t),
-                              keypoints=np.ascontiguousarray(kp.transpose(2, 0, 1)))
+            tree = self._small_tree
+            posed = small_batch.transforms(tree, poses, betas, rh, th, derivatives=False)
+            pfeat = (lbs.pose_feature(posed.local_rot(tree)) if self.posedirs is not None
+                     else None)
+            kp = small_batch.points(self._small_points, posed, betas, pfeat)
+            return BodyOutput(vertices=None, joints=posed.joints(tree), keypoints=kp)
+        rot, joints_rest, wg_rot, wg_t = self._transforms(poses, betas, rh, th)
+        pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
         v = lbs.shape_blend(self.v_template, self.shapedirs, betas)
         if pfeat is not None:
             v = v + (pfeat @ self._posedirs_flat.T).reshape(v.shape)
@@ -256,74 +240,50 @@ class BodyModel:
     def jacobian(self, poses, betas, Rh, Th, *, joints: bool = False) -> BodyJacobian:
         """Keypoints (and joints) with analytic derivatives; see :class:`BodyJacobian`."""
         poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
-        b = poses.shape[0]
-        fp = self._folded
-        if b >= _BATCHED_FROM:
-            return self._jacobian_batched(poses, betas, rh, th, joints)
-        rot, drot, jl, _, wg_rot, wg_t, r_h = self._transforms(poses, betas, rh, th, True)
-        # parents' world rotations, the root's being R(Rh), then I for Rh itself
-        parent_rot = np.empty((b, self.num_joints + 1, 3, 3))
-        parent_rot[:, :-1] = wg_rot[:, self._parent_index]
-        parent_rot[:, self._root] = r_h
-        parent_rot[:, -1] = np.eye(3)
-        omega = np.matmul(parent_rot, jl)
-        tr = jac.Transforms(
-            rot=wg_rot.transpose(1, 2, 3, 0),
-            t=np.concatenate([wg_t, th[:, None]], axis=1).transpose(1, 2, 0),
-            parent_rot=parent_rot.transpose(1, 2, 3, 0),
-            omega=omega.transpose(1, 2, 3, 0))
-        pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
-        kp, parts = jac.points_forward(fp, tr, betas.T, None if pfeat is None else pfeat.T)
-        d_kp = jac.points_jacobian(fp, parts, kp, tr, drot, self._pose_blocks)
-        kp = np.ascontiguousarray(kp.transpose(2, 0, 1))
-        d_j = None
-        if joints:
-            fj = self._folded_joints
-            jx, jparts = jac.points_forward(fj, tr, betas.T, None)
-            d_j = jac.points_jacobian(fj, jparts, jx, tr)
-        return BodyJacobian(keypoints=kp, d_keypoints=d_kp, joints=np.ascontiguousarray(wg_t),
-                            d_joints=d_j)
-
-    def _jacobian_batched(self, poses, betas, rh, th, joints: bool) -> BodyJacobian:
-        """:meth:`jacobian` for large batches through the components-first kernel."""
         nj = self.num_joints
-        tree = self._tree_plan
-        posed = batched.transforms(tree, poses, betas, rh, th)
-        pfeat = drot = None
+        if poses.shape[0] >= _BATCHED_FROM:
+            kernel, tree = batched, self._batched_tree
+            plans = (self._batched_points, self._batched_joints if joints else None)
+        else:
+            kernel, tree = small_batch, self._small_tree
+            plans = (self._small_points, self._small_joints if joints else None)
+        posed = kernel.transforms(tree, poses, betas, rh, th)
+        pfeat = None
         if self.posedirs is not None:
-            local = posed.local[:, :3, tree.inv].transpose(3, 2, 0, 1)  # (B, J, 3, 3)
-            pfeat = lbs.pose_feature(local)
+            pfeat = lbs.pose_feature(posed.local_rot(tree))
+        kp, d_kp = kernel.points_jacobian(plans[0], posed, betas, pfeat)
+        if self.posedirs is not None:
             _, drot = rotvec_to_rotmat_jacobian(poses.reshape(-1, nj, 3))
-        kp, d_kp = batched.points_jacobian(self._point_plan, posed, betas, pfeat)
-        if drot is not None:
-            world_t = posed.world[:, :, tree.inv].transpose(2, 0, 1, 3)  # (J, 3, 3, B)
-            d_kp[..., : nj * 3] += jac._corrective_jacobian(self._folded, world_t, drot,
-                                                            self._pose_blocks)
-        d_j = None
-        if joints:
-            _, d_j = batched.points_jacobian(self._joint_plan, posed, betas)
+            d_kp[..., : nj * 3] += jac.corrective_jacobian(
+                self._folded, posed.world_rot(tree), drot, self._pose_blocks)
+        d_j = None if plans[1] is None else kernel.points_jacobian(plans[1], posed, betas)[1]
         return BodyJacobian(keypoints=kp, d_keypoints=d_kp, joints=posed.joints(tree),
                             d_joints=d_j)
 
+    # the two kernels' plans (pose-independent, built on first use)
     @cached_property
-    def _tree_plan(self) -> batched.TreePlan:
+    def _small_tree(self) -> small_batch.TreePlan:
+        return small_batch.tree_plan(self._order, self._j0, self._js)
+
+    @cached_property
+    def _small_points(self) -> small_batch.PointPlan:
+        return small_batch.point_plan(self._folded, self._small_tree)
+
+    @cached_property
+    def _small_joints(self) -> small_batch.PointPlan:
+        return small_batch.point_plan(self._folded_joints, self._small_tree)
+
+    @cached_property
+    def _batched_tree(self) -> batched.TreePlan:
         return batched.tree_plan(self._order, self._j0, self._js)
 
     @cached_property
-    def _point_plan(self) -> batched.PointPlan:
-        return batched.point_plan(self._folded, self._tree_plan)
+    def _batched_points(self) -> batched.PointPlan:
+        return batched.point_plan(self._folded, self._batched_tree)
 
     @cached_property
-    def _joint_plan(self) -> batched.PointPlan:
-        return batched.point_plan(self._folded_joints, self._tree_plan)
-
-    @cached_property
-    def _parent_index(self) -> np.ndarray:
-        return np.maximum(self.parents, 0)
-
-    @cached_property
-    def _root(self) -> int:
-        return int(np.flatnonzero(self.parents < 0)[0])
+    def _batched_joints(self) -> batched.PointPlan:
+        return batched.point_plan(self._folded_joints, self._batched_tree)
 
     def keypoints_jacobian(self, poses, betas, Rh, Th) -> tuple[np.ndarray, np.ndarray]:
         """keypoints (B, 23, 3) and d keypoints / d[poses, betas, Rh, Th] (B, 23, 3, J*3+nb+6)."""

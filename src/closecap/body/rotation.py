@@ -66,32 +66,46 @@ _LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
 _SKEW_MAP = np.ascontiguousarray(-_LEVI_CIVITA.transpose(2, 0, 1).reshape(3, 9))
 
 
-def _coefficients_abd(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """a, b, d of theta^2 = t (see :func:`_coefficients`), evaluating only what is needed.
+# Taylor coefficients in t of a, b, d (rows), for theta^2 < _SMALL_T
+_SERIES_ABD = np.array([[1.0, -1 / 6, 1 / 120, -1 / 5040],
+                        [0.5, -1 / 24, 1 / 720, -1 / 40320],
+                        [1 / 6, -1 / 120, 1 / 5040, -1 / 362880]])
+_FEW = 512  # up to this many angles the series is evaluated everywhere (fewer NumPy calls)
+
+
+def _coefficients_abd(t: np.ndarray) -> np.ndarray:
+    """a, b, d of theta^2 = t (see :func:`_coefficients`) stacked: (3, ...) for t (...).
 
     Closed forms through ``tau = tan(theta / 2)`` (one vectorised tan instead of sin and
     cos, about 4x cheaper each in NumPy here): ``sin = 2 tau / (1 + tau^2)`` and
-    ``1 - cos = 2 tau^2 / (1 + tau^2)`` (no cancellation). The few entries below
-    ``_SMALL_T`` are then overwritten by the series.
+    ``1 - cos = 2 tau^2 / (1 + tau^2)`` (no cancellation). Entries below ``_SMALL_T`` take
+    the series instead: for few angles it is evaluated everywhere and picked (fewer
+    calls), for many only on the small ones.
     """
     shape = np.shape(t)
     t = np.asarray(t, dtype=float).reshape(-1)
-    small = t < _SMALL_T
-    any_small = bool(small.any())
-    tl = np.where(small, 1.0, t) if any_small else t
+    tl = np.maximum(t, _SMALL_T)  # the closed forms stay finite; small t are replaced
     th = np.sqrt(tl)
     tau = np.tan(0.5 * th)
     tau2 = tau * tau
     two_inv = 2.0 / (1.0 + tau2)
-    a = tau * two_inv / th
-    b = tau2 * two_inv / tl
-    d = (1.0 - a) / tl
-    if any_small:
+    out = np.empty((3,) + t.shape)
+    np.multiply(tau * two_inv, 1.0 / th, out=out[0])
+    np.multiply(tau2 * two_inv, 1.0 / tl, out=out[1])
+    np.divide(1.0 - out[0], tl, out=out[2])
+    small = t < _SMALL_T
+    s = _SERIES_ABD
+    if t.size <= _FEW:
+        ser = s[:, 3:] * t
+        for c in (2, 1, 0):
+            ser += s[:, c:c + 1]
+            if c:
+                ser *= t
+        out = np.where(small, ser, out)
+    elif small.any():
         ts = t[small]
-        a[small] = 1 + ts * (-1 / 6 + ts * (1 / 120 - ts / 5040))
-        b[small] = 0.5 + ts * (-1 / 24 + ts * (1 / 720 - ts / 40320))
-        d[small] = 1 / 6 + ts * (-1 / 120 + ts * (1 / 5040 - ts / 362880))
-    return a.reshape(shape), b.reshape(shape), d.reshape(shape)
+        out[:, small] = s[:, :1] + ts * (s[:, 1:2] + ts * (s[:, 2:3] + ts * s[:, 3:4]))
+    return out.reshape((3,) + shape)
 
 
 def rotvec_to_rotmat(rotvec: np.ndarray) -> np.ndarray:
@@ -137,18 +151,16 @@ def rotvec_to_rotmat_and_left_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, 
     fitter's inner loop).
     """
     r = np.asarray(rotvec, dtype=float)
-    t = np.einsum("...i,...i->...", r, r)
-    a, b, d = _coefficients_abd(t)
     flat = r.shape[:-1] + (9,)
-    rr = (r[..., :, None] * r[..., None, :]).reshape(flat)
-    k = r @ _SKEW_MAP
-    rot = a[..., None] * k
-    rot += b[..., None] * rr
-    rot[..., ::4] += (1 - b * t)[..., None]  # the diagonal of the flattened 3x3
-    jl = b[..., None] * k
-    jl += d[..., None] * rr
-    jl[..., ::4] += (1 - d * t)[..., None]
-    return rot.reshape(flat[:-1] + (3, 3)), jl.reshape(flat[:-1] + (3, 3))
+    u = (r[..., :, None] * r[..., None, :]).reshape(flat)  # r r^T, then [r]x^2 = r r^T - t I
+    t = u[..., ::4].sum(axis=-1)
+    u[..., ::4] -= t[..., None]
+    coef = _coefficients_abd(t)[..., None]  # (3, ..., 1): a, b, d
+    # [R; Jl] = I + [a; b] [r]x + [b; d] [r]x^2, both matrices in each pass
+    both = coef[:2] * (r @ _SKEW_MAP)
+    both += coef[1:] * u
+    both[..., ::4] += 1.0
+    return both[0].reshape(flat[:-1] + (3, 3)), both[1].reshape(flat[:-1] + (3, 3))
 
 
 def rotmat_and_left_jacobian_cf(
