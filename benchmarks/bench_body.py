@@ -5,6 +5,7 @@ Usage::
     python benchmarks/bench_body.py            # print the table
     python benchmarks/bench_body.py --write    # also write benchmarks/results/body.md
     python benchmarks/bench_body.py --model path/to/SMPL_NEUTRAL.pkl
+    python benchmarks/bench_body.py --baseline 48f2b3e --write   # side by side with a revision
 
 Targets (NumPy, 2-core CPU): keypoints + Jacobian <= 0.5 ms for one person and
 <= 20 us per person at batch 256; full mesh <= 5 ms for one person.
@@ -12,11 +13,15 @@ Targets (NumPy, 2-core CPU): keypoints + Jacobian <= 0.5 ms for one person and
 BLAS runs single-threaded (its products here are small; on 2 cores its worker threads
 only spin), and the batch-256 row is measured twice: with glibc's malloc defaults and
 with the allocator settings the ``closecap`` command applies (``closecap.runtime``).
+``--baseline REV`` also times the batch-256 case of another git revision, alternating
+between a worker process for it and one for this checkout (the shared machine's speed
+drifts by up to 2x within minutes; only runs side by side compare).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import sys
@@ -25,7 +30,7 @@ from datetime import date
 from pathlib import Path
 
 import numpy as np
-from _bench import loop_count, write_result  # benchmarks/_bench.py
+from _bench import Worker, loop_count, revision_source, write_result  # benchmarks/_bench.py
 from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.body import load_body_model
@@ -53,16 +58,16 @@ def _best(fn, repeat: int, min_time: float = 0.2) -> tuple[float, float]:
 
 
 
+def _params(model, b: int, rng) -> tuple[np.ndarray, ...]:
+    return (rng.normal(scale=0.4, size=(b, model.num_joints * 3)),
+            rng.normal(size=(b, model.num_betas)), rng.normal(size=(b, 3)),
+            rng.normal(size=(b, 3)))
+
+
 def run(model_path: str, repeat: int) -> str:
     model = load_body_model(model_path)
     rng = np.random.default_rng(0)
-
-    def params(b):
-        return (rng.normal(scale=0.4, size=(b, model.num_joints * 3)),
-                rng.normal(size=(b, model.num_betas)), rng.normal(size=(b, 3)),
-                rng.normal(size=(b, 3)))
-
-    p1, p16, p256 = params(1), params(16), params(256)
+    p1, p16, p256 = (_params(model, b, rng) for b in (1, 16, 256))
     model.keypoints_jacobian(*p1)  # warm the folded regressor
     ref = np.ones(1_000_000)
     plain = _best(lambda: model.keypoints_jacobian(*p256), repeat)  # glibc malloc defaults
@@ -103,6 +108,45 @@ def run(model_path: str, repeat: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def worker(model_path: str) -> None:
+    """Serve ``--baseline``: each input line asks for one batch-256 timing (CPU seconds)."""
+    model = load_body_model(model_path)
+    tune_allocator()
+    p256 = _params(model, 256, np.random.default_rng(0))
+    print("ready", flush=True)
+    for _ in sys.stdin:
+        print(json.dumps(_best(lambda: model.keypoints_jacobian(*p256), 3)[1]), flush=True)
+
+
+def baseline(rev: str, model_path: str, rounds: int) -> str:
+    """Batch-256 keypoints + Jacobian of revision ``rev`` and of this checkout, in turn."""
+    argv = [str(Path(__file__).resolve()), "--worker", "--model", model_path]
+    root = Path(__file__).resolve().parents[1]
+    with revision_source(root, rev) as (src, commit):
+        before, after = Worker(argv, src, root), Worker(argv, None, root)
+        try:
+            old, new = [], []
+            for _ in range(rounds):
+                old.append(before.ask("256"))
+                new.append(after.ask("256"))
+        finally:
+            before.close()
+            after.close()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    lines = [
+        "", f"Side by side with `{commit}` (`--baseline {rev}`): keypoints + Jacobian, batch "
+        f"256, CPU per call, {rounds} alternating runs of a worker process for each (best of "
+        f"3 loops each); load average {load:.1f} at the end.", "",
+        "| code | best | median | worst | per person (best) |", "|---|---:|---:|---:|---:|"]
+    for name, ts in ((f"`{commit}`", old), ("this checkout", new)):
+        lines.append(f"| {name} | {min(ts) * 1e3:.3f} ms | {np.median(ts) * 1e3:.3f} ms | "
+                     f"{max(ts) * 1e3:.3f} ms | {min(ts) / 256 * 1e6:.1f} us |")
+    ratios = np.array(new) / np.array(old)
+    lines += ["", f"Ratio this checkout / `{commit}`: {min(new) / min(old):.2f} (best against "
+              f"best); per run {ratios.min():.2f}-{ratios.max():.2f}."]
+    return "\n".join(lines) + "\n"
+
+
 BLAS_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -115,8 +159,17 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default="default")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--write", action="store_true", help=f"also write {RESULTS}")
+    ap.add_argument("--baseline", metavar="REV",
+                    help="also time batch 256 of git revision REV side by side")
+    ap.add_argument("--rounds", type=int, default=9, help="alternating runs for --baseline")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.worker:  # one side of --baseline, in its own process
+        worker(args.model)
+        return 0
     table = run(args.model, args.repeat)
+    if args.baseline:
+        table += baseline(args.baseline, args.model, args.rounds)
     print(table, end="")
     if args.write:
         write_result("body.md", table)

@@ -38,15 +38,13 @@ import json
 import os
 import pickle
 import platform
-import subprocess
 import sys
-import tempfile
 import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
-from _bench import write_result  # benchmarks/_bench.py
+from _bench import Worker, revision_source, write_result  # benchmarks/_bench.py
 from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.eval import rigs, synth
@@ -216,47 +214,19 @@ def speed_worker(frames: int, seed: int) -> None:
         print(json.dumps(time_row(*streams[int(V)], tri)), flush=True)
 
 
-class _Worker:
-    """A :func:`speed_worker` process running the code in ``src`` (None: this checkout)."""
-
-    def __init__(self, src: Path | None, frames: int, seed: int):
-        env = dict(os.environ)
-        if src is not None:
-            env["PYTHONPATH"] = os.pathsep.join([str(src)] + [p for p in [env.get("PYTHONPATH")]
-                                                              if p])
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--speed-worker",
-               "--speed-frames", str(frames), "--seed", str(seed)]
-        self.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     text=True, cwd=tempfile.gettempdir() if src else ROOT)
-        if self.proc.stdout.readline().strip() != "ready":
-            raise RuntimeError("speed worker failed to start")
-
-    def run(self, V: int, tri: str) -> tuple[float, float]:
-        self.proc.stdin.write(f"{V} {tri}\n")
-        self.proc.stdin.flush()
-        return tuple(json.loads(self.proc.stdout.readline()))
-
-    def close(self) -> None:
-        self.proc.stdin.close()
-        self.proc.wait()
-
-
 def bench_baseline(rev: str, frames: int, seed: int, rounds: int) -> tuple[str, list[list]]:
     """Speed rows of git revision ``rev`` and of this checkout, one run of each in turn."""
-    with tempfile.TemporaryDirectory() as tmp:
-        archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev, "src"],
-                                 capture_output=True, check=True).stdout
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
-        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", rev],
-                                capture_output=True, text=True, check=True).stdout.strip()
-        before, after = _Worker(Path(tmp) / "src", frames, seed), _Worker(None, frames, seed)
+    worker = [str(Path(__file__).resolve()), "--speed-worker", "--speed-frames", str(frames),
+              "--seed", str(seed)]
+    with revision_source(ROOT, rev) as (src, commit):
+        before, after = Worker(worker, src, ROOT), Worker(worker, None, ROOT)
         rows = []
         try:
             for V, tri in SPEED_ROWS:
                 b, a = [], []
                 for _ in range(rounds):
-                    b.append(before.run(V, tri))
-                    a.append(after.run(V, tri))
+                    b.append(tuple(before.ask(f"{V} {tri}")))
+                    a.append(tuple(after.ask(f"{V} {tri}")))
                 (bm, bmean), (am, amean) = min(b), min(a)
                 rows.append(speed_label(V, tri) + [
                     f"{1000 * bm:.2f} (mean {1000 * bmean:.2f})",
