@@ -32,6 +32,7 @@ from closecap.body.rotation import (
 )
 
 _NEG_SKEW = -_SKEW_MAP  # d (..., 3) @ _NEG_SKEW = -[d]x flattened
+_EYE3 = np.eye(3)
 
 
 @dataclass(frozen=True)
@@ -123,11 +124,12 @@ def transforms(tree: TreePlan, poses: np.ndarray, betas: np.ndarray, rh: np.ndar
     g[:, : nj + 1, :3, :3] = rot
     g[:, :nj, :3, 3] = (betas @ tree.bone_js_t).reshape(b, nj, 3) + tree.bone0
     g[:, nj, :3, 3] = th
-    g[:, nj + 1, :3, :3] = np.eye(3)
+    g[:, nj + 1, :3, :3] = _EYE3
     g[..., 3, 3] = 1.0
+    # (np.take gathers along an axis at half the cost of fancy indexing here)
     for anc in tree.jumps:  # after round k each node holds the product of 2^k levels
-        g = np.matmul(g[:, anc], g)
-    omega = None if jl is None else np.matmul(g[:, tree.parent, :3, :3], jl)
+        g = np.matmul(np.take(g, anc, axis=1), g)
+    omega = None if jl is None else np.matmul(np.take(g[:, :, :3, :3], tree.parent, axis=1), jl)
     return Posed(rot=rot, g=g, omega=omega)
 
 
@@ -194,7 +196,7 @@ def _pair_parts(plan: PointPlan, posed: Posed, betas: np.ndarray,
     if plan.pP_t is not None and pfeat is not None:
         q[:, :, :3, 0] += (pfeat @ plan.pP_t).reshape(b, npair, 3)
     q[:, :, 3, 0] = plan.pW
-    return np.matmul(posed.g[:, plan.pj, :3], q)[..., 0]
+    return np.matmul(np.take(posed.g[:, :, :3], plan.pj, axis=1), q)[..., 0]
 
 
 def points(plan: PointPlan, posed: Posed, betas: np.ndarray,
@@ -219,7 +221,8 @@ def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
     dvec = plan.lever @ ct  # (B, A + K, 3): lever arms, then the points
     table = np.empty((b, plan.num_cols))
     skew = (dvec[:, :na] @ _NEG_SKEW).reshape(b, na, 3, 3)
-    np.matmul(skew, posed.omega[:, plan.ai], out=table[:, : 9 * na].reshape(b, na, 3, 3))
+    np.matmul(skew, np.take(posed.omega, plan.ai, axis=1),
+              out=table[:, : 9 * na].reshape(b, na, 3, 3))
     rhs = posed.g[:, : nj + 1, :3, :3].transpose(1, 3, 2, 0).reshape((nj + 1) * 3, 3 * b)
     rs = (plan.shape_mat @ rhs).reshape(-1, 3, b)  # rows (k, beta), then (c, b)
     nsh = rs.shape[0] * 3
