@@ -46,6 +46,20 @@ def _boxes_meet(Xa: np.ndarray, Xb: np.ndarray, pad: float) -> bool:
                 and np.all(Xb.min(0) - pad <= Xa.max(0) + pad))
 
 
+def _diagonals(M: np.ndarray) -> np.ndarray:
+    """A writable (B, P) view of the diagonals of a stack of square matrices M (B, P, P)."""
+    s0, s1, s2 = M.strides
+    return np.lib.stride_tricks.as_strided(M, M.shape[:2], (s0, s1 + s2), writeable=True)
+
+
+def _diagonal_blocks(H: np.ndarray, count: int, size: int) -> np.ndarray:
+    """A (count, size, size) view of the diagonal blocks of a C-ordered square matrix H."""
+    n = H.shape[0]
+    step = H.itemsize
+    return np.lib.stride_tricks.as_strided(
+        H, (count, size, size), (size * (n + 1) * step, n * step, step), writeable=True)
+
+
 @dataclass
 class Unit:
     """One person in one frame.
@@ -111,9 +125,25 @@ class FitProblem:
             else:
                 s0 = B * self.block + unit.shape_group * nb
                 self.beta_slices.append(slice(s0, s0 + nb))
-        # model jacobian columns kept, in local order: drop the root (poses[0:3], kept zero)
+        # model jacobian columns kept, in local order: drop the root (poses[0:3], kept zero),
+        # and the betas when no unit has a free shape
         J3 = self.J * 3
-        self.cols = np.r_[3:J3, J3 + nb:J3 + nb + 6, J3:J3 + nb]
+        self.cols = np.r_[3:J3, J3 + nb:J3 + nb + 6, J3:J3 + nb] if num_shape_groups \
+            else np.r_[3:J3, J3 + nb:J3 + nb + 6]
+        self.P = len(self.cols)
+        self._betas = np.stack([np.asarray(u.betas, float) for u in units])
+        # temporal smoothness: weights (B, D + 6) on [pose_body, Rh, Th] and their targets
+        tp, tt = config.temporal_pose_weight, config.temporal_trans_weight
+        self._tw = np.zeros((B, self.block))
+        self._target = np.zeros((B, self.block))
+        for u, unit in enumerate(units):
+            if unit.prev_pose is not None and tp > 0:
+                self._tw[u, :D] = tp
+                self._target[u, :D] = unit.prev_pose
+            if unit.prev_Th is not None and tt > 0:
+                self._tw[u, D + 3:] = tt
+                self._target[u, D + 3:] = unit.prev_Th
+        self._temporal = bool(self._tw.any())
         self.obs = np.stack([u.obs for u in units])
         self.conf = np.stack([u.conf for u in units])
         self.sigma = np.stack([u.sigma for u in units])
@@ -126,6 +156,7 @@ class FitProblem:
         self.skeleton = sk
         self._cache: list[tuple[np.ndarray, np.ndarray]] = []  # last two (x, keypoints)
         self._diag = np.arange(D)
+        self._prior_w = np.zeros(self.block)  # Gaussian prior weight per block column
 
     @property
     def blocks(self) -> list[np.ndarray]:
@@ -154,7 +185,7 @@ class FitProblem:
         pose_body = blk[:, : self.D]
         Rh = blk[:, self.D: self.D + 3]
         Th = blk[:, self.D + 3:]
-        betas = np.stack([u.betas for u in self.units]).astype(float)
+        betas = self._betas.copy()
         if self.num_shape_groups:
             groups = x[B * self.block:].reshape(self.num_shape_groups, self.nb)
             for u, unit in enumerate(self.units):
@@ -218,14 +249,15 @@ class FitProblem:
             gu += g3
             cost += 0.5 * float(np.sum(r3 * r3))
 
+        B, k = len(self.units), self.block
+        blk = x[: B * k].reshape(B, k)
+        wd, gd, cost_d = self._diagonal_terms(blk, stage)
+        if wd is not None:  # Gaussian prior and temporal terms: diagonal normal equations
+            _diagonals(Hu)[:, :k] += wd
+            gu[:, :k] += gd
+            cost += cost_d
         lam = stage.pose_prior_weight
-        if lam > 0 and isinstance(self.prior, GaussianPosePrior):
-            # r = theta / sigma, J = I / sigma: the normal equations are diagonal
-            w = lam / self.prior.sigma ** 2
-            Hu[:, self._diag, self._diag] += w
-            gu[:, :D] += w * pose_body
-            cost += 0.5 * w * float(np.sum(pose_body * pose_body))
-        elif lam > 0:
+        if lam > 0 and not isinstance(self.prior, GaussianPosePrior):
             rp, Jp = self.prior.residuals_and_jacobian(pose_body)
             rp = np.asarray(rp)
             Jp = np.asarray(Jp)
@@ -236,24 +268,15 @@ class FitProblem:
         cfg = self.config
         if self.joint_limits is not None and cfg.joint_limit_weight > 0:
             cost += self._joint_limits(pose_body, Hu, gu, cfg.joint_limit_weight)
-        tp, tt = cfg.temporal_pose_weight, cfg.temporal_trans_weight
-        for u, unit in enumerate(self.units):
-            if unit.prev_pose is not None and tp > 0:
-                dpose = pose_body[u] - unit.prev_pose
-                Hu[u, self._diag, self._diag] += tp
-                gu[u, :D] += tp * dpose
-                cost += 0.5 * tp * float(dpose @ dpose)
-            if unit.prev_Th is not None and tt > 0:
-                dth = Th[u] - unit.prev_Th
-                s = slice(D + 3, D + 6)
-                Hu[u, D + self._diag[:3] + 3, D + self._diag[:3] + 3] += tt
-                gu[u, s] += tt * dth
-                cost += 0.5 * tt * float(dth @ dth)
 
         H = np.zeros((self.size, self.size))
         g = np.zeros(self.size)
-        for u in range(len(self.units)):
-            self._scatter(H, g, u, u, Hu[u], gu[u])
+        if self.P == k and not self.num_shape_groups:  # block diagonal: one copy
+            _diagonal_blocks(H, B, k)[...] = Hu
+            g[:] = gu.reshape(-1)
+        else:
+            for u in range(B):
+                self._scatter(H, g, u, u, Hu[u], gu[u])
 
         lb = stage.shape_prior_weight
         if self.num_shape_groups and lb > 0:
@@ -269,10 +292,29 @@ class FitProblem:
             cost += self._collisions(X, dX, H, g, x)
         return cost, H, g
 
+    def _diagonal_terms(self, blk: np.ndarray, stage: Stage, normal_equations: bool = True):
+        """The terms with diagonal normal equations on the blocks blk (B, D + 6): the
+        Gaussian pose prior (r = theta / sigma) and temporal smoothness (r = x - target).
+        Returns their Hessian diagonal (B, D + 6), gradient (B, D + 6) (both None when
+        there are none, or when ``normal_equations`` is False) and cost."""
+        lam = stage.pose_prior_weight
+        gauss = lam > 0 and isinstance(self.prior, GaussianPosePrior)
+        if not gauss and not self._temporal:
+            return None, None, 0.0
+        pw = self._prior_w
+        pw[: self.D] = lam / self.prior.sigma ** 2 if gauss else 0.0
+        d = blk - self._target
+        td = self._tw * d
+        pg = pw * blk
+        cost = 0.5 * (float(np.sum(pg * blk)) + float(np.sum(td * d)))
+        if not normal_equations:
+            return None, None, cost
+        return pw + self._tw, pg + td, cost
+
     def cost(self, x: np.ndarray, stage: Stage) -> float:
         """The cost 0.5 |r|^2 of :meth:`evaluate` at x without its normal equations (the
         model's keypoints without Jacobians): for a trial step that may end the solve."""
-        pose_body, _, _, Th = self.unpack(x)
+        pose_body = self.unpack(x)[0]
         X, _ = self.keypoints(x, with_jacobian=False)
         cost = 0.0
         if stage.data_weight > 0:
@@ -281,10 +323,11 @@ class FitProblem:
         if stage.skeleton_weight > 0 and np.any(self.skeleton[..., 3] > 0):
             e3 = gm_energy(X - self.skeleton[..., :3], self.config.skeleton_sigma_m)
             cost += 0.5 * stage.skeleton_weight * float(np.sum(self.skeleton[..., 3] * e3))
+        B = len(self.units)
+        cost += self._diagonal_terms(x[: B * self.block].reshape(B, self.block), stage,
+                                     normal_equations=False)[2]
         lam = stage.pose_prior_weight
-        if lam > 0 and isinstance(self.prior, GaussianPosePrior):
-            cost += 0.5 * lam / self.prior.sigma ** 2 * float(np.sum(pose_body * pose_body))
-        elif lam > 0:
+        if lam > 0 and not isinstance(self.prior, GaussianPosePrior):
             rp = np.asarray(self.prior.residuals_and_jacobian(pose_body)[0])
             cost += 0.5 * lam * float(np.sum(rp * rp))
         cfg = self.config
@@ -292,14 +335,6 @@ class FitProblem:
             poses = np.concatenate([np.zeros((len(pose_body), 3)), pose_body], axis=1)
             rows = self.joint_limits.active(poses)[2]
             cost += 0.5 * cfg.joint_limit_weight * float(rows @ rows)
-        tp, tt = cfg.temporal_pose_weight, cfg.temporal_trans_weight
-        for u, unit in enumerate(self.units):
-            if unit.prev_pose is not None and tp > 0:
-                dpose = pose_body[u] - unit.prev_pose
-                cost += 0.5 * tp * float(dpose @ dpose)
-            if unit.prev_Th is not None and tt > 0:
-                dth = Th[u] - unit.prev_Th
-                cost += 0.5 * tt * float(dth @ dth)
         lb = stage.shape_prior_weight
         if self.num_shape_groups and lb > 0:
             groups = self.shape_groups(x)
@@ -437,8 +472,11 @@ class FitProblem:
         return out
 
     def _local(self, x, u: int) -> np.ndarray:
-        """Unit u's local unknowns [pose_body, Rh, Th, betas] (fixed betas: zeros)."""
+        """Unit u's local unknowns [pose_body, Rh, Th] and, when the problem has free
+        shapes, its betas (fixed betas: zeros)."""
         k = self.block
+        if self.P == k:  # no beta columns
+            return x[u * k:(u + 1) * k]
         sl = self.beta_slices[u]
         return np.concatenate([x[u * k:(u + 1) * k], x[sl] if sl is not None
                                else np.zeros(self.nb)])
