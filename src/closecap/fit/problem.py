@@ -23,6 +23,7 @@ from closecap.fit.robust import gm_energy, gm_irls_weight, gm_sqrt_residual
 from closecap.fit.terms import (
     GaussianPosePrior,
     Rig,
+    project_points,
     push_through,
     reduce_to_keypoints,
     reprojection_blocks,
@@ -40,10 +41,25 @@ NEAR_M = 0.35  # metres: keypoint pairs farther apart than this may move more
 MAX_LINEARISATIONS = 1
 
 
-def _boxes_meet(Xa: np.ndarray, Xb: np.ndarray, pad: float) -> bool:
-    """Whether the boxes of two keypoint sets (K, 3), each grown by ``pad``, overlap."""
-    return bool(np.all(Xa.min(0) - pad <= Xb.max(0) + pad)
-                and np.all(Xb.min(0) - pad <= Xa.max(0) + pad))
+def _meeting_pairs(X: np.ndarray, pairs, pad: float) -> list[tuple[int, int]]:
+    """The pairs (a, b) whose keypoint boxes (of X (B, K, 3)), each grown by ``pad``,
+    overlap."""
+    lo = (X.min(1) - pad).tolist()
+    hi = (X.max(1) + pad).tolist()
+    return [(a, b) for a, b in pairs
+            if all(la <= hb and lb <= ha
+                   for la, ha, lb, hb in zip(lo[a], hi[a], lo[b], hi[b], strict=True))]
+
+
+def _masked_median(a: np.ndarray, used: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Median over the last axis of the entries of a where ``used`` (same shape), as
+    np.median would give it, and whether a row had any: (...), (...) (0 where none)."""
+    n = np.count_nonzero(used, axis=-1)
+    srt = np.sort(np.where(used, a, np.inf), axis=-1)
+    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
+    hi = np.take_along_axis(srt, np.minimum(n // 2, srt.shape[-1] - 1)[..., None], -1)[..., 0]
+    some = n > 0
+    return np.where(some, 0.5 * (lo + hi), 0.0), some
 
 
 def _diagonals(M: np.ndarray) -> np.ndarray:
@@ -367,7 +383,7 @@ class FitProblem:
         Pairs whose keypoint boxes, grown by ``GATE_M``, are disjoint cost nothing. With H
         (and g, dX) None only the cost is computed.
         """
-        pairs = [(a, b) for a, b in self.pairs if _boxes_meet(X[a], X[b], GATE_M)]
+        pairs = _meeting_pairs(X, self.pairs, GATE_M)
         if not pairs:
             return 0.0
         if x is not None and self._use_surface():
@@ -519,34 +535,28 @@ class FitProblem:
         """
         if X is None:
             X, _ = self.keypoints(x, with_jacobian=False)
-        from closecap.fit.terms import project_points
-
-        uv, _ = project_points(self.rig, X)
-        err = np.linalg.norm(uv - self.obs, axis=-1)  # (B, V, K)
+        err = self._pixel_errors(X)  # (B, V, K)
         cfg = self.config
-        used = self.conf > 0
-        n = used.sum(-1)  # (B, V)
-        srt = np.sort(np.where(used, err, np.inf), axis=-1)
-        lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[..., None], -1)[..., 0]
-        hi = np.take_along_axis(srt, np.minimum(n // 2, srt.shape[-1] - 1)[..., None], -1)[..., 0]
-        ok = n >= 3
-        ev = np.where(ok, 0.5 * (lo + hi), 0.0)  # median error per view (B, V)
+        ev, ok = _masked_median(err, self.conf > 0)  # median error per view (B, V)
+        ok &= np.count_nonzero(self.conf > 0, axis=-1) >= 3
+        ev = np.where(ok, ev, 0.0)
+        ref, _ = _masked_median(ev, ok)  # (B,): the median view of each unit
+        scale = cfg.view_sigma_rel * np.maximum(ref, 0.5 * cfg.sigma_min_px)
+        robust = np.count_nonzero(ok, axis=1) >= 3
+        w = np.where(ok & robust[:, None], gm_irls_weight(ev, scale[:, None]), 1.0)
         for u, unit in enumerate(self.units):
-            if np.count_nonzero(ok[u]) < 3:
-                unit.view_weight = np.ones(len(ok[u]))
-                continue
-            ref = float(np.median(ev[u, ok[u]]))
-            scale = cfg.view_sigma_rel * max(ref, 0.5 * cfg.sigma_min_px)
-            unit.view_weight = np.where(ok[u], gm_irls_weight(ev[u], scale), 1.0)
+            unit.view_weight = w[u]
 
     def reprojection_error(self, x: np.ndarray) -> np.ndarray:
         """Mean pixel error per unit over the used keypoints (B,), NaN where none."""
         X, _ = self.keypoints(x, with_jacobian=False)
-        from closecap.fit.terms import project_points
-
-        uv, _ = project_points(self.rig, X)
-        err = np.linalg.norm(uv - self.obs, axis=-1)
+        err = self._pixel_errors(X)
         used = self.conf > 0
         n = used.sum(axis=(1, 2))
         tot = np.where(used, err, 0.0).sum(axis=(1, 2))
         return np.where(n > 0, tot / np.maximum(n, 1), np.nan)
+
+    def _pixel_errors(self, X: np.ndarray) -> np.ndarray:
+        """Distances (B, V, K) in pixels between keypoints X (B, K, 3) projected and observed."""
+        d = project_points(self.rig, X)[0] - self.obs
+        return np.sqrt(np.einsum("...i,...i->...", d, d))

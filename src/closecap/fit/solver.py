@@ -65,14 +65,14 @@ def _chol_solve(h: np.ndarray, b: np.ndarray, blocks=None) -> np.ndarray:
     return _dense_solve(h, b)
 
 
-def _chol(a: np.ndarray) -> np.ndarray | None:
+def _chol(a: np.ndarray, overwrite: bool = False) -> np.ndarray | None:
     """Lower Cholesky factor of a symmetric positive definite matrix, or None.
 
     LAPACK directly (the scipy.linalg wrappers cost more than the factorisation at
     the fitter's block size, ~80 unknowns); ``a.T`` is the same symmetric matrix in
-    Fortran order, so no copy is made.
+    Fortran order. overwrite: a (C-contiguous) is scratch and may hold the factor.
     """
-    c, info = dpotrf(a.T, lower=1, clean=1, overwrite_a=0)
+    c, info = dpotrf(a.T, lower=1, clean=1, overwrite_a=int(overwrite))
     return c if info == 0 else None
 
 
@@ -82,6 +82,17 @@ def _block_cholesky_solve(h: np.ndarray, b: np.ndarray, blocks) -> np.ndarray | 
     n = len(sl)
     L: dict[tuple[int, int], np.ndarray] = {}
     scale = max(float(np.max(np.abs(np.diag(h)))), 1e-12)
+    if not any(h[sl[i], sl[j]].any() for i in range(n) for j in range(i)):
+        # block diagonal (people without a shared shape or contact): each block alone
+        x = np.empty_like(b)
+        for s in sl:
+            a = h[s, s].copy()
+            a.flat[:: len(a) + 1] += scale * 1e-12
+            c = _chol(a, overwrite=True)
+            if c is None:
+                return None
+            x[s] = dpotrs(c, b[s], lower=1)[0]
+        return x
     for j in range(n):
         a = h[sl[j], sl[j]].copy()
         for k in range(j):

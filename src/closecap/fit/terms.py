@@ -75,7 +75,7 @@ def project_points(rig: Rig, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Returns uv (B, V, K, 2) undistorted pixels and depth (B, V, K) (p[2], metres for
     a K with K[2] = (0, 0, 1)).
     """
-    p = np.einsum("vij,bkj->bvki", rig.M, X) + rig.m[None, :, None, :]
+    p = np.matmul(X[:, None], rig.M.transpose(0, 2, 1)[None]) + rig.m[None, :, None, :]
     z = p[..., 2]
     zs = np.where(z > 1e-6, z, 1e-6)
     return p[..., :2] / zs[..., None], z
