@@ -331,9 +331,9 @@ def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
             np.multiply(om[j], d[dj], out=tmp)
             blocks[row] -= tmp
     # shape: per group of points, matrix (k_g*nb, 3n) @ world rotations ((j, d), (c, b))
-    rows_first = posed.world.transpose(2, 1, 0, 3)  # (J + 1, 3[d], 3[c], B) view
+    rows_first = np.ascontiguousarray(posed.world.transpose(2, 1, 0, 3))  # (J+1, 3[d], 3[c], B)
     for cols, mat, start in plan.shape_groups:
-        rhs = rows_first[cols].reshape(len(cols) * 3, 3 * b)
+        rhs = np.take(rows_first, cols, axis=0).reshape(len(cols) * 3, 3 * b)
         np.matmul(mat, rhs, out=table[start: start + mat.shape[0] * 3].reshape(-1, 3 * b))
     nc = len(plan.consts)
     table[-1 - nc: -1] = plan.consts
