@@ -6,8 +6,9 @@ layout differs. For a batch of ``B`` people every array keeps its matrix or vect
 components outermost and the batch innermost: rotations ``(3, 3, N, B)``, points
 ``(3, N, B)``. Each component is then one contiguous ``(N, B)`` block, so an
 elementwise pass runs over ``N * B`` values at once and a 3x3 product is one ``einsum``
-pass; NumPy's per-call cost, which dominates the batch-first and the joint-first
-batch-last layouts, is paid a few dozen times per batch instead of per joint.
+pass; NumPy's per-call cost, which dominates batch-first layouts at this size, is paid a
+few dozen times per batch instead of per joint (see :mod:`closecap.body.small_batch` for
+a few bodies).
 
 Joints are stored in the tree's level order (:class:`closecap.body.lbs.TreeOrder`) so
 that each level of the kinematic chain is a slice, with ``Rh`` as one more entry after
