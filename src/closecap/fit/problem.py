@@ -62,20 +62,6 @@ def _masked_median(a: np.ndarray, used: np.ndarray) -> tuple[np.ndarray, np.ndar
     return np.where(some, 0.5 * (lo + hi), 0.0), some
 
 
-def _diagonals(M: np.ndarray) -> np.ndarray:
-    """A writable (B, P) view of the diagonals of a stack of square matrices M (B, P, P)."""
-    s0, s1, s2 = M.strides
-    return np.lib.stride_tricks.as_strided(M, M.shape[:2], (s0, s1 + s2), writeable=True)
-
-
-def _diagonal_blocks(H: np.ndarray, count: int, size: int) -> np.ndarray:
-    """A (count, size, size) view of the diagonal blocks of a C-ordered square matrix H."""
-    n = H.shape[0]
-    step = H.itemsize
-    return np.lib.stride_tricks.as_strided(
-        H, (count, size, size), (size * (n + 1) * step, n * step, step), writeable=True)
-
-
 @dataclass
 class Unit:
     """One person in one frame.
@@ -269,7 +255,8 @@ class FitProblem:
         blk = x[: B * k].reshape(B, k)
         wd, gd, cost_d = self._diagonal_terms(blk, stage)
         if wd is not None:  # Gaussian prior and temporal terms: diagonal normal equations
-            _diagonals(Hu)[:, :k] += wd
+            Hu = np.ascontiguousarray(Hu)  # (a no-op here) so that the diagonal is a view
+            Hu.reshape(B, -1)[:, :: self.P + 1][:, :k] += wd
             gu[:, :k] += gd
             cost += cost_d
         lam = stage.pose_prior_weight
@@ -287,8 +274,9 @@ class FitProblem:
 
         H = np.zeros((self.size, self.size))
         g = np.zeros(self.size)
-        if self.P == k and not self.num_shape_groups:  # block diagonal: one copy
-            _diagonal_blocks(H, B, k)[...] = Hu
+        if self.P == k and not self.num_shape_groups:  # block diagonal: copies
+            for u in range(B):
+                H[u * k:(u + 1) * k, u * k:(u + 1) * k] = Hu[u]
             g[:] = gu.reshape(-1)
         else:
             for u in range(B):
