@@ -245,3 +245,50 @@ def test_proxy_with_pose_correctives_follows_the_mesh():
     posed = contact.pose_surface(proxy, poses, betas, Rh, Th)
     out = toy.forward(poses, betas, Rh, Th)
     np.testing.assert_allclose(posed.points, out.vertices[:, proxy.index], atol=1e-12)
+
+
+def test_surface_rows_with_free_shapes_and_three_people(model):
+    """The general scatter of the linearised rows (shape columns, non-adjacent pairs) gives
+    the same normal equations as the two-block fast path, and H, g stay those of the cost."""
+    poses, betas, Rh, Th = _face_to_face(model, 0.15)
+    K = 23
+    # a third person far away makes the pairs (0, 1), (0, 2), (1, 2): only (0, 1) touches
+    poses = np.concatenate([poses, poses[:1]])
+    Rh = np.concatenate([Rh, Rh[:1]])
+    Th = np.concatenate([Th, Th[:1] + [3.0, 0, 0]])
+    cfg = FitConfig(temporal_pose_weight=0.0, temporal_trans_weight=0.0)
+    stage = Stage(0.0, 0.0, data_weight=0.0)
+
+    class NoPrior:
+        def residuals_and_jacobian(self, pose_body):
+            return np.zeros((len(pose_body), 0)), np.zeros((len(pose_body), 0, 69))
+
+    def problem(order, free):
+        units = [Unit(p, 0, np.zeros((0, K, 2)), np.zeros((0, K)), np.zeros(0), betas[0],
+                      shape_group=0 if free else None) for p in order]
+        pairs = [(0, 1), (0, 2), (1, 2)]
+        return FitProblem(model, None, NoPrior(), units, cfg, num_shape_groups=int(free),
+                          pairs=pairs)
+
+    fast = problem([0, 1, 2], False)  # the touching pair is adjacent: fast path
+    slow = problem([0, 2, 1], False)  # ... now it is the pair (0, 2): general path
+    x = fast.pack(poses[:, 3:], Rh, Th)
+    perm = [0, 2, 1]
+    xs = slow.pack(poses[perm, 3:], Rh[perm], Th[perm])
+    cf, Hf, gf = fast.evaluate(x, stage)
+    cs, Hs, gs = slow.evaluate(xs, stage)
+    assert cf > 0 and cs == pytest.approx(cf, rel=1e-12)
+    k = fast.block
+    idx = np.concatenate([np.arange(u * k, (u + 1) * k) for u in perm])
+    np.testing.assert_allclose(Hs, Hf[np.ix_(idx, idx)], rtol=1e-9, atol=1e-9 * np.abs(Hf).max())
+    np.testing.assert_allclose(gs, gf[idx], rtol=1e-9, atol=1e-9 * np.abs(gf).max())
+    # free shapes: beta columns present (general path); the pose/translation part agrees
+    free = problem([0, 1, 2], True)
+    xb = free.pack(poses[:, 3:], Rh, Th, betas[:1])
+    cb, Hb, gb = free.evaluate(xb, stage)
+    assert cb == pytest.approx(cf, rel=1e-12)
+    n = 3 * k
+    np.testing.assert_allclose(gb[:n], gf, rtol=1e-9, atol=1e-9 * np.abs(gf).max())
+    np.testing.assert_allclose(Hb[:n, :n], Hf, rtol=1e-9, atol=1e-9 * np.abs(Hf).max())
+    assert np.abs(Hb[n:, :n]).max() > 0  # the shape is coupled to the contact
+    assert free.cost(xb, stage) == pytest.approx(cb, rel=1e-12)

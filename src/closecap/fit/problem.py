@@ -427,8 +427,14 @@ class FitProblem:
         returns the cost."""
         x0, _, rows, _, _ = lin
         cost = 0.0
+        k = self.block
         for (a, b), (r0, Ja, Jb, products) in zip(pairs, rows, strict=True):
             if r0.size == 0:
+                continue
+            if b == a + 1 and self.P == k:
+                # adjacent blocks, no shape columns: one Jacobian over both (the common
+                # case of two people), one product, one block of H
+                cost += self._adjacent_rows(a, x, x0, r0, Ja, Jb, products, H, g)
                 continue
             r = r0 + Ja @ (self._local(x, a) - self._local(x0, a)) \
                 + Jb @ (self._local(x, b) - self._local(x0, b))
@@ -449,6 +455,28 @@ class FitProblem:
             self._scatter(H, None, a, b, Hab, None)
             self._scatter(H, None, b, a, Hab.T, None)
         return cost
+
+    def _adjacent_rows(self, a, x, x0, r0, Ja, Jb, products, H, g) -> float:
+        """:meth:`_linear_rows` of the pair (a, a + 1) when the local columns are the blocks:
+        rows r = r0 + [Ja Jb] (x - x0) over the two blocks; returns the cost."""
+        s = slice(a * self.block, (a + 2) * self.block)
+        jab = products.get("jab")
+        if jab is None:
+            jab = products["jab"] = np.hstack([Ja, Jb])
+        r = r0 + jab @ (x[s] - x0[s])
+        on = r > 0
+        if not on.any():
+            return 0.0
+        ro = r[on]
+        if H is not None:
+            key = on.tobytes()
+            if key not in products:  # J^T J of an active set: the same over most steps
+                j = jab[on]
+                products[key] = (j, j.T @ j)
+            j, jtj = products[key]
+            H[s, s] += jtj
+            g[s] += j.T @ ro
+        return 0.5 * float(ro @ ro)
 
     @staticmethod
     def _relative_keypoints(X, pairs) -> np.ndarray:
