@@ -136,10 +136,15 @@ def _monocular_points(cams, und: np.ndarray, conf: np.ndarray) -> np.ndarray:
 
 
 def _unit(p: PersonObs, betas, shape_group=None, prev: PersonState | None = None,
-          frame: int | None = None, damping: float = 0.0) -> Unit:
+          frame: int | None = None, damping: float = 0.0,
+          prediction: np.ndarray | None = None) -> Unit:
+    """The problem unit of p; prev (the state of the frame before) gives the temporal
+    target, its prediction for ``frame`` (or ``prediction`` when already computed)."""
     temporal = prev is not None and prev.pose_body is not None and frame is not None \
         and prev.frame == frame - 1
-    target = prev.predict(frame, damping) if temporal else None
+    target = None
+    if temporal:
+        target = prediction if prediction is not None else prev.predict(frame, damping)
     D = len(prev.pose_body) if temporal else 0
     return Unit(
         person=p.id, frame=p.frame, obs=p.obs, conf=p.conf, sigma=p.sigma,
@@ -209,20 +214,20 @@ def fit_jointly(model, rig: Rig, prior, observations: list[PersonObs],
     """
     nb = int(model.num_betas)
     units, groups, g0 = [], [], []
-    for p, st in zip(observations, states, strict=True):
+    start = [st.predict(frame, config.predict_damping) for st in states]
+    for p, st, pred in zip(observations, states, start, strict=True):
         if st.betas is None:
             units.append(_unit(p, np.zeros(nb), shape_group=len(groups), prev=st, frame=frame,
-                               damping=config.predict_damping))
+                               prediction=pred))
             groups.append(len(groups))
             g0.append(np.zeros(nb))
         else:
-            units.append(_unit(p, st.betas, prev=st, frame=frame,
-                               damping=config.predict_damping))
+            units.append(_unit(p, st.betas, prev=st, frame=frame, prediction=pred))
     pairs = [(a, b) for a in range(len(units)) for b in range(a + 1, len(units))] \
         if collide else []
     problem = FitProblem(model, rig, prior, units, config, num_shape_groups=len(groups),
                          pairs=pairs, joint_limits=joint_limits, radii=radii)
-    blocks = np.stack([st.predict(frame, config.predict_damping) for st in states])
+    blocks = np.stack(start)
     x = np.concatenate([blocks.reshape(-1)] + g0) if g0 else blocks.reshape(-1)
     robust_first = True
     if config.view_robust and all(st.keypoints is not None for st in states):

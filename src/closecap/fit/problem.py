@@ -13,6 +13,7 @@ penalty. The unknown vector ``x`` holds, in order, every unit's block
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,6 +40,17 @@ NEAR_M = 0.35  # metres: keypoint pairs farther apart than this may move more
 # start's prediction) gave interpenetration p95 0.5 cm for +1 ms CPU per warm person-frame;
 # 3 gave 0.0 cm for +2.5 ms (warm-start steps move keypoints by 5-30 cm).
 MAX_LINEARISATIONS = 1
+
+
+@functools.lru_cache(maxsize=16)
+def _local_columns(num_joints: int, num_betas: int, betas: bool) -> np.ndarray:
+    """The model Jacobian columns [poses, betas, Rh, Th] a unit keeps, in its local order
+    [pose_body (no root), Rh, Th] (+ betas): read-only (P,)."""
+    j3, nb = num_joints * 3, num_betas
+    parts = [np.arange(3, j3), np.arange(j3 + nb, j3 + nb + 6)]
+    cols = np.concatenate(parts + ([np.arange(j3, j3 + nb)] if betas else []))
+    cols.flags.writeable = False
+    return cols
 
 
 def _meeting_pairs(X: np.ndarray, pairs, pad: float) -> list[tuple[int, int]]:
@@ -129,9 +141,7 @@ class FitProblem:
                 self.beta_slices.append(slice(s0, s0 + nb))
         # model jacobian columns kept, in local order: drop the root (poses[0:3], kept zero),
         # and the betas when no unit has a free shape
-        J3 = self.J * 3
-        self.cols = np.r_[3:J3, J3 + nb:J3 + nb + 6, J3:J3 + nb] if num_shape_groups \
-            else np.r_[3:J3, J3 + nb:J3 + nb + 6]
+        self.cols = _local_columns(self.J, nb, bool(num_shape_groups))
         self.P = len(self.cols)
         self._betas = np.stack([np.asarray(u.betas, float) for u in units])
         # temporal smoothness: weights (B, D + 6) on [pose_body, Rh, Th] and their targets

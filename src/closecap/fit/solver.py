@@ -283,12 +283,14 @@ def powell_dogleg(
         it += 1
         if gn is None:
             gn = _chol_solve(h, -g, blocks)
-        gn_norm = float(np.linalg.norm(gn))
+        gn_norm = float(np.sqrt(gn @ gn))
+        pred = None
         if gn_norm <= delta:
             d = gn
             # the full Gauss-Newton step is the model's best: when even it predicts less
             # than the relative-decrease tolerance, another evaluation cannot pass the test
-            if _predicted(h, g, d) < cost_rtol * max(f, 1e-12):
+            pred = _predicted(h, g, d)
+            if pred < cost_rtol * max(f, 1e-12):
                 converged = True
                 break
         else:
@@ -306,8 +308,9 @@ def powell_dogleg(
                 c = sd_norm**2 - delta**2
                 tau = (-b + np.sqrt(max(b * b - 4 * a * c, 0.0))) / (2 * a)
                 d = sd + tau * diff
-        pred = _predicted(h, g, d)
-        if pred <= 0 or not np.all(np.isfinite(d)):
+        if pred is None:
+            pred = _predicted(h, g, d)
+        if pred <= 0 or not np.isfinite(d).all():
             converged = True
             break
         x_new = x + d
@@ -315,7 +318,7 @@ def powell_dogleg(
         f_new, h_new, g_new = trial.first(x_new, f, pred, full)
         evals += 1
         rho = (f - f_new) / pred if np.isfinite(f_new) else -1.0
-        d_norm = float(np.linalg.norm(d))
+        d_norm = gn_norm if full else float(np.sqrt(d @ d))
         if rho < 0.25:
             delta = 0.25 * d_norm
         elif rho > 0.75 and d_norm >= 0.99 * delta:
