@@ -65,6 +65,17 @@ def test_posed_samples_are_the_skinned_vertices(model, proxy):
     cos = np.einsum("ij,ij->i", n, posed.normals[1])
     np.testing.assert_allclose(np.linalg.norm(posed.normals, axis=-1), 1.0)
     assert np.median(cos) > 0.99 and np.mean(cos > 0.9) > 0.9
+    # normals of a few samples alone are those of the full set
+    idx = np.array([5, 0, 77])
+    np.testing.assert_allclose(contact.pose_surface(proxy, poses, betas, Rh, Th)
+                               .normals_of(1, idx), posed.normals[1, idx], atol=1e-15)
+    # the shaped samples are remembered per betas: the same shapes in a new pose, and
+    # other betas give other shapes
+    again = contact.pose_surface(proxy, poses + 0.1, betas, Rh, Th)
+    assert again.shaped is posed.shaped and not again.shaped.flags.writeable
+    other = contact.pose_surface(proxy, poses, betas + 0.5, Rh, Th)
+    np.testing.assert_allclose(other.points, model.forward(poses, betas + 0.5, Rh, Th)
+                               .vertices[:, proxy.index], atol=1e-12)
 
 
 def test_surface_jacobian_matches_finite_differences(model, proxy):

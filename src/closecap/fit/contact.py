@@ -251,6 +251,28 @@ def _turn_normals(blend: np.ndarray, rest: np.ndarray) -> np.ndarray:
     return n / np.sqrt(np.maximum(np.einsum("...c,...c->...", n, n), 1e-24))[..., None]
 
 
+_SHAPED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_SHAPED_MAX = 8  # betas sets remembered per proxy (a sequence fit keeps each person's)
+
+
+def _shaped(proxy: SurfaceProxy, betas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rest joints (B, J, 3) and shaped samples (B, N, 3) for betas (B, nb), remembered for
+    the last few betas arrays (a warm-started fit poses the same shapes frame after frame).
+    The arrays are shared: read-only."""
+    cache = _SHAPED.setdefault(proxy, {})
+    key = (betas.shape, betas.tobytes())
+    hit = cache.get(key)
+    if hit is None:
+        b = len(betas)
+        joints = proxy.j0[None] + (betas @ proxy.js.T).reshape(b, -1, 3)
+        shaped = proxy.rest[None] + (betas @ proxy.shapedirs.T).reshape(b, -1, 3)
+        joints.flags.writeable = shaped.flags.writeable = False
+        if len(cache) >= _SHAPED_MAX:
+            cache.pop(next(iter(cache)))
+        hit = cache[key] = (joints, shaped)
+    return hit
+
+
 def pose_surface(proxy: SurfaceProxy, poses, betas, Rh, Th) -> PosedSurface:
     """Skin the samples: poses (B, J*3), betas (B, nb), Rh (B, 3), Th (B, 3) radians/metres."""
     poses, betas, Rh, Th = (np.atleast_2d(np.asarray(a, float)) for a in (poses, betas, Rh, Th))
@@ -260,9 +282,8 @@ def pose_surface(proxy: SurfaceProxy, poses, betas, Rh, Th) -> PosedSurface:
     rot, jl = rotvec_to_rotmat_and_left_jacobian(rv)
     r_h = rot[:, nj]
     local = rot[:, :nj]
-    joints = proxy.j0[None] + (betas @ proxy.js.T).reshape(b, nj, 3)
+    joints, shaped = _shaped(proxy, betas)
     g_rot, g_t = lbs.global_transforms(local, joints, proxy.order, r_h, Th)
-    shaped = proxy.rest[None] + (betas @ proxy.shapedirs.T).reshape(b, n, 3)
     if proxy.posedirs is not None:
         pf = lbs.pose_feature(local)
         shaped = shaped + (pf @ proxy.posedirs.T).reshape(b, n, 3)
