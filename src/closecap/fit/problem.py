@@ -167,7 +167,6 @@ class FitProblem:
                 sk[u, ok] = k[ok]
         self.skeleton = sk
         self._cache: list[tuple[np.ndarray, np.ndarray]] = []  # last two (x, keypoints)
-        self._diag = np.arange(D)
         self._prior_w = np.zeros(self.block)  # Gaussian prior weight per block column
 
     @property
@@ -236,7 +235,7 @@ class FitProblem:
     def evaluate(self, x: np.ndarray, stage: Stage):
         """cost = 0.5 |r|^2, H = J^T J (N, N), g = J^T r (N,) at x."""
         D = self.D
-        pose_body, betas, Rh, Th = self.unpack(x)
+        pose_body = self.unpack(x)[0]
         X, dX = self.keypoints(x)
         if stage.data_weight > 0:
             w = self.weights() * stage.data_weight
