@@ -11,20 +11,28 @@ Usage::
     .venv/bin/python benchmarks/bench_fit.py            # full tables
     .venv/bin/python benchmarks/bench_fit.py --quick    # fewer frames
     .venv/bin/python benchmarks/bench_fit.py --write    # also benchmarks/results/fit.md
+    # fit speed side by side with git revision REV's closecap/fit (the rest of the package
+    # from this checkout; --baseline-scope all: all of REV's src), alternating processes
+    .venv/bin/python benchmarks/bench_fit.py --scene salsa --baseline REV --rounds 8
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import json
 import os
 import platform
+import shutil
 import sys
+import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-from _bench import write_result  # benchmarks/_bench.py
+from _bench import Worker, revision_source, write_result  # benchmarks/_bench.py
 
 from closecap.cameras import triangulate_robust
 from closecap.eval.metrics import mpjpe, pve
@@ -39,7 +47,8 @@ from closecap.eval.synth import (
 from closecap.fit import FitConfig, fit_sequence
 from closecap.types import FrameTracks, TrackedPerson
 
-DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / ".." / "shared" / "data"
 
 
 def load_model(name: str):
@@ -183,6 +192,86 @@ def run_fit(scene, tracks, model, config, pen_every: int = 5):
     }
 
 
+def speed_run(scene, tracks, model) -> dict:
+    """One default-mode fit of a scene: the warm-started person-frames' CPU ms (median and
+    mean of ``extra["cpu_ms"]``, as in the tables) and all person-frames' (shape estimation
+    and first frames included)."""
+    c0 = time.process_time()
+    bodies = list(fit_sequence(tracks, list(scene.cams), model, FitConfig.for_mode("default")))
+    cpu = time.process_time() - c0
+    warm = [b.extra["cpu_ms"] for fb in bodies for b in fb.people if b.extra["init"] == "warm"]
+    n = sum(len(fb.people) for fb in bodies)
+    return {"warm": float(np.median(warm)), "warm_mean": float(np.mean(warm)),
+            "all": 1e3 * cpu / max(n, 1)}
+
+
+def speed_scene(model, args):
+    """The 8-view scene of the tables (salsa or procedural) and its oracle tracks."""
+    rig = ring_rig(8)
+    if args.scene == "salsa":
+        scene = salsa_scene(model, rig, trial="01", frames=args.frames, data_root=DATA)
+    else:
+        scene = procedural_scene(model, rig, frames=args.frames, seed=args.seed,
+                                 distance=args.distance)
+    dets = render_detections(scene, NoiseConfig(), seed=args.seed)
+    return scene, oracle_tracks(rig, dets, scene.num_people)
+
+
+def speed_worker(args) -> None:
+    """Serve ``--baseline``: build the scene once, then time one fit per input line."""
+    model = load_model(args.model)
+    scene, tracks = speed_scene(model, args)
+    speed_run(scene, tracks[:2], model)  # warm-up: the model's folded arrays and caches
+    print("ready", flush=True)
+    for _ in sys.stdin:
+        print(json.dumps(speed_run(scene, tracks, model)), flush=True)
+
+
+@contextmanager
+def baseline_source(rev: str, scope: str) -> Iterator[tuple[Path, str]]:
+    """A ``src`` folder for the baseline: git revision ``rev``'s (scope "all"), or this
+    checkout's with ``closecap/fit`` from ``rev`` (scope "fit": the fitter's own change,
+    on the same body model and the rest), and the short commit id."""
+    with revision_source(ROOT, rev) as (src, commit):
+        if scope == "all":
+            yield src, commit
+            return
+        with tempfile.TemporaryDirectory() as tmp:
+            dst = Path(tmp) / "src"
+            shutil.copytree(ROOT / "src", dst,
+                            ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+            shutil.rmtree(dst / "closecap" / "fit")
+            shutil.copytree(src / "closecap" / "fit", dst / "closecap" / "fit")
+            yield dst, commit
+
+
+def bench_baseline(args) -> list[str]:
+    """Markdown lines: the speed of ``args.baseline`` and of this checkout, one fit of each
+    in turn (the order alternating), the best of ``args.rounds`` per side."""
+    worker = [str(Path(__file__).resolve()), "--speed-worker", "--scene", args.scene,
+              "--frames", str(args.frames), "--seed", str(args.seed), "--model", args.model,
+              "--distance", str(args.distance)]
+    with baseline_source(args.baseline, args.baseline_scope) as (src, commit):
+        before, after = Worker(worker, src, ROOT), Worker(worker, None, ROOT)
+        runs: dict[str, list[dict]] = {"before": [], "after": []}
+        try:
+            for r in range(args.rounds):
+                for side in (("before", "after") if r % 2 == 0 else ("after", "before")):
+                    runs[side].append((before if side == "before" else after).ask("fit"))
+        finally:
+            before.close()
+            after.close()
+    best = {side: {k: min(run[k] for run in rs) for k in rs[0]} for side, rs in runs.items()}
+    what = "closecap/fit" if args.baseline_scope == "fit" else "src"
+    lines = [f"| CPU ms per person-frame | before ({commit}'s {what}) | after (this checkout) "
+             "| after / before |", "|---|---|---|---|"]
+    for key, label in (("warm", "warm-started (median)"), ("warm_mean", "warm-started (mean)"),
+                       ("all", "all (shape estimation, first frames)")):
+        b, a = best["before"][key], best["after"][key]
+        lines.append(f"| {label} | {b:.2f} | {a:.2f} | {a / b:.2f} |")
+    return lines
+
+
 def fmt(x, d=1):
     return "-" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{d}f}"
 
@@ -201,7 +290,30 @@ def main(argv=None) -> int:
     ap.add_argument("--distance", type=float, default=0.4,
                     help="procedural scene: pelvis distance, metres (default 0.4)")
     ap.add_argument("--write", action="store_true", help="write benchmarks/results/fit.md")
+    ap.add_argument("--baseline", metavar="REV",
+                    help="only the speed, side by side with git revision REV (see the usage)")
+    ap.add_argument("--baseline-scope", choices=["fit", "all"], default="fit",
+                    help="REV's closecap/fit on this checkout (default), or all of REV's src")
+    ap.add_argument("--rounds", type=int, default=8,
+                    help="--baseline: fits of each side, in turn (the best of each)")
+    ap.add_argument("--speed-worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.speed_worker:  # one side of --baseline, in its own process
+        speed_worker(args)
+        return 0
+    if args.baseline:
+        lines = [f"# Body fit speed, side by side ({datetime.date.today().isoformat()})", "",
+                 f"Machine: {platform.platform()}, Python {platform.python_version()}, NumPy "
+                 f"{np.__version__}; load average at start {os.getloadavg()[0]:.1f} on "
+                 f"{os.cpu_count()} cores (shared machine). Scene: {args.scene}, "
+                 f"{args.frames} frames, 8 views, default mode; each side in its own process, "
+                 f"{args.rounds} fits each in turn, the best of each; process (CPU) time.", ""]
+        lines += bench_baseline(args)
+        text = "\n".join(lines) + "\n"
+        print(text)
+        if args.write:
+            write_result("fit_baseline.md", text)
+        return 0
     frames = 12 if args.quick else args.frames
     model = load_model(args.model)
     rig = ring_rig(8)
