@@ -79,8 +79,9 @@ class FitConfig:
     warm_stage: single stage used when warm-starting from the previous frame (default mode).
         It stops at a 1e-3 relative decrease (CMU salsa, 8 views: same MPJPE/PVE as 1e-4
         to 0.1 mm, two evaluations fewer per frame), and after a well-predicted Gauss-Newton
-        step that gained less than 3e-2 (``final_rtol``; salsa: the same MPJPE/PVE to
-        0.01 mm, 0.7 fewer model Jacobians per frame).
+        step that gained less than 2e-2 (``final_rtol``; salsa, 8 views: the same MPJPE/PVE
+        to 0.01 mm, a model Jacobian fewer in about half the frames; over 4 noise seeds at
+        4 views 18.07/33.75 mm against 18.06/33.72 without; 3e-2 gave 34.40 mm PVE there).
     solver: "dogleg" (Powell's dogleg, as the paper) or "lm" (Levenberg-Marquardt).
     step_tol: stop when the step's max-norm falls below this (radians / metres).
     cost_rtol: stop when an accepted step lowers the cost by less than this fraction.
@@ -129,7 +130,7 @@ class FitConfig:
     sigma_min_px: float = 8.0
     stages: tuple[Stage, ...] = DEFAULT_STAGES
     warm_stage: Stage = field(default_factory=lambda: Stage(4.78, 5.0, 6, cost_rtol=1e-3,
-                                                            final_rtol=3e-2))
+                                                            final_rtol=2e-2))
     solver: str = "dogleg"
     step_tol: float = 1e-4
     cost_rtol: float = 1e-4
