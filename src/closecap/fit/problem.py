@@ -562,9 +562,9 @@ class FitProblem:
             X, _ = self.keypoints(x, with_jacobian=False)
         err = self._pixel_errors(X)  # (B, V, K)
         cfg = self.config
-        ev, ok = _masked_median(err, self.conf > 0)  # median error per view (B, V)
-        ok &= np.count_nonzero(self.conf > 0, axis=-1) >= 3
-        ev = np.where(ok, ev, 0.0)
+        used = self.conf > 0
+        ok = np.count_nonzero(used, axis=-1) >= 3  # views with 3 keypoints (B, V)
+        ev = np.where(ok, _masked_median(err, used)[0], 0.0)  # median error per view
         ref, _ = _masked_median(ev, ok)  # (B,): the median view of each unit
         scale = cfg.view_sigma_rel * np.maximum(ref, 0.5 * cfg.sigma_min_px)
         robust = np.count_nonzero(ok, axis=1) >= 3

@@ -95,24 +95,25 @@ def reprojection_blocks(
     Returns r (B, V, K, 2) weighted square-root GM residuals, A (B, V, K, 2, 3) = dr/dX,
     and the raw pixel error norms e (B, V, K).
     """
-    p = np.matmul(X[:, None], rig.M.transpose(0, 2, 1)[None]) + rig.m[None, :, None, :]
+    p = np.matmul(X[:, None], rig.M.transpose(0, 2, 1)[None])
+    p += rig.m[None, :, None, :]
     z = p[..., 2]
     valid = z > 1e-3
     inv_z = 1.0 / np.where(valid, z, 1.0)
     uv = p[..., :2] * inv_z[..., None]
     M = rig.M[None, :, None]  # (1, V, 1, 3, 3)
-    duv = (M[..., :2, :] - uv[..., :, None] * M[..., 2:3, :]) * inv_z[..., None, None]
+    dn = M[..., :2, :] - uv[..., :, None] * M[..., 2:3, :]  # z * d uv / dX
     err = uv - obs
+    e0, e1 = err[..., 0], err[..., 1]
     # Geman-McClure square-root residual (robust.gm_sqrt_residual) fused with the chain
     # rule: r = sigma e / s, dr/dX = sigma / s (duv - e (e^T duv) / s^2), s^2 = sigma^2 + |e|^2
-    sq = np.einsum("...i,...i->...", err, err)
+    # (the 1/z of duv applied once, to the scale)
+    sq = e0 * e0 + e1 * e1
     s2 = np.square(sigma)[:, :, None] + sq
-    inv_s = 1.0 / np.sqrt(s2)
-    w = np.sqrt(np.where(valid, weight, 0.0))
-    scale = sigma[:, :, None] * inv_s * w
+    scale = sigma[:, :, None] * np.sqrt(np.where(valid, weight, 0.0) / s2)
     r = err * scale[..., None]
-    e_duv = np.einsum("...i,...ij->...j", err, duv)
-    A = (duv - err[..., :, None] * (e_duv / s2[..., None])[..., None, :]) * scale[..., None, None]
+    q = (e0[..., None] * dn[..., 0, :] + e1[..., None] * dn[..., 1, :]) / s2[..., None]
+    A = (dn - err[..., :, None] * q[..., None, :]) * (scale * inv_z)[..., None, None]
     return r, A, np.sqrt(sq)
 
 
