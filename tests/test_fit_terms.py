@@ -188,3 +188,23 @@ def test_joint_limit_rows_match_the_body_prior(model):
     np.testing.assert_allclose(Hu[:, :69, :69], 50.0 * np.matmul(J.transpose(0, 2, 1), J),
                                atol=1e-12)
     np.testing.assert_allclose(gu[:, :69], 50.0 * np.einsum("brd,br->bd", J, r), atol=1e-12)
+
+
+def test_data_weights_follow_replaced_view_weights(model):
+    """FitProblem.weights() is remembered between evaluations but follows new view weights."""
+    rng = np.random.default_rng(5)
+    cams, person, kp, (pose, betas, Rh, Th) = _scene(model, rng)
+    cfg = FitConfig()
+    p = prepare_person(person, 0, cams, cfg)
+    unit = Unit(0, 0, p.obs, p.conf, p.sigma, betas)
+    prob = FitProblem(model, Rig.from_cameras(cams), GaussianPosePrior(69, 0.5), [unit], cfg)
+    w0 = prob.weights()
+    assert prob.weights() is w0
+    np.testing.assert_array_equal(w0[0], p.conf)
+    unit.view_weight = np.where(np.arange(len(cams)) == 1, 0.25, 1.0)
+    w1 = prob.weights()
+    np.testing.assert_allclose(w1[0, 1], 0.25 * p.conf[1])
+    np.testing.assert_array_equal(w1[0, 0], p.conf[0])
+    x = prob.pack(pose[None, 3:], Rh[None], Th[None])
+    prob.update_view_weights(x + 0.1)  # new arrays: weights again
+    assert prob.weights() is not w1

@@ -229,8 +229,15 @@ class FitProblem:
 
     # -- energy ------------------------------------------------------------------
     def weights(self) -> np.ndarray:
-        vw = np.stack([u.view_weight for u in self.units])
-        return self.conf * vw[:, :, None]
+        """Data weights (B, V, K): confidence times the units' view weights (read-only;
+        recomputed when a unit's ``view_weight`` is replaced)."""
+        vws = [u.view_weight for u in self.units]
+        last = getattr(self, "_weights_of", None)  # the arrays themselves (ids stay unique)
+        if last is None or any(a is not b for a, b in zip(last, vws, strict=True)):
+            w = self.conf * np.stack(vws)[:, :, None]
+            w.flags.writeable = False
+            self._weights, self._weights_of = w, vws
+        return self._weights
 
     def evaluate(self, x: np.ndarray, stage: Stage):
         """cost = 0.5 |r|^2, H = J^T J (N, N), g = J^T r (N,) at x."""
