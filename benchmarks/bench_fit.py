@@ -264,11 +264,15 @@ def bench_baseline(args) -> list[str]:
     best = {side: {k: min(run[k] for run in rs) for k in rs[0]} for side, rs in runs.items()}
     what = "closecap/fit" if args.baseline_scope == "fit" else "src"
     lines = [f"| CPU ms per person-frame | before ({commit}'s {what}) | after (this checkout) "
-             "| after / before |", "|---|---|---|---|"]
+             "| after / before, best of each | after / before, median over rounds |",
+             "|---|---|---|---|---|"]
     for key, label in (("warm", "warm-started (median)"), ("warm_mean", "warm-started (mean)"),
                        ("all", "all (shape estimation, first frames)")):
         b, a = best["before"][key], best["after"][key]
-        lines.append(f"| {label} | {b:.2f} | {a:.2f} | {a / b:.2f} |")
+        # each round's two fits ran back to back: their ratio is the least affected by drift
+        paired = np.median([ra[key] / rb[key] for rb, ra in zip(runs["before"], runs["after"],
+                                                                strict=True)])
+        lines.append(f"| {label} | {b:.2f} | {a:.2f} | {a / b:.2f} | {paired:.2f} |")
     return lines
 
 
