@@ -27,7 +27,12 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from closecap.body.jacobian import FoldedPoints, level_order_tables
+from closecap.body.jacobian import (
+    FoldedPoints,
+    finish_result_index,
+    level_order_tables,
+    shape_entries,
+)
 from closecap.body.lbs import TreeOrder
 from closecap.body.rotation import rotmat_and_left_jacobian_cf
 
@@ -272,14 +277,10 @@ def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
         js = np.unique(np.concatenate([support[k] for k in ks]))
         mat = np.ascontiguousarray(sm[ks][:, :, js].reshape(len(ks) * nb, len(js) * 3))
         groups.append((inv_rh[js], mat, nrow))
-        # table rows (point in group, beta, component) -> result rows (k, c, J*3 + beta)
-        kk, nn, cc = np.meshgrid(np.asarray(ks), np.arange(nb), np.arange(3), indexing="ij")
-        row_index[((kk * 3 + cc) * ncol + nj * 3 + nn).ravel()] = nrow + np.arange(kk.size)
-        nrow += kk.size
-    consts, which = np.unique(fp.th_vals[:, 0], return_inverse=True)
-    row_index[fp.th_rows] = nrow + which
-    nrow += len(consts)
-    row_index[row_index < 0] = nrow  # the zero row
+        rows = shape_entries(fp, ks)  # table rows (point in group, beta, component)
+        row_index[rows] = nrow + np.arange(len(rows))
+        nrow += len(rows)
+    consts, num_rows = finish_result_index(fp, row_index, nrow)
     return PointPlan(
         num_points=nk, num_params=ncol, pj=tree.inv[fp.pj],
         pS=np.ascontiguousarray(fp.pS.reshape(npair, 3, nb).transpose(1, 0, 2)
@@ -289,7 +290,7 @@ def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
             fp.pP.reshape(npair, 3, -1).transpose(1, 0, 2).reshape(3 * npair, -1)),
         lever=sp.csr_matrix(lever_grid), slot_groups=tuple(slot_groups), num_slots=nslot,
         shape_groups=tuple(groups), consts=consts[:, None],
-        num_rows=nrow + 1, row_index=row_index)
+        num_rows=num_rows, row_index=row_index)
 
 
 _CROSS = ((1, 2, 2, 1), (2, 0, 0, 2), (0, 1, 1, 0))  # row r = w[i] d[di] - w[j] d[dj]

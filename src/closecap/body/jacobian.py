@@ -184,6 +184,27 @@ def level_order_tables(fp: FoldedPoints, inv_rh: np.ndarray) -> tuple[np.ndarray
     return lever, shape_mat.reshape(rows, -1)
 
 
+def shape_entries(fp: FoldedPoints, points) -> np.ndarray:
+    """Entries of the flattened (K, 3, ncol) Jacobian that hold ``d x_k / d beta`` for the
+    given points, in (point, beta, component) order: the order of a shape product's rows
+    ``(point, beta)`` by columns ``(component, ...)``."""
+    kk, nn, cc = np.meshgrid(np.asarray(points), np.arange(fp.num_betas), np.arange(3),
+                             indexing="ij")
+    return ((kk * 3 + cc) * fp.num_params + fp.num_joints * 3 + nn).ravel()
+
+
+def finish_result_index(fp: FoldedPoints, index: np.ndarray, start: int
+                        ) -> tuple[np.ndarray, int]:
+    """Complete a kernel's map from result entries to its table (-1: not yet set): the Th
+    entries go to one table line per distinct constant from ``start`` on, every other unset
+    entry to the zero line after them. Returns the constants (C,) and the table length."""
+    consts, which = np.unique(fp.th_vals[:, 0], return_inverse=True)
+    index[fp.th_rows] = start + which
+    zero = start + len(consts)
+    index[index < 0] = zero
+    return consts, zero + 1
+
+
 def corrective_jacobian(fp: FoldedPoints, world_rot: np.ndarray, drot: np.ndarray,
                         pose_blocks: np.ndarray) -> np.ndarray:
     """Pose-corrective part of d x_k / d poses: (B, K, 3, J*3).

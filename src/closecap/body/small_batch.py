@@ -23,7 +23,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from closecap.body.jacobian import FoldedPoints, level_order_tables
+from closecap.body.jacobian import (
+    FoldedPoints,
+    finish_result_index,
+    level_order_tables,
+    shape_entries,
+)
 from closecap.body.lbs import TreeOrder
 from closecap.body.rotation import (
     _SKEW_MAP,
@@ -164,26 +169,21 @@ class PointPlan:
 
 def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
     """Arrange a folded regressor for a few bodies (see :class:`PointPlan`)."""
-    nk, nj, nb, ncol = fp.num_points, fp.num_joints, fp.num_betas, fp.num_params
+    nk, nj, ncol = fp.num_points, fp.num_joints, fp.num_params
     na = len(fp.ak)
     inv_rh = np.append(tree.inv, nj)
     lever, shape_mat = level_order_tables(fp, inv_rh)
     col_index = np.full(nk * 3 * ncol, -1, dtype=np.int64)
     col_index[fp.aidx] = np.arange(9 * na)
-    ncols = 9 * na
-    kk, nn, cc = np.meshgrid(np.arange(nk), np.arange(nb), np.arange(3), indexing="ij")
-    col_index[((kk * 3 + cc) * ncol + nj * 3 + nn).ravel()] = ncols + np.arange(kk.size)
-    ncols += kk.size
-    consts, which = np.unique(fp.th_vals[:, 0], return_inverse=True)
-    col_index[fp.th_rows] = ncols + which
-    ncols += len(consts)
-    col_index[col_index < 0] = ncols  # the zero column
+    cols = shape_entries(fp, np.arange(nk))  # table columns (k, beta, component)
+    col_index[cols] = 9 * na + np.arange(len(cols))
+    consts, num_cols = finish_result_index(fp, col_index, 9 * na + len(cols))
     return PointPlan(
         num_points=nk, num_params=ncol, pj=tree.inv[fp.pj],
         pS_t=np.ascontiguousarray(fp.pS.T), pM=fp.pM[..., 0], pW=fp.pW[:, 0, 0],
         pP_t=None if fp.pP is None else np.ascontiguousarray(fp.pP.T),
         lever=np.concatenate([lever, np.pad(fp.ksum, ((0, 0), (0, nj + 1)))]),
-        ai=inv_rh[fp.ai], shape_mat=shape_mat, consts=consts, num_cols=ncols + 1,
+        ai=inv_rh[fp.ai], shape_mat=shape_mat, consts=consts, num_cols=num_cols,
         col_index=col_index)
 
 
