@@ -110,3 +110,15 @@ def test_large_batch_default_model_agrees_with_single_bodies():
         np.testing.assert_allclose(big.d_joints[b], one.d_joints[0], atol=1e-12)
         np.testing.assert_allclose(big.keypoints[b], one.keypoints[0], atol=1e-12)
         np.testing.assert_allclose(big.joints[b], one.joints[0], atol=1e-12)
+
+
+@pytest.mark.parametrize("posedirs", [False, True])
+def test_large_batch_keypoints_only_match_the_mesh(posedirs):
+    """Keypoints without the mesh for batches >= 12 (closecap.body.batched.points) equal
+    the regressor applied to the skinned mesh."""
+    model = build_model(make_model_arrays(nv=50, nj=7, nb=3, posedirs=posedirs, seed=15))
+    x = _random_x(model, 30, np.random.default_rng(4))
+    fast = model.forward(*_split(model, x), vertices=False)
+    full = model.forward(*_split(model, x))
+    np.testing.assert_allclose(fast.keypoints, full.keypoints, atol=1e-12)
+    np.testing.assert_allclose(fast.joints, full.joints, atol=1e-12)

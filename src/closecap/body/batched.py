@@ -122,17 +122,21 @@ class Posed:
 
 
 def transforms(tree: TreePlan, poses: np.ndarray, betas: np.ndarray, rh: np.ndarray,
-               th: np.ndarray) -> Posed:
-    """Chain a batch's rotations down the tree; poses (B, J*3), betas (B, nb), Rh, Th (B, 3)."""
-    b, nj = poses.shape[0], tree.num_joints
-    rv = np.empty((3, nj + 1, b))
+               th: np.ndarray, derivatives: bool = True) -> Posed:
+    """Chain a batch's rotations down the tree; poses (B, J*3), betas (B, nb), Rh, Th (B, 3).
+
+    ``derivatives=False`` leaves out the Omega columns (points only, no Jacobian).
+    """
+    b, nj, dt = poses.shape[0], tree.num_joints, poses.dtype
+    width = 7 if derivatives else 4
+    rv = np.empty((3, nj + 1, b), dtype=dt)
     rv[:, :nj] = poses.T[tree.pose_rows].reshape(3, nj, b)
     rv[:, nj] = rh.T
-    local = np.empty((3, 7, nj + 1, b))
-    rotmat_and_left_jacobian_cf(rv, out=(local[:, :3], local[:, 4:]))
+    local = np.empty((3, width, nj + 1, b), dtype=dt)
+    rotmat_and_left_jacobian_cf(rv, out=(local[:, :3], local[:, 4:] if derivatives else None))
     np.add((tree.bone_js @ betas.T).reshape(3, nj, b), tree.bone0, out=local[:, 3, :nj])
     local[:, 3, nj] = 0.0
-    frame = np.empty((3, 7, nj + 1, b))
+    frame = np.empty((3, width, nj + 1, b), dtype=dt)
     frame[:, :, nj] = local[:, :, nj]
     frame[:, 3, nj] = th.T
     nr = tree.num_roots
@@ -154,7 +158,8 @@ class PointPlan:
     slot group ``(joints (n,) level positions (J for Rh), slots s, first slot, first table
     row)`` whose pairs are padded to s slots per joint, so that Omega_i broadcasts over
     them; lever (S + K, P+J+1) CSR from ``[c; t]`` to each slot's lever arm (zero rows for
-    padding), then to the points ``x_k = sum_p c_p`` (the last K rows).
+    padding), then to the points ``x_k = sum_p c_p`` (the last K rows); point_sum (K, P)
+    CSR those sums alone (points without the Jacobian).
     Shape: groups of points that share few joints, each ``(joints (n,) level positions
     into ``Posed.world``, matrix (k_g*nb, 3n), first table row)``.
     Result: the table has ``num_rows`` rows ``[cross products per slot group (row,
@@ -171,6 +176,7 @@ class PointPlan:
     pW: np.ndarray
     pP: np.ndarray | None
     lever: sp.csr_matrix
+    point_sum: sp.csr_matrix
     slot_groups: tuple[tuple[np.ndarray, int, int, int], ...]
     num_slots: int
     shape_groups: tuple[tuple[np.ndarray, np.ndarray, int], ...]
@@ -288,12 +294,38 @@ def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
         pM=np.ascontiguousarray(fp.pM[..., 0].T[:, :, None]), pW=fp.pW[:, 0].copy(),
         pP=None if fp.pP is None else np.ascontiguousarray(
             fp.pP.reshape(npair, 3, -1).transpose(1, 0, 2).reshape(3 * npair, -1)),
-        lever=sp.csr_matrix(lever_grid), slot_groups=tuple(slot_groups), num_slots=nslot,
+        lever=sp.csr_matrix(lever_grid), point_sum=sp.csr_matrix(fp.ksum),
+        slot_groups=tuple(slot_groups), num_slots=nslot,
         shape_groups=tuple(groups), consts=consts[:, None],
         num_rows=num_rows, row_index=row_index)
 
 
 _CROSS = ((1, 2, 2, 1), (2, 0, 0, 2), (0, 1, 1, 0))  # row r = w[i] d[di] - w[j] d[dj]
+
+
+def _pair_parts(plan: PointPlan, posed: Posed, betas: np.ndarray, pfeat: np.ndarray | None,
+                out: np.ndarray) -> None:
+    """Pair parts ``c_p = Grot_j (M_p + S_p beta + P_p pfeat) + W_p Gt_j`` into out (3, P, B).
+
+    One 3x4 affine product ``[Grot_j | Gt_j] @ [q_p; W_p]`` per pair.
+    """
+    b, npair = betas.shape[0], len(plan.pj)
+    q = np.empty((4, npair, b), dtype=betas.dtype)
+    np.add((plan.pS @ betas.T).reshape(3, npair, b), plan.pM, out=q[:3])
+    if plan.pP is not None and pfeat is not None:
+        q[:3] += (plan.pP @ pfeat.T).reshape(3, npair, b)
+    q[3] = plan.pW
+    np.einsum("cdpb,dpb->cpb", posed.frame[:, :4, plan.pj], q, out=out)
+
+
+def points(plan: PointPlan, posed: Posed, betas: np.ndarray,
+           pfeat: np.ndarray | None = None) -> np.ndarray:
+    """Points (B, K, 3) only; posed may come without derivatives."""
+    b, npair = betas.shape[0], len(plan.pj)
+    c = np.empty((npair, 3, b), dtype=betas.dtype)
+    _pair_parts(plan, posed, betas, pfeat, c.transpose(1, 0, 2))
+    x = (plan.point_sum @ c.reshape(npair, 3 * b)).reshape(-1, 3, b)
+    return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
 def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
@@ -304,22 +336,14 @@ def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
     of a batch-last array. Pose correctives are in the points, not in this Jacobian
     (the caller adds that part, see :func:`closecap.body.jacobian.corrective_jacobian`).
     """
-    b = betas.shape[0]
+    b, dt = betas.shape[0], betas.dtype
     npair, nj = len(plan.pj), posed.t.shape[1] - 1
-    # pair parts c_p = Grot_j (M_p + S_p beta + P_p pfeat) + W_p Gt_j, stacked over [c; t]
-    # as one 3x4 affine product [Grot_j | Gt_j] @ [q_p; W_p]
-    q = np.empty((4, npair, b))
-    np.add((plan.pS @ betas.T).reshape(3, npair, b), plan.pM, out=q[:3])
-    if plan.pP is not None and pfeat is not None:
-        q[:3] += (plan.pP @ pfeat.T).reshape(3, npair, b)
-    q[3] = plan.pW
     # [c; t] rows (pair or joint, component): the lever arms are one sparse product
-    ct = np.empty((npair + nj + 1, 3, b))
-    np.einsum("cdpb,dpb->cpb", posed.frame[:, :4, plan.pj], q,
-              out=ct[:npair].transpose(1, 0, 2))
+    ct = np.empty((npair + nj + 1, 3, b), dtype=dt)
+    _pair_parts(plan, posed, betas, pfeat, ct[:npair].transpose(1, 0, 2))
     ct[npair:] = posed.t.transpose(1, 0, 2)
     dvec = (plan.lever @ ct.reshape(-1, 3 * b)).reshape(-1, 3, b).transpose(1, 0, 2)
-    table = np.empty((plan.num_rows, b))
+    table = np.empty((plan.num_rows, b), dtype=dt)
     # pose and Rh blocks: Omega_i[:, a] x lever arm, per slot group one pass per block row
     # with Omega broadcast over the group's slots
     for joints, width, slot0, row0 in plan.slot_groups:
@@ -327,7 +351,7 @@ def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
         om = posed.frame[:, 4:, joints, None]  # (3, 3[a], n, 1, B)
         d = dvec[:, slot0: slot0 + n * width].reshape(3, 1, n, width, b)
         blocks = table[row0: row0 + 9 * n * width].reshape(3, 3, n, width, b)
-        tmp = np.empty((3, n, width, b))
+        tmp = np.empty((3, n, width, b), dtype=dt)
         for row, (i, j, di, dj) in enumerate(_CROSS):
             np.multiply(om[i], d[di], out=blocks[row])
             np.multiply(om[j], d[dj], out=tmp)

@@ -56,7 +56,7 @@ def shape_blend(v_template: np.ndarray, shapedirs: np.ndarray, betas: np.ndarray
 def pose_feature(rotmats: np.ndarray) -> np.ndarray:
     """SMPL pose-corrective input: (R_j - I) for j >= 1, row-major; (B, J, 3, 3) -> (B, (J-1)*9)."""
     b = rotmats.shape[0]
-    return (rotmats[:, 1:] - np.eye(3)).reshape(b, -1)
+    return (rotmats[:, 1:] - np.eye(3, dtype=rotmats.dtype)).reshape(b, -1)
 
 
 @dataclass(frozen=True)
@@ -106,7 +106,7 @@ def global_transforms(
     time (about 9 products for SMPL's tree), each level a contiguous slice.
     """
     b, nj = rotmats.shape[:2]
-    local = np.zeros((b, nj, 4, 4))
+    local = np.zeros((b, nj, 4, 4), dtype=rotmats.dtype)
     local[..., :3, :3] = rotmats[:, order.perm]
     local[..., :3, 3] = order.bone_matrix @ joints
     local[..., 3, 3] = 1.0
@@ -115,7 +115,7 @@ def global_transforms(
     if root_rot is None:
         g[:, :nr] = local[:, :nr]
     else:
-        world = np.zeros((b, 1, 4, 4))
+        world = np.zeros((b, 1, 4, 4), dtype=rotmats.dtype)
         world[:, 0, :3, :3] = root_rot
         world[:, 0, :3, 3] = root_t
         world[:, 0, 3, 3] = 1.0

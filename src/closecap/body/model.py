@@ -19,6 +19,7 @@ the feet (see ``docs/body_models.md``).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from dataclasses import dataclass, field
@@ -48,6 +49,27 @@ DEFAULT_MODEL = ASSETS / "default_model.npz"
 # instead of the batch-first one for a few bodies (closecap.body.small_batch); measured
 # crossover on the 2-core CPU: 12-16 people
 _BATCHED_FROM = 12
+# the precisions a model computes in (BodyModel.dtype)
+PRECISIONS = ("float64", "float32")
+
+
+def _cast(x, dtype: np.dtype):
+    """Float arrays (dense or sparse, also inside tuples) as ``dtype``; the rest as is."""
+    if isinstance(x, np.ndarray) and x.dtype.kind == "f":
+        return x.astype(dtype, copy=False)
+    if sp.issparse(x) and x.dtype.kind == "f":
+        return x.astype(dtype, copy=False)
+    if isinstance(x, tuple):
+        return tuple(_cast(v, dtype) for v in x)
+    return x
+
+
+def _cast_plan(plan, dtype: np.dtype):
+    """A kernel plan (frozen dataclass) with its float arrays in ``dtype``."""
+    if dtype == np.float64:
+        return plan
+    return dataclasses.replace(plan, **{f.name: _cast(getattr(plan, f.name), dtype)
+                                        for f in dataclasses.fields(plan)})
 
 
 @dataclass(frozen=True)
@@ -80,13 +102,30 @@ class BodyJacobian:
     d_joints: np.ndarray | None
 
 
+@dataclass(frozen=True)
+class _MeshArrays:
+    """The mesh path's arrays in a model's precision (see ``BodyModel._mesh``)."""
+
+    v_template: np.ndarray
+    shapedirs: np.ndarray
+    posedirs_flat: np.ndarray | None
+    weights: np.ndarray
+    j0: np.ndarray
+    js_flat: np.ndarray
+    keypoint_regressor: sp.csr_matrix
+
+
 @dataclass(frozen=True, eq=False)
 class BodyModel:
-    """An SMPL-layout linear-blend-skinned body model (float64 arrays).
+    """An SMPL-layout linear-blend-skinned body model.
 
     v_template (V, 3) metres; shapedirs (V, 3, nb); posedirs (V, 3, (J-1)*9) or None;
     J_regressor (J, V) dense; weights (V, J) rows sum to 1; parents (J,) with -1 at the
-    root; faces (F, 3) int; keypoint_regressor (23, V) sparse over posed vertices.
+    root; faces (F, 3) int; keypoint_regressor (23, V) sparse over posed vertices. These
+    arrays are float64; ``dtype`` is the precision of every output (float64, or float32
+    for large batches at about half the time and memory: keypoints and Jacobians then
+    differ from float64 by about 1e-6 m and 1e-6 m/rad). The pose-independent tables are
+    built in float64 and rounded once. ``astype`` gives the same model in another precision.
     """
 
     v_template: np.ndarray
@@ -101,6 +140,19 @@ class BodyModel:
     name: str = "model"
     up_axis: str = "y"
     meta: dict = field(default_factory=dict)
+    dtype: np.dtype = np.dtype(np.float64)
+
+    def __post_init__(self):
+        dt = np.dtype(self.dtype)
+        if dt.name not in PRECISIONS:
+            raise ValueError(f"body model precision must be one of {PRECISIONS}, got {dt}")
+        object.__setattr__(self, "dtype", dt)
+
+    def astype(self, dtype) -> BodyModel:
+        """This model computing in ``dtype`` ("float64" or "float32"); self if unchanged."""
+        if np.dtype(dtype) == self.dtype:
+            return self
+        return dataclasses.replace(self, dtype=np.dtype(dtype))
 
     @property
     def num_joints(self) -> int:
@@ -173,7 +225,7 @@ class BodyModel:
         arrs = []
         for name, val, width in (("poses", poses, nj * 3), ("betas", betas, nb),
                                  ("Rh", Rh, 3), ("Th", Th, 3)):
-            a = np.asarray(val, dtype=float)
+            a = np.asarray(val, dtype=self.dtype)
             if a.ndim == 1:
                 a = a[None]
             if a.ndim != 2 or a.shape[1] != width:
@@ -189,17 +241,24 @@ class BodyModel:
     def _transforms(self, poses, betas, rh, th):
         """Local rotations (B, J, 3, 3), rest joints (B, J, 3), world rotations (B, J, 3, 3)
         and world joint positions (B, J, 3) with Rh and Th folded in (the mesh path)."""
-        b, nj = poses.shape[0], self.num_joints
+        b, nj, mesh = poses.shape[0], self.num_joints, self._mesh
         # the joints' rotation vectors and Rh go through one vectorised call
         rot = rotvec_to_rotmat(np.concatenate([poses.reshape(b, nj, 3), rh[:, None]], axis=1))
-        joints_rest = self._j0[None] + (betas @ self._js_flat.T).reshape(b, nj, 3)
+        joints_rest = mesh.j0[None] + (betas @ mesh.js_flat.T).reshape(b, nj, 3)
         # Rh is the root's parent: world transforms come straight out of the chain.
         g_rot, g_t = lbs.global_transforms(rot[:, :nj], joints_rest, self._order, rot[:, nj], th)
         return rot[:, :nj], joints_rest, g_rot, g_t
 
     @cached_property
-    def _js_flat(self) -> np.ndarray:
-        return self._js.reshape(self.num_joints * 3, self.num_betas)
+    def _mesh(self) -> _MeshArrays:
+        """The arrays of the mesh path in the model's precision."""
+        dt = self.dtype
+        return _MeshArrays(
+            v_template=_cast(self.v_template, dt), shapedirs=_cast(self.shapedirs, dt),
+            posedirs_flat=_cast(self._posedirs_flat, dt), weights=_cast(self.weights, dt),
+            j0=_cast(self._j0, dt),
+            js_flat=_cast(self._js.reshape(self.num_joints * 3, self.num_betas), dt),
+            keypoint_regressor=_cast(self.keypoint_regressor, dt))
 
     # ---- public API -------------------------------------------------------------------
     def forward(self, poses, betas, Rh, Th, *, vertices: bool = True) -> BodyOutput:
@@ -211,18 +270,22 @@ class BodyModel:
         """
         poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
         if not vertices:
-            tree = self._small_tree
-            posed = small_batch.transforms(tree, poses, betas, rh, th, derivatives=False)
+            if poses.shape[0] >= _BATCHED_FROM:
+                kernel, tree, plan = batched, self._batched_tree, self._batched_points
+            else:
+                kernel, tree, plan = small_batch, self._small_tree, self._small_points
+            posed = kernel.transforms(tree, poses, betas, rh, th, derivatives=False)
             pfeat = (lbs.pose_feature(posed.local_rot(tree)) if self.posedirs is not None
                      else None)
-            kp = small_batch.points(self._small_points, posed, betas, pfeat)
+            kp = kernel.points(plan, posed, betas, pfeat)
             return BodyOutput(vertices=None, joints=posed.joints(tree), keypoints=kp)
         rot, joints_rest, wg_rot, wg_t = self._transforms(poses, betas, rh, th)
+        mesh = self._mesh
         pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
-        v = lbs.shape_blend(self.v_template, self.shapedirs, betas)
+        v = lbs.shape_blend(mesh.v_template, mesh.shapedirs, betas)
         if pfeat is not None:
-            v = v + (pfeat @ self._posedirs_flat.T).reshape(v.shape)
-        verts = lbs.skin(self.weights, wg_rot, wg_t, joints_rest, v)
+            v = v + (pfeat @ mesh.posedirs_flat.T).reshape(v.shape)
+        verts = lbs.skin(mesh.weights, wg_rot, wg_t, joints_rest, v)
         kp = self._regress(verts)
         return BodyOutput(vertices=verts, joints=np.ascontiguousarray(wg_t), keypoints=kp)
 
@@ -231,7 +294,7 @@ class BodyModel:
     def _regress(self, verts: np.ndarray) -> np.ndarray:
         b, v, _ = verts.shape
         flat = np.moveaxis(verts, 1, 0).reshape(v, b * 3)
-        return np.moveaxis((self.keypoint_regressor @ flat).reshape(-1, b, 3), 1, 0)
+        return np.moveaxis((self._mesh.keypoint_regressor @ flat).reshape(-1, b, 3), 1, 0)
 
     def keypoints(self, poses, betas, Rh, Th) -> np.ndarray:
         """COCO23 keypoints (B, 23, 3) without building the mesh."""
@@ -263,27 +326,29 @@ class BodyModel:
     # the two kernels' plans (pose-independent, built on first use)
     @cached_property
     def _small_tree(self) -> small_batch.TreePlan:
-        return small_batch.tree_plan(self._order, self._j0, self._js)
+        return _cast_plan(small_batch.tree_plan(self._order, self._j0, self._js), self.dtype)
 
     @cached_property
     def _small_points(self) -> small_batch.PointPlan:
-        return small_batch.point_plan(self._folded, self._small_tree)
+        return _cast_plan(small_batch.point_plan(self._folded, self._small_tree), self.dtype)
 
     @cached_property
     def _small_joints(self) -> small_batch.PointPlan:
-        return small_batch.point_plan(self._folded_joints, self._small_tree)
+        return _cast_plan(small_batch.point_plan(self._folded_joints, self._small_tree),
+                          self.dtype)
 
     @cached_property
     def _batched_tree(self) -> batched.TreePlan:
-        return batched.tree_plan(self._order, self._j0, self._js)
+        return _cast_plan(batched.tree_plan(self._order, self._j0, self._js), self.dtype)
 
     @cached_property
     def _batched_points(self) -> batched.PointPlan:
-        return batched.point_plan(self._folded, self._batched_tree)
+        return _cast_plan(batched.point_plan(self._folded, self._batched_tree), self.dtype)
 
     @cached_property
     def _batched_joints(self) -> batched.PointPlan:
-        return batched.point_plan(self._folded_joints, self._batched_tree)
+        return _cast_plan(batched.point_plan(self._folded_joints, self._batched_tree),
+                          self.dtype)
 
     def keypoints_jacobian(self, poses, betas, Rh, Th) -> tuple[np.ndarray, np.ndarray]:
         """keypoints (B, 23, 3) and d keypoints / d[poses, betas, Rh, Th] (B, 23, 3, J*3+nb+6)."""
@@ -405,16 +470,19 @@ def build_model(data: dict, path="<arrays>", num_betas: int | None = None,
                      name=name or Path(str(path)).stem, up_axis=up, meta=meta)
 
 
-def load_body_model(path: str | Path = "default", num_betas: int | None = None) -> BodyModel:
+def load_body_model(path: str | Path = "default", num_betas: int | None = None,
+                    dtype="float64") -> BodyModel:
     """Load ``"default"`` (the embedded anny-derived model) or an SMPL ``.pkl`` / ``.npz``.
 
     num_betas: keep only the first ``num_betas`` shape coefficients (e.g. 10 of SMPL's 300).
+    dtype: the precision of the model's outputs (see :class:`BodyModel`).
     """
     if str(path) == "default":
         if not DEFAULT_MODEL.is_file():
             raise InputError("the embedded default body model is missing", path=DEFAULT_MODEL,
                              fix="reinstall closecap or pass --model with an SMPL file")
-        return build_model(read_model_file(DEFAULT_MODEL), DEFAULT_MODEL, num_betas,
-                           name="default")
-    data = read_model_file(path)
-    return build_model(data, path, num_betas)
+        model = build_model(read_model_file(DEFAULT_MODEL), DEFAULT_MODEL, num_betas,
+                            name="default")
+    else:
+        model = build_model(read_model_file(path), path, num_betas)
+    return model.astype(dtype)

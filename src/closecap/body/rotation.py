@@ -21,6 +21,12 @@ import numpy as np
 _SMALL_T = 1e-2  # theta^2 below which the Taylor series is used (theta < 0.1 rad)
 
 
+def _floats(x) -> np.ndarray:
+    """x as a float array, keeping float32 (the body model's single-precision mode)."""
+    a = np.asarray(x)
+    return a if a.dtype in (np.float32, np.float64) else a.astype(np.float64)
+
+
 def skew(v: np.ndarray) -> np.ndarray:
     """Cross-product matrix ``[v]x`` with ``[v]x @ u == cross(v, u)``; (..., 3) -> (..., 3, 3)."""
     v = np.asarray(v, dtype=float)
@@ -83,18 +89,18 @@ def _coefficients_abd(t: np.ndarray) -> np.ndarray:
     calls), for many only on the small ones.
     """
     shape = np.shape(t)
-    t = np.asarray(t, dtype=float).reshape(-1)
+    t = _floats(t).reshape(-1)
     tl = np.maximum(t, _SMALL_T)  # the closed forms stay finite; small t are replaced
     th = np.sqrt(tl)
     tau = np.tan(0.5 * th)
     tau2 = tau * tau
     two_inv = 2.0 / (1.0 + tau2)
-    out = np.empty((3,) + t.shape)
+    out = np.empty((3,) + t.shape, dtype=t.dtype)
     np.multiply(tau * two_inv, 1.0 / th, out=out[0])
     np.multiply(tau2 * two_inv, 1.0 / tl, out=out[1])
     np.divide(1.0 - out[0], tl, out=out[2])
     small = t < _SMALL_T
-    s = _SERIES_ABD
+    s = _SERIES_ABD.astype(t.dtype, copy=False)
     if t.size <= _FEW:
         ser = s[:, 3:] * t
         for c in (2, 1, 0):
@@ -110,10 +116,10 @@ def _coefficients_abd(t: np.ndarray) -> np.ndarray:
 
 def rotvec_to_rotmat(rotvec: np.ndarray) -> np.ndarray:
     """Rodrigues' formula; rotvec (..., 3) radians -> rotation matrices (..., 3, 3)."""
-    r = np.asarray(rotvec, dtype=float)
+    r = _floats(rotvec)
     t = np.einsum("...i,...i->...", r, r)
     a, b, _ = _coefficients_abd(t)
-    rot = a[..., None] * (r @ _SKEW_MAP)
+    rot = a[..., None] * (r @ _SKEW_MAP.astype(r.dtype, copy=False))
     rot += b[..., None] * (r[..., :, None] * r[..., None, :]).reshape(r.shape[:-1] + (9,))
     rot[..., ::4] += (1 - b * t)[..., None]  # the diagonal of the flattened 3x3
     return rot.reshape(r.shape[:-1] + (3, 3))
@@ -150,14 +156,14 @@ def rotvec_to_rotmat_and_left_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, 
     ``Jl = (1 - d t) I + b [r]x + d r r^T`` (few array operations: this runs in the
     fitter's inner loop).
     """
-    r = np.asarray(rotvec, dtype=float)
+    r = _floats(rotvec)
     flat = r.shape[:-1] + (9,)
     u = (r[..., :, None] * r[..., None, :]).reshape(flat)  # r r^T, then [r]x^2 = r r^T - t I
     t = u[..., ::4].sum(axis=-1)
     u[..., ::4] -= t[..., None]
     coef = _coefficients_abd(t)[..., None]  # (3, ..., 1): a, b, d
     # [R; Jl] = I + [a; b] [r]x + [b; d] [r]x^2, both matrices in each pass
-    both = coef[:2] * (r @ _SKEW_MAP)
+    both = coef[:2] * (r @ _SKEW_MAP.astype(r.dtype, copy=False))
     both += coef[1:] * u
     both[..., ::4] += 1.0
     return both[0].reshape(flat[:-1] + (3, 3)), both[1].reshape(flat[:-1] + (3, 3))
@@ -169,16 +175,17 @@ def rotmat_and_left_jacobian_cf(
     """:func:`rotvec_to_rotmat_and_left_jacobian` with the components first (large batches).
 
     rotvec_cf (3, ...) -> R (3, 3, ...), Jl (3, 3, ...), written into ``out`` when given
-    (e.g. views of a larger array). Every step is an elementwise operation over one
-    contiguous component block (one pass per matrix entry), so the cost is arithmetic,
-    not per-call overhead.
+    (e.g. views of a larger array; ``out=(R, None)`` skips Jl). Every step is an
+    elementwise operation over one contiguous component block (one pass per matrix
+    entry), so the cost is arithmetic, not per-call overhead.
     """
-    r = np.asarray(rotvec_cf, dtype=float)
+    r = _floats(rotvec_cf)
     x, y, z = r[0], r[1], r[2]
     t = x * x + y * y + z * z
     a, b, d = _coefficients_abd(t)
-    rot, jl = out if out is not None else (np.empty((3,) + r.shape), np.empty((3,) + r.shape))
-    for out, lin, quad in ((rot, a, b), (jl, b, d)):
+    rot, jl = out if out is not None else (np.empty((3,) + r.shape, dtype=r.dtype),
+                                           np.empty((3,) + r.shape, dtype=r.dtype))
+    for out, lin, quad in ((rot, a, b), (jl, b, d))[: 1 if jl is None else 2]:
         # out = (1 - quad t) I + lin [r]x + quad r r^T
         qx, qy, qz = quad * x, quad * y, quad * z
         lx, ly, lz = lin * x, lin * y, lin * z

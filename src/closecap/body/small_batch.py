@@ -118,14 +118,14 @@ def transforms(tree: TreePlan, poses: np.ndarray, betas: np.ndarray, rh: np.ndar
     ``derivatives=False`` skips ``omega`` (points only, no Jacobian).
     """
     b, nj = poses.shape[0], tree.num_joints
-    rv = np.empty((b, nj + 1, 3))
+    rv = np.empty((b, nj + 1, 3), dtype=poses.dtype)
     rv[:, :nj] = poses.reshape(b, nj, 3)[:, tree.perm]
     rv[:, nj] = rh
     if derivatives:
         rot, jl = rotvec_to_rotmat_and_left_jacobian(rv)
     else:
         rot, jl = rotvec_to_rotmat(rv), None
-    g = np.zeros((b, nj + 2, 4, 4))
+    g = np.zeros((b, nj + 2, 4, 4), dtype=poses.dtype)
     g[:, : nj + 1, :3, :3] = rot
     g[:, :nj, :3, 3] = (betas @ tree.bone_js_t).reshape(b, nj, 3) + tree.bone0
     g[:, nj, :3, 3] = th
@@ -191,7 +191,7 @@ def _pair_parts(plan: PointPlan, posed: Posed, betas: np.ndarray,
                 pfeat: np.ndarray | None) -> np.ndarray:
     """(B, P, 3) pair parts ``c_p = [Grot_j | Gt_j] @ [M_p + S_p beta + P_p pfeat; W_p]``."""
     b, npair = betas.shape[0], len(plan.pj)
-    q = np.empty((b, npair, 4, 1))
+    q = np.empty((b, npair, 4, 1), dtype=betas.dtype)
     q[:, :, :3, 0] = (betas @ plan.pS_t).reshape(b, npair, 3) + plan.pM
     if plan.pP_t is not None and pfeat is not None:
         q[:, :, :3, 0] += (pfeat @ plan.pP_t).reshape(b, npair, 3)
@@ -215,12 +215,12 @@ def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
     """
     b, npair = betas.shape[0], len(plan.pj)
     nj, na, nk = posed.rot.shape[1] - 1, len(plan.ai), plan.num_points
-    ct = np.empty((b, npair + nj + 1, 3))
+    ct = np.empty((b, npair + nj + 1, 3), dtype=betas.dtype)
     ct[:, :npair] = _pair_parts(plan, posed, betas, pfeat)
     ct[:, npair:] = posed.g[:, : nj + 1, :3, 3]
     dvec = plan.lever @ ct  # (B, A + K, 3): lever arms, then the points
-    table = np.empty((b, plan.num_cols))
-    skew = (dvec[:, :na] @ _NEG_SKEW).reshape(b, na, 3, 3)
+    table = np.empty((b, plan.num_cols), dtype=betas.dtype)
+    skew = (dvec[:, :na] @ _NEG_SKEW.astype(dvec.dtype, copy=False)).reshape(b, na, 3, 3)
     np.matmul(skew, np.take(posed.omega, plan.ai, axis=1),
               out=table[:, : 9 * na].reshape(b, na, 3, 3))
     rhs = posed.g[:, : nj + 1, :3, :3].transpose(1, 3, 2, 0).reshape((nj + 1) * 3, 3 * b)

@@ -1,0 +1,73 @@
+"""A body model computing in float32 (``BodyModel.astype``): every output path keeps
+float32 and stays within single-precision rounding of the float64 model."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+from test_body_jacobian import _random_x, _split
+from test_body_synth import make_model_arrays, make_smpl_arrays
+
+from closecap.body import build_model, load_body_model
+
+# float32 rounding of metre-sized values chained over ~10 joints: a few 1e-7 m; a wrong
+# formula or a float64 table mixed in the wrong place is off by orders more (or keeps
+# float64, which the dtype checks catch)
+_TOL = 4e-6
+
+
+@functools.cache
+def _model(name: str):
+    if name == "default":
+        return load_body_model("default")
+    if name == "smpl-like":
+        return build_model(make_smpl_arrays(seed=21, posedirs=True))
+    return build_model(make_model_arrays(nv=50, nj=7, nb=3, posedirs=True, seed=22))
+
+
+@pytest.mark.parametrize("name", ["default", "smpl-like", "tiny"])
+@pytest.mark.parametrize("batch", [1, 3, 40])
+def test_float32_outputs_match_float64(name, batch):
+    model = _model(name)
+    m32 = model.astype("float32")
+    x = _random_x(model, batch, np.random.default_rng(batch), pose_scale=0.5)
+    x[0, : model.num_joints * 3: 5] = 0.0  # zero and series-range angles too
+    x[0, 1: model.num_joints * 3: 7] = 1e-3
+    args = _split(model, x)
+    ref, got = model.jacobian(*args, joints=True), m32.jacobian(*args, joints=True)
+    scale = max(1.0, float(np.abs(ref.d_keypoints).max()))
+    for field in ("keypoints", "d_keypoints", "joints", "d_joints"):
+        a, b = getattr(ref, field), getattr(got, field)
+        assert b.dtype == np.float32, field
+        np.testing.assert_allclose(b, a, atol=_TOL * scale, err_msg=field)
+    ref_f, got_f = model.forward(*args), m32.forward(*args)
+    for field in ("vertices", "joints", "keypoints"):
+        assert getattr(got_f, field).dtype == np.float32, field
+        np.testing.assert_allclose(getattr(got_f, field), getattr(ref_f, field), atol=_TOL)
+    kp = m32.keypoints(*args)
+    assert kp.dtype == np.float32
+    np.testing.assert_allclose(kp, ref.keypoints, atol=_TOL)
+
+
+def test_float32_large_batch_agrees_with_its_single_bodies():
+    """The float32 components-first kernel against the float32 one-body kernel."""
+    m32 = load_body_model("default", dtype="float32")
+    x = _random_x(m32, 24, np.random.default_rng(5))
+    big = m32.jacobian(*_split(m32, x))
+    for b in (0, 23):
+        one = m32.jacobian(*_split(m32, x[b:b + 1]))
+        np.testing.assert_allclose(big.d_keypoints[b], one.d_keypoints[0], atol=2e-6)
+        np.testing.assert_allclose(big.keypoints[b], one.keypoints[0], atol=2e-6)
+
+
+def test_precision_choice():
+    model = load_body_model("default")
+    assert model.dtype == np.float64
+    assert model.astype("float64") is model
+    m32 = model.astype(np.float32)
+    assert m32.dtype == np.float32 and m32.astype("float32") is m32
+    assert m32.num_joints == model.num_joints and m32.faces is model.faces
+    with pytest.raises(ValueError, match="precision"):
+        model.astype("float16")
