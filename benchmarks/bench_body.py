@@ -8,7 +8,9 @@ Usage::
     python benchmarks/bench_body.py --baseline 48f2b3e --write   # side by side with a revision
 
 Targets (NumPy, 2-core CPU): keypoints + Jacobian <= 0.5 ms for one person and
-<= 20 us per person at batch 256; full mesh <= 5 ms for one person.
+<= 20 us per person at batch 256; full mesh <= 5 ms for one person. Rows marked float32
+use the model's single-precision mode (``BodyModel.astype("float32")``); the two
+precisions are also timed in alternating rounds in one process.
 
 BLAS runs single-threaded (its products here are small; on 2 cores its worker threads
 only spin), and the batch-256 row is measured twice: with glibc's malloc defaults and
@@ -25,67 +27,51 @@ import json
 import os
 import platform
 import sys
-import time
 from datetime import date
 from pathlib import Path
 
 import numpy as np
-from _bench import Worker, loop_count, revision_source, write_result  # benchmarks/_bench.py
+from _bench import Worker, revision_source, write_result  # benchmarks/_bench.py
 from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.body import load_body_model
+from closecap.body.timing import best_time, random_params
 from closecap.runtime import tune_allocator
 
 RESULTS = Path(__file__).resolve().parent / "results" / "body.md"
 
 
-def _best(fn, repeat: int, min_time: float = 0.2) -> tuple[float, float]:
-    """Best per-call (wall, CPU) seconds over ``repeat`` loops of at least ``min_time``.
-
-    CPU time (``time.process_time``) is reported next to wall time because the
-    development machines are shared: other processes inflate wall time, not CPU time.
-    """
-    n, _ = loop_count(fn, min_time)
-    best_wall = best_cpu = float("inf")
-    for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        for _ in range(n):
-            fn()
-        best_wall = min(best_wall, (time.perf_counter() - t0) / n)
-        best_cpu = min(best_cpu, (time.process_time() - c0) / n)
-    return best_wall, best_cpu
-
-
-
-
-def _params(model, b: int, rng) -> tuple[np.ndarray, ...]:
-    return (rng.normal(scale=0.4, size=(b, model.num_joints * 3)),
-            rng.normal(size=(b, model.num_betas)), rng.normal(size=(b, 3)),
-            rng.normal(size=(b, 3)))
-
-
 def run(model_path: str, repeat: int) -> str:
     model = load_body_model(model_path)
+    m32 = model.astype("float32")
     rng = np.random.default_rng(0)
-    p1, p16, p256 = (_params(model, b, rng) for b in (1, 16, 256))
+    p1, p16, p256 = (random_params(model, b, rng) for b in (1, 16, 256))
+    q1, q256 = (tuple(a.astype(np.float32) for a in p) for p in (p1, p256))
     model.keypoints_jacobian(*p1)  # warm the folded regressor
     ref = np.ones(1_000_000)
-    plain = _best(lambda: model.keypoints_jacobian(*p256), repeat)  # glibc malloc defaults
+    plain = best_time(lambda: model.keypoints_jacobian(*p256), repeat)  # glibc malloc defaults
     tuned = tune_allocator()
     rows = [
-        ("reference: 1M float64 multiply", _best(lambda: ref * 2.0, repeat), 1, None),
-        ("keypoints only, 1 person", _best(lambda: model.keypoints(*p1), repeat), 1, None),
+        ("reference: 1M float64 multiply", best_time(lambda: ref * 2.0, repeat), 1, None),
+        ("keypoints only, 1 person", best_time(lambda: model.keypoints(*p1), repeat), 1, None),
         ("keypoints + Jacobian, 1 person",
-         _best(lambda: model.keypoints_jacobian(*p1), repeat), 1, 0.5e-3),
+         best_time(lambda: model.keypoints_jacobian(*p1), repeat), 1, 0.5e-3),
         ("keypoints + Jacobian, batch 256, glibc malloc defaults", plain, 256, None),
         ("keypoints + Jacobian, batch 256" + (", closecap allocator settings" if tuned else ""),
-         _best(lambda: model.keypoints_jacobian(*p256), repeat), 256, 20e-6 * 256),
+         best_time(lambda: model.keypoints_jacobian(*p256), repeat), 256, 20e-6 * 256),
+        ("keypoints only, batch 256", best_time(lambda: model.keypoints(*p256), repeat), 256,
+         None),
+        ("float32: keypoints + Jacobian, 1 person",
+         best_time(lambda: m32.keypoints_jacobian(*q1), repeat), 1, 0.5e-3),
+        ("float32: keypoints + Jacobian, batch 256",
+         best_time(lambda: m32.keypoints_jacobian(*q256), repeat), 256, 20e-6 * 256),
+        ("float32: full mesh, 1 person", best_time(lambda: m32.forward(*q1), repeat), 1, 5e-3),
         ("keypoints + joints + both Jacobians, 1 person",
-         _best(lambda: model.jacobian(*p1, joints=True), repeat), 1, None),
+         best_time(lambda: model.jacobian(*p1, joints=True), repeat), 1, None),
         ("keypoints + joints + both Jacobians, batch 256",
-         _best(lambda: model.jacobian(*p256, joints=True), repeat), 256, None),
-        ("full mesh, 1 person", _best(lambda: model.forward(*p1), repeat), 1, 5e-3),
-        ("full mesh, batch 16", _best(lambda: model.forward(*p16), repeat), 16, None),
+         best_time(lambda: model.jacobian(*p256, joints=True), repeat), 256, None),
+        ("full mesh, 1 person", best_time(lambda: model.forward(*p1), repeat), 1, 5e-3),
+        ("full mesh, batch 16", best_time(lambda: model.forward(*p16), repeat), 16, None),
     ]
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     lines = [
@@ -108,14 +94,39 @@ def run(model_path: str, repeat: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def precisions(model_path: str, rounds: int) -> str:
+    """Batch-256 keypoints + Jacobian in float64 and float32, alternating in this process."""
+    model = load_body_model(model_path)
+    m32 = model.astype("float32")
+    p = random_params(model, 256, np.random.default_rng(0))
+    q = tuple(a.astype(np.float32) for a in p)
+    t64, t32 = [], []
+    for _ in range(rounds):
+        t64.append(best_time(lambda: model.keypoints_jacobian(*p), 3)[1])
+        t32.append(best_time(lambda: m32.keypoints_jacobian(*q), 3)[1])
+    lines = [
+        "", f"Precisions side by side: keypoints + Jacobian, batch 256, CPU per call, {rounds} "
+        "alternating rounds in one process (best of 3 loops each).", "",
+        "| precision | best | median | worst | per person (best) | per person (worst) |",
+        "|---|---:|---:|---:|---:|---:|"]
+    for name, ts in (("float64", t64), ("float32", t32)):
+        lines.append(f"| {name} | {min(ts) * 1e3:.3f} ms | {np.median(ts) * 1e3:.3f} ms | "
+                     f"{max(ts) * 1e3:.3f} ms | {min(ts) / 256 * 1e6:.1f} us | "
+                     f"{max(ts) / 256 * 1e6:.1f} us |")
+    ratios = np.array(t32) / np.array(t64)
+    lines += ["", f"Ratio float32 / float64: {np.median(ratios):.2f} (median of the rounds); "
+              f"per round {ratios.min():.2f}-{ratios.max():.2f}."]
+    return "\n".join(lines) + "\n"
+
+
 def worker(model_path: str) -> None:
     """Serve ``--baseline``: each input line asks for one batch-256 timing (CPU seconds)."""
     model = load_body_model(model_path)
     tune_allocator()
-    p256 = _params(model, 256, np.random.default_rng(0))
+    p256 = random_params(model, 256, np.random.default_rng(0))
     print("ready", flush=True)
     for _ in sys.stdin:
-        print(json.dumps(_best(lambda: model.keypoints_jacobian(*p256), 3)[1]), flush=True)
+        print(json.dumps(best_time(lambda: model.keypoints_jacobian(*p256), 3)[1]), flush=True)
 
 
 def baseline(rev: str, model_path: str, rounds: int) -> str:
@@ -161,13 +172,15 @@ def main(argv=None) -> int:
     ap.add_argument("--write", action="store_true", help=f"also write {RESULTS}")
     ap.add_argument("--baseline", metavar="REV",
                     help="also time batch 256 of git revision REV side by side")
-    ap.add_argument("--rounds", type=int, default=9, help="alternating runs for --baseline")
+    ap.add_argument("--rounds", type=int, default=9,
+                    help="alternating runs of the precisions and of --baseline")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:  # one side of --baseline, in its own process
         worker(args.model)
         return 0
     table = run(args.model, args.repeat)
+    table += precisions(args.model, args.rounds)
     if args.baseline:
         table += baseline(args.baseline, args.model, args.rounds)
     print(table, end="")

@@ -1,4 +1,4 @@
-"""``closecap body info|export-mesh``."""
+"""``closecap body info|export-mesh|timing``."""
 
 from __future__ import annotations
 
@@ -40,3 +40,23 @@ def test_bad_betas_is_a_user_error(tmp_path, capsys):
     assert rc == 2 and "--betas" in capsys.readouterr().err
     rc = cli.main(["body", "info", "--model", str(tmp_path / "missing.pkl")])
     assert rc == 2 and "not found" in capsys.readouterr().err
+
+
+def test_timing_both_precisions(tmp_path, capsys):
+    path = tmp_path / "tiny.npz"
+    np.savez(path, **make_model_arrays(nv=30, nj=4, nb=2, seed=1))
+    args = ["body", "timing", "--model", str(path), "--batch", "1,20", "--repeat", "1",
+            "--min-time", "0.01"]
+    assert cli.main(args) == 0
+    rows = [ln.split() for ln in capsys.readouterr().out.splitlines()[2:]]
+    cases = {(" ".join(r[:-6]), r[-6], r[-5]) for r in rows}
+    for precision in ("float64", "float32"):
+        for batch in ("1", "20"):
+            assert ("keypoints + Jacobian", precision, batch) in cases
+        assert ("full mesh", precision, "1") in cases
+    assert all(float(r[-4]) > 0 and r[-3] == "ms" and r[-1] == "us" for r in rows)
+
+
+def test_timing_bad_batch_is_a_user_error(capsys):
+    assert cli.main(["body", "timing", "--batch", "0"]) == 2
+    assert "--batch" in capsys.readouterr().err

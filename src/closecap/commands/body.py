@@ -1,4 +1,4 @@
-"""``closecap body info|export-mesh``: inspect a body model and write its mesh.
+"""``closecap body info|export-mesh|timing``: inspect a body model, write its mesh, time it.
 
 Examples::
 
@@ -6,6 +6,7 @@ Examples::
     closecap body info --model models/SMPL_NEUTRAL.pkl
     closecap body export-mesh --out mean.obj
     closecap body export-mesh --model default --betas 2,0,0,-1 --out tall.obj
+    closecap body timing --batch 1,16,256 --precision both
 """
 
 from __future__ import annotations
@@ -33,6 +34,21 @@ def register(subparsers) -> None:
     exp.add_argument("--betas", default="", help="comma-separated shape coefficients")
     exp.add_argument("--poses", default="", help="comma-separated axis-angle values (J*3)")
     exp.set_defaults(func=run_export)
+    tim = sub.add_parser("timing", help="time keypoints, Jacobians and the mesh here",
+                         description="Time the body model on this machine: keypoints, "
+                                     "keypoints + Jacobian per batch size and precision, "
+                                     "and the full mesh of one person (CPU time per call "
+                                     "and per person, best of --repeat loops).")
+    tim.add_argument("--model", default="default", help="'default' or an SMPL .pkl/.npz")
+    tim.add_argument("--batch", default="1,256",
+                     help="comma-separated batch sizes (default 1,256)")
+    tim.add_argument("--precision", choices=("float64", "float32", "both"), default="both",
+                     help="float64 (the fitter's) or float32 (about half the time at "
+                          "large batches; default both)")
+    tim.add_argument("--repeat", type=int, default=5, help="timing loops per case")
+    tim.add_argument("--min-time", type=float, default=0.2,
+                     help="seconds each timing loop lasts at least (default 0.2)")
+    tim.set_defaults(func=run_timing)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
 
@@ -99,4 +115,42 @@ def run_export(args) -> int:
     out = model.forward(poses, betas, np.zeros(3), np.zeros(3))
     write_obj(args.out, out.vertices[0], model.faces)
     print(f"wrote {args.out} ({model.num_vertices} vertices, {len(model.faces)} faces)")
+    return 0
+
+
+def _batches(text: str) -> list[int]:
+    try:
+        vals = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError as err:
+        raise InputError(f"--batch is not a list of whole numbers: {text!r}",
+                         fix="give batch sizes such as 1,16,256") from err
+    if not vals or min(vals) < 1:
+        raise InputError(f"--batch needs batch sizes of at least 1: {text!r}",
+                         fix="give batch sizes such as 1,16,256")
+    return vals
+
+
+def run_timing(args) -> int:
+    import os
+
+    from closecap.body import load_body_model
+    from closecap.body.timing import time_model
+    from closecap.runtime import tune_allocator
+
+    batches = _batches(args.batch)
+    if args.repeat < 1 or not args.min_time > 0:
+        raise InputError(f"--repeat must be at least 1 and --min-time above 0, got "
+                         f"{args.repeat} and {args.min_time}", fix="--repeat 5 --min-time 0.2")
+    tune_allocator()
+    model = load_body_model(args.model)
+    precisions = ("float64", "float32") if args.precision == "both" else (args.precision,)
+    threads = os.environ.get("OMP_NUM_THREADS", "BLAS default")
+    print(f"model {model.name}: {model.num_joints} joints, {model.num_vertices} vertices; "
+          f"BLAS threads: {threads}")
+    print(f"{'case':22s} {'precision':9s} {'batch':>5s} {'CPU per call':>13s} "
+          f"{'CPU per person':>15s}")
+    for t in time_model(model, batches, precisions, repeat=args.repeat,
+                        min_time=args.min_time):
+        print(f"{t.case:22s} {t.precision:9s} {t.batch:5d} {t.cpu_s * 1e3:10.3f} ms "
+              f"{t.cpu_per_person_s * 1e6:12.1f} us")
     return 0
