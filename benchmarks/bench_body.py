@@ -27,21 +27,23 @@ import json
 import os
 import platform
 import sys
+import time
 from datetime import date
 from pathlib import Path
 
 import numpy as np
-from _bench import Worker, revision_source, write_result  # benchmarks/_bench.py
+from _bench import Worker, loop_count, revision_source, write_result  # benchmarks/_bench.py
 from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.body import load_body_model
-from closecap.body.timing import best_time, random_params
 from closecap.runtime import tune_allocator
 
 RESULTS = Path(__file__).resolve().parent / "results" / "body.md"
 
 
 def run(model_path: str, repeat: int) -> str:
+    from closecap.body.timing import best_time, random_params  # not in old revisions
+
     model = load_body_model(model_path)
     m32 = model.astype("float32")
     rng = np.random.default_rng(0)
@@ -96,6 +98,8 @@ def run(model_path: str, repeat: int) -> str:
 
 def precisions(model_path: str, rounds: int) -> str:
     """Batch-256 keypoints + Jacobian in float64 and float32, alternating in this process."""
+    from closecap.body.timing import best_time, random_params
+
     model = load_body_model(model_path)
     m32 = model.astype("float32")
     p = random_params(model, 256, np.random.default_rng(0))
@@ -120,13 +124,27 @@ def precisions(model_path: str, rounds: int) -> str:
 
 
 def worker(model_path: str) -> None:
-    """Serve ``--baseline``: each input line asks for one batch-256 timing (CPU seconds)."""
+    """Serve ``--baseline``: each input line asks for one batch-256 timing (CPU seconds).
+
+    It runs on the source of another revision, so it uses only what every revision has.
+    """
     model = load_body_model(model_path)
     tune_allocator()
-    p256 = random_params(model, 256, np.random.default_rng(0))
+    rng = np.random.default_rng(0)
+    p256 = (rng.normal(scale=0.4, size=(256, model.num_joints * 3)),
+            rng.normal(size=(256, model.num_betas)), rng.normal(size=(256, 3)),
+            rng.normal(size=(256, 3)))
+    fn = lambda: model.keypoints_jacobian(*p256)  # noqa: E731
+    n, _ = loop_count(fn, 0.2)
     print("ready", flush=True)
     for _ in sys.stdin:
-        print(json.dumps(best_time(lambda: model.keypoints_jacobian(*p256), 3)[1]), flush=True)
+        best = float("inf")
+        for _ in range(3):
+            c0 = time.process_time()
+            for _ in range(n):
+                fn()
+            best = min(best, (time.process_time() - c0) / n)
+        print(json.dumps(best), flush=True)
 
 
 def baseline(rev: str, model_path: str, rounds: int) -> str:
