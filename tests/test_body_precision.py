@@ -4,6 +4,7 @@ float32 and stays within single-precision rounding of the float64 model."""
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -71,3 +72,24 @@ def test_precision_choice():
     assert m32.num_joints == model.num_joints and m32.faces is model.faces
     with pytest.raises(ValueError, match="precision"):
         model.astype("float16")
+
+
+@pytest.mark.needs_data
+def test_float32_on_real_mocap_poses(tmp_path):
+    """CMU salsa (two people, real mocap retargeted onto the default model), every frame
+    in one batch: float32 keypoints, joints and Jacobians within 2e-6 of float64."""
+    from closecap.mocap import load_salsa_pair
+
+    data = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "mocap"
+    if not (data / "cmu_salsa_60_61").exists():
+        pytest.skip("mocap data not available")
+    model = load_body_model("default")
+    m32 = model.astype("float32")
+    for motion in load_salsa_pair(1, data, model, cache_dir=tmp_path, step=40):
+        n = motion.num_frames
+        args = (motion.poses, np.tile(motion.betas, (n, 1)), motion.Rh, motion.Th)
+        ref, got = model.jacobian(*args, joints=True), m32.jacobian(*args, joints=True)
+        for field in ("keypoints", "d_keypoints", "joints", "d_joints"):
+            assert getattr(got, field).dtype == np.float32
+            np.testing.assert_allclose(getattr(got, field), getattr(ref, field), atol=2e-6,
+                                       err_msg=field)
