@@ -93,3 +93,15 @@ def test_float32_on_real_mocap_poses(tmp_path):
             assert getattr(got, field).dtype == np.float32
             np.testing.assert_allclose(getattr(got, field), getattr(ref, field), atol=2e-6,
                                        err_msg=field)
+
+
+def test_astype_shares_the_float64_tables():
+    model = load_body_model("default")
+    model.jacobian(*model.zero_params(1))  # builds the folded regressor
+    m32 = model.astype("float32")
+    assert m32._folded is model._folded and m32._order is model._order
+    assert m32._small_points.pM.dtype == np.float32
+    from closecap.body.model import _FLOAT64_TABLES, BodyModel
+
+    assert all(isinstance(getattr(BodyModel, n), functools.cached_property)
+               for n in _FLOAT64_TABLES)

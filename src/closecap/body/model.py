@@ -102,6 +102,11 @@ class BodyJacobian:
     d_joints: np.ndarray | None
 
 
+# cached float64 tables that do not depend on BodyModel.dtype (astype shares them)
+_FLOAT64_TABLES = ("_order", "_subtree", "_j0", "_js", "_bone_js", "_posedirs_flat",
+                   "_pose_blocks", "_folded", "_folded_joints")
+
+
 @dataclass(frozen=True)
 class _MeshArrays:
     """The mesh path's arrays in a model's precision (see ``BodyModel._mesh``)."""
@@ -152,7 +157,11 @@ class BodyModel:
         """This model computing in ``dtype`` ("float64" or "float32"); self if unchanged."""
         if np.dtype(dtype) == self.dtype:
             return self
-        return dataclasses.replace(self, dtype=np.dtype(dtype))
+        other = dataclasses.replace(self, dtype=np.dtype(dtype))
+        for name in _FLOAT64_TABLES:  # precision-independent, already built: shared
+            if name in self.__dict__:
+                other.__dict__[name] = self.__dict__[name]
+        return other
 
     @property
     def num_joints(self) -> int:
