@@ -60,3 +60,5 @@ def test_timing_both_precisions(tmp_path, capsys):
 def test_timing_bad_batch_is_a_user_error(capsys):
     assert cli.main(["body", "timing", "--batch", "0"]) == 2
     assert "--batch" in capsys.readouterr().err
+    assert cli.main(["body", "timing", "--batch", "100000000"]) == 2
+    assert "GB" in capsys.readouterr().err

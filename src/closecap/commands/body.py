@@ -143,6 +143,15 @@ def run_timing(args) -> int:
                          f"{args.repeat} and {args.min_time}", fix="--repeat 5 --min-time 0.2")
     tune_allocator()
     model = load_body_model(args.model)
+    # the Jacobian of the largest batch, with the kernel's tables and temporaries (~2x)
+    need = 3 * max(batches) * 23 * 3 * model.num_params * 8
+    try:
+        free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        free = None
+    if free is not None and need > free:
+        raise InputError(f"--batch {max(batches)} needs about {need / 2**30:.1f} GB, "
+                         f"{free / 2**30:.1f} GB are free", fix="give smaller batch sizes")
     precisions = ("float64", "float32") if args.precision == "both" else (args.precision,)
     threads = os.environ.get("OMP_NUM_THREADS", "BLAS default")
     print(f"model {model.name}: {model.num_joints} joints, {model.num_vertices} vertices; "
