@@ -6,6 +6,7 @@ Usage::
     python benchmarks/bench_body.py --write    # also write benchmarks/results/body.md
     python benchmarks/bench_body.py --model path/to/SMPL_NEUTRAL.pkl
     python benchmarks/bench_body.py --baseline 48f2b3e --write   # side by side with a revision
+    python benchmarks/bench_body.py --watch 30 --interval 120 --write   # over an hour
 
 Targets (NumPy, 2-core CPU): keypoints + Jacobian <= 0.5 ms for one person and
 <= 20 us per person at batch 256; full mesh <= 5 ms for one person. Rows marked float32
@@ -123,6 +124,43 @@ def precisions(model_path: str, rounds: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def watch(model_path: str, samples: int, interval: float) -> str:
+    """Batch 256 in both precisions, sampled every ``interval`` seconds: the VM's phases."""
+    from closecap.body.timing import best_time, random_params
+
+    model = load_body_model(model_path)
+    m32 = model.astype("float32")
+    p = random_params(model, 256, np.random.default_rng(0))
+    q = tuple(a.astype(np.float32) for a in p)
+    ref = np.ones(1_000_000)
+    rows = []
+    for i in range(samples):
+        if i:
+            time.sleep(interval)
+        rows.append((time.strftime("%H:%M:%S"), best_time(lambda: ref * 2.0, 3)[1],
+                     best_time(lambda: model.keypoints_jacobian(*p), 3)[1] / 256,
+                     best_time(lambda: m32.keypoints_jacobian(*q), 3)[1] / 256))
+        print(f"{rows[-1][0]}  float64 {rows[-1][2] * 1e6:.1f} us  "
+              f"float32 {rows[-1][3] * 1e6:.1f} us", file=sys.stderr, flush=True)
+    f64, f32 = (np.array([r[k] for r in rows]) * 1e6 for k in (2, 3))
+    lines = [
+        f"# Body model over time ({date.today().isoformat()})", "",
+        f"Keypoints + Jacobian, batch 256, CPU per person (best of 3 loops), sampled {samples} "
+        f"times every {interval:.0f} s (`--watch {samples} --interval {interval:.0f}`), with "
+        f"the 1M-element float64 multiply as a gauge of the machine's speed. Machine: "
+        f"{cpu_name()}, {os.cpu_count()} CPUs, NumPy {np.__version__}.", "",
+        "| | float64 | float32 |", "|---|---:|---:|",
+        f"| best | {f64.min():.1f} us | {f32.min():.1f} us |",
+        f"| median | {np.median(f64):.1f} us | {np.median(f32):.1f} us |",
+        f"| worst | {f64.max():.1f} us | {f32.max():.1f} us |",
+        f"| samples <= 20 us (target) | {(f64 <= 20).sum()} of {samples} | "
+        f"{(f32 <= 20).sum()} of {samples} |", "",
+        "| time (UTC) | 1M multiply | float64 | float32 |", "|---|---:|---:|---:|"]
+    lines += [f"| {t} | {r * 1e3:.3f} ms | {a * 1e6:.1f} us | {b * 1e6:.1f} us |"
+              for t, r, a, b in rows]
+    return "\n".join(lines) + "\n"
+
+
 def worker(model_path: str) -> None:
     """Serve ``--baseline``: each input line asks for one batch-256 timing (CPU seconds).
 
@@ -192,10 +230,21 @@ def main(argv=None) -> int:
                     help="also time batch 256 of git revision REV side by side")
     ap.add_argument("--rounds", type=int, default=9,
                     help="alternating runs of the precisions and of --baseline")
+    ap.add_argument("--watch", type=int, metavar="N",
+                    help="instead: sample batch 256 in both precisions N times "
+                         "(writes benchmarks/results/body_watch.md with --write)")
+    ap.add_argument("--interval", type=float, default=120.0,
+                    help="seconds between --watch samples (default 120)")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:  # one side of --baseline, in its own process
         worker(args.model)
+        return 0
+    if args.watch:
+        table = watch(args.model, args.watch, args.interval)
+        print(table, end="")
+        if args.write:
+            write_result("body_watch.md", table)
         return 0
     table = run(args.model, args.repeat)
     table += precisions(args.model, args.rounds)
