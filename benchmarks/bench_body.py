@@ -30,6 +30,7 @@ import platform
 import sys
 import time
 from datetime import date
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -97,18 +98,26 @@ def run(model_path: str, repeat: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-def precisions(model_path: str, rounds: int) -> str:
-    """Batch-256 keypoints + Jacobian in float64 and float32, alternating in this process."""
-    from closecap.body.timing import best_time, random_params
+def _batch256_calls(model_path: str):
+    """The batch-256 keypoints + Jacobian call in float64 and in float32 (same people)."""
+    from closecap.body.timing import random_params
 
     model = load_body_model(model_path)
-    m32 = model.astype("float32")
     p = random_params(model, 256, np.random.default_rng(0))
     q = tuple(a.astype(np.float32) for a in p)
+    return (partial(model.keypoints_jacobian, *p),
+            partial(model.astype("float32").keypoints_jacobian, *q))
+
+
+def precisions(model_path: str, rounds: int) -> str:
+    """Batch-256 keypoints + Jacobian in float64 and float32, alternating in this process."""
+    from closecap.body.timing import best_time
+
+    f64, f32 = _batch256_calls(model_path)
     t64, t32 = [], []
     for _ in range(rounds):
-        t64.append(best_time(lambda: model.keypoints_jacobian(*p), 3)[1])
-        t32.append(best_time(lambda: m32.keypoints_jacobian(*q), 3)[1])
+        t64.append(best_time(f64, 3)[1])
+        t32.append(best_time(f32, 3)[1])
     lines = [
         "", f"Precisions side by side: keypoints + Jacobian, batch 256, CPU per call, {rounds} "
         "alternating rounds in one process (best of 3 loops each).", "",
@@ -126,23 +135,19 @@ def precisions(model_path: str, rounds: int) -> str:
 
 def watch(model_path: str, samples: int, interval: float) -> str:
     """Batch 256 in both precisions, sampled every ``interval`` seconds: the VM's phases."""
-    from closecap.body.timing import best_time, random_params
+    from closecap.body.timing import best_time
 
-    model = load_body_model(model_path)
-    m32 = model.astype("float32")
-    p = random_params(model, 256, np.random.default_rng(0))
-    q = tuple(a.astype(np.float32) for a in p)
+    f64, f32 = _batch256_calls(model_path)
     ref = np.ones(1_000_000)
     rows = []
     for i in range(samples):
         if i:
             time.sleep(interval)
         rows.append((time.strftime("%H:%M:%S"), best_time(lambda: ref * 2.0, 3)[1],
-                     best_time(lambda: model.keypoints_jacobian(*p), 3)[1] / 256,
-                     best_time(lambda: m32.keypoints_jacobian(*q), 3)[1] / 256))
+                     best_time(f64, 3)[1] / 256, best_time(f32, 3)[1] / 256))
         print(f"{rows[-1][0]}  float64 {rows[-1][2] * 1e6:.1f} us  "
               f"float32 {rows[-1][3] * 1e6:.1f} us", file=sys.stderr, flush=True)
-    f64, f32 = (np.array([r[k] for r in rows]) * 1e6 for k in (2, 3))
+    us64, us32 = (np.array([r[k] for r in rows]) * 1e6 for k in (2, 3))
     lines = [
         f"# Body model over time ({date.today().isoformat()})", "",
         f"Keypoints + Jacobian, batch 256, CPU per person (best of 3 loops), sampled {samples} "
@@ -150,11 +155,11 @@ def watch(model_path: str, samples: int, interval: float) -> str:
         f"the 1M-element float64 multiply as a gauge of the machine's speed. Machine: "
         f"{cpu_name()}, {os.cpu_count()} CPUs, NumPy {np.__version__}.", "",
         "| | float64 | float32 |", "|---|---:|---:|",
-        f"| best | {f64.min():.1f} us | {f32.min():.1f} us |",
-        f"| median | {np.median(f64):.1f} us | {np.median(f32):.1f} us |",
-        f"| worst | {f64.max():.1f} us | {f32.max():.1f} us |",
-        f"| samples <= 20 us (target) | {(f64 <= 20).sum()} of {samples} | "
-        f"{(f32 <= 20).sum()} of {samples} |", "",
+        f"| best | {us64.min():.1f} us | {us32.min():.1f} us |",
+        f"| median | {np.median(us64):.1f} us | {np.median(us32):.1f} us |",
+        f"| worst | {us64.max():.1f} us | {us32.max():.1f} us |",
+        f"| samples <= 20 us (target) | {(us64 <= 20).sum()} of {samples} | "
+        f"{(us32 <= 20).sum()} of {samples} |", "",
         "| time (UTC) | 1M multiply | float64 | float32 |", "|---|---:|---:|---:|"]
     lines += [f"| {t} | {r * 1e3:.3f} ms | {a * 1e6:.1f} us | {b * 1e6:.1f} us |"
               for t, r, a, b in rows]

@@ -279,10 +279,7 @@ class BodyModel:
         """
         poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
         if not vertices:
-            if poses.shape[0] >= _BATCHED_FROM:
-                kernel, tree, plan = batched, self._batched_tree, self._batched_points
-            else:
-                kernel, tree, plan = small_batch, self._small_tree, self._small_points
+            kernel, tree, plan, _ = self._kernel(poses.shape[0], joints=False)
             posed = kernel.transforms(tree, poses, betas, rh, th, derivatives=False)
             pfeat = (lbs.pose_feature(posed.local_rot(tree)) if self.posedirs is not None
                      else None)
@@ -313,24 +310,29 @@ class BodyModel:
         """Keypoints (and joints) with analytic derivatives; see :class:`BodyJacobian`."""
         poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
         nj = self.num_joints
-        if poses.shape[0] >= _BATCHED_FROM:
-            kernel, tree = batched, self._batched_tree
-            plans = (self._batched_points, self._batched_joints if joints else None)
-        else:
-            kernel, tree = small_batch, self._small_tree
-            plans = (self._small_points, self._small_joints if joints else None)
+        kernel, tree, points_plan, joints_plan = self._kernel(poses.shape[0], joints)
         posed = kernel.transforms(tree, poses, betas, rh, th)
         pfeat = None
         if self.posedirs is not None:
             pfeat = lbs.pose_feature(posed.local_rot(tree))
-        kp, d_kp = kernel.points_jacobian(plans[0], posed, betas, pfeat)
+        kp, d_kp = kernel.points_jacobian(points_plan, posed, betas, pfeat)
         if self.posedirs is not None:
             _, drot = rotvec_to_rotmat_jacobian(poses.reshape(-1, nj, 3))
             d_kp[..., : nj * 3] += jac.corrective_jacobian(
                 self._folded, posed.world_rot(tree), drot, self._pose_blocks)
-        d_j = None if plans[1] is None else kernel.points_jacobian(plans[1], posed, betas)[1]
+        d_j = (None if joints_plan is None
+               else kernel.points_jacobian(joints_plan, posed, betas)[1])
         return BodyJacobian(keypoints=kp, d_keypoints=d_kp, joints=posed.joints(tree),
                             d_joints=d_j)
+
+    def _kernel(self, batch: int, joints: bool):
+        """The kernel module for a batch size, its tree plan, its keypoint plan and its
+        joint plan (None unless ``joints``)."""
+        if batch >= _BATCHED_FROM:
+            return (batched, self._batched_tree, self._batched_points,
+                    self._batched_joints if joints else None)
+        return (small_batch, self._small_tree, self._small_points,
+                self._small_joints if joints else None)
 
     # the two kernels' plans (pose-independent, built on first use)
     @cached_property

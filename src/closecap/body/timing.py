@@ -68,11 +68,12 @@ def time_model(model, batches: Sequence[int], precisions: Sequence[str] = ("floa
                repeat: int = 5, min_time: float = 0.2, mesh: bool = True) -> list[Timing]:
     """Keypoints only, keypoints + Jacobian and (``mesh``, batch 1 only) the full mesh."""
     rng = np.random.default_rng(0)
+    params = {b: random_params(model, b, rng) for b in batches}  # the same for each precision
     out = []
     for precision in precisions:
         m = model.astype(precision)
         for b in batches:
-            args = tuple(a.astype(m.dtype) for a in random_params(m, b, rng))
+            args = tuple(a.astype(m.dtype) for a in params[b])
             cases = [("keypoints", m.keypoints), ("keypoints + Jacobian", m.keypoints_jacobian)]
             if mesh and b == 1:
                 cases.append(("full mesh", m.forward))
