@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 EXTRAS ?= test,render,detect
 DEMO_OUT ?= out/demo
 
-.PHONY: venv demo test lint system-deps bench clean
+.PHONY: venv demo test test-fast lint format system-deps bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -35,10 +35,20 @@ demo: venv system-deps
 
 test: venv system-deps
 	$(BIN)/ruff check src tests tools benchmarks
+	$(BIN)/ruff format --check src tests tools benchmarks
 	$(BIN)/python -m pytest -q
+
+# The quick loop while developing: lint and every test not marked slow.
+test-fast: venv
+	$(BIN)/ruff check src tests tools benchmarks
+	$(BIN)/python -m pytest -q -m "not slow"
+
+format: venv
+	$(BIN)/ruff format src tests tools benchmarks
 
 lint: venv
 	$(BIN)/ruff check src tests tools benchmarks
+	$(BIN)/ruff format --check src tests tools benchmarks
 
 bench: venv
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b --write || exit 1; done

@@ -44,11 +44,16 @@ def revision_source(root: Path, rev: str) -> Iterator[tuple[Path, str]]:
     """The ``src`` folder of git revision ``rev`` of the repository at ``root``, unpacked in
     a temporary directory, and its short commit id."""
     with tempfile.TemporaryDirectory() as tmp:
-        archive = subprocess.run(["git", "-C", str(root), "archive", rev, "src"],
-                                 capture_output=True, check=True).stdout
+        archive = subprocess.run(
+            ["git", "-C", str(root), "archive", rev, "src"], capture_output=True, check=True
+        ).stdout
         subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
-        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", rev],
-                                capture_output=True, text=True, check=True).stdout.strip()
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short", rev],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
         yield Path(tmp) / "src", commit
 
 
@@ -64,10 +69,16 @@ class Worker:
         env = dict(os.environ)
         if src is not None:
             env["PYTHONPATH"] = os.pathsep.join(
-                [str(src)] + [p for p in [env.get("PYTHONPATH")] if p])
-        self.proc = subprocess.Popen([sys.executable, *argv], env=env, stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, text=True,
-                                     cwd=tempfile.gettempdir() if src is not None else cwd)
+                [str(src)] + [p for p in [env.get("PYTHONPATH")] if p]
+            )
+        self.proc = subprocess.Popen(
+            [sys.executable, *argv],
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            cwd=tempfile.gettempdir() if src is not None else cwd,
+        )
         if self.proc.stdout.readline().strip() != "ready":
             raise RuntimeError(f"benchmark worker {argv} failed to start")
 

@@ -58,22 +58,45 @@ def run(model_path: str, repeat: int) -> str:
     rows = [
         ("reference: 1M float64 multiply", best_time(lambda: ref * 2.0, repeat), 1, None),
         ("keypoints only, 1 person", best_time(lambda: model.keypoints(*p1), repeat), 1, None),
-        ("keypoints + Jacobian, 1 person",
-         best_time(lambda: model.keypoints_jacobian(*p1), repeat), 1, 0.5e-3),
+        (
+            "keypoints + Jacobian, 1 person",
+            best_time(lambda: model.keypoints_jacobian(*p1), repeat),
+            1,
+            0.5e-3,
+        ),
         ("keypoints + Jacobian, batch 256, glibc malloc defaults", plain, 256, None),
-        ("keypoints + Jacobian, batch 256" + (", closecap allocator settings" if tuned else ""),
-         best_time(lambda: model.keypoints_jacobian(*p256), repeat), 256, 20e-6 * 256),
-        ("keypoints only, batch 256", best_time(lambda: model.keypoints(*p256), repeat), 256,
-         None),
-        ("float32: keypoints + Jacobian, 1 person",
-         best_time(lambda: m32.keypoints_jacobian(*q1), repeat), 1, 0.5e-3),
-        ("float32: keypoints + Jacobian, batch 256",
-         best_time(lambda: m32.keypoints_jacobian(*q256), repeat), 256, 20e-6 * 256),
+        (
+            "keypoints + Jacobian, batch 256" + (", closecap allocator settings" if tuned else ""),
+            best_time(lambda: model.keypoints_jacobian(*p256), repeat),
+            256,
+            20e-6 * 256,
+        ),
+        ("keypoints only, batch 256", best_time(lambda: model.keypoints(*p256), repeat), 256, None),
+        (
+            "float32: keypoints + Jacobian, 1 person",
+            best_time(lambda: m32.keypoints_jacobian(*q1), repeat),
+            1,
+            0.5e-3,
+        ),
+        (
+            "float32: keypoints + Jacobian, batch 256",
+            best_time(lambda: m32.keypoints_jacobian(*q256), repeat),
+            256,
+            20e-6 * 256,
+        ),
         ("float32: full mesh, 1 person", best_time(lambda: m32.forward(*q1), repeat), 1, 5e-3),
-        ("keypoints + joints + both Jacobians, 1 person",
-         best_time(lambda: model.jacobian(*p1, joints=True), repeat), 1, None),
-        ("keypoints + joints + both Jacobians, batch 256",
-         best_time(lambda: model.jacobian(*p256, joints=True), repeat), 256, None),
+        (
+            "keypoints + joints + both Jacobians, 1 person",
+            best_time(lambda: model.jacobian(*p1, joints=True), repeat),
+            1,
+            None,
+        ),
+        (
+            "keypoints + joints + both Jacobians, batch 256",
+            best_time(lambda: model.jacobian(*p256, joints=True), repeat),
+            256,
+            None,
+        ),
         ("full mesh, 1 person", best_time(lambda: model.forward(*p1), repeat), 1, 5e-3),
         ("full mesh, batch 16", best_time(lambda: model.forward(*p16), repeat), 16, None),
     ]
@@ -93,8 +116,10 @@ def run(model_path: str, repeat: int) -> str:
     for name, (wall, cpu), b, target in rows:
         tgt = "" if target is None else f"{target * 1e3:.3f} ms"
         ok = "" if target is None else ("yes" if cpu <= target else "no")
-        lines.append(f"| {name} | {wall * 1e3:.3f} ms | {cpu * 1e3:.3f} ms | "
-                     f"{cpu / b * 1e6:.1f} us | {tgt} | {ok} |")
+        lines.append(
+            f"| {name} | {wall * 1e3:.3f} ms | {cpu * 1e3:.3f} ms | "
+            f"{cpu / b * 1e6:.1f} us | {tgt} | {ok} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -105,8 +130,10 @@ def _batch256_calls(model_path: str):
     model = load_body_model(model_path)
     p = random_params(model, 256, np.random.default_rng(0))
     q = tuple(a.astype(np.float32) for a in p)
-    return (partial(model.keypoints_jacobian, *p),
-            partial(model.astype("float32").keypoints_jacobian, *q))
+    return (
+        partial(model.keypoints_jacobian, *p),
+        partial(model.astype("float32").keypoints_jacobian, *q),
+    )
 
 
 def precisions(model_path: str, rounds: int) -> str:
@@ -119,17 +146,25 @@ def precisions(model_path: str, rounds: int) -> str:
         t64.append(best_time(f64, 3)[1])
         t32.append(best_time(f32, 3)[1])
     lines = [
-        "", f"Precisions side by side: keypoints + Jacobian, batch 256, CPU per call, {rounds} "
-        "alternating rounds in one process (best of 3 loops each).", "",
+        "",
+        f"Precisions side by side: keypoints + Jacobian, batch 256, CPU per call, {rounds} "
+        "alternating rounds in one process (best of 3 loops each).",
+        "",
         "| precision | best | median | worst | per person (best) | per person (worst) |",
-        "|---|---:|---:|---:|---:|---:|"]
+        "|---|---:|---:|---:|---:|---:|",
+    ]
     for name, ts in (("float64", t64), ("float32", t32)):
-        lines.append(f"| {name} | {min(ts) * 1e3:.3f} ms | {np.median(ts) * 1e3:.3f} ms | "
-                     f"{max(ts) * 1e3:.3f} ms | {min(ts) / 256 * 1e6:.1f} us | "
-                     f"{max(ts) / 256 * 1e6:.1f} us |")
+        lines.append(
+            f"| {name} | {min(ts) * 1e3:.3f} ms | {np.median(ts) * 1e3:.3f} ms | "
+            f"{max(ts) * 1e3:.3f} ms | {min(ts) / 256 * 1e6:.1f} us | "
+            f"{max(ts) / 256 * 1e6:.1f} us |"
+        )
     ratios = np.array(t32) / np.array(t64)
-    lines += ["", f"Ratio float32 / float64: {np.median(ratios):.2f} (median of the rounds); "
-              f"per round {ratios.min():.2f}-{ratios.max():.2f}."]
+    lines += [
+        "",
+        f"Ratio float32 / float64: {np.median(ratios):.2f} (median of the rounds); "
+        f"per round {ratios.min():.2f}-{ratios.max():.2f}.",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -143,26 +178,43 @@ def watch(model_path: str, samples: int, interval: float) -> str:
     for i in range(samples):
         if i:
             time.sleep(interval)
-        rows.append((time.strftime("%H:%M:%S"), best_time(lambda: ref * 2.0, 3)[1],
-                     best_time(f64, 3)[1] / 256, best_time(f32, 3)[1] / 256))
-        print(f"{rows[-1][0]}  float64 {rows[-1][2] * 1e6:.1f} us  "
-              f"float32 {rows[-1][3] * 1e6:.1f} us", file=sys.stderr, flush=True)
+        rows.append(
+            (
+                time.strftime("%H:%M:%S"),
+                best_time(lambda: ref * 2.0, 3)[1],
+                best_time(f64, 3)[1] / 256,
+                best_time(f32, 3)[1] / 256,
+            )
+        )
+        print(
+            f"{rows[-1][0]}  float64 {rows[-1][2] * 1e6:.1f} us  "
+            f"float32 {rows[-1][3] * 1e6:.1f} us",
+            file=sys.stderr,
+            flush=True,
+        )
     us64, us32 = (np.array([r[k] for r in rows]) * 1e6 for k in (2, 3))
     lines = [
-        f"# Body model over time ({date.today().isoformat()})", "",
+        f"# Body model over time ({date.today().isoformat()})",
+        "",
         f"Keypoints + Jacobian, batch 256, CPU per person (best of 3 loops), sampled {samples} "
         f"times every {interval:.0f} s (`--watch {samples} --interval {interval:.0f}`), with "
         f"the 1M-element float64 multiply as a gauge of the machine's speed. Machine: "
-        f"{cpu_name()}, {os.cpu_count()} CPUs, NumPy {np.__version__}.", "",
-        "| | float64 | float32 |", "|---|---:|---:|",
+        f"{cpu_name()}, {os.cpu_count()} CPUs, NumPy {np.__version__}.",
+        "",
+        "| | float64 | float32 |",
+        "|---|---:|---:|",
         f"| best | {us64.min():.1f} us | {us32.min():.1f} us |",
         f"| median | {np.median(us64):.1f} us | {np.median(us32):.1f} us |",
         f"| worst | {us64.max():.1f} us | {us32.max():.1f} us |",
         f"| samples <= 20 us (target) | {(us64 <= 20).sum()} of {samples} | "
-        f"{(us32 <= 20).sum()} of {samples} |", "",
-        "| time (UTC) | 1M multiply | float64 | float32 |", "|---|---:|---:|---:|"]
-    lines += [f"| {t} | {r * 1e3:.3f} ms | {a * 1e6:.1f} us | {b * 1e6:.1f} us |"
-              for t, r, a, b in rows]
+        f"{(us32 <= 20).sum()} of {samples} |",
+        "",
+        "| time (UTC) | 1M multiply | float64 | float32 |",
+        "|---|---:|---:|---:|",
+    ]
+    lines += [
+        f"| {t} | {r * 1e3:.3f} ms | {a * 1e6:.1f} us | {b * 1e6:.1f} us |" for t, r, a, b in rows
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -174,9 +226,12 @@ def worker(model_path: str) -> None:
     model = load_body_model(model_path)
     tune_allocator()
     rng = np.random.default_rng(0)
-    p256 = (rng.normal(scale=0.4, size=(256, model.num_joints * 3)),
-            rng.normal(size=(256, model.num_betas)), rng.normal(size=(256, 3)),
-            rng.normal(size=(256, 3)))
+    p256 = (
+        rng.normal(scale=0.4, size=(256, model.num_joints * 3)),
+        rng.normal(size=(256, model.num_betas)),
+        rng.normal(size=(256, 3)),
+        rng.normal(size=(256, 3)),
+    )
     fn = lambda: model.keypoints_jacobian(*p256)  # noqa: E731
     n, _ = loop_count(fn, 0.2)
     print("ready", flush=True)
@@ -206,16 +261,25 @@ def baseline(rev: str, model_path: str, rounds: int) -> str:
             after.close()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     lines = [
-        "", f"Side by side with `{commit}` (`--baseline {rev}`): keypoints + Jacobian, batch "
+        "",
+        f"Side by side with `{commit}` (`--baseline {rev}`): keypoints + Jacobian, batch "
         f"256, CPU per call, {rounds} alternating runs of a worker process for each (best of "
-        f"3 loops each); load average {load:.1f} at the end.", "",
-        "| code | best | median | worst | per person (best) |", "|---|---:|---:|---:|---:|"]
+        f"3 loops each); load average {load:.1f} at the end.",
+        "",
+        "| code | best | median | worst | per person (best) |",
+        "|---|---:|---:|---:|---:|",
+    ]
     for name, ts in ((f"`{commit}`", old), ("this checkout", new)):
-        lines.append(f"| {name} | {min(ts) * 1e3:.3f} ms | {np.median(ts) * 1e3:.3f} ms | "
-                     f"{max(ts) * 1e3:.3f} ms | {min(ts) / 256 * 1e6:.1f} us |")
+        lines.append(
+            f"| {name} | {min(ts) * 1e3:.3f} ms | {np.median(ts) * 1e3:.3f} ms | "
+            f"{max(ts) * 1e3:.3f} ms | {min(ts) / 256 * 1e6:.1f} us |"
+        )
     ratios = np.array(new) / np.array(old)
-    lines += ["", f"Ratio this checkout / `{commit}`: {min(new) / min(old):.2f} (best against "
-              f"best); per run {ratios.min():.2f}-{ratios.max():.2f}."]
+    lines += [
+        "",
+        f"Ratio this checkout / `{commit}`: {min(new) / min(old):.2f} (best against "
+        f"best); per run {ratios.min():.2f}-{ratios.max():.2f}.",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -231,15 +295,25 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default="default")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--write", action="store_true", help=f"also write {RESULTS}")
-    ap.add_argument("--baseline", metavar="REV",
-                    help="also time batch 256 of git revision REV side by side")
-    ap.add_argument("--rounds", type=int, default=9,
-                    help="alternating runs of the precisions and of --baseline")
-    ap.add_argument("--watch", type=int, metavar="N",
-                    help="instead: sample batch 256 in both precisions N times "
-                         "(writes benchmarks/results/body_watch.md with --write)")
-    ap.add_argument("--interval", type=float, default=120.0,
-                    help="seconds between --watch samples (default 120)")
+    ap.add_argument(
+        "--baseline", metavar="REV", help="also time batch 256 of git revision REV side by side"
+    )
+    ap.add_argument(
+        "--rounds", type=int, default=9, help="alternating runs of the precisions and of --baseline"
+    )
+    ap.add_argument(
+        "--watch",
+        type=int,
+        metavar="N",
+        help="instead: sample batch 256 in both precisions N times "
+        "(writes benchmarks/results/body_watch.md with --write)",
+    )
+    ap.add_argument(
+        "--interval",
+        type=float,
+        default=120.0,
+        help="seconds between --watch samples (default 120)",
+    )
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:  # one side of --baseline, in its own process

@@ -36,8 +36,6 @@ from closecap.cameras import (
 ROOT = Path(__file__).resolve().parents[1]
 
 
-
-
 def ring(n: int) -> list[Camera]:
     cams = []
     for i in range(n):
@@ -49,8 +47,7 @@ def ring(n: int) -> list[Camera]:
         x /= np.linalg.norm(x)
         R = np.stack([x, np.cross(z, x), z])
         K = [[1000 + 20 * i, 0, 960], [0, 1000 + 20 * i, 540], [0, 0, 1]]
-        cams.append(Camera(f"cam{i:02d}", K, [-0.1, 0.05, 1e-3, -1e-3, 0.0], R, -R @ c,
-                           1920, 1080))
+        cams.append(Camera(f"cam{i:02d}", K, [-0.1, 0.05, 1e-3, -1e-3, 0.0], R, -R @ c, 1920, 1080))
     return cams
 
 
@@ -90,23 +87,54 @@ def main() -> None:
         return cv2.triangulatePoints(Ps[0], Ps[1], a, b)
 
     rows = [
-        ("project 23 points into 12 views", best_us(lambda: project_rig(cams, X), 300),
-         best_us(cv2_project, 300), "cv2.projectPoints x 12"),
-        ("undistort 23 points in 12 views, undistort_pixels x 12",
-         best_us(lambda: [undistort_pixels(c, uv[i]) for i, c in enumerate(cams)], 100),
-         best_us(cv2_undistort, 300), "cv2.undistortPoints x 12 (5 iterations)"),
-        ("undistort 23 points in 12 views, undistort_rig", best_us(lambda: undistort_rig(cams, uv),
-                                                                   300), None, ""),
-        ("triangulate 23 points, 12 views", best_us(lambda: triangulate(cams, p2d), 300),
-         best_us(cv2_two_view, 300), "undistort + cv2.triangulatePoints, 2 views only"),
-        ("triangulate_robust 23 points, 12 views, no outliers",
-         best_us(lambda: triangulate_robust(cams, p2d), 100), None, ""),
-        ("triangulate_robust 23 points, 12 views, one bad view (66 pairs)",
-         best_us(lambda: triangulate_robust(cams, bad), 30), None, ""),
-        ("triangulate 23 points, 4 views", best_us(lambda: triangulate(cams[:4], p2d[:4]), 300),
-         None, ""),
-        ("triangulate_robust 23 points, 4 views, one bad view",
-         best_us(lambda: triangulate_robust(cams[:4], bad[:4]), 100), None, ""),
+        (
+            "project 23 points into 12 views",
+            best_us(lambda: project_rig(cams, X), 300),
+            best_us(cv2_project, 300),
+            "cv2.projectPoints x 12",
+        ),
+        (
+            "undistort 23 points in 12 views, undistort_pixels x 12",
+            best_us(lambda: [undistort_pixels(c, uv[i]) for i, c in enumerate(cams)], 100),
+            best_us(cv2_undistort, 300),
+            "cv2.undistortPoints x 12 (5 iterations)",
+        ),
+        (
+            "undistort 23 points in 12 views, undistort_rig",
+            best_us(lambda: undistort_rig(cams, uv), 300),
+            None,
+            "",
+        ),
+        (
+            "triangulate 23 points, 12 views",
+            best_us(lambda: triangulate(cams, p2d), 300),
+            best_us(cv2_two_view, 300),
+            "undistort + cv2.triangulatePoints, 2 views only",
+        ),
+        (
+            "triangulate_robust 23 points, 12 views, no outliers",
+            best_us(lambda: triangulate_robust(cams, p2d), 100),
+            None,
+            "",
+        ),
+        (
+            "triangulate_robust 23 points, 12 views, one bad view (66 pairs)",
+            best_us(lambda: triangulate_robust(cams, bad), 30),
+            None,
+            "",
+        ),
+        (
+            "triangulate 23 points, 4 views",
+            best_us(lambda: triangulate(cams[:4], p2d[:4]), 300),
+            None,
+            "",
+        ),
+        (
+            "triangulate_robust 23 points, 4 views, one bad view",
+            best_us(lambda: triangulate_robust(cams[:4], bad[:4]), 100),
+            None,
+            "",
+        ),
     ]
     out, inl = triangulate_robust(cams, bad)
     err_mm = 1000 * np.linalg.norm(out[:, :3] - X, axis=1)

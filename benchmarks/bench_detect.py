@@ -33,8 +33,6 @@ ROOT = Path(__file__).resolve().parents[1]
 VIDEOS = ROOT / ".." / "shared" / "data" / "pose2sim" / "Demo_MultiPerson" / "videos"
 
 
-
-
 def _frames(n: int) -> list[np.ndarray]:
     imgs = []
     cams = sorted(VIDEOS.glob("*.mp4"))
@@ -92,8 +90,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--write", action="store_true", help="also write benchmarks/results/detect.md")
-    ap.add_argument("--ultralytics-onnx", default=None,
-                    help="also time ultralytics' own ONNX export (imgsz 640,384)")
+    ap.add_argument(
+        "--ultralytics-onnx",
+        default=None,
+        help="also time ultralytics' own ONNX export (imgsz 640,384)",
+    )
     ap.add_argument("--torch", action="store_true", help="also time the ultralytics back-end")
     ap.add_argument("--rounds", type=int, default=2, help="passes over the frames")
     args = ap.parse_args()
@@ -112,11 +113,14 @@ def main() -> None:
         ("onnx, 800 px (480x800)", dict(), {"long_side": 800}),
     ]
     if args.ultralytics_onnx:
-        variants.append(("ultralytics ONNX export, 384x640", dict(weights=args.ultralytics_onnx),
-                         {}))
+        variants.append(
+            ("ultralytics ONNX export, 384x640", dict(weights=args.ultralytics_onnx), {})
+        )
     names = [v[0] for v in variants]
-    dets = [create_detector("onnx", kw.get("weights"), DetectConfig(**cfg),
-                            threads=kw.get("threads")) for _, kw, cfg in variants]
+    dets = [
+        create_detector("onnx", kw.get("weights"), DetectConfig(**cfg), threads=kw.get("threads"))
+        for _, kw, cfg in variants
+    ]
     for det in dets:  # warm-up: session creation, first-run allocations
         det.detect(imgs[0])
         det.timings.clear()
@@ -156,9 +160,17 @@ def main() -> None:
         total = t.sum(1)
         same = sum(len(a) == len(b) for a, b in zip(ref, res, strict=True))
         dists = [d for a, b in zip(ref, res, strict=True) if (d := _match(a, b)) is not None]
-        rows.append((name, *(statistics.median(t[:, k]) for k in range(3)),
-                     statistics.median(total), float(np.min(total)), statistics.median(c),
-                     f"{same}/{len(imgs)}", f"{np.median(dists):.2f}" if dists else "-"))
+        rows.append(
+            (
+                name,
+                *(statistics.median(t[:, k]) for k in range(3)),
+                statistics.median(total),
+                float(np.min(total)),
+                statistics.median(c),
+                f"{same}/{len(imgs)}",
+                f"{np.median(dists):.2f}" if dists else "-",
+            )
+        )
     runner_ms = _runner_ms(dets[0], 30)
     lines = [
         f"## 2D detection (YOLO11n-pose), {datetime.date.today().isoformat()}",
@@ -178,8 +190,10 @@ def main() -> None:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for label, pre, inf, post, total, best, cpu_ms, same, dist in rows:
-        lines.append(f"| {label} | {pre:.1f} | {inf:.1f} | {post:.1f} | {total:.1f} | {best:.1f} "
-                     f"| {cpu_ms:.1f} | {same} | {dist} |")
+        lines.append(
+            f"| {label} | {pre:.1f} | {inf:.1f} | {post:.1f} | {total:.1f} | {best:.1f} "
+            f"| {cpu_ms:.1f} | {same} | {dist} |"
+        )
     table = "\n".join(lines) + "\n"
     print(table)
     if args.write:

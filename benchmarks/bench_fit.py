@@ -109,8 +109,7 @@ def penetration(verts: list[np.ndarray], faces: np.ndarray, max_points: int = 15
 def sequence_penetration(scene, model, every: int = 5) -> tuple[float, float]:
     """Interpenetration of a scene's true bodies: p95 over frames of the per-frame p95,
     and the max, cm (every ``every``-th frame, as for the fits)."""
-    pens = [penetration(scene.vertices(f), model.faces)
-            for f in range(0, scene.num_frames, every)]
+    pens = [penetration(scene.vertices(f), model.faces) for f in range(0, scene.num_frames, every)]
     return 100 * float(np.percentile([p.p95 for p in pens], 95)), 100 * max(p.max for p in pens)
 
 
@@ -163,8 +162,9 @@ def run_fit(scene, tracks, model, config, pen_every: int = 5):
             kp_err.append(mpjpe(out.keypoints[0][ok], gt[ok]))
             if scene.people:
                 gp = scene.people[b.id]
-                gv = model.forward(gp.poses[f][None], gp.betas[None], gp.Rh[f][None],
-                                   gp.Th[f][None]).vertices[0]
+                gv = model.forward(
+                    gp.poses[f][None], gp.betas[None], gp.Rh[f][None], gp.Th[f][None]
+                ).vertices[0]
                 v_err.append(pve(out.vertices[0], gv))
             verts[b.id] = out.vertices[0]
             is_warm = b.extra["init"] == "warm"
@@ -201,8 +201,11 @@ def speed_run(scene, tracks, model) -> dict:
     cpu = time.process_time() - c0
     warm = [b.extra["cpu_ms"] for fb in bodies for b in fb.people if b.extra["init"] == "warm"]
     n = sum(len(fb.people) for fb in bodies)
-    return {"warm": float(np.median(warm)), "warm_mean": float(np.mean(warm)),
-            "all": 1e3 * cpu / max(n, 1)}
+    return {
+        "warm": float(np.median(warm)),
+        "warm_mean": float(np.mean(warm)),
+        "all": 1e3 * cpu / max(n, 1),
+    }
 
 
 def speed_scene(model, args):
@@ -211,8 +214,9 @@ def speed_scene(model, args):
     if args.scene == "salsa":
         scene = salsa_scene(model, rig, trial="01", frames=args.frames, data_root=DATA)
     else:
-        scene = procedural_scene(model, rig, frames=args.frames, seed=args.seed,
-                                 distance=args.distance)
+        scene = procedural_scene(
+            model, rig, frames=args.frames, seed=args.seed, distance=args.distance
+        )
     dets = render_detections(scene, NoiseConfig(), seed=args.seed)
     return scene, oracle_tracks(rig, dets, scene.num_people)
 
@@ -238,8 +242,9 @@ def baseline_source(rev: str, scope: str) -> Iterator[tuple[Path, str]]:
             return
         with tempfile.TemporaryDirectory() as tmp:
             dst = Path(tmp) / "src"
-            shutil.copytree(ROOT / "src", dst,
-                            ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+            shutil.copytree(
+                ROOT / "src", dst, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info")
+            )
             shutil.rmtree(dst / "closecap" / "fit")
             shutil.copytree(src / "closecap" / "fit", dst / "closecap" / "fit")
             yield dst, commit
@@ -248,30 +253,47 @@ def baseline_source(rev: str, scope: str) -> Iterator[tuple[Path, str]]:
 def bench_baseline(args) -> list[str]:
     """Markdown lines: the speed of ``args.baseline`` and of this checkout, one fit of each
     in turn (the order alternating), the best of ``args.rounds`` per side."""
-    worker = [str(Path(__file__).resolve()), "--speed-worker", "--scene", args.scene,
-              "--frames", str(args.frames), "--seed", str(args.seed), "--model", args.model,
-              "--distance", str(args.distance)]
+    worker = [
+        str(Path(__file__).resolve()),
+        "--speed-worker",
+        "--scene",
+        args.scene,
+        "--frames",
+        str(args.frames),
+        "--seed",
+        str(args.seed),
+        "--model",
+        args.model,
+        "--distance",
+        str(args.distance),
+    ]
     with baseline_source(args.baseline, args.baseline_scope) as (src, commit):
         before, after = Worker(worker, src, ROOT), Worker(worker, None, ROOT)
         runs: dict[str, list[dict]] = {"before": [], "after": []}
         try:
             for r in range(args.rounds):
-                for side in (("before", "after") if r % 2 == 0 else ("after", "before")):
+                for side in ("before", "after") if r % 2 == 0 else ("after", "before"):
                     runs[side].append((before if side == "before" else after).ask("fit"))
         finally:
             before.close()
             after.close()
     best = {side: {k: min(run[k] for run in rs) for k in rs[0]} for side, rs in runs.items()}
     what = "closecap/fit" if args.baseline_scope == "fit" else "src"
-    lines = [f"| CPU ms per person-frame | before ({commit}'s {what}) | after (this checkout) "
-             "| after / before, best of each | after / before, median over rounds |",
-             "|---|---|---|---|---|"]
-    for key, label in (("warm", "warm-started (median)"), ("warm_mean", "warm-started (mean)"),
-                       ("all", "all (shape estimation, first frames)")):
+    lines = [
+        f"| CPU ms per person-frame | before ({commit}'s {what}) | after (this checkout) "
+        "| after / before, best of each | after / before, median over rounds |",
+        "|---|---|---|---|---|",
+    ]
+    for key, label in (
+        ("warm", "warm-started (median)"),
+        ("warm_mean", "warm-started (mean)"),
+        ("all", "all (shape estimation, first frames)"),
+    ):
         b, a = best["before"][key], best["after"][key]
         # each round's two fits ran back to back: their ratio is the least affected by drift
-        paired = np.median([ra[key] / rb[key] for rb, ra in zip(runs["before"], runs["after"],
-                                                                strict=True)])
+        paired = np.median(
+            [ra[key] / rb[key] for rb, ra in zip(runs["before"], runs["after"], strict=True)]
+        )
         lines.append(f"| {label} | {b:.2f} | {a:.2f} | {a / b:.2f} | {paired:.2f} |")
     return lines
 
@@ -284,34 +306,61 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="default", help="default | toy | PATH")
     ap.add_argument("--frames", type=int, default=30)
-    ap.add_argument("--views-frames", type=int, default=12,
-                    help="frames of the error-against-views table (default 12)")
+    ap.add_argument(
+        "--views-frames",
+        type=int,
+        default=12,
+        help="frames of the error-against-views table (default 12)",
+    )
     ap.add_argument("--quick", action="store_true", help="12 frames, fewer rows")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--panoptic", action="store_true", help="also CMU Panoptic band scenes")
-    ap.add_argument("--scene", default="procedural", choices=["procedural", "salsa"],
-                    help="procedural pair (no data needed) or CMU salsa (real contact)")
-    ap.add_argument("--distance", type=float, default=0.4,
-                    help="procedural scene: pelvis distance, metres (default 0.4)")
+    ap.add_argument(
+        "--scene",
+        default="procedural",
+        choices=["procedural", "salsa"],
+        help="procedural pair (no data needed) or CMU salsa (real contact)",
+    )
+    ap.add_argument(
+        "--distance",
+        type=float,
+        default=0.4,
+        help="procedural scene: pelvis distance, metres (default 0.4)",
+    )
     ap.add_argument("--write", action="store_true", help="write benchmarks/results/fit.md")
-    ap.add_argument("--baseline", metavar="REV",
-                    help="only the speed, side by side with git revision REV (see the usage)")
-    ap.add_argument("--baseline-scope", choices=["fit", "all"], default="fit",
-                    help="REV's closecap/fit on this checkout (default), or all of REV's src")
-    ap.add_argument("--rounds", type=int, default=8,
-                    help="--baseline: fits of each side, in turn (the best of each)")
+    ap.add_argument(
+        "--baseline",
+        metavar="REV",
+        help="only the speed, side by side with git revision REV (see the usage)",
+    )
+    ap.add_argument(
+        "--baseline-scope",
+        choices=["fit", "all"],
+        default="fit",
+        help="REV's closecap/fit on this checkout (default), or all of REV's src",
+    )
+    ap.add_argument(
+        "--rounds",
+        type=int,
+        default=8,
+        help="--baseline: fits of each side, in turn (the best of each)",
+    )
     ap.add_argument("--speed-worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.speed_worker:  # one side of --baseline, in its own process
         speed_worker(args)
         return 0
     if args.baseline:
-        lines = [f"# Body fit speed, side by side ({datetime.date.today().isoformat()})", "",
-                 f"Machine: {platform.platform()}, Python {platform.python_version()}, NumPy "
-                 f"{np.__version__}; load average at start {os.getloadavg()[0]:.1f} on "
-                 f"{os.cpu_count()} cores (shared machine). Scene: {args.scene}, "
-                 f"{args.frames} frames, 8 views, default mode; each side in its own process, "
-                 f"{args.rounds} fits each in turn, the best of each; process (CPU) time.", ""]
+        lines = [
+            f"# Body fit speed, side by side ({datetime.date.today().isoformat()})",
+            "",
+            f"Machine: {platform.platform()}, Python {platform.python_version()}, NumPy "
+            f"{np.__version__}; load average at start {os.getloadavg()[0]:.1f} on "
+            f"{os.cpu_count()} cores (shared machine). Scene: {args.scene}, "
+            f"{args.frames} frames, 8 views, default mode; each side in its own process, "
+            f"{args.rounds} fits each in turn, the best of each; process (CPU) time.",
+            "",
+        ]
         lines += bench_baseline(args)
         text = "\n".join(lines) + "\n"
         print(text)
@@ -325,24 +374,30 @@ def main(argv=None) -> int:
         scene = salsa_scene(model, rig, trial="01", frames=frames, data_root=DATA)
         desc = "CMU salsa pair (trial 01, the closest window)"
     else:
-        scene = procedural_scene(model, rig, frames=frames, seed=args.seed,
-                                 distance=args.distance)
+        scene = procedural_scene(model, rig, frames=frames, seed=args.seed, distance=args.distance)
         desc = f"procedural two-person, face to face {args.distance} m apart (pelvis)"
     dets = render_detections(scene, NoiseConfig(), seed=args.seed)
-    lines = [f"# Body fit benchmark ({datetime.date.today().isoformat()})", "",
-             f"Machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
-             f"Python {platform.python_version()}, NumPy {np.__version__}; load average at "
-             f"start {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (shared machine).",
-             f"Model: {getattr(model, 'name', args.model)} ({model.num_joints} joints, "
-             f"{model.num_betas} betas, {model.num_vertices} vertices). Scene: {desc}, "
-             f"{frames} frames, 8-view ring (1296x972), default 2D noise model, oracle "
-             "association. Times: wall clock on a shared machine, CPU time beside it.", ""]
+    lines = [
+        f"# Body fit benchmark ({datetime.date.today().isoformat()})",
+        "",
+        f"Machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
+        f"Python {platform.python_version()}, NumPy {np.__version__}; load average at "
+        f"start {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (shared machine).",
+        f"Model: {getattr(model, 'name', args.model)} ({model.num_joints} joints, "
+        f"{model.num_betas} betas, {model.num_vertices} vertices). Scene: {desc}, "
+        f"{frames} frames, 8-view ring (1296x972), default 2D noise model, oracle "
+        "association. Times: wall clock on a shared machine, CPU time beside it.",
+        "",
+    ]
 
-    lines += ["## Accuracy and speed, 8 views", "",
-              "| mode | MPJPE mm | PVE mm | interpen. p95 cm | interpen. max cm | reproj px "
-              "| ms / person-frame, all (wall; CPU) | warm ms (wall; CPU) "
-              "| from scratch ms (wall; CPU) |",
-              "|---|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "## Accuracy and speed, 8 views",
+        "",
+        "| mode | MPJPE mm | PVE mm | interpen. p95 cm | interpen. max cm | reproj px "
+        "| ms / person-frame, all (wall; CPU) | warm ms (wall; CPU) "
+        "| from scratch ms (wall; CPU) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     tracks = oracle_tracks(rig, dets, scene.num_people)
     # warm-up: the body model builds folded arrays and caches on first use
     for mode in ("default", "paper"):
@@ -351,13 +406,17 @@ def main(argv=None) -> int:
     if args.scene == "salsa":
         raw = salsa_scene(model, rig, trial="01", frames=frames, data_root=DATA, separate=False)
         rp95, rmax = sequence_penetration(raw, model)
-        lines.append(f"| ground truth as retargeted (not used) | - | - | {rp95:.2f} | {rmax:.2f} "
-                     "| - | - | - | - |")
+        lines.append(
+            f"| ground truth as retargeted (not used) | - | - | {rp95:.2f} | {rmax:.2f} "
+            "| - | - | - | - |"
+        )
     lines.append(f"| ground truth | 0 | 0 | {gp95:.2f} | {gmax:.2f} | - | - | - | - |")
-    configs = {"default": FitConfig.for_mode("default"),
-               "default, no collision": FitConfig.for_mode("default", collision_weight=0.0),
-               "default, sphere proxy": FitConfig.for_mode("default", collision_proxy="spheres"),
-               "paper": FitConfig.for_mode("paper")}
+    configs = {
+        "default": FitConfig.for_mode("default"),
+        "default, no collision": FitConfig.for_mode("default", collision_weight=0.0),
+        "default, sphere proxy": FitConfig.for_mode("default", collision_proxy="spheres"),
+        "paper": FitConfig.for_mode("paper"),
+    }
     if args.quick:
         configs.pop("default, no collision")
         configs.pop("default, sphere proxy")
@@ -365,28 +424,44 @@ def main(argv=None) -> int:
     for name, cfg in configs.items():
         r = run_fit(scene, tracks, model, cfg)
         results[name] = r
-        lines.append(f"| {name} | {fmt(r['mpjpe'])} | {fmt(r['pve'])} | {fmt(r['pen_p95_cm'], 2)}"
-                     f" | {fmt(r['pen_max_cm'], 2)} | {fmt(r['reproj_px'])} | "
-                     f"{fmt(r['ms_per_person_frame'])}; {fmt(r['cpu_ms_per_person_frame'])} | "
-                     f"{fmt(r['warm_ms'])}; {fmt(r['warm_cpu_ms'])} | "
-                     f"{fmt(r['scratch_ms'])}; {fmt(r['scratch_cpu_ms'])} |")
+        lines.append(
+            f"| {name} | {fmt(r['mpjpe'])} | {fmt(r['pve'])} | {fmt(r['pen_p95_cm'], 2)}"
+            f" | {fmt(r['pen_max_cm'], 2)} | {fmt(r['reproj_px'])} | "
+            f"{fmt(r['ms_per_person_frame'])}; {fmt(r['cpu_ms_per_person_frame'])} | "
+            f"{fmt(r['warm_ms'])}; {fmt(r['warm_cpu_ms'])} | "
+            f"{fmt(r['scratch_ms'])}; {fmt(r['scratch_cpu_ms'])} |"
+        )
         print(lines[-1], file=sys.stderr)
 
-    lines += ["", "Interpenetration term's own CPU time (`FitProblem._collisions`, timed "
-              "inside the same runs), ms per person-frame: " + ", ".join(
-                  f"{name} {r['collision_cpu_ms_per_person_frame']:.2f}"
-                  for name, r in results.items() if name != "paper") + "."]
+    lines += [
+        "",
+        "Interpenetration term's own CPU time (`FitProblem._collisions`, timed "
+        "inside the same runs), ms per person-frame: "
+        + ", ".join(
+            f"{name} {r['collision_cpu_ms_per_person_frame']:.2f}"
+            for name, r in results.items()
+            if name != "paper"
+        )
+        + ".",
+    ]
     gt = scene.meta.get("gt_contact")
     if gt:
-        lines += ["", f"Ground truth separated where the bodies interpenetrate "
-                  f"(`closecap.eval.synth`, version {gt['version']}): {gt['frames_changed']} of "
-                  f"{scene.num_frames} frames changed, keypoints moved by "
-                  f"{gt['keypoint_motion_mean_mm']:.1f} mm on average (max "
-                  f"{gt['keypoint_motion_max_mm']:.0f} mm); proxy depth "
-                  f"{gt['proxy_depth_before_mm']:.0f} -> {gt['proxy_depth_after_mm']:.0f} mm."]
-    lines += ["", "## Error against the number of views (MPJPE / PVE mm; `min_views=1`)", "",
-              "| views | default MPJPE | default PVE | paper MPJPE | paper PVE |",
-              "|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"Ground truth separated where the bodies interpenetrate "
+            f"(`closecap.eval.synth`, version {gt['version']}): {gt['frames_changed']} of "
+            f"{scene.num_frames} frames changed, keypoints moved by "
+            f"{gt['keypoint_motion_mean_mm']:.1f} mm on average (max "
+            f"{gt['keypoint_motion_max_mm']:.0f} mm); proxy depth "
+            f"{gt['proxy_depth_before_mm']:.0f} -> {gt['proxy_depth_after_mm']:.0f} mm.",
+        ]
+    lines += [
+        "",
+        "## Error against the number of views (MPJPE / PVE mm; `min_views=1`)",
+        "",
+        "| views | default MPJPE | default PVE | paper MPJPE | paper PVE |",
+        "|---|---|---|---|---|",
+    ]
     for nv in (1, 2, 4, 8) if not args.quick else (1, 8):
         idx = [int(round(i * 8 / nv)) for i in range(nv)]
         cams = [rig[i] for i in idx]
@@ -404,17 +479,21 @@ def main(argv=None) -> int:
     if args.panoptic and (DATA / "panoptic").is_dir():
         from closecap.eval.panoptic import panoptic_scene, panoptic_visibility
 
-        lines += ["", "## CMU Panoptic band scenes (real 3D, projected 2D with noise)", "",
-                  "| sequence | views | people | frames | MPJPE mm (COCO-17 joints) |",
-                  "|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## CMU Panoptic band scenes (real 3D, projected 2D with noise)",
+            "",
+            "| sequence | views | people | frames | MPJPE mm (COCO-17 joints) |",
+            "|---|---|---|---|---|",
+        ]
         for seq in ("160906_band1", "160906_band2"):
             ps = panoptic_scene(DATA, seq, num_views=8, frames=10 if not args.quick else 5)
-            pd = render_detections(ps, NoiseConfig(), seed=args.seed,
-                                   visibility_fn=panoptic_visibility)
+            pd = render_detections(
+                ps, NoiseConfig(), seed=args.seed, visibility_fn=panoptic_visibility
+            )
             tr = oracle_tracks(list(ps.cams), pd, ps.num_people)
             r = run_fit(ps, tr, model, FitConfig.for_mode("default"), pen_every=10**9)
-            lines.append(f"| {seq} | 8 | {ps.num_people} | {ps.num_frames} | "
-                         f"{fmt(r['mpjpe'])} |")
+            lines.append(f"| {seq} | 8 | {ps.num_people} | {ps.num_frames} | {fmt(r['mpjpe'])} |")
             print(lines[-1], file=sys.stderr)
 
     text = "\n".join(lines) + "\n"

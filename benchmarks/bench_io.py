@@ -34,11 +34,15 @@ ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / ".." / "shared" / "data" / "pose2sim" / "Demo_MultiPerson" / "videos"
 
 
-
-
 def _people(rng, n=2):
-    return [Person2D(np.concatenate([rng.uniform(0, 1000, (23, 2)), rng.uniform(0, 1, (23, 1))],
-                                    1), np.array([0.0, 0, 100, 200]), 0.9) for _ in range(n)]
+    return [
+        Person2D(
+            np.concatenate([rng.uniform(0, 1000, (23, 2)), rng.uniform(0, 1, (23, 1))], 1),
+            np.array([0.0, 0, 100, 200]),
+            0.9,
+        )
+        for _ in range(n)
+    ]
 
 
 def bench_keypoints(rows, views=4, frames=200):
@@ -50,8 +54,9 @@ def bench_keypoints(rows, views=4, frames=200):
         t0 = time.perf_counter()
         for v in range(views):
             for f in range(frames):
-                write_openpose_frame(root / f"cam{v:02d}" / openpose_name(f"cam{v:02d}", f),
-                                     _people(rng))
+                write_openpose_frame(
+                    root / f"cam{v:02d}" / openpose_name(f"cam{v:02d}", f), _people(rng)
+                )
         t_write = time.perf_counter() - t0
         doc = openpose_document(_people(rng))
         t0 = time.perf_counter()
@@ -71,16 +76,41 @@ def bench_keypoints(rows, views=4, frames=200):
         n = sum(1 for _ in src)
         t_read = time.perf_counter() - t0
     files = views * frames
-    rows.append((f"write OpenPose JSON ({views} views x {frames} frames, 2 people)",
-                 f"{1e3 * t_write / files:.3f} ms / file", ""))
-    rows.append(("plain json write (no temp file, no fsync)",
-                 f"{1e3 * t_plain / files:.3f} ms / file", "1.0x"))
-    rows.append(("atomic_write_json (temp + fsync + replace)",
-                 f"{1e3 * t_atomic / files:.3f} ms / file", f"{t_atomic / t_plain:.1f}x plain"))
-    rows.append(("atomic_write_json(durable=False) (temp + replace, no fsync)",
-                 f"{1e3 * t_fast / files:.3f} ms / file", f"{t_fast / t_plain:.1f}x plain"))
-    rows.append((f"read_keypoints_dir, {views} views (COCO23 FrameDetections)",
-                 f"{1e3 * t_read / n:.2f} ms / frame", f"{n / t_read:.0f} frames/s"))
+    rows.append(
+        (
+            f"write OpenPose JSON ({views} views x {frames} frames, 2 people)",
+            f"{1e3 * t_write / files:.3f} ms / file",
+            "",
+        )
+    )
+    rows.append(
+        (
+            "plain json write (no temp file, no fsync)",
+            f"{1e3 * t_plain / files:.3f} ms / file",
+            "1.0x",
+        )
+    )
+    rows.append(
+        (
+            "atomic_write_json (temp + fsync + replace)",
+            f"{1e3 * t_atomic / files:.3f} ms / file",
+            f"{t_atomic / t_plain:.1f}x plain",
+        )
+    )
+    rows.append(
+        (
+            "atomic_write_json(durable=False) (temp + replace, no fsync)",
+            f"{1e3 * t_fast / files:.3f} ms / file",
+            f"{t_fast / t_plain:.1f}x plain",
+        )
+    )
+    rows.append(
+        (
+            f"read_keypoints_dir, {views} views (COCO23 FrameDetections)",
+            f"{1e3 * t_read / n:.2f} ms / frame",
+            f"{n / t_read:.0f} frames/s",
+        )
+    )
 
 
 def bench_video(rows, frames=30):
@@ -104,10 +134,20 @@ def bench_video(rows, frames=30):
     t_check = time.perf_counter() - t0
     w, h = reader.sizes[0]
     rows.append((f"open_views, 4 demo videos {w}x{h}", f"{1e3 * t_open:.0f} ms", ""))
-    rows.append(("decode, sequential, 4 views", f"{1e3 * t_seq / frames:.0f} ms / frame",
-                 f"{frames / t_seq:.1f} frames/s"))
-    rows.append(("random access by seeking (one frame, 4 views)", f"{1e3 * t_seek:.0f} ms",
-                 f"{t_seek / (t_seq / frames):.0f}x a sequential frame"))
+    rows.append(
+        (
+            "decode, sequential, 4 views",
+            f"{1e3 * t_seq / frames:.0f} ms / frame",
+            f"{frames / t_seq:.1f} frames/s",
+        )
+    )
+    rows.append(
+        (
+            "random access by seeking (one frame, 4 views)",
+            f"{1e3 * t_seek:.0f} ms",
+            f"{t_seek / (t_seq / frames):.0f}x a sequential frame",
+        )
+    )
     rows.append(("open one video with check_end=True", f"{1e3 * t_check:.0f} ms", ""))
 
 
@@ -119,11 +159,14 @@ def main() -> None:
     bench_keypoints(rows)
     bench_video(rows)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    head = (f"# I/O benchmark\n\n{datetime.date.today()}, {platform.platform()}, {cpu_name()}, "
-            f"{os.cpu_count()} CPUs, Python {platform.python_version()}, "
-            f"load average {load:.1f} at start\n\n")
+    head = (
+        f"# I/O benchmark\n\n{datetime.date.today()}, {platform.platform()}, {cpu_name()}, "
+        f"{os.cpu_count()} CPUs, Python {platform.python_version()}, "
+        f"load average {load:.1f} at start\n\n"
+    )
     table = "| what | time | ratio |\n|---|---|---|\n" + "".join(
-        f"| {a} | {b} | {c} |\n" for a, b, c in rows)
+        f"| {a} | {b} | {c} |\n" for a, b, c in rows
+    )
     print(head + table)
     if args.write:
         out = write_result("io.md", head + table)

@@ -28,8 +28,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--noise", default="default", choices=("clean", "default", "hard"))
     parser.add_argument("--trial", default="01")
-    parser.add_argument("--data-root", default=str(Path(__file__).resolve().parents[1] / ".."
-                                                   / "shared" / "data"))
+    parser.add_argument(
+        "--data-root", default=str(Path(__file__).resolve().parents[1] / ".." / "shared" / "data")
+    )
     parser.add_argument("--no-fit", action="store_true")
     parser.add_argument("--images", action="store_true", help="render images (paper tracker)")
     parser.add_argument("--no-panoptic", action="store_true", help="skip Table 3")

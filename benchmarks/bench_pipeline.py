@@ -29,9 +29,26 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _scene(folder: Path, frames: int, model: str) -> None:
-    subprocess.run([sys.executable, "-m", "closecap", "synth", "--scene", "procedural", "--model",
-                    model, "--views", "4", "--frames", str(frames), "--out", str(folder)],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "closecap",
+            "synth",
+            "--scene",
+            "procedural",
+            "--model",
+            model,
+            "--views",
+            "4",
+            "--frames",
+            str(frames),
+            "--out",
+            str(folder),
+        ],
+        check=True,
+        capture_output=True,
+    )
 
 
 def _run_child(scene: Path, out: Path, model: str) -> dict:
@@ -39,8 +56,8 @@ def _run_child(scene: Path, out: Path, model: str) -> dict:
 import json, resource, sys, time
 from closecap import cli
 t = time.perf_counter()
-rc = cli.main(["run", "--no-progress", "--keypoints", {str(scene / 'keypoints')!r},
-               "--calib", {str(scene / 'calib')!r}, "--out", {str(out)!r}, "--model", {model!r},
+rc = cli.main(["run", "--no-progress", "--keypoints", {str(scene / "keypoints")!r},
+               "--calib", {str(scene / "calib")!r}, "--out", {str(out)!r}, "--model", {model!r},
                "--overlays", "none"])
 wall = time.perf_counter() - t
 print(json.dumps({{"rc": rc, "wall": wall,
@@ -96,12 +113,16 @@ def main() -> None:
             f"| {r['frames']} | {tr.get('seconds', 0) / max(tr.get('frames', 1), 1):.4f} | "
             f"{fi.get('seconds', 0) / max(fi.get('frames', 1), 1):.4f} | "
             f"{fi.get('seconds', 0) / max(fi.get('person_frames', 1), 1):.4f} | "
-            f"{ex.get('seconds', 0):.2f} | {r['wall']:.1f} | {r['peak_mb']:.0f} |")
+            f"{ex.get('seconds', 0):.2f} | {r['wall']:.1f} | {r['peak_mb']:.0f} |"
+        )
     first, last = rows[0], rows[-1]
     mem = last["peak_mb"] / first["peak_mb"]
     more = last["frames"] / first["frames"]
-    lines += ["", f"Peak memory ratio {last['frames']} / {first['frames']} frames: {mem:.2f}x "
-              f"for {more:.0f}x the frames."]
+    lines += [
+        "",
+        f"Peak memory ratio {last['frames']} / {first['frames']} frames: {mem:.2f}x "
+        f"for {more:.0f}x the frames.",
+    ]
     text = "\n".join(lines) + "\n"
     print(text)
     if args.write:

@@ -28,10 +28,9 @@ from closecap.mocap import load_clip, retarget
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "prior.md"
-CLIP = ROOT / ".." / "shared" / "data" / "mocap" / "cmu_asfamc_usc_csci520_samples" / \
-    "07_05-walk.amc"
-
-
+CLIP = (
+    ROOT / ".." / "shared" / "data" / "mocap" / "cmu_asfamc_usc_csci520_samples" / "07_05-walk.amc"
+)
 
 
 def _per_call(fn, min_time: float = 0.3) -> float:
@@ -50,22 +49,31 @@ def run(model_path: str, frames: int) -> str:
     ref = retarget(clip, model, method="scipy")
     t_ref = time.perf_counter() - t0
     F = clip.num_frames
-    rows.append(("retarget, batched LM (default)", f"{1000 * t_fast / F:.1f} ms/frame",
-                 f"residual {fast.residual_mm.mean():.1f} mm"))
-    rows.append(("retarget, scipy least_squares per frame", f"{1000 * t_ref / F:.1f} ms/frame",
-                 f"residual {ref.residual_mm.mean():.1f} mm; batched is "
-                 f"{t_ref / t_fast:.1f}x faster"))
+    rows.append(
+        (
+            "retarget, batched LM (default)",
+            f"{1000 * t_fast / F:.1f} ms/frame",
+            f"residual {fast.residual_mm.mean():.1f} mm",
+        )
+    )
+    rows.append(
+        (
+            "retarget, scipy least_squares per frame",
+            f"{1000 * t_ref / F:.1f} ms/frame",
+            f"residual {ref.residual_mm.mean():.1f} mm; batched is {t_ref / t_fast:.1f}x faster",
+        )
+    )
     if model_path == "default":
         prior = GMMPosePrior.load("default")
         x1 = fast.poses[:1, 3:]
         xb = np.tile(fast.poses[:, 3:], (256 // F + 1, 1))[:256]
         for name, x in (("1 pose", x1), ("256 poses", xb)):
             t = _per_call(lambda x=x: prior.residuals_and_jacobian(x))
-            rows.append((f"pose prior residuals + Jacobian, {name}",
-                         f"{1e6 * t / len(x):.1f} us/pose", ""))
+            rows.append(
+                (f"pose prior residuals + Jacobian, {name}", f"{1e6 * t / len(x):.1f} us/pose", "")
+            )
             t = _per_call(lambda x=x: prior.energy(x))
-            rows.append((f"pose prior exact energy, {name}", f"{1e6 * t / len(x):.1f} us/pose",
-                         ""))
+            rows.append((f"pose prior exact energy, {name}", f"{1e6 * t / len(x):.1f} us/pose", ""))
     lim = JointLimitPrior.from_model(model)
     t = _per_call(lambda: lim.residuals_and_jacobian(fast.poses[:1]))
     rows.append(("joint-limit residuals + Jacobian, 1 pose", f"{1e6 * t:.1f} us", ""))

@@ -107,12 +107,19 @@ def scores(out, dets) -> dict:
                     votes.setdefault(int(b), Counter())[int(a)] += 1
     owner = {k: c.most_common(1)[0][0] for k, c in votes.items()}
     true = sum(int((np.asarray(gv) >= 0).sum()) for g in gt for gv in g)
-    right = sum(1 for g, p in zip(gt, pred, strict=True) for gv, pv in zip(g, p, strict=True)
-                for a, b in zip(gv, pv, strict=True) if a >= 0 and b >= 0 and owner[b] == a)
-    return dict(switches=sum(s.switches for s in per_view),
-                idf1=float(np.mean([s.idf1 for s in per_view])),
-                right=right / max(true, 1),
-                ids=len(owner))
+    right = sum(
+        1
+        for g, p in zip(gt, pred, strict=True)
+        for gv, pv in zip(g, p, strict=True)
+        for a, b in zip(gv, pv, strict=True)
+        if a >= 0 and b >= 0 and owner[b] == a
+    )
+    return dict(
+        switches=sum(s.switches for s in per_view),
+        idf1=float(np.mean([s.idf1 for s in per_view])),
+        right=right / max(true, 1),
+        ids=len(owner),
+    )
 
 
 def bench_accuracy(frames: int, seed: int, modes) -> tuple[str, str]:
@@ -133,32 +140,68 @@ def bench_accuracy(frames: int, seed: int, modes) -> tuple[str, str]:
             dets = cached(
                 f"{scene.name}_{frames}_{scene.fps:g}_{noise}_{V}_{seed}",
                 lambda cams=cams, idx=idx, noise=noise: synth.render_detections(
-                    scene.with_cams(cams), NoiseConfig.preset(noise), seed=seed,
-                    camera_index=idx))
+                    scene.with_cams(cams), NoiseConfig.preset(noise), seed=seed, camera_index=idx
+                ),
+            )
             for mode in modes:
                 out = list(track_sequence(dets.frames, cams, TrackConfig(mode=mode)))
                 s = scores(out, dets)
                 per_k = 1000.0 * s["switches"] / frames
-                rows.append([noise, V, mode, s["switches"], f"{per_k:.1f}", f"{s['idf1']:.4f}",
-                             f"{100 * s['right']:.2f}", s["ids"]])
-    header = ["noise", "views", "mode", "switches", "switches / 1000 frames",
-              "IDF1 (mean of views)", "% 2D right id", "ids"]
+                rows.append(
+                    [
+                        noise,
+                        V,
+                        mode,
+                        s["switches"],
+                        f"{per_k:.1f}",
+                        f"{s['idf1']:.4f}",
+                        f"{100 * s['right']:.2f}",
+                        s["ids"],
+                    ]
+                )
+    header = [
+        "noise",
+        "views",
+        "mode",
+        "switches",
+        "switches / 1000 frames",
+        "IDF1 (mean of views)",
+        "% 2D right id",
+        "ids",
+    ]
     return what, _table(header, rows)
 
 
 def bench_own_scene(frames: int) -> str:
     rows = []
     for V in (8, 4):
-        sc = close_contact_scene(num_views=V, num_frames=frames, gap=0.3, noise_px=4,
-                                 dropout=0.15, false_positive_rate=0.3, bystander=True, seed=2,
-                                 absent=(frames // 3, frames // 3 + 60))
+        sc = close_contact_scene(
+            num_views=V,
+            num_frames=frames,
+            gap=0.3,
+            noise_px=4,
+            dropout=0.15,
+            false_positive_rate=0.3,
+            bystander=True,
+            seed=2,
+            absent=(frames // 3, frames // 3 + 60),
+        )
         for mode in ("geometric", "temporal", "none"):
             out = list(track_sequence(sc.frames, sc.cams, TrackConfig(mode=mode)))
             st = identity_stats(out, sc.truth)
-            rows.append([V, mode, st["switches"], f"{100 * st['correct_fraction']:.2f}",
-                         st["false_merges"], len({p.id for f in out for p in f.people})])
-    return _table(["views", "mode", "switches", "% 2D right id", "bystander/FP merged", "ids"],
-                  rows)
+            rows.append(
+                [
+                    V,
+                    mode,
+                    st["switches"],
+                    f"{100 * st['correct_fraction']:.2f}",
+                    st["false_merges"],
+                    len({p.id for f in out for p in f.people}),
+                ]
+            )
+    return _table(
+        ["views", "mode", "switches", "% 2D right id", "bystander/FP merged", "ids"], rows
+    )
 
 
 SPEED_ROWS = [(V, tri) for V in (12, 8, 4) for tri in ("fast", "ransac")]
@@ -169,8 +212,10 @@ def speed_streams(frames: int, seed: int) -> dict[int, tuple]:
     model = toy_body_model()
     full = rigs.mhhi_rig()
     scene = synth.procedural_scene(model, full, frames=frames, seed=seed, distance=0.5)
-    dets = cached(f"speed_{frames}_{seed}", lambda: synth.render_detections(
-        scene, NoiseConfig.preset("default"), seed=seed))
+    dets = cached(
+        f"speed_{frames}_{seed}",
+        lambda: synth.render_detections(scene, NoiseConfig.preset("default"), seed=seed),
+    )
     out = {}
     for V in sorted({v for v, _ in SPEED_ROWS}):
         cams = rigs.select_views(full, V)
@@ -216,8 +261,14 @@ def speed_worker(frames: int, seed: int) -> None:
 
 def bench_baseline(rev: str, frames: int, seed: int, rounds: int) -> tuple[str, list[list]]:
     """Speed rows of git revision ``rev`` and of this checkout, one run of each in turn."""
-    worker = [str(Path(__file__).resolve()), "--speed-worker", "--speed-frames", str(frames),
-              "--seed", str(seed)]
+    worker = [
+        str(Path(__file__).resolve()),
+        "--speed-worker",
+        "--speed-frames",
+        str(frames),
+        "--seed",
+        str(seed),
+    ]
     with revision_source(ROOT, rev) as (src, commit):
         before, after = Worker(worker, src, ROOT), Worker(worker, None, ROOT)
         rows = []
@@ -228,9 +279,14 @@ def bench_baseline(rev: str, frames: int, seed: int, rounds: int) -> tuple[str, 
                     b.append(tuple(before.ask(f"{V} {tri}")))
                     a.append(tuple(after.ask(f"{V} {tri}")))
                 (bm, bmean), (am, amean) = min(b), min(a)
-                rows.append(speed_label(V, tri) + [
-                    f"{1000 * bm:.2f} (mean {1000 * bmean:.2f})",
-                    f"{1000 * am:.2f} (mean {1000 * amean:.2f})", f"{am / bm:.2f}"])
+                rows.append(
+                    speed_label(V, tri)
+                    + [
+                        f"{1000 * bm:.2f} (mean {1000 * bmean:.2f})",
+                        f"{1000 * am:.2f} (mean {1000 * amean:.2f})",
+                        f"{am / bm:.2f}",
+                    ]
+                )
         finally:
             before.close()
             after.close()
@@ -262,12 +318,16 @@ def bench_demo(frames: int) -> list[list]:
     rows = []
     for mode in ("geometric", "temporal", "paper"):
         t0 = time.process_time()
-        out = list(track_sequence(dets, cams, TrackConfig(mode=mode),
-                                  images=images if mode != "geometric" else None))
+        out = list(
+            track_sequence(
+                dets, cams, TrackConfig(mode=mode), images=images if mode != "geometric" else None
+            )
+        )
         ms = 1000 * (time.process_time() - t0) / frames
         ids = len({p.id for f in out for p in f.people})
-        rows.append([mode, f"Demo_MultiPerson, 4 views 1088x1920, {frames} frames, {ids} ids",
-                     f"{ms:.1f}"])
+        rows.append(
+            [mode, f"Demo_MultiPerson, 4 views 1088x1920, {frames} frames, {ids} ids", f"{ms:.1f}"]
+        )
     return rows
 
 
@@ -277,12 +337,20 @@ def main() -> None:
     ap.add_argument("--speed-frames", type=int, default=110)
     ap.add_argument("--demo-frames", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--speed-only", action="store_true",
-                    help="only the speed table (no accuracy tables)")
-    ap.add_argument("--baseline", metavar="REV",
-                    help="with --speed-only: also time git revision REV, side by side")
-    ap.add_argument("--rounds", type=int, default=5,
-                    help="alternating runs per row of --baseline (best median of each side)")
+    ap.add_argument(
+        "--speed-only", action="store_true", help="only the speed table (no accuracy tables)"
+    )
+    ap.add_argument(
+        "--baseline",
+        metavar="REV",
+        help="with --speed-only: also time git revision REV, side by side",
+    )
+    ap.add_argument(
+        "--rounds",
+        type=int,
+        default=5,
+        help="alternating runs per row of --baseline (best median of each side)",
+    )
     ap.add_argument("--speed-worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--write", action="store_true")
     args = ap.parse_args()
@@ -296,24 +364,37 @@ def main() -> None:
         f"Python {platform.python_version()}, NumPy {np.__version__}",
         "",
     ]
-    load = (f"Load average while measuring: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
-            "(other jobs shared the machine); one tiny NumPy operation (100-element add) took "
-            f"{numpy_call_latency_us():.2f} us.")
+    load = (
+        f"Load average while measuring: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores "
+        "(other jobs shared the machine); one tiny NumPy operation (100-element add) took "
+        f"{numpy_call_latency_us():.2f} us."
+    )
     if args.speed_only:
         if args.baseline:
-            commit, rows = bench_baseline(args.baseline, args.speed_frames, args.seed,
-                                          args.rounds)
-            table = _table(["method", "input", f"before ({commit}) ms / frame",
-                            "after ms / frame", "after / before"], rows)
-            note = (f"Median (mean) process time per frame over {args.speed_frames - 10} frames; "
-                    f"per row, {args.rounds} runs of each side in turn (before, after, before, "
-                    "...), the best of each.")
+            commit, rows = bench_baseline(args.baseline, args.speed_frames, args.seed, args.rounds)
+            table = _table(
+                [
+                    "method",
+                    "input",
+                    f"before ({commit}) ms / frame",
+                    "after ms / frame",
+                    "after / before",
+                ],
+                rows,
+            )
+            note = (
+                f"Median (mean) process time per frame over {args.speed_frames - 10} frames; "
+                f"per row, {args.rounds} runs of each side in turn (before, after, before, "
+                "...), the best of each."
+            )
         else:
-            table = _table(["method", "input", "ms / frame"],
-                           bench_speed(args.speed_frames, args.seed))
+            table = _table(
+                ["method", "input", "ms / frame"], bench_speed(args.speed_frames, args.seed)
+            )
             note = "Median (mean) per frame, best of 3 runs."
-        text = "\n".join(head + ["## Speed (process time per frame)", "", load + " " + note,
-                                  "", table, ""])
+        text = "\n".join(
+            head + ["## Speed (process time per frame)", "", load + " " + note, "", table, ""]
+        )
         print(text)
         if args.write:
             write_result("track_quiet.md", text)
@@ -321,23 +402,26 @@ def main() -> None:
     what, acc = bench_accuracy(args.frames, args.seed, ("geometric", "temporal", "none"))
     own = bench_own_scene(args.frames)
     speed = bench_speed(args.speed_frames, args.seed) + bench_demo(args.demo_frames)
-    text = "\n".join(head + [
-        f"## Identity accuracy: {what}, {args.frames} frames (`closecap.eval` scenes)",
-        "",
-        acc,
-        "",
-        f"## Identity accuracy: own skeleton scene (30 cm apart, bystander in 2 views, "
-        f"FP 30%/view, one person away for 60 frames), {args.frames} frames",
-        "",
-        own,
-        "",
-        "## Speed (process time per frame)",
-        "",
-        load + " Synthetic rows: median (mean) per frame, best of 3 runs.",
-        "",
-        _table(["method", "input", "ms / frame"], speed),
-        "",
-    ])
+    text = "\n".join(
+        head
+        + [
+            f"## Identity accuracy: {what}, {args.frames} frames (`closecap.eval` scenes)",
+            "",
+            acc,
+            "",
+            f"## Identity accuracy: own skeleton scene (30 cm apart, bystander in 2 views, "
+            f"FP 30%/view, one person away for 60 frames), {args.frames} frames",
+            "",
+            own,
+            "",
+            "## Speed (process time per frame)",
+            "",
+            load + " Synthetic rows: median (mean) per frame, best of 3 runs.",
+            "",
+            _table(["method", "input", "ms / frame"], speed),
+            "",
+        ]
+    )
     print(text)
     if args.write:
         write_result("track.md", text)

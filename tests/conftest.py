@@ -25,12 +25,26 @@ def viewer_status(tmp_path):
 
     def run(html: Path) -> dict[str, str]:
         out = subprocess.run(
-            [exe, "--headless", "--no-sandbox", "--use-angle=swiftshader",
-             "--enable-unsafe-swiftshader", "--disable-background-networking",
-             "--disable-component-update", "--disable-sync", "--no-first-run",
-             f"--user-data-dir={tmp_path / 'chromium-profile'}", "--virtual-time-budget=8000",
-             "--window-size=1200,1200", "--dump-dom", Path(html).resolve().as_uri()],
-            capture_output=True, text=True, timeout=120)
+            [
+                exe,
+                "--headless",
+                "--no-sandbox",
+                "--use-angle=swiftshader",
+                "--enable-unsafe-swiftshader",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--no-first-run",
+                f"--user-data-dir={tmp_path / 'chromium-profile'}",
+                "--virtual-time-budget=8000",
+                "--window-size=1200,1200",
+                "--dump-dom",
+                Path(html).resolve().as_uri(),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         m = re.search(r'<div id="viewer-status"([^>]*)>', out.stdout)
         assert m, out.stderr[-2000:]
         return dict(re.findall(r'data-([a-z-]+)="([^"]*)"', m.group(1)))

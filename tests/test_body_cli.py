@@ -45,8 +45,18 @@ def test_bad_betas_is_a_user_error(tmp_path, capsys):
 def test_timing_both_precisions(tmp_path, capsys):
     path = tmp_path / "tiny.npz"
     np.savez(path, **make_model_arrays(nv=30, nj=4, nb=2, seed=1))
-    args = ["body", "timing", "--model", str(path), "--batch", "1,20", "--repeat", "1",
-            "--min-time", "0.01"]
+    args = [
+        "body",
+        "timing",
+        "--model",
+        str(path),
+        "--batch",
+        "1,20",
+        "--repeat",
+        "1",
+        "--min-time",
+        "0.01",
+    ]
     assert cli.main(args) == 0
     rows = [ln.split() for ln in capsys.readouterr().out.splitlines()[2:]]
     cases = {(" ".join(r[:-6]), r[-6], r[-5]) for r in rows}

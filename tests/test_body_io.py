@@ -72,8 +72,9 @@ def _fake_chumpy_pickle(data, path):
     Select.__module__, Select.__qualname__ = "chumpy.reordering", "Select"
     ch_mod.Ch, re_mod.Select = Ch, Select
     saved = {k: sys.modules.get(k) for k in ("chumpy", "chumpy.ch", "chumpy.reordering")}
-    sys.modules.update({"chumpy": types.ModuleType("chumpy"), "chumpy.ch": ch_mod,
-                        "chumpy.reordering": re_mod})
+    sys.modules.update(
+        {"chumpy": types.ModuleType("chumpy"), "chumpy.ch": ch_mod, "chumpy.reordering": re_mod}
+    )
     try:
         sd = data["shapedirs"]
         flat = Ch(np.concatenate([np.zeros(7), sd.ravel()]))
@@ -143,8 +144,9 @@ def test_smpl_keypoint_regressor_rows():
     out = model.forward(poses, np.zeros((1, 10)), np.zeros((1, 3)), np.zeros((1, 3)))
     for k, name in enumerate(COCO23_NAMES):
         kind, idx = SMPL_COCO23_SOURCE[name]
-        expect = out.vertices[0, idx] if kind == "vertex" else data["J_regressor"][idx] @ \
-            out.vertices[0]
+        expect = (
+            out.vertices[0, idx] if kind == "vertex" else data["J_regressor"][idx] @ out.vertices[0]
+        )
         np.testing.assert_allclose(out.keypoints[0, k], expect, atol=1e-12, err_msg=name)
 
 
@@ -184,8 +186,9 @@ def test_smplh_layout_gets_smpl_keypoints():
     from test_body_synth import SMPL_PARENTS
 
     parents = np.concatenate([SMPL_PARENTS[:22], np.where(np.arange(30) < 15, 20, 21)])
-    data = make_model_arrays(nv=6890, nj=52, nb=4, posedirs=False, parents=parents, seed=8,
-                             keypoints=False)
+    data = make_model_arrays(
+        nv=6890, nj=52, nb=4, posedirs=False, parents=parents, seed=8, keypoints=False
+    )
     model = build_model(data)
     assert model.joint_names[21] == "right_wrist" and model.joint_names[51] == "hand_51"
     row = model.keypoint_regressor.toarray()[COCO23_NAMES.index("left_wrist")]

@@ -11,7 +11,7 @@ from closecap.body import build_model, load_body_model
 
 def _split(model, x):
     nj3, nb = model.num_joints * 3, model.num_betas
-    return x[:, :nj3], x[:, nj3:nj3 + nb], x[:, nj3 + nb:nj3 + nb + 3], x[:, -3:]
+    return x[:, :nj3], x[:, nj3 : nj3 + nb], x[:, nj3 + nb : nj3 + nb + 3], x[:, -3:]
 
 
 def finite_differences(model, x, h=1e-6):
@@ -31,10 +31,15 @@ def finite_differences(model, x, h=1e-6):
 
 
 def _random_x(model, b, rng, pose_scale=0.7):
-    return np.concatenate([
-        rng.normal(scale=pose_scale, size=(b, model.num_joints * 3)),
-        rng.normal(size=(b, model.num_betas)), rng.normal(size=(b, 3)),
-        rng.normal(size=(b, 3))], axis=1)
+    return np.concatenate(
+        [
+            rng.normal(scale=pose_scale, size=(b, model.num_joints * 3)),
+            rng.normal(size=(b, model.num_betas)),
+            rng.normal(size=(b, 3)),
+            rng.normal(size=(b, 3)),
+        ],
+        axis=1,
+    )
 
 
 @pytest.mark.parametrize("posedirs", [False, True])
@@ -78,8 +83,8 @@ def test_smpl_sized_jacobian_and_wrappers():
     # a joint depends on its ancestors' rotations only: left wrist not on the right elbow
     names = model.joint_names
     lw, re_ = names.index("left_wrist"), names.index("right_elbow")
-    assert np.all(d_j[0, lw, :, re_ * 3: re_ * 3 + 3] == 0)
-    assert np.abs(d_j[0, lw, :, names.index("left_elbow") * 3:][:, :3]).max() > 0.01
+    assert np.all(d_j[0, lw, :, re_ * 3 : re_ * 3 + 3] == 0)
+    assert np.abs(d_j[0, lw, :, names.index("left_elbow") * 3 :][:, :3]).max() > 0.01
     assert kp.shape == (1, 23, 3) and joints.shape == (1, 24, 3)
 
 
@@ -91,7 +96,7 @@ def test_large_batch_paths_agree_with_single_bodies():
     x = _random_x(model, 40, rng)
     big = model.jacobian(*_split(model, x), joints=True)
     for b in (0, 17, 39):
-        one = model.jacobian(*_split(model, x[b:b + 1]), joints=True)
+        one = model.jacobian(*_split(model, x[b : b + 1]), joints=True)
         np.testing.assert_allclose(big.d_keypoints[b], one.d_keypoints[0], atol=1e-12)
         np.testing.assert_allclose(big.d_joints[b], one.d_joints[0], atol=1e-12)
         np.testing.assert_allclose(big.keypoints[b], one.keypoints[0], atol=1e-12)
@@ -105,7 +110,7 @@ def test_large_batch_default_model_agrees_with_single_bodies():
     x = _random_x(model, 32, rng)
     big = model.jacobian(*_split(model, x), joints=True)
     for b in (0, 31):
-        one = model.jacobian(*_split(model, x[b:b + 1]), joints=True)
+        one = model.jacobian(*_split(model, x[b : b + 1]), joints=True)
         np.testing.assert_allclose(big.d_keypoints[b], one.d_keypoints[0], atol=1e-12)
         np.testing.assert_allclose(big.d_joints[b], one.d_joints[0], atol=1e-12)
         np.testing.assert_allclose(big.keypoints[b], one.keypoints[0], atol=1e-12)

@@ -12,9 +12,12 @@ from closecap.errors import InputError
 
 
 def _params(model, b, rng, scale=0.6):
-    return (rng.normal(scale=scale, size=(b, model.num_joints * 3)),
-            rng.normal(size=(b, model.num_betas)), rng.normal(size=(b, 3)),
-            rng.normal(size=(b, 3)))
+    return (
+        rng.normal(scale=scale, size=(b, model.num_joints * 3)),
+        rng.normal(size=(b, model.num_betas)),
+        rng.normal(size=(b, 3)),
+        rng.normal(size=(b, 3)),
+    )
 
 
 @pytest.mark.parametrize("posedirs", [True, False])
@@ -87,9 +90,11 @@ def test_fast_keypoints_equal_mesh_keypoints():
     rng = np.random.default_rng(3)
     poses, betas, rh, th = _params(model, 5, rng)
     out = model.forward(poses, betas, rh, th)
-    np.testing.assert_allclose(out.keypoints, np.einsum("kv,bvc->bkc",
-                                                        data["keypoint_regressor"],
-                                                        out.vertices), atol=1e-12)
+    np.testing.assert_allclose(
+        out.keypoints,
+        np.einsum("kv,bvc->bkc", data["keypoint_regressor"], out.vertices),
+        atol=1e-12,
+    )
     np.testing.assert_allclose(model.keypoints(poses, betas, rh, th), out.keypoints, atol=1e-12)
     fast = model.forward(poses, betas, rh, th, vertices=False)
     assert fast.vertices is None
@@ -129,7 +134,11 @@ def test_invalid_models_raise_input_errors():
     nokp = {k: v for k, v in data.items() if k != "keypoint_regressor"}
     with pytest.raises(InputError, match="keypoint_regressor"):
         build_model(nokp)
-    nan = dict(data, v_template=np.where(np.arange(data["v_template"].size).reshape(-1, 3) == 5,
-                                         np.nan, data["v_template"]))
+    nan = dict(
+        data,
+        v_template=np.where(
+            np.arange(data["v_template"].size).reshape(-1, 3) == 5, np.nan, data["v_template"]
+        ),
+    )
     with pytest.raises(InputError, match="NaN"):
         build_model(nan)

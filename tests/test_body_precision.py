@@ -34,8 +34,8 @@ def test_float32_outputs_match_float64(name, batch):
     model = _model(name)
     m32 = model.astype("float32")
     x = _random_x(model, batch, np.random.default_rng(batch), pose_scale=0.5)
-    x[0, : model.num_joints * 3: 5] = 0.0  # zero and series-range angles too
-    x[0, 1: model.num_joints * 3: 7] = 1e-3
+    x[0, : model.num_joints * 3 : 5] = 0.0  # zero and series-range angles too
+    x[0, 1 : model.num_joints * 3 : 7] = 1e-3
     args = _split(model, x)
     ref, got = model.jacobian(*args, joints=True), m32.jacobian(*args, joints=True)
     scale = max(1.0, float(np.abs(ref.d_keypoints).max()))
@@ -58,7 +58,7 @@ def test_float32_large_batch_agrees_with_its_single_bodies():
     x = _random_x(m32, 24, np.random.default_rng(5))
     big = m32.jacobian(*_split(m32, x))
     for b in (0, 23):
-        one = m32.jacobian(*_split(m32, x[b:b + 1]))
+        one = m32.jacobian(*_split(m32, x[b : b + 1]))
         np.testing.assert_allclose(big.d_keypoints[b], one.d_keypoints[0], atol=2e-6)
         np.testing.assert_allclose(big.keypoints[b], one.keypoints[0], atol=2e-6)
 
@@ -91,8 +91,9 @@ def test_float32_on_real_mocap_poses(tmp_path):
         ref, got = model.jacobian(*args, joints=True), m32.jacobian(*args, joints=True)
         for field in ("keypoints", "d_keypoints", "joints", "d_joints"):
             assert getattr(got, field).dtype == np.float32
-            np.testing.assert_allclose(getattr(got, field), getattr(ref, field), atol=2e-6,
-                                       err_msg=field)
+            np.testing.assert_allclose(
+                getattr(got, field), getattr(ref, field), atol=2e-6, err_msg=field
+            )
 
 
 def test_astype_shares_the_float64_tables():
@@ -103,5 +104,6 @@ def test_astype_shares_the_float64_tables():
     assert m32._small_points.pM.dtype == np.float32
     from closecap.body.model import _FLOAT64_TABLES, BodyModel
 
-    assert all(isinstance(getattr(BodyModel, n), functools.cached_property)
-               for n in _FLOAT64_TABLES)
+    assert all(
+        isinstance(getattr(BodyModel, n), functools.cached_property) for n in _FLOAT64_TABLES
+    )

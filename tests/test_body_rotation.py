@@ -46,8 +46,10 @@ def test_derivative_matches_finite_differences(scale):
     rot, d = rotvec_to_rotmat_jacobian(r)
     np.testing.assert_allclose(rot, rotvec_to_rotmat(r), atol=1e-15)
     h = 1e-6
-    fd = np.stack([(rotvec_to_rotmat(r + h * e) - rotvec_to_rotmat(r - h * e)) / (2 * h)
-                   for e in np.eye(3)], axis=-1)
+    fd = np.stack(
+        [(rotvec_to_rotmat(r + h * e) - rotvec_to_rotmat(r - h * e)) / (2 * h) for e in np.eye(3)],
+        axis=-1,
+    )
     np.testing.assert_allclose(d, fd, atol=1e-9)
 
 
@@ -65,8 +67,9 @@ def test_shapes_and_dtypes():
     assert rotvec_to_rotmat(r).shape == (2, 5, 3, 3)
     assert rotvec_to_rotmat_jacobian(r)[1].shape == (2, 5, 3, 3, 3)
     assert rotmat_to_rotvec(np.broadcast_to(np.eye(3), (4, 3, 3))).shape == (4, 3)
-    np.testing.assert_allclose(skew([1.0, 2.0, 3.0]) @ [4.0, 5.0, 6.0],
-                               np.cross([1, 2, 3], [4, 5, 6]))
+    np.testing.assert_allclose(
+        skew([1.0, 2.0, 3.0]) @ [4.0, 5.0, 6.0], np.cross([1, 2, 3], [4, 5, 6])
+    )
 
 
 def test_half_turns_recover_the_axis():

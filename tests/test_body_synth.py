@@ -62,8 +62,9 @@ def make_model_arrays(nv=50, nj=5, nb=4, posedirs=True, parents=None, seed=0, ke
 
 def make_smpl_arrays(seed=0, posedirs=True, nb=10):
     """A random model with SMPL's sizes (6,890 vertices, 24 joints) and no keypoint regressor."""
-    return make_model_arrays(nv=6890, nj=24, nb=nb, posedirs=posedirs, parents=SMPL_PARENTS,
-                             seed=seed, keypoints=False)
+    return make_model_arrays(
+        nv=6890, nj=24, nb=nb, posedirs=posedirs, parents=SMPL_PARENTS, seed=seed, keypoints=False
+    )
 
 
 def reference_lbs(data, poses, betas, Rh, Th):

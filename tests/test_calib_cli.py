@@ -27,8 +27,9 @@ def ring(up_axis="z"):
         if up_axis == "-y":  # Panoptic-like world: y points down
             W = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # z-up world -> y-down world
             R, c = R @ W.T, W @ c
-        cams.append(Camera(f"c{i}", [[1000, 0, 640], [0, 1000, 360], [0, 0, 1]], [], R,
-                           -R @ c, 1280, 720))
+        cams.append(
+            Camera(f"c{i}", [[1000, 0, 640], [0, 1000, 360], [0, 0, 1]], [], R, -R @ c, 1280, 720)
+        )
     return cams
 
 
@@ -58,8 +59,19 @@ def test_convert_both_ways(tmp_path, capsys):
     write_calibration(ring(), src)
     assert cli.main(["calib", "convert", str(src), str(tmp_path / "em")]) == 0
     assert (tmp_path / "em" / "intri.yml").exists()
-    assert cli.main(["calib", "convert", str(tmp_path / "em" / "extri.yml"),
-                     str(tmp_path / "back.toml"), "--cameras", "c2,c0"]) == 0
+    assert (
+        cli.main(
+            [
+                "calib",
+                "convert",
+                str(tmp_path / "em" / "extri.yml"),
+                str(tmp_path / "back.toml"),
+                "--cameras",
+                "c2,c0",
+            ]
+        )
+        == 0
+    )
     back = read_calibration(tmp_path / "back.toml")
     assert [c.name for c in back] == ["c2", "c0"]
     assert np.allclose(back[0].P, ring()[2].P)

@@ -161,8 +161,11 @@ def test_shelf_in_two_layouts_projects_the_same(tmp_path):
         R = np.array(e["R"])
         C = np.array(e["T"]).reshape(3) / 1000.0
         K = [[e["fx"], 0, e["cx"]], [0, e["fy"], e["cy"]], [0, 0, 1]]
-        doc[name] = {"K": K, "RT": np.hstack([R, (-R @ C)[:, None]]).tolist(),
-                     "imgSize": [1032, 776]}
+        doc[name] = {
+            "K": K,
+            "RT": np.hstack([R, (-R @ C)[:, None]]).tolist(),
+            "imgSize": [1032, 776],
+        }
     path = tmp_path / "calibration.json"
     path.write_text(json.dumps(doc))
     assert detect_format(path) == "fourda"
@@ -274,7 +277,7 @@ def test_malformed_toml(tmp_path):
 
 def test_malformed_yaml(tmp_path):
     write_calibration(rig()[:1], tmp_path)
-    (tmp_path / "intri.yml").write_text("%YAML:1.0\n---\nnames: [ \"a\"\nK_a: {{{\n")
+    (tmp_path / "intri.yml").write_text('%YAML:1.0\n---\nnames: [ "a"\nK_a: {{{\n')
     with pytest.raises(CalibrationError) as err:
         read_calibration(tmp_path)
     one_line(err, tmp_path / "intri.yml")

@@ -92,8 +92,9 @@ def test_intrinsics_agree_with_checkerboard_calibration(cams):
     for cam, corners in zip(cams, data["corners"], strict=True):
         size = tuple(int(v) for v in data["image_size"])
         assert size == (cam.width, cam.height)
-        _, K, d, _, _ = cv2.calibrateCamera([obj] * len(corners), list(corners), size, None,
-                                            None, flags=cv2.CALIB_FIX_K3)
+        _, K, d, _, _ = cv2.calibrateCamera(
+            [obj] * len(corners), list(corners), size, None, None, flags=cv2.CALIB_FIX_K3
+        )
         k1 = d.ravel()[0]
         assert abs(K[0, 0] / cam.K[0, 0] - 1) < 0.015
         assert np.all(np.abs(K[:2, 2] - cam.K[:2, 2]) < 50)
@@ -170,8 +171,9 @@ def test_wrong_rules_fail_the_proof(cams):
     for c in cams:
         R = flip @ (flip @ c.R).T
         transposed.append(replace(c, R=R, t=-R @ c.center))
-    swapped_pp = [replace(c, K=c.K[[1, 0, 2]][:, [1, 0, 2]], width=c.height, height=c.width)
-                  for c in cams]
+    swapped_pp = [
+        replace(c, K=c.K[[1, 0, 2]][:, [1, 0, 2]], width=c.height, height=c.width) for c in cams
+    ]
     for wrong in (no_flip, transposed, swapped_pp):
         n, head, _ = proof_errors(wrong)
         assert n < 6 or np.median(head) > 20.0

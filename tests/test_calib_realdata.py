@@ -131,8 +131,9 @@ def test_shelf_voxelpose_rules_triangulate_detections():
     """HRNet detections of the same people in the 5 Shelf views agree through the
     VoxelPose calibration (T = camera centre in mm): a few px of reprojection error."""
     calib = need(SC / "shelf_voxelpose_calibration" / "calibration_shelf.json")
-    preds = pickle.loads(need(SC / "shelf_mmpose_subset" / "pred_shelf_maskrcnn_hrnet_coco.pkl")
-                         .read_bytes())
+    preds = pickle.loads(
+        need(SC / "shelf_mmpose_subset" / "pred_shelf_maskrcnn_hrnet_coco.pkl").read_bytes()
+    )
     cams = read_calibration(calib, image_size=(1032, 776))
     errs = shelf_people(cams, preds, frame=1)
     assert len(errs) == 2 and errs.max() < 8.0
@@ -153,8 +154,9 @@ def test_shelf_and_campus_mmpose_files_are_the_voxelpose_layout():
 
 
 def test_shelf_ground_truth_in_front_of_cameras():
-    cams = read_calibration(need(SC / "shelf_voxelpose_calibration" / "calibration_shelf.json"),
-                            image_size=(1032, 776))
+    cams = read_calibration(
+        need(SC / "shelf_voxelpose_calibration" / "calibration_shelf.json"), image_size=(1032, 776)
+    )
     gt = np.load(need(SC / "shelf_mmpose_subset" / "actorsGT.npy"))  # (actors, frames, 14, 3) m
     X = gt.reshape(-1, 3)
     X = X[np.abs(X).sum(1) > 0]

@@ -106,8 +106,13 @@ def test_project_any_batch_shape_and_behind_is_nan():
 
 def test_project_rig_matches_per_camera():
     rng = np.random.default_rng(9)
-    cams = [random_camera(rng, 5), random_camera(rng, 0), random_camera(rng, model="fisheye"),
-            random_camera(rng, 8), random_camera(rng, 4)]
+    cams = [
+        random_camera(rng, 5),
+        random_camera(rng, 0),
+        random_camera(rng, model="fisheye"),
+        random_camera(rng, 8),
+        random_camera(rng, 4),
+    ]
     X = points_in_front(rng, cams[0], 40)
     X = np.vstack([X, cams[1].center - cams[1].viewing_direction])  # behind camera 1
     ours = project_rig(cams, X)
@@ -118,8 +123,12 @@ def test_project_rig_matches_per_camera():
 
 def test_undistort_rig_matches_per_camera():
     rng = np.random.default_rng(12)
-    cams = [random_camera(rng, 5), random_camera(rng, 0), random_camera(rng, model="fisheye"),
-            random_camera(rng, 8)]
+    cams = [
+        random_camera(rng, 5),
+        random_camera(rng, 0),
+        random_camera(rng, model="fisheye"),
+        random_camera(rng, 8),
+    ]
     px = rng.uniform(100, 700, (4, 30, 2))
     ours = undistort_rig(cams, px)
     for v, cam in enumerate(cams):

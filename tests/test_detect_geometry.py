@@ -35,8 +35,10 @@ def test_letterbox_matches_ultralytics_rounding():
 
 
 @given(
-    sw=st.integers(16, 4000), sh=st.integers(16, 4000),
-    dw=st.sampled_from([320, 384, 640, 960]), dh=st.sampled_from([320, 384, 640, 960]),
+    sw=st.integers(16, 4000),
+    sh=st.integers(16, 4000),
+    dw=st.sampled_from([320, 384, 640, 960]),
+    dh=st.sampled_from([320, 384, 640, 960]),
 )
 @settings(max_examples=60, deadline=None)
 def test_letterbox_round_trip_and_bounds(sw, sh, dw, dh):
@@ -117,10 +119,12 @@ def test_decode_maps_back_to_image_and_keeps_best():
     assert p.keypoints.shape == (23, 3)
     assert (p.keypoints[17:, 2] == 0).all()  # no feet from a COCO-17 model
     np.testing.assert_allclose(p.keypoints[:17, 2], 0.8, atol=1e-6)
-    np.testing.assert_allclose(p.keypoints[5, :2], box.to_image(np.array([105.0, 205.0])),
-                               atol=1e-4)
-    np.testing.assert_allclose(p.box, box.to_image(np.array([[80.0, 140], [120, 260]])).ravel(),
-                               atol=1e-4)
+    np.testing.assert_allclose(
+        p.keypoints[5, :2], box.to_image(np.array([105.0, 205.0])), atol=1e-4
+    )
+    np.testing.assert_allclose(
+        p.box, box.to_image(np.array([[80.0, 140], [120, 260]])).ravel(), atol=1e-4
+    )
     assert decode_pose_output(np.zeros((56, 5), np.float32), box, DetectConfig()) == []
 
 
@@ -137,7 +141,7 @@ def test_pose_aware_nms_keeps_people_in_contact():
     scores = np.array([0.9, 0.8, 0.7])
     a = _skeleton(20, 50)
     duplicate = a + np.array([1.5, -1.0, 0.0])  # same person, a pixel or two off
-    other = _skeleton(22, 48)                   # another person in the same box
+    other = _skeleton(22, 48)  # another person in the same box
     kps = np.stack([a, duplicate, other])
     oks = keypoint_oks(a, kps, area=4000)
     assert oks[0] == pytest.approx(1.0) and oks[1] > 0.9 and oks[2] < 0.3
@@ -155,7 +159,7 @@ def test_overlay_draws_on_a_copy():
 
     img = np.zeros((200, 100, 3), np.uint8)
     kp = np.zeros((23, 3))
-    kp[5] = [30, 60, 0.9]   # left shoulder
+    kp[5] = [30, 60, 0.9]  # left shoulder
     kp[7] = [30, 120, 0.9]  # left elbow: one limb drawn
     kp[9] = [80, 180, 0.1]  # left wrist below min_conf: not drawn
     out = draw_people(img, [Person2D(keypoints=kp, box=np.array([10.0, 40, 60, 150]), score=0.9)])

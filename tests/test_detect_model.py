@@ -68,18 +68,19 @@ def test_graph_matches_ultralytics_export(model):
     img = _frame("cam01", int(ref["frame"]))
     box = letterbox_geometry((img.shape[1], img.shape[0]), (384, 640))
     x = letterbox_image(img, box)
-    sess = ort.InferenceSession(build_pose_onnx(model, 640, 384),
-                                providers=["CPUExecutionProvider"])
+    sess = ort.InferenceSession(
+        build_pose_onnx(model, 640, 384), providers=["CPUExecutionProvider"]
+    )
     out = sess.run(None, {"images_bgr": x[None]})[0][0]
     assert out.shape == (56, 5040)
     got = out[:, ref["anchors"]]
     want = ref["values"]
-    np.testing.assert_allclose(got[:4], want[:4], atol=5e-3)      # box, input pixels
-    np.testing.assert_allclose(got[4], want[4], atol=1e-4)        # person score
+    np.testing.assert_allclose(got[:4], want[:4], atol=5e-3)  # box, input pixels
+    np.testing.assert_allclose(got[4], want[4], atol=1e-4)  # person score
     kp = (got[5:] - want[5:]).reshape(17, 3, -1)
-    assert np.abs(kp[:, :2]).max() < 5e-3                          # keypoint pixels
-    assert np.abs(kp[:, 2]).max() < 1e-4                           # visibility
-    assert (want[4] > 0.25).sum() >= 10                            # the fixture has people
+    assert np.abs(kp[:, :2]).max() < 5e-3  # keypoint pixels
+    assert np.abs(kp[:, 2]).max() < 1e-4  # visibility
+    assert (want[4] > 0.25).sum() >= 10  # the fixture has people
 
 
 def test_detects_both_participants_and_matches_fixture(weights, tmp_path):
@@ -91,15 +92,15 @@ def test_detects_both_participants_and_matches_fixture(weights, tmp_path):
         img = _frame(cam, 0)
         people = det.detect(img)
         assert len(people) == expected
-        ref = read_openpose_frame(FIXTURES / "Demo_MultiPerson" / cam /
-                                  f"{cam}_000000000000_keypoints.json")
+        ref = read_openpose_frame(
+            FIXTURES / "Demo_MultiPerson" / cam / f"{cam}_000000000000_keypoints.json"
+        )
         assert len(ref) == expected
         for p, r in zip(people, ref, strict=True):
             assert p.keypoints.shape == (23, 3)
             assert p.score > 0.5
             ok = r.keypoints[:17, 2] > 0.5
-            np.testing.assert_allclose(p.keypoints[:17][ok, :2], r.keypoints[:17][ok, :2],
-                                       atol=0.5)
+            np.testing.assert_allclose(p.keypoints[:17][ok, :2], r.keypoints[:17][ok, :2], atol=0.5)
             x0, y0, x1, y1 = p.box
             assert 0 <= x0 < x1 <= img.shape[1] and 0 <= y0 < y1 <= img.shape[0]
             assert y1 - y0 > 300  # a whole standing person, not a fragment

@@ -129,8 +129,9 @@ def test_different_frame_counts(tmp_path):
     a, b = _video(d / "cam01.avi", 6), _video(d / "cam02.avi", 4)
     with pytest.raises(InputError, match="different frame counts"):
         detect_views([a, b], FakeDetector(), tmp_path / "out", progress=False)
-    summary = detect_views([a, b], FakeDetector(), tmp_path / "out", allow_truncate=True,
-                           progress=False)
+    summary = detect_views(
+        [a, b], FakeDetector(), tmp_path / "out", allow_truncate=True, progress=False
+    )
     assert [v.written for v in summary.views] == [4, 4]
 
 
@@ -196,8 +197,23 @@ def test_image_folders_and_an_undecodable_image(tmp_path):
             cv2.imwrite(str(root / view / f"img{i + 1}.png"), img)  # natural order: img1..img3
     (root / "cam02" / "img2.png").write_bytes(b"broken")
     out = tmp_path / "out"
-    assert main(["detect", "--images", str(root), "--out", str(out), "--no-progress",
-                 "--backend", "onnx", "--detector", str(tmp_path / "none.onnx")]) == 2
+    assert (
+        main(
+            [
+                "detect",
+                "--images",
+                str(root),
+                "--out",
+                str(out),
+                "--no-progress",
+                "--backend",
+                "onnx",
+                "--detector",
+                str(tmp_path / "none.onnx"),
+            ]
+        )
+        == 2
+    )
     summary = detect_views([root / "cam01", root / "cam02"], FakeDetector(), out, progress=False)
     assert [v.written for v in summary.views] == [3, 2]
     assert summary.views[1].failed == 1
@@ -222,14 +238,18 @@ def test_frame_subset(tmp_path, views):
     summary = detect_views(views, det, out, progress=False, frames=range(2, 4))
     assert det.calls == 4 and [v.frames for v in summary.views] == [2, 2]
     assert sorted(p.name for p in (out / "cam01").glob("*.json")) == [
-        "cam01_000000000002_keypoints.json", "cam01_000000000003_keypoints.json"]
+        "cam01_000000000002_keypoints.json",
+        "cam01_000000000003_keypoints.json",
+    ]
     summary = detect_views(views, FakeDetector(), out, progress=False, frames=[5, 99])
     assert summary.written == 2  # frame 99 is past the end
 
 
 def test_cli_frame_range_is_checked(tmp_path, views, capsys):
-    assert main(["detect", "--videos", str(views[0]), "--out", str(tmp_path / "o"),
-                 "--frames", "5:2"]) == 2
+    assert (
+        main(["detect", "--videos", str(views[0]), "--out", str(tmp_path / "o"), "--frames", "5:2"])
+        == 2
+    )
     assert "START:STOP" in capsys.readouterr().err
 
 

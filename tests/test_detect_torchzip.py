@@ -56,10 +56,14 @@ def fake_torch(monkeypatch):
         setattr(torch, name, type(name, (), {"__module__": "torch"}))
     conv_cls = type("Conv", (), {"__module__": "ultralytics.nn.modules.conv"})
     conv_mod.Conv = conv_cls
-    for name, mod in (("torch", torch), ("torch._utils", utils), ("ultralytics", types.ModuleType(
-            "ultralytics")), ("ultralytics.nn", types.ModuleType("ultralytics.nn")),
-            ("ultralytics.nn.modules", types.ModuleType("ultralytics.nn.modules")),
-            ("ultralytics.nn.modules.conv", conv_mod)):
+    for name, mod in (
+        ("torch", torch),
+        ("torch._utils", utils),
+        ("ultralytics", types.ModuleType("ultralytics")),
+        ("ultralytics.nn", types.ModuleType("ultralytics.nn")),
+        ("ultralytics.nn.modules", types.ModuleType("ultralytics.nn.modules")),
+        ("ultralytics.nn.modules.conv", conv_mod),
+    ):
         monkeypatch.setitem(sys.modules, name, mod)
     return conv_cls
 
@@ -81,16 +85,18 @@ def test_reads_tensors_with_dtype_offset_and_stride(tmp_path, fake_torch):
     s_half = _FakeStorage("0", "HalfStorage", half)
     s_long = _FakeStorage("1", "LongStorage", longs)
     module = fake_torch()
-    module.__dict__.update({
-        "training": False,
-        "_parameters": collections.OrderedDict(weight=_Tensor(s_half, 0, (3, 4), (4, 1))),
-        "_buffers": collections.OrderedDict(counts=_Tensor(s_long, 0, (3,), (1,))),
-        "_modules": collections.OrderedDict(),
-        "stride": (2, 2),
-    })
+    module.__dict__.update(
+        {
+            "training": False,
+            "_parameters": collections.OrderedDict(weight=_Tensor(s_half, 0, (3, 4), (4, 1))),
+            "_buffers": collections.OrderedDict(counts=_Tensor(s_long, 0, (3,), (1,))),
+            "_modules": collections.OrderedDict(),
+            "stride": (2, 2),
+        }
+    )
     obj = {
         "model": module,
-        "transposed": _Tensor(s_half, 0, (4, 3), (1, 4)),   # a .T view of the same storage
+        "transposed": _Tensor(s_half, 0, (4, 3), (1, 4)),  # a .T view of the same storage
         "offset": _Tensor(s_half, 5, (2, 2), (2, 1)),
         "scalar": _Tensor(s_long, 2, (), ()),
         "meta": {"epoch": 3, "names": {0: "person"}},

@@ -67,7 +67,7 @@ def test_keypoint_distance_matrix_masks_invalid():
 
 def test_detection_frames_2d_pairs_by_detection():
     gt = [[np.array([1, 0, -1])], [np.array([0, 1])]]
-    pred = [[np.array([7, 3, 9])], [np.array([3, 7])]]   # consistent: 0->3, 1->7
+    pred = [[np.array([7, 3, 9])], [np.array([3, 7])]]  # consistent: 0->3, 1->7
     frames = detection_frames_2d(gt, pred)
     assert len(frames) == 1 and len(frames[0]) == 2
     s = identity_scores(frames[0], threshold=0.5)

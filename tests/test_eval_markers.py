@@ -18,7 +18,7 @@ def test_toy_model_is_a_closed_body_with_keypoints(toy):
     out = toy.forward(p, b, r, t)
     kp = out.keypoints[0]
     assert kp.shape == (23, 3)
-    assert kp[0, 2] > 1.6 and kp[15, 2] < 0.15          # nose high, ankle low
+    assert kp[0, 2] > 1.6 and kp[15, 2] < 0.15  # nose high, ankle low
     # torso centre inside the mesh, a point in front of the chest outside
     w = winding_numbers(np.array([[0, 0, 1.2], [0, -0.5, 1.2]]), out.vertices[0], toy.faces)
     assert w[0] > 0.5 and w[1] < 0.5
@@ -46,8 +46,8 @@ def test_marker_rules_pick_distinct_surface_points_where_named(toy):
     assert len(ids) == len(MK.MARKER_NAMES) == 38
     assert len(set(ids.tolist())) == 38
     pos = dict(zip(MK.MARKER_NAMES, v[ids], strict=True))
-    assert pos["head_top"][2] > kp[0, 2]                 # above the nose
-    assert pos["sternum"][1] < 0 < pos["back_mid"][1]    # front is -y on the toy
+    assert pos["head_top"][2] > kp[0, 2]  # above the nose
+    assert pos["sternum"][1] < 0 < pos["back_mid"][1]  # front is -y on the toy
     assert pos["left_thigh"][0] > 0 > pos["right_thigh"][0]
     assert pos["left_heel"][2] < 0.2 and pos["left_heel"][1] > pos["left_toe"][1]
 
@@ -56,9 +56,9 @@ def test_marker_error_stats_known_values():
     ids = np.array([0, 2])
     gt_verts = np.zeros((3, 4, 3))
     pred = gt_verts.copy()
-    pred[0, 0, 0] = 0.01       # frame 0: errors 10, 0 mm -> mean 5
-    pred[1, :, 0] = 0.02       # frame 1: 20, 20 -> 20
-    pred[2, 2, 1] = 0.03       # frame 2: 0, 30 -> 15
+    pred[0, 0, 0] = 0.01  # frame 0: errors 10, 0 mm -> mean 5
+    pred[1, :, 0] = 0.02  # frame 1: 20, 20 -> 20
+    pred[2, 2, 1] = 0.03  # frame 2: 0, 30 -> 15
     err = MK.marker_errors(pred, gt_verts[:, ids], ids)
     s = MK.marker_error_stats(err)
     assert s["mean"] == pytest.approx(40 / 3)

@@ -15,8 +15,8 @@ def _rot(axis, angle):
 def test_mpjpe_known_offset_and_mask():
     gt = np.zeros((2, 4, 3))
     pred = gt.copy()
-    pred[..., 0] += 0.01            # 10 mm everywhere
-    pred[0, 3] = [5.0, 0, 0]        # a wild joint, masked out
+    pred[..., 0] += 0.01  # 10 mm everywhere
+    pred[0, 3] = [5.0, 0, 0]  # a wild joint, masked out
     valid = np.ones((2, 4), bool)
     valid[0, 3] = False
     assert M.mpjpe(pred, gt, valid) == pytest.approx(10.0)
@@ -65,9 +65,9 @@ def test_pve_alignment_modes():
 
 def _coco_person():
     k = np.zeros((23, 3))
-    k[3] = [-0.08, 0, 1.6]   # left ear
-    k[4] = [0.08, 0, 1.6]    # right ear
-    k[5] = [-0.2, 0, 1.4]    # shoulders
+    k[3] = [-0.08, 0, 1.6]  # left ear
+    k[4] = [0.08, 0, 1.6]  # right ear
+    k[5] = [-0.2, 0, 1.4]  # shoulders
     k[6] = [0.2, 0, 1.4]
     for i in range(7, 17):
         k[i] = [0.1 * i, 0.01 * i, 1.0 - 0.05 * i]
@@ -78,10 +78,10 @@ def test_coco_to_shelf14_head_rule_and_copies():
     k = _coco_person()
     s = M.coco_to_shelf14(k)
     assert s.shape == (14, 3)
-    np.testing.assert_allclose(s[0], k[16])   # right ankle
-    np.testing.assert_allclose(s[11], k[9])   # left wrist
-    np.testing.assert_allclose(s[12], [0, 0, 1.5])   # between shoulder and ear midpoints
-    np.testing.assert_allclose(s[13], [0, 0, 1.7])   # mirrored beyond the ears
+    np.testing.assert_allclose(s[0], k[16])  # right ankle
+    np.testing.assert_allclose(s[11], k[9])  # left wrist
+    np.testing.assert_allclose(s[12], [0, 0, 1.5])  # between shoulder and ear midpoints
+    np.testing.assert_allclose(s[13], [0, 0, 1.7])  # mirrored beyond the ears
     k4 = np.concatenate([k, np.ones((23, 1))], 1)
     k4[4, 3] = 0.2
     s4 = M.coco_to_shelf14(k4)

@@ -10,11 +10,22 @@ def cube(half=1.0, center=(0, 0, 0)):
     v = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * half
     v += np.asarray(center, float)
     # outward-oriented triangles (index = 4*(x>0) + 2*(y>0) + (z>0))
-    f = np.array([
-        [0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5],   # x-, x+
-        [0, 4, 5], [0, 5, 1], [2, 3, 7], [2, 7, 6],   # y-, y+
-        [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3],   # z-, z+
-    ])
+    f = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],  # x-, x+
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],  # y-, y+
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],  # z-, z+
+        ]
+    )
     return v, f
 
 
@@ -50,13 +61,15 @@ def test_winding_numbers_cube():
 
 def test_point_triangle_distance_regions():
     tri = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]]], float)
-    pts = np.array([
-        [0.2, 0.2, 0.5],    # above interior -> 0.5
-        [-1, -1, 0],        # vertex a region -> sqrt 2
-        [0.5, -2, 0],       # edge ab -> 2
-        [1, 1, 0],          # edge bc -> sqrt(2)/2
-        [3, 0, 4],          # vertex b -> sqrt(4+16)
-    ])
+    pts = np.array(
+        [
+            [0.2, 0.2, 0.5],  # above interior -> 0.5
+            [-1, -1, 0],  # vertex a region -> sqrt 2
+            [0.5, -2, 0],  # edge ab -> 2
+            [1, 1, 0],  # edge bc -> sqrt(2)/2
+            [3, 0, 4],  # vertex b -> sqrt(4+16)
+        ]
+    )
     d = P.point_triangle_distance(pts, tri)[:, 0]
     np.testing.assert_allclose(d, [0.5, np.sqrt(2), 2, np.sqrt(0.5), np.sqrt(20)], atol=1e-12)
 
@@ -70,7 +83,7 @@ def test_penetration_depth_cube_known():
 
 def test_interpenetration_two_overlapping_spheres_exact_vs_fast():
     va, f = uv_sphere(1.0, (0, 0, 0))
-    vb, _ = uv_sphere(1.0, (1.6, 0, 0))     # overlap 0.4 along x
+    vb, _ = uv_sphere(1.0, (1.6, 0, 0))  # overlap 0.4 along x
     exact = P.interpenetration([va, vb], f, method="exact")
     # deepest vertex of a in b: (1, 0, 0) is 0.4 inside a sphere of radius 1 at 1.6 -> 0.4
     assert exact.max == pytest.approx(0.4, abs=0.02)

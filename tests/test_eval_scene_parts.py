@@ -27,7 +27,7 @@ def test_ring_rig_looks_at_target_and_sees_it_centred():
 
 
 def test_ring_rig_left_right_is_not_mirrored():
-    cam = rigs.ring_rig(1, radius=4.0, target=(0, 0, 1))[0]   # at +x looking at -x
+    cam = rigs.ring_rig(1, radius=4.0, target=(0, 0, 1))[0]  # at +x looking at -x
     # from +x looking towards the origin (z up), world +y is on the image's right
     assert project(cam, np.array([0, 0.5, 1.0]))[0] > project(cam, np.array([0, -0.5, 1.0]))[0]
 
@@ -35,7 +35,11 @@ def test_ring_rig_left_right_is_not_mirrored():
 def test_select_views_and_sparse_rig():
     cams = rigs.ring_rig(12)
     assert [c.name for c in rigs.select_views(cams, 4, "first")] == [
-        "cam01", "cam02", "cam03", "cam04"]
+        "cam01",
+        "cam02",
+        "cam03",
+        "cam04",
+    ]
     assert [c.name for c in rigs.select_views(cams, 4)] == ["cam01", "cam04", "cam07", "cam10"]
     with pytest.raises(ValueError):
         rigs.select_views(cams, 13)
@@ -70,14 +74,16 @@ def test_rasterize_depth_coverage_and_interpolation():
 
 def test_keypoint_visibility_two_spheres():
     cam = rigs.ring_rig(1, radius=4.0, height=1.0, target=(0, 0, 1.0))[0]  # at +x, level
-    front, f = uv_sphere(0.3, (1.0, 0, 1.0))       # nearer the camera
+    front, f = uv_sphere(0.3, (1.0, 0, 1.0))  # nearer the camera
     back, _ = uv_sphere(0.3, (-1.0, 0, 1.0))
     buffers = O.depth_buffers(cam, [front, back], f, scale=0.25)
     assert buffers.shape == (2, 243, 324)
-    kps = np.array([
-        [[1.3, 0, 1.0], [1.0, 0, 1.0], [1.0, 0, 5.0]],     # front surface, centre, off-image
-        [[-1.0, 0, 1.0], [-1.0, 0, 1.7], [-1.3, 0, 1.0]],  # hidden centre, above, hidden back
-    ])
+    kps = np.array(
+        [
+            [[1.3, 0, 1.0], [1.0, 0, 1.0], [1.0, 0, 5.0]],  # front surface, centre, off-image
+            [[-1.0, 0, 1.0], [-1.0, 0, 1.7], [-1.3, 0, 1.0]],  # hidden centre, above, hidden back
+        ]
+    )
     code = O.keypoint_visibility(cam, kps, buffers, scale=0.25)
     assert code[0].tolist() == [O.VISIBLE, O.SELF_OCCLUDED, O.OUTSIDE]
     assert code[1].tolist() == [O.OCCLUDED, O.VISIBLE, O.OCCLUDED]
@@ -93,8 +99,9 @@ def test_noise_clean_is_exact_and_ordered():
     xy = np.stack([_person_xy(), _person_xy() + 300])
     vis = np.zeros((2, 23), int)
     vis[1, 3] = O.OUTSIDE
-    people, ids = N.view_detections(xy, vis, 1296, 972, N.NoiseConfig.clean(),
-                                    np.random.default_rng(0))
+    people, ids = N.view_detections(
+        xy, vis, 1296, 972, N.NoiseConfig.clean(), np.random.default_rng(0)
+    )
     assert ids.tolist() == [0, 1]
     np.testing.assert_allclose(people[0].keypoints[:, :2], xy[0])
     assert people[1].keypoints[3, 2] == 0 and people[1].keypoints[4, 2] == 1
@@ -130,10 +137,11 @@ def test_noise_occlusion_swaps_and_false_positives():
     assert (kp[:, 2] == 0).all()
     cfg = N.NoiseConfig(swap_rate=1.0, sigma=0.0, outlier_rate=0.0, miss_rate=0.0)
     kp = N.noisy_person(xy[0], np.zeros(23, int), cfg, np.random.default_rng(0))
-    np.testing.assert_allclose(kp[5, :2], xy[0][6])      # left shoulder slot holds the right one
+    np.testing.assert_allclose(kp[5, :2], xy[0][6])  # left shoulder slot holds the right one
     cfg = N.NoiseConfig(false_positive_rate=3.0, miss_rate=0.0)
-    people, ids = N.view_detections(np.stack([_person_xy()]), np.zeros((1, 23), int), 1296, 972,
-                                    cfg, np.random.default_rng(1))
+    people, ids = N.view_detections(
+        np.stack([_person_xy()]), np.zeros((1, 23), int), 1296, 972, cfg, np.random.default_rng(1)
+    )
     assert (ids == -1).sum() >= 1 and (ids == 0).sum() == 1
     fp = [p for p, i in zip(people, ids, strict=True) if i == -1][0]
     assert fp.score < 0.5
@@ -142,26 +150,28 @@ def test_noise_occlusion_swaps_and_false_positives():
 
 
 def test_segment_distance_known_cases():
-    d, s = O.segment_distance(np.array([0.0, 0, 0]), np.array([10.0, 0, 0]),
-                              np.array([5.0, -1, 2]), np.array([5.0, 1, 2]))
+    d, s = O.segment_distance(
+        np.array([0.0, 0, 0]), np.array([10.0, 0, 0]), np.array([5.0, -1, 2]), np.array([5.0, 1, 2])
+    )
     assert d == pytest.approx(2.0) and s == pytest.approx(0.5)
-    d, s = O.segment_distance(np.array([0.0, 0, 0]), np.array([1.0, 0, 0]),
-                              np.array([3.0, 0, 0]), np.array([4.0, 0, 0]))   # collinear, apart
+    d, s = O.segment_distance(
+        np.array([0.0, 0, 0]), np.array([1.0, 0, 0]), np.array([3.0, 0, 0]), np.array([4.0, 0, 0])
+    )  # collinear, apart
     assert d == pytest.approx(2.0) and s == pytest.approx(1.0)
 
 
 def test_capsule_visibility_person_behind_person():
-    cam = rigs.ring_rig(1, radius=4.0, height=1.0, target=(0, 0, 1.0))[0]   # at +x
+    cam = rigs.ring_rig(1, radius=4.0, height=1.0, target=(0, 0, 1.0))[0]  # at +x
     from closecap.eval.toybody import toy_body_model
 
     m = toy_body_model()
     p, b, r, t = m.zero_params(2)
-    t[0] = [1.0, 0, 0]       # nearer the camera
+    t[0] = [1.0, 0, 0]  # nearer the camera
     t[1] = [-1.0, 0, 0]
     r[1] = [0, 0, np.pi / 2]  # the back person's arms span the image (world y)
     kp = m.forward(p, b, r, t, vertices=False).keypoints
     code = O.capsule_visibility(cam, kp)
-    assert (code[0] != O.OCCLUDED).all()             # the front person is never occluded
+    assert (code[0] != O.OCCLUDED).all()  # the front person is never occluded
     # the back person's pelvis-level joints are hidden by the front torso
     assert code[1, 11] == O.OCCLUDED and code[1, 12] == O.OCCLUDED
     # its wrists stick out sideways (0.7 m from its axis): visible
@@ -173,7 +183,7 @@ def test_capsule_visibility_person_behind_person():
 def test_rasterize_attributes_nearest_surface_wins():
     v, f = _square(2.0)
     v2, _ = _square(1.0)
-    v2[:, :2] += 5                      # a nearer square overlapping the lower right quarter
+    v2[:, :2] += 5  # a nearer square overlapping the lower right quarter
     px = np.concatenate([v[:, :2], v2[:, :2]])
     z = np.concatenate([v[:, 2], v2[:, 2]])
     faces = np.concatenate([f, f + 4])
@@ -198,7 +208,7 @@ def test_synthetic_images_show_the_front_person():
     bg = background(cam, 0)
     img = render_view(cam, verts, m.faces, cols, bg, scale=0.5)
     assert img.shape == (972, 1296, 3) and img.dtype == np.uint8
-    u, v = project(cam, np.array([1.0, 0, 1.2])).round().astype(int)   # front torso
-    assert np.argmax(img[v, u]) == 2           # person 0 is red (BGR)
+    u, v = project(cam, np.array([1.0, 0, 1.2])).round().astype(int)  # front torso
+    assert np.argmax(img[v, u]) == 2  # person 0 is red (BGR)
     assert np.abs(img[5, 5].astype(int) - bg[5, 5]).max() <= 1
     np.testing.assert_array_equal(img, render_view(cam, verts, m.faces, cols, bg, scale=0.5))

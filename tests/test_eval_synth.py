@@ -56,8 +56,9 @@ def test_clean_detections_are_exact_projections_with_true_ids(scene):
             assert len(people) == len(ids) == 2
             for p, i in zip(people, ids, strict=True):
                 ok = p.keypoints[:, 2] > 0
-                np.testing.assert_allclose(p.keypoints[ok, :2], project(cam, kp[f, i])[ok],
-                                           atol=1e-9)
+                np.testing.assert_allclose(
+                    p.keypoints[ok, :2], project(cam, kp[f, i])[ok], atol=1e-9
+                )
     # occlusion happened somewhere (two people 0.7 m apart, six views around them)
     assert (d.visibility == 2).any() and (d.visibility == 0).mean() > 0.5
 
@@ -68,20 +69,22 @@ def test_noisy_detections_deterministic_and_subset_consistent(scene):
     c = synth.render_detections(scene, NoiseConfig(false_positive_rate=0.5), seed=6)
 
     def flat(d):
-        return np.concatenate([p.keypoints.ravel() for fr in d.frames for v in fr.views
-                               for p in v])
+        return np.concatenate([p.keypoints.ravel() for fr in d.frames for v in fr.views for p in v])
 
     np.testing.assert_array_equal(flat(a), flat(b))
     assert flat(a).shape != flat(c).shape or not np.array_equal(flat(a), flat(c))
     # a 2-camera subset rendered alone (with its rig indices) equals the subset of the full
     sub = scene.with_cams([scene.cams[1], scene.cams[4]])
-    d_sub = synth.render_detections(sub, NoiseConfig(false_positive_rate=0.5), seed=5,
-                                    camera_index=[1, 4])
+    d_sub = synth.render_detections(
+        sub, NoiseConfig(false_positive_rate=0.5), seed=5, camera_index=[1, 4]
+    )
     d_cut = synth.subset_detections(a, [1, 4])
     np.testing.assert_array_equal(flat(d_sub), flat(d_cut))
-    assert all(np.array_equal(x, y) for f1, f2 in zip(d_sub.view_ids, d_cut.view_ids,
-                                                      strict=True)
-               for x, y in zip(f1, f2, strict=True))
+    assert all(
+        np.array_equal(x, y)
+        for f1, f2 in zip(d_sub.view_ids, d_cut.view_ids, strict=True)
+        for x, y in zip(f1, f2, strict=True)
+    )
 
 
 def test_write_scene_round_trip(scene, tmp_path):
@@ -97,8 +100,9 @@ def test_write_scene_round_trip(scene, tmp_path):
         got = np.array([p.keypoints for p in fr.views[v]])
         want = np.array([p.keypoints for p in d.frames[3].views[v]])
         assert got.shape == want.shape
-        np.testing.assert_allclose(got[..., :2][want[..., 2] > 0], want[..., :2][want[..., 2] > 0],
-                                   atol=1e-3)
+        np.testing.assert_allclose(
+            got[..., :2][want[..., 2] > 0], want[..., :2][want[..., 2] > 0], atol=1e-3
+        )
     gt = np.load(tmp_path / "gt.npz")
     np.testing.assert_allclose(gt["keypoints3d"], scene.keypoints3d)
     assert gt["vertices"].shape == (6, 2, scene.model.num_vertices, 3)
@@ -110,12 +114,39 @@ def test_write_scene_round_trip(scene, tmp_path):
 def test_synth_cli_writes_a_scene(tmp_path):
     from closecap.cli import main
 
-    rc = main(["synth", "--scene", "procedural", "--model", "toy", "--views", "3",
-               "--frames", "2", "--out", str(tmp_path / "s")])
+    rc = main(
+        [
+            "synth",
+            "--scene",
+            "procedural",
+            "--model",
+            "toy",
+            "--views",
+            "3",
+            "--frames",
+            "2",
+            "--out",
+            str(tmp_path / "s"),
+        ]
+    )
     assert rc == 0
     assert len(list((tmp_path / "s" / "keypoints").iterdir())) == 3
-    assert main(["synth", "--model", "toy", "--views", "13", "--frames", "2",
-                 "--out", str(tmp_path / "t")]) == 2
+    assert (
+        main(
+            [
+                "synth",
+                "--model",
+                "toy",
+                "--views",
+                "13",
+                "--frames",
+                "2",
+                "--out",
+                str(tmp_path / "t"),
+            ]
+        )
+        == 2
+    )
 
 
 @pytest.mark.needs_data
@@ -133,7 +164,7 @@ def test_panoptic_skeletons_project_into_the_real_rig():
     assert np.isnan(kp[:, 17:]).all()
     d = synth.render_detections(sc, NoiseConfig.clean(), visibility_fn=panoptic_visibility)
     seen = [len(v) for v in d.frames[0].views]
-    assert sum(seen) >= 12     # most of the 3 people in most of the 6 views
+    assert sum(seen) >= 12  # most of the 3 people in most of the 6 views
     cam = sc.cams[0]
     for p, i in zip(d.frames[0].views[0], d.view_ids[0][0], strict=True):
         ok = p.keypoints[:, 2] > 0
@@ -144,16 +175,16 @@ def test_joints19_to_coco23_units_order_and_missing():
     from closecap.eval.panoptic import joints19_to_coco23
 
     j = np.zeros((19, 4))
-    j[:, 0] = np.arange(19) * 100.0          # x = joints19 index, in cm
+    j[:, 0] = np.arange(19) * 100.0  # x = joints19 index, in cm
     j[:, 3] = 0.5
-    j[17, 3] = -1                            # rEye missing
+    j[17, 3] = -1  # rEye missing
     k = joints19_to_coco23(j)
     assert k.shape == (23, 3)
-    assert k[0, 0] == pytest.approx(1.0)     # nose = joints19[1], 1 m
-    assert k[5, 0] == pytest.approx(3.0)     # left shoulder = joints19[3]
-    assert k[16, 0] == pytest.approx(14.0)   # right ankle = joints19[14]
-    assert np.isnan(k[2]).all()              # right eye missing
-    assert np.isnan(k[17:]).all()            # no feet in joints19
+    assert k[0, 0] == pytest.approx(1.0)  # nose = joints19[1], 1 m
+    assert k[5, 0] == pytest.approx(3.0)  # left shoulder = joints19[3]
+    assert k[16, 0] == pytest.approx(14.0)  # right ankle = joints19[14]
+    assert np.isnan(k[2]).all()  # right eye missing
+    assert np.isnan(k[17:]).all()  # no feet in joints19
 
 
 def test_oracle_tracks_and_bench_smoke(scene, monkeypatch):
@@ -168,9 +199,17 @@ def test_oracle_tracks_and_bench_smoke(scene, monkeypatch):
                 if di >= 0:
                     assert ids[v][di] == person.id
     monkeypatch.setattr(bench.rigs, "mhhi_rig", lambda: rigs.ring_rig(4))
-    report = bench.run_bench(bench.BenchConfig(scene="procedural", model="toy", frames=3,
-                                               views=(2,), table2_views=2, fit=False,
-                                               panoptic=False))
+    report = bench.run_bench(
+        bench.BenchConfig(
+            scene="procedural",
+            model="toy",
+            frames=3,
+            views=(2,),
+            table2_views=2,
+            fit=False,
+            panoptic=False,
+        )
+    )
     assert "## Table 1" in report and "## Table 2" in report and "N. track" in report
     assert "| 2 views: triangulation (true association) |" in report
 

@@ -40,7 +40,7 @@ def test_evaluate_perfect_offset_and_swapped_results(scene, clean):
     assert off["pa_mpjpe"] == pytest.approx(0, abs=1e-6)
     assert off["pve"] == pytest.approx(10.0) and off["marker_mean"] == pytest.approx(10.0)
     swapped = tables.evaluate(scene, clean, _truth(scene, swap_from=3))
-    assert swapped["mpjpe"] == pytest.approx(0, abs=1e-9)      # matching is per frame
+    assert swapped["mpjpe"] == pytest.approx(0, abs=1e-9)  # matching is per frame
     assert swapped["id_switches_3d"] == 2
     assert swapped["idf1_3d"] == pytest.approx(0.5)
     # a person never predicted is missed
@@ -69,8 +69,10 @@ def test_tracking_only_pipeline_scores(scene, clean):
 
 
 def test_markdown_table_formats_and_skips_missing():
-    rows = [{"method": "a", "mpjpe": 12.345, "miss": 0.25, "id_switches_3d": 3},
-            {"method": "b", "mpjpe": float("nan")}]
+    rows = [
+        {"method": "a", "mpjpe": 12.345, "miss": 0.25, "id_switches_3d": 3},
+        {"method": "b", "mpjpe": float("nan")},
+    ]
     md = tables.markdown_table(rows, "method", "method")
     lines = md.splitlines()
     assert lines[0] == "| method | MPJPE mm | missed | ID sw. 3D |"

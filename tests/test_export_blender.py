@@ -62,26 +62,58 @@ def make_scene(tmp: Path, T: int = 8, seed: int = 0):
         present = np.ones(T, bool)
         if pid == 1:
             present[3] = False
-        rest = model.forward(np.zeros((1, J * 3)), betas[None], np.zeros((1, 3)),
-                             np.zeros((1, 3)))
-        anims.append(PersonAnimation(
-            id=pid, rest_vertices=rest.vertices[0], rest_joints=rest.joints[0],
-            parents=np.asarray(model.parents), faces=np.asarray(model.faces),
-            weights=np.asarray(model.weights), poses=poses, Rh=Rh, Th=Th, present=present,
-            joint_names=tuple(model.joint_names)))
+        rest = model.forward(np.zeros((1, J * 3)), betas[None], np.zeros((1, 3)), np.zeros((1, 3)))
+        anims.append(
+            PersonAnimation(
+                id=pid,
+                rest_vertices=rest.vertices[0],
+                rest_joints=rest.joints[0],
+                parents=np.asarray(model.parents),
+                faces=np.asarray(model.faces),
+                weights=np.asarray(model.weights),
+                poses=poses,
+                Rh=Rh,
+                Th=Th,
+                present=present,
+                joint_names=tuple(model.joint_names),
+            )
+        )
         params.append((poses, betas, Rh, Th, present))
     write_scene_glb(tmp / "scene.glb", anims, FPS, W)
     a = anims[0]
-    write_bvh(tmp / "person_0.bvh", a.rest_joints, a.parents, a.poses, a.Rh, a.Th, FPS,
-              a.joint_names, world_to_bvh=W)
+    write_bvh(
+        tmp / "person_0.bvh",
+        a.rest_joints,
+        a.parents,
+        a.poses,
+        a.Rh,
+        a.Th,
+        FPS,
+        a.joint_names,
+        world_to_bvh=W,
+    )
     return model, params, W
 
 
 def run_blender(tmp: Path, frames: list[int]) -> dict:
     out = tmp / "check.json"
-    cmd = ["blender", "-b", "--factory-startup", "--python-exit-code", "1", "--python",
-           str(TOOL), "--", str(tmp / "scene.glb"), str(tmp / "person_0.bvh"), str(out),
-           "--fps", str(FPS), "--frames", ",".join(map(str, frames))]
+    cmd = [
+        "blender",
+        "-b",
+        "--factory-startup",
+        "--python-exit-code",
+        "1",
+        "--python",
+        str(TOOL),
+        "--",
+        str(tmp / "scene.glb"),
+        str(tmp / "person_0.bvh"),
+        str(out),
+        "--fps",
+        str(FPS),
+        "--frames",
+        ",".join(map(str, frames)),
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return json.loads(out.read_text())
@@ -102,8 +134,12 @@ def test_blender_evaluates_glb_and_bvh_like_the_body_model(tmp_path):
             if not present[k]:
                 assert np.ptp(v, axis=0).max() < 1e-6  # scaled to zero while absent
                 continue
-            ref = model.forward(poses[k].reshape(1, -1), betas[None], Rh[k:k + 1],
-                                Th[k:k + 1]).vertices[0] @ W.T
+            ref = (
+                model.forward(
+                    poses[k].reshape(1, -1), betas[None], Rh[k : k + 1], Th[k : k + 1]
+                ).vertices[0]
+                @ W.T
+            )
             assert v.shape == ref.shape  # the importer kept every vertex, in order
             assert np.abs(v - ref).max() < 1e-4, (pid, k, np.abs(v - ref).max())
     # BVH: bone heads are the model's posed joints (Y up)
@@ -113,8 +149,12 @@ def test_blender_evaluates_glb_and_bvh_like_the_body_model(tmp_path):
     names = list(model.joint_names)
     order = [bvh["bones"].index(n) for n in names]
     for k in frames:
-        ref = model.forward(poses[k].reshape(1, -1), betas[None], Rh[k:k + 1], Th[k:k + 1],
-                            vertices=False).joints[0] @ W.T
+        ref = (
+            model.forward(
+                poses[k].reshape(1, -1), betas[None], Rh[k : k + 1], Th[k : k + 1], vertices=False
+            ).joints[0]
+            @ W.T
+        )
         h = np.array(bvh["heads"][str(k)])[order]
         assert np.abs(h - ref).max() < 1e-4, (k, np.abs(h - ref).max())
     # and the glTF's global rotation really is about the model origin: a sanity check that

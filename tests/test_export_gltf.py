@@ -13,8 +13,12 @@ _NC = {"SCALAR": 1, "VEC3": 3, "VEC4": 4, "MAT4": 16}
 def _accessor(doc, blob, i):
     a = doc["accessors"][i]
     v = doc["bufferViews"][a["bufferView"]]
-    arr = np.frombuffer(blob, dtype=_DT[a["componentType"]], count=a["count"] * _NC[a["type"]],
-                        offset=v["byteOffset"])
+    arr = np.frombuffer(
+        blob,
+        dtype=_DT[a["componentType"]],
+        count=a["count"] * _NC[a["type"]],
+        offset=v["byteOffset"],
+    )
     return arr.reshape(a["count"], _NC[a["type"]]) if _NC[a["type"]] > 1 else arr
 
 
@@ -26,9 +30,17 @@ def _random_person(rng, pid, T=5, J=6, V=50):
     w /= w.sum(1, keepdims=True)
     faces = rng.integers(0, V, size=(20, 3))
     return PersonAnimation(
-        id=pid, rest_vertices=verts, rest_joints=joints, parents=parents, faces=faces, weights=w,
-        poses=rng.normal(scale=0.6, size=(T, J, 3)), Rh=rng.normal(size=(T, 3)),
-        Th=rng.normal(size=(T, 3)), present=np.array([True, True, False, True, True][:T]))
+        id=pid,
+        rest_vertices=verts,
+        rest_joints=joints,
+        parents=parents,
+        faces=faces,
+        weights=w,
+        poses=rng.normal(scale=0.6, size=(T, J, 3)),
+        Rh=rng.normal(size=(T, 3)),
+        Th=rng.normal(size=(T, 3)),
+        present=np.array([True, True, False, True, True][:T]),
+    )
 
 
 def _lbs(p, t, weights):
@@ -46,7 +58,7 @@ def _lbs(p, t, weights):
     for i in range(J):
         rel = vh.copy()
         rel[:, :3] -= p.rest_joints[i]
-        out += weights[:, i:i + 1] * (rel @ G[i].T)[:, :3]
+        out += weights[:, i : i + 1] * (rel @ G[i].T)[:, :3]
     return out @ Rotation.from_rotvec(p.Rh[t]).as_matrix().T + p.Th[t]
 
 
@@ -55,9 +67,13 @@ def _evaluate_gltf(doc, blob, t):
     nodes = doc["nodes"]
     local = []
     for n in nodes:
-        local.append({"t": np.array(n.get("translation", [0, 0, 0]), float),
-                      "r": np.array(n.get("rotation", [0, 0, 0, 1]), float),
-                      "s": np.array(n.get("scale", [1, 1, 1]), float)})
+        local.append(
+            {
+                "t": np.array(n.get("translation", [0, 0, 0]), float),
+                "r": np.array(n.get("rotation", [0, 0, 0, 1]), float),
+                "s": np.array(n.get("scale", [1, 1, 1]), float),
+            }
+        )
     anim = doc["animations"][0]
     for ch in anim["channels"]:
         s = anim["samplers"][ch["sampler"]]
@@ -81,17 +97,23 @@ def _evaluate_gltf(doc, blob, t):
         prim = doc["meshes"][n["mesh"]]["primitives"][0]
         pos = _accessor(doc, blob, prim["attributes"]["POSITION"]).astype(float)
         sets = sorted(k for k in prim["attributes"] if k.startswith("JOINTS_"))
-        jnt = np.concatenate([_accessor(doc, blob, prim["attributes"][k]).astype(int)
-                              for k in sets], 1)
-        wts = np.concatenate([_accessor(doc, blob, prim["attributes"]["WEIGHTS" + k[6:]])
-                              .astype(float) for k in sets], 1)
+        jnt = np.concatenate(
+            [_accessor(doc, blob, prim["attributes"][k]).astype(int) for k in sets], 1
+        )
+        wts = np.concatenate(
+            [
+                _accessor(doc, blob, prim["attributes"]["WEIGHTS" + k[6:]]).astype(float)
+                for k in sets
+            ],
+            1,
+        )
         ibm = _accessor(doc, blob, skin["inverseBindMatrices"]).reshape(-1, 4, 4)
         ibm = np.transpose(ibm, (0, 2, 1))  # column-major on disk
         mats = np.stack([W(j) @ ibm[k] for k, j in enumerate(skin["joints"])])
         vh = np.concatenate([pos, np.ones((len(pos), 1))], 1)
         v = np.zeros((len(pos), 3))
         for k in range(jnt.shape[1]):
-            v += wts[:, k:k + 1] * np.einsum("vij,vj->vi", mats[jnt[:, k]], vh)[:, :3]
+            v += wts[:, k : k + 1] * np.einsum("vij,vj->vi", mats[jnt[:, k]], vh)[:, :3]
         out[n["name"]] = v
     return out
 
@@ -101,8 +123,9 @@ def test_glb_skinning_matches_lbs_and_hides_absent_frames(influences):
     rng = np.random.default_rng(0)
     people = [_random_person(rng, 0), _random_person(rng, 3)]
     up = Rotation.from_rotvec([-np.pi / 2, 0, 0]).as_matrix()  # Z-up world -> Y-up glTF
-    doc, blob = read_glb_json(build_glb(people, fps=30.0, world_to_gltf=up,
-                                        max_influences=influences))
+    doc, blob = read_glb_json(
+        build_glb(people, fps=30.0, world_to_gltf=up, max_influences=influences)
+    )
     assert len(doc["skins"]) == 2 and doc["animations"][0]["name"] == "capture"
     attrs = doc["meshes"][0]["primitives"][0]["attributes"]
     assert ("JOINTS_1" in attrs) == (influences == 8)  # 6 joints, all weights non-zero

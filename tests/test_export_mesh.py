@@ -32,8 +32,9 @@ def _read_ply(path):
     color = any(h.endswith("red") for h in header)
     vdt = [("p", "<f4", 3)] + ([("c", "u1", 3)] if color else [])
     verts = np.frombuffer(data, dtype=vdt, count=nv, offset=end)
-    faces = np.frombuffer(data, dtype=[("n", "u1"), ("i", "<i4", 3)], count=nf,
-                          offset=end + verts.nbytes)
+    faces = np.frombuffer(
+        data, dtype=[("n", "u1"), ("i", "<i4", 3)], count=nf, offset=end + verts.nbytes
+    )
     assert end + verts.nbytes + faces.nbytes == len(data)
     return header, verts, faces
 

@@ -44,9 +44,20 @@ def _validator_dir() -> Path | None:
         return None
     folder.mkdir(parents=True, exist_ok=True)
     try:
-        subprocess.run(["npm", "install", "--prefix", str(folder), "--no-audit", "--no-fund",
-                        f"gltf-validator@{VERSION}"], capture_output=True, timeout=180,
-                       check=True)
+        subprocess.run(
+            [
+                "npm",
+                "install",
+                "--prefix",
+                str(folder),
+                "--no-audit",
+                "--no-fund",
+                f"gltf-validator@{VERSION}",
+            ],
+            capture_output=True,
+            timeout=180,
+            check=True,
+        )
     except (subprocess.SubprocessError, OSError):
         return None
     return pkg if (pkg / "package.json").exists() else None
@@ -61,8 +72,9 @@ def validator(tmp_path_factory):
     script.write_text(_SCRIPT)
 
     def run(glb: Path) -> dict:
-        proc = subprocess.run(["node", str(script), str(pkg), str(glb)], capture_output=True,
-                              text=True, timeout=120)
+        proc = subprocess.run(
+            ["node", str(script), str(pkg), str(glb)], capture_output=True, text=True, timeout=120
+        )
         assert proc.returncode == 0, proc.stderr
         return json.loads(proc.stdout)
 
@@ -82,17 +94,24 @@ def _scene(tmp_path: Path, T: int = 6, influences: int = 1) -> Path:
     anims = []
     for pid, length in ((0, T), (4, T - 2)):  # the second person's track ends early
         betas = rng.normal(scale=0.3, size=model.num_betas)
-        rest = model.forward(np.zeros((1, J * 3)), betas[None], np.zeros((1, 3)),
-                             np.zeros((1, 3)))
+        rest = model.forward(np.zeros((1, J * 3)), betas[None], np.zeros((1, 3)), np.zeros((1, 3)))
         present = np.ones(length, bool)
         present[1] = False
-        anims.append(PersonAnimation(
-            id=pid, rest_vertices=rest.vertices[0], rest_joints=rest.joints[0],
-            parents=np.asarray(model.parents), faces=np.asarray(model.faces),
-            weights=weights,
-            poses=rng.normal(scale=0.4, size=(length, J, 3)),
-            Rh=rng.normal(scale=0.5, size=(length, 3)), Th=rng.normal(size=(length, 3)),
-            present=present, joint_names=tuple(model.joint_names)))
+        anims.append(
+            PersonAnimation(
+                id=pid,
+                rest_vertices=rest.vertices[0],
+                rest_joints=rest.joints[0],
+                parents=np.asarray(model.parents),
+                faces=np.asarray(model.faces),
+                weights=weights,
+                poses=rng.normal(scale=0.4, size=(length, J, 3)),
+                Rh=rng.normal(scale=0.5, size=(length, 3)),
+                Th=rng.normal(size=(length, 3)),
+                present=present,
+                joint_names=tuple(model.joint_names),
+            )
+        )
     path = tmp_path / "scene.glb"
     W = rotation_between(np.array([0.0, 0, 1]), np.array([0.0, 1, 0]))
     write_scene_glb(path, anims, 30.0, W)
@@ -122,9 +141,15 @@ def test_validator_catches_a_broken_file(tmp_path, validator):
     js += b" " * ((-len(js)) % 4)
     import struct
 
-    data = b"".join([struct.pack("<4sII", b"glTF", 2, 28 + len(js) + len(blob)),
-                     struct.pack("<I4s", len(js), b"JSON"), js,
-                     struct.pack("<I4s", len(blob), b"BIN\0"), blob])
+    data = b"".join(
+        [
+            struct.pack("<4sII", b"glTF", 2, 28 + len(js) + len(blob)),
+            struct.pack("<I4s", len(js), b"JSON"),
+            js,
+            struct.pack("<I4s", len(blob), b"BIN\0"),
+            blob,
+        ]
+    )
     bad = tmp_path / "bad.glb"
     bad.write_bytes(data)
     assert validator(bad)["issues"]["numErrors"] > 0

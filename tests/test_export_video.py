@@ -12,8 +12,9 @@ import pytest
 
 from closecap.viz.video import H264, MP4V, VideoWriter, even_size, ffmpeg_executable
 
-needs_ffmpeg = pytest.mark.skipif(ffmpeg_executable() is None,
-                                  reason="imageio-ffmpeg not installed (render extra)")
+needs_ffmpeg = pytest.mark.skipif(
+    ffmpeg_executable() is None, reason="imageio-ffmpeg not installed (render extra)"
+)
 
 
 def _frames(n=12, h=121, w=161):
@@ -34,8 +35,12 @@ def _read(path):
         if not ok:
             break
         frames.append(f)
-    info = (int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
-            int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)), cap.get(cv2.CAP_PROP_FPS))
+    info = (
+        int(cap.get(cv2.CAP_PROP_FRAME_COUNT)),
+        int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
+        int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+        cap.get(cv2.CAP_PROP_FPS),
+    )
     cap.release()
     return frames, info
 
@@ -125,19 +130,33 @@ def _chromium_probe(tmp_path, video_name: str) -> str:
     page.write_text(_PAGE.replace("VIDEO", video_name))
     exe = shutil.which("chromium") or shutil.which("chromium-browser")
     proc = subprocess.run(
-        [exe, "--headless", "--no-sandbox", "--disable-gpu", "--mute-audio",
-         f"--user-data-dir={tmp_path / 'profile'}", "--allow-file-access-from-files",
-         "--virtual-time-budget=8000", "--dump-dom", page.as_uri()],
-        capture_output=True, text=True, timeout=90)
+        [
+            exe,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--mute-audio",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            "--allow-file-access-from-files",
+            "--virtual-time-budget=8000",
+            "--dump-dom",
+            page.as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=90,
+    )
     dom = proc.stdout
     start = dom.find('<pre id="r">')
-    return dom[start + 12:dom.find("</pre>", start)] if start >= 0 else dom[-500:]
+    return dom[start + 12 : dom.find("</pre>", start)] if start >= 0 else dom[-500:]
 
 
 @pytest.mark.slow
 @needs_ffmpeg
-@pytest.mark.skipif(shutil.which("chromium") is None and shutil.which("chromium-browser") is None,
-                    reason="chromium not installed")
+@pytest.mark.skipif(
+    shutil.which("chromium") is None and shutil.which("chromium-browser") is None,
+    reason="chromium not installed",
+)
 def test_chromium_plays_the_h264_video(tmp_path):
     with VideoWriter(tmp_path / "h264.mp4", fps=25) as w:
         for f in _frames(25):

@@ -16,12 +16,16 @@ def _setup(tmp_path):
     np.savez(tmp_path / "stick.npz", **arrays)
     model = build_model(arrays)
     rig = ring_cameras(4)
-    cams = [Camera(name=c.name, K=c.K, dist=np.zeros(5), R=c.R, t=c.t, width=1000,
-                   height=1000) for c in rig]
+    cams = [
+        Camera(name=c.name, K=c.K, dist=np.zeros(5), R=c.R, t=c.t, width=1000, height=1000)
+        for c in rig
+    ]
     write_calibration(cams, tmp_path / "calib", "easymocap")
     rng = np.random.default_rng(0)
-    people = {0: smooth_motion(rng, 3, [0.2, 0, 0, 0], [0, 0, 0.3], [0.5, 0, 0]),
-              1: smooth_motion(rng, 3, [-0.2, 0, 0, 0], [0, 0, 3.0], [-0.5, 0, 0])}
+    people = {
+        0: smooth_motion(rng, 3, [0.2, 0, 0, 0], [0, 0, 0.3], [0.5, 0, 0]),
+        1: smooth_motion(rng, 3, [-0.2, 0, 0, 0], [0, 0, 3.0], [-0.5, 0, 0]),
+    }
     frames, truth = make_tracks(model, rig, people, rng, noise_px=1.0)
     for ft in frames:
         write_tracks_frame(tmp_path / "tracks", ft, [c.name for c in cams])
@@ -31,9 +35,21 @@ def _setup(tmp_path):
 def test_fit_command_writes_easymocap_json(tmp_path, capsys):
     model, truth = _setup(tmp_path)
     out = tmp_path / "fit"
-    code = cli.main(["fit", "--tracks", str(tmp_path / "tracks"), "--calib",
-                     str(tmp_path / "calib"), "--out", str(out), "--model",
-                     str(tmp_path / "stick.npz"), "--prior", "gaussian"])
+    code = cli.main(
+        [
+            "fit",
+            "--tracks",
+            str(tmp_path / "tracks"),
+            "--calib",
+            str(tmp_path / "calib"),
+            "--out",
+            str(out),
+            "--model",
+            str(tmp_path / "stick.npz"),
+            "--prior",
+            "gaussian",
+        ]
+    )
     assert code == 0
     assert "person-frames" in capsys.readouterr().out
     smpl = json.loads((out / "smpl" / "000002.json").read_text())
@@ -53,8 +69,17 @@ def test_fit_command_writes_easymocap_json(tmp_path, capsys):
 
 
 def test_fit_command_reports_missing_tracks(tmp_path, capsys):
-    code = cli.main(["fit", "--tracks", str(tmp_path / "nope"), "--calib", str(tmp_path),
-                     "--out", str(tmp_path / "o")])
+    code = cli.main(
+        [
+            "fit",
+            "--tracks",
+            str(tmp_path / "nope"),
+            "--calib",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
     assert code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "closecap: error" in err and "nope" in err

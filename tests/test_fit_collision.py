@@ -13,8 +13,9 @@ from closecap.fit.collision import (
 
 def _body(shift):
     model = stick_body_model()
-    kp = model.keypoints(np.zeros((1, 72)), np.zeros((1, 4)), np.zeros((1, 3)),
-                         np.asarray(shift, float)[None])
+    kp = model.keypoints(
+        np.zeros((1, 72)), np.zeros((1, 4)), np.zeros((1, 3)), np.asarray(shift, float)[None]
+    )
     return kp
 
 

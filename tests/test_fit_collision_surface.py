@@ -67,15 +67,19 @@ def test_posed_samples_are_the_skinned_vertices(model, proxy):
     assert np.median(cos) > 0.99 and np.mean(cos > 0.9) > 0.9
     # normals of a few samples alone are those of the full set
     idx = np.array([5, 0, 77])
-    np.testing.assert_allclose(contact.pose_surface(proxy, poses, betas, Rh, Th)
-                               .normals_of(1, idx), posed.normals[1, idx], atol=1e-15)
+    np.testing.assert_allclose(
+        contact.pose_surface(proxy, poses, betas, Rh, Th).normals_of(1, idx),
+        posed.normals[1, idx],
+        atol=1e-15,
+    )
     # the shaped samples are remembered per betas: the same shapes in a new pose, and
     # other betas give other shapes
     again = contact.pose_surface(proxy, poses + 0.1, betas, Rh, Th)
     assert again.shaped is posed.shaped and not again.shaped.flags.writeable
     other = contact.pose_surface(proxy, poses, betas + 0.5, Rh, Th)
-    np.testing.assert_allclose(other.points, model.forward(poses, betas + 0.5, Rh, Th)
-                               .vertices[:, proxy.index], atol=1e-12)
+    np.testing.assert_allclose(
+        other.points, model.forward(poses, betas + 0.5, Rh, Th).vertices[:, proxy.index], atol=1e-12
+    )
 
 
 def test_surface_jacobian_matches_finite_differences(model, proxy):
@@ -88,16 +92,18 @@ def test_surface_jacobian_matches_finite_differences(model, proxy):
     x = np.concatenate([poses[1], betas[1], Rh[1], Th[1]])
 
     def f(z):
-        return contact.pose_surface(proxy, z[: J * 3], z[J * 3: J * 3 + nb],
-                                    z[J * 3 + nb: J * 3 + nb + 3], z[-3:]).points[0, idx]
+        return contact.pose_surface(
+            proxy, z[: J * 3], z[J * 3 : J * 3 + nb], z[J * 3 + nb : J * 3 + nb + 3], z[-3:]
+        ).points[0, idx]
 
     h = 1e-6
     fd = np.stack([(f(x + h * e) - f(x - h * e)) / (2 * h) for e in np.eye(len(x))], -1)
     np.testing.assert_allclose(G, fd, atol=1e-8)
     G0 = contact.surface_jacobian(proxy, posed, 1, idx, betas=False)
-    assert not G0[..., J * 3: J * 3 + nb].any()
-    np.testing.assert_allclose(np.delete(G0, np.s_[J * 3: J * 3 + nb], -1),
-                               np.delete(G, np.s_[J * 3: J * 3 + nb], -1))
+    assert not G0[..., J * 3 : J * 3 + nb].any()
+    np.testing.assert_allclose(
+        np.delete(G0, np.s_[J * 3 : J * 3 + nb], -1), np.delete(G, np.s_[J * 3 : J * 3 + nb], -1)
+    )
 
 
 def test_find_contacts_on_a_sphere():
@@ -123,8 +129,9 @@ def test_contact_rows_jacobians_match_finite_differences(model, proxy):
     r, Ja, Jb = contact.contact_rows(proxy, posed, 0, 1, weight=4.0)
     assert r.size > 10 and (r > 0).all()
     J, nb = model.num_joints, model.num_betas
-    a_in_b = contact.find_contacts(posed.points[0], posed.points[1], posed.normals[1],
-                                   na=posed.normals[0])
+    a_in_b = contact.find_contacts(
+        posed.points[0], posed.points[1], posed.normals[1], na=posed.normals[0]
+    )
     na = len(a_in_b.i)
     assert 0 < na < r.size
 
@@ -134,8 +141,11 @@ def test_contact_rows_jacobians_match_finite_differences(model, proxy):
 
     h = 1e-7
     P = np.concatenate([poses, betas, Rh, Th], axis=1)
-    cols = list(range(3, 12)) + list(range(J * 3, J * 3 + nb)) + list(range(P.shape[1] - 6,
-                                                                           P.shape[1]))
+    cols = (
+        list(range(3, 12))
+        + list(range(J * 3, J * 3 + nb))
+        + list(range(P.shape[1] - 6, P.shape[1]))
+    )
     for who, Jw in ((0, Ja), (1, Jb)):
         # exact where the normal does not move: translations (all rows), and the body's
         # own points against the other's fixed normals (its "in the other" rows)
@@ -144,8 +154,8 @@ def test_contact_rows_jacobians_match_finite_differences(model, proxy):
             Pp, Pm = P.copy(), P.copy()
             Pp[who, c] += h
             Pm[who, c] -= h
-            args_p = (Pp[:, :J * 3], Pp[:, J * 3:J * 3 + nb], Pp[:, -6:-3], Pp[:, -3:])
-            args_m = (Pm[:, :J * 3], Pm[:, J * 3:J * 3 + nb], Pm[:, -6:-3], Pm[:, -3:])
+            args_p = (Pp[:, : J * 3], Pp[:, J * 3 : J * 3 + nb], Pp[:, -6:-3], Pp[:, -3:])
+            args_m = (Pm[:, : J * 3], Pm[:, J * 3 : J * 3 + nb], Pm[:, -6:-3], Pm[:, -3:])
             rp, rm = rows(*args_p), rows(*args_m)
             assert rp.shape == r.shape and rm.shape == r.shape
             fd = (rp - rm) / (2 * h)
@@ -158,8 +168,9 @@ def test_problem_uses_the_surface_and_its_gradient(model, monkeypatch):
     rig = None  # no data term in this stage
     poses, betas, Rh, Th = _face_to_face(model, 0.15)
     K = 23
-    units = [Unit(p, 0, np.zeros((0, K, 2)), np.zeros((0, K)), np.zeros(0), betas[p])
-             for p in range(2)]
+    units = [
+        Unit(p, 0, np.zeros((0, K, 2)), np.zeros((0, K)), np.zeros(0), betas[p]) for p in range(2)
+    ]
     cfg = FitConfig(temporal_pose_weight=0.0, temporal_trans_weight=0.0)
     stage = Stage(0.0, 0.0, data_weight=0.0)
 
@@ -189,9 +200,12 @@ def test_problem_uses_the_surface_and_its_gradient(model, monkeypatch):
     c_lin = prob.evaluate(apart, stage)[0]
     for z in (x, apart):  # the cost alone (no normal equations) is the same
         assert prob.cost(z, stage) == pytest.approx(prob.evaluate(z, stage)[0], rel=1e-12)
-    (r0, Ja, Jb, _), = prob._contact_rows([(0, 1)], x)
-    r = r0 + Ja @ (prob._local(apart, 0) - prob._local(x, 0)) \
+    ((r0, Ja, Jb, _),) = prob._contact_rows([(0, 1)], x)
+    r = (
+        r0
+        + Ja @ (prob._local(apart, 0) - prob._local(x, 0))
         + Jb @ (prob._local(apart, 1) - prob._local(x, 1))
+    )
     np.testing.assert_allclose(c_lin, 0.5 * np.sum(np.maximum(r, 0) ** 2), rtol=1e-9)
     # with several linearisations allowed, a move beyond the slack finds the contacts
     # again: the cost of a fresh problem there
@@ -199,16 +213,18 @@ def test_problem_uses_the_surface_and_its_gradient(model, monkeypatch):
     relin = FitProblem(model, rig, NoPrior(), units, cfg, pairs=[(0, 1)])
     relin.evaluate(x, stage)
     fresh = FitProblem(model, rig, NoPrior(), units, cfg, pairs=[(0, 1)])
-    np.testing.assert_allclose(relin.evaluate(apart, stage)[0],
-                               fresh.evaluate(apart, stage)[0], rtol=1e-12)
+    np.testing.assert_allclose(
+        relin.evaluate(apart, stage)[0], fresh.evaluate(apart, stage)[0], rtol=1e-12
+    )
     assert len(relin._contact_lins) == 2
     # 3 m apart: gated out
     far = prob.pack(poses[:, 3:], Rh, Th + np.array([[0, 0, 0], [0, -3.0, 0]]))
     cost, H, g = prob.evaluate(far, stage)
     assert cost == 0.0 and not g.any()
     # sphere proxy on request, and for meshless models
-    assert not FitProblem(model, rig, NoPrior(), units, FitConfig(collision_proxy="spheres"),
-                          pairs=[(0, 1)])._use_surface()
+    assert not FitProblem(
+        model, rig, NoPrior(), units, FitConfig(collision_proxy="spheres"), pairs=[(0, 1)]
+    )._use_surface()
     assert not contact.has_surface(stick_body_model())
 
 
@@ -275,11 +291,22 @@ def test_surface_rows_with_free_shapes_and_three_people(model):
             return np.zeros((len(pose_body), 0)), np.zeros((len(pose_body), 0, 69))
 
     def problem(order, free):
-        units = [Unit(p, 0, np.zeros((0, K, 2)), np.zeros((0, K)), np.zeros(0), betas[0],
-                      shape_group=0 if free else None) for p in order]
+        units = [
+            Unit(
+                p,
+                0,
+                np.zeros((0, K, 2)),
+                np.zeros((0, K)),
+                np.zeros(0),
+                betas[0],
+                shape_group=0 if free else None,
+            )
+            for p in order
+        ]
         pairs = [(0, 1), (0, 2), (1, 2)]
-        return FitProblem(model, None, NoPrior(), units, cfg, num_shape_groups=int(free),
-                          pairs=pairs)
+        return FitProblem(
+            model, None, NoPrior(), units, cfg, num_shape_groups=int(free), pairs=pairs
+        )
 
     fast = problem([0, 1, 2], False)  # the touching pair is adjacent: fast path
     slow = problem([0, 2, 1], False)  # ... now it is the pair (0, 2): general path

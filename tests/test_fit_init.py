@@ -15,8 +15,16 @@ def test_kabsch_recovers_rotation_and_translation():
     np.testing.assert_allclose(tf, t, atol=1e-12)
 
 
-@pytest.mark.parametrize("rv", [[0, 0, 0], [0.1, 0.2, -0.3], [0, 0, np.pi - 1e-6],
-                                [np.pi / np.sqrt(2), np.pi / np.sqrt(2), 0], [2.0, -1.0, 0.5]])
+@pytest.mark.parametrize(
+    "rv",
+    [
+        [0, 0, 0],
+        [0.1, 0.2, -0.3],
+        [0, 0, np.pi - 1e-6],
+        [np.pi / np.sqrt(2), np.pi / np.sqrt(2), 0],
+        [2.0, -1.0, 0.5],
+    ],
+)
 def test_rotvec_round_trip(rv):
     rv = np.asarray(rv, float)
     back = rotmat_to_rotvec(rodrigues(rv))

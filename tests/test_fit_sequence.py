@@ -27,8 +27,9 @@ def _mpjpe(model, out, truth):
     errs = []
     for fb in out:
         for b in fb.people:
-            errs.append(np.linalg.norm(fitted_keypoints(model, b) - truth[b.id][fb.frame],
-                                       axis=1).mean())
+            errs.append(
+                np.linalg.norm(fitted_keypoints(model, b) - truth[b.id][fb.frame], axis=1).mean()
+            )
     return 1000 * float(np.mean(errs))
 
 
@@ -93,9 +94,15 @@ def test_a_disagreeing_view_is_down_weighted(model):
     frames, truth = make_tracks(model, cams, {0: seq}, rng, noise_px=1.5, corrupt=corrupt)
     base = dict(shape_window=2, shape_samples=2, collision_weight=0.0)
     robust = list(fit_sequence(frames, cams, model, FitConfig(**base), prior=PRIOR))
-    naive = list(fit_sequence(frames, cams, model,
-                              FitConfig(view_robust=False, sigma_rel=None, sigma_px=1e4, **base),
-                              prior=PRIOR))
+    naive = list(
+        fit_sequence(
+            frames,
+            cams,
+            model,
+            FitConfig(view_robust=False, sigma_rel=None, sigma_px=1e4, **base),
+            prior=PRIOR,
+        )
+    )
     e_robust, e_naive = _mpjpe(model, robust, truth), _mpjpe(model, naive, truth)
     assert e_robust < 10.0
     assert e_robust < 0.5 * e_naive
@@ -111,18 +118,26 @@ def test_collision_keeps_close_bodies_apart(model):
     # bias: person 1's 2D comes from a body 8 cm closer to person 0
     shifted = [(p, be, Rh, Th + [0, 0.08, 0]) for p, be, Rh, Th in b]
     biased, _ = make_tracks(model, cams, {0: a, 1: shifted}, rng, noise_px=0.5, skel_noise=0.0)
-    frames = [type(fr)(fr.frame, (fr.people[0], bf.people[1]))
-              for fr, bf in zip(frames, biased, strict=True)]
+    frames = [
+        type(fr)(fr.frame, (fr.people[0], bf.people[1]))
+        for fr, bf in zip(frames, biased, strict=True)
+    ]
     radii = model_radii(model)  # what the fitter uses for this model
     true_overlap = max_overlap(truth[0][0], truth[1][0], radii=radii)
     res = {}
     for w in (0.0, 2e6):
-        cfg = FitConfig(collision_weight=w, shape_window=1, shape_samples=1,
-                        temporal_pose_weight=0.0, temporal_trans_weight=0.0)
+        cfg = FitConfig(
+            collision_weight=w,
+            shape_window=1,
+            shape_samples=1,
+            temporal_pose_weight=0.0,
+            temporal_trans_weight=0.0,
+        )
         out = list(fit_sequence(frames, cams, model, cfg, prior=PRIOR))
         last = out[-1].people
-        res[w] = max_overlap(fitted_keypoints(model, last[0]), fitted_keypoints(model, last[1]),
-                             radii=radii)
+        res[w] = max_overlap(
+            fitted_keypoints(model, last[0]), fitted_keypoints(model, last[1]), radii=radii
+        )
     assert res[0.0] > true_overlap + 0.04
     assert res[2e6] < true_overlap + 0.01
 
@@ -148,10 +163,12 @@ def test_error_falls_with_more_views(model):
     errs = []
     for n in (2, 8):
         cams = ring_cameras(n)
-        frames, truth = make_tracks(model, cams, {0: seq}, np.random.default_rng(9),
-                                    noise_px=4.0)
-        out = list(itertools.islice(fit_sequence(
-            frames, cams, model, FitConfig(shape_window=2), prior=PRIOR), 2))
+        frames, truth = make_tracks(model, cams, {0: seq}, np.random.default_rng(9), noise_px=4.0)
+        out = list(
+            itertools.islice(
+                fit_sequence(frames, cams, model, FitConfig(shape_window=2), prior=PRIOR), 2
+            )
+        )
         errs.append(_mpjpe(model, out, truth))
     assert errs[1] < errs[0]
 
@@ -169,9 +186,16 @@ def test_one_view_is_fitted_from_a_monocular_placement(model):
         return kp2d
 
     frames, truth = make_tracks(model, cams, {0: seq}, rng, noise_px=1.0, corrupt=one_view)
-    frames = [type(fr)(fr.frame, tuple(type(p)(p.id, p.detection_index, p.keypoints2d,
-                                                np.zeros((23, 4))) for p in fr.people))
-              for fr in frames]
+    frames = [
+        type(fr)(
+            fr.frame,
+            tuple(
+                type(p)(p.id, p.detection_index, p.keypoints2d, np.zeros((23, 4)))
+                for p in fr.people
+            ),
+        )
+        for fr in frames
+    ]
     out = list(fit_sequence(frames, cams, model, FitConfig(min_views=1), prior=PRIOR))
     body = out[0].people[0]
     assert body.extra["reprojection_px"] < 5.0
@@ -185,14 +209,18 @@ def test_a_jump_the_warm_start_cannot_follow_is_recovered(model):
     wrong way (high reprojection error) and the refit from scratch takes over."""
     rng = np.random.default_rng(7)
     cams = ring_cameras(6)
-    seq = smooth_motion(rng, 6, [0.2, 0.0, 0.0, 0.0], [0, 0, 0.3], [0.2, 0.1, 0.0],
-                        scale=0.15, step=0.01)
+    seq = smooth_motion(
+        rng, 6, [0.2, 0.0, 0.0, 0.0], [0, 0, 0.3], [0.2, 0.1, 0.0], scale=0.15, step=0.01
+    )
     seq[5] = (seq[5][0], seq[5][1], np.array([0, 0, 0.3 + np.pi]), seq[5][3] + [0.5, 0, 0])
     frames, truth = make_tracks(model, cams, {0: seq}, rng, noise_px=1.0)
     res = {}
     for rf in (0.0, 2.0):
-        out = list(fit_sequence(frames, cams, model, FitConfig(shape_window=3,
-                                                              recover_factor=rf), prior=PRIOR))
+        out = list(
+            fit_sequence(
+                frames, cams, model, FitConfig(shape_window=3, recover_factor=rf), prior=PRIOR
+            )
+        )
         last = out[5].people[0]
         err = np.linalg.norm(fitted_keypoints(model, last) - truth[0][5], axis=1).mean()
         res[rf] = (1000 * err, last.extra["init"])

@@ -15,8 +15,15 @@ def _problem(seed=0):
         return p[0] * np.exp(p[1] * t) + p[2] * np.sin(p[3] * t) - y
 
     def jac(p):
-        return np.stack([np.exp(p[1] * t), p[0] * t * np.exp(p[1] * t), np.sin(p[3] * t),
-                         p[2] * t * np.cos(p[3] * t)], axis=1)
+        return np.stack(
+            [
+                np.exp(p[1] * t),
+                p[0] * t * np.exp(p[1] * t),
+                np.sin(p[3] * t),
+                p[2] * t * np.cos(p[3] * t),
+            ],
+            axis=1,
+        )
 
     y = p_true[0] * np.exp(p_true[1] * t) + p_true[2] * np.sin(p_true[3] * t)
     y = y + rng.normal(0, 0.01, t.shape)
@@ -33,8 +40,7 @@ def _problem(seed=0):
 def test_solvers_agree_with_scipy(method):
     resid, jac, evaluate, x0 = _problem()
     ref = least_squares(resid, x0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
-    res = solve(evaluate, x0, method=method, max_iterations=100, step_tol=1e-10,
-                cost_rtol=1e-14)
+    res = solve(evaluate, x0, method=method, max_iterations=100, step_tol=1e-10, cost_rtol=1e-14)
     assert res.converged
     np.testing.assert_allclose(res.x, ref.x, atol=1e-6)
     assert abs(res.cost - ref.cost) < 1e-9
@@ -47,8 +53,9 @@ def test_rosenbrock_from_far_away():
         return 0.5 * float(r @ r), J.T @ J, J.T @ r
 
     for fn in (levenberg_marquardt, powell_dogleg):
-        res = fn(evaluate, np.array([-1.2, 1.0]), max_iterations=200, step_tol=1e-12,
-                 cost_rtol=1e-16)
+        res = fn(
+            evaluate, np.array([-1.2, 1.0]), max_iterations=200, step_tol=1e-12, cost_rtol=1e-16
+        )
         np.testing.assert_allclose(res.x, [1.0, 1.0], atol=1e-6)
 
 
@@ -89,9 +96,9 @@ def test_block_solvers_match_dense_solve():
     J = np.zeros((600, n))
     for u in range(s):
         rows = slice(u * 100, (u + 1) * 100)
-        J[rows, u * n_u:(u + 1) * n_u] = rng.normal(size=(100, n_u))
-        J[rows, n - nb:] = rng.normal(size=(100, nb))
-    J[:5, :2 * n_u] += rng.normal(size=(5, 2 * n_u))  # collision-like coupling of units 0, 1
+        J[rows, u * n_u : (u + 1) * n_u] = rng.normal(size=(100, n_u))
+        J[rows, n - nb :] = rng.normal(size=(100, nb))
+    J[:5, : 2 * n_u] += rng.normal(size=(5, 2 * n_u))  # collision-like coupling of units 0, 1
     H = J.T @ J
     b = rng.normal(size=n)
     blocks = [np.arange(u * n_u, (u + 1) * n_u) for u in range(s)] + [np.arange(n - nb, n)]
@@ -99,7 +106,7 @@ def test_block_solvers_match_dense_solve():
     np.testing.assert_allclose(_block_pcg(H, b, blocks), ref, rtol=1e-7, atol=1e-9)
     np.testing.assert_allclose(_block_cholesky_solve(H, b, blocks), ref, rtol=1e-9, atol=1e-11)
     # shared block first (dense fill-in) works too
-    perm = np.r_[n - nb:n, 0:n - nb]
+    perm = np.r_[n - nb : n, 0 : n - nb]
     blocks2 = [np.arange(nb)] + [nb + np.arange(u * n_u, (u + 1) * n_u) for u in range(s)]
     x2 = _block_cholesky_solve(H[np.ix_(perm, perm)], b[perm], blocks2)
     np.testing.assert_allclose(x2, ref[perm], rtol=1e-9, atol=1e-11)
@@ -127,8 +134,9 @@ def test_final_rtol_ends_on_a_cost_only_evaluation(method):
     n_full = len(calls)
     assert all(kind == "full" for kind, _ in calls)  # no final_rtol: cost never called
     calls.clear()
-    res = solve(full, x0, method=method, max_iterations=50, cost_rtol=1e-10, cost=cost,
-                final_rtol=1e-2)
+    res = solve(
+        full, x0, method=method, max_iterations=50, cost_rtol=1e-10, cost=cost, final_rtol=1e-2
+    )
     kinds = [kind for kind, _ in calls]
     assert kinds[-1] == "cost" and kinds.count("full") < n_full
     np.testing.assert_array_equal(res.x, calls[-1][1])  # it ended where only the cost was seen

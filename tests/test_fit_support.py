@@ -11,25 +11,64 @@ from __future__ import annotations
 
 import numpy as np
 
-PARENTS = np.array([-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19,
-                    20, 21])
+PARENTS = np.array(
+    [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21]
+)
 # SMPL-like rest joints (metres, Z up, facing -Y): pelvis, l/r hip, spine1, l/r knee, spine2,
 # l/r ankle, spine3, l/r foot, neck, l/r collar, head, l/r shoulder, l/r elbow, l/r wrist, l/r hand
-REST = np.array([
-    [0, 0, 0.95], [0.09, 0, 0.88], [-0.09, 0, 0.88], [0, 0, 1.05], [0.10, 0, 0.50],
-    [-0.10, 0, 0.50], [0, 0, 1.18], [0.10, 0.02, 0.09], [-0.10, 0.02, 0.09], [0, 0, 1.25],
-    [0.11, -0.10, 0.02], [-0.11, -0.10, 0.02], [0, 0, 1.45], [0.07, 0, 1.40], [-0.07, 0, 1.40],
-    [0, -0.02, 1.58], [0.18, 0, 1.42], [-0.18, 0, 1.42], [0.45, 0, 1.42], [-0.45, 0, 1.42],
-    [0.70, 0, 1.42], [-0.70, 0, 1.42], [0.78, 0, 1.42], [-0.78, 0, 1.42],
-])
+REST = np.array(
+    [
+        [0, 0, 0.95],
+        [0.09, 0, 0.88],
+        [-0.09, 0, 0.88],
+        [0, 0, 1.05],
+        [0.10, 0, 0.50],
+        [-0.10, 0, 0.50],
+        [0, 0, 1.18],
+        [0.10, 0.02, 0.09],
+        [-0.10, 0.02, 0.09],
+        [0, 0, 1.25],
+        [0.11, -0.10, 0.02],
+        [-0.11, -0.10, 0.02],
+        [0, 0, 1.45],
+        [0.07, 0, 1.40],
+        [-0.07, 0, 1.40],
+        [0, -0.02, 1.58],
+        [0.18, 0, 1.42],
+        [-0.18, 0, 1.42],
+        [0.45, 0, 1.42],
+        [-0.45, 0, 1.42],
+        [0.70, 0, 1.42],
+        [-0.70, 0, 1.42],
+        [0.78, 0, 1.42],
+        [-0.78, 0, 1.42],
+    ]
+)
 # keypoint -> (joint, offset in rest frame)
 KP_ATTACH = [
-    (15, (0, -0.10, 0.05)), (15, (0.03, -0.08, 0.08)), (15, (-0.03, -0.08, 0.08)),
-    (15, (0.07, 0.0, 0.06)), (15, (-0.07, 0.0, 0.06)), (16, (0, 0, 0)), (17, (0, 0, 0)),
-    (18, (0, 0, 0)), (19, (0, 0, 0)), (20, (0, 0, 0)), (21, (0, 0, 0)), (1, (0, 0, 0)),
-    (2, (0, 0, 0)), (4, (0, 0, 0)), (5, (0, 0, 0)), (7, (0, 0, 0)), (8, (0, 0, 0)),
-    (10, (0.02, -0.05, 0)), (10, (0.06, -0.03, 0)), (7, (0, 0.05, -0.07)),
-    (11, (-0.02, -0.05, 0)), (11, (-0.06, -0.03, 0)), (8, (0, 0.05, -0.07)),
+    (15, (0, -0.10, 0.05)),
+    (15, (0.03, -0.08, 0.08)),
+    (15, (-0.03, -0.08, 0.08)),
+    (15, (0.07, 0.0, 0.06)),
+    (15, (-0.07, 0.0, 0.06)),
+    (16, (0, 0, 0)),
+    (17, (0, 0, 0)),
+    (18, (0, 0, 0)),
+    (19, (0, 0, 0)),
+    (20, (0, 0, 0)),
+    (21, (0, 0, 0)),
+    (1, (0, 0, 0)),
+    (2, (0, 0, 0)),
+    (4, (0, 0, 0)),
+    (5, (0, 0, 0)),
+    (7, (0, 0, 0)),
+    (8, (0, 0, 0)),
+    (10, (0.02, -0.05, 0)),
+    (10, (0.06, -0.03, 0)),
+    (7, (0, 0.05, -0.07)),
+    (11, (-0.02, -0.05, 0)),
+    (11, (-0.06, -0.03, 0)),
+    (8, (0, 0.05, -0.07)),
 ]
 
 
@@ -68,7 +107,9 @@ class StickModel:
         # shape basis: overall scale, limb length, width, random
         self.shapedirs = np.zeros((24, 3, 4))
         self.shapedirs[:, :, 0] = REST * 0.05
-        self.shapedirs[16:, 0, 1] = np.sign(REST[16:, 0]) * np.array([0, 0, 1, 1, 2, 2, 2, 2]) * .02
+        self.shapedirs[16:, 0, 1] = (
+            np.sign(REST[16:, 0]) * np.array([0, 0, 1, 1, 2, 2, 2, 2]) * 0.02
+        )
         self.shapedirs[:, 0, 2] = REST[:, 0] * 0.1
         self.shapedirs[:, :, 3] = rng.normal(0, 0.005, (24, 3))
 
@@ -91,7 +132,8 @@ class StickModel:
         kp = Gt[:, jidx] + np.einsum("bkij,kj->bki", Gr[:, jidx], off)
         Rg = rodrigues(Rh)
         return np.einsum("bij,bkj->bki", Rg, kp) + Th[:, None, :], np.einsum(
-            "bij,bkj->bki", Rg, Gt) + Th[:, None, :]
+            "bij,bkj->bki", Rg, Gt
+        ) + Th[:, None, :]
 
     def forward_keypoints(self, poses, betas, Rh, Th):
         return self._forward(*(np.asarray(a, float) for a in (poses, betas, Rh, Th)))[0]
@@ -103,9 +145,13 @@ class StickModel:
         nj, nb = 72, 4
         pert = np.concatenate([x[:, None] + eps * np.eye(N), x[:, None] - eps * np.eye(N)], 1)
         flat = np.concatenate([x[:, None], pert], axis=1).reshape(-1, N)
-        kp = self._forward(flat[:, :nj], flat[:, nj:nj + nb], flat[:, nj + nb:nj + nb + 3],
-                           flat[:, nj + nb + 3:])[0].reshape(B, 1 + 2 * N, 23, 3)
-        jac = (kp[:, 1:1 + N] - kp[:, 1 + N:]) / (2 * eps)
+        kp = self._forward(
+            flat[:, :nj],
+            flat[:, nj : nj + nb],
+            flat[:, nj + nb : nj + nb + 3],
+            flat[:, nj + nb + 3 :],
+        )[0].reshape(B, 1 + 2 * N, 23, 3)
+        jac = (kp[:, 1 : 1 + N] - kp[:, 1 + N :]) / (2 * eps)
         return kp[:, 0], jac.transpose(0, 2, 3, 1)
 
 
@@ -119,8 +165,9 @@ class Cam:
         self.model = "pinhole"
 
 
-def ring_cameras(n: int = 8, radius: float = 4.0, height: float = 1.5, f: float = 900.0,
-                 centre=(0.0, 0.0, 1.0)) -> list:
+def ring_cameras(
+    n: int = 8, radius: float = 4.0, height: float = 1.5, f: float = 900.0, centre=(0.0, 0.0, 1.0)
+) -> list:
     """n cameras on a circle looking at ``centre``; Z up world, 1000x1000 images."""
     cams = []
     c = np.asarray(centre, float)
@@ -175,9 +222,16 @@ def make_stick_arrays(seed: int = 0) -> dict:
     kt[0] = np.where(PARENTS < 0, 4294967295, PARENTS).astype(np.uint32)
     kt[1] = np.arange(24)
     faces = np.array([[i, i + 1, i + 2] for i in range(nv - 2)])
-    return {"v_template": verts, "shapedirs": shapedirs, "J_regressor": jreg,
-            "weights": weights, "kintree_table": kt, "f": faces, "keypoint_regressor": kreg,
-            "up_axis": "z"}
+    return {
+        "v_template": verts,
+        "shapedirs": shapedirs,
+        "J_regressor": jreg,
+        "weights": weights,
+        "kintree_table": kt,
+        "f": faces,
+        "keypoint_regressor": kreg,
+        "up_axis": "z",
+    }
 
 
 def stick_body_model(seed: int = 0):
@@ -194,13 +248,22 @@ def smooth_motion(rng, frames: int, betas, Rh, Th, scale: float = 0.25, step: fl
     for _ in range(frames):
         pose = pose + rng.normal(0, step, 72)
         pose[:3] = 0
-        out.append((pose.copy(), np.asarray(betas, float), np.asarray(Rh, float),
-                    np.asarray(Th, float)))
+        out.append(
+            (pose.copy(), np.asarray(betas, float), np.asarray(Rh, float), np.asarray(Th, float))
+        )
     return out
 
 
-def make_tracks(model, cams, people, rng, noise_px: float = 2.0, skel_noise: float = 0.02,
-                frame0: int = 0, corrupt=None):
+def make_tracks(
+    model,
+    cams,
+    people,
+    rng,
+    noise_px: float = 2.0,
+    skel_noise: float = 0.02,
+    frame0: int = 0,
+    corrupt=None,
+):
     """FrameTracks from true parameters ``people[pid][f] = (poses, betas, Rh, Th)``.
 
     corrupt: optional function (pid, f, kp2d (V, 23, 3)) -> kp2d to damage observations.
@@ -222,8 +285,7 @@ def make_tracks(model, cams, people, rng, noise_px: float = 2.0, skel_noise: flo
             kp2d = np.concatenate([px, np.full((V, 23, 1), 0.9)], -1)
             if corrupt is not None:
                 kp2d = corrupt(pid, f, kp2d)
-            kp3d = np.concatenate([kp + rng.normal(0, skel_noise, kp.shape),
-                                   np.ones((23, 1))], -1)
+            kp3d = np.concatenate([kp + rng.normal(0, skel_noise, kp.shape), np.ones((23, 1))], -1)
             persons.append(TrackedPerson(pid, np.arange(V), kp2d, kp3d))
         frames.append(FrameTracks(frame0 + f, tuple(persons)))
     return frames, {pid: np.stack(v) for pid, v in truth.items()}

@@ -72,25 +72,50 @@ def test_problem_gradient_is_cost_gradient(model):
     """g of the assembled problem (data, priors, temporal, shared shape, collision) = d cost."""
     rng = np.random.default_rng(2)
     cams, person, kp, (pose, betas, Rh, Th) = _scene(model, rng)
-    cfg = FitConfig(temporal_pose_weight=30.0, temporal_trans_weight=500.0,
-                    collision_weight=1e4)
+    cfg = FitConfig(temporal_pose_weight=30.0, temporal_trans_weight=500.0, collision_weight=1e4)
     p = prepare_person(person, 0, cams, cfg)
     skel = person.keypoints3d.copy()
     skel[3] = [np.nan, np.nan, np.nan, 0.0]  # a missing joint
     skel[9, :3] += 0.4  # a triangulation outlier (beyond the kernel's sigma)
-    units = [Unit(0, 0, p.obs, p.conf, p.sigma, np.zeros(4), shape_group=0,
-                  prev_pose=pose[3:] + 0.05, prev_Th=Th + 0.02, skeleton=skel),
-             Unit(1, 0, p.obs, p.conf, p.sigma, np.zeros(4), shape_group=0)]
+    units = [
+        Unit(
+            0,
+            0,
+            p.obs,
+            p.conf,
+            p.sigma,
+            np.zeros(4),
+            shape_group=0,
+            prev_pose=pose[3:] + 0.05,
+            prev_Th=Th + 0.02,
+            skeleton=skel,
+        ),
+        Unit(1, 0, p.obs, p.conf, p.sigma, np.zeros(4), shape_group=0),
+    ]
     limits = select_joint_limits(model, cfg.joint_limit_weight)
     assert limits is not None
-    prob = FitProblem(model, Rig.from_cameras(cams), GaussianPosePrior(69, 0.5), units, cfg,
-                      num_shape_groups=1, pairs=[(0, 1)], joint_limits=limits)
+    prob = FitProblem(
+        model,
+        Rig.from_cameras(cams),
+        GaussianPosePrior(69, 0.5),
+        units,
+        cfg,
+        num_shape_groups=1,
+        pairs=[(0, 1)],
+        joint_limits=limits,
+    )
     bent = pose[3:] + 0.1
-    bent[limits.joints[0] * 3 - 3:limits.joints[0] * 3] -= 2.0 * limits.axes[0]  # knee backwards
-    x = prob.pack(np.stack([pose[3:], bent]), np.stack([Rh, Rh]),
-                  np.stack([Th, Th + [0.15, 0, 0]]), betas[None])
-    for stage in (Stage(4.78, 5.0, skeleton_weight=1e4),
-                  Stage(57.4, 100.0, skeleton_weight=1e6, data_weight=0.0)):
+    bent[limits.joints[0] * 3 - 3 : limits.joints[0] * 3] -= 2.0 * limits.axes[0]  # knee backwards
+    x = prob.pack(
+        np.stack([pose[3:], bent]),
+        np.stack([Rh, Rh]),
+        np.stack([Th, Th + [0.15, 0, 0]]),
+        betas[None],
+    )
+    for stage in (
+        Stage(4.78, 5.0, skeleton_weight=1e4),
+        Stage(57.4, 100.0, skeleton_weight=1e6, data_weight=0.0),
+    ):
         cost, H, g = prob.evaluate(x, stage)
         assert cost > 0
         np.testing.assert_allclose(H, H.T, atol=1e-9)
@@ -102,8 +127,9 @@ def test_problem_gradient_is_cost_gradient(model):
             e = np.zeros(len(x))
             e[i] = h
             fd.append((prob.evaluate(x + e, stage)[0] - prob.evaluate(x - e, stage)[0]) / (2 * h))
-        np.testing.assert_allclose(g[idx], fd, rtol=1e-4, atol=1e-3 * max(1.0, np.abs(g).max()
-                                                                       * 1e-6))
+        np.testing.assert_allclose(
+            g[idx], fd, rtol=1e-4, atol=1e-3 * max(1.0, np.abs(g).max() * 1e-6)
+        )
         # the cost alone (a solver's trial steps) is the same number, here and elsewhere
         for z in (x, x + 0.05 * rng.normal(size=len(x))):
             assert prob.cost(z, stage) == pytest.approx(prob.evaluate(z, stage)[0], rel=1e-12)
@@ -138,8 +164,9 @@ def test_scratch_fit_matches_scipy_least_squares(model):
     """Our dogleg on the normal equations reaches scipy's optimum of the same energy."""
     rng = np.random.default_rng(3)
     cams, person, kp, _ = _scene(model, rng, n_views=4, noise=2.0)
-    cfg = FitConfig.for_mode("paper", stages=(Stage(4.78, 5.0, 60),), step_tol=1e-10,
-                             cost_rtol=1e-12)
+    cfg = FitConfig.for_mode(
+        "paper", stages=(Stage(4.78, 5.0, 60),), step_tol=1e-10, cost_rtol=1e-12
+    )
     p = prepare_person(person, 0, cams, cfg)
     rig = Rig.from_cameras(cams)
     prior = GaussianPosePrior(69, 0.5)
@@ -164,8 +191,14 @@ def test_scratch_fit_matches_scipy_least_squares(model):
     def resid(x):
         return both(x)[0]
 
-    ref = least_squares(resid, x_ours + rng.normal(0, 0.02, x_ours.shape),
-                        jac=lambda x: both(x)[1], method="lm", xtol=1e-12, ftol=1e-12)
+    ref = least_squares(
+        resid,
+        x_ours + rng.normal(0, 0.02, x_ours.shape),
+        jac=lambda x: both(x)[1],
+        method="lm",
+        xtol=1e-12,
+        ftol=1e-12,
+    )
     c_ours = 0.5 * np.sum(resid(x_ours) ** 2)
     assert c_ours <= ref.cost * (1 + 1e-6) + 1e-9
     np.testing.assert_allclose(x_ours, ref.x, atol=2e-3)
@@ -175,9 +208,14 @@ def test_joint_limit_rows_match_the_body_prior(model):
     limits = select_joint_limits(model, 1.0)
     rng = np.random.default_rng(4)
     pose_body = rng.normal(0, 0.8, (3, 69))
-    prob = FitProblem(model, Rig.from_cameras(ring_cameras(2)), GaussianPosePrior(69), [
-        Unit(0, 0, np.zeros((2, 23, 2)), np.zeros((2, 23)), np.ones(2), np.zeros(4))],
-        FitConfig(), joint_limits=limits)
+    prob = FitProblem(
+        model,
+        Rig.from_cameras(ring_cameras(2)),
+        GaussianPosePrior(69),
+        [Unit(0, 0, np.zeros((2, 23, 2)), np.zeros((2, 23)), np.ones(2), np.zeros(4))],
+        FitConfig(),
+        joint_limits=limits,
+    )
     Hu, gu = np.zeros((3, 79, 79)), np.zeros((3, 79))
     cost = prob._joint_limits(pose_body, Hu, gu, 50.0)
     poses = np.concatenate([np.zeros((3, 3)), pose_body], axis=1)
@@ -185,8 +223,9 @@ def test_joint_limit_rows_match_the_body_prior(model):
     J = J[:, :, 3:]
     assert np.any(r < 0)
     assert np.isclose(cost, 0.5 * 50.0 * np.sum(r * r))
-    np.testing.assert_allclose(Hu[:, :69, :69], 50.0 * np.matmul(J.transpose(0, 2, 1), J),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        Hu[:, :69, :69], 50.0 * np.matmul(J.transpose(0, 2, 1), J), atol=1e-12
+    )
     np.testing.assert_allclose(gu[:, :69], 50.0 * np.einsum("brd,br->bd", J, r), atol=1e-12)
 
 

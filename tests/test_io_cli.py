@@ -35,8 +35,9 @@ def test_convert_alphapose_to_openpose_and_back(alphapose_dir, tmp_path, capsys)
     op = tmp_path / "op"
     assert cli.main(["keypoints", "convert", str(alphapose_dir), str(op), "--to", "openpose"]) == 0
     files = sorted(p.relative_to(op).as_posix() for p in op.rglob("*.json"))
-    assert files == [f"{c}/{c}_{f:012d}_keypoints.json" for c in ("cam01", "cam02_json")
-                     for f in (0, 1)]
+    assert files == [
+        f"{c}/{c}_{f:012d}_keypoints.json" for c in ("cam01", "cam02_json") for f in (0, 1)
+    ]
     doc = json.loads((op / "cam01" / "cam01_000000000000_keypoints.json").read_text())
     assert len(doc["people"]) == 2 and len(doc["people"][0]["pose_keypoints_2d"]) == 75
     a = read_keypoints_dir(alphapose_dir)[1].views[0][0]
@@ -55,10 +56,22 @@ def test_convert_alphapose_to_openpose_and_back(alphapose_dir, tmp_path, capsys)
 
 def test_convert_single_results_file(tmp_path):
     out = tmp_path / "op"
-    assert cli.main(["keypoints", "convert", str(FIXTURES / "coco_results.json"), str(out),
-                     "--layout", "coco17"]) == 0
-    doc = json.loads((out / "coco_results" / "coco_results_000000000001_keypoints.json")
-                     .read_text())
+    assert (
+        cli.main(
+            [
+                "keypoints",
+                "convert",
+                str(FIXTURES / "coco_results.json"),
+                str(out),
+                "--layout",
+                "coco17",
+            ]
+        )
+        == 0
+    )
+    doc = json.loads(
+        (out / "coco_results" / "coco_results_000000000001_keypoints.json").read_text()
+    )
     assert len(doc["people"][0]["pose_keypoints_2d"]) == 51
 
 
@@ -79,9 +92,15 @@ def test_show_with_calibration_orders_views(tmp_path, capsys):
         pytest.skip("Pose2Sim demo calibration not available")
     for cam in ("4", "3", "cam02_json", "cam01"):
         (tmp_path / cam).mkdir()
-        shutil.copy(FIXTURES / "openpose_body25_keypoints.json",
-                    tmp_path / cam / "f_000000000000_keypoints.json")
+        shutil.copy(
+            FIXTURES / "openpose_body25_keypoints.json",
+            tmp_path / cam / "f_000000000000_keypoints.json",
+        )
     assert cli.main(["keypoints", "show", str(tmp_path), "--calib", str(QCA)]) == 0
     rows = capsys.readouterr().out.splitlines()[2:]
-    assert [r.split()[:2] for r in rows] == [["cam01", "cam01"], ["cam02", "cam02_json"],
-                                             ["cam03", "3"], ["cam04", "4"]]
+    assert [r.split()[:2] for r in rows] == [
+        ["cam01", "cam01"],
+        ["cam02", "cam02_json"],
+        ["cam03", "3"],
+        ["cam04", "4"],
+    ]

@@ -50,9 +50,20 @@ def test_smpl_round_trip_exact(tmp_path, dtype):
 
 def test_reads_easymocap_flat_lists_and_extra_keys(tmp_path):
     p = tmp_path / "000005.json"
-    p.write_text(json.dumps([{"id": 1, "Rh": [0.1, 0.2, 0.3], "Th": [[1, 2, 3]],
-                              "poses": [[0.0] * 72], "shapes": [[0.0] * 10],
-                              "expression": [[0.0] * 10]}]))
+    p.write_text(
+        json.dumps(
+            [
+                {
+                    "id": 1,
+                    "Rh": [0.1, 0.2, 0.3],
+                    "Th": [[1, 2, 3]],
+                    "poses": [[0.0] * 72],
+                    "shapes": [[0.0] * 10],
+                    "expression": [[0.0] * 10],
+                }
+            ]
+        )
+    )
     fb = read_smpl_frame(p)
     assert fb.frame == 5 and fb.people[0].id == 1
     np.testing.assert_array_equal(fb.people[0].Rh, [0.1, 0.2, 0.3])
@@ -61,8 +72,18 @@ def test_reads_easymocap_flat_lists_and_extra_keys(tmp_path):
 
 def test_refuses_nan_parameters(tmp_path):
     fb = _bodies(0)
-    bad = FrameBodies(0, (BodyParams(0, fb.people[0].poses, fb.people[0].shapes,
-                                     np.array([np.nan, 0, 0]), fb.people[0].Th),))
+    bad = FrameBodies(
+        0,
+        (
+            BodyParams(
+                0,
+                fb.people[0].poses,
+                fb.people[0].shapes,
+                np.array([np.nan, 0, 0]),
+                fb.people[0].Th,
+            ),
+        ),
+    )
     with pytest.raises(ValueError, match="NaN"):
         write_smpl_frame(tmp_path, bad)
     assert not frame_file(tmp_path, "smpl", 0).exists()
@@ -80,7 +101,7 @@ def test_keypoints3d_from_coco23_is_body25(tmp_path):
     b = back[1]
     assert b.shape == (25, 4)
     np.testing.assert_array_equal(b[0], [0, 0, 0, 0])
-    np.testing.assert_allclose(b[1, :3], coco[[5, 6], :3].mean(0))   # Neck
+    np.testing.assert_allclose(b[1, :3], coco[[5, 6], :3].mean(0))  # Neck
     np.testing.assert_allclose(b[8, :3], coco[[11, 12], :3].mean(0))  # MidHip
     np.testing.assert_allclose(b[1, 3], coco[[5, 6], 3].min())
     back_coco = to_coco23(b, "body25")
@@ -100,8 +121,9 @@ def test_bad_files(tmp_path):
     p.write_text(json.dumps({"id": 0}))
     with pytest.raises(InputError, match="expected a list"):
         read_smpl_frame(p)
-    p.write_text(json.dumps([{"id": 0, "Rh": [[0, 0]], "Th": [[0, 0, 0]],
-                              "poses": [[0]], "shapes": [[0]]}]))
+    p.write_text(
+        json.dumps([{"id": 0, "Rh": [[0, 0]], "Th": [[0, 0, 0]], "poses": [[0]], "shapes": [[0]]}])
+    )
     with pytest.raises(InputError, match="Rh and Th need 3"):
         read_smpl_frame(p)
     p.write_text(json.dumps([{"id": 0, "Rh": [[0, 0, 0]]}]))

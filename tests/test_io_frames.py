@@ -132,7 +132,7 @@ def test_corrupted_frame_yields_none_and_continues(tmp_path, caplog):
     p = _video(tmp_path / "c.avi", n=20)
     data = bytearray(p.read_bytes())
     soi = _jpeg_starts(data)
-    data[soi[10]: soi[11] - 8] = b"\x00" * (soi[11] - 8 - soi[10])  # wipe frame 10's JPEG
+    data[soi[10] : soi[11] - 8] = b"\x00" * (soi[11] - 8 - soi[10])  # wipe frame 10's JPEG
     p.write_bytes(bytes(data))
     with caplog.at_level(logging.WARNING):
         out = [(i, None if im[0] is None else _index(im[0])) for i, im in open_views([p])]
@@ -205,14 +205,17 @@ def test_pose2sim_demo_videos_are_portrait():
 def test_panoptic_demo_image_folders():
     if not (PANOPTIC / "camera_parameters.json").is_file():
         pytest.skip("Panoptic demo not available")
-    cams = [c["name"] for c in json.loads((PANOPTIC / "camera_parameters.json").read_text())[
-        "cameras"]]
+    cams = [
+        c["name"] for c in json.loads((PANOPTIC / "camera_parameters.json").read_text())["cameras"]
+    ]
     names, paths = find_view_paths(PANOPTIC)
     assert names == ["00_03", "00_06", "00_12", "00_13", "00_23"]
     assert set(names) <= set(cams)
     with open_views(paths, names) as r:
         assert r.num_frames == 5 and r.fps is None and r.sizes == ((1920, 1080),) * 5
-        assert [p.name for p in r._views[0].files][:2] == ["00_03_00004500.jpg",
-                                                          "00_03_00005514.jpg"]
+        assert [p.name for p in r._views[0].files][:2] == [
+            "00_03_00004500.jpg",
+            "00_03_00005514.jpg",
+        ]
         imgs = r[4]
         assert all(im is not None and im.shape == (1080, 1920, 3) for im in imgs)

@@ -227,8 +227,9 @@ def test_real_panoptic_skeletons_through_openpose_files(tmp_path):
             kps2d = np.concatenate([px, joints[..., 3:]], -1)  # (P, 19, 3)
             body25 = convert(kps2d, "panoptic19", "body25")
             people = [Person2D(keypoints=to_coco23(k, "body25")) for k in body25]
-            write_openpose_frame(tmp_path / folder / f"{folder}_{168 + f}_keypoints.json",
-                                 people, "body25")
+            write_openpose_frame(
+                tmp_path / folder / f"{folder}_{168 + f}_keypoints.json", people, "body25"
+            )
     src = read_keypoints_dir(tmp_path, names)
     assert src.num_frames == 3 and [v.path.name for v in src.views] == folders
     for fd, gt in zip(src, truth, strict=True):

@@ -55,10 +55,10 @@ def test_known_body25_rows():
     body[:, 2] = 0.5
     c = L.to_coco23(body, "body25")
     assert c.shape == (23, 3)
-    np.testing.assert_array_equal(c[5], body[5])    # left shoulder
-    np.testing.assert_array_equal(c[6], body[2])    # right shoulder
+    np.testing.assert_array_equal(c[5], body[5])  # left shoulder
+    np.testing.assert_array_equal(c[6], body[2])  # right shoulder
     np.testing.assert_array_equal(c[11], body[12])  # left hip
-    np.testing.assert_array_equal(c[1], body[16])   # left eye
+    np.testing.assert_array_equal(c[1], body[16])  # left eye
     np.testing.assert_array_equal(c[22], body[24])  # right heel
 
 

@@ -13,11 +13,34 @@ from closecap.types import Person2D
 FIXTURES = Path(__file__).resolve().parent / "data" / "io"
 
 # COCO23 keypoints of the first person in every fixture file (see tests/data/io/README.md).
-PERSON_XY = np.array([
-    [500, 200], [510, 190], [490, 190], [525, 195], [475, 195], [550, 260], [450, 260],
-    [570, 340], [430, 340], [580, 420], [420, 420], [535, 430], [465, 430], [540, 560],
-    [460, 560], [545, 690], [455, 690], [560, 705], [570, 700], [540, 700], [440, 705],
-    [430, 700], [460, 700]], float)
+PERSON_XY = np.array(
+    [
+        [500, 200],
+        [510, 190],
+        [490, 190],
+        [525, 195],
+        [475, 195],
+        [550, 260],
+        [450, 260],
+        [570, 340],
+        [430, 340],
+        [580, 420],
+        [420, 420],
+        [535, 430],
+        [465, 430],
+        [540, 560],
+        [460, 560],
+        [545, 690],
+        [455, 690],
+        [560, 705],
+        [570, 700],
+        [540, 700],
+        [440, 705],
+        [430, 700],
+        [460, 700],
+    ],
+    float,
+)
 PERSON_C = np.round(np.linspace(0.95, 0.55, 23), 3)
 
 
@@ -63,8 +86,9 @@ def test_read_coco_results_int_ids_and_category_filter():
 def _person(seed=0, box=True):
     rng = np.random.default_rng(seed)
     k = np.concatenate([rng.uniform(0, 1000, (23, 2)), rng.uniform(0.1, 1, (23, 1))], 1)
-    return Person2D(keypoints=k, box=np.array([1.0, 2.0, 300.0, 400.0]) if box else None,
-                    score=0.75)
+    return Person2D(
+        keypoints=k, box=np.array([1.0, 2.0, 300.0, 400.0]) if box else None, score=0.75
+    )
 
 
 @pytest.mark.parametrize("layout", ["body25", "coco17", "coco18", "halpe26"])
@@ -95,6 +119,7 @@ def test_results_write_read_round_trip(tmp_path):
 
 
 # ---- bad input: one-line errors naming the file and the fix ----
+
 
 def _check_error(err, path):
     msg = str(err.value)
@@ -163,8 +188,8 @@ def test_nan_keypoints_become_confidence_zero(tmp_path, caplog):
 
 def test_absurd_values_are_not_detections(tmp_path, caplog):
     vals = [100.0, 200.0, 0.9] * 25
-    vals[0:3] = [1e9, 5.0, 0.8]   # Nose far outside any image
-    vals[3 * 2 + 2] = 87.0        # RShoulder confidence on a 0-100 scale
+    vals[0:3] = [1e9, 5.0, 0.8]  # Nose far outside any image
+    vals[3 * 2 + 2] = 87.0  # RShoulder confidence on a 0-100 scale
     p = tmp_path / "h_keypoints.json"
     p.write_text(json.dumps({"people": [{"pose_keypoints_2d": vals}]}))
     with caplog.at_level(logging.WARNING):

@@ -27,6 +27,7 @@ def need(path: Path) -> Path:
 
 # ---------------------------------------------------------------- rotations
 
+
 def test_rotvec_round_trip_and_jacobians():
     rng = np.random.default_rng(1)
     r = rng.normal(size=(50, 3)) * 1.3
@@ -165,6 +166,7 @@ def test_asf_amc_hand_made(tmp_path):
 
 # ---------------------------------------------------------------- real files
 
+
 def _knee_and_elbow_flexion(clip, hip, rhip, knee, ankle, shoulder, elbow, wrist):
     """Signed flexion angles (deg) about the body's left axis: knees +, elbows -."""
     P, i = clip.positions, clip.index
@@ -188,15 +190,23 @@ def _common_checks(clip, frames, feet):
     z = clip.positions[..., 2]
     lowest = np.min(z[:, [clip.index(f) for f in feet]], axis=1)
     assert -0.08 < np.median(lowest) < 0.12  # a foot on the floor (z = 0)
-    assert 1.3 < np.median(z.max(1)) < 2.0    # head well above
+    assert 1.3 < np.median(z.max(1)) < 2.0  # head well above
 
 
 @pytest.mark.needs_data
 def test_real_bvh_131():
     clip = load_bvh(need(DATA / "cmu_bvh_131_bvh11" / "131_01.bvh"))
     _common_checks(clip, 994, ["LeftToe", "RightToe", "LeftAnkle", "RightAnkle"])
-    knee, elbow = _knee_and_elbow_flexion(clip, "LeftHip", "RightHip", "LeftKnee", "LeftAnkle",
-                                          "LeftShoulder", "LeftElbow", "LeftWrist")
+    knee, elbow = _knee_and_elbow_flexion(
+        clip,
+        "LeftHip",
+        "RightHip",
+        "LeftKnee",
+        "LeftAnkle",
+        "LeftShoulder",
+        "LeftElbow",
+        "LeftWrist",
+    )
     assert knee > 10 and elbow < -10
 
 
@@ -205,8 +215,9 @@ def test_real_asf_amc_walk():
     d = need(DATA / "cmu_asfamc_usc_csci520_samples")
     clip = load_asf_amc(d / "07-walk.asf", d / "07_05-walk.amc")
     _common_checks(clip, 517, ["ltoes", "rtoes", "lfoot", "rfoot"])
-    knee, elbow = _knee_and_elbow_flexion(clip, "lfemur", "rfemur", "ltibia", "lfoot",
-                                          "lhumerus", "lradius", "lwrist")
+    knee, elbow = _knee_and_elbow_flexion(
+        clip, "lfemur", "rfemur", "ltibia", "lfoot", "lhumerus", "lradius", "lwrist"
+    )
     assert knee > 10 and elbow < -10
     speed = np.linalg.norm(np.diff(clip.positions[:, 0, :2], axis=0), axis=1).mean() * clip.fps
     assert 0.7 < speed < 1.8  # walking pace, m/s
@@ -214,11 +225,20 @@ def test_real_asf_amc_walk():
 
 @pytest.mark.needs_data
 def test_real_expmap_walk():
-    clip = load_expmap(need(DATA / "cmu_expmap_li2018_chaneyddtt" / "cmu_mocap" / "test"
-                            / "walking" / "walking_1.txt"))
+    clip = load_expmap(
+        need(
+            DATA
+            / "cmu_expmap_li2018_chaneyddtt"
+            / "cmu_mocap"
+            / "test"
+            / "walking"
+            / "walking_1.txt"
+        )
+    )
     _common_checks(clip, 359, ["ltoes", "rtoes", "lfoot", "rfoot"])
-    knee, elbow = _knee_and_elbow_flexion(clip, "lfemur", "rfemur", "ltibia", "lfoot",
-                                          "lhumerus", "lradius", "lwrist")
+    knee, elbow = _knee_and_elbow_flexion(
+        clip, "lfemur", "rfemur", "ltibia", "lfoot", "lhumerus", "lradius", "lwrist"
+    )
     assert knee > 10 and elbow < -10
 
 
@@ -230,8 +250,9 @@ def test_real_salsa_pair_one_world():
     follow = load_bvh(d / "61" / "61_01_scaled.bvh", unit_m=scale)
     assert lead.num_frames == follow.num_frames == 2242
     hands = [lead.index("lHand"), lead.index("rHand")]
-    dist = np.linalg.norm(lead.positions[:, hands, None] - follow.positions[:, None, hands],
-                          axis=-1).min(axis=(1, 2))
+    dist = np.linalg.norm(
+        lead.positions[:, hands, None] - follow.positions[:, None, hands], axis=-1
+    ).min(axis=(1, 2))
     assert dist.min() < 0.15  # real contact: hands within a few centimetres
     _common_checks(lead, 2242, ["lFoot", "rFoot", "lFoot_end", "rFoot_end"])
 
@@ -255,8 +276,9 @@ def test_load_clip_dispatch(tmp_path):
 def test_expmap_thorax_restored():
     from closecap.mocap.expmap import load_expmap_skeleton, restore_thorax
 
-    sk = load_expmap_skeleton(need(DATA / "cmu_expmap_li2018_chaneyddtt"
-                                   / "skeleton_38_inferred.json"))
+    sk = load_expmap_skeleton(
+        need(DATA / "cmu_expmap_li2018_chaneyddtt" / "skeleton_38_inferred.json")
+    )
     fixed = restore_thorax(sk)
     ln, th = sk.names.index("lowerneck"), sk.names.index("thorax")
     assert np.all(sk.offsets[ln] == 0) and np.allclose(fixed.offsets[ln], sk.offsets[th])

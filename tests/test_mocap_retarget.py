@@ -19,18 +19,55 @@ from closecap.mocap.retarget import (
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "mocap"
 
-NAMES = ("pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
-         "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar",
-         "right_collar", "head", "left_shoulder", "right_shoulder", "left_elbow", "right_elbow",
-         "left_wrist", "right_wrist", "left_hand", "right_hand")
-PARENTS = np.array([-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19,
-                    20, 21])
+NAMES = (
+    "pelvis",
+    "left_hip",
+    "right_hip",
+    "spine1",
+    "left_knee",
+    "right_knee",
+    "spine2",
+    "left_ankle",
+    "right_ankle",
+    "spine3",
+    "left_foot",
+    "right_foot",
+    "neck",
+    "left_collar",
+    "right_collar",
+    "head",
+    "left_shoulder",
+    "right_shoulder",
+    "left_elbow",
+    "right_elbow",
+    "left_wrist",
+    "right_wrist",
+    "left_hand",
+    "right_hand",
+)
+PARENTS = np.array(
+    [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21]
+)
 # x = the person's left, -y = forward (the person faces -y), z = up (metres)
-_LEFT = {"hip": (0.08, 0, 0.86), "knee": (0.09, 0.0, 0.48), "ankle": (0.09, 0.02, 0.08),
-         "foot": (0.10, -0.11, 0.02), "collar": (0.07, 0, 1.38), "shoulder": (0.18, 0, 1.38),
-         "elbow": (0.44, 0, 1.38), "wrist": (0.69, 0, 1.38), "hand": (0.77, 0, 1.38)}
-_MID = {"pelvis": (0, 0, 0.93), "spine1": (0, 0, 1.03), "spine2": (0, 0, 1.15),
-        "spine3": (0, 0, 1.22), "neck": (0, 0, 1.45), "head": (0, -0.02, 1.55)}
+_LEFT = {
+    "hip": (0.08, 0, 0.86),
+    "knee": (0.09, 0.0, 0.48),
+    "ankle": (0.09, 0.02, 0.08),
+    "foot": (0.10, -0.11, 0.02),
+    "collar": (0.07, 0, 1.38),
+    "shoulder": (0.18, 0, 1.38),
+    "elbow": (0.44, 0, 1.38),
+    "wrist": (0.69, 0, 1.38),
+    "hand": (0.77, 0, 1.38),
+}
+_MID = {
+    "pelvis": (0, 0, 0.93),
+    "spine1": (0, 0, 1.03),
+    "spine2": (0, 0, 1.15),
+    "spine3": (0, 0, 1.22),
+    "neck": (0, 0, 1.45),
+    "head": (0, -0.02, 1.55),
+}
 
 
 def _rest():
@@ -56,13 +93,13 @@ class StandInModel:
     def __init__(self):
         J0 = _rest()
         dirs = np.zeros((24, 3, 4))
-        dirs[:, 2, 0] = 0.05 * J0[:, 2]                    # overall height
+        dirs[:, 2, 0] = 0.05 * J0[:, 2]  # overall height
         legs = np.isin(np.arange(24), [1, 2, 4, 5, 7, 8, 10, 11])
-        dirs[legs, 2, 1] = 0.04 * (J0[legs, 2] - 0.86)     # leg length
+        dirs[legs, 2, 1] = 0.04 * (J0[legs, 2] - 0.86)  # leg length
         dirs[:, 2, 1] += np.where(legs, 0, 0.0)
         arms = np.isin(np.arange(24), [16, 17, 18, 19, 20, 21, 22, 23])
-        dirs[arms, 0, 2] = 0.04 * J0[arms, 0]              # arm span
-        dirs[:, 0, 3] = 0.03 * J0[:, 0]                    # width
+        dirs[arms, 0, 2] = 0.04 * J0[arms, 0]  # arm span
+        dirs[:, 0, 3] = 0.03 * J0[:, 0]  # width
         self.J0, self.dirs = J0, dirs
 
     def forward(self, poses, betas, Rh, Th):
@@ -97,12 +134,27 @@ class AboutRootModel(StandInModel):
 
 
 # CMU ASF joint names placed at the stand-in's joints (so the fit can be exact).
-_AS_CMU = {"root": "pelvis", "lfemur": "left_hip", "rfemur": "right_hip", "ltibia": "left_knee",
-           "rtibia": "right_knee", "lfoot": "left_ankle", "rfoot": "right_ankle",
-           "ltoes": "left_foot", "rtoes": "right_foot", "lowerneck": "neck", "head": "head",
-           "lhumerus": "left_shoulder", "rhumerus": "right_shoulder", "lradius": "left_elbow",
-           "rradius": "right_elbow", "lwrist": "left_wrist", "rwrist": "right_wrist",
-           "lfingers": "left_hand", "rfingers": "right_hand"}
+_AS_CMU = {
+    "root": "pelvis",
+    "lfemur": "left_hip",
+    "rfemur": "right_hip",
+    "ltibia": "left_knee",
+    "rtibia": "right_knee",
+    "lfoot": "left_ankle",
+    "rfoot": "right_ankle",
+    "ltoes": "left_foot",
+    "rtoes": "right_foot",
+    "lowerneck": "neck",
+    "head": "head",
+    "lhumerus": "left_shoulder",
+    "rhumerus": "right_shoulder",
+    "lradius": "left_elbow",
+    "rradius": "right_elbow",
+    "lwrist": "left_wrist",
+    "rwrist": "right_wrist",
+    "lfingers": "left_hand",
+    "rfingers": "right_hand",
+}
 
 
 def synthetic_clip(model, frames=24, seed=0, betas=None):
@@ -172,16 +224,18 @@ def test_batch_and_scipy_ik_agree_and_recover_the_pose():
     x_true[:, -3:] = [[0, 0, 0], [0.5, 0.25, 0], [1, 0.5, 0]]
     # start near the truth (IK from joint positions is exact up to unseen rotations)
     x0 = x_true + np.random.default_rng(0).normal(size=x_true.shape) * 0.05
-    xb, cb = solve_ik_batch(rig, rest, x0, corr.model_index, corr.weight, tg, pose_reg=1e-4,
-                            max_iter=100)
+    xb, cb = solve_ik_batch(
+        rig, rest, x0, corr.model_index, corr.weight, tg, pose_reg=1e-4, max_iter=100
+    )
     for f in range(3):
-        xs, cs = solve_ik_scipy(rig, rest, x0[f], corr.model_index, corr.weight, tg[f],
-                                pose_reg=1e-4)
+        xs, cs = solve_ik_scipy(
+            rig, rest, x0[f], corr.model_index, corr.weight, tg[f], pose_reg=1e-4
+        )
         assert abs(cs - cb[f]) < 1e-7  # both near zero (flat directions converge slowly)
         assert np.abs(xs[-6:] - xb[f, -6:]).max() < 1e-3
     n = 69
     pose = np.concatenate([np.zeros((3, 1, 3)), xb[:, :n].reshape(3, -1, 3)], 1)
-    p, _ = joints_forward(rig, rest, pose, xb[:, n:n + 3], xb[:, n + 3:], with_jacobian=False)
+    p, _ = joints_forward(rig, rest, pose, xb[:, n : n + 3], xb[:, n + 3 :], with_jacobian=False)
     assert np.abs(p[:, corr.model_index] - tg).max() < 2e-3  # metres
 
 
@@ -265,8 +319,7 @@ def test_load_salsa_pair_keeps_one_world(tmp_path):
     assert lead.num_frames == follow.num_frames == 57 and lead.fps == follow.fps == 3.0
     assert not np.allclose(lead.betas, follow.betas)  # two subjects, two shapes
     jl = model.forward(lead.poses, np.tile(lead.betas, (57, 1)), lead.Rh, lead.Th).joints
-    jf = model.forward(follow.poses, np.tile(follow.betas, (57, 1)), follow.Rh,
-                       follow.Th).joints
+    jf = model.forward(follow.poses, np.tile(follow.betas, (57, 1)), follow.Rh, follow.Th).joints
     cl, cf = (c.subsample(40) for c in salsa_clips(1, DATA))
     # the partners' relative placement survives: hip-centre distance as in the mocap
     hips = [NAMES.index("left_hip"), NAMES.index("right_hip")]
@@ -290,13 +343,13 @@ def test_key_frames_are_unwrapped_before_interpolation():
     from closecap.mocap.so3 import rotvec_to_rotmat
 
     n = 3
-    a = np.array([0, 0, 3.0])          # 3 rad about z ...
-    b = a * (1 - 2 * np.pi / 3.0)      # ... the same rotation written the other way round
+    a = np.array([0, 0, 3.0])  # 3 rad about z ...
+    b = a * (1 - 2 * np.pi / 3.0)  # ... the same rotation written the other way round
     x = np.zeros((2, n + 6))
-    x[0, n:n + 3], x[1, n:n + 3] = a, b
+    x[0, n : n + 3], x[1, n : n + 3] = a, b
     u = _unwrap_rotvecs(x, n)
-    assert np.allclose(u[1, n:n + 3], a)
-    assert np.allclose(rotvec_to_rotmat(u[1, n:n + 3]), rotvec_to_rotmat(b))
+    assert np.allclose(u[1, n : n + 3], a)
+    assert np.allclose(rotvec_to_rotmat(u[1, n : n + 3]), rotvec_to_rotmat(b))
 
 
 def test_works_with_closecap_body_models():
@@ -307,9 +360,16 @@ def test_works_with_closecap_body_models():
     kt = np.zeros((2, 24), np.uint32)
     kt[0] = np.where(PARENTS < 0, 4294967295, PARENTS)
     kt[1] = np.arange(24)
-    data = dict(v_template=s.J0, shapedirs=s.dirs, J_regressor=np.eye(24), weights=np.eye(24),
-                kintree_table=kt, f=np.array([[0, 1, 2]]), joint_names=np.array(NAMES),
-                keypoint_regressor=np.eye(24)[:23])
+    data = dict(
+        v_template=s.J0,
+        shapedirs=s.dirs,
+        J_regressor=np.eye(24),
+        weights=np.eye(24),
+        kintree_table=kt,
+        f=np.array([[0, 1, 2]]),
+        joint_names=np.array(NAMES),
+        keypoint_regressor=np.eye(24)[:23],
+    )
     model = build_model(data)
     rig = rig_from_model(model)
     assert rig.rotate_about_root is False  # EasyMocap: Rh turns about the model origin
@@ -326,8 +386,9 @@ def test_default_model_retarget_real_walk():
     """The shipped body model on a real CMU walk: centimetre residuals, feet on the floor."""
     from closecap.body.model import DEFAULT_MODEL
 
-    clip_path = DATA / "cmu_expmap_li2018_chaneyddtt" / "cmu_mocap" / "test" / "walking" \
-        / "walking_1.txt"
+    clip_path = (
+        DATA / "cmu_expmap_li2018_chaneyddtt" / "cmu_mocap" / "test" / "walking" / "walking_1.txt"
+    )
     if not (DEFAULT_MODEL.exists() and clip_path.exists()):
         pytest.skip("default model or mocap data not available")
     from closecap.body import load_body_model
@@ -340,7 +401,8 @@ def test_default_model_retarget_real_walk():
     # an upright walker: no zig-zag spine making up for the skeletons' torso lengths
     spine = motion.poses.reshape(motion.num_frames, -1, 3)[:, [3, 6, 9, 12]]
     assert np.abs(spine.mean(0)).max() < 0.15
-    out = model.forward(motion.poses, np.tile(motion.betas, (motion.num_frames, 1)),
-                        motion.Rh, motion.Th)
+    out = model.forward(
+        motion.poses, np.tile(motion.betas, (motion.num_frames, 1)), motion.Rh, motion.Th
+    )
     lowest = out.vertices[..., 2].min(1)
     assert -0.03 < np.median(lowest) < 0.06

@@ -59,13 +59,25 @@ def replay(monkeypatch, setup):
     root, names = setup
     import closecap.detect as det
 
-    monkeypatch.setattr(det, "create_detector",
-                        lambda *a, **k: ReplayDetector(root / "scene", names))
+    monkeypatch.setattr(
+        det, "create_detector", lambda *a, **k: ReplayDetector(root / "scene", names)
+    )
 
 
 def _args(root: Path, images: Path, out: Path, *extra):
-    return ["run", "--no-progress", "--images", str(images), "--calib", str(root / "scene" /
-            "calib"), "--out", str(out), "--model", str(root / "toy.npz"), *extra]
+    return [
+        "run",
+        "--no-progress",
+        "--images",
+        str(images),
+        "--calib",
+        str(root / "scene" / "calib"),
+        "--out",
+        str(out),
+        "--model",
+        str(root / "toy.npz"),
+        *extra,
+    ]
 
 
 def _copy_images(root: Path, dst: Path) -> Path:
@@ -131,4 +143,4 @@ def test_overlay_videos_one_per_view(setup, replay, tmp_path):
             n += 1
         assert n == FRAMES, name  # the broken frame is repeated, timing kept
     assert not list((out / "overlays").glob("*.part*"))
-    assert 'overlays/' + names[0] + '.mp4' in (out / "report.html").read_text()
+    assert "overlays/" + names[0] + ".mp4" in (out / "report.html").read_text()

@@ -49,8 +49,18 @@ def _run(args: list[str]) -> int:
 
 
 def _base(scene: Path, toy: Path, out: Path, keypoints: Path | None = None) -> list[str]:
-    return ["--keypoints", str(keypoints or scene / "keypoints"), "--calib", str(scene / "calib"),
-            "--out", str(out), "--model", str(toy), "--overlays", "none"]
+    return [
+        "--keypoints",
+        str(keypoints or scene / "keypoints"),
+        "--calib",
+        str(scene / "calib"),
+        "--out",
+        str(out),
+        "--model",
+        str(toy),
+        "--overlays",
+        "none",
+    ]
 
 
 def _copy_keypoints(scene: Path, dst: Path) -> Path:
@@ -80,8 +90,9 @@ def test_run_writes_every_output(scene_dir, toy_path, tmp_path, capsys):
     assert npz["poses"].shape[0] == FRAMES and npz["keypoints3d"].shape == (FRAMES, 23, 3)
     # The fitted bodies are where the true ones are (toy model, 4 views, realistic noise).
     gt = np.load(scene_dir / "gt.npz")["keypoints3d"]  # (F, P, 23, 3)
-    pred = np.stack([np.load(out / "people" / f"person_{i}.npz")["keypoints3d"] for i in (0, 1)],
-                    axis=1)
+    pred = np.stack(
+        [np.load(out / "people" / f"person_{i}.npz")["keypoints3d"] for i in (0, 1)], axis=1
+    )
     err = np.linalg.norm(pred[:, :, None] - gt[:, None], axis=-1).mean(-1).mean(0)  # (2, 2)
     best = min(err[0, 0] + err[1, 1], err[0, 1] + err[1, 0]) / 2
     assert best < 0.06, err
@@ -104,8 +115,14 @@ def test_rerun_resumes_without_redoing(scene_dir, toy_path, tmp_path):
 
 def test_kill9_mid_fit_then_resume(scene_dir, toy_path, tmp_path):
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "closecap", "run", "--no-progress",
-           *_base(scene_dir, toy_path, out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "closecap",
+        "run",
+        "--no-progress",
+        *_base(scene_dir, toy_path, out),
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 120
     killed_at = None
@@ -143,8 +160,18 @@ def test_second_run_into_same_folder_is_refused(scene_dir, toy_path, tmp_path, c
     out = tmp_path / "out"
     with OutputLock(out):
         code = subprocess.run(
-            [sys.executable, "-m", "closecap", "run", "--no-progress",
-             *_base(scene_dir, toy_path, out)], capture_output=True, text=True, timeout=120)
+            [
+                sys.executable,
+                "-m",
+                "closecap",
+                "run",
+                "--no-progress",
+                *_base(scene_dir, toy_path, out),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     assert code.returncode == 2
     assert "another closecap run" in code.stderr and code.stderr.count("\n") == 1
     assert "Traceback" not in code.stderr
@@ -164,8 +191,18 @@ def test_camera_missing_in_calibration(scene_dir, toy_path, tmp_path, capsys):
     cams = read_calibration(scene_dir / "calib")
     calib = tmp_path / "calib"
     write_calibration(cams[:-1], calib, "easymocap")
-    code = _run(["--keypoints", str(scene_dir / "keypoints"), "--calib", str(calib),
-                 "--out", str(tmp_path / "out"), "--model", str(toy_path)])
+    code = _run(
+        [
+            "--keypoints",
+            str(scene_dir / "keypoints"),
+            "--calib",
+            str(calib),
+            "--out",
+            str(tmp_path / "out"),
+            "--model",
+            str(toy_path),
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 2 and cams[-1].name in err and err.count("\n") == 1
 
@@ -227,14 +264,26 @@ def test_more_people_than_two_cameras_can_resolve(toy_path, tmp_path):
     cams = rigs.select_views(rigs.ring_rig(8), 2)
     a = synth.procedural_scene(model, cams, frames=10, seed=1, distance=0.6)
     b = synth.procedural_scene(model, cams, frames=10, seed=2, distance=0.6)
-    people = list(a.people) + [synth.transform_motion(p, np.eye(3), np.array([1.2, 0.4, 0]))
-                               for p in b.people]
+    people = list(a.people) + [
+        synth.transform_motion(p, np.eye(3), np.array([1.2, 0.4, 0])) for p in b.people
+    ]
     scene = synth.scene_from_people("crowd", model, cams, people, a.fps)
     synth.write_scene(scene, synth.render_detections(scene, seed=1), tmp_path / "scene")
     out = tmp_path / "out"
-    code = _run(["--keypoints", str(tmp_path / "scene" / "keypoints"),
-                 "--calib", str(tmp_path / "scene" / "calib"), "--out", str(out),
-                 "--model", str(toy_path), "--overlays", "none"])
+    code = _run(
+        [
+            "--keypoints",
+            str(tmp_path / "scene" / "keypoints"),
+            "--calib",
+            str(tmp_path / "scene" / "calib"),
+            "--out",
+            str(out),
+            "--model",
+            str(toy_path),
+            "--overlays",
+            "none",
+        ]
+    )
     assert code == 0
     assert len(list((out / "smpl").glob("*.json"))) == 10
     assert (out / "report.html").is_file()
@@ -246,9 +295,9 @@ def test_config_file_sets_and_cli_overrides(scene_dir, toy_path, tmp_path):
     cfgf = tmp_path / "c.toml"
     cfgf.write_text(f"""
 [input]
-keypoints = "{scene_dir / 'keypoints'}"
-calib = "{scene_dir / 'calib'}"
-out = "{tmp_path / 'o'}"
+keypoints = "{scene_dir / "keypoints"}"
+calib = "{scene_dir / "calib"}"
+out = "{tmp_path / "o"}"
 [track]
 mode = "none"
 [fit]
@@ -256,8 +305,9 @@ sigma_px = 50.0
 [export]
 meshes = "ply"
 """)
-    args = cli.build_parser().parse_args(["run", "--config", str(cfgf), "--track-mode",
-                                          "geometric"])
+    args = cli.build_parser().parse_args(
+        ["run", "--config", str(cfgf), "--track-mode", "geometric"]
+    )
     cfg = build_config(args)
     assert cfg.track.mode == "geometric" and cfg.fit.sigma_px == 50.0
     assert cfg.export.meshes == "ply" and cfg.keypoints == scene_dir / "keypoints"
@@ -272,8 +322,9 @@ def test_example_config_parses():
     from closecap.commands.run import build_config
 
     root = Path(__file__).resolve().parents[1]
-    cfg = build_config(cli.build_parser().parse_args(
-        ["run", "--config", str(root / "examples" / "config.toml")]))
+    cfg = build_config(
+        cli.build_parser().parse_args(["run", "--config", str(root / "examples" / "config.toml")])
+    )
     assert cfg.videos and cfg.videos[0].is_dir() and cfg.calib.is_file()
 
 

@@ -29,8 +29,12 @@ def random_gmm(K=3, D=6, seed=0):
 def test_energy_is_exact_mixture_nll():
     prior, cov = random_gmm()
     x = np.random.default_rng(1).normal(size=(7, 6))
-    ref = np.log(sum(w * multivariate_normal(m, c).pdf(x)
-                     for w, m, c in zip(prior.weights, prior.means, cov, strict=True)))
+    ref = np.log(
+        sum(
+            w * multivariate_normal(m, c).pdf(x)
+            for w, m, c in zip(prior.weights, prior.means, cov, strict=True)
+        )
+    )
     assert np.allclose(prior.log_likelihood(x), ref, atol=1e-10)
     assert np.allclose(prior.energy(x), -ref, atol=1e-10)
 
@@ -40,8 +44,13 @@ def test_max_mixture_residual_matches_best_component_nll():
     x = np.random.default_rng(2).normal(size=(20, 6))
     r, J = prior.residuals_and_jacobian(x)
     assert r.shape == (20, 7) and J.shape == (20, 7, 6)
-    per_comp = np.stack([-np.log(w) - multivariate_normal(m, c).logpdf(x)
-                         for w, m, c in zip(prior.weights, prior.means, cov, strict=True)], 1)
+    per_comp = np.stack(
+        [
+            -np.log(w) - multivariate_normal(m, c).logpdf(x)
+            for w, m, c in zip(prior.weights, prior.means, cov, strict=True)
+        ],
+        1,
+    )
     best = per_comp.min(1)
     const = best - 0.5 * (r**2).sum(1)
     assert np.allclose(const, const[0], atol=1e-9)  # one global constant
@@ -76,8 +85,9 @@ def test_npz_round_trip_and_smplify_pickle(tmp_path):
     # SMPLify's gmm_08.pkl layout: means (8, 69), covars (8, 69, 69), weights (8,)
     pkl = tmp_path / "gmm_08.pkl"
     with open(pkl, "wb") as fh:
-        pickle.dump({"means": prior.means, "covars": cov, "weights": prior.weights * 3}, fh,
-                    protocol=2)
+        pickle.dump(
+            {"means": prior.means, "covars": cov, "weights": prior.weights * 3}, fh, protocol=2
+        )
     smplify = GMMPosePrior.load(pkl)
     assert np.allclose(smplify.energy(x), prior.energy(x), atol=1e-8)
     smplify.check_model(24)  # SMPL: 24 joints -> 69-D
@@ -100,20 +110,56 @@ def test_shape_prior():
     assert np.allclose(J[0], np.diag([1.0, 0.5, 2.0]))
 
 
-SMPL_NAMES = ("pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
-              "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot", "neck",
-              "left_collar", "right_collar", "head", "left_shoulder", "right_shoulder",
-              "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_hand", "right_hand")
+SMPL_NAMES = (
+    "pelvis",
+    "left_hip",
+    "right_hip",
+    "spine1",
+    "left_knee",
+    "right_knee",
+    "spine2",
+    "left_ankle",
+    "right_ankle",
+    "spine3",
+    "left_foot",
+    "right_foot",
+    "neck",
+    "left_collar",
+    "right_collar",
+    "head",
+    "left_shoulder",
+    "right_shoulder",
+    "left_elbow",
+    "right_elbow",
+    "left_wrist",
+    "right_wrist",
+    "left_hand",
+    "right_hand",
+)
 
 
 def smpl_like_rest():
     """SMPL's own frame: Y up, the person faces +Z, their left is +X; T-pose."""
     J = np.zeros((24, 3))
-    side = {"hip": (0.09, -0.1, 0), "knee": (0.09, -0.5, 0), "ankle": (0.09, -0.9, 0),
-            "foot": (0.12, -0.95, 0.1), "collar": (0.07, 0.3, 0), "shoulder": (0.17, 0.33, 0),
-            "elbow": (0.42, 0.33, 0), "wrist": (0.68, 0.33, 0), "hand": (0.76, 0.33, 0)}
-    mid = {"pelvis": (0, 0, 0), "spine1": (0, 0.1, 0), "spine2": (0, 0.2, 0),
-           "spine3": (0, 0.25, 0), "neck": (0, 0.45, 0), "head": (0, 0.55, 0.02)}
+    side = {
+        "hip": (0.09, -0.1, 0),
+        "knee": (0.09, -0.5, 0),
+        "ankle": (0.09, -0.9, 0),
+        "foot": (0.12, -0.95, 0.1),
+        "collar": (0.07, 0.3, 0),
+        "shoulder": (0.17, 0.33, 0),
+        "elbow": (0.42, 0.33, 0),
+        "wrist": (0.68, 0.33, 0),
+        "hand": (0.76, 0.33, 0),
+    }
+    mid = {
+        "pelvis": (0, 0, 0),
+        "spine1": (0, 0.1, 0),
+        "spine2": (0, 0.2, 0),
+        "spine3": (0, 0.25, 0),
+        "neck": (0, 0.45, 0),
+        "head": (0, 0.55, 0.02),
+    }
     for j, n in enumerate(SMPL_NAMES):
         if n in mid:
             J[j] = mid[n]
@@ -134,8 +180,8 @@ def test_joint_limit_axes_match_smpl_convention_and_residuals():
     assert np.allclose(ax["left_elbow"], [0, -1, 0], atol=0.05)
     assert np.allclose(ax["right_elbow"], [0, 1, 0], atol=0.05)
     poses = np.zeros((3, 72))
-    poses[0, 3 * 4] = 1.0      # left knee bent forwards: fine
-    poses[1, 3 * 4] = -0.5     # left knee bent backwards
+    poses[0, 3 * 4] = 1.0  # left knee bent forwards: fine
+    poses[1, 3 * 4] = -0.5  # left knee bent backwards
     poses[2, 3 * 18 + 1] = 0.4  # left elbow bent backwards
     r, J = lim.residuals_and_jacobian(poses)
     assert np.allclose(r[0], 0)
@@ -147,8 +193,10 @@ def test_joint_limit_axes_match_smpl_convention_and_residuals():
         for i in range(72):
             d = np.zeros(72)
             d[i] = 1e-6
-            num = (lim.residuals_and_jacobian(poses[b] + d)[0]
-                   - lim.residuals_and_jacobian(poses[b] - d)[0]) / 2e-6
+            num = (
+                lim.residuals_and_jacobian(poses[b] + d)[0]
+                - lim.residuals_and_jacobian(poses[b] - d)[0]
+            ) / 2e-6
             assert np.allclose(num[0][smooth[b]], J[b, smooth[b], i], atol=1e-8)
     assert J[1, lim.names.index("left_knee")].any() and not J[0].any()
 
@@ -159,8 +207,9 @@ def test_default_prior_evidence_heldout_vs_random_and_impossible():
     poses and than the same poses with the knees bent backwards."""
     if not DEFAULT_POSE_PRIOR.exists():
         pytest.skip("default pose prior not built yet")
-    clip_path = DATA / "cmu_expmap_li2018_chaneyddtt" / "cmu_mocap" / "test" / "walking" \
-        / "walking_1.txt"
+    clip_path = (
+        DATA / "cmu_expmap_li2018_chaneyddtt" / "cmu_mocap" / "test" / "walking" / "walking_1.txt"
+    )
     if not clip_path.exists():
         pytest.skip("mocap data not available")
     from closecap.body import load_body_model
@@ -199,8 +248,8 @@ def test_joint_limit_allows_straightening_a_bent_rest_limb():
     assert np.allclose(lim.axes[k], [0, -1, 0], atol=1e-9)
     assert np.isclose(lim.lower[k], -np.pi / 4 - 0.1)
     poses = np.zeros((3, 72))
-    poses[0, 3 * i_e + 1] = np.pi / 4         # rotate about +Y by 45 deg: straight arm
-    poses[1, 3 * i_e + 1] = np.pi / 4 + 0.3   # past straight, backwards
-    poses[2, 3 * i_e + 1] = -1.0              # more bent: fine
+    poses[0, 3 * i_e + 1] = np.pi / 4  # rotate about +Y by 45 deg: straight arm
+    poses[1, 3 * i_e + 1] = np.pi / 4 + 0.3  # past straight, backwards
+    poses[2, 3 * i_e + 1] = -1.0  # more bent: fine
     r, _ = lim.residuals_and_jacobian(poses)
     assert r[0, k] == 0 and r[2, k] == 0 and np.isclose(r[1, k], -0.2)

@@ -14,8 +14,9 @@ def test_em_recovers_a_known_mixture():
     means = np.array([[2.0, 0.0, 0.0], [-2.0, 1.0, 0.0]])
     covs = np.array([np.diag([0.1, 0.2, 0.05]), [[0.3, 0.1, 0], [0.1, 0.2, 0], [0, 0, 0.1]]])
     n = np.array([3000, 1000])
-    X = np.concatenate([rng.multivariate_normal(m, c, size=k)
-                        for m, c, k in zip(means, covs, n, strict=True)])
+    X = np.concatenate(
+        [rng.multivariate_normal(m, c, size=k) for m, c, k in zip(means, covs, n, strict=True)]
+    )
     w, mu, cov, ll = tool.fit_gmm(X, 2, seed=1, reg=1e-6, inits=1)
     order = np.argsort(-mu[:, 0])
     assert np.allclose(w[order], [0.75, 0.25], atol=0.02)

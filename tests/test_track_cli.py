@@ -16,8 +16,11 @@ def write_scene(tmp_path, frames=8):
     kp_dir = tmp_path / "kp"
     for fd in sc.frames:
         for v, cam in enumerate(sc.cams):
-            write_openpose_frame(kp_dir / cam.name / f"{cam.name}_{fd.frame:012d}_keypoints.json",
-                                 fd.views[v], layout="coco23")
+            write_openpose_frame(
+                kp_dir / cam.name / f"{cam.name}_{fd.frame:012d}_keypoints.json",
+                fd.views[v],
+                layout="coco23",
+            )
     calib = tmp_path / "calib.toml"
     write_calibration(sc.cams, calib, "pose2sim")
     return sc, kp_dir, calib
@@ -26,8 +29,7 @@ def write_scene(tmp_path, frames=8):
 def test_track_command_writes_per_frame_json(tmp_path, capsys):
     sc, kp_dir, calib = write_scene(tmp_path)
     out = tmp_path / "tracks"
-    rc = cli.main(["track", "--keypoints", str(kp_dir), "--calib", str(calib),
-                   "--out", str(out)])
+    rc = cli.main(["track", "--keypoints", str(kp_dir), "--calib", str(calib), "--out", str(out)])
     assert rc == 0
     assert "2 identities" in capsys.readouterr().out
     files = sorted(out.glob("tracks_*.json"))
@@ -46,15 +48,46 @@ def test_track_command_writes_per_frame_json(tmp_path, capsys):
 
 def test_track_command_user_errors(tmp_path, capsys):
     sc, kp_dir, calib = write_scene(tmp_path, frames=2)
-    rc = cli.main(["track", "--keypoints", str(kp_dir), "--calib", str(tmp_path / "none.toml"),
-                   "--out", str(tmp_path / "o")])
+    rc = cli.main(
+        [
+            "track",
+            "--keypoints",
+            str(kp_dir),
+            "--calib",
+            str(tmp_path / "none.toml"),
+            "--out",
+            str(tmp_path / "o"),
+        ]
+    )
     assert rc == 2
-    rc = cli.main(["track", "--keypoints", str(kp_dir), "--calib", str(calib),
-                   "--out", str(tmp_path / "o"), "--mode", "paper"])
+    rc = cli.main(
+        [
+            "track",
+            "--keypoints",
+            str(kp_dir),
+            "--calib",
+            str(calib),
+            "--out",
+            str(tmp_path / "o"),
+            "--mode",
+            "paper",
+        ]
+    )
     assert rc == 2
     assert "images" in capsys.readouterr().err
-    rc = cli.main(["track", "--keypoints", str(kp_dir), "--calib", str(calib),
-                   "--out", str(tmp_path / "o"), "--overlays", str(tmp_path / "ov")])
+    rc = cli.main(
+        [
+            "track",
+            "--keypoints",
+            str(kp_dir),
+            "--calib",
+            str(calib),
+            "--out",
+            str(tmp_path / "o"),
+            "--overlays",
+            str(tmp_path / "ov"),
+        ]
+    )
     assert rc == 2
 
 
@@ -63,8 +96,12 @@ def test_records_round_trip(tmp_path):
     from closecap.types import FrameTracks, TrackedPerson
 
     rng = np.random.default_rng(0)
-    p = TrackedPerson(3, np.array([0, -1, 2]), rng.uniform(0, 100, (3, 23, 3)),
-                      np.c_[rng.normal(size=(23, 3)), rng.uniform(0, 1, 23)])
+    p = TrackedPerson(
+        3,
+        np.array([0, -1, 2]),
+        rng.uniform(0, 100, (3, 23, 3)),
+        np.c_[rng.normal(size=(23, 3)), rng.uniform(0, 1, 23)],
+    )
     path = write_tracks_frame(tmp_path, FrameTracks(7, (p,)), ["a", "b", "c"])
     back = read_tracks_frame(path)
     assert back.frame == 7 and back.people[0].id == 3
@@ -110,8 +147,9 @@ def test_overlay_draws_identities_in_their_colours():
     img = np.zeros((400, 400, 3), np.uint8)
     out = draw_tracks(img, 0, FrameTracks(0, (person,)), fd)
     assert img.max() == 0  # the input is not modified
+
     def has(colour, x):
-        patch = out[140:160, x - 5:x + 6].reshape(-1, 3)
+        patch = out[140:160, x - 5 : x + 6].reshape(-1, 3)
         return (patch == np.array(colour)).all(-1).any()
 
     assert has(id_colour(1), 100) and not has(id_colour(1), 300)

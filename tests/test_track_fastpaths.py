@@ -27,8 +27,12 @@ from closecap.track.tracks3d import MAX_SPEED, TrackSet, _new_track, update_trac
 
 def dlt_rows_lstsq(Rt, xy, w):
     """Reference DLT: least squares on the stacked rows ``w (x r3 - r1)``, ``w (y r3 - r2)``."""
-    A = np.concatenate([w[:, None] * (xy[:, :1] * Rt[:, 2] - Rt[:, 0]),
-                        w[:, None] * (xy[:, 1:] * Rt[:, 2] - Rt[:, 1])])
+    A = np.concatenate(
+        [
+            w[:, None] * (xy[:, :1] * Rt[:, 2] - Rt[:, 0]),
+            w[:, None] * (xy[:, 1:] * Rt[:, 2] - Rt[:, 1]),
+        ]
+    )
     return np.linalg.lstsq(A[:, :3], -A[:, 3], rcond=None)[0]
 
 
@@ -61,8 +65,9 @@ def trimmed_reference(Rt, focal, xy, w, outlier_px, iterations, sigma_px=10.0):
                 break
             X = dlt_rows_lstsq(Rt[used], xy[n, used], np.sqrt(w[n, used]))
             Xc = Rt[:, :, :3] @ X + Rt[:, :, 3]
-            err = np.where(Xc[:, 2] > 0,
-                           np.linalg.norm(Xc[:, :2] / Xc[:, 2:] - xy[n], axis=1), np.inf)
+            err = np.where(
+                Xc[:, 2] > 0, np.linalg.norm(Xc[:, :2] / Xc[:, 2:] - xy[n], axis=1), np.inf
+            )
             if it == iterations:
                 break
             rel = np.where(used, err * focal / outlier_px, -1.0)
@@ -116,8 +121,9 @@ def test_trimmed_triangulation_edge_cases():
     geo = RigGeometry.from_cameras(cams)
     out, inl = trimmed_points(geo.trimmed, np.zeros((0, 4, 2)), np.zeros((0, 4)), 25.0)
     assert out.shape == (0, 4) and inl.shape == (0, 4)
-    X, inl = triangulate_trimmed(geo.Rt, geo.focal, np.zeros((0, 4, 23, 2)),
-                                 np.zeros((0, 4, 23)), 25.0)
+    X, inl = triangulate_trimmed(
+        geo.Rt, geo.focal, np.zeros((0, 4, 23, 2)), np.zeros((0, 4, 23)), 25.0
+    )
     assert X.shape == (0, 23, 4) and inl.shape == (0, 4, 23)
     # NaN coordinates count as unseen; a point behind a used camera gets quality 0
     rig = TrimmedRig.from_rt(geo.Rt, geo.focal)
@@ -127,22 +133,21 @@ def test_trimmed_triangulation_edge_cases():
     xy[0, 1] = np.nan
     w = np.ones((2, 4))
     w[0, 1] = 1.0
-    out, _ = triangulate_trimmed(geo.Rt, geo.focal, xy.transpose(1, 0, 2)[None],
-                                 w.T[None], 25.0)
+    out, _ = triangulate_trimmed(geo.Rt, geo.focal, xy.transpose(1, 0, 2)[None], w.T[None], 25.0)
     np.testing.assert_allclose(out[0, :, :3], Xw, atol=1e-9)
     # observations of a point 1 m behind camera 0: the linear solution finds it, and
     # camera 0 cannot have seen it
     Xb = cams[0].center - cams[0].R[2]
     Xc = geo.Rt[:, :, :3] @ Xb + geo.Rt[:, :, 3]
     assert Xc[0, 2] < 0 < Xc[1:, 2].min()
-    out, _ = trimmed_points(rig, (Xc[:, :2] / Xc[:, 2:])[None], np.ones((1, 4)), 1e9,
-                            iterations=0)
+    out, _ = trimmed_points(rig, (Xc[:, :2] / Xc[:, 2:])[None], np.ones((1, 4)), 1e9, iterations=0)
     assert (out == 0).all()
 
 
 def test_reprojection_costs_match_loop_reference():
-    sc = close_contact_scene(num_views=4, num_frames=2, gap=0.3, noise_px=3, dropout=0.2,
-                             false_positive_rate=0.5, seed=4)
+    sc = close_contact_scene(
+        num_views=4, num_frames=2, gap=0.3, noise_px=3, dropout=0.2, false_positive_rate=0.5, seed=4
+    )
     geo = RigGeometry.from_cameras(sc.cams)
     det = flatten_detections(sc.frames[1].views, sc.cams, geo, 0.1)
     rng = np.random.default_rng(0)
@@ -162,8 +167,11 @@ def test_reprojection_costs_match_loop_reference():
             for perm in (np.arange(23), np.array(COCO23_FLIP)):
                 d = np.minimum(np.linalg.norm(det.normalized[n, perm] - proj, axis=1), clip)
                 w = det.keypoints[n, perm, 2] * X[p, :, 3]
-                pair.append((w * d).sum() / max(w.sum(), 1e-12)
-                            if np.count_nonzero(w) >= min_shared else np.inf)
+                pair.append(
+                    (w * d).sum() / max(w.sum(), 1e-12)
+                    if np.count_nonzero(w) >= min_shared
+                    else np.inf
+                )
             ref_flip[p, n] = pair[1] < 0.75 * pair[0]
             ref[p, n] = pair[1] if ref_flip[p, n] else pair[0]
     assert np.isfinite(ref).any()
@@ -179,8 +187,9 @@ def test_batched_track_updates_equal_one_by_one():
     for k in range(3):
         pts = np.c_[TEMPLATE + [k, 0, 0], np.ones(23)]
         tracks.append(_new_track(k, pts, 0, None))
-    new = np.stack([np.c_[TEMPLATE + [k + 0.02 * k, 0.01, 0], rng.uniform(0, 1, 23)]
-                    for k in range(3)])
+    new = np.stack(
+        [np.c_[TEMPLATE + [k + 0.02 * k, 0.01, 0], rng.uniform(0, 1, 23)] for k in range(3)]
+    )
     new[1, :3, 3] = 0.0  # stale keypoints keep their old position at half confidence
     new[2, :, :3] += [1.0, 0, 0]  # far too fast: the velocity is clipped
     one = copy.deepcopy(tracks)
@@ -200,8 +209,12 @@ def test_cached_predictions_do_not_change_assignments():
     cfg = TrackConfig()
     a, b = TrackSet(cfg), TrackSet(cfg)
     for f in range(6):
-        pts = np.stack([np.c_[TEMPLATE + [0.03 * f, 0, 0], np.ones(23)],
-                        np.c_[TEMPLATE + [1.0, 0.02 * f, 0], np.ones(23)]])
+        pts = np.stack(
+            [
+                np.c_[TEMPLATE + [0.03 * f, 0, 0], np.ones(23)],
+                np.c_[TEMPLATE + [1.0, 0.02 * f, 0], np.ones(23)],
+            ]
+        )
         ids_b, _ = b.predictions(f)  # the tracker asks for predictions before assigning
         seeds = ids_b if len(ids_b) == 2 else [-1, -1]
         ka = a.assign(pts, seeds, np.array([True, True]), f)
@@ -237,7 +250,8 @@ def test_normalized_errors_with_a_leading_batch_match_per_view_projection():
             Xc = X[c] @ geo.Rt[v, :, :3].T + geo.Rt[v, :, 3]
             np.testing.assert_allclose(z[c, v], Xc[:, 2], atol=1e-12)
             np.testing.assert_allclose(
-                err[c, v], np.linalg.norm(Xc[:, :2] / Xc[:, 2:] - xy[v], axis=1), atol=1e-12)
+                err[c, v], np.linalg.norm(Xc[:, :2] / Xc[:, 2:] - xy[v], axis=1), atol=1e-12
+            )
 
 
 def test_flatten_keeps_the_first_keypoints_of_ragged_detections():

@@ -22,8 +22,7 @@ from closecap.types import FrameDetections, Person2D
 
 @pytest.fixture(scope="module")
 def scene():
-    return close_contact_scene(num_views=6, num_frames=3, gap=0.35, false_positive_rate=0.0,
-                               seed=5)
+    return close_contact_scene(num_views=6, num_frames=3, gap=0.35, false_positive_rate=0.0, seed=5)
 
 
 def flat(scene, f=0):
@@ -39,6 +38,7 @@ def test_fundamental_matrices_satisfy_epipolar_constraint(scene):
     geo = RigGeometry.from_cameras(scene.cams)
     X = scene.points3d[0, 0]
     from closecap.cameras import project
+
     for a, b in itertools.permutations(range(len(scene.cams)), 2):
         xa = np.c_[project(scene.cams[a], X), np.ones(len(X))]
         xb = np.c_[project(scene.cams[b], X), np.ones(len(X))]
@@ -139,6 +139,7 @@ def test_block_assignment_equals_per_view_hungarian():
 
         class D:
             pass
+
         d = D()
         d.view, d.n = view, len(view)
         got = assign_per_view(cost, d, gate=0.7)
@@ -153,7 +154,9 @@ def test_block_assignment_equals_per_view_hungarian():
 
         def total(a, cost=cost, view=view, P=P):
             return sum(cost[p, i] for p in range(P) for i in a[p]) + 0.7 * sum(
-                len(np.unique(view)) - len(a[p]) for p in range(P))
+                len(np.unique(view)) - len(a[p]) for p in range(P)
+            )
+
         assert total(got) == pytest.approx(total(ref))
         for p in range(P):
             assert len(set(view[got[p]])) == len(got[p])
@@ -173,6 +176,7 @@ def test_epipolar_rows_subset_matches_the_full_matrix(scene):
 
 def test_assignment_may_leave_a_row_unmatched():
     from closecap.track.hungarian import assign_min_cost
+
     # row 0's own column is missing; taking (0, 0) forces row 1 onto a poor column
     cost = np.array([[0.03, 0.09], [0.005, 0.06]])
     assert sorted(assign_min_cost(cost, 0.08)) == [(0, 0), (1, 1)]
@@ -181,6 +185,7 @@ def test_assignment_may_leave_a_row_unmatched():
 
 def test_flatten_zeroes_low_confidence_and_nan():
     from closecap.track._synth import ring_cameras
+
     cams = ring_cameras(2)
     geo = RigGeometry.from_cameras(cams)
     kp = np.full((23, 3), 0.9)

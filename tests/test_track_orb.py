@@ -21,8 +21,9 @@ def texture(seed, h=240, w=120):
     img = cv2.resize(img, (w, h), interpolation=cv2.INTER_NEAREST)
     for _ in range(25):
         c = tuple(int(x) for x in rng.integers(0, 255, 3))
-        cv2.circle(img, (int(rng.integers(0, w)), int(rng.integers(0, h))),
-                   int(rng.integers(3, 15)), c, -1)
+        cv2.circle(
+            img, (int(rng.integers(0, w)), int(rng.integers(0, h))), int(rng.integers(3, 15)), c, -1
+        )
     return img
 
 
@@ -154,8 +155,9 @@ def test_paper_tracker_labels_views_and_frames_consistently(mode):
 def test_spatial_step_repairs_a_wrong_label_eq6_eq7():
     frames, images, truth = scene(num_frames=3)
     cams = ring_cameras(3, size=(W, H))
-    tr = SpatioTemporalTracker(cams, TrackConfig(mode="paper", image_scale=1.0,
-                                                 orb_features=800), spatial=True)
+    tr = SpatioTemporalTracker(
+        cams, TrackConfig(mode="paper", image_scale=1.0, orb_features=800), spatial=True
+    )
     for f in range(2):
         tr.step(frames[f], images[f])
     good = [[s.detection for s in tr.slots[v]] for v in range(3)]
@@ -175,8 +177,14 @@ def test_carried_pose_keeps_label_with_penalised_confidence():
     views = list(lost[2].views)
     views[0] = views[0][:1]  # one person missing in view 0 on frame 2
     lost[2] = FrameDetections(2, tuple(views))
-    out = list(track_sequence(lost, cams, TrackConfig(mode="temporal", image_scale=1.0,
-                                                      orb_features=800), images=images))
+    out = list(
+        track_sequence(
+            lost,
+            cams,
+            TrackConfig(mode="temporal", image_scale=1.0, orb_features=800),
+            images=images,
+        )
+    )
     carried = [p for p in out[2].people if p.detection_index[0] < 0]
     assert len(carried) == 1
     prev = next(p for p in out[1].people if p.id == carried[0].id)

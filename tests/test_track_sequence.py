@@ -19,9 +19,17 @@ FIXTURE = Path(__file__).resolve().parent / "data" / "track" / "demo_multiperson
 def hard4():
     """4 views, 30 cm apart, noise, drop-outs, false positives, a bystander in two
     views, person 1 away for frames 40-70."""
-    return close_contact_scene(num_views=4, num_frames=100, gap=0.3, noise_px=4, dropout=0.15,
-                               false_positive_rate=0.3, bystander=True, seed=2,
-                               absent=(40, 70))
+    return close_contact_scene(
+        num_views=4,
+        num_frames=100,
+        gap=0.3,
+        noise_px=4,
+        dropout=0.15,
+        false_positive_rate=0.3,
+        bystander=True,
+        seed=2,
+        absent=(40, 70),
+    )
 
 
 def test_geometric_keeps_identities_through_absence_and_rejects_bystander(hard4):
@@ -61,8 +69,9 @@ def test_eight_views_two_people_in_contact():
 
 
 def test_min_views_new_decides_about_the_bystander():
-    sc = close_contact_scene(num_views=4, num_frames=20, bystander=True,
-                             false_positive_rate=0.0, seed=3)
+    sc = close_contact_scene(
+        num_views=4, num_frames=20, bystander=True, false_positive_rate=0.0, seed=3
+    )
     out = list(track_sequence(sc.frames, sc.cams, TrackConfig(min_views_new=2)))
     ids = {p.id for f in out for p in f.people}
     assert len(ids) == 3  # the bystander seen by 2 views is a third person, never merged
@@ -71,8 +80,7 @@ def test_min_views_new_decides_about_the_bystander():
 
 def test_capture_volume_leaves_people_out():
     sc = close_contact_scene(num_views=4, num_frames=5, false_positive_rate=0.0, seed=1)
-    out = list(track_sequence(sc.frames, sc.cams,
-                              TrackConfig(volume=(5, 5, 0, 6, 6, 2))))
+    out = list(track_sequence(sc.frames, sc.cams, TrackConfig(volume=(5, 5, 0, 6, 6, 2))))
     assert all(len(f.people) == 0 for f in out)
 
 
@@ -128,9 +136,12 @@ def load_fixture():
     frames = []
     for i, f in enumerate(z["frames"]):
         views = tuple(
-            tuple(Person2D(np.concatenate([kp[i, v, d], np.zeros((6, 3))]))
-                  for d in range(z["counts"][i, v]))
-            for v in range(4))
+            tuple(
+                Person2D(np.concatenate([kp[i, v, d], np.zeros((6, 3))]))
+                for d in range(z["counts"][i, v])
+            )
+            for v in range(4)
+        )
         frames.append(FrameDetections(int(f), views))
     return frames, z["labels"]
 
@@ -159,7 +170,9 @@ def test_real_demo_two_participants_keep_identities_bystander_apart():
         perm = {ids[0]: 1, ids[1]: 0, -1: -1}
     np.testing.assert_array_equal(np.vectorize(perm.get)(got), labels)
     # every participant is in every view of every frame; 3D skeletons are sane
-    assert all(len(f.people) == 2 and (np.stack([p.detection_index for p in f.people]) >= 0).all()
-               for f in out)
+    assert all(
+        len(f.people) == 2 and (np.stack([p.detection_index for p in f.people]) >= 0).all()
+        for f in out
+    )
     heights = [np.ptp(p.keypoints3d[p.keypoints3d[:, 3] > 0, 2]) for f in out for p in f.people]
     assert 1.0 < np.median(heights) < 2.0

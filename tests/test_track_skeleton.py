@@ -41,8 +41,10 @@ def test_trimmed_and_ransac_triangulation_agree_and_reject_an_outlier_view(k1):
     Xr, inl_r = triangulate_people(cams, pts[None], outlier_px=20.0)
     # trimmed on undistorted normalized coordinates
     from closecap.cameras import undistort_pixels
-    und = np.stack([np.c_[undistort_pixels(c, p[:, :2]), p[:, 2]] for c, p in zip(cams, pts,
-                                                                                   strict=True)])
+
+    und = np.stack(
+        [np.c_[undistort_pixels(c, p[:, :2]), p[:, 2]] for c, p in zip(cams, pts, strict=True)]
+    )
     geo, nxy = normalized(cams, und)
     Xt, inl_t = triangulate_trimmed(geo.Rt, geo.focal, nxy[None], und[None, ..., 2], 20.0)
     for Y, inl in ((Xr[0], inl_r[0]), (Xt[0], inl_t[0])):
@@ -100,8 +102,9 @@ def test_tracks_keep_identity_with_constant_velocity_and_reidentify_after_gap():
         keys = ts.assign(skeleton_at(a0 + f * step)[None], [-1], np.array([True]), f)
         assert ts.public_id(keys[0]) == 0
     back = skeleton_at(b0 + 9 * step + [0.4, 0, 0], 0.9)
-    keys = ts.assign(np.stack([skeleton_at(a0 + 40 * step), back]), [-1, -1],
-                     np.array([True, True]), 40)
+    keys = ts.assign(
+        np.stack([skeleton_at(a0 + 40 * step), back]), [-1, -1], np.array([True, True]), 40
+    )
     assert [ts.public_id(k) for k in keys] == [0, 1]
 
 

@@ -12,15 +12,36 @@ pytest.importorskip("moderngl")
 def _box(center, size):
     c = np.asarray(center, float)
     v = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * size / 2 + c
-    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    f = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ]
+    )
     return v, f
 
 
 def _camera(dist=None):
     K = np.array([[500.0, 0, 330], [0, 520, 235], [0, 0, 1]])
-    return Camera(name="c", K=K, dist=np.zeros(5) if dist is None else np.asarray(dist),
-                  R=np.eye(3), t=np.zeros(3), width=640, height=480)
+    return Camera(
+        name="c",
+        K=K,
+        dist=np.zeros(5) if dist is None else np.asarray(dist),
+        R=np.eye(3),
+        t=np.zeros(3),
+        width=640,
+        height=480,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -48,8 +69,9 @@ def test_nearer_mesh_occludes_farther(renderer):
     near_v, near_f = _box([0, 0, 2.0], 0.3)
     far_v, far_f = _box([0, 0, 4.0], 1.5)
     # Drawn far-last: the depth test, not the drawing order, must decide.
-    rgba = renderer.render(cam, [render.MeshItem(near_v, near_f, (1, 0, 0)),
-                                 render.MeshItem(far_v, far_f, (0, 0, 1))])
+    rgba = renderer.render(
+        cam, [render.MeshItem(near_v, near_f, (1, 0, 0)), render.MeshItem(far_v, far_f, (0, 0, 1))]
+    )
     cx, cy = project(cam, np.array([[0, 0, 2.0]]))[0].round().astype(int)
     r, g, b, a = rgba[cy, cx].astype(int)
     assert a == 255 and r > 40 and b == 0
@@ -67,8 +89,9 @@ def test_distortion_moves_the_silhouette_like_project(renderer):
 
 
 def test_look_at_camera_sees_target():
-    cam = render.look_at_camera("v", np.array([3.0, 0, 1.5]), np.zeros(3), np.array([0, 0, 1.0]),
-                                320, 240)
+    cam = render.look_at_camera(
+        "v", np.array([3.0, 0, 1.5]), np.zeros(3), np.array([0, 0, 1.0]), 320, 240
+    )
     assert np.allclose(project(cam, np.zeros((1, 3)))[0], [160, 120])
     above = project(cam, np.array([[0, 0, 0.5]]))[0]
     assert above[1] < 120  # world up is image up

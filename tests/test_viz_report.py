@@ -1,6 +1,5 @@
 """report.html: its 3D viewer renders the bodies in a real headless browser (Debian chromium)."""
 
-
 import numpy as np
 import pytest
 
@@ -22,9 +21,19 @@ def _tube_person(pid, x, color, T=20):
     W[np.arange(len(V)), np.clip((V[:, 2] / 0.6).astype(int), 0, 2)] = 1
     poses = np.zeros((T, 3, 3))
     poses[:, 1, 0] = np.linspace(0, 0.8, T)
-    return PersonAnimation(pid, V, J, np.array([-1, 0, 1]), np.array(F), W, poses,
-                           np.zeros((T, 3)), np.tile([x, 0, 0], (T, 1)), np.ones(T, bool),
-                           color=color)
+    return PersonAnimation(
+        pid,
+        V,
+        J,
+        np.array([-1, 0, 1]),
+        np.array(F),
+        W,
+        poses,
+        np.zeros((T, 3)),
+        np.tile([x, 0, 0], (T, 1)),
+        np.ones(T, bool),
+        color=color,
+    )
 
 
 def test_timing_rows_total():
@@ -38,10 +47,17 @@ def test_report_viewer_renders_bodies_in_headless_chromium(tmp_path, viewer_stat
     people = [_tube_person(0, 0.0, (0.9, 0.35, 0.2)), _tube_person(1, 0.8, (0.2, 0.6, 0.9))]
     z_up = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
     glb = build_glb(people, 30.0, z_up)
-    rep = write_report(tmp_path, ReportData(
-        "test capture", {"views": "4"}, [StageTime("fit", 1.0, 20, 40)],
-        {0: np.linspace(1, 3, 20)}, {0: np.full(20, 0.8)},
-        viewer=ViewerScene(glb, 30.0, 20, centre=(0.4, 0.8, 0.0), radius=2.0)))
+    rep = write_report(
+        tmp_path,
+        ReportData(
+            "test capture",
+            {"views": "4"},
+            [StageTime("fit", 1.0, 20, 40)],
+            {0: np.linspace(1, 3, 20)},
+            {0: np.full(20, 0.8)},
+            viewer=ViewerScene(glb, 30.0, 20, centre=(0.4, 0.8, 0.0), radius=2.0),
+        ),
+    )
     html = rep.read_text()
     assert "Reprojection error" in html and "<svg" in html
     attrs = viewer_status(rep)

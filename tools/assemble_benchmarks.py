@@ -13,8 +13,20 @@ import platform
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-ORDER = ("summary", "detect", "cameras", "body", "body_watch", "prior", "track", "fit",
-         "fit_baseline", "pipeline", "paper_tables", "io")
+ORDER = (
+    "summary",
+    "detect",
+    "cameras",
+    "body",
+    "body_watch",
+    "prior",
+    "track",
+    "fit",
+    "fit_baseline",
+    "pipeline",
+    "paper_tables",
+    "io",
+)
 
 
 def main() -> None:

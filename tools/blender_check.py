@@ -49,10 +49,12 @@ except ImportError:  # plain Python: the ``compare`` mode below
 
 
 def _args() -> dict:
-    argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
+    argv = sys.argv[sys.argv.index("--") + 1 :] if "--" in sys.argv else []
     if len(argv) < 3:
-        raise SystemExit("usage: blender -b --python tools/blender_check.py -- "
-                         "scene.glb|- person.bvh|- out.json [--fps F] [--frames a,b,c]")
+        raise SystemExit(
+            "usage: blender -b --python tools/blender_check.py -- "
+            "scene.glb|- person.bvh|- out.json [--fps F] [--frames a,b,c]"
+        )
     out = {"glb": argv[0], "bvh": argv[1], "json": argv[2], "fps": None, "frames": None}
     rest = argv[3:]
     for i in range(0, len(rest) - 1, 2):
@@ -64,8 +66,9 @@ def _args() -> dict:
 
 
 # Blender world (+Z up) -> glTF/BVH (+Y up): the inverse of the importers' conversion.
-_TO_Y_UP = None if Matrix is None else Matrix(
-    ((1, 0, 0, 0), (0, 0, 1, 0), (0, -1, 0, 0), (0, 0, 0, 1)))
+_TO_Y_UP = (
+    None if Matrix is None else Matrix(((1, 0, 0, 0), (0, 0, 1, 0), (0, -1, 0, 0), (0, 0, 0, 1)))
+)
 
 
 def _y_up(M: Matrix, co) -> list[float]:
@@ -115,8 +118,10 @@ def check_glb(path: str, fps: float, frames: list[int] | None) -> tuple[dict, li
         frames = sorted({0, n - 1, n // 4, n // 2, (3 * n) // 4})
     out: dict = {}
     for obj in meshes:
-        out[obj.name] = {"vertices": {},
-                         "rest": [_y_up(obj.matrix_world, v.co) for v in obj.data.vertices]}
+        out[obj.name] = {
+            "vertices": {},
+            "rest": [_y_up(obj.matrix_world, v.co) for v in obj.data.vertices],
+        }
     for k in frames:
         _set_frame(scene, k * scene.render.fps / fps)
         dg = bpy.context.evaluated_depsgraph_get()
@@ -149,9 +154,15 @@ def check_bvh(path: str, frames: list[int] | None) -> tuple[dict, list[int]]:
     _bvh_compat()
     scene = bpy.context.scene
     before = set(bpy.data.objects)
-    bpy.ops.import_anim.bvh(filepath=path, frame_start=1, use_fps_scale=False,
-                            update_scene_fps=False, update_scene_duration=False,
-                            rotate_mode="NATIVE", global_scale=1.0)
+    bpy.ops.import_anim.bvh(
+        filepath=path,
+        frame_start=1,
+        use_fps_scale=False,
+        update_scene_fps=False,
+        update_scene_duration=False,
+        rotate_mode="NATIVE",
+        global_scale=1.0,
+    )
     arm = next(o for o in bpy.data.objects if o not in before and o.type == "ARMATURE")
     act = arm.animation_data.action
     count = int(round(act.frame_range[1]))  # rows 0..T-1 sit on frames 1..T
@@ -176,8 +187,13 @@ def open_for_viewing(glb: str, bvh: str, fps: float) -> None:
     if glb != "-":
         bpy.ops.import_scene.gltf(filepath=glb)
     if bvh != "-":
-        bpy.ops.import_anim.bvh(filepath=bvh, frame_start=1, use_fps_scale=False,
-                                update_scene_fps=False, update_scene_duration=True)
+        bpy.ops.import_anim.bvh(
+            filepath=bvh,
+            frame_start=1,
+            use_fps_scale=False,
+            update_scene_fps=False,
+            update_scene_duration=True,
+        )
     end = max((int(round(act.frame_range[1])) for act in bpy.data.actions), default=1)
     scene.frame_start, scene.frame_end = 0, end
 
@@ -232,21 +248,37 @@ def compare(out_dir: str, model_path: str, blender: str = "blender", max_frames:
         idx = idx[np.linspace(0, len(idx) - 1, min(max_frames, len(idx))).round().astype(int)]
         with tempfile.TemporaryDirectory() as tmp:
             res = Path(tmp) / "check.json"
-            cmd = [blender, "-b", "--factory-startup", "--python-exit-code", "1", "--python",
-                   __file__, "--", str(out / "scene.glb"), str(out / "bvh" / f"{npz.stem}.bvh"),
-                   str(res), "--fps", repr(fps), "--frames", ",".join(map(str, idx))]
+            cmd = [
+                blender,
+                "-b",
+                "--factory-startup",
+                "--python-exit-code",
+                "1",
+                "--python",
+                __file__,
+                "--",
+                str(out / "scene.glb"),
+                str(out / "bvh" / f"{npz.stem}.bvh"),
+                str(res),
+                "--fps",
+                repr(fps),
+                "--frames",
+                ",".join(map(str, idx)),
+            ]
             subprocess.run(cmd, check=True, capture_output=True, timeout=600)
             got = json.loads(res.read_text())
         n = len(idx)
-        body = model.forward(d["poses"][idx], np.repeat(d["betas"][None], n, 0), d["Rh"][idx],
-                             d["Th"][idx])
+        body = model.forward(
+            d["poses"][idx], np.repeat(d["betas"][None], n, 0), d["Rh"][idx], d["Th"][idx]
+        )
         ref_v, ref_j = body.vertices @ W.T, body.joints @ W.T
         verts = got["glb"][f"body_{pid}"]["vertices"]
-        dv = max(float(np.abs(np.array(verts[str(k)]) - ref_v[i]).max())
-                 for i, k in enumerate(idx))
+        dv = max(float(np.abs(np.array(verts[str(k)]) - ref_v[i]).max()) for i, k in enumerate(idx))
         order = [got["bvh"]["bones"].index(nm) for nm in _bvh_tokens(model.joint_names)]
-        dj = max(float(np.abs(np.array(got["bvh"]["heads"][str(k)])[order] - ref_j[i]).max())
-                 for i, k in enumerate(idx))
+        dj = max(
+            float(np.abs(np.array(got["bvh"]["heads"][str(k)])[order] - ref_j[i]).max())
+            for i, k in enumerate(idx)
+        )
         rows.append((pid, n, dv, dj))
     return rows
 
@@ -276,9 +308,11 @@ def _compare_cli(argv: list[str]) -> None:
 if __name__ == "__main__":
     if bpy is None:
         if sys.argv[1:2] != ["compare"]:
-            raise SystemExit("outside Blender: python tools/blender_check.py compare OUT "
-                             "[--model M]; inside: blender -b --python tools/blender_check.py "
-                             "-- scene.glb person.bvh out.json")
+            raise SystemExit(
+                "outside Blender: python tools/blender_check.py compare OUT "
+                "[--model M]; inside: blender -b --python tools/blender_check.py "
+                "-- scene.glb person.bvh out.json"
+            )
         _compare_cli(sys.argv[2:])
     else:
         main()

@@ -52,21 +52,54 @@ REPO = Path(__file__).resolve().parents[1]
 OUT_DIR = REPO / "src" / "closecap" / "body" / "assets"
 
 SMPL_JOINTS = (
-    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
-    "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot", "neck",
-    "left_collar", "right_collar", "head", "left_shoulder", "right_shoulder",
-    "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_hand", "right_hand",
+    "pelvis",
+    "left_hip",
+    "right_hip",
+    "spine1",
+    "left_knee",
+    "right_knee",
+    "spine2",
+    "left_ankle",
+    "right_ankle",
+    "spine3",
+    "left_foot",
+    "right_foot",
+    "neck",
+    "left_collar",
+    "right_collar",
+    "head",
+    "left_shoulder",
+    "right_shoulder",
+    "left_elbow",
+    "right_elbow",
+    "left_wrist",
+    "right_wrist",
+    "left_hand",
+    "right_hand",
 )
 SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
 
 # joint -> the anny bone whose head is the joint (None: a new joint, head from HEAD_MEANS)
 JOINT_HEAD_BONE = {
-    "pelvis": "root", "spine1": "spine04", "spine2": "spine02", "spine3": "spine01",
-    "neck": "neck01", "head": "head",
-    **{f"{s}_{k}": f"{b}.{c}" for s, c in (("left", "L"), ("right", "R")) for k, b in (
-        ("hip", "upperleg01"), ("knee", "lowerleg01"), ("ankle", "foot"),
-        ("collar", "clavicle"), ("shoulder", "upperarm01"), ("elbow", "lowerarm01"),
-        ("wrist", "wrist"))},
+    "pelvis": "root",
+    "spine1": "spine04",
+    "spine2": "spine02",
+    "spine3": "spine01",
+    "neck": "neck01",
+    "head": "head",
+    **{
+        f"{s}_{k}": f"{b}.{c}"
+        for s, c in (("left", "L"), ("right", "R"))
+        for k, b in (
+            ("hip", "upperleg01"),
+            ("knee", "lowerleg01"),
+            ("ankle", "foot"),
+            ("collar", "clavicle"),
+            ("shoulder", "upperarm01"),
+            ("elbow", "lowerarm01"),
+            ("wrist", "wrist"),
+        )
+    },
 }
 HEAD_MEANS = {
     f"{s}_foot": [f"toe{i}-1.{c}" for i in range(1, 6)] for s, c in (("left", "L"), ("right", "R"))
@@ -114,7 +147,8 @@ def sample_phenotypes(model, n: int, seed: int):
     ages = np.where(adult, rng.uniform(18, 65, n), rng.uniform(1, 90, n))
     torch.manual_seed(seed)
     dist = SimpleShapeDistribution(
-        model, morphological_age_distribution=_Fixed(torch.as_tensor(ages, dtype=model.dtype)))
+        model, morphological_age_distribution=_Fixed(torch.as_tensor(ages, dtype=model.dtype))
+    )
     _, kw = dist.sample(n)
     return ages, {k: v.clamp(0, 1) for k, v in kw.items()}
 
@@ -127,11 +161,12 @@ def rest_meshes(model, phen: dict, chunk: int = 100):
     verts, heads, poses = [], [], []
     with torch.no_grad():
         for s in range(0, n, chunk):
-            kw = {k: v[s: s + chunk] for k, v in phen.items()}
+            kw = {k: v[s : s + chunk] for k, v in phen.items()}
             coeffs = model._get_phenotype_blendshape_coefficients(
                 model._parse_parameter_kwargs(kw, model.phenotype_labels, 0.5, "phen"),
                 model._parse_parameter_kwargs(None, model.local_change_labels, 0.0, "lc"),
-                model._parse_parameter_kwargs(None, model.facial_action_labels, 0.0, "fa"))
+                model._parse_parameter_kwargs(None, model.facial_action_labels, 0.0, "fa"),
+            )
             rest = model.get_rest_model(coeffs)
             verts.append(rest["rest_vertices"].numpy())
             heads.append(rest["rest_bone_heads"].numpy())
@@ -184,8 +219,9 @@ def fit_joint_regressor(basis_v, basis_j, weights, support=1000, ridge=1e-8):
     return reg, resid
 
 
-def anny_posed_vertices(model, phen_one: dict, rot_world: np.ndarray, b2j: np.ndarray,
-                        labels: list[str], z_shift: float):
+def anny_posed_vertices(
+    model, phen_one: dict, rot_world: np.ndarray, b2j: np.ndarray, labels: list[str], z_shift: float
+):
     """anny's own forward pass for one shape with the given joint rotations.
 
     rot_world (24, 3, 3): local joint rotations (SMPL convention); each anny bone moves
@@ -210,8 +246,11 @@ def anny_posed_vertices(model, phen_one: dict, rot_world: np.ndarray, b2j: np.nd
     world_poses = a[b2j] @ rest_poses[0]  # (nbones, 4, 4) W_c = T_c P_c
     kw = {k: v for k, v in phen_one.items()}
     with torch.no_grad():
-        out = model(pose_parameters=torch.as_tensor(world_poses[None]), phenotype_kwargs=kw,
-                    pose_parameterization="world")
+        out = model(
+            pose_parameters=torch.as_tensor(world_poses[None]),
+            phenotype_kwargs=kw,
+            pose_parameterization="world",
+        )
     v = out["vertices"][0].numpy().copy()
     v[:, 2] += z_shift
     return v
@@ -224,8 +263,9 @@ def main(argv=None) -> int:
     ap.add_argument("--poses", type=int, default=20, help="random poses for the posed check")
     ap.add_argument("--betas", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--prune", type=float, default=1e-4,
-                    help="drop keypoint-regressor weights below this")
+    ap.add_argument(
+        "--prune", type=float, default=1e-4, help="drop keypoint-regressor weights below this"
+    )
     ap.add_argument("--out", type=Path, default=OUT_DIR / "default_model.npz")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -261,8 +301,8 @@ def main(argv=None) -> int:
     verts[..., 2] += shift[:, None]
     joints = joint_heads(heads, labels)
     joints[..., 2] += shift[:, None]
-    tr_v, te_v = verts[: args.samples], verts[args.samples:]
-    tr_j, te_j = joints[: args.samples], joints[args.samples:]
+    tr_v, te_v = verts[: args.samples], verts[args.samples :]
+    tr_j, te_j = joints[: args.samples], joints[args.samples :]
     log.info("sampled %d rest meshes (%.0f s)", len(verts), time.time() - t0)
 
     mean = tr_v.mean(0)
@@ -279,12 +319,19 @@ def main(argv=None) -> int:
     log.info("PCA: %d coefficients keep %.5f%% of the shape variance", nb, 100 * kept)
 
     basis_v = np.concatenate([model.template_vertices.numpy()[None], model.blendshapes.numpy()])
-    basis_j = joint_heads(np.concatenate([model.template_bone_heads.numpy()[None],
-                                          model.bone_heads_blendshapes.numpy()]), labels)
+    basis_j = joint_heads(
+        np.concatenate(
+            [model.template_bone_heads.numpy()[None], model.bone_heads_blendshapes.numpy()]
+        ),
+        labels,
+    )
     jreg, jres = fit_joint_regressor(basis_v, basis_j, weights)
     train_jerr = np.abs(np.einsum("jv,nvc->njc", jreg, tr_v[::10]) - tr_j[::10]).max()
-    log.info("joint regressor: max residual %.2e m over the basis, %.2e m on samples",
-             jres.max(), train_jerr)
+    log.info(
+        "joint regressor: max residual %.2e m over the basis, %.2e m on samples",
+        jres.max(),
+        train_jerr,
+    )
 
     kr = anny.KeypointsRegressor.coco(model)
     kw = kr.regression_weights.numpy()
@@ -295,8 +342,12 @@ def main(argv=None) -> int:
     kreg = np.where(np.abs(kreg_full) >= args.prune, kreg_full, 0.0)
     kreg *= kreg_full.sum(1, keepdims=True) / kreg.sum(1, keepdims=True)
     prune_shift = np.linalg.norm((kreg - kreg_full) @ tr_v[::10], axis=-1)
-    log.info("keypoint regressor: %d -> %d weights, max shift %.2e m", (kreg_full != 0).sum(),
-             (kreg != 0).sum(), prune_shift.max())
+    log.info(
+        "keypoint regressor: %d -> %d weights, max shift %.2e m",
+        (kreg_full != 0).sum(),
+        (kreg != 0).sum(),
+        prune_shift.max(),
+    )
     faces = model.get_triangular_faces().numpy().astype(np.int32)
 
     kt = np.stack([np.array(SMPL_PARENTS), np.arange(len(SMPL_JOINTS))]).astype(np.int64)
@@ -315,7 +366,8 @@ def main(argv=None) -> int:
 
     # ---- checks against anny ------------------------------------------------------------
     coeff = np.einsum("nvc,vck->nk", te_v - body.v_template, body.shapedirs) @ np.linalg.inv(
-        np.einsum("vcn,vck->nk", body.shapedirs, body.shapedirs))
+        np.einsum("vcn,vck->nk", body.shapedirs, body.shapedirs)
+    )
     rest_fit = body.v_template + np.einsum("vck,nk->nvc", body.shapedirs, coeff)
     rest_err = np.linalg.norm(rest_fit - te_v, axis=-1)
     jfit = np.einsum("jv,nvc->njc", body.J_regressor, rest_fit)
@@ -326,14 +378,17 @@ def main(argv=None) -> int:
         i = int(rng.integers(len(te_v)))
         rv = rng.normal(scale=0.35, size=(len(SMPL_JOINTS), 3))
         rv[0] = rng.normal(scale=1.0, size=3)
-        one = {key: val[args.samples + i: args.samples + i + 1] for key, val in phen.items()}
-        ref = anny_posed_vertices(model, one, rotvec_to_rotmat(rv), b2j, labels,
-                                  float(shift[args.samples + i]))
-        ours = body.forward(rv.reshape(1, -1), coeff[i: i + 1], np.zeros((1, 3)),
-                            np.zeros((1, 3))).vertices[0]
+        one = {key: val[args.samples + i : args.samples + i + 1] for key, val in phen.items()}
+        ref = anny_posed_vertices(
+            model, one, rotvec_to_rotmat(rv), b2j, labels, float(shift[args.samples + i])
+        )
+        ours = body.forward(
+            rv.reshape(1, -1), coeff[i : i + 1], np.zeros((1, 3)), np.zeros((1, 3))
+        ).vertices[0]
         posed_err.append(np.linalg.norm(ours - ref, axis=-1))
-        ours_kp = body.keypoints(rv.reshape(1, -1), coeff[i: i + 1], np.zeros((1, 3)),
-                                 np.zeros((1, 3)))[0]
+        ours_kp = body.keypoints(
+            rv.reshape(1, -1), coeff[i : i + 1], np.zeros((1, 3)), np.zeros((1, 3))
+        )[0]
         kp_err.append(np.linalg.norm(ours_kp - kreg_full @ ref, axis=-1))
     posed_err = np.stack(posed_err)
     kp_err = np.stack(kp_err)
@@ -343,14 +398,16 @@ def main(argv=None) -> int:
         "pca_variance_kept_by_k": [float(var[:k].sum() / var.sum()) for k in range(1, 21)],
         "rest_vertex_error_m": {"mean": float(rest_err.mean()), "max": float(rest_err.max())},
         "rest_joint_error_m": {"mean": float(joint_err.mean()), "max": float(joint_err.max())},
-        "posed_vertex_error_m": {"mean": float(posed_err.mean()),
-                                 "max": float(posed_err.max())},
+        "posed_vertex_error_m": {"mean": float(posed_err.mean()), "max": float(posed_err.max())},
         "posed_keypoint_error_m": {"mean": float(kp_err.mean()), "max": float(kp_err.max())},
         "mean_shape_height_m": float(np.ptp(rest_mean[:, 2])),
-        "keypoint_prune_shift_m": {"mean": float(prune_shift.mean()),
-                                   "max": float(prune_shift.max())},
+        "keypoint_prune_shift_m": {
+            "mean": float(prune_shift.mean()),
+            "max": float(prune_shift.max()),
+        },
         "keypoint_regressor_weights": int((kreg != 0).sum()),
-        "test_shapes": args.test_samples, "test_poses": args.poses,
+        "test_shapes": args.test_samples,
+        "test_poses": args.poses,
     }
     log.info("checks: %s", json.dumps(stats))
 
@@ -358,31 +415,46 @@ def main(argv=None) -> int:
     meta = {
         "source": "anny 0.6.2 (NAVER Corp., Apache-2.0 code; MakeHuman/MPFB2 assets CC0)",
         "rig": "anny default (104 bones) merged onto SMPL's 24-joint tree",
-        "joint_bones": {SMPL_JOINTS[j]: [labels[i] for i in np.flatnonzero(b2j == j)]
-                        for j in range(len(SMPL_JOINTS))},
+        "joint_bones": {
+            SMPL_JOINTS[j]: [labels[i] for i in np.flatnonzero(b2j == j)]
+            for j in range(len(SMPL_JOINTS))
+        },
         "axes": "Z up, body faces -Y, +X is the subject's left; metres; rest pose A-pose",
         "shape_sampling": "anny SimpleShapeDistribution; morphological age 75% U[18,65], "
-                          "25% U[1,90] years; lowest vertex moved to z=0 per sample",
-        "samples": args.samples, "seed": args.seed, "num_betas": nb,
+        "25% U[1,90] years; lowest vertex moved to z=0 per sample",
+        "samples": args.samples,
+        "seed": args.seed,
+        "num_betas": nb,
         "keypoints": "anny KeypointsRegressor.coco reordered to COCO23",
         "ages_quantiles": np.quantile(ages, [0, 0.1, 0.5, 0.9, 1]).round(1).tolist(),
         "checks": stats,
-        "exported_with": {"python": platform.python_version(), "torch": torch.__version__,
-                          "date": time.strftime("%Y-%m-%d")},
+        "exported_with": {
+            "python": platform.python_version(),
+            "torch": torch.__version__,
+            "date": time.strftime("%Y-%m-%d"),
+        },
     }
     arrays["meta_json"] = np.array(json.dumps(meta))
     from closecap.body.smpl_io import sparse_to_npz_dict
 
     save = {k: v for k, v in arrays.items() if k not in ("J_regressor", "keypoint_regressor")}
-    save.update({k: v.astype(np.float32) if k.endswith("_data") else v
-                 for k, v in sparse_to_npz_dict("J_regressor", sp.csr_matrix(jreg)).items()})
-    save.update({k: v.astype(np.float32) if k.endswith("_data") else v
-                 for k, v in sparse_to_npz_dict("keypoint_regressor",
-                                                sp.csr_matrix(kreg)).items()})
+    save.update(
+        {
+            k: v.astype(np.float32) if k.endswith("_data") else v
+            for k, v in sparse_to_npz_dict("J_regressor", sp.csr_matrix(jreg)).items()
+        }
+    )
+    save.update(
+        {
+            k: v.astype(np.float32) if k.endswith("_data") else v
+            for k, v in sparse_to_npz_dict("keypoint_regressor", sp.csr_matrix(kreg)).items()
+        }
+    )
     np.savez_compressed(args.out, **save)
     args.out.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
-    log.info("wrote %s (%.1f MB) in %.0f s", args.out, args.out.stat().st_size / 1e6,
-             time.time() - t0)
+    log.info(
+        "wrote %s (%.1f MB) in %.0f s", args.out, args.out.stat().st_size / 1e6, time.time() - t0
+    )
     return 0
 
 

@@ -57,22 +57,41 @@ HELD_OUT_SALSA = {10}
 
 # ------------------------------------------------------------------------------ data
 
+
 def clip_specs(root: Path):
     """(dataset, split, loader) for every clip under the mocap root."""
     specs = []
     em = root / "cmu_expmap_li2018_chaneyddtt" / "cmu_mocap"
     for split in ("train", "test"):
         for p in sorted(em.glob(f"{split}/*/*.txt")):
-            specs.append(("cmu_expmap", "train" if split == "train" else "heldout",
-                          f"{p.parent.name}/{p.stem}", lambda p=p: load_clip(p)))
+            specs.append(
+                (
+                    "cmu_expmap",
+                    "train" if split == "train" else "heldout",
+                    f"{p.parent.name}/{p.stem}",
+                    lambda p=p: load_clip(p),
+                )
+            )
     asf = root / "cmu_asfamc_usc_csci520_samples"
     for p in sorted(asf.glob("*.amc")):
-        specs.append(("cmu_asfamc", "heldout" if p.stem in HELD_OUT_ASF else "train", p.stem,
-                      lambda p=p: load_clip(p)))
+        specs.append(
+            (
+                "cmu_asfamc",
+                "heldout" if p.stem in HELD_OUT_ASF else "train",
+                p.stem,
+                lambda p=p: load_clip(p),
+            )
+        )
     bvh = root / "cmu_bvh_131_bvh11"
     for p in sorted(bvh.glob("*.bvh")):
-        specs.append(("cmu_bvh_131", "heldout" if p.stem in HELD_OUT_BVH else "train", p.stem,
-                      lambda p=p: load_clip(p)))
+        specs.append(
+            (
+                "cmu_bvh_131",
+                "heldout" if p.stem in HELD_OUT_BVH else "train",
+                p.stem,
+                lambda p=p: load_clip(p),
+            )
+        )
     salsa = root / "cmu_salsa_60_61"
     if salsa.exists():
         from closecap.mocap.sources import SALSA_TRIALS
@@ -80,8 +99,14 @@ def clip_specs(root: Path):
         for t in SALSA_TRIALS:
             split = "heldout" if t in HELD_OUT_SALSA else "train"
             for who in (0, 1):
-                specs.append(("cmu_salsa", split, f"{60 + who}_{t:02d}",
-                              lambda t=t, who=who: salsa_clips(t, salsa)[who]))
+                specs.append(
+                    (
+                        "cmu_salsa",
+                        split,
+                        f"{60 + who}_{t:02d}",
+                        lambda t=t, who=who: salsa_clips(t, salsa)[who],
+                    )
+                )
     return specs
 
 
@@ -104,15 +129,32 @@ def collect(model, root: Path, step: int, cache_dir: Path, limit: int | None = N
         motion = retarget(clip, model, cache_dir=cache_dir, key_step=2)
         body = motion.poses[:, 3:].reshape(clip.num_frames, -1, 3)
         body = rotmat_to_rotvec(rotvec_to_rotmat(body))  # angles in [0, pi]
-        records.append(dict(dataset=ds, split=split, clip=name, frames=clip.num_frames,
-                            poses=body.reshape(clip.num_frames, -1),
-                            residual_mm=float(motion.residual_mm.mean())))
-        log.info("[%d/%d] %s %s %s: %d frames, residual %.1f mm, %.1f s", i + 1, len(specs),
-                 ds, split, name, clip.num_frames, records[-1]["residual_mm"], time.time() - t0)
+        records.append(
+            dict(
+                dataset=ds,
+                split=split,
+                clip=name,
+                frames=clip.num_frames,
+                poses=body.reshape(clip.num_frames, -1),
+                residual_mm=float(motion.residual_mm.mean()),
+            )
+        )
+        log.info(
+            "[%d/%d] %s %s %s: %d frames, residual %.1f mm, %.1f s",
+            i + 1,
+            len(specs),
+            ds,
+            split,
+            name,
+            clip.num_frames,
+            records[-1]["residual_mm"],
+            time.time() - t0,
+        )
     return records
 
 
 # ------------------------------------------------------------------------------ EM
+
 
 def _kmeans_pp(X, K, rng):
     centers = [X[rng.integers(len(X))]]
@@ -124,8 +166,15 @@ def _kmeans_pp(X, K, rng):
     return np.array(centers)
 
 
-def fit_gmm(X: np.ndarray, K: int, seed: int = 0, n_iter: int = 120, tol: float = 1e-5,
-            reg: float = 1e-4, inits: int = 2):
+def fit_gmm(
+    X: np.ndarray,
+    K: int,
+    seed: int = 0,
+    n_iter: int = 120,
+    tol: float = 1e-5,
+    reg: float = 1e-4,
+    inits: int = 2,
+):
     """EM for a full-covariance GMM; returns (weights (K,), means (K, D), covs (K, D, D),
     mean train log-likelihood)."""
     N, D = X.shape
@@ -176,6 +225,7 @@ def floor_unseen(means, covs, X, unseen_std: float, floor: float):
 
 # ------------------------------------------------------------------------------ main
 
+
 def impossible_poses(X: np.ndarray, limits: JointLimitPrior, angle: float = 1.0):
     """Copies of poses (N, D) with both knees bent backwards by ``angle`` radians."""
     P = np.concatenate([np.zeros((len(X), 3)), X], 1).reshape(len(X), -1, 3)
@@ -190,8 +240,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, default=Path("../shared/data/mocap"))
     ap.add_argument("--model", default="default")
-    ap.add_argument("--out", type=Path,
-                    default=Path("src/closecap/body/assets/pose_prior_gmm8.npz"))
+    ap.add_argument(
+        "--out", type=Path, default=Path("src/closecap/body/assets/pose_prior_gmm8.npz")
+    )
     ap.add_argument("--cache-dir", type=Path, default=Path("out/cache/retarget"))
     ap.add_argument("--step", type=int, default=4)
     ap.add_argument("--components", type=int, default=8)
@@ -200,8 +251,12 @@ def main(argv=None) -> int:
     ap.add_argument("--unseen-std", type=float, default=0.02)
     ap.add_argument("--unseen-floor", type=float, default=0.3)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--limit", type=int, default=None,
-                    help="first N clips of each dataset and split only (testing)")
+    ap.add_argument(
+        "--limit",
+        type=int,
+        default=None,
+        help="first N clips of each dataset and split only (testing)",
+    )
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
 
@@ -233,37 +288,41 @@ def main(argv=None) -> int:
         "random_normal_0.5rad_mean_loglik": float(prior.log_likelihood(rand_normal).mean()),
         "random_uniform_halfpi_mean_loglik": float(prior.log_likelihood(rand_uniform).mean()),
         "heldout_knees_backwards_1rad_mean_loglik": float(
-            prior.log_likelihood(impossible_poses(evalset, limits)).mean()),
+            prior.log_likelihood(impossible_poses(evalset, limits)).mean()
+        ),
     }
     per_set = {}
     for r in held:
         per_set.setdefault(r["dataset"], []).append(prior.log_likelihood(r["poses"]))
-    stats["heldout_mean_loglik_by_dataset"] = {k: float(np.concatenate(v).mean())
-                                               for k, v in per_set.items()}
+    stats["heldout_mean_loglik_by_dataset"] = {
+        k: float(np.concatenate(v).mean()) for k, v in per_set.items()
+    }
     resid = {}
     for r in records:
         resid.setdefault(r["dataset"], []).append((r["residual_mm"], r["frames"]))
     meta = {
         "what": f"{args.components}-component full-covariance GMM over body-joint axis-angles "
-                f"(poses[3:], {X.shape[1]}-D), closecap default-model pose prior",
+        f"(poses[3:], {X.shape[1]}-D), closecap default-model pose prior",
         "model": str(args.model),
         "model_num_joints": int(model.num_joints),
         "model_joint_names": list(model.joint_names),
         "model_rest_joints_sha1": hashlib.sha1(rig.J0.tobytes()).hexdigest(),
         "data": "CMU Graphics Lab Motion Capture Database (mocap.cs.cmu.edu), via "
-                "../shared/data/mocap (expmap clips of Li et al. 2018, ASF/AMC samples, "
-                "BVH 131, salsa 60/61); the database was created with funding from "
-                "NSF EIA-0196217",
+        "../shared/data/mocap (expmap clips of Li et al. 2018, ASF/AMC samples, "
+        "BVH 131, salsa 60/61); the database was created with funding from "
+        "NSF EIA-0196217",
         "frame_step": args.step,
         "train_clips": [f"{r['dataset']}:train:{r['clip']}" for r in train],
         "heldout_clips": [f"{r['dataset']}:heldout:{r['clip']}" for r in held],
         "train_frames": int(len(X)),
         "heldout_frames": int(len(Xh)),
         "frames_by_dataset": {k: int(sum(f for _, f in v)) for k, v in resid.items()},
-        "retarget_mean_residual_mm_by_clip": {f"{r['dataset']}:{r['split']}:{r['clip']}":
-                                              round(r["residual_mm"], 2) for r in records},
+        "retarget_mean_residual_mm_by_clip": {
+            f"{r['dataset']}:{r['split']}:{r['clip']}": round(r["residual_mm"], 2) for r in records
+        },
         "retarget_mean_residual_mm_by_dataset": {
-            k: float(sum(a * f for a, f in v) / sum(f for _, f in v)) for k, v in resid.items()},
+            k: float(sum(a * f for a, f in v) / sum(f for _, f in v)) for k, v in resid.items()
+        },
         "em": {"reg_covar": args.reg, "inits": args.inits, "seed": args.seed},
         "unseen_dims": [int(i) for i in np.flatnonzero(unseen)],
         "unseen_floor_rad": args.unseen_floor,
@@ -284,24 +343,30 @@ def main(argv=None) -> int:
 def markdown_tables(meta: dict) -> str:
     """The residual and evidence tables of docs/priors.md, from the provenance meta."""
     ev = meta["evaluation"]
-    lines = ["| dataset | clips | frames (every 4th) | mean joint residual (mm) |",
-             "|---|---|---|---|"]
+    lines = [
+        "| dataset | clips | frames (every 4th) | mean joint residual (mm) |",
+        "|---|---|---|---|",
+    ]
     by_clip = meta["retarget_mean_residual_mm_by_clip"]
     for ds, res in sorted(meta["retarget_mean_residual_mm_by_dataset"].items()):
         n = sum(1 for k in by_clip if k.startswith(ds + ":"))
         lines.append(f"| {ds} | {n} | {meta['frames_by_dataset'][ds]} | {res:.1f} |")
-    lines += ["", "| poses | mean log-likelihood |", "|---|---|",
-              f"| training poses ({meta['train_frames']}) | {ev['train_mean_loglik']:.1f} |",
-              f"| held-out clips ({meta['heldout_frames']} poses) | "
-              f"{ev['heldout_mean_loglik']:.1f} (median {ev['heldout_median_loglik']:.1f}) |"]
+    lines += [
+        "",
+        "| poses | mean log-likelihood |",
+        "|---|---|",
+        f"| training poses ({meta['train_frames']}) | {ev['train_mean_loglik']:.1f} |",
+        f"| held-out clips ({meta['heldout_frames']} poses) | "
+        f"{ev['heldout_mean_loglik']:.1f} (median {ev['heldout_median_loglik']:.1f}) |",
+    ]
     for ds, v in sorted(ev["heldout_mean_loglik_by_dataset"].items()):
         lines.append(f"| held-out, {ds} | {v:.1f} |")
-    lines += [f"| held-out with both knees bent backwards 1 rad | "
-              f"{ev['heldout_knees_backwards_1rad_mean_loglik']:.1f} |",
-              f"| random, N(0, 0.5 rad) per component | "
-              f"{ev['random_normal_0.5rad_mean_loglik']:.1f} |",
-              f"| random, uniform in [-pi/2, pi/2] | "
-              f"{ev['random_uniform_halfpi_mean_loglik']:.1f} |"]
+    lines += [
+        f"| held-out with both knees bent backwards 1 rad | "
+        f"{ev['heldout_knees_backwards_1rad_mean_loglik']:.1f} |",
+        f"| random, N(0, 0.5 rad) per component | {ev['random_normal_0.5rad_mean_loglik']:.1f} |",
+        f"| random, uniform in [-pi/2, pi/2] | {ev['random_uniform_halfpi_mean_loglik']:.1f} |",
+    ]
     return "\n".join(lines)
 
 

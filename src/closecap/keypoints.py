@@ -39,17 +39,32 @@ COCO17 = slice(0, 17)
 
 # Index of each keypoint's mirror image (left <-> right), for flip tests and swaps.
 COCO23_FLIP: tuple[int, ...] = tuple(
-    COCO23_NAMES.index(
-        n.replace("left_", "@").replace("right_", "left_").replace("@", "right_")
-    )
+    COCO23_NAMES.index(n.replace("left_", "@").replace("right_", "left_").replace("@", "right_"))
     for n in COCO23_NAMES
 )
 
 # Limbs for drawing and for the PCP metric: pairs of keypoint indices.
 COCO23_LIMBS: tuple[tuple[int, int], ...] = (
-    (5, 7), (7, 9), (6, 8), (8, 10),          # arms
-    (11, 13), (13, 15), (12, 14), (14, 16),   # legs
-    (5, 6), (11, 12), (5, 11), (6, 12),       # torso
-    (0, 1), (0, 2), (1, 3), (2, 4),           # face
-    (15, 17), (15, 18), (15, 19), (16, 20), (16, 21), (16, 22),  # feet
+    (5, 7),
+    (7, 9),
+    (6, 8),
+    (8, 10),  # arms
+    (11, 13),
+    (13, 15),
+    (12, 14),
+    (14, 16),  # legs
+    (5, 6),
+    (11, 12),
+    (5, 11),
+    (6, 12),  # torso
+    (0, 1),
+    (0, 2),
+    (1, 3),
+    (2, 4),  # face
+    (15, 17),
+    (15, 18),
+    (15, 19),
+    (16, 20),
+    (16, 21),
+    (16, 22),  # feet
 )

@@ -39,7 +39,12 @@ def tune_allocator(mmap_threshold: int = 64 << 20, trim_threshold: int = 128 << 
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     ok = bool(mallopt(M_MMAP_THRESHOLD, int(mmap_threshold))) and bool(
-        mallopt(M_TRIM_THRESHOLD, int(trim_threshold)))
-    log.debug("malloc: mmap threshold %d, trim threshold %d (%s)", mmap_threshold,
-              trim_threshold, "applied" if ok else "refused")
+        mallopt(M_TRIM_THRESHOLD, int(trim_threshold))
+    )
+    log.debug(
+        "malloc: mmap threshold %d, trim threshold %d (%s)",
+        mmap_threshold,
+        trim_threshold,
+        "applied" if ok else "refused",
+    )
     return ok

@@ -75,11 +75,14 @@ def tree_plan(order: TreeOrder, j0: np.ndarray, js: np.ndarray) -> TreePlan:
     perm, bone = order.perm, order.bone_matrix  # bone: rows level order, columns joints
     nj, nb = js.shape[0], js.shape[2]
     return TreePlan(
-        perm=perm, inv=order.inv, spans=order.spans, num_roots=order.num_roots,
+        perm=perm,
+        inv=order.inv,
+        spans=order.spans,
+        num_roots=order.num_roots,
         pose_rows=(perm[None, :] * 3 + np.arange(3)[:, None]).ravel(),
         bone0=np.ascontiguousarray((bone @ j0).T[:, :, None]),
-        bone_js=np.ascontiguousarray(
-            np.einsum("ij,jcn->cin", bone, js).reshape(3 * nj, nb)))
+        bone_js=np.ascontiguousarray(np.einsum("ij,jcn->cin", bone, js).reshape(3 * nj, nb)),
+    )
 
 
 @dataclass(frozen=True)
@@ -121,8 +124,14 @@ class Posed:
         return self.frame[:, :3, tree.inv].transpose(3, 2, 0, 1)
 
 
-def transforms(tree: TreePlan, poses: np.ndarray, betas: np.ndarray, rh: np.ndarray,
-               th: np.ndarray, derivatives: bool = True) -> Posed:
+def transforms(
+    tree: TreePlan,
+    poses: np.ndarray,
+    betas: np.ndarray,
+    rh: np.ndarray,
+    th: np.ndarray,
+    derivatives: bool = True,
+) -> Posed:
     """Chain a batch's rotations down the tree; poses (B, J*3), betas (B, nb), Rh, Th (B, 3).
 
     ``derivatives=False`` leaves out the Omega columns (points only, no Jacobian).
@@ -203,8 +212,11 @@ def _shape_groups(support: list[np.ndarray], unit_overhead: float) -> list[list[
         for i in range(len(groups)):
             for j in range(i + 1, len(groups)):
                 u = sets[i] | sets[j]
-                gain = (cost(groups[i], sets[i]) + cost(groups[j], sets[j])
-                        - cost(groups[i] + groups[j], u))
+                gain = (
+                    cost(groups[i], sets[i])
+                    + cost(groups[j], sets[j])
+                    - cost(groups[i] + groups[j], u)
+                )
                 if gain > 0 and (best is None or gain > best[0]):
                     best = (gain, i, j, u)
         if best is None:
@@ -237,7 +249,7 @@ def _slot_groups(counts: np.ndarray, overhead: float) -> list[np.ndarray]:
                 best[j], cut[j] = cost, i
     runs, j = [], n
     while j > 0:
-        runs.append(order[cut[j]:j])
+        runs.append(order[cut[j] : j])
         j = cut[j]
     return runs[::-1]
 
@@ -288,23 +300,36 @@ def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
         nrow += len(rows)
     consts, num_rows = finish_result_index(fp, row_index, nrow)
     return PointPlan(
-        num_points=nk, num_params=ncol, pj=tree.inv[fp.pj],
-        pS=np.ascontiguousarray(fp.pS.reshape(npair, 3, nb).transpose(1, 0, 2)
-                                .reshape(3 * npair, nb)),
-        pM=np.ascontiguousarray(fp.pM[..., 0].T[:, :, None]), pW=fp.pW[:, 0].copy(),
-        pP=None if fp.pP is None else np.ascontiguousarray(
-            fp.pP.reshape(npair, 3, -1).transpose(1, 0, 2).reshape(3 * npair, -1)),
-        lever=sp.csr_matrix(lever_grid), point_sum=sp.csr_matrix(fp.ksum),
-        slot_groups=tuple(slot_groups), num_slots=nslot,
-        shape_groups=tuple(groups), consts=consts[:, None],
-        num_rows=num_rows, row_index=row_index)
+        num_points=nk,
+        num_params=ncol,
+        pj=tree.inv[fp.pj],
+        pS=np.ascontiguousarray(
+            fp.pS.reshape(npair, 3, nb).transpose(1, 0, 2).reshape(3 * npair, nb)
+        ),
+        pM=np.ascontiguousarray(fp.pM[..., 0].T[:, :, None]),
+        pW=fp.pW[:, 0].copy(),
+        pP=None
+        if fp.pP is None
+        else np.ascontiguousarray(
+            fp.pP.reshape(npair, 3, -1).transpose(1, 0, 2).reshape(3 * npair, -1)
+        ),
+        lever=sp.csr_matrix(lever_grid),
+        point_sum=sp.csr_matrix(fp.ksum),
+        slot_groups=tuple(slot_groups),
+        num_slots=nslot,
+        shape_groups=tuple(groups),
+        consts=consts[:, None],
+        num_rows=num_rows,
+        row_index=row_index,
+    )
 
 
 _CROSS = ((1, 2, 2, 1), (2, 0, 0, 2), (0, 1, 1, 0))  # row r = w[i] d[di] - w[j] d[dj]
 
 
-def _pair_parts(plan: PointPlan, posed: Posed, betas: np.ndarray, pfeat: np.ndarray | None,
-                out: np.ndarray) -> None:
+def _pair_parts(
+    plan: PointPlan, posed: Posed, betas: np.ndarray, pfeat: np.ndarray | None, out: np.ndarray
+) -> None:
     """Pair parts ``c_p = Grot_j (M_p + S_p beta + P_p pfeat) + W_p Gt_j`` into out (3, P, B).
 
     One 3x4 affine product ``[Grot_j | Gt_j] @ [q_p; W_p]`` per pair.
@@ -318,8 +343,9 @@ def _pair_parts(plan: PointPlan, posed: Posed, betas: np.ndarray, pfeat: np.ndar
     np.einsum("cdpb,dpb->cpb", posed.frame[:, :4, plan.pj], q, out=out)
 
 
-def points(plan: PointPlan, posed: Posed, betas: np.ndarray,
-           pfeat: np.ndarray | None = None) -> np.ndarray:
+def points(
+    plan: PointPlan, posed: Posed, betas: np.ndarray, pfeat: np.ndarray | None = None
+) -> np.ndarray:
     """Points (B, K, 3) only; posed may come without derivatives."""
     b, npair = betas.shape[0], len(plan.pj)
     c = np.empty((npair, 3, b), dtype=betas.dtype)
@@ -328,8 +354,9 @@ def points(plan: PointPlan, posed: Posed, betas: np.ndarray,
     return np.ascontiguousarray(x.transpose(2, 0, 1))
 
 
-def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
-                    pfeat: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def points_jacobian(
+    plan: PointPlan, posed: Posed, betas: np.ndarray, pfeat: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Points (B, K, 3) and d points / d [poses, betas, Rh, Th] (B, K, 3, ncol).
 
     betas (B, nb); pfeat (B, np) pose-corrective feature or None. The Jacobian is a view
@@ -349,8 +376,8 @@ def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
     for joints, width, slot0, row0 in plan.slot_groups:
         n = len(joints)
         om = posed.frame[:, 4:, joints, None]  # (3, 3[a], n, 1, B)
-        d = dvec[:, slot0: slot0 + n * width].reshape(3, 1, n, width, b)
-        blocks = table[row0: row0 + 9 * n * width].reshape(3, 3, n, width, b)
+        d = dvec[:, slot0 : slot0 + n * width].reshape(3, 1, n, width, b)
+        blocks = table[row0 : row0 + 9 * n * width].reshape(3, 3, n, width, b)
         tmp = np.empty((3, n, width, b), dtype=dt)
         for row, (i, j, di, dj) in enumerate(_CROSS):
             np.multiply(om[i], d[di], out=blocks[row])
@@ -360,11 +387,13 @@ def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
     rows_first = np.ascontiguousarray(posed.world.transpose(2, 1, 0, 3))  # (J+1, 3[d], 3[c], B)
     for cols, mat, start in plan.shape_groups:
         rhs = np.take(rows_first, cols, axis=0).reshape(len(cols) * 3, 3 * b)
-        np.matmul(mat, rhs, out=table[start: start + mat.shape[0] * 3].reshape(-1, 3 * b))
+        np.matmul(mat, rhs, out=table[start : start + mat.shape[0] * 3].reshape(-1, 3 * b))
     nc = len(plan.consts)
-    table[-1 - nc: -1] = plan.consts
+    table[-1 - nc : -1] = plan.consts
     table[-1] = 0.0
     out_t = np.take(table, plan.row_index, axis=0)
-    x = dvec[:, plan.num_slots:]
-    return (np.ascontiguousarray(x.transpose(2, 1, 0)),
-            out_t.T.reshape(b, plan.num_points, 3, plan.num_params))
+    x = dvec[:, plan.num_slots :]
+    return (
+        np.ascontiguousarray(x.transpose(2, 1, 0)),
+        out_t.T.reshape(b, plan.num_points, 3, plan.num_params),
+    )

@@ -108,8 +108,9 @@ def _build(W, M, S, P, subtree, parents, bone_js, row_sum) -> FoldedPoints:
     a = np.arange(3)[None, None, :]
     aidx = ((ak[:, None, None] * 3 + c) * ncol + cols[:, None, None] + a).reshape(-1)
     # Th: d x_k / d Th = row_sum_k I, entries of the flattened Jacobian and their values
-    th_rows = ((np.arange(nk)[:, None] * 3 + np.arange(3)) * ncol + nj * 3 + nb + 3
-               + np.arange(3)).reshape(-1)
+    th_rows = (
+        (np.arange(nk)[:, None] * 3 + np.arange(3)) * ncol + nj * 3 + nb + 3 + np.arange(3)
+    ).reshape(-1)
     th_vals = np.repeat(np.asarray(row_sum, dtype=float), 3)[:, None]
     # shape Jacobian: columns (j, d) of Grot_j, then (m, d) of Grot_parent(m)
     s_dense = S.transpose(1, 2, 0, 3).reshape(nj * 3, nk * nb)
@@ -124,20 +125,38 @@ def _build(W, M, S, P, subtree, parents, bone_js, row_sum) -> FoldedPoints:
     lever[np.arange(len(ak)), ai] = -aw
     dsum = np.concatenate([csum, lever], axis=1)
     return FoldedPoints(
-        num_points=nk, num_joints=nj, num_betas=nb, pk=pk, pj=pj,
-        pW=W[pk, pj][:, None, None], pM=M[pk, pj][..., None],
+        num_points=nk,
+        num_joints=nj,
+        num_betas=nb,
+        pk=pk,
+        pj=pj,
+        pW=W[pk, pj][:, None, None],
+        pM=M[pk, pj][..., None],
         pS=S[pk, pj].reshape(pairs * 3, nb),
         pP=None if P is None else P[pk, pj].reshape(pairs * 3, -1),
-        ksum=ksum, ak=ak, ai=ai, dsum=dsum, aidx=aidx,
-        th_rows=th_rows, th_vals=th_vals,
+        ksum=ksum,
+        ak=ak,
+        ai=ai,
+        dsum=dsum,
+        aidx=aidx,
+        th_rows=th_rows,
+        th_vals=th_vals,
         shape_mat=np.ascontiguousarray(src.reshape((nj + 1) * 3, nk * nb).T),
-        pose_mat=pose_mat)
+        pose_mat=pose_mat,
+    )
 
 
 def fold_points(
-    regressor, weights: np.ndarray, v_template: np.ndarray, shapedirs: np.ndarray,
-    posedirs: np.ndarray | None, j0: np.ndarray, js: np.ndarray, subtree: np.ndarray,
-    parents: np.ndarray, bone_js: np.ndarray,
+    regressor,
+    weights: np.ndarray,
+    v_template: np.ndarray,
+    shapedirs: np.ndarray,
+    posedirs: np.ndarray | None,
+    j0: np.ndarray,
+    js: np.ndarray,
+    subtree: np.ndarray,
+    parents: np.ndarray,
+    bone_js: np.ndarray,
 ) -> FoldedPoints:
     """Fold a (K, V) regressor (dense or sparse) into per-joint terms.
 
@@ -158,13 +177,27 @@ def fold_points(
     return _build(W, M, S, P, subtree, parents, bone_js, np.asarray(reg.sum(1)).ravel())
 
 
-def fold_joints(num_joints: int, num_betas: int, subtree: np.ndarray, parents: np.ndarray,
-                bone_js: np.ndarray, pose_dim: int | None) -> FoldedPoints:
+def fold_joints(
+    num_joints: int,
+    num_betas: int,
+    subtree: np.ndarray,
+    parents: np.ndarray,
+    bone_js: np.ndarray,
+    pose_dim: int | None,
+) -> FoldedPoints:
     """The posed joints as folded points: x_j = Gt_j."""
     nj = num_joints
     P = None if pose_dim is None else np.zeros((nj, nj, 3, pose_dim))
-    return _build(np.eye(nj), np.zeros((nj, nj, 3)), np.zeros((nj, nj, 3, num_betas)), P,
-                  subtree, parents, bone_js, np.ones(nj))
+    return _build(
+        np.eye(nj),
+        np.zeros((nj, nj, 3)),
+        np.zeros((nj, nj, 3, num_betas)),
+        P,
+        subtree,
+        parents,
+        bone_js,
+        np.ones(nj),
+    )
 
 
 def level_order_tables(fp: FoldedPoints, inv_rh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -188,13 +221,13 @@ def shape_entries(fp: FoldedPoints, points) -> np.ndarray:
     """Entries of the flattened (K, 3, ncol) Jacobian that hold ``d x_k / d beta`` for the
     given points, in (point, beta, component) order: the order of a shape product's rows
     ``(point, beta)`` by columns ``(component, ...)``."""
-    kk, nn, cc = np.meshgrid(np.asarray(points), np.arange(fp.num_betas), np.arange(3),
-                             indexing="ij")
+    kk, nn, cc = np.meshgrid(
+        np.asarray(points), np.arange(fp.num_betas), np.arange(3), indexing="ij"
+    )
     return ((kk * 3 + cc) * fp.num_params + fp.num_joints * 3 + nn).ravel()
 
 
-def finish_result_index(fp: FoldedPoints, index: np.ndarray, start: int
-                        ) -> tuple[np.ndarray, int]:
+def finish_result_index(fp: FoldedPoints, index: np.ndarray, start: int) -> tuple[np.ndarray, int]:
     """Complete a kernel's map from result entries to its table (-1: not yet set): the Th
     entries go to one table line per distinct constant from ``start`` on, every other unset
     entry to the zero line after them. Returns the constants (C,) and the table length."""
@@ -205,8 +238,9 @@ def finish_result_index(fp: FoldedPoints, index: np.ndarray, start: int
     return consts, zero + 1
 
 
-def corrective_jacobian(fp: FoldedPoints, world_rot: np.ndarray, drot: np.ndarray,
-                        pose_blocks: np.ndarray) -> np.ndarray:
+def corrective_jacobian(
+    fp: FoldedPoints, world_rot: np.ndarray, drot: np.ndarray, pose_blocks: np.ndarray
+) -> np.ndarray:
     """Pose-corrective part of d x_k / d poses: (B, K, 3, J*3).
 
     world_rot (B, J, 3, 3) world rotations in joint order; drot (B, J, 3, 3, 3) local

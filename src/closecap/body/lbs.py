@@ -89,13 +89,22 @@ def tree_order(parents: np.ndarray) -> TreeOrder:
     bones = np.eye(len(parents))
     child = np.flatnonzero(parents >= 0)
     bones[child, parents[child]] = -1.0
-    return TreeOrder(perm=perm, inv=inv, spans=tuple(spans), num_roots=len(levels[0]),
-                     parents=parents, bone_matrix=bones[perm])
+    return TreeOrder(
+        perm=perm,
+        inv=inv,
+        spans=tuple(spans),
+        num_roots=len(levels[0]),
+        parents=parents,
+        bone_matrix=bones[perm],
+    )
 
 
 def global_transforms(
-    rotmats: np.ndarray, joints: np.ndarray, order: TreeOrder,
-    root_rot: np.ndarray | None = None, root_t: np.ndarray | None = None,
+    rotmats: np.ndarray,
+    joints: np.ndarray,
+    order: TreeOrder,
+    root_rot: np.ndarray | None = None,
+    root_t: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Global rotation (B, J, 3, 3) and translation (B, J, 3) of every joint.
 
@@ -127,7 +136,10 @@ def global_transforms(
 
 
 def skin(
-    weights: np.ndarray, g_rot: np.ndarray, g_t: np.ndarray, joints: np.ndarray,
+    weights: np.ndarray,
+    g_rot: np.ndarray,
+    g_t: np.ndarray,
+    joints: np.ndarray,
     v_posed: np.ndarray,
 ) -> np.ndarray:
     """Blend-skinned vertices (B, V, 3).

@@ -68,8 +68,9 @@ def _cast_plan(plan, dtype: np.dtype):
     """A kernel plan (frozen dataclass) with its float arrays in ``dtype``."""
     if dtype == np.float64:
         return plan
-    return dataclasses.replace(plan, **{f.name: _cast(getattr(plan, f.name), dtype)
-                                        for f in dataclasses.fields(plan)})
+    return dataclasses.replace(
+        plan, **{f.name: _cast(getattr(plan, f.name), dtype) for f in dataclasses.fields(plan)}
+    )
 
 
 @dataclass(frozen=True)
@@ -103,8 +104,17 @@ class BodyJacobian:
 
 
 # cached float64 tables that do not depend on BodyModel.dtype (astype shares them)
-_FLOAT64_TABLES = ("_order", "_subtree", "_j0", "_js", "_bone_js", "_posedirs_flat",
-                   "_pose_blocks", "_folded", "_folded_joints")
+_FLOAT64_TABLES = (
+    "_order",
+    "_subtree",
+    "_j0",
+    "_js",
+    "_bone_js",
+    "_posedirs_flat",
+    "_pose_blocks",
+    "_folded",
+    "_folded_joints",
+)
 
 
 @dataclass(frozen=True)
@@ -219,27 +229,43 @@ class BodyModel:
 
     @cached_property
     def _folded(self) -> jac.FoldedPoints:
-        return jac.fold_points(self.keypoint_regressor, self.weights, self.v_template,
-                               self.shapedirs, self.posedirs, self._j0, self._js, self._subtree,
-                               self.parents, self._bone_js)
+        return jac.fold_points(
+            self.keypoint_regressor,
+            self.weights,
+            self.v_template,
+            self.shapedirs,
+            self.posedirs,
+            self._j0,
+            self._js,
+            self._subtree,
+            self.parents,
+            self._bone_js,
+        )
 
     @cached_property
     def _folded_joints(self) -> jac.FoldedPoints:
-        return jac.fold_joints(self.num_joints, self.num_betas, self._subtree, self.parents,
-                               self._bone_js, None)
+        return jac.fold_joints(
+            self.num_joints, self.num_betas, self._subtree, self.parents, self._bone_js, None
+        )
 
     # ---- input handling ---------------------------------------------------------------
     def _inputs(self, poses, betas, Rh, Th):
         nj, nb = self.num_joints, self.num_betas
         arrs = []
-        for name, val, width in (("poses", poses, nj * 3), ("betas", betas, nb),
-                                 ("Rh", Rh, 3), ("Th", Th, 3)):
+        for name, val, width in (
+            ("poses", poses, nj * 3),
+            ("betas", betas, nb),
+            ("Rh", Rh, 3),
+            ("Th", Th, 3),
+        ):
             a = np.asarray(val, dtype=self.dtype)
             if a.ndim == 1:
                 a = a[None]
             if a.ndim != 2 or a.shape[1] != width:
-                raise ValueError(f"{name} must have shape (B, {width}) for this model "
-                                 f"({nj} joints, {nb} betas); got {np.shape(val)}")
+                raise ValueError(
+                    f"{name} must have shape (B, {width}) for this model "
+                    f"({nj} joints, {nb} betas); got {np.shape(val)}"
+                )
             arrs.append(a)
         b = max(a.shape[0] for a in arrs)
         for name, a in zip(("poses", "betas", "Rh", "Th"), arrs, strict=True):
@@ -263,11 +289,14 @@ class BodyModel:
         """The arrays of the mesh path in the model's precision."""
         dt = self.dtype
         return _MeshArrays(
-            v_template=_cast(self.v_template, dt), shapedirs=_cast(self.shapedirs, dt),
-            posedirs_flat=_cast(self._posedirs_flat, dt), weights=_cast(self.weights, dt),
+            v_template=_cast(self.v_template, dt),
+            shapedirs=_cast(self.shapedirs, dt),
+            posedirs_flat=_cast(self._posedirs_flat, dt),
+            weights=_cast(self.weights, dt),
             j0=_cast(self._j0, dt),
             js_flat=_cast(self._js.reshape(self.num_joints * 3, self.num_betas), dt),
-            keypoint_regressor=_cast(self.keypoint_regressor, dt))
+            keypoint_regressor=_cast(self.keypoint_regressor, dt),
+        )
 
     # ---- public API -------------------------------------------------------------------
     def forward(self, poses, betas, Rh, Th, *, vertices: bool = True) -> BodyOutput:
@@ -281,8 +310,7 @@ class BodyModel:
         if not vertices:
             kernel, tree, plan, _ = self._kernel(poses.shape[0], joints=False)
             posed = kernel.transforms(tree, poses, betas, rh, th, derivatives=False)
-            pfeat = (lbs.pose_feature(posed.local_rot(tree)) if self.posedirs is not None
-                     else None)
+            pfeat = lbs.pose_feature(posed.local_rot(tree)) if self.posedirs is not None else None
             kp = kernel.points(plan, posed, betas, pfeat)
             return BodyOutput(vertices=None, joints=posed.joints(tree), keypoints=kp)
         rot, joints_rest, wg_rot, wg_t = self._transforms(poses, betas, rh, th)
@@ -319,20 +347,27 @@ class BodyModel:
         if self.posedirs is not None:
             _, drot = rotvec_to_rotmat_jacobian(poses.reshape(-1, nj, 3))
             d_kp[..., : nj * 3] += jac.corrective_jacobian(
-                self._folded, posed.world_rot(tree), drot, self._pose_blocks)
-        d_j = (None if joints_plan is None
-               else kernel.points_jacobian(joints_plan, posed, betas)[1])
-        return BodyJacobian(keypoints=kp, d_keypoints=d_kp, joints=posed.joints(tree),
-                            d_joints=d_j)
+                self._folded, posed.world_rot(tree), drot, self._pose_blocks
+            )
+        d_j = None if joints_plan is None else kernel.points_jacobian(joints_plan, posed, betas)[1]
+        return BodyJacobian(keypoints=kp, d_keypoints=d_kp, joints=posed.joints(tree), d_joints=d_j)
 
     def _kernel(self, batch: int, joints: bool):
         """The kernel module for a batch size, its tree plan, its keypoint plan and its
         joint plan (None unless ``joints``)."""
         if batch >= _BATCHED_FROM:
-            return (batched, self._batched_tree, self._batched_points,
-                    self._batched_joints if joints else None)
-        return (small_batch, self._small_tree, self._small_points,
-                self._small_joints if joints else None)
+            return (
+                batched,
+                self._batched_tree,
+                self._batched_points,
+                self._batched_joints if joints else None,
+            )
+        return (
+            small_batch,
+            self._small_tree,
+            self._small_points,
+            self._small_joints if joints else None,
+        )
 
     # the two kernels' plans (pose-independent, built on first use)
     @cached_property
@@ -345,8 +380,7 @@ class BodyModel:
 
     @cached_property
     def _small_joints(self) -> small_batch.PointPlan:
-        return _cast_plan(small_batch.point_plan(self._folded_joints, self._small_tree),
-                          self.dtype)
+        return _cast_plan(small_batch.point_plan(self._folded_joints, self._small_tree), self.dtype)
 
     @cached_property
     def _batched_tree(self) -> batched.TreePlan:
@@ -358,8 +392,7 @@ class BodyModel:
 
     @cached_property
     def _batched_joints(self) -> batched.PointPlan:
-        return _cast_plan(batched.point_plan(self._folded_joints, self._batched_tree),
-                          self.dtype)
+        return _cast_plan(batched.point_plan(self._folded_joints, self._batched_tree), self.dtype)
 
     def keypoints_jacobian(self, poses, betas, Rh, Th) -> tuple[np.ndarray, np.ndarray]:
         """keypoints (B, 23, 3) and d keypoints / d[poses, betas, Rh, Th] (B, 23, 3, J*3+nb+6)."""
@@ -373,8 +406,12 @@ class BodyModel:
 
     def zero_params(self, batch: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """All-zero poses, betas, Rh, Th for a batch."""
-        return (np.zeros((batch, self.num_joints * 3)), np.zeros((batch, self.num_betas)),
-                np.zeros((batch, 3)), np.zeros((batch, 3)))
+        return (
+            np.zeros((batch, self.num_joints * 3)),
+            np.zeros((batch, self.num_betas)),
+            np.zeros((batch, 3)),
+            np.zeros((batch, 3)),
+        )
 
     def rest_mesh(self, betas=None) -> np.ndarray:
         """Shaped rest vertices (V, 3) (zero pose, no global transform)."""
@@ -385,8 +422,11 @@ class BodyModel:
 def _parents_from_kintree(kintree: np.ndarray, path) -> np.ndarray:
     kt = np.asarray(kintree).astype(np.int64)
     if kt.ndim != 2 or kt.shape[0] != 2:
-        raise InputError(f"kintree_table must be (2, J), got {kt.shape}", path=path,
-                         fix="row 0 holds the parent index of each joint")
+        raise InputError(
+            f"kintree_table must be (2, J), got {kt.shape}",
+            path=path,
+            fix="row 0 holds the parent index of each joint",
+        )
     parents = kt[0].copy()
     parents[(parents < 0) | (parents >= kt.shape[1])] = -1
     ids = kt[1]
@@ -395,8 +435,11 @@ def _parents_from_kintree(kintree: np.ndarray, path) -> np.ndarray:
         pos = {int(v): i for i, v in enumerate(ids)}
         parents = np.array([pos.get(int(p), -1) if p >= 0 else -1 for p in kt[0]])
     if (parents < 0).sum() != 1:
-        raise InputError("kinematic tree must have exactly one root", path=path,
-                         fix="set the root's parent to -1 in kintree_table row 0")
+        raise InputError(
+            "kinematic tree must have exactly one root",
+            path=path,
+            fix="set the root's parent to -1 in kintree_table row 0",
+        )
     return parents
 
 
@@ -404,8 +447,13 @@ def _dense(x) -> np.ndarray:
     return np.asarray(x.toarray() if sp.issparse(x) else x, dtype=np.float64)
 
 
-def build_model(data: dict, path="<arrays>", num_betas: int | None = None,
-                keypoint_regressor=None, name: str | None = None) -> BodyModel:
+def build_model(
+    data: dict,
+    path="<arrays>",
+    num_betas: int | None = None,
+    keypoint_regressor=None,
+    name: str | None = None,
+) -> BodyModel:
     """Validate a dict of SMPL-layout arrays (see :mod:`closecap.body.smpl_io`) into a model."""
     bad = lambda msg: InputError(msg, path=path, fix="check the model's SMPL-layout arrays")  # noqa: E731
     v_template = _dense(data["v_template"])
@@ -419,8 +467,11 @@ def build_model(data: dict, path="<arrays>", num_betas: int | None = None,
         raise bad(f"shapedirs must be (V, 3, nb) with V={nv}, got {shapedirs.shape}")
     if num_betas is not None:
         if num_betas > shapedirs.shape[2]:
-            raise InputError(f"model has {shapedirs.shape[2]} betas, {num_betas} asked",
-                             path=path, fix=f"use at most {shapedirs.shape[2]} betas")
+            raise InputError(
+                f"model has {shapedirs.shape[2]} betas, {num_betas} asked",
+                path=path,
+                fix=f"use at most {shapedirs.shape[2]} betas",
+            )
         shapedirs = shapedirs[:, :, :num_betas]
     parents = _parents_from_kintree(data["kintree_table"], path)
     nj = len(parents)
@@ -453,7 +504,9 @@ def build_model(data: dict, path="<arrays>", num_betas: int | None = None,
         if not is_smpl_topology(nv, nj):
             raise InputError(
                 "model has no COCO23 keypoint regressor and is not SMPL topology",
-                path=path, fix="add a 'keypoint_regressor' (23, V) array to the .npz")
+                path=path,
+                fix="add a 'keypoint_regressor' (23, V) array to the .npz",
+            )
         keypoint_regressor = smpl_keypoint_regressor(jreg)
     kreg = sp.csr_matrix(keypoint_regressor, dtype=np.float64)
     if kreg.shape != (NUM_KEYPOINTS, nv):
@@ -475,14 +528,25 @@ def build_model(data: dict, path="<arrays>", num_betas: int | None = None,
             meta = json.loads(str(data["meta_json"]))
         except json.JSONDecodeError:
             log.warning("%s: ignoring unreadable meta_json", path)
-    return BodyModel(v_template=v_template, shapedirs=shapedirs, posedirs=posedirs,
-                     J_regressor=jreg, weights=weights, parents=parents, faces=faces,
-                     keypoint_regressor=kreg, joint_names=joint_names,
-                     name=name or Path(str(path)).stem, up_axis=up, meta=meta)
+    return BodyModel(
+        v_template=v_template,
+        shapedirs=shapedirs,
+        posedirs=posedirs,
+        J_regressor=jreg,
+        weights=weights,
+        parents=parents,
+        faces=faces,
+        keypoint_regressor=kreg,
+        joint_names=joint_names,
+        name=name or Path(str(path)).stem,
+        up_axis=up,
+        meta=meta,
+    )
 
 
-def load_body_model(path: str | Path = "default", num_betas: int | None = None,
-                    dtype="float64") -> BodyModel:
+def load_body_model(
+    path: str | Path = "default", num_betas: int | None = None, dtype="float64"
+) -> BodyModel:
     """Load ``"default"`` (the embedded anny-derived model) or an SMPL ``.pkl`` / ``.npz``.
 
     num_betas: keep only the first ``num_betas`` shape coefficients (e.g. 10 of SMPL's 300).
@@ -490,10 +554,14 @@ def load_body_model(path: str | Path = "default", num_betas: int | None = None,
     """
     if str(path) == "default":
         if not DEFAULT_MODEL.is_file():
-            raise InputError("the embedded default body model is missing", path=DEFAULT_MODEL,
-                             fix="reinstall closecap or pass --model with an SMPL file")
-        model = build_model(read_model_file(DEFAULT_MODEL), DEFAULT_MODEL, num_betas,
-                            name="default")
+            raise InputError(
+                "the embedded default body model is missing",
+                path=DEFAULT_MODEL,
+                fix="reinstall closecap or pass --model with an SMPL file",
+            )
+        model = build_model(
+            read_model_file(DEFAULT_MODEL), DEFAULT_MODEL, num_betas, name="default"
+        )
     else:
         model = build_model(read_model_file(path), path, num_betas)
     return model.astype(dtype)

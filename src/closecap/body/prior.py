@@ -78,8 +78,11 @@ class GMMPosePrior:
         SMPLify's ``gmm_08.pkl`` (``means``, ``covars``, ``weights``)."""
         path = DEFAULT_POSE_PRIOR if str(source) == "default" else Path(source)
         if not path.exists():
-            raise InputError("pose prior file not found", path=path,
-                             fix="pass 'default' or the path of a .npz / gmm_08.pkl prior")
+            raise InputError(
+                "pose prior file not found",
+                path=path,
+                fix="pass 'default' or the path of a .npz / gmm_08.pkl prior",
+            )
         if path.suffix == ".pkl":
             return cls._load_pkl(path)
         try:
@@ -87,27 +90,46 @@ class GMMPosePrior:
                 meta = json.loads(str(d["meta"])) if "meta" in d else {}
                 return cls(d["weights"], d["means"], d["precisions_cholesky"], meta)
         except (OSError, ValueError, KeyError) as err:
-            raise InputError(f"cannot read pose prior: {err}", path=path,
-                             fix="expected keys weights, means, precisions_cholesky") from err
+            raise InputError(
+                f"cannot read pose prior: {err}",
+                path=path,
+                fix="expected keys weights, means, precisions_cholesky",
+            ) from err
 
     @classmethod
     def _load_pkl(cls, path: Path) -> GMMPosePrior:
         try:
             with open(path, "rb") as fh:
                 data = pickle.load(fh, encoding="latin1")
-            return cls.from_covariances(data["weights"], data["means"], data["covars"],
-                                        {"source": str(path), "format": "smplify gmm pkl"})
-        except (OSError, pickle.UnpicklingError, KeyError, ValueError, EOFError,
-                np.linalg.LinAlgError) as err:
-            raise InputError(f"cannot read SMPLify GMM pickle: {err}", path=path,
-                             fix="expected a dict with means (K, D), covars (K, D, D), "
-                                 "weights (K,)") from err
+            return cls.from_covariances(
+                data["weights"],
+                data["means"],
+                data["covars"],
+                {"source": str(path), "format": "smplify gmm pkl"},
+            )
+        except (
+            OSError,
+            pickle.UnpicklingError,
+            KeyError,
+            ValueError,
+            EOFError,
+            np.linalg.LinAlgError,
+        ) as err:
+            raise InputError(
+                f"cannot read SMPLify GMM pickle: {err}",
+                path=path,
+                fix="expected a dict with means (K, D), covars (K, D, D), weights (K,)",
+            ) from err
 
     def save(self, path: str | Path) -> None:
         """Write the ``.npz`` read by :meth:`load` (meta as a JSON string)."""
-        np.savez(path, weights=self.weights, means=self.means,
-                 precisions_cholesky=self.precisions_cholesky,
-                 meta=json.dumps(self.meta, sort_keys=True))
+        np.savez(
+            path,
+            weights=self.weights,
+            means=self.means,
+            precisions_cholesky=self.precisions_cholesky,
+            meta=json.dumps(self.meta, sort_keys=True),
+        )
 
     def check_model(self, num_joints: int) -> None:
         """Raise when this prior does not fit a model with ``num_joints`` joints."""
@@ -115,7 +137,8 @@ class GMMPosePrior:
             raise InputError(
                 f"pose prior is {self.dim}-D but the body model has {num_joints} joints "
                 f"(needs {3 * (num_joints - 1)})",
-                fix="use the prior trained for this body model, or none")
+                fix="use the prior trained for this body model, or none",
+            )
 
     # ---- evaluation --------------------------------------------------------------------
     def _component_nll(self, pose_body: np.ndarray):
@@ -123,7 +146,7 @@ class GMMPosePrior:
         x = self._check(pose_body)
         L_all, muL, c = self._stacked
         # z_k = L_k^T (x - mu_k) = (x @ L_k - mu_k @ L_k) as rows: one BLAS call for all k
-        z = (x @ L_all).reshape(len(x), self.num_components, self.dim) - muL   # (B, K, D)
+        z = (x @ L_all).reshape(len(x), self.num_components, self.dim) - muL  # (B, K, D)
         nll = 0.5 * np.einsum("bkd,bkd->bk", z, z) + c
         return nll, z
 
@@ -149,8 +172,9 @@ class GMMPosePrior:
         return -self.log_likelihood(pose_body)
 
     def _offsets(self) -> np.ndarray:
-        c = -np.log(self.weights) - np.log(np.abs(np.diagonal(
-            self.precisions_cholesky, axis1=1, axis2=2))).sum(1)
+        c = -np.log(self.weights) - np.log(
+            np.abs(np.diagonal(self.precisions_cholesky, axis1=1, axis2=2))
+        ).sum(1)
         return c - c.min()
 
     def best_component(self, pose_body: np.ndarray) -> np.ndarray:
@@ -186,6 +210,7 @@ class GMMPosePrior:
 
 # ---------------------------------------------------------------------------- shape prior
 
+
 def shape_prior_residuals(betas: np.ndarray, scale: float | np.ndarray = 1.0):
     """Shape prior ``r = betas / scale``: residuals (B, nb) and Jacobian (B, nb, nb).
 
@@ -199,6 +224,7 @@ def shape_prior_residuals(betas: np.ndarray, scale: float | np.ndarray = 1.0):
 
 
 # ---------------------------------------------------------------------- joint-limit prior
+
 
 @dataclass(frozen=True)
 class JointLimitPrior:
@@ -221,23 +247,36 @@ class JointLimitPrior:
       ``phi`` is the signed rest bend about that axis.
     """
 
-    joints: np.ndarray      # (L,) joint indices
-    axes: np.ndarray        # (L, 3) unit flexion axes
-    lower: np.ndarray       # (L,) lowest allowed flexion component, radians
+    joints: np.ndarray  # (L,) joint indices
+    axes: np.ndarray  # (L, 3) unit flexion axes
+    lower: np.ndarray  # (L,) lowest allowed flexion component, radians
     names: tuple[str, ...]
     num_joints: int
     weight: float = 1.0
 
     @classmethod
-    def from_rest_joints(cls, rest: np.ndarray, joint_names, weight: float = 1.0,
-                         margin: float = 0.1):
+    def from_rest_joints(
+        cls, rest: np.ndarray, joint_names, weight: float = 1.0, margin: float = 0.1
+    ):
         """Build from rest joints (J, 3) and SMPL joint names (``left_/right_`` hip, knee,
         ankle, shoulder, elbow, wrist and ``neck``); margin: radians of allowed
         hyperextension past straight."""
         idx = {n: i for i, n in enumerate(joint_names)}
-        need = ["left_hip", "right_hip", "left_knee", "right_knee", "left_ankle",
-                "right_ankle", "left_shoulder", "right_shoulder", "left_elbow", "right_elbow",
-                "left_wrist", "right_wrist", "neck"]
+        need = [
+            "left_hip",
+            "right_hip",
+            "left_knee",
+            "right_knee",
+            "left_ankle",
+            "right_ankle",
+            "left_shoulder",
+            "right_shoulder",
+            "left_elbow",
+            "right_elbow",
+            "left_wrist",
+            "right_wrist",
+            "neck",
+        ]
         missing = [n for n in need if n not in idx]
         if missing:
             raise ValueError(f"joint-limit prior needs joints {missing}")
@@ -249,8 +288,10 @@ class JointLimitPrior:
         fwd = np.cross(left, up)
         joints, axes, lower, names = [], [], [], []
         for side in ("left", "right"):
-            for top, mid, end, is_knee in (("hip", "knee", "ankle", True),
-                                           ("shoulder", "elbow", "wrist", False)):
+            for top, mid, end, is_knee in (
+                ("hip", "knee", "ankle", True),
+                ("shoulder", "elbow", "wrist", False),
+            ):
                 p = _unit(rest[idx[f"{side}_{mid}"]] - rest[idx[f"{side}_{top}"]])
                 c = _unit(rest[idx[f"{side}_{end}"]] - rest[idx[f"{side}_{mid}"]])
                 a = _unit(np.cross(fwd, c) if is_knee else np.cross(c, fwd))
@@ -262,15 +303,22 @@ class JointLimitPrior:
                 axes.append(a)
                 lower.append(-phi - margin)
                 names.append(f"{side}_{mid}")
-        return cls(np.array(joints), np.array(axes), np.array(lower), tuple(names),
-                   len(joint_names), weight)
+        return cls(
+            np.array(joints),
+            np.array(axes),
+            np.array(lower),
+            tuple(names),
+            len(joint_names),
+            weight,
+        )
 
     @classmethod
     def from_model(cls, model, weight: float = 1.0, margin: float = 0.1) -> JointLimitPrior:
         """Rest joints at mean shape from the model's own forward (zero pose)."""
         J, nb = model.num_joints, model.num_betas
-        out = model.forward(np.zeros((1, J * 3)), np.zeros((1, nb)), np.zeros((1, 3)),
-                            np.zeros((1, 3)))
+        out = model.forward(
+            np.zeros((1, J * 3)), np.zeros((1, nb)), np.zeros((1, 3)), np.zeros((1, 3))
+        )
         return cls.from_rest_joints(out.joints[0], model.joint_names, weight, margin)
 
     def flexion(self, poses: np.ndarray) -> np.ndarray:

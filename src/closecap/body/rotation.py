@@ -73,9 +73,13 @@ _SKEW_MAP = np.ascontiguousarray(-_LEVI_CIVITA.transpose(2, 0, 1).reshape(3, 9))
 
 
 # Taylor coefficients in t of a, b, d (rows), for theta^2 < _SMALL_T
-_SERIES_ABD = np.array([[1.0, -1 / 6, 1 / 120, -1 / 5040],
-                        [0.5, -1 / 24, 1 / 720, -1 / 40320],
-                        [1 / 6, -1 / 120, 1 / 5040, -1 / 362880]])
+_SERIES_ABD = np.array(
+    [
+        [1.0, -1 / 6, 1 / 120, -1 / 5040],
+        [0.5, -1 / 24, 1 / 720, -1 / 40320],
+        [1 / 6, -1 / 120, 1 / 5040, -1 / 362880],
+    ]
+)
 _FEW = 512  # up to this many angles the series is evaluated everywhere (fewer NumPy calls)
 
 
@@ -104,7 +108,7 @@ def _coefficients_abd(t: np.ndarray) -> np.ndarray:
     if t.size <= _FEW:
         ser = s[:, 3:] * t
         for c in (2, 1, 0):
-            ser += s[:, c:c + 1]
+            ser += s[:, c : c + 1]
             if c:
                 ser *= t
         out = np.where(small, ser, out)
@@ -170,7 +174,8 @@ def rotvec_to_rotmat_and_left_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, 
 
 
 def rotmat_and_left_jacobian_cf(
-    rotvec_cf: np.ndarray, out: tuple[np.ndarray, np.ndarray] | None = None,
+    rotvec_cf: np.ndarray,
+    out: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`rotvec_to_rotmat_and_left_jacobian` with the components first (large batches).
 
@@ -183,8 +188,11 @@ def rotmat_and_left_jacobian_cf(
     x, y, z = r[0], r[1], r[2]
     t = x * x + y * y + z * z
     a, b, d = _coefficients_abd(t)
-    rot, jl = out if out is not None else (np.empty((3,) + r.shape, dtype=r.dtype),
-                                           np.empty((3,) + r.shape, dtype=r.dtype))
+    rot, jl = (
+        out
+        if out is not None
+        else (np.empty((3,) + r.shape, dtype=r.dtype), np.empty((3,) + r.shape, dtype=r.dtype))
+    )
     for out, lin, quad in ((rot, a, b), (jl, b, d))[: 1 if jl is None else 2]:
         # out = (1 - quad t) I + lin [r]x + quad r r^T
         qx, qy, qz = quad * x, quad * y, quad * z
@@ -241,8 +249,14 @@ def rotmat_to_rotvec(rotmat: np.ndarray) -> np.ndarray:
         if c == 0:
             w = np.sqrt(np.maximum(1 + tr[sel], 0)) / 2
             q[sel] = np.stack(
-                [w, (s[:, 2, 1] - s[:, 1, 2]) / (4 * w), (s[:, 0, 2] - s[:, 2, 0]) / (4 * w),
-                 (s[:, 1, 0] - s[:, 0, 1]) / (4 * w)], axis=1)
+                [
+                    w,
+                    (s[:, 2, 1] - s[:, 1, 2]) / (4 * w),
+                    (s[:, 0, 2] - s[:, 2, 0]) / (4 * w),
+                    (s[:, 1, 0] - s[:, 0, 1]) / (4 * w),
+                ],
+                axis=1,
+            )
         else:
             i = c - 1
             j, k = (i + 1) % 3, (i + 2) % 3

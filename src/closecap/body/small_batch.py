@@ -80,9 +80,13 @@ def tree_plan(order: TreeOrder, j0: np.ndarray, js: np.ndarray) -> TreePlan:
         anc = anc[anc]
         reach *= 2
     return TreePlan(
-        perm=order.perm, inv=order.inv, bone0=bone @ j0,
+        perm=order.perm,
+        inv=order.inv,
+        bone0=bone @ j0,
         bone_js_t=np.ascontiguousarray(np.einsum("ij,jcn->icn", bone, js).reshape(nj * 3, nb).T),
-        jumps=tuple(jumps), parent=parent)
+        jumps=tuple(jumps),
+        parent=parent,
+    )
 
 
 @dataclass(frozen=True)
@@ -111,8 +115,14 @@ class Posed:
         return self.g[:, tree.inv, :3, :3]
 
 
-def transforms(tree: TreePlan, poses: np.ndarray, betas: np.ndarray, rh: np.ndarray,
-               th: np.ndarray, derivatives: bool = True) -> Posed:
+def transforms(
+    tree: TreePlan,
+    poses: np.ndarray,
+    betas: np.ndarray,
+    rh: np.ndarray,
+    th: np.ndarray,
+    derivatives: bool = True,
+) -> Posed:
     """World transforms; poses (B, J*3), betas (B, nb), Rh, Th (B, 3).
 
     ``derivatives=False`` skips ``omega`` (points only, no Jacobian).
@@ -179,16 +189,25 @@ def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
     col_index[cols] = 9 * na + np.arange(len(cols))
     consts, num_cols = finish_result_index(fp, col_index, 9 * na + len(cols))
     return PointPlan(
-        num_points=nk, num_params=ncol, pj=tree.inv[fp.pj],
-        pS_t=np.ascontiguousarray(fp.pS.T), pM=fp.pM[..., 0], pW=fp.pW[:, 0, 0],
+        num_points=nk,
+        num_params=ncol,
+        pj=tree.inv[fp.pj],
+        pS_t=np.ascontiguousarray(fp.pS.T),
+        pM=fp.pM[..., 0],
+        pW=fp.pW[:, 0, 0],
         pP_t=None if fp.pP is None else np.ascontiguousarray(fp.pP.T),
         lever=np.concatenate([lever, np.pad(fp.ksum, ((0, 0), (0, nj + 1)))]),
-        ai=inv_rh[fp.ai], shape_mat=shape_mat, consts=consts, num_cols=num_cols,
-        col_index=col_index)
+        ai=inv_rh[fp.ai],
+        shape_mat=shape_mat,
+        consts=consts,
+        num_cols=num_cols,
+        col_index=col_index,
+    )
 
 
-def _pair_parts(plan: PointPlan, posed: Posed, betas: np.ndarray,
-                pfeat: np.ndarray | None) -> np.ndarray:
+def _pair_parts(
+    plan: PointPlan, posed: Posed, betas: np.ndarray, pfeat: np.ndarray | None
+) -> np.ndarray:
     """(B, P, 3) pair parts ``c_p = [Grot_j | Gt_j] @ [M_p + S_p beta + P_p pfeat; W_p]``."""
     b, npair = betas.shape[0], len(plan.pj)
     q = np.empty((b, npair, 4, 1), dtype=betas.dtype)
@@ -199,15 +218,17 @@ def _pair_parts(plan: PointPlan, posed: Posed, betas: np.ndarray,
     return np.matmul(np.take(posed.g[:, :, :3], plan.pj, axis=1), q)[..., 0]
 
 
-def points(plan: PointPlan, posed: Posed, betas: np.ndarray,
-           pfeat: np.ndarray | None = None) -> np.ndarray:
+def points(
+    plan: PointPlan, posed: Posed, betas: np.ndarray, pfeat: np.ndarray | None = None
+) -> np.ndarray:
     """Points (B, K, 3) only; posed may come without derivatives."""
     npair = len(plan.pj)
-    return plan.lever[len(plan.ai):, :npair] @ _pair_parts(plan, posed, betas, pfeat)
+    return plan.lever[len(plan.ai) :, :npair] @ _pair_parts(plan, posed, betas, pfeat)
 
 
-def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
-                    pfeat: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def points_jacobian(
+    plan: PointPlan, posed: Posed, betas: np.ndarray, pfeat: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Points (B, K, 3) and d points / d [poses, betas, Rh, Th] (B, K, 3, ncol), contiguous.
 
     betas (B, nb); pfeat (B, np) pose-corrective feature or None. Pose correctives are in
@@ -221,13 +242,14 @@ def points_jacobian(plan: PointPlan, posed: Posed, betas: np.ndarray,
     dvec = plan.lever @ ct  # (B, A + K, 3): lever arms, then the points
     table = np.empty((b, plan.num_cols), dtype=betas.dtype)
     skew = (dvec[:, :na] @ _NEG_SKEW.astype(dvec.dtype, copy=False)).reshape(b, na, 3, 3)
-    np.matmul(skew, np.take(posed.omega, plan.ai, axis=1),
-              out=table[:, : 9 * na].reshape(b, na, 3, 3))
+    np.matmul(
+        skew, np.take(posed.omega, plan.ai, axis=1), out=table[:, : 9 * na].reshape(b, na, 3, 3)
+    )
     rhs = posed.g[:, : nj + 1, :3, :3].transpose(1, 3, 2, 0).reshape((nj + 1) * 3, 3 * b)
     rs = (plan.shape_mat @ rhs).reshape(-1, 3, b)  # rows (k, beta), then (c, b)
     nsh = rs.shape[0] * 3
-    table[:, 9 * na: 9 * na + nsh] = rs.transpose(2, 0, 1).reshape(b, nsh)
-    table[:, 9 * na + nsh: -1] = plan.consts
+    table[:, 9 * na : 9 * na + nsh] = rs.transpose(2, 0, 1).reshape(b, nsh)
+    table[:, 9 * na + nsh : -1] = plan.consts
     table[:, -1] = 0.0
     out = np.take(table, plan.col_index, axis=1).reshape(b, nk, 3, plan.num_params)
     return dvec[:, na:], out

@@ -72,8 +72,11 @@ class _OtherChumpy(_ChumpyStandIn):
 def _to_array(obj, path: Path, depth: int = 0):
     """Turn chumpy stand-ins (recursively) into arrays; other objects pass through."""
     if depth > 20:
-        raise InputError("chumpy objects nest too deeply", path=path,
-                         fix="convert the model to .npz with plain arrays")
+        raise InputError(
+            "chumpy objects nest too deeply",
+            path=path,
+            fix="convert the model to .npz with plain arrays",
+        )
     if isinstance(obj, _Select):
         a = np.asarray(_to_array(obj.__dict__.get("a"), path, depth + 1))
         idxs = np.asarray(obj.__dict__.get("idxs"), dtype=np.int64)
@@ -84,16 +87,24 @@ def _to_array(obj, path: Path, depth: int = 0):
         for attr in ("x", "a"):
             if attr in obj.__dict__:
                 return _to_array(obj.__dict__[attr], path, depth + 1)
-        raise InputError(f"cannot read chumpy object {type(obj).__name__}", path=path,
-                         fix="convert the model to .npz with plain arrays")
+        raise InputError(
+            f"cannot read chumpy object {type(obj).__name__}",
+            path=path,
+            fix="convert the model to .npz with plain arrays",
+        )
     return obj
 
 
 class _SafeUnpickler(pickle.Unpickler):
     _ALLOWED_BUILTINS = {
-        ("copyreg", "_reconstructor"), ("builtins", "object"), ("builtins", "set"),
-        ("builtins", "frozenset"), ("builtins", "slice"), ("builtins", "complex"),
-        ("collections", "OrderedDict"), ("_codecs", "encode"),
+        ("copyreg", "_reconstructor"),
+        ("builtins", "object"),
+        ("builtins", "set"),
+        ("builtins", "frozenset"),
+        ("builtins", "slice"),
+        ("builtins", "complex"),
+        ("collections", "OrderedDict"),
+        ("_codecs", "encode"),
     }
 
     def find_class(self, module: str, name: str):
@@ -110,7 +121,7 @@ class _SafeUnpickler(pickle.Unpickler):
             return cls
         if module.startswith("numpy"):
             if module.startswith("numpy.core"):
-                module = "numpy._core" + module[len("numpy.core"):]
+                module = "numpy._core" + module[len("numpy.core") :]
             allowed = {"_reconstruct", "ndarray", "dtype", "scalar", "_frombuffer"}
             if name in allowed:
                 return super().find_class(module, name)
@@ -128,11 +139,17 @@ def read_smpl_pkl(path: str | Path) -> dict[str, np.ndarray | sp.spmatrix]:
         with open(path, "rb") as fh:
             raw = _SafeUnpickler(fh, encoding="latin1").load()
     except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ValueError) as err:
-        raise InputError(f"cannot read SMPL pickle: {err}", path=path,
-                         fix="pass an official SMPL .pkl or an .npz with SMPL keys") from err
+        raise InputError(
+            f"cannot read SMPL pickle: {err}",
+            path=path,
+            fix="pass an official SMPL .pkl or an .npz with SMPL keys",
+        ) from err
     if not isinstance(raw, dict):
-        raise InputError("SMPL pickle does not hold a dict", path=path,
-                         fix="pass an official SMPL .pkl or an .npz with SMPL keys")
+        raise InputError(
+            "SMPL pickle does not hold a dict",
+            path=path,
+            fix="pass an official SMPL .pkl or an .npz with SMPL keys",
+        )
     out = {}
     for key, val in raw.items():
         key = key.decode("latin1") if isinstance(key, bytes) else str(key)
@@ -149,12 +166,18 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray | sp.spmatrix]:
         with np.load(path, allow_pickle=False) as z:
             raw = {k: z[k] for k in z.files}
     except ValueError as err:
-        raise InputError(f"cannot read .npz ({err})", path=path,
-                         fix="save plain arrays; store sparse matrices as "
-                             "<key>_data/_indices/_indptr/_shape or dense") from err
+        raise InputError(
+            f"cannot read .npz ({err})",
+            path=path,
+            fix="save plain arrays; store sparse matrices as "
+            "<key>_data/_indices/_indptr/_shape or dense",
+        ) from err
     except OSError as err:
-        raise InputError(f"cannot read .npz: {err}", path=path,
-                         fix="check the path and that the file is a NumPy .npz") from err
+        raise InputError(
+            f"cannot read .npz: {err}",
+            path=path,
+            fix="check the path and that the file is a NumPy .npz",
+        ) from err
     out: dict = {}
     for key in list(raw):
         if key.endswith("_data"):
@@ -164,8 +187,10 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray | sp.spmatrix]:
                 fmt = str(raw.get(base + "_format", "csr"))
                 cls = sp.csc_matrix if fmt == "csc" else sp.csr_matrix
                 shape = tuple(int(s) for s in raw[base + "_shape"])
-                out[base] = cls((raw[base + "_data"], raw[base + "_indices"],
-                                 raw[base + "_indptr"]), shape=shape)
+                out[base] = cls(
+                    (raw[base + "_data"], raw[base + "_indices"], raw[base + "_indptr"]),
+                    shape=shape,
+                )
     used = {b + s for b in out for s in SPARSE_SUFFIXES + ("_format",)}
     for key, val in raw.items():
         if key not in used:
@@ -177,20 +202,29 @@ def read_model_file(path: str | Path) -> dict:
     """Read a body model file by extension (``.pkl`` or ``.npz``) into a dict of arrays."""
     path = Path(path)
     if not path.is_file():
-        raise InputError("body model file not found", path=path,
-                         fix="pass --model with an SMPL .pkl/.npz, or 'default'")
+        raise InputError(
+            "body model file not found",
+            path=path,
+            fix="pass --model with an SMPL .pkl/.npz, or 'default'",
+        )
     suffix = path.suffix.lower()
     if suffix == ".pkl":
         data = read_smpl_pkl(path)
     elif suffix == ".npz":
         data = read_npz(path)
     else:
-        raise InputError(f"unknown body model format '{suffix}'", path=path,
-                         fix="use an SMPL .pkl or an .npz with SMPL keys")
+        raise InputError(
+            f"unknown body model format '{suffix}'",
+            path=path,
+            fix="use an SMPL .pkl or an .npz with SMPL keys",
+        )
     missing = [k for k in SMPL_KEYS if k not in data]
     if missing:
-        raise InputError(f"body model lacks {', '.join(missing)}", path=path,
-                         fix="an SMPL-layout model needs " + ", ".join(SMPL_KEYS))
+        raise InputError(
+            f"body model lacks {', '.join(missing)}",
+            path=path,
+            fix="an SMPL-layout model needs " + ", ".join(SMPL_KEYS),
+        )
     return data
 
 
@@ -198,6 +232,8 @@ def sparse_to_npz_dict(key: str, mat) -> dict[str, np.ndarray]:
     """A scipy sparse matrix as the ``<key>_data/_indices/_indptr/_shape`` keys of an npz."""
     m = sp.csr_matrix(mat)
     return {
-        f"{key}_data": m.data, f"{key}_indices": m.indices.astype(np.int32),
-        f"{key}_indptr": m.indptr.astype(np.int32), f"{key}_shape": np.asarray(m.shape),
+        f"{key}_data": m.data,
+        f"{key}_indices": m.indices.astype(np.int32),
+        f"{key}_indptr": m.indptr.astype(np.int32),
+        f"{key}_shape": np.asarray(m.shape),
     }

@@ -16,8 +16,9 @@ from functools import partial
 import numpy as np
 
 
-def best_time(fn: Callable[[], object], repeat: int = 5,
-              min_time: float = 0.2) -> tuple[float, float]:
+def best_time(
+    fn: Callable[[], object], repeat: int = 5, min_time: float = 0.2
+) -> tuple[float, float]:
     """Best (wall, CPU) seconds per call of ``fn`` over ``repeat`` loops.
 
     After one warm-up call the number of calls per loop doubles until a loop lasts at
@@ -44,9 +45,12 @@ def best_time(fn: Callable[[], object], repeat: int = 5,
 
 def random_params(model, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
     """poses, betas, Rh, Th of ``batch`` random people (poses about 0.4 rad per axis)."""
-    return (rng.normal(scale=0.4, size=(batch, model.num_joints * 3)),
-            rng.normal(size=(batch, model.num_betas)), rng.normal(size=(batch, 3)),
-            rng.normal(size=(batch, 3)))
+    return (
+        rng.normal(scale=0.4, size=(batch, model.num_joints * 3)),
+        rng.normal(size=(batch, model.num_betas)),
+        rng.normal(size=(batch, 3)),
+        rng.normal(size=(batch, 3)),
+    )
 
 
 @dataclass(frozen=True)
@@ -64,8 +68,14 @@ class Timing:
         return self.cpu_s / self.batch
 
 
-def time_model(model, batches: Sequence[int], precisions: Sequence[str] = ("float64",),
-               repeat: int = 5, min_time: float = 0.2, mesh: bool = True) -> list[Timing]:
+def time_model(
+    model,
+    batches: Sequence[int],
+    precisions: Sequence[str] = ("float64",),
+    repeat: int = 5,
+    min_time: float = 0.2,
+    mesh: bool = True,
+) -> list[Timing]:
     """Keypoints only, keypoints + Jacobian and (``mesh``, batch 1 only) the full mesh."""
     rng = np.random.default_rng(0)
     params = {b: random_params(model, b, rng) for b in batches}  # the same for each precision

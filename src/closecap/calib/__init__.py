@@ -59,7 +59,8 @@ def _resolve(path: str | Path) -> Path:
         if len(found) == 1:
             return found[0]
         raise InputError(
-            "no single calibration file in this folder", path=path,
+            "no single calibration file in this folder",
+            path=path,
             fix="give the calibration file itself",
         )
     return check_file(path)
@@ -77,8 +78,11 @@ def detect_format(path: str | Path) -> str:
             return "qualisys"
     elif stripped.startswith("{"):
         doc = load_json(path)
-        for name, test in (("panoptic", is_panoptic), ("fourda", is_fourda),
-                           ("voxelpose", is_voxelpose)):
+        for name, test in (
+            ("panoptic", is_panoptic),
+            ("fourda", is_fourda),
+            ("voxelpose", is_voxelpose),
+        ):
             if test(doc):
                 return name
     else:  # TOML (a Pose2Sim file starts with "[cam_01]") or unknown
@@ -136,7 +140,8 @@ def format_for_output(path: str | Path) -> str:
     if path.suffix in (".yml", ".yaml") or path.suffix == "" or path.is_dir():
         return "easymocap"
     raise CalibrationError(
-        f"cannot tell the output format from the name '{path.name}'", path=path,
+        f"cannot tell the output format from the name '{path.name}'",
+        path=path,
         fix="end it in .toml (Pose2Sim) or give a folder / intri.yml (EasyMocap)",
     )
 
@@ -153,5 +158,6 @@ def write_calibration(
         return [write_pose2sim(list(cams), path)]
     if fmt == "easymocap":
         return list(write_easymocap(list(cams), path))
-    raise CalibrationError(f"cannot write the format '{fmt}'", path=path,
-                           fix=f"use one of {', '.join(WRITE_FORMATS)}")
+    raise CalibrationError(
+        f"cannot write the format '{fmt}'", path=path, fix=f"use one of {', '.join(WRITE_FORMATS)}"
+    )

@@ -22,8 +22,9 @@ def check_file(path: str | Path) -> Path:
     if not path.exists():
         raise InputError("calibration file not found", path=path, fix="check the path")
     if not path.is_file():
-        raise InputError("expected a calibration file, got a folder", path=path,
-                         fix="give the file itself")
+        raise InputError(
+            "expected a calibration file, got a folder", path=path, fix="give the file itself"
+        )
     return path
 
 
@@ -31,8 +32,9 @@ def read_text(path: Path) -> str:
     try:
         return path.read_text(encoding="utf-8", errors="replace")
     except OSError as err:
-        raise InputError(f"cannot read the file ({err.strerror})", path=path,
-                         fix="check its permissions") from err
+        raise InputError(
+            f"cannot read the file ({err.strerror})", path=path, fix="check its permissions"
+        ) from err
 
 
 def load_json(path: Path):
@@ -53,17 +55,20 @@ def as_array(value, path: Path, what: str, shape: tuple[int, ...] | None = None)
         try:
             value = json.loads(value)
         except json.JSONDecodeError as err:
-            raise CalibrationError(f"{what}: not a list of numbers", path=path,
-                                   fix="repair the file") from err
+            raise CalibrationError(
+                f"{what}: not a list of numbers", path=path, fix="repair the file"
+            ) from err
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as err:
-        raise CalibrationError(f"{what}: not a list of numbers", path=path,
-                               fix="repair the file") from err
+        raise CalibrationError(
+            f"{what}: not a list of numbers", path=path, fix="repair the file"
+        ) from err
     if shape is not None:
         if arr.size != int(np.prod(shape)):
             raise CalibrationError(
-                f"{what}: {arr.size} values, expected {int(np.prod(shape))}", path=path,
+                f"{what}: {arr.size} values, expected {int(np.prod(shape))}",
+                path=path,
                 fix="repair the file",
             )
         arr = arr.reshape(shape)
@@ -88,7 +93,11 @@ def size_from_principal_point(path: Path, name: str, K: np.ndarray, warn: bool =
     if warn:
         log.warning(
             "%s: no image size stored; using twice the principal point (camera '%s': %dx%d)"
-            " - pass image_size (CLI: --image-size WxH) to set it", path, name, w, h,
+            " - pass image_size (CLI: --image-size WxH) to set it",
+            path,
+            name,
+            w,
+            h,
         )
     return max(w, 1), max(h, 1)
 
@@ -104,6 +113,7 @@ def select_cameras(cams: list[Camera], names: Sequence[str] | None, path: Path) 
         have = ", ".join(have[:12]) + (f", ... ({len(have)} in all)" if len(have) > 12 else "")
         raise CalibrationError(
             f"no camera named {', '.join(repr(m) for m in missing)} in this calibration",
-            path=path, fix=f"use one of: {have}",
+            path=path,
+            fix=f"use one of: {have}",
         )
     return [by_name[n] for n in names]

@@ -50,8 +50,9 @@ def _open(path: Path) -> cv2.FileStorage:
 def _names(fs: cv2.FileStorage, path: Path) -> list[str]:
     node = fs.getNode("names")
     if node.empty() or not node.isSeq():
-        raise CalibrationError("no 'names' list", path=path,
-                               fix="list the camera names under 'names:'")
+        raise CalibrationError(
+            "no 'names' list", path=path, fix="list the camera names under 'names:'"
+        )
     out = []
     for i in range(node.size()):
         item = node.at(i)
@@ -63,8 +64,11 @@ def _mat(fs: cv2.FileStorage, key: str, path: Path, required: bool = True):
     node = fs.getNode(key)
     if node.empty():
         if required:
-            raise CalibrationError(f"missing entry '{key}'", path=path,
-                                   fix=f"add {key} or remove the camera from 'names'")
+            raise CalibrationError(
+                f"missing entry '{key}'",
+                path=path,
+                fix=f"add {key} or remove the camera from 'names'",
+            )
         return None
     if node.isReal() or node.isInt():
         return np.array([node.real()])
@@ -74,9 +78,7 @@ def _mat(fs: cv2.FileStorage, key: str, path: Path, required: bool = True):
     return np.asarray(mat, dtype=np.float64)
 
 
-def read_easymocap(
-    path: str | Path, image_size: tuple[int, int] | None = None
-) -> list[Camera]:
+def read_easymocap(path: str | Path, image_size: tuple[int, int] | None = None) -> list[Camera]:
     """Read ``intri.yml`` + ``extri.yml`` (path: their folder or either file)."""
     intri_path, extri_path = easymocap_paths(path)
     intri, extri = _open(intri_path), _open(extri_path)
@@ -87,7 +89,8 @@ def read_easymocap(
         for name in names:
             if name not in extri_names:
                 raise CalibrationError(
-                    f"camera '{name}' is in {INTRI} but not in {EXTRI}", path=extri_path,
+                    f"camera '{name}' is in {INTRI} but not in {EXTRI}",
+                    path=extri_path,
                     fix="calibrate its extrinsics or remove it from intri.yml",
                 )
             K = _mat(intri, f"K_{name}", intri_path)
@@ -130,7 +133,8 @@ def write_easymocap(cams: list[Camera], path: str | Path) -> tuple[Path, Path]:
         if cam.model != "pinhole":
             raise CalibrationError(
                 f"camera '{cam.name}' is {cam.model}; EasyMocap files hold pinhole cameras only",
-                path=path, fix="write a Pose2Sim .toml instead",
+                path=path,
+                fix="write a Pose2Sim .toml instead",
             )
     path.mkdir(parents=True, exist_ok=True)
     intri_path, extri_path = path / INTRI, path / EXTRI

@@ -27,17 +27,31 @@ def read_fourda(path: str | Path, doc: dict | None = None) -> list[Camera]:
     if doc is None:
         doc = load_json(path)
     if not is_fourda(doc):
-        raise CalibrationError("not a 4D-Association calibration", path=path,
-                               fix="give a JSON with K, RT, imgSize per camera")
+        raise CalibrationError(
+            "not a 4D-Association calibration",
+            path=path,
+            fix="give a JSON with K, RT, imgSize per camera",
+        )
     cams = []
     for name, e in doc.items():
         K = as_array(e["K"], path, f"camera '{name}' K", (3, 3))
         RT = as_array(e["RT"], path, f"camera '{name}' RT", (3, 4))
         if "imgSize" not in e:
-            raise CalibrationError(f"camera '{name}' has no imgSize", path=path,
-                                   fix="add imgSize: [width, height]")
+            raise CalibrationError(
+                f"camera '{name}' has no imgSize", path=path, fix="add imgSize: [width, height]"
+            )
         size = as_array(e["imgSize"], path, f"camera '{name}' imgSize", (2,))
         dist = as_array(e.get("distCoeff", e.get("distCoef", [])), path, f"camera '{name}' dist")
-        cams.append(make_camera(path, str(name), K, dist.reshape(-1), RT[:, :3], RT[:, 3],
-                                int(size[0]), int(size[1])))
+        cams.append(
+            make_camera(
+                path,
+                str(name),
+                K,
+                dist.reshape(-1),
+                RT[:, :3],
+                RT[:, 3],
+                int(size[0]),
+                int(size[1]),
+            )
+        )
     return cams

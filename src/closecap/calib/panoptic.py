@@ -43,8 +43,11 @@ def read_panoptic(
     if doc is None:
         doc = load_json(path)
     if not is_panoptic(doc):
-        raise CalibrationError("not a CMU Panoptic calibration (no 'cameras' list)", path=path,
-                               fix="give a calibration_<sequence>.json")
+        raise CalibrationError(
+            "not a CMU Panoptic calibration (no 'cameras' list)",
+            path=path,
+            fix="give a calibration_<sequence>.json",
+        )
     entries = doc["cameras"]
     types = {str(e.get("type", "")) for e in entries}
     if cameras == "all":
@@ -63,7 +66,8 @@ def read_panoptic(
             hd = sorted(n for n, e in by_name.items() if e.get("type") == "hd")
             raise CalibrationError(
                 f"no camera named {', '.join(repr(m) for m in missing)} in this calibration",
-                path=path, fix=f"use names such as {', '.join(hd[:6])} or a type "
+                path=path,
+                fix=f"use names such as {', '.join(hd[:6])} or a type "
                 f"({', '.join(sorted(types))}, all)",
             )
         entries = [by_name[n] for n in names]
@@ -77,11 +81,15 @@ def read_panoptic(
             R = as_array(e["R"], path, f"camera '{name}' R", (3, 3))
             t = as_array(e["t"], path, f"camera '{name}' t", (3,)) / CM_PER_M
         except KeyError as err:
-            raise CalibrationError(f"camera '{name}' has no '{err.args[0]}'", path=path,
-                                   fix="repair the file") from err
+            raise CalibrationError(
+                f"camera '{name}' has no '{err.args[0]}'", path=path, fix="repair the file"
+            ) from err
         cams.append(make_camera(path, name, K, dist.reshape(-1), R, t, int(res[0]), int(res[1])))
     cams = select_cameras(cams, names, path)
     if not cams:
-        raise CalibrationError(f"no cameras of type {cameras!r}", path=path,
-                               fix=f"choose one of the types {sorted(types)} or camera names")
+        raise CalibrationError(
+            f"no cameras of type {cameras!r}",
+            path=path,
+            fix=f"choose one of the types {sorted(types)} or camera names",
+        )
     return cams

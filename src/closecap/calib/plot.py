@@ -61,9 +61,14 @@ def _nice_step(span: float) -> float:
     return 100.0
 
 
-def draw_rig(cams: Sequence[Camera], title: str = "", size: int = 900,
-             up: np.ndarray | None = None, paths: dict[int, np.ndarray] | None = None,
-             colors: dict[int, tuple[float, float, float]] | None = None) -> np.ndarray:
+def draw_rig(
+    cams: Sequence[Camera],
+    title: str = "",
+    size: int = 900,
+    up: np.ndarray | None = None,
+    paths: dict[int, np.ndarray] | None = None,
+    colors: dict[int, tuple[float, float, float]] | None = None,
+) -> np.ndarray:
     """Top-down BGR image (size, size, 3) of the rig.
 
     up: world up (3,) to look down along (default: guessed from the cameras, which fails for
@@ -108,22 +113,28 @@ def draw_rig(cams: Sequence[Camera], title: str = "", size: int = 900,
     for k in np.arange(np.ceil((mid[0] - half) / step), np.floor((mid[0] + half) / step) + 1):
         gx = int(round(px([k * step, 0])[0]))
         cv2.line(img, (gx, int(y1)), (gx, int(y0)), _GRID, 1)
-        cv2.putText(img, f"{k * step:g}", (gx - 12, int(y0) + 20), font, 0.45, _INK, 1,
-                    cv2.LINE_AA)
+        cv2.putText(img, f"{k * step:g}", (gx - 12, int(y0) + 20), font, 0.45, _INK, 1, cv2.LINE_AA)
     for k in np.arange(np.ceil((mid[1] - half) / step), np.floor((mid[1] + half) / step) + 1):
         gy = int(round(px([0, k * step])[1]))
         cv2.line(img, (int(x0), gy), (int(x1), gy), _GRID, 1)
-        cv2.putText(img, f"{k * step:g}", (int(x0) - 48, gy + 5), font, 0.45, _INK, 1,
-                    cv2.LINE_AA)
+        cv2.putText(img, f"{k * step:g}", (int(x0) - 48, gy + 5), font, 0.45, _INK, 1, cv2.LINE_AA)
     cv2.rectangle(img, (int(x0), int(y1)), (int(x1), int(y0)), _INK, 1)
     # world origin and axes
     o = px([0.0, 0.0])
     for direction, label in (((1.0, 0.0), label_a.split()[0]), ((0.0, 1.0), label_b.split()[0])):
         tip = px(np.array(direction) * 0.6 * step)
-        cv2.arrowedLine(img, tuple(o.astype(int)), tuple(tip.astype(int)), (30, 30, 200), 2,
-                        cv2.LINE_AA, tipLength=0.2)
-        cv2.putText(img, label, tuple((tip + [4, -4]).astype(int)), font, 0.5, (30, 30, 200), 1,
-                    cv2.LINE_AA)
+        cv2.arrowedLine(
+            img,
+            tuple(o.astype(int)),
+            tuple(tip.astype(int)),
+            (30, 30, 200),
+            2,
+            cv2.LINE_AA,
+            tipLength=0.2,
+        )
+        cv2.putText(
+            img, label, tuple((tip + [4, -4]).astype(int)), font, 0.5, (30, 30, 200), 1, cv2.LINE_AA
+        )
     for cam, p, d in zip(cams, pts, d2, strict=True):
         n = np.linalg.norm(d)
         if n > 1e-6:
@@ -132,20 +143,33 @@ def draw_rig(cams: Sequence[Camera], title: str = "", size: int = 900,
             for sgn in (-1, 1):
                 c, s = np.cos(sgn * half_fov), np.sin(sgn * half_fov)
                 e = np.array([c * d[0] - s * d[1], s * d[0] + c * d[1]])
-                cv2.line(img, tuple(px(p).astype(int)), tuple(px(p + 1.5 * arrow * e).astype(int)),
-                         _FOV, 1, cv2.LINE_AA)
-            cv2.arrowedLine(img, tuple(px(p).astype(int)), tuple(px(p + arrow * d).astype(int)),
-                            _CAM, 2, cv2.LINE_AA, tipLength=0.25)
+                cv2.line(
+                    img,
+                    tuple(px(p).astype(int)),
+                    tuple(px(p + 1.5 * arrow * e).astype(int)),
+                    _FOV,
+                    1,
+                    cv2.LINE_AA,
+                )
+            cv2.arrowedLine(
+                img,
+                tuple(px(p).astype(int)),
+                tuple(px(p + arrow * d).astype(int)),
+                _CAM,
+                2,
+                cv2.LINE_AA,
+                tipLength=0.25,
+            )
         cv2.circle(img, tuple(px(p).astype(int)), 5, _CAM, -1, cv2.LINE_AA)
-        cv2.putText(img, cam.name, tuple((px(p) + [7, -7]).astype(int)), font, 0.45, _INK, 1,
-                    cv2.LINE_AA)
+        cv2.putText(
+            img, cam.name, tuple((px(p) + [7, -7]).astype(int)), font, 0.45, _INK, 1, cv2.LINE_AA
+        )
     for pid, q in tracks.items():
         bgr = tuple(int(255 * c) for c in (colors or {}).get(pid, (0.2, 0.2, 0.2))[::-1])
         line = px(q).round().astype(np.int32)
         cv2.polylines(img, [line.reshape(-1, 1, 2)], False, bgr, 2, cv2.LINE_AA)
         cv2.circle(img, tuple(line[0]), 6, bgr, -1, cv2.LINE_AA)
-        cv2.putText(img, f"person {pid}", tuple(line[0] + [8, -8]), font, 0.5, bgr, 1,
-                    cv2.LINE_AA)
+        cv2.putText(img, f"person {pid}", tuple(line[0] + [8, -8]), font, 0.5, bgr, 1, cv2.LINE_AA)
     cv2.putText(img, label_a, (size // 2 - 20, size - 18), font, 0.55, _INK, 1, cv2.LINE_AA)
     cv2.putText(img, label_b, (8, margin_t - 16), font, 0.55, _INK, 1, cv2.LINE_AA)
     head = f"{title}  {len(cams)} cameras, top view (up = {up_label}), grid {step:g} m"

@@ -56,8 +56,9 @@ def read_pose2sim(path: str | Path) -> list[Camera]:
         name = str(table.get("name", key))
         for field in ("matrix", "size", "rotation", "translation"):
             if field not in table:
-                raise CalibrationError(f"camera '{name}' has no '{field}'", path=path,
-                                       fix=f"add {field} to [{key}]")
+                raise CalibrationError(
+                    f"camera '{name}' has no '{field}'", path=path, fix=f"add {field} to [{key}]"
+                )
         K = as_array(table["matrix"], path, f"[{key}] matrix", (3, 3))
         size = as_array(table["size"], path, f"[{key}] size", (2,))
         rvec = as_array(table["rotation"], path, f"[{key}] rotation", (3,))
@@ -65,14 +66,18 @@ def read_pose2sim(path: str | Path) -> list[Camera]:
         dist = as_array(table.get("distortions", []), path, f"[{key}] distortions").reshape(-1)
         model = "fisheye" if table.get("fisheye", False) else "pinhole"
         if not np.all(np.isfinite(rvec)):
-            raise CalibrationError(f"camera '{name}': rotation contains NaN", path=path,
-                                   fix="recalibrate or fix it")
+            raise CalibrationError(
+                f"camera '{name}': rotation contains NaN", path=path, fix="recalibrate or fix it"
+            )
         R = cv2.Rodrigues(rvec.reshape(3, 1))[0]
         w, h = (int(round(v)) for v in size)
         cams.append(make_camera(path, name, K, dist, R, t, w, h, model))
     if not cams:
-        raise CalibrationError("no camera tables", path=path,
-                               fix="add [cam] tables with matrix, size, rotation, translation")
+        raise CalibrationError(
+            "no camera tables",
+            path=path,
+            fix="add [cam] tables with matrix, size, rotation, translation",
+        )
     return cams
 
 

@@ -60,13 +60,17 @@ def _natural_key(name: str):
 def _float(elem: ET.Element, key: str, path: Path, cam: str) -> float:
     value = elem.get(key)
     if value is None:
-        raise CalibrationError(f"camera '{cam}': <{elem.tag}> has no '{key}'", path=path,
-                               fix="export the calibration again from QTM")
+        raise CalibrationError(
+            f"camera '{cam}': <{elem.tag}> has no '{key}'",
+            path=path,
+            fix="export the calibration again from QTM",
+        )
     try:
         return float(value)
     except ValueError as err:
-        raise CalibrationError(f"camera '{cam}': {key}='{value}' is not a number", path=path,
-                               fix="repair the file") from err
+        raise CalibrationError(
+            f"camera '{cam}': {key}='{value}' is not a number", path=path, fix="repair the file"
+        ) from err
 
 
 def read_qualisys(path: str | Path) -> list[Camera]:
@@ -85,7 +89,8 @@ def read_qualisys(path: str | Path) -> list[Camera]:
         fov, tr, intr = elem.find("fov_video"), elem.find("transform"), elem.find("intrinsic")
         if fov is None or tr is None or intr is None:
             raise CalibrationError(
-                f"camera '{name}' lacks fov_video, transform or intrinsic", path=path,
+                f"camera '{name}' lacks fov_video, transform or intrinsic",
+                path=path,
                 fix="export the calibration again from QTM",
             )
 
@@ -96,21 +101,29 @@ def read_qualisys(path: str | Path) -> list[Camera]:
         width = int(round(f(fov, "right") - left + 1))
         height = int(round(f(fov, "bottom") - top + 1))
         s = SUBPIXELS_PER_PIXEL
-        K = np.array([
-            [f(intr, "focalLengthU") / s, 0.0, f(intr, "centerPointU") / s - left],
-            [0.0, f(intr, "focalLengthV") / s, f(intr, "centerPointV") / s - top],
-            [0.0, 0.0, 1.0],
-        ])
+        K = np.array(
+            [
+                [f(intr, "focalLengthU") / s, 0.0, f(intr, "centerPointU") / s - left],
+                [0.0, f(intr, "focalLengthV") / s, f(intr, "centerPointV") / s - top],
+                [0.0, 0.0, 1.0],
+            ]
+        )
         k3 = float(intr.get("radialDistortion3", 0.0))
-        dist = DISTORTION_SCALE * np.array([
-            f(intr, "radialDistortion1"), f(intr, "radialDistortion2"),
-            f(intr, "tangentalDistortion1"), f(intr, "tangentalDistortion2"),
-        ] + ([k3] if k3 else []))
+        dist = DISTORTION_SCALE * np.array(
+            [
+                f(intr, "radialDistortion1"),
+                f(intr, "radialDistortion2"),
+                f(intr, "tangentalDistortion1"),
+                f(intr, "tangentalDistortion2"),
+            ]
+            + ([k3] if k3 else [])
+        )
         M = np.array([[f(tr, f"r{r}{c}") for c in (1, 2, 3)] for r in (1, 2, 3)])
         center = np.array([f(tr, "x"), f(tr, "y"), f(tr, "z")]) / 1000.0
         R = _FLIP @ M
         cams.append(make_camera(path, name, K, dist, R, -R @ center, width, height))
     if not cams:
-        raise CalibrationError("no <camera> entries", path=path,
-                               fix="export the calibration again from QTM")
+        raise CalibrationError(
+            "no <camera> entries", path=path, fix="export the calibration again from QTM"
+        )
     return cams

@@ -45,8 +45,11 @@ def read_voxelpose(
     if doc is None:
         doc = load_json(path)
     if not is_voxelpose(doc):
-        raise CalibrationError("not a VoxelPose calibration", path=path,
-                               fix="give a JSON with R, T, fx, fy, cx, cy per camera")
+        raise CalibrationError(
+            "not a VoxelPose calibration",
+            path=path,
+            fix="give a JSON with R, T, fx, fy, cx, cy per camera",
+        )
     cams = []
     for name, e in doc.items():
         try:
@@ -55,8 +58,11 @@ def read_voxelpose(
             fx, fy = float(e["fx"]), float(e.get("fy", e["fx"]))
             cx, cy = float(e["cx"]), float(e["cy"])
         except (KeyError, TypeError, ValueError) as err:
-            raise CalibrationError(f"camera '{name}': bad or missing intrinsics ({err})",
-                                   path=path, fix="repair the file") from err
+            raise CalibrationError(
+                f"camera '{name}': bad or missing intrinsics ({err})",
+                path=path,
+                fix="repair the file",
+            ) from err
         k = as_array(e.get("k", [0, 0, 0]), path, f"camera '{name}' k").reshape(-1)
         p = as_array(e.get("p", [0, 0]), path, f"camera '{name}' p").reshape(-1)
         k = np.concatenate([k, np.zeros(3)])[:3]
@@ -70,7 +76,8 @@ def read_voxelpose(
         else:
             w, h = image_size
         if not np.all(np.isfinite(R)):
-            raise CalibrationError(f"camera '{name}': R contains NaN", path=path,
-                                   fix="recalibrate or fix it")
+            raise CalibrationError(
+                f"camera '{name}': R contains NaN", path=path, fix="recalibrate or fix it"
+            )
         cams.append(make_camera(path, str(name), K, dist, R, -R @ T, w, h))
     return cams

@@ -15,9 +15,7 @@ from closecap.cameras.rig import _normalized, _Rig, _rig, project_rig
 def _check_points(cams: Sequence[Camera], points2d: np.ndarray) -> np.ndarray:
     points2d = np.asarray(points2d, dtype=np.float64)
     if points2d.ndim != 3 or points2d.shape[2] != 3 or points2d.shape[0] != len(cams):
-        raise ValueError(
-            f"points2d must have shape (V={len(cams)}, N, 3), got {points2d.shape}"
-        )
+        raise ValueError(f"points2d must have shape (V={len(cams)}, N, 3), got {points2d.shape}")
     return points2d
 
 
@@ -73,8 +71,15 @@ def _dlt_basis(Rt: np.ndarray) -> np.ndarray:
     def outer(a, b):  # the first three rows of a b^T, flattened: (..., V, 12)
         return (a[..., :3, None] * b[..., None, :]).reshape(a.shape[:-1] + (12,))
 
-    return np.stack([outer(r3, r3), -(outer(r3, r1) + outer(r1, r3)),
-                     -(outer(r3, r2) + outer(r2, r3)), outer(r1, r1) + outer(r2, r2)], axis=-2)
+    return np.stack(
+        [
+            outer(r3, r3),
+            -(outer(r3, r1) + outer(r1, r3)),
+            -(outer(r3, r2) + outer(r2, r3)),
+            outer(r1, r1) + outer(r2, r2),
+        ],
+        axis=-2,
+    )
 
 
 def _dlt_terms(basis: np.ndarray, xy: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -166,9 +171,7 @@ def _quality(conf: np.ndarray, err_px: np.ndarray, z: np.ndarray, sigma_px: floa
     return np.where(bad, 0.0, q)
 
 
-def triangulate(
-    cams: Sequence[Camera], points2d: np.ndarray, sigma_px: float = 10.0
-) -> np.ndarray:
+def triangulate(cams: Sequence[Camera], points2d: np.ndarray, sigma_px: float = 10.0) -> np.ndarray:
     """Confidence-weighted linear (DLT) triangulation of N points seen in V views.
 
     cams: V cameras. points2d: (V, N, 3) x, y in distorted pixels and a confidence;

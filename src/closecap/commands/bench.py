@@ -13,14 +13,23 @@ from pathlib import Path
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "bench", help="run the paper-style benchmark tables on synthetic scenes",
+        "bench",
+        help="run the paper-style benchmark tables on synthetic scenes",
         description="Track and fit generated close-interaction scenes and print Markdown "
-                    "tables in the paper's layout (error vs views, tracking ablation, "
-                    "time per stage).")
-    p.add_argument("--quick", action="store_true",
-                   help="12 frames, 1/2/4 views, Table 2 on 4 views (a smoke run)")
-    p.add_argument("--scene", choices=("auto", "salsa", "procedural"), default="auto",
-                   help="auto: the salsa pair when mocap is available, else procedural")
+        "tables in the paper's layout (error vs views, tracking ablation, "
+        "time per stage).",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="12 frames, 1/2/4 views, Table 2 on 4 views (a smoke run)",
+    )
+    p.add_argument(
+        "--scene",
+        choices=("auto", "salsa", "procedural"),
+        default="auto",
+        help="auto: the salsa pair when mocap is available, else procedural",
+    )
     p.add_argument("--model", default="default", help="'default', 'toy' or a model file")
     p.add_argument("--frames", type=int, default=None, help="frames (default 60, quick 12)")
     p.add_argument("--seed", type=int, default=0)
@@ -28,11 +37,16 @@ def register(subparsers) -> None:
     p.add_argument("--trial", default="01", help="salsa trial")
     p.add_argument("--data-root", default="../shared/data")
     p.add_argument("--no-fit", action="store_true", help="tracking and triangulation only")
-    p.add_argument("--no-panoptic", action="store_true",
-                   help="skip Table 3 (CMU Panoptic real skeletons and rig)")
-    p.add_argument("--images", action="store_true",
-                   help="render synthetic images for Table 2 (adds the paper's image-based "
-                        "tracker; slow)")
+    p.add_argument(
+        "--no-panoptic",
+        action="store_true",
+        help="skip Table 3 (CMU Panoptic real skeletons and rig)",
+    )
+    p.add_argument(
+        "--images",
+        action="store_true",
+        help="render synthetic images for Table 2 (adds the paper's image-based tracker; slow)",
+    )
     p.add_argument("--out", type=Path, default=None, help="also write the Markdown here")
     p.set_defaults(func=run)
 
@@ -40,10 +54,17 @@ def register(subparsers) -> None:
 def config_from_args(args):
     from closecap.eval.bench import BenchConfig
 
-    kw = dict(scene=args.scene, model=args.model, seed=args.seed, noise=args.noise,
-              trial=args.trial, data_root=str(args.data_root), fit=not args.no_fit,
-              images=getattr(args, "images", False),
-              panoptic=not getattr(args, "no_panoptic", False))
+    kw = dict(
+        scene=args.scene,
+        model=args.model,
+        seed=args.seed,
+        noise=args.noise,
+        trial=args.trial,
+        data_root=str(args.data_root),
+        fit=not args.no_fit,
+        images=getattr(args, "images", False),
+        panoptic=not getattr(args, "no_panoptic", False),
+    )
     if args.frames is not None:
         kw["frames"] = args.frames
     return BenchConfig.quick(**kw) if args.quick else BenchConfig(**kw)

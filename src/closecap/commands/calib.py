@@ -44,28 +44,48 @@ def register(subparsers) -> None:
 
     s = sub.add_parser("show", help="table of cameras and a top-down PNG of the rig")
     s.add_argument("file", metavar="FILE", help="calibration file (or EasyMocap folder)")
-    s.add_argument("--out", metavar="DIR", default=".",
-                   help="folder for <name>_rig.png (default: current folder)")
+    s.add_argument(
+        "--out",
+        metavar="DIR",
+        default=".",
+        help="folder for <name>_rig.png (default: current folder)",
+    )
     s.add_argument("--no-png", action="store_true", help="print the table only")
     _common_args(s)
     s.set_defaults(func=run_show)
 
     c = sub.add_parser("convert", help="convert to Pose2Sim .toml or EasyMocap yml")
     c.add_argument("input", metavar="IN", help="calibration file (or EasyMocap folder)")
-    c.add_argument("out", metavar="OUT", help="a .toml file (Pose2Sim) or a folder / "
-                   "intri.yml / extri.yml (EasyMocap)")
-    c.add_argument("--to", choices=("pose2sim", "easymocap"), default=None,
-                   help="output format (default: from OUT's name)")
+    c.add_argument(
+        "out",
+        metavar="OUT",
+        help="a .toml file (Pose2Sim) or a folder / intri.yml / extri.yml (EasyMocap)",
+    )
+    c.add_argument(
+        "--to",
+        choices=("pose2sim", "easymocap"),
+        default=None,
+        help="output format (default: from OUT's name)",
+    )
     _common_args(c)
     c.set_defaults(func=run_convert)
 
 
 def _common_args(p) -> None:
-    p.add_argument("--cameras", default=None, metavar="NAMES",
-                   help="comma-separated camera names to keep, in that order (Panoptic: also "
-                   "a camera type such as hd or vga; default hd)")
-    p.add_argument("--image-size", default=None, metavar="WxH", type=_size,
-                   help="image size for formats that do not store it (VoxelPose)")
+    p.add_argument(
+        "--cameras",
+        default=None,
+        metavar="NAMES",
+        help="comma-separated camera names to keep, in that order (Panoptic: also "
+        "a camera type such as hd or vga; default hd)",
+    )
+    p.add_argument(
+        "--image-size",
+        default=None,
+        metavar="WxH",
+        type=_size,
+        help="image size for formats that do not store it (VoxelPose)",
+    )
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -93,13 +113,22 @@ def _dist_text(cam) -> str:
 
 def camera_table(cams) -> str:
     """Fixed-width table: name, position (m), viewing direction, focal, size, distortion."""
-    rows = [("camera", "position x y z [m]", "viewing direction", "fx fy [px]", "size",
-             "distortion")]
+    rows = [
+        ("camera", "position x y z [m]", "viewing direction", "fx fy [px]", "size", "distortion")
+    ]
     for c in cams:
         pos = " ".join(f"{v:7.3f}" for v in c.center)
         view = " ".join(f"{v:6.3f}" for v in c.viewing_direction)
-        rows.append((c.name, pos, view, f"{c.K[0, 0]:.1f} {c.K[1, 1]:.1f}",
-                     f"{c.width}x{c.height}", _dist_text(c)))
+        rows.append(
+            (
+                c.name,
+                pos,
+                view,
+                f"{c.K[0, 0]:.1f} {c.K[1, 1]:.1f}",
+                f"{c.width}x{c.height}",
+                _dist_text(c),
+            )
+        )
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))

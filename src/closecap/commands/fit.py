@@ -33,26 +33,49 @@ def register(subparsers) -> None:
         description="Fit SMPL-format bodies to the tracks of 'closecap track' and write "
         "EasyMocap-compatible smpl/ and keypoints3d/ JSON per frame.",
     )
-    p.add_argument("--tracks", required=True, type=Path,
-                   help="folder of tracks_*.json written by 'closecap track'")
+    p.add_argument(
+        "--tracks",
+        required=True,
+        type=Path,
+        help="folder of tracks_*.json written by 'closecap track'",
+    )
     p.add_argument("--calib", required=True, type=Path, help="calibration file or folder")
     p.add_argument("--out", required=True, type=Path, help="output folder")
-    p.add_argument("--model", default="default",
-                   help="'default' (embedded model) or an SMPL .pkl/.npz file")
-    p.add_argument("--mode", default="default", choices=["default", "paper"],
-                   help="default: sequence shape, warm start, smoothness, collisions; "
-                   "paper: Eq. 8-11 per frame from scratch (default: default)")
-    p.add_argument("--num-betas", type=int, default=None,
-                   help="shape coefficients to fit (default: the model's, at most 10)")
-    p.add_argument("--sigma", type=float, default=None,
-                   help="Geman-McClure sigma in pixels (paper: 100; default mode scales it "
-                   "with the person's 2D size)")
-    p.add_argument("--no-collision", action="store_true",
-                   help="default mode: turn the interpenetration penalty off")
-    p.add_argument("--prior", default=None,
-                   help="pose prior: auto (the shipped GMM for the default model, a Gaussian "
-                   "for others), gmm, gaussian, or a GMM file such as SMPLify's gmm_08.pkl "
-                   "(default: gaussian in the default mode, auto in the paper mode)")
+    p.add_argument(
+        "--model", default="default", help="'default' (embedded model) or an SMPL .pkl/.npz file"
+    )
+    p.add_argument(
+        "--mode",
+        default="default",
+        choices=["default", "paper"],
+        help="default: sequence shape, warm start, smoothness, collisions; "
+        "paper: Eq. 8-11 per frame from scratch (default: default)",
+    )
+    p.add_argument(
+        "--num-betas",
+        type=int,
+        default=None,
+        help="shape coefficients to fit (default: the model's, at most 10)",
+    )
+    p.add_argument(
+        "--sigma",
+        type=float,
+        default=None,
+        help="Geman-McClure sigma in pixels (paper: 100; default mode scales it "
+        "with the person's 2D size)",
+    )
+    p.add_argument(
+        "--no-collision",
+        action="store_true",
+        help="default mode: turn the interpenetration penalty off",
+    )
+    p.add_argument(
+        "--prior",
+        default=None,
+        help="pose prior: auto (the shipped GMM for the default model, a Gaussian "
+        "for others), gmm, gaussian, or a GMM file such as SMPLify's gmm_08.pkl "
+        "(default: gaussian in the default mode, auto in the paper mode)",
+    )
     p.set_defaults(func=run)
 
 
@@ -60,22 +83,27 @@ def _ordered_cameras(cams, tracks_dir: Path):
     """Cameras in the order of the track files' views."""
     first = next(iter(sorted(tracks_dir.glob("tracks_*.json"))), None)
     if first is None:
-        raise InputError("no tracks_*.json files here", path=tracks_dir,
-                         fix="run 'closecap track' first and point --tracks at its output")
+        raise InputError(
+            "no tracks_*.json files here",
+            path=tracks_dir,
+            fix="run 'closecap track' first and point --tracks at its output",
+        )
     try:
         views = json.loads(first.read_text()).get("views")
     except (OSError, json.JSONDecodeError, AttributeError) as err:
-        raise InputError(f"unreadable track file ({err})", path=first,
-                         fix="rerun 'closecap track'") from err
+        raise InputError(
+            f"unreadable track file ({err})", path=first, fix="rerun 'closecap track'"
+        ) from err
     if not views:
         return list(cams)
     by_name = {c.name: c for c in cams}
     missing = [v for v in views if v not in by_name]
     if missing:
         raise CalibrationError(
-            f"views {missing} of the tracks have no camera (calibration has "
-            f"{sorted(by_name)})", path=first,
-            fix="use the calibration the tracks were made with")
+            f"views {missing} of the tracks have no camera (calibration has {sorted(by_name)})",
+            path=first,
+            fix="use the calibration the tracks were made with",
+        )
     return [by_name[v] for v in views]
 
 
@@ -87,8 +115,11 @@ def run(args: argparse.Namespace) -> int:
     from closecap.track.records import read_tracks_dir
 
     if not args.tracks.is_dir():
-        raise InputError("track folder not found", path=args.tracks,
-                         fix="run 'closecap track' first and point --tracks at its output")
+        raise InputError(
+            "track folder not found",
+            path=args.tracks,
+            fix="run 'closecap track' first and point --tracks at its output",
+        )
     cams = _ordered_cameras(read_calibration(args.calib), args.tracks)
     model = load_body_model(args.model, num_betas=args.num_betas)
     if args.num_betas is None and model.num_betas > 10:
@@ -110,7 +141,9 @@ def run(args: argparse.Namespace) -> int:
         errs += [b.extra.get("reprojection_px", np.nan) for b in bodies.people]
     dt = time.perf_counter() - t0
     med = float(np.nanmedian(errs)) if errs else float("nan")
-    print(f"fitted {people} person-frames in {frames} frames ({args.mode} mode) in {dt:.1f} s "
-          f"({1e3 * dt / max(people, 1):.1f} ms per person-frame); median reprojection "
-          f"error {med:.1f} px -> {args.out}")
+    print(
+        f"fitted {people} person-frames in {frames} frames ({args.mode} mode) in {dt:.1f} s "
+        f"({1e3 * dt / max(people, 1):.1f} ms per person-frame); median reprojection "
+        f"error {med:.1f} px -> {args.out}"
+    )
     return 0

@@ -38,36 +38,63 @@ def register(subparsers) -> None:
 
     s = sub.add_parser("show", help="views, frames, people per frame and layouts found")
     _source_args(s)
-    s.add_argument("--frames", type=int, default=None, metavar="N",
-                   help="scan only the first N frames (default: all)")
+    s.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        metavar="N",
+        help="scan only the first N frames (default: all)",
+    )
     s.set_defaults(func=run_show)
 
     c = sub.add_parser("convert", help="convert to OpenPose folders or COCO/AlphaPose results")
     _source_args(c)
     c.add_argument("out", metavar="OUT", help="output folder")
-    c.add_argument("--to", choices=tuple(_DEFAULT_OUT_LAYOUT), default="openpose",
-                   help="output format (default openpose: OUT/<view>/<view>_<frame>_keypoints.json;"
-                   " coco / alphapose: OUT/<view>.json)")
-    c.add_argument("--layout", default=None, choices=("body25", "coco17", "coco18", "coco23",
-                                                      "halpe26"),
-                   help="output keypoint layout (default: body25 for openpose, coco17 for coco, "
-                   "halpe26 for alphapose)")
+    c.add_argument(
+        "--to",
+        choices=tuple(_DEFAULT_OUT_LAYOUT),
+        default="openpose",
+        help="output format (default openpose: OUT/<view>/<view>_<frame>_keypoints.json;"
+        " coco / alphapose: OUT/<view>.json)",
+    )
+    c.add_argument(
+        "--layout",
+        default=None,
+        choices=("body25", "coco17", "coco18", "coco23", "halpe26"),
+        help="output keypoint layout (default: body25 for openpose, coco17 for coco, "
+        "halpe26 for alphapose)",
+    )
     c.set_defaults(func=run_convert)
 
 
 def _source_args(p) -> None:
-    p.add_argument("input", metavar="IN",
-                   help="keypoint folder (one sub-folder or results file per view), or one "
-                   "AlphaPose/COCO results .json")
-    p.add_argument("--calib", metavar="FILE", default=None,
-                   help="calibration whose camera names select and order the views")
-    p.add_argument("--cameras", nargs="+", metavar="NAME", default=None,
-                   help="camera names instead of --calib")
-    p.add_argument("--input-layout", default=None, metavar="NAME",
-                   help=f"force the input layout ({', '.join(layout_names())}); "
-                   "default: detected from each person's length")
-    p.add_argument("--allow-uneven", action="store_true",
-                   help="accept views with different frame counts (missing frames are empty)")
+    p.add_argument(
+        "input",
+        metavar="IN",
+        help="keypoint folder (one sub-folder or results file per view), or one "
+        "AlphaPose/COCO results .json",
+    )
+    p.add_argument(
+        "--calib",
+        metavar="FILE",
+        default=None,
+        help="calibration whose camera names select and order the views",
+    )
+    p.add_argument(
+        "--cameras", nargs="+", metavar="NAME", default=None, help="camera names instead of --calib"
+    )
+    p.add_argument(
+        "--input-layout",
+        default=None,
+        metavar="NAME",
+        help=f"force the input layout ({', '.join(layout_names())}); "
+        "default: detected from each person's length",
+    )
+    p.add_argument(
+        "--allow-uneven",
+        action="store_true",
+        help="accept views with different frame counts (missing frames are empty)",
+    )
 
 
 def _open(args):
@@ -78,8 +105,9 @@ def _open(args):
         from closecap.calib import read_calibration
 
         names = [cam.name for cam in read_calibration(args.calib)]
-    return read_keypoints_dir(args.input, names, layout=args.input_layout,
-                              allow_uneven=args.allow_uneven)
+    return read_keypoints_dir(
+        args.input, names, layout=args.input_layout, allow_uneven=args.allow_uneven
+    )
 
 
 def run_show(args) -> int:
@@ -94,25 +122,38 @@ def run_show(args) -> int:
             counts[f, v] = len(people)
             confident[v] += sum(float((p.keypoints[:, 2] > 0).sum()) for p in people)
             boxes[v] += sum(p.box is not None for p in people)
-    print(f"{src.root}: {len(src.view_names)} views, {src.num_frames} frames"
-          + (f" (scanned {n})" if n < src.num_frames else ""))
-    header = ("view", "source", "format", "frames", "layout", "people min/mean/max",
-              "empty", "kps/person", "boxes")
+    print(
+        f"{src.root}: {len(src.view_names)} views, {src.num_frames} frames"
+        + (f" (scanned {n})" if n < src.num_frames else "")
+    )
+    header = (
+        "view",
+        "source",
+        "format",
+        "frames",
+        "layout",
+        "people min/mean/max",
+        "empty",
+        "kps/person",
+        "boxes",
+    )
     rows = [header]
     for v, info in enumerate(src.views):
         c = counts[:, v] if n else np.zeros(1, dtype=int)
         people = int(c.sum())
-        rows.append((
-            info.name,
-            info.path.name,
-            info.format,
-            str(info.num_frames),
-            ",".join(sorted(src.layouts_found[v])) or "-",
-            f"{c.min()}/{c.mean():.2f}/{c.max()}",
-            str(int((c == 0).sum())),
-            f"{confident[v] / people:.1f}" if people else "-",
-            str(int(boxes[v])),
-        ))
+        rows.append(
+            (
+                info.name,
+                info.path.name,
+                info.format,
+                str(info.num_frames),
+                ",".join(sorted(src.layouts_found[v])) or "-",
+                f"{c.min()}/{c.mean():.2f}/{c.max()}",
+                str(int((c == 0).sum())),
+                f"{confident[v] / people:.1f}" if people else "-",
+                str(int(boxes[v])),
+            )
+        )
     widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
     for r in rows:
         print("  ".join(x.ljust(w) for x, w in zip(r, widths, strict=True)).rstrip())
@@ -140,6 +181,8 @@ def run_convert(args) -> int:
                 per_view[v].append((image_id, people))
         for name, frames in zip(src.view_names, per_view, strict=True):
             write_results_json(out / f"{name}.json", frames, layout=layout, style=args.to)
-    print(f"wrote {len(src.view_names)} views x {src.num_frames} frames ({args.to}, {layout}) "
-          f"to {out}")
+    print(
+        f"wrote {len(src.view_names)} views x {src.num_frames} frames ({args.to}, {layout}) "
+        f"to {out}"
+    )
     return 0

@@ -20,39 +20,71 @@ from closecap.pipeline.config import (
 
 def register(sub) -> None:
     p = sub.add_parser(
-        "run", help="detect, track, fit and export: the whole capture job",
+        "run",
+        help="detect, track, fit and export: the whole capture job",
         description="Run the capture job into --out. Rerunning the same command resumes: "
         "finished frames are kept. Settings may also come from --config FILE.toml "
         "(see examples/config.toml); options given here override the file.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     src = p.add_argument_group("input (one of --videos, --images, --keypoints)")
-    src.add_argument("--videos", nargs="+", type=Path,
-                     help="a folder with one video per camera, or one video file per camera")
-    src.add_argument("--images", nargs="+", type=Path,
-                     help="a folder with one image folder per camera, or one folder per camera")
-    src.add_argument("--keypoints", type=Path,
-                     help="2D keypoints: a folder with one OpenPose JSON folder per camera "
-                     "(skips detection; --videos/--images then only feed the overlays)")
+    src.add_argument(
+        "--videos",
+        nargs="+",
+        type=Path,
+        help="a folder with one video per camera, or one video file per camera",
+    )
+    src.add_argument(
+        "--images",
+        nargs="+",
+        type=Path,
+        help="a folder with one image folder per camera, or one folder per camera",
+    )
+    src.add_argument(
+        "--keypoints",
+        type=Path,
+        help="2D keypoints: a folder with one OpenPose JSON folder per camera "
+        "(skips detection; --videos/--images then only feed the overlays)",
+    )
     p.add_argument("--calib", type=Path, help="calibration file (any supported format)")
     p.add_argument("--out", type=Path, help="output folder")
-    p.add_argument("--model", default=None,
-                   help="body model: 'default' (embedded, open) or an SMPL .pkl/.npz file")
+    p.add_argument(
+        "--model",
+        default=None,
+        help="body model: 'default' (embedded, open) or an SMPL .pkl/.npz file",
+    )
     p.add_argument("--config", type=Path, help="TOML file with the same settings")
-    p.add_argument("--from", dest="from_stage", choices=STAGES,
-                   help="recompute from this stage on (earlier stages are read back)")
+    p.add_argument(
+        "--from",
+        dest="from_stage",
+        choices=STAGES,
+        help="recompute from this stage on (earlier stages are read back)",
+    )
     p.add_argument("--until", dest="until_stage", choices=STAGES, help="stop after this stage")
     p.add_argument("--frames", help="frame range START:STOP (STOP exclusive)")
-    p.add_argument("--track-mode", choices=("geometric", "paper", "temporal", "none"),
-                   help="association method (default geometric)")
-    p.add_argument("--fit-mode", choices=("default", "paper"),
-                   help="fitting energy/schedule (default: beyond-the-paper default)")
+    p.add_argument(
+        "--track-mode",
+        choices=("geometric", "paper", "temporal", "none"),
+        help="association method (default geometric)",
+    )
+    p.add_argument(
+        "--fit-mode",
+        choices=("default", "paper"),
+        help="fitting energy/schedule (default: beyond-the-paper default)",
+    )
     p.add_argument("--detector", help="detector weights (.pt/.onnx); default YOLO11n-pose")
     p.add_argument("--backend", choices=("onnx", "torch"), help="detector back-end")
     p.add_argument("--meshes", choices=("none", "obj", "ply"), help="write per-frame meshes")
-    p.add_argument("--overlays", choices=("none", "thumbs", "all"),
-                   help="mesh overlays on the images: a few per view, or every frame + video")
-    p.add_argument("--allow-truncate", action="store_true",
-                   help="cut views of different lengths to the shortest instead of failing")
+    p.add_argument(
+        "--overlays",
+        choices=("none", "thumbs", "all"),
+        help="mesh overlays on the images: a few per view, or every frame + video",
+    )
+    p.add_argument(
+        "--allow-truncate",
+        action="store_true",
+        help="cut views of different lengths to the shortest instead of failing",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=main)
 
@@ -65,8 +97,10 @@ def _frames(text: str | None):
     except ValueError:
         raise InputError(f"bad --frames {text!r}", fix="write START:STOP, e.g. 0:100") from None
     if not 0 <= a < b:
-        raise InputError(f"bad --frames {text!r}: START must be >= 0 and below STOP",
-                         fix="write START:STOP, e.g. 0:100")
+        raise InputError(
+            f"bad --frames {text!r}: START must be >= 0 and below STOP",
+            fix="write START:STOP, e.g. 0:100",
+        )
     return (a, b)
 
 
@@ -84,8 +118,11 @@ def build_config(args) -> RunConfig:
     known = {"input", "detect", "track", "fit", "export"}
     unknown = sorted(set(doc) - known)
     if unknown:
-        raise InputError(f"unknown section(s) {', '.join(unknown)}", path=cfg_path,
-                         fix=f"sections are {', '.join(sorted(known))}")
+        raise InputError(
+            f"unknown section(s) {', '.join(unknown)}",
+            path=cfg_path,
+            fix=f"sections are {', '.join(sorted(known))}",
+        )
     inp = dict(doc.get("input", {}))
     base = Path(args.config).parent if args.config else Path(".")
 
@@ -107,14 +144,19 @@ def build_config(args) -> RunConfig:
     elif "frames" in inp:
         value = inp.pop("frames")
         if not (isinstance(value, list) and len(value) == 2):
-            raise InputError("[input] frames must be [START, STOP]", path=cfg_path,
-                             fix="write e.g. frames = [0, 100]")
+            raise InputError(
+                "[input] frames must be [START, STOP]",
+                path=cfg_path,
+                fix="write e.g. frames = [0, 100]",
+            )
         frames = _frames(f"{value[0]}:{value[1]}")
     allow_truncate = args.allow_truncate or bool(inp.pop("allow_truncate", False))
     if inp:
-        raise InputError(f"unknown key(s) {', '.join(sorted(inp))} in [input]", path=cfg_path,
-                         fix="valid keys: videos, images, keypoints, calib, out, model, frames, "
-                         "allow_truncate")
+        raise InputError(
+            f"unknown key(s) {', '.join(sorted(inp))} in [input]",
+            path=cfg_path,
+            fix="valid keys: videos, images, keypoints, calib, out, model, frames, allow_truncate",
+        )
     detect = apply_section(DetectOptions(), doc.get("detect", {}), cfg_path, "detect")
     if args.detector:
         detect = dataclasses.replace(detect, weights=args.detector)
@@ -139,13 +181,22 @@ def build_config(args) -> RunConfig:
     if videos and images:
         raise InputError("give --videos or --images, not both", fix="pick one")
     return RunConfig(
-        out=Path(out), calib=Path(calib), videos=_as_tuple(videos) if videos else (),
+        out=Path(out),
+        calib=Path(calib),
+        videos=_as_tuple(videos) if videos else (),
         images=_as_tuple(images) if images else (),
         keypoints=Path(keypoints) if keypoints else None,
-        model=str(model or "default"), from_stage=args.from_stage or "detect",
-        until_stage=args.until_stage or "export", redo=args.from_stage is not None,
-        frames=frames, allow_truncate=allow_truncate, detect=detect, track=track, fit=fit,
-        export=export)
+        model=str(model or "default"),
+        from_stage=args.from_stage or "detect",
+        until_stage=args.until_stage or "export",
+        redo=args.from_stage is not None,
+        frames=frames,
+        allow_truncate=allow_truncate,
+        detect=detect,
+        track=track,
+        fit=fit,
+        export=export,
+    )
 
 
 def main(args) -> int:
@@ -154,8 +205,7 @@ def main(args) -> int:
 
     cfg = build_config(args)
     result = run_pipeline(cfg, progress=not args.no_progress and sys.stderr.isatty())
-    print(f"frames: {result.num_frames}   people: "
-          f"{', '.join(map(str, result.people)) or 'none'}")
+    print(f"frames: {result.num_frames}   people: {', '.join(map(str, result.people)) or 'none'}")
     print(timing_table_text(result.timings))
     for name, path in sorted(result.outputs.items()):
         print(f"{name:>8}: {path}")

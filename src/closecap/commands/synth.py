@@ -23,37 +23,61 @@ DEFAULT_DATA = Path("../shared/data")
 
 def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments shared by ``synth`` and ``bench`` (scene, rig, model, noise)."""
-    p.add_argument("--scene", choices=("procedural", "salsa", "pair", "panoptic"),
-                   default="procedural", help="scene source (default: procedural)")
-    p.add_argument("--model", default="default",
-                   help="body model: 'default', 'toy' (tiny procedural) or a .npz/.pkl path")
-    p.add_argument("--rig", default="mhhi",
-                   help="'mhhi' (12 views 1296x972), 'ring', 'sparse' or a calibration file")
+    p.add_argument(
+        "--scene",
+        choices=("procedural", "salsa", "pair", "panoptic"),
+        default="procedural",
+        help="scene source (default: procedural)",
+    )
+    p.add_argument(
+        "--model",
+        default="default",
+        help="body model: 'default', 'toy' (tiny procedural) or a .npz/.pkl path",
+    )
+    p.add_argument(
+        "--rig",
+        default="mhhi",
+        help="'mhhi' (12 views 1296x972), 'ring', 'sparse' or a calibration file",
+    )
     p.add_argument("--seed", type=int, default=0, help="noise and motion seed")
     p.add_argument("--noise", choices=("clean", "default", "hard"), default="default")
     p.add_argument("--trial", default="01", help="salsa trial (01-07, 09, 10)")
     p.add_argument("--clips", nargs=2, metavar="CLIP", help="two mocap clips for --scene pair")
-    p.add_argument("--distance", type=float, default=0.8,
-                   help="pair distance in m (0.5 hugging, 1.0 fighting)")
+    p.add_argument(
+        "--distance", type=float, default=0.8, help="pair distance in m (0.5 hugging, 1.0 fighting)"
+    )
     p.add_argument("--sequence", default="160906_band1", help="Panoptic sequence")
-    p.add_argument("--start", type=int, default=None,
-                   help="first (subsampled) mocap frame; salsa default: where the pair is closest")
+    p.add_argument(
+        "--start",
+        type=int,
+        default=None,
+        help="first (subsampled) mocap frame; salsa default: where the pair is closest",
+    )
     p.add_argument("--step", type=int, default=4, help="mocap frame step (120 fps / 4 = 30)")
-    p.add_argument("--data-root", type=Path, default=DEFAULT_DATA,
-                   help="shared data folder (default ../shared/data)")
+    p.add_argument(
+        "--data-root",
+        type=Path,
+        default=DEFAULT_DATA,
+        help="shared data folder (default ../shared/data)",
+    )
     p.add_argument("--cache-dir", type=Path, default=None, help="retargeting cache folder")
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "synth", help="generate a synthetic multi-view scene with ground truth",
-        description="Write OpenPose JSON per view, an EasyMocap calibration and gt.npz.")
+        "synth",
+        help="generate a synthetic multi-view scene with ground truth",
+        description="Write OpenPose JSON per view, an EasyMocap calibration and gt.npz.",
+    )
     add_scene_arguments(p)
     p.add_argument("--views", type=int, default=8, help="number of cameras (1-12 on mhhi)")
     p.add_argument("--frames", type=int, default=60, help="number of frames")
     p.add_argument("--vertices", action="store_true", help="also store true meshes in gt.npz")
-    p.add_argument("--images", action="store_true",
-                   help="also render textured images/<cam>/<frame:06d>.jpg (model scenes)")
+    p.add_argument(
+        "--images",
+        action="store_true",
+        help="also render textured images/<cam>/<frame:06d>.jpg (model scenes)",
+    )
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.set_defaults(func=run)
 
@@ -68,8 +92,10 @@ def load_model(name: str):
     try:
         return load_body_model(name)
     except CloseCapError as err:
-        raise InputError(f"cannot load body model '{name}': {err}",
-                         fix="use --model toy for the tiny built-in model") from err
+        raise InputError(
+            f"cannot load body model '{name}': {err}",
+            fix="use --model toy for the tiny built-in model",
+        ) from err
 
 
 def build_rig(rig: str, views: int):
@@ -84,12 +110,17 @@ def build_rig(rig: str, views: int):
     else:
         path = Path(rig)
         if not path.exists():
-            raise InputError("rig is neither mhhi/ring/sparse nor an existing file", path=path,
-                             fix="give a calibration file or one of mhhi, ring, sparse")
+            raise InputError(
+                "rig is neither mhhi/ring/sparse nor an existing file",
+                path=path,
+                fix="give a calibration file or one of mhhi, ring, sparse",
+            )
         full = rigs.rig_from_calibration(path)
     if not 1 <= views <= len(full):
-        raise InputError(f"--views {views} but the rig has {len(full)} cameras",
-                         fix=f"use --views 1..{len(full)}")
+        raise InputError(
+            f"--views {views} but the rig has {len(full)} cameras",
+            fix=f"use --views 1..{len(full)}",
+        )
     return full
 
 
@@ -107,18 +138,34 @@ def build_scene(args, views: int, frames: int):
     full = build_rig(args.rig, views)
     model = load_model(args.model)
     if args.scene == "procedural":
-        sc = synth.procedural_scene(model, full, frames=frames, seed=args.seed,
-                                    distance=args.distance)
+        sc = synth.procedural_scene(
+            model, full, frames=frames, seed=args.seed, distance=args.distance
+        )
     elif args.scene == "salsa":
-        sc = synth.salsa_scene(model, full, trial=args.trial, frames=frames, start=args.start,
-                               step=args.step, data_root=args.data_root,
-                               cache_dir=args.cache_dir)
+        sc = synth.salsa_scene(
+            model,
+            full,
+            trial=args.trial,
+            frames=frames,
+            start=args.start,
+            step=args.step,
+            data_root=args.data_root,
+            cache_dir=args.cache_dir,
+        )
     else:
         if not args.clips:
             raise InputError("--scene pair needs --clips A B", fix="name two mocap clip files")
-        sc = synth.pair_scene(model, full, args.clips[0], args.clips[1], args.distance,
-                              frames=frames, start=args.start or 0, step=args.step,
-                              cache_dir=args.cache_dir)
+        sc = synth.pair_scene(
+            model,
+            full,
+            args.clips[0],
+            args.clips[1],
+            args.distance,
+            frames=frames,
+            start=args.start or 0,
+            step=args.step,
+            cache_dir=args.cache_dir,
+        )
     sel = rigs.select_views(full, views, how="spread")
     return sc.with_cams(sel), [full.index(c) for c in sel], model
 
@@ -134,8 +181,13 @@ def run(args) -> int:
         from closecap.eval.panoptic import panoptic_visibility
 
         vis_fn = panoptic_visibility
-    dets = synth.render_detections(scene, NoiseConfig.preset(args.noise), seed=args.seed,
-                                   camera_index=cam_idx, visibility_fn=vis_fn)
+    dets = synth.render_detections(
+        scene,
+        NoiseConfig.preset(args.noise),
+        seed=args.seed,
+        camera_index=cam_idx,
+        visibility_fn=vis_fn,
+    )
     markers = model_marker_vertices(model) if model is not None else None
     synth.write_scene(scene, dets, args.out, vertices=args.vertices, markers=markers)
     if args.images:
@@ -151,7 +203,9 @@ def run(args) -> int:
                 d.mkdir(parents=True, exist_ok=True)
                 cv2.imwrite(str(d / f"{f:06d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 92])
     n_det = sum(len(v) for fr in dets.frames for v in fr.views)
-    print(f"wrote {args.out}: {scene.name}, {scene.num_people} people, {scene.num_frames} frames, "
-          f"{len(scene.cams)} views ({', '.join(c.name for c in scene.cams)}), "
-          f"{n_det} detections")
+    print(
+        f"wrote {args.out}: {scene.name}, {scene.num_people} people, {scene.num_frames} frames, "
+        f"{len(scene.cams)} views ({', '.join(c.name for c in scene.cams)}), "
+        f"{n_det} detections"
+    )
     return 0

@@ -26,28 +26,64 @@ def register(subparsers) -> None:
         description="Associate 2D detections into people with stable identities and write "
         "one JSON file per frame (id, per-view detection index, 3D skeleton).",
     )
-    p.add_argument("--keypoints", required=True, type=Path,
-                   help="folder of per-view 2D keypoints (OpenPose JSON folders, ...)")
+    p.add_argument(
+        "--keypoints",
+        required=True,
+        type=Path,
+        help="folder of per-view 2D keypoints (OpenPose JSON folders, ...)",
+    )
     p.add_argument("--calib", required=True, type=Path, help="calibration file or folder")
     p.add_argument("--out", required=True, type=Path, help="output folder for tracks_*.json")
-    p.add_argument("--mode", default="geometric",
-                   choices=["geometric", "paper", "temporal", "none"],
-                   help="association method (default: geometric)")
-    p.add_argument("--videos", type=Path, default=None,
-                   help="folder of per-view videos or image folders (needed by --mode paper)")
-    p.add_argument("--min-views", type=int, default=None,
-                   help="views a known person needs in a frame (default 2)")
-    p.add_argument("--min-views-new", type=int, default=None,
-                   help="views a new person needs to get an identity (default 3)")
-    p.add_argument("--volume", type=float, nargs=6, default=None,
-                   metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
-                   help="capture volume in metres; people outside are left out")
-    p.add_argument("--num-people", type=int, default=None,
-                   help="paper/temporal modes: number of people (default: from the start frame)")
-    p.add_argument("--overlays", type=Path, default=None,
-                   help="also write overlay images (needs --videos) into this folder")
-    p.add_argument("--overlay-every", type=int, default=10,
-                   help="write an overlay for every n-th frame (default 10)")
+    p.add_argument(
+        "--mode",
+        default="geometric",
+        choices=["geometric", "paper", "temporal", "none"],
+        help="association method (default: geometric)",
+    )
+    p.add_argument(
+        "--videos",
+        type=Path,
+        default=None,
+        help="folder of per-view videos or image folders (needed by --mode paper)",
+    )
+    p.add_argument(
+        "--min-views",
+        type=int,
+        default=None,
+        help="views a known person needs in a frame (default 2)",
+    )
+    p.add_argument(
+        "--min-views-new",
+        type=int,
+        default=None,
+        help="views a new person needs to get an identity (default 3)",
+    )
+    p.add_argument(
+        "--volume",
+        type=float,
+        nargs=6,
+        default=None,
+        metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+        help="capture volume in metres; people outside are left out",
+    )
+    p.add_argument(
+        "--num-people",
+        type=int,
+        default=None,
+        help="paper/temporal modes: number of people (default: from the start frame)",
+    )
+    p.add_argument(
+        "--overlays",
+        type=Path,
+        default=None,
+        help="also write overlay images (needs --videos) into this folder",
+    )
+    p.add_argument(
+        "--overlay-every",
+        type=int,
+        default=10,
+        help="write an overlay for every n-th frame (default 10)",
+    )
     p.set_defaults(func=run)
 
 
@@ -89,7 +125,8 @@ def run(args: argparse.Namespace) -> int:
         if len(reader) < len(source):
             raise InputError(
                 f"the videos have {len(reader)} frames but the keypoints {len(source)}",
-                path=args.videos, fix="give videos and keypoints of the same frames",
+                path=args.videos,
+                fix="give videos and keypoints of the same frames",
             )
         images = (imgs for _, imgs in reader.frames(0, len(source)))
     args.out.mkdir(parents=True, exist_ok=True)
@@ -106,8 +143,9 @@ def run(args: argparse.Namespace) -> int:
     ids: set[int] = set()
     n = 0
     try:
-        stream = track_sequence(iter(source), cams, config,
-                                image_stream() if images is not None else None)
+        stream = track_sequence(
+            iter(source), cams, config, image_stream() if images is not None else None
+        )
         for ft in stream:
             write_tracks_frame(args.out, ft, names)
             ids.update(p.id for p in ft.people)
@@ -115,13 +153,17 @@ def run(args: argparse.Namespace) -> int:
                 fd = source[ft.frame]
                 for v, img in enumerate(overlay_imgs):
                     if img is not None:
-                        cv2.imwrite(str(args.overlays / f"{names[v]}_{ft.frame:06d}.jpg"),
-                                    draw_tracks(img, v, ft, fd))
+                        cv2.imwrite(
+                            str(args.overlays / f"{names[v]}_{ft.frame:06d}.jpg"),
+                            draw_tracks(img, v, ft, fd),
+                        )
             n += 1
     finally:
         if reader is not None:
             reader.close()
     dt = time.perf_counter() - t0
-    print(f"tracked {n} frames ({config.mode}): {len(ids)} identities {sorted(ids)}, "
-          f"{1000 * dt / max(n, 1):.1f} ms/frame -> {args.out}")
+    print(
+        f"tracked {n} frames ({config.mode}): {len(ids)} identities {sorted(ids)}, "
+        f"{1000 * dt / max(n, 1):.1f} ms/frame -> {args.out}"
+    )
     return 0

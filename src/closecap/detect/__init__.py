@@ -46,5 +46,11 @@ def detect_views(*args, **kwargs):
     return run(*args, **kwargs)
 
 
-__all__ = ["BACKENDS", "DetectConfig", "Detector", "create_detector", "decode_pose_output",
-           "detect_views"]
+__all__ = [
+    "BACKENDS",
+    "DetectConfig",
+    "Detector",
+    "create_detector",
+    "decode_pose_output",
+    "detect_views",
+]

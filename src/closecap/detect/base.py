@@ -77,8 +77,9 @@ def decode_pose_output(
     cand = raw[:, idx].T.astype(np.float64)  # (M, 56)
     boxes = xywh_to_xyxy(cand[:, :4])
     kps = cand[:, 5 : 5 + num_keypoints * 3].reshape(-1, num_keypoints, 3)
-    keep = nms(boxes, cand[:, 4], config.iou, config.max_people, keypoints=kps,
-               oks_threshold=config.oks)
+    keep = nms(
+        boxes, cand[:, 4], config.iou, config.max_people, keypoints=kps, oks_threshold=config.oks
+    )
     w, h = box.src_size
     people = []
     for k in keep:

@@ -78,9 +78,9 @@ def letterbox_image(image: np.ndarray, box: Letterbox, out: np.ndarray | None = 
     return out
 
 
-def input_size_for(src_size: tuple[int, int], long_side: int = 640, stride: int = 32) -> tuple[
-    int, int
-]:
+def input_size_for(
+    src_size: tuple[int, int], long_side: int = 640, stride: int = 32
+) -> tuple[int, int]:
     """Smallest model input (w, h), multiples of ``stride``, for ``src_size`` (w, h)
     at ``long_side`` pixels along the image's longer side (a 1088x1920 portrait
     frame gives (384, 640); a 1920x1080 one (640, 384))."""
@@ -105,12 +105,39 @@ def box_iou(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
 
 
 # COCO keypoint OKS constants (per-keypoint sigmas of the 17 body keypoints).
-COCO17_SIGMAS = np.array([0.26, 0.25, 0.25, 0.35, 0.35, 0.79, 0.79, 0.72, 0.72, 0.62, 0.62,
-                          1.07, 1.07, 0.87, 0.87, 0.89, 0.89]) / 10.0
+COCO17_SIGMAS = (
+    np.array(
+        [
+            0.26,
+            0.25,
+            0.25,
+            0.35,
+            0.35,
+            0.79,
+            0.79,
+            0.72,
+            0.72,
+            0.62,
+            0.62,
+            1.07,
+            1.07,
+            0.87,
+            0.87,
+            0.89,
+            0.89,
+        ]
+    )
+    / 10.0
+)
 
 
-def keypoint_oks(kp: np.ndarray, others: np.ndarray, area: float, min_conf: float = 0.5,
-                 sigmas: np.ndarray = COCO17_SIGMAS) -> np.ndarray:
+def keypoint_oks(
+    kp: np.ndarray,
+    others: np.ndarray,
+    area: float,
+    min_conf: float = 0.5,
+    sigmas: np.ndarray = COCO17_SIGMAS,
+) -> np.ndarray:
     """COCO object keypoint similarity of one skeleton with others.
 
     kp: (K, 3) x, y, confidence; others: (N, K, 3); area: object scale s^2 (box
@@ -126,9 +153,14 @@ def keypoint_oks(kp: np.ndarray, others: np.ndarray, area: float, min_conf: floa
     return np.where(n > 0, (e * ok).sum(1) / np.maximum(n, 1), 1.0)
 
 
-def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float = 0.7,
-        max_keep: int = 300, keypoints: np.ndarray | None = None,
-        oks_threshold: float | None = None) -> np.ndarray:
+def nms(
+    boxes: np.ndarray,
+    scores: np.ndarray,
+    iou_threshold: float = 0.7,
+    max_keep: int = 300,
+    keypoints: np.ndarray | None = None,
+    oks_threshold: float | None = None,
+) -> np.ndarray:
     """Greedy non-maximum suppression, optionally pose-aware.
 
     boxes: (N, 4) x0, y0, x1, y1; scores: (N,). A box is dropped when its IoU

@@ -11,12 +11,21 @@ from closecap.keypoints import COCO23_LIMBS
 from closecap.types import Person2D
 
 # BGR colours cycled over people.
-_COLOURS = ((0, 200, 255), (255, 120, 0), (60, 220, 60), (200, 60, 255), (0, 80, 255),
-            (255, 255, 0), (128, 128, 255), (0, 255, 160))
+_COLOURS = (
+    (0, 200, 255),
+    (255, 120, 0),
+    (60, 220, 60),
+    (200, 60, 255),
+    (0, 80, 255),
+    (255, 255, 0),
+    (128, 128, 255),
+    (0, 255, 160),
+)
 
 
-def draw_people(image: np.ndarray, people: Sequence[Person2D], min_conf: float = 0.3,
-                label: str | None = None) -> np.ndarray:
+def draw_people(
+    image: np.ndarray, people: Sequence[Person2D], min_conf: float = 0.3, label: str | None = None
+) -> np.ndarray:
     """A copy of ``image`` (H, W, 3) BGR with each person's limbs, joints, box and score.
 
     Keypoints below ``min_conf`` are not drawn. Colours cycle per person (list order).
@@ -28,17 +37,39 @@ def draw_people(image: np.ndarray, people: Sequence[Person2D], min_conf: float =
         kp = p.keypoints
         for a, b in COCO23_LIMBS:
             if kp[a, 2] >= min_conf and kp[b, 2] >= min_conf:
-                cv2.line(out, (int(kp[a, 0]), int(kp[a, 1])), (int(kp[b, 0]), int(kp[b, 1])),
-                         col, thick, cv2.LINE_AA)
+                cv2.line(
+                    out,
+                    (int(kp[a, 0]), int(kp[a, 1])),
+                    (int(kp[b, 0]), int(kp[b, 1])),
+                    col,
+                    thick,
+                    cv2.LINE_AA,
+                )
         for x, y, c in kp:
             if c >= min_conf:
                 cv2.circle(out, (int(x), int(y)), thick + 2, col, -1, cv2.LINE_AA)
         if p.box is not None:
             x0, y0, x1, y1 = (int(v) for v in p.box)
             cv2.rectangle(out, (x0, y0), (x1, y1), col, thick)
-            cv2.putText(out, f"{n}:{p.score:.2f}", (x0 + 4, max(y0 - 8, 20)),
-                        cv2.FONT_HERSHEY_SIMPLEX, thick * 0.5, col, thick, cv2.LINE_AA)
+            cv2.putText(
+                out,
+                f"{n}:{p.score:.2f}",
+                (x0 + 4, max(y0 - 8, 20)),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                thick * 0.5,
+                col,
+                thick,
+                cv2.LINE_AA,
+            )
     if label:
-        cv2.putText(out, label, (10, 40), cv2.FONT_HERSHEY_SIMPLEX, thick * 0.6, (255, 255, 255),
-                    thick, cv2.LINE_AA)
+        cv2.putText(
+            out,
+            label,
+            (10, 40),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            thick * 0.6,
+            (255, 255, 255),
+            thick,
+            cv2.LINE_AA,
+        )
     return out

@@ -70,8 +70,11 @@ class DetectSummary:
     def table(self) -> str:
         """Per-image timing summary as Markdown: mean ms per image of each step (decoding
         and writing run in their own threads, overlapping detection) and frames/s of the view."""
-        rows = ["| view | frames | written | skipped | failed | people/frame | decode ms | "
-                "detect ms | write ms | frames/s |", "|---|---|---|---|---|---|---|---|---|---|"]
+        rows = [
+            "| view | frames | written | skipped | failed | people/frame | decode ms | "
+            "detect ms | write ms | frames/s |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
 
         def ms(xs):
             return f"{1000 * float(np.mean(xs)):.1f}" if xs else "-"
@@ -79,8 +82,10 @@ class DetectSummary:
         for v in self.views:
             fps = f"{v.written / v.wall:.1f}" if v.written and v.wall > 0 else "-"
             ppf = f"{v.people / v.written:.2f}" if v.written else "-"
-            rows.append(f"| {v.name} | {v.frames} | {v.written} | {v.skipped} | {v.failed} | "
-                        f"{ppf} | {ms(v.decode)} | {ms(v.detect)} | {ms(v.write)} | {fps} |")
+            rows.append(
+                f"| {v.name} | {v.frames} | {v.written} | {v.skipped} | {v.failed} | "
+                f"{ppf} | {ms(v.decode)} | {ms(v.detect)} | {ms(v.write)} | {fps} |"
+            )
         return "\n".join(rows)
 
 
@@ -101,14 +106,12 @@ def frame_path(out_dir: str | Path, view: str, frame: int) -> Path:
     return Path(out_dir) / view / openpose_name(view, frame)
 
 
-
-
 _DONE = object()
 
 
-def _prefetch(reader, indices: Sequence[int], depth: int = 2) -> Iterator[
-    tuple[int, np.ndarray | None, float]
-]:
+def _prefetch(
+    reader, indices: Sequence[int], depth: int = 2
+) -> Iterator[tuple[int, np.ndarray | None, float]]:
     """Yield ``(frame, image or None, decode seconds)``, decoding up to ``depth`` frames
     ahead in a thread (OpenCV releases the GIL), so decoding overlaps detection.
 
@@ -225,8 +228,11 @@ def detect_views(
     _warn_if_settings_changed(out_dir / "detect_info.json", info or {})
     stats = []
     for name, path in zip(view_names, view_paths, strict=True):
-        wanted = range(num_frames) if frames is None else sorted(
-            {int(i) for i in frames if 0 <= int(i) < num_frames})
+        wanted = (
+            range(num_frames)
+            if frames is None
+            else sorted({int(i) for i in frames if 0 <= int(i) < num_frames})
+        )
         vs = ViewStats(name=name, frames=len(wanted))
         stats.append(vs)
         folder = out_dir / name
@@ -238,9 +244,12 @@ def detect_views(
             log.info("%s: all %d frames already written", name, len(wanted))
             continue
         t_view = time.perf_counter()
-        with open_views([path], [name], allow_truncate=True) as reader, \
-                progress_bar(len(todo), name, progress) as bar, _Writer(vs) as writer, \
-                closing(_prefetch(reader, todo)) as decoded:
+        with (
+            open_views([path], [name], allow_truncate=True) as reader,
+            progress_bar(len(todo), name, progress) as bar,
+            _Writer(vs) as writer,
+            closing(_prefetch(reader, todo)) as decoded,
+        ):
             for i, image, decode_s in decoded:
                 if image is None:
                     vs.failed += 1
@@ -263,9 +272,12 @@ def detect_views(
         "layout": OUTPUT_LAYOUT,
         **(info or {}),
         "last_run": {
-            v.name: {"written": v.written, "skipped": v.skipped, "failed": v.failed,
-                     "detect_ms_mean": round(1000 * float(np.mean(v.detect)), 2)
-                     if v.detect else None}
+            v.name: {
+                "written": v.written,
+                "skipped": v.skipped,
+                "failed": v.failed,
+                "detect_ms_mean": round(1000 * float(np.mean(v.detect)), 2) if v.detect else None,
+            }
             for v in stats
         },
     }
@@ -285,8 +297,10 @@ def _warn_if_settings_changed(info_path: Path, info: dict) -> None:
     if changed:
         log.warning(
             "%s: frames already written with other settings (%s) are kept; delete the folder "
-            "to redo them", info_path.parent, ", ".join(f"{k}: {old[k]} -> {info[k]}"
-                                                       for k in changed))
+            "to redo them",
+            info_path.parent,
+            ", ".join(f"{k}: {old[k]} -> {info[k]}" for k in changed),
+        )
 
 
 def detect_sequence(

@@ -179,8 +179,10 @@ class _Unpickler(pickle.Unpickler):
         if not (isinstance(pid, tuple) and pid and pid[0] == "storage"):
             raise pickle.UnpicklingError(f"unknown persistent id {pid!r}")
         _, storage_type, key, _location, _numel = pid[:5]
-        type_name = storage_type if isinstance(storage_type, str) else getattr(
-            storage_type, "__name__", str(storage_type)
+        type_name = (
+            storage_type
+            if isinstance(storage_type, str)
+            else getattr(storage_type, "__name__", str(storage_type))
         )
         if type_name not in _STORAGE_DTYPES:
             raise InputError(f"unsupported tensor storage {type_name}", path=self._path)
@@ -206,14 +208,18 @@ def load_torch_zip(path: str | Path) -> Any:
         archive = zipfile.ZipFile(path)
     except (zipfile.BadZipFile, OSError) as err:
         raise InputError(
-            f"not a torch zip checkpoint ({err})", path=path,
+            f"not a torch zip checkpoint ({err})",
+            path=path,
             fix="pass a .pt file written by torch.save (torch >= 1.6)",
         ) from err
     with archive:
         pkl = [n for n in archive.namelist() if n.endswith("data.pkl")]
         if not pkl:
-            raise InputError("no data.pkl inside the archive", path=path,
-                             fix="pass a .pt file written by torch.save (torch >= 1.6)")
+            raise InputError(
+                "no data.pkl inside the archive",
+                path=path,
+                fix="pass a .pt file written by torch.save (torch >= 1.6)",
+            )
         prefix = pkl[0][: -len("data.pkl")]
         with archive.open(pkl[0]) as fh:
             try:

@@ -73,7 +73,8 @@ def pose_model_from_checkpoint(ckpt: Any, path: str = "") -> Stub:
         raise InputError("not an ultralytics model checkpoint (no 'model' module)", path=path)
     if model.type_name != "PoseModel" or getattr(model, "kpt_shape", None) is None:
         raise InputError(
-            f"checkpoint holds a {model.type_name}, not a pose model", path=path,
+            f"checkpoint holds a {model.type_name}, not a pose model",
+            path=path,
             fix="pass ultralytics *-pose.pt weights (e.g. yolo11n-pose.pt)",
         )
     return model
@@ -212,8 +213,13 @@ class _Walker:
     def m_Upsample(self, m, x):
         s = float(_pair(m.scale_factor)[0])
         scales = self.g.const(np.array([1, 1, s, s], np.float32), "scales")
-        return self.g.op("Resize", [x, "", scales], mode="nearest",
-                         coordinate_transformation_mode="asymmetric", nearest_mode="floor")
+        return self.g.op(
+            "Resize",
+            [x, "", scales],
+            mode="nearest",
+            coordinate_transformation_mode="asymmetric",
+            nearest_mode="floor",
+        )
 
     def m_Concat(self, m, xs):
         return self.g.concat(list(xs), axis=int(m.d))
@@ -308,8 +314,9 @@ class _Walker:
         dfl_w = np.asarray(m.child("dfl").child("conv").param("weight"), np.float32).reshape(
             1, 1, reg, 1
         )
-        dist = g.op("ReduceSum", [g.op("Mul", [box, g.const(dfl_w, "dfl")]), g.ints([2])],
-                    keepdims=0)  # (1, 4, A): left, top, right, bottom
+        dist = g.op(
+            "ReduceSum", [g.op("Mul", [box, g.const(dfl_w, "dfl")]), g.ints([2])], keepdims=0
+        )  # (1, 4, A): left, top, right, bottom
         lt, rb = g.split(dist, [2, 2], axis=1)
         anc_c = g.const(anc[None].astype(np.float32), "anchors")
         st_c = g.const(st[None, None].astype(np.float32), "strides")
@@ -375,8 +382,9 @@ def build_pose_onnx(model: Stub, height: int, width: int) -> bytes:
         raise InputError(f"input size {width}x{height} must be positive multiples of {smax}")
     g = _Builder(helper, numpy_helper)
     walker = _Walker(g, {})
-    x = g.op("Transpose", [g.op("Cast", ["images_bgr"], to=onnx.TensorProto.FLOAT)],
-             perm=[0, 3, 1, 2])
+    x = g.op(
+        "Transpose", [g.op("Cast", ["images_bgr"], to=onnx.TensorProto.FLOAT)], perm=[0, 3, 1, 2]
+    )
     cur, cur_shape = x, (3, height, width)
     saved: dict[int, tuple[str, tuple[int, int, int]]] = {}
     save = set(int(s) for s in model.save)
@@ -411,18 +419,26 @@ def build_pose_onnx(model: Stub, height: int, width: int) -> bytes:
     n_out = 4 + info.num_classes + info.kpt_shape[0] * info.kpt_shape[1]
     n_anchors = sum((height // int(s)) * (width // int(s)) for s in info.strides)
     graph = helper.make_graph(
-        g.nodes, "closecap_yolo_pose",
-        [helper.make_tensor_value_info("images_bgr", onnx.TensorProto.UINT8,
-                                       [1, height, width, 3])],
+        g.nodes,
+        "closecap_yolo_pose",
+        [
+            helper.make_tensor_value_info(
+                "images_bgr", onnx.TensorProto.UINT8, [1, height, width, 3]
+            )
+        ],
         [helper.make_tensor_value_info("output0", onnx.TensorProto.FLOAT, [1, n_out, n_anchors])],
         initializer=g.inits,
     )
-    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
-                              producer_name="closecap")
+    proto = helper.make_model(
+        graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="closecap"
+    )
     proto.ir_version = 8
-    meta = {"strides": ",".join(str(s) for s in info.strides),
-            "kpt_shape": ",".join(str(v) for v in info.kpt_shape),
-            "imgsz": f"{height},{width}", "input": "bgr_uint8_nhwc"}
+    meta = {
+        "strides": ",".join(str(s) for s in info.strides),
+        "kpt_shape": ",".join(str(v) for v in info.kpt_shape),
+        "imgsz": f"{height},{width}",
+        "input": "bgr_uint8_nhwc",
+    }
     for k, v in meta.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = k, v

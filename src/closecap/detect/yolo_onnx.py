@@ -47,8 +47,11 @@ class _Model:
         else:  # (1, 3, H, W)
             h, w = shape[2], shape[3]
         if not (isinstance(h, int) and isinstance(w, int)):
-            raise InputError("the ONNX model has a dynamic input size; export a fixed one",
-                             path=path, fix="closecap detect export --imgsz H W")
+            raise InputError(
+                "the ONNX model has a dynamic input size; export a fixed one",
+                path=path,
+                fix="closecap detect export --imgsz H W",
+            )
         self.size = (int(w), int(h))
         out = session.get_outputs()[0].shape
         channels = out[1] if len(out) == 3 and isinstance(out[1], int) else 56
@@ -109,13 +112,19 @@ class YoloOnnxDetector:
         return so
 
     def _load(self, model: bytes, label: str) -> _Model:
-        providers = [p for p in self._ort.get_available_providers()
-                     if p in ("CUDAExecutionProvider", "CPUExecutionProvider")]
+        providers = [
+            p
+            for p in self._ort.get_available_providers()
+            if p in ("CUDAExecutionProvider", "CPUExecutionProvider")
+        ]
         try:
             sess = self._ort.InferenceSession(model, self._options(), providers=providers)
         except Exception as err:  # noqa: BLE001 - onnxruntime raises its own untyped errors
-            raise InputError(f"onnxruntime cannot load the model ({err})", path=label,
-                             fix="re-export it: closecap detect export --force") from None
+            raise InputError(
+                f"onnxruntime cannot load the model ({err})",
+                path=label,
+                fix="re-export it: closecap detect export --force",
+            ) from None
         return _Model(sess, label)
 
     def model_for(self, image_size: tuple[int, int]) -> _Model:
@@ -128,8 +137,11 @@ class YoloOnnxDetector:
             if not path.is_file():
                 from closecap.detect.export import export_onnx
 
-                log.info("exporting %s to ONNX for input width %d, height %d (once)",
-                         self.weights.name, *size)
+                log.info(
+                    "exporting %s to ONNX for input width %d, height %d (once)",
+                    self.weights.name,
+                    *size,
+                )
                 export_onnx(self.weights, [size], self.cache)
             self._models[size] = self._load(path.read_bytes(), str(path))
         return self._models[size]

@@ -35,8 +35,13 @@ class YoloTorchDetector:
 
     name = "yolo-torch"
 
-    def __init__(self, weights: str | Path | None = None, config: DetectConfig | None = None,
-                 device: str | None = None, cache: str | Path | None = None):
+    def __init__(
+        self,
+        weights: str | Path | None = None,
+        config: DetectConfig | None = None,
+        device: str | None = None,
+        cache: str | Path | None = None,
+    ):
         yolo = _yolo_class()
         self.weights = find_weights(weights, cache)
         self.config = config or DetectConfig()
@@ -44,15 +49,24 @@ class YoloTorchDetector:
         try:
             self.model = yolo(str(self.weights), task="pose")
         except Exception as err:  # noqa: BLE001 - ultralytics raises many types
-            raise InputError(f"ultralytics cannot load the weights ({err})", path=self.weights,
-                             fix="pass ultralytics pose weights (*-pose.pt)") from None
+            raise InputError(
+                f"ultralytics cannot load the weights ({err})",
+                path=self.weights,
+                fix="pass ultralytics pose weights (*-pose.pt)",
+            ) from None
         self.timings: list[tuple[float, float, float]] = []
 
     def detect(self, image: np.ndarray) -> list[Person2D]:
         t0 = time.perf_counter()
-        res = self.model.predict(image, imgsz=self.config.long_side, conf=self.config.conf,
-                                 iou=self.config.iou, max_det=self.config.max_people,
-                                 device=self.device, verbose=False)[0]
+        res = self.model.predict(
+            image,
+            imgsz=self.config.long_side,
+            conf=self.config.conf,
+            iou=self.config.iou,
+            max_det=self.config.max_people,
+            device=self.device,
+            verbose=False,
+        )[0]
         people = []
         if res.boxes is not None and len(res.boxes):
             boxes = res.boxes.xyxy.cpu().numpy().astype(float)

@@ -45,8 +45,8 @@ log = logging.getLogger(__name__)
 class BenchConfig:
     """What the bench runs. ``quick`` shrinks frames and views for a fast smoke run."""
 
-    scene: str = "auto"           # "auto" (salsa when available, else procedural), ...
-    model: str = "default"        # "default", "toy" or a path
+    scene: str = "auto"  # "auto" (salsa when available, else procedural), ...
+    model: str = "default"  # "default", "toy" or a path
     frames: int = 60
     views: tuple[int, ...] = (1, 2, 4, 8)
     table2_views: int = 8
@@ -55,8 +55,8 @@ class BenchConfig:
     trial: str = "01"
     data_root: str = "../shared/data"
     fit: bool = True
-    images: bool = False          # render images for Table 2 (paper tracker, ORB temporal)
-    panoptic: bool = True         # Table 3: real Panoptic skeletons and rig (when present)
+    images: bool = False  # render images for Table 2 (paper tracker, ORB temporal)
+    panoptic: bool = True  # Table 3: real Panoptic skeletons and rig (when present)
 
     @classmethod
     def quick(cls, **kw) -> BenchConfig:
@@ -120,8 +120,9 @@ def build_bench_scene(cfg: BenchConfig):
     kind = cfg.scene
     if kind in ("auto", "salsa"):
         try:
-            sc = synth.salsa_scene(model, full, trial=cfg.trial, frames=cfg.frames,
-                                   data_root=cfg.data_root)
+            sc = synth.salsa_scene(
+                model, full, trial=cfg.trial, frames=cfg.frames, data_root=cfg.data_root
+            )
             return sc, model, f"CMU salsa pair trial {cfg.trial}"
         except Exception as err:  # noqa: BLE001
             if kind == "salsa":
@@ -150,13 +151,18 @@ def panoptic_rows(cfg: BenchConfig) -> list[dict]:
     except Exception as err:  # noqa: BLE001 - the table is optional
         log.warning("Panoptic data unavailable (%s); skipping Table 3", err)
         return []
-    d = synth.render_detections(sc, NoiseConfig.preset(cfg.noise), seed=cfg.seed,
-                                visibility_fn=panoptic_visibility)
+    d = synth.render_detections(
+        sc, NoiseConfig.preset(cfg.noise), seed=cfg.seed, visibility_fn=panoptic_visibility
+    )
     rows = [_row(sc, d, triangulation_baseline(sc, d), "tracking", "baseline", None)]
-    for mode, label in (("none", "N. track"), ("temporal", "T. track"),
-                        ("geometric", "S. T. track")):
-        rows.append(_row(sc, d, run_pipeline(sc, d, mode, fit=False, name=mode), "tracking",
-                         label, None))
+    for mode, label in (
+        ("none", "N. track"),
+        ("temporal", "T. track"),
+        ("geometric", "S. T. track"),
+    ):
+        rows.append(
+            _row(sc, d, run_pipeline(sc, d, mode, fit=False, name=mode), "tracking", label, None)
+        )
     return rows
 
 
@@ -173,8 +179,10 @@ def run_bench(cfg: BenchConfig) -> str:
 
     def subset(n):
         idx = [int(i) for i in np.floor(np.arange(n) * n_full / n)]
-        return (scene_full.with_cams([scene_full.cams[i] for i in idx]),
-                synth.subset_detections(dets_full, idx))
+        return (
+            scene_full.with_cams([scene_full.cams[i] for i in idx]),
+            synth.subset_detections(dets_full, idx),
+        )
 
     rows1 = []
     for n in cfg.views:
@@ -183,8 +191,7 @@ def run_bench(cfg: BenchConfig) -> str:
         if n >= 2:
             rows1.append(_row(sc, d, triangulation_baseline(sc, d), "views", label, markers))
             if cfg.fit:
-                res = run_pipeline(sc, d, "geometric", fit=True, model=model,
-                                   name="track + fit")
+                res = run_pipeline(sc, d, "geometric", fit=True, model=model, name="track + fit")
                 rows1.append(_row(sc, d, res, "views", label, markers))
         elif cfg.fit:
             rows1.append(_row(sc, d, run_oracle_fit(sc, d, model), "views", label, markers))
@@ -203,8 +210,15 @@ def run_bench(cfg: BenchConfig) -> str:
         modes.append(("paper", "S. T. track", ims))
     modes.append(("geometric", "S. T. track", None))
     for mode, label, im in modes:
-        res = run_pipeline(sc, d, mode, fit=cfg.fit, model=model, images=im,
-                           name=f"{mode}{' + images' if im is not None else ''} + fit")
+        res = run_pipeline(
+            sc,
+            d,
+            mode,
+            fit=cfg.fit,
+            model=model,
+            images=im,
+            name=f"{mode}{' + images' if im is not None else ''} + fit",
+        )
         rows2.append(_row(sc, d, res, "tracking", label, markers))
     gt_pen = ground_truth_penetration(scene_full, step=max(1, scene_full.num_frames // 10))
     rows3 = panoptic_rows(cfg) if cfg.panoptic else []
@@ -224,8 +238,11 @@ def run_bench(cfg: BenchConfig) -> str:
         f"True meshes' own interpenetration: max {gt_pen.get('pen_max', 0):.1f} mm, "
         f"p95 {gt_pen.get('pen_p95', 0):.1f} mm. 2D rendering (z-buffer occlusion + noise): "
         f"{t_render * 1000:.0f} ms/frame for {n_full} views"
-        + (f"; images: {t_images * 1000:.0f} ms/frame for {cfg.table2_views} views."
-           if cfg.images else "."),
+        + (
+            f"; images: {t_images * 1000:.0f} ms/frame for {cfg.table2_views} views."
+            if cfg.images
+            else "."
+        ),
         "",
         "## Table 1: error vs number of views",
         "",
@@ -235,12 +252,20 @@ def run_bench(cfg: BenchConfig) -> str:
         "",
         markdown_table(rows2t, "label", "tracking: method"),
         "",
-        *([f"## Table 3: real motion, real rig (CMU Panoptic 160906_band1, 3 people, "
-           f"{PANOPTIC_VIEWS} of 31 HD views; tracking, no fit)", "",
-           markdown_table(rows3t, "label", "tracking: method"), ""] if rows3 else []),
+        *(
+            [
+                f"## Table 3: real motion, real rig (CMU Panoptic 160906_band1, 3 people, "
+                f"{PANOPTIC_VIEWS} of 31 HD views; tracking, no fit)",
+                "",
+                markdown_table(rows3t, "label", "tracking: method"),
+                "",
+            ]
+            if rows3
+            else []
+        ),
         "## Section 4.4: time per stage per frame (CPU ms of this process)",
         "",
-        timing_table([dict(r, method=r['label']) for r in rows1t + rows2t + rows3t]),
+        timing_table([dict(r, method=r["label"]) for r in rows1t + rows2t + rows3t]),
         "",
         "MPJPE/PA-MPJPE over the 23 COCO23 keypoints (per-frame Hungarian matching); "
         "marker: the 38 surface points (mean over all, std over the person-frame means); "

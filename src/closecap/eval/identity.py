@@ -41,7 +41,7 @@ class IdentityScores:
     idtp: int
     num_gt: int
     num_pred: int
-    matched: int          # frame-level matches (for MOTA-like recall)
+    matched: int  # frame-level matches (for MOTA-like recall)
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -95,7 +95,7 @@ def identity_scores(frames: list[IdentityFrame], threshold: float) -> IdentitySc
         seen = set()
         for f, g, p, _ in pairs:
             key = (f, g, p)
-            if key in seen:   # a duplicate id inside one frame counts once
+            if key in seen:  # a duplicate id inside one frame counts once
                 continue
             seen.add(key)
             score[gt_set[g], pr_set[p]] += 1

@@ -24,8 +24,10 @@ from closecap.cameras import Camera, project, world_to_camera
 from closecap.eval.occlusion import buffer_shape, rasterize_attributes
 
 # Base colours (BGR) of people 0, 1, 2, ...: saturated and far apart in hue.
-_BASE = np.array([[40, 60, 200], [200, 120, 30], [40, 180, 60], [180, 40, 180],
-                  [30, 200, 220], [200, 200, 200]], dtype=float)
+_BASE = np.array(
+    [[40, 60, 200], [200, 120, 30], [40, 180, 60], [180, 40, 180], [30, 200, 220], [200, 200, 200]],
+    dtype=float,
+)
 
 
 def person_texture(rest_vertices: np.ndarray, person: int, seed: int = 0) -> np.ndarray:
@@ -36,7 +38,7 @@ def person_texture(rest_vertices: np.ndarray, person: int, seed: int = 0) -> np.
     v = np.asarray(rest_vertices, dtype=float)
     rng = np.random.default_rng((seed, 7919, person))
     base = _BASE[person % len(_BASE)]
-    up = v[:, np.argmax(np.ptp(v, axis=0))]           # the longest axis: height
+    up = v[:, np.argmax(np.ptp(v, axis=0))]  # the longest axis: height
     bands = 0.5 + 0.5 * np.sign(np.sin(2 * np.pi * up / 0.12))
     noise = rng.uniform(0.45, 1.25, size=len(v))
     shade = (0.55 + 0.45 * bands) * noise
@@ -47,7 +49,7 @@ def background(cam: Camera, index: int, seed: int = 0) -> np.ndarray:
     """A fixed textured background (H, W, 3) uint8 for camera ``index``."""
     rng = np.random.default_rng((seed, 104729, index))
     small = rng.uniform(60, 190, size=(max(cam.height // 24, 2), max(cam.width // 24, 2), 3))
-    small = 0.75 * small.mean(-1, keepdims=True) + 0.25 * small      # muted colours
+    small = 0.75 * small.mean(-1, keepdims=True) + 0.25 * small  # muted colours
     img = cv2.resize(small, (cam.width, cam.height), interpolation=cv2.INTER_CUBIC)
     img += rng.normal(0, 6, size=img.shape)
     img[::48] *= 0.6
@@ -56,8 +58,12 @@ def background(cam: Camera, index: int, seed: int = 0) -> np.ndarray:
 
 
 def render_view(
-    cam: Camera, people_vertices: Sequence[np.ndarray], faces: np.ndarray,
-    colours: Sequence[np.ndarray], bg: np.ndarray, scale: float = 0.5,
+    cam: Camera,
+    people_vertices: Sequence[np.ndarray],
+    faces: np.ndarray,
+    colours: Sequence[np.ndarray],
+    bg: np.ndarray,
+    scale: float = 0.5,
 ) -> np.ndarray:
     """One view: all people z-buffered over the background. Returns (H, W, 3) uint8 BGR."""
     shape = buffer_shape(cam, scale)
@@ -73,8 +79,9 @@ def render_view(
         offset += len(v)
     if not pts:
         return bg.copy()
-    depth, att = rasterize_attributes(np.concatenate(pts), np.concatenate(zs),
-                                      np.concatenate(fs), shape, np.concatenate(cols))
+    depth, att = rasterize_attributes(
+        np.concatenate(pts), np.concatenate(zs), np.concatenate(fs), shape, np.concatenate(cols)
+    )
     hit = np.isfinite(depth)
     small = np.zeros(shape + (3,))
     small[hit] = att[hit]
@@ -100,5 +107,7 @@ def scene_images(
     bgs = [background(c, i, seed) for c, i in zip(scene.cams, idx, strict=True)]
     for f in range(scene.num_frames):
         verts = scene.vertices(f)
-        yield [render_view(c, verts, scene.model.faces, colours, bg, scale)
-               for c, bg in zip(scene.cams, bgs, strict=True)]
+        yield [
+            render_view(c, verts, scene.model.faces, colours, bg, scale)
+            for c, bg in zip(scene.cams, bgs, strict=True)
+        ]

@@ -45,8 +45,7 @@ MARKER_RULES: dict[str, tuple[tuple[tuple[str, float], ...], tuple[float, float,
     "left_shoulder_top": ((("left_shoulder", 1.0),), (0, 0, 1), 0.08),
     "right_shoulder_top": ((("right_shoulder", 1.0),), (0, 0, 1), 0.08),
     "left_chest": ((("left_shoulder", 0.4), ("sho", 0.3), ("left_hip", 0.3)), (1, 0, 0), 0.15),
-    "right_chest": ((("right_shoulder", 0.4), ("sho", 0.3), ("right_hip", 0.3)), (1, 0, 0),
-                    0.15),
+    "right_chest": ((("right_shoulder", 0.4), ("sho", 0.3), ("right_hip", 0.3)), (1, 0, 0), 0.15),
     "left_upper_arm": ((("left_shoulder", 0.5), ("left_elbow", 0.5)), (0, 1, 0), 0.07),
     "right_upper_arm": ((("right_shoulder", 0.5), ("right_elbow", 0.5)), (0, -1, 0), 0.07),
     "left_elbow": ((("left_elbow", 1.0),), (-1, 0, 0), 0.06),
@@ -77,15 +76,56 @@ MARKER_NAMES: tuple[str, ...] = tuple(MARKER_RULES)
 # Marker vertex ids computed by :func:`select_marker_vertices` for the embedded default
 # model, keyed by its vertex count (a different model gets computed ids).
 STORED_MARKERS: dict[int, tuple[int, ...]] = {
-    13718: (1024, 7803, 12091, 5508, 1491, 1598, 1875, 4000, 4351, 4216, 8053, 1377, 8448, 1792,
-            8350, 1694, 9988, 3336, 10100, 3448, 10517, 3868, 10550, 3901, 10930, 4320, 11083,
-            4481, 11217, 4615, 11350, 4748, 12937, 6356, 12921, 6340, 11579, 4977),
+    13718: (
+        1024,
+        7803,
+        12091,
+        5508,
+        1491,
+        1598,
+        1875,
+        4000,
+        4351,
+        4216,
+        8053,
+        1377,
+        8448,
+        1792,
+        8350,
+        1694,
+        9988,
+        3336,
+        10100,
+        3448,
+        10517,
+        3868,
+        10550,
+        3901,
+        10930,
+        4320,
+        11083,
+        4481,
+        11217,
+        4615,
+        11350,
+        4748,
+        12937,
+        6356,
+        12921,
+        6340,
+        11579,
+        4977,
+    ),
 }
 
 
 def _named_point(kp: np.ndarray, name: str) -> np.ndarray:
-    pairs = {"sho": ("left_shoulder", "right_shoulder"), "hip": ("left_hip", "right_hip"),
-             "ear": ("left_ear", "right_ear"), "eye": ("left_eye", "right_eye")}
+    pairs = {
+        "sho": ("left_shoulder", "right_shoulder"),
+        "hip": ("left_hip", "right_hip"),
+        "ear": ("left_ear", "right_ear"),
+        "eye": ("left_eye", "right_eye"),
+    }
     if name in pairs:
         a, b = pairs[name]
         return 0.5 * (kp[_K[a]] + kp[_K[b]])
@@ -99,8 +139,12 @@ def body_frame(keypoints: np.ndarray) -> np.ndarray:
     feet = 0.5 * (kp[_K["left_ankle"]] + kp[_K["right_ankle"]])
     up = top - feet
     up /= np.linalg.norm(up)
-    left = kp[_K["left_hip"]] - kp[_K["right_hip"]] + kp[_K["left_shoulder"]] - kp[
-        _K["right_shoulder"]]
+    left = (
+        kp[_K["left_hip"]]
+        - kp[_K["right_hip"]]
+        + kp[_K["left_shoulder"]]
+        - kp[_K["right_shoulder"]]
+    )
     left -= up * (left @ up)
     left /= np.linalg.norm(left)
     fwd = kp[_K["nose"]] - _named_point(kp, "ear")
@@ -140,7 +184,7 @@ def select_marker_vertices(
         if not near.any():
             near = dist <= dist.min() * 1.5
         score = np.where(near, proj, -np.inf)
-        score[out] = -np.inf          # two rules may want one vertex
+        score[out] = -np.inf  # two rules may want one vertex
         out.append(int(np.argmax(score)))
     return np.asarray(out, dtype=np.int64)
 
@@ -170,5 +214,9 @@ def marker_error_stats(errors: np.ndarray) -> dict:
     if len(e) == 0:
         return {"mean": float("nan"), "std": float("nan"), "std_all": float("nan"), "frames": 0}
     per_frame = e.mean(1)
-    return {"mean": float(e.mean()), "std": float(per_frame.std()),
-            "std_all": float(e.std()), "frames": int(len(e))}
+    return {
+        "mean": float(e.mean()),
+        "std": float(per_frame.std()),
+        "std_all": float(e.std()),
+        "frames": int(len(e)),
+    }

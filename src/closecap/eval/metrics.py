@@ -16,9 +16,20 @@ MM = 1000.0
 
 # Shelf/Campus 14-joint layout used by the common evaluation code (mvpose, VoxelPose).
 SHELF14_NAMES: tuple[str, ...] = (
-    "right_ankle", "right_knee", "right_hip", "left_hip", "left_knee", "left_ankle",
-    "right_wrist", "right_elbow", "right_shoulder", "left_shoulder", "left_elbow",
-    "left_wrist", "bottom_head", "top_head",
+    "right_ankle",
+    "right_knee",
+    "right_hip",
+    "left_hip",
+    "left_knee",
+    "left_ankle",
+    "right_wrist",
+    "right_elbow",
+    "right_shoulder",
+    "left_shoulder",
+    "left_elbow",
+    "left_wrist",
+    "bottom_head",
+    "top_head",
 )
 # COCO index of Shelf joints 0..11 (COCO-17 order, which COCO23 starts with).
 COCO_TO_SHELF12: tuple[int, ...] = (16, 14, 12, 11, 13, 15, 10, 8, 6, 5, 7, 9)
@@ -26,11 +37,27 @@ COCO_TO_SHELF12: tuple[int, ...] = (16, 14, 12, 11, 13, 15, 10, 8, 6, 5, 7, 9)
 # The nine real limbs of the protocol plus the torso (hip centre - bottom head), which
 # the evaluation code adds as a tenth part.
 SHELF_LIMBS: tuple[tuple[int, int], ...] = (
-    (0, 1), (1, 2), (3, 4), (4, 5), (6, 7), (7, 8), (9, 10), (10, 11), (12, 13),
+    (0, 1),
+    (1, 2),
+    (3, 4),
+    (4, 5),
+    (6, 7),
+    (7, 8),
+    (9, 10),
+    (10, 11),
+    (12, 13),
 )
 SHELF_PART_NAMES: tuple[str, ...] = (
-    "right_lower_leg", "right_upper_leg", "left_upper_leg", "left_lower_leg",
-    "right_lower_arm", "right_upper_arm", "left_upper_arm", "left_lower_arm", "head", "torso",
+    "right_lower_leg",
+    "right_upper_leg",
+    "left_upper_leg",
+    "left_lower_leg",
+    "right_lower_arm",
+    "right_upper_arm",
+    "left_upper_arm",
+    "left_lower_arm",
+    "head",
+    "torso",
 )
 # Groups the papers report (indices into SHELF_PART_NAMES).
 SHELF_PART_GROUPS: dict[str, tuple[int, ...]] = {
@@ -92,11 +119,11 @@ def procrustes_align(
     mu_g = (w[..., None] * g).sum(1) / n
     pc = (p - mu_p[:, None]) * w[..., None]
     gc = (g - mu_g[:, None]) * w[..., None]
-    cov = np.einsum("bki,bkj->bij", gc, pc) / n[..., None]     # (B, 3, 3) = sum g p^T
+    cov = np.einsum("bki,bkj->bij", gc, pc) / n[..., None]  # (B, 3, 3) = sum g p^T
     u, s, vt = np.linalg.svd(cov)
     d = np.sign(np.linalg.det(u @ vt))
     fix = np.ones((len(d), 3))
-    fix[:, 2] = d                                               # avoid reflections
+    fix[:, 2] = d  # avoid reflections
     rot = u @ (fix[:, :, None] * vt)
     if scale:
         var_p = (pc**2).sum((1, 2)) / n[:, 0]

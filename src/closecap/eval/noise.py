@@ -39,8 +39,31 @@ from closecap.types import Person2D
 # COCO OKS sigmas (nose, eyes, ears, shoulders, elbows, wrists, hips, knees, ankles) and
 # the COCO-WholeBody foot sigmas (big toe, small toe, heel).
 _OKS = np.array(
-    [0.026, 0.025, 0.025, 0.035, 0.035, 0.079, 0.079, 0.072, 0.072, 0.062, 0.062,
-     0.107, 0.107, 0.087, 0.087, 0.089, 0.089, 0.068, 0.066, 0.066, 0.068, 0.066, 0.066]
+    [
+        0.026,
+        0.025,
+        0.025,
+        0.035,
+        0.035,
+        0.079,
+        0.079,
+        0.072,
+        0.072,
+        0.062,
+        0.062,
+        0.107,
+        0.107,
+        0.087,
+        0.087,
+        0.089,
+        0.089,
+        0.068,
+        0.066,
+        0.066,
+        0.068,
+        0.066,
+        0.066,
+    ]
 )
 KAPPA = _OKS / _OKS.mean()
 
@@ -49,11 +72,11 @@ KAPPA = _OKS / _OKS.mean()
 class NoiseConfig:
     """Parameters of the 2D noise model (see the module docstring for their use)."""
 
-    sigma: float = 0.012              # keypoint noise std as a fraction of person height
+    sigma: float = 0.012  # keypoint noise std as a fraction of person height
     conf_visible: tuple[float, float] = (0.65, 0.95)
     conf_self: tuple[float, float] = (0.35, 0.75)
     conf_occluded: tuple[float, float] = (0.05, 0.35)
-    occluded_shift: float = 0.06      # fraction of person height
+    occluded_shift: float = 0.06  # fraction of person height
     occluded_drop: float = 0.3
     outlier_rate: float = 0.01
     swap_rate: float = 0.02
@@ -66,21 +89,36 @@ class NoiseConfig:
     def clean(cls) -> NoiseConfig:
         """No noise at all: true positions, confidence 1 where visible, fixed order."""
         return cls(
-            sigma=0.0, conf_visible=(1.0, 1.0), conf_self=(1.0, 1.0), conf_occluded=(1.0, 1.0),
-            occluded_shift=0.0, occluded_drop=0.0, outlier_rate=0.0, swap_rate=0.0,
-            miss_rate=0.0, false_positive_rate=0.0, min_visible_keypoints=1, shuffle=False,
+            sigma=0.0,
+            conf_visible=(1.0, 1.0),
+            conf_self=(1.0, 1.0),
+            conf_occluded=(1.0, 1.0),
+            occluded_shift=0.0,
+            occluded_drop=0.0,
+            outlier_rate=0.0,
+            swap_rate=0.0,
+            miss_rate=0.0,
+            false_positive_rate=0.0,
+            min_visible_keypoints=1,
+            shuffle=False,
         )
 
     @classmethod
     def preset(cls, name: str) -> NoiseConfig:
-        """"clean", "default" or "hard" (twice the rates and noise)."""
+        """ "clean", "default" or "hard" (twice the rates and noise)."""
         if name == "clean":
             return cls.clean()
         if name == "default":
             return cls()
         if name == "hard":
-            return cls(sigma=0.02, occluded_drop=0.4, outlier_rate=0.03, swap_rate=0.05,
-                       miss_rate=0.05, false_positive_rate=0.15)
+            return cls(
+                sigma=0.02,
+                occluded_drop=0.4,
+                outlier_rate=0.03,
+                swap_rate=0.05,
+                miss_rate=0.05,
+                false_positive_rate=0.15,
+            )
         raise ValueError(f"unknown noise preset {name!r} (clean, default, hard)")
 
 
@@ -105,8 +143,11 @@ def noisy_person(
     out = np.zeros((K, 3))
     out[:, :2] = xy + rng.normal(size=(K, 2)) * (cfg.sigma * size * kappa)[:, None]
     conf = np.zeros(K)
-    for code, rngs in ((VISIBLE, cfg.conf_visible), (SELF_OCCLUDED, cfg.conf_self),
-                       (OCCLUDED, cfg.conf_occluded)):
+    for code, rngs in (
+        (VISIBLE, cfg.conf_visible),
+        (SELF_OCCLUDED, cfg.conf_self),
+        (OCCLUDED, cfg.conf_occluded),
+    ):
         m = vis == code
         conf[m] = rng.uniform(*rngs, size=m.sum())
     occ = vis == OCCLUDED
@@ -123,7 +164,7 @@ def noisy_person(
     out[:, 2] = conf
     if rng.random() < cfg.swap_rate and K == NUM_KEYPOINTS:
         out = out[list(COCO23_FLIP)]
-    out[out[:, 2] == 0, :2] = 0.0       # missing keypoints: x, y meaningless, write zeros
+    out[out[:, 2] == 0, :2] = 0.0  # missing keypoints: x, y meaningless, write zeros
     return out
 
 

@@ -26,8 +26,8 @@ from closecap.cameras import Camera, project, world_to_camera
 
 VISIBLE, SELF_OCCLUDED, OCCLUDED, OUTSIDE = 0, 1, 2, 3
 _NEAR = 0.05  # metres: triangles with a vertex closer than this are dropped
-_EPS = 1e-9   # barycentric slack: pixel centres exactly on a shared edge are covered
-_SPLIT = 64   # triangles whose pixel box is wider than this are subdivided first
+_EPS = 1e-9  # barycentric slack: pixel centres exactly on a shared edge are covered
+_SPLIT = 64  # triangles whose pixel box is wider than this are subdivided first
 
 
 def _subdivide(tri: np.ndarray, max_size: float) -> np.ndarray:
@@ -41,8 +41,9 @@ def _subdivide(tri: np.ndarray, max_size: float) -> np.ndarray:
         t = tri[~ok]
         a, b, c = t[:, 0], t[:, 1], t[:, 2]
         ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
-        tri = np.concatenate([np.stack(x, 1) for x in
-                              ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
+        tri = np.concatenate(
+            [np.stack(x, 1) for x in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))]
+        )
     return np.concatenate(done) if done else np.zeros((0, 3, tri.shape[2]))
 
 
@@ -51,17 +52,24 @@ def buffer_shape(cam: Camera, scale: float) -> tuple[int, int]:
     return max(1, int(round(cam.height * scale))), max(1, int(round(cam.width * scale)))
 
 
-def _fragments(px: np.ndarray, z: np.ndarray, faces: np.ndarray, shape: tuple[int, int],
-               attrs: np.ndarray | None = None):
+def _fragments(
+    px: np.ndarray,
+    z: np.ndarray,
+    faces: np.ndarray,
+    shape: tuple[int, int],
+    attrs: np.ndarray | None = None,
+):
     """Yield (flat pixel index (n,), depth (n,), attributes (n, A) or None) for every pixel
     centre covered by a triangle. Vectorised over triangles grouped by pixel-box size."""
     rows, cols = shape
     faces = np.asarray(faces)
     # per-corner contiguous arrays: reductions over the middle axis of (F, 3, 2) are slow
-    a, b, c = (np.ascontiguousarray(px[faces[:, i]]) for i in range(3))   # (F, 2) each
+    a, b, c = (np.ascontiguousarray(px[faces[:, i]]) for i in range(3))  # (F, 2) each
     za, zb, zc = (z[faces[:, i]] for i in range(3))
     ok = (
-        np.isfinite(a).all(1) & np.isfinite(b).all(1) & np.isfinite(c).all(1)
+        np.isfinite(a).all(1)
+        & np.isfinite(b).all(1)
+        & np.isfinite(c).all(1)
         & (np.nan_to_num(za, nan=-1.0) > _NEAR)
         & (np.nan_to_num(zb, nan=-1.0) > _NEAR)
         & (np.nan_to_num(zc, nan=-1.0) > _NEAR)
@@ -84,9 +92,12 @@ def _fragments(px: np.ndarray, z: np.ndarray, faces: np.ndarray, shape: tuple[in
         small = _subdivide(np.concatenate(parts, -1)[big], _SPLIT)
         n = len(small)
         yield from _fragments(
-            small[:, :, :2].reshape(-1, 2), small[:, :, 2].reshape(-1),
-            np.arange(3 * n).reshape(-1, 3), shape,
-            None if ta is None else small[:, :, 3:].reshape(3 * n, -1))
+            small[:, :, :2].reshape(-1, 2),
+            small[:, :, 2].reshape(-1),
+            np.arange(3 * n).reshape(-1, 3),
+            shape,
+            None if ta is None else small[:, :, 3:].reshape(3 * n, -1),
+        )
         keep_small = ~big
         a, b, c, lo, hi, size, tz = (x[keep_small] for x in (a, b, c, lo, hi, size, tz))
         ta = None if ta is None else ta[keep_small]
@@ -105,7 +116,7 @@ def _fragments(px: np.ndarray, z: np.ndarray, faces: np.ndarray, shape: tuple[in
         oy, ox = np.divmod(np.arange(s * s), s)
         for k in range(0, len(sel), step):
             t = sel[k : k + step]
-            x = lo[t, 0:1] + ox[None]                      # (T, s*s)
+            x = lo[t, 0:1] + ox[None]  # (T, s*s)
             y = lo[t, 1:2] + oy[None]
             inb = (x <= hi[t, 0:1]) & (y <= hi[t, 1:2])
             ax, ay = a[t, 0:1], a[t, 1:2]
@@ -122,8 +133,11 @@ def _fragments(px: np.ndarray, z: np.ndarray, faces: np.ndarray, shape: tuple[in
             att = None
             if ta is not None:
                 ti = np.nonzero(inside)[0]
-                att = (w0[inside, None] * ta[t][ti, 0] + w1[inside, None] * ta[t][ti, 1]
-                       + w2[inside, None] * ta[t][ti, 2])
+                att = (
+                    w0[inside, None] * ta[t][ti, 0]
+                    + w1[inside, None] * ta[t][ti, 1]
+                    + w2[inside, None] * ta[t][ti, 2]
+                )
             yield (y * cols + x)[inside], zz[inside], att
 
 
@@ -143,7 +157,10 @@ def rasterize_depth(
 
 
 def rasterize_attributes(
-    px: np.ndarray, z: np.ndarray, faces: np.ndarray, shape: tuple[int, int],
+    px: np.ndarray,
+    z: np.ndarray,
+    faces: np.ndarray,
+    shape: tuple[int, int],
     attrs: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Z-buffered rendering of per-vertex attributes (N, A), interpolated in screen space.
@@ -159,7 +176,7 @@ def rasterize_attributes(
         idx = np.concatenate([f[0] for f in frags])
         zz = np.concatenate([f[1] for f in frags])
         att = np.concatenate([f[2] for f in frags])
-        order = np.lexsort((zz, idx))            # by pixel, nearest first
+        order = np.lexsort((zz, idx))  # by pixel, nearest first
         first = np.unique(idx[order], return_index=True)[1]
         win = order[first]
         depth[idx[win]] = zz[win]
@@ -220,7 +237,7 @@ def keypoint_visibility(
     for dx, dy in offs:
         xx = np.clip(jx + dx, 0, cols - 1)
         yy = np.clip(jy + dy, 0, rows - 1)
-        d = np.minimum(d, buffers[:, yy, xx])                 # (P_buf, P, K)
+        d = np.minimum(d, buffers[:, yy, xx])  # (P_buf, P, K)
     for p in range(P):
         others = [q for q in range(len(buffers)) if q != p]
         if others:
@@ -238,18 +255,27 @@ def keypoint_visibility(
 # Capsules over COCO23 keypoints: (a, b, radius m); a == b is a sphere. "mid" rows use
 # the midpoints of shoulders (-1) and hips (-2), ears (-3).
 _CAPSULES: tuple[tuple[int, int, float], ...] = (
-    (5, 7, 0.06), (7, 9, 0.05), (6, 8, 0.06), (8, 10, 0.05),       # arms
-    (11, 13, 0.08), (13, 15, 0.06), (12, 14, 0.08), (14, 16, 0.06),  # legs
-    (-1, -2, 0.14), (5, 11, 0.08), (6, 12, 0.08),                   # torso
-    (0, -3, 0.10),                                                   # head
+    (5, 7, 0.06),
+    (7, 9, 0.05),
+    (6, 8, 0.06),
+    (8, 10, 0.05),  # arms
+    (11, 13, 0.08),
+    (13, 15, 0.06),
+    (12, 14, 0.08),
+    (14, 16, 0.06),  # legs
+    (-1, -2, 0.14),
+    (5, 11, 0.08),
+    (6, 12, 0.08),  # torso
+    (0, -3, 0.10),  # head
 )
 
 
 def _capsule_points(kp: np.ndarray) -> np.ndarray:
     """(P, K + 3, 3) keypoints followed by mid shoulders, mid hips, mid ears."""
-    mids = np.stack([0.5 * (kp[:, 5] + kp[:, 6]), 0.5 * (kp[:, 11] + kp[:, 12]),
-                     0.5 * (kp[:, 3] + kp[:, 4])], 1)
-    return np.concatenate([kp, mids[:, ::-1]], 1)   # index -1 = shoulders, -2 hips, -3 ears
+    mids = np.stack(
+        [0.5 * (kp[:, 5] + kp[:, 6]), 0.5 * (kp[:, 11] + kp[:, 12]), 0.5 * (kp[:, 3] + kp[:, 4])], 1
+    )
+    return np.concatenate([kp, mids[:, ::-1]], 1)  # index -1 = shoulders, -2 hips, -3 ears
 
 
 def segment_distance(p0, p1, q0, q1) -> tuple[np.ndarray, np.ndarray]:
@@ -283,22 +309,23 @@ def capsule_visibility(
     projects outside the image or is missing. Self-occlusion is not modelled.
     """
     P, K = keypoints.shape[:2]
-    code = keypoint_visibility(cam, np.nan_to_num(keypoints, nan=1e6), np.full((0, 1, 1),
-                                                                            np.inf))
+    code = keypoint_visibility(cam, np.nan_to_num(keypoints, nan=1e6), np.full((0, 1, 1), np.inf))
     code[~np.isfinite(keypoints).all(-1)] = OUTSIDE
     if P < 2:
         return code
     pts = _capsule_points(np.nan_to_num(keypoints, nan=1e6))
-    a = pts[:, [c[0] for c in _CAPSULES]]                          # (P, C, 3)
+    a = pts[:, [c[0] for c in _CAPSULES]]  # (P, C, 3)
     b = pts[:, [c[1] for c in _CAPSULES]]
     rad = np.array([c[2] for c in _CAPSULES])
     ok = np.isfinite(keypoints).all(-1)
-    okc = np.stack([ok[:, c[0]] if c[0] >= 0 else ok[:, [5, 6, 11, 12, 3, 4]].all(1)
-                    for c in _CAPSULES], 1) & np.stack(
-        [ok[:, c[1]] if c[1] >= 0 else ok[:, [5, 6, 11, 12, 3, 4]].all(1) for c in _CAPSULES], 1)
+    okc = np.stack(
+        [ok[:, c[0]] if c[0] >= 0 else ok[:, [5, 6, 11, 12, 3, 4]].all(1) for c in _CAPSULES], 1
+    ) & np.stack(
+        [ok[:, c[1]] if c[1] >= 0 else ok[:, [5, 6, 11, 12, 3, 4]].all(1) for c in _CAPSULES], 1
+    )
     C = cam.center
     for p in range(P):
-        X = np.nan_to_num(keypoints[p], nan=0.0)                       # (K, 3)
+        X = np.nan_to_num(keypoints[p], nan=0.0)  # (K, 3)
         length = np.linalg.norm(X - C, axis=-1)
         for q in range(P):
             if q == p:

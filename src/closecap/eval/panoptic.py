@@ -26,15 +26,17 @@ from closecap.errors import InputError
 from closecap.eval.synth import Scene
 
 # joints19 index of each COCO-17 keypoint
-JOINTS19_TO_COCO17: tuple[int, ...] = (1, 15, 17, 16, 18, 3, 9, 4, 10, 5, 11, 6, 12, 7, 13, 8,
-                                       14)
+JOINTS19_TO_COCO17: tuple[int, ...] = (1, 15, 17, 16, 18, 3, 9, 4, 10, 5, 11, 6, 12, 7, 13, 8, 14)
 
 
 def _seq_dir(data_root: str | Path, sequence: str) -> Path:
     d = Path(data_root) / "panoptic" / sequence
     if not d.is_dir():
-        raise InputError("Panoptic sequence folder not found", path=d,
-                         fix="pass --data-root pointing at the shared data folder")
+        raise InputError(
+            "Panoptic sequence folder not found",
+            path=d,
+            fix="pass --data-root pointing at the shared data folder",
+        )
     return d
 
 
@@ -44,19 +46,33 @@ def panoptic_hd_cameras(path: str | Path) -> list[Camera]:
     try:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as err:
-        raise InputError(f"cannot read Panoptic calibration ({err})", path=path,
-                         fix="give the sequence's calibration_*.json") from err
+        raise InputError(
+            f"cannot read Panoptic calibration ({err})",
+            path=path,
+            fix="give the sequence's calibration_*.json",
+        ) from err
     cams = []
     for c in data.get("cameras", []):
         if c.get("type") != "hd":
             continue
         w, h = c.get("resolution", (1920, 1080))
-        cams.append(Camera(name=f"hd_{c['name']}", K=np.array(c["K"]),
-                           dist=np.array(c["distCoef"]).ravel(), R=np.array(c["R"]),
-                           t=np.array(c["t"]).ravel() / 100.0, width=int(w), height=int(h)))
+        cams.append(
+            Camera(
+                name=f"hd_{c['name']}",
+                K=np.array(c["K"]),
+                dist=np.array(c["distCoef"]).ravel(),
+                R=np.array(c["R"]),
+                t=np.array(c["t"]).ravel() / 100.0,
+                width=int(w),
+                height=int(h),
+            )
+        )
     if not cams:
-        raise InputError("no HD cameras in the calibration", path=path,
-                         fix="use a CMU Panoptic calibration_<sequence>.json")
+        raise InputError(
+            "no HD cameras in the calibration",
+            path=path,
+            fix="use a CMU Panoptic calibration_<sequence>.json",
+        )
     return cams
 
 
@@ -75,8 +91,7 @@ def load_panoptic_skeletons(
     """All frames of a sequence: keypoints (F, P, 23, 3) metres (NaN = absent), body ids
     (P,), frame numbers (F,)."""
     d = _seq_dir(data_root, sequence) / "hdPose3d_stage1_coco19"
-    files = sorted(d.glob("body3DScene_*.json"),
-                   key=lambda p: int(re.findall(r"\d+", p.stem)[-1]))
+    files = sorted(d.glob("body3DScene_*.json"), key=lambda p: int(re.findall(r"\d+", p.stem)[-1]))
     if not files:
         raise InputError("no body3DScene_*.json files", path=d, fix="check the sequence folder")
     frames = [json.loads(f.read_text()).get("bodies", []) for f in files]
@@ -91,8 +106,10 @@ def load_panoptic_skeletons(
 
 
 def panoptic_scene(
-    data_root: str | Path = "../shared/data", sequence: str = "160906_band1",
-    num_views: int | None = None, frames: int | None = None,
+    data_root: str | Path = "../shared/data",
+    sequence: str = "160906_band1",
+    num_views: int | None = None,
+    frames: int | None = None,
 ) -> Scene:
     """A skeleton-only scene of a Panoptic sequence seen by ``num_views`` of its HD cameras
     (evenly spread over the 31; all when None)."""
@@ -105,9 +122,13 @@ def panoptic_scene(
     kp, ids, numbers = load_panoptic_skeletons(data_root, sequence)
     if frames is not None:
         kp, numbers = kp[:frames], numbers[:frames]
-    return Scene(name=f"panoptic_{sequence}", cams=tuple(cams), keypoints3d=kp, fps=29.97,
-                 meta={"sequence": sequence, "body_ids": ids.tolist(),
-                       "frame_numbers": list(numbers)})
+    return Scene(
+        name=f"panoptic_{sequence}",
+        cams=tuple(cams),
+        keypoints3d=kp,
+        fps=29.97,
+        meta={"sequence": sequence, "body_ids": ids.tolist(), "frame_numbers": list(numbers)},
+    )
 
 
 def panoptic_visibility(cam, keypoints, frame):

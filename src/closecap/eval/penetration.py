@@ -35,7 +35,7 @@ def winding_numbers(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray)
     out = np.zeros(len(p))
     step = max(1, _CHUNK // max(len(tri), 1))
     for s in range(0, len(p), step):
-        d = tri[None] - p[s : s + step, None, None, :]         # (n, F, 3, 3)
+        d = tri[None] - p[s : s + step, None, None, :]  # (n, F, 3, 3)
         a, b, c = d[..., 0, :], d[..., 1, :], d[..., 2, :]
         la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
         num = np.einsum("nfi,nfi->nf", a, np.cross(b, c))
@@ -74,7 +74,7 @@ def point_triangle_distance(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
     denom = np.where(np.abs(denom) < 1e-300, 1e-300, denom)
     v = vb / denom
     w = vc / denom
-    q = a + ab * v[..., None] + ac * w[..., None]          # interior
+    q = a + ab * v[..., None] + ac * w[..., None]  # interior
     # edges
     with np.errstate(divide="ignore", invalid="ignore"):
         t_ab = d1 / (d1 - d3)
@@ -137,8 +137,8 @@ class Penetration:
     """Summary over all ordered pairs (a inside b) of one frame or sequence, metres."""
 
     max: float
-    p95: float          # 95th percentile of the depths of the penetrating vertices (0 if none)
-    fraction: float     # share of vertices inside another body
+    p95: float  # 95th percentile of the depths of the penetrating vertices (0 if none)
+    fraction: float  # share of vertices inside another body
     count: int
 
     def as_dict(self) -> dict:

@@ -27,7 +27,7 @@ def look_at(center: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 
     f = np.asarray(target, dtype=float) - c
     f /= np.linalg.norm(f)
     x = np.cross(f, np.asarray(up, dtype=float))
-    if np.linalg.norm(x) < 1e-9:            # looking straight up/down: any right vector
+    if np.linalg.norm(x) < 1e-9:  # looking straight up/down: any right vector
         x = np.cross(f, [1.0, 0.0, 0.0])
     x /= np.linalg.norm(x)
     y = np.cross(f, x)

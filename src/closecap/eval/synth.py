@@ -89,14 +89,22 @@ class Scene:
             return []
         out = []
         for p in self.people:
-            o = self.model.forward(p.poses[frame][None], p.betas[None], p.Rh[frame][None],
-                                   p.Th[frame][None])
+            o = self.model.forward(
+                p.poses[frame][None], p.betas[None], p.Rh[frame][None], p.Th[frame][None]
+            )
             out.append(o.vertices[0])
         return out
 
     def with_cams(self, cams: Sequence[Camera]) -> Scene:
-        return Scene(self.name, tuple(cams), self.keypoints3d, self.fps, self.model,
-                     self.people, dict(self.meta))
+        return Scene(
+            self.name,
+            tuple(cams),
+            self.keypoints3d,
+            self.fps,
+            self.model,
+            self.people,
+            dict(self.meta),
+        )
 
 
 @dataclass(frozen=True)
@@ -118,8 +126,13 @@ def keypoints_of(model, motion: PersonMotion, batch: int = 256) -> np.ndarray:
     for s in range(0, motion.num_frames, batch):
         sl = slice(s, s + batch)
         n = len(motion.poses[sl])
-        o = model.forward(motion.poses[sl], np.repeat(motion.betas[None], n, 0),
-                          motion.Rh[sl], motion.Th[sl], vertices=False)
+        o = model.forward(
+            motion.poses[sl],
+            np.repeat(motion.betas[None], n, 0),
+            motion.Rh[sl],
+            motion.Th[sl],
+            vertices=False,
+        )
         out.append(o.keypoints)
     return np.concatenate(out)
 
@@ -163,15 +176,24 @@ def procedural_motion(
     for c in range(3, nj * 3):
         for _ in range(2):
             f = rng.uniform(0.2, 1.2)
-            poses[:, c] += amplitude / 2 * rng.uniform(0.3, 1.0) * np.sin(
-                2 * np.pi * f * t + rng.uniform(0, 2 * np.pi))
+            poses[:, c] += (
+                amplitude
+                / 2
+                * rng.uniform(0.3, 1.0)
+                * np.sin(2 * np.pi * f * t + rng.uniform(0, 2 * np.pi))
+            )
     betas = np.clip(rng.normal(0, 0.5, model.num_betas), -1.5, 1.5)
     return PersonMotion(poses, betas, np.zeros((frames, 3)), np.zeros((frames, 3)))
 
 
 def procedural_scene(
-    model, cams: Sequence[Camera], frames: int = 30, fps: float = 30.0, seed: int = 0,
-    distance: float = 0.7, orbit_deg_per_s: float = 20.0,
+    model,
+    cams: Sequence[Camera],
+    frames: int = 30,
+    fps: float = 30.0,
+    seed: int = 0,
+    distance: float = 0.7,
+    orbit_deg_per_s: float = 20.0,
 ) -> Scene:
     """Two procedurally moving people face to face ``distance`` m apart, slowly orbiting
     their midpoint (so every camera sees front, side and back) and swaying by +-10 cm."""
@@ -187,22 +209,30 @@ def procedural_scene(
         for i, ti in enumerate(t):
             ang = np.radians(orbit_deg_per_s) * ti
             R = Rotation.from_rotvec([0, 0, ang]).as_matrix()
-            sway = 0.1 * np.sin(2 * np.pi * 0.3 * ti + phase)   # the couple sways together
+            sway = 0.1 * np.sin(2 * np.pi * 0.3 * ti + phase)  # the couple sways together
             one = transform_motion(
                 PersonMotion(m.poses[i : i + 1], m.betas, Rh[i : i + 1], Th[i : i + 1]),
-                R, np.array([sway, 0.0, 0.0]) @ R.T)
+                R,
+                np.array([sway, 0.0, 0.0]) @ R.T,
+            )
             Rh[i], Th[i] = one.Rh[0], one.Th[0]
         people.append(PersonMotion(m.poses, m.betas, Rh, Th))
-    return scene_from_people("procedural", model, cams, people, fps,
-                             meta={"seed": seed, "distance": distance})
+    return scene_from_people(
+        "procedural", model, cams, people, fps, meta={"seed": seed, "distance": distance}
+    )
 
 
 GT_CONTACT_VERSION = 1  # bump when the ground-truth separation changes
 
 
 def scene_from_people(
-    name: str, model, cams: Sequence[Camera], people: Sequence[PersonMotion], fps: float,
-    meta: dict | None = None, separate: bool = True,
+    name: str,
+    model,
+    cams: Sequence[Camera],
+    people: Sequence[PersonMotion],
+    fps: float,
+    meta: dict | None = None,
+    separate: bool = True,
 ) -> Scene:
     """A scene from body-model motions (all with the same frame count).
 
@@ -232,8 +262,12 @@ def _separate(model, people: list[PersonMotion]) -> tuple[list[PersonMotion], di
     n = min(p.num_frames for p in people)
     people = [p.window(0, n) for p in people]
     poses, Rh, Th, res = separate_motion(
-        model, np.stack([p.poses for p in people]), np.stack([p.betas for p in people]),
-        np.stack([p.Rh for p in people]), np.stack([p.Th for p in people]))
+        model,
+        np.stack([p.poses for p in people]),
+        np.stack([p.betas for p in people]),
+        np.stack([p.Rh for p in people]),
+        np.stack([p.Th for p in people]),
+    )
     km = np.stack([r.keypoint_motion for r in res]) if res else np.zeros((0, 1, 1))
     info = {
         "version": GT_CONTACT_VERSION,
@@ -253,20 +287,29 @@ def _mocap_api(name: str):
 
     fn = getattr(mocap, name, None)
     if fn is None:
-        raise CloseCapError(f"closecap.mocap.{name} is not available in this installation",
-                            fix="use --scene procedural")
+        raise CloseCapError(
+            f"closecap.mocap.{name} is not available in this installation",
+            fix="use --scene procedural",
+        )
     return fn
 
 
 def _cache(cache_dir: str | Path | None) -> Path:
     """The retargeting cache: ``cache_dir`` or ``~/.cache/closecap/retarget``."""
-    return Path(cache_dir) if cache_dir is not None else (
-        Path.home() / ".cache" / "closecap" / "retarget")
+    return (
+        Path(cache_dir)
+        if cache_dir is not None
+        else (Path.home() / ".cache" / "closecap" / "retarget")
+    )
 
 
 def _motion(bm) -> PersonMotion:
-    return PersonMotion(np.asarray(bm.poses, float), np.asarray(bm.betas, float),
-                        np.asarray(bm.Rh, float), np.asarray(bm.Th, float))
+    return PersonMotion(
+        np.asarray(bm.poses, float),
+        np.asarray(bm.betas, float),
+        np.asarray(bm.Rh, float),
+        np.asarray(bm.Th, float),
+    )
 
 
 def _centre_on_origin(model, people: list[PersonMotion]) -> list[PersonMotion]:
@@ -287,8 +330,14 @@ def closest_window(model, a: PersonMotion, b: PersonMotion, frames: int) -> int:
 
 
 def salsa_scene(
-    model, cams: Sequence[Camera], trial: str = "01", frames: int = 60, start: int | None = None,
-    step: int = 4, data_root: str | Path = "../shared/data", cache_dir: str | Path | None = None,
+    model,
+    cams: Sequence[Camera],
+    trial: str = "01",
+    frames: int = 60,
+    start: int | None = None,
+    step: int = 4,
+    data_root: str | Path = "../shared/data",
+    cache_dir: str | Path | None = None,
     separate: bool = True,
 ) -> Scene:
     """CMU salsa pair ``trial`` (60 lead, 61 follow): every ``step``-th frame of the 120 fps
@@ -296,21 +345,35 @@ def salsa_scene(
     ``start`` (in subsampled frames; None = the window where the dancers are closest),
     centred on the origin (mean pelvis at frame 0). separate: see :func:`scene_from_people`
     (the cache holds the retargeted motion; the separation runs on every build)."""
-    lead, follow = _mocap_api("load_salsa_pair")(int(trial), data_root, model,
-                                                 _cache(cache_dir), step=step)
+    lead, follow = _mocap_api("load_salsa_pair")(
+        int(trial), data_root, model, _cache(cache_dir), step=step
+    )
     lead_m, follow_m = _motion(lead), _motion(follow)
     if start is None:
         start = closest_window(model, lead_m, follow_m, frames)
     people = [lead_m.window(start, frames), follow_m.window(start, frames)]
     people = _centre_on_origin(model, people)
-    return scene_from_people(f"salsa{int(trial):02d}", model, cams, people, lead.fps,
-                             meta={"trial": trial, "start": start, "step": step},
-                             separate=separate)
+    return scene_from_people(
+        f"salsa{int(trial):02d}",
+        model,
+        cams,
+        people,
+        lead.fps,
+        meta={"trial": trial, "start": start, "step": step},
+        separate=separate,
+    )
 
 
 def pair_scene(
-    model, cams: Sequence[Camera], clip_a: str | Path, clip_b: str | Path, distance: float = 0.8,
-    frames: int = 60, start: int = 0, step: int = 4, cache_dir: str | Path | None = None,
+    model,
+    cams: Sequence[Camera],
+    clip_a: str | Path,
+    clip_b: str | Path,
+    distance: float = 0.8,
+    frames: int = 60,
+    start: int = 0,
+    step: int = 4,
+    cache_dir: str | Path | None = None,
     separate: bool = True,
 ) -> Scene:
     """Two single-person clips face to face ``distance`` m apart (0.5 hugging, 1.0 fighting);
@@ -323,8 +386,15 @@ def pair_scene(
     n = min(a.num_frames, b.num_frames)
     a, b = a.window(0, n), b.window(0, n)
     a, b = face_to_face(model, a, b, distance)
-    return scene_from_people(f"pair_{Path(clip_a).stem}_{Path(clip_b).stem}", model, cams,
-                             [a, b], ma.fps, meta={"distance": distance}, separate=separate)
+    return scene_from_people(
+        f"pair_{Path(clip_a).stem}_{Path(clip_b).stem}",
+        model,
+        cams,
+        [a, b],
+        ma.fps,
+        meta={"distance": distance},
+        separate=separate,
+    )
 
 
 # ----------------------------------------------------------------------------- 2D
@@ -378,8 +448,9 @@ def render_detections(
 
 def subset_detections(dets: SynthDetections, views: Sequence[int]) -> SynthDetections:
     """The detections of a subset of the views (same order as ``views``)."""
-    frames = tuple(FrameDetections(fr.frame, tuple(fr.views[v] for v in views))
-                   for fr in dets.frames)
+    frames = tuple(
+        FrameDetections(fr.frame, tuple(fr.views[v] for v in views)) for fr in dets.frames
+    )
     ids = tuple(tuple(f[v] for v in views) for f in dets.view_ids)
     return SynthDetections(frames, ids, dets.visibility[:, list(views)])
 
@@ -388,8 +459,12 @@ def subset_detections(dets: SynthDetections, views: Sequence[int]) -> SynthDetec
 
 
 def write_scene(
-    scene: Scene, dets: SynthDetections, out: str | Path, vertices: bool = False,
-    markers: np.ndarray | None = None, layout: str = "body25",
+    scene: Scene,
+    dets: SynthDetections,
+    out: str | Path,
+    vertices: bool = False,
+    markers: np.ndarray | None = None,
+    layout: str = "body25",
 ) -> Path:
     """Write ``out/keypoints/<cam>/*.json``, ``out/calib/{intri,extri}.yml``, ``out/gt.npz``.
 
@@ -405,8 +480,11 @@ def write_scene(
     out = Path(out)
     for fr in dets.frames:
         for cam, people in zip(scene.cams, fr.views, strict=True):
-            write_openpose_frame(out / "keypoints" / cam.name / openpose_name(cam.name, fr.frame),
-                                 people, layout=layout)
+            write_openpose_frame(
+                out / "keypoints" / cam.name / openpose_name(cam.name, fr.frame),
+                people,
+                layout=layout,
+            )
     write_rig(scene.cams, out / "calib")
     dmax = max((len(i) for f in dets.view_ids for i in f), default=0)
     vid = np.full((scene.num_frames, len(scene.cams), max(dmax, 1)), -2, np.int64)
@@ -460,8 +538,10 @@ def write_rig(cams: Sequence[Camera], folder: str | Path) -> None:
     fs.write("names", names)
     for c in cams:
         fs.write(f"K_{c.name}", np.asarray(c.K))
-        fs.write(f"dist_{c.name}", np.resize(np.asarray(c.dist), 5)[None] if c.dist.size
-                 else np.zeros((1, 5)))
+        fs.write(
+            f"dist_{c.name}",
+            np.resize(np.asarray(c.dist), 5)[None] if c.dist.size else np.zeros((1, 5)),
+        )
         fs.write(f"H_{c.name}", c.height)
         fs.write(f"W_{c.name}", c.width)
     fs.release()

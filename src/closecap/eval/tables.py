@@ -44,7 +44,7 @@ from closecap.eval.synth import Scene, SynthDetections
 
 log = logging.getLogger(__name__)
 
-ID_GATE_M = 0.5     # a prediction farther than this (mean joint distance) is another person
+ID_GATE_M = 0.5  # a prediction farther than this (mean joint distance) is another person
 
 
 @dataclass
@@ -59,8 +59,7 @@ class RunResult:
     seconds_per_frame: dict[str, float] = field(default_factory=dict)
 
 
-def triangulation_baseline(scene: Scene, dets: SynthDetections, min_conf: float = 0.1
-                           ) -> RunResult:
+def triangulation_baseline(scene: Scene, dets: SynthDetections, min_conf: float = 0.1) -> RunResult:
     """True association + :func:`closecap.cameras.triangulate_robust` per person and frame."""
     cams = list(scene.cams)
     out: list[dict[int, np.ndarray]] = []
@@ -83,8 +82,7 @@ def triangulation_baseline(scene: Scene, dets: SynthDetections, min_conf: float 
                 people[p] = xyz
         out.append(people)
     dt = (time.process_time() - t0) / max(len(dets.frames), 1)
-    return RunResult("triangulation (true association)", out,
-                     seconds_per_frame={"triangulate": dt})
+    return RunResult("triangulation (true association)", out, seconds_per_frame={"triangulate": dt})
 
 
 def _detection_ids(tracks, dets: SynthDetections) -> list[list[np.ndarray]]:
@@ -99,9 +97,16 @@ def _detection_ids(tracks, dets: SynthDetections) -> list[list[np.ndarray]]:
     return out
 
 
-def run_pipeline(scene: Scene, dets: SynthDetections, track_mode: str = "geometric",
-                 fit: bool = True, fit_config=None, model=None, name: str | None = None,
-                 images: list[list[np.ndarray]] | None = None) -> RunResult:
+def run_pipeline(
+    scene: Scene,
+    dets: SynthDetections,
+    track_mode: str = "geometric",
+    fit: bool = True,
+    fit_config=None,
+    model=None,
+    name: str | None = None,
+    images: list[list[np.ndarray]] | None = None,
+) -> RunResult:
     """Track (mode ``track_mode``; ``images``: per frame the V views, for image-based
     modes) and fit; times each stage over the whole sequence."""
     from closecap.track import TrackConfig, track_sequence
@@ -109,13 +114,17 @@ def run_pipeline(scene: Scene, dets: SynthDetections, track_mode: str = "geometr
     cams = list(scene.cams)
     n = max(len(dets.frames), 1)
     t0 = time.process_time()
-    tracks = list(track_sequence(list(dets.frames), cams, TrackConfig(mode=track_mode),
-                                 images=images))
+    tracks = list(
+        track_sequence(list(dets.frames), cams, TrackConfig(mode=track_mode), images=images)
+    )
     t_track = (time.process_time() - t0) / n
-    kps = [{p.id: np.where(p.keypoints3d[:, 3:4] > 0, p.keypoints3d[:, :3], np.nan)
-            for p in ft.people} for ft in tracks]
-    result = RunResult(name or f"track={track_mode}", kps, None, _detection_ids(tracks, dets),
-                       {"track": t_track})
+    kps = [
+        {p.id: np.where(p.keypoints3d[:, 3:4] > 0, p.keypoints3d[:, :3], np.nan) for p in ft.people}
+        for ft in tracks
+    ]
+    result = RunResult(
+        name or f"track={track_mode}", kps, None, _detection_ids(tracks, dets), {"track": t_track}
+    )
     model = model if model is not None else scene.model
     if fit and model is not None:
         from closecap.fit import FitConfig, fit_sequence
@@ -127,10 +136,12 @@ def run_pipeline(scene: Scene, dets: SynthDetections, track_mode: str = "geometr
         for fb in bodies:
             kd, vd = {}, {}
             if fb.people:
-                o = model.forward(np.stack([b.poses for b in fb.people]),
-                                  np.stack([b.shapes for b in fb.people]),
-                                  np.stack([b.Rh for b in fb.people]),
-                                  np.stack([b.Th for b in fb.people]))
+                o = model.forward(
+                    np.stack([b.poses for b in fb.people]),
+                    np.stack([b.shapes for b in fb.people]),
+                    np.stack([b.Rh for b in fb.people]),
+                    np.stack([b.Th for b in fb.people]),
+                )
                 for i, b in enumerate(fb.people):
                     kd[b.id], vd[b.id] = o.keypoints[i], o.vertices[i]
             result.keypoints.append(kd)
@@ -138,8 +149,13 @@ def run_pipeline(scene: Scene, dets: SynthDetections, track_mode: str = "geometr
     return result
 
 
-def evaluate(scene: Scene, dets: SynthDetections, result: RunResult,
-             markers: np.ndarray | None = None, penetration: str = "auto") -> dict:
+def evaluate(
+    scene: Scene,
+    dets: SynthDetections,
+    result: RunResult,
+    markers: np.ndarray | None = None,
+    penetration: str = "auto",
+) -> dict:
     """Score ``result`` on ``scene`` (see the module docstring). Errors in mm.
 
     penetration: "exact", "fast" or "auto" (exact for small meshes, V x F < 4e6)."""
@@ -150,8 +166,7 @@ def evaluate(scene: Scene, dets: SynthDetections, result: RunResult,
     missed = total = 0
     total_verts = 0
     if penetration == "auto" and scene.model is not None:
-        penetration = "exact" if scene.model.num_vertices * len(scene.model.faces) < 4e6 \
-            else "fast"
+        penetration = "exact" if scene.model.num_vertices * len(scene.model.faces) < 4e6 else "fast"
     if markers is None and scene.model is not None and result.vertices is not None:
         markers = model_marker_vertices(scene.model)
     for f in range(F):
@@ -165,8 +180,11 @@ def evaluate(scene: Scene, dets: SynthDetections, result: RunResult,
         valid_g = np.isfinite(gt[gt_ids]).all(-1)
         # mean distance over the joints both have (NaN = not estimated)
         dist = keypoint_distance_matrix(np.nan_to_num(gt[gt_ids]), pk, valid_g)
-        rows, cols = linear_sum_assignment(np.where(np.isfinite(dist), dist, 1e9)) \
-            if dist.size else (np.zeros(0, int), np.zeros(0, int))
+        rows, cols = (
+            linear_sum_assignment(np.where(np.isfinite(dist), dist, 1e9))
+            if dist.size
+            else (np.zeros(0, int), np.zeros(0, int))
+        )
         ok = np.isfinite(dist[rows, cols]) if dist.size else np.zeros(0, bool)
         rows, cols = rows[ok], cols[ok]
         missed += len(gt_ids) - len(rows)
@@ -193,8 +211,9 @@ def evaluate(scene: Scene, dets: SynthDetections, result: RunResult,
                 for a, va in enumerate(meshes):
                     for b, vb in enumerate(meshes):
                         if a != b:
-                            depths.append(penetration_depths(va, vb, scene.model.faces,
-                                                             method=penetration))
+                            depths.append(
+                                penetration_depths(va, vb, scene.model.faces, method=penetration)
+                            )
                             total_verts += len(va)
     row: dict = {"method": result.name}
     if pairs_pred:
@@ -233,21 +252,31 @@ def ground_truth_penetration(scene: Scene, method: str = "auto", step: int = 1) 
         return {}
     if method == "auto":
         method = "exact" if scene.model.num_vertices * len(scene.model.faces) < 4e6 else "fast"
-    pens = [interpenetration(scene.vertices(f), scene.model.faces, method)
-            for f in range(0, scene.num_frames, step)]
-    return {"pen_max": max(p.max for p in pens) * 1000,
-            "pen_p95": float(np.mean([p.p95 for p in pens]) * 1000)}
+    pens = [
+        interpenetration(scene.vertices(f), scene.model.faces, method)
+        for f in range(0, scene.num_frames, step)
+    ]
+    return {
+        "pen_max": max(p.max for p in pens) * 1000,
+        "pen_p95": float(np.mean([p.p95 for p in pens]) * 1000),
+    }
 
 
 # ----------------------------------------------------------------------------- formatting
 
 COLUMNS = (
-    ("mpjpe", "MPJPE mm", "{:.1f}"), ("mpjpe_std", "std", "{:.1f}"),
-    ("pa_mpjpe", "PA-MPJPE mm", "{:.1f}"), ("pve", "PVE mm", "{:.1f}"),
-    ("marker_mean", "marker mm", "{:.1f}"), ("marker_std", "marker std", "{:.1f}"),
-    ("miss", "missed", "{:.1%}"), ("id_switches_3d", "ID sw. 3D", "{:d}"),
-    ("idf1_3d", "IDF1 3D", "{:.3f}"), ("id_switches_2d", "ID sw. 2D", "{:d}"),
-    ("idf1_2d", "IDF1 2D", "{:.3f}"), ("pen_max", "pen. max mm", "{:.1f}"),
+    ("mpjpe", "MPJPE mm", "{:.1f}"),
+    ("mpjpe_std", "std", "{:.1f}"),
+    ("pa_mpjpe", "PA-MPJPE mm", "{:.1f}"),
+    ("pve", "PVE mm", "{:.1f}"),
+    ("marker_mean", "marker mm", "{:.1f}"),
+    ("marker_std", "marker std", "{:.1f}"),
+    ("miss", "missed", "{:.1%}"),
+    ("id_switches_3d", "ID sw. 3D", "{:d}"),
+    ("idf1_3d", "IDF1 3D", "{:.3f}"),
+    ("id_switches_2d", "ID sw. 2D", "{:d}"),
+    ("idf1_2d", "IDF1 2D", "{:.3f}"),
+    ("pen_max", "pen. max mm", "{:.1f}"),
     ("pen_p95", "pen. p95 mm", "{:.1f}"),
 )
 
@@ -263,8 +292,7 @@ def _fmt(value, spec: str) -> str:
         return str(value)
 
 
-def markdown_table(rows: list[dict], first: str, first_title: str,
-                   columns=COLUMNS) -> str:
+def markdown_table(rows: list[dict], first: str, first_title: str, columns=COLUMNS) -> str:
     """A Markdown table with one row per dict; columns absent from every row are left out."""
     cols = [c for c in columns if any(c[0] in r for r in rows)]
     head = [first_title] + [c[1] for c in cols]
@@ -282,7 +310,8 @@ def timing_table(rows: list[dict]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [str(r["method"])] + [
-            f"{r['t_' + s] * 1000:.1f}" if f"t_{s}" in r else "-" for s in stages]
+            f"{r['t_' + s] * 1000:.1f}" if f"t_{s}" in r else "-" for s in stages
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -299,6 +328,8 @@ def machine_line() -> str:
         pass
     import os
 
-    return (f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.system()} "
-            f"{platform.python_implementation()} {platform.python_version()}, {cpu}, "
-            f"{os.cpu_count()} CPUs")
+    return (
+        f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.system()} "
+        f"{platform.python_implementation()} {platform.python_version()}, {cpu}, "
+        f"{os.cpu_count()} CPUs"
+    )

@@ -19,45 +19,73 @@ import numpy as np
 from closecap.keypoints import COCO23_NAMES
 
 JOINTS = (
-    "pelvis", "spine", "neck", "head",
-    "left_shoulder", "left_elbow", "left_wrist",
-    "right_shoulder", "right_elbow", "right_wrist",
-    "left_hip", "left_knee", "left_ankle",
-    "right_hip", "right_knee", "right_ankle",
+    "pelvis",
+    "spine",
+    "neck",
+    "head",
+    "left_shoulder",
+    "left_elbow",
+    "left_wrist",
+    "right_shoulder",
+    "right_elbow",
+    "right_wrist",
+    "left_hip",
+    "left_knee",
+    "left_ankle",
+    "right_hip",
+    "right_knee",
+    "right_ankle",
 )
 PARENTS = (-1, 0, 1, 2, 2, 4, 5, 2, 7, 8, 0, 10, 11, 0, 13, 14)
 # Rest joint positions (x = person's left, -y = forward, z = up), metres.
 _REST = {
-    "pelvis": (0, 0, 0.95), "spine": (0, 0, 1.2), "neck": (0, 0, 1.5), "head": (0, 0, 1.62),
-    "left_shoulder": (0.19, 0, 1.45), "left_elbow": (0.45, 0, 1.42),
+    "pelvis": (0, 0, 0.95),
+    "spine": (0, 0, 1.2),
+    "neck": (0, 0, 1.5),
+    "head": (0, 0, 1.62),
+    "left_shoulder": (0.19, 0, 1.45),
+    "left_elbow": (0.45, 0, 1.42),
     "left_wrist": (0.7, 0, 1.4),
-    "right_shoulder": (-0.19, 0, 1.45), "right_elbow": (-0.45, 0, 1.42),
+    "right_shoulder": (-0.19, 0, 1.45),
+    "right_elbow": (-0.45, 0, 1.42),
     "right_wrist": (-0.7, 0, 1.4),
-    "left_hip": (0.1, 0, 0.92), "left_knee": (0.11, 0, 0.5), "left_ankle": (0.12, 0, 0.08),
-    "right_hip": (-0.1, 0, 0.92), "right_knee": (-0.11, 0, 0.5), "right_ankle": (-0.12, 0, 0.08),
+    "left_hip": (0.1, 0, 0.92),
+    "left_knee": (0.11, 0, 0.5),
+    "left_ankle": (0.12, 0, 0.08),
+    "right_hip": (-0.1, 0, 0.92),
+    "right_knee": (-0.11, 0, 0.5),
+    "right_ankle": (-0.12, 0, 0.08),
 }
 # Boxes: (from joint, to joint, half width, skinning joint)
 _BOXES = (
-    ("pelvis", "neck", 0.14, "spine"), ("neck", "head", 0.05, "neck"),
+    ("pelvis", "neck", 0.14, "spine"),
+    ("neck", "head", 0.05, "neck"),
     ("left_shoulder", "left_elbow", 0.045, "left_shoulder"),
     ("left_elbow", "left_wrist", 0.04, "left_elbow"),
     ("right_shoulder", "right_elbow", 0.045, "right_shoulder"),
     ("right_elbow", "right_wrist", 0.04, "right_elbow"),
-    ("left_hip", "left_knee", 0.065, "left_hip"), ("left_knee", "left_ankle", 0.05, "left_knee"),
+    ("left_hip", "left_knee", 0.065, "left_hip"),
+    ("left_knee", "left_ankle", 0.05, "left_knee"),
     ("right_hip", "right_knee", 0.065, "right_hip"),
     ("right_knee", "right_ankle", 0.05, "right_knee"),
 )
 # COCO23 keypoints: (position, skinning joint)
 _KEYPOINTS = {
-    "nose": ((0, -0.1, 1.66), "head"), "left_eye": ((0.035, -0.08, 1.7), "head"),
-    "right_eye": ((-0.035, -0.08, 1.7), "head"), "left_ear": ((0.08, 0, 1.67), "head"),
+    "nose": ((0, -0.1, 1.66), "head"),
+    "left_eye": ((0.035, -0.08, 1.7), "head"),
+    "right_eye": ((-0.035, -0.08, 1.7), "head"),
+    "left_ear": ((0.08, 0, 1.67), "head"),
     "right_ear": ((-0.08, 0, 1.67), "head"),
     "left_shoulder": ((0.19, 0, 1.45), "left_shoulder"),
     "right_shoulder": ((-0.19, 0, 1.45), "right_shoulder"),
-    "left_elbow": ((0.45, 0, 1.42), "left_elbow"), "right_elbow": ((-0.45, 0, 1.42), "right_elbow"),
-    "left_wrist": ((0.7, 0, 1.4), "left_wrist"), "right_wrist": ((-0.7, 0, 1.4), "right_wrist"),
-    "left_hip": ((0.1, 0, 0.92), "left_hip"), "right_hip": ((-0.1, 0, 0.92), "right_hip"),
-    "left_knee": ((0.11, 0, 0.5), "left_knee"), "right_knee": ((-0.11, 0, 0.5), "right_knee"),
+    "left_elbow": ((0.45, 0, 1.42), "left_elbow"),
+    "right_elbow": ((-0.45, 0, 1.42), "right_elbow"),
+    "left_wrist": ((0.7, 0, 1.4), "left_wrist"),
+    "right_wrist": ((-0.7, 0, 1.4), "right_wrist"),
+    "left_hip": ((0.1, 0, 0.92), "left_hip"),
+    "right_hip": ((-0.1, 0, 0.92), "right_hip"),
+    "left_knee": ((0.11, 0, 0.5), "left_knee"),
+    "right_knee": ((-0.11, 0, 0.5), "right_knee"),
     "left_ankle": ((0.12, 0, 0.08), "left_ankle"),
     "right_ankle": ((-0.12, 0, 0.08), "right_ankle"),
     "left_big_toe": ((0.1, -0.18, 0.02), "left_ankle"),
@@ -69,10 +97,22 @@ _KEYPOINTS = {
 }
 # Outward triangles of a box whose corner index is 4*(w>0) + 2*(u>0) + (v>0) for a
 # right-handed frame (w, u, v).
-_BOX_FACES = np.array([
-    [0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-    [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3],
-])
+_BOX_FACES = np.array(
+    [
+        [0, 1, 3],
+        [0, 3, 2],
+        [4, 6, 7],
+        [4, 7, 5],
+        [0, 4, 5],
+        [0, 5, 1],
+        [2, 3, 7],
+        [2, 7, 6],
+        [0, 2, 6],
+        [0, 6, 4],
+        [1, 5, 7],
+        [1, 7, 3],
+    ]
+)
 
 
 def _box(a: np.ndarray, b: np.ndarray, half: float, pad: float) -> np.ndarray:
@@ -131,14 +171,20 @@ def _arrays() -> dict:
         w, *_ = np.linalg.lstsq(A, np.append(rest[j], 1.0), rcond=None)
         jreg[j, near] = w
     shapedirs = np.zeros((nv, 3, 2))
-    shapedirs[:, :, 0] = 0.1 * (v - [0, 0, 0])            # overall scale about the feet
+    shapedirs[:, :, 0] = 0.1 * (v - [0, 0, 0])  # overall scale about the feet
     shapedirs[:, :, 1] = 0.2 * (v - np.concatenate(girth))
     shapedirs[:, 2, 1] = 0.0
     kt = np.stack([np.array(PARENTS), np.arange(len(JOINTS))])
     return {
-        "v_template": v, "shapedirs": shapedirs, "J_regressor": jreg, "weights": weights,
-        "kintree_table": kt, "f": np.concatenate(faces), "joint_names": np.array(JOINTS),
-        "up_axis": "z", "keypoint_regressor": kreg,
+        "v_template": v,
+        "shapedirs": shapedirs,
+        "J_regressor": jreg,
+        "weights": weights,
+        "kintree_table": kt,
+        "f": np.concatenate(faces),
+        "joint_names": np.array(JOINTS),
+        "up_axis": "z",
+        "keypoint_regressor": kreg,
     }
 
 
@@ -147,4 +193,3 @@ def toy_body_model():
     from closecap.body import build_model
 
     return build_model(dict(_arrays()), path="<toy body>", name="toy")
-

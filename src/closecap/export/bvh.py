@@ -22,8 +22,7 @@ from scipy.spatial.transform import Rotation
 from closecap.io.atomic import atomic_write_bytes
 
 
-def _end_site(rest_joints: np.ndarray, parents: np.ndarray, j: int, W: np.ndarray
-              ) -> np.ndarray:
+def _end_site(rest_joints: np.ndarray, parents: np.ndarray, j: int, W: np.ndarray) -> np.ndarray:
     """(3,) End Site offset of leaf joint ``j`` in the BVH frame: it continues the parent
     bone by a quarter of its length (2-10 cm), so a leaf bone (head, hands, feet) points the
     right way in Blender and MotionBuilder; straight up (+Y) for a lone root."""
@@ -60,10 +59,17 @@ def _bvh_names(joint_names, J: int) -> list[str]:
     return out
 
 
-def write_bvh(path: str | Path, rest_joints: np.ndarray, parents: np.ndarray,
-              poses: np.ndarray, Rh: np.ndarray, Th: np.ndarray, fps: float,
-              joint_names: list[str] | tuple[str, ...] | None = None,
-              world_to_bvh: np.ndarray | None = None) -> None:
+def write_bvh(
+    path: str | Path,
+    rest_joints: np.ndarray,
+    parents: np.ndarray,
+    poses: np.ndarray,
+    Rh: np.ndarray,
+    Th: np.ndarray,
+    fps: float,
+    joint_names: list[str] | tuple[str, ...] | None = None,
+    world_to_bvh: np.ndarray | None = None,
+) -> None:
     """Write one person's motion as BVH.
 
     rest_joints: (J, 3) shaped rest joints in the model frame, metres.
@@ -88,8 +94,9 @@ def write_bvh(path: str | Path, rest_joints: np.ndarray, parents: np.ndarray,
             lines.append(f"ROOT {names[j]}")
             lines.append(f"{ind}{{")
             lines.append(f"{ind}  OFFSET 0.000000 0.000000 0.000000")
-            lines.append(f"{ind}  CHANNELS 6 Xposition Yposition Zposition "
-                         "Zrotation Xrotation Yrotation")
+            lines.append(
+                f"{ind}  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"
+            )
         else:
             off = W @ (rest_joints[j] - rest_joints[parents[j]])
             lines.append(f"{ind}JOINT {names[j]}")
@@ -113,19 +120,24 @@ def write_bvh(path: str | Path, rest_joints: np.ndarray, parents: np.ndarray,
     # The root's world rotation and position: W R(Rh) [R(pose_root) at J_root] + W Th.
     # Offsets are written in the BVH frame (W @ model offset), so every local rotation is
     # conjugated by W: R_bvh = W R W^T.
-    R_glob = Rotation.from_matrix(W) * Rotation.from_rotvec(Rh) * Rotation.from_rotvec(
-        poses[:, root]) * Rotation.from_matrix(W.T)
-    root_pos = (Rotation.from_rotvec(Rh).apply(np.tile(rest_joints[root], (T, 1)))
-                + Th) @ W.T
+    R_glob = (
+        Rotation.from_matrix(W)
+        * Rotation.from_rotvec(Rh)
+        * Rotation.from_rotvec(poses[:, root])
+        * Rotation.from_matrix(W.T)
+    )
+    root_pos = (Rotation.from_rotvec(Rh).apply(np.tile(rest_joints[root], (T, 1))) + Th) @ W.T
     eul = np.zeros((T, J, 3))
     eul[:, root] = _euler_zxy_deg(R_glob)
     for j in range(J):
         if j != root:
-            rj = (Rotation.from_matrix(W) * Rotation.from_rotvec(poses[:, j])
-                  * Rotation.from_matrix(W.T))
+            rj = (
+                Rotation.from_matrix(W)
+                * Rotation.from_rotvec(poses[:, j])
+                * Rotation.from_matrix(W.T)
+            )
             eul[:, j] = _euler_zxy_deg(rj)
     cols = [root_pos] + [eul[:, j] for j in order]
     motion = np.concatenate(cols, axis=1)
     lines += [" ".join(f"{x:.5f}" for x in row) for row in motion]
     atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
-

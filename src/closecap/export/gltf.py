@@ -69,8 +69,14 @@ class _Buffer:
         self.views: list[dict] = []
         self.accessors: list[dict] = []
 
-    def add(self, array: np.ndarray, component: int, kind: str, target: int | None = None,
-            minmax: bool = False) -> int:
+    def add(
+        self,
+        array: np.ndarray,
+        component: int,
+        kind: str,
+        target: int | None = None,
+        minmax: bool = False,
+    ) -> int:
         data = np.ascontiguousarray(array).tobytes()
         pad = (-self.size) % 4
         if pad:
@@ -83,8 +89,12 @@ class _Buffer:
         self.chunks.append(data)
         self.size += len(data)
         count = array.shape[0]
-        acc = {"bufferView": len(self.views) - 1, "componentType": component,
-               "count": int(count), "type": kind}
+        acc = {
+            "bufferView": len(self.views) - 1,
+            "componentType": component,
+            "count": int(count),
+            "type": kind,
+        }
         if minmax:
             flat = array.reshape(count, -1)
             acc["min"] = flat.min(0).astype(float).tolist()
@@ -106,8 +116,7 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return n / np.maximum(norm, 1e-12)
 
 
-def _top_influences(weights: np.ndarray, max_influences: int = 8
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def _top_influences(weights: np.ndarray, max_influences: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """(V, J) weights -> (V, 4 * S) uint16 joint indices and float32 weights, S sets of four.
 
     Keeps each vertex's ``max_influences`` largest weights (4 or 8) in decreasing order,
@@ -134,8 +143,12 @@ def _matrix_to_quat_xyzw(R: np.ndarray) -> list[float]:
     return Rotation.from_matrix(R).as_quat().tolist()
 
 
-def build_glb(people: list[PersonAnimation], fps: float,
-              world_to_gltf: np.ndarray | None = None, max_influences: int = 8) -> bytes:
+def build_glb(
+    people: list[PersonAnimation],
+    fps: float,
+    world_to_gltf: np.ndarray | None = None,
+    max_influences: int = 8,
+) -> bytes:
     """Serialise the people and their animation into GLB bytes.
 
     fps: frames per second (sample ``t`` sits at time ``t / fps`` s); world_to_gltf: (3, 3)
@@ -145,12 +158,13 @@ def build_glb(people: list[PersonAnimation], fps: float,
     if world_to_gltf is None:
         world_to_gltf = np.eye(3)
     buf = _Buffer()
-    nodes: list[dict] = [{"name": "world", "children": [],
-                          "rotation": _matrix_to_quat_xyzw(world_to_gltf)}]
+    nodes: list[dict] = [
+        {"name": "world", "children": [], "rotation": _matrix_to_quat_xyzw(world_to_gltf)}
+    ]
     meshes, skins, materials, samplers, channels = [], [], [], [], []
     mesh_nodes: list[int] = []
     num_frames = max((p.poses.shape[0] for p in people), default=0)
-    times = (np.arange(num_frames, dtype=np.float32) / float(fps))
+    times = np.arange(num_frames, dtype=np.float32) / float(fps)
     t_acc = buf.add(times, _FLOAT, "SCALAR", minmax=True) if num_frames else None
 
     def channel(node: int, path: str, values: np.ndarray, interp: str = "LINEAR") -> None:
@@ -169,8 +183,9 @@ def build_glb(people: list[PersonAnimation], fps: float,
             par = int(p.parents[i])
             offset = p.rest_joints[i] - (p.rest_joints[par] if par >= 0 else 0.0)
             name = p.joint_names[i] if p.joint_names else f"joint_{i}"
-            nodes.append({"name": f"p{p.id}_{name}", "translation": offset.tolist(),
-                          "children": []})
+            nodes.append(
+                {"name": f"p{p.id}_{name}", "translation": offset.tolist(), "children": []}
+            )
         for i in range(J):
             par = int(p.parents[i])
             parent_node = joint_nodes[par] if par >= 0 else person_node
@@ -185,27 +200,50 @@ def build_glb(people: list[PersonAnimation], fps: float,
         jidx, w = _top_influences(np.asarray(p.weights, dtype=float), max_influences)
         attrs = {
             "POSITION": buf.add(v, _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True),
-            "NORMAL": buf.add(_vertex_normals(v.astype(float), p.faces).astype(np.float32),
-                              _FLOAT, "VEC3", _ARRAY_BUFFER),
+            "NORMAL": buf.add(
+                _vertex_normals(v.astype(float), p.faces).astype(np.float32),
+                _FLOAT,
+                "VEC3",
+                _ARRAY_BUFFER,
+            ),
         }
         for s in range(jidx.shape[1] // 4):
-            attrs[f"JOINTS_{s}"] = buf.add(jidx[:, 4 * s:4 * s + 4], _UINT16, "VEC4",
-                                           _ARRAY_BUFFER)
-            attrs[f"WEIGHTS_{s}"] = buf.add(w[:, 4 * s:4 * s + 4], _FLOAT, "VEC4",
-                                            _ARRAY_BUFFER)
+            attrs[f"JOINTS_{s}"] = buf.add(
+                jidx[:, 4 * s : 4 * s + 4], _UINT16, "VEC4", _ARRAY_BUFFER
+            )
+            attrs[f"WEIGHTS_{s}"] = buf.add(w[:, 4 * s : 4 * s + 4], _FLOAT, "VEC4", _ARRAY_BUFFER)
         ind = buf.add(f, _UINT32, "SCALAR", _ELEMENT_ARRAY_BUFFER)
-        materials.append({"name": f"person_{p.id}", "doubleSided": True,
-                          "pbrMetallicRoughness": {"baseColorFactor": [*p.color, 1.0],
-                                                   "metallicFactor": 0.0,
-                                                   "roughnessFactor": 0.7}})
-        meshes.append({"name": f"body_{p.id}", "primitives": [
-            {"attributes": attrs, "indices": ind, "material": len(materials) - 1}]})
+        materials.append(
+            {
+                "name": f"person_{p.id}",
+                "doubleSided": True,
+                "pbrMetallicRoughness": {
+                    "baseColorFactor": [*p.color, 1.0],
+                    "metallicFactor": 0.0,
+                    "roughnessFactor": 0.7,
+                },
+            }
+        )
+        meshes.append(
+            {
+                "name": f"body_{p.id}",
+                "primitives": [
+                    {"attributes": attrs, "indices": ind, "material": len(materials) - 1}
+                ],
+            }
+        )
         ibm = np.tile(np.eye(4, dtype=np.float32), (J, 1, 1))
         ibm[:, :3, 3] = -p.rest_joints
         ibm_acc = buf.add(np.transpose(ibm, (0, 2, 1)).reshape(J, 16), _FLOAT, "MAT4")
         root = int(np.flatnonzero(np.asarray(p.parents) < 0)[0])
-        skins.append({"name": f"skin_{p.id}", "joints": joint_nodes,
-                      "inverseBindMatrices": ibm_acc, "skeleton": joint_nodes[root]})
+        skins.append(
+            {
+                "name": f"skin_{p.id}",
+                "joints": joint_nodes,
+                "inverseBindMatrices": ibm_acc,
+                "skeleton": joint_nodes[root],
+            }
+        )
         # A skinned mesh ignores its own node's transform and its parents' (the joints carry
         # everything), so it sits at the scene root with no transform (validator rule
         # NODE_SKINNED_MESH_NON_ROOT).
@@ -245,15 +283,24 @@ def build_glb(people: list[PersonAnimation], fps: float,
     js = json.dumps(gltf, separators=(",", ":")).encode()
     js += b" " * ((-len(js)) % 4)
     total = 12 + 8 + len(js) + 8 + len(blob)
-    return b"".join([
-        struct.pack("<4sII", b"glTF", 2, total),
-        struct.pack("<I4s", len(js), b"JSON"), js,
-        struct.pack("<I4s", len(blob), b"BIN\0"), blob,
-    ])
+    return b"".join(
+        [
+            struct.pack("<4sII", b"glTF", 2, total),
+            struct.pack("<I4s", len(js), b"JSON"),
+            js,
+            struct.pack("<I4s", len(blob), b"BIN\0"),
+            blob,
+        ]
+    )
 
 
-def write_scene_glb(path: str | Path, people: list[PersonAnimation], fps: float,
-                    world_to_gltf: np.ndarray | None = None, max_influences: int = 8) -> None:
+def write_scene_glb(
+    path: str | Path,
+    people: list[PersonAnimation],
+    fps: float,
+    world_to_gltf: np.ndarray | None = None,
+    max_influences: int = 8,
+) -> None:
     """Write the animated scene atomically to ``path`` (``.glb``); arguments as build_glb."""
     atomic_write_bytes(path, build_glb(people, fps, world_to_gltf, max_influences))
 
@@ -264,6 +311,6 @@ def read_glb_json(data: bytes) -> tuple[dict, bytes]:
     if magic != b"glTF" or version != 2:
         raise ValueError("not a glTF 2.0 binary")
     jlen, _ = struct.unpack_from("<I4s", data, 12)
-    doc = json.loads(data[20:20 + jlen])
+    doc = json.loads(data[20 : 20 + jlen])
     blen, _ = struct.unpack_from("<I4s", data, 20 + jlen)
-    return doc, data[28 + jlen:28 + jlen + blen]
+    return doc, data[28 + jlen : 28 + jlen + blen]

@@ -22,13 +22,23 @@ def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None
     atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
 
 
-def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray,
-              color: tuple[int, int, int] | None = None) -> None:
+def write_ply(
+    path: str | Path,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    color: tuple[int, int, int] | None = None,
+) -> None:
     """Write a triangle mesh as binary little-endian PLY (optionally one vertex colour)."""
     v = np.asarray(vertices, dtype="<f4")
     f = np.asarray(faces, dtype="<i4")
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(v)}",
-              "property float x", "property float y", "property float z"]
+    header = [
+        "ply",
+        "format binary_little_endian 1.0",
+        f"element vertex {len(v)}",
+        "property float x",
+        "property float y",
+        "property float z",
+    ]
     if color is not None:
         header += ["property uchar red", "property uchar green", "property uchar blue"]
     header += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]

@@ -7,5 +7,4 @@
 from closecap.fit.config import DEFAULT_STAGES, PAPER_STAGES, FitConfig, Stage
 from closecap.fit.sequence import SequenceFitter, fit_sequence
 
-__all__ = ["FitConfig", "Stage", "PAPER_STAGES", "DEFAULT_STAGES", "fit_sequence",
-           "SequenceFitter"]
+__all__ = ["FitConfig", "Stage", "PAPER_STAGES", "DEFAULT_STAGES", "fit_sequence", "SequenceFitter"]

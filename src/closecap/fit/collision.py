@@ -96,16 +96,16 @@ def model_radii(model, shrink: float = 0.005, min_fraction: float = 0.6) -> np.n
     from scipy.spatial import cKDTree
 
     J, nb = int(model.num_joints), int(model.num_betas)
-    out = model.forward(np.zeros((1, J * 3)), np.zeros((1, nb)), np.zeros((1, 3)),
-                        np.zeros((1, 3)))
+    out = model.forward(np.zeros((1, J * 3)), np.zeros((1, nb)), np.zeros((1, 3)), np.zeros((1, 3)))
     verts = np.asarray(out.vertices[0])
     centres = sphere_centres(np.asarray(out.keypoints))[0]
     depth, _ = cKDTree(verts).query(centres)
     return np.clip(depth - shrink, min_fraction * SPHERE_RADII, SPHERE_RADII)
 
 
-def overlap_pairs(ca: np.ndarray, cb: np.ndarray, margin: float = 0.0,
-                  radii: np.ndarray | None = None):
+def overlap_pairs(
+    ca: np.ndarray, cb: np.ndarray, margin: float = 0.0, radii: np.ndarray | None = None
+):
     """Overlapping sphere pairs of two bodies with centres ca, cb (S, 3).
 
     radii: (S,) sphere radii (default :data:`SPHERE_RADII`).
@@ -142,8 +142,9 @@ def collision_rows(
     return r, Ja, Jb
 
 
-def max_overlap(Xa: np.ndarray, Xb: np.ndarray, margin: float = 0.0,
-                radii: np.ndarray | None = None) -> float:
+def max_overlap(
+    Xa: np.ndarray, Xb: np.ndarray, margin: float = 0.0, radii: np.ndarray | None = None
+) -> float:
     """Deepest sphere overlap (metres, 0 if none) between bodies with keypoints (23, 3)."""
     ca = sphere_centres(Xa[None])[0]
     cb = sphere_centres(Xb[None])[0]

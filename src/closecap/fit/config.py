@@ -129,8 +129,9 @@ class FitConfig:
     sigma_rel: float | None = 0.15
     sigma_min_px: float = 8.0
     stages: tuple[Stage, ...] = DEFAULT_STAGES
-    warm_stage: Stage = field(default_factory=lambda: Stage(4.78, 5.0, 6, cost_rtol=1e-3,
-                                                            final_rtol=2e-2))
+    warm_stage: Stage = field(
+        default_factory=lambda: Stage(4.78, 5.0, 6, cost_rtol=1e-3, final_rtol=2e-2)
+    )
     solver: str = "dogleg"
     step_tol: float = 1e-4
     cost_rtol: float = 1e-4
@@ -164,8 +165,9 @@ class FitConfig:
         if self.solver not in ("dogleg", "lm"):
             raise CloseCapError(f"unknown solver {self.solver!r}", fix="use 'dogleg' or 'lm'")
         if self.collision_proxy not in ("surface", "spheres"):
-            raise CloseCapError(f"unknown collision proxy {self.collision_proxy!r}",
-                                fix="use surface|spheres")
+            raise CloseCapError(
+                f"unknown collision proxy {self.collision_proxy!r}", fix="use surface|spheres"
+            )
         if self.shape not in ("sequence", "frame"):
             raise CloseCapError(f"unknown shape mode {self.shape!r}", fix="use sequence|frame")
         if not self.stages:

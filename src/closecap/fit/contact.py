@@ -184,12 +184,25 @@ def _build_proxy(model, num_samples: int) -> SurfaceProxy:
     part = np.argmax(weights, axis=1)  # non-decreasing (samples are ordered by part)
     part_starts = np.flatnonzero(np.r_[True, np.diff(part) != 0])
     return SurfaceProxy(
-        index=idx, rest=vt[idx], shapedirs=sd[idx].reshape(len(idx) * 3, nb),
+        index=idx,
+        rest=vt[idx],
+        shapedirs=sd[idx].reshape(len(idx) * 3, nb),
         posedirs=None if pd is None else np.asarray(pd, float)[idx].reshape(len(idx) * 3, -1),
-        normals=normals, pk=pk, pj=pj, pw=weights[pk, pj],
-        W=weights, Wsub=weights @ subtree, j0=j0, js=js.reshape(nj * 3, nb), bone_js=bone_js,
-        subtree=subtree, order=lbs.tree_order(parents), parents=parents,
-        part_starts=part_starts, part_of=np.unique(part, return_inverse=True)[1])
+        normals=normals,
+        pk=pk,
+        pj=pj,
+        pw=weights[pk, pj],
+        W=weights,
+        Wsub=weights @ subtree,
+        j0=j0,
+        js=js.reshape(nj * 3, nb),
+        bone_js=bone_js,
+        subtree=subtree,
+        order=lbs.tree_order(parents),
+        parents=parents,
+        part_starts=part_starts,
+        part_of=np.unique(part, return_inverse=True)[1],
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -245,6 +258,7 @@ class PosedSurface:
     def jl_rh(self) -> np.ndarray:
         return self.local_jl[:, -1]
 
+
 def _turn_normals(blend: np.ndarray, rest: np.ndarray) -> np.ndarray:
     """Rest normals (..., 3) turned by blended rotations (..., 3, 3), renormalised."""
     n = np.einsum("...cd,...d->...c", blend, rest)
@@ -296,13 +310,25 @@ def pose_surface(proxy: SurfaceProxy, poses, betas, Rh, Th) -> PosedSurface:
     blend = tr[..., :3]
     points = np.einsum("bkcd,bkd->bkc", blend, shaped)
     points += tr[..., 3]
-    return PosedSurface(points=points, blend=blend, shaped=shaped, joints=joints, rot=g_rot,
-                       t=g_t, offset=offset, local_jl=jl, rot_h=r_h, Th=Th,
-                       rest_normals=proxy.normals, parents=proxy.parents)
+    return PosedSurface(
+        points=points,
+        blend=blend,
+        shaped=shaped,
+        joints=joints,
+        rot=g_rot,
+        t=g_t,
+        offset=offset,
+        local_jl=jl,
+        rot_h=r_h,
+        Th=Th,
+        rest_normals=proxy.normals,
+        parents=proxy.parents,
+    )
 
 
-def surface_jacobian(proxy: SurfaceProxy, posed: PosedSurface, unit: int, idx: np.ndarray,
-                     betas: bool = True) -> np.ndarray:
+def surface_jacobian(
+    proxy: SurfaceProxy, posed: PosedSurface, unit: int, idx: np.ndarray, betas: bool = True
+) -> np.ndarray:
     """d points[unit, idx] / d [poses, betas, Rh, Th]: (n, 3, J*3 + nb + 6).
 
     The model's column order (that of ``BodyModel.keypoints_jacobian``); the beta columns
@@ -332,11 +358,11 @@ def surface_jacobian(proxy: SurfaceProxy, posed: PosedSurface, unit: int, idx: n
     # d p / d Rh[a] = Jl(Rh)[:, a] x (p - Th)
     v = (posed.points[unit, idx] - posed.Th[unit])[:, :, None]  # (n, 3, 1)
     jl = posed.jl_rh[unit]  # (3[c], 3[a])
-    rh = out[:, :, nj * 3 + nb: nj * 3 + nb + 3]
+    rh = out[:, :, nj * 3 + nb : nj * 3 + nb + 3]
     rh[:, 0] = jl[1] * v[:, 2] - jl[2] * v[:, 1]
     rh[:, 1] = jl[2] * v[:, 0] - jl[0] * v[:, 2]
     rh[:, 2] = jl[0] * v[:, 1] - jl[1] * v[:, 0]
-    out[:, :, nj * 3 + nb + 3:] = np.eye(3)
+    out[:, :, nj * 3 + nb + 3 :] = np.eye(3)
     if betas and nb:
         # the (sample, joint) pairs of the selected samples: pk is sorted, each a run
         starts = np.searchsorted(proxy.pk, idx)
@@ -351,7 +377,7 @@ def surface_jacobian(proxy: SurfaceProxy, posed: PosedSurface, unit: int, idx: n
         np.add.at(dbeta, row, t1)
         gb = np.matmul(posed.parent_rot[unit], proxy.bone_js)  # (J, 3, nb)
         dbeta += np.einsum("km,mcn->kcn", wsub, gb)
-        out[:, :, nj * 3: nj * 3 + nb] = dbeta
+        out[:, :, nj * 3 : nj * 3 + nb] = dbeta
     return out
 
 
@@ -370,10 +396,17 @@ def _in_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.flatnonzero(((p >= lo) & (p <= hi)).all(1))
 
 
-def find_contacts(pa: np.ndarray, pb: np.ndarray, nb: np.ndarray, margin: float = 0.0,
-                  max_depth: float = 0.08, na: np.ndarray | None = None,
-                  max_cos: float = FACING_COS, cand_a: np.ndarray | None = None,
-                  cand_b: np.ndarray | None = None) -> Contacts:
+def find_contacts(
+    pa: np.ndarray,
+    pb: np.ndarray,
+    nb: np.ndarray,
+    margin: float = 0.0,
+    max_depth: float = 0.08,
+    na: np.ndarray | None = None,
+    max_cos: float = FACING_COS,
+    cand_a: np.ndarray | None = None,
+    cand_b: np.ndarray | None = None,
+) -> Contacts:
     """Samples of a (pa (N, 3)) behind the tangent plane of their nearest sample of b
     (pb (M, 3), outward normals nb (M, 3)), within ``max_depth`` of it (metres).
 
@@ -409,12 +442,15 @@ def find_contacts(pa: np.ndarray, pb: np.ndarray, nb: np.ndarray, margin: float 
 
 def part_boxes(proxy: SurfaceProxy, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned boxes (..., Q, 3) lo, hi of each part's samples; points (..., N, 3)."""
-    return (np.minimum.reduceat(points, proxy.part_starts, axis=-2),
-            np.maximum.reduceat(points, proxy.part_starts, axis=-2))
+    return (
+        np.minimum.reduceat(points, proxy.part_starts, axis=-2),
+        np.maximum.reduceat(points, proxy.part_starts, axis=-2),
+    )
 
 
-def near_parts(proxy: SurfaceProxy, pa: np.ndarray, pb: np.ndarray, pad: float
-               ) -> tuple[np.ndarray, np.ndarray]:
+def near_parts(
+    proxy: SurfaceProxy, pa: np.ndarray, pb: np.ndarray, pad: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Samples of a and of b whose part boxes come within ``pad`` of a part box of the
     other body (the cheap gate: limbs and torsos far from the other person drop out)."""
     lo_a, hi_a = part_boxes(proxy, pa)
@@ -458,12 +494,10 @@ def _facing_pairs(A, NA, B, NB, ca, cb, margin, max_depth, band):
     """Both directions over candidate sets with one distance matrix: (i, j, e, n) of a's
     samples in b, then of b's samples in a (i the penetrating body's sample). A (n, 3),
     NA (n, 3): a's candidate points ``ca`` (n,) and their normals; B, NB, cb: b's."""
-    d2 = (np.einsum("ij,ij->i", A, A)[:, None] + np.einsum("ij,ij->i", B, B)[None]
-          - 2.0 * A @ B.T)
+    d2 = np.einsum("ij,ij->i", A, A)[:, None] + np.einsum("ij,ij->i", B, B)[None] - 2.0 * A @ B.T
     lim = (max_depth + margin) ** 2
     out = []
-    for P, NP, Q, NQ, cp, cq, d in ((A, NA, B, NB, ca, cb, d2),
-                                    (B, NB, A, NA, cb, ca, d2.T)):
+    for P, NP, Q, NQ, cp, cq, d in ((A, NA, B, NB, ca, cb, d2), (B, NB, A, NA, cb, ca, d2.T)):
         k = np.argmin(d, axis=1)
         near = d[np.arange(len(k)), k] <= lim
         nq = NQ[k]
@@ -473,9 +507,19 @@ def _facing_pairs(A, NA, B, NB, ca, cb, margin, max_depth, band):
     return out
 
 
-def contact_rows(proxy: SurfaceProxy, posed: PosedSurface, a: int, b: int, weight: float,
-                 margin: float = 0.0, max_depth: float = 0.08, betas_a: bool = True,
-                 betas_b: bool = True, band: float = 0.0, gate: bool = True):
+def contact_rows(
+    proxy: SurfaceProxy,
+    posed: PosedSurface,
+    a: int,
+    b: int,
+    weight: float,
+    margin: float = 0.0,
+    max_depth: float = 0.08,
+    betas_a: bool = True,
+    betas_b: bool = True,
+    band: float = 0.0,
+    gate: bool = True,
+):
     """Residual rows of the penetration penalty between bodies a and b of ``posed``.
 
     Returns r (R,), Ja (R, C), Jb (R, C) with C = J*3 + nb + 6 model columns, R the rows
@@ -493,13 +537,23 @@ def contact_rows(proxy: SurfaceProxy, posed: PosedSurface, a: int, b: int, weigh
         ca, cb = near_parts(proxy, pts[a], pts[b], margin + band + GATE_PAD_M)
         if len(ca) == 0 or len(cb) == 0:
             return none
-        ab, ba = _facing_pairs(pts[a, ca], posed.normals_of(a, ca), pts[b, cb],
-                               posed.normals_of(b, cb), ca, cb, margin, max_depth, band)
+        ab, ba = _facing_pairs(
+            pts[a, ca],
+            posed.normals_of(a, ca),
+            pts[b, cb],
+            posed.normals_of(b, cb),
+            ca,
+            cb,
+            margin,
+            max_depth,
+            band,
+        )
     else:
         nrm = posed.normals
-        ab, ba = (astuple(find_contacts(pts[x], pts[y], nrm[y], margin + band, max_depth,
-                                        nrm[x]))
-                  for x, y in ((a, b), (b, a)))
+        ab, ba = (
+            astuple(find_contacts(pts[x], pts[y], nrm[y], margin + band, max_depth, nrm[x]))
+            for x, y in ((a, b), (b, a))
+        )
         ab = ab[:2] + (ab[2] - band, ab[3])
         ba = ba[:2] + (ba[2] - band, ba[3])
     na = len(ab[0])

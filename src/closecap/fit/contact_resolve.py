@@ -60,13 +60,25 @@ class Separation:
 
 
 def _max_depth(proxy, posed, num: int) -> float:
-    return max((contact.max_penetration(proxy, posed, a, b) for a in range(num)
-                for b in range(a + 1, num)), default=0.0)
+    return max(
+        (
+            contact.max_penetration(proxy, posed, a, b)
+            for a in range(num)
+            for b in range(a + 1, num)
+        ),
+        default=0.0,
+    )
 
 
-def separate_bodies(model, poses, betas, Rh, Th, config: SeparationConfig | None = None,
-                    start: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-                    ) -> Separation:
+def separate_bodies(
+    model,
+    poses,
+    betas,
+    Rh,
+    Th,
+    config: SeparationConfig | None = None,
+    start: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> Separation:
     """Separate the P bodies of one frame; poses (P, J*3), betas (P, nb), Rh, Th (P, 3).
 
     start: (poses, Rh, Th) to start the solver from instead of the given parameters (e.g.
@@ -89,14 +101,14 @@ def separate_bodies(model, poses, betas, Rh, Th, config: SeparationConfig | None
     if start is None:
         start = (poses, Rh, Th)
     # local columns [pose_body, Rh, Th] of the model's [poses, betas, Rh, Th]
-    cols = np.r_[3:J3, J3 + nb:J3 + nb + 6]
+    cols = np.r_[3:J3, J3 + nb : J3 + nb + 6]
     root = poses[:, :3]
     radii = collision.model_radii(model)
     pose0 = poses[:, 3:]
 
     def unpack(x):
         b = x.reshape(P, blk)
-        return np.concatenate([root, b[:, :D]], axis=1), b[:, D:D + 3], b[:, D + 3:]
+        return np.concatenate([root, b[:, :D]], axis=1), b[:, D : D + 3], b[:, D + 3 :]
 
     def evaluate(x):
         ps, rh, th = unpack(x)
@@ -106,8 +118,7 @@ def separate_bodies(model, poses, betas, Rh, Th, config: SeparationConfig | None
         g = np.zeros(P * blk)
         e = np.asarray(X) - X0
         wk, wp = cfg.keypoint_weight, cfg.pose_weight
-        cost = 0.5 * wk * float(np.sum(e * e)) + 0.5 * wp * float(np.sum((ps[:, 3:] - pose0)
-                                                                          ** 2))
+        cost = 0.5 * wk * float(np.sum(e * e)) + 0.5 * wp * float(np.sum((ps[:, 3:] - pose0) ** 2))
         for u in range(P):
             s = slice(u * blk, (u + 1) * blk)
             Ju = dX[u].reshape(-1, blk)
@@ -120,12 +131,21 @@ def separate_bodies(model, poses, betas, Rh, Th, config: SeparationConfig | None
         centres, dcentres = collision.sphere_centres(np.asarray(X), dX)
         for a in range(P):
             for b in range(a + 1, P):
-                r, Ja, Jb = contact.contact_rows(proxy, posed, a, b, cfg.contact_weight,
-                                                 cfg.margin, cfg.max_depth, False, False,
-                                                 gate=False)
-                rs, Jas, Jbs = collision.collision_rows(centres[a], dcentres[a], centres[b],
-                                                        dcentres[b], cfg.sphere_weight,
-                                                        radii=radii)
+                r, Ja, Jb = contact.contact_rows(
+                    proxy,
+                    posed,
+                    a,
+                    b,
+                    cfg.contact_weight,
+                    cfg.margin,
+                    cfg.max_depth,
+                    False,
+                    False,
+                    gate=False,
+                )
+                rs, Jas, Jbs = collision.collision_rows(
+                    centres[a], dcentres[a], centres[b], dcentres[b], cfg.sphere_weight, radii=radii
+                )
                 r = np.concatenate([r, rs])
                 if r.size == 0:
                     continue
@@ -141,15 +161,14 @@ def separate_bodies(model, poses, betas, Rh, Th, config: SeparationConfig | None
                 cost += 0.5 * float(r @ r)
         return cost, H, g
 
-    x0 = np.concatenate([np.atleast_2d(start[0])[:, 3:], start[1], start[2]],
-                        axis=1).reshape(-1)
-    res = levenberg_marquardt(evaluate, x0, max_iterations=cfg.iterations, step_tol=1e-7,
-                              cost_rtol=1e-6)
+    x0 = np.concatenate([np.atleast_2d(start[0])[:, 3:], start[1], start[2]], axis=1).reshape(-1)
+    res = levenberg_marquardt(
+        evaluate, x0, max_iterations=cfg.iterations, step_tol=1e-7, cost_rtol=1e-6
+    )
     ps, rh, th = unpack(res.x)
     after = _max_depth(proxy, contact.pose_surface(proxy, ps, betas, rh, th), P)
     X = np.asarray(model.keypoints(ps, betas, rh, th))
-    return Separation(ps, rh, th, before, after, np.linalg.norm(X - X0, axis=-1),
-                      res.iterations)
+    return Separation(ps, rh, th, before, after, np.linalg.norm(X - X0, axis=-1), res.iterations)
 
 
 def separate_motion(model, poses, betas, Rh, Th, config: SeparationConfig | None = None):
@@ -172,7 +191,6 @@ def separate_motion(model, poses, betas, Rh, Th, config: SeparationConfig | None
         res = separate_bodies(model, poses[:, f], betas, Rh[:, f], Th[:, f], config, start)
         out_p[:, f], out_r[:, f], out_t[:, f] = res.poses, res.Rh, res.Th
         moved = res.iterations > 0
-        delta = (res.poses - poses[:, f], res.Rh - Rh[:, f], res.Th - Th[:, f]) if moved \
-            else None
+        delta = (res.poses - poses[:, f], res.Rh - Rh[:, f], res.Th - Th[:, f]) if moved else None
         results.append(res)
     return out_p, out_r, out_t, results

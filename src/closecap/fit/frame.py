@@ -96,10 +96,10 @@ def prepare_person(person, frame: int, cams, config: FitConfig) -> PersonObs | N
     if kp3d.shape != (und.shape[1], 4):
         kp3d = np.zeros((und.shape[1], 4))
     good = (kp3d[:, 3] > config.min_conf) & np.isfinite(kp3d).all(1)
-    init3d = kp3d if np.count_nonzero(good[list(TORSO)]) >= 3 else _monocular_points(
-        cams, und, conf)
-    return PersonObs(int(person.id), frame, und[..., :2], conf, sigma, kp3d, num_views,
-                     init3d)
+    init3d = (
+        kp3d if np.count_nonzero(good[list(TORSO)]) >= 3 else _monocular_points(cams, und, conf)
+    )
+    return PersonObs(int(person.id), frame, und[..., :2], conf, sigma, kp3d, num_views, init3d)
 
 
 TORSO_LENGTH_M = 0.5  # shoulder midpoint to hip midpoint of an adult, metres
@@ -135,38 +135,61 @@ def _monocular_points(cams, und: np.ndarray, conf: np.ndarray) -> np.ndarray:
     return out
 
 
-def _unit(p: PersonObs, betas, shape_group=None, prev: PersonState | None = None,
-          frame: int | None = None, damping: float = 0.0,
-          prediction: np.ndarray | None = None) -> Unit:
+def _unit(
+    p: PersonObs,
+    betas,
+    shape_group=None,
+    prev: PersonState | None = None,
+    frame: int | None = None,
+    damping: float = 0.0,
+    prediction: np.ndarray | None = None,
+) -> Unit:
     """The problem unit of p; prev (the state of the frame before) gives the temporal
     target, its prediction for ``frame`` (or ``prediction`` when already computed)."""
-    temporal = prev is not None and prev.pose_body is not None and frame is not None \
+    temporal = (
+        prev is not None
+        and prev.pose_body is not None
+        and frame is not None
         and prev.frame == frame - 1
+    )
     target = None
     if temporal:
         target = prediction if prediction is not None else prev.predict(frame, damping)
     D = len(prev.pose_body) if temporal else 0
     return Unit(
-        person=p.id, frame=p.frame, obs=p.obs, conf=p.conf, sigma=p.sigma,
-        betas=np.asarray(betas, float), shape_group=shape_group,
+        person=p.id,
+        frame=p.frame,
+        obs=p.obs,
+        conf=p.conf,
+        sigma=p.sigma,
+        betas=np.asarray(betas, float),
+        shape_group=shape_group,
         prev_pose=target[:D] if temporal else None,
-        prev_Th=target[D + 3:] if temporal else None,
+        prev_Th=target[D + 3 :] if temporal else None,
         skeleton=p.keypoints3d,
     )
 
 
-def _run(problem: FitProblem, x, stages, config: FitConfig, robust_first: bool,
-         radius: float = 0.5):
+def _run(
+    problem: FitProblem, x, stages, config: FitConfig, robust_first: bool, radius: float = 0.5
+):
     iters = 0
     extra = {"radius": radius} if config.solver == "dogleg" else {}
     for k, stage in enumerate(stages):
         if config.view_robust and (robust_first or k > 0):
             problem.update_view_weights(x)
-        res = solve(lambda z, s=stage: problem.evaluate(z, s), x, method=config.solver,
-                    max_iterations=stage.iterations, step_tol=config.step_tol,
-                    cost_rtol=config.cost_rtol if stage.cost_rtol is None else stage.cost_rtol,
-                    blocks=problem.blocks, cost=lambda z, s=stage: problem.cost(z, s),
-                    final_rtol=stage.final_rtol, **extra)
+        res = solve(
+            lambda z, s=stage: problem.evaluate(z, s),
+            x,
+            method=config.solver,
+            max_iterations=stage.iterations,
+            step_tol=config.step_tol,
+            cost_rtol=config.cost_rtol if stage.cost_rtol is None else stage.cost_rtol,
+            blocks=problem.blocks,
+            cost=lambda z, s=stage: problem.cost(z, s),
+            final_rtol=stage.final_rtol,
+            **extra,
+        )
         x = res.x
         iters += res.iterations
     return x, iters
@@ -182,9 +205,16 @@ def initial_block(model, p: PersonObs, betas: np.ndarray) -> np.ndarray:
     return np.concatenate([np.zeros(D), glob[0], glob[1]])
 
 
-def fit_from_scratch(model, rig: Rig, prior, observations: list[PersonObs],
-                     betas: np.ndarray | None, config: FitConfig,
-                     stages: tuple[Stage, ...] | None = None, joint_limits=None):
+def fit_from_scratch(
+    model,
+    rig: Rig,
+    prior,
+    observations: list[PersonObs],
+    betas: np.ndarray | None,
+    config: FitConfig,
+    stages: tuple[Stage, ...] | None = None,
+    joint_limits=None,
+):
     """Fit frames of ONE person from scratch, sharing one shape.
 
     betas: fixed shape (nb,), or None to estimate one shared shape from all observations.
@@ -194,8 +224,15 @@ def fit_from_scratch(model, rig: Rig, prior, observations: list[PersonObs],
     free = betas is None
     b0 = np.zeros(nb) if free else np.asarray(betas, float)
     units = [_unit(p, b0, shape_group=0 if free else None) for p in observations]
-    problem = FitProblem(model, rig, prior, units, config, num_shape_groups=1 if free else 0,
-                         joint_limits=joint_limits)
+    problem = FitProblem(
+        model,
+        rig,
+        prior,
+        units,
+        config,
+        num_shape_groups=1 if free else 0,
+        joint_limits=joint_limits,
+    )
     blocks = np.stack([initial_block(model, p, b0) for p in observations])
     x = np.concatenate([blocks.reshape(-1), b0 if free else np.zeros(0)])
     x, iters = _run(problem, x, stages or config.stages, config, robust_first=False)
@@ -204,9 +241,19 @@ def fit_from_scratch(model, rig: Rig, prior, observations: list[PersonObs],
     return betas_u[0], np.concatenate([pose_body, Rh, Th], axis=1), err, iters
 
 
-def fit_jointly(model, rig: Rig, prior, observations: list[PersonObs],
-                states: list[PersonState], config: FitConfig, frame: int,
-                stage: Stage, collide: bool = True, joint_limits=None, radii=None):
+def fit_jointly(
+    model,
+    rig: Rig,
+    prior,
+    observations: list[PersonObs],
+    states: list[PersonState],
+    config: FitConfig,
+    frame: int,
+    stage: Stage,
+    collide: bool = True,
+    joint_limits=None,
+    radii=None,
+):
     """One stage over all people of a frame, warm-started from ``states`` (with blocks set).
 
     People without a fixed shape get their own free shape block. Returns per person
@@ -217,29 +264,42 @@ def fit_jointly(model, rig: Rig, prior, observations: list[PersonObs],
     start = [st.predict(frame, config.predict_damping) for st in states]
     for p, st, pred in zip(observations, states, start, strict=True):
         if st.betas is None:
-            units.append(_unit(p, np.zeros(nb), shape_group=len(groups), prev=st, frame=frame,
-                               prediction=pred))
+            units.append(
+                _unit(
+                    p, np.zeros(nb), shape_group=len(groups), prev=st, frame=frame, prediction=pred
+                )
+            )
             groups.append(len(groups))
             g0.append(np.zeros(nb))
         else:
             units.append(_unit(p, st.betas, prev=st, frame=frame, prediction=pred))
-    pairs = [(a, b) for a in range(len(units)) for b in range(a + 1, len(units))] \
-        if collide else []
-    problem = FitProblem(model, rig, prior, units, config, num_shape_groups=len(groups),
-                         pairs=pairs, joint_limits=joint_limits, radii=radii)
+    pairs = [(a, b) for a in range(len(units)) for b in range(a + 1, len(units))] if collide else []
+    problem = FitProblem(
+        model,
+        rig,
+        prior,
+        units,
+        config,
+        num_shape_groups=len(groups),
+        pairs=pairs,
+        joint_limits=joint_limits,
+        radii=radii,
+    )
     blocks = np.stack(start)
     x = np.concatenate([blocks.reshape(-1)] + g0) if g0 else blocks.reshape(-1)
     robust_first = True
     if config.view_robust and all(st.keypoints is not None for st in states):
         problem.update_view_weights(None, X=np.stack([st.keypoints for st in states]))
         robust_first = False
-    x, iters = _run(problem, x, (stage,), config, robust_first=robust_first,
-                    radius=config.warm_radius)
+    x, iters = _run(
+        problem, x, (stage,), config, robust_first=robust_first, radius=config.warm_radius
+    )
     pose_body, betas_u, Rh, Th = problem.unpack(x)
     err = problem.reprojection_error(x)
     X, _ = problem.keypoints(x, with_jacobian=False)
-    out = [(betas_u[u], np.concatenate([pose_body[u], Rh[u], Th[u]]), X[u])
-           for u in range(len(units))]
+    out = [
+        (betas_u[u], np.concatenate([pose_body[u], Rh[u], Th[u]]), X[u]) for u in range(len(units))
+    ]
     return out, err, iters
 
 

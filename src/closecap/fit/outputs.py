@@ -20,15 +20,23 @@ def model_keypoints3d(model, bodies: FrameBodies) -> dict[int, np.ndarray]:
     """{id: (23, 4)} COCO23 keypoints of the fitted bodies (confidence 1), metres."""
     if not bodies.people:
         return {}
-    kps = np.asarray(model.keypoints(
-        np.stack([b.poses for b in bodies.people]), np.stack([b.shapes for b in bodies.people]),
-        np.stack([b.Rh for b in bodies.people]), np.stack([b.Th for b in bodies.people])))
-    return {int(b.id): np.concatenate([k, np.ones((len(k), 1))], axis=1)
-            for b, k in zip(bodies.people, kps, strict=True)}
+    kps = np.asarray(
+        model.keypoints(
+            np.stack([b.poses for b in bodies.people]),
+            np.stack([b.shapes for b in bodies.people]),
+            np.stack([b.Rh for b in bodies.people]),
+            np.stack([b.Th for b in bodies.people]),
+        )
+    )
+    return {
+        int(b.id): np.concatenate([k, np.ones((len(k), 1))], axis=1)
+        for b, k in zip(bodies.people, kps, strict=True)
+    }
 
 
-def write_fit_frame(out_dir: str | Path, model, bodies: FrameBodies,
-                    extra: dict[int, dict] | None = None) -> None:
+def write_fit_frame(
+    out_dir: str | Path, model, bodies: FrameBodies, extra: dict[int, dict] | None = None
+) -> None:
     """Write one fitted frame: smpl/%06d.json, keypoints3d/%06d.json, diagnostics/%06d.json.
 
     extra: per person id, more diagnostics to record beside ``BodyParams.extra``.
@@ -36,6 +44,8 @@ def write_fit_frame(out_dir: str | Path, model, bodies: FrameBodies,
     out_dir = Path(out_dir)
     write_smpl_frame(out_dir, bodies)
     write_keypoints3d_frame(out_dir, bodies.frame, model_keypoints3d(model, bodies))
-    diag = [json_ready({"id": int(b.id), **b.extra, **(extra or {}).get(b.id, {})})
-            for b in bodies.people]
+    diag = [
+        json_ready({"id": int(b.id), **b.extra, **(extra or {}).get(b.id, {})})
+        for b in bodies.people
+    ]
     atomic_write_json(out_dir / "diagnostics" / f"{bodies.frame:06d}.json", diag)

@@ -58,9 +58,13 @@ def _meeting_pairs(X: np.ndarray, pairs, pad: float) -> list[tuple[int, int]]:
     overlap."""
     lo = (X.min(1) - pad).tolist()
     hi = (X.max(1) + pad).tolist()
-    return [(a, b) for a, b in pairs
-            if all(la <= hb and lb <= ha
-                   for la, ha, lb, hb in zip(lo[a], hi[a], lo[b], hi[b], strict=True))]
+    return [
+        (a, b)
+        for a, b in pairs
+        if all(
+            la <= hb and lb <= ha for la, ha, lb, hb in zip(lo[a], hi[a], lo[b], hi[b], strict=True)
+        )
+    ]
 
 
 def _masked_median(a: np.ndarray, used: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -111,9 +115,18 @@ class FitProblem:
     joint_limits: optional knee/elbow prior; radii: (S,) collision sphere radii.
     """
 
-    def __init__(self, model, rig: Rig, prior, units: list[Unit], config: FitConfig,
-                 num_shape_groups: int = 0, pairs: list[tuple[int, int]] | None = None,
-                 joint_limits=None, radii: np.ndarray | None = None):
+    def __init__(
+        self,
+        model,
+        rig: Rig,
+        prior,
+        units: list[Unit],
+        config: FitConfig,
+        num_shape_groups: int = 0,
+        pairs: list[tuple[int, int]] | None = None,
+        joint_limits=None,
+        radii: np.ndarray | None = None,
+    ):
         self.model = model
         self.radii = radii
         self.joint_limits = joint_limits
@@ -153,8 +166,8 @@ class FitProblem:
                 self._tw[u, :D] = tp
                 self._target[u, :D] = unit.prev_pose
             if unit.prev_Th is not None and tt > 0:
-                self._tw[u, D + 3:] = tt
-                self._target[u, D + 3:] = unit.prev_Th
+                self._tw[u, D + 3 :] = tt
+                self._target[u, D + 3 :] = unit.prev_Th
         self._temporal = bool(self._tw.any())
         self.obs = np.stack([u.obs for u in units])
         self.conf = np.stack([u.conf for u in units])
@@ -186,7 +199,7 @@ class FitProblem:
         blk = np.concatenate([pose_body, Rh, Th], axis=1)
         x[: B * self.block] = blk.reshape(-1)
         if self.num_shape_groups:
-            x[B * self.block:] = np.asarray(betas_groups, float).reshape(-1)
+            x[B * self.block :] = np.asarray(betas_groups, float).reshape(-1)
         return x
 
     def unpack(self, x: np.ndarray):
@@ -194,11 +207,11 @@ class FitProblem:
         B = len(self.units)
         blk = x[: B * self.block].reshape(B, self.block)
         pose_body = blk[:, : self.D]
-        Rh = blk[:, self.D: self.D + 3]
-        Th = blk[:, self.D + 3:]
+        Rh = blk[:, self.D : self.D + 3]
+        Th = blk[:, self.D + 3 :]
         betas = self._betas.copy()
         if self.num_shape_groups:
-            groups = x[B * self.block:].reshape(self.num_shape_groups, self.nb)
+            groups = x[B * self.block :].reshape(self.num_shape_groups, self.nb)
             for u, unit in enumerate(self.units):
                 if unit.shape_group is not None:
                     betas[u] = groups[unit.shape_group]
@@ -206,7 +219,7 @@ class FitProblem:
 
     def shape_groups(self, x: np.ndarray) -> np.ndarray:
         B = len(self.units)
-        return x[B * self.block:].reshape(self.num_shape_groups, self.nb)
+        return x[B * self.block :].reshape(self.num_shape_groups, self.nb)
 
     def keypoints(self, x: np.ndarray, with_jacobian: bool = True):
         """Model keypoints (B, K, 3) at x and, optionally, d/d(local columns) (B, K, 3, P)."""
@@ -292,7 +305,7 @@ class FitProblem:
         g = np.zeros(self.size)
         if self.P == k and not self.num_shape_groups:  # block diagonal: copies
             for u in range(B):
-                H[u * k:(u + 1) * k, u * k:(u + 1) * k] = Hu[u]
+                H[u * k : (u + 1) * k, u * k : (u + 1) * k] = Hu[u]
             g[:] = gu.reshape(-1)
         else:
             for u in range(B):
@@ -322,7 +335,7 @@ class FitProblem:
         if not gauss and not self._temporal:
             return None, None, 0.0
         pw = self._prior_w
-        pw[: self.D] = lam / self.prior.sigma ** 2 if gauss else 0.0
+        pw[: self.D] = lam / self.prior.sigma**2 if gauss else 0.0
         d = blk - self._target
         td = self._tw * d
         pg = pw * blk
@@ -338,14 +351,16 @@ class FitProblem:
         X, _ = self.keypoints(x, with_jacobian=False)
         cost = 0.0
         if stage.data_weight > 0:
-            cost += 0.5 * reprojection_energy(self.rig, X, self.obs,
-                                              self.weights() * stage.data_weight, self.sigma)
+            cost += 0.5 * reprojection_energy(
+                self.rig, X, self.obs, self.weights() * stage.data_weight, self.sigma
+            )
         if stage.skeleton_weight > 0 and np.any(self.skeleton[..., 3] > 0):
             e3 = gm_energy(X - self.skeleton[..., :3], self.config.skeleton_sigma_m)
             cost += 0.5 * stage.skeleton_weight * float(np.sum(self.skeleton[..., 3] * e3))
         B = len(self.units)
-        cost += self._diagonal_terms(x[: B * self.block].reshape(B, self.block), stage,
-                                     normal_equations=False)[2]
+        cost += self._diagonal_terms(
+            x[: B * self.block].reshape(B, self.block), stage, normal_equations=False
+        )[2]
         lam = stage.pose_prior_weight
         if lam > 0 and not isinstance(self.prior, GaussianPosePrior):
             rp = np.asarray(self.prior.residuals_and_jacobian(pose_body)[0])
@@ -397,15 +412,21 @@ class FitProblem:
         if H is None:  # the cost only
             centres = collision.sphere_centres(X)
             for a, b in pairs:
-                over = collision.overlap_pairs(centres[a], centres[b], cfg.collision_margin,
-                                               self.radii)[2]
+                over = collision.overlap_pairs(
+                    centres[a], centres[b], cfg.collision_margin, self.radii
+                )[2]
                 cost += 0.5 * cfg.collision_weight * float(over @ over)
             return cost
         centres, dcentres = collision.sphere_centres(X, dX)
         for a, b in pairs:
             r, Ja, Jb = collision.collision_rows(
-                centres[a], dcentres[a], centres[b], dcentres[b],
-                cfg.collision_weight, cfg.collision_margin, self.radii,
+                centres[a],
+                dcentres[a],
+                centres[b],
+                dcentres[b],
+                cfg.collision_weight,
+                cfg.collision_margin,
+                self.radii,
             )
             cost += self._pair_rows(H, g, a, b, r, Ja, Jb)
         return cost
@@ -427,13 +448,15 @@ class FitProblem:
         if len(lins) == 1 and MAX_LINEARISATIONS == 1:
             return self._linear_rows(pairs, x, lins[0], H, g)  # the common case: no checks
         rel = self._relative_keypoints(X, pairs)
-        moved = [np.max(np.linalg.norm(rel - lin[3], axis=-1) - lin[4], initial=0.0)
-                 for lin in lins]
+        moved = [
+            np.max(np.linalg.norm(rel - lin[3], axis=-1) - lin[4], initial=0.0) for lin in lins
+        ]
         k = int(np.argmin(moved)) if moved else -1
         if k < 0 or (moved[k] > 0 and len(lins) < MAX_LINEARISATIONS):
             slack = np.maximum(np.linalg.norm(rel, axis=-1) - NEAR_M, RELINEARISE_M)
-            lins = [(np.array(x, copy=True), pairs, self._contact_rows(pairs, x), rel,
-                     slack)] + lins
+            lins = [
+                (np.array(x, copy=True), pairs, self._contact_rows(pairs, x), rel, slack)
+            ] + lins
             self._contact_lins = lins
             k = 0
         return self._linear_rows(pairs, x, lins[k], H, g)
@@ -452,8 +475,11 @@ class FitProblem:
                 # case of two people), one product, one block of H
                 cost += self._adjacent_rows(a, x, x0, r0, Ja, Jb, products, H, g)
                 continue
-            r = r0 + Ja @ (self._local(x, a) - self._local(x0, a)) \
+            r = (
+                r0
+                + Ja @ (self._local(x, a) - self._local(x0, a))
                 + Jb @ (self._local(x, b) - self._local(x0, b))
+            )
             on = r > 0
             if not on.any():
                 continue
@@ -513,9 +539,17 @@ class FitProblem:
         out = []
         for a, b in pairs:
             r, Ja, Jb = contact.contact_rows(
-                proxy, posed, slot[a], slot[b], cfg.collision_weight, cfg.collision_margin,
-                cfg.contact_max_depth, betas_a=self.beta_slices[a] is not None,
-                betas_b=self.beta_slices[b] is not None, band=CONTACT_BAND_M)
+                proxy,
+                posed,
+                slot[a],
+                slot[b],
+                cfg.collision_weight,
+                cfg.collision_margin,
+                cfg.contact_max_depth,
+                betas_a=self.beta_slices[a] is not None,
+                betas_b=self.beta_slices[b] is not None,
+                band=CONTACT_BAND_M,
+            )
             out.append((r, Ja[:, self.cols], Jb[:, self.cols], {}))
         return out
 
@@ -524,10 +558,11 @@ class FitProblem:
         shapes, its betas (fixed betas: zeros)."""
         k = self.block
         if self.P == k:  # no beta columns
-            return x[u * k:(u + 1) * k]
+            return x[u * k : (u + 1) * k]
         sl = self.beta_slices[u]
-        return np.concatenate([x[u * k:(u + 1) * k], x[sl] if sl is not None
-                               else np.zeros(self.nb)])
+        return np.concatenate(
+            [x[u * k : (u + 1) * k], x[sl] if sl is not None else np.zeros(self.nb)]
+        )
 
     def _pair_rows(self, H, g, a: int, b: int, r, Ja, Jb) -> float:
         """Scatter rows r (R,) with local Jacobians Ja, Jb (R, P) of units a and b."""
@@ -545,16 +580,16 @@ class FitProblem:
         local gradient m of unit u to g), dropping fixed betas."""
         k = self.block
         ou, ow = u * k, w * k
-        H[ou:ou + k, ow:ow + k] += M[:k, :k]
+        H[ou : ou + k, ow : ow + k] += M[:k, :k]
         su, sw = self.beta_slices[u], self.beta_slices[w]
         if su is not None:
-            H[su, ow:ow + k] += M[k:, :k]
+            H[su, ow : ow + k] += M[k:, :k]
         if sw is not None:
-            H[ou:ou + k, sw] += M[:k, k:]
+            H[ou : ou + k, sw] += M[:k, k:]
         if su is not None and sw is not None:
             H[su, sw] += M[k:, k:]
         if g is not None:
-            g[ou:ou + k] += m[:k]
+            g[ou : ou + k] += m[:k]
             if su is not None:
                 g[su] += m[k:]
 

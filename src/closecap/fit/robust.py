@@ -32,9 +32,7 @@ def gm_energy(x: np.ndarray, sigma: np.ndarray | float) -> np.ndarray:
     return s2 * sq / (s2 + sq)
 
 
-def gm_sqrt_residual(
-    x: np.ndarray, sigma: np.ndarray | float
-) -> tuple[np.ndarray, np.ndarray]:
+def gm_sqrt_residual(x: np.ndarray, sigma: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
     """Square-root residual and its Jacobian.
 
     x: (..., D) raw errors (pixels); sigma: scalar or (...) broadcastable to x's batch.

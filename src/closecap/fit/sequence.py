@@ -49,8 +49,11 @@ class SequenceFitter:
         self.model = model
         self.config = config or FitConfig.for_mode("default")
         self.rig = Rig.from_cameras(self.cams)
-        self.prior = prior if prior is not None else select_pose_prior(
-            model, self.config.pose_prior, self.config.gaussian_prior_sigma)
+        self.prior = (
+            prior
+            if prior is not None
+            else select_pose_prior(model, self.config.pose_prior, self.config.gaussian_prior_sigma)
+        )
         self.limits = select_joint_limits(model, self.config.joint_limit_weight)
         self.radii = None
         if self.config.collision_weight > 0 and hasattr(model, "forward"):
@@ -84,8 +87,9 @@ class SequenceFitter:
                     per_person.setdefault(p.id, []).append(p)
         for pid, plist in per_person.items():
             t = Timer()
-            betas, _ = estimate_shape(self.model, self.rig, self.prior, plist, self.config,
-                                      self.limits)
+            betas, _ = estimate_shape(
+                self.model, self.rig, self.prior, plist, self.config, self.limits
+            )
             log.debug("shape of person %d from %d frames in %.0f ms", pid, len(plist), t.ms())
             st = self.states.setdefault(pid, PersonState(betas=None))
             st.betas = betas
@@ -119,37 +123,73 @@ class SequenceFitter:
         for p in obs:
             t = Timer()
             st = self.states.get(p.id)
-            warm = (st is not None and st.pose_body is not None
-                    and frame - st.frame <= MAX_WARM_GAP and frame > st.frame)
+            warm = (
+                st is not None
+                and st.pose_body is not None
+                and frame - st.frame <= MAX_WARM_GAP
+                and frame > st.frame
+            )
             if not warm:
                 betas = None if st is None or cfg.shape == "frame" else st.betas
                 b, blocks, _, iters = fit_from_scratch(
-                    self.model, self.rig, self.prior, [p], betas, cfg, joint_limits=self.limits)
+                    self.model, self.rig, self.prior, [p], betas, cfg, joint_limits=self.limits
+                )
                 block = blocks[0]
-                new = PersonState(betas=betas if betas is not None else None,
-                                  pose_body=block[: self.D], Rh=block[self.D:self.D + 3],
-                                  Th=block[self.D + 3:], frame=-10)
+                new = PersonState(
+                    betas=betas if betas is not None else None,
+                    pose_body=block[: self.D],
+                    Rh=block[self.D : self.D + 3],
+                    Th=block[self.D + 3 :],
+                    frame=-10,
+                )
                 if betas is None and cfg.shape == "sequence":
                     new.betas = b  # could not be estimated over a window: keep this one
                 st_fit = new
-                extras[p.id] = {"init": "scratch", "iterations": iters, "time_ms": t.ms(),
-                                "cpu_ms": t.cpu_ms()}
+                extras[p.id] = {
+                    "init": "scratch",
+                    "iterations": iters,
+                    "time_ms": t.ms(),
+                    "cpu_ms": t.cpu_ms(),
+                }
             else:
                 st_fit = st
-                extras[p.id] = {"init": "warm", "iterations": 0, "time_ms": t.ms(),
-                                "cpu_ms": t.cpu_ms()}
+                extras[p.id] = {
+                    "init": "warm",
+                    "iterations": 0,
+                    "time_ms": t.ms(),
+                    "cpu_ms": t.cpu_ms(),
+                }
             states.append(st_fit)
         t = Timer()
         fitted, err, iters = fit_jointly(
-            self.model, self.rig, self.prior, obs, states, cfg, frame, cfg.warm_stage,
-            collide=cfg.collision_weight > 0, joint_limits=self.limits, radii=self.radii)
+            self.model,
+            self.rig,
+            self.prior,
+            obs,
+            states,
+            cfg,
+            frame,
+            cfg.warm_stage,
+            collide=cfg.collision_weight > 0,
+            joint_limits=self.limits,
+            radii=self.radii,
+        )
         if cfg.recover_factor > 0:
             replaced = self._recover(frame, obs, states, err, extras)
             if replaced:
                 fitted, err, more = fit_jointly(
-                    self.model, self.rig, self.prior, obs, states, cfg, frame, cfg.warm_stage,
-                    collide=cfg.collision_weight > 0, joint_limits=self.limits,
-                    radii=self.radii)
+                    self.model,
+                    self.rig,
+                    self.prior,
+                    obs,
+                    states,
+                    cfg,
+                    frame,
+                    cfg.warm_stage,
+                    collide=cfg.collision_weight > 0,
+                    joint_limits=self.limits,
+                    radii=self.radii,
+                )
                 iters += more
         share, cpu_share = t.ms() / len(obs), t.cpu_ms() / len(obs)
         people = []
@@ -164,16 +204,27 @@ class SequenceFitter:
             vel = block - st.block() if st.frame == frame - 1 else None
             self.states[p.id] = PersonState(
                 betas=keep_betas if cfg.shape == "sequence" else None,
-                pose_body=block[: self.D], Rh=block[self.D:self.D + 3],
-                Th=block[self.D + 3:], frame=frame, velocity=vel, keypoints=kps)
+                pose_body=block[: self.D],
+                Rh=block[self.D : self.D + 3],
+                Th=block[self.D + 3 :],
+                frame=frame,
+                velocity=vel,
+                keypoints=kps,
+            )
             hist = self.errors.setdefault(p.id, [])
             hist.append(float(e))
             del hist[:-10]
             people.append(self._params(p.id, block, betas, ex))
         return FrameBodies(frame=frame, people=tuple(people))
 
-    def _recover(self, frame: int, obs: list[PersonObs], states: list[PersonState],
-                 err: np.ndarray, extras: dict) -> bool:
+    def _recover(
+        self,
+        frame: int,
+        obs: list[PersonObs],
+        states: list[PersonState],
+        err: np.ndarray,
+        extras: dict,
+    ) -> bool:
         """Refit from scratch the warm-started people whose reprojection error jumped
         (above ``recover_factor`` x their recent median): a warm start can lock onto a
         wrong basin after fast motion or a bad frame. Keeps whichever fit is better;
@@ -187,14 +238,21 @@ class SequenceFitter:
             if err[i] <= max(cfg.recover_factor * float(np.median(hist)), cfg.sigma_min_px):
                 continue
             _, blocks, e_new, it = fit_from_scratch(
-                self.model, self.rig, self.prior, [p], st.betas, cfg, joint_limits=self.limits)
+                self.model, self.rig, self.prior, [p], st.betas, cfg, joint_limits=self.limits
+            )
             extras[p.id]["iterations"] += it
-            log.debug("frame %d person %d: warm fit %.1f px, refit %.1f px", frame, p.id,
-                      err[i], e_new[0])
+            log.debug(
+                "frame %d person %d: warm fit %.1f px, refit %.1f px", frame, p.id, err[i], e_new[0]
+            )
             if e_new[0] < err[i]:
                 b = blocks[0]
-                states[i] = PersonState(betas=st.betas, pose_body=b[: self.D],
-                                        Rh=b[self.D:self.D + 3], Th=b[self.D + 3:], frame=-10)
+                states[i] = PersonState(
+                    betas=st.betas,
+                    pose_body=b[: self.D],
+                    Rh=b[self.D : self.D + 3],
+                    Th=b[self.D + 3 :],
+                    frame=-10,
+                )
                 extras[p.id]["init"] = "recovered"
                 replaced = True
         return replaced
@@ -202,21 +260,34 @@ class SequenceFitter:
     def _fit_paper(self, p: PersonObs) -> BodyParams:
         t = Timer()
         betas, blocks, err, iters = fit_from_scratch(
-            self.model, self.rig, self.prior, [p], None, self.config, joint_limits=self.limits)
-        ex = {"init": "scratch", "iterations": iters, "time_ms": round(t.ms(), 3),
-              "cpu_ms": round(t.cpu_ms(), 3),
-              "reprojection_px": float(err[0]), "views": p.num_views}
+            self.model, self.rig, self.prior, [p], None, self.config, joint_limits=self.limits
+        )
+        ex = {
+            "init": "scratch",
+            "iterations": iters,
+            "time_ms": round(t.ms(), 3),
+            "cpu_ms": round(t.cpu_ms(), 3),
+            "reprojection_px": float(err[0]),
+            "views": p.num_views,
+        }
         return self._params(p.id, blocks[0], betas, ex)
 
     def _params(self, pid: int, block: np.ndarray, betas: np.ndarray, extra: dict) -> BodyParams:
         D = self.D
         poses = np.concatenate([np.zeros(3), block[:D]])
-        return BodyParams(id=pid, poses=poses, shapes=np.array(betas, float),
-                          Rh=block[D:D + 3].copy(), Th=block[D + 3:].copy(), extra=extra)
+        return BodyParams(
+            id=pid,
+            poses=poses,
+            shapes=np.array(betas, float),
+            Rh=block[D : D + 3].copy(),
+            Th=block[D + 3 :].copy(),
+            extra=extra,
+        )
 
 
-def fit_sequence(tracks: Iterable[FrameTracks], cams, model,
-                 config: FitConfig | None = None, prior=None) -> Iterator[FrameBodies]:
+def fit_sequence(
+    tracks: Iterable[FrameTracks], cams, model, config: FitConfig | None = None, prior=None
+) -> Iterator[FrameBodies]:
     """Fit the body model to every tracked person of every frame (streaming).
 
     tracks: FrameTracks in frame order (e.g. from ``closecap.track.track_sequence``).

@@ -30,13 +30,15 @@ def select_samples(observations: list[PersonObs], count: int) -> list[PersonObs]
     return [good[i] for i in sorted(set(idx.tolist()))]
 
 
-def estimate_shape(model, rig: Rig, prior, observations: list[PersonObs],
-                   config: FitConfig, joint_limits=None) -> tuple[np.ndarray, dict]:
+def estimate_shape(
+    model, rig: Rig, prior, observations: list[PersonObs], config: FitConfig, joint_limits=None
+) -> tuple[np.ndarray, dict]:
     """Shared betas (nb,) of one person and the fitted blocks of the sampled frames.
 
     Returns betas and {frame: block (D+6,)} for the frames used (handy warm starts).
     """
     samples = select_samples(observations, max(1, config.shape_samples))
-    betas, blocks, _, _ = fit_from_scratch(model, rig, prior, samples, None, config,
-                                           joint_limits=joint_limits)
+    betas, blocks, _, _ = fit_from_scratch(
+        model, rig, prior, samples, None, config, joint_limits=joint_limits
+    )
     return betas, {p.frame: blocks[i] for i, p in enumerate(samples)}

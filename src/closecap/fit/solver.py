@@ -158,8 +158,9 @@ def _dense_solve(h: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.lstsq(h, b, rcond=None)[0]
 
 
-def _block_pcg(h: np.ndarray, b: np.ndarray, blocks, rtol: float = 1e-10,
-               max_iter: int | None = None) -> np.ndarray:
+def _block_pcg(
+    h: np.ndarray, b: np.ndarray, blocks, rtol: float = 1e-10, max_iter: int | None = None
+) -> np.ndarray:
     inv = [(idx, _jittered_chol(h[np.ix_(idx, idx)])) for idx in blocks]
 
     def precond(r):
@@ -361,13 +362,14 @@ class _Trial:
         """Whether an accepted step from cost f to f_new, with actual / predicted decrease
         rho, ends the solve: it lowered the cost by less than final_rtol and the quadratic
         model predicted it well (0.75 < rho < 1.25), so the next step gains even less."""
-        return (self.rtol is not None and f - f_new < self.rtol * max(f, 1e-12)
-                and abs(rho - 1.0) < 0.25)
+        return (
+            self.rtol is not None
+            and f - f_new < self.rtol * max(f, 1e-12)
+            and abs(rho - 1.0) < 0.25
+        )
 
 
-def solve(
-    evaluate: Evaluate, x0: np.ndarray, method: str = "lm", **kwargs
-) -> SolveResult:
+def solve(evaluate: Evaluate, x0: np.ndarray, method: str = "lm", **kwargs) -> SolveResult:
     """Dispatch to :func:`levenberg_marquardt` ("lm") or :func:`powell_dogleg` ("dogleg")."""
     if method == "lm":
         return levenberg_marquardt(evaluate, x0, **kwargs)

@@ -45,9 +45,7 @@ class Rig:
     @classmethod
     def from_cameras(cls, cams) -> Rig:
         M = np.stack([np.asarray(c.K, float) @ np.asarray(c.R, float) for c in cams])
-        m = np.stack(
-            [np.asarray(c.K, float) @ np.asarray(c.t, float).reshape(3) for c in cams]
-        )
+        m = np.stack([np.asarray(c.K, float) @ np.asarray(c.t, float).reshape(3) for c in cams])
         return cls(M=M, m=m, names=tuple(c.name for c in cams))
 
 
@@ -117,8 +115,9 @@ def reprojection_blocks(
     return r, A, np.sqrt(sq)
 
 
-def reprojection_energy(rig: Rig, X: np.ndarray, obs: np.ndarray, weight: np.ndarray,
-                        sigma: np.ndarray) -> float:
+def reprojection_energy(
+    rig: Rig, X: np.ndarray, obs: np.ndarray, weight: np.ndarray, sigma: np.ndarray
+) -> float:
     """sum |r|^2 of :func:`reprojection_blocks`' residuals (no derivatives); same inputs."""
     p = np.matmul(X[:, None], rig.M.transpose(0, 2, 1)[None]) + rig.m[None, :, None, :]
     z = p[..., 2]
@@ -190,8 +189,11 @@ def select_pose_prior(model, choice: str = "auto", gaussian_sigma: float = 0.5):
 
         prior = GMMPosePrior.load(choice)
         if _prior_dim(prior) != dim:
-            raise InputError(f"pose prior is {_prior_dim(prior)}-D but the model needs {dim}",
-                             path=choice, fix="use a prior trained for this body model")
+            raise InputError(
+                f"pose prior is {_prior_dim(prior)}-D but the model needs {dim}",
+                path=choice,
+                fix="use a prior trained for this body model",
+            )
         return prior
     is_default = getattr(model, "name", "") == "default"
     if choice == "gmm" or (choice == "auto" and is_default):

@@ -61,7 +61,8 @@ def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> P
         fd, tmp = tempfile.mkstemp(prefix=_TMP_PREFIX + path.name + ".", dir=folder)
     except OSError as err:
         raise InputError(
-            f"cannot write here ({err.strerror or err})", path=folder,
+            f"cannot write here ({err.strerror or err})",
+            path=folder,
             fix="choose an output folder you can write to (--out)",
         ) from None
     try:
@@ -81,7 +82,8 @@ def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> P
             pass
         if isinstance(err, OSError):
             raise InputError(
-                f"cannot write file ({err.strerror or err})", path=path,
+                f"cannot write file ({err.strerror or err})",
+                path=path,
                 fix="check free disk space and permissions of the output folder",
             ) from None
         raise
@@ -196,8 +198,9 @@ class Manifest:
     durable: fsync each rewrite (see :func:`atomic_write_bytes`).
     """
 
-    def __init__(self, path: str | Path, meta: dict | None = None, flush_every: int = 1,
-                 durable: bool = True):
+    def __init__(
+        self, path: str | Path, meta: dict | None = None, flush_every: int = 1, durable: bool = True
+    ):
         self.path = Path(path)
         self.durable = durable
         self.flush_every = max(1, int(flush_every))
@@ -211,7 +214,8 @@ class Manifest:
         data = load_json(self.path)
         if not isinstance(data, dict) or not isinstance(data.get("stages"), dict):
             raise InputError(
-                "not a closecap manifest", path=self.path,
+                "not a closecap manifest",
+                path=self.path,
                 fix="delete it to start the run from scratch",
             )
         old_meta = data.get("meta") or {}
@@ -227,7 +231,8 @@ class Manifest:
             self._stages = {k: _Ranges(v) for k, v in data["stages"].items()}
         except (TypeError, ValueError):
             raise InputError(
-                "manifest has malformed frame ranges", path=self.path,
+                "manifest has malformed frame ranges",
+                path=self.path,
                 fix="delete it to start the run from scratch",
             ) from None
 

@@ -78,13 +78,17 @@ def _frame_from_name(path: Path) -> int:
 
 def _vector(entry: dict, key: str, path: Path, i: int) -> np.ndarray:
     if key not in entry:
-        raise InputError(f'person {i} has no "{key}"', path=path,
-                         fix="write the file with closecap or EasyMocap")
+        raise InputError(
+            f'person {i} has no "{key}"', path=path, fix="write the file with closecap or EasyMocap"
+        )
     try:
         arr = np.asarray(entry[key], dtype=float).reshape(-1)
     except (TypeError, ValueError):
-        raise InputError(f'person {i}: "{key}" is not a list of numbers', path=path,
-                         fix="check the file is not corrupted") from None
+        raise InputError(
+            f'person {i}: "{key}" is not a list of numbers',
+            path=path,
+            fix="check the file is not corrupted",
+        ) from None
     return arr
 
 
@@ -96,25 +100,34 @@ def read_smpl_frame(path: str | Path, frame: int | None = None) -> FrameBodies:
     path = Path(path)
     data = load_json(path)
     if not isinstance(data, list):
-        raise InputError("expected a list of people", path=path,
-                         fix="check this is an EasyMocap smpl/*.json file")
+        raise InputError(
+            "expected a list of people",
+            path=path,
+            fix="check this is an EasyMocap smpl/*.json file",
+        )
     people = []
     for i, entry in enumerate(data):
         if not isinstance(entry, dict):
             raise InputError(f"person {i} is not an object", path=path, fix="check the file")
         rh, th = _vector(entry, "Rh", path, i), _vector(entry, "Th", path, i)
         if rh.size != 3 or th.size != 3:
-            raise InputError(f"person {i}: Rh and Th need 3 numbers each", path=path,
-                             fix="check the file")
+            raise InputError(
+                f"person {i}: Rh and Th need 3 numbers each", path=path, fix="check the file"
+            )
         extra = {k: v for k, v in entry.items() if k not in ("id", "Rh", "Th", "poses", "shapes")}
-        people.append(BodyParams(
-            id=int(entry.get("id", i)),
-            poses=_vector(entry, "poses", path, i),
-            shapes=_vector(entry, "shapes", path, i),
-            Rh=rh, Th=th, extra=extra,
-        ))
-    return FrameBodies(frame=_frame_from_name(path) if frame is None else int(frame),
-                       people=tuple(people))
+        people.append(
+            BodyParams(
+                id=int(entry.get("id", i)),
+                poses=_vector(entry, "poses", path, i),
+                shapes=_vector(entry, "shapes", path, i),
+                Rh=rh,
+                Th=th,
+                extra=extra,
+            )
+        )
+    return FrameBodies(
+        frame=_frame_from_name(path) if frame is None else int(frame), people=tuple(people)
+    )
 
 
 def keypoints3d_document(people: Mapping[int, np.ndarray]) -> list[dict]:
@@ -155,8 +168,11 @@ def read_keypoints3d_frame(path: str | Path) -> dict[int, np.ndarray]:
     path = Path(path)
     data = load_json(path)
     if not isinstance(data, list):
-        raise InputError("expected a list of people", path=path,
-                         fix="check this is an EasyMocap keypoints3d/*.json file")
+        raise InputError(
+            "expected a list of people",
+            path=path,
+            fix="check this is an EasyMocap keypoints3d/*.json file",
+        )
     out: dict[int, np.ndarray] = {}
     for i, entry in enumerate(data):
         if not isinstance(entry, dict):
@@ -164,14 +180,21 @@ def read_keypoints3d_frame(path: str | Path) -> dict[int, np.ndarray]:
         try:
             kps = np.asarray(entry["keypoints3d"], dtype=float)
         except KeyError:
-            raise InputError(f'person {i} has no "keypoints3d"', path=path,
-                             fix="check the file") from None
+            raise InputError(
+                f'person {i} has no "keypoints3d"', path=path, fix="check the file"
+            ) from None
         except (TypeError, ValueError):
-            raise InputError(f"person {i}: keypoints3d is not a table of numbers", path=path,
-                             fix="check the file is not corrupted") from None
+            raise InputError(
+                f"person {i}: keypoints3d is not a table of numbers",
+                path=path,
+                fix="check the file is not corrupted",
+            ) from None
         if kps.ndim != 2 or kps.shape[1] not in (3, 4):
-            raise InputError(f"person {i}: keypoints3d must be rows of x, y, z[, c], got shape "
-                             f"{kps.shape}", path=path, fix="check the file")
+            raise InputError(
+                f"person {i}: keypoints3d must be rows of x, y, z[, c], got shape {kps.shape}",
+                path=path,
+                fix="check the file",
+            )
         if kps.shape[1] == 3:
             kps = np.concatenate([kps, np.ones((len(kps), 1))], axis=1)
         out[int(entry.get("id", i))] = kps
@@ -182,7 +205,10 @@ def read_smpl_dir(out_dir: str | Path) -> Iterator[FrameBodies]:
     """Every ``out_dir/smpl/*.json`` in frame order, one frame at a time."""
     folder = Path(out_dir) / SMPL_DIR
     if not folder.is_dir():
-        raise InputError("no smpl/ folder here", path=Path(out_dir),
-                         fix="point to a closecap or EasyMocap output folder")
+        raise InputError(
+            "no smpl/ folder here",
+            path=Path(out_dir),
+            fix="point to a closecap or EasyMocap output folder",
+        )
     for p in natural_sorted(folder.glob("*.json"), key=lambda p: p.name):
         yield read_smpl_frame(p)

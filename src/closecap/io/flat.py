@@ -20,9 +20,7 @@ log = logging.getLogger(__name__)
 
 MAX_ABS_PIXEL = 1e5  # a keypoint coordinate beyond this is not a detection
 
-_KNOWN_LENGTHS = ", ".join(
-    f"{lay.numbers_per_person} ({name})" for name, lay in LAYOUTS.items()
-)
+_KNOWN_LENGTHS = ", ".join(f"{lay.numbers_per_person} ({name})" for name, lay in LAYOUTS.items())
 
 
 def resolve_layout(num_numbers: int, layout: str | None, path: str | Path, what: str) -> str:
@@ -82,27 +80,34 @@ def person_from_flat(
     if bad.any():
         log.warning(
             "%s: %d keypoint(s) with NaN/inf values treated as not detected (confidence 0)",
-            path, int(bad.sum()),
+            path,
+            int(bad.sum()),
         )
         kps[bad] = 0.0
     # Coordinates beyond any real image (|x| or |y| > 1e5 px) are garbage, not a detection.
     far = (np.abs(kps[:, :2]) > MAX_ABS_PIXEL).any(axis=1) & (kps[:, 2] > 0)
     if far.any():
-        log.warning("%s: %d keypoint(s) more than %g px from the origin treated as not detected",
-                    path, int(far.sum()), MAX_ABS_PIXEL)
+        log.warning(
+            "%s: %d keypoint(s) more than %g px from the origin treated as not detected",
+            path,
+            int(far.sum()),
+            MAX_ABS_PIXEL,
+        )
         kps[far] = 0.0
     # Confidences are [0, 1] in every record (Person2D); some exporters write a 0-100 scale or
     # raw heatmap peaks slightly above 1: clip, and say so when it is more than rounding.
     if kps[:, 2].max(initial=0.0) > 1.0 + 1e-6:
-        log.warning("%s: keypoint confidences above 1 (max %.3g) clipped to 1", path,
-                    float(kps[:, 2].max()))
+        log.warning(
+            "%s: keypoint confidences above 1 (max %.3g) clipped to 1", path, float(kps[:, 2].max())
+        )
     kps[:, 2] = np.clip(kps[:, 2], 0.0, 1.0)
     if box is not None:
         try:
             box = np.asarray(box, dtype=float).reshape(4)
         except (TypeError, ValueError):
             raise InputError(
-                f"{what}: box must be 4 numbers x0, y0, x1, y1", path=path,
+                f"{what}: box must be 4 numbers x0, y0, x1, y1",
+                path=path,
                 fix="check the file is not corrupted",
             ) from None
         if not np.isfinite(box).all():

@@ -60,7 +60,8 @@ class _VideoView:
         cap = cv2.VideoCapture(str(path))
         if not cap.isOpened():
             raise InputError(
-                "cannot open video (unreadable, truncated or an unsupported codec)", path=path,
+                "cannot open video (unreadable, truncated or an unsupported codec)",
+                path=path,
                 fix="check the file plays in a video player; re-encode it, e.g. "
                 "ffmpeg -i IN -c:v libx264 OUT.mp4",
             )
@@ -87,15 +88,21 @@ class _VideoView:
                     fix="copy or re-encode the file again, or allow truncation "
                     "(allow_truncate=True / --allow-truncate) to use the frames that decode",
                 )
-            log.warning("%s: header says %d frames, only %d decode; using %d",
-                        path, count, last + 1, last + 1)
+            log.warning(
+                "%s: header says %d frames, only %d decode; using %d",
+                path,
+                count,
+                last + 1,
+                last + 1,
+            )
             count = last + 1
         self.num_frames = count
         self._seek(0)
         ok, first = cap.read()
         if not ok or first is None:
             raise InputError(
-                "cannot decode the first frame of the video", path=path,
+                "cannot decode the first frame of the video",
+                path=path,
                 fix="re-encode it, e.g. ffmpeg -i IN -c:v libx264 OUT.mp4",
             )
         self._next = 1
@@ -143,19 +150,24 @@ class _VideoView:
             if ok and img is not None:
                 self._next = index + 2
                 self._cached = (index + 1, img)
-                log.warning("%s: frame %d could not be decoded; that view is skipped for it",
-                            self.path, index)
+                log.warning(
+                    "%s: frame %d could not be decoded; that view is skipped for it",
+                    self.path,
+                    index,
+                )
                 return None
         self._ended_at = index
         if not self.allow_truncate and index + 1 < self.num_frames:
             raise InputError(
                 f"video ends after {index} frames but its header says {self.num_frames} "
-                "(truncated or damaged)", path=self.path,
+                "(truncated or damaged)",
+                path=self.path,
                 fix="copy or re-encode the file again, or allow truncation "
                 "(allow_truncate=True / --allow-truncate) to treat the missing frames as empty",
             )
-        log.warning("%s: no frames decode from frame %d on; that view is empty from there",
-                    self.path, index)
+        log.warning(
+            "%s: no frames decode from frame %d on; that view is empty from there", self.path, index
+        )
         return None
 
     def close(self) -> None:
@@ -176,7 +188,8 @@ class _ImageFolderView:
         )
         if not self.files:
             raise InputError(
-                f"image folder holds no images ({', '.join(IMAGE_SUFFIXES)})", path=path,
+                f"image folder holds no images ({', '.join(IMAGE_SUFFIXES)})",
+                path=path,
                 fix="point to the folder of this view's frames",
             )
         self.num_frames = len(self.files)
@@ -187,7 +200,8 @@ class _ImageFolderView:
                 break
         if first is None:
             raise InputError(
-                "cannot decode the first images of this folder", path=path,
+                "cannot decode the first images of this folder",
+                path=path,
                 fix="check the images are valid JPEG/PNG files",
             )
         self.size = (int(first.shape[1]), int(first.shape[0]))
@@ -196,8 +210,9 @@ class _ImageFolderView:
         path = self.files[index]
         img = _cv2().imread(str(path), _cv2().IMREAD_COLOR)
         if img is None:
-            log.warning("%s: image could not be decoded; that view is skipped for frame %d",
-                        path, index)
+            log.warning(
+                "%s: image could not be decoded; that view is skipped for frame %d", path, index
+            )
         return img
 
     def close(self) -> None:
@@ -236,9 +251,9 @@ class MultiViewReader:
             raise IndexError(f"frame {frame} out of range 0..{self.num_frames - 1}")
         return [v.read(frame) for v in self._views]
 
-    def frames(self, start: int = 0, stop: int | None = None, step: int = 1) -> Iterator[
-        tuple[int, list[np.ndarray | None]]
-    ]:
+    def frames(
+        self, start: int = 0, stop: int | None = None, step: int = 1
+    ) -> Iterator[tuple[int, list[np.ndarray | None]]]:
         """Yield ``(i, images)`` for i in range(start, stop, step), one frame at a time."""
         stop = self.num_frames if stop is None else min(int(stop), self.num_frames)
         for i in range(int(start), stop, int(step)):
@@ -300,19 +315,22 @@ def open_views(
             listing = ", ".join(f"{n}: {c}" for n, c in zip(names, counts, strict=True))
             if not allow_truncate:
                 raise InputError(
-                    f"views have different frame counts ({listing})", path=paths[0].parent,
+                    f"views have different frame counts ({listing})",
+                    path=paths[0].parent,
                     fix="trim the inputs to the same frames, or allow truncation "
                     "(allow_truncate=True / --allow-truncate) to stop at the shortest view",
                 )
-            log.warning("views have different frame counts (%s); using the first %d",
-                        listing, min(counts))
+            log.warning(
+                "views have different frame counts (%s); using the first %d", listing, min(counts)
+            )
         rates = [(n, v.fps) for n, v in zip(names, views, strict=True) if v.fps is not None]
         if rates:
             lo, hi = min(r for _, r in rates), max(r for _, r in rates)
             if hi - lo > 1e-3 * hi and not allow_fps_mismatch:
                 listing = ", ".join(f"{n}: {r:g}" for n, r in rates)
                 raise InputError(
-                    f"videos have different frame rates ({listing})", path=paths[0].parent,
+                    f"videos have different frame rates ({listing})",
+                    path=paths[0].parent,
                     fix="resample them to one rate, or pass allow_fps_mismatch=True "
                     "(--allow-fps-mismatch) if they are frame-synchronized anyway",
                 )
@@ -348,7 +366,8 @@ def find_view_paths(
             entries[p.name] = p
     if not entries:
         raise InputError(
-            "no videos or image folders found", path=root,
+            "no videos or image folders found",
+            path=root,
             fix="put one video (or one folder of images) per camera in this folder",
         )
     if camera_names is None:

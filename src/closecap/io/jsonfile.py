@@ -17,14 +17,16 @@ def load_json(path: str | Path):
         raise InputError("file not found", path=path, fix="check the path") from None
     except (OSError, UnicodeDecodeError) as err:
         raise InputError(
-            f"cannot read file ({err.__class__.__name__}: {err})", path=path,
+            f"cannot read file ({err.__class__.__name__}: {err})",
+            path=path,
             fix="check the file's permissions and that it is a text JSON file",
         ) from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as err:
         raise InputError(
-            f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}", path=path,
+            f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}",
+            path=path,
             fix="re-export the file or delete it if it is a partial write",
         ) from None
 

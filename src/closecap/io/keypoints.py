@@ -53,8 +53,12 @@ class _OpenPoseView:
         return people
 
     def numbers(self) -> list[int | None]:
-        return [_last_number(p.name[: -len(OPENPOSE_SUFFIX)] if p.name.endswith(OPENPOSE_SUFFIX)
-                             else p.stem) for p in self.files]
+        return [
+            _last_number(
+                p.name[: -len(OPENPOSE_SUFFIX)] if p.name.endswith(OPENPOSE_SUFFIX) else p.stem
+            )
+            for p in self.files
+        ]
 
 
 class _ResultsView:
@@ -88,17 +92,26 @@ def _open_view(path: Path, layout: str | None):
     """A view reader for a sub-folder of OpenPose files / one results file, or a results file."""
     if path.is_file():
         return _ResultsView(path, layout)
-    files = [p for p in path.iterdir() if p.suffix.lower() == ".json" and p.is_file()
-             and not p.name.startswith(".")]
+    files = [
+        p
+        for p in path.iterdir()
+        if p.suffix.lower() == ".json" and p.is_file() and not p.name.startswith(".")
+    ]
     if not files:
         raise InputError(
-            "view folder holds no .json keypoint files", path=path,
+            "view folder holds no .json keypoint files",
+            path=path,
             fix="run the 2D detector for this view, or remove the folder",
         )
     own = [p for p in files if p.name.endswith(OPENPOSE_SUFFIX)]
     if own and len(own) < len(files):  # OpenPose files beside other JSON (notes, settings)
-        log.debug("%s: using the %d *%s files, ignoring %d other .json", path, len(own),
-                  OPENPOSE_SUFFIX, len(files) - len(own))
+        log.debug(
+            "%s: using the %d *%s files, ignoring %d other .json",
+            path,
+            len(own),
+            OPENPOSE_SUFFIX,
+            len(files) - len(own),
+        )
         files = own
     if len(files) == 1 and not files[0].name.endswith(OPENPOSE_SUFFIX):
         data = load_json(files[0])
@@ -167,12 +180,17 @@ class KeypointSource:
                 self._rows.append([where.get(n, -1) for n in union])
             self.frame_numbers = tuple(union)
             self.num_frames = len(union)
-            log.info("views differ in length %s; frames aligned by the numbers in their names "
-                     "(%d frames)", self.frame_counts, self.num_frames)
+            log.info(
+                "views differ in length %s; frames aligned by the numbers in their names "
+                "(%d frames)",
+                self.frame_counts,
+                self.num_frames,
+            )
         else:
             self.num_frames = max(self.frame_counts)
-            log.info("views differ in length %s; shorter views are empty at the end",
-                     self.frame_counts)
+            log.info(
+                "views differ in length %s; shorter views are empty at the end", self.frame_counts
+            )
 
     @property
     def views(self) -> tuple[ViewInfo, ...]:
@@ -198,13 +216,15 @@ class KeypointSource:
         if self._rows is None:
             views = tuple(v.frame(frame) if frame < len(v) else () for v in self._views)
         else:
-            views = tuple(v.frame(r[frame]) if r[frame] >= 0 else ()
-                          for v, r in zip(self._views, self._rows, strict=True))
+            views = tuple(
+                v.frame(r[frame]) if r[frame] >= 0 else ()
+                for v, r in zip(self._views, self._rows, strict=True)
+            )
         return FrameDetections(frame=frame, views=views)
 
-    def frames(self, start: int = 0, stop: int | None = None, step: int = 1) -> Iterator[
-        FrameDetections
-    ]:
+    def frames(
+        self, start: int = 0, stop: int | None = None, step: int = 1
+    ) -> Iterator[FrameDetections]:
         """Yield frames ``range(start, stop, step)`` (clipped to the source), one at a time."""
         stop = self.num_frames if stop is None else min(int(stop), self.num_frames)
         for f in range(int(start), stop, int(step)):
@@ -243,7 +263,8 @@ def read_keypoints_dir(
         if camera_names is not None and len(camera_names) != 1:
             raise InputError(
                 f"one results file holds one view, but {len(camera_names)} cameras were given",
-                path=root, fix="pass the folder holding one results file per view",
+                path=root,
+                fix="pass the folder holding one results file per view",
             )
         names = [root.stem] if camera_names is None else list(camera_names)
         return KeypointSource(root, names, [_ResultsView(root, layout)], allow_uneven)
@@ -274,7 +295,8 @@ def read_keypoints_dir(
     if len(set(counts)) > 1 and not allow_uneven:
         listing = ", ".join(f"{n}: {c}" for n, c in zip(names, counts, strict=True))
         raise InputError(
-            f"views have different frame counts ({listing})", path=root,
+            f"views have different frame counts ({listing})",
+            path=root,
             fix="give every view the same frames, or allow uneven views "
             "(allow_uneven=True / --allow-uneven) to treat missing frames as empty",
         )

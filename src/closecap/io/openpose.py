@@ -29,13 +29,14 @@ OPENPOSE_SUFFIX = "_keypoints.json"
 WRITABLE_LAYOUTS = ("body25", "coco18", "coco17", "coco23", "halpe26")
 
 
-def parse_openpose(data, path: str | Path, layout: str | None = None) -> tuple[
-    tuple[Person2D, ...], set[str]
-]:
+def parse_openpose(
+    data, path: str | Path, layout: str | None = None
+) -> tuple[tuple[Person2D, ...], set[str]]:
     """People of one parsed OpenPose JSON document, in COCO23; plus the layouts found."""
     if not isinstance(data, dict) or not isinstance(data.get("people"), list):
         raise InputError(
-            'not an OpenPose keypoint file (no "people" list)', path=path,
+            'not an OpenPose keypoint file (no "people" list)',
+            path=path,
             fix="point to OpenPose *_keypoints.json files, or an AlphaPose/COCO results file",
         )
     people = []
@@ -48,14 +49,19 @@ def parse_openpose(data, path: str | Path, layout: str | None = None) -> tuple[
         values = entry.get("pose_keypoints_2d")
         if values is None:
             raise InputError(
-                f'people[{i}] has no "pose_keypoints_2d"', path=path,
+                f'people[{i}] has no "pose_keypoints_2d"',
+                path=path,
                 fix="write body keypoints with OpenPose (--write_json)",
             )
         if len(values) == 0:  # OpenPose writes empty lists for parts it did not run
             continue
         person, name = person_from_flat(
-            values, path, layout=layout, box=entry.get("closecap_box"),
-            score=entry.get("closecap_score"), what=f"people[{i}].pose_keypoints_2d",
+            values,
+            path,
+            layout=layout,
+            box=entry.get("closecap_box"),
+            score=entry.get("closecap_score"),
+            what=f"people[{i}].pose_keypoints_2d",
         )
         people.append(person)
         found.add(name)

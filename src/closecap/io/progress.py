@@ -7,5 +7,12 @@ def progress_bar(total: int, desc: str, enabled: bool = True):
     """A tqdm bar counting frames; ``enabled=False`` gives a silent stand-in with the same API."""
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, dynamic_ncols=True,
-                leave=True, smoothing=0.1)
+    return tqdm(
+        total=total,
+        desc=desc,
+        unit="frame",
+        disable=not enabled,
+        dynamic_ncols=True,
+        leave=True,
+        smoothing=0.1,
+    )

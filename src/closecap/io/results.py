@@ -65,7 +65,8 @@ class ResultsFile:
         for i, entry in enumerate(data):
             if not isinstance(entry, dict) or "keypoints" not in entry or "image_id" not in entry:
                 raise InputError(
-                    f'entry {i} has no "image_id" or "keypoints"', path=self.path,
+                    f'entry {i} has no "image_id" or "keypoints"',
+                    path=self.path,
                     fix="check the file is a complete results file",
                 )
             if entry.get("category_id", 1) != 1:
@@ -91,22 +92,27 @@ class ResultsFile:
                     x, y, w, h = (float(v) for v in box)
                 except (TypeError, ValueError):
                     raise InputError(
-                        f"image {image_id!r}: box is not 4 numbers", path=self.path,
+                        f"image {image_id!r}: box is not 4 numbers",
+                        path=self.path,
                         fix="check the file is not corrupted",
                     ) from None
                 box = [x, y, x + w, y + h]
             person, name = person_from_flat(
-                entry["keypoints"], self.path, layout=self.layout, box=box,
-                score=entry.get("score"), what=f"image {image_id!r} person {j} keypoints",
+                entry["keypoints"],
+                self.path,
+                layout=self.layout,
+                box=box,
+                score=entry.get("score"),
+                what=f"image {image_id!r} person {j} keypoints",
             )
             self.layouts_found.add(name)
             people.append(person)
         return tuple(people)
 
 
-def read_results_json(path: str | Path, layout: str | None = None) -> list[
-    tuple[object, tuple[Person2D, ...]]
-]:
+def read_results_json(
+    path: str | Path, layout: str | None = None
+) -> list[tuple[object, tuple[Person2D, ...]]]:
     """Read a whole AlphaPose/COCO results file: [(image_id, people), ...] in natural order."""
     res = ResultsFile(path, layout)
     return [(res.image_ids[i], res.frame(i)) for i in range(len(res))]

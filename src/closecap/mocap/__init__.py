@@ -14,6 +14,16 @@ from closecap.mocap.retarget import BodyMotion, load_motion, retarget, save_moti
 from closecap.mocap.sources import load_clip, load_clip_motion, load_salsa_pair, salsa_clips
 
 __all__ = [
-    "BodyMotion", "MocapClip", "load_asf_amc", "load_bvh", "load_clip", "load_clip_motion",
-    "load_expmap", "load_motion", "load_salsa_pair", "retarget", "salsa_clips", "save_motion",
+    "BodyMotion",
+    "MocapClip",
+    "load_asf_amc",
+    "load_bvh",
+    "load_clip",
+    "load_clip_motion",
+    "load_expmap",
+    "load_motion",
+    "load_salsa_pair",
+    "retarget",
+    "salsa_clips",
+    "save_motion",
 ]

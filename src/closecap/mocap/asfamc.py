@@ -30,10 +30,10 @@ from closecap.mocap.so3 import axis_rotmat
 class AsfBone:
     name: str
     direction: np.ndarray  # (3,) unit, world frame at rest
-    length: float          # file length units
-    axis: np.ndarray       # (3,) degrees (or radians, per :units angle)
-    axis_order: str        # e.g. "XYZ"
-    dof: tuple[str, ...]   # e.g. ("rx", "ry", "rz")
+    length: float  # file length units
+    axis: np.ndarray  # (3,) degrees (or radians, per :units angle)
+    axis_order: str  # e.g. "XYZ"
+    dof: tuple[str, ...]  # e.g. ("rx", "ry", "rz")
 
 
 @dataclass(frozen=True)
@@ -42,11 +42,11 @@ class AsfSkeleton:
 
     bones: dict
     parent: dict
-    order: tuple[str, ...]       # root channel order, e.g. TX TY TZ RX RY RZ
+    order: tuple[str, ...]  # root channel order, e.g. TX TY TZ RX RY RZ
     root_axis: str
     root_position: np.ndarray
     root_orientation: np.ndarray
-    length_unit: float           # ":units length" (metres per unit = 0.0254 / length_unit)
+    length_unit: float  # ":units length" (metres per unit = 0.0254 / length_unit)
     degrees: bool
 
 
@@ -65,8 +65,9 @@ def _ordered_rot(angles: dict, order: str) -> np.ndarray:
 
 def _axis_frame(xyz_angles: np.ndarray, order: str) -> np.ndarray:
     """(1, 3, 3) frame of an ASF ``axis`` line (angles about X, Y, Z in radians)."""
-    return _ordered_rot({ax: np.full(1, float(v)) for ax, v in
-                         zip("XYZ", xyz_angles, strict=True)}, order)
+    return _ordered_rot(
+        {ax: np.full(1, float(v)) for ax, v in zip("XYZ", xyz_angles, strict=True)}, order
+    )
 
 
 def parse_asf(path: str | Path) -> AsfSkeleton:
@@ -111,9 +112,14 @@ def parse_asf(path: str | Path) -> AsfSkeleton:
                 if key == "begin":
                     cur = {"dof": ()}
                 elif key == "end":
-                    b = AsfBone(cur["name"], np.asarray(cur["direction"], float),
-                                float(cur["length"]), np.asarray(cur["axis"], float),
-                                cur["axis_order"], cur["dof"])
+                    b = AsfBone(
+                        cur["name"],
+                        np.asarray(cur["direction"], float),
+                        float(cur["length"]),
+                        np.asarray(cur["axis"], float),
+                        cur["axis_order"],
+                        cur["dof"],
+                    )
                     bones[b.name] = b
                     cur = None
                 elif cur is not None:
@@ -134,12 +140,18 @@ def parse_asf(path: str | Path) -> AsfSkeleton:
                 for child in tok[1:]:
                     parent[child] = tok[0]
     except (IndexError, KeyError, ValueError) as err:
-        raise InputError(f"malformed ASF file: {err}", path=path,
-                         fix="check the :bonedata and :hierarchy sections") from err
+        raise InputError(
+            f"malformed ASF file: {err}",
+            path=path,
+            fix="check the :bonedata and :hierarchy sections",
+        ) from err
     missing = [b for b in bones if b not in parent]
     if not bones or missing:
-        raise InputError(f"ASF bones without a parent in :hierarchy: {missing[:5]}", path=path,
-                         fix="check the :hierarchy section")
+        raise InputError(
+            f"ASF bones without a parent in :hierarchy: {missing[:5]}",
+            path=path,
+            fix="check the :hierarchy section",
+        )
     return AsfSkeleton(bones, parent, order, root_axis, root_pos, root_ori, length_unit, degrees)
 
 
@@ -164,8 +176,9 @@ def parse_amc(path: str | Path, skel: AsfSkeleton) -> dict:
                 raise ValueError("values before the first frame number")
             frames[-1][tok[0]] = [float(t) for t in tok[1:]]
     except ValueError as err:
-        raise InputError(f"malformed AMC file: {err}", path=path,
-                         fix="check it is an AMC motion for this ASF") from err
+        raise InputError(
+            f"malformed AMC file: {err}", path=path, fix="check it is an AMC motion for this ASF"
+        ) from err
     if not frames:
         raise InputError("AMC file has no frames", path=path, fix="check the file")
     names = set(frames[0])
@@ -174,8 +187,11 @@ def parse_amc(path: str | Path, skel: AsfSkeleton) -> dict:
         try:
             out[name] = np.array([f[name] for f in frames], dtype=float)
         except KeyError as err:
-            raise InputError(f"AMC frame lacks bone {err}", path=path,
-                             fix="the file is truncated or inconsistent") from err
+            raise InputError(
+                f"AMC frame lacks bone {err}",
+                path=path,
+                fix="the file is truncated or inconsistent",
+            ) from err
     if "root" not in out:
         raise InputError("AMC has no root values", path=path, fix="check the file")
     return out

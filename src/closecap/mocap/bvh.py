@@ -63,12 +63,14 @@ def parse_bvh(path: str | Path) -> tuple[BvhSkeleton, np.ndarray, float]:
     try:
         text = path.read_text(encoding="utf-8", errors="replace")
     except OSError as err:
-        raise InputError(f"cannot read BVH file: {err}", path=path,
-                         fix="check the path") from err
+        raise InputError(f"cannot read BVH file: {err}", path=path, fix="check the path") from err
     head, sep, motion_text = text.partition("MOTION")
     if not sep or "HIERARCHY" not in head:
-        raise InputError("not a BVH file (no HIERARCHY/MOTION sections)", path=path,
-                         fix="pass a .bvh motion file")
+        raise InputError(
+            "not a BVH file (no HIERARCHY/MOTION sections)",
+            path=path,
+            fix="pass a .bvh motion file",
+        )
     names: list[str] = []
     parents: list[int] = []
     offsets: list[list[float]] = []
@@ -123,28 +125,38 @@ def parse_bvh(path: str | Path) -> tuple[BvhSkeleton, np.ndarray, float]:
                 raise ValueError(f"unexpected token {t!r}")
     except (IndexError, ValueError) as err:
         line = toks[min(i, len(toks) - 1)][0] if toks else 0
-        raise InputError(f"malformed BVH hierarchy near line {line}: {err}", path=path,
-                         fix="check the file is a complete BVH export") from err
+        raise InputError(
+            f"malformed BVH hierarchy near line {line}: {err}",
+            path=path,
+            fix="check the file is a complete BVH export",
+        ) from err
     # Channel columns must be contiguous in declaration order (they are, as parsed).
     lines = [ln for ln in motion_text.splitlines() if ln.strip()]
     try:
         nframes = int(lines[0].split(":")[1])
         frame_time = float(lines[1].split(":")[1])
-        body = lines[2:2 + nframes]
+        body = lines[2 : 2 + nframes]
         motion = np.array(" ".join(body).split(), dtype=float)
         if motion.size != nframes * ncol or len(body) != nframes:
-            raise ValueError(f"{motion.size} values in {len(body)} rows, expected "
-                             f"{nframes} rows of {ncol}")
+            raise ValueError(
+                f"{motion.size} values in {len(body)} rows, expected {nframes} rows of {ncol}"
+            )
         motion = motion.reshape(nframes, ncol)
     except (IndexError, ValueError) as err:
-        raise InputError(f"malformed BVH MOTION section: {err}", path=path,
-                         fix="check the Frames and Frame Time lines") from err
+        raise InputError(
+            f"malformed BVH MOTION section: {err}",
+            path=path,
+            fix="check the Frames and Frame Time lines",
+        ) from err
     if motion.ndim != 2 or motion.shape[0] != nframes or motion.shape[1] != ncol:
         raise InputError(
-            f"BVH motion has shape {motion.shape}, expected ({nframes}, {ncol})", path=path,
-            fix="the file is truncated or its channel count does not match the hierarchy")
-    skel = BvhSkeleton(tuple(names), np.array(parents), np.array(offsets),
-                       tuple(channels), np.array(starts))
+            f"BVH motion has shape {motion.shape}, expected ({nframes}, {ncol})",
+            path=path,
+            fix="the file is truncated or its channel count does not match the hierarchy",
+        )
+    skel = BvhSkeleton(
+        tuple(names), np.array(parents), np.array(offsets), tuple(channels), np.array(starts)
+    )
     return skel, motion, frame_time
 
 
@@ -192,8 +204,9 @@ def guess_unit_m(rest_height: float) -> float:
     raise ValueError(f"rest height {rest_height:g} matches no known unit")
 
 
-def load_bvh(path: str | Path, unit_m: float | None = None,
-             height_m: float | None = None) -> MocapClip:
+def load_bvh(
+    path: str | Path, unit_m: float | None = None, height_m: float | None = None
+) -> MocapClip:
     """Read a BVH file into a :class:`MocapClip` (world: metres, Z up).
 
     unit_m: metres per file unit; height_m: scale so the rest skeleton is this tall.
@@ -217,8 +230,9 @@ def fps_from_frame_time(frame_time: float) -> float:
     return float(round(fps)) if abs(fps - round(fps)) < 1e-3 * fps else fps
 
 
-def bvh_scale(skel: BvhSkeleton, unit_m: float | None, height_m: float | None,
-              path: Path | None = None) -> float:
+def bvh_scale(
+    skel: BvhSkeleton, unit_m: float | None, height_m: float | None, path: Path | None = None
+) -> float:
     """Metres per file unit for ``load_bvh``'s ``unit_m`` / ``height_m`` arguments."""
     if unit_m is not None and height_m is not None:
         raise ValueError("give unit_m or height_m, not both")
@@ -230,8 +244,13 @@ def bvh_scale(skel: BvhSkeleton, unit_m: float | None, height_m: float | None,
     try:
         unit = guess_unit_m(rest_h)
     except ValueError as err:
-        raise InputError(str(err), path=path,
-                         fix="pass unit_m (metres per file unit) or height_m") from err
-    log.info("%s: rest height %.3g file units, assuming %.5g m per unit",
-             path.name if path else "bvh", rest_h, unit)
+        raise InputError(
+            str(err), path=path, fix="pass unit_m (metres per file unit) or height_m"
+        ) from err
+    log.info(
+        "%s: rest height %.3g file units, assuming %.5g m per unit",
+        path.name if path else "bvh",
+        rest_h,
+        unit,
+    )
     return unit

@@ -55,18 +55,24 @@ class MocapClip:
     def subsample(self, step: int, start: int = 0) -> MocapClip:
         """Every ``step``-th frame from ``start`` (fps divided accordingly)."""
         rot = None if self.rotations is None else self.rotations[start::step]
-        return MocapClip(self.name, self.joint_names, self.parents,
-                         self.positions[start::step], self.fps / step, rot)
+        return MocapClip(
+            self.name,
+            self.joint_names,
+            self.parents,
+            self.positions[start::step],
+            self.fps / step,
+            rot,
+        )
 
     def frames(self, start: int, stop: int | None = None) -> MocapClip:
         """Frames ``start:stop`` (same fps)."""
         rot = None if self.rotations is None else self.rotations[start:stop]
-        return MocapClip(self.name, self.joint_names, self.parents,
-                         self.positions[start:stop], self.fps, rot)
+        return MocapClip(
+            self.name, self.joint_names, self.parents, self.positions[start:stop], self.fps, rot
+        )
 
 
-def y_up_to_world(positions: np.ndarray, scale: float,
-                  rotations: np.ndarray | None = None):
+def y_up_to_world(positions: np.ndarray, scale: float, rotations: np.ndarray | None = None):
     """File coordinates (Y up, file units) -> world (Z up, metres).
 
     positions: (..., 3) file units; scale: metres per file unit;

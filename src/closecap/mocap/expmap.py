@@ -28,8 +28,8 @@ from closecap.mocap.so3 import rotvec_to_rotmat
 @dataclass(frozen=True)
 class ExpmapSkeleton:
     names: tuple[str, ...]
-    parents: np.ndarray   # (J,)
-    offsets: np.ndarray   # (J, 3) ASF units, in the parent's (row-vector) frame
+    parents: np.ndarray  # (J,)
+    offsets: np.ndarray  # (J, 3) ASF units, in the parent's (row-vector) frame
 
 
 def load_expmap_skeleton(path: str | Path) -> ExpmapSkeleton:
@@ -37,15 +37,23 @@ def load_expmap_skeleton(path: str | Path) -> ExpmapSkeleton:
     path = Path(path)
     try:
         data = json.loads(path.read_text())
-        sk = ExpmapSkeleton(tuple(data["names"]), np.asarray(data["parents"], int),
-                            np.asarray(data["offsets_asf_units"], float))
+        sk = ExpmapSkeleton(
+            tuple(data["names"]),
+            np.asarray(data["parents"], int),
+            np.asarray(data["offsets_asf_units"], float),
+        )
     except (OSError, ValueError, KeyError) as err:
-        raise InputError(f"cannot read expmap skeleton: {err}", path=path,
-                         fix="pass skeleton_38_inferred.json (names, parents, offsets_asf_units)"
-                         ) from err
+        raise InputError(
+            f"cannot read expmap skeleton: {err}",
+            path=path,
+            fix="pass skeleton_38_inferred.json (names, parents, offsets_asf_units)",
+        ) from err
     if not (len(sk.names) == len(sk.parents) == len(sk.offsets)):
-        raise InputError("skeleton names, parents and offsets differ in length", path=path,
-                         fix="check the skeleton file")
+        raise InputError(
+            "skeleton names, parents and offsets differ in length",
+            path=path,
+            fix="check the skeleton file",
+        )
     return sk
 
 
@@ -90,8 +98,12 @@ def restore_thorax(skel: ExpmapSkeleton) -> ExpmapSkeleton:
     return ExpmapSkeleton(names, skel.parents, offsets)
 
 
-def load_expmap(path: str | Path, skeleton: str | Path | ExpmapSkeleton | None = None,
-                fps: float = 120.0, fix_thorax: bool = True) -> MocapClip:
+def load_expmap(
+    path: str | Path,
+    skeleton: str | Path | ExpmapSkeleton | None = None,
+    fps: float = 120.0,
+    fix_thorax: bool = True,
+) -> MocapClip:
     """Read one expmap CSV clip into a :class:`MocapClip` (metres, Z up).
 
     skeleton: the skeleton JSON (default: ``skeleton_38_inferred.json`` in the
@@ -108,12 +120,18 @@ def load_expmap(path: str | Path, skeleton: str | Path | ExpmapSkeleton | None =
     try:
         rows = np.loadtxt(path, delimiter=",", ndmin=2)
     except (OSError, ValueError) as err:
-        raise InputError(f"cannot read expmap clip: {err}", path=path,
-                         fix="expected comma-separated rows of 3 + 3*J floats") from err
+        raise InputError(
+            f"cannot read expmap clip: {err}",
+            path=path,
+            fix="expected comma-separated rows of 3 + 3*J floats",
+        ) from err
     J = len(skel.names)
     if rows.shape[1] != 3 + 3 * J:
-        raise InputError(f"rows have {rows.shape[1]} values, skeleton needs {3 + 3 * J}",
-                         path=path, fix="use the skeleton file that matches these clips")
+        raise InputError(
+            f"rows have {rows.shape[1]} values, skeleton needs {3 + 3 * J}",
+            path=path,
+            fix="use the skeleton file that matches these clips",
+        )
     pos, rot = expmap_forward(skel, rows)
     pos, rot = y_up_to_world(pos, CMU_ASF_UNIT_M, rot)
     return MocapClip(path.stem, skel.names, skel.parents, pos, float(fps), rot)
@@ -124,5 +142,6 @@ def _find_skeleton(path: Path) -> Path:
         cand = folder / "skeleton_38_inferred.json"
         if cand.exists():
             return cand
-    raise InputError("no skeleton_38_inferred.json found above the clip", path=path,
-                     fix="pass skeleton=PATH")
+    raise InputError(
+        "no skeleton_38_inferred.json found above the clip", path=path, fix="pass skeleton=PATH"
+    )

@@ -31,13 +31,22 @@ def _unpack(rig: JointRig, x: np.ndarray):
     B = x.shape[0]
     n = 3 * (rig.num_joints - 1)
     pose = np.concatenate([np.zeros((B, 1, 3)), x[:, :n].reshape(B, -1, 3)], axis=1)
-    return pose, x[:, n:n + 3], x[:, n + 3:]
+    return pose, x[:, n : n + 3], x[:, n + 3 :]
 
 
-def ik_residuals(rig: JointRig, rest: np.ndarray, x: np.ndarray, rows: np.ndarray,
-                 weight: np.ndarray, target: np.ndarray, pose_reg: float,
-                 with_jacobian: bool = True, with_reg: bool = True,
-                 anchor: np.ndarray | None = None, anchor_reg: float = 0.0):
+def ik_residuals(
+    rig: JointRig,
+    rest: np.ndarray,
+    x: np.ndarray,
+    rows: np.ndarray,
+    weight: np.ndarray,
+    target: np.ndarray,
+    pose_reg: float,
+    with_jacobian: bool = True,
+    with_reg: bool = True,
+    anchor: np.ndarray | None = None,
+    anchor_reg: float = 0.0,
+):
     """Residuals (B, 3M + n) and Jacobian (B, 3M + n, n + 6) of the module docstring.
 
     x: (B, n + 6); rows: (M,) model joints; weight: (M,); target: (B, M, 3) metres.
@@ -70,10 +79,18 @@ def ik_residuals(rig: JointRig, rest: np.ndarray, x: np.ndarray, rows: np.ndarra
     return r, Jm
 
 
-def solve_ik_batch(rig: JointRig, rest: np.ndarray, x0: np.ndarray, rows: np.ndarray,
-                   weight: np.ndarray, target: np.ndarray, pose_reg: float,
-                   anchor_reg: float = 0.0, max_iter: int = 30,
-                   rtol: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+def solve_ik_batch(
+    rig: JointRig,
+    rest: np.ndarray,
+    x0: np.ndarray,
+    rows: np.ndarray,
+    weight: np.ndarray,
+    target: np.ndarray,
+    pose_reg: float,
+    anchor_reg: float = 0.0,
+    max_iter: int = 30,
+    rtol: float = 1e-5,
+) -> tuple[np.ndarray, np.ndarray]:
     """Batched Levenberg-Marquardt from ``x0 (B, n + 6)``; returns (x (B, n + 6), cost (B,)).
 
     The anchor rows pull towards ``x0``'s pose. Frames are independent; each keeps
@@ -90,8 +107,11 @@ def solve_ik_batch(rig: JointRig, rest: np.ndarray, x0: np.ndarray, rows: np.nda
     def evaluate(xs, tg, anc):
         r, J = ik_residuals(rig, rest, xs, rows, weight, tg, pose_reg, with_reg=False)
         th = xs[:, :n]
-        cost = 0.5 * (np.einsum("br,br->b", r, r) + ((pose_reg * th) ** 2).sum(1)
-                      + anchor_reg**2 * np.einsum("bi,bi->b", th - anc, th - anc))
+        cost = 0.5 * (
+            np.einsum("br,br->b", r, r)
+            + ((pose_reg * th) ** 2).sum(1)
+            + anchor_reg**2 * np.einsum("bi,bi->b", th - anc, th - anc)
+        )
         Jt = np.swapaxes(J, 1, 2)
         H = Jt @ J
         g = (Jt @ r[..., None])[..., 0]
@@ -123,9 +143,17 @@ def solve_ik_batch(rig: JointRig, rest: np.ndarray, x0: np.ndarray, rows: np.nda
     return x, cost
 
 
-def solve_ik_scipy(rig: JointRig, rest: np.ndarray, x0: np.ndarray, rows: np.ndarray,
-                   weight: np.ndarray, target: np.ndarray, pose_reg: float,
-                   anchor_reg: float = 0.0, max_nfev: int = 100) -> tuple[np.ndarray, float]:
+def solve_ik_scipy(
+    rig: JointRig,
+    rest: np.ndarray,
+    x0: np.ndarray,
+    rows: np.ndarray,
+    weight: np.ndarray,
+    target: np.ndarray,
+    pose_reg: float,
+    anchor_reg: float = 0.0,
+    max_nfev: int = 100,
+) -> tuple[np.ndarray, float]:
     """One frame with ``scipy.optimize.least_squares`` (method 'lm', analytic Jacobian).
 
     x0: (n + 6,); target: (M, 3). Returns (x (n + 6,), cost).
@@ -135,11 +163,27 @@ def solve_ik_scipy(rig: JointRig, rest: np.ndarray, x0: np.ndarray, rows: np.nda
 
     def _eval(x):
         if cache.get("x") is None or not np.array_equal(cache["x"], x):
-            r, J = ik_residuals(rig, rest, x[None], rows, weight, target[None], pose_reg,
-                                anchor=anchor, anchor_reg=anchor_reg)
+            r, J = ik_residuals(
+                rig,
+                rest,
+                x[None],
+                rows,
+                weight,
+                target[None],
+                pose_reg,
+                anchor=anchor,
+                anchor_reg=anchor_reg,
+            )
             cache.update(x=x.copy(), r=r[0], J=J[0])
         return cache
 
-    sol = least_squares(lambda x: _eval(x)["r"], x0, jac=lambda x: _eval(x)["J"],
-                        method="lm", max_nfev=max_nfev, xtol=1e-10, ftol=1e-10)
+    sol = least_squares(
+        lambda x: _eval(x)["r"],
+        x0,
+        jac=lambda x: _eval(x)["J"],
+        method="lm",
+        max_nfev=max_nfev,
+        xtol=1e-10,
+        ftol=1e-10,
+    )
     return sol.x, float(sol.cost)

@@ -83,8 +83,9 @@ def rig_from_model(model) -> JointRig:
     Jdirs = np.transpose(joints[1:] - J0, (1, 2, 0))
     # Which point does Rh turn about? Compare with both candidates.
     rv = np.array([[0.3, -0.5, 0.2]])
-    turned = np.asarray(model.forward(np.zeros((1, J * 3)), np.zeros((1, nb)), rv,
-                                      np.zeros((1, 3))).joints[0])
+    turned = np.asarray(
+        model.forward(np.zeros((1, J * 3)), np.zeros((1, nb)), rv, np.zeros((1, 3))).joints[0]
+    )
     R = rotvec_to_rotmat(rv[0])
     about_origin = J0 @ R.T
     about_root = (J0 - J0[0]) @ R.T + J0[0]
@@ -96,8 +97,15 @@ def rig_from_model(model) -> JointRig:
     return JointRig(np.asarray(model.parents, int), names, J0, Jdirs, bool(e_root < e_origin))
 
 
-def joints_forward(rig: JointRig, rest: np.ndarray, pose: np.ndarray, Rh: np.ndarray,
-                   Th: np.ndarray, rows: np.ndarray | None = None, with_jacobian: bool = True):
+def joints_forward(
+    rig: JointRig,
+    rest: np.ndarray,
+    pose: np.ndarray,
+    Rh: np.ndarray,
+    Th: np.ndarray,
+    rows: np.ndarray | None = None,
+    with_jacobian: bool = True,
+):
     """Posed joints of a batch of people sharing one shape, and their Jacobian.
 
     rest: (J, 3) rest joints; pose: (B, J, 3) axis-angle (joint 0, the root, is
@@ -129,9 +137,9 @@ def joints_forward(rig: JointRig, rest: np.ndarray, pose: np.ndarray, Rh: np.nda
     rows = np.arange(n) if rows is None else np.asarray(rows)
     R = len(rows)
     jac = np.zeros((B, R, 3, 3 * (n - 1) + 6))
-    M = Rg[:, None] @ A[:, 1:] @ so3_right_jacobian(pose[:, 1:])   # (B, J-1, 3, 3), world
-    d = rel[:, rows, None, :] - rel[:, None, 1:, :]                   # (B, R, J-1, 3)
-    blocks = -skew(d) @ M[:, None]                                    # (B, R, J-1, 3, 3)
+    M = Rg[:, None] @ A[:, 1:] @ so3_right_jacobian(pose[:, 1:])  # (B, J-1, 3, 3), world
+    d = rel[:, rows, None, :] - rel[:, None, 1:, :]  # (B, R, J-1, 3)
+    blocks = -skew(d) @ M[:, None]  # (B, R, J-1, 3, 3)
     blocks *= _ancestor_mask(rig)[rows][:, 1:, None, None]
     jac[..., : 3 * (n - 1)] = np.transpose(blocks, (0, 1, 3, 2, 4)).reshape(B, R, 3, -1)
     jac[..., -6:-3] = -skew(rel[:, rows]) @ so3_left_jacobian(Rh)[:, None]

@@ -68,8 +68,15 @@ class BodyMotion:
 
     def subsample(self, step: int, start: int = 0) -> BodyMotion:
         res = None if self.residual_mm is None else self.residual_mm[start::step]
-        return BodyMotion(self.poses[start::step], self.betas, self.Rh[start::step],
-                          self.Th[start::step], self.fps / step, self.name, res)
+        return BodyMotion(
+            self.poses[start::step],
+            self.betas,
+            self.Rh[start::step],
+            self.Th[start::step],
+            self.fps / step,
+            self.name,
+            res,
+        )
 
 
 @dataclass(frozen=True)
@@ -79,7 +86,7 @@ class Correspondence:
 
     model_index: np.ndarray
     weight: np.ndarray
-    src: np.ndarray      # (M, 2) mocap indices; second -1 for a position row
+    src: np.ndarray  # (M, 2) mocap indices; second -1 for a position row
     family: str
 
 
@@ -104,12 +111,15 @@ def resolve_correspondence(clip: MocapClip, rig: JointRig) -> Correspondence:
     if len(midx) < 8:
         raise InputError(
             f"only {len(midx)} joints of the {family} table matched the model's joints "
-            f"{rig.joint_names}", fix="use a body model with SMPL-like joint names")
+            f"{rig.joint_names}",
+            fix="use a body model with SMPL-like joint names",
+        )
     return Correspondence(np.array(midx), np.array(w, float), np.array(src), family)
 
 
-def mocap_targets(clip: MocapClip, corr: Correspondence, rig: JointRig,
-                  rest: np.ndarray) -> np.ndarray:
+def mocap_targets(
+    clip: MocapClip, corr: Correspondence, rig: JointRig, rest: np.ndarray
+) -> np.ndarray:
     """(F, M, 3) target positions of the model joints, metres (module docstring)."""
     P = clip.positions
     a = P[:, corr.src[:, 0]]
@@ -150,8 +160,9 @@ def _bone_pairs(corr: Correspondence, rig: JointRig) -> list[tuple[int, int, flo
     return pairs
 
 
-def fit_betas(clip: MocapClip, rig: JointRig, corr: Correspondence,
-              shape_reg: float = 0.02) -> np.ndarray:
+def fit_betas(
+    clip: MocapClip, rig: JointRig, corr: Correspondence, shape_reg: float = 0.02
+) -> np.ndarray:
     """Betas (nb,) whose rest joint distances match the clip's median bone lengths.
 
     Residuals in metres: ``w_ab (|J_a - J_b|(betas) - L_ab)`` per pair (see
@@ -167,29 +178,40 @@ def fit_betas(clip: MocapClip, rig: JointRig, corr: Correspondence,
 
     def fun(beta):
         rest = rig.rest_joints(beta)
-        return np.concatenate([wt * (np.linalg.norm(rest[ja] - rest[jb], axis=-1) - L),
-                               shape_reg * beta])
+        return np.concatenate(
+            [wt * (np.linalg.norm(rest[ja] - rest[jb], axis=-1) - L), shape_reg * beta]
+        )
 
     res = least_squares(fun, np.zeros(rig.num_betas), method="lm")
     return res.x
 
 
-def _rigid_start(rig: JointRig, rest: np.ndarray, rows: np.ndarray, w: np.ndarray,
-                 target: np.ndarray) -> np.ndarray:
+def _rigid_start(
+    rig: JointRig, rest: np.ndarray, rows: np.ndarray, w: np.ndarray, target: np.ndarray
+) -> np.ndarray:
     """(n + 6,) zero body pose and the Rh, Th rigidly aligning the rest joints to target."""
     n = 3 * (rig.num_joints - 1)
     x = np.zeros(n + 6)
     R, t = kabsch(rest[rows], target, w)
     c = rest[0] if rig.rotate_about_root else np.zeros(3)
-    x[n:n + 3] = rotmat_to_rotvec(R)
-    x[n + 3:] = t - c + R @ c
+    x[n : n + 3] = rotmat_to_rotvec(R)
+    x[n + 3 :] = t - c + R @ c
     return x
 
 
-def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
-             cache_dir: str | Path | None = None, pose_reg: float | np.ndarray = 0.02,
-             spine_reg: float | None = 0.1, anchor_reg: float = 0.02, shape_reg: float = 0.02,
-             key_step: int = 4, chain: int = 16, method: str = "batch") -> BodyMotion:
+def retarget(
+    clip: MocapClip,
+    model,
+    betas: np.ndarray | None = None,
+    cache_dir: str | Path | None = None,
+    pose_reg: float | np.ndarray = 0.02,
+    spine_reg: float | None = 0.1,
+    anchor_reg: float = 0.02,
+    shape_reg: float = 0.02,
+    key_step: int = 4,
+    chain: int = 16,
+    method: str = "batch",
+) -> BodyMotion:
     """Fit ``model`` to every frame of ``clip``; see the module docstring.
 
     clip: mocap in metres, Z up; model: a body model (docs/ARCHITECTURE.md);
@@ -213,9 +235,17 @@ def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
     pose_reg = joint_ridge(rig, pose_reg, spine_reg)
     cache = None
     if cache_dir is not None:
-        key = _cache_key(clip, rig, betas, np.asarray(pose_reg).tolist(), anchor_reg, shape_reg,
-                         key_step, chain,
-                         method)
+        key = _cache_key(
+            clip,
+            rig,
+            betas,
+            np.asarray(pose_reg).tolist(),
+            anchor_reg,
+            shape_reg,
+            key_step,
+            chain,
+            method,
+        )
         cache = Path(cache_dir) / f"{clip.name}-{key}.npz"
         if cache.exists():
             return load_motion(cache)
@@ -230,30 +260,36 @@ def retarget(clip: MocapClip, model, betas: np.ndarray | None = None,
     if method == "scipy":
         out = _solve_sequential(rig, rest, rows, w, targets, pose_reg, anchor_reg)
     elif method == "batch":
-        out = _solve_keys_then_between(rig, rest, rows, w, targets, pose_reg, anchor_reg,
-                                       key_step, chain)
+        out = _solve_keys_then_between(
+            rig, rest, rows, w, targets, pose_reg, anchor_reg, key_step, chain
+        )
     else:
         raise ValueError(f"unknown method {method!r}")
     resid = joint_residual_mm(rig, rest, out, rows, targets)
     poses = np.concatenate([np.zeros((F, 3)), out[:, :n]], axis=1)
-    motion = BodyMotion(poses, betas, out[:, n:n + 3], out[:, n + 3:], clip.fps, clip.name,
-                        resid)
-    log.info("retargeted %s (%s, %d frames): mean joint residual %.1f mm", clip.name,
-             corr.family, F, resid.mean())
+    motion = BodyMotion(
+        poses, betas, out[:, n : n + 3], out[:, n + 3 :], clip.fps, clip.name, resid
+    )
+    log.info(
+        "retargeted %s (%s, %d frames): mean joint residual %.1f mm",
+        clip.name,
+        corr.family,
+        F,
+        resid.mean(),
+    )
     if cache is not None:
         save_motion(motion, cache)
     return motion
 
 
-def joint_ridge(rig: JointRig, pose_reg: float | np.ndarray,
-                spine_reg: float | None) -> np.ndarray:
+def joint_ridge(rig: JointRig, pose_reg: float | np.ndarray, spine_reg: float | None) -> np.ndarray:
     """((J-1)*3,) ridge weights: ``pose_reg``, with ``spine_reg`` on spine1-3 and neck."""
     n = 3 * (rig.num_joints - 1)
     reg = np.broadcast_to(np.asarray(pose_reg, dtype=float), (n,)).copy()
     if spine_reg is not None:
         for j, name in enumerate(rig.joint_names):
             if j > 0 and canonical_name(name) in ("spine1", "spine2", "spine3", "neck"):
-                reg[3 * (j - 1):3 * j] = spine_reg
+                reg[3 * (j - 1) : 3 * j] = spine_reg
     return reg
 
 
@@ -263,14 +299,24 @@ def _solve_sequential(rig, rest, rows, w, targets, pose_reg, anchor_reg) -> np.n
     out = np.zeros((F, 3 * (rig.num_joints - 1) + 6))
     x = _rigid_start(rig, rest, rows, w, targets[0])
     for f in range(F):
-        x, _ = solve_ik_scipy(rig, rest, x, rows, w, targets[f], pose_reg,
-                              anchor_reg if f else 0.0, max_nfev=400 if f == 0 else 100)
+        x, _ = solve_ik_scipy(
+            rig,
+            rest,
+            x,
+            rows,
+            w,
+            targets[f],
+            pose_reg,
+            anchor_reg if f else 0.0,
+            max_nfev=400 if f == 0 else 100,
+        )
         out[f] = x
     return out
 
 
-def _solve_keys_then_between(rig, rest, rows, w, targets, pose_reg, anchor_reg, key_step,
-                             chain) -> np.ndarray:
+def _solve_keys_then_between(
+    rig, rest, rows, w, targets, pose_reg, anchor_reg, key_step, chain
+) -> np.ndarray:
     """(F, n + 6): key frames in warm-started chains, then the rest in batches."""
     F = targets.shape[0]
     n = 3 * (rig.num_joints - 1)
@@ -282,8 +328,17 @@ def _solve_keys_then_between(rig, rest, rows, w, targets, pose_reg, anchor_reg, 
     for t in range(max(len(c) for c in chains)):
         live = [i for i, c in enumerate(chains) if t < len(c)]
         fr = np.array([chains[i][t] for i in live])
-        xs, _ = solve_ik_batch(rig, rest, x[live], rows, w, targets[fr], pose_reg,
-                               anchor_reg if t else 0.0, max_iter=100 if t == 0 else 20)
+        xs, _ = solve_ik_batch(
+            rig,
+            rest,
+            x[live],
+            rows,
+            w,
+            targets[fr],
+            pose_reg,
+            anchor_reg if t else 0.0,
+            max_iter=100 if t == 0 else 20,
+        )
         x[live] = xs
         out[fr] = xs
     out[keys] = _unwrap_rotvecs(out[keys], n)
@@ -291,8 +346,9 @@ def _solve_keys_then_between(rig, rest, rows, w, targets, pose_reg, anchor_reg, 
     if others.size:
         x0 = np.stack([np.interp(others, keys, out[keys, k]) for k in range(n + 6)], 1)
         for part in np.array_split(np.arange(others.size), max(1, others.size // 512)):
-            out[others[part]], _ = solve_ik_batch(rig, rest, x0[part], rows, w,
-                                                  targets[others[part]], pose_reg, anchor_reg)
+            out[others[part]], _ = solve_ik_batch(
+                rig, rest, x0[part], rows, w, targets[others[part]], pose_reg, anchor_reg
+            )
     return out
 
 
@@ -305,26 +361,27 @@ def _unwrap_rotvecs(x: np.ndarray, n: int) -> np.ndarray:
     """
     x = x.copy()
     K = x.shape[0]
-    rv = np.concatenate([x[:, :n], x[:, n:n + 3]], 1).reshape(K, -1, 3)
+    rv = np.concatenate([x[:, :n], x[:, n : n + 3]], 1).reshape(K, -1, 3)
     for i in range(1, K):
         r = rv[i]
         norm = np.linalg.norm(r, axis=1, keepdims=True)
         unit = r / np.maximum(norm, 1e-12)
-        cands = np.stack([r, r - 2 * np.pi * unit, r + 2 * np.pi * unit])   # (3, J, 3)
+        cands = np.stack([r, r - 2 * np.pi * unit, r + 2 * np.pi * unit])  # (3, J, 3)
         best = np.linalg.norm(cands - rv[i - 1][None], axis=2).argmin(0)
         rv[i] = cands[best, np.arange(r.shape[0])]
     rv = rv.reshape(K, -1)
-    x[:, :n], x[:, n:n + 3] = rv[:, :n], rv[:, n:]
+    x[:, :n], x[:, n : n + 3] = rv[:, :n], rv[:, n:]
     return x
 
 
-def joint_residual_mm(rig: JointRig, rest: np.ndarray, x: np.ndarray, rows: np.ndarray,
-                      targets: np.ndarray) -> np.ndarray:
+def joint_residual_mm(
+    rig: JointRig, rest: np.ndarray, x: np.ndarray, rows: np.ndarray, targets: np.ndarray
+) -> np.ndarray:
     """(F,) mean distance in mm of the model joints ``rows`` to ``targets (F, M, 3)``."""
     B = x.shape[0]
     n = 3 * (rig.num_joints - 1)
     pose = np.concatenate([np.zeros((B, 1, 3)), x[:, :n].reshape(B, -1, 3)], axis=1)
-    p, _ = joints_forward(rig, rest, pose, x[:, n:n + 3], x[:, n + 3:], with_jacobian=False)
+    p, _ = joints_forward(rig, rest, pose, x[:, n : n + 3], x[:, n + 3 :], with_jacobian=False)
     return 1000 * np.linalg.norm(p[:, rows] - targets, axis=-1).mean(1)
 
 
@@ -333,9 +390,16 @@ def save_motion(motion: BodyMotion, path: str | Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, poses=motion.poses, betas=motion.betas, Rh=motion.Rh, Th=motion.Th,
-             fps=motion.fps, name=motion.name,
-             residual_mm=motion.residual_mm if motion.residual_mm is not None else np.zeros(0))
+    np.savez(
+        tmp,
+        poses=motion.poses,
+        betas=motion.betas,
+        Rh=motion.Rh,
+        Th=motion.Th,
+        fps=motion.fps,
+        name=motion.name,
+        residual_mm=motion.residual_mm if motion.residual_mm is not None else np.zeros(0),
+    )
     tmp.replace(path)
 
 
@@ -343,8 +407,15 @@ def load_motion(path: str | Path) -> BodyMotion:
     """Read a :class:`BodyMotion` written by :func:`save_motion`."""
     with np.load(path) as d:
         res = d["residual_mm"]
-        return BodyMotion(d["poses"], d["betas"], d["Rh"], d["Th"], float(d["fps"]),
-                          str(d["name"]), res if res.size else None)
+        return BodyMotion(
+            d["poses"],
+            d["betas"],
+            d["Rh"],
+            d["Th"],
+            float(d["fps"]),
+            str(d["name"]),
+            res if res.size else None,
+        )
 
 
 def _cache_key(clip, rig, betas, *opts) -> str:

@@ -19,9 +19,17 @@ from closecap.body.rotation import (
     so3_left_jacobian,
 )
 
-__all__ = ["rotmat_to_rotvec", "rotvec_to_rotmat", "skew", "so3_left_jacobian",
-           "so3_right_jacobian", "quat_to_rotmat", "axis_rotmat", "euler_to_rotmat",
-           "Y_UP_TO_Z_UP"]
+__all__ = [
+    "rotmat_to_rotvec",
+    "rotvec_to_rotmat",
+    "skew",
+    "so3_left_jacobian",
+    "so3_right_jacobian",
+    "quat_to_rotmat",
+    "axis_rotmat",
+    "euler_to_rotmat",
+    "Y_UP_TO_Z_UP",
+]
 
 
 def quat_to_rotmat(q: np.ndarray) -> np.ndarray:

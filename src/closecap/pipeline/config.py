@@ -97,9 +97,11 @@ class RunConfig:
     def stage_range(self) -> tuple[str, ...]:
         a, b = STAGES.index(self.from_stage), STAGES.index(self.until_stage)
         if a > b:
-            raise InputError(f"--from {self.from_stage} comes after --until {self.until_stage}",
-                             fix=f"stages run in the order {', '.join(STAGES)}")
-        return STAGES[a:b + 1]
+            raise InputError(
+                f"--from {self.from_stage} comes after --until {self.until_stage}",
+                fix=f"stages run in the order {', '.join(STAGES)}",
+            )
+        return STAGES[a : b + 1]
 
 
 def read_toml(path: str | Path) -> dict:
@@ -111,8 +113,9 @@ def read_toml(path: str | Path) -> dict:
     except FileNotFoundError:
         raise InputError("config file not found", path=path, fix="check the path") from None
     except tomllib.TOMLDecodeError as err:
-        raise InputError(f"not valid TOML ({err})", path=path,
-                         fix="fix the syntax; see examples/config.toml") from None
+        raise InputError(
+            f"not valid TOML ({err})", path=path, fix="fix the syntax; see examples/config.toml"
+        ) from None
 
 
 def apply_section(obj, values: dict, path: Path | str, section: str):
@@ -120,20 +123,28 @@ def apply_section(obj, values: dict, path: Path | str, section: str):
     names = {f.name: f for f in dataclasses.fields(obj)}
     unknown = sorted(set(values) - set(names))
     if unknown:
-        raise InputError(f"unknown key(s) {', '.join(unknown)} in [{section}]", path=path,
-                         fix=f"valid keys: {', '.join(sorted(names))}")
+        raise InputError(
+            f"unknown key(s) {', '.join(unknown)} in [{section}]",
+            path=path,
+            fix=f"valid keys: {', '.join(sorted(names))}",
+        )
     clean = {}
     for k, v in values.items():
         cur = getattr(obj, k)
         if isinstance(v, list):
             v = tuple(v)
         if isinstance(cur, bool) and not isinstance(v, bool):
-            raise InputError(f"[{section}] {k} must be true or false", path=path,
-                             fix="write true or false")
-        if isinstance(cur, (int, float)) and not isinstance(cur, bool) and not isinstance(
-                v, (int, float)):
-            raise InputError(f"[{section}] {k} must be a number, got {v!r}", path=path,
-                             fix="write a number")
+            raise InputError(
+                f"[{section}] {k} must be true or false", path=path, fix="write true or false"
+            )
+        if (
+            isinstance(cur, (int, float))
+            and not isinstance(cur, bool)
+            and not isinstance(v, (int, float))
+        ):
+            raise InputError(
+                f"[{section}] {k} must be a number, got {v!r}", path=path, fix="write a number"
+            )
         clean[k] = float(v) if isinstance(cur, float) and isinstance(v, int) else v
     try:
         return dataclasses.replace(obj, **clean)

@@ -31,9 +31,10 @@ def people_keypoints(model, people: list[PersonSequence]) -> dict[int, np.ndarra
         k = np.full((len(p.present), 23, 3), np.nan)
         idx = np.flatnonzero(p.present)
         for s in range(0, len(idx), 256):
-            sl = idx[s:s + 256]
-            k[sl] = model.keypoints(p.poses[sl], np.repeat(p.betas[None], len(sl), 0),
-                                    p.Rh[sl], p.Th[sl])
+            sl = idx[s : s + 256]
+            k[sl] = model.keypoints(
+                p.poses[sl], np.repeat(p.betas[None], len(sl), 0), p.Rh[sl], p.Th[sl]
+            )
         out[p.id] = k
     return out
 
@@ -61,18 +62,31 @@ def _animations(model, people: list[PersonSequence]) -> list[PersonAnimation]:
     anims = []
     J = model.num_joints
     for i, p in enumerate(people):
-        rest = model.forward(np.zeros((1, J * 3)), p.betas[None], np.zeros((1, 3)),
-                             np.zeros((1, 3)))
-        anims.append(PersonAnimation(
-            id=p.id, rest_vertices=rest.vertices[0], rest_joints=rest.joints[0],
-            parents=np.asarray(model.parents), faces=np.asarray(model.faces),
-            weights=np.asarray(model.weights), poses=p.poses.reshape(-1, J, 3), Rh=p.Rh, Th=p.Th,
-            present=p.present, color=person_color(i), joint_names=tuple(model.joint_names)))
+        rest = model.forward(
+            np.zeros((1, J * 3)), p.betas[None], np.zeros((1, 3)), np.zeros((1, 3))
+        )
+        anims.append(
+            PersonAnimation(
+                id=p.id,
+                rest_vertices=rest.vertices[0],
+                rest_joints=rest.joints[0],
+                parents=np.asarray(model.parents),
+                faces=np.asarray(model.faces),
+                weights=np.asarray(model.weights),
+                poses=p.poses.reshape(-1, J, 3),
+                Rh=p.Rh,
+                Th=p.Th,
+                present=p.present,
+                color=person_color(i),
+                joint_names=tuple(model.joint_names),
+            )
+        )
     return anims
 
 
-def stage_export(cfg: RunConfig, cams, out: Path, model, frames: range, result,
-                 progress: bool) -> None:
+def stage_export(
+    cfg: RunConfig, cams, out: Path, model, frames: range, result, progress: bool
+) -> None:
     from closecap.pipeline.run import view_paths
 
     t0 = time.perf_counter()
@@ -92,13 +106,31 @@ def stage_export(cfg: RunConfig, cams, out: Path, model, frames: range, result,
         result.outputs["scene"] = str(out / "scene.glb")
     for p, a in zip(people, anims, strict=True):
         if opts.bvh:
-            write_bvh(out / "bvh" / f"person_{p.id}.bvh", a.rest_joints, a.parents, a.poses,
-                      a.Rh, a.Th, fps, a.joint_names, world_to_bvh=W)
+            write_bvh(
+                out / "bvh" / f"person_{p.id}.bvh",
+                a.rest_joints,
+                a.parents,
+                a.poses,
+                a.Rh,
+                a.Th,
+                fps,
+                a.joint_names,
+                world_to_bvh=W,
+            )
         if opts.npz:
-            atomic_write_npz(out / "people" / f"person_{p.id}.npz", frames=p.frames,
-                             present=p.present, poses=p.poses, Rh=p.Rh, Th=p.Th, betas=p.betas,
-                             shapes=p.shapes, keypoints3d=kps[p.id],
-                             reprojection_px=p.reprojection_px, fps=np.array(fps))
+            atomic_write_npz(
+                out / "people" / f"person_{p.id}.npz",
+                frames=p.frames,
+                present=p.present,
+                poses=p.poses,
+                Rh=p.Rh,
+                Th=p.Th,
+                betas=p.betas,
+                shapes=p.shapes,
+                keypoints3d=kps[p.id],
+                reprojection_px=p.reprojection_px,
+                fps=np.array(fps),
+            )
     if opts.bvh and people:
         result.outputs["bvh"] = str(out / "bvh")
     if opts.npz and people:
@@ -124,20 +156,33 @@ def stage_export(cfg: RunConfig, cams, out: Path, model, frames: range, result,
 
         t1 = time.perf_counter()
         if opts.overlays != "none" and paths is not None:
-            thumbs, videos = write_overlays(out, cams, paths, model, people, frames,
-                                            opts.overlays, opts.overlay_scale,
-                                            opts.thumbnails_per_view, renderer, progress)
+            thumbs, videos = write_overlays(
+                out,
+                cams,
+                paths,
+                model,
+                people,
+                frames,
+                opts.overlays,
+                opts.overlay_scale,
+                opts.thumbnails_per_view,
+                renderer,
+                progress,
+            )
         if opts.renders:
             renders = write_renders(out, model, people, up, renderer)
         result.timings.append(StageTime("pictures", time.perf_counter() - t1, len(frames)))
-    result.timings.insert(len(result.timings) - (1 if renderer is not None else 0),
-                          StageTime("export", timing_export, len(frames)))
+    result.timings.insert(
+        len(result.timings) - (1 if renderer is not None else 0),
+        StageTime("export", timing_export, len(frames)),
+    )
 
     if opts.report:
         from closecap.pipeline.pictures import write_png
 
-        pelvis = {p.id: np.where(p.present[:, None], kps[p.id][:, _HIPS].mean(1), np.nan)
-                  for p in people}
+        pelvis = {
+            p.id: np.where(p.present[:, None], kps[p.id][:, _HIPS].mean(1), np.nan) for p in people
+        }
         colors = {p.id: person_color(i) for i, p in enumerate(people)}
         write_png(out / "rig.png", draw_rig(cams, "people's paths", 720, up, pelvis, colors))
         viewer = _viewer_scene(glb, fps, len(frames), cams, W, kps, up) if anims else None
@@ -147,14 +192,26 @@ def stage_export(cfg: RunConfig, cams, out: Path, model, frames: range, result,
             "people": ", ".join(f"person {p.id}: {int(p.present.sum())} frames" for p in people)
             or "none found",
             "body model": str(cfg.model),
-            "tracking": cfg.track.mode, "fitting": cfg.fit.mode,
+            "tracking": cfg.track.mode,
+            "fitting": cfg.fit.mode,
             "outputs": ", ".join(sorted(result.outputs)) or "-",
         }
-        result.report = write_report(out, ReportData(
-            title=f"closecap capture: {out.name}", summary=summary, timings=result.timings,
-            reprojection_px={p.id: p.reprojection_px for p in people},
-            confidence={p.id: p.confidence for p in people}, rig_image="rig.png",
-            thumbnails=thumbs, videos=videos, renders=renders, viewer=viewer, notes=notes))
+        result.report = write_report(
+            out,
+            ReportData(
+                title=f"closecap capture: {out.name}",
+                summary=summary,
+                timings=result.timings,
+                reprojection_px={p.id: p.reprojection_px for p in people},
+                confidence={p.id: p.confidence for p in people},
+                rig_image="rig.png",
+                thumbnails=thumbs,
+                videos=videos,
+                renders=renders,
+                viewer=viewer,
+                notes=notes,
+            ),
+        )
 
 
 def _fps(paths: list[Path] | None, cams) -> float:
@@ -171,8 +228,15 @@ def _fps(paths: list[Path] | None, cams) -> float:
     return 30.0
 
 
-def _viewer_scene(glb: bytes, fps: float, frames: int, cams, W: np.ndarray,
-                  kps: dict[int, np.ndarray], up: np.ndarray) -> ViewerScene:
+def _viewer_scene(
+    glb: bytes,
+    fps: float,
+    frames: int,
+    cams,
+    W: np.ndarray,
+    kps: dict[int, np.ndarray],
+    up: np.ndarray,
+) -> ViewerScene:
     allk = np.concatenate([k.reshape(-1, 3) for k in kps.values()]) if kps else np.zeros((0, 3))
     allk = allk[np.isfinite(allk).all(1)]
     centre = allk.mean(0) if len(allk) else np.zeros(3)
@@ -180,20 +244,29 @@ def _viewer_scene(glb: bytes, fps: float, frames: int, cams, W: np.ndarray,
     feet = feet[np.isfinite(feet).all(1)]
     floor = float(np.percentile(feet @ up, 2)) if len(feet) else 0.0
     spread = float(np.percentile(np.linalg.norm(allk - centre, axis=1), 95)) if len(allk) else 1
-    cameras = [{"name": c.name, "center": (W @ c.center).tolist(),
-                "R": (np.asarray(c.R) @ W.T).tolist()} for c in cams]
-    return ViewerScene(glb=glb, fps=fps, frames=frames, cameras=cameras,
-                       centre=tuple((W @ centre).tolist()), radius=max(2.0, 1.5 * spread),
-                       floor=floor)
+    cameras = [
+        {"name": c.name, "center": (W @ c.center).tolist(), "R": (np.asarray(c.R) @ W.T).tolist()}
+        for c in cams
+    ]
+    return ViewerScene(
+        glb=glb,
+        fps=fps,
+        frames=frames,
+        cameras=cameras,
+        centre=tuple((W @ centre).tolist()),
+        radius=max(2.0, 1.5 * spread),
+        floor=floor,
+    )
 
 
 def _write_meshes(out: Path, model, people: list[PersonSequence], frames: range, fmt: str) -> None:
     for i, p in enumerate(people):
         idx = np.flatnonzero(p.present)
         for s in range(0, len(idx), 64):
-            sl = idx[s:s + 64]
-            verts = model.forward(p.poses[sl], np.repeat(p.betas[None], len(sl), 0), p.Rh[sl],
-                                  p.Th[sl]).vertices
+            sl = idx[s : s + 64]
+            verts = model.forward(
+                p.poses[sl], np.repeat(p.betas[None], len(sl), 0), p.Rh[sl], p.Th[sl]
+            ).vertices
             for t, v in zip(sl, verts, strict=True):
                 path = out / "meshes" / f"person_{p.id}" / f"{frames[t]:06d}.{fmt}"
                 if fmt == "obj":

@@ -22,8 +22,11 @@ def ensure_writable(out: Path) -> None:
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as err:
-        raise InputError(f"output folder is not writable ({err.strerror})", path=out,
-                         fix="choose another --out folder or fix its permissions") from None
+        raise InputError(
+            f"output folder is not writable ({err.strerror})",
+            path=out,
+            fix="choose another --out folder or fix its permissions",
+        ) from None
 
 
 class OutputLock:
@@ -44,8 +47,10 @@ class OutputLock:
             owner = fh.read().strip() or "?"
             fh.close()
             raise CloseCapError(
-                f"another closecap run (pid {owner}) is writing into this folder", path=self.out,
-                fix="wait for it to finish or use another --out folder") from None
+                f"another closecap run (pid {owner}) is writing into this folder",
+                path=self.out,
+                fix="wait for it to finish or use another --out folder",
+            ) from None
         fh.seek(0)
         fh.truncate()
         fh.write(str(os.getpid()))

@@ -23,11 +23,16 @@ def frame_meshes(model, people: list[PersonSequence], t: int) -> list[MeshItem]:
     here = [(i, p) for i, p in enumerate(people) if p.present[t]]
     if not here:
         return []
-    out = model.forward(np.stack([p.poses[t] for _, p in here]),
-                        np.stack([p.betas for _, p in here]),
-                        np.stack([p.Rh[t] for _, p in here]), np.stack([p.Th[t] for _, p in here]))
-    return [MeshItem(v, model.faces, person_color(i)) for (i, _), v in zip(here, out.vertices,
-                                                                          strict=True)]
+    out = model.forward(
+        np.stack([p.poses[t] for _, p in here]),
+        np.stack([p.betas for _, p in here]),
+        np.stack([p.Rh[t] for _, p in here]),
+        np.stack([p.Th[t] for _, p in here]),
+    )
+    return [
+        MeshItem(v, model.faces, person_color(i))
+        for (i, _), v in zip(here, out.vertices, strict=True)
+    ]
 
 
 def write_jpeg(path: Path, image: np.ndarray, quality: int = 88) -> None:
@@ -44,14 +49,22 @@ def write_png(path: Path, image: np.ndarray) -> None:
 
 def _label(img: np.ndarray, text: str) -> None:
     cv2.putText(img, text, (12, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (0, 0, 0), 4, cv2.LINE_AA)
-    cv2.putText(img, text, (12, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2,
-                cv2.LINE_AA)
+    cv2.putText(img, text, (12, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2, cv2.LINE_AA)
 
 
-def write_overlays(out: Path, cams, view_paths: list[Path], model, people: list[PersonSequence],
-                   frames: range, mode: str, scale: float, per_view: int,
-                   renderer: MeshRenderer, progress: bool = True
-                   ) -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:
+def write_overlays(
+    out: Path,
+    cams,
+    view_paths: list[Path],
+    model,
+    people: list[PersonSequence],
+    frames: range,
+    mode: str,
+    scale: float,
+    per_view: int,
+    renderer: MeshRenderer,
+    progress: bool = True,
+) -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:
     """Meshes drawn over the camera images with correct occlusion (the paper's Fig. 8).
 
     mode "thumbs": ``per_view`` frames per view; "all": every frame, plus one video per view
@@ -67,11 +80,17 @@ def write_overlays(out: Path, cams, view_paths: list[Path], model, people: list[
         chosen = list(range(T))
     else:
         k = min(per_view, len(present_any))
-        chosen = sorted({int(present_any[round(i)]) for i in np.linspace(0, len(present_any) - 1,
-                                                                        k)})
-    thumbs_at = set(chosen if mode != "all" else
-                    [int(present_any[round(i)]) for i in np.linspace(0, len(present_any) - 1,
-                                                                    min(per_view, T))])
+        chosen = sorted(
+            {int(present_any[round(i)]) for i in np.linspace(0, len(present_any) - 1, k)}
+        )
+    thumbs_at = set(
+        chosen
+        if mode != "all"
+        else [
+            int(present_any[round(i)])
+            for i in np.linspace(0, len(present_any) - 1, min(per_view, T))
+        ]
+    )
     thumbs: list[tuple[str, str]] = []
     videos: list[tuple[str, str]] = []
     names = [c.name for c in cams]
@@ -91,8 +110,7 @@ def write_overlays(out: Path, cams, view_paths: list[Path], model, people: list[
                         if mode == "all" and cam.name in writers:
                             writers[cam.name].write(last[cam.name])
                         continue
-                    small = cv2.resize(img, None, fx=scale, fy=scale,
-                                       interpolation=cv2.INTER_AREA)
+                    small = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
                     if meshes:
                         layer = renderer.render(cam, meshes, scale=scale)
                         small = composite(small, layer)
@@ -105,7 +123,8 @@ def write_overlays(out: Path, cams, view_paths: list[Path], model, people: list[
                         w = writers.get(cam.name)
                         if w is None:
                             w = writers[cam.name] = VideoWriter(
-                                out / "overlays" / f"{cam.name}.mp4", fps)
+                                out / "overlays" / f"{cam.name}.mp4", fps
+                            )
                         w.write(small)
                         last[cam.name] = small
                 bar.update(1)
@@ -122,9 +141,15 @@ def write_overlays(out: Path, cams, view_paths: list[Path], model, people: list[
     return thumbs, videos
 
 
-def write_renders(out: Path, model, people: list[PersonSequence], up: np.ndarray,
-                  renderer: MeshRenderer, views: int = 4, size: tuple[int, int] = (640, 480)
-                  ) -> list[tuple[str, str]]:
+def write_renders(
+    out: Path,
+    model,
+    people: list[PersonSequence],
+    up: np.ndarray,
+    renderer: MeshRenderer,
+    views: int = 4,
+    size: tuple[int, int] = (640, 480),
+) -> list[tuple[str, str]]:
     """The scene at a few moments from ``views`` virtual cameras around it (the paper's Fig. 1)."""
     present_any = np.flatnonzero(np.any([p.present for p in people], axis=0)) if people else []
     if len(present_any) == 0:
@@ -151,9 +176,13 @@ def write_renders(out: Path, model, people: list[PersonSequence], up: np.ndarray
             layer = renderer.render(cam, meshes)
             bg = np.full((size[1], size[0], 3), 40, np.uint8)
             tiles.append(composite(bg, layer, opacity=1.0))
-        grid = np.concatenate([np.concatenate(tiles[: views // 2], 1),
-                               np.concatenate(tiles[views // 2:], 1)], 0) if views >= 4 else \
-            np.concatenate(tiles, 1)
+        grid = (
+            np.concatenate(
+                [np.concatenate(tiles[: views // 2], 1), np.concatenate(tiles[views // 2 :], 1)], 0
+            )
+            if views >= 4
+            else np.concatenate(tiles, 1)
+        )
         _label(grid, f"frame index {t}")
         rel = f"renders/frame_{t:06d}.png"
         write_png(out / rel, grid)

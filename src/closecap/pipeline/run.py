@@ -40,8 +40,6 @@ class RunResult:
     outputs: dict[str, str] = field(default_factory=dict)
 
 
-
-
 def job_meta(cfg: RunConfig) -> dict:
     """What identifies a job: a rerun with other settings is refused, not mixed in."""
     return {
@@ -66,8 +64,11 @@ def view_paths(cfg: RunConfig, names: list[str]) -> list[Path] | None:
         _, paths = find_view_paths(given[0], names)
         return list(paths)
     if len(given) != len(names):
-        raise InputError(f"{len(given)} input views for {len(names)} calibrated cameras",
-                         path=given[0], fix="give one video or image folder per camera")
+        raise InputError(
+            f"{len(given)} input views for {len(names)} calibrated cameras",
+            path=given[0],
+            fix="give one video or image folder per camera",
+        )
     return [Path(p) for p in given]
 
 
@@ -76,8 +77,9 @@ def _frame_range(cfg: RunConfig, num_frames: int) -> range:
         return range(num_frames)
     a, b = cfg.frames
     if not 0 <= a < b:
-        raise InputError(f"bad frame range {a}:{b}",
-                         fix="give --frames START:STOP with START < STOP")
+        raise InputError(
+            f"bad frame range {a}:{b}", fix="give --frames START:STOP with START < STOP"
+        )
     return range(a, min(b, num_frames))
 
 
@@ -93,12 +95,22 @@ def stage_detect(cfg: RunConfig, cams, out: Path, progress: bool) -> StageTime:
 
     with open_views(paths, names, allow_truncate=cfg.allow_truncate):
         pass  # check every view (readable, same length) before loading the detector
-    detector = create_detector(cfg.detect.backend, cfg.detect.weights,
-                               DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side))
+    detector = create_detector(
+        cfg.detect.backend,
+        cfg.detect.weights,
+        DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side),
+    )
     t0 = time.perf_counter()
     frames = list(range(*cfg.frames)) if cfg.frames else None
-    summary = detect_views(paths, detector, out / "keypoints2d", names=names,
-                           allow_truncate=cfg.allow_truncate, progress=progress, frames=frames)
+    summary = detect_views(
+        paths,
+        detector,
+        out / "keypoints2d",
+        names=names,
+        allow_truncate=cfg.allow_truncate,
+        progress=progress,
+        frames=frames,
+    )
     done = max((v.written for v in summary.views), default=0)
     return StageTime("detect", time.perf_counter() - t0, done)
 
@@ -114,11 +126,13 @@ def _images(cfg: RunConfig, names: list[str], frames: range) -> Iterator[list[np
         with open_views(paths, names, allow_truncate=True) as reader:
             for i in frames:
                 yield reader[i]
+
     return gen()
 
 
-def stage_track(cfg: RunConfig, cams, out: Path, source, frames: range, manifest: Manifest,
-                progress: bool) -> StageTime:
+def stage_track(
+    cfg: RunConfig, cams, out: Path, source, frames: range, manifest: Manifest, progress: bool
+) -> StageTime:
     from closecap.track import track_sequence
 
     t0 = time.perf_counter()
@@ -153,8 +167,12 @@ def _seed_fitter(fitter, out: Path, done: list[int]) -> None:
                 continue
             seen.add(p.id)
             fitter.states[p.id] = PersonState(
-                betas=np.asarray(p.shapes, float), pose_body=np.asarray(p.poses[3:], float),
-                Rh=np.asarray(p.Rh, float), Th=np.asarray(p.Th, float), frame=f)
+                betas=np.asarray(p.shapes, float),
+                pose_body=np.asarray(p.poses[3:], float),
+                Rh=np.asarray(p.Rh, float),
+                Th=np.asarray(p.Th, float),
+                frame=f,
+            )
 
 
 def _confidences(tracks_by_id: dict) -> dict[int, dict]:
@@ -166,8 +184,9 @@ def _confidences(tracks_by_id: dict) -> dict[int, dict]:
     return out
 
 
-def stage_fit(cfg: RunConfig, cams, out: Path, model, frames: range, manifest: Manifest,
-              progress: bool) -> StageTime:
+def stage_fit(
+    cfg: RunConfig, cams, out: Path, model, frames: range, manifest: Manifest, progress: bool
+) -> StageTime:
     from closecap.fit.outputs import write_fit_frame
     from closecap.fit.sequence import SequenceFitter
 
@@ -178,9 +197,11 @@ def stage_fit(cfg: RunConfig, cams, out: Path, model, frames: range, manifest: M
         return StageTime("fit", 0.0, 0)
     missing_tracks = [f for f in todo if not track_file(out / "tracks", f).is_file()]
     if missing_tracks:
-        raise InputError(f"tracks of frame {missing_tracks[0]} are missing",
-                         path=track_file(out / "tracks", missing_tracks[0]),
-                         fix="run the track stage first (closecap run ... --from track)")
+        raise InputError(
+            f"tracks of frame {missing_tracks[0]} are missing",
+            path=track_file(out / "tracks", missing_tracks[0]),
+            fix="run the track stage first (closecap run ... --from track)",
+        )
     fitter = SequenceFitter(cams, model, cfg.fit)
     done = sorted(manifest.finished("fit") & set(frames))
     if done:
@@ -188,11 +209,11 @@ def stage_fit(cfg: RunConfig, cams, out: Path, model, frames: range, manifest: M
     people = 0
     pending: dict[int, dict] = {}
     with progress_bar(len(todo), "fit", progress) as bar:
+
         def write(results):
             nonlocal people
             for bodies in results:
-                write_fit_frame(out, model, bodies,
-                                _confidences(pending.pop(bodies.frame, {})))
+                write_fit_frame(out, model, bodies, _confidences(pending.pop(bodies.frame, {})))
                 people += len(bodies.people)
                 manifest.mark("fit", bodies.frame)
                 bar.update(1)
@@ -233,8 +254,9 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
         kp_dir = Path(cfg.keypoints) if cfg.keypoints is not None else out / "keypoints2d"
         # Our own detect stage leaves out frames it could not decode (a later run retries
         # them): such a frame is a frame without detections, aligned by its file number.
-        source = read_keypoints_dir(kp_dir, names,
-                                    allow_uneven=cfg.allow_truncate or cfg.keypoints is None)
+        source = read_keypoints_dir(
+            kp_dir, names, allow_uneven=cfg.allow_truncate or cfg.keypoints is None
+        )
         frames = _frame_range(cfg, len(source))
         result.num_frames = len(frames)
         if "track" in stages:

@@ -31,8 +31,9 @@ class PersonSequence:
     confidence: np.ndarray
 
 
-def gather_sequence(out: Path, frames: range, num_joints: int, num_betas: int
-                    ) -> list[PersonSequence]:
+def gather_sequence(
+    out: Path, frames: range, num_joints: int, num_betas: int
+) -> list[PersonSequence]:
     """Read the fitted frames of ``frames`` into one :class:`PersonSequence` per person."""
     T = len(frames)
     acc: dict[int, dict[str, np.ndarray]] = {}
@@ -47,10 +48,14 @@ def gather_sequence(out: Path, frames: range, num_joints: int, num_betas: int
             a = acc.get(p.id)
             if a is None:
                 a = acc[p.id] = {
-                    "poses": np.zeros((T, num_joints * 3)), "Rh": np.zeros((T, 3)),
-                    "Th": np.zeros((T, 3)), "present": np.zeros(T, bool),
-                    "shapes": np.full((T, num_betas), np.nan), "rep": np.full(T, np.nan),
-                    "conf": np.full(T, np.nan)}
+                    "poses": np.zeros((T, num_joints * 3)),
+                    "Rh": np.zeros((T, 3)),
+                    "Th": np.zeros((T, 3)),
+                    "present": np.zeros(T, bool),
+                    "shapes": np.full((T, num_betas), np.nan),
+                    "rep": np.full(T, np.nan),
+                    "conf": np.full(T, np.nan),
+                }
             a["poses"][t] = p.poses
             a["Rh"][t] = p.Rh
             a["Th"][t] = p.Th
@@ -66,10 +71,20 @@ def gather_sequence(out: Path, frames: range, num_joints: int, num_betas: int
         _fill_absent(a["Rh"], a["present"])
         _fill_absent(a["Th"], a["present"])
         betas = np.nanmedian(a["shapes"][a["present"]], axis=0)
-        people.append(PersonSequence(
-            id=pid, frames=np.asarray(frames), poses=a["poses"], Rh=a["Rh"], Th=a["Th"],
-            present=a["present"], betas=np.nan_to_num(betas), shapes=a["shapes"],
-            reprojection_px=a["rep"], confidence=a["conf"]))
+        people.append(
+            PersonSequence(
+                id=pid,
+                frames=np.asarray(frames),
+                poses=a["poses"],
+                Rh=a["Rh"],
+                Th=a["Th"],
+                present=a["present"],
+                betas=np.nan_to_num(betas),
+                shapes=a["shapes"],
+                reprojection_px=a["rep"],
+                confidence=a["conf"],
+            )
+        )
     return people
 
 

@@ -17,18 +17,43 @@ from closecap.cameras import Camera, project
 from closecap.types import FrameDetections, Person2D
 
 # Standing template, metres, z up, person facing +y; COCO23 order.
-TEMPLATE = np.array([
-    [0.00, 0.10, 1.62], [-0.03, 0.09, 1.66], [0.03, 0.09, 1.66], [-0.07, 0.04, 1.64],
-    [0.07, 0.04, 1.64], [-0.19, 0.00, 1.42], [0.19, 0.00, 1.42], [-0.24, 0.02, 1.14],
-    [0.24, 0.02, 1.14], [-0.26, 0.08, 0.88], [0.26, 0.08, 0.88], [-0.11, 0.00, 0.95],
-    [0.11, 0.00, 0.95], [-0.12, 0.03, 0.52], [0.12, 0.03, 0.52], [-0.12, 0.00, 0.08],
-    [0.12, 0.00, 0.08], [-0.13, 0.16, 0.01], [-0.08, 0.15, 0.01], [-0.12, -0.05, 0.02],
-    [0.13, 0.16, 0.01], [0.08, 0.15, 0.01], [0.12, -0.05, 0.02],
-])
+TEMPLATE = np.array(
+    [
+        [0.00, 0.10, 1.62],
+        [-0.03, 0.09, 1.66],
+        [0.03, 0.09, 1.66],
+        [-0.07, 0.04, 1.64],
+        [0.07, 0.04, 1.64],
+        [-0.19, 0.00, 1.42],
+        [0.19, 0.00, 1.42],
+        [-0.24, 0.02, 1.14],
+        [0.24, 0.02, 1.14],
+        [-0.26, 0.08, 0.88],
+        [0.26, 0.08, 0.88],
+        [-0.11, 0.00, 0.95],
+        [0.11, 0.00, 0.95],
+        [-0.12, 0.03, 0.52],
+        [0.12, 0.03, 0.52],
+        [-0.12, 0.00, 0.08],
+        [0.12, 0.00, 0.08],
+        [-0.13, 0.16, 0.01],
+        [-0.08, 0.15, 0.01],
+        [-0.12, -0.05, 0.02],
+        [0.13, 0.16, 0.01],
+        [0.08, 0.15, 0.01],
+        [0.12, -0.05, 0.02],
+    ]
+)
 
 
-def ring_cameras(n: int, radius: float = 4.0, height: float = 1.6, f: float = 1000.0,
-                 size: tuple[int, int] = (1280, 960), k1: float = 0.0) -> list[Camera]:
+def ring_cameras(
+    n: int,
+    radius: float = 4.0,
+    height: float = 1.6,
+    f: float = 1000.0,
+    size: tuple[int, int] = (1280, 960),
+    k1: float = 0.0,
+) -> list[Camera]:
     """``n`` cameras on a circle looking at (0, 0, 1) (OpenCV convention, z up world)."""
     cams = []
     w, h = size
@@ -72,9 +97,16 @@ class SynthScene:
 
 
 def close_contact_scene(
-    num_views: int = 8, num_frames: int = 100, gap: float = 0.45, noise_px: float = 2.0,
-    dropout: float = 0.05, false_positive_rate: float = 0.1, bystander: bool = False,
-    seed: int = 0, fps: float = 30.0, absent: tuple[int, int] | None = None,
+    num_views: int = 8,
+    num_frames: int = 100,
+    gap: float = 0.45,
+    noise_px: float = 2.0,
+    dropout: float = 0.05,
+    false_positive_rate: float = 0.1,
+    bystander: bool = False,
+    seed: int = 0,
+    fps: float = 30.0,
+    absent: tuple[int, int] | None = None,
 ) -> SynthScene:
     """Two people facing each other ``gap`` m apart, circling their midpoint.
 
@@ -161,6 +193,8 @@ def identity_stats(tracks, truth) -> dict:
             switches += 1
         last[(v, g)] = tid
     return dict(
-        correct_fraction=correct / max(total, 1), switches=switches,
-        assigned_fraction=assigned / max(total, 1), false_merges=false_merges,
+        correct_fraction=correct / max(total, 1),
+        switches=switches,
+        assigned_fraction=assigned / max(total, 1),
+        false_merges=false_merges,
     )

@@ -82,8 +82,9 @@ class RigGeometry:
         focal = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams], dtype=float)
         K = np.stack([np.asarray(c.K, dtype=float) for c in cams])
         Rt = np.stack([np.concatenate([c.R, np.asarray(c.t)[:, None]], 1) for c in cams])
-        distorted = np.array([v for v, c in enumerate(cams)
-                              if c.model != "pinhole" or c.dist.any()], dtype=int)
+        distorted = np.array(
+            [v for v, c in enumerate(cams) if c.model != "pinhole" or c.dist.any()], dtype=int
+        )
         return cls(F=F, focal=focal, K=K, Rt=Rt, distorted=distorted)
 
     def normalized(self, view: np.ndarray, px: np.ndarray) -> np.ndarray:
@@ -178,9 +179,7 @@ def flatten_detections(
     return FlatDetections(kp, und, vid, idx, geo.normalized(vid, und))
 
 
-def undistort_detections(
-    cams, px: np.ndarray, view: np.ndarray, index: np.ndarray
-) -> np.ndarray:
+def undistort_detections(cams, px: np.ndarray, view: np.ndarray, index: np.ndarray) -> np.ndarray:
     """Undistort the keypoints (N, K, 2) of detections in views ``view`` (N,), all views in
     one batch (:func:`closecap.cameras.undistort_rig` on a per-view padded array); ``index``
     (N,) is each detection's position within its view."""
@@ -194,7 +193,11 @@ def undistort_detections(
 
 
 def epipolar_costs(
-    det: FlatDetections, geo: RigGeometry, clip: float, min_shared: int, flips: bool = True,
+    det: FlatDetections,
+    geo: RigGeometry,
+    clip: float,
+    min_shared: int,
+    flips: bool = True,
     rows: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Robust mean symmetric epipolar distance between all detection pairs.
@@ -277,7 +280,11 @@ _PAIRINGS: dict[tuple[int, bool], np.ndarray] = {}
 
 
 def reprojection_costs(
-    points3d: np.ndarray, det: FlatDetections, geo: RigGeometry, clip: float, min_shared: int,
+    points3d: np.ndarray,
+    det: FlatDetections,
+    geo: RigGeometry,
+    clip: float,
+    min_shared: int,
     flips: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Robust mean distance between projected skeletons and detections.
@@ -337,8 +344,9 @@ def oriented(det: FlatDetections, flip: np.ndarray) -> FlatDetections:
     def sw(a):
         return np.where(flip[:, None, None], a[:, perm], a)
 
-    return FlatDetections(sw(det.keypoints), sw(det.undistorted), det.view, det.index,
-                          sw(det.normalized))
+    return FlatDetections(
+        sw(det.keypoints), sw(det.undistorted), det.view, det.index, sw(det.normalized)
+    )
 
 
 def cluster_detections(

@@ -139,7 +139,11 @@ class GeometricTracker:
         # explains: seeded clusters never merge, and their members were checked against
         # the 3D prediction (and are checked again against the triangulation below).
         epi, epi_flip = epipolar_costs(
-            det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints, flips,
+            det,
+            self.geo,
+            cfg.epipolar_clip,
+            cfg.min_shared_keypoints,
+            flips,
             rows=np.flatnonzero(~seeded_det),
         )
         nonempty = [i for i, s in enumerate(seeds) if s]
@@ -147,7 +151,7 @@ class GeometricTracker:
             epi, det.view, cfg.epipolar_threshold, seeds=[seeds[i] for i in nonempty]
         )
         seeded = [clusters[k] for k in range(len(nonempty))]
-        rest = [c for c in clusters[len(nonempty):] if len(c) >= 2]
+        rest = [c for c in clusters[len(nonempty) :] if len(c) >= 2]
         full: list[list[int]] = [[] for _ in range(T)]
         for k, i in enumerate(nonempty):
             full[i] = seeded[k]
@@ -179,8 +183,9 @@ class GeometricTracker:
         owner, members = _flat(final)
         new_orient[members] = rep_flip[owner, members]
         # views that fit the skeleton tightly: the evidence a new person needs
-        strong = np.bincount(owner, weights=rep[owner, members] < cfg.epipolar_threshold,
-                             minlength=len(final)).astype(int)
+        strong = np.bincount(
+            owner, weights=rep[owner, members] < cfg.epipolar_threshold, minlength=len(final)
+        ).astype(int)
         if final == [sorted(c) for c in multi] and (new_orient == orient).all():
             return final, T, X, det_o, strong  # nothing moved: the skeletons stand
         det_o = oriented(det, new_orient)
@@ -203,8 +208,13 @@ class GeometricTracker:
             views = det.view[members]
             xy[owner, :, views] = det.normalized[members]
             w[owner, :, views] = det.keypoints[members, :, 2]
-        X, _ = trimmed_points(self.geo.trimmed, xy.reshape(P * K, V, 2), w.reshape(P * K, V),
-                              self.config.outlier_px, iterations=iterations)
+        X, _ = trimmed_points(
+            self.geo.trimmed,
+            xy.reshape(P * K, V, 2),
+            w.reshape(P * K, V),
+            self.config.outlier_px,
+            iterations=iterations,
+        )
         return X.reshape(P, K, 4)
 
     def step(self, frame: FrameDetections, images=None) -> FrameTracks:
@@ -238,7 +248,10 @@ class GeometricTracker:
             idx = [p for p in range(len(clusters)) if keep[p]]
             starts = np.array([may_start[p] for p in idx], dtype=bool)
             ids_kept = self.tracks.assign(
-                X[idx], [seed_ids[p] for p in idx], starts, frame.frame,
+                X[idx],
+                [seed_ids[p] for p in idx],
+                starts,
+                frame.frame,
                 None if app is None else [app[p] for p in idx],
             )
             ids = [-1] * len(clusters)

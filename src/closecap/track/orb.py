@@ -48,8 +48,12 @@ def _detector(kind: str, nfeatures: int):
 
 
 def detect_features(
-    image: np.ndarray, boxes: np.ndarray, kind: str = "orb", nfeatures: int = 3000,
-    scale: float = 0.5, margin: float = 0.1,
+    image: np.ndarray,
+    boxes: np.ndarray,
+    kind: str = "orb",
+    nfeatures: int = 3000,
+    scale: float = 0.5,
+    margin: float = 0.1,
 ) -> Features:
     """Detect ORB or SIFT features inside the person ``boxes`` (B, 4) of a BGR image.
 
@@ -58,15 +62,22 @@ def detect_features(
     if image is None:
         return Features(points=np.zeros((0, 2)), descriptors=None, kind=kind)
     h, w = image.shape[:2]
-    small = cv2.resize(image, (max(1, round(w * scale)), max(1, round(h * scale))),
-                       interpolation=cv2.INTER_AREA) if scale != 1 else image
+    small = (
+        cv2.resize(
+            image,
+            (max(1, round(w * scale)), max(1, round(h * scale))),
+            interpolation=cv2.INTER_AREA,
+        )
+        if scale != 1
+        else image
+    )
     gray = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY) if small.ndim == 3 else small
     mask = np.zeros(gray.shape, np.uint8)
     for b in np.asarray(boxes, dtype=float).reshape(-1, 4):
         pad = margin * np.array([b[2] - b[0], b[3] - b[1]])
         x0, y0 = np.floor((b[:2] - pad) * scale).astype(int)
         x1, y1 = np.ceil((b[2:] + pad) * scale).astype(int)
-        mask[max(y0, 0):max(y1, 0), max(x0, 0):max(x1, 0)] = 255
+        mask[max(y0, 0) : max(y1, 0), max(x0, 0) : max(x1, 0)] = 255
     kps, desc = _detector(kind, nfeatures).detectAndCompute(gray, mask)
     pts = np.array([k.pt for k in kps], dtype=float).reshape(-1, 2) / scale
     return Features(points=pts, descriptors=desc, kind=kind)
@@ -95,8 +106,10 @@ def points_in_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     p = points.reshape((1,) * (boxes.ndim - 1) + points.shape)
     b = boxes[..., None, :]
     return (
-        (p[..., 0] >= b[..., 0]) & (p[..., 0] <= b[..., 2])
-        & (p[..., 1] >= b[..., 1]) & (p[..., 1] <= b[..., 3])
+        (p[..., 0] >= b[..., 0])
+        & (p[..., 0] <= b[..., 2])
+        & (p[..., 1] >= b[..., 1])
+        & (p[..., 1] <= b[..., 3])
     )
 
 
@@ -124,8 +137,14 @@ def _pair_counts(in_a: np.ndarray, in_b: np.ndarray, matches: np.ndarray) -> np.
 
 
 def pose_similarity(
-    fa: Features, fb: Features, matches: np.ndarray, kp_a: np.ndarray, box_a: np.ndarray,
-    kp_b: np.ndarray, box_b: np.ndarray, frac: float,
+    fa: Features,
+    fb: Features,
+    matches: np.ndarray,
+    kp_a: np.ndarray,
+    box_a: np.ndarray,
+    kp_b: np.ndarray,
+    box_b: np.ndarray,
+    frac: float,
 ) -> np.ndarray:
     """Eq. 1, Pd for all pose pairs: (A, B); kp_*: (P, K, 3), box_*: (P, 4)."""
     ka = keypoint_boxes(kp_a, box_a, frac).transpose(1, 0, 2)  # (K, A, 4)
@@ -152,7 +171,11 @@ def box_similarity(
 
 
 def match_ratio(
-    fa: Features, fb: Features, matches: np.ndarray, box_a: np.ndarray, box_b: np.ndarray,
+    fa: Features,
+    fb: Features,
+    matches: np.ndarray,
+    box_a: np.ndarray,
+    box_b: np.ndarray,
     per: str = "a",
 ) -> np.ndarray:
     """Matched features between box pairs over the features of box a (or b): (A, B).

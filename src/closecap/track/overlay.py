@@ -9,8 +9,14 @@ from closecap.keypoints import COCO23_LIMBS
 from closecap.types import FrameDetections, FrameTracks
 
 PALETTE = (
-    (60, 76, 231), (113, 204, 46), (219, 152, 52), (15, 196, 241), (182, 89, 155),
-    (34, 126, 230), (160, 160, 20), (94, 73, 52),
+    (60, 76, 231),
+    (113, 204, 46),
+    (219, 152, 52),
+    (15, 196, 241),
+    (182, 89, 155),
+    (34, 126, 230),
+    (160, 160, 20),
+    (94, 73, 52),
 )
 
 
@@ -22,15 +28,24 @@ def id_colour(i: int) -> tuple[int, int, int]:
 def _skeleton(img, kp, colour, thickness, min_conf=0.1):
     for a, b in COCO23_LIMBS:
         if kp[a, 2] > min_conf and kp[b, 2] > min_conf:
-            cv2.line(img, tuple(int(x) for x in kp[a, :2]), tuple(int(x) for x in kp[b, :2]),
-                     colour, thickness, cv2.LINE_AA)
+            cv2.line(
+                img,
+                tuple(int(x) for x in kp[a, :2]),
+                tuple(int(x) for x in kp[b, :2]),
+                colour,
+                thickness,
+                cv2.LINE_AA,
+            )
     for k in kp:
         if k[2] > min_conf:
             cv2.circle(img, (int(k[0]), int(k[1])), thickness + 1, colour, -1, cv2.LINE_AA)
 
 
 def draw_tracks(
-    image: np.ndarray, view: int, tracks: FrameTracks, detections: FrameDetections | None = None,
+    image: np.ndarray,
+    view: int,
+    tracks: FrameTracks,
+    detections: FrameDetections | None = None,
 ) -> np.ndarray:
     """Draw view ``view`` of a frame's tracks on a copy of ``image`` (BGR).
 
@@ -53,8 +68,24 @@ def draw_tracks(
         ok = kp[:, 2] > 0.1
         if ok.any():
             x, y = kp[ok, 0].mean(), kp[ok, 1].min() - 10 * s
-            cv2.putText(out, str(p.id), (int(x), int(max(y, 20 * s))), cv2.FONT_HERSHEY_SIMPLEX,
-                        1.2 * s, col, 3 * s, cv2.LINE_AA)
-    cv2.putText(out, f"frame {tracks.frame}", (10 * s, 30 * s), cv2.FONT_HERSHEY_SIMPLEX,
-                0.8 * s, (255, 255, 255), 2 * s, cv2.LINE_AA)
+            cv2.putText(
+                out,
+                str(p.id),
+                (int(x), int(max(y, 20 * s))),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                1.2 * s,
+                col,
+                3 * s,
+                cv2.LINE_AA,
+            )
+    cv2.putText(
+        out,
+        f"frame {tracks.frame}",
+        (10 * s, 30 * s),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.8 * s,
+        (255, 255, 255),
+        2 * s,
+        cv2.LINE_AA,
+    )
     return out

@@ -51,8 +51,7 @@ def tracks_document(tracks: FrameTracks, view_names: list[str]) -> dict:
 
 def write_tracks_frame(out_dir: str | Path, tracks: FrameTracks, view_names: list[str]) -> Path:
     """Write one frame's tracks atomically; returns the file."""
-    return atomic_write_json(track_file(out_dir, tracks.frame),
-                             tracks_document(tracks, view_names))
+    return atomic_write_json(track_file(out_dir, tracks.frame), tracks_document(tracks, view_names))
 
 
 def read_tracks_frame(path: str | Path) -> FrameTracks:
@@ -64,15 +63,19 @@ def read_tracks_frame(path: str | Path) -> FrameTracks:
                 id=int(p["id"]),
                 detection_index=np.asarray(p["detection_index"], dtype=int),
                 keypoints2d=np.asarray(p["keypoints2d"], dtype=float).reshape(
-                    len(p["detection_index"]), -1, 3),
+                    len(p["detection_index"]), -1, 3
+                ),
                 keypoints3d=np.asarray(p["keypoints3d"], dtype=float).reshape(-1, 4),
             )
             for p in doc["people"]
         )
         return FrameTracks(frame=int(doc["frame"]), people=people)
     except (KeyError, TypeError, ValueError) as err:
-        raise InputError(f"not a closecap track file ({err})", path=path,
-                         fix="give the output folder of 'closecap track'") from err
+        raise InputError(
+            f"not a closecap track file ({err})",
+            path=path,
+            fix="give the output folder of 'closecap track'",
+        ) from err
 
 
 def read_tracks_dir(out_dir: str | Path) -> Iterator[FrameTracks]:

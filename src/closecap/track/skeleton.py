@@ -12,8 +12,7 @@ from closecap.keypoints import COCO23_LIMBS
 # Bones used for the shape signature: arms, legs, shoulder and hip widths, torso sides.
 SIGNATURE_BONES: tuple[tuple[int, int], ...] = COCO23_LIMBS[:12]
 # Their lengths (metres) on an adult of about 1.70 m, for the plausibility check.
-REFERENCE_BONES = np.array([0.29, 0.26, 0.29, 0.26, 0.42, 0.42, 0.42, 0.42, 0.36, 0.22,
-                            0.50, 0.50])
+REFERENCE_BONES = np.array([0.29, 0.26, 0.29, 0.26, 0.42, 0.42, 0.42, 0.42, 0.36, 0.22, 0.50, 0.50])
 
 
 def gather_views(
@@ -80,8 +79,14 @@ def trimmed_basis(Rt: np.ndarray) -> np.ndarray:
     def outer(a, b):  # (V, 3, 4): the first three rows of a b^T
         return a[:, :3, None] * b[:, None, :]
 
-    G = np.stack([outer(r2, r2), -(outer(r2, r0) + outer(r0, r2)),
-                  -(outer(r2, r1) + outer(r1, r2)), outer(r0, r0) + outer(r1, r1)])
+    G = np.stack(
+        [
+            outer(r2, r2),
+            -(outer(r2, r0) + outer(r0, r2)),
+            -(outer(r2, r1) + outer(r1, r2)),
+            outer(r0, r0) + outer(r1, r1),
+        ]
+    )
     G = G.reshape(4 * len(Rt), 3, 4)
     trace = G[:, 0, 0] + G[:, 1, 1] + G[:, 2, 2]
     G[:, :, 3] *= -1.0
@@ -90,8 +95,13 @@ def trimmed_basis(Rt: np.ndarray) -> np.ndarray:
 
 
 def triangulate_trimmed(
-    Rt: np.ndarray, focal: np.ndarray, nxy: np.ndarray, conf: np.ndarray, outlier_px: float,
-    iterations: int = 2, sigma_px: float = 10.0,
+    Rt: np.ndarray,
+    focal: np.ndarray,
+    nxy: np.ndarray,
+    conf: np.ndarray,
+    outlier_px: float,
+    iterations: int = 2,
+    sigma_px: float = 10.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fast robust triangulation: weighted DLT, then drop the worst view while it is an outlier.
 
@@ -110,8 +120,7 @@ def triangulate_trimmed(
     finite = np.isfinite(nxy).all(-1)
     w = np.where(finite, conf, 0.0).transpose(0, 2, 1).reshape(P * K, V)
     xy = np.where(finite[..., None], nxy, 0.0).transpose(0, 2, 1, 3).reshape(P * K, V, 2)
-    X, inl = trimmed_points(TrimmedRig.from_rt(Rt, focal), xy, w, outlier_px, iterations,
-                            sigma_px)
+    X, inl = trimmed_points(TrimmedRig.from_rt(Rt, focal), xy, w, outlier_px, iterations, sigma_px)
     return X.reshape(P, K, 4), inl.reshape(P, K, V).transpose(0, 2, 1)
 
 
@@ -134,10 +143,12 @@ class TrimmedRig:
     @classmethod
     def from_rt(cls, Rt: np.ndarray, focal: np.ndarray) -> TrimmedRig:
         V = len(Rt)
-        return cls(basis=trimmed_basis(Rt),
-                   Rcat=np.ascontiguousarray(Rt[:, :, :3].transpose(2, 1, 0).reshape(3, 3 * V)),
-                   tcat=np.ascontiguousarray(Rt[:, :, 3].T.reshape(3 * V)),
-                   focal=np.asarray(focal, dtype=float))
+        return cls(
+            basis=trimmed_basis(Rt),
+            Rcat=np.ascontiguousarray(Rt[:, :, :3].transpose(2, 1, 0).reshape(3, 3 * V)),
+            tcat=np.ascontiguousarray(Rt[:, :, 3].T.reshape(3 * V)),
+            focal=np.asarray(focal, dtype=float),
+        )
 
 
 def as_complex(xy: np.ndarray) -> np.ndarray:
@@ -149,7 +160,11 @@ def as_complex(xy: np.ndarray) -> np.ndarray:
 
 
 def trimmed_points(
-    rig: TrimmedRig, xy: np.ndarray, w: np.ndarray, outlier_px: float, iterations: int = 2,
+    rig: TrimmedRig,
+    xy: np.ndarray,
+    w: np.ndarray,
+    outlier_px: float,
+    iterations: int = 2,
     sigma_px: float = 10.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`triangulate_trimmed` on N points in the flat layout its callers can build
@@ -200,8 +215,9 @@ def _view_errors(rig: TrimmedRig, X: np.ndarray, xc: np.ndarray) -> np.ndarray:
     return _image_distance(Xc[:, 0], Xc[:, 1], Xc[:, 2], xc, 0.0, np.inf)
 
 
-def _image_distance(x: np.ndarray, y: np.ndarray, z: np.ndarray, xc: np.ndarray,
-                    min_depth: float, behind: float) -> np.ndarray:
+def _image_distance(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, xc: np.ndarray, min_depth: float, behind: float
+) -> np.ndarray:
     """Distance between the projections ``(x / z, y / z)`` of camera coordinates x, y, z
     (...) and complex normalized coordinates xc (broadcastable); ``behind`` where
     ``z <= min_depth``. The projections are written straight into a complex array."""
@@ -281,8 +297,9 @@ def _middle(sorted_: np.ndarray, n: np.ndarray) -> np.ndarray:
     return (0.5 * (lo + hi)).reshape(sorted_.shape[:-1])
 
 
-def plausible(points3d: np.ndarray, low: float = 0.55, high: float = 1.7,
-              min_bones: int = 4) -> np.ndarray:
+def plausible(
+    points3d: np.ndarray, low: float = 0.55, high: float = 1.7, min_bones: int = 4
+) -> np.ndarray:
     """(P,) True where a skeleton (P, K, 4) could be a person.
 
     The median ratio of its signature bone lengths to an adult's must lie in

@@ -67,8 +67,13 @@ class SpatioTemporalTracker:
         feats = [None] * V
         if images is not None:
             feats = [
-                orb.detect_features(images[v], np.concatenate([boxes[v], self._slot_boxes(v)]),
-                                    "orb", cfg.orb_features, cfg.image_scale)
+                orb.detect_features(
+                    images[v],
+                    np.concatenate([boxes[v], self._slot_boxes(v)]),
+                    "orb",
+                    cfg.orb_features,
+                    cfg.image_scale,
+                )
                 for v in range(V)
             ]
         cross = None
@@ -79,11 +84,14 @@ class SpatioTemporalTracker:
         else:
             for v in range(V):
                 sc = temporal_scores(
-                    self.slots[v], kps[v], boxes[v], cfg.keypoint_box_frac,
-                    self.prev_feats[v], feats[v],
+                    self.slots[v],
+                    kps[v],
+                    boxes[v],
+                    cfg.keypoint_box_frac,
+                    self.prev_feats[v],
+                    feats[v],
                 )
-                self.slots[v] = temporal_step(self.slots[v], kps[v], boxes[v], sc,
-                                              cfg.carry_frames)
+                self.slots[v] = temporal_step(self.slots[v], kps[v], boxes[v], sc, cfg.carry_frames)
             if self.spatial and cross is not None:
                 self._spatial(kps, boxes, cross)
         self.prev_feats = feats
@@ -116,11 +124,17 @@ class SpatioTemporalTracker:
         epi = None
         if cross is None:
             det = flatten_detections(fd.views, self.cams, self.geo, self.config.min_keypoint_conf)
-            epi, _ = epipolar_costs(det, self.geo, self.config.epipolar_clip,
-                                    self.config.min_shared_keypoints,
-                                    self.config.fix_left_right)
-            flat = {(int(v), int(i)): n for n, (v, i) in enumerate(
-                zip(det.view, det.index, strict=True))}
+            epi, _ = epipolar_costs(
+                det,
+                self.geo,
+                self.config.epipolar_clip,
+                self.config.min_shared_keypoints,
+                self.config.fix_left_right,
+            )
+            flat = {
+                (int(v), int(i)): n
+                for n, (v, i) in enumerate(zip(det.view, det.index, strict=True))
+            }
         for v in sorted(range(V), key=lambda u: -counts[u]):
             if v == ref or counts[v] == 0:
                 continue
@@ -141,8 +155,9 @@ class SpatioTemporalTracker:
                     for lab in range(Np):
                         s = slots[k][lab]
                         if s.detection >= 0:
-                            col = epi[[flat[(v, d)] for d in range(counts[v])],
-                                      flat[(k, s.detection)]]
+                            col = epi[
+                                [flat[(v, d)] for d in range(counts[v])], flat[(k, s.detection)]
+                            ]
                             ok = np.isfinite(col)
                             cost[ok, lab] += col[ok]
                             n[ok, lab] += 1
@@ -157,8 +172,9 @@ class SpatioTemporalTracker:
     def _cross_view(self, images, boxes) -> _CrossView:
         cfg = self.config
         feats = [
-            orb.detect_features(images[v], boxes[v], cfg.spatial_matcher, cfg.orb_features,
-                                cfg.image_scale)
+            orb.detect_features(
+                images[v], boxes[v], cfg.spatial_matcher, cfg.orb_features, cfg.image_scale
+            )
             for v in range(len(images))
         ]
         ratio = cfg.ratio_test if cfg.spatial_matcher == "sift" else None
@@ -181,8 +197,11 @@ class SpatioTemporalTracker:
                 for k in range(V):
                     s = self.slots[k][lab]
                     if k != v and s.detection >= 0:
-                        r.append(orb.match_ratio(*cross.pair(v, k),
-                                                 self.slots[v][lab].box[None], s.box[None])[0, 0])
+                        r.append(
+                            orb.match_ratio(
+                                *cross.pair(v, k), self.slots[v][lab].box[None], s.box[None]
+                            )[0, 0]
+                        )
                 self.checks += 1
                 if r and np.mean(r) < eps:  # K_s = 0
                     ok_all = False
@@ -199,13 +218,15 @@ class SpatioTemporalTracker:
                 for p in range(Np):
                     s = self.slots[k][p]
                     if s.detection >= 0:
-                        score[:, p] += orb.match_ratio(*cross.pair(v, k), boxes[v][dets],
-                                                       s.box[None])[:, 0]
+                        score[:, p] += orb.match_ratio(
+                            *cross.pair(v, k), boxes[v][dets], s.box[None]
+                        )[:, 0]
                         n[p] += 1
             score = np.where(n > 0, score / np.maximum(n, 1), 0.0)
             old = self.slots[v]
-            new = [Slot(None, old[p].box, -1, old[p].age) if p in live else old[p]
-                   for p in range(Np)]
+            new = [
+                Slot(None, old[p].box, -1, old[p].age) if p in live else old[p] for p in range(Np)
+            ]
             for i, p in greedy_max_score(score):  # H_s, one label at a time
                 d = dets[i]
                 new[p] = Slot(kps[v][d], boxes[v][d], d, 0)
@@ -214,9 +235,12 @@ class SpatioTemporalTracker:
                     lab = live[i]
                     if new[lab].detection < 0:
                         new[lab] = Slot(kps[v][d], boxes[v][d], d, 0)
-            self.slots[v] = [s if s.keypoints is not None or s.detection >= 0 else
-                             (old[p] if old[p].detection < 0 else Slot()) for p, s in
-                             enumerate(new)]
+            self.slots[v] = [
+                s
+                if s.keypoints is not None or s.detection >= 0
+                else (old[p] if old[p].detection < 0 else Slot())
+                for p, s in enumerate(new)
+            ]
 
     # ----------------------------------------------------------------- output
     def _output(self, frame: int) -> FrameTracks:
@@ -233,8 +257,9 @@ class SpatioTemporalTracker:
         for v in range(V):
             und = camlib.undistort_pixels(self.cams[v], k2[:, v, :, :2])
             nxy[:, v] = self.geo.normalized(np.full(Np, v), und)
-        X, _ = triangulate_trimmed(self.geo.Rt, self.geo.focal, nxy, k2[..., 2],
-                                   self.config.outlier_px)
+        X, _ = triangulate_trimmed(
+            self.geo.Rt, self.geo.focal, nxy, k2[..., 2], self.config.outlier_px
+        )
         people = []
         for p in range(Np):
             if ((k2[p, :, :, 2] > 0).any(-1)).sum() >= 2:
@@ -250,8 +275,14 @@ class _CrossView:
     (guided matching: a stand-in for DeepMatching's robustness).
     """
 
-    def __init__(self, feats: list[orb.Features], ratio: float | None, geo=None,
-                 undistorted=None, max_epipolar: float | None = None):
+    def __init__(
+        self,
+        feats: list[orb.Features],
+        ratio: float | None,
+        geo=None,
+        undistorted=None,
+        max_epipolar: float | None = None,
+    ):
         self.feats = feats
         self.ratio = ratio
         self.geo = geo

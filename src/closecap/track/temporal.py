@@ -69,8 +69,12 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def temporal_scores(
-    slots: list[Slot], kps: np.ndarray, boxes: np.ndarray, frac: float,
-    prev_feats: orb.Features | None = None, feats: orb.Features | None = None,
+    slots: list[Slot],
+    kps: np.ndarray,
+    boxes: np.ndarray,
+    frac: float,
+    prev_feats: orb.Features | None = None,
+    feats: orb.Features | None = None,
 ) -> np.ndarray:
     """T (S, D) between the slots' poses and the D detections (kps (D, K, 3), boxes (D, 4)).
 
@@ -95,7 +99,10 @@ def temporal_scores(
 
 
 def temporal_step(
-    slots: list[Slot], kps: np.ndarray, boxes: np.ndarray, scores: np.ndarray,
+    slots: list[Slot],
+    kps: np.ndarray,
+    boxes: np.ndarray,
+    scores: np.ndarray,
     carry_frames: int,
 ) -> list[Slot]:
     """Advance one view's slots by one frame given the T scores (S, D).

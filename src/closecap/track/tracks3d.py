@@ -82,8 +82,9 @@ def update_tracks(
         if dt <= MAX_PREDICT_FRAMES and math.isfinite(speed):
             if speed > MAX_SPEED:
                 v = [x * (MAX_SPEED / speed) for x in v]
-            velocity.append([0.5 * p + 0.5 * x for p, x in zip(t.velocity.tolist(), v,
-                                                                   strict=True)])  # smoothed
+            velocity.append(
+                [0.5 * p + 0.5 * x for p, x in zip(t.velocity.tolist(), v, strict=True)]
+            )  # smoothed
         else:
             velocity.append([0.0, 0.0, 0.0])
     velocity = np.array(velocity)
@@ -212,7 +213,8 @@ class TrackSet:
         # 2. recent tracks by 3D distance to their prediction
         free = [p for p in range(P) if ids[p] < 0]
         recent = [
-            t.id for t in self.tracks.values()
+            t.id
+            for t in self.tracks.values()
             if t.id not in taken and frame - t.last_frame <= RECENT_FRAMES
         ]
         if free and recent:
@@ -224,7 +226,8 @@ class TrackSet:
         # 3. lost tracks: re-identify by position and shape (and appearance)
         free = [p for p in range(P) if ids[p] < 0]
         lost = [
-            t for t in self.tracks.values()
+            t
+            for t in self.tracks.values()
             if t.id not in taken and frame - t.last_frame > RECENT_FRAMES and t.public >= 0
         ]
         if free and lost:
@@ -233,14 +236,16 @@ class TrackSet:
             gap = np.array([frame - t.last_frame for t in lost], dtype=float)
             gate = np.minimum(cfg.reid_distance + cfg.reid_speed * gap, 3 * cfg.reid_distance)
             dpos = np.linalg.norm(pa[:, None] - pb[None], axis=-1) / gate[None]
-            sig = signature_distance(
-                bone_lengths(points[free]), np.stack([t.bones for t in lost])
-            ) / cfg.reid_bone_tolerance
+            sig = (
+                signature_distance(bone_lengths(points[free]), np.stack([t.bones for t in lost]))
+                / cfg.reid_bone_tolerance
+            )
             cost = np.where((dpos < 1) & (sig < 1), dpos + sig, np.inf)
             cost = np.nan_to_num(cost, nan=np.inf)
             if any(app[p] is not None for p in free):
-                ad = np.array([[appearance_distance(app[p], t.appearance) for t in lost]
-                               for p in free])
+                ad = np.array(
+                    [[appearance_distance(app[p], t.appearance) for t in lost] for p in free]
+                )
                 cost = cost + ad
             for r, c in assign_min_cost(cost, np.inf):
                 ids[free[r]] = lost[c].id
@@ -257,8 +262,9 @@ class TrackSet:
             elif ids[p] >= 0 and self.tracks[ids[p]].last_frame != frame:
                 moved.append(p)
         if moved:
-            update_tracks([self.tracks[ids[p]] for p in moved], points[moved], frame,
-                          [app[p] for p in moved])
+            update_tracks(
+                [self.tracks[ids[p]] for p in moved], points[moved], frame, [app[p] for p in moved]
+            )
             for p in moved:
                 t = self.tracks[ids[p]]
                 if t.public < 0 and not may_start[p]:
@@ -268,9 +274,12 @@ class TrackSet:
                 t.public = self.next_public
                 self.next_public += 1
         # forget tracks lost for too long, and tentative ones that did not come back
-        for tid in [t.id for t in self.tracks.values()
-                    if frame - t.last_frame > cfg.max_lost_frames
-                    or (t.public < 0 and frame - t.last_frame > RECENT_FRAMES)]:
+        for tid in [
+            t.id
+            for t in self.tracks.values()
+            if frame - t.last_frame > cfg.max_lost_frames
+            or (t.public < 0 and frame - t.last_frame > RECENT_FRAMES)
+        ]:
             del self.tracks[tid]
         return ids
 

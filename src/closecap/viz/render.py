@@ -55,8 +55,9 @@ class MeshItem:
     color: tuple[float, float, float]
 
 
-def opengl_projection(K: np.ndarray, width: int, height: int, near: float = 0.05,
-                      far: float = 100.0) -> np.ndarray:
+def opengl_projection(
+    K: np.ndarray, width: int, height: int, near: float = 0.05, far: float = 100.0
+) -> np.ndarray:
     """(4, 4) OpenGL clip matrix for an OpenCV camera looking down +z (column vectors).
 
     The rendered image comes out with row 0 at the top, like the camera image, once read
@@ -104,12 +105,14 @@ class MeshRenderer:
                 self._fbo.release()
             self._fbo = self.ctx.framebuffer(
                 color_attachments=[self.ctx.renderbuffer((width, height), 4)],
-                depth_attachment=self.ctx.depth_renderbuffer((width, height)))
+                depth_attachment=self.ctx.depth_renderbuffer((width, height)),
+            )
             self._size = (width, height)
         return self._fbo
 
-    def render(self, cam: Camera, meshes: list[MeshItem], scale: float = 1.0,
-               distort: bool = True) -> np.ndarray:
+    def render(
+        self, cam: Camera, meshes: list[MeshItem], scale: float = 1.0, distort: bool = True
+    ) -> np.ndarray:
         """(H, W, 4) uint8 RGBA image of the meshes (alpha 255 where a mesh is seen).
 
         scale: render at ``scale`` times the camera's resolution (e.g. 0.5 for thumbnails).
@@ -168,8 +171,15 @@ def composite(image_bgr: np.ndarray, rgba: np.ndarray, opacity: float = 0.7) -> 
     return out.astype(np.uint8)
 
 
-def look_at_camera(name: str, eye: np.ndarray, target: np.ndarray, up: np.ndarray,
-                   width: int, height: int, fov_deg: float = 40.0) -> Camera:
+def look_at_camera(
+    name: str,
+    eye: np.ndarray,
+    target: np.ndarray,
+    up: np.ndarray,
+    width: int,
+    height: int,
+    fov_deg: float = 40.0,
+) -> Camera:
     """A virtual OpenCV camera at ``eye`` looking at ``target`` with ``up`` pointing up."""
     from closecap.eval.rigs import focal_from_fov, look_at
 

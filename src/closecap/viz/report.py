@@ -72,8 +72,9 @@ def timing_rows(timings: list[StageTime]) -> list[tuple[str, float, float, float
     total = sum(t.seconds for t in timings)
     frames = max((t.frames for t in timings), default=0)
     pfs = max((t.person_frames for t in timings), default=0)
-    rows.append(("total", total, total / frames if frames else float("nan"),
-                 total / pfs if pfs else None))
+    rows.append(
+        ("total", total, total / frames if frames else float("nan"), total / pfs if pfs else None)
+    )
     return rows
 
 
@@ -110,74 +111,110 @@ def write_report(out_dir: str | Path, data: ReportData) -> Path:
     files = out / "report_files"
     files.mkdir(parents=True, exist_ok=True)
     parts: list[str] = []
-    kv = "".join(f"<tr><td><b>{escape(k)}</b></td><td>{escape(v)}</td></tr>"
-                 for k, v in data.summary.items())
-    parts.append(f'<section><h2>Capture</h2><table class="kv">{kv}</table>'
-                 + "".join(f"<p>{escape(n)}</p>" for n in data.notes) + "</section>")
+    kv = "".join(
+        f"<tr><td><b>{escape(k)}</b></td><td>{escape(v)}</td></tr>" for k, v in data.summary.items()
+    )
+    parts.append(
+        f'<section><h2>Capture</h2><table class="kv">{kv}</table>'
+        + "".join(f"<p>{escape(n)}</p>" for n in data.notes)
+        + "</section>"
+    )
     if data.viewer is not None:
         assets = resources.files("closecap.viz") / "assets"
         with resources.as_file(assets / "viewer.bundle.js") as src:
             shutil.copyfile(src, files / "viewer.js")
         payload = {
             "scene_glb_b64": base64.b64encode(data.viewer.glb).decode(),
-            "fps": data.viewer.fps, "frames": data.viewer.frames, "up": [0, 1, 0],
-            "cameras": data.viewer.cameras, "radius": data.viewer.radius,
+            "fps": data.viewer.fps,
+            "frames": data.viewer.frames,
+            "up": [0, 1, 0],
+            "cameras": data.viewer.cameras,
+            "radius": data.viewer.radius,
             "floor": data.viewer.floor,
         }
         if data.viewer.centre is not None:
             payload["centre"] = list(data.viewer.centre)
-        atomic_write_text(files / "scene_data.js",
-                          "window.CLOSECAP_DATA = " + json.dumps(payload) + ";\n")
+        atomic_write_text(
+            files / "scene_data.js", "window.CLOSECAP_DATA = " + json.dumps(payload) + ";\n"
+        )
         parts.append(
             '<section><h2>3D viewer</h2><div id="viewer"></div>'
             '<div class="controls"><button id="viewer-play">Pause</button> '
             'frame <input id="viewer-frame" type="range" min="0" max="0" value="0" '
             'style="width:60%"></div><div id="viewer-status">loading…</div>'
             '<p style="font-size:12px;color:#667">Drag to orbit, scroll to zoom, right-drag to '
-            'pan. Yellow pyramids are the cameras.</p></section>')
+            "pan. Yellow pyramids are the cameras.</p></section>"
+        )
     if data.rig_image:
-        parts.append(f'<section><h2>Rig from above</h2><img src="{escape(data.rig_image)}" '
-                     'style="max-width:640px"></section>')
+        parts.append(
+            f'<section><h2>Rig from above</h2><img src="{escape(data.rig_image)}" '
+            'style="max-width:640px"></section>'
+        )
     rows = "".join(
         f"<tr><td>{escape(s)}</td><td>{t:.2f}</td><td>{pf:.4f}</td>"
         f"<td>{'-' if ppf is None else f'{ppf:.4f}'}</td></tr>"
-        for s, t, pf, ppf in timing_rows(data.timings))
-    parts.append("<section><h2>Time per stage</h2><table><tr><th>stage</th><th>total (s)</th>"
-                 "<th>per frame (s)</th><th>per person-frame (s)</th></tr>"
-                 f"{rows}</table></section>")
+        for s, t, pf, ppf in timing_rows(data.timings)
+    )
+    parts.append(
+        "<section><h2>Time per stage</h2><table><tr><th>stage</th><th>total (s)</th>"
+        "<th>per frame (s)</th><th>per person-frame (s)</th></tr>"
+        f"{rows}</table></section>"
+    )
     if data.reprojection_px:
-        colors = {f"person {pid}": PALETTE[i % len(PALETTE)]
-                  for i, pid in enumerate(sorted(data.reprojection_px))}
-        rep = line_plot({f"person {k}": v for k, v in sorted(data.reprojection_px.items())},
-                        "Reprojection error of the fitted body", "pixels", colors=colors)
-        conf = line_plot({f"person {k}": v for k, v in sorted(data.confidence.items())},
-                         "Mean 2D keypoint confidence", "confidence", colors=colors)
-        parts.append(f'<section><h2>Per person over time</h2><div class="grid2">{rep}{conf}'
-                     "</div></section>")
-    for title, items, tag in (("Overlays", data.thumbnails, "img"),
-                              ("Renders", data.renders, "img"),
-                              ("Overlay videos", data.videos, "video")):
+        colors = {
+            f"person {pid}": PALETTE[i % len(PALETTE)]
+            for i, pid in enumerate(sorted(data.reprojection_px))
+        }
+        rep = line_plot(
+            {f"person {k}": v for k, v in sorted(data.reprojection_px.items())},
+            "Reprojection error of the fitted body",
+            "pixels",
+            colors=colors,
+        )
+        conf = line_plot(
+            {f"person {k}": v for k, v in sorted(data.confidence.items())},
+            "Mean 2D keypoint confidence",
+            "confidence",
+            colors=colors,
+        )
+        parts.append(
+            f'<section><h2>Per person over time</h2><div class="grid2">{rep}{conf}</div></section>'
+        )
+    for title, items, tag in (
+        ("Overlays", data.thumbnails, "img"),
+        ("Renders", data.renders, "img"),
+        ("Overlay videos", data.videos, "video"),
+    ):
         if not items:
             continue
         cells = []
         for cap, rel in items:
             if tag == "img":
-                cells.append(f'<a class="thumb" href="{escape(rel)}"><img src="{escape(rel)}" '
-                             f'loading="lazy">{escape(cap)}</a>')
+                cells.append(
+                    f'<a class="thumb" href="{escape(rel)}"><img src="{escape(rel)}" '
+                    f'loading="lazy">{escape(cap)}</a>'
+                )
             else:
-                cells.append(f'<div class="thumb"><video src="{escape(rel)}" controls muted '
-                             f'style="max-height:260px"></video>{escape(cap)}</div>')
-        parts.append(f'<section><h2>{title}</h2><div class="grid2">{"".join(cells)}</div>'
-                     "</section>")
+                cells.append(
+                    f'<div class="thumb"><video src="{escape(rel)}" controls muted '
+                    f'style="max-height:260px"></video>{escape(cap)}</div>'
+                )
+        parts.append(
+            f'<section><h2>{title}</h2><div class="grid2">{"".join(cells)}</div></section>'
+        )
     scripts = ""
     if data.viewer is not None:
-        scripts = ('<script src="report_files/scene_data.js"></script>'
-                   '<script src="report_files/viewer.js"></script>'
-                   "<script>window.closecapStartViewer(document.getElementById('viewer'),"
-                   "window.CLOSECAP_DATA);</script>")
-    html = (f'<!doctype html><html><head><meta charset="utf-8"><title>{escape(data.title)}'
-            f"</title><style>{_CSS}</style></head><body><header><h1>{escape(data.title)}</h1>"
-            f"</header><main>{''.join(parts)}</main>{scripts}</body></html>")
+        scripts = (
+            '<script src="report_files/scene_data.js"></script>'
+            '<script src="report_files/viewer.js"></script>'
+            "<script>window.closecapStartViewer(document.getElementById('viewer'),"
+            "window.CLOSECAP_DATA);</script>"
+        )
+    html = (
+        f'<!doctype html><html><head><meta charset="utf-8"><title>{escape(data.title)}'
+        f"</title><style>{_CSS}</style></head><body><header><h1>{escape(data.title)}</h1>"
+        f"</header><main>{''.join(parts)}</main>{scripts}</body></html>"
+    )
     path = out / "report.html"
     atomic_write_text(path, html)
     return path

@@ -69,8 +69,14 @@ class VideoWriter:
     Every frame must have the size of the first one ((H, W, 3) uint8, BGR).
     """
 
-    def __init__(self, path: str | Path, fps: float, backend: str = "auto", crf: int = 23,
-                 preset: str = "veryfast") -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        fps: float,
+        backend: str = "auto",
+        crf: int = 23,
+        preset: str = "veryfast",
+    ) -> None:
         if backend not in ("auto", H264, MP4V):
             raise ValueError(f"unknown video backend {backend!r}")
         if not fps > 0:
@@ -96,31 +102,53 @@ class VideoWriter:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as err:
-            raise InputError(f"cannot create the folder ({err.strerror or err})",
-                             path=self.path.parent,
-                             fix="choose an output folder you can write to (--out)") from None
+            raise InputError(
+                f"cannot create the folder ({err.strerror or err})",
+                path=self.path.parent,
+                fix="choose an output folder you can write to (--out)",
+            ) from None
         self.size = (width, height)
         if self.backend == H264:
             import imageio_ffmpeg
 
             self._gen = imageio_ffmpeg.write_frames(
-                str(self.part), (width, height), fps=self.fps, codec="libx264",
-                pix_fmt_in="bgr24", pix_fmt_out="yuv420p", quality=None, bitrate=None,
-                macro_block_size=1, ffmpeg_log_level="error",
-                output_params=["-crf", str(self.crf), "-preset", self.preset,
-                               "-movflags", "+faststart"])
+                str(self.part),
+                (width, height),
+                fps=self.fps,
+                codec="libx264",
+                pix_fmt_in="bgr24",
+                pix_fmt_out="yuv420p",
+                quality=None,
+                bitrate=None,
+                macro_block_size=1,
+                ffmpeg_log_level="error",
+                output_params=[
+                    "-crf",
+                    str(self.crf),
+                    "-preset",
+                    self.preset,
+                    "-movflags",
+                    "+faststart",
+                ],
+            )
             self._gen.send(None)  # starts ffmpeg
         else:
             import cv2
 
-            log.warning("writing %s as MPEG-4 part 2 (mp4v), which browsers do not play; "
-                        "install imageio-ffmpeg (pip install 'closecap[render]') for H.264",
-                        self.path.name)
-            self._cv = cv2.VideoWriter(str(self.part), cv2.VideoWriter_fourcc(*"mp4v"),
-                                       self.fps, (width, height))
+            log.warning(
+                "writing %s as MPEG-4 part 2 (mp4v), which browsers do not play; "
+                "install imageio-ffmpeg (pip install 'closecap[render]') for H.264",
+                self.path.name,
+            )
+            self._cv = cv2.VideoWriter(
+                str(self.part), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (width, height)
+            )
             if not self._cv.isOpened():
-                raise CloseCapError("OpenCV could not open a video file for writing",
-                                    path=self.part, fix="check the output folder is writable")
+                raise CloseCapError(
+                    "OpenCV could not open a video file for writing",
+                    path=self.part,
+                    fix="check the output folder is writable",
+                )
 
     def write(self, frame: np.ndarray) -> None:
         """Append one (H, W, 3) uint8 BGR frame."""
@@ -128,8 +156,7 @@ class VideoWriter:
             raise ValueError("write() on a closed VideoWriter")
         frame = np.asarray(frame)
         if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
-            raise ValueError(f"expected an (H, W, 3) uint8 frame, got {frame.shape} "
-                             f"{frame.dtype}")
+            raise ValueError(f"expected an (H, W, 3) uint8 frame, got {frame.shape} {frame.dtype}")
         if self.backend == H264:
             frame = even_size(frame)
         h, w = frame.shape[:2]
@@ -142,8 +169,11 @@ class VideoWriter:
                 self._gen.send(np.ascontiguousarray(frame))
             except OSError as err:
                 self.abort()
-                raise CloseCapError(f"ffmpeg stopped while writing: {err}", path=self.path,
-                                    fix="check free disk space in the output folder") from None
+                raise CloseCapError(
+                    f"ffmpeg stopped while writing: {err}",
+                    path=self.path,
+                    fix="check free disk space in the output folder",
+                ) from None
         else:
             self._cv.write(frame)
         self.frames += 1
@@ -158,8 +188,11 @@ class VideoWriter:
                 self._gen.close()  # waits for ffmpeg to finish the file (moov atom first)
             except OSError as err:
                 self._remove_part()
-                raise CloseCapError(f"ffmpeg failed to finish the video: {err}",
-                                    path=self.path, fix="check free disk space") from None
+                raise CloseCapError(
+                    f"ffmpeg failed to finish the video: {err}",
+                    path=self.path,
+                    fix="check free disk space",
+                ) from None
             self._gen = None
         if self._cv is not None:
             self._cv.release()

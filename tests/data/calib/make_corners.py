@@ -24,9 +24,14 @@ def main() -> None:
                 names.append(f.name)
         views.append(cam)
         corners.append(np.stack(found[:6]))
-    np.savez_compressed(OUT, corners=np.stack(corners).astype(np.float32), views=np.array(views),
-                        pattern=np.array([4, 7]), square_m=np.array(0.06),
-                        image_size=np.array([1088, 1920]))
+    np.savez_compressed(
+        OUT,
+        corners=np.stack(corners).astype(np.float32),
+        views=np.array(views),
+        pattern=np.array([4, 7]),
+        square_m=np.array(0.06),
+        image_size=np.array([1088, 1920]),
+    )
     print(OUT, OUT.stat().st_size, "bytes")
 
 
