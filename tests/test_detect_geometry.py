@@ -154,8 +154,8 @@ def test_pose_aware_nms_keeps_people_in_contact():
 
 
 def test_overlay_draws_on_a_copy():
-    from closecap.detect.overlay import draw_people
     from closecap.types import Person2D
+    from closecap.viz.overlay2d import draw_people
 
     img = np.zeros((200, 100, 3), np.uint8)
     kp = np.zeros((23, 3))
@@ -167,3 +167,16 @@ def test_overlay_draws_on_a_copy():
     assert out[90, 30].any()  # on the shoulder-elbow line
     assert out[40, 35].any() and out[150, 35].any()  # box edges
     assert not out[190, 90].any()  # nothing near the unconfident wrist
+
+
+def test_one_palette_for_every_picture():
+    """Detection overlays, track overlays, meshes and plots take person colours from viz.colors."""
+    import closecap.viz.overlay2d as overlay2d
+    from closecap.viz.colors import person_bgr, person_color, person_hex
+
+    for i in range(10):
+        r, g, b = person_color(i)
+        assert person_bgr(i) == (round(255 * b), round(255 * g), round(255 * r))
+        assert person_hex(i) == "#" + "".join(f"{round(255 * c):02x}" for c in (r, g, b))
+
+    assert overlay2d.person_bgr is person_bgr

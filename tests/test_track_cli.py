@@ -132,8 +132,9 @@ def test_torso_histograms_tell_shirts_apart():
 
 
 def test_overlay_draws_identities_in_their_colours():
-    from closecap.track.overlay import draw_tracks, id_colour
     from closecap.types import FrameDetections, FrameTracks, Person2D, TrackedPerson
+    from closecap.viz.colors import person_bgr as id_colour
+    from closecap.viz.overlay2d import draw_tracks
 
     kp = np.zeros((23, 3))
     kp[[5, 7, 9], :2] = [[100, 100], [100, 200], [100, 300]]

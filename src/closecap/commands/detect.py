@@ -253,7 +253,7 @@ def _frame_range(text: str | None) -> range | None:
 def _overlay_writer(folder: Path, every: int):
     import cv2
 
-    from closecap.detect.overlay import draw_people
+    from closecap.viz.overlay2d import draw_people
 
     def write(view: str, frame: int, image, people) -> None:
         if frame % every:

@@ -108,8 +108,8 @@ def run(args: argparse.Namespace) -> int:
     from closecap.calib import read_calibration
     from closecap.io import find_view_paths, open_views, read_keypoints_dir
     from closecap.track import track_sequence
-    from closecap.track.overlay import draw_tracks
     from closecap.track.records import write_tracks_frame
+    from closecap.viz.overlay2d import draw_tracks
 
     config = _config(args)
     cams = read_calibration(args.calib)
