@@ -22,6 +22,12 @@ from closecap.io.openpose import read_openpose_frame
 FRAMES = 12
 
 
+def _needs_render() -> None:
+    """Mesh overlays need the ``render`` extra (moderngl, imageio-ffmpeg): skip without it."""
+    pytest.importorskip("moderngl", reason="mesh overlays need the render extra")
+    pytest.importorskip("imageio_ffmpeg", reason="overlay videos need the render extra")
+
+
 class ReplayDetector:
     name = "replay"
 
@@ -88,6 +94,7 @@ def _copy_images(root: Path, dst: Path) -> Path:
 
 
 def test_images_to_report_with_overlays(setup, replay, tmp_path, viewer_status):
+    _needs_render()
     root, names = setup
     out = tmp_path / "out"
     assert cli.main(_args(root, root / "images", out, "--overlays", "thumbs")) == 0
@@ -131,6 +138,7 @@ def test_corrupted_frame(setup, replay, tmp_path):
 
 
 def test_overlay_videos_one_per_view(setup, replay, tmp_path):
+    _needs_render()
     root, names = setup
     imgs = _copy_images(root, tmp_path / "images")
     (sorted((imgs / names[0]).glob("*.png"))[6]).write_bytes(b"broken")

@@ -14,7 +14,8 @@ import argparse
 import logging
 from pathlib import Path
 
-from closecap.errors import CloseCapError, InputError
+from closecap.errors import InputError
+from closecap.eval.toybody import load_model
 
 log = logging.getLogger(__name__)
 
@@ -80,22 +81,6 @@ def register(subparsers) -> None:
     )
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.set_defaults(func=run)
-
-
-def load_model(name: str):
-    if name == "toy":
-        from closecap.eval.toybody import toy_body_model
-
-        return toy_body_model()
-    from closecap.body import load_body_model
-
-    try:
-        return load_body_model(name)
-    except CloseCapError as err:
-        raise InputError(
-            f"cannot load body model '{name}': {err}",
-            fix="use --model toy for the tiny built-in model",
-        ) from err
 
 
 def build_rig(rig: str, views: int):

@@ -36,6 +36,7 @@ from closecap.eval.tables import (
     timing_table,
     triangulation_baseline,
 )
+from closecap.eval.toybody import load_model, toy_body_model
 from closecap.types import FrameTracks, TrackedPerson
 
 log = logging.getLogger(__name__)
@@ -107,15 +108,11 @@ def run_oracle_fit(scene, dets, model, name="fit (true association)") -> RunResu
 
 def build_bench_scene(cfg: BenchConfig):
     """(scene on the full 12-view rig, model, description)."""
-    from closecap.commands.synth import load_model
-
     full = rigs.mhhi_rig()
     try:
         model = load_model(cfg.model)
     except Exception as err:  # noqa: BLE001 - fall back to the toy model, say so
         log.warning("body model %r unavailable (%s); using the toy model", cfg.model, err)
-        from closecap.eval.toybody import toy_body_model
-
         model = toy_body_model()
     kind = cfg.scene
     if kind in ("auto", "salsa"):

@@ -16,6 +16,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from closecap.body import BodyModel, build_model, load_body_model
+from closecap.errors import CloseCapError, InputError
 from closecap.keypoints import COCO23_NAMES
 
 JOINTS = (
@@ -188,8 +190,20 @@ def _arrays() -> dict:
     }
 
 
-def toy_body_model():
+def toy_body_model() -> BodyModel:
     """The toy model as a :class:`closecap.body.BodyModel` (264 vertices)."""
-    from closecap.body import build_model
-
     return build_model(dict(_arrays()), path="<toy body>", name="toy")
+
+
+def load_model(name: str) -> BodyModel:
+    """``"toy"`` for this model, else what :func:`closecap.body.load_body_model` loads
+    (``"default"`` or a model file), with a one-line error naming the toy model as a fallback."""
+    if name == "toy":
+        return toy_body_model()
+    try:
+        return load_body_model(name)
+    except CloseCapError as err:
+        raise InputError(
+            f"cannot load body model '{name}': {err}",
+            fix="use --model toy for the tiny built-in model",
+        ) from err
