@@ -106,7 +106,7 @@ class _VideoView:
                 fix="re-encode it, e.g. ffmpeg -i IN -c:v libx264 OUT.mp4",
             )
         self._next = 1
-        self._cached = (0, first)
+        self._cached: tuple[int, np.ndarray] | None = (0, first)
         self.size = (int(first.shape[1]), int(first.shape[0]))
 
     def _seek(self, index: int) -> None:
@@ -296,14 +296,14 @@ def open_views(
     """
     if not paths:
         raise InputError("no input views given", fix="pass one video or image folder per view")
-    paths = [Path(p) for p in paths]
+    view_paths: list[Path] = [Path(p) for p in paths]
     if names is None:
-        names = [p.stem if p.is_file() else p.name for p in paths]
+        names = [p.stem if p.is_file() else p.name for p in view_paths]
     elif len(names) != len(paths):
         raise ValueError(f"{len(names)} names for {len(paths)} views")
-    views = []
+    views: list[_ImageFolderView | _VideoView] = []
     try:
-        for p in paths:
+        for p in view_paths:
             if p.is_dir():
                 views.append(_ImageFolderView(p))
             elif not p.exists():
@@ -316,25 +316,25 @@ def open_views(
             if not allow_truncate:
                 raise InputError(
                     f"views have different frame counts ({listing})",
-                    path=paths[0].parent,
+                    path=view_paths[0].parent,
                     fix="trim the inputs to the same frames, or allow truncation "
                     "(allow_truncate=True / --allow-truncate) to stop at the shortest view",
                 )
             log.warning(
                 "views have different frame counts (%s); using the first %d", listing, min(counts)
             )
-        rates = [(n, v.fps) for n, v in zip(names, views, strict=True) if v.fps is not None]
+        rates = [(n, float(v.fps)) for n, v in zip(names, views, strict=True) if v.fps is not None]
         if rates:
             lo, hi = min(r for _, r in rates), max(r for _, r in rates)
             if hi - lo > 1e-3 * hi and not allow_fps_mismatch:
                 listing = ", ".join(f"{n}: {r:g}" for n, r in rates)
                 raise InputError(
                     f"videos have different frame rates ({listing})",
-                    path=paths[0].parent,
+                    path=view_paths[0].parent,
                     fix="resample them to one rate, or pass allow_fps_mismatch=True "
                     "(--allow-fps-mismatch) if they are frame-synchronized anyway",
                 )
-            common = float(np.median([r for _, r in rates]))
+            common: float | None = float(np.median([r for _, r in rates]))
         else:
             common = None if fps is None else float(fps)
     except BaseException:

@@ -73,7 +73,9 @@ def write_overlays(
     from closecap.io.frames import open_views
 
     T = len(frames)
-    present_any = np.flatnonzero(np.any([p.present for p in people], axis=0)) if people else []
+    present_any: np.ndarray = (
+        np.flatnonzero(np.any([p.present for p in people], axis=0)) if people else np.zeros(0, int)
+    )
     if len(present_any) == 0:
         return [], []
     if mode == "all":
@@ -151,7 +153,9 @@ def write_renders(
     size: tuple[int, int] = (640, 480),
 ) -> list[tuple[str, str]]:
     """The scene at a few moments from ``views`` virtual cameras around it (the paper's Fig. 1)."""
-    present_any = np.flatnonzero(np.any([p.present for p in people], axis=0)) if people else []
+    present_any: np.ndarray = (
+        np.flatnonzero(np.any([p.present for p in people], axis=0)) if people else np.zeros(0, int)
+    )
     if len(present_any) == 0:
         return []
     moments = sorted({int(present_any[round(i)]) for i in np.linspace(0, len(present_any) - 1, 3)})
