@@ -17,7 +17,9 @@ The default prior (``GMMPosePrior.load("default")``) was trained by
 ``tools/train_pose_prior.py`` on CMU mocap retargeted onto the default body
 model; it only fits that model (the file records the model it was trained on).
 SMPLify's ``gmm_08.pkl`` (keys ``means``, ``covars``, ``weights``; 69-D, SMPL)
-loads with the same call for SMPL models.
+loads with the same call for SMPL models, through a restricted unpickler that
+admits NumPy arrays and plain containers only (``docs/security.md``); ``.npz``
+files are read with ``allow_pickle=False``.
 
 Shape prior: ``r = betas / scale``. Joint-limit prior: hinge residuals on the
 flexion component of the knees' and elbows' axis-angle (see
@@ -27,17 +29,21 @@ flexion component of the knees' and elbows' axis-angle (see
 from __future__ import annotations
 
 import json
-import pickle
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from zipfile import BadZipFile
 
 import numpy as np
 
 from closecap.errors import InputError
+from closecap.safe_pickle import BYTES_GLOBALS, NUMPY_GLOBALS, load_restricted
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 DEFAULT_POSE_PRIOR = ASSETS / "pose_prior_gmm8.npz"
+# What a GMM pickle may name: NumPy arrays (and the latin1 bytes inside them);
+# dicts, lists and numbers need no globals (docs/security.md).
+GMM_PICKLE_GLOBALS = {**NUMPY_GLOBALS, **BYTES_GLOBALS}
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,7 +95,7 @@ class GMMPosePrior:
             with np.load(path, allow_pickle=False) as d:
                 meta = json.loads(str(d["meta"])) if "meta" in d else {}
                 return cls(d["weights"], d["means"], d["precisions_cholesky"], meta)
-        except (OSError, ValueError, KeyError) as err:
+        except (OSError, ValueError, KeyError, TypeError, AttributeError, BadZipFile) as err:
             raise InputError(
                 f"cannot read pose prior: {err}",
                 path=path,
@@ -98,28 +104,24 @@ class GMMPosePrior:
 
     @classmethod
     def _load_pkl(cls, path: Path) -> GMMPosePrior:
+        """SMPLify's GMM pickle through a restricted unpickler (docs/security.md)."""
+        fix = "expected a dict with means (K, D), covars (K, D, D), weights (K,)"
+        data = load_restricted(path, GMM_PICKLE_GLOBALS, "SMPLify GMM pickle", fix)
+        if not isinstance(data, dict):
+            raise InputError("SMPLify GMM pickle does not hold a dict", path=path, fix=fix)
+        data = {k.decode("latin1") if isinstance(k, bytes) else k: v for k, v in data.items()}
         try:
-            with open(path, "rb") as fh:
-                data = pickle.load(fh, encoding="latin1")
+            w, mu, cov = (np.asarray(data[k], dtype=float) for k in ("weights", "means", "covars"))
+            K, D = mu.shape
+            if w.shape != (K,) or cov.shape != (K, D, D):
+                raise ValueError(
+                    f"weights {w.shape}, means {mu.shape}, covars {cov.shape} do not agree"
+                )
             return cls.from_covariances(
-                data["weights"],
-                data["means"],
-                data["covars"],
-                {"source": str(path), "format": "smplify gmm pkl"},
+                w, mu, cov, {"source": str(path), "format": "smplify gmm pkl"}
             )
-        except (
-            OSError,
-            pickle.UnpicklingError,
-            KeyError,
-            ValueError,
-            EOFError,
-            np.linalg.LinAlgError,
-        ) as err:
-            raise InputError(
-                f"cannot read SMPLify GMM pickle: {err}",
-                path=path,
-                fix="expected a dict with means (K, D), covars (K, D, D), weights (K,)",
-            ) from err
+        except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as err:
+            raise InputError(f"cannot read SMPLify GMM pickle: {err}", path=path, fix=fix) from None
 
     def save(self, path: str | Path) -> None:
         """Write the ``.npz`` read by :meth:`load` (meta as a JSON string)."""

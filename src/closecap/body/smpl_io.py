@@ -23,38 +23,37 @@ as a CSR/CSC triplet ``<key>_data``, ``<key>_indices``, ``<key>_indptr``, ``<key
 The official pickle was written by Python 2 with ``chumpy`` objects (``Ch``,
 holding its array in attribute ``x``; ``Select`` with ``a``, ``idxs``,
 ``preferred_shape``) and a scipy CSC matrix. :func:`read_smpl_pkl` unpickles it
-with ``encoding="latin1"`` through an Unpickler whose ``find_class`` allows only
-NumPy, scipy.sparse, a few builtins and stand-ins for those chumpy classes, so
-chumpy is not needed and the file cannot run other code.
+with ``encoding="latin1"`` through :class:`closecap.safe_pickle.RestrictedUnpickler`,
+which resolves only the exact ``(module, name)`` pairs of :data:`SMPL_PICKLE_GLOBALS`
+(NumPy arrays, dtypes and scalars; scipy CSC/CSR matrices, rebuilt and checked from
+their arrays; a few builtin containers) and maps chumpy classes to closecap's own
+inert stand-ins, so chumpy is not needed and the file cannot run code
+(``docs/security.md``).
 """
 
 from __future__ import annotations
 
-import pickle
+import collections
 from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
 from closecap.errors import InputError
+from closecap.safe_pickle import (
+    BYTES_GLOBALS,
+    NUMPY_GLOBALS,
+    RECONSTRUCTOR_GLOBALS,
+    StandIn,
+    load_restricted,
+)
 
 SMPL_KEYS = ("v_template", "shapedirs", "J_regressor", "weights", "kintree_table", "f")
 SPARSE_SUFFIXES = ("_data", "_indices", "_indptr", "_shape")
 
 
-class _ChumpyStandIn:
+class _ChumpyStandIn(StandIn):
     """Receives a pickled chumpy object's state (any attributes) without chumpy."""
-
-    def __new__(cls, *args, **kwargs):  # noqa: ARG003 - pickle may pass constructor args
-        return object.__new__(cls)
-
-    def __setstate__(self, state):
-        if isinstance(state, tuple):  # (dict state, slot state)
-            for part in state:
-                if isinstance(part, dict):
-                    self.__dict__.update(part)
-        elif isinstance(state, dict):
-            self.__dict__.update(state)
 
 
 class _Ch(_ChumpyStandIn):
@@ -69,14 +68,97 @@ class _OtherChumpy(_ChumpyStandIn):
     """Any other chumpy class: resolved through an ``x`` or ``a`` attribute if present."""
 
 
+class _SparseStandIn(StandIn):
+    """A pickled scipy CSC/CSR matrix: its state (``data``, ``indices``, ``indptr``,
+    ``_shape``) is rebuilt into a checked scipy matrix by :func:`_to_array`."""
+
+    format = ""
+
+
+class _CscStandIn(_SparseStandIn):
+    format = "csc"
+
+
+class _CsrStandIn(_SparseStandIn):
+    format = "csr"
+
+
+# Exact (module, name) pairs the SMPL reader admits (docs/security.md). scipy has
+# moved its classes between modules (scipy.sparse.csc in the Python 2 era,
+# scipy.sparse._csc since 1.8); every spelling maps to the same inert stand-in.
+_SPARSE_GLOBALS: dict[tuple[str, str], type] = {
+    **{
+        (mod, name): _CscStandIn
+        for mod in ("scipy.sparse.csc", "scipy.sparse._csc")
+        for name in ("csc_matrix", "csc_array")
+    },
+    **{
+        (mod, name): _CsrStandIn
+        for mod in ("scipy.sparse.csr", "scipy.sparse._csr")
+        for name in ("csr_matrix", "csr_array")
+    },
+}
+SMPL_PICKLE_GLOBALS: dict[tuple[str, str], object] = {
+    **NUMPY_GLOBALS,
+    **BYTES_GLOBALS,
+    **RECONSTRUCTOR_GLOBALS,
+    **_SPARSE_GLOBALS,
+    ("chumpy.ch", "Ch"): _Ch,
+    ("chumpy", "Ch"): _Ch,
+    ("chumpy.reordering", "Select"): _Select,
+    ("collections", "OrderedDict"): collections.OrderedDict,
+    **{
+        (mod, name): obj
+        for mod in ("builtins", "__builtin__")
+        for name, obj in (
+            ("set", set),
+            ("frozenset", frozenset),
+            ("slice", slice),
+            ("complex", complex),
+        )
+    },
+}
+
+
+def _chumpy_fallback(module: str, name: str) -> type | None:
+    """Other chumpy classes (an SMPL-family file may hold e.g. chumpy.ch_ops objects)
+    become :class:`_OtherChumpy`, closecap's own inert class; chumpy is never imported."""
+    if module == "chumpy" or module.startswith("chumpy."):
+        return _OtherChumpy
+    return None
+
+
+def _sparse_from_state(obj: _SparseStandIn, path: Path):
+    """A checked scipy matrix from a pickled CSC/CSR matrix's state."""
+    state = obj.__dict__
+    shape = state.get("_shape", state.get("shape"))
+    try:
+        parts = [np.asarray(state[k]) for k in ("data", "indices", "indptr")]
+        shape = tuple(int(s) for s in shape)
+        if len(shape) != 2 or min(shape) < 0 or parts[0].dtype == object:
+            raise ValueError(f"bad shape {shape}")
+        cls = sp.csc_matrix if obj.format == "csc" else sp.csr_matrix
+        mat = cls(tuple(parts), shape=shape)
+        mat.check_format(full_check=True)
+    except (KeyError, TypeError, ValueError) as err:
+        raise InputError(
+            f"malformed sparse matrix in SMPL pickle ({err})",
+            path=path,
+            fix="pass an official SMPL .pkl or an .npz with SMPL keys",
+        ) from None
+    return mat
+
+
 def _to_array(obj, path: Path, depth: int = 0):
-    """Turn chumpy stand-ins (recursively) into arrays; other objects pass through."""
+    """Turn chumpy and sparse stand-ins (recursively) into arrays; others pass through."""
     if depth > 20:
         raise InputError(
             "chumpy objects nest too deeply",
             path=path,
             fix="convert the model to .npz with plain arrays",
         )
+    if isinstance(obj, _SparseStandIn):
+        return _sparse_from_state(obj, path)
     if isinstance(obj, _Select):
         a = np.asarray(_to_array(obj.__dict__.get("a"), path, depth + 1))
         idxs = np.asarray(obj.__dict__.get("idxs"), dtype=np.int64)
@@ -95,66 +177,27 @@ def _to_array(obj, path: Path, depth: int = 0):
     return obj
 
 
-class _SafeUnpickler(pickle.Unpickler):
-    _ALLOWED_BUILTINS = {
-        ("copyreg", "_reconstructor"),
-        ("builtins", "object"),
-        ("builtins", "set"),
-        ("builtins", "frozenset"),
-        ("builtins", "slice"),
-        ("builtins", "complex"),
-        ("collections", "OrderedDict"),
-        ("_codecs", "encode"),
-    }
-
-    def find_class(self, module: str, name: str):
-        if module.startswith("chumpy"):
-            if name == "Ch":
-                return _Ch
-            if name == "Select":
-                return _Select
-            return _OtherChumpy
-        if module.startswith("scipy.sparse"):
-            cls = getattr(sp, name, None)
-            if cls is None:
-                raise pickle.UnpicklingError(f"unknown scipy.sparse class {name}")
-            return cls
-        if module.startswith("numpy"):
-            if module.startswith("numpy.core"):
-                module = "numpy._core" + module[len("numpy.core") :]
-            allowed = {"_reconstruct", "ndarray", "dtype", "scalar", "_frombuffer"}
-            if name in allowed:
-                return super().find_class(module, name)
-            raise pickle.UnpicklingError(f"refusing to load {module}.{name}")
-        mapped = {"copy_reg": "copyreg", "__builtin__": "builtins"}.get(module, module)
-        if (mapped, name) in self._ALLOWED_BUILTINS:
-            return super().find_class(mapped, name)
-        raise pickle.UnpicklingError(f"refusing to load {module}.{name}")
-
-
 def read_smpl_pkl(path: str | Path) -> dict[str, np.ndarray | sp.spmatrix]:
-    """Read an official SMPL ``.pkl`` without chumpy; values are arrays or scipy sparse."""
+    """Read an official SMPL ``.pkl`` without chumpy; values are arrays or scipy sparse.
+
+    Only the globals of :data:`SMPL_PICKLE_GLOBALS` (and inert stand-ins for chumpy
+    classes) are admitted; any other global is a one-line :class:`InputError`.
+    """
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            raw = _SafeUnpickler(fh, encoding="latin1").load()
-    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ValueError) as err:
-        raise InputError(
-            f"cannot read SMPL pickle: {err}",
-            path=path,
-            fix="pass an official SMPL .pkl or an .npz with SMPL keys",
-        ) from err
+    fix = "pass an official SMPL .pkl or an .npz with SMPL keys"
+    raw = load_restricted(path, SMPL_PICKLE_GLOBALS, "SMPL pickle", fix, _chumpy_fallback)
     if not isinstance(raw, dict):
-        raise InputError(
-            "SMPL pickle does not hold a dict",
-            path=path,
-            fix="pass an official SMPL .pkl or an .npz with SMPL keys",
-        )
+        raise InputError("SMPL pickle does not hold a dict", path=path, fix=fix)
     out = {}
     for key, val in raw.items():
         key = key.decode("latin1") if isinstance(key, bytes) else str(key)
-        val = _to_array(val, path)
-        if isinstance(val, (np.ndarray, sp.spmatrix)) or sp.issparse(val):
+        try:
+            val = _to_array(val, path)
+        except (TypeError, ValueError, IndexError) as err:
+            raise InputError(
+                f"cannot read SMPL pickle key {key}: {err}", path=path, fix=fix
+            ) from None
+        if isinstance(val, np.ndarray) or sp.issparse(val):
             out[key] = val
     return out
 

@@ -405,7 +405,7 @@ def save_motion(motion: BodyMotion, path: str | Path) -> None:
 
 def load_motion(path: str | Path) -> BodyMotion:
     """Read a :class:`BodyMotion` written by :func:`save_motion`."""
-    with np.load(path) as d:
+    with np.load(path, allow_pickle=False) as d:
         res = d["residual_mm"]
         return BodyMotion(
             d["poses"],
