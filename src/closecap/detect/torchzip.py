@@ -9,7 +9,10 @@ with a restricted :class:`pickle.Unpickler` that
   stored size, stride and offset;
 - maps every other ``torch.*`` / ``ultralytics.*`` class to :class:`Stub`, a
   generic attribute holder that records its class path and pickled state;
-- refuses any other global, so a checkpoint cannot run code while it is read.
+- answers ``builtins.getattr`` with a stand-in that returns dotted names for
+  lookups on those stubs and refuses every other lookup (never a real ``getattr``);
+- refuses any other global, so a checkpoint cannot run code while it is read
+  (the exact list is in ``docs/security.md``).
 
 The result is plain data: nested dicts, lists, NumPy arrays and :class:`Stub`
 objects, enough to rebuild a network elsewhere (see :mod:`closecap.detect.yolo_graph`).
@@ -21,12 +24,14 @@ import collections
 import io
 import pickle
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from closecap.errors import InputError
+from closecap.safe_pickle import check_memo_indices
 
 # torch storage class name -> NumPy dtype of its raw bytes (little-endian).
 _STORAGE_DTYPES: dict[str, np.dtype] = {
@@ -109,8 +114,15 @@ def _stub_class(module: str, name: str) -> type:
     return type(name, (Stub,), {"cls": f"{module}.{name}", "__module__": "closecap.detect.stub"})
 
 
+_TORCH_DTYPES = frozenset(
+    "float64 float32 float16 bfloat16 int64 int32 int16 int8 uint8 bool complex64 "
+    "complex128 double float half long int short cfloat cdouble".split()
+)
+
+
 class _TorchDtype:
-    """Stand-in for ``torch.float16`` etc. (pickled as ``getattr(torch, 'float16')``)."""
+    """Stand-in for ``torch.float16`` etc. (a torch dtype pickles as the global
+    ``torch.float16``)."""
 
     def __init__(self, name: str):
         self.name = name
@@ -124,13 +136,30 @@ def _bf16_to_f32(bits: np.ndarray) -> np.ndarray:
 
 
 def _rebuild_tensor(storage: np.ndarray, offset: int, size: tuple, stride: tuple, *_: Any):
-    """``torch._utils._rebuild_tensor_v2`` over a NumPy storage -> ndarray copy."""
+    """``torch._utils._rebuild_tensor_v2`` over a NumPy storage -> ndarray copy.
+
+    The view must lie inside the storage (checked: a strided view is not bounds
+    checked by NumPy, so a bad size, stride or offset would read other memory).
+    """
+    if not isinstance(storage, np.ndarray) or storage.ndim != 1:
+        raise pickle.UnpicklingError("tensor without a storage")
+    offset = int(offset)
     size = tuple(int(s) for s in size)
+    stride = tuple(int(s) for s in stride)
+    if len(size) != len(stride) or offset < 0 or min(size + stride, default=0) < 0:
+        raise pickle.UnpicklingError(f"bad tensor size {size} / stride {stride}")
+    if 0 in size:
+        return np.empty(size, dtype=storage.dtype)
+    last = offset + sum((n - 1) * st for n, st in zip(size, stride, strict=True))
+    if last >= storage.size:
+        raise pickle.UnpicklingError(
+            f"tensor of size {size} at offset {offset} exceeds its storage ({storage.size})"
+        )
     if not size:
         return storage[offset].copy()
     item = storage.itemsize
     view = np.lib.stride_tricks.as_strided(
-        storage[offset:], shape=size, strides=tuple(int(s) * item for s in stride)
+        storage[offset:], shape=size, strides=tuple(st * item for st in stride)
     )
     return np.array(view)
 
@@ -159,6 +188,8 @@ class _Unpickler(pickle.Unpickler):
             return tuple
         if module == "torch" and name.endswith("Storage"):
             return name  # a marker read by persistent_load
+        if module == "torch" and name in _TORCH_DTYPES:
+            return _TorchDtype(name)  # torch.dtype pickles as the global torch.<name>
         if module in ("builtins", "__builtin__") and name == "getattr":
             return self._getattr
         if module.startswith(_STUB_PREFIXES) or module == "torch":
@@ -169,15 +200,28 @@ class _Unpickler(pickle.Unpickler):
         raise pickle.UnpicklingError(f"refusing to load global {module}.{name}")
 
     @staticmethod
-    def _getattr(obj: Any, name: str, *default: Any) -> Any:
+    def _getattr(obj: Any, name: Any, *default: Any) -> Any:
+        """Stand-in for ``builtins.getattr``: never a real attribute lookup.
+
+        ultralytics checkpoints name methods as ``getattr(Detect, "forward")`` (and
+        bound methods as ``getattr(instance, name)``); both come back as the dotted
+        name, a string. Lookups on anything but a :class:`Stub` class or instance
+        (a function, a dict, a string, ...) are refused, so a checkpoint cannot walk
+        from a returned function to its ``__globals__``.
+        """
+        if not isinstance(name, str) or not name.isidentifier():
+            raise pickle.UnpicklingError(f"refusing getattr with name {name!r}")
         if isinstance(obj, type) and issubclass(obj, Stub):
-            # e.g. ``getattr(Detect, "forward")``: keep a name, never a callable.
-            return _TorchDtype(name) if obj.cls.startswith("torch.") else f"{obj.cls}.{name}"
-        return getattr(obj, name, *default)
+            return f"{obj.cls}.{name}"
+        if isinstance(obj, Stub):
+            return f"{type(obj).cls}.{name}"
+        raise pickle.UnpicklingError(f"refusing getattr on {type(obj).__name__} object")
 
     def persistent_load(self, pid: Any) -> np.ndarray:
         if not (isinstance(pid, tuple) and pid and pid[0] == "storage"):
             raise pickle.UnpicklingError(f"unknown persistent id {pid!r}")
+        if len(pid) < 5 or not isinstance(pid[2], str):
+            raise pickle.UnpicklingError(f"malformed storage id {pid!r}"[:200])
         _, storage_type, key, _location, _numel = pid[:5]
         type_name = (
             storage_type
@@ -221,8 +265,19 @@ def load_torch_zip(path: str | Path) -> Any:
                 fix="pass a .pt file written by torch.save (torch >= 1.6)",
             )
         prefix = pkl[0][: -len("data.pkl")]
-        with archive.open(pkl[0]) as fh:
+        try:
+            data = archive.read(pkl[0])
+        except (zipfile.BadZipFile, OSError, EOFError, zlib.error, NotImplementedError) as err:
+            raise InputError(f"cannot read checkpoint: {err}", path=path) from None
+        with io.BytesIO(data) as fh:
             try:
-                return _Unpickler(io.BufferedReader(fh), archive, prefix, path).load()
-            except (pickle.UnpicklingError, EOFError, KeyError, ValueError) as err:
-                raise InputError(f"cannot read checkpoint: {err}", path=path) from err
+                check_memo_indices(data)
+                return _Unpickler(fh, archive, prefix, path).load()
+            except InputError:
+                raise
+            # A malformed or hostile pickle can raise nearly any exception type from
+            # inside the unpickler (TypeError from a call, IndexError from the stack):
+            # all of them mean the file is not a checkpoint we can read.
+            except Exception as err:  # noqa: BLE001
+                msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+                raise InputError(f"cannot read checkpoint: {msg}", path=path) from None
