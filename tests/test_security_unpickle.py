@@ -529,3 +529,147 @@ def test_huge_memo_index_is_refused_before_allocating(tmp_path, reader):
     load = {"smpl": read_smpl_pkl, "gmm": GMMPosePrior.load, "torch": load_torch_zip}[reader]
     with pytest.raises(InputError, match="memo index"):
         load(path)
+
+
+# ---- checkpoints handed to ultralytics (torch.load resolves globals for real) ------------------
+
+
+class _Module:
+    """Stands for torch.nn.Module in the resolver below (torch is not installed here)."""
+
+
+def _detect_forward(self, x):
+    return x
+
+
+_detect_forward.__module__ = "ultralytics.nn.modules.head"
+
+
+def _resolver(extra=None):
+    """resolve(module, name) for check_for_torch_load: nn.Module subclasses by name."""
+    extra = extra or {}
+    table = {("torch.nn.modules.module", "Module"): _Module}
+
+    def resolve(module, name):
+        if (module, name) in extra:
+            return extra[(module, name)]
+        if (module, name) in table:
+            return table[(module, name)]
+        if module.startswith(("torch.nn.modules.", "ultralytics.nn.")):
+            return type(name, (_Module,), {"forward": _detect_forward})
+        raise KeyError(f"{module}.{name}")
+
+    return resolve
+
+
+def _head_checkpoint(extra: bytes = b"") -> bytes:
+    """{"model": Pose() with .detect = getattr(Detect, "forward")} via NEWOBJ + BUILD."""
+    ga = _Op.glob("__builtin__", "getattr")
+    detect = _Op.glob("ultralytics.nn.modules.head", "Detect")
+    pose = _Op.glob("ultralytics.nn.modules.head", "Pose") + b")\x81"  # EMPTY_TUPLE NEWOBJ
+    state = b"}" + _Op.text("detect") + _Op.call(ga, detect, _Op.text("forward")) + b"s"
+    body = b"}(" + _Op.text("model") + pose + state + b"b" + extra + b"u"  # BUILD, SETITEMS
+    return _Op.program(body)
+
+
+def test_torch_load_check_passes_ultralytics_layout(tmp_path):
+    from closecap.detect.torchzip import check_for_torch_load
+
+    path = _torch_zip(tmp_path / "ok.pt", _head_checkpoint())
+    check_for_torch_load(path, resolve=_resolver())
+    assert load_torch_zip(path)["model"].detect == "ultralytics.nn.modules.head.Detect.forward"
+
+
+def test_torch_load_check_passes_the_real_weights(tmp_path):
+    from closecap.detect.torchzip import check_for_torch_load
+    from closecap.detect.weights import find_weights
+
+    try:
+        weights = find_weights()
+    except InputError:
+        pytest.skip("YOLO11n-pose weights not installed (closecap detect export)")
+    check_for_torch_load(weights, resolve=_resolver())
+
+
+@pytest.mark.parametrize(
+    "extra, match",
+    [
+        # PoseModel("x.yaml"): calling a module class runs its __init__ under torch.load
+        (
+            _Op.text("m")
+            + _Op.call(_Op.glob("ultralytics.nn.tasks", "PoseModel"), _Op.text("x.yaml")),
+            "refusing to call ultralytics.nn.tasks.PoseModel",
+        ),
+        # torch's own rebuild helper calls any function it is given
+        (
+            _Op.text("t")
+            + _Op.call(_Op.glob("torch._tensor", "_rebuild_from_type_v2"), _Op.int(0)),
+            "refusing torch._tensor._rebuild_from_type_v2",
+        ),
+        (
+            _Op.text("c")
+            + _Op.call(_Op.glob("ultralytics.utils.checks", "check_requirements"), _Op.text("x")),
+            "refusing ultralytics.utils.checks.check_requirements",
+        ),
+        # a method looked up on a class is a real function under torch.load: never called
+        (
+            _Op.text("f")
+            + _Op.call(
+                _Op.call(
+                    _Op.glob("builtins", "getattr"),
+                    _Op.glob("ultralytics.nn.tasks", "PoseModel"),
+                    _Op.text("load"),
+                ),
+                _Op.text("other.pt"),
+            ),
+            "not callable",
+        ),
+        (
+            _Op.text("g")
+            + _Op.call(
+                _Op.glob("builtins", "getattr"),
+                _Op.glob("ultralytics.nn.tasks", "PoseModel"),
+                _Op.text("__init__"),
+            ),
+            "refusing getattr",
+        ),
+    ],
+    ids=["call-class", "rebuild_from_type", "outside-nn", "call-method", "private-attr"],
+)
+def test_torch_load_check_refuses(tmp_path, extra, match):
+    from closecap.detect.torchzip import check_for_torch_load
+
+    path = _torch_zip(tmp_path / "evil.pt", _head_checkpoint(extra))
+    with pytest.raises(InputError, match=match) as info:
+        check_for_torch_load(path, resolve=_resolver())
+    _one_line_refusal(info.value, path)
+
+
+def test_torch_load_check_resolves_classes_and_methods(tmp_path):
+    from closecap.detect.torchzip import check_for_torch_load
+
+    path = _torch_zip(tmp_path / "m.pt", _head_checkpoint())
+    not_module = _resolver({("ultralytics.nn.modules.head", "Pose"): print})
+    with pytest.raises(InputError, match="Pose is not an nn.Module"):
+        check_for_torch_load(path, resolve=not_module)
+    foreign = type("Detect", (_Module,), {"forward": os.system})
+    with pytest.raises(InputError, match="is not a method"):
+        check_for_torch_load(
+            path, resolve=_resolver({("ultralytics.nn.modules.head", "Detect"): foreign})
+        )
+
+
+def test_torch_backend_checks_before_ultralytics_loads(tmp_path, monkeypatch):
+    from closecap.detect import yolo_torch
+
+    def never(*args, **kwargs):
+        raise AssertionError("ultralytics must not see this file")
+
+    monkeypatch.setattr(yolo_torch, "_yolo_class", lambda: never)
+    marker = tmp_path / "MARKER"
+    inner = pickle.dumps(_Reduce(os.system, _touch_cmd(marker)))
+    start = _Op.glob("torch._utils", "_rebuild_tensor_v2")
+    path = _torch_zip(tmp_path / "evil.pt", _globals_walk(start, "builtins", inner))
+    with pytest.raises(InputError, match="refusing getattr"):
+        yolo_torch.YoloTorchDetector(path)
+    assert not marker.exists()

@@ -12,7 +12,7 @@ import logging
 from collections.abc import Iterable
 from pathlib import Path
 
-from closecap.detect.torchzip import load_torch_zip
+from closecap.detect.torchzip import check_for_torch_load, load_torch_zip
 from closecap.detect.weights import onnx_path
 from closecap.detect.yolo_graph import build_pose_onnx, pose_model_from_checkpoint
 
@@ -83,6 +83,7 @@ def _ultralytics_onnx(weights: Path, height: int, width: int) -> bytes:
     with tempfile.TemporaryDirectory(prefix="closecap-ulx-") as tmp:
         local = Path(tmp) / weights.name
         shutil.copyfile(weights, local)  # ultralytics writes next to the weights
+        check_for_torch_load(local)  # ultralytics torch.loads it, running its pickle
         produced = yolo(str(local), task="pose").export(
             format="onnx", imgsz=[int(height), int(width)], simplify=True
         )

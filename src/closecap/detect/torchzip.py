@@ -14,6 +14,9 @@ with a restricted :class:`pickle.Unpickler` that
 - refuses any other global, so a checkpoint cannot run code while it is read
   (the exact list is in ``docs/security.md``).
 
+:func:`check_for_torch_load` applies stricter rules before a file goes to
+ultralytics, whose ``torch.load`` resolves every global for real.
+
 The result is plain data: nested dicts, lists, NumPy arrays and :class:`Stub`
 objects, enough to rebuild a network elsewhere (see :mod:`closecap.detect.yolo_graph`).
 """
@@ -21,6 +24,8 @@ objects, enough to rebuild a network elsewhere (see :mod:`closecap.detect.yolo_g
 from __future__ import annotations
 
 import collections
+import importlib
+import inspect
 import io
 import pickle
 import zipfile
@@ -72,8 +77,11 @@ class Stub:
     """
 
     cls: str = ""
+    may_call: bool = True  # False: the pickle may create it (NEWOBJ) but not call it
 
     def __init__(self, *args: Any, **kwargs: Any):
+        if not type(self).may_call:
+            raise pickle.UnpicklingError(f"refusing to call {type(self).cls}")
         self.args = args
         self.kwargs = kwargs
 
@@ -110,8 +118,9 @@ class Stub:
         return f"Stub({self.cls})"
 
 
-def _stub_class(module: str, name: str) -> type:
-    return type(name, (Stub,), {"cls": f"{module}.{name}", "__module__": "closecap.detect.stub"})
+def _stub_class(module: str, name: str, may_call: bool = True) -> type:
+    attrs = {"cls": f"{module}.{name}", "__module__": "closecap.detect.stub", "may_call": may_call}
+    return type(name, (Stub,), attrs)
 
 
 _TORCH_DTYPES = frozenset(
@@ -193,11 +202,14 @@ class _Unpickler(pickle.Unpickler):
         if module in ("builtins", "__builtin__") and name == "getattr":
             return self._getattr
         if module.startswith(_STUB_PREFIXES) or module == "torch":
-            key = (module, name)
-            if key not in self._stubs:
-                self._stubs[key] = _stub_class(module, name)
-            return self._stubs[key]
+            return self._stub(module, name)
         raise pickle.UnpicklingError(f"refusing to load global {module}.{name}")
+
+    def _stub(self, module: str, name: str) -> type:
+        key = (module, name)
+        if key not in self._stubs:
+            self._stubs[key] = _stub_class(module, name)
+        return self._stubs[key]
 
     @staticmethod
     def _getattr(obj: Any, name: Any, *default: Any) -> Any:
@@ -239,13 +251,107 @@ class _Unpickler(pickle.Unpickler):
         return self._storages[key]
 
 
+# What torch.load may meet in a checkpoint closecap hands to ultralytics (the torch
+# back-ends, which resolve every global for real): nn.Module classes of these
+# packages, created but never called, and getattr(<such a class>, <public method>).
+TORCH_LOAD_CLASS_PREFIXES = ("torch.nn.modules.", "ultralytics.nn.")
+_TORCH_LOAD_CALLABLE = frozenset({("torch", "device")})
+
+
+class _TorchLoadUnpickler(_Unpickler):
+    """:class:`_Unpickler` that also enforces the torch.load rules above and records
+    the classes and methods torch.load would resolve (checked by the caller)."""
+
+    def __init__(self, *args: Any):
+        super().__init__(*args)
+        self.classes: set[tuple[str, str]] = set()
+        self.methods: set[tuple[str, str, str]] = set()
+
+    def find_class(self, module: str, name: str) -> Any:
+        if module in ("builtins", "__builtin__") and name == "getattr":
+            return self._method_ref
+        return super().find_class(module, name)
+
+    def _stub(self, module: str, name: str) -> type:
+        key = (module, name)
+        if key not in self._stubs:
+            if key in _TORCH_LOAD_CALLABLE:
+                self._stubs[key] = _stub_class(module, name)
+            elif module.startswith(TORCH_LOAD_CLASS_PREFIXES) and name.isidentifier():
+                self.classes.add(key)
+                self._stubs[key] = _stub_class(module, name, may_call=False)
+            else:
+                raise pickle.UnpicklingError(
+                    f"refusing {module}.{name}: torch.load may only meet nn.Module classes "
+                    f"of {', '.join(p.rstrip('.') for p in TORCH_LOAD_CLASS_PREFIXES)}"
+                )
+        return self._stubs[key]
+
+    def _method_ref(self, obj: Any, name: Any, *default: Any) -> str:
+        if not (isinstance(obj, type) and issubclass(obj, Stub) and not obj.may_call):
+            raise pickle.UnpicklingError(f"refusing getattr on {type(obj).__name__} object")
+        if default or not isinstance(name, str) or not name.isidentifier() or name[0] == "_":
+            raise pickle.UnpicklingError(f"refusing getattr({obj.cls}, {name!r})")
+        module, cls_name = obj.cls.rsplit(".", 1)
+        self.methods.add((module, cls_name, name))
+        return f"{obj.cls}.{name}"
+
+
+def _import_global(module: str, name: str) -> Any:
+    """``module.name`` from the module's own namespace (imported; no attribute chains)."""
+    return vars(importlib.import_module(module))[name]
+
+
+def check_for_torch_load(path: str | Path, resolve: Any = None) -> None:
+    """Refuse a checkpoint that ``torch.load`` (as ultralytics calls it, which runs the
+    pickle for real) could turn into code, before closecap hands it to ultralytics.
+
+    The file must read with :func:`load_torch_zip` (exact globals, see module
+    docstring) and further: every ``torch.*`` / ``ultralytics.*`` global other than
+    storages, dtypes, ``torch.Size`` and ``torch.device`` is a class under
+    :data:`TORCH_LOAD_CLASS_PREFIXES` that the pickle never calls; ``getattr`` only
+    names a public plain function of such a class. ``resolve(module, name)`` gives
+    the real object (default: import it; torch must be installed) to check that each
+    class is a ``torch.nn.Module`` and each method a function of those packages.
+    Raises :class:`InputError`.
+    """
+    path = Path(path)
+    unpickler = _read_checkpoint(path, _TorchLoadUnpickler)[1]
+    resolve = resolve or _import_global
+    fix = "use ultralytics pose weights you trust, or the default onnx back-end"
+    try:
+        module_base = resolve("torch.nn.modules.module", "Module")
+        for module, name in sorted(unpickler.classes):
+            obj = resolve(module, name)
+            if not (isinstance(obj, type) and issubclass(obj, module_base)):
+                raise InputError(f"{module}.{name} is not an nn.Module", path=path, fix=fix)
+        for module, name, attr in sorted(unpickler.methods):
+            fn = inspect.getattr_static(resolve(module, name), attr, None)
+            if not (
+                inspect.isfunction(fn) and str(fn.__module__).startswith(TORCH_LOAD_CLASS_PREFIXES)
+            ):
+                raise InputError(
+                    f"{module}.{name}.{attr} is not a method of torch.nn / ultralytics.nn",
+                    path=path,
+                    fix=fix,
+                )
+    except (ImportError, KeyError) as err:
+        raise InputError(
+            f"checkpoint names an unknown global ({err})", path=path, fix=fix
+        ) from None
+
+
 def load_torch_zip(path: str | Path) -> Any:
     """Unpickle a ``torch.save`` zip file into plain data (see module docstring).
 
     Tensors come back as NumPy arrays in their stored dtype (float16 stays float16).
     Raises :class:`InputError` when the file is not a readable torch zip checkpoint.
     """
-    path = Path(path)
+    return _read_checkpoint(Path(path), _Unpickler)[0]
+
+
+def _read_checkpoint(path: Path, unpickler_cls: type) -> tuple[Any, _Unpickler]:
+    """(the unpickled data, the unpickler that read it)."""
     if not path.is_file():
         raise InputError("weights file not found", path=path)
     try:
@@ -272,7 +378,8 @@ def load_torch_zip(path: str | Path) -> Any:
         with io.BytesIO(data) as fh:
             try:
                 check_memo_indices(data)
-                return _Unpickler(fh, archive, prefix, path).load()
+                unpickler = unpickler_cls(fh, archive, prefix, path)
+                return unpickler.load(), unpickler
             except InputError:
                 raise
             # A malformed or hostile pickle can raise nearly any exception type from

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from closecap.detect.base import DetectConfig
+from closecap.detect.torchzip import check_for_torch_load
 from closecap.detect.weights import find_weights
 from closecap.errors import InputError, MissingExtraError
 from closecap.keypoints import NUM_KEYPOINTS
@@ -46,6 +47,8 @@ class YoloTorchDetector:
         self.weights = find_weights(weights, cache)
         self.config = config or DetectConfig()
         self.device = device
+        if self.weights.suffix.lower() != ".onnx":  # ultralytics torch.loads it: check first
+            check_for_torch_load(self.weights)
         try:
             self.model = yolo(str(self.weights), task="pose")
         except Exception as err:  # noqa: BLE001 - ultralytics raises many types
