@@ -93,7 +93,9 @@ def test_streams_one_frame_at_a_time(tmp_path, monkeypatch):
     src = read_keypoints_dir(root)
     calls = []
     real = kp_mod.load_json
-    monkeypatch.setattr(kp_mod, "load_json", lambda p: calls.append(Path(p).name) or real(p))
+    monkeypatch.setattr(
+        kp_mod, "load_json", lambda p, **kw: calls.append(Path(p).name) or real(p, **kw)
+    )
     it = iter(src)
     next(it)
     assert calls == ["a_000000000000_keypoints.json", "b_000000000000_keypoints.json"]

@@ -9,12 +9,14 @@ are printed on one line with a non-zero exit, never as a traceback.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
+import re
 import sys
 
 from closecap import __version__
-from closecap.errors import CloseCapError
+from closecap.errors import CloseCapError, one_line
 
 # Sub-command modules, in the order ``--help`` lists them. Add yours here.
 COMMAND_MODULES: list[str] = [
@@ -33,8 +35,75 @@ COMMAND_MODULES: list[str] = [
 log = logging.getLogger("closecap")
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line (exit 2), like every other
+    user error, instead of the usage block; ``--help`` still prints the whole usage.
+    Sub-command parsers inherit the class."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {one_line(message)} (see {self.prog} --help)\n")
+
+
+# An option value that starts with "-" and a digit ("--frames -5:3") would be read by
+# argparse as an option; such values are joined to their option ("--frames=-5:3") so the
+# option's own check reports them in one line.
+_DASH_VALUE = re.compile(r"-\d")
+_VALUE_OPTIONS = ("--frames",)
+
+
+def _join_dash_values(argv: list[str]) -> list[str]:
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        if argv[i] in _VALUE_OPTIONS and i + 1 < len(argv) and _DASH_VALUE.match(argv[i + 1]):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
+_OS_FIXES = {
+    errno.EACCES: "check the permissions of the file or folder",
+    errno.EPERM: "check the permissions of the file or folder",
+    errno.EISDIR: "give a file here, not a folder",
+    errno.ENOTDIR: "a part of the path is a file, not a folder",
+    errno.ENOENT: "check the path",
+    errno.ENOSPC: "free some disk space and rerun (finished frames are kept)",
+    errno.EROFS: "write to a folder on a writable disk",
+    errno.ENAMETOOLONG: "use a shorter path",
+}
+
+
+def user_error_line(err: BaseException) -> str | None:
+    """The one-line message for an error the user's files or machine caused that no reader
+    turned into a :class:`CloseCapError`, or None for a genuine bug.
+
+    OSError family (permissions, a folder where a file belongs, a full disk): the path
+    and the fix. UnicodeDecodeError: a user file that is not UTF-8 text. MemoryError: an
+    input too large for this machine.
+    """
+    if isinstance(err, OSError) and not isinstance(err, BrokenPipeError):
+        where = f"{err.filename}: " if err.filename is not None else ""
+        reason = err.strerror or type(err).__name__
+        fix = _OS_FIXES.get(err.errno, "check the path, the permissions and the disk")
+        return f"{where}{reason} ({fix})"
+    if isinstance(err, UnicodeDecodeError):
+        return (
+            f"an input file is not UTF-8 text ({err.reason} at byte {err.start}) "
+            "(check the input files are the text files they should be, or re-export them)"
+        )
+    if isinstance(err, MemoryError):
+        return (
+            "out of memory (an input is larger than this machine can hold: check the sizes "
+            "given, use fewer frames (--frames) or a machine with more memory)"
+        )
+    return None
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="closecap",
         description="Markerless multi-view motion capture of closely interacting people.",
     )
@@ -54,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
 
     tune_allocator()  # large NumPy temporaries stay in the process (see closecap.runtime)
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_join_dash_values(sys.argv[1:] if argv is None else list(argv)))
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(message)s",
@@ -66,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except CloseCapError as err:
-        print(f"closecap: error: {err}", file=sys.stderr)
+        print(f"closecap: error: {one_line(str(err))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("closecap: interrupted; finished frames are kept, rerun to resume", file=sys.stderr)
@@ -76,9 +145,15 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as err:  # noqa: BLE001 - last line of defence for the CLI
         if args.debug:
             raise
+        line = user_error_line(err)
+        if line is not None:
+            print(f"closecap: error: {one_line(line)}", file=sys.stderr)
+            return 2
         print(
-            f"closecap: internal error: {type(err).__name__}: {err} "
-            "(rerun with --debug for a traceback and report it)",
+            one_line(
+                f"closecap: internal error: {type(err).__name__}: {err} "
+                "(rerun with --debug for a traceback and report it)"
+            ),
             file=sys.stderr,
         )
         return 1

@@ -7,7 +7,20 @@ file and the fix. The CLI prints it on one line and exits non-zero.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
+
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+_ESCAPES = {"\n": "\\n", "\r": "\\r", "\t": "\\t"}
+
+
+def one_line(text: str) -> str:
+    """``text`` as one printable line: trailing whitespace dropped (OpenCV ends its messages
+    with a newline), every other newline, carriage return or control character written as a
+    visible escape (``\\n``, ``\\r``, ``\\x00``), so a camera name or file name holding one
+    cannot split the message."""
+    text = str(text).rstrip()
+    return _CONTROL.sub(lambda m: _ESCAPES.get(m.group(), f"\\x{ord(m.group()):02x}"), text)
 
 
 class CloseCapError(Exception):
@@ -19,10 +32,10 @@ class CloseCapError(Exception):
         parts = []
         if path is not None:
             parts.append(f"{path}:")
-        parts.append(message)
+        parts.append(str(message))
         if fix:
             parts.append(f"({fix})")
-        super().__init__(" ".join(parts))
+        super().__init__(one_line(" ".join(parts)))
 
 
 class InputError(CloseCapError):

@@ -40,7 +40,7 @@ def register(subparsers) -> None:
     _source_args(s)
     s.add_argument(
         "--frames",
-        type=int,
+        type=_frame_count,
         default=None,
         metavar="N",
         help="scan only the first N frames (default: all)",
@@ -65,6 +65,19 @@ def register(subparsers) -> None:
         "halpe26 for alphapose)",
     )
     c.set_defaults(func=run_convert)
+
+
+def _frame_count(text: str) -> int:
+    """``--frames N``: a number of frames, 0 or more (frames start at 0)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of frames") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: give a number of frames, 0 or more (frames start at 0)"
+        )
+    return n
 
 
 def _source_args(p) -> None:

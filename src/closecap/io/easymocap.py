@@ -25,6 +25,7 @@ import numpy as np
 
 from closecap.errors import InputError
 from closecap.io.atomic import atomic_write_json
+from closecap.io.flat import flat_numbers
 from closecap.io.jsonfile import load_json
 from closecap.io.layouts import coco23_to_body25
 from closecap.io.naming import natural_sorted
@@ -77,19 +78,43 @@ def _frame_from_name(path: Path) -> int:
 
 
 def _vector(entry: dict, key: str, path: Path, i: int) -> np.ndarray:
+    """``entry[key]`` as a flat float vector: a list of numbers, or a list holding one such
+    list (EasyMocap's ``[[...]]``); InputError otherwise or when a value is NaN/inf."""
     if key not in entry:
         raise InputError(
             f'person {i} has no "{key}"', path=path, fix="write the file with closecap or EasyMocap"
         )
-    try:
-        arr = np.asarray(entry[key], dtype=float).reshape(-1)
-    except (TypeError, ValueError):
+    value = entry[key]
+    if isinstance(value, list) and len(value) == 1 and isinstance(value[0], list):
+        value = value[0]
+    arr = flat_numbers(value, path, f'person {i} "{key}"')
+    if not np.isfinite(arr).all():
         raise InputError(
-            f'person {i}: "{key}" is not a list of numbers',
+            f'person {i}: "{key}" holds NaN or inf',
             path=path,
             fix="check the file is not corrupted",
-        ) from None
+        )
     return arr
+
+
+_MAX_ID = 2**31 - 1
+
+
+def _person_id(entry: dict, path: Path, i: int, seen: set[int]) -> int:
+    """The person's ``id`` (default: its position): an integer in [0, 2**31) met once."""
+    pid = entry.get("id", i)
+    if type(pid) is not int or not 0 <= pid <= _MAX_ID:
+        raise InputError(
+            f"person {i}: id is {pid!r:.40}, not an integer in 0..{_MAX_ID}",
+            path=path,
+            fix="person ids are non-negative integers",
+        )
+    if pid in seen:
+        raise InputError(
+            f"person id {pid} appears twice", path=path, fix="give each person of a frame one id"
+        )
+    seen.add(pid)
+    return pid
 
 
 def read_smpl_frame(path: str | Path, frame: int | None = None) -> FrameBodies:
@@ -106,19 +131,28 @@ def read_smpl_frame(path: str | Path, frame: int | None = None) -> FrameBodies:
             fix="check this is an EasyMocap smpl/*.json file",
         )
     people = []
+    seen: set[int] = set()
     for i, entry in enumerate(data):
         if not isinstance(entry, dict):
             raise InputError(f"person {i} is not an object", path=path, fix="check the file")
+        pid = _person_id(entry, path, i, seen)
         rh, th = _vector(entry, "Rh", path, i), _vector(entry, "Th", path, i)
         if rh.size != 3 or th.size != 3:
             raise InputError(
                 f"person {i}: Rh and Th need 3 numbers each", path=path, fix="check the file"
             )
+        poses = _vector(entry, "poses", path, i)
+        if poses.size % 3:
+            raise InputError(
+                f"person {i}: poses has {poses.size} numbers, not 3 per joint",
+                path=path,
+                fix="check the file",
+            )
         extra = {k: v for k, v in entry.items() if k not in ("id", "Rh", "Th", "poses", "shapes")}
         people.append(
             BodyParams(
-                id=int(entry.get("id", i)),
-                poses=_vector(entry, "poses", path, i),
+                id=pid,
+                poses=poses,
                 shapes=_vector(entry, "shapes", path, i),
                 Rh=rh,
                 Th=th,
@@ -177,27 +211,35 @@ def read_keypoints3d_frame(path: str | Path) -> dict[int, np.ndarray]:
     for i, entry in enumerate(data):
         if not isinstance(entry, dict):
             raise InputError(f"person {i} is not an object", path=path, fix="check the file")
-        try:
-            kps = np.asarray(entry["keypoints3d"], dtype=float)
-        except KeyError:
+        pid = _person_id(entry, path, i, set(out))
+        if "keypoints3d" not in entry:
+            raise InputError(f'person {i} has no "keypoints3d"', path=path, fix="check the file")
+        rows = entry["keypoints3d"]
+        if not isinstance(rows, list) or not all(isinstance(r, list) for r in rows):
             raise InputError(
-                f'person {i} has no "keypoints3d"', path=path, fix="check the file"
-            ) from None
-        except (TypeError, ValueError):
-            raise InputError(
-                f"person {i}: keypoints3d is not a table of numbers",
+                f"person {i}: keypoints3d is not a list of rows x, y, z[, c]",
                 path=path,
                 fix="check the file is not corrupted",
-            ) from None
-        if kps.ndim != 2 or kps.shape[1] not in (3, 4):
+            )
+        widths = {len(r) for r in rows}
+        if len(widths) > 1 or not widths <= {3, 4}:
             raise InputError(
-                f"person {i}: keypoints3d must be rows of x, y, z[, c], got shape {kps.shape}",
+                f"person {i}: keypoints3d must be rows of x, y, z[, c] "
+                f"(found rows of {sorted(widths)} numbers)",
                 path=path,
                 fix="check the file",
             )
+        flat = flat_numbers([v for r in rows for v in r], path, f"person {i} keypoints3d")
+        kps = flat.reshape(len(rows), widths.pop() if widths else 4)
+        if not np.isfinite(kps).all():
+            raise InputError(
+                f"person {i}: keypoints3d holds NaN or inf",
+                path=path,
+                fix="write 0, 0, 0, 0 for a joint not available",
+            )
         if kps.shape[1] == 3:
             kps = np.concatenate([kps, np.ones((len(kps), 1))], axis=1)
-        out[int(entry.get("id", i))] = kps
+        out[pid] = kps
     return out
 
 

@@ -48,7 +48,7 @@ class _OpenPoseView:
 
     def frame(self, index: int) -> tuple[Person2D, ...]:
         path = self.files[index]
-        people, found = parse_openpose(load_json(path), path, self.layout)
+        people, found = parse_openpose(load_json(path, allow_nan=True), path, self.layout)
         self.layouts_found |= found
         return people
 
@@ -84,18 +84,50 @@ class _ResultsView:
 
 
 def _last_number(name: str) -> int | None:
+    """The last run of digits in ``name`` as a frame number; None without one (or when it
+    is too long to be one: an image id of thousands of digits)."""
     nums = _DIGITS.findall(name)
-    return int(nums[-1]) if nums else None
+    return int(nums[-1]) if nums and len(nums[-1]) <= 18 else None
+
+
+def _listdir(path: Path) -> list[Path]:
+    """The entries of folder ``path``; InputError naming it when it cannot be listed."""
+    try:
+        return list(path.iterdir())
+    except OSError as err:
+        raise InputError(
+            f"cannot list folder ({err.__class__.__name__}: {err.strerror or err})",
+            path=path,
+            fix="check the path and the folder's permissions",
+        ) from None
+
+
+def _is_file(path: Path) -> bool:
+    try:
+        return path.is_file()
+    except OSError:  # a name too long, a loop of links: not a keypoint file
+        return False
+
+
+def _holds_json(path: Path) -> bool:
+    try:
+        return path.is_dir() and any(q.suffix.lower() == ".json" for q in path.iterdir())
+    except OSError as err:
+        raise InputError(
+            f"cannot list folder ({err.__class__.__name__}: {err.strerror or err})",
+            path=path,
+            fix="check the path and the folder's permissions",
+        ) from None
 
 
 def _open_view(path: Path, layout: str | None):
     """A view reader for a sub-folder of OpenPose files / one results file, or a results file."""
-    if path.is_file():
+    if _is_file(path):
         return _ResultsView(path, layout)
     files = [
         p
-        for p in path.iterdir()
-        if p.suffix.lower() == ".json" and p.is_file() and not p.name.startswith(".")
+        for p in _listdir(path)
+        if p.suffix.lower() == ".json" and _is_file(p) and not p.name.startswith(".")
     ]
     if not files:
         raise InputError(
@@ -114,7 +146,7 @@ def _open_view(path: Path, layout: str | None):
         )
         files = own
     if len(files) == 1 and not files[0].name.endswith(OPENPOSE_SUFFIX):
-        data = load_json(files[0])
+        data = load_json(files[0], allow_nan=True)
         if is_results_document(data):
             return _ResultsView(files[0], layout, data=data)
     return _OpenPoseView(path, natural_sorted(files, key=lambda p: p.name), layout)
@@ -124,12 +156,12 @@ def _view_entries(root: Path) -> dict[str, Path]:
     """Candidate views under ``root``: sub-folders holding JSON, else results files."""
     folders: dict[str, Path] = {}
     files: dict[str, Path] = {}
-    for p in natural_sorted(root.iterdir(), key=lambda p: p.name):
+    for p in natural_sorted(_listdir(root), key=lambda p: p.name):
         if p.name.startswith((".", "_")):
             continue
-        if p.is_dir() and any(q.suffix.lower() == ".json" for q in p.iterdir()):
+        if _holds_json(p):
             folders[p.name] = p
-        elif p.is_file() and p.suffix.lower() == ".json" and not p.name.endswith(OPENPOSE_SUFFIX):
+        elif _is_file(p) and p.suffix.lower() == ".json" and not p.name.endswith(OPENPOSE_SUFFIX):
             files[p.stem] = p
     # Sub-folders are the views when there are any (a stray JSON beside them is not a view).
     return folders or files
@@ -259,7 +291,7 @@ def read_keypoints_dir(
     root = Path(root)
     if not root.exists():
         raise InputError("keypoint folder not found", path=root, fix="check the path")
-    if root.is_file():  # one AlphaPose / COCO results file: a single view
+    if _is_file(root):  # one AlphaPose / COCO results file: a single view
         if camera_names is not None and len(camera_names) != 1:
             raise InputError(
                 f"one results file holds one view, but {len(camera_names)} cameras were given",
@@ -270,7 +302,7 @@ def read_keypoints_dir(
         return KeypointSource(root, names, [_ResultsView(root, layout)], allow_uneven)
     entries = _view_entries(root)
     if not entries:
-        own = [p for p in root.iterdir() if p.name.endswith(OPENPOSE_SUFFIX)]
+        own = [p for p in _listdir(root) if p.name.endswith(OPENPOSE_SUFFIX)]
         if own:  # a single view's OpenPose files directly in root
             entries = {root.name: root}
         else:

@@ -46,14 +46,14 @@ def parse_openpose(
             raise InputError(
                 f"people[{i}] is not an object", path=path, fix="check the file is not corrupted"
             )
-        values = entry.get("pose_keypoints_2d")
-        if values is None:
+        if "pose_keypoints_2d" not in entry:
             raise InputError(
                 f'people[{i}] has no "pose_keypoints_2d"',
                 path=path,
                 fix="write body keypoints with OpenPose (--write_json)",
             )
-        if len(values) == 0:  # OpenPose writes empty lists for parts it did not run
+        values = entry["pose_keypoints_2d"]
+        if isinstance(values, list) and not values:  # OpenPose writes [] for parts not run
             continue
         person, name = person_from_flat(
             values,
@@ -74,7 +74,7 @@ def read_openpose_frame(path: str | Path, layout: str | None = None) -> tuple[Pe
     layout: force a layout (name or alias) instead of detecting it from the length.
     Returns the people of that image, keypoints (23, 3) in COCO23, pixels.
     """
-    return parse_openpose(load_json(path), path, layout)[0]
+    return parse_openpose(load_json(path, allow_nan=True), path, layout)[0]
 
 
 def openpose_document(people: Sequence[Person2D], layout: str = "body25") -> dict:

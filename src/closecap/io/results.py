@@ -27,7 +27,7 @@ import numpy as np
 
 from closecap.errors import InputError
 from closecap.io.atomic import atomic_write_json
-from closecap.io.flat import person_from_flat, person_to_flat
+from closecap.io.flat import kind_of, person_from_flat, person_to_flat
 from closecap.io.jsonfile import load_json
 from closecap.io.layouts import get_layout
 from closecap.io.naming import natural_key
@@ -52,7 +52,7 @@ class ResultsFile:
     def __init__(self, path: str | Path, layout: str | None = None, data=None):
         self.path = Path(path)
         self.layout = layout
-        data = load_json(self.path) if data is None else data
+        data = load_json(self.path, allow_nan=True) if data is None else data
         if not is_results_document(data):
             raise InputError(
                 "not an AlphaPose/COCO results file (expected a list of "
@@ -69,10 +69,18 @@ class ResultsFile:
                     path=self.path,
                     fix="check the file is a complete results file",
                 )
-            if entry.get("category_id", 1) != 1:
+            category = entry.get("category_id", 1)
+            if type(category) is not int:
+                raise InputError(
+                    f"entry {i}: category_id is {kind_of(category)}, not an integer",
+                    path=self.path,
+                    fix="COCO person entries have category_id 1",
+                )
+            if category != 1:
                 continue
-            alphapose |= "box" in entry or "idx" in entry or isinstance(entry["image_id"], str)
-            groups.setdefault(entry["image_id"], []).append(entry)
+            image_id = _image_id(entry["image_id"], self.path, i)
+            alphapose |= "box" in entry or "idx" in entry or isinstance(image_id, str)
+            groups.setdefault(image_id, []).append(entry)
         self.style = "alphapose" if alphapose else "coco"
         self.image_ids: list = sorted(groups, key=lambda k: natural_key(str(k)))
         self._groups = groups
@@ -86,28 +94,29 @@ class ResultsFile:
         image_id = self.image_ids[index]
         people = []
         for j, entry in enumerate(self._groups[image_id]):
-            box = entry.get("box", entry.get("bbox"))
-            if box is not None:
-                try:
-                    x, y, w, h = (float(v) for v in box)
-                except (TypeError, ValueError):
-                    raise InputError(
-                        f"image {image_id!r}: box is not 4 numbers",
-                        path=self.path,
-                        fix="check the file is not corrupted",
-                    ) from None
-                box = [x, y, x + w, y + h]
             person, name = person_from_flat(
                 entry["keypoints"],
                 self.path,
                 layout=self.layout,
-                box=box,
+                box=entry.get("box", entry.get("bbox")),
                 score=entry.get("score"),
                 what=f"image {image_id!r} person {j} keypoints",
+                box_xywh=True,
             )
             self.layouts_found.add(name)
             people.append(person)
         return tuple(people)
+
+
+def _image_id(value, path: Path, i: int) -> int | str:
+    """An entry's image id: an integer (COCO) or a file name (AlphaPose); else InputError."""
+    if type(value) is int or (isinstance(value, str) and value):
+        return value
+    raise InputError(
+        f"entry {i}: image_id is {kind_of(value)}, not an integer or an image file name",
+        path=path,
+        fix="COCO results use integer image ids, AlphaPose the image's file name",
+    )
 
 
 def read_results_json(

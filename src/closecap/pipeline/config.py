@@ -10,11 +10,12 @@ and :class:`closecap.fit.FitConfig`. Command-line options override the file.
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from closecap.errors import InputError
+from closecap.errors import CloseCapError, InputError, one_line
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -104,49 +105,176 @@ class RunConfig:
         return STAGES[a : b + 1]
 
 
+MAX_CONFIG_BYTES = 1 << 20  # a settings file is a few hundred bytes; 1 MiB is not one
+_MAX_INT = 2**31 - 1  # counts, sizes and iterations: anything larger is a typo
+
+
 def read_toml(path: str | Path) -> dict:
-    """Parse a TOML settings file; InputError naming the file on any problem."""
+    """Parse a TOML settings file; InputError naming the file on any problem.
+
+    Every top-level entry must be a section (a table); numbers are checked when a section
+    is applied (:func:`apply_section`).
+    """
     path = Path(path)
+    fix_read = "check the path and the file's permissions"
     try:
+        if path.is_dir():
+            raise InputError("is a folder, not a TOML file", path=path, fix="give the file")
+        if path.stat().st_size > MAX_CONFIG_BYTES:
+            raise InputError(
+                f"larger than {MAX_CONFIG_BYTES >> 20} MiB, not a settings file",
+                path=path,
+                fix="check it is the right file; see examples/config.toml",
+            )
         with open(path, "rb") as fh:
-            return tomllib.load(fh)
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
     except FileNotFoundError:
         raise InputError("config file not found", path=path, fix="check the path") from None
+    except OSError as err:
+        raise InputError(
+            f"cannot read config file ({err.__class__.__name__}: {err.strerror or err})",
+            path=path,
+            fix=fix_read,
+        ) from None
+    try:
+        doc = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as err:
+        raise InputError(
+            f"not UTF-8 text (byte {err.start})", path=path, fix="save the file as UTF-8"
+        ) from None
     except tomllib.TOMLDecodeError as err:
         raise InputError(
             f"not valid TOML ({err})", path=path, fix="fix the syntax; see examples/config.toml"
         ) from None
+    except ValueError as err:  # tomllib's int() past 4300 digits
+        raise InputError(
+            f"not a usable TOML file ({one_line(err)[:80]})",
+            path=path,
+            fix="check the numbers; see examples/config.toml",
+        ) from None
+    except RecursionError:
+        raise InputError(
+            "nested too deeply to read", path=path, fix="see examples/config.toml"
+        ) from None
+    for key, value in doc.items():
+        if not isinstance(value, dict):
+            raise InputError(
+                f"{key!r} at the top level is not a section",
+                path=path,
+                fix=f"put settings inside sections, e.g. [input] ... ({key} = ...)",
+            )
+    return doc
+
+
+def _base_type(annotation: str) -> str:
+    """The type a TOML value must have for a field annotated ``annotation`` (``X | None``
+    -> X; None cannot be written in TOML)."""
+    parts = [t.strip() for t in str(annotation).split("|") if t.strip() != "None"]
+    return parts[0] if len(parts) == 1 else str(annotation)
+
+
+def _check_number(v, kind: str, where: str, path) -> int | float:
+    """A TOML number for a field of ``kind`` "int" or "float": finite, in range."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise InputError(
+            f"{where} must be {'an integer' if kind == 'int' else 'a number'}, got {v!r:.60}",
+            path=path,
+            fix="write a number",
+        )
+    if kind == "int":
+        if not isinstance(v, int):
+            raise InputError(
+                f"{where} must be an integer, got {v!r:.60}", path=path, fix="write e.g. 3"
+            )
+        if abs(v) > _MAX_INT:
+            raise InputError(
+                f"{where} = {str(v)[:20]}... is out of range",
+                path=path,
+                fix=f"write an integer below {_MAX_INT}",
+            )
+        return v
+    try:
+        f = float(v)
+    except OverflowError:
+        f = float("inf")
+    if not math.isfinite(f):
+        raise InputError(
+            f"{where} must be a finite number, got {str(v)[:20]}",
+            path=path,
+            fix="nan and inf are not settings; write a number",
+        )
+    return f
+
+
+def _check_value(v, annotation: str, cur, where: str, path):
+    """``v`` checked against the field's annotation (bool, int, float, str, tuples of
+    numbers); InputError naming ``where`` and the file otherwise."""
+    kind = _base_type(annotation)
+    if kind == "bool" or isinstance(cur, bool):
+        if not isinstance(v, bool):
+            raise InputError(f"{where} must be true or false", path=path, fix="write true or false")
+        return v
+    if kind in ("int", "float"):
+        return _check_number(v, kind, where, path)
+    if kind == "str":
+        if not isinstance(v, str):
+            raise InputError(
+                f"{where} must be a string, got {v!r:.60}",
+                path=path,
+                fix='write it in quotes: "..."',
+            )
+        return v
+    if kind.startswith("tuple[") and kind.endswith("]"):
+        items = [t.strip() for t in kind[6:-1].split(",")]
+        if items and all(t in ("int", "float") or t == "..." for t in items):
+            if not isinstance(v, list):
+                raise InputError(
+                    f"{where} must be a list of numbers", path=path, fix="write e.g. [1.0, 2.0]"
+                )
+            fixed = "..." not in items
+            if fixed and len(v) != len(items):
+                raise InputError(
+                    f"{where} must be a list of {len(items)} numbers, got {len(v)}",
+                    path=path,
+                    fix="see the docs for this key",
+                )
+            return tuple(
+                _check_number(x, items[0 if not fixed else j], f"{where}[{j}]", path)
+                for j, x in enumerate(v)
+            )
+    raise InputError(
+        f"{where} cannot be set from a config file",
+        path=path,
+        fix="remove it; the mode's defaults are used",
+    )
 
 
 def apply_section(obj, values: dict, path: Path | str, section: str):
-    """``dataclasses.replace`` with the keys of one TOML section, checked by name and type."""
-    names = {f.name: f for f in dataclasses.fields(obj)}
-    unknown = sorted(set(values) - set(names))
+    """``dataclasses.replace`` with the keys of one TOML section, checked by name and type.
+
+    Every value must have its field's type (true/false, an integer in 32-bit range, a
+    finite number, a string, a list of numbers); anything else, an unknown key or a value
+    the settings refuse is an InputError naming the key and the file.
+    """
+    if not isinstance(values, dict):
+        raise InputError(
+            f"[{section}] is not a section", path=path, fix=f"write [{section}] then key = value"
+        )
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    unknown = sorted(set(values) - set(fields))
     if unknown:
         raise InputError(
             f"unknown key(s) {', '.join(unknown)} in [{section}]",
             path=path,
-            fix=f"valid keys: {', '.join(sorted(names))}",
+            fix=f"valid keys: {', '.join(sorted(fields))}",
         )
-    clean = {}
-    for k, v in values.items():
-        cur = getattr(obj, k)
-        if isinstance(v, list):
-            v = tuple(v)
-        if isinstance(cur, bool) and not isinstance(v, bool):
-            raise InputError(
-                f"[{section}] {k} must be true or false", path=path, fix="write true or false"
-            )
-        if (
-            isinstance(cur, (int, float))
-            and not isinstance(cur, bool)
-            and not isinstance(v, (int, float))
-        ):
-            raise InputError(
-                f"[{section}] {k} must be a number, got {v!r}", path=path, fix="write a number"
-            )
-        clean[k] = float(v) if isinstance(cur, float) and isinstance(v, int) else v
+    clean = {
+        k: _check_value(v, fields[k].type, getattr(obj, k), f"[{section}] {k}", path)
+        for k, v in values.items()
+    }
     try:
         return dataclasses.replace(obj, **clean)
+    except CloseCapError as err:
+        raise InputError(f"[{section}] {err}", path=path) from None
     except (TypeError, ValueError) as err:
         raise InputError(f"[{section}] {err}", path=path, fix="see examples/config.toml") from None
