@@ -7,13 +7,14 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from closecap.errors import InputError
+from closecap.errors import CloseCapError, InputError
 from closecap.pipeline.config import (
     STAGES,
     DetectOptions,
     ExportOptions,
     RunConfig,
     apply_section,
+    check_input_section,
     read_toml,
 )
 
@@ -123,7 +124,7 @@ def build_config(args) -> RunConfig:
             path=cfg_path,
             fix=f"sections are {', '.join(sorted(known))}",
         )
-    inp = dict(doc.get("input", {}))
+    inp = check_input_section(doc.get("input", {}), cfg_path)
     base = Path(args.config).parent if args.config else Path(".")
 
     def pick(name, cast=None):
@@ -168,7 +169,11 @@ def build_config(args) -> RunConfig:
     track = apply_section(TrackConfig(), track_doc, cfg_path, "track")
     fit_doc = dict(doc.get("fit", {}))
     fit_mode = args.fit_mode or fit_doc.pop("mode", "default")
-    fit = apply_section(FitConfig.for_mode(fit_mode), fit_doc, cfg_path, "fit")
+    try:
+        fit_base = FitConfig.for_mode(fit_mode)
+    except CloseCapError as err:  # a [fit] mode the file names
+        raise InputError(f"[fit] {err}", path=cfg_path) from None
+    fit = apply_section(fit_base, fit_doc, cfg_path, "fit")
     export = apply_section(ExportOptions(), doc.get("export", {}), cfg_path, "export")
     if args.meshes:
         export = dataclasses.replace(export, meshes=args.meshes)

@@ -87,7 +87,7 @@ def _vector(entry: dict, key: str, path: Path, i: int) -> np.ndarray:
     value = entry[key]
     if isinstance(value, list) and len(value) == 1 and isinstance(value[0], list):
         value = value[0]
-    arr = flat_numbers(value, path, f'person {i} "{key}"')
+    arr = flat_numbers(value, path, f'person {i} "{key}"', fix="check the file is not corrupted")
     if not np.isfinite(arr).all():
         raise InputError(
             f'person {i}: "{key}" holds NaN or inf',
@@ -229,7 +229,9 @@ def read_keypoints3d_frame(path: str | Path) -> dict[int, np.ndarray]:
                 path=path,
                 fix="check the file",
             )
-        flat = flat_numbers([v for r in rows for v in r], path, f"person {i} keypoints3d")
+        flat = flat_numbers(
+            [v for r in rows for v in r], path, f"person {i} keypoints3d", fix="check the file"
+        )
         kps = flat.reshape(len(rows), widths.pop() if widths else 4)
         if not np.isfinite(kps).all():
             raise InputError(

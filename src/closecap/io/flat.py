@@ -59,14 +59,16 @@ def _is_number(v) -> bool:
     )
 
 
-def flat_numbers(values, path: str | Path, what: str) -> np.ndarray:
+_FLAT_FIX = "a flat list x, y, c, x, y, c, ... of numbers is expected; check the file"
+
+
+def flat_numbers(values, path: str | Path, what: str, fix: str = _FLAT_FIX) -> np.ndarray:
     """``values`` as a 1-D float array; InputError unless it is a flat list of numbers.
 
     Refused (the file is not what it claims to be): a number, string, object or ``null``
     where the list belongs, nested lists, booleans or strings among the numbers, and numbers
     beyond float range.
     """
-    fix = "a flat list x, y, c, x, y, c, ... of numbers is expected; check the file"
     if isinstance(values, np.ndarray):
         values = values.tolist()
     if not isinstance(values, (list, tuple)):
@@ -107,20 +109,20 @@ def read_box(box, path: str | Path, what: str, xywh: bool = False) -> np.ndarray
     """
     if box is None:
         return None
-    arr = flat_numbers(box, path, f"{what} box")
+    arr = flat_numbers(box, path, what, fix="a box is 4 numbers")
     if arr.size != 4:
         raise InputError(
-            f"{what} box has {arr.size} numbers, not 4",
+            f"{what} has {arr.size} numbers, not 4",
             path=path,
             fix="a box is x0, y0, x1, y1 (or x, y, w, h in AlphaPose/COCO results)",
         )
     if xywh:
         arr = np.array([arr[0], arr[1], arr[0] + arr[2], arr[1] + arr[3]])
     if not np.isfinite(arr).all() or (np.abs(arr) > MAX_ABS_PIXEL).any():
-        log.warning("%s: %s box with NaN/inf or beyond %g px ignored", path, what, MAX_ABS_PIXEL)
+        log.warning("%s: %s with NaN/inf or beyond %g px ignored", path, what, MAX_ABS_PIXEL)
         return None
     if arr[2] < arr[0] or arr[3] < arr[1]:
-        log.warning("%s: %s box of negative size ignored", path, what)
+        log.warning("%s: %s of negative size ignored", path, what)
         return None
     return arr
 
@@ -130,11 +132,11 @@ def read_score(score, path: str | Path, what: str) -> float:
     given (AlphaPose writes sums above 1). Not a number: InputError."""
     if not _is_number(score):
         raise InputError(
-            f"{what} score is {kind_of(score)}, not a number", path=path, fix="check the file"
+            f"{what} is {kind_of(score)}, not a number", path=path, fix="check the file"
         )
     score = float(score)
     if not np.isfinite(score):
-        log.warning("%s: %s NaN/inf score treated as 0", path, what)
+        log.warning("%s: %s NaN/inf treated as 0", path, what)
         return 0.0
     return score
 
@@ -147,6 +149,9 @@ def person_from_flat(
     score: float | None = None,
     what: str = "a person's keypoints",
     box_xywh: bool = False,
+    person: str = "the person",
+    box_name: str = "box",
+    score_name: str = "score",
 ) -> tuple[Person2D, str]:
     """Parse one person's flat keypoint list into a COCO23 Person2D.
 
@@ -154,6 +159,8 @@ def person_from_flat(
     box: 4 numbers x0, y0, x1, y1 (``box_xywh``: x, y, w, h) or None; see :func:`read_box`.
     score: person score; None = the mean confidence of the detected keypoints (a stand-in
         for formats without one).
+    what / person, box_name, score_name: how messages name the keypoint list, the person
+        and the file's keys for box and score (``people[0]``, ``closecap_box``).
     Returns the person and the layout name found. Structural faults (not a flat list of
     numbers, a length no layout has) raise InputError; unusable values of a well-formed
     list (NaN/inf, beyond any image, confidence outside [0, 1]) are neutralised with a
@@ -187,12 +194,12 @@ def person_from_flat(
             "%s: keypoint confidences above 1 (max %.3g) clipped to 1", path, float(kps[:, 2].max())
         )
     kps[:, 2] = np.clip(kps[:, 2], 0.0, 1.0)
-    box = read_box(box, path, what, xywh=box_xywh)
+    box = read_box(box, path, f"{person} {box_name}", xywh=box_xywh)
     if score is None:
         ok = kps[:, 2] > 0
         score = float(kps[ok, 2].mean()) if ok.any() else 0.0
     else:
-        score = read_score(score, path, what)
+        score = read_score(score, path, f"{person} {score_name}")
     return Person2D(keypoints=kps, box=box, score=score), name
 
 

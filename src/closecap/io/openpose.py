@@ -62,6 +62,9 @@ def parse_openpose(
             box=entry.get("closecap_box"),
             score=entry.get("closecap_score"),
             what=f"people[{i}].pose_keypoints_2d",
+            person=f"people[{i}]",
+            box_name="closecap_box",
+            score_name="closecap_score",
         )
         people.append(person)
         found.add(name)

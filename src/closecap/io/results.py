@@ -102,6 +102,8 @@ class ResultsFile:
                 score=entry.get("score"),
                 what=f"image {image_id!r} person {j} keypoints",
                 box_xywh=True,
+                person=f"image {image_id!r} person {j}",
+                box_name="box" if "box" in entry else "bbox",
             )
             self.layouts_found.add(name)
             people.append(person)

@@ -249,6 +249,59 @@ def _check_value(v, annotation: str, cur, where: str, path):
     )
 
 
+_INPUT_PATHS = ("videos", "images", "keypoints", "calib", "out", "model")
+INPUT_KEYS = (*_INPUT_PATHS, "frames", "allow_truncate")
+_INPUT_EXAMPLES = {
+    "videos": '"videos" or ["cam01.mp4", "cam02.mp4"]',
+    "images": '"images" or ["cam01", "cam02"]',
+    "keypoints": '"keypoints"',
+    "calib": '"calibration/Calib.qca.txt"',
+    "out": '"out"',
+    "model": '"default" (or a path to an SMPL .pkl/.npz)',
+}
+
+
+def check_input_section(values, path: Path | str) -> dict:
+    """A copy of the ``[input]`` section with every value checked: paths are strings (or,
+    for ``videos`` / ``images``, lists of strings), ``frames`` two integers, ``allow_truncate``
+    true or false. Unknown keys are left for the caller to report."""
+    if not isinstance(values, dict):
+        raise InputError(
+            "[input] is not a section", path=path, fix="write [input] then key = value"
+        )
+    out = dict(values)
+    for key in _INPUT_PATHS:
+        if key not in out:
+            continue
+        v = out[key]
+        many = key in ("videos", "images") and isinstance(v, list)
+        items = v if many else [v]
+        if not items or not all(isinstance(x, str) and x and "\x00" not in x for x in items):
+            raise InputError(
+                f"[input] {key} must be a path in quotes"
+                + (" or a list of them" if key in ("videos", "images") else ""),
+                path=path,
+                fix=f"write e.g. {key} = {_INPUT_EXAMPLES[key]}",
+            )
+    if "frames" in out:
+        v = out["frames"]
+        if not (
+            isinstance(v, list)
+            and len(v) == 2
+            and all(type(x) is int and 0 <= x <= _MAX_INT for x in v)
+        ):
+            raise InputError(
+                "[input] frames must be [START, STOP], integers from 0 (frames start at 0)",
+                path=path,
+                fix="write e.g. frames = [0, 100]",
+            )
+    if "allow_truncate" in out and not isinstance(out["allow_truncate"], bool):
+        raise InputError(
+            "[input] allow_truncate must be true or false", path=path, fix="write true or false"
+        )
+    return out
+
+
 def apply_section(obj, values: dict, path: Path | str, section: str):
     """``dataclasses.replace`` with the keys of one TOML section, checked by name and type.
 
