@@ -87,3 +87,35 @@ def test_cli_prints_one_line_exit_2(tmp_path, capsys):
             assert len(lines) == 1 and err.count("\n") == 1, f"{label}: {err!r}"
             assert "internal error" not in err and str(root) in err, f"{label}: {err}"
     assert refused >= 10  # the handful this test is about did reach the error path
+
+
+def test_atheris_target_runs_without_atheris(tmp_path, capsys, monkeypatch):
+    """The long-run target imports and its one-input function runs here without atheris."""
+    assert fk.main(["--list"]) == 0 and "openpose" in capsys.readouterr().out
+    assert set(fk.READERS) == set(fk.SEEDS) == set(CASES)
+    fk.one_input("openpose", fk.SEEDS["openpose"][0].read_bytes(), tmp_path)
+    fk.one_input("openpose", b'{"people": [{"pose_keypoints_2d": 5}]}', tmp_path)  # refused
+
+    def two_lines(path):
+        raise fk.CloseCapError("first\nsecond")  # escaped by CloseCapError: still one line
+
+    monkeypatch.setitem(fk.READERS, "openpose", two_lines)
+    fk.one_input("openpose", b"{}", tmp_path)
+
+    class Raw(fk.CloseCapError):
+        def __str__(self):
+            return "first\nsecond"
+
+    def raw(path):
+        raise Raw("x")
+
+    monkeypatch.setitem(fk.READERS, "openpose", raw)
+    with pytest.raises(fk.Finding, match="not one line"):
+        fk.one_input("openpose", b"{}", tmp_path)
+
+    def bug(path):
+        raise KeyError("people")
+
+    monkeypatch.setitem(fk.READERS, "openpose", bug)
+    with pytest.raises(KeyError):
+        fk.one_input("openpose", b"{}", tmp_path)
