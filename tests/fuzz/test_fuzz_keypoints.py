@@ -30,7 +30,7 @@ def _load_tool():
 
 fk = _load_tool()
 
-# Cases per seed file: about 3,000 in all over the 13 seed files of the 7 targets.
+# Cases per seed file: 3,100 in all over the 11 seed files of the 7 targets.
 CASES = {
     "openpose": 300,
     "results": 300,

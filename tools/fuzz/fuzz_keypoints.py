@@ -152,12 +152,13 @@ def main(argv: list[str]) -> int:
     def test_one(data: bytes) -> None:
         one_input(reader, data, workdir)
 
-    for name in READERS:  # import every reader's modules once, then instrument them
-        try:
-            one_input(name, b"", workdir)
-        except Exception:  # noqa: BLE001 - only the imports matter here
-            pass
-    atheris.instrument_all()
+    # Coverage comes from closecap's own modules only (instrumenting NumPy too takes minutes).
+    with atheris.instrument_imports(include=["closecap"]):
+        import closecap.cli
+        import closecap.commands.run
+        import closecap.io  # noqa: F401
+
+        closecap.cli.build_parser()  # imports every sub-command module
     atheris.Setup([sys.argv[0], *rest], test_one)
     atheris.Fuzz()
     return 0

@@ -35,6 +35,14 @@ class DetectOptions:
     conf: float = 0.25
     long_side: int = 640
 
+    def __post_init__(self):
+        if self.backend not in ("onnx", "torch"):
+            raise ValueError(f"backend must be onnx or torch, got {self.backend!r}")
+        if not 0.0 <= self.conf <= 1.0:
+            raise ValueError(f"conf must be in [0, 1], got {self.conf}")
+        if not 32 <= self.long_side <= 8192:
+            raise ValueError(f"long_side must be 32 ... 8192 pixels, got {self.long_side}")
+
 
 @dataclass(frozen=True)
 class ExportOptions:
@@ -63,6 +71,12 @@ class ExportOptions:
             raise ValueError(f"meshes must be none, obj or ply, got {self.meshes!r}")
         if self.overlays not in ("none", "thumbs", "all"):
             raise ValueError(f"overlays must be none, thumbs or all, got {self.overlays!r}")
+        if not 0.0 < self.overlay_scale <= 4.0:
+            raise ValueError(f"overlay_scale must be in (0, 4], got {self.overlay_scale}")
+        if self.thumbnails_per_view < 0:
+            raise ValueError(
+                f"thumbnails_per_view must be 0 or more, got {self.thumbnails_per_view}"
+            )
 
 
 @dataclass(frozen=True)
