@@ -73,9 +73,10 @@ def flat_numbers(values, path: str | Path, what: str, fix: str = _FLAT_FIX) -> n
         values = values.tolist()
     if not isinstance(values, (list, tuple)):
         raise InputError(f"{what} is {kind_of(values)}, not a list of numbers", path=path, fix=fix)
-    for j, v in enumerate(values):
-        if not _is_number(v):
-            raise InputError(f"{what}[{j}] is {kind_of(v)}, not a number", path=path, fix=fix)
+    if not all(type(v) is float or type(v) is int for v in values):  # JSON's own: fast
+        for j, v in enumerate(values):
+            if not _is_number(v):
+                raise InputError(f"{what}[{j}] is {kind_of(v)}, not a number", path=path, fix=fix)
     try:
         arr = np.asarray(values, dtype=float).reshape(-1)
     except (OverflowError, TypeError, ValueError):
