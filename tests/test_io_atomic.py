@@ -177,3 +177,40 @@ def test_atomic_files_get_the_usual_mode(tmp_path):
     finally:
         os.umask(old)
     assert (p.stat().st_mode & 0o777) == 0o644
+
+
+def test_clean_temporaries_never_follows_a_link_out_of_the_folder(tmp_path):
+    out, user = tmp_path / "out", tmp_path / "user"
+    out.mkdir()
+    user.mkdir()
+    (user / ".tmp-x").write_text("the user's")
+    (user / "keep.txt").write_text("the user's")
+    (out / ".tmp-ours.123").write_text("")
+    (out / "linked").symlink_to(user, target_is_directory=True)
+    (out / ".tmp-link").symlink_to(user / "keep.txt")  # a link named like a temporary
+    assert clean_temporaries(out / "linked", root=out) == 0
+    assert clean_temporaries(out / "linked") == 0  # default root: the folder's parent
+    assert clean_temporaries(out) == 2  # our temporary and the link itself
+    assert (user / ".tmp-x").read_text() == "the user's"
+    assert (user / "keep.txt").read_text() == "the user's"
+    assert sorted(p.name for p in out.iterdir()) == ["linked"]
+    # A folder inside the root reached through a link that stays inside is cleaned.
+    (out / "real").mkdir()
+    (out / "real" / ".tmp-y").write_text("")
+    (out / "alias").symlink_to(out / "real", target_is_directory=True)
+    assert clean_temporaries(out / "alias", root=out) == 1
+
+
+def test_npz_bytes_do_not_depend_on_the_time_of_writing(tmp_path, monkeypatch):
+    arrays = {"poses": np.arange(12.0).reshape(3, 4), "ids": np.array([3, 4])}
+    a = atomic_write_npz(tmp_path / "a.npz", **arrays).read_bytes()
+    now = time.time()
+    monkeypatch.setattr(time, "time", lambda: now + 86400 * 400)  # zip entries carry a date
+    b = atomic_write_npz(tmp_path / "b.npz", **arrays).read_bytes()
+    c = atomic_write_npz(tmp_path / "c.npz", compressed=False, **arrays)
+    assert a == b
+    for path in (tmp_path / "b.npz", c):
+        with np.load(path) as z:
+            assert sorted(z.files) == ["ids", "poses"]
+            np.testing.assert_array_equal(z["poses"], arrays["poses"])
+            assert z["ids"].dtype == arrays["ids"].dtype

@@ -48,7 +48,11 @@ def test_convert_alphapose_to_openpose_and_back(alphapose_dir, tmp_path, capsys)
 
     coco = tmp_path / "coco"
     assert cli.main(["keypoints", "convert", str(op), str(coco), "--to", "coco"]) == 0
-    assert sorted(p.name for p in coco.iterdir()) == ["cam01.json", "cam02_json.json"]
+    # (hidden files: the output lock and job record of closecap.pipeline.outdir)
+    assert sorted(p.name for p in coco.iterdir() if not p.name.startswith(".")) == [
+        "cam01.json",
+        "cam02_json.json",
+    ]
     c = read_keypoints_dir(coco)[1].views[0][0]
     np.testing.assert_allclose(c.keypoints[:17], a.keypoints[:17])
     assert (c.keypoints[17:] == 0).all()

@@ -173,7 +173,7 @@ def test_second_run_into_same_folder_is_refused(scene_dir, toy_path, tmp_path, c
             timeout=120,
         )
     assert code.returncode == 2
-    assert "another closecap run" in code.stderr and code.stderr.count("\n") == 1
+    assert "another closecap process" in code.stderr and code.stderr.count("\n") == 1
     assert "Traceback" not in code.stderr
 
 
@@ -332,3 +332,120 @@ def test_bad_frame_range_is_refused_before_any_work(scene_dir, toy_path, tmp_pat
     out = tmp_path / "out"
     assert _run(_base(scene_dir, toy_path, out) + ["--frames", "5:2"]) == 2
     assert "--frames" in capsys.readouterr().err and not out.exists()
+
+
+# ---- the output folder: links out of it, one lock and one job for every command -----------
+def _cli(args: list[str], timeout: int = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "closecap", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+def _listing(folder: Path) -> dict[str, int]:
+    return {str(p.relative_to(folder)): p.lstat().st_mtime_ns for p in folder.rglob("*")}
+
+
+@pytest.fixture(scope="module")
+def finished_run(scene_dir, toy_path, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("finished") / "out"
+    assert _run(_base(scene_dir, toy_path, out) + ["--until", "fit"]) == 0
+    return out
+
+
+def test_symlinked_folder_inside_out_is_written_through_never_cleaned(
+    scene_dir, toy_path, tmp_path, caplog
+):
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / ".tmp-x").write_text("a user's file")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "mine").symlink_to(user, target_is_directory=True)
+    with caplog.at_level("WARNING"):
+        assert _run(_base(scene_dir, toy_path, out) + ["--until", "fit"]) == 0
+        assert _run(_base(scene_dir, toy_path, out) + ["--until", "fit"]) == 0  # resume cleans
+    assert (user / ".tmp-x").read_text() == "a user's file"
+    warned = [r.getMessage() for r in caplog.records if "outside the output folder" in r.message]
+    assert len(warned) == 2 and str(out / "mine") in warned[0] and "\n" not in warned[0]
+
+
+def test_stale_files_are_removed_only_inside_out(tmp_path):
+    from closecap.pipeline.outdir import remove_stale
+
+    out, user = tmp_path / "out", tmp_path / "user"
+    (out / "keypoints2d" / "own").mkdir(parents=True)
+    user.mkdir()
+    (out / "keypoints2d" / "own" / "a_keypoints.json").write_text("{}")
+    (user / "b_keypoints.json").write_text("{}")
+    (out / "keypoints2d" / "cam").symlink_to(user, target_is_directory=True)
+    assert remove_stale((out / "keypoints2d").glob("*/*_keypoints.json"), out) == 1
+    assert (user / "b_keypoints.json").is_file()
+    assert not (out / "keypoints2d" / "own" / "a_keypoints.json").exists()
+
+
+def test_fit_into_a_run_folder_is_refused_and_writes_nothing(finished_run, scene_dir, toy_path):
+    out = finished_run
+    before = _listing(out)
+    res = _cli(
+        ["fit", "--tracks", str(out / "tracks"), "--calib", str(scene_dir / "calib")]
+        + ["--out", str(out), "--mode", "paper", "--model", str(toy_path)]
+    )
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.count("\n") == 1 and "Traceback" not in res.stderr
+    assert "closecap run" in res.stderr and str(out) in res.stderr
+    assert _listing(out) == before
+
+
+def test_track_and_synth_into_a_run_folder_are_refused(finished_run, scene_dir):
+    out = finished_run
+    before = _listing(out)
+    for args in (
+        ["track", "--keypoints", str(scene_dir / "keypoints"), "--calib", str(scene_dir / "calib")],
+        ["synth", "--scene", "procedural", "--model", "toy", "--views", "4", "--frames", "2"],
+    ):
+        res = _cli([*args, "--out", str(out)])
+        assert res.returncode == 2 and res.stderr.count("\n") == 1, res.stderr
+        assert "closecap run" in res.stderr
+    assert _listing(out) == before
+
+
+def test_fit_reruns_its_own_job_and_refuses_another(finished_run, scene_dir, toy_path, tmp_path):
+    base = ["fit", "--tracks", str(finished_run / "tracks"), "--calib", str(scene_dir / "calib")]
+    base += ["--out", str(tmp_path / "fit"), "--model", str(toy_path), "--mode", "paper"]
+    assert cli.main(base) == 0
+    assert cli.main(base) == 0  # the same job again: allowed
+    assert cli.main([*base[:-1], "default"]) == 2  # another job into its folder: refused
+    run_args = _base(scene_dir, toy_path, tmp_path / "fit")
+    assert _run(run_args) == 2  # and a run into a fit folder too
+
+
+def test_a_live_holder_refuses_every_command(scene_dir, toy_path, tmp_path, finished_run):
+    out = tmp_path / "held"
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys; from pathlib import Path; from closecap.pipeline.outdir import "
+            "OutputLock\nwith OutputLock(Path(sys.argv[1]), 'fit'):\n"
+            "    print('held', flush=True); sys.stdin.read()",
+            str(out),
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        before = _listing(out)
+        fit = ["fit", "--tracks", str(finished_run / "tracks"), "--calib"]
+        fit += [str(scene_dir / "calib"), "--out", str(out), "--model", str(toy_path)]
+        track = ["track", "--keypoints", str(scene_dir / "keypoints"), "--calib"]
+        track += [str(scene_dir / "calib"), "--out", str(out)]
+        for args in (fit, track, ["run", "--no-progress", *_base(scene_dir, toy_path, out)]):
+            res = _cli(args)
+            assert res.returncode == 2 and res.stderr.count("\n") == 1, res.stderr
+            assert f"pid {holder.pid}, closecap fit" in res.stderr
+        assert _listing(out) == before
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=30)

@@ -186,6 +186,7 @@ def _input_views(args) -> tuple[list[str] | None, list[Path]]:
 def run_detect(args) -> int:
     from closecap.detect import DetectConfig, create_detector
     from closecap.detect.runner import detect_views
+    from closecap.pipeline.outdir import OutputLock, job_record
 
     if getattr(args, "detect_command", None):
         return 0
@@ -215,24 +216,26 @@ def run_detect(args) -> int:
     if args.overlays:
         on_frame = _overlay_writer(Path(args.overlays), max(1, args.overlay_every))
     t0 = time.perf_counter()
-    summary = detect_views(
-        paths,
-        detector,
-        args.out,
-        names=names,
-        allow_truncate=args.allow_truncate,
-        progress=not args.no_progress,
-        on_frame=on_frame,
-        frames=frames,
-        info={
-            "backend": args.backend,
-            "weights": str(getattr(detector, "weights", "")),
-            "conf": args.conf,
-            "iou": args.iou,
-            "oks": config.oks,
-            "imgsz": args.imgsz,
-        },
-    )
+    # The job is the input views: other detector settings only warn (finished frames kept).
+    with OutputLock(Path(args.out), "detect", job_record("detect", input=list(paths))):
+        summary = detect_views(
+            paths,
+            detector,
+            args.out,
+            names=names,
+            allow_truncate=args.allow_truncate,
+            progress=not args.no_progress,
+            on_frame=on_frame,
+            frames=frames,
+            info={
+                "backend": args.backend,
+                "weights": str(getattr(detector, "weights", "")),
+                "conf": args.conf,
+                "iou": args.iou,
+                "oks": config.oks,
+                "imgsz": args.imgsz,
+            },
+        )
     print(summary.table())
     print(f"{summary.written} files written to {args.out} in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -112,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
     from closecap.calib import read_calibration
     from closecap.fit import FitConfig, fit_sequence
     from closecap.fit.outputs import write_fit_frame
+    from closecap.pipeline.outdir import OutputLock, job_record
     from closecap.track.records import read_tracks_dir
 
     if not args.tracks.is_dir():
@@ -130,15 +131,26 @@ def run(args: argparse.Namespace) -> int:
     if args.no_collision:
         overrides["collision_weight"] = 0.0
     config = FitConfig.for_mode(args.mode, **overrides)
-    args.out.mkdir(parents=True, exist_ok=True)
+    job = job_record(
+        "fit",
+        tracks=args.tracks,
+        calib=args.calib,
+        model=args.model,
+        mode=args.mode,
+        num_betas=args.num_betas,
+        sigma=args.sigma,
+        no_collision=args.no_collision,
+        prior=args.prior,
+    )
     t0 = time.perf_counter()
     frames = people = 0
     errs = []
-    for bodies in fit_sequence(read_tracks_dir(args.tracks), cams, model, config):
-        write_fit_frame(args.out, model, bodies)
-        frames += 1
-        people += len(bodies.people)
-        errs += [b.extra.get("reprojection_px", np.nan) for b in bodies.people]
+    with OutputLock(args.out, "fit", job):
+        for bodies in fit_sequence(read_tracks_dir(args.tracks), cams, model, config):
+            write_fit_frame(args.out, model, bodies)
+            frames += 1
+            people += len(bodies.people)
+            errs += [b.extra.get("reprojection_px", np.nan) for b in bodies.people]
     dt = time.perf_counter() - t0
     med = float(np.nanmedian(errs)) if errs else float("nan")
     print(

@@ -163,24 +163,27 @@ def run_show(args) -> int:
 def run_convert(args) -> int:
     from closecap.io.openpose import openpose_name, write_openpose_frame
     from closecap.io.results import write_results_json
+    from closecap.pipeline.outdir import OutputLock, job_record
 
     src = _open(args)
     out = Path(args.out)
     layout = args.layout or _DEFAULT_OUT_LAYOUT[args.to]
-    if args.to == "openpose":
-        for f in range(src.num_frames):
-            fd = src[f]
-            for name, people in zip(src.view_names, fd.views, strict=True):
-                write_openpose_frame(out / name / openpose_name(name, f), people, layout)
-    else:
-        # A results file is one JSON document per view, so it is gathered in memory.
-        per_view: list[list] = [[] for _ in src.view_names]
-        for fd in src:
-            image_id = fd.frame if args.to == "coco" else f"{fd.frame:06d}.jpg"
-            for v, people in enumerate(fd.views):
-                per_view[v].append((image_id, people))
-        for name, frames in zip(src.view_names, per_view, strict=True):
-            write_results_json(out / f"{name}.json", frames, layout=layout, style=args.to)
+    # Every file is rewritten: any conversion may replace one, no other command's folder.
+    with OutputLock(out, "keypoints convert", job_record("keypoints convert")):
+        if args.to == "openpose":
+            for f in range(src.num_frames):
+                fd = src[f]
+                for name, people in zip(src.view_names, fd.views, strict=True):
+                    write_openpose_frame(out / name / openpose_name(name, f), people, layout)
+        else:
+            # A results file is one JSON document per view, so it is gathered in memory.
+            per_view: list[list] = [[] for _ in src.view_names]
+            for fd in src:
+                image_id = fd.frame if args.to == "coco" else f"{fd.frame:06d}.jpg"
+                for v, people in enumerate(fd.views):
+                    per_view[v].append((image_id, people))
+            for name, frames in zip(src.view_names, per_view, strict=True):
+                write_results_json(out / f"{name}.json", frames, layout=layout, style=args.to)
     print(
         f"wrote {len(src.view_names)} views x {src.num_frames} frames ({args.to}, {layout}) "
         f"to {out}"

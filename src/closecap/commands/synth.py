@@ -174,6 +174,7 @@ def run(args) -> int:
     from closecap.eval import synth
     from closecap.eval.markers import model_marker_vertices
     from closecap.eval.noise import NoiseConfig
+    from closecap.pipeline.outdir import OutputLock, job_record
 
     scene, cam_idx, model = build_scene(args, args.views, args.frames)
     vis_fn = None
@@ -189,19 +190,21 @@ def run(args) -> int:
         visibility_fn=vis_fn,
     )
     markers = model_marker_vertices(model) if model is not None else None
-    synth.write_scene(scene, dets, args.out, vertices=args.vertices, markers=markers)
-    if args.images:
-        if model is None:
-            raise InputError("--images needs a body-model scene", fix="drop --images")
-        import cv2
+    if args.images and model is None:
+        raise InputError("--images needs a body-model scene", fix="drop --images")
+    # A scene is rewritten whole: any synth job may replace one, no other command's folder.
+    with OutputLock(args.out, "synth", job_record("synth")):
+        synth.write_scene(scene, dets, args.out, vertices=args.vertices, markers=markers)
+        if args.images:
+            import cv2
 
-        from closecap.eval.images import scene_images
+            from closecap.eval.images import scene_images
 
-        for f, views in enumerate(scene_images(scene, seed=args.seed, camera_index=cam_idx)):
-            for cam, img in zip(scene.cams, views, strict=True):
-                d = args.out / "images" / cam.name
-                d.mkdir(parents=True, exist_ok=True)
-                cv2.imwrite(str(d / f"{f:06d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 92])
+            for f, views in enumerate(scene_images(scene, seed=args.seed, camera_index=cam_idx)):
+                for cam, img in zip(scene.cams, views, strict=True):
+                    d = args.out / "images" / cam.name
+                    d.mkdir(parents=True, exist_ok=True)
+                    cv2.imwrite(str(d / f"{f:06d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 92])
     n_det = sum(len(v) for fr in dets.frames for v in fr.views)
     print(
         f"wrote {args.out}: {scene.name}, {scene.num_people} people, {scene.num_frames} frames, "

@@ -10,6 +10,7 @@ Example::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import time
 from pathlib import Path
@@ -107,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
 
     from closecap.calib import read_calibration
     from closecap.io import find_view_paths, open_views, read_keypoints_dir
+    from closecap.pipeline.outdir import OutputLock, job_record
     from closecap.track import track_sequence
     from closecap.track.overlay import draw_tracks
     from closecap.track.records import write_tracks_frame
@@ -129,9 +131,13 @@ def run(args: argparse.Namespace) -> int:
                 fix="give videos and keypoints of the same frames",
             )
         images = (imgs for _, imgs in reader.frames(0, len(source)))
-    args.out.mkdir(parents=True, exist_ok=True)
-    if args.overlays is not None:
-        args.overlays.mkdir(parents=True, exist_ok=True)
+    job = job_record(
+        "track",
+        keypoints=args.keypoints,
+        calib=args.calib,
+        videos=args.videos,
+        config={k: v for k, v in dataclasses.asdict(config).items() if not callable(v)},
+    )
     overlay_imgs: list = []
 
     def image_stream():
@@ -143,21 +149,24 @@ def run(args: argparse.Namespace) -> int:
     ids: set[int] = set()
     n = 0
     try:
-        stream = track_sequence(
-            iter(source), cams, config, image_stream() if images is not None else None
-        )
-        for ft in stream:
-            write_tracks_frame(args.out, ft, names)
-            ids.update(p.id for p in ft.people)
-            if args.overlays is not None and ft.frame % max(args.overlay_every, 1) == 0:
-                fd = source[ft.frame]
-                for v, img in enumerate(overlay_imgs):
-                    if img is not None:
-                        cv2.imwrite(
-                            str(args.overlays / f"{names[v]}_{ft.frame:06d}.jpg"),
-                            draw_tracks(img, v, ft, fd),
-                        )
-            n += 1
+        with OutputLock(args.out, "track", job):
+            if args.overlays is not None:
+                args.overlays.mkdir(parents=True, exist_ok=True)
+            stream = track_sequence(
+                iter(source), cams, config, image_stream() if images is not None else None
+            )
+            for ft in stream:
+                write_tracks_frame(args.out, ft, names)
+                ids.update(p.id for p in ft.people)
+                if args.overlays is not None and ft.frame % max(args.overlay_every, 1) == 0:
+                    fd = source[ft.frame]
+                    for v, img in enumerate(overlay_imgs):
+                        if img is not None:
+                            cv2.imwrite(
+                                str(args.overlays / f"{names[v]}_{ft.frame:06d}.jpg"),
+                                draw_tracks(img, v, ft, fd),
+                            )
+                n += 1
     finally:
         if reader is not None:
             reader.close()

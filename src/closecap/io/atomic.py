@@ -113,18 +113,39 @@ def atomic_write_json(
 def atomic_write_npz(
     path: str | Path, compressed: bool = True, durable: bool = True, **arrays: np.ndarray
 ) -> Path:
-    """Write arrays into a ``.npz`` file atomically (the name is used as given)."""
+    """Write arrays into a ``.npz`` file atomically (the name is used as given). The same
+    arrays give the same bytes (NumPy dates every zip entry 1980-01-01)."""
     buf = io.BytesIO()
     (np.savez_compressed if compressed else np.savez)(buf, **arrays)
     return atomic_write_bytes(path, buf.getvalue(), durable=durable)
 
 
-def clean_temporaries(folder: str | Path) -> int:
-    """Delete temporary files a killed writer left in ``folder``; returns how many."""
+def is_inside(path: str | Path, root: str | Path) -> bool:
+    """Whether ``path``, every link resolved, lies in ``root`` (resolved too) or is it."""
+    return Path(path).resolve().is_relative_to(Path(root).resolve())
+
+
+def clean_temporaries(folder: str | Path, root: str | Path | None = None) -> int:
+    """Delete temporary files a killed writer left in ``folder``; returns how many.
+
+    root: the folder the caller owns (a command's ``--out``; default ``folder``'s parent).
+        Nothing is deleted unless ``folder`` resolves inside ``root``: a symlinked folder
+        leading elsewhere (a user's own folder, whose ``.tmp-*`` files are not ours) is
+        left alone. A ``.tmp-*`` entry that is itself a link is removed, never its target.
+    """
+    folder = Path(folder)
+    if not is_inside(folder, folder.parent if root is None else root):
+        return 0
     n = 0
-    for p in Path(folder).glob(_TMP_PREFIX + "*"):
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return 0
+    for e in entries:
+        if not e.name.startswith(_TMP_PREFIX) or e.is_dir(follow_symlinks=False):
+            continue
         try:
-            p.unlink()
+            os.unlink(e.path)
             n += 1
         except OSError:
             pass

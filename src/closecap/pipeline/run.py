@@ -21,7 +21,7 @@ from closecap.io.atomic import Manifest, atomic_write_json, clean_temporaries
 from closecap.io.jsonfile import json_ready
 from closecap.io.progress import progress_bar
 from closecap.pipeline.config import RunConfig
-from closecap.pipeline.outdir import OutputLock
+from closecap.pipeline.outdir import OutputLock, remove_stale
 from closecap.track.records import read_tracks_frame, track_file, write_tracks_frame
 from closecap.viz.report import StageTime
 
@@ -236,18 +236,19 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
     stages = cfg.stage_range()
     cams = read_calibration(cfg.calib)
     names = [c.name for c in cams]
-    with OutputLock(out):
+    with OutputLock(out, "run"):
         manifest = Manifest(out / "manifest.json", meta=job_meta(cfg))
-        # Temporary files of writes cut short by a crash or kill -9 of an earlier run.
-        for folder in [out, *(p for p in out.iterdir() if p.is_dir())]:
-            clean_temporaries(folder)
+        manifest.save()  # the folder holds this job from now on (other commands refuse it)
+        # Temporary files of writes cut short by a crash or kill -9 of an earlier run; never
+        # in a symlinked folder leading out of OUT (its .tmp-* files are not ours).
+        for folder in [out, *(p for p in out.iterdir() if p.is_dir() and not p.is_symlink())]:
+            clean_temporaries(folder, root=out)
         if cfg.redo:
             # --from STAGE: redo that stage and everything after it.
             for s in stages:
                 manifest.reset(s)
             if "detect" in stages and cfg.keypoints is None:
-                for f in (out / "keypoints2d").glob("*/*_keypoints.json"):
-                    f.unlink()
+                remove_stale((out / "keypoints2d").glob("*/*_keypoints.json"), out)
         result = RunResult(out=out, num_frames=0)
         if "detect" in stages and cfg.keypoints is None:
             result.timings.append(stage_detect(cfg, cams, out, progress))
