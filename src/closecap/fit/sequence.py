@@ -13,6 +13,11 @@ Mode "default":
    skeleton and fitted from scratch first.
 3. All people of a frame are then refined together in one stage with the
    interpenetration penalty and per-view robust weights.
+
+Resumable runs: :meth:`SequenceFitter.state_arrays` gives the fitter's state after an
+emitted frame as flat arrays (every person's shape, latest fit, velocity and recent
+errors) and :meth:`SequenceFitter.restore_state` puts it back, so a run resumed after
+that frame continues exactly as the uninterrupted one (same bytes).
 """
 
 from __future__ import annotations
@@ -39,12 +44,20 @@ from closecap.types import BodyParams, FrameBodies, FrameTracks
 log = logging.getLogger(__name__)
 
 MAX_WARM_GAP = 5  # frames: a person lost for longer is fitted from scratch again
+STATE_VERSION = 1  # layout of state_arrays(); a file of another version is not restored
+_STATE_FIELDS = ("betas", "pose_body", "Rh", "Th", "velocity", "keypoints")
 
 
 class SequenceFitter:
-    """Online fitter holding per-person state; see :func:`fit_sequence`."""
+    """Online fitter holding per-person state; see :func:`fit_sequence`.
 
-    def __init__(self, cams, model, config: FitConfig | None = None, prior=None):
+    keep_states: after each emitted frame, keep a copy of the state (see
+        :meth:`state_arrays`) until :meth:`pop_state` takes it (resumable runs).
+    """
+
+    def __init__(
+        self, cams, model, config: FitConfig | None = None, prior=None, keep_states: bool = False
+    ):
         self.cams = list(cams)
         self.model = model
         self.config = config or FitConfig.for_mode("default")
@@ -62,20 +75,22 @@ class SequenceFitter:
         self.buffer: list[tuple[FrameTracks, list[PersonObs]]] = []
         self.errors: dict[int, list[float]] = {}  # recent reprojection errors per person
         self.D = (int(model.num_joints) - 1) * 3
+        self.keep_states = keep_states
+        self._kept: dict[int, dict[str, np.ndarray]] = {}
 
     # -- streaming ---------------------------------------------------------------
     def push(self, tracks: FrameTracks) -> list[FrameBodies]:
         obs = self._prepare(tracks)
         cfg = self.config
         if cfg.mode == "paper" or cfg.shape == "frame":
-            return [self._fit_frame(tracks.frame, obs)]
+            return [self._emit(tracks.frame, obs)]
         needs = any(self._shape(p.id) is None for p in obs)
         if self.buffer or needs:
             self.buffer.append((tracks, obs))
             if len(self.buffer) >= max(1, cfg.shape_window):
                 return self.flush()
             return []
-        return [self._fit_frame(tracks.frame, obs)]
+        return [self._emit(tracks.frame, obs)]
 
     def flush(self) -> list[FrameBodies]:
         if not self.buffer:
@@ -93,11 +108,76 @@ class SequenceFitter:
             log.debug("shape of person %d from %d frames in %.0f ms", pid, len(plist), t.ms())
             st = self.states.setdefault(pid, PersonState(betas=None))
             st.betas = betas
-        out = [self._fit_frame(tr.frame, obs) for tr, obs in self.buffer]
+        out = [self._emit(tr.frame, obs) for tr, obs in self.buffer]
         self.buffer = []
         return out
 
+    # -- state of a resumable run ----------------------------------------------------
+    def state_arrays(self, frame: int) -> dict[str, np.ndarray]:
+        """The state after emitting ``frame``, as flat float64/int64 arrays (an npz).
+
+        Holds, per person id ``i``: ``p<i>.frame`` and, where set, ``p<i>.betas`` (nb,),
+        ``.pose_body`` (D,), ``.Rh``/``.Th`` (3,) radians/metres, ``.velocity`` (D+6,),
+        ``.keypoints`` (K, 3) metres, ``.errors`` (<=10,) pixels. Taken between frames of a
+        shape window it also holds the shapes estimated for the window's later frames,
+        which a resumed fitter therefore fits directly, as the uninterrupted one does.
+        """
+        arrays: dict[str, np.ndarray] = {
+            "version": np.array(STATE_VERSION),
+            "frame": np.array(int(frame)),
+            "ids": np.array(sorted(set(self.states) | set(self.errors)), np.int64),
+        }
+        for pid, st in self.states.items():
+            arrays[f"p{pid}.frame"] = np.array(int(st.frame))
+            for name in _STATE_FIELDS:
+                value = getattr(st, name)
+                if value is not None:
+                    arrays[f"p{pid}.{name}"] = np.array(value, float)
+        for pid, hist in self.errors.items():
+            arrays[f"p{pid}.errors"] = np.array(hist, float)
+        return arrays
+
+    def restore_state(self, arrays) -> int:
+        """Put back a state from :meth:`state_arrays`; returns the frame it was taken after.
+
+        Raises ValueError when the arrays are not such a state (another version, missing
+        keys): the caller then fits from the start instead.
+        """
+        try:
+            if int(arrays["version"]) != STATE_VERSION:
+                raise ValueError(f"fitter state version {int(arrays['version'])}")
+            frame = int(arrays["frame"])
+            keys = set(arrays.keys())
+            states: dict[int, PersonState] = {}
+            errors: dict[int, list[float]] = {}
+            for pid in (int(i) for i in arrays["ids"]):
+                if f"p{pid}.frame" in keys:
+                    fields = {
+                        name: np.array(arrays[f"p{pid}.{name}"], float)
+                        for name in _STATE_FIELDS
+                        if f"p{pid}.{name}" in keys
+                    }
+                    fields.setdefault("betas", None)
+                    states[pid] = PersonState(frame=int(arrays[f"p{pid}.frame"]), **fields)
+                if f"p{pid}.errors" in keys:
+                    errors[pid] = [float(e) for e in arrays[f"p{pid}.errors"]]
+        except KeyError as err:
+            raise ValueError(f"fitter state lacks {err}") from None
+        self.states, self.errors, self.buffer = states, errors, []
+        self._kept.clear()
+        return frame
+
+    def pop_state(self, frame: int) -> dict[str, np.ndarray] | None:
+        """The state kept after emitting ``frame`` (``keep_states=True``), removed."""
+        return self._kept.pop(int(frame), None)
+
     # -- internals -----------------------------------------------------------------
+    def _emit(self, frame: int, obs: list[PersonObs]) -> FrameBodies:
+        bodies = self._fit_frame(frame, obs)
+        if self.keep_states:
+            self._kept[frame] = self.state_arrays(frame)
+        return bodies
+
     def _shape(self, pid: int):
         st = self.states.get(pid)
         return None if st is None else st.betas

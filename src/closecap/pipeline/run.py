@@ -2,14 +2,19 @@
 
 Every finished frame of every stage is written atomically and recorded in
 ``OUT/manifest.json``; rerunning the same command after a crash or ``kill -9``
-skips what is finished. Memory stays bounded: frames stream through the stages
-and only small per-person parameter arrays are gathered for the exports.
+skips what is finished. A resumed run writes the same bytes as an uninterrupted one
+(timing fields aside): tracking is recomputed from the first frame (online, cheap) and
+only unfinished frames are written; the fitter's state after each fitted frame is kept
+in ``OUT/fit_state.npz``, restored on resume, and fitting continues after that frame.
+Memory stays bounded: frames stream through the stages and only small per-person
+parameter arrays are gathered for the exports.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+import zipfile
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -17,7 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from closecap.errors import InputError
-from closecap.io.atomic import Manifest, atomic_write_json, clean_temporaries
+from closecap.io.atomic import (
+    Manifest,
+    atomic_write_json,
+    atomic_write_npz,
+    clean_temporaries,
+)
 from closecap.io.jsonfile import json_ready
 from closecap.io.progress import progress_bar
 from closecap.pipeline.config import RunConfig
@@ -26,6 +36,8 @@ from closecap.track.records import read_tracks_frame, track_file, write_tracks_f
 from closecap.viz.report import StageTime
 
 log = logging.getLogger(__name__)
+
+FIT_STATE = "fit_state.npz"  # the fitter's state after the last fitted frame (resume)
 
 
 @dataclass
@@ -154,25 +166,21 @@ def stage_track(
     return StageTime("track", time.perf_counter() - t0, len(frames), people)
 
 
-def _seed_fitter(fitter, out: Path, done: list[int]) -> None:
-    """Give a resumed fitter the shapes and latest poses of the frames already fitted."""
-    from closecap.fit.frame import PersonState
-    from closecap.io.easymocap import frame_file, read_smpl_frame
+def _restore_fitter(fitter, path: Path, frames: range) -> int | None:
+    """Restore the fitter's state saved after a frame of ``frames``; returns that frame.
 
-    seen: set[int] = set()
-    for f in sorted(done, reverse=True)[:200]:
-        bodies = read_smpl_frame(frame_file(out, "smpl", f), f)
-        for p in bodies.people:
-            if p.id in seen:
-                continue
-            seen.add(p.id)
-            fitter.states[p.id] = PersonState(
-                betas=np.asarray(p.shapes, float),
-                pose_body=np.asarray(p.poses[3:], float),
-                Rh=np.asarray(p.Rh, float),
-                Th=np.asarray(p.Th, float),
-                frame=f,
-            )
+    None (fit from the first frame) when no usable state was saved: a folder of an older
+    version, or a state of a frame outside this run.
+    """
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as arrays:
+            frame = fitter.restore_state(arrays)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+        log.warning("%s: cannot restore the fitter (%s); fitting from the start", path, err)
+        return None
+    return frame if frame in frames else None
 
 
 def _confidences(tracks_by_id: dict) -> dict[int, dict]:
@@ -191,10 +199,22 @@ def stage_fit(
     from closecap.fit.sequence import SequenceFitter
 
     t0 = time.perf_counter()
-    todo = [f for f in frames if not manifest.is_done("fit", f)]
-    if not todo:
+    if all(manifest.is_done("fit", f) for f in frames):
         log.info("fit: all %d frames already done", len(frames))
         return StageTime("fit", 0.0, 0)
+    state_path = out / FIT_STATE
+    fitter = SequenceFitter(cams, model, cfg.fit, keep_states=True)
+    # The fitter carries state from frame to frame (shapes, warm starts, temporal prior): a
+    # resumed fit continues from the state saved after the last fitted frame, so it gives
+    # the bytes of an uninterrupted run. Frames after it are refitted even when marked
+    # (a kill between the mark and the state's write): the same bytes again.
+    last = _restore_fitter(fitter, state_path, frames)
+    if last is not None and any(not manifest.is_done("fit", f) for f in frames if f <= last):
+        last = None  # the state is not of this manifest's frames
+        fitter = SequenceFitter(cams, model, cfg.fit, keep_states=True)
+    todo = [f for f in frames if last is None or f > last]
+    if last is not None:
+        log.info("fit: resuming after frame %d", last)
     missing_tracks = [f for f in todo if not track_file(out / "tracks", f).is_file()]
     if missing_tracks:
         raise InputError(
@@ -202,10 +222,6 @@ def stage_fit(
             path=track_file(out / "tracks", missing_tracks[0]),
             fix="run the track stage first (closecap run ... --from track)",
         )
-    fitter = SequenceFitter(cams, model, cfg.fit)
-    done = sorted(manifest.finished("fit") & set(frames))
-    if done:
-        _seed_fitter(fitter, out, done)
     people = 0
     pending: dict[int, dict] = {}
     with progress_bar(len(todo), "fit", progress) as bar:
@@ -216,6 +232,7 @@ def stage_fit(
                 write_fit_frame(out, model, bodies, _confidences(pending.pop(bodies.frame, {})))
                 people += len(bodies.people)
                 manifest.mark("fit", bodies.frame)
+                atomic_write_npz(state_path, False, **fitter.pop_state(bodies.frame))
                 bar.update(1)
 
         for f in todo:
@@ -223,6 +240,7 @@ def stage_fit(
             pending[f] = {p.id: p for p in ft.people}
             write(fitter.push(ft))
         write(fitter.flush())
+    state_path.unlink(missing_ok=True)  # every frame is fitted and marked: nothing to resume
     return StageTime("fit", time.perf_counter() - t0, len(todo), people)
 
 
@@ -247,6 +265,8 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
             # --from STAGE: redo that stage and everything after it.
             for s in stages:
                 manifest.reset(s)
+            if "fit" in stages:
+                (out / FIT_STATE).unlink(missing_ok=True)
             if "detect" in stages and cfg.keypoints is None:
                 remove_stale((out / "keypoints2d").glob("*/*_keypoints.json"), out)
         result = RunResult(out=out, num_frames=0)
