@@ -10,6 +10,10 @@ a stage (a real signal, at a chosen point, whatever the machine's speed).
 Compared: every file of smpl/, keypoints3d/, people/, bvh/, tracks/ and scene.glb byte for
 byte, and diagnostics/ byte for byte once its two timing fields (time_ms, cpu_ms) are
 removed. timings.json and report.html hold timings too and are not compared.
+
+Every run is a fresh process with one BLAS thread: the last bits of a fit depend on the BLAS
+thread count (multi-threaded and single-threaded OpenBLAS differ by ~1e-14), so a resumed run
+matches an uninterrupted one on the same machine with the same thread settings.
 """
 
 from __future__ import annotations
@@ -24,7 +28,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from closecap import cli
 from closecap.eval import rigs, synth
 from closecap.eval.toybody import _arrays, toy_body_model
 
@@ -33,6 +36,7 @@ LATE = 10  # person 1 is first seen in this frame
 TIMING_FIELDS = ("time_ms", "cpu_ms")
 COMPARED = ("smpl", "keypoints3d", "people", "bvh", "tracks", "diagnostics")
 SRC = str(Path(__file__).resolve().parents[1] / "src")
+THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 # Runs ``closecap run`` and sends the process SIGNAL at the K-th call of MODULE.NAME, before
 # or after the call: a kill at an exact point of a stage.
@@ -90,7 +94,7 @@ def job(tmp_path_factory) -> dict:
         str(config),
     ]
     reference = root / "reference"
-    assert cli.main([*args, "--out", str(reference)]) == 0
+    assert _closecap([*args, "--out", str(reference)]).returncode == 0
     return {"root": root, "args": args, "reference": reference}
 
 
@@ -117,23 +121,35 @@ def _assert_same(out: Path, reference: Path) -> None:
     assert not differ, f"{len(differ)} files differ, first {differ[:5]}"
 
 
-def _interrupted(job, out: Path, target: str, k: int, when: str, sig: str = "SIGKILL") -> int:
-    """Run the job into ``out``, interrupted at the k-th call of ``target``; return code."""
-    module, name = target.rsplit(".", 1)
-    res = subprocess.run(
-        [sys.executable, "-c", KILLER, module, name, str(k), when, sig, *job["args"]]
-        + ["--out", str(out)],
+def _closecap(args: list[str], killer: list[str] | None = None) -> subprocess.CompletedProcess:
+    """``closecap ARGS`` in a fresh process (one BLAS thread); with ``killer`` (module,
+    name, k, when, signal) interrupted at the k-th call of module.name."""
+    env = {**os.environ, "PYTHONPATH": SRC, **dict.fromkeys(THREADS, "1")}
+    code = KILLER if killer else "import sys; from closecap import cli; sys.exit(cli.main())"
+    return subprocess.run(
+        [sys.executable, "-c", code, *(killer or []), *args],
         capture_output=True,
         text=True,
         timeout=120,
-        env={**os.environ, "PYTHONPATH": SRC},
+        env=env,
     )
+
+
+def _resume(job, out: Path) -> None:
+    res = _closecap([*job["args"], "--out", str(out)])
+    assert res.returncode == 0, res.stderr
+
+
+def _interrupted(job, out: Path, target: str, k: int, when: str, sig: str = "SIGKILL") -> int:
+    """Run the job into ``out``, interrupted at the k-th call of ``target``; return code."""
+    module, name = target.rsplit(".", 1)
+    res = _closecap([*job["args"], "--out", str(out)], [module, name, str(k), when, sig])
     return res.returncode
 
 
 def test_uninterrupted_run_is_deterministic(job, tmp_path):
     out = tmp_path / "again"
-    assert cli.main([*job["args"], "--out", str(out)]) == 0
+    _resume(job, out)
     _assert_same(out, job["reference"])
     assert not (out / "fit_state.npz").exists()  # the finished fit leaves no state behind
 
@@ -154,7 +170,7 @@ def test_sigkill_in_fit_resumes_identically(job, tmp_path, k, when):
     assert code == -signal.SIGKILL
     done = Manifest(out / "manifest.json").finished("fit")
     assert 0 < len(done) < FRAMES and (out / "fit_state.npz").is_file()
-    assert cli.main([*job["args"], "--out", str(out)]) == 0
+    _resume(job, out)
     _assert_same(out, job["reference"])
 
 
@@ -167,7 +183,7 @@ def test_sigkill_between_record_and_state_resumes_identically(job, tmp_path):
     code = _interrupted(job, out, "closecap.pipeline.run.atomic_write_npz", 12, "before")
     assert code == -signal.SIGKILL
     assert max(Manifest(out / "manifest.json").finished("fit")) == 11
-    assert cli.main([*job["args"], "--out", str(out)]) == 0
+    _resume(job, out)
     _assert_same(out, job["reference"])
 
 
@@ -175,7 +191,7 @@ def test_ctrl_c_in_fit_resumes_identically(job, tmp_path):
     out = tmp_path / "out"
     code = _interrupted(job, out, "closecap.fit.outputs.write_fit_frame", 15, "after", "SIGINT")
     assert code == 130  # the CLI's "interrupted; rerun to resume"
-    assert cli.main([*job["args"], "--out", str(out)]) == 0
+    _resume(job, out)
     _assert_same(out, job["reference"])
 
 
@@ -186,7 +202,7 @@ def test_sigkill_in_track_resumes_identically(job, tmp_path):
     code = _interrupted(job, out, "closecap.pipeline.run.write_tracks_frame", 14, "before")
     assert code == -signal.SIGKILL
     assert len(Manifest(out / "manifest.json").finished("track")) == 13
-    assert cli.main([*job["args"], "--out", str(out)]) == 0
+    _resume(job, out)
     _assert_same(out, job["reference"])
 
 
@@ -245,5 +261,5 @@ def test_unreadable_state_refits_from_the_start(job, tmp_path):
     (out / "fit_state.npz").write_bytes(b"PK\x03\x04 not a zip")
     for f in range(12, FRAMES):  # as if the kill came right after frame 11
         (out / "smpl" / f"{f:06d}.json").unlink()
-    assert cli.main([*job["args"], "--out", str(out)]) == 0
+    _resume(job, out)
     _assert_same(out, job["reference"])
