@@ -101,7 +101,7 @@ def test_astype_shares_the_float64_tables():
     model.jacobian(*model.zero_params(1))  # builds the folded regressor
     m32 = model.astype("float32")
     assert m32._folded is model._folded and m32._order is model._order
-    assert m32._small_points.pM.dtype == np.float32
+    assert m32._plans(1).points.pM.dtype == np.float32
     from closecap.body.model import _FLOAT64_TABLES, BodyModel
 
     assert all(

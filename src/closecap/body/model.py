@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from closecap.body import batched, lbs, small_batch
 from closecap.body import jacobian as jac
+from closecap.body import kernel, lbs
 from closecap.body.rotation import rotvec_to_rotmat, rotvec_to_rotmat_jacobian
 from closecap.body.smpl_io import read_model_file
 from closecap.body.smpl_keypoints import (
@@ -45,10 +45,10 @@ log = logging.getLogger(__name__)
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 DEFAULT_MODEL = ASSETS / "default_model.npz"
-# batch size from which Jacobians use the components-first kernel (closecap.body.batched)
-# instead of the batch-first one for a few bodies (closecap.body.small_batch); measured
-# crossover on the 2-core CPU: 12-16 people
-_BATCHED_FROM = 12
+# batch size from which the kernel runs in its components-first layout instead of the
+# batch-first one for a few bodies (closecap.body.kernel); measured crossover on the
+# 2-core CPU: 12-16 people
+_COMPONENTS_FROM = 12
 # the precisions a model computes in (BodyModel.dtype)
 PRECISIONS = ("float64", "float32")
 
@@ -128,6 +128,28 @@ class _MeshArrays:
     j0: np.ndarray
     js_flat: np.ndarray
     keypoint_regressor: sp.csr_matrix
+
+
+class _Plans:
+    """A model's kernel plans in one layout: the tree, and each point plan on first use."""
+
+    def __init__(self, model: BodyModel, layout: str):
+        self._model = model
+        self.tree = _cast_plan(
+            kernel.tree_plan(model._order, model._j0, model._js, layout), model.dtype
+        )
+
+    @cached_property
+    def points(self) -> kernel.PointPlan:
+        """The folded keypoint regressor."""
+        return _cast_plan(kernel.point_plan(self._model._folded, self.tree), self._model.dtype)
+
+    @cached_property
+    def joints(self) -> kernel.PointPlan:
+        """The posed joints as points."""
+        return _cast_plan(
+            kernel.point_plan(self._model._folded_joints, self.tree), self._model.dtype
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -308,11 +330,10 @@ class BodyModel:
         """
         poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
         if not vertices:
-            kernel, tree, plan, _ = self._kernel(poses.shape[0], joints=False)
-            posed = kernel.transforms(tree, poses, betas, rh, th, derivatives=False)
-            pfeat = lbs.pose_feature(posed.local_rot(tree)) if self.posedirs is not None else None
-            kp = kernel.points(plan, posed, betas, pfeat)
-            return BodyOutput(vertices=None, joints=posed.joints(tree), keypoints=kp)
+            plans = self._plans(poses.shape[0])
+            posed = kernel.transforms(plans.tree, poses, betas, rh, th, derivatives=False)
+            kp = kernel.points(plans.points, posed, betas, self._pose_feature(posed, plans))
+            return BodyOutput(vertices=None, joints=posed.joints(plans.tree), keypoints=kp)
         rot, joints_rest, wg_rot, wg_t = self._transforms(poses, betas, rh, th)
         mesh = self._mesh
         pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
@@ -338,61 +359,32 @@ class BodyModel:
         """Keypoints (and joints) with analytic derivatives; see :class:`BodyJacobian`."""
         poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
         nj = self.num_joints
-        kernel, tree, points_plan, joints_plan = self._kernel(poses.shape[0], joints)
-        posed = kernel.transforms(tree, poses, betas, rh, th)
-        pfeat = None
-        if self.posedirs is not None:
-            pfeat = lbs.pose_feature(posed.local_rot(tree))
-        kp, d_kp = kernel.points_jacobian(points_plan, posed, betas, pfeat)
-        if self.posedirs is not None:
+        plans = self._plans(poses.shape[0])
+        posed = kernel.transforms(plans.tree, poses, betas, rh, th)
+        pfeat = self._pose_feature(posed, plans)
+        kp, d_kp = kernel.points_jacobian(plans.points, posed, betas, pfeat)
+        if pfeat is not None:
             _, drot = rotvec_to_rotmat_jacobian(poses.reshape(-1, nj, 3))
             d_kp[..., : nj * 3] += jac.corrective_jacobian(
-                self._folded, posed.world_rot(tree), drot, self._pose_blocks
+                self._folded, posed.world_rot(plans.tree), drot, self._pose_blocks
             )
-        d_j = None if joints_plan is None else kernel.points_jacobian(joints_plan, posed, betas)[1]
-        return BodyJacobian(keypoints=kp, d_keypoints=d_kp, joints=posed.joints(tree), d_joints=d_j)
-
-    def _kernel(self, batch: int, joints: bool):
-        """The kernel module for a batch size, its tree plan, its keypoint plan and its
-        joint plan (None unless ``joints``)."""
-        if batch >= _BATCHED_FROM:
-            return (
-                batched,
-                self._batched_tree,
-                self._batched_points,
-                self._batched_joints if joints else None,
-            )
-        return (
-            small_batch,
-            self._small_tree,
-            self._small_points,
-            self._small_joints if joints else None,
+        d_j = kernel.points_jacobian(plans.joints, posed, betas)[1] if joints else None
+        return BodyJacobian(
+            keypoints=kp, d_keypoints=d_kp, joints=posed.joints(plans.tree), d_joints=d_j
         )
 
-    # the two kernels' plans (pose-independent, built on first use)
-    @cached_property
-    def _small_tree(self) -> small_batch.TreePlan:
-        return _cast_plan(small_batch.tree_plan(self._order, self._j0, self._js), self.dtype)
+    def _pose_feature(self, posed: kernel.Posed, plans: _Plans) -> np.ndarray | None:
+        if self.posedirs is None:
+            return None
+        return lbs.pose_feature(posed.local_rot(plans.tree))
 
-    @cached_property
-    def _small_points(self) -> small_batch.PointPlan:
-        return _cast_plan(small_batch.point_plan(self._folded, self._small_tree), self.dtype)
-
-    @cached_property
-    def _small_joints(self) -> small_batch.PointPlan:
-        return _cast_plan(small_batch.point_plan(self._folded_joints, self._small_tree), self.dtype)
-
-    @cached_property
-    def _batched_tree(self) -> batched.TreePlan:
-        return _cast_plan(batched.tree_plan(self._order, self._j0, self._js), self.dtype)
-
-    @cached_property
-    def _batched_points(self) -> batched.PointPlan:
-        return _cast_plan(batched.point_plan(self._folded, self._batched_tree), self.dtype)
-
-    @cached_property
-    def _batched_joints(self) -> batched.PointPlan:
-        return _cast_plan(batched.point_plan(self._folded_joints, self._batched_tree), self.dtype)
+    def _plans(self, batch: int) -> _Plans:
+        """The kernel's plans in the layout for a batch size (built on first use)."""
+        layout = "components" if batch >= _COMPONENTS_FROM else "bodies"
+        plans = self.__dict__.get(f"_plans_{layout}")
+        if plans is None:
+            plans = self.__dict__[f"_plans_{layout}"] = _Plans(self, layout)
+        return plans
 
     def keypoints_jacobian(self, poses, betas, Rh, Th) -> tuple[np.ndarray, np.ndarray]:
         """keypoints (B, 23, 3) and d keypoints / d[poses, betas, Rh, Th] (B, 23, 3, J*3+nb+6)."""
@@ -400,9 +392,11 @@ class BodyModel:
         return out.keypoints, out.d_keypoints
 
     def joints_jacobian(self, poses, betas, Rh, Th) -> tuple[np.ndarray, np.ndarray]:
-        """posed joints (B, J, 3) and their Jacobian (B, J, 3, J*3+nb+6)."""
-        out = self.jacobian(poses, betas, Rh, Th, joints=True)
-        return out.joints, out.d_joints
+        """posed joints (B, J, 3) and their Jacobian (B, J, 3, J*3+nb+6), without keypoints."""
+        poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
+        plans = self._plans(poses.shape[0])
+        posed = kernel.transforms(plans.tree, poses, betas, rh, th)
+        return posed.joints(plans.tree), kernel.points_jacobian(plans.joints, posed, betas)[1]
 
     def zero_params(self, batch: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """All-zero poses, betas, Rh, Th for a batch."""
