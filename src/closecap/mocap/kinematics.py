@@ -1,22 +1,19 @@
-"""Joint-only forward kinematics of a body model, with its analytic Jacobian.
+"""A body model's joint tree and shape-linear rest joints, and its posed joints with
+their analytic Jacobian.
 
 Retargeting fits a model's *joints* to mocap joints, and the posed joints of a
 linear-blend-skinned model (SMPL layout) depend only on the kinematic tree and
 the shaped rest joints, which are linear in the shape coefficients::
 
     J_rest(betas) = J0 + Jdirs @ betas                        (J, 3)
-    A_root = I, q_root = J_root;  A_j = A_p R(theta_j),  q_j = q_p + A_p (J_j - J_p)
     p_j = R(Rh) (q_j - c) + c + Th                            (world, metres)
 
-with ``c`` the rotation centre of the model's ``Rh`` (the origin for the
-EasyMocap convention, or the rest root joint; :func:`rig_from_model` asks the
-model which). Only the public ``forward`` of the body model is used, so any
-model that follows docs/ARCHITECTURE.md works.
-
-Jacobian (``theta_j`` axis-angle of joint j, right-perturbation ``Jr``)::
-
-    d p_k / d theta_j = -[p_k - p_j]x R(Rh) A_j Jr(theta_j)   for k a strict descendant of j
-    d p / d Rh        = -[R(Rh) (q - c)]x Jl(Rh)
+with ``q`` the joints posed in the model frame and ``c`` the rotation centre of the
+model's ``Rh`` (the origin for the EasyMocap convention, or the rest root joint;
+:func:`rig_from_model` asks the model which). Only the public ``forward`` of the body
+model is read, so any model that follows docs/ARCHITECTURE.md works. The posing and
+its Jacobian are :class:`closecap.body.BodyModel`'s, on a model whose vertices are the
+rest joints themselves (:func:`joints_forward`).
 """
 
 from __future__ import annotations
@@ -24,8 +21,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
-from closecap.mocap.so3 import rotvec_to_rotmat, skew, so3_left_jacobian, so3_right_jacobian
+from closecap.body import BodyModel
+from closecap.mocap.so3 import rotvec_to_rotmat
 
 
 @dataclass(frozen=True)
@@ -55,17 +54,6 @@ class JointRig:
     def rest_joints(self, betas: np.ndarray) -> np.ndarray:
         """(J, 3) rest joints for betas (nb,)."""
         return self.J0 + self.Jdirs @ np.asarray(betas, dtype=float)
-
-    def strict_ancestors(self) -> np.ndarray:
-        """(J, J) mask ``M[k, j]`` = 1 when j is a strict ancestor of k."""
-        n = self.num_joints
-        m = np.zeros((n, n))
-        for k in range(n):
-            j = self.parents[k]
-            while j >= 0:
-                m[k, j] = 1.0
-                j = self.parents[j]
-        return m
 
 
 def rig_from_model(model) -> JointRig:
@@ -115,57 +103,46 @@ def joints_forward(
     respect to ``[pose[:, 1:].reshape(B, -1), Rh, Th]``.
     """
     n = rig.num_joints
-    parents = rig.parents
     pose = np.asarray(pose, dtype=float)
     B = pose.shape[0]
-    Rloc = rotvec_to_rotmat(pose[:, 1:])
-    A = np.empty((B, n, 3, 3))
-    q = np.empty((B, n, 3))
-    A[:, 0] = np.eye(3)
-    q[:, 0] = rest[0]
-    bone = rest - rest[np.maximum(parents, 0)]
-    for lvl in _levels(rig)[1:]:
-        p = parents[lvl]
-        A[:, lvl] = A[:, p] @ Rloc[:, lvl - 1]
-        q[:, lvl] = q[:, p] + (A[:, p] @ bone[lvl][..., None])[..., 0]
+    # Rh turns the joint model about its origin: put c there, and c + Th is its Th
     c = rest[0] if rig.rotate_about_root else np.zeros(3)
-    Rg = rotvec_to_rotmat(Rh)
-    rel = (q - c) @ np.swapaxes(Rg, 1, 2)
-    pos = rel + c + np.asarray(Th, dtype=float)[:, None]
+    model = _joint_model(rig, np.asarray(rest, dtype=float) - c)
+    poses = pose.reshape(B, 3 * n).copy()
+    poses[:, :3] = 0.0
+    args = (poses, np.zeros((1, 1)), Rh, np.asarray(Th, dtype=float) + c)
     if not with_jacobian:
-        return pos, None
+        return model.forward(*args).joints, None
+    p, d = model.joints_jacobian(*args)
     rows = np.arange(n) if rows is None else np.asarray(rows)
-    R = len(rows)
-    jac = np.zeros((B, R, 3, 3 * (n - 1) + 6))
-    M = Rg[:, None] @ A[:, 1:] @ so3_right_jacobian(pose[:, 1:])  # (B, J-1, 3, 3), world
-    d = rel[:, rows, None, :] - rel[:, None, 1:, :]  # (B, R, J-1, 3)
-    blocks = -skew(d) @ M[:, None]  # (B, R, J-1, 3, 3)
-    blocks *= _ancestor_mask(rig)[rows][:, 1:, None, None]
-    jac[..., : 3 * (n - 1)] = np.transpose(blocks, (0, 1, 3, 2, 4)).reshape(B, R, 3, -1)
-    jac[..., -6:-3] = -skew(rel[:, rows]) @ so3_left_jacobian(Rh)[:, None]
-    jac[..., -3:] = np.eye(3)
-    return pos, jac
+    d = d[:, rows]  # columns [poses (3J), betas (1), Rh, Th]: drop the root and the beta
+    return p, np.concatenate([d[..., 3 : 3 * n], d[..., -6:]], axis=-1)
 
 
-def _levels(rig: JointRig) -> list[np.ndarray]:
-    key = ("levels", rig.parents.tobytes())
-    lv = _MASKS.get(key)
-    if lv is None:
-        depth = np.zeros(rig.num_joints, int)
-        for j in range(1, rig.num_joints):
-            if rig.parents[j] >= j:
-                raise ValueError("joints must be ordered parents first")
-            depth[j] = depth[rig.parents[j]] + 1
-        lv = _MASKS[key] = [np.flatnonzero(depth == k) for k in range(depth.max() + 1)]
-    return lv
+_JOINT_MODELS: dict = {}  # the few latest joint models (one per clip shape)
 
 
-_MASKS: dict = {}
-
-
-def _ancestor_mask(rig: JointRig) -> np.ndarray:
-    key = rig.parents.tobytes()
-    m = _MASKS.get(key)
-    if m is None:
-        m = _MASKS[key] = rig.strict_ancestors()
-    return m
+def _joint_model(rig: JointRig, rest: np.ndarray) -> BodyModel:
+    """A BodyModel whose vertices are the rest joints ``rest (J, 3)`` (one vertex per
+    joint, weight 1, no shape): its posed joints and their Jacobian are the rig's."""
+    key = (rig.parents.tobytes(), rest.tobytes())
+    model = _JOINT_MODELS.get(key)
+    if model is None:
+        n = rig.num_joints
+        eye = np.eye(n)
+        model = BodyModel(
+            v_template=rest.copy(),
+            shapedirs=np.zeros((n, 3, 1)),
+            posedirs=None,
+            J_regressor=eye,
+            weights=eye,
+            parents=np.asarray(rig.parents, dtype=np.int64),
+            faces=np.zeros((0, 3), dtype=np.int64),
+            keypoint_regressor=sp.csr_matrix((23, n)),
+            joint_names=rig.joint_names,
+            name="joints",
+        )
+        while len(_JOINT_MODELS) >= 8:
+            _JOINT_MODELS.pop(next(iter(_JOINT_MODELS)))
+        _JOINT_MODELS[key] = model
+    return model
