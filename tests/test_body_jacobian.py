@@ -89,7 +89,7 @@ def test_smpl_sized_jacobian_and_wrappers():
 
 
 def test_large_batch_paths_agree_with_single_bodies():
-    """Batches >= 12 go through the components-first kernel (closecap.body.batched); they
+    """Batches >= 12 go through the kernel's components-first layout (closecap.body.kernel); they
     must agree with the one-body (matrix) path, which the finite-difference tests check."""
     model = build_model(make_model_arrays(nv=50, nj=7, nb=3, posedirs=True, seed=14))
     rng = np.random.default_rng(3)
@@ -119,7 +119,7 @@ def test_large_batch_default_model_agrees_with_single_bodies():
 
 @pytest.mark.parametrize("posedirs", [False, True])
 def test_large_batch_keypoints_only_match_the_mesh(posedirs):
-    """Keypoints without the mesh for batches >= 12 (closecap.body.batched.points) equal
+    """Keypoints without the mesh for batches >= 12 (closecap.body.kernel.points, components first) equal
     the regressor applied to the skinned mesh."""
     model = build_model(make_model_arrays(nv=50, nj=7, nb=3, posedirs=posedirs, seed=15))
     x = _random_x(model, 30, np.random.default_rng(4))

@@ -49,8 +49,8 @@ class FoldedPoints:
     joint J). ``th_rows``/``th_vals``: the constant ``Th`` entries (same flattening).
     ``dsum`` (A, P + J + 1) = ``[subtree sums over pairs | -Wsub at column P + joint]``
     gives the pose Jacobian's lever arms ``C_ki - Wsub_ki Gt_i`` from the stacked
-    ``[c; Gt; Th]`` in one product. The kernels that use these tables are
-    :mod:`closecap.body.small_batch` (a few bodies) and :mod:`closecap.body.batched`.
+    ``[c; Gt; Th]`` in one product. :mod:`closecap.body.kernel` arranges these tables
+    for its two memory layouts.
     ``shape_mat`` (K*nb, (J+1)*3) maps the world rotations [Grot_0..Grot_J-1 | R(Rh)]
     to the shape Jacobian (a bone's parent rotation is its parent joint's Grot, or R(Rh)
     for the root: both sums of the derivation share one product);
