@@ -119,11 +119,22 @@ def test_large_batch_default_model_agrees_with_single_bodies():
 
 @pytest.mark.parametrize("posedirs", [False, True])
 def test_large_batch_keypoints_only_match_the_mesh(posedirs):
-    """Keypoints without the mesh for batches >= 12 (closecap.body.kernel.points, components first) equal
-    the regressor applied to the skinned mesh."""
+    """Keypoints without the mesh for batches >= 12 (closecap.body.kernel.points, components
+    first) equal the regressor applied to the skinned mesh."""
     model = build_model(make_model_arrays(nv=50, nj=7, nb=3, posedirs=posedirs, seed=15))
     x = _random_x(model, 30, np.random.default_rng(4))
     fast = model.forward(*_split(model, x), vertices=False)
     full = model.forward(*_split(model, x))
     np.testing.assert_allclose(fast.keypoints, full.keypoints, atol=1e-12)
     np.testing.assert_allclose(fast.joints, full.joints, atol=1e-12)
+
+
+@pytest.mark.parametrize("batch", [1, 20])
+def test_joints_jacobian_alone_equals_the_joint_part_of_jacobian(batch):
+    """joints_jacobian runs the joints' plan without the keypoints (both layouts)."""
+    model = build_model(make_model_arrays(nv=50, nj=7, nb=3, posedirs=True, seed=16))
+    x = _random_x(model, batch, np.random.default_rng(5))
+    both = model.jacobian(*_split(model, x), joints=True)
+    joints, d_j = model.joints_jacobian(*_split(model, x))
+    np.testing.assert_array_equal(joints, both.joints)
+    np.testing.assert_array_equal(d_j, both.d_joints)
