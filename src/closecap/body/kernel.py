@@ -349,12 +349,11 @@ def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
         index[fp.aidx] = np.arange(9 * na)  # the table starts with the 3x3 blocks
         entries = shape_entries(fp, np.arange(nk))  # then (k, beta, component)
         index[entries] = 9 * na + np.arange(len(entries))
-        consts, size = finish_result_index(fp, index, 9 * na + len(entries))
-        return PointPlan(
-            layout=tree.layout,
-            num_points=nk,
-            num_params=ncol,
-            pj=tree.inv[fp.pj],
+        return _point_plan(
+            fp,
+            tree,
+            index,
+            9 * na + len(entries),
             pS=np.ascontiguousarray(fp.pS.T),
             pM=fp.pM[..., 0],
             pW=fp.pW[:, 0, 0],
@@ -362,9 +361,6 @@ def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
             lever=np.concatenate([lever, np.pad(fp.ksum, ((0, 0), (0, nj + 1)))]),
             point_sum=fp.ksum,
             num_slots=na,
-            consts=consts,
-            table_size=size,
-            index=index,
             ai=inv_rh[fp.ai],
             shape_mat=shape_mat,
         )
@@ -398,15 +394,14 @@ def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
         rows = shape_entries(fp, ks)  # table rows (point in group, beta, component)
         index[rows] = nrow + np.arange(len(rows))
         nrow += len(rows)
-    consts, size = finish_result_index(fp, index, nrow)
     by_component = lambda a: np.ascontiguousarray(  # noqa: E731  rows (pair, c) -> (c, pair)
         a.reshape(npair, 3, -1).transpose(1, 0, 2).reshape(3 * npair, -1)
     )
-    return PointPlan(
-        layout=tree.layout,
-        num_points=nk,
-        num_params=ncol,
-        pj=tree.inv[fp.pj],
+    return _point_plan(
+        fp,
+        tree,
+        index,
+        nrow,
         pS=by_component(fp.pS),
         pM=np.ascontiguousarray(fp.pM[..., 0].T[:, :, None]),
         pW=fp.pW[:, 0].copy(),
@@ -414,11 +409,23 @@ def point_plan(fp: FoldedPoints, tree: TreePlan) -> PointPlan:
         lever=sp.csr_matrix(lever_grid),
         point_sum=sp.csr_matrix(fp.ksum),
         num_slots=nslot,
+        slot_groups=tuple(slot_groups),
+        shape_groups=tuple(groups),
+    )
+
+
+def _point_plan(fp: FoldedPoints, tree: TreePlan, index: np.ndarray, start: int, **arrays):
+    """The plan, once the layout's arrays are made and its table filled up to ``start``."""
+    consts, size = finish_result_index(fp, index, start)
+    return PointPlan(
+        layout=tree.layout,
+        num_points=fp.num_points,
+        num_params=fp.num_params,
+        pj=tree.inv[fp.pj],
         consts=consts,
         table_size=size,
         index=index,
-        slot_groups=tuple(slot_groups),
-        shape_groups=tuple(groups),
+        **arrays,
     )
 
 
