@@ -29,6 +29,7 @@ COMMAND_MODULES: list[str] = [
     "closecap.commands.fit",
     "closecap.commands.synth",
     "closecap.commands.bench",
+    "closecap.commands.eval",
     "closecap.commands.body",
 ]
 

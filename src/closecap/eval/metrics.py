@@ -12,27 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-MM = 1000.0
+# The Shelf tables live in io.joint_maps (with every other joint correspondence).
+from closecap.io.joint_maps import COCO_TO_SHELF12, SHELF14_NAMES  # noqa: F401
 
-# Shelf/Campus 14-joint layout used by the common evaluation code (mvpose, VoxelPose).
-SHELF14_NAMES: tuple[str, ...] = (
-    "right_ankle",
-    "right_knee",
-    "right_hip",
-    "left_hip",
-    "left_knee",
-    "left_ankle",
-    "right_wrist",
-    "right_elbow",
-    "right_shoulder",
-    "left_shoulder",
-    "left_elbow",
-    "left_wrist",
-    "bottom_head",
-    "top_head",
-)
-# COCO index of Shelf joints 0..11 (COCO-17 order, which COCO23 starts with).
-COCO_TO_SHELF12: tuple[int, ...] = (16, 14, 12, 11, 13, 15, 10, 8, 6, 5, 7, 9)
+MM = 1000.0
 
 # The nine real limbs of the protocol plus the torso (hip centre - bottom head), which
 # the evaluation code adds as a tenth part.

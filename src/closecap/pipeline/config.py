@@ -49,6 +49,8 @@ class ExportOptions:
     """What the export stage writes into the output folder.
 
     glb: animated scene ``scene.glb``. bvh: one ``bvh/person_<id>.bvh`` each.
+    trc, c3d: one ``trc/person_<id>.trc`` / ``c3d/person_<id>.c3d`` of the 3D keypoints each
+    (C3D needs the ``export-c3d`` extra).
     npz: one ``people/person_<id>.npz`` each (whole sequence). meshes: "none", "obj"
     or "ply" (one mesh per person per frame in ``meshes/``). overlays: "none",
     "thumbs" (a few frames per view) or "all" (every frame of every view, plus one
@@ -58,6 +60,8 @@ class ExportOptions:
 
     glb: bool = True
     bvh: bool = True
+    trc: bool = True
+    c3d: bool = True
     npz: bool = True
     meshes: str = "none"
     overlays: str = "thumbs"

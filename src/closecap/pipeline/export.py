@@ -1,4 +1,4 @@
-"""The export stage: scene.glb, BVH, per-person npz, meshes, pictures and report.html."""
+"""The export stage: scene.glb, BVH, TRC, C3D, per-person npz, meshes, pictures and report.html."""
 
 from __future__ import annotations
 
@@ -11,8 +11,10 @@ import numpy as np
 from closecap.calib.plot import draw_rig, rig_up_axis
 from closecap.errors import CloseCapError
 from closecap.export import PersonAnimation, write_bvh, write_obj, write_ply
+from closecap.export.c3d import c3d_available, write_c3d
 from closecap.export.gltf import build_glb
 from closecap.export.rotations import rotation_between
+from closecap.export.trc import trc_rotation, write_trc
 from closecap.io.atomic import atomic_write_bytes, atomic_write_npz
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.sequence import PersonSequence, gather_sequence
@@ -131,6 +133,7 @@ def stage_export(
                 reprojection_px=p.reprojection_px,
                 fps=np.array(fps),
             )
+    notes += _write_markers(out, people, kps, fps, up, opts, result)
     if opts.bvh and people:
         result.outputs["bvh"] = str(out / "bvh")
     if opts.npz and people:
@@ -212,6 +215,39 @@ def stage_export(
                 notes=notes,
             ),
         )
+
+
+def _write_markers(out: Path, people, kps, fps: float, up, opts, result) -> list[str]:
+    """``trc/person_<id>.trc`` and ``c3d/person_<id>.c3d`` of each person's keypoints over
+    the frames from its first to its last (Y up, :func:`closecap.export.trc.trc_rotation`).
+    Returns notes for the report (C3D skipped)."""
+    want_c3d = opts.c3d and bool(people)
+    notes = []
+    if want_c3d and not c3d_available():
+        want_c3d = False
+        msg = "c3d/ not written: the c3d package is missing (pip install 'closecap[export-c3d]')"
+        log.warning(msg)
+        notes.append(msg)
+    R = trc_rotation(up)
+    for p in people:
+        idx = np.flatnonzero(p.present)
+        if not len(idx):
+            continue
+        span = slice(idx[0], idx[-1] + 1)
+        frames = np.asarray(p.frames)[span]
+        if opts.trc:
+            write_trc(out / "trc" / f"person_{p.id}.trc", frames, kps[p.id][span], fps, R)
+            result.outputs["trc"] = str(out / "trc")
+        if want_c3d:
+            if len(frames) > 1 and not (np.diff(frames) == 1).all():
+                msg = "c3d/ not written: the frames are not consecutive"
+                log.warning(msg)
+                notes.append(msg)
+                want_c3d = False
+                continue
+            write_c3d(out / "c3d" / f"person_{p.id}.c3d", frames, kps[p.id][span], fps, R)
+            result.outputs["c3d"] = str(out / "c3d")
+    return notes
 
 
 def _fps(paths: list[Path] | None, cams) -> float:
