@@ -91,7 +91,9 @@ def test_eval_writes_and_reads_own_trc(run_dir, capsys):
         "person_0.trc",
         "person_1.trc",
     ]
-    assert len(list((run_dir / "c3d").glob("*.c3d"))) == 2
+    from closecap.export.c3d import c3d_available
+
+    assert len(list((run_dir / "c3d").glob("*.c3d"))) == (2 if c3d_available() else 0)
     res = evaluate_run(read_prediction(run_dir), read_ground_truth(run_dir / "trc"))
     assert [r["pred_id"] for r in res["people"]] == [0, 1]
     assert all(r["mpjpe"] < 1e-3 for r in res["people"])  # mm

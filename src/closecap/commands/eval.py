@@ -30,30 +30,41 @@ def register(subparsers) -> None:
         "synth gt.npz, Shelf/Campus actorsGT.mat, CMU Panoptic hdPose3d JSON or Pose2Sim .trc.",
     )
     p.add_argument("run", type=Path, metavar="OUT", help="output folder of closecap run")
-    p.add_argument("--gt", type=Path, required=True, help="ground-truth file or folder")
+    p.add_argument(
+        "--gt", type=Path, required=True, metavar="FILE", help="ground-truth file or folder"
+    )
     p.add_argument(
         "--format",
         choices=("auto", "synth", "shelf", "panoptic", "trc"),
         default="auto",
         help="ground-truth format (auto: by extension, then content)",
     )
-    p.add_argument("--out", type=Path, help="also write the result as JSON to this file")
     p.add_argument(
-        "--pck", default="50,150", help="PCK thresholds in mm, comma-separated (default 50,150)"
+        "--out", type=Path, metavar="FILE.json", help="also write the result as JSON to this file"
+    )
+    p.add_argument(
+        "--pck",
+        default="50,150",
+        metavar="MM,MM",
+        help="PCK thresholds in mm, comma-separated (default 50,150)",
     )
     p.add_argument(
         "--id-gate",
         type=float,
+        metavar="M",
         default=0.5,
         help="metres: a prediction farther than this is another person (default 0.5)",
     )
     p.add_argument(
         "--frame-offset",
         type=int,
+        metavar="N",
         default=0,
         help="added to the ground truth's frame numbers to get the run's (default 0)",
     )
-    p.add_argument("--frames", help="score only run frames START:STOP (STOP exclusive)")
+    p.add_argument(
+        "--frames", metavar="START:STOP", help="score only run frames START:STOP (STOP exclusive)"
+    )
     p.add_argument(
         "--trc-axes",
         choices=("pose2sim", "none"),
@@ -61,7 +72,9 @@ def register(subparsers) -> None:
         help="pose2sim: undo Pose2Sim's Z-up to Y-up turn of .trc files; none: keep",
     )
     p.add_argument(
-        "--model", help="body model of the run, for PVE (default: the one in OUT/manifest.json)"
+        "--model",
+        metavar="PATH",
+        help="body model of the run, for PVE (default: the one in OUT/manifest.json)",
     )
     p.set_defaults(func=main)
 

@@ -40,7 +40,12 @@ from scipy.optimize import linear_sum_assignment
 
 from closecap.errors import InputError
 from closecap.eval.groundtruth import GroundTruth
-from closecap.eval.identity import IdentityFrame, _frame_match, identity_scores
+from closecap.eval.identity import (
+    IdentityFrame,
+    _frame_match,
+    identity_scores,
+    keypoint_distance_matrix,
+)
 from closecap.eval.metrics import coco_to_shelf14, mpjpe, pa_mpjpe, pck, pcp_shelf
 from closecap.eval.tables import markdown_table
 from closecap.io.easymocap import KEYPOINTS3D_DIR, read_keypoints3d_frame
@@ -64,7 +69,7 @@ class Prediction:
     params: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
 
 
-def _frame_number(path: Path) -> int:
+def _number_in_name(path: Path) -> int:
     nums = re.findall(r"\d+", path.stem)
     if not nums:
         raise InputError("file name has no frame number", path=path, fix="name it like 000012.json")
@@ -76,7 +81,7 @@ def _read_people_npz(folder: Path) -> dict[int, dict[str, np.ndarray]]:
     for f in natural_sorted(folder.glob("person_*.npz"), key=lambda p: p.name):
         try:
             with np.load(f, allow_pickle=False) as z:
-                out[_frame_number(f)] = {k: np.asarray(z[k]) for k in z.files}
+                out[_number_in_name(f)] = {k: np.asarray(z[k]) for k in z.files}
         except (OSError, ValueError) as err:
             raise InputError(f"cannot read ({err})", path=f, fix="rerun closecap run") from err
     return out
@@ -89,7 +94,7 @@ def read_prediction(out: str | Path) -> Prediction:
     params = _read_people_npz(out / "people") if (out / "people").is_dir() else {}
     if kdir.is_dir() and any(kdir.glob("*.json")):
         files = natural_sorted(kdir.glob("*.json"), key=lambda p: p.name)
-        frames = [_frame_number(f) for f in files]
+        frames = [_number_in_name(f) for f in files]
         docs = [read_keypoints3d_frame(f) for f in files]
         ids = sorted({i for d in docs for i in d})
         kp = np.full((len(files), len(ids), 23, 3), np.nan)
@@ -149,15 +154,6 @@ def _pve(pred: Prediction, gt: GroundTruth, g: int, pid: int, f_gt, f_pred, mode
     return float(np.concatenate(errs).mean() * 1000.0)
 
 
-def _pair_distances(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
-    """(F, Pg, Pp) mean distance over the joints both have; NaN where none in common."""
-    d = np.linalg.norm(gt[:, :, None] - pred[:, None], axis=-1)  # (F, Pg, Pp, K)
-    ok = np.isfinite(d)
-    n = ok.sum(-1)
-    s = np.where(ok, d, 0.0).sum(-1)
-    return np.where(n > 0, s / np.maximum(n, 1), np.nan)
-
-
 def evaluate_run(
     pred: Prediction,
     gt: GroundTruth,
@@ -187,7 +183,8 @@ def evaluate_run(
     P = pred.keypoints[ip]  # (F, Pp, 23, 3)
     if gt.space == "shelf14":
         P = coco_to_shelf14(P)
-    D = _pair_distances(G, P)  # (F, Pg, Pp)
+    # (F, Pg, Pp) mean distance over the joints both have; inf where they share none
+    D = np.stack([keypoint_distance_matrix(g, p) for g, p in zip(G, P, strict=True)])
     gt_present = np.isfinite(G).all(-1).any(-1)  # (F, Pg)
     pred_present = np.isfinite(P).all(-1).any(-1)  # (F, Pp)
 
@@ -205,7 +202,7 @@ def evaluate_run(
     for t in range(len(common)):
         gi = np.flatnonzero(gt_present[t])
         pi = np.flatnonzero(pred_present[t])
-        dist = np.where(np.isnan(D[t][np.ix_(gi, pi)]), np.inf, D[t][np.ix_(gi, pi)])
+        dist = D[t][np.ix_(gi, pi)]
         fr = IdentityFrame(gi, pi, dist)
         id_frames.append(fr)
         per_frame.append(dict(_frame_match(fr, id_gate_m)))
