@@ -114,31 +114,38 @@ def sequence_penetration(scene, model, every: int = 5) -> tuple[float, float]:
 
 
 class TermTimer:
-    """CPU time spent in ``FitProblem._collisions`` while active (the interpenetration
-    term's own cost, measured directly rather than as a difference of two runs)."""
+    """CPU time spent in the interpenetration terms (``cost`` and ``add`` of the classes
+    of ``closecap.fit.interpenetration``) while active: the term's own cost, measured
+    directly rather than as a difference of two runs."""
 
     def __init__(self):
         self.cpu = 0.0
+        self._orig = []
 
-    def __enter__(self):
-        from closecap.fit.problem import FitProblem
-
-        self._orig = orig = FitProblem._collisions
-
-        def timed(problem, *args, **kwargs):
+    def _wrap(self, orig):
+        def timed(*args, **kwargs):
             c = time.process_time()
             try:
-                return orig(problem, *args, **kwargs)
+                return orig(*args, **kwargs)
             finally:
                 self.cpu += time.process_time() - c
 
-        FitProblem._collisions = timed
+        return timed
+
+    def __enter__(self):
+        # here, not at the top: a --baseline worker runs an older closecap.fit without it
+        from closecap.fit import interpenetration
+
+        for cls in (interpenetration.SurfaceContacts, interpenetration.SphereCollisions):
+            for name in ("cost", "add"):
+                self._orig.append((cls, name, getattr(cls, name)))
+                setattr(cls, name, self._wrap(getattr(cls, name)))
         return self
 
     def __exit__(self, *exc):
-        from closecap.fit.problem import FitProblem
-
-        FitProblem._collisions = self._orig
+        for cls, name, orig in self._orig:
+            setattr(cls, name, orig)
+        self._orig = []
         return False
 
 
@@ -435,7 +442,7 @@ def main(argv=None) -> int:
 
     lines += [
         "",
-        "Interpenetration term's own CPU time (`FitProblem._collisions`, timed "
+        "Interpenetration term's own CPU time (`closecap.fit.interpenetration`, timed "
         "inside the same runs), ms per person-frame: "
         + ", ".join(
             f"{name} {r['collision_cpu_ms_per_person_frame']:.2f}"

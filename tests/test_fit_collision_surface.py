@@ -6,9 +6,8 @@ from test_fit_support import stick_body_model
 
 from closecap.body import load_body_model
 from closecap.eval.penetration import penetration_depths, vertex_normals
-from closecap.fit import contact
-from closecap.fit import problem as problem_module
-from closecap.fit.config import FitConfig, Stage
+from closecap.fit import contact, interpenetration
+from closecap.fit.config import ContactConfig, FitConfig, Stage, TemporalConfig
 from closecap.fit.contact_resolve import SeparationConfig, separate_bodies
 from closecap.fit.problem import FitProblem, Unit
 
@@ -171,25 +170,22 @@ def test_problem_uses_the_surface_and_its_gradient(model, monkeypatch):
     units = [
         Unit(p, 0, np.zeros((0, K, 2)), np.zeros((0, K)), np.zeros(0), betas[p]) for p in range(2)
     ]
-    cfg = FitConfig(temporal_pose_weight=0.0, temporal_trans_weight=0.0)
+    cfg = FitConfig(temporal=TemporalConfig(pose_weight=0.0, trans_weight=0.0))
     stage = Stage(0.0, 0.0, data_weight=0.0)
 
-    class NoPrior:
-        def residuals_and_jacobian(self, pose_body):
-            return np.zeros((len(pose_body), 0)), np.zeros((len(pose_body), 0, 69))
-
-    prob = FitProblem(model, rig, NoPrior(), units, cfg, pairs=[(0, 1)])
-    assert prob._use_surface()
+    prob = FitProblem(model, rig, None, units, cfg, pairs=[(0, 1)])
+    term = prob.term("collision")
+    assert isinstance(term, interpenetration.SurfaceContacts)
     x = prob.pack(poses[:, 3:], Rh, Th)
     cost, H, g = prob.evaluate(x, stage)
     assert cost > 0
-    D = prob.D
+    D = prob.layout.D
     h = 1e-7
     scale = np.abs(g).max()
     assert scale > 1.0
     for u in range(2):
         for c in range(3):
-            i = u * prob.block + D + 3 + c
+            i = u * prob.layout.block + D + 3 + c
             xp, xm = x.copy(), x.copy()
             xp[i] += h
             xm[i] -= h
@@ -200,31 +196,28 @@ def test_problem_uses_the_surface_and_its_gradient(model, monkeypatch):
     c_lin = prob.evaluate(apart, stage)[0]
     for z in (x, apart):  # the cost alone (no normal equations) is the same
         assert prob.cost(z, stage) == pytest.approx(prob.evaluate(z, stage)[0], rel=1e-12)
-    ((r0, Ja, Jb, _),) = prob._contact_rows([(0, 1)], x)
-    r = (
-        r0
-        + Ja @ (prob._local(apart, 0) - prob._local(x, 0))
-        + Jb @ (prob._local(apart, 1) - prob._local(x, 1))
-    )
+    ((r0, Ja, Jb, _),) = term.contact_rows([(0, 1)], x)
+    local = prob.layout.local
+    r = r0 + Ja @ (local(apart, 0) - local(x, 0)) + Jb @ (local(apart, 1) - local(x, 1))
     np.testing.assert_allclose(c_lin, 0.5 * np.sum(np.maximum(r, 0) ** 2), rtol=1e-9)
     # with several linearisations allowed, a move beyond the slack finds the contacts
     # again: the cost of a fresh problem there
-    monkeypatch.setattr(problem_module, "MAX_LINEARISATIONS", 3)
-    relin = FitProblem(model, rig, NoPrior(), units, cfg, pairs=[(0, 1)])
+    monkeypatch.setattr(interpenetration, "MAX_LINEARISATIONS", 3)
+    relin = FitProblem(model, rig, None, units, cfg, pairs=[(0, 1)])
     relin.evaluate(x, stage)
-    fresh = FitProblem(model, rig, NoPrior(), units, cfg, pairs=[(0, 1)])
+    fresh = FitProblem(model, rig, None, units, cfg, pairs=[(0, 1)])
     np.testing.assert_allclose(
         relin.evaluate(apart, stage)[0], fresh.evaluate(apart, stage)[0], rtol=1e-12
     )
-    assert len(relin._contact_lins) == 2
+    assert len(relin.term("collision").linearisations) == 2
     # 3 m apart: gated out
     far = prob.pack(poses[:, 3:], Rh, Th + np.array([[0, 0, 0], [0, -3.0, 0]]))
     cost, H, g = prob.evaluate(far, stage)
     assert cost == 0.0 and not g.any()
     # sphere proxy on request, and for meshless models
-    assert not FitProblem(
-        model, rig, NoPrior(), units, FitConfig(collision_proxy="spheres"), pairs=[(0, 1)]
-    )._use_surface()
+    spheres = FitConfig(contact=ContactConfig(proxy="spheres"))
+    sphere_term = FitProblem(model, rig, None, units, spheres, pairs=[(0, 1)]).term("collision")
+    assert isinstance(sphere_term, interpenetration.SphereCollisions)
     assert not contact.has_surface(stick_body_model())
 
 
@@ -253,7 +246,7 @@ def test_config_rejects_unknown_proxy():
     from closecap.errors import CloseCapError
 
     with pytest.raises(CloseCapError):
-        FitConfig(collision_proxy="boxes")
+        FitConfig(contact=ContactConfig(proxy="boxes"))
 
 
 def test_proxy_with_pose_correctives_follows_the_mesh():
@@ -283,12 +276,8 @@ def test_surface_rows_with_free_shapes_and_three_people(model):
     poses = np.concatenate([poses, poses[:1]])
     Rh = np.concatenate([Rh, Rh[:1]])
     Th = np.concatenate([Th, Th[:1] + [3.0, 0, 0]])
-    cfg = FitConfig(temporal_pose_weight=0.0, temporal_trans_weight=0.0)
+    cfg = FitConfig(temporal=TemporalConfig(pose_weight=0.0, trans_weight=0.0))
     stage = Stage(0.0, 0.0, data_weight=0.0)
-
-    class NoPrior:
-        def residuals_and_jacobian(self, pose_body):
-            return np.zeros((len(pose_body), 0)), np.zeros((len(pose_body), 0, 69))
 
     def problem(order, free):
         units = [
@@ -304,9 +293,7 @@ def test_surface_rows_with_free_shapes_and_three_people(model):
             for p in order
         ]
         pairs = [(0, 1), (0, 2), (1, 2)]
-        return FitProblem(
-            model, None, NoPrior(), units, cfg, num_shape_groups=int(free), pairs=pairs
-        )
+        return FitProblem(model, None, None, units, cfg, num_shape_groups=int(free), pairs=pairs)
 
     fast = problem([0, 1, 2], False)  # the touching pair is adjacent: fast path
     slow = problem([0, 2, 1], False)  # ... now it is the pair (0, 2): general path
@@ -316,7 +303,7 @@ def test_surface_rows_with_free_shapes_and_three_people(model):
     cf, Hf, gf = fast.evaluate(x, stage)
     cs, Hs, gs = slow.evaluate(xs, stage)
     assert cf > 0 and cs == pytest.approx(cf, rel=1e-12)
-    k = fast.block
+    k = fast.layout.block
     idx = np.concatenate([np.arange(u * k, (u + 1) * k) for u in perm])
     np.testing.assert_allclose(Hs, Hf[np.ix_(idx, idx)], rtol=1e-9, atol=1e-9 * np.abs(Hf).max())
     np.testing.assert_allclose(gs, gf[idx], rtol=1e-9, atol=1e-9 * np.abs(gf).max())

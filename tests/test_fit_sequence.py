@@ -12,7 +12,7 @@ from test_fit_support import (
 
 from closecap.fit import FitConfig, fit_sequence
 from closecap.fit.collision import max_overlap, model_radii
-from closecap.fit.terms import GaussianPosePrior
+from closecap.fit.energy import GaussianPosePrior
 from closecap.types import FrameBodies
 
 PRIOR = GaussianPosePrior(69, 0.5)
@@ -93,13 +93,13 @@ def test_a_disagreeing_view_is_down_weighted(model):
 
     frames, truth = make_tracks(model, cams, {0: seq}, rng, noise_px=1.5, corrupt=corrupt)
     base = dict(shape_window=2, shape_samples=2, collision_weight=0.0)
-    robust = list(fit_sequence(frames, cams, model, FitConfig(**base), prior=PRIOR))
+    robust = list(fit_sequence(frames, cams, model, FitConfig().updated(**base), prior=PRIOR))
     naive = list(
         fit_sequence(
             frames,
             cams,
             model,
-            FitConfig(view_robust=False, sigma_rel=None, sigma_px=1e4, **base),
+            FitConfig().updated(view_robust=False, sigma_rel=None, sigma_px=1e4, **base),
             prior=PRIOR,
         )
     )
@@ -126,7 +126,7 @@ def test_collision_keeps_close_bodies_apart(model):
     true_overlap = max_overlap(truth[0][0], truth[1][0], radii=radii)
     res = {}
     for w in (0.0, 2e6):
-        cfg = FitConfig(
+        cfg = FitConfig().updated(
             collision_weight=w,
             shape_window=1,
             shape_samples=1,

@@ -3,17 +3,23 @@ import pytest
 from scipy.optimize import least_squares
 from test_fit_support import project, random_pose, ring_cameras, stick_body_model
 
-from closecap.fit.config import FitConfig, Stage
+from closecap.fit.config import FLAT_KEYS, ContactConfig, FitConfig, Stage, TemporalConfig
+from closecap.fit.energy import (
+    GaussianPosePrior,
+    JointLimitTerm,
+    NormalEquations,
+    Point,
+    ResidualPosePrior,
+    joint_limit_prior,
+)
 from closecap.fit.frame import fit_from_scratch, prepare_person
 from closecap.fit.problem import FitProblem, Unit
 from closecap.fit.terms import (
-    GaussianPosePrior,
     Rig,
     dense_reprojection,
     push_through,
     reduce_to_keypoints,
     reprojection_blocks,
-    select_joint_limits,
 )
 from closecap.types import TrackedPerson
 
@@ -72,7 +78,10 @@ def test_problem_gradient_is_cost_gradient(model):
     """g of the assembled problem (data, priors, temporal, shared shape, collision) = d cost."""
     rng = np.random.default_rng(2)
     cams, person, kp, (pose, betas, Rh, Th) = _scene(model, rng)
-    cfg = FitConfig(temporal_pose_weight=30.0, temporal_trans_weight=500.0, collision_weight=1e4)
+    cfg = FitConfig(
+        temporal=TemporalConfig(pose_weight=30.0, trans_weight=500.0),
+        contact=ContactConfig(weight=1e4),
+    )
     p = prepare_person(person, 0, cams, cfg)
     skel = person.keypoints3d.copy()
     skel[3] = [np.nan, np.nan, np.nan, 0.0]  # a missing joint
@@ -92,7 +101,7 @@ def test_problem_gradient_is_cost_gradient(model):
         ),
         Unit(1, 0, p.obs, p.conf, p.sigma, np.zeros(4), shape_group=0),
     ]
-    limits = select_joint_limits(model, cfg.joint_limit_weight)
+    limits = joint_limit_prior(model, cfg.prior.joint_limit_weight)
     assert limits is not None
     prob = FitProblem(
         model,
@@ -150,13 +159,14 @@ def test_cost_alone_matches_evaluate_with_a_mixture_prior(model):
             return self.inner.residuals_and_jacobian(pose_body)
 
     units = [Unit(0, 0, p.obs, p.conf, p.sigma, betas)]
-    prob = FitProblem(model, Rig.from_cameras(cams), ResidualPrior(), units, cfg)
+    prior = ResidualPosePrior(ResidualPrior())
+    prob = FitProblem(model, Rig.from_cameras(cams), prior, units, cfg)
     x = prob.pack(pose[None, 3:] + 0.2, Rh[None], Th[None])
     stage = Stage(57.4, 5.0)
     cost = prob.evaluate(x, stage)[0]
     assert prob.cost(x, stage) == pytest.approx(cost, rel=1e-12)
     prior_part = 0.5 * 57.4 * float(np.sum((x[:69] / 0.3) ** 2))
-    data_only = FitProblem(model, Rig.from_cameras(cams), ResidualPrior(), units, cfg)
+    data_only = FitProblem(model, Rig.from_cameras(cams), prior, units, cfg)
     assert data_only.cost(x, Stage(0.0, 5.0)) == pytest.approx(cost - prior_part, rel=1e-9)
 
 
@@ -205,19 +215,26 @@ def test_scratch_fit_matches_scipy_least_squares(model):
 
 
 def test_joint_limit_rows_match_the_body_prior(model):
-    limits = select_joint_limits(model, 1.0)
+    limits = joint_limit_prior(model, 1.0)
     rng = np.random.default_rng(4)
     pose_body = rng.normal(0, 0.8, (3, 69))
     prob = FitProblem(
         model,
         Rig.from_cameras(ring_cameras(2)),
         GaussianPosePrior(69),
-        [Unit(0, 0, np.zeros((2, 23, 2)), np.zeros((2, 23)), np.ones(2), np.zeros(4))],
+        [
+            Unit(u, 0, np.zeros((2, 23, 2)), np.zeros((2, 23)), np.ones(2), np.zeros(4))
+            for u in range(3)
+        ],
         FitConfig(),
         joint_limits=limits,
     )
-    Hu, gu = np.zeros((3, 79, 79)), np.zeros((3, 79))
-    cost = prob._joint_limits(pose_body, Hu, gu, 50.0)
+    term = prob.term("joint_limits")
+    assert isinstance(term, JointLimitTerm)
+    ne = NormalEquations(prob.layout)
+    Hu, gu = ne.local()
+    blocks = np.concatenate([pose_body, np.zeros((3, 6))], axis=1)
+    cost = term.add(Point(blocks.reshape(-1), blocks, pose_body, None, None), 50.0, ne)
     poses = np.concatenate([np.zeros((3, 3)), pose_body], axis=1)
     r, J = limits.residuals_and_jacobian(poses)
     J = J[:, :, 3:]
@@ -229,6 +246,27 @@ def test_joint_limit_rows_match_the_body_prior(model):
     np.testing.assert_allclose(gu[:, :69], 50.0 * np.einsum("brd,br->bd", J, r), atol=1e-12)
 
 
+def test_shape_prior_rows(model):
+    """Eq. 9's lambda_beta |beta|^2 (energy.ShapePrior, the one shape prior): rows
+    sqrt(lambda_beta) beta on the free shape block, nothing on a fixed shape."""
+    units = [
+        Unit(0, 0, np.zeros((0, 23, 2)), np.zeros((0, 23)), np.zeros(0), np.zeros(4), shape_group=0)
+    ]
+    prob = FitProblem(model, None, None, units, FitConfig(), num_shape_groups=1)
+    b = np.array([1.0, -2.0, 0.5, 0.25])
+    x = prob.pack(np.zeros((1, 69)), np.zeros((1, 3)), np.array([[0.0, 0.0, 3.0]]), b[None])
+    stage = Stage(0.0, 5.0, data_weight=0.0)
+    cost, H, g = prob.evaluate(x, stage)
+    assert cost == pytest.approx(0.5 * 5.0 * np.sum(b * b), rel=1e-12)
+    assert prob.cost(x, stage) == pytest.approx(cost, rel=1e-12)
+    np.testing.assert_allclose(H[-4:, -4:], 5.0 * np.eye(4))
+    np.testing.assert_allclose(g[-4:], 5.0 * b)
+    assert not H[:-4].any() and not g[:-4].any()
+    fixed_unit = Unit(0, 0, np.zeros((0, 23, 2)), np.zeros((0, 23)), np.zeros(0), b)
+    fixed = FitProblem(model, None, None, [fixed_unit], FitConfig())
+    assert fixed.term("shape_prior") is None
+
+
 def test_data_weights_follow_replaced_view_weights(model):
     """FitProblem.weights() is remembered between evaluations but follows new view weights."""
     rng = np.random.default_rng(5)
@@ -237,13 +275,29 @@ def test_data_weights_follow_replaced_view_weights(model):
     p = prepare_person(person, 0, cams, cfg)
     unit = Unit(0, 0, p.obs, p.conf, p.sigma, betas)
     prob = FitProblem(model, Rig.from_cameras(cams), GaussianPosePrior(69, 0.5), [unit], cfg)
-    w0 = prob.weights()
-    assert prob.weights() is w0
+    w0 = prob.data.weights()
+    assert prob.data.weights() is w0
     np.testing.assert_array_equal(w0[0], p.conf)
     unit.view_weight = np.where(np.arange(len(cams)) == 1, 0.25, 1.0)
-    w1 = prob.weights()
+    w1 = prob.data.weights()
     np.testing.assert_allclose(w1[0, 1], 0.25 * p.conf[1])
     np.testing.assert_array_equal(w1[0, 0], p.conf[0])
     x = prob.pack(pose[None, 3:], Rh[None], Th[None])
     prob.update_view_weights(x + 0.1)  # new arrays: weights again
-    assert prob.weights() is not w1
+    assert prob.data.weights() is not w1
+
+
+def test_config_groups_and_their_flat_names():
+    """Every group field has one flat name; updated() and for_mode() take either form,
+    flat() gives them back."""
+    assert len({v for v in FLAT_KEYS.values()}) == len(FLAT_KEYS)
+    cfg = FitConfig.for_mode("paper", collision_proxy="spheres", shape_window=3)
+    assert cfg.contact.proxy == "spheres" and cfg.contact.weight == 0.0 and cfg.shape_window == 3
+    assert cfg.robust.sigma_rel is None and cfg.prior.pose == "auto"
+    flat = cfg.flat()
+    assert flat["collision_proxy"] == "spheres" and "contact" not in flat
+    back = FitConfig().updated(**{k: flat[k] for k in FLAT_KEYS}, mode="paper")
+    assert back.robust == cfg.robust and back.contact == cfg.contact
+    assert FitConfig().updated(contact=ContactConfig(weight=1.0)).contact.margin == 0.0
+    with pytest.raises(TypeError):
+        FitConfig().updated(collision=1.0)

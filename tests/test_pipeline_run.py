@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from closecap import cli
+from closecap.errors import InputError
 from closecap.eval import rigs, synth
 from closecap.eval.toybody import _arrays, toy_body_model
 from closecap.io.easymocap import read_smpl_frame
@@ -309,13 +310,38 @@ meshes = "ply"
         ["run", "--config", str(cfgf), "--track-mode", "geometric"]
     )
     cfg = build_config(args)
-    assert cfg.track.mode == "geometric" and cfg.fit.sigma_px == 50.0
+    assert cfg.track.mode == "geometric" and cfg.fit.robust.sigma_px == 50.0
     assert cfg.export.meshes == "ply" and cfg.keypoints == scene_dir / "keypoints"
     bad = tmp_path / "bad.toml"
     bad.write_text("[fit]\nsigma = 3\n")
     with pytest.raises(Exception) as info:
         build_config(cli.build_parser().parse_args(["run", "--config", str(bad)]))
     assert "sigma" in str(info.value) and "bad.toml" in str(info.value)
+
+
+def test_fit_section_maps_flat_keys_and_group_tables(tmp_path):
+    """[fit]: the flat keys users write (FLAT_KEYS) and [fit.GROUP] tables reach the
+    nested FitConfig; a wrong type names the key and the file."""
+    from closecap.fit import FitConfig
+    from closecap.pipeline.config import apply_fit_section, read_toml
+
+    cfgf = tmp_path / "fit.toml"
+    cfgf.write_text(
+        "[fit]\ncollision_weight = 0\nview_robust = false\nshape_window = 5\n"
+        "[fit.temporal]\npose_weight = 10\n"
+    )
+    fit = apply_fit_section(FitConfig.for_mode(), read_toml(cfgf)["fit"], cfgf)
+    assert fit.contact.weight == 0.0 and isinstance(fit.contact.weight, float)
+    assert fit.robust.views is False and fit.shape_window == 5
+    assert fit.temporal.pose_weight == 10.0 and fit.temporal.trans_weight == 2.0e4
+    assert fit == FitConfig().updated(
+        collision_weight=0.0, view_robust=False, shape_window=5, temporal_pose_weight=10.0
+    )
+    for bad in ("[fit]\njoint_limit_weight = 'x'\n", "[fit]\ncontact = 3\n"):
+        cfgf.write_text(bad)
+        with pytest.raises(InputError) as info:
+            apply_fit_section(FitConfig(), read_toml(cfgf)["fit"], cfgf)
+        assert "fit.toml" in str(info.value)
 
 
 def test_example_config_parses():

@@ -1,4 +1,4 @@
-"""Pose / shape / joint-limit priors: exact values, residual forms, Jacobians, files, evidence."""
+"""Pose and joint-limit priors: exact values, residual forms, Jacobians, files, evidence."""
 
 import pickle
 from pathlib import Path
@@ -11,7 +11,6 @@ from closecap.body.prior import (
     DEFAULT_POSE_PRIOR,
     GMMPosePrior,
     JointLimitPrior,
-    shape_prior_residuals,
 )
 from closecap.errors import InputError
 
@@ -101,13 +100,6 @@ def test_npz_round_trip_and_smplify_pickle(tmp_path):
         GMMPosePrior.load(tmp_path / "missing.npz")
     with pytest.raises(ValueError):
         prior.energy(np.zeros((2, 5)))
-
-
-def test_shape_prior():
-    b = np.array([[1.0, -2.0, 0.5]])
-    r, J = shape_prior_residuals(b, scale=np.array([1.0, 2.0, 0.5]))
-    assert np.allclose(r, [[1.0, -1.0, 1.0]])
-    assert np.allclose(J[0], np.diag([1.0, 0.5, 2.0]))
 
 
 SMPL_NAMES = (

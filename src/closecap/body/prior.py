@@ -1,4 +1,4 @@
-"""Pose and shape priors with the residual forms least-squares solvers use.
+"""Pose priors with the residual forms least-squares solvers use.
 
 Pose prior: a Gaussian mixture over the body joints' axis-angle rotations
 (``pose_body`` = ``poses[:, 3:]``, the root excluded: ``D = 3 (J - 1)``), as in
@@ -19,9 +19,9 @@ model; it only fits that model (the file records the model it was trained on).
 SMPLify's ``gmm_08.pkl`` (keys ``means``, ``covars``, ``weights``; 69-D, SMPL)
 loads with the same call for SMPL models.
 
-Shape prior: ``r = betas / scale``. Joint-limit prior: hinge residuals on the
-flexion component of the knees' and elbows' axis-angle (see
-:class:`JointLimitPrior`).
+Joint-limit prior: hinge residuals on the flexion component of the knees' and
+elbows' axis-angle (see :class:`JointLimitPrior`). The shape prior of Eq. 9 is
+:class:`closecap.fit.energy.ShapePrior`.
 """
 
 from __future__ import annotations
@@ -206,21 +206,6 @@ class GMMPosePrior:
         if x.ndim != 2 or x.shape[1] != self.dim:
             raise ValueError(f"pose_body must be (B, {self.dim}), got {x.shape}")
         return x
-
-
-# ---------------------------------------------------------------------------- shape prior
-
-
-def shape_prior_residuals(betas: np.ndarray, scale: float | np.ndarray = 1.0):
-    """Shape prior ``r = betas / scale``: residuals (B, nb) and Jacobian (B, nb, nb).
-
-    betas: (B, nb); scale: scalar or (nb,) standard deviations (1 for unit-variance
-    PCA coefficients such as the default model's and SMPL's).
-    """
-    b = np.atleast_2d(np.asarray(betas, dtype=float))
-    s = np.broadcast_to(np.asarray(scale, dtype=float), b.shape[1:])
-    J = np.broadcast_to(np.diag(1.0 / s), (b.shape[0],) + (b.shape[1],) * 2).copy()
-    return b / s, J
 
 
 # ---------------------------------------------------------------------- joint-limit prior

@@ -13,6 +13,7 @@ from closecap.pipeline.config import (
     DetectOptions,
     ExportOptions,
     RunConfig,
+    apply_fit_section,
     apply_section,
     read_toml,
 )
@@ -168,7 +169,7 @@ def build_config(args) -> RunConfig:
     track = apply_section(TrackConfig(), track_doc, cfg_path, "track")
     fit_doc = dict(doc.get("fit", {}))
     fit_mode = args.fit_mode or fit_doc.pop("mode", "default")
-    fit = apply_section(FitConfig.for_mode(fit_mode), fit_doc, cfg_path, "fit")
+    fit = apply_fit_section(FitConfig.for_mode(fit_mode), fit_doc, cfg_path)
     export = apply_section(ExportOptions(), doc.get("export", {}), cfg_path, "export")
     if args.meshes:
         export = dataclasses.replace(export, meshes=args.meshes)

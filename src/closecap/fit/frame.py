@@ -78,20 +78,21 @@ def prepare_person(person, frame: int, cams, config: FitConfig) -> PersonObs | N
     kp2d = np.where(np.isfinite(kp2d), kp2d, 0.0)
     und = undistort_observations(cams, kp2d)
     conf = np.where(und[..., 2] >= config.min_conf, und[..., 2], 0.0)
+    rob = config.robust
     per_view = np.count_nonzero(conf > 0, axis=1)
     num_views = int(np.count_nonzero(per_view >= 4))
     if num_views < config.min_views:
         return None
-    if config.sigma_rel is None:
-        sigma = np.full(len(cams), float(config.sigma_px))
+    if rob.sigma_rel is None:
+        sigma = np.full(len(cams), float(rob.sigma_px))
     else:
-        sigma = np.full(len(cams), float(config.sigma_min_px))
+        sigma = np.full(len(cams), float(rob.sigma_min_px))
         for v in range(len(cams)):
             ok = conf[v] > 0
             if ok.sum() >= 2:
                 xy = und[v, ok, :2]
                 h = float(np.max(np.ptp(xy, axis=0)))
-                sigma[v] = max(config.sigma_min_px, config.sigma_rel * h)
+                sigma[v] = max(rob.sigma_min_px, rob.sigma_rel * h)
     kp3d = np.asarray(person.keypoints3d, float)
     if kp3d.shape != (und.shape[1], 4):
         kp3d = np.zeros((und.shape[1], 4))
@@ -176,7 +177,7 @@ def _run(
     iters = 0
     extra = {"radius": radius} if config.solver == "dogleg" else {}
     for k, stage in enumerate(stages):
-        if config.view_robust and (robust_first or k > 0):
+        if config.robust.views and (robust_first or k > 0):
             problem.update_view_weights(x)
         res = solve(
             lambda z, s=stage: problem.evaluate(z, s),
@@ -261,7 +262,7 @@ def fit_jointly(
     """
     nb = int(model.num_betas)
     units, groups, g0 = [], [], []
-    start = [st.predict(frame, config.predict_damping) for st in states]
+    start = [st.predict(frame, config.temporal.predict_damping) for st in states]
     for p, st, pred in zip(observations, states, start, strict=True):
         if st.betas is None:
             units.append(
@@ -288,7 +289,7 @@ def fit_jointly(
     blocks = np.stack(start)
     x = np.concatenate([blocks.reshape(-1)] + g0) if g0 else blocks.reshape(-1)
     robust_first = True
-    if config.view_robust and all(st.keypoints is not None for st in states):
+    if config.robust.views and all(st.keypoints is not None for st in states):
         problem.update_view_weights(None, X=np.stack([st.keypoints for st in states]))
         robust_first = False
     x, iters = _run(

@@ -24,6 +24,7 @@ import numpy as np
 
 from closecap.fit import collision
 from closecap.fit.config import FitConfig
+from closecap.fit.energy import EnergyTerm, joint_limit_prior, pose_prior_term
 from closecap.fit.frame import (
     PersonObs,
     PersonState,
@@ -33,7 +34,7 @@ from closecap.fit.frame import (
     prepare_person,
 )
 from closecap.fit.shape import estimate_shape
-from closecap.fit.terms import Rig, select_joint_limits, select_pose_prior
+from closecap.fit.terms import Rig
 from closecap.types import BodyParams, FrameBodies, FrameTracks
 
 log = logging.getLogger(__name__)
@@ -44,19 +45,17 @@ MAX_WARM_GAP = 5  # frames: a person lost for longer is fitted from scratch agai
 class SequenceFitter:
     """Online fitter holding per-person state; see :func:`fit_sequence`."""
 
-    def __init__(self, cams, model, config: FitConfig | None = None, prior=None):
+    def __init__(
+        self, cams, model, config: FitConfig | None = None, prior: EnergyTerm | None = None
+    ):
         self.cams = list(cams)
         self.model = model
         self.config = config or FitConfig.for_mode("default")
         self.rig = Rig.from_cameras(self.cams)
-        self.prior = (
-            prior
-            if prior is not None
-            else select_pose_prior(model, self.config.pose_prior, self.config.gaussian_prior_sigma)
-        )
-        self.limits = select_joint_limits(model, self.config.joint_limit_weight)
+        self.prior = prior if prior is not None else pose_prior_term(model, self.config.prior)
+        self.limits = joint_limit_prior(model, self.config.prior.joint_limit_weight)
         self.radii = None
-        if self.config.collision_weight > 0 and hasattr(model, "forward"):
+        if self.config.contact.weight > 0:
             self.radii = collision.model_radii(model)
         self.states: dict[int, PersonState] = {}
         self.buffer: list[tuple[FrameTracks, list[PersonObs]]] = []
@@ -170,7 +169,7 @@ class SequenceFitter:
             cfg,
             frame,
             cfg.warm_stage,
-            collide=cfg.collision_weight > 0,
+            collide=cfg.contact.weight > 0,
             joint_limits=self.limits,
             radii=self.radii,
         )
@@ -186,7 +185,7 @@ class SequenceFitter:
                     cfg,
                     frame,
                     cfg.warm_stage,
-                    collide=cfg.collision_weight > 0,
+                    collide=cfg.contact.weight > 0,
                     joint_limits=self.limits,
                     radii=self.radii,
                 )
@@ -235,7 +234,7 @@ class SequenceFitter:
             hist = self.errors.get(p.id, [])
             if extras[p.id]["init"] != "warm" or len(hist) < 3:
                 continue
-            if err[i] <= max(cfg.recover_factor * float(np.median(hist)), cfg.sigma_min_px):
+            if err[i] <= max(cfg.recover_factor * float(np.median(hist)), cfg.robust.sigma_min_px):
                 continue
             _, blocks, e_new, it = fit_from_scratch(
                 self.model, self.rig, self.prior, [p], st.betas, cfg, joint_limits=self.limits
@@ -286,7 +285,11 @@ class SequenceFitter:
 
 
 def fit_sequence(
-    tracks: Iterable[FrameTracks], cams, model, config: FitConfig | None = None, prior=None
+    tracks: Iterable[FrameTracks],
+    cams,
+    model,
+    config: FitConfig | None = None,
+    prior: EnergyTerm | None = None,
 ) -> Iterator[FrameBodies]:
     """Fit the body model to every tracked person of every frame (streaming).
 
@@ -294,7 +297,8 @@ def fit_sequence(
     cams: the views' cameras, in the order of ``TrackedPerson.keypoints2d``.
     model: a BodyModel (``num_joints``, ``num_betas``, ``keypoints_jacobian``).
     config: :class:`FitConfig` (default: ``FitConfig.for_mode("default")``).
-    prior: optional pose prior override (``residuals_and_jacobian``).
+    prior: optional pose prior term instead of the config's (e.g.
+        ``energy.ResidualPosePrior(gmm)`` or ``energy.GaussianPosePrior(D, sigma)``).
 
     Yields one FrameBodies per input frame, in order. In the default mode up to
     ``config.shape_window`` frames are held back while shapes are estimated.

@@ -1,4 +1,4 @@
-"""Energy terms of the fit, each as residual rows with analytic Jacobians.
+"""The data term's kernels (the terms themselves: :mod:`closecap.fit.energy`).
 
 Data term (paper Eq. 10): per view ``v`` and keypoint ``i`` the error between
 the pinhole projection of the model keypoint and the observed 2D keypoint,
@@ -19,12 +19,9 @@ parameters of one unit.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 
 import numpy as np
-
-log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -155,89 +152,3 @@ def dense_reprojection(
     J = np.einsum("bvkia,bkap->bvkip", A, dX, optimize=True)
     b = X.shape[0]
     return r.reshape(b, -1), J.reshape(b, -1, dX.shape[-1])
-
-
-class GaussianPosePrior:
-    """Zero-mean isotropic Gaussian on the body pose: r = theta / sigma (a fallback prior).
-
-    Used when no GMM prior fits the model (e.g. a user SMPL file without SMPLify's GMM).
-    """
-
-    def __init__(self, dim: int, sigma: float = 0.5):
-        self.dim = int(dim)
-        self.sigma = float(sigma)
-
-    def residuals_and_jacobian(self, pose_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        pose_body = np.atleast_2d(pose_body)
-        b = pose_body.shape[0]
-        jac = np.broadcast_to(np.eye(self.dim) / self.sigma, (b, self.dim, self.dim))
-        return pose_body / self.sigma, jac
-
-
-def select_pose_prior(model, choice: str = "auto", gaussian_sigma: float = 0.5):
-    """The pose prior for ``model``.
-
-    choice: "auto" (the shipped GMM for the default model, whose joints it was trained
-    on; a Gaussian for other models), "gmm" (the shipped GMM, an error if it does not
-    fit), "gaussian", or a path to a GMM file (``.npz`` or SMPLify's ``gmm_08.pkl``).
-    """
-    from closecap.errors import CloseCapError, InputError
-
-    dim = (int(model.num_joints) - 1) * 3
-    if choice not in ("auto", "gmm", "gaussian"):
-        from closecap.body.prior import GMMPosePrior
-
-        prior = GMMPosePrior.load(choice)
-        if _prior_dim(prior) != dim:
-            raise InputError(
-                f"pose prior is {_prior_dim(prior)}-D but the model needs {dim}",
-                path=choice,
-                fix="use a prior trained for this body model",
-            )
-        return prior
-    is_default = getattr(model, "name", "") == "default"
-    if choice == "gmm" or (choice == "auto" and is_default):
-        try:
-            from closecap.body.prior import GMMPosePrior
-
-            prior = GMMPosePrior.load("default")
-            pdim = _prior_dim(prior)
-            if pdim is None or pdim == dim:
-                return prior
-            if choice == "gmm":
-                raise CloseCapError(
-                    f"the default pose prior has {pdim} dimensions but the model needs {dim}",
-                    fix="use --prior gaussian or a prior trained for this model",
-                )
-        except (ImportError, AttributeError, OSError, CloseCapError) as err:
-            if choice == "gmm":
-                raise
-            log.info("pose prior: GMM unavailable (%s); using a Gaussian prior", err)
-    return GaussianPosePrior(dim, gaussian_sigma)
-
-
-def select_joint_limits(model, weight: float):
-    """The knee/elbow joint-limit prior of :mod:`closecap.body.prior`, or None.
-
-    None when the weight is 0, the priors module is absent, or the model lacks the
-    SMPL joint names it needs.
-    """
-    if weight <= 0:
-        return None
-    try:
-        from closecap.body.prior import JointLimitPrior
-
-        return JointLimitPrior.from_model(model, weight=1.0)
-    except (ImportError, ValueError, AttributeError, KeyError) as err:
-        log.info("no joint-limit prior for this model (%s)", err)
-        return None
-
-
-def _prior_dim(prior) -> int | None:
-    for name in ("dim", "num_dims", "D"):
-        if hasattr(prior, name):
-            return int(getattr(prior, name))
-    means = getattr(prior, "means", None)
-    if means is not None:
-        return int(np.asarray(means).shape[-1])
-    return None

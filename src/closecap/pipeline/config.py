@@ -3,8 +3,11 @@
 A TOML file (``--config FILE.toml``, see ``examples/config.toml``) holds the
 same settings as the command line, in sections named after the stages:
 ``[input]``, ``[detect]``, ``[track]``, ``[fit]``, ``[export]``. Keys of
-``[track]`` and ``[fit]`` are the fields of :class:`closecap.track.TrackConfig`
-and :class:`closecap.fit.FitConfig`. Command-line options override the file.
+``[track]`` are the fields of :class:`closecap.track.TrackConfig`; keys of ``[fit]``
+the fields of :class:`closecap.fit.FitConfig` and the flat names of its groups'
+fields (``closecap.fit.config.FLAT_KEYS``: ``sigma_px``, ``collision_weight``, ...),
+or a group as a table (``[fit.contact]`` with ``weight = ...``). Command-line options
+override the file.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from closecap.errors import InputError
+from closecap.fit.config import FLAT_KEYS, GROUPS
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -150,3 +154,28 @@ def apply_section(obj, values: dict, path: Path | str, section: str):
         return dataclasses.replace(obj, **clean)
     except (TypeError, ValueError) as err:
         raise InputError(f"[{section}] {err}", path=path, fix="see examples/config.toml") from None
+
+
+def apply_fit_section(fit, values: dict, path: Path | str):
+    """:func:`apply_section` for ``[fit]`` onto a FitConfig: flat keys (``FLAT_KEYS``) and
+    group tables go to their group, each checked like a section of its own."""
+    unknown = sorted(set(values) - set(fit.keys()))
+    if unknown:
+        raise InputError(
+            f"unknown key(s) {', '.join(unknown)} in [fit]",
+            path=path,
+            fix=f"valid keys: {', '.join(fit.keys())}",
+        )
+    top, groups = {}, {}
+    for k, v in values.items():
+        if k in GROUPS:
+            if not isinstance(v, dict):
+                raise InputError(f"[fit] {k} must be a table", path=path, fix=f"write [fit.{k}]")
+            groups.setdefault(k, {}).update(v)
+        elif k in FLAT_KEYS:
+            groups.setdefault(FLAT_KEYS[k][0], {})[FLAT_KEYS[k][1]] = v
+        else:
+            top[k] = v
+    for g, vals in groups.items():
+        top[g] = apply_section(getattr(fit, g), vals, path, f"fit.{g}")
+    return apply_section(fit, top, path, "fit")

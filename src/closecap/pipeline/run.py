@@ -49,7 +49,7 @@ def job_meta(cfg: RunConfig) -> dict:
         "model": str(cfg.model),
         "frames": list(cfg.frames) if cfg.frames else None,
         "track": {k: v for k, v in asdict(cfg.track).items() if not callable(v)},
-        "fit": json_ready(asdict(cfg.fit)),
+        "fit": json_ready(cfg.fit.flat()),  # the flat keys: older manifests still match
     }
 
 
