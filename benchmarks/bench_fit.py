@@ -114,8 +114,8 @@ def sequence_penetration(scene, model, every: int = 5) -> tuple[float, float]:
 
 
 class TermTimer:
-    """CPU time spent in the interpenetration terms (``cost`` and ``add`` of the classes
-    of ``closecap.fit.interpenetration``) while active: the term's own cost, measured
+    """CPU time spent in the interpenetration terms (``add`` of the classes of
+    ``closecap.fit.interpenetration``) while active: the term's own cost, measured
     directly rather than as a difference of two runs."""
 
     def __init__(self):
@@ -137,14 +137,13 @@ class TermTimer:
         from closecap.fit import interpenetration
 
         for cls in (interpenetration.SurfaceContacts, interpenetration.SphereCollisions):
-            for name in ("cost", "add"):
-                self._orig.append((cls, name, getattr(cls, name)))
-                setattr(cls, name, self._wrap(getattr(cls, name)))
+            self._orig.append((cls, cls.add))
+            cls.add = self._wrap(cls.add)
         return self
 
     def __exit__(self, *exc):
-        for cls, name, orig in self._orig:
-            setattr(cls, name, orig)
+        for cls, orig in self._orig:
+            cls.add = orig
         self._orig = []
         return False
 

@@ -179,13 +179,13 @@ def test_problem_uses_the_surface_and_its_gradient(model, monkeypatch):
     x = prob.pack(poses[:, 3:], Rh, Th)
     cost, H, g = prob.evaluate(x, stage)
     assert cost > 0
-    D = prob.layout.D
+    D = prob.D
     h = 1e-7
     scale = np.abs(g).max()
     assert scale > 1.0
     for u in range(2):
         for c in range(3):
-            i = u * prob.layout.block + D + 3 + c
+            i = u * prob.block + D + 3 + c
             xp, xm = x.copy(), x.copy()
             xp[i] += h
             xm[i] -= h
@@ -197,7 +197,7 @@ def test_problem_uses_the_surface_and_its_gradient(model, monkeypatch):
     for z in (x, apart):  # the cost alone (no normal equations) is the same
         assert prob.cost(z, stage) == pytest.approx(prob.evaluate(z, stage)[0], rel=1e-12)
     ((r0, Ja, Jb, _),) = term.contact_rows([(0, 1)], x)
-    local = prob.layout.local
+    local = prob.local
     r = r0 + Ja @ (local(apart, 0) - local(x, 0)) + Jb @ (local(apart, 1) - local(x, 1))
     np.testing.assert_allclose(c_lin, 0.5 * np.sum(np.maximum(r, 0) ** 2), rtol=1e-9)
     # with several linearisations allowed, a move beyond the slack finds the contacts
@@ -303,7 +303,7 @@ def test_surface_rows_with_free_shapes_and_three_people(model):
     cf, Hf, gf = fast.evaluate(x, stage)
     cs, Hs, gs = slow.evaluate(xs, stage)
     assert cf > 0 and cs == pytest.approx(cf, rel=1e-12)
-    k = fast.layout.block
+    k = fast.block
     idx = np.concatenate([np.arange(u * k, (u + 1) * k) for u in perm])
     np.testing.assert_allclose(Hs, Hf[np.ix_(idx, idx)], rtol=1e-9, atol=1e-9 * np.abs(Hf).max())
     np.testing.assert_allclose(gs, gf[idx], rtol=1e-9, atol=1e-9 * np.abs(gf).max())

@@ -16,7 +16,6 @@ from closecap.fit.frame import fit_from_scratch, prepare_person
 from closecap.fit.problem import FitProblem, Unit
 from closecap.fit.terms import (
     Rig,
-    dense_reprojection,
     push_through,
     reduce_to_keypoints,
     reprojection_blocks,
@@ -27,6 +26,14 @@ from closecap.types import TrackedPerson
 @pytest.fixture(scope="module")
 def model():
     return stick_body_model()
+
+
+def dense_reprojection(rig: Rig, X, dX, obs, weight, sigma) -> tuple[np.ndarray, np.ndarray]:
+    """Stacked residuals (B, V*K*2) and Jacobian (B, V*K*2, P) of the data term's rows."""
+    r, A, _ = reprojection_blocks(rig, X, obs, weight, sigma)
+    J = np.einsum("bvkia,bkap->bvkip", A, dX, optimize=True)
+    b = X.shape[0]
+    return r.reshape(b, -1), J.reshape(b, -1, dX.shape[-1])
 
 
 def _scene(model, rng, n_views=4, noise=1.0, betas=None):
@@ -231,7 +238,7 @@ def test_joint_limit_rows_match_the_body_prior(model):
     )
     term = prob.term("joint_limits")
     assert isinstance(term, JointLimitTerm)
-    ne = NormalEquations(prob.layout)
+    ne = NormalEquations(prob)
     Hu, gu = ne.local()
     blocks = np.concatenate([pose_body, np.zeros((3, 6))], axis=1)
     cost = term.add(Point(blocks.reshape(-1), blocks, pose_body, None, None), 50.0, ne)

@@ -11,9 +11,9 @@ default mode adds the 3D skeleton (:class:`SkeletonTerm`), temporal smoothness
 
 Every term is a stack of residual rows ``r`` costing ``0.5 |r|^2`` (the weights as in
 :mod:`closecap.fit.config`). An :class:`EnergyTerm` gives ``weight(stage)``, the weight
-a stage gives it (0: off in that stage), ``cost(at, weight)`` from its residuals alone,
-and ``add(at, weight, ne)``, which adds ``J^T J`` and ``J^T r`` of the same rows to the
-:class:`NormalEquations` and returns the same cost.
+a stage gives it (0: off in that stage), and ``add(at, weight, ne)``: the cost of its
+rows at a point and, unless ``ne`` is None (a trial step's cost alone), their ``J^T J``
+and ``J^T r`` added to the :class:`NormalEquations`.
 
 Unknowns (:class:`Layout`): every unit's (person-frame's) block ``[pose_body (D), Rh (3),
 Th (3)]`` in order, then every free shape block ``(nb)``. Most rows touch one unit only:
@@ -241,12 +241,9 @@ class EnergyTerm(Protocol):
         """The weight of the term in ``stage`` (0: off)."""
         ...
 
-    def cost(self, at: Point, weight: float) -> float:
-        """0.5 |r|^2 of the term's rows at ``at`` (``at.dX`` may be None)."""
-        ...
-
-    def add(self, at: Point, weight: float, ne: NormalEquations) -> float:
-        """Add ``J^T J`` and ``J^T r`` of the same rows to ``ne``; returns 0.5 |r|^2."""
+    def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
+        """0.5 |r|^2 of the term's rows at ``at``; with ``ne`` their ``J^T J`` and
+        ``J^T r`` are added to it (ne None: the cost alone, ``at.dX`` may be None)."""
         ...
 
 
@@ -262,8 +259,7 @@ class DataTerm:
     name = "data"
 
     def __init__(self, rig: Rig, units):
-        self.rig = rig
-        self.units = units
+        self.rig, self.units = rig, units
         self.obs = np.stack([u.obs for u in units])
         self.conf = np.stack([u.conf for u in units])
         self.sigma = np.stack([u.sigma for u in units])
@@ -283,12 +279,10 @@ class DataTerm:
     def weight(self, stage: Stage) -> float:
         return stage.data_weight
 
-    def cost(self, at: Point, weight: float) -> float:
+    def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
         w = self.weights() * weight
-        return 0.5 * reprojection_energy(self.rig, at.X, self.obs, w, self.sigma)
-
-    def add(self, at: Point, weight: float, ne: NormalEquations) -> float:
-        w = self.weights() * weight
+        if ne is None:  # sum |r|^2 without the residuals themselves
+            return 0.5 * reprojection_energy(self.rig, at.X, self.obs, w, self.sigma)
         r, A, _ = reprojection_blocks(self.rig, at.X, self.obs, w, self.sigma)
         ne.add_local(*push_through(*reduce_to_keypoints(r, A), at.dX))
         return 0.5 * float(np.sum(r * r))
@@ -302,17 +296,15 @@ class SkeletonTerm:
     name = "skeleton"
 
     def __init__(self, skeleton: np.ndarray, sigma_m: float):
-        self.points, self.conf = skeleton[..., :3], skeleton[..., 3]
-        self.sigma_m = sigma_m
+        self.points, self.conf, self.sigma_m = skeleton[..., :3], skeleton[..., 3], sigma_m
 
     def weight(self, stage: Stage) -> float:
         return stage.skeleton_weight
 
-    def cost(self, at: Point, weight: float) -> float:
-        e3 = gm_energy(at.X - self.points, self.sigma_m)
-        return 0.5 * weight * float(np.sum(self.conf * e3))
-
-    def add(self, at: Point, weight: float, ne: NormalEquations) -> float:
+    def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
+        if ne is None:
+            e3 = gm_energy(at.X - self.points, self.sigma_m)
+            return 0.5 * weight * float(np.sum(self.conf * e3))
         r3, G3 = gm_sqrt_residual(at.X - self.points, self.sigma_m)
         w3 = np.sqrt(weight * self.conf)
         r3 = r3 * w3[..., None]
@@ -333,8 +325,7 @@ class GaussianPosePrior:
     name = "pose_prior"
 
     def __init__(self, dim: int, sigma: float = 0.5):
-        self.dim = int(dim)
-        self.sigma = float(sigma)
+        self.dim, self.sigma = int(dim), float(sigma)
 
     def residuals_and_jacobian(self, pose_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The rows at unit weight: r (B, D) = theta / sigma and dr/dtheta (B, D, D)."""
@@ -346,20 +337,13 @@ class GaussianPosePrior:
     def weight(self, stage: Stage) -> float:
         return stage.pose_prior_weight
 
-    def _rows(self, at: Point, weight: float) -> tuple[np.ndarray, np.ndarray, float]:
-        """J^T J's diagonal (D + 6,), J^T r (B, D + 6) on the unit blocks, cost."""
-        pw = np.zeros(at.blocks.shape[1])
+    def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
+        pw = np.zeros(at.blocks.shape[1])  # J^T J's diagonal on a unit block
         pw[: self.dim] = weight / self.sigma**2
         pg = pw * at.blocks
-        return pw, pg, 0.5 * float(np.sum(pg * at.blocks))
-
-    def cost(self, at: Point, weight: float) -> float:
-        return self._rows(at, weight)[2]
-
-    def add(self, at: Point, weight: float, ne: NormalEquations) -> float:
-        pw, pg, cost = self._rows(at, weight)
-        ne.add_diagonal(pw, pg)
-        return cost
+        if ne is not None:
+            ne.add_diagonal(pw, pg)
+        return 0.5 * float(np.sum(pg * at.blocks))
 
 
 class ResidualPosePrior:
@@ -376,16 +360,13 @@ class ResidualPosePrior:
     def weight(self, stage: Stage) -> float:
         return stage.pose_prior_weight
 
-    def cost(self, at: Point, weight: float) -> float:
-        rp = np.asarray(self.prior.residuals_and_jacobian(at.pose_body)[0])
-        return 0.5 * weight * float(np.sum(rp * rp))
-
-    def add(self, at: Point, weight: float, ne: NormalEquations) -> float:
+    def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
         rp, Jp = (np.asarray(a) for a in self.prior.residuals_and_jacobian(at.pose_body))
-        Hu, gu = ne.local()
-        D = at.pose_body.shape[1]
-        Hu[:, :D, :D] += weight * np.matmul(Jp.transpose(0, 2, 1), Jp)
-        gu[:, :D] += weight * np.einsum("brd,br->bd", Jp, rp)
+        if ne is not None:
+            Hu, gu = ne.local()
+            D = at.pose_body.shape[1]
+            Hu[:, :D, :D] += weight * np.matmul(Jp.transpose(0, 2, 1), Jp)
+            gu[:, :D] += weight * np.einsum("brd,br->bd", Jp, rp)
         return 0.5 * weight * float(np.sum(rp * rp))
 
 
@@ -414,18 +395,12 @@ class TemporalTerm:
     def weight(self, stage: Stage) -> float:
         return 1.0  # the rows carry their weights
 
-    def _rows(self, at: Point) -> tuple[np.ndarray, float]:
+    def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
         d = at.blocks - self.target
         td = self.w * d
-        return td, 0.5 * float(np.sum(td * d))
-
-    def cost(self, at: Point, weight: float) -> float:
-        return self._rows(at)[1]
-
-    def add(self, at: Point, weight: float, ne: NormalEquations) -> float:
-        td, cost = self._rows(at)
-        ne.add_diagonal(self.w, td)
-        return cost
+        if ne is not None:
+            ne.add_diagonal(self.w, td)
+        return 0.5 * float(np.sum(td * d))
 
 
 class JointLimitTerm:
@@ -444,18 +419,15 @@ class JointLimitTerm:
     def weight(self, stage: Stage) -> float:
         return self.w
 
-    def cost(self, at: Point, weight: float) -> float:
-        rows = self.limits.active(at.poses())[2]
-        return 0.5 * weight * float(rows @ rows)
-
-    def add(self, at: Point, weight: float, ne: NormalEquations) -> float:
+    def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
         lim = self.limits
         units, limits, rows, grads = lim.active(at.poses())
-        Hu, gu = ne.local()
-        for u, li, r, a in zip(units, limits, rows, grads, strict=True):
-            cols = slice(int(lim.joints[li]) * 3 - 3, int(lim.joints[li]) * 3)  # no root
-            Hu[u, cols, cols] += weight * np.outer(a, a)
-            gu[u, cols] += weight * r * a
+        if ne is not None:
+            Hu, gu = ne.local()
+            for u, li, r, a in zip(units, limits, rows, grads, strict=True):
+                cols = slice(int(lim.joints[li]) * 3 - 3, int(lim.joints[li]) * 3)  # no root
+                Hu[u, cols, cols] += weight * np.outer(a, a)
+                gu[u, cols] += weight * r * a
         return 0.5 * weight * float(rows @ rows)
 
 
@@ -472,17 +444,15 @@ class ShapePrior:
     def weight(self, stage: Stage) -> float:
         return stage.shape_prior_weight
 
-    def cost(self, at: Point, weight: float) -> float:
+    def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
         groups = self.layout.shape_blocks(at.x)
+        if ne is not None:
+            H, g = ne.full()
+            s0 = self.layout.size - groups.size
+            idx = np.arange(s0, self.layout.size)
+            H[idx, idx] += weight
+            g[s0:] += weight * groups.reshape(-1)
         return 0.5 * weight * float(np.sum(groups * groups))
-
-    def add(self, at: Point, weight: float, ne: NormalEquations) -> float:
-        H, g = ne.full()
-        s0 = self.layout.size - self.layout.num_shape_groups * self.layout.nb
-        idx = np.arange(s0, self.layout.size)
-        H[idx, idx] += weight
-        g[s0:] += weight * self.layout.shape_blocks(at.x).reshape(-1)
-        return self.cost(at, weight)
 
 
 def pose_prior_term(model, config: PriorConfig) -> GaussianPosePrior | ResidualPosePrior:

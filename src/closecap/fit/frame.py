@@ -59,6 +59,12 @@ class PersonState:
     velocity: np.ndarray | None = None
     keypoints: np.ndarray | None = None  # (K, 3) of the latest fit
 
+    @classmethod
+    def from_block(cls, block: np.ndarray, betas, frame: int = -10, **kw) -> PersonState:
+        """The state of a fitted block [pose_body, Rh, Th] (D+6,) (views of it)."""
+        D = len(block) - 6
+        return cls(betas, block[:D], block[D : D + 3], block[D + 3 :], frame, **kw)
+
     def block(self) -> np.ndarray:
         return np.concatenate([self.pose_body, self.Rh, self.Th])
 

@@ -52,34 +52,31 @@ class SphereCollisions:
     def weight(self, stage: Stage) -> float:
         return self.config.weight
 
-    def cost(self, at: Point, weight: float) -> float:
+    def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
         cost = 0.0
         pairs = meeting_pairs(at.X, self.pairs, GATE_M)
-        if pairs:
+        if not pairs:
+            return cost
+        if ne is None:
             centres = collision.sphere_centres(at.X)
             for a, b in pairs:
                 over = collision.overlap_pairs(
                     centres[a], centres[b], self.config.margin, self.radii
                 )[2]
                 cost += 0.5 * weight * float(over @ over)
-        return cost
-
-    def add(self, at: Point, weight: float, ne: NormalEquations) -> float:
-        cost = 0.0
-        pairs = meeting_pairs(at.X, self.pairs, GATE_M)
-        if pairs:
-            centres, dcentres = collision.sphere_centres(at.X, at.dX)
-            for a, b in pairs:
-                r, Ja, Jb = collision.collision_rows(
-                    centres[a],
-                    dcentres[a],
-                    centres[b],
-                    dcentres[b],
-                    weight,
-                    self.config.margin,
-                    self.radii,
-                )
-                cost += ne.add_pair(a, b, r, Ja, Jb)
+            return cost
+        centres, dcentres = collision.sphere_centres(at.X, at.dX)
+        for a, b in pairs:
+            r, Ja, Jb = collision.collision_rows(
+                centres[a],
+                dcentres[a],
+                centres[b],
+                dcentres[b],
+                weight,
+                self.config.margin,
+                self.radii,
+            )
+            cost += ne.add_pair(a, b, r, Ja, Jb)
         return cost
 
 
@@ -103,13 +100,7 @@ class SurfaceContacts:
     def weight(self, stage: Stage) -> float:
         return self.config.weight
 
-    def cost(self, at: Point, weight: float) -> float:
-        return self._rows(at, None)
-
-    def add(self, at: Point, weight: float, ne: NormalEquations) -> float:
-        return self._rows(at, ne)
-
-    def _rows(self, at: Point, ne: NormalEquations | None) -> float:
+    def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
         pairs = meeting_pairs(at.X, self.pairs, GATE_M)
         if not pairs:
             return 0.0

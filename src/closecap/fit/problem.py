@@ -3,7 +3,8 @@
 A unit is one person in one frame with its own body pose, Rh and Th. Units
 may share a shape vector (one beta per person over several frames, for the
 sequence shape) and units of one frame may be coupled by the interpenetration
-penalty. The unknown vector ``x`` is laid out by :class:`closecap.fit.energy.Layout`.
+penalty. The unknown vector ``x`` is laid out as :class:`closecap.fit.energy.Layout`
+says.
 
 :meth:`FitProblem.evaluate` returns ``(cost, H, g)`` for the solvers in
 :mod:`closecap.fit.solver`: cost = 0.5 * |r|^2 over the rows of the problem's
@@ -75,8 +76,9 @@ class Unit:
             self.view_weight = np.ones(len(self.obs))
 
 
-class FitProblem:
-    """The terms of several units and their normal equations (see module docstring).
+class FitProblem(Layout):
+    """The terms of several units, the layout of their unknowns (:class:`Layout`) and
+    the normal equations (see module docstring).
 
     model: BodyModel; rig: :class:`Rig`; prior: the pose prior term
     (:func:`closecap.fit.energy.pose_prior_term`), or None for none.
@@ -97,16 +99,14 @@ class FitProblem:
         joint_limits=None,
         radii: np.ndarray | None = None,
     ):
-        self.model = model
-        self.units = units
-        self.config = config
-        self.layout = L = Layout(
+        super().__init__(
             model.num_joints,
             model.num_betas,
             [u.betas for u in units],
             [u.shape_group for u in units],
             num_shape_groups,
         )
+        self.model, self.units, self.config = model, units, config
         self.data = DataTerm(rig, units)
         terms: list[EnergyTerm | None] = [self.data]
         sk = np.zeros((len(units), NUM_KEYPOINTS, 4))
@@ -117,33 +117,19 @@ class FitProblem:
                 sk[u, ok] = k[ok]
         if np.any(sk[..., 3] > 0):
             terms.append(SkeletonTerm(sk, config.robust.skeleton_sigma_m))
-        terms.append(prior)
-        terms.append(TemporalTerm.from_units(units, L.D, config.temporal))
+        terms += [prior, TemporalTerm.from_units(units, self.D, config.temporal)]
         if joint_limits is not None and config.prior.joint_limit_weight > 0:
             terms.append(JointLimitTerm(joint_limits, config.prior.joint_limit_weight))
         if num_shape_groups:
-            terms.append(ShapePrior(L))
-        terms.append(collision_term(model, L, list(pairs or []), config.contact, radii))
-        # the order matters: per-unit rows first (see NormalEquations)
+            terms.append(ShapePrior(self))
+        terms.append(collision_term(model, self, list(pairs or []), config.contact, radii))
+        # in this order: the per-unit rows first (see NormalEquations)
         self.terms: list[EnergyTerm] = [t for t in terms if t is not None]
         self._cache: list[tuple[np.ndarray, np.ndarray]] = []  # last two (x, keypoints)
 
     def term(self, name: str) -> EnergyTerm | None:
         """The problem's term called ``name`` (e.g. "collision"), or None."""
         return next((t for t in self.terms if t.name == name), None)
-
-    @property
-    def blocks(self) -> list[np.ndarray]:
-        """Partition of the unknowns: one block per unit and per shape group."""
-        return self.layout.blocks
-
-    def pack(self, pose_body, Rh, Th, betas_groups=None) -> np.ndarray:
-        """x from (B, D), (B, 3), (B, 3) and (G, nb) shape blocks."""
-        return self.layout.pack(pose_body, Rh, Th, betas_groups)
-
-    def unpack(self, x: np.ndarray):
-        """x -> pose_body (B, D), betas (B, nb), Rh (B, 3), Th (B, 3)."""
-        return self.layout.unpack(x)
 
     def keypoints(self, x: np.ndarray, with_jacobian: bool = True):
         """Model keypoints (B, K, 3) at x and, optionally, d/d(local columns) (B, K, 3, P)."""
@@ -162,18 +148,17 @@ class FitProblem:
         self._cache = [(np.array(x, copy=True), kps)] + self._cache[:1]
         # the model hands a batch-last view: one contiguous copy makes the column gather and
         # every later product run over contiguous memory
-        return kps, np.ascontiguousarray(jac)[..., self.layout.cols]
+        return kps, np.ascontiguousarray(jac)[..., self.cols]
 
     # -- energy ------------------------------------------------------------------
     def _point(self, x: np.ndarray, with_jacobian: bool) -> Point:
-        blk = self.layout.unit_blocks(x)
-        X, dX = self.keypoints(x, with_jacobian)
-        return Point(x, blk, blk[:, : self.layout.D], X, dX)
+        blk = self.unit_blocks(x)
+        return Point(x, blk, blk[:, : self.D], *self.keypoints(x, with_jacobian))
 
     def evaluate(self, x: np.ndarray, stage: Stage):
         """cost = 0.5 |r|^2, H = J^T J (N, N), g = J^T r (N,) at x."""
         at = self._point(x, True)
-        ne = NormalEquations(self.layout)
+        ne = NormalEquations(self)
         cost = 0.0
         for term in self.terms:
             w = term.weight(stage)
@@ -190,7 +175,7 @@ class FitProblem:
         for term in self.terms:
             w = term.weight(stage)
             if w > 0:
-                cost += term.cost(at, w)
+                cost += term.add(at, w, None)
         return cost
 
     # -- robust views --------------------------------------------------------------

@@ -128,68 +128,21 @@ class SequenceFitter:
                 and frame - st.frame <= MAX_WARM_GAP
                 and frame > st.frame
             )
+            init, iters = "warm", 0
             if not warm:
-                betas = None if st is None or cfg.shape == "frame" else st.betas
-                b, blocks, _, iters = fit_from_scratch(
-                    self.model, self.rig, self.prior, [p], betas, cfg, joint_limits=self.limits
+                init, betas = "scratch", None if st is None or cfg.shape == "frame" else st.betas
+                b, blocks, _, iters = self._scratch(p, betas)
+                # a shape that could not be estimated over a window: keep this one
+                st = PersonState.from_block(
+                    blocks[0], b if betas is None and cfg.shape == "sequence" else betas
                 )
-                block = blocks[0]
-                new = PersonState(
-                    betas=betas if betas is not None else None,
-                    pose_body=block[: self.D],
-                    Rh=block[self.D : self.D + 3],
-                    Th=block[self.D + 3 :],
-                    frame=-10,
-                )
-                if betas is None and cfg.shape == "sequence":
-                    new.betas = b  # could not be estimated over a window: keep this one
-                st_fit = new
-                extras[p.id] = {
-                    "init": "scratch",
-                    "iterations": iters,
-                    "time_ms": t.ms(),
-                    "cpu_ms": t.cpu_ms(),
-                }
-            else:
-                st_fit = st
-                extras[p.id] = {
-                    "init": "warm",
-                    "iterations": 0,
-                    "time_ms": t.ms(),
-                    "cpu_ms": t.cpu_ms(),
-                }
-            states.append(st_fit)
+            extras[p.id] = dict(init=init, iterations=iters, time_ms=t.ms(), cpu_ms=t.cpu_ms())
+            states.append(st)
         t = Timer()
-        fitted, err, iters = fit_jointly(
-            self.model,
-            self.rig,
-            self.prior,
-            obs,
-            states,
-            cfg,
-            frame,
-            cfg.warm_stage,
-            collide=cfg.contact.weight > 0,
-            joint_limits=self.limits,
-            radii=self.radii,
-        )
-        if cfg.recover_factor > 0:
-            replaced = self._recover(frame, obs, states, err, extras)
-            if replaced:
-                fitted, err, more = fit_jointly(
-                    self.model,
-                    self.rig,
-                    self.prior,
-                    obs,
-                    states,
-                    cfg,
-                    frame,
-                    cfg.warm_stage,
-                    collide=cfg.contact.weight > 0,
-                    joint_limits=self.limits,
-                    radii=self.radii,
-                )
-                iters += more
+        fitted, err, iters = self._jointly(frame, obs, states)
+        if cfg.recover_factor > 0 and self._recover(frame, obs, states, err, extras):
+            fitted, err, more = self._jointly(frame, obs, states)
+            iters += more
         share, cpu_share = t.ms() / len(obs), t.cpu_ms() / len(obs)
         people = []
         for p, st, (betas, block, kps), e in zip(obs, states, fitted, err, strict=True):
@@ -201,15 +154,10 @@ class SequenceFitter:
             ex["views"] = p.num_views
             keep_betas = st.betas if st.betas is not None else betas
             vel = block - st.block() if st.frame == frame - 1 else None
-            self.states[p.id] = PersonState(
-                betas=keep_betas if cfg.shape == "sequence" else None,
-                pose_body=block[: self.D],
-                Rh=block[self.D : self.D + 3],
-                Th=block[self.D + 3 :],
-                frame=frame,
-                velocity=vel,
-                keypoints=kps,
+            self.states[p.id] = PersonState.from_block(
+                block, keep_betas if cfg.shape == "sequence" else None, frame, velocity=vel
             )
+            self.states[p.id].keypoints = kps
             hist = self.errors.setdefault(p.id, [])
             hist.append(float(e))
             del hist[:-10]
@@ -236,31 +184,32 @@ class SequenceFitter:
                 continue
             if err[i] <= max(cfg.recover_factor * float(np.median(hist)), cfg.robust.sigma_min_px):
                 continue
-            _, blocks, e_new, it = fit_from_scratch(
-                self.model, self.rig, self.prior, [p], st.betas, cfg, joint_limits=self.limits
-            )
+            _, blocks, e_new, it = self._scratch(p, st.betas)
             extras[p.id]["iterations"] += it
             log.debug(
                 "frame %d person %d: warm fit %.1f px, refit %.1f px", frame, p.id, err[i], e_new[0]
             )
             if e_new[0] < err[i]:
-                b = blocks[0]
-                states[i] = PersonState(
-                    betas=st.betas,
-                    pose_body=b[: self.D],
-                    Rh=b[self.D : self.D + 3],
-                    Th=b[self.D + 3 :],
-                    frame=-10,
-                )
+                states[i] = PersonState.from_block(blocks[0], st.betas)
                 extras[p.id]["init"] = "recovered"
                 replaced = True
         return replaced
 
+    def _scratch(self, p: PersonObs, betas):
+        """:func:`fit_from_scratch` of one observation (betas None: its own shape)."""
+        m, cfg = self.model, self.config
+        return fit_from_scratch(m, self.rig, self.prior, [p], betas, cfg, None, self.limits)
+
+    def _jointly(self, frame: int, obs: list[PersonObs], states: list[PersonState]):
+        """:func:`fit_jointly` of a frame's people, the warm stage."""
+        m, cfg, collide = self.model, self.config, self.config.contact.weight > 0
+        stage = cfg.warm_stage
+        args = (m, self.rig, self.prior, obs, states, cfg, frame, stage, collide, self.limits)
+        return fit_jointly(*args, self.radii)
+
     def _fit_paper(self, p: PersonObs) -> BodyParams:
         t = Timer()
-        betas, blocks, err, iters = fit_from_scratch(
-            self.model, self.rig, self.prior, [p], None, self.config, joint_limits=self.limits
-        )
+        betas, blocks, err, iters = self._scratch(p, None)
         ex = {
             "init": "scratch",
             "iterations": iters,

@@ -43,9 +43,8 @@ class SolveResult:
 
 
 # Above this size a dense factorisation goes to multi-threaded LAPACK, which is slow
-# when the CPU is shared (measured: 0.1 ms at n = 96 vs 5-200 ms at n = 128-308 on a
-# loaded 2-core machine); larger systems are factorised block by block (blocks of at
-# most ~100 unknowns: one person-frame, or one shape vector).
+# when the CPU is shared (docs/fitting.md); larger systems are factorised block by block
+# (blocks of at most ~100 unknowns: one person-frame, or one shape vector).
 DENSE_MAX = 100
 
 
@@ -114,12 +113,6 @@ def _block_cholesky_solve(h: np.ndarray, b: np.ndarray, blocks) -> np.ndarray | 
                     nz = True
             if nz:
                 L[i, j] = dtrtrs(L[j, j], c.T, lower=1)[0].T
-    if all((i, k) not in L for i in range(n) for k in range(i)):
-        # block diagonal (people without a shared shape or contact): solve each block
-        x = np.empty_like(b)
-        for i in range(n):
-            x[sl[i]] = dpotrs(L[i, i], b[sl[i]], lower=1)[0]
-        return x
     # forward: L y = b ; backward: L^T x = y
     y = np.empty_like(b)
     for i in range(n):

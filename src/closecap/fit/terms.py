@@ -142,13 +142,3 @@ def push_through(C: np.ndarray, c: np.ndarray, dX: np.ndarray) -> tuple[np.ndarr
     H = np.matmul(flat.transpose(0, 2, 1), T)
     g = np.matmul(flat.transpose(0, 2, 1), c.reshape(b, k * 3, 1))[..., 0]
     return H, g
-
-
-def dense_reprojection(
-    rig: Rig, X: np.ndarray, dX: np.ndarray, obs, weight, sigma
-) -> tuple[np.ndarray, np.ndarray]:
-    """Stacked residuals (B, V*K*2) and Jacobian (B, V*K*2, P): for checks and cross-checks."""
-    r, A, _ = reprojection_blocks(rig, X, obs, weight, sigma)
-    J = np.einsum("bvkia,bkap->bvkip", A, dX, optimize=True)
-    b = X.shape[0]
-    return r.reshape(b, -1), J.reshape(b, -1, dX.shape[-1])
