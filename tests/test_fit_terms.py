@@ -308,3 +308,36 @@ def test_config_groups_and_their_flat_names():
     assert FitConfig().updated(contact=ContactConfig(weight=1.0)).contact.margin == 0.0
     with pytest.raises(TypeError):
         FitConfig().updated(collision=1.0)
+
+
+def test_problem_terms_follow_the_config(model):
+    """The paper mode's problem holds Eq. 8's terms only (data, E_theta, E_beta); the
+    default mode adds skeleton, temporal, joint limits and interpenetration; a stage's
+    weights switch them off without changing the list."""
+    rng = np.random.default_rng(6)
+    cams, person, kp, (pose, betas, Rh, Th) = _scene(model, rng)
+    rig = Rig.from_cameras(cams)
+    paper = FitConfig.for_mode("paper")
+    p = prepare_person(person, 0, cams, paper)
+    unit = Unit(0, 0, p.obs, p.conf, p.sigma, np.zeros(4), shape_group=0)
+    limits = joint_limit_prior(model, paper.prior.joint_limit_weight)
+    prob = FitProblem(model, rig, GaussianPosePrior(69), [unit], paper, 1, joint_limits=limits)
+    assert [t.name for t in prob.terms] == ["data", "pose_prior", "shape_prior"]
+    cfg = FitConfig()
+    units = [
+        Unit(u, 0, p.obs, p.conf, p.sigma, betas, prev_pose=pose[3:], prev_Th=Th, skeleton=kp3)
+        for u, kp3 in enumerate([person.keypoints3d] * 2)
+    ]
+    limits = joint_limit_prior(model, cfg.prior.joint_limit_weight)
+    prior = GaussianPosePrior(69)
+    prob = FitProblem(model, rig, prior, units, cfg, pairs=[(0, 1)], joint_limits=limits)
+    names = [t.name for t in prob.terms]
+    assert names == ["data", "skeleton", "pose_prior", "temporal", "joint_limits", "collision"]
+    x = prob.pack(np.stack([pose[3:]] * 2), np.stack([Rh] * 2), np.stack([Th, Th + 0.3]))
+    data_only = Stage(0.0, 0.0, skeleton_weight=0.0)
+    expected = sum(
+        t.add(prob._point(x, False), t.weight(data_only), None)
+        for t in prob.terms
+        if t.name in ("data", "temporal", "joint_limits", "collision")
+    )
+    assert prob.cost(x, data_only) == pytest.approx(expected, rel=1e-12)

@@ -141,10 +141,9 @@ _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def has_surface(model) -> bool:
-    """Whether a model has a mesh the surface proxy can use (SMPL-layout arrays, faces,
-    at least MIN_VERTICES vertices)."""
-    need = ("v_template", "shapedirs", "weights", "J_regressor", "faces", "parents")
-    return all(hasattr(model, n) for n in need) and len(model.v_template) >= MIN_VERTICES
+    """Whether a body model's mesh is one the surface proxy can use (faces, at least
+    MIN_VERTICES vertices)."""
+    return len(model.faces) > 0 and len(model.v_template) >= MIN_VERTICES
 
 
 def surface_proxy(model, num_samples: int = 1000) -> SurfaceProxy:
@@ -180,7 +179,7 @@ def _build_proxy(model, num_samples: int) -> SurfaceProxy:
     bone_js[child] -= js[parents[child]]
     subtree = lbs.subtree_matrix(parents)
     pk, pj = np.nonzero(weights)
-    pd = getattr(model, "posedirs", None)
+    pd = model.posedirs
     part = np.argmax(weights, axis=1)  # non-decreasing (samples are ordered by part)
     part_starts = np.flatnonzero(np.r_[True, np.diff(part) != 0])
     return SurfaceProxy(
