@@ -148,21 +148,12 @@ def _unit(
     shape_group=None,
     prev: PersonState | None = None,
     frame: int | None = None,
-    damping: float = 0.0,
-    prediction: np.ndarray | None = None,
+    target: np.ndarray | None = None,
 ) -> Unit:
-    """The problem unit of p; prev (the state of the frame before) gives the temporal
-    target, its prediction for ``frame`` (or ``prediction`` when already computed)."""
-    temporal = (
-        prev is not None
-        and prev.pose_body is not None
-        and frame is not None
-        and prev.frame == frame - 1
-    )
-    target = None
-    if temporal:
-        target = prediction if prediction is not None else prev.predict(frame, damping)
-    D = len(prev.pose_body) if temporal else 0
+    """The problem unit of p; when prev (a state) is of the frame before ``frame``, its
+    prediction ``target`` [pose_body, Rh, Th] for it is the temporal target."""
+    temporal = prev is not None and prev.pose_body is not None and prev.frame == frame - 1
+    D = len(target) - 6 if temporal else 0
     return Unit(
         person=p.id,
         frame=p.frame,
@@ -267,19 +258,14 @@ def fit_jointly(
     (betas, block (D+6,), keypoints (K, 3)), reprojection px (P,), iterations.
     """
     nb = int(model.num_betas)
-    units, groups, g0 = [], [], []
+    units, g0 = [], []
     start = [st.predict(frame, config.temporal.predict_damping) for st in states]
     for p, st, pred in zip(observations, states, start, strict=True):
-        if st.betas is None:
-            units.append(
-                _unit(
-                    p, np.zeros(nb), shape_group=len(groups), prev=st, frame=frame, prediction=pred
-                )
-            )
-            groups.append(len(groups))
+        if st.betas is None:  # a shape of its own
+            units.append(_unit(p, np.zeros(nb), len(g0), st, frame, pred))
             g0.append(np.zeros(nb))
         else:
-            units.append(_unit(p, st.betas, prev=st, frame=frame, prediction=pred))
+            units.append(_unit(p, st.betas, None, st, frame, pred))
     pairs = [(a, b) for a in range(len(units)) for b in range(a + 1, len(units))] if collide else []
     problem = FitProblem(
         model,
@@ -287,7 +273,7 @@ def fit_jointly(
         prior,
         units,
         config,
-        num_shape_groups=len(groups),
+        num_shape_groups=len(g0),
         pairs=pairs,
         joint_limits=joint_limits,
         radii=radii,

@@ -156,7 +156,9 @@ class FitProblem(Layout):
         return Point(x, blk, blk[:, : self.D], *self.keypoints(x, with_jacobian))
 
     def evaluate(self, x: np.ndarray, stage: Stage):
-        """cost = 0.5 |r|^2, H = J^T J (N, N), g = J^T r (N,) at x."""
+        """cost = 0.5 |r|^2 of the terms the stage weighs (the paper mode: Eq. 8, the data
+        term of Eq. 10 over the views plus the priors of Eq. 9), H = J^T J (N, N) and
+        g = J^T r (N,) at x."""
         at = self._point(x, True)
         ne = NormalEquations(self)
         cost = 0.0
