@@ -60,10 +60,12 @@ class PersonState:
     keypoints: np.ndarray | None = None  # (K, 3) of the latest fit
 
     @classmethod
-    def from_block(cls, block: np.ndarray, betas, frame: int = -10, **kw) -> PersonState:
+    def from_block(
+        cls, block: np.ndarray, betas, frame: int = -10, velocity=None, keypoints=None
+    ) -> PersonState:
         """The state of a fitted block [pose_body, Rh, Th] (D+6,) (views of it)."""
         D = len(block) - 6
-        return cls(betas, block[:D], block[D : D + 3], block[D + 3 :], frame, **kw)
+        return cls(betas, block[:D], block[D : D + 3], block[D + 3 :], frame, velocity, keypoints)
 
     def block(self) -> np.ndarray:
         return np.concatenate([self.pose_body, self.Rh, self.Th])
@@ -84,11 +86,11 @@ def prepare_person(person, frame: int, cams, config: FitConfig) -> PersonObs | N
     kp2d = np.where(np.isfinite(kp2d), kp2d, 0.0)
     und = undistort_observations(cams, kp2d)
     conf = np.where(und[..., 2] >= config.min_conf, und[..., 2], 0.0)
-    rob = config.robust
     per_view = np.count_nonzero(conf > 0, axis=1)
     num_views = int(np.count_nonzero(per_view >= 4))
     if num_views < config.min_views:
         return None
+    rob = config.robust
     if rob.sigma_rel is None:
         sigma = np.full(len(cams), float(rob.sigma_px))
     else:

@@ -154,10 +154,8 @@ class SequenceFitter:
             ex["views"] = p.num_views
             keep_betas = st.betas if st.betas is not None else betas
             vel = block - st.block() if st.frame == frame - 1 else None
-            self.states[p.id] = PersonState.from_block(
-                block, keep_betas if cfg.shape == "sequence" else None, frame, velocity=vel
-            )
-            self.states[p.id].keypoints = kps
+            keep = keep_betas if cfg.shape == "sequence" else None
+            self.states[p.id] = PersonState.from_block(block, keep, frame, vel, kps)
             hist = self.errors.setdefault(p.id, [])
             hist.append(float(e))
             del hist[:-10]
