@@ -177,9 +177,10 @@ class NormalEquations:
         assert self.H is None, "per-unit rows after the full system was assembled"
         if self.diag is None:
             shape = (self.layout.num_units, self.layout.block)
-            self.diag, self.gdiag = np.zeros(shape), np.zeros(shape)
-        self.diag += h
-        self.gdiag += g
+            self.diag, self.gdiag = np.broadcast_to(h, shape).copy(), np.array(g, float)
+        else:
+            self.diag += h
+            self.gdiag += g
 
     def full(self) -> tuple[np.ndarray, np.ndarray]:
         """The whole system H (N, N), g (N,) (assembled from the per-unit parts once)."""
