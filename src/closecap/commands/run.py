@@ -13,6 +13,7 @@ from closecap.pipeline.config import (
     DetectOptions,
     ExportOptions,
     RunConfig,
+    apply_fit_section,
     apply_section,
     check_input_section,
     read_toml,
@@ -173,7 +174,7 @@ def build_config(args) -> RunConfig:
         fit_base = FitConfig.for_mode(fit_mode)
     except CloseCapError as err:  # a [fit] mode the file names
         raise InputError(f"[fit] {err}", path=cfg_path) from None
-    fit = apply_section(fit_base, fit_doc, cfg_path, "fit")
+    fit = apply_fit_section(fit_base, fit_doc, cfg_path)
     export = apply_section(ExportOptions(), doc.get("export", {}), cfg_path, "export")
     if args.meshes:
         export = dataclasses.replace(export, meshes=args.meshes)

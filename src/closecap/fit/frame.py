@@ -59,6 +59,14 @@ class PersonState:
     velocity: np.ndarray | None = None
     keypoints: np.ndarray | None = None  # (K, 3) of the latest fit
 
+    @classmethod
+    def from_block(
+        cls, block: np.ndarray, betas, frame: int = -10, velocity=None, keypoints=None
+    ) -> PersonState:
+        """The state of a fitted block [pose_body, Rh, Th] (D+6,) (views of it)."""
+        D = len(block) - 6
+        return cls(betas, block[:D], block[D : D + 3], block[D + 3 :], frame, velocity, keypoints)
+
     def block(self) -> np.ndarray:
         return np.concatenate([self.pose_body, self.Rh, self.Th])
 
@@ -82,16 +90,17 @@ def prepare_person(person, frame: int, cams, config: FitConfig) -> PersonObs | N
     num_views = int(np.count_nonzero(per_view >= 4))
     if num_views < config.min_views:
         return None
-    if config.sigma_rel is None:
-        sigma = np.full(len(cams), float(config.sigma_px))
+    rob = config.robust
+    if rob.sigma_rel is None:
+        sigma = np.full(len(cams), float(rob.sigma_px))
     else:
-        sigma = np.full(len(cams), float(config.sigma_min_px))
+        sigma = np.full(len(cams), float(rob.sigma_min_px))
         for v in range(len(cams)):
             ok = conf[v] > 0
             if ok.sum() >= 2:
                 xy = und[v, ok, :2]
                 h = float(np.max(np.ptp(xy, axis=0)))
-                sigma[v] = max(config.sigma_min_px, config.sigma_rel * h)
+                sigma[v] = max(rob.sigma_min_px, rob.sigma_rel * h)
     kp3d = np.asarray(person.keypoints3d, float)
     if kp3d.shape != (und.shape[1], 4):
         kp3d = np.zeros((und.shape[1], 4))
@@ -141,21 +150,12 @@ def _unit(
     shape_group=None,
     prev: PersonState | None = None,
     frame: int | None = None,
-    damping: float = 0.0,
-    prediction: np.ndarray | None = None,
+    target: np.ndarray | None = None,
 ) -> Unit:
-    """The problem unit of p; prev (the state of the frame before) gives the temporal
-    target, its prediction for ``frame`` (or ``prediction`` when already computed)."""
-    temporal = (
-        prev is not None
-        and prev.pose_body is not None
-        and frame is not None
-        and prev.frame == frame - 1
-    )
-    target = None
-    if temporal:
-        target = prediction if prediction is not None else prev.predict(frame, damping)
-    D = len(prev.pose_body) if temporal else 0
+    """The problem unit of p; when prev (a state) is of the frame before ``frame``, its
+    prediction ``target`` [pose_body, Rh, Th] for it is the temporal target."""
+    temporal = prev is not None and prev.pose_body is not None and prev.frame == frame - 1
+    D = len(target) - 6 if temporal else 0
     return Unit(
         person=p.id,
         frame=p.frame,
@@ -176,7 +176,7 @@ def _run(
     iters = 0
     extra = {"radius": radius} if config.solver == "dogleg" else {}
     for k, stage in enumerate(stages):
-        if config.view_robust and (robust_first or k > 0):
+        if config.robust.views and (robust_first or k > 0):
             problem.update_view_weights(x)
         res = solve(
             lambda z, s=stage: problem.evaluate(z, s),
@@ -260,19 +260,14 @@ def fit_jointly(
     (betas, block (D+6,), keypoints (K, 3)), reprojection px (P,), iterations.
     """
     nb = int(model.num_betas)
-    units, groups, g0 = [], [], []
-    start = [st.predict(frame, config.predict_damping) for st in states]
+    units, g0 = [], []
+    start = [st.predict(frame, config.temporal.predict_damping) for st in states]
     for p, st, pred in zip(observations, states, start, strict=True):
-        if st.betas is None:
-            units.append(
-                _unit(
-                    p, np.zeros(nb), shape_group=len(groups), prev=st, frame=frame, prediction=pred
-                )
-            )
-            groups.append(len(groups))
+        if st.betas is None:  # a shape of its own
+            units.append(_unit(p, np.zeros(nb), len(g0), st, frame, pred))
             g0.append(np.zeros(nb))
         else:
-            units.append(_unit(p, st.betas, prev=st, frame=frame, prediction=pred))
+            units.append(_unit(p, st.betas, None, st, frame, pred))
     pairs = [(a, b) for a in range(len(units)) for b in range(a + 1, len(units))] if collide else []
     problem = FitProblem(
         model,
@@ -280,7 +275,7 @@ def fit_jointly(
         prior,
         units,
         config,
-        num_shape_groups=len(groups),
+        num_shape_groups=len(g0),
         pairs=pairs,
         joint_limits=joint_limits,
         radii=radii,
@@ -288,7 +283,7 @@ def fit_jointly(
     blocks = np.stack(start)
     x = np.concatenate([blocks.reshape(-1)] + g0) if g0 else blocks.reshape(-1)
     robust_first = True
-    if config.view_robust and all(st.keypoints is not None for st in states):
+    if config.robust.views and all(st.keypoints is not None for st in states):
         problem.update_view_weights(None, X=np.stack([st.keypoints for st in states]))
         robust_first = False
     x, iters = _run(

@@ -29,6 +29,7 @@ import numpy as np
 
 from closecap.fit import collision
 from closecap.fit.config import FitConfig
+from closecap.fit.energy import EnergyTerm, joint_limit_prior, pose_prior_term
 from closecap.fit.frame import (
     PersonObs,
     PersonState,
@@ -38,7 +39,7 @@ from closecap.fit.frame import (
     prepare_person,
 )
 from closecap.fit.shape import estimate_shape
-from closecap.fit.terms import Rig, select_joint_limits, select_pose_prior
+from closecap.fit.terms import Rig
 from closecap.types import BodyParams, FrameBodies, FrameTracks
 
 log = logging.getLogger(__name__)
@@ -56,20 +57,21 @@ class SequenceFitter:
     """
 
     def __init__(
-        self, cams, model, config: FitConfig | None = None, prior=None, keep_states: bool = False
+        self,
+        cams,
+        model,
+        config: FitConfig | None = None,
+        prior: EnergyTerm | None = None,
+        keep_states: bool = False,
     ):
         self.cams = list(cams)
         self.model = model
         self.config = config or FitConfig.for_mode("default")
         self.rig = Rig.from_cameras(self.cams)
-        self.prior = (
-            prior
-            if prior is not None
-            else select_pose_prior(model, self.config.pose_prior, self.config.gaussian_prior_sigma)
-        )
-        self.limits = select_joint_limits(model, self.config.joint_limit_weight)
+        self.prior = prior if prior is not None else pose_prior_term(model, self.config.prior)
+        self.limits = joint_limit_prior(model, self.config.prior.joint_limit_weight)
         self.radii = None
-        if self.config.collision_weight > 0 and hasattr(model, "forward"):
+        if self.config.contact.weight > 0:
             self.radii = collision.model_radii(model)
         self.states: dict[int, PersonState] = {}
         self.buffer: list[tuple[FrameTracks, list[PersonObs]]] = []
@@ -209,68 +211,21 @@ class SequenceFitter:
                 and frame - st.frame <= MAX_WARM_GAP
                 and frame > st.frame
             )
+            init, iters = "warm", 0
             if not warm:
-                betas = None if st is None or cfg.shape == "frame" else st.betas
-                b, blocks, _, iters = fit_from_scratch(
-                    self.model, self.rig, self.prior, [p], betas, cfg, joint_limits=self.limits
+                init, betas = "scratch", None if st is None or cfg.shape == "frame" else st.betas
+                b, blocks, _, iters = self._scratch(p, betas)
+                # a shape that could not be estimated over a window: keep this one
+                st = PersonState.from_block(
+                    blocks[0], b if betas is None and cfg.shape == "sequence" else betas
                 )
-                block = blocks[0]
-                new = PersonState(
-                    betas=betas if betas is not None else None,
-                    pose_body=block[: self.D],
-                    Rh=block[self.D : self.D + 3],
-                    Th=block[self.D + 3 :],
-                    frame=-10,
-                )
-                if betas is None and cfg.shape == "sequence":
-                    new.betas = b  # could not be estimated over a window: keep this one
-                st_fit = new
-                extras[p.id] = {
-                    "init": "scratch",
-                    "iterations": iters,
-                    "time_ms": t.ms(),
-                    "cpu_ms": t.cpu_ms(),
-                }
-            else:
-                st_fit = st
-                extras[p.id] = {
-                    "init": "warm",
-                    "iterations": 0,
-                    "time_ms": t.ms(),
-                    "cpu_ms": t.cpu_ms(),
-                }
-            states.append(st_fit)
+            extras[p.id] = dict(init=init, iterations=iters, time_ms=t.ms(), cpu_ms=t.cpu_ms())
+            states.append(st)
         t = Timer()
-        fitted, err, iters = fit_jointly(
-            self.model,
-            self.rig,
-            self.prior,
-            obs,
-            states,
-            cfg,
-            frame,
-            cfg.warm_stage,
-            collide=cfg.collision_weight > 0,
-            joint_limits=self.limits,
-            radii=self.radii,
-        )
-        if cfg.recover_factor > 0:
-            replaced = self._recover(frame, obs, states, err, extras)
-            if replaced:
-                fitted, err, more = fit_jointly(
-                    self.model,
-                    self.rig,
-                    self.prior,
-                    obs,
-                    states,
-                    cfg,
-                    frame,
-                    cfg.warm_stage,
-                    collide=cfg.collision_weight > 0,
-                    joint_limits=self.limits,
-                    radii=self.radii,
-                )
-                iters += more
+        fitted, err, iters = self._jointly(frame, obs, states)
+        if cfg.recover_factor > 0 and self._recover(frame, obs, states, err, extras):
+            fitted, err, more = self._jointly(frame, obs, states)
+            iters += more
         share, cpu_share = t.ms() / len(obs), t.cpu_ms() / len(obs)
         people = []
         for p, st, (betas, block, kps), e in zip(obs, states, fitted, err, strict=True):
@@ -282,15 +237,8 @@ class SequenceFitter:
             ex["views"] = p.num_views
             keep_betas = st.betas if st.betas is not None else betas
             vel = block - st.block() if st.frame == frame - 1 else None
-            self.states[p.id] = PersonState(
-                betas=keep_betas if cfg.shape == "sequence" else None,
-                pose_body=block[: self.D],
-                Rh=block[self.D : self.D + 3],
-                Th=block[self.D + 3 :],
-                frame=frame,
-                velocity=vel,
-                keypoints=kps,
-            )
+            keep = keep_betas if cfg.shape == "sequence" else None
+            self.states[p.id] = PersonState.from_block(block, keep, frame, vel, kps)
             hist = self.errors.setdefault(p.id, [])
             hist.append(float(e))
             del hist[:-10]
@@ -315,33 +263,34 @@ class SequenceFitter:
             hist = self.errors.get(p.id, [])
             if extras[p.id]["init"] != "warm" or len(hist) < 3:
                 continue
-            if err[i] <= max(cfg.recover_factor * float(np.median(hist)), cfg.sigma_min_px):
+            if err[i] <= max(cfg.recover_factor * float(np.median(hist)), cfg.robust.sigma_min_px):
                 continue
-            _, blocks, e_new, it = fit_from_scratch(
-                self.model, self.rig, self.prior, [p], st.betas, cfg, joint_limits=self.limits
-            )
+            _, blocks, e_new, it = self._scratch(p, st.betas)
             extras[p.id]["iterations"] += it
             log.debug(
                 "frame %d person %d: warm fit %.1f px, refit %.1f px", frame, p.id, err[i], e_new[0]
             )
             if e_new[0] < err[i]:
-                b = blocks[0]
-                states[i] = PersonState(
-                    betas=st.betas,
-                    pose_body=b[: self.D],
-                    Rh=b[self.D : self.D + 3],
-                    Th=b[self.D + 3 :],
-                    frame=-10,
-                )
+                states[i] = PersonState.from_block(blocks[0], st.betas)
                 extras[p.id]["init"] = "recovered"
                 replaced = True
         return replaced
 
+    def _scratch(self, p: PersonObs, betas):
+        """:func:`fit_from_scratch` of one observation (betas None: its own shape)."""
+        m, cfg = self.model, self.config
+        return fit_from_scratch(m, self.rig, self.prior, [p], betas, cfg, None, self.limits)
+
+    def _jointly(self, frame: int, obs: list[PersonObs], states: list[PersonState]):
+        """:func:`fit_jointly` of a frame's people, the warm stage."""
+        m, cfg, collide = self.model, self.config, self.config.contact.weight > 0
+        stage = cfg.warm_stage
+        args = (m, self.rig, self.prior, obs, states, cfg, frame, stage, collide, self.limits)
+        return fit_jointly(*args, self.radii)
+
     def _fit_paper(self, p: PersonObs) -> BodyParams:
         t = Timer()
-        betas, blocks, err, iters = fit_from_scratch(
-            self.model, self.rig, self.prior, [p], None, self.config, joint_limits=self.limits
-        )
+        betas, blocks, err, iters = self._scratch(p, None)
         ex = {
             "init": "scratch",
             "iterations": iters,
@@ -366,7 +315,11 @@ class SequenceFitter:
 
 
 def fit_sequence(
-    tracks: Iterable[FrameTracks], cams, model, config: FitConfig | None = None, prior=None
+    tracks: Iterable[FrameTracks],
+    cams,
+    model,
+    config: FitConfig | None = None,
+    prior: EnergyTerm | None = None,
 ) -> Iterator[FrameBodies]:
     """Fit the body model to every tracked person of every frame (streaming).
 
@@ -374,7 +327,8 @@ def fit_sequence(
     cams: the views' cameras, in the order of ``TrackedPerson.keypoints2d``.
     model: a BodyModel (``num_joints``, ``num_betas``, ``keypoints_jacobian``).
     config: :class:`FitConfig` (default: ``FitConfig.for_mode("default")``).
-    prior: optional pose prior override (``residuals_and_jacobian``).
+    prior: optional pose prior term instead of the config's (e.g.
+        ``energy.ResidualPosePrior(gmm)`` or ``energy.GaussianPosePrior(D, sigma)``).
 
     Yields one FrameBodies per input frame, in order. In the default mode up to
     ``config.shape_window`` frames are held back while shapes are estimated.
