@@ -24,14 +24,7 @@ import numpy as np
 from _bench import write_result  # benchmarks/_bench.py
 from _machine import cpu_name  # benchmarks/_machine.py
 
-from closecap.cameras import (
-    Camera,
-    project_rig,
-    triangulate,
-    triangulate_robust,
-    undistort_pixels,
-    undistort_rig,
-)
+from closecap.cameras import Camera, Rig, undistort_pixels
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -66,8 +59,9 @@ def main() -> None:
     rng = np.random.default_rng(0)
     V, N = 12, 23
     cams = ring(V)
+    rig, rig4 = Rig(cams), Rig(cams[:4])
     X = rng.uniform([-1, -1, 0.2], [1, 1, 1.8], (N, 3))
-    uv = project_rig(cams, X) + rng.normal(scale=1.0, size=(V, N, 2))
+    uv = rig.project(X) + rng.normal(scale=1.0, size=(V, N, 2))
     p2d = np.concatenate([uv, np.ones((V, N, 1))], axis=-1)
     bad = p2d.copy()
     bad[3, :, :2] += 150.0  # one view detecting someone else
@@ -89,7 +83,7 @@ def main() -> None:
     rows = [
         (
             "project 23 points into 12 views",
-            best_us(lambda: project_rig(cams, X), 300),
+            best_us(lambda: rig.project(X), 300),
             best_us(cv2_project, 300),
             "cv2.projectPoints x 12",
         ),
@@ -100,45 +94,51 @@ def main() -> None:
             "cv2.undistortPoints x 12 (5 iterations)",
         ),
         (
-            "undistort 23 points in 12 views, undistort_rig",
-            best_us(lambda: undistort_rig(cams, uv), 300),
+            "undistort 23 points in 12 views, Rig.undistort",
+            best_us(lambda: rig.undistort(uv), 300),
             None,
             "",
         ),
         (
             "triangulate 23 points, 12 views",
-            best_us(lambda: triangulate(cams, p2d), 300),
+            best_us(lambda: rig.triangulate(p2d), 300),
             best_us(cv2_two_view, 300),
             "undistort + cv2.triangulatePoints, 2 views only",
         ),
         (
-            "triangulate_robust 23 points, 12 views, no outliers",
-            best_us(lambda: triangulate_robust(cams, p2d), 100),
+            "triangulate ransac 23 points, 12 views, no outliers",
+            best_us(lambda: rig.triangulate(p2d, "ransac"), 100),
             None,
             "",
         ),
         (
-            "triangulate_robust 23 points, 12 views, one bad view (66 pairs)",
-            best_us(lambda: triangulate_robust(cams, bad), 30),
+            "triangulate ransac 23 points, 12 views, one bad view (66 pairs)",
+            best_us(lambda: rig.triangulate(bad, "ransac"), 30),
+            None,
+            "",
+        ),
+        (
+            "triangulate trimmed 23 points, 12 views, one bad view",
+            best_us(lambda: rig.triangulate(bad, "trimmed"), 100),
             None,
             "",
         ),
         (
             "triangulate 23 points, 4 views",
-            best_us(lambda: triangulate(cams[:4], p2d[:4]), 300),
+            best_us(lambda: rig4.triangulate(p2d[:4]), 300),
             None,
             "",
         ),
         (
-            "triangulate_robust 23 points, 4 views, one bad view",
-            best_us(lambda: triangulate_robust(cams[:4], bad[:4]), 100),
+            "triangulate ransac 23 points, 4 views, one bad view",
+            best_us(lambda: rig4.triangulate(bad[:4], "ransac"), 100),
             None,
             "",
         ),
     ]
-    out, inl = triangulate_robust(cams, bad)
+    out, inl = rig.triangulate(bad, "ransac")
     err_mm = 1000 * np.linalg.norm(out[:, :3] - X, axis=1)
-    plain_mm = 1000 * np.linalg.norm(triangulate(cams, bad)[:, :3] - X, axis=1)
+    plain_mm = 1000 * np.linalg.norm(rig.triangulate(bad)[0][:, :3] - X, axis=1)
 
     lines = [
         f"# closecap.cameras timings ({datetime.date.today().isoformat()})",

@@ -4,7 +4,7 @@ Scenes come from :mod:`closecap.eval.synth` (two procedurally moving people face
 face, or CMU salsa pairs when the mocap helper's retargeting is available), seen by
 a ring rig, with the evaluation helper's detector-like 2D noise (occlusion, outliers,
 left/right swaps, misses). Association is the ground truth (oracle tracks, so the
-numbers measure the fit alone), 3D skeletons from ``cameras.triangulate_robust``.
+numbers measure the fit alone), 3D skeletons from RANSAC triangulation (``cameras.Rig``).
 
 Usage::
 
@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from _bench import Worker, revision_source, write_result  # benchmarks/_bench.py
 
-from closecap.cameras import triangulate_robust
+from closecap.cameras import Rig
 from closecap.eval.metrics import mpjpe, pve
 from closecap.eval.noise import NoiseConfig
 from closecap.eval.rigs import ring_rig
@@ -71,6 +71,7 @@ def oracle_tracks(cams, dets, num_people: int) -> list[FrameTracks]:
     """FrameTracks with the true association of every listed detection."""
     out = []
     V = len(cams)
+    rig = Rig(cams)
     for f, fd in enumerate(dets.frames):
         people = []
         for p in range(num_people):
@@ -83,7 +84,7 @@ def oracle_tracks(cams, dets, num_people: int) -> list[FrameTracks]:
                     kp2d[v] = fd.views[v][hits[0]].keypoints
             if np.count_nonzero(idx >= 0) < 1:
                 continue
-            kp3d, _ = triangulate_robust(cams, kp2d)
+            kp3d, _ = rig.triangulate(kp2d, "ransac")
             people.append(TrackedPerson(p, idx, kp2d, kp3d))
         out.append(FrameTracks(fd.frame, tuple(people)))
     return out

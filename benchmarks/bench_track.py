@@ -47,6 +47,7 @@ import numpy as np
 from _bench import Worker, revision_source, write_result  # benchmarks/_bench.py
 from _machine import cpu_name  # benchmarks/_machine.py
 
+from closecap import cameras
 from closecap.eval import rigs, synth
 from closecap.eval.identity import detection_frames_2d, identity_scores
 from closecap.eval.noise import NoiseConfig
@@ -225,7 +226,9 @@ def speed_streams(frames: int, seed: int) -> dict[int, tuple]:
 
 def time_row(cams, frames, tri: str) -> tuple[float, float]:
     """Median and mean process time (seconds) of one step, after 10 warm-up frames."""
-    tr = GeometricTracker(cams, TrackConfig(triangulation=tri))
+    # the tracker takes a Rig; a --baseline revision from before it, the cameras
+    rig = cameras.Rig(cams) if hasattr(cameras, "Rig") else cams
+    tr = GeometricTracker(rig, TrackConfig(triangulation=tri))
     for fd in frames[:10]:
         tr.step(fd)
     times = []

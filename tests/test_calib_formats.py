@@ -15,7 +15,7 @@ from closecap.calib import (
     read_calibration,
     write_calibration,
 )
-from closecap.cameras import Camera, project_rig
+from closecap.cameras import Camera, Rig
 from closecap.errors import CalibrationError, CloseCapError, InputError
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -131,12 +131,12 @@ def test_output_format_from_name(tmp_path):
 def test_qualisys_through_both_writers(tmp_path):
     cams = read_calibration(need(QCA))
     pts = np.random.default_rng(0).uniform([-1, -1, 0], [1, 1, 2], (50, 3))
-    ref = project_rig(cams, pts)
+    ref = Rig(cams).project(pts)
     write_calibration(cams, tmp_path / "a.toml")
     write_calibration(read_calibration(tmp_path / "a.toml"), tmp_path / "em")
     back = read_calibration(tmp_path / "em")
     assert_same_cameras(back, cams, tol=1e-9)
-    assert np.abs(project_rig(back, pts) - ref).max() < 1e-6
+    assert np.abs(Rig(back).project(pts) - ref).max() < 1e-6
 
 
 def fourda_doc(cams):
@@ -171,7 +171,7 @@ def test_shelf_in_two_layouts_projects_the_same(tmp_path):
     assert detect_format(path) == "fourda"
     fa = read_calibration(path)
     pts = np.random.default_rng(1).uniform([-1.5, -1.5, 0], [1.5, 1.5, 1.9], (200, 3))
-    a, b = project_rig(vp, pts), project_rig(fa, pts)
+    a, b = Rig(vp).project(pts), Rig(fa).project(pts)
     ok = np.isfinite(a).all(-1)
     assert ok.mean() > 0.9
     assert np.abs(a[ok] - b[ok]).max() < 1.0

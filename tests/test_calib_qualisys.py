@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from closecap.calib import detect_format, read_calibration
-from closecap.cameras import project, reprojection_errors, triangulate
+from closecap.cameras import Rig, project
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parents[0] / ".." / "shared" / "data"
@@ -117,6 +117,7 @@ def test_cameras_look_at_the_capture_volume(cams):
 
 
 def match_people(cams, frame_kps, conf_min=0.5):
+    rig = Rig(cams)
     """Greedy: the 4-view assignment with the lowest median error, twice.
 
     frame_kps: (V, P, 17, 3). Returns [(median_px, head_errors, all_errors)].
@@ -131,11 +132,11 @@ def match_people(cams, frame_kps, conf_min=0.5):
                 continue
             p2d = np.stack([frame_kps[v, c] for v, c in enumerate(combo)]).astype(float)
             p2d[..., 2] = np.where(p2d[..., 2] > conf_min, p2d[..., 2], 0)
-            X = triangulate(cams, p2d)
+            X = rig.triangulate(p2d)[0]
             ok = (p2d[..., 2] > 0) & (X[:, 3] > 0)[None]
             if ok.sum() < 30:
                 continue
-            err = reprojection_errors(cams, X, p2d)
+            err = rig.reprojection_errors(X, p2d)
             med = np.median(err[ok])
             if best is None or med < best[0]:
                 best = (med, combo, err[:, HEAD][ok[:, HEAD]], err[ok])

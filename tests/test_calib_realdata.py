@@ -10,13 +10,7 @@ import numpy as np
 import pytest
 
 from closecap.calib import detect_format, read_calibration
-from closecap.cameras import (
-    pixel_rays,
-    project,
-    reprojection_errors,
-    triangulate,
-    world_to_camera,
-)
+from closecap.cameras import Rig, pixel_rays, project, world_to_camera
 from closecap.errors import CalibrationError
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -105,6 +99,7 @@ def shelf_people(cams, preds, frame, n_people=2, conf_min=0.5):
     dets = [[x["pred"] for x in preds[f"{c}_{frame}"]] for c in range(V)]
     used = [set() for _ in range(V)]
     errs = []
+    rig = Rig(cams)
     for _ in range(n_people):
         best = None
         for combo in itertools.product(*[range(len(d)) for d in dets]):
@@ -112,11 +107,11 @@ def shelf_people(cams, preds, frame, n_people=2, conf_min=0.5):
                 continue
             p2d = np.stack([dets[v][c] for v, c in enumerate(combo)]).astype(float)
             p2d[..., 2] = np.where(p2d[..., 2] > conf_min, 1.0, 0.0)
-            X = triangulate(cams, p2d)
+            X = rig.triangulate(p2d)[0]
             ok = (p2d[..., 2] > 0) & (X[:, 3] > 0)[None]
             if ok.sum() < 30:
                 continue
-            med = np.median(reprojection_errors(cams, X, p2d)[ok])
+            med = np.median(rig.reprojection_errors(X, p2d)[ok])
             if best is None or med < best[0]:
                 best = (med, combo)
         if best is None:

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from closecap.cameras import triangulate_robust
+from closecap.cameras import Rig
 from closecap.fit import FitConfig, fit_sequence
 from closecap.types import FrameTracks, TrackedPerson
 
@@ -17,6 +17,7 @@ pytestmark = pytest.mark.needs_data
 
 def _oracle(cams, dets, num_people):
     out = []
+    rig = Rig(cams)
     for f, fd in enumerate(dets.frames):
         people = []
         for p in range(num_people):
@@ -28,7 +29,7 @@ def _oracle(cams, dets, num_people):
                     idx[v] = hits[0]
                     kp2d[v] = fd.views[v][hits[0]].keypoints
             if np.count_nonzero(idx >= 0) >= 2:
-                people.append(TrackedPerson(p, idx, kp2d, triangulate_robust(cams, kp2d)[0]))
+                people.append(TrackedPerson(p, idx, kp2d, rig.triangulate(kp2d, "ransac")[0]))
         out.append(FrameTracks(fd.frame, tuple(people)))
     return out
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from closecap.cameras import Camera
+
 PARENTS = np.array(
     [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21]
 )
@@ -155,16 +157,6 @@ class StickModel:
         return kp[:, 0], jac.transpose(0, 2, 3, 1)
 
 
-class Cam:
-    """Minimal Camera stand-in (pinhole, no distortion)."""
-
-    def __init__(self, name, K, R, t, width=1000, height=1000, dist=None):
-        self.name, self.K, self.R, self.t = name, K, R, t
-        self.width, self.height = width, height
-        self.dist = np.zeros(0) if dist is None else dist
-        self.model = "pinhole"
-
-
 def ring_cameras(
     n: int = 8, radius: float = 4.0, height: float = 1.5, f: float = 900.0, centre=(0.0, 0.0, 1.0)
 ) -> list:
@@ -181,7 +173,7 @@ def ring_cameras(
         y = np.cross(z, x)
         R = np.stack([x, y, z])
         K = np.array([[f, 0, 500.0], [0, f, 500.0], [0, 0, 1]])
-        cams.append(Cam(f"cam{i}", K, R, -R @ pos))
+        cams.append(Camera(f"cam{i}", K, np.zeros(0), R, -R @ pos, 1000, 1000))
     return cams
 
 

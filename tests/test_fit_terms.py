@@ -73,7 +73,7 @@ def test_problem_gradient_is_cost_gradient(model):
     rng = np.random.default_rng(2)
     cams, person, kp, (pose, betas, Rh, Th) = _scene(model, rng)
     cfg = FitConfig(temporal_pose_weight=30.0, temporal_trans_weight=500.0, collision_weight=1e4)
-    p = prepare_person(person, 0, cams, cfg)
+    p = prepare_person(person, 0, Rig.from_cameras(cams), cfg)
     skel = person.keypoints3d.copy()
     skel[3] = [np.nan, np.nan, np.nan, 0.0]  # a missing joint
     skel[9, :3] += 0.4  # a triangulation outlier (beyond the kernel's sigma)
@@ -140,7 +140,7 @@ def test_cost_alone_matches_evaluate_with_a_mixture_prior(model):
     rng = np.random.default_rng(4)
     cams, person, kp, (pose, betas, Rh, Th) = _scene(model, rng)
     cfg = FitConfig()
-    p = prepare_person(person, 0, cams, cfg)
+    p = prepare_person(person, 0, Rig.from_cameras(cams), cfg)
 
     class ResidualPrior:  # a Gaussian, but only through residuals_and_jacobian
         def __init__(self):
@@ -167,7 +167,7 @@ def test_scratch_fit_matches_scipy_least_squares(model):
     cfg = FitConfig.for_mode(
         "paper", stages=(Stage(4.78, 5.0, 60),), step_tol=1e-10, cost_rtol=1e-12
     )
-    p = prepare_person(person, 0, cams, cfg)
+    p = prepare_person(person, 0, Rig.from_cameras(cams), cfg)
     rig = Rig.from_cameras(cams)
     prior = GaussianPosePrior(69, 0.5)
     betas, blocks, _, _ = fit_from_scratch(model, rig, prior, [p], None, cfg)
@@ -234,7 +234,7 @@ def test_data_weights_follow_replaced_view_weights(model):
     rng = np.random.default_rng(5)
     cams, person, kp, (pose, betas, Rh, Th) = _scene(model, rng)
     cfg = FitConfig()
-    p = prepare_person(person, 0, cams, cfg)
+    p = prepare_person(person, 0, Rig.from_cameras(cams), cfg)
     unit = Unit(0, 0, p.obs, p.conf, p.sigma, betas)
     prob = FitProblem(model, Rig.from_cameras(cams), GaussianPosePrior(69, 0.5), [unit], cfg)
     w0 = prob.weights()

@@ -210,7 +210,7 @@ def test_real_panoptic_skeletons_through_openpose_files(tmp_path):
     if not calib.is_file() or not files:
         pytest.skip("Panoptic band1 not available")
     from closecap.calib import read_calibration
-    from closecap.cameras import project, triangulate
+    from closecap.cameras import Rig, project
     from closecap.io.layouts import convert, to_coco23
 
     names = ["00_00", "00_03", "00_12"]
@@ -232,10 +232,11 @@ def test_real_panoptic_skeletons_through_openpose_files(tmp_path):
             )
     src = read_keypoints_dir(tmp_path, names)
     assert src.num_frames == 3 and [v.path.name for v in src.views] == folders
+    rig = Rig(cams)
     for fd, gt in zip(src, truth, strict=True):
         for p in range(gt.shape[0]):
             pts = np.stack([fd.views[v][p].keypoints for v in range(3)])  # (V, 23, 3)
-            X = triangulate(cams, pts)
+            X = rig.triangulate(pts)[0]
             ok = gt[p, :, 3] > 0.1
             assert ok.sum() >= 10
             np.testing.assert_allclose(X[ok, :3], gt[p, ok, :3], atol=1e-4)

@@ -11,17 +11,17 @@ import copy
 import numpy as np
 import pytest
 
-from closecap.cameras.triangulation import _dlt
+from closecap.cameras import Rig
+from closecap.cameras.triangulation import _dlt_terms, _errors_by_point, _solve_terms
 from closecap.keypoints import COCO23_FLIP
 from closecap.track._synth import TEMPLATE, close_contact_scene, ring_cameras
 from closecap.track.config import TrackConfig
 from closecap.track.geometric import (
-    RigGeometry,
     cluster_detections,
     flatten_detections,
     reprojection_costs,
 )
-from closecap.track.skeleton import TrimmedRig, triangulate_trimmed, trimmed_points
+from closecap.track.skeleton import triangulate_people
 from closecap.track.tracks3d import MAX_SPEED, TrackSet, _new_track, update_tracks
 
 
@@ -38,23 +38,24 @@ def dlt_rows_lstsq(Rt, xy, w):
 
 def test_dlt_normal_equations_match_least_squares_on_the_rows():
     rng = np.random.default_rng(0)
-    geo = RigGeometry.from_cameras(ring_cameras(5))
+    geo = Rig(ring_cameras(5))
     X = rng.uniform(-1, 1, (7, 3)) + [0, 0, 1]
     Xc = np.einsum("vij,nj->vni", geo.Rt[:, :, :3], X) + geo.Rt[:, None, :, 3]
     xy = Xc[..., :2] / Xc[..., 2:] + rng.normal(0, 0.01, (5, 7, 2))
     w = rng.uniform(0.2, 1.0, (5, 7))
-    got = _dlt(geo.Rt, xy, w)
+    got, _ = geo.triangulate_normalized(xy, w, "dlt")
     ref = np.stack([dlt_rows_lstsq(geo.Rt, xy[:, n], w[:, n]) for n in range(7)])
-    np.testing.assert_allclose(got, ref, atol=1e-10)
-    # a leading batch (view pairs) gives the same as one call per pair
+    np.testing.assert_allclose(got[:, :3], ref, atol=1e-10)
+    # a leading batch (view pairs, as RANSAC's hypotheses) gives one solution per pair
     pairs = np.array([[0, 1], [1, 3], [2, 4]])
-    batched = _dlt(geo.Rt[pairs], xy[pairs], w[pairs])
+    batched = _solve_terms(_dlt_terms(geo.basis[pairs], xy[pairs], w[pairs]).sum(-3))
     for c, p in enumerate(pairs):
-        np.testing.assert_allclose(batched[c], _dlt(geo.Rt[p], xy[p], w[p]), atol=1e-12)
+        ref = np.stack([dlt_rows_lstsq(geo.Rt[p], xy[p, n], w[p, n]) for n in range(7)])
+        np.testing.assert_allclose(batched[c], ref, atol=1e-10)
 
 
 def trimmed_reference(Rt, focal, xy, w, outlier_px, iterations, sigma_px=10.0):
-    """Point by point, as the docstring of triangulate_trimmed says."""
+    """Point by point, as the docstring of cameras.triangulation.trimmed says."""
     N, V = w.shape
     out = np.zeros((N, 4))
     inl = np.zeros((N, V), dtype=bool)
@@ -89,7 +90,7 @@ def trimmed_reference(Rt, focal, xy, w, outlier_px, iterations, sigma_px=10.0):
 def test_trimmed_triangulation_matches_point_by_point_reference(iterations):
     rng = np.random.default_rng(iterations)
     cams = ring_cameras(6)
-    geo = RigGeometry.from_cameras(cams)
+    geo = Rig(cams)
     P, K, V = 3, 23, 6
     X = np.stack([TEMPLATE + [0.6 * p - 0.6, 0.1 * p, 0] for p in range(P)]).reshape(-1, 3)
     Xc = np.einsum("vij,nj->nvi", geo.Rt[:, :, :3], X) + geo.Rt[None, :, :, 3]
@@ -101,55 +102,57 @@ def test_trimmed_triangulation_matches_point_by_point_reference(iterations):
     w[0, :] = 0.0
     w[0, 2] = 1.0  # one point seen by a single view
     w[1, 3] = -0.5  # a negative confidence counts as unseen
-    out, inl = trimmed_points(geo.trimmed, xy, w, 25.0, iterations)
+    out, inl = geo.triangulate_normalized(
+        xy, w, "trimmed", 25.0, iterations=iterations, layout="points"
+    )
     ref, ref_inl = trimmed_reference(geo.Rt, geo.focal, xy, w, 25.0, iterations)
     assert (out[:, 3] > 0).sum() > 60
-    np.testing.assert_allclose(out, ref, atol=1e-7)
     done = ref[:, 3] > 0
+    np.testing.assert_allclose(out[done], ref[done], atol=1e-7)
+    assert (out[~done, 3] == 0).all()
     assert np.array_equal(inl[done], ref_inl[done])
-    assert (out[0] == 0).all()
-    # the (P, V, K) entry point is the same computation
-    nxy = xy.reshape(P, K, V, 2).transpose(0, 2, 1, 3)
-    conf = w.reshape(P, K, V).transpose(0, 2, 1)
-    X3, inl3 = triangulate_trimmed(geo.Rt, geo.focal, nxy, conf, 25.0, iterations=iterations)
-    np.testing.assert_array_equal(X3.reshape(-1, 4), out)
-    np.testing.assert_array_equal(inl3.transpose(0, 2, 1).reshape(-1, V), inl)
+    assert np.isnan(out[0, :3]).all() and not inl[0].any()
+    # the views-first layout is the same computation
+    X2, inl2 = geo.triangulate_normalized(
+        xy.transpose(1, 0, 2), w.T, "trimmed", 25.0, iterations=iterations
+    )
+    np.testing.assert_array_equal(X2, out)
+    np.testing.assert_array_equal(inl2.T, inl)
 
 
 def test_trimmed_triangulation_edge_cases():
     cams = ring_cameras(4)
-    geo = RigGeometry.from_cameras(cams)
-    out, inl = trimmed_points(geo.trimmed, np.zeros((0, 4, 2)), np.zeros((0, 4)), 25.0)
-    assert out.shape == (0, 4) and inl.shape == (0, 4)
-    X, inl = triangulate_trimmed(
-        geo.Rt, geo.focal, np.zeros((0, 4, 23, 2)), np.zeros((0, 4, 23)), 25.0
-    )
+    geo = Rig(cams)
+
+    def trimmed(xy, w, threshold=25.0, iterations=2):
+        return geo.triangulate_normalized(xy, w, "trimmed", threshold, iterations=iterations)
+
+    out, inl = trimmed(np.zeros((4, 0, 2)), np.zeros((4, 0)))
+    assert out.shape == (0, 4) and inl.shape == (4, 0)
+    X, inl = triangulate_people(geo, np.zeros((0, 4, 23, 3)), 25.0, "trimmed")
     assert X.shape == (0, 23, 4) and inl.shape == (0, 4, 23)
-    # NaN coordinates count as unseen; a point behind a used camera gets quality 0
-    rig = TrimmedRig.from_rt(geo.Rt, geo.focal)
+    # NaN pixels count as unseen; a point behind a used camera gets quality 0
     Xw = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
-    Xc = np.einsum("vij,nj->nvi", geo.Rt[:, :, :3], Xw) + geo.Rt[None, :, :, 3]
-    xy = Xc[..., :2] / Xc[..., 2:]
-    xy[0, 1] = np.nan
-    w = np.ones((2, 4))
-    w[0, 1] = 1.0
-    out, _ = triangulate_trimmed(geo.Rt, geo.focal, xy.transpose(1, 0, 2)[None], w.T[None], 25.0)
-    np.testing.assert_allclose(out[0, :, :3], Xw, atol=1e-9)
+    p2d = np.concatenate([geo.project(Xw), np.ones((4, 2, 1))], -1)
+    p2d[1, 0, 0] = np.nan
+    out, inl = geo.triangulate(p2d, "trimmed")
+    np.testing.assert_allclose(out[:, :3], Xw, atol=1e-9)
+    assert not inl[1, 0] and inl.sum() == 7
     # observations of a point 1 m behind camera 0: the linear solution finds it, and
     # camera 0 cannot have seen it
     Xb = cams[0].center - cams[0].R[2]
     Xc = geo.Rt[:, :, :3] @ Xb + geo.Rt[:, :, 3]
     assert Xc[0, 2] < 0 < Xc[1:, 2].min()
-    out, _ = trimmed_points(rig, (Xc[:, :2] / Xc[:, 2:])[None], np.ones((1, 4)), 1e9, iterations=0)
-    assert (out == 0).all()
+    out, inl = trimmed((Xc[:, :2] / Xc[:, 2:])[:, None], np.ones((4, 1)), 1e9, iterations=0)
+    assert out[0, 3] == 0 and not inl[0].any()
 
 
 def test_reprojection_costs_match_loop_reference():
     sc = close_contact_scene(
         num_views=4, num_frames=2, gap=0.3, noise_px=3, dropout=0.2, false_positive_rate=0.5, seed=4
     )
-    geo = RigGeometry.from_cameras(sc.cams)
-    det = flatten_detections(sc.frames[1].views, sc.cams, geo, 0.1)
+    geo = Rig(sc.cams)
+    det = flatten_detections(sc.frames[1].views, geo, 0.1)
     rng = np.random.default_rng(0)
     X = np.concatenate([sc.points3d[1], rng.uniform(0.2, 1.0, (2, 23, 1))], -1)
     X[0, :4, 3] = 0.0  # missing keypoints
@@ -237,20 +240,18 @@ def test_clustering_returns_early_only_when_nothing_can_merge():
 
 
 def test_normalized_errors_with_a_leading_batch_match_per_view_projection():
-    from closecap.cameras.triangulation import _normalized_errors
-
     rng = np.random.default_rng(5)
-    geo = RigGeometry.from_cameras(ring_cameras(4))
+    geo = Rig(ring_cameras(4))
     X = rng.uniform(-1, 1, (3, 5, 3))  # (C, N, 3) hypotheses
-    xy = rng.normal(0, 0.2, (4, 5, 2))  # (V, N, 2)
-    err, z = _normalized_errors(geo.Rt, X, xy)
-    assert err.shape == z.shape == (3, 4, 5)
+    xy = rng.normal(0, 0.2, (5, 4, 2))  # (N, V, 2)
+    err, z = _errors_by_point(geo.P_cat, X, xy)
+    assert err.shape == z.shape == (3, 5, 4)
     for c in range(3):
         for v in range(4):
             Xc = X[c] @ geo.Rt[v, :, :3].T + geo.Rt[v, :, 3]
-            np.testing.assert_allclose(z[c, v], Xc[:, 2], atol=1e-12)
+            np.testing.assert_allclose(z[c, :, v], Xc[:, 2], atol=1e-12)
             np.testing.assert_allclose(
-                err[c, v], np.linalg.norm(Xc[:, :2] / Xc[:, 2:] - xy[v], axis=1), atol=1e-12
+                err[c, :, v], np.linalg.norm(Xc[:, :2] / Xc[:, 2:] - xy[:, v], axis=1), atol=1e-12
             )
 
 
@@ -258,12 +259,12 @@ def test_flatten_keeps_the_first_keypoints_of_ragged_detections():
     from closecap.types import Person2D
 
     cams = ring_cameras(2)
-    geo = RigGeometry.from_cameras(cams)
+    geo = Rig(cams)
     rng = np.random.default_rng(3)
     a = np.c_[rng.uniform(100, 900, (25, 2)), np.full(25, 0.9)]  # 25 rows (e.g. BODY_25)
     b = np.c_[rng.uniform(100, 900, (23, 2)), np.full(23, 0.9)]
     for views in [((Person2D(a),), (Person2D(b),)), ((Person2D(a),), (Person2D(a[:24]),))]:
-        det = flatten_detections(views, cams, geo, 0.1)
+        det = flatten_detections(views, geo, 0.1)
         assert det.keypoints.shape == (2, 23, 3)
         np.testing.assert_array_equal(det.keypoints[0], a[:23])
         np.testing.assert_array_equal(det.view, [0, 1])

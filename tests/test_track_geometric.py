@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
 
+from closecap.cameras import Rig
 from closecap.keypoints import COCO23_FLIP
 from closecap.track._synth import close_contact_scene
 from closecap.track.geometric import (
-    RigGeometry,
     cluster_detections,
     epipolar_costs,
     flatten_detections,
@@ -26,8 +26,8 @@ def scene():
 
 
 def flat(scene, f=0):
-    geo = RigGeometry.from_cameras(scene.cams)
-    return geo, flatten_detections(scene.frames[f].views, scene.cams, geo, 0.1)
+    rig = Rig(scene.cams)
+    return rig, flatten_detections(scene.frames[f].views, rig, 0.1)
 
 
 def truth_of(scene, det, f=0):
@@ -35,7 +35,7 @@ def truth_of(scene, det, f=0):
 
 
 def test_fundamental_matrices_satisfy_epipolar_constraint(scene):
-    geo = RigGeometry.from_cameras(scene.cams)
+    geo = Rig(scene.cams)
     X = scene.points3d[0, 0]
     from closecap.cameras import project
 
@@ -68,7 +68,7 @@ def test_left_right_swapped_detection_is_recognised(scene):
     views = [list(v) for v in scene.frames[0].views]
     p = views[2][0]
     views[2][0] = Person2D(p.keypoints[list(COCO23_FLIP)])
-    det2 = flatten_detections(tuple(tuple(v) for v in views), scene.cams, geo, 0.1)
+    det2 = flatten_detections(tuple(tuple(v) for v in views), geo, 0.1)
     gt = truth_of(scene, det2)
     n = int(np.flatnonzero((det2.view == 2) & (det2.index == 0))[0])
     mates = np.flatnonzero((gt == gt[n]) & (det2.view != 2))
@@ -187,27 +187,30 @@ def test_flatten_zeroes_low_confidence_and_nan():
     from closecap.track._synth import ring_cameras
 
     cams = ring_cameras(2)
-    geo = RigGeometry.from_cameras(cams)
+    geo = Rig(cams)
     kp = np.full((23, 3), 0.9)
     kp[:, :2] = 100.0
     kp[0, 2] = 0.05
     kp[1, 0] = np.nan
     fd = FrameDetections(0, ((Person2D(kp),), ()))
-    det = flatten_detections(fd.views, cams, geo, 0.1)
+    det = flatten_detections(fd.views, geo, 0.1)
     assert det.n == 1 and det.keypoints[0, 0, 2] == 0 and det.keypoints[0, 1, 2] == 0
     assert np.isfinite(det.normalized).all()
 
 
-def test_batched_undistortion_equals_per_view():
+def test_flattened_detections_are_undistorted_per_view():
     from closecap.cameras import undistort_pixels
     from closecap.track._synth import ring_cameras
-    from closecap.track.geometric import undistort_detections
 
     cams = ring_cameras(3, k1=-0.2)
     rng = np.random.default_rng(1)
-    view = np.array([0, 0, 2, 2, 2])
-    index = np.array([0, 1, 0, 1, 2])
-    px = rng.uniform(100, 900, (5, 23, 2))
-    got = undistort_detections(cams, px, view, index)
+    people = [np.c_[rng.uniform(100, 900, (23, 2)), np.full(23, 0.9)] for _ in range(5)]
+    views = ((Person2D(people[0]), Person2D(people[1])), (), tuple(map(Person2D, people[2:])))
+    det = flatten_detections(views, Rig(cams), 0.1)
+    np.testing.assert_array_equal(det.view, [0, 0, 2, 2, 2])
     for n in range(5):
-        np.testing.assert_allclose(got[n], undistort_pixels(cams[view[n]], px[n]), atol=1e-9)
+        cam = cams[det.view[n]]
+        und = undistort_pixels(cam, people[n][:, :2])
+        np.testing.assert_allclose(det.undistorted[n], und, atol=1e-9)
+        ref = (und - cam.K[:2, 2]) / np.diag(cam.K)[:2]
+        np.testing.assert_allclose(det.normalized[n], ref, atol=1e-12)

@@ -5,6 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
+from closecap.cameras import Rig
 from closecap.track import TrackConfig, orb, track_sequence
 from closecap.track._synth import ring_cameras
 from closecap.track.hungarian import assign_max_score, greedy_max_score
@@ -156,7 +157,7 @@ def test_spatial_step_repairs_a_wrong_label_eq6_eq7():
     frames, images, truth = scene(num_frames=3)
     cams = ring_cameras(3, size=(W, H))
     tr = SpatioTemporalTracker(
-        cams, TrackConfig(mode="paper", image_scale=1.0, orb_features=800), spatial=True
+        Rig(cams), TrackConfig(mode="paper", image_scale=1.0, orb_features=800), spatial=True
     )
     for f in range(2):
         tr.step(frames[f], images[f])

@@ -3,17 +3,15 @@
 import numpy as np
 import pytest
 
-from closecap.cameras import project
+from closecap.cameras import Rig, project
 from closecap.track._synth import TEMPLATE, ring_cameras
 from closecap.track.config import TrackConfig
-from closecap.track.geometric import RigGeometry
 from closecap.track.skeleton import (
     bone_lengths,
     keypoint_distance,
     pelvis,
     plausible,
     triangulate_people,
-    triangulate_trimmed,
 )
 from closecap.track.tracks3d import TrackSet, signature_distance
 
@@ -24,29 +22,15 @@ def views_of(cams, X, noise=0.0, seed=0):
     return np.concatenate([uv, np.ones(uv.shape[:2] + (1,))], -1)  # (V, K, 3)
 
 
-def normalized(cams, pts):
-    geo = RigGeometry.from_cameras(cams)
-    V = len(cams)
-    nxy = np.stack([geo.normalized(np.full(1, v), pts[v][None, :, :2])[0] for v in range(V)])
-    return geo, nxy
-
-
 @pytest.mark.parametrize("k1", [0.0, -0.15])
 def test_trimmed_and_ransac_triangulation_agree_and_reject_an_outlier_view(k1):
     cams = ring_cameras(5, k1=k1)
     X = TEMPLATE + np.array([0.2, -0.1, 0.0])
     pts = views_of(cams, X, noise=1.0)
     pts[3, :, :2] += 80.0  # one view is wrong by 80 px everywhere
-    # ransac (cameras.triangulate_robust) on distorted pixels
-    Xr, inl_r = triangulate_people(cams, pts[None], outlier_px=20.0)
-    # trimmed on undistorted normalized coordinates
-    from closecap.cameras import undistort_pixels
-
-    und = np.stack(
-        [np.c_[undistort_pixels(c, p[:, :2]), p[:, 2]] for c, p in zip(cams, pts, strict=True)]
-    )
-    geo, nxy = normalized(cams, und)
-    Xt, inl_t = triangulate_trimmed(geo.Rt, geo.focal, nxy[None], und[None, ..., 2], 20.0)
+    rig = Rig(cams)
+    Xr, inl_r = triangulate_people(rig, pts[None], outlier_px=20.0)
+    Xt, inl_t = triangulate_people(rig, pts[None], outlier_px=20.0, method="trimmed")
     for Y, inl in ((Xr[0], inl_r[0]), (Xt[0], inl_t[0])):
         assert np.abs(Y[:, :3] - X).max() < 0.01
         assert (Y[:, 3] > 0.5).all()
@@ -58,9 +42,8 @@ def test_trimmed_triangulation_needs_two_views():
     cams = ring_cameras(3)
     pts = views_of(cams, TEMPLATE)
     pts[1:, :5, 2] = 0.0  # keypoints 0-4 only in view 0
-    geo, nxy = normalized(cams, pts)
-    X, _ = triangulate_trimmed(geo.Rt, geo.focal, nxy[None], pts[None, ..., 2], 20.0)
-    assert (X[0, :5] == 0).all()
+    X, inl = triangulate_people(Rig(cams), pts[None], 20.0, method="trimmed")
+    assert (X[0, :5] == 0).all() and not inl[0, :, :5].any()
     assert (X[0, 5:, 3] > 0.9).all()
 
 

@@ -2,8 +2,11 @@
 geometry and triangulation.
 
 Modules: :mod:`~closecap.cameras.camera` (the type, one-camera geometry),
-:mod:`~closecap.cameras.lens` (distortion models), :mod:`~closecap.cameras.rig` (batched
-projection), :mod:`~closecap.cameras.epipolar`, :mod:`~closecap.cameras.triangulation`.
+:mod:`~closecap.cameras.rig` (:class:`Rig`: V cameras with their stacked constants; batched
+projection, undistortion, epipolar distance, triangulation), :mod:`~closecap.cameras.lens`
+(distortion models), :mod:`~closecap.cameras.epipolar`,
+:mod:`~closecap.cameras.triangulation` (the kernels behind :meth:`Rig.triangulate`),
+:mod:`~closecap.cameras.pose` (virtual cameras: :func:`look_at`, :func:`focal_from_fov`).
 
 Coordinate spaces (OpenCV convention, used everywhere in closecap):
 
@@ -32,21 +35,18 @@ from closecap.cameras.camera import (
     undistort_pixels,
     world_to_camera,
 )
-from closecap.cameras.epipolar import epipolar_distance, fundamental_matrix
-from closecap.cameras.rig import project_rig, undistort_rig
-from closecap.cameras.triangulation import reprojection_errors, triangulate, triangulate_robust
+from closecap.cameras.epipolar import fundamental_matrix
+from closecap.cameras.pose import focal_from_fov, look_at
+from closecap.cameras.rig import Rig
 
 __all__ = [
     "Camera",
+    "Rig",
     "project",
-    "project_rig",
     "world_to_camera",
     "undistort_pixels",
-    "undistort_rig",
     "pixel_rays",
     "fundamental_matrix",
-    "epipolar_distance",
-    "triangulate",
-    "triangulate_robust",
-    "reprojection_errors",
+    "look_at",
+    "focal_from_fov",
 ]

@@ -23,12 +23,15 @@ def fundamental_matrix(cam_a: Camera, cam_b: Camera) -> np.ndarray:
     return F / np.linalg.norm(F)
 
 
-def epipolar_distance(F: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
-    """Symmetric point-to-epipolar-line distance in pixels, (...,).
+def symmetric_distance(
+    F: np.ndarray, xa: np.ndarray, xb: np.ndarray, scale_a: float = 1.0, scale_b: float = 1.0
+) -> np.ndarray:
+    """Symmetric point-to-epipolar-line distance (...,) for ``x_b^T F x_a = 0``.
 
     xa (..., 2) in view a, xb (..., 2) in view b, both ideal (undistorted) pixels. The
-    result is the mean of the distance of xb to the line ``F xa`` and of xa to the
-    line ``F^T xb``.
+    mean of the distance of xa to the line ``F^T xb`` times ``scale_a`` and of xb to the
+    line ``F xa`` times ``scale_b`` (pixels for scales 1; ``1 / focal`` gives normalized
+    units).
     """
     xa = np.asarray(xa, dtype=np.float64)
     xb = np.asarray(xb, dtype=np.float64)
@@ -40,4 +43,4 @@ def epipolar_distance(F: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarr
     with np.errstate(divide="ignore", invalid="ignore"):
         db = num / np.hypot(la[..., 0], la[..., 1])
         da = num / np.hypot(lb[..., 0], lb[..., 1])
-    return 0.5 * (da + db)
+    return 0.5 * (scale_a * da + scale_b * db)

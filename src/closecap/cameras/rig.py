@@ -1,13 +1,18 @@
-"""Stacked parameters of a rig of V cameras, for batched projection and triangulation."""
+"""The :class:`Rig`: V calibrated cameras with every stacked constant their batched geometry
+needs (projection, undistortion, epipolar geometry, triangulation), computed once."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from itertools import combinations
+from typing import Literal
 
 import numpy as np
 
-from closecap.cameras.camera import Camera, project
+from closecap.cameras import triangulation as tri
+from closecap.cameras.camera import Camera
+from closecap.cameras.epipolar import fundamental_matrix, symmetric_distance
 from closecap.cameras.lens import (
     _distort_fisheye,
     _distort_pinhole,
@@ -16,94 +21,284 @@ from closecap.cameras.lens import (
     _undistort_pinhole,
 )
 
-
-@dataclass(frozen=True)
-class _Rig:
-    """Stacked camera parameters of V views for batched triangulation."""
-
-    Rt: np.ndarray  # (V, 3, 4) world -> camera
-    Kp: np.ndarray  # (5, V, 1) fx, fy, cx, cy, skew
-    focal: np.ndarray  # (V, 1) mean focal length: normalized -> pixel error scale
-    pinhole: np.ndarray  # (Vd,) indices of distorted pinhole views
-    coeffs: np.ndarray  # (Vd, 1, 8) their coefficients
-    fisheye: tuple[int, ...]
+Method = Literal["dlt", "ransac", "trimmed"]
 
 
-# Stacked parameters of recently used rigs, keyed by the cameras' identities. Cameras
-# are immutable (frozen, read-only arrays) and the entry holds them, so an id cannot be
-# reused while cached. Stacking 12 cameras costs more than triangulating 23 points.
-_RIG_CACHE: dict[tuple[int, ...], tuple[tuple[Camera, ...], _Rig]] = {}
-_RIG_CACHE_SIZE = 16
+@dataclass(frozen=True, eq=False)
+class Rig:
+    """V calibrated cameras and their stacked parameters (OpenCV convention, world metres).
 
+    Build it once per calibration, ``Rig.from_cameras(cams)`` (or ``Rig(cams)``); every
+    array is read-only and derived from ``cameras`` in the constructor (no state is kept
+    anywhere else).
 
-def _rig(cams: Sequence[Camera]) -> _Rig:
-    key = tuple(map(id, cams))
-    hit = _RIG_CACHE.get(key)
-    if hit is not None:
-        return hit[1]
-    rig = _stack_rig(cams)
-    if len(_RIG_CACHE) >= _RIG_CACHE_SIZE:
-        _RIG_CACHE.pop(next(iter(_RIG_CACHE)))
-    _RIG_CACHE[key] = (tuple(cams), rig)
-    return rig
-
-
-def _stack_rig(cams: Sequence[Camera]) -> _Rig:
-    Rt = np.stack([np.hstack([c.R, c.t[:, None]]) for c in cams])
-    Ks = np.stack([c.K for c in cams])
-    Kp = np.stack([Ks[:, 0, 0], Ks[:, 1, 1], Ks[:, 0, 2], Ks[:, 1, 2], Ks[:, 0, 1]])[..., None]
-    pin = [i for i, c in enumerate(cams) if c.model == "pinhole" and c.dist.any()]
-    coeffs = np.array([_pinhole_coeffs(cams[i].dist) for i in pin]).reshape(len(pin), 1, 8)
-    fish = tuple(i for i, c in enumerate(cams) if c.model == "fisheye")
-    focal = 0.5 * (Kp[0] + Kp[1])
-    for a in (Rt, Kp, focal, coeffs):
-        a.setflags(write=False)
-    return _Rig(Rt, Kp, focal, np.array(pin, dtype=int), coeffs, fish)
-
-
-def _normalized(cams: Sequence[Camera], rig: _Rig, px: np.ndarray) -> np.ndarray:
-    """(V, N, 2) distorted pixels -> ideal normalized coordinates (V, N, 2)."""
-    fx, fy, cx, cy, s = rig.Kp
-    y = (px[..., 1] - cy) / fy
-    x = (px[..., 0] - cx - s * y) / fx
-    out = np.stack([x, y], axis=-1)
-    if rig.pinhole.size:
-        # one batched Newton solve for every distorted pinhole view at once
-        out[rig.pinhole] = _undistort_pinhole(out[rig.pinhole], rig.coeffs)
-    for i in rig.fisheye:
-        out[i] = _undistort_fisheye(out[i], cams[i].dist)
-    return out
-
-
-def project_rig(cams: Sequence[Camera], X: np.ndarray) -> np.ndarray:
-    """Project world points X (N, 3) into every camera: (V, N, 2) pixels (NaN behind).
-
-    All views in one batch: the same numbers as :func:`project` per camera.
+    cameras: the V cameras, in view order. names: their names.
+    K: (V, 3, 3) intrinsics. Rt: (V, 3, 4) world-to-camera ``[R | t]``.
+    focal: (V,) mean focal length ``(fx + fy) / 2`` in pixels (pixel errors = normalized
+        errors x focal).
+    M, m: (V, 3, 3) ``K R`` and (V, 3) ``K t``, the ideal pinhole projection
+        ``p = M X + m``, ideal pixel ``p[:2] / p[2]`` (what the fit's Jacobian uses).
+    F: (V, V, 3, 3) fundamental matrices for ideal pixels, ``x_b^T F[a, b] x_a = 0``, each
+        of unit Frobenius norm (``F[a, a] = 0``).
+    distorted: (Vd,) indices of the views with lens distortion.
+    basis: (V, 4, 12) constants of the DLT normal equations
+        (:func:`~closecap.cameras.triangulation.dlt_basis`).
+    pairs: (C, 2) all view pairs ``a < b``, in lexicographic order.
     """
-    X = np.asarray(X, dtype=np.float64)
-    if X.ndim != 2 or len(cams) == 0:
-        return np.stack([project(c, X) for c in cams])
-    rig = _rig(cams)
-    Xc = X @ np.swapaxes(rig.Rt[:, :, :3], 1, 2) + rig.Rt[:, None, :, 3]  # (V, N, 3)
-    z = Xc[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xy = Xc[..., :2] / np.where(z > 0, z, np.nan)[..., None]
-    if rig.pinhole.size:
-        xy[rig.pinhole] = _distort_pinhole(xy[rig.pinhole], rig.coeffs)
-    for i in rig.fisheye:
-        xy[i] = _distort_fisheye(xy[i], cams[i].dist)
-    fx, fy, cx, cy, sk = rig.Kp
-    return np.stack([fx * xy[..., 0] + sk * xy[..., 1] + cx, fy * xy[..., 1] + cy], axis=-1)
 
+    cameras: tuple[Camera, ...]
+    names: tuple[str, ...] = field(init=False)
+    K: np.ndarray = field(init=False, repr=False)
+    Rt: np.ndarray = field(init=False, repr=False)
+    focal: np.ndarray = field(init=False, repr=False)
+    M: np.ndarray = field(init=False, repr=False)
+    m: np.ndarray = field(init=False, repr=False)
+    F: np.ndarray = field(init=False, repr=False)
+    distorted: np.ndarray = field(init=False, repr=False)
+    basis: np.ndarray = field(init=False, repr=False)
+    pairs: np.ndarray = field(init=False, repr=False)
+    # (V, 2) principal points and focal lengths, (V,) skew / fx, for pixels <-> normalized
+    _center: np.ndarray = field(init=False, repr=False)
+    _fxy: np.ndarray = field(init=False, repr=False)
+    _skew: np.ndarray = field(init=False, repr=False)
+    # (V, 8) pinhole coefficients (zero for undistorted and fisheye views), the distorted
+    # pinhole and the fisheye views
+    _coeffs: np.ndarray = field(init=False, repr=False)
+    _pinhole: np.ndarray = field(init=False, repr=False)
+    _is_pinhole: np.ndarray = field(init=False, repr=False)
+    _fisheye: tuple[int, ...] = field(init=False, repr=False)
+    # (4, 3 V): ``[X, 1] @ P_cat`` reshaped (..., 3, V) is the camera coordinates of X in
+    # every view, x, y and z each a contiguous block along the views (one product)
+    P_cat: np.ndarray = field(init=False, repr=False)
+    # (4 V, 12): the basis in the layout of the trimmed solver (see triangulation.trimmed)
+    trimmed_basis: np.ndarray = field(init=False, repr=False)
 
-def undistort_rig(cams: Sequence[Camera], px: np.ndarray) -> np.ndarray:
-    """Distorted pixels (V, N, 2) of V views -> ideal pixels (V, N, 2), each view with its
-    own K and no distortion; all views in one batch (as :func:`undistort_pixels` per view).
-    """
-    px = np.asarray(px, dtype=np.float64)
-    if px.ndim != 3 or px.shape[0] != len(cams) or px.shape[2] != 2:
-        raise ValueError(f"px must have shape (V={len(cams)}, N, 2), got {px.shape}")
-    rig = _rig(cams)
-    xy = _normalized(cams, rig, px)
-    fx, fy, cx, cy, sk = rig.Kp
-    return np.stack([fx * xy[..., 0] + sk * xy[..., 1] + cx, fy * xy[..., 1] + cy], axis=-1)
+    def __post_init__(self) -> None:
+        cams = tuple(self.cameras)
+        if not cams or not all(isinstance(c, Camera) for c in cams):
+            raise ValueError("a Rig needs one or more closecap.cameras.Camera")
+        V = len(cams)
+        K = np.stack([c.K for c in cams])
+        Rt = np.stack([np.hstack([c.R, c.t[:, None]]) for c in cams])
+        F = np.zeros((V, V, 3, 3))
+        for a, b in combinations(range(V), 2):
+            F[a, b] = fundamental_matrix(cams[a], cams[b])
+            F[b, a] = fundamental_matrix(cams[b], cams[a])
+        pin = [v for v, c in enumerate(cams) if c.model == "pinhole" and c.dist.any()]
+        fish = tuple(v for v, c in enumerate(cams) if c.model == "fisheye")
+        coeffs = np.zeros((V, 8))
+        for v in pin:
+            coeffs[v] = _pinhole_coeffs(cams[v].dist)
+        basis = tri.dlt_basis(Rt)
+        values = dict(
+            names=tuple(c.name for c in cams),
+            K=K,
+            Rt=Rt,
+            focal=0.5 * (K[:, 0, 0] + K[:, 1, 1]),
+            M=K @ Rt[:, :, :3],
+            m=(K @ Rt[:, :, 3:])[..., 0],
+            F=F,
+            distorted=np.array(sorted(pin + list(fish)), dtype=int),
+            basis=basis,
+            pairs=np.array(list(combinations(range(V), 2)), dtype=int).reshape(-1, 2),
+            _center=np.ascontiguousarray(K[:, :2, 2]),
+            _fxy=np.stack([K[:, 0, 0], K[:, 1, 1]], 1),
+            _skew=K[:, 0, 1] / K[:, 0, 0],
+            _coeffs=coeffs,
+            _pinhole=np.array(pin, dtype=int),
+            _is_pinhole=np.isin(np.arange(V), pin),
+            _fisheye=fish,
+            P_cat=np.ascontiguousarray(Rt.transpose(2, 1, 0).reshape(4, 3 * V)),
+            trimmed_basis=tri.trimmed_layout(basis),
+        )
+        object.__setattr__(self, "cameras", cams)
+        for key, value in values.items():
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+            object.__setattr__(self, key, value)
+
+    @classmethod
+    def from_cameras(cls, cams: Rig | Sequence[Camera]) -> Rig:
+        """The rig of the cameras ``cams`` (``cams`` itself if it is a Rig already)."""
+        return cams if isinstance(cams, Rig) else cls(tuple(cams))
+
+    def __len__(self) -> int:
+        return len(self.cameras)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Rig):
+            return NotImplemented
+        return self.cameras == other.cameras
+
+    __hash__ = None  # type: ignore[assignment]
+
+    # ------------------------------------------------------------------ pixels
+    def _rows(self, a: np.ndarray, views, nd: int) -> np.ndarray:
+        """Per-view constants a (V, *tail) for the rows of an array of nd dims ending in tail."""
+        a = a if views is None else a[views]
+        return a.reshape((len(a),) + (1,) * (nd - a.ndim) + a.shape[1:])
+
+    def normalize(self, px: np.ndarray, views=None, distorted: bool = True) -> np.ndarray:
+        """Pixels -> ideal normalized coordinates ``(x_cam / z, y_cam / z)``.
+
+        px: (V, ..., 2), one row per view, or with ``views`` (R,) the view of each row of
+        px (R, ..., 2). distorted: the pixels are distorted image pixels (lens distortion
+        is removed, Newton's method); False: they are ideal pixels already.
+        """
+        px = np.asarray(px, dtype=np.float64)
+        self._check_rows(px, views)
+        out = (px - self._rows(self._center, views, px.ndim)) / self._rows(
+            self._fxy, views, px.ndim
+        )
+        if self._skew.any():
+            out[..., 0] -= self._rows(self._skew, views, px.ndim - 1) * out[..., 1]
+        if not distorted or not self.distorted.size:
+            return out
+        views = np.arange(len(self)) if views is None else np.asarray(views)
+        pin = np.flatnonzero(self._is_pinhole[views])
+        if pin.size:
+            # one batched Newton solve for every row of a distorted pinhole view
+            c = self._coeffs[views[pin]].reshape((pin.size,) + (1,) * (px.ndim - 2) + (8,))
+            out[pin] = _undistort_pinhole(out[pin], c)
+        for v in self._fisheye:
+            rows = views == v
+            if rows.any():
+                out[rows] = _undistort_fisheye(out[rows], self.cameras[v].dist)
+        return out
+
+    def to_pixels(self, xy: np.ndarray, views=None) -> np.ndarray:
+        """Ideal normalized coordinates (V, ..., 2) (or rows of ``views``) -> ideal pixels."""
+        xy = np.asarray(xy, dtype=np.float64)
+        f, c = self._rows(self._fxy, views, xy.ndim), self._rows(self._center, views, xy.ndim)
+        out = xy * f + c
+        if self._skew.any():
+            s = self._rows(self._skew * self._fxy[:, 0], views, xy.ndim - 1)
+            out[..., 0] += s * xy[..., 1]
+        return out
+
+    def undistort(self, px: np.ndarray, views=None) -> np.ndarray:
+        """Distorted pixels (V, ..., 2) (or rows of ``views``) -> ideal pixels, each view
+        with its own K and no distortion (as :func:`~closecap.cameras.undistort_pixels`)."""
+        px = np.asarray(px, dtype=np.float64)
+        if not self.distorted.size:
+            self._check_rows(px, views)
+            return px.copy()
+        return self.to_pixels(self.normalize(px, views), views)
+
+    def _check_rows(self, px: np.ndarray, views) -> None:
+        rows = len(self) if views is None else len(views)
+        if px.ndim < 2 or px.shape[0] != rows or px.shape[-1] != 2:
+            raise ValueError(f"pixels must have shape ({rows}, ..., 2), got {px.shape}")
+
+    def project(self, X: np.ndarray, distorted: bool = True) -> np.ndarray:
+        """World points (..., N, 3), metres -> pixels (..., V, N, 2) in every view.
+
+        distorted: image pixels through each lens (as :func:`~closecap.cameras.project`);
+        False: ideal pinhole pixels ``K [R | t] X``. NaN for points on or behind a camera
+        plane.
+        """
+        X = np.asarray(X, dtype=np.float64)
+        Xc = X[..., None, :, :] @ np.swapaxes(self.Rt[:, :, :3], 1, 2) + self.Rt[:, None, :, 3]
+        z = Xc[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = Xc[..., :2] / np.where(z > 0, z, np.nan)[..., None]
+        if distorted and self.distorted.size:
+            xy = np.moveaxis(xy, -3, 0)  # views first, a view of xy
+            if self._pinhole.size:
+                c = self._coeffs[self._pinhole].reshape((-1,) + (1,) * (xy.ndim - 2) + (8,))
+                xy[self._pinhole] = _distort_pinhole(xy[self._pinhole], c)
+            for v in self._fisheye:
+                xy[v] = _distort_fisheye(xy[v], self.cameras[v].dist)
+            return np.moveaxis(self.to_pixels(xy), 0, -3)
+        return np.moveaxis(self.to_pixels(np.moveaxis(xy, -3, 0)), 0, -3)
+
+    def reprojection_errors(self, X: np.ndarray, points2d: np.ndarray) -> np.ndarray:
+        """Pixel distance (V, N) between the projections of X (N, 3+) and points2d
+        (V, N, 2+), distorted pixels; NaN where the point is behind a camera or not finite."""
+        proj = self.project(np.asarray(X)[:, :3])
+        return np.linalg.norm(proj - np.asarray(points2d)[..., :2], axis=-1)
+
+    # ------------------------------------------------------------- epipolar
+    def fundamental(self, a: int, b: int) -> np.ndarray:
+        """(3, 3) fundamental matrix of views a, b for ideal pixels: ``x_b^T F x_a = 0``."""
+        return self.F[a, b]
+
+    def epipolar_distance(
+        self, a: int, b: int, xa: np.ndarray, xb: np.ndarray, normalized: bool = False
+    ) -> np.ndarray:
+        """Symmetric point-to-epipolar-line distance (...,) of xa (..., 2) in view a and
+        xb (..., 2) in view b, both ideal (undistorted) pixels: the mean of the distance of
+        xb to the line ``F xa`` and of xa to the line ``F^T xb``. Pixels, or with
+        ``normalized`` each distance divided by the focal length of its view."""
+        if normalized:
+            return symmetric_distance(self.F[a, b], xa, xb, 1 / self.focal[a], 1 / self.focal[b])
+        return symmetric_distance(self.F[a, b], xa, xb)
+
+    # --------------------------------------------------------- triangulation
+    def triangulate(
+        self,
+        points2d: np.ndarray,
+        method: Method = "dlt",
+        threshold_px: float = 20.0,
+        sigma_px: float = 10.0,
+        iterations: int = 2,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Triangulate N points seen in the V views.
+
+        points2d: (V, N, 3) x, y in distorted pixels and a confidence; views with
+        confidence <= 0 (or non-finite values) are unused, others weighted by it.
+        method: ``"dlt"`` confidence-weighted linear triangulation of every view;
+        ``"ransac"`` rejects outlier views exhaustively over view pairs
+        (:func:`~closecap.cameras.triangulation.ransac`); ``"trimmed"`` drops the worst
+        view up to ``iterations`` times while it is farther than ``threshold_px``
+        (:func:`~closecap.cameras.triangulation.trimmed`: cheaper, for data whose gross
+        outliers are gone).
+
+        Returns (N, 4): xyz in world metres and a quality in [0, 1], the mean confidence
+        of the inlier views times ``exp(-rms^2 / (2 sigma_px^2))`` of their reprojection
+        error (pixels, on the undistorted image), 0 where the point lies behind an inlier
+        camera; and the inliers (V, N) bool. A point with fewer than two (inlier) views
+        gets xyz NaN, quality 0 and no inliers.
+        """
+        points2d = np.asarray(points2d, dtype=np.float64)
+        if points2d.ndim != 3 or points2d.shape[2] != 3 or points2d.shape[0] != len(self):
+            raise ValueError(
+                f"points2d must have shape (V={len(self)}, N, 3), got {points2d.shape}"
+            )
+        finite = np.isfinite(points2d).all(-1)
+        conf = np.where(finite, np.clip(points2d[..., 2], 0.0, None), 0.0)
+        nxy = self.normalize(np.where(finite[..., None], points2d[..., :2], 0.0))
+        return self.triangulate_normalized(
+            nxy, conf, method, threshold_px, sigma_px, iterations, layout="views"
+        )
+
+    def triangulate_normalized(
+        self,
+        nxy: np.ndarray,
+        conf: np.ndarray,
+        method: Method = "dlt",
+        threshold_px: float = 20.0,
+        sigma_px: float = 10.0,
+        iterations: int = 2,
+        layout: Literal["views", "points"] = "views",
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`triangulate` from ideal normalized coordinates (:meth:`normalize`).
+
+        layout ``"views"``: nxy (V, N, 2), conf (V, N), inliers (V, N) as
+        :meth:`triangulate`; ``"points"``: nxy (N, V, 2), conf (N, V), inliers (N, V) (the
+        layout trimmed triangulation works in). nxy must be finite where conf > 0.
+        """
+        if method not in ("dlt", "ransac", "trimmed"):
+            raise ValueError(f"unknown triangulation method {method!r}")
+        if method == "trimmed":
+            if layout == "views":
+                nxy, conf = nxy.transpose(1, 0, 2), conf.T
+            X, inl = tri.trimmed(self, nxy, conf, threshold_px, iterations, sigma_px)
+            return X, (inl.T if layout == "views" else inl)
+        if layout == "points":
+            nxy, conf = nxy.transpose(1, 0, 2), conf.T
+        if method == "dlt":
+            X, inl = tri.dlt(self, nxy, conf, sigma_px)
+        else:
+            X, inl = tri.ransac(self, nxy, conf, threshold_px, sigma_px)
+        return X, (inl.T if layout == "points" else inl)

@@ -1,29 +1,19 @@
-"""Multi-view triangulation: confidence-weighted DLT and a robust variant that rejects
-outlier views. Batched over points and views (no Python loop over either)."""
+"""Multi-view triangulation kernels of a :class:`~closecap.cameras.Rig`: confidence-weighted
+DLT, RANSAC over view pairs, and trimmed DLT (drop the worst view). Batched over points and
+views (no Python loop over either); called through :meth:`closecap.cameras.Rig.triangulate`.
+
+Inputs are ideal normalized coordinates (:meth:`~closecap.cameras.Rig.normalize`); errors
+are measured in normalized units and turned into pixels with each view's focal length.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from itertools import combinations
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from closecap.cameras.camera import Camera
-from closecap.cameras.rig import _normalized, _Rig, _rig, project_rig
-
-
-def _check_points(cams: Sequence[Camera], points2d: np.ndarray) -> np.ndarray:
-    points2d = np.asarray(points2d, dtype=np.float64)
-    if points2d.ndim != 3 or points2d.shape[2] != 3 or points2d.shape[0] != len(cams):
-        raise ValueError(f"points2d must have shape (V={len(cams)}, N, 3), got {points2d.shape}")
-    return points2d
-
-
-def _split(points2d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(V, N, 3) -> pixels (V, N, 2) with NaN replaced, confidences (V, N) >= 0."""
-    finite = np.isfinite(points2d).all(-1)
-    conf = np.where(finite, np.clip(points2d[..., 2], 0.0, None), 0.0)
-    return np.where(finite[..., None], points2d[..., :2], 0.0), conf
+if TYPE_CHECKING:
+    from closecap.cameras.rig import Rig
 
 
 def _solve_sym3(M: np.ndarray, g: np.ndarray) -> np.ndarray:
@@ -54,11 +44,11 @@ def _solve_sym3(M: np.ndarray, g: np.ndarray) -> np.ndarray:
         )
 
 
-def _dlt_basis(Rt: np.ndarray) -> np.ndarray:
+def dlt_basis(Rt: np.ndarray) -> np.ndarray:
     """(..., V, 4, 12) per-view constants of the DLT normal equations, from Rt (..., V, 3, 4).
 
     With ``r_i`` the rows of ``[R | t]``, a view with weight ``w`` and normalized ``(x, y)``
-    adds ``w^2 (a a^T + b b^T)`` to the 4x4 matrix ``A^T A`` of :func:`_dlt`, where
+    adds ``w^2 (a a^T + b b^T)`` to the 4x4 matrix ``A^T A`` of :func:`dlt`, where
     ``a = x r_3 - r_1`` and ``b = y r_3 - r_2`` are its two rows. Expanded, that is linear in
     four features of the view, ``w^2 (x^2 + y^2), w^2 x, w^2 y, w^2``, with the coefficient
     matrices ``r_3 r_3^T``, ``-(r_3 r_1^T + r_1 r_3^T)``, ``-(r_3 r_2^T + r_2 r_3^T)`` and
@@ -82,10 +72,27 @@ def _dlt_basis(Rt: np.ndarray) -> np.ndarray:
     )
 
 
-def _dlt_terms(basis: np.ndarray, xy: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Per-view contributions (..., V, N, 12) to the normal equations of :func:`_dlt`.
+def trimmed_layout(basis: np.ndarray) -> np.ndarray:
+    """(4 V, 12) :func:`dlt_basis` (V, 4, 12) in the layout of :func:`trimmed`.
 
-    basis (..., V, 4, 12) from :func:`_dlt_basis`, xy (..., V, N, 2), w (..., V, N).
+    Rows feature by feature, then view by view, so that ``features (N, 4 V) @ layout`` is
+    one matrix product for all views (at these sizes NumPy's cost is per call, not per
+    element); each row's 3x4 block holds ``[A + r I | -b]`` of the system ``A X = -b``: the
+    last column negated, and the relative ridge ``r = 1e-9 trace(A)`` (linear in the
+    features too) on the diagonal.
+    """
+    V = len(basis)
+    G = basis.transpose(1, 0, 2).reshape(4 * V, 3, 4).copy()
+    trace = G[:, 0, 0] + G[:, 1, 1] + G[:, 2, 2]
+    G[:, :, 3] *= -1.0
+    G[:, [0, 1, 2], [0, 1, 2]] += 1e-9 * trace[:, None]
+    return np.ascontiguousarray(G.reshape(4 * V, 12))
+
+
+def _dlt_terms(basis: np.ndarray, xy: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Per-view contributions (..., V, N, 12) to the normal equations of :func:`dlt`.
+
+    basis (V, 4, 12) from :func:`dlt_basis`, xy (..., V, N, 2), w (..., V, N).
     """
     w2 = w * w
     x, y = xy[..., 0], xy[..., 1]
@@ -103,53 +110,17 @@ def _solve_terms(M: np.ndarray) -> np.ndarray:
     return _solve_sym3(M[..., :3], -M[..., 3])
 
 
-def _rig_basis(rig: _Rig) -> np.ndarray:
-    """:func:`_dlt_basis` of a stacked rig, kept while the rig is (rigs are cached)."""
-    hit = _BASIS_CACHE.get(id(rig))
-    if hit is None or hit[0] is not rig:
-        if len(_BASIS_CACHE) >= 16:
-            _BASIS_CACHE.pop(next(iter(_BASIS_CACHE)))
-        hit = _BASIS_CACHE[id(rig)] = (rig, _dlt_basis(rig.Rt))
-    return hit[1]
+def _errors_by_point(P_cat: np.ndarray, X: np.ndarray, xy: np.ndarray) -> tuple:
+    """Normalized reprojection errors and depths (..., N, V), views last (contiguous).
 
-
-_BASIS_CACHE: dict[int, tuple[_Rig, np.ndarray]] = {}
-
-
-def _dlt(Rt: np.ndarray, xy: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Weighted linear (DLT) triangulation in normalized coordinates.
-
-    Rt (..., V, 3, 4), xy (..., V, N, 2), w (..., V, N) -> X (..., N, 3).
-    Each view gives two rows ``w (x r3 - r1) . [X, 1] = 0``, ``w (y r3 - r2) . [X, 1] = 0``
-    (``r_i`` the rows of ``[R | t]``); with the homogeneous coordinate fixed to 1 this is
-    a 3x3 least-squares problem per point (Hartley & Sturm's "linear-LS"), whose normal
-    equations (the matrix ``A^T A``, assembled per view by :func:`_dlt_basis`) are solved
-    in closed form. Normalized coordinates keep the rows well scaled.
+    P_cat (4, 3 V) (:attr:`Rig.P_cat`), X (..., N, 3), xy (N, V, 2).
     """
-    return _solve_terms(_dlt_terms(_dlt_basis(Rt), xy, w).sum(-3))
-
-
-def _normalized_errors(Rt: np.ndarray, X: np.ndarray, xy: np.ndarray) -> tuple:
-    """Reprojection residual norm in normalized units (V, N) and depth (V, N).
-
-    Rt (V, 3, 4), X (..., N, 3), xy (V, N, 2); a leading batch of X broadcasts to
-    (..., V, N).
-    """
-    err, z = _errors_by_point(Rt, X, xy.transpose(1, 0, 2))
-    return np.swapaxes(err, -1, -2), np.swapaxes(z, -1, -2)
-
-
-def _errors_by_point(Rt: np.ndarray, X: np.ndarray, xy: np.ndarray) -> tuple:
-    """:func:`_normalized_errors` with the views last: X (..., N, 3) and xy (N, V, 2) give
-    errors and depths (..., N, V), contiguous."""
-    V = len(Rt)
+    V = P_cat.shape[1] // 3
     lead = X.shape[:-1]
-    Xh = np.ones((int(np.prod(lead)), 4))
-    Xh[:, :3] = X.reshape(-1, 3)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         # X is NaN / inf for points without two views; their errors are NaN and unused.
         # Every view in one product, camera x, y, z each (n, V) contiguous
-        Xc = (Xh @ Rt.transpose(2, 1, 0).reshape(4, 3 * V)).reshape(lead + (3, V))
+        Xc = (X.reshape(-1, 3) @ P_cat[:3] + P_cat[3]).reshape(lead + (3, V))
         z = Xc[..., 2, :]
         ex = Xc[..., 0, :] / z - xy[..., 0]
         ey = Xc[..., 1, :] / z - xy[..., 1]
@@ -159,7 +130,8 @@ def _errors_by_point(Rt: np.ndarray, X: np.ndarray, xy: np.ndarray) -> tuple:
 def _quality(conf: np.ndarray, err_px: np.ndarray, z: np.ndarray, sigma_px: float) -> np.ndarray:
     """(N,) quality in [0, 1]: mean confidence of the used views x exp(-(rms/sigma)^2 / 2).
 
-    Zero where fewer than two views have confidence or the point lies behind a used camera.
+    conf, err_px, z (V, N). Zero where fewer than two views have confidence or the point
+    lies behind a used camera.
     """
     used = conf > 0
     n = used.sum(0)
@@ -171,50 +143,49 @@ def _quality(conf: np.ndarray, err_px: np.ndarray, z: np.ndarray, sigma_px: floa
     return np.where(bad, 0.0, q)
 
 
-def triangulate(cams: Sequence[Camera], points2d: np.ndarray, sigma_px: float = 10.0) -> np.ndarray:
-    """Confidence-weighted linear (DLT) triangulation of N points seen in V views.
+def _dlt_with_errors(rig: Rig, nxy: np.ndarray, w: np.ndarray) -> tuple:
+    """X (n, 3), normalized errors (V, n) and depths (V, n) of the weighted DLT."""
+    X = _solve_terms(_dlt_terms(rig.basis, nxy, w).sum(-3))
+    err, z = _errors_by_point(rig.P_cat, X, nxy.transpose(1, 0, 2))
+    return X, err.T, z.T
 
-    cams: V cameras. points2d: (V, N, 3) x, y in distorted pixels and a confidence;
-    views with confidence <= 0 (or non-finite values) are ignored, others are weighted
-    by it. Returns (N, 4): x, y, z in world metres and a quality in [0, 1] = mean
-    confidence of the used views times ``exp(-rms^2 / (2 sigma_px^2))`` of their
-    reprojection error (pixels, measured on the undistorted image); quality 0 where the
-    point lies behind a used camera, and quality 0 with xyz NaN where fewer than two
-    views have confidence.
+
+def _finish(X: np.ndarray, w: np.ndarray, err, z, inliers, focal, sigma_px) -> tuple:
+    q = _quality(w, err * focal[:, None], z, sigma_px)
+    ok = inliers.sum(0) >= 2
+    X[~ok] = np.nan
+    return np.concatenate([X, q[:, None]], axis=1), inliers & ok
+
+
+def dlt(rig: Rig, nxy: np.ndarray, conf: np.ndarray, sigma_px: float) -> tuple:
+    """Confidence-weighted linear triangulation of every view.
+
+    nxy (V, N, 2) normalized, conf (V, N) weights (0 = unused). Each view gives two rows
+    ``w (x r3 - r1) . [X, 1] = 0``, ``w (y r3 - r2) . [X, 1] = 0`` (``r_i`` the rows of
+    ``[R | t]``); with the homogeneous coordinate fixed to 1 this is a 3x3 least-squares
+    problem per point (Hartley & Sturm's "linear-LS"), whose normal equations (assembled
+    per view with :func:`dlt_basis`) are solved in closed form. Normalized coordinates
+    keep the rows well scaled. Returns (N, 4) and inliers (V, N) as
+    :meth:`~closecap.cameras.Rig.triangulate`.
     """
-    points2d = _check_points(cams, points2d)
-    xy, conf = _split(points2d)
-    rig = _rig(cams)
-    nxy = _normalized(cams, rig, xy)
     X, err, z = _dlt_with_errors(rig, nxy, conf)
-    q = _quality(conf, err * rig.focal, z, sigma_px)
-    X[(conf > 0).sum(0) < 2] = np.nan
-    return np.concatenate([X, q[:, None]], axis=1)
+    return _finish(X, conf, err, z, conf > 0, rig.focal, sigma_px)
 
 
-def reprojection_errors(cams: Sequence[Camera], X: np.ndarray, points2d: np.ndarray) -> np.ndarray:
-    """Distance in pixels (V, N) between ``project(cams[v], X[:, :3])`` and points2d[v, :, :2].
-
-    NaN where the point is behind the camera or not finite.
-    """
-    proj = project_rig(cams, np.asarray(X)[:, :3])
-    return np.linalg.norm(proj - np.asarray(points2d)[..., :2], axis=-1)
-
-
-def _pair_consensus(rig: _Rig, nxy: np.ndarray, valid: np.ndarray, thr: np.ndarray) -> np.ndarray:
+def _pair_consensus(rig: Rig, nxy: np.ndarray, valid: np.ndarray, thr: np.ndarray) -> np.ndarray:
     """Inlier views (V, n) of the best two-view hypothesis per point, all pairs batched.
 
     nxy (V, n, 2) normalized, valid (V, n), thr (V, 1) normalized threshold. The winner
     has the most views within the threshold; ties go to the lowest truncated error.
     """
     V, n = valid.shape
-    pairs = _pairs(V)  # (C, 2)
+    pairs = rig.pairs  # (C, 2)
     pair_ok = valid[pairs].all(axis=1)  # (C, n)
     # each view's unit-weight normal equations once, then summed per pair
-    terms = _dlt_terms(_rig_basis(rig), nxy, np.ones((V, n)))  # (V, n, 12)
+    terms = _dlt_terms(rig.basis, nxy, np.ones((V, n)))  # (V, n, 12)
     Xh = _solve_terms(terms[pairs[:, 0]] + terms[pairs[:, 1]])  # (C, n, 3)
     # views last (contiguous) for the (C, n, V) arrays and their sums over the views
-    e, z = _errors_by_point(rig.Rt, Xh, nxy.transpose(1, 0, 2))
+    e, z = _errors_by_point(rig.P_cat, Xh, nxy.transpose(1, 0, 2))
     inl = valid.T & (z > 0) & (e < thr.T)
     count = np.where(pair_ok, inl.sum(2), -1)  # (C, n)
     cost = np.where(inl, e / thr.T, 1.0).sum(2)  # truncated error, < V
@@ -223,46 +194,23 @@ def _pair_consensus(rig: _Rig, nxy: np.ndarray, valid: np.ndarray, thr: np.ndarr
     return inl[best, cols].T & (count[best, cols] >= 2)
 
 
-_PAIRS: dict[int, np.ndarray] = {}
-
-
-def _pairs(V: int) -> np.ndarray:
-    """(C, 2) all view pairs ``a < b`` in lexicographic order."""
-    if V not in _PAIRS:
-        _PAIRS[V] = np.array(list(combinations(range(V), 2)), dtype=int).reshape(-1, 2)
-    return _PAIRS[V]
-
-
-def triangulate_robust(
-    cams: Sequence[Camera],
-    points2d: np.ndarray,
-    threshold_px: float = 20.0,
-    sigma_px: float = 10.0,
-) -> tuple[np.ndarray, np.ndarray]:
+def ransac(rig: Rig, nxy: np.ndarray, conf: np.ndarray, threshold_px: float, sigma_px: float):
     """Triangulation that rejects outlier views (exhaustive RANSAC over view pairs).
 
-    Points whose all-view DLT already lies within ``threshold_px`` of every view keep all
-    their views. For the others, every pair of views with confidence is triangulated (all
-    pairs and points in one batch); the pair whose solution has the most views within
-    the threshold wins (ties: the lowest summed, truncated error), the point is
-    re-triangulated from those inliers, and the inlier set is refreshed twice against the
-    refined point.
-
-    cams: V cameras. points2d: (V, N, 3) distorted pixels + confidence.
-    Returns (N, 4) as :func:`triangulate` (quality from the inlier views) and the
-    inlier mask (V, N) bool; a point with fewer than two inlier views gets xyz NaN,
-    quality 0 and no inliers.
+    nxy (V, N, 2) normalized, conf (V, N) weights (0 = unused). Points whose all-view DLT
+    already lies within ``threshold_px`` of every view keep all their views. For the
+    others, every pair of views with confidence is triangulated (all pairs and points in
+    one batch); the pair whose solution has the most views within the threshold wins
+    (ties: the lowest summed, truncated error), the point is re-triangulated from those
+    inliers, and the inlier set is refreshed twice against the refined point. Returns
+    (N, 4) (quality from the inlier views) and inliers (V, N) as
+    :meth:`~closecap.cameras.Rig.triangulate`.
     """
-    points2d = _check_points(cams, points2d)
-    V, N = points2d.shape[:2]
-    xy, conf = _split(points2d)
+    V, N = conf.shape
     valid = conf > 0
     if V < 2 or N == 0:
         return np.concatenate([np.full((N, 3), np.nan), np.zeros((N, 1))], axis=1), valid & False
-    rig = _rig(cams)
-    nxy = _normalized(cams, rig, xy)
-    thr = threshold_px / rig.focal  # (V, 1) threshold in normalized units
-
+    thr = threshold_px / rig.focal[:, None]  # (V, 1) threshold in normalized units
     X, err, zz = _dlt_with_errors(rig, nxy, conf)
     agree = valid & (zz > 0) & (err < thr)
     enough = valid.sum(0) >= 2
@@ -279,15 +227,97 @@ def triangulate_robust(
             inl_t = np.where(keep, refreshed, inl_t)
         X_t, err_t, z_t = _dlt_with_errors(rig, nx_t, np.where(inl_t, conf_t, 0.0))
         inliers[:, todo], X[todo], err[:, todo], zz[:, todo] = inl_t, X_t, err_t, z_t
-    w = np.where(inliers, conf, 0.0)
-    q = _quality(w, err * rig.focal, zz, sigma_px)
-    ok = inliers.sum(0) >= 2
-    X[~ok] = np.nan
-    return np.concatenate([X, q[:, None]], axis=1), inliers & ok
+    return _finish(X, np.where(inliers, conf, 0.0), err, zz, inliers, rig.focal, sigma_px)
 
 
-def _dlt_with_errors(rig: _Rig, nxy: np.ndarray, w: np.ndarray) -> tuple:
-    """X (n, 3), normalized errors (V, n) and depths (V, n) of the weighted DLT."""
-    X = _solve_terms(_dlt_terms(_rig_basis(rig), nxy, w).sum(-3))
-    err, z = _normalized_errors(rig.Rt, X, nxy)
-    return X, err, z
+def trimmed(
+    rig: Rig,
+    xy: np.ndarray,
+    w: np.ndarray,
+    threshold_px: float,
+    iterations: int = 2,
+    sigma_px: float = 10.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fast robust triangulation: weighted DLT, then drop the worst view while it is an
+    outlier.
+
+    xy (N, V, 2) normalized, w (N, V) weights (0 = unused): the points-first layout
+    (per point, all views contiguous). A view adds ``w (a a^T + b b^T)`` (weight ``w``, not
+    ``w^2`` as in :func:`dlt`) to the point's normal equations, assembled in one product
+    with :func:`trimmed_layout` and solved with ``np.linalg.solve`` (cheaper than the
+    closed form below a few hundred points). Each of ``iterations`` rounds removes, per
+    point, the one view with the largest reprojection error if it exceeds
+    ``threshold_px`` and at least three views remain, then re-solves the points that lost
+    one. :func:`ransac` is the reference it is tested against. Returns (N, 4) and inliers
+    (N, V) as :meth:`~closecap.cameras.Rig.triangulate` (points first).
+    """
+    N, V = w.shape
+    feats = np.empty((N, 4, V))  # per view: x^2 + y^2, x, y, 1 (weighted below)
+    feats[:, 1:3] = xy.transpose(0, 2, 1)
+    x, y = feats[:, 1], feats[:, 2]
+    np.add(x * x, y * y, out=feats[:, 0])
+    feats[:, 3] = 1.0
+    xc = _as_complex(xy)  # (N, V)
+    used = w > 0
+    wu = np.where(used, w, 0.0)
+    nused = used.sum(1)
+    basis = rig.trimmed_basis
+    X = _solve_rows((feats * wu[:, None]).reshape(N, 4 * V) @ basis)
+    err = _view_errors(rig.P_cat, X, xc)
+    thr_inv = rig.focal / threshold_px  # (V,) 1 / outlier threshold in normalized units
+    for _ in range(iterations):
+        rel = np.where(used, err * thr_inv, -1.0)
+        worst = rel.argmax(1)
+        drop = np.flatnonzero((rel.max(1) > 1) & (nused >= 3))
+        if not len(drop):
+            break
+        # only the points that lost a view are solved again
+        used[drop, worst[drop]] = False
+        wu[drop, worst[drop]] = 0.0
+        nused[drop] -= 1
+        X[drop] = _solve_rows((feats[drop] * wu[drop][:, None]).reshape(-1, 4 * V) @ basis)
+        err[drop] = _view_errors(rig.P_cat, X[drop], xc[drop])
+    n = np.maximum(nused, 1)
+    # non-finite errors (behind a camera; a singular system gives NaN) count as 1e6 px,
+    # which makes the quality exactly 0 (exp(-1e12 / (2 V sigma^2)) underflows); such
+    # views are never inliers, whatever the threshold
+    err_px = np.fmin(err * rig.focal, 1e6)
+    rms2 = np.where(used, err_px * err_px, 0.0).sum(1) / n
+    q = np.minimum(wu.sum(1) / n, 1.0) * np.exp(rms2 * (-0.5 / sigma_px**2))
+    ok = nused >= 2
+    out = np.concatenate([np.where(ok[:, None], X, np.nan), np.where(ok, q, 0.0)[:, None]], 1)
+    return out, used & (err * rig.focal < threshold_px) & ok[:, None]
+
+
+def _as_complex(xy: np.ndarray) -> np.ndarray:
+    """(..., 2) real points -> (...) complex ``x + i y`` (a view when contiguous)."""
+    return np.ascontiguousarray(xy, dtype=float).view(np.complex128)[..., 0]
+
+
+def _view_errors(P_cat: np.ndarray, X: np.ndarray, xc: np.ndarray) -> np.ndarray:
+    """(n, V) normalized reprojection errors of points X (n, 3) against xc (n, V) complex
+    normalized coordinates; +inf where the point is not in front of the camera."""
+    Xc = (X @ P_cat[:3] + P_cat[3]).reshape(len(X), 3, P_cat.shape[1] // 3)
+    x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
+    front = z > 0.0
+    zz = np.where(front, z, np.nan)  # NaN: no division warnings
+    proj = np.empty(z.shape, dtype=np.complex128)
+    np.divide(x, zz, out=proj.real)
+    np.divide(y, zz, out=proj.imag)
+    return np.where(front, np.abs(proj - xc), np.inf)
+
+
+def _solve_rows(M: np.ndarray) -> np.ndarray:
+    """Solve the (N, 3, 3) systems of ``M`` (N, 12) = ``[A + r I | -b]`` row by row (from
+    :func:`trimmed_layout`) for X (N, 3).
+
+    The relative 1e-9 ridge ``r`` and the absolute 1e-21 added here (below the precision of
+    any point seen by a view) keep singular systems (fewer than two views; their quality
+    is 0 anyway) from stopping the batch.
+    """
+    Ab = (M + _RIDGE).reshape(-1, 3, 4)
+    return np.linalg.solve(Ab[:, :, :3], Ab[:, :, 3:])[..., 0]
+
+
+_RIDGE = np.zeros(12)
+_RIDGE[[0, 5, 10]] = 1e-21

@@ -13,31 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from closecap.cameras import Camera
+from closecap.cameras import Camera, focal_from_fov, look_at
 
 MHHI_SIZE = (1296, 972)
-
-
-def look_at(center: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)):
-    """World-to-camera (R (3, 3), t (3,)) of a camera at ``center`` looking at ``target``.
-
-    The image x axis points right and y down, with the world ``up`` appearing up.
-    """
-    c = np.asarray(center, dtype=float)
-    f = np.asarray(target, dtype=float) - c
-    f /= np.linalg.norm(f)
-    x = np.cross(f, np.asarray(up, dtype=float))
-    if np.linalg.norm(x) < 1e-9:  # looking straight up/down: any right vector
-        x = np.cross(f, [1.0, 0.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(f, x)
-    R = np.stack([x, y, f])
-    return R, -R @ c
-
-
-def focal_from_fov(width: int, fov_deg: float) -> float:
-    """Focal length in pixels for a horizontal field of view in degrees."""
-    return 0.5 * width / np.tan(np.radians(fov_deg) / 2)
 
 
 def make_camera(

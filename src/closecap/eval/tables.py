@@ -30,7 +30,7 @@ from datetime import datetime, timezone
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from closecap.cameras import triangulate_robust
+from closecap.cameras import Rig
 from closecap.eval.identity import (
     IdentityFrame,
     detection_frames_2d,
@@ -60,15 +60,16 @@ class RunResult:
 
 
 def triangulation_baseline(scene: Scene, dets: SynthDetections, min_conf: float = 0.1) -> RunResult:
-    """True association + :func:`closecap.cameras.triangulate_robust` per person and frame."""
-    cams = list(scene.cams)
+    """True association + RANSAC triangulation (:meth:`closecap.cameras.Rig.triangulate`)
+    per person and frame."""
+    rig = Rig.from_cameras(scene.cams)
     out: list[dict[int, np.ndarray]] = []
     t0 = time.process_time()
     K = scene.keypoints3d.shape[2]
     for fr, ids in zip(dets.frames, dets.view_ids, strict=True):
         people: dict[int, np.ndarray] = {}
         for p in range(scene.num_people):
-            pts = np.zeros((len(cams), K, 3))
+            pts = np.zeros((len(rig), K, 3))
             for v, (dv, iv) in enumerate(zip(fr.views, ids, strict=True)):
                 hit = np.nonzero(iv == p)[0]
                 if len(hit):
@@ -76,7 +77,7 @@ def triangulation_baseline(scene: Scene, dets: SynthDetections, min_conf: float 
                     pts[v] = np.where(kp[:, 2:3] >= min_conf, kp, 0.0)
             if (pts[..., 2] > 0).sum(0).max(initial=0) < 2:
                 continue
-            X, _ = triangulate_robust(cams, pts)
+            X, _ = rig.triangulate(pts, "ransac")
             xyz = np.where(X[:, 3:4] > 0, X[:, :3], np.nan)
             if np.isfinite(xyz).any():
                 people[p] = xyz

@@ -16,11 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from closecap.cameras import Rig
 from closecap.fit.config import FitConfig, Stage
 from closecap.fit.init import TORSO, init_global
 from closecap.fit.problem import FitProblem, Unit
 from closecap.fit.solver import solve
-from closecap.fit.terms import Rig, undistort_observations
 
 log = logging.getLogger(__name__)
 
@@ -70,23 +70,25 @@ class PersonState:
         return b
 
 
-def prepare_person(person, frame: int, cams, config: FitConfig) -> PersonObs | None:
+def prepare_person(person, frame: int, rig: Rig, config: FitConfig) -> PersonObs | None:
     """Observations of a :class:`closecap.types.TrackedPerson`, or None if too few views."""
     kp2d = np.asarray(person.keypoints2d, float)
-    if kp2d.ndim != 3 or kp2d.shape[0] != len(cams):
+    if kp2d.ndim != 3 or kp2d.shape[0] != len(rig):
         return None
-    kp2d = np.where(np.isfinite(kp2d), kp2d, 0.0)
-    und = undistort_observations(cams, kp2d)
+    und = np.where(np.isfinite(kp2d), kp2d, 0.0)
+    if rig.distorted.size:  # undistort the observed keypoints (confidence > 0) once
+        v, k = np.nonzero(und[..., 2] > 0)
+        und[v, k, :2] = rig.undistort(und[v, k, :2], v)
     conf = np.where(und[..., 2] >= config.min_conf, und[..., 2], 0.0)
     per_view = np.count_nonzero(conf > 0, axis=1)
     num_views = int(np.count_nonzero(per_view >= 4))
     if num_views < config.min_views:
         return None
     if config.sigma_rel is None:
-        sigma = np.full(len(cams), float(config.sigma_px))
+        sigma = np.full(len(rig), float(config.sigma_px))
     else:
-        sigma = np.full(len(cams), float(config.sigma_min_px))
-        for v in range(len(cams)):
+        sigma = np.full(len(rig), float(config.sigma_min_px))
+        for v in range(len(rig)):
             ok = conf[v] > 0
             if ok.sum() >= 2:
                 xy = und[v, ok, :2]
@@ -96,9 +98,8 @@ def prepare_person(person, frame: int, cams, config: FitConfig) -> PersonObs | N
     if kp3d.shape != (und.shape[1], 4):
         kp3d = np.zeros((und.shape[1], 4))
     good = (kp3d[:, 3] > config.min_conf) & np.isfinite(kp3d).all(1)
-    init3d = (
-        kp3d if np.count_nonzero(good[list(TORSO)]) >= 3 else _monocular_points(cams, und, conf)
-    )
+    torso = np.count_nonzero(good[list(TORSO)]) >= 3
+    init3d = kp3d if torso else _monocular_points(rig.cameras, und, conf)
     return PersonObs(int(person.id), frame, und[..., :2], conf, sigma, kp3d, num_views, init3d)
 
 

@@ -18,10 +18,11 @@ Mode "default":
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 
 import numpy as np
 
+from closecap.cameras import Camera, Rig
 from closecap.fit import collision
 from closecap.fit.config import FitConfig
 from closecap.fit.frame import (
@@ -33,7 +34,7 @@ from closecap.fit.frame import (
     prepare_person,
 )
 from closecap.fit.shape import estimate_shape
-from closecap.fit.terms import Rig, select_joint_limits, select_pose_prior
+from closecap.fit.terms import select_joint_limits, select_pose_prior
 from closecap.types import BodyParams, FrameBodies, FrameTracks
 
 log = logging.getLogger(__name__)
@@ -44,11 +45,12 @@ MAX_WARM_GAP = 5  # frames: a person lost for longer is fitted from scratch agai
 class SequenceFitter:
     """Online fitter holding per-person state; see :func:`fit_sequence`."""
 
-    def __init__(self, cams, model, config: FitConfig | None = None, prior=None):
-        self.cams = list(cams)
+    def __init__(
+        self, cams: Rig | Sequence[Camera], model, config: FitConfig | None = None, prior=None
+    ):
+        self.rig = Rig.from_cameras(cams)
         self.model = model
         self.config = config or FitConfig.for_mode("default")
-        self.rig = Rig.from_cameras(self.cams)
         self.prior = (
             prior
             if prior is not None
@@ -105,7 +107,7 @@ class SequenceFitter:
     def _prepare(self, tracks: FrameTracks) -> list[PersonObs]:
         out = []
         for person in tracks.people:
-            p = prepare_person(person, tracks.frame, self.cams, self.config)
+            p = prepare_person(person, tracks.frame, self.rig, self.config)
             if p is None:
                 log.debug("frame %d: person %d has too few views", tracks.frame, person.id)
                 continue
@@ -286,12 +288,17 @@ class SequenceFitter:
 
 
 def fit_sequence(
-    tracks: Iterable[FrameTracks], cams, model, config: FitConfig | None = None, prior=None
+    tracks: Iterable[FrameTracks],
+    cams: Rig | Sequence[Camera],
+    model,
+    config: FitConfig | None = None,
+    prior=None,
 ) -> Iterator[FrameBodies]:
     """Fit the body model to every tracked person of every frame (streaming).
 
     tracks: FrameTracks in frame order (e.g. from ``closecap.track.track_sequence``).
-    cams: the views' cameras, in the order of ``TrackedPerson.keypoints2d``.
+    cams: the views' cameras (a :class:`closecap.cameras.Rig` or the cameras), in the
+        order of ``TrackedPerson.keypoints2d``.
     model: a BodyModel (``num_joints``, ``num_betas``, ``keypoints_jacobian``).
     config: :class:`FitConfig` (default: ``FitConfig.for_mode("default")``).
     prior: optional pose prior override (``residuals_and_jacobian``).

@@ -3,7 +3,7 @@
 Data term (paper Eq. 10): per view ``v`` and keypoint ``i`` the error between
 the pinhole projection of the model keypoint and the observed 2D keypoint,
 both in *undistorted* pixels (observations are undistorted once per frame
-with :func:`closecap.cameras.undistort_pixels`; the model side then needs no
+with :meth:`closecap.cameras.Rig.undistort`; the model side then needs no
 distortion Jacobian). The error goes through the Geman-McClure square-root
 residual (:mod:`closecap.fit.robust`) and is weighted by ``sqrt(c_i)`` so its
 energy is ``c_i * sigma^2 * rho_sigma(e)``.
@@ -20,51 +20,12 @@ parameters of one unit.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 
 import numpy as np
 
+from closecap.cameras import Rig  # the views' projection: Rig.M, Rig.m
+
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class Rig:
-    """Pinhole projection matrices of the views (undistorted pixels).
-
-    M: (V, 3, 3) = K @ R; m: (V, 3) = K @ t; so that ``p = M X + m`` and pixel = p[:2] / p[2].
-    """
-
-    M: np.ndarray
-    m: np.ndarray
-    names: tuple[str, ...]
-
-    @property
-    def num_views(self) -> int:
-        return len(self.M)
-
-    @classmethod
-    def from_cameras(cls, cams) -> Rig:
-        M = np.stack([np.asarray(c.K, float) @ np.asarray(c.R, float) for c in cams])
-        m = np.stack([np.asarray(c.K, float) @ np.asarray(c.t, float).reshape(3) for c in cams])
-        return cls(M=M, m=m, names=tuple(c.name for c in cams))
-
-
-def undistort_observations(cams, keypoints2d: np.ndarray) -> np.ndarray:
-    """Undistort observed keypoints once: (V, K, 3) x, y, conf -> (V, K, 3) ideal pixels.
-
-    Cameras without distortion coefficients are passed through unchanged.
-    """
-    out = np.array(keypoints2d, dtype=float, copy=True)
-    for v, cam in enumerate(cams):
-        dist = np.asarray(getattr(cam, "dist", np.zeros(0)), float).ravel()
-        if dist.size == 0 or not np.any(dist):
-            continue
-        from closecap.cameras import undistort_pixels
-
-        ok = out[v, :, 2] > 0
-        if ok.any():
-            out[v, ok, :2] = undistort_pixels(cam, out[v, ok, :2])
-    return out
 
 
 def project_points(rig: Rig, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

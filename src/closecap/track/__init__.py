@@ -6,10 +6,11 @@ input frame, in the chosen :class:`TrackConfig` mode (see ``docs/tracking.md``).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 
 import numpy as np
 
+from closecap.cameras import Camera, Rig
 from closecap.errors import CalibrationError, InputError
 from closecap.track.config import MODES, TrackConfig
 from closecap.types import FrameDetections, FrameTracks
@@ -19,14 +20,14 @@ __all__ = ["MODES", "TrackConfig", "track_sequence"]
 
 def track_sequence(
     frames: Iterable[FrameDetections],
-    cams: list,
+    cams: Rig | Sequence[Camera],
     config: TrackConfig | None = None,
     images: Iterable[list[np.ndarray]] | None = None,
 ) -> Iterator[FrameTracks]:
     """Label the people of every frame consistently and triangulate them.
 
     frames: FrameDetections in time order, ``views`` in camera order.
-    cams: the V calibrated cameras (:class:`closecap.cameras.Camera`).
+    cams: the V calibrated cameras, a :class:`closecap.cameras.Rig` or the cameras.
     config: parameters (default ``TrackConfig()``, mode "geometric").
     images: optional, one list of V BGR images (H, W, 3) per frame, in step
         with ``frames``; required by mode "paper" (and by "temporal" for the
@@ -35,7 +36,6 @@ def track_sequence(
     t+1 is read).
     """
     config = config or TrackConfig()
-    cams = list(cams)
     if len(cams) < 2:
         raise CalibrationError(
             f"tracking needs at least 2 calibrated cameras, got {len(cams)}",
@@ -46,13 +46,14 @@ def track_sequence(
             "tracking mode 'paper' matches image features and needs the images",
             fix="pass the videos (--videos DIR) or use --mode geometric",
         )
-    tracker = _make_tracker(cams, config)
+    rig = Rig.from_cameras(cams)
+    tracker = _make_tracker(rig, config)
     img_iter = iter(images) if images is not None else None
     for fd in frames:
-        if len(fd.views) != len(cams):
+        if len(fd.views) != len(rig):
             raise InputError(
                 f"frame {fd.frame} has {len(fd.views)} views but the calibration has "
-                f"{len(cams)} cameras",
+                f"{len(rig)} cameras",
                 fix="give keypoints for every calibrated camera, in calibration order",
             )
         imgs = None
@@ -66,11 +67,11 @@ def track_sequence(
         yield tracker.step(fd, imgs)
 
 
-def _make_tracker(cams, config: TrackConfig):
+def _make_tracker(rig: Rig, config: TrackConfig):
     if config.mode in ("geometric", "none"):
         from closecap.track.multiview import GeometricTracker
 
-        return GeometricTracker(cams, config, temporal=config.mode == "geometric")
+        return GeometricTracker(rig, config, temporal=config.mode == "geometric")
     from closecap.track.spatial import SpatioTemporalTracker
 
-    return SpatioTemporalTracker(cams, config, spatial=config.mode == "paper")
+    return SpatioTemporalTracker(rig, config, spatial=config.mode == "paper")

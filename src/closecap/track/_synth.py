@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from closecap.cameras import Camera, project
+from closecap.cameras import Camera, look_at, project
 from closecap.types import FrameDetections, Person2D
 
 # Standing template, metres, z up, person facing +y; COCO23 order.
@@ -60,15 +60,10 @@ def ring_cameras(
     for i in range(n):
         a = 2 * np.pi * i / n
         c = np.array([radius * np.cos(a), radius * np.sin(a), height + 0.3 * (i % 2)])
-        fwd = np.array([0.0, 0.0, 1.0]) - c
-        fwd /= np.linalg.norm(fwd)
-        right = np.cross(fwd, [0.0, 0.0, 1.0])
-        right /= np.linalg.norm(right)
-        down = np.cross(fwd, right)
-        R = np.stack([right, down, fwd])
+        R, t = look_at(c, (0.0, 0.0, 1.0))
         K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
         dist = np.array([k1, 0.0, 0.0, 0.0])
-        cams.append(Camera(f"cam{i:02d}", K, dist, R, -R @ c, w, h))
+        cams.append(Camera(f"cam{i:02d}", K, dist, R, t, w, h))
     return cams
 
 

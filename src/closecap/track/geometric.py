@@ -2,8 +2,11 @@
 
 Pieces, each a pure array function:
 
-* :class:`RigGeometry` - fundamental matrices of every view pair and focal
-  lengths, computed once per calibration.
+The camera constants (fundamental matrices of every view pair, focal lengths,
+projection) come from the :class:`closecap.cameras.Rig`, built once per calibration.
+
+* :func:`flatten_detections` - one frame's detections stacked, undistorted and
+  normalized once.
 * :func:`epipolar_costs` - the robust, confidence-weighted mean symmetric
   epipolar distance between every pair of detections of one frame, in one
   batched NumPy expression (no Python loop over pairs).
@@ -21,78 +24,17 @@ Normalised distances are pixels divided by the focal length (see
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 
-from closecap import cameras as camlib
+from closecap.cameras import Rig
 from closecap.keypoints import COCO23_FLIP
-from closecap.track.skeleton import TrimmedRig, as_complex
 
 # A left/right swap is taken only when it lowers a cost clearly: on degenerate view
 # pairs (a baseline through the person) both pairings fit equally well.
 FLIP_MARGIN = 0.75
-
-
-@dataclass(frozen=True)
-class RigGeometry:
-    """Per-calibration constants for the association.
-
-    F: (V, V, 3, 3) with ``x_b^T F[a, b] x_a = 0`` for undistorted pixels
-        (``F[a, a] = 0``), each scaled to unit Frobenius norm.
-    focal: (V,) mean focal length in pixels.
-    K: (V, 3, 3) intrinsics. Rt: (V, 3, 4) world-to-camera ``[R | t]``.
-    distorted: (Vd,) indices of the views with lens distortion, or None when
-        unknown (then every view is undistorted).
-
-    Derived once here (the per-frame code would otherwise redo them every frame):
-    ``trimmed`` (:class:`~closecap.track.skeleton.TrimmedRig`), ``center`` (V, 2)
-    principal points, ``fxy`` (V, 2) focal lengths, ``skew`` (V,) ``K[0, 1] / K[0, 0]``.
-    """
-
-    F: np.ndarray
-    focal: np.ndarray
-    K: np.ndarray
-    Rt: np.ndarray
-    distorted: np.ndarray | None = None
-    trimmed: TrimmedRig = field(init=False, repr=False, compare=False)
-    center: np.ndarray = field(init=False, repr=False, compare=False)
-    fxy: np.ndarray = field(init=False, repr=False, compare=False)
-    skew: np.ndarray = field(init=False, repr=False, compare=False)
-    has_skew: bool = field(init=False, repr=False, compare=False)
-
-    def __post_init__(self) -> None:
-        K = np.asarray(self.K, dtype=float)
-        object.__setattr__(self, "trimmed", TrimmedRig.from_rt(self.Rt, self.focal))
-        object.__setattr__(self, "center", np.ascontiguousarray(K[:, :2, 2]))
-        object.__setattr__(self, "fxy", np.stack([K[:, 0, 0], K[:, 1, 1]], 1))
-        object.__setattr__(self, "skew", K[:, 0, 1] / K[:, 0, 0])
-        object.__setattr__(self, "has_skew", bool(self.skew.any()))
-
-    @classmethod
-    def from_cameras(cls, cams) -> RigGeometry:
-        V = len(cams)
-        F = np.zeros((V, V, 3, 3))
-        for a in range(V):
-            for b in range(V):
-                if a != b:
-                    F[a, b] = camlib.fundamental_matrix(cams[a], cams[b])
-                    F[a, b] /= np.linalg.norm(F[a, b])
-        focal = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams], dtype=float)
-        K = np.stack([np.asarray(c.K, dtype=float) for c in cams])
-        Rt = np.stack([np.concatenate([c.R, np.asarray(c.t)[:, None]], 1) for c in cams])
-        distorted = np.array(
-            [v for v, c in enumerate(cams) if c.model != "pinhole" or c.dist.any()], dtype=int
-        )
-        return cls(F=F, focal=focal, K=K, Rt=Rt, distorted=distorted)
-
-    def normalized(self, view: np.ndarray, px: np.ndarray) -> np.ndarray:
-        """Undistorted pixels (N, K, 2) of views ``view`` (N,) -> normalized coordinates."""
-        out = (px - self.center[view][:, None]) / self.fxy[view][:, None]
-        if self.has_skew:
-            out[..., 0] -= self.skew[view][:, None] * out[..., 1]
-        return out
 
 
 @dataclass(frozen=True)
@@ -142,9 +84,15 @@ def view_blocks(view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return views, view == views[:, None]
 
 
-def flatten_detections(
-    views, cams, geo: RigGeometry, min_conf: float, num_keypoints: int = 23
-) -> FlatDetections:
+def as_complex(xy: np.ndarray) -> np.ndarray:
+    """(..., 2) real points -> (...) complex ``x + i y`` (a view when contiguous).
+
+    2D differences and distances are then one NumPy call each (``abs`` is ``hypot``).
+    """
+    return np.ascontiguousarray(xy, dtype=float).view(np.complex128)[..., 0]
+
+
+def flatten_detections(views, rig: Rig, min_conf: float, num_keypoints: int = 23) -> FlatDetections:
     """Stack ``FrameDetections.views`` into a :class:`FlatDetections`."""
     kps, vid, idx = [], [], []
     for v, people in enumerate(views):
@@ -172,29 +120,13 @@ def flatten_detections(
     else:
         kp[..., 2] = np.where((c >= min_conf) & np.isfinite(kp[..., :2]).all(-1), c, 0.0)
         kp[..., :2] = np.nan_to_num(kp[..., :2])
-    if geo.distorted is not None and len(geo.distorted) == 0:
-        und = kp[..., :2]  # no lens distortion: the pixels are ideal already
-    else:
-        und = undistort_detections(cams, kp[..., :2], vid, idx)
-    return FlatDetections(kp, und, vid, idx, geo.normalized(vid, und))
-
-
-def undistort_detections(cams, px: np.ndarray, view: np.ndarray, index: np.ndarray) -> np.ndarray:
-    """Undistort the keypoints (N, K, 2) of detections in views ``view`` (N,), all views in
-    one batch (:func:`closecap.cameras.undistort_rig` on a per-view padded array); ``index``
-    (N,) is each detection's position within its view."""
-    V = len(cams)
-    D = int(index.max()) + 1
-    K = px.shape[1]
-    pad = np.zeros((V, D, K, 2))
-    pad[view, index] = px
-    und = camlib.undistort_rig(cams, pad.reshape(V, D * K, 2)).reshape(V, D, K, 2)
-    return und[view, index]
+    und = rig.undistort(kp[..., :2], vid)
+    return FlatDetections(kp, und, vid, idx, rig.normalize(und, vid, distorted=False))
 
 
 def epipolar_costs(
     det: FlatDetections,
-    geo: RigGeometry,
+    rig: Rig,
     clip: float,
     min_shared: int,
     flips: bool = True,
@@ -227,9 +159,9 @@ def epipolar_costs(
         # epipolar lines (S, D, 3, K) in views ``dst_views`` (D,) of the keypoints x (S, 3, K)
         # seen in ``src_views`` (S,): one batched product with the pairs' F only;
         # and 1 / (line norm * focal)
-        lines = geo.F[src_views[:, None], dst_views] @ x[:, None]
+        lines = rig.F[src_views[:, None], dst_views] @ x[:, None]
         den = np.sqrt(lines[:, :, 0] ** 2 + lines[:, :, 1] ** 2)
-        return lines, 1.0 / (np.maximum(den, 1e-12) * geo.focal[dst_views][:, None])
+        return lines, 1.0 / (np.maximum(den, 1e-12) * rig.focal[dst_views][:, None])
 
     l_rn, s_rn = lines_and_scale(xr, vr, det.view)  # rows' lines in every detection's view
     if len(rows) == n:
@@ -282,7 +214,7 @@ _PAIRINGS: dict[tuple[int, bool], np.ndarray] = {}
 def reprojection_costs(
     points3d: np.ndarray,
     det: FlatDetections,
-    geo: RigGeometry,
+    rig: Rig,
     clip: float,
     min_shared: int,
     flips: bool = True,
@@ -302,11 +234,11 @@ def reprojection_costs(
     N = det.n
     if P == 0 or N == 0:
         return np.full((P, N), np.inf), np.zeros((P, N), dtype=bool)
-    V = len(geo.Rt)
+    V = len(rig)
     c3 = points3d[..., 3]  # (P, K)
     xyz = np.where(c3[..., None] > 0, points3d[..., :3], 0.0).reshape(P * K, 3)
     # camera coordinates (3, V, P K) in one product, then complex projections (V, P, K)
-    Xc = (geo.trimmed.Rcat.T @ xyz.T + geo.trimmed.tcat[:, None]).reshape(3, V, P * K)
+    Xc = (rig.P_cat[:3].T @ xyz.T + rig.P_cat[3][:, None]).reshape(3, V, P * K)
     z = Xc[2]
     zz = np.where(z > 1e-6, z, np.nan)  # NaN behind the camera
     proj = np.empty((V, P * K), dtype=np.complex128)

@@ -23,11 +23,11 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from closecap.cameras import Rig
 from closecap.track.appearance import box_histogram
 from closecap.track.config import TrackConfig
 from closecap.track.geometric import (
     FlatDetections,
-    RigGeometry,
     cluster_detections,
     epipolar_costs,
     flatten_detections,
@@ -41,7 +41,6 @@ from closecap.track.skeleton import (
     pelvis,
     plausible,
     triangulate_people,
-    trimmed_points,
 )
 from closecap.track.tracks3d import TrackSet
 from closecap.types import FrameDetections, FrameTracks, TrackedPerson
@@ -102,11 +101,10 @@ def in_volume(points3d: np.ndarray, volume) -> np.ndarray:
 class GeometricTracker:
     """Stateful wrapper over the pure steps; ``temporal=False`` gives mode "none"."""
 
-    def __init__(self, cams, config: TrackConfig, temporal: bool = True):
-        self.cams = list(cams)
+    def __init__(self, rig: Rig, config: TrackConfig, temporal: bool = True):
+        self.rig = rig
         self.config = config
         self.temporal = temporal
-        self.geo = RigGeometry.from_cameras(self.cams)
         self.tracks = TrackSet(config)
 
     def associate(
@@ -129,7 +127,7 @@ class GeometricTracker:
         seeded_det = np.zeros(det.n, dtype=bool)
         if T:
             rep, rep_flip = reprojection_costs(
-                pred, det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints, flips
+                pred, det, self.rig, cfg.epipolar_clip, cfg.min_shared_keypoints, flips
             )
             seeds = assign_per_view(rep, det, cfg.reprojection_threshold)
             owner, members = _flat(seeds)
@@ -140,7 +138,7 @@ class GeometricTracker:
         # the 3D prediction (and are checked again against the triangulation below).
         epi, epi_flip = epipolar_costs(
             det,
-            self.geo,
+            self.rig,
             cfg.epipolar_clip,
             cfg.min_shared_keypoints,
             flips,
@@ -175,7 +173,7 @@ class GeometricTracker:
         X = self.triangulate(det_o, multi)
         # 3D consistency: re-assign each view's detections to the skeletons.
         rep, rep_flip = reprojection_costs(
-            X, det, self.geo, cfg.epipolar_clip, cfg.min_shared_keypoints, flips
+            X, det, self.rig, cfg.epipolar_clip, cfg.min_shared_keypoints, flips
         )
         final = assign_per_view(rep, det, cfg.reprojection_threshold)
         final = [sorted(c) if len(c) >= 2 else [] for c in final]
@@ -195,12 +193,12 @@ class GeometricTracker:
         self, det: FlatDetections, clusters: list[list[int]], iterations: int = 1
     ) -> np.ndarray:
         """(P, K, 4) robust skeletons of the clusters (see ``TrackConfig.triangulation``)."""
-        V = len(self.cams)
+        V = len(self.rig)
         if self.config.triangulation == "ransac":
             people = gather_views(det.keypoints, det.view, clusters, V)
-            return triangulate_people(self.cams, people, self.config.outlier_px)[0]
+            return triangulate_people(self.rig, people, self.config.outlier_px)[0]
         P, K = len(clusters), det.keypoints.shape[1]
-        # the flat (point, view) layout of trimmed_points, filled in one assignment
+        # the (point, view) layout of trimmed triangulation, filled in one assignment
         xy = np.zeros((P, K, V, 2))
         w = np.zeros((P, K, V))
         owner, members = _flat(clusters)
@@ -208,19 +206,21 @@ class GeometricTracker:
             views = det.view[members]
             xy[owner, :, views] = det.normalized[members]
             w[owner, :, views] = det.keypoints[members, :, 2]
-        X, _ = trimmed_points(
-            self.geo.trimmed,
+        X, _ = self.rig.triangulate_normalized(
             xy.reshape(P * K, V, 2),
             w.reshape(P * K, V),
+            "trimmed",
             self.config.outlier_px,
             iterations=iterations,
+            layout="points",
         )
-        return X.reshape(P, K, 4)
+        # xyz and quality 0 where not triangulated (the quality is finite, in [0, 1])
+        return np.where(X[:, 3:] > 0, X, 0.0).reshape(P, K, 4)
 
     def step(self, frame: FrameDetections, images=None) -> FrameTracks:
         cfg = self.config
-        V = len(self.cams)
-        det = flatten_detections(frame.views, self.cams, self.geo, cfg.min_keypoint_conf)
+        V = len(self.rig)
+        det = flatten_detections(frame.views, self.rig, cfg.min_keypoint_conf)
         if self.temporal:
             track_ids, pred = self.tracks.predictions(frame.frame)
         else:

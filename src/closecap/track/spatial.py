@@ -22,12 +22,12 @@ from collections import Counter
 
 import numpy as np
 
-from closecap import cameras as camlib
+from closecap.cameras import Rig, undistort_pixels
 from closecap.track import orb
 from closecap.track.config import TrackConfig
-from closecap.track.geometric import RigGeometry, epipolar_costs, flatten_detections
+from closecap.track.geometric import epipolar_costs, flatten_detections
 from closecap.track.hungarian import assign_max_score, assign_min_cost, greedy_max_score
-from closecap.track.skeleton import triangulate_trimmed
+from closecap.track.skeleton import triangulate_people
 from closecap.track.temporal import Slot, temporal_scores, temporal_step
 from closecap.types import FrameDetections, FrameTracks, TrackedPerson
 
@@ -45,21 +45,20 @@ def _kps(people, K: int) -> np.ndarray:
 class SpatioTemporalTracker:
     """Stateful per-view slots; ``spatial=False`` is mode "temporal"."""
 
-    def __init__(self, cams, config: TrackConfig, spatial: bool, num_keypoints: int = 23):
-        self.cams = list(cams)
+    def __init__(self, rig: Rig, config: TrackConfig, spatial: bool, num_keypoints: int = 23):
+        self.rig = rig
         self.config = config
         self.spatial = spatial
         self.K = num_keypoints
-        self.geo = RigGeometry.from_cameras(self.cams)
         self.slots: list[list[Slot]] | None = None
-        self.prev_feats: list[orb.Features | None] = [None] * len(self.cams)
+        self.prev_feats: list[orb.Features | None] = [None] * len(rig)
         self.relabels = 0  # views relabelled by Eq. 7 (diagnostics)
         self.checks = 0
 
     # ------------------------------------------------------------------ frames
     def step(self, fd: FrameDetections, images=None) -> FrameTracks:
         cfg = self.config
-        V = len(self.cams)
+        V = len(self.rig)
         kps = [_kps(people, self.K) for people in fd.views]
         for k in kps:
             k[..., 2] = np.where(k[..., 2] >= cfg.min_keypoint_conf, k[..., 2], 0.0)
@@ -112,7 +111,7 @@ class SpatioTemporalTracker:
         return min(n for n, c in counts.items() if c == best)
 
     def _start(self, fd, kps, boxes, cross) -> list[list[Slot]]:
-        V = len(self.cams)
+        V = len(self.rig)
         Np = self._num_people(fd)
         counts = [len(b) for b in boxes]
         ref = next((v for v in range(V) if counts[v] == Np), int(np.argmax(counts)))
@@ -123,10 +122,10 @@ class SpatioTemporalTracker:
         labelled = [ref]
         epi = None
         if cross is None:
-            det = flatten_detections(fd.views, self.cams, self.geo, self.config.min_keypoint_conf)
+            det = flatten_detections(fd.views, self.rig, self.config.min_keypoint_conf)
             epi, _ = epipolar_costs(
                 det,
-                self.geo,
+                self.rig,
                 self.config.epipolar_clip,
                 self.config.min_shared_keypoints,
                 self.config.fix_left_right,
@@ -180,13 +179,14 @@ class SpatioTemporalTracker:
         ratio = cfg.ratio_test if cfg.spatial_matcher == "sift" else None
         und = None
         if cfg.match_epipolar is not None:
-            und = [camlib.undistort_pixels(self.cams[v], f.points) for v, f in enumerate(feats)]
-        return _CrossView(feats, ratio, self.geo, und, cfg.match_epipolar)
+            pairs = zip(self.rig.cameras, feats, strict=True)
+            und = [undistort_pixels(cam, f.points) for cam, f in pairs]
+        return _CrossView(feats, ratio, self.rig, und, cfg.match_epipolar)
 
     def _spatial(self, kps, boxes, cross) -> None:
         """Eq. 6 verification and Eq. 7 relabelling, view by view."""
         eps = self.config.epsilon
-        V = len(self.cams)
+        V = len(self.rig)
         for v in range(V):
             live = [lab for lab, s in enumerate(self.slots[v]) if s.detection >= 0]
             if not live:
@@ -244,7 +244,7 @@ class SpatioTemporalTracker:
 
     # ----------------------------------------------------------------- output
     def _output(self, frame: int) -> FrameTracks:
-        V, K = len(self.cams), self.K
+        V, K = len(self.rig), self.K
         Np = len(self.slots[0]) if self.slots else 0
         k2 = np.zeros((Np, V, K, 3))
         di = np.full((Np, V), -1, dtype=int)
@@ -253,13 +253,7 @@ class SpatioTemporalTracker:
                 if s.keypoints is not None:
                     k2[p, v] = s.keypoints
                     di[p, v] = s.detection
-        nxy = np.zeros((Np, V, K, 2))
-        for v in range(V):
-            und = camlib.undistort_pixels(self.cams[v], k2[:, v, :, :2])
-            nxy[:, v] = self.geo.normalized(np.full(Np, v), und)
-        X, _ = triangulate_trimmed(
-            self.geo.Rt, self.geo.focal, nxy, k2[..., 2], self.config.outlier_px
-        )
+        X, _ = triangulate_people(self.rig, k2, self.config.outlier_px, "trimmed")
         people = []
         for p in range(Np):
             if ((k2[p, :, :, 2] > 0).any(-1)).sum() >= 2:
@@ -279,13 +273,13 @@ class _CrossView:
         self,
         feats: list[orb.Features],
         ratio: float | None,
-        geo=None,
+        rig: Rig | None = None,
         undistorted=None,
         max_epipolar: float | None = None,
     ):
         self.feats = feats
         self.ratio = ratio
-        self.geo = geo
+        self.rig = rig
         self.und = undistorted
         self.max_epipolar = max_epipolar
         self._cache: dict[tuple[int, int], np.ndarray] = {}
@@ -293,13 +287,10 @@ class _CrossView:
     def _filter(self, a: int, b: int, m: np.ndarray) -> np.ndarray:
         if self.max_epipolar is None or self.und is None or len(m) == 0:
             return m
-        xa = np.c_[self.und[a][m[:, 0]], np.ones(len(m))]
-        xb = np.c_[self.und[b][m[:, 1]], np.ones(len(m))]
-        la = xa @ self.geo.F[a, b].T  # lines in b
-        lb = xb @ self.geo.F[b, a].T  # lines in a
-        db = np.abs((la * xb).sum(1)) / np.linalg.norm(la[:, :2], axis=1) / self.geo.focal[b]
-        da = np.abs((lb * xa).sum(1)) / np.linalg.norm(lb[:, :2], axis=1) / self.geo.focal[a]
-        return m[0.5 * (da + db) < self.max_epipolar]
+        d = self.rig.epipolar_distance(
+            a, b, self.und[a][m[:, 0]], self.und[b][m[:, 1]], normalized=True
+        )
+        return m[d < self.max_epipolar]
 
     def pair(self, a: int, b: int) -> tuple[orb.Features, orb.Features, np.ndarray]:
         if (a, b) not in self._cache:

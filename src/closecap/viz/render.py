@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from closecap.cameras import Camera, undistort_pixels
+from closecap.cameras import Camera, focal_from_fov, look_at, undistort_pixels
 from closecap.errors import CloseCapError, MissingExtraError
 
 _VERT = """
@@ -181,8 +181,6 @@ def look_at_camera(
     fov_deg: float = 40.0,
 ) -> Camera:
     """A virtual OpenCV camera at ``eye`` looking at ``target`` with ``up`` pointing up."""
-    from closecap.eval.rigs import focal_from_fov, look_at
-
     R, t = look_at(eye, target, up)
     f = focal_from_fov(width, fov_deg)
     K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
