@@ -44,7 +44,8 @@ class TrackConfig:
         outlier in the robust triangulation.
     triangulation: "fast" (confidence-weighted DLT that drops the worst view
         while it is an outlier; default) or "ransac"
-        (:func:`closecap.cameras.triangulate_robust`, exhaustive over view pairs).
+        (:meth:`closecap.cameras.Rig.triangulate` ``"ransac"``, exhaustive over view
+        pairs).
     max_track_distance: gate (metres) on the mean keypoint distance between a
         new 3D skeleton and a track's constant-velocity prediction.
     confirm_frames: frames a new person must be seen in (within a few
