@@ -61,12 +61,17 @@ class Rig:
     _center: np.ndarray = field(init=False, repr=False)
     _fxy: np.ndarray = field(init=False, repr=False)
     _skew: np.ndarray = field(init=False, repr=False)
+    _has_skew: bool = field(init=False, repr=False)
     # (V, 8) pinhole coefficients (zero for undistorted and fisheye views), the distorted
     # pinhole and the fisheye views
     _coeffs: np.ndarray = field(init=False, repr=False)
     _pinhole: np.ndarray = field(init=False, repr=False)
+    _pin_coeffs: np.ndarray = field(init=False, repr=False)
     _is_pinhole: np.ndarray = field(init=False, repr=False)
     _fisheye: tuple[int, ...] = field(init=False, repr=False)
+    # (V, 3, 3) R^T and (V, 1, 3) t, for points in rows
+    _R_T: np.ndarray = field(init=False, repr=False)
+    _t: np.ndarray = field(init=False, repr=False)
     # (4, 3 V): ``[X, 1] @ P_cat`` reshaped (..., 3, V) is the camera coordinates of X in
     # every view, x, y and z each a contiguous block along the views (one product)
     P_cat: np.ndarray = field(init=False, repr=False)
@@ -104,10 +109,14 @@ class Rig:
             _center=np.ascontiguousarray(K[:, :2, 2]),
             _fxy=np.stack([K[:, 0, 0], K[:, 1, 1]], 1),
             _skew=K[:, 0, 1] / K[:, 0, 0],
+            _has_skew=bool(K[:, 0, 1].any()),
             _coeffs=coeffs,
             _pinhole=np.array(pin, dtype=int),
+            _pin_coeffs=coeffs[pin].reshape(len(pin), 1, 8),
             _is_pinhole=np.isin(np.arange(V), pin),
             _fisheye=fish,
+            _R_T=np.ascontiguousarray(Rt[:, :, :3].transpose(0, 2, 1)),
+            _t=Rt[:, None, :, 3].copy(),
             P_cat=np.ascontiguousarray(Rt.transpose(2, 1, 0).reshape(4, 3 * V)),
             trimmed_basis=tri.trimmed_layout(basis),
         )
@@ -150,20 +159,23 @@ class Rig:
         out = (px - self._rows(self._center, views, px.ndim)) / self._rows(
             self._fxy, views, px.ndim
         )
-        if self._skew.any():
+        if self._has_skew:
             out[..., 0] -= self._rows(self._skew, views, px.ndim - 1) * out[..., 1]
         if not distorted or not self.distorted.size:
             return out
-        views = np.arange(len(self)) if views is None else np.asarray(views)
-        pin = np.flatnonzero(self._is_pinhole[views])
+        if views is None:
+            pin, c = self._pinhole, self._pin_coeffs
+        else:
+            views = np.asarray(views)
+            pin = np.flatnonzero(self._is_pinhole[views])
+            c = self._coeffs[views[pin]]
         if pin.size:
             # one batched Newton solve for every row of a distorted pinhole view
-            c = self._coeffs[views[pin]].reshape((pin.size,) + (1,) * (px.ndim - 2) + (8,))
+            c = c.reshape((pin.size,) + (1,) * (px.ndim - 2) + (8,))
             out[pin] = _undistort_pinhole(out[pin], c)
         for v in self._fisheye:
-            rows = views == v
-            if rows.any():
-                out[rows] = _undistort_fisheye(out[rows], self.cameras[v].dist)
+            rows = v if views is None else views == v
+            out[rows] = _undistort_fisheye(out[rows], self.cameras[v].dist)
         return out
 
     def to_pixels(self, xy: np.ndarray, views=None) -> np.ndarray:
@@ -171,7 +183,7 @@ class Rig:
         xy = np.asarray(xy, dtype=np.float64)
         f, c = self._rows(self._fxy, views, xy.ndim), self._rows(self._center, views, xy.ndim)
         out = xy * f + c
-        if self._skew.any():
+        if self._has_skew:
             s = self._rows(self._skew * self._fxy[:, 0], views, xy.ndim - 1)
             out[..., 0] += s * xy[..., 1]
         return out
@@ -198,19 +210,19 @@ class Rig:
         plane.
         """
         X = np.asarray(X, dtype=np.float64)
-        Xc = X[..., None, :, :] @ np.swapaxes(self.Rt[:, :, :3], 1, 2) + self.Rt[:, None, :, 3]
+        Xc = X[..., None, :, :] @ self._R_T + self._t  # (..., V, N, 3)
         z = Xc[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             xy = Xc[..., :2] / np.where(z > 0, z, np.nan)[..., None]
-        if distorted and self.distorted.size:
-            xy = np.moveaxis(xy, -3, 0)  # views first, a view of xy
-            if self._pinhole.size:
-                c = self._coeffs[self._pinhole].reshape((-1,) + (1,) * (xy.ndim - 2) + (8,))
-                xy[self._pinhole] = _distort_pinhole(xy[self._pinhole], c)
-            for v in self._fisheye:
-                xy[v] = _distort_fisheye(xy[v], self.cameras[v].dist)
-            return np.moveaxis(self.to_pixels(xy), 0, -3)
-        return np.moveaxis(self.to_pixels(np.moveaxis(xy, -3, 0)), 0, -3)
+        if distorted and self._pinhole.size:  # views on axis -3
+            pin = self._pinhole
+            xy[..., pin, :, :] = _distort_pinhole(xy[..., pin, :, :], self._pin_coeffs)
+        for v in self._fisheye if distorted else ():
+            xy[..., v, :, :] = _distort_fisheye(xy[..., v, :, :], self.cameras[v].dist)
+        px = xy * self._fxy[:, None] + self._center[:, None]
+        if self._has_skew:
+            px[..., 0] += (self._skew * self._fxy[:, 0])[:, None] * xy[..., 1]
+        return px
 
     def reprojection_errors(self, X: np.ndarray, points2d: np.ndarray) -> np.ndarray:
         """Pixel distance (V, N) between the projections of X (N, 3+) and points2d
