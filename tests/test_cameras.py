@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -446,3 +448,29 @@ def test_rig_is_frozen_and_keeps_no_state_elsewhere():
     assert not np.allclose(Rig(moved).project(pts), rig.project(pts))
     with pytest.raises(ValueError):
         Rig([])
+
+
+def test_rig_reproduces_the_pre_rig_functions():
+    """The numbers of project_rig, undistort_rig, triangulate, triangulate_robust and the
+    tracker's trimmed_points before the Rig replaced them (tests/data/cameras, written by
+    make_rig_reference.py at commit c8699a9), on a rig with distortion, skew and fisheye."""
+    ref = np.load(Path(__file__).parent / "data" / "cameras" / "rig_reference.npz")
+    cams = [
+        Camera(f"c{i}", ref["K"][i], ref["dist"][i, : ref["ndist"][i]], ref["R"][i], ref["t"][i],
+               *ref["size"][i], "fisheye" if ref["fisheye"][i] else "pinhole")
+        for i in range(len(ref["K"]))
+    ]  # fmt: skip
+    rig = Rig(cams)
+    p2d = ref["p2d"]
+    assert np.allclose(rig.project(ref["X"]), ref["project"], rtol=0, atol=1e-9)
+    assert np.allclose(rig.undistort(p2d[..., :2]), ref["undistort"], rtol=0, atol=1e-9)
+    X, inl = rig.triangulate(p2d)
+    assert np.allclose(X, ref["dlt"], rtol=0, atol=1e-12, equal_nan=True)
+    X, inl = rig.triangulate(p2d, "ransac", threshold_px=15.0)
+    assert np.allclose(X, ref["ransac"], rtol=0, atol=1e-12, equal_nan=True)
+    assert np.array_equal(inl, ref["ransac_inliers"]) and (~inl[2]).sum() > 40
+    X, inl = rig.triangulate(p2d, "trimmed", threshold_px=25.0)
+    done = ref["trimmed"][:, 3] > 0  # the old kernel wrote 0 where not triangulated
+    assert np.allclose(X[done], ref["trimmed"][done], rtol=0, atol=1e-12)
+    assert np.isnan(X[~done, :3]).all() and (X[~done, 3] == 0).all()
+    assert np.array_equal(inl[:, done], ref["trimmed_inliers"][:, done])
