@@ -300,17 +300,15 @@ class Rig:
         :meth:`triangulate`; ``"points"``: nxy (N, V, 2), conf (N, V), inliers (N, V) (the
         layout trimmed triangulation works in). nxy must be finite where conf > 0.
         """
-        if method not in ("dlt", "ransac", "trimmed"):
-            raise ValueError(f"unknown triangulation method {method!r}")
-        if method == "trimmed":
-            if layout == "views":
-                nxy, conf = nxy.transpose(1, 0, 2), conf.T
-            X, inl = tri.trimmed(self, nxy, conf, threshold_px, iterations, sigma_px)
-            return X, (inl.T if layout == "views" else inl)
-        if layout == "points":
+        native = "points" if method == "trimmed" else "views"  # the kernel's layout
+        if layout != native:
             nxy, conf = nxy.transpose(1, 0, 2), conf.T
-        if method == "dlt":
+        if method == "trimmed":
+            X, inl = tri.trimmed(self, nxy, conf, threshold_px, iterations, sigma_px)
+        elif method == "ransac":
+            X, inl = tri.ransac(self, nxy, conf, threshold_px, sigma_px)
+        elif method == "dlt":
             X, inl = tri.dlt(self, nxy, conf, sigma_px)
         else:
-            X, inl = tri.ransac(self, nxy, conf, threshold_px, sigma_px)
-        return X, (inl.T if layout == "points" else inl)
+            raise ValueError(f"unknown triangulation method {method!r}")
+        return X, (inl if layout == native else inl.T)

@@ -257,7 +257,7 @@ def trimmed(
     x, y = feats[:, 1], feats[:, 2]
     np.add(x * x, y * y, out=feats[:, 0])
     feats[:, 3] = 1.0
-    xc = _as_complex(xy)  # (N, V)
+    xc = as_complex(xy)  # (N, V)
     used = w > 0
     wu = np.where(used, w, 0.0)
     nused = used.sum(1)
@@ -289,8 +289,11 @@ def trimmed(
     return out, used & (err * rig.focal < threshold_px) & ok[:, None]
 
 
-def _as_complex(xy: np.ndarray) -> np.ndarray:
-    """(..., 2) real points -> (...) complex ``x + i y`` (a view when contiguous)."""
+def as_complex(xy: np.ndarray) -> np.ndarray:
+    """(..., 2) real points -> (...) complex ``x + i y`` (a view when contiguous).
+
+    2D differences and distances are then one NumPy call each (``abs`` is ``hypot``).
+    """
     return np.ascontiguousarray(xy, dtype=float).view(np.complex128)[..., 0]
 
 

@@ -30,6 +30,7 @@ from functools import cached_property
 import numpy as np
 
 from closecap.cameras import Rig
+from closecap.cameras.triangulation import as_complex
 from closecap.keypoints import COCO23_FLIP
 
 # A left/right swap is taken only when it lowers a cost clearly: on degenerate view
@@ -82,14 +83,6 @@ def view_blocks(view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The distinct views (Vn,) of ``view`` (N,) and the (Vn, N) bool of membership."""
     views = np.flatnonzero(np.bincount(view))
     return views, view == views[:, None]
-
-
-def as_complex(xy: np.ndarray) -> np.ndarray:
-    """(..., 2) real points -> (...) complex ``x + i y`` (a view when contiguous).
-
-    2D differences and distances are then one NumPy call each (``abs`` is ``hypot``).
-    """
-    return np.ascontiguousarray(xy, dtype=float).view(np.complex128)[..., 0]
 
 
 def flatten_detections(views, rig: Rig, min_conf: float, num_keypoints: int = 23) -> FlatDetections:

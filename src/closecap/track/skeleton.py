@@ -45,17 +45,8 @@ def triangulate_people(
         return np.zeros((0, K, 4)), np.zeros((0, V, K), dtype=bool)
     pts = people2d.transpose(1, 0, 2, 3).reshape(V, P * K, 3)
     X, inl = rig.triangulate(pts, method, threshold_px=outlier_px)
-    return clean(X).reshape(P, K, 4), inl.reshape(V, P, K).transpose(1, 0, 2)
-
-
-def clean(X: np.ndarray) -> np.ndarray:
-    """Triangulated points (..., 4) with xyz and quality 0 where not triangulated (quality
-    0 or not finite), the layout of ``TrackedPerson.keypoints3d``."""
-    bad = ~np.isfinite(X).all(-1) | ~(X[..., 3] > 0)
-    X = X.copy()
-    X[bad] = 0.0
-    X[..., 3] = np.clip(X[..., 3], 0.0, 1.0)
-    return X
+    X = np.where(X[:, 3:] > 0, X, 0.0)  # quality > 0: finite xyz, quality in (0, 1]
+    return X.reshape(P, K, 4), inl.reshape(V, P, K).transpose(1, 0, 2)
 
 
 _BONE_A = np.array([i for i, _ in SIGNATURE_BONES])
