@@ -281,12 +281,14 @@ def trimmed(
     # non-finite errors (behind a camera; a singular system gives NaN) count as 1e6 px,
     # which makes the quality exactly 0 (exp(-1e12 / (2 V sigma^2)) underflows); such
     # views are never inliers, whatever the threshold
-    err_px = np.fmin(err * rig.focal, 1e6)
-    rms2 = np.where(used, err_px * err_px, 0.0).sum(1) / n
+    err_px = err * rig.focal
+    capped = np.fmin(err_px, 1e6)
+    rms2 = np.where(used, capped * capped, 0.0).sum(1) / n
     q = np.minimum(wu.sum(1) / n, 1.0) * np.exp(rms2 * (-0.5 / sigma_px**2))
+    out = np.concatenate([X, q[:, None]], 1)
     ok = nused >= 2
-    out = np.concatenate([np.where(ok[:, None], X, np.nan), np.where(ok, q, 0.0)[:, None]], 1)
-    return out, used & (err * rig.focal < threshold_px) & ok[:, None]
+    out[~ok] = (np.nan, np.nan, np.nan, 0.0)
+    return out, used & (err_px < threshold_px) & ok[:, None]
 
 
 def as_complex(xy: np.ndarray) -> np.ndarray:

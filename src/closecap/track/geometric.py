@@ -113,7 +113,7 @@ def flatten_detections(views, rig: Rig, min_conf: float, num_keypoints: int = 23
     else:
         kp[..., 2] = np.where((c >= min_conf) & np.isfinite(kp[..., :2]).all(-1), c, 0.0)
         kp[..., :2] = np.nan_to_num(kp[..., :2])
-    und = rig.undistort(kp[..., :2], vid)
+    und = rig.undistort(kp[..., :2], vid) if rig.distorted.size else kp[..., :2]
     return FlatDetections(kp, und, vid, idx, rig.normalize(und, vid, distorted=False))
 
 
