@@ -44,6 +44,10 @@ class Rig:
     basis: (V, 4, 12) constants of the DLT normal equations
         (:func:`~closecap.cameras.triangulation.dlt_basis`).
     pairs: (C, 2) all view pairs ``a < b``, in lexicographic order.
+    P_cat: (4, 3 V) with ``(X @ P_cat[:3] + P_cat[3]).reshape(N, 3, V)`` the camera
+        coordinates of points X (N, 3) in every view (one product; x, y and z each a
+        contiguous (N, V) block). trimmed_basis: (4 V, 12) ``basis`` in the layout of
+        :func:`~closecap.cameras.triangulation.trimmed`.
     """
 
     cameras: tuple[Camera, ...]
@@ -72,10 +76,7 @@ class Rig:
     # (V, 3, 3) R^T and (V, 1, 3) t, for points in rows
     _R_T: np.ndarray = field(init=False, repr=False)
     _t: np.ndarray = field(init=False, repr=False)
-    # (4, 3 V): ``[X, 1] @ P_cat`` reshaped (..., 3, V) is the camera coordinates of X in
-    # every view, x, y and z each a contiguous block along the views (one product)
     P_cat: np.ndarray = field(init=False, repr=False)
-    # (4 V, 12): the basis in the layout of the trimmed solver (see triangulation.trimmed)
     trimmed_basis: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:

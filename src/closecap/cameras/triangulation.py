@@ -120,7 +120,11 @@ def _errors_by_point(P_cat: np.ndarray, X: np.ndarray, xy: np.ndarray) -> tuple:
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         # X is NaN / inf for points without two views; their errors are NaN and unused.
         # Every view in one product, camera x, y, z each (n, V) contiguous
-        Xc = (X.reshape(-1, 3) @ P_cat[:3] + P_cat[3]).reshape(lead + (3, V))
+        # (one product with [X, 1]: cheaper than a product and a sum when the output is
+        # large, as for RANSAC's pair hypotheses)
+        Xh = np.ones((int(np.prod(lead)), 4))
+        Xh[:, :3] = X.reshape(-1, 3)
+        Xc = (Xh @ P_cat).reshape(lead + (3, V))
         z = Xc[..., 2, :]
         ex = Xc[..., 0, :] / z - xy[..., 0]
         ey = Xc[..., 1, :] / z - xy[..., 1]
