@@ -247,3 +247,27 @@ def test_data_weights_follow_replaced_view_weights(model):
     x = prob.pack(pose[None, 3:], Rh[None], Th[None])
     prob.update_view_weights(x + 0.1)  # new arrays: weights again
     assert prob.weights() is not w1
+
+
+def test_prepare_person_undistorts_every_lens_once():
+    """Observations are undistorted through the rig: the confident keypoints of each view
+    as ``undistort_pixels``, others untouched; a fisheye lens with zero coefficients is
+    still the equidistant model (it was once passed through as if it were a pinhole)."""
+    from closecap.cameras import Camera, undistort_pixels
+
+    base = ring_cameras(3)
+    lenses = [("pinhole", [-0.2, 0.05, 0, 0]), ("fisheye", [0.0] * 4), ("pinhole", [])]
+    cams = [
+        Camera(c.name, c.K, d, c.R, c.t, c.width, c.height, model)
+        for c, (model, d) in zip(base, lenses, strict=True)
+    ]
+    rng = np.random.default_rng(4)
+    kp = np.concatenate([rng.uniform(200, 800, (3, 23, 2)), np.ones((3, 23, 1))], -1)
+    kp[0, :3, 2] = 0.0  # unseen keypoints keep their (meaningless) coordinates
+    person = TrackedPerson(0, np.zeros(3, dtype=int), kp, np.zeros((23, 4)))
+    p = prepare_person(person, 0, Rig.from_cameras(cams), FitConfig(min_views=1))
+    for v, cam in enumerate(cams):
+        ok = kp[v, :, 2] > 0
+        np.testing.assert_allclose(p.obs[v, ok], undistort_pixels(cam, kp[v, ok, :2]), atol=1e-9)
+    np.testing.assert_array_equal(p.obs[0, :3], kp[0, :3, :2])
+    assert np.abs(p.obs[1] - kp[1, :, :2]).max() > 1.0  # the fisheye view did change
