@@ -474,3 +474,9 @@ def test_rig_reproduces_the_pre_rig_functions():
     assert np.allclose(X[done], ref["trimmed"][done], rtol=0, atol=1e-12)
     assert np.isnan(X[~done, :3]).all() and (X[~done, 3] == 0).all()
     assert np.array_equal(inl[:, done], ref["trimmed_inliers"][:, done])
+
+
+def test_rig_iterates_its_cameras():
+    cams, _ = ring_rig(3)
+    rig = Rig(cams)
+    assert list(rig) == cams and Rig.from_cameras(list(rig)) == rig

@@ -176,3 +176,18 @@ def test_real_demo_two_participants_keep_identities_bystander_apart():
     )
     heights = [np.ptp(p.keypoints3d[p.keypoints3d[:, 3] > 0, 2]) for f in out for p in f.people]
     assert 1.0 < np.median(heights) < 2.0
+
+
+def test_a_rig_or_its_cameras_give_the_same_tracks():
+    from closecap.cameras import Rig
+
+    sc = close_contact_scene(num_views=3, num_frames=4, seed=1)
+    a = list(track_sequence(sc.frames, sc.cams))
+    b = list(track_sequence(sc.frames, Rig.from_cameras(sc.cams)))
+    c = list(track_sequence(sc.frames, iter(sc.cams)))  # any iterable of cameras
+    for x, y, z in zip(a, b, c, strict=True):
+        assert [p.id for p in x.people] == [p.id for p in y.people] == [p.id for p in z.people]
+        for p, q in zip(x.people, y.people, strict=True):
+            np.testing.assert_array_equal(p.keypoints3d, q.keypoints3d)
+    with pytest.raises(CalibrationError):
+        next(track_sequence(sc.frames, Rig.from_cameras(sc.cams[:1])))

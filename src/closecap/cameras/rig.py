@@ -3,7 +3,7 @@ needs (projection, undistortion, epipolar geometry, triangulation), computed onc
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from itertools import combinations
 from typing import Literal
@@ -134,6 +134,9 @@ class Rig:
 
     def __len__(self) -> int:
         return len(self.cameras)
+
+    def __iter__(self) -> Iterator[Camera]:
+        return iter(self.cameras)
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Rig):

@@ -22,7 +22,7 @@ from collections.abc import Iterable, Iterator, Sequence
 
 import numpy as np
 
-from closecap.cameras import Camera, Rig
+from closecap.cameras import Camera
 from closecap.fit import collision
 from closecap.fit.config import FitConfig
 from closecap.fit.frame import (
@@ -34,7 +34,7 @@ from closecap.fit.frame import (
     prepare_person,
 )
 from closecap.fit.shape import estimate_shape
-from closecap.fit.terms import select_joint_limits, select_pose_prior
+from closecap.fit.terms import Rig, select_joint_limits, select_pose_prior
 from closecap.types import BodyParams, FrameBodies, FrameTracks
 
 log = logging.getLogger(__name__)
@@ -45,12 +45,11 @@ MAX_WARM_GAP = 5  # frames: a person lost for longer is fitted from scratch agai
 class SequenceFitter:
     """Online fitter holding per-person state; see :func:`fit_sequence`."""
 
-    def __init__(
-        self, cams: Rig | Sequence[Camera], model, config: FitConfig | None = None, prior=None
-    ):
-        self.rig = Rig.from_cameras(cams)
+    def __init__(self, cams, model, config: FitConfig | None = None, prior=None):
+        self.cams = list(cams)
         self.model = model
         self.config = config or FitConfig.for_mode("default")
+        self.rig = Rig.from_cameras(self.cams)
         self.prior = (
             prior
             if prior is not None

@@ -36,6 +36,7 @@ def track_sequence(
     t+1 is read).
     """
     config = config or TrackConfig()
+    cams = cams if isinstance(cams, Rig) else list(cams)
     if len(cams) < 2:
         raise CalibrationError(
             f"tracking needs at least 2 calibrated cameras, got {len(cams)}",
