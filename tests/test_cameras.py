@@ -90,7 +90,7 @@ def test_project_any_batch_shape_and_behind_is_nan():
     assert Rig([cam, cam]).project(X).shape == (2, 24, 2)
 
 
-def test_project_rig_matches_per_camera():
+def test_rig_project_matches_per_camera():
     rng = np.random.default_rng(9)
     cams = [
         random_camera(rng, 5),
@@ -107,7 +107,7 @@ def test_project_rig_matches_per_camera():
     assert np.isnan(ours[1, -1]).all()
 
 
-def test_undistort_rig_matches_per_camera():
+def test_rig_undistort_matches_per_camera():
     rng = np.random.default_rng(12)
     cams = [
         random_camera(rng, 5),
@@ -231,7 +231,7 @@ def test_triangulate_weights_matter():
     assert e_lo < 0.2 * e_hi
 
 
-def test_triangulate_robust_rejects_corrupted_view():
+def test_ransac_rejects_corrupted_view():
     cams, pts = ring_rig(6)
     rng = np.random.default_rng(1)
     uv = Rig(cams).project(pts) + rng.normal(scale=0.5, size=(6, 23, 2))
@@ -252,7 +252,7 @@ def test_triangulate_robust_rejects_corrupted_view():
     assert robust[:, 3].min() > 0.9
 
 
-def test_triangulate_robust_clean_data_keeps_every_view():
+def test_ransac_clean_data_keeps_every_view():
     cams, pts = ring_rig(5)
     rng = np.random.default_rng(3)
     uv = Rig(cams).project(pts) + rng.normal(scale=0.5, size=(5, 23, 2))
@@ -264,7 +264,7 @@ def test_triangulate_robust_clean_data_keeps_every_view():
     assert np.allclose(robust, plain)
 
 
-def test_triangulate_robust_too_few_views():
+def test_ransac_too_few_views():
     cams, pts = ring_rig(3)
     p2d = np.concatenate([Rig(cams).project(pts), np.ones((3, 23, 1))], axis=-1)
     p2d[1:, :4, 2] = 0
