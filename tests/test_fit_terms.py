@@ -89,7 +89,7 @@ def test_problem_gradient_is_cost_gradient(model):
         temporal=TemporalConfig(pose_weight=30.0, trans_weight=500.0),
         contact=ContactConfig(weight=1e4),
     )
-    p = prepare_person(person, 0, cams, cfg)
+    p = prepare_person(person, 0, Rig.from_cameras(cams), cfg)
     skel = person.keypoints3d.copy()
     skel[3] = [np.nan, np.nan, np.nan, 0.0]  # a missing joint
     skel[9, :3] += 0.4  # a triangulation outlier (beyond the kernel's sigma)
@@ -156,7 +156,7 @@ def test_cost_alone_matches_evaluate_with_a_mixture_prior(model):
     rng = np.random.default_rng(4)
     cams, person, kp, (pose, betas, Rh, Th) = _scene(model, rng)
     cfg = FitConfig()
-    p = prepare_person(person, 0, cams, cfg)
+    p = prepare_person(person, 0, Rig.from_cameras(cams), cfg)
 
     class ResidualPrior:  # a Gaussian, but only through residuals_and_jacobian
         def __init__(self):
@@ -184,7 +184,7 @@ def test_scratch_fit_matches_scipy_least_squares(model):
     cfg = FitConfig.for_mode(
         "paper", stages=(Stage(4.78, 5.0, 60),), step_tol=1e-10, cost_rtol=1e-12
     )
-    p = prepare_person(person, 0, cams, cfg)
+    p = prepare_person(person, 0, Rig.from_cameras(cams), cfg)
     rig = Rig.from_cameras(cams)
     prior = GaussianPosePrior(69, 0.5)
     betas, blocks, _, _ = fit_from_scratch(model, rig, prior, [p], None, cfg)
@@ -279,7 +279,7 @@ def test_data_weights_follow_replaced_view_weights(model):
     rng = np.random.default_rng(5)
     cams, person, kp, (pose, betas, Rh, Th) = _scene(model, rng)
     cfg = FitConfig()
-    p = prepare_person(person, 0, cams, cfg)
+    p = prepare_person(person, 0, Rig.from_cameras(cams), cfg)
     unit = Unit(0, 0, p.obs, p.conf, p.sigma, betas)
     prob = FitProblem(model, Rig.from_cameras(cams), GaussianPosePrior(69, 0.5), [unit], cfg)
     w0 = prob.data.weights()
@@ -318,7 +318,7 @@ def test_problem_terms_follow_the_config(model):
     cams, person, kp, (pose, betas, Rh, Th) = _scene(model, rng)
     rig = Rig.from_cameras(cams)
     paper = FitConfig.for_mode("paper")
-    p = prepare_person(person, 0, cams, paper)
+    p = prepare_person(person, 0, rig, paper)
     unit = Unit(0, 0, p.obs, p.conf, p.sigma, np.zeros(4), shape_group=0)
     limits = joint_limit_prior(model, paper.prior.joint_limit_weight)
     prob = FitProblem(model, rig, GaussianPosePrior(69), [unit], paper, 1, joint_limits=limits)
@@ -341,3 +341,27 @@ def test_problem_terms_follow_the_config(model):
         if t.name in ("data", "temporal", "joint_limits", "collision")
     )
     assert prob.cost(x, data_only) == pytest.approx(expected, rel=1e-12)
+
+
+def test_prepare_person_undistorts_every_lens_once():
+    """Observations are undistorted through the rig: the confident keypoints of each view
+    as ``undistort_pixels``, others untouched; a fisheye lens with zero coefficients is
+    still the equidistant model (it was once passed through as if it were a pinhole)."""
+    from closecap.cameras import Camera, undistort_pixels
+
+    base = ring_cameras(3)
+    lenses = [("pinhole", [-0.2, 0.05, 0, 0]), ("fisheye", [0.0] * 4), ("pinhole", [])]
+    cams = [
+        Camera(c.name, c.K, d, c.R, c.t, c.width, c.height, model)
+        for c, (model, d) in zip(base, lenses, strict=True)
+    ]
+    rng = np.random.default_rng(4)
+    kp = np.concatenate([rng.uniform(200, 800, (3, 23, 2)), np.ones((3, 23, 1))], -1)
+    kp[0, :3, 2] = 0.0  # unseen keypoints keep their (meaningless) coordinates
+    person = TrackedPerson(0, np.zeros(3, dtype=int), kp, np.zeros((23, 4)))
+    p = prepare_person(person, 0, Rig.from_cameras(cams), FitConfig(min_views=1))
+    for v, cam in enumerate(cams):
+        ok = kp[v, :, 2] > 0
+        np.testing.assert_allclose(p.obs[v, ok], undistort_pixels(cam, kp[v, ok, :2]), atol=1e-9)
+    np.testing.assert_array_equal(p.obs[0, :3], kp[0, :3, :2])
+    assert np.abs(p.obs[1] - kp[1, :, :2]).max() > 1.0  # the fisheye view did change

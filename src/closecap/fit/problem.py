@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from closecap.cameras import Rig
 from closecap.fit.config import FitConfig, Stage
 from closecap.fit.energy import (
     DataTerm,
@@ -33,7 +34,7 @@ from closecap.fit.energy import (
 )
 from closecap.fit.interpenetration import collision_term
 from closecap.fit.robust import gm_irls_weight
-from closecap.fit.terms import Rig, project_points
+from closecap.fit.terms import project_points
 from closecap.keypoints import NUM_KEYPOINTS
 
 

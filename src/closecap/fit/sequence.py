@@ -23,10 +23,11 @@ that frame continues exactly as the uninterrupted one (same bytes).
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 
 import numpy as np
 
+from closecap.cameras import Camera, Rig
 from closecap.fit import collision
 from closecap.fit.config import FitConfig
 from closecap.fit.energy import EnergyTerm, joint_limit_prior, pose_prior_term
@@ -39,7 +40,6 @@ from closecap.fit.frame import (
     prepare_person,
 )
 from closecap.fit.shape import estimate_shape
-from closecap.fit.terms import Rig
 from closecap.types import BodyParams, FrameBodies, FrameTracks
 
 log = logging.getLogger(__name__)
@@ -187,7 +187,7 @@ class SequenceFitter:
     def _prepare(self, tracks: FrameTracks) -> list[PersonObs]:
         out = []
         for person in tracks.people:
-            p = prepare_person(person, tracks.frame, self.cams, self.config)
+            p = prepare_person(person, tracks.frame, self.rig, self.config)
             if p is None:
                 log.debug("frame %d: person %d has too few views", tracks.frame, person.id)
                 continue
@@ -316,7 +316,7 @@ class SequenceFitter:
 
 def fit_sequence(
     tracks: Iterable[FrameTracks],
-    cams,
+    cams: Rig | Sequence[Camera],
     model,
     config: FitConfig | None = None,
     prior: EnergyTerm | None = None,
@@ -324,7 +324,8 @@ def fit_sequence(
     """Fit the body model to every tracked person of every frame (streaming).
 
     tracks: FrameTracks in frame order (e.g. from ``closecap.track.track_sequence``).
-    cams: the views' cameras, in the order of ``TrackedPerson.keypoints2d``.
+    cams: the views' cameras (a :class:`closecap.cameras.Rig` or the cameras), in the
+        order of ``TrackedPerson.keypoints2d``.
     model: a BodyModel (``num_joints``, ``num_betas``, ``keypoints_jacobian``).
     config: :class:`FitConfig` (default: ``FitConfig.for_mode("default")``).
     prior: optional pose prior term instead of the config's (e.g.

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from closecap.cameras import Rig
 from closecap.fit.config import FitConfig
 from closecap.fit.frame import PersonObs, fit_from_scratch
-from closecap.fit.terms import Rig
 
 
 def select_samples(observations: list[PersonObs], count: int) -> list[PersonObs]:
