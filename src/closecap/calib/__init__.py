@@ -34,6 +34,7 @@ __all__ = [
     "READ_FORMATS",
     "WRITE_FORMATS",
     "detect_format",
+    "load_calibration",
     "read_calibration",
     "write_calibration",
     "format_for_output",
@@ -66,35 +67,40 @@ def _resolve(path: str | Path) -> Path:
     return check_file(path)
 
 
-def detect_format(path: str | Path) -> str:
-    """The calibration format of a file or folder (one of READ_FORMATS), by content."""
-    path = _resolve(path)
+def _load(path: Path) -> tuple[str, str, object]:
+    """(format, text, parsed JSON/TOML document or None) of a resolved calibration file;
+    the file is read and parsed once."""
     text = read_text(path)
     stripped = text.lstrip()
     if stripped.startswith("%YAML") or "!!opencv-matrix" in text[:20000]:
-        return "easymocap"
+        return "easymocap", text, None
     if stripped.startswith("<"):
         if is_qualisys(text):
-            return "qualisys"
+            return "qualisys", text, None
     elif stripped.startswith("{"):
-        doc = load_json(path)
+        doc = load_json(path, text)
         for name, test in (
             ("panoptic", is_panoptic),
             ("fourda", is_fourda),
             ("voxelpose", is_voxelpose),
         ):
             if test(doc):
-                return name
+                return name, text, doc
     else:  # TOML (a Pose2Sim file starts with "[cam_01]") or unknown
         try:
-            doc = parse_toml(path)
+            doc = parse_toml(path, text)
         except CalibrationError:
             if stripped.startswith("["):  # looks like TOML: say what is wrong with it
                 raise
             doc = None
         if doc is not None and is_pose2sim(doc):
-            return "pose2sim"
+            return "pose2sim", text, doc
     raise CalibrationError("unknown calibration format", path=path, fix=_FIX_UNKNOWN)
+
+
+def detect_format(path: str | Path) -> str:
+    """The calibration format of a file or folder (one of READ_FORMATS), by content."""
+    return _load(_resolve(path))[0]
 
 
 def read_calibration(
@@ -102,7 +108,18 @@ def read_calibration(
     cameras: str | Sequence[str] | None = None,
     image_size: tuple[int, int] | None = None,
 ) -> list[Camera]:
-    """Read any supported calibration into a list of cameras (format found by content).
+    """Read any supported calibration (see :func:`load_calibration`) into a list of
+    cameras."""
+    return load_calibration(path, cameras, image_size)[1]
+
+
+def load_calibration(
+    path: str | Path,
+    cameras: str | Sequence[str] | None = None,
+    image_size: tuple[int, int] | None = None,
+) -> tuple[str, list[Camera]]:
+    """(format, cameras) of any supported calibration; the format is found by content and
+    the file is read and parsed once.
 
     path: a calibration file, or a folder holding ``intri.yml`` + ``extri.yml`` (or one
         ``.toml`` / ``.qca.txt``).
@@ -111,24 +128,29 @@ def read_calibration(
         ``"kinect-color"``) or ``"all"``.
     image_size: (width, height) for formats that do not store it (VoxelPose; EasyMocap
         files without H_/W_); otherwise it is estimated from the principal point.
+
+    Every camera is checked (:mod:`closecap.calib._util`): names safe as one file name and
+    unique, finite values, a rotation, image sizes in range, centres within 10 km of the
+    world origin. Any problem is a one-line :class:`CloseCapError` naming the file.
     """
-    fmt = detect_format(path)
     path = _resolve(path)
+    fmt, text, doc = _load(path)
     if isinstance(cameras, str) and fmt != "panoptic":
         cameras = [cameras]
     if fmt == "panoptic":
-        return read_panoptic(path, "hd" if cameras is None else cameras)
+        return fmt, read_panoptic(path, "hd" if cameras is None else cameras, doc=doc)
     if fmt == "easymocap":
-        cams = read_easymocap(path, image_size)
+        intri = easymocap_paths(path)[0]
+        cams = read_easymocap(path, image_size, text=text if path == intri else None)
     elif fmt == "pose2sim":
-        cams = read_pose2sim(path)
+        cams = read_pose2sim(path, doc=doc)
     elif fmt == "qualisys":
-        cams = read_qualisys(path)
+        cams = read_qualisys(path, text=text)
     elif fmt == "voxelpose":
-        cams = read_voxelpose(path, image_size)
+        cams = read_voxelpose(path, image_size, doc=doc)
     else:
-        cams = read_fourda(path)
-    return select_cameras(cams, None if cameras is None else list(cameras), path)
+        cams = read_fourda(path, doc=doc)
+    return fmt, select_cameras(cams, None if cameras is None else list(cameras), path)
 
 
 def format_for_output(path: str | Path) -> str:

@@ -9,7 +9,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from closecap.calib._util import as_array, check_file, load_json, make_camera
+from closecap.calib._util import (
+    as_array,
+    camera_name,
+    check_file,
+    finish_rig,
+    load_json,
+    make_camera,
+    shown,
+)
 from closecap.cameras import Camera
 from closecap.errors import CalibrationError
 
@@ -33,25 +41,18 @@ def read_fourda(path: str | Path, doc: dict | None = None) -> list[Camera]:
             fix="give a JSON with K, RT, imgSize per camera",
         )
     cams = []
-    for name, e in doc.items():
-        K = as_array(e["K"], path, f"camera '{name}' K", (3, 3))
-        RT = as_array(e["RT"], path, f"camera '{name}' RT", (3, 4))
+    for key, e in doc.items():
+        name = camera_name(key, path)
+        what = f"camera {shown(name)}"
+        K = as_array(e["K"], path, f"{what} K", (3, 3))
+        RT = as_array(e["RT"], path, f"{what} RT", (3, 4))
         if "imgSize" not in e:
             raise CalibrationError(
-                f"camera '{name}' has no imgSize", path=path, fix="add imgSize: [width, height]"
+                f"{what} has no imgSize", path=path, fix="add imgSize: [width, height]"
             )
-        size = as_array(e["imgSize"], path, f"camera '{name}' imgSize", (2,))
-        dist = as_array(e.get("distCoeff", e.get("distCoef", [])), path, f"camera '{name}' dist")
+        size = as_array(e["imgSize"], path, f"{what} imgSize", (2,))
+        dist = as_array(e.get("distCoeff", e.get("distCoef", [])), path, f"{what} dist")
         cams.append(
-            make_camera(
-                path,
-                str(name),
-                K,
-                dist.reshape(-1),
-                RT[:, :3],
-                RT[:, 3],
-                int(size[0]),
-                int(size[1]),
-            )
+            make_camera(path, name, K, dist.reshape(-1), RT[:, :3], RT[:, 3], size[0], size[1])
         )
-    return cams
+    return finish_rig(cams, path)

@@ -16,7 +16,17 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from closecap.calib._util import as_array, check_file, load_json, make_camera, select_cameras
+from closecap.calib._util import (
+    as_array,
+    camera_name,
+    check_file,
+    finish_rig,
+    load_json,
+    make_camera,
+    one_line,
+    select_cameras,
+    shown,
+)
 from closecap.cameras import Camera
 from closecap.errors import CalibrationError
 
@@ -49,6 +59,10 @@ def read_panoptic(
             fix="give a calibration_<sequence>.json",
         )
     entries = doc["cameras"]
+    if not all(isinstance(e, dict) for e in entries):
+        raise CalibrationError(
+            "an entry of 'cameras' is not an object", path=path, fix="repair the file"
+        )
     types = {str(e.get("type", "")) for e in entries}
     if cameras == "all":
         names = None
@@ -63,33 +77,35 @@ def read_panoptic(
         by_name = {str(e.get("name")): e for e in entries}
         missing = [n for n in names if n not in by_name]
         if missing:
-            hd = sorted(n for n, e in by_name.items() if e.get("type") == "hd")
+            hd = sorted(one_line(n, 20) for n, e in by_name.items() if e.get("type") == "hd")
             raise CalibrationError(
-                f"no camera named {', '.join(repr(m) for m in missing)} in this calibration",
+                f"no camera named {', '.join(shown(m) for m in missing)} in this calibration",
                 path=path,
                 fix=f"use names such as {', '.join(hd[:6])} or a type "
-                f"({', '.join(sorted(types))}, all)",
+                f"({', '.join(one_line(t, 20) for t in sorted(types)[:8])}, all)",
             )
         entries = [by_name[n] for n in names]
     cams = []
     for e in entries:
-        name = str(e.get("name"))
+        name = camera_name(e.get("name"), path)
+        what = f"camera {shown(name)}"
         try:
-            res = as_array(e["resolution"], path, f"camera '{name}' resolution", (2,))
-            K = as_array(e["K"], path, f"camera '{name}' K", (3, 3))
-            dist = as_array(e.get("distCoef", []), path, f"camera '{name}' distCoef")
-            R = as_array(e["R"], path, f"camera '{name}' R", (3, 3))
-            t = as_array(e["t"], path, f"camera '{name}' t", (3,)) / CM_PER_M
+            res = as_array(e["resolution"], path, f"{what} resolution", (2,))
+            K = as_array(e["K"], path, f"{what} K", (3, 3))
+            dist = as_array(e.get("distCoef", []), path, f"{what} distCoef")
+            R = as_array(e["R"], path, f"{what} R", (3, 3))
+            t = as_array(e["t"], path, f"{what} t", (3,)) / CM_PER_M
         except KeyError as err:
             raise CalibrationError(
-                f"camera '{name}' has no '{err.args[0]}'", path=path, fix="repair the file"
+                f"{what} has no {shown(err.args[0])}", path=path, fix="repair the file"
             ) from err
-        cams.append(make_camera(path, name, K, dist.reshape(-1), R, t, int(res[0]), int(res[1])))
+        cams.append(make_camera(path, name, K, dist.reshape(-1), R, t, res[0], res[1]))
     cams = select_cameras(cams, names, path)
     if not cams:
         raise CalibrationError(
-            f"no cameras of type {cameras!r}",
+            f"no cameras of type {shown(cameras)}",
             path=path,
-            fix=f"choose one of the types {sorted(types)} or camera names",
+            fix=f"choose one of the types {', '.join(shown(t) for t in sorted(types))} "
+            "or camera names",
         )
-    return cams
+    return finish_rig(cams, path)

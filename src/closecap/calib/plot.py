@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from closecap.cameras import Camera
+from closecap.errors import CalibrationError
 
 _AXES = ("x", "y", "z")
 _BG, _GRID, _INK = (255, 255, 255), (225, 225, 225), (40, 40, 40)
@@ -54,11 +55,19 @@ def _plane_axes(up: np.ndarray) -> tuple[np.ndarray, np.ndarray, str, str]:
     return a, np.cross(up, a), "u [m]", "v [m]"
 
 
+# Largest drawable extent, metres (readers refuse camera centres beyond 10 km).
+MAX_EXTENT_M = 1e6
+
+
 def _nice_step(span: float) -> float:
-    for step in (0.1, 0.2, 0.25, 0.5, 1.0, 2.0, 2.5, 5.0, 10.0, 20.0, 50.0):
+    """Grid step (1, 2, 2.5 or 5 times a power of ten, at least 0.1 m) giving at most 12
+    lines over ``span`` metres, for any finite span."""
+    decade = 10.0 ** np.floor(np.log10(max(span, 1e-9) / 12))
+    for mult in (1.0, 2.0, 2.5, 5.0, 10.0):
+        step = mult * decade
         if span / step <= 12:
-            return step
-    return 100.0
+            return max(step, 0.1)
+    return max(10.0 * decade, 0.1)
 
 
 def draw_rig(
@@ -89,6 +98,11 @@ def draw_rig(
         if len(path):
             tracks[pid] = np.column_stack([path @ ax_a, path @ ax_b])
     every = np.concatenate([pts, *tracks.values()])
+    if not np.all(np.abs(every) <= MAX_EXTENT_M):
+        raise CalibrationError(
+            f"cannot draw a rig or paths more than {MAX_EXTENT_M:g} m from the origin",
+            fix="check the calibration's translation unit (metres)",
+        )
     lo = np.minimum(every.min(0), 0.0)
     hi = np.maximum(every.max(0), 0.0)
     span = float(max((hi - lo).max(), 1.0))
@@ -103,7 +117,7 @@ def draw_rig(
         p = np.asarray(p, float)
         x = margin_l + (p[..., 0] - (mid[0] - half)) * scale
         y = margin_t + ((mid[1] + half) - p[..., 1]) * scale
-        return np.stack([x, y], -1)
+        return np.clip(np.stack([x, y], -1), -4 * size, 5 * size)  # OpenCV needs int32
 
     img = np.full((size, size, 3), _BG, np.uint8)
     font = cv2.FONT_HERSHEY_SIMPLEX

@@ -24,9 +24,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from closecap.calib._util import as_array, check_file, make_camera, read_text
+from closecap.calib._util import (
+    as_array,
+    camera_name,
+    check_file,
+    finish_rig,
+    make_camera,
+    one_line,
+    read_text,
+    shown,
+)
 from closecap.cameras import Camera
 from closecap.errors import CalibrationError
+from closecap.io.atomic import atomic_write_text
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -34,51 +44,71 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 
-def parse_toml(path: Path) -> dict:
+def parse_toml(path: Path, text: str | None = None) -> dict:
+    """Parse a TOML file (or its already read ``text``); CalibrationError when malformed,
+    nested too deeply or holding integers Python refuses to convert."""
     try:
-        return tomllib.loads(read_text(path))
+        return tomllib.loads(read_text(path) if text is None else text)
     except tomllib.TOMLDecodeError as err:
-        raise CalibrationError(f"malformed TOML ({err})", path=path, fix="repair the file") from err
+        raise CalibrationError(
+            f"malformed TOML ({one_line(err)})", path=path, fix="repair the file"
+        ) from err
+    except RecursionError as err:
+        raise CalibrationError("TOML nested too deeply", path=path, fix="repair the file") from err
+    except ValueError as err:  # e.g. an integer of more than 4300 digits
+        raise CalibrationError(
+            f"malformed TOML ({one_line(err)})", path=path, fix="repair the file"
+        ) from err
 
 
 def is_pose2sim(doc: dict) -> bool:
     return any(isinstance(v, dict) and "matrix" in v for v in doc.values())
 
 
-def read_pose2sim(path: str | Path) -> list[Camera]:
-    """Read a Pose2Sim / AniPose ``Calib.toml``."""
+def read_pose2sim(path: str | Path, doc: dict | None = None) -> list[Camera]:
+    """Read a Pose2Sim / AniPose ``Calib.toml`` (doc: the file already parsed)."""
     path = check_file(path)
-    doc = parse_toml(path)
+    if doc is None:
+        doc = parse_toml(path)
     cams = []
     for key, table in doc.items():
         if key == "metadata" or not isinstance(table, dict):
             continue
-        name = str(table.get("name", key))
+        name = camera_name(table.get("name", key), path)
+        where = f"[{one_line(key, 60)}]"
         for field in ("matrix", "size", "rotation", "translation"):
             if field not in table:
                 raise CalibrationError(
-                    f"camera '{name}' has no '{field}'", path=path, fix=f"add {field} to [{key}]"
+                    f"camera {shown(name)} has no '{field}'",
+                    path=path,
+                    fix=f"add {field} to {where}",
                 )
-        K = as_array(table["matrix"], path, f"[{key}] matrix", (3, 3))
-        size = as_array(table["size"], path, f"[{key}] size", (2,))
-        rvec = as_array(table["rotation"], path, f"[{key}] rotation", (3,))
-        t = as_array(table["translation"], path, f"[{key}] translation", (3,))
-        dist = as_array(table.get("distortions", []), path, f"[{key}] distortions").reshape(-1)
-        model = "fisheye" if table.get("fisheye", False) else "pinhole"
+        K = as_array(table["matrix"], path, f"{where} matrix", (3, 3))
+        size = as_array(table["size"], path, f"{where} size", (2,))
+        rvec = as_array(table["rotation"], path, f"{where} rotation", (3,))
+        t = as_array(table["translation"], path, f"{where} translation", (3,))
+        dist = as_array(table.get("distortions", []), path, f"{where} distortions").reshape(-1)
+        fisheye = table.get("fisheye", False)
+        if not isinstance(fisheye, (bool, int)) or fisheye not in (0, 1):
+            raise CalibrationError(
+                f"{where} fisheye is not true or false", path=path, fix="write true or false"
+            )
+        model = "fisheye" if fisheye else "pinhole"
         if not np.all(np.isfinite(rvec)):
             raise CalibrationError(
-                f"camera '{name}': rotation contains NaN", path=path, fix="recalibrate or fix it"
+                f"camera {shown(name)}: rotation contains NaN or infinite values",
+                path=path,
+                fix="recalibrate or fix it",
             )
         R = cv2.Rodrigues(rvec.reshape(3, 1))[0]
-        w, h = (int(round(v)) for v in size)
-        cams.append(make_camera(path, name, K, dist, R, t, w, h, model))
+        cams.append(make_camera(path, name, K, dist, R, t, size[0], size[1], model))
     if not cams:
         raise CalibrationError(
             "no camera tables",
             path=path,
             fix="add [cam] tables with matrix, size, rotation, translation",
         )
-    return cams
+    return finish_rig(cams, path)
 
 
 def _floats(values) -> str:
@@ -95,9 +125,9 @@ def write_pose2sim(cams: list[Camera], path: str | Path) -> Path:
     path = Path(path)
     if path.suffix != ".toml":
         path = path / "Calib.toml"
-    path.parent.mkdir(parents=True, exist_ok=True)
     lines = []
     for cam in cams:
+        camera_name(cam.name, path)
         rvec = cv2.Rodrigues(np.array(cam.R))[0].reshape(-1)
         K = cam.K
         name = cam.name.replace("\\", "\\\\").replace('"', '\\"')
@@ -113,5 +143,5 @@ def write_pose2sim(cams: list[Camera], path: str | Path) -> Path:
             "",
         ]
     lines += ["[metadata]", "adjusted = false", "error = 0.0", ""]
-    path.write_text("\n".join(lines), encoding="utf-8")
+    atomic_write_text(path, "\n".join(lines))
     return path

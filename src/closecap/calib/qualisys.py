@@ -37,7 +37,16 @@ from pathlib import Path
 
 import numpy as np
 
-from closecap.calib._util import check_file, make_camera, read_text
+from closecap.calib._util import (
+    camera_name,
+    check_file,
+    finish_rig,
+    make_camera,
+    number,
+    one_line,
+    read_text,
+    shown,
+)
 from closecap.cameras import Camera
 from closecap.errors import CalibrationError
 
@@ -61,31 +70,31 @@ def _float(elem: ET.Element, key: str, path: Path, cam: str) -> float:
     value = elem.get(key)
     if value is None:
         raise CalibrationError(
-            f"camera '{cam}': <{elem.tag}> has no '{key}'",
+            f"camera {shown(cam)}: <{elem.tag}> has no '{key}'",
             path=path,
             fix="export the calibration again from QTM",
         )
-    try:
-        return float(value)
-    except ValueError as err:
-        raise CalibrationError(
-            f"camera '{cam}': {key}='{value}' is not a number", path=path, fix="repair the file"
-        ) from err
+    return number(value, path, f"camera {shown(cam)}: {key}")
 
 
-def read_qualisys(path: str | Path) -> list[Camera]:
-    """Read a Qualisys ``.qca.txt`` calibration into OpenCV cameras (metres)."""
+def read_qualisys(path: str | Path, text: str | None = None) -> list[Camera]:
+    """Read a Qualisys ``.qca.txt`` calibration into OpenCV cameras (metres).
+
+    text: the file's already read text.
+    """
     path = check_file(path)
     try:
-        root = ET.fromstring(read_text(path))
+        root = ET.fromstring(read_text(path) if text is None else text)
     except ET.ParseError as err:
-        raise CalibrationError(f"malformed XML ({err})", path=path, fix="repair the file") from err
+        raise CalibrationError(
+            f"malformed XML ({one_line(err)})", path=path, fix="repair the file"
+        ) from err
     elems = root.findall("cameras/camera")
     video = [e for e in elems if any(m in e.get("model", "").lower() for m in ("video", "none"))]
     elems = sorted(video or elems, key=lambda e: _natural_key(e.get("serial", "")))
     cams = []
     for i, elem in enumerate(elems):
-        name = elem.get("serial") or f"cam{i + 1:02d}"
+        name = camera_name(elem.get("serial") or f"cam{i + 1:02d}", path)
         fov, tr, intr = elem.find("fov_video"), elem.find("transform"), elem.find("intrinsic")
         if fov is None or tr is None or intr is None:
             raise CalibrationError(
@@ -98,8 +107,8 @@ def read_qualisys(path: str | Path) -> list[Camera]:
             return _float(e, k, path, name)
 
         left, top = f(fov, "left"), f(fov, "top")
-        width = int(round(f(fov, "right") - left + 1))
-        height = int(round(f(fov, "bottom") - top + 1))
+        width = f(fov, "right") - left + 1
+        height = f(fov, "bottom") - top + 1
         s = SUBPIXELS_PER_PIXEL
         K = np.array(
             [
@@ -108,7 +117,7 @@ def read_qualisys(path: str | Path) -> list[Camera]:
                 [0.0, 0.0, 1.0],
             ]
         )
-        k3 = float(intr.get("radialDistortion3", 0.0))
+        k3 = f(intr, "radialDistortion3") if "radialDistortion3" in intr.attrib else 0.0
         dist = DISTORTION_SCALE * np.array(
             [
                 f(intr, "radialDistortion1"),
@@ -121,9 +130,11 @@ def read_qualisys(path: str | Path) -> list[Camera]:
         M = np.array([[f(tr, f"r{r}{c}") for c in (1, 2, 3)] for r in (1, 2, 3)])
         center = np.array([f(tr, "x"), f(tr, "y"), f(tr, "z")]) / 1000.0
         R = _FLIP @ M
-        cams.append(make_camera(path, name, K, dist, R, -R @ center, width, height))
+        with np.errstate(over="ignore", invalid="ignore"):
+            t = -R @ center
+        cams.append(make_camera(path, name, K, dist, R, t, width, height))
     if not cams:
         raise CalibrationError(
             "no <camera> entries", path=path, fix="export the calibration again from QTM"
         )
-    return cams
+    return finish_rig(cams, path)

@@ -19,9 +19,13 @@ import numpy as np
 
 from closecap.calib._util import (
     as_array,
+    camera_name,
     check_file,
+    finish_rig,
     load_json,
     make_camera,
+    number,
+    shown,
     size_from_principal_point,
 )
 from closecap.cameras import Camera
@@ -51,33 +55,35 @@ def read_voxelpose(
             fix="give a JSON with R, T, fx, fy, cx, cy per camera",
         )
     cams = []
-    for name, e in doc.items():
-        try:
-            R = as_array(e["R"], path, f"camera '{name}' R", (3, 3))
-            T = as_array(e["T"], path, f"camera '{name}' T", (3,)) / MM_PER_M
-            fx, fy = float(e["fx"]), float(e.get("fy", e["fx"]))
-            cx, cy = float(e["cx"]), float(e["cy"])
-        except (KeyError, TypeError, ValueError) as err:
-            raise CalibrationError(
-                f"camera '{name}': bad or missing intrinsics ({err})",
-                path=path,
-                fix="repair the file",
-            ) from err
-        k = as_array(e.get("k", [0, 0, 0]), path, f"camera '{name}' k").reshape(-1)
-        p = as_array(e.get("p", [0, 0]), path, f"camera '{name}' p").reshape(-1)
+    for key, e in doc.items():
+        name = camera_name(key, path)
+        what = f"camera {shown(name)}"
+        R = as_array(e["R"], path, f"{what} R", (3, 3))
+        T = as_array(e["T"], path, f"{what} T", (3,)) / MM_PER_M
+        fx = number(e["fx"], path, f"{what} fx")
+        fy = number(e.get("fy", e["fx"]), path, f"{what} fy")
+        if "cy" not in e:
+            raise CalibrationError(f"{what} has no cy", path=path, fix="add cy")
+        cx, cy = number(e["cx"], path, f"{what} cx"), number(e["cy"], path, f"{what} cy")
+        k = as_array(e.get("k", [0, 0, 0]), path, f"{what} k").reshape(-1)
+        p = as_array(e.get("p", [0, 0]), path, f"{what} p").reshape(-1)
         k = np.concatenate([k, np.zeros(3)])[:3]
         p = np.concatenate([p, np.zeros(2)])[:2]
         dist = np.array([k[0], k[1], p[0], p[1], k[2]])
         if not dist.any():
             dist = np.zeros(0)
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        if not np.all(np.isfinite(R)) or not np.all(np.isfinite(T)):
+            raise CalibrationError(
+                f"{what}: R or T contains NaN or infinite values",
+                path=path,
+                fix="recalibrate or fix it",
+            )
         if image_size is None:
             w, h = size_from_principal_point(path, name, K, warn=not cams)
         else:
             w, h = image_size
-        if not np.all(np.isfinite(R)):
-            raise CalibrationError(
-                f"camera '{name}': R contains NaN", path=path, fix="recalibrate or fix it"
-            )
-        cams.append(make_camera(path, str(name), K, dist, R, -R @ T, w, h))
-    return cams
+        with np.errstate(over="ignore", invalid="ignore"):
+            t = -R @ T
+        cams.append(make_camera(path, name, K, dist, R, t, w, h))
+    return finish_rig(cams, path)

@@ -18,6 +18,13 @@ _PINHOLE_DIST_SIZES = (0, 4, 5, 8)
 # files often print rotations with 6-8 significant digits, so exact orthonormality is
 # too strict. Accepted rotations are snapped to the nearest rotation (SVD).
 _ROTATION_TOL = 1e-4
+# Largest accepted image width or height, pixels (no camera or image format comes close).
+MAX_IMAGE_SIDE = 100_000
+
+
+def _printable(text: str) -> str:
+    """Text with control characters escaped (error messages stay on one line)."""
+    return "".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in text)
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -36,7 +43,7 @@ class Camera:
         ``"pinhole"``, 4 for ``"fisheye"``.
     R: (3, 3) world-to-camera rotation (orthonormal, det +1).
     t: (3,) world-to-camera translation, metres.
-    width, height: image size in pixels.
+    width, height: image size in pixels, integers in 1..MAX_IMAGE_SIDE.
     model: ``"pinhole"`` or ``"fisheye"``.
 
     Invalid values raise :class:`closecap.errors.CalibrationError` naming the camera.
@@ -54,16 +61,17 @@ class Camera:
 
     def __post_init__(self) -> None:
         name = str(self.name)
+        shown = _printable(name)
 
         def fail(msg: str, fix: str) -> CalibrationError:
-            return CalibrationError(f"camera '{name}': {msg}", fix=fix)
+            return CalibrationError(f"camera '{shown}': {_printable(msg)}", fix=fix)
 
         try:
             K = np.array(self.K, dtype=np.float64)
             dist = np.array(self.dist, dtype=np.float64).reshape(-1)
             R = np.array(self.R, dtype=np.float64)
             t = np.array(self.t, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError) as err:
+        except (TypeError, ValueError, OverflowError) as err:
             raise fail(f"non-numeric calibration values ({err})", "check the file") from err
         if K.shape != (3, 3):
             raise fail(f"K has shape {K.shape}, expected (3, 3)", "give a 3x3 camera matrix")
@@ -98,10 +106,17 @@ class Camera:
             R = u @ vt
         try:
             width, height = int(self.width), int(self.height)
-        except (TypeError, ValueError) as err:
+        except (TypeError, ValueError, OverflowError) as err:
             raise fail("image size is not an integer", "give width and height") from err
-        if width <= 0 or height <= 0 or width != self.width or height != self.height:
-            raise fail(f"bad image size {self.width}x{self.height}", "give positive integers")
+        if (
+            not (0 < width <= MAX_IMAGE_SIDE and 0 < height <= MAX_IMAGE_SIDE)
+            or width != self.width
+            or height != self.height
+        ):
+            raise fail(
+                f"bad image size {self.width}x{self.height}",
+                f"give integers between 1 and {MAX_IMAGE_SIDE}",
+            )
         object.__setattr__(self, "name", name)
         object.__setattr__(self, "K", _readonly(K))
         object.__setattr__(self, "dist", _readonly(dist))

@@ -23,7 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from closecap.calib import detect_format, read_calibration, write_calibration
+from closecap.calib import load_calibration, write_calibration
 from closecap.calib.plot import draw_rig
 from closecap.errors import InputError
 
@@ -102,7 +102,7 @@ def _read(path: str, args):
     cameras = args.cameras
     if cameras is not None and "," in cameras:
         cameras = [c.strip() for c in cameras.split(",") if c.strip()]
-    return read_calibration(path, cameras=cameras, image_size=args.image_size)
+    return load_calibration(path, cameras=cameras, image_size=args.image_size)
 
 
 def _dist_text(cam) -> str:
@@ -136,14 +136,14 @@ def camera_table(cams) -> str:
 
 
 def run_show(args) -> int:
-    cams = _read(args.file, args)
-    fmt = detect_format(args.file)
+    fmt, cams = _read(args.file, args)
     centres = np.array([c.center for c in cams])
     print(f"{args.file}: {fmt}, {len(cams)} cameras")
     print(camera_table(cams))
     if len(cams) > 1:
         d = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
-        print(f"camera spacing: {d[d > 0].min():.3f} .. {d.max():.3f} m")
+        d = d[np.triu_indices(len(cams), 1)]
+        print(f"camera spacing: {d.min():.3f} .. {d.max():.3f} m")
     if not args.no_png:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -156,7 +156,7 @@ def run_show(args) -> int:
 
 
 def run_convert(args) -> int:
-    cams = _read(args.input, args)
+    cams = _read(args.input, args)[1]
     written = write_calibration(cams, args.out, args.to)
     for path in written:
         print(f"wrote {path} ({len(cams)} cameras)")

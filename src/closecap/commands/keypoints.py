@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from closecap.io.layouts import layout_names
+from closecap.io.naming import path_component
 
 log = logging.getLogger(__name__)
 
@@ -171,7 +172,8 @@ def run_convert(args) -> int:
         for f in range(src.num_frames):
             fd = src[f]
             for name, people in zip(src.view_names, fd.views, strict=True):
-                write_openpose_frame(out / name / openpose_name(name, f), people, layout)
+                folder = out / path_component(name, "view name")
+                write_openpose_frame(folder / openpose_name(name, f), people, layout)
     else:
         # A results file is one JSON document per view, so it is gathered in memory.
         per_view: list[list] = [[] for _ in src.view_names]
@@ -180,7 +182,8 @@ def run_convert(args) -> int:
             for v, people in enumerate(fd.views):
                 per_view[v].append((image_id, people))
         for name, frames in zip(src.view_names, per_view, strict=True):
-            write_results_json(out / f"{name}.json", frames, layout=layout, style=args.to)
+            path = out / f"{path_component(name, 'view name')}.json"
+            write_results_json(path, frames, layout=layout, style=args.to)
     print(
         f"wrote {len(src.view_names)} views x {src.num_frames} frames ({args.to}, {layout}) "
         f"to {out}"

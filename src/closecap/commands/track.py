@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from closecap.errors import InputError
+from closecap.io.naming import path_component
 
 log = logging.getLogger(__name__)
 
@@ -154,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
                 for v, img in enumerate(overlay_imgs):
                     if img is not None:
                         cv2.imwrite(
-                            str(args.overlays / f"{names[v]}_{ft.frame:06d}.jpg"),
+                            str(args.overlays / f"{path_component(names[v])}_{ft.frame:06d}.jpg"),
                             draw_tracks(img, v, ft, fd),
                         )
             n += 1

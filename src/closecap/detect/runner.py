@@ -31,6 +31,7 @@ import numpy as np
 from closecap.detect.base import Detector
 from closecap.io.atomic import atomic_write_json, clean_temporaries
 from closecap.io.frames import open_views
+from closecap.io.naming import path_component
 from closecap.io.openpose import openpose_name, write_openpose_frame
 from closecap.io.progress import progress_bar
 from closecap.types import FrameDetections, Person2D
@@ -103,7 +104,7 @@ def rounded(people: Sequence[Person2D]) -> list[Person2D]:
 
 def frame_path(out_dir: str | Path, view: str, frame: int) -> Path:
     """``OUT/<view>/<view>_<frame:012d>_keypoints.json``."""
-    return Path(out_dir) / view / openpose_name(view, frame)
+    return Path(out_dir) / path_component(view, "view name") / openpose_name(view, frame)
 
 
 _DONE = object()
@@ -235,7 +236,7 @@ def detect_views(
         )
         vs = ViewStats(name=name, frames=len(wanted))
         stats.append(vs)
-        folder = out_dir / name
+        folder = out_dir / path_component(name, "view name")
         if folder.is_dir():
             clean_temporaries(folder)
         todo = [i for i in wanted if not frame_path(out_dir, name, i).is_file()]

@@ -475,13 +475,14 @@ def write_scene(
     ``vertices=True``, vertices (F, P, V, 3) float32. meta_json: the scene's settings.
     """
     from closecap.io import atomic_write_npz, write_openpose_frame
+    from closecap.io.naming import path_component
     from closecap.io.openpose import openpose_name
 
     out = Path(out)
     for fr in dets.frames:
         for cam, people in zip(scene.cams, fr.views, strict=True):
             write_openpose_frame(
-                out / "keypoints" / cam.name / openpose_name(cam.name, fr.frame),
+                out / "keypoints" / path_component(cam.name) / openpose_name(cam.name, fr.frame),
                 people,
                 layout=layout,
             )

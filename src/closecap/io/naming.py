@@ -1,4 +1,5 @@
-"""File-name helpers: natural sort and tolerant matching of view folders to cameras."""
+"""File-name helpers: natural sort, tolerant matching of view folders to cameras, and the
+rule for names (camera / view names) that become one part of a path."""
 
 from __future__ import annotations
 
@@ -15,6 +16,58 @@ _DECORATION = re.compile(
     r"video|videos|mp4|avi|mov)(?=$|[_\-. ])",
     re.IGNORECASE,
 )
+
+
+# A camera or view name becomes one file or folder name (``keypoints/<name>/``,
+# ``overlays/<name>.mp4``). Allowed: letters and digits of any script, ``_``, ``-`` and ``.``;
+# the first character a letter, digit or ``_`` (no ``.``: hidden files, ``..``; no ``-``:
+# options); at most MAX_NAME_CHARS characters.
+MAX_NAME_CHARS = 64
+SAFE_NAME_RULE = (
+    "use letters, digits, '_', '-' and '.' (not first), "
+    f"at most {MAX_NAME_CHARS} characters, one name per camera"
+)
+
+
+def unsafe_name_reason(name: object) -> str | None:
+    """Why ``name`` cannot be used as a single file / folder name, or None when it can."""
+    if not isinstance(name, str):
+        return f"it is a {type(name).__name__}, not text"
+    if not name:
+        return "it is empty"
+    if len(name) > MAX_NAME_CHARS:
+        return f"it is longer than {MAX_NAME_CHARS} characters"
+    if "\ufffd" in name:
+        return "it holds bytes that are not UTF-8"
+    if name[0] in ".-":
+        return f"it starts with {name[0]!r}"
+    bad = sorted({ch for ch in name if not (ch.isalnum() or ch in "_-.")})
+    if bad:
+        shown = ", ".join(repr(ch) for ch in bad[:5])
+        return f"it holds {shown}" + (" ..." if len(bad) > 5 else "")
+    return None
+
+
+def path_component(name: str, what: str = "camera name") -> str:
+    """``name`` when it can be one part of a path; InputError otherwise.
+
+    The check at the writing edge, wherever a camera or view name becomes part of an output
+    path (``OUT/<name>/...``): no separators (``/``, ``\\``), no NUL or other control
+    characters, not empty, ``.`` or ``..``, so that no name can write outside the output
+    folder. Calibration readers apply the stricter :func:`unsafe_name_reason` rule.
+    """
+    if (
+        not isinstance(name, str)
+        or name in ("", ".", "..")
+        or "/" in name
+        or "\\" in name
+        or not name.isprintable()
+    ):
+        raise InputError(
+            f"{what} {ascii(name)} cannot be part of a file path",
+            fix=SAFE_NAME_RULE,
+        )
+    return name
 
 
 def natural_key(text: str) -> tuple:

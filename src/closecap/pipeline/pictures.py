@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from closecap.io.atomic import atomic_write_bytes
+from closecap.io.naming import path_component
 from closecap.io.progress import progress_bar
 from closecap.pipeline.sequence import PersonSequence
 from closecap.viz.colors import person_color
@@ -93,7 +94,7 @@ def write_overlays(
     )
     thumbs: list[tuple[str, str]] = []
     videos: list[tuple[str, str]] = []
-    names = [c.name for c in cams]
+    names = [path_component(c.name) for c in cams]  # they become overlay file names
     with open_views(view_paths, names, allow_truncate=True) as reader:
         fps = reader.fps or 30.0
         writers: dict[str, VideoWriter] = {}
