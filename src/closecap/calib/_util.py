@@ -43,8 +43,9 @@ def one_line(text: object, limit: int = 200) -> str:
 
 
 def shown(name: object) -> str:
-    """A camera name quoted for a message (control characters escaped)."""
-    return repr(one_line(name, 80))
+    """A camera name quoted for a message (control characters escaped by repr)."""
+    text = str(name)
+    return repr(text[:80]) + ("..." if len(text) > 80 else "")
 
 
 def check_file(path: str | Path) -> Path:

@@ -62,6 +62,8 @@ class _Lines:
 
 def _strip_comment(line: str) -> str:
     """The line without a ``#`` comment (one outside quotes, at the start or after a space)."""
+    if "#" not in line:
+        return line
     quote = None
     for i, ch in enumerate(line):
         if quote:
@@ -258,8 +260,11 @@ def _matrix(node, lines: _Lines, number: int) -> np.ndarray:
     if not isinstance(dt, str) or not _DT.match(dt):
         lines.fail(number, f"matrix dt {str(dt)[:20]!r} is not a one-channel type (d, f, i, ...)")
     data = node["data"]
-    if not isinstance(data, list) or not all(isinstance(v, float) for v in data):
-        lines.fail(number, "matrix data must be a flat list of numbers")
+    if not isinstance(data, list):
+        lines.fail(number, "matrix data must be a list of numbers [ .. ]")
+    bad = next((v for v in data if not isinstance(v, float)), None)
+    if bad is not None:
+        lines.fail(number, f"matrix data holds {str(bad)[:20]!r}, not a number")
     if len(data) != rows * cols:
         lines.fail(number, f"matrix of {rows}x{cols} with {len(data)} data values")
     return np.array(data, dtype=np.float64).reshape(rows, cols)
