@@ -494,3 +494,17 @@ def test_seed_files_load():
     assert len(read_calibration(SEEDS / "easymocap")) == 3
     assert len(read_calibration(SEEDS / "easymocap_crlf")) == 3
     assert len(read_calibration(QCA)) == 4
+
+
+def test_opencv_yaml_subset():
+    text = (
+        "%YAML:1.0\n---\n# comment\nnames:\n- a  # item\n- 'b c'\n- 7\nempty:\n"
+        "m: !!opencv-matrix\n   rows: 2\n   cols: 2\n   dt: f\n   data: [ 1., -2.5e-3,\n"
+        "       .Inf, 4 ]\nnest:\n   k: [ [1, 2], [3] ]\n"
+    )
+    doc = opencv_yaml.load(text, Path("x.yml"))
+    assert doc["names"] == ["a", "b c", 7.0] and doc["empty"] is None
+    assert doc["m"].shape == (2, 2) and doc["m"][1, 0] == np.inf
+    assert doc["nest"] == {"k": [[1.0, 2.0], [3.0]]}
+    with pytest.raises(CalibrationError, match="line 4: unexpected indentation"):
+        opencv_yaml.load("a: 1\nb:\n  - 1\n - 2\n", Path("x.yml"))

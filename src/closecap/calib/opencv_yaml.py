@@ -178,8 +178,9 @@ def _value(rest: str, lines: _Lines, number: int, indent: int, depth: int):
         value = _scalar(rest, lines, number)
     else:
         nxt = lines.peek()
-        if nxt is None or nxt[1] <= indent and not nxt[2].startswith("- "):
-            value = None
+        item = nxt is not None and (nxt[2] == "-" or nxt[2].startswith("- "))
+        if nxt is None or nxt[1] < indent or (nxt[1] == indent and not item):
+            value = None  # an empty value
         else:
             value = _block(lines, nxt[1], depth + 1)
     if tag == "!!opencv-matrix":
@@ -199,7 +200,7 @@ def _block(lines: _Lines, indent: int, depth: int):
         while (item := lines.peek()) is not None and item[1] == indent:
             number, _, content = item
             if not (content == "-" or content.startswith("- ")):
-                lines.fail(number, "a list item expected ('- value')")
+                break  # a list at its key's indentation ends at the next key
             lines.pos += 1
             rest = content[1:].strip()
             if re.match(r"^[^\"'\[{].*?:(\s|$)", rest):
