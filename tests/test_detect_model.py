@@ -11,6 +11,7 @@ pytest.importorskip("onnxruntime")
 pytest.importorskip("onnx")
 
 from closecap.detect.geometry import input_size_for, letterbox_geometry, letterbox_image  # noqa: E402
+from closecap.detect.weights import GRAPH_VERSION  # noqa: E402
 from closecap.errors import InputError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -115,10 +116,12 @@ def test_export_writes_cached_onnx_for_each_size(weights, tmp_path):
     from closecap.detect.export import export_onnx
 
     (path,) = export_onnx(weights, [(384, 640)], cache=tmp_path)
-    assert path.parent == tmp_path / "onnx" and path.name.endswith("_640x384_g1.onnx")
+    assert path.parent == tmp_path / "onnx" and path.name.endswith(
+        f"_640x384_g{GRAPH_VERSION}.onnx"
+    )
     model = onnx.load(str(path))
-    dims = [d.dim_value for d in model.graph.input[0].type.tensor_type.shape.dim]
-    assert dims == [1, 640, 384, 3]
+    dims = [d.dim_param or d.dim_value for d in model.graph.input[0].type.tensor_type.shape.dim]
+    assert dims == ["batch", 640, 384, 3]  # dynamic batch: the views of one frame in one call
     mtime = path.stat().st_mtime_ns
     assert export_onnx(weights, [(384, 640)], cache=tmp_path) == [path]  # kept, not redone
     assert path.stat().st_mtime_ns == mtime

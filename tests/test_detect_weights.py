@@ -93,7 +93,10 @@ def test_onnx_path_changes_with_weights(tmp_path):
     a.write_bytes(b"1")
     b.write_bytes(b"2")
     pa = weights.onnx_path(a, (384, 640), tmp_path)
-    assert pa.name.endswith("_640x384_g1.onnx") and pa.parent == tmp_path / "onnx"
+    assert (
+        pa.name.endswith(f"_640x384_g{weights.GRAPH_VERSION}.onnx")
+        and pa.parent == tmp_path / "onnx"
+    )
     assert pa != weights.onnx_path(b, (384, 640), tmp_path)
 
 

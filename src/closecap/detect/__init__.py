@@ -1,8 +1,10 @@
 """Pluggable 2D multi-person keypoint detectors (YOLO pose on onnxruntime or ultralytics).
 
 ``create_detector("onnx" | "torch", weights, config)`` returns an object with
-``detect(image BGR) -> list[Person2D]`` (COCO23, foot rows at confidence 0).
-``detect_views`` runs one over videos/image folders and writes OpenPose JSON.
+``detect(image BGR) -> list[Person2D]`` (COCO23, foot rows at confidence 0);
+the onnx one also has ``detect_batch(images)`` (the views of a frame in one call)
+and runs float or int8 graphs (``precision``). ``detect_views`` runs one over
+videos/image folders and writes OpenPose JSON.
 """
 
 from __future__ import annotations
@@ -10,8 +12,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from closecap.detect.base import DetectConfig, Detector, decode_pose_output
+from closecap.detect.weights import PRECISIONS
+from closecap.errors import InputError
 
 BACKENDS = ("onnx", "torch")
+DEFAULT_PRECISION = "fp32"  # int8 misses the keypoint target (docs/detection.md): opt-in
 
 
 def create_detector(
@@ -21,17 +26,27 @@ def create_detector(
     threads: int | None = None,
     cache: str | Path | None = None,
     device: str | None = None,
+    precision: str = DEFAULT_PRECISION,
 ) -> Detector:
     """A detector for ``backend``: ``onnx`` (onnxruntime, default CPU path, extra
     ``detect``) or ``torch`` (ultralytics, uses a GPU when present, extra ``detect-torch``).
 
     weights: ``.pt`` (any ultralytics pose model) or, for ``onnx``, an ``.onnx``;
-    None = the default YOLO11n-pose. Raises MissingExtraError / InputError.
+    None = the default YOLO11n-pose. precision: "fp32" or "int8" (onnx only).
+    Raises MissingExtraError / InputError.
     """
+    if precision not in PRECISIONS:
+        raise InputError(
+            f"unknown detector precision {precision!r}", fix=f"use one of {', '.join(PRECISIONS)}"
+        )
     if backend == "onnx":
         from closecap.detect.yolo_onnx import YoloOnnxDetector
 
-        return YoloOnnxDetector(weights, config, threads=threads, cache=cache)
+        return YoloOnnxDetector(weights, config, threads=threads, cache=cache, precision=precision)
+    if precision != "fp32":
+        raise InputError(
+            f"precision {precision} needs the onnx back-end", fix="drop --backend torch"
+        )
     if backend == "torch":
         from closecap.detect.yolo_torch import YoloTorchDetector
 
@@ -48,6 +63,8 @@ def detect_views(*args, **kwargs):
 
 __all__ = [
     "BACKENDS",
+    "DEFAULT_PRECISION",
+    "PRECISIONS",
     "DetectConfig",
     "Detector",
     "create_detector",

@@ -4,17 +4,20 @@
 the graph with :mod:`closecap.detect.yolo_graph` (BatchNorm folded, BGR uint8
 input) and writes it atomically into the cache, one file per input size. It
 needs only ``onnx`` (part of the ``detect`` extra): no torch, no ultralytics.
+``precision="int8"`` also writes the statically quantized graph of each size
+(:mod:`closecap.detect.quantize`), calibrated on the frames given.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from closecap.detect.torchzip import check_for_torch_load, load_torch_zip
-from closecap.detect.weights import onnx_path
+from closecap.detect.weights import PRECISIONS, onnx_path
 from closecap.detect.yolo_graph import build_pose_onnx, pose_model_from_checkpoint
+from closecap.errors import InputError
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +39,9 @@ def export_onnx(
     out: str | Path | None = None,
     force: bool = False,
     via_ultralytics: bool = False,
+    precision: str = "fp32",
+    calib: Sequence[str | Path] | None = None,
+    calib_frames: int | None = None,
 ) -> list[Path]:
     """Write the ONNX export of ``weights`` for each input size (w, h).
 
@@ -43,8 +49,59 @@ def export_onnx(
     folder ``out`` when given. Existing files are kept unless ``force``.
     via_ultralytics: use ultralytics' own exporter (needs the ``detect-torch``
     extra) instead of closecap's, e.g. for layers closecap's builder lacks.
-    Returns the paths written or found.
+    precision: "fp32", or "int8" for the quantized graphs (the float ones are
+    written too, as their source). calib: videos / image folders to calibrate
+    int8 on (default: the bundled demo videos of a source checkout);
+    calib_frames: how many frames (default 64).
+    Returns the paths written or found (the int8 ones for precision "int8").
     """
+    if precision not in PRECISIONS:
+        raise InputError(
+            f"unknown precision {precision!r}", fix=f"use one of {', '.join(PRECISIONS)}"
+        )
+    sizes = [tuple(int(v) for v in size) for size in input_sizes]
+    floats = _export_float(weights, sizes, cache, out, force, via_ultralytics)
+    if precision == "fp32":
+        return floats
+    return [
+        _export_int8(weights, size, src, cache, out, force, calib, calib_frames)
+        for size, src in zip(sizes, floats, strict=True)
+    ]
+
+
+def _export_int8(weights, size, src: Path, cache, out, force, calib, calib_frames) -> Path:
+    from closecap.detect.quantize import (
+        DEFAULT_CALIBRATION_FRAMES,
+        bundled_demo_videos,
+        calibration_images,
+        quantize_pose_onnx,
+    )
+    from closecap.io.atomic import atomic_write_bytes
+
+    path = onnx_path(weights, size, cache, "int8")
+    if out is not None:
+        path = Path(out) / path.name
+    if path.is_file() and not force:
+        log.info("kept %s", path)
+        return path
+    sources = list(calib or [])
+    if not sources:
+        demo = bundled_demo_videos()
+        if demo is None:
+            raise InputError(
+                "int8 quantization needs calibration frames and no bundled demo videos exist",
+                fix="give videos or image folders of your scenes: "
+                "closecap detect export --precision int8 --calib PATH...",
+            )
+        sources = [demo]
+    images = calibration_images(sources, size, calib_frames or DEFAULT_CALIBRATION_FRAMES)
+    log.info("quantizing %s to int8 on %d calibration frames (about a minute)", src, len(images))
+    atomic_write_bytes(path, quantize_pose_onnx(src.read_bytes(), images))
+    log.info("wrote %s", path)
+    return path
+
+
+def _export_float(weights, input_sizes, cache, out, force, via_ultralytics) -> list[Path]:
     from closecap.io.atomic import atomic_write_bytes
 
     weights = Path(weights)

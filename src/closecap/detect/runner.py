@@ -5,9 +5,11 @@ Output layout (read back by :func:`closecap.io.read_keypoints_dir`)::
     OUT/<view>/<view>_<frame:012d>_keypoints.json   # COCO-17 + closecap_box/score
     OUT/detect_info.json                            # detector, settings, timings
 
-Views are processed one after another, frames streamed one at a time (never a
-whole video in memory: a decoding thread reads at most two frames ahead, a writing
-thread writes the files, both overlapping detection), each file written atomically.
+A detector with ``detect_batch`` (the onnx one) gets the views of one frame as
+one batch, frame after frame; any other detector runs view after view. Frames
+stream (never a whole video in memory: a decoding thread reads at most two frames
+ahead, a writing thread writes the files, both overlapping detection), each file
+written atomically.
 A rerun skips the frames whose file exists, so a killed run resumes where it
 stopped. A frame that fails to decode writes nothing (it is retried by the next
 run); a frame with nobody in it writes an empty ``people`` list.
@@ -22,7 +24,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import closing
+from contextlib import ExitStack, closing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -110,20 +112,20 @@ _DONE = object()
 
 
 def _prefetch(
-    reader, indices: Sequence[int], depth: int = 2
-) -> Iterator[tuple[int, np.ndarray | None, float]]:
-    """Yield ``(frame, image or None, decode seconds)``, decoding up to ``depth`` frames
-    ahead in a thread (OpenCV releases the GIL), so decoding overlaps detection.
+    load: Callable[[object], object], items: Sequence, depth: int = 2
+) -> Iterator[tuple[object, object, float]]:
+    """Yield ``(item, load(item), seconds)``, loading up to ``depth`` items ahead in a
+    thread (OpenCV decodes without the GIL), so decoding overlaps detection.
 
-    At most ``depth + 1`` frames are in memory. The reader is used by that thread only.
+    At most ``depth + 1`` loaded items are in memory. ``load`` runs in that thread only.
     """
     q: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()
 
-    def put(item) -> bool:
+    def put(entry) -> bool:
         while not stop.is_set():
             try:
-                q.put(item, timeout=0.1)
+                q.put(entry, timeout=0.1)
                 return True
             except queue.Full:
                 continue
@@ -131,10 +133,10 @@ def _prefetch(
 
     def work() -> None:
         try:
-            for i in indices:
+            for item in items:
                 t0 = time.perf_counter()
-                image = reader[i][0]
-                if not put((i, image, time.perf_counter() - t0)):
+                loaded = load(item)
+                if not put((item, loaded, time.perf_counter() - t0)):
                     return
         except BaseException as err:  # noqa: BLE001 - handed to the consumer and re-raised
             put(err)
@@ -145,12 +147,12 @@ def _prefetch(
     thread.start()
     try:
         while True:
-            item = q.get()
-            if item is _DONE:
+            entry = q.get()
+            if entry is _DONE:
                 return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
+            if isinstance(entry, BaseException):
+                raise entry
+            yield entry
     finally:
         stop.set()
         thread.join()
@@ -161,23 +163,23 @@ class _Writer:
 
     Leaving the ``with`` block waits for every pending write, also after an error or
     an interrupt, so only complete files and no stray temporaries remain; the first
-    write error is re-raised there.
+    write error is re-raised there. ``submit`` counts into ``stats`` or the one given.
     """
 
-    def __init__(self, stats: ViewStats, max_pending: int = 8):
+    def __init__(self, stats: ViewStats | None = None, max_pending: int = 8):
         self.stats = stats
         self.max_pending = max_pending
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="closecap-write")
         self.pending: list[Future] = []
 
-    def _write(self, path: Path, people: list[Person2D]) -> None:
+    def _write(self, path: Path, people: list[Person2D], stats: ViewStats) -> None:
         t0 = time.perf_counter()
         write_openpose_frame(path, rounded(people), layout=OUTPUT_LAYOUT)
-        self.stats.write.append(time.perf_counter() - t0)
-        self.stats.written += 1
-        self.stats.people += len(people)
+        stats.write.append(time.perf_counter() - t0)
+        stats.written += 1
+        stats.people += len(people)
 
-    def submit(self, path: Path, people: list[Person2D]) -> None:
+    def submit(self, path: Path, people: list[Person2D], stats: ViewStats | None = None) -> None:
         still = []
         for f in self.pending:
             if f.done():
@@ -187,7 +189,9 @@ class _Writer:
         self.pending = still
         if len(self.pending) >= self.max_pending:
             self.pending.pop(0).result()
-        self.pending.append(self.pool.submit(self._write, path, people))
+        stats = stats or self.stats
+        assert stats is not None, "a _Writer without stats needs them per submit"
+        self.pending.append(self.pool.submit(self._write, path, people, stats))
 
     def __enter__(self) -> _Writer:
         return self
@@ -208,6 +212,7 @@ def detect_views(
     on_frame: Callable[[str, int, np.ndarray, list[Person2D]], None] | None = None,
     info: dict | None = None,
     frames: Sequence[int] | None = None,
+    batch: bool = True,
 ) -> DetectSummary:
     """Detect people in every frame of every view and write OpenPose JSON under ``out_dir``.
 
@@ -218,6 +223,9 @@ def detect_views(
         detected frame (e.g. to draw overlays).
     info: extra settings recorded in ``OUT/detect_info.json``.
     frames: frame indices to detect (default: all); indices past the end are ignored.
+    batch: run the views of a frame as one ``detector.detect_batch`` call when the
+        detector has one (the files are the same as view by view; each view's
+        ``wall`` is then the whole run's).
     """
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -226,44 +234,23 @@ def detect_views(
         num_frames = probe.num_frames
         view_paths = probe.paths
     _warn_if_settings_changed(out_dir / "detect_info.json", info or {})
-    stats = []
-    for name, path in zip(view_names, view_paths, strict=True):
-        wanted = (
-            range(num_frames)
-            if frames is None
-            else sorted({int(i) for i in frames if 0 <= int(i) < num_frames})
-        )
-        vs = ViewStats(name=name, frames=len(wanted))
-        stats.append(vs)
-        folder = out_dir / name
+    wanted = (
+        range(num_frames)
+        if frames is None
+        else sorted({int(i) for i in frames if 0 <= int(i) < num_frames})
+    )
+    stats = [ViewStats(name=name, frames=len(wanted)) for name in view_names]
+    todo = []
+    for vs in stats:
+        folder = out_dir / vs.name
         if folder.is_dir():
             clean_temporaries(folder)
-        todo = [i for i in wanted if not frame_path(out_dir, name, i).is_file()]
-        vs.skipped = len(wanted) - len(todo)
-        if not todo:
-            log.info("%s: all %d frames already written", name, len(wanted))
-            continue
-        t_view = time.perf_counter()
-        with (
-            open_views([path], [name], allow_truncate=True) as reader,
-            progress_bar(len(todo), name, progress) as bar,
-            _Writer(vs) as writer,
-            closing(_prefetch(reader, todo)) as decoded,
-        ):
-            for i, image, decode_s in decoded:
-                if image is None:
-                    vs.failed += 1
-                    bar.update(1)
-                    continue
-                t1 = time.perf_counter()
-                people = detector.detect(image)
-                vs.decode.append(decode_s)
-                vs.detect.append(time.perf_counter() - t1)
-                writer.submit(frame_path(out_dir, name, i), people)
-                if on_frame is not None:
-                    on_frame(name, i, image, people)
-                bar.update(1)
-        vs.wall = time.perf_counter() - t_view
+        todo.append([i for i in wanted if not frame_path(out_dir, vs.name, i).is_file()])
+        vs.skipped = len(wanted) - len(todo[-1])
+        if not todo[-1]:
+            log.info("%s: all %d frames already written", vs.name, len(wanted))
+    run = _by_frame if batch and callable(getattr(detector, "detect_batch", None)) else _by_view
+    run(view_paths, stats, todo, detector, out_dir, progress, on_frame)
     summary = DetectSummary(views=tuple(stats), wall=time.perf_counter() - t_start)
     record = {
         "detector": getattr(detector, "name", type(detector).__name__),
@@ -283,6 +270,81 @@ def detect_views(
     }
     atomic_write_json(out_dir / "detect_info.json", record, indent=1)
     return summary
+
+
+def _by_view(view_paths, stats, todo, detector, out_dir, progress, on_frame) -> None:
+    """One view after another, ``detector.detect`` per image."""
+    for path, vs, frames in zip(view_paths, stats, todo, strict=True):
+        if not frames:
+            continue
+        name = vs.name
+        t_view = time.perf_counter()
+        with (
+            open_views([path], [name], allow_truncate=True) as reader,
+            progress_bar(len(frames), name, progress) as bar,
+            _Writer(vs) as writer,
+            closing(_prefetch(lambda i, r=reader: r[i][0], frames)) as decoded,
+        ):
+            for i, image, decode_s in decoded:
+                if image is None:
+                    vs.failed += 1
+                    bar.update(1)
+                    continue
+                t1 = time.perf_counter()
+                people = detector.detect(image)
+                vs.decode.append(decode_s)
+                vs.detect.append(time.perf_counter() - t1)
+                writer.submit(frame_path(out_dir, name, i), people)
+                if on_frame is not None:
+                    on_frame(name, i, image, people)
+                bar.update(1)
+        vs.wall = time.perf_counter() - t_view
+
+
+def _by_frame(view_paths, stats, todo, detector, out_dir, progress, on_frame) -> None:
+    """Frame after frame, the views still missing that frame as one ``detect_batch`` call."""
+    need: dict[int, list[int]] = {}
+    for v, frames in enumerate(todo):
+        for i in frames:
+            need.setdefault(i, []).append(v)
+    items = sorted(need.items())
+    if not items:
+        return
+    t_run = time.perf_counter()
+    with ExitStack() as stack:
+        readers = [
+            stack.enter_context(open_views([p], [vs.name], allow_truncate=True))
+            for p, vs in zip(view_paths, stats, strict=True)
+        ]
+
+        def load(item):
+            i, views = item
+            return [readers[v][i][0] for v in views]
+
+        label = stats[0].name if len(stats) == 1 else f"{len(stats)} views"
+        bar = stack.enter_context(progress_bar(len(items), label, progress))
+        writer = stack.enter_context(_Writer())
+        decoded = stack.enter_context(closing(_prefetch(load, items)))
+        for (i, views), images, decode_s in decoded:
+            ok = [(v, img) for v, img in zip(views, images, strict=True) if img is not None]
+            for v, img in zip(views, images, strict=True):
+                if img is None:
+                    stats[v].failed += 1
+            t1 = time.perf_counter()
+            found = detector.detect_batch([img for _, img in ok]) if ok else []
+            per_image = (time.perf_counter() - t1) / max(1, len(ok))
+            for (v, img), people in zip(ok, found, strict=True):
+                vs = stats[v]
+                vs.decode.append(decode_s / len(views))
+                vs.detect.append(per_image)
+                writer.submit(frame_path(out_dir, vs.name, i), people, vs)
+                if on_frame is not None:
+                    on_frame(vs.name, i, img, people)
+            bar.update(1)
+    wall = time.perf_counter() - t_run
+    for vs, frames in zip(stats, todo, strict=True):
+        if frames:
+            vs.wall = wall
 
 
 def _warn_if_settings_changed(info_path: Path, info: dict) -> None:
@@ -314,9 +376,12 @@ def detect_sequence(
     Yields FrameDetections whose ``views[v]`` are the people of view v (an
     empty tuple where a frame failed to decode).
     """
+    batched = getattr(detector, "detect_batch", None)
     with open_views(paths, names, allow_truncate=allow_truncate) as reader:
         for i, images in reader:
+            ok = [img for img in images if img is not None]
+            found = iter(batched(ok) if callable(batched) else [detector.detect(x) for x in ok])
             yield FrameDetections(
                 frame=i,
-                views=tuple(() if img is None else tuple(detector.detect(img)) for img in images),
+                views=tuple(() if img is None else tuple(next(found)) for img in images),
             )

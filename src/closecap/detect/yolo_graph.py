@@ -12,16 +12,18 @@ Numerical choices:
 
 - BatchNorm is folded into the preceding convolution in float64, then stored as
   float32 (the checkpoint holds float16 weights; the fold is exact up to rounding).
-- The input is the letterboxed **BGR uint8 image, NHWC** ``(1, H, W, 3)``: the
+- The input is the letterboxed **BGR uint8 image, NHWC** ``(N, H, W, 3)``: the
   RGB swap and the 1/255 scaling are folded into the first convolution's weights
   (a convolution is linear and zero padding stays zero), so no per-pixel NumPy
   work is needed before inference.
-- Anchors are constants for the fixed input shape.
+- Anchors are constants for the fixed input height and width; the batch size N
+  is dynamic (every Reshape copies dimension 0), so the views of one frame run
+  as one call. Nodes are named after their outputs (quantization excludes by name).
 
 When this module changes what it builds, bump ``closecap.detect.weights.GRAPH_VERSION``
 (it is part of the cached file names, so stale exports are not reused).
 
-Output ``(1, 4 + nc + K*3, A)`` like ultralytics' ONNX export: box centre x, y,
+Output ``(N, 4 + nc + K*3, A)`` like ultralytics' ONNX export: box centre x, y,
 width, height in input pixels, class scores (sigmoid), then per keypoint x, y
 in input pixels and visibility (sigmoid). ``A`` = anchors over the 3 strides.
 """
@@ -115,12 +117,12 @@ class _Builder:
 
     def op(self, op_type: str, inputs: list[str], **attrs) -> str:
         out = self.name(op_type.lower())
-        self.nodes.append(self.h.make_node(op_type, inputs, [out], **attrs))
+        self.nodes.append(self.h.make_node(op_type, inputs, [out], name=out, **attrs))
         return out
 
     def ops(self, op_type: str, inputs: list[str], n_out: int, **attrs) -> list[str]:
         outs = [self.name(op_type.lower()) for _ in range(n_out)]
-        self.nodes.append(self.h.make_node(op_type, inputs, outs, **attrs))
+        self.nodes.append(self.h.make_node(op_type, inputs, outs, name=outs[0], **attrs))
         return outs
 
     # -- layers ---------------------------------------------------------------
@@ -276,14 +278,14 @@ class _Walker:
         n = h * w
         nh, kd, hd = int(m.num_heads), int(m.key_dim), int(m.head_dim)
         qkv = self.forward(m.child("qkv"), x)
-        qkv = g.op("Reshape", [qkv, g.ints([1, nh, 2 * kd + hd, n])])
+        qkv = g.op("Reshape", [qkv, g.ints([0, nh, 2 * kd + hd, n])])
         q, k, v = g.split(qkv, [kd, kd, hd], axis=2)
         attn = g.op("MatMul", [g.op("Transpose", [q], perm=[0, 1, 3, 2]), k])
         attn = g.op("Mul", [attn, g.const(np.array(float(m.scale), np.float32), "scale")])
         attn = g.op("Softmax", [attn], axis=-1)
         y = g.op("MatMul", [v, g.op("Transpose", [attn], perm=[0, 1, 3, 2])])
-        y = g.op("Reshape", [y, g.ints([1, c, h, w])])
-        v_img = g.op("Reshape", [v, g.ints([1, c, h, w])])
+        y = g.op("Reshape", [y, g.ints([0, c, h, w])])
+        v_img = g.op("Reshape", [v, g.ints([0, c, h, w])])
         y = g.op("Add", [y, self.forward(m.child("pe"), v_img)])
         return self.forward(m.child("proj"), y)
 
@@ -298,10 +300,10 @@ class _Walker:
             _, h, w = self.shapes[x]
             box = self.forward(m.child("cv2").children()[i][1], x)
             cls = self.forward(m.child("cv3").children()[i][1], x)
-            shape = g.ints([1, 4 * reg + nc, h * w])
+            shape = g.ints([0, 4 * reg + nc, h * w])
             box_cls.append(g.op("Reshape", [g.concat([box, cls]), shape]))
             kp = self.forward(m.child("cv4").children()[i][1], x)
-            kpts.append(g.op("Reshape", [kp, g.ints([1, nk, h * w])]))
+            kpts.append(g.op("Reshape", [kp, g.ints([0, nk, h * w])]))
             sy, sx = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
             anchors.append(np.stack([sx.ravel(), sy.ravel()]))
             stride_row.append(np.full(h * w, strides[i]))
@@ -310,7 +312,7 @@ class _Walker:
         a = anc.shape[1]
         box, cls = g.split(g.concat(box_cls, axis=2), [4 * reg, nc], axis=1)
         # DFL: expectation over reg_max bins of a softmax, per box side.
-        box = g.op("Softmax", [g.op("Reshape", [box, g.ints([1, 4, reg, a])])], axis=2)
+        box = g.op("Softmax", [g.op("Reshape", [box, g.ints([0, 4, reg, a])])], axis=2)
         dfl_w = np.asarray(m.child("dfl").child("conv").param("weight"), np.float32).reshape(
             1, 1, reg, 1
         )
@@ -328,14 +330,14 @@ class _Walker:
         cls = g.op("Sigmoid", [cls])
         # Keypoints: xy = (raw * 2 + anchor - 0.5) * stride ; visibility = sigmoid.
         kk, kdim = int(m.kpt_shape[0]), int(m.kpt_shape[1])
-        kp = g.op("Reshape", [g.concat(kpts, axis=2), g.ints([1, kk, kdim, a])])
+        kp = g.op("Reshape", [g.concat(kpts, axis=2), g.ints([0, kk, kdim, a])])
         parts = g.split(kp, [2] + ([kdim - 2] if kdim > 2 else []), axis=2)
         xy = g.op("Mul", [parts[0], g.const(np.array(2.0, np.float32), "two")])
         xy = g.op("Add", [xy, g.const((anc - 0.5)[None, None].astype(np.float32), "anc_k")])
         xy = g.op("Mul", [xy, g.const(st[None, None, None].astype(np.float32), "st_k")])
         if kdim > 2:
             xy = g.concat([xy, g.op("Sigmoid", [parts[1]])], axis=2)
-        kp = g.op("Reshape", [xy, g.ints([1, nk, a])])
+        kp = g.op("Reshape", [xy, g.ints([0, nk, a])])
         return g.concat([dbox, cls, kp], axis=1)
 
 
@@ -370,7 +372,7 @@ def _last_conv(m: Stub) -> Stub:
 
 
 def build_pose_onnx(model: Stub, height: int, width: int) -> bytes:
-    """Serialized ONNX model of ``model`` for a fixed BGR uint8 input (1, height, width, 3).
+    """Serialized ONNX model of ``model`` for BGR uint8 input (N, height, width, 3), N dynamic.
 
     ``height`` and ``width`` must be multiples of the largest stride (32).
     Raises :class:`MissingExtraError` when the ``onnx`` package is absent.
@@ -415,7 +417,7 @@ def build_pose_onnx(model: Stub, height: int, width: int) -> bytes:
             saved[int(getattr(layer, "i", idx))] = (cur, cur_shape)
     if out is None:
         raise InputError("the checkpoint has no Pose head")
-    g.nodes.append(helper.make_node("Identity", [out], ["output0"]))
+    g.nodes.append(helper.make_node("Identity", [out], ["output0"], name="output0"))
     n_out = 4 + info.num_classes + info.kpt_shape[0] * info.kpt_shape[1]
     n_anchors = sum((height // int(s)) * (width // int(s)) for s in info.strides)
     graph = helper.make_graph(
@@ -423,10 +425,14 @@ def build_pose_onnx(model: Stub, height: int, width: int) -> bytes:
         "closecap_yolo_pose",
         [
             helper.make_tensor_value_info(
-                "images_bgr", onnx.TensorProto.UINT8, [1, height, width, 3]
+                "images_bgr", onnx.TensorProto.UINT8, ["batch", height, width, 3]
             )
         ],
-        [helper.make_tensor_value_info("output0", onnx.TensorProto.FLOAT, [1, n_out, n_anchors])],
+        [
+            helper.make_tensor_value_info(
+                "output0", onnx.TensorProto.FLOAT, ["batch", n_out, n_anchors]
+            )
+        ],
         initializer=g.inits,
     )
     proto = helper.make_model(

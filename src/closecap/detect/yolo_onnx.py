@@ -4,6 +4,12 @@ Weights are either an ultralytics ``.pt`` (exported to ONNX per input size on
 first use and cached, see :mod:`closecap.detect.export`) or an ``.onnx`` file
 with a fixed input: closecap's own export (BGR uint8 NHWC, input
 ``images_bgr``) or ultralytics' (``images``, RGB float NCHW in [0, 1]).
+
+precision "int8" runs the statically quantized graph of the same weights
+(:mod:`closecap.detect.quantize`, made on first use from the bundled demo frames
+unless ``closecap detect export --precision int8`` made it first).
+``detect_batch`` runs the images of one frame (all views) as one inference call
+when the graph's batch is dynamic (closecap's exports are).
 """
 
 from __future__ import annotations
@@ -11,13 +17,15 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from closecap.detect.base import DetectConfig, decode_pose_output
 from closecap.detect.geometry import PAD_VALUE, input_size_for, letterbox_geometry, letterbox_image
-from closecap.detect.weights import find_weights, onnx_path
+from closecap.detect.weights import PRECISIONS, find_weights, onnx_path
 from closecap.errors import InputError, MissingExtraError
 from closecap.types import Person2D
 
@@ -33,11 +41,22 @@ def _ort():
 
 
 class _Model:
-    """One inference session with a fixed input size."""
+    """The inference session(s) of one graph with a fixed input size.
 
-    def __init__(self, session, path: str):
-        self.session = session
-        inp = session.get_inputs()[0]
+    With several sessions (one per worker, each with its share of the threads), a
+    batch is split into as many contiguous chunks, run concurrently (onnxruntime
+    releases the GIL); one image runs on the first session.
+    """
+
+    def __init__(self, sessions: Sequence, path: str):
+        self.sessions = list(sessions)
+        self.session = self.sessions[0]
+        self._pool = (
+            ThreadPoolExecutor(len(self.sessions) - 1, thread_name_prefix="closecap-ort")
+            if len(self.sessions) > 1
+            else None
+        )
+        inp = self.session.get_inputs()[0]
         self.input_name = inp.name
         self.path = path
         shape = list(inp.shape)
@@ -53,19 +72,46 @@ class _Model:
                 fix="closecap detect export --imgsz H W",
             )
         self.size = (int(w), int(h))
-        out = session.get_outputs()[0].shape
+        self.dynamic_batch = not (isinstance(shape[0], int) and shape[0] == 1)
+        out = self.session.get_outputs()[0].shape
         channels = out[1] if len(out) == 3 and isinstance(out[1], int) else 56
         self.num_keypoints = (int(channels) - 5) // 3
         self.buffer = np.full((h, w, 3), PAD_VALUE, dtype=np.uint8)
         self.last_box = None
 
     def run(self, letterboxed: np.ndarray) -> np.ndarray:
+        """Raw output (C, A) of one letterboxed (h, w, 3) input."""
+        return self.run_batch(letterboxed[None])[0]
+
+    def run_batch(self, batch: np.ndarray) -> np.ndarray:
+        """Raw outputs (N, C, A) of letterboxed inputs (N, h, w, 3): one call when the
+        graph's batch is dynamic, else one per image."""
+        n = len(batch)
+        if self._pool is None or n < 2:
+            return self._run(self.session, batch)
+        chunks = np.array_split(np.arange(n), min(n, len(self.sessions)))
+        futures = [
+            self._pool.submit(self._run, sess, batch[idx])
+            for sess, idx in zip(self.sessions[1:], chunks[1:], strict=False)
+        ]
+        first = self._run(self.session, batch[chunks[0]])
+        return np.concatenate([first] + [f.result() for f in futures])
+
+    def _run(self, session, batch: np.ndarray) -> np.ndarray:
+        if not self.dynamic_batch and len(batch) > 1:
+            return np.concatenate([self._run(session, b[None]) for b in batch])
         if self.bgr_uint8:
-            x = letterboxed[None]
+            x = batch
         else:
-            x = np.ascontiguousarray(letterboxed[..., ::-1].transpose(2, 0, 1))[None]
+            x = np.ascontiguousarray(batch[..., ::-1].transpose(0, 3, 1, 2))
             x = x.astype(np.float32) / 255.0
-        return self.session.run(None, {self.input_name: x})[0][0]
+        return session.run(None, {self.input_name: x})[0]
+
+    @property
+    def precision(self) -> str:
+        """ "int8" for a graph made by :mod:`closecap.detect.quantize`, else "fp32"."""
+        meta = self.session.get_modelmeta().custom_metadata_map
+        return meta.get("precision", "fp32")
 
 
 class YoloOnnxDetector:
@@ -73,11 +119,16 @@ class YoloOnnxDetector:
 
     weights: ``.pt`` or ``.onnx`` path; None finds the default YOLO11n-pose
         (:func:`closecap.detect.weights.find_weights`).
-    config: thresholds and input size. threads: onnxruntime intra-op threads
-        (default: all cores). cache: cache folder override.
+    config: thresholds and input size. threads: onnxruntime threads in all
+        (default: all cores). sessions: sessions per graph sharing those threads
+        (default 2 when threads >= 2: a batch of views is split between them, which
+        costs less CPU than one session with 2 intra-op threads, see
+        docs/detection.md). cache: cache folder override. precision: "fp32" or
+        "int8" (the quantized graph; needs ``.pt`` weights or a quantized ``.onnx``).
 
-    ``detect(image)`` -> list[Person2D] (COCO23). ``timings`` collects
-    per-image (pre, infer, post) seconds.
+    ``detect(image)`` -> list[Person2D] (COCO23); ``detect_batch(images)`` the
+    same for several images in one inference call. ``timings`` collects
+    per-image (pre, infer, post) seconds (a batch's time shared evenly).
     """
 
     name = "yolo-onnx"
@@ -88,21 +139,37 @@ class YoloOnnxDetector:
         config: DetectConfig | None = None,
         threads: int | None = None,
         cache: str | Path | None = None,
+        precision: str = "fp32",
+        sessions: int | None = None,
     ):
+        if precision not in PRECISIONS:
+            raise InputError(
+                f"unknown detector precision {precision!r}",
+                fix=f"use one of {', '.join(PRECISIONS)}",
+            )
         self._ort = _ort()
         self.config = config or DetectConfig()
         self.cache = cache
+        self.precision = precision
         self.threads = int(threads) if threads else (os.cpu_count() or 1)
+        self.sessions = max(1, min(int(sessions or (2 if self.threads >= 2 else 1)), self.threads))
         self.weights = find_weights(weights, cache)
         self._models: dict[tuple[int, int], _Model] = {}
         self._fixed: _Model | None = None
         self.timings: list[tuple[float, float, float]] = []
         if self.weights.suffix.lower() == ".onnx":
             self._fixed = self._load(self.weights.read_bytes(), str(self.weights))
+            if self._fixed.precision != precision:
+                raise InputError(
+                    f"this .onnx is a {self._fixed.precision} graph, not {precision}",
+                    path=self.weights,
+                    fix="pass the .pt weights (closecap makes the int8 graph) or "
+                    f"--detector-precision {self._fixed.precision}",
+                )
 
-    def _options(self):
+    def _options(self, threads: int):
         so = self._ort.SessionOptions()
-        so.intra_op_num_threads = self.threads
+        so.intra_op_num_threads = threads
         so.inter_op_num_threads = 1
         so.graph_optimization_level = self._ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
@@ -117,15 +184,19 @@ class YoloOnnxDetector:
             for p in self._ort.get_available_providers()
             if p in ("CUDAExecutionProvider", "CPUExecutionProvider")
         ]
+        share = max(1, self.threads // self.sessions)
         try:
-            sess = self._ort.InferenceSession(model, self._options(), providers=providers)
+            sessions = [
+                self._ort.InferenceSession(model, self._options(share), providers=providers)
+                for _ in range(self.sessions)
+            ]
         except Exception as err:  # noqa: BLE001 - onnxruntime raises its own untyped errors
             raise InputError(
                 f"onnxruntime cannot load the model ({err})",
                 path=label,
                 fix="re-export it: closecap detect export --force",
             ) from None
-        return _Model(sess, label)
+        return _Model(sessions, label)
 
     def model_for(self, image_size: tuple[int, int]) -> _Model:
         """The session for an image of ``image_size`` (w, h), exported on first use."""
@@ -133,24 +204,51 @@ class YoloOnnxDetector:
             return self._fixed
         size = input_size_for(image_size, self.config.long_side)
         if size not in self._models:
-            path = onnx_path(self.weights, size, self.cache)
+            path = onnx_path(self.weights, size, self.cache, self.precision)
             if not path.is_file():
                 from closecap.detect.export import export_onnx
 
                 log.info(
-                    "exporting %s to ONNX for input width %d, height %d (once)",
+                    "exporting %s to ONNX (%s) for input width %d, height %d (once)",
                     self.weights.name,
+                    self.precision,
                     *size,
                 )
-                export_onnx(self.weights, [size], self.cache)
+                export_onnx(self.weights, [size], self.cache, precision=self.precision)
             self._models[size] = self._load(path.read_bytes(), str(path))
         return self._models[size]
 
+    def detect_batch(self, images: Sequence[np.ndarray]) -> list[list[Person2D]]:
+        """People in each of ``images`` ((H, W, 3) BGR uint8 each, sizes may differ), the
+        images of one input size run as one inference call; equals ``[detect(i) for i in
+        images]`` up to float rounding."""
+        for image in images:
+            _check_image(image)
+        out: list[list[Person2D] | None] = [None] * len(images)
+        groups: dict[tuple[int, int], list[int]] = {}
+        for k, image in enumerate(images):
+            groups.setdefault((image.shape[1], image.shape[0]), []).append(k)
+        for src_size, idx in groups.items():
+            t0 = time.perf_counter()
+            model = self.model_for(src_size)
+            box = letterbox_geometry(src_size, model.size)
+            w, h = model.size
+            batch = np.full((len(idx), h, w, 3), PAD_VALUE, dtype=np.uint8)
+            for j, k in enumerate(idx):
+                letterbox_image(images[k], box, batch[j])
+            t1 = time.perf_counter()
+            raw = model.run_batch(batch)
+            t2 = time.perf_counter()
+            for j, k in enumerate(idx):
+                out[k] = decode_pose_output(raw[j], box, self.config, model.num_keypoints)
+            t3 = time.perf_counter()
+            n = len(idx)
+            self.timings.extend([((t1 - t0) / n, (t2 - t1) / n, (t3 - t2) / n)] * n)
+        return out  # type: ignore[return-value]
+
     def detect(self, image: np.ndarray) -> list[Person2D]:
         """People in ``image`` (H, W, 3) BGR uint8; see :class:`closecap.detect.base.Detector`."""
-        if image is None or image.ndim != 3 or image.shape[2] != 3:
-            shape = getattr(image, "shape", None)
-            raise ValueError(f"expected an (H, W, 3) BGR image, got shape {shape}")
+        _check_image(image)
         t0 = time.perf_counter()
         model = self.model_for((image.shape[1], image.shape[0]))
         box = letterbox_geometry((image.shape[1], image.shape[0]), model.size)
@@ -165,3 +263,9 @@ class YoloOnnxDetector:
         t3 = time.perf_counter()
         self.timings.append((t1 - t0, t2 - t1, t3 - t2))
         return people
+
+
+def _check_image(image) -> None:
+    if image is None or getattr(image, "ndim", 0) != 3 or image.shape[2] != 3:
+        shape = getattr(image, "shape", None)
+        raise ValueError(f"expected an (H, W, 3) BGR image, got shape {shape}")
