@@ -7,6 +7,8 @@ Examples::
     closecap detect --images frames/ --out out/keypoints --overlays out/overlays
     closecap detect export                 # fetch YOLO11n-pose with pip, write the ONNX files
     closecap detect export --weights yolo11m-pose.pt --imgsz 640 384
+    closecap detect export --precision int8 --calib videos/   # quantized graphs too
+    closecap detect --videos videos/ --out out/keypoints --detector-precision int8
 """
 
 from __future__ import annotations
@@ -112,6 +114,28 @@ def register(subparsers) -> None:
     e.add_argument("--out", metavar="DIR", default=None, help="write the ONNX files here instead")
     e.add_argument("--force", action="store_true", help="re-export existing files")
     e.add_argument(
+        "--precision",
+        default="fp32",
+        metavar="fp32|int8",
+        help="fp32 (default) or int8: also write the statically quantized graphs "
+        "(calibrated on --calib frames; see docs/detection.md)",
+    )
+    e.add_argument(
+        "--calib",
+        nargs="+",
+        metavar="PATH",
+        default=None,
+        help="with --precision int8: videos, images or folders to calibrate on "
+        "(default: the bundled examples/demo videos of a source checkout)",
+    )
+    e.add_argument(
+        "--calib-frames",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --precision int8: calibration frames in all (default 64)",
+    )
+    e.add_argument(
         "--via-ultralytics",
         action="store_true",
         help="use ultralytics' exporter (needs closecap[detect-torch]) instead of "
@@ -154,6 +178,13 @@ def _common(p) -> None:
         default=640,
         metavar="PX",
         help="model input along the image's longer side (default 640)",
+    )
+    p.add_argument(
+        "--detector-precision",
+        default=None,
+        metavar="fp32|int8",
+        help="onnx graph precision: fp32 (default) or int8 (quantized: less CPU, "
+        "keypoints a few pixels off; see docs/detection.md)",
     )
     p.add_argument(
         "--cache",
@@ -199,6 +230,7 @@ def run_detect(args) -> int:
     if not 0 < args.iou <= 1:
         raise InputError(f"--iou must be in (0, 1], got {args.iou}", fix="e.g. --iou 0.7")
     frames = _frame_range(args.frames)
+    precision = check_precision(args.detector_precision, "--detector-precision")
     config = DetectConfig(
         conf=args.conf, iou=args.iou, long_side=args.imgsz, oks=None if args.box_nms else args.oks
     )
@@ -210,6 +242,7 @@ def run_detect(args) -> int:
         threads=args.threads,
         cache=args.cache,
         device=args.device,
+        precision=precision,
     )
     on_frame = None
     if args.overlays:
@@ -231,11 +264,26 @@ def run_detect(args) -> int:
             "iou": args.iou,
             "oks": config.oks,
             "imgsz": args.imgsz,
+            "precision": precision,
         },
     )
     print(summary.table())
     print(f"{summary.written} files written to {args.out} in {time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def check_precision(value: str | None, option: str) -> str:
+    """``value`` of a precision option, checked (None = the default precision)."""
+    from closecap.detect import DEFAULT_PRECISION, PRECISIONS
+
+    if value is None:
+        return DEFAULT_PRECISION
+    if value not in PRECISIONS:
+        raise InputError(
+            f"{option} must be one of {', '.join(PRECISIONS)}, got {value!r}",
+            fix=f"e.g. {option} {DEFAULT_PRECISION}",
+        )
+    return value
 
 
 def _frame_range(text: str | None) -> range | None:
@@ -285,6 +333,9 @@ def run_export(args) -> int:
             weights = find_weights(None, args.cache)
         except InputError:
             weights = fetch_default_weights(args.cache)
+    precision = check_precision(args.precision, "--precision")
+    if args.calib_frames is not None and args.calib_frames < 1:
+        raise InputError(f"--calib-frames must be >= 1, got {args.calib_frames}", fix="e.g. 64")
     sizes = [(w, h) for h, w in args.imgsz] if args.imgsz else list(DEFAULT_INPUT_SIZES)
     for h, w in [(h, w) for w, h in sizes]:
         if h <= 0 or w <= 0 or h % 32 or w % 32:
@@ -299,6 +350,9 @@ def run_export(args) -> int:
         out=args.out,
         force=args.force,
         via_ultralytics=args.via_ultralytics,
+        precision=precision,
+        calib=args.calib,
+        calib_frames=args.calib_frames,
     )
     print(f"weights: {weights}")
     for p in paths:

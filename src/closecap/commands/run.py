@@ -74,6 +74,11 @@ def register(sub) -> None:
     )
     p.add_argument("--detector", help="detector weights (.pt/.onnx); default YOLO11n-pose")
     p.add_argument("--backend", choices=("onnx", "torch"), help="detector back-end")
+    p.add_argument(
+        "--detector-precision",
+        metavar="fp32|int8",
+        help="onnx detector graph: fp32 (default) or int8 (quantized; docs/detection.md)",
+    )
     p.add_argument("--meshes", choices=("none", "obj", "ply"), help="write per-frame meshes")
     p.add_argument(
         "--overlays",
@@ -106,6 +111,19 @@ def _frames(text: str | None):
 
 def _as_tuple(v) -> tuple:
     return tuple(v) if isinstance(v, (list, tuple)) else (v,)
+
+
+def _checked_precision(detect: DetectOptions, path) -> DetectOptions:
+    from closecap.detect.weights import PRECISIONS
+
+    if detect.precision not in PRECISIONS:
+        raise InputError(
+            f"detector precision must be one of {', '.join(PRECISIONS)}, "
+            f"got {detect.precision!r}",
+            path=path,
+            fix="--detector-precision fp32 (or [detect] precision = \"int8\")",
+        )
+    return detect
 
 
 def build_config(args) -> RunConfig:
@@ -162,6 +180,9 @@ def build_config(args) -> RunConfig:
         detect = dataclasses.replace(detect, weights=args.detector)
     if args.backend:
         detect = dataclasses.replace(detect, backend=args.backend)
+    if getattr(args, "detector_precision", None):
+        detect = dataclasses.replace(detect, precision=args.detector_precision)
+    detect = _checked_precision(detect, cfg_path)
     track_doc = dict(doc.get("track", {}))
     if args.track_mode:
         track_doc["mode"] = args.track_mode

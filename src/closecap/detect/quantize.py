@@ -5,9 +5,9 @@
 uint8 activations whose ranges come from letterboxed calibration frames
 (``onnxruntime.quantization.quantize_static``). The keypoint and box decoding at
 the end of the Pose head (everything after the last convolutions: DFL softmax,
-anchors, strides, sigmoids) stays float, and so do the last convolutions
-themselves by default: their outputs are keypoint offsets that the decoding
-multiplies by the stride, where one uint8 step would be several pixels.
+anchors, strides, sigmoids) stays float, and so do, by default, the head's
+box/score/keypoint branches: their outputs are keypoint offsets that the
+decoding multiplies by the stride, where one uint8 step would be several pixels.
 
 Calibration frames come from videos or image folders the caller names
 (:func:`calibration_images`), or from the demo videos bundled with a source
@@ -28,9 +28,12 @@ from closecap.errors import InputError, MissingExtraError
 
 log = logging.getLogger(__name__)
 
-# What stays float: "head" = the decoding and the last convolutions (default), "decode" = only
-# the decoding, "none" = everything quantized onnxruntime knows how to.
-KEEP_FLOAT = ("head", "decode", "none")
+# What stays float: "branches" = the Pose head's box/score/keypoint branches after the neck
+# (every node with at most 3 convolutions to the output) and the decoding (default),
+# "head" = the decoding and the last convolutions, "decode" = only the decoding,
+# "none" = everything onnxruntime can quantize.
+KEEP_FLOAT = ("branches", "head", "decode", "none")
+_LEVELS = {"none": -1, "decode": 0, "head": 1, "branches": 3}
 DEFAULT_CALIBRATION_FRAMES = 64
 _CONV_OPS = ("Conv", "ConvTranspose")
 
@@ -84,8 +87,7 @@ def float_nodes(model, keep_float: str | int) -> list[str]:
     """Names of the nodes left in float for ``keep_float`` (see ``KEEP_FLOAT``; an int k
     keeps the decoding and every node with at most k convolutions from it to the output)."""
     depth = conv_depths(model)
-    levels = {"none": -1, "decode": 0, "head": 1}
-    k = levels[keep_float] if isinstance(keep_float, str) else int(keep_float)
+    k = _LEVELS[keep_float] if isinstance(keep_float, str) else int(keep_float)
     return [name for name, d in depth.items() if d <= k]
 
 
@@ -186,7 +188,7 @@ class _FrameReader:
 def quantize_pose_onnx(
     model_bytes: bytes,
     images: np.ndarray,
-    keep_float: str | int = "head",
+    keep_float: str | int = "branches",
     method: str = "minmax",
     reduce_range: bool = False,
 ) -> bytes:

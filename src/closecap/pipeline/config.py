@@ -27,12 +27,14 @@ STAGES = ("detect", "track", "fit", "export")
 @dataclass(frozen=True)
 class DetectOptions:
     """backend: "onnx" (CPU default) or "torch"; weights: a ``.pt``/``.onnx`` or None (default
-    YOLO11n-pose); conf: minimum person score; long_side: model input size in pixels."""
+    YOLO11n-pose); conf: minimum person score; long_side: model input size in pixels;
+    precision: onnx graph "fp32" (default) or "int8" (see docs/detection.md)."""
 
     backend: str = "onnx"
     weights: str | None = None
     conf: float = 0.25
     long_side: int = 640
+    precision: str = "fp32"
 
 
 @dataclass(frozen=True)

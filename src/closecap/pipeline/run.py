@@ -99,6 +99,7 @@ def stage_detect(cfg: RunConfig, cams, out: Path, progress: bool) -> StageTime:
         cfg.detect.backend,
         cfg.detect.weights,
         DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side),
+        precision=cfg.detect.precision,
     )
     t0 = time.perf_counter()
     frames = list(range(*cfg.frames)) if cfg.frames else None
