@@ -118,10 +118,9 @@ def _checked_precision(detect: DetectOptions, path) -> DetectOptions:
 
     if detect.precision not in PRECISIONS:
         raise InputError(
-            f"detector precision must be one of {', '.join(PRECISIONS)}, "
-            f"got {detect.precision!r}",
+            f"detector precision must be one of {', '.join(PRECISIONS)}, got {detect.precision!r}",
             path=path,
-            fix="--detector-precision fp32 (or [detect] precision = \"int8\")",
+            fix='--detector-precision fp32 (or [detect] precision = "int8")',
         )
     return detect
 

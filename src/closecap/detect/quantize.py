@@ -21,10 +21,12 @@ import tempfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from closecap.detect.geometry import PAD_VALUE, letterbox_geometry, letterbox_image
 from closecap.errors import InputError, MissingExtraError
+from closecap.io.frames import IMAGE_SUFFIXES, VIDEO_SUFFIXES
 
 log = logging.getLogger(__name__)
 
@@ -93,10 +95,6 @@ def float_nodes(model, keep_float: str | int) -> list[str]:
 
 def _read_frames(path: Path, limit: int) -> list[np.ndarray]:
     """Up to ``limit`` BGR frames spread evenly over a video, an image or an image folder."""
-    import cv2
-
-    from closecap.io.frames import IMAGE_SUFFIXES
-
     if path.is_dir():
         files = sorted(p for p in path.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
         pick = files[:: max(1, len(files) // max(1, limit))][:limit]
@@ -132,18 +130,14 @@ def calibration_images(
     about ``limit`` frames in all, spread evenly over the sources and over each
     video's length. Raises InputError when nothing decodes.
     """
-    from closecap.io.frames import VIDEO_SUFFIXES
-
     files: list[Path] = []
     for src in sources:
         p = Path(src)
         if not p.exists():
             raise InputError("calibration input not found", path=p, fix="check the path")
-        videos = (
-            sorted(q for q in p.iterdir() if q.suffix.lower() in VIDEO_SUFFIXES)
-            if (p.is_dir())
-            else []
-        )
+        videos = []
+        if p.is_dir():
+            videos = sorted(q for q in p.iterdir() if q.suffix.lower() in VIDEO_SUFFIXES)
         files.extend(videos or [p])
     per_file = max(1, -(-int(limit) // max(1, len(files))))
     out = []
