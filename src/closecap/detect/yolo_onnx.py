@@ -17,7 +17,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -45,12 +45,15 @@ class _Model:
 
     With several sessions (one per worker, each with its share of the threads), a
     batch is split into as many contiguous chunks, run concurrently (onnxruntime
-    releases the GIL); one image runs on the first session.
+    releases the GIL); a single image runs on one more session with all the threads,
+    made on first use by ``make_single``.
     """
 
-    def __init__(self, sessions: Sequence, path: str):
+    def __init__(self, sessions: Sequence, path: str, make_single: Callable | None = None):
         self.sessions = list(sessions)
         self.session = self.sessions[0]
+        self._make_single = make_single if len(self.sessions) > 1 else None
+        self._single = None
         self._pool = (
             ThreadPoolExecutor(len(self.sessions) - 1, thread_name_prefix="closecap-ort")
             if len(self.sessions) > 1
@@ -87,6 +90,10 @@ class _Model:
         """Raw outputs (N, C, A) of letterboxed inputs (N, h, w, 3): one call when the
         graph's batch is dynamic, else one per image."""
         n = len(batch)
+        if n == 1 and self._make_single is not None:
+            if self._single is None:
+                self._single = self._make_single()
+            return self._run(self._single, batch)
         if self._pool is None or n < 2:
             return self._run(self.session, batch)
         chunks = np.array_split(np.arange(n), min(n, len(self.sessions)))
@@ -123,8 +130,9 @@ class YoloOnnxDetector:
         (default: all cores). sessions: sessions per graph sharing those threads
         (default 2 when threads >= 2: a batch of views is split between them, which
         costs less CPU than one session with 2 intra-op threads, see
-        docs/detection.md). cache: cache folder override. precision: "fp32" or
-        "int8" (the quantized graph; needs ``.pt`` weights or a quantized ``.onnx``).
+        docs/detection.md; a single image gets a session with all the threads).
+        cache: cache folder override. precision: "fp32" or "int8" (the quantized
+        graph; needs ``.pt`` weights or a quantized ``.onnx``).
 
     ``detect(image)`` -> list[Person2D] (COCO23); ``detect_batch(images)`` the
     same for several images in one inference call. ``timings`` collects
@@ -185,18 +193,19 @@ class YoloOnnxDetector:
             if p in ("CUDAExecutionProvider", "CPUExecutionProvider")
         ]
         share = max(1, self.threads // self.sessions)
+
+        def make(threads: int):
+            return self._ort.InferenceSession(model, self._options(threads), providers=providers)
+
         try:
-            sessions = [
-                self._ort.InferenceSession(model, self._options(share), providers=providers)
-                for _ in range(self.sessions)
-            ]
+            sessions = [make(share) for _ in range(self.sessions)]
         except Exception as err:  # noqa: BLE001 - onnxruntime raises its own untyped errors
             raise InputError(
                 f"onnxruntime cannot load the model ({err})",
                 path=label,
                 fix="re-export it: closecap detect export --force",
             ) from None
-        return _Model(sessions, label)
+        return _Model(sessions, label, make_single=lambda: make(self.threads))
 
     def model_for(self, image_size: tuple[int, int]) -> _Model:
         """The session for an image of ``image_size`` (w, h), exported on first use."""
