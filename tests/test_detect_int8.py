@@ -163,6 +163,8 @@ def test_batched_equals_per_image_tiny_graph(tmp_path, tiny_float, sessions):
     single = [det.detect(img) for img in images]
     assert sum(len(p) for p in single) > 0
     _same_people(batched, single)
+    # A single image runs on a session with all the threads (made on first use).
+    assert (det._fixed._single is not None) == (sessions > 1)
     assert len(det.timings) == 2 * len(images)
 
 
