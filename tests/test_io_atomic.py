@@ -11,13 +11,14 @@ import pytest
 from closecap.errors import CloseCapError, InputError
 from closecap.io import atomic
 from closecap.io.atomic import (
-    Manifest,
     atomic_write_bytes,
     atomic_write_json,
     atomic_write_npz,
     atomic_write_text,
     clean_temporaries,
 )
+from closecap.pipeline import manifest
+from closecap.pipeline.manifest import Manifest
 
 
 def test_writes_create_folders_and_leave_no_temporaries(tmp_path):
@@ -134,7 +135,7 @@ def test_corrupt_manifest(tmp_path):
 
 def test_ranges_against_a_plain_set():
     rng = np.random.default_rng(5)
-    r = atomic._Ranges()
+    r = manifest._Ranges()
     ref = set()
     for f in rng.integers(0, 300, 400):
         r.add(int(f))
@@ -148,9 +149,9 @@ def test_ranges_against_a_plain_set():
     spans = r.to_list()
     assert all(a <= b for a, b in spans)
     assert all(spans[i][1] + 1 < spans[i + 1][0] for i in range(len(spans) - 1))  # disjoint
-    assert atomic._Ranges(spans[::-1] + [[0, 0]]).frames() == ref | {0}
+    assert manifest._Ranges(spans[::-1] + [[0, 0]]).frames() == ref | {0}
     with pytest.raises(ValueError):
-        atomic._Ranges([[5, 2]])
+        manifest._Ranges([[5, 2]])
 
 
 def test_durable_false_skips_fsync_only(tmp_path, monkeypatch):

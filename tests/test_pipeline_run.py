@@ -139,7 +139,7 @@ def test_kill9_mid_fit_then_resume(scene_dir, toy_path, tmp_path):
         pytest.skip("the run finished before it could be killed (machine too fast)")
     # Finished = recorded in the manifest (a frame written but not yet recorded when the kill
     # came is redone, which is safe: its files are replaced atomically).
-    from closecap.io.atomic import Manifest
+    from closecap.pipeline.manifest import Manifest
 
     done = Manifest(out / "manifest.json").finished("fit")
     finished = {f"{f:06d}.json": (out / "smpl" / f"{f:06d}.json").read_bytes() for f in done}

@@ -163,7 +163,7 @@ def test_uninterrupted_run_is_deterministic(job, tmp_path):
     ],
 )
 def test_sigkill_in_fit_resumes_identically(job, tmp_path, k, when):
-    from closecap.io.atomic import Manifest
+    from closecap.pipeline.manifest import Manifest
 
     out = tmp_path / "out"
     code = _interrupted(job, out, "closecap.fit.outputs.write_fit_frame", k, when)
@@ -177,7 +177,7 @@ def test_sigkill_in_fit_resumes_identically(job, tmp_path, k, when):
 def test_sigkill_between_record_and_state_resumes_identically(job, tmp_path):
     # Frame 11 is recorded in the manifest but the fitter's state after it is not saved:
     # the resumed run refits it from the state after frame 10 (the same bytes again).
-    from closecap.io.atomic import Manifest
+    from closecap.pipeline.manifest import Manifest
 
     out = tmp_path / "out"
     code = _interrupted(job, out, "closecap.pipeline.run.atomic_write_npz", 12, "before")
@@ -196,7 +196,7 @@ def test_ctrl_c_in_fit_resumes_identically(job, tmp_path):
 
 
 def test_sigkill_in_track_resumes_identically(job, tmp_path):
-    from closecap.io.atomic import Manifest
+    from closecap.pipeline.manifest import Manifest
 
     out = tmp_path / "out"
     code = _interrupted(job, out, "closecap.pipeline.run.write_tracks_frame", 14, "before")
@@ -250,7 +250,7 @@ def test_fitter_state_round_trip_continues_identically(job):
 def test_unreadable_state_refits_from_the_start(job, tmp_path):
     import shutil
 
-    from closecap.io.atomic import Manifest
+    from closecap.pipeline.manifest import Manifest
 
     out = tmp_path / "out"
     shutil.copytree(job["reference"], out)

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from closecap.export.gltf import PersonAnimation, build_glb
-from closecap.viz.report import ReportData, StageTime, ViewerScene, timing_rows, write_report
+from closecap.pipeline.timing import StageTime
+from closecap.viz.report import ReportData, ViewerScene, timing_rows, write_report
 
 
 def _tube_person(pid, x, color, T=20):

@@ -7,12 +7,11 @@ Entry points (see ``docs/formats.md``):
   (AlphaPose / COCO results) and :func:`write_results_json`.
 - :func:`to_coco23`, :func:`from_coco23`, :func:`coco23_to_body25` (layout tables).
 - :func:`open_views` -> :class:`MultiViewReader` over videos or image folders.
-- :mod:`closecap.io.atomic` (atomic writes, :class:`Manifest`) and
+- :mod:`closecap.io.atomic` (atomic writes) and
   :mod:`closecap.io.easymocap` (``smpl/`` and ``keypoints3d/`` per frame).
 """
 
 from closecap.io.atomic import (
-    Manifest,
     atomic_write_bytes,
     atomic_write_json,
     atomic_write_npz,
@@ -32,7 +31,6 @@ from closecap.io.results import read_results_json, write_results_json
 
 __all__ = [
     "KeypointSource",
-    "Manifest",
     "MultiViewReader",
     "atomic_write_bytes",
     "atomic_write_json",

@@ -18,8 +18,9 @@ from closecap.export.trc import trc_rotation, write_trc
 from closecap.io.atomic import atomic_write_bytes, atomic_write_npz
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.sequence import PersonSequence, gather_sequence
+from closecap.pipeline.timing import StageTime
 from closecap.viz.colors import person_color
-from closecap.viz.report import ReportData, StageTime, ViewerScene, write_report
+from closecap.viz.report import ReportData, ViewerScene, write_report
 
 log = logging.getLogger(__name__)
 

@@ -8,7 +8,7 @@ Every command that writes a folder (``run``, ``detect``, ``track``, ``fit``, ``s
 - the job the folder holds: ``manifest.json`` (written by ``closecap run``) or
   ``OUT/.closecap-job`` (the other commands). A job of another command, or of the
   same command with other settings, is refused rather than mixed in. ``run`` compares its
-  settings through :class:`closecap.io.atomic.Manifest`.
+  settings through :class:`closecap.pipeline.manifest.Manifest`.
 
 Symbolic links inside the folder that point out of it are written through (a warning
 names each) but never cleaned: see :func:`links_out_of` and

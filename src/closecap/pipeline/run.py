@@ -23,7 +23,6 @@ import numpy as np
 
 from closecap.errors import InputError
 from closecap.io.atomic import (
-    Manifest,
     atomic_write_json,
     atomic_write_npz,
     clean_temporaries,
@@ -31,9 +30,10 @@ from closecap.io.atomic import (
 from closecap.io.jsonfile import json_ready
 from closecap.io.progress import progress_bar
 from closecap.pipeline.config import RunConfig
+from closecap.pipeline.manifest import Manifest
 from closecap.pipeline.outdir import OutputLock, remove_stale
+from closecap.pipeline.timing import StageTime
 from closecap.track.records import read_tracks_frame, track_file, write_tracks_frame
-from closecap.viz.report import StageTime
 
 log = logging.getLogger(__name__)
 

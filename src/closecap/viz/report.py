@@ -13,10 +13,12 @@ from __future__ import annotations
 import base64
 import json
 import shutil
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from html import escape
 from importlib import resources
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -24,14 +26,17 @@ from closecap.io.atomic import atomic_write_text
 from closecap.viz.svgplot import PALETTE, line_plot
 
 
-@dataclass(frozen=True)
-class StageTime:
-    """Wall time of one stage: total seconds, frames and person-frames processed."""
+class StageTiming(Protocol):
+    """What the report reads of one stage's time (``closecap.pipeline.timing.StageTime``)."""
 
-    stage: str
-    seconds: float
-    frames: int
-    person_frames: int = 0
+    @property
+    def stage(self) -> str: ...
+    @property
+    def seconds(self) -> float: ...
+    @property
+    def frames(self) -> int: ...
+    @property
+    def person_frames(self) -> int: ...
 
 
 @dataclass(frozen=True)
@@ -51,7 +56,7 @@ class ViewerScene:
 class ReportData:
     title: str
     summary: dict[str, str]
-    timings: list[StageTime]
+    timings: Sequence[StageTiming]
     reprojection_px: dict[int, np.ndarray]  # person id -> (T,) mean reprojection error, NaN absent
     confidence: dict[int, np.ndarray]  # person id -> (T,) mean 2D keypoint confidence
     rig_image: str | None = None  # path relative to the report
@@ -62,7 +67,7 @@ class ReportData:
     notes: list[str] = field(default_factory=list)
 
 
-def timing_rows(timings: list[StageTime]) -> list[tuple[str, float, float, float | None]]:
+def timing_rows(timings: Sequence[StageTiming]) -> list[tuple[str, float, float, float | None]]:
     """(stage, total s, s per frame, s per person-frame or None) rows, plus a total row."""
     rows = []
     for t in timings:
@@ -78,7 +83,7 @@ def timing_rows(timings: list[StageTime]) -> list[tuple[str, float, float, float
     return rows
 
 
-def timing_table_text(timings: list[StageTime]) -> str:
+def timing_table_text(timings: Sequence[StageTiming]) -> str:
     """The per-stage timing table as aligned text (the paper's section 4.4 form)."""
     lines = [f"{'stage':<10} {'total s':>9} {'s/frame':>9} {'s/person-frame':>15}"]
     for stage, total, pf, ppf in timing_rows(timings):
