@@ -17,6 +17,7 @@ import sys
 
 from closecap import __version__
 from closecap.errors import CloseCapError, one_line
+from closecap.runtime import tune_allocator
 
 # Sub-command modules, in the order ``--help`` lists them. Add yours here.
 COMMAND_MODULES: list[str] = [
@@ -120,7 +121,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from closecap.runtime import tune_allocator
 
     tune_allocator()  # large NumPy temporaries stay in the process (see closecap.runtime)
     parser = build_parser()

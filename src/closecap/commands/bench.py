@@ -10,6 +10,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from closecap.eval.bench import BenchConfig, run_bench
+from closecap.io import atomic_write_text
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -52,7 +55,6 @@ def register(subparsers) -> None:
 
 
 def config_from_args(args):
-    from closecap.eval.bench import BenchConfig
 
     kw = dict(
         scene=args.scene,
@@ -71,8 +73,6 @@ def config_from_args(args):
 
 
 def run(args) -> int:
-    from closecap.eval.bench import run_bench
-    from closecap.io import atomic_write_text
 
     report = run_bench(config_from_args(args))
     print(report, end="")

@@ -11,11 +11,15 @@ Examples::
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 
+from closecap.body import load_body_model
+from closecap.body.timing import time_model
 from closecap.errors import InputError
+from closecap.runtime import tune_allocator
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 
@@ -106,7 +110,6 @@ def model_summary(model) -> list[tuple[str, str]]:
 
 
 def run_info(args) -> int:
-    from closecap.body import load_body_model
 
     model = load_body_model(args.model)
     for label, value in model_summary(model):
@@ -124,7 +127,6 @@ def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
 
 
 def run_export(args) -> int:
-    from closecap.body import load_body_model
 
     model = load_body_model(args.model)
     betas = _vector(args.betas, model.num_betas, "betas")
@@ -152,11 +154,6 @@ def _batches(text: str) -> list[int]:
 
 
 def run_timing(args) -> int:
-    import os
-
-    from closecap.body import load_body_model
-    from closecap.body.timing import time_model
-    from closecap.runtime import tune_allocator
 
     batches = _batches(args.batch)
     if args.repeat < 1 or not args.min_time > 0:

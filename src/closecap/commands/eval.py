@@ -18,6 +18,16 @@ import logging
 from pathlib import Path
 
 from closecap.errors import InputError
+from closecap.eval.evaluate import (
+    evaluate_run,
+    json_safe,
+    read_prediction,
+    result_table,
+    run_model_name,
+)
+from closecap.eval.groundtruth import read_ground_truth
+from closecap.eval.toybody import load_model
+from closecap.io.atomic import atomic_write_json
 
 log = logging.getLogger(__name__)
 
@@ -102,15 +112,6 @@ def _frame_range(text: str | None) -> range | None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from closecap.eval.evaluate import (
-        evaluate_run,
-        json_safe,
-        read_prediction,
-        result_table,
-        run_model_name,
-    )
-    from closecap.eval.groundtruth import read_ground_truth
-    from closecap.io.atomic import atomic_write_json
 
     thresholds = _thresholds(args.pck)
     frames = _frame_range(args.frames)
@@ -122,8 +123,6 @@ def main(args: argparse.Namespace) -> int:
     if gt.vertices is not None and pred.params:
         name = args.model or run_model_name(args.run)
         if name:
-            from closecap.eval.toybody import load_model
-
             model = load_model(name)
         else:
             log.warning("no body model known for this run: PVE skipped (give --model)")

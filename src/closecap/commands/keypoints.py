@@ -17,8 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from closecap.calib import read_calibration
+from closecap.io.keypoints import read_keypoints_dir
 from closecap.io.layouts import layout_names
 from closecap.io.naming import path_component
+from closecap.io.openpose import openpose_name, write_openpose_frame
+from closecap.io.results import write_results_json
+from closecap.pipeline.outdir import OutputLock, job_record
 
 log = logging.getLogger(__name__)
 
@@ -112,12 +117,9 @@ def _source_args(p) -> None:
 
 
 def _open(args):
-    from closecap.io.keypoints import read_keypoints_dir
 
     names = args.cameras
     if args.calib:
-        from closecap.calib import read_calibration
-
         names = [cam.name for cam in read_calibration(args.calib)]
     return read_keypoints_dir(
         args.input, names, layout=args.input_layout, allow_uneven=args.allow_uneven
@@ -175,9 +177,6 @@ def run_show(args) -> int:
 
 
 def run_convert(args) -> int:
-    from closecap.io.openpose import openpose_name, write_openpose_frame
-    from closecap.io.results import write_results_json
-    from closecap.pipeline.outdir import OutputLock, job_record
 
     src = _open(args)
     out = Path(args.out)

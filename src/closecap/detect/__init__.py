@@ -12,7 +12,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from closecap.detect.base import DetectConfig, Detector, decode_pose_output
+from closecap.detect.runner import detect_views as run
 from closecap.detect.weights import PRECISIONS
+from closecap.detect.yolo_onnx import YoloOnnxDetector
+from closecap.detect.yolo_torch import YoloTorchDetector
 from closecap.errors import InputError
 
 BACKENDS = ("onnx", "torch")
@@ -40,23 +43,18 @@ def create_detector(
             f"unknown detector precision {precision!r}", fix=f"use one of {', '.join(PRECISIONS)}"
         )
     if backend == "onnx":
-        from closecap.detect.yolo_onnx import YoloOnnxDetector
-
         return YoloOnnxDetector(weights, config, threads=threads, cache=cache, precision=precision)
     if precision != "fp32":
         raise InputError(
             f"precision {precision} needs the onnx back-end", fix="drop --backend torch"
         )
     if backend == "torch":
-        from closecap.detect.yolo_torch import YoloTorchDetector
-
         return YoloTorchDetector(weights, config, device=device, cache=cache)
     raise ValueError(f"unknown detector back-end {backend!r}; use one of {BACKENDS}")
 
 
 def detect_views(*args, **kwargs):
     """See :func:`closecap.detect.runner.detect_views`."""
-    from closecap.detect.runner import detect_views as run
 
     return run(*args, **kwargs)
 

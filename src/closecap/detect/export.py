@@ -11,13 +11,23 @@ needs only ``onnx`` (part of the ``detect`` extra): no torch, no ultralytics.
 from __future__ import annotations
 
 import logging
+import shutil
+import tempfile
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+from closecap.detect.quantize import (
+    DEFAULT_CALIBRATION_FRAMES,
+    bundled_demo_videos,
+    calibration_images,
+    quantize_pose_onnx,
+)
 from closecap.detect.torchzip import check_for_torch_load, load_torch_zip
 from closecap.detect.weights import PRECISIONS, onnx_path
 from closecap.detect.yolo_graph import build_pose_onnx, pose_model_from_checkpoint
+from closecap.detect.yolo_torch import _yolo_class
 from closecap.errors import InputError
+from closecap.io.atomic import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 
@@ -70,13 +80,6 @@ def export_onnx(
 
 
 def _export_int8(weights, size, src: Path, cache, out, force, calib, calib_frames) -> Path:
-    from closecap.detect.quantize import (
-        DEFAULT_CALIBRATION_FRAMES,
-        bundled_demo_videos,
-        calibration_images,
-        quantize_pose_onnx,
-    )
-    from closecap.io.atomic import atomic_write_bytes
 
     path = onnx_path(weights, size, cache, "int8")
     if out is not None:
@@ -102,7 +105,6 @@ def _export_int8(weights, size, src: Path, cache, out, force, calib, calib_frame
 
 
 def _export_float(weights, input_sizes, cache, out, force, via_ultralytics) -> list[Path]:
-    from closecap.io.atomic import atomic_write_bytes
 
     weights = Path(weights)
     model = None
@@ -131,10 +133,6 @@ def _export_float(weights, input_sizes, cache, out, force, via_ultralytics) -> l
 
 def _ultralytics_onnx(weights: Path, height: int, width: int) -> bytes:
     """ultralytics' ``YOLO(pt).export(format="onnx")`` for one size, as bytes."""
-    import shutil
-    import tempfile
-
-    from closecap.detect.yolo_torch import _yolo_class
 
     yolo = _yolo_class()
     with tempfile.TemporaryDirectory(prefix="closecap-ulx-") as tmp:

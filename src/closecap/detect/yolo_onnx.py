@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from closecap.detect.base import DetectConfig, decode_pose_output
+from closecap.detect.export import export_onnx
 from closecap.detect.geometry import PAD_VALUE, input_size_for, letterbox_geometry, letterbox_image
 from closecap.detect.weights import PRECISIONS, find_weights, onnx_path
 from closecap.errors import InputError, MissingExtraError
@@ -215,8 +216,6 @@ class YoloOnnxDetector:
         if size not in self._models:
             path = onnx_path(self.weights, size, self.cache, self.precision)
             if not path.is_file():
-                from closecap.detect.export import export_onnx
-
                 log.info(
                     "exporting %s to ONNX (%s) for input width %d, height %d (once)",
                     self.weights.name,

@@ -25,7 +25,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from closecap.eval import rigs, synth
+from closecap.eval.images import scene_images
+from closecap.eval.markers import model_marker_vertices
 from closecap.eval.noise import NoiseConfig
+from closecap.eval.panoptic import panoptic_scene, panoptic_visibility
 from closecap.eval.tables import (
     RunResult,
     evaluate,
@@ -37,6 +40,7 @@ from closecap.eval.tables import (
     triangulation_baseline,
 )
 from closecap.eval.toybody import load_model, toy_body_model
+from closecap.fit import FitConfig, fit_sequence
 from closecap.types import FrameTracks, TrackedPerson
 
 log = logging.getLogger(__name__)
@@ -88,7 +92,6 @@ def oracle_tracks(scene: synth.Scene, dets: synth.SynthDetections) -> list[Frame
 
 
 def run_oracle_fit(scene, dets, model, name="fit (true association)") -> RunResult:
-    from closecap.fit import FitConfig, fit_sequence
 
     tracks = oracle_tracks(scene, dets)
     cfg = FitConfig.for_mode("default", min_views=1)
@@ -141,7 +144,6 @@ PANOPTIC_VIEWS = 8
 def panoptic_rows(cfg: BenchConfig) -> list[dict]:
     """Table 3: Panoptic band1 skeletons through 8 real HD cameras with the 2D noise model;
     triangulation baseline and the three tracking modes (no fit: the truth has no mesh)."""
-    from closecap.eval.panoptic import panoptic_scene, panoptic_visibility
 
     try:
         sc = panoptic_scene(cfg.data_root, "160906_band1", num_views=PANOPTIC_VIEWS)
@@ -165,7 +167,6 @@ def panoptic_rows(cfg: BenchConfig) -> list[dict]:
 
 def run_bench(cfg: BenchConfig) -> str:
     """Run both tables and the timing; returns the Markdown report."""
-    from closecap.eval.markers import model_marker_vertices
 
     scene_full, model, desc = build_bench_scene(cfg)
     t0 = time.process_time()
@@ -195,8 +196,6 @@ def run_bench(cfg: BenchConfig) -> str:
     sc, d = subset(cfg.table2_views)
     ims = None
     if cfg.images:
-        from closecap.eval.images import scene_images
-
         t0 = time.process_time()
         idx = [int(i) for i in np.floor(np.arange(cfg.table2_views) * n_full / cfg.table2_views)]
         ims = list(scene_images(sc, seed=cfg.seed, camera_index=idx))

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.io import loadmat
 
 from closecap.errors import InputError
 from closecap.eval.panoptic import joints19_to_coco23
@@ -165,7 +166,6 @@ def read_synth_gt(path: str | Path) -> GroundTruth:
 
 def read_shelf_gt(path: str | Path) -> GroundTruth:
     """Shelf / Campus ``actorsGT.mat`` (14 joints per actor, metres)."""
-    from scipy.io import loadmat  # scipy.io is only needed for this format
 
     path = Path(path)
     fix = "give the dataset's actorsGT.mat"

@@ -11,6 +11,7 @@ for vertices.
 from __future__ import annotations
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 # The Shelf tables live in io.joint_maps (with every other joint correspondence).
 from closecap.io.joint_maps import COCO_TO_SHELF12, SHELF14_NAMES  # noqa: F401
@@ -254,7 +255,6 @@ def match_people(
     Returns index arrays (rows into gt, cols into pred) of matched pairs whose mean
     distance is below ``max_dist`` metres.
     """
-    from scipy.optimize import linear_sum_assignment
 
     pred = np.asarray(pred, dtype=float).reshape(-1, *np.shape(gt)[1:]) if len(pred) else pred
     if len(pred) == 0 or len(gt) == 0:

@@ -23,6 +23,8 @@ import numpy as np
 
 from closecap.cameras import Camera
 from closecap.errors import InputError
+from closecap.eval.occlusion import capsule_visibility
+from closecap.eval.rigs import select_views
 from closecap.eval.synth import Scene
 
 # joints19 index of each COCO-17 keypoint
@@ -113,7 +115,6 @@ def panoptic_scene(
 ) -> Scene:
     """A skeleton-only scene of a Panoptic sequence seen by ``num_views`` of its HD cameras
     (evenly spread over the 31; all when None)."""
-    from closecap.eval.rigs import select_views
 
     d = _seq_dir(data_root, sequence)
     cams = panoptic_hd_cameras(d / f"calibration_{sequence}.json")
@@ -133,6 +134,5 @@ def panoptic_scene(
 
 def panoptic_visibility(cam, keypoints, frame):
     """``visibility_fn`` for :func:`closecap.eval.synth.render_detections`: capsules."""
-    from closecap.eval.occlusion import capsule_visibility
 
     return capsule_visibility(cam, keypoints)

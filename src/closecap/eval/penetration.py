@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from closecap.fit.contact import vertex_normals  # noqa: F401  (one implementation, re-exported)
 
@@ -121,8 +122,6 @@ def penetration_depths(
         if inside.any():
             depth[cand[inside]] = surface_distance(q[inside], v, faces)
     elif method == "fast":
-        from scipy.spatial import cKDTree
-
         dist, idx = cKDTree(v).query(q)
         n = vertex_normals(v, faces)
         inside = np.einsum("ni,ni->n", q - v[idx], n[idx]) < 0

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from closecap.calib import read_calibration
 from closecap.cameras import Camera, focal_from_fov, look_at
 
 MHHI_SIZE = (1296, 972)
@@ -92,7 +93,6 @@ def sparse_rig(
 
 def rig_from_calibration(path: str | Path) -> list[Camera]:
     """Any rig from a calibration file in a format :func:`closecap.calib.read_calibration` reads."""
-    from closecap.calib import read_calibration
 
     return list(read_calibration(path))
 

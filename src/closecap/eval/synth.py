@@ -28,13 +28,21 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from closecap import mocap
 from closecap.cameras import Camera, project
+from closecap.errors import CloseCapError
 from closecap.eval.markers import body_frame
 from closecap.eval.noise import NoiseConfig, view_detections
 from closecap.eval.occlusion import OUTSIDE, depth_buffers, keypoint_visibility
+from closecap.fit.contact import has_surface
+from closecap.fit.contact_resolve import separate_motion
+from closecap.io import atomic_write_npz, write_openpose_frame
+from closecap.io.naming import path_component
+from closecap.io.openpose import openpose_name
 from closecap.types import FrameDetections
 
 log = logging.getLogger(__name__)
@@ -251,13 +259,11 @@ def scene_from_people(
 
 
 def _has_surface(model) -> bool:
-    from closecap.fit.contact import has_surface
 
     return model is not None and has_surface(model)
 
 
 def _separate(model, people: list[PersonMotion]) -> tuple[list[PersonMotion], dict]:
-    from closecap.fit.contact_resolve import separate_motion
 
     n = min(p.num_frames for p in people)
     people = [p.window(0, n) for p in people]
@@ -282,8 +288,6 @@ def _separate(model, people: list[PersonMotion]) -> tuple[list[PersonMotion], di
 
 
 def _mocap_api(name: str):
-    from closecap import mocap
-    from closecap.errors import CloseCapError
 
     fn = getattr(mocap, name, None)
     if fn is None:
@@ -474,9 +478,6 @@ def write_scene(
     betas (P, nb), Rh, Th (P, F, 3), faces, model_name, markers (38,) and, with
     ``vertices=True``, vertices (F, P, V, 3) float32. meta_json: the scene's settings.
     """
-    from closecap.io import atomic_write_npz, write_openpose_frame
-    from closecap.io.naming import path_component
-    from closecap.io.openpose import openpose_name
 
     out = Path(out)
     for fr in dets.frames:
@@ -532,7 +533,6 @@ def write_rig(cams: Sequence[Camera], folder: str | Path) -> None:
     if write_calibration is not None:
         write_calibration(list(cams), folder, "easymocap")
         return
-    import cv2
 
     names = [c.name for c in cams]
     fs = cv2.FileStorage(str(folder / "intri.yml"), cv2.FILE_STORAGE_WRITE)

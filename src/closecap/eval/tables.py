@@ -22,6 +22,7 @@ The bench (:func:`run_bench`) builds Table 1 (error vs number of views), Table 2
 from __future__ import annotations
 
 import logging
+import os
 import platform
 import time
 from dataclasses import dataclass, field
@@ -41,6 +42,8 @@ from closecap.eval.markers import marker_error_stats, marker_errors, model_marke
 from closecap.eval.metrics import mpjpe, pa_mpjpe
 from closecap.eval.penetration import interpenetration, penetration_depths, summarize_depths
 from closecap.eval.synth import Scene, SynthDetections
+from closecap.fit import FitConfig, fit_sequence
+from closecap.track import TrackConfig, track_sequence
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +113,6 @@ def run_pipeline(
 ) -> RunResult:
     """Track (mode ``track_mode``; ``images``: per frame the V views, for image-based
     modes) and fit; times each stage over the whole sequence."""
-    from closecap.track import TrackConfig, track_sequence
 
     cams = list(scene.cams)
     n = max(len(dets.frames), 1)
@@ -128,8 +130,6 @@ def run_pipeline(
     )
     model = model if model is not None else scene.model
     if fit and model is not None:
-        from closecap.fit import FitConfig, fit_sequence
-
         t0 = time.process_time()
         bodies = list(fit_sequence(tracks, cams, model, fit_config or FitConfig.for_mode()))
         result.seconds_per_frame["fit"] = (time.process_time() - t0) / n
@@ -327,7 +327,6 @@ def machine_line() -> str:
                     break
     except OSError:
         pass
-    import os
 
     return (
         f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, {platform.system()} "

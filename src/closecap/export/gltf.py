@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from closecap.export.rotations import make_quat_continuous, rotvec_to_quat_xyzw
 from closecap.io.atomic import atomic_write_bytes
@@ -138,7 +139,6 @@ def _top_influences(weights: np.ndarray, max_influences: int = 8) -> tuple[np.nd
 
 
 def _matrix_to_quat_xyzw(R: np.ndarray) -> list[float]:
-    from scipy.spatial.transform import Rotation
 
     return Rotation.from_matrix(R).as_quat().tolist()
 

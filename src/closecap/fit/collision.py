@@ -17,6 +17,7 @@ hinge is C1, which Gauss-Newton handles well.
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from closecap.keypoints import COCO23_NAMES, NUM_KEYPOINTS
 
@@ -93,7 +94,6 @@ def model_radii(model, shrink: float = 0.005, min_fraction: float = 0.6) -> np.n
     makes the nearest vertex of the head misleadingly close). Measured on the default
     model (1.67 m): the defaults poked out by 0.4-1.8 cm on limbs and feet.
     """
-    from scipy.spatial import cKDTree
 
     J, nb = int(model.num_joints), int(model.num_betas)
     out = model.forward(np.zeros((1, J * 3)), np.zeros((1, nb)), np.zeros((1, 3)), np.zeros((1, 3)))

@@ -29,6 +29,7 @@ import logging
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from closecap.errors import InputError
@@ -42,7 +43,6 @@ _MAX_GRAB_GAP = 64  # frames decoded and dropped instead of seeking (seeks resta
 
 
 def _cv2():
-    import cv2  # local: keeps ``import closecap.io`` light
 
     return cv2
 

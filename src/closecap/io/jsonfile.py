@@ -18,6 +18,8 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+
 from closecap.errors import InputError
 
 MAX_JSON_BYTES = 1 << 30
@@ -133,7 +135,6 @@ def load_json(path: str | Path, max_bytes: int = MAX_JSON_BYTES, allow_nan: bool
 def json_ready(obj):
     """A copy of ``obj`` that ``json.dumps`` takes: NumPy scalars/arrays and tuples become
     Python numbers and lists, dict keys strings."""
-    import numpy as np
 
     if isinstance(obj, dict):
         return {str(k): json_ready(v) for k, v in obj.items()}

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+from tqdm import tqdm
+
 
 def progress_bar(total: int, desc: str, enabled: bool = True):
     """A tqdm bar counting frames; ``enabled=False`` gives a silent stand-in with the same API."""
-    from tqdm import tqdm
 
     return tqdm(
         total=total,

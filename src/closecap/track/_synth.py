@@ -9,6 +9,7 @@ bystander seen by two views only. Ground-truth identities come with it.
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -163,7 +164,6 @@ def identity_stats(tracks, truth) -> dict:
     between consecutive labelled frames, false_merges = false positives or
     bystander detections that were assigned to a participant's track.
     """
-    from collections import Counter
 
     votes: dict[int, Counter] = {}
     labels = []  # (frame, view, true, track)

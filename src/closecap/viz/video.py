@@ -26,9 +26,10 @@ import logging
 import os
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from closecap.errors import CloseCapError, InputError
+from closecap.errors import CloseCapError, InputError, MissingExtraError
 
 log = logging.getLogger(__name__)
 
@@ -87,8 +88,6 @@ class VideoWriter:
         self.crf, self.preset = int(crf), preset
         exe = ffmpeg_executable() if backend != MP4V else None
         if backend == H264 and exe is None:
-            from closecap.errors import MissingExtraError
-
             raise MissingExtraError("imageio-ffmpeg", "render")
         self.backend = H264 if exe is not None else MP4V
         self.size: tuple[int, int] | None = None  # (width, height) as written
@@ -133,8 +132,6 @@ class VideoWriter:
             )
             self._gen.send(None)  # starts ffmpeg
         else:
-            import cv2
-
             log.warning(
                 "writing %s as MPEG-4 part 2 (mp4v), which browsers do not play; "
                 "install imageio-ffmpeg (pip install 'closecap[render]') for H.264",
