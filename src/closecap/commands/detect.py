@@ -44,6 +44,13 @@ def register(subparsers) -> None:
         help="a folder with one sub-folder of images per view (or images: one view)",
     )
     p.add_argument("--out", metavar="DIR", help="output folder (OUT/<view>/*_keypoints.json)")
+    p.add_argument(
+        "--cameras",
+        nargs="+",
+        metavar="NAME",
+        default=None,
+        help="detect only the views of these names (default: every view found)",
+    )
     _common(p)
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads (default: all)")
     p.add_argument("--device", default=None, help="torch back-end device (cpu, cuda:0)")
@@ -183,6 +190,20 @@ def _input_views(args) -> tuple[list[str] | None, list[Path]]:
     return find_view_paths(root)
 
 
+def _only_cameras(names, paths, wanted) -> tuple[list[str], list[Path]]:
+    """The views named in ``wanted`` (view names: file stems or folder names), in that order."""
+    names = list(names) if names else [p.stem if p.is_file() else p.name for p in paths]
+    by_name = dict(zip(names, paths, strict=True))
+    missing = [w for w in wanted if w not in by_name]
+    if missing:
+        raise InputError(
+            f"--cameras names {', '.join(missing)}, not among the views ({', '.join(names)})",
+            path=paths[0].parent,
+            fix="give names of the input views",
+        )
+    return list(wanted), [by_name[w] for w in wanted]
+
+
 def run_detect(args) -> int:
     from closecap.detect import DetectConfig, create_detector
     from closecap.detect.runner import detect_views
@@ -204,6 +225,8 @@ def run_detect(args) -> int:
         conf=args.conf, iou=args.iou, long_side=args.imgsz, oks=None if args.box_nms else args.oks
     )
     names, paths = _input_views(args)
+    if args.cameras:
+        names, paths = _only_cameras(names, paths, args.cameras)
     detector = create_detector(
         args.backend,
         args.detector,

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from closecap.errors import CalibrationError, InputError
+from closecap.pipeline.inputs import select_cameras
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +42,13 @@ def register(subparsers) -> None:
     )
     p.add_argument("--calib", required=True, type=Path, help="calibration file or folder")
     p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument(
+        "--cameras",
+        nargs="+",
+        metavar="NAME",
+        default=None,
+        help="use only these cameras of the calibration (default: all)",
+    )
     p.add_argument(
         "--model", default="default", help="'default' (embedded model) or an SMPL .pkl/.npz file"
     )
@@ -121,7 +129,8 @@ def run(args: argparse.Namespace) -> int:
             path=args.tracks,
             fix="run 'closecap track' first and point --tracks at its output",
         )
-    cams = _ordered_cameras(read_calibration(args.calib), args.tracks)
+    cams = select_cameras(read_calibration(args.calib), args.cameras or (), args.calib)
+    cams = _ordered_cameras(cams, args.tracks)
     model = load_body_model(args.model, num_betas=args.num_betas)
     if args.num_betas is None and model.num_betas > 10:
         model = load_body_model(args.model, num_betas=10)
@@ -141,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
         sigma=args.sigma,
         no_collision=args.no_collision,
         prior=args.prior,
+        **({"cameras": list(args.cameras)} if args.cameras else {}),
     )
     t0 = time.perf_counter()
     frames = people = 0

@@ -62,7 +62,22 @@ def register(sub) -> None:
         help="recompute from this stage on (earlier stages are read back)",
     )
     p.add_argument("--until", dest="until_stage", choices=STAGES, help="stop after this stage")
-    p.add_argument("--frames", help="frame range START:STOP (STOP exclusive)")
+    p.add_argument(
+        "--frames",
+        help="frame numbers START:STOP (STOP exclusive); outputs keep these numbers",
+    )
+    p.add_argument(
+        "--cameras",
+        nargs="+",
+        metavar="NAME",
+        help="use only these cameras of the calibration (e.g. 5 of Panoptic's 31 HD cameras)",
+    )
+    p.add_argument(
+        "--fps",
+        type=float,
+        help="frame rate of image or keypoint input, for the exports (default 30; "
+        "videos carry their own)",
+    )
     p.add_argument(
         "--track-mode",
         choices=("geometric", "paper", "temporal", "none"),
@@ -85,6 +100,30 @@ def register(sub) -> None:
         "--allow-truncate",
         action="store_true",
         help="cut views of different lengths to the shortest instead of failing",
+    )
+    tr = p.add_argument_group("tracking (also [track] in --config)")
+    tr.add_argument(
+        "--min-views", type=int, metavar="N", help="views a known person needs in a frame (2)"
+    )
+    tr.add_argument("--min-views-new", type=int, metavar="N", help="views a new person needs (3)")
+    tr.add_argument(
+        "--confirm-frames",
+        type=int,
+        metavar="N",
+        help="frames a new person must be seen in before getting an identity (2)",
+    )
+    tr.add_argument(
+        "--volume",
+        type=float,
+        nargs=6,
+        metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+        help="capture volume in metres; people outside are left out (default: no limit)",
+    )
+    tr.add_argument(
+        "--num-people",
+        type=int,
+        metavar="N",
+        help="paper/temporal tracking: number of people (default: from the start frame)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=main)
@@ -152,11 +191,25 @@ def build_config(args) -> RunConfig:
             )
         frames = _frames(f"{value[0]}:{value[1]}")
     allow_truncate = args.allow_truncate or bool(inp.pop("allow_truncate", False))
+    cameras = getattr(args, "cameras", None) or inp.pop("cameras", None) or ()
+    inp.pop("cameras", None)
+    fps = getattr(args, "fps", None)
+    if fps is None:
+        fps = inp.pop("fps", None)
+    inp.pop("fps", None)
+    if fps is not None and not 0 < fps <= 10000:
+        raise InputError(f"bad --fps {fps:g}", fix="give the frame rate, e.g. --fps 30")
+    if fps is not None and videos:
+        raise InputError(
+            "--fps is for image and keypoint input: videos carry their own frame rate",
+            fix="leave --fps out",
+        )
     if inp:
         raise InputError(
             f"unknown key(s) {', '.join(sorted(inp))} in [input]",
             path=cfg_path,
-            fix="valid keys: videos, images, keypoints, calib, out, model, frames, allow_truncate",
+            fix="valid keys: videos, images, keypoints, calib, out, model, frames, "
+            "allow_truncate, cameras, fps",
         )
     detect = apply_section(DetectOptions(), doc.get("detect", {}), cfg_path, "detect")
     if args.detector:
@@ -166,7 +219,20 @@ def build_config(args) -> RunConfig:
     track_doc = dict(doc.get("track", {}))
     if args.track_mode:
         track_doc["mode"] = args.track_mode
+    for key in ("min_views", "min_views_new", "confirm_frames", "num_people"):
+        if getattr(args, key, None) is not None:
+            track_doc[key] = getattr(args, key)
+    if getattr(args, "volume", None) is not None:
+        track_doc["volume"] = list(args.volume)
     track = apply_section(TrackConfig(), track_doc, cfg_path, "track")
+    for key in ("confirm_frames", "num_people"):
+        value = getattr(track, key)
+        if value is not None and value < 1:
+            raise InputError(
+                f"{key.replace('_', '-')} must be at least 1, got {value}",
+                path=cfg_path,
+                fix=f"give --{key.replace('_', '-')} 1 or more",
+            )
     fit_doc = dict(doc.get("fit", {}))
     fit_mode = args.fit_mode or fit_doc.pop("mode", "default")
     try:
@@ -197,6 +263,8 @@ def build_config(args) -> RunConfig:
         redo=args.from_stage is not None,
         frames=frames,
         allow_truncate=allow_truncate,
+        cameras=tuple(cameras),
+        fps=None if fps is None else float(fps),
         detect=detect,
         track=track,
         fit=fit,
@@ -211,6 +279,8 @@ def main(args) -> int:
     cfg = build_config(args)
     result = run_pipeline(cfg, progress=not args.no_progress and sys.stderr.isatty())
     print(f"frames: {result.num_frames}   people: {', '.join(map(str, result.people)) or 'none'}")
+    if result.note:
+        print(f"why: {result.note}")
     print(timing_table_text(result.timings))
     for name, path in sorted(result.outputs.items()):
         print(f"{name:>8}: {path}")

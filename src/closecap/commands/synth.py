@@ -16,6 +16,7 @@ from pathlib import Path
 
 from closecap.errors import InputError
 from closecap.eval.toybody import load_model
+from closecap.pipeline.inputs import bare_message
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +111,27 @@ def build_rig(rig: str, views: int):
 
 
 def build_scene(args, views: int, frames: int):
-    """(scene, full rig indices of its cameras, model or None) for the parsed arguments."""
+    """(scene, full rig indices of its cameras, model or None) for the parsed arguments.
+
+    A data scene (salsa, panoptic) whose data is not under ``--data-root`` is an InputError
+    whose fix names ``--data-root``."""
+    if args.scene not in ("salsa", "panoptic"):
+        return _build_scene(args, views, frames)
+    try:
+        return _build_scene(args, views, frames)
+    except InputError as err:
+        if err.fix and "--data-root" in err.fix:
+            raise
+        what = "cmu_salsa_60_61" if args.scene == "salsa" else f"panoptic/{args.sequence}"
+        raise InputError(
+            bare_message(err),
+            path=err.path,
+            fix=f"--scene {args.scene} reads {what} from the data folder: give "
+            f"--data-root DIR (the folder holding {what}; default {DEFAULT_DATA})",
+        ) from None
+
+
+def _build_scene(args, views: int, frames: int):
     from closecap.eval import rigs, synth
 
     if args.scene == "panoptic":

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from closecap.errors import InputError
+from closecap.pipeline.inputs import select_cameras
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +36,13 @@ def register(subparsers) -> None:
     )
     p.add_argument("--calib", required=True, type=Path, help="calibration file or folder")
     p.add_argument("--out", required=True, type=Path, help="output folder for tracks_*.json")
+    p.add_argument(
+        "--cameras",
+        nargs="+",
+        metavar="NAME",
+        default=None,
+        help="use only these cameras of the calibration (default: all)",
+    )
     p.add_argument(
         "--mode",
         default="geometric",
@@ -114,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     from closecap.viz.overlay2d import draw_tracks
 
     config = _config(args)
-    cams = read_calibration(args.calib)
+    cams = select_cameras(read_calibration(args.calib), args.cameras or (), args.calib)
     names = [c.name for c in cams]
     source = read_keypoints_dir(args.keypoints, names)
     if args.overlays is not None and args.videos is None:
@@ -137,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
         calib=args.calib,
         videos=args.videos,
         config={k: v for k, v in dataclasses.asdict(config).items() if not callable(v)},
+        **({"cameras": list(args.cameras)} if args.cameras else {}),
     )
     overlay_imgs: list = []
 

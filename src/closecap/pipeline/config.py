@@ -89,8 +89,11 @@ class RunConfig:
     calib: calibration file (any supported format). model: "default" or a model file.
     from_stage / until_stage: run only this range of STAGES (earlier results are read back).
     redo: the range's finished frames are recomputed (``--from`` given) instead of resumed.
-    frames: optional (start, stop) range of frame indices.
+    frames: optional (start, stop) range of frame numbers (frame ``f`` is frame ``f`` of
+        every video, the ``f``-th image of every image folder, in every output).
     allow_truncate: views of different lengths are cut to the shortest instead of failing.
+    cameras: use only these cameras of the calibration (in this order); empty: all.
+    fps: frame rate of image and keypoint input (videos carry their own); None: 30.
     """
 
     out: Path
@@ -104,6 +107,8 @@ class RunConfig:
     redo: bool = False
     frames: tuple[int, int] | None = None
     allow_truncate: bool = False
+    cameras: tuple[str, ...] = ()
+    fps: float | None = None
     detect: DetectOptions = field(default_factory=DetectOptions)
     track: object = None  # closecap.track.TrackConfig
     fit: object = None  # closecap.fit.FitConfig
@@ -264,7 +269,7 @@ def _check_value(v, annotation: str, cur, where: str, path):
 
 
 _INPUT_PATHS = ("videos", "images", "keypoints", "calib", "out", "model")
-INPUT_KEYS = (*_INPUT_PATHS, "frames", "allow_truncate")
+INPUT_KEYS = (*_INPUT_PATHS, "frames", "allow_truncate", "cameras", "fps")
 _INPUT_EXAMPLES = {
     "videos": '"videos" or ["cam01.mp4", "cam02.mp4"]',
     "images": '"images" or ["cam01", "cam02"]',
@@ -308,6 +313,20 @@ def check_input_section(values, path: Path | str) -> dict:
                 "[input] frames must be [START, STOP], integers from 0 (frames start at 0)",
                 path=path,
                 fix="write e.g. frames = [0, 100]",
+            )
+    if "cameras" in out:
+        v = out["cameras"]
+        if not (isinstance(v, list) and v and all(isinstance(x, str) and x for x in v)):
+            raise InputError(
+                "[input] cameras must be a list of camera names",
+                path=path,
+                fix='write e.g. cameras = ["cam01", "cam02"]',
+            )
+    if "fps" in out:
+        v = out["fps"]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 10000:
+            raise InputError(
+                "[input] fps must be a frame rate above 0", path=path, fix="write e.g. fps = 30"
             )
     if "allow_truncate" in out and not isinstance(out["allow_truncate"], bool):
         raise InputError(

@@ -94,7 +94,7 @@ def stage_export(
     people = gather_sequence(out, frames, model.num_joints, model.num_betas)
     result.people = tuple(p.id for p in people)
     paths = view_paths(cfg, [c.name for c in cams])
-    fps = _fps(paths, cams)
+    fps = cfg.fps or _fps(paths, cams)
     kps = people_keypoints(model, people)
     up = estimate_people_up(kps, cams)
     W = rotation_between(up, np.array([0.0, 1.0, 0.0]))  # world -> glTF / BVH (+Y up)

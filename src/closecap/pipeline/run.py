@@ -12,6 +12,7 @@ parameter arrays are gathered for the exports.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 import zipfile
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from closecap.errors import InputError
+from closecap.errors import CloseCapError, InputError
 from closecap.io.atomic import (
     Manifest,
     atomic_write_json,
@@ -31,13 +32,24 @@ from closecap.io.atomic import (
 from closecap.io.jsonfile import json_ready
 from closecap.io.progress import progress_bar
 from closecap.pipeline.config import RunConfig
+from closecap.pipeline.inputs import (
+    DetectedFrames,
+    bare_message,
+    fit_cameras_to_images,
+    image_numbers,
+    match_view_files,
+    segment_starts,
+    select_cameras,
+)
 from closecap.pipeline.outdir import OutputLock, remove_stale
+from closecap.pipeline.why import no_people_reason
 from closecap.track.records import read_tracks_frame, track_file, write_tracks_frame
 from closecap.viz.report import StageTime
 
 log = logging.getLogger(__name__)
 
 FIT_STATE = "fit_state.npz"  # the fitter's state after the last fitted frame (resume)
+FIT_END = "fit_end.npz"  # the state after the last frame of a finished fit (extending a run)
 
 
 @dataclass
@@ -50,70 +62,149 @@ class RunResult:
     people: tuple[int, ...] = ()
     report: Path | None = None
     outputs: dict[str, str] = field(default_factory=dict)
+    note: str | None = None  # why nobody was found, when 2D people were
 
 
-def job_meta(cfg: RunConfig) -> dict:
-    """What identifies a job: a rerun with other settings is refused, not mixed in."""
+def job_meta(cfg: RunConfig, start: int = 0) -> dict:
+    """What identifies a job, per stage: the input (calibration, cameras, views, model) for
+    all of them; the detect settings for the detections, the track settings (and the first
+    frame, where tracking starts) for the tracks, the fit settings for the fits. A rerun
+    with other settings of a stage it does not redo is refused, not mixed in; the frame
+    range is not part of it (a run extended to more frames reuses what it has)."""
     return {
-        "calib": str(Path(cfg.calib).resolve()),
-        "input": [str(Path(p).resolve()) for p in (cfg.videos or cfg.images)]
-        or [str(Path(cfg.keypoints).resolve()) if cfg.keypoints else ""],
-        "model": str(cfg.model),
-        "frames": list(cfg.frames) if cfg.frames else None,
-        "track": {k: v for k, v in asdict(cfg.track).items() if not callable(v)},
+        "input": {
+            "calib": str(Path(cfg.calib).resolve()),
+            "cameras": list(cfg.cameras),
+            "input": [str(Path(p).resolve()) for p in (cfg.videos or cfg.images)]
+            or [str(Path(cfg.keypoints).resolve()) if cfg.keypoints else ""],
+            "model": str(cfg.model),
+        },
+        "detect": None if cfg.keypoints is not None else json_ready(asdict(cfg.detect)),
+        "track": {
+            **{k: v for k, v in json_ready(asdict(cfg.track)).items() if not callable(v)},
+            "start": int(start),
+        },
         "fit": json_ready(asdict(cfg.fit)),
     }
 
 
+_JOB_STAGES = ("detect", "track", "fit")
+
+
+def check_job(old: dict, new: dict, stages: tuple[str, ...], redo: bool, path: Path) -> list[str]:
+    """Compare the job a folder holds (``old`` manifest meta) with this run's (``new``).
+
+    Returns the stages whose results must be redone (this run redoes them anyway, or only
+    the first tracked frame moved: tracks and fits are then recomputed). Raises
+    CloseCapError when the input differs, or a stage this run keeps was made with other
+    settings (the fix names ``--from STAGE``).
+    """
+    old = json.loads(json.dumps(old))
+    new = json.loads(json.dumps(new))
+    if not old:
+        return []
+    if old.get("input") != new["input"]:
+        a, b = old.get("input") or {}, new["input"]
+        changed = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k)) or ["version"]
+        raise CloseCapError(
+            f"this output folder holds a different job (input differs: {', '.join(changed)})",
+            path=path,
+            fix="use a new output folder, or delete it to start over",
+        )
+    redone: list[str] = []
+    for s in _JOB_STAGES:
+        if s in redone or old.get(s) == new[s]:
+            continue
+        a, b = old.get(s) or {}, new[s] or {}
+        changed = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+        if redo and s in stages:
+            redone += [t for t in _JOB_STAGES[_JOB_STAGES.index(s) :] if t not in redone]
+        elif s == "track" and changed == ["start"]:
+            log.info("tracking starts at another frame: tracks and fits are recomputed")
+            redone += ["track", "fit"]
+        else:
+            raise CloseCapError(
+                f"this output folder holds {s} results made with other {s} settings "
+                f"({', '.join(changed)})",
+                path=path,
+                fix=f"add --from {s} to redo {s} and what follows, or use a new output folder",
+            )
+    return redone
+
+
 def view_paths(cfg: RunConfig, names: list[str]) -> list[Path] | None:
-    """Per camera, its video file or image folder (None when the run has no images)."""
+    """Per camera, its video file or image folder (None when the run has no images).
+
+    A folder is searched for one entry per camera; files are matched to the cameras by
+    name (``cam01.mp4`` is camera ``cam01``, in any order).
+    """
     from closecap.io.frames import find_view_paths
 
     given = cfg.videos or cfg.images
     if not given:
         return None
     if len(given) == 1 and Path(given[0]).is_dir():
-        _, paths = find_view_paths(given[0], names)
+        try:
+            _, paths = find_view_paths(given[0], names)
+        except InputError as err:
+            if "match no camera" not in str(err) and "no video or image folder" not in str(err):
+                raise
+            raise InputError(
+                bare_message(err),
+                path=given[0],
+                fix="name each video or image folder after its camera; to use some of the "
+                "calibrated cameras, give --cameras NAME ...",
+            ) from None
         return list(paths)
-    if len(given) != len(names):
-        raise InputError(
-            f"{len(given)} input views for {len(names)} calibrated cameras",
-            path=given[0],
-            fix="give one video or image folder per camera",
-        )
-    return [Path(p) for p in given]
+    if len(given) == 1 and not Path(given[0]).exists():
+        raise InputError("input not found", path=given[0], fix="check the path")
+    return match_view_files(given, names)
 
 
-def _frame_range(cfg: RunConfig, num_frames: int) -> range:
+def _frame_range(cfg: RunConfig, num_frames: int, where) -> range:
+    """The run's frame numbers: ``--frames`` within the input's ``num_frames`` frames."""
     if cfg.frames is None:
+        if num_frames == 0:
+            raise InputError("the input holds no frames", path=where, fix="check the input")
         return range(num_frames)
     a, b = cfg.frames
     if not 0 <= a < b:
         raise InputError(
             f"bad frame range {a}:{b}", fix="give --frames START:STOP with START < STOP"
         )
+    if a >= num_frames:
+        raise InputError(
+            f"--frames {a}:{b} starts past the end of the input ({num_frames} frames, "
+            f"0..{num_frames - 1})",
+            path=where,
+            fix=f"give --frames within 0:{num_frames}",
+        )
+    if b > num_frames:
+        log.warning(
+            "closecap: warning: --frames %d:%d ends past the input's %d frames; using %d:%d",
+            a,
+            b,
+            num_frames,
+            a,
+            num_frames,
+        )
     return range(a, min(b, num_frames))
 
 
 # ---- stages ---------------------------------------------------------------------------------
-def stage_detect(cfg: RunConfig, cams, out: Path, progress: bool) -> StageTime:
+def stage_detect(
+    cfg: RunConfig, cams, out: Path, frames: range, paths: list[Path], progress: bool
+) -> StageTime:
+    """Detect 2D people in ``frames`` (frame numbers) of every view into ``OUT/keypoints2d``."""
     from closecap.detect import DetectConfig, create_detector, detect_views
 
     names = [c.name for c in cams]
-    paths = view_paths(cfg, names)
-    if paths is None:
-        raise InputError("the detect stage needs images", fix="give --videos or --images")
-    from closecap.io.frames import open_views
-
-    with open_views(paths, names, allow_truncate=cfg.allow_truncate):
-        pass  # check every view (readable, same length) before loading the detector
     detector = create_detector(
         cfg.detect.backend,
         cfg.detect.weights,
         DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side),
     )
     t0 = time.perf_counter()
-    frames = list(range(*cfg.frames)) if cfg.frames else None
     summary = detect_views(
         paths,
         detector,
@@ -121,7 +212,7 @@ def stage_detect(cfg: RunConfig, cams, out: Path, progress: bool) -> StageTime:
         names=names,
         allow_truncate=cfg.allow_truncate,
         progress=progress,
-        frames=frames,
+        frames=list(frames),
     )
     done = max((v.written for v in summary.views), default=0)
     return StageTime("detect", time.perf_counter() - t0, done)
@@ -193,8 +284,18 @@ def _confidences(tracks_by_id: dict) -> dict[int, dict]:
 
 
 def stage_fit(
-    cfg: RunConfig, cams, out: Path, model, frames: range, manifest: Manifest, progress: bool
+    cfg: RunConfig,
+    cams,
+    out: Path,
+    model,
+    frames: range,
+    manifest: Manifest,
+    progress: bool,
+    starts: frozenset[int] = frozenset(),
 ) -> StageTime:
+    """Fit the bodies of ``frames``; ``starts``: frames that do not follow their previous
+    one in time (snapshots, gaps), where the fitter starts afresh (no warm start, no
+    temporal terms, a shape of its own)."""
     from closecap.fit.outputs import write_fit_frame
     from closecap.fit.sequence import SequenceFitter
 
@@ -208,7 +309,8 @@ def stage_fit(
     # resumed fit continues from the state saved after the last fitted frame, so it gives
     # the bytes of an uninterrupted run. Frames after it are refitted even when marked
     # (a kill between the mark and the state's write): the same bytes again.
-    last = _restore_fitter(fitter, state_path, frames)
+    end_path = out / FIT_END
+    last = _restore_fitter(fitter, state_path if state_path.is_file() else end_path, frames)
     if last is not None and any(not manifest.is_done("fit", f) for f in frames if f <= last):
         last = None  # the state is not of this manifest's frames
         fitter = SequenceFitter(cams, model, cfg.fit, keep_states=True)
@@ -236,26 +338,102 @@ def stage_fit(
                 bar.update(1)
 
         for f in todo:
+            if f in starts:
+                write(fitter.flush())
+                fitter = SequenceFitter(cams, model, cfg.fit, keep_states=True)
             ft = read_tracks_frame(track_file(out / "tracks", f))
             pending[f] = {p.id: p for p in ft.people}
             write(fitter.push(ft))
         write(fitter.flush())
-    state_path.unlink(missing_ok=True)  # every frame is fitted and marked: nothing to resume
+    # Every frame is fitted and marked: nothing to resume. The last state is kept aside for
+    # a later run that extends this one to more frames.
+    if state_path.is_file():
+        state_path.replace(end_path)
     return StageTime("fit", time.perf_counter() - t0, len(todo), people)
 
 
 # ---- the job --------------------------------------------------------------------------------
+def _old_timings(out: Path) -> dict[str, dict]:
+    try:
+        rows = json.loads((out / "timings.json").read_text())
+        return {r["stage"]: r for r in rows if isinstance(r, dict) and "stage" in r}
+    except (OSError, ValueError, TypeError):
+        return {}
+
+
+def _keep_timings(timings: list[StageTime], old: dict[str, dict]) -> list[StageTime]:
+    """A stage that had nothing to do keeps the time of the run that did its work."""
+    out = []
+    for t in timings:
+        if t.frames == 0 and t.seconds == 0.0 and t.stage in old:
+            try:
+                t = StageTime(**old[t.stage])
+            except TypeError:
+                pass
+        out.append(t)
+    return out
+
+
 def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
     """Run the stages of ``cfg`` into ``cfg.out``; resumes where an earlier run stopped."""
+    import dataclasses
+
     from closecap.calib import read_calibration
+    from closecap.io.frames import open_views
     from closecap.io.keypoints import read_keypoints_dir
 
     out = Path(cfg.out)
     stages = cfg.stage_range()
-    cams = read_calibration(cfg.calib)
+    cams = select_cameras(read_calibration(cfg.calib), cfg.cameras, cfg.calib)
     names = [c.name for c in cams]
+    paths = view_paths(cfg, names)
+    num_frames = None
+    numbers = None
+    if paths is not None:
+        # Every view checked (readable, same length, image size) before any work is done.
+        allow = cfg.allow_truncate or cfg.keypoints is not None
+        with open_views(paths, names, allow_truncate=allow) as reader:
+            cams = fit_cameras_to_images(cams, reader.sizes, reader.paths)
+            num_frames = reader.num_frames
+        numbers = image_numbers(paths[0]) if cfg.images else None
+    if cfg.keypoints is not None:
+        try:
+            source = read_keypoints_dir(cfg.keypoints, names, allow_uneven=cfg.allow_truncate)
+        except InputError as err:
+            if not err.fix or "--allow-uneven" not in err.fix:
+                raise
+            raise InputError(
+                bare_message(err),
+                path=err.path,
+                fix="give every view the same frames, or add --allow-truncate to treat "
+                "missing frames as empty",
+            ) from None
+        frames = _frame_range(cfg, len(source), cfg.keypoints)
+    else:
+        frames = _frame_range(cfg, num_frames, paths[0].parent)
+        source = DetectedFrames(out / "keypoints2d", names, num_frames)
+    starts = frozenset(segment_starts(numbers, frames))
+    if starts:
+        snapshots = len(starts) == len(frames) - 1
+        log.info(
+            "%s: %s; warm starts and temporal terms are off across %s",
+            paths[0],
+            "the images are snapshots (their numbers are not consecutive)"
+            if snapshots
+            else f"the image numbers jump before frame(s) {sorted(starts)[:5]}",
+            "every frame" if snapshots else "those gaps",
+        )
+        if snapshots:  # a new person cannot be confirmed over frames far apart in time
+            cfg = dataclasses.replace(cfg, track=dataclasses.replace(cfg.track, confirm_frames=1))
     with OutputLock(out, "run"):
-        manifest = Manifest(out / "manifest.json", meta=job_meta(cfg))
+        manifest = Manifest(out / "manifest.json")
+        meta = job_meta(cfg, frames.start)
+        for s in check_job(manifest.meta, meta, stages, cfg.redo, out / "manifest.json"):
+            manifest.reset(s)
+            if s == "fit":
+                (out / FIT_STATE).unlink(missing_ok=True)
+                (out / FIT_END).unlink(missing_ok=True)
+        manifest.meta = json.loads(json.dumps(meta))
         manifest.save()  # the folder holds this job from now on (other commands refuse it)
         # Temporary files of writes cut short by a crash or kill -9 of an earlier run; never
         # in a symlinked folder leading out of OUT (its .tmp-* files are not ours).
@@ -267,19 +445,13 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
                 manifest.reset(s)
             if "fit" in stages:
                 (out / FIT_STATE).unlink(missing_ok=True)
+                (out / FIT_END).unlink(missing_ok=True)
             if "detect" in stages and cfg.keypoints is None:
                 remove_stale((out / "keypoints2d").glob("*/*_keypoints.json"), out)
-        result = RunResult(out=out, num_frames=0)
+        old_timings = _old_timings(out)
+        result = RunResult(out=out, num_frames=len(frames))
         if "detect" in stages and cfg.keypoints is None:
-            result.timings.append(stage_detect(cfg, cams, out, progress))
-        kp_dir = Path(cfg.keypoints) if cfg.keypoints is not None else out / "keypoints2d"
-        # Our own detect stage leaves out frames it could not decode (a later run retries
-        # them): such a frame is a frame without detections, aligned by its file number.
-        source = read_keypoints_dir(
-            kp_dir, names, allow_uneven=cfg.allow_truncate or cfg.keypoints is None
-        )
-        frames = _frame_range(cfg, len(source))
-        result.num_frames = len(frames)
+            result.timings.append(stage_detect(cfg, cams, out, frames, paths, progress))
         if "track" in stages:
             result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, progress))
         model = None
@@ -290,11 +462,16 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
             if model.num_betas > 10:  # SMPL files with 300 coefficients: fit the first 10
                 model = load_body_model(cfg.model, num_betas=10)
         if "fit" in stages:
-            result.timings.append(stage_fit(cfg, cams, out, model, frames, manifest, progress))
+            result.timings.append(
+                stage_fit(cfg, cams, out, model, frames, manifest, progress, starts)
+            )
         manifest.save()
+        result.timings = _keep_timings(result.timings, old_timings)
         if "export" in stages:
             from closecap.pipeline.export import stage_export
 
             stage_export(cfg, cams, out, model, frames, result, progress)
         atomic_write_json(out / "timings.json", [asdict(t) for t in result.timings], indent=1)
+        if not result.people and "export" in stages:
+            result.note = no_people_reason(source, frames, cams, cfg.track)
     return result
