@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 EXTRAS ?= test,render,detect
 DEMO_OUT ?= out/demo
 
-.PHONY: venv demo test test-fast lint format system-deps bench clean
+.PHONY: venv demo test test-fast lint format system-deps system-deps-render bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -19,16 +19,26 @@ venv: $(VENV)/.installed
 
 # Debian packages used by the renderer (Mesa EGL) and by the report test (chromium).
 # Installed only when missing and when we may (root); otherwise those tests skip locally.
-system-deps:
-	@if ! command -v chromium >/dev/null 2>&1 || ! ldconfig -p | grep -q libEGL_mesa; then \
+# The demo needs only Mesa EGL (overlays and renders): system-deps-render.
+system-deps: system-deps-render
+	@if ! command -v chromium >/dev/null 2>&1; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
-	    echo "installing chromium and Mesa EGL (apt-get)"; \
+	    echo "installing chromium (apt-get)"; \
 	    apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
-	      chromium libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null; \
-	  else echo "note: chromium/Mesa EGL missing; install them for the report and render tests"; fi; \
+	      chromium >/dev/null; \
+	  else echo "note: chromium missing; install it for the report test"; fi; \
 	fi
 
-demo: venv system-deps
+system-deps-render:
+	@if ! ldconfig -p | grep -q libEGL_mesa; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "installing Mesa EGL (apt-get)"; \
+	    apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+	      libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null; \
+	  else echo "note: Mesa EGL missing; install it for the overlays, renders and their tests"; fi; \
+	fi
+
+demo: venv system-deps-render
 	$(BIN)/closecap detect export
 	$(BIN)/closecap run --videos examples/demo/videos \
 	  --calib examples/demo/calibration/Calib.qca.txt --out $(DEMO_OUT) --overlays all

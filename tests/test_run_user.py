@@ -398,11 +398,51 @@ def test_extending_a_finished_run_reuses_it(setup, tmp_path):
     assert all(_mtimes(out / "tracks")[k] == v for k, v in tracks.items())
 
 
-def test_rerun_of_a_finished_run_keeps_its_timings(setup, tmp_path):
+def test_rerun_of_a_finished_run_keeps_its_timings(setup, tmp_path, capsys):
     root, _, _ = setup
     out = tmp_path / "out"
-    assert cli.main(_kp_args(root, out, "--frames", "0:3", "--until", "fit")) == 0
+    assert cli.main(_kp_args(root, out, "--frames", "0:3")) == 0
     first = json.loads((out / "timings.json").read_text())
-    assert cli.main(_kp_args(root, out, "--frames", "0:3", "--until", "fit")) == 0
+    printed = capsys.readouterr().out
+    drawn = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.suffix in (".png", ".html")}
+    assert drawn
+    assert cli.main(_kp_args(root, out, "--frames", "0:3")) == 0
     again = json.loads((out / "timings.json").read_text())
-    assert again == first
+    assert again == first  # not overwritten with the nothing this rerun did (nan per frame)
+    assert {p: p.stat().st_mtime_ns for p in drawn} == drawn  # nothing redrawn
+    assert capsys.readouterr().out == printed  # the same people, outputs and report
+
+
+# ---- 3/5: --cameras on the stage commands; calib show writes only when asked ----------------
+def test_track_and_fit_commands_take_cameras(setup, tmp_path, capsys):
+    root, names, _ = setup
+    kp = tmp_path / "kp"
+    for n in names[:3]:
+        shutil.copytree(root / "scene" / "keypoints" / n, kp / n)
+    calib = str(root / "scene" / "calib")
+    base = ["track", "--keypoints", str(kp), "--calib", calib, "--out", str(tmp_path / "t")]
+    assert cli.main(base) == 2  # four calibrated cameras, three keypoint views
+    assert cli.main([*base, "--cameras", *names[:3]]) == 0
+    assert json.loads((tmp_path / "t" / "tracks_000000.json").read_text())["views"] == names[:3]
+    fit = ["fit", "--tracks", str(tmp_path / "t"), "--calib", calib, "--out", str(tmp_path / "f")]
+    fit += ["--model", str(root / "toy.npz"), "--cameras", names[3]]
+    assert cli.main(fit) == 2  # the tracks' views are not among the cameras given
+    assert names[0] in capsys.readouterr().err
+
+
+def test_detect_command_takes_cameras(setup, replay, tmp_path):
+    root, names, _ = setup
+    out = tmp_path / "kp"
+    args = ["detect", "--images", str(root / "images"), "--out", str(out), "--no-progress"]
+    assert cli.main([*args, "--frames", "0:2", "--cameras", names[1], names[2]]) == 0
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == sorted(names[1:3])
+
+
+def test_calib_show_writes_a_picture_only_when_asked(setup, tmp_path, monkeypatch, capsys):
+    root, _, _ = setup
+    monkeypatch.chdir(tmp_path)
+    calib = root / "scene" / "calib"
+    assert cli.main(["calib", "show", str(calib)]) == 0
+    assert not list(tmp_path.iterdir())  # nothing written into the current folder
+    assert cli.main(["calib", "show", str(calib), "--out", str(tmp_path / "o")]) == 0
+    assert list((tmp_path / "o").glob("*_rig.png"))

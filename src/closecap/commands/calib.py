@@ -42,15 +42,17 @@ def register(subparsers) -> None:
     sub = p.add_subparsers(dest="calib_command", metavar="SUBCOMMAND")
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
-    s = sub.add_parser("show", help="table of cameras and a top-down PNG of the rig")
+    s = sub.add_parser("show", help="table of cameras (and a top-down PNG of the rig: --out)")
     s.add_argument("file", metavar="FILE", help="calibration file (or EasyMocap folder)")
     s.add_argument(
         "--out",
         metavar="DIR",
-        default=".",
-        help="folder for <name>_rig.png (default: current folder)",
+        default=None,
+        help="also write a top-down picture of the rig, DIR/<name>_rig.png (default: none)",
     )
-    s.add_argument("--no-png", action="store_true", help="print the table only")
+    s.add_argument(
+        "--no-png", action="store_true", help="no picture even with --out (the table only)"
+    )
     _common_args(s)
     s.set_defaults(func=run_show)
 
@@ -144,7 +146,7 @@ def run_show(args) -> int:
     if len(cams) > 1:
         d = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
         print(f"camera spacing: {d[d > 0].min():.3f} .. {d.max():.3f} m")
-    if not args.no_png:
+    if args.out is not None and not args.no_png:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         stem = Path(args.file).name.split(".")[0] or "calibration"

@@ -192,19 +192,24 @@ def _frame_range(cfg: RunConfig, num_frames: int, where) -> range:
 
 
 # ---- stages ---------------------------------------------------------------------------------
-def stage_detect(
-    cfg: RunConfig, cams, out: Path, frames: range, paths: list[Path], progress: bool
-) -> StageTime:
-    """Detect 2D people in ``frames`` (frame numbers) of every view into ``OUT/keypoints2d``."""
+def stage_detect(cfg: RunConfig, cams, out: Path, progress: bool) -> StageTime:
     from closecap.detect import DetectConfig, create_detector, detect_views
 
     names = [c.name for c in cams]
+    paths = view_paths(cfg, names)
+    if paths is None:
+        raise InputError("the detect stage needs images", fix="give --videos or --images")
+    from closecap.io.frames import open_views
+
+    with open_views(paths, names, allow_truncate=cfg.allow_truncate):
+        pass  # check every view (readable, same length) before loading the detector
     detector = create_detector(
         cfg.detect.backend,
         cfg.detect.weights,
         DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side),
     )
     t0 = time.perf_counter()
+    frames = list(range(*cfg.frames)) if cfg.frames else None
     summary = detect_views(
         paths,
         detector,
@@ -212,7 +217,7 @@ def stage_detect(
         names=names,
         allow_truncate=cfg.allow_truncate,
         progress=progress,
-        frames=list(frames),
+        frames=frames,
     )
     done = max((v.written for v in summary.views), default=0)
     return StageTime("detect", time.perf_counter() - t0, done)
@@ -374,6 +379,42 @@ def _keep_timings(timings: list[StageTime], old: dict[str, dict]) -> list[StageT
     return out
 
 
+def _reuse_export(
+    exported: dict | None, export_id: dict, out: Path, result: RunResult, old: dict
+) -> bool:
+    """Fill ``result`` from the previous export when it was of the same frames and settings
+    and nothing was recomputed since (a rerun of a finished run redraws nothing)."""
+    if not isinstance(exported, dict):
+        return False
+    if any(exported.get(k) != v for k, v in export_id.items()):
+        return False
+    report = exported.get("report")
+    if report is not None and not Path(report).is_file():
+        return False
+    if not all(Path(p).exists() for p in (exported.get("outputs") or {}).values()):
+        return False
+    result.people = tuple(int(i) for i in exported.get("people") or ())
+    result.outputs = dict(exported.get("outputs") or {})
+    result.report = None if report is None else Path(report)
+    for stage in ("export", "pictures"):
+        if stage in old:
+            try:
+                result.timings.append(StageTime(**old[stage]))
+            except TypeError:
+                pass
+    return True
+
+
+def _tracked_ids(out: Path, frames: range) -> tuple[int, ...]:
+    """Identities in the run's track files (a run stopped before the export)."""
+    ids: set[int] = set()
+    for f in frames:
+        path = track_file(out / "tracks", f)
+        if path.is_file():
+            ids.update(p.id for p in read_tracks_frame(path).people)
+    return tuple(sorted(ids))
+
+
 def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
     """Run the stages of ``cfg`` into ``cfg.out``; resumes where an earlier run stopped."""
     import dataclasses
@@ -433,6 +474,7 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
             if s == "fit":
                 (out / FIT_STATE).unlink(missing_ok=True)
                 (out / FIT_END).unlink(missing_ok=True)
+        exported = manifest.meta.get("exported") if not cfg.redo else None
         manifest.meta = json.loads(json.dumps(meta))
         manifest.save()  # the folder holds this job from now on (other commands refuse it)
         # Temporary files of writes cut short by a crash or kill -9 of an earlier run; never
@@ -451,7 +493,7 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
         old_timings = _old_timings(out)
         result = RunResult(out=out, num_frames=len(frames))
         if "detect" in stages and cfg.keypoints is None:
-            result.timings.append(stage_detect(cfg, cams, out, frames, paths, progress))
+            result.timings.append(stage_detect(cfg, cams, out, progress))
         if "track" in stages:
             result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, progress))
         model = None
@@ -466,12 +508,34 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
                 stage_fit(cfg, cams, out, model, frames, manifest, progress, starts)
             )
         manifest.save()
+        worked = any(t.frames for t in result.timings)  # frames detected, tracked or fitted
         result.timings = _keep_timings(result.timings, old_timings)
         if "export" in stages:
-            from closecap.pipeline.export import stage_export
+            export_id = json.loads(
+                json.dumps(
+                    {
+                        "frames": [frames.start, frames.stop],
+                        "settings": json_ready(asdict(cfg.export)),
+                        "fps": cfg.fps,
+                    }
+                )
+            )
+            if not worked and _reuse_export(exported, export_id, out, result, old_timings):
+                log.info("export: the outputs of these frames are up to date; kept")
+            else:
+                from closecap.pipeline.export import stage_export
 
-            stage_export(cfg, cams, out, model, frames, result, progress)
+                stage_export(cfg, cams, out, model, frames, result, progress)
+                manifest.meta["exported"] = {
+                    **export_id,
+                    "people": list(result.people),
+                    "outputs": dict(result.outputs),
+                    "report": None if result.report is None else str(result.report),
+                }
+                manifest.save()
+        else:
+            result.people = _tracked_ids(out, frames)
         atomic_write_json(out / "timings.json", [asdict(t) for t in result.timings], indent=1)
-        if not result.people and "export" in stages:
+        if not result.people:
             result.note = no_people_reason(source, frames, cams, cfg.track)
     return result
