@@ -446,3 +446,25 @@ def test_calib_show_writes_a_picture_only_when_asked(setup, tmp_path, monkeypatc
     assert not list(tmp_path.iterdir())  # nothing written into the current folder
     assert cli.main(["calib", "show", str(calib), "--out", str(tmp_path / "o")]) == 0
     assert list((tmp_path / "o").glob("*_rig.png"))
+
+
+def test_rerun_from_images_keeps_the_detect_time(setup, replay, tmp_path):
+    root, _, _ = setup
+    out = tmp_path / "out"
+    args = _args(root, out, "--frames", "0:2", "--until", "track")
+    assert cli.main(args) == 0
+    first = json.loads((out / "timings.json").read_text())
+    assert cli.main(args) == 0  # detects nothing: its time is the first run's, not nan/frame
+    assert json.loads((out / "timings.json").read_text()) == first
+
+
+def test_progress_lines_without_a_terminal(setup, tmp_path, caplog, monkeypatch):
+    import closecap.pipeline.run as run_mod
+
+    root, _, _ = setup
+    monkeypatch.setattr(run_mod, "LOG_EVERY", 2)
+    with caplog.at_level(logging.INFO):
+        code = cli.main(_kp_args(root, tmp_path / "out", "--frames", "0:5", "--until", "track"))
+    assert code == 0
+    assert "track: 5 frames" in caplog.text and "track: 2/5 frames" in caplog.text
+    assert "left" in caplog.text and "track: done, 5 frames" in caplog.text

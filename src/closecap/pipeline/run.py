@@ -191,6 +191,48 @@ def _frame_range(cfg: RunConfig, num_frames: int, where) -> range:
     return range(a, min(b, num_frames))
 
 
+# ---- progress -------------------------------------------------------------------------------
+LOG_EVERY = 25  # frames between progress lines when there is no progress bar (not a terminal)
+
+
+class _LogBar:
+    """Stand-in for a progress bar where stderr is not a terminal: a log line when the stage
+    starts, every ``LOG_EVERY`` frames (rate and time left) and when it ends."""
+
+    def __init__(self, total: int, desc: str):
+        self.total, self.desc, self.n = int(total), desc, 0
+        self.t0 = time.perf_counter()
+
+    def __enter__(self) -> _LogBar:
+        log.info("%s: %d frames", self.desc, self.total)
+        return self
+
+    def update(self, k: int = 1) -> None:
+        self.n += k
+        if self.n % LOG_EVERY == 0 and self.n < self.total:
+            dt = time.perf_counter() - self.t0
+            rate = self.n / dt if dt > 0 else float("inf")
+            left = (self.total - self.n) / rate if rate > 0 else float("nan")
+            log.info(
+                "%s: %d/%d frames, %.2f frames/s, about %.0f s left",
+                self.desc,
+                self.n,
+                self.total,
+                rate,
+                left,
+            )
+
+    def __exit__(self, *exc) -> None:
+        if exc[0] is None:
+            dt = time.perf_counter() - self.t0
+            log.info("%s: done, %d frames in %.1f s", self.desc, self.n, dt)
+
+
+def _bar(total: int, desc: str, progress: bool):
+    """A progress bar on a terminal, else log lines (see :class:`_LogBar`)."""
+    return progress_bar(total, desc, True) if progress else _LogBar(total, desc)
+
+
 # ---- stages ---------------------------------------------------------------------------------
 def stage_detect(cfg: RunConfig, cams, out: Path, progress: bool) -> StageTime:
     from closecap.detect import DetectConfig, create_detector, detect_views
@@ -252,7 +294,7 @@ def stage_track(
     # Tracking is online and deterministic: finished frames are recomputed (cheap) to rebuild
     # the tracker's state, but not rewritten.
     people = 0
-    with progress_bar(len(frames), "track", progress) as bar:
+    with _bar(len(frames), "track", progress) as bar:
         for ft in track_sequence((source[i] for i in frames), cams, cfg.track, images):
             if not manifest.is_done("track", ft.frame):
                 write_tracks_frame(out / "tracks", ft, names)
@@ -331,7 +373,7 @@ def stage_fit(
         )
     people = 0
     pending: dict[int, dict] = {}
-    with progress_bar(len(todo), "fit", progress) as bar:
+    with _bar(len(todo), "fit", progress) as bar:
 
         def write(results):
             nonlocal people
@@ -367,10 +409,11 @@ def _old_timings(out: Path) -> dict[str, dict]:
 
 
 def _keep_timings(timings: list[StageTime], old: dict[str, dict]) -> list[StageTime]:
-    """A stage that had nothing to do keeps the time of the run that did its work."""
+    """A stage that had nothing to do (no frame processed) keeps the time of the run that did
+    its work, rather than a time per frame of nan."""
     out = []
     for t in timings:
-        if t.frames == 0 and t.seconds == 0.0 and t.stage in old:
+        if t.frames == 0 and (old.get(t.stage) or {}).get("frames"):
             try:
                 t = StageTime(**old[t.stage])
             except TypeError:
@@ -493,6 +536,7 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
         old_timings = _old_timings(out)
         result = RunResult(out=out, num_frames=len(frames))
         if "detect" in stages and cfg.keypoints is None:
+            log.info("detect: frames %d..%d of %d views", frames.start, frames.stop - 1, len(cams))
             result.timings.append(stage_detect(cfg, cams, out, progress))
         if "track" in stages:
             result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, progress))
@@ -525,6 +569,7 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
             else:
                 from closecap.pipeline.export import stage_export
 
+                log.info("export: %d frames", len(frames))
                 stage_export(cfg, cams, out, model, frames, result, progress)
                 manifest.meta["exported"] = {
                     **export_id,
