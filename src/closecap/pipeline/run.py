@@ -581,6 +581,6 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
         else:
             result.people = _tracked_ids(out, frames)
         atomic_write_json(out / "timings.json", [asdict(t) for t in result.timings], indent=1)
-        if not result.people:
+        if not result.people and any(s in stages for s in ("track", "fit", "export")):
             result.note = no_people_reason(source, frames, cams, cfg.track)
     return result
