@@ -16,10 +16,14 @@ from closecap.export.gltf import build_glb
 from closecap.export.rotations import rotation_between
 from closecap.export.trc import trc_rotation, write_trc
 from closecap.io.atomic import atomic_write_bytes, atomic_write_npz
+from closecap.io.frames import open_views
 from closecap.pipeline.config import RunConfig
+from closecap.pipeline.inputs import view_paths
+from closecap.pipeline.pictures import write_overlays, write_png, write_renders
 from closecap.pipeline.sequence import PersonSequence, gather_sequence
 from closecap.pipeline.timing import StageTime
 from closecap.viz.colors import person_color
+from closecap.viz.render import MeshRenderer
 from closecap.viz.report import ReportData, ViewerScene, write_report
 
 log = logging.getLogger(__name__)
@@ -90,14 +94,13 @@ def _animations(model, people: list[PersonSequence]) -> list[PersonAnimation]:
 def stage_export(
     cfg: RunConfig, cams, out: Path, model, frames: range, result, progress: bool
 ) -> None:
-    from closecap.pipeline.run import view_paths
 
     t0 = time.perf_counter()
     opts = cfg.export
     people = gather_sequence(out, frames, model.num_joints, model.num_betas)
     result.people = tuple(p.id for p in people)
     paths = view_paths(cfg, [c.name for c in cams])
-    fps = _fps(paths, cams)
+    fps = cfg.fps or _fps(paths, cams)
     kps = people_keypoints(model, people)
     up = estimate_people_up(kps, cams)
     W = rotation_between(up, np.array([0.0, 1.0, 0.0]))  # world -> glTF / BVH (+Y up)
@@ -148,16 +151,12 @@ def stage_export(
     need_gl = (opts.overlays != "none" and paths is not None) or opts.renders
     renderer = None
     if need_gl and people:
-        from closecap.viz.render import MeshRenderer
-
         try:
             renderer = MeshRenderer()
         except CloseCapError as err:
             log.warning("no overlays or renders: %s", err)
             notes.append(f"Overlays and renders were skipped: {err}")
     if renderer is not None:
-        from closecap.pipeline.pictures import write_overlays, write_renders
-
         t1 = time.perf_counter()
         if opts.overlays != "none" and paths is not None:
             thumbs, videos = write_overlays(
@@ -182,8 +181,6 @@ def stage_export(
     )
 
     if opts.report:
-        from closecap.pipeline.pictures import write_png
-
         pelvis = {
             p.id: np.where(p.present[:, None], kps[p.id][:, _HIPS].mean(1), np.nan) for p in people
         }
@@ -254,8 +251,6 @@ def _write_markers(out: Path, people, kps, fps: float, up, opts, result) -> list
 def _fps(paths: list[Path] | None, cams) -> float:
     """Frame rate of the input videos (30 for keypoint-only runs and image folders without one)."""
     if paths:
-        from closecap.io.frames import open_views
-
         try:
             with open_views(paths, [c.name for c in cams], allow_truncate=True) as r:
                 if r.fps:

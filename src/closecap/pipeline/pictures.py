@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from closecap.io.atomic import atomic_write_bytes
+from closecap.io.frames import open_views
 from closecap.io.naming import path_component
 from closecap.io.progress import progress_bar
 from closecap.pipeline.sequence import PersonSequence
@@ -71,7 +72,6 @@ def write_overlays(
     mode "thumbs": ``per_view`` frames per view; "all": every frame, plus one video per view
     (``overlays/<view>.mp4``). Returns (thumbnails, videos) as (caption, path relative to out).
     """
-    from closecap.io.frames import open_views
 
     T = len(frames)
     present_any: np.ndarray = (
