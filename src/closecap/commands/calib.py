@@ -25,6 +25,7 @@ import numpy as np
 
 from closecap.calib import detect_format, read_calibration, write_calibration
 from closecap.calib.plot import draw_rig
+from closecap.commands.calibrate import add_calibrate_commands
 from closecap.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -41,6 +42,7 @@ def register(subparsers) -> None:
     )
     sub = p.add_subparsers(dest="calib_command", metavar="SUBCOMMAND")
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+    add_calibrate_commands(sub)  # intrinsics, extrinsics, refine (commands/calibrate.py)
 
     s = sub.add_parser("show", help="table of cameras and a top-down PNG of the rig")
     s.add_argument("file", metavar="FILE", help="calibration file (or EasyMocap folder)")
