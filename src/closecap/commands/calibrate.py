@@ -91,6 +91,60 @@ def add_calibrate_commands(sub) -> None:
     )
     i.set_defaults(func=run_intrinsics)
 
+    e = sub.add_parser(
+        "extrinsics",
+        help="camera poses from the people moving in the scene (no board)",
+        description="Find the same people across views without a calibration, place the "
+        "cameras from them and adjust everything in one bundle adjustment; the world "
+        "frame has the floor at z = 0 (z up), the origin under the people, metres.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__.split("Examples::", 1)[1],
+    )
+    _people_input(e)
+    e.add_argument(
+        "--intrinsics",
+        required=True,
+        metavar="FILE",
+        help="calibration file with the intrinsics of every camera (e.g. from "
+        "'closecap calib intrinsics'; its poses are ignored)",
+    )
+    e.add_argument(
+        "--person-height",
+        metavar="M",
+        default=None,
+        type=_heights,
+        help="the people's height in metres: one for everyone, or comma-separated, one "
+        "per person (default: the body model's mean height)",
+    )
+    e.add_argument(
+        "--refine-intrinsics",
+        action="store_true",
+        help="also adjust each camera's focal length and k1, k2",
+    )
+    e.add_argument(
+        "--drop-unmatched",
+        action="store_true",
+        help="leave out, with a warning, a camera that shares no people with the others "
+        "(default: an error)",
+    )
+    e.set_defaults(func=run_extrinsics)
+
+    r = sub.add_parser(
+        "refine",
+        help="adjust an existing calibration to the people in new videos or keypoints",
+        description="The bundle adjustment of 'extrinsics' started from an existing "
+        "calibration (a camera that moved a little, a calibration from another day); "
+        "reports what changed per camera. The world frame of the input is kept.",
+    )
+    r.add_argument("--calib", required=True, metavar="FILE", help="the calibration to refine")
+    _people_input(r)
+    r.add_argument(
+        "--refine-intrinsics",
+        action="store_true",
+        help="also adjust each camera's focal length and k1, k2",
+    )
+    r.set_defaults(func=run_refine)
+
 
 def _board(text: str):
     try:
@@ -258,4 +312,262 @@ def run_intrinsics(args) -> int:
         f"wrote {', '.join(map(str, written))}: {len(cams)} cameras{extra}; worst RMS "
         f"{worst:.3f} px; image size {', '.join(f'{w}x{h}' for w, h in sorted(size))}"
     )
+    return 0
+
+
+def _people_input(p) -> None:
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--videos", metavar="DIR", help="a folder with one video per camera")
+    src.add_argument("--images", metavar="DIR", help="a folder with one image folder per camera")
+    src.add_argument(
+        "--keypoints",
+        metavar="DIR",
+        help="2D keypoints, one OpenPose JSON folder per camera (e.g. from closecap detect)",
+    )
+    p.add_argument("--out", required=True, metavar="FILE", help="calibration file to write")
+    p.add_argument(
+        "--frames", metavar="A:B", default=None, help="only frames A <= i < B (default: all)"
+    )
+    p.add_argument(
+        "--threshold",
+        type=float,
+        default=None,
+        metavar="PX",
+        help="epipolar / reprojection inlier threshold in pixels (default: 1.2 %% of the "
+        "image diagonal)",
+    )
+    p.add_argument(
+        "--detections",
+        metavar="DIR",
+        default=None,
+        help="with --videos/--images, keep the detected keypoints here (reused by a rerun)",
+    )
+
+
+def _heights(text: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        vals = []
+    if not vals or any(not 0.5 < v < 2.8 for v in vals):
+        raise argparse.ArgumentTypeError(
+            f"expected heights in metres such as 1.75 or 1.80,1.62, got {text!r}"
+        )
+    return vals
+
+
+def _frames(text: str | None) -> range | None:
+    if not text:
+        return None
+    try:
+        a, b = (int(v) for v in text.split(":"))
+    except ValueError:
+        a = b = -1
+    if not 0 <= a < b:
+        raise InputError(f"bad frame range {text!r}", fix="give --frames A:B, e.g. 0:100")
+    return range(a, b)
+
+
+def match_views(views: Sequence[str], cams: Sequence[Camera], path) -> list[Camera]:
+    """The camera of each view name (exact name, then case and separators ignored, then
+    the same number); raises CalibrationError naming views without a camera."""
+    by_name = {c.name: c for c in cams}
+
+    def norm(x: str) -> str:
+        return "".join(ch for ch in x.lower() if ch.isalnum())
+
+    def number(x: str) -> str:
+        digits = "".join(ch if ch.isdigit() else " " for ch in x).split()
+        return str(int(digits[-1])) if digits else ""
+
+    out, missing = [], []
+    for v in views:
+        cam = by_name.get(v)
+        for key in (norm, number):
+            if cam is not None:
+                break
+            hits = [c for c in cams if key(c.name) and key(c.name) == key(v)]
+            cam = hits[0] if len(hits) == 1 else None
+        if cam is None:
+            missing.append(v)
+        else:
+            out.append(cam)
+    if missing:
+        raise CalibrationError(
+            f"no camera for view(s) {', '.join(missing)} "
+            f"(cameras in the file: {', '.join(c.name for c in cams)})",
+            path=path,
+            fix="calibrate their intrinsics first (closecap calib intrinsics) or name the "
+            "video / keypoint folders after the cameras",
+        )
+    if len({c.name for c in out}) != len(out):
+        raise CalibrationError(
+            "two views match the same camera", path=path, fix="name each view after its camera"
+        )
+    return out
+
+
+def _keypoint_folder(args, stack) -> Path:
+    """The keypoint folder: --keypoints, or detections of --videos/--images."""
+    if args.keypoints:
+        return Path(args.keypoints)
+    from closecap.commands.detect import _input_views  # detection stays in commands/
+    from closecap.detect import DetectConfig, create_detector
+    from closecap.detect.runner import detect_views
+
+    out = (
+        Path(args.detections)
+        if args.detections
+        else Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="closecap-kp-")))
+    )
+    ns = argparse.Namespace(videos=[args.videos] if args.videos else None, images=args.images)
+    names, paths = _input_views(ns)
+    detector = create_detector("onnx", None, DetectConfig())
+    frames = _frames(args.frames)
+    print(f"detecting people in {len(paths)} views (keypoints in {out}) ...")
+    detect_views(paths, detector, out, names=names, progress=False, frames=frames)
+    return out
+
+
+def load_observations(root: Path, frames: range | None):
+    """Keypoints of a folder as :class:`~closecap.calib.selfcal.Observations`, all
+    views (natural order) and the frames asked for."""
+    from closecap.calib.selfcal import Observations
+    from closecap.io.keypoints import read_keypoints_dir
+
+    src = read_keypoints_dir(root, allow_uneven=True)
+    F = len(src)
+    idx = list(range(F)) if frames is None else [f for f in frames if f < F]
+    if frames is not None and not idx:
+        raise InputError(
+            f"--frames {frames.start}:{frames.stop} is past the {F} frames here",
+            path=root,
+            fix=f"give a range within 0:{F}",
+        )
+    dets = [src[f] for f in idx]
+    V = len(src.view_names)
+    P = max([len(v) for d in dets for v in d.views] + [1])
+    K = max([p.keypoints.shape[0] for d in dets for v in d.views for p in v] + [17])
+    xy = np.zeros((V, len(idx), P, K, 2))
+    conf = np.zeros((V, len(idx), P, K))
+    for f, d in enumerate(dets):
+        for v, people in enumerate(d.views):
+            for p, person in enumerate(people):
+                kp = np.nan_to_num(person.keypoints)
+                xy[v, f, p, : len(kp)] = kp[:, :2]
+                conf[v, f, p, : len(kp)] = np.clip(kp[:, 2], 0, 1)
+    return Observations(tuple(src.view_names), xy, conf)
+
+
+def body_proportions():
+    """Limb-length and ankle-height ratios of the default body model (its rest pose)."""
+    from closecap.body import load_body_model
+    from closecap.calib.worldframe import LIMBS, BodyProportions
+
+    model = load_body_model("default")
+    kp = model.keypoints(*model.zero_params(1))[0]
+    rest = model.rest_mesh()
+    up = {"x": 0, "y": 1, "z": 2}.get(getattr(model, "up_axis", "z"), 2)
+    height = float(np.ptp(rest[:, up]))
+    limbs = tuple((a, b, float(np.linalg.norm(kp[a] - kp[b]) / height)) for a, b in LIMBS)
+    ankle = float((0.5 * (kp[15, up] + kp[16, up]) - rest[:, up].min()) / height)
+    return BodyProportions(height, limbs, ankle)
+
+
+def _threshold(args, cams) -> float:
+    if args.threshold is not None:
+        if args.threshold <= 0:
+            raise InputError("--threshold must be positive", fix="e.g. --threshold 25")
+        return args.threshold
+    return 0.012 * float(np.mean([np.hypot(c.width, c.height) for c in cams]))
+
+
+def rig_report(cams, bundle, views) -> str:
+    """Per camera: centre, viewing direction, median / 90th percentile reprojection."""
+    lines = [
+        "camera  centre x y z [m]          viewing direction      reprojection median/p90 [px]"
+    ]
+    vid = np.asarray(views)
+    for k, c in enumerate(cams):
+        e = bundle.errors_after[vid == k]
+        med = f"{np.median(e):.1f} / {np.percentile(e, 90):.1f}" if e.size else "-"
+        pos = " ".join(f"{v:7.3f}" for v in c.center)
+        d = " ".join(f"{v:6.3f}" for v in c.viewing_direction)
+        lines.append(f"{c.name:7} {pos}   {d}   {med}")
+    return "\n".join(lines)
+
+
+def run_extrinsics(args) -> int:
+    import contextlib
+    import time
+
+    from closecap.calib.selfcal import self_calibrate
+    from closecap.calib.worldframe import to_world
+
+    out = Path(args.out)
+    format_for_output(out)
+    intr = read_calibration(args.intrinsics)
+    with contextlib.ExitStack() as stack:
+        root = _keypoint_folder(args, stack)
+        frames = None if (args.videos or args.images) else _frames(args.frames)
+        obs = load_observations(root, frames)
+    cams = match_views(obs.names, intr, args.intrinsics)
+    body = body_proportions()
+    t0 = time.perf_counter()
+    res = self_calibrate(
+        cams,
+        obs,
+        thr_px=_threshold(args, cams),
+        refine_intrinsics=args.refine_intrinsics,
+        drop_unmatched=args.drop_unmatched,
+    )
+    world, _, frame = to_world(res.cameras, res.points, body, args.person_height)
+    written = write_calibration_atomic(world, out)
+    F = obs.conf.shape[1]
+    print(
+        f"{len(world)} cameras from {F} frames in {time.perf_counter() - t0:.1f} s; "
+        f"{frame.scale_from}"
+    )
+    if frame.heights:
+        print("people's heights: " + ", ".join(f"{h:.2f} m" for h in frame.heights[:6]))
+    print(rig_report(world, res.bundle, res.bundle.view))
+    print(f"wrote {', '.join(map(str, written))}")
+    return 0
+
+
+def run_refine(args) -> int:
+    import contextlib
+    import time
+
+    from closecap.calib.selfcal import refine_calibration
+
+    out = Path(args.out)
+    format_for_output(out)
+    calib = read_calibration(args.calib)
+    with contextlib.ExitStack() as stack:
+        root = _keypoint_folder(args, stack)
+        frames = None if (args.videos or args.images) else _frames(args.frames)
+        obs = load_observations(root, frames)
+    cams = match_views(obs.names, calib, args.calib)
+    t0 = time.perf_counter()
+    res = refine_calibration(
+        cams, obs, thr_px=_threshold(args, cams), refine_intrinsics=args.refine_intrinsics
+    )
+    written = write_calibration_atomic(list(res.cameras), out)
+    print(f"refined {len(cams)} cameras in {time.perf_counter() - t0:.1f} s")
+    print(
+        "camera  centre shift [cm]  rotation [deg]  focal [%]  "
+        "reprojection median before -> after [px]"
+    )
+    before, after, vid = res.bundle.errors_before, res.bundle.errors_after, res.bundle.view
+    for k, (old, new) in enumerate(zip(cams, res.cameras, strict=True)):
+        shift = 100 * float(np.linalg.norm(new.center - old.center))
+        cosang = (np.trace(new.R @ old.R.T) - 1) / 2
+        ang = float(np.degrees(np.arccos(np.clip(cosang, -1, 1))))
+        focal = 100 * (new.K[0, 0] / old.K[0, 0] - 1)
+        sel = vid == k
+        b = f"{np.median(before[sel]):.1f}" if sel.any() else "-"
+        a = f"{np.median(after[sel]):.1f}" if sel.any() else "-"
+        print(f"{new.name:7} {shift:17.1f}  {ang:14.2f}  {focal:9.2f}  {b} -> {a}")
+    print(f"wrote {', '.join(map(str, written))}")
     return 0

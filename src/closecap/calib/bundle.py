@@ -1,0 +1,210 @@
+"""Sparse bundle adjustment of camera poses (and optionally focal lengths and radial
+distortion) together with 3D points, from 2D observations in pixels.
+
+Residuals are ``sqrt(w) * (project(cam_v, X_p) - x_obs)`` in distorted pixels for every
+observation (view v, point p, pixel x_obs, weight w, e.g. the detector confidence),
+minimised by ``scipy.optimize.least_squares`` (trust-region reflective) with a robust
+loss whose ``f_scale`` is in pixels, the Jacobian's sparsity pattern (each residual
+depends on one camera and one point) and ``x_scale='jac'``. The first camera of
+``fixed`` keeps its pose (the gauge); the scale of the world stays free.
+
+Projection follows :mod:`closecap.cameras`: ``x_cam = R X + t``, pinhole distortion
+``k1 k2 p1 p2 k3``. Fisheye cameras are adjusted with their observations undistorted to
+ideal pixels (their distortion is then kept as given).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import coo_matrix
+
+from closecap.cameras import Camera, project, undistort_pixels
+
+__all__ = ["BundleResult", "bundle_adjust", "project_params", "reprojection_errors"]
+
+
+@dataclass(frozen=True)
+class BundleResult:
+    """cameras: adjusted cameras (same names, sizes, models).
+    points: (N, 3) adjusted points in the frame of the input cameras.
+    errors_before, errors_after: (M,) reprojection error per observation, pixels.
+    view: (M,) the camera of each observation.
+    """
+
+    cameras: tuple[Camera, ...]
+    points: np.ndarray
+    errors_before: np.ndarray
+    errors_after: np.ndarray
+    view: np.ndarray
+
+
+def _dist5(cam: Camera) -> np.ndarray:
+    d = np.zeros(5)
+    if cam.model == "pinhole":
+        d[: min(5, cam.dist.size)] = cam.dist[:5]
+    return d
+
+
+def project_params(rvec: np.ndarray, t: np.ndarray, intr: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Pixels (M, 2) of points X (M, 3) for per-observation camera parameters:
+    rvec (M, 3) Rodrigues world->camera, t (M, 3) metres, intr (M, 9) = fx fy cx cy
+    k1 k2 p1 p2 k3. Points behind the camera get a large finite residual (z clamped)."""
+    theta = np.linalg.norm(rvec, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(theta > 1e-12, rvec / theta, 0.0)
+    cos, sin = np.cos(theta), np.sin(theta)
+    # Rodrigues: R X = X cos + (k x X) sin + k (k . X)(1 - cos)
+    Xc = X * cos + np.cross(k, X) * sin + k * np.sum(k * X, 1, keepdims=True) * (1 - cos) + t
+    z = np.maximum(Xc[:, 2], 1e-3)
+    x, y = Xc[:, 0] / z, Xc[:, 1] / z
+    k1, k2, p1, p2, k3 = (intr[:, i] for i in range(4, 9))
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return np.stack([intr[:, 0] * xd + intr[:, 2], intr[:, 1] * yd + intr[:, 3]], 1)
+
+
+def bundle_adjust(
+    cams: Sequence[Camera],
+    view: np.ndarray,
+    point: np.ndarray,
+    xy: np.ndarray,
+    points: np.ndarray,
+    weight: np.ndarray | None = None,
+    fixed: Sequence[int] = (0,),
+    refine_intrinsics: bool = False,
+    loss: str = "soft_l1",
+    f_scale: float = 4.0,
+    max_nfev: int = 60,
+) -> BundleResult:
+    """Adjust camera poses and 3D points to the observations.
+
+    cams: V cameras (initial poses; intrinsics fixed unless ``refine_intrinsics``).
+    view, point: (M,) int, the camera and the 3D point of each observation.
+    xy: (M, 2) observed distorted pixels. points: (N, 3) initial points, metres.
+    weight: (M,) non-negative weights (default 1).
+    fixed: cameras whose pose is not adjusted (at least one fixes the gauge).
+    refine_intrinsics: also adjust, per pinhole camera, one focal scale (fx and fy
+        together) and k1, k2.
+    loss, f_scale: robust loss of ``least_squares``; f_scale in pixels.
+    """
+    V, N = len(cams), len(points)
+    view = np.asarray(view, dtype=np.intp)
+    point = np.asarray(point, dtype=np.intp)
+    xy = np.asarray(xy, dtype=np.float64).copy()
+    w = np.ones(len(view)) if weight is None else np.asarray(weight, dtype=np.float64)
+    sw = np.sqrt(np.clip(w, 0, None))
+    for v, c in enumerate(cams):
+        if c.model == "fisheye":  # adjusted on ideal pixels, distortion kept as given
+            sel = view == v
+            xy[sel] = undistort_pixels(c, xy[sel])
+    intr0 = np.array(
+        [[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2], *_dist5(c)] for c in cams], dtype=float
+    )
+    poses0 = np.array(
+        [np.concatenate([cv2.Rodrigues(np.asarray(c.R))[0].ravel(), c.t]) for c in cams]
+    )
+    free = [v for v in range(V) if v not in set(fixed)]
+    intr_free = [v for v in range(V) if refine_intrinsics and cams[v].model == "pinhole"]
+    nf, ni = 6 * len(free), 3 * len(intr_free)
+    pose_col = {v: 6 * i for i, v in enumerate(free)}
+    intr_col = {v: nf + 3 * i for i, v in enumerate(intr_free)}
+
+    def unpack(p):
+        poses = poses0.copy()
+        if free:
+            poses[free] = p[:nf].reshape(-1, 6)
+        intr = intr0.copy()
+        if intr_free:
+            q = p[nf : nf + ni].reshape(-1, 3)
+            intr[intr_free, :2] *= q[:, :1]
+            intr[intr_free, 4:6] = q[:, 1:3]
+        X = p[nf + ni :].reshape(N, 3)
+        return poses, intr, X
+
+    def residuals(p):
+        poses, intr, X = unpack(p)
+        proj = project_params(poses[view, :3], poses[view, 3:], intr[view], X[point])
+        return ((proj - xy) * sw[:, None]).ravel()
+
+    x0 = np.concatenate(
+        [
+            poses0[free].ravel(),
+            np.column_stack([np.ones(len(intr_free)), intr0[intr_free, 4:6]]).ravel(),
+            np.asarray(points, dtype=float).ravel(),
+        ]
+    )
+    M = len(view)
+    r_idx, c_idx = [], []
+    obs = np.arange(M)
+
+    def block(sel: np.ndarray, first_col: int, width: int) -> None:
+        rr = np.concatenate([2 * sel, 2 * sel + 1])
+        r_idx.append(np.repeat(rr, width))
+        c_idx.append(np.tile(first_col + np.arange(width), len(rr)))
+
+    for v in free:
+        block(obs[view == v], pose_col[v], 6)
+    for v in intr_free:
+        block(obs[view == v], intr_col[v], 3)
+    rr = np.concatenate([2 * obs, 2 * obs + 1])
+    pp = np.concatenate([point, point])
+    r_idx.append(np.repeat(rr, 3))
+    c_idx.append((nf + ni + 3 * pp[:, None] + np.arange(3)).ravel())
+    rows_all, cols_all = np.concatenate(r_idx), np.concatenate(c_idx)
+    pattern = coo_matrix(
+        (np.ones(len(rows_all), dtype=np.int8), (rows_all, cols_all)), shape=(2 * M, len(x0))
+    )
+
+    def errors(p):
+        return np.linalg.norm(residuals(p).reshape(-1, 2) / np.maximum(sw, 1e-12)[:, None], axis=1)
+
+    before = errors(x0)
+    sol = least_squares(
+        residuals,
+        x0,
+        jac_sparsity=pattern.tocsr(),
+        loss=loss,
+        f_scale=f_scale,
+        x_scale="jac",
+        method="trf",
+        tr_solver="lsmr",
+        # inexact trust-region steps: a few hundred LSMR iterations are enough for the
+        # step direction and keep each iteration cheap on 10^4 points
+        tr_options={"maxiter": 200},
+        max_nfev=max_nfev,
+        xtol=1e-10,
+        ftol=1e-8,
+    )
+    poses, intr, X = unpack(sol.x)
+    out = []
+    for v, c in enumerate(cams):
+        K = np.array([[intr[v, 0], 0, intr[v, 2]], [0, intr[v, 1], intr[v, 3]], [0, 0, 1.0]])
+        K[0, 1] = c.K[0, 1]
+        dist = c.dist.copy()
+        if v in intr_free:
+            dist = np.zeros(max(c.dist.size, 4))
+            dist[: c.dist.size] = c.dist
+            dist[:2] = intr[v, 4:6]
+        R = cv2.Rodrigues(poses[v, :3])[0]
+        out.append(Camera(c.name, K, dist, R, poses[v, 3:], c.width, c.height, c.model))
+    return BundleResult(tuple(out), X, before, errors(sol.x), view)
+
+
+def reprojection_errors(
+    cams: Sequence[Camera], view: np.ndarray, point: np.ndarray, xy: np.ndarray, X: np.ndarray
+) -> np.ndarray:
+    """(M,) pixel distance between observations xy (M, 2) and the projections of
+    points X[point] (metres) by cams[view]."""
+    out = np.empty(len(view))
+    for v, c in enumerate(cams):
+        sel = np.asarray(view) == v
+        if sel.any():
+            out[sel] = np.linalg.norm(project(c, X[np.asarray(point)[sel]]) - xy[sel], axis=1)
+    return out
