@@ -14,6 +14,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import warnings
+
 import numpy as np
 
 from closecap.cameras import Camera
@@ -110,6 +112,12 @@ def to_world(
     heights by size (the tallest measured person gets the largest height).
     Returns (cameras, points (F, Q, K, 3) in metres, :class:`WorldFrame`).
     """
+    with warnings.catch_warnings():  # frames without a limb give NaN, as intended
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _to_world(cams, points, body, heights)
+
+
+def _to_world(cams, points, body, heights):
     rel = _relative_heights(points, body)
     if not np.isfinite(rel).any():
         raise InputError(
