@@ -9,7 +9,7 @@ import pytest
 
 from closecap import cli
 from closecap.calib import read_calibration
-from closecap.calib.bundle import bundle_adjust, project_params
+from closecap.calib.bundle import _problem, bundle_adjust, project_params
 from closecap.calib.selfcal import (
     Observations,
     _check_spread,
@@ -149,6 +149,22 @@ def test_project_params_matches_cameras():
     intr = np.tile([c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2], *c.dist], (50, 1))
     ours = project_params(rvec, np.tile(c.t, (50, 1)), intr, X)
     assert np.allclose(ours, project(c, X), atol=1e-8)
+
+
+def test_bundle_jacobian_matches_central_differences():
+    rng = np.random.default_rng(2)
+    cams = rig4()[:3]
+    cams[1] = make_camera("b", cams[1].center, np.zeros(3), (1280, 960), 60, (-0.1, 0.02, 0, 0, 0))
+    X = rng.normal(size=(6, 3)) * 0.5 + [0, 0, 1]
+    view = np.repeat(np.arange(3), 6)
+    point = np.tile(np.arange(6), 3)
+    xy = np.concatenate([project(c, X) for c in cams]) + rng.normal(0, 1, (18, 2))
+    w = rng.uniform(0.5, 1, 18)
+    res, jac, x0, *_ = _problem(cams, view, point, xy, X, w, (0,), True)
+    J = jac(x0).toarray()
+    h = 1e-6
+    num = np.stack([(res(x0 + h * e) - res(x0 - h * e)) / (2 * h) for e in np.eye(len(x0))], axis=1)
+    assert np.allclose(J, num, rtol=1e-5, atol=1e-4 * np.abs(num).max())
 
 
 def test_bundle_adjust_recovers_a_perturbed_camera():

@@ -4,8 +4,9 @@ distortion) together with 3D points, from 2D observations in pixels.
 Residuals are ``sqrt(w) * (project(cam_v, X_p) - x_obs)`` in distorted pixels for every
 observation (view v, point p, pixel x_obs, weight w, e.g. the detector confidence),
 minimised by ``scipy.optimize.least_squares`` (trust-region reflective) with a robust
-loss whose ``f_scale`` is in pixels, the Jacobian's sparsity pattern (each residual
-depends on one camera and one point) and ``x_scale='jac'``. The first camera of
+loss whose ``f_scale`` is in pixels, a sparse analytic Jacobian (each residual depends
+on one camera and one point; ``cv2.projectPoints`` gives the derivatives) and
+``x_scale='jac'``. The first camera of
 ``fixed`` keeps its pose (the gauge); the scale of the world stays free.
 
 Projection follows :mod:`closecap.cameras`: ``x_cam = R X + t``, pinhole distortion
@@ -94,6 +95,48 @@ def bundle_adjust(
         together) and k1, k2.
     loss, f_scale: robust loss of ``least_squares``; f_scale in pixels.
     """
+    view = np.asarray(view, dtype=np.intp)
+    residuals, jacobian, x0, unpack, xy, sw, intr_free = _problem(
+        cams, view, point, xy, points, weight, fixed, refine_intrinsics
+    )
+
+    def errors(p):
+        return np.linalg.norm(residuals(p).reshape(-1, 2) / np.maximum(sw, 1e-12)[:, None], axis=1)
+
+    before = errors(x0)
+    sol = least_squares(
+        residuals,
+        x0,
+        jac=jacobian,
+        loss=loss,
+        f_scale=f_scale,
+        x_scale="jac",
+        method="trf",
+        tr_solver="lsmr",
+        # inexact trust-region steps: a few hundred LSMR iterations are enough for the
+        # step direction and keep each iteration cheap on 10^4 points
+        tr_options={"maxiter": 200},
+        max_nfev=max_nfev,
+        xtol=1e-10,
+        ftol=1e-8,
+    )
+    poses, intr, X = unpack(sol.x)
+    out = []
+    for v, c in enumerate(cams):
+        K = np.array([[intr[v, 0], 0, intr[v, 2]], [0, intr[v, 1], intr[v, 3]], [0, 0, 1.0]])
+        K[0, 1] = c.K[0, 1]
+        dist = c.dist.copy()
+        if v in intr_free:
+            dist = np.zeros(max(c.dist.size, 4))
+            dist[: c.dist.size] = c.dist
+            dist[:2] = intr[v, 4:6]
+        R = cv2.Rodrigues(poses[v, :3])[0]
+        out.append(Camera(c.name, K, dist, R, poses[v, 3:], c.width, c.height, c.model))
+    return BundleResult(tuple(out), X, before, errors(sol.x), view)
+
+
+def _problem(cams, view, point, xy, points, weight=None, fixed=(0,), refine_intrinsics=False):
+    """The least-squares problem: (residuals, jacobian, x0, unpack, xy, sw, intr_free)."""
     V, N = len(cams), len(points)
     view = np.asarray(view, dtype=np.intp)
     point = np.asarray(point, dtype=np.intp)
@@ -128,10 +171,56 @@ def bundle_adjust(
         X = p[nf + ni :].reshape(N, 3)
         return poses, intr, X
 
+    by_view = [np.flatnonzero(view == v) for v in range(V)]
+
+    def _K(intr_v):
+        return np.array([[intr_v[0], 0, intr_v[2]], [0, intr_v[1], intr_v[3]], [0, 0, 1.0]])
+
     def residuals(p):
         poses, intr, X = unpack(p)
-        proj = project_params(poses[view, :3], poses[view, 3:], intr[view], X[point])
+        proj = np.empty_like(xy)
+        for v, sel in enumerate(by_view):
+            if sel.size:
+                pts, _ = cv2.projectPoints(
+                    X[point[sel]], poses[v, :3], poses[v, 3:], _K(intr[v]), intr[v, 4:]
+                )
+                proj[sel] = pts.reshape(-1, 2)
         return ((proj - xy) * sw[:, None]).ravel()
+
+    def jacobian(p):
+        # cv2.projectPoints gives d(pixel)/d(rvec, t, fx, fy, cx, cy, k1 k2 p1 p2 k3);
+        # d/dX = d/dt @ R since x_cam = R X + t.
+        poses, intr, X = unpack(p)
+        rows, cols, vals = [], [], []
+        for v, sel in enumerate(by_view):
+            if not sel.size:
+                continue
+            _, J = cv2.projectPoints(
+                X[point[sel]], poses[v, :3], poses[v, 3:], _K(intr[v]), intr[v, 4:]
+            )
+            J = J.reshape(len(sel), 2, -1) * sw[sel, None, None]
+            r2 = 2 * sel[:, None] + np.arange(2)  # (n, 2) residual rows
+            R = cv2.Rodrigues(poses[v, :3])[0]
+            blocks = [(J[:, :, 3:6] @ R, nf + ni + 3 * point[sel])]
+            if v in pose_col:
+                blocks.append((J[:, :, 0:6], np.full(len(sel), pose_col[v])))
+            if v in intr_col:
+                dq = J[:, :, 6] * intr0[v, 0] + J[:, :, 7] * intr0[v, 1]
+                blocks.append(
+                    (
+                        np.concatenate([dq[:, :, None], J[:, :, 10:12]], 2),
+                        np.full(len(sel), intr_col[v]),
+                    )
+                )
+            for block, first in blocks:  # block (n, 2, w); first (n,): column of [:, :, 0]
+                rows.append(np.broadcast_to(r2[:, :, None], block.shape).ravel())
+                cc = first[:, None, None] + np.arange(block.shape[2])[None, None, :]
+                cols.append(np.broadcast_to(cc, block.shape).ravel())
+                vals.append(block.ravel())
+        return coo_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(2 * len(view), len(p)),
+        ).tocsr()
 
     x0 = np.concatenate(
         [
@@ -140,61 +229,8 @@ def bundle_adjust(
             np.asarray(points, dtype=float).ravel(),
         ]
     )
-    M = len(view)
-    r_idx, c_idx = [], []
-    obs = np.arange(M)
 
-    def block(sel: np.ndarray, first_col: int, width: int) -> None:
-        rr = np.concatenate([2 * sel, 2 * sel + 1])
-        r_idx.append(np.repeat(rr, width))
-        c_idx.append(np.tile(first_col + np.arange(width), len(rr)))
-
-    for v in free:
-        block(obs[view == v], pose_col[v], 6)
-    for v in intr_free:
-        block(obs[view == v], intr_col[v], 3)
-    rr = np.concatenate([2 * obs, 2 * obs + 1])
-    pp = np.concatenate([point, point])
-    r_idx.append(np.repeat(rr, 3))
-    c_idx.append((nf + ni + 3 * pp[:, None] + np.arange(3)).ravel())
-    rows_all, cols_all = np.concatenate(r_idx), np.concatenate(c_idx)
-    pattern = coo_matrix(
-        (np.ones(len(rows_all), dtype=np.int8), (rows_all, cols_all)), shape=(2 * M, len(x0))
-    )
-
-    def errors(p):
-        return np.linalg.norm(residuals(p).reshape(-1, 2) / np.maximum(sw, 1e-12)[:, None], axis=1)
-
-    before = errors(x0)
-    sol = least_squares(
-        residuals,
-        x0,
-        jac_sparsity=pattern.tocsr(),
-        loss=loss,
-        f_scale=f_scale,
-        x_scale="jac",
-        method="trf",
-        tr_solver="lsmr",
-        # inexact trust-region steps: a few hundred LSMR iterations are enough for the
-        # step direction and keep each iteration cheap on 10^4 points
-        tr_options={"maxiter": 200},
-        max_nfev=max_nfev,
-        xtol=1e-10,
-        ftol=1e-8,
-    )
-    poses, intr, X = unpack(sol.x)
-    out = []
-    for v, c in enumerate(cams):
-        K = np.array([[intr[v, 0], 0, intr[v, 2]], [0, intr[v, 1], intr[v, 3]], [0, 0, 1.0]])
-        K[0, 1] = c.K[0, 1]
-        dist = c.dist.copy()
-        if v in intr_free:
-            dist = np.zeros(max(c.dist.size, 4))
-            dist[: c.dist.size] = c.dist
-            dist[:2] = intr[v, 4:6]
-        R = cv2.Rodrigues(poses[v, :3])[0]
-        out.append(Camera(c.name, K, dist, R, poses[v, 3:], c.width, c.height, c.model))
-    return BundleResult(tuple(out), X, before, errors(sol.x), view)
+    return residuals, jacobian, x0, unpack, xy, sw, intr_free
 
 
 def reprojection_errors(

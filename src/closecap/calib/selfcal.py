@@ -191,9 +191,14 @@ def tracklets(xy: np.ndarray, conf: np.ndarray, ratio: float = 0.5) -> np.ndarra
     return labels
 
 
-def _essential(pa, pb, thr, iters=300) -> list[np.ndarray]:
+def _essential(pa, pb, thr, iters=300, rng=None, most=400) -> list[np.ndarray]:
+    """5-point RANSAC essential matrices of normalised correspondences; at most ``most``
+    of them (a random subset) are used, which keeps a hypothesis cheap."""
     if len(pa) < 10:
         return []
+    if len(pa) > most:
+        pick = (rng or np.random.default_rng(0)).choice(len(pa), most, replace=False)
+        pa, pb = pa[pick], pb[pick]
     E, _ = cv2.findEssentialMat(pa, pb, np.eye(3), cv2.RANSAC, 0.999, thr, maxIters=iters)
     return [] if E is None else list(E.reshape(-1, 3, 3))
 
@@ -206,7 +211,7 @@ def match_pair(
     thr: float,
     rng: np.random.Generator,
     xy: np.ndarray,
-    random_hypotheses: int = 100,
+    random_hypotheses: int = 40,
     max_tracklets: int = 5,
 ) -> PairMatch | None:
     """Correspondence of people between views i and j (see the module docstring).
@@ -245,7 +250,7 @@ def match_pair(
         for x, y in g:
             sel |= (la == x) & (lb == y)
         if sel.sum() >= 3:
-            hyps += _essential(xa[sel][m[sel]], xb[sel][m[sel]], thr)
+            hyps += _essential(xa[sel][m[sel]], xb[sel][m[sel]], thr, rng=rng)
     frames = np.unique(f)
     for _ in range(random_hypotheses if len(frames) >= 2 else 0):
         f1, f2 = rng.choice(frames, 2, replace=False)
@@ -265,7 +270,7 @@ def match_pair(
         _, inl, keep = _score(E, f, a, b, xa, xb, m, thr, P, cell)
         refit = [
             e
-            for e in _essential(xa[keep][m[keep]], xb[keep][m[keep]], thr, 1000)
+            for e in _essential(xa[keep][m[keep]], xb[keep][m[keep]], thr, 1000, rng, 2000)
             if _score(e, f, a, b, xa, xb, m, thr, P, cell)[0] > best
         ]
         if not refit:

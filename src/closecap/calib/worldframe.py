@@ -11,10 +11,9 @@ Conventions of :mod:`closecap.cameras`; points are COCO23 keypoints.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
-
-import warnings
 
 import numpy as np
 
