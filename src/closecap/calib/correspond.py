@@ -220,10 +220,11 @@ def match_pair(
 
     ta, tb = longest(la), longest(lb)
     singles = [(x, y) for x in ta for y in tb]
+    top = [(x, y) for x in ta[:3] for y in tb[:3]]  # pairs of pairs: the 3 longest each
     groups = [[s] for s in singles] + [
         [s1, s2]
-        for k, s1 in enumerate(singles)
-        for s2 in singles[k + 1 :]
+        for k, s1 in enumerate(top)
+        for s2 in top[k + 1 :]
         if s1[0] != s2[0] and s1[1] != s2[1]
     ]
     for g in groups:
@@ -231,9 +232,15 @@ def match_pair(
         for x, y in g:
             sel |= (la == x) & (lb == y)
         if sel.sum() >= 3:
-            hyps += _essential(xa[sel][m[sel]], xb[sel][m[sel]], thr, rng=rng)
+            hyps += _essential(xa[sel][m[sel]], xb[sel][m[sel]], thr, 100, rng)
     frames = np.unique(f)
-    for _ in range(random_hypotheses if len(frames) >= 2 else 0):
+    # Random person pairs of two frames when the views have few long tracklets (people
+    # crossing often, or detections that come and go).
+    long_enough = min(
+        sum((la == x).sum() >= 20 for x in ta), sum((lb == y).sum() >= 20 for y in tb)
+    )
+    n_random = random_hypotheses if long_enough < 2 else random_hypotheses // 4
+    for _ in range(n_random if len(frames) >= 2 else 0):
         f1, f2 = rng.choice(frames, 2, replace=False)
         ks = [rng.choice(np.flatnonzero(f == f1)), rng.choice(np.flatnonzero(f == f2))]
         hyps += _essential(

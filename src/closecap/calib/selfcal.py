@@ -118,7 +118,7 @@ def self_calibrate(
     cams: Sequence[Camera],
     obs: Observations,
     thr_px: float | None = None,
-    f_scale: float = 4.0,
+    f_scale: float = 2.0,
     refine_intrinsics: bool = False,
     seed: int = 0,
     drop_unmatched: bool = False,
@@ -229,18 +229,14 @@ def self_calibrate(
         registered.append(v)
         X = _triangulate(work, pts, registered, thr_px)
     views = sorted(registered)
-    ba = _adjust(work, pts, X, views, best.i, f_scale, refine_intrinsics, thr_px)
-    final = list(cams)
-    for k, v in enumerate(views):
-        final[v] = ba.cameras[k]
-    Xf = _triangulate(final, pts, views, thr_px)
-    F_, Q, _ = people.shape
-    return SelfCalibration(
-        tuple(final[v] for v in views),
-        Xf.reshape(F_, Q, K, 3),
-        people[:, :, views],
-        tuple(pairs),
-        ba,
+    # a wider robust scale first: the chained initial poses can be several degrees off
+    ba = _adjust(work, pts, X, views, best.i, max(8.0, 2 * f_scale), False, thr_px)
+    # Pair the people again with the adjusted rig's own epipolar geometry (the first
+    # pairing came from noisy pairwise estimates) and adjust once more from there.
+    first = [ba.cameras[k] for k in range(len(views))]
+    sub = Observations(tuple(names[v] for v in views), obs.xy[views], obs.conf[views])
+    return refine_calibration(
+        first, sub, thr_px, f_scale, refine_intrinsics, hold=views.index(best.i)
     )
 
 
@@ -300,8 +296,9 @@ def refine_calibration(
     cams: Sequence[Camera],
     obs: Observations,
     thr_px: float = 25.0,
-    f_scale: float = 4.0,
+    f_scale: float = 2.0,
     refine_intrinsics: bool = False,
+    hold: int | None = None,
 ) -> SelfCalibration:
     """Bundle adjustment of an existing calibration to the people in ``obs``.
 
@@ -309,6 +306,7 @@ def refine_calibration(
     linked, triangulated and adjusted with every camera free; the result is brought back
     onto the input's world frame by the similarity that best maps the adjusted camera
     centres onto the input ones (with fewer than three cameras the first camera is held).
+    hold: instead, keep this camera's pose fixed (no similarity).
     """
     V = len(cams)
     n = normalized(cams, obs)
@@ -338,9 +336,11 @@ def refine_calibration(
     pts = _gather(people, obs, range(V))
     views = list(range(V))
     X = _triangulate(list(cams), pts, views, thr_px)
-    ba = _adjust(list(cams), pts, X, views, 0, f_scale, refine_intrinsics, thr_px, free_all=V >= 3)
+    free_all = hold is None and V >= 3
+    ref = 0 if hold is None else hold
+    ba = _adjust(list(cams), pts, X, views, ref, f_scale, refine_intrinsics, thr_px, free_all)
     adjusted = list(ba.cameras)
-    if V >= 3:
+    if free_all:
         adjusted = _align_to(adjusted, cams)
     Xf = _triangulate(adjusted, pts, views, thr_px)
     return SelfCalibration(
