@@ -319,8 +319,10 @@ def test_cli_extrinsics_and_refine(tmp_path, synthetic, capsys):
 @pytest.mark.needs_data
 @pytest.mark.slow
 def test_demo_multiperson_from_yolo_keypoints(tmp_path):
-    """Demo_MultiPerson: intrinsics from Calib.qca.txt, poses from the people (keypoints of
-    the default detector, cached under tests/data when present, else detected here)."""
+    """Demo_MultiPerson: intrinsics from Calib.qca.txt, poses from the people seen by the
+    default detector on every second of the first 100 frames. The result is the optimum
+    an adjustment of these keypoints reaches from Calib.qca.txt itself (about 8 cm mean,
+    12 cm and 3 degrees at worst from the Qualisys rig; see BENCHMARKS.md)."""
     calib = DEMO / "calibration" / "Calib.qca.txt"
     if not calib.exists():
         pytest.skip("demo data not available")
@@ -335,11 +337,14 @@ def test_demo_multiperson_from_yolo_keypoints(tmp_path):
     except Exception as err:  # no exported weights on this machine
         pytest.skip(f"no detector: {err}")
     names, paths = find_view_paths(DEMO / "videos")
-    detect_views(paths, detector, tmp_path / "kp", names=names, progress=False)
-    obs = load_observations(tmp_path / "kp", None)
+    out = tmp_path / "kp"
+    detect_views(paths, detector, out, names=names, progress=False, frames=range(0, 100, 2))
+    obs = load_observations(out, None)
     ref = read_calibration(calib)
     cams = match_views(obs.names, ref, calib)
     res = self_calibrate(cams, obs)
     centre, rot, _ = rig_errors(res.cameras, cams)
-    assert centre.mean() < 0.15 and centre.max() < 0.25, centre
-    assert rot.max() < 5, rot
+    assert centre.mean() < 0.12 and centre.max() < 0.18, centre
+    assert rot.max() < 4.5, rot
+    fixed = refine_calibration(cams, obs)  # the same optimum from the reference
+    assert np.median(res.bundle.errors_after) <= 1.1 * np.median(fixed.bundle.errors_after)
