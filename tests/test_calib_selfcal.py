@@ -222,6 +222,20 @@ def test_refine_moves_a_shifted_camera_back(synthetic):
     assert np.median(res.bundle.errors_after) < np.median(res.bundle.errors_before)
 
 
+@pytest.mark.slow
+def test_refine_intrinsics_corrects_a_focal_length(synthetic):
+    cams, X, obs = synthetic
+    wrong = list(cams)
+    c = cams[1]
+    K = c.K.copy()
+    K[:2, :2] *= 1.04
+    wrong[1] = Camera(c.name, K, c.dist, c.R, c.t, c.width, c.height)
+    res = refine_calibration(wrong, obs, thr_px=20.0, refine_intrinsics=True)
+    assert abs(res.cameras[1].K[0, 0] / c.K[0, 0] - 1) < 0.01
+    centre, rot, _ = rig_errors(res.cameras, cams)
+    assert centre.max() < 0.02
+
+
 def test_too_few_frames(synthetic):
     cams, X, obs = synthetic
     short = Observations(obs.names, obs.xy[:, :5], obs.conf[:, :5])
