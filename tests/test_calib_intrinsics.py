@@ -24,6 +24,7 @@ DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 DEMO = DATA / "pose2sim" / "Demo_SinglePerson" / "calibration"
 
 W, H = 640, 480
+H_IMG = H
 K_TRUE = np.array([[610.0, 0, 331.0], [0, 607.0, 236.0], [0, 0, 1]])
 DIST_TRUE = np.array([-0.12, 0.05, 0.001, -0.0015, 0.0])
 BOARD = "checkerboard:7x5:30"
@@ -133,6 +134,37 @@ def test_synthetic_fisheye():
     assert res.camera.model == "fisheye" and res.camera.dist.shape == (4,)
     assert res.rms < 0.3
     assert abs(res.camera.K[0, 0] / 330.0 - 1) < 0.02
+
+
+def test_synthetic_charuco():
+    """ChArUco views: OpenCV's board image warped by the homography K [r1 r2 t] of each
+    pose (a pinhole camera without distortion)."""
+    board = parse_board("charuco:7x5:40:30")
+    aruco = cv2.aruco
+    dictionary = aruco.getPredefinedDictionary(aruco.DICT_4X4_50)
+    cb = aruco.CharucoBoard((7, 5), 0.04, 0.03, dictionary)
+    px_per_m = 2000.0
+    tex = cb.generateImage((560, 400), marginSize=0)  # 0.28 x 0.20 m at 2000 px/m
+    A = np.diag([1 / px_per_m, 1 / px_per_m, 1.0])  # texture pixel -> board metres
+    K = np.array([[600.0, 0, 318.0], [0, 600.0, 243.0], [0, 0, 1]])
+    images = []
+    for i, (r, t) in enumerate(poses(10, seed=7)):
+        R = cv2.Rodrigues(r)[0]
+        H = K @ np.column_stack([R[:, 0], R[:, 1], t]) @ A
+        img = cv2.warpPerspective(tex, H, (W, H_IMG), borderValue=255)
+        images.append((f"c{i}", img))
+    res = calibrate_views(images, board, "charuco", max_views=40)
+    assert res.rms < 0.5
+    assert abs(res.camera.K[0, 0] / 600.0 - 1) < 0.02
+    # the corners of ChArUco id order match the board's object points
+    found = detect_board(images[0][1], board)
+    R = cv2.Rodrigues(poses(10, seed=7)[0][0])[0]
+    truth, _ = cv2.projectPoints(
+        np.asarray(cb.getChessboardCorners()), R, poses(10, seed=7)[0][1], K, None
+    )
+    ok = np.isfinite(found[:, 0])
+    assert ok.sum() >= 6
+    assert np.abs(found[ok] - truth.reshape(-1, 2)[ok]).max() < 1.0
 
 
 def test_no_board_is_one_clear_error():
