@@ -5,7 +5,8 @@
 2. Extrinsics from the people of Demo_MultiPerson (100 frames, 4 views, YOLO11n-pose
    keypoints; intrinsics from Calib.qca.txt), and of Demo_SinglePerson's videos: camera
    centres and orientations after a similarity alignment to Calib.qca.txt; the scale with
-   the default height and with the people's heights as measured in Calib.qca.txt's frame;
+   the default height and with the people's median height as measured in Calib.qca.txt's
+   frame (so that the scale error is the rig's, not the height guess's);
    the bundle adjustment started at Calib.qca.txt itself (the floor set by the keypoints).
 3. Synthetic scenes (procedural pair, detector-like noise of closecap.eval.noise) on ring
    rigs of 4, 8 and 12 cameras.
@@ -34,7 +35,12 @@ from closecap.calib import read_calibration
 from closecap.calib.intrinsics import calibrate_views, parse_board
 from closecap.calib.selfcal import refine_calibration, self_calibrate
 from closecap.calib.worldframe import to_world
-from closecap.commands.calibrate import body_proportions, load_observations, match_views
+from closecap.commands.calibrate import (
+    body_proportions,
+    load_observations,
+    match_views,
+    one_blas_thread,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data" / "pose2sim"
@@ -121,9 +127,10 @@ def demo_rows(demo: str, cache: Path, body) -> list[str]:
         f"{100 * ce.max():.1f} | {ro.max():.2f} | - | {np.median(fix.bundle.errors_before):.1f} "
         f"-> {np.median(fix.bundle.errors_after):.1f} | {wall:.1f} ({cput:.1f}) |"
     )
-    # the people's heights measured in the reference frame (its adjusted points)
+    # the people's median height measured in the reference frame (its adjusted points,
+    # metres): given as --person-height, the scale error is then the rig's own
     _, _, ref_frame = to_world(list(fix.cameras), fix.points, body, None)
-    heights = [h / ref_frame.scale for h in ref_frame.heights[:2]]
+    heights = [body.height / ref_frame.scale]
     w0, c0 = time.perf_counter(), cpu()
     res = self_calibrate(ref, obs)
     wall, cput = time.perf_counter() - w0, cpu() - c0
@@ -183,6 +190,11 @@ def main() -> None:
     ap.add_argument("--skip-synthetic", action="store_true")
     ap.add_argument("--frames", type=int, default=100, help="synthetic frames (default 100)")
     args = ap.parse_args()
+    with one_blas_thread():  # as the commands run it
+        run(args)
+
+
+def run(args) -> None:
     load0 = " ".join(f"{v:.1f}" for v in os.getloadavg())
     body = body_proportions()
     lines = [

@@ -18,6 +18,8 @@ a folder or ``intri.yml``: EasyMocap), atomically: an error leaves no partial fi
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
 import logging
 import os
 import tempfile
@@ -144,6 +146,42 @@ def add_calibrate_commands(sub) -> None:
         help="also adjust each camera's focal length and k1, k2",
     )
     r.set_defaults(func=run_refine)
+
+
+@contextlib.contextmanager
+def one_blas_thread():
+    """Run the block with OpenBLAS (NumPy's and SciPy's bundled copies) on one thread.
+
+    The self-calibration does many small matrix products and vector reductions; on a
+    shared machine OpenBLAS's thread pool made it ~7x more CPU-hungry (71 s against 9.6 s
+    of CPU for the 4-camera demo). Linux only (the libraries are found in
+    /proc/self/maps, as threadpoolctl does); elsewhere, or without OpenBLAS, a no-op.
+    """
+    handles = []
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = {line.split()[-1] for line in fh if "openblas" in line.lower()}
+    except OSError:
+        paths = set()
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for suffix in ("", "64_"):
+            get = getattr(lib, f"scipy_openblas_get_num_threads{suffix}", None)
+            put = getattr(lib, f"scipy_openblas_set_num_threads{suffix}", None)
+            get = get or getattr(lib, f"openblas_get_num_threads{suffix}", None)
+            put = put or getattr(lib, f"openblas_set_num_threads{suffix}", None)
+            if get is not None and put is not None:
+                handles.append((put, int(get())))
+                put(1)
+                break
+    try:
+        yield
+    finally:
+        for put, n in handles:
+            put(n)
 
 
 def _board(text: str):
@@ -498,7 +536,6 @@ def rig_report(cams, bundle, views) -> str:
 
 
 def run_extrinsics(args) -> int:
-    import contextlib
     import time
 
     from closecap.calib.selfcal import self_calibrate
@@ -514,13 +551,14 @@ def run_extrinsics(args) -> int:
     cams = match_views(obs.names, intr, args.intrinsics)
     body = body_proportions()
     t0 = time.perf_counter()
-    res = self_calibrate(
-        cams,
-        obs,
-        thr_px=_threshold(args, cams),
-        refine_intrinsics=args.refine_intrinsics,
-        drop_unmatched=args.drop_unmatched,
-    )
+    with one_blas_thread():
+        res = self_calibrate(
+            cams,
+            obs,
+            thr_px=_threshold(args, cams),
+            refine_intrinsics=args.refine_intrinsics,
+            drop_unmatched=args.drop_unmatched,
+        )
     world, _, frame = to_world(res.cameras, res.points, body, args.person_height)
     written = write_calibration_atomic(world, out)
     F = obs.conf.shape[1]
@@ -536,7 +574,6 @@ def run_extrinsics(args) -> int:
 
 
 def run_refine(args) -> int:
-    import contextlib
     import time
 
     from closecap.calib.selfcal import refine_calibration
@@ -550,9 +587,10 @@ def run_refine(args) -> int:
         obs = load_observations(root, frames)
     cams = match_views(obs.names, calib, args.calib)
     t0 = time.perf_counter()
-    res = refine_calibration(
-        cams, obs, thr_px=_threshold(args, cams), refine_intrinsics=args.refine_intrinsics
-    )
+    with one_blas_thread():
+        res = refine_calibration(
+            cams, obs, thr_px=_threshold(args, cams), refine_intrinsics=args.refine_intrinsics
+        )
     written = write_calibration_atomic(list(res.cameras), out)
     print(f"refined {len(cams)} cameras in {time.perf_counter() - t0:.1f} s")
     print(
