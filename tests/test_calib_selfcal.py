@@ -362,3 +362,23 @@ def test_demo_multiperson_from_yolo_keypoints(tmp_path):
     assert rot.max() < 4.5, rot
     fixed = refine_calibration(cams, obs)  # the same optimum from the reference
     assert np.median(res.bundle.errors_after) <= 1.1 * np.median(fixed.bundle.errors_after)
+
+
+def test_one_blas_thread_sets_and_restores():
+    import ctypes
+
+    from closecap.commands.calibrate import one_blas_thread
+
+    libs = set()
+    with open("/proc/self/maps") as fh:
+        libs = {line.split()[-1] for line in fh if "openblas64_" in line.lower()}
+    if not libs:
+        pytest.skip("NumPy without a bundled OpenBLAS here")
+    get = getattr(ctypes.CDLL(sorted(libs)[0]), "scipy_openblas_get_num_threads64_", None)
+    if get is None:
+        pytest.skip("unknown OpenBLAS build")
+    before = get()
+    with one_blas_thread():
+        assert get() == 1
+        assert np.allclose(np.eye(3) @ np.ones(3), 1)
+    assert get() == before
