@@ -1,0 +1,367 @@
+"""Camera poses from the people in the scene (no board): initial poses from the people
+matched across views (:mod:`closecap.calib.correspond`), then one global bundle
+adjustment (:mod:`closecap.calib.bundle`); and the same adjustment started from an
+existing calibration.
+
+:func:`self_calibrate`: the pair of views with the most matched keypoints gives two poses
+(``cv2.recoverPose``); the other views are registered by PnP (RANSAC, then iterative) on
+the keypoints triangulated so far, the view seeing most of them first; then all cameras and
+keypoints are adjusted together (robust loss, detector confidences as weights), a second
+time without the observations beyond 3x the threshold. The result is in the frame of the
+first camera of the best pair, with an arbitrary scale; :mod:`closecap.calib.worldframe`
+places it on the floor in metres.
+
+:func:`refine_calibration`: people paired with the calibration's own epipolar geometry,
+the same adjustment, the result brought back onto the input's world frame.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from closecap.calib.bundle import BundleResult, bundle_adjust, reprojection_errors
+from closecap.calib.correspond import (
+    MIN_CONF,
+    MIN_PAIR_POINTS,
+    Observations,
+    PairMatch,
+    _candidates,
+    _score,
+    link_people,
+    match_pair,
+    normalized,
+    tracklets,
+)
+from closecap.cameras import Camera, project, triangulate, undistort_pixels
+from closecap.errors import InputError
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "Observations",
+    "PairMatch",
+    "SelfCalibration",
+    "match_pair",
+    "link_people",
+    "tracklets",
+    "self_calibrate",
+    "refine_calibration",
+]
+
+MIN_FRAMES = 10  # frames with people in at least two views
+MIN_PNP_POINTS = 30  # 3D-2D keypoints to register a view
+
+
+@dataclass(frozen=True)
+class SelfCalibration:
+    """cameras: the adjusted cameras (arbitrary world frame and scale).
+    points: (F, Q, K, 3) triangulated keypoints of the linked people (NaN: none).
+    people: (F, Q, V) person index per view (-1 absent), as :func:`link_people`.
+    pairs: the view pairs that were matched. bundle: the final adjustment.
+    """
+
+    cameras: tuple[Camera, ...]
+    points: np.ndarray
+    people: np.ndarray
+    pairs: tuple[PairMatch, ...]
+    bundle: BundleResult
+
+
+def _gather(people, obs: Observations, views: Sequence[int]):
+    """(V, N, 3) pixel+conf observations of keypoints (N = F*Q*K) restricted to views."""
+    F, Q, V = people.shape
+    K = obs.conf.shape[-1]
+    pts = np.zeros((V, F * Q * K, 3))
+    for v in views:
+        idx = people[:, :, v]
+        ok = idx >= 0
+        xy = np.zeros((F, Q, K, 2))
+        c = np.zeros((F, Q, K))
+        fr = np.broadcast_to(np.arange(F)[:, None], idx.shape)
+        xy[ok] = obs.xy[v][fr[ok], idx[ok]]
+        c[ok] = obs.conf[v][fr[ok], idx[ok]]
+        c[c < MIN_CONF] = 0
+        pts[v, :, :2] = xy.reshape(-1, 2)
+        pts[v, :, 2] = c.reshape(-1)
+    return pts
+
+
+def _triangulate(cams, pts, views, thr_px):
+    X = np.full((pts.shape[1], 3), np.nan)
+    sub = [cams[v] for v in views]
+    p2 = pts[list(views)].copy()
+    ok = (p2[..., 2] > 0).sum(0) >= 2
+    if ok.any():
+        q = triangulate(sub, p2[:, ok])
+        Xo = q[:, :3]
+        good = q[:, 3] > 0
+        err = np.stack(
+            [np.linalg.norm(project(c, Xo) - p2[k, ok, :2], axis=1) for k, c in enumerate(sub)]
+        )
+        err[p2[:, ok, 2] <= 0] = 0
+        good &= np.nan_to_num(err, nan=1e9).max(0) < 4 * thr_px
+        Xo[~good] = np.nan
+        X[ok] = Xo
+    return X
+
+
+def _pose(c: Camera, R, t) -> Camera:
+    return Camera(c.name, c.K, c.dist, R, np.asarray(t).ravel(), c.width, c.height, c.model)
+
+
+def self_calibrate(
+    cams: Sequence[Camera],
+    obs: Observations,
+    thr_px: float | None = None,
+    f_scale: float = 2.0,
+    refine_intrinsics: bool = False,
+    seed: int = 0,
+    drop_unmatched: bool = False,
+) -> SelfCalibration:
+    """Poses of ``cams`` (intrinsics used as given) from the people in ``obs``.
+
+    thr_px: epipolar / reprojection inlier threshold, pixels (default 1.2 % of the
+    image diagonal, which admits the few-percent biases of 2D detectors). f_scale: the robust
+    loss's scale in pixels. drop_unmatched: leave out (with a warning) a camera that
+    shares no people with the others instead of raising InputError.
+    Raises InputError for too few frames, a camera that never sees anyone together
+    with another camera, or degenerate motion.
+    """
+    V, F, P, K = obs.conf.shape
+    names = obs.names
+    if thr_px is None:
+        thr_px = 0.012 * float(np.mean([np.hypot(c.width, c.height) for c in cams]))
+    seen = (obs.conf > MIN_CONF).sum(-1) >= 8  # (V, F, P)
+    for v in range(V):
+        if not seen[v].any():
+            raise InputError(
+                f"camera '{names[v]}' sees no person in any frame",
+                fix="check its keypoints, or leave the camera out",
+            )
+    both = (seen.any(-1).sum(0) >= 2).sum()
+    if both < MIN_FRAMES:
+        raise InputError(
+            f"only {both} frames have people in two or more views; extrinsics need at "
+            f"least {MIN_FRAMES} (better 100 or more, people moving across the space)",
+            fix="give more frames (--frames) with people seen by several cameras",
+        )
+    rng = np.random.default_rng(seed)
+    n = normalized(cams, obs)
+    focal = np.mean([np.sqrt(c.K[0, 0] * c.K[1, 1]) for c in cams])
+    thr = thr_px / focal
+    pairs = []
+    for i in range(V):
+        for j in range(i + 1, V):
+            pm = match_pair(n, obs.conf, i, j, thr, rng, obs.xy)
+            if pm is not None:
+                pairs.append(pm)
+                log.info(
+                    "pair %s-%s: %d keypoints in %d person pairs",
+                    names[i],
+                    names[j],
+                    pm.inliers,
+                    len(pm.matches),
+                )
+    connected = {v for p in pairs for v in (p.i, p.j)}
+    lonely = [v for v in range(V) if v not in connected]
+    if not pairs:
+        raise InputError(
+            "no two cameras see the same people consistently",
+            fix="check that the videos are synchronised and show the same people",
+        )
+    if lonely and not drop_unmatched:
+        raise InputError(
+            f"camera(s) {', '.join(names[v] for v in lonely)} never see anyone together "
+            "with another camera",
+            fix="check that camera's video and synchronisation, or leave it out (--drop-unmatched)",
+        )
+    for v in lonely:
+        log.warning("camera %s shares no people with the others: left out", names[v])
+    people = link_people(pairs, V, F, P)
+    pts = _gather(people, obs, range(V))
+    best = max(pairs, key=lambda p: p.inliers)
+    work = list(cams)
+    work[best.i] = _pose(cams[best.i], np.eye(3), np.zeros(3))
+    work[best.j] = _pose(cams[best.j], best.R, best.t)
+    registered = [best.i, best.j]
+    X = _triangulate(work, pts, registered, thr_px)
+    _check_spread(X)
+    while True:
+        left = [v for v in range(V) if v not in registered and v not in lonely]
+        if not left:
+            break
+        counts = {v: int((np.isfinite(X[:, 0]) & (pts[v, :, 2] > 0)).sum()) for v in left}
+        v = max(counts, key=counts.get)
+        sel = np.isfinite(X[:, 0]) & (pts[v, :, 2] > 0)
+        if counts[v] < MIN_PNP_POINTS:
+            msg = f"camera '{names[v]}' shares only {counts[v]} keypoints with the others"
+            if not drop_unmatched:
+                raise InputError(
+                    msg, fix=f"{MIN_PNP_POINTS} are needed; check the camera, or --drop-unmatched"
+                )
+            log.warning("%s: left out", msg)
+            lonely.append(v)
+            continue
+        c = cams[v]
+        ideal = undistort_pixels(c, pts[v, sel, :2])
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            X[sel],
+            ideal,
+            c.K,
+            None,
+            reprojectionError=thr_px,
+            iterationsCount=500,
+            flags=cv2.SOLVEPNP_EPNP,
+        )
+        if not ok or inl is None or len(inl) < MIN_PNP_POINTS:
+            raise InputError(
+                f"camera '{names[v]}' could not be placed from the people it sees",
+                fix="check its intrinsics and that its video is synchronised",
+            )
+        idx = inl.ravel()
+        _, rvec, tvec = cv2.solvePnP(X[sel][idx], ideal[idx], c.K, None, rvec, tvec, True)
+        work[v] = _pose(c, cv2.Rodrigues(rvec)[0], tvec)
+        registered.append(v)
+        X = _triangulate(work, pts, registered, thr_px)
+    views = sorted(registered)
+    # a wider robust scale first: the chained initial poses can be several degrees off
+    ba = _adjust(work, pts, X, views, best.i, max(8.0, 2 * f_scale), False, thr_px)
+    # Pair the people again with the adjusted rig's own epipolar geometry (the first
+    # pairing came from noisy pairwise estimates) and adjust once more from there.
+    first = [ba.cameras[k] for k in range(len(views))]
+    sub = Observations(tuple(names[v] for v in views), obs.xy[views], obs.conf[views])
+    return refine_calibration(
+        first, sub, thr_px, f_scale, refine_intrinsics, hold=views.index(best.i)
+    )
+
+
+def _check_spread(X: np.ndarray) -> None:
+    Xf = X[np.isfinite(X[:, 0])]
+    if len(Xf) < MIN_PAIR_POINTS:
+        raise InputError(
+            f"only {len(Xf)} keypoints could be triangulated; at least {MIN_PAIR_POINTS} needed",
+            fix="give more frames with people seen by several cameras",
+        )
+    s = np.linalg.svd(Xf - Xf.mean(0), compute_uv=False)
+    if s[1] < 0.05 * s[0] or s[2] < 0.02 * s[0]:
+        raise InputError(
+            "degenerate motion: the keypoints lie near one "
+            + ("line" if s[1] < 0.05 * s[0] else "plane"),
+            fix="film people moving through the whole space, standing upright",
+        )
+
+
+def _adjust(work, pts, X, views, ref, f_scale, refine, thr_px, free_all=False) -> BundleResult:
+    """Global adjustment of the registered views' poses and the finite points; two
+    rounds, the second without observations beyond 3x the threshold."""
+    finite = np.flatnonzero(np.isfinite(X[:, 0]))
+    remap = -np.ones(len(X), dtype=np.intp)
+    remap[finite] = np.arange(len(finite))
+    vv, pp = [], []
+    for k, v in enumerate(views):
+        sel = finite[pts[v, finite, 2] > 0]
+        vv.append(np.full(len(sel), k))
+        pp.append(sel)
+    view = np.concatenate(vv)
+    pidx = np.concatenate(pp)
+    xy = pts[np.asarray(views)[view], pidx, :2]
+    w = pts[np.asarray(views)[view], pidx, 2]
+    cams = [work[v] for v in views]
+    fixed = () if free_all else (views.index(ref),)
+    res = bundle_adjust(cams, view, remap[pidx], xy, X[finite], w, fixed, False, "soft_l1", f_scale)
+    keep = res.errors_after < 3 * thr_px
+    res2 = bundle_adjust(
+        list(res.cameras),
+        view[keep],
+        remap[pidx][keep],
+        xy[keep],
+        res.points,
+        w[keep],
+        fixed,
+        refine,
+        "soft_l1",
+        f_scale,
+        max_nfev=100,
+    )
+    after = reprojection_errors(res2.cameras, view, remap[pidx], xy, res2.points)
+    return BundleResult(res2.cameras, res2.points, res.errors_before, after, view)
+
+
+def refine_calibration(
+    cams: Sequence[Camera],
+    obs: Observations,
+    thr_px: float = 25.0,
+    f_scale: float = 2.0,
+    refine_intrinsics: bool = False,
+    hold: int | None = None,
+) -> SelfCalibration:
+    """Bundle adjustment of an existing calibration to the people in ``obs``.
+
+    People are paired across views with the calibration's own epipolar geometry, then
+    linked, triangulated and adjusted with every camera free; the result is brought back
+    onto the input's world frame by the similarity that best maps the adjusted camera
+    centres onto the input ones (with fewer than three cameras the first camera is held).
+    hold: instead, keep this camera's pose fixed (no similarity).
+    """
+    V = len(cams)
+    n = normalized(cams, obs)
+    _, F, P, _ = obs.conf.shape
+    focal = np.mean([np.sqrt(c.K[0, 0] * c.K[1, 1]) for c in cams])
+    thr = thr_px / focal
+    pairs = []
+    for i in range(V):
+        for j in range(i + 1, V):
+            R = cams[j].R @ cams[i].R.T
+            t = cams[j].t - R @ cams[i].t
+            E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ R
+            f, a, b, xa, xb, m = _candidates(n[i], obs.conf[i], n[j], obs.conf[j])
+            if len(f) == 0:
+                continue
+            sc, _, keep = _score(E, f, a, b, xa, xb, m, thr, P, thr)
+            if keep.size:
+                rows = np.stack([f[keep], a[keep], b[keep]], 1)
+                pairs.append(PairMatch(i, j, E, R, t, rows, int(sc)))
+    if not pairs:
+        raise InputError(
+            "no person is seen consistently by two cameras with this calibration",
+            fix="check that the calibration belongs to these cameras and that the videos "
+            "are synchronised",
+        )
+    people = link_people(pairs, V, F, P)
+    pts = _gather(people, obs, range(V))
+    views = list(range(V))
+    X = _triangulate(list(cams), pts, views, thr_px)
+    free_all = hold is None and V >= 3
+    ref = 0 if hold is None else hold
+    ba = _adjust(list(cams), pts, X, views, ref, f_scale, refine_intrinsics, thr_px, free_all)
+    adjusted = list(ba.cameras)
+    if free_all:
+        adjusted = _align_to(adjusted, cams)
+    Xf = _triangulate(adjusted, pts, views, thr_px)
+    return SelfCalibration(
+        tuple(adjusted), Xf.reshape(F, -1, obs.conf.shape[-1], 3), people, tuple(pairs), ba
+    )
+
+
+def _align_to(cams: Sequence[Camera], ref: Sequence[Camera]) -> list[Camera]:
+    """cams moved by the similarity taking their centres closest to ref's centres."""
+    A = np.array([c.center for c in cams])
+    B = np.array([c.center for c in ref])
+    ma, mb = A.mean(0), B.mean(0)
+    U, S, Vt = np.linalg.svd((B - mb).T @ (A - ma))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    Rs = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / np.sum((A - ma) ** 2))
+    tr = mb - s * Rs @ ma
+    out = []
+    for c in cams:
+        # X_new = s Rs X + tr  =>  x_cam ~ R Rs^T (X_new - tr) / s
+        R = c.R @ Rs.T
+        t = s * c.t - R @ tr
+        out.append(Camera(c.name, c.K, c.dist, R, t, c.width, c.height, c.model))
+    return out
