@@ -152,19 +152,25 @@ def test_paper_tracker_labels_views_and_frames_consistently(mode):
     assert all(len(f.people) == 2 for f in out)
 
 
-def test_spatial_step_repairs_a_wrong_label_eq6_eq7():
+@pytest.mark.parametrize("matcher", ["parts", "sift"])
+def test_spatial_step_repairs_a_wrong_label_eq6_eq7(matcher):
     frames, images, truth = scene(num_frames=3)
     cams = ring_cameras(3, size=(W, H))
-    tr = SpatioTemporalTracker(
-        cams, TrackConfig(mode="paper", image_scale=1.0, orb_features=800), spatial=True
+    cfg = TrackConfig(  # these flat textures have no 3D geometry: no epipolar band
+        mode="paper",
+        image_scale=1.0,
+        orb_features=800,
+        spatial_matcher=matcher,
+        match_epipolar=None,
     )
+    tr = SpatioTemporalTracker(cams, cfg, spatial=True)
     for f in range(2):
         tr.step(frames[f], images[f])
     good = [[s.detection for s in tr.slots[v]] for v in range(3)]
     tr.slots[1] = tr.slots[1][::-1]  # corrupt view 1's labels
     kps = [np.stack([p.keypoints for p in fv]) for fv in frames[1].views]
     boxes = [np.stack([p.bbox() for p in fv]) for fv in frames[1].views]
-    cross = tr._cross_view(images[1], boxes)
+    cross = tr._cross_view(images[1], kps, boxes)
     tr._spatial(kps, boxes, cross)
     assert tr.relabels >= 1
     assert [[s.detection for s in tr.slots[v]] for v in range(3)] == good

@@ -62,13 +62,23 @@ class TrackConfig:
     keypoint_box_frac: paper Eq. 1, keypoint box side as a fraction of the
         person box size (10%, after PCK).
     orb_features: ORB features detected per image (paper Eq. 1-2).
-    spatial_matcher: "sift" (ratio test) or "orb" for the cross-view box
-        similarity (paper Eq. 5-7; the paper used DeepMatching).
-    ratio_test: Lowe's ratio for the cross-view matcher.
-    match_epipolar: paper mode: drop cross-view feature matches farther than
-        this (normalised units) from their epipolar line, using the calibration
-        (guided matching, standing in for DeepMatching's robustness); None
-        matches on appearance alone, as the paper.
+    spatial_matcher: cross-view evidence of paper Eq. 5-7 (the paper used
+        DeepMatching; :mod:`closecap.track.matching`): "parts" (body-part
+        colour samples on the skeleton; default), "sift" or "asift" (ratio
+        test; ASIFT is affine-simulated SIFT) or "orb" (cross-checked).
+    ratio_test: Lowe's ratio for the SIFT/ASIFT matchers.
+    match_epipolar: paper mode: cross-view evidence counts only where the two
+        points lie within this distance (normalised units) of each other's
+        epipolar lines, using the calibration (guided matching); None matches
+        on appearance alone.
+    part_colour_threshold: "parts" matcher: Lab colour distance (lightness
+        weighted by 1/2, plus half the lightness-spread difference) under which
+        two samples match.
+    part_radius: "parts" matcher: patch radius as a fraction of the person's
+        height in the image.
+    part_min_conf: "parts" matcher: keypoint confidence a sample's keypoints
+        need (occluded keypoints are detected with low confidence and their
+        samples would land on whoever is in front).
     epsilon: paper Eq. 6 verification threshold (0.3).
     carry_frames: paper Eq. 4, frames a lost pose is carried from the previous
         frame with its confidence penalised.
@@ -97,10 +107,13 @@ class TrackConfig:
     volume: tuple[float, float, float, float, float, float] | None = None
     use_appearance: bool = True
     keypoint_box_frac: float = 0.1
-    orb_features: int = 3000
-    spatial_matcher: str = "sift"
+    orb_features: int = 1500
+    spatial_matcher: str = "parts"
     ratio_test: float = 0.8
-    match_epipolar: float | None = None
+    match_epipolar: float | None = 0.06
+    part_colour_threshold: float = 15.0
+    part_radius: float = 0.03
+    part_min_conf: float = 0.3
     epsilon: float = 0.3
     carry_frames: int = 30
     num_people: int | None = None
@@ -111,9 +124,10 @@ class TrackConfig:
             raise InputError(
                 f"unknown tracking mode {self.mode!r}", fix=f"use one of {', '.join(MODES)}"
             )
-        if self.spatial_matcher not in ("sift", "orb"):
+        if self.spatial_matcher not in ("parts", "sift", "asift", "orb"):
             raise InputError(
-                f"unknown spatial matcher {self.spatial_matcher!r}", fix="use 'sift' or 'orb'"
+                f"unknown spatial matcher {self.spatial_matcher!r}",
+                fix="use 'parts', 'sift', 'asift' or 'orb'",
             )
         if self.triangulation not in ("fast", "ransac"):
             raise InputError(

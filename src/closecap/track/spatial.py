@@ -23,7 +23,8 @@ from collections import Counter
 import numpy as np
 
 from closecap import cameras as camlib
-from closecap.track import orb
+from closecap.keypoints import COCO23_FLIP
+from closecap.track import matching, orb
 from closecap.track.config import TrackConfig
 from closecap.track.geometric import RigGeometry, epipolar_costs, flatten_detections
 from closecap.track.hungarian import assign_max_score, assign_min_cost, greedy_max_score
@@ -55,6 +56,7 @@ class SpatioTemporalTracker:
         self.prev_feats: list[orb.Features | None] = [None] * len(self.cams)
         self.relabels = 0  # views relabelled by Eq. 7 (diagnostics)
         self.checks = 0
+        self.F = matching.fundamental_matrices(self.cams)
 
     # ------------------------------------------------------------------ frames
     def step(self, fd: FrameDetections, images=None) -> FrameTracks:
@@ -78,7 +80,7 @@ class SpatioTemporalTracker:
             ]
         cross = None
         if images is not None and (self.slots is None or self.spatial):
-            cross = self._cross_view(images, boxes)
+            cross = self._cross_view(images, kps, boxes)
         if self.slots is None:
             self.slots = self._start(fd, kps, boxes, cross)
         else:
@@ -144,9 +146,9 @@ class SpatioTemporalTracker:
                     for lab in range(Np):
                         s = slots[k][lab]
                         if s.detection >= 0:
-                            score[:, lab] += orb.match_ratio(
-                                *cross.pair(v, k), boxes[v], s.box[None], per="b"
-                            )[:, 0]
+                            score[:, lab] += np.nan_to_num(
+                                cross.ratio(v, k, per="b")[:, s.detection]
+                            )
                 pairs = assign_max_score(score)
             else:
                 cost = np.zeros((counts[v], Np))
@@ -169,19 +171,23 @@ class SpatioTemporalTracker:
         return slots
 
     # ---------------------------------------------------------------- spatial
-    def _cross_view(self, images, boxes) -> _CrossView:
+    def _cross_view(self, images, kps, boxes) -> matching.CrossViewEvidence:
         cfg = self.config
-        feats = [
-            orb.detect_features(
-                images[v], boxes[v], cfg.spatial_matcher, cfg.orb_features, cfg.image_scale
-            )
-            for v in range(len(images))
-        ]
-        ratio = cfg.ratio_test if cfg.spatial_matcher == "sift" else None
-        und = None
-        if cfg.match_epipolar is not None:
-            und = [camlib.undistort_pixels(self.cams[v], f.points) for v, f in enumerate(feats)]
-        return _CrossView(feats, ratio, self.geo, und, cfg.match_epipolar)
+        return matching.frame_evidence(
+            cfg.spatial_matcher,
+            images,
+            kps,
+            boxes,
+            self.cams if cfg.match_epipolar is not None else None,
+            self.F,
+            cfg.match_epipolar,
+            colour_threshold=cfg.part_colour_threshold,
+            radius_frac=cfg.part_radius,
+            scale=cfg.image_scale,
+            nfeatures=cfg.orb_features,
+            ratio_test=cfg.ratio_test,
+            min_conf=max(cfg.part_min_conf, cfg.min_keypoint_conf),
+        )
 
     def _spatial(self, kps, boxes, cross) -> None:
         """Eq. 6 verification and Eq. 7 relabelling, view by view."""
@@ -197,12 +203,9 @@ class SpatioTemporalTracker:
                 for k in range(V):
                     s = self.slots[k][lab]
                     if k != v and s.detection >= 0:
-                        r.append(
-                            orb.match_ratio(
-                                *cross.pair(v, k), self.slots[v][lab].box[None], s.box[None]
-                            )[0, 0]
-                        )
+                        r.append(cross.ratio(v, k)[self.slots[v][lab].detection, s.detection])
                 self.checks += 1
+                r = [x for x in r if np.isfinite(x)]  # views without evidence abstain
                 if r and np.mean(r) < eps:  # K_s = 0
                     ok_all = False
             if ok_all:
@@ -211,17 +214,16 @@ class SpatioTemporalTracker:
             dets = [self.slots[v][lab].detection for lab in live]
             Np = len(self.slots[v])
             score = np.zeros((len(dets), Np))
-            n = np.zeros(Np)
+            n = np.zeros((len(dets), Np))
             for k in range(V):
                 if k == v:
                     continue
                 for p in range(Np):
                     s = self.slots[k][p]
                     if s.detection >= 0:
-                        score[:, p] += orb.match_ratio(
-                            *cross.pair(v, k), boxes[v][dets], s.box[None]
-                        )[:, 0]
-                        n[p] += 1
+                        col = cross.ratio(v, k)[dets, s.detection]
+                        score[:, p] += np.nan_to_num(col)
+                        n[:, p] += np.isfinite(col)
             score = np.where(n > 0, score / np.maximum(n, 1), 0.0)
             old = self.slots[v]
             new = [
@@ -253,6 +255,19 @@ class SpatioTemporalTracker:
                 if s.keypoints is not None:
                     k2[p, v] = s.keypoints
                     di[p, v] = s.detection
+        if self.config.fix_left_right:  # a person seen from behind is often mirrored
+            flip = list(COCO23_FLIP[:K])
+            for p in range(Np):
+                for v in np.flatnonzero(
+                    matching.left_right_flips(
+                        self.cams,
+                        self.F,
+                        k2[p],
+                        self.config.epipolar_clip,
+                        self.config.min_keypoint_conf,
+                    )
+                ):
+                    k2[p, v] = k2[p, v][flip]
         nxy = np.zeros((Np, V, K, 2))
         for v in range(V):
             und = camlib.undistort_pixels(self.cams[v], k2[:, v, :, :2])
@@ -265,47 +280,3 @@ class SpatioTemporalTracker:
             if ((k2[p, :, :, 2] > 0).any(-1)).sum() >= 2:
                 people.append(TrackedPerson(p, di[p], k2[p], X[p]))
         return FrameTracks(frame=frame, people=tuple(people))
-
-
-class _CrossView:
-    """Cross-view features of one frame, matched lazily per view pair.
-
-    With ``max_epipolar`` (normalised units) and the undistorted feature
-    positions, matches farther than that from their epipolar line are dropped
-    (guided matching: a stand-in for DeepMatching's robustness).
-    """
-
-    def __init__(
-        self,
-        feats: list[orb.Features],
-        ratio: float | None,
-        geo=None,
-        undistorted=None,
-        max_epipolar: float | None = None,
-    ):
-        self.feats = feats
-        self.ratio = ratio
-        self.geo = geo
-        self.und = undistorted
-        self.max_epipolar = max_epipolar
-        self._cache: dict[tuple[int, int], np.ndarray] = {}
-
-    def _filter(self, a: int, b: int, m: np.ndarray) -> np.ndarray:
-        if self.max_epipolar is None or self.und is None or len(m) == 0:
-            return m
-        xa = np.c_[self.und[a][m[:, 0]], np.ones(len(m))]
-        xb = np.c_[self.und[b][m[:, 1]], np.ones(len(m))]
-        la = xa @ self.geo.F[a, b].T  # lines in b
-        lb = xb @ self.geo.F[b, a].T  # lines in a
-        db = np.abs((la * xb).sum(1)) / np.linalg.norm(la[:, :2], axis=1) / self.geo.focal[b]
-        da = np.abs((lb * xa).sum(1)) / np.linalg.norm(lb[:, :2], axis=1) / self.geo.focal[a]
-        return m[0.5 * (da + db) < self.max_epipolar]
-
-    def pair(self, a: int, b: int) -> tuple[orb.Features, orb.Features, np.ndarray]:
-        if (a, b) not in self._cache:
-            if (b, a) in self._cache:
-                self._cache[(a, b)] = self._cache[(b, a)][:, ::-1]
-            else:
-                m = orb.match_features(self.feats[a], self.feats[b], self.ratio)
-                self._cache[(a, b)] = self._filter(a, b, m)
-        return self.feats[a], self.feats[b], self._cache[(a, b)]

@@ -1,0 +1,267 @@
+"""The paper's spatio-temporal tracker (``--track-mode paper``) on the real Demo_MultiPerson videos.
+
+Usage::
+
+    closecap detect --videos ../shared/data/pose2sim/Demo_MultiPerson/videos --out /tmp/paper_kp
+    python benchmarks/bench_paper_track.py --detections /tmp/paper_kp            # tracking
+    python benchmarks/bench_paper_track.py --detections /tmp/paper_kp --fit      # + both fits
+    python benchmarks/bench_paper_track.py --detections /tmp/paper_kp --matchers # matcher table
+
+Reference: the default (geometric) tracker on the same detections, whose labels were verified
+on overlays (docs/tracking.md). Printed per paper-mode person:
+
+* identity changes: per view, the frames where the person's detection belongs to a different
+  reference person than on the previous frame it was seen, summed over the 4 views;
+* % right: person-views whose detection is the reference person's (majority mapping);
+* mean 3D distance (mm) to the default mode's keypoints (triangulated keypoints; with
+  ``--fit``, the body-model keypoints of ``--track-mode paper --fit-mode paper`` against those
+  of the default track and fit);
+* tracking time per frame (process time of the tracker, video decoding not counted).
+
+``--matchers``: for every ordered view pair of a few frames, the Eq. 6 ratio (matched evidence
+of a box over its evidence) of the right and of the wrong person pairs, per cross-view matcher
+of :mod:`closecap.track.matching`, with and without the epipolar band.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from _machine import cpu_name  # benchmarks/_machine.py
+
+from closecap.calib import read_calibration
+from closecap.io import find_view_paths, open_views, read_keypoints_dir
+from closecap.track import TrackConfig, matching, track_sequence
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / ".." / "shared" / "data" / "pose2sim" / "Demo_MultiPerson"
+
+
+class TimedImages:
+    """Iterates the views' frames and accumulates the process time spent decoding."""
+
+    def __init__(self, reader, frames: int):
+        self.it = reader.frames(0, frames)
+        self.seconds = 0.0
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        t0 = time.process_time()
+        try:
+            return next(self.it)[1]
+        finally:
+            self.seconds += time.process_time() - t0
+
+
+def load(dets_dir: Path, frames: int):
+    cams = read_calibration(DEMO / "calibration" / "Calib.qca.txt")
+    names = [c.name for c in cams]
+    src = read_keypoints_dir(dets_dir, names)
+    _, paths = find_view_paths(DEMO / "videos", names)
+    return cams, names, [src[i] for i in range(min(frames, len(src)))], paths
+
+
+def reference_ids(ref_tracks) -> list[list[dict[int, int]]]:
+    """Per frame, per view: detection index -> reference person id."""
+    out = []
+    for ft in ref_tracks:
+        V = len(ft.people[0].detection_index) if ft.people else 0
+        per = [{} for _ in range(V)]
+        for p in ft.people:
+            for v, d in enumerate(p.detection_index):
+                if d >= 0:
+                    per[v][int(d)] = p.id
+        out.append(per)
+    return out
+
+
+def identity_stats(tracks, ref) -> dict[int, tuple[int, float]]:
+    """Per tracked id: (identity changes summed over views, % person-views right)."""
+    seen: dict[int, list[list[int]]] = {}
+    for ft, rf in zip(tracks, ref, strict=True):
+        for p in ft.people:
+            per = seen.setdefault(p.id, [[] for _ in range(len(rf))])
+            for v, d in enumerate(p.detection_index):
+                if d >= 0 and int(d) in rf[v]:
+                    per[v].append(rf[v][int(d)])
+    out = {}
+    for pid, per in seen.items():
+        flat = [x for seq in per for x in seq]
+        if not flat:
+            continue
+        major = max(set(flat), key=flat.count)
+        changes = sum(int(a != b) for seq in per for a, b in zip(seq, seq[1:], strict=False))
+        out[pid] = (changes, 100.0 * flat.count(major) / len(flat), major)
+    return out
+
+
+def mean_distance(a, b, mapping: dict[int, int]) -> float:
+    """Mean distance (mm) between keypoints of mapped people (a: id -> (K, 3+) per frame)."""
+    d = []
+    for fa, fb in zip(a, b, strict=True):
+        for pid, ref in mapping.items():
+            if pid in fa and ref in fb:
+                x, y = fa[pid], fb[ref]
+                ok = np.isfinite(x[:, :3]).all(-1) & np.isfinite(y[:, :3]).all(-1)
+                if x.shape[1] > 3:
+                    ok &= x[:, 3] > 0
+                if y.shape[1] > 3:
+                    ok &= y[:, 3] > 0
+                d.extend(np.linalg.norm(x[ok, :3] - y[ok, :3], axis=-1))
+    return 1000.0 * float(np.mean(d)) if d else float("nan")
+
+
+def fitted_keypoints(tracks, cams, mode: str):
+    from closecap.body import load_body_model
+    from closecap.fit import FitConfig, fit_sequence
+
+    model = load_body_model("default")
+    out = []
+    for fb in fit_sequence(tracks, cams, model, FitConfig.for_mode(mode)):
+        kd = {}
+        if fb.people:
+            o = model.forward(
+                np.stack([b.poses for b in fb.people]),
+                np.stack([b.shapes for b in fb.people]),
+                np.stack([b.Rh for b in fb.people]),
+                np.stack([b.Th for b in fb.people]),
+            )
+            kd = {b.id: o.keypoints[i] for i, b in enumerate(fb.people)}
+        out.append(kd)
+    return out
+
+
+def bench_tracking(dets_dir: Path, frames: int, fit: bool, config: TrackConfig) -> list[str]:
+    cams, names, dets, paths = load(dets_dir, frames)
+    ref = list(track_sequence(dets, cams, TrackConfig()))
+    with open_views(paths, names) as reader:
+        images = TimedImages(reader, len(dets))
+        t0 = time.process_time()
+        tracks = list(track_sequence(dets, cams, config, images=images))
+        seconds = (time.process_time() - t0 - images.seconds) / len(dets)
+    stats = identity_stats(tracks, reference_ids(ref))
+    mapping = {pid: s[2] for pid, s in stats.items()}
+    k3 = lambda ts: [{p.id: p.keypoints3d for p in ft.people} for ft in ts]  # noqa: E731
+    dist = mean_distance(k3(tracks), k3(ref), mapping)
+    lines = [
+        f"Demo_MultiPerson, {len(dets)} frames, 4 views 1088x1920, matcher "
+        f"{config.spatial_matcher!r}, epipolar band {config.match_epipolar}, "
+        f"epsilon {config.epsilon}",
+        "",
+        "| person (ref) | identity changes (sum of 4 views) | % person-views right |",
+        "|---|---|---|",
+    ]
+    for pid, (ch, right, major) in sorted(stats.items()):
+        lines.append(f"| {pid} ({major}) | {ch} | {right:.1f} |")
+    lines += [
+        "",
+        f"tracking time: {seconds:.3f} s/frame (process time, decoding excluded)",
+        f"mean 3D distance of the triangulated keypoints to the default mode's: {dist:.1f} mm",
+    ]
+    if fit:
+        t0 = time.process_time()
+        kp_paper = fitted_keypoints(tracks, cams, "paper")
+        kp_def = fitted_keypoints(ref, cams, "default")
+        dfit = mean_distance(kp_paper, kp_def, mapping)
+        lines.append(
+            f"mean 3D distance, paper track + paper fit vs default track + default fit: "
+            f"{dfit:.1f} mm (fits took {time.process_time() - t0:.0f} s)"
+        )
+    return lines
+
+
+def bench_matchers(dets_dir: Path, frames: list[int], specs: list[str]) -> list[str]:
+    cams, names, dets, paths = load(dets_dir, max(frames) + 1)
+    ref = list(track_sequence(dets, cams, TrackConfig()))
+    ims = {}
+    with open_views(paths, names) as reader:
+        for f, imgs in reader.frames(0, max(frames) + 1):
+            if f in frames:
+                ims[f] = imgs
+    F = matching.fundamental_matrices(cams)
+    V = len(cams)
+    lines = [
+        f"Eq. 6 ratios on Demo_MultiPerson frames {frames} ({len(frames) * V * (V - 1)} ordered "
+        "view pairs; right = the same person, wrong = the other participant)",
+        "",
+        "| matcher | band | right: median (min) | right >= 0.3 | wrong: median (max) "
+        "| wrong < 0.3 | pairs ordered right | s / frame |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for spec in specs:
+        name, _, band_s = spec.partition(":")
+        band = float(band_s) if band_s else None
+        right, wrong, ok, t = [], [], 0, 0.0
+        for f in frames:
+            fd = dets[f]
+            kps = [np.array([p.keypoints for p in ps]).reshape(-1, 23, 3) for ps in fd.views]
+            boxes = [np.array([p.bbox() for p in ps]).reshape(-1, 4) for ps in fd.views]
+            gt = np.array(
+                [[p.detection_index[v] for v in range(V)] for p in ref[f].people[:2]], dtype=int
+            )
+            t0 = time.process_time()
+            ev = matching.frame_evidence(
+                name, ims[f], kps, boxes, cams if band else None, F, band, colour_threshold=15.0
+            )
+            for a in range(V):
+                for b in range(V):
+                    if a == b:
+                        continue
+                    R = ev.ratio(a, b)[np.ix_(gt[:, a], gt[:, b])]
+                    right += [R[0, 0], R[1, 1]]
+                    wrong += [R[0, 1], R[1, 0]]
+                    ok += int(R[0, 0] + R[1, 1] > R[0, 1] + R[1, 0])
+            t += time.process_time() - t0
+        r, w = np.array(right), np.array(wrong)
+        lines.append(
+            f"| {name} | {band if band else '-'} | {np.median(r):.2f} ({r.min():.2f}) | "
+            f"{100 * np.mean(r >= 0.3):.0f}% | {np.median(w):.2f} ({w.max():.2f}) | "
+            f"{100 * np.mean(w < 0.3):.0f}% | {ok}/{len(frames) * V * (V - 1)} | "
+            f"{t / len(frames):.2f} |"
+        )
+    return lines
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--detections", type=Path, default=Path("/tmp/paper_kp"))
+    ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--fit", action="store_true", help="also fit both (slow)")
+    ap.add_argument("--matchers", action="store_true", help="the matcher comparison table")
+    ap.add_argument("--matcher-frames", default="0,20,40,60,80")
+    ap.add_argument(
+        "--specs",
+        default="parts,parts:0.06,sift,sift:0.06,orb:0.06,asift:0.06",
+        help="matcher[:epipolar band] list for --matchers",
+    )
+    ap.add_argument("--matcher", default="parts", help="paper mode's spatial matcher")
+    ap.add_argument("--orb-features", type=int, default=None, help="ORB features per image")
+    args = ap.parse_args()
+    if not (DEMO / "videos").exists() or not args.detections.exists():
+        sys.exit(f"needs {DEMO / 'videos'} and detections in {args.detections} (closecap detect)")
+    load_avg = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(
+        f"{datetime.date.today()}, {cpu_name()} ({os.cpu_count()} cores, load average "
+        f"{load_avg:.1f}), Python {platform.python_version()}"
+    )
+    print()
+    if args.matchers:
+        frames = [int(x) for x in args.matcher_frames.split(",")]
+        print("\n".join(bench_matchers(args.detections, frames, args.specs.split(","))))
+        return
+    kw = {} if args.orb_features is None else {"orb_features": args.orb_features}
+    cfg = TrackConfig(mode="paper", spatial_matcher=args.matcher, **kw)
+    print("\n".join(bench_tracking(args.detections, args.frames, args.fit, cfg)))
+
+
+if __name__ == "__main__":
+    main()
