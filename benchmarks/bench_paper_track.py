@@ -171,12 +171,65 @@ def bench_tracking(dets_dir: Path, frames: int, fit: bool, config: TrackConfig) 
         t0 = time.process_time()
         kp_paper = fitted_keypoints(tracks, cams, "paper")
         kp_def = fitted_keypoints(ref, cams, "default")
-        dfit = mean_distance(kp_paper, kp_def, mapping)
-        lines.append(
-            f"mean 3D distance, paper track + paper fit vs default track + default fit: "
-            f"{dfit:.1f} mm (fits took {time.process_time() - t0:.0f} s)"
-        )
+        kp_ref_paper = fitted_keypoints(ref, cams, "paper")
+        same = {p: p for p in mapping.values()}
+        lines += [
+            f"mean 3D distance of the fitted body keypoints (fits took "
+            f"{time.process_time() - t0:.0f} s):",
+            f"- paper track + paper fit vs default track + default fit: "
+            f"{mean_distance(kp_paper, kp_def, mapping):.1f} mm",
+            f"- paper track + paper fit vs default track + paper fit (the tracker's share): "
+            f"{mean_distance(kp_paper, kp_ref_paper, mapping):.1f} mm",
+            f"- default track + paper fit vs default track + default fit (the fit mode's "
+            f"share): {mean_distance(kp_ref_paper, kp_def, same):.1f} mm",
+        ]
     return lines
+
+
+def ratio_row(name, band, right, wrong, ordered, pairs, seconds) -> str:
+    """One table row: the Eq. 6 ratios of right and wrong pairs (NaN: no evidence)."""
+    r, w = np.array(right, float), np.array(wrong, float)
+    nr, nw = np.isnan(r).mean(), np.isnan(w).mean()
+    r, w = r[np.isfinite(r)], w[np.isfinite(w)]
+    med = lambda x, f: f"{np.median(x):.2f} ({f(x):.2f})" if len(x) else "-"  # noqa: E731
+    return (
+        f"| {name} | {band if band else '-'} | {med(r, np.min)} | "
+        f"{100 * np.mean(r >= 0.3) if len(r) else 0:.0f}% | {med(w, np.max)} | "
+        f"{100 * np.mean(w < 0.3) if len(w) else 0:.0f}% | {100 * nr:.0f}% / {100 * nw:.0f}% | "
+        f"{ordered}/{pairs} | {seconds:.2f} |"
+    )
+
+
+HEADER = [
+    "| matcher | band | right: median (min) | right >= 0.3 | wrong: median (max) "
+    "| wrong < 0.3 | no evidence (right / wrong) | pairs ordered right | s / frame |",
+    "|---|---|---|---|---|---|---|---|---|",
+]
+
+
+def pair_ratios(ev, V: int, ids_of) -> tuple[list, list, int, int]:
+    """Eq. 6 ratios of every ordered view pair; ids_of(v) -> true person per detection."""
+    right, wrong, ordered, pairs = [], [], 0, 0
+    for a in range(V):
+        for b in range(V):
+            if a == b:
+                continue
+            R = ev.ratio(a, b)
+            ia, ib = ids_of(a), ids_of(b)
+            for i, pa in enumerate(ia):
+                for j, pb in enumerate(ib):
+                    if pa >= 0 and pb >= 0:
+                        (right if pa == pb else wrong).append(R[i, j])
+            # the two participants: is the right pairing the better one (Eq. 7's choice)?
+            try:
+                i0, i1 = list(ia).index(0), list(ia).index(1)
+                j0, j1 = list(ib).index(0), list(ib).index(1)
+            except ValueError:
+                continue
+            S = np.nan_to_num(R[np.ix_([i0, i1], [j0, j1])])
+            pairs += 1
+            ordered += int(S[0, 0] + S[1, 1] > S[0, 1] + S[1, 0])
+    return right, wrong, ordered, pairs
 
 
 def bench_matchers(dets_dir: Path, frames: list[int], specs: list[str]) -> list[str]:
@@ -189,45 +242,100 @@ def bench_matchers(dets_dir: Path, frames: list[int], specs: list[str]) -> list[
                 ims[f] = imgs
     F = matching.fundamental_matrices(cams)
     V = len(cams)
+    cfg = TrackConfig(mode="paper")
     lines = [
-        f"Eq. 6 ratios on Demo_MultiPerson frames {frames} ({len(frames) * V * (V - 1)} ordered "
-        "view pairs; right = the same person, wrong = the other participant)",
+        f"Eq. 6 ratios on Demo_MultiPerson frames {frames} (every ordered view pair; right = "
+        "the same person, wrong = another; reference: the default tracker's labels)",
         "",
-        "| matcher | band | right: median (min) | right >= 0.3 | wrong: median (max) "
-        "| wrong < 0.3 | pairs ordered right | s / frame |",
-        "|---|---|---|---|---|---|---|---|",
+        *HEADER,
     ]
     for spec in specs:
         name, _, band_s = spec.partition(":")
         band = float(band_s) if band_s else None
-        right, wrong, ok, t = [], [], 0, 0.0
+        right, wrong, ordered, pairs, t = [], [], 0, 0, 0.0
         for f in frames:
-            fd = dets[f]
-            kps = [np.array([p.keypoints for p in ps]).reshape(-1, 23, 3) for ps in fd.views]
-            boxes = [np.array([p.bbox() for p in ps]).reshape(-1, 4) for ps in fd.views]
-            gt = np.array(
-                [[p.detection_index[v] for v in range(V)] for p in ref[f].people[:2]], dtype=int
-            )
+            kps = [np.array([p.keypoints for p in ps]).reshape(-1, 23, 3) for ps in dets[f].views]
+            boxes = [np.array([p.bbox() for p in ps]).reshape(-1, 4) for ps in dets[f].views]
+            rid = reference_ids([ref[f]])[0]
+
+            counts = [len(k) for k in kps]
+
+            def ids_of(v, rid=rid, counts=counts):
+                return [rid[v].get(d, -1) for d in range(counts[v])]
+
             t0 = time.process_time()
             ev = matching.frame_evidence(
-                name, ims[f], kps, boxes, cams if band else None, F, band, colour_threshold=15.0
+                name,
+                ims[f],
+                kps,
+                boxes,
+                cams if band else None,
+                F,
+                band,
+                colour_threshold=cfg.part_colour_threshold,
+                min_conf=cfg.part_min_conf,
             )
-            for a in range(V):
-                for b in range(V):
-                    if a == b:
-                        continue
-                    R = ev.ratio(a, b)[np.ix_(gt[:, a], gt[:, b])]
-                    right += [R[0, 0], R[1, 1]]
-                    wrong += [R[0, 1], R[1, 0]]
-                    ok += int(R[0, 0] + R[1, 1] > R[0, 1] + R[1, 0])
+            r, w, o, n = pair_ratios(ev, V, ids_of)
             t += time.process_time() - t0
-        r, w = np.array(right), np.array(wrong)
-        lines.append(
-            f"| {name} | {band if band else '-'} | {np.median(r):.2f} ({r.min():.2f}) | "
-            f"{100 * np.mean(r >= 0.3):.0f}% | {np.median(w):.2f} ({w.max():.2f}) | "
-            f"{100 * np.mean(w < 0.3):.0f}% | {ok}/{len(frames) * V * (V - 1)} | "
-            f"{t / len(frames):.2f} |"
-        )
+            right, wrong, ordered, pairs = right + r, wrong + w, ordered + o, pairs + n
+        lines.append(ratio_row(name, band, right, wrong, ordered, pairs, t / len(frames)))
+    return lines
+
+
+def bench_synthetic(frames: int, specs: list[str]) -> list[str]:
+    """The same table on a synthetic textured pair (toy body, 4 views 90 degrees apart),
+    in distinct clothes and in identical clothes (the same base colour)."""
+    from closecap.eval import images as synth_images
+    from closecap.eval import rigs, synth
+    from closecap.eval.noise import NoiseConfig
+    from closecap.eval.toybody import toy_body_model
+
+    model = toy_body_model()
+    cams = rigs.ring_rig(4, size=(648, 486))
+    sc = synth.procedural_scene(model, cams, frames=frames, seed=0)
+    dets = synth.render_detections(sc, NoiseConfig())
+    F = matching.fundamental_matrices(cams)
+    cfg = TrackConfig(mode="paper")
+    lines = [
+        f"Synthetic: toy bodies 0.7 m apart face to face, orbiting, 4 views 90 degrees apart "
+        f"648x486, {frames} frames, noise 'default' (occlusion, swaps)",
+        "",
+    ]
+    base = synth_images._BASE.copy()
+    try:
+        for clothes in ("distinct", "identical"):
+            if clothes == "identical":
+                synth_images._BASE[1] = synth_images._BASE[0]
+            ims = list(synth_images.scene_images(sc))
+            lines += ["", f"Clothes: {clothes}", "", *HEADER]
+            for spec in specs:
+                name, _, band_s = spec.partition(":")
+                band = float(band_s) if band_s else None
+                right, wrong, ordered, pairs, t = [], [], 0, 0, 0.0
+                for f, fd in enumerate(dets.frames):
+                    kps = [
+                        np.array([p.keypoints for p in ps]).reshape(-1, 23, 3) for ps in fd.views
+                    ]
+                    boxes = [np.array([p.bbox() for p in ps]).reshape(-1, 4) for ps in fd.views]
+                    t0 = time.process_time()
+                    ev = matching.frame_evidence(
+                        name,
+                        ims[f],
+                        kps,
+                        boxes,
+                        cams if band else None,
+                        F,
+                        band,
+                        colour_threshold=cfg.part_colour_threshold,
+                        min_conf=cfg.part_min_conf,
+                        scale=1.0,
+                    )
+                    r, w, o, n = pair_ratios(ev, 4, lambda v, f=f: dets.view_ids[f][v])
+                    t += time.process_time() - t0
+                    right, wrong, ordered, pairs = right + r, wrong + w, ordered + o, pairs + n
+                lines.append(ratio_row(name, band, right, wrong, ordered, pairs, t / frames))
+    finally:
+        synth_images._BASE[:] = base
     return lines
 
 
@@ -243,10 +351,13 @@ def main() -> None:
         default="parts,parts:0.06,sift,sift:0.06,orb:0.06,asift:0.06",
         help="matcher[:epipolar band] list for --matchers",
     )
+    ap.add_argument(
+        "--synthetic", type=int, default=0, help="the matcher table on N synthetic frames"
+    )
     ap.add_argument("--matcher", default="parts", help="paper mode's spatial matcher")
     ap.add_argument("--orb-features", type=int, default=None, help="ORB features per image")
     args = ap.parse_args()
-    if not (DEMO / "videos").exists() or not args.detections.exists():
+    if not args.synthetic and (not (DEMO / "videos").exists() or not args.detections.exists()):
         sys.exit(f"needs {DEMO / 'videos'} and detections in {args.detections} (closecap detect)")
     load_avg = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
@@ -254,6 +365,9 @@ def main() -> None:
         f"{load_avg:.1f}), Python {platform.python_version()}"
     )
     print()
+    if args.synthetic:
+        print("\n".join(bench_synthetic(args.synthetic, args.specs.split(","))))
+        return
     if args.matchers:
         frames = [int(x) for x in args.matcher_frames.split(",")]
         print("\n".join(bench_matchers(args.detections, frames, args.specs.split(","))))
