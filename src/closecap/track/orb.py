@@ -15,9 +15,9 @@ computed for all box pairs in one batched product.
 * Eq. 6/7 use the ratio "matches into the other view's box / features in this
   view's box" (:func:`match_ratio`).
 
-Temporal matching uses ORB (binary, Hamming, cross-checked) as in the paper;
-cross-view matching uses SIFT with Lowe's ratio test by default, standing in for
-DeepMatching, which is unavailable.
+Temporal matching uses ORB (binary, Hamming, cross-checked) as in the paper.
+Cross-view evidence (Eq. 5-7) comes from :mod:`closecap.track.matching`, whose
+SIFT / ASIFT / ORB options use these features.
 """
 
 from __future__ import annotations
