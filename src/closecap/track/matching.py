@@ -243,7 +243,6 @@ class CrossViewEvidence:
     def __init__(self, n_views: int):
         self.V = n_views
         self._cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        self._flip: dict[tuple[int, int], np.ndarray] = {}
 
     def _compute(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise NotImplementedError
@@ -288,16 +287,8 @@ class PartEvidence(CrossViewEvidence):
     def _compute(self, a: int, b: int):
         F = None if self.F is None else self.F[a][b]
         band = None if self.band_px is None else self.band_px[[a, b]]
-        m, n, flip = _part_counts(self.samples[a], self.samples[b], F, band, self.tau)
-        self._flip[(a, b)] = flip
+        m, n, _ = _part_counts(self.samples[a], self.samples[b], F, band, self.tau)
         return m, n, n
-
-    def flipped(self, a: int, b: int) -> np.ndarray:
-        """(A, B) True where the best pairing swaps the left and right sides of b's detection."""
-        self.counts(a, b)
-        if (a, b) not in self._flip:  # computed as (b, a): the same pairing, transposed
-            self._flip[(a, b)] = self._flip[(b, a)].T
-        return self._flip[(a, b)]
 
 
 class FeatureEvidence(CrossViewEvidence):
@@ -320,7 +311,7 @@ class FeatureEvidence(CrossViewEvidence):
             m = m[d < 0.5 * (self.band_px[a] + self.band_px[b])]
         in_a = orb.points_in_boxes(fa.points, self.boxes[a])
         in_b = orb.points_in_boxes(fb.points, self.boxes[b])
-        c = orb._pair_counts(in_a, in_b, m)
+        c = orb.pair_counts(in_a, in_b, m)
         na = np.broadcast_to(in_a.sum(-1).astype(float)[:, None], c.shape)
         nb = np.broadcast_to(in_b.sum(-1).astype(float)[None, :], c.shape)
         return c, na, nb

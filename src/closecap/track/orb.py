@@ -127,7 +127,7 @@ def keypoint_boxes(keypoints: np.ndarray, boxes: np.ndarray, frac: float) -> np.
     return out
 
 
-def _pair_counts(in_a: np.ndarray, in_b: np.ndarray, matches: np.ndarray) -> np.ndarray:
+def pair_counts(in_a: np.ndarray, in_b: np.ndarray, matches: np.ndarray) -> np.ndarray:
     """Matches with their ends in box a and box b: (..., A, B) from (..., A, Ma), (..., B, Mb)."""
     if len(matches) == 0:
         return np.zeros(in_a.shape[:-1] + (in_b.shape[-2],))
@@ -151,7 +151,7 @@ def pose_similarity(
     kb = keypoint_boxes(kp_b, box_b, frac).transpose(1, 0, 2)
     in_a = points_in_boxes(fa.points, ka)  # (K, A, Ma)
     in_b = points_in_boxes(fb.points, kb)
-    n = _pair_counts(in_a, in_b, matches)  # (K, A, B)
+    n = pair_counts(in_a, in_b, matches)  # (K, A, B)
     m = in_a.sum(-1)[..., None]  # (K, A, 1)
     with np.errstate(invalid="ignore", divide="ignore"):
         r = np.where(m > 0, n / m, 0.0)
@@ -164,7 +164,7 @@ def box_similarity(
     """Eq. 2, Bo = BI / BU for all box pairs: (A, B)."""
     in_a = points_in_boxes(fa.points, box_a)
     in_b = points_in_boxes(fb.points, box_b)
-    bi = _pair_counts(in_a, in_b, matches)
+    bi = pair_counts(in_a, in_b, matches)
     bu = in_a.sum(-1)[:, None] + in_b.sum(-1)[None, :]
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(bu > 0, bi / bu, 0.0)
@@ -185,7 +185,7 @@ def match_ratio(
     """
     in_a = points_in_boxes(fa.points, box_a)
     in_b = points_in_boxes(fb.points, box_b)
-    c = _pair_counts(in_a, in_b, matches)
+    c = pair_counts(in_a, in_b, matches)
     den = in_a.sum(-1)[:, None] if per == "a" else in_b.sum(-1)[None, :]
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(den > 0, c / den, 0.0)
