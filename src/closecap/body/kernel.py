@@ -29,6 +29,7 @@ nonzero entries ``[cross products | shape products | constants | 0]``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -96,7 +97,9 @@ def tree_plan(order: TreeOrder, j0: np.ndarray, js: np.ndarray, layout: str) -> 
     nj, nb = js.shape[0], js.shape[2]
     bone0 = order.bone_matrix @ j0  # (J, 3), rows in level order
     bone_js = np.einsum("ij,jcn->icn", order.bone_matrix, js)  # (J, 3, nb)
-    tree = dict(perm=order.perm, inv=order.inv, spans=order.spans, num_roots=order.num_roots)
+    tree: dict[str, Any] = dict(
+        perm=order.perm, inv=order.inv, spans=order.spans, num_roots=order.num_roots
+    )
     if layout == "components":
         return TreePlan(
             layout,
@@ -218,7 +221,10 @@ def transforms(
     # (np.take gathers along an axis at half the cost of fancy indexing here)
     for anc in tree.jumps:  # after round k each node holds the product of 2^k levels
         g = np.matmul(np.take(g, anc, axis=1), g)
-    omega = None if jl is None else np.matmul(np.take(g[:, :, :3, :3], tree.parent, axis=1), jl)
+    omega: np.ndarray | None = None
+    if jl is not None:
+        assert tree.parent is not None  # every "bodies" plan carries it
+        omega = np.matmul(np.take(g[:, :, :3, :3], tree.parent, axis=1), jl)
     return Posed(tree.layout, rot, g, omega)
 
 
@@ -439,17 +445,16 @@ def _pair_parts(
     """Pair parts ``c_p = [Grot_j | Gt_j] @ [M_p + S_p beta + P_p pfeat; W_p]``: "bodies"
     (B, P, 3), "components" (3, P, B) (into ``out`` when given)."""
     b, npair = betas.shape[0], len(plan.pj)
-    with_p = plan.pP is not None and pfeat is not None
     if plan.layout == "bodies":
         q = np.empty((b, npair, 4, 1), dtype=betas.dtype)
         q[:, :, :3, 0] = (betas @ plan.pS).reshape(b, npair, 3) + plan.pM
-        if with_p:
+        if plan.pP is not None and pfeat is not None:
             q[:, :, :3, 0] += (pfeat @ plan.pP).reshape(b, npair, 3)
         q[:, :, 3, 0] = plan.pW
         return np.matmul(np.take(posed.frame[:, :, :3], plan.pj, axis=1), q)[..., 0]
     q = np.empty((4, npair, b), dtype=betas.dtype)
     np.add((plan.pS @ betas.T).reshape(3, npair, b), plan.pM, out=q[:3])
-    if with_p:
+    if plan.pP is not None and pfeat is not None:
         q[:3] += (plan.pP @ pfeat.T).reshape(3, npair, b)
     q[3] = plan.pW
     return np.einsum("cdpb,dpb->cpb", posed.frame[:, :4, plan.pj], q, out=out)
@@ -488,6 +493,7 @@ def points_jacobian(
         table = np.empty((b, plan.table_size), dtype=dt)
         skew = (dvec[:, :ns] @ _NEG_SKEW.astype(dt, copy=False)).reshape(b, ns, 3, 3)
         blocks = table[:, : 9 * ns].reshape(b, ns, 3, 3)
+        assert posed.omega is not None and plan.ai is not None  # derivatives, "bodies"
         np.matmul(skew, np.take(posed.omega, plan.ai, axis=1), out=blocks)
         rhs = posed.frame[:, : nj + 1, :3, :3].transpose(1, 3, 2, 0).reshape((nj + 1) * 3, 3 * b)
         rs = (plan.shape_mat @ rhs).reshape(-1, 3, b)  # rows (k, beta), then (c, b)

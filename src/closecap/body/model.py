@@ -339,6 +339,7 @@ class BodyModel:
         pfeat = lbs.pose_feature(rot) if self.posedirs is not None else None
         v = lbs.shape_blend(mesh.v_template, mesh.shapedirs, betas)
         if pfeat is not None:
+            assert mesh.posedirs_flat is not None  # cast from posedirs, which is set
             v = v + (pfeat @ mesh.posedirs_flat.T).reshape(v.shape)
         verts = lbs.skin(mesh.weights, wg_rot, wg_t, joints_rest, v)
         kp = self._regress(verts)

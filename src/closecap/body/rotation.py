@@ -61,7 +61,10 @@ def _coefficients(t: np.ndarray) -> tuple[np.ndarray, ...]:
     ca_l = (th * c - s) / (tl * th)
     cb_l = (th * s - 2 * (1 - c)) / (tl * tl)
     d_l = (th - s) / (tl * th)
-    pick = lambda s_, l_: np.where(small, s_, l_)  # noqa: E731
+
+    def pick(s_: np.ndarray, l_: np.ndarray) -> np.ndarray:
+        return np.where(small, s_, l_)
+
     return pick(a_s, a_l), pick(b_s, b_l), pick(ca_s, ca_l), pick(cb_s, cb_l), pick(d_s, d_l)
 
 
@@ -175,8 +178,8 @@ def rotvec_to_rotmat_and_left_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, 
 
 def rotmat_and_left_jacobian_cf(
     rotvec_cf: np.ndarray,
-    out: tuple[np.ndarray, np.ndarray] | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
+    out: tuple[np.ndarray, np.ndarray | None] | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
     """:func:`rotvec_to_rotmat_and_left_jacobian` with the components first (large batches).
 
     rotvec_cf (3, ...) -> R (3, 3, ...), Jl (3, 3, ...), written into ``out`` when given
@@ -193,21 +196,22 @@ def rotmat_and_left_jacobian_cf(
         if out is not None
         else (np.empty((3,) + r.shape, dtype=r.dtype), np.empty((3,) + r.shape, dtype=r.dtype))
     )
-    for out, lin, quad in ((rot, a, b), (jl, b, d))[: 1 if jl is None else 2]:
+    for dst, lin, quad in ((rot, a, b), (jl, b, d))[: 1 if jl is None else 2]:
+        assert dst is not None  # the slice above leaves out a missing Jl
         # out = (1 - quad t) I + lin [r]x + quad r r^T
         qx, qy, qz = quad * x, quad * y, quad * z
         lx, ly, lz = lin * x, lin * y, lin * z
         qxy, qxz, qyz = qx * y, qx * z, qy * z
         diag = 1.0 - quad * t
         for i, (qi, ri) in enumerate(((qx, x), (qy, y), (qz, z))):
-            np.multiply(qi, ri, out=out[i, i])
-            out[i, i] += diag
-        np.subtract(qxy, lz, out=out[0, 1])
-        np.add(qxy, lz, out=out[1, 0])
-        np.add(qxz, ly, out=out[0, 2])
-        np.subtract(qxz, ly, out=out[2, 0])
-        np.subtract(qyz, lx, out=out[1, 2])
-        np.add(qyz, lx, out=out[2, 1])
+            np.multiply(qi, ri, out=dst[i, i])
+            dst[i, i] += diag
+        np.subtract(qxy, lz, out=dst[0, 1])
+        np.add(qxy, lz, out=dst[1, 0])
+        np.add(qxz, ly, out=dst[0, 2])
+        np.subtract(qxz, ly, out=dst[2, 0])
+        np.subtract(qyz, lx, out=dst[1, 2])
+        np.add(qyz, lx, out=dst[2, 1])
     return rot, jl
 
 

@@ -134,6 +134,8 @@ def _sparse_from_state(obj: _SparseStandIn, path: Path):
     shape = state.get("_shape", state.get("shape"))
     try:
         parts = [np.asarray(state[k]) for k in ("data", "indices", "indptr")]
+        if shape is None:
+            raise ValueError("no shape")
         shape = tuple(int(s) for s in shape)
         if len(shape) != 2 or min(shape) < 0 or parts[0].dtype == object:
             raise ValueError(f"bad shape {shape}")

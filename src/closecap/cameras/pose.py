@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 
 def look_at(
-    center: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0)
+    center: np.ndarray | Sequence[float],
+    target: np.ndarray | Sequence[float],
+    up: np.ndarray | Sequence[float] = (0.0, 0.0, 1.0),
 ) -> tuple[np.ndarray, np.ndarray]:
     """World-to-camera (R (3, 3), t (3,)) of a camera at ``center`` looking at ``target``
     (world metres).

@@ -116,7 +116,10 @@ def atomic_write_npz(
     """Write arrays into a ``.npz`` file atomically (the name is used as given). The same
     arrays give the same bytes (NumPy dates every zip entry 1980-01-01)."""
     buf = io.BytesIO()
-    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
+    if compressed:
+        np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]  # stubs: **kwds as flags
+    else:
+        np.savez(buf, **arrays)  # type: ignore[arg-type]  # (same)
     return atomic_write_bytes(path, buf.getvalue(), durable=durable)
 
 
