@@ -28,7 +28,7 @@ import pickle
 import pickletools
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -37,11 +37,11 @@ from closecap.errors import InputError
 try:  # NumPy 2 moved numpy.core to numpy._core; the old name is a deprecated alias
     from numpy._core.multiarray import _reconstruct as _np_reconstruct
     from numpy._core.multiarray import scalar as _np_scalar
-    from numpy._core.numeric import _frombuffer as _np_frombuffer
+    from numpy._core.numeric import _frombuffer as _np_frombuffer  # type: ignore[attr-defined]
 except ImportError:  # NumPy 1.x
-    from numpy.core.multiarray import _reconstruct as _np_reconstruct
-    from numpy.core.multiarray import scalar as _np_scalar
-    from numpy.core.numeric import _frombuffer as _np_frombuffer
+    from numpy.core.multiarray import _reconstruct as _np_reconstruct  # type: ignore[no-redef]
+    from numpy.core.multiarray import scalar as _np_scalar  # type: ignore[no-redef]
+    from numpy.core.numeric import _frombuffer as _np_frombuffer  # type: ignore[no-redef]
 
 
 class _NdarrayMarker:
@@ -62,7 +62,7 @@ def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:  # noqa: A
     """
     if subtype is not NDARRAY:
         raise pickle.UnpicklingError("_reconstruct of something other than numpy.ndarray")
-    return _np_reconstruct(np.ndarray, (0,), b"b")
+    return cast(np.ndarray, _np_reconstruct(np.ndarray, (0,), b"b"))
 
 
 def _scalar(dtype: Any, *data: Any) -> Any:
@@ -147,7 +147,7 @@ def check_memo_indices(data: bytes) -> None:
     the count of opcodes before it. Raises :class:`pickle.UnpicklingError`.
     """
     for count, (op, arg, _pos) in enumerate(pickletools.genops(data)):
-        if op.name in _PUT_OPCODES and int(arg) > count:
+        if op.name in _PUT_OPCODES and arg is not None and int(arg) > count:
             raise pickle.UnpicklingError(f"memo index {arg} out of range")
 
 

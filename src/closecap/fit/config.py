@@ -21,6 +21,7 @@ fields also has a flat name (:data:`FLAT_KEYS`, the keys of the ``[fit]`` sectio
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
 
 from closecap.errors import CloseCapError
 
@@ -257,7 +258,8 @@ class FitConfig:
         """A copy with ``values`` set: fields of FitConfig (a group replaces the whole
         group) or the flat names of :data:`FLAT_KEYS` (one field of a group, e.g.
         ``collision_weight=0`` sets ``contact.weight``). Unknown names: TypeError."""
-        top, groups = {}, {}
+        top: dict[str, Any] = {}
+        groups: dict[str, dict[str, Any]] = {}
         for k, v in values.items():
             if k in FLAT_KEYS:
                 group, name = FLAT_KEYS[k]

@@ -457,7 +457,8 @@ def near_parts(
     lo_a -= pad  # a's boxes grown by pad: one padding serves both tests
     hi_a += pad
     meet = _boxes_overlap(lo_a, hi_a, lo_b, hi_b)
-    qa, qb = meet.any(1), meet.any(0)
+    qa: np.ndarray = meet.any(1)  # type: ignore[assignment]  # stubs: any(axis) of 2-D is 1-D
+    qb: np.ndarray = meet.any(0)  # type: ignore[assignment]  # (same)
     if not qa.any():
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     ca, cb = _part_samples(proxy, qa), _part_samples(proxy, qb)
@@ -471,7 +472,7 @@ def _in_any_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Mask (N,) of points (N, 3) inside at least one of the boxes lo, hi (Q, 3)."""
     if len(p) == 0 or len(lo) == 0:
         return np.zeros(len(p), bool)
-    return _boxes_overlap(p, p, lo, hi).any(1)
+    return _boxes_overlap(p, p, lo, hi).any(1)  # type: ignore[return-value]  # (as above)
 
 
 def _boxes_overlap(lo_a, hi_a, lo_b, hi_b) -> np.ndarray:
@@ -481,6 +482,7 @@ def _boxes_overlap(lo_a, hi_a, lo_b, hi_b) -> np.ndarray:
     for c in range(3):
         m = (lo_a[:, c, None] <= hi_b[None, :, c]) & (lo_b[None, :, c] <= hi_a[:, c, None])
         out = m if out is None else out & m
+    assert out is not None
     return out
 
 
@@ -574,5 +576,5 @@ def max_penetration(proxy: SurfaceProxy, posed: PosedSurface, a: int, b: int) ->
     """Deepest proxy penetration (metres, 0 if none) between bodies a and b of ``posed``."""
     pts, nrm = posed.points, posed.normals
     d = [find_contacts(pts[x], pts[y], nrm[y], na=nrm[x]).depth for x, y in ((a, b), (b, a))]
-    d = np.concatenate(d)
-    return float(d.max()) if d.size else 0.0
+    depth = np.concatenate(d)
+    return float(depth.max()) if depth.size else 0.0

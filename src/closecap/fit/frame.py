@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -97,12 +98,12 @@ def prepare_person(person, frame: int, rig: Rig, config: FitConfig) -> PersonObs
         sigma = np.full(len(rig), float(rob.sigma_px))
     else:
         sigma = np.full(len(rig), float(rob.sigma_min_px))
-        for v in range(len(rig)):
-            ok = conf[v] > 0
+        for view in range(len(rig)):
+            ok = conf[view] > 0
             if ok.sum() >= 2:
-                xy = und[v, ok, :2]
+                xy = und[view, ok, :2]
                 h = float(np.max(np.ptp(xy, axis=0)))
-                sigma[v] = max(rob.sigma_min_px, rob.sigma_rel * h)
+                sigma[view] = max(rob.sigma_min_px, rob.sigma_rel * h)
     kp3d = np.asarray(person.keypoints3d, float)
     if kp3d.shape != (und.shape[1], 4):
         kp3d = np.zeros((und.shape[1], 4))
@@ -155,8 +156,17 @@ def _unit(
 ) -> Unit:
     """The problem unit of p; when prev (a state) is of the frame before ``frame``, its
     prediction ``target`` [pose_body, Rh, Th] for it is the temporal target."""
-    temporal = prev is not None and prev.pose_body is not None and prev.frame == frame - 1
-    D = len(target) - 6 if temporal else 0
+    prev_pose: np.ndarray | None = None
+    prev_Th: np.ndarray | None = None
+    if (
+        prev is not None
+        and prev.pose_body is not None
+        and frame is not None
+        and prev.frame == frame - 1
+    ):
+        assert target is not None  # the prediction for ``frame`` comes with prev
+        D = len(target) - 6
+        prev_pose, prev_Th = target[:D], target[D + 3 :]
     return Unit(
         person=p.id,
         frame=p.frame,
@@ -165,8 +175,8 @@ def _unit(
         sigma=p.sigma,
         betas=np.asarray(betas, float),
         shape_group=shape_group,
-        prev_pose=target[:D] if temporal else None,
-        prev_Th=target[D + 3 :] if temporal else None,
+        prev_pose=prev_pose,
+        prev_Th=prev_Th,
         skeleton=p.keypoints3d,
     )
 
@@ -180,14 +190,14 @@ def _run(
         if config.robust.views and (robust_first or k > 0):
             problem.update_view_weights(x)
         res = solve(
-            lambda z, s=stage: problem.evaluate(z, s),
+            partial(problem.evaluate, stage=stage),
             x,
             method=config.solver,
             max_iterations=stage.iterations,
             step_tol=config.step_tol,
             cost_rtol=config.cost_rtol if stage.cost_rtol is None else stage.cost_rtol,
             blocks=problem.blocks,
-            cost=lambda z, s=stage: problem.cost(z, s),
+            cost=partial(problem.cost, stage=stage),
             final_rtol=stage.final_rtol,
             **extra,
         )
@@ -261,7 +271,8 @@ def fit_jointly(
     (betas, block (D+6,), keypoints (K, 3)), reprojection px (P,), iterations.
     """
     nb = int(model.num_betas)
-    units, g0 = [], []
+    units: list[Unit] = []
+    g0: list[np.ndarray] = []
     start = [st.predict(frame, config.temporal.predict_damping) for st in states]
     for p, st, pred in zip(observations, states, start, strict=True):
         if st.betas is None:  # a shape of its own
@@ -284,8 +295,9 @@ def fit_jointly(
     blocks = np.stack(start)
     x = np.concatenate([blocks.reshape(-1)] + g0) if g0 else blocks.reshape(-1)
     robust_first = True
-    if config.robust.views and all(st.keypoints is not None for st in states):
-        problem.update_view_weights(None, X=np.stack([st.keypoints for st in states]))
+    known = [st.keypoints for st in states if st.keypoints is not None]
+    if config.robust.views and len(known) == len(states):
+        problem.update_view_weights(None, X=np.stack(known))
         robust_first = False
     x, iters = _run(
         problem, x, (stage,), config, robust_first=robust_first, radius=config.warm_radius

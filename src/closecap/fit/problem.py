@@ -70,7 +70,7 @@ class Unit:
     prev_pose: np.ndarray | None = None
     prev_Th: np.ndarray | None = None
     skeleton: np.ndarray | None = None
-    view_weight: np.ndarray = field(default=None)  # type: ignore[assignment]
+    view_weight: np.ndarray = field(default=None)  # type: ignore[arg-type]  # set in __post_init__
 
     def __post_init__(self):
         if self.view_weight is None:
@@ -189,6 +189,7 @@ class FitProblem(Layout):
         previous frame's fit, which saves a model evaluation when warm-starting).
         """
         if X is None:
+            assert x is not None, "update_view_weights needs x or X"
             X, _ = self.keypoints(x, with_jacobian=False)
         err = self._pixel_errors(X)  # (B, V, K)
         cfg = self.config.robust

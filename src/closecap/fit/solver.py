@@ -111,7 +111,7 @@ def _block_cholesky_solve(h: np.ndarray, b: np.ndarray, blocks) -> np.ndarray | 
                     lk = L[i, k] @ L[j, k].T
                     c = -lk if c is None else c - lk
                     nz = True
-            if nz:
+            if c is not None:  # (nz)
                 L[i, j] = dtrtrs(L[j, j], c.T, lower=1)[0].T
     # forward: L y = b ; backward: L^T x = y
     y = np.empty_like(b)
@@ -347,7 +347,8 @@ class _Trial:
     def first(self, x: np.ndarray, f: float, pred: float, may_end: bool = True):
         """(cost, H, g) at x, H and g None when only the cost was computed (a step that
         may end the solve and is predicted to lower the cost by less than final_rtol)."""
-        if may_end and self.cost is not None and pred < self.rtol * max(f, 1e-12):
+        rtol = self.rtol
+        if may_end and self.cost is not None and rtol is not None and pred < rtol * max(f, 1e-12):
             return float(self.cost(x)), None, None
         return self.evaluate(x)
 
