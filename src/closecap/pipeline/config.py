@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from closecap.errors import CloseCapError, InputError, one_line
-from closecap.fit.config import FLAT_KEYS, GROUPS
+from closecap.fit.config import FLAT_KEYS, GROUPS, FitConfig
+from closecap.track.config import TrackConfig
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -113,8 +114,8 @@ class RunConfig:
     frames: tuple[int, int] | None = None
     allow_truncate: bool = False
     detect: DetectOptions = field(default_factory=DetectOptions)
-    track: object = None  # closecap.track.TrackConfig
-    fit: object = None  # closecap.fit.FitConfig
+    track: TrackConfig = field(default_factory=TrackConfig)
+    fit: FitConfig = field(default_factory=FitConfig)
     export: ExportOptions = field(default_factory=ExportOptions)
 
     def stage_range(self) -> tuple[str, ...]:
@@ -170,7 +171,7 @@ def read_toml(path: str | Path) -> dict:
         ) from None
     except ValueError as err:  # tomllib's int() past 4300 digits
         raise InputError(
-            f"not a usable TOML file ({one_line(err)[:80]})",
+            f"not a usable TOML file ({one_line(str(err))[:80]})",
             path=path,
             fix="check the numbers; see examples/config.toml",
         ) from None
@@ -344,7 +345,7 @@ def apply_section(obj, values: dict, path: Path | str, section: str):
             fix=f"valid keys: {', '.join(sorted(fields))}",
         )
     clean = {
-        k: _check_value(v, fields[k].type, getattr(obj, k), f"[{section}] {k}", path)
+        k: _check_value(v, str(fields[k].type), getattr(obj, k), f"[{section}] {k}", path)
         for k, v in values.items()
     }
     try:

@@ -44,8 +44,8 @@ def people_keypoints(model, people: list[PersonSequence]) -> dict[int, np.ndarra
 def estimate_people_up(keypoints: dict[int, np.ndarray], cams) -> np.ndarray:
     """World up from the bodies (hips -> shoulders), snapped to a world axis within 20 deg."""
     vecs = []
-    for k in keypoints.values():
-        v = k[:, _SHOULDERS].mean(1) - k[:, _HIPS].mean(1)
+    for kp in keypoints.values():
+        v = kp[:, _SHOULDERS].mean(1) - kp[:, _HIPS].mean(1)
         vecs.append(v[np.isfinite(v).all(1)])
     v = np.concatenate(vecs) if vecs else np.zeros((0, 3))
     if len(v) == 0:
@@ -143,7 +143,9 @@ def stage_export(
         result.outputs["meshes"] = str(out / "meshes")
     timing_export = time.perf_counter() - t0
 
-    thumbs, videos, renders = [], [], []
+    thumbs: list[tuple[str, str]] = []
+    videos: list[tuple[str, str]] = []
+    renders: list[tuple[str, str]] = []
     need_gl = (opts.overlays != "none" and paths is not None) or opts.renders
     renderer = None
     if need_gl and people:
@@ -308,5 +310,5 @@ def _write_meshes(out: Path, model, people: list[PersonSequence], frames: range,
                 if fmt == "obj":
                     write_obj(path, v, model.faces)
                 else:
-                    color = tuple(int(255 * c) for c in person_color(i))
-                    write_ply(path, v, model.faces, color)
+                    r, g, b = (int(255 * c) for c in person_color(i))
+                    write_ply(path, v, model.faces, (r, g, b))

@@ -23,6 +23,7 @@ import logging
 import os
 from collections.abc import Iterable
 from pathlib import Path
+from typing import IO
 
 from closecap.errors import CloseCapError, InputError
 from closecap.io.atomic import atomic_write_json, is_inside
@@ -126,7 +127,7 @@ class OutputLock:
         self.path = self.out / LOCK_NAME
         self.command = command
         self.job = job
-        self._fh = None
+        self._fh: IO[str] | None = None
 
     def __enter__(self) -> OutputLock:
         ensure_writable(self.out)
@@ -169,6 +170,7 @@ class OutputLock:
         held, where = _held_job(self.out)
         if held is None:
             return
+        assert where is not None  # a job always comes with the file it is recorded in
         if held["command"] != self.command:
             raise CloseCapError(
                 f"this folder holds the output of 'closecap {held['command']}' ({where.name}); "

@@ -87,18 +87,18 @@ def view_blocks(view: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def flatten_detections(views, rig: Rig, min_conf: float, num_keypoints: int = 23) -> FlatDetections:
     """Stack ``FrameDetections.views`` into a :class:`FlatDetections`."""
-    kps, vid, idx = [], [], []
+    kps, vids, idxs = [], [], []
     for v, people in enumerate(views):
         for i, p in enumerate(people):
             kps.append(p.keypoints)
-            vid.append(v)
-            idx.append(i)
+            vids.append(v)
+            idxs.append(i)
     if not kps:
         e = np.zeros((0, num_keypoints, 3))
         z = np.zeros(0, dtype=int)
         return FlatDetections(e, e[..., :2], z, z, e[..., :2])
-    vid = np.array(vid)
-    idx = np.array(idx)
+    vid = np.array(vids)
+    idx = np.array(idxs)
     try:  # one call when every person has the same keypoint array shape (the usual case)
         kp = np.array(kps, dtype=float)
     except ValueError:  # ragged

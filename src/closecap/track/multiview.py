@@ -280,10 +280,10 @@ def make_person(tid: int, members: list[int], det: FlatDetections, X: np.ndarray
     di = np.full(V, -1, dtype=int)
     k2 = np.zeros((V, K, 3))
     if members:
-        members = np.array(members)
-        views = det.view[members]
-        di[views] = det.index[members]
-        k2[views] = det.keypoints[members]
+        rows = np.array(members)
+        views = det.view[rows]
+        di[views] = det.index[rows]
+        k2[views] = det.keypoints[rows]
     return TrackedPerson(id=int(tid), detection_index=di, keypoints2d=k2, keypoints3d=X.copy())
 
 
@@ -293,8 +293,8 @@ def _cluster_histogram(det: FlatDetections, members, frame: FrameDetections, ima
         for m in members
         if images[det.view[m]] is not None  # a frame that failed to decode
     ]
-    hs = [h for h in hs if h is not None]
-    if not hs:
+    found = [h for h in hs if h is not None]
+    if not found:
         return None
-    h = np.mean(hs, axis=0)
+    h = np.mean(found, axis=0)
     return h / max(h.sum(), 1e-12)

@@ -86,8 +86,8 @@ def temporal_scores(
     live = [i for i, s in enumerate(slots) if s.keypoints is not None]
     if not live or D == 0:
         return out
-    ka = np.stack([slots[i].keypoints for i in live])
-    ba = np.stack([slots[i].box for i in live])
+    ka = np.stack([np.asarray(slots[i].keypoints) for i in live])
+    ba = np.stack([np.asarray(slots[i].box) for i in live])
     if prev_feats is not None and feats is not None:
         m = orb.match_features(prev_feats, feats)
         sc = orb.pose_similarity(prev_feats, feats, m, ka, ba, kps, boxes, frac)

@@ -74,7 +74,7 @@ def update_tracks(
     ok = points[..., 3] > 0
     # pelvis velocities: three numbers per track, cheaper in plain Python than as arrays
     centers = pelvis(np.concatenate([old, points])).tolist()
-    velocity = []
+    rows: list[list[float]] = []
     for i, t in enumerate(tracks):
         dt = max(frame - t.last_frame, 1)
         v = [(b - a) / dt for a, b in zip(centers[i], centers[T + i], strict=True)]
@@ -82,12 +82,12 @@ def update_tracks(
         if dt <= MAX_PREDICT_FRAMES and math.isfinite(speed):
             if speed > MAX_SPEED:
                 v = [x * (MAX_SPEED / speed) for x in v]
-            velocity.append(
+            rows.append(
                 [0.5 * p + 0.5 * x for p, x in zip(t.velocity.tolist(), v, strict=True)]
             )  # smoothed
         else:
-            velocity.append([0.0, 0.0, 0.0])
-    velocity = np.array(velocity)
+            rows.append([0.0, 0.0, 0.0])
+    velocity = np.array(rows)
     # keep stale keypoints for prediction, less trusted
     merged = np.where(ok[..., None], points, old)
     merged[..., 3] *= np.where(ok, 1.0, 0.5)
