@@ -1,13 +1,13 @@
 # Quick start (each target sets itself up on a fresh machine):
 #   make demo   runs the whole pipeline on the bundled Pose2Sim demo videos and prints the report path
-#   make test   runs the linter and the test suite
+#   make test   runs the linter, the type checker and the test suite
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 EXTRAS ?= test,render,detect
 DEMO_OUT ?= out/demo
 
-.PHONY: venv demo test test-fast lint format system-deps bench clean
+.PHONY: venv demo test test-fast lint typecheck format system-deps bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -36,6 +36,7 @@ demo: venv system-deps
 test: venv system-deps
 	$(BIN)/ruff check src tests tools benchmarks
 	$(BIN)/ruff format --check src tests tools benchmarks
+	$(BIN)/mypy
 	$(BIN)/python -m pytest -q
 
 # The quick loop while developing: lint and every test not marked slow.
@@ -45,6 +46,10 @@ test-fast: venv
 
 format: venv
 	$(BIN)/ruff format src tests tools benchmarks
+
+# mypy over cameras body fit track io pipeline ([tool.mypy] in pyproject.toml)
+typecheck: venv
+	$(BIN)/mypy
 
 lint: venv
 	$(BIN)/ruff check src tests tools benchmarks
