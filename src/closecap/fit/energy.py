@@ -153,7 +153,12 @@ class NormalEquations:
 
     def __init__(self, layout: Layout):
         self.layout = layout
-        self.Hu = self.gu = self.diag = self.gdiag = self.H = self.g = None
+        self.Hu: np.ndarray | None = None
+        self.gu: np.ndarray | None = None
+        self.diag: np.ndarray | None = None
+        self.gdiag: np.ndarray | None = None
+        self.H: np.ndarray | None = None
+        self.g: np.ndarray | None = None
 
     def add_local(self, H: np.ndarray, g: np.ndarray) -> None:
         """Add per-unit blocks H (B, P, P), g (B, P) (the first ones are kept, not copied)."""
@@ -170,6 +175,7 @@ class NormalEquations:
         if self.Hu is None:
             L = self.layout
             self.Hu, self.gu = np.zeros((L.num_units, L.P, L.P)), np.zeros((L.num_units, L.P))
+        assert self.gu is not None
         return self.Hu, self.gu
 
     def add_diagonal(self, h: np.ndarray, g: np.ndarray) -> None:
@@ -200,6 +206,7 @@ class NormalEquations:
             else:
                 for u in range(B):
                     self.scatter(u, u, Hu[u], gu[u])
+        assert self.g is not None
         return self.H, self.g
 
     def scatter(self, u: int, w: int, M: np.ndarray, m: np.ndarray | None) -> None:
@@ -264,7 +271,8 @@ class DataTerm:
         self.obs = np.stack([u.obs for u in units])
         self.conf = np.stack([u.conf for u in units])
         self.sigma = np.stack([u.sigma for u in units])
-        self._weights, self._weights_of = None, None
+        self._weights: np.ndarray | None = None
+        self._weights_of: list[np.ndarray] | None = None
 
     def weights(self) -> np.ndarray:
         """(B, V, K) confidence times the units' view weights (read-only; recomputed when
@@ -275,6 +283,7 @@ class DataTerm:
             w = self.conf * np.stack(vws)[:, :, None]
             w.flags.writeable = False
             self._weights, self._weights_of = w, vws
+        assert self._weights is not None
         return self._weights
 
     def weight(self, stage: Stage) -> float:
@@ -285,6 +294,7 @@ class DataTerm:
         if ne is None:  # sum |r|^2 without the residuals themselves
             return 0.5 * reprojection_energy(self.rig, at.X, self.obs, w, self.sigma)
         r, A, _ = reprojection_blocks(self.rig, at.X, self.obs, w, self.sigma)
+        assert at.dX is not None  # ne given: the derivatives were computed
         ne.add_local(*push_through(*reduce_to_keypoints(r, A), at.dX))
         return 0.5 * float(np.sum(r * r))
 
@@ -312,6 +322,7 @@ class SkeletonTerm:
         G3 = G3 * w3[..., None, None]
         C3 = np.matmul(G3.transpose(0, 1, 3, 2), G3)
         c3 = np.matmul(G3.transpose(0, 1, 3, 2), r3[..., None])[..., 0]
+        assert at.dX is not None  # ne given: the derivatives were computed
         ne.add_local(*push_through(C3, c3, at.dX))
         return 0.5 * float(np.sum(r3 * r3))
 

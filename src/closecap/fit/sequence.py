@@ -154,7 +154,7 @@ class SequenceFitter:
             errors: dict[int, list[float]] = {}
             for pid in (int(i) for i in arrays["ids"]):
                 if f"p{pid}.frame" in keys:
-                    fields = {
+                    fields: dict[str, np.ndarray | None] = {
                         name: np.array(arrays[f"p{pid}.{name}"], float)
                         for name in _STATE_FIELDS
                         if f"p{pid}.{name}" in keys
@@ -220,6 +220,7 @@ class SequenceFitter:
                     blocks[0], b if betas is None and cfg.shape == "sequence" else betas
                 )
             extras[p.id] = dict(init=init, iterations=iters, time_ms=t.ms(), cpu_ms=t.cpu_ms())
+            assert st is not None  # warm: the state kept; else the scratch fit
             states.append(st)
         t = Timer()
         fitted, err, iters = self._jointly(frame, obs, states)

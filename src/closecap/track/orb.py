@@ -43,8 +43,8 @@ class Features:
 
 def _detector(kind: str, nfeatures: int):
     if kind == "orb":
-        return cv2.ORB_create(nfeatures=nfeatures, fastThreshold=7)
-    return cv2.SIFT_create(nfeatures=nfeatures)
+        return cv2.ORB.create(nfeatures=nfeatures, fastThreshold=7)
+    return cv2.SIFT.create(nfeatures=nfeatures)
 
 
 def detect_features(

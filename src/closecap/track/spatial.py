@@ -63,7 +63,7 @@ class SpatioTemporalTracker:
         for k in kps:
             k[..., 2] = np.where(k[..., 2] >= cfg.min_keypoint_conf, k[..., 2], 0.0)
         boxes = [_boxes(people) for people in fd.views]
-        feats = [None] * V
+        feats: list[orb.Features | None] = [None] * V
         if images is not None:
             feats = [
                 orb.detect_features(
@@ -110,7 +110,7 @@ class SpatioTemporalTracker:
         best = max(counts.values())
         return min(n for n, c in counts.items() if c == best)
 
-    def _start(self, fd, kps, boxes, cross) -> list[list[Slot]]:
+    def _start(self, fd, kps, boxes, cross: _CrossView | None) -> list[list[Slot]]:
         V = len(self.rig)
         Np = self._num_people(fd)
         counts = [len(b) for b in boxes]
@@ -143,11 +143,13 @@ class SpatioTemporalTracker:
                     for lab in range(Np):
                         s = slots[k][lab]
                         if s.detection >= 0:
+                            assert s.box is not None  # a detected slot has its box
                             score[:, lab] += orb.match_ratio(
                                 *cross.pair(v, k), boxes[v], s.box[None], per="b"
                             )[:, 0]
                 pairs = assign_max_score(score)
             else:
+                assert epi is not None  # computed above when there are no cross-view features
                 cost = np.zeros((counts[v], Np))
                 n = np.zeros((counts[v], Np))
                 for k in labelled:
@@ -183,8 +185,9 @@ class SpatioTemporalTracker:
             und = [undistort_pixels(cam, f.points) for cam, f in pairs]
         return _CrossView(feats, ratio, self.rig, und, cfg.match_epipolar)
 
-    def _spatial(self, kps, boxes, cross) -> None:
+    def _spatial(self, kps, boxes, cross: _CrossView) -> None:
         """Eq. 6 verification and Eq. 7 relabelling, view by view."""
+        assert self.slots is not None  # after the start frame
         eps = self.config.epsilon
         V = len(self.rig)
         for v in range(V):
@@ -197,11 +200,9 @@ class SpatioTemporalTracker:
                 for k in range(V):
                     s = self.slots[k][lab]
                     if k != v and s.detection >= 0:
-                        r.append(
-                            orb.match_ratio(
-                                *cross.pair(v, k), self.slots[v][lab].box[None], s.box[None]
-                            )[0, 0]
-                        )
+                        box_v, box_k = self.slots[v][lab].box, s.box
+                        assert box_v is not None and box_k is not None  # detected slots
+                        r.append(orb.match_ratio(*cross.pair(v, k), box_v[None], box_k[None])[0, 0])
                 self.checks += 1
                 if r and np.mean(r) < eps:  # K_s = 0
                     ok_all = False
@@ -218,6 +219,7 @@ class SpatioTemporalTracker:
                 for p in range(Np):
                     s = self.slots[k][p]
                     if s.detection >= 0:
+                        assert s.box is not None  # a detected slot has its box
                         score[:, p] += orb.match_ratio(
                             *cross.pair(v, k), boxes[v][dets], s.box[None]
                         )[:, 0]
@@ -245,6 +247,7 @@ class SpatioTemporalTracker:
     # ----------------------------------------------------------------- output
     def _output(self, frame: int) -> FrameTracks:
         V, K = len(self.rig), self.K
+        assert self.slots is not None  # after the start frame
         Np = len(self.slots[0]) if self.slots else 0
         k2 = np.zeros((Np, V, K, 3))
         di = np.full((Np, V), -1, dtype=int)
@@ -287,6 +290,7 @@ class _CrossView:
     def _filter(self, a: int, b: int, m: np.ndarray) -> np.ndarray:
         if self.max_epipolar is None or self.und is None or len(m) == 0:
             return m
+        assert self.rig is not None  # given with the undistorted positions
         d = self.rig.epipolar_distance(
             a, b, self.und[a][m[:, 0]], self.und[b][m[:, 1]], normalized=True
         )
