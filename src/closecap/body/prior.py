@@ -32,12 +32,16 @@ import json
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import TYPE_CHECKING
 from zipfile import BadZipFile
 
 import numpy as np
 
 from closecap.errors import InputError
 from closecap.safe_pickle import BYTES_GLOBALS, NUMPY_GLOBALS, load_restricted
+
+if TYPE_CHECKING:  # annotations only: body.model needs no prior
+    from closecap.body.model import BodyModel
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 DEFAULT_POSE_PRIOR = ASSETS / "pose_prior_gmm8.npz"
@@ -300,7 +304,9 @@ class JointLimitPrior:
         )
 
     @classmethod
-    def from_model(cls, model, weight: float = 1.0, margin: float = 0.1) -> JointLimitPrior:
+    def from_model(
+        cls, model: BodyModel, weight: float = 1.0, margin: float = 0.1
+    ) -> JointLimitPrior:
         """Rest joints at mean shape from the model's own forward (zero pose)."""
         J, nb = model.num_joints, model.num_betas
         out = model.forward(

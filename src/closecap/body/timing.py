@@ -15,6 +15,8 @@ from functools import partial
 
 import numpy as np
 
+from closecap.body.model import BodyModel
+
 
 def best_time(
     fn: Callable[[], object], repeat: int = 5, min_time: float = 0.2
@@ -43,7 +45,7 @@ def best_time(
     return best_wall, best_cpu
 
 
-def random_params(model, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+def random_params(model: BodyModel, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
     """poses, betas, Rh, Th of ``batch`` random people (poses about 0.4 rad per axis)."""
     return (
         rng.normal(scale=0.4, size=(batch, model.num_joints * 3)),
@@ -69,7 +71,7 @@ class Timing:
 
 
 def time_model(
-    model,
+    model: BodyModel,
     batches: Sequence[int],
     precisions: Sequence[str] = ("float64",),
     repeat: int = 5,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from closecap.body import BodyModel
 from closecap.keypoints import COCO23_NAMES, NUM_KEYPOINTS
 
 _IDX = {n: i for i, n in enumerate(COCO23_NAMES)}
@@ -84,7 +85,7 @@ def sphere_centres(X: np.ndarray, dX: np.ndarray | None = None):
     return c, dc
 
 
-def model_radii(model, shrink: float = 0.005, min_fraction: float = 0.6) -> np.ndarray:
+def model_radii(model: BodyModel, shrink: float = 0.005, min_fraction: float = 0.6) -> np.ndarray:
     """Sphere radii (S,) fitted to a body model's mean-shape rest mesh, metres.
 
     Each default radius is reduced to the distance from the sphere centre to the
@@ -97,6 +98,7 @@ def model_radii(model, shrink: float = 0.005, min_fraction: float = 0.6) -> np.n
 
     J, nb = int(model.num_joints), int(model.num_betas)
     out = model.forward(np.zeros((1, J * 3)), np.zeros((1, nb)), np.zeros((1, 3)), np.zeros((1, 3)))
+    assert out.vertices is not None  # forward(vertices=True)
     verts = np.asarray(out.vertices[0])
     centres = sphere_centres(np.asarray(out.keypoints))[0]
     depth, _ = cKDTree(verts).query(centres)

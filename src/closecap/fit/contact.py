@@ -39,7 +39,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from closecap.body import lbs
+from closecap.body import BodyModel, lbs
 from closecap.body.rotation import rotvec_to_rotmat_and_left_jacobian
 
 MIN_VERTICES = 200  # models with fewer vertices (stick figures) have no usable surface
@@ -140,13 +140,13 @@ class SurfaceProxy:
 _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def has_surface(model) -> bool:
+def has_surface(model: BodyModel) -> bool:
     """Whether a body model's mesh is one the surface proxy can use (faces, at least
     MIN_VERTICES vertices)."""
     return len(model.faces) > 0 and len(model.v_template) >= MIN_VERTICES
 
 
-def surface_proxy(model, num_samples: int = 1000) -> SurfaceProxy:
+def surface_proxy(model: BodyModel, num_samples: int = 1000) -> SurfaceProxy:
     """The (cached) surface samples of a body model; see :class:`SurfaceProxy`."""
     try:
         per_model = _CACHE.setdefault(model, {})
@@ -157,7 +157,7 @@ def surface_proxy(model, num_samples: int = 1000) -> SurfaceProxy:
     return per_model[num_samples]
 
 
-def _build_proxy(model, num_samples: int) -> SurfaceProxy:
+def _build_proxy(model: BodyModel, num_samples: int) -> SurfaceProxy:
     vt = np.asarray(model.v_template, float)
     faces = np.asarray(model.faces)
     cand = outer_vertices(faces, len(vt))

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from closecap.body import BodyModel
 from closecap.fit import collision, contact
 from closecap.fit.solver import levenberg_marquardt
 
@@ -71,7 +72,7 @@ def _max_depth(proxy, posed, num: int) -> float:
 
 
 def separate_bodies(
-    model,
+    model: BodyModel,
     poses,
     betas,
     Rh,
@@ -171,7 +172,7 @@ def separate_bodies(
     return Separation(ps, rh, th, before, after, np.linalg.norm(X - X0, axis=-1), res.iterations)
 
 
-def separate_motion(model, poses, betas, Rh, Th, config: SeparationConfig | None = None):
+def separate_motion(model: BodyModel, poses, betas, Rh, Th, config: SeparationConfig | None = None):
     """Separate P bodies over F frames, frame by frame, each frame's solver started from the
     previous frame's correction (rotation vectors and translations added: corrections are
     small). poses (P, F, J*3), betas (P, nb), Rh and Th (P, F, 3).

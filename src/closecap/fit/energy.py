@@ -29,6 +29,7 @@ from typing import Protocol
 
 import numpy as np
 
+from closecap.body import BodyModel
 from closecap.body.prior import GMMPosePrior, JointLimitPrior
 from closecap.errors import CloseCapError, InputError
 from closecap.fit.config import PriorConfig, Stage, TemporalConfig
@@ -467,7 +468,7 @@ class ShapePrior:
         return 0.5 * weight * float(np.sum(groups * groups))
 
 
-def pose_prior_term(model, config: PriorConfig) -> GaussianPosePrior | ResidualPosePrior:
+def pose_prior_term(model: BodyModel, config: PriorConfig) -> GaussianPosePrior | ResidualPosePrior:
     """The pose prior term for ``model`` (``config.pose``: see :class:`PriorConfig`).
 
     "auto": the shipped GMM for the default model, whose joints it was trained on, a
@@ -502,7 +503,7 @@ def pose_prior_term(model, config: PriorConfig) -> GaussianPosePrior | ResidualP
     return GaussianPosePrior(dim, config.gaussian_sigma)
 
 
-def joint_limit_prior(model, weight: float) -> JointLimitPrior | None:
+def joint_limit_prior(model: BodyModel, weight: float) -> JointLimitPrior | None:
     """The knee/elbow joint-limit prior of :mod:`closecap.body.prior` at unit weight, or
     None when the weight is 0 or the model lacks the SMPL joint names it needs."""
     if weight <= 0:

@@ -12,13 +12,17 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
 
-from closecap.cameras import Rig
+from closecap.body import BodyModel
+from closecap.body.prior import JointLimitPrior
+from closecap.cameras import Camera, Rig
 from closecap.fit.config import FitConfig, Stage
+from closecap.fit.energy import EnergyTerm
 from closecap.fit.init import TORSO, init_global
 from closecap.fit.problem import FitProblem, Unit
 from closecap.fit.solver import solve
@@ -117,7 +121,7 @@ TORSO_LENGTH_M = 0.5  # shoulder midpoint to hip midpoint of an adult, metres
 BODY_HEIGHT_M = 1.6
 
 
-def _monocular_points(cams, und: np.ndarray, conf: np.ndarray) -> np.ndarray:
+def _monocular_points(cams: Sequence[Camera], und: np.ndarray, conf: np.ndarray) -> np.ndarray:
     """(K, 4) pseudo-3D keypoints from the view that sees the torso best (see PersonObs)."""
     torso = list(TORSO)
     score = conf[:, torso].sum(1) + 1e-3 * conf.sum(1)
@@ -206,7 +210,7 @@ def _run(
     return x, iters
 
 
-def initial_block(model, p: PersonObs, betas: np.ndarray) -> np.ndarray:
+def initial_block(model: BodyModel, p: PersonObs, betas: np.ndarray) -> np.ndarray:
     """[pose_body (D), Rh, Th] from the tracker skeleton (zero body pose)."""
     D = (int(model.num_joints) - 1) * 3
     glob = init_global(model, betas, p.keypoints3d if p.init3d is None else p.init3d)
@@ -217,14 +221,14 @@ def initial_block(model, p: PersonObs, betas: np.ndarray) -> np.ndarray:
 
 
 def fit_from_scratch(
-    model,
+    model: BodyModel,
     rig: Rig,
-    prior,
+    prior: EnergyTerm | None,
     observations: list[PersonObs],
     betas: np.ndarray | None,
     config: FitConfig,
     stages: tuple[Stage, ...] | None = None,
-    joint_limits=None,
+    joint_limits: JointLimitPrior | None = None,
 ):
     """Fit frames of ONE person from scratch, sharing one shape.
 
@@ -253,16 +257,16 @@ def fit_from_scratch(
 
 
 def fit_jointly(
-    model,
+    model: BodyModel,
     rig: Rig,
-    prior,
+    prior: EnergyTerm | None,
     observations: list[PersonObs],
     states: list[PersonState],
     config: FitConfig,
     frame: int,
     stage: Stage,
     collide: bool = True,
-    joint_limits=None,
+    joint_limits: JointLimitPrior | None = None,
     radii=None,
 ):
     """One stage over all people of a frame, warm-started from ``states`` (with blocks set).

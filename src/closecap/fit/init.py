@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from closecap.body import BodyModel
 from closecap.body.rotation import kabsch, rotmat_to_rotvec
 from closecap.keypoints import COCO23_NAMES
 
@@ -22,14 +23,14 @@ TORSO = tuple(
 )
 
 
-def _model_keypoints(model, pose_body, betas, Rh, Th) -> np.ndarray:
+def _model_keypoints(model: BodyModel, pose_body, betas, Rh, Th) -> np.ndarray:
     poses = np.concatenate([np.zeros(3), pose_body])[None]
     kps, _ = model.keypoints_jacobian(poses, betas[None], Rh[None], Th[None])
     return np.asarray(kps[0])
 
 
 def init_global(
-    model,
+    model: BodyModel,
     betas: np.ndarray,
     keypoints3d: np.ndarray,
     pose_body: np.ndarray | None = None,

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from closecap.body import BodyModel
 from closecap.fit import collision, contact
 from closecap.fit.config import ContactConfig, Stage
 from closecap.fit.energy import Layout, NormalEquations, Point
@@ -91,7 +92,7 @@ class SurfaceContacts:
 
     name = "collision"
 
-    def __init__(self, model, layout: Layout, pairs, config: ContactConfig):
+    def __init__(self, model: BodyModel, layout: Layout, pairs, config: ContactConfig):
         self.model, self.layout, self.pairs, self.config = model, layout, list(pairs), config
         # the last few linearisations (x0, pairs, rows, relative keypoints, slack): a
         # rejected far trial step must not evict the one the solver comes back to
@@ -204,7 +205,7 @@ class SurfaceContacts:
         return out
 
 
-def collision_term(model, layout: Layout, pairs, config: ContactConfig, radii=None):
+def collision_term(model: BodyModel, layout: Layout, pairs, config: ContactConfig, radii=None):
     """The interpenetration term of ``config.proxy`` ("surface" needs a model with a
     usable mesh, else spheres), or None without pairs or weight."""
     if not pairs or config.weight <= 0:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from closecap.body import BodyModel
 from closecap.io.atomic import atomic_write_json
 from closecap.io.easymocap import write_keypoints3d_frame, write_smpl_frame
 from closecap.io.jsonfile import json_ready
@@ -35,7 +36,7 @@ def model_keypoints3d(model, bodies: FrameBodies) -> dict[int, np.ndarray]:
 
 
 def write_fit_frame(
-    out_dir: str | Path, model, bodies: FrameBodies, extra: dict[int, dict] | None = None
+    out_dir: str | Path, model: BodyModel, bodies: FrameBodies, extra: dict[int, dict] | None = None
 ) -> None:
     """Write one fitted frame: smpl/%06d.json, keypoints3d/%06d.json, diagnostics/%06d.json.
 

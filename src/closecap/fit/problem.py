@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from closecap.body import BodyModel
+from closecap.body.prior import JointLimitPrior
 from closecap.cameras import Rig
 from closecap.fit.config import FitConfig, Stage
 from closecap.fit.energy import (
@@ -90,14 +92,14 @@ class FitProblem(Layout):
 
     def __init__(
         self,
-        model,
+        model: BodyModel,
         rig: Rig,
         prior: EnergyTerm | None,
         units: list[Unit],
         config: FitConfig,
         num_shape_groups: int = 0,
         pairs: list[tuple[int, int]] | None = None,
-        joint_limits=None,
+        joint_limits: JointLimitPrior | None = None,
         radii: np.ndarray | None = None,
     ):
         super().__init__(

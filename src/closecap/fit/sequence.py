@@ -27,6 +27,7 @@ from collections.abc import Iterable, Iterator, Sequence
 
 import numpy as np
 
+from closecap.body import BodyModel
 from closecap.cameras import Camera, Rig
 from closecap.fit import collision
 from closecap.fit.config import FitConfig
@@ -58,8 +59,8 @@ class SequenceFitter:
 
     def __init__(
         self,
-        cams,
-        model,
+        cams: Rig | Sequence[Camera],
+        model: BodyModel,
         config: FitConfig | None = None,
         prior: EnergyTerm | None = None,
         keep_states: bool = False,
@@ -318,7 +319,7 @@ class SequenceFitter:
 def fit_sequence(
     tracks: Iterable[FrameTracks],
     cams: Rig | Sequence[Camera],
-    model,
+    model: BodyModel,
     config: FitConfig | None = None,
     prior: EnergyTerm | None = None,
 ) -> Iterator[FrameBodies]:

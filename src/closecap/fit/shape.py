@@ -12,8 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from closecap.body import BodyModel
+from closecap.body.prior import JointLimitPrior
 from closecap.cameras import Rig
 from closecap.fit.config import FitConfig
+from closecap.fit.energy import EnergyTerm
 from closecap.fit.frame import PersonObs, fit_from_scratch
 
 
@@ -31,7 +34,12 @@ def select_samples(observations: list[PersonObs], count: int) -> list[PersonObs]
 
 
 def estimate_shape(
-    model, rig: Rig, prior, observations: list[PersonObs], config: FitConfig, joint_limits=None
+    model: BodyModel,
+    rig: Rig,
+    prior: EnergyTerm | None,
+    observations: list[PersonObs],
+    config: FitConfig,
+    joint_limits: JointLimitPrior | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Shared betas (nb,) of one person and the fitted blocks of the sampled frames.
 

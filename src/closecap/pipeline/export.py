@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from closecap.body import BodyModel
 from closecap.calib.plot import draw_rig, rig_up_axis
+from closecap.cameras import Camera
 from closecap.errors import CloseCapError
 from closecap.export import PersonAnimation, write_bvh, write_obj, write_ply
 from closecap.export.c3d import c3d_available, write_c3d
@@ -26,7 +29,7 @@ log = logging.getLogger(__name__)
 _SHOULDERS, _HIPS, _FEET = (5, 6), (11, 12), (15, 16, 17, 18, 19, 20, 21, 22)
 
 
-def people_keypoints(model, people: list[PersonSequence]) -> dict[int, np.ndarray]:
+def people_keypoints(model: BodyModel, people: list[PersonSequence]) -> dict[int, np.ndarray]:
     """(T, 23, 3) model keypoints per person (NaN where absent), batched per person."""
     out = {}
     for p in people:
@@ -41,7 +44,7 @@ def people_keypoints(model, people: list[PersonSequence]) -> dict[int, np.ndarra
     return out
 
 
-def estimate_people_up(keypoints: dict[int, np.ndarray], cams) -> np.ndarray:
+def estimate_people_up(keypoints: dict[int, np.ndarray], cams: Sequence[Camera]) -> np.ndarray:
     """World up from the bodies (hips -> shoulders), snapped to a world axis within 20 deg."""
     vecs = []
     for kp in keypoints.values():
@@ -60,13 +63,14 @@ def estimate_people_up(keypoints: dict[int, np.ndarray], cams) -> np.ndarray:
     return m
 
 
-def _animations(model, people: list[PersonSequence]) -> list[PersonAnimation]:
+def _animations(model: BodyModel, people: list[PersonSequence]) -> list[PersonAnimation]:
     anims = []
     J = model.num_joints
     for i, p in enumerate(people):
         rest = model.forward(
             np.zeros((1, J * 3)), p.betas[None], np.zeros((1, 3)), np.zeros((1, 3))
         )
+        assert rest.vertices is not None  # forward(vertices=True)
         anims.append(
             PersonAnimation(
                 id=p.id,
@@ -87,7 +91,13 @@ def _animations(model, people: list[PersonSequence]) -> list[PersonAnimation]:
 
 
 def stage_export(
-    cfg: RunConfig, cams, out: Path, model, frames: range, result, progress: bool
+    cfg: RunConfig,
+    cams: Sequence[Camera],
+    out: Path,
+    model: BodyModel,
+    frames: range,
+    result,
+    progress: bool,
 ) -> None:
     from closecap.pipeline.run import view_paths
 
@@ -252,7 +262,7 @@ def _write_markers(out: Path, people, kps, fps: float, up, opts, result) -> list
     return notes
 
 
-def _fps(paths: list[Path] | None, cams) -> float:
+def _fps(paths: list[Path] | None, cams: Sequence[Camera]) -> float:
     """Frame rate of the input videos (30 for keypoint-only runs and image folders without one)."""
     if paths:
         from closecap.io.frames import open_views
@@ -270,7 +280,7 @@ def _viewer_scene(
     glb: bytes,
     fps: float,
     frames: int,
-    cams,
+    cams: Sequence[Camera],
     W: np.ndarray,
     kps: dict[int, np.ndarray],
     up: np.ndarray,
@@ -297,7 +307,9 @@ def _viewer_scene(
     )
 
 
-def _write_meshes(out: Path, model, people: list[PersonSequence], frames: range, fmt: str) -> None:
+def _write_meshes(
+    out: Path, model: BodyModel, people: list[PersonSequence], frames: range, fmt: str
+) -> None:
     for i, p in enumerate(people):
         idx = np.flatnonzero(p.present)
         for s in range(0, len(idx), 64):
@@ -305,6 +317,7 @@ def _write_meshes(out: Path, model, people: list[PersonSequence], frames: range,
             verts = model.forward(
                 p.poses[sl], np.repeat(p.betas[None], len(sl), 0), p.Rh[sl], p.Th[sl]
             ).vertices
+            assert verts is not None  # forward(vertices=True)
             for t, v in zip(sl, verts, strict=True):
                 path = out / "meshes" / f"person_{p.id}" / f"{frames[t]:06d}.{fmt}"
                 if fmt == "obj":

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from closecap.body import BodyModel
+from closecap.cameras import Camera
 from closecap.io.atomic import atomic_write_bytes
 from closecap.io.naming import path_component
 from closecap.io.progress import progress_bar
@@ -19,7 +22,7 @@ from closecap.viz.video import VideoWriter
 log = logging.getLogger(__name__)
 
 
-def frame_meshes(model, people: list[PersonSequence], t: int) -> list[MeshItem]:
+def frame_meshes(model: BodyModel, people: list[PersonSequence], t: int) -> list[MeshItem]:
     """World-space meshes of the people present at run-frame index ``t``."""
     here = [(i, p) for i, p in enumerate(people) if p.present[t]]
     if not here:
@@ -30,6 +33,7 @@ def frame_meshes(model, people: list[PersonSequence], t: int) -> list[MeshItem]:
         np.stack([p.Rh[t] for _, p in here]),
         np.stack([p.Th[t] for _, p in here]),
     )
+    assert out.vertices is not None  # forward(vertices=True)
     return [
         MeshItem(v, model.faces, person_color(i))
         for (i, _), v in zip(here, out.vertices, strict=True)
@@ -55,9 +59,9 @@ def _label(img: np.ndarray, text: str) -> None:
 
 def write_overlays(
     out: Path,
-    cams,
+    cams: Sequence[Camera],
     view_paths: list[Path],
-    model,
+    model: BodyModel,
     people: list[PersonSequence],
     frames: range,
     mode: str,
@@ -146,7 +150,7 @@ def write_overlays(
 
 def write_renders(
     out: Path,
-    model,
+    model: BodyModel,
     people: list[PersonSequence],
     up: np.ndarray,
     renderer: MeshRenderer,

@@ -15,9 +15,10 @@ from __future__ import annotations
 import logging
 import time
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -34,6 +35,10 @@ from closecap.pipeline.config import RunConfig
 from closecap.pipeline.outdir import OutputLock, remove_stale
 from closecap.track.records import read_tracks_frame, track_file, write_tracks_frame
 from closecap.viz.report import StageTime
+
+if TYPE_CHECKING:  # annotations only: the stages import their modules when they run
+    from closecap.body import BodyModel
+    from closecap.cameras import Camera
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +101,7 @@ def _frame_range(cfg: RunConfig, num_frames: int) -> range:
 
 
 # ---- stages ---------------------------------------------------------------------------------
-def stage_detect(cfg: RunConfig, cams, out: Path, progress: bool) -> StageTime:
+def stage_detect(cfg: RunConfig, cams: Sequence[Camera], out: Path, progress: bool) -> StageTime:
     from closecap.detect import DetectConfig, create_detector, detect_views
 
     names = [c.name for c in cams]
@@ -143,7 +148,13 @@ def _images(cfg: RunConfig, names: list[str], frames: range) -> Iterator[list[np
 
 
 def stage_track(
-    cfg: RunConfig, cams, out: Path, source, frames: range, manifest: Manifest, progress: bool
+    cfg: RunConfig,
+    cams: Sequence[Camera],
+    out: Path,
+    source,
+    frames: range,
+    manifest: Manifest,
+    progress: bool,
 ) -> StageTime:
     from closecap.track import track_sequence
 
@@ -193,7 +204,13 @@ def _confidences(tracks_by_id: dict) -> dict[int, dict]:
 
 
 def stage_fit(
-    cfg: RunConfig, cams, out: Path, model, frames: range, manifest: Manifest, progress: bool
+    cfg: RunConfig,
+    cams: Sequence[Camera],
+    out: Path,
+    model: BodyModel,
+    frames: range,
+    manifest: Manifest,
+    progress: bool,
 ) -> StageTime:
     from closecap.fit.outputs import write_fit_frame
     from closecap.fit.sequence import SequenceFitter
@@ -290,11 +307,13 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
             if model.num_betas > 10:  # SMPL files with 300 coefficients: fit the first 10
                 model = load_body_model(cfg.model, num_betas=10)
         if "fit" in stages:
+            assert model is not None  # loaded above for the fit stage
             result.timings.append(stage_fit(cfg, cams, out, model, frames, manifest, progress))
         manifest.save()
         if "export" in stages:
             from closecap.pipeline.export import stage_export
 
+            assert model is not None  # loaded above for the export stage
             stage_export(cfg, cams, out, model, frames, result, progress)
         atomic_write_json(out / "timings.json", [asdict(t) for t in result.timings], indent=1)
     return result
