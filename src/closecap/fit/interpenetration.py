@@ -187,7 +187,7 @@ class SurfaceContacts:
         poses = np.concatenate([np.zeros((len(used), 3)), pose_body[used]], axis=1)
         posed = contact.pose_surface(proxy, poses, betas[used], Rh[used], Th[used])
         slot = {u: k for k, u in enumerate(used)}
-        out = []
+        out: list[tuple[np.ndarray, np.ndarray, np.ndarray, dict]] = []
         for a, b in pairs:
             r, Ja, Jb = contact.contact_rows(
                 proxy,

@@ -249,7 +249,9 @@ def stage_fit(
                 write_fit_frame(out, model, bodies, _confidences(pending.pop(bodies.frame, {})))
                 people += len(bodies.people)
                 manifest.mark("fit", bodies.frame)
-                atomic_write_npz(state_path, False, **fitter.pop_state(bodies.frame))
+                state = fitter.pop_state(bodies.frame)
+                assert state is not None  # keep_states=True keeps one per emitted frame
+                atomic_write_npz(state_path, False, True, **state)  # flags given: none from **state
                 bar.update(1)
 
         for f in todo:
