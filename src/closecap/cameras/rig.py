@@ -146,12 +146,14 @@ class Rig:
     __hash__ = None  # type: ignore[assignment]
 
     # ------------------------------------------------------------------ pixels
-    def _rows(self, a: np.ndarray, views, nd: int) -> np.ndarray:
+    def _rows(self, a: np.ndarray, views: np.ndarray | None, nd: int) -> np.ndarray:
         """Per-view constants a (V, *tail) for the rows of an array of nd dims ending in tail."""
         a = a if views is None else a[views]
         return a.reshape((len(a),) + (1,) * (nd - a.ndim) + a.shape[1:])
 
-    def normalize(self, px: np.ndarray, views=None, distorted: bool = True) -> np.ndarray:
+    def normalize(
+        self, px: np.ndarray, views: np.ndarray | None = None, distorted: bool = True
+    ) -> np.ndarray:
         """Pixels -> ideal normalized coordinates ``(x_cam / z, y_cam / z)``.
 
         px: (V, ..., 2), one row per view, or with ``views`` (R,) the view of each row of
@@ -182,7 +184,7 @@ class Rig:
             out[rows] = _undistort_fisheye(out[rows], self.cameras[v].dist)
         return out
 
-    def to_pixels(self, xy: np.ndarray, views=None) -> np.ndarray:
+    def to_pixels(self, xy: np.ndarray, views: np.ndarray | None = None) -> np.ndarray:
         """Ideal normalized coordinates (V, ..., 2) (or rows of ``views``) -> ideal pixels."""
         xy = np.asarray(xy, dtype=np.float64)
         f, c = self._rows(self._fxy, views, xy.ndim), self._rows(self._center, views, xy.ndim)
@@ -192,7 +194,7 @@ class Rig:
             out[..., 0] += s * xy[..., 1]
         return out
 
-    def undistort(self, px: np.ndarray, views=None) -> np.ndarray:
+    def undistort(self, px: np.ndarray, views: np.ndarray | None = None) -> np.ndarray:
         """Distorted pixels (V, ..., 2) (or rows of ``views``) -> ideal pixels, each view
         with its own K and no distortion (as :func:`~closecap.cameras.undistort_pixels`)."""
         px = np.asarray(px, dtype=np.float64)
@@ -201,7 +203,7 @@ class Rig:
             return px.copy()
         return self.to_pixels(self.normalize(px, views), views)
 
-    def _check_rows(self, px: np.ndarray, views) -> None:
+    def _check_rows(self, px: np.ndarray, views: np.ndarray | None) -> None:
         rows = len(self) if views is None else len(views)
         if px.ndim < 2 or px.shape[0] != rows or px.shape[-1] != 2:
             raise ValueError(f"pixels must have shape ({rows}, ..., 2), got {px.shape}")

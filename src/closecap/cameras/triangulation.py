@@ -58,7 +58,9 @@ def dlt_basis(Rt: np.ndarray) -> np.ndarray:
     """
     r1, r2, r3 = Rt[..., 0, :], Rt[..., 1, :], Rt[..., 2, :]
 
-    def outer(a, b):  # the first three rows of a b^T, flattened: (..., V, 12)
+    def outer(
+        a: np.ndarray, b: np.ndarray
+    ) -> np.ndarray:  # the first three rows of a b^T, flattened: (..., V, 12)
         return (a[..., :3, None] * b[..., None, :]).reshape(a.shape[:-1] + (12,))
 
     return np.stack(
@@ -154,7 +156,15 @@ def _dlt_with_errors(rig: Rig, nxy: np.ndarray, w: np.ndarray) -> tuple:
     return X, err.T, z.T
 
 
-def _finish(X: np.ndarray, w: np.ndarray, err, z, inliers, focal, sigma_px) -> tuple:
+def _finish(
+    X: np.ndarray,
+    w: np.ndarray,
+    err: np.ndarray,
+    z: np.ndarray,
+    inliers: np.ndarray,
+    focal: np.ndarray,
+    sigma_px: float,
+) -> tuple[np.ndarray, np.ndarray]:
     q = _quality(w, err * focal[:, None], z, sigma_px)
     ok = inliers.sum(0) >= 2
     X[~ok] = np.nan
@@ -198,7 +208,9 @@ def _pair_consensus(rig: Rig, nxy: np.ndarray, valid: np.ndarray, thr: np.ndarra
     return inl[best, cols].T & (count[best, cols] >= 2)
 
 
-def ransac(rig: Rig, nxy: np.ndarray, conf: np.ndarray, threshold_px: float, sigma_px: float):
+def ransac(
+    rig: Rig, nxy: np.ndarray, conf: np.ndarray, threshold_px: float, sigma_px: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Triangulation that rejects outlier views (exhaustive RANSAC over view pairs).
 
     nxy (V, N, 2) normalized, conf (V, N) weights (0 = unused). Points whose all-view DLT
