@@ -37,7 +37,7 @@ from closecap.calib.correspond import (
     normalized,
     tracklets,
 )
-from closecap.cameras import Camera, project, triangulate, undistort_pixels
+from closecap.cameras import Camera, Rig, project, undistort_pixels
 from closecap.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -97,7 +97,7 @@ def _triangulate(cams, pts, views, thr_px):
     p2 = pts[list(views)].copy()
     ok = (p2[..., 2] > 0).sum(0) >= 2
     if ok.any():
-        q = triangulate(sub, p2[:, ok])
+        q, _ = Rig.from_cameras(sub).triangulate(p2[:, ok])
         Xo = q[:, :3]
         good = q[:, 3] > 0
         err = np.stack(

@@ -55,7 +55,6 @@ def register(subparsers) -> None:
 
 
 def config_from_args(args):
-
     kw = dict(
         scene=args.scene,
         model=args.model,
@@ -73,7 +72,6 @@ def config_from_args(args):
 
 
 def run(args) -> int:
-
     report = run_bench(config_from_args(args))
     print(report, end="")
     if args.out is not None:

@@ -110,7 +110,6 @@ def model_summary(model) -> list[tuple[str, str]]:
 
 
 def run_info(args) -> int:
-
     model = load_body_model(args.model)
     for label, value in model_summary(model):
         print(f"{label:18s} {value}")
@@ -127,7 +126,6 @@ def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
 
 
 def run_export(args) -> int:
-
     model = load_body_model(args.model)
     betas = _vector(args.betas, model.num_betas, "betas")
     poses = _vector(args.poses, model.num_joints * 3, "poses")
@@ -154,7 +152,6 @@ def _batches(text: str) -> list[int]:
 
 
 def run_timing(args) -> int:
-
     batches = _batches(args.batch)
     if args.repeat < 1 or not args.min_time > 0:
         raise InputError(

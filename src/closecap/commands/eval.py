@@ -112,7 +112,6 @@ def _frame_range(text: str | None) -> range | None:
 
 
 def main(args: argparse.Namespace) -> int:
-
     thresholds = _thresholds(args.pck)
     frames = _frame_range(args.frames)
     if not args.run.is_dir():

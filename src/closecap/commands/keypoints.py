@@ -117,7 +117,6 @@ def _source_args(p) -> None:
 
 
 def _open(args):
-
     names = args.cameras
     if args.calib:
         names = [cam.name for cam in read_calibration(args.calib)]
@@ -177,7 +176,6 @@ def run_show(args) -> int:
 
 
 def run_convert(args) -> int:
-
     src = _open(args)
     out = Path(args.out)
     layout = args.layout or _DEFAULT_OUT_LAYOUT[args.to]

@@ -80,7 +80,6 @@ def export_onnx(
 
 
 def _export_int8(weights, size, src: Path, cache, out, force, calib, calib_frames) -> Path:
-
     path = onnx_path(weights, size, cache, "int8")
     if out is not None:
         path = Path(out) / path.name
@@ -105,7 +104,6 @@ def _export_int8(weights, size, src: Path, cache, out, force, calib, calib_frame
 
 
 def _export_float(weights, input_sizes, cache, out, force, via_ultralytics) -> list[Path]:
-
     weights = Path(weights)
     model = None
     paths = []

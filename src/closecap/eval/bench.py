@@ -92,7 +92,6 @@ def oracle_tracks(scene: synth.Scene, dets: synth.SynthDetections) -> list[Frame
 
 
 def run_oracle_fit(scene, dets, model, name="fit (true association)") -> RunResult:
-
     tracks = oracle_tracks(scene, dets)
     cfg = FitConfig.for_mode("default", min_views=1)
     t0 = time.process_time()

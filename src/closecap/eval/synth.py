@@ -259,12 +259,10 @@ def scene_from_people(
 
 
 def _has_surface(model) -> bool:
-
     return model is not None and has_surface(model)
 
 
 def _separate(model, people: list[PersonMotion]) -> tuple[list[PersonMotion], dict]:
-
     n = min(p.num_frames for p in people)
     people = [p.window(0, n) for p in people]
     poses, Rh, Th, res = separate_motion(
@@ -288,7 +286,6 @@ def _separate(model, people: list[PersonMotion]) -> tuple[list[PersonMotion], di
 
 
 def _mocap_api(name: str):
-
     fn = getattr(mocap, name, None)
     if fn is None:
         raise CloseCapError(

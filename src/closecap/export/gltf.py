@@ -139,7 +139,6 @@ def _top_influences(weights: np.ndarray, max_influences: int = 8) -> tuple[np.nd
 
 
 def _matrix_to_quat_xyzw(R: np.ndarray) -> list[float]:
-
     return Rotation.from_matrix(R).as_quat().tolist()
 
 

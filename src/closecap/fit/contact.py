@@ -39,7 +39,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from closecap.body import lbs
+from closecap.body import BodyModel, lbs
 from closecap.body.rotation import rotvec_to_rotmat_and_left_jacobian
 
 MIN_VERTICES = 200  # models with fewer vertices (stick figures) have no usable surface
@@ -140,13 +140,13 @@ class SurfaceProxy:
 _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def has_surface(model) -> bool:
+def has_surface(model: BodyModel) -> bool:
     """Whether a body model's mesh is one the surface proxy can use (faces, at least
     MIN_VERTICES vertices)."""
     return len(model.faces) > 0 and len(model.v_template) >= MIN_VERTICES
 
 
-def surface_proxy(model, num_samples: int = 1000) -> SurfaceProxy:
+def surface_proxy(model: BodyModel, num_samples: int = 1000) -> SurfaceProxy:
     """The (cached) surface samples of a body model; see :class:`SurfaceProxy`."""
     try:
         per_model = _CACHE.setdefault(model, {})
@@ -157,7 +157,7 @@ def surface_proxy(model, num_samples: int = 1000) -> SurfaceProxy:
     return per_model[num_samples]
 
 
-def _build_proxy(model, num_samples: int) -> SurfaceProxy:
+def _build_proxy(model: BodyModel, num_samples: int) -> SurfaceProxy:
     vt = np.asarray(model.v_template, float)
     faces = np.asarray(model.faces)
     cand = outer_vertices(faces, len(vt))
@@ -457,7 +457,8 @@ def near_parts(
     lo_a -= pad  # a's boxes grown by pad: one padding serves both tests
     hi_a += pad
     meet = _boxes_overlap(lo_a, hi_a, lo_b, hi_b)
-    qa, qb = meet.any(1), meet.any(0)
+    qa: np.ndarray = meet.any(1)  # type: ignore[assignment]  # stubs: any(axis) of 2-D is 1-D
+    qb: np.ndarray = meet.any(0)  # type: ignore[assignment]  # (same)
     if not qa.any():
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     ca, cb = _part_samples(proxy, qa), _part_samples(proxy, qb)
@@ -471,7 +472,7 @@ def _in_any_box(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Mask (N,) of points (N, 3) inside at least one of the boxes lo, hi (Q, 3)."""
     if len(p) == 0 or len(lo) == 0:
         return np.zeros(len(p), bool)
-    return _boxes_overlap(p, p, lo, hi).any(1)
+    return _boxes_overlap(p, p, lo, hi).any(1)  # type: ignore[return-value]  # (as above)
 
 
 def _boxes_overlap(lo_a, hi_a, lo_b, hi_b) -> np.ndarray:
@@ -481,6 +482,7 @@ def _boxes_overlap(lo_a, hi_a, lo_b, hi_b) -> np.ndarray:
     for c in range(3):
         m = (lo_a[:, c, None] <= hi_b[None, :, c]) & (lo_b[None, :, c] <= hi_a[:, c, None])
         out = m if out is None else out & m
+    assert out is not None
     return out
 
 
@@ -574,5 +576,5 @@ def max_penetration(proxy: SurfaceProxy, posed: PosedSurface, a: int, b: int) ->
     """Deepest proxy penetration (metres, 0 if none) between bodies a and b of ``posed``."""
     pts, nrm = posed.points, posed.normals
     d = [find_contacts(pts[x], pts[y], nrm[y], na=nrm[x]).depth for x, y in ((a, b), (b, a))]
-    d = np.concatenate(d)
-    return float(d.max()) if d.size else 0.0
+    depth = np.concatenate(d)
+    return float(depth.max()) if depth.size else 0.0

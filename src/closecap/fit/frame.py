@@ -12,12 +12,17 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
-from closecap.cameras import Rig
+from closecap.body import BodyModel
+from closecap.body.prior import JointLimitPrior
+from closecap.cameras import Camera, Rig
 from closecap.fit.config import FitConfig, Stage
+from closecap.fit.energy import EnergyTerm
 from closecap.fit.init import TORSO, init_global
 from closecap.fit.problem import FitProblem, Unit
 from closecap.fit.solver import solve
@@ -97,12 +102,12 @@ def prepare_person(person, frame: int, rig: Rig, config: FitConfig) -> PersonObs
         sigma = np.full(len(rig), float(rob.sigma_px))
     else:
         sigma = np.full(len(rig), float(rob.sigma_min_px))
-        for v in range(len(rig)):
-            ok = conf[v] > 0
+        for view in range(len(rig)):
+            ok = conf[view] > 0
             if ok.sum() >= 2:
-                xy = und[v, ok, :2]
+                xy = und[view, ok, :2]
                 h = float(np.max(np.ptp(xy, axis=0)))
-                sigma[v] = max(rob.sigma_min_px, rob.sigma_rel * h)
+                sigma[view] = max(rob.sigma_min_px, rob.sigma_rel * h)
     kp3d = np.asarray(person.keypoints3d, float)
     if kp3d.shape != (und.shape[1], 4):
         kp3d = np.zeros((und.shape[1], 4))
@@ -116,7 +121,7 @@ TORSO_LENGTH_M = 0.5  # shoulder midpoint to hip midpoint of an adult, metres
 BODY_HEIGHT_M = 1.6
 
 
-def _monocular_points(cams, und: np.ndarray, conf: np.ndarray) -> np.ndarray:
+def _monocular_points(cams: Sequence[Camera], und: np.ndarray, conf: np.ndarray) -> np.ndarray:
     """(K, 4) pseudo-3D keypoints from the view that sees the torso best (see PersonObs)."""
     torso = list(TORSO)
     score = conf[:, torso].sum(1) + 1e-3 * conf.sum(1)
@@ -155,8 +160,17 @@ def _unit(
 ) -> Unit:
     """The problem unit of p; when prev (a state) is of the frame before ``frame``, its
     prediction ``target`` [pose_body, Rh, Th] for it is the temporal target."""
-    temporal = prev is not None and prev.pose_body is not None and prev.frame == frame - 1
-    D = len(target) - 6 if temporal else 0
+    prev_pose: np.ndarray | None = None
+    prev_Th: np.ndarray | None = None
+    if (
+        prev is not None
+        and prev.pose_body is not None
+        and frame is not None
+        and prev.frame == frame - 1
+    ):
+        assert target is not None  # the prediction for ``frame`` comes with prev
+        D = len(target) - 6
+        prev_pose, prev_Th = target[:D], target[D + 3 :]
     return Unit(
         person=p.id,
         frame=p.frame,
@@ -165,8 +179,8 @@ def _unit(
         sigma=p.sigma,
         betas=np.asarray(betas, float),
         shape_group=shape_group,
-        prev_pose=target[:D] if temporal else None,
-        prev_Th=target[D + 3 :] if temporal else None,
+        prev_pose=prev_pose,
+        prev_Th=prev_Th,
         skeleton=p.keypoints3d,
     )
 
@@ -180,14 +194,14 @@ def _run(
         if config.robust.views and (robust_first or k > 0):
             problem.update_view_weights(x)
         res = solve(
-            lambda z, s=stage: problem.evaluate(z, s),
+            partial(problem.evaluate, stage=stage),
             x,
             method=config.solver,
             max_iterations=stage.iterations,
             step_tol=config.step_tol,
             cost_rtol=config.cost_rtol if stage.cost_rtol is None else stage.cost_rtol,
             blocks=problem.blocks,
-            cost=lambda z, s=stage: problem.cost(z, s),
+            cost=partial(problem.cost, stage=stage),
             final_rtol=stage.final_rtol,
             **extra,
         )
@@ -196,7 +210,7 @@ def _run(
     return x, iters
 
 
-def initial_block(model, p: PersonObs, betas: np.ndarray) -> np.ndarray:
+def initial_block(model: BodyModel, p: PersonObs, betas: np.ndarray) -> np.ndarray:
     """[pose_body (D), Rh, Th] from the tracker skeleton (zero body pose)."""
     D = (int(model.num_joints) - 1) * 3
     glob = init_global(model, betas, p.keypoints3d if p.init3d is None else p.init3d)
@@ -207,14 +221,14 @@ def initial_block(model, p: PersonObs, betas: np.ndarray) -> np.ndarray:
 
 
 def fit_from_scratch(
-    model,
+    model: BodyModel,
     rig: Rig,
-    prior,
+    prior: EnergyTerm | None,
     observations: list[PersonObs],
     betas: np.ndarray | None,
     config: FitConfig,
     stages: tuple[Stage, ...] | None = None,
-    joint_limits=None,
+    joint_limits: JointLimitPrior | None = None,
 ):
     """Fit frames of ONE person from scratch, sharing one shape.
 
@@ -243,16 +257,16 @@ def fit_from_scratch(
 
 
 def fit_jointly(
-    model,
+    model: BodyModel,
     rig: Rig,
-    prior,
+    prior: EnergyTerm | None,
     observations: list[PersonObs],
     states: list[PersonState],
     config: FitConfig,
     frame: int,
     stage: Stage,
     collide: bool = True,
-    joint_limits=None,
+    joint_limits: JointLimitPrior | None = None,
     radii=None,
 ):
     """One stage over all people of a frame, warm-started from ``states`` (with blocks set).
@@ -261,7 +275,8 @@ def fit_jointly(
     (betas, block (D+6,), keypoints (K, 3)), reprojection px (P,), iterations.
     """
     nb = int(model.num_betas)
-    units, g0 = [], []
+    units: list[Unit] = []
+    g0: list[np.ndarray] = []
     start = [st.predict(frame, config.temporal.predict_damping) for st in states]
     for p, st, pred in zip(observations, states, start, strict=True):
         if st.betas is None:  # a shape of its own
@@ -284,8 +299,9 @@ def fit_jointly(
     blocks = np.stack(start)
     x = np.concatenate([blocks.reshape(-1)] + g0) if g0 else blocks.reshape(-1)
     robust_first = True
-    if config.robust.views and all(st.keypoints is not None for st in states):
-        problem.update_view_weights(None, X=np.stack([st.keypoints for st in states]))
+    known = [st.keypoints for st in states if st.keypoints is not None]
+    if config.robust.views and len(known) == len(states):
+        problem.update_view_weights(None, X=np.stack(known))
         robust_first = False
     x, iters = _run(
         problem, x, (stage,), config, robust_first=robust_first, radius=config.warm_radius

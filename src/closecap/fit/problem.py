@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from closecap.body import BodyModel
+from closecap.body.prior import JointLimitPrior
 from closecap.cameras import Rig
 from closecap.fit.config import FitConfig, Stage
 from closecap.fit.energy import (
@@ -70,7 +72,7 @@ class Unit:
     prev_pose: np.ndarray | None = None
     prev_Th: np.ndarray | None = None
     skeleton: np.ndarray | None = None
-    view_weight: np.ndarray = field(default=None)  # type: ignore[assignment]
+    view_weight: np.ndarray = field(default=None)  # type: ignore[arg-type]  # set in __post_init__
 
     def __post_init__(self):
         if self.view_weight is None:
@@ -90,14 +92,14 @@ class FitProblem(Layout):
 
     def __init__(
         self,
-        model,
+        model: BodyModel,
         rig: Rig,
         prior: EnergyTerm | None,
         units: list[Unit],
         config: FitConfig,
         num_shape_groups: int = 0,
         pairs: list[tuple[int, int]] | None = None,
-        joint_limits=None,
+        joint_limits: JointLimitPrior | None = None,
         radii: np.ndarray | None = None,
     ):
         super().__init__(
@@ -189,6 +191,7 @@ class FitProblem(Layout):
         previous frame's fit, which saves a model evaluation when warm-starting).
         """
         if X is None:
+            assert x is not None, "update_view_weights needs x or X"
             X, _ = self.keypoints(x, with_jacobian=False)
         err = self._pixel_errors(X)  # (B, V, K)
         cfg = self.config.robust

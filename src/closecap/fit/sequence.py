@@ -27,6 +27,7 @@ from collections.abc import Iterable, Iterator, Sequence
 
 import numpy as np
 
+from closecap.body import BodyModel
 from closecap.cameras import Camera, Rig
 from closecap.fit import collision
 from closecap.fit.config import FitConfig
@@ -58,8 +59,8 @@ class SequenceFitter:
 
     def __init__(
         self,
-        cams,
-        model,
+        cams: Rig | Sequence[Camera],
+        model: BodyModel,
         config: FitConfig | None = None,
         prior: EnergyTerm | None = None,
         keep_states: bool = False,
@@ -154,7 +155,7 @@ class SequenceFitter:
             errors: dict[int, list[float]] = {}
             for pid in (int(i) for i in arrays["ids"]):
                 if f"p{pid}.frame" in keys:
-                    fields = {
+                    fields: dict[str, np.ndarray | None] = {
                         name: np.array(arrays[f"p{pid}.{name}"], float)
                         for name in _STATE_FIELDS
                         if f"p{pid}.{name}" in keys
@@ -220,6 +221,7 @@ class SequenceFitter:
                     blocks[0], b if betas is None and cfg.shape == "sequence" else betas
                 )
             extras[p.id] = dict(init=init, iterations=iters, time_ms=t.ms(), cpu_ms=t.cpu_ms())
+            assert st is not None  # warm: the state kept; else the scratch fit
             states.append(st)
         t = Timer()
         fitted, err, iters = self._jointly(frame, obs, states)
@@ -317,7 +319,7 @@ class SequenceFitter:
 def fit_sequence(
     tracks: Iterable[FrameTracks],
     cams: Rig | Sequence[Camera],
-    model,
+    model: BodyModel,
     config: FitConfig | None = None,
     prior: EnergyTerm | None = None,
 ) -> Iterator[FrameBodies]:

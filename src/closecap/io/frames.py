@@ -43,7 +43,6 @@ _MAX_GRAB_GAP = 64  # frames decoded and dropped instead of seeking (seeks resta
 
 
 def _cv2():
-
     return cv2
 
 

@@ -185,7 +185,6 @@ class DetectedFrames:
     """
 
     def __init__(self, folder: Path, names: Sequence[str], num_frames: int):
-
         self._path = frame_path
         self.folder = Path(folder)
         self.view_names = tuple(names)

@@ -16,9 +16,10 @@ import json
 import logging
 import time
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -45,6 +46,11 @@ from closecap.pipeline.outdir import OutputLock, remove_stale
 from closecap.pipeline.timing import StageTime
 from closecap.pipeline.why import no_people_reason
 from closecap.track.records import read_tracks_frame, track_file, write_tracks_frame
+
+if TYPE_CHECKING:  # annotations only: the stages import their modules when they run
+    from closecap.body import BodyModel
+    from closecap.cameras import Camera
+    from closecap.io.keypoints import KeypointSource
 
 log = logging.getLogger(__name__)
 
@@ -205,7 +211,7 @@ def _bar(total: int, desc: str, progress: bool):
 
 
 # ---- stages ---------------------------------------------------------------------------------
-def stage_detect(cfg: RunConfig, cams, out: Path, progress: bool) -> StageTime:
+def stage_detect(cfg: RunConfig, cams: Sequence[Camera], out: Path, progress: bool) -> StageTime:
     from closecap.detect import DetectConfig, create_detector, detect_views
 
     names = [c.name for c in cams]
@@ -253,7 +259,13 @@ def _images(cfg: RunConfig, names: list[str], frames: range) -> Iterator[list[np
 
 
 def stage_track(
-    cfg: RunConfig, cams, out: Path, source, frames: range, manifest: Manifest, progress: bool
+    cfg: RunConfig,
+    cams: Sequence[Camera],
+    out: Path,
+    source,
+    frames: range,
+    manifest: Manifest,
+    progress: bool,
 ) -> StageTime:
     from closecap.track import track_sequence
 
@@ -304,9 +316,9 @@ def _confidences(tracks_by_id: dict) -> dict[int, dict]:
 
 def stage_fit(
     cfg: RunConfig,
-    cams,
+    cams: Sequence[Camera],
     out: Path,
-    model,
+    model: BodyModel,
     frames: range,
     manifest: Manifest,
     progress: bool,
@@ -353,7 +365,9 @@ def stage_fit(
                 write_fit_frame(out, model, bodies, _confidences(pending.pop(bodies.frame, {})))
                 people += len(bodies.people)
                 manifest.mark("fit", bodies.frame)
-                atomic_write_npz(state_path, False, **fitter.pop_state(bodies.frame))
+                state = fitter.pop_state(bodies.frame)
+                assert state is not None  # keep_states=True keeps one per emitted frame
+                atomic_write_npz(state_path, False, True, **state)  # flags given: none from **state
                 bar.update(1)
 
         for f in todo:
@@ -452,6 +466,7 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
             cams = fit_cameras_to_images(cams, reader.sizes, reader.paths)
             num_frames = reader.num_frames
         numbers = image_numbers(paths[0]) if cfg.images else None
+    source: KeypointSource | DetectedFrames
     if cfg.keypoints is not None:
         try:
             source = read_keypoints_dir(cfg.keypoints, names, allow_uneven=cfg.allow_truncate)
@@ -466,10 +481,12 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
             ) from None
         frames = _frame_range(cfg, len(source), cfg.keypoints)
     else:
+        assert paths is not None and num_frames is not None  # videos or images: opened above
         frames = _frame_range(cfg, num_frames, paths[0].parent)
         source = DetectedFrames(out / "keypoints2d", names, num_frames)
     starts = frozenset(segment_starts(numbers, frames))
     if starts:
+        assert paths is not None  # image numbers come from image folders
         snapshots = len(starts) == len(frames) - 1
         log.info(
             "%s: %s; warm starts and temporal terms are off across %s",
@@ -520,6 +537,7 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
             if model.num_betas > 10:  # SMPL files with 300 coefficients: fit the first 10
                 model = load_body_model(cfg.model, num_betas=10)
         if "fit" in stages:
+            assert model is not None  # loaded above for the fit stage
             result.timings.append(
                 stage_fit(cfg, cams, out, model, frames, manifest, progress, starts)
             )
@@ -542,6 +560,7 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
                 from closecap.pipeline.export import stage_export
 
                 log.info("export: %d frames", len(frames))
+                assert model is not None  # loaded above for the export stage
                 stage_export(cfg, cams, out, model, frames, result, progress)
                 manifest.meta["exported"] = {
                     **export_id,

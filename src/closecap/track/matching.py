@@ -142,9 +142,9 @@ def part_samples(
     W = SAMPLES[:, : kp.shape[1]] if D else SAMPLES
     S = len(SAMPLES)
     pts = np.einsum("sk,dkc->dsc", W, kp[..., :2]) if D else np.zeros((0, S, 2))
-    conf = kp[..., 2] >= min_conf if D else np.zeros((0, W.shape[1]), bool)
+    conf: np.ndarray = kp[..., 2] >= min_conf if D else np.zeros((0, W.shape[1]), bool)
     need = W > 0
-    valid = (conf[:, None, :] | ~need[None]).all(-1) if D else np.zeros((0, S), bool)
+    valid = np.asarray((conf[:, None, :] | ~need[None]).all(-1)) if D else np.zeros((0, S), bool)
     desc = np.zeros((D, S, 4))
     if image is None or D == 0:
         return pts, np.zeros_like(valid), desc
@@ -171,7 +171,9 @@ def part_samples(
         crop = image[y0:y1, x0:x1]
         size = (max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale)))
         crop = cv2.resize(crop, size, interpolation=cv2.INTER_AREA) if scale != 1 else crop
-        lab = cv2.cvtColor(crop.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
+        lab = np.asarray(
+            cv2.cvtColor(crop.astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab), dtype=np.float32
+        )
         lab[..., 0] *= 0.5
         ii = cv2.integral(lab)  # (h+1, w+1, 3)
         ii2 = cv2.integral(np.ascontiguousarray(lab[..., 0] ** 2))
@@ -202,7 +204,7 @@ def _part_counts(
     A, B = len(sa.points), len(sb.points)
     if A == 0 or B == 0:
         return np.zeros((A, B)), np.zeros((A, B)), np.zeros((A, B), bool)
-    best = None
+    best: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
     for perm in (np.arange(len(SAMPLES)), SAMPLE_MIRROR):
         pb, vb, db = sb.points[:, perm], sb.valid[:, perm], sb.desc[:, perm]
         both = sa.valid[:, None] & vb[None]  # (A, B, S) samples seen in both
@@ -210,6 +212,7 @@ def _part_counts(
         dcol = np.sqrt((dd[..., :3] ** 2).sum(-1) + (0.5 * dd[..., 3]) ** 2)
         ok = both & (dcol < tau)
         if F is not None:
+            assert band_px is not None  # given with F
             ha = np.concatenate([sa.points, np.ones(sa.points.shape[:-1] + (1,))], -1)
             hb = np.concatenate([pb, np.ones(pb.shape[:-1] + (1,))], -1)
             la = ha @ F.T  # (A, S, 3) lines in b
@@ -230,6 +233,7 @@ def _part_counts(
                 np.where(flip, r, best[2]),
                 flip,
             )
+    assert best is not None  # the loop ran at least once (both pairings)
     return best[0], best[1], best[3]
 
 
@@ -355,7 +359,11 @@ def frame_evidence(
     use_epi = cams is not None and band is not None
     if use_epi and F is None:
         F = fundamental_matrices(cams)
-    band_px = np.array([band * float(c.K[0, 0]) for c in cams]) if use_epi else None
+    band_px = (
+        np.array([band * float(c.K[0, 0]) for c in cams])
+        if cams is not None and band is not None
+        else None
+    )
     if matcher == "parts":
         samples = []
         for v in range(V):
@@ -388,7 +396,7 @@ def detect_box_features(
         x0, y0 = np.floor(b[:2] * scale).astype(int)
         x1, y1 = np.ceil(b[2:] * scale).astype(int)
         mask[max(y0, 0) : max(y1, 0), max(x0, 0) : max(x1, 0)] = 255
-    det = cv2.AffineFeature_create(cv2.SIFT_create(nfeatures=max(nfeatures // 10, 100)))
+    det = cv2.AffineFeature.create(cv2.SIFT.create(nfeatures=max(nfeatures // 10, 100)))
     kps, desc = det.detectAndCompute(gray, mask)
     pts = np.array([k.pt for k in kps], float).reshape(-1, 2) / scale
     return orb.Features(points=pts, descriptors=desc, kind="sift")
@@ -437,7 +445,7 @@ def left_right_flips(
                 same += cost(v, und[v], w[v], k, xk, wk)
                 flip += cost(v, und[v][flip_idx], w[v][flip_idx], k, xk, wk)
             gains[v] = same - flip
-        v = max(gains, key=gains.get)
+        v = max(gains, key=gains.__getitem__)
         flips[v] = gains[v] > 0
         undecided.discard(v)
     return flips

@@ -65,7 +65,7 @@ class SpatioTemporalTracker:
         for k in kps:
             k[..., 2] = np.where(k[..., 2] >= cfg.min_keypoint_conf, k[..., 2], 0.0)
         boxes = [_boxes(people) for people in fd.views]
-        feats = [None] * V
+        feats: list[orb.Features | None] = [None] * V
         if images is not None:
             feats = [
                 orb.detect_features(
@@ -112,7 +112,7 @@ class SpatioTemporalTracker:
         best = max(counts.values())
         return min(n for n, c in counts.items() if c == best)
 
-    def _start(self, fd, kps, boxes, cross) -> list[list[Slot]]:
+    def _start(self, fd, kps, boxes, cross: matching.CrossViewEvidence | None) -> list[list[Slot]]:
         V = len(self.rig)
         Np = self._num_people(fd)
         counts = [len(b) for b in boxes]
@@ -150,6 +150,7 @@ class SpatioTemporalTracker:
                             )
                 pairs = assign_max_score(score)
             else:
+                assert epi is not None  # computed above when there are no cross-view features
                 cost = np.zeros((counts[v], Np))
                 n = np.zeros((counts[v], Np))
                 for k in labelled:
@@ -188,8 +189,9 @@ class SpatioTemporalTracker:
             min_conf=max(cfg.part_min_conf, cfg.min_keypoint_conf),
         )
 
-    def _spatial(self, kps, boxes, cross) -> None:
+    def _spatial(self, kps, boxes, cross: matching.CrossViewEvidence) -> None:
         """Eq. 6 verification and Eq. 7 relabelling, view by view."""
+        assert self.slots is not None  # after the start frame
         eps = self.config.epsilon
         V = len(self.rig)
         for v in range(V):
@@ -246,6 +248,7 @@ class SpatioTemporalTracker:
     # ----------------------------------------------------------------- output
     def _output(self, frame: int) -> FrameTracks:
         V, K = len(self.rig), self.K
+        assert self.slots is not None  # after the start frame
         Np = len(self.slots[0]) if self.slots else 0
         k2 = np.zeros((Np, V, K, 3))
         di = np.full((Np, V), -1, dtype=int)
@@ -257,7 +260,7 @@ class SpatioTemporalTracker:
         if self.config.fix_left_right:  # a person seen from behind is often mirrored
             flip = list(COCO23_FLIP[:K])
             for p in range(Np):
-                for v in np.flatnonzero(
+                for vf in np.flatnonzero(
                     matching.left_right_flips(
                         self.rig.cameras,
                         self.F,
@@ -266,7 +269,7 @@ class SpatioTemporalTracker:
                         self.config.min_keypoint_conf,
                     )
                 ):
-                    k2[p, v] = k2[p, v][flip]
+                    k2[p, vf] = k2[p, vf][flip]
         X, _ = triangulate_people(self.rig, k2, self.config.outlier_px, "trimmed")
         people = []
         for p in range(Np):
