@@ -98,3 +98,14 @@ class BodyParams:
 class FrameBodies:
     frame: int
     people: tuple[BodyParams, ...]
+
+
+@dataclass(frozen=True)
+class FrameMasks:
+    """Foreground masks of one frame: ``views[v]`` is a (h, w) uint8 image (1 = a person,
+    0 = background) of view v at ``scale`` times the camera's resolution, in the
+    (distorted) camera image; None where the view has no mask (e.g. a moving camera)."""
+
+    frame: int
+    views: tuple[np.ndarray | None, ...]
+    scale: float

@@ -127,6 +127,11 @@ class FitProblem(Layout):
         self.terms: list[EnergyTerm] = [t for t in terms if t is not None]
         self._cache: list[tuple[np.ndarray, np.ndarray]] = []  # last two (x, keypoints)
 
+    def add_unit_term(self, term: EnergyTerm) -> None:
+        """Add a term whose rows touch one unit each (e.g. the silhouette term), before
+        the terms that assemble the whole system."""
+        self.terms.insert(1, term)
+
     def term(self, name: str) -> EnergyTerm | None:
         """The problem's term called ``name`` (e.g. "collision"), or None."""
         return next((t for t in self.terms if t.name == name), None)

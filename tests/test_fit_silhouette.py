@@ -1,0 +1,140 @@
+"""The silhouette term: its gradient against finite differences, and a shape that
+moves towards the one whose silhouettes it sees."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from closecap.body import load_body_model
+from closecap.eval.rigs import make_camera
+from closecap.fit.config import FitConfig
+from closecap.fit.energy import NormalEquations, pose_prior_term
+from closecap.fit.problem import FitProblem, Unit
+from closecap.fit.silhouette import SilhouetteTerm, ideal_mask, person_targets
+from closecap.fit.solver import solve
+from closecap.fit.terms import Rig, project_points
+from closecap.types import FrameMasks
+
+SCALE = 0.25
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_body_model("default")
+
+
+def _body(model, betas, Th=(0.0, 0.0, 0.0)):
+    poses = np.zeros((1, model.num_joints * 3))
+    poses[0, 3 * 16 + 2] = -1.0  # an arm out
+    Rh = np.zeros((1, 3))  # the model stands along +z
+    return poses, np.asarray(betas, float)[None], Rh, np.asarray(Th, float)[None]
+
+
+def _mask(cam, model, verts):
+    """The true mask of a mesh at SCALE (projected triangles filled)."""
+    h, w = round(cam.height * SCALE), round(cam.width * SCALE)
+    from closecap.cameras import project
+
+    q = project(cam, verts) * SCALE + 0.5 * SCALE - 0.5
+    m = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(m, list(np.round(q[np.asarray(model.faces)] * 4).astype(np.int32)), 1, shift=2)
+    return m
+
+
+def _scene(model, true_betas):
+    cams = [
+        make_camera("a", [3.5, 0.0, 1.0], [0, 0, 0.9], size=(800, 1000)),
+        make_camera("b", [0.0, 3.5, 1.2], [0, 0, 0.9], size=(800, 1000)),
+    ]
+    params = _body(model, true_betas)
+    out = model.forward(*params)
+    masks = FrameMasks(0, tuple(_mask(c, model, out.vertices[0]) for c in cams), SCALE)
+    kp = np.concatenate([out.keypoints[0], np.ones((len(out.keypoints[0]), 1))], 1)
+    return cams, params, masks, kp
+
+
+def _problem(model, cams, kp, betas, targets, config, keypoints=False):
+    """One unit with free shape; its keypoints observed (projected truth) or not."""
+    rig = Rig.from_cameras(cams)
+    V, K = len(cams), len(kp)
+    obs = project_points(rig, kp[None, :, :3])[0][0]
+    unit = Unit(
+        person=0,
+        frame=0,
+        obs=obs,
+        conf=np.full((V, K), 1.0 if keypoints else 0.0),
+        sigma=np.full(V, 20.0),
+        betas=np.asarray(betas, float),
+        shape_group=0,
+    )
+    problem = FitProblem(model, rig, None, [unit], config, num_shape_groups=1)
+    term = SilhouetteTerm(model, rig, problem, [targets])
+    return problem, term
+
+
+def test_targets_and_ideal_mask(model):
+    cams, _, masks, kp = _scene(model, np.zeros(model.num_betas))
+    targets = person_targets(cams, Rig.from_cameras(cams), masks, {0: kp})[0]
+    assert all(t is not None for t in targets)
+    t = targets[0]
+    m = masks.views[0] > 0
+    assert np.mean(t.sdf[m] < 0) > 0.97  # the skeleton's region holds the whole person
+    assert np.all(t.sdf[~m] > 0)
+    assert ideal_mask(cams[0], masks.views[0], SCALE) is masks.views[0]  # no distortion
+
+
+def test_gradient_matches_finite_differences(model):
+    true_b = np.zeros(model.num_betas)
+    true_b[:2] = [1.5, -1.0]
+    cams, params, masks, kp = _scene(model, true_b)
+    targets = person_targets(cams, Rig.from_cameras(cams), masks, {0: kp})[0]
+    config = FitConfig.for_mode("default")
+    problem, term = _problem(model, cams, kp, np.zeros(model.num_betas), targets, config)
+    poses, _, Rh, Th = params
+    x = problem.pack(poses[:, 3:], Rh, Th + [[0.02, -0.01, 0.0]], np.zeros((1, model.num_betas)))
+    ne = NormalEquations(problem)
+    c0 = term.add(problem._point(x, True), 1.0, ne)  # picks the outline, keeps it
+    assert c0 > 0
+    n_rows = sum(len(s) for s in term._outline[0] if s is not None)
+    assert n_rows > 20
+    _, g = ne.full()
+    D = problem.D
+    cols = [D - 5, D + 1, D + 3, D + 5, problem.size - model.num_betas, problem.size - 1]
+    for i in cols:
+        e = 1e-5
+        xp, xm = x.copy(), x.copy()
+        xp[i] += e
+        xm[i] -= e
+        fd = (
+            term.add(problem._point(xp, False), 1.0, None)
+            - term.add(problem._point(xm, False), 1.0, None)
+        ) / (2 * e)
+        assert fd == pytest.approx(g[i], rel=2e-3, abs=1e-3 * max(1.0, abs(g).max()))
+
+
+def test_silhouettes_fit_the_shape_better_than_keypoints_alone(model):
+    true_b = np.zeros(model.num_betas)
+    true_b[1] = 2.5
+    cams, params, masks, kp = _scene(model, true_b)
+    rig = Rig.from_cameras(cams)
+    targets = person_targets(cams, rig, masks, {0: kp})[0]
+    config = FitConfig.for_mode("default")
+    stage = config.stages[-1]
+    poses, _, Rh, Th = params
+    ious = []
+    for silhouettes in (False, True):
+        problem, term = _problem(model, cams, kp, np.zeros(model.num_betas), targets, config, True)
+        problem.terms.insert(1, pose_prior_term(model, config.prior))
+        if silhouettes:
+            problem.add_unit_term(term)
+        x = problem.pack(poses[:, 3:], Rh, Th, np.zeros((1, model.num_betas)))
+        res = solve(
+            lambda z, p=problem: p.evaluate(z, stage), x, max_iterations=15, blocks=problem.blocks
+        )
+        pose_body, betas, rh, th = problem.unpack(res.x)
+        verts = model.forward(np.concatenate([np.zeros((1, 3)), pose_body], 1), betas, rh, th)
+        a, b = _mask(cams[0], model, verts.vertices[0]) > 0, masks.views[0] > 0
+        ious.append((a & b).sum() / (a | b).sum())
+    assert ious[1] > max(0.92, ious[0] + 0.01)
