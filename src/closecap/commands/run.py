@@ -13,6 +13,7 @@ from closecap.pipeline.config import (
     DetectOptions,
     ExportOptions,
     RunConfig,
+    SilhouetteOptions,
     apply_fit_section,
     apply_section,
     check_input_section,
@@ -87,6 +88,14 @@ def register(sub) -> None:
         action="store_true",
         help="cut views of different lengths to the shortest instead of failing",
     )
+    p.add_argument(
+        "--silhouettes",
+        choices=("off", "shape", "report"),
+        help="foreground masks refine the sequence shape (default), or only feed the report",
+    )
+    p.add_argument("--masks", type=Path, help="user masks DIR/<view>/<frame:06d>.png")
+    p.add_argument("--background", type=Path, help="frames without people DIR/<view>.png")
+    p.add_argument("--write-masks", action="store_true", help="write masks/<view>/*.png")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=main)
 
@@ -186,7 +195,16 @@ def build_config(args) -> RunConfig:
         raise InputError("no input given", fix="give --videos, --images or --keypoints")
     if videos and images:
         raise InputError("give --videos or --images, not both", fix="pick one")
+    sil = SilhouetteOptions()
+    sil = dataclasses.replace(
+        sil,
+        mode=getattr(args, "silhouettes", None) or sil.mode,
+        masks=getattr(args, "masks", None),
+        background=getattr(args, "background", None),
+        write=bool(getattr(args, "write_masks", False)),
+    )
     return RunConfig(
+        silhouettes=sil,
         out=Path(out),
         calib=Path(calib),
         videos=_as_tuple(videos) if videos else (),

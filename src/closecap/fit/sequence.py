@@ -39,6 +39,7 @@ from closecap.fit.frame import (
     prepare_person,
 )
 from closecap.fit.shape import estimate_shape
+from closecap.fit.silhouette import person_targets, refine_shape
 from closecap.fit.terms import Rig
 from closecap.types import BodyParams, FrameBodies, FrameTracks
 
@@ -63,6 +64,8 @@ class SequenceFitter:
         config: FitConfig | None = None,
         prior: EnergyTerm | None = None,
         keep_states: bool = False,
+        masks=None,
+        silhouette_weight: float = 1.0,
     ):
         self.cams = list(cams)
         self.model = model
@@ -78,6 +81,8 @@ class SequenceFitter:
         self.errors: dict[int, list[float]] = {}  # recent reprojection errors per person
         self.D = (int(model.num_joints) - 1) * 3
         self.keep_states = keep_states
+        # masks: frame -> FrameMasks or None; their silhouettes refine the sequence shape
+        self.masks, self.silhouette_weight = masks, float(silhouette_weight)
         self._kept: dict[int, dict[str, np.ndarray]] = {}
 
     # -- streaming ---------------------------------------------------------------
@@ -104,15 +109,36 @@ class SequenceFitter:
                     per_person.setdefault(p.id, []).append(p)
         for pid, plist in per_person.items():
             t = Timer()
-            betas, _ = estimate_shape(
+            betas, blocks = estimate_shape(
                 self.model, self.rig, self.prior, plist, self.config, self.limits
             )
+            if self.masks is not None and self.silhouette_weight > 0:
+                betas = self._silhouette_shape(pid, plist, betas, blocks)
             log.debug("shape of person %d from %d frames in %.0f ms", pid, len(plist), t.ms())
             st = self.states.setdefault(pid, PersonState(betas=None))
             st.betas = betas
         out = [self._emit(tr.frame, obs) for tr, obs in self.buffer]
         self.buffer = []
         return out
+
+    def _silhouette_shape(self, pid: int, plist: list[PersonObs], betas, blocks: dict):
+        """The shape of person ``pid`` refined with the masks of its sampled frames
+        (:func:`closecap.fit.silhouette.refine_shape`); ``betas`` where none has a mask."""
+        skeletons = {tr.frame: {p.id: p.keypoints3d for p in obs} for tr, obs in self.buffer}
+        samples, targets = [], []
+        for p in plist:
+            fm = self.masks(p.frame) if p.frame in blocks else None
+            if fm is None:
+                continue
+            t = person_targets(self.cams, self.rig, fm, skeletons[p.frame])[pid]
+            if any(v is not None for v in t):
+                samples.append(p)
+                targets.append(t)
+        if not samples:
+            return betas
+        start = np.stack([blocks[p.frame] for p in samples])
+        args = (self.model, self.rig, self.prior, samples, betas, start, targets, self.config)
+        return refine_shape(*args, self.limits, self.silhouette_weight)[0]
 
     # -- state of a resumable run ----------------------------------------------------
     def state_arrays(self, frame: int) -> dict[str, np.ndarray]:

@@ -49,6 +49,23 @@ class DetectOptions:
 
 
 @dataclass(frozen=True)
+class SilhouetteOptions:
+    """Foreground masks and their use (:mod:`closecap.detect.masks`).
+
+    mode: "off", "shape" (the sequence shape is refined with silhouettes) or "report"
+    (masks for the report's quality measures only). masks: a folder of the user's masks;
+    background: a folder of frames without people; write: write ``masks/<view>/*.png``;
+    weight: the silhouette term's weight (a view's outline as 23 keypoints times it).
+    """
+
+    mode: str = "shape"
+    masks: Path | None = None
+    background: Path | None = None
+    write: bool = False
+    weight: float = 1.0
+
+
+@dataclass(frozen=True)
 class ExportOptions:
     """What the export stage writes into the output folder.
 
@@ -116,6 +133,7 @@ class RunConfig:
     track: object = None  # closecap.track.TrackConfig
     fit: object = None  # closecap.fit.FitConfig
     export: ExportOptions = field(default_factory=ExportOptions)
+    silhouettes: SilhouetteOptions = field(default_factory=SilhouetteOptions)
 
     def stage_range(self) -> tuple[str, ...]:
         a, b = STAGES.index(self.from_stage), STAGES.index(self.until_stage)

@@ -199,6 +199,7 @@ def stage_export(
             "fitting": cfg.fit.mode,
             "outputs": ", ".join(sorted(result.outputs)) or "-",
         }
+        quality, mask_images = report_quality(cfg, cams, out, model, people, kps, fps, frames)
         result.report = write_report(
             out,
             ReportData(
@@ -213,8 +214,51 @@ def stage_export(
                 renders=renders,
                 viewer=viewer,
                 notes=notes,
+                quality=quality,
+                masks=mask_images,
             ),
         )
+
+
+def report_quality(cfg, cams, out: Path, model, people, kps, fps, frames):
+    """The report's quality measures (:func:`closecap.eval.quality.run_quality`) and its
+    mask pictures (``report_files/mask_<view>.png``, the middle frame); with
+    ``--write-masks`` every frame's masks go to ``masks/<view>/``."""
+    import cv2
+
+    from closecap.detect.masks import write_masks
+    from closecap.eval.quality import run_quality
+    from closecap.pipeline.run import mask_source
+
+    t0 = time.perf_counter()
+    found = mask_source(cfg, cams) if people else None
+    notes, images, masks_of = [], [], None
+    names = [c.name for c in cams]
+    if found is not None:
+        notes += [f"no masks for {v}: {why}" for v, why in found[0].refused.items()]
+    if found is not None and found[0].usable:
+        src, reader = found
+
+        def masks_of(f):
+            return src.masks(f, reader[f] if reader is not None else None).views
+
+        if cfg.silhouettes.write:
+            for f in frames:
+                write_masks(out / "masks", src.masks(f, reader[f] if reader else None), names)
+        mid = src.masks(
+            frames[len(frames) // 2], reader[frames[len(frames) // 2]] if reader else None
+        )
+        (out / "report_files").mkdir(exist_ok=True)
+        for name, m in zip(names, mid.views, strict=True):
+            if m is not None:
+                cv2.imwrite(str(out / "report_files" / f"mask_{name}.png"), m * 255)
+                images.append((f"{name}, frame {mid.frame}", f"report_files/mask_{name}.png"))
+    elif cfg.silhouettes.mode == "off":
+        notes.append("silhouettes are off (--silhouettes off)")
+    q = run_quality(model, cams, people, kps, fps, frames, masks_of)
+    q["notes"] = notes
+    log.info("quality measures in %.1f s", time.perf_counter() - t0)
+    return q, images
 
 
 def _write_markers(out: Path, people, kps, fps: float, up, opts, result) -> list[str]:

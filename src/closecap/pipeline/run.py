@@ -192,6 +192,44 @@ def _confidences(tracks_by_id: dict) -> dict[int, dict]:
     return out
 
 
+def mask_source(cfg: RunConfig, cams):
+    """The run's foreground masks: (MaskSource, MultiViewReader or None), or None when
+    silhouettes are off or the run has neither images nor masks (:mod:`closecap.detect.masks`);
+    a source whose views were all refused has ``usable`` False."""
+    from closecap.detect.masks import open_mask_source
+    from closecap.io.frames import open_views
+
+    sil = cfg.silhouettes
+    if sil.mode == "off":
+        return None
+    names = [c.name for c in cams]
+    paths = view_paths(cfg, names)
+    reader = open_views(paths, names, allow_truncate=True) if paths else None
+    if reader is None and sil.masks is None:
+        return None
+    sizes = [(c.width, c.height) for c in cams]
+    return open_mask_source(names, sizes, reader, sil.masks, sil.background), reader
+
+
+def fit_masks(cfg: RunConfig, cams, out: Path) -> dict:
+    """SequenceFitter's mask arguments (none when silhouettes do not refine the shape)."""
+    from closecap.detect.masks import write_masks
+
+    found = mask_source(cfg, cams) if cfg.silhouettes.mode == "shape" else None
+    if found is None or not found[0].usable:
+        return {}
+    src, reader = found
+    names = [c.name for c in cams]
+
+    def masks(frame: int):
+        fm = src.masks(frame, reader[frame] if reader is not None else None)
+        if cfg.silhouettes.write:
+            write_masks(out / "masks", fm, names)
+        return fm
+
+    return {"masks": masks, "silhouette_weight": cfg.silhouettes.weight}
+
+
 def stage_fit(
     cfg: RunConfig, cams, out: Path, model, frames: range, manifest: Manifest, progress: bool
 ) -> StageTime:
@@ -203,7 +241,8 @@ def stage_fit(
         log.info("fit: all %d frames already done", len(frames))
         return StageTime("fit", 0.0, 0)
     state_path = out / FIT_STATE
-    fitter = SequenceFitter(cams, model, cfg.fit, keep_states=True)
+    masks = fit_masks(cfg, cams, out)
+    fitter = SequenceFitter(cams, model, cfg.fit, keep_states=True, **masks)
     # The fitter carries state from frame to frame (shapes, warm starts, temporal prior): a
     # resumed fit continues from the state saved after the last fitted frame, so it gives
     # the bytes of an uninterrupted run. Frames after it are refitted even when marked
@@ -211,7 +250,7 @@ def stage_fit(
     last = _restore_fitter(fitter, state_path, frames)
     if last is not None and any(not manifest.is_done("fit", f) for f in frames if f <= last):
         last = None  # the state is not of this manifest's frames
-        fitter = SequenceFitter(cams, model, cfg.fit, keep_states=True)
+        fitter = SequenceFitter(cams, model, cfg.fit, keep_states=True, **masks)
     todo = [f for f in frames if last is None or f > last]
     if last is not None:
         log.info("fit: resuming after frame %d", last)

@@ -60,6 +60,8 @@ class ReportData:
     renders: list[tuple[str, str]] = field(default_factory=list)
     viewer: ViewerScene | None = None
     notes: list[str] = field(default_factory=list)
+    quality: dict | None = None  # closecap.eval.quality.run_quality's measures
+    masks: list[tuple[str, str]] = field(default_factory=list)  # (caption, relative path)
 
 
 def timing_rows(timings: list[StageTime]) -> list[tuple[str, float, float, float | None]]:
@@ -76,6 +78,39 @@ def timing_rows(timings: list[StageTime]) -> list[tuple[str, float, float, float
         ("total", total, total / frames if frames else float("nan"), total / pfs if pfs else None)
     )
     return rows
+
+
+def quality_section(q: dict) -> str:
+    """The report's "Quality without ground truth" section (closecap.eval.quality)."""
+    rows = []
+    for pid, h in sorted(q.get("height", {}).items()):
+        m = q["motion"].get(pid, {})
+        rows.append(
+            f"<tr><td>person {pid}</td><td>{h:.2f}</td><td>{m.get('p50', np.nan):.2f}</td>"
+            f"<td>{m.get('p95', np.nan):.2f}</td><td>{m.get('max', np.nan):.2f}</td>"
+            f"<td>{m.get('jump_m', np.nan):.3f} (frame {m.get('jump_frame', -1)})</td></tr>"
+        )
+    html = (
+        "<section><h2>Quality without ground truth</h2><table><tr><th>person</th>"
+        "<th>height (m)</th><th>joint speed p50 (m/s)</th><th>p95</th><th>max</th>"
+        f"<th>largest jump (m)</th></tr>{''.join(rows)}</table>"
+    )
+    sil = q.get("silhouette", {})
+    if sil:
+        cells = "".join(
+            f"<tr><td>{escape(str(v))}</td><td>person {pid}</td><td>{p:.0%}</td>"
+            f"<td>{r:.0%}</td></tr>"
+            for (v, pid), (p, r) in sorted(sil.items())
+        )
+        html += (
+            "<table><tr><th>view</th><th>person</th><th>silhouette precision</th>"
+            f"<th>recall</th></tr>{cells}</table>"
+        )
+    else:
+        html += "<p>No foreground masks: no silhouette precision or recall.</p>"
+    for note in q.get("notes", []):
+        html += f"<p>{escape(note)}</p>"
+    return html + "</section>"
 
 
 def timing_table_text(timings: list[StageTime]) -> str:
@@ -180,7 +215,10 @@ def write_report(out_dir: str | Path, data: ReportData) -> Path:
         parts.append(
             f'<section><h2>Per person over time</h2><div class="grid2">{rep}{conf}</div></section>'
         )
+    if data.quality is not None:
+        parts.append(quality_section(data.quality))
     for title, items, tag in (
+        ("Foreground masks", data.masks, "img"),
         ("Overlays", data.thumbnails, "img"),
         ("Renders", data.renders, "img"),
         ("Overlay videos", data.videos, "video"),
