@@ -104,22 +104,14 @@ def take_background(
     return ViewBackground(name, np.median(stack, axis=0).astype(np.uint8))
 
 
-def moving_camera(frames: np.ndarray, max_shift_px: float = 1.0, max_changed: float = 0.5) -> str:
+def moving_camera(frames: np.ndarray, max_changed: float = 0.5, level: float = 20.0) -> str:
     """Why the camera of frames (T, h, w, 3) (spread over the take) moves, or "" if static:
-    the image content shifts (phase correlation of the first and last quarter's medians,
-    more than ``max_shift_px`` mask pixels), or most pixels of a typical frame differ from
-    the take's median (more than ``max_changed``)."""
-    T = len(frames)
+    in a typical frame most pixels (more than ``max_changed``) differ from the take's
+    per-pixel median by more than ``level`` grey levels, where a static camera's
+    background stays put and only the people change."""
     grey = np.stack([cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in frames]).astype(np.float32)
-    q = max(1, T // 4)
-    a, b = np.median(grey[:q], axis=0), np.median(grey[-q:], axis=0)
-    win = cv2.createHanningWindow(a.shape[::-1], cv2.CV_32F)
-    (dx, dy), _ = cv2.phaseCorrelate(a.astype(np.float32), b.astype(np.float32), win)
-    shift = float(np.hypot(dx, dy))
-    if shift > max_shift_px:
-        return f"the camera moves (the image shifts {shift:.1f} px at mask scale over the take)"
     med = np.median(grey, axis=0)
-    changed = float(np.median([(np.abs(g - med) > 25).mean() for g in grey]))
+    changed = float(np.median([(np.abs(g - med) > level).mean() for g in grey]))
     if changed > max_changed:
         return f"the camera moves or the light changes ({changed:.0%} of a frame's pixels change)"
     return ""
