@@ -277,22 +277,17 @@ def synth_table(scene: Path, revs, model) -> str:
     from closecap.track import TrackConfig, track_sequence
     from closecap.track.records import write_tracks_frame
 
-    calib = next(
-        p
-        for p in scene.iterdir()
-        if p.suffix in (".yml", ".json", ".toml", ".txt")
-        and "calib" in p.name.lower()
-        or p.name == "intri.yml"
-    )
-    cams = read_calibration(scene)
+    calib = scene / "calib"
+    cams = read_calibration(calib)
     names = [c.name for c in cams]
     gt = np.load(scene / "gt.npz")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         bg = tmp / "background"
         bg.mkdir()
-        for i, c in enumerate(cams):
-            cv2.imwrite(str(bg / f"{c.name}.png"), background(c, i, 0))
+        for c in cams:  # the synth rig's camera index: camNN is index NN - 1 (seed 0)
+            index = int("".join(ch for ch in c.name if ch.isdigit())) - 1
+            cv2.imwrite(str(bg / f"{c.name}.png"), background(c, index, 0))
         source = read_keypoints_dir(scene / "keypoints", names)
         tdir = tmp / "tracks"
         fts = list(track_sequence((source[i] for i in range(len(source))), cams, TrackConfig()))
