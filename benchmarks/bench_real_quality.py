@@ -48,15 +48,17 @@ def child(args) -> None:
             for p in ft.people:
                 p.keypoints2d[args.drop, :, 2] = 0.0  # the records hold arrays: edited in place
     kw = {}
-    if args.background:  # this checkout only: silhouettes from a background folder
+    if args.background or args.take:  # this checkout only: silhouettes
         from closecap.detect.masks import open_mask_source
         from closecap.io.frames import open_views
 
         names = [c.name for c in cams]
-        reader = open_views([Path(args.images) / n for n in names], names)
-        src = open_mask_source(
-            names, [(c.width, c.height) for c in cams], reader, None, args.background
-        )
+        reader = open_views(find_views(Path(args.images), names), names)
+        sizes = [(c.width, c.height) for c in cams]
+        if args.take:  # the take's median with its length check lifted
+            src = open_mask_source(names, sizes, reader, min_frames=1)
+        else:
+            src = open_mask_source(names, sizes, reader, None, args.background)
         kw = {"masks": lambda f: src.masks(f, reader[f])}
     fitter = SequenceFitter(cams, model, None, **kw)
     out = {}
@@ -72,7 +74,14 @@ def child(args) -> None:
     np.savez(args.child, **arrays)
 
 
-def fit(src: Path | None, calib, tracks, drop=None, images=None, background=None) -> dict:
+def find_views(folder: Path, names) -> list[Path]:
+    """Per view its video (``<name>.mp4``) or image folder (``<name>/``) in ``folder``."""
+    return [folder / f"{n}.mp4" if (folder / f"{n}.mp4").is_file() else folder / n for n in names]
+
+
+def fit(
+    src: Path | None, calib, tracks, drop=None, images=None, background=None, take=False
+) -> dict:
     """{frame: {id: (poses, shapes, Rh, Th)}} fitted by the closecap of ``src``."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "fit.npz"
@@ -82,6 +91,8 @@ def fit(src: Path | None, calib, tracks, drop=None, images=None, background=None
             cmd += ["--drop", str(drop)]
         if background is not None:
             cmd += ["--background", str(background), "--images", str(images)]
+        if take:
+            cmd += ["--take", "--images", str(images)]
         env = {"PYTHONPATH": str(src or ROOT / "src"), "PATH": "/usr/bin:/bin"}
         subprocess.run(cmd, check=True, env=env, cwd=tmp)
         res: dict = {}
@@ -211,6 +222,12 @@ def main() -> None:
     ap.add_argument("--drop", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--background", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--images", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--take", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--force-take",
+        action="store_true",
+        help="demo: also fit with the take-median masks the run refuses (a third column)",
+    )
     args = ap.parse_args()
     if args.child:
         return child(args)
@@ -245,9 +262,13 @@ def main() -> None:
             best = open_mask_source(names, sizes, reader, min_frames=1)
             masks_of = lambda f: best.masks(f, reader[f]).views  # noqa: E731
             results = {}
-            for label, src in revs:
-                fitted = fit(src, args.calib, tdir)
-                lovo = [fit(src, args.calib, tdir, drop=v) for v in range(len(cams))]
+            runs = [(label, src, False) for label, src in revs]
+            if args.force_take:
+                runs.append(("after, take-median masks forced", None, True))
+            for label, src, take_masks in runs:
+                kw = {"images": args.videos, "take": True} if take_masks else {}
+                fitted = fit(src, args.calib, tdir, **kw)
+                lovo = [fit(src, args.calib, tdir, drop=v, **kw) for v in range(len(cams))]
                 results[label] = measure(
                     model, cams, tracks, fitted, lovo, reader.fps or 60.0, masks_of
                 )

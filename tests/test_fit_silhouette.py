@@ -138,3 +138,16 @@ def test_silhouettes_fit_the_shape_better_than_keypoints_alone(model):
         a, b = _mask(cams[0], model, verts.vertices[0]) > 0, masks.views[0] > 0
         ious.append((a & b).sum() / (a | b).sum())
     assert ious[1] > max(0.92, ious[0] + 0.01)
+
+
+def test_ideal_mask_of_a_distorted_camera():
+    """Regression: the remap tables of a camera with distortion are built (and cached)."""
+    cam = make_camera(
+        "d", [3.5, 0.0, 1.0], [0, 0, 0.9], size=(400, 500), dist=(-0.2, 0.05, 0, 0, 0)
+    )
+    mask = np.zeros((125, 100), np.uint8)
+    mask[40:80, 30:70] = 1
+    out = ideal_mask(cam, mask, SCALE)
+    assert out.shape == mask.shape and out is not mask
+    assert ideal_mask(cam, mask, SCALE).sum() == out.sum()
+    assert 0.7 * mask.sum() < out.sum() < 1.3 * mask.sum()  # the square moved, barely resized

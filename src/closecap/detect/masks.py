@@ -46,11 +46,11 @@ def _small(image: np.ndarray, scale: float) -> np.ndarray:
 
 
 def clean_mask(mask: np.ndarray, min_area: float = 1e-3) -> np.ndarray:
-    """A binary mask (h, w) opened and closed (3x3, 5x5), its holes smaller than
+    """A binary mask (h, w) opened and closed (3x3), its holes smaller than
     ``min_area`` of the image filled and components smaller than that dropped; uint8 0/1."""
     m = (np.asarray(mask) > 0).astype(np.uint8)
     m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
+    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     smallest = min_area * m.size
     for value in (1, 0):  # drop small foreground blobs, then fill small holes
         n, lab, stats, _ = cv2.connectedComponentsWithStats((m == value).astype(np.uint8), 8)

@@ -71,20 +71,28 @@ def ideal_mask(cam, mask: np.ndarray, scale: float) -> np.ndarray:
     return cv2.remap(mask, *_ideal_maps(cam, mask.shape, scale), cv2.INTER_NEAREST)
 
 
-@functools.lru_cache(maxsize=32)
-def _ideal_maps_cached(key, cam, shape, scale):
-    h, w = shape
-    ys, xs = np.mgrid[0:h, 0:w].astype(float)
-    px = np.stack([(xs + 0.5) / scale - 0.5, (ys + 0.5) / scale - 0.5], -1).reshape(-1, 2)
-    K, R, t = np.asarray(cam.K, float), np.asarray(cam.R, float), np.asarray(cam.t, float)
-    rays = np.linalg.solve(K, np.concatenate([px, np.ones((len(px), 1))], 1).T).T
-    world = (rays - t.reshape(3)) @ R  # the ideal pixel's ray at depth 1, in world
-    d = project(cam, world) * scale + 0.5 * scale - 0.5
-    return d[:, 0].reshape(h, w).astype(np.float32), d[:, 1].reshape(h, w).astype(np.float32)
+_MAPS: dict = {}  # (camera name, K, dist, shape, scale) -> remap tables
 
 
 def _ideal_maps(cam, shape, scale):
-    return _ideal_maps_cached((cam.name, shape, scale), cam, tuple(shape), float(scale))
+    """cv2.remap tables taking the distorted mask onto the ideal pinhole image."""
+    K, dist = np.asarray(cam.K, float), np.asarray(cam.dist, float)
+    key = (cam.name, K.tobytes(), dist.tobytes(), tuple(shape), float(scale))
+    if key not in _MAPS:
+        if len(_MAPS) > 32:
+            _MAPS.clear()
+        h, w = shape
+        ys, xs = np.mgrid[0:h, 0:w].astype(float)
+        px = np.stack([(xs + 0.5) / scale - 0.5, (ys + 0.5) / scale - 0.5], -1).reshape(-1, 2)
+        R, t = np.asarray(cam.R, float), np.asarray(cam.t, float)
+        rays = np.linalg.solve(K, np.concatenate([px, np.ones((len(px), 1))], 1).T).T
+        world = (rays - t.reshape(3)) @ R  # the ideal pixel's ray at depth 1, in world
+        d = project(cam, world) * scale + 0.5 * scale - 0.5
+        _MAPS[key] = (
+            d[:, 0].reshape(h, w).astype(np.float32),
+            d[:, 1].reshape(h, w).astype(np.float32),
+        )
+    return _MAPS[key]
 
 
 def _region(rig: Rig, v: int, kp3d: np.ndarray, shape, scale: float):
