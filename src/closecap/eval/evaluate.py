@@ -333,7 +333,10 @@ def run_model_name(out: str | Path) -> str | None:
         return None
     data = load_json(path)
     meta = data.get("meta", {}) if isinstance(data, dict) else {}
-    model = meta.get("model") if isinstance(meta, dict) else None
+    if not isinstance(meta, dict):
+        return None
+    inputs = meta.get("input")  # the job's input record (older manifests: top level)
+    model = inputs.get("model") if isinstance(inputs, dict) else meta.get("model")
     return str(model) if model else None
 
 
