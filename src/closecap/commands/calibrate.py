@@ -32,6 +32,7 @@ import numpy as np
 from closecap.calib import format_for_output, read_calibration, write_calibration
 from closecap.calib.intrinsics import IntrinsicsResult, calibrate_views, parse_board
 from closecap.cameras import Camera
+from closecap.commands.options import frame_range
 from closecap.errors import CalibrationError, CloseCapError, InputError
 from closecap.io.atomic import atomic_write_bytes
 from closecap.io.frames import IMAGE_SUFFIXES
@@ -394,18 +395,6 @@ def _heights(text: str) -> list[float]:
     return vals
 
 
-def _frames(text: str | None) -> range | None:
-    if not text:
-        return None
-    try:
-        a, b = (int(v) for v in text.split(":"))
-    except ValueError:
-        a = b = -1
-    if not 0 <= a < b:
-        raise InputError(f"bad frame range {text!r}", fix="give --frames A:B, e.g. 0:100")
-    return range(a, b)
-
-
 def match_views(views: Sequence[str], cams: Sequence[Camera], path) -> list[Camera]:
     """The camera of each view name (exact name, then case and separators ignored, then
     the same number); raises CalibrationError naming views without a camera."""
@@ -461,7 +450,7 @@ def _keypoint_folder(args, stack) -> Path:
     ns = argparse.Namespace(videos=[args.videos] if args.videos else None, images=args.images)
     names, paths = _input_views(ns)
     detector = create_detector("onnx", None, DetectConfig())
-    frames = _frames(args.frames)
+    frames = frame_range(args.frames)
     print(f"detecting people in {len(paths)} views (keypoints in {out}) ...")
     detect_views(paths, detector, out, names=names, progress=False, frames=frames)
     return out
@@ -546,7 +535,7 @@ def run_extrinsics(args) -> int:
     intr = read_calibration(args.intrinsics)
     with contextlib.ExitStack() as stack:
         root = _keypoint_folder(args, stack)
-        frames = None if (args.videos or args.images) else _frames(args.frames)
+        frames = None if (args.videos or args.images) else frame_range(args.frames)
         obs = load_observations(root, frames)
     cams = match_views(obs.names, intr, args.intrinsics)
     body = body_proportions()
@@ -583,7 +572,7 @@ def run_refine(args) -> int:
     calib = read_calibration(args.calib)
     with contextlib.ExitStack() as stack:
         root = _keypoint_folder(args, stack)
-        frames = None if (args.videos or args.images) else _frames(args.frames)
+        frames = None if (args.videos or args.images) else frame_range(args.frames)
         obs = load_observations(root, frames)
     cams = match_views(obs.names, calib, args.calib)
     t0 = time.perf_counter()

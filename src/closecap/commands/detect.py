@@ -18,6 +18,7 @@ import logging
 import time
 from pathlib import Path
 
+from closecap.commands.options import frame_range
 from closecap.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -251,7 +252,7 @@ def run_detect(args) -> int:
         raise InputError(f"--conf must be in [0, 1], got {args.conf}", fix="e.g. --conf 0.25")
     if not 0 < args.iou <= 1:
         raise InputError(f"--iou must be in (0, 1], got {args.iou}", fix="e.g. --iou 0.7")
-    frames = _frame_range(args.frames)
+    frames = frame_range(args.frames)
     precision = check_precision(args.detector_precision, "--detector-precision")
     config = DetectConfig(
         conf=args.conf, iou=args.iou, long_side=args.imgsz, oks=None if args.box_nms else args.oks
@@ -310,18 +311,6 @@ def check_precision(value: str | None, option: str) -> str:
             fix=f"e.g. {option} {DEFAULT_PRECISION}",
         )
     return value
-
-
-def _frame_range(text: str | None) -> range | None:
-    if not text:
-        return None
-    try:
-        a, b = (int(v) for v in text.split(":"))
-    except ValueError:
-        a = b = -1
-    if not 0 <= a < b:
-        raise InputError(f"bad frame range {text!r}", fix="give --frames START:STOP, e.g. 0:100")
-    return range(a, b)
 
 
 def _overlay_writer(folder: Path, every: int):

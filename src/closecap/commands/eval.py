@@ -17,6 +17,7 @@ import argparse
 import logging
 from pathlib import Path
 
+from closecap.commands.options import frame_range
 from closecap.errors import InputError
 from closecap.eval.evaluate import (
     evaluate_run,
@@ -99,21 +100,9 @@ def _thresholds(text: str) -> tuple[float, ...]:
     return values
 
 
-def _frame_range(text: str | None) -> range | None:
-    if text is None:
-        return None
-    try:
-        a, b = (int(x) for x in text.split(":"))
-    except ValueError:
-        a = b = -1
-    if not 0 <= a < b:
-        raise InputError(f"bad --frames {text!r}", fix="write START:STOP, e.g. 300:600")
-    return range(a, b)
-
-
 def main(args: argparse.Namespace) -> int:
     thresholds = _thresholds(args.pck)
-    frames = _frame_range(args.frames)
+    frames = frame_range(args.frames)
     if not args.run.is_dir():
         raise InputError("run folder not found", path=args.run, fix="give closecap run's --out")
     gt = read_ground_truth(args.gt, args.format, args.trc_axes)
