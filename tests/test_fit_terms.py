@@ -259,7 +259,8 @@ def test_shape_prior_rows(model):
     units = [
         Unit(0, 0, np.zeros((0, 23, 2)), np.zeros((0, 23)), np.zeros(0), np.zeros(4), shape_group=0)
     ]
-    prob = FitProblem(model, None, None, units, FitConfig(), num_shape_groups=1)
+    plain = FitConfig().updated(height_sd_m=0.0, shape_limit_sd=0.0)  # Eq. 9 alone
+    prob = FitProblem(model, None, None, units, plain, num_shape_groups=1)
     b = np.array([1.0, -2.0, 0.5, 0.25])
     x = prob.pack(np.zeros((1, 69)), np.zeros((1, 3)), np.array([[0.0, 0.0, 3.0]]), b[None])
     stage = Stage(0.0, 5.0, data_weight=0.0)

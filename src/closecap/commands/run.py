@@ -74,6 +74,12 @@ def register(sub) -> None:
         choices=("default", "paper"),
         help="fitting energy/schedule (default: beyond-the-paper default)",
     )
+    p.add_argument(
+        "--person-height",
+        metavar="HEIGHTS",
+        help="standing heights in metres the fitted shapes keep: H0,H1,... for person ids "
+        "0, 1, ... or ID:M pairs (e.g. 0:1.67,2:1.80)",
+    )
     p.add_argument("--detector", help="detector weights (.pt/.onnx); default YOLO11n-pose")
     p.add_argument("--backend", choices=("onnx", "torch"), help="detector back-end")
     p.add_argument("--meshes", choices=("none", "obj", "ply"), help="write per-frame meshes")
@@ -104,6 +110,24 @@ def _frames(text: str | None):
             fix="write START:STOP, e.g. 0:100",
         )
     return (a, b)
+
+
+def _person_heights(text: str) -> tuple[tuple[int, float], ...]:
+    """``--person-height``: "1.67,1.80" (ids 0, 1, ...) or "0:1.67,2:1.80" -> pairs."""
+    fix = "write heights in metres by person id, e.g. 1.67,1.80 or 0:1.67,1:1.80"
+    out = []
+    for i, item in enumerate(x.strip() for x in text.split(",")):
+        try:
+            pid, h = item.split(":") if ":" in item else (i, item)
+            pair = (int(pid), float(h))
+        except ValueError:
+            raise InputError(f"bad --person-height {text!r}", fix=fix) from None
+        if not 0.5 <= pair[1] <= 2.6 or pair[0] < 0:
+            raise InputError(f"bad --person-height {item!r}: not a person's height", fix=fix)
+        out.append(pair)
+    if len({p for p, _ in out}) != len(out):
+        raise InputError(f"bad --person-height {text!r}: a person twice", fix=fix)
+    return tuple(sorted(out))
 
 
 def _as_tuple(v) -> tuple:
@@ -175,6 +199,8 @@ def build_config(args) -> RunConfig:
     except CloseCapError as err:  # a [fit] mode the file names
         raise InputError(f"[fit] {err}", path=cfg_path) from None
     fit = apply_fit_section(fit_base, fit_doc, cfg_path)
+    if getattr(args, "person_height", None):
+        fit = fit.updated(person_heights=_person_heights(args.person_height))
     export = apply_section(ExportOptions(), doc.get("export", {}), cfg_path, "export")
     if args.meshes:
         export = dataclasses.replace(export, meshes=args.meshes)

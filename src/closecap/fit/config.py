@@ -107,11 +107,24 @@ class TemporalConfig:
     trans_weight: the same for Th, per squared metre.
     predict_damping: warm start (and temporal target) = previous fit + this times its
         last change (constant-velocity prediction); 0 = the previous fit itself.
+    speed_limit_mps: a fitted keypoint moving faster than this (metres per second) from
+        the person's latest fit, and faster than its triangulated point, pays
+        ``speed_weight`` per squared metre past the limit (:mod:`closecap.fit.motion`);
+        0 = off.
+    foot_weight: per squared metre of horizontal slip of a planted foot's points
+        (Geman-McClure, sigma ``foot_sigma_m``); 0 = off.
+    foot_contact_height: a foot is planted while its ankle stood at most this many metres
+        above the ankle level of the floor in the previous frame.
     """
 
     pose_weight: float = 200.0
     trans_weight: float = 2.0e4
     predict_damping: float = 0.5
+    speed_limit_mps: float = 6.0
+    speed_weight: float = 1.0e6
+    foot_weight: float = 2.0e6
+    foot_sigma_m: float = 0.01
+    foot_contact_height: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -146,7 +159,7 @@ class ContactConfig:
 
 @dataclass(frozen=True)
 class PriorConfig:
-    """Pose priors.
+    """Pose and shape priors.
 
     pose: "auto" (the GMM prior for the default model, else Gaussian), "gmm", "gaussian",
         or the path of a GMM file (e.g. SMPLify's gmm_08.pkl for SMPL). The paper mode uses
@@ -154,11 +167,55 @@ class PriorConfig:
         limb twist and the zero-mean prior keeps it at rest (docs/fitting.md).
     gaussian_sigma: radians, per joint-angle component, for the Gaussian prior.
     joint_limit_weight: weight (per squared radian) of the knee/elbow hinge prior; 0 = off.
+    shape: the Gaussian shape prior: "auto" (the adult prior where it fits the model,
+        i.e. the default model; else "standard"), "adult" (``N(mean, cov)`` of the
+        default model's betas over adults, :mod:`closecap.body.shape_prior`; its
+        Mahalanobis rows replace ``beta`` and the adult height row) or "standard"
+        (``|beta|^2`` of Eq. 9 and the height row).
+    shape_per_frame: the Gaussian shape prior (|beta|^2 and the height row) counts once per
+        frame sharing the shape, as the data term does (False: once per shape, the paper).
+    height_mean_m, height_sd_m: the adult standing height distribution (metres) of the
+        shape prior's height row ``(h(beta) - mean) / sd``; mean None: the model's
+        mean-shape height (1.674 m for the default model); sd 0 = no height row.
+    shape_limit_sd: betas beyond this many standard deviations pay ``shape_limit_weight``
+        per squared standard deviation past it (a hinge); 0 = off.
+    person_heights: ((person id, metres), ...): heights given by the user; such a person's
+        shape keeps its height within ``height_given_sd_m`` (a Gaussian row of weight
+        ``shape_limit_weight``).
     """
 
     pose: str = "gaussian"
     gaussian_sigma: float = 0.5
     joint_limit_weight: float = 1000.0
+    shape: str = "auto"
+    shape_per_frame: bool = True
+    height_mean_m: float | None = None
+    height_sd_m: float = 0.10
+    shape_limit_sd: float = 3.0
+    shape_limit_weight: float = 1.0e4
+    person_heights: tuple[tuple[int, float], ...] = ()
+    height_given_sd_m: float = 0.01
+
+    def __post_init__(self):
+        if self.shape not in ("auto", "adult", "standard"):
+            raise CloseCapError(
+                f"unknown shape prior {self.shape!r}", fix="use auto|adult|standard"
+            )
+        for pid, h in self.person_heights:
+            if not 0.5 <= float(h) <= 2.6:
+                raise CloseCapError(
+                    f"person {pid}: height {h} m is not a person's height",
+                    fix="give heights in metres, e.g. --person-height 0:1.67",
+                )
+        if self.height_sd_m < 0 or self.height_given_sd_m <= 0:
+            raise CloseCapError("height standard deviations must be positive")
+
+    def person_height(self, pid: int) -> float | None:
+        """The height (metres) given for person ``pid``, or None."""
+        for i, h in self.person_heights:
+            if int(i) == int(pid):
+                return float(h)
+        return None
 
 
 GROUPS = {
@@ -179,6 +236,11 @@ FLAT_KEYS: dict[str, tuple[str, str]] = {
     "temporal_pose_weight": ("temporal", "pose_weight"),
     "temporal_trans_weight": ("temporal", "trans_weight"),
     "predict_damping": ("temporal", "predict_damping"),
+    "speed_limit_mps": ("temporal", "speed_limit_mps"),
+    "speed_weight": ("temporal", "speed_weight"),
+    "foot_weight": ("temporal", "foot_weight"),
+    "foot_sigma_m": ("temporal", "foot_sigma_m"),
+    "foot_contact_height": ("temporal", "foot_contact_height"),
     "collision_weight": ("contact", "weight"),
     "collision_margin": ("contact", "margin"),
     "collision_proxy": ("contact", "proxy"),
@@ -187,6 +249,14 @@ FLAT_KEYS: dict[str, tuple[str, str]] = {
     "pose_prior": ("prior", "pose"),
     "gaussian_prior_sigma": ("prior", "gaussian_sigma"),
     "joint_limit_weight": ("prior", "joint_limit_weight"),
+    "shape_prior": ("prior", "shape"),
+    "shape_prior_per_frame": ("prior", "shape_per_frame"),
+    "height_mean_m": ("prior", "height_mean_m"),
+    "height_sd_m": ("prior", "height_sd_m"),
+    "shape_limit_sd": ("prior", "shape_limit_sd"),
+    "shape_limit_weight": ("prior", "shape_limit_weight"),
+    "person_heights": ("prior", "person_heights"),
+    "height_given_sd_m": ("prior", "height_given_sd_m"),
 }
 
 
@@ -286,7 +356,8 @@ class FitConfig:
 
         ``paper``: Geman-McClure sigma 100 px, the four stages of section 3.3, Powell's
         dogleg, every person and frame from scratch with its own shape, no temporal,
-        collision, joint-limit or per-view terms, the GMM pose prior where it fits.
+        speed-limit, foot, collision, joint-limit or per-view terms, the GMM pose prior where
+        it fits and the plain |beta|^2 shape prior.
         """
         if mode == "paper":
             base = cls(
@@ -295,9 +366,18 @@ class FitConfig:
                 solver="dogleg",
                 shape="frame",
                 robust=RobustConfig(sigma_px=100.0, sigma_rel=None, views=False),
-                temporal=TemporalConfig(pose_weight=0.0, trans_weight=0.0),
+                temporal=TemporalConfig(
+                    pose_weight=0.0, trans_weight=0.0, speed_limit_mps=0.0, foot_weight=0.0
+                ),
                 contact=ContactConfig(weight=0.0),
-                prior=PriorConfig(pose="auto", joint_limit_weight=0.0),
+                prior=PriorConfig(
+                    pose="auto",
+                    joint_limit_weight=0.0,
+                    shape="standard",
+                    shape_per_frame=False,
+                    height_sd_m=0.0,
+                    shape_limit_sd=0.0,
+                ),
             )
         elif mode == "default":
             base = cls()

@@ -30,6 +30,7 @@ from typing import Protocol
 import numpy as np
 
 from closecap.body.prior import GMMPosePrior, JointLimitPrior
+from closecap.body.shape_prior import adult_shape_prior
 from closecap.errors import CloseCapError, InputError
 from closecap.fit.config import PriorConfig, Stage, TemporalConfig
 from closecap.fit.robust import gm_energy, gm_sqrt_residual
@@ -434,26 +435,115 @@ class JointLimitTerm:
 
 class ShapePrior:
     """``E_beta = |beta|^2`` of Eq. 9 on the free shape blocks (the betas are
-    unit-variance PCA coefficients, as for SMPL): rows ``sqrt(lambda_beta) beta``.
-    Fixed shapes have no rows."""
+    unit-variance PCA coefficients, as for SMPL): rows ``sqrt(lambda_beta) beta``,
+    and (beyond the paper; :class:`closecap.fit.config.PriorConfig`) rows that keep the
+    shape human:
+
+    - ``sqrt(lambda_beta) (h(beta) - mean) / sd``: the standing height h (metres,
+      :class:`closecap.body.height.HeightModel`) against the adult distribution;
+    - with ``shape_per_frame`` both of these count once per frame sharing the shape
+      (rows times ``sqrt(n)``), as the data term does, so that more frames do not
+      weaken the prior;
+    - ``sqrt(w_limit) (|beta_i| - limit)`` for each coefficient past ``shape_limit_sd``;
+    - ``sqrt(w_limit) (h(beta) - h_given) / height_given_sd_m`` where the person's height
+      is given (``targets``).
+
+    With an adult prior (``gaussian``, a :class:`closecap.body.shape_prior.GaussianShapePrior`)
+    its rows ``sqrt(lambda_beta) root (beta - mean)`` replace ``beta`` and the height row.
+
+    Fixed shapes have no rows. heights: the model's HeightModel, or None (no height rows);
+    counts (G,): frames per shape group; targets (G,): given heights, NaN where none.
+    """
 
     name = "shape_prior"
 
-    def __init__(self, layout: Layout):
+    def __init__(
+        self,
+        layout: Layout,
+        heights=None,
+        config: PriorConfig | None = None,
+        counts=None,
+        targets=None,
+        gaussian=None,
+    ):
         self.layout = layout
+        G = layout.num_shape_groups
+        self.config = (
+            config
+            if config is not None
+            else PriorConfig(
+                shape="standard", shape_per_frame=False, height_sd_m=0.0, shape_limit_sd=0.0
+            )
+        )
+        self.heights, self.gaussian = heights, gaussian
+        n = np.ones(G) if counts is None or not self.config.shape_per_frame else counts
+        self.counts = np.asarray(n, float)
+        self.targets = np.full(G, np.nan) if targets is None else np.asarray(targets, float)
 
     def weight(self, stage: Stage) -> float:
         return stage.shape_prior_weight
 
+    def _rows(self, groups: np.ndarray, weight: float):
+        """Rows (G, R) and their Jacobians (G, R, nb) at the shape blocks (G, nb)."""
+        cfg, nb = self.config, groups.shape[1]
+        sq = np.sqrt(weight * self.counts)[:, None]
+        gauss = self.gaussian
+        if gauss is None:
+            rows, jacs = [groups * sq], [np.eye(nb)[None] * sq[..., None]]
+        else:
+            rows = [sq * ((groups - gauss.mean) @ gauss.root.T)]
+            jacs = [gauss.root[None] * sq[..., None]]
+        height_row = cfg.height_sd_m > 0 and gauss is None
+        if self.heights is not None and (height_row or np.isfinite(self.targets).any()):
+            h, dh = self.heights.height_and_gradient(groups)
+            if height_row:
+                mean = cfg.height_mean_m
+                if mean is None:
+                    mean = float(self.heights.height(np.zeros(nb)))
+                rows.append(sq * ((h - mean) / cfg.height_sd_m)[:, None])
+                jacs.append((sq / cfg.height_sd_m)[..., None] * dh[:, None, :])
+            given = np.isfinite(self.targets)
+            if given.any():
+                s = np.where(given, np.sqrt(cfg.shape_limit_weight) / cfg.height_given_sd_m, 0.0)
+                rows.append((s * np.where(given, h - self.targets, 0.0))[:, None])
+                jacs.append(s[:, None, None] * dh[:, None, :])
+        if cfg.shape_limit_sd > 0:
+            excess = np.abs(groups) - cfg.shape_limit_sd
+            on = excess > 0
+            sw = np.sqrt(cfg.shape_limit_weight)
+            rows.append(np.where(on, sw * excess, 0.0))
+            jacs.append(np.eye(nb)[None] * np.where(on, sw * np.sign(groups), 0.0)[:, None, :])
+        return np.concatenate(rows, axis=1), np.concatenate(jacs, axis=1)
+
     def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
         groups = self.layout.shape_blocks(at.x)
+        r, J = self._rows(groups, weight)
         if ne is not None:
             H, g = ne.full()
+            nb = groups.shape[1]
             s0 = self.layout.size - groups.size
-            idx = np.arange(s0, self.layout.size)
-            H[idx, idx] += weight
-            g[s0:] += weight * groups.reshape(-1)
-        return 0.5 * weight * float(np.sum(groups * groups))
+            for k in range(groups.shape[0]):
+                sl = slice(s0 + k * nb, s0 + (k + 1) * nb)
+                H[sl, sl] += J[k].T @ J[k]
+                g[sl] += J[k].T @ r[k]
+        return 0.5 * float(np.sum(r * r))
+
+
+def shape_gaussian(model, config: PriorConfig):
+    """The adult :class:`closecap.body.shape_prior.GaussianShapePrior` of ``model`` when
+    ``config.shape`` asks for it and it fits (the default model, same number of betas), or
+    None (the standard prior). "adult" for a model it does not fit: an error."""
+    if config.shape == "standard":
+        return None
+    prior = adult_shape_prior() if getattr(model, "name", "") == "default" else None
+    if prior is not None and prior.num_betas != int(model.num_betas):
+        prior = None
+    if prior is None and config.shape == "adult":
+        raise CloseCapError(
+            "the adult shape prior fits the default body model only",
+            fix="use shape_prior = 'standard' (or 'auto') with this model",
+        )
+    return prior
 
 
 def pose_prior_term(model, config: PriorConfig) -> GaussianPosePrior | ResidualPosePrior:

@@ -58,14 +58,22 @@ class PersonState:
     frame: int = -1
     velocity: np.ndarray | None = None
     keypoints: np.ndarray | None = None  # (K, 3) of the latest fit
+    skeleton: np.ndarray | None = None  # (K, 4) the tracker's skeleton of that frame
 
     @classmethod
     def from_block(
-        cls, block: np.ndarray, betas, frame: int = -10, velocity=None, keypoints=None
+        cls,
+        block: np.ndarray,
+        betas,
+        frame: int = -10,
+        velocity=None,
+        keypoints=None,
+        skeleton=None,
     ) -> PersonState:
         """The state of a fitted block [pose_body, Rh, Th] (D+6,) (views of it)."""
         D = len(block) - 6
-        return cls(betas, block[:D], block[D : D + 3], block[D + 3 :], frame, velocity, keypoints)
+        b = block
+        return cls(betas, b[:D], b[D : D + 3], b[D + 3 :], frame, velocity, keypoints, skeleton)
 
     def block(self) -> np.ndarray:
         return np.concatenate([self.pose_body, self.Rh, self.Th])
@@ -214,10 +222,12 @@ def fit_from_scratch(
     config: FitConfig,
     stages: tuple[Stage, ...] | None = None,
     joint_limits=None,
+    height: float | None = None,
 ):
     """Fit frames of ONE person from scratch, sharing one shape.
 
-    betas: fixed shape (nb,), or None to estimate one shared shape from all observations.
+    betas: fixed shape (nb,), or None to estimate one shared shape from all observations;
+    height: the person's standing height in metres, if known (a free shape keeps it).
     Returns (betas (nb,), blocks (S, D+6), reprojection px (S,), iterations).
     """
     nb = int(model.num_betas)
@@ -232,6 +242,7 @@ def fit_from_scratch(
         config,
         num_shape_groups=1 if free else 0,
         joint_limits=joint_limits,
+        shape_heights=[np.nan if height is None else float(height)] if free else None,
     )
     blocks = np.stack([initial_block(model, p, b0) for p in observations])
     x = np.concatenate([blocks.reshape(-1), b0 if free else np.zeros(0)])
@@ -253,10 +264,12 @@ def fit_jointly(
     collide: bool = True,
     joint_limits=None,
     radii=None,
+    terms=(),
 ):
     """One stage over all people of a frame, warm-started from ``states`` (with blocks set).
 
-    People without a fixed shape get their own free shape block. Returns per person
+    People without a fixed shape get their own free shape block; ``terms``: more per-unit
+    terms (one unit per observation, in order). Returns per person
     (betas, block (D+6,), keypoints (K, 3)), reprojection px (P,), iterations.
     """
     nb = int(model.num_betas)
@@ -279,6 +292,7 @@ def fit_jointly(
         pairs=pairs,
         joint_limits=joint_limits,
         radii=radii,
+        extra_terms=terms,
     )
     blocks = np.stack(start)
     x = np.concatenate([blocks.reshape(-1)] + g0) if g0 else blocks.reshape(-1)

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from closecap.body.height import height_model
 from closecap.fit.config import FitConfig, Stage
 from closecap.fit.energy import (
     DataTerm,
@@ -30,6 +31,7 @@ from closecap.fit.energy import (
     ShapePrior,
     SkeletonTerm,
     TemporalTerm,
+    shape_gaussian,
 )
 from closecap.fit.interpenetration import collision_term
 from closecap.fit.robust import gm_irls_weight
@@ -85,6 +87,9 @@ class FitProblem(Layout):
     pairs: (a, b) unit indices coupled by the interpenetration term.
     joint_limits: optional knee/elbow prior (:func:`closecap.fit.energy.joint_limit_prior`);
     radii: (S,) collision sphere radii.
+    shape_heights: (G,) heights (metres) given for the free shape groups, NaN where none
+    (the shape prior's height rows); extra_terms: more per-unit terms (e.g.
+    :mod:`closecap.fit.motion`), evaluated after the joint limits.
     """
 
     def __init__(
@@ -98,6 +103,8 @@ class FitProblem(Layout):
         pairs: list[tuple[int, int]] | None = None,
         joint_limits=None,
         radii: np.ndarray | None = None,
+        shape_heights=None,
+        extra_terms=(),
     ):
         super().__init__(
             model.num_joints,
@@ -120,8 +127,14 @@ class FitProblem(Layout):
         terms += [prior, TemporalTerm.from_units(units, self.D, config.temporal)]
         if joint_limits is not None and config.prior.joint_limit_weight > 0:
             terms.append(JointLimitTerm(joint_limits, config.prior.joint_limit_weight))
+        terms += list(extra_terms)
         if num_shape_groups:
-            terms.append(ShapePrior(self))
+            counts = np.bincount(
+                [u.shape_group for u in units if u.shape_group is not None],
+                minlength=num_shape_groups,
+            )
+            heights, gauss = height_model(model), shape_gaussian(model, config.prior)
+            terms.append(ShapePrior(self, heights, config.prior, counts, shape_heights, gauss))
         terms.append(collision_term(model, self, list(pairs or []), config.contact, radii))
         # in this order: the per-unit rows first (see NormalEquations)
         self.terms: list[EnergyTerm] = [t for t in terms if t is not None]

@@ -14,10 +14,15 @@ Mode "default":
 3. All people of a frame are then refined together in one stage with the
    interpenetration penalty and per-view robust weights.
 
+4. No jumps, feet that stay (:mod:`closecap.fit.motion`): a keypoint may not move faster
+   than ``temporal.speed_limit_mps`` from the person's latest fit (up to
+   ``MAX_WARM_GAP`` frames back) unless its triangulated point does, and a foot planted on
+   the floor (estimated from the first window's skeletons) keeps its horizontal place.
+
 Resumable runs: :meth:`SequenceFitter.state_arrays` gives the fitter's state after an
-emitted frame as flat arrays (every person's shape, latest fit, velocity and recent
-errors) and :meth:`SequenceFitter.restore_state` puts it back, so a run resumed after
-that frame continues exactly as the uninterrupted one (same bytes).
+emitted frame as flat arrays (every person's shape, latest fit, velocity, skeleton and
+recent errors, and the floor) and :meth:`SequenceFitter.restore_state` puts it back, so
+a run resumed after that frame continues exactly as the uninterrupted one (same bytes).
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from closecap.fit.frame import (
     fit_jointly,
     prepare_person,
 )
+from closecap.fit.motion import Floor, FootContactTerm, SpeedLimitTerm, planted_points
 from closecap.fit.shape import estimate_shape
 from closecap.fit.terms import Rig
 from closecap.types import BodyParams, FrameBodies, FrameTracks
@@ -45,8 +51,8 @@ from closecap.types import BodyParams, FrameBodies, FrameTracks
 log = logging.getLogger(__name__)
 
 MAX_WARM_GAP = 5  # frames: a person lost for longer is fitted from scratch again
-STATE_VERSION = 1  # layout of state_arrays(); a file of another version is not restored
-_STATE_FIELDS = ("betas", "pose_body", "Rh", "Th", "velocity", "keypoints")
+STATE_VERSION = 2  # layout of state_arrays(); a file of another version is not restored
+_STATE_FIELDS = ("betas", "pose_body", "Rh", "Th", "velocity", "keypoints", "skeleton")
 
 
 class SequenceFitter:
@@ -54,6 +60,7 @@ class SequenceFitter:
 
     keep_states: after each emitted frame, keep a copy of the state (see
         :meth:`state_arrays`) until :meth:`pop_state` takes it (resumable runs).
+    fps: frames per second of the input (the speed limit's time step).
     """
 
     def __init__(
@@ -63,8 +70,11 @@ class SequenceFitter:
         config: FitConfig | None = None,
         prior: EnergyTerm | None = None,
         keep_states: bool = False,
+        fps: float = 30.0,
     ):
         self.cams = list(cams)
+        self.fps = float(fps) if fps and fps > 0 else 30.0
+        self.floor: Floor | None = None
         self.model = model
         self.config = config or FitConfig.for_mode("default")
         self.rig = Rig.from_cameras(self.cams)
@@ -97,6 +107,10 @@ class SequenceFitter:
     def flush(self) -> list[FrameBodies]:
         if not self.buffer:
             return []
+        if self.floor is None:
+            self.floor = Floor.estimate(
+                [p.keypoints3d for _, obs in self.buffer for p in obs], self.config.min_conf
+            )
         per_person: dict[int, list[PersonObs]] = {}
         for _, obs in self.buffer:
             for p in obs:
@@ -104,8 +118,9 @@ class SequenceFitter:
                     per_person.setdefault(p.id, []).append(p)
         for pid, plist in per_person.items():
             t = Timer()
+            height = self.config.prior.person_height(pid)
             betas, _ = estimate_shape(
-                self.model, self.rig, self.prior, plist, self.config, self.limits
+                self.model, self.rig, self.prior, plist, self.config, self.limits, height
             )
             log.debug("shape of person %d from %d frames in %.0f ms", pid, len(plist), t.ms())
             st = self.states.setdefault(pid, PersonState(betas=None))
@@ -120,15 +135,19 @@ class SequenceFitter:
 
         Holds, per person id ``i``: ``p<i>.frame`` and, where set, ``p<i>.betas`` (nb,),
         ``.pose_body`` (D,), ``.Rh``/``.Th`` (3,) radians/metres, ``.velocity`` (D+6,),
-        ``.keypoints`` (K, 3) metres, ``.errors`` (<=10,) pixels. Taken between frames of a
-        shape window it also holds the shapes estimated for the window's later frames,
-        which a resumed fitter therefore fits directly, as the uninterrupted one does.
+        ``.keypoints`` (K, 3) metres, ``.skeleton`` (K, 4) the tracker's skeleton of that
+        frame, ``.errors`` (<=10,) pixels; ``floor`` (4,) (:class:`Floor`) once known.
+        Taken between frames of a shape window it also holds the shapes estimated for the
+        window's later frames, which a resumed fitter therefore fits directly, as the
+        uninterrupted one does.
         """
         arrays: dict[str, np.ndarray] = {
             "version": np.array(STATE_VERSION),
             "frame": np.array(int(frame)),
             "ids": np.array(sorted(set(self.states) | set(self.errors)), np.int64),
         }
+        if self.floor is not None:
+            arrays["floor"] = self.floor.as_array()
         for pid, st in self.states.items():
             arrays[f"p{pid}.frame"] = np.array(int(st.frame))
             for name in _STATE_FIELDS:
@@ -166,6 +185,7 @@ class SequenceFitter:
         except KeyError as err:
             raise ValueError(f"fitter state lacks {err}") from None
         self.states, self.errors, self.buffer = states, errors, []
+        self.floor = Floor.from_array(arrays["floor"]) if "floor" in keys else None
         self._kept.clear()
         return frame
 
@@ -238,7 +258,7 @@ class SequenceFitter:
             keep_betas = st.betas if st.betas is not None else betas
             vel = block - st.block() if st.frame == frame - 1 else None
             keep = keep_betas if cfg.shape == "sequence" else None
-            self.states[p.id] = PersonState.from_block(block, keep, frame, vel, kps)
+            self.states[p.id] = PersonState.from_block(block, keep, frame, vel, kps, p.keypoints3d)
             hist = self.errors.setdefault(p.id, [])
             hist.append(float(e))
             del hist[:-10]
@@ -279,14 +299,58 @@ class SequenceFitter:
     def _scratch(self, p: PersonObs, betas):
         """:func:`fit_from_scratch` of one observation (betas None: its own shape)."""
         m, cfg = self.model, self.config
-        return fit_from_scratch(m, self.rig, self.prior, [p], betas, cfg, None, self.limits)
+        h = cfg.prior.person_height(p.id) if betas is None else None
+        return fit_from_scratch(m, self.rig, self.prior, [p], betas, cfg, None, self.limits, h)
 
     def _jointly(self, frame: int, obs: list[PersonObs], states: list[PersonState]):
         """:func:`fit_jointly` of a frame's people, the warm stage."""
         m, cfg, collide = self.model, self.config, self.config.contact.weight > 0
         stage = cfg.warm_stage
         args = (m, self.rig, self.prior, obs, states, cfg, frame, stage, collide, self.limits)
-        return fit_jointly(*args, self.radii)
+        return fit_jointly(*args, self.radii, self._motion_terms(frame, obs))
+
+    def _motion_terms(self, frame: int, obs: list[PersonObs]) -> list[EnergyTerm]:
+        """The speed-limit and foot-contact terms of a frame's people (module docstring),
+        against each person's latest fit before this frame."""
+        tc, K = self.config.temporal, None
+        prev, limit, planted, feet = [], [], [], False
+        for p in obs:
+            st = self.states.get(p.id)
+            K = len(p.keypoints3d)
+            gap = frame - st.frame if st is not None and st.keypoints is not None else 0
+            if not 0 < gap <= MAX_WARM_GAP:
+                prev.append(np.zeros((K, 3)))
+                limit.append(np.full(K, np.inf))
+                planted.append(np.zeros(K, bool))
+                continue
+            lim = np.full(K, tc.speed_limit_mps * gap / self.fps)
+            if st.skeleton is not None:  # the triangulated points moved this far
+                a, b = st.skeleton, p.keypoints3d
+                both = (a[:, 3] > self.config.min_conf) & (b[:, 3] > self.config.min_conf)
+                both &= np.isfinite(a).all(1) & np.isfinite(b).all(1)
+                moved = np.linalg.norm(b[:, :3] - a[:, :3], axis=1)
+                lim = np.where(both, np.maximum(lim, moved), lim)
+            prev.append(st.keypoints)
+            limit.append(lim)
+            on = np.zeros(K, bool)
+            if self.floor is not None and gap == 1:
+                on = planted_points(st.keypoints, self.floor, tc.foot_contact_height)
+            feet |= bool(on.any())
+            planted.append(on)
+        terms: list[EnergyTerm] = []
+        if K is None:
+            return terms
+        prev_a = np.stack(prev)
+        if tc.speed_limit_mps > 0 and tc.speed_weight > 0:
+            lim_a = np.stack(limit)
+            if np.isfinite(lim_a).any():
+                terms.append(SpeedLimitTerm(prev_a, lim_a, tc.speed_weight))
+        if feet and tc.foot_weight > 0:
+            up = self.floor.up
+            terms.append(
+                FootContactTerm(prev_a, np.stack(planted), up, tc.foot_sigma_m, tc.foot_weight)
+            )
+        return terms
 
     def _fit_paper(self, p: PersonObs) -> BodyParams:
         t = Timer()

@@ -31,14 +31,23 @@ def select_samples(observations: list[PersonObs], count: int) -> list[PersonObs]
 
 
 def estimate_shape(
-    model, rig: Rig, prior, observations: list[PersonObs], config: FitConfig, joint_limits=None
+    model,
+    rig: Rig,
+    prior,
+    observations: list[PersonObs],
+    config: FitConfig,
+    joint_limits=None,
+    height: float | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Shared betas (nb,) of one person and the fitted blocks of the sampled frames.
+
+    height: the person's standing height in metres when known (``--person-height``): the
+    shape keeps it (:class:`closecap.fit.energy.ShapePrior`).
 
     Returns betas and {frame: block (D+6,)} for the frames used (handy warm starts).
     """
     samples = select_samples(observations, max(1, config.shape_samples))
     betas, blocks, _, _ = fit_from_scratch(
-        model, rig, prior, samples, None, config, joint_limits=joint_limits
+        model, rig, prior, samples, None, config, joint_limits=joint_limits, height=height
     )
     return betas, {p.frame: blocks[i] for i, p in enumerate(samples)}

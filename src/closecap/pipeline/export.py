@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from closecap.body.height import shape_height
 from closecap.calib.plot import draw_rig, rig_up_axis
 from closecap.errors import CloseCapError
 from closecap.export import PersonAnimation, write_bvh, write_obj, write_ply
@@ -128,6 +129,7 @@ def stage_export(
                 Rh=p.Rh,
                 Th=p.Th,
                 betas=p.betas,
+                height_m=np.array(shape_height(model, p.betas)),
                 shapes=p.shapes,
                 keypoints3d=kps[p.id],
                 reprojection_px=p.reprojection_px,
@@ -197,6 +199,7 @@ def stage_export(
             "body model": str(cfg.model),
             "tracking": cfg.track.mode,
             "fitting": cfg.fit.mode,
+            "heights": ", ".join(_height_text(model, p, cfg.fit) for p in people) or "-",
             "outputs": ", ".join(sorted(result.outputs)) or "-",
         }
         result.report = write_report(
@@ -215,6 +218,14 @@ def stage_export(
                 notes=notes,
             ),
         )
+
+
+def _height_text(model, p: PersonSequence, fit) -> str:
+    """ "person 0: 1.62 m (given 1.62 m), max |beta| 1.3" for the report's summary."""
+    given = fit.prior.person_height(p.id) if hasattr(fit, "prior") else None
+    note = f" (given {given:.2f} m)" if given is not None else ""
+    big = float(np.abs(p.betas).max()) if len(p.betas) else 0.0
+    return f"person {p.id}: {shape_height(model, p.betas):.2f} m{note}, max |beta| {big:.1f}"
 
 
 def _write_markers(out: Path, people, kps, fps: float, up, opts, result) -> list[str]:

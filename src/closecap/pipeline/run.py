@@ -202,8 +202,11 @@ def stage_fit(
     if all(manifest.is_done("fit", f) for f in frames):
         log.info("fit: all %d frames already done", len(frames))
         return StageTime("fit", 0.0, 0)
+    from closecap.pipeline.export import _fps
+
     state_path = out / FIT_STATE
-    fitter = SequenceFitter(cams, model, cfg.fit, keep_states=True)
+    fps = _fps(view_paths(cfg, [c.name for c in cams]), cams)  # the speed limit's time step
+    fitter = SequenceFitter(cams, model, cfg.fit, keep_states=True, fps=fps)
     # The fitter carries state from frame to frame (shapes, warm starts, temporal prior): a
     # resumed fit continues from the state saved after the last fitted frame, so it gives
     # the bytes of an uninterrupted run. Frames after it are refitted even when marked
@@ -211,7 +214,7 @@ def stage_fit(
     last = _restore_fitter(fitter, state_path, frames)
     if last is not None and any(not manifest.is_done("fit", f) for f in frames if f <= last):
         last = None  # the state is not of this manifest's frames
-        fitter = SequenceFitter(cams, model, cfg.fit, keep_states=True)
+        fitter = SequenceFitter(cams, model, cfg.fit, keep_states=True, fps=fps)
     todo = [f for f in frames if last is None or f > last]
     if last is not None:
         log.info("fit: resuming after frame %d", last)

@@ -1,0 +1,148 @@
+"""Terms that keep the fitted motion physical (beyond the paper): no jumps, feet that stay.
+
+:class:`SpeedLimitTerm`: a model keypoint may move from its latest fit (the person's
+previous fitted frame, up to a few frames back) by at most ``limit`` metres, the speed
+limit times the time between the frames, or the distance its triangulated skeleton point
+moved where the tracker has that point in both frames (detections in 2+ views that
+really move fast). Each keypoint past it pays a hinge row ``sqrt(w) (|X - X_prev| -
+limit)``. A joint that reappears after frames without a triangulation therefore joins
+its trajectory over a few frames instead of jumping.
+
+:class:`FootContactTerm`: a foot whose ankle stood at most ``contact_height`` above the
+floor in the previous frame holds its horizontal place: its ankle, toe and heel points
+pay the Geman-McClure square-root residual (sigma ``sigma_m``) of their horizontal
+displacement from the previous frame. A planted foot (a few millimetres a frame) is held
+firmly; a foot that lifts and swings (centimetres a frame) saturates the kernel and
+moves freely.
+
+:class:`Floor`: the floor (world up unit vector and the height of the ankles standing on
+it) estimated from the tracker's skeletons.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from closecap.fit.robust import gm_energy, gm_sqrt_residual
+from closecap.fit.terms import push_through
+
+_SHOULDERS, _ANKLES = (5, 6), (15, 16)
+# per foot: ankle, big toe, small toe, heel (COCO23 indices), left then right
+FEET = ((15, 17, 18, 19), (16, 20, 21, 22))
+
+
+@dataclass(frozen=True, eq=False)
+class Floor:
+    """World up (3,) unit vector and ``ankle_level``: the up coordinate (metres) of an
+    ankle whose foot stands on the floor."""
+
+    up: np.ndarray
+    ankle_level: float
+
+    def as_array(self) -> np.ndarray:
+        """[up (3), ankle_level] (4,): the floor in a fitter state."""
+        return np.concatenate([self.up, [self.ankle_level]])
+
+    @classmethod
+    def from_array(cls, a) -> Floor:
+        a = np.asarray(a, float)
+        return cls(a[:3].copy(), float(a[3]))
+
+    @classmethod
+    def estimate(cls, skeletons: list[np.ndarray], min_conf: float = 0.05) -> Floor | None:
+        """The floor of skeletons (K, 4) (metres + confidence): up along the mean
+        ankle-to-shoulder direction, snapped to a world axis within 20 degrees; the ankle
+        level the 5th percentile of the ankles' up coordinates. None with too few."""
+        vecs, ankles = [], []
+        for s in skeletons:
+            s = np.asarray(s, float)
+            ok = (s[:, 3] > min_conf) & np.isfinite(s).all(1)
+            if ok[list(_SHOULDERS)].all() and ok[list(_ANKLES)].all():
+                vecs.append(s[list(_SHOULDERS), :3].mean(0) - s[list(_ANKLES), :3].mean(0))
+            ankles += [s[i, :3] for i in _ANKLES if ok[i]]
+        if len(vecs) < 3 or len(ankles) < 6:
+            return None
+        m = np.mean(vecs, axis=0)
+        m /= max(float(np.linalg.norm(m)), 1e-9)
+        k = int(np.argmax(np.abs(m)))
+        if abs(m[k]) > np.cos(np.radians(20)):
+            m = np.sign(m[k]) * np.eye(3)[k]
+        level = float(np.percentile(np.asarray(ankles) @ m, 5))
+        return cls(m, level)
+
+
+class SpeedLimitTerm:
+    """Hinge rows on keypoint displacements past a limit (module docstring).
+
+    prev (B, K, 3): the latest fitted keypoints, metres (world); limit (B, K): metres
+    allowed (inf: no row, e.g. a unit without a previous fit); w: weight per squared
+    metre past the limit.
+    """
+
+    name = "speed_limit"
+
+    def __init__(self, prev: np.ndarray, limit: np.ndarray, w: float):
+        self.prev, self.limit, self.w = prev, limit, float(w)
+
+    def weight(self, stage) -> float:
+        return self.w if stage.data_weight > 0 else 0.0
+
+    def add(self, at, weight: float, ne) -> float:
+        d = at.X - self.prev
+        n = np.sqrt(np.einsum("bki,bki->bk", d, d))
+        excess = np.where(np.isfinite(self.limit), n - self.limit, -1.0)
+        active = excess > 0
+        if not active.any():
+            return 0.0
+        cost = 0.5 * weight * float(np.sum(np.square(excess[active])))
+        if ne is not None:
+            u = np.where(active[..., None], d / np.maximum(n, 1e-12)[..., None], 0.0)
+            C = weight * u[..., :, None] * u[..., None, :]
+            c = weight * np.where(active, excess, 0.0)[..., None] * u
+            ne.add_local(*push_through(C, c, at.dX))
+        return cost
+
+
+class FootContactTerm:
+    """Planted feet hold their horizontal place (module docstring).
+
+    prev (B, K, 3): the previous frame's fitted keypoints, metres; planted (B, K) bool:
+    the foot points held; up (3,) world up; sigma_m: the kernel's scale, metres; w:
+    weight per squared metre.
+    """
+
+    name = "foot_contact"
+
+    def __init__(self, prev: np.ndarray, planted: np.ndarray, up: np.ndarray, sigma_m, w):
+        self.prev, self.planted = prev, planted
+        self.P = np.eye(3) - np.outer(up, up)  # onto the floor plane
+        self.sigma, self.w = float(sigma_m), float(w)
+
+    def weight(self, stage) -> float:
+        return self.w if stage.data_weight > 0 else 0.0
+
+    def add(self, at, weight: float, ne) -> float:
+        h = (at.X - self.prev) @ self.P  # horizontal displacement (B, K, 3) (P symmetric)
+        m = self.planted.astype(float)
+        if ne is None:
+            return 0.5 * weight * float(np.sum(m * gm_energy(h, self.sigma)))
+        r, G = gm_sqrt_residual(h, self.sigma)
+        G = G @ self.P  # d r / d X
+        s = np.sqrt(weight * m)
+        r, G = r * s[..., None], G * s[..., None, None]
+        C = np.matmul(G.transpose(0, 1, 3, 2), G)
+        c = np.matmul(G.transpose(0, 1, 3, 2), r[..., None])[..., 0]
+        ne.add_local(*push_through(C, c, at.dX))
+        return 0.5 * float(np.sum(r * r))
+
+
+def planted_points(prev: np.ndarray, floor: Floor, contact_height: float) -> np.ndarray:
+    """(K,) bool: the foot points of the feet whose ankle in ``prev`` (K, 3) is at most
+    ``contact_height`` metres above the floor's ankle level."""
+    out = np.zeros(len(prev), bool)
+    for foot in FEET:
+        if float(prev[foot[0]] @ floor.up) - floor.ankle_level <= contact_height:
+            out[list(foot)] = True
+    return out
