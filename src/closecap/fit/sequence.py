@@ -384,6 +384,7 @@ def fit_sequence(
     model,
     config: FitConfig | None = None,
     prior: EnergyTerm | None = None,
+    fps: float = 30.0,
 ) -> Iterator[FrameBodies]:
     """Fit the body model to every tracked person of every frame (streaming).
 
@@ -393,11 +394,12 @@ def fit_sequence(
     config: :class:`FitConfig` (default: ``FitConfig.for_mode("default")``).
     prior: optional pose prior term instead of the config's (e.g.
         ``energy.ResidualPosePrior(gmm)`` or ``energy.GaussianPosePrior(D, sigma)``).
+    fps: frames per second of the input (the speed limit's time step).
 
     Yields one FrameBodies per input frame, in order. In the default mode up to
     ``config.shape_window`` frames are held back while shapes are estimated.
     """
-    fitter = SequenceFitter(cams, model, config, prior)
+    fitter = SequenceFitter(cams, model, config, prior, fps=fps)
     for ft in tracks:
         yield from fitter.push(ft)
     yield from fitter.flush()
