@@ -123,7 +123,7 @@ class TemporalConfig:
     speed_limit_mps: float = 6.0
     speed_weight: float = 1.0e6
     foot_weight: float = 2.0e6
-    foot_sigma_m: float = 0.01
+    foot_sigma_m: float = 0.005
     foot_contact_height: float = 0.05
 
 

@@ -13,7 +13,6 @@ Mode "default":
    skeleton and fitted from scratch first.
 3. All people of a frame are then refined together in one stage with the
    interpenetration penalty and per-view robust weights.
-
 4. No jumps, feet that stay (:mod:`closecap.fit.motion`): a keypoint may not move faster
    than ``temporal.speed_limit_mps`` from the person's latest fit (up to
    ``MAX_WARM_GAP`` frames back) unless its triangulated point does, and a foot planted on
