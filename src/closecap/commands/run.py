@@ -131,6 +131,20 @@ def register(sub) -> None:
         metavar="N",
         help="paper/temporal tracking: number of people (default: from the start frame)",
     )
+    pe = p.add_argument_group(
+        "people, chosen after the fit (also [export] in --config; --from export re-exports)"
+    )
+    pe.add_argument(
+        "--keep-people", type=int, metavar="N", help="export the N people seen in most frames"
+    )
+    pe.add_argument("--drop-ids", metavar="ID,...", help="leave these people out, e.g. 3,5")
+    pe.add_argument(
+        "--merge-ids",
+        metavar="FROM:INTO,...",
+        help="one person under two ids: 4:1 makes person 4 part of person 1 (refused when "
+        "both are seen in more than 2 frames and 10%% of the shorter one's)",
+    )
+    pe.add_argument("--export-ids", metavar="ID,...", help="export only these people, e.g. 0,1")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=main)
 
@@ -266,6 +280,7 @@ def build_config(args) -> RunConfig:
         export = dataclasses.replace(export, meshes=args.meshes)
     if args.overlays:
         export = dataclasses.replace(export, overlays=args.overlays)
+    export = _people_options(args, export)
     if calib is None or out is None:
         raise InputError("--calib and --out are required", fix="see closecap run --help")
     if not (videos or images or keypoints):
@@ -291,6 +306,30 @@ def build_config(args) -> RunConfig:
         fit=fit,
         export=export,
     )
+
+
+def _people_options(args, export: ExportOptions) -> ExportOptions:
+    """``--keep-people``, ``--drop-ids``, ``--merge-ids``, ``--export-ids`` onto ``export``
+    (checked here: a bad value is one line before any work)."""
+    from closecap.pipeline.people import parse_ids, parse_merges
+
+    changes: dict = {}
+    keep = getattr(args, "keep_people", None)
+    if keep is not None:
+        if keep < 1:
+            raise InputError(f"--keep-people must be 1 or more, got {keep}", fix="e.g. 2")
+        changes["keep_people"] = keep
+    for name in ("drop_ids", "export_ids"):
+        text = getattr(args, name, None)
+        if text is not None:
+            changes[name] = parse_ids(text, "--" + name.replace("_", "-"))
+    merges = getattr(args, "merge_ids", None)
+    if merges is not None:
+        parse_merges(merges)
+        changes["merge_ids"] = merges.replace(" ", "")
+    else:
+        parse_merges(export.merge_ids, "[export] merge_ids")
+    return dataclasses.replace(export, **changes) if changes else export
 
 
 def main(args) -> int:

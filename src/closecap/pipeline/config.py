@@ -62,6 +62,8 @@ class ExportOptions:
     "thumbs" (a few frames per view) or "all" (every frame of every view, plus one
     overlay video per view). renders: images of the scene from several viewpoints.
     report: ``report.html``. overlay_scale: overlay image size relative to the camera's.
+    keep_people, drop_ids, merge_ids ("4:1,6:2": 4 becomes 1), export_ids: which people
+    are exported (:mod:`closecap.pipeline.people`; None / empty: everyone fitted).
     """
 
     glb: bool = True
@@ -75,8 +77,14 @@ class ExportOptions:
     report: bool = True
     overlay_scale: float = 0.5
     thumbnails_per_view: int = 3
+    keep_people: int | None = None
+    drop_ids: tuple[int, ...] = ()
+    merge_ids: str = ""
+    export_ids: tuple[int, ...] = ()
 
     def __post_init__(self):
+        if self.keep_people is not None and self.keep_people < 1:
+            raise ValueError(f"keep_people must be 1 or more, got {self.keep_people}")
         if self.meshes not in ("none", "obj", "ply"):
             raise ValueError(f"meshes must be none, obj or ply, got {self.meshes!r}")
         if self.overlays not in ("none", "thumbs", "all"):

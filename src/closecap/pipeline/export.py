@@ -19,6 +19,8 @@ from closecap.io.atomic import atomic_write_bytes, atomic_write_npz
 from closecap.io.frames import open_views
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.inputs import view_paths
+from closecap.pipeline.outdir import remove_stale
+from closecap.pipeline.people import choice_of, choose_people
 from closecap.pipeline.pictures import write_overlays, write_png, write_renders
 from closecap.pipeline.sequence import PersonSequence, gather_sequence
 from closecap.pipeline.timing import StageTime
@@ -97,7 +99,12 @@ def stage_export(
 
     t0 = time.perf_counter()
     opts = cfg.export
-    people = gather_sequence(out, frames, model.num_joints, model.num_betas)
+    people, chosen = choose_people(
+        gather_sequence(out, frames, model.num_joints, model.num_betas), choice_of(opts)
+    )
+    for line in chosen:
+        log.info("export: %s", line)
+    _remove_unchosen(out, {p.id for p in people})
     result.people = tuple(p.id for p in people)
     paths = view_paths(cfg, [c.name for c in cams])
     fps = cfg.fps or _fps(paths, cams)
@@ -197,6 +204,8 @@ def stage_export(
             "fitting": cfg.fit.mode,
             "outputs": ", ".join(sorted(result.outputs)) or "-",
         }
+        if chosen:
+            summary["people chosen"] = "; ".join(chosen)
         result.report = write_report(
             out,
             ReportData(
@@ -213,6 +222,24 @@ def stage_export(
                 notes=notes,
             ),
         )
+
+
+_PERSON_FILES = ("bvh/person_*.bvh", "people/person_*.npz", "trc/person_*.trc", "c3d/person_*.c3d")
+
+
+def _remove_unchosen(out: Path, ids: set[int]) -> None:
+    """Remove per-person files of an earlier export of people not exported now (a re-export
+    with ``--drop-ids`` or a merge leaves no file of a dropped person)."""
+
+    def stale(path: Path) -> bool:
+        tail = path.stem.removeprefix("person_")
+        return tail.isdigit() and int(tail) not in ids
+
+    files = [f for pat in _PERSON_FILES for f in out.glob(pat) if stale(f)]
+    files += [
+        f for d in out.glob("meshes/person_*") if d.is_dir() and stale(d) for f in d.iterdir()
+    ]
+    remove_stale(files, out)
 
 
 def _write_markers(out: Path, people, kps, fps: float, up, opts, result) -> list[str]:
