@@ -30,3 +30,16 @@ def test_module_entry_point_runs():
         [sys.executable, "-m", "closecap", "--version"], capture_output=True, text=True
     )
     assert out.returncode == 0 and "closecap" in out.stdout
+
+
+def test_run_help_has_no_none_defaults(capsys):
+    """--help of run shows no "(default: None)" (issue #19): unset options say nothing."""
+    import pytest
+
+    from closecap import cli
+
+    with pytest.raises(SystemExit):
+        cli.main(["run", "--help"])
+    text = capsys.readouterr().out
+    assert "default: None" not in text and "default: False" not in text
+    assert "--keep-people" in text

@@ -46,6 +46,26 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {one_line(message)} (see {self.prog} --help)\n")
 
 
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` that shows an option's default only where it says something: not for
+    None (the option is unset, its help says what happens then) nor for on/off flags."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if action.default is None or isinstance(action, argparse._StoreTrueAction):
+            return action.help or ""
+        return super()._get_help_string(action)
+
+
+def _use_defaults_formatter(parser: argparse.ArgumentParser) -> None:
+    """Give every (sub-)parser that asked for ArgumentDefaultsHelpFormatter the one above."""
+    if parser.formatter_class is argparse.ArgumentDefaultsHelpFormatter:
+        parser.formatter_class = DefaultsHelpFormatter
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                _use_defaults_formatter(child)
+
+
 # An option value that starts with "-" and a digit ("--frames -5:3") would be read by
 # argparse as an option; such values are joined to their option ("--frames=-5:3") so the
 # option's own check reports them in one line.
@@ -117,6 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
+    _use_defaults_formatter(parser)
     return parser
 
 
