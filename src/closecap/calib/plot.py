@@ -175,17 +175,66 @@ def draw_rig(
                 tipLength=0.25,
             )
         cv2.circle(img, tuple(px(p).astype(int)), 5, _CAM, -1, cv2.LINE_AA)
-        cv2.putText(
-            img, cam.name, tuple((px(p) + [7, -7]).astype(int)), font, 0.45, _INK, 1, cv2.LINE_AA
-        )
+    taken: list[tuple[int, int, int, int]] = [  # the camera dots: no label over them
+        (int(q[0]) - 6, int(q[1]) - 6, int(q[0]) + 6, int(q[1]) + 6) for q in map(px, pts)
+    ]
+    for cam, p, d in zip(cams, pts, d2, strict=True):
+        away = -np.asarray(d, float)[:2] * np.array([1.0, -1.0])  # behind the camera, in pixels
+        org = _label_spot(img, cam.name, px(p), 0.45, taken, away)
+        cv2.putText(img, cam.name, org, font, 0.45, _INK, 1, cv2.LINE_AA)
     for pid, q in tracks.items():
         bgr = tuple(int(255 * c) for c in (colors or {}).get(pid, (0.2, 0.2, 0.2))[::-1])
         line = px(q).round().astype(np.int32)
         cv2.polylines(img, [line.reshape(-1, 1, 2)], False, bgr, 2, cv2.LINE_AA)
         cv2.circle(img, tuple(line[0]), 6, bgr, -1, cv2.LINE_AA)
-        cv2.putText(img, f"person {pid}", tuple(line[0] + [8, -8]), font, 0.5, bgr, 1, cv2.LINE_AA)
+        org = _label_spot(img, f"person {pid}", line[0].astype(float), 0.5, taken, None)
+        cv2.putText(img, f"person {pid}", org, font, 0.5, bgr, 1, cv2.LINE_AA)
     cv2.putText(img, label_a, (size // 2 - 20, size - 18), font, 0.55, _INK, 1, cv2.LINE_AA)
     cv2.putText(img, label_b, (8, margin_t - 16), font, 0.55, _INK, 1, cv2.LINE_AA)
     head = f"{title}  {len(cams)} cameras, top view (up = {up_label}), grid {step:g} m"
     cv2.putText(img, head.strip(), (margin_l, 24), font, 0.5, _INK, 1, cv2.LINE_AA)
     return img
+
+
+def _label_spot(
+    img: np.ndarray,
+    text: str,
+    anchor: np.ndarray,
+    scale: float,
+    taken: list[tuple[int, int, int, int]],
+    prefer: np.ndarray | None,
+) -> tuple[int, int]:
+    """Where to write ``text`` beside the point ``anchor`` (pixels) so that it overlaps no
+    box in ``taken`` (labels and dots already drawn) and stays inside ``img``: the first
+    free one of eight spots around the point, those towards ``prefer`` first, further out
+    when all are taken. Returns cv2's text origin and adds the label's box to ``taken``."""
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    H, W = img.shape[:2]
+    dirs = [np.array([np.cos(a), np.sin(a)]) for a in np.radians(np.arange(-45, 315, 45))]
+    if prefer is not None and np.linalg.norm(prefer) > 1e-9:
+        p = np.asarray(prefer, float) / np.linalg.norm(prefer)
+        dirs.sort(key=lambda u: -float(u @ p))
+
+    def box(c: np.ndarray) -> tuple[int, int, int, int]:
+        return (int(c[0] - tw / 2), int(c[1] - th / 2), int(c[0] + tw / 2), int(c[1] + th / 2))
+
+    def free(b) -> bool:
+        inside = b[0] >= 0 and b[1] >= 0 and b[2] < W and b[3] < H
+        return inside and all(
+            b[0] > t[2] or b[2] < t[0] or b[1] > t[3] or b[3] < t[1] for t in taken
+        )
+
+    best = None
+    for reach in (1.0, 1.8, 2.6):
+        for u in dirs:
+            c = np.asarray(anchor, float) + u * (np.array([tw / 2, th / 2]) + 8) * reach
+            if free(box(c)):
+                best = c
+                break
+        if best is not None:
+            break
+    if best is None:
+        best = np.asarray(anchor, float) + (np.array([tw / 2, -th / 2]) + 8)
+    b = box(best)
+    taken.append(b)
+    return (b[0], b[3] - max(base - 2, 0) // 2)

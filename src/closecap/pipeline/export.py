@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from pathlib import Path
@@ -17,6 +18,7 @@ from closecap.export.rotations import rotation_between
 from closecap.export.trc import trc_rotation, write_trc
 from closecap.io.atomic import atomic_write_bytes, atomic_write_npz
 from closecap.io.frames import open_views
+from closecap.io.progress import OverallProgress
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.inputs import view_paths
 from closecap.pipeline.outdir import remove_stale
@@ -26,7 +28,7 @@ from closecap.pipeline.sequence import PersonSequence, gather_sequence
 from closecap.pipeline.timing import StageTime
 from closecap.viz.colors import person_color
 from closecap.viz.render import MeshRenderer
-from closecap.viz.report import ReportData, ViewerScene, write_report
+from closecap.viz.report import ReportData, ViewerScene, WorstFrame, write_report
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +101,10 @@ def stage_export(
 
     t0 = time.perf_counter()
     opts = cfg.export
+    overall = progress if isinstance(progress, OverallProgress) else None
+    if overall is not None:  # the run's one bar: the export is one step of it
+        overall.start("export")
+        progress = False
     people, chosen = choose_people(
         gather_sequence(out, frames, model.num_joints, model.num_betas), choice_of(opts)
     )
@@ -154,6 +160,7 @@ def stage_export(
         result.outputs["meshes"] = str(out / "meshes")
     timing_export = time.perf_counter() - t0
 
+    worst = worst_frames(people, opts.thumbnails_per_view)
     thumbs, videos, renders = [], [], []
     need_gl = (opts.overlays != "none" and paths is not None) or opts.renders
     renderer = None
@@ -178,9 +185,14 @@ def stage_export(
                 opts.thumbnails_per_view,
                 renderer,
                 progress,
+                at=[t for t, _, _ in worst],
             )
         if opts.renders:
             renders = write_renders(out, model, people, up, renderer)
+        if thumbs or videos:
+            result.outputs["overlays"] = str(out / "overlays")
+        if renders:
+            result.outputs["renders"] = str(out / "renders")
         result.timings.append(StageTime("pictures", time.perf_counter() - t1, len(frames)))
     result.timings.insert(
         len(result.timings) - (1 if renderer is not None else 0),
@@ -194,6 +206,17 @@ def stage_export(
         colors = {p.id: person_color(i) for i, p in enumerate(people)}
         write_png(out / "rig.png", draw_rig(cams, "people's paths", 720, up, pelvis, colors))
         viewer = _viewer_scene(glb, fps, len(frames), cams, W, kps, up) if anims else None
+        if viewer is not None:
+            viewer = dataclasses.replace(viewer, frame_numbers=tuple(frames))
+        worst_report = [
+            WorstFrame(
+                frame=frames[t],
+                error_px=err,
+                person=pid,
+                images=[(c, r) for c, r in thumbs if r.endswith(f"/{frames[t]:06d}.jpg")],
+            )
+            for t, err, pid in worst
+        ]
         summary = {
             "views": f"{len(cams)} ({', '.join(c.name for c in cams)})",
             "frames": f"{len(frames)} ({frames.start}..{frames.stop - 1}) at {fps:g} fps",
@@ -202,7 +225,7 @@ def stage_export(
             "body model": str(cfg.model),
             "tracking": cfg.track.mode,
             "fitting": cfg.fit.mode,
-            "outputs": ", ".join(sorted(result.outputs)) or "-",
+            "outputs": _outputs_line(out),
         }
         if chosen:
             summary["people chosen"] = "; ".join(chosen)
@@ -220,8 +243,12 @@ def stage_export(
                 renders=renders,
                 viewer=viewer,
                 notes=notes,
+                frames=tuple(frames),
+                worst_frames=worst_report,
             ),
         )
+    if overall is not None:
+        overall.update(len(frames))
 
 
 _PERSON_FILES = ("bvh/person_*.bvh", "people/person_*.npz", "trc/person_*.trc", "c3d/person_*.c3d")
@@ -240,6 +267,28 @@ def _remove_unchosen(out: Path, ids: set[int]) -> None:
         f for d in out.glob("meshes/person_*") if d.is_dir() and stale(d) for f in d.iterdir()
     ]
     remove_stale(files, out)
+
+
+def _outputs_line(out: Path) -> str:
+    """Everything the run wrote into ``out`` (its folders and files, the report included)."""
+    names = {e.name + ("/" if e.is_dir() else "") for e in out.iterdir()}
+    names |= {"report.html", "report_files/", "rig.png", "timings.json"}
+    return ", ".join(sorted(n for n in names if not n.startswith(".")))
+
+
+def worst_frames(people: list[PersonSequence], k: int) -> list[tuple[int, float, int]]:
+    """The ``k`` run-frame indices of the highest reprojection error of any fitted body,
+    worst first: (index, error in pixels, person id)."""
+    worst: list[tuple[int, float, int]] = []
+    if not people or k <= 0:
+        return worst
+    rep = np.stack([np.where(p.present, p.reprojection_px, np.nan) for p in people])
+    rep = np.where(np.isfinite(rep), rep, -np.inf)
+    per_frame = rep.max(0)
+    for t in np.argsort(-per_frame, kind="stable")[:k]:
+        if np.isfinite(per_frame[t]):
+            worst.append((int(t), float(per_frame[t]), people[int(np.argmax(rep[:, t]))].id))
+    return worst
 
 
 def _write_markers(out: Path, people, kps, fps: float, up, opts, result) -> list[str]:

@@ -66,11 +66,14 @@ def write_overlays(
     per_view: int,
     renderer: MeshRenderer,
     progress: bool = True,
+    at: list[int] | None = None,
 ) -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:
     """Meshes drawn over the camera images with correct occlusion (the paper's Fig. 8).
 
     mode "thumbs": ``per_view`` frames per view; "all": every frame, plus one video per view
-    (``overlays/<view>.mp4``). Returns (thumbnails, videos) as (caption, path relative to out).
+    (``overlays/<view>.mp4``). at: the run-frame indices of the thumbnails (e.g. the worst
+    fitted frames) instead of ``per_view`` frames spread over the run.
+    Returns (thumbnails, videos) as (caption, path relative to out).
     """
 
     T = len(frames)
@@ -94,6 +97,9 @@ def write_overlays(
             for i in np.linspace(0, len(present_any) - 1, min(per_view, T))
         ]
     )
+    if at:
+        thumbs_at = {int(t) for t in at}
+        chosen = list(range(T)) if mode == "all" else sorted(thumbs_at)
     thumbs: list[tuple[str, str]] = []
     videos: list[tuple[str, str]] = []
     names = [path_component(c.name) for c in cams]  # they become overlay file names

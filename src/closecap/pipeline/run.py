@@ -29,7 +29,7 @@ from closecap.io.atomic import (
     clean_temporaries,
 )
 from closecap.io.jsonfile import json_ready
-from closecap.io.progress import progress_bar
+from closecap.io.progress import OverallProgress, progress_bar
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.inputs import (
     DetectedFrames,
@@ -200,7 +200,10 @@ class _LogBar:
 
 
 def _bar(total: int, desc: str, progress: bool):
-    """A progress bar on a terminal, else log lines (see :class:`_LogBar`)."""
+    """A progress bar on a terminal (the run's one bar when ``progress`` is an
+    :class:`OverallProgress`), else log lines (see :class:`_LogBar`)."""
+    if isinstance(progress, OverallProgress):
+        return progress.stage(desc, total)
     return progress_bar(total, desc, True) if progress else _LogBar(total, desc)
 
 
@@ -224,14 +227,18 @@ def stage_detect(cfg: RunConfig, cams, out: Path, progress: bool) -> StageTime:
     )
     t0 = time.perf_counter()
     frames = list(range(*cfg.frames)) if cfg.frames else None
+    overall = progress if isinstance(progress, OverallProgress) else None
+    if overall is not None:
+        overall.start("detect")
     summary = detect_views(
         paths,
         detector,
         out / "keypoints2d",
         names=names,
         allow_truncate=cfg.allow_truncate,
-        progress=progress,
+        progress=bool(progress) and overall is None,
         frames=frames,
+        on_frame=None if overall is None else (lambda *_: overall.update(1)),
     )
     done = max((v.written for v in summary.views), default=0)
     return StageTime("detect", time.perf_counter() - t0, done)
@@ -507,6 +514,11 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
                 remove_stale((out / "keypoints2d").glob("*/*_keypoints.json"), out)
         old_timings = _old_timings(out)
         result = RunResult(out=out, num_frames=len(frames))
+        if progress:  # one bar across the stages, its ETA from each stage's measured speed
+            work = {s: len(frames) for s in stages}
+            if "detect" in work:
+                work["detect"] = len(frames) * len(cams) if cfg.keypoints is None else 0
+            progress = OverallProgress(work)
         if "detect" in stages and cfg.keypoints is None:
             log.info("detect: frames %d..%d of %d views", frames.start, frames.stop - 1, len(cams))
             result.timings.append(stage_detect(cfg, cams, out, progress))
@@ -552,6 +564,8 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
                 manifest.save()
         else:
             result.people = _tracked_ids(out, frames)
+        if isinstance(progress, OverallProgress):
+            progress.close()
         atomic_write_json(out / "timings.json", [asdict(t) for t in result.timings], indent=1)
         if not result.people and any(s in stages for s in ("track", "fit", "export")):
             result.note = no_people_reason(source, frames, cams, cfg.track)

@@ -50,6 +50,18 @@ class ViewerScene:
     centre: tuple[float, float, float] | None = None
     radius: float = 3.0
     floor: float = 0.0
+    frame_numbers: tuple[int, ...] = ()  # the frame number of each animation frame
+
+
+@dataclass(frozen=True)
+class WorstFrame:
+    """A frame of the highest reprojection error: its number, the error (pixels, mean over
+    the person's keypoints) and who had it, with the overlays of that frame."""
+
+    frame: int
+    error_px: float
+    person: int
+    images: list[tuple[str, str]] = field(default_factory=list)  # (caption, relative path)
 
 
 @dataclass(frozen=True)
@@ -65,6 +77,8 @@ class ReportData:
     renders: list[tuple[str, str]] = field(default_factory=list)
     viewer: ViewerScene | None = None
     notes: list[str] = field(default_factory=list)
+    frames: tuple[int, ...] = ()  # frame numbers of the plots' x axis (empty: 0, 1, ...)
+    worst_frames: list[WorstFrame] = field(default_factory=list)
 
 
 def timing_rows(timings: Sequence[StageTiming]) -> list[tuple[str, float, float, float | None]]:
@@ -106,8 +120,44 @@ border-radius:4px;display:block}#viewer{width:100%;height:520px;background:#2024
 #viewer-status{font-size:12px;color:#667;margin-top:6px}.controls{margin:8px 0}
 svg.plot .title{font-size:13px;font-weight:600}svg.plot .tick{font-size:10px;fill:#556}
 svg.plot .frame{fill:none;stroke:#ccd}svg.plot .grid{stroke:#eef}svg.plot .legend{font-size:11px}
-.kv td{text-align:left}
+.kv td{text-align:left}#viewer-status{display:none}#viewer-note{font-size:12px;color:#667}
+#viewer-frame-label{display:inline-block;min-width:5em;font-variant-numeric:tabular-nums}
 """
+
+
+# The frame number beside the viewer's slider (the bundled viewer moves the slider as it
+# plays, which fires no input event: the label follows it each animation frame), and a
+# readable line in place of the viewer's status fields (kept as data attributes for tests).
+_VIEWER_LABELS = """<script>(function(){
+var s=document.getElementById('viewer-frame'),l=document.getElementById('viewer-frame-label'),
+st=document.getElementById('viewer-status'),n=document.getElementById('viewer-note'),
+d=window.CLOSECAP_DATA||{},fr=d.frame_numbers||[];
+function show(){var i=parseInt(s.value||'0',10);l.textContent=String(i<fr.length?fr[i]:i);}
+function note(){var r=st.dataset.ready;n.textContent=r==='1'?'':r==='-1'?
+'the 3D viewer could not start: '+(st.dataset.error||''):'loading…';}
+if(s&&l){s.addEventListener('input',show);(function tick(){show();note();
+requestAnimationFrame(tick);})();}})();</script>"""
+
+
+def _worst_section(worst: list[WorstFrame]) -> str:
+    """The frames of the highest reprojection error, each with its overlays."""
+    rows = []
+    for w in worst:
+        cells = "".join(
+            f'<a class="thumb" href="{escape(rel)}"><img src="{escape(rel)}" '
+            f'loading="lazy">{escape(cap)}</a>'
+            for cap, rel in w.images
+        )
+        rows.append(
+            f'<h3 style="font-size:14px">frame {w.frame}: {w.error_px:.1f} px '
+            f"(person {w.person})</h3>" + (f'<div class="grid2">{cells}</div>' if cells else "")
+        )
+    return (
+        '<section><h2>Worst frames</h2><p style="font-size:12px;color:#667">The frames of '
+        "the highest mean reprojection error of a fitted body, worst first.</p>"
+        + "".join(rows)
+        + "</section>"
+    )
 
 
 def write_report(out_dir: str | Path, data: ReportData) -> Path:
@@ -137,6 +187,8 @@ def write_report(out_dir: str | Path, data: ReportData) -> Path:
             "radius": data.viewer.radius,
             "floor": data.viewer.floor,
         }
+        if data.viewer.frame_numbers:
+            payload["frame_numbers"] = [int(f) for f in data.viewer.frame_numbers]
         if data.viewer.centre is not None:
             payload["centre"] = list(data.viewer.centre)
         atomic_write_text(
@@ -146,7 +198,8 @@ def write_report(out_dir: str | Path, data: ReportData) -> Path:
             '<section><h2>3D viewer</h2><div id="viewer"></div>'
             '<div class="controls"><button id="viewer-play">Pause</button> '
             'frame <input id="viewer-frame" type="range" min="0" max="0" value="0" '
-            'style="width:60%"></div><div id="viewer-status">loading…</div>'
+            'style="width:60%"> <span id="viewer-frame-label"></span></div>'
+            '<div id="viewer-status"></div><div id="viewer-note">loading…</div>'
             '<p style="font-size:12px;color:#667">Drag to orbit, scroll to zoom, right-drag to '
             "pan. Yellow pyramids are the cameras.</p></section>"
         )
@@ -166,6 +219,7 @@ def write_report(out_dir: str | Path, data: ReportData) -> Path:
         f"{rows}</table></section>"
     )
     if data.reprojection_px:
+        xs = np.asarray(data.frames) if data.frames else None
         colors = {
             f"person {pid}": PALETTE[i % len(PALETTE)]
             for i, pid in enumerate(sorted(data.reprojection_px))
@@ -175,18 +229,23 @@ def write_report(out_dir: str | Path, data: ReportData) -> Path:
             "Reprojection error of the fitted body",
             "pixels",
             colors=colors,
+            xs=xs,
         )
         conf = line_plot(
             {f"person {k}": v for k, v in sorted(data.confidence.items())},
             "Mean 2D keypoint confidence",
             "confidence",
             colors=colors,
+            xs=xs,
         )
         parts.append(
             f'<section><h2>Per person over time</h2><div class="grid2">{rep}{conf}</div></section>'
         )
+    if data.worst_frames:
+        parts.append(_worst_section(data.worst_frames))
+    shown = {rel for w in data.worst_frames for _, rel in w.images}
     for title, items, tag in (
-        ("Overlays", data.thumbnails, "img"),
+        ("Overlays", [t for t in data.thumbnails if t[1] not in shown], "img"),
         ("Renders", data.renders, "img"),
         ("Overlay videos", data.videos, "video"),
     ):
@@ -213,7 +272,7 @@ def write_report(out_dir: str | Path, data: ReportData) -> Path:
             '<script src="report_files/scene_data.js"></script>'
             '<script src="report_files/viewer.js"></script>'
             "<script>window.closecapStartViewer(document.getElementById('viewer'),"
-            "window.CLOSECAP_DATA);</script>"
+            "window.CLOSECAP_DATA);</script>" + _VIEWER_LABELS
         )
     html = (
         f'<!doctype html><html><head><meta charset="utf-8"><title>{escape(data.title)}'
