@@ -170,3 +170,18 @@ def test_bad_people_options_are_one_line(scene, tmp_path, capsys):
     assert cli.main(_args(scene, out, "--from", "export", "--drop-ids", "99")) == 2
     err = capsys.readouterr().err
     assert "no person 99" in err and err.count("\n") == 1
+
+
+def test_one_bar_across_stages_estimates_from_measured_speeds():
+    import io
+
+    from closecap.io.progress import PRIOR_SECONDS, OverallProgress
+
+    bar = OverallProgress({"detect": 40, "track": 10, "fit": 10}, file=io.StringIO())
+    assert bar.seconds_left() == pytest.approx(
+        40 * PRIOR_SECONDS["detect"] + 10 * PRIOR_SECONDS["track"] + 10 * PRIOR_SECONDS["fit"]
+    )
+    bar.done["detect"], bar.spent["detect"] = 40, 8.0  # detect measured at 0.2 s per image
+    bar.done["fit"], bar.spent["fit"] = 5, 10.0  # fit measured at 2 s per frame
+    assert bar.seconds_left() == pytest.approx(10 * PRIOR_SECONDS["track"] + 5 * 2.0)
+    bar.close()
