@@ -185,3 +185,13 @@ def test_one_bar_across_stages_estimates_from_measured_speeds():
     bar.done["fit"], bar.spent["fit"] = 5, 10.0  # fit measured at 2 s per frame
     assert bar.seconds_left() == pytest.approx(10 * PRIOR_SECONDS["track"] + 5 * 2.0)
     bar.close()
+
+
+def test_renders_carry_frame_numbers(scene, tmp_path):
+    """renders/frame_<n>.png is named by the frame number, not the position in the run."""
+    out = tmp_path / "out"
+    assert cli.main(_args(scene, out, "--frames", "1:4")) == 0
+    names = sorted(p.name for p in (out / "renders").glob("*.png"))
+    if not names:
+        pytest.skip("no OpenGL renderer here")
+    assert names[0] == "frame_000001.png" and "frame_000000.png" not in names

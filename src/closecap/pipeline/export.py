@@ -188,7 +188,7 @@ def stage_export(
                 at=[t for t, _, _ in worst],
             )
         if opts.renders:
-            renders = write_renders(out, model, people, up, renderer)
+            renders = write_renders(out, model, people, up, renderer, frames=frames)
         if thumbs or videos:
             result.outputs["overlays"] = str(out / "overlays")
         if renders:

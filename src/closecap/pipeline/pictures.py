@@ -158,8 +158,10 @@ def write_renders(
     renderer: MeshRenderer,
     views: int = 4,
     size: tuple[int, int] = (640, 480),
+    frames: range | None = None,
 ) -> list[tuple[str, str]]:
-    """The scene at a few moments from ``views`` virtual cameras around it (the paper's Fig. 1)."""
+    """The scene at a few moments from ``views`` virtual cameras around it (the paper's Fig. 1).
+    frames: the run's frame numbers (files and labels carry them; None: 0, 1, ...)."""
     present_any: np.ndarray = (
         np.flatnonzero(np.any([p.present for p in people], axis=0)) if people else np.zeros(0, int)
     )
@@ -194,8 +196,9 @@ def write_renders(
             if views >= 4
             else np.concatenate(tiles, 1)
         )
-        _label(grid, f"frame index {t}")
-        rel = f"renders/frame_{t:06d}.png"
+        f = t if frames is None else frames[t]
+        _label(grid, f"frame {f}")
+        rel = f"renders/frame_{f:06d}.png"
         write_png(out / rel, grid)
-        out_list.append((f"{views} viewpoints, run frame {t}", rel))
+        out_list.append((f"{views} viewpoints, frame {f}", rel))
     return out_list
