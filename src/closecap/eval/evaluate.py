@@ -333,7 +333,9 @@ def run_model_name(out: str | Path) -> str | None:
         return None
     data = load_json(path)
     meta = data.get("meta", {}) if isinstance(data, dict) else {}
-    model = meta.get("model") if isinstance(meta, dict) else None
+    if not isinstance(meta, dict):
+        return None
+    model = meta.get("model") or (meta.get("input") or {}).get("model")  # older / newer runs
     return str(model) if model else None
 
 
