@@ -185,6 +185,10 @@ def test_one_bar_across_stages_estimates_from_measured_speeds():
     bar.done["fit"], bar.spent["fit"] = 5, 10.0  # fit measured at 2 s per frame
     assert bar.seconds_left() == pytest.approx(10 * PRIOR_SECONDS["track"] + 5 * 2.0)
     bar.close()
+    skipped = OverallProgress({"detect": 40, "fit": 10}, file=io.StringIO())
+    skipped.start("fit")  # detect had nothing to do (resumed): nothing of it is left
+    assert skipped.seconds_left() == pytest.approx(10 * PRIOR_SECONDS["fit"])
+    skipped.close()
 
 
 def test_renders_carry_frame_numbers(scene, tmp_path):

@@ -65,6 +65,10 @@ class OverallProgress:
     def start(self, stage: str, total: int | None = None) -> OverallProgress:
         """Begin ``stage`` (``total``: its units, when it differs from the plan)."""
         self.current = stage
+        order = list(self.work)
+        if stage in order:  # the stages before it are over (a resumed one may have skipped)
+            for k in order[: order.index(stage)]:
+                self.work[k] = min(self.work[k], self.done[k])
         if total is not None:
             self.work[stage] = int(total)
         self.work.setdefault(stage, 0)
