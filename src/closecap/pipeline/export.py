@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Sequence
@@ -21,14 +22,17 @@ from closecap.export.rotations import rotation_between
 from closecap.export.trc import trc_rotation, write_trc
 from closecap.io.atomic import atomic_write_bytes, atomic_write_npz
 from closecap.io.frames import open_views
+from closecap.io.progress import OverallProgress
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.inputs import view_paths
+from closecap.pipeline.outdir import remove_stale
+from closecap.pipeline.people import choice_of, choose_people
 from closecap.pipeline.pictures import write_overlays, write_png, write_renders
 from closecap.pipeline.sequence import PersonSequence, gather_sequence
 from closecap.pipeline.timing import StageTime
 from closecap.viz.colors import person_color
 from closecap.viz.render import MeshRenderer
-from closecap.viz.report import ReportData, ViewerScene, write_report
+from closecap.viz.report import ReportData, ViewerScene, WorstFrame, write_report
 
 log = logging.getLogger(__name__)
 
@@ -103,11 +107,20 @@ def stage_export(
     model: BodyModel,
     frames: range,
     result,
-    progress: bool,
+    progress: bool | OverallProgress,
 ) -> None:
     t0 = time.perf_counter()
     opts = cfg.export
-    people = gather_sequence(out, frames, model.num_joints, model.num_betas)
+    overall = progress if isinstance(progress, OverallProgress) else None
+    if overall is not None:  # the run's one bar: the export is one step of it
+        overall.start("export")
+    show_bars = overall is None and bool(progress)  # bars of the export's own steps
+    people, chosen = choose_people(
+        gather_sequence(out, frames, model.num_joints, model.num_betas), choice_of(opts)
+    )
+    for line in chosen:
+        log.info("export: %s", line)
+    _remove_unchosen(out, {p.id for p in people})
     result.people = tuple(p.id for p in people)
     paths = view_paths(cfg, [c.name for c in cams])
     fps = cfg.fps or _fps(paths, cams)
@@ -158,6 +171,7 @@ def stage_export(
         result.outputs["meshes"] = str(out / "meshes")
     timing_export = time.perf_counter() - t0
 
+    worst = worst_frames(people, opts.thumbnails_per_view)
     thumbs: list[tuple[str, str]] = []
     videos: list[tuple[str, str]] = []
     renders: list[tuple[str, str]] = []
@@ -183,10 +197,15 @@ def stage_export(
                 opts.overlay_scale,
                 opts.thumbnails_per_view,
                 renderer,
-                progress,
+                show_bars,
+                at=[t for t, _, _ in worst],
             )
         if opts.renders:
-            renders = write_renders(out, model, people, up, renderer)
+            renders = write_renders(out, model, people, up, renderer, frames=frames)
+        if thumbs or videos:
+            result.outputs["overlays"] = str(out / "overlays")
+        if renders:
+            result.outputs["renders"] = str(out / "renders")
         result.timings.append(StageTime("pictures", time.perf_counter() - t1, len(frames)))
     result.timings.insert(
         len(result.timings) - (1 if renderer is not None else 0),
@@ -200,6 +219,17 @@ def stage_export(
         colors = {p.id: person_color(i) for i, p in enumerate(people)}
         write_png(out / "rig.png", draw_rig(cams, "people's paths", 720, up, pelvis, colors))
         viewer = _viewer_scene(glb, fps, len(frames), cams, W, kps, up) if anims else None
+        if viewer is not None:
+            viewer = dataclasses.replace(viewer, frame_numbers=tuple(frames))
+        worst_report = [
+            WorstFrame(
+                frame=frames[t],
+                error_px=err,
+                person=pid,
+                images=[(c, r) for c, r in thumbs if r.endswith(f"/{frames[t]:06d}.jpg")],
+            )
+            for t, err, pid in worst
+        ]
         summary = {
             "views": f"{len(cams)} ({', '.join(c.name for c in cams)})",
             "frames": f"{len(frames)} ({frames.start}..{frames.stop - 1}) at {fps:g} fps",
@@ -209,8 +239,10 @@ def stage_export(
             "tracking": cfg.track.mode,
             "fitting": cfg.fit.mode,
             "heights": ", ".join(_height_text(model, p, cfg.fit) for p in people) or "-",
-            "outputs": ", ".join(sorted(result.outputs)) or "-",
+            "outputs": _outputs_line(out),
         }
+        if chosen:
+            summary["people chosen"] = "; ".join(chosen)
         quality, mask_images = report_quality(cfg, cams, out, model, people, kps, fps, frames)
         result.report = write_report(
             out,
@@ -228,8 +260,52 @@ def stage_export(
                 notes=notes,
                 quality=quality,
                 masks=mask_images,
+                frames=tuple(frames),
+                worst_frames=worst_report,
             ),
         )
+    if overall is not None:
+        overall.update(len(frames))
+
+
+_PERSON_FILES = ("bvh/person_*.bvh", "people/person_*.npz", "trc/person_*.trc", "c3d/person_*.c3d")
+
+
+def _remove_unchosen(out: Path, ids: set[int]) -> None:
+    """Remove per-person files of an earlier export of people not exported now (a re-export
+    with ``--drop-ids`` or a merge leaves no file of a dropped person)."""
+
+    def stale(path: Path) -> bool:
+        tail = path.stem.removeprefix("person_")
+        return tail.isdigit() and int(tail) not in ids
+
+    files = [f for pat in _PERSON_FILES for f in out.glob(pat) if stale(f)]
+    files += [
+        f for d in out.glob("meshes/person_*") if d.is_dir() and stale(d) for f in d.iterdir()
+    ]
+    remove_stale(files, out)
+
+
+def _outputs_line(out: Path) -> str:
+    """Everything the run wrote into ``out`` (its folders and files, the report included)."""
+    names = {e.name + ("/" if e.is_dir() else "") for e in out.iterdir()}
+    names |= {"report.html", "report_files/", "rig.png", "timings.json"}
+    return ", ".join(sorted(n for n in names if not n.startswith(".")))
+
+
+def worst_frames(people: list[PersonSequence], k: int) -> list[tuple[int, float, int]]:
+    """The ``k`` run-frame indices of the highest reprojection error of any fitted body,
+    worst first: (index, error in pixels, person id)."""
+    worst: list[tuple[int, float, int]] = []
+    if not people or k <= 0:
+        return worst
+    rep = np.stack([np.where(p.present, p.reprojection_px, np.nan) for p in people])
+    rep = np.where(np.isfinite(rep), rep, -np.inf)
+    per_frame = rep.max(0)
+    for t in np.argsort(-per_frame, kind="stable")[:k]:
+        if np.isfinite(per_frame[t]):
+            worst.append((int(t), float(per_frame[t]), people[int(np.argmax(rep[:, t]))].id))
+    return worst
 
 
 def report_quality(cfg, cams, out: Path, model, people, kps, fps, frames):

@@ -70,11 +70,14 @@ def write_overlays(
     per_view: int,
     renderer: MeshRenderer,
     progress: bool = True,
+    at: list[int] | None = None,
 ) -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:
     """Meshes drawn over the camera images with correct occlusion (the paper's Fig. 8).
 
     mode "thumbs": ``per_view`` frames per view; "all": every frame, plus one video per view
-    (``overlays/<view>.mp4``). Returns (thumbnails, videos) as (caption, path relative to out).
+    (``overlays/<view>.mp4``). at: the run-frame indices of the thumbnails (e.g. the worst
+    fitted frames) instead of ``per_view`` frames spread over the run.
+    Returns (thumbnails, videos) as (caption, path relative to out).
     """
 
     T = len(frames)
@@ -98,6 +101,9 @@ def write_overlays(
             for i in np.linspace(0, len(present_any) - 1, min(per_view, T))
         ]
     )
+    if at:
+        thumbs_at = {int(t) for t in at}
+        chosen = list(range(T)) if mode == "all" else sorted(thumbs_at)
     thumbs: list[tuple[str, str]] = []
     videos: list[tuple[str, str]] = []
     names = [path_component(c.name) for c in cams]  # they become overlay file names
@@ -156,8 +162,10 @@ def write_renders(
     renderer: MeshRenderer,
     views: int = 4,
     size: tuple[int, int] = (640, 480),
+    frames: range | None = None,
 ) -> list[tuple[str, str]]:
-    """The scene at a few moments from ``views`` virtual cameras around it (the paper's Fig. 1)."""
+    """The scene at a few moments from ``views`` virtual cameras around it (the paper's Fig. 1).
+    frames: the run's frame numbers (files and labels carry them; None: 0, 1, ...)."""
     present_any: np.ndarray = (
         np.flatnonzero(np.any([p.present for p in people], axis=0)) if people else np.zeros(0, int)
     )
@@ -192,8 +200,9 @@ def write_renders(
             if views >= 4
             else np.concatenate(tiles, 1)
         )
-        _label(grid, f"frame index {t}")
-        rel = f"renders/frame_{t:06d}.png"
+        f = t if frames is None else frames[t]
+        _label(grid, f"frame {f}")
+        rel = f"renders/frame_{f:06d}.png"
         write_png(out / rel, grid)
-        out_list.append((f"{views} viewpoints, run frame {t}", rel))
+        out_list.append((f"{views} viewpoints, frame {f}", rel))
     return out_list

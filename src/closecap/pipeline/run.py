@@ -30,7 +30,7 @@ from closecap.io.atomic import (
     clean_temporaries,
 )
 from closecap.io.jsonfile import json_ready
-from closecap.io.progress import progress_bar
+from closecap.io.progress import OverallProgress, progress_bar
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.inputs import (
     DetectedFrames,
@@ -53,6 +53,10 @@ if TYPE_CHECKING:  # annotations only: the stages import their modules when they
     from closecap.io.keypoints import KeypointSource
 
 log = logging.getLogger(__name__)
+
+# What a stage reports to: True a bar of its own (or log lines), False nothing, or the run's
+# one bar across the stages.
+Progress = bool | OverallProgress
 
 FIT_STATE = "fit_state.npz"  # the fitter's state after the last fitted frame (resume)
 FIT_END = "fit_end.npz"  # the state after the last frame of a finished fit (extending a run)
@@ -205,13 +209,18 @@ class _LogBar:
             log.info("%s: done, %d frames in %.1f s", self.desc, self.n, dt)
 
 
-def _bar(total: int, desc: str, progress: bool):
-    """A progress bar on a terminal, else log lines (see :class:`_LogBar`)."""
+def _bar(total: int, desc: str, progress: Progress):
+    """A progress bar on a terminal (the run's one bar when ``progress`` is an
+    :class:`OverallProgress`), else log lines (see :class:`_LogBar`)."""
+    if isinstance(progress, OverallProgress):
+        return progress.stage(desc, total)
     return progress_bar(total, desc, True) if progress else _LogBar(total, desc)
 
 
 # ---- stages ---------------------------------------------------------------------------------
-def stage_detect(cfg: RunConfig, cams: Sequence[Camera], out: Path, progress: bool) -> StageTime:
+def stage_detect(
+    cfg: RunConfig, cams: Sequence[Camera], out: Path, progress: Progress
+) -> StageTime:
     from closecap.detect import DetectConfig, create_detector, detect_views
 
     names = [c.name for c in cams]
@@ -230,14 +239,18 @@ def stage_detect(cfg: RunConfig, cams: Sequence[Camera], out: Path, progress: bo
     )
     t0 = time.perf_counter()
     frames = list(range(*cfg.frames)) if cfg.frames else None
+    overall = progress if isinstance(progress, OverallProgress) else None
+    if overall is not None:
+        overall.start("detect")
     summary = detect_views(
         paths,
         detector,
         out / "keypoints2d",
         names=names,
         allow_truncate=cfg.allow_truncate,
-        progress=progress,
+        progress=bool(progress) and overall is None,
         frames=frames,
+        on_frame=None if overall is None else (lambda *_: overall.update(1)),
     )
     done = max((v.written for v in summary.views), default=0)
     return StageTime("detect", time.perf_counter() - t0, done)
@@ -265,7 +278,7 @@ def stage_track(
     source,
     frames: range,
     manifest: Manifest,
-    progress: bool,
+    progress: Progress,
 ) -> StageTime:
     from closecap.track import track_sequence
 
@@ -359,7 +372,7 @@ def stage_fit(
     model: BodyModel,
     frames: range,
     manifest: Manifest,
-    progress: bool,
+    progress: Progress,
     starts: frozenset[int] = frozenset(),
 ) -> StageTime:
     """Fit the bodies of ``frames``; ``starts``: frames that do not follow their previous
@@ -566,11 +579,17 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
                 remove_stale((out / "keypoints2d").glob("*/*_keypoints.json"), out)
         old_timings = _old_timings(out)
         result = RunResult(out=out, num_frames=len(frames))
+        bar: Progress = progress
+        if progress:  # one bar across the stages, its ETA from each stage's measured speed
+            work = {s: len(frames) for s in stages}
+            if "detect" in work:
+                work["detect"] = len(frames) * len(cams) if cfg.keypoints is None else 0
+            bar = OverallProgress(work)
         if "detect" in stages and cfg.keypoints is None:
             log.info("detect: frames %d..%d of %d views", frames.start, frames.stop - 1, len(cams))
-            result.timings.append(stage_detect(cfg, cams, out, progress))
+            result.timings.append(stage_detect(cfg, cams, out, bar))
         if "track" in stages:
-            result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, progress))
+            result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, bar))
         model = None
         if "fit" in stages or "export" in stages:
             from closecap.body import load_body_model
@@ -580,9 +599,7 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
                 model = load_body_model(cfg.model, num_betas=10)
         if "fit" in stages:
             assert model is not None  # loaded above for the fit stage
-            result.timings.append(
-                stage_fit(cfg, cams, out, model, frames, manifest, progress, starts)
-            )
+            result.timings.append(stage_fit(cfg, cams, out, model, frames, manifest, bar, starts))
         manifest.save()
         worked = any(t.frames for t in result.timings)  # frames detected, tracked or fitted
         result.timings = _keep_timings(result.timings, old_timings)
@@ -603,7 +620,7 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
 
                 log.info("export: %d frames", len(frames))
                 assert model is not None  # loaded above for the export stage
-                stage_export(cfg, cams, out, model, frames, result, progress)
+                stage_export(cfg, cams, out, model, frames, result, bar)
                 manifest.meta["exported"] = {
                     **export_id,
                     "people": list(result.people),
@@ -613,6 +630,8 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
                 manifest.save()
         else:
             result.people = _tracked_ids(out, frames)
+        if isinstance(progress, OverallProgress):
+            progress.close()
         atomic_write_json(out / "timings.json", [asdict(t) for t in result.timings], indent=1)
         if not result.people and any(s in stages for s in ("track", "fit", "export")):
             result.note = no_people_reason(source, frames, cams, cfg.track)
