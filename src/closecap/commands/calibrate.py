@@ -23,19 +23,27 @@ import ctypes
 import logging
 import os
 import tempfile
+import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from closecap import detect as detect_pkg  # detector chosen at call time (tests swap it)
+from closecap.body import load_body_model
 from closecap.calib import format_for_output, read_calibration, write_calibration
 from closecap.calib.intrinsics import IntrinsicsResult, calibrate_views, parse_board
+from closecap.calib.selfcal import Observations, refine_calibration, self_calibrate
+from closecap.calib.worldframe import LIMBS, BodyProportions, to_world
 from closecap.cameras import Camera
+from closecap.commands.detect import _input_views
 from closecap.commands.options import frame_range
+from closecap.detect.runner import detect_views
 from closecap.errors import CalibrationError, CloseCapError, InputError
 from closecap.io.atomic import atomic_write_bytes
 from closecap.io.frames import IMAGE_SUFFIXES
+from closecap.io.keypoints import read_keypoints_dir
 from closecap.io.naming import natural_sorted
 
 log = logging.getLogger(__name__)
@@ -438,9 +446,6 @@ def _keypoint_folder(args, stack) -> Path:
     """The keypoint folder: --keypoints, or detections of --videos/--images."""
     if args.keypoints:
         return Path(args.keypoints)
-    from closecap.commands.detect import _input_views  # detection stays in commands/
-    from closecap.detect import DetectConfig, create_detector
-    from closecap.detect.runner import detect_views
 
     out = (
         Path(args.detections)
@@ -449,7 +454,7 @@ def _keypoint_folder(args, stack) -> Path:
     )
     ns = argparse.Namespace(videos=[args.videos] if args.videos else None, images=args.images)
     names, paths = _input_views(ns)
-    detector = create_detector("onnx", None, DetectConfig())
+    detector = detect_pkg.create_detector("onnx", None, detect_pkg.DetectConfig())
     frames = frame_range(args.frames)
     print(f"detecting people in {len(paths)} views (keypoints in {out}) ...")
     detect_views(paths, detector, out, names=names, progress=False, frames=frames)
@@ -459,8 +464,6 @@ def _keypoint_folder(args, stack) -> Path:
 def load_observations(root: Path, frames: range | None):
     """Keypoints of a folder as :class:`~closecap.calib.selfcal.Observations`, all
     views (natural order) and the frames asked for."""
-    from closecap.calib.selfcal import Observations
-    from closecap.io.keypoints import read_keypoints_dir
 
     src = read_keypoints_dir(root, allow_uneven=True)
     F = len(src)
@@ -488,8 +491,6 @@ def load_observations(root: Path, frames: range | None):
 
 def body_proportions():
     """Limb-length and ankle-height ratios of the default body model (its rest pose)."""
-    from closecap.body import load_body_model
-    from closecap.calib.worldframe import LIMBS, BodyProportions
 
     model = load_body_model("default")
     kp = model.keypoints(*model.zero_params(1))[0]
@@ -525,11 +526,6 @@ def rig_report(cams, bundle, views) -> str:
 
 
 def run_extrinsics(args) -> int:
-    import time
-
-    from closecap.calib.selfcal import self_calibrate
-    from closecap.calib.worldframe import to_world
-
     out = Path(args.out)
     format_for_output(out)
     intr = read_calibration(args.intrinsics)
@@ -563,10 +559,6 @@ def run_extrinsics(args) -> int:
 
 
 def run_refine(args) -> int:
-    import time
-
-    from closecap.calib.selfcal import refine_calibration
-
     out = Path(args.out)
     format_for_output(out)
     calib = read_calibration(args.calib)

@@ -21,8 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
+from closecap.body import load_body_model
+from closecap.calib import read_calibration
 from closecap.errors import CalibrationError, InputError
+from closecap.fit import FitConfig, fit_sequence
+from closecap.fit.outputs import write_fit_frame
 from closecap.pipeline.inputs import select_cameras
+from closecap.pipeline.outdir import OutputLock, job_record
+from closecap.track.records import read_tracks_dir
 
 log = logging.getLogger(__name__)
 
@@ -116,13 +122,6 @@ def _ordered_cameras(cams, tracks_dir: Path):
 
 
 def run(args: argparse.Namespace) -> int:
-    from closecap.body import load_body_model
-    from closecap.calib import read_calibration
-    from closecap.fit import FitConfig, fit_sequence
-    from closecap.fit.outputs import write_fit_frame
-    from closecap.pipeline.outdir import OutputLock, job_record
-    from closecap.track.records import read_tracks_dir
-
     if not args.tracks.is_dir():
         raise InputError(
             "track folder not found",

@@ -7,7 +7,10 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from closecap.commands.options import frame_range
+from closecap.detect.weights import PRECISIONS
 from closecap.errors import CloseCapError, InputError
+from closecap.fit.config import FitConfig
 from closecap.pipeline.config import (
     STAGES,
     DetectOptions,
@@ -19,6 +22,10 @@ from closecap.pipeline.config import (
     check_input_section,
     read_toml,
 )
+from closecap.pipeline.people import parse_ids, parse_merges
+from closecap.pipeline.run import run_pipeline
+from closecap.track.config import TrackConfig
+from closecap.viz.report import timing_table_text
 
 
 def register(sub) -> None:
@@ -164,21 +171,6 @@ def register(sub) -> None:
     p.set_defaults(func=main)
 
 
-def _frames(text: str | None):
-    if text is None:
-        return None
-    try:
-        a, b = (int(x) for x in text.split(":"))
-    except ValueError:
-        raise InputError(f"bad --frames {text!r}", fix="write START:STOP, e.g. 0:100") from None
-    if not 0 <= a < b:
-        raise InputError(
-            f"bad --frames {text!r}: START must be >= 0 and below STOP",
-            fix="write START:STOP, e.g. 0:100",
-        )
-    return (a, b)
-
-
 def _person_heights(text: str) -> tuple[tuple[int, float], ...]:
     """``--person-height``: "1.67,1.80" (ids 0, 1, ...) or "0:1.67,2:1.80" -> pairs."""
     fix = "write heights in metres by person id, e.g. 1.67,1.80 or 0:1.67,1:1.80"
@@ -202,8 +194,6 @@ def _as_tuple(v) -> tuple:
 
 
 def _checked_precision(detect: DetectOptions, path) -> DetectOptions:
-    from closecap.detect.weights import PRECISIONS
-
     if detect.precision not in PRECISIONS:
         raise InputError(
             f"detector precision must be one of {', '.join(PRECISIONS)}, got {detect.precision!r}",
@@ -215,8 +205,6 @@ def _checked_precision(detect: DetectOptions, path) -> DetectOptions:
 
 def build_config(args) -> RunConfig:
     """RunConfig from the TOML file (if any) and the command line (which wins)."""
-    from closecap.fit.config import FitConfig
-    from closecap.track.config import TrackConfig
 
     doc = read_toml(args.config) if args.config else {}
     cfg_path = args.config or "<command line>"
@@ -245,7 +233,8 @@ def build_config(args) -> RunConfig:
     calib, out, model = pick("calib", Path), pick("out", Path), pick("model")
     frames = None
     if args.frames:
-        frames = _frames(args.frames)
+        given = frame_range(args.frames)
+        frames = None if given is None else (given.start, given.stop)
     elif "frames" in inp:
         value = inp.pop("frames")
         if not (isinstance(value, list) and len(value) == 2):
@@ -254,7 +243,8 @@ def build_config(args) -> RunConfig:
                 path=cfg_path,
                 fix="write e.g. frames = [0, 100]",
             )
-        frames = _frames(f"{value[0]}:{value[1]}")
+        given = frame_range(f"{value[0]}:{value[1]}")
+        frames = None if given is None else (given.start, given.stop)
     allow_truncate = args.allow_truncate or bool(inp.pop("allow_truncate", False))
     cameras = getattr(args, "cameras", None) or inp.pop("cameras", None) or ()
     inp.pop("cameras", None)
@@ -355,7 +345,6 @@ def build_config(args) -> RunConfig:
 def _people_options(args, export: ExportOptions) -> ExportOptions:
     """``--keep-people``, ``--drop-ids``, ``--merge-ids``, ``--export-ids`` onto ``export``
     (checked here: a bad value is one line before any work)."""
-    from closecap.pipeline.people import parse_ids, parse_merges
 
     changes: dict = {}
     keep = getattr(args, "keep_people", None)
@@ -377,9 +366,6 @@ def _people_options(args, export: ExportOptions) -> ExportOptions:
 
 
 def main(args) -> int:
-    from closecap.pipeline.run import run_pipeline
-    from closecap.viz.report import timing_table_text
-
     cfg = build_config(args)
     result = run_pipeline(cfg, progress=not args.no_progress and sys.stderr.isatty())
     print(f"frames: {result.num_frames}   people: {', '.join(map(str, result.people)) or 'none'}")

@@ -14,9 +14,17 @@ import argparse
 import logging
 from pathlib import Path
 
+import cv2
+
 from closecap.errors import InputError
+from closecap.eval import rigs, synth
+from closecap.eval.images import scene_images
+from closecap.eval.markers import model_marker_vertices
+from closecap.eval.noise import NoiseConfig
+from closecap.eval.panoptic import panoptic_scene, panoptic_visibility
 from closecap.eval.toybody import load_model
 from closecap.pipeline.inputs import bare_message
+from closecap.pipeline.outdir import OutputLock, job_record
 
 log = logging.getLogger(__name__)
 
@@ -85,8 +93,6 @@ def register(subparsers) -> None:
 
 
 def build_rig(rig: str, views: int):
-    from closecap.eval import rigs
-
     if rig == "mhhi":
         full = rigs.mhhi_rig()
     elif rig == "ring":
@@ -132,11 +138,7 @@ def build_scene(args, views: int, frames: int):
 
 
 def _build_scene(args, views: int, frames: int):
-    from closecap.eval import rigs, synth
-
     if args.scene == "panoptic":
-        from closecap.eval.panoptic import panoptic_scene
-
         sc = panoptic_scene(args.data_root, args.sequence, None, frames)
         full = list(sc.cams)
         sel = rigs.select_views(full, views, how="spread")
@@ -177,16 +179,9 @@ def _build_scene(args, views: int, frames: int):
 
 
 def run(args) -> int:
-    from closecap.eval import synth
-    from closecap.eval.markers import model_marker_vertices
-    from closecap.eval.noise import NoiseConfig
-    from closecap.pipeline.outdir import OutputLock, job_record
-
     scene, cam_idx, model = build_scene(args, args.views, args.frames)
     vis_fn = None
     if args.scene == "panoptic":
-        from closecap.eval.panoptic import panoptic_visibility
-
         vis_fn = panoptic_visibility
     dets = synth.render_detections(
         scene,
@@ -202,10 +197,6 @@ def run(args) -> int:
     with OutputLock(args.out, "synth", job_record("synth")):
         synth.write_scene(scene, dets, args.out, vertices=args.vertices, markers=markers)
         if args.images:
-            import cv2
-
-            from closecap.eval.images import scene_images
-
             for f, views in enumerate(scene_images(scene, seed=args.seed, camera_index=cam_idx)):
                 for cam, img in zip(scene.cams, views, strict=True):
                     d = args.out / "images" / cam.name

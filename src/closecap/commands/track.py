@@ -15,9 +15,17 @@ import logging
 import time
 from pathlib import Path
 
+import cv2
+
+from closecap.calib import read_calibration
 from closecap.errors import InputError
+from closecap.io import find_view_paths, open_views, read_keypoints_dir
 from closecap.io.naming import path_component
 from closecap.pipeline.inputs import select_cameras
+from closecap.pipeline.outdir import OutputLock, job_record
+from closecap.track import TrackConfig, track_sequence
+from closecap.track.records import write_tracks_frame
+from closecap.viz.overlay2d import draw_tracks
 
 log = logging.getLogger(__name__)
 
@@ -98,8 +106,6 @@ def register(subparsers) -> None:
 
 
 def _config(args):
-    from closecap.track import TrackConfig
-
     kw = {"mode": args.mode}
     if args.min_views is not None:
         kw["min_views"] = args.min_views
@@ -113,15 +119,6 @@ def _config(args):
 
 
 def run(args: argparse.Namespace) -> int:
-    import cv2
-
-    from closecap.calib import read_calibration
-    from closecap.io import find_view_paths, open_views, read_keypoints_dir
-    from closecap.pipeline.outdir import OutputLock, job_record
-    from closecap.track import track_sequence
-    from closecap.track.records import write_tracks_frame
-    from closecap.viz.overlay2d import draw_tracks
-
     config = _config(args)
     cams = select_cameras(read_calibration(args.calib), args.cameras or (), args.calib)
     names = [c.name for c in cams]

@@ -28,11 +28,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from closecap import mocap
+from closecap.calib import write_calibration
 from closecap.cameras import Camera, project
 from closecap.errors import CloseCapError
 from closecap.eval.markers import body_frame
@@ -519,35 +519,8 @@ def write_scene(
 
 
 def write_rig(cams: Sequence[Camera], folder: str | Path) -> None:
-    """EasyMocap ``intri.yml`` / ``extri.yml`` via :func:`closecap.calib.write_calibration`;
-    a minimal OpenCV FileStorage writer of the same layout while that module is absent."""
+    """EasyMocap ``intri.yml`` / ``extri.yml`` of ``cams`` in ``folder``
+    (:func:`closecap.calib.write_calibration`)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    try:
-        from closecap.calib import write_calibration
-    except ImportError:
-        write_calibration = None
-    if write_calibration is not None:
-        write_calibration(list(cams), folder, "easymocap")
-        return
-
-    names = [c.name for c in cams]
-    fs = cv2.FileStorage(str(folder / "intri.yml"), cv2.FILE_STORAGE_WRITE)
-    fs.write("names", names)
-    for c in cams:
-        fs.write(f"K_{c.name}", np.asarray(c.K))
-        fs.write(
-            f"dist_{c.name}",
-            np.resize(np.asarray(c.dist), 5)[None] if c.dist.size else np.zeros((1, 5)),
-        )
-        fs.write(f"H_{c.name}", c.height)
-        fs.write(f"W_{c.name}", c.width)
-    fs.release()
-    fs = cv2.FileStorage(str(folder / "extri.yml"), cv2.FILE_STORAGE_WRITE)
-    fs.write("names", names)
-    for c in cams:
-        rvec = cv2.Rodrigues(np.asarray(c.R))[0]
-        fs.write(f"R_{c.name}", rvec)
-        fs.write(f"Rot_{c.name}", np.asarray(c.R))
-        fs.write(f"T_{c.name}", np.asarray(c.t).reshape(3, 1))
-    fs.release()
+    write_calibration(list(cams), folder, "easymocap")

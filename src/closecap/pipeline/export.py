@@ -8,13 +8,16 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from closecap.body import BodyModel
 from closecap.body.height import shape_height
 from closecap.calib.plot import draw_rig, rig_up_axis
 from closecap.cameras import Camera
+from closecap.detect.masks import write_masks
 from closecap.errors import CloseCapError
+from closecap.eval.quality import run_quality
 from closecap.export import PersonAnimation, write_bvh, write_obj, write_ply
 from closecap.export.c3d import c3d_available, write_c3d
 from closecap.export.gltf import build_glb
@@ -25,6 +28,7 @@ from closecap.io.frames import open_views
 from closecap.io.progress import OverallProgress
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.inputs import view_paths
+from closecap.pipeline.masks import mask_source
 from closecap.pipeline.outdir import remove_stale
 from closecap.pipeline.people import choice_of, choose_people
 from closecap.pipeline.pictures import write_overlays, write_png, write_renders
@@ -312,11 +316,6 @@ def report_quality(cfg, cams, out: Path, model, people, kps, fps, frames):
     """The report's quality measures (:func:`closecap.eval.quality.run_quality`) and its
     mask pictures (``report_files/mask_<view>.png``, the middle frame); with
     ``--write-masks`` every frame's masks go to ``masks/<view>/``."""
-    import cv2
-
-    from closecap.detect.masks import write_masks
-    from closecap.eval.quality import run_quality
-    from closecap.pipeline.run import mask_source
 
     t0 = time.perf_counter()
     found = mask_source(cfg, cams) if people else None

@@ -12,6 +12,7 @@ parameter arrays are gathered for the exports.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -23,15 +24,23 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from closecap import detect as detect_pkg  # detector chosen at call time (tests swap it)
+from closecap.body import load_body_model
+from closecap.calib import read_calibration
 from closecap.errors import CloseCapError, InputError
+from closecap.fit.outputs import write_fit_frame
+from closecap.fit.sequence import SequenceFitter
 from closecap.io.atomic import (
     atomic_write_json,
     atomic_write_npz,
     clean_temporaries,
 )
+from closecap.io.frames import open_views
 from closecap.io.jsonfile import json_ready
+from closecap.io.keypoints import read_keypoints_dir
 from closecap.io.progress import OverallProgress, progress_bar
 from closecap.pipeline.config import RunConfig
+from closecap.pipeline.export import _fps, stage_export
 from closecap.pipeline.inputs import (
     DetectedFrames,
     bare_message,
@@ -42,9 +51,11 @@ from closecap.pipeline.inputs import (
     view_paths,
 )
 from closecap.pipeline.manifest import Manifest
+from closecap.pipeline.masks import fit_masks
 from closecap.pipeline.outdir import OutputLock, remove_stale
 from closecap.pipeline.timing import StageTime
 from closecap.pipeline.why import no_people_reason
+from closecap.track import track_sequence
 from closecap.track.records import read_tracks_frame, track_file, write_tracks_frame
 
 if TYPE_CHECKING:  # annotations only: the stages import their modules when they run
@@ -221,20 +232,17 @@ def _bar(total: int, desc: str, progress: Progress):
 def stage_detect(
     cfg: RunConfig, cams: Sequence[Camera], out: Path, progress: Progress
 ) -> StageTime:
-    from closecap.detect import DetectConfig, create_detector, detect_views
-
     names = [c.name for c in cams]
     paths = view_paths(cfg, names)
     if paths is None:
         raise InputError("the detect stage needs images", fix="give --videos or --images")
-    from closecap.io.frames import open_views
 
     with open_views(paths, names, allow_truncate=cfg.allow_truncate):
         pass  # check every view (readable, same length) before loading the detector
-    detector = create_detector(
+    detector = detect_pkg.create_detector(
         cfg.detect.backend,
         cfg.detect.weights,
-        DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side),
+        detect_pkg.DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side),
         precision=cfg.detect.precision,
     )
     t0 = time.perf_counter()
@@ -242,7 +250,7 @@ def stage_detect(
     overall = progress if isinstance(progress, OverallProgress) else None
     if overall is not None:
         overall.start("detect")
-    summary = detect_views(
+    summary = detect_pkg.detect_views(
         paths,
         detector,
         out / "keypoints2d",
@@ -257,8 +265,6 @@ def stage_detect(
 
 
 def _images(cfg: RunConfig, names: list[str], frames: range) -> Iterator[list[np.ndarray]] | None:
-    from closecap.io.frames import open_views
-
     paths = view_paths(cfg, names)
     if paths is None:
         return None
@@ -280,8 +286,6 @@ def stage_track(
     manifest: Manifest,
     progress: Progress,
 ) -> StageTime:
-    from closecap.track import track_sequence
-
     t0 = time.perf_counter()
     if all(manifest.is_done("track", f) for f in frames):
         log.info("track: all %d frames already done", len(frames))
@@ -327,44 +331,6 @@ def _confidences(tracks_by_id: dict) -> dict[int, dict]:
     return out
 
 
-def mask_source(cfg: RunConfig, cams):
-    """The run's foreground masks: (MaskSource, MultiViewReader or None), or None when
-    silhouettes are off or the run has neither images nor masks (:mod:`closecap.detect.masks`);
-    a source whose views were all refused has ``usable`` False."""
-    from closecap.detect.masks import open_mask_source
-    from closecap.io.frames import open_views
-
-    sil = cfg.silhouettes
-    if sil.mode == "off":
-        return None
-    names = [c.name for c in cams]
-    paths = view_paths(cfg, names)
-    reader = open_views(paths, names, allow_truncate=True) if paths else None
-    if reader is None and sil.masks is None:
-        return None
-    sizes = [(c.width, c.height) for c in cams]
-    return open_mask_source(names, sizes, reader, sil.masks, sil.background), reader
-
-
-def fit_masks(cfg: RunConfig, cams, out: Path) -> dict:
-    """SequenceFitter's mask arguments (none when silhouettes do not refine the shape)."""
-    from closecap.detect.masks import write_masks
-
-    found = mask_source(cfg, cams) if cfg.silhouettes.mode == "shape" else None
-    if found is None or not found[0].usable:
-        return {}
-    src, reader = found
-    names = [c.name for c in cams]
-
-    def masks(frame: int):
-        fm = src.masks(frame, reader[frame] if reader is not None else None)
-        if cfg.silhouettes.write:
-            write_masks(out / "masks", fm, names)
-        return fm
-
-    return {"masks": masks, "silhouette_weight": cfg.silhouettes.weight}
-
-
 def stage_fit(
     cfg: RunConfig,
     cams: Sequence[Camera],
@@ -378,14 +344,11 @@ def stage_fit(
     """Fit the bodies of ``frames``; ``starts``: frames that do not follow their previous
     one in time (snapshots, gaps), where the fitter starts afresh (no warm start, no
     temporal terms, a shape of its own)."""
-    from closecap.fit.outputs import write_fit_frame
-    from closecap.fit.sequence import SequenceFitter
 
     t0 = time.perf_counter()
     if all(manifest.is_done("fit", f) for f in frames):
         log.info("fit: all %d frames already done", len(frames))
         return StageTime("fit", 0.0, 0)
-    from closecap.pipeline.export import _fps
 
     state_path = out / FIT_STATE
     masks = fit_masks(cfg, cams, out)
@@ -501,11 +464,6 @@ def _tracked_ids(out: Path, frames: range) -> tuple[int, ...]:
 
 def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
     """Run the stages of ``cfg`` into ``cfg.out``; resumes where an earlier run stopped."""
-    import dataclasses
-
-    from closecap.calib import read_calibration
-    from closecap.io.frames import open_views
-    from closecap.io.keypoints import read_keypoints_dir
 
     out = Path(cfg.out)
     stages = cfg.stage_range()
@@ -592,8 +550,6 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
             result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, bar))
         model = None
         if "fit" in stages or "export" in stages:
-            from closecap.body import load_body_model
-
             model = load_body_model(cfg.model)
             if model.num_betas > 10:  # SMPL files with 300 coefficients: fit the first 10
                 model = load_body_model(cfg.model, num_betas=10)
@@ -616,8 +572,6 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
             if not worked and _reuse_export(exported, export_id, out, result, old_timings):
                 log.info("export: the outputs of these frames are up to date; kept")
             else:
-                from closecap.pipeline.export import stage_export
-
                 log.info("export: %d frames", len(frames))
                 assert model is not None  # loaded above for the export stage
                 stage_export(cfg, cams, out, model, frames, result, bar)

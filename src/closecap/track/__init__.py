@@ -13,6 +13,8 @@ import numpy as np
 from closecap.cameras import Camera, Rig
 from closecap.errors import CalibrationError, InputError
 from closecap.track.config import MODES, TrackConfig
+from closecap.track.multiview import GeometricTracker
+from closecap.track.spatial import SpatioTemporalTracker
 from closecap.types import FrameDetections, FrameTracks
 
 __all__ = ["MODES", "TrackConfig", "track_sequence"]
@@ -70,9 +72,6 @@ def track_sequence(
 
 def _make_tracker(rig: Rig, config: TrackConfig):
     if config.mode in ("geometric", "none"):
-        from closecap.track.multiview import GeometricTracker
-
         return GeometricTracker(rig, config, temporal=config.mode == "geometric")
-    from closecap.track.spatial import SpatioTemporalTracker
 
     return SpatioTemporalTracker(rig, config, spatial=config.mode == "paper")
