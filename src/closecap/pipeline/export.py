@@ -28,7 +28,7 @@ from closecap.io.frames import open_views
 from closecap.io.progress import OverallProgress
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.inputs import view_paths
-from closecap.pipeline.masks import mask_source
+from closecap.pipeline.masks import RunMasks
 from closecap.pipeline.outdir import remove_stale
 from closecap.pipeline.people import choice_of, choose_people
 from closecap.pipeline.pictures import write_overlays, write_png, write_renders
@@ -112,6 +112,7 @@ def stage_export(
     frames: range,
     result,
     progress: bool | OverallProgress,
+    run_masks: RunMasks,
 ) -> None:
     t0 = time.perf_counter()
     opts = cfg.export
@@ -247,7 +248,9 @@ def stage_export(
         }
         if chosen:
             summary["people chosen"] = "; ".join(chosen)
-        quality, mask_images = report_quality(cfg, cams, out, model, people, kps, fps, frames)
+        quality, mask_images = report_quality(
+            cfg, cams, out, model, people, kps, fps, frames, run_masks
+        )
         result.report = write_report(
             out,
             ReportData(
@@ -312,13 +315,13 @@ def worst_frames(people: list[PersonSequence], k: int) -> list[tuple[int, float,
     return worst
 
 
-def report_quality(cfg, cams, out: Path, model, people, kps, fps, frames):
+def report_quality(cfg, cams, out: Path, model, people, kps, fps, frames, run_masks: RunMasks):
     """The report's quality measures (:func:`closecap.eval.quality.run_quality`) and its
     mask pictures (``report_files/mask_<view>.png``, the middle frame); with
     ``--write-masks`` every frame's masks go to ``masks/<view>/``."""
 
     t0 = time.perf_counter()
-    found = mask_source(cfg, cams) if people else None
+    found = run_masks.get() if people else None
     notes, images, masks_of = [], [], None
     names = [c.name for c in cams]
     if found is not None:

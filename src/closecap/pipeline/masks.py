@@ -26,9 +26,32 @@ def mask_source(cfg: RunConfig, cams):
     return open_mask_source(names, sizes, reader, sil.masks, sil.background), reader
 
 
-def fit_masks(cfg: RunConfig, cams, out: Path) -> dict:
+class RunMasks:
+    """The run's mask source, opened on first use and shared by the fit and the export
+    stages: one median background, one log line per refused view, one video reader, closed
+    with :meth:`close`."""
+
+    def __init__(self, cfg: RunConfig, cams):
+        self.cfg, self.cams = cfg, cams
+        self._opened = False
+        self._found = None
+
+    def get(self):
+        """:func:`mask_source` of the run, computed once."""
+        if not self._opened:
+            self._found = mask_source(self.cfg, self.cams)
+            self._opened = True
+        return self._found
+
+    def close(self) -> None:
+        if self._found is not None and self._found[1] is not None:
+            self._found[1].close()
+        self._found, self._opened = None, False
+
+
+def fit_masks(run_masks: RunMasks, cfg: RunConfig, cams, out: Path) -> dict:
     """SequenceFitter's mask arguments (none when silhouettes do not refine the shape)."""
-    found = mask_source(cfg, cams) if cfg.silhouettes.mode == "shape" else None
+    found = run_masks.get() if cfg.silhouettes.mode == "shape" else None
     if found is None or not found[0].usable:
         return {}
     src, reader = found

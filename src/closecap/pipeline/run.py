@@ -12,6 +12,7 @@ parameter arrays are gathered for the exports.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -51,7 +52,7 @@ from closecap.pipeline.inputs import (
     view_paths,
 )
 from closecap.pipeline.manifest import Manifest
-from closecap.pipeline.masks import fit_masks
+from closecap.pipeline.masks import RunMasks, fit_masks
 from closecap.pipeline.outdir import OutputLock, remove_stale
 from closecap.pipeline.timing import StageTime
 from closecap.pipeline.why import no_people_reason
@@ -339,11 +340,13 @@ def stage_fit(
     frames: range,
     manifest: Manifest,
     progress: Progress,
-    starts: frozenset[int] = frozenset(),
+    starts: frozenset[int],
+    run_masks: RunMasks,
 ) -> StageTime:
     """Fit the bodies of ``frames``; ``starts``: frames that do not follow their previous
     one in time (snapshots, gaps), where the fitter starts afresh (no warm start, no
-    temporal terms, a shape of its own)."""
+    temporal terms, a shape of its own); ``run_masks``: the run's masks, shared with the
+    export."""
 
     t0 = time.perf_counter()
     if all(manifest.is_done("fit", f) for f in frames):
@@ -351,7 +354,7 @@ def stage_fit(
         return StageTime("fit", 0.0, 0)
 
     state_path = out / FIT_STATE
-    masks = fit_masks(cfg, cams, out)
+    masks = fit_masks(run_masks, cfg, cams, out)
     fps = cfg.fps or _fps(view_paths(cfg, [c.name for c in cams]), cams)  # speed limit's step
     fitter = SequenceFitter(cams, model, cfg.fit, keep_states=True, fps=fps, **masks)
     # The fitter carries state from frame to frame (shapes, warm starts, temporal prior): a
@@ -511,7 +514,7 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
         )
         if snapshots:  # a new person cannot be confirmed over frames far apart in time
             cfg = dataclasses.replace(cfg, track=dataclasses.replace(cfg.track, confirm_frames=1))
-    with OutputLock(out, "run"):
+    with OutputLock(out, "run"), contextlib.closing(RunMasks(cfg, cams)) as run_masks:
         manifest = Manifest(out / "manifest.json")
         meta = job_meta(cfg, frames.start)
         for s in check_job(manifest.meta, meta, stages, cfg.redo, out / "manifest.json"):
@@ -555,7 +558,9 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
                 model = load_body_model(cfg.model, num_betas=10)
         if "fit" in stages:
             assert model is not None  # loaded above for the fit stage
-            result.timings.append(stage_fit(cfg, cams, out, model, frames, manifest, bar, starts))
+            result.timings.append(
+                stage_fit(cfg, cams, out, model, frames, manifest, bar, starts, run_masks)
+            )
         manifest.save()
         worked = any(t.frames for t in result.timings)  # frames detected, tracked or fitted
         result.timings = _keep_timings(result.timings, old_timings)
@@ -574,7 +579,7 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
             else:
                 log.info("export: %d frames", len(frames))
                 assert model is not None  # loaded above for the export stage
-                stage_export(cfg, cams, out, model, frames, result, bar)
+                stage_export(cfg, cams, out, model, frames, result, bar, run_masks)
                 manifest.meta["exported"] = {
                     **export_id,
                     "people": list(result.people),
