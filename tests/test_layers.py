@@ -48,6 +48,7 @@ OPTIONAL = {
     "moderngl",
     "imageio_ffmpeg",
     "ray",
+    "rerun",
     "c3d",
     "atheris",
 }

@@ -22,10 +22,14 @@ from closecap.pipeline.config import (
     check_input_section,
     read_toml,
 )
+from closecap.pipeline.export import _fps
+from closecap.pipeline.inputs import view_paths
 from closecap.pipeline.people import parse_ids, parse_merges
+from closecap.pipeline.recording import write_run_recording
 from closecap.pipeline.run import run_pipeline
 from closecap.track.config import TrackConfig
 from closecap.viz.report import timing_table_text
+from closecap.viz.rerun import check_rerun_path
 
 
 def register(sub) -> None:
@@ -111,6 +115,13 @@ def register(sub) -> None:
         help="onnx detector graph: fp32 (default) or int8 (quantized; docs/detection.md)",
     )
     p.add_argument("--meshes", choices=("none", "obj", "ply"), help="write per-frame meshes")
+    p.add_argument(
+        "--rerun",
+        type=Path,
+        metavar="FILE.rrd",
+        help="also write a Rerun recording (cameras, images, 2D keypoints, 3D skeletons and "
+        "meshes over time; needs the rerun extra)",
+    )
     p.add_argument(
         "--overlays",
         choices=("none", "thumbs", "all"),
@@ -367,7 +378,14 @@ def _people_options(args, export: ExportOptions) -> ExportOptions:
 
 def main(args) -> int:
     cfg = build_config(args)
+    if args.rerun is not None:  # refused before any work, not after a long run
+        check_rerun_path(args.rerun)
     result = run_pipeline(cfg, progress=not args.no_progress and sys.stderr.isatty())
+    if args.rerun is not None and result.frames:
+        fps = cfg.fps or _fps(view_paths(cfg, [c.name for c in result.cameras]), result.cameras)
+        result.outputs["rerun"] = str(
+            write_run_recording(cfg, result.cameras, result.frames, fps, args.rerun)
+        )
     print(f"frames: {result.num_frames}   people: {', '.join(map(str, result.people)) or 'none'}")
     if result.note:
         print(f"why: {result.note}")

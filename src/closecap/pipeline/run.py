@@ -85,6 +85,8 @@ class RunResult:
     report: Path | None = None
     outputs: dict[str, str] = field(default_factory=dict)
     note: str | None = None  # why nobody was found, when 2D people were
+    frames: range = range(0)  # the run's frame numbers
+    cameras: tuple[Camera, ...] = ()  # its cameras, as fitted to the image sizes
 
 
 def job_meta(cfg: RunConfig, start: int = 0) -> dict:
@@ -539,7 +541,7 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
             if "detect" in stages and cfg.keypoints is None:
                 remove_stale((out / "keypoints2d").glob("*/*_keypoints.json"), out)
         old_timings = _old_timings(out)
-        result = RunResult(out=out, num_frames=len(frames))
+        result = RunResult(out=out, num_frames=len(frames), frames=frames, cameras=tuple(cams))
         bar: Progress = progress
         if progress:  # one bar across the stages, its ETA from each stage's measured speed
             work = {s: len(frames) for s in stages}
