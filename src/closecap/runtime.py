@@ -2,8 +2,8 @@
 
 glibc returns freed blocks of more than a few MB to the kernel (``munmap``, heap trim)
 and maps fresh zero pages for the next one, so a kernel that builds a 12 MB array per
-call (a batch-256 keypoint Jacobian) pays one page fault per 4 KB page every call:
-measured here 3,600 faults and 1.5x the time. :func:`tune_allocator` keeps such blocks
+call (a batch-256 keypoint Jacobian) pays one page fault per 4 KB page every call
+(the cost is in docs/body_models.md, "Timings"). :func:`tune_allocator` keeps such blocks
 in the process instead (``mallopt``: blocks up to ``mmap_threshold`` come from the heap,
 which is trimmed only above ``trim_threshold`` of free memory at its top). The cost is
 that up to ``trim_threshold`` of freed memory may stay in the process's resident size.

@@ -337,10 +337,10 @@ def _slot_groups(counts: np.ndarray, overhead: float) -> list[np.ndarray]:
 
 
 # one slot group's 10 NumPy calls cost about what 4 padded slots of arithmetic cost at
-# batch 256 (measured on the 2-core CPU: ~25 us against ~6 us per slot)
+# batch 256 (the timings behind it: docs/body_models.md, "Fast keypoints and Jacobians")
 _SLOT_OVERHEAD = 4.0
 # one shape product call with its gather costs about what 12 (point, joint) units of
-# product cost at batch 256 (measured on the 2-core CPU: ~8 us against ~0.7 us)
+# product cost at batch 256 (same section)
 _GROUP_OVERHEAD = 12.0
 
 

@@ -46,8 +46,8 @@ log = logging.getLogger(__name__)
 ASSETS = Path(__file__).resolve().parent / "assets"
 DEFAULT_MODEL = ASSETS / "default_model.npz"
 # batch size from which the kernel runs in its components-first layout instead of the
-# batch-first one for a few bodies (closecap.body.kernel); measured crossover on the
-# 2-core CPU: 12-16 people
+# batch-first one for a few bodies (closecap.body.kernel); the measured crossover is in
+# docs/body_models.md ("Fast keypoints and Jacobians")
 _COMPONENTS_FROM = 12
 # the precisions a model computes in (BodyModel.dtype)
 PRECISIONS = ("float64", "float32")

@@ -183,7 +183,7 @@ class YoloOnnxDetector:
         so.graph_optimization_level = self._ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
         # No busy-waiting between ops: on a shared 2-core machine spinning threads steal the
-        # cores other processes (and video decoding) need; measured no slower here.
+        # cores other processes (and video decoding) need (no slower: docs/detection.md).
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         return so
 

@@ -47,8 +47,8 @@ def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> P
     """Write ``data`` to ``path`` atomically, creating parent folders. Returns the path.
 
     durable: fsync the file and its folder (survives power loss and OS crashes). Without
-        it the write is still atomic for crashes of the process itself (``kill -9``), and
-        several times faster on a busy disk (fsync took 1 to 15 ms here).
+        it the write is still atomic for crashes of the process itself (``kill -9``) and
+        needs no disk flush, which a busy disk makes slow (figures: docs/formats.md).
     """
     path = Path(path)
     folder = path.parent

@@ -290,7 +290,7 @@ def open_views(
     fps: frame rate of image folders (videos use their own).
     check_end: decode each video's last frame when opening, to catch a cut-off
         video before any work is done (costs up to a full decode of a video with
-        few keyframes: ~1.5 s per Pose2Sim demo view). Without it, a cut-off video
+        few keyframes). Without it, a cut-off video
         raises InputError when reading reaches the missing part.
     """
     if not paths:

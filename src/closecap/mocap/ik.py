@@ -15,8 +15,8 @@ Both solvers minimise the same ``0.5 |r|^2``. The batched one solves every
 frame's normal equations ``(J^T J + lambda D) dx = -J^T r`` together with NumPy
 (``D`` the diagonal of ``J^T J``, Marquardt's scaling), with a damping
 ``lambda`` per frame, so the per-call overhead of a Python solver is paid once
-per iteration instead of once per frame: about 30x faster than one
-``least_squares`` call per frame on a 24-joint model.
+per iteration instead of once per frame, instead of one ``least_squares`` call
+per frame (speed: docs/evaluation.md).
 """
 
 from __future__ import annotations
