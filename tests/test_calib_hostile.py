@@ -12,7 +12,6 @@ from closecap import cli
 from closecap.calib import (
     load_calibration,
     opencv_yaml,
-    pose2sim,
     read_calibration,
     write_calibration,
 )
@@ -20,6 +19,7 @@ from closecap.calib._util import MAX_FILE_BYTES
 from closecap.calib.plot import _nice_step, draw_rig
 from closecap.cameras import Camera
 from closecap.errors import CalibrationError, CloseCapError, InputError
+from closecap.io import tomlfile
 from closecap.io.naming import path_component, unsafe_name_reason
 
 SEEDS = Path(__file__).resolve().parent / "data" / "calib" / "seeds"
@@ -466,13 +466,13 @@ def test_big_pose2sim_toml_is_parsed_once(tmp_path, monkeypatch, capsys):
     path = write_toml(tmp_path, extra="# " + "x" * (8 * 2**20 - 1000) + "\n")
     assert path.stat().st_size > 8e6
     calls = []
-    real = pose2sim.tomllib.loads
+    real = tomlfile.tomllib.loads
 
     def counting(text):
         calls.append(len(text))
         return real(text)
 
-    monkeypatch.setattr(pose2sim.tomllib, "loads", counting)
+    monkeypatch.setattr(tomlfile.tomllib, "loads", counting)
     assert len(read_calibration(path)) == 1 and len(calls) == 1
     calls.clear()
     assert cli.main(["calib", "show", str(path), "--no-png"]) == 0
@@ -484,7 +484,7 @@ def test_files_over_the_size_cap_are_refused_unparsed(tmp_path, monkeypatch):
     path = write_toml(tmp_path)
     with path.open("r+b") as f:
         f.truncate(MAX_FILE_BYTES + 1)  # sparse: no 16 MB written
-    monkeypatch.setattr(pose2sim.tomllib, "loads", None)
+    monkeypatch.setattr(tomlfile.tomllib, "loads", None)
     with pytest.raises(InputError) as err:
         read_calibration(path)
     assert "too large" in one_line(err, path)

@@ -283,7 +283,7 @@ def test_keypoints3d_of_odd_shapes(tmp_path, people, match):
         ("[input]\nframes = [-5, 3]\n", r"\[input\] frames must be .*frames start at 0"),
         ("[input]\nallow_truncate = 1\n", r"\[input\] allow_truncate must be true or false"),
         ("a = " + "[" * 5000 + "1" + "]" * 5000 + "\n", "nested too deeply"),
-        ("a = " + "9" * 5000 + "\n", "not a usable TOML file"),
+        ("a = " + "9" * 5000 + "\n", "malformed TOML"),
     ],
 )
 def test_run_config_values(tmp_path, capsys, text, match):

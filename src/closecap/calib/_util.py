@@ -23,6 +23,7 @@ import numpy as np
 from closecap.cameras import Camera
 from closecap.cameras.camera import MAX_IMAGE_SIDE
 from closecap.errors import CalibrationError, InputError
+from closecap.io.jsonfile import parse_json
 from closecap.io.naming import SAFE_NAME_RULE, unsafe_name_reason
 
 log = logging.getLogger(__name__)
@@ -90,22 +91,9 @@ def read_text(path: Path) -> str:
 
 
 def load_json(path: Path, text: str | None = None):
-    """Parse a JSON file (or its already read ``text``); CalibrationError when malformed,
-    nested too deep or holding integers Python refuses to convert."""
-    try:
-        return json.loads(read_text(path) if text is None else text)
-    except json.JSONDecodeError as err:
-        raise CalibrationError(
-            f"malformed JSON (line {err.lineno}: {one_line(err.msg)})",
-            path=path,
-            fix="repair the file",
-        ) from err
-    except RecursionError as err:
-        raise CalibrationError("JSON nested too deeply", path=path, fix="repair the file") from err
-    except ValueError as err:  # e.g. an integer of more than 4300 digits
-        raise CalibrationError(
-            f"malformed JSON ({one_line(err)})", path=path, fix="repair the file"
-        ) from err
+    """Parse a calibration JSON file (or its already read ``text``) as every JSON input is
+    parsed (:func:`closecap.io.jsonfile.parse_json`), refusing it as a CalibrationError."""
+    return parse_json(read_text(path) if text is None else text, path, error=CalibrationError)
 
 
 def as_array(value, path: Path, what: str, shape: tuple[int, ...] | None = None) -> np.ndarray:

@@ -18,7 +18,6 @@ Pose2Sim writes, with every float at full (``repr``) precision.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import cv2
@@ -37,28 +36,13 @@ from closecap.calib._util import (
 from closecap.cameras import Camera
 from closecap.errors import CalibrationError
 from closecap.io.atomic import atomic_write_text
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - exercised on Python 3.10 only
-    import tomli as tomllib
+from closecap.io.tomlfile import parse_toml as toml_text
 
 
 def parse_toml(path: Path, text: str | None = None) -> dict:
-    """Parse a TOML file (or its already read ``text``); CalibrationError when malformed,
-    nested too deeply or holding integers Python refuses to convert."""
-    try:
-        return tomllib.loads(read_text(path) if text is None else text)
-    except tomllib.TOMLDecodeError as err:
-        raise CalibrationError(
-            f"malformed TOML ({one_line(err)})", path=path, fix="repair the file"
-        ) from err
-    except RecursionError as err:
-        raise CalibrationError("TOML nested too deeply", path=path, fix="repair the file") from err
-    except ValueError as err:  # e.g. an integer of more than 4300 digits
-        raise CalibrationError(
-            f"malformed TOML ({one_line(err)})", path=path, fix="repair the file"
-        ) from err
+    """Parse a TOML calibration file (or its already read ``text``) as a CalibrationError
+    when malformed (:func:`closecap.io.tomlfile.parse_toml`)."""
+    return toml_text(read_text(path) if text is None else text, path, error=CalibrationError)
 
 
 def is_pose2sim(doc: dict) -> bool:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from closecap.errors import InputError
+from closecap.errors import CloseCapError, InputError
 
 MAX_JSON_BYTES = 1 << 30
 """Largest JSON file read (1 GiB): parsed, such a file takes about ten times its size in
@@ -100,6 +100,18 @@ def load_json(path: str | Path, max_bytes: int = MAX_JSON_BYTES, allow_nan: bool
             path=path,
             fix="check it is a text JSON file, or re-export it as UTF-8",
         ) from None
+    return parse_json(text, path, allow_nan)
+
+
+def parse_json(
+    text: str,
+    path: str | Path,
+    allow_nan: bool = False,
+    error: type[CloseCapError] = InputError,
+):
+    """Parse the JSON ``text`` read from ``path``, refusing what :func:`load_json` refuses
+    (see the module docstring) as ``error`` (an :class:`InputError` by default; the
+    calibration readers pass :class:`~closecap.errors.CalibrationError`)."""
     fix = "re-export the file or delete it if it is a partial write"
     try:
         if allow_nan:
@@ -111,25 +123,23 @@ def load_json(path: str | Path, max_bytes: int = MAX_JSON_BYTES, allow_nan: bool
             parse_int=_checked_int,
         )
     except json.JSONDecodeError as err:
-        raise InputError(
+        raise error(
             f"malformed JSON at line {err.lineno} column {err.colno}: {err.msg}",
             path=path,
             fix=fix,
         ) from None
     except _BadNumber as err:
-        raise InputError(
+        raise error(
             str(err),
             path=path,
             fix="write finite numbers (0 with confidence 0 for a keypoint not detected)",
         ) from None
     except RecursionError:
-        raise InputError(
+        raise error(
             "JSON nested too deeply to read", path=path, fix="check the file is not corrupted"
         ) from None
     except MemoryError:
-        raise InputError(
-            "JSON too large to parse in the memory available", path=path, fix=fix
-        ) from None
+        raise error("JSON too large to parse in the memory available", path=path, fix=fix) from None
 
 
 def json_ready(obj):

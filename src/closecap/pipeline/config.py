@@ -14,18 +14,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from closecap.errors import CloseCapError, InputError, one_line
+from closecap.errors import CloseCapError, InputError
 from closecap.fit.config import FLAT_KEYS, GROUPS, FitConfig
+from closecap.io.tomlfile import parse_toml
 from closecap.track.config import TrackConfig
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 STAGES = ("detect", "track", "fit", "export")
 
@@ -193,25 +188,12 @@ def read_toml(path: str | Path) -> dict:
             fix=fix_read,
         ) from None
     try:
-        doc = tomllib.loads(raw.decode("utf-8"))
+        text = raw.decode("utf-8")
     except UnicodeDecodeError as err:
         raise InputError(
             f"not UTF-8 text (byte {err.start})", path=path, fix="save the file as UTF-8"
         ) from None
-    except tomllib.TOMLDecodeError as err:
-        raise InputError(
-            f"not valid TOML ({err})", path=path, fix="fix the syntax; see examples/config.toml"
-        ) from None
-    except ValueError as err:  # tomllib's int() past 4300 digits
-        raise InputError(
-            f"not a usable TOML file ({one_line(str(err))[:80]})",
-            path=path,
-            fix="check the numbers; see examples/config.toml",
-        ) from None
-    except RecursionError:
-        raise InputError(
-            "nested too deeply to read", path=path, fix="see examples/config.toml"
-        ) from None
+    doc = parse_toml(text, path, fix="fix the file; see examples/config.toml")
     for key, value in doc.items():
         if not isinstance(value, dict):
             raise InputError(
