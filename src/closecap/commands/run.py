@@ -11,6 +11,7 @@ from closecap.commands.options import frame_range
 from closecap.detect.weights import PRECISIONS
 from closecap.errors import CloseCapError, InputError
 from closecap.fit.config import FitConfig
+from closecap.pipeline.chunks import CHUNK_FRAMES, CHUNK_OVERLAP
 from closecap.pipeline.config import (
     STAGES,
     DetectOptions,
@@ -22,6 +23,7 @@ from closecap.pipeline.config import (
     check_input_section,
     read_toml,
 )
+from closecap.pipeline.distributed import run_distributed
 from closecap.pipeline.people import parse_ids, parse_merges
 from closecap.pipeline.run import run_pipeline
 from closecap.track.config import TrackConfig
@@ -167,6 +169,33 @@ def register(sub) -> None:
         "both are seen in more than 2 frames and 10%% of the shorter one's)",
     )
     pe.add_argument("--export-ids", metavar="ID,...", help="export only these people, e.g. 0,1")
+    dist = p.add_argument_group("distributed (on Ray, extra closecap[ray]; docs/distributed.md)")
+    dist.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="run on N local worker processes (starts a local Ray instance; default: one "
+        "process, no Ray)",
+    )
+    dist.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="run on the Ray cluster at ADDRESS (host:port of its head, or auto)",
+    )
+    dist.add_argument(
+        "--chunk-frames",
+        type=int,
+        default=CHUNK_FRAMES,
+        metavar="N",
+        help="frames per chunk (one task per chunk and stage; per view for detection)",
+    )
+    dist.add_argument(
+        "--chunk-overlap",
+        type=int,
+        default=CHUNK_OVERLAP,
+        metavar="N",
+        help="frames before a chunk that its tracker and fitter warm up on",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=main)
 
@@ -367,7 +396,20 @@ def _people_options(args, export: ExportOptions) -> ExportOptions:
 
 def main(args) -> int:
     cfg = build_config(args)
-    result = run_pipeline(cfg, progress=not args.no_progress and sys.stderr.isatty())
+    progress = not args.no_progress and sys.stderr.isatty()
+    workers, address = getattr(args, "workers", None), getattr(args, "ray", None)
+    if workers is not None and address:
+        raise InputError(
+            "give --workers or --ray, not both", fix="--workers N runs locally, --ray joins"
+        )
+    if workers is not None and workers < 1:
+        raise InputError(f"--workers must be 1 or more, got {workers}", fix="e.g. --workers 2")
+    if workers is not None or address:
+        result = run_distributed(
+            cfg, workers, address, args.chunk_frames, args.chunk_overlap, progress
+        )
+    else:
+        result = run_pipeline(cfg, progress=progress)
     print(f"frames: {result.num_frames}   people: {', '.join(map(str, result.people)) or 'none'}")
     if result.note:
         print(f"why: {result.note}")

@@ -253,9 +253,36 @@ def detect_views(
     run = _by_frame if batch and callable(getattr(detector, "detect_batch", None)) else _by_view
     run(view_paths, stats, todo, detector, out_dir, progress, on_frame)
     summary = DetectSummary(views=tuple(stats), wall=time.perf_counter() - t_start)
-    record = {
-        "detector": getattr(detector, "name", type(detector).__name__),
-        "views": list(view_names),
+    name = getattr(detector, "name", type(detector).__name__)
+    record = detect_record(name, stats, num_frames, info)
+    atomic_write_json(out_dir / "detect_info.json", record, indent=1)
+    return summary
+
+
+def detect_view_frames(
+    path: str | Path, name: str, frames: Sequence[int], detector: Detector, out_dir: str | Path
+) -> ViewStats:
+    """Detect ``frames`` of one view (a video file or image folder ``path``) and write each
+    frame's OpenPose JSON under ``out_dir/<name>/`` (atomically, the files of
+    :func:`detect_views`); frames already written are skipped.
+
+    Unlike :func:`detect_views` it neither removes temporary files of the view's folder nor
+    writes ``detect_info.json``: many calls may run at once on one view (the time chunks of
+    a distributed run, :mod:`closecap.pipeline.distributed`), and the caller writes it.
+    """
+    vs = ViewStats(name=name, frames=len(frames))
+    todo = [int(i) for i in frames if not frame_path(out_dir, name, int(i)).is_file()]
+    vs.skipped = len(frames) - len(todo)
+    if todo:
+        _by_view([Path(path)], [vs], [todo], detector, Path(out_dir), False, None)
+    return vs
+
+
+def detect_record(detector: str, stats: Sequence[ViewStats], num_frames: int, info=None) -> dict:
+    """The content of ``detect_info.json``: the ``detector``'s name and per-view ``stats``."""
+    return {
+        "detector": detector,
+        "views": [v.name for v in stats],
         "num_frames": num_frames,
         "layout": OUTPUT_LAYOUT,
         **(info or {}),
@@ -269,8 +296,6 @@ def detect_views(
             for v in stats
         },
     }
-    atomic_write_json(out_dir / "detect_info.json", record, indent=1)
-    return summary
 
 
 def _by_view(view_paths, stats, todo, detector, out_dir, progress, on_frame) -> None:

@@ -7,13 +7,17 @@ import time
 from tqdm import tqdm
 
 
-def progress_bar(total: int, desc: str, enabled: bool = True):
-    """A tqdm bar counting frames; ``enabled=False`` gives a silent stand-in with the same API."""
+def progress_bar(
+    total: int, desc: str, enabled: bool = True, unit: str = "frame", position: int | None = None
+):
+    """A tqdm bar counting frames (or ``unit``); ``enabled=False`` gives a silent stand-in
+    with the same API. ``position``: the bar's line, for bars drawn at once."""
 
     return tqdm(
         total=total,
         desc=desc,
-        unit="frame",
+        unit=unit,
+        position=position,
         disable=not enabled,
         dynamic_ncols=True,
         leave=True,

@@ -143,6 +143,13 @@ class Manifest:
         if self._pending >= self.flush_every:
             self.save()
 
+    def mark_all(self, stage: str, frames) -> None:
+        """Record that ``stage`` finished every frame of ``frames`` (one rewrite)."""
+        ranges = self._stages.setdefault(stage, _Ranges())
+        for f in frames:
+            ranges.add(int(f))
+        self.save()
+
     def reset(self, stage: str) -> None:
         """Forget every finished frame of ``stage`` (to rerun it)."""
         self._stages.pop(stage, None)

@@ -18,7 +18,7 @@ import json
 import logging
 import time
 import zipfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -28,7 +28,7 @@ import numpy as np
 from closecap import detect as detect_pkg  # detector chosen at call time (tests swap it)
 from closecap.body import load_body_model
 from closecap.calib import read_calibration
-from closecap.errors import CloseCapError, InputError
+from closecap.errors import InputError
 from closecap.fit.outputs import write_fit_frame
 from closecap.fit.sequence import SequenceFitter
 from closecap.io.atomic import (
@@ -51,6 +51,7 @@ from closecap.pipeline.inputs import (
     select_cameras,
     view_paths,
 )
+from closecap.pipeline.job import check_job, job_meta
 from closecap.pipeline.manifest import Manifest
 from closecap.pipeline.masks import RunMasks, fit_masks
 from closecap.pipeline.outdir import OutputLock, remove_stale
@@ -87,71 +88,25 @@ class RunResult:
     note: str | None = None  # why nobody was found, when 2D people were
 
 
-def job_meta(cfg: RunConfig, start: int = 0) -> dict:
-    """What identifies a job, per stage: the input (calibration, cameras, views, model) for
-    all of them; the detect settings for the detections, the track settings (and the first
-    frame, where tracking starts) for the tracks, the fit settings for the fits. A rerun
-    with other settings of a stage it does not redo is refused, not mixed in; the frame
-    range is not part of it (a run extended to more frames reuses what it has)."""
-    return {
-        "input": {
-            "calib": str(Path(cfg.calib).resolve()),
-            "cameras": list(cfg.cameras),
-            "input": [str(Path(p).resolve()) for p in (cfg.videos or cfg.images)]
-            or [str(Path(cfg.keypoints).resolve()) if cfg.keypoints else ""],
-            "model": str(cfg.model),
-        },
-        "detect": None if cfg.keypoints is not None else json_ready(asdict(cfg.detect)),
-        "track": {
-            **{k: v for k, v in json_ready(asdict(cfg.track)).items() if not callable(v)},
-            "start": int(start),
-        },
-        "fit": json_ready(cfg.fit.flat()),
-    }
+@dataclass
+class StagesJob:
+    """What the detect, track and fit stages of a run work on, for an engine that runs them
+    elsewhere than in this process (:func:`run_pipeline`'s ``engine``; the frames it
+    finishes are marked in ``manifest``; ``model`` is None when the run does not fit)."""
+
+    cfg: RunConfig
+    cams: list
+    out: Path
+    stages: tuple[str, ...]
+    frames: range
+    num_frames: int
+    starts: frozenset[int]
+    manifest: Manifest
+    model: BodyModel | None
 
 
-_JOB_STAGES = ("detect", "track", "fit")
-
-
-def check_job(old: dict, new: dict, stages: tuple[str, ...], redo: bool, path: Path) -> list[str]:
-    """Compare the job a folder holds (``old`` manifest meta) with this run's (``new``).
-
-    Returns the stages whose results must be redone (this run redoes them anyway, or only
-    the first tracked frame moved: tracks and fits are then recomputed). Raises
-    CloseCapError when the input differs, or a stage this run keeps was made with other
-    settings (the fix names ``--from STAGE``).
-    """
-    old = json.loads(json.dumps(old))
-    new = json.loads(json.dumps(new))
-    if not old:
-        return []
-    if old.get("input") != new["input"]:
-        a, b = old.get("input") or {}, new["input"]
-        changed = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k)) or ["version"]
-        raise CloseCapError(
-            f"this output folder holds a different job (input differs: {', '.join(changed)})",
-            path=path,
-            fix="use a new output folder, or delete it to start over",
-        )
-    redone: list[str] = []
-    for s in _JOB_STAGES:
-        if s in redone or old.get(s) == new[s]:
-            continue
-        a, b = old.get(s) or {}, new[s] or {}
-        changed = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-        if redo and s in stages:
-            redone += [t for t in _JOB_STAGES[_JOB_STAGES.index(s) :] if t not in redone]
-        elif s == "track" and changed == ["start"]:
-            log.info("tracking starts at another frame: tracks and fits are recomputed")
-            redone += ["track", "fit"]
-        else:
-            raise CloseCapError(
-                f"this output folder holds {s} results made with other {s} settings "
-                f"({', '.join(changed)})",
-                path=path,
-                fix=f"add --from {s} to redo {s} and what follows, or use a new output folder",
-            )
-    return redone
+# Runs the detect, track and fit stages of a job; returns their times.
+Engine = Callable[[StagesJob], list[StageTime]]
 
 
 def _frame_range(cfg: RunConfig, num_frames: int, where) -> range:
@@ -465,8 +420,20 @@ def _tracked_ids(out: Path, frames: range) -> tuple[int, ...]:
     return tuple(sorted(ids))
 
 
-def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
-    """Run the stages of ``cfg`` into ``cfg.out``; resumes where an earlier run stopped."""
+def _load_model(cfg: RunConfig) -> BodyModel:
+    model = load_body_model(cfg.model)
+    if model.num_betas > 10:  # SMPL files with 300 coefficients: fit the first 10
+        model = load_body_model(cfg.model, num_betas=10)
+    return model
+
+
+def run_pipeline(cfg: RunConfig, progress: bool = True, engine: Engine | None = None) -> RunResult:
+    """Run the stages of ``cfg`` into ``cfg.out``; resumes where an earlier run stopped.
+
+    engine: runs the detect, track and fit stages instead of this process (a distributed
+    run, :func:`closecap.pipeline.distributed.run_distributed`, with its own progress
+    bars); the input checks, the manifest and the export stay here.
+    """
 
     out = Path(cfg.out)
     stages = cfg.stage_range()
@@ -541,22 +508,28 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
         old_timings = _old_timings(out)
         result = RunResult(out=out, num_frames=len(frames))
         bar: Progress = progress
-        if progress:  # one bar across the stages, its ETA from each stage's measured speed
+        if (
+            progress and engine is None
+        ):  # one bar across the stages, its ETA from each stage's measured speed
             work = {s: len(frames) for s in stages}
             if "detect" in work:
                 work["detect"] = len(frames) * len(cams) if cfg.keypoints is None else 0
             bar = OverallProgress(work)
-        if "detect" in stages and cfg.keypoints is None:
+        model = None
+        if engine is not None:
+            if "fit" in stages or "export" in stages:
+                model = _load_model(cfg)
+            total = len(source)
+            job = StagesJob(cfg, cams, out, stages, frames, total, starts, manifest, model)
+            result.timings += engine(job)
+        if "detect" in stages and cfg.keypoints is None and engine is None:
             log.info("detect: frames %d..%d of %d views", frames.start, frames.stop - 1, len(cams))
             result.timings.append(stage_detect(cfg, cams, out, bar))
-        if "track" in stages:
+        if "track" in stages and engine is None:
             result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, bar))
-        model = None
-        if "fit" in stages or "export" in stages:
-            model = load_body_model(cfg.model)
-            if model.num_betas > 10:  # SMPL files with 300 coefficients: fit the first 10
-                model = load_body_model(cfg.model, num_betas=10)
-        if "fit" in stages:
+        if ("fit" in stages or "export" in stages) and model is None:
+            model = _load_model(cfg)
+        if "fit" in stages and engine is None:
             assert model is not None  # loaded above for the fit stage
             result.timings.append(
                 stage_fit(cfg, cams, out, model, frames, manifest, bar, starts, run_masks)

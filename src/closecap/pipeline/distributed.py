@@ -1,0 +1,477 @@
+"""Distributed runs: the stages of ``closecap run`` as Ray tasks over time chunks.
+
+:func:`run_distributed` runs one job on local worker processes (``workers``) or on a Ray
+cluster (``address``); the time chunks and what each task does are in
+:mod:`closecap.pipeline.chunks`. The outputs are the files of :func:`run_pipeline` (the
+same names and layout; identities identical, 3D points within a millimetre).
+
+Resumable: the manifest records the finished chunks of each stage (stages named
+``<stage>@<size>+<overlap>``, so another chunk size starts them afresh) next to the
+finished frames; a rerun after a kill of the driver redoes only unfinished chunks. A task
+whose worker dies is retried by Ray (``MAX_RETRIES``); every file is written atomically,
+so a retried chunk writes the same files again, nothing twice.
+
+Ray is an optional extra (``pip install closecap[ray]``), imported only here, by the
+functions that need it: the default, single-process ``closecap run`` never imports it.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import closecap
+from closecap.detect.runner import ViewStats, detect_record
+from closecap.errors import CloseCapError, InputError
+from closecap.io.atomic import atomic_write_json
+from closecap.io.jsonfile import load_json
+from closecap.io.progress import progress_bar
+from closecap.pipeline.chunks import (
+    CHUNK_FRAMES,
+    CHUNK_OVERLAP,
+    STAGING,
+    Stitcher,
+    TrackSummary,
+    detect_chunk,
+    fit_chunk,
+    fit_state_file,
+    plan_chunks,
+    relabel_chunk,
+    remove_staging,
+    stats_of,
+    track_chunk,
+)
+from closecap.pipeline.config import RunConfig
+from closecap.pipeline.run import RunResult, StagesJob, run_pipeline
+from closecap.pipeline.timing import StageTime
+from closecap.track.records import track_file
+
+log = logging.getLogger(__name__)
+
+MAX_RETRIES = 3  # times Ray reruns a task whose worker process died
+INSTALL_FIX = "pip install closecap[ray]"
+
+
+def run_distributed(
+    job: RunConfig,
+    workers: int | None = None,
+    address: str | None = None,
+    chunk_frames: int = CHUNK_FRAMES,
+    chunk_overlap: int = CHUNK_OVERLAP,
+    progress: bool = True,
+) -> RunResult:
+    """Run ``job`` (as :func:`closecap.pipeline.run.run_pipeline` does) with its detect,
+    track and fit stages as Ray tasks over time chunks of ``chunk_frames`` frames
+    (warm-ups of ``chunk_overlap`` frames); the export runs in this process.
+
+    workers: start a local Ray instance with this many worker processes (one core each);
+    address: instead, join the Ray cluster there (``host:port`` of its head, or "auto").
+    When Ray is already initialised in this process (``ray.is_initialized()``, e.g. a
+    batch of takes sharing its workers), it is used as it is and left running; otherwise
+    the instance or connection made here is shut down at the end.
+    progress: one bar per stage over its chunks (log lines when False or not a terminal).
+
+    Raises CloseCapError (one line: the fix) when Ray is not installed, the address does
+    not answer, or a node of the cluster cannot see the inputs or the output folder.
+    """
+    ray = import_ray()
+    started = connect(ray, workers, address)
+    try:
+        engine = _Engine(ray, chunk_frames, chunk_overlap, progress)
+        return run_pipeline(job, progress=progress, engine=engine)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def import_ray():
+    """The ``ray`` module, or CloseCapError naming the extra that installs it."""
+    try:
+        import ray  # optional extra: only distributed runs need it (module docstring)
+    except ImportError:
+        raise CloseCapError(
+            "--workers and --ray run on Ray, which is not installed", fix=INSTALL_FIX
+        ) from None
+    return ray
+
+
+def connect(ray, workers: int | None, address: str | None) -> bool:
+    """Initialise Ray for a run; returns whether this call did (and must shut it down)."""
+    if ray.is_initialized():
+        return False
+    quiet = {"logging_level": logging.WARNING, "log_to_driver": False}
+    if address:
+        try:
+            ray.init(address=address, **quiet)
+        except (ConnectionError, RuntimeError, ValueError, TimeoutError) as err:
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            shown = "" if address == "auto" else f" --address {address}"
+            raise CloseCapError(
+                f"no Ray cluster answers at {address} ({first[:160]})",
+                fix=f"start one (ray start --head) and check it with: ray status{shown}",
+            ) from None
+        return True
+    n = int(workers or os.cpu_count() or 1)
+    if n < 1:
+        raise InputError(f"--workers must be 1 or more, got {n}", fix="e.g. --workers 2")
+    ray.init(num_cpus=n, include_dashboard=False, **quiet)
+    return True
+
+
+# ---- the tasks (what a worker runs; plain functions made remote by _Engine) -------------------
+def _check_node(paths: Sequence[str], out: str) -> dict:
+    """On one node: its address, closecap version, and the first path it cannot see."""
+    missing = next((p for p in paths if not os.path.exists(p)), None)
+    if missing is None:
+        try:
+            with tempfile.NamedTemporaryFile(dir=out, prefix=".tmp-node-check-"):
+                pass
+        except OSError:
+            missing = out
+    return {"node": socket.gethostname(), "version": closecap.__version__, "missing": missing}
+
+
+def _detect_task(cfg, cams, view, chunk, out):
+    return detect_chunk(cfg, cams, view, chunk, out)
+
+
+def _track_task(cfg, cams, chunk, overlap, num_frames, out):
+    return track_chunk(cfg, cams, chunk, overlap, num_frames, out)
+
+
+def _relabel_task(out, chunk, mapping, names):
+    relabel_chunk(out, chunk, mapping, names)
+
+
+def _fit_task(cfg, cams, model, chunk, frames, starts, out, previous, state, end):
+    return fit_chunk(cfg, cams, model, chunk, frames, starts, out, previous, state, end)
+
+
+# ---- the driver -------------------------------------------------------------------------------
+class _Engine:
+    """The detect, track and fit stages of one job as Ray tasks (``run_pipeline``'s engine).
+
+    One loop hands the cluster's workers the tasks whose inputs are ready, the later stages
+    first (the fits of consecutive chunks form a chain, which goes on while other workers
+    detect later chunks): a chunk's tracking needs the detections of it and of the chunk
+    before (its warm-up); its relabelling the identities stitched in chunk order; its fit
+    the relabelled tracks and the fit of the chunk before. At most one task per worker is
+    handed out at a time, so the order is this loop's.
+    """
+
+    def __init__(self, ray, size: int, overlap: int, progress: bool):
+        if size < 1:
+            raise InputError(f"--chunk-frames must be 1 or more, got {size}", fix="e.g. 500")
+        if not 0 <= overlap < size:
+            raise InputError(
+                f"--chunk-overlap must be 0 or more and below --chunk-frames ({size}), "
+                f"got {overlap}",
+                fix="e.g. --chunk-overlap 30",
+            )
+        self.ray, self.size, self.overlap = ray, int(size), int(overlap)
+        self.progress = progress and sys.stderr.isatty()
+
+        def remote(fn):
+            return ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(fn)
+
+        self.tasks = {
+            "detect": remote(_detect_task),
+            "track": remote(_track_task),
+            "relabel": remote(_relabel_task),
+            "fit": remote(_fit_task),
+        }
+        self.check = ray.remote(num_cpus=0, max_retries=MAX_RETRIES)(_check_node)
+
+    def __call__(self, job: StagesJob) -> list[StageTime]:
+        self._check_nodes(job)
+        return _Run(self, job).run()
+
+    def _check_nodes(self, job: StagesJob) -> None:
+        """Every alive node sees the inputs and the output folder and runs this version."""
+        from ray.util.scheduling_strategies import (  # optional extra (module docstring)
+            NodeAffinitySchedulingStrategy,
+        )
+
+        cfg = job.cfg
+        given = [*(cfg.videos or cfg.images), *([cfg.keypoints] if cfg.keypoints else [])]
+        paths = [str(Path(p).resolve()) for p in [cfg.calib, *given]]
+        out = str(Path(job.out).resolve())
+        nodes = [n for n in self.ray.nodes() if n.get("Alive")]
+        refs = [
+            self.check.options(
+                scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)
+            ).remote(paths, out)
+            for n in nodes
+        ]
+        for n, found in zip(nodes, self.get(refs), strict=True):
+            where = f"{n.get('NodeManagerAddress')} ({found['node']})"
+            if found["missing"] is not None:
+                raise InputError(
+                    f"Ray node {where} cannot see {found['missing']}",
+                    path=found["missing"],
+                    fix="every node needs the inputs and --out at the same paths "
+                    "(a network file system mounted at the same place)",
+                )
+            if found["version"] != closecap.__version__:
+                raise CloseCapError(
+                    f"Ray node {where} runs closecap {found['version']}, "
+                    f"this one {closecap.__version__}",
+                    fix="install the same closecap version on every node",
+                )
+
+    def get(self, refs):
+        """``ray.get``, with a task's CloseCapError raised as itself (one line)."""
+        try:
+            return self.ray.get(refs)
+        except self.ray.exceptions.RayTaskError as err:
+            cause = getattr(err, "cause", None)
+            if isinstance(cause, CloseCapError):
+                raise cause from None
+            raise
+
+
+_ORDER = ("fit", "relabel", "track", "detect")  # which ready task a free worker gets first
+
+
+class _Run:
+    """The state of one job's chunks while its tasks run (see :class:`_Engine`)."""
+
+    def __init__(self, engine: _Engine, job: StagesJob):
+        self.engine, self.job, self.ray = engine, job, engine.ray
+        self.plan = plan = f"{engine.size}+{engine.overlap}"
+        self.chunks = plan_chunks(job.frames, engine.size, engine.overlap)
+        self.names = [c.name for c in job.cams]
+        m = self.m = job.manifest
+        cfg = job.cfg
+        if cfg.redo:  # --from STAGE: its chunks (and those of the stages after it) too
+            for s in job.stages:
+                m.reset(f"{s}@{plan}")
+                for v in range(len(job.cams)):
+                    m.reset(f"{s}@{plan}:{v}")
+        n = len(self.chunks)
+        self.staging = job.out / STAGING
+        # what is left to do, per stage: keys of chunks (detect: (chunk, view))
+        self.todo: dict[str, set] = {k: set() for k in _ORDER}
+        self.times = {k: 0.0 for k in _ORDER}
+        self.frames = dict.fromkeys(("detect", "track", "fit"), 0)
+        self.people = dict.fromkeys(("detect", "track", "fit"), 0)
+        self.detect_stats: list[ViewStats] = []
+        self.detector = "?"
+        if "detect" in job.stages and cfg.keypoints is None:
+            self.todo["detect"] = {
+                (c, v)
+                for c in range(n)
+                for v in range(len(self.names))
+                if not m.is_done(f"detect@{plan}:{v}", c)
+            }
+        self.summaries: dict[int, TrackSummary] = {}
+        self.done_track: set[int] = set()
+        self.stitched = 0  # chunks before this one have their identities
+        self.stitcher = Stitcher(cfg.track)
+        self.mappings: dict[int, dict[int, int]] = {}
+        if "track" in job.stages and not all(m.is_done("track", f) for f in job.frames):
+            self._resume_track()
+        if "fit" in job.stages and not all(m.is_done("fit", f) for f in job.frames):
+            done = [
+                m.is_done(f"fit@{plan}", c.index)
+                and all(m.is_done("fit", f) for f in c.frames)
+                and fit_state_file(job.out, plan, c).is_file()
+                for c in self.chunks
+            ]
+            first = next(i for i, d in enumerate(done) if not d)  # the chain goes on here
+            self.todo["fit"] = set(range(first, n))
+            (job.out / "fit_state.npz").unlink(missing_ok=True)  # a single-process resume
+        self.cams = self.ray.put(job.cams)
+        self.model = self.ray.put(job.model) if self.todo["fit"] else None
+        self.running: dict = {}  # object ref -> (stage, key)
+        self.busy: dict[str, set] = {k: set() for k in _ORDER}
+        self.bars: dict = {}
+        self.t0: dict[str, float] = {}
+
+    def _resume_track(self) -> None:
+        """The chunks to track: from the first unfinished one on, reading back the
+        stitcher's state after the chunks before it (and after finished ones later on)."""
+        m, plan = self.m, self.plan
+        done = [
+            m.is_done(f"track@{plan}", c.index) and all(m.is_done("track", f) for f in c.frames)
+            for c in self.chunks
+        ]
+        first = next(i for i, d in enumerate(done) if not d)
+        self.done_track = {i for i, d in enumerate(done) if d and i > first}
+        if first > 0:
+            path = self.staging / f"stitch-{plan}-{first - 1:06d}.json"
+            state = load_json(path) if path.is_file() else None
+            if state is None:
+                first, self.done_track = 0, set()
+            else:
+                self.stitcher = Stitcher(self.job.cfg.track, state)
+        self.stitched = first
+        self.todo["track"] = set(range(first, len(self.chunks))) - self.done_track
+        self.todo["relabel"] = set(self.todo["track"])
+
+    # -- readiness -----------------------------------------------------------------------------
+    def _ready(self, stage: str, key) -> bool:
+        if stage == "detect":
+            return True
+        if stage == "track":
+            return all(
+                (c, v) not in self.todo["detect"] and (c, v) not in self.busy["detect"]
+                for c in (key - 1, key)
+                if c >= 0
+                for v in range(len(self.names))
+            )
+        if stage == "relabel":
+            return key in self.mappings
+        assert stage == "fit"
+        before = key - 1
+        return (
+            key not in self.todo["relabel"]
+            and key not in self.busy["relabel"]
+            and key not in self.todo["track"]
+            and before not in self.todo["fit"]
+            and before not in self.busy["fit"]
+        )
+
+    def _submit(self, stage: str, key) -> None:
+        job, task = self.job, self.engine.tasks[stage]
+        out = job.out
+        if stage == "detect":
+            c, v = key
+            ref = task.remote(job.cfg, self.cams, v, self.chunks[c], out)
+        elif stage == "track":
+            ov = self.engine.overlap
+            ref = task.remote(job.cfg, self.cams, self.chunks[key], ov, job.num_frames, out)
+        elif stage == "relabel":
+            ref = task.remote(out, self.chunks[key], self.mappings.pop(key), self.names)
+        else:
+            c = self.chunks[key]
+            previous = None if key == 0 else fit_state_file(out, self.plan, self.chunks[key - 1])
+            state = fit_state_file(out, self.plan, c)
+            last = key == len(self.chunks) - 1
+            args = (job.frames, job.starts, out, previous, state, last)
+            ref = task.remote(job.cfg, self.cams, self.model, c, *args)
+        self.todo[stage].discard(key)
+        self.busy[stage].add(key)
+        self.running[ref] = (stage, key)
+        self.t0.setdefault(stage, time.perf_counter())
+
+    # -- results -------------------------------------------------------------------------------
+    def _finish(self, stage: str, key, result) -> None:
+        m, plan = self.m, self.plan
+        self.busy[stage].discard(key)
+        if stage == "detect":
+            c, v = key
+            self.detector, vs = result
+            self.detect_stats.append(vs)
+            self.frames["detect"] += vs.written
+            m.mark(f"detect@{plan}:{v}", c)
+        elif stage == "track":
+            self.summaries[key] = result
+            self.people["track"] += result.people
+            self.frames["track"] += len(self.chunks[key].frames)
+            self._stitch()
+        elif stage == "relabel":
+            m.mark_all("track", self.chunks[key].frames)
+            m.mark(f"track@{plan}", key)
+        else:
+            written, people = result
+            m.mark_all("fit", written)
+            m.mark(f"fit@{plan}", key)
+            self.frames["fit"] += len(written)
+            self.people["fit"] += people
+        self.times[stage if stage != "relabel" else "track"] = time.perf_counter() - self.t0[stage]
+
+    def _stitch(self) -> None:
+        """Give identities to the tracked chunks that are next in order."""
+        while self.stitched < len(self.chunks):
+            i = self.stitched
+            path = self.staging / f"stitch-{self.plan}-{i:06d}.json"
+            if i in self.done_track:  # finished earlier: its state after it was kept
+                state = load_json(path) if path.is_file() else None
+                if state is None:
+                    raise CloseCapError(
+                        "the tracking of an earlier distributed run cannot be continued",
+                        path=path,
+                        fix="add --from track to redo the tracking",
+                    )
+                self.stitcher = Stitcher(self.job.cfg.track, state)
+            elif i in self.summaries:
+                self.mappings[i] = self.stitcher.stitch(self.chunks[i], self.summaries.pop(i))
+                atomic_write_json(path, self.stitcher.state())
+            else:
+                return
+            self.stitched += 1
+
+    # -- the loop ------------------------------------------------------------------------------
+    def run(self) -> list[StageTime]:
+        job = self.job
+        if self.todo["fit"] and "track" not in job.stages:
+            missing = [f for f in job.frames if not track_file(job.out / "tracks", f).is_file()]
+            if missing:
+                raise InputError(
+                    f"tracks of frame {missing[0]} are missing",
+                    path=track_file(job.out / "tracks", missing[0]),
+                    fix="run the track stage first (closecap run ... --from track)",
+                )
+        cpus = max(1, int(self.ray.cluster_resources().get("CPU", 1)))
+        totals = {k: len(v) for k, v in self.todo.items()}
+        shown = [k for k in ("detect", "track", "fit") if totals[k]]
+        for i, k in enumerate(shown):
+            self.bars[k] = progress_bar(totals[k], k, self.engine.progress, "chunk", i)
+        done = dict.fromkeys(_ORDER, 0)
+        try:
+            while any(self.todo.values()) or self.running:
+                for stage in _ORDER:
+                    for key in sorted(self.todo[stage]):
+                        if len(self.running) >= cpus:
+                            break
+                        if self._ready(stage, key):
+                            self._submit(stage, key)
+                if not self.running:
+                    raise AssertionError(f"no task can start: {self.todo}")
+                ready, _ = self.ray.wait(list(self.running), num_returns=1)
+                stage, key = self.running.pop(ready[0])
+                self._finish(stage, key, self.engine.get(ready[0]))
+                done[stage] += 1
+                shown_stage = "track" if stage == "relabel" else stage
+                busy = len(self.running)
+                bar = self.bars.get(shown_stage)
+                if bar is not None and stage != "track":  # a chunk's tracks: once relabelled
+                    bar.set_postfix_str(f"{busy}/{cpus} workers busy", refresh=False)
+                    bar.update(1)
+                if not self.engine.progress and stage != "track":
+                    n = done[stage]
+                    log.info(
+                        "%s: %d/%d chunks, %d/%d workers busy",
+                        shown_stage,
+                        n,
+                        totals[stage],
+                        busy,
+                        cpus,
+                    )
+        finally:
+            for bar in self.bars.values():
+                bar.close()
+        self.m.save()
+        return self._timings()
+
+    def _timings(self) -> list[StageTime]:
+        job, out = self.job, []
+        if "detect" in job.stages and job.cfg.keypoints is None:
+            if self.detect_stats:
+                stats = stats_of(self.names, self.detect_stats)
+                record = detect_record(self.detector, stats, job.num_frames)
+                atomic_write_json(job.out / "keypoints2d" / "detect_info.json", record, indent=1)
+            n = self.frames["detect"] // max(1, len(self.names))
+            out.append(StageTime("detect", self.times["detect"], n))
+        for s in ("track", "fit"):
+            if s in job.stages:
+                out.append(StageTime(s, self.times[s], self.frames[s], self.people[s]))
+        remove_staging(job.out)
+        return out
