@@ -56,6 +56,7 @@ log = logging.getLogger(__name__)
 
 MAX_RETRIES = 3  # times Ray reruns a task whose worker process died
 INSTALL_FIX = "pip install closecap[ray]"
+ADDRESS_TIMEOUT = 10.0  # seconds to wait for the head's port to accept a connection
 
 
 def run_distributed(
@@ -107,14 +108,17 @@ def connect(ray, workers: int | None, address: str | None) -> bool:
         return False
     quiet = {"logging_level": logging.WARNING, "log_to_driver": False}
     if address:
+        shown = "" if address == "auto" else f" --address {address}"
+        fix = f"start one (ray start --head) and check it with: ray status{shown}"
+        why = _unreachable(address)
+        if why is not None:
+            raise CloseCapError(f"no Ray cluster answers at {address} ({why})", fix=fix)
         try:
             ray.init(address=address, **quiet)
         except (ConnectionError, RuntimeError, ValueError, TimeoutError) as err:
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            shown = "" if address == "auto" else f" --address {address}"
             raise CloseCapError(
-                f"no Ray cluster answers at {address} ({first[:160]})",
-                fix=f"start one (ray start --head) and check it with: ray status{shown}",
+                f"no Ray cluster answers at {address} ({first[:160]})", fix=fix
             ) from None
         return True
     n = int(workers or os.cpu_count() or 1)
@@ -122,6 +126,20 @@ def connect(ray, workers: int | None, address: str | None) -> bool:
         raise InputError(f"--workers must be 1 or more, got {n}", fix="e.g. --workers 2")
     ray.init(num_cpus=n, include_dashboard=False, **quiet)
     return True
+
+
+def _unreachable(address: str, timeout: float = ADDRESS_TIMEOUT) -> str | None:
+    """Why nothing listens at ``host:port`` (None when something does, or for "auto" and
+    other forms Ray resolves itself): ``ray.init`` waits minutes for an address that does
+    not answer."""
+    host, sep, port = address.rpartition(":")
+    if not sep or "://" in address or not port.isdigit():
+        return None
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            return None
+    except OSError as err:
+        return err.strerror or type(err).__name__
 
 
 # ---- the tasks (what a worker runs; plain functions made remote by _Engine) -------------------
