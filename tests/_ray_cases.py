@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -78,8 +79,14 @@ def chunks_done(out: Path, stage: str) -> int:
     return sum(b - a + 1 for k, v in stages.items() if k.startswith(stage + "@") for a, b in v)
 
 
+def ours(stderr: str) -> list[str]:
+    """The lines of ``stderr`` but Ray's own C++ log lines (``[2026-12-18 11:50:12,630 W
+    ...] network_util.cc: ...``: in the namespace Ray finds no route to guess its address)."""
+    return [x for x in stderr.strip().splitlines() if not re.match(r"\[\d{4}-\d\d-\d\d ", x)]
+
+
 def last_line(res) -> str:
-    return (res.stderr.strip().splitlines() or [""])[-1]
+    return (ours(res.stderr) or [""])[-1]
 
 
 def case_cluster(out: Path, args: list[str]) -> dict:
@@ -91,16 +98,18 @@ def case_cluster(out: Path, args: list[str]) -> dict:
         res = closecap([*args, "--out", str(out), "--ray", address])
         seen["code"], seen["stderr"] = res.returncode, res.stderr[-3000:]
         res = closecap([*args, "--out", str(out.parent / "nowhere"), "--ray", "127.0.0.1:1"])
-        seen["bad_address"] = [res.returncode, last_line(res), len(res.stderr.splitlines())]
+        seen["bad_address"] = [res.returncode, last_line(res), len(ours(res.stderr))]
+        seen["bad_stderr"] = res.stderr[-2000:]
         # a third node in a mount namespace where the input folder is an empty tmpfs
-        hidden = args[args.index("--keypoints") + 1]
+        hidden = str(Path(args[args.index("--keypoints") + 1]).parent)
         hide = f'mount -t tmpfs tmpfs {hidden} && exec "$@"'
         ray_start(
             "--address", address, "--node-ip-address", "127.0.0.1",
             prefix=("unshare", "--mount", "sh", "-c", hide, "sh"),
         )  # fmt: skip
         res = closecap([*args, "--out", str(out.parent / "hidden"), "--ray", address])
-        seen["hidden"] = [res.returncode, last_line(res), len(res.stderr.splitlines())]
+        seen["hidden"] = [res.returncode, last_line(res), len(ours(res.stderr))]
+        seen["hidden_stderr"] = res.stderr[-2000:]
     finally:
         subprocess.run([RAY, "stop", "--force"], capture_output=True, timeout=120)
     return seen

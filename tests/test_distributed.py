@@ -191,9 +191,11 @@ def test_two_node_cluster_gives_the_single_process_outputs(job, tmp_path):
     assert seen["code"] == 0, seen["stderr"]
     _assert_same(out, job["reference"])
     code, line, lines = seen["bad_address"]
-    assert code == 2 and lines == 1 and "127.0.0.1:1" in line and "ray status" in line, line
+    assert code == 2 and "127.0.0.1:1" in line and "ray status" in line, seen["bad_stderr"]
+    assert lines == 1, seen["bad_stderr"]
     code, line, lines = seen["hidden"]
-    assert code == 2 and lines == 1 and "cannot see" in line and "127.0.0.1" in line, line
+    assert code == 2 and "cannot see" in line and "127.0.0.1" in line, seen["hidden_stderr"]
+    assert lines == 1, seen["hidden_stderr"]
     assert str(job["root"] / "scene") in line
 
 
