@@ -112,27 +112,6 @@ class SequenceFitter:
     def flush(self) -> list[FrameBodies]:
         if not self.buffer:
             return []
-        self._estimate_shapes()
-        out = [self._emit(tr.frame, obs) for tr, obs in self.buffer]
-        self.buffer = []
-        return out
-
-    def needs_shape(self, tracks: FrameTracks) -> bool:
-        """Whether a person of ``tracks`` that will be fitted has no shape yet (``push``
-        would start, or go on filling, a shape window with this frame)."""
-        return any(self._shape(p.id) is None for p in self._prepare(tracks))
-
-    def estimate_window(self, window: Sequence[FrameTracks]) -> None:
-        """Estimate, as :meth:`flush` does for its buffered frames but without fitting them,
-        the floor (when unknown) and the shape of every person of ``window`` that has none;
-        the shapes stay in the fitter's state. A chunked run uses it to give every chunk
-        the shapes an unchunked fitter would have (:mod:`closecap.pipeline.chunks`)."""
-        self.buffer = [(t, self._prepare(t)) for t in window]
-        if self.buffer:
-            self._estimate_shapes()
-        self.buffer = []
-
-    def _estimate_shapes(self) -> None:
         if self.floor is None:
             self.floor = Floor.estimate(
                 [p.keypoints3d for _, obs in self.buffer for p in obs], self.config.min_conf
@@ -153,6 +132,9 @@ class SequenceFitter:
             log.debug("shape of person %d from %d frames in %.0f ms", pid, len(plist), t.ms())
             st = self.states.setdefault(pid, PersonState(betas=None))
             st.betas = betas
+        out = [self._emit(tr.frame, obs) for tr, obs in self.buffer]
+        self.buffer = []
+        return out
 
     def _silhouette_shape(self, pid: int, plist: list[PersonObs], betas, blocks: dict):
         """The shape of person ``pid`` refined with the masks of its sampled frames

@@ -11,10 +11,11 @@ one task does; none of them needs Ray. The outputs are the files of an unchunked
   order, by the 3D skeletons of the overlap (the previous chunk's last frames, which this
   chunk's tracker saw in its warm-up), by re-identification of people lost for longer
   than the warm-up, and new identities in order of appearance (:func:`relabel_chunk`);
-* fitting: each person's shape (and the floor) once over the take, from the frames an
-  unchunked fitter would take them from (:func:`take_shapes`); then per chunk a fitter that
-  holds those shapes, warm-started over the ``overlap`` frames before the chunk, writes
-  the chunk's frames (:func:`fit_chunk`).
+* fitting: per chunk, a fitter that continues from the state the fit of the chunk before
+  left (every person's shape, estimated once over the take's shape window, latest fits,
+  speeds, the floor; :meth:`SequenceFitter.state_arrays`), with the frames it still held
+  back in a shape window (:func:`fit_chunk`): the fits are those of an unchunked fitter,
+  and the chain of fits runs while other workers detect and track later chunks.
 
 Frames of the warm-ups are computed twice (once by each chunk) and written once.
 """

@@ -145,6 +145,7 @@ def _unreachable(address: str, timeout: float = ADDRESS_TIMEOUT) -> str | None:
 # ---- the tasks (what a worker runs; plain functions made remote by _Engine) -------------------
 def _check_node(paths: Sequence[str], out: str) -> dict:
     """On one node: its address, closecap version, and the first path it cannot see."""
+
     def unseen(p: str) -> bool:  # an input folder that is empty here: a missing mount
         return not os.path.exists(p) or (os.path.isdir(p) and not os.listdir(p))
 
