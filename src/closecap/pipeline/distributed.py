@@ -407,7 +407,8 @@ class _Run:
             m.mark(f"fit@{plan}", key)
             self.frames["fit"] += len(written)
             self.people["fit"] += people
-        self.times[stage if stage != "relabel" else "track"] = time.perf_counter() - self.t0[stage]
+        shown = "track" if stage == "relabel" and "track" in self.t0 else stage
+        self.times[shown] = time.perf_counter() - self.t0[shown]  # first task to the last
 
     def _stitch(self) -> None:
         """Give identities to the tracked chunks that are next in order."""
