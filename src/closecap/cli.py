@@ -22,6 +22,7 @@ from closecap.runtime import tune_allocator
 # Sub-command modules, in the order ``--help`` lists them. Add yours here.
 COMMAND_MODULES: list[str] = [
     "closecap.commands.run",
+    "closecap.commands.batch",
     "closecap.commands.view",
     "closecap.commands.detect",
     "closecap.commands.keypoints",

@@ -203,11 +203,15 @@ def _checked_precision(detect: DetectOptions, path) -> DetectOptions:
     return detect
 
 
-def build_config(args) -> RunConfig:
-    """RunConfig from the TOML file (if any) and the command line (which wins)."""
+def build_config(args, doc: dict | None = None, where: Path | None = None) -> RunConfig:
+    """RunConfig from the TOML file (if any) and the command line (which wins).
 
-    doc = read_toml(args.config) if args.config else {}
-    cfg_path = args.config or "<command line>"
+    doc, where: settings already read (a take of ``closecap batch``: the run TOML's
+    sections) and the file they come from (relative paths are relative to its folder)."""
+
+    if doc is None:
+        doc, where = (read_toml(args.config) if args.config else {}), args.config
+    cfg_path = where or "<command line>"
     known = {"input", "detect", "track", "fit", "export"}
     unknown = sorted(set(doc) - known)
     if unknown:
@@ -217,7 +221,7 @@ def build_config(args) -> RunConfig:
             fix=f"sections are {', '.join(sorted(known))}",
         )
     inp = check_input_section(doc.get("input", {}), cfg_path)
-    base = Path(args.config).parent if args.config else Path(".")
+    base = Path(where).parent if where else Path(".")
 
     def pick(name, cast=None):
         v = getattr(args, name, None)
