@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from closecap.io.atomic import atomic_write_bytes
+from closecap.io.atomic import atomic_writer
 
 
 def _end_site(rest_joints: np.ndarray, parents: np.ndarray, j: int, W: np.ndarray) -> np.ndarray:
@@ -117,6 +117,23 @@ def write_bvh(
     emit(root, 0)
     T = poses.shape[0]
     lines += ["MOTION", f"Frames: {T}", f"Frame Time: {1.0 / fps:.8f}"]
+    # Written CHUNK frames at a time: a long take's motion (tens of MB of text) is never
+    # held whole; every frame's numbers are computed from that frame alone.
+    with atomic_writer(path) as fh:
+        fh.write(("\n".join(lines) + "\n").encode())
+        for s in range(0, T, CHUNK):
+            sl = slice(s, min(s + CHUNK, T))
+            motion = _motion_rows(rest_joints, root, order, poses[sl], Rh[sl], Th[sl], W)
+            fh.write("".join(" ".join(f"{x:.5f}" for x in row) + "\n" for row in motion).encode())
+
+
+CHUNK = 2048  # frames of motion computed and written at a time
+
+
+def _motion_rows(rest_joints, root: int, order: list[int], poses, Rh, Th, W) -> np.ndarray:
+    """(T, 3 + 3 J) BVH motion rows of ``poses`` (T, J, 3), ``Rh``, ``Th`` (T, 3): the
+    root's position, then each joint's Z X Y angles in degrees, joints in ``order``."""
+    T, J = poses.shape[:2]
     # The root's world rotation and position: W R(Rh) [R(pose_root) at J_root] + W Th.
     # Offsets are written in the BVH frame (W @ model offset), so every local rotation is
     # conjugated by W: R_bvh = W R W^T.
@@ -138,6 +155,4 @@ def write_bvh(
             )
             eul[:, j] = _euler_zxy_deg(rj)
     cols = [root_pos] + [eul[:, j] for j in order]
-    motion = np.concatenate(cols, axis=1)
-    lines += [" ".join(f"{x:.5f}" for x in row) for row in motion]
-    atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
+    return np.concatenate(cols, axis=1)

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from closecap.export.rotations import rotation_between
-from closecap.io.atomic import atomic_write_bytes
+from closecap.io.atomic import atomic_writer
 from closecap.io.joint_maps import pose2sim_markers
 from closecap.io.layouts import from_coco23
 
@@ -84,8 +84,14 @@ def trc_text(
     T, M = markers.shape[:2]
     if len(frames) != T or len(names) != M:
         raise ValueError(f"{len(frames)} frames / {len(names)} names for markers {markers.shape}")
-    rate = f"{fps:g}"
     start = int(frames[0]) if T else 0
+    return _trc_header(names, fps, T, start, file_name) + _trc_rows(frames, markers, fps)
+
+
+def _trc_header(names: list[str], fps: float, T: int, start: int, file_name: str) -> str:
+    """The five header lines of a TRC file of ``T`` frames from frame ``start``."""
+    rate = f"{fps:g}"
+    M = len(names)
     lines = [
         f"PathFileType\t4\t(X/Y/Z)\t{file_name}",
         "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\t"
@@ -94,11 +100,21 @@ def trc_text(
         "Frame#\tTime\t" + "\t\t\t".join(names) + "\t\t\t",
         "\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(M)) + "\t",
     ]
-    for f, row in zip(frames, markers.reshape(T, 3 * M), strict=True):
+    return "\n".join(lines) + "\n"
+
+
+def _trc_rows(frames: np.ndarray, markers: np.ndarray, fps: float) -> str:
+    """The data lines of ``frames`` (T,) with ``markers`` (T, M, 3), each ending in a newline."""
+    T = len(frames)
+    out = []
+    for f, row in zip(frames, markers.reshape(T, -1), strict=True):
         # 1e-9 m resolution: a round trip is exact to far below a micrometre.
         values = ["" if not np.isfinite(v) else f"{v:.9f}" for v in row]
-        lines.append("\t".join([str(int(f)), f"{f / fps:.9g}", *values]))
-    return "\n".join(lines) + "\n"
+        out.append("\t".join([str(int(f)), f"{f / fps:.9g}", *values]) + "\n")
+    return "".join(out)
+
+
+CHUNK = 2048  # frames converted and written at a time
 
 
 def write_trc(
@@ -114,11 +130,20 @@ def write_trc(
     frames: (T,) frame numbers; keypoints: (T, 23, 3) world metres, NaN where missing;
     fps: frame rate; world_to_trc: (3, 3) rotation into the TRC axes (default
     :func:`trc_rotation` of +Z, Pose2Sim's ``zup2yup``); layout: Pose2Sim marker set
-    ``body25`` or ``halpe26``. Returns the path.
+    ``body25`` or ``halpe26``. Returns the path. Written ``CHUNK`` frames at a time (the
+    text of a long take is never held whole): the bytes of :func:`trc_text`.
     """
     path = Path(path)
     R = trc_rotation(np.array([0.0, 0.0, 1.0])) if world_to_trc is None else world_to_trc
-    names, markers = trc_markers(keypoints, layout)
-    markers = markers @ np.asarray(R, float).T
-    text = trc_text(frames, markers, names, fps, path.name)
-    return atomic_write_bytes(path, text.encode())
+    frames = np.asarray(frames, dtype=int)
+    names, _ = trc_markers(keypoints[:1], layout)
+    if len(frames) != len(keypoints):
+        raise ValueError(f"{len(frames)} frames for keypoints {np.shape(keypoints)}")
+    start = int(frames[0]) if len(frames) else 0
+    with atomic_writer(path) as fh:
+        fh.write(_trc_header(names, fps, len(frames), start, path.name).encode())
+        for s in range(0, len(frames), CHUNK):
+            _, markers = trc_markers(keypoints[s : s + CHUNK], layout)
+            markers = markers @ np.asarray(R, float).T
+            fh.write(_trc_rows(frames[s : s + CHUNK], markers, fps).encode())
+    return path

@@ -11,11 +11,14 @@ The resume manifest built on these writes is :class:`closecap.pipeline.manifest.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -86,6 +89,47 @@ def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> P
     if durable:
         _fsync_dir(folder)
     return path
+
+
+@contextlib.contextmanager
+def atomic_writer(path: str | Path, durable: bool = True) -> Iterator[BinaryIO]:
+    """A binary file to write ``path`` piece by piece, atomically: the pieces go to a
+    temporary file in the same folder that replaces ``path`` when the block ends without
+    an error (it is removed otherwise). For outputs too large to build in memory (a long
+    take's BVH or TRC); ``durable`` as in :func:`atomic_write_bytes`."""
+    path = Path(path)
+    folder = path.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=_TMP_PREFIX + path.name + ".", dir=folder)
+    except OSError as err:
+        raise InputError(
+            f"cannot write here ({err.strerror or err})",
+            path=folder,
+            fix="choose an output folder you can write to (--out)",
+        ) from None
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())  # as atomic_write_bytes
+        with os.fdopen(fd, "wb") as fh:
+            yield fh
+            fh.flush()
+            if durable:
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException as err:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        if isinstance(err, OSError):
+            raise InputError(
+                f"cannot write file ({err.strerror or err})",
+                path=path,
+                fix="check free disk space and permissions of the output folder",
+            ) from None
+        raise
+    if durable:
+        _fsync_dir(folder)
 
 
 def atomic_write_text(

@@ -18,14 +18,17 @@ results file. Views are matched to the calibration's camera names
 from __future__ import annotations
 
 import logging
+import os
 import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from closecap.errors import InputError
 from closecap.io.jsonfile import load_json
-from closecap.io.naming import match_names, natural_sorted
+from closecap.io.naming import match_names, natural_key, natural_sorted
 from closecap.io.openpose import OPENPOSE_SUFFIX, parse_openpose
 from closecap.io.results import ResultsFile, is_results_document
 from closecap.types import FrameDetections, Person2D
@@ -35,30 +38,38 @@ _DIGITS = re.compile(r"\d+")
 
 
 class _OpenPoseView:
+    """One view's OpenPose files, one per frame. The file names are kept as one NumPy
+    array of bytes (about 40 bytes a frame): a list of ``Path`` objects costs ~450 bytes
+    a frame, 290 MB for a 30-minute 12-view take."""
+
     format = "openpose"
 
-    def __init__(self, folder: Path, files: list[Path], layout: str | None):
+    def __init__(self, folder: Path, names: Sequence[str], layout: str | None):
         self.path = folder
-        self.files = files
+        self.names = np.array([os.fsencode(n) for n in names], dtype=bytes)
         self.layout = layout
         self.layouts_found: set[str] = set()
 
     def __len__(self) -> int:
-        return len(self.files)
+        return len(self.names)
+
+    def file(self, index: int) -> Path:
+        """The file of the ``index``-th frame."""
+        return self.path / os.fsdecode(self.names[index])
 
     def frame(self, index: int) -> tuple[Person2D, ...]:
-        path = self.files[index]
+        path = self.file(index)
         people, found = parse_openpose(load_json(path, allow_nan=True), path, self.layout)
         self.layouts_found |= found
         return people
 
     def numbers(self) -> list[int | None]:
-        return [
-            _last_number(
-                p.name[: -len(OPENPOSE_SUFFIX)] if p.name.endswith(OPENPOSE_SUFFIX) else p.stem
-            )
-            for p in self.files
-        ]
+        out = []
+        for raw in self.names:
+            name = os.fsdecode(raw)
+            cut = len(OPENPOSE_SUFFIX) if name.endswith(OPENPOSE_SUFFIX) else len(name)
+            out.append(_last_number(name[:-cut] if cut < len(name) else os.path.splitext(name)[0]))
+        return out
 
 
 class _ResultsView:
@@ -120,22 +131,45 @@ def _holds_json(path: Path) -> bool:
         ) from None
 
 
+def _json_names(path: Path) -> list[str]:
+    """Names of the visible ``*.json`` files in folder ``path`` (one ``scandir``, no
+    ``Path`` per file); InputError naming it when it cannot be listed."""
+    try:
+        with os.scandir(path) as entries:
+            return [
+                e.name
+                for e in entries
+                if not e.name.startswith(".")
+                and os.path.splitext(e.name)[1].lower() == ".json"
+                and _entry_is_file(e)
+            ]
+    except OSError as err:
+        raise InputError(
+            f"cannot list folder ({err.__class__.__name__}: {err.strerror or err})",
+            path=path,
+            fix="check the path and the folder's permissions",
+        ) from None
+
+
+def _entry_is_file(entry: os.DirEntry) -> bool:
+    try:
+        return entry.is_file()
+    except OSError:  # a name too long, a loop of links: not a keypoint file
+        return False
+
+
 def _open_view(path: Path, layout: str | None):
     """A view reader for a sub-folder of OpenPose files / one results file, or a results file."""
     if _is_file(path):
         return _ResultsView(path, layout)
-    files = [
-        p
-        for p in _listdir(path)
-        if p.suffix.lower() == ".json" and _is_file(p) and not p.name.startswith(".")
-    ]
+    files = _json_names(path)
     if not files:
         raise InputError(
             "view folder holds no .json keypoint files",
             path=path,
             fix="run the 2D detector for this view, or remove the folder",
         )
-    own = [p for p in files if p.name.endswith(OPENPOSE_SUFFIX)]
+    own = [n for n in files if n.endswith(OPENPOSE_SUFFIX)]
     if own and len(own) < len(files):  # OpenPose files beside other JSON (notes, settings)
         log.debug(
             "%s: using the %d *%s files, ignoring %d other .json",
@@ -145,11 +179,12 @@ def _open_view(path: Path, layout: str | None):
             len(files) - len(own),
         )
         files = own
-    if len(files) == 1 and not files[0].name.endswith(OPENPOSE_SUFFIX):
-        data = load_json(files[0], allow_nan=True)
+    if len(files) == 1 and not files[0].endswith(OPENPOSE_SUFFIX):
+        data = load_json(path / files[0], allow_nan=True)
         if is_results_document(data):
-            return _ResultsView(files[0], layout, data=data)
-    return _OpenPoseView(path, natural_sorted(files, key=lambda p: p.name), layout)
+            return _ResultsView(path / files[0], layout, data=data)
+    files.sort(key=natural_key)
+    return _OpenPoseView(path, files, layout)
 
 
 def _view_entries(root: Path) -> dict[str, Path]:
