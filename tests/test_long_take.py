@@ -4,21 +4,29 @@ Measured with tracemalloc (Python and NumPy allocations), never with time:
 - a keypoint folder's file names are held in a compact array, not one ``Path`` per file
   (290 MB for a 30-minute 12-view take before);
 - BVH and TRC files are written a chunk of frames at a time, the bytes of the one-piece
-  writers, without holding the whole text (tens of MB per person for a long take).
+  writers, without holding the whole text (tens of MB per person for a long take);
+- scene.glb, the people's npz and the viewer's base64 copy of the scene are streamed to
+  their files (the same bytes), without a second, joined copy in memory.
 """
 
 from __future__ import annotations
 
+import base64
+import io
 import json
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from closecap.export import bvh as bvh_module
 from closecap.export import trc as trc_module
+from closecap.export.gltf import PersonAnimation, build_glb, write_scene_glb
 from closecap.export.trc import trc_markers, trc_rotation, trc_text
+from closecap.io.atomic import atomic_write_npz
 from closecap.io.keypoints import read_keypoints_dir
+from closecap.viz import report as report_module
 
 
 def _held(fn) -> tuple[object, int, int]:
@@ -106,3 +114,51 @@ def test_a_long_take_is_written_without_holding_its_text(tmp_path, writer):
     size = path.stat().st_size
     assert size > 8e6
     assert peak < size, (peak, size)  # one-piece writers: the text two to three times
+
+
+@pytest.mark.parametrize("as_file", [False, True])
+def test_viewer_scene_data_is_written_in_pieces_with_the_same_bytes(tmp_path, monkeypatch, as_file):
+    glb = bytes(range(256)) * 7 + b"tail"  # 1796 bytes: not a multiple of 3
+    payload = {"fps": 30.0, "frames": 3, "up": [0, 1, 0], "cameras": [{"name": "c/1"}]}
+    expected = (
+        "window.CLOSECAP_DATA = "
+        + json.dumps({"scene_glb_b64": base64.b64encode(glb).decode(), **payload})
+        + ";\n"
+    )
+    monkeypatch.setattr(report_module, "_B64_PIECE", 300)  # 6 pieces
+    src: bytes | Path = glb
+    if as_file:
+        src = tmp_path / "scene.glb"
+        src.write_bytes(glb)
+    report_module._write_scene_data(tmp_path / "scene_data.js", src, payload)
+    assert (tmp_path / "scene_data.js").read_text() == expected
+
+
+def test_scene_glb_and_npz_are_streamed_with_the_bytes_of_one_piece(tmp_path):
+    people = [_animation(T=40, seed=s, pid=s) for s in (0, 1)]
+    write_scene_glb(tmp_path / "scene.glb", people, 30.0)
+    assert (tmp_path / "scene.glb").read_bytes() == build_glb(people, 30.0)
+    arrays = {"poses": np.random.default_rng(0).normal(size=(50, 72)), "fps": np.array(30.0)}
+    atomic_write_npz(tmp_path / "p.npz", **arrays)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    assert (tmp_path / "p.npz").read_bytes() == buf.getvalue()
+
+
+def _animation(T: int, seed: int, pid: int) -> PersonAnimation:
+    rng = np.random.default_rng(seed)
+    J, V = 4, 6
+    w = rng.uniform(0, 1, (V, J))
+    return PersonAnimation(
+        id=pid,
+        rest_vertices=rng.normal(size=(V, 3)),
+        rest_joints=rng.normal(size=(J, 3)),
+        parents=np.array([-1, 0, 1, 1]),
+        faces=np.array([[0, 1, 2], [3, 4, 5]]),
+        weights=w / w.sum(1, keepdims=True),
+        poses=rng.normal(0, 0.3, (T, J, 3)),
+        Rh=rng.normal(0, 0.3, (T, 3)),
+        Th=rng.normal(0, 1, (T, 3)),
+        present=rng.uniform(size=T) > 0.2,
+        color=(0.5, 0.2, 0.1),
+    )

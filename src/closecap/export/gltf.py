@@ -28,7 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from closecap.export.rotations import make_quat_continuous, rotvec_to_quat_xyzw
-from closecap.io.atomic import atomic_write_bytes
+from closecap.io.atomic import atomic_writer
 
 _FLOAT, _UINT16, _UINT32 = 5126, 5123, 5125
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
@@ -104,8 +104,11 @@ class _Buffer:
         return len(self.accessors) - 1
 
     def blob(self) -> bytes:
-        data = b"".join(self.chunks)
-        return data + b"\0" * ((-len(data)) % 4)
+        return b"".join(self.pieces())
+
+    def pieces(self) -> list[bytes]:
+        """The binary buffer as its pieces (joined: :meth:`blob`), padded to 4 bytes."""
+        return [*self.chunks, b"\0" * ((-self.size) % 4)]
 
 
 def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -154,6 +157,17 @@ def build_glb(
     rotation at the top node (module docstring); max_influences: skinning weights kept per
     vertex, 4 or 8 (a second JOINTS_1/WEIGHTS_1 set only where a vertex has more than 4).
     """
+    return b"".join(_glb_pieces(people, fps, world_to_gltf, max_influences))
+
+
+def _glb_pieces(
+    people: list[PersonAnimation],
+    fps: float,
+    world_to_gltf: np.ndarray | None,
+    max_influences: int,
+) -> list[bytes]:
+    """The bytes of :func:`build_glb` as pieces (joined, they are the file): a long take's
+    scene is written from them without a second, joined copy in memory."""
     if world_to_gltf is None:
         world_to_gltf = np.eye(3)
     buf = _Buffer()
@@ -275,22 +289,21 @@ def build_glb(
         "accessors": buf.accessors,
         "bufferViews": buf.views,
     }
-    blob = buf.blob()
-    gltf["buffers"] = [{"byteLength": len(blob)}]
+    blob = buf.pieces()
+    size = sum(len(b) for b in blob)
+    gltf["buffers"] = [{"byteLength": size}]
     if channels:
         gltf["animations"] = [{"name": "capture", "samplers": samplers, "channels": channels}]
     js = json.dumps(gltf, separators=(",", ":")).encode()
     js += b" " * ((-len(js)) % 4)
-    total = 12 + 8 + len(js) + 8 + len(blob)
-    return b"".join(
-        [
-            struct.pack("<4sII", b"glTF", 2, total),
-            struct.pack("<I4s", len(js), b"JSON"),
-            js,
-            struct.pack("<I4s", len(blob), b"BIN\0"),
-            blob,
-        ]
-    )
+    total = 12 + 8 + len(js) + 8 + size
+    return [
+        struct.pack("<4sII", b"glTF", 2, total),
+        struct.pack("<I4s", len(js), b"JSON"),
+        js,
+        struct.pack("<I4s", size, b"BIN\0"),
+        *blob,
+    ]
 
 
 def write_scene_glb(
@@ -300,8 +313,11 @@ def write_scene_glb(
     world_to_gltf: np.ndarray | None = None,
     max_influences: int = 8,
 ) -> None:
-    """Write the animated scene atomically to ``path`` (``.glb``); arguments as build_glb."""
-    atomic_write_bytes(path, build_glb(people, fps, world_to_gltf, max_influences))
+    """Write the animated scene atomically to ``path`` (``.glb``); arguments as build_glb.
+    The bytes of :func:`build_glb`, written piece by piece (no joined copy in memory)."""
+    with atomic_writer(path) as fh:
+        for piece in _glb_pieces(people, fps, world_to_gltf, max_influences):
+            fh.write(piece)
 
 
 def read_glb_json(data: bytes) -> tuple[dict, bytes]:

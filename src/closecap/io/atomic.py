@@ -12,7 +12,6 @@ The resume manifest built on these writes is :class:`closecap.pipeline.manifest.
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import os
 import tempfile
@@ -154,13 +153,14 @@ def atomic_write_npz(
     path: str | Path, compressed: bool = True, durable: bool = True, **arrays: np.ndarray
 ) -> Path:
     """Write arrays into a ``.npz`` file atomically (the name is used as given). The same
-    arrays give the same bytes (NumPy dates every zip entry 1980-01-01)."""
-    buf = io.BytesIO()
-    if compressed:
-        np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]  # stubs: **kwds as flags
-    else:
-        np.savez(buf, **arrays)  # type: ignore[arg-type]  # (same)
-    return atomic_write_bytes(path, buf.getvalue(), durable=durable)
+    arrays give the same bytes (NumPy dates every zip entry 1980-01-01). Written straight
+    into the temporary file (no copy of the archive in memory)."""
+    with atomic_writer(path, durable=durable) as fh:
+        if compressed:
+            np.savez_compressed(fh, **arrays)  # type: ignore[arg-type]  # stubs: **kwds as flags
+        else:
+            np.savez(fh, **arrays)  # type: ignore[arg-type]  # (same)
+    return Path(path)
 
 
 def is_inside(path: str | Path, root: str | Path) -> bool:

@@ -20,10 +20,10 @@ from closecap.errors import CloseCapError
 from closecap.eval.quality import run_quality
 from closecap.export import PersonAnimation, write_bvh, write_obj, write_ply
 from closecap.export.c3d import c3d_available, write_c3d
-from closecap.export.gltf import build_glb
+from closecap.export.gltf import build_glb, write_scene_glb
 from closecap.export.rotations import rotation_between
 from closecap.export.trc import trc_rotation, write_trc
-from closecap.io.atomic import atomic_write_bytes, atomic_write_npz
+from closecap.io.atomic import atomic_write_npz
 from closecap.io.frames import open_views
 from closecap.io.progress import OverallProgress
 from closecap.pipeline.config import RunConfig
@@ -134,10 +134,15 @@ def stage_export(
     W = rotation_between(up, np.array([0.0, 1.0, 0.0]))  # world -> glTF / BVH (+Y up)
     anims = _animations(model, people)
     notes: list[str] = []
-    glb = build_glb(anims, fps, W) if anims else b""
+    # The viewer of the report reads the scene from scene.glb (a long take's scene, tens of
+    # MB, is not held in memory); built in memory only when no scene.glb is written.
+    glb: bytes | Path = b""
     if opts.glb and anims:
-        atomic_write_bytes(out / "scene.glb", glb)
+        write_scene_glb(out / "scene.glb", anims, fps, W)
         result.outputs["scene"] = str(out / "scene.glb")
+        glb = out / "scene.glb"
+    elif anims and opts.report:
+        glb = build_glb(anims, fps, W)
     for p, a in zip(people, anims, strict=True):
         if opts.bvh:
             write_bvh(
@@ -405,7 +410,7 @@ def _fps(paths: list[Path] | None, cams: Sequence[Camera]) -> float:
 
 
 def _viewer_scene(
-    glb: bytes,
+    glb: bytes | Path,
     fps: float,
     frames: int,
     cams: Sequence[Camera],

@@ -11,6 +11,8 @@ classic script; ``closecap view OUT`` serves the same files over HTTP.
 from __future__ import annotations
 
 import base64
+import contextlib
+import io
 import json
 import shutil
 from collections.abc import Sequence
@@ -22,7 +24,7 @@ from typing import Protocol
 
 import numpy as np
 
-from closecap.io.atomic import atomic_write_text
+from closecap.io.atomic import atomic_write_text, atomic_writer
 from closecap.viz.svgplot import PALETTE, line_plot
 
 
@@ -43,7 +45,7 @@ class StageTiming(Protocol):
 class ViewerScene:
     """What the 3D viewer shows (all in glTF's +Y-up frame, metres)."""
 
-    glb: bytes
+    glb: bytes | Path  # the scene's GLB, or the file holding it (read piece by piece)
     fps: float
     frames: int
     cameras: list[dict] = field(default_factory=list)  # {"name", "center" (3,), "R" (3, 3)}
@@ -195,6 +197,22 @@ def _worst_section(worst: list[WorstFrame]) -> str:
     )
 
 
+_B64_PIECE = 3 << 20  # bytes of GLB encoded at a time (a multiple of 3: no padding inside)
+
+
+def _write_scene_data(path: Path, glb: bytes | Path, payload: dict) -> None:
+    """``window.CLOSECAP_DATA = {"scene_glb_b64": "...", **payload};``: the JSON of that
+    object, the scene's base64 written a piece at a time (a long take's scene is tens of
+    MB; its base64 and the JSON around it are never held whole)."""
+    with atomic_writer(path) as fh, contextlib.ExitStack() as stack:
+        src = stack.enter_context(open(glb, "rb")) if isinstance(glb, Path) else io.BytesIO(glb)
+        fh.write(b'window.CLOSECAP_DATA = {"scene_glb_b64": "')
+        while piece := src.read(_B64_PIECE):
+            fh.write(base64.b64encode(piece))
+        rest = json.dumps(payload)
+        fh.write(('"' + (", " + rest[1:] if rest != "{}" else "}") + ";\n").encode())
+
+
 def write_report(out_dir: str | Path, data: ReportData) -> Path:
     """Write ``report.html`` (and ``report_files/``) into ``out_dir``; returns the HTML path."""
     out = Path(out_dir)
@@ -214,7 +232,6 @@ def write_report(out_dir: str | Path, data: ReportData) -> Path:
         with resources.as_file(assets / "viewer.bundle.js") as src:
             shutil.copyfile(src, files / "viewer.js")
         payload = {
-            "scene_glb_b64": base64.b64encode(data.viewer.glb).decode(),
             "fps": data.viewer.fps,
             "frames": data.viewer.frames,
             "up": [0, 1, 0],
@@ -226,9 +243,7 @@ def write_report(out_dir: str | Path, data: ReportData) -> Path:
             payload["frame_numbers"] = [int(f) for f in data.viewer.frame_numbers]
         if data.viewer.centre is not None:
             payload["centre"] = list(data.viewer.centre)
-        atomic_write_text(
-            files / "scene_data.js", "window.CLOSECAP_DATA = " + json.dumps(payload) + ";\n"
-        )
+        _write_scene_data(files / "scene_data.js", data.viewer.glb, payload)
         parts.append(
             '<section><h2>3D viewer</h2><div id="viewer"></div>'
             '<div class="controls"><button id="viewer-play">Pause</button> '
