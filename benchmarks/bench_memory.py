@@ -205,7 +205,8 @@ def main() -> None:
         f"`python benchmarks/bench_memory.py {' '.join(sys.argv[1:])}`.",
         "",
         "| run | frames | peak RSS MB | RSS MB track / fit / export | wall s | "
-        f"track ms/frame first / last {args.window} (CPU) | fit ms/frame first / last (CPU) |",
+        f"track ms/frame, first / last {args.window} frames (half a shorter run) (CPU) | "
+        "fit ms/frame, first / last (CPU) |",
         "|---|---:|---:|---|---:|---|---|",
     ]
     for name, n, r in rows:

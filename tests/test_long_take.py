@@ -147,13 +147,13 @@ def test_scene_glb_and_npz_are_streamed_with_the_bytes_of_one_piece(tmp_path):
 
 def _animation(T: int, seed: int, pid: int) -> PersonAnimation:
     rng = np.random.default_rng(seed)
-    J, V = 4, 6
+    J, V = 14, 6  # rotations converted in groups of joints: 3 groups
     w = rng.uniform(0, 1, (V, J))
     return PersonAnimation(
         id=pid,
         rest_vertices=rng.normal(size=(V, 3)),
         rest_joints=rng.normal(size=(J, 3)),
-        parents=np.array([-1, 0, 1, 1]),
+        parents=np.array([-1, *range(J - 1)]),
         faces=np.array([[0, 1, 2], [3, 4, 5]]),
         weights=w / w.sum(1, keepdims=True),
         poses=rng.normal(0, 0.3, (T, J, 3)),

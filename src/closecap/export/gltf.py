@@ -21,8 +21,11 @@ from __future__ import annotations
 
 import json
 import struct
+import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -64,8 +67,12 @@ class PersonAnimation:
 
 
 class _Buffer:
-    def __init__(self) -> None:
+    """The GLB's binary buffer: its pieces in memory, or written as they come to ``spool``
+    (a temporary file: a long take's buffer is tens of MB) and read back by :meth:`pieces`."""
+
+    def __init__(self, spool: BinaryIO | None = None) -> None:
         self.chunks: list[bytes] = []
+        self.spool = spool
         self.size = 0
         self.views: list[dict] = []
         self.accessors: list[dict] = []
@@ -81,14 +88,12 @@ class _Buffer:
         data = np.ascontiguousarray(array).tobytes()
         pad = (-self.size) % 4
         if pad:
-            self.chunks.append(b"\0" * pad)
-            self.size += pad
+            self._put(b"\0" * pad)
         view = {"buffer": 0, "byteOffset": self.size, "byteLength": len(data)}
         if target is not None:
             view["target"] = target
         self.views.append(view)
-        self.chunks.append(data)
-        self.size += len(data)
+        self._put(data)
         count = array.shape[0]
         acc = {
             "bufferView": len(self.views) - 1,
@@ -103,12 +108,30 @@ class _Buffer:
         self.accessors.append(acc)
         return len(self.accessors) - 1
 
+    def _put(self, data: bytes) -> None:
+        if self.spool is not None:
+            self.spool.write(data)
+        else:
+            self.chunks.append(data)
+        self.size += len(data)
+
     def blob(self) -> bytes:
         return b"".join(self.pieces())
 
-    def pieces(self) -> list[bytes]:
+    def pieces(self) -> Iterator[bytes]:
         """The binary buffer as its pieces (joined: :meth:`blob`), padded to 4 bytes."""
-        return [*self.chunks, b"\0" * ((-self.size) % 4)]
+        if self.spool is not None:
+            self.spool.flush()
+            self.spool.seek(0)
+            while piece := self.spool.read(_PIECE):
+                yield piece
+        else:
+            yield from self.chunks
+        yield b"\0" * ((-self.size) % 4)
+
+
+_PIECE = 4 << 20  # bytes of a spooled buffer read back at a time
+_JOINT_GROUP = 6  # joints whose rotations are converted at a time (bounded memory per take)
 
 
 def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -165,12 +188,14 @@ def _glb_pieces(
     fps: float,
     world_to_gltf: np.ndarray | None,
     max_influences: int,
-) -> list[bytes]:
-    """The bytes of :func:`build_glb` as pieces (joined, they are the file): a long take's
-    scene is written from them without a second, joined copy in memory."""
+    spool: BinaryIO | None = None,
+) -> Iterator[bytes]:
+    """The bytes of :func:`build_glb` as pieces (joined, they are the file). spool: a
+    temporary file holding the binary buffer while the JSON is built (a long take's
+    scene is then never in memory whole)."""
     if world_to_gltf is None:
         world_to_gltf = np.eye(3)
-    buf = _Buffer()
+    buf = _Buffer(spool)
     nodes: list[dict] = [
         {"name": "world", "children": [], "rotation": _matrix_to_quat_xyzw(world_to_gltf)}
     ]
@@ -270,9 +295,10 @@ def _glb_pieces(
             Rh = np.concatenate([p.Rh, np.repeat(p.Rh[-1:], pad, 0)]) if pad else p.Rh
             Th = np.concatenate([p.Th, np.repeat(p.Th[-1:], pad, 0)]) if pad else p.Th
             present = np.concatenate([p.present, np.zeros(pad, bool)]) if pad else p.present
-            quats = make_quat_continuous(rotvec_to_quat_xyzw(poses))  # (T, J, 4)
-            for i in range(J):
-                channel(joint_nodes[i], "rotation", quats[:, i])
+            for g in range(0, J, _JOINT_GROUP):  # (T, group, 4): per joint, the same numbers
+                quats = make_quat_continuous(rotvec_to_quat_xyzw(poses[:, g : g + _JOINT_GROUP]))
+                for i in range(g, min(g + _JOINT_GROUP, J)):
+                    channel(joint_nodes[i], "rotation", quats[:, i - g])
             channel(person_node, "rotation", make_quat_continuous(rotvec_to_quat_xyzw(Rh)))
             channel(person_node, "translation", Th)
             scale = np.repeat(present.astype(np.float32)[:, None], 3, 1)
@@ -289,21 +315,18 @@ def _glb_pieces(
         "accessors": buf.accessors,
         "bufferViews": buf.views,
     }
-    blob = buf.pieces()
-    size = sum(len(b) for b in blob)
+    size = buf.size + (-buf.size) % 4
     gltf["buffers"] = [{"byteLength": size}]
     if channels:
         gltf["animations"] = [{"name": "capture", "samplers": samplers, "channels": channels}]
     js = json.dumps(gltf, separators=(",", ":")).encode()
     js += b" " * ((-len(js)) % 4)
     total = 12 + 8 + len(js) + 8 + size
-    return [
-        struct.pack("<4sII", b"glTF", 2, total),
-        struct.pack("<I4s", len(js), b"JSON"),
-        js,
-        struct.pack("<I4s", size, b"BIN\0"),
-        *blob,
-    ]
+    yield struct.pack("<4sII", b"glTF", 2, total)
+    yield struct.pack("<I4s", len(js), b"JSON")
+    yield js
+    yield struct.pack("<I4s", size, b"BIN\0")
+    yield from buf.pieces()
 
 
 def write_scene_glb(
@@ -315,8 +338,10 @@ def write_scene_glb(
 ) -> None:
     """Write the animated scene atomically to ``path`` (``.glb``); arguments as build_glb.
     The bytes of :func:`build_glb`, written piece by piece (no joined copy in memory)."""
-    with atomic_writer(path) as fh:
-        for piece in _glb_pieces(people, fps, world_to_gltf, max_influences):
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_writer(path) as fh, tempfile.TemporaryFile(dir=path.parent) as spool:
+        for piece in _glb_pieces(people, fps, world_to_gltf, max_influences, spool):
             fh.write(piece)
 
 
