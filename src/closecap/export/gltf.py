@@ -21,14 +21,17 @@ from __future__ import annotations
 
 import json
 import struct
+import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from closecap.export.rotations import make_quat_continuous, rotvec_to_quat_xyzw
-from closecap.io.atomic import atomic_write_bytes
+from closecap.io.atomic import atomic_writer
 
 _FLOAT, _UINT16, _UINT32 = 5126, 5123, 5125
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
@@ -64,8 +67,12 @@ class PersonAnimation:
 
 
 class _Buffer:
-    def __init__(self) -> None:
+    """The GLB's binary buffer: its pieces in memory, or written as they come to ``spool``
+    (a temporary file: a long take's buffer is tens of MB) and read back by :meth:`pieces`."""
+
+    def __init__(self, spool: BinaryIO | None = None) -> None:
         self.chunks: list[bytes] = []
+        self.spool = spool
         self.size = 0
         self.views: list[dict] = []
         self.accessors: list[dict] = []
@@ -81,14 +88,12 @@ class _Buffer:
         data = np.ascontiguousarray(array).tobytes()
         pad = (-self.size) % 4
         if pad:
-            self.chunks.append(b"\0" * pad)
-            self.size += pad
+            self._put(b"\0" * pad)
         view = {"buffer": 0, "byteOffset": self.size, "byteLength": len(data)}
         if target is not None:
             view["target"] = target
         self.views.append(view)
-        self.chunks.append(data)
-        self.size += len(data)
+        self._put(data)
         count = array.shape[0]
         acc = {
             "bufferView": len(self.views) - 1,
@@ -103,9 +108,30 @@ class _Buffer:
         self.accessors.append(acc)
         return len(self.accessors) - 1
 
+    def _put(self, data: bytes) -> None:
+        if self.spool is not None:
+            self.spool.write(data)
+        else:
+            self.chunks.append(data)
+        self.size += len(data)
+
     def blob(self) -> bytes:
-        data = b"".join(self.chunks)
-        return data + b"\0" * ((-len(data)) % 4)
+        return b"".join(self.pieces())
+
+    def pieces(self) -> Iterator[bytes]:
+        """The binary buffer as its pieces (joined: :meth:`blob`), padded to 4 bytes."""
+        if self.spool is not None:
+            self.spool.flush()
+            self.spool.seek(0)
+            while piece := self.spool.read(_PIECE):
+                yield piece
+        else:
+            yield from self.chunks
+        yield b"\0" * ((-self.size) % 4)
+
+
+_PIECE = 4 << 20  # bytes of a spooled buffer read back at a time
+_JOINT_GROUP = 6  # joints whose rotations are converted at a time (bounded memory per take)
 
 
 def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -154,9 +180,22 @@ def build_glb(
     rotation at the top node (module docstring); max_influences: skinning weights kept per
     vertex, 4 or 8 (a second JOINTS_1/WEIGHTS_1 set only where a vertex has more than 4).
     """
+    return b"".join(_glb_pieces(people, fps, world_to_gltf, max_influences))
+
+
+def _glb_pieces(
+    people: list[PersonAnimation],
+    fps: float,
+    world_to_gltf: np.ndarray | None,
+    max_influences: int,
+    spool: BinaryIO | None = None,
+) -> Iterator[bytes]:
+    """The bytes of :func:`build_glb` as pieces (joined, they are the file). spool: a
+    temporary file holding the binary buffer while the JSON is built (a long take's
+    scene is then never in memory whole)."""
     if world_to_gltf is None:
         world_to_gltf = np.eye(3)
-    buf = _Buffer()
+    buf = _Buffer(spool)
     nodes: list[dict] = [
         {"name": "world", "children": [], "rotation": _matrix_to_quat_xyzw(world_to_gltf)}
     ]
@@ -256,9 +295,10 @@ def build_glb(
             Rh = np.concatenate([p.Rh, np.repeat(p.Rh[-1:], pad, 0)]) if pad else p.Rh
             Th = np.concatenate([p.Th, np.repeat(p.Th[-1:], pad, 0)]) if pad else p.Th
             present = np.concatenate([p.present, np.zeros(pad, bool)]) if pad else p.present
-            quats = make_quat_continuous(rotvec_to_quat_xyzw(poses))  # (T, J, 4)
-            for i in range(J):
-                channel(joint_nodes[i], "rotation", quats[:, i])
+            for g in range(0, J, _JOINT_GROUP):  # (T, group, 4): per joint, the same numbers
+                quats = make_quat_continuous(rotvec_to_quat_xyzw(poses[:, g : g + _JOINT_GROUP]))
+                for i in range(g, min(g + _JOINT_GROUP, J)):
+                    channel(joint_nodes[i], "rotation", quats[:, i - g])
             channel(person_node, "rotation", make_quat_continuous(rotvec_to_quat_xyzw(Rh)))
             channel(person_node, "translation", Th)
             scale = np.repeat(present.astype(np.float32)[:, None], 3, 1)
@@ -275,22 +315,18 @@ def build_glb(
         "accessors": buf.accessors,
         "bufferViews": buf.views,
     }
-    blob = buf.blob()
-    gltf["buffers"] = [{"byteLength": len(blob)}]
+    size = buf.size + (-buf.size) % 4
+    gltf["buffers"] = [{"byteLength": size}]
     if channels:
         gltf["animations"] = [{"name": "capture", "samplers": samplers, "channels": channels}]
     js = json.dumps(gltf, separators=(",", ":")).encode()
     js += b" " * ((-len(js)) % 4)
-    total = 12 + 8 + len(js) + 8 + len(blob)
-    return b"".join(
-        [
-            struct.pack("<4sII", b"glTF", 2, total),
-            struct.pack("<I4s", len(js), b"JSON"),
-            js,
-            struct.pack("<I4s", len(blob), b"BIN\0"),
-            blob,
-        ]
-    )
+    total = 12 + 8 + len(js) + 8 + size
+    yield struct.pack("<4sII", b"glTF", 2, total)
+    yield struct.pack("<I4s", len(js), b"JSON")
+    yield js
+    yield struct.pack("<I4s", size, b"BIN\0")
+    yield from buf.pieces()
 
 
 def write_scene_glb(
@@ -300,8 +336,13 @@ def write_scene_glb(
     world_to_gltf: np.ndarray | None = None,
     max_influences: int = 8,
 ) -> None:
-    """Write the animated scene atomically to ``path`` (``.glb``); arguments as build_glb."""
-    atomic_write_bytes(path, build_glb(people, fps, world_to_gltf, max_influences))
+    """Write the animated scene atomically to ``path`` (``.glb``); arguments as build_glb.
+    The bytes of :func:`build_glb`, written piece by piece (no joined copy in memory)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_writer(path) as fh, tempfile.TemporaryFile(dir=path.parent) as spool:
+        for piece in _glb_pieces(people, fps, world_to_gltf, max_influences, spool):
+            fh.write(piece)
 
 
 def read_glb_json(data: bytes) -> tuple[dict, bytes]:
