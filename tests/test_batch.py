@@ -6,7 +6,6 @@ few frames) through ``--keypoints``.
 
 from __future__ import annotations
 
-import importlib
 import json
 from pathlib import Path
 
@@ -17,6 +16,7 @@ from closecap import cli
 from closecap.errors import CloseCapError
 from closecap.eval import rigs, synth
 from closecap.eval.toybody import _arrays, toy_body_model
+from closecap.pipeline import distributed
 from closecap.pipeline.batch import read_takes
 
 FRAMES = 12
@@ -163,7 +163,7 @@ colour = "red"
         ("[input]\nvideos = 'v'\n", "unknown table(s) input"),
         ("[defaults.input]\ncalib = 'c'\n", "names no takes"),
         ("[defaults.colour]\nx = 1\n[takes.a]\nvideos='v'\n", "[defaults] holds colour"),
-        ("[takes\n", "not valid TOML"),
+        ("[takes\n", "malformed TOML"),
     ],
 )
 def test_a_broken_batch_file_is_one_line_and_runs_nothing(tmp_path, capsys, text, words):
@@ -176,17 +176,15 @@ def test_a_broken_batch_file_is_one_line_and_runs_nothing(tmp_path, capsys, text
     assert len(err_lines) == 1 and words in err_lines[0]
 
 
-def test_workers_without_the_distributed_runner_is_one_line(scene, tmp_path, capsys, monkeypatch):
-    real = importlib.import_module
+def test_workers_without_ray_is_one_line(scene, tmp_path, capsys, monkeypatch):
+    def no_ray():  # as where the ray extra is not installed
+        raise CloseCapError("--workers and --ray run on Ray, which is not installed", fix="pip")
 
-    def no_distributed(name, *a, **kw):  # as before the Ray runner exists
-        if name == "closecap.pipeline.distributed":
-            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
-        return real(name, *a, **kw)
-
-    monkeypatch.setattr(importlib, "import_module", no_distributed)
+    monkeypatch.setattr(distributed, "import_ray", no_ray)
     takes = _write(scene, DEFAULTS + "\n[takes.a]\nkeypoints = 'scene/keypoints'\nout = 'x'\n")
     assert cli.main(["batch", "--workers", "2", str(takes)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "need the distributed runner" in err[0]
+    assert len(err) == 1 and "not installed" in err[0]
     assert not (scene / "x").exists()
+    assert cli.main(["batch", "--workers", "2", "--ray", "auto", str(takes)]) == 2
+    assert "not both" in capsys.readouterr().err
