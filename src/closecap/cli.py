@@ -26,6 +26,7 @@ COMMAND_MODULES: list[str] = [
     "closecap.commands.detect",
     "closecap.commands.keypoints",
     "closecap.commands.calib",
+    "closecap.commands.sync",
     "closecap.commands.track",
     "closecap.commands.fit",
     "closecap.commands.synth",

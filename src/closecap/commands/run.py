@@ -88,6 +88,12 @@ def register(sub) -> None:
         "videos carry their own)",
     )
     p.add_argument(
+        "--offsets",
+        metavar="FILE|auto",
+        help="time offsets of the views: an offsets.json from 'closecap sync', or auto "
+        "(synchronised from the detections first); default: the views are synchronised",
+    )
+    p.add_argument(
         "--track-mode",
         choices=("geometric", "paper", "temporal", "none"),
         help="association method (default geometric)",
@@ -320,7 +326,16 @@ def build_config(args) -> RunConfig:
         background=getattr(args, "background", None),
         write=bool(getattr(args, "write_masks", False)),
     )
+    offsets = getattr(args, "offsets", None)
+    if offsets is not None and offsets != "auto" and not Path(offsets).is_file():
+        raise InputError("offsets file not found", path=offsets, fix="give a file or auto")
+    if offsets is not None and track.mode == "paper":
+        raise InputError(
+            "--track-mode paper reads the images of a frame: not with --offsets",
+            fix="use the default geometric tracking with --offsets",
+        )
     return RunConfig(
+        offsets=offsets,
         silhouettes=sil,
         out=Path(out),
         calib=Path(calib),

@@ -408,6 +408,7 @@ def render_detections(
     occlusion_scale: float = 0.25,
     camera_index: Sequence[int] | None = None,
     visibility_fn=None,
+    time_shift: Sequence[float] | None = None,
 ) -> SynthDetections:
     """Detector-like 2D of every frame and view (see the module docstring).
 
@@ -415,6 +416,10 @@ def render_detections(
     default 0..V-1). visibility_fn(cam, keypoints (P, K, 3), frame) -> (P, K) codes
     replaces the mesh z-buffer (skeleton-only scenes); without a model and without it,
     every keypoint inside the image is visible.
+    time_shift: per view, frames: frame ``f`` of view ``v`` shows the scene at time
+    ``f - time_shift[v]`` (the ``offsets.json`` convention of ``closecap sync``), its 3D
+    keypoints interpolated linearly between the scene's frames (occlusion from the nearest
+    frame's meshes); an instant outside the scene gives no detections. Default: all 0.
     """
     noise = noise or NoiseConfig()
     cams = scene.cams
@@ -423,11 +428,19 @@ def render_detections(
     vis_all = np.zeros((F, len(cams), P, scene.keypoints3d.shape[2]), np.int8)
     frames, view_ids = [], []
     faces = getattr(scene.model, "faces", None)
+    shifts = np.zeros(len(cams)) if time_shift is None else np.asarray(time_shift, float)
+    if shifts.shape != (len(cams),):
+        raise ValueError(f"time_shift needs one value per view ({len(cams)})")
     for f in range(F):
-        kp = scene.keypoints3d[f]
-        verts = scene.vertices(f) if visibility_fn is None and scene.model is not None else []
+        kp_f = scene.keypoints3d[f]
+        with_mesh = visibility_fn is None and scene.model is not None
+        verts_f = scene.vertices(f) if with_mesh else []
         views, ids_f = [], []
         for v, cam in enumerate(cams):
+            kp, verts = kp_f, verts_f
+            if shifts[v] != 0.0:
+                kp, near = _shifted_keypoints(scene.keypoints3d, f - shifts[v])
+                verts = scene.vertices(near) if with_mesh else []
             if visibility_fn is not None:
                 vis = np.asarray(visibility_fn(cam, kp, f), dtype=np.int8)
             elif verts:
@@ -445,6 +458,19 @@ def render_detections(
         frames.append(FrameDetections(frame=f, views=tuple(views)))
         view_ids.append(tuple(ids_f))
     return SynthDetections(tuple(frames), tuple(view_ids), vis_all)
+
+
+def _shifted_keypoints(kp3d: np.ndarray, t: float) -> tuple[np.ndarray, int]:
+    """3D keypoints (P, K, 3) at fractional frame ``t`` of kp3d (F, P, K, 3), linear in time
+    (NaN outside ``[0, F - 1]``), and the nearest frame (for occlusion)."""
+    F = kp3d.shape[0]
+    near = int(np.clip(round(t), 0, F - 1))
+    if not -1e-9 <= t <= F - 1 + 1e-9:
+        return np.full(kp3d.shape[1:], np.nan), near
+    k0 = int(np.clip(np.floor(t), 0, F - 1))
+    k1 = min(k0 + 1, F - 1)
+    w = float(np.clip(t - k0, 0.0, 1.0))
+    return (1 - w) * kp3d[k0] + w * kp3d[k1], near
 
 
 def subset_detections(dets: SynthDetections, views: Sequence[int]) -> SynthDetections:

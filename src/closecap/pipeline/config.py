@@ -130,6 +130,9 @@ class RunConfig:
     allow_truncate: views of different lengths are cut to the shortest instead of failing.
     cameras: use only these cameras of the calibration (in this order); empty: all.
     fps: frame rate of image and keypoint input (videos carry their own); None: 30.
+    offsets: time offsets of the views: an ``offsets.json`` (``closecap sync``), "auto"
+        (synchronised from the detections first), or None (the views are synchronised).
+    sync_note: the offsets used, for the report (set by the run).
     """
 
     out: Path
@@ -145,6 +148,8 @@ class RunConfig:
     allow_truncate: bool = False
     cameras: tuple[str, ...] = ()
     fps: float | None = None
+    offsets: str | None = None
+    sync_note: str = ""
     detect: DetectOptions = field(default_factory=DetectOptions)
     track: TrackConfig = field(default_factory=TrackConfig)
     fit: FitConfig = field(default_factory=FitConfig)

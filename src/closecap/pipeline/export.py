@@ -248,6 +248,8 @@ def stage_export(
         }
         if chosen:
             summary["people chosen"] = "; ".join(chosen)
+        if cfg.sync_note:
+            summary["sync offsets"] = cfg.sync_note
         quality, mask_images = report_quality(
             cfg, cams, out, model, people, kps, fps, frames, run_masks
         )
