@@ -224,3 +224,28 @@ def test_run_refuses_offsets_of_other_views(tmp_path, scene, detections, capsys)
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "zz" in err
     assert not (tmp_path / "out" / "manifest.json").exists()
+
+
+def test_run_with_auto_offsets_tracks_each_views_frames(tmp_path, scene, detections):
+    from closecap.eval.synth import write_rig
+
+    truth = np.array([0, 4, -3, 6])
+    _write_keypoints(tmp_path / "kp", detections, scene.cams, truth.max() - truth)
+    write_rig(scene.cams, tmp_path / "calib")
+    out = tmp_path / "out"
+    args = ["run", "--keypoints", str(tmp_path / "kp"), "--calib", str(tmp_path / "calib")]
+    assert cli.main(args + ["--offsets", "auto", "--out", str(out), "--until", "track"]) == 0
+    doc = json.loads((out / "offsets.json").read_text())
+    found = np.array([doc["offsets"][c.name] for c in scene.cams])
+    np.testing.assert_array_equal(np.round(found), truth)
+    meta = json.loads((out / "manifest.json").read_text())["meta"]
+    assert meta["track"]["sync"] == doc
+    # frames every view has, in the reference's numbering: 80 - 6 frames of cam01 ...
+    assert (out / "tracks").is_dir() and any((out / "tracks").iterdir())
+
+
+def test_synth_time_shift_needs_one_value_per_view(tmp_path, capsys):
+    args = ["synth", "--model", "toy", "--rig", "ring", "--views", "3", "--frames", "4"]
+    assert cli.main(args + ["--time-shift", "0,1", "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--time-shift" in err

@@ -28,6 +28,7 @@ cost has a clear minimum raises :class:`SyncError` (too little motion).
 from __future__ import annotations
 
 import logging
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -218,8 +219,9 @@ def _motion(xy: np.ndarray, conf: np.ndarray) -> float:
     ok = (conf[1:] > MIN_CONF) & (conf[:-1] > MIN_CONF)
     d = np.linalg.norm(xy[1:] - xy[:-1], axis=-1)
     size = np.ptp(np.where(conf[..., None] > MIN_CONF, xy, np.nan), axis=2)
-    with np.errstate(all="ignore"):
-        size = np.nanmax(np.nan_to_num(size, nan=0.0), -1)[:-1]  # (F - 1, P)
+    size = np.nan_to_num(size, nan=0.0).max(-1)[:-1]  # (F - 1, P)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: no shared keypoint
         step = np.nanmedian(np.where(ok, d, np.nan), -1) / np.maximum(size, 1.0)
     step = step[np.isfinite(step) & (ok.sum(-1) >= MIN_KEYPOINTS)]
     return float(np.percentile(step, 90)) if step.size else 0.0

@@ -11,7 +11,9 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
+import math
 from pathlib import Path
 
 import cv2
@@ -87,6 +89,12 @@ def register(subparsers) -> None:
         "--images",
         action="store_true",
         help="also render textured images/<cam>/<frame:06d>.jpg (model scenes)",
+    )
+    p.add_argument(
+        "--time-shift",
+        metavar="F0,F1,...",
+        help="per view, frames (sub-frame allowed): frame k of view v shows the scene at "
+        "k - F_v (the offsets.json convention of closecap sync); default all 0",
     )
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.set_defaults(func=run)
@@ -178,18 +186,37 @@ def _build_scene(args, views: int, frames: int):
     return sc.with_cams(sel), [full.index(c) for c in sel], model
 
 
+def _time_shift(text: str | None, views: int) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        vals = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        vals = []
+    if len(vals) != views or not all(math.isfinite(v) for v in vals):
+        raise InputError(
+            f"--time-shift needs {views} numbers (one per view), got {text!r}",
+            fix="e.g. --time-shift " + ",".join(["0"] + ["0.5"] * (views - 1)),
+        )
+    return vals
+
+
 def run(args) -> int:
     scene, cam_idx, model = build_scene(args, args.views, args.frames)
     vis_fn = None
     if args.scene == "panoptic":
         vis_fn = panoptic_visibility
+    shift = _time_shift(getattr(args, "time_shift", None), len(scene.cams))
     dets = synth.render_detections(
         scene,
         NoiseConfig.preset(args.noise),
         seed=args.seed,
         camera_index=cam_idx,
         visibility_fn=vis_fn,
+        time_shift=shift,
     )
+    if shift is not None:
+        scene = dataclasses.replace(scene, meta={**scene.meta, "time_shift": list(shift)})
     markers = model_marker_vertices(model) if model is not None else None
     if args.images and model is None:
         raise InputError("--images needs a body-model scene", fix="drop --images")

@@ -28,8 +28,6 @@ import numpy as np
 from closecap import detect as detect_pkg  # detector chosen at call time (tests swap it)
 from closecap.body import load_body_model
 from closecap.calib import read_calibration
-from closecap.calib.sync import synchronise
-from closecap.detect.runner import frame_path
 from closecap.errors import CloseCapError, InputError
 from closecap.fit.outputs import write_fit_frame
 from closecap.fit.sequence import SequenceFitter
@@ -41,7 +39,6 @@ from closecap.io.atomic import (
 from closecap.io.frames import open_views
 from closecap.io.jsonfile import json_ready
 from closecap.io.keypoints import read_keypoints_dir
-from closecap.io.openpose import read_openpose_frame
 from closecap.io.progress import OverallProgress, progress_bar
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.export import _fps, stage_export
@@ -60,12 +57,9 @@ from closecap.pipeline.outdir import OutputLock, remove_stale
 from closecap.pipeline.sync import (
     RunSync,
     SyncedDetections,
-    keypoint_views,
-    motion_of,
-    read_offsets,
-    run_sync_of,
+    stage_detect_views,
+    synced_run,
     view_frames_needed,
-    write_offsets,
 )
 from closecap.pipeline.timing import StageTime
 from closecap.pipeline.why import no_people_reason
@@ -276,91 +270,6 @@ def stage_detect(
     )
     done = max((v.written for v in summary.views), default=0)
     return StageTime("detect", time.perf_counter() - t0, done)
-
-
-def stage_detect_views(
-    cfg: RunConfig, cams: Sequence[Camera], out: Path, wanted: Sequence[Sequence[int] | None]
-) -> StageTime:
-    """Detection of a synchronised run: each view alone, on its own frames ``wanted[v]``
-    (None: all of them)."""
-    names = [c.name for c in cams]
-    paths = view_paths(cfg, names)
-    if paths is None:
-        raise InputError("the detect stage needs images", fix="give --videos or --images")
-    detector = detect_pkg.create_detector(
-        cfg.detect.backend,
-        cfg.detect.weights,
-        detect_pkg.DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side),
-        precision=cfg.detect.precision,
-    )
-    t0 = time.perf_counter()
-    done = 0
-    for name, path, frames in zip(names, paths, wanted, strict=True):
-        summary = detect_pkg.detect_views(
-            [path], detector, out / "keypoints2d", names=[name], progress=False, frames=frames
-        )
-        done += max((v.written for v in summary.views), default=0)
-    return StageTime("detect", time.perf_counter() - t0, done)
-
-
-def _view_counts(paths: Sequence[Path], names: Sequence[str]) -> tuple[list[int], list[float]]:
-    """Frames and frame rate of each view alone."""
-    counts, fps = [], []
-    for path, name in zip(paths, names, strict=True):
-        with open_views([path], [name]) as r:
-            counts.append(r.num_frames)
-            fps.append(float(r.fps or 30.0))
-    return counts, fps
-
-
-def _synced_run(
-    cfg: RunConfig, cams, out: Path, paths, stages
-) -> tuple[RunSync, SyncedDetections, float]:
-    """The run's offsets (read, or found from the detections for ``auto``: detection runs
-    first on every frame of every view), its detection source by run frame, and the time
-    the detection took (s)."""
-    names = [c.name for c in cams]
-    detected = 0.0
-    if cfg.keypoints is not None:
-        kp_names, per_view = keypoint_views(cfg.keypoints, names)
-        by = dict(zip(kp_names, per_view, strict=True))
-        per_view = [by[n] for n in names]
-        counts = [len(v) for v in per_view]
-        fps = [float(cfg.fps or 30.0)] * len(names)
-        if paths is not None:
-            counts_v, fps = _view_counts(paths, names)
-
-        def frame_of(v: int, k: int):
-            return per_view[v][k] if 0 <= k < len(per_view[v]) else ()
-    else:
-        assert paths is not None  # videos or images
-        counts, fps = _view_counts(paths, names)
-        if cfg.fps is not None and cfg.images:
-            fps = [float(cfg.fps)] * len(names)
-        folder = out / "keypoints2d"
-
-        def frame_of(v: int, k: int):
-            path = frame_path(folder, names[v], int(k))
-            return read_openpose_frame(path) if path.is_file() else ()
-
-    if cfg.offsets == "auto":
-        if cfg.keypoints is None and "detect" in stages:
-            detected = stage_detect_views(cfg, cams, out, [None] * len(names)).seconds
-        views = [
-            motion_of(n, [frame_of(v, k) for k in range(counts[v])], fps[v])
-            for v, n in enumerate(names)
-        ]
-        res = synchronise(views, cams)
-        doc = res.as_json()
-        ref, offsets = doc["reference"], doc["offsets"]
-        write_offsets(out / "offsets.json", doc)
-        where = out / "offsets.json"
-    else:
-        assert cfg.offsets is not None
-        ref, offsets = read_offsets(cfg.offsets, names)
-        where = Path(cfg.offsets)
-    sync = run_sync_of(names, ref, offsets, fps, counts, where)
-    return sync, SyncedDetections(sync, frame_of), detected
 
 
 def _images(cfg: RunConfig, names: list[str], frames: range) -> Iterator[list[np.ndarray]] | None:
@@ -586,7 +495,7 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
     if cfg.offsets is not None:
         out.mkdir(parents=True, exist_ok=True)
         with OutputLock(out, "run"):
-            synced = _synced_run(cfg, cams, out, paths, stages)
+            synced = synced_run(cfg, cams, out, paths, stages)
         sync, source, _ = synced
         frames = _frame_range(cfg, sync.frames().stop, cfg.offsets)
         frames = range(max(frames.start, sync.frames().start), frames.stop)

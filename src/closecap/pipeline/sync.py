@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,10 +24,18 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from closecap.calib.sync import ViewMotion
+from closecap import detect as detect_pkg  # detector chosen at call time (tests swap it)
+from closecap.calib.sync import ViewMotion, synchronise
+from closecap.cameras import Camera
+from closecap.detect.runner import frame_path
 from closecap.errors import InputError
 from closecap.io.atomic import atomic_write_json
+from closecap.io.frames import open_views
 from closecap.io.keypoints import read_keypoints_dir
+from closecap.io.openpose import read_openpose_frame
+from closecap.pipeline.config import RunConfig
+from closecap.pipeline.inputs import view_paths
+from closecap.pipeline.timing import StageTime
 from closecap.types import FrameDetections, Person2D
 
 MAX_OFFSETS_BYTES = 1 << 20
@@ -257,3 +266,89 @@ def run_sync_of(
             fix="check the offsets (closecap sync) and that the videos overlap in time",
         )
     return sync
+
+
+# ---- the run's detections ------------------------------------------------------------------
+def stage_detect_views(
+    cfg: RunConfig, cams: Sequence[Camera], out: Path, wanted: Sequence[Sequence[int] | None]
+) -> StageTime:
+    """Detection of a synchronised run: each view alone, on its own frames ``wanted[v]``
+    (None: all of them)."""
+    names = [c.name for c in cams]
+    paths = view_paths(cfg, names)
+    if paths is None:
+        raise InputError("the detect stage needs images", fix="give --videos or --images")
+    detector = detect_pkg.create_detector(
+        cfg.detect.backend,
+        cfg.detect.weights,
+        detect_pkg.DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side),
+        precision=cfg.detect.precision,
+    )
+    t0 = time.perf_counter()
+    done = 0
+    for name, path, frames in zip(names, paths, wanted, strict=True):
+        summary = detect_pkg.detect_views(
+            [path], detector, out / "keypoints2d", names=[name], progress=False, frames=frames
+        )
+        done += max((v.written for v in summary.views), default=0)
+    return StageTime("detect", time.perf_counter() - t0, done)
+
+
+def _view_counts(paths: Sequence[Path], names: Sequence[str]) -> tuple[list[int], list[float]]:
+    """Frames and frame rate of each view alone."""
+    counts, fps = [], []
+    for path, name in zip(paths, names, strict=True):
+        with open_views([path], [name]) as r:
+            counts.append(r.num_frames)
+            fps.append(float(r.fps or 30.0))
+    return counts, fps
+
+
+def synced_run(
+    cfg: RunConfig, cams, out: Path, paths, stages
+) -> tuple[RunSync, SyncedDetections, float]:
+    """The run's offsets (read, or found from the detections for ``auto``: detection runs
+    first on every frame of every view), its detection source by run frame, and the time
+    the detection took (s)."""
+    names = [c.name for c in cams]
+    detected = 0.0
+    if cfg.keypoints is not None:
+        kp_names, per_view = keypoint_views(cfg.keypoints, names)
+        by = dict(zip(kp_names, per_view, strict=True))
+        per_view = [by[n] for n in names]
+        counts = [len(v) for v in per_view]
+        fps = [float(cfg.fps or 30.0)] * len(names)
+        if paths is not None:
+            _, fps = _view_counts(paths, names)  # the videos give the frame rates
+
+        def frame_of(v: int, k: int):
+            return per_view[v][k] if 0 <= k < len(per_view[v]) else ()
+    else:
+        assert paths is not None  # videos or images
+        counts, fps = _view_counts(paths, names)
+        if cfg.fps is not None and cfg.images:
+            fps = [float(cfg.fps)] * len(names)
+        folder = out / "keypoints2d"
+
+        def frame_of(v: int, k: int):
+            path = frame_path(folder, names[v], int(k))
+            return read_openpose_frame(path) if path.is_file() else ()
+
+    if cfg.offsets == "auto":
+        if cfg.keypoints is None and "detect" in stages:
+            detected = stage_detect_views(cfg, cams, out, [None] * len(names)).seconds
+        views = [
+            motion_of(n, [frame_of(v, k) for k in range(counts[v])], fps[v])
+            for v, n in enumerate(names)
+        ]
+        res = synchronise(views, cams)
+        doc = res.as_json()
+        ref, offsets = doc["reference"], doc["offsets"]
+        write_offsets(out / "offsets.json", doc)
+        where = out / "offsets.json"
+    else:
+        assert cfg.offsets is not None
+        ref, offsets = read_offsets(cfg.offsets, names)
+        where = Path(cfg.offsets)
+    sync = run_sync_of(names, ref, offsets, fps, counts, where)
+    return sync, SyncedDetections(sync, frame_of), detected
