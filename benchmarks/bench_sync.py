@@ -6,7 +6,7 @@
    with Calib.qca.txt (epipolar method) and without (keypoint speeds); a trial is exact when
    every offset rounds to the truth. CPU and wall time per synchronisation.
 2. Synthetic procedural pair (toy body, 4-camera ring, detector-like noise, 90 frames at
-   30 fps) rendered with sub-frame time shifts (``render_detections(time_shift=...)``):
+   30 fps, no occlusion) rendered with sub-frame time shifts (``render_detections(time_shift=...)``):
    the largest error of the recovered offsets.
 
     python benchmarks/bench_sync.py --keypoints DIR [--trials 20] [--write]
@@ -27,6 +27,7 @@ from _machine import cpu_name  # benchmarks/_machine.py
 from closecap.calib import read_calibration
 from closecap.calib.sync import ViewMotion, synchronise
 from closecap.eval import rigs
+from closecap.eval.occlusion import keypoint_visibility
 from closecap.eval.synth import procedural_scene, render_detections
 from closecap.eval.toybody import load_model
 from closecap.pipeline.sync import keypoint_views, motion_of
@@ -69,6 +70,11 @@ def demo_trials(keypoints: Path, trials: int, seed: int) -> list[str]:
     return lines
 
 
+def _no_occlusion(cam, kp, f):
+    """Visibility without the mesh z-buffer (in-image keypoints visible; faster)."""
+    return keypoint_visibility(cam, kp, np.full((0, 1, 1), np.inf))
+
+
 def synthetic(seed: int) -> list[str]:
     model = load_model("toy")
     sc = procedural_scene(model, rigs.ring_rig(4), frames=90, seed=1)
@@ -76,7 +82,7 @@ def synthetic(seed: int) -> list[str]:
     errs = []
     for _ in range(3):
         shift = np.r_[0.0, rng.uniform(-3, 3, 3)]
-        dets = render_detections(sc, seed=2, time_shift=shift)
+        dets = render_detections(sc, seed=2, time_shift=shift, visibility_fn=_no_occlusion)
         views = []
         for v, c in enumerate(sc.cams):
             per = [fr.views[v] for fr in dets.frames]

@@ -296,7 +296,8 @@ def _epipolar_cost(Fm, xa, ca, xb, cb, tau) -> tuple[float, int]:
     d = 0.5 * num * (1.0 / na[:, :, None] + 1.0 / nb[:, None])
     m = ok_a[:, :, None] & ok_b[:, None]
     cnt = m.sum(-1)
-    mean = np.where(m, np.minimum(d, tau), 0.0).sum(-1) / np.maximum(cnt, 1)
+    wgt = np.where(m, ca[:, :, None] * cb[:, None], 0.0)  # confidence weights
+    mean = (wgt * np.minimum(d, tau)).sum(-1) / np.maximum(wgt.sum(-1), 1e-12)
     pair = np.where(cnt >= MIN_KEYPOINTS, mean, tau)  # (M, Pa, Pb)
     best = pair.min(-1) if pair.shape[-1] else np.full(people.shape, tau)
     return float(best[people].mean()), int(people.any(-1).sum())
