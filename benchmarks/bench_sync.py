@@ -6,8 +6,8 @@
    with Calib.qca.txt (epipolar method) and without (keypoint speeds); a trial is exact when
    every offset rounds to the truth. CPU and wall time per synchronisation.
 2. Synthetic procedural pair (toy body, 4-camera ring, detector-like noise, 90 frames at
-   30 fps, no occlusion) rendered with sub-frame time shifts (``render_detections(time_shift=...)``):
-   the largest error of the recovered offsets.
+   30 fps, no occlusion) rendered with sub-frame time shifts
+   (``render_detections(time_shift=...)``): the largest error of the recovered offsets.
 
     python benchmarks/bench_sync.py --keypoints DIR [--trials 20] [--write]
 """
