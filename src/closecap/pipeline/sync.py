@@ -10,6 +10,11 @@ detections are used as they are; between two frames the 2D keypoints are interpo
 linearly in time, people of the two frames paired one-to-one by their keypoints (a person
 without a partner is taken from the nearer frame when that is its frame). The run covers
 the frames every view has.
+
+``--offsets auto`` synchronises to whole frames: on real detections the sub-frame estimate
+errs by about as much as rounding does (a few tenths of a frame on the Pose2Sim demo,
+BENCHMARKS.md), and whole frames keep every view's own detections as they are. Sub-frame
+offsets from ``closecap sync`` (a file) are applied as given.
 """
 
 from __future__ import annotations
@@ -341,7 +346,7 @@ def synced_run(
             motion_of(n, [frame_of(v, k) for k in range(counts[v])], fps[v])
             for v, n in enumerate(names)
         ]
-        res = synchronise(views, cams)
+        res = synchronise(views, cams, subframe=False)  # whole frames: see the module docstring
         doc = res.as_json()
         ref, offsets = doc["reference"], doc["offsets"]
         write_offsets(out / "offsets.json", doc)
