@@ -249,3 +249,47 @@ def test_synth_time_shift_needs_one_value_per_view(tmp_path, capsys):
     assert cli.main(args + ["--time-shift", "0,1", "--out", str(tmp_path / "s")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "--time-shift" in err
+
+
+class _FrameCodedDetector:
+    """Returns the synthetic people of the frame whose index is coded in the image."""
+
+    name = "fake"
+
+    def __init__(self, people):
+        self.people = people  # view -> frame -> people
+
+    def detect(self, image):
+        view = int(round(image[0, 0, 1] / 40.0))
+        k = int(round(image[0, 0, 2] / 3.0))
+        return list(self.people[view][k])
+
+
+def test_sync_command_from_videos(tmp_path, scene, detections, monkeypatch):
+    import cv2
+
+    from closecap import detect as detect_pkg
+    from closecap.eval.synth import write_rig
+
+    truth = np.array([0, 3, -2, 5])
+    crop = truth.max() - truth
+    people = []
+    for v, cam in enumerate(scene.cams):
+        frames = [fr.views[v] for fr in detections.frames][crop[v] :]
+        people.append(frames)
+        (tmp_path / "videos").mkdir(exist_ok=True)
+        path = tmp_path / "videos" / f"{cam.name}.avi"
+        w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (64, 48))
+        for k in range(len(frames)):
+            img = np.zeros((48, 64, 3), np.uint8)
+            img[..., 1] = 40 * v
+            img[..., 2] = 3 * k
+            w.write(img)
+        w.release()
+    monkeypatch.setattr(detect_pkg, "create_detector", lambda *a, **k: _FrameCodedDetector(people))
+    write_rig(scene.cams, tmp_path / "calib")
+    out = tmp_path / "offsets.json"
+    args = ["sync", "--videos", str(tmp_path / "videos"), "--calib", str(tmp_path / "calib")]
+    assert cli.main(args + ["--out", str(out), "--whole-frames"]) == 0
+    doc = json.loads(out.read_text())
+    assert [doc["offsets"][c.name] for c in scene.cams] == truth.tolist()
