@@ -489,7 +489,7 @@ def synchronise(
     view with offset 0. max_offset: largest |offset| searched, in frames of the reference
     (default: anything leaving ``min_overlap`` common frames). subframe: refine to a
     fraction of a frame (else whole frames). min_overlap: frames two views must share at
-    an offset (default a quarter of the shorter view, at least 10).
+    an offset (default a third of the shorter view, at least 10).
 
     Raises SyncError when a view has too few frames or too little motion.
     """
@@ -537,7 +537,7 @@ def synchronise(
         for j in range(i + 1, V):
             Fm = fundamental_matrix(cams[i], cams[j]) if cams is not None else None
             Fi, Fj = views[i].num_frames, views[j].num_frames
-            ov = min_overlap or max(10, min(Fi, Fj) // 4)
+            ov = min_overlap or max(10, min(Fi, Fj) // 3)
             pr = _Pair(views, data, i, j, method, Fm, tau, ov)
             lo, hi = -(Fi - 1) * pr.rho + ov - 1, Fj - ov
             if max_offset is not None:

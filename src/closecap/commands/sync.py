@@ -61,7 +61,7 @@ def register(sub) -> None:
         type=float,
         metavar="FRAMES",
         help="largest offset searched, in frames of the reference (default: any leaving a "
-        "quarter of the frames in common)",
+        "third of the frames in common)",
     )
     p.add_argument("--whole-frames", action="store_true", help="whole-frame offsets only")
     p.add_argument(
