@@ -94,6 +94,12 @@ def register(sub) -> None:
         "videos carry their own)",
     )
     p.add_argument(
+        "--offsets",
+        metavar="FILE|auto",
+        help="time offsets of the views: an offsets.json from 'closecap sync', or auto "
+        "(synchronised from the detections first); default: the views are synchronised",
+    )
+    p.add_argument(
         "--track-mode",
         choices=("geometric", "paper", "temporal", "none"),
         help="association method (default geometric)",
@@ -364,7 +370,16 @@ def build_config(args, doc: dict | None = None, where: Path | None = None) -> Ru
         background=getattr(args, "background", None),
         write=bool(getattr(args, "write_masks", False)),
     )
+    offsets = getattr(args, "offsets", None)
+    if offsets is not None and offsets != "auto" and not Path(offsets).is_file():
+        raise InputError("offsets file not found", path=offsets, fix="give a file or auto")
+    if offsets is not None and track.mode == "paper":
+        raise InputError(
+            "--track-mode paper reads the images of a frame: not with --offsets",
+            fix="use the default geometric tracking with --offsets",
+        )
     return RunConfig(
+        offsets=offsets,
         silhouettes=sil,
         out=Path(out),
         calib=Path(calib),
@@ -421,6 +436,12 @@ def main(args) -> int:
         )
     if workers is not None and workers < 1:
         raise InputError(f"--workers must be 1 or more, got {workers}", fix="e.g. --workers 2")
+    if (workers is not None or address) and cfg.offsets is not None:
+        raise InputError(
+            "--offsets runs in one process only (the chunks of a distributed run are not "
+            "shifted per view)",
+            fix="leave out --workers/--ray, or synchronise the videos first (closecap sync)",
+        )
     if workers is not None or address:
         result = run_distributed(
             cfg, workers, address, args.chunk_frames, args.chunk_overlap, progress

@@ -55,6 +55,13 @@ from closecap.pipeline.job import check_job, job_meta
 from closecap.pipeline.manifest import Manifest
 from closecap.pipeline.masks import RunMasks, fit_masks
 from closecap.pipeline.outdir import OutputLock, remove_stale
+from closecap.pipeline.sync import (
+    RunSync,
+    SyncedDetections,
+    stage_detect_views,
+    synced_run,
+    view_frames_needed,
+)
 from closecap.pipeline.timing import StageTime
 from closecap.pipeline.why import no_people_reason
 from closecap.track import track_sequence
@@ -446,13 +453,42 @@ def run_pipeline(cfg: RunConfig, progress: bool = True, engine: Engine | None = 
     numbers = None
     if paths is not None:
         # Every view checked (readable, same length, image size) before any work is done.
-        allow = cfg.allow_truncate or cfg.keypoints is not None
+        allow = cfg.allow_truncate or cfg.keypoints is not None or cfg.offsets is not None
         with open_views(paths, names, allow_truncate=allow) as reader:
             cams = fit_cameras_to_images(cams, reader.sizes, reader.paths)
             num_frames = reader.num_frames
         numbers = image_numbers(paths[0]) if cfg.images else None
-    source: KeypointSource | DetectedFrames
-    if cfg.keypoints is not None:
+    source: KeypointSource | DetectedFrames | SyncedDetections
+    sync: RunSync | None = None
+    synced = None
+    if cfg.offsets is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        with OutputLock(out, "run"):
+            synced = synced_run(cfg, cams, out, paths, stages)
+        sync, source, _ = synced
+        frames = _frame_range(cfg, sync.frames().stop, cfg.offsets)
+        frames = range(max(frames.start, sync.frames().start), frames.stop)
+        if len(frames) == 0:
+            raise InputError(
+                f"--frames is outside the frames every view has ({sync.frames().start}:"
+                f"{sync.frames().stop})",
+                path=cfg.offsets,
+                fix="give --frames within them",
+            )
+        cfg = dataclasses.replace(
+            cfg,
+            sync_note=sync.text(),
+            export=dataclasses.replace(cfg.export, overlays="none"),
+            silhouettes=dataclasses.replace(cfg.silhouettes, mode="off"),
+        )
+        log.info(
+            "sync offsets %s; frames %d..%d (reference numbering); overlays and silhouettes "
+            "are off (they would show each view's own frames)",
+            sync.text(),
+            frames.start,
+            frames.stop - 1,
+        )
+    elif cfg.keypoints is not None:
         try:
             source = read_keypoints_dir(cfg.keypoints, names, allow_uneven=cfg.allow_truncate)
         except InputError as err:
@@ -486,6 +522,8 @@ def run_pipeline(cfg: RunConfig, progress: bool = True, engine: Engine | None = 
     with OutputLock(out, "run"), contextlib.closing(RunMasks(cfg, cams)) as run_masks:
         manifest = Manifest(out / "manifest.json")
         meta = job_meta(cfg, frames.start)
+        if sync is not None:
+            meta["track"]["sync"] = sync.as_json()
         for s in check_job(manifest.meta, meta, stages, cfg.redo, out / "manifest.json"):
             manifest.reset(s)
             if s == "fit":
@@ -524,7 +562,14 @@ def run_pipeline(cfg: RunConfig, progress: bool = True, engine: Engine | None = 
             total = len(source)
             job = StagesJob(cfg, cams, out, stages, frames, total, starts, manifest, model)
             result.timings += engine(job)
-        if "detect" in stages and cfg.keypoints is None and engine is None:
+        detect_here = "detect" in stages and cfg.keypoints is None and engine is None
+        if detect_here and sync is not None:
+            assert isinstance(source, SyncedDetections)
+            wanted = view_frames_needed(sync, frames)
+            t = stage_detect_views(cfg, cams, out, wanted)
+            before = synced[2] if synced is not None else 0.0  # auto: detection of all frames
+            result.timings.append(StageTime("detect", t.seconds + before, t.frames))
+        elif detect_here:
             log.info("detect: frames %d..%d of %d views", frames.start, frames.stop - 1, len(cams))
             result.timings.append(stage_detect(cfg, cams, out, bar))
         if "track" in stages and engine is None:
