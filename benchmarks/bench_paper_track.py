@@ -36,12 +36,16 @@ from pathlib import Path
 import numpy as np
 from _machine import cpu_name  # benchmarks/_machine.py
 
+from closecap.body import load_body_model
 from closecap.calib import read_calibration
+from closecap.fit import FitConfig, fit_sequence
 from closecap.io import find_view_paths, open_views, read_keypoints_dir
+from closecap.keypoints import COCO23_NAMES
 from closecap.track import TrackConfig, matching, track_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / ".." / "shared" / "data" / "pose2sim" / "Demo_MultiPerson"
+DEMO_FPS = 60.0
 
 
 class TimedImages:
@@ -120,13 +124,55 @@ def mean_distance(a, b, mapping: dict[int, int]) -> float:
     return 1000.0 * float(np.mean(d)) if d else float("nan")
 
 
-def fitted_keypoints(tracks, cams, mode: str):
-    from closecap.body import load_body_model
-    from closecap.fit import FitConfig, fit_sequence
+def joint_distances(a, b, mapping: dict[int, int]) -> np.ndarray:
+    """(person-frames, K) distances (mm) between the keypoints of mapped people (NaN where
+    either is missing); a, b: per frame id -> (K, 3+)."""
+    rows = []
+    for fa, fb in zip(a, b, strict=True):
+        for pid, ref in mapping.items():
+            if pid in fa and ref in fb:
+                x, y = np.asarray(fa[pid], float), np.asarray(fb[ref], float)
+                e = np.linalg.norm(x[:, :3] - y[:, :3], axis=-1)
+                rows.append(np.where(np.isfinite(e), e, np.nan))
+    return 1000.0 * np.array(rows) if rows else np.zeros((0, len(COCO23_NAMES)))
 
+
+def observed_joints(dets) -> np.ndarray:
+    """(K,) bool: the keypoints the detector gives (confidence > 0 somewhere); YOLO-pose's
+    COCO17 layout leaves the 6 foot points of COCO23 at 0."""
+    seen = np.zeros(len(COCO23_NAMES), bool)
+    for fd in dets:
+        for view in fd.views:
+            for p in view:
+                seen |= np.asarray(p.keypoints)[:, 2] > 0
+    return seen
+
+
+def split_line(name: str, d: np.ndarray, seen: np.ndarray) -> str:
+    """One summary line: mean over all keypoints, the observed ones and the others."""
+    un = f", unobserved {np.nanmean(d[:, ~seen]):.1f}" if (~seen).any() else ""
+    return (
+        f"- {name}: all {len(seen)} keypoints {np.nanmean(d):.1f} mm, the {seen.sum()} the "
+        f"detector observes {np.nanmean(d[:, seen]):.1f} mm{un}"
+    )
+
+
+def joint_table(rows: list[tuple[str, np.ndarray]]) -> list[str]:
+    """Per-keypoint mean distances (mm), one row per comparison."""
+    head = "| keypoint | " + " | ".join(n for n, _ in rows) + " |"
+    out = [head, "|---|" + "---|" * len(rows)]
+    for k, name in enumerate(COCO23_NAMES):
+        cells = " | ".join(f"{np.nanmean(d[:, k]):.0f}" for _, d in rows)
+        out.append(f"| {name} | {cells} |")
+    return out
+
+
+def fitted_keypoints(tracks, cams, mode: str, **overrides):
+    """Per frame id -> (K, 3) body-model keypoints of ``FitConfig.for_mode(mode, **overrides)``."""
     model = load_body_model("default")
     out = []
-    for fb in fit_sequence(tracks, cams, model, FitConfig.for_mode(mode)):
+    config = FitConfig.for_mode(mode, **overrides)
+    for fb in fit_sequence(tracks, cams, model, config, fps=DEMO_FPS):
         kd = {}
         if fb.people:
             o = model.forward(
@@ -172,16 +218,28 @@ def bench_tracking(dets_dir: Path, frames: int, fit: bool, config: TrackConfig) 
         kp_paper = fitted_keypoints(tracks, cams, "paper")
         kp_def = fitted_keypoints(ref, cams, "default")
         kp_ref_paper = fitted_keypoints(ref, cams, "paper")
+        kp_def_gmm = fitted_keypoints(ref, cams, "default", pose_prior="auto")
         same = {p: p for p in mapping.values()}
+        seen = observed_joints(dets)
+        d_all = joint_distances(kp_paper, kp_def, mapping)
+        d_track = joint_distances(kp_paper, kp_ref_paper, mapping)
+        d_fit = joint_distances(kp_ref_paper, kp_def, same)
+        d_prior = joint_distances(kp_def_gmm, kp_def, same)
         lines += [
-            f"mean 3D distance of the fitted body keypoints (fits took "
-            f"{time.process_time() - t0:.0f} s):",
-            f"- paper track + paper fit vs default track + default fit: "
-            f"{mean_distance(kp_paper, kp_def, mapping):.1f} mm",
-            f"- paper track + paper fit vs default track + paper fit (the tracker's share): "
-            f"{mean_distance(kp_paper, kp_ref_paper, mapping):.1f} mm",
-            f"- default track + paper fit vs default track + default fit (the fit mode's "
-            f"share): {mean_distance(kp_ref_paper, kp_def, same):.1f} mm",
+            "",
+            f"distance of the fitted body keypoints (fits took {time.process_time() - t0:.0f} s):",
+            split_line("paper track + paper fit vs default track + default fit", d_all, seen),
+            split_line("paper track + paper fit vs default track + paper fit", d_track, seen),
+            split_line("default track + paper fit vs default track + default fit", d_fit, seen),
+            split_line("default fit with the paper's GMM pose prior vs default fit", d_prior, seen),
+            "",
+            *joint_table(
+                [
+                    ("paper+paper vs default+default", d_all),
+                    ("paper vs default track (paper fit)", d_track),
+                    ("default fit + GMM prior vs default fit", d_prior),
+                ]
+            ),
         ]
     return lines
 

@@ -201,3 +201,32 @@ def test_carried_pose_keeps_label_with_penalised_confidence():
 
 def test_slot_defaults():
     assert Slot().keypoints is None and Slot().detection == -1
+
+
+@pytest.mark.parametrize("lost", ["carried", "false_positive"])
+def test_spatial_step_gives_a_missed_person_back_its_label(lost):
+    """The temporal step lost a person in one view (its label carries the old pose, or
+    holds a false positive) while its detection is there: Eq. 6-7 hand the detection
+    back (the free detection passes Eq. 6 for the label, the carried pose cannot)."""
+    frames, images, truth = scene(num_frames=3)
+    cams = ring_cameras(3, size=(W, H))
+    cfg = TrackConfig(mode="paper", image_scale=1.0, orb_features=800, match_epipolar=None)
+    tr = SpatioTemporalTracker(Rig(cams), cfg, spatial=True)
+    for f in range(2):
+        tr.step(frames[f], images[f])
+    good = [[s.detection for s in tr.slots[v]] for v in range(3)]
+    kps = [np.stack([p.keypoints for p in fv]) for fv in frames[1].views]
+    boxes = [np.stack([p.bbox() for p in fv]) for fv in frames[1].views]
+    s = tr.slots[1][0]
+    if lost == "carried":
+        tr.slots[1][0] = Slot(penalize(s.keypoints), s.box, -1, 1)
+    else:  # a false positive (a pose on the background) took the label
+        fp = person((500, 300, 560, 420))
+        views = list(frames[1].views)
+        views[1] = views[1] + (fp,)
+        kps[1] = np.concatenate([kps[1], fp.keypoints[None]])
+        boxes[1] = np.concatenate([boxes[1], fp.bbox()[None]])
+        tr.slots[1][0] = Slot(fp.keypoints, fp.bbox(), 2, 0)
+    cross = tr._cross_view(images[1], kps, boxes)
+    tr._spatial(kps, boxes, cross)
+    assert [[s.detection for s in tr.slots[v]] for v in range(3)] == good

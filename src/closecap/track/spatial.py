@@ -3,16 +3,17 @@
 Start frame: the reference view (the first with ``N_p`` detections) labels
 its people ``0..N_p-1`` left to right; every other view is labelled by the
 Hungarian maximum of the cross-view box similarity Eq. 5 summed over the
-views labelled so far (SIFT + ratio test standing in for DeepMatching). With
-no images (mode "temporal" only), the start frame is labelled by the
-geometric epipolar costs instead.
+views labelled so far (the cross-view evidence of :mod:`closecap.track.matching`
+standing in for DeepMatching). With no images (mode "temporal" only), the start
+frame is labelled by the geometric epipolar costs instead.
 
 Later frames: per-view temporal tracking (:mod:`closecap.track.temporal`,
 Eq. 1-4); then, in mode "paper", spatial tracking: every label of every view
 is verified with Eq. 6 (``K_s``: mean over the other views of the share of
-the box's features matched into the same label's box there, >= epsilon) and
-a view with a failing label is relabelled one label at a time by the
-greedy maximum of Eq. 7 (``H_s``).
+the box's evidence matched into the same label's box there, >= epsilon), and
+a view with a failing label, or with a detection left unlabelled that passes
+Eq. 6 for a label better than the label's own pose there, is relabelled one
+label at a time by the greedy maximum of Eq. 7 (``H_s``) over all its detections.
 """
 
 from __future__ import annotations
@@ -190,60 +191,85 @@ class SpatioTemporalTracker:
         )
 
     def _spatial(self, kps, boxes, cross: matching.CrossViewEvidence) -> None:
-        """Eq. 6 verification and Eq. 7 relabelling, view by view."""
+        """Eq. 6 verification and Eq. 7 relabelling, view by view.
+
+        A view is relabelled when one of its labels fails Eq. 6, or when a detection the
+        temporal step left without a label passes Eq. 6 for a label better than that
+        label's pose in the view does (the label's person missed by the temporal step:
+        its pose carried by Eq. 4 or taken by a false positive, e.g. when a person comes
+        back from behind the other). Eq. 7 then labels the view's poses one at a time,
+        all its detections competing; a detection that held no label takes one only
+        where it passes Eq. 6 (mean ratio >= epsilon).
+        """
         assert self.slots is not None  # after the start frame
         eps = self.config.epsilon
         V = len(self.rig)
         for v in range(V):
-            live = [lab for lab, s in enumerate(self.slots[v]) if s.detection >= 0]
-            if not live:
+            D = len(kps[v])
+            if D == 0:
                 continue
+            score = self._label_scores(v, D, cross)
+            Np = len(self.slots[v])
+            held = [s.detection for s in self.slots[v]]
+            live = [lab for lab in range(Np) if held[lab] >= 0]
             ok_all = True
-            for lab in live:
-                r = []
-                for k in range(V):
-                    s = self.slots[k][lab]
-                    if k != v and s.detection >= 0:
-                        r.append(cross.ratio(v, k)[self.slots[v][lab].detection, s.detection])
+            for lab in live:  # Eq. 6 on the labels the temporal step gave
                 self.checks += 1
-                r = [x for x in r if np.isfinite(x)]  # views without evidence abstain
-                if r and np.mean(r) < eps:  # K_s = 0
+                if score[held[lab], lab] < eps:  # K_s = 0 (NaN: no evidence, abstains)
+                    ok_all = False
+            free = [d for d in range(D) if d not in held]
+            current = np.array(
+                [score[held[lab], lab] if held[lab] >= 0 else -np.inf for lab in range(Np)]
+            )
+            current = np.where(np.isnan(current), -np.inf, current)
+            for d in free:
+                better = (score[d] >= eps) & (score[d] > current)
+                if better.any():
                     ok_all = False
             if ok_all:
                 continue
             self.relabels += 1
-            dets = [self.slots[v][lab].detection for lab in live]
-            Np = len(self.slots[v])
-            score = np.zeros((len(dets), Np))
-            n = np.zeros((len(dets), Np))
-            for k in range(V):
-                if k == v:
-                    continue
-                for p in range(Np):
-                    s = self.slots[k][p]
-                    if s.detection >= 0:
-                        col = cross.ratio(v, k)[dets, s.detection]
-                        score[:, p] += np.nan_to_num(col)
-                        n[:, p] += np.isfinite(col)
-            score = np.where(n > 0, score / np.maximum(n, 1), 0.0)
+            cand = np.where(np.isnan(score), 0.0, score)
+            if free:  # a new detection needs Eq. 6's evidence to take a label
+                cand[free] = np.where(score[free] >= eps, score[free], -np.inf)
             old = self.slots[v]
-            new = [
-                Slot(None, old[p].box, -1, old[p].age) if p in live else old[p] for p in range(Np)
-            ]
-            for i, p in greedy_max_score(score):  # H_s, one label at a time
-                d = dets[i]
-                new[p] = Slot(kps[v][d], boxes[v][d], d, 0)
-            for i, d in enumerate(dets):  # a detection left without a label keeps its old one
-                if not any(s.detection == d for s in new):
-                    lab = live[i]
-                    if new[lab].detection < 0:
-                        new[lab] = Slot(kps[v][d], boxes[v][d], d, 0)
+            new: list[Slot | None] = [None] * Np
+            for d, lab in greedy_max_score(cand):  # H_s, one label at a time
+                new[lab] = Slot(kps[v][d], boxes[v][d], d, 0)
+            taken = {s.detection for s in new if s is not None}
+            for lab in live:  # a detection left without a label keeps its old one
+                d = held[lab]
+                if d not in taken and new[lab] is None:
+                    new[lab] = Slot(kps[v][d], boxes[v][d], d, 0)
+                    taken.add(d)
             self.slots[v] = [
-                s
-                if s.keypoints is not None or s.detection >= 0
-                else (old[p] if old[p].detection < 0 else Slot())
-                for p, s in enumerate(new)
+                s if s is not None else (old[lab] if old[lab].detection < 0 else Slot())
+                for lab, s in enumerate(new)
             ]
+
+    def _label_scores(self, v: int, D: int, cross: matching.CrossViewEvidence) -> np.ndarray:
+        """(D, N_p) the Eq. 6-7 similarity of view v's detections to every label: the mean
+        over the other views where the label has a detection (and the pair evidence) of
+        the ratio of matched samples; NaN where no view gives evidence."""
+        assert self.slots is not None
+        Np = len(self.slots[v])
+        total = np.zeros((D, Np))
+        n = np.zeros((D, Np))
+        for k in range(len(self.rig)):
+            if k == v:
+                continue
+            R = None
+            for lab in range(Np):
+                d = self.slots[k][lab].detection
+                if d >= 0:
+                    R = cross.ratio(v, k) if R is None else R
+                    col = R[:, d]
+                    ok = np.isfinite(col)
+                    total[ok, lab] += col[ok]
+                    n[ok, lab] += 1
+        out = np.full((D, Np), np.nan)
+        np.divide(total, n, out=out, where=n > 0)
+        return out
 
     # ----------------------------------------------------------------- output
     def _output(self, frame: int) -> FrameTracks:
