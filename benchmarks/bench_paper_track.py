@@ -6,6 +6,7 @@ Usage::
     python benchmarks/bench_paper_track.py --detections /tmp/paper_kp            # tracking
     python benchmarks/bench_paper_track.py --detections /tmp/paper_kp --fit      # + both fits
     python benchmarks/bench_paper_track.py --detections /tmp/paper_kp --matchers # matcher table
+    python benchmarks/bench_paper_track.py --table2 60 --noise hard --fit        # synthetic
 
 Reference: the default (geometric) tracker on the same detections, whose labels were verified
 on overlays (docs/tracking.md). Printed per paper-mode person:
@@ -17,6 +18,10 @@ on overlays (docs/tracking.md). Printed per paper-mode person:
   ``--fit``, the body-model keypoints of ``--track-mode paper --fit-mode paper`` against those
   of the default track and fit);
 * tracking time per frame (process time of the tracker, video decoding not counted).
+
+``--table2 N``: Table 2's synthetic scene (the CMU salsa pair of ``closecap bench``, rendered
+images): per tracker the share of true person-views with their person's label, and with
+``--fit`` the MPJPE after the default fit.
 
 ``--matchers``: for every ordered view pair of a few frames, the Eq. 6 ratio (matched evidence
 of a box over its evidence) of the right and of the wrong person pairs, per cross-view matcher
@@ -397,6 +402,77 @@ def bench_synthetic(frames: int, specs: list[str]) -> list[str]:
     return lines
 
 
+def bench_table2(frames: int, noise: str, views: int, fit: bool) -> list[str]:
+    """Table 2's scene (``closecap bench``: CMU salsa pair, ``views`` of the 12-view ring,
+    rendered images): per tracker the share of true person-views carrying their person's
+    label, wrong labels, 2D switches; with ``fit``, MPJPE after the default fit."""
+    from closecap.cameras import Rig
+    from closecap.eval import synth
+    from closecap.eval.bench import BenchConfig, _row, build_bench_scene
+    from closecap.eval.images import scene_images
+    from closecap.eval.markers import model_marker_vertices
+    from closecap.eval.noise import NoiseConfig
+    from closecap.eval.tables import run_pipeline
+    from closecap.track.spatial import SpatioTemporalTracker
+
+    cfg = BenchConfig(frames=frames, noise=noise, data_root=str(ROOT / ".." / "shared" / "data"))
+    full, model, desc = build_bench_scene(cfg)
+    dets_full = synth.render_detections(full, NoiseConfig.preset(noise), seed=cfg.seed)
+    idx = [int(i) for i in np.floor(np.arange(views) * len(full.cams) / views)]
+    sc = full.with_cams([full.cams[i] for i in idx])
+    d = synth.subset_detections(dets_full, idx)
+    ims = list(scene_images(sc, seed=cfg.seed, camera_index=idx))
+    total = sum(int((np.asarray(ids) >= 0).sum()) for fr in d.view_ids for ids in fr)
+    lines = [
+        f"{desc}, {frames} frames, noise {noise!r}, {views} views; {total} true person-views",
+        "",
+        "| tracker | right | wrong | false positives labelled | 2D switches | s / frame |",
+        "|---|---|---|---|---|---|",
+    ]
+    for mode in ("temporal", "paper", "geometric"):
+        tc = TrackConfig(mode=mode)
+        rig = Rig.from_cameras(list(sc.cams))
+        t0 = time.process_time()
+        if mode == "geometric":
+            out = list(track_sequence(list(d.frames), rig, tc))
+        else:
+            tr = SpatioTemporalTracker(rig, tc, spatial=mode == "paper")
+            out = [tr.step(fd, im) for fd, im in zip(d.frames, ims, strict=True)]
+        dt = (time.process_time() - t0) / len(out)
+        seq: dict[tuple[int, int], list[int]] = {}
+        for f, ft in enumerate(out):
+            for p in ft.people:
+                for v, di in enumerate(p.detection_index):
+                    if di >= 0:
+                        seq.setdefault((p.id, v), []).append(int(d.view_ids[f][v][di]))
+        own: dict[int, list[int]] = {}
+        for (pid, _), ts in seq.items():
+            own.setdefault(pid, []).extend(t for t in ts if t >= 0)
+        major = {pid: max(set(ts), key=ts.count) for pid, ts in own.items() if ts}
+        right = wrong = fp = switches = 0
+        for (pid, _), ts in seq.items():
+            true = [t for t in ts if t >= 0]
+            fp += len(ts) - len(true)
+            right += sum(t == major.get(pid) for t in true)
+            wrong += sum(t != major.get(pid) for t in true)
+            switches += sum(int(a != b) for a, b in zip(true, true[1:], strict=False))
+        lines.append(
+            f"| {mode} | {100 * right / total:.2f}% | {wrong} | {fp} | {switches} | {dt:.3f} |"
+        )
+    if fit:
+        markers = model_marker_vertices(model)
+        lines += ["", "| tracker + default fit | MPJPE mm | 2D switches | IDF1 2D |"]
+        lines += ["|---|---|---|---|"]
+        for mode in ("none", "temporal", "paper", "geometric"):
+            im = ims if mode in ("temporal", "paper") else None
+            res = run_pipeline(sc, d, mode, fit=True, model=model, images=im, name=mode)
+            r = _row(sc, d, res, "tracking", mode, markers)
+            lines.append(
+                f"| {mode} | {r['mpjpe']:.2f} | {r['id_switches_2d']} | {r['idf1_2d']:.3f} |"
+            )
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--detections", type=Path, default=Path("/tmp/paper_kp"))
@@ -412,10 +488,16 @@ def main() -> None:
     ap.add_argument(
         "--synthetic", type=int, default=0, help="the matcher table on N synthetic frames"
     )
+    ap.add_argument(
+        "--table2", type=int, default=0, help="Table 2's synthetic scene, N frames (tracking)"
+    )
+    ap.add_argument("--noise", default="hard", help="--table2 noise preset")
+    ap.add_argument("--views", type=int, default=8, help="--table2 views")
     ap.add_argument("--matcher", default="parts", help="paper mode's spatial matcher")
     ap.add_argument("--orb-features", type=int, default=None, help="ORB features per image")
     args = ap.parse_args()
-    if not args.synthetic and (not (DEMO / "videos").exists() or not args.detections.exists()):
+    real = not (args.synthetic or args.table2)
+    if real and (not (DEMO / "videos").exists() or not args.detections.exists()):
         sys.exit(f"needs {DEMO / 'videos'} and detections in {args.detections} (closecap detect)")
     load_avg = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
@@ -423,6 +505,9 @@ def main() -> None:
         f"{load_avg:.1f}), Python {platform.python_version()}"
     )
     print()
+    if args.table2:
+        print("\n".join(bench_table2(args.table2, args.noise, args.views, args.fit)))
+        return
     if args.synthetic:
         print("\n".join(bench_synthetic(args.synthetic, args.specs.split(","))))
         return
