@@ -1,0 +1,146 @@
+"""A whole run with the self-made calibration against the same run with Calib.qca.txt (#14).
+
+    python benchmarks/bench_selfcal_run.py [--keypoints DIR] [--write]
+
+On Pose2Sim's Demo_MultiPerson (4 views, 100 frames, 2 people): the demo's YOLO keypoints
+(detected once, or ``--keypoints``), ``closecap calib extrinsics`` from them with only the
+intrinsics taken from ``Calib.qca.txt``, then ``closecap run --keypoints`` with each
+calibration. The self-made world is brought onto Calib.qca.txt's by the similarity of the
+camera centres; then per person (matched by mean distance) the mean distance of the fitted
+3D keypoints (COCO23, mm) and, per calibration, the leave-one-view-out median error (px:
+each view's detections against the sequence fitted without it,
+:func:`closecap.eval.quality.leave_one_view_out`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _bench import write_result  # noqa: E402
+from _machine import cpu_name  # noqa: E402
+
+from closecap.body import load_body_model  # noqa: E402
+from closecap.calib import read_calibration  # noqa: E402
+from closecap.eval.quality import leave_one_view_out  # noqa: E402
+from closecap.track.records import read_tracks_dir  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / ".." / "shared" / "data" / "pose2sim" / "Demo_MultiPerson"
+QCA = DEMO / "calibration" / "Calib.qca.txt"
+
+
+def cli(*args: str) -> float:
+    """Run ``closecap ARGS`` (this checkout); returns its wall seconds."""
+    t0 = time.perf_counter()
+    env = {"PYTHONPATH": str(ROOT / "src")}
+    cmd = [sys.executable, "-m", "closecap", *args]
+    subprocess.run(cmd, check=True, env={**os.environ, **env}, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def similarity(A: np.ndarray, B: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """s, R, t with ``s R a + t ~ b`` (Umeyama) for rows of A (N, 3) and B (N, 3)."""
+    ma, mb = A.mean(0), B.mean(0)
+    U, S, Vt = np.linalg.svd((B - mb).T @ (A - ma))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / np.sum((A - ma) ** 2))
+    return s, R, mb - s * R @ ma
+
+
+def people(out: Path) -> dict[int, np.ndarray]:
+    res = {}
+    for f in sorted((out / "people").glob("person_*.npz")):
+        with np.load(f) as d:
+            res[int(f.stem.split("_")[1])] = d["keypoints3d"]
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--keypoints", type=Path, help="the demo's detections (default: detect)")
+    ap.add_argument("--work", type=Path, help="working folder (default: a temporary one)")
+    ap.add_argument("--write", action="store_true", help="write benchmarks/results/selfcal_run.md")
+    args = ap.parse_args()
+    work = args.work or Path(tempfile.mkdtemp(prefix="closecap-selfcal-run-"))
+    kp = args.keypoints
+    if kp is None:
+        kp = work / "keypoints2d"
+        if not (kp / "detect_info.json").exists():
+            cli("detect", "--videos", str(DEMO / "videos"), "--out", str(kp))
+    self_calib = work / "Calib_self.toml"
+    t_cal = cli(
+        "calib", "extrinsics", "--keypoints", str(kp), "--intrinsics", str(QCA),
+        "--out", str(self_calib), "--frames", "0:100",
+    )  # fmt: skip
+    runs = {}
+    for name, calib in (("qca", QCA), ("self", self_calib)):
+        out = work / f"run-{name}"
+        cli("run", "--keypoints", str(kp), "--calib", str(calib), "--out", str(out),
+            "--overlays", "none", "--no-progress")  # fmt: skip
+        runs[name] = out
+    ref_cams = read_calibration(QCA)
+    self_cams = {c.name: c for c in read_calibration(self_calib)}
+    A = np.array([self_cams[c.name].center for c in ref_cams])
+    B = np.array([c.center for c in ref_cams])
+    s, R, t = similarity(A, B)
+    centre_cm = 100 * np.linalg.norm(s * A @ R.T + t - B, axis=1)
+    ref, own = people(runs["qca"]), people(runs["self"])
+    own = {k: s * v @ R.T + t for k, v in own.items()}
+    ids_r, ids_s = sorted(ref), sorted(own)
+    cost = np.array(
+        [[np.nanmean(np.linalg.norm(ref[a] - own[b], axis=-1)) for b in ids_s] for a in ids_r]
+    )
+    rows, cols = linear_sum_assignment(np.nan_to_num(cost, nan=1e9))
+    model = load_body_model("default")
+    lovo = {}
+    for name, calib in (("qca", QCA), ("self", self_calib)):
+        cams = read_calibration(calib)
+        tracks = list(read_tracks_dir(runs[name] / "tracks"))
+        lovo[name] = leave_one_view_out(tracks, cams, model)
+    lines = [
+        "<!-- benchmarks/results/selfcal_run.md -->",
+        "## A whole run with the self-made calibration (bench_selfcal_run.py)",
+        "",
+        f"{date.today()}, {cpu_name()}. `python benchmarks/bench_selfcal_run.py --write`: "
+        "Demo_MultiPerson's 100 frames from the same YOLO keypoints; `calib extrinsics` "
+        f"({t_cal:.0f} s wall with start-up) with the intrinsics of Calib.qca.txt; the "
+        "self-made world aligned to Calib.qca.txt's by the similarity of the camera centres "
+        f"(scale {s:.3f}; centres after it {centre_cm.mean():.1f} cm mean, "
+        f"{centre_cm.max():.1f} cm max).",
+        "",
+        "| person (qca id / self id) | frames both | mean 3D keypoint distance mm |",
+        "|---|---|---|",
+    ]
+    for r, c in zip(rows, cols, strict=True):
+        a, b = ids_r[r], ids_s[c]
+        both = np.isfinite(ref[a]).all((1, 2)) & np.isfinite(own[b]).all((1, 2))
+        lines.append(f"| {a} / {b} | {int(both.sum())} | {1000 * cost[r, c]:.1f} |")
+    lines += [
+        "",
+        "| view | leave-one-view-out px, Calib.qca.txt | self-made |",
+        "|---|---|---|",
+    ]
+    for v in lovo["qca"]:
+        lines.append(f"| {v} | {lovo['qca'][v]:.1f} | {lovo['self'].get(v, float('nan')):.1f} |")
+    med = {k: float(np.median(list(d.values()))) for k, d in lovo.items()}
+    lines.append(f"| median over views | {med['qca']:.1f} | {med['self']:.1f} |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.write:
+        write_result("selfcal_run.md", text)
+
+
+if __name__ == "__main__":
+    main()
