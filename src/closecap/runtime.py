@@ -1,4 +1,4 @@
-"""Process-level memory settings for NumPy-heavy runs (glibc malloc on Linux).
+"""Process-level settings for NumPy-heavy runs: glibc malloc on Linux, OpenBLAS threads.
 
 glibc returns freed blocks of more than a few MB to the kernel (``munmap``, heap trim)
 and maps fresh zero pages for the next one, so a kernel that builds a 12 MB array per
@@ -14,10 +14,12 @@ Elsewhere than glibc (macOS, Windows, musl) it does nothing.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import logging
 import sys
+from collections.abc import Iterator
 
 log = logging.getLogger(__name__)
 
@@ -48,3 +50,39 @@ def tune_allocator(mmap_threshold: int = 64 << 20, trim_threshold: int = 128 << 
         "applied" if ok else "refused",
     )
     return ok
+
+
+@contextlib.contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """Run the block with OpenBLAS (NumPy's and SciPy's bundled copies) on one thread.
+
+    For work made of many small matrix products and vector reductions (the
+    self-calibration, the body meshes of the pictures), where OpenBLAS's thread pool costs
+    more CPU time than it saves on a shared machine. Linux only (the libraries are found in
+    /proc/self/maps, as threadpoolctl does); elsewhere, or without OpenBLAS, a no-op.
+    """
+    handles = []
+    try:
+        with open("/proc/self/maps") as fh:
+            paths = {line.split()[-1] for line in fh if "openblas" in line.lower()}
+    except OSError:
+        paths = set()
+    for path in sorted(paths):
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for suffix in ("", "64_"):
+            get = getattr(lib, f"scipy_openblas_get_num_threads{suffix}", None)
+            put = getattr(lib, f"scipy_openblas_set_num_threads{suffix}", None)
+            get = get or getattr(lib, f"openblas_get_num_threads{suffix}", None)
+            put = put or getattr(lib, f"openblas_set_num_threads{suffix}", None)
+            if get is not None and put is not None:
+                handles.append((put, int(get())))
+                put(1)
+                break
+    try:
+        yield
+    finally:
+        for put, n in handles:
+            put(n)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import logging
 import os
 import tempfile
@@ -45,6 +44,7 @@ from closecap.io.atomic import atomic_write_bytes
 from closecap.io.frames import IMAGE_SUFFIXES
 from closecap.io.keypoints import read_keypoints_dir
 from closecap.io.naming import natural_sorted
+from closecap.runtime import one_blas_thread
 
 log = logging.getLogger(__name__)
 
@@ -155,42 +155,6 @@ def add_calibrate_commands(sub) -> None:
         help="also adjust each camera's focal length and k1, k2",
     )
     r.set_defaults(func=run_refine)
-
-
-@contextlib.contextmanager
-def one_blas_thread():
-    """Run the block with OpenBLAS (NumPy's and SciPy's bundled copies) on one thread.
-
-    The self-calibration does many small matrix products and vector reductions; on a
-    shared machine OpenBLAS's thread pool made it ~7x more CPU-hungry (71 s against 9.6 s
-    of CPU for the 4-camera demo). Linux only (the libraries are found in
-    /proc/self/maps, as threadpoolctl does); elsewhere, or without OpenBLAS, a no-op.
-    """
-    handles = []
-    try:
-        with open("/proc/self/maps") as fh:
-            paths = {line.split()[-1] for line in fh if "openblas" in line.lower()}
-    except OSError:
-        paths = set()
-    for path in sorted(paths):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for suffix in ("", "64_"):
-            get = getattr(lib, f"scipy_openblas_get_num_threads{suffix}", None)
-            put = getattr(lib, f"scipy_openblas_set_num_threads{suffix}", None)
-            get = get or getattr(lib, f"openblas_get_num_threads{suffix}", None)
-            put = put or getattr(lib, f"openblas_set_num_threads{suffix}", None)
-            if get is not None and put is not None:
-                handles.append((put, int(get())))
-                put(1)
-                break
-    try:
-        yield
-    finally:
-        for put, n in handles:
-            put(n)
 
 
 def _board(text: str):
