@@ -95,3 +95,103 @@ def test_look_at_camera_sees_target():
     assert np.allclose(project(cam, np.zeros((1, 3)))[0], [160, 120])
     above = project(cam, np.array([[0, 0, 0.5]]))[0]
     assert above[1] < 120  # world up is image up
+
+
+def _scene_meshes():
+    """Two boxes, one partly outside the image, one near the image corner."""
+    a_v, a_f = _box([0.9, 0.1, 2.0], 0.6)  # crosses the right edge
+    b_v, b_f = _box([-0.55, -0.4, 2.2], 0.25)  # top-left, where distortion is strongest
+    return [render.MeshItem(a_v, a_f, (1, 0, 0)), render.MeshItem(b_v, b_f, (0, 0, 1))]
+
+
+@pytest.mark.parametrize("dist", [None, [-0.3, 0.1, 0.001, -0.002, 0.0], [0.25, -0.05, 0, 0, 0]])
+@pytest.mark.parametrize("scale", [1.0, 0.5, 0.37])
+def test_layer_is_the_full_render_pixel_for_pixel(renderer, dist, scale):
+    cam = _camera(dist)
+    meshes = _scene_meshes()
+    full = renderer.render(cam, meshes, scale=scale)
+    renderer.load(meshes)
+    layer = renderer.layer(cam, scale=scale)
+    assert layer is not None
+    h, w = full.shape[:2]
+    np.testing.assert_array_equal(layer.paste(w, h), full)
+    assert layer.rgba.shape[0] * layer.rgba.shape[1] < 0.8 * h * w  # only a part is drawn
+
+
+def test_one_upload_serves_every_view(renderer):
+    meshes = _scene_meshes()
+    cams = [_camera(), _camera([-0.2, 0.05, 0, 0, 0])]
+    cams.append(
+        render.look_at_camera(
+            "top", np.array([0, -3.0, 2.0]), np.array([0, 0, 2.0]), np.array([0, 0, 1.0]), 320, 240
+        )
+    )
+    full = [renderer.render(c, meshes, scale=0.5) for c in cams]
+    renderer.load(meshes)
+    for c, f in zip(cams, full, strict=True):
+        layer = renderer.layer(c, scale=0.5)
+        assert layer is not None
+        np.testing.assert_array_equal(layer.paste(f.shape[1], f.shape[0]), f)
+
+
+def test_layer_of_nothing_in_view_and_of_a_mesh_at_the_camera(renderer):
+    cam = _camera([-0.3, 0.1, 0, 0, 0])
+    v, f = _box([0, 0, -3.0], 0.5)  # behind the camera
+    renderer.load([render.MeshItem(v, f, (1, 0, 0))])
+    assert (renderer.layer(cam) is None) or not renderer.layer(cam).rgba[..., 3].any()
+    v, f = _box([8.0, 0, 2.0], 0.5)  # far to the side, out of the picture
+    renderer.load([render.MeshItem(v, f, (1, 0, 0))])
+    layer = renderer.layer(cam)
+    assert layer is None or not layer.rgba[..., 3].any()
+    renderer.load([])
+    assert renderer.layer(cam) is None
+    # a box around the camera: clipped by the near plane, drawn over the whole image
+    v, f = _box([0, 0, 0.3], 1.0)
+    meshes = [render.MeshItem(v, f, (0, 1, 0))]
+    full = renderer.render(cam, meshes)
+    renderer.load(meshes)
+    layer = renderer.layer(cam)
+    assert layer is not None
+    np.testing.assert_array_equal(layer.paste(640, 480), full)
+
+
+def test_composite_layer_matches_composite_of_the_full_layer(renderer):
+    cam = _camera([-0.3, 0.1, 0, 0, 0])
+    meshes = _scene_meshes()
+    rng = np.random.default_rng(3)
+    image = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    full = renderer.render(cam, meshes, scale=0.5)
+    renderer.load(meshes)
+    layer = renderer.layer(cam, scale=0.5)
+    assert layer is not None
+    for opacity in (0.7, 1.0):
+        got = image.copy()
+        render.composite_layer(got, layer, opacity)
+        np.testing.assert_array_equal(got, render.composite(image, full, opacity))
+
+
+def test_closed_and_oriented():
+    _, f = _box([0, 0, 0], 1.0)
+    assert render.closed_and_oriented(f)
+    assert render.closed_and_oriented(f[:, ::-1])  # inward-facing is still consistent
+    assert not render.closed_and_oriented(f[2:])  # a face missing: open
+    flipped = f.copy()
+    flipped[0] = flipped[0, ::-1]  # one triangle against its neighbours
+    assert not render.closed_and_oriented(flipped)
+
+
+def test_winding_and_open_meshes_do_not_lose_faces(renderer):
+    # Closed meshes are drawn one-sided (insides culled): a box wound inside-out must look
+    # the same as the box; an open box must show its inside through the hole.
+    cam = _camera()
+    v, f = _box([0, 0, 2.0], 0.5)
+    ref = renderer.render(cam, [render.MeshItem(v, f, (1, 0, 0))])
+    inside_out = renderer.render(cam, [render.MeshItem(v, f[:, ::-1].copy(), (1, 0, 0))])
+    np.testing.assert_array_equal(inside_out, ref)
+    near = [i for i, tri in enumerate(f) if (v[tri, 2] < 2.0).all()]  # the side facing us
+    assert len(near) == 2
+    open_box = np.delete(f, near, axis=0)
+    rgba = renderer.render(cam, [render.MeshItem(v, open_box, (1, 0, 0))])
+    cx, cy = project(cam, np.array([[0, 0, 2.0]]))[0].round().astype(int)
+    assert rgba[cy, cx, 3] == 255  # the far inside wall
+    assert (rgba[..., 3] > 0).sum() == pytest.approx((ref[..., 3] > 0).sum(), rel=0.02)
