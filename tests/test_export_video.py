@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from closecap.errors import CloseCapError
 from closecap.viz.video import H264, MP4V, VideoWriter, even_size, ffmpeg_executable
 
 needs_ffmpeg = pytest.mark.skipif(
@@ -113,6 +114,51 @@ def test_bad_frames_are_refused(tmp_path):
     w.abort()
     with pytest.raises(ValueError):
         VideoWriter(tmp_path / "x.mp4", fps=0)
+
+
+@needs_ffmpeg
+def test_encoder_thread_keeps_each_frame_as_written(tmp_path):
+    # write() returns before ffmpeg has the frame: the caller may draw the next frame into
+    # the same array, the video still has each frame as it was when written
+    path = tmp_path / "reuse.mp4"
+    buf = np.zeros((120, 160, 3), np.uint8)
+    with VideoWriter(path, fps=10, queue_frames=8) as w:
+        for i in range(10):
+            buf[:] = 25 * i
+            w.write(buf)
+    frames, (count, *_) = _read(path)
+    assert count == 10
+    for i, f in enumerate(frames):
+        assert abs(float(f.mean()) - 25 * i) < 8, (i, f.mean())  # yuv420p rounding
+
+
+@needs_ffmpeg
+@pytest.mark.parametrize("fails_at", ["frame", "end"])
+def test_ffmpeg_failure_is_one_error_and_no_file(tmp_path, monkeypatch, fails_at):
+    import imageio_ffmpeg
+
+    def broken(path, *args, **kwargs):  # ffmpeg dies at the 3rd frame (disk full) or at the end
+        open(path, "wb").close()
+        n = 0
+        try:
+            while True:
+                yield
+                n += 1
+                if fails_at == "frame" and n == 3:
+                    raise OSError(32, "Broken pipe")
+        finally:
+            if fails_at == "end":
+                raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(imageio_ffmpeg, "write_frames", broken)
+    path = tmp_path / "v.mp4"
+    w = VideoWriter(path, fps=10)
+    with pytest.raises(CloseCapError, match="ffmpeg (stopped while writing|failed to finish)"):
+        for f in _frames(40, 64, 64):  # the error comes with a later write() or close()
+            w.write(f)
+        w.close()
+    assert list(tmp_path.iterdir()) == []
+    assert w.close() is None
 
 
 _PAGE = """<!doctype html><html><body><pre id="r">pending</pre><video id="v" muted></video>

@@ -7,10 +7,14 @@ frames into it and gets H.264 (``libx264``, ``yuv420p``, ``-movflags +faststart`
 so playback starts before the whole file has loaded). Without it the writer falls
 back to OpenCV ``mp4v`` and logs a warning once per file.
 
-Frames go in one at a time (memory does not grow with the video's length). The
-video is written to ``<name>.part.mp4`` beside the target and moved over the
-target by :meth:`VideoWriter.close` (``os.replace``, atomic), so a reader never
-sees half a file; a writer left by an exception removes its partial file.
+Frames go in one at a time (memory does not grow with the video's length). With
+H.264, a thread of the writer feeds ffmpeg: :meth:`VideoWriter.write` queues a copy
+of the frame (at most ``queue_frames`` wait) and returns, so the caller draws the
+next frame while ffmpeg encodes; an ffmpeg failure is raised by the next
+:meth:`~VideoWriter.write` or by :meth:`~VideoWriter.close`. The video is written
+to ``<name>.part.mp4`` beside the target and moved over the target by
+:meth:`VideoWriter.close` (``os.replace``, atomic), so a reader never sees half a
+file; a writer left by an exception removes its partial file.
 
 Example::
 
@@ -24,6 +28,8 @@ from __future__ import annotations
 
 import logging
 import os
+import queue
+import threading
 from pathlib import Path
 
 import cv2
@@ -66,7 +72,8 @@ class VideoWriter:
     path: target ``.mp4``; fps: frames per second; backend: "auto" (H.264 when
     imageio-ffmpeg is installed, else mp4v), "ffmpeg-h264" (raises
     :class:`~closecap.errors.MissingExtraError` without it) or "opencv-mp4v";
-    crf: H.264 quality (18 near-lossless, 23 default, 28 small); preset: x264 speed.
+    crf: H.264 quality (18 near-lossless, 23 default, 28 small); preset: x264 speed;
+    queue_frames: H.264 frames waiting for the encoder thread before :meth:`write` blocks.
     Every frame must have the size of the first one ((H, W, 3) uint8, BGR).
     """
 
@@ -77,6 +84,7 @@ class VideoWriter:
         backend: str = "auto",
         crf: int = 23,
         preset: str = "veryfast",
+        queue_frames: int = 4,
     ) -> None:
         if backend not in ("auto", H264, MP4V):
             raise ValueError(f"unknown video backend {backend!r}")
@@ -92,9 +100,13 @@ class VideoWriter:
         self.backend = H264 if exe is not None else MP4V
         self.size: tuple[int, int] | None = None  # (width, height) as written
         self.frames = 0
-        self._gen = None
         self._cv = None
         self._closed = False
+        self._queue_size = max(1, int(queue_frames))
+        self._frames_in: queue.Queue | None = None
+        self._thread: threading.Thread | None = None
+        self._error: tuple[str, BaseException] | None = None  # (when, what) of ffmpeg
+        self._stop = False  # abort(): the thread drops the frames still queued
 
     # -- opening on the first frame (its size fixes the video's) --------------------------
     def _open(self, width: int, height: int) -> None:
@@ -108,9 +120,38 @@ class VideoWriter:
             ) from None
         self.size = (width, height)
         if self.backend == H264:
-            import imageio_ffmpeg
+            self._frames_in = queue.Queue(self._queue_size)
+            self._thread = threading.Thread(
+                target=self._encode,
+                args=(width, height),
+                name=f"ffmpeg {self.path.name}",
+                daemon=True,  # a writer never closed must not keep the process alive
+            )
+            self._thread.start()
+        else:
+            log.warning(
+                "writing %s as MPEG-4 part 2 (mp4v), which browsers do not play; "
+                "install imageio-ffmpeg (pip install 'closecap[render]') for H.264",
+                self.path.name,
+            )
+            self._cv = cv2.VideoWriter(
+                str(self.part), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (width, height)
+            )
+            if not self._cv.isOpened():
+                raise CloseCapError(
+                    "OpenCV could not open a video file for writing",
+                    path=self.part,
+                    fix="check the output folder is writable",
+                )
 
-            self._gen = imageio_ffmpeg.write_frames(
+    def _encode(self, width: int, height: int) -> None:
+        """The encoder thread: runs ffmpeg and feeds it the queued frames until ``None``."""
+        import imageio_ffmpeg  # optional extra (closecap[render]); checked in __init__
+
+        assert self._frames_in is not None  # created with the thread
+        when = "starting"  # then "writing", and "finishing" once the closing None is taken
+        try:
+            gen = imageio_ffmpeg.write_frames(
                 str(self.part),
                 (width, height),
                 fps=self.fps,
@@ -130,25 +171,36 @@ class VideoWriter:
                     "+faststart",
                 ],
             )
-            self._gen.send(None)  # starts ffmpeg
-        else:
-            log.warning(
-                "writing %s as MPEG-4 part 2 (mp4v), which browsers do not play; "
-                "install imageio-ffmpeg (pip install 'closecap[render]') for H.264",
-                self.path.name,
-            )
-            self._cv = cv2.VideoWriter(
-                str(self.part), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (width, height)
-            )
-            if not self._cv.isOpened():
-                raise CloseCapError(
-                    "OpenCV could not open a video file for writing",
-                    path=self.part,
-                    fix="check the output folder is writable",
-                )
+            gen.send(None)  # starts ffmpeg
+            when = "writing"
+            while (frame := self._frames_in.get()) is not None:
+                if not self._stop:
+                    gen.send(frame)
+            when = "finishing"
+            gen.close()  # waits for ffmpeg to finish the file (moov atom first)
+        except Exception as err:  # noqa: BLE001 - handed to the caller's thread
+            self._error = (when, err)
+            if when != "finishing":  # never leave write() blocked: take frames up to the None
+                while self._frames_in.get() is not None:
+                    pass
+
+    def _raise_error(self) -> None:
+        assert self._error is not None
+        when, err = self._error
+        if when == "finishing":
+            raise CloseCapError(
+                f"ffmpeg failed to finish the video: {err}",
+                path=self.path,
+                fix="check free disk space",
+            ) from None
+        raise CloseCapError(
+            f"ffmpeg stopped while writing: {err}",
+            path=self.path,
+            fix="check free disk space in the output folder",
+        ) from None
 
     def write(self, frame: np.ndarray) -> None:
-        """Append one (H, W, 3) uint8 BGR frame."""
+        """Append one (H, W, 3) uint8 BGR frame (with H.264, queued for the encoder)."""
         if self._closed:
             raise ValueError("write() on a closed VideoWriter")
         frame = np.asarray(frame)
@@ -161,16 +213,11 @@ class VideoWriter:
             self._open(w, h)
         elif (w, h) != self.size:
             raise ValueError(f"frame size {w}x{h} differs from the video's {self.size}")
-        if self._gen is not None:
-            try:
-                self._gen.send(np.ascontiguousarray(frame))
-            except OSError as err:
+        if self._frames_in is not None:
+            if self._error is not None:
                 self.abort()
-                raise CloseCapError(
-                    f"ffmpeg stopped while writing: {err}",
-                    path=self.path,
-                    fix="check free disk space in the output folder",
-                ) from None
+                self._raise_error()
+            self._frames_in.put(np.array(frame, order="C", copy=True))  # the caller may reuse it
         else:
             self._cv.write(frame)
         self.frames += 1
@@ -180,17 +227,10 @@ class VideoWriter:
         if self._closed:
             return self.path if self.frames else None
         self._closed = True
-        if self._gen is not None:
-            try:
-                self._gen.close()  # waits for ffmpeg to finish the file (moov atom first)
-            except OSError as err:
-                self._remove_part()
-                raise CloseCapError(
-                    f"ffmpeg failed to finish the video: {err}",
-                    path=self.path,
-                    fix="check free disk space",
-                ) from None
-            self._gen = None
+        if self._join():
+            self._remove_part()
+            self.frames = 0
+            self._raise_error()
         if self._cv is not None:
             self._cv.release()
             self._cv = None
@@ -203,16 +243,22 @@ class VideoWriter:
     def abort(self) -> None:
         """Stop writing and delete the partial file; ``path`` is left untouched."""
         self._closed = True
-        if self._gen is not None:
-            try:
-                self._gen.close()
-            except OSError:
-                pass
-            self._gen = None
+        self._stop = True
+        self._join()
+        self.frames = 0
         if self._cv is not None:
             self._cv.release()
             self._cv = None
         self._remove_part()
+
+    def _join(self) -> bool:
+        """End the encoder thread (ffmpeg finishes the file); True if ffmpeg failed."""
+        if self._thread is not None:
+            assert self._frames_in is not None  # created with the thread
+            self._frames_in.put(None)
+            self._thread.join()
+            self._thread = self._frames_in = None
+        return self._error is not None
 
     def _remove_part(self) -> None:
         try:
