@@ -1,9 +1,16 @@
-"""Pictures of a fitted run: mesh overlays on the camera images, scene renders, the top view."""
+"""Pictures of a fitted run: mesh overlays on the camera images, scene renders, the top view.
+
+Each frame's images are decoded once (a thread decodes and shrinks the next frame's while
+the current one is drawn), its meshes are computed and uploaded once for all views, each view
+is drawn over the part of the image its people can cover at the size written, and the videos
+are encoded by ffmpeg threads (:class:`~closecap.viz.video.VideoWriter`) meanwhile.
+"""
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Generator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -12,12 +19,13 @@ import numpy as np
 from closecap.body import BodyModel
 from closecap.cameras import Camera
 from closecap.io.atomic import atomic_write_bytes
-from closecap.io.frames import open_views
+from closecap.io.frames import MultiViewReader, open_views
 from closecap.io.naming import path_component
 from closecap.io.progress import progress_bar
 from closecap.pipeline.sequence import PersonSequence
+from closecap.runtime import one_blas_thread
 from closecap.viz.colors import person_color
-from closecap.viz.render import MeshItem, MeshRenderer, composite, look_at_camera
+from closecap.viz.render import MeshItem, MeshRenderer, composite_layer, look_at_camera
 from closecap.viz.video import VideoWriter
 
 log = logging.getLogger(__name__)
@@ -107,26 +115,26 @@ def write_overlays(
     thumbs: list[tuple[str, str]] = []
     videos: list[tuple[str, str]] = []
     names = [path_component(c.name) for c in cams]  # they become overlay file names
-    with open_views(view_paths, names, allow_truncate=True) as reader:
+    # small matrix products throughout: OpenBLAS's threads would only cost CPU time here
+    with one_blas_thread(), open_views(view_paths, names, allow_truncate=True) as reader:
         fps = reader.fps or 30.0
         writers: dict[str, VideoWriter] = {}
         last: dict[str, np.ndarray] = {}
         bar = progress_bar(len(chosen), "overlays", progress)
+        ahead = _frames_ahead(reader, model, people, frames, chosen, scale)
         try:
-            for t in chosen:
-                images = reader[frames[t]]
-                meshes = frame_meshes(model, people, t)
-                for cam, img in zip(cams, images, strict=True):
-                    if img is None:
+            for t, (images, meshes) in zip(chosen, ahead, strict=True):
+                renderer.load(meshes)  # once for all views
+                for cam, small in zip(cams, images, strict=True):
+                    if small is None:
                         # A missing image (view ended early, undecodable frame): the video
                         # repeats the view's last frame so all views keep the same timing.
                         if mode == "all" and cam.name in writers:
                             writers[cam.name].write(last[cam.name])
                         continue
-                    small = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-                    if meshes:
-                        layer = renderer.render(cam, meshes, scale=scale)
-                        small = composite(small, layer)
+                    layer = renderer.layer(cam, scale=scale) if meshes else None
+                    if layer is not None:
+                        composite_layer(small, layer)
                     _label(small, f"{cam.name}  frame {frames[t]}")
                     if t in thumbs_at:
                         rel = f"overlays/{cam.name}/{frames[t]:06d}.jpg"
@@ -146,12 +154,49 @@ def write_overlays(
                 w.abort()
             raise
         finally:
+            ahead.close()  # waits for the thread
             bar.close()
         for name, w in writers.items():
             if w.close() is not None:  # H.264 via imageio-ffmpeg, else mp4v (warned)
                 videos.append((name, f"overlays/{name}.mp4"))
     thumbs.sort(key=lambda x: x[1])
     return thumbs, videos
+
+
+Prepared = tuple[list[np.ndarray | None], list[MeshItem]]  # a frame's images and meshes
+
+
+def _frames_ahead(
+    reader: MultiViewReader,
+    model: BodyModel,
+    people: list[PersonSequence],
+    frames: range,
+    at: list[int],
+    scale: float,
+) -> Generator[Prepared, None, None]:
+    """For each run-frame index in ``at``: every view's image, decoded once and resized by
+    ``scale`` (None for a missing image), and the people's meshes. A thread prepares the next
+    frame's while this one is drawn (decoding and NumPy release the interpreter lock)."""
+
+    def prepare(t: int) -> Prepared:
+        images = reader[frames[t]]
+        small = [
+            None
+            if img is None
+            else cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+            for img in images
+        ]
+        return small, frame_meshes(model, people, t)
+
+    if not at:
+        return
+    with ThreadPoolExecutor(1, thread_name_prefix="frames") as pool:
+        ahead: Future[Prepared] = pool.submit(prepare, at[0])
+        for k in range(len(at)):
+            ready = ahead.result()
+            if k + 1 < len(at):
+                ahead = pool.submit(prepare, at[k + 1])
+            yield ready
 
 
 def write_renders(
@@ -178,31 +223,39 @@ def write_renders(
     side /= np.linalg.norm(side)
     other = np.cross(up, side)
     out_list = []
-    for t in moments:
-        meshes = frame_meshes(model, people, t)
-        if not meshes:
-            continue
-        allv = np.concatenate([m.vertices for m in meshes])
-        centre = allv.mean(0)
-        radius = float(np.linalg.norm(allv - centre, axis=1).max())
-        tiles = []
-        for k in range(views):
-            a = 2 * np.pi * k / views + np.pi / 4
-            eye = centre + (np.cos(a) * side + np.sin(a) * other) * radius * 3.2 + up * radius
-            cam = look_at_camera(f"render{k}", eye, centre, up, *size)
-            layer = renderer.render(cam, meshes)
-            bg = np.full((size[1], size[0], 3), 40, np.uint8)
-            tiles.append(composite(bg, layer, opacity=1.0))
-        grid = (
-            np.concatenate(
-                [np.concatenate(tiles[: views // 2], 1), np.concatenate(tiles[views // 2 :], 1)], 0
+    with one_blas_thread():  # small matrix products (see write_overlays)
+        for t in moments:
+            meshes = frame_meshes(model, people, t)
+            if not meshes:
+                continue
+            allv = np.concatenate([m.vertices for m in meshes])
+            centre = allv.mean(0)
+            radius = float(np.linalg.norm(allv - centre, axis=1).max())
+            renderer.load(meshes)  # once for all viewpoints
+            tiles = []
+            for k in range(views):
+                a = 2 * np.pi * k / views + np.pi / 4
+                eye = centre + (np.cos(a) * side + np.sin(a) * other) * radius * 3.2 + up * radius
+                cam = look_at_camera(f"render{k}", eye, centre, up, *size)
+                bg = np.full((size[1], size[0], 3), 40, np.uint8)
+                layer = renderer.layer(cam)
+                if layer is not None:
+                    composite_layer(bg, layer, opacity=1.0)
+                tiles.append(bg)
+            grid = (
+                np.concatenate(
+                    [
+                        np.concatenate(tiles[: views // 2], 1),
+                        np.concatenate(tiles[views // 2 :], 1),
+                    ],
+                    0,
+                )
+                if views >= 4
+                else np.concatenate(tiles, 1)
             )
-            if views >= 4
-            else np.concatenate(tiles, 1)
-        )
-        f = t if frames is None else frames[t]
-        _label(grid, f"frame {f}")
-        rel = f"renders/frame_{f:06d}.png"
-        write_png(out / rel, grid)
-        out_list.append((f"{views} viewpoints, frame {f}", rel))
+            f = t if frames is None else frames[t]
+            _label(grid, f"frame {f}")
+            rel = f"renders/frame_{f:06d}.png"
+            write_png(out / rel, grid)
+            out_list.append((f"{views} viewpoints, frame {f}", rel))
     return out_list
