@@ -137,9 +137,7 @@ def _lens_map(cam: Camera, scale: float, width: int, height: int) -> _LensMap:
         cells = np.pad(m, ((0, hy * g - height), (0, hx * g - width)), mode="edge")
         cells = cells.reshape(hy, g, hx, g).transpose(0, 2, 1, 3).reshape(hy, hx, g * g)
         bad = ~np.isfinite(cells).all(-1)
-        lo = np.where(bad, -np.inf, np.nanmin(np.where(np.isfinite(cells), cells, np.inf), -1))
-        hi = np.where(bad, np.inf, np.nanmax(np.where(np.isfinite(cells), cells, -np.inf), -1))
-        bounds += [lo, hi]
+        bounds += [np.where(bad, -np.inf, cells.min(-1)), np.where(bad, np.inf, cells.max(-1))]
     return _LensMap(mx, my, *bounds)
 
 
