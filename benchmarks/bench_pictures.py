@@ -189,24 +189,42 @@ def demo_run(src: Path | None, out: Path) -> dict:
     return {"wall": wall, "cpu": sum(_cpu()) - c0, "load": (load0 + _load()) / 2, **stages}
 
 
+_TIMING_KEYS = ("time_ms", "cpu_ms", "detect_ms_mean", "seconds")
+
+
+def _untimed(value):
+    """A JSON value without its timing fields (they differ from run to run)."""
+    if isinstance(value, dict):
+        return {k: _untimed(v) for k, v in value.items() if k not in _TIMING_KEYS}
+    if isinstance(value, list):
+        return [_untimed(v) for v in value]
+    return value
+
+
 def _data_files(out: Path) -> dict[str, str]:
-    """md5 of the run's data files (not the pictures, the report or the timing records)."""
+    """md5 of the run's data files (not the pictures, the report, the lock or the timing
+    records; JSON files without their timing fields)."""
     skip_suffix = {".mp4", ".jpg", ".png", ".html", ".js"}
-    skip_name = {"timings.json", "manifest.json"}
-    return {
-        str(p.relative_to(out)): hashlib.md5(p.read_bytes()).hexdigest()
-        for p in sorted(out.rglob("*"))
-        if p.is_file() and p.suffix not in skip_suffix and p.name not in skip_name
-    }
+    skip_name = {"timings.json", "manifest.json", ".closecap.lock"}
+    found = {}
+    for p in sorted(out.rglob("*")):
+        if not p.is_file() or p.suffix in skip_suffix or p.name in skip_name:
+            continue
+        data = p.read_bytes()
+        if p.suffix == ".json":
+            data = json.dumps(_untimed(json.loads(data)), sort_keys=True).encode()
+        found[str(p.relative_to(out))] = hashlib.md5(data).hexdigest()
+    return found
 
 
 def _report_text(out: Path) -> str:
-    """report.html without its timing figures (the one part that differs run to run)."""
+    """report.html without its timings table and its folder's name (what differs run to run)."""
     import re
 
-    text = (out / "report.html").read_text()
-    text = re.sub(r"\d+\.\d+(?= ?s\b)", "T", text)
-    return re.sub(r"<table class=\"timings\".*?</table>", "", text, flags=re.S)
+    text = (out / "report.html").read_text().replace(out.name, "OUT")
+    return re.sub(
+        r"<table>(?:(?!</table>).)*per person-frame \(s\).*?</table>", "", text, flags=re.S
+    )
 
 
 def bench_demo(args) -> list[str]:
@@ -376,10 +394,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--demo", action="store_true", help="the whole closecap run instead")
     ap.add_argument("--keep", action="store_true", help="--demo: keep the output folders")
     ap.add_argument("--write", action="store_true", help="write benchmarks/results/*.md")
+    ap.add_argument(
+        "--compare", nargs=2, metavar="OUT", help="compare two kept --demo output folders"
+    )
     ap.add_argument("--pictures-worker", metavar="RUN", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.pictures_worker:
         pictures_worker(Path(args.pictures_worker))
+        return 0
+    if args.compare:
+        a, b = (Path(x) for x in args.compare)
+        print(
+            f"data files identical: {_data_files(a) == _data_files(b)}; report.html "
+            f"identical but for its timings: {_report_text(a) == _report_text(b)}"
+        )
         return 0
     what = "whole demo run" if args.demo else "pictures stage"
     start = f"{_load():.1f}"
