@@ -292,7 +292,12 @@ def stage_track(
         log.info("track: all %d frames already done", len(frames))
         return StageTime("track", 0.0, 0)
     names = [c.name for c in cams]
-    images = _images(cfg, names, frames) if cfg.track.mode == "paper" else None
+    # the paper's tracker needs the images; the geometric one takes them for the
+    # appearance of people re-identified across gaps (snapshots)
+    wants = cfg.track.mode == "paper" or (
+        cfg.track.mode == "geometric" and cfg.track.use_appearance and cfg.track.segment_starts
+    )
+    images = _images(cfg, names, frames) if wants else None
     # Tracking is online and deterministic: finished frames are recomputed (cheap) to rebuild
     # the tracker's state, but not rewritten.
     people = 0
@@ -514,6 +519,11 @@ def run_pipeline(cfg: RunConfig, progress: bool = True) -> RunResult:
         )
         if snapshots:  # a new person cannot be confirmed over frames far apart in time
             cfg = dataclasses.replace(cfg, track=dataclasses.replace(cfg.track, confirm_frames=1))
+    if numbers is not None:
+        # the tracker re-identifies people across every gap of the image numbers (of all
+        # the images, so that a run extended to more frames keeps its track settings)
+        gaps = tuple(sorted(segment_starts(numbers, range(len(numbers)))))
+        cfg = dataclasses.replace(cfg, track=dataclasses.replace(cfg.track, segment_starts=gaps))
     with OutputLock(out, "run"), contextlib.closing(RunMasks(cfg, cams)) as run_masks:
         manifest = Manifest(out / "manifest.json")
         meta = job_meta(cfg, frames.start)

@@ -60,6 +60,15 @@ class TrackConfig:
         None for no limit; people whose pelvis lies outside are not reported.
     use_appearance: in geometric mode, use colour histograms of the boxes when
         images are given (for re-identification and tie-breaking).
+    segment_starts: frames that do not follow the previous frame in time (the
+        first frame after a gap of unknown length; snapshots: every frame). No
+        track is predicted across such a gap: every identity is re-identified
+        there by shape and, with images, appearance (the position is not used
+        when both sides have an appearance).
+    reid_appearance: gate on the appearance distance
+        (:func:`closecap.track.appearance.appearance_distance`, 0-1) for
+        re-identifying a person after a gap of unknown length; a person farther
+        from every lost track gets a new identity.
     keypoint_box_frac: paper Eq. 1, keypoint box side as a fraction of the
         person box size (10%, after PCK).
     orb_features: ORB features detected per image (paper Eq. 1-2).
@@ -107,6 +116,8 @@ class TrackConfig:
     reid_bone_tolerance: float = 0.2
     volume: tuple[float, float, float, float, float, float] | None = None
     use_appearance: bool = True
+    segment_starts: tuple[int, ...] = ()
+    reid_appearance: float = 0.2
     keypoint_box_frac: float = 0.1
     orb_features: int = 1500
     spatial_matcher: str = "parts"

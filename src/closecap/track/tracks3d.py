@@ -8,9 +8,13 @@ Each frame, new 3D clusters are matched (Hungarian, gated) to
    within the gate),
 2. recently seen tracks, by the mean keypoint distance to their prediction,
 3. lost tracks (unseen for longer), by pelvis distance within a gate that grows
-   with the time lost, and by the bone-length signature,
+   with the time lost, and by the bone-length signature (and appearance),
 
-and the rest start new identities when they were seen by enough views.
+and the rest start new identities when they were seen by enough views. Across a gap of
+unknown length (``TrackConfig.segment_starts``: snapshots, cuts) no track is "recent":
+nothing is predicted over it, and every identity is re-identified by shape and
+appearance, the appearance gated by ``reid_appearance`` (people move anywhere in an
+unknown time, so the position is left out where both sides have an appearance).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from closecap.track.appearance import appearance_distance
 from closecap.track.config import TrackConfig
 from closecap.track.hungarian import assign_min_cost
 from closecap.track.skeleton import bone_lengths, keypoint_distance, pelvis
@@ -63,11 +68,17 @@ class Track:
 
 
 def update_tracks(
-    tracks: list[Track], points: np.ndarray, frame: int, appearance: list[np.ndarray | None]
+    tracks: list[Track],
+    points: np.ndarray,
+    frame: int,
+    appearance: list[np.ndarray | None],
+    reset: list[bool] | None = None,
 ) -> None:
     """:meth:`Track.update` of several tracks in one batch of NumPy calls.
 
-    points: (T, K, 4) the new skeleton of each track; appearance: T histograms or None.
+    points: (T, K, 4) the new skeleton of each track; appearance: T histograms or None;
+    reset: (T,) True for a track seen again after a gap of unknown length (its velocity
+    starts at zero and its old keypoints are not kept).
     """
     T = len(tracks)
     old = np.array([t.points for t in tracks])
@@ -79,7 +90,7 @@ def update_tracks(
         dt = max(frame - t.last_frame, 1)
         v = [(b - a) / dt for a, b in zip(centers[i], centers[T + i], strict=True)]
         speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-        if dt <= MAX_PREDICT_FRAMES and math.isfinite(speed):
+        if dt <= MAX_PREDICT_FRAMES and math.isfinite(speed) and not (reset and reset[i]):
             if speed > MAX_SPEED:
                 v = [x * (MAX_SPEED / speed) for x in v]
             rows.append(
@@ -89,6 +100,8 @@ def update_tracks(
             rows.append([0.0, 0.0, 0.0])
     velocity = np.array(rows)
     # keep stale keypoints for prediction, less trusted
+    if reset is not None and any(reset):
+        old = np.where(np.array(reset)[:, None, None], 0.0, old)
     merged = np.where(ok[..., None], points, old)
     merged[..., 3] *= np.where(ok, 1.0, 0.5)
     b = bone_lengths(points)
@@ -139,13 +152,6 @@ def signature_distance(bones_a: np.ndarray, bones_b: np.ndarray) -> np.ndarray:
         return np.where(n > 0, np.where(ok, rel, 0.0).sum(-1) / np.maximum(n, 1), 0.0)
 
 
-def appearance_distance(a: np.ndarray | None, b: np.ndarray | None) -> float:
-    """Hellinger distance between two normalised histograms (0 when unknown)."""
-    if a is None or b is None:
-        return 0.0
-    return float(np.sqrt(max(0.0, 1.0 - np.sum(np.sqrt(a * b)))))
-
-
 class TrackSet:
     """All identities of a sequence; see the module docstring."""
 
@@ -158,10 +164,20 @@ class TrackSet:
         # predictions of the frame last asked by :meth:`predictions`, reused by :meth:`assign`
         # (the tracks do not change in between); cleared when the tracks change
         self._predicted: tuple[int, dict[int, np.ndarray]] | None = None
+        self._starts = np.unique(np.asarray(config.segment_starts, dtype=int))
+
+    def gap(self, last_frame: int, frame: int) -> bool:
+        """True when a gap of unknown length lies between ``last_frame`` and ``frame``
+        (a segment start in ``(last_frame, frame]``)."""
+        i = int(np.searchsorted(self._starts, last_frame, side="right"))
+        return i < len(self._starts) and int(self._starts[i]) <= frame
+
+    def _recent(self, t: Track, frame: int) -> bool:
+        return frame - t.last_frame <= RECENT_FRAMES and not self.gap(t.last_frame, frame)
 
     def predictions(self, frame: int) -> tuple[list[int], np.ndarray]:
         """Ids and (T, K, 4) predictions of the recently seen tracks."""
-        ids = [t.id for t in self.tracks.values() if frame - t.last_frame <= RECENT_FRAMES]
+        ids = [t.id for t in self.tracks.values() if self._recent(t, frame)]
         if not ids:
             return [], np.zeros((0, 0, 4))
         pred = predict_tracks([self.tracks[i] for i in ids], frame)
@@ -213,9 +229,7 @@ class TrackSet:
         # 2. recent tracks by 3D distance to their prediction
         free = [p for p in range(P) if ids[p] < 0]
         recent = [
-            t.id
-            for t in self.tracks.values()
-            if t.id not in taken and frame - t.last_frame <= RECENT_FRAMES
+            t.id for t in self.tracks.values() if t.id not in taken and self._recent(t, frame)
         ]
         if free and recent:
             pred = np.array([self._predict(i, frame) for i in recent])
@@ -228,25 +242,34 @@ class TrackSet:
         lost = [
             t
             for t in self.tracks.values()
-            if t.id not in taken and frame - t.last_frame > RECENT_FRAMES and t.public >= 0
+            if t.id not in taken and not self._recent(t, frame) and t.public >= 0
         ]
         if free and lost:
             pa = pelvis(points[free])
             pb = np.stack([pelvis(t.points) for t in lost])
             gap = np.array([frame - t.last_frame for t in lost], dtype=float)
+            unknown = np.array([self.gap(t.last_frame, frame) for t in lost])
             gate = np.minimum(cfg.reid_distance + cfg.reid_speed * gap, 3 * cfg.reid_distance)
+            gate = np.where(unknown, 3 * cfg.reid_distance, gate)
             dpos = np.linalg.norm(pa[:, None] - pb[None], axis=-1) / gate[None]
             sig = (
                 signature_distance(bone_lengths(points[free]), np.stack([t.bones for t in lost]))
                 / cfg.reid_bone_tolerance
             )
+            # across a gap of unknown length the appearance replaces the position
+            seen = np.array(
+                [[app[p] is not None and t.appearance is not None for t in lost] for p in free]
+            )
+            by_look = seen & unknown[None]
+            dpos = np.where(by_look, 0.0, dpos)
             cost = np.where((dpos < 1) & (sig < 1), dpos + sig, np.inf)
             cost = np.nan_to_num(cost, nan=np.inf)
-            if any(app[p] is not None for p in free):
+            if seen.any():
                 ad = np.array(
                     [[appearance_distance(app[p], t.appearance) for t in lost] for p in free]
                 )
-                cost = cost + ad
+                look = ad / cfg.reid_appearance
+                cost = np.where(by_look, np.where(look < 1, cost + look, np.inf), cost + ad)
             for r, c in assign_min_cost(cost, np.inf):
                 ids[free[r]] = lost[c].id
                 taken.add(lost[c].id)
@@ -262,8 +285,13 @@ class TrackSet:
             elif ids[p] >= 0 and self.tracks[ids[p]].last_frame != frame:
                 moved.append(p)
         if moved:
+            moved_tracks = [self.tracks[ids[p]] for p in moved]
             update_tracks(
-                [self.tracks[ids[p]] for p in moved], points[moved], frame, [app[p] for p in moved]
+                moved_tracks,
+                points[moved],
+                frame,
+                [app[p] for p in moved],
+                [self.gap(t.last_frame, frame) for t in moved_tracks],
             )
             for p in moved:
                 t = self.tracks[ids[p]]
