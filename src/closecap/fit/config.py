@@ -219,11 +219,36 @@ class PriorConfig:
         return None
 
 
+@dataclass(frozen=True)
+class SparseConfig:
+    """Settings for the person-frames seen by few views (default mode), chosen per person
+    and frame by the number of views that see the person, not for the whole rig.
+
+    max_views: a person-frame seen by at most this many views (with 4+ confident
+        keypoints) gets the settings below; 0 = off.
+    pose_prior_scale: multiplies the Gaussian pose prior's weight of those person-frames
+        (with two views a joint off the epipolar plane is free along it); higher keeps
+        the free joints nearer rest at the price of the observed bends. The GMM prior is
+        not scaled.
+    single_view: a person seen by one view only is still fitted when it was fitted in the
+        last frames (``MAX_WARM_GAP``) and has its sequence shape: warm-started, its depth
+        held by the temporal prior (False: dropped, as with ``min_views`` 2).
+    single_view_temporal_scale: multiplies the temporal weights of a single-view
+        person-frame (the one view does not see the depth).
+    """
+
+    max_views: int = 3
+    pose_prior_scale: float = 2.8
+    single_view: bool = True
+    single_view_temporal_scale: float = 4.0
+
+
 GROUPS = {
     "robust": RobustConfig,
     "temporal": TemporalConfig,
     "contact": ContactConfig,
     "prior": PriorConfig,
+    "sparse": SparseConfig,
 }
 
 # The flat name of every field of a group: flat name -> (group, field).
@@ -258,6 +283,10 @@ FLAT_KEYS: dict[str, tuple[str, str]] = {
     "shape_limit_weight": ("prior", "shape_limit_weight"),
     "person_heights": ("prior", "person_heights"),
     "height_given_sd_m": ("prior", "height_given_sd_m"),
+    "sparse_max_views": ("sparse", "max_views"),
+    "sparse_pose_prior_scale": ("sparse", "pose_prior_scale"),
+    "single_view": ("sparse", "single_view"),
+    "single_view_temporal_scale": ("sparse", "single_view_temporal_scale"),
 }
 
 
@@ -281,8 +310,9 @@ class FitConfig:
     shape_samples: at most this many frames of the window enter the joint shape fit.
     min_views: a person needs at least this many views with confident keypoints.
     min_conf: keypoints below this confidence are ignored.
-    robust, temporal, contact, prior: the groups (:class:`RobustConfig`,
-        :class:`TemporalConfig`, :class:`ContactConfig`, :class:`PriorConfig`).
+    robust, temporal, contact, prior, sparse: the groups (:class:`RobustConfig`,
+        :class:`TemporalConfig`, :class:`ContactConfig`, :class:`PriorConfig`,
+        :class:`SparseConfig`).
     """
 
     mode: str = "default"
@@ -304,6 +334,7 @@ class FitConfig:
     temporal: TemporalConfig = field(default_factory=TemporalConfig)
     contact: ContactConfig = field(default_factory=ContactConfig)
     prior: PriorConfig = field(default_factory=PriorConfig)
+    sparse: SparseConfig = field(default_factory=SparseConfig)
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -380,6 +411,7 @@ class FitConfig:
                     height_sd_m=0.0,
                     shape_limit_sd=0.0,
                 ),
+                sparse=SparseConfig(max_views=0, single_view=False),
             )
         elif mode == "default":
             base = cls()

@@ -334,12 +334,15 @@ class GaussianPosePrior:
     ``sqrt(lambda_theta) theta / sigma`` (sigma radians), a diagonal ``J^T J``.
 
     The default mode's prior, and the fallback where no GMM prior fits the model.
+    scales: (B,) per-unit factors of the weight (units seen by few views,
+    ``FitConfig.sparse``), or None for 1.
     """
 
     name = "pose_prior"
 
-    def __init__(self, dim: int, sigma: float = 0.5):
+    def __init__(self, dim: int, sigma: float = 0.5, scales: np.ndarray | None = None):
         self.dim, self.sigma = int(dim), float(sigma)
+        self.scales = None if scales is None else np.asarray(scales, float)
 
     def residuals_and_jacobian(self, pose_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The rows at unit weight: r (B, D) = theta / sigma and dr/dtheta (B, D, D)."""
@@ -354,6 +357,8 @@ class GaussianPosePrior:
     def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
         pw = np.zeros(at.blocks.shape[1])  # J^T J's diagonal on a unit block
         pw[: self.dim] = weight / self.sigma**2
+        if self.scales is not None:
+            pw = pw * self.scales[:, None]
         pg = pw * at.blocks
         if ne is not None:
             ne.add_diagonal(pw, pg)
@@ -395,8 +400,11 @@ class TemporalTerm:
         self.w, self.target = w, target
 
     @classmethod
-    def from_units(cls, units, D: int, config: TemporalConfig) -> TemporalTerm | None:
-        """The term of units with ``prev_pose`` / ``prev_Th`` targets; None if none."""
+    def from_units(
+        cls, units, D: int, config: TemporalConfig, scales: np.ndarray | None = None
+    ) -> TemporalTerm | None:
+        """The term of units with ``prev_pose`` / ``prev_Th`` targets; None if none.
+        scales: (B,) per-unit factors of the weights (None: 1)."""
         tp, tt = config.pose_weight, config.trans_weight
         w, target = np.zeros((len(units), D + 6)), np.zeros((len(units), D + 6))
         for u, unit in enumerate(units):
@@ -404,6 +412,8 @@ class TemporalTerm:
                 w[u, :D], target[u, :D] = tp, unit.prev_pose
             if unit.prev_Th is not None and tt > 0:
                 w[u, D + 3 :], target[u, D + 3 :] = tt, unit.prev_Th
+        if scales is not None:
+            w *= np.asarray(scales, float)[:, None]
         return cls(w, target) if w.any() else None
 
     def weight(self, stage: Stage) -> float:

@@ -92,7 +92,9 @@ class PersonState:
 
 
 def prepare_person(person, frame: int, rig: Rig, config: FitConfig) -> PersonObs | None:
-    """Observations of a :class:`closecap.types.TrackedPerson`, or None if too few views."""
+    """Observations of a :class:`closecap.types.TrackedPerson`, or None if too few views
+    (fewer than ``config.min_views``; one view is enough with ``config.sparse.single_view``,
+    and the caller keeps such a person only where it can be warm-started)."""
     kp2d = np.asarray(person.keypoints2d, float)
     if kp2d.ndim != 3 or kp2d.shape[0] != len(rig):
         return None
@@ -103,7 +105,7 @@ def prepare_person(person, frame: int, rig: Rig, config: FitConfig) -> PersonObs
     conf = np.where(und[..., 2] >= config.min_conf, und[..., 2], 0.0)
     per_view = np.count_nonzero(conf > 0, axis=1)
     num_views = int(np.count_nonzero(per_view >= 4))
-    if num_views < config.min_views:
+    if num_views < (min(config.min_views, 1) if config.sparse.single_view else config.min_views):
         return None
     rob = config.robust
     if rob.sigma_rel is None:
@@ -190,6 +192,7 @@ def _unit(
         prev_pose=prev_pose,
         prev_Th=prev_Th,
         skeleton=p.keypoints3d,
+        num_views=p.num_views,
     )
 
 

@@ -27,6 +27,7 @@ from closecap.fit.config import FitConfig, Stage
 from closecap.fit.energy import (
     DataTerm,
     EnergyTerm,
+    GaussianPosePrior,
     JointLimitTerm,
     Layout,
     NormalEquations,
@@ -62,6 +63,8 @@ class Unit:
     shape_group: index of the shared shape block, or None when ``betas`` is fixed.
     prev_pose: (D,) and prev_Th (3,): previous frame's fit for temporal smoothness, or None.
     skeleton: (K, 4) triangulated keypoints (metres, confidence; NaN/0 = missing) or None.
+    num_views: views that see the person (0 = unknown); few views select the settings of
+    ``FitConfig.sparse`` for this unit.
     """
 
     person: int
@@ -75,10 +78,22 @@ class Unit:
     prev_Th: np.ndarray | None = None
     skeleton: np.ndarray | None = None
     view_weight: np.ndarray = field(default=None)  # type: ignore[arg-type]  # set in __post_init__
+    num_views: int = 0
 
     def __post_init__(self):
         if self.view_weight is None:
             self.view_weight = np.ones(len(self.obs))
+
+
+def sparse_scales(units: list[Unit], config: FitConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Per unit (B,): the pose prior's and the temporal rows' weight factors of
+    ``config.sparse`` (1 for units seen by more than ``max_views`` views)."""
+    sp = config.sparse
+    views = np.array([u.num_views for u in units], dtype=int)
+    few = (views > 0) & (views <= sp.max_views)
+    prior = np.where(few, sp.pose_prior_scale, 1.0)
+    temporal = np.where(sp.single_view & (views == 1), sp.single_view_temporal_scale, 1.0)
+    return prior, temporal
 
 
 class FitProblem(Layout):
@@ -127,7 +142,10 @@ class FitProblem(Layout):
                 sk[u, ok] = k[ok]
         if np.any(sk[..., 3] > 0):
             terms.append(SkeletonTerm(sk, config.robust.skeleton_sigma_m))
-        terms += [prior, TemporalTerm.from_units(units, self.D, config.temporal)]
+        prior_scale, temporal_scale = sparse_scales(units, config)
+        if isinstance(prior, GaussianPosePrior) and (prior_scale != 1).any():
+            prior = GaussianPosePrior(prior.dim, prior.sigma, scales=prior_scale)
+        terms += [prior, TemporalTerm.from_units(units, self.D, config.temporal, temporal_scale)]
         if joint_limits is not None and config.prior.joint_limit_weight > 0:
             terms.append(JointLimitTerm(joint_limits, config.prior.joint_limit_weight))
         terms += list(extra_terms)

@@ -234,11 +234,28 @@ class SequenceFitter:
         out = []
         for person in tracks.people:
             p = prepare_person(person, tracks.frame, self.rig, self.config)
+            if p is not None and p.num_views < self.config.min_views and not self._held(p):
+                p = None
             if p is None:
                 log.debug("frame %d: person %d has too few views", tracks.frame, person.id)
                 continue
             out.append(p)
         return out
+
+    def _held(self, p: PersonObs) -> bool:
+        """A person seen by fewer than ``min_views`` views is fitted (``sparse.single_view``)
+        only with its sequence shape and a fit of the last ``MAX_WARM_GAP`` frames to
+        start from: the temporal prior then holds what the one view does not see."""
+        st = self.states.get(p.id)
+        return (
+            self.config.sparse.single_view
+            and self.config.shape == "sequence"
+            and not self.buffer
+            and st is not None
+            and st.betas is not None
+            and st.pose_body is not None
+            and 0 < p.frame - st.frame <= MAX_WARM_GAP
+        )
 
     def _fit_frame(self, frame: int, obs: list[PersonObs]) -> FrameBodies:
         cfg = self.config
@@ -308,8 +325,8 @@ class SequenceFitter:
         replaced = False
         for i, (p, st) in enumerate(zip(obs, states, strict=True)):
             hist = self.errors.get(p.id, [])
-            if extras[p.id]["init"] != "warm" or len(hist) < 3:
-                continue
+            if extras[p.id]["init"] != "warm" or len(hist) < 3 or p.num_views < 2:
+                continue  # (one view: a refit from scratch has no depth to go by)
             if err[i] <= max(cfg.recover_factor * float(np.median(hist)), cfg.robust.sigma_min_px):
                 continue
             _, blocks, e_new, it = self._scratch(p, st.betas)

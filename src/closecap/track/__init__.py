@@ -13,6 +13,7 @@ import numpy as np
 from closecap.cameras import Camera, Rig
 from closecap.errors import CalibrationError, InputError
 from closecap.track.config import MODES, TrackConfig
+from closecap.track.holdover import HoldingTracker
 from closecap.track.multiview import GeometricTracker
 from closecap.track.spatial import SpatioTemporalTracker
 from closecap.types import FrameDetections, FrameTracks
@@ -71,7 +72,9 @@ def track_sequence(
 
 
 def _make_tracker(rig: Rig, config: TrackConfig):
-    if config.mode in ("geometric", "none"):
-        return GeometricTracker(rig, config, temporal=config.mode == "geometric")
+    if config.mode == "geometric":
+        return HoldingTracker(rig, config)
+    if config.mode == "none":
+        return GeometricTracker(rig, config, temporal=False)
 
     return SpatioTemporalTracker(rig, config, spatial=config.mode == "paper")

@@ -65,6 +65,10 @@ class TrackConfig:
         track is predicted across such a gap: every identity is re-identified
         there by shape and, with images, appearance (the position is not used
         when both sides have an appearance).
+    hold_frames: geometric mode: a known person whom only one view sees keeps
+        the identity for up to this many consecutive frames, reported with that
+        view and a skeleton back-projected to the predicted depth
+        (:mod:`closecap.track.holdover`); 0 = such a person is not reported.
     reid_appearance: gate on the appearance distance
         (:func:`closecap.track.appearance.appearance_distance`, 0-1) for
         re-identifying a person after a gap of unknown length; a person farther
@@ -118,6 +122,7 @@ class TrackConfig:
     use_appearance: bool = True
     segment_starts: tuple[int, ...] = ()
     reid_appearance: float = 0.2
+    hold_frames: int = 30
     keypoint_box_frac: float = 0.1
     orb_features: int = 1500
     spatial_matcher: str = "parts"
@@ -145,6 +150,8 @@ class TrackConfig:
             raise InputError(
                 f"unknown triangulation {self.triangulation!r}", fix="use 'fast' or 'ransac'"
             )
+        if self.hold_frames < 0:
+            raise InputError("hold_frames must be 0 or more")
         if self.min_views < 1 or self.min_views_new < 1:
             raise InputError("min_views and min_views_new must be at least 1")
         if self.volume is not None and len(self.volume) != 6:
