@@ -109,3 +109,15 @@ def test_a_person_seen_by_one_view_is_fitted_from_the_warm_start(model):
         assert err < 0.08
     off = list(fit_sequence(frames, cams, model, cfg.updated(single_view=False), prior=PRIOR))
     assert [len(fb.people) for fb in off] == [1] * 4 + [0] * 4
+
+
+def test_bench_takes_3_views_and_a_views_setting(capsys):
+    from closecap import cli
+    from closecap.commands.bench import config_from_args
+    from closecap.eval.bench import BenchConfig
+
+    assert 3 in BenchConfig().views and 3 in BenchConfig.quick().views
+    args = cli.build_parser().parse_args(["bench", "--views", "2", "3"])
+    assert config_from_args(args).views == (2, 3)
+    assert cli.main(["bench", "--views", "13"]) == 2
+    assert "--views" in capsys.readouterr().err

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from closecap.errors import InputError
 from closecap.eval.bench import BenchConfig, run_bench
 from closecap.io import atomic_write_text
 
@@ -25,7 +26,15 @@ def register(subparsers) -> None:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="12 frames, 1/2/4 views, Table 2 on 4 views (a smoke run)",
+        help="12 frames, 1/2/3/4 views, Table 2 on 4 views (a smoke run)",
+    )
+    p.add_argument(
+        "--views",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="N",
+        help="Table 1's numbers of views, of the 12-camera ring (default 1 2 3 4 8)",
     )
     p.add_argument(
         "--scene",
@@ -68,6 +77,10 @@ def config_from_args(args):
     )
     if args.frames is not None:
         kw["frames"] = args.frames
+    if getattr(args, "views", None):
+        if any(not 1 <= n <= 12 for n in args.views):
+            raise InputError("--views takes numbers of views from 1 to 12", fix="e.g. --views 2 3")
+        kw["views"] = tuple(args.views)
     return BenchConfig.quick(**kw) if args.quick else BenchConfig(**kw)
 
 

@@ -1,7 +1,8 @@
 """``closecap bench``: the paper's tables with this project's numbers on synthetic scenes.
 
-* Table 1 (paper 4.2.1): error vs number of views (1, 2, 4, 8 of a 12-camera MHHI-like
-  ring, evenly spread). The tracker needs two views, so the 1-view row fits the body to
+* Table 1 (paper 4.2.1): error vs number of views (1, 2, 3, 4, 8 of a 12-camera MHHI-like
+  ring, evenly spread; ``benchmarks/bench_sparse.py`` has the sparse rigs on every salsa
+  trial and two clip pairs). The tracker needs two views, so the 1-view row fits the body to
   the true association (``oracle`` tracks) — the paper's 1-view row is a monocular fit.
 * Table 2 (paper 4.2.2): no tracking / temporal / spatio-temporal tracking, mapped to
   ``TrackConfig(mode="none" | "temporal" | "geometric")``, all followed by the fit. With
@@ -53,7 +54,7 @@ class BenchConfig:
     scene: str = "auto"  # "auto" (salsa when available, else procedural), ...
     model: str = "default"  # "default", "toy" or a path
     frames: int = 60
-    views: tuple[int, ...] = (1, 2, 4, 8)
+    views: tuple[int, ...] = (1, 2, 3, 4, 8)
     table2_views: int = 8
     seed: int = 0
     noise: str = "default"
@@ -65,7 +66,7 @@ class BenchConfig:
 
     @classmethod
     def quick(cls, **kw) -> BenchConfig:
-        base = dict(frames=12, views=(1, 2, 4), table2_views=4)
+        base = dict(frames=12, views=(1, 2, 3, 4), table2_views=4)
         base.update(kw)
         return cls(**base)
 
