@@ -101,7 +101,8 @@ class SequenceFitter:
         cfg = self.config
         if cfg.mode == "paper" or cfg.shape == "frame":
             return [self._emit(tracks.frame, obs)]
-        needs = any(self._shape(p.id) is None for p in obs)
+        few = self.config.min_views
+        needs = any(self._shape(p.id) is None for p in obs if p.num_views >= few)
         if self.buffer or needs:
             self.buffer.append((tracks, obs))
             if len(self.buffer) >= max(1, cfg.shape_window):
@@ -118,8 +119,8 @@ class SequenceFitter:
             )
         per_person: dict[int, list[PersonObs]] = {}
         for _, obs in self.buffer:
-            for p in obs:
-                if self._shape(p.id) is None:
+            for p in obs:  # (a person held by one view has no say in the shape)
+                if self._shape(p.id) is None and p.num_views >= self.config.min_views:
                     per_person.setdefault(p.id, []).append(p)
         for pid, plist in per_person.items():
             t = Timer()
@@ -221,6 +222,9 @@ class SequenceFitter:
 
     # -- internals -----------------------------------------------------------------
     def _emit(self, frame: int, obs: list[PersonObs]) -> FrameBodies:
+        # people held by fewer views than min_views: only with a fit to start from (the
+        # states are those of the frames emitted before this one)
+        obs = [p for p in obs if p.num_views >= self.config.min_views or self._held(p)]
         bodies = self._fit_frame(frame, obs)
         if self.keep_states:
             self._kept[frame] = self.state_arrays(frame)
@@ -234,8 +238,6 @@ class SequenceFitter:
         out = []
         for person in tracks.people:
             p = prepare_person(person, tracks.frame, self.rig, self.config)
-            if p is not None and p.num_views < self.config.min_views and not self._held(p):
-                p = None
             if p is None:
                 log.debug("frame %d: person %d has too few views", tracks.frame, person.id)
                 continue
@@ -250,7 +252,6 @@ class SequenceFitter:
         return (
             self.config.sparse.single_view
             and self.config.shape == "sequence"
-            and not self.buffer
             and st is not None
             and st.betas is not None
             and st.pose_body is not None
