@@ -102,14 +102,16 @@ def _middle(sorted_: np.ndarray, n: np.ndarray) -> np.ndarray:
 
 
 def plausible(
-    points3d: np.ndarray, low: float = 0.55, high: float = 1.7, min_bones: int = 4
+    points3d: np.ndarray, low: float = 0.55, high: float = 1.7, min_bones: int = 3
 ) -> np.ndarray:
     """(P,) True where a skeleton (P, K, 4) could be a person.
 
     The median ratio of its signature bone lengths to an adult's must lie in
     [low, high] (children to tall adults), measured on at least ``min_bones``
     bones. Random coincidences of false-positive detections triangulate to
-    skeletons of arbitrary size and fail this.
+    skeletons of arbitrary size and fail this. Three bones: with two views a
+    person half hidden by the partner has few keypoints seen by both (4 bones
+    kept such people from starting on the salsa pair's first frames).
     """
     ratio = bone_lengths(points3d) / REFERENCE_BONES
     ok = np.isfinite(ratio)
