@@ -109,9 +109,8 @@ def plausible(
     The median ratio of its signature bone lengths to an adult's must lie in
     [low, high] (children to tall adults), measured on at least ``min_bones``
     bones. Random coincidences of false-positive detections triangulate to
-    skeletons of arbitrary size and fail this. Three bones: with two views a
-    person half hidden by the partner has few keypoints seen by both (4 bones
-    kept such people from starting on the salsa pair's first frames).
+    skeletons of arbitrary size and fail this. With two views a person half
+    hidden by a partner has few keypoints seen by both views, hence few bones.
     """
     ratio = bone_lengths(points3d) / REFERENCE_BONES
     ok = np.isfinite(ratio)
