@@ -52,37 +52,41 @@ def _ids(frames, cams, images, config):
     return out, centres
 
 
+def _identities_right(ids, centres) -> bool:
+    """The truth of the module docstring, read off the detection indices per view."""
+    for c in centres:  # nobody reported twice (the last instant had one woman twice)
+        d = np.linalg.norm(np.array(c)[:, None] - np.array(c)[None], axis=-1)
+        if ((d + 10 * np.eye(len(c))) < 0.3).any():
+            return False
+    try:
+        a0, b0 = ids[0][(0, 0, 0, 1, 1)], ids[0][(1, 1, 2, 2, 0)]
+        c1, d1, e1 = ids[1][(0, 0, 0, 1, 1)], ids[1][(1, 2, 2, 0, 0)], ids[1][(-1, 1, 1, 2, 2)]
+        c2, d2, e2 = ids[2][(1, 2, 1, 1, 1)], ids[2][(0, 0, 0, 2, 2)], ids[2][(2, 1, 2, 0, 0)]
+        a3 = ids[3][(-1, 2, 0, 0, 1)]
+    except KeyError:  # a person associated otherwise
+        return False
+    earlier = {a0, b0, c1, d1, e1}
+    new3 = set(ids[3].values()) - {a0}
+    return (
+        (c1, d1, e1) == (c2, d2, e2)  # who returns keeps the identity
+        and a3 == a0
+        and len(earlier) == 5
+        and not new3 & earlier  # newcomers get new identities
+        and not set(ids[4].values()) & ({a0, b0, c1} | new3)
+    )
+
+
 def test_snapshots_keep_who_returns_and_give_newcomers_new_identities():
     cams, frames, images = _load()
     config = TrackConfig(confirm_frames=1, segment_starts=(1, 2, 3, 4))
-    ids, centres = _ids(frames, cams, images, config)
-
-    # nobody reported twice (the last instant had one woman in two view subsets)
-    for c in centres:
-        d = np.linalg.norm(np.array(c)[:, None] - np.array(c)[None], axis=-1)
-        assert (d + 10 * np.eye(len(c)) > 0.3).all()
-    a0, b0 = ids[0][(0, 0, 0, 1, 1)], ids[0][(1, 1, 2, 2, 0)]
-    c1, d1, e1 = ids[1][(0, 0, 0, 1, 1)], ids[1][(1, 2, 2, 0, 0)], ids[1][(-1, 1, 1, 2, 2)]
-    c2, d2, e2 = ids[2][(1, 2, 1, 1, 1)], ids[2][(0, 0, 0, 2, 2)], ids[2][(2, 1, 2, 0, 0)]
-    a3 = ids[3][(-1, 2, 0, 0, 1)]
-    # who returns keeps the identity
-    assert (c1, d1, e1) == (c2, d2, e2)
-    assert a3 == a0
-    # newcomers get new identities, not the one of whoever was there before
-    assert len({a0, b0, c1, d1, e1}) == 5
-    earlier = {a0, b0, c1, d1, e1}
-    assert not (set(ids[3].values()) - {a0}) & earlier
-    assert not set(ids[4].values()) & ({a0, b0, c1} | (set(ids[3].values()) - {a0}))
+    assert _identities_right(*_ids(frames, cams, images, config))
 
 
-def test_without_gaps_the_tracks_are_predicted_over_them():
-    """The same frames without ``segment_starts``: the old behaviour (a track's prediction
-    seeds the next instant), which is what split the last instant's woman."""
+def test_without_the_gaps_identities_go_to_other_people():
+    """The same frames without ``segment_starts``: tracks are predicted over the gaps as if
+    one frame had passed (the behaviour before the fix)."""
     cams, frames, images = _load()
-    _, centres = _ids(frames, cams, images, TrackConfig(confirm_frames=1))
-    c = np.array(centres[4])
-    d = np.linalg.norm(c[:, None] - c[None], axis=-1) + 10 * np.eye(len(c))
-    assert (d < 0.3).any()
+    assert not _identities_right(*_ids(frames, cams, images, TrackConfig(confirm_frames=1)))
 
 
 def test_appearance_tells_black_from_grey_and_trousers_from_shorts():
