@@ -101,7 +101,8 @@ class SequenceFitter:
         cfg = self.config
         if cfg.mode == "paper" or cfg.shape == "frame":
             return [self._emit(tracks.frame, obs)]
-        needs = any(self._shape(p.id) is None for p in obs)
+        few = self.config.min_views
+        needs = any(self._shape(p.id) is None for p in obs if p.num_views >= few)
         if self.buffer or needs:
             self.buffer.append((tracks, obs))
             if len(self.buffer) >= max(1, cfg.shape_window):
@@ -118,8 +119,8 @@ class SequenceFitter:
             )
         per_person: dict[int, list[PersonObs]] = {}
         for _, obs in self.buffer:
-            for p in obs:
-                if self._shape(p.id) is None:
+            for p in obs:  # (a person held by one view has no say in the shape)
+                if self._shape(p.id) is None and p.num_views >= self.config.min_views:
                     per_person.setdefault(p.id, []).append(p)
         for pid, plist in per_person.items():
             t = Timer()
@@ -221,6 +222,9 @@ class SequenceFitter:
 
     # -- internals -----------------------------------------------------------------
     def _emit(self, frame: int, obs: list[PersonObs]) -> FrameBodies:
+        # people held by fewer views than min_views: only with a fit to start from (the
+        # states are those of the frames emitted before this one)
+        obs = [p for p in obs if p.num_views >= self.config.min_views or self._held(p)]
         bodies = self._fit_frame(frame, obs)
         if self.keep_states:
             self._kept[frame] = self.state_arrays(frame)
@@ -239,6 +243,20 @@ class SequenceFitter:
                 continue
             out.append(p)
         return out
+
+    def _held(self, p: PersonObs) -> bool:
+        """A person seen by fewer than ``min_views`` views is fitted (``sparse.single_view``)
+        only with its sequence shape and a fit of the last ``MAX_WARM_GAP`` frames to
+        start from: the temporal prior then holds what the one view does not see."""
+        st = self.states.get(p.id)
+        return (
+            self.config.sparse.single_view
+            and self.config.shape == "sequence"
+            and st is not None
+            and st.betas is not None
+            and st.pose_body is not None
+            and 0 < p.frame - st.frame <= MAX_WARM_GAP
+        )
 
     def _fit_frame(self, frame: int, obs: list[PersonObs]) -> FrameBodies:
         cfg = self.config
@@ -308,8 +326,8 @@ class SequenceFitter:
         replaced = False
         for i, (p, st) in enumerate(zip(obs, states, strict=True)):
             hist = self.errors.get(p.id, [])
-            if extras[p.id]["init"] != "warm" or len(hist) < 3:
-                continue
+            if extras[p.id]["init"] != "warm" or len(hist) < 3 or p.num_views < 2:
+                continue  # (one view: a refit from scratch has no depth to go by)
             if err[i] <= max(cfg.recover_factor * float(np.median(hist)), cfg.robust.sigma_min_px):
                 continue
             _, blocks, e_new, it = self._scratch(p, st.betas)

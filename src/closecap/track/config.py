@@ -60,6 +60,19 @@ class TrackConfig:
         None for no limit; people whose pelvis lies outside are not reported.
     use_appearance: in geometric mode, use colour histograms of the boxes when
         images are given (for re-identification and tie-breaking).
+    segment_starts: frames that do not follow the previous frame in time (the
+        first frame after a gap of unknown length; snapshots: every frame). No
+        track is predicted across such a gap: every identity is re-identified
+        there by shape and, with images, appearance (the position is not used
+        when both sides have an appearance).
+    hold_frames: geometric mode: a known person whom only one view sees keeps
+        the identity for up to this many consecutive frames, reported with that
+        view and a skeleton back-projected to the predicted depth
+        (:mod:`closecap.track.holdover`); 0 = such a person is not reported.
+    reid_appearance: gate on the appearance distance
+        (:func:`closecap.track.appearance.appearance_distance`, 0-1) for
+        re-identifying a person after a gap of unknown length; a person farther
+        from every lost track gets a new identity.
     keypoint_box_frac: paper Eq. 1, keypoint box side as a fraction of the
         person box size (10%, after PCK).
     orb_features: ORB features detected per image (paper Eq. 1-2).
@@ -107,6 +120,9 @@ class TrackConfig:
     reid_bone_tolerance: float = 0.2
     volume: tuple[float, float, float, float, float, float] | None = None
     use_appearance: bool = True
+    segment_starts: tuple[int, ...] = ()
+    reid_appearance: float = 0.2
+    hold_frames: int = 30
     keypoint_box_frac: float = 0.1
     orb_features: int = 1500
     spatial_matcher: str = "parts"
@@ -134,6 +150,8 @@ class TrackConfig:
             raise InputError(
                 f"unknown triangulation {self.triangulation!r}", fix="use 'fast' or 'ransac'"
             )
+        if self.hold_frames < 0:
+            raise InputError("hold_frames must be 0 or more")
         if self.min_views < 1 or self.min_views_new < 1:
             raise InputError("min_views and min_views_new must be at least 1")
         if self.volume is not None and len(self.volume) != 6:
