@@ -49,6 +49,7 @@ OPTIONAL = {
     "imageio_ffmpeg",
     "ray",
     "c3d",
+    "ai_edge_litert",
     "atheris",
 }
 

@@ -24,6 +24,7 @@ COMMAND_MODULES: list[str] = [
     "closecap.commands.run",
     "closecap.commands.view",
     "closecap.commands.detect",
+    "closecap.commands.masks",
     "closecap.commands.keypoints",
     "closecap.commands.calib",
     "closecap.commands.track",

@@ -129,6 +129,13 @@ def register(sub) -> None:
     p.add_argument("--masks", type=Path, help="user masks DIR/<view>/<frame:06d>.png")
     p.add_argument("--background", type=Path, help="frames without people DIR/<view>.png")
     p.add_argument("--write-masks", action="store_true", help="write masks/<view>/*.png")
+    p.add_argument(
+        "--mask-source",
+        choices=("auto", "segment", "take"),
+        help="masks without --masks/--background: the person-segmentation model "
+        "(`closecap masks install`), the take's median background, or auto: the model "
+        "where installed (default)",
+    )
     tr = p.add_argument_group("tracking (also [track] in --config)")
     tr.add_argument(
         "--min-views", type=int, metavar="N", help="views a known person needs in a frame (2)"
@@ -319,6 +326,7 @@ def build_config(args) -> RunConfig:
         masks=getattr(args, "masks", None),
         background=getattr(args, "background", None),
         write=bool(getattr(args, "write_masks", False)),
+        source=getattr(args, "mask_source", None) or sil.source,
     )
     return RunConfig(
         silhouettes=sil,

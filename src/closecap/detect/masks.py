@@ -1,12 +1,15 @@
 """Foreground masks per view and frame: a detector of "a person is here" pixels.
 
-Sources (:func:`open_mask_source`):
+Sources (:func:`open_mask_source`, in this order of preference):
 
 - ``--masks DIR``: the user's masks, ``DIR/<view>/<frame:06d>.png`` (any non-zero pixel
   is foreground) at the camera's resolution; a file of another size is an InputError
   naming it and the expected size.
 - ``--background DIR``: frames of the empty scene, ``DIR/<view>.png|.jpg`` or
   ``DIR/<view>/*.png|*.jpg`` (their median); each frame's mask is its difference to it.
+- a person-segmentation model (:mod:`closecap.detect.segment`) run on a crop around each
+  person, boxes from the frame's tracked 2D keypoints (``boxes_of``); used when it is
+  installed (``closecap masks install``) or asked for (``source="segment"``).
 - the take itself (static cameras): the per-pixel median of frames spread over the take.
   A view is refused, with the reason, when its camera moves (the frames differ from the
   median almost everywhere, or the image shifts between the take's start and end) and
@@ -21,13 +24,14 @@ opening and closing and with components smaller than ``min_area`` of the image d
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from closecap.detect.segment import PersonSegmenter, available
 from closecap.errors import InputError
 from closecap.types import FrameMasks
 
@@ -36,6 +40,8 @@ log = logging.getLogger(__name__)
 MASK_SCALE = 0.25  # masks at a quarter of the camera resolution (480 px for 1920)
 MIN_FRAMES = 240  # a take shorter than this (4 s at 60 fps) is too short for a background
 SAMPLES = 60  # frames spread over the take for its median background
+CACHED = 256  # frames whose masks a source keeps (the fit and the report ask for the same)
+SOURCES = ("auto", "segment", "take")  # the sources to choose from without user masks
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 
 
@@ -152,9 +158,10 @@ def _check_size(path: Path, img: np.ndarray, size: tuple[int, int]) -> None:
 class MaskSource:
     """Foreground masks of a run's views (see module docstring).
 
-    kind: "user", "background" or "take"; names/sizes: per view its name and (width,
-    height); backgrounds: per view (kinds "background"/"take"); folder: user masks;
-    refused: view name -> why it has no masks.
+    kind: "user", "background", "segment" or "take"; names/sizes: per view its name and
+    (width, height); backgrounds: per view (kinds "background"/"take"); folder: user
+    masks; segmenter and boxes_of (frame -> per view a list of person boxes (x0, y0, x1,
+    y1) pixels): kind "segment"; refused: view name -> why it has no masks.
     """
 
     kind: str
@@ -164,6 +171,9 @@ class MaskSource:
     backgrounds: list[ViewBackground] = field(default_factory=list)
     folder: Path | None = None
     refused: dict[str, str] = field(default_factory=dict)
+    segmenter: PersonSegmenter | None = None
+    boxes_of: Callable[[int], Sequence[Sequence[np.ndarray]]] | None = None
+    _cache: dict = field(default_factory=dict, repr=False)
 
     @property
     def usable(self) -> bool:
@@ -171,7 +181,9 @@ class MaskSource:
         return len(self.refused) < len(self.names)
 
     def masks(self, frame: int, images: Sequence[np.ndarray | None] | None) -> FrameMasks:
-        """The masks of ``frame``; images: the frame's BGR images (kinds with a background)."""
+        """The masks of ``frame``; images: the frame's BGR images (kinds but "user")."""
+        if self.kind == "segment":
+            return self._segment(frame, images)
         views: list[np.ndarray | None] = []
         for v, name in enumerate(self.names):
             if name in self.refused:
@@ -183,6 +195,24 @@ class MaskSource:
                 bg = self.backgrounds[v].image
                 views.append(None if img is None else difference_mask(_small(img, self.scale), bg))
         return FrameMasks(frame=int(frame), views=tuple(views), scale=self.scale)
+
+    def _segment(self, frame: int, images) -> FrameMasks:
+        key = int(frame)
+        if key not in self._cache:
+            if len(self._cache) >= CACHED:
+                self._cache.pop(next(iter(self._cache)))
+            assert self.segmenter is not None and self.boxes_of is not None  # kind "segment"
+            boxes = self.boxes_of(key)
+            views: list[np.ndarray | None] = []
+            for v, name in enumerate(self.names):
+                img = None if images is None or name in self.refused else images[v]
+                if img is None:
+                    views.append(None)
+                    continue
+                vb = boxes[v] if v < len(boxes) else []
+                views.append(clean_mask(self.segmenter.segment(img, vb, self.scale)))
+            self._cache[key] = FrameMasks(frame=key, views=tuple(views), scale=self.scale)
+        return self._cache[key]
 
     def _user_mask(self, v: int, frame: int) -> np.ndarray | None:
         path = self.folder / self.names[v] / f"{frame:06d}.png"
@@ -204,10 +234,21 @@ def open_mask_source(
     background_dir: str | Path | None = None,
     scale: float = MASK_SCALE,
     min_frames: int = MIN_FRAMES,
+    boxes_of=None,
+    source: str = "auto",
+    segmenter: PersonSegmenter | None = None,
 ) -> MaskSource:
-    """The run's mask source: the user's masks, else a background folder, else the take's
-    median background (needs ``reader``, a MultiViewReader). Views refused are logged."""
+    """The run's mask source: the user's masks, else a background folder, else (with
+    ``boxes_of``: frame -> per view the people's boxes) the segmentation model where
+    installed (``source`` "auto") or asked for ("segment": a missing model is an error
+    naming ``closecap masks install``), else the take's median background (needs
+    ``reader``, a MultiViewReader). Views refused are logged."""
     names, sizes = tuple(names), tuple(tuple(s) for s in sizes)
+    if source not in SOURCES:
+        raise InputError(f"unknown mask source {source!r}", fix=f"use one of {', '.join(SOURCES)}")
+    use_model = source == "segment" or (
+        source == "auto" and boxes_of is not None and (segmenter is not None or available())
+    )
     if masks_dir is not None:
         folder = Path(masks_dir)
         if not folder.is_dir():
@@ -226,6 +267,13 @@ def open_mask_source(
         folder = Path(background_dir)
         bgs = [folder_background(folder, n, s, scale) for n, s in zip(names, sizes, strict=True)]
         src = MaskSource("background", names, sizes, scale, backgrounds=bgs)
+    elif use_model:
+        if reader is None:
+            raise InputError("segmented masks need the take's images", fix="give --videos/--images")
+        if boxes_of is None:
+            raise InputError("segmented masks need the people's boxes", fix="track the take first")
+        seg = segmenter if segmenter is not None else PersonSegmenter()
+        src = MaskSource("segment", names, sizes, scale, segmenter=seg, boxes_of=boxes_of)
     else:
         if reader is None:
             raise InputError("masks from the take need its images", fix="give --videos/--images")

@@ -58,7 +58,9 @@ class SilhouetteOptions:
     mode: "off", "shape" (the sequence shape is refined with silhouettes) or "report"
     (masks for the report's quality measures only). masks: a folder of the user's masks;
     background: a folder of frames without people; write: write ``masks/<view>/*.png``;
-    weight: the silhouette term's weight (a view's outline as 23 keypoints times it).
+    weight: the silhouette term's weight (a view's outline as 23 keypoints times it);
+    source: without masks or background given, "auto" (the segmentation model where
+    installed, else the take's median), "segment" or "take".
     """
 
     mode: str = "shape"
@@ -66,6 +68,7 @@ class SilhouetteOptions:
     background: Path | None = None
     write: bool = False
     weight: float = 1.0
+    source: str = "auto"
 
 
 @dataclass(frozen=True)

@@ -4,10 +4,34 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from closecap.detect.masks import open_mask_source, write_masks
+from closecap.detect.segment import keypoint_box
 from closecap.io.frames import open_views
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.inputs import view_paths
+from closecap.track.records import read_tracks_frame, track_file
+
+
+def track_boxes(tracks_dir: Path, num_views: int):
+    """frame -> per view the boxes (x0, y0, x1, y1) pixels of the frame's tracked people
+    (:func:`closecap.detect.segment.keypoint_box` of their 2D keypoints), read from the
+    run's ``tracks/``; no boxes for a frame without a track file."""
+
+    def boxes_of(frame: int) -> list[list[np.ndarray]]:
+        out: list[list[np.ndarray]] = [[] for _ in range(num_views)]
+        path = track_file(tracks_dir, frame)
+        if not path.is_file():
+            return out
+        for p in read_tracks_frame(path).people:
+            for v in range(min(num_views, len(p.keypoints2d))):
+                box = keypoint_box(p.keypoints2d[v])
+                if box is not None:
+                    out[v].append(box)
+        return out
+
+    return boxes_of
 
 
 def mask_source(cfg: RunConfig, cams):
@@ -23,7 +47,11 @@ def mask_source(cfg: RunConfig, cams):
     if reader is None and sil.masks is None:
         return None
     sizes = [(c.width, c.height) for c in cams]
-    return open_mask_source(names, sizes, reader, sil.masks, sil.background), reader
+    boxes = track_boxes(cfg.out / "tracks", len(cams)) if reader is not None else None
+    src = open_mask_source(
+        names, sizes, reader, sil.masks, sil.background, boxes_of=boxes, source=sil.source
+    )
+    return src, reader
 
 
 class RunMasks:
