@@ -5,12 +5,14 @@
 OUT: a ``closecap run`` folder of the demo (its ``tracks/`` are reused; the videos and
 calibration default to the Pose2Sim demo's). For each revision (this checkout, and REV
 unpacked with ``git archive``) the sequence is fitted from the same tracks in a worker
-process, then measured with this checkout's :mod:`closecap.eval.quality`: per view
-leave-one-view-out median error (the sequence refitted without the view), joint speed
-percentiles and the largest jump, fitted heights, and silhouette precision / recall
-against the best mask the take gives. ``--synth DIR``: a ``closecap synth --images
---vertices`` scene, fitted from its true tracks (after: with silhouettes from its known
-background), scored against its true masks.
+process (this checkout: with keypoints only, and with silhouettes from the segmentation
+model, ``closecap masks install``), then measured with this checkout's
+:mod:`closecap.eval.quality`: per view leave-one-view-out median error (the sequence
+refitted without the view), joint speed percentiles and the largest jump, fitted
+heights, and silhouette precision / recall against the segmentation model's masks
+(``--no-lovo``: without the refits, LOVO then reads as the plain reprojection error).
+``--synth DIR``: a ``closecap synth --images --vertices`` scene, fitted from its true
+tracks (after: with silhouettes from its known background), scored against its true masks.
 """
 
 from __future__ import annotations
@@ -48,18 +50,22 @@ def child(args) -> None:
             for p in ft.people:
                 p.keypoints2d[args.drop, :, 2] = 0.0  # the records hold arrays: edited in place
     kw = {}
-    if args.background or args.take:  # this checkout only: silhouettes
+    if args.background or args.take or args.segment:  # this checkout only: silhouettes
         from closecap.detect.masks import open_mask_source
         from closecap.io.frames import open_views
+        from closecap.pipeline.masks import track_boxes
 
         names = [c.name for c in cams]
         reader = open_views(find_views(Path(args.images), names), names)
         sizes = [(c.width, c.height) for c in cams]
         if args.take:  # the take's median with its length check lifted
             src = open_mask_source(names, sizes, reader, min_frames=1)
+        elif args.segment:  # the segmentation model on the tracked people's boxes
+            boxes = track_boxes(Path(args.tracks), len(cams))
+            src = open_mask_source(names, sizes, reader, boxes_of=boxes, source="segment")
         else:
             src = open_mask_source(names, sizes, reader, None, args.background)
-        kw = {"masks": lambda f: src.masks(f, reader[f])}
+        kw = {"masks": lambda f: src.masks(f, reader[f]), "silhouette_weight": args.weight}
     fitter = SequenceFitter(cams, model, None, **kw)
     out = {}
     for ft in tracks:
@@ -80,7 +86,15 @@ def find_views(folder: Path, names) -> list[Path]:
 
 
 def fit(
-    src: Path | None, calib, tracks, drop=None, images=None, background=None, take=False
+    src: Path | None,
+    calib,
+    tracks,
+    drop=None,
+    images=None,
+    background=None,
+    take=False,
+    segment=False,
+    weight=1.0,
 ) -> dict:
     """{frame: {id: (poses, shapes, Rh, Th)}} fitted by the closecap of ``src``."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -93,6 +107,9 @@ def fit(
             cmd += ["--background", str(background), "--images", str(images)]
         if take:
             cmd += ["--take", "--images", str(images)]
+        if segment:
+            cmd += ["--segment", "--images", str(images)]
+        cmd += ["--weight", str(weight)]
         env = {"PYTHONPATH": str(src or ROOT / "src"), "PATH": "/usr/bin:/bin"}
         subprocess.run(cmd, check=True, env=env, cwd=tmp)
         res: dict = {}
@@ -223,6 +240,11 @@ def main() -> None:
     ap.add_argument("--background", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--images", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--take", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--segment", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--weight", type=float, default=1.0, help="silhouette weight (after)")
+    ap.add_argument(
+        "--no-lovo", action="store_true", help="skip the leave-one-view-out refits (4 per column)"
+    )
     ap.add_argument(
         "--force-take",
         action="store_true",
@@ -236,6 +258,7 @@ def main() -> None:
     from closecap.calib import read_calibration
     from closecap.detect.masks import open_mask_source
     from closecap.io.frames import open_views
+    from closecap.pipeline.masks import track_boxes
     from closecap.track.records import read_tracks_frame
 
     model = load_body_model("default")
@@ -256,26 +279,33 @@ def main() -> None:
             }
             reader = open_views([args.videos / f"{n}.mp4" for n in names], names)
             sizes = [(c.width, c.height) for c in cams]
-            take = open_mask_source(names, sizes, reader)
-            out.append("Demo mask source (take median): " + json.dumps(take.refused))
-            # the best the take gives: its median with the length check lifted (measured)
-            best = open_mask_source(names, sizes, reader, min_frames=1)
+            take = open_mask_source(names, sizes, reader, source="take")
+            out.append("Demo take-median masks: " + json.dumps(take.refused))
+            # the best source on the demo: the segmentation model (closecap masks install)
+            best = open_mask_source(
+                names, sizes, reader, boxes_of=track_boxes(tdir, len(cams)), source="segment"
+            )
             masks_of = lambda f: best.masks(f, reader[f]).views  # noqa: E731
             results = {}
-            runs = [(label, src, False) for label, src in revs]
+            runs = [(label, src, {}) for label, src in revs]
+            runs[-1] = (runs[-1][0] + ", segmentation masks", None, {"segment": True})
+            runs.insert(-1, ("after, keypoints only", None, {}))
             if args.force_take:
-                runs.append(("after, take-median masks forced", None, True))
-            for label, src, take_masks in runs:
-                kw = {"images": args.videos, "take": True} if take_masks else {}
+                runs.append(("after, take-median masks forced", None, {"take": True}))
+            for label, src, opts in runs:
+                kw = dict(opts, images=args.videos, weight=args.weight) if opts else {}
                 fitted = fit(src, args.calib, tdir, **kw)
-                lovo = [fit(src, args.calib, tdir, drop=v, **kw) for v in range(len(cams))]
+                lovo = [
+                    fitted if args.no_lovo else fit(src, args.calib, tdir, drop=v, **kw)
+                    for v in range(len(cams))
+                ]
                 results[label] = measure(
                     model, cams, tracks, fitted, lovo, reader.fps or 60.0, masks_of
                 )
             out += [
                 "",
                 table(
-                    "Demo_MultiPerson (silhouette scores against the take-median masks)", results
+                    "Demo_MultiPerson (silhouette scores against the segmentation masks)", results
                 ),
             ]
         if args.synth:

@@ -12,7 +12,8 @@ full-resolution pixels.
 
 Term (:class:`SilhouetteTerm`): ``n`` vertices of the mesh (a fixed spread subset) are
 outline vertices of a view when they project onto the boundary of the body's own
-rasterised silhouette there (and not onto an ignored pixel). Each gives the row
+silhouette there (its faces turned to the camera rasterised) and not onto an ignored
+pixel. Each gives the row
 ``sqrt(w_v) * gm(d)``, ``d`` the signed distance at its projection and ``gm`` the
 Geman-McClure square-root residual (sigma ``sigma_rel`` times the person's 2D height):
 outline vertices outside the mask are pulled in, those inside pushed out to its edge;
@@ -185,13 +186,24 @@ def _bilinear(img: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return val, np.stack([gx, gy], 1)
 
 
-def _vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Unit area-weighted vertex normals (N, 3) of a mesh."""
+def _vertex_normals(verts: np.ndarray, faces: np.ndarray, incidence=None) -> np.ndarray:
+    """Unit area-weighted vertex normals (N, 3) of a mesh; ``incidence``: a sparse
+    (n, F) vertex-face matrix (:func:`_incidence`) for the normals of n vertices only."""
     fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-    n = np.zeros_like(verts)
-    for i in range(3):
-        np.add.at(n, faces[:, i], fn)
+    if incidence is None:
+        incidence = _incidence(faces, len(verts), np.arange(len(verts)))
+    n = np.asarray(incidence @ fn)
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def _incidence(faces: np.ndarray, num_vertices: int, rows: np.ndarray) -> sp.csr_matrix:
+    """(len(rows), F) 0/1 matrix: vertex ``rows[i]`` is a corner of face f."""
+    f = np.asarray(faces)
+    A = sp.csr_matrix(
+        (np.ones(f.size), (f.reshape(-1), np.repeat(np.arange(len(f)), 3))),
+        shape=(num_vertices, len(f)),
+    )
+    return A[np.asarray(rows)]
 
 
 @functools.lru_cache(maxsize=4)
@@ -231,6 +243,11 @@ class SilhouetteTerm:
         self.spacing_m = float(np.sqrt(area.sum() / len(self.idx)))
         # camera centres (world): M = K R, m = K t -> c = -M^-1 m
         self.centres = -np.linalg.solve(rig.M, rig.m[..., None])[..., 0]
+        self._incidence = _incidence(self.faces, model.num_vertices, self.idx)
+        # +1 when the faces' corner order makes (v1 - v0) x (v2 - v0) point outwards
+        # (the rest mesh's signed volume is positive), else -1
+        volume = np.einsum("fi,fi->f", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()
+        self._outward = 1.0 if volume > 0 else -1.0
         self._outline: list[list[np.ndarray | None]] | None = None
 
     def weight(self, stage: Stage) -> float:
@@ -246,7 +263,9 @@ class SilhouetteTerm:
         verts = self.model.forward(*self._params(x)).vertices
         out = []
         for u, tv in enumerate(self.targets):
-            normals = _vertex_normals(verts[u], self.faces)[self.idx]
+            vu, f = verts[u], self.faces
+            fn = np.cross(vu[f[:, 1]] - vu[f[:, 0]], vu[f[:, 2]] - vu[f[:, 0]])
+            normals = _vertex_normals(vu, f, self._incidence)
             row: list[np.ndarray | None] = []
             for v, t in enumerate(tv):
                 if t is None:
@@ -259,8 +278,12 @@ class SilhouetteTerm:
                     continue
                 q = p[:, :2] / p[:, 2:] * t.scale + 0.5 * t.scale - 0.5
                 body = np.zeros((h, w), np.uint8)
-                tri = np.round(q[self.faces] * 4).astype(np.int32)  # 2 fractional bits
-                cv2.fillPoly(body, list(tri), 1, lineType=cv2.LINE_8, shift=2)
+                # a closed mesh's silhouette is that of its faces turned to the camera:
+                # half the triangles to fill (the filling's cost is per triangle)
+                to_cam = self.centres[v] - verts[u][self.faces[:, 0]]
+                front = np.einsum("fi,fi->f", fn, to_cam) * self._outward > 0
+                tri = np.round(q[self.faces[front]] * 4).astype(np.int32)  # 2 fractional bits
+                cv2.fillPoly(body, tri, 1, lineType=cv2.LINE_8, shift=2)
                 edge = body - cv2.erode(body, np.ones((3, 3), np.uint8))
                 on_edge = cv2.dilate(edge, np.ones((3, 3), np.uint8)) > 0
                 qs = np.round(q[self.idx]).astype(int)
@@ -276,9 +299,6 @@ class SilhouetteTerm:
         return out
 
     def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
-        if ne is not None or self._outline is None:
-            self._outline = self.select_outline(at.x)
-            self._tols = self._dead_zones(at.x)
         params = self._params(at.x)
         if ne is None:
             X, dX = self.vmodel.keypoints(*params), None
@@ -286,6 +306,9 @@ class SilhouetteTerm:
             X, dX = self.vmodel.keypoints_jacobian(*params)
             dX = np.ascontiguousarray(dX)[..., self.layout.cols]
             Hu, gu = ne.local()
+        if ne is not None or self._outline is None:
+            self._outline = self.select_outline(at.x)
+            self._tols = self._dead_zones(X)
         cost = 0.0
         for u, row in enumerate(self._outline):
             for v, sel in enumerate(row):
@@ -304,9 +327,9 @@ class SilhouetteTerm:
                     gu[u] += Jr.T @ r.reshape(-1)
         return cost
 
-    def _dead_zones(self, x: np.ndarray) -> np.ndarray:
-        """(B, V) half the subset's vertex spacing in pixels at each unit's depth."""
-        X = self.vmodel.keypoints(*self._params(x))
+    def _dead_zones(self, X: np.ndarray) -> np.ndarray:
+        """(B, V) half the subset's vertex spacing in pixels at each unit's depth; X
+        (B, n, 3) the subset's vertices, world metres."""
         z = np.einsum("vj,bnj->bvn", self.rig.M[:, 2], X) + self.rig.m[None, :, 2:3]
         return 0.5 * self.spacing_m * self._focal[None] / np.maximum(np.median(z, axis=2), 1e-3)
 
