@@ -151,3 +151,25 @@ def test_ideal_mask_of_a_distorted_camera():
     assert out.shape == mask.shape and out is not mask
     assert ideal_mask(cam, mask, SCALE).sum() == out.sum()
     assert 0.7 * mask.sum() < out.sum() < 1.3 * mask.sum()  # the square moved, barely resized
+
+
+def test_outline_from_camera_facing_faces_is_the_whole_silhouette(model):
+    """The term rasterises only the faces turned to the camera: for the closed body mesh
+    their union is the silhouette of all faces."""
+    from closecap.cameras import project
+
+    cam = make_camera("a", [3.5, 0.0, 1.0], [0, 0, 0.9], size=(800, 1000))
+    verts = model.forward(*_body(model, np.zeros(model.num_betas))).vertices[0]
+    rig = Rig.from_cameras([cam])
+    term = SilhouetteTerm(model, rig, None, [[None]])
+    faces = np.asarray(model.faces)
+    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    front = np.einsum("fi,fi->f", fn, term.centres[0] - verts[faces[:, 0]]) * term._outward > 0
+    assert 0.3 < front.mean() < 0.7
+    q = project(cam, verts) * SCALE + 0.5 * SCALE - 0.5
+    tri = np.round(q[faces] * 4).astype(np.int32)
+    shape = (round(cam.height * SCALE), round(cam.width * SCALE))
+    full, part = np.zeros(shape, np.uint8), np.zeros(shape, np.uint8)
+    cv2.fillPoly(full, tri, 1, shift=2)
+    cv2.fillPoly(part, tri[front], 1, shift=2)
+    assert (full != part).sum() <= 0.01 * full.sum()

@@ -138,7 +138,7 @@ def test_segment_source_masks_boxes_of_tracks_and_caches(tmp_path):
     images = [np.zeros((400, 400, 3), np.uint8)] * 2
     fm = src.masks(3, images)
     assert fm.views[0].shape == (100, 100) and fm.views[0][25:75, 25:35].all()
-    assert not fm.views[1].any()
+    assert fm.views[1] is None  # nobody tracked there: no mask (an empty one would score 0)
     calls = seg.calls
     assert src.masks(3, images) is fm and seg.calls == calls  # cached
 

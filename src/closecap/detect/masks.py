@@ -206,10 +206,10 @@ class MaskSource:
             views: list[np.ndarray | None] = []
             for v, name in enumerate(self.names):
                 img = None if images is None or name in self.refused else images[v]
-                if img is None:
+                vb = boxes[v] if v < len(boxes) else []
+                if img is None or not len(vb):  # no one to segment: no mask, not an empty one
                     views.append(None)
                     continue
-                vb = boxes[v] if v < len(boxes) else []
                 views.append(clean_mask(self.segmenter.segment(img, vb, self.scale)))
             self._cache[key] = FrameMasks(frame=key, views=tuple(views), scale=self.scale)
         return self._cache[key]
