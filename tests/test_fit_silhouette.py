@@ -173,3 +173,19 @@ def test_outline_from_camera_facing_faces_is_the_whole_silhouette(model):
     cv2.fillPoly(full, tri, 1, shift=2)
     cv2.fillPoly(part, tri[front], 1, shift=2)
     assert (full != part).sum() <= 0.01 * full.sum()
+
+
+def test_subset_normals_by_incidence_match_the_whole_mesh(model):
+    from closecap.fit.silhouette import _incidence, _vertex_normals
+
+    verts = model.forward(*_body(model, np.zeros(model.num_betas))).vertices[0]
+    faces = np.asarray(model.faces)
+    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    ref = np.zeros_like(verts)
+    for i in range(3):
+        np.add.at(ref, faces[:, i], fn)
+    ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+    rows = np.array([0, 5, 1000, len(verts) - 1])
+    sub = _vertex_normals(verts, faces, _incidence(faces, len(verts), rows))
+    assert np.allclose(sub, ref[rows], atol=1e-12)
+    assert np.allclose(_vertex_normals(verts, faces), ref, atol=1e-12)

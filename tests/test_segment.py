@@ -21,7 +21,8 @@ from closecap.detect.segment import (
     keypoint_box,
 )
 from closecap.errors import CloseCapError, InputError
-from closecap.pipeline.masks import track_boxes
+from closecap.pipeline.config import SilhouetteOptions
+from closecap.pipeline.masks import refines_shape, track_boxes
 from closecap.track.records import write_tracks_frame
 from closecap.types import FrameTracks, TrackedPerson
 
@@ -165,3 +166,10 @@ def test_real_model_segments_the_people_of_a_demo_frame():
     inside = m[y0:y1, x0:x1].mean()
     outside = (m.sum() - m[y0:y1, x0:x1].sum()) / (m.size - m[y0:y1, x0:x1].size)
     assert 0.25 < inside < 0.8 and outside < 0.01
+
+
+def test_auto_mode_refines_the_shape_only_with_the_users_masks():
+    assert SilhouetteOptions().mode == "auto"
+    assert refines_shape("auto", "user") and refines_shape("auto", "background")
+    assert not refines_shape("auto", "segment") and not refines_shape("auto", "take")
+    assert refines_shape("shape", "segment") and not refines_shape("report", "user")

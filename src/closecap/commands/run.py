@@ -123,8 +123,9 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--silhouettes",
-        choices=("off", "shape", "report"),
-        help="foreground masks refine the sequence shape (default), or only feed the report",
+        choices=("off", "auto", "shape", "report"),
+        help="foreground masks refine the sequence shape, or only feed the report; auto "
+        "(default): refine with --masks/--background, report with the model's/take's masks",
     )
     p.add_argument("--masks", type=Path, help="user masks DIR/<view>/<frame:06d>.png")
     p.add_argument("--background", type=Path, help="frames without people DIR/<view>.png")

@@ -77,10 +77,19 @@ class RunMasks:
         self._found, self._opened = None, False
 
 
+REFINE_KINDS = ("user", "background")  # mask sources whose silhouettes refine in mode "auto"
+
+
+def refines_shape(mode: str, kind: str) -> bool:
+    """Whether masks of source ``kind`` refine the sequence shape in silhouette ``mode``."""
+    return mode == "shape" or (mode == "auto" and kind in REFINE_KINDS)
+
+
 def fit_masks(run_masks: RunMasks, cfg: RunConfig, cams, out: Path) -> dict:
     """SequenceFitter's mask arguments (none when silhouettes do not refine the shape)."""
-    found = run_masks.get() if cfg.silhouettes.mode == "shape" else None
-    if found is None or not found[0].usable:
+    mode = cfg.silhouettes.mode
+    found = run_masks.get() if mode in ("shape", "auto") else None
+    if found is None or not found[0].usable or not refines_shape(mode, found[0].kind):
         return {}
     src, reader = found
     names = [c.name for c in cams]
