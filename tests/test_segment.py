@@ -112,16 +112,16 @@ class _Reader:
 class _Segmenter:
     """Marks each box's pixels (the real model is tested below on the demo)."""
 
-    def __init__(self):
-        self.calls = 0
+    def __init__(self, cover=1.0):
+        self.calls, self.cover = 0, cover
 
-    def segment(self, image, boxes, scale=1.0):
+    def segment_people(self, image, boxes, scale=1.0):
         self.calls += 1
         h, w = round(image.shape[0] * scale), round(image.shape[1] * scale)
         m = np.zeros((h, w), np.uint8)
         for x0, y0, x1, y1 in boxes:
             m[int(y0 * scale) : int(y1 * scale), int(x0 * scale) : int(x1 * scale)] = 1
-        return m
+        return m, np.full(len(boxes), self.cover)
 
 
 def test_segment_source_masks_boxes_of_tracks_and_caches(tmp_path):
@@ -142,6 +142,16 @@ def test_segment_source_masks_boxes_of_tracks_and_caches(tmp_path):
     assert fm.views[1] is None  # nobody tracked there: no mask (an empty one would score 0)
     calls = seg.calls
     assert src.masks(3, images) is fm and seg.calls == calls  # cached
+    # a person the model missed (its mask covers too little of its box): no mask there
+    missed = open_mask_source(
+        ["a", "b"],
+        [(400, 400)] * 2,
+        _Reader(1),
+        boxes_of=boxes_of,
+        segmenter=_Segmenter(cover=0.05),
+        scale=0.25,
+    )
+    assert missed.masks(3, images).views == (None, None)
 
 
 @pytest.mark.needs_data
@@ -160,8 +170,8 @@ def test_real_model_segments_the_people_of_a_demo_frame():
     seg = PersonSegmenter()
     # the woman in the front of cam01, frame 10 (box of the detector, pixels)
     box = (478, 786, 965, 1750)
-    m = seg.segment(image, [box], scale=0.25)
-    assert m.shape == (480, 272)
+    m, cover = seg.segment_people(image, [box], scale=0.25)
+    assert m.shape == (480, 272) and 0.2 < cover[0] < 0.6
     x0, y0, x1, y1 = (int(round(v * 0.25)) for v in box)
     inside = m[y0:y1, x0:x1].mean()
     outside = (m.sum() - m[y0:y1, x0:x1].sum()) / (m.size - m[y0:y1, x0:x1].size)

@@ -9,7 +9,8 @@ Sources (:func:`open_mask_source`, in this order of preference):
   ``DIR/<view>/*.png|*.jpg`` (their median); each frame's mask is its difference to it.
 - a person-segmentation model (:mod:`closecap.detect.segment`) run on a crop around each
   person, boxes from the frame's tracked 2D keypoints (``boxes_of``); used when it is
-  installed (``closecap masks install``) or asked for (``source="segment"``).
+  installed (``closecap masks install``) or asked for (``source="segment"``); a view
+  where the model misses one of the people has no mask for that frame.
 - the take itself (static cameras): the per-pixel median of frames spread over the take.
   A view is refused, with the reason, when its camera moves (the frames differ from the
   median almost everywhere, or the image shifts between the take's start and end) and
@@ -31,7 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from closecap.detect.segment import PersonSegmenter, available
+from closecap.detect.segment import MIN_COVER, PersonSegmenter, available
 from closecap.errors import InputError
 from closecap.types import FrameMasks
 
@@ -210,7 +211,9 @@ class MaskSource:
                 if img is None or not len(vb):  # no one to segment: no mask, not an empty one
                     views.append(None)
                     continue
-                views.append(clean_mask(self.segmenter.segment(img, vb, self.scale)))
+                mask, cover = self.segmenter.segment_people(img, vb, self.scale)
+                # a person the model missed would read as background: no mask, not a wrong one
+                views.append(clean_mask(mask) if np.all(cover >= MIN_COVER) else None)
             self._cache[key] = FrameMasks(frame=key, views=tuple(views), scale=self.scale)
         return self._cache[key]
 

@@ -13,7 +13,8 @@ LiteRT (``ai-edge-litert``, the ``segment`` extra).
 Crops (:func:`crop_matrix`): a square of side ``CROP_FACTOR`` times the longer side of
 the person's box, centred on the box, scaled to 256x256 RGB in [0, 1]. Each crop's mask
 (logit > 0) is warped back onto the mask image; a frame's mask is the union over its
-people.
+people. Where a person's mask covers less than ``MIN_COVER`` of its box the model missed
+it, and the mask source gives that view no mask for the frame.
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ MODEL_SHA256 = "e9a5c5cb17f736fafd4c2ec1da3b3d331d6edbe8a0d32395855aeb2cdfd64b9f
 INSTALL_FIX = "run `closecap masks install` once (it fetches @mediapipe/pose with npm)"
 INPUT = 256  # the model's input side, pixels
 CROP_FACTOR = 1.1  # crop side / the box's longer side (1.25 cuts limbs in close contact)
+# a person's own mask covering less of its box than this: the model missed it (the demo's
+# man kicking with his head down in cam03: 6-7 %; people it segments: 20-55 %)
+MIN_COVER = 0.12
 SEG_OUTPUT = "Identity_2"
 
 
@@ -194,12 +198,21 @@ class PersonSegmenter:
     ) -> np.ndarray:
         """The union of the people's masks (h, w) uint8 0/1 at ``scale`` times the image
         size; boxes: (x0, y0, x1, y1) pixels of ``image``."""
+        return self.segment_people(image, boxes, scale)[0]
+
+    def segment_people(
+        self, image: np.ndarray, boxes: Sequence[Sequence[float]], scale: float = 1.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`segment`'s mask and, per box, the fraction (B,) of the box its own mask
+        covers (a person fills 20-55 % of its box on the demo; under ``MIN_COVER`` the
+        model missed the person)."""
         H, W = image.shape[:2]
         w, h = max(1, round(W * scale)), max(1, round(H * scale))
         out = np.zeros((h, w), np.uint8)
         # mask pixel centre (i + 0.5) / scale - 0.5 in image pixels
         to_image = np.array([[1 / scale, 0, 0.5 / scale - 0.5], [0, 1 / scale, 0.5 / scale - 0.5]])
-        for box in boxes:
+        cover = np.zeros(len(boxes))
+        for i, box in enumerate(boxes):
             logits, A = self.person_logits(image, box)
             M = A[:, :2] @ to_image[:, :2]
             M = np.concatenate([M, (A[:, :2] @ to_image[:, 2] + A[:, 2])[:, None]], 1)
@@ -211,8 +224,12 @@ class PersonSegmenter:
                 borderMode=cv2.BORDER_CONSTANT,
                 borderValue=-1.0,
             )
-            out |= (back > 0).astype(np.uint8)
-        return out
+            own = (back > 0).astype(np.uint8)
+            out |= own
+            x0, y0, x1, y1 = np.clip(np.round(np.asarray(box, float) * scale), 0, [w, h, w, h])
+            inside = own[int(y0) : int(y1), int(x0) : int(x1)]
+            cover[i] = float(inside.mean()) if inside.size else 0.0
+        return out, cover
 
 
 def keypoint_box(keypoints: np.ndarray, min_conf: float = 0.3) -> np.ndarray | None:
