@@ -59,7 +59,7 @@ class SilhouetteOptions:
     (masks for the report's quality measures only) or "auto": "shape" with the user's
     masks or background frames, "report" with the segmentation model's or the take's
     masks (on the demo their shape refinement changed precision and recall by at most
-    2 points for 40 % more run time, BENCHMARKS.md). masks: a folder of the user's masks;
+    2 points for 55 % more run time, BENCHMARKS.md). masks: a folder of the user's masks;
     background: a folder of frames without people; write: write ``masks/<view>/*.png``;
     weight: the silhouette term's weight (a view's outline as 23 keypoints times it);
     source: without masks or background given, "auto" (the segmentation model where
