@@ -96,13 +96,22 @@ def main() -> None:
     B = np.array([c.center for c in ref_cams])
     s, R, t = similarity(A, B)
     centre_cm = 100 * np.linalg.norm(s * A @ R.T + t - B, axis=1)
-    ref, own = people(runs["qca"]), people(runs["self"])
-    own = {k: s * v @ R.T + t for k, v in own.items()}
+    ref, raw = people(runs["qca"]), people(runs["self"])
+    own = {k: s * v @ R.T + t for k, v in raw.items()}
     ids_r, ids_s = sorted(ref), sorted(own)
     cost = np.array(
         [[np.nanmean(np.linalg.norm(ref[a] - own[b], axis=-1)) for b in ids_s] for a in ids_r]
     )
     rows, cols = linear_sum_assignment(np.nan_to_num(cost, nan=1e9))
+    # the other reading of "after the similarity alignment": one similarity fitted to the
+    # matched people's keypoints themselves
+    pairs = [(ids_r[r], ids_s[c]) for r, c in zip(rows, cols, strict=True)]
+    both = {(a, b): np.isfinite(ref[a]).all(-1) & np.isfinite(raw[b]).all(-1) for a, b in pairs}
+    s2, R2, t2 = similarity(
+        np.concatenate([raw[b][both[a, b]] for a, b in pairs]),
+        np.concatenate([ref[a][both[a, b]] for a, b in pairs]),
+    )
+    kp_aligned = {b: s2 * raw[b] @ R2.T + t2 for _, b in pairs}
     model = load_body_model("default")
     lovo = {}
     for name, calib in (("qca", QCA), ("self", self_calib)):
@@ -120,13 +129,23 @@ def main() -> None:
         f"(scale {s:.3f}; centres after it {centre_cm.mean():.1f} cm mean, "
         f"{centre_cm.max():.1f} cm max).",
         "",
-        "| person (qca id / self id) | frames both | mean 3D keypoint distance mm |",
-        "|---|---|---|",
+        "Mean distance of the fitted 3D keypoints (mm), all 23 COCO23 points and the 17 the "
+        f"detector observes; aligned by the camera centres, or by one similarity (scale {s2:.3f}) "
+        "fitted to the people's keypoints.",
+        "",
+        "| person (qca id / self id) | frames | by centres, 23 | 17 | by keypoints, 23 | 17 |",
+        "|---|---|---|---|---|---|",
     ]
-    for r, c in zip(rows, cols, strict=True):
-        a, b = ids_r[r], ids_s[c]
-        both = np.isfinite(ref[a]).all((1, 2)) & np.isfinite(own[b]).all((1, 2))
-        lines.append(f"| {a} / {b} | {int(both.sum())} | {1000 * cost[r, c]:.1f} |")
+
+    def dist(a: int, pts: np.ndarray, k: int = 23) -> float:
+        return 1000 * float(np.nanmean(np.linalg.norm(pts[:, :k] - ref[a][:, :k], axis=-1)))
+
+    for a, b in pairs:
+        frames = int(np.isfinite(ref[a]).all((1, 2)).sum())
+        lines.append(
+            f"| {a} / {b} | {frames} | {dist(a, own[b]):.1f} | {dist(a, own[b], 17):.1f} | "
+            f"{dist(a, kp_aligned[b]):.1f} | {dist(a, kp_aligned[b], 17):.1f} |"
+        )
     lines += [
         "",
         "| view | leave-one-view-out px, Calib.qca.txt | self-made |",

@@ -50,6 +50,7 @@ OPTIONAL = {
     "ray",
     "rerun",
     "c3d",
+    "ai_edge_litert",
     "atheris",
 }
 

@@ -25,6 +25,7 @@ COMMAND_MODULES: list[str] = [
     "closecap.commands.batch",
     "closecap.commands.view",
     "closecap.commands.detect",
+    "closecap.commands.masks",
     "closecap.commands.keypoints",
     "closecap.commands.calib",
     "closecap.commands.sync",
