@@ -14,6 +14,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import time
 from pathlib import Path
@@ -25,6 +26,7 @@ from closecap.commands.options import frame_range
 from closecap.detect import DEFAULT_PRECISION, PRECISIONS, DetectConfig
 from closecap.detect.export import DEFAULT_INPUT_SIZES, export_onnx
 from closecap.detect.runner import detect_views
+from closecap.detect.stream import DEFAULT_STREAM, StreamConfig
 from closecap.detect.weights import (
     DEFAULT_WEIGHTS,
     cache_dir,
@@ -216,6 +218,71 @@ def _common(p) -> None:
         default=None,
         help="cache folder (default: $CLOSECAP_CACHE or ~/.cache/closecap)",
     )
+    add_stream_options(p)
+
+
+def add_stream_options(p) -> None:
+    """``--detect-every``, ``--detector-crops``, ``--crop-size``, ``--detector-flip``
+    (default None: the TOML's or :data:`closecap.detect.stream.DEFAULT_STREAM`'s)."""
+    d = DEFAULT_STREAM
+    p.add_argument(
+        "--detect-every",
+        type=int,
+        default=None,
+        metavar="N",
+        help="onnx: the full image every N frames of a view (and where a person is lost), "
+        f"person crops in between (default {d.every}; 1 = every frame)",
+    )
+    p.add_argument(
+        "--detector-crops",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="onnx: a pass on a crop around each person, on every frame "
+        f"(default {'on' if d.crops else 'off'}; off needs --detect-every 1)",
+    )
+    p.add_argument(
+        "--crop-size",
+        type=int,
+        default=None,
+        metavar="PX",
+        help=f"person crop input height, multiple of 32 (default {d.crop_size})",
+    )
+    p.add_argument(
+        "--detector-flip",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="onnx: also run each input mirrored and average left/right-renamed keypoints "
+        f"(twice the cost of the last pass; default {'on' if d.flip else 'off'})",
+    )
+
+
+def stream_options(args, base: StreamConfig = DEFAULT_STREAM) -> StreamConfig:
+    """``base`` with the stream options given on the command line; InputError when the
+    combination is refused. ``--no-detector-crops`` alone also means ``--detect-every 1``."""
+    changes = {
+        k: v
+        for k, v in (
+            ("every", getattr(args, "detect_every", None)),
+            ("crops", getattr(args, "detector_crops", None)),
+            ("crop_size", getattr(args, "crop_size", None)),
+            ("flip", getattr(args, "detector_flip", None)),
+        )
+        if v is not None
+    }
+    if changes.get("crops") is False and "every" not in changes:
+        changes["every"] = 1
+    try:
+        return dataclasses.replace(base, **changes)
+    except ValueError as err:
+        raise InputError(
+            f"detector options: {err}",
+            fix="e.g. --detect-every 10 --detector-crops, or --no-detector-crops --detect-every 1",
+        ) from None
+
+
+def _stream_given(args) -> bool:
+    names = ("detect_every", "detector_crops", "crop_size", "detector_flip")
+    return any(getattr(args, n, None) is not None for n in names)
 
 
 def _input_views(args) -> tuple[list[str] | None, list[Path]]:
@@ -267,6 +334,7 @@ def run_detect(args) -> int:
     config = DetectConfig(
         conf=args.conf, iou=args.iou, long_side=args.imgsz, oks=None if args.box_nms else args.oks
     )
+    stream = stream_options(args)
     names, paths = _input_views(args)
     if args.cameras:
         names, paths = _only_cameras(names, paths, args.cameras)
@@ -278,6 +346,8 @@ def run_detect(args) -> int:
         cache=args.cache,
         device=args.device,
         precision=precision,
+        # torch runs the plain detector unless a stream option was asked for (then refused)
+        stream=stream if args.backend == "onnx" or _stream_given(args) else None,
     )
     on_frame = None
     if args.overlays:
@@ -302,6 +372,7 @@ def run_detect(args) -> int:
                 "oks": config.oks,
                 "imgsz": args.imgsz,
                 "precision": precision,
+                **(dataclasses.asdict(stream) if args.backend == "onnx" else {}),
             },
         )
     print(summary.table())

@@ -7,6 +7,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from closecap.commands.detect import add_stream_options, stream_options
 from closecap.commands.options import frame_range
 from closecap.detect.weights import PRECISIONS
 from closecap.errors import CloseCapError, InputError
@@ -110,6 +111,7 @@ def register(sub) -> None:
         metavar="fp32|int8",
         help="onnx detector graph: fp32 (default) or int8 (quantized; docs/detection.md)",
     )
+    add_stream_options(p)
     p.add_argument("--meshes", choices=("none", "obj", "ply"), help="write per-frame meshes")
     p.add_argument(
         "--overlays",
@@ -274,6 +276,14 @@ def build_config(args) -> RunConfig:
     if getattr(args, "detector_precision", None):
         detect = dataclasses.replace(detect, precision=args.detector_precision)
     detect = _checked_precision(detect, cfg_path)
+    stream = stream_options(args, detect.stream())
+    detect = dataclasses.replace(
+        detect,
+        every=stream.every,
+        crops=stream.crops,
+        crop_size=stream.crop_size,
+        flip=stream.flip,
+    )
     track_doc = dict(doc.get("track", {}))
     if args.track_mode:
         track_doc["mode"] = args.track_mode

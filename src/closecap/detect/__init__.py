@@ -13,6 +13,7 @@ from pathlib import Path
 
 from closecap.detect.base import DetectConfig, Detector, decode_pose_output
 from closecap.detect.runner import detect_views as run
+from closecap.detect.stream import StreamConfig, StreamDetector
 from closecap.detect.weights import PRECISIONS
 from closecap.detect.yolo_onnx import YoloOnnxDetector
 from closecap.detect.yolo_torch import YoloTorchDetector
@@ -30,20 +31,32 @@ def create_detector(
     cache: str | Path | None = None,
     device: str | None = None,
     precision: str = DEFAULT_PRECISION,
+    stream: StreamConfig | None = None,
 ) -> Detector:
     """A detector for ``backend``: ``onnx`` (onnxruntime, default CPU path, extra
     ``detect``) or ``torch`` (ultralytics, uses a GPU when present, extra ``detect-torch``).
 
     weights: ``.pt`` (any ultralytics pose model) or, for ``onnx``, an ``.onnx``;
     None = the default YOLO11n-pose. precision: "fp32" or "int8" (onnx only).
+    stream: where and how the onnx detector runs (full image every N frames, person
+    crops, mirrored inputs; :mod:`closecap.detect.stream`); None or the plain config:
+    the full image on every frame.
     Raises MissingExtraError / InputError.
     """
     if precision not in PRECISIONS:
         raise InputError(
             f"unknown detector precision {precision!r}", fix=f"use one of {', '.join(PRECISIONS)}"
         )
+    plain = stream is None or stream.plain
     if backend == "onnx":
-        return YoloOnnxDetector(weights, config, threads=threads, cache=cache, precision=precision)
+        det = YoloOnnxDetector(weights, config, threads=threads, cache=cache, precision=precision)
+        return det if plain else StreamDetector(det, stream)  # type: ignore[arg-type]
+    if not plain:
+        raise InputError(
+            "person crops, mirrored inputs and full passes every N frames need the onnx back-end",
+            fix="drop --backend torch, or give --no-detector-crops --no-detector-flip "
+            "--detect-every 1",
+        )
     if precision != "fp32":
         raise InputError(
             f"precision {precision} needs the onnx back-end", fix="drop --backend torch"
@@ -64,6 +77,8 @@ __all__ = [
     "DEFAULT_PRECISION",
     "PRECISIONS",
     "DetectConfig",
+    "StreamConfig",
+    "StreamDetector",
     "Detector",
     "create_detector",
     "decode_pose_output",

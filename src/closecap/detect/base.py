@@ -12,7 +12,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from closecap.detect.geometry import Letterbox, nms, xywh_to_xyxy
+from closecap.detect.geometry import nms, xywh_to_xyxy
 from closecap.keypoints import NUM_KEYPOINTS
 from closecap.types import Person2D
 
@@ -29,6 +29,16 @@ class Detector(Protocol):
     name: str
 
     def detect(self, image: np.ndarray) -> list[Person2D]: ...
+
+
+class ImageMap(Protocol):
+    """Model input pixels -> image pixels: a :class:`~closecap.detect.geometry.Letterbox`
+    or a :class:`~closecap.detect.crops.Crop`; ``src_size`` (w, h) of the image."""
+
+    @property
+    def src_size(self) -> tuple[int, int]: ...
+
+    def to_image(self, xy: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -59,14 +69,14 @@ class DetectConfig:
 
 
 def decode_pose_output(
-    raw: np.ndarray, box: Letterbox, config: DetectConfig, num_keypoints: int = 17
+    raw: np.ndarray, box: ImageMap, config: DetectConfig, num_keypoints: int = 17
 ) -> list[Person2D]:
     """People from one YOLO pose output.
 
     raw: (4 + 1 + num_keypoints*3, A) per anchor: box centre x, y, width,
         height and keypoints x, y in model-input pixels, person score and
         keypoint visibilities in [0, 1] (ultralytics' ONNX layout, batch removed).
-    box: the letterbox that made the input (maps back to image pixels).
+    box: the letterbox or crop that made the input (maps back to image pixels).
     Returns Person2D in COCO23, boxes clipped to the image, by descending score.
     """
     raw = np.asarray(raw)

@@ -6,7 +6,10 @@ Output layout (read back by :func:`closecap.io.read_keypoints_dir`)::
     OUT/detect_info.json                            # detector, settings, timings
 
 A detector with ``detect_batch`` (the onnx one) gets the views of one frame as
-one batch, frame after frame; any other detector runs view after view. Frames
+one batch, frame after frame; one with ``detect_stream`` (the onnx one with crops,
+:mod:`closecap.detect.stream`) gets them with the frame index, each view continuing its
+stream (a frame skipped because its file exists restarts it); any other detector runs
+view after view. Frames
 stream (never a whole video in memory: a decoding thread reads at most two frames
 ahead, a writing thread writes the files, both overlapping detection), each file
 written atomically.
@@ -250,7 +253,8 @@ def detect_views(
         vs.skipped = len(wanted) - len(todo[-1])
         if not todo[-1]:
             log.info("%s: all %d frames already written", vs.name, len(wanted))
-    run = _by_frame if batch and callable(getattr(detector, "detect_batch", None)) else _by_view
+    batched = callable(getattr(detector, "detect_batch", None))
+    run = _by_frame if batch and (batched or _streams(detector)) else _by_view
     run(view_paths, stats, todo, detector, out_dir, progress, on_frame)
     summary = DetectSummary(views=tuple(stats), wall=time.perf_counter() - t_start)
     record = {
@@ -259,6 +263,7 @@ def detect_views(
         "num_frames": num_frames,
         "layout": OUTPUT_LAYOUT,
         **(info or {}),
+        **({"passes": detector.counts.as_dict()} if _streams(detector) else {}),  # type: ignore[attr-defined]
         "last_run": {
             v.name: {
                 "written": v.written,
@@ -292,7 +297,10 @@ def _by_view(view_paths, stats, todo, detector, out_dir, progress, on_frame) -> 
                     bar.update(1)
                     continue
                 t1 = time.perf_counter()
-                people = detector.detect(image)
+                if _streams(detector):
+                    people = detector.detect_stream(i, [name], [image])[0]  # type: ignore[attr-defined]
+                else:
+                    people = detector.detect(image)
                 vs.decode.append(decode_s)
                 vs.detect.append(time.perf_counter() - t1)
                 writer.submit(frame_path(out_dir, name, i), people)
@@ -332,7 +340,7 @@ def _by_frame(view_paths, stats, todo, detector, out_dir, progress, on_frame) ->
                 if img is None:
                     stats[v].failed += 1
             t1 = time.perf_counter()
-            found = detector.detect_batch([img for _, img in ok]) if ok else []
+            found = _detect_frame(detector, i, [v for v, _ in ok], [img for _, img in ok])
             per_image = (time.perf_counter() - t1) / max(1, len(ok))
             for (v, img), people in zip(ok, found, strict=True):
                 vs = stats[v]
@@ -346,6 +354,21 @@ def _by_frame(view_paths, stats, todo, detector, out_dir, progress, on_frame) ->
     for vs, frames in zip(stats, todo, strict=True):
         if frames:
             vs.wall = wall
+
+
+def _streams(detector) -> bool:
+    """True for a detector that runs each view as a stream (``detect_stream``)."""
+    return callable(getattr(detector, "detect_stream", None))
+
+
+def _detect_frame(detector, frame: int, views: list[int], images: list) -> list[list[Person2D]]:
+    """People in the images of views ``views`` at ``frame``: ``detect_stream`` (each view
+    continuing its stream) when the detector has one, else one ``detect_batch`` call."""
+    if not images:
+        return []
+    if _streams(detector):
+        return detector.detect_stream(frame, views, images)
+    return detector.detect_batch(images)
 
 
 def _warn_if_settings_changed(info_path: Path, info: dict) -> None:
@@ -377,11 +400,16 @@ def detect_sequence(
     Yields FrameDetections whose ``views[v]`` are the people of view v (an
     empty tuple where a frame failed to decode).
     """
-    batched = getattr(detector, "detect_batch", None)
+    batched = callable(getattr(detector, "detect_batch", None)) or _streams(detector)
     with open_views(paths, names, allow_truncate=allow_truncate) as reader:
         for i, images in reader:
-            ok = [img for img in images if img is not None]
-            found = iter(batched(ok) if callable(batched) else [detector.detect(x) for x in ok])
+            views = [v for v, img in enumerate(images) if img is not None]
+            ok = [images[v] for v in views]
+            found = iter(
+                _detect_frame(detector, i, views, ok)
+                if batched
+                else [detector.detect(x) for x in ok]
+            )
             yield FrameDetections(
                 frame=i,
                 views=tuple(() if img is None else tuple(next(found)) for img in images),

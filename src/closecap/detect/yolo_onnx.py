@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from closecap.detect.base import DetectConfig, decode_pose_output
+from closecap.detect.base import DetectConfig, ImageMap, decode_pose_output
+from closecap.detect.crops import merge_flipped, unflip_raw
 from closecap.detect.export import export_onnx
 from closecap.detect.geometry import PAD_VALUE, input_size_for, letterbox_geometry, letterbox_image
 from closecap.detect.weights import PRECISIONS, find_weights, onnx_path
@@ -209,10 +210,17 @@ class YoloOnnxDetector:
         return _Model(sessions, label, make_single=lambda: make(self.threads))
 
     def model_for(self, image_size: tuple[int, int]) -> _Model:
-        """The session for an image of ``image_size`` (w, h), exported on first use."""
+        """The session for a whole image of ``image_size`` (w, h) at ``config.long_side``."""
         if self._fixed is not None:
             return self._fixed
-        size = input_size_for(image_size, self.config.long_side)
+        return self.model_at(input_size_for(image_size, self.config.long_side))
+
+    def model_at(self, size: tuple[int, int]) -> _Model:
+        """The session for model input ``size`` (w, h; multiples of 32), exported on first
+        use (a fixed ``.onnx`` has only its own size)."""
+        if self._fixed is not None:
+            return self._fixed
+        size = (int(size[0]), int(size[1]))
         if size not in self._models:
             path = onnx_path(self.weights, size, self.cache, self.precision)
             if not path.is_file():
@@ -226,10 +234,36 @@ class YoloOnnxDetector:
             self._models[size] = self._load(path.read_bytes(), str(path))
         return self._models[size]
 
-    def detect_batch(self, images: Sequence[np.ndarray]) -> list[list[Person2D]]:
+    def infer(
+        self, model: _Model, batch: np.ndarray, maps: Sequence[ImageMap], flip: bool = False
+    ) -> list[list[Person2D]]:
+        """People in each prepared input of ``batch`` (N, h, w, 3) BGR uint8, mapped back
+        to image pixels by ``maps[j]`` (a letterbox or a crop), in one inference call.
+
+        flip: also run the mirrored inputs (in the same call) and average each person's
+        keypoints with its mirrored detection (:func:`closecap.detect.crops.merge_flipped`).
+        """
+        n = len(batch)
+        x = np.concatenate([batch, batch[:, :, ::-1]]) if flip else batch
+        raw = model.run_batch(np.ascontiguousarray(x))
+        out = []
+        for j in range(n):
+            people = decode_pose_output(raw[j], maps[j], self.config, model.num_keypoints)
+            if flip:
+                mirrored = unflip_raw(raw[n + j], model.size[0], model.num_keypoints)
+                people = merge_flipped(
+                    people,
+                    decode_pose_output(mirrored, maps[j], self.config, model.num_keypoints),
+                )
+            out.append(people)
+        return out
+
+    def detect_batch(
+        self, images: Sequence[np.ndarray], flip: bool = False
+    ) -> list[list[Person2D]]:
         """People in each of ``images`` ((H, W, 3) BGR uint8 each, sizes may differ), the
         images of one input size run as one inference call; equals ``[detect(i) for i in
-        images]`` up to float rounding."""
+        images]`` up to float rounding. flip: see :meth:`infer`."""
         for image in images:
             _check_image(image)
         out: list[list[Person2D] | None] = [None] * len(images)
@@ -245,13 +279,12 @@ class YoloOnnxDetector:
             for j, k in enumerate(idx):
                 letterbox_image(images[k], box, batch[j])
             t1 = time.perf_counter()
-            raw = model.run_batch(batch)
+            found = self.infer(model, batch, [box] * len(idx), flip)
             t2 = time.perf_counter()
-            for j, k in enumerate(idx):
-                out[k] = decode_pose_output(raw[j], box, self.config, model.num_keypoints)
-            t3 = time.perf_counter()
+            for k, people in zip(idx, found, strict=True):
+                out[k] = people
             n = len(idx)
-            self.timings.extend([((t1 - t0) / n, (t2 - t1) / n, (t3 - t2) / n)] * n)
+            self.timings.extend([((t1 - t0) / n, (t2 - t1) / n, 0.0)] * n)
         return out  # type: ignore[return-value]
 
     def detect(self, image: np.ndarray) -> list[Person2D]:

@@ -18,6 +18,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from closecap.detect.stream import DEFAULT_STREAM, StreamConfig
 from closecap.errors import CloseCapError, InputError, one_line
 from closecap.fit.config import FLAT_KEYS, GROUPS, FitConfig
 from closecap.track.config import TrackConfig
@@ -34,13 +35,30 @@ STAGES = ("detect", "track", "fit", "export")
 class DetectOptions:
     """backend: "onnx" (CPU default) or "torch"; weights: a ``.pt``/``.onnx`` or None (default
     YOLO11n-pose); conf: minimum person score; long_side: model input size in pixels;
-    precision: onnx graph "fp32" (default) or "int8" (see docs/detection.md)."""
+    precision: onnx graph "fp32" (default) or "int8" (see docs/detection.md).
+    every, crops, crop_size, flip: where and how the onnx detector runs (full image every
+    N frames of a view, person crops of that height in pixels, mirrored inputs; see
+    :class:`closecap.detect.stream.StreamConfig` and docs/detection.md)."""
 
     backend: str = "onnx"
     weights: str | None = None
     conf: float = 0.25
     long_side: int = 640
     precision: str = "fp32"
+    every: int = DEFAULT_STREAM.every
+    crops: bool = DEFAULT_STREAM.crops
+    crop_size: int = DEFAULT_STREAM.crop_size
+    flip: bool = DEFAULT_STREAM.flip
+
+    def stream(self) -> StreamConfig:
+        """The detector's :class:`StreamConfig` of these options."""
+        return dataclasses.replace(
+            DEFAULT_STREAM,
+            every=self.every,
+            crops=self.crops,
+            crop_size=self.crop_size,
+            flip=self.flip,
+        )
 
     def __post_init__(self):
         if self.backend not in ("onnx", "torch"):
@@ -49,6 +67,7 @@ class DetectOptions:
             raise ValueError(f"conf must be in [0, 1], got {self.conf}")
         if not 32 <= self.long_side <= 8192:
             raise ValueError(f"long_side must be 32 ... 8192 pixels, got {self.long_side}")
+        self.stream()  # raises ValueError on a bad combination
 
 
 @dataclass(frozen=True)

@@ -245,6 +245,7 @@ def stage_detect(
         cfg.detect.weights,
         detect_pkg.DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side),
         precision=cfg.detect.precision,
+        stream=cfg.detect.stream() if cfg.detect.backend == "onnx" else None,
     )
     t0 = time.perf_counter()
     frames = list(range(*cfg.frames)) if cfg.frames else None

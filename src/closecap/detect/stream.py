@@ -1,0 +1,252 @@
+"""Detection as a per-view stream: the full image where needed, person crops in between.
+
+Per view, frame after frame (:meth:`StreamDetector.detect_stream`):
+
+- **Full pass** (the whole image letterboxed at ``DetectConfig.long_side``) on a view's
+  first frame, every ``every``-th frame after its last full pass, and at once on a frame
+  where a person of the view is lost (see below). People who enter a view are found by
+  its next full pass, at most ``every - 1`` frames late.
+- **Crop pass** (``crops``): around each person of the view - the boxes of this frame's
+  full pass, or the view's previous frame's boxes moved by their last frame-to-frame
+  motion - a crop of ``crop_size`` pixels high (:func:`closecap.detect.crops.crop_for_box`);
+  all crops of all views of the frame run as one batch of one graph. Each crop keeps the
+  detection that overlaps its box most (IoU >= 0.3). A person is *lost* when its crop
+  has none, or two crops keep the same person; the view then gets a full pass in the
+  same frame (and crops around what it finds).
+- **Flip** (``flip``): every input of the final pass is also run mirrored and each
+  person's keypoints averaged with the mirrored detection's (left and right renamed).
+
+The state of a view is its previous frame's boxes only, so a view's frames can be
+detected in chunks (each chunk starts with a full pass) in parallel with other views.
+With the defaults of :class:`StreamConfig` (``every=1``, no crops, no flip) it is the
+plain full-image detector.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from closecap.detect.crops import crop_for_box, crop_image, pick_person, same_person
+from closecap.detect.yolo_onnx import YoloOnnxDetector
+from closecap.types import Person2D
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """Where and how the detector runs (see the module docstring).
+
+    every: full pass every N frames of a view (1: every frame; > 1 needs ``crops``).
+    crops: the crop pass around each person, on every frame. crop_size: crop input
+    height in pixels (multiple of 32; the width is 5/8 of it, rounded up to 32).
+    margin: context around a box in a crop, fraction of the box's width and height per
+    side. flip: mirrored inputs too (twice the inferences of the final pass).
+    """
+
+    every: int = 1
+    crops: bool = False
+    crop_size: int = 320
+    margin: float = 0.15
+    flip: bool = False
+
+    def __post_init__(self):
+        if self.every < 1:
+            raise ValueError(f"every must be >= 1, got {self.every}")
+        if self.every > 1 and not self.crops:
+            raise ValueError("a full pass every N > 1 frames needs the crop pass in between")
+        if self.crop_size < 64 or self.crop_size % 32:
+            raise ValueError(f"crop_size must be a multiple of 32, >= 64; got {self.crop_size}")
+        if not 0.0 <= self.margin <= 1.0:
+            raise ValueError(f"margin must be in [0, 1], got {self.margin}")
+
+    @property
+    def crop_input(self) -> tuple[int, int]:
+        """(w, h) of the crop model input."""
+        h = int(self.crop_size)
+        return (-(-h * 5 // (8 * 32)) * 32, h)
+
+    @property
+    def plain(self) -> bool:
+        """True when this is the full-image detector on every frame, nothing else."""
+        return self.every == 1 and not self.crops and not self.flip
+
+
+# The defaults (docs/detection.md has the measurements behind them).
+DEFAULT_STREAM = StreamConfig(every=10, crops=True, crop_size=256, flip=False)
+
+
+@dataclass
+class _ViewState:
+    frame: int  # the last frame detected
+    last_full: int  # the last frame with a full pass
+    boxes: list[np.ndarray]  # (4,) per person at ``frame``
+    moves: list[np.ndarray]  # (4,) per person: its box change from the frame before
+
+
+@dataclass
+class StreamCounts:
+    """What the stream ran: images, full passes, crops, lost people (full passes
+    they caused), mirrored inputs."""
+
+    images: int = 0
+    full: int = 0
+    crops: int = 0
+    lost: int = 0
+    flipped: int = 0
+    by_key: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in ("images", "full", "crops", "lost", "flipped")}
+
+
+class StreamDetector:
+    """A :class:`~closecap.detect.yolo_onnx.YoloOnnxDetector` run as a per-view stream.
+
+    ``detect(image)`` / ``detect_batch(images)``: one frame without history (full pass,
+    then crops around what it found when ``crops``); ``detect_stream(frame, keys,
+    images)``: the images of views ``keys`` at ``frame``, each view continuing its own
+    stream. ``counts`` says what ran.
+    """
+
+    def __init__(self, base: YoloOnnxDetector, config: StreamConfig):
+        self.base = base
+        self.config = config
+        self.name = base.name
+        self.counts = StreamCounts()
+        self._state: dict[Hashable, _ViewState] = {}
+
+    def __getattr__(self, item):  # weights, timings, precision, ... of the base detector
+        if item == "base":
+            raise AttributeError(item)
+        return getattr(self.base, item)
+
+    def reset(self) -> None:
+        """Forget every view's history (the next frame of each gets a full pass)."""
+        self._state.clear()
+
+    def detect(self, image: np.ndarray) -> list[Person2D]:
+        return self.detect_batch([image])[0]
+
+    def detect_batch(self, images: Sequence[np.ndarray]) -> list[list[Person2D]]:
+        """One frame of several views, no history: a full pass of each, crops around its
+        people when ``crops``."""
+        return self._frame(list(images), [True] * len(images), [[] for _ in images])[0]
+
+    def detect_stream(
+        self, frame: int, keys: Sequence[Hashable], images: Sequence[np.ndarray]
+    ) -> list[list[Person2D]]:
+        """People in ``images[k]``, the image of view ``keys[k]`` at ``frame``: a full pass
+        where the view needs one, else crops around its previous frame's people (see the
+        module docstring). Frames of a view must come in increasing order; a gap
+        (a frame not given) restarts its stream with a full pass."""
+        cfg = self.config
+        full, seeds = [], []
+        for key in keys:
+            st = self._state.get(key)
+            cont = st is not None and st.frame == frame - 1 and cfg.crops
+            need = not cont or frame - st.last_full >= cfg.every  # type: ignore[union-attr]
+            full.append(need)
+            seeds.append([] if need else [b + m for b, m in zip(st.boxes, st.moves, strict=True)])  # type: ignore[union-attr]
+        people, seeds_used = self._frame(list(images), full, seeds)
+        for k, key in enumerate(keys):
+            old = self._state.get(key)
+            last_full = frame if full[k] or seeds_used[k] is None else old.last_full  # type: ignore[union-attr]
+            boxes = [p.bbox() for p in people[k]]
+            moves = [np.zeros(4) for _ in boxes]
+            if seeds_used[k] is not None and old is not None:
+                # a crop's person keeps the motion of its box (clipped to a fifth of its size)
+                for j, (b, prev) in enumerate(zip(boxes, seeds_used[k], strict=False)):
+                    if prev is not None:
+                        size = np.tile(b[2:] - b[:2], 2)
+                        moves[j] = np.clip(b - prev, -0.2 * size, 0.2 * size)
+            self._state[key] = _ViewState(frame, last_full, boxes, moves)
+        return people
+
+    # ---- one frame ----------------------------------------------------------------------
+    def _frame(
+        self, images: list[np.ndarray], full: list[bool], seeds: list[list[np.ndarray]]
+    ) -> tuple[list[list[Person2D]], list[list[np.ndarray | None] | None]]:
+        """(people per image, per image the previous boxes of its people (None for a
+        person new in a full pass; None for the image when it had a full pass))."""
+        cfg = self.config
+        n = len(images)
+        self.counts.images += n
+        people: list[list[Person2D]] = [[] for _ in range(n)]
+        prev: list[list[np.ndarray | None] | None] = [None] * n
+        final_flip = cfg.flip and not cfg.crops
+        idx = [k for k in range(n) if full[k]]
+        found = self._full([images[k] for k in idx], final_flip)
+        for k, f in zip(idx, found, strict=True):
+            people[k] = f
+        if not cfg.crops:
+            return people, prev
+        # crops around this frame's full-pass people, or the previous frame's boxes
+        boxes = [[p.bbox() for p in people[k]] if full[k] else seeds[k] for k in range(n)]
+        picked = self._crops(images, boxes)
+        lost = []
+        for k in range(n):
+            kept = _unique(picked[k])
+            if full[k]:  # a crop that finds nobody keeps the full pass's person
+                pairs = zip(kept, people[k], strict=True)
+                people[k] = [c if c is not None else p for c, p in pairs]
+            elif any(c is None for c in kept):
+                lost.append(k)
+            else:
+                people[k] = list(kept)  # type: ignore[arg-type]
+                prev[k] = list(boxes[k])
+        if lost:
+            self.counts.lost += len(lost)
+            found = self._full([images[k] for k in lost], False)
+            again = self._crops([images[k] for k in lost], [[p.bbox() for p in f] for f in found])
+            for k, f, c in zip(lost, found, again, strict=True):
+                people[k] = [q if q is not None else p for q, p in zip(_unique(c), f, strict=True)]
+        return people, prev
+
+    def _full(self, images: list[np.ndarray], flip: bool) -> list[list[Person2D]]:
+        if not images:
+            return []
+        self.counts.full += len(images)
+        self.counts.flipped += len(images) if flip else 0
+        return self.base.detect_batch(images, flip=flip)
+
+    def _crops(
+        self, images: list[np.ndarray], boxes: list[list[np.ndarray]]
+    ) -> list[list[Person2D | None]]:
+        """Per image, per box: the person its crop finds (None: nobody overlaps the box)."""
+        cfg = self.config
+        jobs = [(k, b) for k, bs in enumerate(boxes) for b in bs]
+        out: list[list[Person2D | None]] = [[] for _ in images]
+        if not jobs:
+            return out
+        model = self.base.model_at(cfg.crop_input)
+        w, h = model.size
+        batch = np.empty((len(jobs), h, w, 3), np.uint8)
+        maps = []
+        for j, (k, b) in enumerate(jobs):
+            img = images[k]
+            crop = crop_for_box(b, (w, h), (img.shape[1], img.shape[0]), cfg.margin)
+            crop_image(img, crop, batch[j])
+            maps.append(crop)
+        self.counts.crops += len(jobs)
+        self.counts.flipped += len(jobs) if cfg.flip else 0
+        found = self.base.infer(model, batch, maps, flip=cfg.flip)
+        for (k, b), f in zip(jobs, found, strict=True):
+            out[k].append(pick_person(f, b))
+        return out
+
+
+def _unique(picked: Sequence[Person2D | None]) -> list[Person2D | None]:
+    """``picked`` with each person found by two crops kept once (the higher score); the
+    other becomes None."""
+    out = list(picked)
+    for i in range(len(out)):
+        for j in range(i + 1, len(out)):
+            a, b = out[i], out[j]
+            if a is not None and b is not None and same_person(a, b):
+                if a.score >= b.score:
+                    out[j] = None
+                else:
+                    out[i] = None
+    return out
