@@ -274,6 +274,64 @@ def oriented(det: FlatDetections, flip: np.ndarray) -> FlatDetections:
     )
 
 
+# Left/right keypoint pairs of COCO-17 a detector swaps one at a time (the wrists of
+# crossed or joined hands, an ankle pair mid-stride): (left, right) indices.
+LR_PAIRS = tuple((i, COCO23_FLIP[i]) for i in range(17) if COCO23_FLIP[i] > i)
+
+
+def swap_pairs(
+    det: FlatDetections,
+    owner: np.ndarray,
+    members: np.ndarray,
+    X: np.ndarray,
+    rig: Rig,
+    min_px: float = 15.0,
+    margin: float = 0.5,
+) -> FlatDetections:
+    """The detections with single left/right pairs (:data:`LR_PAIRS`) swapped where the
+    swap clearly fits their person's skeleton better.
+
+    owner, members: (M,) skeleton index and flat detection index of each member; X:
+    (P, K, 4) the skeletons (quality 0: not triangulated). A pair of member m is swapped
+    when both keypoints and both 3D points exist, the summed ideal-pixel distance of the
+    pair to the skeleton's projection exceeds ``min_px`` per keypoint, and the swapped
+    pair's is below ``margin`` times it. Returns ``det`` itself when nothing is swapped.
+    """
+    if not len(members):
+        return det
+    K = det.keypoints.shape[1]
+    pairs = np.array([p for p in LR_PAIRS if p[1] < K], dtype=int).reshape(-1, 2)
+    if not len(pairs):
+        return det
+    proj = rig.project(X[..., :3], distorted=False)  # (P, V, K, 2)
+    p = proj[owner, det.view[members]]  # (M, K, 2)
+    x = det.undistorted[members]
+    ok = (det.keypoints[members][:, :, 2] > 0) & (X[owner][:, :, 3] > 0) & np.isfinite(p).all(-1)
+    left, right = pairs[:, 0], pairs[:, 1]
+
+    def dist(a, b):
+        return np.linalg.norm(x[:, a] - p[:, b], axis=-1)  # (M, pairs)
+
+    same = dist(left, left) + dist(right, right)
+    swapped = dist(left, right) + dist(right, left)
+    swap = ok[:, left] & ok[:, right] & (same > 2 * min_px) & (swapped < margin * same)
+    if not swap.any():
+        return det
+    perm = np.tile(np.arange(K), (len(members), 1))
+    rows, cols = np.nonzero(swap)
+    perm[rows, left[cols]] = right[cols]
+    perm[rows, right[cols]] = left[cols]
+
+    def sw(a):
+        out = a.copy()
+        out[members] = np.take_along_axis(a[members], perm[:, :, None], axis=1)
+        return out
+
+    return FlatDetections(
+        sw(det.keypoints), sw(det.undistorted), det.view, det.index, sw(det.normalized)
+    )
+
+
 def cluster_detections(
     cost: np.ndarray,
     view: np.ndarray,

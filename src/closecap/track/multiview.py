@@ -33,6 +33,7 @@ from closecap.track.geometric import (
     flatten_detections,
     oriented,
     reprojection_costs,
+    swap_pairs,
     view_blocks,
 )
 from closecap.track.hungarian import BIG
@@ -184,10 +185,14 @@ class GeometricTracker:
         strong = np.bincount(
             owner, weights=rep[owner, members] < cfg.epipolar_threshold, minlength=len(final)
         ).astype(int)
-        if final == [sorted(c) for c in multi] and (new_orient == orient).all():
-            return final, T, X, det_o, strong  # nothing moved: the skeletons stand
-        det_o = oriented(det, new_orient)
-        return final, T, self.triangulate(det_o, final), det_o, strong
+        if not (final == [sorted(c) for c in multi] and (new_orient == orient).all()):
+            det_o = oriented(det, new_orient)  # else nothing moved: the skeletons stand
+            X = self.triangulate(det_o, final)
+        if flips:  # single left/right pairs (e.g. the wrists) swapped in one view
+            det_s = swap_pairs(det_o, owner, members, X, self.rig)
+            if det_s is not det_o:
+                return final, T, self.triangulate(det_s, final), det_s, strong
+        return final, T, X, det_o, strong
 
     def triangulate(
         self, det: FlatDetections, clusters: list[list[int]], iterations: int = 1
