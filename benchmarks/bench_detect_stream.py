@@ -7,7 +7,8 @@ call's process CPU time is summed (decoding is outside the timed calls). Accurac
 
 - ``--synth DIR`` (a ``closecap synth --images`` scene): against the true 2D keypoints
   (the scene's 3D keypoints projected): per true person and view, the detection whose
-  keypoints are nearest; found = true people (at least 8 keypoints inside the image)
+  keypoints are nearest (as they are or with left and right swapped, which the trackers
+  repair); found = true people (at least 8 keypoints inside the image)
   with a detection within 10 % of their height; median / p90 pixel error over the 17
   COCO keypoints of the found ones.
 - the real demo (``--videos``, ``--calib``; default Pose2Sim's Demo_MultiPerson): the
@@ -38,6 +39,7 @@ from closecap.cameras import project, undistort_pixels
 from closecap.detect import create_detector
 from closecap.detect.stream import StreamConfig, StreamCounts, StreamDetector
 from closecap.io.frames import open_views
+from closecap.keypoints import COCO23_FLIP
 from closecap.track import TrackConfig, track_sequence
 from closecap.types import FrameDetections
 
@@ -158,7 +160,12 @@ def synth_accuracy(frames: list[FrameDetections], gt: dict, cams) -> dict:
                 if not people:
                     continue
                 height = np.ptp(true[inside, 1])
-                d = [np.linalg.norm(q.keypoints[:17, :2] - true, axis=1) for q in people]
+                # a whole-body left/right swap counts as found: the trackers swap it back
+                d = [
+                    np.linalg.norm(kp[:17, :2] - true, axis=1)
+                    for q in people
+                    for kp in (q.keypoints, q.keypoints[list(COCO23_FLIP)])
+                ]
                 best = int(np.argmin([np.nanmedian(x) for x in d]))
                 if np.nanmedian(d[best]) <= 0.1 * height:
                     found += 1
@@ -178,6 +185,7 @@ def main() -> None:
     ap.add_argument("--calib", type=Path, default=DEMO / "calibration" / "Calib.qca.txt")
     ap.add_argument("--synth", type=Path, default=None, help="a closecap synth --images folder")
     ap.add_argument("--variants", nargs="+", default=None, help="names of VARIANTS to run")
+    ap.add_argument("--no-demo", action="store_true", help="the synthetic scene only")
     ap.add_argument("--write", action="store_true")
     args = ap.parse_args()
     variants = {k: VARIANTS[k] for k in (args.variants or VARIANTS)}
@@ -186,8 +194,10 @@ def main() -> None:
 
     paths = sorted(args.videos.glob("*.mp4"))
     cams = read_calibration(args.calib, [p.stem for p in paths])
-    real, real_stats = _run(variants, paths, args.frames)
-    rows = {k: {**real_stats[k], **loo_consistency(real[k], cams)} for k in variants}
+    rows = {}
+    if not args.no_demo:
+        real, real_stats = _run(variants, paths, args.frames)
+        rows = {k: {**real_stats[k], **loo_consistency(real[k], cams)} for k in variants}
     synth_rows = {}
     if args.synth is not None:
         scams = read_calibration(args.synth / "calib")

@@ -230,6 +230,20 @@ def test_cli_refuses_every_without_crops(tmp_path, capsys):
     assert "crop pass" in capsys.readouterr().err
 
 
+def test_detect_every_alone_turns_the_crops_on():
+    from closecap.commands.detect import stream_options
+
+    class Args:
+        detect_every = 10
+        detector_crops = None
+        crop_size = None
+        detector_flip = None
+
+    assert stream_options(Args()) == StreamConfig(every=10, crops=True)
+    Args.detect_every = None
+    assert stream_options(Args()).plain  # the default: the full image on every frame
+
+
 def test_run_config_takes_the_detect_keys(tmp_path):
     from closecap.commands.run import build_config
     from closecap.pipeline.config import DetectOptions

@@ -231,14 +231,14 @@ def add_stream_options(p) -> None:
         default=None,
         metavar="N",
         help="onnx: the full image every N frames of a view (and where a person is lost), "
-        f"person crops in between (default {d.every}; 1 = every frame)",
+        f"person crops in between (default {d.every}: every frame; N > 1 turns crops on)",
     )
     p.add_argument(
         "--detector-crops",
         action=argparse.BooleanOptionalAction,
         default=None,
         help="onnx: a pass on a crop around each person, on every frame "
-        f"(default {'on' if d.crops else 'off'}; off needs --detect-every 1)",
+        f"(default {'on' if d.crops else 'off'}; --no-detector-crops needs --detect-every 1)",
     )
     p.add_argument(
         "--crop-size",
@@ -271,6 +271,8 @@ def stream_options(args, base: StreamConfig = DEFAULT_STREAM) -> StreamConfig:
     }
     if changes.get("crops") is False and "every" not in changes:
         changes["every"] = 1
+    if changes.get("every", 1) > 1 and "crops" not in changes:
+        changes["crops"] = True  # crops are what runs between the full passes
     try:
         return dataclasses.replace(base, **changes)
     except ValueError as err:

@@ -73,8 +73,10 @@ class StreamConfig:
         return self.every == 1 and not self.crops and not self.flip
 
 
-# The defaults (docs/detection.md has the measurements behind them).
-DEFAULT_STREAM = StreamConfig(every=10, crops=True, crop_size=256, flip=False)
+# The defaults: the full image on every frame. Crops with a full pass every 10 frames cost
+# 0.55x on the demo at the same consistency but find fewer people in synthetic close
+# contact, and the refinements cost 2x (docs/detection.md has the measurements).
+DEFAULT_STREAM = StreamConfig(every=1, crops=False, crop_size=256, flip=False)
 
 
 @dataclass
