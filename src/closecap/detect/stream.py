@@ -47,7 +47,7 @@ class StreamConfig:
 
     every: int = 1
     crops: bool = False
-    crop_size: int = 320
+    crop_size: int = 256
     margin: float = 0.15
     flip: bool = False
 

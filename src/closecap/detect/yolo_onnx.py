@@ -243,9 +243,18 @@ class YoloOnnxDetector:
         flip: also run the mirrored inputs (in the same call) and average each person's
         keypoints with its mirrored detection (:func:`closecap.detect.crops.merge_flipped`).
         """
-        n = len(batch)
+        return self._decode(model, self._raw(model, batch, flip), maps, flip)
+
+    @staticmethod
+    def _raw(model: _Model, batch: np.ndarray, flip: bool) -> np.ndarray:
+        """Raw outputs of ``batch`` (N, h, w, 3), then of its mirror images when ``flip``."""
         x = np.concatenate([batch, batch[:, :, ::-1]]) if flip else batch
-        raw = model.run_batch(np.ascontiguousarray(x))
+        return model.run_batch(np.ascontiguousarray(x))
+
+    def _decode(
+        self, model: _Model, raw: np.ndarray, maps: Sequence[ImageMap], flip: bool
+    ) -> list[list[Person2D]]:
+        n = len(maps)
         out = []
         for j in range(n):
             people = decode_pose_output(raw[j], maps[j], self.config, model.num_keypoints)
@@ -279,12 +288,14 @@ class YoloOnnxDetector:
             for j, k in enumerate(idx):
                 letterbox_image(images[k], box, batch[j])
             t1 = time.perf_counter()
-            found = self.infer(model, batch, [box] * len(idx), flip)
+            raw = self._raw(model, batch, flip)
             t2 = time.perf_counter()
+            found = self._decode(model, raw, [box] * len(idx), flip)
+            t3 = time.perf_counter()
             for k, people in zip(idx, found, strict=True):
                 out[k] = people
             n = len(idx)
-            self.timings.extend([((t1 - t0) / n, (t2 - t1) / n, 0.0)] * n)
+            self.timings.extend([((t1 - t0) / n, (t2 - t1) / n, (t3 - t2) / n)] * n)
         return out  # type: ignore[return-value]
 
     def detect(self, image: np.ndarray) -> list[Person2D]:
