@@ -52,42 +52,9 @@ def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> P
         it the write is still atomic for crashes of the process itself (``kill -9``) and
         needs no disk flush, which a busy disk makes slow (figures: docs/formats.md).
     """
-    path = Path(path)
-    folder = path.parent
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=_TMP_PREFIX + path.name + ".", dir=folder)
-    except OSError as err:
-        raise InputError(
-            f"cannot write here ({err.strerror or err})",
-            path=folder,
-            fix="choose an output folder you can write to (--out)",
-        ) from None
-    try:
-        # mkstemp creates 0600 files; give the result the usual mode (0666 less the umask) so
-        # outputs are readable like any file the user writes (a web server, other users).
-        os.fchmod(fd, 0o666 & ~_umask())
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            if durable:
-                os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException as err:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(err, OSError):
-            raise InputError(
-                f"cannot write file ({err.strerror or err})",
-                path=path,
-                fix="check free disk space and permissions of the output folder",
-            ) from None
-        raise
-    if durable:
-        _fsync_dir(folder)
-    return path
+    with atomic_writer(path, durable) as fh:
+        fh.write(data)
+    return Path(path)
 
 
 @contextlib.contextmanager
@@ -108,7 +75,9 @@ def atomic_writer(path: str | Path, durable: bool = True) -> Iterator[BinaryIO]:
             fix="choose an output folder you can write to (--out)",
         ) from None
     try:
-        os.fchmod(fd, 0o666 & ~_umask())  # as atomic_write_bytes
+        # mkstemp creates 0600 files; give the result the usual mode (0666 less the umask) so
+        # outputs are readable like any file the user writes (a web server, other users).
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as fh:
             yield fh
             fh.flush()

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,11 +37,10 @@ from closecap.detect.runner import ViewStats, detect_view_frames
 from closecap.fit.outputs import write_fit_frame
 from closecap.fit.sequence import SequenceFitter
 from closecap.io.atomic import atomic_write_npz
-from closecap.io.frames import open_views
 from closecap.io.keypoints import read_keypoints_dir
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.export import _fps
-from closecap.pipeline.inputs import DetectedFrames, view_paths
+from closecap.pipeline.inputs import DetectedFrames, view_images, view_paths
 from closecap.pipeline.masks import RunMasks, fit_masks
 from closecap.track import track_sequence
 from closecap.track.config import TrackConfig
@@ -146,19 +145,6 @@ def run_source(cfg: RunConfig, names: Sequence[str], num_frames: int, out: Path)
     return DetectedFrames(out / "keypoints2d", names, num_frames)
 
 
-def _images(cfg: RunConfig, names: list[str], frames: range) -> Iterator[list] | None:
-    paths = view_paths(cfg, names)
-    if paths is None:
-        return None
-
-    def gen():
-        with open_views(paths, names, allow_truncate=True) as reader:
-            for i in frames:
-                yield reader[i]
-
-    return gen()
-
-
 @dataclass
 class TrackSummary:
     """What stitching needs of a tracked chunk, in its local identities.
@@ -188,7 +174,7 @@ def track_chunk(
     names = [c.name for c in cams]
     source = run_source(cfg, names, num_frames, out)
     frames = range(chunk.warm, chunk.stop)
-    images = _images(cfg, names, frames) if cfg.track.mode == "paper" else None
+    images = view_images(cfg, names, frames) if cfg.track.mode == "paper" else None
     stage = staging_dir(out, chunk)
     summary = TrackSummary()
     tail_from = max(chunk.start, chunk.stop - overlap)

@@ -12,14 +12,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 import re
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from closecap.detect.runner import frame_path
 from closecap.errors import InputError
-from closecap.io.frames import IMAGE_SUFFIXES, find_view_paths
+from closecap.io.frames import IMAGE_SUFFIXES, find_view_paths, open_views
 from closecap.io.naming import match_names, natural_sorted
 from closecap.io.openpose import read_openpose_frame
 from closecap.pipeline.config import RunConfig
@@ -230,3 +230,20 @@ def view_paths(cfg: RunConfig, names: list[str]) -> list[Path] | None:
     if len(given) == 1 and not Path(given[0]).exists():
         raise InputError("input not found", path=given[0], fix="check the path")
     return match_view_files(given, names)
+
+
+def view_images(
+    cfg: RunConfig, names: list[str], frames: range
+) -> Iterator[list[np.ndarray | None]] | None:
+    """The images of ``frames`` (per frame, one BGR image per view, None where a view's
+    image cannot be read), read as the run goes; None when the run has no images."""
+    paths = view_paths(cfg, names)
+    if paths is None:
+        return None
+
+    def gen() -> Iterator[list[np.ndarray | None]]:
+        with open_views(paths, names, allow_truncate=True) as reader:
+            for i in frames:
+                yield reader[i]
+
+    return gen()

@@ -18,7 +18,7 @@ import json
 import logging
 import time
 import zipfile
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -49,6 +49,7 @@ from closecap.pipeline.inputs import (
     image_numbers,
     segment_starts,
     select_cameras,
+    view_images,
     view_paths,
 )
 from closecap.pipeline.job import check_job, job_meta
@@ -230,19 +231,6 @@ def stage_detect(
     return StageTime("detect", time.perf_counter() - t0, done)
 
 
-def _images(cfg: RunConfig, names: list[str], frames: range) -> Iterator[list[np.ndarray]] | None:
-    paths = view_paths(cfg, names)
-    if paths is None:
-        return None
-
-    def gen():
-        with open_views(paths, names, allow_truncate=True) as reader:
-            for i in frames:
-                yield reader[i]
-
-    return gen()
-
-
 def stage_track(
     cfg: RunConfig,
     cams: Sequence[Camera],
@@ -262,7 +250,7 @@ def stage_track(
     wants = cfg.track.mode == "paper" or (
         cfg.track.mode == "geometric" and cfg.track.use_appearance and cfg.track.segment_starts
     )
-    images = _images(cfg, names, frames) if wants else None
+    images = view_images(cfg, names, frames) if wants else None
     # Tracking is online and deterministic: finished frames are recomputed (cheap) to rebuild
     # the tracker's state, but not rewritten.
     people = 0

@@ -25,7 +25,7 @@ def track_sequence(
     frames: Iterable[FrameDetections],
     cams: Rig | Sequence[Camera],
     config: TrackConfig | None = None,
-    images: Iterable[list[np.ndarray]] | None = None,
+    images: Iterable[list[np.ndarray | None]] | None = None,
 ) -> Iterator[FrameTracks]:
     """Label the people of every frame consistently and triangulate them.
 
