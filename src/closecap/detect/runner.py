@@ -258,7 +258,8 @@ def detect_views(
     run(view_paths, stats, todo, detector, out_dir, progress, on_frame)
     summary = DetectSummary(views=tuple(stats), wall=time.perf_counter() - t_start)
     name = getattr(detector, "name", type(detector).__name__)
-    record = detect_record(name, stats, num_frames, info)
+    passes = detector.counts.as_dict() if _streams(detector) else None
+    record = detect_record(name, stats, num_frames, info, passes)
     atomic_write_json(out_dir / "detect_info.json", record, indent=1)
     return summary
 
@@ -282,15 +283,22 @@ def detect_view_frames(
     return vs
 
 
-def detect_record(detector: str, stats: Sequence[ViewStats], num_frames: int, info=None) -> dict:
-    """The content of ``detect_info.json``: the ``detector``'s name and per-view ``stats``."""
+def detect_record(
+    detector: str,
+    stats: Sequence[ViewStats],
+    num_frames: int,
+    info=None,
+    passes: dict | None = None,
+) -> dict:
+    """The content of ``detect_info.json``: the ``detector``'s name, per-view ``stats`` and,
+    for a per-view stream (``--detect-every``, crops), how many passes of each kind ran."""
     return {
         "detector": detector,
         "views": [v.name for v in stats],
         "num_frames": num_frames,
         "layout": OUTPUT_LAYOUT,
         **(info or {}),
-        **({"passes": detector.counts.as_dict()} if _streams(detector) else {}),  # type: ignore[attr-defined]
+        **({"passes": passes} if passes is not None else {}),
         "last_run": {
             v.name: {
                 "written": v.written,
