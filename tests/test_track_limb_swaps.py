@@ -41,16 +41,16 @@ def test_wrists_swapped_in_one_view_are_swapped_back():
     true = scene.frames[0].views[view][person].keypoints[[LEFT_WRIST, RIGHT_WRIST], :2]
     assert np.linalg.norm(true[0] - true[1]) > 40  # far enough apart to tell
     bad = [_swap_wrists(scene.frames[0], view, person), scene.frames[1]]
-    out = list(track_sequence(bad, Rig(scene.cams), TrackConfig()))
+    out = list(track_sequence(bad, Rig(scene.cams), TrackConfig(fix_limb_pairs=True)))
     np.testing.assert_allclose(_wrists(out[0], view, person), true)
-    # without the repair (fix_left_right off) the swap stays
-    off = list(track_sequence(bad, Rig(scene.cams), TrackConfig(fix_left_right=False)))
+    # without the repair (its default: off) the swap stays
+    off = list(track_sequence(bad, Rig(scene.cams), TrackConfig()))
     np.testing.assert_allclose(_wrists(off[0], view, person), true[::-1])
 
 
 def test_untouched_detections_stay_as_they_are():
     scene = _scene()
-    out = list(track_sequence(scene.frames, Rig(scene.cams), TrackConfig()))
+    out = list(track_sequence(scene.frames, Rig(scene.cams), TrackConfig(fix_limb_pairs=True)))
     for f, tracks in enumerate(out):
         for person in tracks.people:
             for v, i in enumerate(person.detection_index):

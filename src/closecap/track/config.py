@@ -39,6 +39,10 @@ class TrackConfig:
     fix_left_right: compare detections also with their left and right sides
         swapped, and swap those that agree better so (a detector's usual
         mistake on people seen from behind); ``keypoints2d`` are then swapped.
+    fix_limb_pairs: also swap back a single left/right keypoint pair (e.g. only the
+        wrists) of one view when the swap fits the triangulated skeleton clearly better
+        (off by default: on the demo it crossed the man's shoulders in two frames, see
+        docs/tracking.md).
     min_shared_keypoints: keypoints two detections must share to be compared.
     outlier_px: reprojection error (pixels) above which a view's keypoint is an
         outlier in the robust triangulation.
@@ -110,6 +114,7 @@ class TrackConfig:
     reprojection_threshold: float = 0.08
     min_shared_keypoints: int = 4
     fix_left_right: bool = True
+    fix_limb_pairs: bool = False
     outlier_px: float = 25.0
     triangulation: str = "fast"
     max_track_distance: float = 0.5

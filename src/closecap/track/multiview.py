@@ -188,7 +188,7 @@ class GeometricTracker:
         if not (final == [sorted(c) for c in multi] and (new_orient == orient).all()):
             det_o = oriented(det, new_orient)  # else nothing moved: the skeletons stand
             X = self.triangulate(det_o, final)
-        if flips:  # single left/right pairs (e.g. the wrists) swapped in one view
+        if flips and cfg.fix_limb_pairs:  # single left/right pairs (e.g. wrists) in one view
             det_s = swap_pairs(det_o, owner, members, X, self.rig)
             if det_s is not det_o:
                 return final, T, self.triangulate(det_s, final), det_s, strong
