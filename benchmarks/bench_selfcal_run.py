@@ -29,6 +29,7 @@ from scipy.optimize import linear_sum_assignment
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _bench import write_result  # noqa: E402
 from _machine import cpu_name  # noqa: E402
+from bench_selfcal import similarity  # noqa: E402
 
 from closecap.body import load_body_model  # noqa: E402
 from closecap.calib import read_calibration  # noqa: E402
@@ -47,16 +48,6 @@ def cli(*args: str) -> float:
     cmd = [sys.executable, "-m", "closecap", *args]
     subprocess.run(cmd, check=True, env={**os.environ, **env}, stdout=subprocess.DEVNULL)
     return time.perf_counter() - t0
-
-
-def similarity(A: np.ndarray, B: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """s, R, t with ``s R a + t ~ b`` (Umeyama) for rows of A (N, 3) and B (N, 3)."""
-    ma, mb = A.mean(0), B.mean(0)
-    U, S, Vt = np.linalg.svd((B - mb).T @ (A - ma))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / np.sum((A - ma) ** 2))
-    return s, R, mb - s * R @ ma
 
 
 def people(out: Path) -> dict[int, np.ndarray]:

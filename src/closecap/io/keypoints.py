@@ -121,14 +121,7 @@ def _is_file(path: Path) -> bool:
 
 
 def _holds_json(path: Path) -> bool:
-    try:
-        return path.is_dir() and any(q.suffix.lower() == ".json" for q in path.iterdir())
-    except OSError as err:
-        raise InputError(
-            f"cannot list folder ({err.__class__.__name__}: {err.strerror or err})",
-            path=path,
-            fix="check the path and the folder's permissions",
-        ) from None
+    return path.is_dir() and any(q.suffix.lower() == ".json" for q in _listdir(path))
 
 
 def _json_names(path: Path) -> list[str]:
