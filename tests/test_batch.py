@@ -9,13 +9,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from closecap import cli
 from closecap.errors import CloseCapError
 from closecap.eval import rigs, synth
-from closecap.eval.toybody import _arrays, toy_body_model
+from closecap.eval.toybody import toy_body_model, write_toy_model
 from closecap.pipeline import distributed
 from closecap.pipeline.batch import read_takes
 
@@ -25,9 +24,7 @@ FRAMES = 12
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("batch")
-    a = dict(_arrays())
-    a["up_axis"] = np.array(a["up_axis"])
-    np.savez(root / "toy.npz", **a)
+    write_toy_model(root / "toy.npz")
     cams = rigs.select_views(rigs.ring_rig(8), 4)
     sc = synth.procedural_scene(toy_body_model(), cams, frames=FRAMES, seed=3)
     synth.write_scene(sc, synth.render_detections(sc, seed=3), root / "scene")

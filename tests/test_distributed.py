@@ -25,7 +25,7 @@ from _runcompare import VARYING, compare_runs
 
 from closecap import cli
 from closecap.eval import rigs, synth
-from closecap.eval.toybody import _arrays, toy_body_model
+from closecap.eval.toybody import toy_body_model, write_toy_model
 from closecap.pipeline.chunks import Chunk, Stitcher, TrackSummary, plan_chunks
 from closecap.track.config import TrackConfig
 
@@ -55,9 +55,7 @@ needs_ray = pytest.mark.skipif(not _has_ray(), reason="ray not installed (pip in
 def job(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("dist")
     toy = root / "toy.npz"
-    a = dict(_arrays())
-    a["up_axis"] = np.array(a["up_axis"])
-    np.savez(toy, **a)
+    write_toy_model(toy)
     model = toy_body_model()
     cams = rigs.select_views(rigs.ring_rig(8), 4)
     scene = synth.procedural_scene(model, cams, frames=FRAMES, seed=3)

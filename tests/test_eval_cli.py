@@ -13,7 +13,7 @@ from closecap import cli
 from closecap.eval import rigs, synth
 from closecap.eval.evaluate import evaluate_run, read_prediction
 from closecap.eval.groundtruth import detect_format, read_ground_truth
-from closecap.eval.toybody import _arrays, toy_body_model
+from closecap.eval.toybody import toy_body_model, write_toy_model
 from closecap.io.easymocap import frame_file, read_keypoints3d_frame, write_keypoints3d_frame
 from closecap.io.joint_maps import COCO_TO_SHELF12, MARKER_TO_COCO23
 from closecap.io.layouts import BODY25_NAMES, to_coco23_table
@@ -26,9 +26,7 @@ FRAMES = 12
 def run_dir(tmp_path_factory) -> Path:
     """A small synthetic two-person scene (toy model, 4 views) and closecap run on it."""
     root = tmp_path_factory.mktemp("evalrun")
-    a = dict(_arrays())
-    a["up_axis"] = np.array(a["up_axis"])
-    np.savez(root / "toy.npz", **a)
+    write_toy_model(root / "toy.npz")
     model = toy_body_model()
     cams = rigs.select_views(rigs.ring_rig(8), 4)
     scene = synth.procedural_scene(model, cams, frames=FRAMES, seed=3)

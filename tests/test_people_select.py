@@ -12,7 +12,7 @@ import pytest
 from closecap import cli
 from closecap.errors import InputError
 from closecap.eval import rigs, synth
-from closecap.eval.toybody import _arrays, toy_body_model
+from closecap.eval.toybody import toy_body_model, write_toy_model
 from closecap.pipeline.people import PeopleChoice, choose_people, parse_ids, parse_merges
 from closecap.pipeline.sequence import PersonSequence
 
@@ -112,9 +112,7 @@ def scene(tmp_path_factory):
     cams = rigs.select_views(rigs.ring_rig(8, size=(320, 240)), 4)
     sc = synth.procedural_scene(model, cams, frames=4, seed=5)
     synth.write_scene(sc, synth.render_detections(sc, seed=5), root / "scene")
-    a = dict(_arrays())
-    a["up_axis"] = np.array(a["up_axis"])
-    np.savez(root / "toy.npz", **a)
+    write_toy_model(root / "toy.npz")
     return root
 
 

@@ -16,7 +16,7 @@ import pytest
 
 from closecap import cli
 from closecap.eval import rigs, synth
-from closecap.eval.toybody import _arrays, toy_body_model
+from closecap.eval.toybody import toy_body_model, write_toy_model
 from closecap.io.openpose import read_openpose_frame
 
 FRAMES = 12
@@ -54,9 +54,7 @@ def setup(tmp_path_factory):
             img = np.full((cam.height, cam.width, 3), 90, np.uint8)
             img[0, 0], img[0, 1] = v, f
             cv2.imwrite(str(d / f"{f:04d}.png"), img)
-    a = dict(_arrays())
-    a["up_axis"] = np.array(a["up_axis"])
-    np.savez(root / "toy.npz", **a)
+    write_toy_model(root / "toy.npz")
     return root, [c.name for c in cams]
 
 

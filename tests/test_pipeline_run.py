@@ -19,7 +19,7 @@ import pytest
 from closecap import cli
 from closecap.errors import InputError
 from closecap.eval import rigs, synth
-from closecap.eval.toybody import _arrays, toy_body_model
+from closecap.eval.toybody import toy_body_model, write_toy_model
 from closecap.io.easymocap import read_smpl_frame
 
 FRAMES = 24
@@ -28,9 +28,7 @@ FRAMES = 24
 @pytest.fixture(scope="module")
 def toy_path(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("model") / "toy.npz"
-    a = dict(_arrays())
-    a["up_axis"] = np.array(a["up_axis"])
-    np.savez(path, **a)
+    write_toy_model(path)
     return path
 
 

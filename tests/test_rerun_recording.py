@@ -6,21 +6,18 @@ from __future__ import annotations
 from collections import defaultdict
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from closecap import cli
 from closecap.eval import rigs, synth
-from closecap.eval.toybody import _arrays, toy_body_model
+from closecap.eval.toybody import toy_body_model, write_toy_model
 from closecap.viz import rerun as viz_rerun
 
 FRAMES = 6
 
 
 def _scene(root: Path) -> list[str]:
-    a = dict(_arrays())
-    a["up_axis"] = np.array(a["up_axis"])
-    np.savez(root / "toy.npz", **a)
+    write_toy_model(root / "toy.npz")
     cams = rigs.select_views(rigs.ring_rig(8), 4)
     scene = synth.procedural_scene(toy_body_model(), cams, frames=FRAMES, seed=3)
     synth.write_scene(scene, synth.render_detections(scene, seed=3), root / "scene")

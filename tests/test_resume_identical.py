@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 
 from closecap.eval import rigs, synth
-from closecap.eval.toybody import _arrays, toy_body_model
+from closecap.eval.toybody import toy_body_model, write_toy_model
 
 FRAMES = 24
 LATE = 10  # person 1 is first seen in this frame
@@ -63,9 +63,7 @@ sys.exit(cli.main(sys.argv[6:]))
 def job(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("resume")
     toy = root / "toy.npz"
-    a = dict(_arrays())
-    a["up_axis"] = np.array(a["up_axis"])
-    np.savez(toy, **a)
+    write_toy_model(toy)
     model = toy_body_model()
     cams = rigs.select_views(rigs.ring_rig(8), 4)
     scene = synth.procedural_scene(model, cams, frames=FRAMES, seed=3)

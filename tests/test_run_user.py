@@ -19,7 +19,7 @@ import pytest
 
 from closecap import cli
 from closecap.eval import rigs, synth
-from closecap.eval.toybody import _arrays, toy_body_model
+from closecap.eval.toybody import toy_body_model, write_toy_model
 from closecap.io.openpose import read_openpose_frame
 from closecap.track.records import read_tracks_frame, track_file
 
@@ -69,9 +69,7 @@ def setup(tmp_path_factory):
     scene = synth.procedural_scene(model, cams, frames=FRAMES, seed=5)
     synth.write_scene(scene, synth.render_detections(scene, seed=5), root / "scene")
     _write_images(root / "images", cams, FRAMES)
-    a = dict(_arrays())
-    a["up_axis"] = np.array(a["up_axis"])
-    np.savez(root / "toy.npz", **a)
+    write_toy_model(root / "toy.npz")
     return root, [c.name for c in cams], cams
 
 

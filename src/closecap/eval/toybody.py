@@ -13,6 +13,7 @@ Betas: 0 = overall scale (+10 % per unit), 1 = girth (+20 % box width per unit).
 from __future__ import annotations
 
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
@@ -188,6 +189,14 @@ def _arrays() -> dict:
         "up_axis": "z",
         "keypoint_regressor": kreg,
     }
+
+
+def write_toy_model(path: str | Path) -> Path:
+    """Write the toy model as a model file (``.npz``) that ``--model PATH`` loads; returns it."""
+    arrays = dict(_arrays())
+    arrays["up_axis"] = np.array(arrays["up_axis"])
+    np.savez(path, **arrays)
+    return Path(path)
 
 
 def toy_body_model() -> BodyModel:
