@@ -25,8 +25,7 @@ from closecap.pipeline.config import (
     read_toml,
 )
 from closecap.pipeline.distributed import run_distributed
-from closecap.pipeline.export import _fps
-from closecap.pipeline.inputs import view_paths
+from closecap.pipeline.inputs import run_fps
 from closecap.pipeline.people import parse_ids, parse_merges
 from closecap.pipeline.recording import write_run_recording
 from closecap.pipeline.run import run_pipeline
@@ -468,7 +467,7 @@ def main(args) -> int:
     else:
         result = run_pipeline(cfg, progress=progress)
     if args.rerun is not None and result.frames:
-        fps = cfg.fps or _fps(view_paths(cfg, [c.name for c in result.cameras]), result.cameras)
+        fps = run_fps(cfg, result.cameras)
         result.outputs["rerun"] = str(
             write_run_recording(cfg, result.cameras, result.frames, fps, args.rerun)
         )

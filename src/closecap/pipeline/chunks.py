@@ -39,8 +39,7 @@ from closecap.fit.sequence import SequenceFitter
 from closecap.io.atomic import atomic_write_npz
 from closecap.io.keypoints import read_keypoints_dir
 from closecap.pipeline.config import RunConfig
-from closecap.pipeline.export import _fps
-from closecap.pipeline.inputs import DetectedFrames, view_images, view_paths
+from closecap.pipeline.inputs import DetectedFrames, run_fps, view_images, view_paths
 from closecap.pipeline.masks import RunMasks, fit_masks
 from closecap.track import track_sequence
 from closecap.track.config import TrackConfig
@@ -337,7 +336,7 @@ def _fitter(cfg, cams, model, masks: _LazyMasks, first: bool) -> SequenceFitter:
         return SequenceFitter(cams, model, cfg.fit)
     sil = cfg.silhouettes
     extra = {"masks": masks, "silhouette_weight": sil.weight} if sil.mode == "shape" else {}
-    fps = cfg.fps or _fps(view_paths(cfg, [c.name for c in cams]), cams)
+    fps = run_fps(cfg, cams)
     return SequenceFitter(cams, model, cfg.fit, fps=fps, **extra)
 
 

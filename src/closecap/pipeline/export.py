@@ -24,10 +24,9 @@ from closecap.export.gltf import build_glb, write_scene_glb
 from closecap.export.rotations import rotation_between
 from closecap.export.trc import trc_rotation, write_trc
 from closecap.io.atomic import atomic_write_npz
-from closecap.io.frames import open_views
 from closecap.io.progress import OverallProgress
 from closecap.pipeline.config import RunConfig
-from closecap.pipeline.inputs import view_paths
+from closecap.pipeline.inputs import run_fps, view_paths
 from closecap.pipeline.masks import RunMasks
 from closecap.pipeline.outdir import remove_stale
 from closecap.pipeline.people import choice_of, choose_people
@@ -128,7 +127,7 @@ def stage_export(
     _remove_unchosen(out, {p.id for p in people})
     result.people = tuple(p.id for p in people)
     paths = view_paths(cfg, [c.name for c in cams])
-    fps = cfg.fps or _fps(paths, cams)
+    fps = run_fps(cfg, cams)
     kps = people_keypoints(model, people)
     up = estimate_people_up(kps, cams)
     W = rotation_between(up, np.array([0.0, 1.0, 0.0]))  # world -> glTF / BVH (+Y up)
@@ -397,18 +396,6 @@ def _write_markers(out: Path, people, kps, fps: float, up, opts, result) -> list
             write_c3d(out / "c3d" / f"person_{p.id}.c3d", frames, kps[p.id][span], fps, R)
             result.outputs["c3d"] = str(out / "c3d")
     return notes
-
-
-def _fps(paths: list[Path] | None, cams: Sequence[Camera]) -> float:
-    """Frame rate of the input videos (30 for keypoint-only runs and image folders without one)."""
-    if paths:
-        try:
-            with open_views(paths, [c.name for c in cams], allow_truncate=True) as r:
-                if r.fps:
-                    return float(r.fps)
-        except CloseCapError:
-            pass
-    return 30.0
 
 
 def _viewer_scene(

@@ -17,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from closecap.cameras import Camera
 from closecap.detect.runner import frame_path
-from closecap.errors import InputError
+from closecap.errors import CloseCapError, InputError
 from closecap.io.frames import IMAGE_SUFFIXES, find_view_paths, open_views
 from closecap.io.naming import match_names, natural_sorted
 from closecap.io.openpose import read_openpose_frame
@@ -247,3 +248,19 @@ def view_images(
                 yield reader[i]
 
     return gen()
+
+
+def run_fps(cfg: RunConfig, cams: Sequence[Camera]) -> float:
+    """The run's frame rate: ``--fps``, else that of the input videos, else 30 (keypoint
+    input and image folders without one)."""
+    if cfg.fps:
+        return cfg.fps
+    paths = view_paths(cfg, [c.name for c in cams])
+    if paths:
+        try:
+            with open_views(paths, [c.name for c in cams], allow_truncate=True) as r:
+                if r.fps:
+                    return float(r.fps)
+        except CloseCapError:
+            pass
+    return 30.0

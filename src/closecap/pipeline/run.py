@@ -41,12 +41,13 @@ from closecap.io.jsonfile import json_ready
 from closecap.io.keypoints import read_keypoints_dir
 from closecap.io.progress import OverallProgress, progress_bar
 from closecap.pipeline.config import RunConfig
-from closecap.pipeline.export import _fps, stage_export
+from closecap.pipeline.export import stage_export
 from closecap.pipeline.inputs import (
     DetectedFrames,
     bare_message,
     fit_cameras_to_images,
     image_numbers,
+    run_fps,
     segment_starts,
     select_cameras,
     view_images,
@@ -313,7 +314,7 @@ def stage_fit(
 
     state_path = out / FIT_STATE
     masks = fit_masks(run_masks, cfg, cams, out)
-    fps = cfg.fps or _fps(view_paths(cfg, [c.name for c in cams]), cams)  # speed limit's step
+    fps = run_fps(cfg, cams)  # the speed limit's time step
     fitter = SequenceFitter(cams, model, cfg.fit, keep_states=True, fps=fps, **masks)
     # The fitter carries state from frame to frame (shapes, warm starts, temporal prior): a
     # resumed fit continues from the state saved after the last fitted frame, so it gives
