@@ -98,10 +98,12 @@ class SpeedLimitTerm:
             return 0.0
         cost = 0.5 * weight * float(np.sum(np.square(excess[active])))
         if ne is not None:
-            u = np.where(active[..., None], d / np.maximum(n, 1e-12)[..., None], 0.0)
+            cols = np.flatnonzero(active.any(0))  # rows only for the keypoints past the limit
+            on, dk, nk = active[:, cols], d[:, cols], n[:, cols]
+            u = np.where(on[..., None], dk / np.maximum(nk, 1e-12)[..., None], 0.0)
             C = weight * u[..., :, None] * u[..., None, :]
-            c = weight * np.where(active, excess, 0.0)[..., None] * u
-            ne.add_local(*push_through(C, c, at.dX))
+            c = weight * np.where(on, excess[:, cols], 0.0)[..., None] * u
+            ne.add_local(*push_through(C, c, at.dX[:, cols]))
         return cost
 
 
@@ -117,6 +119,7 @@ class FootContactTerm:
 
     def __init__(self, prev: np.ndarray, planted: np.ndarray, up: np.ndarray, sigma_m, w):
         self.prev, self.planted = prev, planted
+        self.cols = np.flatnonzero(np.asarray(planted, bool).any(0))
         self.P = np.eye(3) - np.outer(up, up)  # onto the floor plane
         self.sigma, self.w = float(sigma_m), float(w)
 
@@ -124,8 +127,9 @@ class FootContactTerm:
         return self.w if stage.data_weight > 0 else 0.0
 
     def add(self, at, weight: float, ne) -> float:
-        h = (at.X - self.prev) @ self.P  # horizontal displacement (B, K, 3) (P symmetric)
-        m = self.planted.astype(float)
+        cols = self.cols  # only the foot points planted in some unit have rows
+        h = (at.X[:, cols] - self.prev[:, cols]) @ self.P  # horizontal displacement (P symmetric)
+        m = self.planted[:, cols].astype(float)
         if ne is None:
             return 0.5 * weight * float(np.sum(m * gm_energy(h, self.sigma)))
         r, G = gm_sqrt_residual(h, self.sigma)
@@ -134,7 +138,7 @@ class FootContactTerm:
         r, G = r * s[..., None], G * s[..., None, None]
         C = np.matmul(G.transpose(0, 1, 3, 2), G)
         c = np.matmul(G.transpose(0, 1, 3, 2), r[..., None])[..., 0]
-        ne.add_local(*push_through(C, c, at.dX))
+        ne.add_local(*push_through(C, c, at.dX[:, cols]))
         return 0.5 * float(np.sum(r * r))
 
 
