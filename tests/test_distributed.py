@@ -12,8 +12,10 @@ window across a chunk border.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -24,9 +26,12 @@ from _netns import run_isolated, unavailable
 from _runcompare import VARYING, compare_runs
 
 from closecap import cli
+from closecap.commands.run import build_config, register
 from closecap.eval import rigs, synth
 from closecap.eval.toybody import toy_body_model, write_toy_model
 from closecap.pipeline.chunks import Chunk, Stitcher, TrackSummary, plan_chunks
+from closecap.pipeline.export_chunks import chunked_exporter
+from closecap.pipeline.run import run_pipeline
 from closecap.track.config import TrackConfig
 
 HERE = Path(__file__).resolve().parent
@@ -177,6 +182,54 @@ def test_workers_and_ray_together_are_refused(job, tmp_path, capsys):
     args = ["run", *job["args"], "--out", str(tmp_path / "o"), "--workers", "2", "--ray", "auto"]
     assert cli.main(args) == 2
     assert "not both" in capsys.readouterr().err
+
+
+def _exported(out: Path) -> dict[str, bytes]:
+    """The export's files of a run folder (but the report, which shows the run's times)."""
+    skip = VARYING | {"report.html"}
+    names = ("scene.glb", "rig.png", "bvh", "trc", "c3d", "people", "renders", "overlays")
+    found = {}
+    for name in names:
+        for p in [out / name, *(out / name).rglob("*")] if (out / name).exists() else []:
+            if p.is_file() and p.name not in skip:
+                found[str(p.relative_to(out))] = p.read_bytes()
+    return found
+
+
+@pytest.mark.parametrize("choice", [[], ["--drop-ids", "0"]])
+def test_export_in_chunks_writes_the_files_of_the_single_process(job, tmp_path, choice):
+    """The chunked export (tasks run here) of the reference's fits: the same bytes, with
+    person 1 absent over the first chunk and a chunk border, held bodies across chunks."""
+    reference = job["reference"]
+    if choice:
+        reference = _bare_copy(job["reference"], tmp_path / "reference")
+        _rerun_export(job["args"], reference, choice, None)
+    out = _bare_copy(job["reference"], tmp_path / "out")
+    result = _rerun_export(job["args"], out, choice, chunked_exporter(7, 2))
+    want, got = _exported(reference), _exported(out)
+    assert sorted(got) == sorted(want)
+    assert len(want) >= 7, sorted(want)
+    assert [k for k in want if got[k] != want[k]] == []
+    assert not (out / ".export-parts").exists()
+    assert (out / "report.html").is_file() and result.people == ((1,) if choice else (0, 1))
+
+
+def _bare_copy(run: Path, to: Path) -> Path:
+    """A copy of a run folder without its export's files."""
+    shutil.copytree(run, to)
+    for name in ("scene.glb", "bvh", "trc", "c3d", "people", "renders", "rig.png"):
+        shutil.rmtree(to / name, ignore_errors=True)
+        (to / name).unlink(missing_ok=True)
+    return to
+
+
+def _rerun_export(args: list[str], out: Path, choice: list[str], exporter):
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    cfg = build_config(
+        parser.parse_args(["run", *args, *choice, "--out", str(out), "--from", "export"])
+    )
+    return run_pipeline(cfg, progress=False, exporter=exporter)
 
 
 # ---- on Ray, in a namespace of their own -------------------------------------------------------

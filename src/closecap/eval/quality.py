@@ -156,13 +156,24 @@ def run_quality(model, cams, people, keypoints: dict, fps: float, frames, masks_
     for p in people:
         out["height"][p.id] = body_height(model, p.betas)
         out["motion"][p.id] = motion_stats(keypoints[p.id][:, :17], p.present, fps)
-    if masks_of is None or not people:
-        return out
+    if masks_of is not None and people:
+        out["silhouette"] = silhouette_quality(model, cams, people, frames, masks_of)
+    return out
+
+
+def silhouette_picks(num_frames: int) -> list[int]:
+    """The run-frame indices whose silhouettes the report scores: up to 10, spread."""
+    return sorted(set(np.linspace(0, num_frames - 1, min(10, num_frames)).round().astype(int)))
+
+
+def silhouette_quality(model, cams, people, frames, masks_of) -> dict:
+    """{(view, id): (precision, recall)} of the fitted bodies against the masks on the
+    frames of :func:`silhouette_picks` (``people`` as :func:`run_quality`'s; only their
+    bodies at those frames are read)."""
     faces = np.asarray(model.faces)
     frames = list(frames)
-    picks = sorted(set(np.linspace(0, len(frames) - 1, min(10, len(frames))).round().astype(int)))
     acc: dict = {}
-    for t in picks:
+    for t in silhouette_picks(len(frames)):
         views = masks_of(frames[t])
         if views is None:
             continue
@@ -175,8 +186,9 @@ def run_quality(model, cams, people, keypoints: dict, fps: float, frames, masks_
             if v < len(views) and views[v] is not None:
                 for pid, pr in silhouette_scores(cam, views[v], verts, faces).items():
                     acc.setdefault((cam.name, pid), []).append(pr)
+    out: dict = {}
     for key, vals in acc.items():
         a = np.array(vals, float)
         with np.errstate(all="ignore"):
-            out["silhouette"][key] = (float(np.nanmean(a[:, 0])), float(np.nanmean(a[:, 1])))
+            out[key] = (float(np.nanmean(a[:, 0])), float(np.nanmean(a[:, 1])))
     return out

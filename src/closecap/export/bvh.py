@@ -76,6 +76,29 @@ def write_bvh(
     parents: (J,) parent index per joint, -1 for the root (parents precede children).
     poses: (T, J, 3) local axis-angle per joint. Rh, Th: (T, 3) global rotation/translation.
     """
+    T = poses.shape[0]
+    header, order = bvh_header(rest_joints, parents, T, fps, joint_names, world_to_bvh)
+    # Written CHUNK frames at a time: a long take's motion (tens of MB of text) is never
+    # held whole; every frame's numbers are computed from that frame alone.
+    with atomic_writer(path) as fh:
+        fh.write(header)
+        for s in range(0, T, CHUNK):
+            sl = slice(s, min(s + CHUNK, T))
+            fh.write(
+                bvh_motion(rest_joints, parents, order, poses[sl], Rh[sl], Th[sl], world_to_bvh)
+            )
+
+
+def bvh_header(
+    rest_joints: np.ndarray,
+    parents: np.ndarray,
+    frames: int,
+    fps: float,
+    joint_names: list[str] | tuple[str, ...] | None = None,
+    world_to_bvh: np.ndarray | None = None,
+) -> tuple[bytes, list[int]]:
+    """The BVH file up to its first motion row (hierarchy, ``Frames: frames``, frame time)
+    and the joints in the order of the motion columns (arguments as :func:`write_bvh`)."""
     J = rest_joints.shape[0]
     names = _bvh_names(joint_names, J)
     W = np.eye(3) if world_to_bvh is None else np.asarray(world_to_bvh, float)
@@ -115,16 +138,31 @@ def write_bvh(
         lines.append(f"{ind}}}")
 
     emit(root, 0)
+    lines += ["MOTION", f"Frames: {int(frames)}", f"Frame Time: {1.0 / fps:.8f}"]
+    return ("\n".join(lines) + "\n").encode(), order
+
+
+def bvh_motion(
+    rest_joints: np.ndarray,
+    parents: np.ndarray,
+    order: list[int],
+    poses: np.ndarray,
+    Rh: np.ndarray,
+    Th: np.ndarray,
+    world_to_bvh: np.ndarray | None = None,
+) -> bytes:
+    """The motion rows of ``poses`` (T, J, 3), ``Rh``, ``Th`` (T, 3), one line per frame
+    (``order`` from :func:`bvh_header`). Each row depends on its frame alone: the rows of
+    consecutive pieces of a sequence, joined, are the rows of the whole sequence."""
     T = poses.shape[0]
-    lines += ["MOTION", f"Frames: {T}", f"Frame Time: {1.0 / fps:.8f}"]
-    # Written CHUNK frames at a time: a long take's motion (tens of MB of text) is never
-    # held whole; every frame's numbers are computed from that frame alone.
-    with atomic_writer(path) as fh:
-        fh.write(("\n".join(lines) + "\n").encode())
-        for s in range(0, T, CHUNK):
-            sl = slice(s, min(s + CHUNK, T))
-            motion = _motion_rows(rest_joints, root, order, poses[sl], Rh[sl], Th[sl], W)
-            fh.write("".join(" ".join(f"{x:.5f}" for x in row) + "\n" for row in motion).encode())
+    if T == 0:
+        return b""
+    W = np.eye(3) if world_to_bvh is None else np.asarray(world_to_bvh, float)
+    root = int(np.flatnonzero(np.asarray(parents) < 0)[0])
+    if T == 1:  # a (1, 3) @ (3, 3) product takes BLAS's other path: its last bits differ
+        poses, Rh, Th = (np.concatenate([a, a]) for a in (poses, Rh, Th))
+    motion = _motion_rows(rest_joints, root, order, poses, Rh, Th, W)[:T]
+    return "".join(" ".join(f"{x:.5f}" for x in row) + "\n" for row in motion).encode()
 
 
 CHUNK = 2048  # frames of motion computed and written at a time

@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import struct
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
@@ -50,6 +50,10 @@ class PersonAnimation:
     Rh, Th: (T, 3) global rotation (axis-angle) and translation (metres).
     present: (T,) bool, False where the person was not captured.
     color: RGB in [0, 1].
+    motion: None, or the animation's values streamed (a take too long to hold): a function
+    yielding, for each joint, its rotations (T, 4) (unit quaternions x, y, z, w, signs
+    continuous in time), then the person's rotations (T, 4) and translations (T, 3);
+    ``poses``, ``Rh`` and ``Th`` are then not read (only ``present``).
     """
 
     id: int
@@ -64,6 +68,7 @@ class PersonAnimation:
     present: np.ndarray
     color: tuple[float, float, float] = (0.9, 0.4, 0.2)
     joint_names: tuple[str, ...] | None = None
+    motion: Callable[[], Iterator[np.ndarray]] | None = None
 
 
 class _Buffer:
@@ -201,7 +206,7 @@ def _glb_pieces(
     ]
     meshes, skins, materials, samplers, channels = [], [], [], [], []
     mesh_nodes: list[int] = []
-    num_frames = max((p.poses.shape[0] for p in people), default=0)
+    num_frames = max((len(p.present) for p in people), default=0)
     times = np.arange(num_frames, dtype=np.float32) / float(fps)
     t_acc = buf.add(times, _FLOAT, "SCALAR", minmax=True) if num_frames else None
 
@@ -289,18 +294,14 @@ def _glb_pieces(
         nodes.append({"name": f"body_{p.id}", "mesh": len(meshes) - 1, "skin": len(skins) - 1})
 
         if num_frames:
-            T = p.poses.shape[0]
+            T = len(p.present)
             pad = num_frames - T
-            poses = np.concatenate([p.poses, np.repeat(p.poses[-1:], pad, 0)]) if pad else p.poses
-            Rh = np.concatenate([p.Rh, np.repeat(p.Rh[-1:], pad, 0)]) if pad else p.Rh
-            Th = np.concatenate([p.Th, np.repeat(p.Th[-1:], pad, 0)]) if pad else p.Th
             present = np.concatenate([p.present, np.zeros(pad, bool)]) if pad else p.present
-            for g in range(0, J, _JOINT_GROUP):  # (T, group, 4): per joint, the same numbers
-                quats = make_quat_continuous(rotvec_to_quat_xyzw(poses[:, g : g + _JOINT_GROUP]))
-                for i in range(g, min(g + _JOINT_GROUP, J)):
-                    channel(joint_nodes[i], "rotation", quats[:, i - g])
-            channel(person_node, "rotation", make_quat_continuous(rotvec_to_quat_xyzw(Rh)))
-            channel(person_node, "translation", Th)
+            values = p.motion() if p.motion is not None else _motion(p, num_frames)
+            for i in range(J):
+                channel(joint_nodes[i], "rotation", next(values))
+            channel(person_node, "rotation", next(values))
+            channel(person_node, "translation", next(values))
             scale = np.repeat(present.astype(np.float32)[:, None], 3, 1)
             channel(person_node, "scale", scale, "STEP")
 
@@ -327,6 +328,22 @@ def _glb_pieces(
     yield js
     yield struct.pack("<I4s", size, b"BIN\0")
     yield from buf.pieces()
+
+
+def _motion(p: PersonAnimation, num_frames: int) -> Iterator[np.ndarray]:
+    """The animation values of ``p`` (see :attr:`PersonAnimation.motion`) from its poses,
+    held after its last frame up to ``num_frames``."""
+    J = p.rest_joints.shape[0]
+    pad = num_frames - p.poses.shape[0]
+    poses = np.concatenate([p.poses, np.repeat(p.poses[-1:], pad, 0)]) if pad else p.poses
+    Rh = np.concatenate([p.Rh, np.repeat(p.Rh[-1:], pad, 0)]) if pad else p.Rh
+    Th = np.concatenate([p.Th, np.repeat(p.Th[-1:], pad, 0)]) if pad else p.Th
+    for g in range(0, J, _JOINT_GROUP):  # (T, group, 4): per joint, the same numbers
+        quats = make_quat_continuous(rotvec_to_quat_xyzw(poses[:, g : g + _JOINT_GROUP]))
+        for i in range(g, min(g + _JOINT_GROUP, J)):
+            yield quats[:, i - g]
+    yield make_quat_continuous(rotvec_to_quat_xyzw(Rh))
+    yield Th
 
 
 def write_scene_glb(

@@ -143,7 +143,28 @@ def write_trc(
     with atomic_writer(path) as fh:
         fh.write(_trc_header(names, fps, len(frames), start, path.name).encode())
         for s in range(0, len(frames), CHUNK):
-            _, markers = trc_markers(keypoints[s : s + CHUNK], layout)
-            markers = markers @ np.asarray(R, float).T
-            fh.write(_trc_rows(frames[s : s + CHUNK], markers, fps).encode())
+            fh.write(trc_rows(frames[s : s + CHUNK], keypoints[s : s + CHUNK], fps, R, layout))
     return path
+
+
+def trc_header(
+    frames: int, start: int, fps: float, file_name: str, layout: str = "body25"
+) -> bytes:
+    """The header of :func:`write_trc`'s file of ``frames`` frames from frame ``start``."""
+    names = [name for name, _ in pose2sim_markers(layout)]
+    return _trc_header(names, fps, int(frames), int(start), file_name).encode()
+
+
+def trc_rows(
+    frames: np.ndarray,
+    keypoints: np.ndarray,
+    fps: float,
+    world_to_trc: np.ndarray,
+    layout: str = "body25",
+) -> bytes:
+    """The data lines of :func:`write_trc` for ``frames`` (T,) and their COCO23
+    ``keypoints`` (T, 23, 3): each line depends on its frame alone, so the lines of
+    consecutive pieces of a sequence, joined, are those of the whole sequence."""
+    _, markers = trc_markers(keypoints, layout)
+    markers = markers @ np.asarray(world_to_trc, float).T
+    return _trc_rows(np.asarray(frames, dtype=int), markers, fps).encode()

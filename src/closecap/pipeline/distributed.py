@@ -48,6 +48,7 @@ from closecap.pipeline.chunks import (
     track_chunk,
 )
 from closecap.pipeline.config import RunConfig
+from closecap.pipeline.export_chunks import chunked_exporter
 from closecap.pipeline.run import RunResult, StagesJob, run_pipeline
 from closecap.pipeline.timing import StageTime
 from closecap.track.records import track_file
@@ -85,7 +86,8 @@ def run_distributed(
     started = connect(ray, workers, address)
     try:
         engine = _Engine(ray, chunk_frames, chunk_overlap, progress)
-        return run_pipeline(job, progress=progress, engine=engine)
+        exporter = chunked_exporter(engine.size, engine.overlap, engine.run_tasks)
+        return run_pipeline(job, progress=progress, engine=engine, exporter=exporter)
     finally:
         if started:
             ray.shutdown()
@@ -209,10 +211,39 @@ class _Engine:
             "fit": remote(_fit_task),
         }
         self.check = ray.remote(num_cpus=0, max_retries=MAX_RETRIES)(_check_node)
+        self.remotes: dict = {}  # the export's task functions, made remote once
 
     def __call__(self, job: StagesJob) -> list[StageTime]:
         self._check_nodes(job)
         return _Run(self, job).run()
+
+    def run_tasks(self, name: str, fn, shared: tuple, calls: dict, done) -> None:
+        """A :class:`~closecap.pipeline.export_chunks.TaskRunner` on Ray: at most one task
+        per worker at a time, the arguments in ``shared`` sent to the object store once."""
+        task = self.remotes.get(fn)
+        if task is None:
+            task = self.remotes[fn] = self.ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(fn)
+        refs = [self.ray.put(x) for x in shared]
+        cpus = max(1, int(self.ray.cluster_resources().get("CPU", 1)))
+        waiting, finished = list(calls.items()), 0
+        running: dict = {}
+        bar = progress_bar(len(calls), f"export {name}", self.progress, "chunk")
+        try:
+            while waiting or running:
+                while waiting and len(running) < cpus:
+                    key, args = waiting.pop(0)
+                    running[task.remote(*refs, *args)] = key
+                ready, _ = self.ray.wait(list(running), num_returns=1)
+                key = running.pop(ready[0])
+                done(key, self.get(ready[0]))
+                finished += 1
+                bar.set_postfix_str(f"{len(running)}/{cpus} workers busy", refresh=False)
+                bar.update(1)
+                if not self.progress:
+                    log.info("export %s: %d/%d chunks, %d/%d workers busy", name,
+                             finished, len(calls), len(running), cpus)  # fmt: skip
+        finally:
+            bar.close()
 
     def _check_nodes(self, job: StagesJob) -> None:
         """Every alive node sees the inputs and the output folder and runs this version."""

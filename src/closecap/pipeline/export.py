@@ -5,7 +5,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -42,14 +43,24 @@ log = logging.getLogger(__name__)
 _SHOULDERS, _HIPS, _FEET = (5, 6), (11, 12), (15, 16, 17, 18, 19, 20, 21, 22)
 
 
+BODY_BLOCK = 8  # run frames whose bodies the model computes in one batch (see blocks())
+
+
+def blocks(present: np.ndarray) -> list[np.ndarray]:
+    """The indices of ``present`` frames, in batches for the body model: those of each
+    block of :data:`BODY_BLOCK` frames. The model's last bits depend on its batch, so a
+    chunked export (chunks of whole blocks) puts each frame in the batch of the single
+    process and writes the same bytes."""
+    idx = np.flatnonzero(present)
+    return [b for b in np.split(idx, np.flatnonzero(np.diff(idx // BODY_BLOCK)) + 1) if len(b)]
+
+
 def people_keypoints(model: BodyModel, people: list[PersonSequence]) -> dict[int, np.ndarray]:
-    """(T, 23, 3) model keypoints per person (NaN where absent), batched per person."""
+    """(T, 23, 3) model keypoints per person (NaN where absent), batched per :func:`blocks`."""
     out = {}
     for p in people:
         k = np.full((len(p.present), 23, 3), np.nan)
-        idx = np.flatnonzero(p.present)
-        for s in range(0, len(idx), 256):
-            sl = idx[s : s + 256]
+        for sl in blocks(p.present):
             k[sl] = model.keypoints(
                 p.poses[sl], np.repeat(p.betas[None], len(sl), 0), p.Rh[sl], p.Th[sl]
             )
@@ -57,12 +68,20 @@ def people_keypoints(model: BodyModel, people: list[PersonSequence]) -> dict[int
     return out
 
 
+def up_vectors(kp: np.ndarray) -> np.ndarray:
+    """(n, 3) hips -> shoulders vectors of a person's keypoints ``kp`` (T, 23, 3), the
+    frames where they are finite (in frame order)."""
+    v = kp[:, _SHOULDERS].mean(1) - kp[:, _HIPS].mean(1)
+    return v[np.isfinite(v).all(1)]
+
+
 def estimate_people_up(keypoints: dict[int, np.ndarray], cams: Sequence[Camera]) -> np.ndarray:
     """World up from the bodies (hips -> shoulders), snapped to a world axis within 20 deg."""
-    vecs = []
-    for kp in keypoints.values():
-        v = kp[:, _SHOULDERS].mean(1) - kp[:, _HIPS].mean(1)
-        vecs.append(v[np.isfinite(v).all(1)])
+    return up_from_vectors([up_vectors(kp) for kp in keypoints.values()], cams)
+
+
+def up_from_vectors(vecs: list[np.ndarray], cams: Sequence[Camera]) -> np.ndarray:
+    """:func:`estimate_people_up` of the people's :func:`up_vectors`."""
     v = np.concatenate(vecs) if vecs else np.zeros((0, 3))
     if len(v) == 0:
         return rig_up_axis(cams)[0]
@@ -76,31 +95,62 @@ def estimate_people_up(keypoints: dict[int, np.ndarray], cams: Sequence[Camera])
     return m
 
 
+def scene_extent(
+    parts: Callable[[], Iterable[np.ndarray]], up: np.ndarray
+) -> tuple[np.ndarray, float, float]:
+    """The viewer's centre (3,) of all finite keypoints, their spread (95th percentile of
+    the distances to it, metres) and the floor (2nd percentile of the feet's height along
+    ``up``), over the keypoints (n, 23, 3) that ``parts()`` yields (twice), each person's
+    frames in order: the same numbers whether a person comes whole or in time chunks."""
+    total: np.ndarray = np.zeros(3)
+    count, feet = 0, []
+    for k in parts():
+        pts = k.reshape(-1, 3)
+        pts = pts[np.isfinite(pts).all(1)]
+        total = np.concatenate([total[None], pts]).sum(0)  # a sum in frame order
+        count += len(pts)
+        foot = k[:, _FEET].reshape(-1, 3)
+        feet.append((foot[np.isfinite(foot).all(1)] * up).sum(-1))
+    centre = total / count if count else np.zeros(3)
+    dist = [
+        np.linalg.norm(pts[np.isfinite(pts).all(1)] - centre, axis=1)
+        for pts in (k.reshape(-1, 3) for k in parts())
+    ]
+    d = np.concatenate(dist) if dist else np.zeros(0)
+    f = np.concatenate(feet) if feet else np.zeros(0)
+    floor = float(np.percentile(f, 2)) if len(f) else 0.0
+    spread = float(np.percentile(d, 95)) if len(d) else 1.0
+    return centre, spread, floor
+
+
 def _animations(model: BodyModel, people: list[PersonSequence]) -> list[PersonAnimation]:
-    anims = []
+    return [person_animation(model, p, i) for i, p in enumerate(people)]
+
+
+def person_animation(
+    model: BodyModel, p: PersonSequence, index: int, motion=None
+) -> PersonAnimation:
+    """The glTF animation of ``p`` (the ``index``-th person exported: its colour); motion:
+    its values streamed (:attr:`PersonAnimation.motion`), then ``p``'s poses are not read."""
     J = model.num_joints
-    for i, p in enumerate(people):
-        rest = model.forward(
-            np.zeros((1, J * 3)), p.betas[None], np.zeros((1, 3)), np.zeros((1, 3))
-        )
-        assert rest.vertices is not None  # forward(vertices=True)
-        anims.append(
-            PersonAnimation(
-                id=p.id,
-                rest_vertices=rest.vertices[0],
-                rest_joints=rest.joints[0],
-                parents=np.asarray(model.parents),
-                faces=np.asarray(model.faces),
-                weights=np.asarray(model.weights),
-                poses=p.poses.reshape(-1, J, 3),
-                Rh=p.Rh,
-                Th=p.Th,
-                present=p.present,
-                color=person_color(i),
-                joint_names=tuple(model.joint_names),
-            )
-        )
-    return anims
+    rest = model.forward(np.zeros((1, J * 3)), p.betas[None], np.zeros((1, 3)), np.zeros((1, 3)))
+    assert rest.vertices is not None  # forward(vertices=True)
+    none = np.zeros((0, J, 3))
+    return PersonAnimation(
+        id=p.id,
+        rest_vertices=rest.vertices[0],
+        rest_joints=rest.joints[0],
+        parents=np.asarray(model.parents),
+        faces=np.asarray(model.faces),
+        weights=np.asarray(model.weights),
+        poses=none if motion is not None else p.poses.reshape(-1, J, 3),
+        Rh=none[:, 0] if motion is not None else p.Rh,
+        Th=none[:, 0] if motion is not None else p.Th,
+        present=p.present,
+        color=person_color(index),
+        joint_names=tuple(model.joint_names),
+        motion=motion,
+    )
 
 
 def stage_export(
@@ -176,7 +226,7 @@ def stage_export(
     if opts.npz and people:
         result.outputs["people"] = str(out / "people")
     if opts.meshes != "none":
-        _write_meshes(out, model, people, frames, opts.meshes)
+        write_meshes(out, model, people, frames, opts.meshes)
         result.outputs["meshes"] = str(out / "meshes")
     timing_export = time.perf_counter() - t0
 
@@ -222,63 +272,121 @@ def stage_export(
     )
 
     if opts.report:
-        pelvis = {
-            p.id: np.where(p.present[:, None], kps[p.id][:, _HIPS].mean(1), np.nan) for p in people
-        }
-        colors = {p.id: person_color(i) for i, p in enumerate(people)}
-        write_png(out / "rig.png", draw_rig(cams, "people's paths", 720, up, pelvis, colors))
-        viewer = _viewer_scene(glb, fps, len(frames), cams, W, kps, up) if anims else None
-        if viewer is not None:
-            viewer = dataclasses.replace(viewer, frame_numbers=tuple(frames))
-        worst_report = [
-            WorstFrame(
-                frame=frames[t],
-                error_px=err,
-                person=pid,
-                images=[(c, r) for c, r in thumbs if r.endswith(f"/{frames[t]:06d}.jpg")],
-            )
-            for t, err, pid in worst
-        ]
-        summary = {
-            "views": f"{len(cams)} ({', '.join(c.name for c in cams)})",
-            "frames": f"{len(frames)} ({frames.start}..{frames.stop - 1}) at {fps:g} fps",
-            "people": ", ".join(f"person {p.id}: {int(p.present.sum())} frames" for p in people)
-            or "none found",
-            "body model": str(cfg.model),
-            "tracking": cfg.track.mode,
-            "fitting": cfg.fit.mode,
-            "heights": ", ".join(_height_text(model, p, cfg.fit) for p in people) or "-",
-            "outputs": _outputs_line(out),
-        }
-        if chosen:
-            summary["people chosen"] = "; ".join(chosen)
-        if cfg.sync_note:
-            summary["sync offsets"] = cfg.sync_note
-        quality, mask_images = report_quality(
-            cfg, cams, out, model, people, kps, fps, frames, run_masks
-        )
-        result.report = write_report(
-            out,
-            ReportData(
-                title=f"closecap capture: {out.name}",
-                summary=summary,
-                timings=result.timings,
-                reprojection_px={p.id: p.reprojection_px for p in people},
-                confidence={p.id: p.confidence for p in people},
-                rig_image="rig.png",
-                thumbnails=thumbs,
-                videos=videos,
-                renders=renders,
-                viewer=viewer,
-                notes=notes,
-                quality=quality,
-                masks=mask_images,
-                frames=tuple(frames),
-                worst_frames=worst_report,
-            ),
+        pelvis = {p.id: pelvis_path(kps[p.id], p.present) for p in people}
+        extent = scene_extent(lambda: kps.values(), up) if anims else None
+
+        def measure(masks_of):
+            return run_quality(model, cams, people, kps, fps, frames, masks_of)
+
+        write_run_report(
+            ReportInputs(cfg, cams, out, model, frames, fps, people, chosen, notes),
+            Pictures(thumbs, videos, renders, worst),
+            (glb, W, up, extent, pelvis),
+            measure,
+            run_masks,
+            result,
         )
     if overall is not None:
         overall.update(len(frames))
+
+
+def pelvis_path(kp: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """(T, 3) a person's pelvis (the hips' midpoint) where present, NaN elsewhere."""
+    return np.where(present[:, None], kp[:, _HIPS].mean(1), np.nan)
+
+
+@dataclass(frozen=True)
+class ReportInputs:
+    """What the report shows of a run's export (its people: whole-take sequences, whose
+    ``present``, ``betas``, ``reprojection_px`` and ``confidence`` the report reads)."""
+
+    cfg: RunConfig
+    cams: Sequence[Camera]
+    out: Path
+    model: BodyModel
+    frames: range
+    fps: float
+    people: list[PersonSequence]
+    chosen: list[str]
+    notes: list[str]
+
+
+@dataclass(frozen=True)
+class Pictures:
+    """The pictures written for the report: (caption, path relative to OUT) each, and
+    the worst fitted frames (run-frame index, error px, person id)."""
+
+    thumbs: list[tuple[str, str]]
+    videos: list[tuple[str, str]]
+    renders: list[tuple[str, str]]
+    worst: list[tuple[int, float, int]]
+
+
+def write_run_report(
+    run: ReportInputs,
+    pics: Pictures,
+    scene: tuple,
+    measure: Callable,
+    run_masks: RunMasks,
+    result,
+) -> None:
+    """``rig.png`` and ``report.html`` of an export. scene: (scene.glb path or bytes, the
+    world -> glTF rotation, up, :func:`scene_extent` or None without people, {id: (T, 3)
+    :func:`pelvis_path`}); measure: masks_of -> the quality measures
+    (:func:`closecap.eval.quality.run_quality`)."""
+    cfg, cams, out, model, frames, fps = run.cfg, run.cams, run.out, run.model, run.frames, run.fps
+    people = run.people
+    glb, W, up, extent, pelvis = scene
+    colors = {p.id: person_color(i) for i, p in enumerate(people)}
+    write_png(out / "rig.png", draw_rig(cams, "people's paths", 720, up, pelvis, colors))
+    viewer = _viewer_scene(glb, fps, len(frames), cams, W, extent) if extent else None
+    if viewer is not None:
+        viewer = dataclasses.replace(viewer, frame_numbers=tuple(frames))
+    worst_report = [
+        WorstFrame(
+            frame=frames[t],
+            error_px=err,
+            person=pid,
+            images=[(c, r) for c, r in pics.thumbs if r.endswith(f"/{frames[t]:06d}.jpg")],
+        )
+        for t, err, pid in pics.worst
+    ]
+    summary = {
+        "views": f"{len(cams)} ({', '.join(c.name for c in cams)})",
+        "frames": f"{len(frames)} ({frames.start}..{frames.stop - 1}) at {fps:g} fps",
+        "people": ", ".join(f"person {p.id}: {int(p.present.sum())} frames" for p in people)
+        or "none found",
+        "body model": str(cfg.model),
+        "tracking": cfg.track.mode,
+        "fitting": cfg.fit.mode,
+        "heights": ", ".join(_height_text(model, p, cfg.fit) for p in people) or "-",
+        "outputs": _outputs_line(out),
+    }
+    if run.chosen:
+        summary["people chosen"] = "; ".join(run.chosen)
+    if cfg.sync_note:
+        summary["sync offsets"] = cfg.sync_note
+    quality, mask_images = report_quality(cfg, cams, out, people, frames, run_masks, measure)
+    result.report = write_report(
+        out,
+        ReportData(
+            title=f"closecap capture: {out.name}",
+            summary=summary,
+            timings=result.timings,
+            reprojection_px={p.id: p.reprojection_px for p in people},
+            confidence={p.id: p.confidence for p in people},
+            rig_image="rig.png",
+            thumbnails=pics.thumbs,
+            videos=pics.videos,
+            renders=pics.renders,
+            viewer=viewer,
+            notes=run.notes,
+            quality=quality,
+            masks=mask_images,
+            frames=tuple(frames),
+            worst_frames=worst_report,
+        ),
+    )
 
 
 _PERSON_FILES = ("bvh/person_*.bvh", "people/person_*.npz", "trc/person_*.trc", "c3d/person_*.c3d")
@@ -321,10 +429,11 @@ def worst_frames(people: list[PersonSequence], k: int) -> list[tuple[int, float,
     return worst
 
 
-def report_quality(cfg, cams, out: Path, model, people, kps, fps, frames, run_masks: RunMasks):
-    """The report's quality measures (:func:`closecap.eval.quality.run_quality`) and its
-    mask pictures (``report_files/mask_<view>.png``, the middle frame); with
-    ``--write-masks`` every frame's masks go to ``masks/<view>/``."""
+def report_quality(cfg, cams, out: Path, people, frames, run_masks: RunMasks, measure):
+    """The report's quality measures (``measure(masks_of)``, e.g.
+    :func:`closecap.eval.quality.run_quality`) and its mask pictures
+    (``report_files/mask_<view>.png``, the middle frame); with ``--write-masks`` every
+    frame's masks go to ``masks/<view>/``."""
 
     t0 = time.perf_counter()
     found = run_masks.get() if people else None
@@ -351,7 +460,7 @@ def report_quality(cfg, cams, out: Path, model, people, kps, fps, frames, run_ma
                 images.append((f"{name}, frame {mid.frame}", f"report_files/mask_{name}.png"))
     elif cfg.silhouettes.mode == "off":
         notes.append("silhouettes are off (--silhouettes off)")
-    q = run_quality(model, cams, people, kps, fps, frames, masks_of)
+    q = measure(masks_of)
     q["notes"] = notes
     log.info("quality measures in %.1f s", time.perf_counter() - t0)
     return q, images
@@ -404,16 +513,10 @@ def _viewer_scene(
     frames: int,
     cams: Sequence[Camera],
     W: np.ndarray,
-    kps: dict[int, np.ndarray],
-    up: np.ndarray,
+    extent: tuple[np.ndarray, float, float],
 ) -> ViewerScene:
-    allk = np.concatenate([k.reshape(-1, 3) for k in kps.values()]) if kps else np.zeros((0, 3))
-    allk = allk[np.isfinite(allk).all(1)]
-    centre = allk.mean(0) if len(allk) else np.zeros(3)
-    feet = np.concatenate([k[:, _FEET].reshape(-1, 3) for k in kps.values()])
-    feet = feet[np.isfinite(feet).all(1)]
-    floor = float(np.percentile(feet @ up, 2)) if len(feet) else 0.0
-    spread = float(np.percentile(np.linalg.norm(allk - centre, axis=1), 95)) if len(allk) else 1
+    """The report's 3D viewer; extent: :func:`scene_extent` of the keypoints."""
+    centre, spread, floor = extent
     cameras = [
         {"name": c.name, "center": (W @ c.center).tolist(), "R": (np.asarray(c.R) @ W.T).tolist()}
         for c in cams
@@ -429,13 +532,13 @@ def _viewer_scene(
     )
 
 
-def _write_meshes(
+def write_meshes(
     out: Path, model: BodyModel, people: list[PersonSequence], frames: range, fmt: str
 ) -> None:
+    """``meshes/person_<id>/<frame>.<fmt>`` of every present frame of ``frames`` (the
+    people's colours follow their order in ``people``)."""
     for i, p in enumerate(people):
-        idx = np.flatnonzero(p.present)
-        for s in range(0, len(idx), 64):
-            sl = idx[s : s + 64]
+        for sl in blocks(p.present):
             verts = model.forward(
                 p.poses[sl], np.repeat(p.betas[None], len(sl), 0), p.Rh[sl], p.Th[sl]
             ).vertices

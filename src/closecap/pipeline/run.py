@@ -119,6 +119,13 @@ class StagesJob:
 # Runs the detect, track and fit stages of a job; returns their times.
 Engine = Callable[[StagesJob], list[StageTime]]
 
+# Runs the export stage of a job instead of stage_export (a chunked run's, with the same
+# files): (cfg, cams, out, model, frames, result, run_masks, manifest, fresh: the fits
+# changed in this run or --from redoes the export).
+Exporter = Callable[
+    [RunConfig, list, Path, "BodyModel", range, "RunResult", RunMasks, Manifest, bool], None
+]
+
 
 def _frame_range(cfg: RunConfig, num_frames: int, where) -> range:
     """The run's frame numbers: ``--frames`` within the input's ``num_frames`` frames."""
@@ -431,12 +438,18 @@ def _load_model(cfg: RunConfig) -> BodyModel:
     return model
 
 
-def run_pipeline(cfg: RunConfig, progress: bool = True, engine: Engine | None = None) -> RunResult:
+def run_pipeline(
+    cfg: RunConfig,
+    progress: bool = True,
+    engine: Engine | None = None,
+    exporter: Exporter | None = None,
+) -> RunResult:
     """Run the stages of ``cfg`` into ``cfg.out``; resumes where an earlier run stopped.
 
     engine: runs the detect, track and fit stages instead of this process (a distributed
     run, :func:`closecap.pipeline.distributed.run_distributed`, with its own progress
-    bars); the input checks, the manifest and the export stay here.
+    bars); exporter: runs the export stage (the same files; a distributed run's export
+    per time chunk); the input checks and the manifest stay here.
     """
 
     out = Path(cfg.out)
@@ -599,7 +612,11 @@ def run_pipeline(cfg: RunConfig, progress: bool = True, engine: Engine | None = 
             else:
                 log.info("export: %d frames", len(frames))
                 assert model is not None  # loaded above for the export stage
-                stage_export(cfg, cams, out, model, frames, result, bar, run_masks)
+                if exporter is not None:
+                    fresh = worked or cfg.redo
+                    exporter(cfg, cams, out, model, frames, result, run_masks, manifest, fresh)
+                else:
+                    stage_export(cfg, cams, out, model, frames, result, bar, run_masks)
                 manifest.meta["exported"] = {
                     **export_id,
                     "people": list(result.people),
