@@ -13,6 +13,8 @@ worker_kill   ``--workers 2``; the worker process of the first fit task is kille
               while it runs.
 driver_kill   ``--workers 2``; the driver is killed (SIGKILL) once some fit chunks are
               recorded, then the same command is run again.
+export_kill   ``--workers 2``; the driver is killed once a chunk of the export's bodies
+              phase is recorded; the rerun's log says which export chunks it redid.
 """
 
 from __future__ import annotations
@@ -154,6 +156,37 @@ def case_driver_kill(out: Path, args: list[str]) -> dict:
         "fitted_after": fitted,
         "stderr": res.stderr[-3000:],
     }
+
+
+def export_done(out: Path, phase: str) -> int:
+    """Chunks of the export's ``phase`` recorded in the manifest."""
+    try:
+        stages = json.loads((out / "manifest.json").read_text())["stages"]
+    except (OSError, ValueError, KeyError):
+        return 0
+    return sum(
+        b - a + 1
+        for k, v in stages.items()
+        if k.startswith("export@") and f":{phase}" in k
+        for a, b in v
+    )
+
+
+def case_export_kill(out: Path, args: list[str]) -> dict:
+    proc = start([*args, "--out", str(out), "--workers", "2"])
+    deadline = time.monotonic() + 600
+    while proc.poll() is None and export_done(out, "bodies") < 1 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    proc.kill()
+    proc.communicate()
+    recorded = {p: export_done(out, p) for p in ("gather", "bodies", "text")}
+    res = closecap([*args, "--out", str(out), "--workers", "2"])
+    redone = {
+        m.group(1): int(m.group(2))
+        for m in re.finditer(r"export: (\w+), (\d+) of \d+ chunks", res.stderr)
+    }
+    return {"code": res.returncode, "recorded": recorded, "redone": redone,
+            "stderr": res.stderr[-3000:]}  # fmt: skip
 
 
 def main() -> None:

@@ -114,8 +114,11 @@ def _assert_same(out: Path, reference: Path) -> None:
     assert got["files"] == [], got["files"]
     assert got["ids"] == [], got["ids"][:5]
     assert got["track_mm"] < 1.0 and got["fit_mm"] < 1.0, got
-    assert not (out / ".chunks").exists()
+    assert not (out / ".chunks").exists() and not (out / ".export-parts").exists()
     assert VARYING <= {p.name for p in out.iterdir()}
+    if got["fit_mm"] == 0.0:  # the same fits: the export's files are the same bytes
+        want, have = _exported(reference), _exported(out)
+        assert [k for k in want if have.get(k) != want[k]] == []
 
 
 # ---- no Ray: chunks, stitching, the default run, bad input ----------------------------------
@@ -270,6 +273,21 @@ def test_driver_killed_rerun_redoes_only_unfinished_chunks(job, tmp_path):
     assert seen["code"] == 0, seen["stderr"]
     assert 1 <= seen["recorded"] < 5, seen
     assert seen["fitted_after"] <= FRAMES - 10 * seen["recorded"] + 10, seen
+    _assert_same(out, job["reference"])
+
+
+@pytest.mark.slow
+@needs_ray
+@needs_netns
+def test_driver_killed_in_the_export_rerun_redoes_only_unfinished_export_chunks(job, tmp_path):
+    out = tmp_path / "out"
+    seen = _case("export_kill", out, [*job["args"], *CHUNKS])
+    assert seen["code"] == 0, seen["stderr"]
+    chunks = len(plan_chunks(range(FRAMES), 16, 0))  # export chunks: whole blocks of 8 frames
+    recorded, redone = seen["recorded"], seen["redone"]
+    assert 1 <= recorded["bodies"] < chunks, seen
+    assert recorded["gather"] == chunks and "gather" not in redone, seen
+    assert redone["bodies"] == chunks - recorded["bodies"], seen
     _assert_same(out, job["reference"])
 
 
