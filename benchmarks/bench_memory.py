@@ -5,6 +5,8 @@ Usage::
     python benchmarks/synth_long.py --frames 54000 --out /tmp/long      # the take (streamed)
     python benchmarks/bench_memory.py --scene /tmp/long --frames 10000 [--write]
     python benchmarks/bench_memory.py --scene /tmp/long --export-only 54000 [--rev main]
+    python benchmarks/bench_memory.py --scene /tmp/long --frames 300 --export-only 54000 \
+        --workers 2          # the driver of a chunked run (Ray, in a namespace of its own)
 
 The run is a child process; every ``--every`` seconds this script reads its resident memory
 (``/proc/PID/status``), its CPU time (``/proc/PID/stat``) and the frames each stage has
@@ -19,6 +21,11 @@ frame ``f`` a copy of frame ``f % frames``), then the same command runs again an
 export (whole-sequence files: BVH, TRC, C3D, npz, glb, report) has work: its peak memory at
 length N without hours of fitting. ``--rev REV`` runs the code of git revision REV instead
 of this checkout (the baseline, side by side).
+
+``--workers N``: the runs are chunked runs on N local Ray workers (``--chunk-frames``);
+the child is then Ray's driver, and its peak is its own high-water mark (``VmHWM``:
+``wait4``'s would include Ray's daemons, which the driver starts and waits for). Ray runs
+inside network, PID and mount namespaces of their own (tests/_netns.py, root only).
 """
 
 from __future__ import annotations
@@ -40,19 +47,26 @@ from _bench import revision_source, write_result  # benchmarks/_bench.py
 from _machine import cpu_name  # benchmarks/_machine.py
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+from _netns import run_isolated, unavailable  # noqa: E402  tests/_netns.py
+
+_INSIDE = "CLOSECAP_BENCH_MEMORY_INSIDE"  # set inside the namespace (--workers)
 TICK = os.sysconf("SC_CLK_TCK")
 
 
-def _proc(pid: int) -> tuple[float, float] | None:
-    """(RSS MB, CPU seconds) of process ``pid``, None once it is gone."""
+def _proc(pid: int) -> tuple[float, float, float] | None:
+    """(RSS MB, CPU seconds, high-water mark MB) of process ``pid``, None once it is gone."""
     try:
         status = Path(f"/proc/{pid}/status").read_text()
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
         return None
-    rss = int(status.split("VmRSS:")[1].split()[0]) / 1024 if "VmRSS:" in status else 0.0
+
+    def mb(key: str) -> float:
+        return int(status.split(key)[1].split()[0]) / 1024 if key in status else 0.0
+
     fields = stat.rsplit(")", 1)[1].split()
-    return rss, (int(fields[11]) + int(fields[12])) / TICK
+    return mb("VmRSS:"), (int(fields[11]) + int(fields[12])) / TICK, mb("VmHWM:")
 
 
 def _done(manifest: Path) -> dict[str, int]:
@@ -70,19 +84,20 @@ def run_and_sample(cmd: list[str], env: dict, out: Path, every: float) -> dict:
     t0 = time.perf_counter()
     with tempfile.TemporaryFile() as log:
         child = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
-        samples = []
+        samples, hwm = [], 0.0
         while True:
             pid, status, usage = os.wait4(child.pid, os.WNOHANG)
             if pid:
                 break
             p = _proc(child.pid)
             if p is not None:
-                samples.append((time.perf_counter() - t0, *p, _done(out / "manifest.json")))
+                samples.append((time.perf_counter() - t0, *p[:2], _done(out / "manifest.json")))
+                hwm = max(hwm, p[2])
             time.sleep(every)
         child.returncode = os.waitstatus_to_exitcode(status)
         log.seek(0)
         tail = log.read().decode(errors="replace")[-2000:]
-    return {"rc": child.returncode, "wall": time.perf_counter() - t0,
+    return {"rc": child.returncode, "wall": time.perf_counter() - t0, "hwm_mb": hwm,
             "peak_mb": usage.ru_maxrss / 1024, "samples": samples, "log": tail}  # fmt: skip
 
 
@@ -171,7 +186,17 @@ def main() -> None:
     ap.add_argument("--window", type=int, default=1000, help="frames of the first/last windows")
     ap.add_argument("--every", type=float, default=0.5, help="seconds between samples")
     ap.add_argument("--write", action="store_true", help="write benchmarks/results/memory.md")
+    ap.add_argument("--workers", type=int, help="chunked runs on N local Ray workers")
+    ap.add_argument("--chunk-frames", type=int, default=500, help="with --workers")
     args = ap.parse_args()
+    if args.workers and not os.environ.get(_INSIDE):
+        why = unavailable()
+        if why is not None:
+            sys.exit(f"bench_memory: Ray must run in a namespace of its own: {why}")
+        res = run_isolated(__file__, *sys.argv[1:], timeout=6 * 3600, env={_INSIDE: "1"})
+        sys.stdout.write(res.stdout)
+        sys.stderr.write(res.stderr[-4000:])
+        sys.exit(res.returncode)
     with ExitStack() as stack:
         tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(dir=args.scene.parent)))
         src, commit = ROOT / "src", "this checkout"
@@ -181,6 +206,8 @@ def main() -> None:
         out = args.out or tmp / "out"
         cmd = [sys.executable, "-m", "closecap", "run", "--no-progress", "--calib",
                str(args.scene / "calib"), "--out", str(out), "--overlays", "none"]  # fmt: skip
+        if args.workers:
+            cmd += ["--workers", str(args.workers), "--chunk-frames", str(args.chunk_frames)]
         keys = args.scene / "keypoints"
         load0 = os.getloadavg()
         first = run_and_sample(
@@ -201,7 +228,8 @@ def main() -> None:
         f"{' '.join(f'{x:.1f}' for x in load1)} (a shared machine: wall times grow with the "
         "load, CPU times much less). Synthetic 2-person take of `benchmarks/synth_long.py`, "
         f"{len(list((args.scene / 'keypoints').iterdir()))} views; `closecap run --keypoints "
-        "... --overlays none` in a child process; "
+        f"... --overlays none{' --workers ' + str(args.workers) if args.workers else ''}` in a "
+        "child process (peak RSS: the child's own high-water mark, VmHWM); "
         f"`python benchmarks/bench_memory.py {' '.join(sys.argv[1:])}`.",
         "",
         "| run | frames | peak RSS MB | RSS MB track / fit / export | wall s | "
@@ -221,7 +249,7 @@ def main() -> None:
                 else "-"
             )
         lines.append(
-            f"| {name} | {n} | {r['peak_mb']:.0f} | {peaks['track']:.0f} / {peaks['fit']:.0f} / "
+            f"| {name} | {n} | {r['hwm_mb']:.0f} | {peaks['track']:.0f} / {peaks['fit']:.0f} / "
             f"{peaks['export']:.0f} | {r['wall']:.0f} | {cells[0]} | {cells[1]} |"
         )
         if r["rc"] != 0:

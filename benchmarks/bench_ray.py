@@ -174,7 +174,12 @@ def table(found: dict, opts) -> str:
             f"{wall['--workers 1'] / wall[k]:.2f}x | {wall['single process'] / wall[k]:.2f}x |"
         )
     work_ms = 1000 * DEFAULT_CHUNK * min(detect_s, fit_s)
+    ratio = wall["--workers 1"] / wall["--workers 2"]
     lines += [
+        "",
+        f"**2 workers against 1: {ratio:.2f}x wall** (#16's target: >= 1.7x; "
+        f"{'met' if ratio >= 1.7 else 'not met'}); CPU {cpu['--workers 1']:.1f} s against "
+        f"{cpu['--workers 2']:.1f} s.",
         "",
         f"Ray's own cost per chunk task (a no-op task with a chunk task's arguments, one at a "
         f"time, {opts.tasks} tasks): median {ov['median_ms']:.1f} ms, 90th percentile "

@@ -305,7 +305,7 @@ def test_two_workers_on_the_demo_videos(tmp_path):
         "--frames",
         "0:24",
         "--overlays",
-        "none",
+        "thumbs",  # drawn per chunk (the chunks of the worst frames)
         "--chunk-frames",
         "12",
         "--chunk-overlap",

@@ -26,6 +26,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import cv2
+
 import closecap
 from closecap.detect.runner import ViewStats, detect_record
 from closecap.errors import CloseCapError, InputError
@@ -161,11 +163,21 @@ def _check_node(paths: Sequence[str], out: str) -> dict:
     return {"node": socket.gethostname(), "version": closecap.__version__, "missing": missing}
 
 
+def _one_core() -> None:
+    """A task has one CPU: OpenCV's own thread pool (image resizing, colour conversion) on
+    one thread too (onnxruntime runs on one thread, NumPy's BLAS on Ray's
+    ``OMP_NUM_THREADS=1``)."""
+    if cv2.getNumThreads() != 1:
+        cv2.setNumThreads(1)
+
+
 def _detect_task(cfg, cams, view, chunk, out):
+    _one_core()
     return detect_chunk(cfg, cams, view, chunk, out)
 
 
 def _track_task(cfg, cams, chunk, overlap, num_frames, out):
+    _one_core()
     return track_chunk(cfg, cams, chunk, overlap, num_frames, out)
 
 
@@ -174,7 +186,14 @@ def _relabel_task(out, chunk, mapping, names):
 
 
 def _fit_task(cfg, cams, model, chunk, frames, starts, out, previous, state, end):
+    _one_core()
     return fit_chunk(cfg, cams, model, chunk, frames, starts, out, previous, state, end)
+
+
+def _export_task(fn, *args):
+    """A task of the chunked export (:mod:`closecap.pipeline.export_tasks`): ``fn(*args)``."""
+    _one_core()
+    return fn(*args)
 
 
 # ---- the driver -------------------------------------------------------------------------------
@@ -209,9 +228,9 @@ class _Engine:
             "track": remote(_track_task),
             "relabel": remote(_relabel_task),
             "fit": remote(_fit_task),
+            "export": remote(_export_task),
         }
         self.check = ray.remote(num_cpus=0, max_retries=MAX_RETRIES)(_check_node)
-        self.remotes: dict = {}  # the export's task functions, made remote once
 
     def __call__(self, job: StagesJob) -> list[StageTime]:
         self._check_nodes(job)
@@ -220,10 +239,8 @@ class _Engine:
     def run_tasks(self, name: str, fn, shared: tuple, calls: dict, done) -> None:
         """A :class:`~closecap.pipeline.export_chunks.TaskRunner` on Ray: at most one task
         per worker at a time, the arguments in ``shared`` sent to the object store once."""
-        task = self.remotes.get(fn)
-        if task is None:
-            task = self.remotes[fn] = self.ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(fn)
-        refs = [self.ray.put(x) for x in shared]
+        task = self.tasks["export"]
+        refs = [self.ray.put(x) for x in (fn, *shared)]
         cpus = max(1, int(self.ray.cluster_resources().get("CPU", 1)))
         waiting, finished = list(calls.items()), 0
         running: dict = {}
