@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -213,8 +214,15 @@ def test_export_in_chunks_writes_the_files_of_the_single_process(job, tmp_path, 
     assert sorted(got) == sorted(want)
     assert len(want) >= 7, sorted(want)
     assert [k for k in want if got[k] != want[k]] == []
+    assert _report(out) == _report(reference)  # the quality measures, viewer, plots
     assert not (out / ".export-parts").exists()
     assert (out / "report.html").is_file() and result.people == ((1,) if choice else (0, 1))
+
+
+def _report(out: Path) -> str:
+    """report.html without its table of the stages' times and the folder's name."""
+    text = (out / "report.html").read_text().replace(f"capture: {out.name}<", "capture: OUT<")
+    return re.sub(r"<h2>Time per stage</h2>.*?</table>", "", text)
 
 
 def _bare_copy(run: Path, to: Path) -> Path:

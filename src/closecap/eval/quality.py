@@ -76,11 +76,16 @@ def motion_stats(keypoints: np.ndarray, present: np.ndarray, fps: float) -> dict
     pr = np.asarray(present, bool)
     both = pr[1:] & pr[:-1]
     step = np.linalg.norm(np.diff(X, axis=0), axis=-1)[both]  # (n, K)
+    return step_stats(step, np.flatnonzero(both) + 1, fps)
+
+
+def step_stats(step: np.ndarray, frames: np.ndarray, fps: float) -> dict[str, float]:
+    """:func:`motion_stats` of the keypoints' steps (n, K) metres between consecutive
+    present frames, ``frames`` (n,) the later frame's index of each."""
     if step.size == 0:
         nan = float("nan")
         return {"p50": nan, "p95": nan, "p99": nan, "max": nan, "jump_m": nan, "jump_frame": -1}
     speed = step * fps
-    frames = np.flatnonzero(both) + 1
     i = int(np.argmax(step.max(axis=1)))
     return {
         "p50": float(np.percentile(speed, 50)),

@@ -18,13 +18,16 @@ from __future__ import annotations
 
 import io
 import warnings
+from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
 from closecap.errors import MissingExtraError
 from closecap.export.trc import trc_markers, trc_rotation
-from closecap.io.atomic import atomic_write_bytes
+from closecap.io.atomic import atomic_writer
+from closecap.io.joint_maps import pose2sim_markers
 
 
 def c3d_available() -> bool:
@@ -38,31 +41,65 @@ def c3d_available() -> bool:
 
 def c3d_bytes(first_frame: int, markers: np.ndarray, names: list[str], fps: float) -> bytes:
     """The C3D file for markers (T, M, 3) metres in TRC axes (NaN = missing)."""
+    markers = np.asarray(markers, dtype=float)
+    buf = io.BytesIO()
+    write_c3d_stream(buf, first_frame, len(markers), [markers], names, fps)
+    return buf.getvalue()
+
+
+def write_c3d_stream(
+    handle: BinaryIO,
+    first_frame: int,
+    frames: int,
+    pieces: Iterable[np.ndarray],
+    names: list[str],
+    fps: float,
+) -> None:
+    """Write into ``handle`` the C3D file of ``frames`` frames of markers whose consecutive
+    pieces (n, M, 3) (metres in TRC axes, NaN = missing) ``pieces`` yields, one piece at a
+    time: the bytes of :func:`c3d_bytes` of the whole (a long take is never held whole)."""
     try:
         import c3d  # optional extra: export-c3d
     except ImportError as err:
         raise MissingExtraError("c3d", "export-c3d") from err
-    markers = np.asarray(markers, dtype=float)
-    T, M = markers.shape[:2]
-    if T == 0:
+    if frames <= 0:
         raise ValueError("no frames to write")
     writer = c3d.Writer(point_rate=float(fps), analog_rate=0.0, point_scale=-1.0, point_units="mm")
     writer.set_point_labels(list(names))
     writer.set_screen_axis(X="+Z", Y="+Y")
-    for frame in markers:
-        ok = np.isfinite(frame).all(-1)
-        points = np.zeros((M, 5))
-        points[ok, :3] = frame[ok] * 1000.0
-        points[~ok, 3] = -1.0  # residual -1: invalid sample
-        writer.add_frames([(points, np.zeros((0, 0)))])
+    writer._frames = _Frames(frames, len(names), pieces)  # the writer reads them in order
     writer.set_start_frame(int(first_frame))
-    writer._set_last_frame(int(first_frame) + T - 1)  # the writer has no public setter
-    buf = io.BytesIO()
+    writer._set_last_frame(int(first_frame) + frames - 1)  # the writer has no public setter
     with warnings.catch_warnings():
         # c3d warns "No analog data found in file." for a points-only file: that is intended
         warnings.filterwarnings("ignore", message="No analog data")
-        writer.write(buf)
-    return buf.getvalue()
+        writer.write(handle)
+
+
+class _Frames:
+    """The c3d writer's frames (``(points (M, 5), analog)`` each) made from marker pieces
+    as the writer iterates over them; ``[0]``: an empty first frame (the writer reads only
+    its shapes before the data)."""
+
+    def __init__(self, frames: int, markers: int, pieces: Iterable[np.ndarray]):
+        self.frames, self.markers, self.pieces = frames, markers, pieces
+
+    def __len__(self) -> int:
+        return self.frames
+
+    def __getitem__(self, i: int):
+        assert i == 0  # the writer reads the shapes of the first frame only
+        return np.zeros((self.markers, 5)), np.zeros((0, 0))
+
+    def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        M = self.markers
+        for piece in self.pieces:
+            for frame in np.asarray(piece, dtype=float):
+                ok = np.isfinite(frame).all(-1)
+                points = np.zeros((M, 5))
+                points[ok, :3] = frame[ok] * 1000.0
+                points[~ok, 3] = -1.0  # residual -1: invalid sample
+                yield points, np.zeros((0, 0))
 
 
 def write_c3d(
@@ -83,6 +120,23 @@ def write_c3d(
     if len(frames) > 1 and not (np.diff(frames) == 1).all():
         raise ValueError("C3D frames must be consecutive")
     R = trc_rotation(np.array([0.0, 0.0, 1.0])) if world_to_trc is None else world_to_trc
-    names, markers = trc_markers(keypoints, layout)
-    data = c3d_bytes(int(frames[0]) if len(frames) else 0, markers @ np.asarray(R).T, names, fps)
-    return atomic_write_bytes(Path(path), data)
+    return write_c3d_chunks(path, frames, [keypoints], fps, R, layout)
+
+
+def write_c3d_chunks(
+    path: str | Path,
+    frames: np.ndarray,
+    pieces: Iterable[np.ndarray],
+    fps: float,
+    world_to_trc: np.ndarray,
+    layout: str = "body25",
+) -> Path:
+    """:func:`write_c3d` of the keypoints whose consecutive pieces (n, 23, 3) ``pieces``
+    yields (together ``len(frames)`` frames), one piece at a time: the same bytes."""
+    frames = np.asarray(frames, dtype=int)
+    names = [name for name, _ in pose2sim_markers(layout)]
+    R = np.asarray(world_to_trc, float)
+    markers = (trc_markers(k, layout)[1] @ R.T for k in pieces)
+    with atomic_writer(Path(path)) as fh:
+        write_c3d_stream(fh, int(frames[0]) if len(frames) else 0, len(frames), markers, names, fps)
+    return Path(path)

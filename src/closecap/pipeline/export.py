@@ -103,21 +103,25 @@ def scene_extent(
     ``up``), over the keypoints (n, 23, 3) that ``parts()`` yields (twice), each person's
     frames in order: the same numbers whether a person comes whole or in time chunks."""
     total: np.ndarray = np.zeros(3)
-    count, feet = 0, []
+    count, feet = 0, 0
     for k in parts():
         pts = k.reshape(-1, 3)
         pts = pts[np.isfinite(pts).all(1)]
         total = np.concatenate([total[None], pts]).sum(0)  # a sum in frame order
         count += len(pts)
-        foot = k[:, _FEET].reshape(-1, 3)
-        feet.append((foot[np.isfinite(foot).all(1)] * up).sum(-1))
+        feet += int(np.isfinite(k[:, _FEET]).all(-1).sum())
     centre = total / count if count else np.zeros(3)
-    dist = [
-        np.linalg.norm(pts[np.isfinite(pts).all(1)] - centre, axis=1)
-        for pts in (k.reshape(-1, 3) for k in parts())
-    ]
-    d = np.concatenate(dist) if dist else np.zeros(0)
-    f = np.concatenate(feet) if feet else np.zeros(0)
+    d, f = np.empty(count), np.empty(feet)  # filled in place: a long take's are tens of MB
+    i = j = 0
+    for k in parts():
+        pts = k.reshape(-1, 3)
+        pts = pts[np.isfinite(pts).all(1)]
+        d[i : i + len(pts)] = np.linalg.norm(pts - centre, axis=1)
+        i += len(pts)
+        foot = k[:, _FEET].reshape(-1, 3)
+        foot = foot[np.isfinite(foot).all(1)]
+        f[j : j + len(foot)] = (foot * up).sum(-1)
+        j += len(foot)
     floor = float(np.percentile(f, 2)) if len(f) else 0.0
     spread = float(np.percentile(d, 95)) if len(d) else 1.0
     return centre, spread, floor

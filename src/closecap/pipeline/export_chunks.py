@@ -37,9 +37,9 @@ import numpy as np
 from closecap.body import BodyModel
 from closecap.body.height import shape_height
 from closecap.cameras import Camera
-from closecap.eval.quality import body_height, motion_stats, silhouette_picks, silhouette_quality
+from closecap.eval.quality import body_height, silhouette_picks, silhouette_quality, step_stats
 from closecap.export.bvh import bvh_header
-from closecap.export.c3d import c3d_available, write_c3d
+from closecap.export.c3d import c3d_available, write_c3d_chunks
 from closecap.export.gltf import build_glb, write_scene_glb
 from closecap.export.rotations import rotation_between
 from closecap.export.trc import trc_header, trc_rotation
@@ -467,19 +467,35 @@ class ChunkedExport:
                     notes.append(msg)
                     want_c3d = False
                     continue
-                kps = np.concatenate(list(self._kps(p)))[span[0] : span[1]]
-                write_c3d(self.out / "c3d" / f"person_{p.id}.c3d", f, kps, self.fps, R)
-                del kps
+                path = self.out / "c3d" / f"person_{p.id}.c3d"
+                write_c3d_chunks(path, f, self._span(p, span), self.fps, R)
                 result.outputs["c3d"] = str(self.out / "c3d")
         return notes
+
+    def _span(self, p: PersonSequence, span: tuple[int, int]) -> Iterator[np.ndarray]:
+        """``p``'s keypoints over the run-frame indices ``span``, chunk by chunk."""
+        for c, k in zip(self.chunks, self._kps(p), strict=True):
+            lo = c.start - self.frames.start
+            a, b = max(span[0] - lo, 0), min(span[1] - lo, len(k))
+            if b > a:
+                yield k[a:b]
 
     def _quality(self, people: list[PersonSequence], masks_of) -> dict:
         """:func:`closecap.eval.quality.run_quality`, one person's keypoints at a time."""
         q: dict = {"height": {}, "motion": {}, "silhouette": {}}
         for p in people:
             q["height"][p.id] = body_height(self.model, p.betas)
-            kp = np.concatenate([k[:, :17] for k in self._kps(p)])
-            q["motion"][p.id] = motion_stats(kp, p.present, self.fps)
+            steps, frames, last = [], [], None
+            for c, k in zip(self.chunks, self._kps(p), strict=True):
+                lo = c.start - self.frames.start
+                x = k[:, :17] if last is None else np.concatenate([last[None], k[:, :17]])
+                first = lo if last is None else lo - 1  # the index of x[0]
+                pr = p.present[first : lo + len(k)]
+                both = pr[1:] & pr[:-1]
+                steps.append(np.linalg.norm(np.diff(x, axis=0), axis=-1)[both])
+                frames.append(np.flatnonzero(both) + first + 1)
+                last = k[-1, :17] if len(k) else last
+            q["motion"][p.id] = step_stats(np.concatenate(steps), np.concatenate(frames), self.fps)
         if masks_of is not None and people:
             picks = silhouette_picks(len(self.frames))
             q["silhouette"] = silhouette_quality(
