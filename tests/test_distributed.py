@@ -209,7 +209,7 @@ def test_export_in_chunks_writes_the_files_of_the_single_process(job, tmp_path, 
         reference = _bare_copy(job["reference"], tmp_path / "reference")
         _rerun_export(job["args"], reference, choice, None)
     out = _bare_copy(job["reference"], tmp_path / "out")
-    result = _rerun_export(job["args"], out, choice, chunked_exporter(7, 2))
+    result = _rerun_export(job["args"], out, choice, chunked_exporter(7))
     want, got = _exported(reference), _exported(out)
     assert sorted(got) == sorted(want)
     assert len(want) >= 7, sorted(want)

@@ -88,7 +88,7 @@ def run_distributed(
     started = connect(ray, workers, address)
     try:
         engine = _Engine(ray, chunk_frames, chunk_overlap, progress)
-        exporter = chunked_exporter(engine.size, engine.overlap, engine.run_tasks)
+        exporter = chunked_exporter(engine.size, engine.run_tasks)
         return run_pipeline(job, progress=progress, engine=engine, exporter=exporter)
     finally:
         if started:

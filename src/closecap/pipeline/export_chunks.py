@@ -104,10 +104,10 @@ def run_here(name: str, fn: Callable, shared: tuple, calls: dict[int, tuple], do
         done(key, fn(*shared, *args))
 
 
-def chunked_exporter(size: int, overlap: int, runner: TaskRunner = run_here) -> Exporter:
+def chunked_exporter(size: int, runner: TaskRunner = run_here) -> Exporter:
     """:func:`closecap.pipeline.run.run_pipeline`'s ``exporter``: the export in time chunks
-    of ``size`` frames (those of a chunked run's ``size`` and ``overlap``), its tasks run
-    by ``runner``."""
+    of about ``size`` frames (rounded up to whole blocks of
+    :data:`~closecap.pipeline.export.BODY_BLOCK`), its tasks run by ``runner``."""
     size = -(-max(1, int(size)) // BODY_BLOCK) * BODY_BLOCK  # chunks of whole blocks
     plan = str(size)
 
@@ -121,11 +121,21 @@ def chunked_exporter(size: int, overlap: int, runner: TaskRunner = run_here) -> 
 
 # ---- the driver ---------------------------------------------------------------------------------
 def _digest(*items) -> str:
+    """A short hash of ``items`` (arrays by their bytes, tuples and lists item by item)."""
     h = hashlib.sha1()
-    for x in items:
-        h.update(
-            np.ascontiguousarray(x).tobytes() if isinstance(x, np.ndarray) else repr(x).encode()
-        )
+
+    def add(x) -> None:
+        if isinstance(x, np.ndarray):
+            h.update(f"{x.dtype}{x.shape}".encode() + np.ascontiguousarray(x).tobytes())
+        elif isinstance(x, tuple | list):
+            h.update(b"(")
+            for y in x:
+                add(y)
+            h.update(b")")
+        else:
+            h.update(repr(x).encode())
+
+    add(items)
     return h.hexdigest()[:10]
 
 
