@@ -65,8 +65,9 @@ from closecap.pipeline.export import (
     write_run_report,
 )
 from closecap.pipeline.export_tasks import (
-    Bodies,
+    bodies_at,
     bodies_task,
+    chunk_people,
     gather_task,
     part_file,
     parts_dir,
@@ -509,26 +510,15 @@ class ChunkedExport:
         if masks_of is not None and people:
             picks = silhouette_picks(len(self.frames))
             q["silhouette"] = silhouette_quality(
-                self.model, self.cams, self._at(people, picks), self.frames, masks_of
+                self.model,
+                self.cams,
+                bodies_at(self.parts, self.chunks, self.frames, people, picks),
+                self.frames,
+                masks_of,
             )
         return q
 
-    def _at(self, people: list[PersonSequence], ts: list[int]) -> list[Bodies]:
-        """The people's bodies at run-frame indices ``ts`` (for the silhouettes, renders)."""
-        found = [Bodies(p.id, p.betas, p.present) for p in people]
-        for c in self.chunks:
-            here = [t for t in ts if c.start <= self.frames[t] < c.stop]
-            if not here:
-                continue
-            with np.load(part_file(self.parts, "bodies", c.index)) as z:
-                for b in found:
-                    for t in here:
-                        r = self.frames[t] - c.start
-                        b.poses[t] = z[f"p{b.id}_poses"][r]
-                        b.Rh[t], b.Th[t] = z[f"p{b.id}_Rh"][r], z[f"p{b.id}_Th"][r]
-        return found
-
-    # -- pictures -----------------------------------------------------------------------------
+    # -- pictures -------------------------------------------------------------------------------
     def _pictures(self, people, up, worst, digest: str, notes: list[str], result):
         """The pictures' tasks; returns (thumbs, videos, renders), None without a renderer."""
         cfg, opts, frames = self.cfg, self.cfg.export, self.frames
@@ -564,13 +554,13 @@ class ChunkedExport:
                         "kind": "thumbs",
                         "frames": c.frames,
                         "at": mine,
-                        "people": self._chunk_people(people, c),
+                        "people": chunk_people(self.parts, self.frames, people, c),
                     }
         if opts.renders and len(present_any):
             ts = sorted(
                 {int(present_any[round(i)]) for i in np.linspace(0, len(present_any) - 1, 3)}
             )
-            bodies = self._at(people, ts)
+            bodies = bodies_at(self.parts, self.chunks, self.frames, people, ts)
             moments = [(frames[t], [b.sequence(t) for b in bodies]) for t in ts]
             jobs[len(self.chunks) + 1] = {"kind": "renders", "moments": moments, "up": up}
         pdigest = _digest(digest, opts.overlays, opts.overlay_scale, opts.renders, up, worst)
@@ -606,27 +596,3 @@ class ChunkedExport:
             result.outputs["renders"] = str(self.out / "renders")
         result.timings.append(StageTime("pictures", time.perf_counter() - t1, len(frames)))
         return thumbs, videos, renders
-
-    def _chunk_people(self, people: list[PersonSequence], c: Chunk) -> list[PersonSequence]:
-        """The exported people over chunk ``c`` (bodies from its part file)."""
-        lo, hi = c.start - self.frames.start, c.stop - self.frames.start
-        out = []
-        with np.load(part_file(self.parts, "bodies", c.index)) as z:
-            for p in people:
-                n = hi - lo
-                nan = np.full(n, np.nan)
-                out.append(
-                    PersonSequence(
-                        p.id,
-                        np.asarray(c.frames),
-                        z[f"p{p.id}_poses"],
-                        z[f"p{p.id}_Rh"],
-                        z[f"p{p.id}_Th"],
-                        p.present[lo:hi],
-                        p.betas,
-                        np.zeros((n, 0)),
-                        nan,
-                        nan,
-                    )
-                )
-        return out

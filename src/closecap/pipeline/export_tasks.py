@@ -16,6 +16,7 @@ from closecap.export.bvh import bvh_motion
 from closecap.export.rotations import make_quat_continuous, rotvec_to_quat_xyzw
 from closecap.export.trc import trc_rows
 from closecap.io.atomic import atomic_write_bytes, atomic_write_npz
+from closecap.pipeline.chunks import Chunk
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.export import people_keypoints, write_meshes
 from closecap.pipeline.inputs import view_paths
@@ -247,3 +248,49 @@ class Bodies:
             one,
             one,
         )
+
+
+def bodies_at(
+    parts: Path, chunks: list[Chunk], frames: range, people: list[PersonSequence], ts: list[int]
+) -> list[Bodies]:
+    """The people's bodies at run-frame indices ``ts`` (for the silhouettes, the renders),
+    from the bodies' part files of ``chunks`` (of the run's ``frames``)."""
+    found = [Bodies(p.id, p.betas, p.present) for p in people]
+    for c in chunks:
+        here = [t for t in ts if c.start <= frames[t] < c.stop]
+        if not here:
+            continue
+        with np.load(part_file(parts, "bodies", c.index)) as z:
+            for b in found:
+                for t in here:
+                    r = frames[t] - c.start
+                    b.poses[t] = z[f"p{b.id}_poses"][r]
+                    b.Rh[t], b.Th[t] = z[f"p{b.id}_Rh"][r], z[f"p{b.id}_Th"][r]
+    return found
+
+
+def chunk_people(
+    parts: Path, frames: range, people: list[PersonSequence], c: Chunk
+) -> list[PersonSequence]:
+    """The exported ``people`` over chunk ``c`` of the run's ``frames`` (their bodies from
+    the chunk's part file)."""
+    lo, hi = c.start - frames.start, c.stop - frames.start
+    out = []
+    nan = np.full(hi - lo, np.nan)
+    with np.load(part_file(parts, "bodies", c.index)) as z:
+        for p in people:
+            out.append(
+                PersonSequence(
+                    p.id,
+                    np.asarray(c.frames),
+                    z[f"p{p.id}_poses"],
+                    z[f"p{p.id}_Rh"],
+                    z[f"p{p.id}_Th"],
+                    p.present[lo:hi],
+                    p.betas,
+                    np.zeros((hi - lo, 0)),
+                    nan,
+                    nan,
+                )  # fmt: skip
+            )
+    return out
