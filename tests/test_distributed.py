@@ -12,8 +12,11 @@ window across a chunk border.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
+import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -24,9 +27,12 @@ from _netns import run_isolated, unavailable
 from _runcompare import VARYING, compare_runs
 
 from closecap import cli
+from closecap.commands.run import build_config, register
 from closecap.eval import rigs, synth
 from closecap.eval.toybody import toy_body_model, write_toy_model
 from closecap.pipeline.chunks import Chunk, Stitcher, TrackSummary, plan_chunks
+from closecap.pipeline.export_chunks import chunked_exporter
+from closecap.pipeline.run import run_pipeline
 from closecap.track.config import TrackConfig
 
 HERE = Path(__file__).resolve().parent
@@ -109,8 +115,11 @@ def _assert_same(out: Path, reference: Path) -> None:
     assert got["files"] == [], got["files"]
     assert got["ids"] == [], got["ids"][:5]
     assert got["track_mm"] < 1.0 and got["fit_mm"] < 1.0, got
-    assert not (out / ".chunks").exists()
+    assert not (out / ".chunks").exists() and not (out / ".export-parts").exists()
     assert VARYING <= {p.name for p in out.iterdir()}
+    if got["fit_mm"] == 0.0:  # the same fits: the export's files are the same bytes
+        want, have = _exported(reference), _exported(out)
+        assert [k for k in want if have.get(k) != want[k]] == []
 
 
 # ---- no Ray: chunks, stitching, the default run, bad input ----------------------------------
@@ -179,6 +188,61 @@ def test_workers_and_ray_together_are_refused(job, tmp_path, capsys):
     assert "not both" in capsys.readouterr().err
 
 
+def _exported(out: Path) -> dict[str, bytes]:
+    """The export's files of a run folder (but the report, which shows the run's times)."""
+    skip = VARYING | {"report.html"}
+    names = ("scene.glb", "rig.png", "bvh", "trc", "c3d", "people", "renders", "overlays")
+    found = {}
+    for name in names:
+        for p in [out / name, *(out / name).rglob("*")] if (out / name).exists() else []:
+            if p.is_file() and p.name not in skip:
+                found[str(p.relative_to(out))] = p.read_bytes()
+    return found
+
+
+@pytest.mark.parametrize("choice", [[], ["--drop-ids", "0"]])
+def test_export_in_chunks_writes_the_files_of_the_single_process(job, tmp_path, choice):
+    """The chunked export (tasks run here) of the reference's fits: the same bytes, with
+    person 1 absent over the first chunk and a chunk border, held bodies across chunks."""
+    reference = job["reference"]
+    if choice:
+        reference = _bare_copy(job["reference"], tmp_path / "reference")
+        _rerun_export(job["args"], reference, choice, None)
+    out = _bare_copy(job["reference"], tmp_path / "out")
+    result = _rerun_export(job["args"], out, choice, chunked_exporter(7))
+    want, got = _exported(reference), _exported(out)
+    assert sorted(got) == sorted(want)
+    assert len(want) >= 7, sorted(want)
+    assert [k for k in want if got[k] != want[k]] == []
+    assert _report(out) == _report(reference)  # the quality measures, viewer, plots
+    assert not (out / ".export-parts").exists()
+    assert (out / "report.html").is_file() and result.people == ((1,) if choice else (0, 1))
+
+
+def _report(out: Path) -> str:
+    """report.html without its table of the stages' times and the folder's name."""
+    text = (out / "report.html").read_text().replace(f"capture: {out.name}<", "capture: OUT<")
+    return re.sub(r"<h2>Time per stage</h2>.*?</table>", "", text)
+
+
+def _bare_copy(run: Path, to: Path) -> Path:
+    """A copy of a run folder without its export's files."""
+    shutil.copytree(run, to)
+    for name in ("scene.glb", "bvh", "trc", "c3d", "people", "renders", "rig.png"):
+        shutil.rmtree(to / name, ignore_errors=True)
+        (to / name).unlink(missing_ok=True)
+    return to
+
+
+def _rerun_export(args: list[str], out: Path, choice: list[str], exporter):
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    cfg = build_config(
+        parser.parse_args(["run", *args, *choice, "--out", str(out), "--from", "export"])
+    )
+    return run_pipeline(cfg, progress=False, exporter=exporter)
+
+
 # ---- on Ray, in a namespace of their own -------------------------------------------------------
 @pytest.mark.slow
 @needs_ray
@@ -223,6 +287,21 @@ def test_driver_killed_rerun_redoes_only_unfinished_chunks(job, tmp_path):
 @pytest.mark.slow
 @needs_ray
 @needs_netns
+def test_driver_killed_in_the_export_rerun_redoes_only_unfinished_export_chunks(job, tmp_path):
+    out = tmp_path / "out"
+    seen = _case("export_kill", out, [*job["args"], *CHUNKS])
+    assert seen["code"] == 0, seen["stderr"]
+    chunks = len(plan_chunks(range(FRAMES), 16, 0))  # export chunks: whole blocks of 8 frames
+    recorded, redone = seen["recorded"], seen["redone"]
+    assert 1 <= recorded["bodies"] < chunks, seen
+    assert recorded["gather"] == chunks and "gather" not in redone, seen
+    assert redone["bodies"] == chunks - recorded["bodies"], seen
+    _assert_same(out, job["reference"])
+
+
+@pytest.mark.slow
+@needs_ray
+@needs_netns
 def test_two_workers_on_the_demo_videos(tmp_path):
     if not (DEMO / "videos").is_dir():
         pytest.skip("demo videos not available")
@@ -234,7 +313,7 @@ def test_two_workers_on_the_demo_videos(tmp_path):
         "--frames",
         "0:24",
         "--overlays",
-        "none",
+        "thumbs",  # drawn per chunk (the chunks of the worst frames)
         "--chunk-frames",
         "12",
         "--chunk-overlap",

@@ -26,6 +26,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import cv2
+
 import closecap
 from closecap.detect.runner import ViewStats, detect_record
 from closecap.errors import CloseCapError, InputError
@@ -48,6 +50,7 @@ from closecap.pipeline.chunks import (
     track_chunk,
 )
 from closecap.pipeline.config import RunConfig
+from closecap.pipeline.export_chunks import chunked_exporter
 from closecap.pipeline.run import RunResult, StagesJob, run_pipeline
 from closecap.pipeline.timing import StageTime
 from closecap.track.records import track_file
@@ -85,7 +88,8 @@ def run_distributed(
     started = connect(ray, workers, address)
     try:
         engine = _Engine(ray, chunk_frames, chunk_overlap, progress)
-        return run_pipeline(job, progress=progress, engine=engine)
+        exporter = chunked_exporter(engine.size, engine.run_tasks)
+        return run_pipeline(job, progress=progress, engine=engine, exporter=exporter)
     finally:
         if started:
             ray.shutdown()
@@ -159,11 +163,21 @@ def _check_node(paths: Sequence[str], out: str) -> dict:
     return {"node": socket.gethostname(), "version": closecap.__version__, "missing": missing}
 
 
+def _one_core() -> None:
+    """A task has one CPU: OpenCV's own thread pool (image resizing, colour conversion) on
+    one thread too (onnxruntime runs on one thread, NumPy's BLAS on Ray's
+    ``OMP_NUM_THREADS=1``)."""
+    if cv2.getNumThreads() != 1:
+        cv2.setNumThreads(1)
+
+
 def _detect_task(cfg, cams, view, chunk, out):
+    _one_core()
     return detect_chunk(cfg, cams, view, chunk, out)
 
 
 def _track_task(cfg, cams, chunk, overlap, num_frames, out):
+    _one_core()
     return track_chunk(cfg, cams, chunk, overlap, num_frames, out)
 
 
@@ -172,7 +186,14 @@ def _relabel_task(out, chunk, mapping, names):
 
 
 def _fit_task(cfg, cams, model, chunk, frames, starts, out, previous, state, end):
+    _one_core()
     return fit_chunk(cfg, cams, model, chunk, frames, starts, out, previous, state, end)
+
+
+def _export_task(fn, *args):
+    """A task of the chunked export (:mod:`closecap.pipeline.export_tasks`): ``fn(*args)``."""
+    _one_core()
+    return fn(*args)
 
 
 # ---- the driver -------------------------------------------------------------------------------
@@ -207,12 +228,39 @@ class _Engine:
             "track": remote(_track_task),
             "relabel": remote(_relabel_task),
             "fit": remote(_fit_task),
+            "export": remote(_export_task),
         }
         self.check = ray.remote(num_cpus=0, max_retries=MAX_RETRIES)(_check_node)
 
     def __call__(self, job: StagesJob) -> list[StageTime]:
         self._check_nodes(job)
         return _Run(self, job).run()
+
+    def run_tasks(self, name: str, fn, shared: tuple, calls: dict, done) -> None:
+        """A :class:`~closecap.pipeline.export_chunks.TaskRunner` on Ray: at most one task
+        per worker at a time, the arguments in ``shared`` sent to the object store once."""
+        task = self.tasks["export"]
+        refs = [self.ray.put(x) for x in (fn, *shared)]
+        cpus = max(1, int(self.ray.cluster_resources().get("CPU", 1)))
+        waiting, finished = list(calls.items()), 0
+        running: dict = {}
+        bar = progress_bar(len(calls), f"export {name}", self.progress, "chunk")
+        try:
+            while waiting or running:
+                while waiting and len(running) < cpus:
+                    key, args = waiting.pop(0)
+                    running[task.remote(*refs, *args)] = key
+                ready, _ = self.ray.wait(list(running), num_returns=1)
+                key = running.pop(ready[0])
+                done(key, self.get(ready[0]))
+                finished += 1
+                bar.set_postfix_str(f"{len(running)}/{cpus} workers busy", refresh=False)
+                bar.update(1)
+                if not self.progress:
+                    log.info("export %s: %d/%d chunks, %d/%d workers busy", name,
+                             finished, len(calls), len(running), cpus)  # fmt: skip
+        finally:
+            bar.close()
 
     def _check_nodes(self, job: StagesJob) -> None:
         """Every alive node sees the inputs and the output folder and runs this version."""
