@@ -15,6 +15,7 @@ from closecap.fit.config import FitConfig
 from closecap.pipeline.chunks import CHUNK_FRAMES, CHUNK_OVERLAP
 from closecap.pipeline.config import (
     STAGES,
+    CalibOptions,
     DetectOptions,
     ExportOptions,
     RunConfig,
@@ -142,6 +143,19 @@ def register(sub) -> None:
         help="cut views of different lengths to the shortest instead of failing",
     )
     p.add_argument(
+        "--refine-calib",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="refine the cameras' extrinsics on the tracked people's keypoints before the "
+        "fit (kept where it pays; also [calib] refine in --config; writes "
+        "calibration_refined.*)",
+    )
+    p.add_argument(
+        "--refine-focal",
+        action="store_true",
+        help="with --refine-calib: also refine each camera's focal length and k1, k2",
+    )
+    p.add_argument(
         "--silhouettes",
         choices=("off", "auto", "shape", "report"),
         help="foreground masks refine the sequence shape, or only feed the report; auto "
@@ -267,7 +281,7 @@ def build_config(args, doc: dict | None = None, where: Path | None = None) -> Ru
     if doc is None:
         doc, where = (read_toml(args.config) if args.config else {}), args.config
     cfg_path = where or "<command line>"
-    known = {"input", "detect", "track", "fit", "export"}
+    known = {"input", "calib", "detect", "track", "fit", "export"}
     unknown = sorted(set(doc) - known)
     if unknown:
         raise InputError(
@@ -379,6 +393,11 @@ def build_config(args, doc: dict | None = None, where: Path | None = None) -> Ru
         raise InputError("no input given", fix="give --videos, --images or --keypoints")
     if videos and images:
         raise InputError("give --videos or --images, not both", fix="pick one")
+    refine = apply_section(CalibOptions(), doc.get("calib", {}), cfg_path, "calib")
+    if getattr(args, "refine_calib", None) is not None:
+        refine = dataclasses.replace(refine, refine=args.refine_calib)
+    if getattr(args, "refine_focal", False):
+        refine = dataclasses.replace(refine, refine=True, refine_focal=True)
     sil = SilhouetteOptions()
     sil = dataclasses.replace(
         sil,
@@ -399,6 +418,7 @@ def build_config(args, doc: dict | None = None, where: Path | None = None) -> Ru
     return RunConfig(
         offsets=offsets,
         silhouettes=sil,
+        refine=refine,
         out=Path(out),
         calib=Path(calib),
         videos=_as_tuple(videos) if videos else (),

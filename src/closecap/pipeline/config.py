@@ -2,7 +2,7 @@
 
 A TOML file (``--config FILE.toml``, see ``examples/config.toml``) holds the
 same settings as the command line, in sections named after the stages:
-``[input]``, ``[detect]``, ``[track]``, ``[fit]``, ``[export]``. Keys of
+``[input]``, ``[calib]``, ``[detect]``, ``[track]``, ``[fit]``, ``[export]``. Keys of
 ``[track]`` are the fields of :class:`closecap.track.TrackConfig`; keys of ``[fit]``
 the fields of :class:`closecap.fit.FitConfig` and the flat names of its groups'
 fields (``closecap.fit.config.FLAT_KEYS``: ``sigma_px``, ``collision_weight``, ...),
@@ -89,6 +89,31 @@ class SilhouetteOptions:
 
 
 @dataclass(frozen=True)
+class CalibOptions:
+    """The ``[calib]`` settings: the given calibration refined on the run's own people
+    (:mod:`closecap.pipeline.refine`).
+
+    refine: after a first tracking pass, a bundle adjustment of the cameras' extrinsics on
+    the tracked people's 2D keypoints, in the given world frame; the run then tracks and
+    fits with the refined rig (kept only where it lowers the reprojection error by
+    ``min_gain``). refine_focal: also one focal scale and k1, k2 per pinhole camera.
+    min_gain: the smallest relative drop of the median reprojection error that is kept.
+    max_frames: frames of the take the refinement uses at most (evenly spread).
+    """
+
+    refine: bool = False
+    refine_focal: bool = False
+    min_gain: float = 0.05
+    max_frames: int = 300
+
+    def __post_init__(self):
+        if not 0.0 <= self.min_gain < 1.0:
+            raise ValueError(f"min_gain must be in [0, 1), got {self.min_gain}")
+        if self.max_frames < 2:
+            raise ValueError(f"max_frames must be 2 or more, got {self.max_frames}")
+
+
+@dataclass(frozen=True)
 class ExportOptions:
     """What the export stage writes into the output folder.
 
@@ -153,6 +178,7 @@ class RunConfig:
     offsets: time offsets of the views: an ``offsets.json`` (``closecap sync``), "auto"
         (synchronised from the detections first), or None (the views are synchronised).
     sync_note: the offsets used, for the report (set by the run).
+    refine: the ``[calib]`` settings (``--refine-calib``; :class:`CalibOptions`).
     """
 
     out: Path
@@ -175,6 +201,7 @@ class RunConfig:
     fit: FitConfig = field(default_factory=FitConfig)
     export: ExportOptions = field(default_factory=ExportOptions)
     silhouettes: SilhouetteOptions = field(default_factory=SilhouetteOptions)
+    refine: CalibOptions = field(default_factory=CalibOptions)
 
     def stage_range(self) -> tuple[str, ...]:
         a, b = STAGES.index(self.from_stage), STAGES.index(self.until_stage)

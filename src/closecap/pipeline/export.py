@@ -31,6 +31,7 @@ from closecap.pipeline.masks import RunMasks
 from closecap.pipeline.outdir import remove_stale
 from closecap.pipeline.people import choice_of, choose_people
 from closecap.pipeline.pictures import write_overlays, write_png, write_renders
+from closecap.pipeline.refine import refine_summary
 from closecap.pipeline.sequence import PersonSequence, gather_sequence
 from closecap.pipeline.timing import StageTime
 from closecap.viz.colors import person_color
@@ -254,6 +255,9 @@ def stage_export(
             summary["people chosen"] = "; ".join(chosen)
         if cfg.sync_note:
             summary["sync offsets"] = cfg.sync_note
+        refined = refine_summary(out) if cfg.refine.refine else None
+        if refined is not None:
+            summary["calibration"] = refined
         quality, mask_images = report_quality(
             cfg, cams, out, model, people, kps, fps, frames, run_masks
         )

@@ -19,7 +19,12 @@ def job_meta(cfg: RunConfig, start: int = 0) -> dict:
     all of them; the detect settings for the detections, the track settings (and the first
     frame, where tracking starts) for the tracks, the fit settings for the fits. A rerun
     with other settings of a stage it does not redo is refused, not mixed in; the frame
-    range is not part of it (a run extended to more frames reuses what it has)."""
+    range is not part of it (a run extended to more frames reuses what it has). The
+    calibration's refinement (``[calib]``, before the tracking) belongs to the tracks; it
+    is left out when off, as folders of versions without it hold."""
+    track = {k: v for k, v in json_ready(asdict(cfg.track)).items() if not callable(v)}
+    if cfg.refine.refine:
+        track["refine_calib"] = json_ready(asdict(cfg.refine))
     return {
         "input": {
             "calib": str(Path(cfg.calib).resolve()),
@@ -29,10 +34,7 @@ def job_meta(cfg: RunConfig, start: int = 0) -> dict:
             "model": str(cfg.model),
         },
         "detect": None if cfg.keypoints is not None else json_ready(asdict(cfg.detect)),
-        "track": {
-            **{k: v for k, v in json_ready(asdict(cfg.track)).items() if not callable(v)},
-            "start": int(start),
-        },
+        "track": {**track, "start": int(start)},
         "fit": json_ready(cfg.fit.flat()),
     }
 

@@ -57,6 +57,7 @@ from closecap.pipeline.job import check_job, job_meta
 from closecap.pipeline.manifest import Manifest
 from closecap.pipeline.masks import RunMasks, fit_masks
 from closecap.pipeline.outdir import OutputLock, remove_stale
+from closecap.pipeline.refine import refined_cameras, stage_refine
 from closecap.pipeline.sync import (
     RunSync,
     SyncedDetections,
@@ -366,6 +367,13 @@ def stage_fit(
 
 
 # ---- the job --------------------------------------------------------------------------------
+def _reset_from_track(manifest: Manifest, out: Path) -> None:
+    for s in ("track", "fit"):
+        manifest.reset(s)
+    (out / FIT_STATE).unlink(missing_ok=True)
+    (out / FIT_END).unlink(missing_ok=True)
+
+
 def _old_timings(out: Path) -> dict[str, dict]:
     try:
         rows = json.loads((out / "timings.json").read_text())
@@ -537,7 +545,8 @@ def run_pipeline(cfg: RunConfig, progress: bool = True, engine: Engine | None = 
         for folder in [out, *(p for p in out.iterdir() if p.is_dir() and not p.is_symlink())]:
             clean_temporaries(folder, root=out)
         if cfg.redo:
-            # --from STAGE: redo that stage and everything after it.
+            # --from STAGE: redo that stage and everything after it (--from track: the
+            # calibration's refinement too).
             for s in stages:
                 manifest.reset(s)
             if "fit" in stages:
@@ -572,6 +581,21 @@ def run_pipeline(cfg: RunConfig, progress: bool = True, engine: Engine | None = 
         elif detect_here:
             log.info("detect: frames %d..%d of %d views", frames.start, frames.stop - 1, len(cams))
             result.timings.append(stage_detect(cfg, cams, out, bar))
+        if cfg.refine.refine and engine is None and "track" in stages:
+            tracked = all(manifest.is_done("track", f) for f in frames)
+            cams, t, changed = stage_refine(cfg, cams, out, source, frames, not tracked)
+            result.timings.append(t)
+            result.cameras = tuple(cams)
+            run_masks.cams = cams
+            if changed:  # tracks and fits of an earlier run made with another rig
+                log.info("the refined calibration changed: tracks and fits are recomputed")
+                _reset_from_track(manifest, out)
+        elif cfg.refine.refine and engine is None:  # --from fit / export: the saved rig
+            cams = refined_cameras(out, cams)
+            result.cameras = tuple(cams)
+            run_masks.cams = cams
+        elif cfg.refine.refine:
+            log.warning("closecap: warning: a distributed run does not refine the calibration")
         if "track" in stages and engine is None:
             result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, bar))
         if ("fit" in stages or "export" in stages) and model is None:
