@@ -147,8 +147,8 @@ def register(sub) -> None:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="refine the cameras' extrinsics on the tracked people's keypoints before the "
-        "fit (kept where it pays; also [calib] refine in --config; writes "
-        "calibration_refined.*)",
+        "fit (default; kept where it pays; also [calib] refine in --config; writes "
+        "calibration_refined.*); --no-refine-calib uses the calibration as given",
     )
     p.add_argument(
         "--refine-focal",

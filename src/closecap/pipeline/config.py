@@ -96,12 +96,13 @@ class CalibOptions:
     refine: after a first tracking pass, a bundle adjustment of the cameras' extrinsics on
     the tracked people's 2D keypoints, in the given world frame; the run then tracks and
     fits with the refined rig (kept only where it lowers the reprojection error by
-    ``min_gain``). refine_focal: also one focal scale and k1, k2 per pinhole camera.
+    ``min_gain``; an exact rig is kept as given). refine_focal: also one focal scale and
+    k1, k2 per pinhole camera.
     min_gain: the smallest relative drop of the median reprojection error that is kept.
     max_frames: frames of the take the refinement uses at most (evenly spread).
     """
 
-    refine: bool = False
+    refine: bool = True
     refine_focal: bool = False
     min_gain: float = 0.05
     max_frames: int = 300

@@ -229,9 +229,8 @@ def refine_rig(
         farther than this after the first round are left out of the second. min_gain: the
         smallest relative drop of the median reprojection error for which the refined rig
         is used. max_points: above this many points, every n-th frame of ``tracks`` only
-        (on the demo, 800 points of every 4th frame give the cameras of all 3200 within
-        0.7 cm and 0.2 degrees, at a twentieth of the time). max_nfev: the adjustment's
-        evaluations per round.
+        (the adjustment's time grows faster than its size; docs/fitting.md). max_nfev: the
+        adjustment's evaluations per round.
     """
     given = tuple(cams)
     used = list(range(len(given))) if use_views is None else sorted(set(use_views))

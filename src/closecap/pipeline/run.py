@@ -595,7 +595,7 @@ def run_pipeline(cfg: RunConfig, progress: bool = True, engine: Engine | None = 
             result.cameras = tuple(cams)
             run_masks.cams = cams
         elif cfg.refine.refine:
-            log.warning("closecap: warning: a distributed run does not refine the calibration")
+            log.info("a distributed run uses the calibration as given (no --refine-calib)")
         if "track" in stages and engine is None:
             result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, bar))
         if ("fit" in stages or "export" in stages) and model is None:
