@@ -136,37 +136,72 @@ def demo(args, model) -> list[str]:
     src = read_keypoints_dir(args.keypoints, names)
     n = len(src)
     lines: list[str] = []
-    with tempfile.TemporaryDirectory() as tmp:
-        runs = {}
-        for label, refine in (("before", False), ("after", True)):
-            out = Path(tmp) / label
-            runs[label] = whole_run(args.keypoints, args.videos, args.calib, out, refine)
-            print(label, runs[label], flush=True)
-        out_b, out_a = Path(tmp) / "before", Path(tmp) / "after"
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = Path(args.work or scratch)
+        cache_path = tmp / "results.json"
+        cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
+
+        def cached(key, compute):
+            if key not in cache:
+                cache[key] = compute()
+                cache_path.write_text(json.dumps(cache))
+                print(key, cache[key], flush=True)
+            return cache[key]
+
+        runs = {
+            label: cached(
+                f"run {label}",
+                lambda label=label, refine=refine: whole_run(
+                    args.keypoints, args.videos, args.calib, tmp / label, refine
+                ),
+            )
+            for label, refine in (("before", False), ("after", True))
+        }
+        out_b, out_a = tmp / "before", tmp / "after"
         refined = read_calibration(out_a / "calibration_refined.toml")
         info = json.loads((out_a / "calibration_refined.json").read_text())
         tb, ta = tracks_of(out_b), tracks_of(out_a)
-        t0 = time.process_time()
+
+        def timed_lovo():
+            t0 = time.process_time()
+            r = lovo(tb, given, model, range(V))
+            return {"lovo": r, "cpu": time.process_time() - t0}
+
+        first = cached("lovo before", timed_lovo)
+        lovo_cpu = first["cpu"]  # V sequence fits
         res = {
-            "before": lovo(tb, given, model, range(V)),
-            "after": lovo(ta, refined, model, range(V)),
+            "before": first["lovo"],
+            "after": cached("lovo after", lambda: lovo(ta, refined, model, range(V))),
         }
-        lovo_cpu = (time.process_time() - t0) / 2
-        print(res, flush=True)
-        strict = {}
-        for v in range(V):
+
+        def strict_view(v):
             r = refine_rig(given, tb, use_views=[u for u in range(V) if u != v])
             tv = retrack(src, list(r.cameras), n)
-            strict.update(lovo(tv, list(r.cameras), model, [v], score_cams=given))
-            print("strict", v, r.reason, strict, flush=True)
-        res["strict"] = strict
-        half = refine_rig(given, [ft for ft in tb if ft.frame < n // 2])
-        th = retrack(src, list(half.cameras), n)
+            return lovo(tv, list(r.cameras), model, [v], score_cams=given)
+
+        res["strict"] = {}
+        for v in range(V):
+            res["strict"].update(cached(f"strict {v}", lambda v=v: strict_view(v)))
         late = set(range(n // 2, n))
-        res["split before"] = lovo(tb, given, model, range(V), frames=late)
-        res["split after"] = lovo(th, list(half.cameras), model, range(V), frames=late)
-        print(res, flush=True)
-        motion = {label: motion_measure(Path(tmp) / label, model) for label in runs}
+
+        def split_after():
+            half = refine_rig(given, [ft for ft in tb if ft.frame < n // 2])
+            th = retrack(src, list(half.cameras), n)
+            return lovo(th, list(half.cameras), model, range(V), frames=late)
+
+        res["split before"] = cached(
+            "split before", lambda: lovo(tb, given, model, range(V), frames=late)
+        )
+        res["split after"] = cached("split after", split_after)
+        motion = {
+            label: {
+                int(k): v
+                for k, v in cached(
+                    f"motion {label}", lambda label=label: motion_measure(tmp / label, model)
+                ).items()
+            }
+            for label in runs
+        }
         reader = open_views([args.videos / f"{c}.mp4" for c in names], names)
         seg = open_mask_source(
             names,
@@ -181,8 +216,12 @@ def demo(args, model) -> list[str]:
 
         picks = [int(x) for x in np.linspace(0, n - 1, 10).round()]
         sil = {
-            "before": silhouettes(out_b, given, model, masks_of, picks),
-            "after": silhouettes(out_a, refined, model, masks_of, picks),
+            "before": cached(
+                "silhouettes before", lambda: silhouettes(out_b, given, model, masks_of, picks)
+            ),
+            "after": cached(
+                "silhouettes after", lambda: silhouettes(out_a, refined, model, masks_of, picks)
+            ),
         }
     lines += [
         "### Demo_MultiPerson, same detections",
@@ -263,7 +302,7 @@ def synthetic(model) -> list[str]:
         cams = rigs.select_views(rigs.ring_rig(12), views)
         scene = synth.salsa_scene(model, cams, frames=60)
         dets = synth.render_detections(scene, seed=0)
-        tracks = list(track_sequence(iter(dets), cams, TrackConfig()))
+        tracks = list(track_sequence(iter(dets.frames), cams, TrackConfig()))
         t0 = time.process_time()
         r = refine_rig(cams, tracks)
         cpu = time.process_time() - t0
@@ -284,12 +323,16 @@ def main() -> None:
     ap.add_argument("--videos", type=Path, default=DEMO / "videos")
     ap.add_argument("--calib", type=Path, default=DEMO / "calibration" / "Calib.qca.txt")
     ap.add_argument("--no-synth", action="store_true")
+    ap.add_argument(
+        "--work", type=Path, help="keep the runs and the measures here (a rerun reuses them)"
+    )
     ap.add_argument("--write", action="store_true")
     args = ap.parse_args()
     model = load_body_model("default")
     text = [f"Machine: {cpu_name()} (shared with other sessions)", ""]
     if args.keypoints:
         text += demo(args, model)
+        print("\n".join(text), flush=True)
     if not args.no_synth:
         text += synthetic(model)
     out = "\n".join(text)

@@ -367,11 +367,27 @@ def stage_fit(
 
 
 # ---- the job --------------------------------------------------------------------------------
-def _reset_from_track(manifest: Manifest, out: Path) -> None:
-    for s in ("track", "fit"):
-        manifest.reset(s)
-    (out / FIT_STATE).unlink(missing_ok=True)
-    (out / FIT_END).unlink(missing_ok=True)
+def _refined_rig(cfg, cams, out, source, frames, manifest, result, run_masks) -> list:
+    """The cameras the track, fit and export stages use: with ``cfg.refine.refine`` the
+    given ones refined on the people of the run's detections ``source`` (or, when the run
+    does not track, the rig an earlier run refined), else ``cams``."""
+    if not cfg.refine.refine:
+        return cams
+    if "track" in cfg.stage_range():
+        tracked = all(manifest.is_done("track", f) for f in frames)
+        cams, t, changed = stage_refine(cfg, cams, out, source, frames, not tracked)
+        result.timings.append(t)
+        if changed:  # tracks and fits of an earlier run made with another rig
+            log.info("the refined calibration changed: tracks and fits are recomputed")
+            for s in ("track", "fit"):
+                manifest.reset(s)
+            (out / FIT_STATE).unlink(missing_ok=True)
+            (out / FIT_END).unlink(missing_ok=True)
+    else:  # --from fit / export: the rig the tracks were made with
+        cams = refined_cameras(out, cams)
+    result.cameras = tuple(cams)
+    run_masks.cams = cams
+    return cams
 
 
 def _old_timings(out: Path) -> dict[str, dict]:
@@ -566,6 +582,10 @@ def run_pipeline(cfg: RunConfig, progress: bool = True, engine: Engine | None = 
             bar = OverallProgress(work)
         model = None
         if engine is not None:
+            if cfg.keypoints is not None or "track" not in stages:  # detections at hand
+                cams = _refined_rig(cfg, cams, out, source, frames, manifest, result, run_masks)
+            elif cfg.refine.refine:
+                log.info("a distributed run from videos uses the calibration as given")
             if "fit" in stages or "export" in stages:
                 model = _load_model(cfg)
             total = len(source)
@@ -581,21 +601,8 @@ def run_pipeline(cfg: RunConfig, progress: bool = True, engine: Engine | None = 
         elif detect_here:
             log.info("detect: frames %d..%d of %d views", frames.start, frames.stop - 1, len(cams))
             result.timings.append(stage_detect(cfg, cams, out, bar))
-        if cfg.refine.refine and engine is None and "track" in stages:
-            tracked = all(manifest.is_done("track", f) for f in frames)
-            cams, t, changed = stage_refine(cfg, cams, out, source, frames, not tracked)
-            result.timings.append(t)
-            result.cameras = tuple(cams)
-            run_masks.cams = cams
-            if changed:  # tracks and fits of an earlier run made with another rig
-                log.info("the refined calibration changed: tracks and fits are recomputed")
-                _reset_from_track(manifest, out)
-        elif cfg.refine.refine and engine is None:  # --from fit / export: the saved rig
-            cams = refined_cameras(out, cams)
-            result.cameras = tuple(cams)
-            run_masks.cams = cams
-        elif cfg.refine.refine:
-            log.info("a distributed run uses the calibration as given (no --refine-calib)")
+        if engine is None:
+            cams = _refined_rig(cfg, cams, out, source, frames, manifest, result, run_masks)
         if "track" in stages and engine is None:
             result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, bar))
         if ("fit" in stages or "export" in stages) and model is None:
