@@ -226,7 +226,10 @@ def test_driver_killed_rerun_redoes_only_unfinished_chunks(job, tmp_path):
 def test_two_workers_on_the_demo_videos(tmp_path):
     if not (DEMO / "videos").is_dir():
         pytest.skip("demo videos not available")
+    # from videos a distributed run uses the calibration as given (its detections come from
+    # the workers): the single-process reference too
     args = [
+        "--no-refine-calib",
         "--videos",
         str(DEMO / "videos"),
         "--calib",

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -398,18 +398,21 @@ def stage_refine(
     source,
     frames: range,
     redo: bool,
+    say: Callable[[str], None] | None = None,
 ) -> tuple[list[Camera], StageTime, bool]:
     """The run's refinement (``cfg.refine``): track ``frames`` of ``source`` (the run's 2D
     detections) with the given ``cams``, refine the rig on the tracked people, write
     ``calibration_refined.*`` (only when kept) and ``calibration_refined.json`` into ``out``
     and log what moved. Returns the cameras the run goes on with, the step's time and the
     whether the rig differs from the one an earlier run saved there (its tracks and fits are
-    then stale). A finished refinement is reused when ``redo`` is False."""
+    then stale). A finished refinement is reused when ``redo`` is False. say: where the
+    lines on what moved go (default: the log)."""
+    say = say or log.info
     t0 = time.perf_counter()
     saved = out / REFINED_JSON
     before = _saved_cameras(saved, cams) if saved.is_file() else None
     if not redo and before is not None:
-        log.info("calibration refinement: reused (%s)", saved)
+        say(f"calibration refinement: reused ({saved})")
         return before, StageTime("refine", 0.0, 0), False
     blocks = refine_frames(frames, cfg.refine.max_frames)
     names = [c.name for c in cams]
@@ -425,9 +428,9 @@ def stage_refine(
         refine_focal=cfg.refine.refine_focal,
         min_gain=cfg.refine.min_gain,
     )
-    log.info("calibration refined on the people of %d frames: %s", len(tracked), res.reason)
+    say(f"calibration refined on the people of {len(tracked)} frames: {res.reason}")
     for line in res.lines():
-        log.info("  %s", line)
+        say(f"  {line}")
     target = refined_calibration_path(out, cfg.calib)
     if res.accepted:
         write_calibration(res.cameras, target)

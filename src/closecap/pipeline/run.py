@@ -367,15 +367,16 @@ def stage_fit(
 
 
 # ---- the job --------------------------------------------------------------------------------
-def _refined_rig(cfg, cams, out, source, frames, manifest, result, run_masks) -> list:
+def _refined_rig(cfg, cams, out, source, frames, manifest, result, run_masks, say=None) -> list:
     """The cameras the track, fit and export stages use: with ``cfg.refine.refine`` the
     given ones refined on the people of the run's detections ``source`` (or, when the run
-    does not track, the rig an earlier run refined), else ``cams``."""
+    does not track, the rig an earlier run refined), else ``cams``. say: where the lines on
+    what moved go (default: the log)."""
     if not cfg.refine.refine:
         return cams
     if "track" in cfg.stage_range():
         tracked = all(manifest.is_done("track", f) for f in frames)
-        cams, t, changed = stage_refine(cfg, cams, out, source, frames, not tracked)
+        cams, t, changed = stage_refine(cfg, cams, out, source, frames, not tracked, say)
         result.timings.append(t)
         if changed:  # tracks and fits of an earlier run made with another rig
             log.info("the refined calibration changed: tracks and fits are recomputed")
@@ -582,15 +583,20 @@ def run_pipeline(cfg: RunConfig, progress: bool = True, engine: Engine | None = 
             bar = OverallProgress(work)
         model = None
         if engine is not None:
+            said: list[str] = []  # logged after the engine (its input checks fail in one line)
             if cfg.keypoints is not None or "track" not in stages:  # detections at hand
-                cams = _refined_rig(cfg, cams, out, source, frames, manifest, result, run_masks)
+                cams = _refined_rig(
+                    cfg, cams, out, source, frames, manifest, result, run_masks, said.append
+                )
             elif cfg.refine.refine:
-                log.info("a distributed run from videos uses the calibration as given")
+                said.append("a distributed run from videos uses the calibration as given")
             if "fit" in stages or "export" in stages:
                 model = _load_model(cfg)
             total = len(source)
             job = StagesJob(cfg, cams, out, stages, frames, total, starts, manifest, model)
             result.timings += engine(job)
+            for line in said:
+                log.info("%s", line)
         detect_here = "detect" in stages and cfg.keypoints is None and engine is None
         if detect_here and sync is not None:
             assert isinstance(source, SyncedDetections)
