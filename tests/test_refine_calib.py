@@ -156,6 +156,9 @@ def test_too_few_points_refines_nothing():
     cams = rigs.ring_rig(4)
     res = refine_rig(cams, _tracks(cams, frames=1))
     assert not res.accepted and "too few" in res.reason and res.cameras == tuple(cams)
+    # nothing measured: nulls, not NaN (a run with nobody to refine on wrote invalid JSON)
+    doc = json.loads(json.dumps(res.as_json(), allow_nan=False))
+    assert doc["median_error_px"] == {"before": None, "after": None}
 
 
 def test_long_takes_use_blocks_spread_over_the_take():

@@ -57,6 +57,11 @@ __all__ = [
 MIN_POINTS = 50  # triangulated keypoints seen twice or more: fewer refine nothing
 
 
+def _num(x: float) -> float | None:
+    """x, or None where it is not finite (JSON has no NaN)."""
+    return float(x) if np.isfinite(x) else None
+
+
 @dataclass(frozen=True)
 class CameraMove:
     """What the refinement did to one camera.
@@ -98,11 +103,12 @@ class RigRefinement:
     observations: int
 
     def as_json(self) -> dict:
-        """A JSON-ready summary (the run's ``calibration_refined.json``)."""
+        """A JSON-ready summary (the run's ``calibration_refined.json``; errors not measured
+        are null)."""
         return {
             "accepted": self.accepted,
             "reason": self.reason,
-            "median_error_px": {"before": self.before_px, "after": self.after_px},
+            "median_error_px": {"before": _num(self.before_px), "after": _num(self.after_px)},
             "points": self.points,
             "observations": self.observations,
             "cameras": [
@@ -111,7 +117,7 @@ class RigRefinement:
                     "centre_moved_cm": 100.0 * m.centre_m,
                     "rotated_deg": m.rotation_deg,
                     "focal_ratio": m.focal_ratio,
-                    "median_error_px": {"before": m.before_px, "after": m.after_px},
+                    "median_error_px": {"before": _num(m.before_px), "after": _num(m.after_px)},
                     "observations": m.observations,
                 }
                 for m in self.moves
@@ -452,6 +458,10 @@ def stage_refine(
     return list(res.cameras), StageTime("refine", seconds, len(tracked)), changed
 
 
+def _px(x) -> str:
+    return "-" if x is None else f"{x:.1f}"
+
+
 def refine_summary(out: Path) -> str | None:
     """The report's line on the refined calibration of the run in ``out`` (None: the run
     did not refine)."""
@@ -461,12 +471,12 @@ def refine_summary(out: Path) -> str | None:
     try:
         doc = load_json(path)
         cams = ", ".join(
-            "{} {:.1f} cm {:.2f} deg {:.1f}->{:.1f} px".format(
+            "{} {:.1f} cm {:.2f} deg {}->{} px".format(
                 c["name"],
                 c["centre_moved_cm"],
                 c["rotated_deg"],
-                c["median_error_px"]["before"],
-                c["median_error_px"]["after"],
+                _px(c["median_error_px"]["before"]),
+                _px(c["median_error_px"]["after"]),
             )
             for c in doc["cameras"]
         )
