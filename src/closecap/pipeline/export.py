@@ -32,6 +32,7 @@ from closecap.pipeline.masks import RunMasks
 from closecap.pipeline.outdir import remove_stale
 from closecap.pipeline.people import choice_of, choose_people
 from closecap.pipeline.pictures import write_overlays, write_png, write_renders
+from closecap.pipeline.refine import refine_summary
 from closecap.pipeline.sequence import PersonSequence, gather_sequence
 from closecap.pipeline.timing import StageTime
 from closecap.viz.colors import person_color
@@ -370,6 +371,9 @@ def write_run_report(
         summary["people chosen"] = "; ".join(run.chosen)
     if cfg.sync_note:
         summary["sync offsets"] = cfg.sync_note
+    refined = refine_summary(out) if cfg.refine.refine else None
+    if refined is not None:
+        summary["calibration"] = refined
     quality, mask_images = report_quality(cfg, cams, out, people, frames, run_masks, measure)
     result.report = write_report(
         out,

@@ -57,6 +57,7 @@ from closecap.pipeline.job import check_job, job_meta
 from closecap.pipeline.manifest import Manifest
 from closecap.pipeline.masks import RunMasks, fit_masks
 from closecap.pipeline.outdir import OutputLock, remove_stale
+from closecap.pipeline.refine import refined_cameras, stage_refine
 from closecap.pipeline.sync import (
     RunSync,
     SyncedDetections,
@@ -373,6 +374,30 @@ def stage_fit(
 
 
 # ---- the job --------------------------------------------------------------------------------
+def _refined_rig(cfg, cams, out, source, frames, manifest, result, run_masks, say=None) -> list:
+    """The cameras the track, fit and export stages use: with ``cfg.refine.refine`` the
+    given ones refined on the people of the run's detections ``source`` (or, when the run
+    does not track, the rig an earlier run refined), else ``cams``. say: where the lines on
+    what moved go (default: the log)."""
+    if not cfg.refine.refine:
+        return cams
+    if "track" in cfg.stage_range():
+        tracked = all(manifest.is_done("track", f) for f in frames)
+        cams, t, changed = stage_refine(cfg, cams, out, source, frames, not tracked, say)
+        result.timings.append(t)
+        if changed:  # tracks and fits of an earlier run made with another rig
+            log.info("the refined calibration changed: tracks and fits are recomputed")
+            for s in ("track", "fit"):
+                manifest.reset(s)
+            (out / FIT_STATE).unlink(missing_ok=True)
+            (out / FIT_END).unlink(missing_ok=True)
+    else:  # --from fit / export: the rig the tracks were made with
+        cams = refined_cameras(out, cams)
+    result.cameras = tuple(cams)
+    run_masks.cams = cams
+    return cams
+
+
 def _old_timings(out: Path) -> dict[str, dict]:
     try:
         rows = json.loads((out / "timings.json").read_text())
@@ -550,7 +575,8 @@ def run_pipeline(
         for folder in [out, *(p for p in out.iterdir() if p.is_dir() and not p.is_symlink())]:
             clean_temporaries(folder, root=out)
         if cfg.redo:
-            # --from STAGE: redo that stage and everything after it.
+            # --from STAGE: redo that stage and everything after it (--from track: the
+            # calibration's refinement too).
             for s in stages:
                 manifest.reset(s)
             if "fit" in stages:
@@ -570,11 +596,20 @@ def run_pipeline(
             bar = OverallProgress(work)
         model = None
         if engine is not None:
+            said: list[str] = []  # logged after the engine (its input checks fail in one line)
+            if cfg.keypoints is not None or "track" not in stages:  # detections at hand
+                cams = _refined_rig(
+                    cfg, cams, out, source, frames, manifest, result, run_masks, said.append
+                )
+            elif cfg.refine.refine:
+                said.append("a distributed run from videos uses the calibration as given")
             if "fit" in stages or "export" in stages:
                 model = _load_model(cfg)
             total = len(source)
             job = StagesJob(cfg, cams, out, stages, frames, total, starts, manifest, model)
             result.timings += engine(job)
+            for line in said:
+                log.info("%s", line)
         detect_here = "detect" in stages and cfg.keypoints is None and engine is None
         if detect_here and sync is not None:
             assert isinstance(source, SyncedDetections)
@@ -585,6 +620,8 @@ def run_pipeline(
         elif detect_here:
             log.info("detect: frames %d..%d of %d views", frames.start, frames.stop - 1, len(cams))
             result.timings.append(stage_detect(cfg, cams, out, bar))
+        if engine is None:
+            cams = _refined_rig(cfg, cams, out, source, frames, manifest, result, run_masks)
         if "track" in stages and engine is None:
             result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, bar))
         if ("fit" in stages or "export" in stages) and model is None:
