@@ -305,10 +305,9 @@ def test_driver_killed_in_the_export_rerun_redoes_only_unfinished_export_chunks(
 def test_two_workers_on_the_demo_videos(tmp_path):
     if not (DEMO / "videos").is_dir():
         pytest.skip("demo videos not available")
-    # from videos a distributed run uses the calibration as given (its detections come from
-    # the workers): the single-process reference too
+    # the calibration is refined on the people in both runs (the distributed one after its
+    # workers detected the take): the same rig, tracks and fits
     args = [
-        "--no-refine-calib",
         "--videos",
         str(DEMO / "videos"),
         "--calib",

@@ -597,16 +597,23 @@ def run_pipeline(
         model = None
         if engine is not None:
             said: list[str] = []  # logged after the engine (its input checks fail in one line)
-            if cfg.keypoints is not None or "track" not in stages:  # detections at hand
-                cams = _refined_rig(
-                    cfg, cams, out, source, frames, manifest, result, run_masks, said.append
-                )
-            elif cfg.refine.refine:
-                said.append("a distributed run from videos uses the calibration as given")
+            total = len(source)
+            rest = stages
+            if cfg.keypoints is None and "track" in stages and cfg.refine.refine:
+                # the workers detect first: the refinement needs the detections of the take,
+                # as in a single process (the same rig, so the same tracks and fits)
+                if "detect" in stages:
+                    job = StagesJob(
+                        cfg, cams, out, ("detect",), frames, total, starts, manifest, None
+                    )
+                    result.timings += engine(job)
+                rest = tuple(s for s in stages if s != "detect")
+            cams = _refined_rig(
+                cfg, cams, out, source, frames, manifest, result, run_masks, said.append
+            )
             if "fit" in stages or "export" in stages:
                 model = _load_model(cfg)
-            total = len(source)
-            job = StagesJob(cfg, cams, out, stages, frames, total, starts, manifest, model)
+            job = StagesJob(cfg, cams, out, rest, frames, total, starts, manifest, model)
             result.timings += engine(job)
             for line in said:
                 log.info("%s", line)
