@@ -11,10 +11,11 @@ from test_fit_support import stick_body_model as _stick
 from closecap.fit import FitConfig, fit_sequence
 from closecap.fit.energy import GaussianPosePrior
 from closecap.fit.problem import Unit, sparse_scales
+from closecap.keypoints import COCO23_FLIP
 from closecap.track import TrackConfig, track_sequence
 from closecap.track._synth import close_contact_scene
 from closecap.track.holdover import back_project
-from closecap.types import FrameDetections
+from closecap.types import FrameDetections, FrameTracks, Person2D, TrackedPerson
 
 PRIOR = GaussianPosePrior(69, 0.5)
 
@@ -121,3 +122,66 @@ def test_bench_takes_3_views_and_a_views_setting(capsys):
     assert config_from_args(args).views == (2, 3)
     assert cli.main(["bench", "--views", "13"]) == 2
     assert "--views" in capsys.readouterr().err
+
+
+def _mirror_first_view(scene, person: int, view: int, frame: int) -> list[FrameDetections]:
+    """The scene's frames with ``person``'s detection in ``view`` left/right swapped at
+    ``frame`` (a detector's swap on the frame the person first appears)."""
+    out = []
+    perm = list(COCO23_FLIP)
+    for f, (fr, truth) in enumerate(zip(scene.frames, scene.truth, strict=True)):
+        views = list(fr.views)
+        if f == frame:
+            views[view] = tuple(
+                Person2D(d.keypoints[perm], d.box, d.score) if t == person else d
+                for d, t in zip(fr.views[view], truth[view], strict=True)
+            )
+        out.append(FrameDetections(fr.frame, tuple(views)))
+    return out
+
+
+def test_a_mirrored_first_frame_does_not_mirror_the_track_for_good():
+    # two views: a new person's first view swapped makes the other view swap to agree
+    # (both orientations fit the epipolar geometry alike); the detector's own labels of
+    # the next frames (neither swapped) must win over the mirrored track
+    scene = close_contact_scene(num_views=2, num_frames=12, false_positive_rate=0.0, seed=5)
+    frames = _mirror_first_view(scene, 1, 0, 0)
+    tracks = list(track_sequence(frames, scene.cams, TrackConfig()))
+    perm = list(COCO23_FLIP)
+    for ft in tracks[1:]:
+        truth = scene.points3d[ft.frame]
+        for p in ft.people:
+            X = p.keypoints3d
+            ok = X[:, 3] > 0
+            errs = [np.linalg.norm(X[ok, :3] - t[ok], axis=1).mean() for t in truth]
+            right = min(errs)
+            flip = truth[int(np.argmin(errs))][perm]
+            mirror = np.linalg.norm(X[ok, :3] - flip[ok], axis=1).mean()
+            assert right < 0.12 and right < 0.5 * mirror, (ft.frame, p.id, right, mirror)
+
+
+def test_a_person_relabelled_by_the_tracker_is_fitted_afresh(model):
+    # the tracker swaps a person's left and right between two frames (it corrected a
+    # mirrored track): the previous fit is a mirror image, no warm start
+    from closecap.fit.motion import relabelled
+
+    rng = np.random.default_rng(3)
+    X = rng.normal(0, 0.3, (23, 3)) + [0, 0, 1.0]
+    skel = np.concatenate([X, np.ones((23, 1))], 1)
+    moved = skel + [0.02, 0.0, 0.0, 0.0]
+    assert not relabelled(skel, moved)
+    assert relabelled(skel, moved[list(COCO23_FLIP)])
+    cams = ring_cameras(2)
+    seq = smooth_motion(rng, 6, [0.3, -0.2, 0.1, 0.0], [0, 0, 0.3], [0.2, 0.1, 0.0])
+
+    frames, _ = make_tracks(model, cams, {0: seq}, rng, noise_px=1.0)
+    perm = list(COCO23_FLIP)
+    for f in range(3):  # the first three frames mirrored in 2D and in 3D
+        p = frames[f].people[0]
+        flipped = TrackedPerson(
+            p.id, p.detection_index, p.keypoints2d[:, perm], p.keypoints3d[perm]
+        )
+        frames[f] = FrameTracks(frames[f].frame, (flipped,))
+    out = list(fit_sequence(frames, cams, model, FitConfig(shape_window=2), prior=PRIOR))
+    inits = [fb.people[0].extra["init"] for fb in out]
+    assert inits[3] == "scratch" and inits[4:] == ["warm"] * 2

@@ -15,6 +15,10 @@ displacement from the previous frame. A planted foot (a few millimetres a frame)
 firmly; a foot that lifts and swings (centimetres a frame) saturates the kernel and
 moves freely.
 
+:func:`relabelled`: the tracker swapped a person's left and right labels between two of
+its skeletons (it corrects a mirrored track that way): the latest fit is then a mirror
+image of the person, neither a warm start nor a reference for the terms above.
+
 :class:`Floor`: the floor (world up unit vector and the height of the ankles standing on
 it) estimated from the tracker's skeletons.
 """
@@ -27,6 +31,7 @@ import numpy as np
 
 from closecap.fit.robust import gm_energy, gm_sqrt_residual
 from closecap.fit.terms import push_through
+from closecap.keypoints import COCO23_FLIP
 
 _SHOULDERS, _ANKLES = (5, 6), (15, 16)
 # per foot: ankle, big toe, small toe, heel (COCO23 indices), left then right
@@ -146,3 +151,27 @@ def planted_points(prev: np.ndarray, floor: Floor, contact_height: float) -> np.
         if float(prev[foot[0]] @ floor.up) - floor.ankle_level <= contact_height:
             out[list(foot)] = True
     return out
+
+
+def relabelled(
+    prev: np.ndarray, cur: np.ndarray, min_conf: float = 0.05, ratio: float = 0.5
+) -> bool:
+    """True when skeleton ``cur`` (K, 4) (metres, confidence) matches the earlier skeleton
+    ``prev`` (K, 4) of the same person far better with its left and right keypoints
+    exchanged (``COCO23_FLIP``): the median distance over the keypoints both have is
+    below ``ratio`` times the unswapped one, and the unswapped one over 0.1 m (a person
+    moves less than that a frame; the left/right pairs stand 0.1-0.4 m apart)."""
+    K = min(len(prev), len(cur))
+    if K < len(COCO23_FLIP):
+        return False
+    perm = np.asarray(COCO23_FLIP)
+    a, b = np.asarray(prev[:K], float), np.asarray(cur[:K], float)
+    ok_a = (a[:, 3] > min_conf) & np.isfinite(a).all(1)
+    ok_b = (b[:, 3] > min_conf) & np.isfinite(b).all(1)
+    same = ok_a & ok_b
+    swap = ok_a[perm] & ok_b
+    if same.sum() < 4 or swap.sum() < 4:
+        return False
+    d_same = float(np.median(np.linalg.norm(b[same, :3] - a[same, :3], axis=1)))
+    d_swap = float(np.median(np.linalg.norm(b[swap, :3] - a[perm][swap, :3], axis=1)))
+    return d_same > 0.1 and d_swap < ratio * d_same

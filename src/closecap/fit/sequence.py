@@ -10,7 +10,8 @@ Mode "default":
    sequence. Memory stays bounded by the window.
 2. A person seen in the last few frames is warm-started from its previous fit
    and pulled towards it (temporal smoothness); a new one is placed on its 3D
-   skeleton and fitted from scratch first.
+   skeleton and fitted from scratch first, and so is one whose left and right the
+   tracker swapped since its previous fit (a mirrored track corrected).
 3. All people of a frame are then refined together in one stage with the
    interpenetration penalty and per-view robust weights.
 4. No jumps, feet that stay (:mod:`closecap.fit.motion`): a keypoint may not move faster
@@ -44,7 +45,13 @@ from closecap.fit.frame import (
     fit_jointly,
     prepare_person,
 )
-from closecap.fit.motion import Floor, FootContactTerm, SpeedLimitTerm, planted_points
+from closecap.fit.motion import (
+    Floor,
+    FootContactTerm,
+    SpeedLimitTerm,
+    planted_points,
+    relabelled,
+)
 from closecap.fit.shape import estimate_shape
 from closecap.fit.silhouette import person_targets, refine_shape
 from closecap.types import BodyParams, FrameBodies, FrameTracks
@@ -258,6 +265,14 @@ class SequenceFitter:
             and 0 < p.frame - st.frame <= MAX_WARM_GAP
         )
 
+    def _relabelled(self, p: PersonObs) -> bool:
+        """True when the tracker swapped person ``p``'s left and right since its latest
+        fit (:func:`closecap.fit.motion.relabelled`): that fit is a mirror image."""
+        st = self.states.get(p.id)
+        if st is None or st.skeleton is None:
+            return False
+        return relabelled(st.skeleton, p.keypoints3d, self.config.min_conf)
+
     def _fit_frame(self, frame: int, obs: list[PersonObs]) -> FrameBodies:
         cfg = self.config
         if not obs:
@@ -274,6 +289,7 @@ class SequenceFitter:
                 and st.pose_body is not None
                 and frame - st.frame <= MAX_WARM_GAP
                 and frame > st.frame
+                and not self._relabelled(p)
             )
             init, iters = "warm", 0
             if not warm:
@@ -363,7 +379,12 @@ class SequenceFitter:
             st = self.states.get(p.id)
             K = len(p.keypoints3d)
             gap = frame - st.frame if st is not None and st.keypoints is not None else 0
-            if st is None or st.keypoints is None or not 0 < gap <= MAX_WARM_GAP:
+            if (
+                st is None
+                or st.keypoints is None
+                or not 0 < gap <= MAX_WARM_GAP
+                or self._relabelled(p)  # the latest fit is a mirror image
+            ):
                 prev.append(np.zeros((K, 3)))
                 limit.append(np.full(K, np.inf))
                 planted.append(np.zeros(K, bool))

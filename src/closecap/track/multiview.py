@@ -13,7 +13,8 @@ One :meth:`GeometricTracker.step` per frame:
 4. triangulate all clusters in one robust call, then re-assign every view's
    detections to the triangulated skeletons (per-view Hungarian on reprojection
    costs: the 3D consistency check that undoes wrong merges) and triangulate
-   the final clusters;
+   the final clusters; a cluster with most of its views left/right swapped is
+   swapped back as a whole (the detector's labels outvote a mirrored reference);
 5. drop people seen by too few views or outside the capture volume, and give
    identities through :class:`~closecap.track.tracks3d.TrackSet`.
 """
@@ -24,6 +25,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from closecap.cameras import Rig
+from closecap.keypoints import COCO23_FLIP
 from closecap.track.appearance import box_histogram
 from closecap.track.config import TrackConfig
 from closecap.track.geometric import (
@@ -188,6 +190,20 @@ class GeometricTracker:
         if not (final == [sorted(c) for c in multi] and (new_orient == orient).all()):
             det_o = oriented(det, new_orient)  # else nothing moved: the skeletons stand
             X = self.triangulate(det_o, final)
+        if flips and len(members):
+            # Swapping every view of a person alike agrees as well as swapping none: a
+            # cluster whose views are mostly swapped carries its reference's (a track's,
+            # or a new person's first view's) mirrored labels; the detector's own labels,
+            # right in most views, win (a person's first frame with one of two views
+            # swapped is otherwise mirrored for good).
+            sizes = np.bincount(owner, minlength=len(final))
+            swapped = np.bincount(owner, weights=new_orient[members], minlength=len(final))
+            wrong = 2 * swapped > sizes
+            if wrong.any():
+                new_orient[members] ^= wrong[owner]
+                det_o = oriented(det, new_orient)
+                perm = np.asarray(COCO23_FLIP[: X.shape[1]])
+                X = np.where(wrong[:, None, None], X[:, perm], X)
         if flips and cfg.fix_limb_pairs:  # single left/right pairs (e.g. wrists) in one view
             det_s = swap_pairs(det_o, owner, members, X, self.rig)
             if det_s is not det_o:
