@@ -235,12 +235,24 @@ class SparseConfig:
         held by the temporal prior (False: dropped, as with ``min_views`` 2).
     single_view_temporal_scale: multiplies the temporal weights of a single-view
         person-frame (the one view does not see the depth).
+    skeleton_weight: per squared metre, the tracker's triangulated skeleton as a target in
+        the 2D stages of the person-frames seen by at most ``skeleton_max_views`` views,
+        each joint weighted by the geometry of its rays (:mod:`closecap.fit.conditioned`);
+        0 = off.
+    skeleton_max_views: the most views a person-frame with that target is seen by.
+    skeleton_sigma_m: its Geman-McClure sigma, metres.
+    skeleton_rel: a direction with at least this fraction of a joint's largest ray
+        information has the full weight; less, in proportion.
     """
 
     max_views: int = 3
     pose_prior_scale: float = 2.8
     single_view: bool = True
     single_view_temporal_scale: float = 4.0
+    skeleton_weight: float = 3.0e4
+    skeleton_max_views: int = 2
+    skeleton_sigma_m: float = 1.0
+    skeleton_rel: float = 0.3
 
 
 GROUPS = {
@@ -287,6 +299,10 @@ FLAT_KEYS: dict[str, tuple[str, str]] = {
     "sparse_pose_prior_scale": ("sparse", "pose_prior_scale"),
     "single_view": ("sparse", "single_view"),
     "single_view_temporal_scale": ("sparse", "single_view_temporal_scale"),
+    "sparse_skeleton_weight": ("sparse", "skeleton_weight"),
+    "sparse_skeleton_max_views": ("sparse", "skeleton_max_views"),
+    "sparse_skeleton_sigma_m": ("sparse", "skeleton_sigma_m"),
+    "sparse_skeleton_rel": ("sparse", "skeleton_rel"),
 }
 
 
@@ -411,7 +427,7 @@ class FitConfig:
                     height_sd_m=0.0,
                     shape_limit_sd=0.0,
                 ),
-                sparse=SparseConfig(max_views=0, single_view=False),
+                sparse=SparseConfig(max_views=0, single_view=False, skeleton_weight=0.0),
             )
         elif mode == "default":
             base = cls()

@@ -23,6 +23,7 @@ from closecap.body import BodyModel
 from closecap.body.height import height_model
 from closecap.body.prior import JointLimitPrior
 from closecap.cameras import Rig
+from closecap.fit.conditioned import ConditionedSkeletonTerm, ray_metric
 from closecap.fit.config import FitConfig, Stage
 from closecap.fit.energy import (
     DataTerm,
@@ -96,6 +97,26 @@ def sparse_scales(units: list[Unit], config: FitConfig) -> tuple[np.ndarray, np.
     return prior, temporal
 
 
+def conditioned_skeleton(
+    rig: Rig, units: list[Unit], skeletons: np.ndarray, config: FitConfig
+) -> ConditionedSkeletonTerm | None:
+    """The ray-weighted skeleton term (:mod:`closecap.fit.conditioned`) of the units seen
+    by 1 to ``sparse.skeleton_max_views`` views; None when it is off or no unit has rows.
+    skeletons: (B, K, 4) the units' skeletons (confidence 0 = missing)."""
+    sp = config.sparse
+    if sp.skeleton_weight <= 0 or not len(units):
+        return None
+    views = np.array([u.num_views for u in units], dtype=int)
+    few = (views > 0) & (views <= sp.skeleton_max_views)
+    sk = np.where(few[:, None, None], skeletons, 0.0)
+    if not np.any(sk[..., 3] > 0):
+        return None
+    conf = np.stack([u.conf * u.view_weight[:, None] for u in units])  # (B, V, K)
+    centers = np.array([c.center for c in rig])
+    L = ray_metric(sk[..., :3], centers, conf[:, :, : sk.shape[1]], sp.skeleton_rel)
+    return ConditionedSkeletonTerm(sk, L, sp.skeleton_sigma_m, sp.skeleton_weight)
+
+
 class FitProblem(Layout):
     """The terms of several units, the layout of their unknowns (:class:`Layout`) and
     the normal equations (see module docstring).
@@ -143,6 +164,7 @@ class FitProblem(Layout):
         if np.any(sk[..., 3] > 0):
             terms.append(SkeletonTerm(sk, config.robust.skeleton_sigma_m))
         prior_scale, temporal_scale = sparse_scales(units, config)
+        terms.append(conditioned_skeleton(rig, units, sk, config))
         if isinstance(prior, GaussianPosePrior) and (prior_scale != 1).any():
             prior = GaussianPosePrior(prior.dim, prior.sigma, scales=prior_scale)
         terms += [prior, TemporalTerm.from_units(units, self.D, config.temporal, temporal_scale)]
