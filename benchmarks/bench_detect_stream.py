@@ -59,15 +59,38 @@ VARIANTS = {
     "crops 256, full every 30": StreamConfig(every=30, crops=True, crop_size=256),
     "crops 192, full every 30": StreamConfig(every=30, crops=True, crop_size=192),
     "crops 224, full every 30": StreamConfig(every=30, crops=True, crop_size=224),
+    "windows, full every 5": StreamConfig(every=5, windows=True),
+    "windows, full every 10": StreamConfig(every=10, windows=True),
+    "windows, full every 20": StreamConfig(every=20, windows=True),
+    "windows h256, full every 10": StreamConfig(every=10, windows=True, window_height=256),
+    "windows h224, full every 10": StreamConfig(every=10, windows=True, window_height=224),
+    "windows h192, full every 10": StreamConfig(every=10, windows=True, window_height=192),
+    "windows h224, full every 20": StreamConfig(every=20, windows=True, window_height=224),
 }
 
 
-def _run(variants: dict, paths: list[Path], frames: int) -> tuple[dict, dict]:
-    """Per variant: FrameDetections per frame, and CPU seconds / images / counts."""
-    base = create_detector("onnx")
+def _run(
+    variants: dict, paths: list[Path], frames: int, precision: str = "fp32"
+) -> tuple[dict, dict]:
+    """Per variant: FrameDetections per frame, and CPU seconds / images / counts. The CPU
+    time of making and loading a graph (once per input size, on first use) is left out
+    of the variant's time and summed in ``load_s``."""
+    base = create_detector("onnx", precision=precision)
+    loading = [0.0]
+    model_at = base.model_at
+
+    def timed_model_at(size):
+        t = time.process_time()
+        try:
+            return model_at(size)
+        finally:
+            loading[0] += time.process_time() - t
+
+    base.model_at = timed_model_at  # type: ignore[method-assign]
     dets = {k: StreamDetector(base, c) for k, c in variants.items()}
     out: dict[str, list[FrameDetections]] = {k: [] for k in variants}
     cpu = dict.fromkeys(variants, 0.0)
+    load_s = dict.fromkeys(variants, 0.0)
     names = list(variants)
     with open_views(paths) as reader:
         n = min(frames, reader.num_frames)
@@ -80,15 +103,30 @@ def _run(variants: dict, paths: list[Path], frames: int) -> tuple[dict, dict]:
             images = reader[i]
             order = names[i % len(names) :] + names[: i % len(names)]
             for k in order:
-                t0 = time.process_time()
+                t0, l0 = time.process_time(), loading[0]
                 found = dets[k].detect_stream(i, range(len(images)), images)
-                cpu[k] += time.process_time() - t0
+                cpu[k] += time.process_time() - t0 - (loading[0] - l0)
+                load_s[k] += loading[0] - l0
                 out[k].append(FrameDetections(i, tuple(tuple(f) for f in found)))
     stats = {
-        k: {"cpu_ms": 1000 * cpu[k] / max(1, n * len(paths)), "counts": dets[k].counts.as_dict()}
+        k: {
+            "cpu_ms": 1000 * cpu[k] / max(1, n * len(paths)),
+            "load_s": load_s[k],
+            "counts": dets[k].counts.as_dict(),
+            "pixels": _pixel_share(dets[k], first),
+        }
         for k in variants
     }
     return out, stats
+
+
+def _pixel_share(det: StreamDetector, images) -> float:
+    """Model input pixels run per image, as a share of the full pass's."""
+    c = det.counts
+    full_px = int(np.prod(det.base.model_for((images[0].shape[1], images[0].shape[0])).size))
+    w, h = det.config.crop_input
+    px = c.full * full_px + c.crops * w * h + c.window_pixels
+    return px / max(1, c.images * full_px)
 
 
 def _triangulate(cams, xy: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -186,6 +224,7 @@ def main() -> None:
     ap.add_argument("--synth", type=Path, default=None, help="a closecap synth --images folder")
     ap.add_argument("--variants", nargs="+", default=None, help="names of VARIANTS to run")
     ap.add_argument("--no-demo", action="store_true", help="the synthetic scene only")
+    ap.add_argument("--precision", default="fp32", choices=("fp32", "int8"))
     ap.add_argument("--write", action="store_true")
     args = ap.parse_args()
     variants = {k: VARIANTS[k] for k in (args.variants or VARIANTS)}
@@ -196,14 +235,14 @@ def main() -> None:
     cams = read_calibration(args.calib, [p.stem for p in paths])
     rows = {}
     if not args.no_demo:
-        real, real_stats = _run(variants, paths, args.frames)
+        real, real_stats = _run(variants, paths, args.frames, args.precision)
         rows = {k: {**real_stats[k], **loo_consistency(real[k], cams)} for k in variants}
     synth_rows = {}
     if args.synth is not None:
         scams = read_calibration(args.synth / "calib")
         spaths = [args.synth / "images" / c.name for c in scams]
         gt = dict(np.load(args.synth / "gt.npz"))
-        sdet, sstats = _run(variants, spaths, args.frames)
+        sdet, sstats = _run(variants, spaths, args.frames, args.precision)
         synth_rows = {k: {**sstats[k], **synth_accuracy(sdet[k], gt, scams)} for k in variants}
 
     ref = next(iter(variants))
@@ -214,9 +253,12 @@ def main() -> None:
         f"load average {load0:.1f} at start, {time.time() - t_start:.0f} s. Demo: {args.videos} "
         f"({args.frames} frames x {len(paths)} views); variants interleaved frame by frame.",
         "",
-        "| variant | CPU ms / image | x before | full passes | crops | lost | "
-        "LOO px (median) | LOO px per view | wrist swaps per view |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "CPU time excludes making and loading each input size's graph on its first use "
+        f"({sum(r['load_s'] for r in rows.values()):.1f} s CPU in all).",
+        "",
+        "| variant | CPU ms / image | x before | input px x full | full passes | crops | "
+        "windows | lost | LOO px (median) | LOO px per view | wrist swaps per view |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for k, r in rows.items():
         c = r["counts"]
@@ -226,23 +268,24 @@ def main() -> None:
         )
         lines.append(
             f"| {k} | {r['cpu_ms']:.1f} | {r['cpu_ms'] / rows[ref]['cpu_ms']:.2f} | "
-            f"{c['full']} | {c['crops']} | {c['lost']} | {r['median']:.2f} | {pv} | {ws} |"
+            f"{r['pixels']:.2f} | {c['full']} | {c['crops']} | {c['windows']} | {c['lost']} | "
+            f"{r['median']:.2f} | {pv} | {ws} |"
         )
     if synth_rows:
         lines += [
             "",
             f"Synthetic image scene {args.synth} (true 2D keypoints):",
             "",
-            "| variant | CPU ms / image | x before | found | median px | p90 px | full | crops "
-            "| lost |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| variant | CPU ms / image | x before | input px x full | found | median px | "
+            "p90 px | full | crops | windows | lost |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for k, r in synth_rows.items():
             c = r["counts"]
             lines.append(
                 f"| {k} | {r['cpu_ms']:.1f} | {r['cpu_ms'] / synth_rows[ref]['cpu_ms']:.2f} | "
-                f"{100 * r['found']:.1f} % | {r['median']:.2f} | {r['p90']:.2f} | {c['full']} | "
-                f"{c['crops']} | {c['lost']} |"
+                f"{r['pixels']:.2f} | {100 * r['found']:.1f} % | {r['median']:.2f} | "
+                f"{r['p90']:.2f} | {c['full']} | {c['crops']} | {c['windows']} | {c['lost']} |"
             )
     text = "\n".join(lines)
     print(text)

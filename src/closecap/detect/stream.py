@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from closecap.detect.crops import crop_for_box, crop_image, pick_person, same_person
+from closecap.detect.geometry import Letterbox, box_iou, letterbox_geometry
+from closecap.detect.regions import Window, at_inner_edge, cut_window, grow_box, plan_windows
 from closecap.detect.yolo_onnx import YoloOnnxDetector
 from closecap.types import Person2D
 
@@ -50,12 +52,27 @@ class StreamConfig:
     crop_size: int = 256
     margin: float = 0.15
     flip: bool = False
+    windows: bool = False
+    window_margin: float = 0.1
+    window_step: int = 64
+    window_height: int = 0
+    keep_score: float = 0.6
 
     def __post_init__(self):
         if self.every < 1:
             raise ValueError(f"every must be >= 1, got {self.every}")
-        if self.every > 1 and not self.crops:
-            raise ValueError("a full pass every N > 1 frames needs the crop pass in between")
+        if self.crops and self.windows:
+            raise ValueError("person crops and windows are two modes: choose one")
+        if self.every > 1 and not (self.crops or self.windows):
+            raise ValueError(
+                "a full pass every N > 1 frames needs the crop pass or windows in between"
+            )
+        if not 0.0 <= self.window_margin <= 1.0:
+            raise ValueError(f"window_margin must be in [0, 1], got {self.window_margin}")
+        if self.window_step < 32 or self.window_step % 32:
+            raise ValueError(f"window_step must be a multiple of 32, got {self.window_step}")
+        if not 0.0 <= self.keep_score <= 1.0:
+            raise ValueError(f"keep_score must be in [0, 1], got {self.keep_score}")
         if self.crop_size < 64 or self.crop_size % 32:
             raise ValueError(f"crop_size must be a multiple of 32, >= 64; got {self.crop_size}")
         if not 0.0 <= self.margin <= 1.0:
@@ -70,7 +87,13 @@ class StreamConfig:
     @property
     def plain(self) -> bool:
         """True when this is the full-image detector on every frame, nothing else."""
-        return self.every == 1 and not self.crops and not self.flip
+        return self.every == 1 and not self.crops and not self.flip and not self.windows
+
+    @property
+    def mode(self) -> str:
+        """ "full" (the full image on every frame), "crops" (person crops between full
+        passes) or "windows" (windows of the full pass between full passes)."""
+        return "crops" if self.crops else "windows" if self.windows else "full"
 
 
 # The defaults: the full image on every frame. Crops with a full pass every 10 frames cost
@@ -85,6 +108,7 @@ class _ViewState:
     last_full: int  # the last frame with a full pass
     boxes: list[np.ndarray]  # (4,) per person at ``frame``
     moves: list[np.ndarray]  # (4,) per person: its box change from the frame before
+    scores: list[float] = field(default_factory=list)  # per person at ``frame``
 
 
 @dataclass
@@ -97,10 +121,13 @@ class StreamCounts:
     crops: int = 0
     lost: int = 0
     flipped: int = 0
-    by_key: dict = field(default_factory=dict)
+    windows: int = 0
+    window_pixels: int = 0
+    why: dict = field(default_factory=dict)  # windows: full passes by reason
 
     def as_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("images", "full", "crops", "lost", "flipped")}
+        keys = ("images", "full", "crops", "lost", "flipped", "windows", "window_pixels")
+        return {**{k: getattr(self, k) for k in keys}, "why": dict(self.why)}
 
 
 class StreamDetector:
@@ -144,6 +171,8 @@ class StreamDetector:
         module docstring). Frames of a view must come in increasing order; a gap
         (a frame not given) restarts its stream with a full pass."""
         cfg = self.config
+        if cfg.windows:
+            return self._windows_stream(frame, keys, images)
         full, seeds = [], []
         for key in keys:
             st = self._state.get(key)
@@ -165,6 +194,95 @@ class StreamDetector:
                         moves[j] = np.clip(b - prev, -0.2 * size, 0.2 * size)
             self._state[key] = _ViewState(frame, last_full, boxes, moves)
         return people
+
+    # ---- windows of the full pass -------------------------------------------------------
+    def _windows_stream(
+        self, frame: int, keys: Sequence[Hashable], images: Sequence[np.ndarray]
+    ) -> list[list[Person2D]]:
+        """``detect_stream`` with windows between the full passes (module docstring)."""
+        cfg = self.config
+        n = len(images)
+        self.counts.images += n
+        olds = [self._state.get(key) for key in keys]
+        full = [
+            st is None or st.frame != frame - 1 or frame - st.last_full >= cfg.every for st in olds
+        ]
+        people: list[list[Person2D] | None] = [None] * n
+        plans: dict[int, tuple[Letterbox, list[Window], list[np.ndarray]]] = {}
+        for k in range(n):
+            st = olds[k]
+            if full[k] or st is None:
+                continue
+            if not st.boxes:  # nobody to follow: new people wait for the next full pass
+                people[k] = []
+                continue
+            src = (images[k].shape[1], images[k].shape[0])
+            model = self.base.model_for(src)
+            lb = letterbox_geometry(src, model.size)
+            pred = [b + m for b, m in zip(st.boxes, st.moves, strict=True)]
+            grown = [grow_box(b, cfg.window_margin, m) for b, m in zip(pred, st.moves, strict=True)]
+            wins = plan_windows(
+                grown,
+                src,
+                lb.scale,
+                model.size,
+                cfg.window_step,
+                heights=[b[3] - b[1] for b in pred],
+                max_height=cfg.window_height,
+            )
+            pixels = sum(w.size[0] * w.size[1] for w in wins)
+            if pixels >= FULL_SHARE * model.size[0] * model.size[1]:
+                full[k] = True  # the windows would cost about what the full pass does
+                self.counts.why["large"] = self.counts.why.get("large", 0) + 1
+                continue
+            plans[k] = (lb, wins, pred)
+        found = self._run_windows(images, plans)
+        lost = []
+        for k, (lb, wins, pred) in plans.items():
+            got, why = _window_people(found[k], wins, lb, pred, olds[k].scores, cfg.keep_score)  # type: ignore[union-attr]
+            if got is None:
+                lost.append(k)
+                self.counts.why[why] = self.counts.why.get(why, 0) + 1
+            else:
+                people[k] = got
+        self.counts.lost += len(lost)
+        redo = [k for k in range(n) if full[k]] + lost
+        for k, f in zip(redo, self._full([images[k] for k in redo], cfg.flip), strict=True):
+            people[k] = f
+        for k, key in enumerate(keys):
+            last_full = frame if k in redo else olds[k].last_full  # type: ignore[union-attr]
+            self._state[key] = _next_state(frame, last_full, people[k] or [], olds[k])
+        return [p or [] for p in people]
+
+    def _run_windows(
+        self,
+        images: Sequence[np.ndarray],
+        plans: dict[int, tuple[Letterbox, list[Window], list[np.ndarray]]],
+    ) -> dict[int, list[list[Person2D]]]:
+        """Per planned view, per window: the people found in it (image pixels); the
+        windows of one size (all views) run as one inference call."""
+        cfg = self.config
+        out = {k: [[] for _ in wins] for k, (_, wins, _) in plans.items()}
+        by_size: dict[tuple[int, int], list[tuple[int, int]]] = {}
+        for k, (_, wins, _) in plans.items():
+            for j, w in enumerate(wins):
+                by_size.setdefault(w.size, []).append((k, j))
+        for size, jobs in by_size.items():
+            model = self.base.model_at(size)
+            batch = np.empty((len(jobs), size[1], size[0], 3), np.uint8)
+            maps = []
+            for i, (k, j) in enumerate(jobs):
+                lb, wins, _ = plans[k]
+                cut_window(images[k], wins[j], batch[i])
+                maps.append(wins[j].crop(lb.src_size))
+            self.counts.windows += len(jobs)
+            self.counts.window_pixels += len(jobs) * size[0] * size[1]
+            self.counts.flipped += len(jobs) if cfg.flip else 0
+            for (k, j), f in zip(
+                jobs, self.base.infer(model, batch, maps, flip=cfg.flip), strict=True
+            ):
+                out[k][j] = f
+        return out
 
     # ---- one frame ----------------------------------------------------------------------
     def _frame(
@@ -252,3 +370,79 @@ def _unique(picked: Sequence[Person2D | None]) -> list[Person2D | None]:
                 else:
                     out[i] = None
     return out
+
+
+# Windows costing this share of the full pass's input pixels or more: the full pass runs.
+FULL_SHARE = 0.8
+
+
+def _match(
+    boxes: Sequence[np.ndarray], others: Sequence[np.ndarray], min_iou: float = 0.3
+) -> list[int | None]:
+    """Per box of ``boxes``, the index of its box in ``others`` (greedy by IoU >=
+    ``min_iou``, each used once), or None."""
+    out: list[int | None] = [None] * len(boxes)
+    if not len(boxes) or not len(others):
+        return out
+    ob = np.asarray(others, float).reshape(-1, 4)
+    iou = np.stack([box_iou(np.asarray(b, float), ob) for b in boxes])
+    used = set()
+    for flat in np.argsort(-iou, axis=None):
+        i, j = divmod(int(flat), len(ob))
+        if iou[i, j] < min_iou:
+            break
+        if out[i] is None and j not in used:
+            out[i] = j
+            used.add(j)
+    return out
+
+
+def _window_people(
+    found: list[list[Person2D]],
+    wins: list[Window],
+    lb: Letterbox,
+    pred: list[np.ndarray],
+    scores: list[float],
+    keep_score: float,
+) -> tuple[list[Person2D] | None, str]:
+    """The people of a view from its windows' detections ``found`` (per window), or None
+    when the view needs a full pass: a predicted person (``pred``, image pixels) found in
+    none of its window, found at an edge of its window inside the image (it may go on
+    outside), or with a score below ``keep_score`` times its last one (``scores``).
+    A person nobody predicted is kept unless cut by a window edge; one seen by two
+    windows is kept once."""
+    cands: list[tuple[Person2D, bool]] = []
+    for w, people in zip(wins, found, strict=True):
+        for p in people:
+            cands.append((p, at_inner_edge(p.bbox(), w, lb.src_size)))
+    kept: list[tuple[Person2D, bool]] = []
+    for p, edge in sorted(cands, key=lambda c: -c[0].score):
+        if not any(same_person(p, q) for q, _ in kept):
+            kept.append((p, edge))
+    match = _match(pred, [p.bbox() for p, _ in kept])
+    for i, j in enumerate(match):
+        if j is None:
+            return None, "missing"
+        if kept[j][1]:
+            return None, "edge"
+        if kept[j][0].score < keep_score * scores[i]:
+            return None, "score"
+    mine = {j for j in match if j is not None}
+    return [p for j, (p, edge) in enumerate(kept) if j in mine or not edge], ""
+
+
+def _next_state(
+    frame: int, last_full: int, people: list[Person2D], old: _ViewState | None
+) -> _ViewState:
+    """A view's state after ``frame``: its people's boxes and scores, and each one's
+    motion since the last frame (its box matched to the predicted one; clipped to a fifth
+    of its size; zero for a person new or after a gap)."""
+    boxes = [p.bbox() for p in people]
+    moves = [np.zeros(4) for _ in boxes]
+    if old is not None and old.frame == frame - 1 and old.boxes:
+        pred = [b + m for b, m in zip(old.boxes, old.moves, strict=True)]
+        for i, j in enumerate(_match(boxes, pred)):
+            if j is not None:
+                size = np.tile(boxes[i][2:] - boxes[i][:2], 2)
+                moves[i] = np.clip(boxes[i] - old.boxes[j], -0.2 * size, 0.2 * size)
+    return _ViewState(frame, last_full, boxes, moves, [float(p.score) for p in people])
