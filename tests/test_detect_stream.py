@@ -230,7 +230,7 @@ def test_cli_refuses_every_without_crops(tmp_path, capsys):
     assert "crop pass" in capsys.readouterr().err
 
 
-def test_detect_every_alone_turns_the_crops_on():
+def test_detect_every_alone_turns_the_windows_on():
     from closecap.commands.detect import stream_options
 
     class Args:
@@ -239,8 +239,10 @@ def test_detect_every_alone_turns_the_crops_on():
         crop_size = None
         detector_flip = None
 
+    assert stream_options(Args()) == StreamConfig(every=10, windows=True)
+    Args.detector_crops = True
     assert stream_options(Args()) == StreamConfig(every=10, crops=True)
-    Args.detect_every = None
+    Args.detect_every = Args.detector_crops = None
     assert stream_options(Args()).plain  # the default: the full image on every frame
 
 

@@ -242,3 +242,57 @@ def test_windows_config_is_checked():
         StreamConfig(windows=True, window_step=48)
     assert StreamConfig(every=10, windows=True).mode == "windows"
     assert not StreamConfig(windows=True).plain
+
+
+# ---- the command line ----------------------------------------------------------------------
+def _args(**given):
+    import argparse
+
+    from closecap.commands.detect import add_stream_options
+
+    p = argparse.ArgumentParser()
+    add_stream_options(p)
+    return p.parse_args([f"--{k.replace('_', '-')}={v}" for k, v in given.items()])
+
+
+def test_detect_mode_picks_what_runs_between_full_passes():
+    from closecap.commands.detect import stream_options
+
+    assert stream_options(_args(detect_mode="windows")) == StreamConfig(every=10, windows=True)
+    assert stream_options(_args(detect_mode="crops", detect_every=5)) == StreamConfig(
+        every=5, crops=True
+    )
+    got = stream_options(_args(detect_mode="windows", window_height=224))
+    assert got.windows and got.window_height == 224
+    assert stream_options(_args(detect_mode="full")).plain
+    # from a windows config (a TOML's), --detect-mode full goes back to the full pass
+    assert stream_options(_args(detect_mode="full"), StreamConfig(every=5, windows=True)).plain
+
+
+def test_detect_mode_refusals_are_one_line_errors(tmp_path, capsys):
+    from closecap.cli import main
+
+    (tmp_path / "v").mkdir()
+    base = ["detect", "--images", str(tmp_path / "v"), "--out", str(tmp_path / "o")]
+    assert main([*base, "--detect-mode", "full", "--detect-every", "5"]) == 2
+    assert "crop pass or windows" in capsys.readouterr().err
+    assert main([*base, "--detect-mode", "windows", "--detector-crops"]) == 2
+    err = capsys.readouterr().err
+    assert "disagree" in err and "Traceback" not in err
+
+
+def test_run_config_takes_the_windows_keys(tmp_path):
+    import argparse
+
+    from closecap.commands import run as run_cmd
+    from closecap.commands.run import build_config
+
+    toml = tmp_path / "job.toml"
+    toml.write_text("[detect]\nevery = 20\nwindows = true\nwindow_height = 256\n")
+    parser = argparse.ArgumentParser()
+    run_cmd.register(parser.add_subparsers())
+    argv = ["run", "--videos", "v", "--calib", "c.toml", "--out", "o", "--config", str(toml)]
+    cfg = build_config(parser.parse_args(argv))
+    assert cfg.detect.stream() == StreamConfig(every=20, windows=True, window_height=256)
+    cfg = build_config(parser.parse_args([*argv, "--detect-mode", "full"]))
+    assert cfg.detect.stream().plain

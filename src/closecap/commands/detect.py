@@ -26,7 +26,7 @@ from closecap.commands.options import frame_range
 from closecap.detect import DEFAULT_PRECISION, PRECISIONS, DetectConfig
 from closecap.detect.export import DEFAULT_INPUT_SIZES, export_onnx
 from closecap.detect.runner import detect_views
-from closecap.detect.stream import DEFAULT_STREAM, StreamConfig
+from closecap.detect.stream import DEFAULT_EVERY, DEFAULT_STREAM, StreamConfig
 from closecap.detect.weights import (
     DEFAULT_WEIGHTS,
     cache_dir,
@@ -222,22 +222,41 @@ def _common(p) -> None:
 
 
 def add_stream_options(p) -> None:
-    """``--detect-every``, ``--detector-crops``, ``--crop-size``, ``--detector-flip``
-    (default None: the TOML's or :data:`closecap.detect.stream.DEFAULT_STREAM`'s)."""
+    """``--detect-mode``, ``--detect-every``, ``--window-height``, ``--detector-crops``,
+    ``--crop-size``, ``--detector-flip`` (default None: the TOML's or
+    :data:`closecap.detect.stream.DEFAULT_STREAM`'s)."""
     d = DEFAULT_STREAM
+    p.add_argument(
+        "--detect-mode",
+        choices=MODES,
+        default=None,
+        help="onnx: what runs between full passes of a view: nothing (full: the full image "
+        "on every frame), windows of the full pass around groups of people, or a crop "
+        f"around each person (default {d.mode}; see docs/detection.md)",
+    )
     p.add_argument(
         "--detect-every",
         type=int,
         default=None,
         metavar="N",
         help="onnx: the full image every N frames of a view (and where a person is lost), "
-        f"person crops in between (default {d.every}: every frame; N > 1 turns crops on)",
+        f"windows or crops in between (default {d.every}; N > 1 alone means "
+        "--detect-mode windows)",
+    )
+    p.add_argument(
+        "--window-height",
+        type=int,
+        default=None,
+        metavar="PX",
+        help="windows: the tallest person of a window at most PX input pixels (a smaller "
+        f"scale than the full pass's for tall people; default {d.window_height}: the "
+        "full pass's scale)",
     )
     p.add_argument(
         "--detector-crops",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="onnx: a pass on a crop around each person, on every frame "
+        help="onnx: a pass on a crop around each person, on every frame: --detect-mode crops "
         f"(default {'on' if d.crops else 'off'}; --no-detector-crops needs --detect-every 1)",
     )
     p.add_argument(
@@ -256,9 +275,14 @@ def add_stream_options(p) -> None:
     )
 
 
+MODES = ("full", "windows", "crops")
+
+
 def stream_options(args, base: StreamConfig = DEFAULT_STREAM) -> StreamConfig:
     """``base`` with the stream options given on the command line; InputError when the
-    combination is refused. ``--no-detector-crops`` alone also means ``--detect-every 1``."""
+    combination is refused. ``--detect-mode`` sets the mode (full: ``--detect-every`` 1
+    unless given); ``--no-detector-crops`` alone also means ``--detect-every 1``;
+    ``--detect-every N`` > 1 alone on a full-mode ``base`` means windows."""
     changes = {
         k: v
         for k, v in (
@@ -266,24 +290,49 @@ def stream_options(args, base: StreamConfig = DEFAULT_STREAM) -> StreamConfig:
             ("crops", getattr(args, "detector_crops", None)),
             ("crop_size", getattr(args, "crop_size", None)),
             ("flip", getattr(args, "detector_flip", None)),
+            ("window_height", getattr(args, "window_height", None)),
         )
         if v is not None
     }
-    if changes.get("crops") is False and "every" not in changes:
-        changes["every"] = 1
-    if changes.get("every", 1) > 1 and "crops" not in changes:
-        changes["crops"] = True  # crops are what runs between the full passes
+    mode = getattr(args, "detect_mode", None)
+    if mode is not None:
+        if changes.get("crops") is not None and changes["crops"] != (mode == "crops"):
+            raise InputError(
+                f"--detect-mode {mode} and --{'' if changes['crops'] else 'no-'}detector-crops "
+                "disagree",
+                fix="give one of them",
+            )
+        changes["crops"] = mode == "crops"
+        changes["windows"] = mode == "windows"
+        if mode == "full":
+            changes.setdefault("every", 1)
+        elif "every" not in changes and base.every == 1:
+            changes["every"] = DEFAULT_EVERY
+    elif changes.get("crops"):
+        changes["windows"] = False
+    elif changes.get("crops") is False:
+        if not base.windows and "every" not in changes:
+            changes["every"] = 1
+    elif changes.get("every", 1) > 1 and not (base.crops or base.windows):
+        changes["windows"] = True  # windows are what runs between the full passes
     try:
         return dataclasses.replace(base, **changes)
     except ValueError as err:
         raise InputError(
             f"detector options: {err}",
-            fix="e.g. --detect-every 10 --detector-crops, or --no-detector-crops --detect-every 1",
+            fix="e.g. --detect-mode windows --detect-every 10, or --detect-mode full",
         ) from None
 
 
 def _stream_given(args) -> bool:
-    names = ("detect_every", "detector_crops", "crop_size", "detector_flip")
+    names = (
+        "detect_mode",
+        "detect_every",
+        "window_height",
+        "detector_crops",
+        "crop_size",
+        "detector_flip",
+    )
     return any(getattr(args, n, None) is not None for n in names)
 
 

@@ -340,6 +340,8 @@ def build_config(args, doc: dict | None = None, where: Path | None = None) -> Ru
         crops=stream.crops,
         crop_size=stream.crop_size,
         flip=stream.flip,
+        windows=stream.windows,
+        window_height=stream.window_height,
     )
     track_doc = dict(doc.get("track", {}))
     if args.track_mode:

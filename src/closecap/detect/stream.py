@@ -101,6 +101,10 @@ class StreamConfig:
 # contact, and the refinements cost 2x (docs/detection.md has the measurements).
 DEFAULT_STREAM = StreamConfig(every=1, crops=False, crop_size=256, flip=False)
 
+# The full pass every this many frames when a mode with windows or crops is asked for
+# without ``every``.
+DEFAULT_EVERY = 10
+
 
 @dataclass
 class _ViewState:

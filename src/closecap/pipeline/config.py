@@ -31,8 +31,9 @@ class DetectOptions:
     """backend: "onnx" (CPU default) or "torch"; weights: a ``.pt``/``.onnx`` or None (default
     YOLO11n-pose); conf: minimum person score; long_side: model input size in pixels;
     precision: onnx graph "fp32" (default) or "int8" (see docs/detection.md).
-    every, crops, crop_size, flip: where and how the onnx detector runs (full image every
-    N frames of a view, person crops of that height in pixels, mirrored inputs; see
+    every, windows, window_height, crops, crop_size, flip: where and how the onnx detector
+    runs (full image every N frames of a view, windows of the full pass around groups of
+    people or person crops of that height in pixels in between, mirrored inputs; see
     :class:`closecap.detect.stream.StreamConfig` and docs/detection.md)."""
 
     backend: str = "onnx"
@@ -44,6 +45,8 @@ class DetectOptions:
     crops: bool = DEFAULT_STREAM.crops
     crop_size: int = DEFAULT_STREAM.crop_size
     flip: bool = DEFAULT_STREAM.flip
+    windows: bool = DEFAULT_STREAM.windows
+    window_height: int = DEFAULT_STREAM.window_height
 
     def stream(self) -> StreamConfig:
         """The detector's :class:`StreamConfig` of these options."""
@@ -53,6 +56,8 @@ class DetectOptions:
             crops=self.crops,
             crop_size=self.crop_size,
             flip=self.flip,
+            windows=self.windows,
+            window_height=self.window_height,
         )
 
     def __post_init__(self):
