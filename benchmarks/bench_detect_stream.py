@@ -47,6 +47,9 @@ ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / ".." / "shared" / "data" / "pose2sim" / "Demo_MultiPerson"
 WRISTS = (9, 10)  # COCO left, right wrist
 
+# Windows with less context: 5 % of a person's height per side, sizes in steps of 32 px.
+TIGHT = {"window_margin": 0.05, "window_step": 32}
+
 VARIANTS = {
     "full 640 (before)": StreamConfig(),
     "full 640 + flip": StreamConfig(flip=True),
@@ -62,10 +65,19 @@ VARIANTS = {
     "windows, full every 5": StreamConfig(every=5, windows=True),
     "windows, full every 10": StreamConfig(every=10, windows=True),
     "windows, full every 20": StreamConfig(every=20, windows=True),
-    "windows h256, full every 10": StreamConfig(every=10, windows=True, window_height=256),
-    "windows h224, full every 10": StreamConfig(every=10, windows=True, window_height=224),
-    "windows h192, full every 10": StreamConfig(every=10, windows=True, window_height=192),
-    "windows h224, full every 20": StreamConfig(every=20, windows=True, window_height=224),
+    "windows tight, full every 10": StreamConfig(every=10, windows=True, **TIGHT),
+    "windows tight h256, full every 10": StreamConfig(
+        every=10, windows=True, window_height=256, **TIGHT
+    ),
+    "windows tight h224, full every 10": StreamConfig(
+        every=10, windows=True, window_height=224, **TIGHT
+    ),
+    "windows tight h224, full every 20": StreamConfig(
+        every=20, windows=True, window_height=224, **TIGHT
+    ),
+    "windows tight h192, full every 20": StreamConfig(
+        every=20, windows=True, window_height=192, **TIGHT
+    ),
 }
 
 

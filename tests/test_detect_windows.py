@@ -288,11 +288,15 @@ def test_run_config_takes_the_windows_keys(tmp_path):
     from closecap.commands.run import build_config
 
     toml = tmp_path / "job.toml"
-    toml.write_text("[detect]\nevery = 20\nwindows = true\nwindow_height = 256\n")
+    toml.write_text(
+        "[detect]\nevery = 20\nwindows = true\nwindow_height = 256\nwindow_margin = 0.05\n"
+    )
     parser = argparse.ArgumentParser()
     run_cmd.register(parser.add_subparsers())
     argv = ["run", "--videos", "v", "--calib", "c.toml", "--out", "o", "--config", str(toml)]
     cfg = build_config(parser.parse_args(argv))
-    assert cfg.detect.stream() == StreamConfig(every=20, windows=True, window_height=256)
+    assert cfg.detect.stream() == StreamConfig(
+        every=20, windows=True, window_height=256, window_margin=0.05
+    )
     cfg = build_config(parser.parse_args([*argv, "--detect-mode", "full"]))
     assert cfg.detect.stream().plain

@@ -342,6 +342,8 @@ def build_config(args, doc: dict | None = None, where: Path | None = None) -> Ru
         flip=stream.flip,
         windows=stream.windows,
         window_height=stream.window_height,
+        window_margin=stream.window_margin,
+        window_step=stream.window_step,
     )
     track_doc = dict(doc.get("track", {}))
     if args.track_mode:

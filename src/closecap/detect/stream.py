@@ -1,11 +1,23 @@
-"""Detection as a per-view stream: the full image where needed, person crops in between.
+"""Detection as a per-view stream: the full image where needed, windows or crops in between.
 
 Per view, frame after frame (:meth:`StreamDetector.detect_stream`):
 
 - **Full pass** (the whole image letterboxed at ``DetectConfig.long_side``) on a view's
   first frame, every ``every``-th frame after its last full pass, and at once on a frame
   where a person of the view is lost (see below). People who enter a view are found by
-  its next full pass, at most ``every - 1`` frames late.
+  its next full pass, at most ``every - 1`` frames late (or at once inside a window).
+- **Windows** (``windows``): each person's box of the view's previous frame, moved by its
+  last frame-to-frame motion, grown by ``window_margin`` of its height per side and by
+  that motion; the grown boxes grouped so that people in contact share one window
+  (:mod:`closecap.detect.regions`); each window a rectangle of the image at the full
+  pass's pixels per image pixel (or fewer where its tallest person would be taller than
+  ``window_height`` input pixels), sides in steps of ``window_step``; the windows of one
+  size (all views of the frame) run as one batch. The view gets a full pass in the same
+  frame when a person predicted is found in none of the windows (IoU >= 0.3), is found
+  at a window edge inside the image, or scores below ``keep_score`` times its last score;
+  and instead of windows costing 80 % of the full pass's pixels or more. A person nobody
+  predicted is kept unless a window edge cuts it; a view with nobody waits for its next
+  full pass.
 - **Crop pass** (``crops``): around each person of the view - the boxes of this frame's
   full pass, or the view's previous frame's boxes moved by their last frame-to-frame
   motion - a crop of ``crop_size`` pixels high (:func:`closecap.detect.crops.crop_for_box`);
@@ -16,10 +28,10 @@ Per view, frame after frame (:meth:`StreamDetector.detect_stream`):
 - **Flip** (``flip``): every input of the final pass is also run mirrored and each
   person's keypoints averaged with the mirrored detection's (left and right renamed).
 
-The state of a view is its previous frame's boxes only, so a view's frames can be
-detected in chunks (each chunk starts with a full pass) in parallel with other views.
-With the defaults of :class:`StreamConfig` (``every=1``, no crops, no flip) it is the
-plain full-image detector.
+The state of a view is its previous frame's boxes (and scores) only, so a view's frames
+can be detected in chunks (each chunk starts with a full pass) in parallel with other
+views. With the defaults of :class:`StreamConfig` (``every=1``, no windows, no crops, no
+flip) it is the plain full-image detector.
 """
 
 from __future__ import annotations
@@ -40,11 +52,17 @@ from closecap.types import Person2D
 class StreamConfig:
     """Where and how the detector runs (see the module docstring).
 
-    every: full pass every N frames of a view (1: every frame; > 1 needs ``crops``).
-    crops: the crop pass around each person, on every frame. crop_size: crop input
-    height in pixels (multiple of 32; the width is 5/8 of it, rounded up to 32).
-    margin: context around a box in a crop, fraction of the box's width and height per
-    side. flip: mirrored inputs too (twice the inferences of the final pass).
+    every: full pass every N frames of a view (1: every frame; > 1 needs ``windows`` or
+    ``crops``). windows: windows of the full pass between full passes; window_margin:
+    context per side, fraction of a person's height; window_step: window sides in
+    multiples of this many input pixels (each size is one graph); window_height: the
+    tallest person of a window at most this many input pixels (0: the full pass's scale
+    always); keep_score: a person scoring below this fraction of its last score gets a
+    full pass. crops: the crop pass around each person, on every frame (not with
+    ``windows``). crop_size: crop input height in pixels (multiple of 32; the width is
+    5/8 of it, rounded up to 32). margin: context around a box in a crop, fraction of the
+    box's width and height per side. flip: mirrored inputs too (twice the inferences of
+    the final pass).
     """
 
     every: int = 1
@@ -118,7 +136,8 @@ class _ViewState:
 @dataclass
 class StreamCounts:
     """What the stream ran: images, full passes, crops, lost people (full passes
-    they caused), mirrored inputs."""
+    they caused), mirrored inputs, windows and their input pixels, and in windows mode
+    the extra full passes by reason (``why``: missing, edge, score, large)."""
 
     images: int = 0
     full: int = 0
@@ -410,11 +429,11 @@ def _window_people(
     keep_score: float,
 ) -> tuple[list[Person2D] | None, str]:
     """The people of a view from its windows' detections ``found`` (per window), or None
-    when the view needs a full pass: a predicted person (``pred``, image pixels) found in
-    none of its window, found at an edge of its window inside the image (it may go on
-    outside), or with a score below ``keep_score`` times its last one (``scores``).
-    A person nobody predicted is kept unless cut by a window edge; one seen by two
-    windows is kept once."""
+    and the reason when the view needs a full pass: a predicted person (``pred``, image
+    pixels) found in no window ("missing"), found at an edge of its window inside the
+    image ("edge": it may go on outside), or with a score below ``keep_score`` times its
+    last one (``scores``; "score"). A person nobody predicted is kept unless cut by a
+    window edge; one seen by two windows is kept once."""
     cands: list[tuple[Person2D, bool]] = []
     for w, people in zip(wins, found, strict=True):
         for p in people:
