@@ -258,7 +258,8 @@ def _args(**given):
 def test_detect_mode_picks_what_runs_between_full_passes():
     from closecap.commands.detect import stream_options
 
-    assert stream_options(_args(detect_mode="windows")) == StreamConfig(every=10, windows=True)
+    assert stream_options(_args(detect_mode="windows")) == StreamConfig(every=20, windows=True)
+    assert stream_options(_args(detect_mode="crops")) == StreamConfig(every=10, crops=True)
     assert stream_options(_args(detect_mode="crops", detect_every=5)) == StreamConfig(
         every=5, crops=True
     )

@@ -232,7 +232,8 @@ def add_stream_options(p) -> None:
         default=None,
         help="onnx: what runs between full passes of a view: nothing (full: the full image "
         "on every frame), windows of the full pass around groups of people, or a crop "
-        f"around each person (default {d.mode}; see docs/detection.md)",
+        f"around each person (default {d.mode}; without --detect-every the full pass every "
+        f"{DEFAULT_EVERY['windows']} / {DEFAULT_EVERY['crops']} frames; docs/detection.md)",
     )
     p.add_argument(
         "--detect-every",
@@ -307,7 +308,7 @@ def stream_options(args, base: StreamConfig = DEFAULT_STREAM) -> StreamConfig:
         if mode == "full":
             changes.setdefault("every", 1)
         elif "every" not in changes and base.every == 1:
-            changes["every"] = DEFAULT_EVERY
+            changes["every"] = DEFAULT_EVERY[mode]
     elif changes.get("crops"):
         changes["windows"] = False
     elif changes.get("crops") is False:

@@ -119,9 +119,10 @@ class StreamConfig:
 # contact, and the refinements cost 2x (docs/detection.md has the measurements).
 DEFAULT_STREAM = StreamConfig(every=1, crops=False, crop_size=256, flip=False)
 
-# The full pass every this many frames when a mode with windows or crops is asked for
-# without ``every``.
-DEFAULT_EVERY = 10
+# The full pass every this many frames when windows or crops are asked for without
+# ``every`` (windows: as accurate at 20 as at 5 or 10 on the demo and the synthetic scenes,
+# BENCHMARKS.md).
+DEFAULT_EVERY = {"windows": 20, "crops": 10}
 
 
 @dataclass
