@@ -301,3 +301,66 @@ def test_run_config_takes_the_windows_keys(tmp_path):
     )
     cfg = build_config(parser.parse_args([*argv, "--detect-mode", "full"]))
     assert cfg.detect.stream().plain
+
+
+def test_runner_records_the_windows_and_why(tmp_path):
+    import json
+
+    import cv2
+
+    from closecap.detect.runner import detect_views
+
+    d = tmp_path / "imgs" / "cam01"
+    d.mkdir(parents=True)
+    for i in range(3):
+        cv2.imwrite(str(d / f"{i:06d}.png"), np.full((960, 1280, 3), 1, np.uint8))
+    base, det = _stream({1: [A, C]})
+    base.current = base._people(np.full((2, 2, 3), 1, np.uint8))
+    detect_views([d], det, tmp_path / "out", progress=False)
+    passes = json.loads((tmp_path / "out" / "detect_info.json").read_text())["passes"]
+    assert passes["full"] == 1 and passes["windows"] == 4 and passes["why"] == {}
+    assert passes["window_pixels"] > 0
+
+
+# ---- the real model ----------------------------------------------------------------------
+@pytest.mark.slow
+def test_real_windows_find_the_people_of_the_full_pass():
+    from pathlib import Path
+
+    from closecap.detect import create_detector
+    from closecap.detect.crops import COCO17_FLIP, pick_person
+    from closecap.detect.weights import find_weights
+    from closecap.errors import InputError
+    from closecap.io.frames import open_views
+
+    try:
+        weights = find_weights()
+    except InputError:
+        pytest.skip("YOLO11n-pose weights not in the cache (closecap detect export)")
+    demo = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "pose2sim"
+    videos = sorted((demo / "Demo_MultiPerson" / "videos").glob("*.mp4"))
+    if not videos:
+        pytest.skip("demo videos not found")
+    with open_views(videos) as r:
+        frames = [r[i] for i in range(3)]
+    plain = create_detector("onnx", weights)
+    det = create_detector("onnx", weights, stream=StreamConfig(every=20, windows=True))
+    worst = 0.0
+    for i, images in enumerate(frames):
+        ref = plain.detect_batch(images)
+        got = det.detect_stream(i, range(4), images)
+        assert [len(p) for p in got] == [len(p) for p in ref] == [3, 3, 2, 2]
+        for r, g in zip(ref, got, strict=True):
+            for p in g:
+                q = pick_person(r, p.box, min_iou=0.5)
+                assert q is not None
+                # the same skeleton, up to a whole-body left/right swap (the man in cam02,
+                # seen from the front or from behind: the full pass hesitates on these frames)
+                d = min(
+                    np.median(np.linalg.norm(q.keypoints[:17, :2] - kp[:17, :2], axis=1))
+                    for kp in (p.keypoints, p.keypoints[list(COCO17_FLIP)])
+                )
+                worst = max(worst, d)
+    assert worst < 20  # pixels of a 1920-px image: the same pixels, other context
+    counts = det.counts
+    assert counts.full + counts.windows >= 12 and counts.lost == 0
