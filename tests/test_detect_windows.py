@@ -364,3 +364,14 @@ def test_real_windows_find_the_people_of_the_full_pass():
     assert worst < 20  # pixels of a 1920-px image: the same pixels, other context
     counts = det.counts
     assert counts.full + counts.windows >= 12 and counts.lost == 0
+
+
+def test_windows_refuse_an_onnx_with_one_fixed_input():
+    from closecap.errors import InputError
+
+    base = FakeBase({})
+    base.fixed_input = (384, 640)
+    base.weights = "model.onnx"
+    with pytest.raises(InputError, match="fixed input"):
+        StreamDetector(base, StreamConfig(every=10, windows=True))
+    StreamDetector(base, StreamConfig(every=10, crops=True))  # crops run at its size

@@ -45,6 +45,7 @@ from closecap.detect.crops import crop_for_box, crop_image, pick_person, same_pe
 from closecap.detect.geometry import Letterbox, box_iou, letterbox_geometry
 from closecap.detect.regions import Window, at_inner_edge, cut_window, grow_box, plan_windows
 from closecap.detect.yolo_onnx import YoloOnnxDetector
+from closecap.errors import InputError
 from closecap.types import Person2D
 
 
@@ -164,6 +165,13 @@ class StreamDetector:
     """
 
     def __init__(self, base: YoloOnnxDetector, config: StreamConfig):
+        if config.windows and getattr(base, "fixed_input", None) is not None:
+            raise InputError(
+                "windows need graphs of other input sizes; this .onnx has one fixed input",
+                path=getattr(base, "weights", None),
+                fix="pass the .pt weights (closecap exports each size once), or "
+                "--detect-mode full or crops",
+            )
         self.base = base
         self.config = config
         self.name = base.name

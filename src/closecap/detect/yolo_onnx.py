@@ -209,6 +209,12 @@ class YoloOnnxDetector:
             ) from None
         return _Model(sessions, label, make_single=lambda: make(self.threads))
 
+    @property
+    def fixed_input(self) -> tuple[int, int] | None:
+        """(w, h) of the one input of an ``.onnx`` weights file; None for ``.pt`` weights
+        (a graph per input size, exported on first use)."""
+        return None if self._fixed is None else self._fixed.size
+
     def model_for(self, image_size: tuple[int, int]) -> _Model:
         """The session for a whole image of ``image_size`` (w, h) at ``config.long_side``."""
         if self._fixed is not None:
