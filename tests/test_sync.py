@@ -6,14 +6,8 @@ import numpy as np
 import pytest
 
 from closecap import cli
-from closecap.calib.sync import (
-    SyncError,
-    ViewMotion,
-    _chains,
-    next_person,
-    sample_view,
-    synchronise,
-)
+from closecap.calib.sync import SyncError, ViewMotion, synchronise
+from closecap.calib.sync_signal import chains, next_person, sample_view
 from closecap.errors import InputError
 from closecap.eval import rigs
 from closecap.eval.occlusion import keypoint_visibility
@@ -97,9 +91,9 @@ def test_sampling_follows_a_steady_motion():
     xy[..., 1] = 300 + 20 * np.arange(K)
     conf = np.ones((F, 1, K))
     view = ViewMotion("a", xy, conf, 30.0)
-    chains = _chains(next_person(view), 3)
+    links = chains(next_person(view), 3)
     at = np.array([0.0, 3.25, 10.5, 18.9])
-    out, c = sample_view(xy, conf, chains, at)
+    out, c = sample_view(xy, conf, links, at)
     np.testing.assert_allclose(
         out[:, 0, :, 0], 100 + 5 * at[:, None] + 0 * out[:, 0, :, 0], atol=1e-9
     )
