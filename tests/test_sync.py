@@ -7,6 +7,7 @@ import pytest
 
 from closecap import cli
 from closecap.calib.sync import SyncError, ViewMotion, synchronise
+from closecap.calib.sync_cost import epipolar_cost
 from closecap.calib.sync_signal import chains, next_person, sample_view
 from closecap.errors import InputError
 from closecap.eval import rigs
@@ -17,6 +18,7 @@ from closecap.io.openpose import write_openpose_frame
 from closecap.pipeline.sync import (
     SyncedDetections,
     interpolate_people,
+    motion_of,
     read_offsets,
     run_sync_of,
 )
@@ -69,8 +71,48 @@ def test_subframe_offsets_close(scene):
     shift = np.array([0.0, 0.4, -1.7, 2.3])
     dets = render_detections(scene, seed=2, visibility_fn=_no_occlusion, time_shift=shift)
     res = synchronise(_views(dets, scene.cams), scene.cams)
-    assert np.abs(res.offsets - shift).max() < 0.5
+    # 0.30 before each pair's sub-frame cost was taken on one fixed set of frames and
+    # instants where the other view shows nobody were left out of its mean
+    assert np.abs(res.offsets - shift).max() < 0.15
     assert res.offsets[0] == 0.0
+    assert res.pairs and all(p.frames > 0 for p in res.pairs)
+
+
+def test_epipolar_cost_skips_instants_without_people_in_the_other_view():
+    """A frame where view j shows nobody (the end of its video, a missed frame) adds
+    nothing: counted at the truncation, it made the cost jump as offsets moved it in and out."""
+    K = 17
+    rng = np.random.default_rng(0)
+    xa = rng.uniform(100, 900, (3, 1, K, 2))
+    ca = np.ones((3, 1, K))
+    Fm = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # same rows: y_a = y_b
+    xb = xa + np.array([3.0, 2.0])  # 2 px off the epipolar line everywhere
+    cb = np.ones((3, 1, K))
+    cb[2] = 0.0  # nobody in view j at the last instant
+    cost, n = epipolar_cost(Fm, xa, ca, xb, cb, 50.0)
+    assert n == 2
+    assert cost == pytest.approx(2.0)
+
+
+def test_subframe_offsets_with_other_frame_rates():
+    """A 60 fps scene; views 1 and 3 keep every other frame (30 fps, offsets in their frames)."""
+    model = load_model("toy")
+    sc = procedural_scene(model, rigs.ring_rig(4), frames=120, fps=60.0, seed=1)
+    shift = np.array([0.0, 1.3, -3.4, 4.5])  # frames of the 60 fps scene
+    dets = render_detections(sc, seed=2, visibility_fn=_no_occlusion, time_shift=shift)
+    views, truth = [], shift.copy()
+    for v, c in enumerate(sc.cams):
+        per = [fr.views[v] for fr in dets.frames]
+        if v % 2:
+            views.append(motion_of(c.name, per[::2], 30.0))
+            truth[v] = shift[v] / 2
+        else:
+            views.append(motion_of(c.name, per, 60.0))
+    res = synchronise(views, sc.cams)
+    assert np.abs(res.offsets - truth).max() < 0.5
+    whole = synchronise(views, sc.cams, subframe=False)
+    np.testing.assert_array_equal(whole.offsets, np.round(whole.offsets))
+    assert np.abs(whole.offsets - truth).max() <= 1.0
 
 
 def test_time_shift_is_a_crop(scene):
