@@ -5,11 +5,13 @@
    offsets (-30..30 frames per view, the first view the reference), then ``synchronise``
    with Calib.qca.txt (epipolar method) and without (keypoint speeds); a trial is exact when
    every offset rounds to the truth. CPU and wall time per synchronisation.
-2. Synthetic procedural pair (toy body, 4-camera ring, detector-like noise, 90 frames at
-   30 fps, no occlusion) rendered with sub-frame time shifts
-   (``render_detections(time_shift=...)``): the largest error of the recovered offsets.
+2. Synthetic procedural pair (toy body, rings of 4 and 8 cameras, detector-like noise,
+   90 frames at 30 fps, no occlusion) rendered with sub-frame time shifts (-3..3 frames,
+   ``render_detections(time_shift=...)``), one scene and shifts per seed; and a 180-frame
+   60 fps scene whose odd views keep every other frame (30 fps): the error of the
+   recovered sub-frame offsets, in each view's own frames.
 
-    python benchmarks/bench_sync.py --keypoints DIR [--trials 20] [--write]
+    python benchmarks/bench_sync.py --keypoints DIR [--trials 20] [--seeds 0,1,2] [--write]
 """
 
 from __future__ import annotations
@@ -35,17 +37,20 @@ from closecap.pipeline.sync import keypoint_views, motion_of
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def demo_trials(keypoints: Path, trials: int, seed: int) -> list[str]:
+def demo_trials(keypoints: Path, trials: int, seeds: list[int]) -> list[str]:
     names, frames = keypoint_views(keypoints)
     full = [motion_of(n, f, 60.0) for n, f in zip(names, frames, strict=True)]
     cams = {c.name: c for c in read_calibration(ROOT / "examples/demo/calibration/Calib.qca.txt")}
     cams = [cams[n] for n in names]
-    rng = np.random.default_rng(seed)
     lines = []
-    for label, use, sub in (
-        ("epipolar, whole frames", cams, False),
-        ("epipolar", cams, True),
-        ("speed, whole frames", None, False),
+    for label, use, sub, seed in (
+        (f"{what}, seed {seed}", use, sub, seed)
+        for seed in seeds
+        for what, use, sub in (
+            ("epipolar, whole frames", cams, False),
+            ("epipolar", cams, True),
+            ("speed, whole frames", None, False),
+        )
     ):
         exact, cpu, wall = 0, [], []
         rng = np.random.default_rng(seed)
@@ -75,37 +80,61 @@ def _no_occlusion(cam, kp, f):
     return keypoint_visibility(cam, kp, np.full((0, 1, 1), np.inf))
 
 
-def synthetic(seed: int) -> list[str]:
+def _synthetic_views(n: int, seed: int, mixed: bool):
+    """(views, cameras, true offsets) of one synthetic scene (see the module docstring)."""
     model = load_model("toy")
-    sc = procedural_scene(model, rigs.ring_rig(4), frames=90, seed=1)
     rng = np.random.default_rng(seed)
-    errs = []
-    for _ in range(3):
-        shift = np.r_[0.0, rng.uniform(-3, 3, 3)]
-        dets = render_detections(sc, seed=2, time_shift=shift, visibility_fn=_no_occlusion)
-        views = []
-        for v, c in enumerate(sc.cams):
-            per = [fr.views[v] for fr in dets.frames]
-            views.append(motion_of(c.name, per, 30.0))
-        res = synchronise(views, sc.cams)
-        errs.append(float(np.abs(res.offsets - shift).max()))
-    return [
-        f"| synthetic ring of 4, sub-frame shifts | max error {max(errs):.2f} frames "
-        f"(per trial {', '.join(f'{e:.2f}' for e in errs)}) | |"
-    ]
+    fps = 60.0 if mixed else 30.0
+    sc = procedural_scene(model, rigs.ring_rig(n), frames=180 if mixed else 90, fps=fps, seed=seed)
+    shift = np.r_[0.0, rng.uniform(-6, 6, n - 1) if mixed else rng.uniform(-3, 3, n - 1)]
+    dets = render_detections(sc, seed=seed + 1, time_shift=shift, visibility_fn=_no_occlusion)
+    views, truth = [], shift.copy()
+    for v, c in enumerate(sc.cams):
+        per = [fr.views[v] for fr in dets.frames]
+        if mixed and v % 2:
+            views.append(motion_of(c.name, per[::2], fps / 2))
+            truth[v] = shift[v] / 2
+        else:
+            views.append(motion_of(c.name, per, fps))
+    return views, sc.cams, truth
+
+
+def synthetic(seeds: list[int]) -> list[str]:
+    lines = []
+    for label, n, mixed in (
+        ("ring of 4, 30 fps", 4, False),
+        ("ring of 8, 30 fps", 8, False),
+        ("ring of 4, 60 and 30 fps", 4, True),
+    ):
+        errs, cpu = [], []
+        for seed in seeds:
+            views, cams, truth = _synthetic_views(n, seed, mixed)
+            c0 = time.process_time()
+            res = synchronise(views, cams)
+            cpu.append(time.process_time() - c0)
+            errs.append(np.abs(res.offsets - truth)[1:])
+        e = np.concatenate(errs)
+        worst = ", ".join(f"{x.max():.2f}" for x in errs)
+        lines.append(
+            f"| synthetic {label}, sub-frame shifts, seeds {','.join(map(str, seeds))} | "
+            f"error mean {e.mean():.3f}, max {e.max():.2f} frames (max per seed {worst}); "
+            f"{np.mean(e <= 0.1):.0%} of views within 0.1 | {np.mean(cpu):.2f} s CPU (mean) |"
+        )
+    return lines
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--keypoints", type=Path, required=True, help="closecap detect of the demo")
     ap.add_argument("--trials", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
     ap.add_argument("--skip-synthetic", action="store_true")
     ap.add_argument("--write", action="store_true")
     args = ap.parse_args()
-    rows = demo_trials(args.keypoints, args.trials, args.seed)
+    seeds = [int(x) for x in args.seeds.split(",")]
+    rows = demo_trials(args.keypoints, args.trials, seeds)
     if not args.skip_synthetic:
-        rows += synthetic(args.seed)
+        rows += synthetic(seeds + [seeds[-1] + 1, seeds[-1] + 2])
     when = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     text = "\n".join(
         [
