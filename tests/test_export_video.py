@@ -80,6 +80,26 @@ def test_h264_video_reads_back_with_opencv(tmp_path):
     assert 0 < data.find(b"moov") < data.find(b"mdat")  # faststart: index before the media
 
 
+@needs_ffmpeg
+@pytest.mark.parametrize("preset", ["ultrafast", "veryfast"])
+def test_colours_survive_the_conversion_to_yuv420p(tmp_path, preset):
+    # write() converts BGR to yuv420p itself (BT.601, limited range, U before V): each
+    # colour decodes back as written, whatever the preset
+    colours = [(230, 20, 20), (20, 230, 20), (20, 20, 230), (0, 0, 0), (255, 255, 255)]
+    f = np.zeros((64, 16 * len(colours), 3), np.uint8)
+    for k, c in enumerate(colours):
+        f[:, 16 * k : 16 * (k + 1)] = c
+    path = tmp_path / "colours.mp4"
+    with VideoWriter(path, fps=10, preset=preset) as w:
+        for _ in range(3):
+            w.write(f)
+    frames, (count, width, height, _) = _read(path)
+    assert (count, width, height) == (3, 80, 64)
+    for k, c in enumerate(colours):
+        got = frames[-1][20:44, 16 * k + 4 : 16 * k + 12].reshape(-1, 3).mean(0)
+        np.testing.assert_allclose(got, c, atol=8, err_msg=f"colour {c}")
+
+
 def test_mp4v_fallback_warns_and_writes(tmp_path, caplog):
     path = tmp_path / "cam.mp4"
     with caplog.at_level(logging.WARNING, logger="closecap.viz.video"):

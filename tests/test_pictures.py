@@ -96,8 +96,9 @@ def _written(monkeypatch):
     frames: dict[str, list[np.ndarray]] = {}
 
     class Writer:
-        def __init__(self, path, fps):
+        def __init__(self, path, fps, **options):
             self.name = path.stem
+            self.options = options
             frames[self.name] = []
 
         def write(self, frame):

@@ -170,6 +170,22 @@ def test_composite_layer_matches_composite_of_the_full_layer(renderer):
         np.testing.assert_array_equal(got, render.composite(image, full, opacity))
 
 
+def test_composite_is_the_rounded_blend_and_keeps_uncovered_pixels():
+    rng = np.random.default_rng(5)
+    image = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
+    rgba = rng.integers(0, 256, (40, 50, 4), dtype=np.uint8)
+    rgba[:10, ..., 3] = 0  # uncovered
+    rgba[10:20, ..., 3] = 255  # covered
+    for opacity in (0.7, 1.0):
+        got = render.composite(image, rgba, opacity)
+        w = opacity * rgba[..., 3:4] / 255.0
+        exact = image * (1 - w) + rgba[..., 2::-1] * w
+        assert np.abs(got - exact).max() <= 0.51  # rounded (float32 weights)
+        np.testing.assert_array_equal(got[:10], image[:10])
+        if opacity == 1.0:
+            np.testing.assert_array_equal(got[10:20], rgba[10:20, :, 2::-1])
+
+
 def test_closed_and_oriented():
     _, f = _box([0, 0, 0], 1.0)
     assert render.closed_and_oriented(f)

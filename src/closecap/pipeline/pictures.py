@@ -30,6 +30,10 @@ from closecap.viz.video import VideoWriter
 
 log = logging.getLogger(__name__)
 
+# x264 preset of the overlay videos: at the same quality setting (crf 23) "ultrafast" takes
+# a quarter of "veryfast"'s CPU time for files about three times larger
+VIDEO_PRESET = "ultrafast"
+
 
 def frame_meshes(model: BodyModel, people: list[PersonSequence], t: int) -> list[MeshItem]:
     """World-space meshes of the people present at run-frame index ``t``."""
@@ -144,7 +148,7 @@ def write_overlays(
                         w = writers.get(cam.name)
                         if w is None:
                             w = writers[cam.name] = VideoWriter(
-                                out / "overlays" / f"{cam.name}.mp4", fps
+                                out / "overlays" / f"{cam.name}.mp4", fps, preset=VIDEO_PRESET
                             )
                         w.write(small)
                         last[cam.name] = small

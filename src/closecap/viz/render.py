@@ -415,14 +415,20 @@ def _clip(x0: int, y0: int, x1: int, y1: int, width: int, height: int) -> Box | 
     return (x0, y0, x1, y1) if x0 < x1 and y0 < y1 else None
 
 
+def _blend(image_bgr: np.ndarray, rgba: np.ndarray, opacity: float) -> np.ndarray:
+    """``image * (1 - w) + layer * w`` per pixel, ``w = opacity * alpha / 255``, rounded to
+    the nearest level (OpenCV's ``blendLinear``: float32 weights, uint8 in and out)."""
+    w = cv2.multiply(rgba[..., 3], opacity / 255.0, dtype=cv2.CV_32F)
+    keep = cv2.subtract(1.0, w)
+    fg = cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGR)
+    return cv2.blendLinear(image_bgr, fg, keep, w)
+
+
 def composite(image_bgr: np.ndarray, rgba: np.ndarray, opacity: float = 0.7) -> np.ndarray:
-    """Blend a rendered RGBA layer over a BGR image of the same size."""
+    """Blend a rendered RGBA layer over a BGR image of the same size (a new image)."""
     if rgba.shape[:2] != image_bgr.shape[:2]:
         rgba = cv2.resize(rgba, (image_bgr.shape[1], image_bgr.shape[0]))
-    a = (rgba[..., 3:4].astype(np.float32) / 255.0) * opacity
-    layer = rgba[..., 2::-1].astype(np.float32)  # RGB -> BGR
-    out = image_bgr.astype(np.float32) * (1 - a) + layer * a
-    return out.astype(np.uint8)
+    return _blend(np.ascontiguousarray(image_bgr), np.ascontiguousarray(rgba), opacity)
 
 
 def composite_layer(image_bgr: np.ndarray, layer: Layer, opacity: float = 0.7) -> None:
@@ -430,17 +436,7 @@ def composite_layer(image_bgr: np.ndarray, layer: Layer, opacity: float = 0.7) -
     of the full layer (outside the patch the image is unchanged), computed on the patch."""
     h, w = layer.rgba.shape[:2]
     roi = image_bgr[layer.y : layer.y + h, layer.x : layer.x + w]
-    # composite()'s arithmetic, step for step in float32 (so the same bytes), in place
-    a = layer.rgba[..., 3:4].astype(np.float32)
-    a /= 255.0
-    a *= opacity
-    fg = layer.rgba[..., 2::-1].astype(np.float32)  # RGB -> BGR
-    fg *= a
-    np.subtract(1, a, out=a)
-    out = roi.astype(np.float32)
-    out *= a
-    out += fg
-    np.copyto(roi, out, casting="unsafe")
+    roi[...] = _blend(roi, np.ascontiguousarray(layer.rgba), opacity)
 
 
 def look_at_camera(

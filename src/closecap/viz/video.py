@@ -4,12 +4,15 @@ OpenCV's pip wheels encode only MPEG-4 part 2 (``mp4v``), which Chromium and
 Firefox do not decode. With the ``render`` extra installed, ``imageio-ffmpeg``
 ships an ffmpeg executable inside its wheel; :class:`VideoWriter` pipes raw BGR
 frames into it and gets H.264 (``libx264``, ``yuv420p``, ``-movflags +faststart``
-so playback starts before the whole file has loaded). Without it the writer falls
-back to OpenCV ``mp4v`` and logs a warning once per file.
+so playback starts before the whole file has loaded). The frames are converted to
+``yuv420p`` (BT.601, limited range, as ffmpeg would) by OpenCV before they reach the
+pipe: half the bytes to send, and OpenCV's conversion costs a fraction of ffmpeg's.
+Without imageio-ffmpeg the writer falls back to OpenCV ``mp4v`` and logs a warning
+once per file.
 
 Frames go in one at a time (memory does not grow with the video's length). With
 H.264, a thread of the writer feeds ffmpeg: :meth:`VideoWriter.write` queues a copy
-of the frame (at most ``queue_frames`` wait) and returns, so the caller draws the
+of the frame, converted (at most ``queue_frames`` wait), and returns, so the caller draws the
 next frame while ffmpeg encodes; an ffmpeg failure is raised by the next
 :meth:`~VideoWriter.write` or by :meth:`~VideoWriter.close`. The video is written
 to ``<name>.part.mp4`` beside the target and moved over the target by
@@ -156,7 +159,7 @@ class VideoWriter:
                 (width, height),
                 fps=self.fps,
                 codec="libx264",
-                pix_fmt_in="bgr24",
+                pix_fmt_in="yuv420p",  # converted by write()
                 pix_fmt_out="yuv420p",
                 quality=None,
                 bitrate=None,
@@ -217,7 +220,8 @@ class VideoWriter:
             if self._error is not None:
                 self.abort()
                 self._raise_error()
-            self._frames_in.put(np.array(frame, order="C", copy=True))  # the caller may reuse it
+            # a new array (the caller may reuse its frame): planar Y, then U, then V
+            self._frames_in.put(cv2.cvtColor(frame, cv2.COLOR_BGR2YUV_I420))
         else:
             self._cv.write(frame)
         self.frames += 1
