@@ -161,3 +161,13 @@ def test_renders_are_the_whole_image_pictures(tmp_path, renderer):
     img = cv2.imread(str(tmp_path / got[0][1]))
     assert img.shape == (960, 1280, 3)
     assert (img != 40).any(-1).mean() > 0.02  # people drawn on the grey background
+
+
+@pytest.mark.parametrize("size", [(240, 320), (241, 323), (1920, 1088)])
+def test_shrink_is_inter_area(size):
+    # the halving takes INTER_LINEAR_EXACT's path: the same pixels as INTER_AREA's
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, 256, size + (3,), dtype=np.uint8)
+    for scale in (0.5, 0.25, 0.7):
+        want = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        np.testing.assert_array_equal(pictures.shrink(img, scale), want, err_msg=f"{scale}")

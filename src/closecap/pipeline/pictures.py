@@ -53,6 +53,15 @@ def frame_meshes(model: BodyModel, people: list[PersonSequence], t: int) -> list
     ]
 
 
+def shrink(image: np.ndarray, scale: float) -> np.ndarray:
+    """``image`` resized by ``scale`` (cv2's INTER_AREA pixels: each output pixel the mean of
+    the input pixels it covers). A halving is done by INTER_LINEAR_EXACT, which gives the
+    same pixels (the rounded mean of 2 x 2) in less time."""
+    if scale == 0.5:
+        return cv2.resize(image, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_LINEAR_EXACT)
+    return cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+
+
 def write_jpeg(path: Path, image: np.ndarray, quality: int = 88) -> None:
     ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if ok:
@@ -184,12 +193,7 @@ def _frames_ahead(
 
     def prepare(t: int) -> Prepared:
         images = reader[frames[t]]
-        small = [
-            None
-            if img is None
-            else cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-            for img in images
-        ]
+        small = [None if img is None else shrink(img, scale) for img in images]
         return small, frame_meshes(model, people, t)
 
     if not at:
