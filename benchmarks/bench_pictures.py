@@ -365,7 +365,7 @@ def _frame_differences(before: Path, after: Path) -> str:
     """How the video frames kept by the two sides differ, in words."""
     import cv2
 
-    pixels = changed = frames = 0
+    pixels = changed = frames = over1 = 0
     worst = 0
     for b in sorted(before.glob("*.png")):
         x, y = cv2.imread(str(b)), cv2.imread(str(after / b.name))
@@ -374,11 +374,13 @@ def _frame_differences(before: Path, after: Path) -> str:
         d = np.abs(x.astype(int) - y.astype(int)).max(-1)
         pixels += d.size
         changed += int((d > 0).sum())
+        over1 += int((d > 1).sum())
         frames += bool((d > 0).any())
         worst = max(worst, int(d.max()))
     return (
         f"Pixels that differ: {changed} of {pixels} ({100 * changed / max(pixels, 1):.3f} %, "
-        f"in {frames} frames), by at most {worst} levels of 255."
+        f"in {frames} frames), by at most {worst} levels of 255; by more than one level: "
+        f"{over1} ({100 * over1 / max(pixels, 1):.3f} %)."
     )
 
 
