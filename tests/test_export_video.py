@@ -223,8 +223,9 @@ def _chromium_probe(tmp_path, video_name: str) -> str:
     shutil.which("chromium") is None and shutil.which("chromium-browser") is None,
     reason="chromium not installed",
 )
-def test_chromium_plays_the_h264_video(tmp_path):
-    with VideoWriter(tmp_path / "h264.mp4", fps=25) as w:
+@pytest.mark.parametrize("preset", ["veryfast", "ultrafast"])  # ultrafast: the overlay videos'
+def test_chromium_plays_the_h264_video(tmp_path, preset):
+    with VideoWriter(tmp_path / "h264.mp4", fps=25, preset=preset) as w:
         for f in _frames(25):
             w.write(f)
     result = _chromium_probe(tmp_path, "h264.mp4")
