@@ -304,7 +304,8 @@ def bench_pictures(args) -> list[str]:
     worker = [str(Path(__file__).resolve()), "--pictures-worker", str(run)]
     try:
         with revision_source(ROOT, args.baseline) as (src, commit):
-            before, after = Worker(worker, src, ROOT), Worker(worker, None, ROOT)
+            # the after side imports this checkout's src even where another closecap is installed
+            before, after = Worker(worker, src, ROOT), Worker(worker, ROOT / "src", ROOT)
             runs: dict[str, list[dict]] = {"before": [], "after": []}
             try:
                 # untimed: the outputs' hashes and frames (and each side's caches warmed)
