@@ -233,3 +233,17 @@ def test_chromium_plays_the_h264_video(tmp_path, preset):
     duration = float(result.split()[1])
     assert duration == pytest.approx(1.0, abs=0.05)
     assert result.split()[2] == "162x122"
+
+
+@needs_ffmpeg
+def test_strided_frames_are_written(tmp_path):
+    # views of a larger array (mirrored, every other column) go through the conversion too
+    big = np.zeros((64, 160, 3), np.uint8)
+    big[:, :80] = (0, 0, 230)
+    path = tmp_path / "strided.mp4"
+    with VideoWriter(path, fps=10) as w:
+        w.write(big[:, ::-2])
+        w.write(big[:, ::-2])
+    frames, (count, width, height, _) = _read(path)
+    assert (count, width, height) == (2, 80, 64)
+    assert frames[0][32, 60, 2] > 150 and frames[0][32, 10, 2] < 100  # red on the right

@@ -221,7 +221,7 @@ class VideoWriter:
                 self.abort()
                 self._raise_error()
             # a new array (the caller may reuse its frame): planar Y, then U, then V
-            self._frames_in.put(cv2.cvtColor(frame, cv2.COLOR_BGR2YUV_I420))
+            self._frames_in.put(cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_BGR2YUV_I420))
         else:
             self._cv.write(frame)
         self.frames += 1
