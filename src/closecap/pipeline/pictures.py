@@ -31,7 +31,7 @@ from closecap.viz.video import VideoWriter
 log = logging.getLogger(__name__)
 
 # x264 preset of the overlay videos: at the same quality setting (crf 23) "ultrafast" takes
-# a quarter of "veryfast"'s CPU time for files about 3.5 times larger
+# a third of "veryfast"'s CPU time for files about 3.5 times larger
 VIDEO_PRESET = "ultrafast"
 
 
