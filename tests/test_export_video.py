@@ -80,6 +80,26 @@ def test_h264_video_reads_back_with_opencv(tmp_path):
     assert 0 < data.find(b"moov") < data.find(b"mdat")  # faststart: index before the media
 
 
+@needs_ffmpeg
+@pytest.mark.parametrize("preset", ["ultrafast", "veryfast"])
+def test_colours_survive_the_conversion_to_yuv420p(tmp_path, preset):
+    # write() converts BGR to yuv420p itself (BT.601, limited range, U before V): each
+    # colour decodes back as written, whatever the preset
+    colours = [(230, 20, 20), (20, 230, 20), (20, 20, 230), (0, 0, 0), (255, 255, 255)]
+    f = np.zeros((64, 16 * len(colours), 3), np.uint8)
+    for k, c in enumerate(colours):
+        f[:, 16 * k : 16 * (k + 1)] = c
+    path = tmp_path / "colours.mp4"
+    with VideoWriter(path, fps=10, preset=preset) as w:
+        for _ in range(3):
+            w.write(f)
+    frames, (count, width, height, _) = _read(path)
+    assert (count, width, height) == (3, 80, 64)
+    for k, c in enumerate(colours):
+        got = frames[-1][20:44, 16 * k + 4 : 16 * k + 12].reshape(-1, 3).mean(0)
+        np.testing.assert_allclose(got, c, atol=8, err_msg=f"colour {c}")
+
+
 def test_mp4v_fallback_warns_and_writes(tmp_path, caplog):
     path = tmp_path / "cam.mp4"
     with caplog.at_level(logging.WARNING, logger="closecap.viz.video"):
@@ -203,8 +223,9 @@ def _chromium_probe(tmp_path, video_name: str) -> str:
     shutil.which("chromium") is None and shutil.which("chromium-browser") is None,
     reason="chromium not installed",
 )
-def test_chromium_plays_the_h264_video(tmp_path):
-    with VideoWriter(tmp_path / "h264.mp4", fps=25) as w:
+@pytest.mark.parametrize("preset", ["veryfast", "ultrafast"])  # ultrafast: the overlay videos'
+def test_chromium_plays_the_h264_video(tmp_path, preset):
+    with VideoWriter(tmp_path / "h264.mp4", fps=25, preset=preset) as w:
         for f in _frames(25):
             w.write(f)
     result = _chromium_probe(tmp_path, "h264.mp4")
@@ -212,3 +233,17 @@ def test_chromium_plays_the_h264_video(tmp_path):
     duration = float(result.split()[1])
     assert duration == pytest.approx(1.0, abs=0.05)
     assert result.split()[2] == "162x122"
+
+
+@needs_ffmpeg
+def test_strided_frames_are_written(tmp_path):
+    # views of a larger array (mirrored, every other column) go through the conversion too
+    big = np.zeros((64, 160, 3), np.uint8)
+    big[:, :80] = (0, 0, 230)
+    path = tmp_path / "strided.mp4"
+    with VideoWriter(path, fps=10) as w:
+        w.write(big[:, ::-2])
+        w.write(big[:, ::-2])
+    frames, (count, width, height, _) = _read(path)
+    assert (count, width, height) == (2, 80, 64)
+    assert frames[0][32, 60, 2] > 150 and frames[0][32, 10, 2] < 100  # red on the right

@@ -30,6 +30,10 @@ from closecap.viz.video import VideoWriter
 
 log = logging.getLogger(__name__)
 
+# x264 preset of the overlay videos: at the same quality setting (crf 23) "ultrafast" takes
+# a third of "veryfast"'s CPU time for files about 3.5 times larger
+VIDEO_PRESET = "ultrafast"
+
 
 def frame_meshes(model: BodyModel, people: list[PersonSequence], t: int) -> list[MeshItem]:
     """World-space meshes of the people present at run-frame index ``t``."""
@@ -47,6 +51,15 @@ def frame_meshes(model: BodyModel, people: list[PersonSequence], t: int) -> list
         MeshItem(v, model.faces, person_color(i))
         for (i, _), v in zip(here, out.vertices, strict=True)
     ]
+
+
+def shrink(image: np.ndarray, scale: float) -> np.ndarray:
+    """``image`` resized by ``scale`` (cv2's INTER_AREA pixels: each output pixel the mean of
+    the input pixels it covers). A halving is done by INTER_LINEAR_EXACT, which gives the
+    same pixels (the rounded mean of 2 x 2) in less time."""
+    if scale == 0.5:
+        return cv2.resize(image, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_LINEAR_EXACT)
+    return cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
 
 
 def write_jpeg(path: Path, image: np.ndarray, quality: int = 88) -> None:
@@ -144,7 +157,7 @@ def write_overlays(
                         w = writers.get(cam.name)
                         if w is None:
                             w = writers[cam.name] = VideoWriter(
-                                out / "overlays" / f"{cam.name}.mp4", fps
+                                out / "overlays" / f"{cam.name}.mp4", fps, preset=VIDEO_PRESET
                             )
                         w.write(small)
                         last[cam.name] = small
@@ -180,12 +193,7 @@ def _frames_ahead(
 
     def prepare(t: int) -> Prepared:
         images = reader[frames[t]]
-        small = [
-            None
-            if img is None
-            else cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-            for img in images
-        ]
+        small = [None if img is None else shrink(img, scale) for img in images]
         return small, frame_meshes(model, people, t)
 
     if not at:
