@@ -9,8 +9,9 @@ import pytest
 
 from closecap import cli
 from closecap.calib import read_calibration
-from closecap.calib.bundle import _problem, bundle_adjust, project_params
+from closecap.calib.bundle import BoneTerms, _problem, bundle_adjust, project_params
 from closecap.calib.selfcal import (
+    Levers,
     Observations,
     _check_spread,
     refine_calibration,
@@ -167,6 +168,45 @@ def test_bundle_jacobian_matches_central_differences():
     assert np.allclose(J, num, rtol=1e-5, atol=1e-4 * np.abs(num).max())
 
 
+def test_bundle_jacobian_with_bone_terms_matches_central_differences():
+    rng = np.random.default_rng(3)
+    cams = rig4()[:3]
+    X = rng.normal(size=(6, 3)) * 0.5 + [0, 0, 1]
+    view = np.repeat(np.arange(3), 6)
+    point = np.tile(np.arange(6), 3)
+    xy = np.concatenate([project(c, X) for c in cams]) + rng.normal(0, 1, (18, 2))
+    bones = BoneTerms(np.array([0, 2, 4]), np.array([1, 3, 5]), np.array([0, 0, 1]), 40.0)
+    res, jac, x0, *_ = _problem(cams, view, point, xy, X, None, (0,), True, bones)
+    assert len(res(x0)) == 2 * 18 + 3 and len(x0) == 6 * 2 + 3 * 3 + 18 + 2
+    J = jac(x0).toarray()
+    h = 1e-6
+    num = np.stack([(res(x0 + h * e) - res(x0 - h * e)) / (2 * h) for e in np.eye(len(x0))], axis=1)
+    assert np.allclose(J, num, rtol=1e-5, atol=1e-4 * np.abs(num).max())
+
+
+def test_bone_terms_keep_a_length_the_views_cannot_fix():
+    """A point seen by one camera only lies anywhere on its ray; the bone term places it
+    at the bone's length from its partner, which is held constant over the frames."""
+    cams = rig4()[:2]
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(5, 3)) * 0.3 + [0, 0, 1]  # seen by both cameras
+    d = rng.normal(size=(5, 3))
+    B = A + 0.4 * d / np.linalg.norm(d, axis=1, keepdims=True)  # 0.4 m away, seen by one
+    X = np.vstack([A, B])
+    view = np.r_[np.zeros(10, int), np.ones(5, int)]
+    point = np.r_[np.arange(10), np.arange(5)]
+    xy = np.concatenate([project(cams[0], X), project(cams[1], A)])
+    ray = X[5:] - cams[0].center
+    start = X.copy()
+    start[5:] = cams[0].center + 1.1 * ray  # slid along the ray: same pixel in camera 0
+    bones = BoneTerms(np.arange(5), np.arange(5, 10), np.zeros(5, int), 500.0)
+    res = bundle_adjust(cams, view, point, xy, start, fixed=(0, 1), bones=bones)
+    lengths = np.linalg.norm(res.points[5:] - res.points[:5], axis=1)
+    assert np.ptp(lengths) < 0.01, lengths
+    free = bundle_adjust(cams, view, point, xy, start, fixed=(0, 1))
+    assert np.ptp(np.linalg.norm(free.points[5:] - free.points[:5], axis=1)) > 0.05
+
+
 def test_bundle_adjust_recovers_a_perturbed_camera():
     rng = np.random.default_rng(1)
     cams = rig4()
@@ -220,6 +260,29 @@ def test_refine_moves_a_shifted_camera_back(synthetic):
     centre, rot, s = rig_errors(res.cameras, cams)
     assert centre.max() < 0.02 and rot.max() < 0.3
     assert np.median(res.bundle.errors_after) < np.median(res.bundle.errors_before)
+
+
+def biased_shoulders(obs, px=25.0, seed=5):
+    """obs with each view's shoulders moved by its own offset (px pixels): a bias of the
+    detector that depends on the side the person is seen from."""
+    rng = np.random.default_rng(seed)
+    xy = obs.xy.copy()
+    for v in range(len(obs.names)):
+        a = rng.uniform(0, 2 * np.pi, 2)
+        xy[v, :, :, 5:7] += px * np.stack([np.cos(a), np.sin(a)], -1)
+    return Observations(obs.names, xy, obs.conf)
+
+
+@pytest.mark.slow
+def test_shoulders_are_left_out_by_default(synthetic):
+    cams, X, obs = synthetic
+    biased = biased_shoulders(obs)
+    default = refine_calibration(cams, biased, thr_px=20.0)
+    every = refine_calibration(cams, biased, thr_px=20.0, levers=Levers(drop_joints=()))
+    centre_d, rot_d, _ = rig_errors(default.cameras, cams)
+    centre_e, rot_e, _ = rig_errors(every.cameras, cams)
+    assert centre_d.max() < 0.015 and rot_d.max() < 0.25, (centre_d, rot_d)
+    assert centre_e.max() > 1.5 * centre_d.max(), (centre_e, centre_d)
 
 
 @pytest.mark.slow

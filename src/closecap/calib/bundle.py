@@ -9,6 +9,10 @@ on one camera and one point; ``cv2.projectPoints`` gives the derivatives) and
 ``x_scale='jac'``. The first camera of
 ``fixed`` keeps its pose (the gauge); the scale of the world stays free.
 
+Optional :class:`BoneTerms` add bone-length constancy: one free length per bone of each
+person (e.g. one person's left forearm over all frames) and one residual
+``weight * (|X_a - X_b| - L_bone)`` per frame, in the same robust loss.
+
 Projection follows :mod:`closecap.cameras`: ``x_cam = R X + t``, pinhole distortion
 ``k1 k2 p1 p2 k3``. Fisheye cameras are adjusted with their observations undistorted to
 ideal pixels (their distortion is then kept as given).
@@ -26,7 +30,7 @@ from scipy.sparse import coo_matrix
 
 from closecap.cameras import Camera, project, undistort_pixels
 
-__all__ = ["BundleResult", "bundle_adjust", "project_params", "reprojection_errors"]
+__all__ = ["BoneTerms", "BundleResult", "bundle_adjust", "project_params", "reprojection_errors"]
 
 
 @dataclass(frozen=True)
@@ -42,6 +46,22 @@ class BundleResult:
     errors_before: np.ndarray
     errors_after: np.ndarray
     view: np.ndarray
+
+
+@dataclass(frozen=True)
+class BoneTerms:
+    """Bone-length residuals of a bundle adjustment.
+
+    a, b: (B,) int, the two points of each bone observation (indices into the points).
+    bone: (B,) int, its length parameter (0..L-1): the same bone of the same person.
+    weight: residual per length unit (pixels per world unit makes it comparable to the
+    reprojection residuals, e.g. focal / typical depth).
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    bone: np.ndarray
+    weight: float
 
 
 def _dist5(cam: Camera) -> np.ndarray:
@@ -83,6 +103,7 @@ def bundle_adjust(
     loss: str = "soft_l1",
     f_scale: float = 4.0,
     max_nfev: int = 60,
+    bones: BoneTerms | None = None,
 ) -> BundleResult:
     """Adjust camera poses and 3D points to the observations.
 
@@ -94,14 +115,17 @@ def bundle_adjust(
     refine_intrinsics: also adjust, per pinhole camera, one focal scale (fx and fy
         together) and k1, k2.
     loss, f_scale: robust loss of ``least_squares``; f_scale in pixels.
+    bones: optional bone-length constancy residuals (:class:`BoneTerms`).
     """
     view = np.asarray(view, dtype=np.intp)
     residuals, jacobian, x0, unpack, xy, sw, intr_free = _problem(
-        cams, view, point, xy, points, weight, fixed, refine_intrinsics
+        cams, view, point, xy, points, weight, fixed, refine_intrinsics, bones
     )
+    m2 = 2 * len(view)
 
     def errors(p):
-        return np.linalg.norm(residuals(p).reshape(-1, 2) / np.maximum(sw, 1e-12)[:, None], axis=1)
+        r = residuals(p)[:m2].reshape(-1, 2)
+        return np.linalg.norm(r / np.maximum(sw, 1e-12)[:, None], axis=1)
 
     before = errors(x0)
     sol = least_squares(
@@ -135,8 +159,11 @@ def bundle_adjust(
     return BundleResult(tuple(out), X, before, errors(sol.x), view)
 
 
-def _problem(cams, view, point, xy, points, weight=None, fixed=(0,), refine_intrinsics=False):
-    """The least-squares problem: (residuals, jacobian, x0, unpack, xy, sw, intr_free)."""
+def _problem(
+    cams, view, point, xy, points, weight=None, fixed=(0,), refine_intrinsics=False, bones=None
+):
+    """The least-squares problem: (residuals, jacobian, x0, unpack, xy, sw, intr_free).
+    Parameters: free poses, free intrinsics, points (N, 3), then the bone lengths."""
     V, N = len(cams), len(points)
     view = np.asarray(view, dtype=np.intp)
     point = np.asarray(point, dtype=np.intp)
@@ -168,7 +195,7 @@ def _problem(cams, view, point, xy, points, weight=None, fixed=(0,), refine_intr
             q = p[nf : nf + ni].reshape(-1, 3)
             intr[intr_free, :2] *= q[:, :1]
             intr[intr_free, 4:6] = q[:, 1:3]
-        X = p[nf + ni :].reshape(N, 3)
+        X = p[nf + ni : nf + ni + 3 * N].reshape(N, 3)
         return poses, intr, X
 
     by_view = [np.flatnonzero(view == v) for v in range(V)]
@@ -185,7 +212,13 @@ def _problem(cams, view, point, xy, points, weight=None, fixed=(0,), refine_intr
                     X[point[sel]], poses[v, :3], poses[v, 3:], _K(intr[v]), intr[v, 4:]
                 )
                 proj[sel] = pts.reshape(-1, 2)
-        return ((proj - xy) * sw[:, None]).ravel()
+        r = ((proj - xy) * sw[:, None]).ravel()
+        if bones is None:
+            return r
+        X = p[nf + ni : nf + ni + 3 * N].reshape(N, 3)
+        L = p[nf + ni + 3 * N :]
+        d = np.linalg.norm(X[bones.a] - X[bones.b], axis=1)
+        return np.concatenate([r, bones.weight * (d - L[bones.bone])])
 
     def jacobian(p):
         # cv2.projectPoints gives d(pixel)/d(rvec, t, fx, fy, cx, cy, k1 k2 p1 p2 k3);
@@ -217,9 +250,25 @@ def _problem(cams, view, point, xy, points, weight=None, fixed=(0,), refine_intr
                 cc = first[:, None, None] + np.arange(block.shape[2])[None, None, :]
                 cols.append(np.broadcast_to(cc, block.shape).ravel())
                 vals.append(block.ravel())
+        nrows = 2 * len(view)
+        if bones is not None:
+            X = p[nf + ni : nf + ni + 3 * N].reshape(N, 3)
+            diff = X[bones.a] - X[bones.b]
+            u = diff / np.maximum(np.linalg.norm(diff, axis=1, keepdims=True), 1e-12)
+            B = len(bones.a)
+            r = nrows + np.arange(B)
+            x0col = nf + ni
+            for idx, sign in ((bones.a, 1.0), (bones.b, -1.0)):
+                rows.append(np.repeat(r, 3))
+                cols.append((x0col + 3 * idx[:, None] + np.arange(3)).ravel())
+                vals.append((sign * bones.weight * u).ravel())
+            rows.append(r)
+            cols.append(x0col + 3 * N + bones.bone)
+            vals.append(np.full(B, -bones.weight))
+            nrows += B
         return coo_matrix(
             (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-            shape=(2 * len(view), len(p)),
+            shape=(nrows, len(p)),
         ).tocsr()
 
     x0 = np.concatenate(
@@ -227,10 +276,25 @@ def _problem(cams, view, point, xy, points, weight=None, fixed=(0,), refine_intr
             poses0[free].ravel(),
             np.column_stack([np.ones(len(intr_free)), intr0[intr_free, 4:6]]).ravel(),
             np.asarray(points, dtype=float).ravel(),
+            _initial_lengths(np.asarray(points, dtype=float), bones),
         ]
     )
 
     return residuals, jacobian, x0, unpack, xy, sw, intr_free
+
+
+def _initial_lengths(points: np.ndarray, bones: BoneTerms | None) -> np.ndarray:
+    """Median initial length of each bone (empty without bones)."""
+    if bones is None:
+        return np.zeros(0)
+    d = np.linalg.norm(points[bones.a] - points[bones.b], axis=1)
+    n = int(bones.bone.max()) + 1 if len(bones.bone) else 0
+    out = np.zeros(n)
+    order = np.argsort(bones.bone, kind="stable")
+    starts = np.searchsorted(bones.bone[order], np.arange(n))
+    for k, part in enumerate(np.split(d[order], starts[1:])):
+        out[k] = np.median(part) if part.size else 0.0
+    return out
 
 
 def reprojection_errors(

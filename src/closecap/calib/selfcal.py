@@ -7,7 +7,10 @@ existing calibration.
 (``cv2.recoverPose``); the other views are registered by PnP (RANSAC, then iterative) on
 the keypoints triangulated so far, the view seeing most of them first; then all cameras and
 keypoints are adjusted together (robust loss, detector confidences as weights), a second
-time without the observations beyond 3x the threshold. The result is in the frame of the
+time without the observations beyond 3x the threshold. The shoulders are left out of the
+adjustment by default (:class:`Levers`): a detector puts them on the outline of the body as
+seen from each side, a bias that differs between views facing a person's front, back and
+profile. The result is in the frame of the
 first camera of the best pair, with an arbitrary scale; :mod:`closecap.calib.worldframe`
 places it on the floor in metres.
 
@@ -18,13 +21,14 @@ the same adjustment, the result brought back onto the input's world frame.
 from __future__ import annotations
 
 import logging
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from closecap.calib.bundle import BundleResult, bundle_adjust, reprojection_errors
+from closecap.calib.bundle import BoneTerms, BundleResult, bundle_adjust, reprojection_errors
 from closecap.calib.correspond import (
     MIN_CONF,
     MIN_PAIR_POINTS,
@@ -37,12 +41,14 @@ from closecap.calib.correspond import (
     normalized,
     tracklets,
 )
+from closecap.calib.worldframe import LIMBS, person_tracks
 from closecap.cameras import Camera, Rig, project, undistort_pixels
 from closecap.errors import InputError
 
 log = logging.getLogger(__name__)
 
 __all__ = [
+    "Levers",
     "Observations",
     "PairMatch",
     "SelfCalibration",
@@ -122,13 +128,15 @@ def self_calibrate(
     refine_intrinsics: bool = False,
     seed: int = 0,
     drop_unmatched: bool = False,
+    levers: Levers | None = None,
 ) -> SelfCalibration:
     """Poses of ``cams`` (intrinsics used as given) from the people in ``obs``.
 
     thr_px: epipolar / reprojection inlier threshold, pixels (default 1.2 % of the
     image diagonal, which admits the few-percent biases of 2D detectors). f_scale: the robust
     loss's scale in pixels. drop_unmatched: leave out (with a warning) a camera that
-    shares no people with the others instead of raising InputError.
+    shares no people with the others instead of raising InputError. levers: what the
+    final adjustment uses (:class:`Levers`; default: every keypoint but the shoulders).
     Raises InputError for too few frames, a camera that never sees anyone together
     with another camera, or degenerate motion.
     """
@@ -236,7 +244,7 @@ def self_calibrate(
     first = [ba.cameras[k] for k in range(len(views))]
     sub = Observations(tuple(names[v] for v in views), obs.xy[views], obs.conf[views])
     return refine_calibration(
-        first, sub, thr_px, f_scale, refine_intrinsics, hold=views.index(best.i)
+        first, sub, thr_px, f_scale, refine_intrinsics, hold=views.index(best.i), levers=levers
     )
 
 
@@ -256,9 +264,66 @@ def _check_spread(X: np.ndarray) -> None:
         )
 
 
-def _adjust(work, pts, X, views, ref, f_scale, refine, thr_px, free_all=False) -> BundleResult:
+@dataclass(frozen=True)
+class Levers:
+    """What the adjustment uses beyond the reprojection of every keypoint.
+
+    drop_joints: keypoint indices (COCO order) left out of the adjustment; by default the
+        shoulders, whose detected position depends on the side a person is seen from
+        (front, back, profile), so that no single 3D point explains all views.
+    bone_weight: bone-length constancy residuals (one length per person and bone), their
+        weight in pixels per unit of length relative to focal / depth (0: none).
+    """
+
+    drop_joints: tuple[int, ...] = (5, 6)
+    bone_weight: float = 0.0
+
+
+BONES = (*LIMBS, (5, 6), (11, 12), (5, 11), (6, 12))
+
+
+def _bone_terms(cams, X, layout, remap, weight, drop=()) -> BoneTerms | None:
+    """Bone terms for the finite points X (N, 3) of layout (F, Q, K): people followed over
+    frames by :func:`person_tracks`, one length per track and bone (none for the bones of
+    the dropped joints)."""
+    F, Q, K = layout
+    P = X.reshape(F, Q, K, 3)
+    with warnings.catch_warnings():  # people without points give NaN, as intended
+        warnings.simplefilter("ignore", RuntimeWarning)
+        extent = np.nanmax(np.linalg.norm(P - np.nanmean(P, 2, keepdims=True), axis=-1), -1)
+        if not np.isfinite(extent).any():
+            return None
+        tracks = person_tracks(P, 0.5 * float(np.nanmedian(extent)))
+    base = (np.arange(F)[:, None] * Q + np.arange(Q)[None]) * K  # (F, Q) first index
+    a, b, bone = [], [], []
+    for k, (i, j) in enumerate(BONES):
+        if max(i, j) >= K or i in drop or j in drop:
+            continue
+        ia, ib = remap[base + i], remap[base + j]
+        ok = (tracks >= 0) & (ia >= 0) & (ib >= 0)
+        a.append(ia[ok])
+        b.append(ib[ok])
+        bone.append(tracks[ok] * len(BONES) + k)
+    if not a or not sum(len(x) for x in a):
+        return None
+    bone_id = np.concatenate(bone)
+    _, dense = np.unique(bone_id, return_inverse=True)
+    focal = np.mean([np.sqrt(c.K[0, 0] * c.K[1, 1]) for c in cams])
+    Xf = X[np.isfinite(X[:, 0])]
+    depth = np.median([np.median((Xf @ c.R.T + c.t)[:, 2]) for c in cams])
+    return BoneTerms(np.concatenate(a), np.concatenate(b), dense, weight * focal / abs(depth))
+
+
+def _adjust(
+    work, pts, X, views, ref, f_scale, refine, thr_px, free_all=False, layout=None, levers=None
+) -> BundleResult:
     """Global adjustment of the registered views' poses and the finite points; two
-    rounds, the second without observations beyond 3x the threshold."""
+    rounds, the second without observations beyond 3x the threshold.
+
+    layout: (F, Q, K) of the points (frames, linked people, keypoints), needed by the
+    levers; without it every keypoint is used and there are no bone terms. The errors
+    after are those of every observation, the dropped joints' included."""
+    lv = levers or Levers()
     finite = np.flatnonzero(np.isfinite(X[:, 0]))
     remap = -np.ones(len(X), dtype=np.intp)
     remap[finite] = np.arange(len(finite))
@@ -272,9 +337,18 @@ def _adjust(work, pts, X, views, ref, f_scale, refine, thr_px, free_all=False) -
     xy = pts[np.asarray(views)[view], pidx, :2]
     w = pts[np.asarray(views)[view], pidx, 2]
     cams = [work[v] for v in views]
+    K = layout[2] if layout is not None else 1
+    joint = pidx % K
+    if lv.drop_joints and layout is not None:
+        w = np.where(np.isin(joint, lv.drop_joints), 0.0, w)
+    bones = None
+    if lv.bone_weight > 0 and layout is not None:
+        bones = _bone_terms(cams, X, layout, remap, lv.bone_weight, lv.drop_joints)
     fixed = () if free_all else (views.index(ref),)
-    res = bundle_adjust(cams, view, remap[pidx], xy, X[finite], w, fixed, False, "soft_l1", f_scale)
-    keep = res.errors_after < 3 * thr_px
+    res = bundle_adjust(
+        cams, view, remap[pidx], xy, X[finite], w, fixed, False, "soft_l1", f_scale, bones=bones
+    )
+    keep = (res.errors_after < 3 * thr_px) & (w > 0)
     res2 = bundle_adjust(
         list(res.cameras),
         view[keep],
@@ -287,8 +361,11 @@ def _adjust(work, pts, X, views, ref, f_scale, refine, thr_px, free_all=False) -
         "soft_l1",
         f_scale,
         max_nfev=100,
+        bones=bones,
     )
     after = reprojection_errors(res2.cameras, view, remap[pidx], xy, res2.points)
+    # a point that an outlier left behind a camera projects nowhere: an infinite error
+    after = np.nan_to_num(after, nan=np.inf)
     return BundleResult(res2.cameras, res2.points, res.errors_before, after, view)
 
 
@@ -299,6 +376,7 @@ def refine_calibration(
     f_scale: float = 2.0,
     refine_intrinsics: bool = False,
     hold: int | None = None,
+    levers: Levers | None = None,
 ) -> SelfCalibration:
     """Bundle adjustment of an existing calibration to the people in ``obs``.
 
@@ -307,6 +385,8 @@ def refine_calibration(
     onto the input's world frame by the similarity that best maps the adjusted camera
     centres onto the input ones (with fewer than three cameras the first camera is held).
     hold: instead, keep this camera's pose fixed (no similarity).
+    levers: what the adjustment uses (:class:`Levers`; default: every keypoint but the
+    shoulders).
     """
     V = len(cams)
     n = normalized(cams, obs)
@@ -338,7 +418,10 @@ def refine_calibration(
     X = _triangulate(list(cams), pts, views, thr_px)
     free_all = hold is None and V >= 3
     ref = 0 if hold is None else hold
-    ba = _adjust(list(cams), pts, X, views, ref, f_scale, refine_intrinsics, thr_px, free_all)
+    layout = (F, people.shape[1], obs.conf.shape[-1])
+    ba = _adjust(
+        list(cams), pts, X, views, ref, f_scale, refine_intrinsics, thr_px, free_all, layout, levers
+    )
     adjusted = list(ba.cameras)
     if free_all:
         adjusted = _align_to(adjusted, cams)
