@@ -398,8 +398,9 @@ def test_cli_extrinsics_and_refine(tmp_path, synthetic, capsys):
 def test_demo_multiperson_from_yolo_keypoints(tmp_path):
     """Demo_MultiPerson: intrinsics from Calib.qca.txt, poses from the people seen by the
     default detector on every second of the first 100 frames. The result is the optimum
-    an adjustment of these keypoints reaches from Calib.qca.txt itself (about 8 cm mean,
-    12 cm and 3 degrees at worst from the Qualisys rig; see BENCHMARKS.md)."""
+    an adjustment of these keypoints reaches from Calib.qca.txt itself (on all 100 frames
+    about 5 cm mean, 8 cm and 2.5 degrees at worst from the Qualisys rig; see
+    BENCHMARKS.md)."""
     calib = DEMO / "calibration" / "Calib.qca.txt"
     if not calib.exists():
         pytest.skip("demo data not available")

@@ -7,12 +7,12 @@ existing calibration.
 (``cv2.recoverPose``); the other views are registered by PnP (RANSAC, then iterative) on
 the keypoints triangulated so far, the view seeing most of them first; then all cameras and
 keypoints are adjusted together (robust loss, detector confidences as weights), a second
-time without the observations beyond 3x the threshold. The shoulders are left out of the
-adjustment by default (:class:`Levers`): a detector puts them on the outline of the body as
-seen from each side, a bias that differs between views facing a person's front, back and
-profile. The result is in the frame of the
-first camera of the best pair, with an arbitrary scale; :mod:`closecap.calib.worldframe`
-places it on the floor in metres.
+time without the observations beyond 3x the threshold. The nose and the shoulders are left
+out of the adjustment by default (:class:`Levers`): a detector puts the shoulders on the
+outline of the body as seen from each side and guesses the nose of a face turned away, biases
+that differ between views facing a person's front, back and profile. The result is in the
+frame of the first camera of the best pair, with an arbitrary scale;
+:mod:`closecap.calib.worldframe` places it on the floor in metres.
 
 :func:`refine_calibration`: people paired with the calibration's own epipolar geometry,
 the same adjustment, the result brought back onto the input's world frame.
@@ -136,7 +136,8 @@ def self_calibrate(
     image diagonal, which admits the few-percent biases of 2D detectors). f_scale: the robust
     loss's scale in pixels. drop_unmatched: leave out (with a warning) a camera that
     shares no people with the others instead of raising InputError. levers: what the
-    final adjustment uses (:class:`Levers`; default: every keypoint but the shoulders).
+    final adjustment uses (:class:`Levers`; default: every keypoint but the nose and the
+    shoulders).
     Raises InputError for too few frames, a camera that never sees anyone together
     with another camera, or degenerate motion.
     """
@@ -269,13 +270,15 @@ class Levers:
     """What the adjustment uses beyond the reprojection of every keypoint.
 
     drop_joints: keypoint indices (COCO order) left out of the adjustment; by default the
-        shoulders, whose detected position depends on the side a person is seen from
-        (front, back, profile), so that no single 3D point explains all views.
+        nose and the shoulders, whose detected position depends on the side a person is
+        seen from (the shoulders on the body's outline from the front, back or profile, the
+        nose guessed from the head's outline when the face is turned away), so that no
+        single 3D point explains all views.
     bone_weight: bone-length constancy residuals (one length per person and bone), their
         weight in pixels per unit of length relative to focal / depth (0: none).
     """
 
-    drop_joints: tuple[int, ...] = (5, 6)
+    drop_joints: tuple[int, ...] = (0, 5, 6)
     bone_weight: float = 0.0
 
 
@@ -386,7 +389,7 @@ def refine_calibration(
     centres onto the input ones (with fewer than three cameras the first camera is held).
     hold: instead, keep this camera's pose fixed (no similarity).
     levers: what the adjustment uses (:class:`Levers`; default: every keypoint but the
-    shoulders).
+    nose and the shoulders).
     """
     V = len(cams)
     n = normalized(cams, obs)
