@@ -9,7 +9,8 @@ calibration. The self-made world is brought onto Calib.qca.txt's by the similari
 camera centres; then per person (matched by mean distance) the mean distance of the fitted
 3D keypoints (COCO23, mm) and, per calibration, the leave-one-view-out median error (px:
 each view's detections against the sequence fitted without it,
-:func:`closecap.eval.quality.leave_one_view_out`).
+:func:`closecap.eval.quality.leave_one_view_out`). The same distances for a run with the
+floor: ``closecap calib refine`` of Calib.qca.txt on the same keypoints.
 """
 
 from __future__ import annotations
@@ -58,6 +59,49 @@ def people(out: Path) -> dict[int, np.ndarray]:
     return res
 
 
+def compare(ref: dict[int, np.ndarray], ref_cams, calib: Path, run: Path) -> dict:
+    """The people of ``run`` (made with ``calib``) against ``ref`` (the Calib.qca.txt run):
+    similarity of the camera centres (s, centre_cm), people paired by mean distance, one
+    similarity fitted to the paired keypoints (s2), and table rows per person and 'all'."""
+    cams = {c.name: c for c in read_calibration(calib)}
+    A = np.array([cams[c.name].center for c in ref_cams])
+    B = np.array([c.center for c in ref_cams])
+    s, R, t = similarity(A, B)
+    centre_cm = 100 * np.linalg.norm(s * A @ R.T + t - B, axis=1)
+    raw = people(run)
+    own = {k: s * v @ R.T + t for k, v in raw.items()}
+    ids_r, ids_s = sorted(ref), sorted(own)
+    cost = np.array(
+        [[np.nanmean(np.linalg.norm(ref[a] - own[b], axis=-1)) for b in ids_s] for a in ids_r]
+    )
+    rows, cols = linear_sum_assignment(np.nan_to_num(cost, nan=1e9))
+    # the other reading of "after the similarity alignment": one similarity fitted to the
+    # matched people's keypoints themselves
+    pairs = [(ids_r[r], ids_s[c]) for r, c in zip(rows, cols, strict=True)]
+    both = {(a, b): np.isfinite(ref[a]).all(-1) & np.isfinite(raw[b]).all(-1) for a, b in pairs}
+    s2, R2, t2 = similarity(
+        np.concatenate([raw[b][both[a, b]] for a, b in pairs]),
+        np.concatenate([ref[a][both[a, b]] for a, b in pairs]),
+    )
+    kp_aligned = {b: s2 * raw[b] @ R2.T + t2 for _, b in pairs}
+
+    def d(a: int, pts: np.ndarray, k: int = 23) -> np.ndarray:
+        return 1000 * np.linalg.norm(pts[:, :k] - ref[a][:, :k], axis=-1)
+
+    out = []
+    for a, b in pairs:
+        frames = int(np.isfinite(ref[a]).all((1, 2)).sum())
+        vals = [d(a, own[b]), d(a, own[b], 17), d(a, kp_aligned[b]), d(a, kp_aligned[b], 17)]
+        out.append([f"{a} / {b}", str(frames)] + [f"{np.nanmean(v):.1f}" for v in vals])
+    every = [
+        np.concatenate([d(a, x[b], k).ravel() for a, b in pairs])
+        for x in (own, kp_aligned)
+        for k in (23, 17)
+    ]
+    out.append(["all", "-"] + [f"{np.nanmean(v):.1f}" for v in every])
+    return {"s": s, "centre_cm": centre_cm, "s2": s2, "rows": out}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--keypoints", type=Path, help="the demo's detections (default: detect)")
@@ -75,40 +119,28 @@ def main() -> None:
         "calib", "extrinsics", "--keypoints", str(kp), "--intrinsics", str(QCA),
         "--out", str(self_calib), "--frames", "0:100",
     )  # fmt: skip
+    # the floor: the same keypoints' adjustment started at Calib.qca.txt itself, which any
+    # self-calibration from these keypoints can at best reach
+    refined = work / "Calib_refined.toml"
+    cli("calib", "refine", "--calib", str(QCA), "--keypoints", str(kp), "--out", str(refined),
+        "--frames", "0:100")  # fmt: skip
     runs = {}
-    for name, calib in (("qca", QCA), ("self", self_calib)):
+    calibs = (("qca", QCA), ("self", self_calib), ("refined", refined))
+    for name, calib in calibs:
         out = work / f"run-{name}"
         cli("run", "--keypoints", str(kp), "--calib", str(calib), "--out", str(out),
             "--overlays", "none", "--no-progress")  # fmt: skip
         runs[name] = out
     ref_cams = read_calibration(QCA)
-    self_cams = {c.name: c for c in read_calibration(self_calib)}
-    A = np.array([self_cams[c.name].center for c in ref_cams])
-    B = np.array([c.center for c in ref_cams])
-    s, R, t = similarity(A, B)
-    centre_cm = 100 * np.linalg.norm(s * A @ R.T + t - B, axis=1)
-    ref, raw = people(runs["qca"]), people(runs["self"])
-    own = {k: s * v @ R.T + t for k, v in raw.items()}
-    ids_r, ids_s = sorted(ref), sorted(own)
-    cost = np.array(
-        [[np.nanmean(np.linalg.norm(ref[a] - own[b], axis=-1)) for b in ids_s] for a in ids_r]
-    )
-    rows, cols = linear_sum_assignment(np.nan_to_num(cost, nan=1e9))
-    # the other reading of "after the similarity alignment": one similarity fitted to the
-    # matched people's keypoints themselves
-    pairs = [(ids_r[r], ids_s[c]) for r, c in zip(rows, cols, strict=True)]
-    both = {(a, b): np.isfinite(ref[a]).all(-1) & np.isfinite(raw[b]).all(-1) for a, b in pairs}
-    s2, R2, t2 = similarity(
-        np.concatenate([raw[b][both[a, b]] for a, b in pairs]),
-        np.concatenate([ref[a][both[a, b]] for a, b in pairs]),
-    )
-    kp_aligned = {b: s2 * raw[b] @ R2.T + t2 for _, b in pairs}
+    ref = people(runs["qca"])
+    cmp = {name: compare(ref, ref_cams, calib, runs[name]) for name, calib in calibs[1:]}
     model = load_body_model("default")
     lovo = {}
-    for name, calib in (("qca", QCA), ("self", self_calib)):
+    for name, calib in calibs[:2]:
         cams = read_calibration(calib)
         tracks = list(read_tracks_dir(runs[name] / "tracks"))
         lovo[name] = leave_one_view_out(tracks, cams, model)
+    c = cmp["self"]
     lines = [
         "<!-- benchmarks/results/selfcal_run.md -->",
         "## A whole run with the self-made calibration (bench_selfcal_run.py)",
@@ -117,26 +149,24 @@ def main() -> None:
         "Demo_MultiPerson's 100 frames from the same YOLO keypoints; `calib extrinsics` "
         f"({t_cal:.0f} s wall with start-up) with the intrinsics of Calib.qca.txt; the "
         "self-made world aligned to Calib.qca.txt's by the similarity of the camera centres "
-        f"(scale {s:.3f}; centres after it {centre_cm.mean():.1f} cm mean, "
-        f"{centre_cm.max():.1f} cm max).",
+        f"(scale {c['s']:.3f}; centres after it {c['centre_cm'].mean():.1f} cm mean, "
+        f"{c['centre_cm'].max():.1f} cm max). The floor: `calib refine` of Calib.qca.txt on "
+        "the same keypoints (the optimum these keypoints give, reached from the reference "
+        f"itself; its centres {cmp['refined']['centre_cm'].mean():.1f} cm mean, "
+        f"{cmp['refined']['centre_cm'].max():.1f} cm max from Calib.qca.txt's).",
         "",
-        "Mean distance of the fitted 3D keypoints (mm), all 23 COCO23 points and the 17 the "
-        f"detector observes; aligned by the camera centres, or by one similarity (scale {s2:.3f}) "
-        "fitted to the people's keypoints.",
+        "Mean distance of the fitted 3D keypoints (mm) to those of the run with Calib.qca.txt, "
+        "all 23 COCO23 points and the 17 the detector observes; aligned by the camera centres, "
+        f"or by one similarity (scale {c['s2']:.3f} for the self-made one) fitted to the "
+        "people's keypoints; 'all' = the mean over every person, frame and keypoint.",
         "",
-        "| person (qca id / self id) | frames | by centres, 23 | 17 | by keypoints, 23 | 17 |",
-        "|---|---|---|---|---|---|",
+        "| calibration | person (qca id / its id) | frames | by centres, 23 | 17 | "
+        "by keypoints, 23 | 17 |",
+        "|---|---|---|---|---|---|---|",
     ]
-
-    def dist(a: int, pts: np.ndarray, k: int = 23) -> float:
-        return 1000 * float(np.nanmean(np.linalg.norm(pts[:, :k] - ref[a][:, :k], axis=-1)))
-
-    for a, b in pairs:
-        frames = int(np.isfinite(ref[a]).all((1, 2)).sum())
-        lines.append(
-            f"| {a} / {b} | {frames} | {dist(a, own[b]):.1f} | {dist(a, own[b], 17):.1f} | "
-            f"{dist(a, kp_aligned[b]):.1f} | {dist(a, kp_aligned[b], 17):.1f} |"
-        )
+    for name, label in (("self", "self-made"), ("refined", "floor: refined Calib.qca.txt")):
+        for row in cmp[name]["rows"]:
+            lines.append(f"| {label} | " + " | ".join(row) + " |")
     lines += [
         "",
         "| view | leave-one-view-out px, Calib.qca.txt | self-made |",

@@ -184,6 +184,20 @@ def test_bundle_jacobian_with_bone_terms_matches_central_differences():
     assert np.allclose(J, num, rtol=1e-5, atol=1e-4 * np.abs(num).max())
 
 
+def test_bundle_errors_of_unweighted_observations_are_their_true_errors():
+    cams = rig4()[:2]
+    X = np.random.default_rng(6).normal(size=(8, 3)) * 0.4 + [0, 0, 1]
+    view = np.repeat(np.arange(2), 8)
+    point = np.tile(np.arange(8), 2)
+    xy = np.concatenate([project(c, X) for c in cams])
+    xy[3] += [6.0, 8.0]  # 10 px off, and left out (weight 0)
+    w = np.ones(16)
+    w[3] = 0
+    res = bundle_adjust(cams, view, point, xy, X, w, fixed=(0, 1))
+    assert res.errors_before[3] == pytest.approx(10.0, abs=1e-6)
+    assert res.errors_after[3] == pytest.approx(10.0, abs=0.5)
+
+
 def test_bone_terms_keep_a_length_the_views_cannot_fix():
     """A point seen by one camera only lies anywhere on its ray; the bone term places it
     at the bone's length from its partner, which is held constant over the frames."""

@@ -123,9 +123,8 @@ def bundle_adjust(
     )
     m2 = 2 * len(view)
 
-    def errors(p):
-        r = residuals(p)[:m2].reshape(-1, 2)
-        return np.linalg.norm(r / np.maximum(sw, 1e-12)[:, None], axis=1)
+    def errors(p):  # unweighted: observations of weight 0 keep their true error
+        return np.linalg.norm(residuals(p, False)[:m2].reshape(-1, 2), axis=1)
 
     before = errors(x0)
     sol = least_squares(
@@ -203,7 +202,7 @@ def _problem(
     def _K(intr_v):
         return np.array([[intr_v[0], 0, intr_v[2]], [0, intr_v[1], intr_v[3]], [0, 0, 1.0]])
 
-    def residuals(p):
+    def residuals(p, weighted=True):
         poses, intr, X = unpack(p)
         proj = np.empty_like(xy)
         for v, sel in enumerate(by_view):
@@ -212,7 +211,7 @@ def _problem(
                     X[point[sel]], poses[v, :3], poses[v, 3:], _K(intr[v]), intr[v, 4:]
                 )
                 proj[sel] = pts.reshape(-1, 2)
-        r = ((proj - xy) * sw[:, None]).ravel()
+        r = ((proj - xy) * (sw[:, None] if weighted else 1.0)).ravel()
         if bones is None:
             return r
         X = p[nf + ni : nf + ni + 3 * N].reshape(N, 3)
