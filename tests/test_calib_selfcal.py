@@ -276,6 +276,21 @@ def test_refine_moves_a_shifted_camera_back(synthetic):
     assert np.median(res.bundle.errors_after) < np.median(res.bundle.errors_before)
 
 
+@pytest.mark.slow
+def test_left_out_joints_are_measured_with_the_adjusted_cameras(synthetic):
+    """The nose and shoulders (3 of 17 keypoints) are not adjusted; their errors after are
+    against points triangulated with the adjusted cameras, not their stale first points
+    (which put the 90th percentile at 8-9 px here)."""
+    cams, X, obs = synthetic
+    moved = list(cams)
+    c = cams[3]
+    moved[3] = Camera(c.name, c.K, c.dist, c.R, c.t + [0.25, 0.1, -0.15], c.width, c.height)
+    res = refine_calibration(moved, obs, thr_px=20.0)
+    for v in range(4):
+        e = res.bundle.errors_after[res.bundle.view == v]
+        assert np.percentile(e, 90) < 3.5, (v, np.percentile(e, [50, 90]))
+
+
 def biased_shoulders(obs, px=25.0, seed=5):
     """obs with each view's shoulders moved by its own offset (px pixels): a bias of the
     detector that depends on the side the person is seen from."""

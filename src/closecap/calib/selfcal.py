@@ -325,7 +325,8 @@ def _adjust(
 
     layout: (F, Q, K) of the points (frames, linked people, keypoints), needed by the
     levers; without it every keypoint is used and there are no bone terms. The errors
-    after are those of every observation, the dropped joints' included."""
+    after are those of every observation, the dropped joints' included (their points
+    triangulated with the adjusted cameras)."""
     lv = levers or Levers()
     finite = np.flatnonzero(np.isfinite(X[:, 0]))
     remap = -np.ones(len(X), dtype=np.intp)
@@ -366,10 +367,21 @@ def _adjust(
         max_nfev=100,
         bones=bones,
     )
-    after = reprojection_errors(res2.cameras, view, remap[pidx], xy, res2.points)
+    points = res2.points
+    if lv.drop_joints and layout is not None:
+        # the left-out joints were not adjusted: triangulated again with the final cameras
+        moved = list(work)
+        for k, v in enumerate(views):
+            moved[v] = res2.cameras[k]
+        left = finite[np.isin(finite % K, lv.drop_joints)]
+        Xt = _triangulate(moved, pts, views, thr_px)[left]
+        ok = np.isfinite(Xt[:, 0])
+        points = points.copy()
+        points[remap[left[ok]]] = Xt[ok]
+    after = reprojection_errors(res2.cameras, view, remap[pidx], xy, points)
     # a point that an outlier left behind a camera projects nowhere: an infinite error
     after = np.nan_to_num(after, nan=np.inf)
-    return BundleResult(res2.cameras, res2.points, res.errors_before, after, view)
+    return BundleResult(res2.cameras, points, res.errors_before, after, view)
 
 
 def refine_calibration(
