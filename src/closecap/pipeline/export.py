@@ -482,17 +482,36 @@ def _height_text(model, p: PersonSequence, fit) -> str:
     return f"person {p.id}: {shape_height(model, p.betas):.2f} m{note}, max |beta| {big:.1f}"
 
 
+def _skipped(notes: list[str], msg: str) -> bool:
+    log.warning(msg)
+    notes.append(msg)
+    return False
+
+
+def c3d_usable(notes: list[str]) -> bool:
+    """Whether C3D files can be written (the c3d package is installed); if not, the reason
+    is logged and added to ``notes`` (the report's)."""
+    if c3d_available():
+        return True
+    return _skipped(
+        notes, "c3d/ not written: the c3d package is missing (pip install 'closecap[export-c3d]')"
+    )
+
+
+def c3d_consecutive(frames: np.ndarray, notes: list[str]) -> bool:
+    """Whether one C3D file can hold ``frames`` (run frame numbers): they must follow each
+    other; if not, the reason is logged and added to ``notes``."""
+    if len(frames) > 1 and not (np.diff(frames) == 1).all():
+        return _skipped(notes, "c3d/ not written: the frames are not consecutive")
+    return True
+
+
 def _write_markers(out: Path, people, kps, fps: float, up, opts, result) -> list[str]:
     """``trc/person_<id>.trc`` and ``c3d/person_<id>.c3d`` of each person's keypoints over
     the frames from its first to its last (Y up, :func:`closecap.export.trc.trc_rotation`).
     Returns notes for the report (C3D skipped)."""
-    want_c3d = opts.c3d and bool(people)
-    notes = []
-    if want_c3d and not c3d_available():
-        want_c3d = False
-        msg = "c3d/ not written: the c3d package is missing (pip install 'closecap[export-c3d]')"
-        log.warning(msg)
-        notes.append(msg)
+    notes: list[str] = []
+    want_c3d = opts.c3d and bool(people) and c3d_usable(notes)
     R = trc_rotation(up)
     for p in people:
         idx = np.flatnonzero(p.present)
@@ -504,11 +523,8 @@ def _write_markers(out: Path, people, kps, fps: float, up, opts, result) -> list
             write_trc(out / "trc" / f"person_{p.id}.trc", frames, kps[p.id][span], fps, R)
             result.outputs["trc"] = str(out / "trc")
         if want_c3d:
-            if len(frames) > 1 and not (np.diff(frames) == 1).all():
-                msg = "c3d/ not written: the frames are not consecutive"
-                log.warning(msg)
-                notes.append(msg)
-                want_c3d = False
+            want_c3d = c3d_consecutive(frames, notes)
+            if not want_c3d:
                 continue
             write_c3d(out / "c3d" / f"person_{p.id}.c3d", frames, kps[p.id][span], fps, R)
             result.outputs["c3d"] = str(out / "c3d")

@@ -39,7 +39,7 @@ from closecap.body.height import shape_height
 from closecap.cameras import Camera
 from closecap.eval.quality import body_height, silhouette_picks, silhouette_quality, step_stats
 from closecap.export.bvh import bvh_header
-from closecap.export.c3d import c3d_available, write_c3d_chunks
+from closecap.export.c3d import write_c3d_chunks
 from closecap.export.gltf import build_glb, write_scene_glb
 from closecap.export.rotations import rotation_between
 from closecap.export.trc import trc_header, trc_rotation
@@ -56,6 +56,8 @@ from closecap.pipeline.export import (
     Pictures,
     ReportInputs,
     _remove_unchosen,
+    c3d_consecutive,
+    c3d_usable,
     pelvis_path,
     person_animation,
     scene_extent,
@@ -444,15 +446,9 @@ class ChunkedExport:
 
     def _markers(self, people, spans, R, result) -> list[str]:
         """TRC (joined parts) and C3D files, as :func:`closecap.pipeline.export._write_markers`."""
-        opts, notes = self.cfg.export, []
-        want_c3d = opts.c3d and bool(people)
-        if want_c3d and not c3d_available():
-            want_c3d = False
-            msg = (
-                "c3d/ not written: the c3d package is missing (pip install 'closecap[export-c3d]')"
-            )
-            log.warning(msg)
-            notes.append(msg)
+        opts = self.cfg.export
+        notes: list[str] = []
+        want_c3d = opts.c3d and bool(people) and c3d_usable(notes)
         numbers = np.asarray(self.frames)
         for p in people:
             span = spans[p.id]
@@ -472,11 +468,8 @@ class ChunkedExport:
                 result.outputs["trc"] = str(self.out / "trc")
             if want_c3d:
                 f = numbers[span[0] : span[1]]
-                if len(f) > 1 and not (np.diff(f) == 1).all():
-                    msg = "c3d/ not written: the frames are not consecutive"
-                    log.warning(msg)
-                    notes.append(msg)
-                    want_c3d = False
+                want_c3d = c3d_consecutive(f, notes)
+                if not want_c3d:
                     continue
                 path = self.out / "c3d" / f"person_{p.id}.c3d"
                 write_c3d_chunks(path, f, self._span(p, span), self.fps, R)
