@@ -14,7 +14,7 @@ from closecap.body import BodyModel
 from closecap.io.atomic import atomic_write_json
 from closecap.io.easymocap import write_keypoints3d_frame, write_smpl_frame
 from closecap.io.jsonfile import json_ready
-from closecap.types import FrameBodies
+from closecap.types import FrameBodies, TrackedPerson
 
 
 def model_keypoints3d(model, bodies: FrameBodies) -> dict[int, np.ndarray]:
@@ -33,6 +33,16 @@ def model_keypoints3d(model, bodies: FrameBodies) -> dict[int, np.ndarray]:
         int(b.id): np.concatenate([k, np.ones((len(k), 1))], axis=1)
         for b, k in zip(bodies.people, kps, strict=True)
     }
+
+
+def track_confidences(tracks_by_id: dict[int, TrackedPerson]) -> dict[int, dict]:
+    """Mean 2D keypoint confidence of each tracked person, {id: {"confidence": c}} (the
+    diagnostics beside a fitted frame, for the report's plots)."""
+    out = {}
+    for pid, tp in tracks_by_id.items():
+        c = np.asarray(tp.keypoints2d)[..., 2]
+        out[pid] = {"confidence": float(c[c > 0].mean()) if (c > 0).any() else 0.0}
+    return out
 
 
 def write_fit_frame(

@@ -34,7 +34,7 @@ from closecap import detect as detect_pkg  # detector chosen at call time (tests
 from closecap.body import BodyModel
 from closecap.cameras import Camera
 from closecap.detect.runner import ViewStats, detect_view_frames
-from closecap.fit.outputs import write_fit_frame
+from closecap.fit.outputs import track_confidences, write_fit_frame
 from closecap.fit.sequence import SequenceFitter
 from closecap.io.atomic import atomic_write_npz
 from closecap.io.keypoints import read_keypoints_dir
@@ -384,7 +384,7 @@ def fit_chunk(
                 results += fitter.flush()
             for bodies in results:
                 ft = read_tracks_frame(track_file(out / "tracks", bodies.frame))
-                write_fit_frame(out, model, bodies, _confidences({p.id: p for p in ft.people}))
+                write_fit_frame(out, model, bodies, track_confidences({p.id: p for p in ft.people}))
                 written.append(bodies.frame)
                 people += len(bodies.people)
                 last = bodies.frame
@@ -396,12 +396,3 @@ def fit_chunk(
     if end_state:
         atomic_write_npz(out / "fit_end.npz", False, True, **arrays)
     return written, people
-
-
-def _confidences(tracks_by_id: dict) -> dict[int, dict]:
-    """Mean 2D keypoint confidence of each tracked person (for the report's plots)."""
-    out = {}
-    for pid, tp in tracks_by_id.items():
-        c = np.asarray(tp.keypoints2d)[..., 2]
-        out[pid] = {"confidence": float(c[c > 0].mean()) if (c > 0).any() else 0.0}
-    return out

@@ -29,7 +29,7 @@ from closecap import detect as detect_pkg  # detector chosen at call time (tests
 from closecap.body import load_body_model
 from closecap.calib import read_calibration
 from closecap.errors import InputError
-from closecap.fit.outputs import write_fit_frame
+from closecap.fit.outputs import track_confidences, write_fit_frame
 from closecap.fit.sequence import SequenceFitter
 from closecap.io.atomic import (
     atomic_write_json,
@@ -290,15 +290,6 @@ def _restore_fitter(fitter, path: Path, frames: range) -> int | None:
     return frame if frame in frames else None
 
 
-def _confidences(tracks_by_id: dict) -> dict[int, dict]:
-    """Mean 2D keypoint confidence of each tracked person (for the report's plots)."""
-    out = {}
-    for pid, tp in tracks_by_id.items():
-        c = np.asarray(tp.keypoints2d)[..., 2]
-        out[pid] = {"confidence": float(c[c > 0].mean()) if (c > 0).any() else 0.0}
-    return out
-
-
 def stage_fit(
     cfg: RunConfig,
     cams: Sequence[Camera],
@@ -350,7 +341,9 @@ def stage_fit(
         def write(results):
             nonlocal people
             for bodies in results:
-                write_fit_frame(out, model, bodies, _confidences(pending.pop(bodies.frame, {})))
+                write_fit_frame(
+                    out, model, bodies, track_confidences(pending.pop(bodies.frame, {}))
+                )
                 people += len(bodies.people)
                 manifest.mark("fit", bodies.frame)
                 state = fitter.pop_state(bodies.frame)
@@ -599,14 +592,12 @@ def run_pipeline(
             said: list[str] = []  # logged after the engine (its input checks fail in one line)
             total = len(source)
             rest = stages
-            if cfg.keypoints is None and "track" in stages and cfg.refine.refine:
+            detect_first = "detect" in stages and cfg.keypoints is None
+            if detect_first and "track" in stages and cfg.refine.refine:
                 # the workers detect first: the refinement needs the detections of the take,
                 # as in a single process (the same rig, so the same tracks and fits)
-                if "detect" in stages:
-                    job = StagesJob(
-                        cfg, cams, out, ("detect",), frames, total, starts, manifest, None
-                    )
-                    result.timings += engine(job)
+                job = StagesJob(cfg, cams, out, ("detect",), frames, total, starts, manifest, None)
+                result.timings += engine(job)
                 rest = tuple(s for s in stages if s != "detect")
             cams = _refined_rig(
                 cfg, cams, out, source, frames, manifest, result, run_masks, said.append
