@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import os
 import tarfile
 from pathlib import Path
 
@@ -183,3 +184,14 @@ def test_auto_mode_refines_the_shape_only_with_the_users_masks():
     assert refines_shape("auto", "user") and refines_shape("auto", "background")
     assert not refines_shape("auto", "segment") and not refines_shape("auto", "take")
     assert refines_shape("shape", "segment") and not refines_shape("report", "user")
+
+
+def test_litert_delegate_line_is_held_back_and_other_stderr_passes(capfd):
+    # The delegate line LiteRT's C++ runtime prints when a model is loaded must not land in
+    # a run's output; anything else written to fd 2 meanwhile (a real error) must.
+    with segment._quiet_litert():
+        os.write(2, segment._LITERT_NOISE + b"\n")
+        os.write(2, b"ERROR: something real\n")
+    err = capfd.readouterr().err
+    assert "XNNPACK" not in err
+    assert "ERROR: something real" in err

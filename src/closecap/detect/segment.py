@@ -19,13 +19,15 @@ it, and the mask source gives that view no mask for the frame.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
+import os
 import shutil
 import subprocess
 import tarfile
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import cv2
@@ -159,6 +161,33 @@ def crop_matrix(box: Sequence[float], factor: float = CROP_FACTOR, size: int = I
     return np.array([[s, 0.0, c - s * cx], [0.0, s, c - s * cy]])
 
 
+# LiteRT's C++ runtime writes this line to the process's stderr when it loads its CPU
+# delegate; it is not an error and would land in the middle of a run's progress output.
+_LITERT_NOISE = b"INFO: Created TensorFlow Lite XNNPACK delegate for CPU."
+
+
+@contextlib.contextmanager
+def _quiet_litert() -> Iterator[None]:
+    """Hold back LiteRT's delegate line from file descriptor 2 while the block runs; every
+    other line written there meanwhile is passed on."""
+    try:
+        fd = os.dup(2)
+    except OSError:  # no stderr to redirect
+        yield
+        return
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(fd, 2)
+            os.close(fd)
+            tmp.seek(0)
+            kept = [ln for ln in tmp.read().splitlines(True) if ln.strip() != _LITERT_NOISE]
+            if kept:
+                os.write(2, b"".join(kept))
+
+
 class PersonSegmenter:
     """Person masks of images from boxes (see module docstring).
 
@@ -172,8 +201,9 @@ class PersonSegmenter:
             raise InputError("segmentation model not found", path=path, fix=INSTALL_FIX)
         Interpreter = load_runtime()
         try:
-            self._it = Interpreter(model_path=str(path), num_threads=int(threads))
-            self._it.allocate_tensors()
+            with _quiet_litert():
+                self._it = Interpreter(model_path=str(path), num_threads=int(threads))
+                self._it.allocate_tensors()
         except (ValueError, RuntimeError) as err:
             raise InputError(f"cannot load the model ({err})", path=path, fix=INSTALL_FIX) from None
         self._input = self._it.get_input_details()[0]["index"]
