@@ -24,6 +24,9 @@ Usage::
 
     .venv/bin/python benchmarks/bench_sparse.py --baseline main --write
     .venv/bin/python benchmarks/bench_sparse.py --quick          # 2 trials, 20 frames
+
+On a shared machine, subsets of the scenes can run at once, each saving its figures
+(``--save part1.json``), and one table be made of them (``--merge part*.json --write``).
 """
 
 from __future__ import annotations
@@ -262,10 +265,14 @@ def main() -> int:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/closecap_bench_sparse"))
     ap.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--write", action="store_true", help="write benchmarks/results/sparse.md")
+    ap.add_argument("--save", type=Path, default=None, help="also write the figures as JSON")
+    ap.add_argument("--merge", type=Path, nargs="*", default=None, help="tables of saved runs")
     args = ap.parse_args()
     if args.serve:
         serve(args.cache)
         return 0
+    if args.merge:
+        return merge(args.merge, args.write)
     trials, pairs, frames = TRIALS, tuple(PAIRS), args.frames
     if args.quick:
         trials, pairs, frames = TRIALS[:2], (), 20
@@ -299,6 +306,10 @@ def main() -> int:
         if ctx is not None:
             ctx.__exit__(None, None, None)
     load1 = os.getloadavg()
+    if args.save is not None:
+        runs = [{"code": k[0], "scene": k[1], "rig": k[2], **v} for k, v in results.items()]
+        meta = {"labels": labels, "scenes": scenes, "load": [load0, load1], "frames": frames}
+        args.save.write_text(json.dumps({"meta": meta, "runs": runs}))
     lines = [
         f"## Sparse rigs: 2 and 3 cameras on close-contact pairs, "
         f"{datetime.date.today().isoformat()}",
@@ -332,6 +343,54 @@ def main() -> int:
     if args.write:
         print(f"wrote {write_result('sparse.md', text)}", file=sys.stderr)
     return 0
+
+
+def merge(paths: list[Path], write: bool) -> int:
+    """Print (and with ``write`` record) the tables of runs saved with ``--save``."""
+    results, scenes, labels, loads = {}, [], [], []
+    for path in paths:
+        d = json.loads(path.read_text())
+        for r in d["runs"]:
+            results[(r["code"], r["scene"], r["rig"])] = r
+        scenes += [s for s in d["meta"]["scenes"] if s not in scenes]
+        labels += [lab for lab in d["meta"]["labels"] if lab not in labels]
+        loads += [x for pair in d["meta"]["load"] for x in pair]
+    lines = [
+        f"## Sparse rigs: 2 and 3 cameras on close-contact pairs, "
+        f"{datetime.date.today().isoformat()}",
+        "",
+        f"Merged from {len(paths)} runs at once ({', '.join(p.name for p in paths)}); load "
+        f"average {min(loads):.1f}-{max(loads):.1f}. Scenes ({len(scenes)}): "
+        f"{', '.join(scenes)}.",
+        "",
+        *table(results, scenes, labels),
+        "",
+        "Per scene, 2 and 3 ring views (MPJPE mm / associated):",
+        "",
+        *per_scene(results, scenes, labels),
+        "",
+        "Per scene, every rig (MPJPE mm, " + " / ".join(labels) + "):",
+        "",
+        *per_rig(results, scenes, labels),
+        "",
+    ]
+    text = "\n".join(lines)
+    print(text)
+    if write:
+        print(f"wrote {write_result('sparse.md', text)}", file=sys.stderr)
+    return 0
+
+
+def per_rig(results: dict, scenes: list[str], labels: list[str]) -> list[str]:
+    rigs = [r for r in RIGS if any((lab, s, r) in results for lab in labels for s in scenes)]
+    lines = ["| scene | " + " | ".join(rigs) + " |", "|" + "---|" * (len(rigs) + 1)]
+    for s in scenes:
+        cells = [s]
+        for r in rigs:
+            xs = [results.get((lab, s, r)) for lab in labels]
+            cells.append(" / ".join("-" if x is None else f"{x['mpjpe']:.1f}" for x in xs))
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
 
 
 if __name__ == "__main__":

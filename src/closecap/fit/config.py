@@ -243,6 +243,9 @@ class SparseConfig:
     skeleton_sigma_m: its Geman-McClure sigma, metres.
     skeleton_rel: a direction with at least this fraction of a joint's largest ray
         information has the full weight; less, in proportion.
+    gmm_max_views: where the pose prior is the Gaussian, the person-frames seen by at most
+        this many views take the shipped GMM's rows instead (:mod:`closecap.fit.sparse_prior`:
+        the depth the views leave open is set by how people bend); 0 = off.
     """
 
     max_views: int = 3
@@ -253,6 +256,7 @@ class SparseConfig:
     skeleton_max_views: int = 2
     skeleton_sigma_m: float = 1.0
     skeleton_rel: float = 0.3
+    gmm_max_views: int = 3
 
 
 GROUPS = {
@@ -303,6 +307,7 @@ FLAT_KEYS: dict[str, tuple[str, str]] = {
     "sparse_skeleton_max_views": ("sparse", "skeleton_max_views"),
     "sparse_skeleton_sigma_m": ("sparse", "skeleton_sigma_m"),
     "sparse_skeleton_rel": ("sparse", "skeleton_rel"),
+    "sparse_gmm_max_views": ("sparse", "gmm_max_views"),
 }
 
 
@@ -427,7 +432,9 @@ class FitConfig:
                     height_sd_m=0.0,
                     shape_limit_sd=0.0,
                 ),
-                sparse=SparseConfig(max_views=0, single_view=False, skeleton_weight=0.0),
+                sparse=SparseConfig(
+                    max_views=0, single_view=False, skeleton_weight=0.0, gmm_max_views=0
+                ),
             )
         elif mode == "default":
             base = cls()

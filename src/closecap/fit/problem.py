@@ -40,6 +40,7 @@ from closecap.fit.energy import (
 )
 from closecap.fit.interpenetration import collision_term
 from closecap.fit.robust import gm_irls_weight
+from closecap.fit.sparse_prior import ViewSwitchedPosePrior
 from closecap.fit.terms import project_points
 from closecap.keypoints import NUM_KEYPOINTS
 
@@ -165,7 +166,9 @@ class FitProblem(Layout):
             terms.append(SkeletonTerm(sk, config.robust.skeleton_sigma_m))
         prior_scale, temporal_scale = sparse_scales(units, config)
         terms.append(conditioned_skeleton(rig, units, sk, config))
-        if isinstance(prior, GaussianPosePrior) and (prior_scale != 1).any():
+        if isinstance(prior, ViewSwitchedPosePrior):
+            prior = prior.for_units(np.array([u.num_views for u in units]), prior_scale)
+        elif isinstance(prior, GaussianPosePrior) and (prior_scale != 1).any():
             prior = GaussianPosePrior(prior.dim, prior.sigma, scales=prior_scale)
         terms += [prior, TemporalTerm.from_units(units, self.D, config.temporal, temporal_scale)]
         if joint_limits is not None and config.prior.joint_limit_weight > 0:

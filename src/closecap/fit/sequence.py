@@ -54,6 +54,7 @@ from closecap.fit.motion import (
 )
 from closecap.fit.shape import estimate_shape
 from closecap.fit.silhouette import person_targets, refine_shape
+from closecap.fit.sparse_prior import sparse_pose_prior
 from closecap.types import BodyParams, FrameBodies, FrameTracks
 
 log = logging.getLogger(__name__)
@@ -88,7 +89,9 @@ class SequenceFitter:
         self.model = model
         self.config = config or FitConfig.for_mode("default")
         self.rig = Rig.from_cameras(self.cams)
-        self.prior = prior if prior is not None else pose_prior_term(model, self.config.prior)
+        if prior is None:  # the config's, with the GMM for people seen by few views
+            prior = sparse_pose_prior(self.config, pose_prior_term(model, self.config.prior))
+        self.prior = prior
         self.limits = joint_limit_prior(model, self.config.prior.joint_limit_weight)
         self.radii = None
         if self.config.contact.weight > 0:
