@@ -78,13 +78,17 @@ def _done(manifest: Path) -> dict[str, int]:
     return {s: sum(b - a + 1 for a, b in r) for s, r in stages.items()}
 
 
-def run_and_sample(cmd: list[str], env: dict, out: Path, every: float) -> dict:
+def run_and_sample(
+    cmd: list[str], env: dict, out: Path, every: float, trace: Path | None = None
+) -> dict:
     """Run ``cmd``; samples of (wall s, RSS MB, CPU s, frames done per stage), the peak RSS
-    (the kernel's high-water mark of the child) and the tail of its log."""
+    (the kernel's high-water mark of the child) and the tail of its log. trace: a file
+    that gets one JSON line per sample as they come (a run stopped before its end)."""
     t0 = time.perf_counter()
     with tempfile.TemporaryFile() as log:
         child = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
         samples, hwm = [], 0.0
+        sink = open(trace, "a") if trace is not None else None  # noqa: SIM115 - closed below
         while True:
             pid, status, usage = os.wait4(child.pid, os.WNOHANG)
             if pid:
@@ -93,7 +97,12 @@ def run_and_sample(cmd: list[str], env: dict, out: Path, every: float) -> dict:
             if p is not None:
                 samples.append((time.perf_counter() - t0, *p[:2], _done(out / "manifest.json")))
                 hwm = max(hwm, p[2])
+                if sink is not None:
+                    sink.write(json.dumps([*samples[-1], hwm]) + "\n")
+                    sink.flush()
             time.sleep(every)
+        if sink is not None:
+            sink.close()
         child.returncode = os.waitstatus_to_exitcode(status)
         log.seek(0)
         tail = log.read().decode(errors="replace")[-2000:]
@@ -188,6 +197,7 @@ def main() -> None:
     ap.add_argument("--write", action="store_true", help="write benchmarks/results/memory.md")
     ap.add_argument("--workers", type=int, help="chunked runs on N local Ray workers")
     ap.add_argument("--chunk-frames", type=int, default=500, help="with --workers")
+    ap.add_argument("--trace", type=Path, help="append each sample to this file (JSON lines)")
     args = ap.parse_args()
     if args.workers and not os.environ.get(_INSIDE):
         why = unavailable()
@@ -211,7 +221,11 @@ def main() -> None:
         keys = args.scene / "keypoints"
         load0 = os.getloadavg()
         first = run_and_sample(
-            [*cmd, "--keypoints", str(keys), "--frames", f"0:{args.frames}"], env, out, args.every
+            [*cmd, "--keypoints", str(keys), "--frames", f"0:{args.frames}"],
+            env,
+            out,
+            args.every,
+            args.trace,
         )
         rows = [("run", args.frames, first)]
         if args.export_only:

@@ -328,6 +328,10 @@ def test_two_workers_on_the_demo_videos(tmp_path):
     seen = _case("workers", out, args)
     assert seen["code"] == 0, seen["stderr"]
     _assert_same(out, reference)
+    # the report's silhouette scores and mask pictures: from the masks a task made while
+    # the fits went on, the single process's
+    assert _report(out) == _report(reference)
+    assert not (out / ".report-masks.npz").exists()
     a = json.loads((out / "keypoints2d" / "detect_info.json").read_text())
     b = json.loads((reference / "keypoints2d" / "detect_info.json").read_text())
     assert a["views"] == b["views"] and a["detector"] == b["detector"]

@@ -51,6 +51,7 @@ from closecap.pipeline.chunks import (
 )
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.export_chunks import chunked_exporter
+from closecap.pipeline.report_masks import masks_path, wanted, write_report_masks
 from closecap.pipeline.run import RunResult, StagesJob, run_pipeline
 from closecap.pipeline.timing import StageTime
 from closecap.track.records import track_file
@@ -190,6 +191,11 @@ def _fit_task(cfg, cams, model, chunk, frames, starts, out, previous, state, end
     return fit_chunk(cfg, cams, model, chunk, frames, starts, out, previous, state, end)
 
 
+def _masks_task(cfg, cams, out, frames):
+    _one_core()
+    write_report_masks(cfg, cams, out, frames)
+
+
 def _export_task(fn, *args):
     """A task of the chunked export (:mod:`closecap.pipeline.export_tasks`): ``fn(*args)``."""
     _one_core()
@@ -228,6 +234,7 @@ class _Engine:
             "track": remote(_track_task),
             "relabel": remote(_relabel_task),
             "fit": remote(_fit_task),
+            "masks": remote(_masks_task),
             "export": remote(_export_task),
         }
         self.check = ray.remote(num_cpus=0, max_retries=MAX_RETRIES)(_check_node)
@@ -306,7 +313,8 @@ class _Engine:
             raise
 
 
-_ORDER = ("fit", "relabel", "track", "detect")  # which ready task a free worker gets first
+# which ready task a free worker gets first ("masks": the report's, once every chunk is tracked)
+_ORDER = ("fit", "masks", "relabel", "track", "detect")
 
 
 class _Run:
@@ -357,6 +365,9 @@ class _Run:
             first = next(i for i, d in enumerate(done) if not d)  # the chain goes on here
             self.todo["fit"] = set(range(first, n))
             (job.out / "fit_state.npz").unlink(missing_ok=True)  # a single-process resume
+        if "export" in job.stages and wanted(cfg):  # the report's masks, ahead of the export
+            masks_path(job.out).unlink(missing_ok=True)
+            self.todo["masks"] = {0}
         self.cams = self.ray.put(job.cams)
         self.model = self.ray.put(job.model) if self.todo["fit"] else None
         self.running: dict = {}  # object ref -> (stage, key)
@@ -398,6 +409,8 @@ class _Run:
             )
         if stage == "relabel":
             return key in self.mappings
+        if stage == "masks":  # the tracks of every chunk are written
+            return not any(self.todo[s] or self.busy[s] for s in ("track", "relabel"))
         assert stage == "fit"
         before = key - 1
         return (
@@ -419,6 +432,8 @@ class _Run:
             ref = task.remote(job.cfg, self.cams, self.chunks[key], ov, job.num_frames, out)
         elif stage == "relabel":
             ref = task.remote(out, self.chunks[key], self.mappings.pop(key), self.names)
+        elif stage == "masks":
+            ref = task.remote(job.cfg, self.cams, out, job.frames)
         else:
             c = self.chunks[key]
             previous = None if key == 0 else fit_state_file(out, self.plan, self.chunks[key - 1])
@@ -429,12 +444,15 @@ class _Run:
         self.todo[stage].discard(key)
         self.busy[stage].add(key)
         self.running[ref] = (stage, key)
-        self.t0.setdefault(stage, time.perf_counter())
+        if stage != "masks":
+            self.t0.setdefault(stage, time.perf_counter())
 
     # -- results -------------------------------------------------------------------------------
     def _finish(self, stage: str, key, result) -> None:
         m, plan = self.m, self.plan
         self.busy[stage].discard(key)
+        if stage == "masks":  # read back by the export's report
+            return
         if stage == "detect":
             c, v = key
             self.detector, vs = result
@@ -516,7 +534,7 @@ class _Run:
                 if bar is not None and stage != "track":  # a chunk's tracks: once relabelled
                     bar.set_postfix_str(f"{busy}/{cpus} workers busy", refresh=False)
                     bar.update(1)
-                if not self.engine.progress and stage != "track":
+                if not self.engine.progress and stage not in ("track", "masks"):
                     n = done[stage]
                     log.info(
                         "%s: %d/%d chunks, %d/%d workers busy",

@@ -80,6 +80,7 @@ from closecap.pipeline.inputs import run_fps, view_paths
 from closecap.pipeline.manifest import Manifest
 from closecap.pipeline.masks import RunMasks
 from closecap.pipeline.people import choice_of, choose_people
+from closecap.pipeline.report_masks import cached_masks, masks_path
 from closecap.pipeline.run import Exporter
 from closecap.pipeline.sequence import PersonSequence, _fill_absent
 from closecap.pipeline.timing import StageTime
@@ -315,10 +316,11 @@ class ChunkedExport:
                 Pictures(thumbs, videos, renders, worst),
                 (glb, W, up, extent, pelvis),
                 lambda masks_of: self._quality(people, masks_of),
-                run_masks,
+                cached_masks(cfg, self.cams, out, frames) or run_masks,  # made by a task
                 result,
             )
         shutil.rmtree(self.parts, ignore_errors=True)
+        masks_path(out).unlink(missing_ok=True)
 
     # -- take-wide numbers from the parts ----------------------------------------------------------
     def _light(self) -> list[PersonSequence]:
