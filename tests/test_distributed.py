@@ -33,6 +33,7 @@ from closecap.eval.toybody import toy_body_model, write_toy_model
 from closecap.pipeline.chunks import Chunk, Stitcher, TrackSummary, plan_chunks
 from closecap.pipeline.export_chunks import chunked_exporter
 from closecap.pipeline.run import run_pipeline
+from closecap.pipeline.timing import StageTime, add_times
 from closecap.track.config import TrackConfig
 
 HERE = Path(__file__).resolve().parent
@@ -159,6 +160,16 @@ def test_stitcher_keeps_identities_across_chunks_and_numbers_new_people_in_order
     restored = Stitcher(TrackConfig(), json.loads(json.dumps(st.state())))
     assert restored.stitch(Chunk(4, 40, 50, 36), c) == {0: 0}
     assert restored.next_id == 3
+
+
+def test_a_stage_run_in_two_parts_is_one_row_of_times():
+    first = [StageTime("detect", 2.0, 10), StageTime("refine", 1.0, 8)]
+    then = [StageTime("detect", 3.0, 14), StageTime("track", 4.0, 24, 40)]
+    assert add_times(first, then) == [
+        StageTime("detect", 5.0, 24),
+        StageTime("refine", 1.0, 8),
+        StageTime("track", 4.0, 24, 40),
+    ]
 
 
 def test_default_run_never_imports_ray(job, tmp_path):
@@ -305,9 +316,14 @@ def test_driver_killed_in_the_export_rerun_redoes_only_unfinished_export_chunks(
 def test_two_workers_on_the_demo_videos(tmp_path):
     if not (DEMO / "videos").is_dir():
         pytest.skip("demo videos not available")
-    # the calibration is refined on the people in both runs (the distributed one after its
-    # workers detected the take): the same rig, tracks and fits
+    # the calibration is refined on the people in both runs, on the frames 0..7 only (the
+    # distributed one after its workers detected the first chunk: the second chunk is then
+    # detected while the first is tracked and fitted): the same rig, tracks and fits
+    config = tmp_path / "run.toml"
+    config.write_text("[calib]\nmax_frames = 8\n")
     args = [
+        "--config",
+        str(config),
         "--videos",
         str(DEMO / "videos"),
         "--calib",
@@ -332,6 +348,8 @@ def test_two_workers_on_the_demo_videos(tmp_path):
     # the fits went on, the single process's
     assert _report(out) == _report(reference)
     assert not (out / ".report-masks.npz").exists()
+    rows = [r for r in json.loads((out / "timings.json").read_text()) if r["stage"] == "detect"]
+    assert len(rows) == 1 and rows[0]["frames"] == 24, rows  # detected in two parts, one row
     a = json.loads((out / "keypoints2d" / "detect_info.json").read_text())
     b = json.loads((reference / "keypoints2d" / "detect_info.json").read_text())
     assert a["views"] == b["views"] and a["detector"] == b["detector"]

@@ -96,7 +96,7 @@ def detect_chunk(
     names = [c.name for c in cams]
     paths = view_paths(cfg, names)
     assert paths is not None  # the detect stage runs on videos or images
-    detector = _detector(cfg)
+    detector = chunk_detector(cfg)
     stats = detect_view_frames(
         paths[view], names[view], chunk.frames, detector, out / "keypoints2d"
     )
@@ -106,7 +106,8 @@ def detect_chunk(
 _DETECTORS: dict[tuple, object] = {}  # per worker process: loading the graph takes seconds
 
 
-def _detector(cfg: RunConfig):
+def chunk_detector(cfg: RunConfig):
+    """The run's detector on one thread, loaded once per (worker) process."""
     d = cfg.detect
     key = (d.backend, str(d.weights), d.conf, d.long_side, d.precision)
     if key not in _DETECTORS:

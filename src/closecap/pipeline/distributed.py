@@ -40,6 +40,7 @@ from closecap.pipeline.chunks import (
     STAGING,
     Stitcher,
     TrackSummary,
+    chunk_detector,
     detect_chunk,
     fit_chunk,
     fit_state_file,
@@ -89,6 +90,7 @@ def run_distributed(
     started = connect(ray, workers, address)
     try:
         engine = _Engine(ray, chunk_frames, chunk_overlap, progress)
+        engine.warm_up(job)  # the workers start while this process checks the inputs
         exporter = chunked_exporter(engine.size, engine.run_tasks)
         return run_pipeline(job, progress=progress, engine=engine, exporter=exporter)
     finally:
@@ -172,6 +174,17 @@ def _one_core() -> None:
         cv2.setNumThreads(1)
 
 
+def _warm_task(cfg) -> None:
+    """A worker's start-up ahead of its first task: closecap imported (this module is) and,
+    for a run that detects, the detector loaded (kept per process, :mod:`chunks`)."""
+    _one_core()
+    if cfg.keypoints is None and "detect" in cfg.stage_range():
+        try:
+            chunk_detector(cfg)
+        except Exception:  # noqa: BLE001 - the detect task reports it (one line)
+            pass
+
+
 def _detect_task(cfg, cams, view, chunk, out):
     _one_core()
     return detect_chunk(cfg, cams, view, chunk, out)
@@ -238,6 +251,19 @@ class _Engine:
             "export": remote(_export_task),
         }
         self.check = ray.remote(num_cpus=0, max_retries=MAX_RETRIES)(_check_node)
+        # per run folder, over the jobs of one run (detection in two parts): the chunk
+        # records --from reset already, and the detection's stats so far
+        self.was_reset: dict[Path, set[str]] = {}
+        self.detected: dict[Path, dict] = {}  # {"detector": name, "stats": [ViewStats]}
+        self.warm = ray.remote(num_cpus=1, max_retries=0)(_warm_task)
+
+    def warm_up(self, cfg: RunConfig) -> None:
+        """Start every worker (one task per CPU of the cluster, not waited for): Ray's
+        worker processes import closecap and load the detector while the driver opens the
+        inputs, instead of when the first chunks are handed out."""
+        cpus = max(1, int(self.ray.cluster_resources().get("CPU", 1)))
+        for _ in range(cpus):
+            self.warm.remote(cfg)
 
     def __call__(self, job: StagesJob) -> list[StageTime]:
         self._check_nodes(job)
@@ -328,10 +354,12 @@ class _Run:
         m = self.m = job.manifest
         cfg = job.cfg
         if cfg.redo:  # --from STAGE: its chunks (and those of the stages after it) too
-            for s in job.stages:
+            already = engine.was_reset.setdefault(Path(job.out), set())
+            for s in (s for s in job.stages if s not in already):
                 m.reset(f"{s}@{plan}")
                 for v in range(len(job.cams)):
                     m.reset(f"{s}@{plan}:{v}")
+                already.add(s)
         n = len(self.chunks)
         self.staging = job.out / STAGING
         # what is left to do, per stage: keys of chunks (detect: (chunk, view))
@@ -339,14 +367,16 @@ class _Run:
         self.times = {k: 0.0 for k in _ORDER}
         self.frames = dict.fromkeys(("detect", "track", "fit"), 0)
         self.people = dict.fromkeys(("detect", "track", "fit"), 0)
-        self.detect_stats: list[ViewStats] = []
-        self.detector = "?"
+        self.detected = engine.detected.setdefault(Path(job.out), {"detector": "?", "stats": []})
+        self.detect_stats: list[ViewStats] = self.detected["stats"]
         if "detect" in job.stages and cfg.keypoints is None:
+            only = job.detect_only  # e.g. the frames the calibration's refinement needs first
             self.todo["detect"] = {
-                (c, v)
-                for c in range(n)
+                (c.index, v)
+                for c in self.chunks
                 for v in range(len(self.names))
-                if not m.is_done(f"detect@{plan}:{v}", c)
+                if not m.is_done(f"detect@{plan}:{v}", c.index)
+                and (only is None or any(b.start < c.stop and c.start < b.stop for b in only))
             }
         self.summaries: dict[int, TrackSummary] = {}
         self.done_track: set[int] = set()
@@ -455,7 +485,7 @@ class _Run:
             return
         if stage == "detect":
             c, v = key
-            self.detector, vs = result
+            self.detected["detector"], vs = result
             self.detect_stats.append(vs)
             self.frames["detect"] += vs.written
             m.mark(f"detect@{plan}:{v}", c)
@@ -555,7 +585,7 @@ class _Run:
         if "detect" in job.stages and job.cfg.keypoints is None:
             if self.detect_stats:
                 stats = stats_of(self.names, self.detect_stats)
-                record = detect_record(self.detector, stats, job.num_frames)
+                record = detect_record(self.detected["detector"], stats, job.num_frames)
                 atomic_write_json(job.out / "keypoints2d" / "detect_info.json", record, indent=1)
             n = self.frames["detect"] // max(1, len(self.names))
             out.append(StageTime("detect", self.times["detect"], n))

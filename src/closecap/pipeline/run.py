@@ -57,7 +57,7 @@ from closecap.pipeline.job import check_job, job_meta
 from closecap.pipeline.manifest import Manifest
 from closecap.pipeline.masks import RunMasks, fit_masks
 from closecap.pipeline.outdir import OutputLock, remove_stale
-from closecap.pipeline.refine import refined_cameras, stage_refine
+from closecap.pipeline.refine import refine_frames, refined_cameras, stage_refine
 from closecap.pipeline.sync import (
     RunSync,
     SyncedDetections,
@@ -65,7 +65,7 @@ from closecap.pipeline.sync import (
     synced_run,
     view_frames_needed,
 )
-from closecap.pipeline.timing import StageTime
+from closecap.pipeline.timing import StageTime, add_times
 from closecap.pipeline.why import no_people_reason
 from closecap.track import track_sequence
 from closecap.track.records import read_tracks_frame, track_file, write_tracks_frame
@@ -115,6 +115,7 @@ class StagesJob:
     starts: frozenset[int]
     manifest: Manifest
     model: BodyModel | None
+    detect_only: tuple[range, ...] | None = None  # detect only the chunks holding these frames
 
 
 # Runs the detect, track and fit stages of a job; returns their times.
@@ -591,21 +592,21 @@ def run_pipeline(
         if engine is not None:
             said: list[str] = []  # logged after the engine (its input checks fail in one line)
             total = len(source)
-            rest = stages
             detect_first = "detect" in stages and cfg.keypoints is None
             if detect_first and "track" in stages and cfg.refine.refine:
-                # the workers detect first: the refinement needs the detections of the take,
-                # as in a single process (the same rig, so the same tracks and fits)
+                # the workers first detect the frames the refinement uses, as in a single
+                # process (the same rig, so the same tracks and fits); the detection of the
+                # others goes on with the tracking and fitting
+                blocks = tuple(refine_frames(frames, cfg.refine.max_frames))
                 job = StagesJob(cfg, cams, out, ("detect",), frames, total, starts, manifest, None)
-                result.timings += engine(job)
-                rest = tuple(s for s in stages if s != "detect")
+                result.timings += engine(dataclasses.replace(job, detect_only=blocks))
             cams = _refined_rig(
                 cfg, cams, out, source, frames, manifest, result, run_masks, said.append
             )
             if "fit" in stages or "export" in stages:
                 model = _load_model(cfg)
-            job = StagesJob(cfg, cams, out, rest, frames, total, starts, manifest, model)
-            result.timings += engine(job)
+            job = StagesJob(cfg, cams, out, stages, frames, total, starts, manifest, model)
+            result.timings = add_times(result.timings, engine(job))
             for line in said:
                 log.info("%s", line)
         detect_here = "detect" in stages and cfg.keypoints is None and engine is None
