@@ -31,6 +31,7 @@ from closecap.commands.run import build_config, register
 from closecap.eval import rigs, synth
 from closecap.eval.toybody import toy_body_model, write_toy_model
 from closecap.pipeline.chunks import Chunk, Stitcher, TrackSummary, plan_chunks
+from closecap.pipeline.export import whole_take_export
 from closecap.pipeline.export_chunks import chunked_exporter
 from closecap.pipeline.run import run_pipeline
 from closecap.pipeline.timing import StageTime, add_times
@@ -215,10 +216,10 @@ def _exported(out: Path) -> dict[str, bytes]:
 def test_export_in_chunks_writes_the_files_of_the_single_process(job, tmp_path, choice):
     """The chunked export (tasks run here) of the reference's fits: the same bytes, with
     person 1 absent over the first chunk and a chunk border, held bodies across chunks."""
-    reference = job["reference"]
-    if choice:
-        reference = _bare_copy(job["reference"], tmp_path / "reference")
-        _rerun_export(job["args"], reference, choice, None)
+    # the reference: the whole take's export at once (the single process's before the
+    # export in time chunks became its default too)
+    reference = _bare_copy(job["reference"], tmp_path / "reference")
+    _rerun_export(job["args"], reference, choice, whole_take_export)
     out = _bare_copy(job["reference"], tmp_path / "out")
     result = _rerun_export(job["args"], out, choice, chunked_exporter(7))
     want, got = _exported(reference), _exported(out)

@@ -158,6 +158,13 @@ def person_animation(
     )
 
 
+def whole_take_export(cfg, cams, out, model, frames, result, run_masks, manifest, fresh) -> None:
+    """:func:`stage_export` as a :func:`closecap.pipeline.run.run_pipeline` ``exporter``
+    (the whole take's arrays in memory at once; the run's default exports in time chunks,
+    :mod:`closecap.pipeline.export_chunks`, the same files)."""
+    stage_export(cfg, cams, out, model, frames, result, False, run_masks)
+
+
 def stage_export(
     cfg: RunConfig,
     cams: Sequence[Camera],

@@ -81,7 +81,6 @@ from closecap.pipeline.manifest import Manifest
 from closecap.pipeline.masks import RunMasks
 from closecap.pipeline.people import choice_of, choose_people
 from closecap.pipeline.report_masks import cached_masks, masks_path
-from closecap.pipeline.run import Exporter
 from closecap.pipeline.sequence import PersonSequence, _fill_absent
 from closecap.pipeline.timing import StageTime
 
@@ -108,7 +107,7 @@ def run_here(name: str, fn: Callable, shared: tuple, calls: dict[int, tuple], do
         done(key, fn(*shared, *args))
 
 
-def chunked_exporter(size: int, runner: TaskRunner = run_here) -> Exporter:
+def chunked_exporter(size: int, runner: TaskRunner = run_here) -> Callable[..., None]:
     """:func:`closecap.pipeline.run.run_pipeline`'s ``exporter``: the export in time chunks
     of about ``size`` frames (rounded up to whole blocks of
     :data:`~closecap.pipeline.export.BODY_BLOCK`), its tasks run by ``runner``."""

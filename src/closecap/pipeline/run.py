@@ -40,8 +40,9 @@ from closecap.io.frames import open_views
 from closecap.io.jsonfile import json_ready
 from closecap.io.keypoints import read_keypoints_dir
 from closecap.io.progress import OverallProgress, progress_bar
+from closecap.pipeline.chunks import CHUNK_FRAMES
 from closecap.pipeline.config import RunConfig
-from closecap.pipeline.export import stage_export
+from closecap.pipeline.export_chunks import chunked_exporter
 from closecap.pipeline.inputs import (
     DetectedFrames,
     bare_message,
@@ -121,9 +122,10 @@ class StagesJob:
 # Runs the detect, track and fit stages of a job; returns their times.
 Engine = Callable[[StagesJob], list[StageTime]]
 
-# Runs the export stage of a job instead of stage_export (a chunked run's, with the same
-# files): (cfg, cams, out, model, frames, result, run_masks, manifest, fresh: the fits
-# changed in this run or --from redoes the export).
+# Runs the export stage of a job instead of the default (in time chunks, in this process):
+# a distributed run's on its workers, or export.whole_take_export; (cfg, cams, out, model,
+# frames, result, run_masks, manifest, fresh: the fits changed in this run or --from redoes
+# the export).
 Exporter = Callable[
     [RunConfig, list, Path, "BodyModel", range, "RunResult", RunMasks, Manifest, bool], None
 ]
@@ -648,11 +650,12 @@ def run_pipeline(
             else:
                 log.info("export: %d frames", len(frames))
                 assert model is not None  # loaded above for the export stage
-                if exporter is not None:
-                    fresh = worked or cfg.redo
-                    exporter(cfg, cams, out, model, frames, result, run_masks, manifest, fresh)
-                else:
-                    stage_export(cfg, cams, out, model, frames, result, bar, run_masks)
+                if exporter is None:  # here, in time chunks: memory flat in the take's length
+                    if isinstance(bar, OverallProgress):
+                        bar.start("export")
+                    exporter = chunked_exporter(CHUNK_FRAMES)
+                fresh = worked or cfg.redo
+                exporter(cfg, cams, out, model, frames, result, run_masks, manifest, fresh)
                 manifest.meta["exported"] = {
                     **export_id,
                     "people": list(result.people),
