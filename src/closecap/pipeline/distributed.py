@@ -40,7 +40,6 @@ from closecap.pipeline.chunks import (
     STAGING,
     Stitcher,
     TrackSummary,
-    chunk_detector,
     detect_chunk,
     fit_chunk,
     fit_state_file,
@@ -90,7 +89,6 @@ def run_distributed(
     started = connect(ray, workers, address)
     try:
         engine = _Engine(ray, chunk_frames, chunk_overlap, progress)
-        engine.warm_up(job)  # the workers start while this process checks the inputs
         exporter = chunked_exporter(engine.size, engine.run_tasks)
         return run_pipeline(job, progress=progress, engine=engine, exporter=exporter)
     finally:
@@ -174,17 +172,6 @@ def _one_core() -> None:
         cv2.setNumThreads(1)
 
 
-def _warm_task(cfg) -> None:
-    """A worker's start-up ahead of its first task: closecap imported (this module is) and,
-    for a run that detects, the detector loaded (kept per process, :mod:`chunks`)."""
-    _one_core()
-    if cfg.keypoints is None and "detect" in cfg.stage_range():
-        try:
-            chunk_detector(cfg)
-        except Exception:  # noqa: BLE001 - the detect task reports it (one line)
-            pass
-
-
 def _detect_task(cfg, cams, view, chunk, out):
     _one_core()
     return detect_chunk(cfg, cams, view, chunk, out)
@@ -255,15 +242,6 @@ class _Engine:
         # records --from reset already, and the detection's stats so far
         self.was_reset: dict[Path, set[str]] = {}
         self.detected: dict[Path, dict] = {}  # {"detector": name, "stats": [ViewStats]}
-        self.warm = ray.remote(num_cpus=1, max_retries=0)(_warm_task)
-
-    def warm_up(self, cfg: RunConfig) -> None:
-        """Start every worker (one task per CPU of the cluster, not waited for): Ray's
-        worker processes import closecap and load the detector while the driver opens the
-        inputs, instead of when the first chunks are handed out."""
-        cpus = max(1, int(self.ray.cluster_resources().get("CPU", 1)))
-        for _ in range(cpus):
-            self.warm.remote(cfg)
 
     def __call__(self, job: StagesJob) -> list[StageTime]:
         self._check_nodes(job)
