@@ -194,6 +194,23 @@ def test_ray_not_installed_is_one_line(job, tmp_path, monkeypatch, capsys):
     assert "pip install closecap[ray]" in err[0]
 
 
+def test_local_ray_that_does_not_start_is_one_line(job, tmp_path, monkeypatch, capsys):
+    # Ray raises a bare Exception when its local instance does not start (e.g. "The current
+    # node timed out during startup" on a loaded machine): one line, exit 2, not an internal
+    # error.
+    import types
+
+    def init(**kw):
+        raise Exception("The current node timed out during startup. This could happen because")
+
+    fake = types.SimpleNamespace(is_initialized=lambda: False, init=init)
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    code = cli.main(["run", *job["args"], "--out", str(tmp_path / "o"), "--workers", "2"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1
+    assert "did not start" in err and "timed out during startup" in err and "internal" not in err
+
+
 def test_workers_and_ray_together_are_refused(job, tmp_path, capsys):
     args = ["run", *job["args"], "--out", str(tmp_path / "o"), "--workers", "2", "--ray", "auto"]
     assert cli.main(args) == 2

@@ -129,7 +129,15 @@ def connect(ray, workers: int | None, address: str | None) -> bool:
     n = int(workers or os.cpu_count() or 1)
     if n < 1:
         raise InputError(f"--workers must be 1 or more, got {n}", fix="e.g. --workers 2")
-    ray.init(num_cpus=n, include_dashboard=False, **quiet)
+    try:
+        ray.init(num_cpus=n, include_dashboard=False, **quiet)
+    except Exception as err:  # noqa: BLE001 - Ray raises bare Exception when its start fails
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CloseCapError(
+            f"a local Ray instance for --workers {n} did not start ({first[:160]})",
+            fix="check free memory and space in /tmp (Ray's logs: /tmp/ray/session_latest/logs),"
+            " or run without --workers",
+        ) from None
     return True
 
 
