@@ -116,6 +116,9 @@ class TemporalConfig:
         (Geman-McClure, sigma ``foot_sigma_m``); 0 = off.
     foot_contact_height: a foot is planted while its ankle stood at most this many metres
         above the ankle level of the floor in the previous frame.
+    foot_flat_weight: per squared metre of a planted foot's toe height above its heel
+        (against the rest body's), where no view detects its toes and heel
+        (:mod:`closecap.fit.feet`): the sole stays parallel to the floor; 0 = off.
     """
 
     pose_weight: float = 200.0
@@ -126,6 +129,7 @@ class TemporalConfig:
     foot_weight: float = 2.0e6
     foot_sigma_m: float = 0.005
     foot_contact_height: float = 0.05
+    foot_flat_weight: float = 2.0e5
 
 
 @dataclass(frozen=True)
@@ -168,6 +172,9 @@ class PriorConfig:
         limb twist and the zero-mean prior keeps it at rest (docs/fitting.md).
     gaussian_sigma: radians, per joint-angle component, for the Gaussian prior.
     joint_limit_weight: weight (per squared radian) of the knee/elbow hinge prior; 0 = off.
+    foot_pose_sigma: radians: where no view detects a foot's toes and heel, its ankle and
+        toe joint rotations get a Gaussian of this sigma on top of the pose prior
+        (:mod:`closecap.fit.feet`: the foot keeps its rest angle to the shin); 0 = off.
     shape: the Gaussian shape prior: "auto" (the adult prior where it fits the model,
         i.e. the default model; else "standard"), "adult" (``N(mean, cov)`` of the
         default model's betas over adults, :mod:`closecap.body.shape_prior`; its
@@ -188,6 +195,7 @@ class PriorConfig:
     pose: str = "gaussian"
     gaussian_sigma: float = 0.5
     joint_limit_weight: float = 1000.0
+    foot_pose_sigma: float = 0.15
     shape: str = "auto"
     shape_per_frame: bool = True
     height_mean_m: float | None = None
@@ -279,6 +287,7 @@ FLAT_KEYS: dict[str, tuple[str, str]] = {
     "foot_weight": ("temporal", "foot_weight"),
     "foot_sigma_m": ("temporal", "foot_sigma_m"),
     "foot_contact_height": ("temporal", "foot_contact_height"),
+    "foot_flat_weight": ("temporal", "foot_flat_weight"),
     "collision_weight": ("contact", "weight"),
     "collision_margin": ("contact", "margin"),
     "collision_proxy": ("contact", "proxy"),
@@ -287,6 +296,7 @@ FLAT_KEYS: dict[str, tuple[str, str]] = {
     "pose_prior": ("prior", "pose"),
     "gaussian_prior_sigma": ("prior", "gaussian_sigma"),
     "joint_limit_weight": ("prior", "joint_limit_weight"),
+    "foot_pose_sigma": ("prior", "foot_pose_sigma"),
     "shape_prior": ("prior", "shape"),
     "shape_prior_per_frame": ("prior", "shape_per_frame"),
     "height_mean_m": ("prior", "height_mean_m"),
@@ -416,12 +426,17 @@ class FitConfig:
                 shape="frame",
                 robust=RobustConfig(sigma_px=100.0, sigma_rel=None, views=False),
                 temporal=TemporalConfig(
-                    pose_weight=0.0, trans_weight=0.0, speed_limit_mps=0.0, foot_weight=0.0
+                    pose_weight=0.0,
+                    trans_weight=0.0,
+                    speed_limit_mps=0.0,
+                    foot_weight=0.0,
+                    foot_flat_weight=0.0,
                 ),
                 contact=ContactConfig(weight=0.0),
                 prior=PriorConfig(
                     pose="auto",
                     joint_limit_weight=0.0,
+                    foot_pose_sigma=0.0,
                     shape="standard",
                     shape_per_frame=False,
                     height_sd_m=0.0,

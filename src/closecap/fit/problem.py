@@ -38,6 +38,7 @@ from closecap.fit.energy import (
     TemporalTerm,
     shape_gaussian,
 )
+from closecap.fit.feet import NeutralFootPrior
 from closecap.fit.interpenetration import collision_term
 from closecap.fit.robust import gm_irls_weight
 from closecap.fit.terms import project_points
@@ -168,6 +169,10 @@ class FitProblem(Layout):
         if isinstance(prior, GaussianPosePrior) and (prior_scale != 1).any():
             prior = GaussianPosePrior(prior.dim, prior.sigma, scales=prior_scale)
         terms += [prior, TemporalTerm.from_units(units, self.D, config.temporal, temporal_scale)]
+        if prior is not None and units:
+            conf = np.stack([u.conf for u in units])
+            sigma = config.prior.foot_pose_sigma
+            terms.append(NeutralFootPrior.for_units(model.joint_names, conf, sigma, self.block))
         if joint_limits is not None and config.prior.joint_limit_weight > 0:
             terms.append(JointLimitTerm(joint_limits, config.prior.joint_limit_weight))
         terms += list(extra_terms)

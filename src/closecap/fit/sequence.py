@@ -37,6 +37,7 @@ from closecap.cameras import Camera, Rig
 from closecap.fit import collision
 from closecap.fit.config import FitConfig
 from closecap.fit.energy import EnergyTerm, joint_limit_prior, pose_prior_term
+from closecap.fit.feet import FlatFootTerm, rest_sole, unseen_feet
 from closecap.fit.frame import (
     PersonObs,
     PersonState,
@@ -46,6 +47,7 @@ from closecap.fit.frame import (
     prepare_person,
 )
 from closecap.fit.motion import (
+    FEET,
     Floor,
     FootContactTerm,
     SpeedLimitTerm,
@@ -101,6 +103,7 @@ class SequenceFitter:
         # masks: frame -> FrameMasks or None; their silhouettes refine the sequence shape
         self.masks, self.silhouette_weight = masks, float(silhouette_weight)
         self._kept: dict[int, dict[str, np.ndarray]] = {}
+        self._rest_sole: np.ndarray | None = None  # the rest body's toe heights (fit.feet)
 
     # -- streaming ---------------------------------------------------------------
     def push(self, tracks: FrameTracks) -> list[FrameBodies]:
@@ -371,10 +374,11 @@ class SequenceFitter:
         return fit_jointly(*args, self.radii, self._motion_terms(frame, obs))
 
     def _motion_terms(self, frame: int, obs: list[PersonObs]) -> list[EnergyTerm]:
-        """The speed-limit and foot-contact terms of a frame's people (module docstring),
-        against each person's latest fit before this frame."""
+        """The speed-limit, foot-contact and flat-foot terms of a frame's people (module
+        docstring), against each person's latest fit before this frame."""
         tc, K = self.config.temporal, None
         prev, limit, planted, feet = [], [], [], False
+        flat = np.zeros((len(obs), 2), bool)  # planted feet whose toes and heel are unseen
         for p in obs:
             st = self.states.get(p.id)
             K = len(p.keypoints3d)
@@ -403,6 +407,9 @@ class SequenceFitter:
                 on = planted_points(st.keypoints, self.floor, tc.foot_contact_height)
             feet |= bool(on.any())
             planted.append(on)
+            if on.any():
+                unseen = unseen_feet(p.conf[None])[0]
+                flat[len(planted) - 1] = unseen & [on[FEET[0][0]], on[FEET[1][0]]]
         terms: list[EnergyTerm] = []
         if K is None:
             return terms
@@ -417,6 +424,10 @@ class SequenceFitter:
             terms.append(
                 FootContactTerm(prev_a, np.stack(planted), up, tc.foot_sigma_m, tc.foot_weight)
             )
+            if tc.foot_flat_weight > 0 and flat.any():
+                if self._rest_sole is None:
+                    self._rest_sole = rest_sole(self.model)
+                terms.append(FlatFootTerm(flat, up, self._rest_sole, tc.foot_flat_weight))
         return terms
 
     def _fit_paper(self, p: PersonObs) -> BodyParams:

@@ -1,0 +1,143 @@
+"""Priors for feet the detector does not see (beyond the paper).
+
+A COCO-17 detector (YOLO) gives ankles but no toes or heels: the rotations of the ankle
+and of the toe joint then change no observed keypoint and only the priors place the
+foot. With the generic pose prior alone (0.5 rad per component) the foot wobbles (toe
+direction +-30 degrees on the Pose2Sim demo) and follows small changes of the rest
+(two calibrations of the same take: toes 10-13 cm apart).
+
+:class:`NeutralFootPrior`: for a foot none of whose toe and heel points (COCO23 17-19,
+20-22) has a detection in any view, the ankle's and the toe joint's axis-angle
+components get Gaussian rows ``theta / sigma`` (``PriorConfig.foot_pose_sigma``, radians)
+on top of the pose prior, at the pose prior's stage weight: the foot keeps its rest
+angle to the shin (pointing along the shin's plane, no twist).
+
+:class:`FlatFootTerm`: a planted foot (:func:`closecap.fit.motion.planted_points`) whose
+toes and heel are not detected keeps its sole parallel to the floor: rows ``sqrt(w)
+((X_toe - X_heel) . up - d_rest)`` for its big and small toe, ``d_rest`` the same height
+difference on the rest body standing upright (the toe points lie about 2 cm below the
+heel point on the default model), metres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# per foot (left, right): the COCO23 toe and heel points, the heel last
+FOOT_POINTS = ((17, 18, 19), (20, 21, 22))
+# per foot: the SMPL joints whose rotations move only these points
+FOOT_JOINTS = (("left_ankle", "left_foot"), ("right_ankle", "right_foot"))
+
+
+def unseen_feet(conf: np.ndarray) -> np.ndarray:
+    """(B, 2) bool: per unit the feet (left, right) none of whose toe and heel points is
+    detected in any view; conf (B, V, K) the units' confidences (0 = unused)."""
+    c = np.asarray(conf, float)
+    if c.shape[-1] <= FOOT_POINTS[1][-1]:
+        return np.ones((len(c), 2), bool)
+    return np.stack([~(c[:, :, list(pts)] > 0).any(axis=(1, 2)) for pts in FOOT_POINTS], axis=1)
+
+
+def foot_pose_columns(joint_names) -> list[np.ndarray] | None:
+    """Per foot the pose_body columns (6,) of its ankle and toe joints (pose_body leaves
+    out the root), or None when the model lacks these joints."""
+    names = list(joint_names)
+    out = []
+    for pair in FOOT_JOINTS:
+        if not all(n in names for n in pair):
+            return None
+        out.append(np.concatenate([np.arange(3) + 3 * (names.index(n) - 1) for n in pair]))
+    return out
+
+
+class NeutralFootPrior:
+    """Gaussian rows on the ankle and toe joint rotations of unseen feet (module docstring).
+
+    mask (B, D): 1 on the pose_body columns of the unseen feet's joints, else 0; sigma:
+    radians; ``block``: the width of a unit block (D + 6).
+    """
+
+    name = "foot_pose_prior"
+
+    def __init__(self, mask: np.ndarray, sigma: float, block: int):
+        self.mask, self.sigma, self.block = np.asarray(mask, float), float(sigma), int(block)
+
+    @classmethod
+    def for_units(cls, joint_names, conf: np.ndarray, sigma: float, block: int):
+        """The prior of units with confidences conf (B, V, K), or None when no foot is
+        unseen, sigma is 0 or the model has no ankle and toe joints."""
+        cols = foot_pose_columns(joint_names)
+        if sigma <= 0 or cols is None:
+            return None
+        unseen = unseen_feet(conf)
+        if not unseen.any():
+            return None
+        mask = np.zeros((len(unseen), block - 6))
+        for f, c in enumerate(cols):
+            mask[np.ix_(unseen[:, f], c)] = 1.0
+        return cls(mask, sigma, block)
+
+    def weight(self, stage) -> float:
+        return stage.pose_prior_weight
+
+    def add(self, at, weight: float, ne) -> float:
+        pw = np.zeros((len(self.mask), self.block))
+        pw[:, : self.mask.shape[1]] = (weight / self.sigma**2) * self.mask
+        pg = pw * at.blocks
+        if ne is not None:
+            ne.add_diagonal(pw, pg)
+        return 0.5 * float(np.sum(pg * at.blocks))
+
+
+def rest_sole(model) -> np.ndarray:
+    """(2, 2) metres: per foot (left, right), its big and small toe points' height above
+    its heel point on the mean-shape rest body (zero pose, the model's up axis)."""
+    nj = int(model.num_joints)
+    X = np.asarray(
+        model.keypoints(
+            np.zeros((1, nj * 3)),
+            np.zeros((1, model.num_betas)),
+            np.zeros((1, 3)),
+            np.zeros((1, 3)),
+        )[0],
+        float,
+    )
+    axis = {"x": 0, "y": 1, "z": 2}.get(str(getattr(model, "up_axis", "y")).lower(), 1)
+    return np.array([[X[t, axis] - X[pts[-1], axis] for t in pts[:-1]] for pts in FOOT_POINTS])
+
+
+class FlatFootTerm:
+    """Soles of planted unseen feet parallel to the floor (module docstring).
+
+    feet (B, 2) bool: the feet held flat; up (3,) world up; rest (2, 2) metres
+    (:func:`rest_sole`); w: weight per squared metre.
+    """
+
+    name = "foot_flat"
+
+    def __init__(self, feet: np.ndarray, up: np.ndarray, rest: np.ndarray, w: float):
+        self.feet, self.up, self.rest, self.w = np.asarray(feet, bool), up, rest, float(w)
+
+    def weight(self, stage) -> float:
+        return self.w if stage.data_weight > 0 else 0.0
+
+    def add(self, at, weight: float, ne) -> float:
+        cost = 0.0
+        H = g = None
+        for f, pts in enumerate(FOOT_POINTS):
+            on = self.feet[:, f]
+            if not on.any():
+                continue
+            heel = pts[-1]
+            s = np.sqrt(weight) * on  # (B,)
+            for i, toe in enumerate(pts[:-1]):
+                r = s * ((at.X[:, toe] - at.X[:, heel]) @ self.up - self.rest[f, i])  # (B,)
+                cost += 0.5 * float(np.sum(r * r))
+                if ne is None:
+                    continue
+                J = s[:, None] * np.einsum("j,bjp->bp", self.up, at.dX[:, toe] - at.dX[:, heel])
+                dH, dg = J[:, :, None] * J[:, None, :], J * r[:, None]
+                H, g = (dH, dg) if H is None else (H + dH, g + dg)
+        if ne is not None and H is not None:
+            ne.add_local(H, g)
+        return cost
