@@ -12,6 +12,7 @@ from closecap.fit.energy import Layout, NormalEquations, Point
 from closecap.fit.feet import (
     FOOT_POINTS,
     FlatFootTerm,
+    LegPlaneTerm,
     NeutralFootPrior,
     foot_pose_columns,
     rest_sole,
@@ -123,3 +124,40 @@ def test_unseen_feet_stay_near_their_rest_angle(model):
         model, cfg.updated(foot_pose_sigma=0.0, foot_flat_weight=0.0), frames, cams
     )
     assert with_prior.mean() < 0.7 * without.mean()
+
+
+def test_leg_plane_rows_move_only_the_foot_joints():
+    """The leg-plane row's gradient is that of its cost through the foot joints' columns
+    alone (finite differences of the keypoints moved along those columns), and a foot in
+    its leg's plane costs nothing."""
+    rng = np.random.default_rng(5)
+    P = 75
+    conf = np.ones((1, 4, 23))
+    conf[:, :, 17:23] = 0.0
+    term = LegPlaneTerm.for_units(SMPL_JOINT_NAMES, conf, 1e3)
+    assert term is not None
+    X0 = rng.normal(size=(1, 23, 3))
+    dX = rng.normal(size=(1, 23, 3, P))
+    left, right = foot_pose_columns(SMPL_JOINT_NAMES)
+    cols = np.concatenate([left, right])
+    # as in the body: a foot's joints move its own toes and heel only
+    dX[:, :17][..., cols] = 0.0
+    dX[:, 17:20][..., right] = 0.0
+    dX[:, 20:23][..., left] = 0.0
+    lay = Layout(24, 1, np.zeros((1, 1)), [None], 0)
+    ne = NormalEquations(lay)
+    term.add(Point(np.zeros(1), np.zeros((1, P)), np.zeros((1, 69)), X0, dX), 1e3, ne)
+    _, g = ne.local()
+    assert not np.delete(g[0], cols).any()
+    for c in cols:  # moving along column c moves X by dX[..., c]
+
+        def cost(e, c=c):
+            X = X0 + e * dX[..., c]
+            return term.add(Point(None, None, None, X, None), 1e3, None)
+
+        fd = (cost(1e-6) - cost(-1e-6)) / 2e-6
+        assert g[0, c] == pytest.approx(fd, rel=1e-4, abs=1e-6)
+    flat = X0.copy()  # hip, knee, ankle, toes and heel of each foot in the plane z = 0
+    flat[..., 2] = 0.0
+    assert term.add(Point(None, None, None, flat, None), 1e3, None) == pytest.approx(0.0)
+    assert LegPlaneTerm.for_units(SMPL_JOINT_NAMES, np.ones((1, 4, 23)), 1e3) is None

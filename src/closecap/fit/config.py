@@ -175,6 +175,9 @@ class PriorConfig:
     foot_pose_sigma: radians: where no view detects a foot's toes and heel, its ankle and
         toe joint rotations get a Gaussian of this sigma on top of the pose prior
         (:mod:`closecap.fit.feet`: the foot keeps its rest angle to the shin); 0 = off.
+    foot_plane_weight: such a foot points along the plane of its hip, knee and ankle: a row
+        ``sqrt(w) (thigh x shin) . foot`` over the three lengths (the sine of the knee's bend
+        times that of the foot's angle to the plane); 0 = off.
     shape: the Gaussian shape prior: "auto" (the adult prior where it fits the model,
         i.e. the default model; else "standard"), "adult" (``N(mean, cov)`` of the
         default model's betas over adults, :mod:`closecap.body.shape_prior`; its
@@ -196,6 +199,7 @@ class PriorConfig:
     gaussian_sigma: float = 0.5
     joint_limit_weight: float = 1000.0
     foot_pose_sigma: float = 0.15
+    foot_plane_weight: float = 1.0e4
     shape: str = "auto"
     shape_per_frame: bool = True
     height_mean_m: float | None = None
@@ -297,6 +301,7 @@ FLAT_KEYS: dict[str, tuple[str, str]] = {
     "gaussian_prior_sigma": ("prior", "gaussian_sigma"),
     "joint_limit_weight": ("prior", "joint_limit_weight"),
     "foot_pose_sigma": ("prior", "foot_pose_sigma"),
+    "foot_plane_weight": ("prior", "foot_plane_weight"),
     "shape_prior": ("prior", "shape"),
     "shape_prior_per_frame": ("prior", "shape_per_frame"),
     "height_mean_m": ("prior", "height_mean_m"),
@@ -437,6 +442,7 @@ class FitConfig:
                     pose="auto",
                     joint_limit_weight=0.0,
                     foot_pose_sigma=0.0,
+                    foot_plane_weight=0.0,
                     shape="standard",
                     shape_per_frame=False,
                     height_sd_m=0.0,

@@ -12,6 +12,12 @@ components get Gaussian rows ``theta / sigma`` (``PriorConfig.foot_pose_sigma``,
 on top of the pose prior, at the pose prior's stage weight: the foot keeps its rest
 angle to the shin (pointing along the shin's plane, no twist).
 
+:class:`LegPlaneTerm`: such a foot points along the plane of its hip, knee and ankle: a
+row ``sqrt(w) (thigh x shin) . foot / (|thigh| |shin| |foot|)`` (``PriorConfig.
+foot_plane_weight``), the sine of the knee's bend times the sine of the foot's angle to the
+plane, through the ankle and toe joints' columns only (the foot turns into the leg's plane;
+the leg does not turn to the foot). A straight leg has no plane and no pull.
+
 :class:`FlatFootTerm`: a planted foot (:func:`closecap.fit.motion.planted_points`) whose
 toes and heel are not detected keeps its sole parallel to the floor: rows ``sqrt(w)
 ((X_toe - X_heel) . up - d_rest)`` for its big and small toe, ``d_rest`` the same height
@@ -138,6 +144,78 @@ class FlatFootTerm:
                 J = s[:, None] * np.einsum("j,bjp->bp", self.up, at.dX[:, toe] - at.dX[:, heel])
                 dH, dg = J[:, :, None] * J[:, None, :], J * r[:, None]
                 H, g = (dH, dg) if H is None else (H + dH, g + dg)
+        if ne is not None and H is not None:
+            ne.add_local(H, g)
+        return cost
+
+
+# per foot: hip, knee, ankle, big toe, small toe, heel (COCO23)
+LEG_POINTS = ((11, 13, 15, 17, 18, 19), (12, 14, 16, 20, 21, 22))
+
+
+class LegPlaneTerm:
+    """Unseen feet point along the plane of their leg (module docstring).
+
+    feet (B, 2) bool: the feet (left, right) with rows; cols: per foot the pose_body
+    columns of its ankle and toe joints (:func:`foot_pose_columns`), the only columns the
+    rows move (the leg is taken as given: the foot turns into its plane, the leg does not
+    turn to the foot); w: weight. The rows are divided by |thigh| |shin| |foot|, taken at
+    the first point evaluated (the lengths are the shape's: they do not change with the
+    pose).
+    """
+
+    name = "leg_plane"
+
+    def __init__(self, feet: np.ndarray, cols: list[np.ndarray], w: float):
+        self.feet, self.cols, self.w = np.asarray(feet, bool), cols, float(w)
+        self.scale: np.ndarray | None = None
+
+    @classmethod
+    def for_units(cls, joint_names, conf: np.ndarray, w: float):
+        """The term of units with confidences conf (B, V, K); None when off, no foot is
+        unseen or the model has no ankle and toe joints."""
+        feet = unseen_feet(conf)
+        cols = foot_pose_columns(joint_names)
+        if w <= 0 or not feet.any() or cols is None:
+            return None
+        return cls(feet, cols, w)
+
+    def _lengths(self, X: np.ndarray) -> np.ndarray:
+        scale = np.ones(self.feet.shape)
+        for f, (hip, knee, ankle, big, small, heel) in enumerate(LEG_POINTS):
+            a = np.linalg.norm(X[:, knee] - X[:, hip], axis=1)
+            b = np.linalg.norm(X[:, ankle] - X[:, knee], axis=1)
+            c = np.linalg.norm(0.5 * (X[:, big] + X[:, small]) - X[:, heel], axis=1)
+            scale[:, f] = 1.0 / np.maximum(a * b * c, 1e-6)
+        return scale
+
+    def weight(self, stage) -> float:
+        return self.w if stage.data_weight > 0 else 0.0
+
+    def add(self, at, weight: float, ne) -> float:
+        if self.scale is None:
+            self.scale = self._lengths(at.X)
+        cost = 0.0
+        H = g = None
+        for f, (hip, knee, ankle, big, small, heel) in enumerate(LEG_POINTS):
+            on = self.feet[:, f]
+            if not on.any():
+                continue
+            X = at.X
+            a, b = X[:, knee] - X[:, hip], X[:, ankle] - X[:, knee]
+            c = 0.5 * (X[:, big] + X[:, small]) - X[:, heel]
+            s = np.sqrt(weight) * on * self.scale[:, f]  # (B,)
+            r = s * np.einsum("bi,bi->b", np.cross(a, b), c)  # sin(bend) sin(angle to the plane)
+            cost += 0.5 * float(np.sum(r * r))
+            if ne is None:
+                continue
+            dc = np.cross(a, b)  # d (a x b).c / d c; the ankle and toe joints move c only
+            cols = self.cols[f]
+            dX = (0.5 * (at.dX[:, big] + at.dX[:, small]) - at.dX[:, heel])[..., cols]  # (B, 3, 6)
+            J = np.zeros(at.dX.shape[::3])
+            J[:, cols] = s[:, None] * np.einsum("bi,bip->bp", dc, dX)
+            dH, dg = J[:, :, None] * J[:, None, :], J * r[:, None]
+            H, g = (dH, dg) if H is None else (H + dH, g + dg)
         if ne is not None and H is not None:
             ne.add_local(H, g)
         return cost

@@ -9,7 +9,8 @@ says.
 :meth:`FitProblem.evaluate` returns ``(cost, H, g)`` for the solvers in
 :mod:`closecap.fit.solver`: cost = 0.5 * |r|^2 over the rows of the problem's
 terms (:mod:`closecap.fit.energy`: data, 3D skeleton, pose prior, temporal
-smoothness, joint limits, shape prior, interpenetration), in that order; a stage's
+smoothness, the unseen feet's priors (:mod:`closecap.fit.feet`), joint limits, shape
+prior, interpenetration), in that order; a stage's
 weights switch them on and off.
 """
 
@@ -38,7 +39,7 @@ from closecap.fit.energy import (
     TemporalTerm,
     shape_gaussian,
 )
-from closecap.fit.feet import NeutralFootPrior
+from closecap.fit.feet import LegPlaneTerm, NeutralFootPrior
 from closecap.fit.interpenetration import collision_term
 from closecap.fit.robust import gm_irls_weight
 from closecap.fit.terms import project_points
@@ -173,6 +174,9 @@ class FitProblem(Layout):
             conf = np.stack([u.conf for u in units])
             sigma = config.prior.foot_pose_sigma
             terms.append(NeutralFootPrior.for_units(model.joint_names, conf, sigma, self.block))
+            terms.append(
+                LegPlaneTerm.for_units(model.joint_names, conf, config.prior.foot_plane_weight)
+            )
         if joint_limits is not None and config.prior.joint_limit_weight > 0:
             terms.append(JointLimitTerm(joint_limits, config.prior.joint_limit_weight))
         terms += list(extra_terms)
