@@ -16,7 +16,8 @@ angle to the shin (pointing along the shin's plane, no twist).
 row ``sqrt(w) (thigh x shin) . foot / (|thigh| |shin| |foot|)`` (``PriorConfig.
 foot_plane_weight``), the sine of the knee's bend times the sine of the foot's angle to the
 plane, through the ankle and toe joints' columns only (the foot turns into the leg's plane;
-the leg does not turn to the foot). A straight leg has no plane and no pull.
+the leg does not turn to the foot). A straight leg has no plane and no pull. The sequence
+fitter adds it to the per-frame (warm) fits only.
 
 :class:`FlatFootTerm`: a planted foot (:func:`closecap.fit.motion.planted_points`) whose
 toes and heel are not detected keeps its sole parallel to the floor: rows ``sqrt(w)

@@ -39,7 +39,7 @@ from closecap.fit.energy import (
     TemporalTerm,
     shape_gaussian,
 )
-from closecap.fit.feet import LegPlaneTerm, NeutralFootPrior
+from closecap.fit.feet import NeutralFootPrior
 from closecap.fit.interpenetration import collision_term
 from closecap.fit.robust import gm_irls_weight
 from closecap.fit.terms import project_points
@@ -174,9 +174,6 @@ class FitProblem(Layout):
             conf = np.stack([u.conf for u in units])
             sigma = config.prior.foot_pose_sigma
             terms.append(NeutralFootPrior.for_units(model.joint_names, conf, sigma, self.block))
-            terms.append(
-                LegPlaneTerm.for_units(model.joint_names, conf, config.prior.foot_plane_weight)
-            )
         if joint_limits is not None and config.prior.joint_limit_weight > 0:
             terms.append(JointLimitTerm(joint_limits, config.prior.joint_limit_weight))
         terms += list(extra_terms)

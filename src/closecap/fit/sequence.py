@@ -37,7 +37,7 @@ from closecap.cameras import Camera, Rig
 from closecap.fit import collision
 from closecap.fit.config import FitConfig
 from closecap.fit.energy import EnergyTerm, joint_limit_prior, pose_prior_term
-from closecap.fit.feet import FlatFootTerm, rest_sole, unseen_feet
+from closecap.fit.feet import FlatFootTerm, LegPlaneTerm, rest_sole, unseen_feet
 from closecap.fit.frame import (
     PersonObs,
     PersonState,
@@ -374,8 +374,9 @@ class SequenceFitter:
         return fit_jointly(*args, self.radii, self._motion_terms(frame, obs))
 
     def _motion_terms(self, frame: int, obs: list[PersonObs]) -> list[EnergyTerm]:
-        """The speed-limit, foot-contact and flat-foot terms of a frame's people (module
-        docstring), against each person's latest fit before this frame."""
+        """The speed-limit, foot-contact, flat-foot and leg-plane terms of a frame's people
+        (module docstring), against each person's latest fit before this frame (the
+        leg-plane rows only here: in the shape window's fits they moved the shape)."""
         tc, K = self.config.temporal, None
         prev, limit, planted, feet = [], [], [], False
         flat = np.zeros((len(obs), 2), bool)  # planted feet whose toes and heel are unseen
@@ -413,6 +414,13 @@ class SequenceFitter:
         terms: list[EnergyTerm] = []
         if K is None:
             return terms
+        plane = LegPlaneTerm.for_units(
+            self.model.joint_names,
+            np.stack([p.conf for p in obs]),
+            self.config.prior.foot_plane_weight,
+        )
+        if plane is not None:
+            terms.append(plane)
         prev_a = np.stack(prev)
         if tc.speed_limit_mps > 0 and tc.speed_weight > 0:
             lim_a = np.stack(limit)
