@@ -161,3 +161,22 @@ def test_leg_plane_rows_move_only_the_foot_joints():
     flat[..., 2] = 0.0
     assert term.add(Point(None, None, None, flat, None), 1e3, None) == pytest.approx(0.0)
     assert LegPlaneTerm.for_units(SMPL_JOINT_NAMES, np.ones((1, 4, 23)), 1e3) is None
+
+
+def test_flat_foot_rows_can_be_limited_to_the_foot_joints():
+    """With the foot joints' columns given, the flat-foot rows move nothing else (the
+    sole turns flat at the ankle; the leg does not tilt to it)."""
+    rng = np.random.default_rng(6)
+    X = rng.normal(size=(1, 23, 3))
+    dX = rng.normal(size=(1, 23, 3, 75))
+    cols = foot_pose_columns(SMPL_JOINT_NAMES)
+    term = FlatFootTerm(
+        np.ones((1, 2), bool), np.array([0.0, 0.0, 1.0]), np.zeros((2, 2)), 1e3, cols
+    )
+    lay = Layout(24, 1, np.zeros((1, 1)), [None], 0)
+    ne = NormalEquations(lay)
+    term.add(Point(np.zeros(1), np.zeros((1, 75)), np.zeros((1, 69)), X, dX), 1e3, ne)
+    H, g = ne.local()
+    both = np.concatenate(cols)
+    assert g[0, both].any() and not np.delete(g[0], both).any()
+    assert not np.delete(np.delete(H[0], both, 0), both, 1).any()

@@ -117,13 +117,16 @@ class FlatFootTerm:
     """Soles of planted unseen feet parallel to the floor (module docstring).
 
     feet (B, 2) bool: the feet held flat; up (3,) world up; rest (2, 2) metres
-    (:func:`rest_sole`); w: weight per squared metre.
+    (:func:`rest_sole`); w: weight per squared metre; cols: per foot the pose_body columns
+    of its ankle and toe joints (:func:`foot_pose_columns`), the only columns the rows move
+    (the foot turns flat, the leg does not tilt to it), or None for all columns.
     """
 
     name = "foot_flat"
 
-    def __init__(self, feet: np.ndarray, up: np.ndarray, rest: np.ndarray, w: float):
+    def __init__(self, feet: np.ndarray, up: np.ndarray, rest: np.ndarray, w: float, cols=None):
         self.feet, self.up, self.rest, self.w = np.asarray(feet, bool), up, rest, float(w)
+        self.cols = cols
 
     def weight(self, stage) -> float:
         return self.w if stage.data_weight > 0 else 0.0
@@ -143,6 +146,10 @@ class FlatFootTerm:
                 if ne is None:
                     continue
                 J = s[:, None] * np.einsum("j,bjp->bp", self.up, at.dX[:, toe] - at.dX[:, heel])
+                if self.cols is not None:
+                    keep = np.zeros(J.shape[1], bool)
+                    keep[self.cols[f]] = True
+                    J = np.where(keep, J, 0.0)
                 dH, dg = J[:, :, None] * J[:, None, :], J * r[:, None]
                 H, g = (dH, dg) if H is None else (H + dH, g + dg)
         if ne is not None and H is not None:

@@ -37,7 +37,7 @@ from closecap.cameras import Camera, Rig
 from closecap.fit import collision
 from closecap.fit.config import FitConfig
 from closecap.fit.energy import EnergyTerm, joint_limit_prior, pose_prior_term
-from closecap.fit.feet import FlatFootTerm, LegPlaneTerm, rest_sole, unseen_feet
+from closecap.fit.feet import FlatFootTerm, LegPlaneTerm, foot_pose_columns, rest_sole, unseen_feet
 from closecap.fit.frame import (
     PersonObs,
     PersonState,
@@ -435,7 +435,8 @@ class SequenceFitter:
             if tc.foot_flat_weight > 0 and flat.any():
                 if self._rest_sole is None:
                     self._rest_sole = rest_sole(self.model)
-                terms.append(FlatFootTerm(flat, up, self._rest_sole, tc.foot_flat_weight))
+                cols = foot_pose_columns(self.model.joint_names)
+                terms.append(FlatFootTerm(flat, up, self._rest_sole, tc.foot_flat_weight, cols))
         return terms
 
     def _fit_paper(self, p: PersonObs) -> BodyParams:
