@@ -179,6 +179,29 @@ def test_real_model_segments_the_people_of_a_demo_frame():
     assert 0.25 < inside < 0.8 and outside < 0.01
 
 
+@pytest.mark.needs_data
+@pytest.mark.skipif(not segment.available(), reason="segmentation model or LiteRT missing")
+def test_a_crop_that_returns_the_other_person_is_a_miss():
+    # cam03, frame 54 of the demo: the man's box (from his tracked keypoints, pixels) next to
+    # the woman; the model segments her, and most of "his" mask lies outside his box. Before
+    # the MIN_OWN check it passed the MIN_COVER check (his box 15-19 % covered by her) and
+    # the report scored his body against her silhouette.
+    from closecap.detect.segment import MIN_COVER, PersonSegmenter
+    from closecap.io.frames import open_views
+
+    if not (DEMO / "cam03.mp4").is_file():
+        pytest.skip("demo videos missing")
+    reader = open_views([DEMO / "cam03.mp4"], ["cam03"])
+    try:
+        image = reader[54][0]
+    finally:
+        reader.close()
+    seg = PersonSegmenter()
+    _, cover = seg.segment_people(image, [(301, 336, 672, 1255), (190, 475, 404, 1060)], 0.25)
+    assert cover[0] == 0.0  # the man: someone else's mask
+    assert cover[1] > MIN_COVER  # the woman: her own
+
+
 def test_auto_mode_refines_the_shape_only_with_the_users_masks():
     assert SilhouetteOptions().mode == "auto"
     assert refines_shape("auto", "user") and refines_shape("auto", "background")

@@ -14,7 +14,9 @@ Crops (:func:`crop_matrix`): a square of side ``CROP_FACTOR`` times the longer s
 the person's box, centred on the box, scaled to 256x256 RGB in [0, 1]. Each crop's mask
 (logit > 0) is warped back onto the mask image; a frame's mask is the union over its
 people. Where a person's mask covers less than ``MIN_COVER`` of its box the model missed
-it, and the mask source gives that view no mask for the frame.
+it, and where less than ``MIN_OWN`` of the mask lies inside the person's box the model
+segmented someone else (the other person of a close pair, more salient in the crop); in
+both cases the mask source gives that view no mask for the frame.
 """
 
 from __future__ import annotations
@@ -50,6 +52,10 @@ CROP_FACTOR = 1.1  # crop side / the box's longer side (1.25 cuts limbs in close
 # a person's own mask covering less of its box than this: the model missed it (the demo's
 # man kicking with his head down in cam03: 6-7 %; people it segments: 20-55 %)
 MIN_COVER = 0.12
+# a person's own mask lying less than this inside its box: the model segmented someone else
+# (the demo's man in cam03 from frame 51, next to the woman: 47-89 %; every other view and
+# person of the demo: 93-100 %)
+MIN_OWN = 0.9
 SEG_OUTPUT = "Identity_2"
 
 
@@ -235,7 +241,8 @@ class PersonSegmenter:
     ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`segment`'s mask and, per box, the fraction (B,) of the box its own mask
         covers (a person fills 20-55 % of its box on the demo; under ``MIN_COVER`` the
-        model missed the person)."""
+        model missed the person); 0 where less than ``MIN_OWN`` of the person's mask lies
+        inside its box (the model segmented someone else: a miss too)."""
         H, W = image.shape[:2]
         w, h = max(1, round(W * scale)), max(1, round(H * scale))
         out = np.zeros((h, w), np.uint8)
@@ -258,7 +265,9 @@ class PersonSegmenter:
             out |= own
             x0, y0, x1, y1 = np.clip(np.round(np.asarray(box, float) * scale), 0, [w, h, w, h])
             inside = own[int(y0) : int(y1), int(x0) : int(x1)]
-            cover[i] = float(inside.mean()) if inside.size else 0.0
+            total = int(own.sum())
+            if inside.size and total and int(inside.sum()) >= MIN_OWN * total:
+                cover[i] = float(inside.mean())
         return out, cover
 
 
