@@ -474,14 +474,19 @@ def points(
 
 
 def points_jacobian(
-    plan: PointPlan, posed: Posed, betas: np.ndarray, pfeat: np.ndarray | None = None
+    plan: PointPlan,
+    posed: Posed,
+    betas: np.ndarray,
+    pfeat: np.ndarray | None = None,
+    columns: ColumnIndex | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Points (B, K, 3) and d points / d [poses, betas, Rh, Th] (B, K, 3, ncol).
 
     betas (B, nb); pfeat (B, np) pose-corrective feature or None. The Jacobian is
     contiguous for "bodies" and a view of a batch-last array for "components". Pose
     correctives are in the points, not in this Jacobian (the caller adds that part, see
-    :func:`closecap.body.jacobian.corrective_jacobian`).
+    :func:`closecap.body.jacobian.corrective_jacobian`). columns ("bodies" only): the
+    Jacobian's columns alone (:func:`column_index`), (B, K, 3, len(columns)).
     """
     b, dt, ns = betas.shape[0], betas.dtype, plan.num_slots
     npair, nj = len(plan.pj), posed.num_joints
@@ -495,11 +500,13 @@ def points_jacobian(
         blocks = table[:, : 9 * ns].reshape(b, ns, 3, 3)
         assert posed.omega is not None and plan.ai is not None  # derivatives, "bodies"
         np.matmul(skew, np.take(posed.omega, plan.ai, axis=1), out=blocks)
-        rhs = posed.frame[:, : nj + 1, :3, :3].transpose(1, 3, 2, 0).reshape((nj + 1) * 3, 3 * b)
-        rs = (plan.shape_mat @ rhs).reshape(-1, 3, b)  # rows (k, beta), then (c, b)
-        nsh = rs.shape[0] * 3
-        table[:, 9 * ns : 9 * ns + nsh] = rs.transpose(2, 0, 1).reshape(b, nsh)
-        return dvec[:, ns:], _gather(plan, table, b)
+        if columns is None or columns.needs_shape:  # (else not read)
+            rhs = posed.frame[:, : nj + 1, :3, :3].transpose(1, 3, 2, 0)
+            rs = (plan.shape_mat @ rhs.reshape((nj + 1) * 3, 3 * b)).reshape(-1, 3, b)
+            nsh = rs.shape[0] * 3  # rows (k, beta), then (c, b)
+            table[:, 9 * ns : 9 * ns + nsh] = rs.transpose(2, 0, 1).reshape(b, nsh)
+        return dvec[:, ns:], _gather(plan, table, b, columns)
+    assert columns is None, "columns of the components layout"
     # [c; t] rows (pair or joint, component): the lever arms are one sparse product
     ct = np.empty((npair + nj + 1, 3, b), dtype=dt)
     _pair_parts(plan, posed, betas, pfeat, ct[:npair].transpose(1, 0, 2))
@@ -527,13 +534,38 @@ def points_jacobian(
     return np.ascontiguousarray(x.transpose(2, 1, 0)), _gather(plan, table, b)
 
 
-def _gather(plan: PointPlan, table: np.ndarray, b: int) -> np.ndarray:
+def _gather(
+    plan: PointPlan, table: np.ndarray, b: int, columns: ColumnIndex | None = None
+) -> np.ndarray:
     """The dense Jacobian (B, K, 3, ncol) from a table whose constants and zero line are
-    filled in here: one gather (batch first for "bodies", batch last for "components")."""
+    filled in here: one gather (batch first for "bodies", batch last for "components");
+    with ``columns`` ("bodies") those columns alone."""
     nc = len(plan.consts)
     by_body = plan.layout == "bodies"
     t = table if by_body else table.T
     t[:, -1 - nc : -1] = plan.consts
     t[:, -1] = 0.0
+    if columns is not None:
+        return np.take(table, columns.index, axis=1).reshape(b, plan.num_points, 3, -1)
     out = np.take(table, plan.index, axis=1) if by_body else np.take(table, plan.index, axis=0).T
     return out.reshape(b, plan.num_points, 3, plan.num_params)
+
+
+@dataclass(frozen=True)
+class ColumnIndex:
+    """Some columns of a "bodies" point plan's Jacobian: index (K*3*n,) the table entries
+    of the flattened (K, 3, n) result; needs_shape: whether any is a shape product."""
+
+    index: np.ndarray
+    needs_shape: bool
+
+
+def column_index(plan: PointPlan, columns: np.ndarray) -> ColumnIndex:
+    """The :class:`ColumnIndex` of ``columns`` (n,) (indices into [poses, betas, Rh, Th])
+    of a "bodies" point plan."""
+    assert plan.layout == "bodies" and plan.shape_mat is not None
+    full = plan.index.reshape(plan.num_points, 3, plan.num_params)
+    index = np.ascontiguousarray(full[:, :, np.asarray(columns, int)]).reshape(-1)
+    start = 9 * plan.num_slots  # the shape products' entries of the table
+    stop = start + 3 * plan.shape_mat.shape[0]
+    return ColumnIndex(index, bool(np.any((index >= start) & (index < stop))))

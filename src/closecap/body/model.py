@@ -356,13 +356,30 @@ class BodyModel:
         """COCO23 keypoints (B, 23, 3) without building the mesh."""
         return self.forward(poses, betas, Rh, Th, vertices=False).keypoints
 
-    def jacobian(self, poses, betas, Rh, Th, *, joints: bool = False) -> BodyJacobian:
-        """Keypoints (and joints) with analytic derivatives; see :class:`BodyJacobian`."""
+    def jacobian(
+        self, poses, betas, Rh, Th, *, joints: bool = False, columns: np.ndarray | None = None
+    ) -> BodyJacobian:
+        """Keypoints (and joints) with analytic derivatives; see :class:`BodyJacobian`.
+
+        columns: the derivatives' columns to return (n,) (indices into [poses, betas, Rh,
+        Th]), or None for all; a few bodies without pose correctives skip the others (the
+        shape products too when no beta column is asked for).
+        """
         poses, betas, rh, th = self._inputs(poses, betas, Rh, Th)
         nj = self.num_joints
         plans = self._plans(poses.shape[0])
         posed = kernel.transforms(plans.tree, poses, betas, rh, th)
         pfeat = self._pose_feature(posed, plans)
+        if columns is not None and pfeat is None and plans.points.layout == "bodies":
+            index = self._column_index(plans.points, columns)
+            kp, d_kp = kernel.points_jacobian(plans.points, posed, betas, None, index)
+            d_j = None
+            if joints:
+                index = self._column_index(plans.joints, columns)
+                d_j = kernel.points_jacobian(plans.joints, posed, betas, None, index)[1]
+            return BodyJacobian(
+                keypoints=kp, d_keypoints=d_kp, joints=posed.joints(plans.tree), d_joints=d_j
+            )
         kp, d_kp = kernel.points_jacobian(plans.points, posed, betas, pfeat)
         if pfeat is not None:
             _, drot = rotvec_to_rotmat_jacobian(poses.reshape(-1, nj, 3))
@@ -370,9 +387,21 @@ class BodyModel:
                 self._folded, posed.world_rot(plans.tree), drot, self._pose_blocks
             )
         d_j = kernel.points_jacobian(plans.joints, posed, betas)[1] if joints else None
+        if columns is not None:
+            d_kp = np.take(d_kp, columns, axis=-1)
+            d_j = None if d_j is None else np.take(d_j, columns, axis=-1)
         return BodyJacobian(
             keypoints=kp, d_keypoints=d_kp, joints=posed.joints(plans.tree), d_joints=d_j
         )
+
+    def _column_index(self, plan: kernel.PointPlan, columns: np.ndarray) -> kernel.ColumnIndex:
+        """:func:`closecap.body.kernel.column_index` of a plan, kept per plan and columns."""
+        cache = self.__dict__.setdefault("_column_indices", {})
+        key = (id(plan), np.asarray(columns, np.int64).tobytes())
+        hit = cache.get(key)
+        if hit is None or hit[0] is not plan:
+            hit = cache[key] = (plan, kernel.column_index(plan, columns))
+        return hit[1]
 
     def _pose_feature(self, posed: kernel.Posed, plans: _Plans) -> np.ndarray | None:
         if self.posedirs is None:
@@ -387,9 +416,12 @@ class BodyModel:
             plans = self.__dict__[f"_plans_{layout}"] = _Plans(self, layout)
         return plans
 
-    def keypoints_jacobian(self, poses, betas, Rh, Th) -> tuple[np.ndarray, np.ndarray]:
-        """keypoints (B, 23, 3) and d keypoints / d[poses, betas, Rh, Th] (B, 23, 3, J*3+nb+6)."""
-        out = self.jacobian(poses, betas, Rh, Th)
+    def keypoints_jacobian(
+        self, poses, betas, Rh, Th, columns: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """keypoints (B, 23, 3) and d keypoints / d[poses, betas, Rh, Th] (B, 23, 3, J*3+nb+6),
+        or those of its ``columns`` (n,) alone (B, 23, 3, n) (see :meth:`jacobian`)."""
+        out = self.jacobian(poses, betas, Rh, Th, columns=columns)
         return out.keypoints, out.d_keypoints
 
     def joints_jacobian(self, poses, betas, Rh, Th) -> tuple[np.ndarray, np.ndarray]:

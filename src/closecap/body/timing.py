@@ -86,7 +86,10 @@ def time_model(
         m = model.astype(precision)
         for b in batches:
             args = tuple(a.astype(m.dtype) for a in params[b])
-            cases = [("keypoints", m.keypoints), ("keypoints + Jacobian", m.keypoints_jacobian)]
+            cases: list[tuple[str, Callable[..., object]]] = [
+                ("keypoints", m.keypoints),
+                ("keypoints + Jacobian", m.keypoints_jacobian),
+            ]
             if mesh and b == 1:
                 cases.append(("full mesh", m.forward))
             for case, fn in cases:
