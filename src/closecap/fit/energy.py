@@ -151,12 +151,17 @@ class NormalEquations:
     """``J^T J`` and ``J^T r`` of the rows added so far: per unit in local columns (Hu
     (B, P, P), gu (B, P), and a diagonal on the unit blocks) until :meth:`full` assembles
     the whole system H (N, N), g (N,) once; rows coupling units or touching the shape
-    blocks go there."""
+    blocks go there. Rows on the model keypoints (:meth:`add_keypoints`) are summed per
+    keypoint first and pushed through the keypoints' Jacobian once."""
 
     def __init__(self, layout: Layout):
         self.layout = layout
         self.Hu: np.ndarray | None = None
         self.gu: np.ndarray | None = None
+        self.kC: np.ndarray | None = None  # per keypoint (B, K, 3, 3), (B, K, 3), not yet
+        self.kc: np.ndarray | None = None  # pushed through kdX (B, K, 3, P)
+        self.kdX: np.ndarray | None = None
+        self.kcols: np.ndarray | None = None  # the keypoints they touch (None: all)
         self.diag: np.ndarray | None = None
         self.gdiag: np.ndarray | None = None
         self.H: np.ndarray | None = None
@@ -171,9 +176,52 @@ class NormalEquations:
             self.Hu += H
             self.gu += g
 
+    def add_keypoints(
+        self, C: np.ndarray, c: np.ndarray, dX: np.ndarray, cols: np.ndarray | None = None
+    ) -> None:
+        """Add rows on model keypoints: per keypoint ``J^T J`` C (B, k, 3, 3) and ``J^T r``
+        c (B, k, 3) in world coordinates, for the keypoints ``cols`` (k,) (distinct; None:
+        all K); dX (B, K, 3, P): the keypoints' derivatives in local columns (the same
+        array for every call). The rows are summed per keypoint and pushed through dX
+        together (one product instead of one per term) when the per-unit blocks are read
+        (:meth:`local`, :meth:`full`); the first full-K arrays are kept, not copied."""
+        assert self.H is None, "per-unit rows after the full system was assembled"
+        if self.kC is None:
+            self.kdX, self.kcols = dX, cols
+            if cols is None:
+                self.kC, self.kc = C, c
+                return
+            B, K = dX.shape[:2]
+            self.kC, self.kc = np.zeros((B, K, 3, 3)), np.zeros((B, K, 3))
+        else:
+            assert dX is self.kdX, "keypoint rows of another point"
+            if cols is None or self.kcols is None:
+                self.kcols = None
+            else:
+                self.kcols = np.union1d(self.kcols, cols)
+        assert self.kc is not None
+        if cols is None:
+            self.kC += C
+            self.kc += c
+        else:
+            self.kC[:, cols] += C
+            self.kc[:, cols] += c
+
+    def _push_keypoints(self) -> None:
+        """The pending keypoint rows (:meth:`add_keypoints`) into the per-unit blocks
+        (through the derivatives of the keypoints they touch only)."""
+        if self.kC is not None:
+            C, c, dX, cols = self.kC, self.kc, self.kdX, self.kcols
+            assert c is not None and dX is not None
+            self.kC = self.kc = self.kdX = self.kcols = None
+            if cols is not None:
+                C, c, dX = C[:, cols], c[:, cols], dX[:, cols]
+            self.add_local(*push_through(C, c, dX))
+
     def local(self) -> tuple[np.ndarray, np.ndarray]:
         """The per-unit blocks Hu (B, P, P), gu (B, P), to add to in place."""
         assert self.H is None, "per-unit rows after the full system was assembled"
+        self._push_keypoints()
         if self.Hu is None:
             L = self.layout
             self.Hu, self.gu = np.zeros((L.num_units, L.P, L.P)), np.zeros((L.num_units, L.P))
@@ -297,7 +345,7 @@ class DataTerm:
             return 0.5 * reprojection_energy(self.rig, at.X, self.obs, w, self.sigma)
         r, A, _ = reprojection_blocks(self.rig, at.X, self.obs, w, self.sigma)
         assert at.dX is not None  # ne given: the derivatives were computed
-        ne.add_local(*push_through(*reduce_to_keypoints(r, A), at.dX))
+        ne.add_keypoints(*reduce_to_keypoints(r, A), at.dX)
         return 0.5 * float(np.sum(r * r))
 
 
@@ -325,7 +373,7 @@ class SkeletonTerm:
         C3 = np.matmul(G3.transpose(0, 1, 3, 2), G3)
         c3 = np.matmul(G3.transpose(0, 1, 3, 2), r3[..., None])[..., 0]
         assert at.dX is not None  # ne given: the derivatives were computed
-        ne.add_local(*push_through(C3, c3, at.dX))
+        ne.add_keypoints(C3, c3, at.dX)
         return 0.5 * float(np.sum(r3 * r3))
 
 
@@ -446,7 +494,7 @@ class JointLimitTerm:
     def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
         lim = self.limits
         units, limits, rows, grads = lim.active(at.poses())
-        if ne is not None:
+        if ne is not None and len(rows):  # (reading the blocks pushes the keypoint rows)
             Hu, gu = ne.local()
             for u, li, r, a in zip(units, limits, rows, grads, strict=True):
                 cols = slice(int(lim.joints[li]) * 3 - 3, int(lim.joints[li]) * 3)  # no root

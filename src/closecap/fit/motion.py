@@ -29,8 +29,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from closecap.fit.robust import gm_energy, gm_sqrt_residual
-from closecap.fit.terms import push_through
 from closecap.keypoints import COCO23_FLIP
 
 _SHOULDERS, _ANKLES = (5, 6), (15, 16)
@@ -108,7 +106,7 @@ class SpeedLimitTerm:
             u = np.where(on[..., None], dk / np.maximum(nk, 1e-12)[..., None], 0.0)
             C = weight * u[..., :, None] * u[..., None, :]
             c = weight * np.where(on, excess[:, cols], 0.0)[..., None] * u
-            ne.add_local(*push_through(C, c, at.dX[:, cols]))
+            ne.add_keypoints(C, c, at.dX, cols)
         return cost
 
 
@@ -127,24 +125,32 @@ class FootContactTerm:
         self.cols = np.flatnonzero(np.asarray(planted, bool).any(0))
         self.P = np.eye(3) - np.outer(up, up)  # onto the floor plane
         self.sigma, self.w = float(sigma_m), float(w)
+        # only the foot points planted in some unit have rows: their columns, once
+        self._prev = prev[:, self.cols]
+        self._on = np.asarray(planted, bool)[:, self.cols].astype(float)
 
     def weight(self, stage) -> float:
         return self.w if stage.data_weight > 0 else 0.0
 
     def add(self, at, weight: float, ne) -> float:
-        cols = self.cols  # only the foot points planted in some unit have rows
-        h = (at.X[:, cols] - self.prev[:, cols]) @ self.P  # horizontal displacement (P symmetric)
-        m = self.planted[:, cols].astype(float)
-        if ne is None:
-            return 0.5 * weight * float(np.sum(m * gm_energy(h, self.sigma)))
-        r, G = gm_sqrt_residual(h, self.sigma)
-        G = G @ self.P  # d r / d X
-        s = np.sqrt(weight * m)
-        r, G = r * s[..., None], G * s[..., None, None]
-        C = np.matmul(G.transpose(0, 1, 3, 2), G)
-        c = np.matmul(G.transpose(0, 1, 3, 2), r[..., None])[..., 0]
-        ne.add_local(*push_through(C, c, at.dX[:, cols]))
-        return 0.5 * float(np.sum(r * r))
+        # the Geman-McClure rows r = sqrt(w m) sigma h / s of the horizontal displacement h
+        # (s^2 = sigma^2 + |h|^2) in closed form: G = dr/dX = sqrt(w m) sigma / s (I - h h^T
+        # / s^2) P, and as P h = h, G^T G = w m sigma^2 / s^2 (P - (s^2 + sigma^2) / s^4
+        # h h^T), G^T r = w m sigma^4 / s^4 h
+        cols, s2_ = self.cols, self.sigma**2
+        h = (at.X[:, cols] - self._prev) @ self.P  # horizontal displacement (P symmetric)
+        sq = np.einsum("bki,bki->bk", h, h)
+        s2 = s2_ + sq
+        e = (weight * s2_) * self._on / s2  # w m sigma^2 / s^2
+        cost = 0.5 * float(np.sum(e * sq))  # 0.5 |r|^2 = 0.5 w m gm_energy(h)
+        if ne is not None:
+            a = (s2 + s2_) / np.square(s2)
+            C = e[..., None, None] * (
+                self.P - a[..., None, None] * (h[..., :, None] * h[..., None, :])
+            )
+            c = (e * (s2_ / s2))[..., None] * h
+            ne.add_keypoints(C, c, at.dX, cols)
+        return cost
 
 
 def planted_points(prev: np.ndarray, floor: Floor, contact_height: float) -> np.ndarray:
@@ -174,8 +180,18 @@ def relabelled(
     ok_b = (b[:, 3] > min_conf) & np.isfinite(b).all(1)
     same = ok_a & ok_b
     swap = ok_a[perm] & ok_b
-    if same.sum() < 4 or swap.sum() < 4:
+    if np.count_nonzero(same) < 4 or np.count_nonzero(swap) < 4:
         return False
-    d_same = float(np.median(np.linalg.norm(b[same, :3] - a[same, :3], axis=1)))
-    d_swap = float(np.median(np.linalg.norm(b[swap, :3] - a[perm][swap, :3], axis=1)))
-    return d_same > 0.1 and d_swap < ratio * d_same
+    d_same = _median_distance(b[same, :3], a[same, :3])
+    if d_same <= 0.1:  # (most frames: then the swapped distance does not matter)
+        return False
+    return _median_distance(b[swap, :3], a[perm][swap, :3]) < ratio * d_same
+
+
+def _median_distance(p: np.ndarray, q: np.ndarray) -> float:
+    """The median of the distances between the rows of p and q (n, 3), n >= 1, as
+    np.median gives it (of sorted distances the middle one, or the two middle ones'
+    mean)."""
+    s = np.sort(np.linalg.norm(p - q, axis=1))
+    n = len(s)
+    return float(s[n // 2]) if n % 2 else float((s[n // 2 - 1] + s[n // 2]) / 2)

@@ -204,12 +204,12 @@ class FitProblem(Layout):
             kps = np.asarray(self.model.keypoints(poses, betas, Rh, Th))
             self._cache = [(np.array(x, copy=True), kps)] + self._cache[:1]
             return kps, None
-        kps, jac = self.model.keypoints_jacobian(poses, betas, Rh, Th)
+        # the local columns alone (the model skips the others): C-contiguous, which the
+        # products of the terms read without copying
+        kps, jac = self.model.keypoints_jacobian(poses, betas, Rh, Th, columns=self.cols)
         kps = np.asarray(kps)
         self._cache = [(np.array(x, copy=True), kps)] + self._cache[:1]
-        # the model hands a batch-last view: one contiguous copy makes the column gather and
-        # every later product run over contiguous memory
-        return kps, np.ascontiguousarray(jac)[..., self.cols]
+        return kps, np.ascontiguousarray(jac)
 
     # -- energy ------------------------------------------------------------------
     def _point(self, x: np.ndarray, with_jacobian: bool) -> Point:

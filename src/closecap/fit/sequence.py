@@ -281,15 +281,18 @@ class SequenceFitter:
             return FrameBodies(frame=frame, people=tuple(self._fit_paper(p) for p in obs))
         extras: dict[int, dict] = {}
         states = []
+        mirrored: set[int] = set()  # people whose latest fit is a mirror image (once per frame)
         for p in obs:
             t = Timer()
             st = self.states.get(p.id)
+            if self._relabelled(p):
+                mirrored.add(p.id)
             warm = (
                 st is not None
                 and st.pose_body is not None
                 and frame - st.frame <= MAX_WARM_GAP
                 and frame > st.frame
-                and not self._relabelled(p)
+                and p.id not in mirrored
             )
             init, iters = "warm", 0
             if not warm:
@@ -303,9 +306,10 @@ class SequenceFitter:
             assert st is not None  # warm: the state kept; else the scratch fit
             states.append(st)
         t = Timer()
-        fitted, err, iters = self._jointly(frame, obs, states)
+        terms = self._motion_terms(frame, obs, mirrored)  # (the same for a refit)
+        fitted, err, iters = self._jointly(frame, obs, states, terms)
         if cfg.recover_factor > 0 and self._recover(frame, obs, states, err, extras):
-            fitted, err, more = self._jointly(frame, obs, states)
+            fitted, err, more = self._jointly(frame, obs, states, terms)
             iters += more
         share, cpu_share = t.ms() / len(obs), t.cpu_ms() / len(obs)
         people = []
@@ -363,16 +367,26 @@ class SequenceFitter:
         h = cfg.prior.person_height(p.id) if betas is None else None
         return fit_from_scratch(m, self.rig, self.prior, [p], betas, cfg, None, self.limits, h)
 
-    def _jointly(self, frame: int, obs: list[PersonObs], states: list[PersonState]):
-        """:func:`fit_jointly` of a frame's people, the warm stage."""
+    def _jointly(
+        self,
+        frame: int,
+        obs: list[PersonObs],
+        states: list[PersonState],
+        terms: list[EnergyTerm],
+    ):
+        """:func:`fit_jointly` of a frame's people, the warm stage, with the frame's
+        motion terms (:meth:`_motion_terms`)."""
         m, cfg, collide = self.model, self.config, self.config.contact.weight > 0
         stage = cfg.warm_stage
         args = (m, self.rig, self.prior, obs, states, cfg, frame, stage, collide, self.limits)
-        return fit_jointly(*args, self.radii, self._motion_terms(frame, obs))
+        return fit_jointly(*args, self.radii, terms)
 
-    def _motion_terms(self, frame: int, obs: list[PersonObs]) -> list[EnergyTerm]:
+    def _motion_terms(
+        self, frame: int, obs: list[PersonObs], mirrored: set[int]
+    ) -> list[EnergyTerm]:
         """The speed-limit and foot-contact terms of a frame's people (module docstring),
-        against each person's latest fit before this frame."""
+        against each person's latest fit before this frame; none against the fits of the
+        people in ``mirrored`` (:meth:`_relabelled`)."""
         tc, K = self.config.temporal, None
         prev, limit, planted, feet = [], [], [], False
         for p in obs:
@@ -383,7 +397,7 @@ class SequenceFitter:
                 st is None
                 or st.keypoints is None
                 or not 0 < gap <= MAX_WARM_GAP
-                or self._relabelled(p)  # the latest fit is a mirror image
+                or p.id in mirrored  # the latest fit is a mirror image
             ):
                 prev.append(np.zeros((K, 3)))
                 limit.append(np.full(K, np.inf))
