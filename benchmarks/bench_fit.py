@@ -12,7 +12,8 @@ Usage::
     .venv/bin/python benchmarks/bench_fit.py --quick    # fewer frames
     .venv/bin/python benchmarks/bench_fit.py --write    # also benchmarks/results/fit.md
     # fit speed side by side with git revision REV's closecap/fit (the rest of the package
-    # from this checkout; --baseline-scope all: all of REV's src), alternating processes
+    # from this checkout; --baseline-scope all: all of REV's src), alternating processes;
+    # both fit the same cameras and tracks, built here (plain arrays in a file)
     .venv/bin/python benchmarks/bench_fit.py --scene salsa --baseline REV --rounds 8
 """
 
@@ -22,6 +23,7 @@ import argparse
 import datetime
 import json
 import os
+import pickle
 import platform
 import shutil
 import sys
@@ -34,7 +36,12 @@ from pathlib import Path
 import numpy as np
 from _bench import Worker, revision_source, write_result  # benchmarks/_bench.py
 
-from closecap.cameras import Rig
+from closecap.cameras import Camera
+
+try:
+    from closecap.cameras import Rig
+except ImportError:  # a --baseline worker of a revision before cameras.Rig (it needs none)
+    Rig = None
 from closecap.eval.metrics import mpjpe, pve
 from closecap.eval.noise import NoiseConfig
 from closecap.eval.rigs import ring_rig
@@ -199,12 +206,12 @@ def run_fit(scene, tracks, model, config, pen_every: int = 5):
     }
 
 
-def speed_run(scene, tracks, model) -> dict:
-    """One default-mode fit of a scene: the warm-started person-frames' CPU ms (median and
-    mean of ``extra["cpu_ms"]``, as in the tables) and all person-frames' (shape estimation
-    and first frames included)."""
+def speed_run(cams, tracks, model) -> dict:
+    """One default-mode fit of tracks seen by cameras: the warm-started person-frames' CPU
+    ms (median and mean of ``extra["cpu_ms"]``, as in the tables) and all person-frames'
+    (shape estimation and first frames included)."""
     c0 = time.process_time()
-    bodies = list(fit_sequence(tracks, list(scene.cams), model, FitConfig.for_mode("default")))
+    bodies = list(fit_sequence(tracks, list(cams), model, FitConfig.for_mode("default")))
     cpu = time.process_time() - c0
     warm = [b.extra["cpu_ms"] for fb in bodies for b in fb.people if b.extra["init"] == "warm"]
     n = sum(len(fb.people) for fb in bodies)
@@ -228,14 +235,42 @@ def speed_scene(model, args):
     return scene, oracle_tracks(rig, dets, scene.num_people)
 
 
+CAMERA_FIELDS = ("name", "K", "dist", "R", "t", "width", "height", "model")
+
+
+def write_speed_input(path: Path, cams, tracks: list[FrameTracks]) -> None:
+    """The cameras and tracks of a speed run as plain arrays (a pickle of dicts, tuples and
+    arrays), which any revision's ``Camera`` and ``types`` rebuild (:func:`read_speed_input`)."""
+    data = {
+        "cams": [{f: getattr(c, f) for f in CAMERA_FIELDS} for c in cams],
+        "tracks": [
+            (
+                ft.frame,
+                [(p.id, p.detection_index, p.keypoints2d, p.keypoints3d) for p in ft.people],
+            )
+            for ft in tracks
+        ],
+    }
+    path.write_bytes(pickle.dumps(data))
+
+
+def read_speed_input(path: Path) -> tuple[list, list[FrameTracks]]:
+    """The cameras and tracks written by :func:`write_speed_input` (a file of this run)."""
+    data = pickle.loads(path.read_bytes())
+    cams = [Camera(**c) for c in data["cams"]]
+    tracks = [FrameTracks(f, tuple(TrackedPerson(*p) for p in ps)) for f, ps in data["tracks"]]
+    return cams, tracks
+
+
 def speed_worker(args) -> None:
-    """Serve ``--baseline``: build the scene once, then time one fit per input line."""
+    """Serve ``--baseline``: read the cameras and tracks once, then time one fit per input
+    line."""
     model = load_model(args.model)
-    scene, tracks = speed_scene(model, args)
-    speed_run(scene, tracks[:2], model)  # warm-up: the model's folded arrays and caches
+    cams, tracks = read_speed_input(Path(args.speed_input))
+    speed_run(cams, tracks[:2], model)  # warm-up: the model's folded arrays and caches
     print("ready", flush=True)
     for _ in sys.stdin:
-        print(json.dumps(speed_run(scene, tracks, model)), flush=True)
+        print(json.dumps(speed_run(cams, tracks, model)), flush=True)
 
 
 @contextmanager
@@ -259,22 +294,23 @@ def baseline_source(rev: str, scope: str) -> Iterator[tuple[Path, str]]:
 
 def bench_baseline(args) -> list[str]:
     """Markdown lines: the speed of ``args.baseline`` and of this checkout, one fit of each
-    in turn (the order alternating), the best of ``args.rounds`` per side."""
-    worker = [
-        str(Path(__file__).resolve()),
-        "--speed-worker",
-        "--scene",
-        args.scene,
-        "--frames",
-        str(args.frames),
-        "--seed",
-        str(args.seed),
-        "--model",
-        args.model,
-        "--distance",
-        str(args.distance),
-    ]
-    with baseline_source(args.baseline, args.baseline_scope) as (src, commit):
+    in turn (the order alternating), the best of ``args.rounds`` per side; both fit the
+    cameras and tracks built here."""
+    scene, tracks = speed_scene(load_model(args.model), args)
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        baseline_source(args.baseline, args.baseline_scope) as (src, commit),
+    ):
+        speed_input = Path(tmp) / "speed_input.pkl"
+        write_speed_input(speed_input, scene.cams, tracks)
+        worker = [
+            str(Path(__file__).resolve()),
+            "--speed-worker",
+            "--speed-input",
+            str(speed_input),
+            "--model",
+            args.model,
+        ]
         before, after = Worker(worker, src, ROOT), Worker(worker, None, ROOT)
         runs: dict[str, list[dict]] = {"before": [], "after": []}
         try:
@@ -353,6 +389,7 @@ def main(argv=None) -> int:
         help="--baseline: fits of each side, in turn (the best of each)",
     )
     ap.add_argument("--speed-worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--speed-input", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.speed_worker:  # one side of --baseline, in its own process
         speed_worker(args)
