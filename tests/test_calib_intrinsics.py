@@ -253,3 +253,44 @@ def test_demo_intrinsics_match_qualisys(tmp_path):
         r = ref[c.name]
         assert abs(c.K[0, 0] / r.K[0, 0] - 1) < 0.02 and abs(c.K[1, 1] / r.K[1, 1] - 1) < 0.02
         assert np.abs(c.K[:2, 2] - r.K[:2, 2]).max() < 0.05 * c.width
+
+
+def test_a_board_ordered_from_the_other_end_gives_the_same_camera(synthetic_images):
+    """The exhaustive search may start a view's corners at the opposite corner of the
+    board: a rotation of the board by 180 degrees in its own plane, which a board pose
+    absorbs, so it cannot move the principal point."""
+    board, images = synthetic_images
+    views = []
+    for label, img in images[:8]:
+        corners = detect_board(img, board)
+        views.append(BoardView(label, corners, board.object_points()))
+    flipped = [BoardView(v.label, v.corners[::-1], v.object_points) for v in views[:3]]
+    a = calibrate(views, (W, H), "a").camera.K
+    b = calibrate(flipped + views[3:], (W, H), "b").camera.K
+    assert np.allclose(a, b, atol=1e-3)
+
+
+@pytest.mark.needs_data
+@pytest.mark.slow
+def test_demo_cam03_principal_point_of_the_reference_does_not_fit_its_boards():
+    """cam03's board images against Calib.qca.txt's principal point (cx 513 px, the
+    boards give 555): held at the reference's, the fit's RMS grows by more than a third
+    (0.19 -> 0.29 px), the same on the other cameras (BENCHMARKS.md): the reference,
+    not the board detection, is off."""
+    folder = DEMO / "intrinsics" / "int_cam03_img"
+    if not folder.exists():
+        pytest.skip("demo data not available")
+    board = parse_board("checkerboard:4x7:60")
+    ref = {c.name: c for c in read_calibration(DEMO / "Calib.qca.txt")}["cam03"]
+    obj, img = [], []
+    for f in sorted(folder.glob("*.jpg")):
+        corners = detect_board(cv2.imread(str(f)), board)
+        if corners is not None:
+            obj.append(board.object_points().astype(np.float32))
+            img.append(corners.astype(np.float32))
+    assert len(obj) >= 6
+    free, K, *_ = cv2.calibrateCamera(obj, img, (1088, 1920), None, None)
+    flags = cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_PRINCIPAL_POINT
+    held, *_ = cv2.calibrateCamera(obj, img, (1088, 1920), ref.K.copy(), np.zeros(5), flags=flags)
+    assert abs(K[0, 2] - 555) < 8 and abs(ref.K[0, 2] - 513.2) < 0.5
+    assert held > 1.3 * free, (free, held)

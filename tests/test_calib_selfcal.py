@@ -10,11 +10,14 @@ import pytest
 from closecap import cli
 from closecap.calib import read_calibration
 from closecap.calib.bundle import BoneTerms, _problem, bundle_adjust, project_params
+from closecap.calib.rigscore import score_rig
 from closecap.calib.selfcal import (
     Levers,
     Observations,
     _check_spread,
+    default_threshold,
     refine_calibration,
+    rig_change,
     self_calibrate,
     tracklets,
 )
@@ -326,6 +329,62 @@ def test_refine_intrinsics_corrects_a_focal_length(synthetic):
     assert abs(res.cameras[1].K[0, 0] / c.K[0, 0] - 1) < 0.01
     centre, rot, _ = rig_errors(res.cameras, cams)
     assert centre.max() < 0.02
+
+
+@pytest.mark.slow
+def test_refine_reaches_the_same_rig_from_two_starts(synthetic):
+    """The people are paired again with each round's rig: from the true rig and from a rig
+    with a camera 25 cm off (whose first pairing differs), the same optimum; both scored
+    on the same people, the same errors; errors before are the input's, one per
+    observation."""
+    cams, X, obs = synthetic
+    moved = list(cams)
+    c = cams[2]
+    moved[2] = Camera(c.name, c.K, c.dist, c.R, c.t + [0.2, -0.1, 0.1], c.width, c.height)
+    a = refine_calibration(cams, obs)
+    b = refine_calibration(moved, obs)
+    deg, rel = rig_change(a.cameras, b.cameras)
+    assert deg < 0.02 and rel < 1e-3, (deg, rel)
+    assert len(b.bundle.errors_before) == len(b.bundle.errors_after) == len(b.bundle.view)
+    assert np.median(b.bundle.errors_before) > 2 * np.median(b.bundle.errors_after)
+    ea, eb, em = (score_rig(r, obs, a.people) for r in (a.cameras, b.cameras, moved))
+    assert len(ea) == len(eb) == len(em)
+    assert abs(np.median(ea) - np.median(eb)) < 0.02 * np.median(ea)
+    assert np.median(em) > 1.5 * np.median(ea)
+
+
+def test_refine_and_self_calibration_share_one_default_threshold():
+    """The adjustment from Calib.qca.txt used 25 px, the self-calibration 1.2 % of the
+    diagonal (26.5 px on the demo's 1088x1920 views): their errors were measured on
+    different observations."""
+    import inspect
+
+    cams = rig4()
+    assert inspect.signature(refine_calibration).parameters["thr_px"].default is None
+    assert inspect.signature(self_calibrate).parameters["thr_px"].default is None
+    assert default_threshold(cams) == pytest.approx(0.012 * np.hypot(1280, 960))
+
+
+def test_floor_from_the_ankles_of_three_or_more_views():
+    """A bystander seen by two cameras only, triangulated 30 cm below the floor (as on
+    Pose2Sim's demos): the floor stays under the people seen by every camera; without the
+    camera counts it sinks by the bystander's error."""
+    cams = rig4()
+    P = scene(60)
+    P[:, 2, :, 2] -= 0.30
+    support = np.full(P.shape[:3], 4)
+    support[:, 2] = 2
+    body = body_proportions()
+    walkers = P[:, :2, 15:17, 2]  # their ankles' true heights above the floor
+    for sup, off in ((support, 0.02), (None, None)):
+        world, Pw, frame = to_world(cams, P, body, [1.75], support=sup)
+        err = np.median(Pw[:, :2, 15:17, 2] / frame.scale - walkers)
+        if off is None:
+            assert err > 0.2, err  # the old floor: under the bystander's ankles
+        else:
+            assert abs(err) < off, err
+            # the origin under the people, not pulled towards the bystander
+            assert np.linalg.norm(np.nanmean(Pw[:, :2, 11:13, :2], axis=(0, 1, 2))) < 0.3
 
 
 def test_too_few_frames(synthetic):

@@ -6,6 +6,16 @@ vertical axis when the ankles barely move), the scale from the people's limb len
 (upper arm, forearm, thigh, shank) against the proportions of a body model of a known
 height: the given height of each person, or the model's mean height.
 
+The floor's height and the origin are measured on the keypoints seen by at least
+:data:`MIN_SUPPORT` cameras, when the caller says how many cameras saw each keypoint and
+enough such ankles exist: a keypoint of two views has only the epipolar constraint
+behind it, and a bystander at the edge of the volume seen by two cameras (far, on a thin
+baseline) triangulates tens of centimetres off. On Pose2Sim's demos such a bystander,
+4.6 m from the people and triangulated 20 cm below their floor, put the floor 26-29 cm
+below the people's feet. The up axis and the scale keep every keypoint (the bystander's
+body axis and limbs are as good as anyone's, and the scale's median over people must
+not change with who is left out).
+
 Conventions of :mod:`closecap.cameras`; points are COCO23 keypoints.
 """
 
@@ -20,10 +30,14 @@ import numpy as np
 from closecap.cameras import Camera
 from closecap.errors import InputError
 
-__all__ = ["BodyProportions", "WorldFrame", "to_world", "person_tracks"]
+__all__ = ["BodyProportions", "WorldFrame", "to_world", "person_tracks", "supported"]
 
 _L_SHOULDER, _R_SHOULDER, _L_HIP, _R_HIP, _L_ANKLE, _R_ANKLE = 5, 6, 11, 12, 15, 16
 LIMBS = ((5, 7), (7, 9), (6, 8), (8, 10), (11, 13), (13, 15), (12, 14), (14, 16))
+# keypoints seen by at least this many cameras set the floor's height and the origin
+MIN_SUPPORT = 3
+# ... when at least this many such ankle points exist (else every keypoint is used)
+MIN_SUPPORTED_ANKLES = 30
 
 
 @dataclass(frozen=True)
@@ -101,6 +115,7 @@ def to_world(
     points: np.ndarray,
     body: BodyProportions,
     heights: Sequence[float] | None = None,
+    support: np.ndarray | None = None,
 ) -> tuple[list[Camera], np.ndarray, WorldFrame]:
     """Move a self-calibrated rig into the floor frame, in metres.
 
@@ -109,14 +124,29 @@ def to_world(
     heights: None (the model's mean height for everyone), one height in metres for
     everyone, or one per person: the persons followed longest are matched to the
     heights by size (the tallest measured person gets the largest height).
-    Returns (cameras, points (F, Q, K, 3) in metres, :class:`WorldFrame`).
+    support: (F, Q, K) number of cameras that saw each point (None: unknown); the floor's
+    height and the origin are then measured on the points of at least
+    :data:`MIN_SUPPORT` cameras when there are :data:`MIN_SUPPORTED_ANKLES` such ankles.
+    Returns (cameras, every point (F, Q, K, 3) in metres, :class:`WorldFrame`).
     """
     with warnings.catch_warnings():  # frames without a limb give NaN, as intended
         warnings.simplefilter("ignore", RuntimeWarning)
-        return _to_world(cams, points, body, heights)
+        return _to_world(cams, points, body, heights, support)
 
 
-def _to_world(cams, points, body, heights):
+def supported(points: np.ndarray, support: np.ndarray | None) -> np.ndarray:
+    """points (F, Q, K, 3) with those seen by fewer than :data:`MIN_SUPPORT` cameras set
+    to NaN, when that leaves :data:`MIN_SUPPORTED_ANKLES` finite ankles; else points."""
+    if support is None:
+        return points
+    strong = np.where((np.asarray(support) >= MIN_SUPPORT)[..., None], points, np.nan)
+    ankles = strong[..., [_L_ANKLE, _R_ANKLE], :]
+    if int(np.isfinite(ankles).all(-1).sum()) < MIN_SUPPORTED_ANKLES:
+        return points
+    return strong
+
+
+def _to_world(cams, points, body, heights, support=None):
     rel = _relative_heights(points, body)
     if not np.isfinite(rel).any():
         raise InputError(
@@ -173,9 +203,14 @@ def _to_world(cams, points, body, heights):
         if normal @ up > np.cos(np.radians(20)):
             up = normal
     ankle_h = body.ankle * (float(np.mean(heights)) if heights else body.height)
-    floor = float(np.percentile(ank @ up, 10)) - ankle_h
-    floor_rms = float(np.sqrt(np.mean((low @ up - (floor + ankle_h)) ** 2)))
-    hips = _mid(P, _L_HIP, _R_HIP).reshape(-1, 3)
+    strong = supported(P, support)
+    ank = strong[..., [_L_ANKLE, _R_ANKLE], :].reshape(-1, 3)
+    ank = ank[np.isfinite(ank).all(-1)]
+    h = ank @ up
+    floor = float(np.percentile(h, 10)) - ankle_h
+    low = h[h <= np.percentile(h, 30)]
+    floor_rms = float(np.sqrt(np.mean((low - (floor + ankle_h)) ** 2)))
+    hips = _mid(strong, _L_HIP, _R_HIP).reshape(-1, 3)
     hips = hips[np.isfinite(hips).all(-1)]
     centre = hips.mean(0) if len(hips) else ank.mean(0)
     origin = centre - (centre @ up - floor) * up

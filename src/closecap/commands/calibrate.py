@@ -33,7 +33,12 @@ from closecap import detect as detect_pkg  # detector chosen at call time (tests
 from closecap.body import load_body_model
 from closecap.calib import format_for_output, read_calibration, write_calibration
 from closecap.calib.intrinsics import IntrinsicsResult, calibrate_views, parse_board
-from closecap.calib.selfcal import Observations, refine_calibration, self_calibrate
+from closecap.calib.selfcal import (
+    Observations,
+    default_threshold,
+    refine_calibration,
+    self_calibrate,
+)
 from closecap.calib.worldframe import LIMBS, BodyProportions, to_world
 from closecap.cameras import Camera
 from closecap.commands.detect import _input_views
@@ -471,7 +476,7 @@ def _threshold(args, cams) -> float:
         if args.threshold <= 0:
             raise InputError("--threshold must be positive", fix="e.g. --threshold 25")
         return args.threshold
-    return 0.012 * float(np.mean([np.hypot(c.width, c.height) for c in cams]))
+    return default_threshold(cams)
 
 
 def rig_report(cams, bundle, views) -> str:
@@ -508,7 +513,9 @@ def run_extrinsics(args) -> int:
             refine_intrinsics=args.refine_intrinsics,
             drop_unmatched=args.drop_unmatched,
         )
-    world, _, frame = to_world(res.cameras, res.points, body, args.person_height)
+    world, _, frame = to_world(
+        res.cameras, res.points, body, args.person_height, support=res.support
+    )
     written = write_calibration_atomic(world, out)
     F = obs.conf.shape[1]
     print(
