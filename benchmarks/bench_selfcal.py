@@ -33,6 +33,7 @@ from _machine import cpu_name  # benchmarks/_machine.py
 
 from closecap.calib import read_calibration
 from closecap.calib.intrinsics import calibrate_views, parse_board
+from closecap.calib.rigscore import score_rig
 from closecap.calib.selfcal import refine_calibration, self_calibrate
 from closecap.calib.worldframe import to_world
 from closecap.commands.calibrate import (
@@ -112,41 +113,64 @@ def keypoints(demo: str, cache: Path) -> Path:
     return out
 
 
+def floor_offset(world, ref) -> tuple[float, float]:
+    """The world's floor (z = 0) in Calib.qca.txt's frame by the similarity of the camera
+    centres: its tilt (degrees) and height at the world's origin (mm)."""
+    A = np.array([c.center for c in world])
+    B = np.array([c.center for c in ref])
+    s, R, t = similarity(A, B)
+    up = R @ np.array([0.0, 0.0, 1.0])
+    return float(np.degrees(np.arccos(np.clip(up[2], -1, 1)))), 1000 * float(t[2])
+
+
 def demo_rows(demo: str, cache: Path, body) -> list[str]:
     calib = DATA / demo / "calibration" / "Calib.qca.txt"
     obs = load_observations(keypoints(demo, cache), range(0, 100))
     ref = match_views(obs.names, read_calibration(calib), calib)
     rows = []
-    # the floor: adjustment started at Calib.qca.txt itself
+    # the floor: adjustment started at Calib.qca.txt itself (the same threshold and rounds)
     w0, c0 = time.perf_counter(), cpu()
     fix = refine_calibration(ref, obs)
     wall, cput = time.perf_counter() - w0, cpu() - c0
     ce, ro, _ = rig_errors(fix.cameras, ref)
+    w0, c0 = time.perf_counter(), cpu()
+    res = self_calibrate(ref, obs)
+    wall_s, cpu_s = time.perf_counter() - w0, cpu() - c0
+    # like for like: both rigs on the same observations (each one's people), the same loss
+    same = {
+        who: (np.median(score_rig(fix.cameras, obs, r.people)),
+              np.median(score_rig(res.cameras, obs, r.people)))
+        for who, r in (("floor", fix), ("self", res))
+    }  # fmt: skip
     rows.append(
         f"| {demo} | adjustment started at Calib.qca.txt | {100 * ce.mean():.1f} | "
         f"{100 * ce.max():.1f} | {ro.max():.2f} | - | {np.median(fix.bundle.errors_before):.1f} "
-        f"-> {np.median(fix.bundle.errors_after):.1f} | {wall:.1f} ({cput:.1f}) |"
+        f"-> {np.median(fix.bundle.errors_after):.2f} | {same['floor'][0]:.2f} / "
+        f"{same['self'][0]:.2f} | - | - | {wall:.1f} ({cput:.1f}) |"
     )
     # the people's median height measured in the reference frame (its adjusted points,
     # metres): given as --person-height, the scale error is then the rig's own
-    _, _, ref_frame = to_world(list(fix.cameras), fix.points, body, None)
+    _, _, ref_frame = to_world(list(fix.cameras), fix.points, body, None, support=fix.support)
     heights = [body.height / ref_frame.scale]
-    w0, c0 = time.perf_counter(), cpu()
-    res = self_calibrate(ref, obs)
-    wall, cput = time.perf_counter() - w0, cpu() - c0
     ce, ro, _ = rig_errors(res.cameras, ref)
+    dc, dr, _ = rig_errors(res.cameras, fix.cameras)
     reproj = np.median(res.bundle.errors_after)
     for label, h in (
         ("default height", None),
         ("--person-height " + ",".join(f"{v:.2f}" for v in heights), heights),
     ):
-        world, _, frame = to_world(res.cameras, res.points, body, h)
+        world, _, frame = to_world(res.cameras, res.points, body, h, support=res.support)
         _, _, s = rig_errors(world, ref)
+        old, _, _ = to_world(res.cameras, res.points, body, h)
+        tilt, height = floor_offset(world, ref)
+        _, old_height = floor_offset(old, ref)
         rows.append(
             f"| {demo} | self-calibration, {label} | {100 * ce.mean():.1f} | "
             f"{100 * ce.max():.1f} | "
             f"{ro.max():.2f} | {100 * (1 / s - 1):+.1f} | {np.median(res.bundle.errors_before):.1f}"
-            f" -> {reproj:.1f} | {wall:.1f} ({cput:.1f}) |"
+            f" -> {reproj:.2f} | {same['floor'][1]:.2f} / {same['self'][1]:.2f} | "
+            f"{100 * dc.max():.2f} / {dr.max():.3f} | {height:+.0f} ({old_height:+.0f}), "
+            f"{tilt:.1f} | {wall_s:.1f} ({cpu_s:.1f}) |"
         )
     return rows
 
@@ -209,11 +233,16 @@ def run(args) -> None:
         "",
         "Extrinsics from the people (intrinsics of Calib.qca.txt; first 100 frames; errors "
         "after a similarity alignment to Calib.qca.txt; scale error = the result's length "
-        "unit against Calib.qca.txt's; reprojection median px, first -> final):",
+        "unit against Calib.qca.txt's; reprojection median px over each one's own "
+        "observations, first -> final; on the same observations: both rigs scored by "
+        "`calib.rigscore.score_rig` on the people paired by the floor / by the "
+        "self-calibration; vs floor: the self-made rig against the adjustment started at "
+        "Calib.qca.txt, cm max / deg max; floor mm: the world's z = 0 in Calib.qca.txt's "
+        "frame at the origin (before this change's 3-camera rule), and its tilt in deg):",
         "",
         "| data | method | centre mean cm | centre max cm | rotation max deg | scale % | "
-        "reprojection px | s |",
-        "|---|---|---|---|---|---|---|---|",
+        "reprojection px | same observations px | vs floor | floor mm, tilt | s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     cache = Path(args.cache)
     for demo in ("Demo_MultiPerson", "Demo_SinglePerson"):

@@ -99,7 +99,35 @@ def compare(ref: dict[int, np.ndarray], ref_cams, calib: Path, run: Path) -> dic
         for k in (23, 17)
     ]
     out.append(["all", "-"] + [f"{np.nanmean(v):.1f}" for v in every])
-    return {"s": s, "centre_cm": centre_cm, "s2": s2, "rows": out}
+    # per keypoint group, aligned by the keypoints
+    per_kp = np.concatenate([d(a, kp_aligned[b]) for a, b in pairs])  # (frames, 23)
+    groups = {name: float(np.nanmean(per_kp[:, idx])) for name, idx in GROUPS.items()}
+    # the feet above each run's own floor (z = 0), median over people and frames, mm
+    feet = {
+        name: float(1000 * np.nanmedian(np.concatenate([raw[b][:, idx, 2] for _, b in pairs])))
+        for name, idx in FEET.items()
+    }
+    return {"s": s, "centre_cm": centre_cm, "s2": s2, "rows": out, "groups": groups, "feet": feet}
+
+
+GROUPS = {
+    "head (0-4)": [0, 1, 2, 3, 4],
+    "shoulders, elbows, wrists": [5, 6, 7, 8, 9, 10],
+    "hips, knees": [11, 12, 13, 14],
+    "ankles": [15, 16],
+    "big and small toes": [17, 18, 20, 21],
+    "heels": [19, 22],
+}
+FEET = {"ankles": [15, 16], "toes": [17, 18, 20, 21], "heels": [19, 22]}
+
+
+def own_feet(run: Path) -> dict[str, float]:
+    """The feet above a run's own z = 0 (median over people and frames, mm)."""
+    pts = list(people(run).values())
+    return {
+        name: float(1000 * np.nanmedian(np.concatenate([p[:, idx, 2] for p in pts])))
+        for name, idx in FEET.items()
+    }
 
 
 def main() -> None:
@@ -167,6 +195,30 @@ def main() -> None:
     for name, label in (("self", "self-made"), ("refined", "floor: refined Calib.qca.txt")):
         for row in cmp[name]["rows"]:
             lines.append(f"| {label} | " + " | ".join(row) + " |")
+    qca_feet = own_feet(runs["qca"])
+    lines += [
+        "",
+        "Per keypoint group (aligned by the keypoints, mm; COCO23 points 17-22 are not "
+        "detected: the fit's pose prior places them):",
+        "",
+        "| keypoints | self-made | floor: refined Calib.qca.txt |",
+        "|---|---|---|",
+    ]
+    for g in GROUPS:
+        own, floor = cmp["self"]["groups"][g], cmp["refined"]["groups"][g]
+        lines.append(f"| {g} | {own:.1f} | {floor:.1f} |")
+    lines += [
+        "",
+        "The feet above each run's own floor (z = 0 of its calibration; median, mm):",
+        "",
+        "| run | ankles | toes | heels |",
+        "|---|---|---|---|",
+        f"| Calib.qca.txt | {qca_feet['ankles']:.0f} | {qca_feet['toes']:.0f} | "
+        f"{qca_feet['heels']:.0f} |",
+    ]
+    for name, label in (("self", "self-made"), ("refined", "refined Calib.qca.txt")):
+        f = cmp[name]["feet"]
+        lines.append(f"| {label} | {f['ankles']:.0f} | {f['toes']:.0f} | {f['heels']:.0f} |")
     lines += [
         "",
         "| view | leave-one-view-out px, Calib.qca.txt | self-made |",
