@@ -11,7 +11,7 @@ The floor's height and the origin are measured on the keypoints seen by at least
 enough such ankles exist: a keypoint of two views has only the epipolar constraint
 behind it, and a bystander at the edge of the volume seen by two cameras (far, on a thin
 baseline) triangulates tens of centimetres off. On Pose2Sim's demos such a bystander,
-4.6 m from the people and triangulated 20 cm below their floor, put the floor 26-29 cm
+4.6 m from the people and triangulated 20 cm below their floor, put the floor 28 cm
 below the people's feet. The up axis and the scale keep every keypoint (the bystander's
 body axis and limbs are as good as anyone's, and the scale's median over people must
 not change with who is left out).
