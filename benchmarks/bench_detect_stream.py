@@ -78,7 +78,20 @@ VARIANTS = {
     "windows tight h192, full every 20": StreamConfig(
         every=20, windows=True, window_height=192, **TIGHT
     ),
+    # the same on the int8 graphs (every window size quantized with the same ranges)
+    "full 640 int8": (StreamConfig(), "int8"),
+    "windows, full every 20, int8": (StreamConfig(every=20, windows=True), "int8"),
+    "windows, full every 10, int8": (StreamConfig(every=10, windows=True), "int8"),
+    "windows tight h224, full every 20, int8": (
+        StreamConfig(every=20, windows=True, window_height=224, **TIGHT),
+        "int8",
+    ),
 }
+
+
+def _split(variant, precision: str) -> tuple[StreamConfig, str]:
+    """(config, precision) of a VARIANTS entry (a bare config runs at ``precision``)."""
+    return variant if isinstance(variant, tuple) else (variant, precision)
 
 
 def _run(
@@ -87,19 +100,28 @@ def _run(
     """Per variant: FrameDetections per frame, and CPU seconds / images / counts. The CPU
     time of making and loading a graph (once per input size, on first use) is left out
     of the variant's time and summed in ``load_s``."""
-    base = create_detector("onnx", precision=precision)
     loading = [0.0]
-    model_at = base.model_at
+    bases = {}
 
-    def timed_model_at(size):
-        t = time.process_time()
-        try:
-            return model_at(size)
-        finally:
-            loading[0] += time.process_time() - t
+    def base_for(prec: str):
+        if prec not in bases:
+            base = bases[prec] = create_detector("onnx", precision=prec)
+            model_at = base.model_at
 
-    base.model_at = timed_model_at  # type: ignore[method-assign]
-    dets = {k: StreamDetector(base, c) for k, c in variants.items()}
+            def timed_model_at(size, model_at=model_at):
+                t = time.process_time()
+                try:
+                    return model_at(size)
+                finally:
+                    loading[0] += time.process_time() - t
+
+            base.model_at = timed_model_at  # type: ignore[method-assign]
+        return bases[prec]
+
+    dets = {}
+    for k, v in variants.items():
+        cfg, prec = _split(v, precision)
+        dets[k] = StreamDetector(base_for(prec), cfg)
     out: dict[str, list[FrameDetections]] = {k: [] for k in variants}
     cpu = dict.fromkeys(variants, 0.0)
     load_s = dict.fromkeys(variants, 0.0)

@@ -20,11 +20,17 @@ from test_detect_graph import tiny_model  # noqa: E402
 from closecap.cli import main  # noqa: E402
 from closecap.detect import DetectConfig, create_detector  # noqa: E402
 from closecap.detect.quantize import (  # noqa: E402
+    DEFAULT_RECIPE,
+    Int8Recipe,
+    attention_nodes,
+    calibrate_ranges,
     calibration_images,
     conv_depths,
     float_nodes,
+    merge_ranges,
     name_nodes,
     quantize_pose_onnx,
+    stem_nodes,
 )
 from closecap.detect.yolo_graph import build_pose_onnx  # noqa: E402
 from closecap.detect.yolo_onnx import YoloOnnxDetector  # noqa: E402
@@ -75,12 +81,13 @@ def test_quantize_tiny_graph_runs_batched_and_keeps_the_head_float(tiny_float):
     import onnx
 
     images = _smooth_images(12)
-    q = quantize_pose_onnx(tiny_float, images, keep_float="head")
+    q = quantize_pose_onnx(tiny_float, images, keep_float="head", stem=0, attention=False)
     model = onnx.load_from_string(q)
     ops = [n.op_type for n in model.graph.node]
     assert ops.count("QuantizeLinear") > 5 and "DequantizeLinear" in ops
     meta = {p.key: p.value for p in model.metadata_props}
     assert meta["precision"] == "int8" and meta["int8_keep_float"] == "head"
+    assert meta["int8_recipe"] == "head=head,w=int8,minmax,stem=0"
     # Weights int8 per output channel (a scale per channel on the conv weights).
     scales = [
         onnx.numpy_helper.to_array(t)
@@ -108,11 +115,66 @@ def test_quantize_tiny_graph_runs_batched_and_keeps_the_head_float(tiny_float):
     assert corr > 0.95  # keypoint decoding of a quantized backbone, same picture
 
 
+def _float_convs(model) -> list[str]:
+    produced_by = {o: n for n in model.graph.node for o in n.output}
+    return [
+        n.name
+        for n in model.graph.node
+        if n.op_type == "Conv"
+        and (n.input[1] not in produced_by or produced_by[n.input[1]].op_type != "DequantizeLinear")
+    ]
+
+
+def test_ranges_of_one_size_quantize_another(tiny_float):
+    """The builder names tensors alike at every input size: ranges calibrated on one
+    size's graph make the int8 graph of another size (a window's), no calibration."""
+    import onnx
+
+    images = _smooth_images(8)
+    ranges = calibrate_ranges(tiny_float, images)
+    assert ranges and all(lo <= hi for lo, hi in ranges.values())
+    both = merge_ranges(ranges, {k: (lo - 1, hi) for k, (lo, hi) in ranges.items()})
+    assert all(both[k] == (lo - 1, hi) for k, (lo, hi) in ranges.items())
+    same = quantize_pose_onnx(tiny_float, ranges)
+    x = images[:3]
+    a = _session(tiny_float).run(None, {"images_bgr": x})[0]
+    b = _session(same).run(None, {"images_bgr": x})[0]
+    assert np.corrcoef(a[:, 5:].ravel(), b[:, 5:].ravel())[0, 1] > 0.95
+    other = build_pose_onnx(tiny_model(), 32, 64)  # (h, w) of a window
+    q = onnx.load_from_string(quantize_pose_onnx(other, ranges))
+
+    # Every activation gets the uint8 step and zero point it gets at the calibrated size.
+    def steps(model) -> dict:
+        inits = {t.name: onnx.numpy_helper.to_array(t) for t in model.graph.initializer}
+        return {
+            n.input[0]: (float(inits[n.input[1]]), int(inits[n.input[2]]))
+            for n in model.graph.node
+            if n.op_type == "QuantizeLinear" and n.input[0] in ranges
+        }
+
+    mine, ref = steps(q), steps(onnx.load_from_string(same))
+    assert len(mine) > 20 and mine == {k: ref[k] for k in mine}
+    named = onnx.load_from_string(other)
+    name_nodes(named)
+    # The default recipe: head branches, the stem and the attention block float.
+    want = set(float_nodes(named, DEFAULT_RECIPE)) & set(_float_convs(named))
+    assert set(_float_convs(q)) == want
+    attn = [n for n in attention_nodes(named) if n in want]
+    assert len(attn) == 5 and stem_nodes(named, 1)[2] in want
+    y = np.ascontiguousarray(x[:, :32, :64])
+    assert _session(q.SerializeToString()).run(None, {"images_bgr": y})[0].shape == (3, 56, 40)
+    # A range missing for a tensor leaves its nodes float rather than guessed.
+    some = dict(list(ranges.items())[: len(ranges) // 2])
+    assert len(_float_convs(onnx.load_from_string(quantize_pose_onnx(other, some)))) > len(want)
+
+
 def test_bad_keep_float_and_method(tiny_float):
     with pytest.raises(ValueError, match="keep_float"):
         quantize_pose_onnx(tiny_float, _smooth_images(2), keep_float="all")
     with pytest.raises(ValueError, match="method"):
         quantize_pose_onnx(tiny_float, _smooth_images(2), method="entropy-ish")
+    with pytest.raises(ValueError, match="weights"):
+        Int8Recipe(weights="int4")
 
 
 def test_calibration_images_from_videos_and_folders(tmp_path):
@@ -261,6 +323,45 @@ def test_real_weights_int8_export_and_detector(tmp_path):
     assert create_detector("onnx", path, cfg, precision="int8").detect(frames[0])
     with pytest.raises(InputError, match="int8 graph, not fp32"):
         create_detector("onnx", path, cfg)
+
+
+@pytest.mark.slow
+def test_int8_graphs_of_window_sizes_share_one_calibration(tmp_path, monkeypatch):
+    """Ranges are calibrated once (at the default sizes) and kept in the cache; the int8
+    graph of any other size (a window's) is made from them without calibrating again;
+    new calibration frames drop the int8 graphs made with the old ranges."""
+    import json
+
+    import closecap.detect.export as export
+    from closecap.detect.weights import int8_graphs, int8_ranges_path, onnx_path
+
+    weights = _real_weights()
+    calls = []
+    real = export.calibrate_ranges
+    monkeypatch.setattr(
+        export, "calibrate_ranges", lambda *a, **k: calls.append(a[1].shape) or real(*a, **k)
+    )
+    sizes = [(128, 224), (192, 128)]  # (w, h) of two windows
+    paths = export.export_onnx(
+        weights, sizes, cache=tmp_path, precision="int8", calib=[DEMO], calib_frames=2
+    )
+    assert [p.name for p in paths] == [onnx_path(weights, s, tmp_path, "int8").name for s in sizes]
+    assert calls == [(4, 640, 384, 3), (4, 384, 640, 3)]  # a frame per view, 2 sizes, once
+    doc = json.loads(int8_ranges_path(weights, tmp_path).read_text())
+    assert doc["calibration"]["frames"] == 2 and len(doc["ranges"]) > 300
+    # A detector asking for another window size makes its graph from the cached ranges.
+    det = create_detector("onnx", weights, cache=tmp_path, precision="int8")
+    model = det.model_at((64, 96))
+    assert model.precision == "int8" and len(calls) == 2
+    assert len(int8_graphs(weights, tmp_path)) == 3
+    # Calibration frames without --force: the cached ranges stay.
+    export.export_onnx(weights, [(96, 64)], cache=tmp_path, precision="int8", calib=[DEMO])
+    assert len(calls) == 2 and len(int8_graphs(weights, tmp_path)) == 4
+    # Recalibrating (--force) drops the graphs made with the old ranges.
+    export.export_onnx(
+        weights, sizes[:1], tmp_path, force=True, precision="int8", calib=[DEMO], calib_frames=1
+    )
+    assert len(calls) == 4 and [p.name for p in int8_graphs(weights, tmp_path)] == [paths[0].name]
 
 
 def test_precision_option_reaches_the_detector(tmp_path, monkeypatch):

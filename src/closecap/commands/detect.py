@@ -152,7 +152,8 @@ def register(subparsers) -> None:
         metavar="PATH",
         default=None,
         help="with --precision int8: videos, images or folders to calibrate on "
-        "(default: the bundled examples/demo videos of a source checkout)",
+        "(default: the bundled examples/demo videos of a source checkout); the ranges "
+        "are calibrated once and cached: --force calibrates again",
     )
     e.add_argument(
         "--calib-frames",

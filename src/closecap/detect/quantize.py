@@ -1,13 +1,22 @@
 """INT8 versions of the pose graph: onnxruntime's static quantization, calibrated on real frames.
 
-``quantize_pose_onnx`` turns a float ONNX pose graph (closecap's export, see
-:mod:`closecap.detect.export`) into a QDQ graph with int8 per-channel weights and
-uint8 activations whose ranges come from letterboxed calibration frames
-(``onnxruntime.quantization.quantize_static``). The keypoint and box decoding at
-the end of the Pose head (everything after the last convolutions: DFL softmax,
-anchors, strides, sigmoids) stays float, and so do, by default, the head's
-box/score/keypoint branches: their outputs are keypoint offsets that the
-decoding multiplies by the stride, where one uint8 step would be several pixels.
+Two steps, so that a graph of any input size (the full pass's, the windows' and the
+crops', :mod:`closecap.detect.stream`) gets its int8 version in seconds:
+
+- :func:`calibrate_ranges` runs a float graph over letterboxed calibration frames and
+  records each activation tensor's range (MinMax, or a percentile of its histogram);
+  the builder names tensors the same at every input size, so ranges recorded at the
+  default sizes (:func:`merge_ranges` of the portrait and landscape graphs) serve them
+  all. The export keeps them in the cache next to the graphs.
+- :func:`quantize_pose_onnx` turns a float graph into a QDQ graph (int8 or uint8
+  weights per output channel, uint8 activations) with those ranges, no inference.
+
+What stays float (:func:`float_nodes`): the decoding at the end of the Pose head (DFL
+softmax, anchors, strides, sigmoids) and the head's box/score/keypoint branches (their
+outputs are offsets the decoding multiplies by the stride: one uint8 step would be
+several pixels); the stem (the first convolution, whose input is the raw 0-255
+pixels: on CPUs without VNNI the int8 dot products saturate there); and the attention
+block (C2PSA: the matrix products and the softmax). Measured: docs/detection.md.
 
 Calibration frames come from videos or image folders the caller names
 (:func:`calibration_images`), or from the demo videos bundled with a source
@@ -16,9 +25,11 @@ checkout (``examples/demo/videos``).
 
 from __future__ import annotations
 
+import inspect
 import logging
 import tempfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -30,14 +41,55 @@ from closecap.io.frames import IMAGE_SUFFIXES, VIDEO_SUFFIXES
 
 log = logging.getLogger(__name__)
 
-# What stays float: "branches" = the Pose head's box/score/keypoint branches after the neck
-# (every node with at most 3 convolutions to the output) and the decoding (default),
+# What of the Pose head stays float: "branches" = the box/score/keypoint branches after
+# the neck (every node with at most 3 convolutions to the output) and the decoding,
 # "head" = the decoding and the last convolutions, "decode" = only the decoding,
-# "none" = everything onnxruntime can quantize.
+# "none" = nothing (everything onnxruntime can quantize).
 KEEP_FLOAT = ("branches", "head", "decode", "none")
 _LEVELS = {"none": -1, "decode": 0, "head": 1, "branches": 3}
 DEFAULT_CALIBRATION_FRAMES = 64
+METHODS = ("minmax", "percentile")
+WEIGHT_TYPES = ("int8", "uint8")
 _CONV_OPS = ("Conv", "ConvTranspose")
+
+Ranges = dict[str, tuple[float, float]]
+
+
+@dataclass(frozen=True)
+class Int8Recipe:
+    """How a float pose graph is quantized (see the module docstring).
+
+    keep_float: the head's float part (``KEEP_FLOAT``, or an int k: every node with at
+    most k convolutions to the output). stem: keep the first this many convolutions
+    float; attention: the attention block. weights: "int8" (onnxruntime's default, u8s8 products)
+    or "uint8" (u8u8). method: activation ranges "minmax" or "percentile" (99.999 %).
+    reduce_range: 7-bit weights.
+    """
+
+    keep_float: str | int = "branches"
+    stem: int = 1
+    attention: bool = True
+    weights: str = "int8"
+    method: str = "minmax"
+    reduce_range: bool = False
+
+    def __post_init__(self):
+        if isinstance(self.keep_float, str) and self.keep_float not in KEEP_FLOAT:
+            raise ValueError(f"keep_float must be one of {KEEP_FLOAT}, got {self.keep_float!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.weights not in WEIGHT_TYPES:
+            raise ValueError(f"weights must be one of {WEIGHT_TYPES}, got {self.weights!r}")
+
+    @property
+    def tag(self) -> str:
+        """A short text naming the recipe (stored in the graph's metadata)."""
+        parts = [f"head={self.keep_float}", f"w={self.weights}", self.method]
+        parts += [f"stem={self.stem}"] + (["attention"] if self.attention else [])
+        return ",".join(parts + (["reduce_range"] if self.reduce_range else []))
+
+
+DEFAULT_RECIPE = Int8Recipe(keep_float=6)
 
 
 def _quant():
@@ -85,12 +137,90 @@ def conv_depths(model) -> dict[str, int]:
     return depth
 
 
-def float_nodes(model, keep_float: str | int) -> list[str]:
-    """Names of the nodes left in float for ``keep_float`` (see ``KEEP_FLOAT``; an int k
-    keeps the decoding and every node with at most k convolutions from it to the output)."""
+def head_nodes(model, keep_float: str | int) -> list[str]:
+    """Names of the Pose head's nodes left float for ``keep_float`` (see ``KEEP_FLOAT``;
+    an int k: the decoding and every node with at most k convolutions from it to the
+    output)."""
     depth = conv_depths(model)
     k = _LEVELS[keep_float] if isinstance(keep_float, str) else int(keep_float)
     return [name for name, d in depth.items() if d <= k]
+
+
+def stem_nodes(model, convs: int = 1) -> list[str]:
+    """Names of the nodes before the ``convs + 1``-th convolution (in the graph's
+    topological order): the input's cast and transpose, the first ``convs``
+    convolutions and their activations."""
+    out, seen = [], 0
+    for node in model.graph.node:
+        if node.op_type in _CONV_OPS:
+            seen += 1
+            if seen > convs:
+                break
+        out.append(node.name)
+    return out if convs > 0 else []
+
+
+def attention_nodes(model) -> list[str]:
+    """Names of the nodes of each attention block (YOLO11's C2PSA): from the Split that
+    divides the block's input to the Concat that joins its two halves again, for every
+    MatMul outside the decoding tail. Nodes must be named."""
+    nodes = list(model.graph.node)
+    index = {n.name: i for i, n in enumerate(nodes)}
+    producer = {o: n for n in nodes for o in n.output}
+    consumers: dict[str, list] = {}
+    for n in nodes:
+        for name in n.input:
+            consumers.setdefault(name, []).append(n)
+
+    def closure(start, step) -> set[str]:
+        seen, todo = set(), [start]
+        while todo:
+            n = todo.pop()
+            if n.name in seen:
+                continue
+            seen.add(n.name)
+            todo.extend(step(n))
+        return seen
+
+    def up(n):
+        return [producer[i] for i in n.input if i in producer]
+
+    def down(n):
+        return [c for o in n.output for c in consumers.get(o, ())]
+
+    depth = conv_depths(model)
+    out: set[str] = set()
+    for mm in nodes:
+        if mm.op_type != "MatMul" or depth[mm.name] == 0:
+            continue
+        before, after = closure(mm, up), closure(mm, down)
+        splits = sorted(index[n] for n in before if nodes[index[n]].op_type == "Split")
+        for i in reversed(splits):  # the nearest Split whose other half bypasses to a Concat
+            split = nodes[i]
+            joins = [
+                c
+                for o in split.output
+                for c in consumers.get(o, ())
+                if c.op_type == "Concat" and c.name in after
+            ]
+            if joins:
+                end = min(joins, key=lambda c: index[c.name])
+                inside = closure(split, down) & closure(end, up)
+                out |= inside
+                break
+    return [n.name for n in nodes if n.name in out]
+
+
+def float_nodes(model, recipe: Int8Recipe | str | int = DEFAULT_RECIPE) -> list[str]:
+    """Names of the nodes ``recipe`` leaves float (a ``KEEP_FLOAT`` level or int alone:
+    that part of the head only). Nodes must be named (:func:`name_nodes`)."""
+    if not isinstance(recipe, Int8Recipe):
+        recipe = Int8Recipe(keep_float=recipe, stem=0, attention=False)
+    keep = set(head_nodes(model, recipe.keep_float))
+    keep |= set(stem_nodes(model, int(recipe.stem)))
+    if recipe.attention:
+        keep |= set(attention_nodes(model))
+    return [n.name for n in model.graph.node if n.name in keep]
 
 
 def _read_frames(path: Path, limit: int) -> list[np.ndarray]:
@@ -179,61 +309,148 @@ class _FrameReader:
         self._it = None
 
 
+def _preprocessed(onnx, q, model_bytes: bytes, tmp: Path):
+    """``model_bytes`` with named nodes after onnxruntime's quantization pre-processing
+    (shape inference and graph clean-up; skipped when it fails), as a ModelProto and path."""
+    model = onnx.load_from_string(model_bytes)
+    name_nodes(model)
+    src, pre = tmp / "float.onnx", tmp / "pre.onnx"
+    onnx.save(model, str(src))
+    try:
+        q.quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+    except Exception as err:  # noqa: BLE001 - pre-processing is an optimisation only
+        log.info("quantization pre-processing skipped (%s)", err)
+        pre = src
+    return onnx.load(str(pre)), pre
+
+
+def calibrate_ranges(model_bytes: bytes, images: np.ndarray, method: str = "minmax") -> Ranges:
+    """Per activation tensor of a float pose graph, its (low, high) range over
+    ``images`` ((N, h, w, 3) inputs in the graph's layout, :func:`calibration_images`):
+    the extremes ("minmax") or the 99.999 % percentile of its histogram ("percentile").
+    """
+    onnx, q = _quant()  # the optional extra, checked; then its submodules
+    from onnxruntime.quantization.calibrate import CalibrationMethod, create_calibrator
+
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "minmax":
+        # No "max_intermediate_outputs": onnxruntime 1.32 drops the frames it holds when
+        # that many are reached instead of folding them into the ranges.
+        how, opts = CalibrationMethod.MinMax, {"symmetric": False}
+    else:
+        how, opts = CalibrationMethod.Percentile, {"symmetric": False, "percentile": 99.999}
+    with tempfile.TemporaryDirectory(prefix="closecap-int8-") as tmp:
+        model, pre = _preprocessed(onnx, q, model_bytes, Path(tmp))
+        calibrator = create_calibrator(
+            Path(pre),
+            None,
+            augmented_model_path=str(Path(tmp) / "augmented.onnx"),
+            calibrate_method=how,
+            providers=["CPUExecutionProvider"],
+            extra_options=opts,
+        )
+        reader = _FrameReader(model.graph.input[0].name, np.asarray(images, dtype=np.uint8))
+        calibrator.collect_data(reader)
+        data = calibrator.compute_data()
+    items = data.data.items() if hasattr(data, "data") else data.items()
+    out: Ranges = {}
+    for name, value in items:
+        lo, hi = value.range_value if hasattr(value, "range_value") else value
+        out[str(name)] = (float(np.min(lo)), float(np.max(hi)))
+    return out
+
+
+def merge_ranges(*ranges: Mapping[str, Sequence[float]]) -> Ranges:
+    """The union of tensor ranges (per tensor the lowest low and the highest high)."""
+    out: Ranges = {}
+    for r in ranges:
+        for name, (lo, hi) in r.items():
+            a, b = out.get(name, (float(lo), float(hi)))
+            out[name] = (min(a, float(lo)), max(b, float(hi)))
+    return out
+
+
+def _qdq_quantizer(q, model, recipe: Int8Recipe, ranges: Ranges, exclude: list[str]):
+    """onnxruntime's QDQ quantizer over ``model`` with fixed tensor ranges (the
+    constructor's arguments changed across onnxruntime versions)."""
+    # the optional extra (detect), present: _quant() was called first
+    from onnxruntime.quantization.calibrate import CalibrationMethod, TensorsData
+    from onnxruntime.quantization.qdq_quantizer import QDQQuantizer
+    from onnxruntime.quantization.registry import QDQRegistry, QLinearOpsRegistry
+
+    data = TensorsData(
+        CalibrationMethod.MinMax,
+        {k: (np.float32(lo), np.float32(hi)) for k, (lo, hi) in ranges.items()},
+    )
+    weight = q.QuantType.QUInt8 if recipe.weights == "uint8" else q.QuantType.QInt8
+    kwargs = {
+        "per_channel": True,
+        "reduce_range": recipe.reduce_range,
+        "weight_qType": weight,
+        "activation_qType": q.QuantType.QUInt8,
+        "tensors_range": data,
+        "nodes_to_quantize": [],
+        "nodes_to_exclude": exclude,
+        "op_types_to_quantize": sorted(set(QDQRegistry) | set(QLinearOpsRegistry)),
+        "extra_options": {"ActivationSymmetric": False, "WeightSymmetric": True},
+    }
+    params = inspect.signature(QDQQuantizer.__init__).parameters
+    if "mode" in params:  # onnxruntime < 1.18
+        kwargs.update(mode=q.QuantizationMode.QLinearOps, static=True)
+    return QDQQuantizer(model, **{k: v for k, v in kwargs.items() if k in params})
+
+
 def quantize_pose_onnx(
     model_bytes: bytes,
-    images: np.ndarray,
-    keep_float: str | int = "branches",
-    method: str = "minmax",
-    reduce_range: bool = False,
+    ranges: Mapping[str, Sequence[float]] | np.ndarray,
+    recipe: Int8Recipe | None = None,
+    **options,
 ) -> bytes:
-    """INT8 (QDQ) version of a float pose graph, calibrated on ``images``.
+    """INT8 (QDQ) version of a float pose graph.
 
     model_bytes: serialized float ONNX graph with one input whose batch may be
         dynamic (closecap's export: BGR uint8 NHWC, any graph works).
-    images: (N, h, w, 3) calibration inputs in the graph's input layout
-        (:func:`calibration_images` for closecap's graphs).
-    keep_float: see ``KEEP_FLOAT``. method: "minmax" or "percentile" (99.999 %)
-        activation ranges. reduce_range: 7-bit weights (for CPUs whose int8 dot
-        products saturate). Weights int8 per output channel, activations uint8.
-    Returns the serialized quantized graph.
+    ranges: activation ranges from :func:`calibrate_ranges` (of this graph or of the
+        same network at another input size), or calibration inputs (N, h, w, 3) in
+        the graph's input layout, calibrated here.
+    recipe: what stays float and how weights are stored (default ``DEFAULT_RECIPE``);
+        ``options`` override its fields (``keep_float="head"``, ``stem=0``, ...).
+    Returns the serialized quantized graph (metadata ``precision`` = "int8",
+    ``int8_recipe`` = the recipe's tag). Tensors without a range stay float.
     """
     onnx, q = _quant()
-    if isinstance(keep_float, str) and keep_float not in KEEP_FLOAT:
-        raise ValueError(f"keep_float must be one of {KEEP_FLOAT}, got {keep_float!r}")
-    methods = {"minmax": q.CalibrationMethod.MinMax, "percentile": q.CalibrationMethod.Percentile}
-    if method not in methods:
-        raise ValueError(f"method must be one of {sorted(methods)}, got {method!r}")
-    model = onnx.load_from_string(model_bytes)
-    name_nodes(model)
-    exclude = float_nodes(model, keep_float)
-    input_name = model.graph.input[0].name
+    recipe = Int8Recipe(**{**(recipe or DEFAULT_RECIPE).__dict__, **options})
+    if isinstance(ranges, np.ndarray):
+        ranges = calibrate_ranges(model_bytes, ranges, recipe.method)
     with tempfile.TemporaryDirectory(prefix="closecap-int8-") as tmp:
-        src, pre, dst = (Path(tmp) / n for n in ("float.onnx", "pre.onnx", "int8.onnx"))
-        onnx.save(model, str(src))
-        try:
-            q.quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
-        except Exception as err:  # noqa: BLE001 - pre-processing is an optimisation only
-            log.info("quantization pre-processing skipped (%s)", err)
-            pre = src
-        extra = {"ActivationSymmetric": False, "WeightSymmetric": True}
-        if method == "percentile":
-            extra["CalibPercentile"] = 99.999
-        q.quantize_static(
-            str(pre),
-            str(dst),
-            _FrameReader(input_name, np.asarray(images, dtype=np.uint8)),
-            quant_format=q.QuantFormat.QDQ,
-            per_channel=True,
-            reduce_range=reduce_range,
-            activation_type=q.QuantType.QUInt8,
-            weight_type=q.QuantType.QInt8,
-            nodes_to_exclude=sorted(exclude),
-            calibrate_method=methods[method],
-            calibration_providers=["CPUExecutionProvider"],
-            extra_options=extra,
-        )
-        out = onnx.load(str(dst))
-    for key, value in (("precision", "int8"), ("int8_keep_float", str(keep_float))):
+        model, _ = _preprocessed(onnx, q, model_bytes, Path(tmp))
+        known = {t: (float(lo), float(hi)) for t, (lo, hi) in ranges.items()}
+        missing = _tensors_without_range(model, known)
+        exclude = set(float_nodes(model, recipe)) | missing
+        quantizer = _qdq_quantizer(q, model, recipe, known, sorted(exclude))
+        quantizer.quantize_model()
+        out = quantizer.model.model
+    for key, value in (
+        ("precision", "int8"),
+        ("int8_recipe", recipe.tag),
+        ("int8_keep_float", str(recipe.keep_float)),
+    ):
         entry = out.metadata_props.add()
         entry.key, entry.value = key, value
     return out.SerializeToString()
+
+
+def _tensors_without_range(model, ranges: Ranges) -> set[str]:
+    """Names of the nodes with a float activation input or output that has no range
+    (left float rather than guessed)."""
+    inits = {t.name for t in model.graph.initializer}
+    typed = {v.name: v.type.tensor_type.elem_type for v in model.graph.value_info}
+    typed.update({v.name: v.type.tensor_type.elem_type for v in model.graph.input})
+    typed.update({v.name: v.type.tensor_type.elem_type for v in model.graph.output})
+    out = set()
+    for node in model.graph.node:
+        for t in list(node.input) + list(node.output):
+            if t and t not in inits and typed.get(t) == 1 and t not in ranges:  # 1 = FLOAT
+                out.add(node.name)
+    return out
