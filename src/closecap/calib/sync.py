@@ -17,6 +17,12 @@ at frame ``a * fps_j / fps_i + d`` of view ``j``) has a cost (:mod:`closecap.cal
   divided by the person's size (robust-standardised per view and clipped, so bystanders
   standing still, missing detections and identity swaps weigh little).
 
+For the sub-frame step, each view's people are linked into 2D tracklets, the detector's
+short left-right swaps along them undone and single missed detections filled in
+(:mod:`closecap.calib.sync_signal`): a swapped or missing person at the nearest frame made
+a pair's sub-frame cost jump as the offset crossed half frames. The whole-frame step
+compares the detections as they are.
+
 Three steps. (1) Whole frames: every pair's cost over all offsets leaving enough common
 frames (nearest frames as they are); the pairs' best offsets give view offsets by least
 squares, pairs disagreeing by more than half a frame dropped while every view stays
@@ -48,10 +54,13 @@ from closecap.calib.sync_signal import (
     RADIUS,
     ViewMotion,
     chains,
+    fill_gaps,
+    link_people,
     motion,
     next_person,
     sample_view,
     speeds,
+    unmirror,
 )
 from closecap.cameras import Camera, undistort_pixels
 from closecap.cameras.epipolar import fundamental_matrix
@@ -252,8 +261,13 @@ def synchronise(
         if cams is not None:
             xy = undistort_pixels(cams[v], xy.reshape(-1, 2)).reshape(xy.shape)
         vm = ViewMotion(view.name, xy, conf, view.fps)
-        nxt = next_person(vm)
-        entry = {"xy": xy, "conf": conf, "chains": chains(nxt, RADIUS)}
+        # the detector's left-right swaps undone and missed detections filled in along
+        # each view's 2D tracklets before anything is sampled from them
+        # (the whole-frame search compares the detections as they are)
+        links = link_people(vm)
+        vm, nxt = fill_gaps(unmirror(vm, links), links)
+        entry = {"xy": vm.xy, "conf": vm.conf, "chains": chains(nxt, RADIUS)}
+        entry |= {"raw_xy": xy, "raw_conf": conf}
         if method == "speed":
             entry["speed"] = speeds(vm, nxt)
         data.append(entry)

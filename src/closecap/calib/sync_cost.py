@@ -113,8 +113,9 @@ class PairCost:
     """The cost of a pair offset ``d`` of views (i, j) (frames of j), for one method.
 
     views, data: all views and their prepared keypoints (``xy``, ``conf``, ``chains``,
-    ``speed`` as :func:`closecap.calib.sync.synchronise` makes them); Fm: the fundamental
-    matrix of (i, j) on undistorted pixels (epipolar method); tau: the truncation of the
+    ``raw_xy``, ``raw_conf``, ``speed`` as :func:`closecap.calib.sync.synchronise` makes
+    them); Fm: the fundamental matrix of (i, j) on undistorted pixels (epipolar method);
+    tau: the truncation of the
     epipolar distance (pixels); min_overlap: frames the views must share at an offset.
     """
 
@@ -144,9 +145,10 @@ class PairCost:
     ) -> tuple[float, int]:
         """The pair's cost at pair offset ``d`` and the person-frames (rows) compared.
 
-        smooth False: both views' nearest frames as they are (the whole-frame search,
-        cheaper). keep: the frames of view i to compare (a mask from :meth:`inside`; default
-        all that view j has at ``d``): a fixed set makes costs at nearby offsets comparable.
+        smooth False: both views' nearest frames, the detections as they are (``raw_xy``,
+        ``raw_conf``: the whole-frame search, cheaper). keep: the frames of view i to compare
+        (a mask from :meth:`inside`; default all that view j has at ``d``): a fixed set makes
+        costs at nearby offsets comparable.
         """
         b = self.a * self.rho + d
         if keep is None:
@@ -160,8 +162,9 @@ class PairCost:
                 xa, ca = self.xa[keep], self.ca[keep]
             else:
                 k = np.floor(b + 0.5).astype(np.intp)
-                xb, cb = self.dj["xy"][k], self.dj["conf"][k]
-                xa, ca = self.di["xy"][self.a[keep]], self.di["conf"][self.a[keep]]
+                xb, cb = self.dj["raw_xy"][k], self.dj["raw_conf"][k]
+                a = self.a[keep]
+                xa, ca = self.di["raw_xy"][a], self.di["raw_conf"][a]
             return epipolar_cost(self.Fm, xa, ca, xb, cb, self.tau)
         return speed_cost(self.sa[keep], sample_rows(self.dj["speed"], b))
 

@@ -1,7 +1,9 @@
 """One view's 2D people over time, for the synchronisation (:mod:`closecap.calib.sync`).
 
-Each view's people are linked frame to frame into 2D tracklets (:func:`next_person`,
-:func:`chains`) and sampled at fractional frames through a Gaussian window along them
+Each view's people are linked frame to frame into 2D tracklets (:func:`link_people`,
+:func:`tracks`, :func:`chains`), the detector's short left-right swaps undone
+(:func:`unmirror`) and single missed detections filled in (:func:`fill_gaps`) along them,
+then sampled at fractional frames through a Gaussian window along them
 (:func:`sample_view`), the same smoothing at whole and fractional frames; without a
 calibration each view becomes a keypoint-speed signal (:func:`speeds`).
 """
@@ -15,11 +17,17 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from closecap.calib.correspond import MIN_CONF
+from closecap.keypoints import COCO23_FLIP
 
 __all__ = [
     "ViewMotion",
     "next_person",
+    "link_people",
+    "Links",
+    "unmirror",
+    "fill_gaps",
     "chains",
+    "tracks",
     "sample_view",
     "motion",
     "speeds",
@@ -51,58 +59,191 @@ class ViewMotion:
 
 
 def next_person(view: ViewMotion) -> np.ndarray:
-    """(F, P) index of the same person in the next frame, -1 where none: people of
-    consecutive frames paired one-to-one (Hungarian) by the median distance of their shared
-    confident keypoints, a pair kept when that is below a fifth of the person's size."""
+    """(F, P) index of the same person in the next frame, -1 where none (see
+    :func:`link_people`)."""
+    return link_people(view).nxt
+
+
+@dataclass(frozen=True)
+class Links:
+    """A view's people linked over time (:func:`link_people`), all (F, P): nxt, the index
+    of the same person in the next frame (-1: none); flip, True where it is seen mirrored
+    there; nxt2, flip2: the same two frames on, for a person missing in the next frame."""
+
+    nxt: np.ndarray
+    flip: np.ndarray
+    nxt2: np.ndarray
+    flip2: np.ndarray
+
+
+def link_people(view: ViewMotion) -> Links:
+    """People of consecutive frames paired one-to-one (Hungarian) by the median distance of
+    their shared confident keypoints, a pair kept when that is below a fifth of the
+    person's size; a person is also compared with the next frame's people mirrored (left
+    and right keypoints exchanged, the detector's left-right swap).
+
+    A person the next frame lacks (a missed detection) is linked to an unlinked one two
+    frames on, below two fifths of its size.
+    """
     xy, conf = view.xy, view.conf
-    F, P, _ = conf.shape
+    F, P, K = conf.shape
+    mirror = np.asarray(COCO23_FLIP[:K]) if K in (17, len(COCO23_FLIP)) else None
     ok = conf > MIN_CONF
     valid = ok.sum(-1) >= MIN_KEYPOINTS
     nxt = np.full((F, P), -1, dtype=np.intp)
+    flip = np.zeros((F, P), dtype=bool)
     big = 1e9
-    for f in range(F - 1):
-        a, b = np.flatnonzero(valid[f]), np.flatnonzero(valid[f + 1])
-        if not len(a) or not len(b):
-            continue
-        m = ok[f, a][:, None] & ok[f + 1, b][None]  # (A, B, K)
-        d = np.linalg.norm(xy[f, a][:, None] - xy[f + 1, b][None], axis=-1)
-        d = np.where(m, d, np.nan)
-        with np.errstate(all="ignore"):
+
+    def distance(xa, oa, xb, ob):
+        m = oa[:, None] & ob[None]  # (A, B, K)
+        d = np.where(m, np.linalg.norm(xa[:, None] - xb[None], axis=-1), np.nan)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows
             enough = m.sum(-1, keepdims=True) >= MIN_KEYPOINTS
-            D = np.nanmedian(np.where(enough, d, np.inf), -1)
-        size = np.array([np.ptp(xy[f, p][ok[f, p]], axis=0).max() for p in a])
-        D = np.where(np.isfinite(D) & (D < 0.2 * size[:, None]), D, big)
-        rows, cols = linear_sum_assignment(D)
-        for r, c in zip(rows, cols, strict=True):
-            if D[r, c] < big:
-                nxt[f, a[r]] = b[c]
-    return nxt
+            return np.nanmedian(np.where(enough, d, np.inf), -1)
+
+    has_prev = np.zeros((F, P), dtype=bool)
+    nxt2 = np.full((F, P), -1, dtype=np.intp)
+    flip2 = np.zeros((F, P), dtype=bool)
+    for step, out, out_flip in ((1, nxt, flip), (2, nxt2, flip2)):
+        for f in range(F - step):
+            a = np.flatnonzero(valid[f] & (nxt[f] < 0) if step == 2 else valid[f])
+            b = np.flatnonzero(valid[f + step] & ~has_prev[f + step])
+            if not len(a) or not len(b):
+                continue
+            D = distance(xy[f, a], ok[f, a], xy[f + step, b], ok[f + step, b])
+            Dm = np.full_like(D, np.inf)
+            if mirror is not None:
+                xm, om = xy[f + step, b][:, mirror], ok[f + step, b][:, mirror]
+                Dm = distance(xy[f, a], ok[f, a], xm, om)
+            size = np.array([np.ptp(xy[f, p][ok[f, p]], axis=0).max() for p in a])
+            # mirrored: a jump of a tenth of the person's size that mirroring undoes
+            mirrored = (Dm < 0.5 * D) & (D > 0.1 * size[:, None])
+            D = np.where(mirrored, Dm, D)
+            D = np.where(np.isfinite(D) & (D < 0.2 * step * size[:, None]), D, big)
+            rows, cols = linear_sum_assignment(D)
+            for r, c in zip(rows, cols, strict=True):
+                if D[r, c] < big:
+                    out[f, a[r]] = b[c]
+                    out_flip[f, a[r]] = mirrored[r, c]
+                    has_prev[f + step, b[c]] = True
+    return Links(nxt, flip, nxt2, flip2)
+
+
+SWAP_FRAMES = 5  # the longest left-right swap undone (frames)
+
+
+def unmirror(view: ViewMotion, links: Links) -> ViewMotion:
+    """The view with the detector's left-right swaps undone: along each 2D tracklet, a run
+    of at most :data:`SWAP_FRAMES` frames entered and left by a mirrored link
+    (:func:`link_people`) has its left and right keypoints exchanged. A single mirrored
+    link (a person turning, or a swap at the tracklet's end) changes nothing."""
+    F, P, K = view.conf.shape
+    if not (links.flip.any() or links.flip2.any()):
+        return view
+    mirror = np.asarray(COCO23_FLIP[:K])
+    xy, conf = view.xy.copy(), view.conf.copy()
+    seen = np.zeros((F, P), dtype=bool)
+    for f0 in range(F):
+        for p0 in range(P):
+            if seen[f0, p0]:
+                continue
+            path, flips, f, p = [], [], f0, p0  # the tracklet from (f0, p0) on
+            while p >= 0 and f < F and not seen[f, p]:
+                seen[f, p] = True
+                path.append((f, p))
+                if links.nxt[f, p] >= 0:
+                    flips.append(bool(links.flip[f, p]))
+                    f, p = f + 1, int(links.nxt[f, p])
+                elif links.nxt2[f, p] >= 0:
+                    flips.append(bool(links.flip2[f, p]))
+                    f, p = f + 2, int(links.nxt2[f, p])
+                else:
+                    break
+            at = [n + 1 for n, fl in enumerate(flips) if fl]  # a run starts or ends here
+            k = 0
+            while k + 1 < len(at):
+                start, end = at[k], at[k + 1]
+                if path[end][0] - path[start][0] > SWAP_FRAMES:  # not a swap: next link on
+                    k += 1
+                    continue
+                for ff, pp in path[start:end]:
+                    xy[ff, pp] = xy[ff, pp][mirror]
+                    conf[ff, pp] = conf[ff, pp][mirror]
+                k += 2
+    return ViewMotion(view.name, xy, conf, view.fps)
+
+
+def fill_gaps(view: ViewMotion, links: Links) -> tuple[ViewMotion, np.ndarray]:
+    """The view with each missed detection bridged by :func:`link_people` (a person linked
+    two frames on) filled in with the mean of its two neighbours (the keypoints both have;
+    confidence the lower), and the next-frame links (F, P') with it (P' >= P: a slot is
+    added where the frame has none free)."""
+    xy, conf = view.xy, view.conf
+    nxt = links.nxt.copy()
+    gaps = np.argwhere(links.nxt2 >= 0)
+    if not len(gaps):
+        return view, nxt
+    F, P, K = conf.shape
+    used = (conf > 0).any(-1)
+    for f in range(F - 1):
+        used[f + 1, nxt[f][nxt[f] >= 0]] = True
+    need = np.bincount(gaps[:, 0] + 1, minlength=F)  # people to fill in per frame
+    extra = max(int((need - (~used).sum(1)).max()), 0)
+    if extra:
+        xy = np.concatenate([xy, np.zeros((F, extra, K, 2))], 1)
+        conf = np.concatenate([conf, np.zeros((F, extra, K))], 1)
+        nxt = np.concatenate([nxt, np.full((F, extra), -1, dtype=np.intp)], 1)
+        used = np.concatenate([used, np.zeros((F, extra), dtype=bool)], 1)
+    else:
+        xy, conf = xy.copy(), conf.copy()
+    for f, p in gaps:
+        q = links.nxt2[f, p]
+        slot = int(np.flatnonzero(~used[f + 1])[0])
+        both = (conf[f, p] > MIN_CONF) & (conf[f + 2, q] > MIN_CONF)
+        xy[f + 1, slot] = np.where(both[:, None], 0.5 * (xy[f, p] + xy[f + 2, q]), 0.0)
+        conf[f + 1, slot] = np.where(both, np.minimum(conf[f, p], conf[f + 2, q]), 0.0)
+        used[f + 1, slot] = True
+        nxt[f, p] = slot
+        nxt[f + 1, slot] = q
+    return ViewMotion(view.name, xy, conf, view.fps), nxt
 
 
 SMOOTH_SIGMA = 1.0  # frames: the Gaussian window every view is sampled through
 RADIUS = 3  # frames on each side of the window
 
 
-def chains(nxt: np.ndarray, radius: int) -> np.ndarray:
-    """(F, P, 2 radius + 1) index of the same person (2D tracklet) in frames
-    ``f - radius .. f + radius``, -1 where the tracklet does not reach."""
+def tracks(nxt: np.ndarray, nxt2: np.ndarray | None = None) -> np.ndarray:
+    """(F, P) id of the 2D tracklet of each person slot: slots linked by ``nxt`` (and
+    ``nxt2``, two frames on; :class:`Links`) share an id; ids 0.. in order of first frame."""
     F, P = nxt.shape
-    prv = np.full((F, P), -1, dtype=np.intp)
-    for f in range(F - 1):
-        for p in np.flatnonzero(nxt[f] >= 0):
-            prv[f + 1, nxt[f, p]] = p
+    out = np.full((F, P), -1, dtype=np.intp)
+    n = 0
+    for f in range(F):
+        new = out[f] < 0
+        out[f, new] = n + np.arange(int(new.sum()))
+        n += int(new.sum())
+        for step, link in ((1, nxt), (2, nxt2)):
+            if link is not None and f + step < F:
+                ok = link[f] >= 0
+                out[f + step, link[f, ok]] = out[f, ok]
+    return out
+
+
+def chains(nxt: np.ndarray, radius: int, nxt2: np.ndarray | None = None) -> np.ndarray:
+    """(F, P, 2 radius + 1) index of the same person (2D tracklet, :func:`tracks`) in
+    frames ``f - radius .. f + radius``, -1 where the tracklet does not reach (or misses
+    that frame)."""
+    F, P = nxt.shape
+    tid = tracks(nxt, nxt2)
     out = np.full((F, P, 2 * radius + 1), -1, dtype=np.intp)
-    out[:, :, radius] = np.arange(P)
-    for step, link in ((1, nxt), (-1, prv)):
-        cur = np.tile(np.arange(P), (F, 1))
-        for r in range(1, radius + 1):
-            src = np.arange(F) + (r - 1) * step
-            ok = ((src >= 0) & (src < F))[:, None] & (cur >= 0)
-            nxt_cur = np.full((F, P), -1, dtype=np.intp)
-            f, p = np.nonzero(ok)
-            nxt_cur[f, p] = link[src[f], cur[f, p]]
-            cur = nxt_cur
-            out[:, :, radius + r * step] = cur
+    for r in range(-radius, radius + 1):
+        lo, hi = max(0, -r), min(F, F - r)  # frames f with f + r inside
+        if lo >= hi:
+            continue
+        same = tid[lo:hi, :, None] == tid[lo + r : hi + r, None, :]  # (n, P, P)
+        idx = np.where(same.any(-1), same.argmax(-1), -1)
+        out[lo:hi, :, radius + r] = idx
     return out
 
 
