@@ -192,7 +192,9 @@ class ChunkedExport:
             self.m.save()
 
         if todo:
-            log.info("export: %s, %d of %d chunks", phase, len(todo), len(calls))
+            # one line per phase only where there is more than one chunk to count
+            level = logging.INFO if len(calls) > 1 else logging.DEBUG
+            log.log(level, "export: %s, %d of %d chunks", phase, len(todo), len(calls))
             self.runner(phase, fn, shared, todo, done)
         return results
 
