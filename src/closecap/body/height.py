@@ -16,6 +16,12 @@ import numpy as np
 _AXES = {"x": 0, "y": 1, "z": 2}
 
 
+def up_axis_index(model) -> int:
+    """The index (0, 1, 2) of a body model's up axis (``BodyModel.up_axis``, "y" where the
+    model does not say) in its rest coordinates."""
+    return _AXES.get(str(getattr(model, "up_axis", "y")).lower(), 1)
+
+
 class HeightModel:
     """Heights of shapes of one body model.
 
@@ -30,7 +36,7 @@ class HeightModel:
     @classmethod
     def from_model(cls, model) -> HeightModel:
         """The height model of a :class:`closecap.body.model.BodyModel`."""
-        up = _AXES.get(str(getattr(model, "up_axis", "y")).lower(), 1)
+        up = up_axis_index(model)
         v = np.asarray(model.v_template, float)[:, up]
         d = np.asarray(model.shapedirs, float)[:, up, :]
         return cls(v, d)

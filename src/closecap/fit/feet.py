@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from closecap.body.height import up_axis_index
+
 # per foot (left, right): the COCO23 toe and heel points, the heel last
 FOOT_POINTS = ((17, 18, 19), (20, 21, 22))
 # per foot: the SMPL joints whose rotations move only these points
@@ -109,7 +111,7 @@ def rest_sole(model) -> np.ndarray:
         )[0],
         float,
     )
-    axis = {"x": 0, "y": 1, "z": 2}.get(str(getattr(model, "up_axis", "y")).lower(), 1)
+    axis = up_axis_index(model)
     return np.array([[X[t, axis] - X[pts[-1], axis] for t in pts[:-1]] for pts in FOOT_POINTS])
 
 
