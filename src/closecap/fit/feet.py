@@ -31,9 +31,12 @@ from __future__ import annotations
 import numpy as np
 
 from closecap.body.height import up_axis_index
+from closecap.fit.motion import FEET
+from closecap.keypoints import COCO23_NAMES
 
-# per foot (left, right): the COCO23 toe and heel points, the heel last
-FOOT_POINTS = ((17, 18, 19), (20, 21, 22))
+# per foot (left, right): the COCO23 toe and heel points, the heel last (fit.motion.FEET
+# without the ankle)
+FOOT_POINTS = tuple(foot[1:] for foot in FEET)
 # per foot: the SMPL joints whose rotations move only these points
 FOOT_JOINTS = (("left_ankle", "left_foot"), ("right_ankle", "right_foot"))
 
@@ -160,7 +163,10 @@ class FlatFootTerm:
 
 
 # per foot: hip, knee, ankle, big toe, small toe, heel (COCO23)
-LEG_POINTS = ((11, 13, 15, 17, 18, 19), (12, 14, 16, 20, 21, 22))
+LEG_POINTS = tuple(
+    (COCO23_NAMES.index(f"{side}_hip"), COCO23_NAMES.index(f"{side}_knee"), *foot)
+    for side, foot in zip(("left", "right"), FEET, strict=True)
+)
 
 
 class LegPlaneTerm:
