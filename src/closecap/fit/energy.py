@@ -417,23 +417,26 @@ class ResidualPosePrior:
     """``E_theta`` of Eq. 9 through a prior's residual rows: ``prior`` has
     ``residuals_and_jacobian(pose_body (B, D)) -> r (B, R), dr/dtheta (B, R, D)``, e.g.
     the max-mixture rows of :class:`closecap.body.prior.GMMPosePrior` (the paper's GMM);
-    rows ``sqrt(lambda_theta) r``."""
+    rows ``sqrt(lambda_theta) r``. units: the indices (distinct) of the units that get the
+    rows, or None for all."""
 
     name = "pose_prior"
 
-    def __init__(self, prior):
+    def __init__(self, prior, units: np.ndarray | None = None):
         self.prior = prior
+        self.units = None if units is None else np.asarray(units, int)
 
     def weight(self, stage: Stage) -> float:
         return stage.pose_prior_weight
 
     def add(self, at: Point, weight: float, ne: NormalEquations | None) -> float:
-        rp, Jp = (np.asarray(a) for a in self.prior.residuals_and_jacobian(at.pose_body))
+        idx = slice(None) if self.units is None else self.units
+        rp, Jp = (np.asarray(a) for a in self.prior.residuals_and_jacobian(at.pose_body[idx]))
         if ne is not None:
             Hu, gu = ne.local()
             D = at.pose_body.shape[1]
-            Hu[:, :D, :D] += weight * np.matmul(Jp.transpose(0, 2, 1), Jp)
-            gu[:, :D] += weight * np.einsum("brd,br->bd", Jp, rp)
+            Hu[idx, :D, :D] += weight * np.matmul(Jp.transpose(0, 2, 1), Jp)
+            gu[idx, :D] += weight * np.einsum("brd,br->bd", Jp, rp)
         return 0.5 * weight * float(np.sum(rp * rp))
 
 

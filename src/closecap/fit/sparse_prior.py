@@ -64,17 +64,8 @@ class ViewSwitchedPosePrior:
         if not few.all():  # the Gaussian, switched off (scale 0) on the sparse units
             gauss = GaussianPosePrior(self.dense.dim, self.dense.sigma, np.where(few, 0.0, base))
             cost += gauss.add(at, weight, ne)
-        if few.any():
-            idx = np.nonzero(few)[0]
-            rp, Jp = (
-                np.asarray(a) for a in self.sparse.prior.residuals_and_jacobian(at.pose_body[idx])
-            )
-            if ne is not None:
-                Hu, gu = ne.local()
-                D = at.pose_body.shape[1]
-                Hu[idx, :D, :D] += weight * np.matmul(Jp.transpose(0, 2, 1), Jp)
-                gu[idx, :D] += weight * np.einsum("brd,br->bd", Jp, rp)
-            cost += 0.5 * weight * float(np.sum(rp * rp))
+        if few.any():  # the residual prior's rows on the sparse units only
+            cost += ResidualPosePrior(self.sparse.prior, np.nonzero(few)[0]).add(at, weight, ne)
         return cost
 
 
