@@ -12,7 +12,12 @@ from collections.abc import Sequence
 import numpy as np
 
 from closecap.calib.bundle import bundle_adjust
-from closecap.calib.selfcal import Observations, _gather, _triangulate, default_threshold
+from closecap.calib.selfcal import (
+    Observations,
+    default_threshold,
+    gather_observations,
+    triangulate_points,
+)
 from closecap.cameras import Camera
 
 __all__ = ["score_rig"]
@@ -36,11 +41,11 @@ def score_rig(
     V = len(cams)
     if thr_px is None:
         thr_px = default_threshold(cams)
-    pts = _gather(people, obs, range(V))
+    pts = gather_observations(people, obs, range(V))
     views = list(range(V))
     seen = pts[..., 2] > 0
     cand = np.flatnonzero(seen.sum(0) >= 2)
-    X = _triangulate(list(cams), pts, views, np.inf)
+    X = triangulate_points(list(cams), pts, views, np.inf)
     vv, pp = [], []
     for v in views:
         sel = cand[seen[v, cand]]

@@ -58,10 +58,12 @@ __all__ = [
     "Observations",
     "PairMatch",
     "SelfCalibration",
+    "gather_observations",
     "match_pair",
     "link_people",
     "tracklets",
     "self_calibrate",
+    "triangulate_points",
     "refine_calibration",
     "default_threshold",
     "rig_change",
@@ -94,8 +96,11 @@ class SelfCalibration:
     support: np.ndarray
 
 
-def _gather(people, obs: Observations, views: Sequence[int]):
-    """(V, N, 3) pixel+conf observations of keypoints (N = F*Q*K) restricted to views."""
+def gather_observations(people: np.ndarray, obs: Observations, views: Sequence[int]) -> np.ndarray:
+    """The observations of the linked ``people`` (F, Q, V: each view's detection index per
+    frame and person, -1 where unseen) as (V, N, 3) pixel x, y and confidence per keypoint
+    (N = F * Q * K, frame-major), zero where the view is not in ``views``, the person is unseen
+    or the confidence is below MIN_CONF."""
     F, Q, V = people.shape
     K = obs.conf.shape[-1]
     pts = np.zeros((V, F * Q * K, 3))
@@ -113,7 +118,13 @@ def _gather(people, obs: Observations, views: Sequence[int]):
     return pts
 
 
-def _triangulate(cams, pts, views, thr_px):
+def triangulate_points(
+    cams: Sequence[Camera], pts: np.ndarray, views: Sequence[int], thr_px: float
+) -> np.ndarray:
+    """(N, 3) world points (the rig's units) triangulated from the observations ``pts``
+    (V, N, 3) of :func:`gather_observations` in ``views``; NaN where fewer than two of those
+    views see a point, it falls behind a camera, or any view's reprojection error exceeds
+    4 * ``thr_px`` pixels."""
     X = np.full((pts.shape[1], 3), np.nan)
     sub = [cams[v] for v in views]
     p2 = pts[list(views)].copy()
@@ -208,13 +219,13 @@ def self_calibrate(
     for v in lonely:
         log.warning("camera %s shares no people with the others: left out", names[v])
     people = link_people(pairs, V, F, P)
-    pts = _gather(people, obs, range(V))
+    pts = gather_observations(people, obs, range(V))
     best = max(pairs, key=lambda p: p.inliers)
     work = list(cams)
     work[best.i] = _pose(cams[best.i], np.eye(3), np.zeros(3))
     work[best.j] = _pose(cams[best.j], best.R, best.t)
     registered = [best.i, best.j]
-    X = _triangulate(work, pts, registered, thr_px)
+    X = triangulate_points(work, pts, registered, thr_px)
     _check_spread(X)
     while True:
         left = [v for v in range(V) if v not in registered and v not in lonely]
@@ -252,7 +263,7 @@ def self_calibrate(
         _, rvec, tvec = cv2.solvePnP(X[sel][idx], ideal[idx], c.K, None, rvec, tvec, True)
         work[v] = _pose(c, cv2.Rodrigues(rvec)[0], tvec)
         registered.append(v)
-        X = _triangulate(work, pts, registered, thr_px)
+        X = triangulate_points(work, pts, registered, thr_px)
     views = sorted(registered)
     # a wider robust scale first: the chained initial poses can be several degrees off
     ba = _adjust(work, pts, X, views, best.i, max(8.0, 2 * f_scale), False, thr_px)
@@ -390,7 +401,7 @@ def _adjust(
         for k, v in enumerate(views):
             moved[v] = res2.cameras[k]
         left = finite[np.isin(finite % K, lv.drop_joints)]
-        Xt = _triangulate(moved, pts, views, thr_px)[left]
+        Xt = triangulate_points(moved, pts, views, thr_px)[left]
         ok = np.isfinite(Xt[:, 0])
         points = points.copy()
         points[remap[left[ok]]] = Xt[ok]
@@ -478,9 +489,9 @@ def _refine_round(cams, start, obs, thr_px, f_scale, refine_intrinsics, hold, le
             "are synchronised",
         )
     people = link_people(pairs, V, F, P)
-    pts = _gather(people, obs, range(V))
+    pts = gather_observations(people, obs, range(V))
     views = list(range(V))
-    X = _triangulate(list(cams), pts, views, thr_px)
+    X = triangulate_points(list(cams), pts, views, thr_px)
     free_all = hold is None and V >= 3
     ref = 0 if hold is None else hold
     layout = (F, people.shape[1], obs.conf.shape[-1])
@@ -492,11 +503,11 @@ def _refine_round(cams, start, obs, thr_px, f_scale, refine_intrinsics, hold, le
         adjusted = _align_to(adjusted, start)
     if not first:
         # errors before: the input calibration's, on this round's observations
-        X0 = _triangulate(list(start), pts, views, np.inf)
+        X0 = triangulate_points(list(start), pts, views, np.inf)
         ba = BundleResult(
             ba.cameras, ba.points, _errors_of(start, pts, X, X0, views), ba.errors_after, ba.view
         )
-    Xf = _triangulate(adjusted, pts, views, thr_px)
+    Xf = triangulate_points(adjusted, pts, views, thr_px)
     K = obs.conf.shape[-1]
     support = np.where(np.isfinite(Xf[:, 0]), (pts[..., 2] > 0).sum(0), 0)
     return SelfCalibration(
