@@ -30,6 +30,7 @@ from closecap.pipeline.inputs import run_fps
 from closecap.pipeline.people import parse_ids, parse_merges
 from closecap.pipeline.recording import write_run_recording
 from closecap.pipeline.run import run_pipeline
+from closecap.pipeline.timing import process_start
 from closecap.track.config import TrackConfig
 from closecap.viz.report import timing_table_text
 from closecap.viz.rerun import check_rerun_path
@@ -489,7 +490,7 @@ def main(args) -> int:
             cfg, workers, address, args.chunk_frames, args.chunk_overlap, progress
         )
     else:
-        result = run_pipeline(cfg, progress=progress)
+        result = run_pipeline(cfg, progress=progress, started=process_start())
     if args.rerun is not None and result.frames:
         fps = run_fps(cfg, result.cameras)
         result.outputs["rerun"] = str(

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import time
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -188,7 +190,6 @@ def stage_export(
         log.info("export: %s", line)
     _remove_unchosen(out, {p.id for p in people})
     result.people = tuple(p.id for p in people)
-    paths = view_paths(cfg, [c.name for c in cams])
     fps = run_fps(cfg, cams)
     kps = people_keypoints(model, people)
     up = estimate_people_up(kps, cams)
@@ -242,6 +243,39 @@ def stage_export(
         result.outputs["meshes"] = str(out / "meshes")
     timing_export = time.perf_counter() - t0
 
+    def measure(masks_of):
+        return run_quality(model, cams, people, kps, fps, frames, masks_of)
+
+    # the report's quality measures alongside the pictures
+    quality = ReportQuality(cfg, cams, out, people, frames, run_masks, measure).start()
+    try:
+        thumbs, videos, renders, worst = _whole_take_pictures(
+            cfg, cams, out, model, people, frames, up, notes, result, show_bars, timing_export
+        )
+    except BaseException:
+        quality.settle()
+        raise
+    if opts.report:
+        pelvis = {p.id: pelvis_path(kps[p.id], p.present) for p in people}
+        extent = scene_extent(lambda: kps.values(), up) if anims else None
+        write_run_report(
+            ReportInputs(cfg, cams, out, model, frames, fps, people, chosen, notes),
+            Pictures(thumbs, videos, renders, worst),
+            (glb, W, up, extent, pelvis),
+            quality,
+            result,
+        )
+    if overall is not None:
+        overall.update(len(frames))
+
+
+def _whole_take_pictures(
+    cfg, cams, out, model, people, frames, up, notes, result, show_bars, timing_export
+):
+    """:func:`stage_export`'s pictures (overlays, renders) and its timing rows ``export``
+    and ``pictures``; returns (thumbnails, videos, renders, the worst frames)."""
+    opts = cfg.export
+    paths = view_paths(cfg, [c.name for c in cams])
     worst = worst_frames(people, opts.thumbnails_per_view)
     thumbs: list[tuple[str, str]] = []
     videos: list[tuple[str, str]] = []
@@ -282,24 +316,7 @@ def stage_export(
         len(result.timings) - (1 if renderer is not None else 0),
         StageTime("export", timing_export, len(frames)),
     )
-
-    if opts.report:
-        pelvis = {p.id: pelvis_path(kps[p.id], p.present) for p in people}
-        extent = scene_extent(lambda: kps.values(), up) if anims else None
-
-        def measure(masks_of):
-            return run_quality(model, cams, people, kps, fps, frames, masks_of)
-
-        write_run_report(
-            ReportInputs(cfg, cams, out, model, frames, fps, people, chosen, notes),
-            Pictures(thumbs, videos, renders, worst),
-            (glb, W, up, extent, pelvis),
-            measure,
-            run_masks,
-            result,
-        )
-    if overall is not None:
-        overall.update(len(frames))
+    return thumbs, videos, renders, worst
 
 
 def pelvis_path(kp: np.ndarray, present: np.ndarray) -> np.ndarray:
@@ -338,14 +355,15 @@ def write_run_report(
     run: ReportInputs,
     pics: Pictures,
     scene: tuple,
-    measure: Callable,
-    run_masks: RunMasks,
+    quality: ReportQuality,
     result,
 ) -> None:
     """``rig.png`` and ``report.html`` of an export. scene: (scene.glb path or bytes, the
     world -> glTF rotation, up, :func:`scene_extent` or None without people, {id: (T, 3)
-    :func:`pelvis_path`}); measure: masks_of -> the quality measures
-    (:func:`closecap.eval.quality.run_quality`)."""
+    :func:`pelvis_path`}); quality: the quality measures, perhaps under way. Adds the rows
+    ``quality`` (the time waited for them here) and ``report`` to ``result.timings`` (the
+    report's table has the first)."""
+    t0 = time.perf_counter()
     cfg, cams, out, model, frames, fps = run.cfg, run.cams, run.out, run.model, run.frames, run.fps
     people = run.people
     glb, W, up, extent, pelvis = scene
@@ -381,7 +399,15 @@ def write_run_report(
     refined = refine_summary(out) if cfg.refine.refine else None
     if refined is not None:
         summary["calibration"] = refined
-    quality, mask_images = report_quality(cfg, cams, out, people, frames, run_masks, measure)
+    t1 = time.perf_counter()
+    measures, mask_images = quality.result()
+    waited = time.perf_counter() - t1
+    log.info(
+        "quality measures in %.1f s (%.1f s waited for after the pictures)",
+        quality.seconds,
+        waited,
+    )
+    result.timings.append(StageTime("quality", waited, len(frames)))
     result.report = write_report(
         out,
         ReportData(
@@ -396,12 +422,13 @@ def write_run_report(
             renders=pics.renders,
             viewer=viewer,
             notes=run.notes,
-            quality=quality,
+            quality=measures,
             masks=mask_images,
             frames=tuple(frames),
             worst_frames=worst_report,
         ),
     )
+    result.timings.append(StageTime("report", time.perf_counter() - t0 - waited, len(frames)))
 
 
 _PERSON_FILES = ("bvh/person_*.bvh", "people/person_*.npz", "trc/person_*.trc", "c3d/person_*.c3d")
@@ -448,26 +475,23 @@ def report_quality(cfg, cams, out: Path, people, frames, run_masks: RunMasks, me
     """The report's quality measures (``measure(masks_of)``, e.g.
     :func:`closecap.eval.quality.run_quality`) and its mask pictures
     (``report_files/mask_<view>.png``, the middle frame); with ``--write-masks`` every
-    frame's masks go to ``masks/<view>/``."""
+    frame's masks go to ``masks/<view>/``. The masks are the run's (:class:`RunMasks`:
+    those made ahead, :meth:`RunMasks.start_ahead`, are not made again)."""
 
-    t0 = time.perf_counter()
     found = run_masks.get() if people else None
     notes, images, masks_of = [], [], None
     names = [c.name for c in cams]
     if found is not None:
         notes += [f"no masks for {v}: {why}" for v, why in found[0].refused.items()]
     if found is not None and found[0].usable:
-        src, reader = found
 
         def masks_of(f):
-            return src.masks(f, reader[f] if reader is not None else None).views
+            return run_masks.masks(f).views
 
         if cfg.silhouettes.write:
             for f in frames:
-                write_masks(out / "masks", src.masks(f, reader[f] if reader else None), names)
-        mid = src.masks(
-            frames[len(frames) // 2], reader[frames[len(frames) // 2]] if reader else None
-        )
+                write_masks(out / "masks", run_masks.masks(f), names)
+        mid = run_masks.masks(frames[len(frames) // 2])
         (out / "report_files").mkdir(exist_ok=True)
         for name, m in zip(names, mid.views, strict=True):
             if m is not None:
@@ -477,8 +501,44 @@ def report_quality(cfg, cams, out: Path, people, frames, run_masks: RunMasks, me
         notes.append("silhouettes are off (--silhouettes off)")
     q = measure(masks_of)
     q["notes"] = notes
-    log.info("quality measures in %.1f s", time.perf_counter() - t0)
     return q, images
+
+
+class ReportQuality:
+    """The report's quality measures (:func:`report_quality`, the arguments of which it
+    takes), made in a thread from :meth:`start` on, alongside the pictures (the silhouettes'
+    rasterisation and the masks' decoding and segmentation are mostly NumPy, OpenCV and
+    LiteRT, which release the interpreter lock), or here by :meth:`result`."""
+
+    def __init__(self, cfg, cams, out: Path, people, frames, run_masks: RunMasks, measure):
+        self._args = (cfg, cams, out, people, frames, run_masks, measure)
+        self._future: Future | None = None
+        self.seconds = 0.0  # how long the measures took, in whichever thread
+
+    def _run(self):
+        t0 = time.perf_counter()
+        try:
+            return report_quality(*self._args)
+        finally:
+            self.seconds = time.perf_counter() - t0
+
+    def start(self) -> ReportQuality:
+        if self._future is None and self._args[0].export.report:
+            pool = ThreadPoolExecutor(1, thread_name_prefix="quality")
+            self._future = pool.submit(self._run)
+            pool.shutdown(wait=False)
+        return self
+
+    def result(self) -> tuple[dict, list[tuple[str, str]]]:
+        """(measures, mask pictures) of :func:`report_quality`; waits for the thread."""
+        return self._run() if self._future is None else self._future.result()
+
+    def settle(self) -> None:
+        """Wait for the thread, whatever it gives (the pictures failed: the run's masks are
+        closed after this)."""
+        if self._future is not None:
+            with contextlib.suppress(BaseException):
+                self._future.result()
 
 
 def _height_text(model, p: PersonSequence, fit) -> str:

@@ -55,6 +55,7 @@ from closecap.pipeline.export import (
     BODY_BLOCK,
     Pictures,
     ReportInputs,
+    ReportQuality,
     _remove_unchosen,
     c3d_consecutive,
     c3d_usable,
@@ -297,9 +298,18 @@ class ChunkedExport:
         if opts.meshes != "none":
             result.outputs["meshes"] = str(out / "meshes")
         timing_export = time.perf_counter() - t0
-        # 4. the pictures
+        # 4. the pictures, the report's quality measures alongside (the masks: made by a
+        # task of a distributed run, else the run's)
+        report_masks = cached_masks(cfg, self.cams, out, frames) or run_masks
+        quality = ReportQuality(
+            cfg, self.cams, out, people, frames, report_masks, lambda m: self._quality(people, m)
+        ).start()
         worst = worst_frames(people, opts.thumbnails_per_view)
-        pics = self._pictures(people, up, worst, digest, notes, result)
+        try:
+            pics = self._pictures(people, up, worst, digest, notes, result)
+        except BaseException:
+            quality.settle()
+            raise
         result.timings.insert(
             len(result.timings) - (1 if pics is not None else 0),
             StageTime("export", timing_export, len(frames)),
@@ -316,8 +326,7 @@ class ChunkedExport:
                 ReportInputs(cfg, self.cams, out, model, frames, self.fps, people, chosen, notes),
                 Pictures(thumbs, videos, renders, worst),
                 (glb, W, up, extent, pelvis),
-                lambda masks_of: self._quality(people, masks_of),
-                cached_masks(cfg, self.cams, out, frames) or run_masks,  # made by a task
+                quality,
                 result,
             )
         shutil.rmtree(self.parts, ignore_errors=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +14,7 @@ from closecap.io.frames import open_views
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.inputs import view_paths
 from closecap.track.records import read_tracks_frame, track_file
+from closecap.types import FrameMasks
 
 
 def track_boxes(tracks_dir: Path, num_views: int):
@@ -57,24 +60,99 @@ def mask_source(cfg: RunConfig, cams):
 class RunMasks:
     """The run's mask source, opened on first use and shared by the fit and the export
     stages: one median background, one log line per refused view, one video reader, closed
-    with :meth:`close`."""
+    with :meth:`close`.
+
+    :meth:`start_ahead` makes the masks of some frames in a thread (the report's, while the
+    fit and the pictures go on); :meth:`masks` gives them, or makes a frame's masks here."""
 
     def __init__(self, cfg: RunConfig, cams):
         self.cfg, self.cams = cfg, cams
         self._opened = False
         self._found = None
+        self._error: BaseException | None = None
+        self._lock = threading.Lock()
+        self._ahead: dict[int, FrameMasks] = {}
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
 
     def get(self):
-        """:func:`mask_source` of the run, computed once."""
-        if not self._opened:
-            self._found = mask_source(self.cfg, self.cams)
-            self._opened = True
-        return self._found
+        """:func:`mask_source` of the run, computed once (what opening it raised, raised again)."""
+        with self._lock:
+            if not self._opened:
+                try:
+                    self._found = mask_source(self.cfg, self.cams)
+                except BaseException as err:
+                    self._error = err
+                    raise
+                finally:
+                    self._opened = True
+            if self._error is not None:
+                raise self._error
+            return self._found
+
+    def masks(self, frame: int) -> FrameMasks:
+        """The masks of ``frame`` (run frame number): those made ahead, else made now (the
+        source must be usable: :meth:`get`)."""
+        self.wait()
+        if int(frame) in self._ahead:
+            return self._ahead[int(frame)]
+        found = self.get()
+        assert found is not None  # asked only of a source that opened
+        src, reader = found
+        return src.masks(frame, reader[frame] if reader is not None else None)
+
+    def start_ahead(self, frames: Sequence[int]) -> None:
+        """Open the source and make the masks of ``frames`` in a thread (decoding and the
+        segmentation model release the interpreter lock). Only while nothing else reads the
+        source's images: the fit does not use the masks. What it raises is raised by
+        :meth:`get` / :meth:`masks` / :meth:`wait`."""
+        if self._thread is not None:
+            return
+
+        def work() -> None:
+            try:
+                found = self.get()
+                if found is None or not found[0].usable:
+                    return
+                src, reader = found
+                for f in frames:
+                    if self._stop.is_set():
+                        return
+                    self._ahead[int(f)] = src.masks(f, reader[f] if reader is not None else None)
+            except BaseException as err:  # noqa: BLE001 - raised again in the run's thread
+                with self._lock:
+                    self._error = self._error or err
+
+        self._thread = threading.Thread(target=work, name="report-masks", daemon=True)
+        self._thread.start()
+
+    def wait(self) -> None:
+        """Wait for the masks made ahead (:meth:`start_ahead`); raise what making them raised."""
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+            if self._error is not None:
+                raise self._error
 
     def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()  # it reads the source's images: done before they are closed
+            self._thread = None
         if self._found is not None and self._found[1] is not None:
             self._found[1].close()
-        self._found, self._opened = None, False
+        self._found, self._opened, self._error = None, False, None
+        self._ahead.clear()
+        self._stop.clear()
+
+
+def fit_reads_masks(cfg: RunConfig) -> bool:
+    """Whether the fit may read the run's masks (they refine the shape): silhouettes in mode
+    "shape", or "auto" with the user's masks or background frames (:data:`REFINE_KINDS`)."""
+    sil = cfg.silhouettes
+    return sil.mode == "shape" or (
+        sil.mode == "auto" and (sil.masks is not None or sil.background is not None)
+    )
 
 
 REFINE_KINDS = ("user", "background")  # mask sources whose silhouettes refine in mode "auto"

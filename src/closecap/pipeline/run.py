@@ -19,6 +19,7 @@ import logging
 import time
 import zipfile
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -56,9 +57,10 @@ from closecap.pipeline.inputs import (
 )
 from closecap.pipeline.job import check_job, job_meta
 from closecap.pipeline.manifest import Manifest
-from closecap.pipeline.masks import RunMasks, fit_masks
+from closecap.pipeline.masks import RunMasks, fit_masks, fit_reads_masks
 from closecap.pipeline.outdir import OutputLock, remove_stale
 from closecap.pipeline.refine import refine_frames, refined_cameras, stage_refine
+from closecap.pipeline.report_masks import report_frames, wanted
 from closecap.pipeline.sync import (
     RunSync,
     SyncedDetections,
@@ -207,16 +209,9 @@ def _bar(total: int, desc: str, progress: Progress):
 
 
 # ---- stages ---------------------------------------------------------------------------------
-def stage_detect(
-    cfg: RunConfig, cams: Sequence[Camera], out: Path, progress: Progress
-) -> StageTime:
-    names = [c.name for c in cams]
-    paths = view_paths(cfg, names)
-    if paths is None:
-        raise InputError("the detect stage needs images", fix="give --videos or --images")
-
-    with open_views(paths, names, allow_truncate=cfg.allow_truncate):
-        pass  # check every view (readable, same length) before loading the detector
+def _create_detector(cfg: RunConfig, size: tuple[int, int] | None = None):
+    """The run's detector; with ``size`` (w, h of the views' images) its inference sessions
+    for that size loaded too (onnx: they are otherwise loaded on the first image)."""
     detector = detect_pkg.create_detector(
         cfg.detect.backend,
         cfg.detect.weights,
@@ -224,6 +219,41 @@ def stage_detect(
         precision=cfg.detect.precision,
         stream=cfg.detect.stream() if cfg.detect.backend == "onnx" else None,
     )
+    warm = getattr(detector, "model_for", None)  # the onnx back-ends' sessions per input size
+    if size is not None and callable(warm):
+        warm(size)
+    return detector
+
+
+class DetectorAhead:
+    """The run's detector made in a thread (:func:`_create_detector`: onnxruntime's sessions
+    loaded) while this one reads the calibration and probes the views; :meth:`get` waits
+    for it and raises what making it raised."""
+
+    def __init__(self, cfg: RunConfig, size: tuple[int, int] | None):
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="detector")
+        self._future = self._pool.submit(_create_detector, cfg, size)
+        self._pool.shutdown(wait=False)
+
+    def get(self):
+        return self._future.result()
+
+
+def stage_detect(
+    cfg: RunConfig,
+    cams: Sequence[Camera],
+    out: Path,
+    progress: Progress,
+    detector: DetectorAhead | None = None,
+) -> StageTime:
+    """Detect the people of every view and frame of the run; ``detector``: the detector made
+    ahead (else made here, after every view was checked). The views are checked by
+    :func:`run_pipeline` before (readable, the same length)."""
+    names = [c.name for c in cams]
+    paths = view_paths(cfg, names)
+    if paths is None:
+        raise InputError("the detect stage needs images", fix="give --videos or --images")
+    made = detector.get() if detector is not None else _create_detector(cfg)
     t0 = time.perf_counter()
     frames = list(range(*cfg.frames)) if cfg.frames else None
     overall = progress if isinstance(progress, OverallProgress) else None
@@ -231,7 +261,7 @@ def stage_detect(
         overall.start("detect")
     summary = detect_pkg.detect_views(
         paths,
-        detector,
+        made,
         out / "keypoints2d",
         names=names,
         allow_truncate=cfg.allow_truncate,
@@ -416,6 +446,29 @@ def _keep_timings(timings: list[StageTime], old: dict[str, dict]) -> list[StageT
     return out
 
 
+def _old_table(old: dict[str, dict]) -> list[StageTime]:
+    """The rows of the previous run's ``timings.json`` (``old``, by stage), in its order."""
+    rows = []
+    for r in old.values():
+        try:
+            rows.append(StageTime(**r))
+        except TypeError:
+            return []
+    return rows
+
+
+def _masks_ahead(cfg: RunConfig, stages, frames: range, manifest: Manifest, result) -> bool:
+    """Whether the report's masks are made ahead, in a thread during the fit
+    (:meth:`RunMasks.start_ahead`): the run exports a report with silhouettes from masks
+    made here (:func:`closecap.pipeline.report_masks.wanted`), the fit does not read the
+    masks itself, and there is work to do (frames tracked here or left to fit; a finished
+    run's rerun redraws nothing)."""
+    if "export" not in stages or not wanted(cfg) or fit_reads_masks(cfg):
+        return False
+    tracked = any(t.stage == "track" and t.frames for t in result.timings)
+    return cfg.redo or tracked or not all(manifest.is_done("fit", f) for f in frames)
+
+
 def _reuse_export(
     exported: dict | None, export_id: dict, out: Path, result: RunResult, old: dict
 ) -> bool:
@@ -464,20 +517,34 @@ def run_pipeline(
     progress: bool = True,
     engine: Engine | None = None,
     exporter: Exporter | None = None,
+    started: float | None = None,
 ) -> RunResult:
     """Run the stages of ``cfg`` into ``cfg.out``; resumes where an earlier run stopped.
 
     engine: runs the detect, track and fit stages instead of this process (a distributed
     run, :func:`closecap.pipeline.distributed.run_distributed`, with its own progress
     bars); exporter: runs the export stage (the same files; a distributed run's export
-    per time chunk); the input checks and the manifest stay here.
+    per time chunk); the input checks and the manifest stay here. started: the
+    :func:`time.perf_counter` reading at which the run began, for its ``setup`` row (the
+    command line: the process's start, :func:`~closecap.pipeline.timing.process_start`;
+    default: now).
     """
 
+    t_begin = time.perf_counter() if started is None else started
     out = Path(cfg.out)
     stages = cfg.stage_range()
     cams = select_cameras(read_calibration(cfg.calib), cfg.cameras, cfg.calib)
     names = [c.name for c in cams]
     paths = view_paths(cfg, names)
+    detector = None
+    if (
+        "detect" in stages
+        and cfg.keypoints is None
+        and cfg.offsets is None
+        and engine is None
+        and paths is not None
+    ):  # made while the views are probed (the sessions for the calibration's image size)
+        detector = DetectorAhead(cfg, (cams[0].width, cams[0].height) if cams else None)
     num_frames = None
     numbers = None
     if paths is not None:
@@ -582,6 +649,7 @@ def run_pipeline(
                 remove_stale((out / "keypoints2d").glob("*/*_keypoints.json"), out)
         old_timings = _old_timings(out)
         result = RunResult(out=out, num_frames=len(frames), frames=frames, cameras=tuple(cams))
+        result.timings.append(StageTime("setup", time.perf_counter() - t_begin, 0))
         bar: Progress = progress
         if (
             progress and engine is None
@@ -620,11 +688,14 @@ def run_pipeline(
             result.timings.append(StageTime("detect", t.seconds + before, t.frames))
         elif detect_here:
             log.info("detect: frames %d..%d of %d views", frames.start, frames.stop - 1, len(cams))
-            result.timings.append(stage_detect(cfg, cams, out, bar))
+            result.timings.append(stage_detect(cfg, cams, out, bar, detector))
         if engine is None:
             cams = _refined_rig(cfg, cams, out, source, frames, manifest, result, run_masks)
         if "track" in stages and engine is None:
             result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, bar))
+        if engine is None and _masks_ahead(cfg, stages, frames, manifest, result):
+            # the report's masks (the tracks' boxes, the images) while the fit goes on
+            run_masks.start_ahead(report_frames(frames))
         if ("fit" in stages or "export" in stages) and model is None:
             model = _load_model(cfg)
         if "fit" in stages and engine is None:
@@ -634,7 +705,10 @@ def run_pipeline(
             )
         manifest.save()
         worked = any(t.frames for t in result.timings)  # frames detected, tracked or fitted
+        timed = sum(t.seconds for t in result.timings)  # this run's rows ...
+        counted = len(result.timings)  # ... and those the export adds after these
         result.timings = _keep_timings(result.timings, old_timings)
+        reused = False
         if "export" in stages:
             export_id = json.loads(
                 json.dumps(
@@ -645,7 +719,8 @@ def run_pipeline(
                     }
                 )
             )
-            if not worked and _reuse_export(exported, export_id, out, result, old_timings):
+            reused = not worked and _reuse_export(exported, export_id, out, result, old_timings)
+            if reused:
                 log.info("export: the outputs of these frames are up to date; kept")
             else:
                 log.info("export: %d frames", len(frames))
@@ -667,6 +742,13 @@ def run_pipeline(
             result.people = _tracked_ids(out, frames)
         if isinstance(progress, OverallProgress):
             progress.close()
+        if not worked and ("export" not in stages or reused):
+            # a run that had nothing to do keeps the table of the run that did the work
+            result.timings = _old_table(old_timings) or result.timings
+        elif engine is None:  # the rows of a run in this process add up to its wall time
+            timed += sum(t.seconds for t in result.timings[counted:])
+            other = time.perf_counter() - t_begin - timed
+            result.timings.append(StageTime("other", max(0.0, other), 0))
         atomic_write_json(out / "timings.json", [asdict(t) for t in result.timings], indent=1)
         if not result.people and any(s in stages for s in ("track", "fit", "export")):
             result.note = no_people_reason(source, frames, cams, cfg.track)

@@ -1,8 +1,20 @@
-"""Per-stage wall time of a run (``timings.json``, the report's table, the paper's section 4.4)."""
+"""Per-stage wall time of a run (``timings.json``, the report's table, the paper's section 4.4).
+
+Besides the stages proper (detect, refine, track, fit, export, pictures), a run's table has
+``setup`` (from the start of the run, for the command line the start of the process: Python
+and the imports, the options, the calibration, probing the views, the manifest), ``quality``
+(the report's quality measures: the time the run waited for them, the part computed while
+the pictures were drawn not counted twice), ``report`` (``rig.png`` and ``report.html``)
+and ``other`` (what falls between the rows: loading the body model, the manifest's writes),
+so that the rows of a run in one process add up to its wall time.
+"""
 
 from __future__ import annotations
 
+import os
+import time
 from dataclasses import dataclass
+from pathlib import Path
 
 
 @dataclass(frozen=True)
@@ -33,3 +45,23 @@ def add_times(rows: list[StageTime], more: list[StageTime]) -> list[StageTime]:
             where[r.stage] = len(out)
             out.append(r)
     return out
+
+
+def process_age() -> float | None:
+    """Seconds since this process started (interpreter start-up and imports included), from
+    ``/proc`` (Linux, 10 ms resolution); None where that is not known."""
+    try:
+        stat = Path("/proc/self/stat").read_text()
+        # field 22, starttime (clock ticks after boot); the fields after the command's ")"
+        # start at field 3
+        ticks = int(stat.rsplit(")", 1)[1].split()[19])
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        return max(0.0, uptime - ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
+def process_start() -> float:
+    """The :func:`time.perf_counter` reading at this process's start (now where unknown)."""
+    now = time.perf_counter()
+    return now - (process_age() or 0.0)

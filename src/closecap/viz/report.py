@@ -139,7 +139,8 @@ def timing_table_text(timings: Sequence[StageTiming]) -> str:
     lines = [f"{'stage':<10} {'total s':>9} {'s/frame':>9} {'s/person-frame':>15}"]
     for stage, total, pf, ppf in timing_rows(timings):
         ppf_s = f"{ppf:15.4f}" if ppf is not None else f"{'-':>15}"
-        lines.append(f"{stage:<10} {total:9.2f} {pf:9.4f} {ppf_s}")
+        pf_s = f"{pf:9.4f}" if np.isfinite(pf) else f"{'-':>9}"  # a row of no frames (setup)
+        lines.append(f"{stage:<10} {total:9.2f} {pf_s} {ppf_s}")
     return "\n".join(lines)
 
 
@@ -259,7 +260,8 @@ def write_report(out_dir: str | Path, data: ReportData) -> Path:
             'style="max-width:640px"></section>'
         )
     rows = "".join(
-        f"<tr><td>{escape(s)}</td><td>{t:.2f}</td><td>{pf:.4f}</td>"
+        f"<tr><td>{escape(s)}</td><td>{t:.2f}</td>"
+        f"<td>{f'{pf:.4f}' if np.isfinite(pf) else '-'}</td>"
         f"<td>{'-' if ppf is None else f'{ppf:.4f}'}</td></tr>"
         for s, t, pf, ppf in timing_rows(data.timings)
     )
