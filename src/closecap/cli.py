@@ -14,6 +14,7 @@ import importlib
 import logging
 import re
 import sys
+from collections.abc import Sequence
 
 from closecap import __version__
 from closecap.errors import CloseCapError, one_line
@@ -127,7 +128,9 @@ def user_error_line(err: BaseException) -> str | None:
     return None
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(modules: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The command line's parser, with the sub-commands of ``modules`` (default: all of
+    :data:`COMMAND_MODULES`)."""
     parser = OneLineParser(
         prog="closecap",
         description="Markerless multi-view motion capture of closely interacting people.",
@@ -138,16 +141,33 @@ def build_parser() -> argparse.ArgumentParser:
         "--debug", action="store_true", help="show full tracebacks for unexpected errors"
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
+    for name in COMMAND_MODULES if modules is None else modules:
         importlib.import_module(name).register(sub)
     _use_defaults_formatter(parser)
     return parser
 
 
+def command_module(argv: Sequence[str]) -> str | None:
+    """The module of the sub-command ``argv`` names (its first word after the options of
+    ``closecap`` itself, none of which takes a value), None when there is none or a help
+    option comes before it. A command's module registers that one command, named after it."""
+    for arg in argv:
+        if arg in ("-h", "--help"):
+            return None
+        if not arg.startswith("-"):
+            module = f"closecap.commands.{arg}"
+            return module if module in COMMAND_MODULES else None
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     tune_allocator()  # large NumPy temporaries stay in the process (see closecap.runtime)
-    parser = build_parser()
-    args = parser.parse_args(_join_dash_values(sys.argv[1:] if argv is None else list(argv)))
+    words = _join_dash_values(sys.argv[1:] if argv is None else list(argv))
+    module = command_module(words)
+    # Only the command given is imported: a run does not wait for the others' imports and
+    # parsers (about 0.25 s of CPU time)
+    parser = build_parser([module]) if module is not None else build_parser()
+    args = parser.parse_args(words)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(message)s",
