@@ -9,12 +9,14 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from closecap.calib import read_calibration
 from closecap.commands.run import build_config, register
+from closecap.errors import InputError
 from closecap.eval import rigs
 from closecap.eval.synth import write_rig
-from closecap.pipeline.masks import RunMasks
+from closecap.pipeline.masks import RunMasks, fit_reads_masks
 from closecap.pipeline.report_masks import (
     cached_masks,
     masks_path,
@@ -89,3 +91,52 @@ def test_no_report_masks_ahead_when_every_frame_writes_its_masks(tmp_path):
     cfg, cams = _job(tmp_path, "--write-masks")
     write_report_masks(cfg, cams, cfg.out, range(FRAMES))
     assert cached_masks(cfg, cams, cfg.out, range(FRAMES)) is None
+
+
+def test_masks_made_ahead_in_a_thread_are_those_the_report_would_make(tmp_path, monkeypatch):
+    cfg, cams = _job(tmp_path, "--silhouettes", "report")
+    assert not fit_reads_masks(cfg)  # the fit reads none: the thread may read the images
+    frames = range(FRAMES)
+    ahead = RunMasks(cfg, cams)
+    ahead.start_ahead(report_frames(frames))
+    ahead.wait()
+    src = ahead.get()[0]
+    asked = []
+    monkeypatch.setattr(src, "masks", lambda f, images=None: asked.append(f))
+    fresh = RunMasks(cfg, cams)
+    for f in report_frames(frames):
+        got, ref = ahead.masks(f).views, fresh.masks(f).views
+        for a, b in zip(got, ref, strict=True):
+            assert (a is None) == (b is None)
+            if a is not None:
+                assert np.array_equal(a, b)
+    assert not asked  # not made a second time
+    ahead.close()
+    fresh.close()
+
+
+def test_an_error_opening_the_masks_in_the_thread_is_raised_in_the_run(tmp_path, monkeypatch):
+    import closecap.pipeline.masks as masks_mod
+
+    cfg, cams = _job(tmp_path, "--silhouettes", "report")
+    calls = []
+
+    def refuse(*args):
+        calls.append(1)
+        raise InputError("no segmentation model", fix="install it")
+
+    monkeypatch.setattr(masks_mod, "mask_source", refuse)
+    run_masks = RunMasks(cfg, cams)
+    run_masks.start_ahead([0, 1])
+    with pytest.raises(InputError, match="no segmentation model"):
+        run_masks.wait()
+    with pytest.raises(InputError, match="no segmentation model"):
+        run_masks.get()  # the fit's or the report's opening: the same error, not a retry
+    assert calls == [1]
+    run_masks.close()
+
+
+def test_the_fit_reads_the_masks_only_where_they_refine_the_shape(tmp_path):
+    assert fit_reads_masks(_job(tmp_path / "a")[0])  # the user's masks, mode auto
+    assert not fit_reads_masks(_job(tmp_path / "b", "--silhouettes", "report")[0])
+    assert fit_reads_masks(_job(tmp_path / "c", "--silhouettes", "shape")[0])

@@ -19,7 +19,6 @@ import logging
 import time
 import zipfile
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -41,6 +40,7 @@ from closecap.io.frames import open_views
 from closecap.io.jsonfile import json_ready
 from closecap.io.keypoints import read_keypoints_dir
 from closecap.io.progress import OverallProgress, progress_bar
+from closecap.pipeline.ahead import DetectorAhead, create_detector, masks_ahead
 from closecap.pipeline.chunks import CHUNK_FRAMES
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.export_chunks import chunked_exporter
@@ -57,10 +57,10 @@ from closecap.pipeline.inputs import (
 )
 from closecap.pipeline.job import check_job, job_meta
 from closecap.pipeline.manifest import Manifest
-from closecap.pipeline.masks import RunMasks, fit_masks, fit_reads_masks
+from closecap.pipeline.masks import RunMasks, fit_masks
 from closecap.pipeline.outdir import OutputLock, remove_stale
 from closecap.pipeline.refine import refine_frames, refined_cameras, stage_refine
-from closecap.pipeline.report_masks import report_frames, wanted
+from closecap.pipeline.report_masks import report_frames
 from closecap.pipeline.sync import (
     RunSync,
     SyncedDetections,
@@ -68,7 +68,8 @@ from closecap.pipeline.sync import (
     synced_run,
     view_frames_needed,
 )
-from closecap.pipeline.timing import StageTime, add_times
+from closecap.pipeline.timing import StageTime, add_times, keep_timings, old_table
+from closecap.pipeline.timing import old_timings as read_old_timings
 from closecap.pipeline.why import no_people_reason
 from closecap.track import track_sequence
 from closecap.track.records import read_tracks_frame, track_file, write_tracks_frame
@@ -209,36 +210,6 @@ def _bar(total: int, desc: str, progress: Progress):
 
 
 # ---- stages ---------------------------------------------------------------------------------
-def _create_detector(cfg: RunConfig, size: tuple[int, int] | None = None):
-    """The run's detector; with ``size`` (w, h of the views' images) its inference sessions
-    for that size loaded too (onnx: they are otherwise loaded on the first image)."""
-    detector = detect_pkg.create_detector(
-        cfg.detect.backend,
-        cfg.detect.weights,
-        detect_pkg.DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side),
-        precision=cfg.detect.precision,
-        stream=cfg.detect.stream() if cfg.detect.backend == "onnx" else None,
-    )
-    warm = getattr(detector, "model_for", None)  # the onnx back-ends' sessions per input size
-    if size is not None and callable(warm):
-        warm(size)
-    return detector
-
-
-class DetectorAhead:
-    """The run's detector made in a thread (:func:`_create_detector`: onnxruntime's sessions
-    loaded) while this one reads the calibration and probes the views; :meth:`get` waits
-    for it and raises what making it raised."""
-
-    def __init__(self, cfg: RunConfig, size: tuple[int, int] | None):
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="detector")
-        self._future = self._pool.submit(_create_detector, cfg, size)
-        self._pool.shutdown(wait=False)
-
-    def get(self):
-        return self._future.result()
-
-
 def stage_detect(
     cfg: RunConfig,
     cams: Sequence[Camera],
@@ -253,7 +224,7 @@ def stage_detect(
     paths = view_paths(cfg, names)
     if paths is None:
         raise InputError("the detect stage needs images", fix="give --videos or --images")
-    made = detector.get() if detector is not None else _create_detector(cfg)
+    made = detector.get() if detector is not None else create_detector(cfg)
     t0 = time.perf_counter()
     frames = list(range(*cfg.frames)) if cfg.frames else None
     overall = progress if isinstance(progress, OverallProgress) else None
@@ -422,51 +393,6 @@ def _refined_rig(cfg, cams, out, source, frames, manifest, result, run_masks, sa
     result.cameras = tuple(cams)
     run_masks.cams = cams
     return cams
-
-
-def _old_timings(out: Path) -> dict[str, dict]:
-    try:
-        rows = json.loads((out / "timings.json").read_text())
-        return {r["stage"]: r for r in rows if isinstance(r, dict) and "stage" in r}
-    except (OSError, ValueError, TypeError):
-        return {}
-
-
-def _keep_timings(timings: list[StageTime], old: dict[str, dict]) -> list[StageTime]:
-    """A stage that had nothing to do (no frame processed) keeps the time of the run that did
-    its work, rather than a time per frame of nan."""
-    out = []
-    for t in timings:
-        if t.frames == 0 and (old.get(t.stage) or {}).get("frames"):
-            try:
-                t = StageTime(**old[t.stage])
-            except TypeError:
-                pass
-        out.append(t)
-    return out
-
-
-def _old_table(old: dict[str, dict]) -> list[StageTime]:
-    """The rows of the previous run's ``timings.json`` (``old``, by stage), in its order."""
-    rows = []
-    for r in old.values():
-        try:
-            rows.append(StageTime(**r))
-        except TypeError:
-            return []
-    return rows
-
-
-def _masks_ahead(cfg: RunConfig, stages, frames: range, manifest: Manifest, result) -> bool:
-    """Whether the report's masks are made ahead, in a thread during the fit
-    (:meth:`RunMasks.start_ahead`): the run exports a report with silhouettes from masks
-    made here (:func:`closecap.pipeline.report_masks.wanted`), the fit does not read the
-    masks itself, and there is work to do (frames tracked here or left to fit; a finished
-    run's rerun redraws nothing)."""
-    if "export" not in stages or not wanted(cfg) or fit_reads_masks(cfg):
-        return False
-    tracked = any(t.stage == "track" and t.frames for t in result.timings)
-    return cfg.redo or tracked or not all(manifest.is_done("fit", f) for f in frames)
 
 
 def _reuse_export(
@@ -647,7 +573,7 @@ def run_pipeline(
                 (out / FIT_END).unlink(missing_ok=True)
             if "detect" in stages and cfg.keypoints is None:
                 remove_stale((out / "keypoints2d").glob("*/*_keypoints.json"), out)
-        old_timings = _old_timings(out)
+        old_timings = read_old_timings(out)
         result = RunResult(out=out, num_frames=len(frames), frames=frames, cameras=tuple(cams))
         result.timings.append(StageTime("setup", time.perf_counter() - t_begin, 0))
         bar: Progress = progress
@@ -693,7 +619,7 @@ def run_pipeline(
             cams = _refined_rig(cfg, cams, out, source, frames, manifest, result, run_masks)
         if "track" in stages and engine is None:
             result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, bar))
-        if engine is None and _masks_ahead(cfg, stages, frames, manifest, result):
+        if engine is None and masks_ahead(cfg, stages, frames, manifest, result.timings):
             # the report's masks (the tracks' boxes, the images) while the fit goes on
             run_masks.start_ahead(report_frames(frames))
         if ("fit" in stages or "export" in stages) and model is None:
@@ -707,7 +633,7 @@ def run_pipeline(
         worked = any(t.frames for t in result.timings)  # frames detected, tracked or fitted
         timed = sum(t.seconds for t in result.timings)  # this run's rows ...
         counted = len(result.timings)  # ... and those the export adds after these
-        result.timings = _keep_timings(result.timings, old_timings)
+        result.timings = keep_timings(result.timings, old_timings)
         reused = False
         if "export" in stages:
             export_id = json.loads(
@@ -744,7 +670,7 @@ def run_pipeline(
             progress.close()
         if not worked and ("export" not in stages or reused):
             # a run that had nothing to do keeps the table of the run that did the work
-            result.timings = _old_table(old_timings) or result.timings
+            result.timings = old_table(old_timings) or result.timings
         elif engine is None:  # the rows of a run in this process add up to its wall time
             timed += sum(t.seconds for t in result.timings[counted:])
             other = time.perf_counter() - t_begin - timed

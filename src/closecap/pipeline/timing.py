@@ -11,6 +11,7 @@ so that the rows of a run in one process add up to its wall time.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import dataclass
@@ -65,3 +66,37 @@ def process_start() -> float:
     """The :func:`time.perf_counter` reading at this process's start (now where unknown)."""
     now = time.perf_counter()
     return now - (process_age() or 0.0)
+
+
+def old_timings(out: Path) -> dict[str, dict]:
+    """The rows of ``out/timings.json`` (an earlier run's), by stage; empty when unreadable."""
+    try:
+        rows = json.loads((out / "timings.json").read_text())
+        return {r["stage"]: r for r in rows if isinstance(r, dict) and "stage" in r}
+    except (OSError, ValueError, TypeError):
+        return {}
+
+
+def keep_timings(timings: list[StageTime], old: dict[str, dict]) -> list[StageTime]:
+    """A stage that had nothing to do (no frame processed) keeps the time of the run that did
+    its work, rather than a time per frame of nan."""
+    out = []
+    for t in timings:
+        if t.frames == 0 and (old.get(t.stage) or {}).get("frames"):
+            try:
+                t = StageTime(**old[t.stage])
+            except TypeError:
+                pass
+        out.append(t)
+    return out
+
+
+def old_table(old: dict[str, dict]) -> list[StageTime]:
+    """The rows of the previous run's ``timings.json`` (``old``, by stage), in its order."""
+    rows = []
+    for r in old.values():
+        try:
+            rows.append(StageTime(**r))
+        except TypeError:
+            return []
+    return rows
