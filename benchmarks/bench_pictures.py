@@ -173,12 +173,20 @@ def pictures_worker(run: Path) -> None:
 
 # -- the whole demo run ------------------------------------------------------------------------
 def demo_run(src: Path | None, out: Path) -> dict:
-    """``closecap run`` on the demo (as ``make demo``) with ``src`` first on the path."""
+    """``make demo`` with ``src`` first on the path: ``closecap detect export`` (the graphs
+    are there: a check) then ``closecap run`` on the demo; the run's wall and CPU time (its
+    process and children), the export's, and the run's timing rows."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(src or ROOT / "src")])
-    cmd = [sys.executable, "-m", "closecap", "run", "--videos", str(VIDEOS), "--calib"]
+    exe = [sys.executable, "-m", "closecap"]
+    cmd = [*exe, "run", "--videos", str(VIDEOS), "--calib"]
     cmd += [str(CALIB), "--out", str(out), "--overlays", "all"]
     load0 = _load()
+    c0 = sum(_cpu())
+    w0 = time.perf_counter()
+    subprocess.run([*exe, "detect", "export"], env=env, capture_output=True, check=True)
+    export_wall = time.perf_counter() - w0
+    export_cpu = sum(_cpu()) - c0
     c0 = sum(_cpu())
     w0 = time.perf_counter()
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=tempfile.gettempdir())
@@ -186,7 +194,15 @@ def demo_run(src: Path | None, out: Path) -> dict:
     if proc.returncode:
         raise RuntimeError(f"closecap run failed:\n{proc.stderr[-2000:]}")
     stages = {t["stage"]: t["seconds"] for t in json.loads((out / "timings.json").read_text())}
-    return {"wall": wall, "cpu": sum(_cpu()) - c0, "load": (load0 + _load()) / 2, **stages}
+    return {
+        "wall": wall,
+        "cpu": sum(_cpu()) - c0,
+        "make_wall": wall + export_wall,
+        "make_cpu": sum(_cpu()) - c0 + export_cpu,
+        "table": sum(stages.values()),
+        "load": (load0 + _load()) / 2,
+        **stages,
+    }
 
 
 _TIMING_KEYS = ("time_ms", "cpu_ms", "detect_ms_mean", "seconds")
@@ -245,28 +261,36 @@ def bench_demo(args) -> list[str]:
                 for o in outs.values():
                     subprocess.run(["rm", "-rf", str(o)], check=True)
     lines = [
-        f"Whole demo (`closecap run --overlays all`, videos to report), {args.rounds} rounds "
-        f"alternating; before = {commit}, after = this checkout. Data files (npz, json, glb, "
-        f"bvh, trc, c3d) identical: {'yes' if same_data else 'NO'}; report.html identical "
-        f"but for its timings: {'yes' if same_report else 'NO'}.",
+        f"Whole demo (`make demo`: `closecap detect export`, then `closecap run --overlays "
+        f"all`, videos to report), {args.rounds} rounds alternating; before = {commit}, after "
+        f"= this checkout. Data files (npz, json, glb, bvh, trc, c3d) identical: "
+        f"{'yes' if same_data else 'NO'}; report.html identical but for its timings: "
+        f"{'yes' if same_report else 'NO'}. Run wall / CPU: the `closecap run` process "
+        "(CPU: its threads and the ffmpeg encoders); make: with `closecap detect export`; "
+        "table: the sum of the run's timing rows (- where a side has no such row).",
         "",
-        "| round | side | load | wall s | CPU s | detect s | track s | fit s | export s "
-        "| pictures s |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| round | side | load | make wall s | make CPU s | run wall s | run CPU s | table s "
+        + "".join(f"| {s} s " for s in _DEMO_ROWS)
+        + "|",
+        "|---|---|---|---|---|---|---|---|" + "---|" * len(_DEMO_ROWS),
     ]
     for r in range(args.rounds):
         for side in ("before", "after"):
             x = runs[side][r]
             lines.append(
-                f"| {r + 1} | {side} | {x['load']:.1f} | {x['wall']:.1f} | {x['cpu']:.1f} | "
-                + " | ".join(
-                    f"{x.get(s, float('nan')):.1f}"
-                    for s in ("detect", "track", "fit", "export", "pictures")
-                )
+                f"| {r + 1} | {side} | {x['load']:.1f} | {x['make_wall']:.1f} | "
+                f"{x['make_cpu']:.1f} | {x['wall']:.1f} | {x['cpu']:.1f} | {x['table']:.1f} | "
+                + " | ".join(f"{x[s]:.1f}" if s in x else "-" for s in _DEMO_ROWS)
                 + " |"
             )
-    lines += ["", _ratio_line(runs, ("wall", "cpu", "pictures"))]
+    lines += ["", _ratio_line(runs, ("make_wall", "make_cpu", "wall", "cpu"))]
     return lines
+
+
+# the timing rows of the run shown (setup, quality, report, other: since 2026-12-18, wall4)
+_DEMO_ROWS = (
+    "setup", "detect", "refine", "track", "fit", "export", "pictures", "quality", "report", "other"
+)  # fmt: skip
 
 
 def _ratio_line(runs: dict[str, list[dict]], keys: tuple[str, ...]) -> str:
