@@ -108,10 +108,18 @@ def test_the_table_has_a_row_for_every_part_of_the_run(scene, replay, tmp_path):
     assert "<td>other</td>" not in table
 
 
-def test_the_detector_is_made_for_the_views_size_before_the_detect_stage(scene, replay, tmp_path):
+def test_the_detector_is_made_for_the_views_size_before_the_detect_stage(
+    scene, replay, tmp_path, monkeypatch
+):
+    import closecap.pipeline.run as run_mod
+
     root, _ = scene
+    opened = []
+    real = run_mod.open_views
+    monkeypatch.setattr(run_mod, "open_views", lambda *a, **k: opened.append(1) or real(*a, **k))
     assert cli.main(_args(root, tmp_path / "out", "--until", "detect")) == 0
     assert ReplayDetector.warmed == [(320, 240)]
+    assert len(opened) == 1  # the views are probed once (the detect stage probed them again)
 
 
 def test_a_rerun_with_nothing_to_do_keeps_the_whole_table(scene, replay, tmp_path, capsys):
