@@ -40,6 +40,7 @@ from closecap.io.frames import open_views
 from closecap.io.jsonfile import json_ready
 from closecap.io.keypoints import read_keypoints_dir
 from closecap.io.progress import OverallProgress, progress_bar
+from closecap.pipeline.ahead import DetectorAhead, create_detector, masks_ahead
 from closecap.pipeline.chunks import CHUNK_FRAMES
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.export_chunks import chunked_exporter
@@ -59,6 +60,7 @@ from closecap.pipeline.manifest import Manifest
 from closecap.pipeline.masks import RunMasks, fit_masks
 from closecap.pipeline.outdir import OutputLock, remove_stale
 from closecap.pipeline.refine import refine_frames, refined_cameras, stage_refine
+from closecap.pipeline.report_masks import report_frames
 from closecap.pipeline.sync import (
     RunSync,
     SyncedDetections,
@@ -66,7 +68,8 @@ from closecap.pipeline.sync import (
     synced_run,
     view_frames_needed,
 )
-from closecap.pipeline.timing import StageTime, add_times
+from closecap.pipeline.timing import StageTime, add_times, keep_timings, old_table
+from closecap.pipeline.timing import old_timings as read_old_timings
 from closecap.pipeline.why import no_people_reason
 from closecap.track import track_sequence
 from closecap.track.records import read_tracks_frame, track_file, write_tracks_frame
@@ -208,22 +211,20 @@ def _bar(total: int, desc: str, progress: Progress):
 
 # ---- stages ---------------------------------------------------------------------------------
 def stage_detect(
-    cfg: RunConfig, cams: Sequence[Camera], out: Path, progress: Progress
+    cfg: RunConfig,
+    cams: Sequence[Camera],
+    out: Path,
+    progress: Progress,
+    detector: DetectorAhead | None = None,
 ) -> StageTime:
+    """Detect the people of every view and frame of the run; ``detector``: the detector made
+    ahead (else made here, after every view was checked). The views are checked by
+    :func:`run_pipeline` before (readable, the same length)."""
     names = [c.name for c in cams]
     paths = view_paths(cfg, names)
     if paths is None:
         raise InputError("the detect stage needs images", fix="give --videos or --images")
-
-    with open_views(paths, names, allow_truncate=cfg.allow_truncate):
-        pass  # check every view (readable, same length) before loading the detector
-    detector = detect_pkg.create_detector(
-        cfg.detect.backend,
-        cfg.detect.weights,
-        detect_pkg.DetectConfig(conf=cfg.detect.conf, long_side=cfg.detect.long_side),
-        precision=cfg.detect.precision,
-        stream=cfg.detect.stream() if cfg.detect.backend == "onnx" else None,
-    )
+    made = detector.get() if detector is not None else create_detector(cfg)
     t0 = time.perf_counter()
     frames = list(range(*cfg.frames)) if cfg.frames else None
     overall = progress if isinstance(progress, OverallProgress) else None
@@ -231,7 +232,7 @@ def stage_detect(
         overall.start("detect")
     summary = detect_pkg.detect_views(
         paths,
-        detector,
+        made,
         out / "keypoints2d",
         names=names,
         allow_truncate=cfg.allow_truncate,
@@ -394,28 +395,6 @@ def _refined_rig(cfg, cams, out, source, frames, manifest, result, run_masks, sa
     return cams
 
 
-def _old_timings(out: Path) -> dict[str, dict]:
-    try:
-        rows = json.loads((out / "timings.json").read_text())
-        return {r["stage"]: r for r in rows if isinstance(r, dict) and "stage" in r}
-    except (OSError, ValueError, TypeError):
-        return {}
-
-
-def _keep_timings(timings: list[StageTime], old: dict[str, dict]) -> list[StageTime]:
-    """A stage that had nothing to do (no frame processed) keeps the time of the run that did
-    its work, rather than a time per frame of nan."""
-    out = []
-    for t in timings:
-        if t.frames == 0 and (old.get(t.stage) or {}).get("frames"):
-            try:
-                t = StageTime(**old[t.stage])
-            except TypeError:
-                pass
-        out.append(t)
-    return out
-
-
 def _reuse_export(
     exported: dict | None, export_id: dict, out: Path, result: RunResult, old: dict
 ) -> bool:
@@ -464,20 +443,34 @@ def run_pipeline(
     progress: bool = True,
     engine: Engine | None = None,
     exporter: Exporter | None = None,
+    started: float | None = None,
 ) -> RunResult:
     """Run the stages of ``cfg`` into ``cfg.out``; resumes where an earlier run stopped.
 
     engine: runs the detect, track and fit stages instead of this process (a distributed
     run, :func:`closecap.pipeline.distributed.run_distributed`, with its own progress
     bars); exporter: runs the export stage (the same files; a distributed run's export
-    per time chunk); the input checks and the manifest stay here.
+    per time chunk); the input checks and the manifest stay here. started: the
+    :func:`time.perf_counter` reading at which the run began, for its ``setup`` row (the
+    command line: the process's start, :func:`~closecap.pipeline.timing.process_start`;
+    default: now).
     """
 
+    t_begin = time.perf_counter() if started is None else started
     out = Path(cfg.out)
     stages = cfg.stage_range()
     cams = select_cameras(read_calibration(cfg.calib), cfg.cameras, cfg.calib)
     names = [c.name for c in cams]
     paths = view_paths(cfg, names)
+    detector = None
+    if (
+        "detect" in stages
+        and cfg.keypoints is None
+        and cfg.offsets is None
+        and engine is None
+        and paths is not None
+    ):  # made while the views are probed (the sessions for the calibration's image size)
+        detector = DetectorAhead(cfg, (cams[0].width, cams[0].height) if cams else None)
     num_frames = None
     numbers = None
     if paths is not None:
@@ -580,8 +573,9 @@ def run_pipeline(
                 (out / FIT_END).unlink(missing_ok=True)
             if "detect" in stages and cfg.keypoints is None:
                 remove_stale((out / "keypoints2d").glob("*/*_keypoints.json"), out)
-        old_timings = _old_timings(out)
+        old_timings = read_old_timings(out)
         result = RunResult(out=out, num_frames=len(frames), frames=frames, cameras=tuple(cams))
+        result.timings.append(StageTime("setup", time.perf_counter() - t_begin, 0))
         bar: Progress = progress
         if (
             progress and engine is None
@@ -620,11 +614,14 @@ def run_pipeline(
             result.timings.append(StageTime("detect", t.seconds + before, t.frames))
         elif detect_here:
             log.info("detect: frames %d..%d of %d views", frames.start, frames.stop - 1, len(cams))
-            result.timings.append(stage_detect(cfg, cams, out, bar))
+            result.timings.append(stage_detect(cfg, cams, out, bar, detector))
         if engine is None:
             cams = _refined_rig(cfg, cams, out, source, frames, manifest, result, run_masks)
         if "track" in stages and engine is None:
             result.timings.append(stage_track(cfg, cams, out, source, frames, manifest, bar))
+        if engine is None and masks_ahead(cfg, stages, frames, manifest, result.timings):
+            # the report's masks (the tracks' boxes, the images) while the fit goes on
+            run_masks.start_ahead(report_frames(frames))
         if ("fit" in stages or "export" in stages) and model is None:
             model = _load_model(cfg)
         if "fit" in stages and engine is None:
@@ -634,7 +631,10 @@ def run_pipeline(
             )
         manifest.save()
         worked = any(t.frames for t in result.timings)  # frames detected, tracked or fitted
-        result.timings = _keep_timings(result.timings, old_timings)
+        timed = sum(t.seconds for t in result.timings)  # this run's rows ...
+        counted = len(result.timings)  # ... and those the export adds after these
+        result.timings = keep_timings(result.timings, old_timings)
+        reused = False
         if "export" in stages:
             export_id = json.loads(
                 json.dumps(
@@ -645,7 +645,8 @@ def run_pipeline(
                     }
                 )
             )
-            if not worked and _reuse_export(exported, export_id, out, result, old_timings):
+            reused = not worked and _reuse_export(exported, export_id, out, result, old_timings)
+            if reused:
                 log.info("export: the outputs of these frames are up to date; kept")
             else:
                 log.info("export: %d frames", len(frames))
@@ -667,6 +668,13 @@ def run_pipeline(
             result.people = _tracked_ids(out, frames)
         if isinstance(progress, OverallProgress):
             progress.close()
+        if not worked and ("export" not in stages or reused):
+            # a run that had nothing to do keeps the table of the run that did the work
+            result.timings = old_table(old_timings) or result.timings
+        elif engine is None:  # the rows of a run in this process add up to its wall time
+            timed += sum(t.seconds for t in result.timings[counted:])
+            other = time.perf_counter() - t_begin - timed
+            result.timings.append(StageTime("other", max(0.0, other), 0))
         atomic_write_json(out / "timings.json", [asdict(t) for t in result.timings], indent=1)
         if not result.people and any(s in stages for s in ("track", "fit", "export")):
             result.note = no_people_reason(source, frames, cams, cfg.track)
