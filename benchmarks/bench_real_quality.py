@@ -22,6 +22,7 @@ import json
 import subprocess
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -65,7 +66,20 @@ def child(args) -> None:
             src = open_mask_source(names, sizes, reader, boxes_of=boxes, source="segment")
         else:
             src = open_mask_source(names, sizes, reader, None, args.background)
-        kw = {"masks": lambda f: src.masks(f, reader[f]), "silhouette_weight": args.weight}
+
+        def masks(f):
+            fm = src.masks(f, reader[f])
+            if args.drop is None:
+                return fm
+            views = list(fm.views)  # the held-out view's masks are held out too
+            views[args.drop] = None
+            return replace(fm, views=tuple(views))
+
+        kw = {
+            "masks": masks,
+            "silhouette_weight": args.weight,
+            "frame_silhouette_weight": args.frame_weight,
+        }
     fitter = SequenceFitter(cams, model, None, **kw)
     out = {}
     for ft in tracks:
@@ -95,6 +109,7 @@ def fit(
     take=False,
     segment=False,
     weight=1.0,
+    frame_weight=0.0,
 ) -> dict:
     """{frame: {id: (poses, shapes, Rh, Th)}} fitted by the closecap of ``src``."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -110,6 +125,8 @@ def fit(
         if segment:
             cmd += ["--segment", "--images", str(images)]
         cmd += ["--weight", str(weight)]
+        if frame_weight > 0:
+            cmd += ["--frame-weight", str(frame_weight)]
         env = {"PYTHONPATH": str(src or ROOT / "src"), "PATH": "/usr/bin:/bin"}
         subprocess.run(cmd, check=True, env=env, cwd=tmp)
         res: dict = {}
@@ -241,7 +258,15 @@ def main() -> None:
     ap.add_argument("--images", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--take", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--segment", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--weight", type=float, default=1.0, help="silhouette weight (after)")
+    ap.add_argument(
+        "--weight", type=float, default=1.0, help="silhouette weight of the shape (after)"
+    )
+    ap.add_argument(
+        "--frame-weight",
+        type=float,
+        default=0.0,
+        help="weight of the per-frame limb silhouettes (after; 0: off)",
+    )
     ap.add_argument(
         "--no-lovo", action="store_true", help="skip the leave-one-view-out refits (4 per column)"
     )
@@ -293,7 +318,13 @@ def main() -> None:
             if args.force_take:
                 runs.append(("after, take-median masks forced", None, {"take": True}))
             for label, src, opts in runs:
-                kw = dict(opts, images=args.videos, weight=args.weight) if opts else {}
+                kw = (
+                    dict(
+                        opts, images=args.videos, weight=args.weight, frame_weight=args.frame_weight
+                    )
+                    if opts
+                    else {}
+                )
                 fitted = fit(src, args.calib, tdir, **kw)
                 lovo = [
                     fitted if args.no_lovo else fit(src, args.calib, tdir, drop=v, **kw)

@@ -12,7 +12,14 @@ from closecap.eval.rigs import make_camera
 from closecap.fit.config import FitConfig
 from closecap.fit.energy import NormalEquations, pose_prior_term
 from closecap.fit.problem import FitProblem, Unit
-from closecap.fit.silhouette import SilhouetteTerm, ideal_mask, person_targets
+from closecap.fit.silhouette import (
+    LIMB_JOINTS,
+    RESELECT_PX,
+    SilhouetteTerm,
+    ideal_mask,
+    part_vertices,
+    person_targets,
+)
 from closecap.fit.solver import solve
 from closecap.fit.terms import Rig, project_points
 from closecap.types import FrameMasks
@@ -97,7 +104,7 @@ def test_gradient_matches_finite_differences(model):
     ne = NormalEquations(problem)
     c0 = term.add(problem._point(x, True), 1.0, ne)  # picks the outline, keeps it
     assert c0 > 0
-    n_rows = sum(len(s) for s in term._outline[0] if s is not None)
+    n_rows = sum(len(s[0]) for s in term._outline[0] if s is not None)
     assert n_rows > 20
     _, g = ne.full()
     D = problem.D
@@ -189,3 +196,166 @@ def test_subset_normals_by_incidence_match_the_whole_mesh(model):
     sub = _vertex_normals(verts, faces, _incidence(faces, len(verts), rows))
     assert np.allclose(sub, ref[rows], atol=1e-12)
     assert np.allclose(_vertex_normals(verts, faces), ref, atol=1e-12)
+
+
+# ---- the per-frame limb term (parts=LIMB_JOINTS) --------------------------------------------
+def _limb_problem(model, cams, kp, betas, targets, config, keypoints=True, conf_mask=None):
+    rig = Rig.from_cameras(cams)
+    V, K = len(cams), len(kp)
+    conf = np.full((V, K), 1.0 if keypoints else 0.0)
+    if conf_mask is not None:
+        conf[:, ~conf_mask] = 0.0
+    unit = Unit(
+        person=0,
+        frame=0,
+        obs=project_points(rig, kp[None, :, :3])[0][0],
+        conf=conf,
+        sigma=np.full(V, 20.0),
+        betas=np.asarray(betas, float),
+    )
+    problem = FitProblem(model, rig, None, [unit], config)
+    term = SilhouetteTerm(model, rig, problem, [targets], 1.0, LIMB_JOINTS, RESELECT_PX)
+    return problem, term
+
+
+def test_limb_term_rows_only_from_limb_vertices(model):
+    cams, params, masks, kp = _scene(model, np.zeros(model.num_betas))
+    targets = person_targets(cams, Rig.from_cameras(cams), masks, {0: kp})[0]
+    config = FitConfig.for_mode("default")
+    problem, term = _limb_problem(model, cams, kp, np.zeros(model.num_betas), targets, config)
+    limb = part_vertices(model, LIMB_JOINTS)
+    assert limb[term.idx[term.rows]].all() and 0 < len(term.rows) < 0.5 * len(term.idx)
+    poses, _, Rh, Th = params
+    x = problem.pack(poses[:, 3:], Rh, Th + [[0.02, -0.01, 0.0]])
+    term.add(problem._point(x, True), 1.0, NormalEquations(problem))
+    whole = SilhouetteTerm(model, Rig.from_cameras(cams), problem, [targets])
+    whole.add(problem._point(x, True), 1.0, NormalEquations(problem))
+    for (sel, c), (_, c_all) in zip(term._outline[0], whole._outline[0], strict=True):
+        assert len(sel) >= 5 and 0 < len(c) < 0.6 * len(c_all)  # the torso's edge points out
+    # the outline is kept while the limbs move less than RESELECT_PX, chosen again after
+    kept = term._outline
+    x2 = x.copy()
+    x2[problem.D + 3] += 1e-4  # 0.1 mm
+    term.add(problem._point(x2, True), 1.0, NormalEquations(problem))
+    assert term._outline is kept
+    x2[problem.D + 3] += 0.05  # 5 cm: some 15 px
+    term.add(problem._point(x2, True), 1.0, NormalEquations(problem))
+    assert term._outline is not kept
+
+
+def test_limb_term_gradient_matches_finite_differences(model):
+    cams, params, masks, kp = _scene(model, np.zeros(model.num_betas))
+    targets = person_targets(cams, Rig.from_cameras(cams), masks, {0: kp})[0]
+    config = FitConfig.for_mode("default")
+    problem, term = _limb_problem(model, cams, kp, np.zeros(model.num_betas), targets, config)
+    poses, _, Rh, Th = params
+    pose = poses[:, 3:].copy()
+    pose[0, 3 * 17 + 2] += 0.15  # the left elbow (joint 18) off the mask
+    pose[0, 3 * 6 + 0] += 0.2  # the left ankle (joint 7)
+    x = problem.pack(pose, Rh, Th + [[0.01, -0.01, 0.0]])
+    ne = NormalEquations(problem)
+    c0 = term.add(problem._point(x, True), 1.0, ne)
+    assert c0 > 0
+    _, g = ne.full()
+    D = problem.D
+    for i in (3 * 17 + 2, 3 * 6, 3 * 3 + 1, D + 1, D + 4):
+        e = 1e-5
+        xp, xm = x.copy(), x.copy()
+        xp[i] += e
+        xm[i] -= e
+        fd = (
+            term.add(problem._point(xp, False), 1.0, None)
+            - term.add(problem._point(xm, False), 1.0, None)
+        ) / (2 * e)
+        assert fd == pytest.approx(g[i], rel=2e-3, abs=1e-3 * max(1.0, abs(g).max()))
+
+
+def test_limb_silhouettes_turn_a_foot_the_keypoints_leave_free(model):
+    """A foot turned about the ankle is not seen by the 17 COCO keypoints (no toes, no
+    heel): the limb silhouettes turn it towards the true one, keypoints alone leave it."""
+    cams = [
+        make_camera("a", [3.5, 0.0, 1.0], [0, 0, 0.9], size=(800, 1000)),
+        make_camera("b", [0.0, 3.5, 1.2], [0, 0, 0.9], size=(800, 1000)),
+        make_camera("c", [-2.5, -2.5, 1.5], [0, 0, 0.9], size=(800, 1000)),
+    ]
+    params = list(_body(model, np.zeros(model.num_betas)))
+    true = params[0].copy()
+    true[0, 3 * 7 + 0] = 0.6  # the left ankle (joint 7) pitched
+    out = model.forward(true, *params[1:])
+    masks = FrameMasks(0, tuple(_mask(c, model, out.vertices[0]) for c in cams), SCALE)
+    kp = np.concatenate([out.keypoints[0], np.ones((len(out.keypoints[0]), 1))], 1)
+    coco = np.arange(len(kp)) < 17
+    targets = person_targets(cams, Rig.from_cameras(cams), masks, {0: kp})[0]
+    config = FitConfig.for_mode("default")
+    stage = config.warm_stage
+    angles = []
+    for silhouettes in (False, True):
+        problem, term = _limb_problem(
+            model, cams, kp, np.zeros(model.num_betas), targets, config, conf_mask=coco
+        )
+        problem.terms.insert(1, pose_prior_term(model, config.prior))
+        if silhouettes:
+            problem.add_unit_term(term)
+        x = problem.pack(params[0][:, 3:], params[2], params[3])
+        res = solve(
+            lambda z, p=problem: p.evaluate(z, stage), x, max_iterations=15, blocks=problem.blocks
+        )
+        angles.append(problem.unpack(res.x)[0][0, 3 * 6 + 0])
+    assert abs(angles[0]) < 0.2  # keypoints alone: the foot stays near where it started
+    assert angles[1] == pytest.approx(0.6, abs=0.1)  # the silhouettes pitched it to 0.6
+
+
+def test_sequence_fitter_pulls_every_frames_limbs_onto_its_masks(model):
+    """SequenceFitter(frame_silhouette_weight > 0) asks each frame's masks and turns a
+    foot the COCO keypoints do not see; at 0 (the default) it asks for none. (The feet's
+    own rows, which hold an unseen planted foot flat, are off here: they pull the other
+    way.)"""
+    import dataclasses
+
+    from closecap.fit.sequence import SequenceFitter
+    from closecap.types import FrameTracks, TrackedPerson
+
+    cams = [
+        make_camera("a", [3.5, 0.0, 1.0], [0, 0, 0.9], size=(800, 1000)),
+        make_camera("b", [0.0, 3.5, 1.2], [0, 0, 0.9], size=(800, 1000)),
+        make_camera("c", [-2.5, -2.5, 1.5], [0, 0, 0.9], size=(800, 1000)),
+    ]
+    rig = Rig.from_cameras(cams)
+    params = list(_body(model, np.zeros(model.num_betas)))
+    true = params[0].copy()
+    true[0, 3 * 7 + 0] = 0.6  # the left ankle (joint 7) pitched
+    out = model.forward(true, *params[1:])
+    masks = FrameMasks(0, tuple(_mask(c, model, out.vertices[0]) for c in cams), SCALE)
+    kp3 = np.concatenate([out.keypoints[0], np.ones((len(out.keypoints[0]), 1))], 1)
+    kp3[17:, 3] = 0.0  # COCO-17: no toes, no heels
+    uv = project_points(rig, kp3[None, :, :3])[0][0]  # (V, K, 2)
+    kp2 = np.concatenate([uv, np.repeat(kp3[None, :, 3:], len(cams), 0)], -1)
+    person = TrackedPerson(0, np.zeros(len(cams), int), kp2, kp3)
+    asked: list[int] = []
+
+    def masks_of(frame):
+        asked.append(frame)
+        return FrameMasks(frame, masks.views, SCALE)
+
+    cfg = FitConfig.for_mode("default")
+    cfg = dataclasses.replace(
+        cfg,
+        temporal=dataclasses.replace(cfg.temporal, foot_weight=0.0, foot_flat_weight=0.0),
+        prior=dataclasses.replace(cfg.prior, foot_plane_weight=0.0),
+    )
+    pitch = []
+    for w in (0.0, 1.0):
+        asked.clear()
+        fitter = SequenceFitter(
+            cams, model, cfg, masks=masks_of, silhouette_weight=0.0, frame_silhouette_weight=w
+        )
+        bodies = []
+        for f in range(3):
+            bodies += fitter.push(FrameTracks(f, (person,)))
+        bodies += fitter.flush()
+        assert [b.frame for b in bodies] == [0, 1, 2]
+        assert asked == ([] if w == 0 else [0, 1, 2])
+        pitch.append(bodies[-1].people[0].poses[3 * 7])
+    # keypoints alone leave the foot flat; the limb silhouettes pitch it a third of the
+    # way to 0.6 against the pose prior of the warm stage
+    assert abs(pitch[0]) < 0.1 and pitch[1] > pitch[0] + 0.15

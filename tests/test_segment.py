@@ -218,3 +218,51 @@ def test_litert_delegate_line_is_held_back_and_other_stderr_passes(capfd):
     err = capfd.readouterr().err
     assert "XNNPACK" not in err
     assert "ERROR: something real" in err
+
+
+def _run_args(extra):
+    import argparse
+
+    from closecap.commands import run as run_cmd
+
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    run_cmd.register(sub)
+    return parser.parse_args(["run", "--videos", "v", "--calib", "c.toml", "--out", "o", *extra])
+
+
+def test_limb_silhouettes_option_and_the_fitters_mask_arguments(tmp_path):
+    """--limb-silhouettes W reaches the fitter as frame_silhouette_weight with the masks
+    (the shape not refined with the model's masks in mode auto); off by default; a
+    negative weight is the user's error."""
+    from closecap.commands.run import build_config
+    from closecap.pipeline.masks import fit_masks
+
+    assert build_config(_run_args([])).silhouettes.limbs == 0.0
+    cfg = build_config(_run_args(["--limb-silhouettes", "1.5"]))
+    assert cfg.silhouettes.limbs == 1.5
+    with pytest.raises(InputError, match="limb-silhouettes"):
+        build_config(_run_args(["--limb-silhouettes", "-1"]))
+
+    class _Found:
+        def __init__(self, kind):
+            self.kind, self.usable = kind, True
+
+        def masks(self, frame, images):
+            return f"masks of {frame}"
+
+    class _RunMasks:
+        def __init__(self, kind):
+            self.kind = kind
+
+        def get(self):
+            return _Found(self.kind), None
+
+    assert fit_masks(_RunMasks("segment"), build_config(_run_args([])), [], tmp_path) == {}
+    kw = fit_masks(_RunMasks("segment"), cfg, [], tmp_path)
+    assert kw["silhouette_weight"] == 0.0 and kw["frame_silhouette_weight"] == 1.5
+    assert kw["masks"](7) == "masks of 7"
+    kw = fit_masks(_RunMasks("user"), build_config(_run_args([])), [], tmp_path)
+    assert kw["silhouette_weight"] == 1.0 and kw["frame_silhouette_weight"] == 0.0
+    off = build_config(_run_args(["--limb-silhouettes", "1", "--silhouettes", "report"]))
+    assert fit_masks(_RunMasks("segment"), off, [], tmp_path) == {}

@@ -165,6 +165,13 @@ def register(sub) -> None:
     p.add_argument("--background", type=Path, help="frames without people DIR/<view>.png")
     p.add_argument("--write-masks", action="store_true", help="write masks/<view>/*.png")
     p.add_argument(
+        "--limb-silhouettes",
+        type=float,
+        metavar="W",
+        help="pull every frame's shins, feet, forearms and hands onto the masks at weight W "
+        "(1 = a view's limb outline weighs as 23 keypoints; 0 = off, the default)",
+    )
+    p.add_argument(
         "--mask-source",
         choices=("auto", "segment", "take"),
         help="masks without --masks/--background: the person-segmentation model "
@@ -411,6 +418,11 @@ def build_config(args, doc: dict | None = None, where: Path | None = None) -> Ru
         write=bool(getattr(args, "write_masks", False)),
         source=getattr(args, "mask_source", None) or sil.source,
     )
+    limbs = getattr(args, "limb_silhouettes", None)
+    if limbs is not None:
+        if not limbs >= 0:
+            raise InputError(f"--limb-silhouettes {limbs}", fix="give a weight >= 0 (0 = off)")
+        sil = dataclasses.replace(sil, limbs=float(limbs))
     offsets = getattr(args, "offsets", None)
     if offsets is not None and offsets != "auto" and not Path(offsets).is_file():
         raise InputError("offsets file not found", path=offsets, fix="give a file or auto")

@@ -25,6 +25,7 @@ from closecap.fit.config import FitConfig, Stage
 from closecap.fit.energy import EnergyTerm
 from closecap.fit.init import TORSO, init_global
 from closecap.fit.problem import FitProblem, Unit
+from closecap.fit.silhouette import LIMB_JOINTS, RESELECT_PX, SilhouetteTerm
 from closecap.fit.solver import solve
 
 log = logging.getLogger(__name__)
@@ -283,11 +284,15 @@ def fit_jointly(
     joint_limits: JointLimitPrior | None = None,
     radii=None,
     terms=(),
+    silhouettes=None,
+    silhouette_weight: float = 0.0,
 ):
     """One stage over all people of a frame, warm-started from ``states`` (with blocks set).
 
     People without a fixed shape get their own free shape block; ``terms``: more per-unit
-    terms (one unit per observation, in order). Returns per person
+    terms (one unit per observation, in order); ``silhouettes``: per observation, per
+    view a :class:`closecap.fit.silhouette.ViewTarget` or None: the limbs' silhouette
+    rows (``LIMB_JOINTS``) at ``silhouette_weight`` (0: none). Returns per person
     (betas, block (D+6,), keypoints (K, 3)), reprojection px (P,), iterations.
     """
     nb = int(model.num_betas)
@@ -313,6 +318,11 @@ def fit_jointly(
         radii=radii,
         extra_terms=terms,
     )
+    if silhouettes is not None and silhouette_weight > 0:
+        sil = SilhouetteTerm(
+            model, rig, problem, silhouettes, silhouette_weight, LIMB_JOINTS, RESELECT_PX
+        )
+        problem.add_unit_term(sil)
     blocks = np.stack(start)
     x = np.concatenate([blocks.reshape(-1)] + g0) if g0 else blocks.reshape(-1)
     robust_first = True

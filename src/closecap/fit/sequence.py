@@ -84,6 +84,7 @@ class SequenceFitter:
         masks=None,
         silhouette_weight: float = 1.0,
         fps: float = 30.0,
+        frame_silhouette_weight: float = 0.0,
     ):
         self.cams = list(cams)
         self.fps = float(fps) if fps and fps > 0 else 30.0
@@ -104,7 +105,9 @@ class SequenceFitter:
         self.D = (int(model.num_joints) - 1) * 3
         self.keep_states = keep_states
         # masks: frame -> FrameMasks or None; their silhouettes refine the sequence shape
+        # (silhouette_weight > 0) and pull each frame's limbs (frame_silhouette_weight > 0)
         self.masks, self.silhouette_weight = masks, float(silhouette_weight)
+        self.frame_silhouette_weight = float(frame_silhouette_weight)
         self._kept: dict[int, dict[str, np.ndarray]] = {}
         self._rest_sole: np.ndarray | None = None  # the rest body's toe heights (fit.feet)
 
@@ -313,9 +316,10 @@ class SequenceFitter:
             states.append(st)
         t = Timer()
         terms = self._motion_terms(frame, obs, mirrored)  # (the same for a refit)
-        fitted, err, iters = self._jointly(frame, obs, states, terms)
+        sil = self._frame_targets(frame, obs)
+        fitted, err, iters = self._jointly(frame, obs, states, terms, sil)
         if cfg.recover_factor > 0 and self._recover(frame, obs, states, err, extras):
-            fitted, err, more = self._jointly(frame, obs, states, terms)
+            fitted, err, more = self._jointly(frame, obs, states, terms, sil)
             iters += more
         share, cpu_share = t.ms() / len(obs), t.cpu_ms() / len(obs)
         people = []
@@ -379,13 +383,28 @@ class SequenceFitter:
         obs: list[PersonObs],
         states: list[PersonState],
         terms: list[EnergyTerm],
+        silhouettes=None,
     ):
         """:func:`fit_jointly` of a frame's people, the warm stage, with the frame's
-        motion terms (:meth:`_motion_terms`)."""
+        motion terms (:meth:`_motion_terms`) and limb silhouettes (:meth:`_frame_targets`)."""
         m, cfg, collide = self.model, self.config, self.config.contact.weight > 0
         stage = cfg.warm_stage
         args = (m, self.rig, self.prior, obs, states, cfg, frame, stage, collide, self.limits)
-        return fit_jointly(*args, self.radii, terms)
+        w = self.frame_silhouette_weight
+        return fit_jointly(*args, self.radii, terms, silhouettes, w)
+
+    def _frame_targets(self, frame: int, obs: list[PersonObs]):
+        """Per observation the silhouette targets of the frame's masks (per view a
+        ViewTarget or None), or None when the per-frame term is off or there is no mask."""
+        if self.masks is None or self.frame_silhouette_weight <= 0 or not obs:
+            return None
+        fm = self.masks(frame)
+        if fm is None:
+            return None
+        skeletons = {p.id: p.keypoints3d for p in obs}
+        targets = person_targets(self.cams, self.rig, fm, skeletons)
+        out = [targets[p.id] for p in obs]
+        return out if any(v is not None for t in out for v in t) else None
 
     def _motion_terms(
         self, frame: int, obs: list[PersonObs], mirrored: set[int]

@@ -45,6 +45,26 @@ from closecap.fit.solver import solve
 NUM_VERTICES = 1000  # outline candidates per body
 MAX_CONTOUR = 150  # mask edge points per view and person
 GRAZING = 0.3  # an outline vertex's normal is within acos(0.3) = 73 deg of the view's normal plane
+# the body parts a frame's silhouette rows move (fit.sequence's per-frame term): the
+# vertices skinned mostly to these joints (shins, feet, forearms, hands), where the
+# COCO keypoints leave the outline free (no toe, heel or finger keypoints)
+LIMB_JOINTS = (
+    "left_knee",
+    "right_knee",
+    "left_ankle",
+    "right_ankle",
+    "left_foot",
+    "right_foot",
+    "left_elbow",
+    "right_elbow",
+    "left_wrist",
+    "right_wrist",
+    "left_hand",
+    "right_hand",
+)
+# the per-frame limb term chooses its outline again once a limb vertex moved this far
+# (full-resolution pixels) since (a rasterisation per person and view each time)
+RESELECT_PX = 3.0
 LIMBS = ((5, 7), (7, 9), (6, 8), (8, 10), (11, 13), (13, 15), (12, 14), (14, 16), (0, 5), (0, 6))
 TORSO = (5, 6, 12, 11)
 
@@ -224,16 +244,39 @@ class SilhouetteTerm:
 
     layout: the problem (unpacks x); targets: per unit, per view a ViewTarget or None;
     weight: relative to a view's keypoints; stages: the term is on in stages with
-    ``data_weight > 0``.
+    ``data_weight > 0``; parts: joint names (e.g. ``LIMB_JOINTS``) whose vertices alone
+    give rows (None: every vertex): the outline is still that of the whole body, and a
+    mask edge point whose nearest outline vertex lies elsewhere gives no row;
+    reselect_px: the outline (a rasterisation per unit and view) is chosen again at a
+    linearisation only where a row vertex moved more than this (full-resolution pixels)
+    since it was chosen (None: at every linearisation).
     """
 
     name = "silhouette"
 
-    def __init__(self, model, rig: Rig, layout, targets, weight: float = 1.0):
+    def __init__(
+        self,
+        model,
+        rig: Rig,
+        layout,
+        targets,
+        weight: float = 1.0,
+        parts: tuple[str, ...] | None = None,
+        reselect_px: float | None = None,
+    ):
         self.model, self.rig, self.layout = model, rig, layout
         self.targets, self.w = targets, float(weight)
         self.idx = _subset(model.num_vertices, NUM_VERTICES)
-        self.vmodel = _vertex_model_cached(model, NUM_VERTICES)
+        # (n,) bool: the subset's vertices that give rows; rows: their indices in it
+        self.allowed = (
+            np.ones(len(self.idx), bool) if parts is None else part_vertices(model, parts)[self.idx]
+        )
+        self.rows = np.flatnonzero(self.allowed)
+        self.vmodel = _vertex_model_cached(model, tuple(int(i) for i in self.idx[self.rows]))
+        # the outline is chosen again at every linearisation (None), or only once a row
+        # vertex moved more than reselect_px full-resolution pixels in a view since
+        self.reselect_px = reselect_px
+        self._chosen_at: np.ndarray | None = None  # (B, V, n, 2) pixels of the rows then
         self.faces = np.asarray(model.faces)
         rest = model.rest_mesh()
         tri = rest[self.faces]
@@ -248,7 +291,7 @@ class SilhouetteTerm:
         # (the rest mesh's signed volume is positive), else -1
         volume = np.einsum("fi,fi->f", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()
         self._outward = 1.0 if volume > 0 else -1.0
-        self._outline: list[list[np.ndarray | None]] | None = None
+        self._outline: list[list[tuple[np.ndarray, np.ndarray] | None]] | None = None
 
     def weight(self, stage: Stage) -> float:
         return self.w if stage.data_weight > 0 else 0.0
@@ -258,15 +301,16 @@ class SilhouetteTerm:
         poses = np.concatenate([np.zeros((len(pose_body), 3)), pose_body], axis=1)
         return poses, betas, Rh, Th
 
-    def select_outline(self, x: np.ndarray) -> list[list[np.ndarray | None]]:
-        """Per unit and view, the subset's outline vertices (indices into the subset)."""
+    def select_outline(self, x: np.ndarray) -> list[list[tuple[np.ndarray, np.ndarray] | None]]:
+        """Per unit and view, (outline vertices giving rows (indices into ``rows``), mask
+        edge points (C, 2) full-resolution ideal pixels matched to them), or None."""
         verts = self.model.forward(*self._params(x)).vertices
         out = []
         for u, tv in enumerate(self.targets):
             vu, f = verts[u], self.faces
             fn = np.cross(vu[f[:, 1]] - vu[f[:, 0]], vu[f[:, 2]] - vu[f[:, 0]])
             normals = _vertex_normals(vu, f, self._incidence)
-            row: list[np.ndarray | None] = []
+            row: list[tuple[np.ndarray, np.ndarray] | None] = []
             for v, t in enumerate(tv):
                 if t is None:
                     row.append(None)
@@ -276,7 +320,8 @@ class SilhouetteTerm:
                 if np.any(p[:, 2] <= 1e-3):
                     row.append(None)
                     continue
-                q = p[:, :2] / p[:, 2:] * t.scale + 0.5 * t.scale - 0.5
+                uv = p[:, :2] / p[:, 2:]
+                q = uv * t.scale + 0.5 * t.scale - 0.5
                 body = np.zeros((h, w), np.uint8)
                 # a closed mesh's silhouette is that of its faces turned to the camera:
                 # half the triangles to fill (the filling's cost is per triangle)
@@ -293,8 +338,16 @@ class SilhouetteTerm:
                 ray /= np.linalg.norm(ray, axis=1, keepdims=True)
                 grazing = np.abs(np.sum(ray * normals[sel], 1)) < GRAZING
                 keep = on_edge[qs[sel, 1], qs[sel, 0]] & ~t.ignore[qs[sel, 1], qs[sel, 0]] & grazing
-                sel = sel[keep]
-                row.append(sel if len(sel) >= 5 else None)
+                sel = sel[keep]  # the whole body's outline (indices into the subset)
+                c = (t.contour + 0.5) / t.scale - 0.5  # full-resolution ideal pixels
+                if len(sel) and len(c) and not self.allowed.all():
+                    # edge points whose nearest outline vertex is of the parts that move
+                    e = uv[self.idx[sel]][None] - c[:, None]
+                    near = sel[np.argmin(np.einsum("csi,csi->cs", e, e), axis=1)]
+                    c = c[self.allowed[near]]
+                mine = sel[self.allowed[sel]]
+                pos = np.searchsorted(self.idx[self.rows], self.idx[mine])
+                row.append((pos, c) if len(pos) >= 5 else None)
             out.append(row)
         return out
 
@@ -303,29 +356,46 @@ class SilhouetteTerm:
         if ne is None:
             X, dX = self.vmodel.keypoints(*params), None
         else:
-            X, dX = self.vmodel.keypoints_jacobian(*params)
-            dX = np.ascontiguousarray(dX)[..., self.layout.cols]
+            X, dX = self.vmodel.keypoints_jacobian(*params, columns=self.layout.cols)
+            dX = np.ascontiguousarray(dX)
             Hu, gu = ne.local()
-        if ne is not None or self._outline is None:
+        if self._outline is None or (ne is not None and self._moved(X)):
             self._outline = self.select_outline(at.x)
             self._tols = self._dead_zones(X)
+            self._chosen_at = self._pixels(X)
         cost = 0.0
         for u, row in enumerate(self._outline):
-            for v, sel in enumerate(row):
+            Js, rs = [], []
+            for v, outline in enumerate(row):
                 t = self.targets[u][v]
                 if t is None:
                     continue
                 self._tol = self._tols[u]
-                rows = self._view_rows(X[u], t, v, sel, weight, ne is not None)
+                rows = self._view_rows(X[u], t, v, outline, weight, ne is not None)
                 for r, A, idx in rows:  # r (n, c), A (n, c, 3) = dr/dX of vertices idx
                     cost += 0.5 * float(np.sum(r * r))
                     if ne is None or not len(idx):
                         continue
                     assert dX is not None  # computed with ne
-                    Jr = np.einsum("ncj,njp->ncp", A, dX[u, idx]).reshape(-1, dX.shape[-1])
-                    Hu[u] += Jr.T @ Jr
-                    gu[u] += Jr.T @ r.reshape(-1)
+                    Js.append(np.einsum("ncj,njp->ncp", A, dX[u, idx]).reshape(-1, dX.shape[-1]))
+                    rs.append(r.reshape(-1))
+            if Js:  # one product per unit: many small ones cost more than their flops
+                Jr, r = np.concatenate(Js), np.concatenate(rs)
+                Hu[u] += Jr.T @ Jr
+                gu[u] += Jr.T @ r
         return cost
+
+    def _pixels(self, X: np.ndarray) -> np.ndarray:
+        """(B, V, n, 2) ideal pixels of the rows' vertices X (B, n, 3) world metres."""
+        p = np.einsum("vij,bnj->bvni", self.rig.M, X) + self.rig.m[None, :, None]
+        return p[..., :2] / np.maximum(p[..., 2:], 1e-6)
+
+    def _moved(self, X: np.ndarray) -> bool:
+        """Whether the outline is to be chosen again at X (see ``reselect_px``)."""
+        if self.reselect_px is None or self._chosen_at is None:
+            return True
+        step = np.linalg.norm(self._pixels(X) - self._chosen_at, axis=-1)
+        return bool(step.max(initial=0.0) > self.reselect_px)
 
     def _dead_zones(self, X: np.ndarray) -> np.ndarray:
         """(B, V) half the subset's vertex spacing in pixels at each unit's depth; X
@@ -333,10 +403,11 @@ class SilhouetteTerm:
         z = np.einsum("vj,bnj->bvn", self.rig.M[:, 2], X) + self.rig.m[None, :, 2:3]
         return 0.5 * self.spacing_m * self._focal[None] / np.maximum(np.median(z, axis=2), 1e-3)
 
-    def _view_rows(self, X, t: ViewTarget, v: int, sel, weight: float, jac: bool):
+    def _view_rows(self, X, t: ViewTarget, v: int, outline, weight: float, jac: bool):
         """The rows of one unit in one view: (r, dr/dX, vertex indices) for the vertices
         outside the mask (pulled in) and for the mask's edge points (each pulling its
-        nearest outline vertex out to it)."""
+        nearest outline vertex out to it); X (n, 3) the ``rows`` vertices, world metres;
+        outline: :meth:`select_outline`'s entry of the unit and view."""
         M = self.rig.M[v]
         p = X @ M.T + self.rig.m[v]
         z = np.maximum(p[:, 2], 1e-6)
@@ -361,8 +432,8 @@ class SilhouetteTerm:
                 A = (dr[:, None] * np.einsum("ni,nij->nj", gq[live] * t.scale, duv[live]))[:, None]
         out.append((r[live], A, live))
         # recall: the mask's edge points and their nearest outline vertices
-        if sel is not None and len(t.contour):
-            c = (t.contour + 0.5) / t.scale - 0.5  # full-resolution ideal pixels
+        if outline is not None and len(outline[1]):
+            sel, c = outline
             e = uv[sel][None] - c[:, None]  # (C, S, 2)
             near = sel[np.argmin(np.einsum("csi,csi->cs", e, e), axis=1)]
             err = uv[near] - c
@@ -386,9 +457,17 @@ class SilhouetteTerm:
         return out
 
 
+def part_vertices(model, parts: tuple[str, ...]) -> np.ndarray:
+    """(N,) bool: the mesh vertices whose largest skinning weight is one of the joints
+    named ``parts`` (names of ``model.joint_names``)."""
+    names = list(model.joint_names)
+    joints = [names.index(n) for n in parts]
+    return np.isin(np.argmax(np.asarray(model.weights), axis=1), joints)
+
+
 @functools.lru_cache(maxsize=4)
-def _vertex_model_cached(model, count: int):
-    return vertex_model(model, _subset(model.num_vertices, count))
+def _vertex_model_cached(model, vertices: tuple[int, ...]):
+    return vertex_model(model, np.array(vertices, int))
 
 
 def refine_shape(

@@ -336,7 +336,10 @@ def _fitter(cfg, cams, model, masks: _LazyMasks, first: bool) -> SequenceFitter:
     if not first:
         return SequenceFitter(cams, model, cfg.fit)
     sil = cfg.silhouettes
-    extra = {"masks": masks, "silhouette_weight": sil.weight} if sil.mode == "shape" else {}
+    extra: dict = {"masks": masks, "silhouette_weight": sil.weight} if sil.mode == "shape" else {}
+    if sil.limbs > 0 and sil.mode in ("shape", "auto"):  # every frame's limbs
+        extra = {"silhouette_weight": 0.0, **extra, "masks": masks}
+        extra["frame_silhouette_weight"] = sil.limbs
     fps = run_fps(cfg, cams)
     return SequenceFitter(cams, model, cfg.fit, fps=fps, **extra)
 

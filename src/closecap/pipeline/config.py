@@ -87,7 +87,11 @@ class SilhouetteOptions:
     background: a folder of frames without people; write: write ``masks/<view>/*.png``;
     weight: the silhouette term's weight (a view's outline as 23 keypoints times it);
     source: without masks or background given, "auto" (the segmentation model where
-    installed, else the take's median), "segment" or "take".
+    installed, else the take's median), "segment" or "take"; limbs: the weight of the
+    per-frame limb silhouettes (shins, feet, forearms, hands pulled onto every frame's
+    masks, :func:`closecap.fit.frame.fit_jointly`; 0 = off, the default: on the demo they
+    gained 1-3 points of precision for about 0.5 s of CPU a frame, BENCHMARKS.md); any
+    mode but "off" and "report".
     """
 
     mode: str = "auto"
@@ -96,6 +100,7 @@ class SilhouetteOptions:
     write: bool = False
     weight: float = 1.0
     source: str = "auto"
+    limbs: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -86,18 +86,28 @@ def refines_shape(mode: str, kind: str) -> bool:
 
 
 def fit_masks(run_masks: RunMasks, cfg: RunConfig, cams, out: Path) -> dict:
-    """SequenceFitter's mask arguments (none when silhouettes do not refine the shape)."""
-    mode = cfg.silhouettes.mode
-    found = run_masks.get() if mode in ("shape", "auto") else None
-    if found is None or not found[0].usable or not refines_shape(mode, found[0].kind):
+    """SequenceFitter's mask arguments: the masks with the shape's silhouette weight (0
+    where they do not refine the shape) and the limbs' (``SilhouetteOptions.limbs``); none
+    when masks refine neither."""
+    sil = cfg.silhouettes
+    limbs = sil.limbs if sil.mode in ("shape", "auto") else 0.0
+    found = run_masks.get() if sil.mode in ("shape", "auto") else None
+    if found is None or not found[0].usable:
+        return {}
+    shape = refines_shape(sil.mode, found[0].kind)
+    if not shape and limbs <= 0:
         return {}
     src, reader = found
     names = [c.name for c in cams]
 
     def masks(frame: int):
         fm = src.masks(frame, reader[frame] if reader is not None else None)
-        if cfg.silhouettes.write:
+        if sil.write:
             write_masks(out / "masks", fm, names)
         return fm
 
-    return {"masks": masks, "silhouette_weight": cfg.silhouettes.weight}
+    return {
+        "masks": masks,
+        "silhouette_weight": sil.weight if shape else 0.0,
+        "frame_silhouette_weight": limbs,
+    }
