@@ -151,7 +151,13 @@ def keypoints_of(model, fitted):
 
 
 def measure(model, cams, tracks, fitted, lovo, fps, masks_of):
-    from closecap.eval.quality import body_height, motion_stats, projection_error, silhouette_scores
+    from closecap.eval.quality import (
+        body_height,
+        motion_stats,
+        projection_error,
+        silhouette_picks,
+        silhouette_scores,
+    )
 
     kps = keypoints_of(model, fitted)
     frames = sorted(kps)
@@ -174,7 +180,7 @@ def measure(model, cams, tracks, fitted, lovo, fps, masks_of):
         shapes = [unpack(model, fitted[f][pid])[1] for f in frames if pid in fitted[f]]
         res["height"][pid] = body_height(model, np.median(shapes, axis=0))
     faces = np.asarray(model.faces)
-    for f in frames[:: max(1, len(frames) // 10)]:
+    for f in (frames[t] for t in silhouette_picks(len(frames))):  # the report's frames
         fm = masks_of(f)
         if fm is None:
             continue
