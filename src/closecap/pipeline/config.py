@@ -90,8 +90,8 @@ class SilhouetteOptions:
     installed, else the take's median), "segment" or "take"; limbs: the weight of the
     per-frame limb silhouettes (shins, feet, forearms, hands pulled onto every frame's
     masks, :func:`closecap.fit.frame.fit_jointly`; 0 = off, the default: on the demo they
-    gained 1-3 points of precision for about 0.5 s of CPU a frame, BENCHMARKS.md); any
-    mode but "off" and "report".
+    gained 1-2 points of precision, lost up to 2 of recall and 3 % of leave-one-view-out
+    error, for about 0.8 s of CPU a frame, BENCHMARKS.md); in modes "auto" and "shape".
     """
 
     mode: str = "auto"
