@@ -72,6 +72,9 @@ class SequenceFitter:
     keep_states: after each emitted frame, keep a copy of the state (see
         :meth:`state_arrays`) until :meth:`pop_state` takes it (resumable runs).
     fps: frames per second of the input (the speed limit's time step).
+    masks: frame -> FrameMasks or None; silhouette_weight: their weight in the sequence
+        shape's refinement (0 = none); frame_silhouette_weight: their weight in every
+        frame's fit, limbs only (:func:`closecap.fit.frame.fit_jointly`; 0 = none).
     """
 
     def __init__(
