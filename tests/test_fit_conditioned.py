@@ -76,3 +76,71 @@ def test_only_units_seen_by_few_views_get_rows():
     )
     both = conditioned_skeleton(rig, [unit(2), unit(4)], np.concatenate([sk, sk]), on)
     assert both is not None and both.conf[0].any() and not both.conf[1].any()
+
+
+def _two_view_start(shift_m: float):
+    """A person between two opposite cameras (baseline along x) whose triangulated limbs
+    are ``shift_m`` off along the baseline (alternating sign: longer bones), its
+    observations and the true keypoints (K, 3)."""
+    from closecap.fit.frame import prepare_person
+
+    cams = ring_cameras(2)
+    rig = Rig.from_cameras(cams)
+    model = stick_body_model()
+    rng = np.random.default_rng(3)
+    seq = smooth_motion(rng, 1, np.zeros(4), [0.0, 0.0, 0.2], [0.0, 0.0, 0.0], scale=0.15)
+    frames, _ = make_tracks(model, cams, {0: seq}, rng, noise_px=0.5, skel_noise=0.0)
+    truth = model.keypoints(seq[0][0][None], seq[0][1][None], seq[0][2][None], seq[0][3][None])
+    p = prepare_person(frames[0].people[0], 0, rig, FitConfig.for_mode())
+    assert p is not None and p.num_views == 2
+    sk = p.keypoints3d.copy()
+    limbs = [7, 8, 9, 10, 13, 14, 15, 16]  # elbows, wrists, knees, ankles
+    sk[limbs, 0] += shift_m * np.array([1, -1, -1, 1, 1, -1, -1, 1])
+    from dataclasses import replace
+
+    return model, rig, replace(p, keypoints3d=sk), np.asarray(truth)[0], limbs
+
+
+def test_a_two_view_fit_from_scratch_does_not_follow_the_skeletons_depth_error():
+    from closecap.fit.config import DEFAULT_STAGES
+    from closecap.fit.frame import fit_from_scratch
+
+    model, rig, p, truth, limbs = _two_view_start(0.15)
+    err = {}
+    for rays in (False, True):
+        cfg = FitConfig.for_mode(sparse_skeleton_rays_init=rays)
+        betas, blocks, _, _ = fit_from_scratch(
+            model, rig, None, [p], np.zeros(4), cfg, stages=DEFAULT_STAGES[:1]
+        )
+        b = blocks[0]
+        D = len(b) - 6
+        poses = np.concatenate([np.zeros(3), b[:D]])[None]
+        X = np.asarray(model.keypoints(poses, betas[None], b[D : D + 3][None], b[D + 3 :][None]))
+        err[rays] = np.abs(X[0, limbs, 0] - truth[limbs, 0]).mean()  # along the baseline
+    # the isotropic target pulls the limbs onto half of the 15 cm error (their bones hold
+    # them back); the ray-weighted one leaves the baseline to the pose prior, whose rest
+    # pose is not the truth either (the true limbs point 3-8 cm along the baseline)
+    assert err[False] > 0.07, err
+    assert err[True] < 0.75 * err[False], err
+
+
+def test_the_ray_target_replaces_the_isotropic_one_for_few_view_units_only():
+    model, rig, p, _, _ = _two_view_start(0.0)
+
+    def unit(n):
+        return Unit(0, 0, p.obs, p.conf, p.sigma, np.zeros(4), skeleton=p.keypoints3d, num_views=n)
+
+    from closecap.fit.problem import FitProblem
+
+    prob = FitProblem(model, rig, None, [unit(2), unit(3)], FitConfig.for_mode())
+    rays, iso = prob.term("skeleton_rays"), prob.term("skeleton")
+    assert rays is not None and iso is not None
+    assert rays.conf[0].any() and not rays.conf[1].any()
+    assert not iso.conf[0].any() and iso.conf[1].any()
+    assert rays.weight(Stage(1.0, 1.0, skeleton_weight=1e6, data_weight=0.0)) == 1e6
+    off = FitProblem(
+        model, rig, None, [unit(2)], FitConfig.for_mode(sparse_skeleton_rays_init=False)
+    )
+    assert off.term("skeleton_rays") is None and off.term("skeleton").conf[0].any()
+    paper = FitConfig.for_mode("paper")
+    assert not paper.sparse.skeleton_rays_init

@@ -56,7 +56,7 @@ class ConditionedSkeletonTerm:
 
     skeleton: (B, K, 4) metres + confidence (0 = missing, also for units without rows);
     metric: (B, K, 3, 3) from :func:`ray_metric`; sigma_m: Geman-McClure sigma, metres;
-    w: weight per squared metre.
+    w: weight per squared metre, in the stages that fit the 2D data.
     """
 
     name = "conditioned_skeleton"
@@ -80,3 +80,18 @@ class ConditionedSkeletonTerm:
         assert at.dX is not None  # ne given: the derivatives were computed
         ne.add_local(*push_through(C, c, at.dX))
         return 0.5 * float(np.sum(r * r))
+
+
+class RaySkeletonTarget(ConditionedSkeletonTerm):
+    """The pure 3D stage's skeleton target (``Stage.skeleton_weight``, the stage that
+    places a person fitted from scratch and the sequence shape's samples) with each joint
+    weighted by its rays' geometry as above, for the units seen by few views: the depth the
+    rays leave open (along the baseline of two opposite cameras) is not pulled onto the
+    triangulation's error there (0.05-0.15 m), which can put a limb on the wrong side along
+    it; the pose prior holds that direction instead. Same arguments; ``w`` is unused (the
+    stage's weight applies)."""
+
+    name = "skeleton_rays"
+
+    def weight(self, stage: Stage) -> float:
+        return stage.skeleton_weight

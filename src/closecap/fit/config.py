@@ -258,6 +258,10 @@ class SparseConfig:
     gmm_max_views: where the pose prior is the Gaussian, the person-frames seen by at most
         this many views take the shipped GMM's rows instead (:mod:`closecap.fit.sparse_prior`:
         the depth the views leave open is set by how people bend); 0 = off.
+    skeleton_rays_init: the pure 3D stage (a fit from scratch, the sequence shape's
+        samples) pulls the person-frames seen by 1 to ``skeleton_max_views`` views onto
+        their skeleton weighted by its rays like ``skeleton_weight`` (the triangulation's
+        depth error is not fitted), instead of isotropically.
     """
 
     max_views: int = 3
@@ -269,6 +273,7 @@ class SparseConfig:
     skeleton_sigma_m: float = 1.0
     skeleton_rel: float = 0.3
     gmm_max_views: int = 3
+    skeleton_rays_init: bool = True
 
 
 GROUPS = {
@@ -323,6 +328,7 @@ FLAT_KEYS: dict[str, tuple[str, str]] = {
     "sparse_skeleton_sigma_m": ("sparse", "skeleton_sigma_m"),
     "sparse_skeleton_rel": ("sparse", "skeleton_rel"),
     "sparse_gmm_max_views": ("sparse", "gmm_max_views"),
+    "sparse_skeleton_rays_init": ("sparse", "skeleton_rays_init"),
 }
 
 
@@ -454,7 +460,11 @@ class FitConfig:
                     shape_limit_sd=0.0,
                 ),
                 sparse=SparseConfig(
-                    max_views=0, single_view=False, skeleton_weight=0.0, gmm_max_views=0
+                    max_views=0,
+                    single_view=False,
+                    skeleton_weight=0.0,
+                    gmm_max_views=0,
+                    skeleton_rays_init=False,
                 ),
             )
         elif mode == "default":

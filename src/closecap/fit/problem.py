@@ -24,7 +24,7 @@ from closecap.body import BodyModel
 from closecap.body.height import height_model
 from closecap.body.prior import JointLimitPrior
 from closecap.cameras import Rig
-from closecap.fit.conditioned import ConditionedSkeletonTerm, ray_metric
+from closecap.fit.conditioned import ConditionedSkeletonTerm, RaySkeletonTarget, ray_metric
 from closecap.fit.config import FitConfig, Stage
 from closecap.fit.energy import (
     DataTerm,
@@ -100,23 +100,33 @@ def sparse_scales(units: list[Unit], config: FitConfig) -> tuple[np.ndarray, np.
     return prior, temporal
 
 
+def few_view_units(units: list[Unit], config: FitConfig) -> np.ndarray:
+    """(B,) bool: the units seen by 1 to ``sparse.skeleton_max_views`` views."""
+    views = np.array([u.num_views for u in units], dtype=int)
+    return (views > 0) & (views <= config.sparse.skeleton_max_views)
+
+
 def conditioned_skeleton(
-    rig: Rig, units: list[Unit], skeletons: np.ndarray, config: FitConfig
+    rig: Rig, units: list[Unit], skeletons: np.ndarray, config: FitConfig, target: bool = False
 ) -> ConditionedSkeletonTerm | None:
     """The ray-weighted skeleton term (:mod:`closecap.fit.conditioned`) of the units seen
     by 1 to ``sparse.skeleton_max_views`` views; None when it is off or no unit has rows.
-    skeletons: (B, K, 4) the units' skeletons (confidence 0 = missing)."""
+    skeletons: (B, K, 4) the units' skeletons (confidence 0 = missing); target: the pure 3D
+    stage's target (:class:`RaySkeletonTarget`, ``sparse.skeleton_rays_init``) instead of
+    the 2D stages' term (``sparse.skeleton_weight``)."""
     sp = config.sparse
-    if sp.skeleton_weight <= 0 or not len(units):
+    on = sp.skeleton_rays_init if target else sp.skeleton_weight > 0
+    if not on or not len(units):
         return None
-    views = np.array([u.num_views for u in units], dtype=int)
-    few = (views > 0) & (views <= sp.skeleton_max_views)
+    few = few_view_units(units, config)
     sk = np.where(few[:, None, None], skeletons, 0.0)
     if not np.any(sk[..., 3] > 0):
         return None
     conf = np.stack([u.conf * u.view_weight[:, None] for u in units])  # (B, V, K)
     centers = np.array([c.center for c in rig])
     L = ray_metric(sk[..., :3], centers, conf[:, :, : sk.shape[1]], sp.skeleton_rel)
+    if target:
+        return RaySkeletonTarget(sk, L, config.robust.skeleton_sigma_m, 0.0)
     return ConditionedSkeletonTerm(sk, L, sp.skeleton_sigma_m, sp.skeleton_weight)
 
 
@@ -164,8 +174,13 @@ class FitProblem(Layout):
                 k = np.asarray(unit.skeleton, float)
                 ok = np.isfinite(k).all(1) & (k[:, 3] > 0)
                 sk[u, ok] = k[ok]
-        if np.any(sk[..., 3] > 0):
-            terms.append(SkeletonTerm(sk, config.robust.skeleton_sigma_m))
+        rays = conditioned_skeleton(rig, units, sk, config, target=True)
+        iso = sk
+        if rays is not None:  # the few-view units' 3D target weighted by their rays
+            iso = np.where(few_view_units(units, config)[:, None, None], 0.0, sk)
+            terms.append(rays)
+        if np.any(iso[..., 3] > 0):
+            terms.append(SkeletonTerm(iso, config.robust.skeleton_sigma_m))
         prior_scale, temporal_scale = sparse_scales(units, config)
         terms.append(conditioned_skeleton(rig, units, sk, config))
         if isinstance(prior, ViewSwitchedPosePrior):
