@@ -19,7 +19,9 @@ Rows: ``sqrt(w c_k) L_k rho(X_k - S_k)`` with ``L_k = V diag(sqrt(weights)) V^T`
 eigenvectors V of ``M_k``), ``rho`` the Geman-McClure square-root residual (sigma metres)
 and ``c_k`` the skeleton point's confidence; ``w`` per squared metre. Only units with
 1 to ``FitConfig.sparse.skeleton_max_views`` views get rows, and only in stages that fit
-the 2D data (``data_weight > 0``).
+the 2D data (``data_weight > 0``). :class:`RaySkeletonTarget` gives the same units the same
+rows in the pure 3D stage instead of the isotropic skeleton term
+(``FitConfig.sparse.skeleton_rays_init``).
 """
 
 from __future__ import annotations
