@@ -50,6 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from closecap.calib.sync_cost import Curve, LocalMin, PairCost
+from closecap.calib.sync_joint import JointCost, person_groups, refine_continuous, refine_integer
 from closecap.calib.sync_signal import (
     RADIUS,
     ViewMotion,
@@ -60,6 +61,7 @@ from closecap.calib.sync_signal import (
     next_person,
     sample_view,
     speeds,
+    tracks,
     unmirror,
 )
 from closecap.cameras import Camera, undistort_pixels
@@ -229,6 +231,7 @@ def synchronise(
     max_offset: float | None = None,
     subframe: bool = True,
     min_overlap: int | None = None,
+    joint: bool = False,
 ) -> SyncResult:
     """Per-view time offsets (frames of each view; see the module docstring).
 
@@ -266,7 +269,7 @@ def synchronise(
         # (the whole-frame search compares the detections as they are)
         links = link_people(vm)
         vm, nxt = fill_gaps(unmirror(vm, links), links)
-        entry = {"xy": vm.xy, "conf": vm.conf, "chains": chains(nxt, RADIUS)}
+        entry = {"xy": vm.xy, "conf": vm.conf, "chains": chains(nxt, RADIUS), "tid": tracks(nxt)}
         entry |= {"raw_xy": xy, "raw_conf": conf}
         if method == "speed":
             entry["speed"] = speeds(vm, nxt)
@@ -342,12 +345,20 @@ def synchronise(
             break
         offsets = _solve(V, reference, used, rhos)
     whole = _joint_integer(V, reference, curves, rhos, offsets)
+    jc = None
+    if joint and cams is not None and V >= 3:
+        groups = person_groups(data, cams, whole, rhos, tau)
+        if groups.count:
+            jc = JointCost(views, data, cams, groups, reference)
+            whole = refine_integer(jc, whole)
     used = [
         PairOffset(c.i, c.j, whole[c.j] - rhos[c.i, c.j] * whole[c.i], c.contrast, c.frames)
         for c in curves
     ]
     offsets = whole
-    if subframe:  # each pair's minimum near the whole-frame solution, then all views at once
+    if subframe and jc is not None:
+        offsets = refine_continuous(jc, whole)
+    elif subframe:  # each pair's minimum near the whole-frame solution, then all views at once
         mins = [(c, work[c.i, c.j].local(p.offset)) for c, p in zip(curves, used, strict=True)]
         sub = [PairOffset(c.i, c.j, m.offset, c.contrast, m.n) for c, m in mins if m is not None]
         if len(_connected(V, reference, sub)) == V:

@@ -17,6 +17,7 @@ __all__ = [
     "Curve",
     "LocalMin",
     "epipolar_cost",
+    "epipolar_pairs",
     "speed_cost",
     "quadratic_min",
     "FINE_STEP",
@@ -28,22 +29,17 @@ FIT_HALF = 1.0  # frames on each side of the best sample the quadratic is fitted
 _MAX_SAMPLES = 400  # frames of view i compared per pair offset (strided beyond)
 
 
-def epipolar_cost(Fm, xa, ca, xb, cb, tau) -> tuple[float, int]:
-    """Mean over the people of view i (M frames, enough keypoints) of the truncated
-    symmetric epipolar distance (pixels) to their best partner in view j, and the number
-    of those person-frames.
+def epipolar_pairs(Fm, xa, ca, xb, cb, tau) -> tuple[np.ndarray, np.ndarray]:
+    """(M, Pa, Pb) confidence-weighted mean truncated symmetric epipolar distance (pixels)
+    between every person of view i and every person of view j at M instants, and the
+    number of confident keypoints each two share (``tau`` where fewer than
+    :data:`MIN_KEYPOINTS`).
 
     Fm: (3, 3) fundamental matrix (x_j^T Fm x_i = 0) on undistorted pixels; xa (M, Pa, K, 2),
     ca (M, Pa, K): view i; xb, cb: view j at the same instants; tau: truncation (pixels).
     """
     ok_a = ca > MIN_CONF
     ok_b = cb > MIN_CONF
-    people = ok_a.sum(-1) >= MIN_KEYPOINTS  # (M, Pa)
-    # only instants where view j shows someone: frames without detections in j (the ends
-    # of its video, missed frames) must not enter and leave the mean as the offset moves
-    people &= (ok_b.sum(-1) >= MIN_KEYPOINTS).any(-1)[:, None]
-    if not people.any():
-        return np.inf, 0
     ha = np.concatenate([xa, np.ones(xa.shape[:-1] + (1,))], -1)  # (M, Pa, K, 3)
     hb = np.concatenate([xb, np.ones(xb.shape[:-1] + (1,))], -1)  # (M, Pb, K, 3)
     la = ha @ Fm.T  # lines in j
@@ -56,7 +52,24 @@ def epipolar_cost(Fm, xa, ca, xb, cb, tau) -> tuple[float, int]:
     cnt = m.sum(-1)
     wgt = np.where(m, ca[:, :, None] * cb[:, None], 0.0)  # confidence weights
     mean = (wgt * np.minimum(d, tau)).sum(-1) / np.maximum(wgt.sum(-1), 1e-12)
-    pair = np.where(cnt >= MIN_KEYPOINTS, mean, tau)  # (M, Pa, Pb)
+    return np.where(cnt >= MIN_KEYPOINTS, mean, tau), cnt
+
+
+def epipolar_cost(Fm, xa, ca, xb, cb, tau) -> tuple[float, int]:
+    """Mean over the people of view i (M frames, enough keypoints) of the truncated
+    symmetric epipolar distance (pixels) to their best partner in view j, and the number
+    of those person-frames.
+
+    Fm: (3, 3) fundamental matrix (x_j^T Fm x_i = 0) on undistorted pixels; xa (M, Pa, K, 2),
+    ca (M, Pa, K): view i; xb, cb: view j at the same instants; tau: truncation (pixels).
+    """
+    people = (ca > MIN_CONF).sum(-1) >= MIN_KEYPOINTS  # (M, Pa)
+    # only instants where view j shows someone: frames without detections in j (the ends
+    # of its video, missed frames) must not enter and leave the mean as the offset moves
+    people &= ((cb > MIN_CONF).sum(-1) >= MIN_KEYPOINTS).any(-1)[:, None]
+    if not people.any():
+        return np.inf, 0
+    pair, _ = epipolar_pairs(Fm, xa, ca, xb, cb, tau)  # (M, Pa, Pb)
     best = pair.min(-1) if pair.shape[-1] else np.full(people.shape, tau)
     return float(best[people].mean()), int(people.sum())
 
