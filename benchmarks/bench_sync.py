@@ -11,7 +11,11 @@
    60 fps scene whose odd views keep every other frame (30 fps): the error of the
    recovered sub-frame offsets, in each view's own frames.
 
-    python benchmarks/bench_sync.py --keypoints DIR [--trials 20] [--seeds 0,1,2] [--write]
+``--joint`` adds the same cases with the joint triangulation cost over all views
+(``synchronise(..., joint=True)``, :mod:`closecap.calib.sync_joint`) beside the default.
+
+    python benchmarks/bench_sync.py --keypoints DIR [--trials 20] [--seeds 0,1,2] [--joint]
+        [--write]
 """
 
 from __future__ import annotations
@@ -37,20 +41,23 @@ from closecap.pipeline.sync import keypoint_views, motion_of
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def demo_trials(keypoints: Path, trials: int, seeds: list[int]) -> list[str]:
+def demo_trials(keypoints: Path, trials: int, seeds: list[int], joint: bool) -> list[str]:
     names, frames = keypoint_views(keypoints)
     full = [motion_of(n, f, 60.0) for n, f in zip(names, frames, strict=True)]
     cams = {c.name: c for c in read_calibration(ROOT / "examples/demo/calibration/Calib.qca.txt")}
     cams = [cams[n] for n in names]
     lines = []
-    for label, use, sub, seed in (
-        (f"{what}, seed {seed}", use, sub, seed)
+    kinds = [
+        ("epipolar, whole frames", cams, False, False),
+        ("epipolar", cams, True, False),
+        ("speed, whole frames", None, False, False),
+    ]
+    if joint:
+        kinds.insert(1, ("joint triangulation, whole frames", cams, False, True))
+    for label, use, sub, jnt, seed in (
+        (f"{what}, seed {seed}", use, sub, jnt, seed)
         for seed in seeds
-        for what, use, sub in (
-            ("epipolar, whole frames", cams, False),
-            ("epipolar", cams, True),
-            ("speed, whole frames", None, False),
-        )
+        for what, use, sub, jnt in kinds
     ):
         exact, cpu, wall = 0, [], []
         rng = np.random.default_rng(seed)
@@ -62,7 +69,7 @@ def demo_trials(keypoints: Path, trials: int, seeds: list[int]) -> list[str]:
             ]
             t0, c0 = time.perf_counter(), time.process_time()
             try:
-                res = synchronise(views, use, subframe=sub)
+                res = synchronise(views, use, subframe=sub, joint=jnt)
                 exact += bool(np.all(np.round(res.offsets) == o))
             except Exception:  # noqa: BLE001 - a failed trial counts as not exact
                 pass
@@ -99,18 +106,22 @@ def _synthetic_views(n: int, seed: int, mixed: bool):
     return views, sc.cams, truth
 
 
-def synthetic(seeds: list[int]) -> list[str]:
+def synthetic(seeds: list[int], joint: bool) -> list[str]:
     lines = []
-    for label, n, mixed in (
-        ("ring of 4, 30 fps", 4, False),
-        ("ring of 8, 30 fps", 8, False),
-        ("ring of 4, 60 and 30 fps", 4, True),
+    for label, n, mixed, jnt in (
+        (f"{what}{', joint triangulation' if jnt else ''}", n, mixed, jnt)
+        for what, n, mixed in (
+            ("ring of 4, 30 fps", 4, False),
+            ("ring of 8, 30 fps", 8, False),
+            ("ring of 4, 60 and 30 fps", 4, True),
+        )
+        for jnt in ((False, True) if joint else (False,))
     ):
         errs, cpu = [], []
         for seed in seeds:
             views, cams, truth = _synthetic_views(n, seed, mixed)
             c0 = time.process_time()
-            res = synchronise(views, cams)
+            res = synchronise(views, cams, joint=jnt)
             cpu.append(time.process_time() - c0)
             errs.append(np.abs(res.offsets - truth)[1:])
         e = np.concatenate(errs)
@@ -129,12 +140,15 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
     ap.add_argument("--skip-synthetic", action="store_true")
+    ap.add_argument(
+        "--joint", action="store_true", help="also the joint triangulation cost (synchronise joint)"
+    )
     ap.add_argument("--write", action="store_true")
     args = ap.parse_args()
     seeds = [int(x) for x in args.seeds.split(",")]
-    rows = demo_trials(args.keypoints, args.trials, seeds)
+    rows = demo_trials(args.keypoints, args.trials, seeds, args.joint)
     if not args.skip_synthetic:
-        rows += synthetic(seeds + [seeds[-1] + 1, seeds[-1] + 2])
+        rows += synthetic(seeds + [seeds[-1] + 1, seeds[-1] + 2], args.joint)
     when = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     text = "\n".join(
         [
@@ -148,7 +162,7 @@ def main() -> None:
     )
     print(text)
     if args.write:
-        write_result("sync", text)
+        write_result("sync.md", text)
 
 
 if __name__ == "__main__":
