@@ -240,7 +240,10 @@ def synchronise(
     view with offset 0. max_offset: largest |offset| searched, in frames of the reference
     (default: anything leaving ``min_overlap`` common frames). subframe: refine to a
     fraction of a frame (else whole frames). min_overlap: frames two views must share at
-    an offset (default a third of the shorter view, at least 10).
+    an offset (default a third of the shorter view, at least 10). joint: with cameras and
+    three or more views, refine by the joint triangulation cost over all views instead
+    (:mod:`closecap.calib.sync_joint`; measured less accurate than the pairwise cost on
+    real detections, BENCHMARKS.md).
 
     Raises SyncError when a view has too few frames or too little motion.
     """
