@@ -14,12 +14,16 @@ One :meth:`GeometricTracker.step` per frame:
    detections to the triangulated skeletons (per-view Hungarian on reprojection
    costs: the 3D consistency check that undoes wrong merges) and triangulate
    the final clusters; a cluster with most of its views left/right swapped is
-   swapped back as a whole (the detector's labels outvote a mirrored reference);
+   swapped back as a whole (the detector's labels outvote a mirrored reference), and a
+   person seen by two views has the two views' left/right pairing and its facing checked
+   over time (:mod:`closecap.track.sides`);
 5. drop people seen by too few views or outside the capture volume, and give
    identities through :class:`~closecap.track.tracks3d.TrackSet`.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -39,6 +43,15 @@ from closecap.track.geometric import (
     view_blocks,
 )
 from closecap.track.hungarian import BIG
+from closecap.track.sides import (
+    EVIDENCE_GATE,
+    FACING_GATE,
+    LABEL_PRIOR,
+    facing,
+    log_ratio,
+    pair_costs,
+    update_evidence,
+)
 from closecap.track.skeleton import (
     gather_views,
     pelvis,
@@ -92,6 +105,22 @@ def _flat(clusters: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
     return owner, np.array([m for mem in clusters for m in mem], dtype=int)
 
 
+@dataclass(frozen=True)
+class Sides:
+    """What a track's two-view clusters said about its left and right, carried to the
+    next frame (:mod:`closecap.track.sides`).
+
+    views: the two views the evidence is about; evidence: the accumulated log cost ratio
+    of the track's pairing of them over the swapped pairing (> ``EVIDENCE_GATE``: the
+    pairing is the swapped one); facing: the accumulated :func:`~closecap.track.sides.facing`
+    (< ``FACING_GATE``: the person is mirrored).
+    """
+
+    views: tuple[int, int]
+    evidence: float
+    facing: float
+
+
 def in_volume(points3d: np.ndarray, volume) -> np.ndarray:
     """(P,) True where the pelvis lies inside ``volume`` (or no volume is set)."""
     if volume is None or len(points3d) == 0:
@@ -109,18 +138,24 @@ class GeometricTracker:
         self.config = config
         self.temporal = temporal
         self.tracks = TrackSet(config)
+        self.sides: dict[int, Sides | None] = {}  # track key -> its left/right evidence
 
     def associate(
-        self, det: FlatDetections, pred: np.ndarray
-    ) -> tuple[list[list[int]], int, np.ndarray, FlatDetections, np.ndarray]:
+        self,
+        det: FlatDetections,
+        pred: np.ndarray,
+        sides: list[Sides | None] | None = None,
+    ) -> tuple[list[list[int]], int, np.ndarray, FlatDetections, np.ndarray, list[Sides | None]]:
         """Clusters of flat detections for one frame.
 
-        pred: (T, K, 4) predicted skeletons of the recent tracks (T may be 0).
+        pred: (T, K, 4) predicted skeletons of the recent tracks (T may be 0); sides:
+        their :class:`Sides` (None: nothing carried).
         Returns the clusters (the first ``T`` belong to the tracks, possibly
         empty), T, their triangulated skeletons (P, K, 4), the detections with
         left and right sides swapped where that agrees with them (:func:`oriented`),
-        and per cluster the number of views that fit its skeleton within
-        ``epipolar_threshold`` (the tighter gate new people must pass).
+        per cluster the number of views that fit its skeleton within
+        ``epipolar_threshold`` (the tighter gate new people must pass), and per
+        cluster its :class:`Sides` (None for clusters not of two views).
         """
         cfg = self.config
         flips = cfg.fix_left_right
@@ -190,6 +225,7 @@ class GeometricTracker:
         if not (final == [sorted(c) for c in multi] and (new_orient == orient).all()):
             det_o = oriented(det, new_orient)  # else nothing moved: the skeletons stand
             X = self.triangulate(det_o, final)
+        wrong = np.zeros(len(final), dtype=bool)
         if flips and len(members):
             # Swapping every view of a person alike agrees as well as swapping none: a
             # cluster whose views are mostly swapped carries its reference's (a track's,
@@ -204,11 +240,96 @@ class GeometricTracker:
                 det_o = oriented(det, new_orient)
                 perm = np.asarray(COCO23_FLIP[: X.shape[1]])
                 X = np.where(wrong[:, None, None], X[:, perm], X)
+        out_sides: list[Sides | None] = [None] * len(final)
+        if flips:
+            prior = (sides or []) + [None] * (len(final) - len(sides or []))
+            X, new_orient, out_sides = self.settle_sides(det, final, X, new_orient, wrong, prior)
+            det_o = oriented(det, new_orient)
         if flips and cfg.fix_limb_pairs:  # single left/right pairs (e.g. wrists) in one view
             det_s = swap_pairs(det_o, owner, members, X, self.rig)
             if det_s is not det_o:
-                return final, T, self.triangulate(det_s, final), det_s, strong
-        return final, T, X, det_o, strong
+                return final, T, self.triangulate(det_s, final), det_s, strong, out_sides
+        return final, T, X, det_o, strong, out_sides
+
+    def settle_sides(
+        self,
+        det: FlatDetections,
+        clusters: list[list[int]],
+        X: np.ndarray,
+        orient: np.ndarray,
+        mirrored: np.ndarray,
+        prior: list[Sides | None],
+    ) -> tuple[np.ndarray, np.ndarray, list[Sides | None]]:
+        """Check the left/right pairing and the facing of the two-view clusters.
+
+        det: the frame's detections as detected; clusters, X (P, K, 4): the clusters and
+        their skeletons; orient: (N,) the detections swapped so far; mirrored: (P,) the
+        clusters just swapped as a whole against their track's orientation; prior: per
+        cluster the :class:`Sides` of the track it continues (None: none).
+        A cluster whose accumulated pairing evidence passes ``EVIDENCE_GATE`` has one of
+        its views swapped: the one that leaves fewer views swapped against the
+        detector's labels, else the one that makes it face forward. Then a person whose
+        accumulated facing is below ``FACING_GATE`` is swapped as a whole, and so is a new
+        one (no history) facing backwards with one view swapped against the detector (a
+        tie the detector's labels cannot break). Returns the
+        skeletons, the orientation and the clusters' :class:`Sides` (None for other
+        clusters).
+        """
+        out: list[Sides | None] = [None] * len(clusters)
+        two = [k for k, mem in enumerate(clusters) if len(mem) == 2]
+        if not two:
+            return X, orient, out
+        cfg = self.config
+        a = np.array([clusters[k][0] for k in two])
+        b = np.array([clusters[k][1] for k in two])
+        views = [(int(det.view[i]), int(det.view[j])) for i, j in zip(a, b, strict=True)]
+        ev0, fa0 = np.zeros(len(two)), np.zeros(len(two))
+        fresh = np.ones(len(two), dtype=bool)
+        for i, (k, vw) in enumerate(zip(two, views, strict=True)):
+            old = prior[k]
+            if old is not None and old.views == vw:  # evidence about the same two views
+                ev0[i], fa0[i], fresh[i] = old.evidence, old.facing, False
+        fa0 = np.where(mirrored[two], -fa0, fa0)
+        costs = pair_costs(
+            oriented(det, orient), self.rig, a, b, cfg.epipolar_clip, cfg.min_shared_keypoints
+        )
+        # the detector's labels are right more often than not: a pairing that swaps one
+        # view against them is a little less likely than the detector's own
+        alone = orient[a] != orient[b]
+        evidence = update_evidence(ev0, log_ratio(costs) + np.where(alone, 1, -1) * LABEL_PRIOR)
+        perm = np.asarray(COCO23_FLIP[: X.shape[1]])
+        orient = orient.copy()
+        X = X.copy()
+        repaired = evidence > EVIDENCE_GATE
+        if repaired.any():
+            # re-pair by swapping a (or b); b instead gives the mirror image
+            rows = np.flatnonzero(repaired)
+            orient[a[rows]] ^= True
+            ks = [two[r] for r in rows]
+            X[ks] = self.triangulate(oriented(det, orient), [clusters[k] for k in ks])
+            swaps_a = orient[a[rows]].astype(int) + orient[b[rows]]
+            c = facing(X[ks])
+            use_b = (swaps_a == 2) | ((swaps_a == 1) & (c < 0))
+            for r, k, ub in zip(rows, ks, use_b, strict=True):
+                if ub:
+                    orient[a[r]] ^= True
+                    orient[b[r]] ^= True
+                    X[k] = X[k][perm]
+            evidence[rows] = -evidence[rows]
+            fa0[rows] = 0.0  # the facing of a partly mirrored skeleton says nothing
+        now = np.nan_to_num(facing(X[two]))
+        face = update_evidence(fa0, now)
+        # without a history, one view of two against the detector is either view alike:
+        # the facing alone chooses
+        tie = fresh & (orient[a] != orient[b]) & (now < 0)
+        for i in np.flatnonzero((face < FACING_GATE) | tie).tolist():
+            orient[a[i]] ^= True
+            orient[b[i]] ^= True
+            X[two[i]] = X[two[i]][perm]
+            face[i] = -face[i]
+        for i, k in enumerate(two):
+            out[k] = Sides(views[i], float(evidence[i]), float(face[i]))
+        return X, orient, out
 
     def triangulate(
         self, det: FlatDetections, clusters: list[list[int]], iterations: int = 1
@@ -246,7 +367,8 @@ class GeometricTracker:
             track_ids, pred = self.tracks.predictions(frame.frame)
         else:
             track_ids, pred = [], np.zeros((0, 0, 4))
-        clusters, T, X, det, strong = self.associate(det, pred)
+        carried = [self.sides.get(t) for t in track_ids]
+        clusters, T, X, det, strong, sides = self.associate(det, pred, carried)
         # per-cluster flags as Python lists: a handful of clusters, cheaper than arrays
         inside = in_volume(X, cfg.volume).tolist()
         keep = [len(c) >= cfg.min_views and v for c, v in zip(clusters, inside, strict=True)]
@@ -278,6 +400,10 @@ class GeometricTracker:
             ids = [-1] * len(clusters)
             for p, key in zip(idx, ids_kept, strict=True):
                 ids[p] = self.tracks.public_id(key) if key >= 0 else -1
+                if key >= 0:
+                    self.sides[key] = sides[p]
+            if len(self.sides) > 2 * len(self.tracks.tracks) + 8:  # forget forgotten tracks
+                self.sides = {k: v for k, v in self.sides.items() if k in self.tracks.tracks}
         else:
             order = sorted(
                 (p for p in range(len(clusters)) if may_start[p]),
