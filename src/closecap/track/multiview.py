@@ -269,7 +269,8 @@ class GeometricTracker:
         A cluster whose accumulated pairing evidence passes ``EVIDENCE_GATE`` has one of
         its views swapped: the one that leaves fewer views swapped against the
         detector's labels, else the one that makes it face forward. Then a person whose
-        accumulated facing is below ``FACING_GATE`` is swapped as a whole, and so is a new
+        accumulated facing (counted while the evidence is negative, the pairing right) is
+        below ``FACING_GATE`` is swapped as a whole, and so is a new
         one (no history) facing backwards with one view swapped against the detector (a
         tie the detector's labels cannot break). Returns the
         skeletons, the orientation and the clusters' :class:`Sides` (None for other
@@ -317,7 +318,9 @@ class GeometricTracker:
                     X[k] = X[k][perm]
             evidence[rows] = -evidence[rows]
             fa0[rows] = 0.0  # the facing of a partly mirrored skeleton says nothing
-        now = np.nan_to_num(facing(X[two]))
+        # the facing of a skeleton whose pairing is in doubt (a partly mirrored one) says
+        # nothing: it counts only while the evidence holds the pairing right
+        now = np.where(evidence < 0, np.nan_to_num(facing(X[two])), 0.0)
         face = update_evidence(fa0, now)
         # without a history, one view of two against the detector is either view alike:
         # the facing alone chooses
