@@ -80,6 +80,11 @@ def test_a_window_at_the_full_scale_holds_the_letterbox_pixels():
     x0, y0 = win.x0 + lb.pad_x, win.y0 + lb.pad_y
     want = full[y0 : y0 + win.size[1], x0 : x0 + win.size[0]].astype(int)
     assert np.median(np.abs(got - want)) <= 2
+    # pixel for pixel on a sharp image too: the window samples the pixel centres the
+    # letterbox's cv2.resize samples (they were half an input pixel apart: 1 image pixel)
+    sharp = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    full = letterbox_image(sharp, lb)[y0 : y0 + win.size[1], x0 : x0 + win.size[0]]
+    assert np.abs(cut_window(sharp, win).astype(int) - full.astype(int)).max() <= 1
     # image pixels <-> window input pixels
     crop = win.crop((640, 480))
     np.testing.assert_allclose(

@@ -79,10 +79,16 @@ def crop_for_box(
 
 def crop_image(image: np.ndarray, crop: Crop, out: np.ndarray | None = None) -> np.ndarray:
     """Resample ``crop`` of ``image`` (H, W, 3) uint8 into an (h, w, 3) uint8 input
-    (``out`` if given); outside the image: ``PAD_VALUE``."""
+    (``out`` if given); outside the image: ``PAD_VALUE``.
+
+    Pixel centres are aligned as ``cv2.resize`` aligns them in the full pass's letterbox
+    (input pixel u shows image point ``(u + 0.5) / scale - 0.5 + x0``), so a crop shows
+    the detector what the full pass's input shows at the same scale, and its keypoints
+    map back as the full pass's do (``u / scale + x0``: the network learned that offset)."""
     w, h = crop.dst_size
     s = crop.scale
-    m = np.array([[s, 0.0, -s * crop.x0], [0.0, s, -s * crop.y0]])
+    c = 0.5 * s - 0.5
+    m = np.array([[s, 0.0, c - s * crop.x0], [0.0, s, c - s * crop.y0]])
     dst = np.empty((h, w, 3), np.uint8) if out is None else out
     cv2.warpAffine(
         image,
