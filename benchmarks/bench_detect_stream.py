@@ -1,5 +1,6 @@
-"""Benchmark: the detector where needed (full image every N frames, person crops in
-between) and its refinements (crops at other sizes, mirrored inputs), side by side.
+"""Benchmark: the detector where needed (full image every N frames, windows or person crops
+in between, keyframes with the frames between interpolated) and its refinements (crops at
+other sizes, mirrored inputs), side by side.
 
 Every variant sees the same decoded frames: frame after frame, the variants take turns
 in a rotating order on the same images (each keeps its own per-view stream), and each
@@ -17,8 +18,17 @@ call's process CPU time is summed (decoding is outside the timed calls). Accurac
   the other views is projected into v: the median distance (leave-one-view-out
   consistency, pixels), and the share of wrists nearer to the other wrist's projection
   (left/right swaps), per view.
+- against the full fp32 pass on every frame (the variant ``full 640 (before)`` of the same
+  run, when it is one of the variants), on every view-frame, skipped ones included: *same
+  people* (the two pair one to one with box IoU >= 0.5, as in ``bench_detect_int8.py``),
+  median and p90 keypoint difference (px, where the full pass's confidence > 0.5), and the
+  median over the view-frames a keyframe variant interpolated, and over the demo's frames
+  44-56 (the man's kick).
 
-    python benchmarks/bench_detect_stream.py [--frames 100] [--synth DIR] [--write]
+``--step 2`` takes every other frame (30 fps from the 60 fps demo).
+
+    python benchmarks/bench_detect_stream.py [--frames 100] [--step 1] [--synth DIR]
+        [--write | --append]
 """
 
 from __future__ import annotations
@@ -37,6 +47,8 @@ from _machine import cpu_name  # benchmarks/_machine.py
 from closecap.calib import read_calibration
 from closecap.cameras import project, undistort_pixels
 from closecap.detect import create_detector
+from closecap.detect.geometry import box_iou
+from closecap.detect.keyframes import KeyframeDetector
 from closecap.detect.stream import StreamConfig, StreamCounts, StreamDetector
 from closecap.io.frames import open_views
 from closecap.keypoints import COCO23_FLIP
@@ -86,7 +98,19 @@ VARIANTS = {
         StreamConfig(every=20, windows=True, window_height=224, **TIGHT),
         "int8",
     ),
+    # keyframes: the detector on every k-th frame, the frames between interpolated
+    "keyframes 2": StreamConfig(keyframes=2),
+    "keyframes 3": StreamConfig(keyframes=3),
+    "keyframes 4": StreamConfig(keyframes=4),
+    "keyframes 2, move 20": StreamConfig(keyframes=2, keyframe_move=20),
+    "keyframes 3, move 20": StreamConfig(keyframes=3, keyframe_move=20),
+    "keyframes 3, move 30": StreamConfig(keyframes=3, keyframe_move=30),
+    "windows every 20 + keyframes 2": StreamConfig(every=20, windows=True, keyframes=2),
+    "windows every 20 + keyframes 3": StreamConfig(every=20, windows=True, keyframes=3),
+    "keyframes 3, int8": (StreamConfig(keyframes=3), "int8"),
 }
+REF = "full 640 (before)"  # the full fp32 pass on every frame
+KICK = range(44, 57)  # the demo's frames of the man's kick
 
 
 def _split(variant, precision: str) -> tuple[StreamConfig, str]:
@@ -95,11 +119,12 @@ def _split(variant, precision: str) -> tuple[StreamConfig, str]:
 
 
 def _run(
-    variants: dict, paths: list[Path], frames: int, precision: str = "fp32"
+    variants: dict, paths: list[Path], frames: int, precision: str = "fp32", step: int = 1
 ) -> tuple[dict, dict]:
-    """Per variant: FrameDetections per frame, and CPU seconds / images / counts. The CPU
-    time of making and loading a graph (once per input size, on first use) is left out
-    of the variant's time and summed in ``load_s``."""
+    """Per variant: FrameDetections per frame (frames 0, step, 2 step, ... of the videos,
+    numbered 0, 1, 2, ...), and CPU seconds / images / counts / the view-frames it
+    interpolated. The CPU time of making and loading a graph (once per input size, on
+    first use) is left out of the variant's time and summed in ``load_s``."""
     loading = [0.0]
     bases = {}
 
@@ -118,49 +143,132 @@ def _run(
             base.model_at = timed_model_at  # type: ignore[method-assign]
         return bases[prec]
 
-    dets = {}
+    dets: dict[str, StreamDetector | KeyframeDetector] = {}
     for k, v in variants.items():
         cfg, prec = _split(v, precision)
-        dets[k] = StreamDetector(base_for(prec), cfg)
-    out: dict[str, list[FrameDetections]] = {k: [] for k in variants}
+        stream = StreamDetector(base_for(prec), cfg)
+        dets[k] = KeyframeDetector(stream) if cfg.keyframes > 1 else stream
+    found_at: dict[str, dict[tuple[int, int], list]] = {k: {} for k in variants}
+    filled: dict[str, set] = {k: set() for k in variants}
     cpu = dict.fromkeys(variants, 0.0)
     load_s = dict.fromkeys(variants, 0.0)
     names = list(variants)
+
+    def call(k: str, i: int, images) -> None:
+        d = dets[k]
+        t0, l0 = time.process_time(), loading[0]
+        if isinstance(d, KeyframeDetector):
+            ready = d.push(i, range(len(images)), images) if images is not None else d.flush()
+        else:
+            found = d.detect_stream(i, range(len(images)), images)
+            ready = [(i, v, None, f, False) for v, f in enumerate(found)]
+        cpu[k] += time.process_time() - t0 - (loading[0] - l0)
+        load_s[k] += loading[0] - l0
+        for f, v, _, people, interpolated in ready:
+            found_at[k][(f, v)] = list(people)
+            if interpolated:
+                filled[k].add((f, v))
+
     with open_views(paths) as reader:
-        n = min(frames, reader.num_frames)
+        n = min(frames, -(-reader.num_frames // step))
         first = reader[0]
         for d in dets.values():  # graphs made and loaded outside the timing
             d.detect_batch(first)
             d.reset()
-            d.counts = StreamCounts()
+            getattr(d, "stream", d).counts = StreamCounts()
         for i in range(n):
-            images = reader[i]
+            images = reader[i * step]
             order = names[i % len(names) :] + names[: i % len(names)]
             for k in order:
-                t0, l0 = time.process_time(), loading[0]
-                found = dets[k].detect_stream(i, range(len(images)), images)
-                cpu[k] += time.process_time() - t0 - (loading[0] - l0)
-                load_s[k] += loading[0] - l0
-                out[k].append(FrameDetections(i, tuple(tuple(f) for f in found)))
+                call(k, i, images)
+        for k in names:
+            if isinstance(dets[k], KeyframeDetector):
+                call(k, n, None)
+    num_views = len(paths)
+    out = {
+        k: [
+            FrameDetections(i, tuple(tuple(found_at[k][(i, v)]) for v in range(num_views)))
+            for i in range(n)
+        ]
+        for k in variants
+    }
     stats = {
         k: {
             "cpu_ms": 1000 * cpu[k] / max(1, n * len(paths)),
             "load_s": load_s[k],
             "counts": dets[k].counts.as_dict(),
-            "pixels": _pixel_share(dets[k], first),
+            "pixels": _pixel_share(getattr(dets[k], "stream", dets[k]), first),
+            "filled": filled[k],
         }
         for k in variants
     }
     return out, stats
 
 
+def _pair(ref, got, iou_min: float = 0.5) -> tuple[bool, list[float]]:
+    """Whether ``ref`` and ``got`` (Person2D lists) pair one to one with box IoU >=
+    ``iou_min`` (greedy), and the keypoint distances (px) of the pairs where the reference
+    confidence > 0.5 (the measure of ``bench_detect_int8.py``)."""
+    if not ref or not got:
+        return len(ref) == len(got), []
+    iou = np.stack([box_iou(p.bbox(), np.array([q.bbox() for q in got])) for p in ref])
+    pairs, used_r, used_g = [], set(), set()
+    for flat in np.argsort(-iou, axis=None):
+        r, g = divmod(int(flat), len(got))
+        if iou[r, g] < iou_min:
+            break
+        if r not in used_r and g not in used_g:
+            used_r.add(r)
+            used_g.add(g)
+            pairs.append((r, g))
+    dists = []
+    for r, g in pairs:
+        a, b = ref[r].keypoints[:17], got[g].keypoints[:17]
+        vis = a[:, 2] > 0.5
+        dists += list(np.linalg.norm(a[vis, :2] - b[vis, :2], axis=1))
+    return len(pairs) == len(ref) == len(got), dists
+
+
+def against_full(
+    frames: list[FrameDetections], ref: list[FrameDetections], filled: set, kick=frozenset()
+) -> dict:
+    """Same people (share of view-frames) and keypoint differences (px) against the full
+    pass ``ref`` on every view-frame; ``filled``: (frame, view) the variant interpolated;
+    ``kick``: frames whose differences are also given alone."""
+    same, dists, dist_filled, dist_kick = [], [], [], []
+    for fd, fr in zip(frames, ref, strict=True):
+        for v, (got, want) in enumerate(zip(fd.views, fr.views, strict=True)):
+            ok, d = _pair(list(want), list(got))
+            same.append(ok)
+            dists += d
+            if (fd.frame, v) in filled:
+                dist_filled += d
+            if fd.frame in kick:
+                dist_kick += d
+
+    def q(xs, p):
+        return float(np.percentile(xs, p)) if xs else float("nan")
+
+    return {
+        "same": float(np.mean(same)),
+        "kp_median": q(dists, 50),
+        "kp_p90": q(dists, 90),
+        "filled_median": q(dist_filled, 50),
+        "filled_p90": q(dist_filled, 90),
+        "kick_median": q(dist_kick, 50),
+        "kick_p90": q(dist_kick, 90),
+        "filled_share": len(filled) / max(1, len(same)),
+    }
+
+
 def _pixel_share(det: StreamDetector, images) -> float:
-    """Model input pixels run per image, as a share of the full pass's."""
+    """Model input pixels run per image (interpolated ones included), as a share of the
+    full pass's."""
     c = det.counts
     full_px = int(np.prod(det.base.model_for((images[0].shape[1], images[0].shape[0])).size))
     w, h = det.config.crop_input
     px = c.full * full_px + c.crops * w * h + c.window_pixels
-    return px / max(1, c.images * full_px)
+    return px / max(1, (c.images + c.interpolated) * full_px)
 
 
 def _triangulate(cams, xy: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -250,27 +358,44 @@ def synth_accuracy(frames: list[FrameDetections], gt: dict, cams) -> dict:
     }
 
 
+def _vs_full_cells(r: dict) -> str:
+    """Table cells of :func:`against_full`'s figures (``-`` without the reference)."""
+    if "same" not in r:
+        return "- | - | - | - | -"
+    return (
+        f"{100 * r['same']:.1f} % | {r['kp_median']:.2f} / {r['kp_p90']:.2f} | "
+        f"{100 * r['filled_share']:.0f} % | {r['filled_median']:.2f} / {r['filled_p90']:.2f} | "
+        f"{r['kick_median']:.2f} / {r['kick_p90']:.2f}"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--step", type=int, default=1, help="demo: every step-th frame (2: 30 fps)")
     ap.add_argument("--videos", type=Path, default=DEMO / "videos")
     ap.add_argument("--calib", type=Path, default=DEMO / "calibration" / "Calib.qca.txt")
     ap.add_argument("--synth", type=Path, default=None, help="a closecap synth --images folder")
     ap.add_argument("--variants", nargs="+", default=None, help="names of VARIANTS to run")
     ap.add_argument("--no-demo", action="store_true", help="the synthetic scene only")
     ap.add_argument("--precision", default="fp32", choices=("fp32", "int8"))
-    ap.add_argument("--write", action="store_true")
+    ap.add_argument("--write", action="store_true", help="write results/detect_stream.md")
+    ap.add_argument("--append", action="store_true", help="append to results/detect_stream.md")
     args = ap.parse_args()
     variants = {k: VARIANTS[k] for k in (args.variants or VARIANTS)}
     t_start = time.time()
     load0 = os.getloadavg()[0]
+    kick = {i for i in range(args.frames) if i * args.step in KICK}
 
     paths = sorted(args.videos.glob("*.mp4"))
     cams = read_calibration(args.calib, [p.stem for p in paths])
     rows = {}
     if not args.no_demo:
-        real, real_stats = _run(variants, paths, args.frames, args.precision)
+        real, real_stats = _run(variants, paths, args.frames, args.precision, args.step)
         rows = {k: {**real_stats[k], **loo_consistency(real[k], cams)} for k in variants}
+        if REF in variants:
+            for k in variants:
+                rows[k].update(against_full(real[k], real[REF], rows[k]["filled"], kick))
     synth_rows = {}
     if args.synth is not None:
         scams = read_calibration(args.synth / "calib")
@@ -278,21 +403,32 @@ def main() -> None:
         gt = dict(np.load(args.synth / "gt.npz"))
         sdet, sstats = _run(variants, spaths, args.frames, args.precision)
         synth_rows = {k: {**sstats[k], **synth_accuracy(sdet[k], gt, scams)} for k in variants}
+        if REF in variants:
+            for k in variants:
+                synth_rows[k].update(against_full(sdet[k], sdet[REF], synth_rows[k]["filled"]))
 
     ref = next(iter(variants))
+    vs_full = (
+        "same people vs full | kp px vs full (median / p90) | interpolated | "
+        "interpolated kp px (median / p90)"
+    )
     lines = [
-        "## closecap benchmark: detection where needed, crops and flips",
+        "## closecap benchmark: detection where needed, windows, keyframes, crops and flips",
         "",
         f"{datetime.date.today()}, {cpu_name()} ({os.cpu_count()} CPUs, {platform.machine()}), "
-        f"load average {load0:.1f} at start, {time.time() - t_start:.0f} s. Demo: {args.videos} "
-        f"({args.frames} frames x {len(paths)} views); variants interleaved frame by frame.",
+        f"load average {load0:.1f} at start, {os.getloadavg()[0]:.1f} at the end, "
+        f"{time.time() - t_start:.0f} s. Demo: {args.videos} "
+        f"({args.frames} frames x {len(paths)} views, every {args.step}. frame); variants "
+        "interleaved frame by frame; `vs full`: against the full fp32 pass of the same run on "
+        "every view-frame, the interpolated ones included.",
         "",
         "CPU time excludes making and loading each input size's graph on its first use "
         f"({sum(r['load_s'] for r in rows.values()):.1f} s CPU in all).",
         "",
-        "| variant | CPU ms / image | x before | input px x full | full passes | crops | "
-        "windows | lost | LOO px (median) | LOO px per view | wrist swaps per view |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| variant | CPU ms / image | x before | input px x full | full passes | windows | "
+        f"lost | {vs_full} | kick frames 44-56 kp px (median / p90) | LOO px (median) | "
+        "LOO px per view | wrist swaps per view |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for k, r in rows.items():
         c = r["counts"]
@@ -302,8 +438,8 @@ def main() -> None:
         )
         lines.append(
             f"| {k} | {r['cpu_ms']:.1f} | {r['cpu_ms'] / rows[ref]['cpu_ms']:.2f} | "
-            f"{r['pixels']:.2f} | {c['full']} | {c['crops']} | {c['windows']} | {c['lost']} | "
-            f"{r['median']:.2f} | {pv} | {ws} |"
+            f"{r['pixels']:.2f} | {c['full']} | {c['windows']} | {c['lost']} | "
+            f"{_vs_full_cells(r)} | {r['median']:.2f} | {pv} | {ws} |"
         )
     if synth_rows:
         lines += [
@@ -311,20 +447,24 @@ def main() -> None:
             f"Synthetic image scene {args.synth} (true 2D keypoints):",
             "",
             "| variant | CPU ms / image | x before | input px x full | found | median px | "
-            "p90 px | full | crops | windows | lost |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            f"p90 px | full | windows | lost | {vs_full} |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for k, r in synth_rows.items():
             c = r["counts"]
+            cells = " | ".join(_vs_full_cells(r).split(" | ")[:4])
             lines.append(
                 f"| {k} | {r['cpu_ms']:.1f} | {r['cpu_ms'] / synth_rows[ref]['cpu_ms']:.2f} | "
                 f"{r['pixels']:.2f} | {100 * r['found']:.1f} % | {r['median']:.2f} | "
-                f"{r['p90']:.2f} | {c['full']} | {c['crops']} | {c['windows']} | {c['lost']} |"
+                f"{r['p90']:.2f} | {c['full']} | {c['windows']} | {c['lost']} | {cells} |"
             )
     text = "\n".join(lines)
     print(text)
     if args.write:
         write_result("detect_stream.md", text)
+    elif args.append:
+        old = (ROOT / "benchmarks" / "results" / "detect_stream.md").read_text().rstrip("\n")
+        write_result("detect_stream.md", old + "\n\n" + text + "\n")
 
 
 if __name__ == "__main__":

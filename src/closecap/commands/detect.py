@@ -26,7 +26,7 @@ from closecap.commands.options import frame_range
 from closecap.detect import DEFAULT_PRECISION, PRECISIONS, DetectConfig
 from closecap.detect.export import DEFAULT_INPUT_SIZES, export_onnx
 from closecap.detect.runner import detect_views
-from closecap.detect.stream import DEFAULT_EVERY, DEFAULT_STREAM, StreamConfig
+from closecap.detect.stream import DEFAULT_EVERY, DEFAULT_KEYFRAMES, DEFAULT_STREAM, StreamConfig
 from closecap.detect.weights import (
     DEFAULT_WEIGHTS,
     cache_dir,
@@ -223,9 +223,9 @@ def _common(p) -> None:
 
 
 def add_stream_options(p) -> None:
-    """``--detect-mode``, ``--detect-every``, ``--window-height``, ``--detector-crops``,
-    ``--crop-size``, ``--detector-flip`` (default None: the TOML's or
-    :data:`closecap.detect.stream.DEFAULT_STREAM`'s)."""
+    """``--detect-mode``, ``--detect-every``, ``--window-height``, ``--keyframes``,
+    ``--keyframe-move``, ``--detector-crops``, ``--crop-size``, ``--detector-flip``
+    (default None: the TOML's or :data:`closecap.detect.stream.DEFAULT_STREAM`'s)."""
     d = DEFAULT_STREAM
     p.add_argument(
         "--detect-mode",
@@ -234,7 +234,9 @@ def add_stream_options(p) -> None:
         help="onnx: what runs between full passes of a view: nothing (full: the full image "
         "on every frame), windows of the full pass around groups of people, or a crop "
         f"around each person (default {d.mode}; without --detect-every the full pass every "
-        f"{DEFAULT_EVERY['windows']} / {DEFAULT_EVERY['crops']} frames; docs/detection.md)",
+        f"{DEFAULT_EVERY['windows']} / {DEFAULT_EVERY['crops']} frames); keyframes: the full "
+        f"image on every {DEFAULT_KEYFRAMES}. frame only (--keyframes), the frames between "
+        "interpolated (docs/detection.md)",
     )
     p.add_argument(
         "--detect-every",
@@ -253,6 +255,25 @@ def add_stream_options(p) -> None:
         help="windows: the tallest person of a window at most PX input pixels (a smaller "
         f"scale than the full pass's for tall people; default {d.window_height}: the "
         "full pass's scale)",
+    )
+    p.add_argument(
+        "--keyframes",
+        type=int,
+        default=None,
+        metavar="K",
+        help="onnx: the detector (full image or windows) on every K-th frame of a view only, "
+        "each person's keypoints interpolated in time between (and the frames between "
+        f"detected where people disagree or move fast; default {d.keyframes}; "
+        f"--detect-mode keyframes: {DEFAULT_KEYFRAMES})",
+    )
+    p.add_argument(
+        "--keyframe-move",
+        type=float,
+        default=None,
+        metavar="PX",
+        help="keyframes: detect the frames between two keyframes too where a keypoint moved "
+        "more than PX pixels of the full pass's input (640 along the longer side) between "
+        f"them (default {d.keyframe_move:g}; 0: no limit)",
     )
     p.add_argument(
         "--detector-crops",
@@ -277,14 +298,16 @@ def add_stream_options(p) -> None:
     )
 
 
-MODES = ("full", "windows", "crops")
+MODES = ("full", "windows", "crops", "keyframes")
 
 
 def stream_options(args, base: StreamConfig = DEFAULT_STREAM) -> StreamConfig:
     """``base`` with the stream options given on the command line; InputError when the
     combination is refused. ``--detect-mode`` sets the mode (full: ``--detect-every`` 1
-    unless given); ``--no-detector-crops`` alone also means ``--detect-every 1``;
-    ``--detect-every N`` > 1 alone on a full-mode ``base`` means windows."""
+    and ``--keyframes`` 1 unless given; keyframes: the full image on keyframes,
+    ``--keyframes`` :data:`~closecap.detect.stream.DEFAULT_KEYFRAMES` unless given);
+    ``--no-detector-crops`` alone also means ``--detect-every 1``; ``--detect-every N`` > 1
+    alone on a full-mode ``base`` means windows."""
     changes = {
         k: v
         for k, v in (
@@ -293,6 +316,8 @@ def stream_options(args, base: StreamConfig = DEFAULT_STREAM) -> StreamConfig:
             ("crop_size", getattr(args, "crop_size", None)),
             ("flip", getattr(args, "detector_flip", None)),
             ("window_height", getattr(args, "window_height", None)),
+            ("keyframes", getattr(args, "keyframes", None)),
+            ("keyframe_move", getattr(args, "keyframe_move", None)),
         )
         if v is not None
     }
@@ -306,10 +331,16 @@ def stream_options(args, base: StreamConfig = DEFAULT_STREAM) -> StreamConfig:
             )
         changes["crops"] = mode == "crops"
         changes["windows"] = mode == "windows"
-        if mode == "full":
+        if mode in ("full", "keyframes"):
             changes.setdefault("every", 1)
         elif "every" not in changes and base.every == 1:
             changes["every"] = DEFAULT_EVERY[mode]
+        if mode == "full":
+            changes.setdefault("keyframes", 1)
+        elif mode == "keyframes" and "keyframes" not in changes and base.keyframes == 1:
+            changes["keyframes"] = DEFAULT_KEYFRAMES
+        elif mode == "crops":
+            changes.setdefault("keyframes", 1)
     elif changes.get("crops"):
         changes["windows"] = False
     elif changes.get("crops") is False:
@@ -334,6 +365,8 @@ def _stream_given(args) -> bool:
         "detector_crops",
         "crop_size",
         "detector_flip",
+        "keyframes",
+        "keyframe_move",
     )
     return any(getattr(args, n, None) is not None for n in names)
 

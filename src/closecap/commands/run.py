@@ -358,6 +358,8 @@ def build_config(args, doc: dict | None = None, where: Path | None = None) -> Ru
         window_height=stream.window_height,
         window_margin=stream.window_margin,
         window_step=stream.window_step,
+        keyframes=stream.keyframes,
+        keyframe_move=stream.keyframe_move,
     )
     track_doc = dict(doc.get("track", {}))
     if args.track_mode:

@@ -12,6 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from closecap.detect.base import DetectConfig, Detector, decode_pose_output
+from closecap.detect.keyframes import KeyframeDetector
 from closecap.detect.runner import detect_views as run
 from closecap.detect.stream import StreamConfig, StreamDetector
 from closecap.detect.weights import PRECISIONS
@@ -39,8 +40,9 @@ def create_detector(
     weights: ``.pt`` (any ultralytics pose model) or, for ``onnx``, an ``.onnx``;
     None = the default YOLO11n-pose. precision: "fp32" or "int8" (onnx only).
     stream: where and how the onnx detector runs (full image every N frames, person
-    crops, mirrored inputs; :mod:`closecap.detect.stream`); None or the plain config:
-    the full image on every frame.
+    crops, mirrored inputs; :mod:`closecap.detect.stream`; keyframes with the frames between
+    interpolated: :mod:`closecap.detect.keyframes`); None or the plain config: the full
+    image on every frame.
     Raises MissingExtraError / InputError.
     """
     if precision not in PRECISIONS:
@@ -50,7 +52,11 @@ def create_detector(
     plain = stream is None or stream.plain
     if backend == "onnx":
         det = YoloOnnxDetector(weights, config, threads=threads, cache=cache, precision=precision)
-        return det if plain else StreamDetector(det, stream)  # type: ignore[arg-type]
+        if plain:
+            return det
+        assert stream is not None
+        streamed = StreamDetector(det, stream)
+        return KeyframeDetector(streamed) if stream.keyframes > 1 else streamed  # type: ignore[return-value]
     if not plain:
         raise InputError(
             "person crops, mirrored inputs and full passes every N frames need the onnx back-end",
@@ -77,6 +83,7 @@ __all__ = [
     "DEFAULT_PRECISION",
     "PRECISIONS",
     "DetectConfig",
+    "KeyframeDetector",
     "StreamConfig",
     "StreamDetector",
     "Detector",

@@ -8,8 +8,9 @@ Output layout (read back by :func:`closecap.io.read_keypoints_dir`)::
 A detector with ``detect_batch`` (the onnx one) gets the views of one frame as
 one batch, frame after frame; one with ``detect_stream`` (the onnx one with crops,
 :mod:`closecap.detect.stream`) gets them with the frame index, each view continuing its
-stream (a frame skipped because its file exists restarts it); any other detector runs
-view after view. Frames
+stream (a frame skipped because its file exists restarts it); one with ``push`` (keyframes,
+:mod:`closecap.detect.keyframes`) settles frames late, in any order, and is flushed at
+the end; any other detector runs view after view. Frames
 stream (never a whole video in memory: a decoding thread reads at most two frames
 ahead, a writing thread writes the files, both overlapping detection), each file
 written atomically.
@@ -34,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from closecap.detect.base import Detector
+from closecap.detect.keyframes import Ready
 from closecap.io.atomic import atomic_write_json, clean_temporaries
 from closecap.io.frames import open_views
 from closecap.io.naming import path_component
@@ -330,16 +332,24 @@ def _by_view(view_paths, stats, todo, detector, out_dir, progress, on_frame) -> 
                     bar.update(1)
                     continue
                 t1 = time.perf_counter()
-                if _streams(detector):
-                    people = detector.detect_stream(i, [name], [image])[0]  # type: ignore[attr-defined]
+                if _lags(detector):
+                    ready = detector.push(i, [name], [image])  # type: ignore[attr-defined]
+                elif _streams(detector):
+                    ready = [Ready(i, name, image, detector.detect_stream(i, [name], [image])[0])]  # type: ignore[attr-defined]
                 else:
-                    people = detector.detect(image)
+                    ready = [Ready(i, name, image, detector.detect(image))]
                 vs.decode.append(decode_s)
                 vs.detect.append(time.perf_counter() - t1)
-                writer.submit(frame_path(out_dir, name, i), people)
-                if on_frame is not None:
-                    on_frame(name, i, image, people)
+                for f, _, img, people, _ in ready:
+                    writer.submit(frame_path(out_dir, name, f), people)
+                    if on_frame is not None:
+                        on_frame(name, f, img, people)
                 bar.update(1)
+            if _lags(detector):
+                for f, _, img, people, _ in detector.flush():  # type: ignore[attr-defined]
+                    writer.submit(frame_path(out_dir, name, f), people)
+                    if on_frame is not None:
+                        on_frame(name, f, img, people)
         vs.wall = time.perf_counter() - t_view
 
 
@@ -373,20 +383,34 @@ def _by_frame(view_paths, stats, todo, detector, out_dir, progress, on_frame) ->
                 if img is None:
                     stats[v].failed += 1
             t1 = time.perf_counter()
-            found = _detect_frame(detector, i, [v for v, _ in ok], [img for _, img in ok])
+            if _lags(detector):
+                ready = detector.push(i, [v for v, _ in ok], [img for _, img in ok])
+            else:
+                found = _detect_frame(detector, i, [v for v, _ in ok], [img for _, img in ok])
+                ready = [Ready(i, v, img, f) for (v, img), f in zip(ok, found, strict=True)]
             per_image = (time.perf_counter() - t1) / max(1, len(ok))
-            for (v, img), people in zip(ok, found, strict=True):
-                vs = stats[v]
-                vs.decode.append(decode_s / len(views))
-                vs.detect.append(per_image)
-                writer.submit(frame_path(out_dir, vs.name, i), people, vs)
+            for v, _ in ok:
+                stats[v].decode.append(decode_s / len(views))
+                stats[v].detect.append(per_image)
+            for f, v, img, people, _ in ready:
+                writer.submit(frame_path(out_dir, stats[v].name, f), people, stats[v])
                 if on_frame is not None:
-                    on_frame(vs.name, i, img, people)
+                    on_frame(stats[v].name, f, img, people)
             bar.update(1)
+        if _lags(detector):
+            for f, v, img, people, _ in detector.flush():
+                writer.submit(frame_path(out_dir, stats[v].name, f), people, stats[v])
+                if on_frame is not None:
+                    on_frame(stats[v].name, f, img, people)
     wall = time.perf_counter() - t_run
     for vs, frames in zip(stats, todo, strict=True):
         if frames:
             vs.wall = wall
+
+
+def _lags(detector) -> bool:
+    """True for a detector that settles frames late (``push`` and ``flush``: keyframes)."""
+    return callable(getattr(detector, "push", None)) and callable(getattr(detector, "flush", None))
 
 
 def _streams(detector) -> bool:
@@ -433,6 +457,9 @@ def detect_sequence(
     Yields FrameDetections whose ``views[v]`` are the people of view v (an
     empty tuple where a frame failed to decode).
     """
+    if _lags(detector):
+        yield from _lagged_sequence(paths, detector, names, allow_truncate)
+        return
     batched = callable(getattr(detector, "detect_batch", None)) or _streams(detector)
     with open_views(paths, names, allow_truncate=allow_truncate) as reader:
         for i, images in reader:
@@ -447,3 +474,33 @@ def detect_sequence(
                 frame=i,
                 views=tuple(() if img is None else tuple(next(found)) for img in images),
             )
+
+
+def _lagged_sequence(paths, detector, names, allow_truncate) -> Iterator[FrameDetections]:
+    """:func:`detect_sequence` for a detector that settles frames late (``push``): a frame
+    is yielded once all its views are settled (a view that failed to decode: empty)."""
+    held: dict[int, dict[int, list[Person2D]]] = {}
+    expected: dict[int, int] = {}
+    num_views = 0
+
+    def complete(upto: int | None) -> Iterator[FrameDetections]:
+        for i in sorted(held):
+            if upto is not None and (i > upto or len(held[i]) < expected[i]):
+                return
+            got = held.pop(i)
+            yield FrameDetections(
+                frame=i, views=tuple(tuple(got.get(v, ())) for v in range(num_views))
+            )
+
+    with open_views(paths, names, allow_truncate=allow_truncate) as reader:
+        for i, images in reader:
+            num_views = len(images)
+            views = [v for v, img in enumerate(images) if img is not None]
+            held[i] = {}
+            expected[i] = len(views)
+            for f, v, _, people, _ in detector.push(i, views, [images[v] for v in views]):
+                held[f][v] = list(people)
+            yield from complete(i)
+    for f, v, _, people, _ in detector.flush():
+        held[f][v] = list(people)
+    yield from complete(None)

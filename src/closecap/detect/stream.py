@@ -63,7 +63,11 @@ class StreamConfig:
     ``windows``). crop_size: crop input height in pixels (multiple of 32; the width is
     5/8 of it, rounded up to 32). margin: context around a box in a crop, fraction of the
     box's width and height per side. flip: mirrored inputs too (twice the inferences of
-    the final pass).
+    the final pass). keyframes: the detector (full pass or windows) on every k-th frame of
+    a view only, its people interpolated in time in between (1: every frame;
+    :mod:`closecap.detect.keyframes`; not with ``crops``); keyframe_move: the frames
+    between two keyframes are detected too where a person's keypoint moved more than this
+    many input pixels of the full pass between them (0: no limit).
     """
 
     every: int = 1
@@ -76,6 +80,8 @@ class StreamConfig:
     window_step: int = 64
     window_height: int = 0
     keep_score: float = 0.6
+    keyframes: int = 1
+    keyframe_move: float = 0.0
 
     def __post_init__(self):
         if self.every < 1:
@@ -96,6 +102,12 @@ class StreamConfig:
             raise ValueError(f"crop_size must be a multiple of 32, >= 64; got {self.crop_size}")
         if not 0.0 <= self.margin <= 1.0:
             raise ValueError(f"margin must be in [0, 1], got {self.margin}")
+        if self.keyframes < 1:
+            raise ValueError(f"keyframes must be >= 1, got {self.keyframes}")
+        if self.keyframes > 1 and self.crops:
+            raise ValueError("keyframes run the full pass or windows, not person crops")
+        if self.keyframe_move < 0:
+            raise ValueError(f"keyframe_move must be >= 0, got {self.keyframe_move}")
 
     @property
     def crop_input(self) -> tuple[int, int]:
@@ -106,13 +118,22 @@ class StreamConfig:
     @property
     def plain(self) -> bool:
         """True when this is the full-image detector on every frame, nothing else."""
-        return self.every == 1 and not self.crops and not self.flip and not self.windows
+        return (
+            self.every == 1
+            and not self.crops
+            and not self.flip
+            and not self.windows
+            and self.keyframes == 1
+        )
 
     @property
     def mode(self) -> str:
         """ "full" (the full image on every frame), "crops" (person crops between full
-        passes) or "windows" (windows of the full pass between full passes)."""
-        return "crops" if self.crops else "windows" if self.windows else "full"
+        passes), "windows" (windows of the full pass between full passes) or "keyframes"
+        (the full image on keyframes only)."""
+        if self.crops or self.windows:
+            return "crops" if self.crops else "windows"
+        return "keyframes" if self.keyframes > 1 else "full"
 
 
 # The defaults: the full image on every frame. Crops with a full pass every 10 frames cost
@@ -124,6 +145,10 @@ DEFAULT_STREAM = StreamConfig(every=1, crops=False, crop_size=256, flip=False)
 # ``every`` (windows: as accurate at 20 as at 5 or 10 on the demo and the synthetic scenes,
 # BENCHMARKS.md).
 DEFAULT_EVERY = {"windows": 20, "crops": 10}
+
+# ``--detect-mode keyframes``: the full pass on every this many frames of a view, the
+# frames between interpolated (docs/detection.md has the measurements).
+DEFAULT_KEYFRAMES = 3
 
 
 @dataclass
@@ -138,8 +163,10 @@ class _ViewState:
 @dataclass
 class StreamCounts:
     """What the stream ran: images, full passes, crops, lost people (full passes
-    they caused), mirrored inputs, windows and their input pixels, and in windows mode
-    the extra full passes by reason (``why``: missing, edge, score, large)."""
+    they caused), mirrored inputs, windows and their input pixels, view-frames filled by
+    interpolation between keyframes (``interpolated``; not in ``images``), and by reason
+    (``why``) the extra full passes of windows mode (missing, edge, score, large) and the
+    frames between keyframes detected anyway (keyframes: disagree, move, gap)."""
 
     images: int = 0
     full: int = 0
@@ -148,10 +175,20 @@ class StreamCounts:
     flipped: int = 0
     windows: int = 0
     window_pixels: int = 0
+    interpolated: int = 0
     why: dict = field(default_factory=dict)  # windows: full passes by reason
 
     def as_dict(self) -> dict:
-        keys = ("images", "full", "crops", "lost", "flipped", "windows", "window_pixels")
+        keys = (
+            "images",
+            "full",
+            "crops",
+            "lost",
+            "flipped",
+            "windows",
+            "window_pixels",
+            "interpolated",
+        )
         return {**{k: getattr(self, k) for k in keys}, "why": dict(self.why)}
 
 
@@ -186,6 +223,30 @@ class StreamDetector:
     def reset(self) -> None:
         """Forget every view's history (the next frame of each gets a full pass)."""
         self._state.clear()
+
+    def view_state(self, key: Hashable) -> object:
+        """The history of view ``key`` (None: none yet), for :meth:`restore_state`."""
+        return self._state.get(key)
+
+    def restore_state(self, key: Hashable, state: object) -> None:
+        """Set the history of view ``key`` back to one :meth:`view_state` returned."""
+        if state is None:
+            self._state.pop(key, None)
+        else:
+            assert isinstance(state, _ViewState)
+            self._state[key] = state
+
+    def continue_with(
+        self, key: Hashable, frame: int, people: Sequence[Person2D], after: object
+    ) -> None:
+        """Make ``people`` the people of view ``key`` at ``frame``: found earlier (a
+        keyframe's, ``after`` the view's :meth:`view_state` then), before the frames
+        between the keyframes were detected again; the motion is from those frames."""
+        assert isinstance(after, _ViewState) and after.frame == frame
+        old = self._state.get(key)
+        self._state[key] = _next_state(
+            frame, after.last_full, list(people), old, self.config.keyframes
+        )
 
     def detect(self, image: np.ndarray) -> list[Person2D]:
         return self.detect_batch([image])[0]
@@ -236,8 +297,12 @@ class StreamDetector:
         n = len(images)
         self.counts.images += n
         olds = [self._state.get(key) for key in keys]
+        # a view continues from a frame at most ``keyframes`` back (keyframes skip frames)
         full = [
-            st is None or st.frame != frame - 1 or frame - st.last_full >= cfg.every for st in olds
+            st is None
+            or not 0 < frame - st.frame <= cfg.keyframes
+            or frame - st.last_full >= cfg.every
+            for st in olds
         ]
         people: list[list[Person2D] | None] = [None] * n
         plans: dict[int, tuple[Letterbox, list[Window], list[np.ndarray]]] = {}
@@ -251,8 +316,11 @@ class StreamDetector:
             src = (images[k].shape[1], images[k].shape[0])
             model = self.base.model_for(src)
             lb = letterbox_geometry(src, model.size)
-            pred = [b + m for b, m in zip(st.boxes, st.moves, strict=True)]
-            grown = [grow_box(b, cfg.window_margin, m) for b, m in zip(pred, st.moves, strict=True)]
+            gap = frame - st.frame
+            pred = [b + gap * m for b, m in zip(st.boxes, st.moves, strict=True)]
+            grown = [
+                grow_box(b, cfg.window_margin, gap * m) for b, m in zip(pred, st.moves, strict=True)
+            ]
             wins = plan_windows(
                 grown,
                 src,
@@ -283,7 +351,9 @@ class StreamDetector:
             people[k] = f
         for k, key in enumerate(keys):
             last_full = frame if k in redo else olds[k].last_full  # type: ignore[union-attr]
-            self._state[key] = _next_state(frame, last_full, people[k] or [], olds[k])
+            self._state[key] = _next_state(
+                frame, last_full, people[k] or [], olds[k], cfg.keyframes
+            )
         return [p or [] for p in people]
 
     def _run_windows(
@@ -464,17 +534,24 @@ def _window_people(
 
 
 def _next_state(
-    frame: int, last_full: int, people: list[Person2D], old: _ViewState | None
+    frame: int,
+    last_full: int,
+    people: list[Person2D],
+    old: _ViewState | None,
+    max_gap: int = 1,
 ) -> _ViewState:
     """A view's state after ``frame``: its people's boxes and scores, and each one's
-    motion since the last frame (its box matched to the predicted one; clipped to a fifth
-    of its size; zero for a person new or after a gap)."""
+    motion per frame since the view's last detected frame, at most ``max_gap`` frames
+    back (its box matched to the predicted one; clipped to a fifth of its size per frame;
+    zero for a person new or after a longer gap)."""
     boxes = [p.bbox() for p in people]
     moves = [np.zeros(4) for _ in boxes]
-    if old is not None and old.frame == frame - 1 and old.boxes:
-        pred = [b + m for b, m in zip(old.boxes, old.moves, strict=True)]
+    gap = frame - old.frame if old is not None else 0
+    if old is not None and 0 < gap <= max_gap and old.boxes:
+        pred = [b + gap * m for b, m in zip(old.boxes, old.moves, strict=True)]
         for i, j in enumerate(_match(boxes, pred)):
             if j is not None:
                 size = np.tile(boxes[i][2:] - boxes[i][:2], 2)
-                moves[i] = np.clip(boxes[i] - old.boxes[j], -0.2 * size, 0.2 * size)
+                step = (boxes[i] - old.boxes[j]) / gap
+                moves[i] = np.clip(step, -0.2 * size, 0.2 * size)
     return _ViewState(frame, last_full, boxes, moves, [float(p.score) for p in people])

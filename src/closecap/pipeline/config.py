@@ -31,11 +31,12 @@ class DetectOptions:
     """backend: "onnx" (CPU default) or "torch"; weights: a ``.pt``/``.onnx`` or None (default
     YOLO11n-pose); conf: minimum person score; long_side: model input size in pixels;
     precision: onnx graph "fp32" (default) or "int8" (see docs/detection.md).
-    every, windows, window_height, window_margin, window_step, crops, crop_size, flip:
-    where and how the onnx detector runs (full image every N frames of a view, windows of
-    the full pass around groups of people or person crops of that height in pixels in
-    between, mirrored inputs; see :class:`closecap.detect.stream.StreamConfig` and
-    docs/detection.md)."""
+    every, windows, window_height, window_margin, window_step, crops, crop_size, flip,
+    keyframes, keyframe_move: where and how the onnx detector runs (full image every N
+    frames of a view, windows of the full pass around groups of people or person crops of
+    that height in pixels in between, mirrored inputs, the detector on every k-th frame
+    only with the frames between interpolated; see
+    :class:`closecap.detect.stream.StreamConfig` and docs/detection.md)."""
 
     backend: str = "onnx"
     weights: str | None = None
@@ -50,6 +51,8 @@ class DetectOptions:
     window_height: int = DEFAULT_STREAM.window_height
     window_margin: float = DEFAULT_STREAM.window_margin
     window_step: int = DEFAULT_STREAM.window_step
+    keyframes: int = DEFAULT_STREAM.keyframes
+    keyframe_move: float = DEFAULT_STREAM.keyframe_move
 
     def stream(self) -> StreamConfig:
         """The detector's :class:`StreamConfig` of these options."""
@@ -63,6 +66,8 @@ class DetectOptions:
             window_height=self.window_height,
             window_margin=self.window_margin,
             window_step=self.window_step,
+            keyframes=self.keyframes,
+            keyframe_move=self.keyframe_move,
         )
 
     def __post_init__(self):
