@@ -277,3 +277,39 @@ def test_run_config_takes_the_keyframe_keys(tmp_path):
     assert cfg.detect.stream() == StreamConfig(keyframes=3, keyframe_move=30)
     cfg = build_config(parser.parse_args([*argv, "--keyframes", "2"]))
     assert cfg.detect.stream().keyframes == 2
+
+
+@pytest.mark.slow
+def test_cli_keyframes_on_the_demo_write_every_frame(tmp_path):
+    from pathlib import Path
+
+    from closecap.cli import main
+    from closecap.detect.weights import find_weights
+    from closecap.errors import InputError
+
+    try:
+        find_weights()
+    except InputError:
+        pytest.skip("YOLO11n-pose weights not in the cache (closecap detect export)")
+    video = (
+        Path(__file__).resolve().parents[1]
+        / ".."
+        / "shared"
+        / "data"
+        / "pose2sim"
+        / "Demo_MultiPerson"
+        / "videos"
+        / "cam02.mp4"
+    )
+    if not video.is_file():
+        pytest.skip("demo videos not found")
+    out = tmp_path / "kp"
+    argv = ["detect", "--videos", str(video), "--out", str(out), "--frames", "0:5"]
+    assert main([*argv, "--detect-mode", "keyframes", "--no-progress"]) == 0
+    assert len(list((out / "cam02").glob("*_keypoints.json"))) == 5
+    info = json.loads((out / "detect_info.json").read_text())
+    assert info["keyframes"] == 3
+    passes = info["passes"]
+    # keyframes 0 and 3, frame 4 the last one; 1 and 2 interpolated unless detected anyway
+    assert passes["images"] + passes["interpolated"] == 5
+    assert passes["interpolated"] + sum(passes["why"].values()) == 2
