@@ -5,11 +5,16 @@ Usage::
     python benchmarks/bench_ray.py                  # print the tables
     python benchmarks/bench_ray.py --write          # also write benchmarks/results/ray.md
     python benchmarks/bench_ray.py --frames 0:100 --rounds 2 --chunk-frames 25
+    python benchmarks/bench_ray.py --long 600 --chunk-frames 500 --chunk-overlap 30
 
 1. The whole run from videos (the demo: 4 views, detect, track, fit, export with the default
    pictures) as one process, with ``--workers 1`` and with ``--workers 2``, side by side in
    alternating rounds (the machine is shared: its load is printed with each round). CPU time
    is the sum over the run's processes (driver, Ray's daemons, workers), sampled every 0.2 s.
+   ``--long N``: instead of the demo's 100 frames (1.7 s), a take of ``N`` frames made from
+   them by playing every view forward and backward (0..99, 98..1, 0..99, ...: the views stay
+   synchronised, the motion continuous), written once as MP4 (``mp4v``) into the
+   benchmark's temporary folder before the rounds (the encoding is not timed).
 2. Ray's own cost per chunk task: the round trip of a task that does nothing but takes the
    arguments of a real chunk task (the run's configuration, the cameras, a chunk), against
    the work of a chunk at the default size (500 frames), from the per-frame costs measured
@@ -121,10 +126,53 @@ def _overhead(n: int) -> dict:
     return {"median_ms": 1000 * times[len(times) // 2], "p90_ms": 1000 * times[int(0.9 * n)]}
 
 
+def palindrome(n: int, length: int) -> list[int]:
+    """The first ``n`` frame indices of ``0 .. length-1`` played forward and backward
+    (0, 1, .., length-1, length-2, .., 1, 0, 1, ..): no frame repeated at a turn."""
+    period = 2 * (length - 1)
+    return [i % period if i % period < length else period - i % period for i in range(n)]
+
+
+def long_take(n: int, folder: Path) -> Path:
+    """The demo's views played forward and backward to ``n`` frames (:func:`palindrome`),
+    one MP4 per view under ``folder`` (same names, frame rate and size); the folder."""
+    import cv2  # the encoding, before any timed run
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for video in sorted((DEMO / "videos").glob("*.mp4")):
+        cap = cv2.VideoCapture(str(video))
+        fps = cap.get(cv2.CAP_PROP_FPS)
+        frames = []  # JPEG-encoded (q 98): 100 full frames of 1088x1920 would be 600 MB
+        while True:
+            ok, image = cap.read()
+            if not ok:
+                break
+            frames.append(cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 98])[1])
+        cap.release()
+        h, w = cv2.imdecode(frames[0], cv2.IMREAD_COLOR).shape[:2]
+        writer = cv2.VideoWriter(str(folder / video.name), cv2.VideoWriter_fourcc(*"mp4v"),
+                                 fps, (w, h))  # fmt: skip
+        for i in palindrome(n, len(frames)):
+            writer.write(cv2.imdecode(frames[i], cv2.IMREAD_COLOR))
+        writer.release()
+    return folder
+
+
 def inner(opts) -> dict:
     """Inside the namespace: the rounds and the overhead; returns the measurements."""
     calib = DEMO / "calibration" / "Calib.qca.txt"
-    base = ["--videos", str(DEMO / "videos"), "--calib", str(calib), "--frames", opts.frames]
+    videos = DEMO / "videos"
+    tmp_root = Path(tempfile.mkdtemp(prefix="bench-ray-"))
+    if opts.long and opts.take_dir and len(list(Path(opts.take_dir).glob("*.mp4"))) > 0:
+        videos = Path(opts.take_dir)  # written by an earlier run with the same --long
+        print(f"long take: {videos}", file=sys.stderr, flush=True)
+    elif opts.long:
+        t0 = time.perf_counter()
+        videos = long_take(opts.long, Path(opts.take_dir) if opts.take_dir else tmp_root / "v")
+        print(f"long take of {opts.long} frames written in {time.perf_counter() - t0:.1f} s",
+              file=sys.stderr, flush=True)  # fmt: skip
+    frames = [] if opts.long else ["--frames", opts.frames]
+    base = ["--videos", str(videos), "--calib", str(calib), *frames]
     chunked = ["--chunk-frames", str(opts.chunk_frames), "--chunk-overlap", str(opts.overlap)]
     modes = {
         "single process": base,
@@ -132,14 +180,20 @@ def inner(opts) -> dict:
         "--workers 2": [*base, "--workers", "2", *chunked],
     }
     rows: dict[str, list] = {k: [] for k in modes}
-    with tempfile.TemporaryDirectory() as tmp:
+    try:
         for r in range(opts.rounds):
             order = list(modes) if r % 2 == 0 else list(reversed(modes))
             for name in order:
-                res = _run(modes[name], Path(tmp) / "out")
-                print(f"round {r + 1} {name}: {res['wall']:.1f} s wall, {res['cpu']:.1f} s CPU, "
-                      f"load {res['load']:.1f}", file=sys.stderr, flush=True)  # fmt: skip
+                res = _run(modes[name], tmp_root / "out")
+                line = (f"round {r + 1} {name}: {res['wall']:.1f} s wall, {res['cpu']:.1f} s CPU, "
+                        f"load {res['load']:.1f}; stages {json.dumps(res['stages'])}")  # fmt: skip
+                print(line, file=sys.stderr, flush=True)
+                if opts.log:  # as each run ends (the table comes at the end)
+                    with open(opts.log, "a") as fh:
+                        fh.write(f"{datetime.datetime.now():%H:%M:%S} {line}\n")
                 rows[name].append(res)
+    finally:
+        shutil.rmtree(tmp_root, ignore_errors=True)
     return {"rows": rows, "overhead": _overhead(opts.tasks)}
 
 
@@ -152,15 +206,23 @@ def table(found: dict, opts) -> str:
     one = rows["single process"]
     detect_s = sum(r["stages"]["detect"] for r in one) / len(one) / (frames * views)
     fit_s = sum(r["stages"]["fit"] for r in one) / len(one) / frames
+    if opts.long:
+        take_opt = f"--long {opts.long}"
+        take = (
+            f"a take of {opts.long} frames made from the demo's videos played forward and "
+            "backward (0..99, 98..1, 0..99, ...; MP4 mp4v, written before the rounds)"
+        )
+    else:
+        take_opt, take = f"--frames {opts.frames}", f"the demo, frames {opts.frames}"
     lines = [
         "# Distributed runs on Ray (bench_ray.py)",
         "",
         f"{datetime.date.today()}, {cpu_name()}, {os.cpu_count()} CPUs shared with other "
         f"sessions (load average printed per mode), Python {sys.version.split()[0]}, ray 2.60.0. "
-        f"`python benchmarks/bench_ray.py --frames {opts.frames} --rounds {opts.rounds} "
+        f"`python benchmarks/bench_ray.py {take_opt} --rounds {opts.rounds} "
         f"--chunk-frames {opts.chunk_frames} --chunk-overlap {opts.overlap}`.",
         "",
-        f"Whole run from videos: the demo ({views} views, frames {opts.frames}, detect, track, "
+        f"Whole run from videos: {take} ({views} views, detect, track, "
         "fit, export with the default pictures), modes alternating in each round, means over "
         f"{opts.rounds} round(s). CPU: all processes of the run (driver, Ray, workers).",
         "",
@@ -195,11 +257,15 @@ def table(found: dict, opts) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", default="0:100")
+    ap.add_argument("--long", type=int, default=0, metavar="N",
+                    help="a take of N frames: the demo played forward and backward")  # fmt: skip
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--chunk-frames", type=int, default=25)
     ap.add_argument("--chunk-overlap", dest="overlap", type=int, default=10)
     ap.add_argument("--tasks", type=int, default=50)
     ap.add_argument("--write", action="store_true")
+    ap.add_argument("--log", help="append a line per run to this file as it ends")
+    ap.add_argument("--take-dir", help="keep the --long take here (reused when already there)")
     ap.add_argument("--inner", type=Path, help=argparse.SUPPRESS)
     opts = ap.parse_args()
     if opts.inner is not None:
