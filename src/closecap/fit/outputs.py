@@ -2,10 +2,19 @@
 
 One writer for ``closecap fit`` and the ``fit`` stage of ``closecap run``: every file is
 written atomically; ``keypoints3d`` holds 25 BODY_25 rows computed from the fitted model.
+
+:class:`FitWriter` writes them in a background thread: each file is still written
+durably (fsync-ed, then renamed), but the fsync waits (1-15 ms per file on this machine's
+disk, three files per frame) overlap the fit of the next frames instead of stalling it.
+What a caller records after a frame (its manifest mark, the fitter's state) runs in that
+thread too, after the frame's files, in frame order: a frame is recorded only once its
+files are on disk, as with :func:`write_fit_frame` called in line.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -46,17 +55,80 @@ def track_confidences(tracks_by_id: dict[int, TrackedPerson]) -> dict[int, dict]
 
 
 def write_fit_frame(
-    out_dir: str | Path, model: BodyModel, bodies: FrameBodies, extra: dict[int, dict] | None = None
+    out_dir: str | Path,
+    model: BodyModel,
+    bodies: FrameBodies,
+    extra: dict[int, dict] | None = None,
+    keypoints: dict[int, np.ndarray] | None = None,
 ) -> None:
     """Write one fitted frame: smpl/%06d.json, keypoints3d/%06d.json, diagnostics/%06d.json.
 
-    extra: per person id, more diagnostics to record beside ``BodyParams.extra``.
+    extra: per person id, more diagnostics to record beside ``BodyParams.extra``;
+    keypoints: :func:`model_keypoints3d` of ``bodies`` when already computed.
     """
     out_dir = Path(out_dir)
     write_smpl_frame(out_dir, bodies)
-    write_keypoints3d_frame(out_dir, bodies.frame, model_keypoints3d(model, bodies))
+    kps = model_keypoints3d(model, bodies) if keypoints is None else keypoints
+    write_keypoints3d_frame(out_dir, bodies.frame, kps)
     diag = [
         json_ready({"id": int(b.id), **b.extra, **(extra or {}).get(b.id, {})})
         for b in bodies.people
     ]
     atomic_write_json(out_dir / "diagnostics" / f"{bodies.frame:06d}.json", diag)
+
+
+class FitWriter:
+    """Writes fitted frames (:func:`write_fit_frame`) in one background thread, in order.
+
+    ``submit`` computes the frame's model keypoints here (the caller's thread: the body
+    model is not shared with the writer) and queues the writes, then ``then`` (what the
+    caller records once the files are on disk); at most ``max_pending`` frames wait, so a
+    slow disk holds the caller back rather than memory growing. Leaving the ``with``
+    block (or :meth:`close`) waits for every queued frame, also after an error or an
+    interrupt, so only complete files and records remain; the first error of the thread
+    is raised by the next ``submit`` or there.
+    """
+
+    def __init__(self, out_dir: str | Path, model: BodyModel, max_pending: int = 16):
+        self.out_dir, self.model = Path(out_dir), model
+        self.max_pending = max(1, int(max_pending))
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="closecap-fit-write")
+        self.pending: list[Future] = []
+
+    def _write(self, bodies, extra, keypoints, then) -> None:
+        write_fit_frame(self.out_dir, self.model, bodies, extra, keypoints)
+        if then is not None:
+            then()
+
+    def submit(
+        self,
+        bodies: FrameBodies,
+        extra: dict[int, dict] | None = None,
+        then: Callable[[], None] | None = None,
+    ) -> None:
+        """Queue ``bodies``'s files, then ``then()`` (None: nothing), after those queued
+        before."""
+        still = []
+        for f in self.pending:
+            if f.done():
+                f.result()  # a write error, as soon as it is seen
+            else:
+                still.append(f)
+        self.pending = still
+        while len(self.pending) >= self.max_pending:
+            self.pending.pop(0).result()
+        kps = model_keypoints3d(self.model, bodies)
+        self.pending.append(self.pool.submit(self._write, bodies, extra, kps, then))
+
+    def close(self) -> None:
+        """Wait for every queued frame; raise the first error of the thread."""
+        self.pool.shutdown(wait=True)
+        pending, self.pending = self.pending, []
+        for f in pending:
+            f.result()
+
+    def __enter__(self) -> FitWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
