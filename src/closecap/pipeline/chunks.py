@@ -34,7 +34,7 @@ from closecap import detect as detect_pkg  # detector chosen at call time (tests
 from closecap.body import BodyModel
 from closecap.cameras import Camera
 from closecap.detect.runner import ViewStats, detect_view_frames
-from closecap.fit.outputs import track_confidences, write_fit_frame
+from closecap.fit.outputs import FitWriter, track_confidences
 from closecap.fit.sequence import SequenceFitter
 from closecap.io.atomic import atomic_write_npz
 from closecap.io.keypoints import read_keypoints_dir
@@ -89,17 +89,23 @@ def remove_staging(out: Path) -> None:
 
 # ---- detection --------------------------------------------------------------------------------
 def detect_chunk(
-    cfg: RunConfig, cams: Sequence[Camera], view: int, chunk: Chunk, out: Path
+    cfg: RunConfig,
+    cams: Sequence[Camera],
+    view: int,
+    chunk: Chunk,
+    out: Path,
+    frames: Sequence[int] | None = None,
 ) -> tuple[str, ViewStats]:
-    """Detect the frames of ``chunk`` in view ``view``; returns the detector's name and the
-    :class:`ViewStats`. The detector runs on one thread (a task has one core)."""
+    """Detect the frames of ``chunk`` in view ``view`` (``frames``: only these of them, e.g.
+    those the calibration's refinement needs first; frames already written are skipped);
+    returns the detector's name and the :class:`ViewStats`. The detector runs on one thread
+    (a task has one core)."""
     names = [c.name for c in cams]
     paths = view_paths(cfg, names)
     assert paths is not None  # the detect stage runs on videos or images
     detector = chunk_detector(cfg)
-    stats = detect_view_frames(
-        paths[view], names[view], chunk.frames, detector, out / "keypoints2d"
-    )
+    wanted = chunk.frames if frames is None else frames
+    stats = detect_view_frames(paths[view], names[view], wanted, detector, out / "keypoints2d")
     return getattr(detector, "name", type(detector).__name__), stats
 
 
@@ -374,21 +380,28 @@ def fit_chunk(
     written: list[int] = []
     people = 0
     last = None
+    tracked: dict[int, FrameTracks] = {}  # the frames pushed and not yet written
+    # the files are written (and fsync-ed) by the writer's thread while the next frames are
+    # fitted; the chunk's frames are recorded by the driver once this task has returned
     try:
-        for f in todo:
-            results = []
-            if f in starts and f >= chunk.start:
-                results += fitter.flush()
-                fitter = _fitter(cfg, cams, model, masks, False)
-            results += fitter.push(read_tracks_frame(track_file(out / "tracks", f)))
-            if end_state and f == todo[-1]:
-                results += fitter.flush()
-            for bodies in results:
-                ft = read_tracks_frame(track_file(out / "tracks", bodies.frame))
-                write_fit_frame(out, model, bodies, track_confidences({p.id: p for p in ft.people}))
-                written.append(bodies.frame)
-                people += len(bodies.people)
-                last = bodies.frame
+        with FitWriter(out, model) as writer:
+            for f in todo:
+                results = []
+                if f in starts and f >= chunk.start:
+                    results += fitter.flush()
+                    fitter = _fitter(cfg, cams, model, masks, False)
+                tracked[f] = read_tracks_frame(track_file(out / "tracks", f))
+                results += fitter.push(tracked[f])
+                if end_state and f == todo[-1]:
+                    results += fitter.flush()
+                for bodies in results:
+                    ft = tracked.pop(bodies.frame, None) or read_tracks_frame(
+                        track_file(out / "tracks", bodies.frame)
+                    )
+                    writer.submit(bodies, track_confidences({p.id: p for p in ft.people}))
+                    written.append(bodies.frame)
+                    people += len(bodies.people)
+                    last = bodies.frame
     finally:
         masks.close()
     held_now = [tr.frame for tr, _ in fitter.buffer]

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import logging
 import time
@@ -29,7 +30,7 @@ from closecap import detect as detect_pkg  # detector chosen at call time (tests
 from closecap.body import load_body_model
 from closecap.calib import read_calibration
 from closecap.errors import InputError
-from closecap.fit.outputs import track_confidences, write_fit_frame
+from closecap.fit.outputs import FitWriter, track_confidences
 from closecap.fit.sequence import SequenceFitter
 from closecap.io.atomic import (
     atomic_write_json,
@@ -339,19 +340,22 @@ def stage_fit(
         )
     people = 0
     pending: dict[int, dict] = {}
-    with _bar(len(todo), "fit", progress) as bar:
+    # the files, the mark and the state of a frame are written by the writer's thread, in
+    # that order (the fsyncs overlap the fit of the next frames)
+    with _bar(len(todo), "fit", progress) as bar, FitWriter(out, model) as writer:
+
+        def record(frame: int, state: dict) -> None:
+            manifest.mark("fit", frame)
+            atomic_write_npz(state_path, False, True, **state)  # flags given: none from **state
 
         def write(results):
             nonlocal people
             for bodies in results:
-                write_fit_frame(
-                    out, model, bodies, track_confidences(pending.pop(bodies.frame, {}))
-                )
-                people += len(bodies.people)
-                manifest.mark("fit", bodies.frame)
                 state = fitter.pop_state(bodies.frame)
                 assert state is not None  # keep_states=True keeps one per emitted frame
-                atomic_write_npz(state_path, False, True, **state)  # flags given: none from **state
+                extra = track_confidences(pending.pop(bodies.frame, {}))
+                writer.submit(bodies, extra, functools.partial(record, bodies.frame, state))
+                people += len(bodies.people)
                 bar.update(1)
 
         for f in todo:
