@@ -72,11 +72,11 @@ def inner(opts) -> None:
         Path(opts.events).write_text(json.dumps({"t0": t0, "events": events}))
     tasks = []
     for e in events:
-        name = str(e.get("name", "")).rsplit(".", 1)[-1]
-        if e.get("ph") != "X" or not name.startswith("_") or not name.endswith("_task"):
+        name = str(e.get("name", "")).rsplit(".", 1)[-1].removeprefix("_")  # ray_tasks.*_task
+        if e.get("ph") != "X" or not name.endswith("_task"):
             continue
         start = e["ts"] / 1e6 - t0
-        tasks.append((start, start + e["dur"] / 1e6, name[1:-5], str(e.get("tid"))))
+        tasks.append((start, start + e["dur"] / 1e6, name[:-5], str(e.get("tid"))))
     tasks.sort()
     print(f"rc {rc}; import {t_import:.2f} s, ray.init done at {t_init:.2f} s, run from "
           f"{t_run:.2f} to {t_end:.2f} s")  # fmt: skip

@@ -127,7 +127,7 @@ def case_worker_kill(out: Path, args: list[str]) -> dict:
     killed = None
     deadline = time.monotonic() + 600
     while proc.poll() is None and killed is None and time.monotonic() < deadline:
-        pids = processes("ray::_fit_task")
+        pids = processes("ray::fit_task")
         if pids:
             time.sleep(0.5)  # inside the task: it has read and maybe written some frames
             os.kill(pids[0], signal.SIGKILL)

@@ -21,12 +21,8 @@ import logging
 import os
 import socket
 import sys
-import tempfile
 import time
-from collections.abc import Sequence
 from pathlib import Path
-
-import cv2
 
 import closecap
 from closecap.detect.runner import ViewStats, detect_record
@@ -40,18 +36,24 @@ from closecap.pipeline.chunks import (
     STAGING,
     Stitcher,
     TrackSummary,
-    detect_chunk,
-    fit_chunk,
     fit_state_file,
     plan_chunks,
-    relabel_chunk,
     remove_staging,
     stats_of,
-    track_chunk,
 )
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.export_chunks import chunked_exporter
-from closecap.pipeline.report_masks import masks_path, wanted, write_report_masks
+from closecap.pipeline.ray_tasks import (
+    check_node,
+    detect_task,
+    export_task,
+    fit_task,
+    masks_task,
+    relabel_task,
+    track_task,
+    warm_task,
+)
+from closecap.pipeline.report_masks import masks_path, wanted
 from closecap.pipeline.run import RunResult, StagesJob, run_pipeline
 from closecap.pipeline.timing import StageTime
 from closecap.track.records import track_file
@@ -88,7 +90,13 @@ def run_distributed(
     ray = import_ray()
     started = connect(ray, workers, address)
     try:
-        engine = _Engine(ray, chunk_frames, chunk_overlap, progress)
+        # a local instance (--workers; one node, this machine's): its workers see what the
+        # driver sees (no node check, which would start one more worker process), and they
+        # import closecap and load the detector while the driver checks the inputs
+        local = address is None and _this_machine_only(ray)
+        engine = _Engine(ray, chunk_frames, chunk_overlap, progress, check_nodes=not local)
+        if local:
+            engine.warm_up(job)
         exporter = chunked_exporter(engine.size, engine.run_tasks)
         return run_pipeline(job, progress=progress, engine=engine, exporter=exporter)
     finally:
@@ -141,6 +149,12 @@ def connect(ray, workers: int | None, address: str | None) -> bool:
     return True
 
 
+def _this_machine_only(ray) -> bool:
+    """Whether the Ray instance has one node, the one this process (the driver) runs on."""
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    return len(nodes) == 1 and nodes[0].get("NodeID") == ray.get_runtime_context().get_node_id()
+
+
 def _unreachable(address: str, timeout: float = ADDRESS_TIMEOUT) -> str | None:
     """Why nothing listens at ``host:port`` (None when something does, or for "auto" and
     other forms Ray resolves itself): ``ray.init`` waits minutes for an address that does
@@ -155,61 +169,6 @@ def _unreachable(address: str, timeout: float = ADDRESS_TIMEOUT) -> str | None:
         return err.strerror or type(err).__name__
 
 
-# ---- the tasks (what a worker runs; plain functions made remote by _Engine) -------------------
-def _check_node(paths: Sequence[str], out: str) -> dict:
-    """On one node: its address, closecap version, and the first path it cannot see."""
-
-    def unseen(p: str) -> bool:  # an input folder that is empty here: a missing mount
-        return not os.path.exists(p) or (os.path.isdir(p) and not os.listdir(p))
-
-    missing = next((p for p in paths if unseen(p)), None)
-    if missing is None:
-        try:
-            with tempfile.NamedTemporaryFile(dir=out, prefix=".tmp-node-check-"):
-                pass
-        except OSError:
-            missing = out
-    return {"node": socket.gethostname(), "version": closecap.__version__, "missing": missing}
-
-
-def _one_core() -> None:
-    """A task has one CPU: OpenCV's own thread pool (image resizing, colour conversion) on
-    one thread too (onnxruntime runs on one thread, NumPy's BLAS on Ray's
-    ``OMP_NUM_THREADS=1``)."""
-    if cv2.getNumThreads() != 1:
-        cv2.setNumThreads(1)
-
-
-def _detect_task(cfg, cams, view, chunk, out):
-    _one_core()
-    return detect_chunk(cfg, cams, view, chunk, out)
-
-
-def _track_task(cfg, cams, chunk, overlap, num_frames, out):
-    _one_core()
-    return track_chunk(cfg, cams, chunk, overlap, num_frames, out)
-
-
-def _relabel_task(out, chunk, mapping, names):
-    relabel_chunk(out, chunk, mapping, names)
-
-
-def _fit_task(cfg, cams, model, chunk, frames, starts, out, previous, state, end):
-    _one_core()
-    return fit_chunk(cfg, cams, model, chunk, frames, starts, out, previous, state, end)
-
-
-def _masks_task(cfg, cams, out, frames):
-    _one_core()
-    write_report_masks(cfg, cams, out, frames)
-
-
-def _export_task(fn, *args):
-    """A task of the chunked export (:mod:`closecap.pipeline.export_tasks`): ``fn(*args)``."""
-    _one_core()
-    return fn(*args)
-
-
 # ---- the driver -------------------------------------------------------------------------------
 class _Engine:
     """The detect, track and fit stages of one job as Ray tasks (``run_pipeline``'s engine).
@@ -222,7 +181,7 @@ class _Engine:
     handed out at a time, so the order is this loop's.
     """
 
-    def __init__(self, ray, size: int, overlap: int, progress: bool):
+    def __init__(self, ray, size: int, overlap: int, progress: bool, check_nodes: bool = True):
         if size < 1:
             raise InputError(f"--chunk-frames must be 1 or more, got {size}", fix="e.g. 500")
         if not 0 <= overlap < size:
@@ -238,21 +197,35 @@ class _Engine:
             return ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(fn)
 
         self.tasks = {
-            "detect": remote(_detect_task),
-            "track": remote(_track_task),
-            "relabel": remote(_relabel_task),
-            "fit": remote(_fit_task),
-            "masks": remote(_masks_task),
-            "export": remote(_export_task),
+            "detect": remote(detect_task),
+            "track": remote(track_task),
+            "relabel": remote(relabel_task),
+            "fit": remote(fit_task),
+            "masks": remote(masks_task),
+            "export": remote(export_task),
         }
-        self.check = ray.remote(num_cpus=0, max_retries=MAX_RETRIES)(_check_node)
+        self.check = ray.remote(num_cpus=0, max_retries=MAX_RETRIES)(check_node)
+        self.check_nodes = check_nodes
         # per run folder, over the jobs of one run (detection in two parts): the chunk
-        # records --from reset already, and the detection's stats so far
+        # records --from reset already, the detection's stats so far (and, per (chunk,
+        # view) detected in part first, the frames of that part), and the detection tasks
+        # still running when the first part ended (the second part waits for them)
         self.was_reset: dict[Path, set[str]] = {}
-        self.detected: dict[Path, dict] = {}  # {"detector": name, "stats": [ViewStats]}
+        self.detected: dict[Path, dict] = {}  # {"detector": name, "stats": [ViewStats], "part"}
+        self.carry: dict[Path, dict] = {}  # object ref -> (chunk, view)
+        self.warming: list = []  # the warm-up tasks' refs (kept until the run ends)
+
+    def warm_up(self, cfg: RunConfig) -> None:
+        """One task per worker that starts it (:func:`warm_task`), not waited for: they
+        run while the driver checks the inputs (a local instance started for this run,
+        whose every CPU runs one worker)."""
+        cpus = max(1, int(self.ray.cluster_resources().get("CPU", 1)))
+        task = self.ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(warm_task)
+        self.warming = [task.remote(cfg) for _ in range(cpus)]
 
     def __call__(self, job: StagesJob) -> list[StageTime]:
-        self._check_nodes(job)
+        if self.check_nodes:
+            self._check_nodes(job)
         return _Run(self, job).run()
 
     def run_tasks(self, name: str, fn, shared: tuple, calls: dict, done) -> None:
@@ -353,17 +326,35 @@ class _Run:
         self.times = {k: 0.0 for k in _ORDER}
         self.frames = dict.fromkeys(("detect", "track", "fit"), 0)
         self.people = dict.fromkeys(("detect", "track", "fit"), 0)
-        self.detected = engine.detected.setdefault(Path(job.out), {"detector": "?", "stats": []})
+        self.detected = engine.detected.setdefault(
+            Path(job.out), {"detector": "?", "stats": [], "part": {}}
+        )
         self.detect_stats: list[ViewStats] = self.detected["stats"]
+        # detect_only (the frames the calibration's refinement needs first): the first part
+        # detects those frames of the chunks holding them ("part"), then, on workers left
+        # free, the other detections in chunk order ("ahead"), which go on while the driver
+        # refines (carried over to the second part, which waits for them)
+        self.part: dict[tuple[int, int], list[int]] = {}
+        self.ahead: list[tuple[int, int]] = []
+        self.running_ahead: set = set()  # object refs of "ahead" tasks
         if "detect" in job.stages and cfg.keypoints is None:
-            only = job.detect_only  # e.g. the frames the calibration's refinement needs first
-            self.todo["detect"] = {
+            only = job.detect_only
+            left = [
                 (c.index, v)
                 for c in self.chunks
                 for v in range(len(self.names))
                 if not m.is_done(f"detect@{plan}:{v}", c.index)
-                and (only is None or any(b.start < c.stop and c.start < b.stop for b in only))
-            }
+            ]
+            if only is None:
+                self.todo["detect"] = set(left)
+            else:
+                for c, v in left:
+                    frames = [f for f in self.chunks[c].frames if any(f in b for b in only)]
+                    if frames:
+                        self.part[(c, v)] = frames
+                self.todo["detect"] = set(self.part)
+                self.ahead = left
+        carried = engine.carry.pop(Path(job.out), {})
         self.summaries: dict[int, TrackSummary] = {}
         self.done_track: set[int] = set()
         self.stitched = 0  # chunks before this one have their identities
@@ -390,6 +381,11 @@ class _Run:
         self.busy: dict[str, set] = {k: set() for k in _ORDER}
         self.bars: dict = {}
         self.t0: dict[str, float] = {}
+        for ref, key in carried.items():  # detections the first part left running
+            self.todo["detect"].discard(key)
+            self.running[ref] = ("detect", key)
+            self.busy["detect"].add(key)
+            self.t0.setdefault("detect", time.perf_counter())
 
     def _resume_track(self) -> None:
         """The chunks to track: from the first unfinished one on, reading back the
@@ -442,7 +438,8 @@ class _Run:
         out = job.out
         if stage == "detect":
             c, v = key
-            ref = task.remote(job.cfg, self.cams, v, self.chunks[c], out)
+            frames = self.part.get(key)  # the refinement's frames of the chunk, first
+            ref = task.remote(job.cfg, self.cams, v, self.chunks[c], out, frames)
         elif stage == "track":
             ov = self.engine.overlap
             ref = task.remote(job.cfg, self.cams, self.chunks[key], ov, job.num_frames, out)
@@ -472,9 +469,18 @@ class _Run:
         if stage == "detect":
             c, v = key
             self.detected["detector"], vs = result
+            partial = self.part.pop(key, None)
+            earlier = self.detected["part"]
+            if partial is not None and len(partial) < len(self.chunks[c].frames):
+                earlier[key] = len(partial)  # the rest of the chunk is detected later
+            else:  # the whole chunk: its frames detected in the first part were skipped
+                if key in self.ahead:  # all its frames were the part's
+                    self.ahead.remove(key)
+                n = earlier.pop(key, 0)
+                vs.frames, vs.skipped = vs.frames - n, max(0, vs.skipped - n)
+                m.mark(f"detect@{plan}:{v}", c)
             self.detect_stats.append(vs)
             self.frames["detect"] += vs.written
-            m.mark(f"detect@{plan}:{v}", c)
         elif stage == "track":
             self.summaries[key] = result
             self.people["track"] += result.people
@@ -526,21 +532,24 @@ class _Run:
                 )
         cpus = max(1, int(self.ray.cluster_resources().get("CPU", 1)))
         totals = {k: len(v) for k, v in self.todo.items()}
+        totals["detect"] += len(self.ahead) + len(self.running)  # tasks: parts count too
         shown = [k for k in ("detect", "track", "fit") if totals[k]]
         for i, k in enumerate(shown):
             self.bars[k] = progress_bar(totals[k], k, self.engine.progress, "chunk", i)
         done = dict.fromkeys(_ORDER, 0)
         try:
-            while any(self.todo.values()) or self.running:
+            while any(self.todo.values()) or len(self.running) > len(self.running_ahead):
                 for stage in _ORDER:
                     for key in sorted(self.todo[stage]):
                         if len(self.running) >= cpus:
                             break
                         if self._ready(stage, key):
                             self._submit(stage, key)
+                self._detect_ahead(cpus)
                 if not self.running:
                     raise AssertionError(f"no task can start: {self.todo}")
                 ready, _ = self.ray.wait(list(self.running), num_returns=1)
+                self.running_ahead.discard(ready[0])
                 stage, key = self.running.pop(ready[0])
                 self._finish(stage, key, self.engine.get(ready[0]))
                 done[stage] += 1
@@ -563,8 +572,24 @@ class _Run:
         finally:
             for bar in self.bars.values():
                 bar.close()
+        # the detections ahead still running, and more queued for the workers while the
+        # driver refines: the next part waits for them
+        self._detect_ahead(2 * cpus)
+        if self.running:
+            self.engine.carry[Path(job.out)] = {r: k for r, (_, k) in self.running.items()}
         self.m.save()
         return self._timings()
+
+    def _detect_ahead(self, limit: int) -> None:
+        """The first part of a detection: while fewer than ``limit`` tasks run, detect the
+        next whole chunks (in chunk order) whose part is not pending."""
+        while self.ahead and len(self.running) < limit:
+            key = next((k for k in self.ahead if k not in self.part), None)
+            if key is None:
+                return
+            self.ahead.remove(key)
+            self._submit("detect", key)
+            self.running_ahead.add(next(reversed(self.running)))
 
     def _timings(self) -> list[StageTime]:
         job, out = self.job, []

@@ -80,7 +80,7 @@ from closecap.pipeline.inputs import run_fps, view_paths
 from closecap.pipeline.manifest import Manifest
 from closecap.pipeline.masks import RunMasks
 from closecap.pipeline.people import choice_of, choose_people
-from closecap.pipeline.report_masks import cached_masks, masks_path
+from closecap.pipeline.report_masks import cached_masks, masks_path, measure_ahead
 from closecap.pipeline.sequence import PersonSequence, _fill_absent
 from closecap.pipeline.timing import StageTime
 
@@ -297,8 +297,12 @@ class ChunkedExport:
         if opts.meshes != "none":
             result.outputs["meshes"] = str(out / "meshes")
         timing_export = time.perf_counter() - t0
-        # 4. the pictures
+        # 4. the pictures, the report's quality measures beside them in a thread here when
+        # the pictures run on the workers (report_masks.measure_ahead)
         worst = worst_frames(people, opts.thumbnails_per_view)
+        masks = cached_masks(cfg, self.cams, out, frames) if opts.report else None
+        ahead = masks is not None and self.runner is not run_here and bool(people)
+        measure = measure_ahead(lambda masks_of: self._quality(people, masks_of), masks, ahead)
         pics = self._pictures(people, up, worst, digest, notes, result)
         result.timings.insert(
             len(result.timings) - (1 if pics is not None else 0),
@@ -316,8 +320,8 @@ class ChunkedExport:
                 ReportInputs(cfg, self.cams, out, model, frames, self.fps, people, chosen, notes),
                 Pictures(thumbs, videos, renders, worst),
                 (glb, W, up, extent, pelvis),
-                lambda masks_of: self._quality(people, masks_of),
-                cached_masks(cfg, self.cams, out, frames) or run_masks,  # made by a task
+                measure,
+                masks or run_masks,  # made by a task, or the run's
                 result,
             )
         shutil.rmtree(self.parts, ignore_errors=True)

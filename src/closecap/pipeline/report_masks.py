@@ -19,7 +19,8 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -143,3 +144,35 @@ def cached_masks(
     for name, why in src.refused.items():
         log.warning("masks of view %s: none (%s)", name, why)
     return CachedMasks(cfg, cams, (src, None))
+
+
+def measure_ahead(
+    quality: Callable[[Callable | None], dict],
+    masks: RunMasks | None,
+    ahead: bool,
+) -> Callable[[Callable | None], dict]:
+    """The report's ``measure`` (masks_of -> its quality measures, ``quality``). With
+    ``ahead`` (the masks made by a task, ``masks``, and the pictures on the workers), the
+    measures start now in a thread of the driver, while the pictures' tasks run, on the
+    masks that :func:`closecap.pipeline.export.report_quality` then asks for; otherwise
+    they run when asked."""
+    if not ahead or masks is None:
+        return quality
+    found = masks.get()  # as report_quality opens them
+    masks_of = None
+    if found is not None and found[0].usable:
+        src, reader = found
+
+        def masks_of(f):
+            return src.masks(f, reader[f] if reader is not None else None).views
+
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="closecap-quality")
+    started = pool.submit(quality, masks_of)
+    pool.shutdown(wait=False)  # the thread ends with the measures
+
+    def measure(asked: Callable | None) -> dict:
+        if (asked is None) == (masks_of is None):  # the same masks (or none)
+            return started.result()
+        return quality(asked)
+
+    return measure
