@@ -214,12 +214,13 @@ def table(found: dict, opts) -> str:
         )
     else:
         take_opt, take = f"--frames {opts.frames}", f"the demo, frames {opts.frames}"
+    nice = "" if opts.worker_nice is None else f"--worker-nice {opts.worker_nice} "
     lines = [
         "# Distributed runs on Ray (bench_ray.py)",
         "",
         f"{datetime.date.today()}, {cpu_name()}, {os.cpu_count()} CPUs shared with other "
         f"sessions (load average printed per mode), Python {sys.version.split()[0]}, ray 2.60.0. "
-        f"`python benchmarks/bench_ray.py {take_opt} --rounds {opts.rounds} "
+        f"`python benchmarks/bench_ray.py {take_opt} --rounds {opts.rounds} {nice}"
         f"--chunk-frames {opts.chunk_frames} --chunk-overlap {opts.overlap}`.",
         "",
         f"Whole run from videos: {take} ({views} views, detect, track, "
@@ -265,6 +266,7 @@ def main() -> None:
     ap.add_argument("--tasks", type=int, default=50)
     ap.add_argument("--write", action="store_true")
     ap.add_argument("--log", help="append a line per run to this file as it ends")
+    ap.add_argument("--worker-nice", type=int, help="Ray's worker niceness (Ray: 15)")
     ap.add_argument("--take-dir", help="keep the --long take here (reused when already there)")
     ap.add_argument("--inner", type=Path, help=argparse.SUPPRESS)
     opts = ap.parse_args()
@@ -278,6 +280,8 @@ def main() -> None:
         found_path = Path(tmp) / "found.json"
         argv = [a for a in sys.argv[1:] if a != "--write"]
         env = {"PYTHONPATH": str(ROOT / "src")}
+        if opts.worker_nice is not None:  # Ray's workers run at nice 15 by default
+            env["RAY_worker_niceness"] = str(opts.worker_nice)
         res = run_isolated(__file__, *argv, "--inner", str(found_path), timeout=7200, env=env)
         sys.stderr.write(res.stderr[-4000:])
         if res.returncode != 0:
