@@ -3,6 +3,7 @@
 Usage::
 
     python benchmarks/timeline_ray.py --workers 2 --frames 0:100 --chunk-frames 25 --chunk-overlap 5
+    python benchmarks/timeline_ray.py --videos DIR --frames all --chunk-frames 500
 
 Runs ``closecap run --videos <demo> ... --workers N`` in this process (inside network, PID and
 mount namespaces of its own, tests/_netns.py) after starting Ray itself, so that Ray's
@@ -58,8 +59,9 @@ def inner(opts) -> None:
     t_init = time.time() - t0
     calib = DEMO / "calibration" / "Calib.qca.txt"
     with tempfile.TemporaryDirectory() as tmp:
-        argv = ["run", "--no-progress", "--videos", str(DEMO / "videos"), "--calib", str(calib),
-                "--frames", opts.frames, "--out", f"{tmp}/out", "--workers", str(opts.workers),
+        frames = ["--frames", opts.frames] if opts.frames != "all" else []
+        argv = ["run", "--no-progress", "--videos", str(opts.videos), "--calib", str(calib),
+                *frames, "--out", f"{tmp}/out", "--workers", str(opts.workers),
                 "--chunk-frames", str(opts.chunk_frames), "--chunk-overlap",
                 str(opts.chunk_overlap), *opts.extra]  # fmt: skip
         t_run = time.time() - t0
@@ -115,7 +117,9 @@ def inner(opts) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--frames", default="0:100")
+    ap.add_argument("--frames", default="0:100", help='START:STOP, or "all"')
+    ap.add_argument("--videos", type=Path, default=DEMO / "videos",
+                    help="the views (the demo's, or a bench_ray.py --take-dir)")  # fmt: skip
     ap.add_argument("--chunk-frames", type=int, default=25)
     ap.add_argument("--chunk-overlap", type=int, default=5)
     ap.add_argument("--events", help="write Ray's task events (JSON) here")
