@@ -371,3 +371,10 @@ def test_two_workers_on_the_demo_videos(tmp_path):
     a = json.loads((out / "keypoints2d" / "detect_info.json").read_text())
     b = json.loads((reference / "keypoints2d" / "detect_info.json").read_text())
     assert a["views"] == b["views"] and a["detector"] == b["detector"]
+    # the first chunk detected in two parts (the refinement's frames 0..7, then the rest):
+    # every frame counted once, as written, none as skipped
+    counts = {v: (r["written"], r["skipped"], r["failed"]) for v, r in a["last_run"].items()}
+    assert counts == {
+        v: (r["written"], r["skipped"], r["failed"]) for v, r in b["last_run"].items()
+    }
+    assert set(counts.values()) == {(24, 0, 0)}, counts
