@@ -179,6 +179,8 @@ def inner(opts) -> dict:
         "--workers 1": [*base, "--workers", "1", *chunked],
         "--workers 2": [*base, "--workers", "2", *chunked],
     }
+    if opts.no_single:
+        del modes["single process"]
     rows: dict[str, list] = {k: [] for k in modes}
     try:
         for r in range(opts.rounds):
@@ -201,9 +203,9 @@ def table(found: dict, opts) -> str:
     rows, ov = found["rows"], found["overhead"]
     wall = {k: sum(r["wall"] for r in v) / len(v) for k, v in rows.items()}
     cpu = {k: sum(r["cpu"] for r in v) / len(v) for k, v in rows.items()}
-    frames = rows["single process"][0]["frames"] or 1
+    one = rows.get("single process") or rows["--workers 1"]  # stage times (--no-single: w1's)
+    frames = one[0]["frames"] or 1
     views = len(list((DEMO / "videos").glob("*.mp4")))
-    one = rows["single process"]
     detect_s = sum(r["stages"]["detect"] for r in one) / len(one) / (frames * views)
     fit_s = sum(r["stages"]["fit"] for r in one) / len(one) / frames
     if opts.long:
@@ -234,7 +236,8 @@ def table(found: dict, opts) -> str:
         load = sum(r["load"] for r in rows[k]) / len(rows[k])
         lines.append(
             f"| {k} | {wall[k]:.1f} | {cpu[k]:.1f} | {load:.1f} | "
-            f"{wall['--workers 1'] / wall[k]:.2f}x | {wall['single process'] / wall[k]:.2f}x |"
+            f"{wall['--workers 1'] / wall[k]:.2f}x | "
+            + (f"{wall['single process'] / wall[k]:.2f}x |" if "single process" in wall else "- |")
         )
     work_ms = 1000 * DEFAULT_CHUNK * min(detect_s, fit_s)
     ratio = wall["--workers 1"] / wall["--workers 2"]
@@ -266,6 +269,7 @@ def main() -> None:
     ap.add_argument("--tasks", type=int, default=50)
     ap.add_argument("--write", action="store_true")
     ap.add_argument("--log", help="append a line per run to this file as it ends")
+    ap.add_argument("--no-single", action="store_true", help="only --workers 1 and 2")
     ap.add_argument("--worker-nice", type=int, help="Ray's worker niceness (Ray: 15)")
     ap.add_argument("--take-dir", help="keep the --long take here (reused when already there)")
     ap.add_argument("--inner", type=Path, help=argparse.SUPPRESS)
