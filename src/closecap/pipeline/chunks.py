@@ -36,7 +36,7 @@ from closecap.cameras import Camera
 from closecap.detect.runner import ViewStats, detect_view_frames
 from closecap.fit.outputs import FitWriter, track_confidences
 from closecap.fit.sequence import SequenceFitter
-from closecap.io.atomic import atomic_write_npz
+from closecap.io.atomic import atomic_write_npz, clean_temporaries
 from closecap.io.keypoints import read_keypoints_dir
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.inputs import DetectedFrames, run_fps, view_images, view_paths
@@ -51,6 +51,7 @@ from closecap.types import FrameTracks
 
 CHUNK_FRAMES = 500  # default frames per chunk
 CHUNK_OVERLAP = 30  # default frames of warm-up before a chunk (tracking and fitting)
+FIT_FOLDERS = ("smpl", "keypoints3d", "diagnostics")  # what a fit task writes (write_fit_frame)
 STAGING = ".chunks"  # OUT/.chunks: chunk-local tracks until they are stitched (then removed)
 
 
@@ -368,6 +369,10 @@ def fit_chunk(
     the frames written (the held-back frames of the previous chunk and the chunk's own,
     but those this chunk holds back) and the people-frames fitted.
     """
+    # a retried task (its worker killed while the writer's thread wrote a file) finds the
+    # killed one's temporary files; the chain runs one fit task at a time: none is another's
+    for folder in FIT_FOLDERS:
+        clean_temporaries(Path(out) / folder, root=out)
     masks = _LazyMasks(cfg, cams, out)
     first = not any(frames.start < s < chunk.start for s in starts)
     fitter = _fitter(cfg, cams, model, masks, first)
