@@ -3,6 +3,7 @@
 Usage::
 
     python benchmarks/timeline_ray.py --workers 2 --frames 0:100 --chunk-frames 25 --chunk-overlap 5
+    python benchmarks/timeline_ray.py --videos DIR --frames all --chunk-frames 500
 
 Runs ``closecap run --videos <demo> ... --workers N`` in this process (inside network, PID and
 mount namespaces of its own, tests/_netns.py) after starting Ray itself, so that Ray's
@@ -58,8 +59,9 @@ def inner(opts) -> None:
     t_init = time.time() - t0
     calib = DEMO / "calibration" / "Calib.qca.txt"
     with tempfile.TemporaryDirectory() as tmp:
-        argv = ["run", "--no-progress", "--videos", str(DEMO / "videos"), "--calib", str(calib),
-                "--frames", opts.frames, "--out", f"{tmp}/out", "--workers", str(opts.workers),
+        frames = ["--frames", opts.frames] if opts.frames != "all" else []
+        argv = ["run", "--no-progress", "--videos", str(opts.videos), "--calib", str(calib),
+                *frames, "--out", f"{tmp}/out", "--workers", str(opts.workers),
                 "--chunk-frames", str(opts.chunk_frames), "--chunk-overlap",
                 str(opts.chunk_overlap), *opts.extra]  # fmt: skip
         t_run = time.time() - t0
@@ -72,11 +74,11 @@ def inner(opts) -> None:
         Path(opts.events).write_text(json.dumps({"t0": t0, "events": events}))
     tasks = []
     for e in events:
-        name = str(e.get("name", "")).rsplit(".", 1)[-1]
-        if e.get("ph") != "X" or not name.startswith("_") or not name.endswith("_task"):
+        name = str(e.get("name", "")).rsplit(".", 1)[-1].removeprefix("_")  # ray_tasks.*_task
+        if e.get("ph") != "X" or not name.endswith("_task"):
             continue
         start = e["ts"] / 1e6 - t0
-        tasks.append((start, start + e["dur"] / 1e6, name[1:-5], str(e.get("tid"))))
+        tasks.append((start, start + e["dur"] / 1e6, name[:-5], str(e.get("tid"))))
     tasks.sort()
     print(f"rc {rc}; import {t_import:.2f} s, ray.init done at {t_init:.2f} s, run from "
           f"{t_run:.2f} to {t_end:.2f} s")  # fmt: skip
@@ -115,7 +117,9 @@ def inner(opts) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--frames", default="0:100")
+    ap.add_argument("--frames", default="0:100", help='START:STOP, or "all"')
+    ap.add_argument("--videos", type=Path, default=DEMO / "videos",
+                    help="the views (the demo's, or a bench_ray.py --take-dir)")  # fmt: skip
     ap.add_argument("--chunk-frames", type=int, default=25)
     ap.add_argument("--chunk-overlap", type=int, default=5)
     ap.add_argument("--events", help="write Ray's task events (JSON) here")

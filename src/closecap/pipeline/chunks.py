@@ -34,9 +34,9 @@ from closecap import detect as detect_pkg  # detector chosen at call time (tests
 from closecap.body import BodyModel
 from closecap.cameras import Camera
 from closecap.detect.runner import ViewStats, detect_view_frames
-from closecap.fit.outputs import track_confidences, write_fit_frame
+from closecap.fit.outputs import FitWriter, track_confidences
 from closecap.fit.sequence import SequenceFitter
-from closecap.io.atomic import atomic_write_npz
+from closecap.io.atomic import atomic_write_npz, clean_temporaries
 from closecap.io.keypoints import read_keypoints_dir
 from closecap.pipeline.config import RunConfig
 from closecap.pipeline.inputs import DetectedFrames, run_fps, view_images, view_paths
@@ -51,6 +51,7 @@ from closecap.types import FrameTracks
 
 CHUNK_FRAMES = 500  # default frames per chunk
 CHUNK_OVERLAP = 30  # default frames of warm-up before a chunk (tracking and fitting)
+FIT_FOLDERS = ("smpl", "keypoints3d", "diagnostics")  # what a fit task writes (write_fit_frame)
 STAGING = ".chunks"  # OUT/.chunks: chunk-local tracks until they are stitched (then removed)
 
 
@@ -89,17 +90,23 @@ def remove_staging(out: Path) -> None:
 
 # ---- detection --------------------------------------------------------------------------------
 def detect_chunk(
-    cfg: RunConfig, cams: Sequence[Camera], view: int, chunk: Chunk, out: Path
+    cfg: RunConfig,
+    cams: Sequence[Camera],
+    view: int,
+    chunk: Chunk,
+    out: Path,
+    frames: Sequence[int] | None = None,
 ) -> tuple[str, ViewStats]:
-    """Detect the frames of ``chunk`` in view ``view``; returns the detector's name and the
-    :class:`ViewStats`. The detector runs on one thread (a task has one core)."""
+    """Detect the frames of ``chunk`` in view ``view`` (``frames``: only these of them, e.g.
+    those the calibration's refinement needs first; frames already written are skipped);
+    returns the detector's name and the :class:`ViewStats`. The detector runs on one thread
+    (a task has one core)."""
     names = [c.name for c in cams]
     paths = view_paths(cfg, names)
     assert paths is not None  # the detect stage runs on videos or images
     detector = chunk_detector(cfg)
-    stats = detect_view_frames(
-        paths[view], names[view], chunk.frames, detector, out / "keypoints2d"
-    )
+    wanted = chunk.frames if frames is None else frames
+    stats = detect_view_frames(paths[view], names[view], wanted, detector, out / "keypoints2d")
     return getattr(detector, "name", type(detector).__name__), stats
 
 
@@ -365,6 +372,10 @@ def fit_chunk(
     the frames written (the held-back frames of the previous chunk and the chunk's own,
     but those this chunk holds back) and the people-frames fitted.
     """
+    # a retried task (its worker killed while the writer's thread wrote a file) finds the
+    # killed one's temporary files; the chain runs one fit task at a time: none is another's
+    for folder in FIT_FOLDERS:
+        clean_temporaries(Path(out) / folder, root=out)
     masks = _LazyMasks(cfg, cams, out)
     first = not any(frames.start < s < chunk.start for s in starts)
     fitter = _fitter(cfg, cams, model, masks, first)
@@ -377,21 +388,28 @@ def fit_chunk(
     written: list[int] = []
     people = 0
     last = None
+    tracked: dict[int, FrameTracks] = {}  # the frames pushed and not yet written
+    # the files are written (and fsync-ed) by the writer's thread while the next frames are
+    # fitted; the chunk's frames are recorded by the driver once this task has returned
     try:
-        for f in todo:
-            results = []
-            if f in starts and f >= chunk.start:
-                results += fitter.flush()
-                fitter = _fitter(cfg, cams, model, masks, False)
-            results += fitter.push(read_tracks_frame(track_file(out / "tracks", f)))
-            if end_state and f == todo[-1]:
-                results += fitter.flush()
-            for bodies in results:
-                ft = read_tracks_frame(track_file(out / "tracks", bodies.frame))
-                write_fit_frame(out, model, bodies, track_confidences({p.id: p for p in ft.people}))
-                written.append(bodies.frame)
-                people += len(bodies.people)
-                last = bodies.frame
+        with FitWriter(out, model) as writer:
+            for f in todo:
+                results = []
+                if f in starts and f >= chunk.start:
+                    results += fitter.flush()
+                    fitter = _fitter(cfg, cams, model, masks, False)
+                tracked[f] = read_tracks_frame(track_file(out / "tracks", f))
+                results += fitter.push(tracked[f])
+                if end_state and f == todo[-1]:
+                    results += fitter.flush()
+                for bodies in results:
+                    ft = tracked.pop(bodies.frame, None) or read_tracks_frame(
+                        track_file(out / "tracks", bodies.frame)
+                    )
+                    writer.submit(bodies, track_confidences({p.id: p for p in ft.people}))
+                    written.append(bodies.frame)
+                    people += len(bodies.people)
+                    last = bodies.frame
     finally:
         masks.close()
     held_now = [tr.frame for tr, _ in fitter.buffer]
