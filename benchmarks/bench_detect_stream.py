@@ -47,8 +47,7 @@ from _machine import cpu_name  # benchmarks/_machine.py
 from closecap.calib import read_calibration
 from closecap.cameras import project, undistort_pixels
 from closecap.detect import create_detector
-from closecap.detect.geometry import box_iou
-from closecap.detect.keyframes import KeyframeDetector
+from closecap.detect.keyframes import KeyframeDetector, greedy_pairs
 from closecap.detect.stream import StreamConfig, StreamCounts, StreamDetector
 from closecap.io.frames import open_views
 from closecap.keypoints import COCO23_FLIP
@@ -211,16 +210,7 @@ def _pair(ref, got, iou_min: float = 0.5) -> tuple[bool, list[float]]:
     confidence > 0.5 (the measure of ``bench_detect_int8.py``)."""
     if not ref or not got:
         return len(ref) == len(got), []
-    iou = np.stack([box_iou(p.bbox(), np.array([q.bbox() for q in got])) for p in ref])
-    pairs, used_r, used_g = [], set(), set()
-    for flat in np.argsort(-iou, axis=None):
-        r, g = divmod(int(flat), len(got))
-        if iou[r, g] < iou_min:
-            break
-        if r not in used_r and g not in used_g:
-            used_r.add(r)
-            used_g.add(g)
-            pairs.append((r, g))
+    pairs = greedy_pairs(ref, got, iou_min)
     dists = []
     for r, g in pairs:
         a, b = ref[r].keypoints[:17], got[g].keypoints[:17]

@@ -59,14 +59,12 @@ class Ready(NamedTuple):
     filled: bool = False
 
 
-def pair_people(
+def greedy_pairs(
     a: Sequence[Person2D], b: Sequence[Person2D], min_iou: float = MIN_IOU
-) -> list[tuple[int, int]] | None:
-    """``(i, j)`` pairs of ``a[i]`` and ``b[j]`` (greedy by box IoU >= ``min_iou``, highest
-    first), or None unless everyone on both sides is paired."""
-    if len(a) != len(b):
-        return None
-    if not a:
+) -> list[tuple[int, int]]:
+    """``(i, j)`` pairs of ``a[i]`` and ``b[j]``, greedy by box IoU (highest first), each
+    person in at most one pair, only pairs with IoU >= ``min_iou``; in the greedy order."""
+    if not a or not b:
         return []
     bb = np.array([p.bbox() for p in b], dtype=float)
     iou = np.stack([box_iou(p.bbox(), bb) for p in a])
@@ -81,6 +79,17 @@ def pair_people(
             used_a.add(i)
             used_b.add(j)
             pairs.append((i, j))
+    return pairs
+
+
+def pair_people(
+    a: Sequence[Person2D], b: Sequence[Person2D], min_iou: float = MIN_IOU
+) -> list[tuple[int, int]] | None:
+    """``(i, j)`` pairs of ``a[i]`` and ``b[j]`` (:func:`greedy_pairs`), sorted, or None
+    unless everyone on both sides is paired."""
+    if len(a) != len(b):
+        return None
+    pairs = greedy_pairs(a, b, min_iou)
     return sorted(pairs) if len(pairs) == len(a) else None
 
 
