@@ -36,7 +36,7 @@ from scipy.optimize import least_squares
 
 from closecap.calib.correspond import MIN_CONF
 from closecap.calib.sync_cost import epipolar_pairs
-from closecap.calib.sync_signal import MIN_KEYPOINTS, SMOOTH_SIGMA
+from closecap.calib.sync_signal import MIN_KEYPOINTS, SMOOTH_SIGMA, local_linear
 from closecap.cameras import Camera
 from closecap.cameras.epipolar import fundamental_matrix
 
@@ -257,16 +257,7 @@ class JointCost:
         g = np.exp(-0.5 * (tau / sigma) ** 2) * inside  # (M, W)
         Cw = C[:, fr]  # (G, M, W, K)
         w = g[None, :, :, None] * (Cw > 0)
-        ta = tau[None, :, :, None]
-        s0, s1, s2 = w.sum(2), (w * ta).sum(2), (w * ta * ta).sum(2)  # (G, M, K)
-        Xw = X[:, fr]  # (G, M, W, K, 2)
-        wx, wtx = (w[..., None] * Xw).sum(2), (w[..., None] * ta[..., None] * Xw).sum(2)
-        det = s0 * s2 - s1 * s1
-        lin = det > 1e-3 * np.maximum(s0 * s0, 1e-12)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            fit = (s2[..., None] * wx - s1[..., None] * wtx) / det[..., None]
-            mean = wx / s0[..., None]
-        x = np.nan_to_num(np.where(lin[..., None], fit, mean))
+        x, s0 = local_linear(w, tau[None, :, :, None], X[:, fr], 1e-3)  # X[:, fr]: (G, M, W, K, 2)
         conf = (g[None, :, :, None] * Cw).sum(2) / np.maximum(g.sum(1), 1e-12)[None, :, None]
         return x, np.where((s0 > 0) & (conf > 0.5 * MIN_CONF), conf, 0.0)
 

@@ -29,6 +29,7 @@ __all__ = [
     "chains",
     "tracks",
     "sample_view",
+    "local_linear",
     "motion",
     "speeds",
     "sample_rows",
@@ -277,20 +278,29 @@ def sample_view(
     C = conf[fr[:, None, :], ii]  # (M, P, W, K)
     tau = (frames - t[:, None])[:, None, :, None]  # (M, 1, W, 1) frames from t
     w = np.exp(-0.5 * (tau / sigma) ** 2) * (ok_idx[..., None] & (C > MIN_CONF))
-    # local linear fit in time at t (unbiased for steady motion, whichever frames are there)
-    s0, s1, s2 = w.sum(2), (w * tau).sum(2), (w * tau * tau).sum(2)  # (M, P, K)
-    wx, wtx = (w[..., None] * X).sum(2), (w[..., None] * tau[..., None] * X).sum(2)
-    det = s0 * s2 - s1 * s1
-    lin = det > 1e-6 * np.maximum(s0 * s0, 1e-12)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        fit = (s2[..., None] * wx - s1[..., None] * wtx) / det[..., None]
-        mean = wx / s0[..., None]
-    out = np.where(lin[..., None], fit, mean)
-    out = np.nan_to_num(out)
-    sw = s0
+    out, sw = local_linear(w, tau, X, 1e-6)
     c0 = conf[k0]
     c = np.where((sw > 0) & inside[:, None, None], c0, 0.0)
     return out, c
+
+
+def local_linear(
+    w: np.ndarray, tau: np.ndarray, X: np.ndarray, rel_det: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The weighted local linear fit in time of positions ``X`` (..., W, K, 2) at
+    ``tau`` = 0 (unbiased for steady motion, whichever frames are there): ``w`` (..., W, K)
+    the weights and ``tau`` (broadcast to ``w``) each sample's time from the instant in
+    frames, over axis 2. Where the fit is degenerate (its determinant under ``rel_det``
+    times the squared weight sum) the weighted mean; 0 where no weight. Returns the
+    positions (..., K, 2) and the weight sums (..., K)."""
+    s0, s1, s2 = w.sum(2), (w * tau).sum(2), (w * tau * tau).sum(2)
+    wx, wtx = (w[..., None] * X).sum(2), (w[..., None] * tau[..., None] * X).sum(2)
+    det = s0 * s2 - s1 * s1
+    lin = det > rel_det * np.maximum(s0 * s0, 1e-12)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fit = (s2[..., None] * wx - s1[..., None] * wtx) / det[..., None]
+        mean = wx / s0[..., None]
+    return np.nan_to_num(np.where(lin[..., None], fit, mean)), s0
 
 
 def motion(xy: np.ndarray, conf: np.ndarray) -> float:
