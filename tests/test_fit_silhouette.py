@@ -81,6 +81,20 @@ def _problem(model, cams, kp, betas, targets, config, keypoints=False):
     return problem, term
 
 
+def _assert_gradient(term, problem, x, g, cols) -> None:
+    """The term's gradient ``g`` at ``x`` matches central finite differences in ``cols``."""
+    for i in cols:
+        e = 1e-5
+        xp, xm = x.copy(), x.copy()
+        xp[i] += e
+        xm[i] -= e
+        fd = (
+            term.add(problem._point(xp, False), 1.0, None)
+            - term.add(problem._point(xm, False), 1.0, None)
+        ) / (2 * e)
+        assert fd == pytest.approx(g[i], rel=2e-3, abs=1e-3 * max(1.0, abs(g).max()))
+
+
 def test_targets_and_ideal_mask(model):
     cams, _, masks, kp = _scene(model, np.zeros(model.num_betas))
     targets = person_targets(cams, Rig.from_cameras(cams), masks, {0: kp})[0]
@@ -109,16 +123,7 @@ def test_gradient_matches_finite_differences(model):
     _, g = ne.full()
     D = problem.D
     cols = [D - 5, D + 1, D + 3, D + 5, problem.size - model.num_betas, problem.size - 1]
-    for i in cols:
-        e = 1e-5
-        xp, xm = x.copy(), x.copy()
-        xp[i] += e
-        xm[i] -= e
-        fd = (
-            term.add(problem._point(xp, False), 1.0, None)
-            - term.add(problem._point(xm, False), 1.0, None)
-        ) / (2 * e)
-        assert fd == pytest.approx(g[i], rel=2e-3, abs=1e-3 * max(1.0, abs(g).max()))
+    _assert_gradient(term, problem, x, g, cols)
 
 
 def test_silhouettes_fit_the_shape_better_than_keypoints_alone(model):
@@ -258,16 +263,7 @@ def test_limb_term_gradient_matches_finite_differences(model):
     assert c0 > 0
     _, g = ne.full()
     D = problem.D
-    for i in (3 * 17 + 2, 3 * 6, 3 * 3 + 1, D + 1, D + 4):
-        e = 1e-5
-        xp, xm = x.copy(), x.copy()
-        xp[i] += e
-        xm[i] -= e
-        fd = (
-            term.add(problem._point(xp, False), 1.0, None)
-            - term.add(problem._point(xm, False), 1.0, None)
-        ) / (2 * e)
-        assert fd == pytest.approx(g[i], rel=2e-3, abs=1e-3 * max(1.0, abs(g).max()))
+    _assert_gradient(term, problem, x, g, (3 * 17 + 2, 3 * 6, 3 * 3 + 1, D + 1, D + 4))
 
 
 def test_limb_silhouettes_turn_a_foot_the_keypoints_leave_free(model):
