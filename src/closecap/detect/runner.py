@@ -27,7 +27,6 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import ExitStack, closing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +36,7 @@ import numpy as np
 from closecap.detect.base import Detector
 from closecap.detect.keyframes import Ready
 from closecap.io.atomic import atomic_write_json, clean_temporaries
+from closecap.io.background import OrderedWriter
 from closecap.io.frames import open_views
 from closecap.io.naming import path_component
 from closecap.io.openpose import openpose_name, write_openpose_frame
@@ -174,9 +174,7 @@ class _Writer:
 
     def __init__(self, stats: ViewStats | None = None, max_pending: int = 8):
         self.stats = stats
-        self.max_pending = max_pending
-        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="closecap-write")
-        self.pending: list[Future] = []
+        self.writer = OrderedWriter(max_pending, "closecap-write")
 
     def _write(self, path: Path, people: list[Person2D], stats: ViewStats) -> None:
         t0 = time.perf_counter()
@@ -186,26 +184,15 @@ class _Writer:
         stats.people += len(people)
 
     def submit(self, path: Path, people: list[Person2D], stats: ViewStats | None = None) -> None:
-        still = []
-        for f in self.pending:
-            if f.done():
-                f.result()  # re-raise a write error as soon as it is seen
-            else:
-                still.append(f)
-        self.pending = still
-        if len(self.pending) >= self.max_pending:
-            self.pending.pop(0).result()
         stats = stats or self.stats
         assert stats is not None, "a _Writer without stats needs them per submit"
-        self.pending.append(self.pool.submit(self._write, path, people, stats))
+        self.writer.submit(self._write, path, people, stats)
 
     def __enter__(self) -> _Writer:
         return self
 
     def __exit__(self, *exc) -> None:
-        self.pool.shutdown(wait=True)
-        for f in self.pending:
-            f.result()  # re-raise the first write error
+        self.writer.close()  # waits for every pending write; re-raises the first error
 
 
 def detect_views(

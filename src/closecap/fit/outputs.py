@@ -14,13 +14,13 @@ files are on disk, as with :func:`write_fit_frame` called in line.
 from __future__ import annotations
 
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from closecap.body import BodyModel
 from closecap.io.atomic import atomic_write_json
+from closecap.io.background import OrderedWriter
 from closecap.io.easymocap import write_keypoints3d_frame, write_smpl_frame
 from closecap.io.jsonfile import json_ready
 from closecap.types import FrameBodies, TrackedPerson
@@ -78,7 +78,8 @@ def write_fit_frame(
 
 
 class FitWriter:
-    """Writes fitted frames (:func:`write_fit_frame`) in one background thread, in order.
+    """Writes fitted frames (:func:`write_fit_frame`) in one background thread, in order
+    (:class:`closecap.io.background.OrderedWriter`).
 
     ``submit`` computes the frame's model keypoints here (the caller's thread: the body
     model is not shared with the writer) and queues the writes, then ``then`` (what the
@@ -91,9 +92,7 @@ class FitWriter:
 
     def __init__(self, out_dir: str | Path, model: BodyModel, max_pending: int = 16):
         self.out_dir, self.model = Path(out_dir), model
-        self.max_pending = max(1, int(max_pending))
-        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="closecap-fit-write")
-        self.pending: list[Future] = []
+        self.writer = OrderedWriter(max_pending, "closecap-fit-write")
 
     def _write(self, bodies, extra, keypoints, then) -> None:
         write_fit_frame(self.out_dir, self.model, bodies, extra, keypoints)
@@ -108,24 +107,12 @@ class FitWriter:
     ) -> None:
         """Queue ``bodies``'s files, then ``then()`` (None: nothing), after those queued
         before."""
-        still = []
-        for f in self.pending:
-            if f.done():
-                f.result()  # a write error, as soon as it is seen
-            else:
-                still.append(f)
-        self.pending = still
-        while len(self.pending) >= self.max_pending:
-            self.pending.pop(0).result()
         kps = model_keypoints3d(self.model, bodies)
-        self.pending.append(self.pool.submit(self._write, bodies, extra, kps, then))
+        self.writer.submit(self._write, bodies, extra, kps, then)
 
     def close(self) -> None:
         """Wait for every queued frame; raise the first error of the thread."""
-        self.pool.shutdown(wait=True)
-        pending, self.pending = self.pending, []
-        for f in pending:
-            f.result()
+        self.writer.close()
 
     def __enter__(self) -> FitWriter:
         return self

@@ -7,7 +7,8 @@ Entry points (see ``docs/formats.md``):
   (AlphaPose / COCO results) and :func:`write_results_json`.
 - :func:`to_coco23`, :func:`from_coco23`, :func:`coco23_to_body25` (layout tables).
 - :func:`open_views` -> :class:`MultiViewReader` over videos or image folders.
-- :mod:`closecap.io.atomic` (atomic writes) and
+- :mod:`closecap.io.atomic` (atomic writes), :mod:`closecap.io.background` (writes in order
+  in a background thread) and
   :mod:`closecap.io.easymocap` (``smpl/`` and ``keypoints3d/`` per frame).
 """
 
